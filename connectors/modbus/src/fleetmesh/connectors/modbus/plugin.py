@@ -1,0 +1,1 @@
+"""fleetmesh-connector-modbus plugin registration."""

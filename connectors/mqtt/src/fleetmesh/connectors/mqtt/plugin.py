@@ -1,0 +1,1 @@
+"""fleetmesh-connector-mqtt plugin registration."""

@@ -1,0 +1,1 @@
+"""fleetmesh-connector-rest plugin registration."""

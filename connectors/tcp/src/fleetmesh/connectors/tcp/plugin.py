@@ -1,0 +1,1 @@
+"""fleetmesh-connector-tcp plugin registration."""

@@ -1,0 +1,329 @@
+"""A thin asyncio layer over one Zenoh session.
+
+Zenoh calls back on its own threads; every callback here is handed to the
+event loop with ``loop.call_soon_threadsafe`` so that user code only ever runs
+on the loop. Blocking Zenoh calls (open, get, close) run in the default
+executor. Puts use congestion control BLOCK: the bus carries robot state, and
+losing it silently under load is worse than a brief stall.
+
+Exceptions: :class:`BusError` is the root; :class:`QueryError` when a get is
+answered with an error.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import logging
+from collections.abc import AsyncIterator, Awaitable, Callable
+from dataclasses import dataclass
+from typing import Any, TypeVar
+
+import zenoh
+from pydantic import BaseModel
+
+from fleetmesh.gateway.config import BusConfig
+from fleetmesh.schemas import MESSAGES
+
+__all__ = ["Bus", "BusError", "Message", "QueryError", "decode", "encoding_for", "zenoh_config"]
+
+log = logging.getLogger(__name__)
+
+M = TypeVar("M", bound=BaseModel)
+
+_SCHEMA_OF: dict[type[BaseModel], str] = {cls: name for name, cls in MESSAGES.items()}
+_ENCODINGS: dict[str, zenoh.Encoding] = {
+    name: zenoh.Encoding.APPLICATION_JSON.with_schema(f"fleetmesh.{name}") for name in MESSAGES
+}
+
+
+class BusError(Exception):
+    """Root of the bus's errors."""
+
+
+class QueryError(BusError):
+    """A get was answered with an error reply."""
+
+
+def encoding_for(model: type[BaseModel]) -> zenoh.Encoding:
+    """``application/json;fleetmesh.<schema>`` for a schema model, plain JSON otherwise."""
+    name = _SCHEMA_OF.get(model)
+    return _ENCODINGS[name] if name else zenoh.Encoding.APPLICATION_JSON
+
+
+def zenoh_config(config: BusConfig) -> zenoh.Config:
+    """Translate a BusConfig into a Zenoh config (raw ``zenoh:`` keys merged last)."""
+    conf: dict[str, Any] = {
+        "mode": config.mode,
+        "scouting": {
+            "multicast": {"enabled": config.multicast_scouting},
+            "gossip": {"enabled": config.gossip_scouting},
+        },
+        "listen": {"endpoints": list(config.listen)},
+        "connect": {"endpoints": list(config.connect)},
+    }
+    _merge(conf, config.zenoh)
+    return zenoh.Config.from_json5(json.dumps(conf))
+
+
+def _merge(base: dict[str, Any], extra: dict[str, Any]) -> None:
+    for key, value in extra.items():
+        if isinstance(value, dict) and isinstance(base.get(key), dict):
+            _merge(base[key], value)
+        else:
+            base[key] = value
+
+
+@dataclass(frozen=True, slots=True)
+class Message:
+    """A received sample, copied out of Zenoh's objects."""
+
+    key: str
+    payload: bytes
+    encoding: str
+    deleted: bool = False
+
+    def json(self) -> Any:
+        """The payload parsed as JSON."""
+        return json.loads(self.payload)
+
+    def model(self, cls: type[M]) -> M:
+        """The payload validated as ``cls``."""
+        return cls.model_validate_json(self.payload)
+
+
+def _message(sample: zenoh.Sample) -> Message:
+    return Message(
+        str(sample.key_expr),
+        sample.payload.to_bytes(),
+        str(sample.encoding),
+        sample.kind == zenoh.SampleKind.DELETE,
+    )
+
+
+def decode(payload: bytes | Message, cls: type[M]) -> M:
+    """Validate a payload (or a Message) as ``cls``."""
+    raw = payload.payload if isinstance(payload, Message) else payload
+    return cls.model_validate_json(raw)
+
+
+Handler = Callable[[Message], Awaitable[None] | None]
+
+
+class Bus:
+    """One Zenoh session used from asyncio: ``async with Bus(config) as bus: ...``."""
+
+    def __init__(self, config: BusConfig | None = None):
+        self.config = config or BusConfig()
+        self.session: zenoh.Session | None = None
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._declared: list[Any] = []
+        self._tasks: set[asyncio.Task[Any]] = set()
+
+    # ------------------------------------------------------------------ lifecycle
+
+    async def open(self) -> Bus:
+        """Open the session (idempotent)."""
+        if self.session is None:
+            self._loop = asyncio.get_running_loop()
+            conf = zenoh_config(self.config)
+            try:
+                self.session = await self._loop.run_in_executor(None, zenoh.open, conf)
+            except Exception as exc:
+                raise BusError(f"cannot open the Zenoh session: {exc}") from exc
+        return self
+
+    async def close(self) -> None:
+        """Undeclare everything and close the session."""
+        if self.session is None:
+            return
+        for entity in reversed(self._declared):
+            try:
+                entity.undeclare()
+            except Exception:  # already gone with its session
+                pass
+        self._declared.clear()
+        for task in list(self._tasks):
+            task.cancel()
+        session, self.session = self.session, None
+        assert self._loop is not None
+        await self._loop.run_in_executor(None, session.close)
+
+    async def __aenter__(self) -> Bus:
+        return await self.open()
+
+    async def __aexit__(self, *exc: object) -> None:
+        await self.close()
+
+    @property
+    def zid(self) -> str:
+        """This session's Zenoh id."""
+        return str(self._session.info.zid())
+
+    @property
+    def _session(self) -> zenoh.Session:
+        if self.session is None:
+            raise BusError("the bus is not open")
+        return self.session
+
+    # ------------------------------------------------------------------ threading
+
+    def _dispatch(self, handler: Handler, msg: Any) -> None:
+        """Runs on the loop: call the handler, scheduling it when it is a coroutine."""
+        try:
+            result = handler(msg)
+        except Exception:
+            log.exception("bus handler failed")
+            return
+        if asyncio.iscoroutine(result):
+            task = asyncio.ensure_future(result)
+            self._tasks.add(task)
+            task.add_done_callback(self._task_done)
+
+    def _task_done(self, task: asyncio.Task[Any]) -> None:
+        self._tasks.discard(task)
+        if not task.cancelled() and task.exception() is not None:
+            log.error("bus handler failed", exc_info=task.exception())
+
+    def _to_loop(self, handler: Handler, convert: Callable[[Any], Any]) -> Callable[[Any], None]:
+        loop = self._loop
+        assert loop is not None
+
+        def callback(obj: Any) -> None:
+            try:
+                loop.call_soon_threadsafe(self._dispatch, handler, convert(obj))
+            except RuntimeError:  # the loop closed while Zenoh still delivered
+                pass
+
+        return callback
+
+    # ------------------------------------------------------------------ pub/sub
+
+    def put(self, key: str, payload: bytes | str, *, encoding: zenoh.Encoding | None = None) -> None:
+        """Publish raw bytes at ``key``."""
+        self._session.put(
+            key, payload, encoding=encoding or zenoh.Encoding.APPLICATION_JSON,
+            congestion_control=zenoh.CongestionControl.BLOCK,
+        )
+
+    def publish(self, key: str, model: BaseModel) -> bytes:
+        """Publish a schema message as JSON with its schema-named encoding; returns the bytes sent."""
+        data = model.__pydantic_serializer__.to_json(model, exclude_none=True)
+        self.put(key, data, encoding=encoding_for(type(model)))
+        return data
+
+    def subscribe(self, keyexpr: str, handler: Handler) -> Any:
+        """Call ``handler(Message)`` on the loop for every sample on ``keyexpr``; returns the subscriber."""
+        sub = self._session.declare_subscriber(keyexpr, self._to_loop(handler, _message))
+        self._declared.append(sub)
+        return sub
+
+    async def stream(self, keyexpr: str, maxsize: int = 10_000) -> AsyncIterator[Message]:
+        """Iterate over samples on ``keyexpr`` (a bounded queue; the oldest are dropped when full)."""
+        queue: asyncio.Queue[Message] = asyncio.Queue(maxsize)
+
+        def push(msg: Message) -> None:
+            if queue.full():
+                queue.get_nowait()
+            queue.put_nowait(msg)
+
+        sub = self.subscribe(keyexpr, push)
+        try:
+            while True:
+                yield await queue.get()
+        finally:
+            self.undeclare(sub)
+
+    def undeclare(self, entity: Any) -> None:
+        """Undeclare a subscriber, queryable or token made by this bus."""
+        if entity in self._declared:
+            self._declared.remove(entity)
+        try:
+            entity.undeclare()
+        except Exception:
+            pass
+
+    # ------------------------------------------------------------------ queries
+
+    def queryable(self, keyexpr: str, handler: Callable[[zenoh.Query], Awaitable[None] | None],
+                  *, complete: bool = False) -> Any:
+        """Answer gets on ``keyexpr`` with ``handler(query)`` on the loop.
+
+        The handler replies with ``query.reply(key, payload, encoding=...)``;
+        the query is finalized (``query.drop()``) when the handler returns.
+        """
+
+        async def run(query: zenoh.Query) -> None:
+            try:
+                result = handler(query)
+                if asyncio.iscoroutine(result):
+                    await result
+            except Exception as exc:
+                log.exception("queryable %s failed", keyexpr)
+                try:
+                    query.reply_err(json.dumps({"error": str(exc)}))
+                except Exception:
+                    pass
+            finally:
+                query.drop()
+
+        q = self._session.declare_queryable(keyexpr, self._to_loop(run, lambda q: q), complete=complete)
+        self._declared.append(q)
+        return q
+
+    async def get(self, selector: str, payload: bytes | str | None = None, *, timeout: float = 5.0,
+                  encoding: zenoh.Encoding | None = None, attachment: str | None = None) -> list[Message]:
+        """Query ``selector``; returns every OK reply. Raises QueryError when every reply is an error."""
+        session = self._session
+
+        def run() -> tuple[list[Message], list[str]]:
+            kwargs: dict[str, Any] = {"timeout": timeout}
+            if payload is not None:
+                kwargs["payload"] = payload
+                kwargs["encoding"] = encoding or zenoh.Encoding.APPLICATION_JSON
+            if attachment is not None:
+                kwargs["attachment"] = attachment
+            oks, errs = [], []
+            for reply in session.get(selector, **kwargs):
+                if reply.ok is not None:
+                    oks.append(_message(reply.ok))
+                else:
+                    errs.append(reply.err.payload.to_string())
+            return oks, errs
+
+        assert self._loop is not None
+        oks, errs = await self._loop.run_in_executor(None, run)
+        if errs and not oks:
+            raise QueryError("; ".join(errs))
+        return oks
+
+    # ------------------------------------------------------------------ liveliness
+
+    def token(self, key: str) -> Any:
+        """Declare a liveliness token at ``key``; undeclare it with :meth:`undeclare`."""
+        token = self._session.liveliness().declare_token(key)
+        self._declared.append(token)
+        return token
+
+    def watch_liveliness(self, keyexpr: str, handler: Callable[[str, bool], Awaitable[None] | None],
+                         *, history: bool = True) -> Any:
+        """Call ``handler(key, alive)`` on the loop as tokens matching ``keyexpr`` appear and vanish."""
+
+        def convert(sample: zenoh.Sample) -> tuple[str, bool]:
+            return str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT
+
+        sub = self._session.liveliness().declare_subscriber(
+            keyexpr, self._to_loop(lambda kv: handler(*kv), convert), history=history
+        )
+        self._declared.append(sub)
+        return sub
+
+    async def alive(self, keyexpr: str, *, timeout: float = 2.0) -> list[str]:
+        """Keys of the liveliness tokens currently matching ``keyexpr``."""
+        session = self._session
+
+        def run() -> list[str]:
+            return [str(r.ok.key_expr) for r in session.liveliness().get(keyexpr, timeout=timeout) if r.ok]
+
+        assert self._loop is not None
+        return await self._loop.run_in_executor(None, run)

@@ -1,0 +1,273 @@
+"""The ``fleetmesh`` command line.
+
+``run``, ``validate``, ``plugins``, ``schema``, ``watch``, ``send`` and the
+commands that plugins add (``map merge`` from fleetmesh-mapmerge, ``demo``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import contextlib
+import importlib.metadata as md
+import json
+import logging
+import os
+import signal
+import sys
+from collections.abc import Sequence
+from typing import Any
+
+__all__ = ["main"]
+
+
+def _version() -> str:
+    try:
+        return md.version("fleetmesh-gateway")
+    except md.PackageNotFoundError:  # pragma: no cover
+        return "unknown"
+
+
+def _bus_options(parser: argparse.ArgumentParser, mode: str = "peer") -> None:
+    g = parser.add_argument_group("bus", "how to join the Zenoh bus")
+    g.add_argument("--connect", "-e", action="append", default=None, metavar="ENDPOINT",
+                   help="endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable)")
+    g.add_argument("--listen", "-l", action="append", default=None, metavar="ENDPOINT",
+                   help="endpoint to listen on (repeatable)")
+    g.add_argument("--mode", choices=["peer", "client", "router"], default=None,
+                   help=f"Zenoh session mode (default: {mode}, or the config's)")
+    parser.set_defaults(default_mode=mode)
+
+
+def _bus_config(args: argparse.Namespace, base: Any = None) -> Any:
+    from fleetmesh.gateway.config import BusConfig
+
+    cfg = base.model_copy() if base is not None else BusConfig(mode=args.default_mode, listen=[])
+    if args.mode:
+        cfg.mode = args.mode
+    if args.connect:
+        cfg.connect = args.connect
+    if args.listen:
+        cfg.listen = args.listen
+    if base is None and not args.connect and not args.listen:
+        cfg.connect = ["tcp/127.0.0.1:7447"]
+    return cfg
+
+
+def _setup_logging(level: str) -> None:
+    logging.basicConfig(level=level.upper(), format="%(asctime)s %(levelname)-7s %(name)s: %(message)s",
+                        datefmt="%H:%M:%S")
+
+
+async def _until_signal(gateway_wait: Any, duration: float | None) -> None:
+    loop = asyncio.get_running_loop()
+    stop = asyncio.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        with contextlib.suppress(NotImplementedError, RuntimeError):
+            loop.add_signal_handler(sig, stop.set)
+    waiters = [asyncio.ensure_future(stop.wait()), asyncio.ensure_future(gateway_wait)]
+    if duration is not None:
+        waiters.append(asyncio.ensure_future(asyncio.sleep(duration)))
+    await asyncio.wait(waiters, return_when=asyncio.FIRST_COMPLETED)
+    for w in waiters:
+        w.cancel()
+
+
+# ---------------------------------------------------------------------- commands
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    from fleetmesh.gateway.config import ConfigError, load_config
+    from fleetmesh.gateway.runtime import Gateway
+
+    try:
+        config = load_config(args.config)
+    except ConfigError as exc:
+        print(exc, file=sys.stderr)
+        return 1
+    config.bus = _bus_config(args, config.bus)
+    _setup_logging(args.log_level or config.gateway.log_level)
+
+    async def go() -> None:
+        gateway = Gateway(config)
+        await gateway.start()
+        try:
+            await _until_signal(gateway.wait(), args.duration)
+        finally:
+            await gateway.stop()
+
+    asyncio.run(go())
+    return 0
+
+
+def cmd_validate(args: argparse.Namespace) -> int:
+    from fleetmesh.gateway.config import ConfigError, load_config
+
+    status = 0
+    for path in args.config:
+        try:
+            cfg = load_config(path)
+        except ConfigError as exc:
+            print(exc, file=sys.stderr)
+            status = 1
+            continue
+        print(f"{path}: ok ({len(cfg.connectors)} connectors, {len(cfg.services)} services, "
+              f"{len(cfg.platforms)} platforms)")
+    return status
+
+
+def cmd_plugins(args: argparse.Namespace) -> int:
+    from fleetmesh.gateway.plugins import registry
+
+    reg = registry()
+    rows = [(i.name, i.distribution, i.version, ", ".join(i.provides) or "-", i.error or "ok")
+            for i in reg.pm.infos]
+    if args.json:
+        print(json.dumps([dict(zip(("name", "distribution", "version", "provides", "status"), r, strict=True))
+                          for r in rows], indent=2))
+        return 0
+    header = ("PLUGIN", "DISTRIBUTION", "VERSION", "PROVIDES", "STATUS")
+    widths = [max(len(str(r[i])) for r in [header, *rows]) for i in range(5)]
+    for r in [header, *rows]:
+        print("  ".join(str(c).ljust(w) for c, w in zip(r, widths, strict=True)).rstrip())
+    return 1 if any(i.error for i in reg.pm.infos) and args.strict else 0
+
+
+def cmd_schema(args: argparse.Namespace) -> int:
+    from fleetmesh.schemas import MESSAGES
+    from fleetmesh.schemas.jsonschema import dumps, schema_of
+
+    if args.name == "config":
+        from fleetmesh.gateway.config import config_json_schema
+        from fleetmesh.gateway.plugins import registry
+
+        print(dumps(config_json_schema(registry())), end="")
+        return 0
+    if args.name not in MESSAGES:
+        print(f"unknown schema {args.name!r}; known: config, {', '.join(MESSAGES)}", file=sys.stderr)
+        return 2
+    print(dumps(schema_of(args.name)), end="")
+    return 0
+
+
+def cmd_send(args: argparse.Namespace) -> int:
+    from fleetmesh.gateway.bus import Bus
+    from fleetmesh.gateway.client import FleetClient, parse_action
+
+    if "/" not in args.robot:
+        print("ROBOT must be <fleet>/<robot>", file=sys.stderr)
+        return 2
+    fleet, robot_id = args.robot.split("/", 1)
+    params: dict[str, Any] = {}
+    for p in args.params:
+        key, sep, value = p.partition("=")
+        if not sep:
+            print(f"parameter {p!r} must be key=value", file=sys.stderr)
+            return 2
+        try:
+            params[key] = json.loads(value)
+        except ValueError:
+            params[key] = value
+    try:
+        action = parse_action(args.action, params)
+    except ValueError as exc:
+        print(f"bad action: {exc}", file=sys.stderr)
+        return 2
+    token = os.environ.get(args.token_env) if args.token_env else None
+
+    async def go() -> int:
+        async with Bus(_bus_config(args)) as bus:
+            result = await FleetClient(bus, args.platform, token).send(fleet, robot_id, action, timeout=args.timeout)
+        print(result.model_dump_json(exclude_none=True, indent=2))
+        return 0 if result.status.value in ("succeeded", "accepted") else 1
+
+    return asyncio.run(go())
+
+
+def cmd_watch(args: argparse.Namespace) -> int:
+    from fleetmesh.gateway.watch import watch
+
+    return asyncio.run(watch(_bus_config(args), args.keyexpr, once=args.once, interval=args.interval,
+                             duration=args.duration))
+
+
+# ---------------------------------------------------------------------- parser
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The full parser, plugin commands included."""
+    parser = argparse.ArgumentParser(
+        prog="fleetmesh",
+        description="fleetmesh: a robot-agnostic connectivity gateway for warehouse fleets.",
+        epilog="Run 'fleetmesh COMMAND --help' for a command's options.",
+    )
+    parser.add_argument("--version", action="version", version=f"fleetmesh {_version()}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+
+    p = sub.add_parser("run", help="run a gateway from a config file",
+                       description="Run a gateway: join the bus and serve every configured connector and service.")
+    p.add_argument("config", help="gateway config (YAML)")
+    p.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
+    p.add_argument("--log-level", choices=["debug", "info", "warning", "error"], default=None)
+    _bus_options(p)
+    p.set_defaults(func=cmd_run)
+
+    p = sub.add_parser("validate", help="check config files",
+                       description="Validate config files; print every error with file:line:column and path.")
+    p.add_argument("config", nargs="+", help="config files")
+    p.set_defaults(func=cmd_validate)
+
+    p = sub.add_parser("plugins", help="list installed plugins",
+                       description="List every plugin found in the 'fleetmesh' entry-point group.")
+    p.add_argument("--json", action="store_true", help="print JSON")
+    p.add_argument("--strict", action="store_true", help="exit 1 when a plugin failed to load")
+    p.set_defaults(func=cmd_plugins)
+
+    p = sub.add_parser("schema", help="print a JSON Schema",
+                       description="Print the JSON Schema of a bus message, or of the whole config ('config').")
+    p.add_argument("name", help="config, robot_state, telemetry, command, command_reply, occupancy_grid, presence")
+    p.set_defaults(func=cmd_schema)
+
+    p = sub.add_parser("watch", help="live table of the robots on a bus",
+                       description="Show every robot seen on the bus: state, pose, battery, presence.")
+    p.add_argument("keyexpr", nargs="?", default="fleetmesh/robot/*/*/state", help="state key expression")
+    p.add_argument("--once", action="store_true", help="print one snapshot and exit")
+    p.add_argument("--interval", type=float, default=1.0, help="refresh period, seconds")
+    p.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
+    _bus_options(p, mode="client")
+    p.set_defaults(func=cmd_watch)
+
+    p = sub.add_parser("send", help="send a command to a robot and print the reply",
+                       description="Send ACTION to ROBOT (<fleet>/<robot>) and print the CommandReply. "
+                                   "Examples: send mir/mir-1 pause; send mir/mir-1 move_to x=3 y=1.5 theta=0; "
+                                   "send arcl/lynx-1 move_to_goal goal=goal_3")
+    p.add_argument("robot", help="<fleet>/<robot>")
+    p.add_argument("action", help="move_to, move_to_goal, velocity, pause, resume, cancel, dock, or a custom name")
+    p.add_argument("params", nargs="*", help="key=value parameters (values parsed as JSON when they can be)")
+    p.add_argument("--timeout", type=float, default=30.0, help="seconds to wait for the reply")
+    p.add_argument("--platform", default=None, help="platform id to send as")
+    p.add_argument("--token-env", default=None, help="environment variable holding the platform's secret")
+    _bus_options(p, mode="client")
+    p.set_defaults(func=cmd_send)
+
+    from fleetmesh.gateway.plugins import registry
+
+    registry().pm.hook.fleetmesh_cli_commands(subparsers=sub)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the ``fleetmesh`` console script."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not getattr(args, "func", None):
+        parser.print_help()
+        return 2
+    try:
+        return int(args.func(args) or 0)
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,257 @@
+"""The gateway's YAML config: models, loading and validation with file positions.
+
+One file holds the bus, the connectors (a list; ``type`` names the plugin),
+the platforms and their permissions, and the services. Every error names the
+file, line and column, the path (``connectors[2].mapping.pose.x``) and what
+was expected; :func:`load_config` raises :class:`ConfigError` with all of them.
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+
+from fleetmesh.gateway.backoff import BackoffConfig
+from fleetmesh.gateway.yamlsource import ConfigError, ConfigIssue, SourceMap, load_yaml
+
+if TYPE_CHECKING:
+    from fleetmesh.gateway.plugins import Registry
+
+__all__ = [
+    "BusConfig",
+    "ConfigError",
+    "ConnectorConfig",
+    "GatewayConfig",
+    "GatewaySection",
+    "LoadedConfig",
+    "ServiceConfig",
+    "load_config",
+    "validation_issues",
+]
+
+_NAME_RE = r"^[A-Za-z0-9_][A-Za-z0-9_.-]*$"
+
+
+class StrictModel(BaseModel):
+    """Base of every config model: unknown keys are errors."""
+
+    model_config = ConfigDict(extra="forbid", populate_by_name=True)
+
+
+class BusConfig(StrictModel):
+    """How the gateway joins the Zenoh bus. Safe by default: loopback only, no multicast scouting."""
+
+    mode: Literal["peer", "client", "router"] = Field("peer", description="Zenoh session mode.")
+    listen: list[str] = Field(
+        default_factory=lambda: ["tcp/127.0.0.1:0"],
+        description="Endpoints to listen on, e.g. tcp/0.0.0.0:7447 (the default is loopback, ephemeral port).",
+    )
+    connect: list[str] = Field(default_factory=list, description="Endpoints to connect to (routers or peers).")
+    multicast_scouting: bool = Field(False, description="Discover peers by UDP multicast (Zenoh's own default is on).")
+    gossip_scouting: bool = Field(False, description="Discover peers through the peers already connected.")
+    zenoh: dict[str, Any] = Field(
+        default_factory=dict,
+        description="Raw Zenoh config merged over the above (access control, TLS, user/password); see docs/security.md.",
+    )
+
+    @field_validator("listen", "connect")
+    @classmethod
+    def _endpoints(cls, value: list[str]) -> list[str]:
+        for ep in value:
+            if not re.match(r"^(tcp|udp|tls|quic|ws|unixsock-stream)/.+", ep):
+                raise ValueError(f"bad endpoint {ep!r}: expected like tcp/127.0.0.1:7447")
+        return value
+
+
+class GatewaySection(StrictModel):
+    """The gateway itself."""
+
+    id: str = Field("gateway", pattern=_NAME_RE, description="Gateway id, used in fleetmesh/gateway/<id>/... keys.")
+    log_level: Literal["debug", "info", "warning", "error"] = Field("info", description="Log level.")
+    log_interval: float = Field(10.0, gt=0, description="Seconds between repeats of the same warning (rate limit).")
+    command_timeout: float = Field(30.0, gt=0, description="Default seconds before a command replies 'timeout'.")
+    restart: BackoffConfig = Field(
+        default_factory=lambda: BackoffConfig(initial=1.0, maximum=60.0),
+        description="Backoff for restarting a connector that crashed.",
+    )
+
+
+class ConnectorConfig(StrictModel):
+    """Fields every connector block has; each plugin's ``Config`` extends this."""
+
+    type: str = Field(..., description="Connector plugin type, as listed by `fleetmesh plugins`.")
+    name: str | None = Field(None, pattern=_NAME_RE, description="Connector name (default: its type and index).")
+    fleet: str = Field("default", pattern=_NAME_RE, description="Fleet of the robots this connector serves.")
+    vendor: str | None = Field(None, description="Vendor reported in every RobotState.")
+    model: str | None = Field(None, description="Robot model reported in every RobotState.")
+    offline_after: int = Field(3, ge=1, description="Consecutive failures before a robot is published offline.")
+    backoff: BackoffConfig = Field(default_factory=BackoffConfig, description="Reconnect and retry pacing while down.")
+
+
+class ServiceConfig(StrictModel):
+    """Fields every service block has; each service's ``Config`` extends this."""
+
+    type: str = Field(..., description="Service type, as listed by `fleetmesh plugins`.")
+    name: str | None = Field(None, pattern=_NAME_RE, description="Service name (default: its type).")
+
+
+class GatewayConfig(StrictModel):
+    """The whole file, before the plugin blocks are validated by their own models."""
+
+    gateway: GatewaySection = Field(default_factory=GatewaySection)
+    bus: BusConfig = Field(default_factory=BusConfig)
+    connectors: list[dict[str, Any]] = Field(default_factory=list, description="Connector blocks.")
+    services: list[dict[str, Any]] = Field(default_factory=list, description="Service blocks.")
+    platforms: list[dict[str, Any]] = Field(default_factory=list, description="Platforms and their permissions.")
+
+
+@dataclass
+class LoadedConfig:
+    """A validated config: the top level, and each plugin block as its plugin's Config."""
+
+    path: Path
+    gateway: GatewaySection
+    bus: BusConfig
+    connectors: list[ConnectorConfig] = field(default_factory=list)
+    services: list[ServiceConfig] = field(default_factory=list)
+    platforms: list[Any] = field(default_factory=list)
+    source: SourceMap | None = None
+
+
+def _describe(err: dict[str, Any], model: type[BaseModel] | None) -> str:
+    kind = err["type"]
+    given = err.get("input")
+    if kind == "extra_forbidden":
+        return "unknown key" + _known_keys(err, model)
+    if kind == "missing":
+        return "required key is missing"
+    msg = err["msg"]
+    if kind == "value_error":
+        msg = msg.removeprefix("Value error, ")
+    elif given is not None and not isinstance(given, dict | list):
+        msg = f"{msg} (got {given!r})"
+    return msg
+
+
+def _known_keys(err: dict[str, Any], model: type[BaseModel] | None) -> str:
+    """For an unknown key, the keys that would have been accepted there."""
+    if model is None:
+        return ""
+    node: Any = model
+    for part in err["loc"][:-1]:
+        if isinstance(part, int) or not (isinstance(node, type) and issubclass(node, BaseModel)):
+            continue
+        f = node.model_fields.get(str(part))
+        if f is None:
+            return ""
+        ann = f.annotation
+        node = next((a for a in getattr(ann, "__args__", (ann,)) if isinstance(a, type) and issubclass(a, BaseModel)), ann)
+    if isinstance(node, type) and issubclass(node, BaseModel):
+        return f"; expected one of: {', '.join(node.model_fields)}"
+    return ""
+
+
+def validation_issues(
+    exc: ValidationError, smap: SourceMap, prefix: tuple[Any, ...] = (), model: type[BaseModel] | None = None
+) -> list[ConfigIssue]:
+    """Turn a pydantic ValidationError into ConfigIssues positioned with ``smap``."""
+    issues = []
+    for err in exc.errors():
+        loc = tuple(p for p in err["loc"] if not (isinstance(p, str) and p in ("function-after", "root")))
+        issues.append(smap.issue((*prefix, *loc), _describe(err, model)))
+    return issues
+
+
+def _validate_blocks(
+    blocks: list[dict[str, Any]],
+    kind: str,
+    table: dict[str, type[Any]],
+    smap: SourceMap,
+    issues: list[ConfigIssue],
+) -> list[Any]:
+    out = []
+    names: dict[str, int] = {}
+    for i, block in enumerate(blocks):
+        path = (kind, i)
+        typ = block.get("type")
+        if typ is None:
+            issues.append(smap.issue(path, f"missing 'type'; installed {kind}: {', '.join(sorted(table)) or 'none'}"))
+            continue
+        cls = table.get(typ)
+        if cls is None:
+            issues.append(
+                smap.issue((*path, "type"), f"no {kind[:-1]} plugin {typ!r}; installed: {', '.join(sorted(table)) or 'none'}")
+            )
+            continue
+        try:
+            cfg = cls.Config.model_validate(block)
+        except ValidationError as exc:
+            issues.extend(validation_issues(exc, smap, path, cls.Config))
+            continue
+        if cfg.name is None:
+            cfg.name = typ if not any(b.get("type") == typ for b in blocks[:i] + blocks[i + 1 :]) else f"{typ}-{i}"
+        if cfg.name in names:
+            issues.append(smap.issue((*path, "name"), f"name {cfg.name!r} already used by {kind}[{names[cfg.name]}]"))
+        names[cfg.name] = i
+        out.append(cfg)
+    return out
+
+
+def load_config(path: str | Path, registry: Registry | None = None, text: str | None = None) -> LoadedConfig:
+    """Load and validate a gateway config file; raises ConfigError listing every problem."""
+    from fleetmesh.gateway.plugins import registry as default_registry
+    from fleetmesh.gateway.routing import PlatformConfig
+
+    reg = registry or default_registry()
+    data, smap = load_yaml(path, text=text)
+    if not isinstance(data, dict):
+        raise ConfigError([smap.issue((), "the config must be a mapping (key: value) at the top level")])
+    try:
+        top = GatewayConfig.model_validate(data)
+    except ValidationError as exc:
+        raise ConfigError(validation_issues(exc, smap, model=GatewayConfig)) from None
+    issues: list[ConfigIssue] = []
+    connectors = _validate_blocks(top.connectors, "connectors", reg.connectors, smap, issues)
+    services = _validate_blocks(top.services, "services", reg.services, smap, issues)
+    platforms = []
+    for i, block in enumerate(top.platforms):
+        try:
+            platforms.append(PlatformConfig.model_validate(block))
+        except ValidationError as exc:
+            issues.extend(validation_issues(exc, smap, ("platforms", i), PlatformConfig))
+    if issues:
+        raise ConfigError(issues)
+    return LoadedConfig(Path(path), top.gateway, top.bus, connectors, services, platforms, smap)
+
+
+def config_json_schema(registry: Registry) -> dict[str, Any]:
+    """JSON Schema of the whole config file, every installed plugin's block included."""
+    from fleetmesh.gateway.routing import PlatformConfig
+
+    schema = GatewayConfig.model_json_schema()
+    defs = schema.setdefault("$defs", {})
+
+    def items(table: dict[str, type[Any]]) -> dict[str, Any]:
+        variants = []
+        for typ, cls in sorted(table.items()):
+            sub = cls.Config.model_json_schema(ref_template="#/$defs/{model}")
+            defs.update(sub.pop("$defs", {}))
+            sub.setdefault("properties", {})["type"] = {"const": typ, "description": f"The {typ} plugin."}
+            title = f"{cls.Config.__name__}_{typ}"
+            defs[title] = sub
+            variants.append({"$ref": f"#/$defs/{title}"})
+        return {"oneOf": variants} if variants else {"type": "object"}
+
+    schema["properties"]["connectors"]["items"] = items(registry.connectors)
+    schema["properties"]["services"]["items"] = items(registry.services)
+    plat = PlatformConfig.model_json_schema(ref_template="#/$defs/{model}")
+    defs.update(plat.pop("$defs", {}))
+    defs["PlatformConfig"] = plat
+    schema["properties"]["platforms"]["items"] = {"$ref": "#/$defs/PlatformConfig"}
+    schema["$schema"] = "https://json-schema.org/draft/2020-12/schema"
+    schema["title"] = "fleetmesh gateway config"
+    return schema

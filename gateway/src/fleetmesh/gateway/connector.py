@@ -1,0 +1,377 @@
+"""The connector contract, and what the runtime hands a connector to talk to the bus.
+
+A connector plugin subclasses :class:`Connector`::
+
+    class MyConnector(Connector):
+        type_name = "my"            # the `type:` of its config block
+        protocol = "my-protocol"
+        Config = MyConfig           # a ConnectorConfig subclass
+
+        async def run(self, context):           # until cancelled; raising = crash, restarted with backoff
+            robot = context.robot("r1")
+            while True:
+                doc = await self.read()
+                robot.ingest(doc, state=self.state_map)
+
+        async def handle_command(self, robot, command):
+            return reply(command, CommandStatus.SUCCEEDED)
+
+The runtime answers the robot's ``cmd`` queryable, refuses commands from
+platforms that may not send them, replies ``unreachable`` at once for a robot
+that is offline, ``timeout`` past the deadline and ``failed`` when the handler
+raises; the handler only does the vendor part.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+from collections.abc import Awaitable, Callable, Mapping
+from datetime import UTC, datetime
+from typing import TYPE_CHECKING, Any, ClassVar
+
+import zenoh
+from pydantic import BaseModel, ValidationError
+
+from fleetmesh.gateway import keys
+from fleetmesh.gateway.bus import Bus, encoding_for
+from fleetmesh.gateway.config import ConnectorConfig, GatewaySection
+from fleetmesh.gateway.counters import Counters, GatewayStats
+from fleetmesh.gateway.mapping import MappingError
+from fleetmesh.gateway.normalize import StateNormalizer, TelemetryNormalizer
+from fleetmesh.gateway.ratelimit import RateLimitedLog
+from fleetmesh.schemas import (
+    Command,
+    CommandReply,
+    CommandStatus,
+    OccupancyGrid,
+    OperationalState,
+    Presence,
+    PresenceStatus,
+    RobotState,
+    Telemetry,
+)
+
+if TYPE_CHECKING:
+    from fleetmesh.gateway.lvc import LastValueCache
+
+__all__ = ["Connector", "ConnectorContext", "RobotHandle", "command_context", "reply"]
+
+log = logging.getLogger(__name__)
+
+Authorizer = Callable[[Command, str | None], str | None]
+"""``(command, issuer) -> reason`` when refused, None when allowed."""
+
+
+def reply(command: Command, status: CommandStatus, message: str = "") -> CommandReply:
+    """A CommandReply to ``command``."""
+    return CommandReply(id=command.id, robot_id=command.robot_id, fleet=command.fleet, status=status, message=message)
+
+
+def command_context(command: Command) -> dict[str, Any]:
+    """What command templates see: the action's fields at the top, plus ``id``, ``robot_id``, ``fleet``,
+    ``action`` (its name) and ``command`` (the whole command)."""
+    action = command.action.model_dump(mode="json")
+    ctx: dict[str, Any] = dict(action)
+    ctx.update(id=command.id, robot_id=command.robot_id, fleet=command.fleet, action=action.get("type"))
+    ctx["command"] = command.model_dump(mode="json")
+    if action.get("type") == "custom":
+        ctx.update(action.get("params") or {})
+        ctx["action"] = action.get("name")
+    return ctx
+
+
+def _deep_merge(into: dict[str, Any], new: Mapping[str, Any]) -> None:
+    for key, value in new.items():
+        if isinstance(value, dict) and isinstance(into.get(key), dict):
+            _deep_merge(into[key], value)
+        else:
+            into[key] = value
+
+
+class RobotHandle:
+    """One robot as the bus sees it: its keys, presence, last state and counters."""
+
+    def __init__(self, context: ConnectorContext, fleet: str, robot_id: str):
+        self.context = context
+        self.fleet = keys.check_segment(fleet, "fleet")
+        self.robot_id = keys.check_segment(robot_id, "robot id")
+        self.prefix = keys.robot(fleet, robot_id)
+        self.state_key = keys.state(fleet, robot_id)
+        self.counters: Counters = context.stats.robot(context.name, fleet, robot_id)
+        self.online = False
+        self.failures = 0
+        self.last_state: RobotState | None = None
+        self.fields: dict[str, Any] = {}
+        self._token: Any = None
+        self._offline_published = False
+        self._queryable: Any = None
+        self.vars: dict[str, Any] = {"robot_id": robot_id, "fleet": fleet}
+
+    # ------------------------------------------------------------------ presence
+
+    def set_online(self, reason: str = "connected") -> None:
+        """Mark the robot reachable: liveliness token and an online Presence (idempotent)."""
+        self.failures = 0
+        if self.online:
+            return
+        self.online = True
+        self._offline_published = False
+        self._token = self.context.bus.token(self.prefix)
+        self._presence(PresenceStatus.ONLINE, reason)
+        self.context.log.info("%s/%s online: %s", self.fleet, self.robot_id, reason)
+
+    def set_offline(self, reason: str) -> None:
+        """Mark the robot unreachable: token withdrawn, offline Presence and an offline RobotState."""
+        if self._offline_published:
+            return
+        self._offline_published = True
+        was_online = self.online
+        self.online = False
+        if self._token is not None:
+            self.context.bus.undeclare(self._token)
+            self._token = None
+        self._presence(PresenceStatus.OFFLINE, reason)
+        base = self.last_state or RobotState(robot_id=self.robot_id, fleet=self.fleet)
+        state = base.model_copy(update={"operational_state": OperationalState.OFFLINE,
+                                        "timestamp": datetime.now(UTC)})
+        self.last_state = state
+        self.context.publish(self.state_key, state)
+        if was_online:
+            self.context.log.warning("%s/%s offline: %s", self.fleet, self.robot_id, reason)
+
+    def failure(self, reason: str, category: str = "unreachable") -> None:
+        """One failed attempt to reach the robot; offline after ``offline_after`` in a row."""
+        self.failures += 1
+        self.counters.error(reason)
+        self.context.ratelog.warning(f"{self.prefix}:{category}", "%s/%s: %s", self.fleet, self.robot_id, reason)
+        if self.failures >= self.context.config.offline_after:
+            self.set_offline(f"{self.failures} attempts failed: {reason}")
+
+    def _presence(self, status: PresenceStatus, reason: str) -> None:
+        self.context.publish(
+            keys.presence(self.fleet, self.robot_id),
+            Presence(robot_id=self.robot_id, fleet=self.fleet, status=status, reason=reason,
+                     connector=self.context.name, protocol=self.context.protocol),
+        )
+
+    # ------------------------------------------------------------------ data
+
+    def reject(self, category: str, detail: str) -> None:
+        """Count and log (rate-limited) a payload that could not be used."""
+        self.counters.reject(category)
+        self.counters.error(f"{category}: {detail}")
+        self.context.ratelog.warning(f"{self.prefix}:{category}", "%s/%s: rejected (%s): %s",
+                                     self.fleet, self.robot_id, category, detail)
+
+    def ingest(
+        self,
+        doc: Any,
+        *,
+        state: StateNormalizer | None = None,
+        telemetry: TelemetryNormalizer | None = None,
+        ctx: Mapping[str, Any] | None = None,
+        replace: bool = False,
+    ) -> bool:
+        """Map a vendor document and publish what it yields; False (counted, logged) when it doesn't fit.
+
+        State fields merge over the previous ones (several endpoints can each
+        feed part of a state) unless ``replace``.
+        """
+        self.counters.receive()
+        variables = {**self.vars, **ctx} if ctx else self.vars
+        try:
+            new_state = None
+            if state is not None:
+                fields = state.partial(doc, variables)
+                if replace:
+                    merged = fields
+                else:
+                    merged = dict(self.fields)
+                    _deep_merge(merged, fields)
+                new_state = self._validate_state(merged)
+                self.fields = merged
+            messages = telemetry(doc, variables, robot_id=self.robot_id, fleet=self.fleet) if telemetry else []
+        except MappingError as exc:
+            self.reject("mapping", str(exc))
+            return False
+        if new_state is not None:
+            self.publish_state(new_state)
+        for t in messages:
+            self.publish_telemetry(t)
+        return True
+
+    def _validate_state(self, fields: dict[str, Any]) -> RobotState:
+        cfg = self.context.config
+        payload = dict(fields)
+        payload["robot_id"] = self.robot_id
+        payload["fleet"] = self.fleet
+        if cfg.vendor and "vendor" not in payload:
+            payload["vendor"] = cfg.vendor
+        if cfg.model and "model" not in payload:
+            payload["model"] = cfg.model
+        try:
+            return RobotState.model_validate(payload)
+        except ValidationError as exc:
+            err = exc.errors()[0]
+            raise MappingError(f"{'.'.join(map(str, err['loc']))}: {err['msg']}") from None
+
+    def publish_state(self, state: RobotState) -> None:
+        """Publish a RobotState (and count it normalized); the robot is online from then on."""
+        self.last_state = state
+        self.set_online()
+        self.context.publish(self.state_key, state)
+        self.counters.normalize()
+
+    def publish_telemetry(self, telemetry: Telemetry) -> None:
+        """Publish a Telemetry message under this robot."""
+        self.set_online()
+        self.context.publish(keys.telemetry(self.fleet, self.robot_id, telemetry.name), telemetry)
+        self.counters.normalize()
+
+    def publish_map(self, grid: OccupancyGrid) -> None:
+        """Publish this robot's map."""
+        self.context.publish(keys.map_(self.fleet, self.robot_id), grid)
+
+    # ------------------------------------------------------------------ commands
+
+    def _serve_commands(self) -> None:
+        self._queryable = self.context.bus.queryable(keys.cmd(self.fleet, self.robot_id), self._on_command)
+
+    async def _on_command(self, query: zenoh.Query) -> None:
+        result = await self.context.dispatch(self, query.payload.to_bytes() if query.payload else b"",
+                                             query.attachment.to_string() if query.attachment else None)
+        query.reply(str(query.key_expr), result.model_dump_json(exclude_none=True),
+                    encoding=encoding_for(CommandReply))
+
+    def close(self) -> None:
+        """Withdraw the robot's token and queryable."""
+        if self._token is not None:
+            self.context.bus.undeclare(self._token)
+            self._token = None
+        if self._queryable is not None:
+            self.context.bus.undeclare(self._queryable)
+            self._queryable = None
+        self.online = False
+
+
+class ConnectorContext:
+    """What the runtime gives a running connector: robots, logging, counters, the bus."""
+
+    def __init__(
+        self,
+        connector: Connector,
+        bus: Bus,
+        stats: GatewayStats,
+        gateway: GatewaySection,
+        cache: LastValueCache | None = None,
+        authorize: Authorizer | None = None,
+    ):
+        self.connector = connector
+        self.config: ConnectorConfig = connector.config
+        self.name: str = connector.config.name or connector.type_name
+        self.protocol = connector.protocol
+        self.bus = bus
+        self.stats = stats
+        self.gateway = gateway
+        self.cache = cache
+        self.authorize = authorize
+        self.counters = stats.connector(self.name)
+        self.log = logging.getLogger(f"fleetmesh.connector.{self.name}")
+        self.ratelog = RateLimitedLog(self.log, gateway.log_interval)
+        self.robots: dict[tuple[str, str], RobotHandle] = {}
+        self.on_publish: list[Callable[[str, BaseModel, bytes], None]] = []
+
+    def robot(self, robot_id: str, fleet: str | None = None) -> RobotHandle:
+        """The handle of a robot (created, with its command queryable, on first use)."""
+        fleet = fleet or self.config.fleet
+        handle = self.robots.get((fleet, robot_id))
+        if handle is None:
+            handle = RobotHandle(self, fleet, robot_id)
+            self.robots[(fleet, robot_id)] = handle
+            handle._serve_commands()
+        return handle
+
+    def publish(self, key: str, model: BaseModel) -> None:
+        """Publish on the bus and remember it in the last-value cache."""
+        data = self.bus.publish(key, model)
+        if self.cache is not None:
+            self.cache.update(key, data, encoding_for(type(model)))
+        for hook in self.on_publish:
+            hook(key, model, data)
+
+    def all_offline(self, reason: str) -> None:
+        """Publish every robot of this connector as offline (its connection is gone)."""
+        for handle in self.robots.values():
+            handle.set_offline(reason)
+
+    def close(self) -> None:
+        """Withdraw every robot's token and queryable."""
+        for handle in self.robots.values():
+            handle.close()
+
+    async def dispatch(self, robot: RobotHandle, payload: bytes, issuer: str | None) -> CommandReply:
+        """Everything between a command's bytes and its reply, but the vendor part."""
+        try:
+            command = Command.model_validate_json(payload)
+        except ValidationError as exc:
+            err = exc.errors()[0]
+            self.counters.command("rejected")
+            return CommandReply(id="?", robot_id=robot.robot_id, fleet=robot.fleet, status=CommandStatus.REJECTED,
+                                message=f"malformed command: {'.'.join(map(str, err['loc']))}: {err['msg']}")
+        if (command.fleet, command.robot_id) != (robot.fleet, robot.robot_id):
+            result = reply(command, CommandStatus.REJECTED,
+                           f"command for {command.fleet}/{command.robot_id} sent to {robot.fleet}/{robot.robot_id}")
+        elif self.authorize is not None and (why := self.authorize(command, issuer)) is not None:
+            self.log.warning("refused command %s from %s to %s/%s: %s", command.id, issuer or command.issuer,
+                             robot.fleet, robot.robot_id, why)
+            result = reply(command, CommandStatus.REJECTED, f"not permitted: {why}")
+        elif not robot.online:
+            result = reply(command, CommandStatus.UNREACHABLE, f"{robot.fleet}/{robot.robot_id} is offline")
+        else:
+            result = await self._execute(robot, command)
+        robot.counters.command(result.status.value)
+        return result
+
+    async def _execute(self, robot: RobotHandle, command: Command) -> CommandReply:
+        timeout = self.gateway.command_timeout
+        if command.deadline is not None:
+            timeout = (command.deadline - datetime.now(UTC)).total_seconds()
+            if timeout <= 0:
+                return reply(command, CommandStatus.TIMEOUT, "deadline already passed")
+        try:
+            return await asyncio.wait_for(self.connector.handle_command(robot, command), timeout)
+        except TimeoutError:
+            return reply(command, CommandStatus.TIMEOUT, f"no outcome within {timeout:.1f} s")
+        except Exception as exc:
+            self.log.exception("command %s to %s/%s failed", command.id, robot.fleet, robot.robot_id)
+            return reply(command, CommandStatus.FAILED, f"{type(exc).__name__}: {exc}")
+
+
+class Connector:
+    """Base class of every connector plugin; see the module docstring."""
+
+    type_name: ClassVar[str] = ""
+    protocol: ClassVar[str] = ""
+    Config: ClassVar[type[ConnectorConfig]] = ConnectorConfig
+
+    def __init__(self, config: ConnectorConfig):
+        self.config = config
+        self.name = config.name or self.type_name
+
+    async def run(self, context: ConnectorContext) -> None:
+        """Serve the robots until cancelled. Raising is a crash: the runtime restarts it with backoff."""
+        raise NotImplementedError
+
+    async def handle_command(self, robot: RobotHandle, command: Command) -> CommandReply:
+        """Carry out one command on an online robot; by default every command is refused."""
+        return reply(command, CommandStatus.REJECTED, f"{self.type_name} connector does not take commands")
+
+    async def close(self) -> None:
+        """Release connections; called once when the gateway stops."""
+
+    async def __aenter__(self) -> Connector:
+        return self
+
+    async def __aexit__(self, *exc: object) -> None:
+        await self.close()

@@ -1,0 +1,105 @@
+"""Counters per connector and per robot, served at ``fleetmesh/gateway/<id>/stats``."""
+
+from __future__ import annotations
+
+import time
+from collections import Counter
+from dataclasses import dataclass, field
+from typing import Any
+
+__all__ = ["Counters", "GatewayStats"]
+
+
+@dataclass
+class Counters:
+    """What happened to the messages and commands of one connector or robot."""
+
+    received: int = 0
+    normalized: int = 0
+    rejected: Counter[str] = field(default_factory=Counter)
+    commands: Counter[str] = field(default_factory=Counter)
+    reconnects: int = 0
+    restarts: int = 0
+    last_error: str | None = None
+    last_error_at: float | None = None
+    parent: Counters | None = field(default=None, repr=False)
+
+    def receive(self, n: int = 1) -> None:
+        """``n`` vendor messages arrived."""
+        self.received += n
+        if self.parent:
+            self.parent.receive(n)
+
+    def normalize(self, n: int = 1) -> None:
+        """``n`` messages became schema messages on the bus."""
+        self.normalized += n
+        if self.parent:
+            self.parent.normalize(n)
+
+    def reject(self, reason: str) -> None:
+        """A message was refused; ``reason`` is a short category (``bad_json``, ``mapping``, ...)."""
+        self.rejected[reason] += 1
+        if self.parent:
+            self.parent.reject(reason)
+
+    def command(self, status: str) -> None:
+        """A command ended with ``status``."""
+        self.commands[status] += 1
+        if self.parent:
+            self.parent.command(status)
+
+    def reconnect(self) -> None:
+        """A connection was re-established or retried."""
+        self.reconnects += 1
+        if self.parent:
+            self.parent.reconnect()
+
+    def error(self, message: str) -> None:
+        """Remember the latest error."""
+        self.last_error = message[:500]
+        self.last_error_at = time.time()
+        if self.parent:
+            self.parent.error(message)
+
+    def as_dict(self) -> dict[str, Any]:
+        """JSON-ready view."""
+        return {
+            "received": self.received,
+            "normalized": self.normalized,
+            "rejected": dict(self.rejected),
+            "commands": dict(self.commands),
+            "reconnects": self.reconnects,
+            "restarts": self.restarts,
+            "last_error": self.last_error,
+            "last_error_at": self.last_error_at,
+        }
+
+
+@dataclass
+class GatewayStats:
+    """Every counter of one gateway."""
+
+    gateway_id: str
+    started: float = field(default_factory=time.time)
+    connectors: dict[str, Counters] = field(default_factory=dict)
+    robots: dict[str, Counters] = field(default_factory=dict)
+
+    def connector(self, name: str) -> Counters:
+        """The counters of connector ``name`` (created on first use)."""
+        return self.connectors.setdefault(name, Counters())
+
+    def robot(self, connector: str, fleet: str, robot_id: str) -> Counters:
+        """The counters of one robot, rolling up into its connector's."""
+        key = f"{fleet}/{robot_id}"
+        if key not in self.robots:
+            self.robots[key] = Counters(parent=self.connector(connector))
+        return self.robots[key]
+
+    def as_dict(self) -> dict[str, Any]:
+        """JSON-ready view of every counter."""
+        return {
+            "gateway": self.gateway_id,
+            "uptime": round(time.time() - self.started, 3),
+            "connectors": {k: v.as_dict() for k, v in self.connectors.items()},
+            "robots": {k: v.as_dict() for k, v in self.robots.items()},
+        }

@@ -1,0 +1,53 @@
+"""Plugin hook specifications.
+
+A plugin is any module registered under the ``fleetmesh`` entry-point group
+that implements one or more of these hooks with ``@hookimpl``. Every hook here
+is documented in ``docs/plugins.md``; a test fails when one is not.
+"""
+
+from __future__ import annotations
+
+import argparse
+from typing import TYPE_CHECKING
+
+import pluggy
+
+if TYPE_CHECKING:
+    from fleetmesh.gateway.connector import Connector
+    from fleetmesh.gateway.service import Service
+
+PROJECT = "fleetmesh"
+
+hookspec = pluggy.HookspecMarker(PROJECT)
+hookimpl = pluggy.HookimplMarker(PROJECT)
+
+
+@hookspec
+def fleetmesh_connectors() -> list[type[Connector]]:
+    """Return the connector classes this plugin provides.
+
+    Each class has a unique ``type_name`` (the ``type:`` a config's connector
+    block names) and a pydantic ``Config`` model for its block.
+    """
+    raise NotImplementedError
+
+
+@hookspec
+def fleetmesh_services() -> list[type[Service]]:
+    """Return the bus service classes this plugin provides.
+
+    Each class has a unique ``type_name`` (the ``type:`` in the config's
+    ``services:`` list) and a pydantic ``Config`` model.
+    """
+    raise NotImplementedError
+
+
+@hookspec
+def fleetmesh_cli_commands(subparsers: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+    """Add sub-commands to the ``fleetmesh`` CLI.
+
+    Call ``subparsers.add_parser(...)`` and set ``func`` with
+    ``parser.set_defaults(func=callable)``; the callable gets the parsed
+    ``argparse.Namespace`` and returns the process exit code.
+    """
+    raise NotImplementedError

@@ -1,0 +1,418 @@
+"""The declarative mapping language, shared by every connector.
+
+A *source document* is whatever a connector decoded from the wire: a JSON
+document (REST, MQTT), the named groups of a regex match (TCP lines), a dict of
+decoded registers (Modbus). A mapping turns it into schema fields::
+
+    state:
+      pose.x: position.x                       # short form: a source path
+      pose.theta: {path: position.orientation, unit: deg}
+      battery.percent: {path: battery_percentage}
+      operational_state: {path: state_id, map: {3: idle, 5: moving}, default: unknown}
+      errors: {path: errors, optional: true, each: {code: {path: code}, message: description}}
+      vendor: {const: MiR}
+
+Field spec keys (the same in every connector):
+
+``path``
+    Dotted source path; ``[n]`` indexes lists (``a.b[0].c``). A path starting
+    with ``$`` reads the connector's context instead (``$robot_id``, ``$topic[3]``).
+``const``
+    A constant instead of a path.
+``map``
+    Value map applied to the raw value (keys compared as text, so ``3`` matches
+    ``"3"``); an unmapped value falls back to ``default`` or is an error.
+``type``
+    Coerce to ``float``, ``int``, ``str`` or ``bool`` before scaling.
+``scale``, ``offset``
+    ``value * scale + offset``, applied before ``unit``.
+``unit``
+    The unit the source is in (``mm``, ``deg``, ``fraction``, ...; see
+    :mod:`fleetmesh.gateway.units`); the value is converted to SI.
+``default``
+    Used when the path is missing (or the value unmapped).
+``optional``
+    Missing without default: leave the field out instead of rejecting the message.
+``each``
+    For a list: a nested mapping applied to every item.
+
+A mapping is compiled once, when its config loads, into closures; nothing is
+interpreted field by field per message. Templates (``${path|filter}``) go the
+other way, from a Command into a vendor payload.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+from collections.abc import Callable, Mapping
+from typing import Annotated, Any, Literal
+
+from pydantic import (
+    BaseModel,
+    BeforeValidator,
+    ConfigDict,
+    Field,
+    PlainSerializer,
+    RootModel,
+    WithJsonSchema,
+    field_validator,
+    model_validator,
+)
+
+from fleetmesh.gateway.units import UNITS, check_unit, from_si
+
+__all__ = [
+    "CompiledMapping",
+    "FieldSpec",
+    "MappingError",
+    "MappingSpec",
+    "Template",
+    "TemplateField",
+    "compile_mapping",
+    "compile_path",
+]
+
+_MISSING: Any = object()
+
+
+class MappingError(ValueError):
+    """A source document does not fit a mapping (a missing path, an unmapped value, a bad type)."""
+
+
+# --------------------------------------------------------------------------- paths
+
+_PATH_RE = re.compile(r"\s*([^.\[\]]+)|\[(-?\d+)\]|\.")
+
+
+def _parse_path(path: str) -> tuple[bool, tuple[str | int, ...]]:
+    if not path or not path.strip():
+        raise ValueError("empty path")
+    from_context = path.startswith("$")
+    text = path[1:] if from_context else path
+    steps: list[str | int] = []
+    pos = 0
+    while pos < len(text):
+        m = _PATH_RE.match(text, pos)
+        if not m or m.end() == pos:
+            raise ValueError(f"bad path {path!r} at character {pos + from_context}")
+        if m.group(1) is not None:
+            steps.append(m.group(1).strip())
+        elif m.group(2) is not None:
+            steps.append(int(m.group(2)))
+        pos = m.end()
+    if not steps:
+        raise ValueError(f"bad path {path!r}")
+    return from_context, tuple(steps)
+
+
+def compile_path(path: str) -> Callable[[Any, Mapping[str, Any]], Any]:
+    """Compile a source path into ``getter(document, context)``; returns a sentinel when missing."""
+    from_context, steps = _parse_path(path)
+
+    def get(doc: Any, ctx: Mapping[str, Any]) -> Any:
+        cur: Any = ctx if from_context else doc
+        for step in steps:
+            try:
+                cur = cur[step]
+            except (KeyError, IndexError, TypeError):
+                if isinstance(step, str) and isinstance(cur, list | tuple) and step.isdigit():
+                    try:
+                        cur = cur[int(step)]
+                        continue
+                    except IndexError:
+                        return _MISSING
+                return _MISSING
+        return cur
+
+    get.path = path  # type: ignore[attr-defined]
+    return get
+
+
+# --------------------------------------------------------------------------- specs
+
+
+class FieldSpec(BaseModel):
+    """How one target field is computed from a source document."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    path: str | None = Field(None, description="Source path (dotted, [n] for list items, $name for context).")
+    const: Any = Field(None, description="A constant value instead of a path.")
+    map: dict[str, Any] | None = Field(None, description="Value map: raw value (as text) to target value.")
+    type: Literal["float", "int", "str", "bool"] | None = Field(None, description="Coerce the raw value.")
+    scale: float | None = Field(None, description="Multiply by this (before unit conversion).")
+    offset: float | None = Field(None, description="Add this after scaling.")
+    unit: str | None = Field(None, description="Unit of the source value; converted to SI.")
+    default: Any = Field(None, description="Value when the path is missing or the value unmapped.")
+    optional: bool = Field(False, description="Leave the field out when missing, instead of rejecting the message.")
+    each: MappingSpec | None = Field(None, description="Mapping applied to every item of a list.")
+
+    @model_validator(mode="before")
+    @classmethod
+    def _short_form(cls, data: Any) -> Any:
+        if isinstance(data, str):
+            return {"path": data}
+        return data
+
+    @field_validator("path")
+    @classmethod
+    def _check_path(cls, value: str | None) -> str | None:
+        if value is not None:
+            _parse_path(value)
+        return value
+
+    @field_validator("unit")
+    @classmethod
+    def _check_unit(cls, value: str | None) -> str | None:
+        return check_unit(value) if value is not None else None
+
+    @field_validator("map", mode="before")
+    @classmethod
+    def _text_keys(cls, value: Any) -> Any:
+        if isinstance(value, dict):
+            return {_key_text(k): v for k, v in value.items()}
+        return value
+
+    @model_validator(mode="after")
+    def _one_source(self) -> FieldSpec:
+        has_const = "const" in self.model_fields_set
+        if (self.path is None) == (not has_const):
+            raise ValueError("give exactly one of 'path' or 'const'")
+        return self
+
+
+class MappingSpec(RootModel[dict[str, FieldSpec]]):
+    """Target field path (dotted, e.g. ``pose.x``) to its FieldSpec."""
+
+    @field_validator("root")
+    @classmethod
+    def _check_targets(cls, value: dict[str, FieldSpec]) -> dict[str, FieldSpec]:
+        for target in value:
+            if not re.fullmatch(r"[A-Za-z_][\w-]*(\.[A-Za-z_][\w-]*)*", target):
+                raise ValueError(f"bad target field {target!r}: use dotted names like 'pose.x'")
+        return value
+
+
+FieldSpec.model_rebuild()
+
+
+def _key_text(value: Any) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, float) and value.is_integer():
+        return str(int(value))
+    return str(value)
+
+
+# --------------------------------------------------------------------------- compile
+
+_COERCE: dict[str, Callable[[Any], Any]] = {
+    "float": float,
+    "int": lambda v: int(float(v)) if isinstance(v, str) else int(v),
+    "str": str,
+    "bool": lambda v: v.strip().lower() in ("1", "true", "yes", "on") if isinstance(v, str) else bool(v),
+}
+
+
+def _compile_field(target: str, spec: FieldSpec) -> Callable[[Any, Mapping[str, Any]], Any]:
+    """One closure per field: it returns the value, _MISSING to skip, or raises MappingError."""
+    if spec.path is None:
+        const = spec.const
+        return lambda doc, ctx: const
+
+    getter = compile_path(spec.path)
+    path = spec.path
+    vmap = spec.map
+    coerce = _COERCE[spec.type] if spec.type else None
+    scale, offset = spec.scale, spec.offset
+    factor = UNITS[spec.unit].factor if spec.unit else None
+    has_default = "default" in spec.model_fields_set
+    default = spec.default
+    optional = spec.optional
+    each = compile_mapping(spec.each) if spec.each is not None else None
+    numeric = scale is not None or offset is not None or factor is not None
+
+    def value(doc: Any, ctx: Mapping[str, Any]) -> Any:
+        raw = getter(doc, ctx)
+        if raw is _MISSING or raw is None:
+            if has_default:
+                return default
+            if optional:
+                return _MISSING
+            raise MappingError(f"{target}: missing {path!r}")
+        if vmap is not None:
+            key = _key_text(raw)
+            if key in vmap:
+                return vmap[key]
+            if has_default:
+                return default
+            raise MappingError(f"{target}: value {raw!r} at {path!r} is not in the map")
+        if each is not None:
+            if not isinstance(raw, list):
+                raise MappingError(f"{target}: {path!r} is not a list")
+            return [each(item, ctx) for item in raw]
+        try:
+            if coerce is not None:
+                raw = coerce(raw)
+            if numeric:
+                if isinstance(raw, bool) or not isinstance(raw, int | float):
+                    raw = float(raw)
+                if scale is not None:
+                    raw = raw * scale
+                if offset is not None:
+                    raw = raw + offset
+                if factor is not None:
+                    raw = raw * factor
+        except (TypeError, ValueError) as exc:
+            raise MappingError(f"{target}: {raw!r} at {path!r} is not a number") from exc
+        return raw
+
+    return value
+
+
+class CompiledMapping:
+    """A mapping compiled into closures; call it with ``(document, context)`` to get a nested dict."""
+
+    __slots__ = ("_fields", "targets")
+
+    def __init__(self, spec: MappingSpec | Mapping[str, Any]):
+        if not isinstance(spec, MappingSpec):
+            spec = MappingSpec.model_validate(spec)
+        self.targets = tuple(spec.root)
+        self._fields = tuple(
+            (tuple(target.split(".")), _compile_field(target, fspec)) for target, fspec in spec.root.items()
+        )
+
+    def __call__(self, doc: Any, ctx: Mapping[str, Any] | None = None) -> dict[str, Any]:
+        ctx = ctx or {}
+        out: dict[str, Any] = {}
+        for keys, fn in self._fields:
+            value = fn(doc, ctx)
+            if value is _MISSING:
+                continue
+            node = out
+            for key in keys[:-1]:
+                node = node.setdefault(key, {})
+            node[keys[-1]] = value
+        return out
+
+
+def compile_mapping(spec: MappingSpec | Mapping[str, Any]) -> CompiledMapping:
+    """Compile a mapping spec (validated model or plain dict) once, at config load."""
+    return CompiledMapping(spec)
+
+
+# --------------------------------------------------------------------------- templates
+
+_EXPR_RE = re.compile(r"\$\{([^}]*)\}")
+
+
+def _filter(name: str) -> Callable[[Any], Any]:
+    name, _, arg = name.strip().partition(":")
+    if name in UNITS:
+        return lambda v: from_si(float(v), name)
+    simple: dict[str, Callable[[Any], Any]] = {
+        "int": lambda v: round(float(v)) if not isinstance(v, bool) else int(v),
+        "float": float,
+        "str": str,
+        "json": lambda v: json.dumps(v, separators=(",", ":")),
+        "upper": lambda v: str(v).upper(),
+        "lower": lambda v: str(v).lower(),
+        "round": lambda v: round(float(v), int(arg or 0)),
+        "fmt": lambda v: format(v, arg),
+    }
+    if name == "default":
+        raise ValueError("use '?' for defaults: ${path?fallback}")
+    if name not in simple:
+        raise ValueError(f"unknown template filter {name!r}; known: {', '.join([*simple, *UNITS])}")
+    return simple[name]
+
+
+def _compile_expr(expr: str) -> Callable[[Mapping[str, Any]], Any]:
+    body, has_fallback, fallback = expr.partition("?")
+    parts = body.split("|")
+    getter = compile_path(parts[0].strip())
+    filters = [_filter(p) for p in parts[1:]]
+    name = parts[0].strip()
+
+    def evaluate(ctx: Mapping[str, Any]) -> Any:
+        value = getter(ctx, ctx)
+        if value is _MISSING or value is None:
+            if has_fallback:
+                return fallback
+            raise MappingError(f"template needs {name!r}, which the command does not carry")
+        for f in filters:
+            value = f(value)
+        return value
+
+    return evaluate
+
+
+class Template:
+    """A payload template: strings with ``${path|filter...}`` inside any JSON-like structure.
+
+    A string that is exactly one ``${...}`` keeps the value's type (a number
+    stays a number); otherwise values are formatted into the text. Filters:
+    a unit name (convert the SI value to it: ``${pose.x|mm|int}``), ``int``,
+    ``float``, ``str``, ``json``, ``upper``, ``lower``, ``round:N``, ``fmt:SPEC``.
+    ``${path?text}`` gives a fallback. ``$$`` is a literal ``$``.
+    """
+
+    def __init__(self, template: Any):
+        self.source = template
+        self._render = self._compile(template)
+
+    def _compile(self, node: Any) -> Callable[[Mapping[str, Any]], Any]:
+        if isinstance(node, str):
+            return self._compile_str(node)
+        if isinstance(node, dict):
+            items = [(k, self._compile(v)) for k, v in node.items()]
+            return lambda ctx: {k: f(ctx) for k, f in items}
+        if isinstance(node, list):
+            fns = [self._compile(v) for v in node]
+            return lambda ctx: [f(ctx) for f in fns]
+        return lambda ctx: node
+
+    @staticmethod
+    def _compile_str(text: str) -> Callable[[Mapping[str, Any]], Any]:
+        escaped = text.replace("$$", "\x00")
+        whole = _EXPR_RE.fullmatch(escaped)
+        if whole:
+            return _compile_expr(whole.group(1))
+        pieces: list[str | Callable[[Mapping[str, Any]], Any]] = []
+        pos = 0
+        for m in _EXPR_RE.finditer(escaped):
+            pieces.append(escaped[pos : m.start()].replace("\x00", "$"))
+            pieces.append(_compile_expr(m.group(1)))
+            pos = m.end()
+        pieces.append(escaped[pos:].replace("\x00", "$"))
+        if len(pieces) == 1:
+            const = pieces[0]
+            return lambda ctx: const
+        return lambda ctx: "".join(p if isinstance(p, str) else str(p(ctx)) for p in pieces)
+
+    def render(self, ctx: Mapping[str, Any]) -> Any:
+        """Fill the template from ``ctx``; raises MappingError when a value is missing."""
+        return self._render(ctx)
+
+    @classmethod
+    def validate(cls, value: Any) -> Template:
+        """Pydantic-friendly constructor: compile or raise ValueError with the reason."""
+        return value if isinstance(value, Template) else cls(value)
+
+    def __repr__(self) -> str:
+        return f"Template({self.source!r})"
+
+
+def _template_schema() -> dict[str, Any]:
+    return {"description": "A payload template: text or JSON-like structure with ${path|filter} fields."}
+
+
+TemplateField = Annotated[
+    Template,
+    BeforeValidator(Template.validate),
+    PlainSerializer(lambda t: t.source),
+    WithJsonSchema(_template_schema()),
+]
+"""A config field holding a :class:`Template`, compiled when the config is validated."""

@@ -1,0 +1,85 @@
+"""From a vendor document to schema messages, through a compiled mapping.
+
+Connectors hold a :class:`StateNormalizer` and :class:`TelemetryNormalizer`
+built from their config at load time and call them per message.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import Any
+
+from pydantic import Field, ValidationError
+
+from fleetmesh.gateway.mapping import FieldSpec, MappingError, MappingSpec, compile_mapping
+from fleetmesh.gateway.units import UNITS
+from fleetmesh.schemas import Reading, RobotState, Telemetry
+
+__all__ = ["ReadingSpec", "StateNormalizer", "TelemetryNormalizer", "TelemetrySpec"]
+
+
+class ReadingSpec(FieldSpec):
+    """A telemetry reading: a FieldSpec plus the unit symbol to publish."""
+
+    symbol: str | None = Field(
+        None, description="Unit symbol published with the reading (default: the SI symbol of 'unit')."
+    )
+
+
+TelemetrySpec = dict[str, dict[str, ReadingSpec]]
+"""Telemetry stream name -> reading name -> ReadingSpec."""
+
+
+def _first_error(exc: ValidationError) -> str:
+    err = exc.errors()[0]
+    loc = ".".join(str(p) for p in err["loc"])
+    return f"{loc}: {err['msg']}" if loc else err["msg"]
+
+
+class StateNormalizer:
+    """Maps a document to a validated RobotState; raises MappingError with the reason."""
+
+    def __init__(self, spec: MappingSpec | Mapping[str, Any]):
+        self._mapping = compile_mapping(spec)
+
+    def __call__(self, doc: Any, ctx: Mapping[str, Any], **fixed: Any) -> RobotState:
+        fields = self._mapping(doc, ctx)
+        fields.update(fixed)
+        try:
+            return RobotState.model_validate(fields)
+        except ValidationError as exc:
+            raise MappingError(_first_error(exc)) from None
+
+    def partial(self, doc: Any, ctx: Mapping[str, Any]) -> dict[str, Any]:
+        """The mapped fields alone, unvalidated: for connectors that assemble a state from several sources."""
+        return self._mapping(doc, ctx)
+
+
+class TelemetryNormalizer:
+    """Maps a document to one Telemetry message per configured stream."""
+
+    def __init__(self, spec: TelemetrySpec):
+        self._streams = []
+        for name, readings in spec.items():
+            mapping = compile_mapping(MappingSpec.model_validate(dict(readings.items())))
+            symbols = {
+                r: (s.symbol if s.symbol is not None else (UNITS[s.unit].si if s.unit else None))
+                for r, s in readings.items()
+            }
+            self._streams.append((name, mapping, symbols))
+
+    def __bool__(self) -> bool:
+        return bool(self._streams)
+
+    def __call__(self, doc: Any, ctx: Mapping[str, Any], *, robot_id: str, fleet: str) -> list[Telemetry]:
+        out = []
+        for name, mapping, symbols in self._streams:
+            values = mapping(doc, ctx)
+            if not values:
+                continue
+            try:
+                readings = [Reading(name=r, value=v, unit=symbols[r]) for r, v in values.items()]
+                out.append(Telemetry(robot_id=robot_id, fleet=fleet, name=name, readings=readings))
+            except ValidationError as exc:
+                raise MappingError(f"telemetry {name}: {_first_error(exc)}") from None
+        return out

@@ -1,0 +1,122 @@
+"""The gateway runtime: one bus, every configured connector and service, supervised.
+
+:class:`Gateway` opens the bus, declares its liveliness token, the last-value
+cache and the stats queryable, then runs each connector and service as an
+asyncio task under :func:`~fleetmesh.gateway.supervisor.supervise`: a crash is
+logged, the connector's robots are published offline, and it is restarted
+with exponential backoff and jitter.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import logging
+from typing import Any
+
+import zenoh
+
+from fleetmesh.gateway import keys
+from fleetmesh.gateway.bus import Bus
+from fleetmesh.gateway.config import LoadedConfig
+from fleetmesh.gateway.connector import Connector, ConnectorContext
+from fleetmesh.gateway.counters import GatewayStats
+from fleetmesh.gateway.lvc import LastValueCache
+from fleetmesh.gateway.plugins import Registry, registry
+from fleetmesh.gateway.routing import Authorizer
+from fleetmesh.gateway.service import Service, ServiceContext
+from fleetmesh.gateway.supervisor import supervise
+
+__all__ = ["Gateway"]
+
+log = logging.getLogger(__name__)
+
+
+class Gateway:
+    """A running gateway: ``async with Gateway(config) as gw: await gw.wait()``."""
+
+    def __init__(self, config: LoadedConfig, plugins: Registry | None = None, bus: Bus | None = None):
+        self.config = config
+        self.registry = plugins or registry()
+        self.bus = bus or Bus(config.bus)
+        self.id = config.gateway.id
+        self.stats = GatewayStats(self.id)
+        self.cache = LastValueCache(self.bus)
+        self.authorizer = Authorizer(config.platforms)
+        self.connectors: list[Connector] = []
+        self.contexts: dict[str, ConnectorContext] = {}
+        self.services: list[Service] = []
+        self.extensions: list[Any] = []
+        self._tasks: list[asyncio.Task[None]] = []
+        self._stopped = asyncio.Event()
+
+    async def start(self) -> None:
+        """Open the bus and start every connector and service."""
+        await self.bus.open()
+        self.cache.start()
+        self.bus.queryable(keys.stats(self.id), self._answer_stats)
+        self.bus.token(keys.gateway(self.id))
+        for cfg in self.config.connectors:
+            connector = self.registry.connectors[cfg.type](cfg)
+            context = ConnectorContext(connector, self.bus, self.stats, self.config.gateway, self.cache, self.authorizer)
+            self.connectors.append(connector)
+            self.contexts[context.name] = context
+            self._spawn(f"connector {context.name}", lambda c=connector, x=context: c.run(x),
+                        on_crash=lambda exc, delay, x=context: self._connector_crashed(x, exc, delay))
+        for scfg in self.config.services:
+            service = self.registry.services[scfg.type](scfg)
+            sctx = ServiceContext(service, self.bus, self.config.gateway, self.stats.connector(f"service:{service.name}"))
+            self.services.append(service)
+            self._spawn(f"service {service.name}", lambda s=service, x=sctx: s.run(x))
+        log.info("gateway %s up: %d connectors, %d services, bus %s (zid %s)", self.id, len(self.connectors),
+                 len(self.services), self.config.bus.mode, self.bus.zid)
+
+    def _spawn(self, name: str, run: Any, on_crash: Any = None) -> None:
+        task = asyncio.create_task(supervise(name, run, self.config.gateway.restart, on_crash), name=name)
+        self._tasks.append(task)
+
+    def _connector_crashed(self, context: ConnectorContext, exc: BaseException, delay: float) -> None:
+        context.counters.restarts += 1
+        context.counters.error(f"crashed: {type(exc).__name__}: {exc}")
+        context.all_offline(f"connector {context.name} crashed: {exc}; restarting in {delay:.1f} s")
+
+    def _answer_stats(self, query: zenoh.Query) -> None:
+        query.reply(keys.stats(self.id), json.dumps(self.stats.as_dict()), encoding=zenoh.Encoding.APPLICATION_JSON)
+
+    async def wait(self) -> None:
+        """Until :meth:`stop` is called."""
+        await self._stopped.wait()
+
+    async def stop(self) -> None:
+        """Stop every task, close connectors and services, close the bus."""
+        if self._stopped.is_set():
+            return
+        self._stopped.set()
+        for task in self._tasks:
+            task.cancel()
+        await asyncio.gather(*self._tasks, return_exceptions=True)
+        for ext in self.extensions:
+            try:
+                await ext.close()
+            except Exception:
+                log.exception("closing %r failed", ext)
+        for connector, context in zip(self.connectors, self.contexts.values(), strict=True):
+            try:
+                await connector.close()
+            except Exception:
+                log.exception("closing connector %s failed", connector.name)
+            context.all_offline("gateway stopping")
+            context.close()
+        for service in self.services:
+            try:
+                await service.close()
+            except Exception:
+                log.exception("closing service %s failed", service.name)
+        await self.bus.close()
+
+    async def __aenter__(self) -> Gateway:
+        await self.start()
+        return self
+
+    async def __aexit__(self, *exc: object) -> None:
+        await self.stop()

@@ -1,0 +1,71 @@
+"""Helpers for testing connectors and services against a real gateway on loopback.
+
+For fleetmesh's own suite and for third-party plugin authors::
+
+    async with running_gateway(CONFIG_YAML) as gw:
+        async with consumer_bus(gw) as bus:
+            states = await FleetClient(bus).states()
+
+Everything binds 127.0.0.1 and turns multicast scouting off.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import socket
+import textwrap
+import time
+from collections.abc import AsyncIterator, Awaitable, Callable
+from pathlib import Path
+from typing import Any
+
+from fleetmesh.gateway.bus import Bus
+from fleetmesh.gateway.config import BusConfig, load_config
+from fleetmesh.gateway.runtime import Gateway
+
+__all__ = ["consumer_bus", "free_port", "running_gateway", "wait_until"]
+
+
+def free_port() -> int:
+    """A TCP port on 127.0.0.1 that was free a moment ago."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+async def wait_until(predicate: Callable[[], Any | Awaitable[Any]], timeout: float = 10.0,
+                     interval: float = 0.05, message: str = "condition") -> Any:
+    """Poll ``predicate`` until it returns something truthy; raise AssertionError after ``timeout``."""
+    deadline = time.monotonic() + timeout
+    while True:
+        value = predicate()
+        if asyncio.iscoroutine(value):
+            value = await value
+        if value:
+            return value
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out after {timeout} s waiting for {message}")
+        await asyncio.sleep(interval)
+
+
+@contextlib.asynccontextmanager
+async def running_gateway(yaml_text: str, path: str | Path = "<test>.yaml", port: int | None = None) -> AsyncIterator[Gateway]:
+    """Run a gateway in this process from a YAML text, listening on 127.0.0.1 (``gw.endpoint``)."""
+    config = load_config(path, text=textwrap.dedent(yaml_text))
+    port = port or free_port()
+    if config.bus.listen == ["tcp/127.0.0.1:0"]:
+        config.bus.listen = [f"tcp/127.0.0.1:{port}"]
+    gateway = Gateway(config)
+    gateway.endpoint = config.bus.listen[0]  # type: ignore[attr-defined]
+    await gateway.start()
+    try:
+        yield gateway
+    finally:
+        await gateway.stop()
+
+
+def consumer_bus(target: Gateway | str, mode: str = "client") -> Bus:
+    """A Bus that connects to a gateway (or an endpoint) from this process."""
+    endpoint = target if isinstance(target, str) else target.endpoint  # type: ignore[attr-defined]
+    return Bus(BusConfig(mode=mode, listen=[], connect=[endpoint]))  # type: ignore[arg-type]

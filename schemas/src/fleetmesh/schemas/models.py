@@ -1,0 +1,308 @@
+"""The fleetmesh common schema: every message that crosses the bus.
+
+All quantities are SI: metres, radians, seconds, metres per second, radians per
+second; battery charge in percent (0-100); timestamps are timezone-aware UTC.
+Every model carries ``schema_version`` so consumers can refuse what they do not
+understand.
+"""
+
+from __future__ import annotations
+
+import base64
+import enum
+import zlib
+from datetime import UTC, datetime
+from typing import Annotated, Any, Literal
+
+from pydantic import AwareDatetime, BaseModel, ConfigDict, Field, field_validator
+
+SCHEMA_VERSION = "1.0"
+
+
+def utcnow() -> datetime:
+    """The current time as an aware UTC datetime."""
+    return datetime.now(UTC)
+
+
+class _Model(BaseModel):
+    model_config = ConfigDict(extra="forbid", populate_by_name=True, use_enum_values=False)
+
+
+class Pose(_Model):
+    """A planar pose in a named frame."""
+
+    x: float = Field(0.0, description="Position along x, metres.")
+    y: float = Field(0.0, description="Position along y, metres.")
+    theta: float = Field(0.0, description="Heading, radians, counter-clockwise from +x.")
+    frame_id: str | None = Field(None, description="Map or frame the pose is expressed in.")
+
+
+class Velocity(_Model):
+    """Planar velocity in the robot frame."""
+
+    linear: float = Field(0.0, description="Forward speed, metres per second.")
+    lateral: float = Field(0.0, description="Sideways speed, metres per second (holonomic bases).")
+    angular: float = Field(0.0, description="Yaw rate, radians per second.")
+
+
+class Battery(_Model):
+    """Battery condition."""
+
+    percent: float | None = Field(None, ge=0, le=100, description="State of charge, percent 0-100.")
+    charging: bool | None = Field(None, description="True while charging.")
+    voltage: float | None = Field(None, description="Pack voltage, volts, when known.")
+
+
+class OperationalState(str, enum.Enum):
+    """Operational state: the union of MassRobotics ``operationalState`` and Open-RMF ``RobotMode``."""
+
+    IDLE = "idle"
+    MOVING = "moving"
+    CHARGING = "charging"
+    DOCKING = "docking"
+    PAUSED = "paused"
+    WAITING = "waiting"
+    MANUAL = "manual"
+    ERROR = "error"
+    EMERGENCY_STOP = "emergency_stop"
+    OFFLINE = "offline"
+    UNKNOWN = "unknown"
+
+
+class Severity(str, enum.Enum):
+    """How serious an error is."""
+
+    INFO = "info"
+    WARNING = "warning"
+    FATAL = "fatal"
+
+
+class RobotError(_Model):
+    """An error or warning the robot reports."""
+
+    code: str = Field(..., description="Vendor error code or type.")
+    severity: Severity = Field(Severity.WARNING, description="info, warning or fatal.")
+    message: str = Field("", description="Human-readable description.")
+
+
+class RobotState(_Model):
+    """The normalized state of one robot at one instant."""
+
+    schema_version: Literal["1.0"] = SCHEMA_VERSION
+    robot_id: str = Field(..., description="Robot identifier, unique within its fleet.")
+    fleet: str = Field(..., description="Fleet the robot belongs to.")
+    vendor: str | None = Field(None, description="Manufacturer.")
+    model: str | None = Field(None, description="Robot model.")
+    timestamp: AwareDatetime = Field(default_factory=utcnow, description="When the state was observed, UTC.")
+    pose: Pose | None = Field(None, description="Current pose, metres and radians.")
+    velocity: Velocity | None = Field(None, description="Current velocity, m/s and rad/s.")
+    battery: Battery | None = Field(None, description="Battery condition.")
+    operational_state: OperationalState = Field(OperationalState.UNKNOWN, description="What the robot is doing.")
+    errors: list[RobotError] = Field(default_factory=list, description="Active errors and warnings.")
+    task_id: str | None = Field(None, description="Current task, order or mission id.")
+    extra: dict[str, Any] = Field(default_factory=dict, description="Vendor fields with no home in the schema.")
+
+
+class Reading(_Model):
+    """One named measurement."""
+
+    name: str = Field(..., description="What is measured, e.g. 'pm2_5' or 'temperature'.")
+    value: float | int | bool | str | None = Field(..., description="The value, in ``unit``.")
+    unit: str | None = Field(None, description="Unit symbol (SI or UCUM), e.g. 'degC', 'ug/m3', '%'.")
+
+
+class Telemetry(_Model):
+    """Named readings from a robot or a sensor (a sensor is a first-class device)."""
+
+    schema_version: Literal["1.0"] = SCHEMA_VERSION
+    robot_id: str = Field(..., description="Device identifier, unique within its fleet.")
+    fleet: str = Field(..., description="Fleet the device belongs to.")
+    name: str = Field(..., description="Telemetry stream name (the last key segment).")
+    timestamp: AwareDatetime = Field(default_factory=utcnow, description="When the readings were taken, UTC.")
+    readings: list[Reading] = Field(default_factory=list, description="The readings.")
+
+
+class MoveTo(_Model):
+    """Drive to a pose."""
+
+    type: Literal["move_to"] = "move_to"
+    pose: Pose = Field(..., description="Target pose, metres and radians.")
+
+
+class MoveToGoal(_Model):
+    """Drive to a goal the robot knows by name."""
+
+    type: Literal["move_to_goal"] = "move_to_goal"
+    goal: str = Field(..., description="Named goal, station or node id.")
+
+
+class Teleop(_Model):
+    """Command a velocity for a short time."""
+
+    type: Literal["velocity"] = "velocity"
+    linear: float = Field(0.0, description="Forward speed, m/s.")
+    angular: float = Field(0.0, description="Yaw rate, rad/s.")
+    duration: float = Field(0.5, gt=0, description="How long to apply it, seconds.")
+
+
+class Pause(_Model):
+    """Pause the current task."""
+
+    type: Literal["pause"] = "pause"
+
+
+class Resume(_Model):
+    """Resume after a pause."""
+
+    type: Literal["resume"] = "resume"
+
+
+class Cancel(_Model):
+    """Cancel the current task."""
+
+    type: Literal["cancel"] = "cancel"
+
+
+class Dock(_Model):
+    """Go to the charger."""
+
+    type: Literal["dock"] = "dock"
+    station: str | None = Field(None, description="Charging station, if the robot needs one named.")
+
+
+class Custom(_Model):
+    """A vendor action by name."""
+
+    type: Literal["custom"] = "custom"
+    name: str = Field(..., description="Action name, as the connector's config knows it.")
+    params: dict[str, Any] = Field(default_factory=dict, description="Action parameters.")
+
+
+Action = Annotated[
+    MoveTo | MoveToGoal | Teleop | Pause | Resume | Cancel | Dock | Custom,
+    Field(discriminator="type"),
+]
+
+ACTION_NAMES: tuple[str, ...] = ("move_to", "move_to_goal", "velocity", "pause", "resume", "cancel", "dock", "custom")
+
+
+def action_name(action: BaseModel) -> str:
+    """The name connectors key command templates by: the type, or a custom action's own name."""
+    if isinstance(action, Custom):
+        return action.name
+    return str(getattr(action, "type"))
+
+
+class Command(_Model):
+    """A request for one robot to do something."""
+
+    schema_version: Literal["1.0"] = SCHEMA_VERSION
+    id: str = Field(..., min_length=1, description="Command id, unique per issuer; echoed in the reply.")
+    robot_id: str = Field(..., description="Target robot.")
+    fleet: str = Field(..., description="Target robot's fleet.")
+    action: Action = Field(..., description="What to do.")
+    issuer: str | None = Field(None, description="Platform id of the sender; set by the gateway's router when known.")
+    deadline: AwareDatetime | None = Field(None, description="Reply 'timeout' if not done by then, UTC.")
+    timestamp: AwareDatetime = Field(default_factory=utcnow, description="When the command was issued, UTC.")
+
+
+class CommandStatus(str, enum.Enum):
+    """Outcome of a command."""
+
+    ACCEPTED = "accepted"
+    REJECTED = "rejected"
+    SUCCEEDED = "succeeded"
+    FAILED = "failed"
+    TIMEOUT = "timeout"
+    UNREACHABLE = "unreachable"
+
+
+class CommandReply(_Model):
+    """The answer to one Command."""
+
+    schema_version: Literal["1.0"] = SCHEMA_VERSION
+    id: str = Field(..., description="The command's id.")
+    robot_id: str | None = Field(None, description="The target robot.")
+    fleet: str | None = Field(None, description="The target robot's fleet.")
+    status: CommandStatus = Field(..., description="accepted, rejected, succeeded, failed, timeout or unreachable.")
+    message: str = Field("", description="Why, in words; the robot's own message when it has one.")
+    timestamp: AwareDatetime = Field(default_factory=utcnow, description="When the reply was made, UTC.")
+
+
+class GridEncoding(str, enum.Enum):
+    """How ``OccupancyGrid.data`` is encoded."""
+
+    INT8_ZLIB_BASE64 = "int8+zlib+base64"
+
+
+class OccupancyGrid(_Model):
+    """An occupancy-grid map, in the ROS ``nav_msgs/OccupancyGrid`` convention.
+
+    Cells are int8 row-major starting at the origin cell (row 0 is the lowest y):
+    -1 unknown, 0 free, 100 occupied, values between are probabilities in percent.
+    ``data`` holds those bytes zlib-compressed and base64-encoded.
+    """
+
+    schema_version: Literal["1.0"] = SCHEMA_VERSION
+    map_id: str = Field(..., description="Map identifier.")
+    robot_id: str | None = Field(None, description="Robot that built the map, if any.")
+    fleet: str | None = Field(None, description="That robot's fleet.")
+    timestamp: AwareDatetime = Field(default_factory=utcnow, description="When the map was last updated, UTC.")
+    resolution: float = Field(..., gt=0, description="Cell size, metres per cell.")
+    origin: Pose = Field(default_factory=Pose, description="Pose of cell (0, 0)'s outer corner in the world frame.")
+    width: int = Field(..., ge=0, description="Cells along x.")
+    height: int = Field(..., ge=0, description="Cells along y.")
+    encoding: GridEncoding = Field(GridEncoding.INT8_ZLIB_BASE64, description="Encoding of ``data``.")
+    data: str = Field(..., description="The cells, encoded as ``encoding`` says.")
+
+    @classmethod
+    def from_cells(cls, cells: bytes, **fields: Any) -> OccupancyGrid:
+        """Build a grid from raw int8 cell bytes (row-major, row 0 lowest y)."""
+        width, height = fields["width"], fields["height"]
+        if len(cells) != width * height:
+            raise ValueError(f"{len(cells)} cells for a {width}x{height} grid")
+        data = base64.b64encode(zlib.compress(cells, 6)).decode("ascii")
+        return cls(data=data, **fields)
+
+    def cells(self) -> bytes:
+        """The raw int8 cell bytes (row-major, row 0 lowest y)."""
+        raw = zlib.decompress(base64.b64decode(self.data))
+        if len(raw) != self.width * self.height:
+            raise ValueError(f"grid {self.map_id!r}: {len(raw)} cells for {self.width}x{self.height}")
+        return raw
+
+
+class PresenceStatus(str, enum.Enum):
+    """Whether a device is reachable."""
+
+    ONLINE = "online"
+    OFFLINE = "offline"
+
+
+class Presence(_Model):
+    """A device came online or went offline."""
+
+    schema_version: Literal["1.0"] = SCHEMA_VERSION
+    robot_id: str = Field(..., description="Device identifier.")
+    fleet: str = Field(..., description="Device's fleet.")
+    status: PresenceStatus = Field(..., description="online or offline.")
+    reason: str = Field("", description="Why, e.g. 'connected', '3 polls failed: timeout'.")
+    connector: str | None = Field(None, description="Name of the connector that serves the device.")
+    protocol: str | None = Field(None, description="Protocol the device speaks (rest, mqtt, tcp, modbus...).")
+    timestamp: AwareDatetime = Field(default_factory=utcnow, description="When the change was noticed, UTC.")
+
+    @field_validator("reason")
+    @classmethod
+    def _short(cls, value: str) -> str:
+        return value[:500]
+
+
+MESSAGES: dict[str, type[BaseModel]] = {
+    "robot_state": RobotState,
+    "telemetry": Telemetry,
+    "command": Command,
+    "command_reply": CommandReply,
+    "occupancy_grid": OccupancyGrid,
+    "presence": Presence,
+}
+"""Every bus message by its schema name (also the JSON Schema file name under ``schemas/``)."""

@@ -1,0 +1,216 @@
+"""Feature representation and detection for occupancy grids.
+
+Raw map images reward the frontier between known and unknown space, which
+differs from robot to robot, so features are detected on a *structure image*:
+occupied cells only (walls, shelves), softened by a small blur, with unknown
+rendered exactly like free space. Keypoints whose descriptor window is crossed
+by the known/unknown frontier (free cells next to unknown ones, the image
+border counting as unknown) are rejected, as are keypoints that sit almost
+entirely in unknown space.
+
+Detection runs at a reduced *working scale* (``work_scale`` <= 1) for speed;
+keypoint positions are returned in full-resolution pixel coordinates of the map.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from fleetmesh.mapmerge.errors import MergeConfigError
+from fleetmesh.mapmerge.grid import GridMap
+
+__all__ = [
+    "DETECTORS",
+    "MAX_KEYPOINTS",
+    "Features",
+    "detect_features",
+    "frontier_image",
+    "structure_image",
+    "working_size",
+]
+
+#: Detector names accepted everywhere a ``detector`` is asked for.
+DETECTORS: tuple[str, ...] = ("akaze", "brisk", "kaze", "orb", "sift")
+#: Keypoints kept per map (the strongest responses).
+MAX_KEYPOINTS = 2500
+#: A keypoint is rejected when frontier cells in its window exceed this share of the window's side.
+FRONTIER_MAX = 0.6
+#: A keypoint is rejected when more than this fraction of its window is unknown.
+UNKNOWN_MAX = 0.9
+
+_BINARY = {"akaze", "brisk", "orb"}
+
+
+@dataclass
+class Features:
+    """Keypoints and descriptors of one map at one working scale.
+
+    Attributes:
+        points: (N, 2) float64 keypoint positions in FULL-resolution pixel
+            coordinates (x=col, y=row) of the map.
+        descriptors: (N, D) descriptors (uint8 for binary detectors, float32 otherwise).
+        norm: the OpenCV norm to compare descriptors with.
+        work_scale: the scale the map was detected at (working px per map px).
+        detected: keypoints the detector found before filtering.
+        rejected: keypoints dropped for sitting on the frontier or in unknown space.
+    """
+
+    points: np.ndarray
+    descriptors: np.ndarray
+    norm: int
+    work_scale: float
+    detected: int
+    rejected: int
+
+    def __len__(self) -> int:
+        return int(self.points.shape[0])
+
+
+def check_detector(detector: str) -> str:
+    """Normalise a detector name; raise :class:`MergeConfigError` for an unknown one."""
+    name = str(detector).strip().lower()
+    if name not in DETECTORS:
+        raise MergeConfigError(f"unknown detector {detector!r}; choose one of {', '.join(DETECTORS)}")
+    return name
+
+
+def _make_detector(name: str, max_keypoints: int) -> cv2.Feature2D:
+    if name == "sift":
+        return cv2.SIFT_create(nfeatures=max_keypoints * 2, contrastThreshold=0.02)
+    if name == "orb":
+        return cv2.ORB_create(nfeatures=max_keypoints * 2, scaleFactor=1.2, nlevels=8, fastThreshold=10)
+    if name == "brisk":
+        return cv2.BRISK_create(thresh=20, octaves=4)
+    if name == "akaze":
+        return cv2.AKAZE_create(threshold=0.0005)
+    if name == "kaze":
+        return cv2.KAZE_create(threshold=0.0005)
+    raise MergeConfigError(f"unknown detector {name!r}")  # pragma: no cover - checked before
+
+
+def working_size(grid: GridMap, work_scale: float) -> tuple[int, int]:
+    """(width, height) of the working image for ``work_scale``."""
+    w = max(16, round(grid.width * work_scale))
+    h = max(16, round(grid.height * work_scale))
+    return w, h
+
+
+def structure_image(grid: GridMap, work_scale: float = 1.0) -> np.ndarray:
+    """The image features are detected on: occupied structure only, bright on black.
+
+    Occupied cells are area-averaged to the working size, boosted so a one-cell
+    wall stays saturated after downscaling, and blurred a little; free and
+    unknown cells both render black, so the known/unknown frontier leaves no trace.
+    """
+    occ = grid.occupied_mask().astype(np.float32)
+    size = working_size(grid, work_scale)
+    if size != (grid.width, grid.height):
+        cov = cv2.resize(occ, size, interpolation=cv2.INTER_AREA)
+        boost = max(grid.width / size[0], grid.height / size[1])
+        occ = np.minimum(cov * boost, 1.0)
+    img = cv2.GaussianBlur(occ, (0, 0), 1.0)
+    return np.clip(img * 255.0, 0, 255).astype(np.uint8)
+
+
+def frontier_image(grid: GridMap, work_scale: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+    """(frontier, unknown) uint8 0/1 masks at the working size.
+
+    ``frontier`` marks free cells next to unknown ones (the image border counts
+    as unknown); ``unknown`` marks cells that are mostly unknown.
+    """
+    size = working_size(grid, work_scale)
+    unknown = (~grid.known_mask()).astype(np.float32)
+    free = grid.free_mask().astype(np.float32)
+    if size != (grid.width, grid.height):
+        unknown = cv2.resize(unknown, size, interpolation=cv2.INTER_AREA)
+        free = cv2.resize(free, size, interpolation=cv2.INTER_AREA)
+    unk = (unknown > 0.5).astype(np.uint8)
+    fr = (free >= 0.5).astype(np.uint8)
+    padded = cv2.copyMakeBorder(unk, 1, 1, 1, 1, cv2.BORDER_CONSTANT, value=1)
+    near_unknown = cv2.dilate(padded, np.ones((3, 3), np.uint8))[1:-1, 1:-1]
+    frontier = (fr & near_unknown).astype(np.uint8)
+    return frontier, unk
+
+
+def _window_counts(integral: np.ndarray, pts: np.ndarray, half: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    h, w = integral.shape[0] - 1, integral.shape[1] - 1
+    x0 = np.clip(np.rint(pts[:, 0] - half), 0, w).astype(np.int64)
+    x1 = np.clip(np.rint(pts[:, 0] + half) + 1, 0, w).astype(np.int64)
+    y0 = np.clip(np.rint(pts[:, 1] - half), 0, h).astype(np.int64)
+    y1 = np.clip(np.rint(pts[:, 1] + half) + 1, 0, h).astype(np.int64)
+    count = integral[y1, x1] - integral[y0, x1] - integral[y1, x0] + integral[y0, x0]
+    area = np.maximum((x1 - x0) * (y1 - y0), 1)
+    return count.astype(np.float64), area.astype(np.float64)
+
+
+def detect_features(
+    grid: GridMap,
+    detector: str,
+    *,
+    work_scale: float = 1.0,
+    max_keypoints: int = MAX_KEYPOINTS,
+) -> Features:
+    """Detect and describe keypoints of ``grid`` on its structure image.
+
+    Args:
+        grid: the map.
+        detector: one of :data:`DETECTORS`.
+        work_scale: working px per map px (<= 1 downsamples for speed).
+        max_keypoints: keep at most this many keypoints (strongest first).
+
+    Returns:
+        :class:`Features` with positions in full-resolution pixel coordinates.
+    """
+    name = check_detector(detector)
+    work_scale = float(min(max(work_scale, 1e-3), 1.0))
+    img = structure_image(grid, work_scale)
+    det = _make_detector(name, max_keypoints)
+    kps = list(det.detect(img, None))
+    detected = len(kps)
+    norm = cv2.NORM_HAMMING if name in _BINARY else cv2.NORM_L2
+    empty = Features(
+        points=np.zeros((0, 2)),
+        descriptors=np.zeros((0, 32), np.uint8),
+        norm=norm,
+        work_scale=work_scale,
+        detected=detected,
+        rejected=0,
+    )
+    if not kps:
+        return empty
+    pts = np.array([k.pt for k in kps], dtype=np.float64)
+    sizes = np.array([k.size for k in kps], dtype=np.float64)
+    frontier, unknown = frontier_image(grid, work_scale)
+    half = np.clip(0.75 * sizes, 5.0, 40.0)
+    f_count, _ = _window_counts(cv2.integral(frontier), pts, half)
+    u_count, area = _window_counts(cv2.integral(unknown), pts, half)
+    keep = (f_count <= FRONTIER_MAX * (2 * half + 1)) & (u_count <= UNKNOWN_MAX * area)
+    rejected = int(np.count_nonzero(~keep))
+    idx = np.flatnonzero(keep)
+    responses = np.array([kps[i].response for i in idx], dtype=np.float64)
+    order = idx[np.lexsort((pts[idx, 1], pts[idx, 0], -responses))][:max_keypoints]
+    kept = [kps[i] for i in order]
+    if not kept:
+        empty.rejected = rejected
+        return empty
+    kept, desc = det.compute(img, kept)
+    if desc is None or not kept:
+        empty.rejected = rejected
+        return empty
+    work_pts = np.array([k.pt for k in kept], dtype=np.float64)
+    sx = img.shape[1] / grid.width
+    sy = img.shape[0] / grid.height
+    full = np.empty_like(work_pts)
+    full[:, 0] = (work_pts[:, 0] + 0.5) / sx - 0.5
+    full[:, 1] = (work_pts[:, 1] + 0.5) / sy - 0.5
+    return Features(
+        points=full,
+        descriptors=desc,
+        norm=norm,
+        work_scale=work_scale,
+        detected=detected,
+        rejected=rejected,
+    )

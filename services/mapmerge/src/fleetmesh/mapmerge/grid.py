@@ -1,0 +1,390 @@
+"""Occupancy grids: the in-memory model, ROS ``map_server`` files and the bus message.
+
+:class:`GridMap` stores cells in the IMAGE convention (row 0 is the top row, the
+highest y, exactly as in the PGM/PNG file); the bus's
+:class:`~fleetmesh.schemas.OccupancyGrid` uses the ROS convention (row 0 is the
+lowest y) and :func:`to_occupancy_grid` / :func:`from_occupancy_grid` flip rows.
+
+Pixel coordinates used throughout the package are OpenCV's: ``x`` is the column,
+``y`` the row, and integer coordinates are cell *centres*. The world position
+of pixel ``(x, y)`` of a map ``H`` rows high is::
+
+    local = ((x + 0.5) * resolution, (H - y - 0.5) * resolution)
+    world = origin_xy + R(origin_yaw) @ local
+
+i.e. ``origin`` is the pose of the outer corner of the bottom-left cell, and the
+grid is rotated by ``origin_yaw`` about it (the ``nav_msgs/OccupancyGrid``
+semantics; ``map_server`` puts the YAML's yaw there).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import cv2
+import numpy as np
+import yaml
+
+from fleetmesh.mapmerge.errors import InvalidMapError, MapFileError
+
+__all__ = [
+    "FREE",
+    "FREE_MAX",
+    "OCCUPIED",
+    "OCCUPIED_MIN",
+    "UNKNOWN",
+    "GridMap",
+    "from_occupancy_grid",
+    "load_map",
+    "save_map",
+    "to_occupancy_grid",
+]
+
+UNKNOWN = -1
+FREE = 0
+OCCUPIED = 100
+#: Cells at or above this value count as occupied (map_saver's default 0.65).
+OCCUPIED_MIN = 65
+#: Cells at or below this value (and >= 0) count as free (map_saver's default 0.25).
+FREE_MAX = 25
+
+_MODES = ("trinary", "scale", "raw")
+
+
+@dataclass(eq=False)
+class GridMap:
+    """An occupancy grid in the image convention.
+
+    Attributes:
+        cells: int8 array of shape (H, W); row 0 is the TOP row (max y), as in the
+            PGM. -1 unknown, 0 free, 100 occupied, 1..99 occupancy probability in
+            percent.
+        resolution: metres per cell.
+        origin: (x, y, yaw) of the bottom-left cell's outer corner, as map_server.
+        name: a label (file stem, robot id...); not part of the content hash.
+    """
+
+    cells: np.ndarray
+    resolution: float
+    origin: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    name: str = ""
+    _hash: str | None = field(default=None, init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        cells = np.asarray(self.cells)
+        if cells.ndim != 2 or cells.shape[0] == 0 or cells.shape[1] == 0:
+            raise InvalidMapError(f"map {self.name!r}: cells must be a non-empty 2-D array, got shape {cells.shape}")
+        if cells.dtype != np.int8:
+            if not np.issubdtype(cells.dtype, np.integer):
+                raise InvalidMapError(f"map {self.name!r}: cells must be integers, got {cells.dtype}")
+            if cells.min() < -1 or cells.max() > 100:
+                raise InvalidMapError(f"map {self.name!r}: cell values must lie in -1..100")
+            cells = cells.astype(np.int8)
+        elif cells.min() < -1 or cells.max() > 100:
+            raise InvalidMapError(f"map {self.name!r}: cell values must lie in -1..100")
+        self.cells = np.ascontiguousarray(cells)
+        res = float(self.resolution)
+        if not math.isfinite(res) or res <= 0:
+            raise InvalidMapError(f"map {self.name!r}: resolution must be a positive number, got {self.resolution!r}")
+        self.resolution = res
+        if len(self.origin) != 3 or not all(math.isfinite(float(v)) for v in self.origin):
+            raise InvalidMapError(f"map {self.name!r}: origin must be three finite numbers (x, y, yaw)")
+        self.origin = (float(self.origin[0]), float(self.origin[1]), float(self.origin[2]))
+
+    @property
+    def height(self) -> int:
+        """Rows (cells along y)."""
+        return int(self.cells.shape[0])
+
+    @property
+    def width(self) -> int:
+        """Columns (cells along x)."""
+        return int(self.cells.shape[1])
+
+    def occupied_mask(self) -> np.ndarray:
+        """Boolean mask of cells that count as occupied (value >= 65)."""
+        return self.cells >= OCCUPIED_MIN
+
+    def free_mask(self) -> np.ndarray:
+        """Boolean mask of cells that count as free (0 <= value <= 25)."""
+        return (self.cells >= 0) & (self.cells <= FREE_MAX)
+
+    def known_mask(self) -> np.ndarray:
+        """Boolean mask of cells that are not unknown (-1)."""
+        return self.cells >= 0
+
+    def known_cells(self) -> int:
+        """How many cells are known."""
+        return int(np.count_nonzero(self.cells >= 0))
+
+    def content_hash(self) -> str:
+        """SHA-1 of the cells, shape and resolution (not name or origin)."""
+        if self._hash is None:
+            h = hashlib.sha1()
+            h.update(f"{self.cells.shape}|{self.resolution!r}|".encode())
+            h.update(self.cells.tobytes())
+            self._hash = h.hexdigest()
+        return self._hash
+
+    def world_from_pixel(self) -> np.ndarray:
+        """The 3x3 affine matrix taking pixel coords (x=col, y=row) to world metres."""
+        r = self.resolution
+        local = np.array([[r, 0.0, 0.5 * r], [0.0, -r, (self.height - 0.5) * r], [0.0, 0.0, 1.0]])
+        x, y, yaw = self.origin
+        c, s = math.cos(yaw), math.sin(yaw)
+        world = np.array([[c, -s, x], [s, c, y], [0.0, 0.0, 1.0]])
+        return world @ local
+
+    def pixel_to_world(self, points: np.ndarray) -> np.ndarray:
+        """Map (N, 2) pixel coordinates (x=col, y=row) to (N, 2) world coordinates."""
+        pts = np.asarray(points, dtype=np.float64).reshape(-1, 2)
+        m = self.world_from_pixel()
+        return pts @ m[:2, :2].T + m[:2, 2]
+
+    def world_to_pixel(self, points: np.ndarray) -> np.ndarray:
+        """Map (N, 2) world coordinates to (N, 2) pixel coordinates (x=col, y=row)."""
+        pts = np.asarray(points, dtype=np.float64).reshape(-1, 2)
+        m = np.linalg.inv(self.world_from_pixel())
+        return pts @ m[:2, :2].T + m[:2, 2]
+
+
+# --------------------------------------------------------------------------- files
+
+
+def _yaml_float(doc: dict[str, Any], key: str, default: float | None, path: Path) -> float:
+    if key not in doc:
+        if default is None:
+            raise MapFileError(path, f"missing required key {key!r}")
+        return default
+    try:
+        value = float(doc[key])
+    except (TypeError, ValueError):
+        raise MapFileError(path, f"{key!r} must be a number, got {doc[key]!r}") from None
+    if not math.isfinite(value):
+        raise MapFileError(path, f"{key!r} must be finite, got {doc[key]!r}")
+    return value
+
+
+def _read_image(path: Path) -> np.ndarray:
+    if not path.is_file():
+        raise MapFileError(path, "image file not found")
+    data = np.fromfile(str(path), dtype=np.uint8)
+    img = cv2.imdecode(data, cv2.IMREAD_UNCHANGED) if data.size else None
+    if img is None:
+        raise MapFileError(path, "not a readable image (PGM, PNG or another format OpenCV reads)")
+    if img.dtype == np.uint16:
+        img = (img.astype(np.uint32) * 255 // 65535).astype(np.uint8)
+    elif img.dtype != np.uint8:
+        raise MapFileError(path, f"unsupported image depth {img.dtype}")
+    return img
+
+
+def _interpret(
+    img: np.ndarray, *, mode: str, negate: bool, occupied_thresh: float, free_thresh: float
+) -> np.ndarray:
+    """Pixels -> int8 cells exactly as ROS map_server's image loader does."""
+    if img.ndim == 2:
+        avg = img.astype(np.float64)
+        alpha = None
+    else:
+        channels = img.shape[2]
+        has_alpha = channels in (2, 4)
+        # map_server: trinary mode averages alpha in with the colours
+        avg_channels = channels if (mode == "trinary" or not has_alpha) else channels - 1
+        avg = img[:, :, :avg_channels].astype(np.float64).mean(axis=2)
+        alpha = img[:, :, channels - 1] if has_alpha else None
+    if negate:
+        avg = 255.0 - avg
+    if mode == "raw":
+        return np.floor(avg).astype(np.uint8).view(np.int8).copy()
+    occ = (255.0 - avg) / 255.0
+    cells = np.full(avg.shape, UNKNOWN, dtype=np.int8)
+    occupied = occ > occupied_thresh
+    free = occ < free_thresh
+    cells[occupied] = OCCUPIED
+    cells[free & ~occupied] = FREE
+    if mode == "scale":
+        middle = ~occupied & ~free
+        if alpha is not None:
+            middle &= alpha == 255
+        ratio = (occ - free_thresh) / (occupied_thresh - free_thresh)
+        cells[middle] = (1.0 + 98.0 * ratio[middle]).astype(np.int8)
+    return cells
+
+
+def load_map(yaml_path: str | Path) -> GridMap:
+    """Load a ROS ``map_server`` map (YAML beside a PGM/PNG image).
+
+    Follows the YAML as map_server does: ``image`` (relative to the YAML),
+    ``resolution``, ``origin`` (x, y, yaw), ``negate``, ``occupied_thresh``,
+    ``free_thresh`` and ``mode`` (trinary, scale or raw; default trinary).
+    Colour images are averaged over their channels, and in scale mode a pixel
+    that is not fully opaque is unknown. Scale mode maps grey levels between the
+    thresholds to ``1 + 98 * ratio`` (ROS 1's rule).
+
+    Raises:
+        MapFileError: the YAML or its image is missing or malformed (the message
+            names the file).
+    """
+    path = Path(yaml_path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise MapFileError(path, "map YAML not found") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise MapFileError(path, f"cannot read map YAML: {exc}") from None
+    try:
+        doc = yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        raise MapFileError(path, f"invalid YAML: {exc}") from None
+    if not isinstance(doc, dict):
+        raise MapFileError(path, "a map YAML must be a mapping with at least image, resolution and origin")
+    image = doc.get("image")
+    if not isinstance(image, str) or not image:
+        raise MapFileError(path, "missing required key 'image'")
+    resolution = _yaml_float(doc, "resolution", None, path)
+    if resolution <= 0:
+        raise MapFileError(path, f"'resolution' must be positive, got {resolution}")
+    origin = doc.get("origin")
+    if not isinstance(origin, list | tuple) or len(origin) not in (2, 3):
+        raise MapFileError(path, f"'origin' must be [x, y, yaw], got {origin!r}")
+    try:
+        ox, oy = float(origin[0]), float(origin[1])
+        oyaw = float(origin[2]) if len(origin) == 3 else 0.0
+    except (TypeError, ValueError):
+        raise MapFileError(path, f"'origin' must hold numbers, got {origin!r}") from None
+    occupied_thresh = _yaml_float(doc, "occupied_thresh", 0.65, path)
+    free_thresh = _yaml_float(doc, "free_thresh", 0.196, path)
+    mode = str(doc.get("mode", "trinary")).strip().lower()
+    if mode not in _MODES:
+        raise MapFileError(path, f"'mode' must be one of {', '.join(_MODES)}, got {doc.get('mode')!r}")
+    negate_raw = doc.get("negate", 0)
+    if isinstance(negate_raw, bool):
+        negate = negate_raw
+    elif isinstance(negate_raw, int | float):
+        negate = bool(negate_raw)
+    elif isinstance(negate_raw, str) and negate_raw.strip().lower() in ("0", "1", "true", "false"):
+        negate = negate_raw.strip().lower() in ("1", "true")
+    else:
+        raise MapFileError(path, f"'negate' must be 0 or 1, got {negate_raw!r}")
+
+    image_path = Path(image)
+    if not image_path.is_absolute():
+        image_path = path.parent / image_path
+    img = _read_image(image_path)
+    cells = _interpret(img, mode=mode, negate=negate, occupied_thresh=occupied_thresh, free_thresh=free_thresh)
+    return GridMap(cells=cells, resolution=resolution, origin=(ox, oy, oyaw), name=path.stem)
+
+
+def save_map(
+    grid: GridMap,
+    yaml_path: str | Path,
+    image_format: Literal["pgm", "png"] = "pgm",
+    mode: Literal["trinary", "scale"] = "trinary",
+) -> Path:
+    """Write ``grid`` as a map_server map: ``yaml_path`` plus an image beside it.
+
+    The image is named after the YAML (``<stem>.pgm`` or ``<stem>.png``).
+    Trinary mode writes 254 free (<= 25), 0 occupied (>= 65) and 205 otherwise,
+    with thresholds 0.65/0.25. Scale mode (PNG only) keeps probabilities as grey
+    levels and marks unknown cells transparent. Returns the YAML's path.
+    """
+    path = Path(yaml_path)
+    if image_format not in ("pgm", "png"):
+        raise InvalidMapError(f"image_format must be 'pgm' or 'png', got {image_format!r}")
+    occupied_thresh, free_thresh = 0.65, 0.25
+    cells = grid.cells
+    if mode == "trinary":
+        img = np.full(cells.shape, 205, dtype=np.uint8)
+        img[(cells >= 0) & (cells <= FREE_MAX)] = 254
+        img[cells >= OCCUPIED_MIN] = 0
+    elif mode == "scale":
+        if image_format != "png":
+            raise InvalidMapError("scale mode needs an alpha channel for unknown cells: use image_format='png'")
+        occ = np.where(
+            cells <= 0,
+            0.0,
+            np.where(
+                cells >= 100,
+                1.0,
+                free_thresh + (cells.astype(np.float64) - 1.0) / 98.0 * (occupied_thresh - free_thresh),
+            ),
+        )
+        grey = np.clip(np.rint(255.0 - occ * 255.0), 0, 255).astype(np.uint8)
+        # grey levels at the exact thresholds would round to the wrong side; nudge them inwards
+        mid = (cells > 0) & (cells < 100)
+        lo = int(math.floor(255.0 - occupied_thresh * 255.0)) + 1
+        hi = int(math.ceil(255.0 - free_thresh * 255.0)) - 1
+        grey[mid] = np.clip(grey[mid], lo, hi)
+        alpha = np.where(cells < 0, 0, 255).astype(np.uint8)
+        img = cv2.merge([grey, grey, grey, alpha])
+    else:
+        raise InvalidMapError(f"mode must be 'trinary' or 'scale', got {mode!r}")
+    image_path = path.with_suffix(f".{image_format}")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    ok, buf = cv2.imencode(f".{image_format}", img)
+    if not ok:
+        raise MapFileError(image_path, "OpenCV could not encode the image")
+    image_path.write_bytes(buf.tobytes())
+    x, y, yaw = grid.origin
+    doc = {
+        "image": image_path.name,
+        "mode": mode,
+        "resolution": float(grid.resolution),
+        "origin": [float(x), float(y), float(yaw)],
+        "negate": 0,
+        "occupied_thresh": occupied_thresh,
+        "free_thresh": free_thresh,
+    }
+    path.write_text(yaml.safe_dump(doc, sort_keys=False), encoding="utf-8")
+    return path
+
+
+# --------------------------------------------------------------------------- bus
+
+
+def to_occupancy_grid(
+    grid: GridMap, map_id: str | None = None, robot_id: str | None = None, fleet: str | None = None
+) -> Any:
+    """Convert to a bus :class:`fleetmesh.schemas.OccupancyGrid` (rows flipped to ROS order).
+
+    ``map_id`` defaults to the grid's name (or ``"map"``).
+    """
+    from fleetmesh.schemas import OccupancyGrid, Pose
+
+    ros = np.ascontiguousarray(np.flipud(grid.cells))
+    x, y, yaw = grid.origin
+    return OccupancyGrid.from_cells(
+        ros.tobytes(),
+        map_id=map_id or grid.name or "map",
+        robot_id=robot_id,
+        fleet=fleet,
+        resolution=grid.resolution,
+        origin=Pose(x=x, y=y, theta=yaw),
+        width=grid.width,
+        height=grid.height,
+    )
+
+
+def from_occupancy_grid(msg: Any) -> GridMap:
+    """Convert a bus :class:`fleetmesh.schemas.OccupancyGrid` to a :class:`GridMap`.
+
+    Raises:
+        InvalidMapError: the message's data does not decode to width x height cells.
+    """
+    try:
+        raw = msg.cells()
+    except Exception as exc:
+        raise InvalidMapError(f"occupancy grid {getattr(msg, 'map_id', '?')!r}: {exc}") from exc
+    if msg.width == 0 or msg.height == 0:
+        raise InvalidMapError(f"occupancy grid {msg.map_id!r} is empty")
+    cells = np.frombuffer(raw, dtype=np.int8).reshape(msg.height, msg.width)
+    cells = np.ascontiguousarray(np.flipud(cells))
+    cells = np.where((cells < -1), np.int8(-1), cells).astype(np.int8)  # ROS treats any negative as unknown
+    cells = np.minimum(cells, np.int8(100))
+    origin = (msg.origin.x, msg.origin.y, msg.origin.theta)
+    return GridMap(cells=cells, resolution=msg.resolution, origin=origin, name=msg.map_id)

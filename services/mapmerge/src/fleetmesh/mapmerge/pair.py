@@ -1,0 +1,263 @@
+"""Estimation and verification of the transform between two maps.
+
+For a pair (a, b) with features detected: ratio-test matching, RANSAC of a
+similarity, a rigid or similarity least-squares fit on the inliers (see the
+scale modes below), chamfer refinement at full resolution and verification by
+cell agreement. Up to :data:`MAX_HYPOTHESES` hypotheses are tried (each on the
+matches the previous ones did not explain); when two *different* alignments
+both verify, the pair is ambiguous (a repetitive warehouse) and is rejected.
+
+Scale modes (``scale=``):
+
+* ``"fixed"``: trust both maps' resolutions: the b -> a scale is
+  ``res_b / res_a``; a similarity whose scale is off by more than
+  :data:`SCALE_TOLERANCE` is rejected, otherwise a rigid fit at that scale is used.
+* ``"free"``: ignore the resolutions; rotation, scale and translation are estimated.
+* ``"auto"`` (default): like ``"fixed"`` when the estimated scale agrees with
+  the resolutions, else like ``"free"`` (the declared resolutions are wrong).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from fleetmesh.mapmerge.errors import MergeConfigError
+from fleetmesh.mapmerge.features import Features
+from fleetmesh.mapmerge.grid import GridMap
+from fleetmesh.mapmerge.match import (
+    apply,
+    fit_rigid,
+    fit_similarity,
+    match_features,
+    ransac_similarity,
+    similarity_params,
+)
+from fleetmesh.mapmerge.refine import ChamferField, chamfer_field, occupied_points, refine_transform
+from fleetmesh.mapmerge.verify import Verification, verify_pair
+
+__all__ = [
+    "MIN_INLIERS",
+    "SCALE_MODES",
+    "PairEstimate",
+    "check_scale_mode",
+    "confidence",
+    "estimate_from_features",
+]
+
+SCALE_MODES: tuple[str, ...] = ("auto", "fixed", "free")
+#: A hypothesis needs at least this many RANSAC inliers to be considered.
+MIN_INLIERS = 8
+#: Relative deviation of the estimated scale from the declared one still taken as "the same".
+SCALE_TOLERANCE = 0.1
+#: RANSAC reprojection threshold, in working pixels of map a.
+RANSAC_THRESHOLD = 3.0
+#: Hypotheses tried per pair.
+MAX_HYPOTHESES = 3
+#: Two hypotheses whose mean displacement of b's cells differs by more than this (px of a) are different.
+DIFFERENT_PX = 8.0
+#: Inlier correspondences kept per accepted pair for the global refinement.
+MAX_CORRESPONDENCES = 64
+
+
+def confidence(inliers: int, matches: int) -> float:
+    """The OpenCV stitcher's match confidence ``inliers / (8 + 0.3 * matches)``."""
+    return float(inliers) / (8.0 + 0.3 * float(matches))
+
+
+def check_scale_mode(scale: str) -> str:
+    """Normalise a scale mode; raise :class:`MergeConfigError` for an unknown one."""
+    mode = str(scale).strip().lower()
+    if mode not in SCALE_MODES:
+        raise MergeConfigError(f"unknown scale mode {scale!r}; choose one of {', '.join(SCALE_MODES)}")
+    return mode
+
+
+@dataclass
+class PairEstimate:
+    """The outcome of estimating the transform between maps a and b.
+
+    Attributes:
+        transform: 2x3 float64 matrix mapping PIXEL coords (x=col, y=row) of b
+            into pixel coords of a; None when no transform could be estimated.
+            Set (for inspection) even when the pair is not accepted.
+        matches: ratio-test matches.
+        inliers: RANSAC inliers of the chosen hypothesis.
+        confidence: ``inliers / (8 + 0.3 * matches)``.
+        acceptance: acceptance index agree / (agree + disagree) over cells both
+            maps know (None when there is no overlap to judge).
+        accepted: True only when the transform verified.
+        reason: why it was accepted or not.
+        keypoints: keypoints kept in (a, b).
+        seconds: wall time of this estimate (matching onwards; plus detection
+            when called through :func:`fleetmesh.mapmerge.estimate_pair`).
+        wall_agreement: agreement over occupied cells only.
+        overlap: cells both maps know, in the finer frame.
+        scale: the b -> a scale of the transform.
+        rigid: True when the scale was held at the resolutions' ratio.
+        rms: RMS chamfer distance (px of a) after refinement.
+        correspondences: (N, 2) points of b (pixel coords) supporting the
+            transform; the global refinement constrains them.
+    """
+
+    transform: np.ndarray | None
+    matches: int
+    inliers: int
+    confidence: float
+    acceptance: float | None
+    accepted: bool
+    reason: str
+    keypoints: tuple[int, int]
+    seconds: float
+    wall_agreement: float | None = None
+    overlap: int = 0
+    scale: float | None = None
+    rigid: bool = False
+    rms: float | None = None
+    correspondences: np.ndarray | None = field(default=None, repr=False)
+
+
+@dataclass
+class _Candidate:
+    transform: np.ndarray
+    inliers: int
+    rigid: bool
+    rms: float
+    verification: Verification
+    support: np.ndarray
+    note: str
+
+
+def _mean_shift(m1: np.ndarray, m2: np.ndarray, pts: np.ndarray) -> float:
+    return float(np.linalg.norm(apply(m1, pts) - apply(m2, pts), axis=1).mean())
+
+
+def estimate_from_features(
+    a: GridMap,
+    b: GridMap,
+    fa: Features,
+    fb: Features,
+    *,
+    scale: str = "auto",
+    field_a: ChamferField | None = None,
+    points_b: np.ndarray | None = None,
+) -> PairEstimate:
+    """Estimate, refine and verify the b -> a transform from detected features.
+
+    ``field_a`` (:func:`chamfer_field` of a) and ``points_b``
+    (:func:`occupied_points` of b) may be passed in when cached.
+    """
+    t0 = time.perf_counter()
+    mode = check_scale_mode(scale)
+    keypoints = (len(fa), len(fb))
+    pts_a, pts_b = match_features(fa, fb)
+    n_matches = len(pts_a)
+
+    def fail(reason: str, m: np.ndarray | None = None, inliers: int = 0, v: Verification | None = None) -> PairEstimate:
+        return PairEstimate(
+            transform=m,
+            matches=n_matches,
+            inliers=inliers,
+            confidence=confidence(inliers, n_matches),
+            acceptance=v.acceptance if v else None,
+            accepted=False,
+            reason=reason,
+            keypoints=keypoints,
+            seconds=time.perf_counter() - t0,
+            wall_agreement=v.wall_agreement if v else None,
+            overlap=v.overlap if v else 0,
+            scale=similarity_params(m)[3] if m is not None else None,
+        )
+
+    if n_matches < MIN_INLIERS:
+        return fail(f"too few feature matches ({n_matches})")
+    expected = b.resolution / a.resolution
+    threshold = RANSAC_THRESHOLD / max(fa.work_scale, 1e-3)
+    if field_a is None:
+        field_a = chamfer_field(a)
+    if points_b is None:
+        points_b = occupied_points(b)
+
+    remaining = np.ones(n_matches, dtype=bool)
+    candidates: list[_Candidate] = []
+    first_failure: tuple[str, np.ndarray | None, int, Verification | None] | None = None
+    for k in range(MAX_HYPOTHESES):
+        idx = np.flatnonzero(remaining)
+        if len(idx) < MIN_INLIERS:
+            break
+        hyp = ransac_similarity(pts_a[idx], pts_b[idx], threshold, seed=12345 + k)
+        if hyp is None:
+            break
+        inl_idx = idx[hyp.inliers]
+        n_inl = len(inl_idx)
+        remaining[inl_idx] = False
+        if n_inl < MIN_INLIERS:
+            if first_failure is None:
+                first_failure = (f"too few RANSAC inliers ({n_inl} of {n_matches} matches)", hyp.transform, n_inl, None)
+            break
+        src, dst = pts_b[inl_idx], pts_a[inl_idx]
+        s_est = similarity_params(fit_similarity(src, dst))[3]
+        deviates = abs(s_est / expected - 1.0) > SCALE_TOLERANCE
+        note = ""
+        if mode == "fixed" and deviates:
+            if first_failure is None:
+                first_failure = (
+                    f"estimated scale {s_est:.3f} disagrees with the resolutions' ratio {expected:.3f}",
+                    hyp.transform,
+                    n_inl,
+                    None,
+                )
+            continue
+        rigid = mode == "fixed" or (mode == "auto" and not deviates)
+        if mode == "auto" and deviates:
+            note = f" (scale {s_est:.3f} estimated: the declared resolutions' ratio is {expected:.3f})"
+        m0 = fit_rigid(src, dst, expected) if rigid else fit_similarity(src, dst)
+        m, rms, _used = refine_transform(field_a, points_b, m0, scale=expected if rigid else None, start_tolerance=max(4.0, threshold * 1.5))
+        v = verify_pair(a, b, m)
+        if not v.ok:
+            if first_failure is None:
+                first_failure = (f"not verified: {v.reason}", m, n_inl, v)
+            continue
+        candidates.append(_Candidate(m, n_inl, rigid, rms, v, src, note))
+        # an obviously dominant verified hypothesis needs no further search
+        if len(candidates) == 1 and len(idx) - n_inl < max(MIN_INLIERS, n_inl // 3):
+            break
+
+    if not candidates:
+        if first_failure is None:
+            return fail("RANSAC found no transform")
+        reason, m, n_inl, v = first_failure
+        return fail(reason, m, n_inl, v)
+    best = candidates[0]
+    for other in candidates[1:]:
+        if _mean_shift(best.transform, other.transform, best.support) > DIFFERENT_PX:
+            return fail(
+                "ambiguous: two different alignments both verify (repetitive structure?)",
+                best.transform,
+                best.inliers,
+                best.verification,
+            )
+    support = best.support
+    if len(support) > MAX_CORRESPONDENCES:
+        support = support[np.linspace(0, len(support) - 1, MAX_CORRESPONDENCES).astype(np.int64)]
+    v = best.verification
+    return PairEstimate(
+        transform=best.transform,
+        matches=n_matches,
+        inliers=best.inliers,
+        confidence=confidence(best.inliers, n_matches),
+        acceptance=v.acceptance,
+        accepted=True,
+        reason="verified" + best.note,
+        keypoints=keypoints,
+        seconds=time.perf_counter() - t0,
+        wall_agreement=v.wall_agreement,
+        overlap=v.overlap,
+        scale=similarity_params(best.transform)[3],
+        rigid=best.rigid,
+        rms=None if math.isnan(best.rms) else best.rms,
+        correspondences=support.copy(),
+    )

@@ -1,0 +1,1 @@
+"""fleetmesh-mapmerge plugin registration."""

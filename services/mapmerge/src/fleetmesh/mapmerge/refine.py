@@ -1,0 +1,135 @@
+"""Full-resolution refinement of a pair transform by chamfer alignment.
+
+Features are detected at a reduced working scale, so a RANSAC estimate is good
+to a working pixel or two. :func:`refine_transform` then aligns b's occupied
+cells with a's at full resolution: it minimises the (truncated) distance from
+each transformed occupied cell of b to the nearest occupied cell of a, by
+Gauss-Newton on a's distance transform, shrinking the truncation as it goes.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from fleetmesh.mapmerge.grid import GridMap
+from fleetmesh.mapmerge.match import apply
+
+__all__ = ["ChamferField", "chamfer_field", "occupied_points", "refine_transform"]
+
+MAX_POINTS = 4000
+
+
+@dataclass
+class ChamferField:
+    """Distance transform of a map's occupied cells and its gradient, in px."""
+
+    dist: np.ndarray
+    gx: np.ndarray
+    gy: np.ndarray
+    known: np.ndarray  # uint8 0/1
+
+
+def chamfer_field(grid: GridMap) -> ChamferField:
+    """Distance (px) from every cell to the nearest occupied cell, with gradients."""
+    src = np.where(grid.occupied_mask(), 0, 255).astype(np.uint8)
+    dist = cv2.distanceTransform(src, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+    gx = cv2.Sobel(dist, cv2.CV_32F, 1, 0, ksize=3, scale=0.125)
+    gy = cv2.Sobel(dist, cv2.CV_32F, 0, 1, ksize=3, scale=0.125)
+    return ChamferField(dist=dist, gx=gx, gy=gy, known=grid.known_mask().astype(np.uint8))
+
+
+def occupied_points(grid: GridMap, max_points: int = MAX_POINTS) -> np.ndarray:
+    """Up to ``max_points`` occupied cell centres (x, y), evenly subsampled, deterministic."""
+    ys, xs = np.nonzero(grid.occupied_mask())
+    pts = np.column_stack([xs, ys]).astype(np.float64)
+    if len(pts) > max_points:
+        idx = np.linspace(0, len(pts) - 1, max_points).astype(np.int64)
+        pts = pts[idx]
+    return pts
+
+
+def _sample(img: np.ndarray, pts: np.ndarray) -> np.ndarray:
+    mx = pts[:, 0].astype(np.float32).reshape(-1, 1)
+    my = pts[:, 1].astype(np.float32).reshape(-1, 1)
+    return cv2.remap(img, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE).ravel().astype(np.float64)
+
+
+def refine_transform(
+    field: ChamferField,
+    points_b: np.ndarray,
+    transform: np.ndarray,
+    *,
+    scale: float | None,
+    start_tolerance: float = 6.0,
+    end_tolerance: float = 2.0,
+    iterations: int = 20,
+) -> tuple[np.ndarray, float, int]:
+    """Refine a b -> a transform by chamfer alignment of b's occupied points onto a.
+
+    Args:
+        field: :func:`chamfer_field` of the fixed map a.
+        points_b: occupied points of b (pixel coords), e.g. :func:`occupied_points`.
+        transform: the initial 2x3 b -> a transform.
+        scale: hold the scale at this value (rigid refinement) or None to refine it too.
+        start_tolerance / end_tolerance: truncation distance (a px), shrinking per iteration.
+        iterations: Gauss-Newton steps.
+
+    Returns:
+        (transform, rms, used): the refined transform, the RMS distance of the
+        points within ``end_tolerance`` and how many there are. The initial
+        transform is returned unchanged when too few points support it.
+    """
+    h, w = field.dist.shape
+    m = np.asarray(transform, np.float64).copy()
+    a_, b_ = m[0, 0], m[1, 0]
+    theta = math.atan2(b_, a_)
+    s = math.hypot(a_, b_) if scale is None else float(scale)
+    tx, ty = m[0, 2], m[1, 2]
+    x, y = points_b[:, 0], points_b[:, 1]
+
+    def build() -> np.ndarray:
+        c, sn = s * math.cos(theta), s * math.sin(theta)
+        return np.array([[c, -sn, tx], [sn, c, ty]])
+
+    for it in range(iterations):
+        tol = start_tolerance + (end_tolerance - start_tolerance) * min(1.0, it / max(1, iterations // 2))
+        cur = build()
+        p = apply(cur, points_b)
+        inside = (p[:, 0] >= 0) & (p[:, 0] <= w - 1) & (p[:, 1] >= 0) & (p[:, 1] <= h - 1)
+        if inside.sum() < 30:
+            break
+        d = _sample(field.dist, p)
+        use = inside & (d < tol)
+        if use.sum() < 30:
+            break
+        gx, gy = _sample(field.gx, p[use]), _sample(field.gy, p[use])
+        r = d[use]
+        xu, yu = x[use], y[use]
+        c, sn = s * math.cos(theta), s * math.sin(theta)
+        cols = [gx * (-sn * xu - c * yu) + gy * (c * xu - sn * yu), gx, gy]
+        if scale is None:
+            cols.append(gx * (math.cos(theta) * xu - math.sin(theta) * yu) + gy * (math.sin(theta) * xu + math.cos(theta) * yu))
+        jac = np.column_stack(cols)
+        wgt = 1.0 / (1.0 + (r / tol) ** 2)  # Cauchy-like weights
+        jtj = jac.T @ (jac * wgt[:, None]) + 1e-6 * np.eye(jac.shape[1])
+        delta = -np.linalg.solve(jtj, jac.T @ (wgt * r))
+        theta += delta[0]
+        tx += delta[1]
+        ty += delta[2]
+        if scale is None:
+            s = max(1e-3, s + delta[3])
+        if abs(delta[0]) < 1e-6 and abs(delta[1]) < 1e-3 and abs(delta[2]) < 1e-3 and it > iterations // 2:
+            break
+
+    refined = build()
+    p = apply(refined, points_b)
+    inside = (p[:, 0] >= 0) & (p[:, 0] <= w - 1) & (p[:, 1] >= 0) & (p[:, 1] <= h - 1)
+    d = _sample(field.dist, p[inside]) if inside.any() else np.zeros(0)
+    close = d[d < end_tolerance]
+    if len(close) < 30:
+        return np.asarray(transform, np.float64).copy(), float("nan"), int(len(close))
+    return refined, float(np.sqrt(np.mean(close**2))), int(len(close))

@@ -1,0 +1,140 @@
+"""Verification of a pair transform by the agreement of the two maps' cells.
+
+After warping one map onto the other (into the finer of the two frames, with
+nearest-neighbour sampling), only cells *both* maps know are compared:
+
+* agreement: both free; or occupied in one map with an occupied cell of the
+  other within ``TOLERANCE`` px (walls a pixel or two apart still agree);
+* disagreement: occupied in one map where the other is free with no occupied
+  cell within ``TOLERANCE`` px.
+
+The acceptance index (Carpin, *Fast and accurate map merging for multi-robot
+systems*, 2008) is ``agree / (agree + disagree)``. Free space dominates it, so
+the *wall agreement* (the same ratio over occupied cells only) is checked too:
+it is what a plausible but wrong alignment of a repetitive warehouse fails.
+A pair is accepted only with enough overlap, enough occupied cells in it, and
+both ratios above their thresholds.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from fleetmesh.mapmerge.grid import FREE_MAX, OCCUPIED_MIN, GridMap
+from fleetmesh.mapmerge.match import compose, invert
+
+__all__ = [
+    "MIN_ACCEPTANCE",
+    "MIN_OVERLAP_CELLS",
+    "MIN_OVERLAP_FRACTION",
+    "MIN_WALL_AGREEMENT",
+    "Verification",
+    "verify_pair",
+]
+
+#: Cells (in the finer frame) both maps must know.
+MIN_OVERLAP_CELLS = 400
+#: ... and that as a fraction of the smaller map's known area.
+MIN_OVERLAP_FRACTION = 0.03
+#: Occupied cells (of either map) the overlap must contain.
+MIN_OCCUPIED_OVERLAP = 40
+#: Minimum acceptance index agree / (agree + disagree).
+MIN_ACCEPTANCE = 0.95
+#: Minimum agreement over occupied cells only.
+MIN_WALL_AGREEMENT = 0.7
+#: Walls this many px apart (finer frame) still agree.
+TOLERANCE = 2
+
+
+@dataclass
+class Verification:
+    """The outcome of :func:`verify_pair`."""
+
+    acceptance: float | None
+    wall_agreement: float | None
+    overlap: int
+    overlap_fraction: float
+    occupied_overlap: int
+    ok: bool
+    reason: str
+
+
+def _warp_into(moving: GridMap, m: np.ndarray, fixed: GridMap) -> tuple[np.ndarray, np.ndarray, int, int]:
+    """Warp ``moving`` into ``fixed``'s frame, cropped to the overlap window.
+
+    Returns (fixed_crop, moving_warped, x0, y0) as uint8 views of int8 cells.
+    """
+    h, w = moving.height, moving.width
+    corners = np.array([[-0.5, -0.5], [w - 0.5, -0.5], [-0.5, h - 0.5], [w - 0.5, h - 0.5]])
+    moved = corners @ m[:, :2].T + m[:, 2]
+    x0 = max(0, math.floor(moved[:, 0].min()))
+    y0 = max(0, math.floor(moved[:, 1].min()))
+    x1 = min(fixed.width, math.ceil(moved[:, 0].max()) + 1)
+    y1 = min(fixed.height, math.ceil(moved[:, 1].max()) + 1)
+    if x1 <= x0 or y1 <= y0:
+        empty = np.zeros((0, 0), np.uint8)
+        return empty, empty, x0, y0
+    shifted = compose(np.array([[1.0, 0.0, -x0], [0.0, 1.0, -y0]]), m)
+    warped = cv2.warpAffine(
+        moving.cells.view(np.uint8),
+        shifted,
+        (x1 - x0, y1 - y0),
+        flags=cv2.INTER_NEAREST,
+        borderMode=cv2.BORDER_CONSTANT,
+        borderValue=255,
+    )
+    return fixed.cells.view(np.uint8)[y0:y1, x0:x1], warped, x0, y0
+
+
+def _classes(u8: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    occ = (u8 >= OCCUPIED_MIN) & (u8 <= 100)
+    free = u8 <= FREE_MAX
+    return occ, free
+
+
+def verify_pair(a: GridMap, b: GridMap, transform: np.ndarray) -> Verification:
+    """Check a b -> a pixel transform by the agreement of the maps' cells in their overlap."""
+    m = np.asarray(transform, np.float64)
+    scale = math.sqrt(abs(float(np.linalg.det(m[:, :2]))))
+    if scale >= 1.0:
+        fixed_crop, warped, _, _ = _warp_into(b, m, a)
+        known_fixed, known_moving = a.known_cells(), b.known_cells() * scale * scale
+    else:
+        fixed_crop, warped, _, _ = _warp_into(a, invert(m), b)
+        known_fixed, known_moving = b.known_cells(), a.known_cells() / (scale * scale)
+    if fixed_crop.size == 0:
+        return Verification(None, None, 0, 0.0, 0, False, "the transform leaves no overlap")
+    occ1, free1 = _classes(fixed_crop)
+    occ2, free2 = _classes(warped)
+    both = (occ1 | free1) & (occ2 | free2)
+    overlap = int(np.count_nonzero(both))
+    smaller = max(1.0, min(known_fixed, known_moving))
+    fraction = overlap / smaller
+    k = np.ones((2 * TOLERANCE + 1, 2 * TOLERANCE + 1), np.uint8)
+    near1 = cv2.dilate(occ1.view(np.uint8), k).astype(bool)
+    near2 = cv2.dilate(occ2.view(np.uint8), k).astype(bool)
+    free_agree = int(np.count_nonzero(free1 & free2))
+    occ_agree = int(np.count_nonzero(occ1 & near2 & both)) + int(np.count_nonzero(occ2 & near1 & both))
+    disagree = int(np.count_nonzero(occ1 & free2 & ~near2)) + int(np.count_nonzero(occ2 & free1 & ~near1))
+    occupied_overlap = int(np.count_nonzero((occ1 | occ2) & both))
+    total = free_agree + occ_agree + disagree
+    acceptance = (free_agree + occ_agree) / total if total else None
+    walls = occ_agree + disagree
+    wall_agreement = occ_agree / walls if walls else None
+
+    def result(ok: bool, reason: str) -> Verification:
+        return Verification(acceptance, wall_agreement, overlap, fraction, occupied_overlap, ok, reason)
+
+    if overlap < MIN_OVERLAP_CELLS or fraction < MIN_OVERLAP_FRACTION:
+        return result(False, f"overlap too small ({overlap} cells, {fraction:.1%} of the smaller map)")
+    if occupied_overlap < MIN_OCCUPIED_OVERLAP:
+        return result(False, f"too little structure in the overlap ({occupied_overlap} occupied cells)")
+    if acceptance is None or acceptance < MIN_ACCEPTANCE:
+        return result(False, f"acceptance index {acceptance or 0.0:.3f} below {MIN_ACCEPTANCE}")
+    if wall_agreement is None or wall_agreement < MIN_WALL_AGREEMENT:
+        return result(False, f"wall agreement {wall_agreement or 0.0:.3f} below {MIN_WALL_AGREEMENT}")
+    return result(True, "verified")
