@@ -210,11 +210,16 @@ def load_config(path: str | Path, registry: Registry | None = None, text: str | 
     data, smap = load_yaml(path, text=text)
     if not isinstance(data, dict):
         raise ConfigError([smap.issue((), "the config must be a mapping (key: value) at the top level")])
+    issues: list[ConfigIssue] = []
     try:
         top = GatewayConfig.model_validate(data)
     except ValidationError as exc:
-        raise ConfigError(validation_issues(exc, smap, model=GatewayConfig)) from None
-    issues: list[ConfigIssue] = []
+        issues.extend(validation_issues(exc, smap, model=GatewayConfig))
+        top = GatewayConfig.model_construct(
+            gateway=GatewaySection(), bus=BusConfig(),
+            **{k: [b for b in data.get(k) or [] if isinstance(b, dict)] if isinstance(data.get(k), list) else []
+               for k in ("connectors", "services", "platforms")},
+        )
     connectors = _validate_blocks(top.connectors, "connectors", reg.connectors, smap, issues)
     services = _validate_blocks(top.services, "services", reg.services, smap, issues)
     platforms = []

@@ -277,11 +277,15 @@ class CompiledMapping:
     __slots__ = ("_fields", "targets")
 
     def __init__(self, spec: MappingSpec | Mapping[str, Any]):
-        if not isinstance(spec, MappingSpec):
-            spec = MappingSpec.model_validate(spec)
-        self.targets = tuple(spec.root)
+        if isinstance(spec, MappingSpec):
+            specs = spec.root
+        elif all(isinstance(v, FieldSpec) for v in spec.values()):
+            specs = dict(spec)
+        else:
+            specs = MappingSpec.model_validate(spec).root
+        self.targets = tuple(specs)
         self._fields = tuple(
-            (tuple(target.split(".")), _compile_field(target, fspec)) for target, fspec in spec.root.items()
+            (tuple(target.split(".")), _compile_field(target, fspec)) for target, fspec in specs.items()
         )
 
     def __call__(self, doc: Any, ctx: Mapping[str, Any] | None = None) -> dict[str, Any]:

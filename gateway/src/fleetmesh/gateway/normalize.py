@@ -9,7 +9,7 @@ from __future__ import annotations
 from collections.abc import Mapping
 from typing import Any
 
-from pydantic import Field, ValidationError
+from pydantic import Field, TypeAdapter, ValidationError
 
 from fleetmesh.gateway.mapping import FieldSpec, MappingError, MappingSpec, compile_mapping
 from fleetmesh.gateway.units import UNITS
@@ -28,6 +28,8 @@ class ReadingSpec(FieldSpec):
 
 TelemetrySpec = dict[str, dict[str, ReadingSpec]]
 """Telemetry stream name -> reading name -> ReadingSpec."""
+
+_TELEMETRY: TypeAdapter[TelemetrySpec] = TypeAdapter(TelemetrySpec)
 
 
 def _first_error(exc: ValidationError) -> str:
@@ -60,8 +62,8 @@ class TelemetryNormalizer:
 
     def __init__(self, spec: TelemetrySpec):
         self._streams = []
-        for name, readings in spec.items():
-            mapping = compile_mapping(MappingSpec.model_validate(dict(readings.items())))
+        for name, readings in _TELEMETRY.validate_python(spec).items():
+            mapping = compile_mapping(readings)
             symbols = {
                 r: (s.symbol if s.symbol is not None else (UNITS[s.unit].si if s.unit else None))
                 for r, s in readings.items()

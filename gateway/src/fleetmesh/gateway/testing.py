@@ -22,6 +22,7 @@ from typing import Any
 
 from fleetmesh.gateway.bus import Bus
 from fleetmesh.gateway.config import BusConfig, load_config
+from fleetmesh.gateway.plugins import Registry
 from fleetmesh.gateway.runtime import Gateway
 
 __all__ = ["consumer_bus", "free_port", "running_gateway", "wait_until"]
@@ -50,13 +51,14 @@ async def wait_until(predicate: Callable[[], Any | Awaitable[Any]], timeout: flo
 
 
 @contextlib.asynccontextmanager
-async def running_gateway(yaml_text: str, path: str | Path = "<test>.yaml", port: int | None = None) -> AsyncIterator[Gateway]:
+async def running_gateway(yaml_text: str, path: str | Path = "<test>.yaml", port: int | None = None,
+                          plugins: Registry | None = None) -> AsyncIterator[Gateway]:
     """Run a gateway in this process from a YAML text, listening on 127.0.0.1 (``gw.endpoint``)."""
-    config = load_config(path, text=textwrap.dedent(yaml_text))
+    config = load_config(path, registry=plugins, text=textwrap.dedent(yaml_text))
     port = port or free_port()
     if config.bus.listen == ["tcp/127.0.0.1:0"]:
         config.bus.listen = [f"tcp/127.0.0.1:{port}"]
-    gateway = Gateway(config)
+    gateway = Gateway(config, plugins)
     gateway.endpoint = config.bus.listen[0]  # type: ignore[attr-defined]
     await gateway.start()
     try:

@@ -125,21 +125,21 @@ class Telemetry(_Model):
 class MoveTo(_Model):
     """Drive to a pose."""
 
-    type: Literal["move_to"] = "move_to"
+    type: Literal["move_to"] = Field("move_to", description="Action discriminator.")
     pose: Pose = Field(..., description="Target pose, metres and radians.")
 
 
 class MoveToGoal(_Model):
     """Drive to a goal the robot knows by name."""
 
-    type: Literal["move_to_goal"] = "move_to_goal"
+    type: Literal["move_to_goal"] = Field("move_to_goal", description="Action discriminator.")
     goal: str = Field(..., description="Named goal, station or node id.")
 
 
 class Teleop(_Model):
     """Command a velocity for a short time."""
 
-    type: Literal["velocity"] = "velocity"
+    type: Literal["velocity"] = Field("velocity", description="Action discriminator.")
     linear: float = Field(0.0, description="Forward speed, m/s.")
     angular: float = Field(0.0, description="Yaw rate, rad/s.")
     duration: float = Field(0.5, gt=0, description="How long to apply it, seconds.")
@@ -148,32 +148,32 @@ class Teleop(_Model):
 class Pause(_Model):
     """Pause the current task."""
 
-    type: Literal["pause"] = "pause"
+    type: Literal["pause"] = Field("pause", description="Action discriminator.")
 
 
 class Resume(_Model):
     """Resume after a pause."""
 
-    type: Literal["resume"] = "resume"
+    type: Literal["resume"] = Field("resume", description="Action discriminator.")
 
 
 class Cancel(_Model):
     """Cancel the current task."""
 
-    type: Literal["cancel"] = "cancel"
+    type: Literal["cancel"] = Field("cancel", description="Action discriminator.")
 
 
 class Dock(_Model):
     """Go to the charger."""
 
-    type: Literal["dock"] = "dock"
+    type: Literal["dock"] = Field("dock", description="Action discriminator.")
     station: str | None = Field(None, description="Charging station, if the robot needs one named.")
 
 
 class Custom(_Model):
     """A vendor action by name."""
 
-    type: Literal["custom"] = "custom"
+    type: Literal["custom"] = Field("custom", description="Action discriminator.")
     name: str = Field(..., description="Action name, as the connector's config knows it.")
     params: dict[str, Any] = Field(default_factory=dict, description="Action parameters.")
 

@@ -171,14 +171,13 @@ def full_sweeps() -> tuple[Sweep, ...]:
 def quick_sweeps() -> tuple[Sweep, ...]:
     """A coarse protocol for a 1-2 minute run."""
     return (
-        Sweep("explored-random", "explored", "random", pairs=3, max_side=600,
+        Sweep("explored-random", "explored", "random", pairs=3, max_side=500,
               declare_true_resolution=True, scale_mode="auto", min_overlap=0.2),
-        Sweep("explored-rotation", "explored", "rotation", (0.0, 45.0, 90.0, 135.0, 180.0),
-              max_side=600),
-        Sweep("explored-scale", "explored", "scale", (1.0, 3.0, 5.0), max_side=300),
-        Sweep("crop-rotation", "crop", "rotation", (0.0, 45.0, 90.0, 135.0, 180.0),
-              max_side=600),
-        Sweep("crop-scale", "crop", "scale", (1.0, 3.0, 5.0), max_side=300),
+        Sweep("explored-rotation", "explored", "rotation", (0.0, 60.0, 135.0, 180.0),
+              max_side=500),
+        Sweep("explored-scale", "explored", "scale", (1.0, 2.5, 4.0), max_side=350),
+        Sweep("crop-rotation", "crop", "rotation", (0.0, 60.0, 135.0, 180.0), max_side=500),
+        Sweep("crop-scale", "crop", "scale", (1.0, 2.5, 4.0), max_side=350),
     )
 
 

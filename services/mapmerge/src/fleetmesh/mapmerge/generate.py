@@ -479,7 +479,8 @@ class PairCase:
 
 @dataclass(frozen=True)
 class BasePair:
-    """Two partials before ``b`` is rotated or scaled."""
+    """Two partials before ``b`` is rotated or scaled.  Their offsets are relative to
+    ``window`` (r0, c0, r1, c1), the part of the full map the pair was cut from."""
 
     map_name: str
     kind: Kind
@@ -489,6 +490,7 @@ class BasePair:
     iou: float
     seed: int
     full_shape: tuple[int, int]
+    window: tuple[int, int, int, int]
 
 
 def _world_window(
@@ -543,7 +545,8 @@ def base_pair(
     min_overlap: float = 0.0,
     tries: int = 6,
 ) -> BasePair:
-    """Two overlapping partial maps of ``full``: rectangular crops or lidar-explored maps.
+    """Two overlapping partial maps of ``full``: rectangular crops or lidar-explored maps,
+    both inside one window of at most ``max_side`` x ``max_side`` cells of ``full``.
 
     Retries with derived seeds (up to ``tries``) until the overlap reaches ``min_overlap``;
     returns the best attempt otherwise."""
@@ -551,15 +554,18 @@ def base_pair(
     for attempt in range(tries):
         rng = np.random.default_rng([seed, attempt])
         window = _world_window(full, rng, max_side)
-        ra, rb = split_regions(window, rng, kind)
+        # work inside the window only: robots, rays and crops never leave it
+        world = crop(full, window, full.name).grid
+        h, w = world.cells.shape
+        ra, rb = split_regions((0, 0, h, w), rng, kind)
         if kind == "crop":
-            pa, pb = crop(full, ra, "a"), crop(full, rb, "b")
+            pa, pb = crop(world, ra, "a"), crop(world, rb, "b")
         else:
             s = int(rng.integers(2**31))
-            pa = explore(full, s, ra, lidar=lidar, name="a")
-            pb = explore(full, s + 1, rb, lidar=lidar, name="b")
-        ov, iou = overlap(pa, pb, full.cells.shape)
-        cand = BasePair(full.name, kind, pa, pb, ov, iou, seed, full.cells.shape)
+            pa = explore(world, s, ra, lidar=lidar, name="a")
+            pb = explore(world, s + 1, rb, lidar=lidar, name="b")
+        ov, iou = overlap(pa, pb, (h, w))
+        cand = BasePair(full.name, kind, pa, pb, ov, iou, seed, (h, w), window)
         if best is None or cand.overlap > best.overlap:
             best = cand
         if ov >= min_overlap and _known(pa) > 500 and _known(pb) > 500:

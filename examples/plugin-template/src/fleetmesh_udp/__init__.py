@@ -1,0 +1,1 @@
+"""A third-party fleetmesh connector: JSON state datagrams over UDP."""

@@ -1,0 +1,127 @@
+"""The declarative mapping language and templates."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+from pydantic import ValidationError
+
+from fleetmesh.gateway.mapping import MappingError, MappingSpec, Template, compile_mapping
+from fleetmesh.gateway.normalize import StateNormalizer, TelemetryNormalizer
+from fleetmesh.gateway.units import from_si, to_si
+from fleetmesh.schemas import OperationalState, Severity
+
+MIR_LIKE = {
+    "pose.x": "position.x",
+    "pose.y": {"path": "position.y"},
+    "pose.theta": {"path": "position.orientation", "unit": "deg"},
+    "battery.percent": {"path": "battery_percentage"},
+    "operational_state": {"path": "state_id", "map": {3: "idle", 4: "paused", 5: "moving"}, "default": "unknown"},
+    "task_id": {"path": "mission_text", "optional": True},
+    "errors": {"path": "errors", "each": {"code": {"path": "code", "type": "str"}, "message": "description",
+                                          "severity": {"const": "fatal"}}},
+    "vendor": {"const": "MiR"},
+    "extra.module": {"path": "errors[0].module", "optional": True},
+}
+
+DOC = {
+    "position": {"x": 1.5, "y": -2.0, "orientation": 90.0},
+    "battery_percentage": 87.5,
+    "state_id": 5,
+    "errors": [{"code": 42, "description": "bumper", "module": "safety"}],
+}
+
+
+def test_mapping_produces_state_with_conversions() -> None:
+    state = StateNormalizer(MIR_LIKE)(DOC, {}, robot_id="r1", fleet="mir")
+    assert state.pose is not None and state.pose.x == 1.5 and state.pose.y == -2.0
+    assert state.pose.theta == pytest.approx(math.pi / 2)
+    assert state.battery is not None and state.battery.percent == 87.5
+    assert state.operational_state is OperationalState.MOVING
+    assert state.errors[0].code == "42" and state.errors[0].severity is Severity.FATAL
+    assert state.vendor == "MiR" and state.extra == {"module": "safety"}
+    assert state.task_id is None
+
+
+def test_enum_keys_match_as_text_and_default_applies() -> None:
+    m = compile_mapping({"s": {"path": "v", "map": {3: "idle"}, "default": "unknown"}})
+    assert m({"v": "3"}) == {"s": "idle"}
+    assert m({"v": 99}) == {"s": "unknown"}
+    assert m({}) == {"s": "unknown"}
+
+
+def test_missing_required_path_is_an_error_naming_it() -> None:
+    m = compile_mapping({"pose.x": "position.x"})
+    with pytest.raises(MappingError, match=r"pose.x: missing 'position.x'"):
+        m({"position": {}})
+
+
+def test_unmapped_value_without_default_is_an_error() -> None:
+    m = compile_mapping({"operational_state": {"path": "s", "map": {"A": "idle"}}})
+    with pytest.raises(MappingError, match="not in the map"):
+        m({"s": "B"})
+
+
+def test_non_numeric_value_is_an_error() -> None:
+    m = compile_mapping({"pose.x": {"path": "x", "unit": "mm"}})
+    assert m({"x": "1500"}) == {"pose": {"x": 1.5}}
+    with pytest.raises(MappingError, match="not a number"):
+        m({"x": "abc"})
+
+
+def test_scale_offset_then_unit_and_context_paths() -> None:
+    m = compile_mapping({
+        "battery.percent": {"path": "raw", "scale": 0.1},
+        "battery.voltage": {"path": "mv", "unit": "mV"},
+        "pose.x": {"path": "x", "scale": 10, "offset": 5, "unit": "mm"},
+        "extra.id": {"path": "$topic[2]"},
+        "battery.charging": {"path": "chg", "type": "bool"},
+    })
+    out = m({"raw": 875, "mv": 48200, "x": 100, "chg": "yes"}, {"topic": ["uagv", "v2", "agv-7"]})
+    assert out["battery"] == {"percent": 87.5, "voltage": 48.2, "charging": True}
+    assert out["pose"]["x"] == pytest.approx(1.005)
+    assert out["extra"]["id"] == "agv-7"
+
+
+def test_bad_specs_are_rejected_at_load() -> None:
+    with pytest.raises(ValidationError, match="unknown unit"):
+        MappingSpec.model_validate({"pose.x": {"path": "x", "unit": "furlong"}})
+    with pytest.raises(ValidationError, match="exactly one of"):
+        MappingSpec.model_validate({"pose.x": {"unit": "mm"}})
+    with pytest.raises(ValidationError, match="bad target"):
+        MappingSpec.model_validate({"pose..x": "x"})
+    with pytest.raises(ValidationError):
+        MappingSpec.model_validate({"pose.x": {"path": "x", "colour": "red"}})
+
+
+def test_state_validation_errors_become_mapping_errors() -> None:
+    norm = StateNormalizer({"battery.percent": "b"})
+    with pytest.raises(MappingError, match="battery.percent"):
+        norm({"b": 250}, {}, robot_id="r", fleet="f")
+
+
+def test_telemetry_readings_get_si_units() -> None:
+    tel = TelemetryNormalizer({"air": {"pm2_5": {"path": "pm25", "symbol": "ug/m3"},
+                                       "temperature": {"path": "t", "scale": 0.1, "symbol": "degC"},
+                                       "range": {"path": "d", "unit": "mm"}}})
+    [msg] = tel({"pm25": 12, "t": 215, "d": 1500}, {}, robot_id="s1", fleet="sensors")
+    readings = {r.name: (r.value, r.unit) for r in msg.readings}
+    assert readings == {"pm2_5": (12, "ug/m3"), "temperature": (21.5, "degC"), "range": (1.5, "m")}
+
+
+def test_units_are_inverse() -> None:
+    for unit in ("mm", "deg", "fraction", "km/h", "mV"):
+        assert from_si(to_si(12.5, unit), unit) == pytest.approx(12.5)
+
+
+def test_templates_keep_types_and_convert_units() -> None:
+    t = Template({"x": "${pose.x|mm|int}", "goal": "goto ${goal}", "n": 3, "lit": "$${not}",
+                  "list": ["${id}", "${missing?none}"]})
+    out = t.render({"pose": {"x": 1.2345}, "goal": "dock_1", "id": "c1"})
+    assert out == {"x": 1234, "goal": "goto dock_1", "n": 3, "lit": "${not}", "list": ["c1", "none"]}
+    with pytest.raises(MappingError, match="goal"):
+        Template("goto ${goal}").render({})
+    with pytest.raises(ValueError, match="unknown template filter"):
+        Template("${x|shout}")
+    assert Template("${pose.theta|deg|round:1}").render({"pose": {"theta": math.pi}}) == 180.0

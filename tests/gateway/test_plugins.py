@@ -1,0 +1,76 @@
+"""The plugin host: hooks documented and tested, broken plugins isolated, entry points found."""
+
+from __future__ import annotations
+
+import json
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+from fleetmesh.gateway import hookspecs
+from fleetmesh.gateway.plugins import Registry, get_plugin_manager
+
+REPO = Path(__file__).resolve().parents[2]
+HOOKS = sorted(n for n in dir(hookspecs) if n.startswith("fleetmesh_"))
+
+
+def test_every_hook_is_documented() -> None:
+    doc = (REPO / "docs" / "plugins.md").read_text(encoding="utf-8")
+    documented = set(re.findall(r"^### (fleetmesh_\w+)", doc, re.M))
+    assert set(HOOKS) == documented
+
+
+def test_every_hook_is_implemented_and_tested_somewhere() -> None:
+    pm = get_plugin_manager()
+    for hook in HOOKS:
+        assert getattr(pm.hook, hook).get_hookimpls(), f"no installed plugin implements {hook}"
+    tests = "".join(p.read_text(encoding="utf-8") for p in (REPO / "tests").rglob("test_*.py"))
+    for hook in HOOKS:
+        assert tests.count(hook) >= 2, f"{hook} is not exercised by a test"
+
+
+def test_installed_plugins_are_found_with_their_distribution() -> None:
+    reg = Registry(get_plugin_manager())
+    infos = {i.name: i for i in reg.pm.infos}
+    assert infos["core"].distribution == "fleetmesh-gateway"
+    assert "connector:sim" in infos["core"].provides
+    assert infos["udpjson"].distribution == "fleetmesh-connector-udpjson"
+    assert reg.connectors["udpjson"].__module__ == "fleetmesh_udp.connector"
+
+
+def test_fleetmesh_connectors_and_cli_hooks_reach_the_cli() -> None:
+    from fleetmesh.gateway.cli import build_parser
+
+    parser = build_parser()
+    sub = next(a for a in parser._actions if a.dest == "command")
+    assert {"run", "validate", "plugins", "schema", "watch", "send"} <= set(sub.choices)  # type: ignore[attr-defined]
+    # fleetmesh_cli_commands: every implementation adds its commands
+    pm = get_plugin_manager()
+    added = [impl.plugin_name for impl in pm.hook.fleetmesh_cli_commands.get_hookimpls()]
+    assert added, "no plugin adds CLI commands"
+    # fleetmesh_services: the services of installed plugins are registered by type
+    reg = Registry(pm)
+    for impl in pm.hook.fleetmesh_services.get_hookimpls():
+        for cls in impl.function():
+            assert reg.services[cls.type_name] is cls
+
+
+def test_a_broken_plugin_is_reported_and_does_not_stop_the_others(tmp_path: Path) -> None:
+    dist = tmp_path / "fleetmesh_broken-9.9.dist-info"
+    dist.mkdir()
+    (dist / "METADATA").write_text("Metadata-Version: 2.1\nName: fleetmesh-broken\nVersion: 9.9\n")
+    (dist / "entry_points.txt").write_text("[fleetmesh]\nbroken = fleetmesh_broken_mod\n")
+    (tmp_path / "fleetmesh_broken_mod.py").write_text("raise ImportError('needs libfoo')\n")
+    env = {"PYTHONPATH": str(tmp_path), "PATH": "/usr/bin:/bin"}
+    res = subprocess.run([sys.executable, "-m", "fleetmesh.gateway.cli", "plugins", "--json"],
+                         capture_output=True, text=True, env=env)
+    assert res.returncode == 0, res.stderr
+    rows = {r["name"]: r for r in json.loads(res.stdout)}
+    assert rows["broken"]["distribution"] == "fleetmesh-broken" and rows["broken"]["version"] == "9.9"
+    assert "needs libfoo" in rows["broken"]["status"]
+    assert rows["core"]["status"] == "ok"
+    assert "failed to load" in res.stderr and "fleetmesh-broken" in res.stderr
+    strict = subprocess.run([sys.executable, "-m", "fleetmesh.gateway.cli", "plugins", "--strict"],
+                            capture_output=True, text=True, env=env)
+    assert strict.returncode == 1

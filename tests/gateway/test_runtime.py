@@ -1,0 +1,151 @@
+"""The runtime over real Zenoh sessions: supervision, presence, last values, commands."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+from typing import Any, Literal
+
+import pytest
+
+from fleetmesh.gateway import keys
+from fleetmesh.gateway.client import FleetClient
+from fleetmesh.gateway.config import ConnectorConfig
+from fleetmesh.gateway.connector import Connector, ConnectorContext, RobotHandle, reply
+from fleetmesh.gateway.plugins import Registry, get_plugin_manager
+from fleetmesh.gateway.testing import consumer_bus, running_gateway, wait_until
+from fleetmesh.schemas import Command, CommandReply, CommandStatus, Pause, Presence, Resume, RobotState
+
+
+class FlakyConfig(ConnectorConfig):
+    type: Literal["flaky"] = "flaky"
+    crash_after: int = 3
+
+
+class FlakyConnector(Connector):
+    """Publishes a few states, then crashes; counts its runs."""
+
+    type_name = "flaky"
+    protocol = "test"
+    Config = FlakyConfig
+    runs = 0
+
+    async def run(self, context: ConnectorContext) -> None:
+        type(self).runs += 1
+        robot = context.robot("f1")
+        for i in range(self.config.crash_after):  # type: ignore[attr-defined]
+            robot.publish_state(RobotState(robot_id="f1", fleet=robot.fleet, task_id=f"run{self.runs}-{i}"))
+            await asyncio.sleep(0.02)
+        raise RuntimeError("boom")
+
+    async def handle_command(self, robot: RobotHandle, command: Command) -> CommandReply:
+        if command.action.type == "pause":
+            await asyncio.sleep(10)
+        return reply(command, CommandStatus.SUCCEEDED)
+
+
+class _Plugin:
+    @staticmethod
+    def fleetmesh_connectors() -> list[type[Connector]]:
+        return [FlakyConnector]
+
+
+@pytest.fixture
+def plugins() -> Registry:
+    pm = get_plugin_manager()
+    pm.register(_Plugin(), name="test-flaky")
+    return Registry(pm)
+
+
+async def test_crashing_connector_is_restarted_and_its_robots_go_offline(plugins: Registry) -> None:
+    FlakyConnector.runs = 0
+    config = """
+        gateway: {restart: {initial: 0.05, maximum: 0.2}}
+        connectors:
+          - {type: flaky, fleet: t}
+    """
+    async with running_gateway(config, plugins=plugins) as gw, consumer_bus(gw) as bus:
+        presence: list[Presence] = []
+        bus.subscribe(keys.presence("t", "f1"), lambda m: presence.append(m.model(Presence)))
+        await wait_until(lambda: FlakyConnector.runs >= 3, message="three runs")
+        await wait_until(lambda: any(p.status.value == "offline" and "crashed" in p.reason for p in presence),
+                         message="an offline presence after a crash")
+        stats = (await bus.get(keys.stats(gw.id)))[0].json()
+        assert stats["connectors"]["flaky"]["restarts"] >= 2
+        assert "boom" in stats["connectors"]["flaky"]["last_error"]
+
+
+async def test_late_joiner_gets_every_latest_state_with_one_get() -> None:
+    config = """
+        connectors:
+          - {type: sim, fleet: a, robots: 3, rate: 20}
+          - {type: sim, name: other, fleet: b, robots: 2, rate: 20, prefix: b-}
+    """
+    async with running_gateway(config) as gw:
+        await asyncio.sleep(0.3)
+        async with consumer_bus(gw) as bus:  # joins after the states were published
+            states = await FleetClient(bus).states("fleetmesh/robot/**/state")
+            assert sorted(states) == sorted(
+                [keys.state("a", f"sim-{i}") for i in range(3)] + [keys.state("b", f"b-{i}") for i in range(2)]
+            )
+            only_b = await FleetClient(bus).states("fleetmesh/robot/b/*/state")
+            assert set(only_b) == {keys.state("b", "b-0"), keys.state("b", "b-1")}
+            alive = await bus.alive(keys.ALL_ROBOTS)
+            assert len(alive) == 5
+
+
+async def test_commands_reach_the_connector_and_malformed_ones_are_rejected() -> None:
+    config = """
+        gateway: {command_timeout: 0.5}
+        connectors:
+          - {type: sim, fleet: s, robots: 1, rate: 20}
+    """
+    async with running_gateway(config) as gw, consumer_bus(gw) as bus:
+        client = FleetClient(bus)
+        await wait_until(lambda: client.states(), message="a state")
+        r = await client.send("s", "sim-0", Pause())
+        assert r.status is CommandStatus.SUCCEEDED
+        state = await wait_until(
+            lambda: _paused(client), message="the paused state on the bus")
+        assert state
+        r = await client.send("s", "sim-0", Resume())
+        assert r.status is CommandStatus.SUCCEEDED
+        raw = await bus.get(keys.cmd("s", "sim-0"), b'{"id": "x", "action": {"type": "fly"}}')
+        bad = raw[0].model(CommandReply)
+        assert bad.status is CommandStatus.REJECTED and "malformed command" in bad.message
+        wrong = Command(id="w", robot_id="other", fleet="s", action=Pause())
+        raw = await bus.get(keys.cmd("s", "sim-0"), wrong.model_dump_json())
+        assert raw[0].model(CommandReply).status is CommandStatus.REJECTED
+
+
+async def _paused(client: FleetClient) -> bool:
+    states = await client.states()
+    return any(s.operational_state.value == "paused" for s in states.values())
+
+
+async def test_command_timeout_and_unreachable(plugins: Registry) -> None:
+    FlakyConnector.runs = 0
+    config = """
+        gateway: {command_timeout: 0.3, restart: {initial: 5, maximum: 5}}
+        connectors:
+          - {type: flaky, fleet: t, crash_after: 100000}
+    """
+    async with running_gateway(config, plugins=plugins) as gw, consumer_bus(gw) as bus:
+        client = FleetClient(bus)
+        await wait_until(lambda: client.states(), message="a state")
+        r = await client.send("t", "f1", Pause())  # the handler sleeps past the timeout
+        assert r.status is CommandStatus.TIMEOUT
+        gw.contexts["flaky"].robot("f1").set_offline("test")
+        r = await client.send("t", "f1", Resume())
+        assert r.status is CommandStatus.UNREACHABLE and "offline" in r.message
+
+
+async def test_stats_count_messages() -> None:
+    async with running_gateway("connectors: [{type: sim, fleet: s, robots: 2, rate: 50}]") as gw, \
+            consumer_bus(gw) as bus:
+        async def enough() -> Any:
+            data = json.loads((await bus.get(keys.stats(gw.id)))[0].payload)
+            return data if data["connectors"]["sim"]["normalized"] >= 20 else None
+        data = await wait_until(enough, message="20 normalized")
+        assert data["robots"]["s/sim-0"]["received"] >= 10
+        assert data["connectors"]["sim"]["rejected"] == {}

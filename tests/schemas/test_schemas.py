@@ -1,0 +1,100 @@
+"""The common schema: committed JSON Schemas match the models; models hold their contracts."""
+
+from __future__ import annotations
+
+import json
+import math
+from datetime import UTC, datetime, timedelta
+from pathlib import Path
+
+import pytest
+from pydantic import TypeAdapter, ValidationError
+
+from fleetmesh.schemas import (
+    MESSAGES,
+    Action,
+    Command,
+    CommandReply,
+    CommandStatus,
+    OccupancyGrid,
+    OperationalState,
+    RobotState,
+    action_name,
+)
+from fleetmesh.schemas.jsonschema import dumps, schema_of
+
+SCHEMA_DIR = Path(__file__).resolve().parents[2] / "schemas" / "json"
+
+
+@pytest.mark.parametrize("name", sorted(MESSAGES))
+def test_committed_json_schema_matches_model(name: str) -> None:
+    committed = (SCHEMA_DIR / f"{name}.json").read_text(encoding="utf-8")
+    assert committed == dumps(schema_of(name)), (
+        f"schemas/json/{name}.json drifted from the model: run "
+        "`uv run python -m fleetmesh.schemas.jsonschema schemas/json`"
+    )
+
+
+def test_no_extra_committed_schemas() -> None:
+    assert {p.stem for p in SCHEMA_DIR.glob("*.json")} == set(MESSAGES)
+
+
+def test_every_field_is_documented() -> None:
+    def walk(model: type) -> None:
+        for name, field in model.model_fields.items():  # type: ignore[attr-defined]
+            if name == "schema_version":
+                continue
+            assert field.description, f"{model.__name__}.{name} has no description"
+    from fleetmesh.schemas import models
+
+    for obj in vars(models).values():
+        if isinstance(obj, type) and issubclass(obj, models._Model) and obj is not models._Model:
+            walk(obj)
+
+
+def test_operational_state_covers_massrobotics_and_rmf() -> None:
+    names = {s.value for s in OperationalState}
+    assert {"idle", "moving", "charging", "docking", "paused", "waiting", "manual", "error",
+            "emergency_stop", "offline", "unknown"} <= names
+
+
+def test_robot_state_round_trip_and_strictness() -> None:
+    state = RobotState(robot_id="r1", fleet="f", pose={"x": 1.0, "y": 2.0, "theta": math.pi},
+                       battery={"percent": 55.0, "charging": False})
+    again = RobotState.model_validate_json(state.model_dump_json())
+    assert again == state
+    with pytest.raises(ValidationError):
+        RobotState(robot_id="r1", fleet="f", battery={"percent": 150})
+    with pytest.raises(ValidationError):
+        RobotState(robot_id="r1", fleet="f", surprise=1)  # type: ignore[call-arg]
+    with pytest.raises(ValidationError):
+        RobotState(robot_id="r1", fleet="f", timestamp=datetime(2026, 1, 1))  # naive: not UTC-aware
+
+
+def test_actions_are_discriminated() -> None:
+    adapter = TypeAdapter(Action)
+    move = adapter.validate_python({"type": "move_to", "pose": {"x": 1, "y": 2}})
+    assert action_name(move) == "move_to"
+    custom = adapter.validate_python({"type": "custom", "name": "lift", "params": {"h": 1}})
+    assert action_name(custom) == "lift"
+    with pytest.raises(ValidationError):
+        adapter.validate_python({"type": "fly"})
+
+
+def test_command_and_reply() -> None:
+    cmd = Command(id="c1", robot_id="r", fleet="f", action={"type": "pause"},
+                  deadline=datetime.now(UTC) + timedelta(seconds=5))
+    assert Command.model_validate_json(cmd.model_dump_json()).action.type == "pause"
+    r = CommandReply(id="c1", status="unreachable", message="offline")
+    assert r.status is CommandStatus.UNREACHABLE
+    with pytest.raises(ValidationError):
+        Command(id="", robot_id="r", fleet="f", action={"type": "pause"})
+
+
+def test_occupancy_grid_cells_round_trip() -> None:
+    cells = bytes([0, 100, 255, 0, 50, 255])  # 255 is int8 -1 (unknown)
+    grid = OccupancyGrid.from_cells(cells, map_id="m", resolution=0.05, width=3, height=2)
+    assert grid.cells() == cells
+    assert len(json.loads(grid.model_dump_json())["data"]) < 100
+    with pytest.raises(ValueError):
+        OccupancyGrid.from_cells(cells, map_id="m", resolution=0.05, width=4, height=2)
