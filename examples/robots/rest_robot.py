@@ -164,7 +164,7 @@ class SimRobot:
             "battery_percentage": round(self.battery, 3),
             "battery_time_remaining": int(self.battery * 36),
             "position": {"x": round(self.x, 4), "y": round(self.y, 4), "orientation": round(self.heading, 3)},
-            "velocity": {"linear": round(self.moving, 3), "angular": 0.0},
+            "velocity": {"linear": 0.0 if state_id != 5 else round(self.moving, 3), "angular": 0.0},
             "state_id": state_id,
             "state_text": STATE_TEXT.get(state_id, "Unknown"),
             "mode_id": 7,

@@ -81,12 +81,15 @@ def command_context(command: Command) -> dict[str, Any]:
     return ctx
 
 
-def _deep_merge(into: dict[str, Any], new: Mapping[str, Any]) -> None:
+def _merged(old: dict[str, Any], new: dict[str, Any]) -> dict[str, Any]:
+    """``new`` over ``old``, nested dicts merged key by key (``old`` is left unchanged)."""
+    if not old:
+        return new
+    out = dict(old)
     for key, value in new.items():
-        if isinstance(value, dict) and isinstance(into.get(key), dict):
-            _deep_merge(into[key], value)
-        else:
-            into[key] = value
+        prev = out.get(key)
+        out[key] = _merged(prev, value) if isinstance(value, dict) and isinstance(prev, dict) else value
+    return out
 
 
 class RobotHandle:
@@ -184,11 +187,7 @@ class RobotHandle:
             new_state = None
             if state is not None:
                 fields = state.partial(doc, variables)
-                if replace:
-                    merged = fields
-                else:
-                    merged = dict(self.fields)
-                    _deep_merge(merged, fields)
+                merged = fields if replace else _merged(self.fields, fields)
                 new_state = self._validate_state(merged)
                 self.fields = merged
             messages = telemetry(doc, variables, robot_id=self.robot_id, fleet=self.fleet) if telemetry else []

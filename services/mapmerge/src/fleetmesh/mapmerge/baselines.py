@@ -23,7 +23,6 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
-
 from fleetmesh.mapmerge.grid import FREE_MAX, OCCUPIED_MIN, GridMap
 
 __all__ = [
@@ -110,8 +109,8 @@ def report_stitcher(
     good = [p[0] for p in knn if len(p) == 2 and p[0].distance < ratio * p[1].distance]
     if len(good) <= 4:
         return result(None, len(good), 0, "four or fewer good matches")
-    pts_b = np.float32([kp_b[m.queryIdx].pt for m in good])
-    pts_a = np.float32([kp_a[m.trainIdx].pt for m in good])
+    pts_b = np.array([kp_b[m.queryIdx].pt for m in good], np.float32)
+    pts_a = np.array([kp_a[m.trainIdx].pt for m in good], np.float32)
     h, mask = cv2.findHomography(pts_b, pts_a, cv2.RANSAC, reproj_threshold)
     if h is None:
         return result(None, len(good), 0, "no homography")

@@ -172,8 +172,8 @@ def summary_markdown(
                 sub = [r for r in v if lo <= _f(r, "overlap") < hi]
                 st = group_stats(sub)
                 cells.append(f"{_pct(st['rate'])} ({st['n']})")
-            sub = group_stats([r for r in v if _f(r, "overlap") >= 0.3])
-            cells.append(f"{_pct(sub['rate'])} ({sub['n']})")
+            above = group_stats([r for r in v if _f(r, "overlap") >= 0.3])
+            cells.append(f"{_pct(above['rate'])} ({above['n']})")
             out.append("| " + " | ".join(cells) + " |")
         out.append("")
 

@@ -38,7 +38,6 @@ from typing import Any, Literal
 
 import cv2
 import numpy as np
-
 from fleetmesh.mapmerge import baselines
 from fleetmesh.mapmerge.generate import (
     BasePair,
@@ -268,10 +267,10 @@ def build_cases(src: MapSource, sweep: Sweep, seed: int, lidar: LidarConfig) -> 
         for i in range(sweep.pairs):
             s = _stable(seed, src.name, sweep.name, i)
             rng = np.random.default_rng(s)
-            bp = base_pair(full, sweep.kind, s, sweep.max_side, lidar, sweep.min_overlap)
+            pair = base_pair(full, sweep.kind, s, sweep.max_side, lidar, sweep.min_overlap)
             rot = round(float(rng.uniform(*sweep.rotation_range)), 2)
             scale = round(float(rng.uniform(*sweep.scale_range)), 3)
-            cases.append(make_pair(bp, rot, scale, sweep.name, sweep.declare_true_resolution))
+            cases.append(make_pair(pair, rot, scale, sweep.name, sweep.declare_true_resolution))
         return cases
     s = _stable(seed, src.name, sweep.kind, sweep.max_side)
     bp: BasePair = base_pair(full, sweep.kind, s, sweep.max_side, lidar, sweep.min_overlap)
@@ -321,7 +320,7 @@ def method_runs(
 ) -> list[tuple[str, str]]:
     """(method, detector) combinations to run: ours and the report's stitcher with every
     detector, m-explore with AKAZE (its default)."""
-    runs = []
+    runs: list[tuple[str, str]] = []
     for m in methods:
         if m in ("ours", "report"):
             runs.extend((m, d) for d in detectors)

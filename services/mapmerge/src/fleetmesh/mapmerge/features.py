@@ -1,9 +1,9 @@
 """Feature representation and detection for occupancy grids.
 
 Raw map images reward the frontier between known and unknown space, which
-differs from robot to robot, so features are detected on a *structure image*:
-occupied cells only (walls, shelves), softened by a small blur, with unknown
-rendered exactly like free space. Keypoints whose descriptor window is crossed
+differs from robot to robot, so features are detected on a *structure image*
+built from occupied cells only (walls, shelves): a truncated distance field
+around them, with unknown rendered exactly like free space. Keypoints whose descriptor window is crossed
 by the known/unknown frontier (free cells next to unknown ones, the image
 border counting as unknown) are rejected, as are keypoints that sit almost
 entirely in unknown space.
@@ -40,6 +40,8 @@ MAX_KEYPOINTS = 2500
 FRONTIER_MAX = 0.6
 #: A keypoint is rejected when more than this fraction of its window is unknown.
 UNKNOWN_MAX = 0.9
+#: Range (working px) of the distance field the structure image renders.
+FIELD_RANGE = 25.0
 
 _BINARY = {"akaze", "brisk", "orb"}
 
@@ -99,11 +101,14 @@ def working_size(grid: GridMap, work_scale: float) -> tuple[int, int]:
 
 
 def structure_image(grid: GridMap, work_scale: float = 1.0) -> np.ndarray:
-    """The image features are detected on: occupied structure only, bright on black.
+    """The image features are detected on: a truncated distance field of occupied structure.
 
-    Occupied cells are area-averaged to the working size, boosted so a one-cell
-    wall stays saturated after downscaling, and blurred a little; free and
-    unknown cells both render black, so the known/unknown frontier leaves no trace.
+    Occupied cells are area-averaged to the working size (a one-cell wall
+    survives downscaling), then each pixel gets ``1 - min(d, D) / D`` where ``d``
+    is its distance to the nearest wall and ``D`` is :data:`FIELD_RANGE` working
+    pixels, lightly blurred. Free and unknown cells render alike, so the
+    known/unknown frontier leaves no trace; the field gives descriptors texture
+    that encodes the layout of nearby walls rather than only their corners.
     """
     occ = grid.occupied_mask().astype(np.float32)
     size = working_size(grid, work_scale)
@@ -111,7 +116,10 @@ def structure_image(grid: GridMap, work_scale: float = 1.0) -> np.ndarray:
         cov = cv2.resize(occ, size, interpolation=cv2.INTER_AREA)
         boost = max(grid.width / size[0], grid.height / size[1])
         occ = np.minimum(cov * boost, 1.0)
-    img = cv2.GaussianBlur(occ, (0, 0), 1.0)
+    walls = np.where(occ > 0.3, 0, 255).astype(np.uint8)
+    dist = cv2.distanceTransform(walls, cv2.DIST_L2, 5)
+    field = 1.0 - np.minimum(dist, FIELD_RANGE) / FIELD_RANGE
+    img = cv2.GaussianBlur(field, (0, 0), 1.0)
     return np.clip(img * 255.0, 0, 255).astype(np.uint8)
 
 

@@ -24,7 +24,6 @@ from typing import Literal
 
 import cv2
 import numpy as np
-
 from fleetmesh.mapmerge.grid import FREE, FREE_MAX, OCCUPIED, OCCUPIED_MIN, UNKNOWN, GridMap
 
 Kind = Literal["crop", "explored"]
@@ -72,7 +71,7 @@ def warehouse(
 
     # walls: the boundary of the inside region, `wall` cells thick
     kernel = np.ones((2 * wall + 1, 2 * wall + 1), np.uint8)
-    occ |= inside & (1 - cv2.erode(inside, kernel))
+    occ |= inside & (1 - np.asarray(cv2.erode(inside, kernel), np.uint8))
 
     # loading-dock recesses on the bottom wall: notches of free space into the wall line
     for _ in range(int(rng.integers(2, 5))):
@@ -425,7 +424,7 @@ def rotate_scale(
     out_w, out_h = int(max(1, size[0])), int(max(1, size[1]))
     if abs(angle_deg % 90.0) < 1e-9 and abs(scale - 1.0) < 1e-12:
         # exact quarter turns: no resampling at all
-        k = int(round(angle_deg / 90.0)) % 4
+        k = round(angle_deg / 90.0) % 4
         warped = np.ascontiguousarray(np.rot90(cells, k))
         return warped, m
     src = cells.view(np.uint8)  # -1 -> 255; nearest resampling keeps the three values
@@ -644,7 +643,9 @@ def multi_partials(
         else:
             margin = round(lidar.max_range_m / full.resolution * 0.5)
             region = (r0 + margin, c0 + margin, r0 + side - margin, c0 + side - margin)
-            poses = plan_route(full, rng, region, 10, lidar)
+            # enough waypoints to cover the window, one per ~300 m^2
+            n_wp = max(10, int((side * full.resolution) ** 2 / 300))
+            poses = plan_route(full, rng, region, n_wp, lidar)
             seen = cast_rays(
                 full.cells, poses, lidar.max_range_m / full.resolution, lidar.n_rays,
                 lidar.ray_step_cells, rng,

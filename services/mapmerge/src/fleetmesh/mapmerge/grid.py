@@ -200,7 +200,9 @@ def _interpret(
     if negate:
         avg = 255.0 - avg
     if mode == "raw":
-        return np.floor(avg).astype(np.uint8).view(np.int8).copy()
+        raw = np.floor(avg).astype(np.int16)
+        # values are used as they are; bytes above 100 are not valid occupancies: unknown (255 is -1 in ROS)
+        return np.where(raw <= 100, raw, -1).astype(np.int8)
     occ = (255.0 - avg) / 255.0
     cells = np.full(avg.shape, UNKNOWN, dtype=np.int8)
     occupied = occ > occupied_thresh
@@ -223,7 +225,8 @@ def load_map(yaml_path: str | Path) -> GridMap:
     ``resolution``, ``origin`` (x, y, yaw), ``negate``, ``occupied_thresh``,
     ``free_thresh`` and ``mode`` (trinary, scale or raw; default trinary).
     Colour images are averaged over their channels, and in scale mode a pixel
-    that is not fully opaque is unknown. Scale mode maps grey levels between the
+    that is not fully opaque is unknown. Raw mode takes the grey value as the
+    cell (values above 100 become unknown). Scale mode maps grey levels between the
     thresholds to ``1 + 98 * ratio`` (ROS 1's rule).
 
     Raises:
@@ -290,13 +293,13 @@ def save_map(
 
     The image is named after the YAML (``<stem>.pgm`` or ``<stem>.png``).
     Trinary mode writes 254 free (<= 25), 0 occupied (>= 65) and 205 otherwise,
-    with thresholds 0.65/0.25. Scale mode (PNG only) keeps probabilities as grey
+    with thresholds 0.65/0.196 (map_saver's). Scale mode (PNG only) keeps probabilities as grey
     levels and marks unknown cells transparent. Returns the YAML's path.
     """
     path = Path(yaml_path)
     if image_format not in ("pgm", "png"):
         raise InvalidMapError(f"image_format must be 'pgm' or 'png', got {image_format!r}")
-    occupied_thresh, free_thresh = 0.65, 0.25
+    occupied_thresh, free_thresh = 0.65, 0.196
     cells = grid.cells
     if mode == "trinary":
         img = np.full(cells.shape, 205, dtype=np.uint8)
@@ -306,19 +309,24 @@ def save_map(
         if image_format != "png":
             raise InvalidMapError("scale mode needs an alpha channel for unknown cells: use image_format='png'")
         occ = np.where(
-            cells <= 0,
-            0.0,
+            cells < 0,
+            (occupied_thresh + free_thresh) / 2.0,  # mid grey and transparent: unknown to map_server
             np.where(
-                cells >= 100,
-                1.0,
-                free_thresh + (cells.astype(np.float64) - 1.0) / 98.0 * (occupied_thresh - free_thresh),
+                cells == 0,
+                0.0,
+                np.where(
+                    cells >= 100,
+                    1.0,
+                    free_thresh + (cells.astype(np.float64) - 1.0) / 98.0 * (occupied_thresh - free_thresh),
+                ),
             ),
         )
         grey = np.clip(np.rint(255.0 - occ * 255.0), 0, 255).astype(np.uint8)
         # grey levels at the exact thresholds would round to the wrong side; nudge them inwards
-        mid = (cells > 0) & (cells < 100)
+        mid = cells != 0
         lo = int(math.floor(255.0 - occupied_thresh * 255.0)) + 1
         hi = int(math.ceil(255.0 - free_thresh * 255.0)) - 1
+        mid &= cells < 100
         grey[mid] = np.clip(grey[mid], lo, hi)
         alpha = np.where(cells < 0, 0, 255).astype(np.uint8)
         img = cv2.merge([grey, grey, grey, alpha])

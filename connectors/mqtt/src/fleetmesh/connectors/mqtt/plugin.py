@@ -1,1 +1,12 @@
 """fleetmesh-connector-mqtt plugin registration."""
+
+from __future__ import annotations
+
+from fleetmesh.connectors.mqtt.connector import MQTTConnector
+from fleetmesh.gateway.hookspecs import hookimpl
+
+
+@hookimpl
+def fleetmesh_connectors() -> list[type]:
+    """The ``mqtt`` connector."""
+    return [MQTTConnector]

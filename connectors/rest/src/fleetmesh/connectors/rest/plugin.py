@@ -1,1 +1,12 @@
 """fleetmesh-connector-rest plugin registration."""
+
+from __future__ import annotations
+
+from fleetmesh.connectors.rest.connector import RestConnector
+from fleetmesh.gateway.hookspecs import hookimpl
+
+
+@hookimpl
+def fleetmesh_connectors() -> list[type]:
+    """The ``rest`` connector."""
+    return [RestConnector]

@@ -1,0 +1,174 @@
+"""One TCP connection to a Modbus endpoint (``host:port``), shared by every unit id behind it.
+
+A Modbus TCP gateway in front of a serial line serves many devices (unit ids)
+over one connection and often accepts only a few connections, so devices on the
+same endpoint share one :class:`Link`. It connects lazily, reconnects with the
+shared :class:`~fleetmesh.gateway.backoff.Backoff` (one attempt per delay, not
+one per device), and turns pymodbus outcomes into this package's exceptions.
+After a timeout the connection is dropped and reopened, so a late answer can
+never be taken for the next request's.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import time
+from collections.abc import Awaitable, Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+from pymodbus.client import AsyncModbusTcpClient
+from pymodbus.exceptions import ConnectionException, ModbusException, ModbusIOException
+
+from fleetmesh.connectors.modbus.codec import Table
+from fleetmesh.connectors.modbus.errors import ModbusConnectError, ModbusExceptionResponse, ModbusTimeout
+from fleetmesh.gateway.backoff import Backoff, BackoffConfig
+
+__all__ = ["Link", "LinkStats"]
+
+_READERS = {
+    Table.COILS: "read_coils",
+    Table.DISCRETE_INPUTS: "read_discrete_inputs",
+    Table.INPUT_REGISTERS: "read_input_registers",
+    Table.HOLDING_REGISTERS: "read_holding_registers",
+}
+
+
+@dataclass
+class LinkStats:
+    """What one endpoint's connection did."""
+
+    requests: int = 0
+    responses: int = 0
+    timeouts: int = 0
+    connects: int = 0
+    connect_failures: int = 0
+    exceptions: dict[str, int] = field(default_factory=dict)
+
+    def as_dict(self) -> dict[str, Any]:
+        """JSON-ready view."""
+        return {"requests": self.requests, "responses": self.responses, "timeouts": self.timeouts,
+                "connects": self.connects, "connect_failures": self.connect_failures,
+                "exceptions": dict(self.exceptions)}
+
+
+class Link:
+    """The connection to one ``host:port``; every request method raises a ``ModbusRequestError``."""
+
+    def __init__(self, host: str, port: int, *, timeout: float, retries: int, backoff: BackoffConfig):
+        self.host = host
+        self.port = port
+        self.timeout = timeout
+        self.retries = retries
+        self.stats = LinkStats()
+        self._backoff = Backoff(backoff)
+        self._client: AsyncModbusTcpClient | None = None
+        self._lock = asyncio.Lock()
+        self._retry_at = 0.0
+        self._last_error = ""
+
+    def __repr__(self) -> str:
+        return f"Link({self.host}:{self.port})"
+
+    @property
+    def connected(self) -> bool:
+        """Whether the TCP connection is up right now."""
+        return self._client is not None and self._client.connected
+
+    async def _connected_client(self) -> AsyncModbusTcpClient:
+        client = self._client
+        if client is not None and client.connected:
+            return client
+        async with self._lock:
+            if self._client is not None and self._client.connected:
+                return self._client
+            if time.monotonic() < self._retry_at:
+                raise ModbusConnectError(f"{self.host}:{self.port}", self._last_error)
+            self._drop()
+            client = AsyncModbusTcpClient(self.host, port=self.port, timeout=self.timeout,
+                                          retries=self.retries, reconnect_delay=0)
+            try:
+                ok = await client.connect()
+            except (OSError, ModbusException) as exc:
+                ok, reason = False, str(exc)
+            else:
+                reason = f"cannot connect within {self.timeout:g} s (refused or unreachable)"
+            if not ok:
+                client.close()
+                self.stats.connect_failures += 1
+                self._last_error = reason
+                self._retry_at = time.monotonic() + self._backoff.next_delay()
+                raise ModbusConnectError(f"{self.host}:{self.port}", reason)
+            self._backoff.reset()
+            self._retry_at = 0.0
+            self.stats.connects += 1
+            self._client = client
+            return client
+
+    def _drop(self) -> None:
+        if self._client is not None:
+            self._client.close()
+            self._client = None
+
+    async def _execute(self, what: str, call: Callable[[AsyncModbusTcpClient], Awaitable[Any]]) -> Any:
+        client = await self._connected_client()
+        self.stats.requests += 1
+        try:
+            response = await call(client)
+        except ModbusIOException:
+            self.stats.timeouts += 1
+            self._drop()
+            raise ModbusTimeout(what, f"no response within {self.timeout:g} s") from None
+        except (ConnectionException, OSError) as exc:
+            self._drop()
+            raise ModbusConnectError(what, f"connection lost ({exc})") from None
+        except ModbusException as exc:
+            self._drop()
+            raise ModbusConnectError(what, f"protocol error ({exc})") from None
+        self.stats.responses += 1
+        if response.isError():
+            error = ModbusExceptionResponse(what, int(getattr(response, "exception_code", 0)))
+            self.stats.exceptions[error.name] = self.stats.exceptions.get(error.name, 0) + 1
+            raise error
+        return response
+
+    async def read(self, table: Table, address: int, count: int, unit: int) -> list[Any]:
+        """Read ``count`` registers (or bits) of ``table`` from ``address`` on unit ``unit``."""
+        reader = _READERS[table]
+        response = await self._execute(_what(table, address, count, unit),
+                                       lambda c: getattr(c, reader)(address, count=count, device_id=unit))
+        if table.bits:
+            return list(response.bits[:count])
+        return response.registers  # type: ignore[no-any-return]
+
+    async def write_registers(self, address: int, words: Sequence[int], unit: int) -> None:
+        """Write holding registers: function 6 for one, 16 for several."""
+        what = f"write {_what(Table.HOLDING_REGISTERS, address, len(words), unit)}"
+        if len(words) == 1:
+            await self._execute(what, lambda c: c.write_register(address, words[0], device_id=unit))
+        else:
+            await self._execute(what, lambda c: c.write_registers(address, list(words), device_id=unit))
+
+    async def write_coils(self, address: int, bits: Sequence[bool], unit: int) -> None:
+        """Write coils: function 5 for one, 15 for several."""
+        what = f"write {_what(Table.COILS, address, len(bits), unit)}"
+        if len(bits) == 1:
+            await self._execute(what, lambda c: c.write_coil(address, bits[0], device_id=unit))
+        else:
+            await self._execute(what, lambda c: c.write_coils(address, list(bits), device_id=unit))
+
+    async def mask_write(self, address: int, and_mask: int, or_mask: int, unit: int) -> None:
+        """Change some bits of one holding register (function 22): ``(current & and) | (or & ~and)``."""
+        what = f"mask write {_what(Table.HOLDING_REGISTERS, address, 1, unit)}"
+        await self._execute(what, lambda c: c.mask_write_register(address=address, and_mask=and_mask,
+                                                                   or_mask=or_mask, device_id=unit))
+
+    async def close(self) -> None:
+        """Close the connection (it reopens on the next request)."""
+        async with self._lock:
+            self._drop()
+
+
+def _what(table: Table, address: int, count: int, unit: int) -> str:
+    span = f"{address}" if count == 1 else f"{address}..{address + count - 1}"
+    return f"unit {unit} {table.value} {span}"

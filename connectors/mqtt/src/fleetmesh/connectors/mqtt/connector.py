@@ -1,0 +1,164 @@
+"""The ``type: mqtt`` connector: subscriptions mapped onto the bus, commands published back."""
+
+from __future__ import annotations
+
+import asyncio
+import secrets
+import time
+from collections.abc import Callable
+from typing import Any
+
+from paho.mqtt.client import topic_matches_sub
+
+from fleetmesh.connectors.mqtt.client import ClientSettings, Incoming, MQTTClient
+from fleetmesh.connectors.mqtt.commands import CommandSet
+from fleetmesh.connectors.mqtt.config import MQTTConfig
+from fleetmesh.connectors.mqtt.routes import Route
+from fleetmesh.connectors.mqtt.vda5050 import VDA5050Profile, derive
+from fleetmesh.gateway.connector import Connector, ConnectorContext, RobotHandle, reply
+from fleetmesh.schemas import Command, CommandReply, CommandStatus
+from fleetmesh.schemas.models import action_name
+
+__all__ = ["MQTTConnector"]
+
+Handler = Callable[[Incoming], None]
+
+_TOPIC_CACHE = 50_000
+"""Topics whose matching handlers are remembered (cleared when full)."""
+
+
+class MQTTConnector(Connector):
+    """Subscribes the configured topic filters (and the VDA 5050 profile's), maps every message into
+    RobotState, Telemetry and presence, and publishes commands as configured."""
+
+    type_name = "mqtt"
+    protocol = "mqtt"
+    Config = MQTTConfig
+
+    def __init__(self, config: MQTTConfig):
+        super().__init__(config)
+        self.config: MQTTConfig = config
+        self.profile = VDA5050Profile(config) if config.profile == "vda5050" else None
+        self.client: MQTTClient | None = None
+        self.context: ConnectorContext | None = None
+        self.routes: list[tuple[str, Handler]] = []
+        self.commands: CommandSet | None = None
+        self.last_seen: dict[RobotHandle, float] = {}
+        self._topics: dict[str, tuple[Handler, ...]] = {}
+
+    # ------------------------------------------------------------------ wiring
+
+    def _settings(self) -> ClientSettings:
+        cfg = self.config
+        return ClientSettings(
+            address=cfg.address,
+            client_id=cfg.client_id or f"fleetmesh-{self.name}-{secrets.token_hex(3)}",
+            protocol=cfg.protocol,
+            keepalive=cfg.keepalive,
+            username=cfg.username,
+            password=cfg.password.get_secret_value() if cfg.password else None,
+            tls=cfg.tls,
+            clean_session=cfg.clean_session,
+            connect_timeout=cfg.connect_timeout,
+            backoff=cfg.backoff,
+        )
+
+    def _build(self, context: ConnectorContext) -> MQTTClient:
+        cfg = self.config
+        self.context = context
+        self.routes = []
+        self._topics = {}
+        self.last_seen = {}
+        subs = [(s, None, None) for s in cfg.subscriptions]
+        if self.profile is not None:
+            for s in self.profile.subscriptions():
+                if s.state is not None:
+                    subs.append((s, derive, self.profile.on_state))
+                else:
+                    subs.append((s, None, self.profile.seen))
+        client = MQTTClient(self._settings(), self._on_messages, self._on_connection, context.log)
+        for sub, hook, after in subs:
+            route = Route(sub, context, max_payload=cfg.max_payload, last_seen=self.last_seen,
+                          derive=hook, after=after)
+            self.routes.append((route.filter, route.handle))
+            client.subscribe(route.filter, route.qos)
+        self.commands = CommandSet(cfg.commands, context, cfg.max_payload)
+        for r in self.commands.replies.values():
+            self.routes.append((r.filter, r.handle))
+            client.subscribe(r.filter, r.qos)
+        if self.profile is not None:
+            for serial in self.profile.cfg.serials:
+                context.robot(serial)
+        return client
+
+    # ------------------------------------------------------------------ run
+
+    async def run(self, context: ConnectorContext) -> None:
+        self.client = self._build(context)
+        watchdog = asyncio.create_task(self._watch_stale()) if self.config.stale_after else None
+        try:
+            await self.client.run()
+        finally:
+            if watchdog is not None:
+                watchdog.cancel()
+            await self.client.close()
+
+    def _handlers(self, topic: str) -> tuple[Handler, ...]:
+        handlers = self._topics.get(topic)
+        if handlers is None:
+            if len(self._topics) >= _TOPIC_CACHE:
+                self._topics.clear()
+            handlers = tuple(h for f, h in self.routes if topic_matches_sub(f, topic))
+            self._topics[topic] = handlers
+        return handlers
+
+    def _on_messages(self, batch: list[Incoming]) -> None:
+        for msg in batch:
+            for handle in self._handlers(msg.topic):
+                handle(msg)
+
+    def _on_connection(self, up: bool, reason: str) -> None:
+        context = self.context
+        assert context is not None and self.client is not None
+        if up:
+            if self.client.connects > 1:
+                context.counters.reconnect()
+            context.log.info("%s: %s (subscribed %d filters)", self.name, reason, len(self.client.subscriptions))
+            return
+        context.counters.error(reason)
+        context.ratelog.warning(f"{self.name}:broker", "%s: %s", self.name, reason)
+        for robot in list(context.robots.values()):
+            if robot.online:
+                robot.failure(reason, "broker")
+
+    async def _watch_stale(self) -> None:
+        assert self.config.stale_after is not None
+        period = self.config.stale_after
+        while True:
+            await asyncio.sleep(min(period, 5.0))
+            now = time.monotonic()
+            for robot, seen in list(self.last_seen.items()):
+                if robot.online and now - seen > period:
+                    robot.failure(f"no message for {now - seen:.0f} s", "stale")
+                    self.last_seen[robot] = now
+
+    # ------------------------------------------------------------------ commands
+
+    async def handle_command(self, robot: RobotHandle, command: Command) -> CommandReply:
+        client = self.client
+        if client is None or not client.connected:
+            return reply(command, CommandStatus.UNREACHABLE, f"not connected to {self.config.broker}")
+        assert self.commands is not None
+        if action_name(command.action) in self.commands or self.profile is None:
+            return await self.commands.send(client, robot, command)
+        return await self.profile.handle_command(client, robot, command)
+
+    async def close(self) -> None:
+        if self.client is not None:
+            await self.client.close()
+
+    def stats(self) -> dict[str, Any]:
+        """Connection figures for diagnostics."""
+        client = self.client
+        return {"connected": bool(client and client.connected), "connects": client.connects if client else 0,
+                "subscriptions": dict(client.subscriptions) if client else {}}

@@ -1,0 +1,42 @@
+"""MQTT topic names and filters: validation, and the filter a topic template subscribes to."""
+
+from __future__ import annotations
+
+import re
+
+__all__ = ["check_filter", "check_topic", "template_filter"]
+
+_PLACEHOLDER = re.compile(r"\$\{[^}]*\}")
+
+
+def check_filter(value: str) -> str:
+    """Return ``value`` if it is a valid MQTT topic filter (``+`` a whole level, ``#`` only last)."""
+    if not value:
+        raise ValueError("empty topic filter")
+    if "\x00" in value:
+        raise ValueError("a topic filter cannot contain NUL")
+    levels = value.split("/")
+    for i, level in enumerate(levels):
+        if "#" in level and (level != "#" or i != len(levels) - 1):
+            raise ValueError(f"bad topic filter {value!r}: '#' must be a whole level and the last one")
+        if "+" in level and level != "+":
+            raise ValueError(f"bad topic filter {value!r}: '+' must be a whole level")
+    return value
+
+
+def check_topic(value: str) -> str:
+    """Return ``value`` if it is a valid topic name to publish to (no wildcards)."""
+    if not value:
+        raise ValueError("empty topic")
+    if "+" in value or "#" in value or "\x00" in value:
+        raise ValueError(f"bad topic {value!r}: a topic to publish to has no wildcards")
+    return value
+
+
+def template_filter(template: str) -> str:
+    """The filter that matches every topic a template can render to: a level with ``${...}`` becomes ``+``.
+
+    ``robots/${robot_id}/reply`` -> ``robots/+/reply``.
+    """
+    levels = [("+" if _PLACEHOLDER.search(level) else level) for level in template.split("/")]
+    return check_filter("/".join(levels))

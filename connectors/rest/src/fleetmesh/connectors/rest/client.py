@@ -1,0 +1,217 @@
+"""One robot's HTTP client: a ``requests.Session`` with its auth, TLS and timeouts.
+
+Every call here blocks; the connector runs them on its own thread pool.
+Failures come out as :mod:`fleetmesh.connectors.rest.errors` exceptions whose
+messages never carry credentials.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+from dataclasses import dataclass
+from typing import Any
+from urllib.parse import urlsplit, urlunsplit
+
+import requests
+from requests.adapters import HTTPAdapter
+from requests.auth import AuthBase, HTTPBasicAuth
+
+from fleetmesh.connectors.rest.config import Auth, BasicAuth, BearerAuth, HeaderAuth, Timeouts, TlsConfig
+from fleetmesh.connectors.rest.errors import (
+    AuthenticationError,
+    BadResponse,
+    HttpStatusError,
+    RequestError,
+    RequestTimeout,
+    RobotUnreachable,
+)
+from fleetmesh.gateway.mapping import FieldSpec, MappingError, compile_mapping
+
+__all__ = ["HttpReply", "RobotClient", "describe_body", "redact"]
+
+USER_AGENT = "fleetmesh-connector-rest/0.1"
+_ERROR_KEYS = ("error_human", "message", "error_message", "error", "detail", "description", "reason")
+
+
+def redact(url: str) -> str:
+    """``url`` without any user:password part."""
+    parts = urlsplit(url)
+    if parts.username is None and parts.password is None:
+        return url
+    host = parts.hostname or ""
+    if parts.port:
+        host += f":{parts.port}"
+    return urlunsplit((parts.scheme, host, parts.path, parts.query, parts.fragment))
+
+
+@dataclass(frozen=True, slots=True)
+class HttpReply:
+    """A robot's answer."""
+
+    status: int
+    body: bytes
+    content_type: str
+    url: str
+
+    @property
+    def ok(self) -> bool:
+        """A 2xx status."""
+        return 200 <= self.status < 300
+
+    def json(self) -> Any:
+        """The body as JSON (None when empty); :class:`BadResponse` when it is not JSON."""
+        if not self.body.strip():
+            return None
+        try:
+            return json.loads(self.body)
+        except (ValueError, UnicodeDecodeError):
+            raise BadResponse(f"{self.url} answered {self.status} with a body that is not JSON "
+                              f"({self.content_type or 'no content type'}): {_snippet(self.body)}") from None
+
+
+def _snippet(body: bytes, limit: int = 120) -> str:
+    text = re.sub(r"\s+", " ", body[: limit * 2].decode("utf-8", "replace")).strip()
+    return text[:limit] + ("..." if len(text) > limit or len(body) > limit * 2 else "")
+
+
+def describe_body(reply: HttpReply, spec: FieldSpec | None = None) -> str:
+    """The robot's own words in an answer: ``spec``'s field, a usual error key, or the text itself."""
+    try:
+        doc = json.loads(reply.body) if reply.body.strip() else None
+    except (ValueError, UnicodeDecodeError):
+        doc = None
+    if doc is not None and spec is not None:
+        try:
+            value = compile_mapping({"message": spec})(doc).get("message")
+        except MappingError:
+            value = None
+        if value not in (None, ""):
+            return str(value)
+    if isinstance(doc, dict):
+        for key in _ERROR_KEYS:
+            if doc.get(key) not in (None, ""):
+                return str(doc[key])
+    if isinstance(doc, str):
+        return doc
+    return _snippet(reply.body) if reply.body.strip() else ""
+
+
+class _HeaderAuth(AuthBase):
+    def __init__(self, header: str, value: str):
+        self.header = header
+        self.value = value
+
+    def __call__(self, r: requests.PreparedRequest) -> requests.PreparedRequest:
+        r.headers[self.header] = self.value
+        return r
+
+
+def _requests_auth(auth: Auth | None) -> AuthBase | None:
+    if isinstance(auth, BasicAuth):
+        return HTTPBasicAuth(auth.username, auth.password.get_secret_value())
+    if isinstance(auth, BearerAuth):
+        return _HeaderAuth("Authorization", f"Bearer {auth.token.get_secret_value()}")
+    if isinstance(auth, HeaderAuth):
+        return _HeaderAuth(auth.name, auth.value.get_secret_value())
+    return None
+
+
+class RobotClient:
+    """Blocking HTTP to one robot, over one keep-alive Session."""
+
+    def __init__(
+        self,
+        base_url: str,
+        *,
+        auth: Auth | None = None,
+        headers: dict[str, str] | None = None,
+        timeouts: Timeouts | None = None,
+        tls: TlsConfig | None = None,
+        trust_env: bool = False,
+        pool_size: int = 4,
+    ):
+        self.base_url = base_url.rstrip("/")
+        self.timeouts = timeouts or Timeouts()
+        tls = tls or TlsConfig()
+        session = requests.Session()
+        session.trust_env = trust_env
+        adapter = HTTPAdapter(pool_connections=1, pool_maxsize=pool_size, max_retries=0)
+        session.mount("http://", adapter)
+        session.mount("https://", adapter)
+        session.headers.update({"Accept": "application/json", "User-Agent": USER_AGENT})
+        session.headers.update(headers or {})
+        session.auth = _requests_auth(auth)
+        session.verify = str(tls.ca_file) if tls.ca_file and tls.verify else tls.verify
+        if tls.client_cert is not None:
+            session.cert = (str(tls.client_cert), str(tls.client_key)) if tls.client_key else str(tls.client_cert)
+        self.session = session
+        self._timeout = (self.timeouts.connect, self.timeouts.read)
+
+    def url(self, path: str) -> str:
+        """``path`` below the base URL (a full URL is used as is)."""
+        if path.startswith(("http://", "https://")):
+            return path
+        return self.base_url + (path if path.startswith("/") else "/" + path)
+
+    def request(self, method: str, path: str, body: Any = None) -> HttpReply:
+        """One exchange; raises :class:`RequestError` subclasses when there is no answer at all."""
+        url = self.url(path)
+        shown = redact(url)
+        kwargs: dict[str, Any] = {"timeout": self._timeout, "allow_redirects": False}
+        if isinstance(body, str | bytes):
+            kwargs["data"] = body
+        elif body is not None:
+            kwargs["data"] = json.dumps(body, separators=(",", ":")).encode()
+            kwargs["headers"] = {"Content-Type": "application/json"}
+        try:
+            r = self.session.request(method, url, **kwargs)
+        except requests.exceptions.ConnectTimeout:
+            raise RequestTimeout(f"{method} {shown}: no connection within {self.timeouts.connect} s") from None
+        except requests.exceptions.ReadTimeout:
+            raise RequestTimeout(f"{method} {shown}: no answer within {self.timeouts.read} s") from None
+        except requests.exceptions.SSLError as exc:
+            raise RobotUnreachable(f"{method} {shown}: TLS failed: {_reason(exc)}") from None
+        except requests.exceptions.ConnectionError as exc:
+            raise RobotUnreachable(f"{method} {shown}: {_reason(exc)}") from None
+        except requests.RequestException as exc:
+            raise RequestError(f"{method} {shown}: {type(exc).__name__}: {_reason(exc)}") from None
+        return HttpReply(r.status_code, r.content, r.headers.get("Content-Type", ""), shown)
+
+    def fetch_json(self, method: str, path: str, body: Any = None) -> Any:
+        """The decoded JSON of a 2xx answer; non-2xx raise :class:`HttpStatusError`, bad bodies :class:`BadResponse`."""
+        reply = self.request(method, path, body)
+        check_status(reply)
+        return reply.json()
+
+    def close(self) -> None:
+        """Close the Session's connections."""
+        self.session.close()
+
+
+def check_status(reply: HttpReply) -> None:
+    """Raise :class:`AuthenticationError` (401/403) or :class:`HttpStatusError` unless ``reply`` is 2xx."""
+    if reply.ok:
+        return
+    if reply.status in (401, 403):
+        raise AuthenticationError(reply.status, describe_body(reply), reply.url)
+    raise HttpStatusError(reply.status, describe_body(reply), reply.url)
+
+
+def _reason(exc: BaseException) -> str:
+    """The innermost useful reason of a requests/urllib3 exception, without the URL noise."""
+    text = str(exc.args[0] if exc.args else exc)
+    inner = exc
+    while inner.__context__ is not None or getattr(inner, "reason", None) is not None:
+        nxt = getattr(inner, "reason", None) or inner.__context__
+        if nxt is None or nxt is inner:
+            break
+        inner = nxt  # type: ignore[assignment]
+    if isinstance(inner, OSError) and inner.strerror:
+        return inner.strerror
+    m = re.search(r"\[Errno -?\d+\] ([^')\]]+)", text)
+    if m:
+        return m.group(1)
+    if "Connection aborted" in text or "RemoteDisconnected" in text:
+        return "connection closed without an answer"
+    return text[:200]

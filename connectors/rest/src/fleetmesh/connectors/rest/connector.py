@@ -1,0 +1,130 @@
+"""The REST connector: robots polled over HTTP, commands sent as requests, states optionally pushed."""
+
+from __future__ import annotations
+
+import asyncio
+import time
+
+from fleetmesh.connectors.rest.client import RobotClient
+from fleetmesh.connectors.rest.commands import CommandRunner
+from fleetmesh.connectors.rest.config import RestConfig, RobotTarget
+from fleetmesh.connectors.rest.link import HttpPool, PollStats, RobotLink
+from fleetmesh.connectors.rest.poller import CompiledEndpoint, EndpointPoller
+from fleetmesh.connectors.rest.push import PushReceiver, PushServer
+from fleetmesh.gateway.connector import Connector, ConnectorContext, RobotHandle
+from fleetmesh.schemas import Command, CommandReply
+
+__all__ = ["RestConnector", "default_workers"]
+
+
+def default_workers(polls: int) -> int:
+    """Threads for ``polls`` concurrent pollers: enough to hide latency, few enough not to fight over the GIL."""
+    return max(4, min(32, polls))
+
+
+class RestConnector(Connector):
+    """Polls each robot's endpoints on their periods, maps them into RobotState and Telemetry,
+    sends commands as configured requests and, with ``push``, accepts states robots POST."""
+
+    type_name = "rest"
+    protocol = "rest"
+    Config = RestConfig
+
+    def __init__(self, config: RestConfig):
+        super().__init__(config)
+        self.config: RestConfig = config
+        sources = sum(e.state is not None for e in config.endpoints) + bool(config.push and config.push.state)
+        self.endpoints = [CompiledEndpoint(e, only_state_source=sources == 1) for e in config.endpoints]
+        self.runner = CommandRunner(config.commands)
+        self.links: dict[str, RobotLink] = {}
+        self.stats = PollStats()
+        self.pool: HttpPool | None = None
+        self.push_server: PushServer | None = None
+
+    @property
+    def push_port(self) -> int | None:
+        """The port the push endpoint listens on, once it does."""
+        return self.push_server.port if self.push_server is not None and self.push_server._server else None
+
+    async def run(self, context: ConnectorContext) -> None:
+        cfg = self.config
+        polls = len(cfg.targets) * len(self.endpoints)
+        self.pool = HttpPool(cfg.workers or default_workers(polls), self.name)
+        self.links = {}
+        try:
+            for target in cfg.targets:
+                self._link(context, target)
+            if cfg.push is not None:
+                await self._start_push(context)
+            async with asyncio.TaskGroup() as tg:
+                links = list(self.links.values())
+                for i, link in enumerate(links):
+                    for j, ep in enumerate(self.endpoints):
+                        poller = EndpointPoller(link, ep, j)
+                        tg.create_task(poller.run(offset=ep.config.period * i / len(links)),
+                                       name=f"rest {link.handle.robot_id} {ep.config.label}")
+                if cfg.push is not None and not self.endpoints:
+                    tg.create_task(self._watch_pushes(cfg.push.stale_after), name="rest push watchdog")
+                if not tg._tasks:  # push only, nothing to watch: serve until cancelled
+                    await asyncio.Event().wait()
+        finally:
+            await self._shutdown()
+
+    def _link(self, context: ConnectorContext, target: RobotTarget) -> RobotLink:
+        cfg = self.config
+        assert self.pool is not None
+        client = None
+        if target.base_url is not None:
+            client = RobotClient(target.base_url, auth=target.auth, headers=cfg.headers, timeouts=cfg.timeouts,
+                                 tls=cfg.tls, trust_env=cfg.trust_env, pool_size=len(self.endpoints) + 2)
+        link = RobotLink(context.robot(target.id), target, client, self.pool, cfg.backoff, cfg.offline_after,
+                         cfg.timeouts.overall, self.stats)
+        self.links[target.id] = link
+        return link
+
+    async def _start_push(self, context: ConnectorContext) -> None:
+        push = self.config.push
+        assert push is not None
+
+        def pushed(handle: RobotHandle) -> None:
+            link = self.links.get(handle.robot_id)
+            if link is None:
+                target = RobotTarget(handle.robot_id, 0, None, {"robot_id": handle.robot_id, "fleet": handle.fleet})
+                link = self._link(context, target)
+            link.last_push = time.monotonic()
+
+        replace = not any(e.state is not None for e in self.endpoints)
+        receiver = PushReceiver(push, context, set(self.links), pushed, replace=replace)
+        self.push_server = PushServer(push.host, push.port, receiver.handle, push.max_body)
+        port = await self.push_server.start()
+        context.log.info("push endpoint on http://%s:%d%s", push.host, port, receiver.prefix or "/")
+
+    async def _watch_pushes(self, stale_after: float) -> None:
+        while True:
+            await asyncio.sleep(stale_after)
+            now = time.monotonic()
+            for link in list(self.links.values()):
+                last = link.last_push
+                if last is None or now - last > stale_after:
+                    silent = "never pushed" if last is None else f"no push for {now - last:.0f} s"
+                    link.handle.failure(silent, "stale")
+
+    async def handle_command(self, robot: RobotHandle, command: Command) -> CommandReply:
+        link = self.links.get(robot.robot_id)
+        if link is None:
+            link = RobotLink(robot, RobotTarget(robot.robot_id, 0, None), None, self.pool,  # type: ignore[arg-type]
+                             self.config.backoff, self.config.offline_after, self.config.timeouts.overall, self.stats)
+        return await self.runner.run(link, command)
+
+    async def _shutdown(self) -> None:
+        if self.push_server is not None:
+            await self.push_server.close()
+            self.push_server = None
+        for link in self.links.values():
+            link.close()
+        if self.pool is not None:
+            self.pool.close()
+            self.pool = None
+
+    async def close(self) -> None:
+        await self._shutdown()

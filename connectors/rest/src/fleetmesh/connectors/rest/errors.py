@@ -1,0 +1,93 @@
+"""The REST connector's exceptions.
+
+Hierarchy::
+
+    RestError                    root of everything this package raises
+    ├── RequestError             one HTTP exchange with a robot did not give a usable answer
+    │   ├── RobotUnreachable     no connection: refused, reset, DNS, TLS handshake
+    │   ├── RequestTimeout       no answer within the configured timeouts
+    │   ├── HttpStatusError      an answer whose status code is not a success
+    │   │   └── AuthenticationError   401 or 403: the credentials are wrong or missing
+    │   └── BadResponse          a success whose body is not JSON
+    └── PushError                a pushed request that the push endpoint refuses (carries its status)
+
+Each :class:`RequestError` has a short ``category`` (``timeout``, ``connection``,
+``http_500``, ``auth``, ``bad_json``) used as the counter and log key.
+"""
+
+from __future__ import annotations
+
+__all__ = [
+    "AuthenticationError",
+    "BadResponse",
+    "HttpStatusError",
+    "PushError",
+    "RequestError",
+    "RequestTimeout",
+    "RestError",
+    "RobotUnreachable",
+]
+
+
+class RestError(Exception):
+    """Root of the REST connector's errors."""
+
+
+class RequestError(RestError):
+    """An HTTP exchange with a robot gave no usable answer."""
+
+    category = "request"
+
+
+class RobotUnreachable(RequestError):
+    """The robot could not be connected to (refused, reset, name resolution, TLS handshake)."""
+
+    category = "connection"
+
+
+class RequestTimeout(RequestError):
+    """The robot did not answer within the configured timeouts."""
+
+    category = "timeout"
+
+
+class HttpStatusError(RequestError):
+    """The robot answered with a status code that is not a success; ``message`` is its own text."""
+
+    def __init__(self, status: int, message: str, url: str = ""):
+        self.status = status
+        self.message = message
+        self.url = url
+        super().__init__(f"HTTP {status}{f' from {url}' if url else ''}: {message}" if message else f"HTTP {status}")
+
+    @property
+    def category(self) -> str:  # type: ignore[override]
+        return f"http_{self.status}"
+
+
+class AuthenticationError(HttpStatusError):
+    """401 or 403: the robot refused the credentials."""
+
+    def __init__(self, status: int, message: str, url: str = ""):
+        super().__init__(status, message, url)
+        self.args = (f"authentication failed (HTTP {status}{f' from {url}' if url else ''}): "
+                     f"check the connector's auth settings{f'; robot says: {message}' if message else ''}",)
+
+    @property
+    def category(self) -> str:  # type: ignore[override]
+        return "auth"
+
+
+class BadResponse(RequestError):
+    """A success whose body is not JSON."""
+
+    category = "bad_json"
+
+
+class PushError(RestError):
+    """A pushed request the push endpoint refuses; ``status`` is the HTTP status it answers with."""
+
+    def __init__(self, status: int, message: str):
+        self.status = status
+        self.message = message
+        super().__init__(f"{status}: {message}")

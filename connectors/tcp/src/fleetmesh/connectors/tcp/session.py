@@ -1,0 +1,252 @@
+"""One live connection to one robot, in either role: login, then data, polls, keepalive and commands.
+
+:meth:`Session.serve` runs until the connection ends and raises why
+(:class:`ConnectionClosed`, :class:`RobotUnresponsive`, :class:`FramingError`);
+the connector decides what follows (reconnect with backoff, or wait for the
+robot to dial in again). Incoming frames are handled in one place,
+:meth:`Session._on_line` / :meth:`Session._on_frame`: patterns feed the state,
+an open poll reply collects them into one update, and the outstanding command
+sees every line.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import socket
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+from fleetmesh.connectors.tcp.commands import CommandTracker, CompiledCommand
+from fleetmesh.connectors.tcp.config import BinaryFraming, KeepaliveConfig, PollConfig, TcpConfig
+from fleetmesh.connectors.tcp.errors import ConnectionClosed, RobotUnresponsive
+from fleetmesh.connectors.tcp.framing import FrameReader, LineReader
+from fleetmesh.connectors.tcp.patterns import ASSEMBLED, CompiledPatterns, FrameFeed, deep_merge
+from fleetmesh.connectors.tcp.script import run_login
+from fleetmesh.gateway.connector import RobotHandle, command_context
+from fleetmesh.schemas import Command, CommandReply
+
+__all__ = ["Profile", "Session", "enable_tcp_keepalive"]
+
+
+class Profile:
+    """A TcpConfig compiled once: patterns, frame mapping and commands."""
+
+    def __init__(self, config: TcpConfig):
+        self.config = config
+        self.binary = isinstance(config.framing, BinaryFraming)
+        self.patterns = CompiledPatterns(config.patterns)
+        self.frames = FrameFeed(config.frames) if config.frames is not None else None
+        self.commands = {name: CompiledCommand(name, spec, config.command_errors)
+                         for name, spec in config.commands.items()}
+        if self.binary:
+            self.terminator = b""
+            self.encoding = "latin-1"
+        else:
+            assert not isinstance(config.framing, BinaryFraming)
+            self.encoding = config.framing.encoding
+            self.terminator = config.framing.terminator.encode(self.encoding)
+
+
+def enable_tcp_keepalive(writer: asyncio.StreamWriter, keepalive: KeepaliveConfig) -> None:
+    """Turn on TCP keepalive probes: first after ``period`` idle seconds, then every third of it, 3 tries."""
+    sock = writer.get_extra_info("socket")
+    if sock is None or not keepalive.tcp:
+        return
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_KEEPALIVE, 1)
+    idle = max(1, int(keepalive.period))
+    for name, value in (("TCP_KEEPIDLE", idle), ("TCP_KEEPINTVL", max(1, idle // 3)), ("TCP_KEEPCNT", 3)):
+        opt = getattr(socket, name, None)
+        if opt is not None:
+            try:
+                sock.setsockopt(socket.IPPROTO_TCP, opt, value)
+            except OSError:  # not every platform takes every option
+                pass
+
+
+@dataclass
+class _Reply:
+    """A poll reply being collected."""
+
+    poll: PollConfig
+    started: float
+    last: float = 0.0
+    frames: int = 0
+    fields: dict[str, Any] = field(default_factory=dict)
+    done: asyncio.Event = field(default_factory=asyncio.Event)
+
+
+class Session:
+    """One connection to one robot."""
+
+    def __init__(self, profile: Profile, robot: RobotHandle, reader: LineReader | FrameReader,
+                 writer: asyncio.StreamWriter, peer: str):
+        self.profile = profile
+        self.config = profile.config
+        self.robot = robot
+        self.reader = reader
+        self.writer = writer
+        self.peer = peer
+        self.tracker = CommandTracker()
+        self.established = False
+        """True once something arrived after the login (the backoff resets then)."""
+        self.last_rx = time.monotonic()
+        self._reply: _Reply | None = None
+        self._poll_lock = asyncio.Lock()
+        self._unanswered = 0
+        self._ctx = robot.vars
+        reader.on_reject = robot.reject
+
+    # ------------------------------------------------------------------ writing
+
+    async def send(self, text: str) -> None:
+        """Write one line (binary framing: the text's bytes as they are); raises ConnectionClosed or
+        RobotUnresponsive when it cannot be written within the session timeout."""
+        if self.writer.is_closing():
+            raise ConnectionClosed("the connection is closed")
+        self.writer.write(text.encode(self.profile.encoding) + self.profile.terminator)
+        try:
+            await asyncio.wait_for(self.writer.drain(), self.config.session.timeout)
+        except TimeoutError:
+            raise RobotUnresponsive(f"the robot read nothing for {self.config.session.timeout:g} s") from None
+        except OSError as exc:
+            raise ConnectionClosed(f"writing failed: {exc}") from None
+
+    # ------------------------------------------------------------------ lifecycle
+
+    async def login(self) -> None:
+        """Run the login script; raises HandshakeError / LoginRefused."""
+        reader = self.reader if isinstance(self.reader, LineReader) else None
+        await run_login(reader, self.send, self.config.session)
+
+    async def serve(self) -> None:
+        """Read, poll and keep alive until the connection ends; raises why it ended."""
+        tasks = [asyncio.create_task(self._pump(), name=f"tcp {self.robot.robot_id} read")]
+        tasks += [asyncio.create_task(self._poll_loop(p), name=f"tcp {self.robot.robot_id} poll {p.send}")
+                  for p in self.config.poll]
+        ka = self.config.session.keepalive
+        if ka.send is not None:
+            tasks.append(asyncio.create_task(self._keepalive(ka.send, ka.period)))
+        if ka.idle_timeout is not None:
+            tasks.append(asyncio.create_task(self._watchdog(ka.idle_timeout)))
+        try:
+            done, _ = await asyncio.wait(tasks, return_when=asyncio.FIRST_COMPLETED)
+            for task in done:
+                exc = task.exception()
+                if exc is not None:
+                    raise exc
+            raise ConnectionClosed("the session ended")
+        finally:
+            for task in tasks:
+                task.cancel()
+            await asyncio.gather(*tasks, return_exceptions=True)
+            self.tracker.abort("the connection to the robot was lost")
+
+    def close(self) -> None:
+        """Close the connection (the outstanding command, if any, fails)."""
+        self.tracker.abort("the connection to the robot was closed")
+        if not self.writer.is_closing():
+            self.writer.close()
+
+    async def command(self, command: Command, compiled: CompiledCommand) -> CommandReply:
+        """Carry out one command on this connection."""
+        ctx = {**self._ctx, **command_context(command)}
+        return await self.tracker.execute(command, compiled, ctx, self.send)
+
+    # ------------------------------------------------------------------ reading
+
+    async def _pump(self) -> None:
+        read = self.reader.read
+        if isinstance(self.reader, FrameReader):
+            while True:
+                self._on_frame(await read())
+        while True:
+            self._on_line(await read())
+
+    def _on_line(self, line: str) -> None:
+        self.last_rx = now = time.monotonic()
+        self.established = True
+        robot = self.robot
+        fields = None
+        if self.profile.patterns:
+            fields, telemetry = self.profile.patterns.apply(
+                line, self._ctx, robot_id=robot.robot_id, fleet=robot.fleet,
+                on_error=lambda detail: robot.reject("mapping", detail))
+            for t in telemetry:
+                robot.publish_telemetry(t)
+        pending = self._reply
+        if pending is not None:
+            pending.frames += 1
+            pending.last = now
+            if fields:
+                deep_merge(pending.fields, fields)
+            until = pending.poll._until
+            if until is not None and until.search(line):
+                pending.done.set()
+        elif fields:
+            robot.ingest(fields, state=ASSEMBLED)
+        self.tracker.feed(line)
+
+    def _on_frame(self, doc: dict[str, Any]) -> None:
+        self.last_rx = now = time.monotonic()
+        self.established = True
+        feed = self.profile.frames
+        assert feed is not None
+        self.robot.ingest(doc, state=feed.state, telemetry=feed.telemetry)
+        if self._reply is not None:
+            self._reply.frames += 1
+            self._reply.last = now
+
+    # ------------------------------------------------------------------ periodic
+
+    async def _poll_loop(self, poll: PollConfig) -> None:
+        next_at = time.monotonic()
+        while True:
+            async with self._poll_lock:
+                await self._poll_once(poll)
+            next_at += poll.period
+            delay = next_at - time.monotonic()
+            if delay < 0:  # fell behind (slow replies): no burst to catch up
+                next_at, delay = time.monotonic(), 0.0
+            await asyncio.sleep(delay)
+
+    async def _poll_once(self, poll: PollConfig) -> None:
+        pending = _Reply(poll, time.monotonic())
+        self._reply = pending
+        try:
+            await self.send(poll.send)
+            deadline = pending.started + poll.timeout
+            while not pending.done.is_set():
+                wake = deadline
+                if pending.frames and poll.quiet is not None:
+                    wake = min(wake, pending.last + poll.quiet)
+                remaining = wake - time.monotonic()
+                if remaining <= 0:
+                    break
+                try:
+                    await asyncio.wait_for(pending.done.wait(), remaining)
+                except TimeoutError:
+                    pass
+        finally:
+            self._reply = None
+        if pending.fields:
+            self.robot.ingest(pending.fields, state=ASSEMBLED)
+        if pending.frames:
+            self._unanswered = 0
+            return
+        self._unanswered += 1
+        self.robot.failure(f"no reply to {poll.send!r} within {poll.timeout:g} s", "poll")
+        if self._unanswered >= self.config.offline_after:
+            raise RobotUnresponsive(f"{self._unanswered} polls in a row went unanswered")
+
+    async def _keepalive(self, line: str, period: float) -> None:
+        while True:
+            await asyncio.sleep(period)
+            await self.send(line)
+
+    async def _watchdog(self, idle: float) -> None:
+        while True:
+            quiet = time.monotonic() - self.last_rx
+            if quiet >= idle:
+                raise RobotUnresponsive(f"nothing received for {quiet:.1f} s (idle_timeout {idle:g} s)")
+            await asyncio.sleep(min(idle - quiet, max(idle / 4, 0.05)))

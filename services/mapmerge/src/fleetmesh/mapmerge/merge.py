@@ -1,0 +1,395 @@
+"""Merging any number of occupancy grids: the orchestration.
+
+1. Order the maps canonically (most known cells first, content hash to break
+   ties), so the result does not depend on the order they were given in.
+2. Detect features on every map's structure image at a working scale
+   (:mod:`~fleetmesh.mapmerge.features`), in parallel.
+3. Estimate and verify every pair (:mod:`~fleetmesh.mapmerge.pair`).
+4. Take the largest connected component of accepted pairs, solve globally
+   consistent poses in the reference's frame (:mod:`~fleetmesh.mapmerge.graph`);
+   the reference is the component's map with the most known cells.
+5. Fuse (:mod:`~fleetmesh.mapmerge.fuse`) and report
+   (:mod:`~fleetmesh.mapmerge.report`). Maps that match nothing, or only maps
+   outside the merged component, are listed in ``left_out`` with the reason.
+
+Working scale: with ``scale="fixed"`` or ``"auto"`` all maps are detected at one
+common metric working resolution (so features of the same wall look alike);
+with ``"free"`` each map is scaled to fit :data:`WORK_MAX_SIDE`. In ``"auto"``
+a pair that fails at the metric scales is retried at the per-map ones when
+they differ (images scaled while their declared resolutions are the same).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import time
+from collections.abc import Sequence
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from fleetmesh.mapmerge.errors import MergeConfigError
+from fleetmesh.mapmerge.features import DETECTORS, MAX_KEYPOINTS, Features, check_detector, detect_features
+from fleetmesh.mapmerge.fuse import FUSION_RULES, canvas_bounds, fuse
+from fleetmesh.mapmerge.graph import Edge, GraphSolution, components, solve_poses
+from fleetmesh.mapmerge.grid import GridMap
+from fleetmesh.mapmerge.match import compose, similarity_params, to3
+from fleetmesh.mapmerge.pair import PairEstimate, check_scale_mode, estimate_from_features
+from fleetmesh.mapmerge.refine import ChamferField, chamfer_field, occupied_points
+from fleetmesh.mapmerge.report import LeftOut, MapPlacement, MergedInfo, MergeReport, PairReport, WorldPose
+
+__all__ = [
+    "DEFAULT_DETECTOR",
+    "DETECTORS",
+    "WORK_MAX_SIDE",
+    "MergeResult",
+    "PairEstimate",
+    "estimate_pair",
+    "merge",
+]
+
+#: The detector used unless another is named (chosen by the evaluation).
+DEFAULT_DETECTOR = "akaze"
+#: Maps are detected at a working scale whose longer side is at most this many px.
+WORK_MAX_SIDE = 1000
+#: In "auto" mode, retry a failed pair at per-map working scales when they differ by more than this ratio.
+RETRY_RATIO = 1.25
+
+
+@dataclass
+class MergeResult:
+    """The outcome of :func:`merge`.
+
+    Attributes:
+        merged: the merged map (None only if there were no maps to merge).
+        transforms: per input, in input order: the 2x3 matrix from that
+            input's PIXEL coords (x=col, y=row) into the merged map's pixel
+            coords, or None when the input was left out.
+        report: the :class:`~fleetmesh.mapmerge.report.MergeReport`
+            (``report.model_dump(mode="json")`` for JSON).
+        left_out: input indices not in the merged map (reasons in the report).
+        pairs: every pair estimate, keyed by input indices ``(i, j)`` with
+            the transform mapping pixels of j into pixels of i.
+    """
+
+    merged: GridMap | None
+    transforms: list[np.ndarray | None]
+    report: MergeReport
+    left_out: list[int]
+    pairs: dict[tuple[int, int], PairEstimate] = field(default_factory=dict)
+
+
+def _metric_scales(maps: Sequence[GridMap]) -> list[float]:
+    work_res = max(max(g.resolution * max(g.width, g.height) / WORK_MAX_SIDE for g in maps), min(g.resolution for g in maps))
+    return [min(1.0, g.resolution / work_res) for g in maps]
+
+
+def _free_scales(maps: Sequence[GridMap]) -> list[float]:
+    return [min(1.0, WORK_MAX_SIDE / max(g.width, g.height)) for g in maps]
+
+
+class _Context:
+    """Per-map caches (features by working scale, chamfer fields, occupied points)."""
+
+    def __init__(self, maps: Sequence[GridMap], detector: str, max_keypoints: int, workers: int) -> None:
+        self.maps = list(maps)
+        self.detector = detector
+        self.max_keypoints = max_keypoints
+        self.workers = workers
+        self.features: dict[tuple[int, float], Features] = {}
+        self.fields: dict[int, ChamferField] = {}
+        self.points: dict[int, np.ndarray] = {}
+
+    def _prepare_one(self, job: tuple[int, float]) -> None:
+        k, s = job
+        if (k, s) not in self.features:
+            self.features[(k, s)] = detect_features(self.maps[k], self.detector, work_scale=s, max_keypoints=self.max_keypoints)
+        if k not in self.fields:
+            self.fields[k] = chamfer_field(self.maps[k])
+            self.points[k] = occupied_points(self.maps[k])
+
+    def prepare(self, jobs: list[tuple[int, float]]) -> None:
+        todo = [j for j in jobs if j not in self.features]
+        if self.workers > 1 and len(todo) > 1:
+            with ThreadPoolExecutor(max_workers=self.workers) as pool:
+                list(pool.map(self._prepare_one, todo))
+        else:
+            for j in todo:
+                self._prepare_one(j)
+
+    def estimate(self, i: int, j: int, si: float, sj: float, mode: str) -> PairEstimate:
+        self.prepare([(i, si), (j, sj)])
+        return estimate_from_features(
+            self.maps[i],
+            self.maps[j],
+            self.features[(i, si)],
+            self.features[(j, sj)],
+            scale=mode,
+            field_a=self.fields[i],
+            points_b=self.points[j],
+        )
+
+
+def _estimate_pair_ctx(
+    ctx: _Context, i: int, j: int, metric: list[float], free: list[float], mode: str
+) -> PairEstimate:
+    scales = free if mode == "free" else metric
+    est = ctx.estimate(i, j, scales[i], scales[j], mode)
+    if mode == "auto" and not est.accepted:
+        r_metric = metric[j] / metric[i]
+        r_free = free[j] / free[i]
+        if max(r_metric / r_free, r_free / r_metric) > RETRY_RATIO:
+            retry = ctx.estimate(i, j, free[i], free[j], mode)
+            if retry.accepted:
+                retry.seconds += est.seconds
+                return retry
+    return est
+
+
+def _workers(n: int) -> int:
+    return max(1, min(n, os.cpu_count() or 1, 4))
+
+
+def estimate_pair(
+    a: GridMap, b: GridMap, *, detector: str = DEFAULT_DETECTOR, scale: str = "auto"
+) -> PairEstimate:
+    """Estimate and verify the transform between two maps.
+
+    Args:
+        a: the fixed map.
+        b: the moving map.
+        detector: one of :data:`DETECTORS`.
+        scale: ``"auto"``, ``"fixed"`` or ``"free"`` (see :mod:`fleetmesh.mapmerge.pair`).
+
+    Returns:
+        :class:`PairEstimate` whose ``transform`` (2x3) maps PIXEL coords
+        (x=col, y=row, row 0 at the top) of b into pixel coords of a;
+        ``accepted`` is True only when the transform verified by cell agreement.
+    """
+    t0 = time.perf_counter()
+    det = check_detector(detector)
+    mode = check_scale_mode(scale)
+    maps = [a, b]
+    ctx = _Context(maps, det, MAX_KEYPOINTS, _workers(2))
+    est = _estimate_pair_ctx(ctx, 0, 1, _metric_scales(maps), _free_scales(maps), mode)
+    est.seconds = time.perf_counter() - t0
+    return est
+
+
+def _matrix(m: np.ndarray) -> list[list[float]]:
+    return [[float(v) for v in row] for row in np.asarray(m)[:2]]
+
+
+def _world_pose(grid: GridMap, merged: GridMap, pixel_transform: np.ndarray) -> WorldPose:
+    world = merged.world_from_pixel() @ to3(pixel_transform) @ np.linalg.inv(grid.world_from_pixel())
+    tx, ty, yaw, s = similarity_params(world[:2])
+    return WorldPose(x=tx, y=ty, yaw=yaw, scale=s)
+
+
+def merge(
+    maps: Sequence[GridMap],
+    *,
+    detector: str = DEFAULT_DETECTOR,
+    scale: str = "auto",
+    rule: str = "max",
+    max_keypoints: int = MAX_KEYPOINTS,
+) -> MergeResult:
+    """Merge occupancy grids into one.
+
+    Args:
+        maps: any number of maps (at least one), in any order.
+        detector: one of :data:`DETECTORS`.
+        scale: ``"auto"`` (trust the resolutions unless the maps say otherwise),
+            ``"fixed"`` (rigid at the resolutions' ratio) or ``"free"``
+            (estimate the scale; the resolutions may be wrong).
+        rule: fusion rule, ``"max"`` or ``"vote"`` (see :mod:`fleetmesh.mapmerge.fuse`).
+        max_keypoints: keypoints kept per map.
+
+    Returns:
+        :class:`MergeResult`. ``transforms[k]`` maps input k's PIXEL coords into
+        the merged map's pixel coords (None for inputs left out). The merged
+        map keeps the reference map's resolution and yaw; its origin is placed
+        so the reference's cells keep their world positions. Permuting the
+        inputs permutes ``transforms`` and the report's indices only.
+
+    Raises:
+        MergeConfigError: no maps, or an unknown detector, scale mode or rule.
+    """
+    t_start = time.perf_counter()
+    det = check_detector(detector)
+    mode = check_scale_mode(scale)
+    if rule not in FUSION_RULES:
+        raise MergeConfigError(f"unknown fusion rule {rule!r}; choose one of {', '.join(FUSION_RULES)}")
+    maps = list(maps)
+    n = len(maps)
+    if n == 0:
+        raise MergeConfigError("no maps to merge")
+    known = [g.known_cells() for g in maps]
+    order = sorted(range(n), key=lambda k: (-known[k], maps[k].content_hash(), k))
+    rank = {k: p for p, k in enumerate(order)}
+    timings: dict[str, float] = {}
+
+    metric, free = _metric_scales(maps), _free_scales(maps)
+    ctx = _Context(maps, det, max_keypoints, _workers(n))
+    t = time.perf_counter()
+    if n > 1:
+        first = free if mode == "free" else metric
+        ctx.prepare([(k, first[k]) for k in order])
+    timings["detect"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    pair_keys = [(order[p], order[q]) for p in range(n) for q in range(p + 1, n)]
+    pairs: dict[tuple[int, int], PairEstimate] = {}
+    if pair_keys:
+        with ThreadPoolExecutor(max_workers=_workers(len(pair_keys))) as pool:
+            results = list(pool.map(lambda ij: _estimate_pair_ctx(ctx, ij[0], ij[1], metric, free, mode), pair_keys))
+        pairs = dict(zip(pair_keys, results, strict=True))
+    timings["pairs"] = time.perf_counter() - t
+
+    # graph over canonical positions, so ties break the same way for any input order
+    t = time.perf_counter()
+    edges = [
+        Edge(
+            i=rank[i],
+            j=rank[j],
+            transform=est.transform,
+            weight=est.confidence,
+            points_j=est.correspondences if est.correspondences is not None else np.zeros((0, 2)),
+            rigid=est.rigid,
+        )
+        for (i, j), est in pairs.items()
+        if est.accepted and est.transform is not None
+    ]
+    comps = components(n, edges)
+    chosen = max(comps, key=lambda c: (len(c), sum(known[order[p]] for p in c), -c[0]))
+    solution = solve_poses(chosen, chosen[0], edges)
+    timings["graph"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    members = [order[p] for p in solution.nodes]
+    ref = order[solution.reference]
+    poses = {order[p]: m for p, m in solution.poses.items()}
+    x0, y0, width, height = canvas_bounds([maps[k] for k in members], [poses[k] for k in members])
+    shift = np.array([[1.0, 0.0, -x0], [0.0, 1.0, -y0]])
+    transforms: list[np.ndarray | None] = [None] * n
+    for k in members:
+        transforms[k] = compose(shift, poses[k])
+    cells = fuse([maps[k] for k in members], [transforms[k] for k in members], (width, height), rule)
+    rg = maps[ref]
+    ox, oy, yaw = rg.origin
+    lx, ly = x0 * rg.resolution, (rg.height - y0 - height) * rg.resolution
+    origin = (ox + math.cos(yaw) * lx - math.sin(yaw) * ly, oy + math.sin(yaw) * lx + math.cos(yaw) * ly, yaw)
+    merged = GridMap(cells=cells, resolution=rg.resolution, origin=origin, name="merged")
+    timings["fuse"] = time.perf_counter() - t
+
+    report = _report(maps, order, pairs, solution, members, ref, transforms, merged, comps, det, mode, rule)
+    report.timings = {k: round(v, 4) for k, v in timings.items()}
+    report.seconds = round(time.perf_counter() - t_start, 4)
+    left = [k for k in range(n) if transforms[k] is None]
+    return MergeResult(merged=merged, transforms=transforms, report=report, left_out=left, pairs=pairs)
+
+
+def _label(maps: Sequence[GridMap], k: int) -> str:
+    return f"#{k} {maps[k].name!r}" if maps[k].name else f"#{k}"
+
+
+def _report(
+    maps: list[GridMap],
+    order: list[int],
+    pairs: dict[tuple[int, int], PairEstimate],
+    solution: GraphSolution,
+    members: list[int],
+    ref: int,
+    transforms: list[np.ndarray | None],
+    merged: GridMap,
+    comps: list[list[int]],
+    detector: str,
+    mode: str,
+    rule: str,
+) -> MergeReport:
+    rank = {k: p for p, k in enumerate(order)}
+    member_set = set(members)
+    placements = []
+    for k, grid in enumerate(maps):
+        m = transforms[k]
+        placements.append(
+            MapPlacement(
+                index=k,
+                name=grid.name,
+                merged=m is not None,
+                reference=k == ref,
+                pixel_transform=_matrix(m) if m is not None else None,
+                world_transform=_world_pose(grid, merged, m) if m is not None else None,
+                known_cells=grid.known_cells(),
+            )
+        )
+    pair_reports = []
+    for (i, j), est in sorted(pairs.items(), key=lambda kv: (min(kv[0]), max(kv[0]))):
+        key = (rank[i], rank[j])
+        used = est.accepted and i in member_set and j in member_set and key not in solution.dropped_edges
+        reason = est.reason
+        if est.accepted and key in solution.dropped_edges:
+            reason = f"{est.reason}; dropped: {solution.dropped_edges[key]}"
+        pair_reports.append(
+            PairReport(
+                i=i,
+                j=j,
+                name_i=maps[i].name,
+                name_j=maps[j].name,
+                matches=est.matches,
+                inliers=est.inliers,
+                confidence=round(est.confidence, 4),
+                acceptance=None if est.acceptance is None else round(est.acceptance, 4),
+                wall_agreement=None if est.wall_agreement is None else round(est.wall_agreement, 4),
+                overlap_cells=est.overlap,
+                scale=None if est.scale is None else round(est.scale, 5),
+                rigid=est.rigid,
+                accepted=est.accepted,
+                used=used,
+                residual_px=round(solution.residuals[key], 3) if key in solution.residuals else None,
+                reason=reason,
+                keypoints=est.keypoints,
+                seconds=round(est.seconds, 4),
+                transform=_matrix(est.transform) if est.transform is not None else None,
+            )
+        )
+    left: list[LeftOut] = []
+    comp_of = {order[p]: [order[q] for q in c] for c in comps for p in c}
+    for k in range(len(maps)):
+        if k in member_set:
+            continue
+        mine = [(ij, est) for ij, est in pairs.items() if k in ij]
+        if any(est.accepted for _, est in mine):
+            group = sorted(comp_of[k])
+            others = ", ".join(_label(maps, g) for g in group)
+            reason = (
+                f"its group ({others}) does not connect to the merged group of {len(members)} map(s); "
+                "only the largest group is merged"
+            )
+        elif not mine:
+            reason = "no other map to match"
+        else:
+            (bi, bj), best = max(mine, key=lambda kv: (kv[1].inliers, -min(kv[0]), -max(kv[0])))
+            other = bj if bi == k else bi
+            reason = f"matched no other map (best attempt, with {_label(maps, other)}: {best.reason})"
+        left.append(LeftOut(index=k, name=maps[k].name, reason=reason))
+    info = MergedInfo(
+        width=merged.width,
+        height=merged.height,
+        resolution=merged.resolution,
+        origin=merged.origin,
+        known_cells=merged.known_cells(),
+    )
+    return MergeReport(
+        detector=detector,
+        scale_mode=mode,
+        fusion_rule=rule,
+        inputs=len(maps),
+        reference=ref,
+        merged=info,
+        maps=placements,
+        pairs=pair_reports,
+        left_out=left,
+    )
