@@ -24,6 +24,9 @@ API of each robot (MiR semantics, JSON bodies)::
 Basic auth when a password is set (``--password`` or ``MIR_PASSWORD``; user ``--username`` or
 ``MIR_USERNAME``, default ``admin``). Refusals carry ``{"error_code", "error_human"}`` like MiR.
 
+Push mode (``--push http://127.0.0.1:8090/push/mir-{n}``): every robot also POSTs its status
+there every ``--push-period`` seconds, as robots of vendors that push do.
+
 Admin (no auth, for tests and demos)::
 
     POST /admin/robots/<n>   {"fail": "500" | "garbage" | "partial" | "slow" | "close" | null,
@@ -48,6 +51,7 @@ import signal
 import sys
 import time
 import uuid
+from urllib.parse import urlsplit
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -451,6 +455,37 @@ class HttpProtocol(asyncio.Protocol):
             self.transport.close()
 
 
+async def push_loop(sim: Simulator, url_template: str, period: float, token: str | None) -> None:
+    """Push every robot's status to ``url_template`` (``{n}`` is the robot number) every ``period`` s."""
+    parts = urlsplit(url_template)
+    host, port = parts.hostname or "127.0.0.1", parts.port or 80
+    conns: dict[int, tuple[asyncio.StreamReader, asyncio.StreamWriter]] = {}
+    auth = f"Authorization: Bearer {token}\r\n" if token else ""
+    while True:
+        started = time.monotonic()
+        for n, robot in sim.robots.items():
+            robot.advance(time.monotonic())
+            body = json.dumps(robot.status(), separators=(",", ":")).encode()
+            path = (parts.path or "/").replace("{n}", str(n))
+            head = (f"POST {path} HTTP/1.1\r\nHost: {host}:{port}\r\nContent-Type: application/json\r\n"
+                    f"{auth}Content-Length: {len(body)}\r\n\r\n").encode()
+            try:
+                if n not in conns:
+                    conns[n] = await asyncio.open_connection(host, port)
+                reader, writer = conns[n]
+                writer.write(head + body)
+                await writer.drain()
+                status_head = await reader.readuntil(b"\r\n\r\n")
+                length = re.search(rb"(?i)content-length:\s*(\d+)", status_head)
+                if length:
+                    await reader.readexactly(int(length.group(1)))
+            except (OSError, asyncio.IncompleteReadError, asyncio.LimitOverrunError):
+                conn = conns.pop(n, None)
+                if conn is not None:
+                    conn[1].close()
+        await asyncio.sleep(max(0.0, period - (time.monotonic() - started)))
+
+
 async def serve(args: argparse.Namespace, ready: Callable[[list[int]], None] | None = None) -> None:
     """Listen until SIGINT/SIGTERM."""
     password = args.password if args.password is not None else os.environ.get("MIR_PASSWORD")
@@ -472,11 +507,16 @@ async def serve(args: argparse.Namespace, ready: Callable[[list[int]], None] | N
           f"{' (basic auth)' if auth else ''}", flush=True)
     if ready is not None:
         ready(ports)
+    pusher = None
+    if args.push:
+        pusher = asyncio.create_task(push_loop(sim, args.push, args.push_period, args.push_token))
     stop = asyncio.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         with contextlib.suppress(NotImplementedError):
             loop.add_signal_handler(sig, stop.set)
     await stop.wait()
+    if pusher is not None:
+        pusher.cancel()
     for s in servers:
         s.close()
 
@@ -493,6 +533,11 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--drain", type=float, default=0.05, help="battery drain while driving, percent per second")
     p.add_argument("--fail", choices=sorted(FAULTS), default=None, help="start every robot in this fault mode")
     p.add_argument("--slow", type=float, default=10.0, help="seconds a 'slow' robot takes to answer")
+    p.add_argument("--push", default=None, metavar="URL",
+                   help="also POST each robot's status to URL ({n} is the robot number), e.g. "
+                        "http://127.0.0.1:8090/push/mir-{n}")
+    p.add_argument("--push-period", type=float, default=0.5, help="seconds between pushes")
+    p.add_argument("--push-token", default=os.environ.get("PUSH_TOKEN"), help="bearer token for pushes (or PUSH_TOKEN)")
     return p.parse_args(argv)
 
 

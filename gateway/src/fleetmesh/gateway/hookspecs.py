@@ -14,6 +14,7 @@ import pluggy
 
 if TYPE_CHECKING:
     from fleetmesh.gateway.connector import Connector
+    from fleetmesh.gateway.egress import Egress
     from fleetmesh.gateway.service import Service
 
 PROJECT = "fleetmesh"
@@ -38,6 +39,17 @@ def fleetmesh_services() -> list[type[Service]]:
 
     Each class has a unique ``type_name`` (the ``type:`` in the config's
     ``services:`` list) and a pydantic ``Config`` model.
+    """
+    raise NotImplementedError
+
+
+@hookspec
+def fleetmesh_egresses() -> list[type[Egress]]:
+    """Return the egress classes this plugin provides.
+
+    An egress re-publishes the robots a platform may read to that platform in
+    its own protocol (``platforms[].egress.type`` names it) and takes the
+    platform's commands back; see :mod:`fleetmesh.gateway.egress`.
     """
     raise NotImplementedError
 

@@ -46,19 +46,19 @@ from __future__ import annotations
 import json
 import re
 from collections.abc import Callable, Mapping
-from typing import Annotated, Any, Literal
+from typing import Any, Literal
 
 from pydantic import (
     BaseModel,
-    BeforeValidator,
     ConfigDict,
     Field,
-    PlainSerializer,
+    GetCoreSchemaHandler,
+    GetJsonSchemaHandler,
     RootModel,
-    WithJsonSchema,
     field_validator,
     model_validator,
 )
+from pydantic_core import CoreSchema, core_schema
 
 from fleetmesh.gateway.units import UNITS, check_unit, from_si
 
@@ -405,18 +405,19 @@ class Template:
         """Pydantic-friendly constructor: compile or raise ValueError with the reason."""
         return value if isinstance(value, Template) else cls(value)
 
+    @classmethod
+    def __get_pydantic_core_schema__(cls, source: Any, handler: GetCoreSchemaHandler) -> CoreSchema:
+        return core_schema.no_info_plain_validator_function(
+            cls.validate, serialization=core_schema.plain_serializer_function_ser_schema(lambda t: t.source)
+        )
+
+    @classmethod
+    def __get_pydantic_json_schema__(cls, schema: CoreSchema, handler: GetJsonSchemaHandler) -> dict[str, Any]:
+        return {"description": "A payload template: text or a JSON-like structure with ${path|filter} fields."}
+
     def __repr__(self) -> str:
         return f"Template({self.source!r})"
 
 
-def _template_schema() -> dict[str, Any]:
-    return {"description": "A payload template: text or JSON-like structure with ${path|filter} fields."}
-
-
-TemplateField = Annotated[
-    Template,
-    BeforeValidator(Template.validate),
-    PlainSerializer(lambda t: t.source),
-    WithJsonSchema(_template_schema()),
-]
+TemplateField = Template
 """A config field holding a :class:`Template`, compiled when the config is validated."""

@@ -10,7 +10,7 @@ import importlib.metadata as md
 import logging
 from dataclasses import dataclass, field
 from functools import lru_cache
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import pluggy
 
@@ -80,12 +80,14 @@ class Registry:
         self.pm = pm
         self.connectors: dict[str, type[Connector]] = {}
         self.services: dict[str, type[Service]] = {}
+        self.egresses: dict[str, type[Any]] = {}
         by_plugin = {info.name: info for info in pm.infos}
         for name, plugin in pm.list_name_plugin():
             info = by_plugin.get(name)
             for hook, table, kind in (
                 ("fleetmesh_connectors", self.connectors, "connector"),
                 ("fleetmesh_services", self.services, "service"),
+                ("fleetmesh_egresses", self.egresses, "egress"),
             ):
                 impl = getattr(plugin, hook, None)
                 if impl is None:

@@ -68,6 +68,9 @@ class Gateway:
             sctx = ServiceContext(service, self.bus, self.config.gateway, self.stats.connector(f"service:{service.name}"))
             self.services.append(service)
             self._spawn(f"service {service.name}", lambda s=service, x=sctx: s.run(x))
+        from fleetmesh.gateway.egress import start_egress
+
+        self.extensions = await start_egress(self)
         log.info("gateway %s up: %d connectors, %d services, bus %s (zid %s)", self.id, len(self.connectors),
                  len(self.services), self.config.bus.mode, self.bus.zid)
 

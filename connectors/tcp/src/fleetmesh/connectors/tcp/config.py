@@ -327,6 +327,9 @@ class CommandSpec(_Strict):
     ``accepted``) pattern the command succeeds once its line is written.
     """
 
+    # TemplateField wraps a plain class pydantic builds no schema for by itself (see the README's core notes)
+    model_config = ConfigDict(extra="forbid", arbitrary_types_allowed=True)
+
     send: TemplateField = Field(..., description="Line template, e.g. 'goto ${goal}'.")
     succeeded: list[str] = Field(default_factory=list, description="Patterns of success.")
     failed: list[str] = Field(default_factory=list, description="Patterns of failure (reply 'failed').")

@@ -1,1 +1,12 @@
-"""fleetmesh-connector-tcp plugin registration."""
+"""fleetmesh-connector-tcp plugin registration: the ``tcp`` connector."""
+
+from __future__ import annotations
+
+from fleetmesh.connectors.tcp.connector import TcpConnector
+from fleetmesh.gateway.hookspecs import hookimpl
+
+
+@hookimpl
+def fleetmesh_connectors() -> list[type]:
+    """The ``tcp`` connector."""
+    return [TcpConnector]

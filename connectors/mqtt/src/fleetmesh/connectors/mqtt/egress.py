@@ -1,0 +1,1 @@
+"""mqtt egress for platforms (being written)."""

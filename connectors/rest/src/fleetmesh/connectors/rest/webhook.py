@@ -1,0 +1,1 @@
+"""rest egress for platforms (being written)."""
