@@ -201,10 +201,55 @@ def _validate_blocks(
     return out
 
 
+def _validate_platforms(
+    blocks: list[dict[str, Any]], reg: Registry, smap: SourceMap, issues: list[ConfigIssue]
+) -> list[Any]:
+    """Each platform block as a PlatformConfig, its ``egress`` block validated by the egress plugin's Config."""
+    from fleetmesh.gateway.routing import PlatformConfig
+
+    out: list[Any] = []
+    ids: dict[str, int] = {}
+    for i, block in enumerate(blocks):
+        path: tuple[Any, ...] = ("platforms", i)
+        block = dict(block)
+        egress = block.pop("egress", None)
+        ok = True
+        if egress is not None:
+            egress_path = (*path, "egress")
+            table = reg.egresses
+            typ = egress.get("type") if isinstance(egress, dict) else None
+            if not isinstance(egress, dict):
+                issues.append(smap.issue(egress_path, "egress must be a mapping with a 'type'"))
+                ok = False
+            elif typ is None or typ not in table:
+                where = egress_path if typ is None else (*egress_path, "type")
+                what = "missing 'type'" if typ is None else f"no egress plugin {typ!r}"
+                issues.append(smap.issue(where, f"{what}; installed: {', '.join(sorted(table)) or 'none'}"))
+                ok = False
+            else:
+                cls = table[typ].Config
+                try:
+                    egress = cls.model_validate(egress)
+                except ValidationError as exc:
+                    issues.extend(validation_issues(exc, smap, egress_path, cls))
+                    ok = False
+        try:
+            platform = PlatformConfig.model_validate(block)
+        except ValidationError as exc:
+            issues.extend(validation_issues(exc, smap, path, PlatformConfig))
+            continue
+        if platform.id in ids:
+            issues.append(smap.issue((*path, "id"), f"platform {platform.id!r} already defined at platforms[{ids[platform.id]}]"))
+        ids[platform.id] = i
+        if ok:
+            platform.egress = egress
+            out.append(platform)
+    return out
+
+
 def load_config(path: str | Path, registry: Registry | None = None, text: str | None = None) -> LoadedConfig:
     """Load and validate a gateway config file; raises ConfigError listing every problem."""
     from fleetmesh.gateway.plugins import registry as default_registry
-    from fleetmesh.gateway.routing import PlatformConfig
 
     reg = registry or default_registry()
     data, smap = load_yaml(path, text=text)
@@ -222,12 +267,7 @@ def load_config(path: str | Path, registry: Registry | None = None, text: str | 
         )
     connectors = _validate_blocks(top.connectors, "connectors", reg.connectors, smap, issues)
     services = _validate_blocks(top.services, "services", reg.services, smap, issues)
-    platforms = []
-    for i, block in enumerate(top.platforms):
-        try:
-            platforms.append(PlatformConfig.model_validate(block))
-        except ValidationError as exc:
-            issues.extend(validation_issues(exc, smap, ("platforms", i), PlatformConfig))
+    platforms = _validate_platforms(top.platforms, reg, smap, issues)
     if issues:
         raise ConfigError(issues)
     return LoadedConfig(Path(path), top.gateway, top.bus, connectors, services, platforms, smap)

@@ -106,6 +106,7 @@ class RobotHandle:
         self.failures = 0
         self.last_state: RobotState | None = None
         self.fields: dict[str, Any] = {}
+        self._parts: dict[int, dict[str, Any]] = {}
         self._token: Any = None
         self._offline_published = False
         self._queryable: Any = None
@@ -178,8 +179,10 @@ class RobotHandle:
     ) -> bool:
         """Map a vendor document and publish what it yields; False (counted, logged) when it doesn't fit.
 
-        State fields merge over the previous ones (several endpoints can each
-        feed part of a state) unless ``replace``.
+        Each normalizer owns the fields it maps: the state is the latest
+        fields of every normalizer that fed this robot, merged (several
+        endpoints or topics can each feed part of a state). ``replace`` drops
+        the other normalizers' fields.
         """
         self.counters.receive()
         variables = {**self.vars, **ctx} if ctx else self.vars
@@ -187,7 +190,14 @@ class RobotHandle:
             new_state = None
             if state is not None:
                 fields = state.partial(doc, variables)
-                merged = fields if replace else _merged(self.fields, fields)
+                if replace:
+                    self._parts.clear()
+                self._parts[id(state)] = fields
+                merged = fields
+                if len(self._parts) > 1:  # several sources (endpoints, topics) each own their fields
+                    merged = {}
+                    for part in self._parts.values():
+                        merged = _merged(merged, part)
                 new_state = self._validate_state(merged)
                 self.fields = merged
             messages = telemetry(doc, variables, robot_id=self.robot_id, fleet=self.fleet) if telemetry else []

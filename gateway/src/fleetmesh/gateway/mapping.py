@@ -36,8 +36,8 @@ Field spec keys (the same in every connector):
 ``each``
     For a list: a nested mapping applied to every item.
 
-A mapping is compiled once, when its config loads, into closures; nothing is
-interpreted field by field per message. Templates (``${path|filter}``) go the
+A mapping is compiled once, when its config loads, into one generated Python
+function (paths become subscripts); nothing is interpreted per message. Templates (``${path|filter}``) go the
 other way, from a Command into a vendor payload.
 """
 
@@ -215,13 +215,8 @@ _COERCE: dict[str, Callable[[Any], Any]] = {
 }
 
 
-def _compile_field(target: str, spec: FieldSpec) -> Callable[[Any, Mapping[str, Any]], Any]:
-    """One closure per field: it returns the value, _MISSING to skip, or raises MappingError."""
-    if spec.path is None:
-        const = spec.const
-        return lambda doc, ctx: const
-
-    getter = compile_path(spec.path)
+def _compile_post(target: str, spec: FieldSpec) -> Callable[[Any], Any]:
+    """The processing of a present raw value: map, list items, coercion, scale, offset, unit."""
     path = spec.path
     vmap = spec.map
     coerce = _COERCE[spec.type] if spec.type else None
@@ -229,18 +224,10 @@ def _compile_field(target: str, spec: FieldSpec) -> Callable[[Any, Mapping[str, 
     factor = UNITS[spec.unit].factor if spec.unit else None
     has_default = "default" in spec.model_fields_set
     default = spec.default
-    optional = spec.optional
     each = compile_mapping(spec.each) if spec.each is not None else None
     numeric = scale is not None or offset is not None or factor is not None
 
-    def value(doc: Any, ctx: Mapping[str, Any]) -> Any:
-        raw = getter(doc, ctx)
-        if raw is _MISSING or raw is None:
-            if has_default:
-                return default
-            if optional:
-                return _MISSING
-            raise MappingError(f"{target}: missing {path!r}")
+    def post(raw: Any, ctx: Mapping[str, Any]) -> Any:
         if vmap is not None:
             key = _key_text(raw)
             if key in vmap:
@@ -268,13 +255,71 @@ def _compile_field(target: str, spec: FieldSpec) -> Callable[[Any, Mapping[str, 
             raise MappingError(f"{target}: {raw!r} at {path!r} is not a number") from exc
         return raw
 
-    return value
+    return post
+
+
+def _generate(specs: dict[str, FieldSpec]) -> Callable[[Any, Mapping[str, Any]], dict[str, Any]]:
+    """Generate one Python function for the whole mapping: paths are inlined as subscripts, and only the
+    fields that need more than a lookup (maps, coercion, lists) call a helper. Built once per config."""
+    env: dict[str, Any] = {"_M": _MISSING, "_E": MappingError}
+    lines = ["def mapped(doc, ctx):"]
+    containers: dict[tuple[str, ...], str] = {(): "out"}
+    for i, (target, spec) in enumerate(specs.items()):
+        parts = tuple(target.split("."))
+        for depth in range(1, len(parts)):
+            containers.setdefault(parts[:depth], f"d{len(containers)}")
+        holder = containers[parts[:-1]]
+        slot = f"{holder}[{parts[-1]!r}]"
+        if spec.path is None:
+            env[f"c{i}"] = spec.const
+            lines.append(f"    {slot} = c{i}")
+            continue
+        from_context, steps = _parse_path(spec.path)
+        env[f"g{i}"] = compile_path(spec.path)
+        subscript = ("ctx" if from_context else "doc") + "".join(f"[{step!r}]" for step in steps)
+        lines += ["    try:", f"        raw = {subscript}", "    except (KeyError, IndexError, TypeError):",
+                  f"        raw = g{i}(doc, ctx)", "    if raw is None or raw is _M:"]
+        if "default" in spec.model_fields_set:
+            env[f"dflt{i}"] = spec.default
+            lines.append(f"        {slot} = dflt{i}")
+        elif spec.optional:
+            lines.append("        pass")
+        else:
+            env[f"msg{i}"] = f"{target}: missing {spec.path!r}"
+            lines.append(f"        raise _E(msg{i})")
+        plain = spec.map is None and spec.each is None and spec.type is None
+        factor = UNITS[spec.unit].factor if spec.unit else None
+        if plain and spec.scale is None and spec.offset is None and factor is None:
+            lines += ["    else:", f"        {slot} = raw"]
+            continue
+        env[f"p{i}"] = _compile_post(target, spec)
+        if plain:
+            expr = "raw"
+            if spec.scale is not None:
+                expr = f"({expr} * {spec.scale!r})"
+            if spec.offset is not None:
+                expr = f"({expr} + {spec.offset!r})"
+            if factor is not None:
+                expr = f"({expr} * {factor!r})"
+            lines += ["    elif type(raw) is float or type(raw) is int:", f"        {slot} = {expr}"]
+        lines += ["    else:", f"        {slot} = p{i}(raw, ctx)"]
+    prologue = [f"    {name} = {{}}" for name in containers.values()]
+    epilogue = []
+    for prefix, name in sorted(containers.items(), key=lambda kv: -len(kv[0])):
+        if prefix:
+            parent = containers[prefix[:-1]]
+            epilogue += [f"    if {name}:", f"        {parent}[{prefix[-1]!r}] = {name}"]
+    source = "\n".join([lines[0], *prologue, *lines[1:], *epilogue, "    return out", ""])
+    exec(compile(source, "<fleetmesh mapping>", "exec"), env)
+    fn: Callable[[Any, Mapping[str, Any]], dict[str, Any]] = env["mapped"]
+    fn.source = source  # type: ignore[attr-defined]
+    return fn
 
 
 class CompiledMapping:
-    """A mapping compiled into closures; call it with ``(document, context)`` to get a nested dict."""
+    """A mapping compiled into one generated function; call it with ``(document, context)`` to get a nested dict."""
 
-    __slots__ = ("_fields", "targets")
+    __slots__ = ("_fn", "targets")
 
     def __init__(self, spec: MappingSpec | Mapping[str, Any]):
         if isinstance(spec, MappingSpec):
@@ -284,22 +329,18 @@ class CompiledMapping:
         else:
             specs = MappingSpec.model_validate(spec).root
         self.targets = tuple(specs)
-        self._fields = tuple(
-            (tuple(target.split(".")), _compile_field(target, fspec)) for target, fspec in specs.items()
-        )
+        self._fn = _generate(specs)
 
     def __call__(self, doc: Any, ctx: Mapping[str, Any] | None = None) -> dict[str, Any]:
-        ctx = ctx or {}
-        out: dict[str, Any] = {}
-        for keys, fn in self._fields:
-            value = fn(doc, ctx)
-            if value is _MISSING:
-                continue
-            node = out
-            for key in keys[:-1]:
-                node = node.setdefault(key, {})
-            node[keys[-1]] = value
-        return out
+        return self._fn(doc, ctx if ctx is not None else _EMPTY)
+
+    @property
+    def source(self) -> str:
+        """The generated Python source (for debugging a mapping)."""
+        return self._fn.source  # type: ignore[attr-defined,no-any-return]
+
+
+_EMPTY: Mapping[str, Any] = {}
 
 
 def compile_mapping(spec: MappingSpec | Mapping[str, Any]) -> CompiledMapping:

@@ -7,15 +7,20 @@ environment variable named by ``token_env``, never from the YAML. With no
 platforms configured, every command is allowed (a single-tenant bus).
 
 Robot selectors are ``<fleet>/<robot>`` patterns with Zenoh wildcards
-(``mir/*``, ``*/agv-7``, ``**``).
+(``mir/*``, ``*/agv-7``, ``**``), or whole key expressions starting with
+``fleetmesh/robot/`` (``fleetmesh/robot/mir/**``). Read selectors decide what
+a platform's egress re-publishes; on the bus itself, reads are enforced by
+Zenoh's access control (see docs/security.md), since a gateway cannot stop a
+subscriber from seeing a sample.
 """
 
 from __future__ import annotations
 
 import hmac
 import json
+import logging
 import os
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import zenoh
 from pydantic import BaseModel, ConfigDict, Field, field_validator
@@ -23,35 +28,55 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator
 from fleetmesh.gateway import keys
 from fleetmesh.schemas import Command
 
-__all__ = ["Authorizer", "PlatformConfig", "Selector"]
+if TYPE_CHECKING:
+    from fleetmesh.gateway.egress import EgressConfig
+
+__all__ = ["Authorizer", "PlatformConfig", "Selector", "credentials"]
+
+log = logging.getLogger(__name__)
+
+
+def _expr(pattern: str) -> str:
+    return pattern if pattern.startswith(f"{keys.ROBOT}/") else f"{keys.ROBOT}/{pattern}"
 
 
 class Selector:
-    """Robot patterns compiled into Zenoh key expressions."""
+    """Robot patterns compiled into Zenoh key expressions; matches are memoized per robot."""
 
     def __init__(self, patterns: list[str]):
         self.patterns = patterns
-        self._exprs = [zenoh.KeyExpr(f"{keys.ROBOT}/{p}") for p in patterns]
+        self._exprs = [zenoh.KeyExpr(_expr(p)) for p in patterns]
+        self._memo: dict[tuple[str, str], bool] = {}
 
     def matches(self, fleet: str, robot_id: str) -> bool:
         """Whether ``fleet/robot_id`` is selected."""
-        key = zenoh.KeyExpr(keys.robot(fleet, robot_id))
-        return any(e.intersects(key) for e in self._exprs)
+        hit = self._memo.get((fleet, robot_id))
+        if hit is None:
+            key = zenoh.KeyExpr(keys.robot(fleet, robot_id))
+            hit = any(e.intersects(key) for e in self._exprs)
+            if len(self._memo) < 100_000:
+                self._memo[(fleet, robot_id)] = hit
+        return hit
+
+    def matches_key(self, key: str) -> bool:
+        """Whether a robot key (``fleetmesh/robot/<fleet>/<robot>/...``) belongs to a selected robot."""
+        parsed = keys.parse_robot_key(key)
+        return parsed is not None and self.matches(parsed.fleet, parsed.robot_id)
 
 
 def _check_patterns(value: list[str]) -> list[str]:
     for p in value:
         try:
-            zenoh.KeyExpr(f"{keys.ROBOT}/{p}")
+            zenoh.KeyExpr(_expr(p))
         except Exception as exc:
             raise ValueError(f"bad robot selector {p!r}: {exc}") from None
     return value
 
 
 class PlatformConfig(BaseModel):
-    """A platform that uses the bus: what it may read and command, and its credentials."""
+    """A platform that uses the bus: what it may read and command, its credentials, its egress."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", arbitrary_types_allowed=True)
 
     id: str = Field(..., pattern=r"^[A-Za-z0-9_][A-Za-z0-9_.-]*$", description="Platform id, sent with its commands.")
     token_env: str | None = Field(
@@ -61,21 +86,49 @@ class PlatformConfig(BaseModel):
     read: list[str] = Field(default_factory=lambda: ["**"], description="Robots it may read: <fleet>/<robot> patterns.")
     command: list[str] = Field(default_factory=list, description="Robots it may command: <fleet>/<robot> patterns.")
     actions: list[str] | None = Field(None, description="Actions it may send (default: all).")
-    egress: dict[str, Any] | None = Field(None, description="Re-publish its robots in its own protocol (see docs).")
+    egress: Any = Field(
+        None, description="Re-publish its robots in its own protocol: a block whose `type` names an egress plugin "
+                          "(mqtt, webhook); see docs/deployment.md.",
+        json_schema_extra={"type": "object"},
+    )
 
     _check_read = field_validator("read", "command")(classmethod(lambda cls, v: _check_patterns(v)))
+
+    @field_validator("egress")
+    @classmethod
+    def _egress_validated(cls, value: Any) -> Any:
+        from fleetmesh.gateway.egress import EgressConfig
+
+        if value is not None and not isinstance(value, EgressConfig):
+            raise ValueError("egress must be validated by its plugin's Config (load the file with load_config)")
+        return value
+
+    @property
+    def egress_config(self) -> EgressConfig | None:
+        """The egress block, typed."""
+        return self.egress  # type: ignore[no-any-return]
 
     def secret(self) -> str | None:
         """The platform's secret, read from the environment now."""
         return os.environ.get(self.token_env) if self.token_env else None
 
 
+def credentials(platform: PlatformConfig) -> str:
+    """The query attachment a platform's own commands carry (used by egresses on its behalf)."""
+    return json.dumps({"platform": platform.id, "token": platform.secret() or ""})
+
+
 class Authorizer:
-    """Decides whether a command may be carried out, from the platform config."""
+    """Decides whether a command may be carried out, from the platform config.
+
+    Every refusal is logged by the caller and answered ``rejected`` with
+    ``not permitted: <reason>``.
+    """
 
     def __init__(self, platforms: list[PlatformConfig]):
         self.platforms = {p.id: p for p in platforms}
         self._command = {p.id: Selector(p.command) for p in platforms}
+        self._read = {p.id: Selector(p.read) for p in platforms}
 
     def __call__(self, command: Command, attachment: str | None) -> str | None:
         """None when allowed, else the reason it is refused. Sets ``command.issuer`` from the credentials."""
@@ -93,9 +146,21 @@ class Authorizer:
         if platform.token_env and (secret is None or not hmac.compare_digest(str(creds.get("token", "")), secret)):
             return f"bad credentials for platform {pid!r}"
         command.issuer = pid
-        if not self._command[pid].matches(command.fleet, command.robot_id):
-            return f"platform {pid!r} may not command {command.fleet}/{command.robot_id}"
+        return self.permitted(command, pid)
+
+    def permitted(self, command: Command, platform_id: str) -> str | None:
+        """The permission part alone, for an already authenticated platform: None when allowed."""
+        platform = self.platforms.get(platform_id)
+        if platform is None:
+            return f"unknown platform {platform_id!r}"
+        if not self._command[platform_id].matches(command.fleet, command.robot_id):
+            return f"platform {platform_id!r} may not command {command.fleet}/{command.robot_id}"
         action = getattr(command.action, "type", "")
         if platform.actions is not None and action not in platform.actions:
-            return f"platform {pid!r} may not send {action!r}"
+            return f"platform {platform_id!r} may not send {action!r}"
         return None
+
+    def may_read(self, platform_id: str, fleet: str, robot_id: str) -> bool:
+        """Whether the platform may read ``fleet/robot_id``."""
+        sel = self._read.get(platform_id)
+        return sel is not None and sel.matches(fleet, robot_id)
