@@ -118,3 +118,21 @@ def test_validate_cli_exit_codes(tmp_path: Path) -> None:
                          capture_output=True, text=True)
     assert res.returncode == 1
     assert f"{bad}:3:11: connectors[0].rate:" in res.stderr
+
+
+def test_include_reuses_a_block_and_errors_name_the_included_file(tmp_path: Path) -> None:
+    (tmp_path / "fleet.yaml").write_text("connectors:\n  - type: sim\n    robots: 2\n  - type: sim\n    rate: fast\n")
+    main = write(tmp_path, """
+        connectors:
+          - !include fleet.yaml#/connectors/0
+    """)
+    cfg = load_config(main)
+    assert cfg.connectors[0].robots == 2  # type: ignore[attr-defined]
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("connectors:\n  - !include fleet.yaml#/connectors/1\n")
+    [msg] = issues(bad)
+    assert msg.startswith(f"{tmp_path / 'fleet.yaml'}:5:11: connectors[0].rate:"), msg
+    missing = tmp_path / "missing.yaml"
+    missing.write_text("connectors:\n  - {type: sim}\n  - !include fleet.yaml#/nothing\n")
+    [msg] = issues(missing)
+    assert msg.startswith(f"{missing}:3:5: connectors[1]: !include") and "nothing at '/nothing'" in msg

@@ -9,6 +9,10 @@ upper-case (``[A-Z_][A-Z0-9_]*``); lower-case ``${...}`` is left alone for
 command templates. ``$${`` is a literal ``${``. An unset variable without a
 fallback is an error at its position. Substituted values are marked so that
 the config never prints them.
+
+``!include FILE#/pointer`` takes a value from another YAML file (relative to
+the including one, JSON-pointer path), so a robot model's block is written
+once and reused; errors inside it name the included file's lines.
 """
 
 from __future__ import annotations
@@ -68,22 +72,22 @@ class SourceMap:
     """Positions of the values of one YAML file, by config path."""
 
     file: str
-    marks: dict[tuple[Any, ...], tuple[int, int]] = field(default_factory=dict)
+    marks: dict[tuple[Any, ...], tuple[str, int, int]] = field(default_factory=dict)
 
-    def locate(self, path: tuple[Any, ...]) -> tuple[int | None, int | None]:
-        """Line and column (1-based) of ``path``, or of its nearest ancestor that has one."""
+    def locate(self, path: tuple[Any, ...]) -> tuple[str, int | None, int | None]:
+        """File, line and column (1-based) of ``path``, or of its nearest ancestor that has one."""
         p = tuple(path)
         while True:
             if p in self.marks:
                 return self.marks[p]
             if not p:
-                return None, None
+                return self.file, None, None
             p = p[:-1]
 
     def issue(self, path: tuple[Any, ...], message: str) -> ConfigIssue:
-        """A ConfigIssue at ``path``."""
-        line, col = self.locate(path)
-        return ConfigIssue(self.file, line, col, format_path(path), message)
+        """A ConfigIssue at ``path`` (in the file it came from, for included values)."""
+        file, line, col = self.locate(path)
+        return ConfigIssue(file, line, col, format_path(path), message)
 
 
 class _Loader(yaml.SafeLoader):
@@ -112,9 +116,50 @@ def _substitute(text: str, env: Mapping[str, str], path: tuple[Any, ...], smap: 
     return _ENV_RE.sub(repl, text).replace("$${", "${")
 
 
+def _mark(node: yaml.Node) -> tuple[str, int, int]:
+    return node.start_mark.name, node.start_mark.line + 1, node.start_mark.column + 1
+
+
+def _include(node: yaml.ScalarNode, path: tuple[Any, ...], smap: SourceMap, env: Mapping[str, str],
+             issues: list[ConfigIssue], stack: tuple[str, ...]) -> Any:
+    """``!include FILE#/json/pointer``: a value taken from another YAML file (relative to this one)."""
+    ref = str(node.value)
+    file_part, _, pointer = ref.partition("#")
+    here = Path(node.start_mark.name)
+    target = (here.parent / file_part) if not Path(file_part).is_absolute() else Path(file_part)
+    if str(target.resolve()) in stack:
+        issues.append(smap.issue(path, f"!include {ref!r} includes itself"))
+        return None
+    try:
+        text = target.read_text(encoding="utf-8")
+    except OSError as exc:
+        issues.append(smap.issue(path, f"!include {ref!r}: cannot read {target}: {exc.strerror or exc}"))
+        return None
+    loader = _Loader(text)
+    loader.name = str(target)  # positions of included values name the included file
+    try:
+        root = loader.get_single_node()
+        node_at: Any = root
+        for part in [p for p in pointer.split("/") if p]:
+            if isinstance(node_at, yaml.MappingNode):
+                node_at = next((v for k, v in node_at.value if k.value == part), None)
+            elif isinstance(node_at, yaml.SequenceNode) and part.isdigit() and int(part) < len(node_at.value):
+                node_at = node_at.value[int(part)]
+            else:
+                node_at = None
+            if node_at is None:
+                issues.append(smap.issue(path, f"!include {ref!r}: {target} has nothing at {pointer!r}"))
+                return None
+        return _build(node_at, path, loader, smap, env, issues, (*stack, str(target.resolve()))) if node_at else None
+    finally:
+        loader.dispose()
+
+
 def _build(node: yaml.Node, path: tuple[Any, ...], loader: _Loader, smap: SourceMap,
-           env: Mapping[str, str], issues: list[ConfigIssue]) -> Any:
-    smap.marks[path] = (node.start_mark.line + 1, node.start_mark.column + 1)
+           env: Mapping[str, str], issues: list[ConfigIssue], stack: tuple[str, ...] = ()) -> Any:
+    smap.marks[path] = _mark(node)
+    if node.tag == "!include" and isinstance(node, yaml.ScalarNode):
+        return _include(node, path, smap, env, issues, stack)
     if isinstance(node, yaml.MappingNode):
         loader.flatten_mapping(node)
         out: dict[Any, Any] = {}
@@ -124,13 +169,13 @@ def _build(node: yaml.Node, path: tuple[Any, ...], loader: _Loader, smap: Source
                 issues.append(smap.issue(path, "a mapping key must be a scalar"))
                 continue
             if key in out:
-                smap.marks[(*path, key)] = (key_node.start_mark.line + 1, key_node.start_mark.column + 1)
+                smap.marks[(*path, key)] = _mark(key_node)
                 issues.append(smap.issue((*path, key), f"duplicate key {key!r}"))
             child = (*path, key)
-            out[key] = _build(value_node, child, loader, smap, env, issues)
+            out[key] = _build(value_node, child, loader, smap, env, issues, stack)
         return out
     if isinstance(node, yaml.SequenceNode):
-        return [_build(item, (*path, i), loader, smap, env, issues) for i, item in enumerate(node.value)]
+        return [_build(item, (*path, i), loader, smap, env, issues, stack) for i, item in enumerate(node.value)]
     value = loader.construct_object(node, deep=True)
     if isinstance(value, str) and "${" in value:
         value = _substitute(value, env, path, smap, issues)
@@ -152,6 +197,7 @@ def load_yaml(path: str | Path, env: Mapping[str, str] | None = None, text: str 
         except OSError as exc:
             raise ConfigError([ConfigIssue(name, None, None, "", f"cannot read: {exc.strerror or exc}")]) from None
     loader = _Loader(text)
+    loader.name = name
     issues: list[ConfigIssue] = []
     try:
         node = loader.get_single_node()
