@@ -136,3 +136,15 @@ def test_include_reuses_a_block_and_errors_name_the_included_file(tmp_path: Path
     missing.write_text("connectors:\n  - {type: sim}\n  - !include fleet.yaml#/nothing\n")
     [msg] = issues(missing)
     assert msg.startswith(f"{missing}:3:5: connectors[1]: !include") and "nothing at '/nothing'" in msg
+
+
+def test_merge_include_lets_local_keys_override(tmp_path: Path) -> None:
+    (tmp_path / "fleet.yaml").write_text("connectors:\n  - {type: sim, fleet: a, robots: 2, rate: 5}\n")
+    main = write(tmp_path, """
+        connectors:
+          - <<: !include fleet.yaml#/connectors/0
+            fleet: b
+            name: copy
+    """)
+    [cfg] = load_config(main).connectors
+    assert (cfg.fleet, cfg.name, cfg.robots, cfg.rate) == ("b", "copy", 2, 5)  # type: ignore[attr-defined]

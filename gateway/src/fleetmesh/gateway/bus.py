@@ -6,6 +6,13 @@ on the loop. Blocking Zenoh calls (open, get, close) run in the default
 executor. Puts use congestion control BLOCK: the bus carries robot state, and
 losing it silently under load is worse than a brief stall.
 
+With ``bus.history: N`` (N > 0), :meth:`Bus.publish` goes through one Zenoh
+advanced publisher per key (declared on first use, then cached): it keeps the
+key's last N samples, numbers them (sample miss detection) and announces
+itself (publisher detection), so an advanced subscriber
+(:meth:`Bus.subscribe_advanced`) that missed samples over a short outage, or
+joined late, gets them back from that cache.
+
 Exceptions: :class:`BusError` is the root; :class:`QueryError` when a get is
 answered with an error.
 """
@@ -20,6 +27,7 @@ from dataclasses import dataclass
 from typing import Any, TypeVar
 
 import zenoh
+import zenoh.ext
 from pydantic import BaseModel
 
 from fleetmesh.gateway.config import BusConfig
@@ -119,6 +127,8 @@ class Bus:
         self._loop: asyncio.AbstractEventLoop | None = None
         self._declared: list[Any] = []
         self._tasks: set[asyncio.Task[Any]] = set()
+        self._publishers: dict[str, Any] = {}
+        self._history = self.config.history
 
     # ------------------------------------------------------------------ lifecycle
 
@@ -137,6 +147,12 @@ class Bus:
         """Undeclare everything and close the session."""
         if self.session is None:
             return
+        for pub in self._publishers.values():
+            try:
+                pub.undeclare()
+            except Exception:
+                pass
+        self._publishers.clear()
         for entity in reversed(self._declared):
             try:
                 entity.undeclare()
@@ -207,10 +223,52 @@ class Bus:
         )
 
     def publish(self, key: str, model: BaseModel) -> bytes:
-        """Publish a schema message as JSON with its schema-named encoding; returns the bytes sent."""
+        """Publish a schema message as JSON with its schema-named encoding; returns the bytes sent.
+
+        With ``history`` on, through the key's advanced publisher (recoverable by advanced subscribers).
+        """
         data = model.__pydantic_serializer__.to_json(model, exclude_none=True)
-        self.put(key, data, encoding=encoding_for(type(model)))
+        if self._history:
+            pub = self._publishers.get(key)
+            if pub is None:
+                pub = self._advanced_publisher(key, encoding_for(type(model)))
+            pub.put(data)
+        else:
+            self.put(key, data, encoding=encoding_for(type(model)))
         return data
+
+    def _advanced_publisher(self, key: str, encoding: zenoh.Encoding) -> Any:
+        pub = zenoh.ext.declare_advanced_publisher(
+            self._session, key, encoding=encoding, congestion_control=zenoh.CongestionControl.BLOCK,
+            cache=zenoh.ext.CacheConfig(self._history),
+            sample_miss_detection=zenoh.ext.MissDetectionConfig(), publisher_detection=True,
+        )
+        self._publishers[key] = pub
+        return pub
+
+    def forget_publisher(self, key: str) -> None:
+        """Undeclare the advanced publisher of ``key`` (a robot removed for good); its cache goes too."""
+        pub = self._publishers.pop(key, None)
+        if pub is not None:
+            try:
+                pub.undeclare()
+            except Exception:
+                pass
+
+    def subscribe_advanced(self, keyexpr: str, handler: Handler, *, history: bool = True,
+                           recovery_period: float | None = 1.0) -> Any:
+        """Like :meth:`subscribe`, but recovering from the publishers' caches: what was missed over a short
+        outage (sequence gaps, and every ``recovery_period`` seconds a query for the latest) and, with
+        ``history``, what was cached before this subscriber (or a late publisher) appeared."""
+        sub = zenoh.ext.declare_advanced_subscriber(
+            self._session, keyexpr, self._to_loop(handler, _message),
+            history=zenoh.ext.HistoryConfig(detect_late_publishers=True) if history else None,
+            recovery=zenoh.ext.RecoveryConfig(periodic_queries=recovery_period) if recovery_period else
+            zenoh.ext.RecoveryConfig(),
+            subscriber_detection=True,
+        )
+        self._declared.append(sub)
+        return sub
 
     def subscribe(self, keyexpr: str, handler: Handler) -> Any:
         """Call ``handler(Message)`` on the loop for every sample on ``keyexpr``; returns the subscriber."""

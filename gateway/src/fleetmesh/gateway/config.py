@@ -53,6 +53,11 @@ class BusConfig(StrictModel):
     connect: list[str] = Field(default_factory=list, description="Endpoints to connect to (routers or peers).")
     multicast_scouting: bool = Field(False, description="Discover peers by UDP multicast (Zenoh's own default is on).")
     gossip_scouting: bool = Field(False, description="Discover peers through the peers already connected.")
+    history: int = Field(
+        16, ge=0, le=10_000,
+        description="Samples each published key keeps for advanced subscribers to recover after a short outage "
+                    "(Zenoh advanced publishers); 0 = plain puts.",
+    )
     zenoh: dict[str, Any] = Field(
         default_factory=dict,
         description="Raw Zenoh config merged over the above (access control, TLS, user/password); see docs/security.md.",

@@ -83,8 +83,14 @@ class Gateway:
         context.counters.error(f"crashed: {type(exc).__name__}: {exc}")
         context.all_offline(f"connector {context.name} crashed: {exc}; restarting in {delay:.1f} s")
 
+    def stats_dict(self) -> dict[str, Any]:
+        """Every counter of this gateway, the egresses' (per platform) included."""
+        data = self.stats.as_dict()
+        data["egress"] = {e.platform.id: e.stats() for e in self.extensions if hasattr(e, "stats")}
+        return data
+
     def _answer_stats(self, query: zenoh.Query) -> None:
-        query.reply(keys.stats(self.id), json.dumps(self.stats.as_dict()), encoding=zenoh.Encoding.APPLICATION_JSON)
+        query.reply(keys.stats(self.id), json.dumps(self.stats_dict()), encoding=zenoh.Encoding.APPLICATION_JSON)
 
     async def wait(self) -> None:
         """Until :meth:`stop` is called."""
@@ -98,11 +104,6 @@ class Gateway:
         for task in self._tasks:
             task.cancel()
         await asyncio.gather(*self._tasks, return_exceptions=True)
-        for ext in self.extensions:
-            try:
-                await ext.close()
-            except Exception:
-                log.exception("closing %r failed", ext)
         for connector, context in zip(self.connectors, self.contexts.values(), strict=True):
             try:
                 await connector.close()
@@ -110,6 +111,12 @@ class Gateway:
                 log.exception("closing connector %s failed", connector.name)
             context.all_offline("gateway stopping")
             context.close()
+        # After the connectors: their last offline states reach the egress buffers too.
+        for ext in self.extensions:
+            try:
+                await ext.close()
+            except Exception:
+                log.exception("closing %r failed", ext)
         for service in self.services:
             try:
                 await service.close()

@@ -13,6 +13,8 @@ the config never prints them.
 ``!include FILE#/pointer`` takes a value from another YAML file (relative to
 the including one, JSON-pointer path), so a robot model's block is written
 once and reused; errors inside it name the included file's lines.
+``<<: !include FILE#/pointer`` merges an included mapping under the keys
+written beside it, which win.
 """
 
 from __future__ import annotations
@@ -161,16 +163,26 @@ def _build(node: yaml.Node, path: tuple[Any, ...], loader: _Loader, smap: Source
     if node.tag == "!include" and isinstance(node, yaml.ScalarNode):
         return _include(node, path, smap, env, issues, stack)
     if isinstance(node, yaml.MappingNode):
-        loader.flatten_mapping(node)
         out: dict[Any, Any] = {}
+        # `<<: !include FILE#/ptr` merges an included mapping under this one's own keys (which win)
+        for key_node, value_node in [kv for kv in node.value if kv[1].tag == "!include" and kv[0].value == "<<"]:
+            node.value.remove((key_node, value_node))
+            base = _include(value_node, path, smap, env, issues, stack)
+            if isinstance(base, dict):
+                out.update(base)
+            elif base is not None:
+                issues.append(smap.issue(path, f"!include {value_node.value!r} merged with '<<' must be a mapping"))
+        loader.flatten_mapping(node)
+        merged = set(out)
         for key_node, value_node in node.value:
             key = loader.construct_object(key_node, deep=True)
             if isinstance(key, list | dict):
                 issues.append(smap.issue(path, "a mapping key must be a scalar"))
                 continue
-            if key in out:
+            if key in out and key not in merged:
                 smap.marks[(*path, key)] = _mark(key_node)
                 issues.append(smap.issue((*path, key), f"duplicate key {key!r}"))
+            merged.discard(key)
             child = (*path, key)
             out[key] = _build(value_node, child, loader, smap, env, issues, stack)
         return out

@@ -1,0 +1,23 @@
+# The demo's gateway (fleetmesh demo): one robot fleet of every protocol, reusing the example
+# configs' blocks. The demo sets the *_PORT, *_PASSWORD and MQTT_URL variables.
+gateway:
+  id: demo
+  command_timeout: 20
+bus:
+  mode: peer
+  listen: [tcp/127.0.0.1:7447]
+connectors:
+  - <<: !include mir.yaml#/connectors/0          # REST: MiR-like robots
+    fleet: mir
+  - <<: !include vda5050.yaml#/connectors/0      # MQTT: VDA 5050 AGVs
+    fleet: vda
+  - <<: !include air_sensor.yaml#/connectors/0   # MQTT: air-quality sensor
+    fleet: sensors
+  - <<: !include arcl.yaml#/connectors/0         # TCP: ARCL robot
+    fleet: arcl
+  - <<: !include modbus_agv.yaml#/connectors/0   # Modbus TCP AGVs
+    fleet: modbus
+services:
+  - type: mapmerge
+    continuous: true
+    debounce: 1.0

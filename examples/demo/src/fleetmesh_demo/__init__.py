@@ -1,0 +1,1 @@
+"""fleetmesh demo: the whole system on one machine, in one command."""

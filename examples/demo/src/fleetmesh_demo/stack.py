@@ -1,0 +1,251 @@
+"""The demo's orchestration: broker, simulated robots, gateway, map merging, a live view, a few commands."""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import contextlib
+import json
+import os
+import secrets
+import signal
+import socket
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from fleetmesh.gateway import keys
+from fleetmesh.gateway.bus import Bus, Message
+from fleetmesh.gateway.client import FleetClient
+from fleetmesh.gateway.config import BusConfig, ConfigError, load_config
+from fleetmesh.gateway.runtime import Gateway
+from fleetmesh.gateway.testing import free_port
+from fleetmesh.gateway.watch import RobotTable
+from fleetmesh.schemas import MoveTo, MoveToGoal, OccupancyGrid, Pause, Presence, Resume, RobotState
+
+__all__ = ["EXAMPLES", "Processes", "run_demo"]
+
+EXAMPLES = Path(__file__).resolve().parents[3]
+"""The examples/ folder of the checkout this demo runs from."""
+
+MAPPING_ROBOTS = [("mir", "mir-1"), ("vda", "agv-1"), ("arcl", "ld-1")]
+"""The robots whose exploration feeds map merging."""
+
+
+class Processes:
+    """Child processes with their output in log files; all stopped on exit."""
+
+    def __init__(self, logs: Path):
+        self.logs = logs
+        self.procs: dict[str, subprocess.Popen[bytes]] = {}
+
+    def spawn(self, name: str, argv: list[str], env: dict[str, str] | None = None) -> None:
+        log = open(self.logs / f"{name}.log", "wb")  # noqa: SIM115 (kept open for the child's lifetime)
+        self.procs[name] = subprocess.Popen(argv, stdout=log, stderr=subprocess.STDOUT,
+                                            env={**os.environ, **(env or {})}, start_new_session=True)
+
+    def check(self) -> None:
+        for name, proc in self.procs.items():
+            if proc.poll() is not None:
+                raise RuntimeError(f"{name} exited with {proc.returncode}; see {self.logs / (name + '.log')}")
+
+    def stop(self) -> None:
+        for proc in self.procs.values():
+            if proc.poll() is None:
+                proc.send_signal(signal.SIGTERM)
+        deadline = time.monotonic() + 5
+        for proc in self.procs.values():
+            with contextlib.suppress(subprocess.TimeoutExpired):
+                proc.wait(max(0.1, deadline - time.monotonic()))
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+
+
+def wait_port(port: int, timeout: float = 20.0) -> None:
+    """Until something accepts TCP connections on 127.0.0.1:``port``."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        with socket.socket() as s:
+            if s.connect_ex(("127.0.0.1", port)) == 0:
+                return
+        time.sleep(0.1)
+    raise RuntimeError(f"nothing listens on 127.0.0.1:{port} after {timeout:.0f} s")
+
+
+@dataclass
+class Status:
+    """What the view shows besides the robots."""
+
+    merged: OccupancyGrid | None = None
+    report: dict[str, Any] = field(default_factory=dict)
+    merges: int = 0
+    events: list[str] = field(default_factory=list)
+    started: float = field(default_factory=time.monotonic)
+
+    def event(self, text: str) -> None:
+        self.events.append(f"[{time.monotonic() - self.started:5.1f}s] {text}")
+        del self.events[:-8]
+
+
+def render(table: RobotTable, status: Status, feeder_progress: float) -> str:
+    lines = ["fleetmesh demo: robots on the bus (Ctrl-C to stop)", "", table.render(), ""]
+    if status.merged is not None:
+        rep = status.report
+        merged = len(rep.get("inputs", [])) - len(rep.get("left_out", []))
+        lines.append(f"merged map: {status.merged.width}x{status.merged.height} cells at "
+                     f"{status.merged.resolution:.2f} m, {merged} robot maps merged, {status.merges} merges, "
+                     f"exploration {feeder_progress:.0%}")
+        for item in rep.get("left_out", [])[:3]:
+            lines.append(f"  left out: {item}")
+    else:
+        lines.append(f"merged map: waiting for the robots' maps (exploration {feeder_progress:.0%})")
+    lines += ["", "commands:"] + [f"  {e}" for e in status.events]
+    return "\n".join(lines)
+
+
+async def choreography(client: FleetClient, status: Status) -> None:
+    """A few commands that show each protocol taking orders."""
+    plan: list[tuple[float, str, str, Any]] = [
+        (4, "mir", "mir-2", Pause()),
+        (6, "arcl", "ld-1", MoveToGoal(goal="goal_2")),
+        (7, "vda", "agv-2", MoveTo(pose={"x": 4.0, "y": 2.0, "theta": 0.0})),
+        (8, "modbus", "agv-1", MoveTo(pose={"x": 2.0, "y": 1.5, "theta": 1.57})),
+        (10, "mir", "mir-2", Resume()),
+        (12, "mir", "mir-3", MoveToGoal(goal="B")),
+    ]
+    for at, fleet, rid, action in plan:
+        await asyncio.sleep(max(0.0, at - (time.monotonic() - status.started)))
+        reply = await client.send(fleet, rid, action, timeout=15)
+        status.event(f"{action.type:<13} -> {fleet}/{rid}: {reply.status.value}"
+                     f"{' (' + reply.message + ')' if reply.message else ''}")
+
+
+async def demo(args: argparse.Namespace) -> int:
+    out = Path(args.out).resolve()
+    (out / "logs").mkdir(parents=True, exist_ok=True)
+    procs = Processes(out / "logs")
+    robots = EXAMPLES / "robots"
+    from fleetmesh.connectors.mqtt.broker import start_broker
+
+    broker = start_broker()
+    env = {
+        "MIR_PORT": str(free_port()), "MIR_PASSWORD": secrets.token_hex(8),
+        "ARCL_PORT": str(free_port()), "ARCL_PASSWORD": secrets.token_hex(8),
+        "MODBUS_PORT": str(free_port()), "MQTT_URL": broker.url,
+        "FLEETMESH_EXAMPLES": str(EXAMPLES),
+    }
+    os.environ.update(env)
+    py = sys.executable
+    try:
+        procs.spawn("rest_robot", [py, str(robots / "rest_robot.py"), "--port", env["MIR_PORT"], "--robots", "3"])
+        procs.spawn("vda5050_agv", [py, str(robots / "vda5050_agv.py"), "--broker", broker.url, "--count", "2"])
+        procs.spawn("air_sensor", [py, str(robots / "air_sensor.py"), "--broker", broker.url, "--count", "1"])
+        procs.spawn("arcl_robot", [py, str(robots / "arcl_robot.py"), "--port", env["ARCL_PORT"],
+                                   "--password", env["ARCL_PASSWORD"]])
+        procs.spawn("modbus_agv", [py, str(robots / "modbus_agv.py"), "--port", env["MODBUS_PORT"], "--units", "2"])
+        for port in ("MIR_PORT", "ARCL_PORT", "MODBUS_PORT"):
+            wait_port(int(env[port]))
+        try:
+            config = load_config(EXAMPLES / "configs" / "demo.yaml")
+        except ConfigError as exc:
+            print(exc, file=sys.stderr)
+            return 1
+        config.bus.listen = [f"tcp/127.0.0.1:{args.port}"]
+        return await _run(args, config, procs, out)
+    finally:
+        procs.stop()
+        broker.stop()
+
+
+async def _run(args: argparse.Namespace, config: Any, procs: Processes, out: Path) -> int:
+    from fleetmesh_demo.maps import MapFeeder
+
+    gateway = Gateway(config)
+    await gateway.start()
+    table, status = RobotTable(), Status()
+    stop = asyncio.Event()
+    loop = asyncio.get_running_loop()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        loop.add_signal_handler(sig, stop.set)
+    if args.duration:
+        loop.call_later(args.duration, stop.set)
+    consumer = Bus(BusConfig(mode="client", listen=[], connect=config.bus.listen))
+    tasks: list[asyncio.Task[Any]] = []
+    try:
+        await consumer.open()
+
+        def on_state(m: Message) -> None:
+            table.on_state(m.model(RobotState))
+
+        def on_map(m: Message) -> None:
+            status.merged = m.model(OccupancyGrid)
+            status.merges += 1
+
+        def on_report(m: Message) -> None:
+            status.report = m.json()
+
+        consumer.subscribe(keys.ALL_STATES, on_state)
+        consumer.subscribe(keys.ALL_PRESENCE, lambda m: table.on_presence(m.model(Presence)))
+        consumer.watch_liveliness(keys.ALL_ROBOTS, table.on_alive)
+        consumer.subscribe(keys.service("mapmerge", "map"), on_map)
+        consumer.subscribe(keys.service("mapmerge", "report"), on_report)
+        feeder = MapFeeder(gateway.bus, MAPPING_ROBOTS)
+        tasks.append(asyncio.create_task(choreography(FleetClient(consumer), status)))
+        tty = sys.stdout.isatty() and not args.plain
+        next_map = next_draw = 0.0
+        while not stop.is_set():
+            now = time.monotonic()
+            if now >= next_map and not feeder.done:
+                await asyncio.to_thread(feeder.tick)
+                next_map = now + 1.0
+            if now >= next_draw:
+                procs.check()
+                text = render(table, status, feeder.progress())
+                print(("\x1b[H\x1b[2J" if tty else "\n") + text, flush=True)
+                next_draw = now + (1.0 if tty else 5.0)
+            with contextlib.suppress(TimeoutError):
+                await asyncio.wait_for(stop.wait(), 0.2)
+        print(render(table, status, feeder.progress()), flush=True)
+        _write_outputs(out, table, status)
+        return 0
+    finally:
+        for t in tasks:
+            t.cancel()
+        await consumer.close()
+        await gateway.stop()
+
+
+def _write_outputs(out: Path, table: RobotTable, status: Status) -> None:
+    from fleetmesh.mapmerge.grid import from_occupancy_grid, save_map
+
+    summary = {
+        "robots": {f"{f}/{r}": {"state": s.operational_state.value,
+                                "protocol": (table.presence.get((f, r)).protocol  # type: ignore[union-attr]
+                                             if (f, r) in table.presence else None)}
+                   for (f, r), s in sorted(table.states.items())},
+        "merges": status.merges,
+        "commands": status.events,
+    }
+    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    if status.merged is not None:
+        path = save_map(from_occupancy_grid(status.merged), out / "merged_map.yaml")
+        (out / "merge_report.json").write_text(json.dumps(status.report, indent=2))
+        print(f"\nmerged map written to {path} (report: {out / 'merge_report.json'}); logs in {out / 'logs'}")
+    else:
+        print(f"\nno merged map yet (run longer); logs in {out / 'logs'}")
+
+
+def run_demo(args: argparse.Namespace) -> int:
+    """Entry point of ``fleetmesh demo``."""
+    import logging
+
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    # the gateway's log goes to a file: the terminal belongs to the live view
+    logging.basicConfig(level=logging.INFO, filename=str(out / "gateway.log"),
+                        format="%(asctime)s %(levelname)-7s %(name)s: %(message)s")
+    return asyncio.run(demo(args))
