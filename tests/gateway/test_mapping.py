@@ -53,7 +53,7 @@ def test_enum_keys_match_as_text_and_default_applies() -> None:
 
 def test_missing_required_path_is_an_error_naming_it() -> None:
     m = compile_mapping({"pose.x": "position.x"})
-    with pytest.raises(MappingError, match=r"pose.x: missing 'position.x'"):
+    with pytest.raises(MappingError, match=r"pose\.x: missing 'position.x'"):
         m({"position": {}})
 
 

@@ -14,7 +14,15 @@ from fleetmesh.gateway.config import ConnectorConfig
 from fleetmesh.gateway.connector import Connector, ConnectorContext, RobotHandle, reply
 from fleetmesh.gateway.plugins import Registry, get_plugin_manager
 from fleetmesh.gateway.testing import consumer_bus, running_gateway, wait_until
-from fleetmesh.schemas import Command, CommandReply, CommandStatus, Pause, Presence, Resume, RobotState
+from fleetmesh.schemas import (
+    Command,
+    CommandReply,
+    CommandStatus,
+    Pause,
+    Presence,
+    Resume,
+    RobotState,
+)
 
 
 class FlakyConfig(ConnectorConfig):

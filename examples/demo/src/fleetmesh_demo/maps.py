@@ -87,7 +87,7 @@ class MapFeeder:
             h, w = cells.shape
             m = cv2.getRotationMatrix2D(((w - 1) / 2, (h - 1) / 2), e.rotate_deg, 1.0)
             cos, sin = abs(m[0, 0]), abs(m[0, 1])
-            nw, nh = int(math.ceil(h * sin + w * cos)), int(math.ceil(h * cos + w * sin))
+            nw, nh = math.ceil(h * sin + w * cos), math.ceil(h * cos + w * sin)
             m[0, 2] += (nw - w) / 2
             m[1, 2] += (nh - h) / 2
             shifted = (cells.astype(np.int16) + 1).astype(np.uint8)  # unknown -> 0 so the border fill is unknown

@@ -127,7 +127,7 @@ class LoadedConfig:
     source: SourceMap | None = None
 
 
-def _describe(err: dict[str, Any], model: type[BaseModel] | None) -> str:
+def _describe(err: Any, model: type[BaseModel] | None) -> str:
     kind = err["type"]
     given = err.get("input")
     if kind == "extra_forbidden":
@@ -142,7 +142,7 @@ def _describe(err: dict[str, Any], model: type[BaseModel] | None) -> str:
     return msg
 
 
-def _known_keys(err: dict[str, Any], model: type[BaseModel] | None) -> str:
+def _known_keys(err: Any, model: type[BaseModel] | None) -> str:
     """For an unknown key, the keys that would have been accepted there."""
     if model is None:
         return ""
@@ -265,11 +265,12 @@ def load_config(path: str | Path, registry: Registry | None = None, text: str | 
         top = GatewayConfig.model_validate(data)
     except ValidationError as exc:
         issues.extend(validation_issues(exc, smap, model=GatewayConfig))
-        top = GatewayConfig.model_construct(
-            gateway=GatewaySection(), bus=BusConfig(),
-            **{k: [b for b in data.get(k) or [] if isinstance(b, dict)] if isinstance(data.get(k), list) else []
-               for k in ("connectors", "services", "platforms")},
-        )
+        # keep validating the plugin blocks, so that one run reports every problem
+        blocks: dict[str, Any] = {
+            k: [b for b in data[k] if isinstance(b, dict)] if isinstance(data.get(k), list) else []
+            for k in ("connectors", "services", "platforms")
+        }
+        top = GatewayConfig.model_construct(gateway=GatewaySection(), bus=BusConfig(), **blocks)
     connectors = _validate_blocks(top.connectors, "connectors", reg.connectors, smap, issues)
     services = _validate_blocks(top.services, "services", reg.services, smap, issues)
     platforms = _validate_platforms(top.platforms, reg, smap, issues)

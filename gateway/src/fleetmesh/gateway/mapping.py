@@ -215,7 +215,7 @@ _COERCE: dict[str, Callable[[Any], Any]] = {
 }
 
 
-def _compile_post(target: str, spec: FieldSpec) -> Callable[[Any], Any]:
+def _compile_post(target: str, spec: FieldSpec) -> Callable[[Any, Mapping[str, Any]], Any]:
     """The processing of a present raw value: map, list items, coercion, scale, offset, unit."""
     path = spec.path
     vmap = spec.map

@@ -191,7 +191,7 @@ def _build(node: yaml.Node, path: tuple[Any, ...], loader: _Loader, smap: Source
     value = loader.construct_object(node, deep=True)
     if isinstance(value, str) and "${" in value:
         value = _substitute(value, env, path, smap, issues)
-        if node.tag == "tag:yaml.org,2002:str" and node.style is None and value != node.value:
+        if node.tag == "tag:yaml.org,2002:str" and getattr(node, "style", None) is None and value != node.value:
             # an unquoted scalar that was all one variable keeps YAML's typing (a port stays an int)
             resolved = loader.resolve(yaml.ScalarNode, value, (True, False))
             if resolved != "tag:yaml.org,2002:str":

@@ -16,7 +16,7 @@ from typing import Annotated, Any, Literal
 
 from pydantic import AwareDatetime, BaseModel, ConfigDict, Field, field_validator
 
-SCHEMA_VERSION = "1.0"
+SCHEMA_VERSION: Literal["1.0"] = "1.0"
 
 
 def utcnow() -> datetime:
@@ -53,7 +53,7 @@ class Battery(_Model):
     voltage: float | None = Field(None, description="Pack voltage, volts, when known.")
 
 
-class OperationalState(str, enum.Enum):
+class OperationalState(enum.StrEnum):
     """Operational state: the union of MassRobotics ``operationalState`` and Open-RMF ``RobotMode``."""
 
     IDLE = "idle"
@@ -69,7 +69,7 @@ class OperationalState(str, enum.Enum):
     UNKNOWN = "unknown"
 
 
-class Severity(str, enum.Enum):
+class Severity(enum.StrEnum):
     """How serious an error is."""
 
     INFO = "info"
@@ -190,7 +190,7 @@ def action_name(action: BaseModel) -> str:
     """The name connectors key command templates by: the type, or a custom action's own name."""
     if isinstance(action, Custom):
         return action.name
-    return str(getattr(action, "type"))
+    return str(action.type)
 
 
 class Command(_Model):
@@ -206,7 +206,7 @@ class Command(_Model):
     timestamp: AwareDatetime = Field(default_factory=utcnow, description="When the command was issued, UTC.")
 
 
-class CommandStatus(str, enum.Enum):
+class CommandStatus(enum.StrEnum):
     """Outcome of a command."""
 
     ACCEPTED = "accepted"
@@ -229,7 +229,7 @@ class CommandReply(_Model):
     timestamp: AwareDatetime = Field(default_factory=utcnow, description="When the reply was made, UTC.")
 
 
-class GridEncoding(str, enum.Enum):
+class GridEncoding(enum.StrEnum):
     """How ``OccupancyGrid.data`` is encoded."""
 
     INT8_ZLIB_BASE64 = "int8+zlib+base64"
@@ -272,7 +272,7 @@ class OccupancyGrid(_Model):
         return raw
 
 
-class PresenceStatus(str, enum.Enum):
+class PresenceStatus(enum.StrEnum):
     """Whether a device is reachable."""
 
     ONLINE = "online"
