@@ -190,7 +190,7 @@ def action_name(action: BaseModel) -> str:
     """The name connectors key command templates by: the type, or a custom action's own name."""
     if isinstance(action, Custom):
         return action.name
-    return str(action.type)
+    return str(getattr(action, "type", ""))
 
 
 class Command(_Model):
