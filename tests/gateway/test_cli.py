@@ -50,6 +50,8 @@ def test_watch_and_send(gateway_process: str) -> None:
     rows = [line.split() for line in lines[1:4]]
     assert [r[1] for r in rows] == ["sim-0", "sim-1", "sim-2"]
     assert all(r[2] == "sim" and r[3] == "online" and r[4] == "moving" for r in rows)
+    counters = next(line for line in lines if line.startswith("cli-test/sim: received "))
+    assert int(counters.split("received ")[1].split(",")[0]) > 0
 
     sent = subprocess.run([*CLI, "send", "demo/sim-1", "pause", "-e", gateway_process], capture_output=True, text=True)
     assert sent.returncode == 0, sent.stderr

@@ -8,7 +8,15 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-from fleetmesh.mapmerge import GridMap, MapFileError, MapMergeError, from_occupancy_grid, load_map, save_map, to_occupancy_grid
+from fleetmesh.mapmerge import (
+    GridMap,
+    MapFileError,
+    MapMergeError,
+    from_occupancy_grid,
+    load_map,
+    save_map,
+    to_occupancy_grid,
+)
 from fleetmesh.mapmerge.errors import InvalidMapError
 
 

@@ -201,8 +201,7 @@ def test_a_map_that_matches_nothing_is_left_out_with_a_reason(synth: SimpleNames
     assert not result.report.maps[1].merged
 
 
-def test_disconnected_groups_merge_the_largest_and_report_the_rest(synth: SimpleNamespace, three: list, robots) -> None:
-    _, parts = robots
+def test_disconnected_groups_merge_the_largest_and_report_the_rest(synth: SimpleNamespace, three: list) -> None:
     other_world = synth.world(seed=42)
     h, w = other_world.shape
     p1 = synth.explore(other_world, synth.free_viewpoints(other_world, (10, 10, w // 2, h - 10), 12, 1))
@@ -276,18 +275,16 @@ def test_fusion_keeps_thin_walls_of_a_finer_map() -> None:
 # ----------------------------------------------------------------------------- real maps
 
 
-def test_real_map_pieces_merge(synth: SimpleNamespace, real_maps: Path) -> None:
-    grid = load_map(real_maps / "willow_garage" / "willow-2010-02-18-0.10.yaml")
-    h, w = grid.cells.shape
-    left = grid.cells[:, : int(w * 0.62)].copy()
-    right = grid.cells[:, int(w * 0.38) :].copy()
-    a = synth.View(GridMap(left, grid.resolution, name="left"), np.eye(3))
+@pytest.mark.parametrize(("folder", "name", "angle"), [("willow_garage", "willow-2010-02-18-0.10", 25.0), ("nav2_warehouse", "warehouse", 120.0)])
+def test_real_map_pieces_merge(synth: SimpleNamespace, real_maps: Path, folder: str, name: str, angle: float) -> None:
+    grid = load_map(real_maps / folder / f"{name}.yaml")
+    w = grid.width
+    a = synth.View(GridMap(grid.cells[:, : int(w * 0.62)].copy(), grid.resolution, name="left"), np.eye(3))
     shift = np.array([[1, 0, int(w * 0.38)], [0, 1, 0], [0, 0, 1]], float)
-    b0 = synth.view(right, 25.0, margin=0)
-    b = synth.View(b0.grid, shift @ b0.gt)
-    # view() crops to the known bounding box; recover its offset
+    b0 = synth.view(grid.cells[:, int(w * 0.38) :].copy(), angle, margin=0)
+    b = synth.View(GridMap(b0.grid.cells, grid.resolution, name="right"), shift @ b0.gt)
     est = estimate_pair(a.grid, b.grid)
     assert est.accepted, est.reason
     ok, mean, worst = correct(synth, est.transform, synth.pair_gt(a, b), b.grid)
-    print(f"\nwillow halves: mean {mean:.2f} px, max {worst:.2f} px")
+    print(f"\n{folder} halves at {angle} deg: mean {mean:.2f} px, max {worst:.2f} px")
     assert ok

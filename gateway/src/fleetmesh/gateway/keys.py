@@ -33,6 +33,9 @@ ALL_PRESENCE = f"{ROBOT}/*/*/presence"
 ALL_ROBOTS = f"{ROBOT}/*/*"
 """Liveliness key expression matching every robot token."""
 
+ALL_STATS = f"{GATEWAY}/*/stats"
+"""Every gateway's counters queryable."""
+
 CACHED = (ALL_STATES, ALL_TELEMETRY, ALL_MAPS, ALL_PRESENCE)
 """Key expressions whose last values a gateway answers gets for."""
 

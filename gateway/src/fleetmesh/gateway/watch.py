@@ -25,6 +25,7 @@ class RobotTable:
         self.presence: dict[tuple[str, str], Presence] = {}
         self.alive: set[tuple[str, str]] = set()
         self.updated: dict[tuple[str, str], float] = {}
+        self.stats: dict[str, dict[str, Any]] = {}
 
     def on_state(self, state: RobotState) -> None:
         key = (state.fleet, state.robot_id)
@@ -39,8 +40,24 @@ class RobotTable:
         if parsed:
             (self.alive.add if alive else self.alive.discard)((parsed.fleet, parsed.robot_id))
 
+    def on_stats(self, stats: dict[str, Any]) -> None:
+        self.stats[str(stats.get("gateway"))] = stats
+
+    def render_stats(self) -> list[str]:
+        """One line per connector of every gateway seen: messages and commands."""
+        lines = []
+        for gw, stats in sorted(self.stats.items()):
+            for name, c in sorted(stats.get("connectors", {}).items()):
+                rejected = sum(c.get("rejected", {}).values())
+                commands = ", ".join(f"{k} {v}" for k, v in sorted(c.get("commands", {}).items())) or "none"
+                err = f"; last error: {c['last_error'][:60]}" if c.get("last_error") else ""
+                lines.append(f"{gw}/{name}: received {c.get('received', 0)}, normalized {c.get('normalized', 0)}, "
+                             f"rejected {rejected}, reconnects {c.get('reconnects', 0)}, restarts "
+                             f"{c.get('restarts', 0)}, commands: {commands}{err}")
+        return lines
+
     def render(self) -> str:
-        """The table as text, robots sorted by fleet and id."""
+        """The table as text, robots sorted by fleet and id, then the gateways' counters."""
         header = ("FLEET", "ROBOT", "PROTOCOL", "PRESENCE", "STATE", "X [m]", "Y [m]", "θ [deg]", "BATTERY", "TASK",
                   "AGE [s]")
         rows = []
@@ -62,6 +79,9 @@ class RobotTable:
         widths = [max(len(str(r[i])) for r in [header, *rows]) for i in range(len(header))]
         lines = ["  ".join(str(c).ljust(w) for c, w in zip(r, widths, strict=True)).rstrip() for r in [header, *rows]]
         lines.append(f"{len(rows)} robots, {sum(1 for r in rows if r[3] == 'online')} online")
+        stats = self.render_stats()
+        if stats:
+            lines += ["", *stats]
         return "\n".join(lines)
 
 
@@ -93,6 +113,15 @@ async def watch(bus_config: BusConfig, keyexpr: str = keys.ALL_STATES, *, once: 
             state(msg)
         for msg in await bus.get(keys.ALL_PRESENCE, timeout=2.0):
             presence(msg)
+
+        async def poll_stats() -> None:
+            try:
+                for msg in await bus.get(keys.ALL_STATS, timeout=1.0):
+                    table.on_stats(msg.json())
+            except Exception as exc:  # a gateway that answers badly must not stop the view
+                bad.warning("stats", "stats query failed: %s", exc)
+
+        await poll_stats()
         await asyncio.sleep(0.2)
         if once:
             print(table.render(), file=out)
@@ -104,6 +133,7 @@ async def watch(bus_config: BusConfig, keyexpr: str = keys.ALL_STATES, *, once: 
                 text = table.render()
                 print(("\x1b[H\x1b[2J" if tty else "") + text + ("" if tty else "\n"), file=out, flush=True)
                 await asyncio.sleep(interval)
+                await poll_stats()
         except asyncio.CancelledError:
             pass
     return 0

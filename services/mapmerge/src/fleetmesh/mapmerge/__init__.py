@@ -8,7 +8,13 @@ such pixel coordinates. Errors derive from :class:`MapMergeError`.
 """
 
 from fleetmesh.mapmerge.errors import InvalidMapError, MapFileError, MapMergeError, MergeConfigError
-from fleetmesh.mapmerge.grid import GridMap, from_occupancy_grid, load_map, save_map, to_occupancy_grid
+from fleetmesh.mapmerge.grid import (
+    GridMap,
+    from_occupancy_grid,
+    load_map,
+    save_map,
+    to_occupancy_grid,
+)
 from fleetmesh.mapmerge.merge import (
     DEFAULT_DETECTOR,
     DETECTORS,

@@ -153,6 +153,28 @@ def summary_markdown(
         out.append("| " + " | ".join(cells) + " |")
     out.append("")
 
+    # per detector, compactly
+    detectors = sorted({r["detector"] for r in rows if r["method"] in ("ours", "report")})
+    if detectors:
+        out += ["## Per detector", "",
+                "Success of ours (and of the report's stitcher) per sweep; detection cost per "
+                "keypoint measured on the raw map image (the report's measure), median over all "
+                "cases; our median time per pair.", ""]
+        head = ["detector", *present, "detect us/kp", "ours median s/pair"]
+        out += ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+        for d in detectors:
+            cells = [d]
+            for s in present:
+                o = group_stats(g.get((s, "ours", d), []))
+                rp = group_stats(g.get((s, "report", d), []))
+                cells.append(f"{_pct(o['rate'])} ({_pct(rp['rate'])})")
+            rep = [r for k, v in g.items() if k[1] == "report" and k[2] == d for r in v]
+            mine = [r for k, v in g.items() if k[1] == "ours" and k[2] == d for r in v]
+            cells += [_num(group_stats(rep)["us_per_kp"], ".1f"),
+                      _num(group_stats(mine)["seconds"], ".2f")]
+            out.append("| " + " | ".join(cells) + " |")
+        out.append("")
+
     # by overlap, on the random sweeps
     for s in present:
         if "random" not in s:
@@ -253,8 +275,15 @@ def plots(rows: Sequence[dict], out_dir: Path) -> list[Path]:
     import matplotlib.pyplot as plt
 
     written: list[Path] = []
-    sweeps = sorted({r["sweep"] for r in rows})
+    sweeps = list(dict.fromkeys(r["sweep"] for r in rows))  # run order: explored first
     style = {"ours": "-", "report": "--", "mexplore": ":", "mexplore-c0.3": "-."}
+    colours = {"akaze": "C0", "brisk": "C1", "kaze": "C2", "orb": "C3", "sift": "C4"}
+
+    def look(m: str, d: str) -> dict:
+        colour = {"mexplore": "black", "mexplore-c0.3": "grey"}.get(m, colours.get(d, "C5"))
+        return {"color": colour, "linestyle": style.get(m, "-"), "marker": "o", "ms": 3,
+                "lw": 2.4 if m == "ours" else 1.1, "label": f"{m} {d}"}
+
     for xkey, tag, label in (("rotation_deg", "rotation", "rotation (deg)"),
                              ("scale", "scale", "scale (x)")):
         chosen = [s for s in sweeps if s.endswith(f"-{tag}")]
@@ -263,17 +292,16 @@ def plots(rows: Sequence[dict], out_dir: Path) -> list[Path]:
         fig, axes = plt.subplots(1, len(chosen), figsize=(6.5 * len(chosen), 4.5), squeeze=False)
         for ax, s in zip(axes[0], chosen, strict=True):
             for (m, d), (xs, ys) in sorted(_series(rows, s, xkey).items()):
-                ax.plot(xs, [100 * y for y in ys], style.get(m, "-"), marker="o", ms=3,
-                        label=f"{m} {d}", lw=2.2 if m == "ours" else 1.2)
+                ax.plot(xs, [100 * y for y in ys], **look(m, d))
             ax.set_title(s)
             ax.set_xlabel(label)
             ax.set_ylabel("success (%)")
             ax.set_ylim(-3, 103)
             ax.grid(alpha=0.3)
-        axes[0][-1].legend(fontsize=7, loc="lower left", ncol=2)
+        axes[0][-1].legend(fontsize=7, loc="center left", bbox_to_anchor=(1.01, 0.5))
         fig.tight_layout()
         path = out_dir / f"success_{tag}.png"
-        fig.savefig(path, dpi=110)
+        fig.savefig(path, dpi=110, bbox_inches="tight")
         plt.close(fig)
         written.append(path)
 
@@ -286,17 +314,16 @@ def plots(rows: Sequence[dict], out_dir: Path) -> list[Path]:
             for (m, d), v in sorted(g.items()):
                 ys = [group_stats([r for r in v if lo <= _f(r, "overlap") < hi])["rate"]
                       for lo, hi in OVERLAP_BINS]
-                ax.plot(centres, [100 * y for y in ys], style.get(m, "-"), marker="o", ms=3,
-                        label=f"{m} {d}", lw=2.2 if m == "ours" else 1.2)
+                ax.plot(centres, [100 * y for y in ys], **look(m, d))
             ax.set_title(f"{s}: success by overlap")
             ax.set_xlabel("overlap (shared known / smaller map)")
             ax.set_ylabel("success (%)")
             ax.set_ylim(-3, 103)
             ax.grid(alpha=0.3)
-        axes[0][-1].legend(fontsize=7, loc="upper left", ncol=2)
+        axes[0][-1].legend(fontsize=7, loc="center left", bbox_to_anchor=(1.01, 0.5))
         fig.tight_layout()
         path = out_dir / "success_overlap.png"
-        fig.savefig(path, dpi=110)
+        fig.savefig(path, dpi=110, bbox_inches="tight")
         plt.close(fig)
         written.append(path)
 
@@ -320,7 +347,7 @@ def plots(rows: Sequence[dict], out_dir: Path) -> list[Path]:
         ax.grid(axis="y", alpha=0.3)
         fig.tight_layout()
         path = out_dir / "success_by_sweep.png"
-        fig.savefig(path, dpi=110)
+        fig.savefig(path, dpi=110, bbox_inches="tight")
         plt.close(fig)
         written.append(path)
     return written

@@ -154,16 +154,16 @@ class Sweep:
 
 
 def full_sweeps() -> tuple[Sweep, ...]:
-    """The full protocol (about 20-30 min on 2 cores with every detector)."""
+    """The full protocol (about half an hour on 2 cores with every detector)."""
     return (
-        Sweep("explored-random", "explored", "random", pairs=10, max_side=900,
+        Sweep("explored-random", "explored", "random", pairs=10, max_side=800,
               declare_true_resolution=True, scale_mode="auto", min_overlap=0.2),
-        Sweep("explored-random-free", "explored", "random", pairs=5, max_side=900,
+        Sweep("explored-random-free", "explored", "random", pairs=5, max_side=800,
               scale_mode="free", min_overlap=0.2),
-        Sweep("explored-rotation", "explored", "rotation", REPORT_ROTATIONS, max_side=900),
-        Sweep("explored-scale", "explored", "scale", REPORT_SCALES, max_side=450),
-        Sweep("crop-rotation", "crop", "rotation", REPORT_ROTATIONS, max_side=900),
-        Sweep("crop-scale", "crop", "scale", REPORT_SCALES, max_side=450),
+        Sweep("explored-rotation", "explored", "rotation", REPORT_ROTATIONS, max_side=800),
+        Sweep("explored-scale", "explored", "scale", REPORT_SCALES, max_side=400),
+        Sweep("crop-rotation", "crop", "rotation", REPORT_ROTATIONS, max_side=800),
+        Sweep("crop-scale", "crop", "scale", REPORT_SCALES, max_side=400),
     )
 
 

@@ -18,7 +18,6 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
-
 from fleetmesh.mapmerge.errors import MergeConfigError
 from fleetmesh.mapmerge.grid import GridMap
 

@@ -28,7 +28,6 @@ from typing import Any, Literal
 import cv2
 import numpy as np
 import yaml
-
 from fleetmesh.mapmerge.errors import InvalidMapError, MapFileError
 
 __all__ = [
@@ -324,8 +323,8 @@ def save_map(
         grey = np.clip(np.rint(255.0 - occ * 255.0), 0, 255).astype(np.uint8)
         # grey levels at the exact thresholds would round to the wrong side; nudge them inwards
         mid = cells != 0
-        lo = int(math.floor(255.0 - occupied_thresh * 255.0)) + 1
-        hi = int(math.ceil(255.0 - free_thresh * 255.0)) - 1
+        lo = math.floor(255.0 - occupied_thresh * 255.0) + 1
+        hi = math.ceil(255.0 - free_thresh * 255.0) - 1
         mid &= cells < 100
         grey[mid] = np.clip(grey[mid], lo, hi)
         alpha = np.where(cells < 0, 0, 255).astype(np.uint8)

@@ -29,16 +29,28 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 import numpy as np
-
 from fleetmesh.mapmerge.errors import MergeConfigError
-from fleetmesh.mapmerge.features import DETECTORS, MAX_KEYPOINTS, Features, check_detector, detect_features
+from fleetmesh.mapmerge.features import (
+    DETECTORS,
+    MAX_KEYPOINTS,
+    Features,
+    check_detector,
+    detect_features,
+)
 from fleetmesh.mapmerge.fuse import FUSION_RULES, canvas_bounds, fuse
 from fleetmesh.mapmerge.graph import Edge, GraphSolution, components, solve_poses
 from fleetmesh.mapmerge.grid import GridMap
 from fleetmesh.mapmerge.match import compose, similarity_params, to3
 from fleetmesh.mapmerge.pair import PairEstimate, check_scale_mode, estimate_from_features
 from fleetmesh.mapmerge.refine import ChamferField, chamfer_field, occupied_points
-from fleetmesh.mapmerge.report import LeftOut, MapPlacement, MergedInfo, MergeReport, PairReport, WorldPose
+from fleetmesh.mapmerge.report import (
+    LeftOut,
+    MapPlacement,
+    MergedInfo,
+    MergeReport,
+    PairReport,
+    WorldPose,
+)
 
 __all__ = [
     "DEFAULT_DETECTOR",

@@ -4,8 +4,10 @@ For a pair (a, b) with features detected: ratio-test matching, RANSAC of a
 similarity, a rigid or similarity least-squares fit on the inliers (see the
 scale modes below), chamfer refinement at full resolution and verification by
 cell agreement. Up to :data:`MAX_HYPOTHESES` hypotheses are tried (each on the
-matches the previous ones did not explain); when two *different* alignments
-both verify, the pair is ambiguous (a repetitive warehouse) and is rejected.
+matches the previous ones did not explain); the verified one whose cells agree
+best wins, but when a *different* alignment verifies about as well
+(:data:`AMBIGUITY_MARGIN`), the pair is ambiguous (a repetitive warehouse) and
+is rejected.
 
 Scale modes (``scale=``):
 
@@ -24,7 +26,6 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
-
 from fleetmesh.mapmerge.errors import MergeConfigError
 from fleetmesh.mapmerge.features import Features
 from fleetmesh.mapmerge.grid import GridMap
@@ -59,6 +60,8 @@ RANSAC_THRESHOLD = 3.0
 MAX_HYPOTHESES = 3
 #: Two hypotheses whose mean displacement of b's cells differs by more than this (px of a) are different.
 DIFFERENT_PX = 8.0
+#: A different verified alignment whose wall agreement is within this of the best makes the pair ambiguous.
+AMBIGUITY_MARGIN = 0.1
 #: Inlier correspondences kept per accepted pair for the global refinement.
 MAX_CORRESPONDENCES = 64
 
@@ -231,24 +234,32 @@ def estimate_from_features(
             return fail("RANSAC found no transform")
         reason, m, n_inl, v = first_failure
         return fail(reason, m, n_inl, v)
-    best = candidates[0]
-    for other in candidates[1:]:
-        if _mean_shift(best.transform, other.transform, best.support) > DIFFERENT_PX:
+    # the best verified alignment is the one the cells agree with most; another, different
+    # alignment that verifies about as well means the overlap is ambiguous (repetitive layout)
+    best = max(candidates, key=lambda c: (c.verification.wall_agreement or 0.0, c.inliers))
+    for other in candidates:
+        if other is best:
+            continue
+        close = (other.verification.wall_agreement or 0.0) >= (best.verification.wall_agreement or 0.0) - AMBIGUITY_MARGIN
+        if close and _mean_shift(best.transform, other.transform, best.support) > DIFFERENT_PX:
             return fail(
-                "ambiguous: two different alignments both verify (repetitive structure?)",
+                "ambiguous: two different alignments verify about equally well (repetitive structure?)",
                 best.transform,
                 best.inliers,
                 best.verification,
             )
-    support = best.support
+    # hypotheses that agree with the best are the same alignment, split by RANSAC: pool them
+    same = [c for c in candidates if _mean_shift(best.transform, c.transform, best.support) <= DIFFERENT_PX]
+    n_inliers = sum(c.inliers for c in same)
+    support = np.vstack([c.support for c in same])
     if len(support) > MAX_CORRESPONDENCES:
         support = support[np.linspace(0, len(support) - 1, MAX_CORRESPONDENCES).astype(np.int64)]
     v = best.verification
     return PairEstimate(
         transform=best.transform,
         matches=n_matches,
-        inliers=best.inliers,
-        confidence=confidence(best.inliers, n_matches),
+        inliers=n_inliers,
+        confidence=confidence(n_inliers, n_matches),
         acceptance=v.acceptance,
         accepted=True,
         reason="verified" + best.note,

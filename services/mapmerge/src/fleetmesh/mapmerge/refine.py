@@ -14,7 +14,6 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
-
 from fleetmesh.mapmerge.grid import GridMap
 from fleetmesh.mapmerge.match import apply
 
@@ -131,5 +130,5 @@ def refine_transform(
     d = _sample(field.dist, p[inside]) if inside.any() else np.zeros(0)
     close = d[d < end_tolerance]
     if len(close) < 30:
-        return np.asarray(transform, np.float64).copy(), float("nan"), int(len(close))
-    return refined, float(np.sqrt(np.mean(close**2))), int(len(close))
+        return np.asarray(transform, np.float64).copy(), float("nan"), len(close)
+    return refined, float(np.sqrt(np.mean(close**2))), len(close)

@@ -23,7 +23,6 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
-
 from fleetmesh.mapmerge.grid import FREE_MAX, OCCUPIED_MIN, GridMap
 from fleetmesh.mapmerge.match import compose, invert
 
@@ -45,7 +44,7 @@ MIN_OCCUPIED_OVERLAP = 40
 #: Minimum acceptance index agree / (agree + disagree).
 MIN_ACCEPTANCE = 0.95
 #: Minimum agreement over occupied cells only.
-MIN_WALL_AGREEMENT = 0.7
+MIN_WALL_AGREEMENT = 0.8
 #: Walls this many px apart (finer frame) still agree.
 TOLERANCE = 2
 

@@ -1,0 +1,208 @@
+"""The map-merging bus service.
+
+Keys (``<base>`` is ``fleetmesh/service/<name>``, name defaulting to ``mapmerge``):
+
+* ``<base>/merge`` - queryable. The get's payload is JSON, one of
+  ``{"maps": [OccupancyGrid, ...]}`` (maps given inline),
+  ``{"keys": ["fleetmesh/robot/<fleet>/<robot>/map", ...]}`` (key expressions of
+  robot maps, fetched with a get, falling back to the maps this service has
+  seen) or empty (every robot map this service has seen). Optional fields
+  ``detector``, ``scale`` and ``rule`` override the service's config. The one
+  reply is JSON ``{"map": OccupancyGrid | null, "report": MergeReport}``, or
+  an error reply ``{"error": ...}``.
+* ``<base>/map`` - the global merged OccupancyGrid (continuous mode).
+* ``<base>/report`` - its MergeReport as JSON (continuous mode).
+
+In continuous mode the service subscribes to ``maps_keyexpr`` (every robot
+map by default), and when a map changes, merges again after ``debounce``
+seconds of quiet and publishes the result. Merging runs in a worker thread.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import hashlib
+import json
+from typing import Any, ClassVar, Literal
+
+from fleetmesh.gateway import keys
+from fleetmesh.gateway.bus import Message
+from fleetmesh.gateway.config import ServiceConfig
+from fleetmesh.gateway.service import Service, ServiceContext
+from fleetmesh.mapmerge.errors import MapMergeError
+from fleetmesh.mapmerge.grid import GridMap, from_occupancy_grid, to_occupancy_grid
+from fleetmesh.mapmerge.merge import DEFAULT_DETECTOR, MergeResult, merge
+from pydantic import Field
+
+__all__ = ["MapMergeConfig", "MapMergeService", "merge_reply"]
+
+GLOBAL_MAP_ID = "global"
+
+
+class MapMergeConfig(ServiceConfig):
+    """Config block of the ``mapmerge`` service."""
+
+    detector: Literal["akaze", "brisk", "kaze", "orb", "sift"] = Field(DEFAULT_DETECTOR, description="Feature detector.")  # type: ignore[assignment]
+    scale: Literal["auto", "fixed", "free"] = Field("auto", description="Scale mode (see fleetmesh.mapmerge.pair).")
+    rule: Literal["max", "vote"] = Field("max", description="Fusion rule (see fleetmesh.mapmerge.fuse).")
+    continuous: bool = Field(True, description="Merge robot maps as they change and publish the global map.")
+    maps_keyexpr: str = Field(keys.ALL_MAPS, description="Robot maps to follow in continuous mode.")
+    debounce: float = Field(2.0, ge=0, description="Seconds of quiet after a map change before merging again.")
+    query_timeout: float = Field(5.0, gt=0, description="Seconds to wait when fetching maps named in a query.")
+
+
+def _robot_name(key: str) -> str:
+    parsed = keys.parse_robot_key(key)
+    return f"{parsed.fleet}/{parsed.robot_id}" if parsed else key
+
+
+def merge_reply(result: MergeResult) -> dict[str, Any]:
+    """The JSON document a merge query is answered with."""
+    grid = None
+    if result.merged is not None:
+        grid = to_occupancy_grid(result.merged, map_id=GLOBAL_MAP_ID).model_dump(mode="json")
+    return {"map": grid, "report": result.report.model_dump(mode="json")}
+
+
+class MapMergeService(Service):
+    """Merges robot maps on request and, in continuous mode, as they change."""
+
+    type_name: ClassVar[str] = "mapmerge"
+    Config: ClassVar[type[ServiceConfig]] = MapMergeConfig
+
+    def __init__(self, config: ServiceConfig) -> None:
+        super().__init__(config)
+        cfg = config if isinstance(config, MapMergeConfig) else MapMergeConfig.model_validate(config.model_dump())
+        self.cfg = cfg
+        self.maps: dict[str, GridMap] = {}
+        self._digests: dict[str, str] = {}
+        self._changed = asyncio.Event()
+        self._lock = asyncio.Lock()
+        self.merges = 0
+        self.last: MergeResult | None = None
+
+    # ------------------------------------------------------------------ keys
+
+    @property
+    def base(self) -> str:
+        """``fleetmesh/service/<name>``."""
+        return keys.service(self.name)
+
+    # ------------------------------------------------------------------ merging
+
+    async def _merge(self, grids: list[GridMap], options: dict[str, Any] | None = None) -> MergeResult:
+        opts = {"detector": self.cfg.detector, "scale": self.cfg.scale, "rule": self.cfg.rule, **(options or {})}
+        async with self._lock:
+            return await asyncio.to_thread(merge, grids, **opts)
+
+    def _on_map(self, msg: Message) -> None:
+        if msg.deleted:
+            if self.maps.pop(msg.key, None) is not None:
+                self._digests.pop(msg.key, None)
+                self._changed.set()
+            return
+        digest = hashlib.sha1(msg.payload).hexdigest()
+        if self._digests.get(msg.key) == digest:
+            return
+        try:
+            grid = from_occupancy_grid(msg.model(_occupancy_grid_cls()))
+        except Exception as exc:
+            self._log.warning("ignoring the map at %s: %s", msg.key, exc)
+            return
+        grid.name = _robot_name(msg.key)
+        self._digests[msg.key] = digest
+        self.maps[msg.key] = grid
+        self._changed.set()
+
+    async def _fetch(self, keyexprs: list[str]) -> list[GridMap]:
+        found: dict[str, GridMap] = {}
+        for expr in keyexprs:
+            try:
+                replies = await self._bus.get(expr, timeout=self.cfg.query_timeout)
+            except Exception:
+                replies = []
+            for msg in replies:
+                grid = from_occupancy_grid(msg.model(_occupancy_grid_cls()))
+                grid.name = _robot_name(msg.key)
+                found[msg.key] = grid
+            if not replies:
+                import zenoh
+
+                pattern = zenoh.KeyExpr(expr)
+                for key, grid in self.maps.items():
+                    if pattern.intersects(zenoh.KeyExpr(key)):
+                        found.setdefault(key, grid)
+        return [found[k] for k in sorted(found)]
+
+    async def _answer(self, query: Any) -> None:
+        payload = query.payload.to_bytes() if query.payload is not None else b""
+        try:
+            request = json.loads(payload) if payload.strip() else {}
+            if not isinstance(request, dict):
+                raise ValueError("the request must be a JSON object")
+            options = {k: request[k] for k in ("detector", "scale", "rule") if k in request}
+            if "maps" in request:
+                cls = _occupancy_grid_cls()
+                grids = [from_occupancy_grid(cls.model_validate(m)) for m in request["maps"]]
+            elif "keys" in request:
+                grids = await self._fetch([str(k) for k in request["keys"]])
+            else:
+                grids = [self.maps[k] for k in sorted(self.maps)]
+            if not grids:
+                raise ValueError("no maps to merge")
+            result = await self._merge(grids, options)
+        except (MapMergeError, ValueError, TypeError) as exc:
+            query.reply_err(json.dumps({"error": str(exc)}))
+            return
+        query.reply(str(query.key_expr), json.dumps(merge_reply(result)).encode())
+
+    async def _continuous(self) -> None:
+        while True:
+            await self._changed.wait()
+            # debounce: wait for a quiet period
+            while True:
+                self._changed.clear()
+                try:
+                    await asyncio.wait_for(self._changed.wait(), timeout=self.cfg.debounce)
+                except TimeoutError:
+                    break
+            self._changed.clear()
+            grids = [self.maps[k] for k in sorted(self.maps)]
+            if not grids:
+                continue
+            try:
+                result = await self._merge(grids)
+            except MapMergeError as exc:
+                self._log.error("merge failed: %s", exc)
+                continue
+            self.merges += 1
+            self.last = result
+            if result.merged is not None:
+                self._bus.publish(f"{self.base}/map", to_occupancy_grid(result.merged, map_id=GLOBAL_MAP_ID))
+            self._bus.put(f"{self.base}/report", json.dumps(result.report.model_dump(mode="json")))
+            if result.report.left_out:
+                self._log.info("merged %d maps, left out %d", len(grids) - len(result.left_out), len(result.left_out))
+
+    # ------------------------------------------------------------------ lifecycle
+
+    async def run(self, context: ServiceContext) -> None:
+        """Declare the queryable, follow robot maps (continuous mode) and serve until cancelled."""
+        self._bus = context.bus
+        self._log = context.log
+        context.bus.queryable(f"{self.base}/merge", self._answer)
+        if not self.cfg.continuous:
+            await asyncio.Event().wait()
+            return
+        context.bus.subscribe(self.cfg.maps_keyexpr, self._on_map)
+        try:
+            for msg in await context.bus.get(self.cfg.maps_keyexpr, timeout=1.0):
+                self._on_map(msg)
+        except Exception:  # nothing cached yet
+            pass
+        await self._continuous()
+
+
+def _occupancy_grid_cls() -> Any:
+    from fleetmesh.schemas import OccupancyGrid
+
+    return OccupancyGrid
