@@ -26,7 +26,7 @@ from __future__ import annotations
 
 import asyncio
 import logging
-from collections.abc import Awaitable, Callable, Mapping
+from collections.abc import Callable, Mapping
 from datetime import UTC, datetime
 from typing import TYPE_CHECKING, Any, ClassVar
 
@@ -54,6 +54,8 @@ from fleetmesh.schemas import (
 
 if TYPE_CHECKING:
     from fleetmesh.gateway.lvc import LastValueCache
+
+_validate_robot_state = RobotState.__pydantic_validator__.validate_python
 
 __all__ = ["Connector", "ConnectorContext", "RobotHandle", "command_context", "reply"]
 
@@ -111,6 +113,9 @@ class RobotHandle:
         self._offline_published = False
         self._queryable: Any = None
         self.vars: dict[str, Any] = {"robot_id": robot_id, "fleet": fleet}
+        cfg = context.config
+        self._state_ids = {"robot_id": self.robot_id, "fleet": self.fleet}
+        self._state_defaults = {k: v for k, v in (("vendor", cfg.vendor), ("model", cfg.model)) if v}
 
     # ------------------------------------------------------------------ presence
 
@@ -211,16 +216,8 @@ class RobotHandle:
         return True
 
     def _validate_state(self, fields: dict[str, Any]) -> RobotState:
-        cfg = self.context.config
-        payload = dict(fields)
-        payload["robot_id"] = self.robot_id
-        payload["fleet"] = self.fleet
-        if cfg.vendor and "vendor" not in payload:
-            payload["vendor"] = cfg.vendor
-        if cfg.model and "model" not in payload:
-            payload["model"] = cfg.model
         try:
-            return RobotState.model_validate(payload)
+            return _validate_robot_state({**self._state_defaults, **fields, **self._state_ids})
         except ValidationError as exc:
             err = exc.errors()[0]
             raise MappingError(f"{'.'.join(map(str, err['loc']))}: {err['msg']}") from None
