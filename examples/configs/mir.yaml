@@ -22,6 +22,9 @@ connectors:
     # robots:
     #   - {id: mir-1, base_url: "http://10.0.0.21"}
     #   - {id: mir-2, base_url: "http://10.0.0.22"}
+    # or one port per robot (rest_robot.py --base-port 9001 --robots 2):
+    # base_url: "http://127.0.0.1:${port}"
+    # robots: [{id: mir-1, vars: {port: 9001}}, {id: mir-2, vars: {port: 9002}}]
     auth: {type: basic, username: admin, password: "${MIR_PASSWORD}"}
     headers: {Accept-Language: en_US}
     timeouts: {connect: 1.0, read: 2.0}

@@ -51,11 +51,11 @@ import signal
 import sys
 import time
 import uuid
-from urllib.parse import urlsplit
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
+from urllib.parse import urlsplit
 
 API = "/api/v2.0.0"
 STATE_TEXT = {1: "Starting", 2: "ShuttingDown", 3: "Ready", 4: "Pause", 5: "Executing", 6: "Aborted",
@@ -198,7 +198,8 @@ class SimRobot:
         if name is None:
             raise HttpError(400, f"Argument error: no mission with guid {key!r}")
         if name == MOVE:
-            params = {p.get("id"): p.get("value") for p in body.get("parameters") or [] if isinstance(p, dict)}
+            params: dict[Any, Any] = {p.get("id"): p.get("value") for p in body.get("parameters") or []
+                                      if isinstance(p, dict)}
             try:
                 goal = (float(params["x"]), float(params["y"]), float(params.get("orientation", 0.0)))
             except (KeyError, TypeError, ValueError):
@@ -496,9 +497,13 @@ async def serve(args: argparse.Namespace, ready: Callable[[list[int]], None] | N
     sim = Simulator(args.robots, args.speed, args.drain, auth, args.fail, args.base_port is not None, args.slow)
     loop = asyncio.get_running_loop()
     servers = []
+
+    def protocol_for(n: int | None) -> Callable[[], HttpProtocol]:
+        return lambda: HttpProtocol(sim, n)
+
     if args.base_port is not None:
         for n in sim.robots:
-            servers.append(await loop.create_server(lambda n=n: HttpProtocol(sim, n), args.host, args.base_port + n - 1))
+            servers.append(await loop.create_server(protocol_for(n), args.host, args.base_port + n - 1))
     else:
         servers.append(await loop.create_server(lambda: HttpProtocol(sim, None), args.host, args.port))
     ports = [s.sockets[0].getsockname()[1] for s in servers]

@@ -6,7 +6,17 @@ import math
 
 from fleetmesh.gateway.client import FleetClient
 from fleetmesh.gateway.testing import consumer_bus, running_gateway, wait_until
-from fleetmesh.schemas import Cancel, CommandStatus, MoveTo, MoveToGoal, OperationalState, Pause, Pose, Resume, Teleop
+from fleetmesh.schemas import (
+    Cancel,
+    CommandStatus,
+    MoveTo,
+    MoveToGoal,
+    OperationalState,
+    Pause,
+    Pose,
+    Resume,
+    Teleop,
+)
 
 
 async def _state(client: FleetClient, robot: str):

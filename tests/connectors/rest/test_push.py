@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import asyncio
 import copy
 import math
 
@@ -15,13 +16,22 @@ from fleetmesh.schemas import OperationalState
 TOKEN = "push-token-for-tests"
 
 
-def push_yaml(example, port: int, **push_overrides) -> str:
+def push_yaml(example, port: int, block_overrides: dict | None = None, **push_overrides) -> str:
     base = example["connectors"][0]
     push = {"host": "127.0.0.1", "port": port, "path": "/push", "state": copy.deepcopy(base["endpoints"][0]["state"]),
             "auth": {"type": "bearer", "token": "${PUSH_TOKEN}"}, "stale_after": 0.3, **push_overrides}
     block = {"type": "rest", "name": "mir-push", "fleet": "mir", "vendor": "MiR", "offline_after": 2,
-             "robots": ["mir-1", "mir-2"], "push": push}
+             "robots": ["mir-1", "mir-2"], "push": push, **(block_overrides or {})}
     return yaml.safe_dump({"gateway": {"id": "push-gw", "log_interval": 0.5}, "connectors": [block]})
+
+
+async def _call(fn, *args, **kwargs):
+    """A blocking requests call off the event loop (the loop serves the push endpoint)."""
+    return await asyncio.to_thread(fn, *args, timeout=5, **kwargs)
+
+
+async def _listening(gw) -> None:
+    await wait_until(lambda: gw.connectors[0].push_port, timeout=10, message="push endpoint listening")
 
 
 async def _opstate(client, robot):
@@ -34,6 +44,7 @@ async def test_pushed_states_from_the_simulator(example, sim_factory, monkeypatc
     port = free_port()
     async with running_gateway(push_yaml(example, port)) as gw, consumer_bus(gw) as bus:
         client = FleetClient(bus)
+        await _listening(gw)
         pusher = sim_factory(robots=2, extra=("--push", f"http://127.0.0.1:{port}/push/mir-{{n}}",
                                               "--push-period", "0.1", "--push-token", TOKEN))
         pusher.admin(2, position={"x": 1.0, "y": 2.0, "orientation": -90}, state_id=10)
@@ -64,26 +75,27 @@ async def test_bad_pushes_get_clear_answers(example, monkeypatch):
     auth = {"Authorization": f"Bearer {TOKEN}"}
     good = {"position": {"x": 1, "y": 2, "orientation": 0}, "battery_percentage": 50, "state_id": 3, "errors": []}
     async with running_gateway(push_yaml(example, port)) as gw, consumer_bus(gw):
+        await _listening(gw)
         with requests.Session() as s:
-            r = s.post(f"{url}/mir-1", json=good)
+            r = await _call(s.post, f"{url}/mir-1", json=good)
             assert r.status_code == 401
-            r = s.post(f"{url}/mir-1", json=good, headers={"Authorization": "Bearer nope"})
+            r = await _call(s.post, f"{url}/mir-1", json=good, headers={"Authorization": "Bearer nope"})
             assert r.status_code == 401
-            r = s.post(f"{url}/mir-1", data=b"<xml/>", headers=auth)
+            r = await _call(s.post, f"{url}/mir-1", data=b"<xml/>", headers=auth)
             assert r.status_code == 400 and "not JSON" in r.json()["error"]
-            r = s.post(f"{url}/mir-9", json=good, headers=auth)
+            r = await _call(s.post, f"{url}/mir-9", json=good, headers=auth)
             assert r.status_code == 404 and "unknown robot 'mir-9'" in r.json()["error"]
-            r = s.get(f"{url}/mir-1", headers=auth)
+            r = await _call(s.get, f"{url}/mir-1", headers=auth)
             assert r.status_code == 405
-            r = s.post(f"{url}/mir-1", json={"battery_percentage": 50}, headers=auth)
-            assert r.status_code == 422 and "missing 'position.x'" in r.json()["error"]
-            r = s.post(f"{url}/mir-1", data=b"x" * (2 << 20), headers=auth)
+            r = await _call(s.post, f"{url}/mir-1", json={"battery_percentage": 50}, headers=auth)
+            assert r.status_code == 422 and "missing 'position." in r.json()["error"]
+            r = await _call(s.post, f"{url}/mir-1", data=b"x" * (2 << 20), headers=auth)
             assert r.status_code == 413
         with requests.Session() as s:
-            r = s.post(f"{url}/mir-1", json=good, headers=auth)
+            r = await _call(s.post, f"{url}/mir-1", json=good, headers=auth)
             assert r.status_code == 204
             # chunked upload on the same keep-alive connection
-            r = s.post(f"{url}/mir-2", data=iter([b'{"position": {"x": 3, "y": 4, "orientation": 0},',
+            r = await _call(s.post, f"{url}/mir-2", data=iter([b'{"position": {"x": 3, "y": 4, "orientation": 0},',
                                                   b' "battery_percentage": 20, "state_id": 5}']), headers=auth)
             assert r.status_code == 204
         robot = gw.stats.robots["mir/mir-1"]
@@ -96,16 +108,18 @@ async def test_bad_pushes_get_clear_answers(example, monkeypatch):
 async def test_robot_id_in_the_body_and_batches(example, monkeypatch):
     monkeypatch.setenv("PUSH_TOKEN", TOKEN)
     port = free_port()
-    text = push_yaml(example, port, robot_id={"path": "robot_name"}, accept_unknown=True)
+    commands = {"base_url": "http://127.0.0.1:9/robots/${n}", "commands": example["connectors"][0]["commands"]}
+    text = push_yaml(example, port, commands, robot_id={"path": "robot_name"}, accept_unknown=True)
     doc = {"position": {"x": 1, "y": 2, "orientation": 0}, "battery_percentage": 50, "state_id": 4}
     async with running_gateway(text) as gw, consumer_bus(gw) as bus:
         client = FleetClient(bus)
+        await _listening(gw)
         headers = {"Authorization": f"Bearer {TOKEN}"}
         batch = [{**doc, "robot_name": f"amr-{i}"} for i in range(3)]
-        r = requests.post(f"http://127.0.0.1:{port}/push", json=batch, headers=headers, timeout=5)
+        r = await _call(requests.post, f"http://127.0.0.1:{port}/push", json=batch, headers=headers)
         assert r.status_code == 204, r.text
-        r = requests.post(f"http://127.0.0.1:{port}/push", json={**doc, "robot_name": "bad id!"}, headers=headers,
-                          timeout=5)
+        r = await _call(requests.post, f"http://127.0.0.1:{port}/push", json={**doc, "robot_name": "bad id!"},
+                          headers=headers)
         assert r.status_code == 400 and "not a valid key segment" in r.json()["error"]
 
         async def three():

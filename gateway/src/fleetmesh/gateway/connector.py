@@ -111,7 +111,6 @@ class RobotHandle:
         self._parts: dict[int, dict[str, Any]] = {}
         self._token: Any = None
         self._offline_published = False
-        self._queryable: Any = None
         self.vars: dict[str, Any] = {"robot_id": robot_id, "fleet": fleet}
         cfg = context.config
         self._state_ids = {"robot_id": self.robot_id, "fleet": self.fleet}
@@ -241,23 +240,18 @@ class RobotHandle:
 
     # ------------------------------------------------------------------ commands
 
-    def _serve_commands(self) -> None:
-        self._queryable = self.context.bus.queryable(keys.cmd(self.fleet, self.robot_id), self._on_command)
-
-    async def _on_command(self, query: zenoh.Query) -> None:
+    async def answer_command(self, query: zenoh.Query) -> None:
+        """Answer one get on this robot's ``cmd`` key with its CommandReply."""
         result = await self.context.dispatch(self, query.payload.to_bytes() if query.payload else b"",
                                              query.attachment.to_string() if query.attachment else None)
         query.reply(str(query.key_expr), result.model_dump_json(exclude_none=True),
                     encoding=encoding_for(CommandReply))
 
     def close(self) -> None:
-        """Withdraw the robot's token and queryable."""
+        """Withdraw the robot's token."""
         if self._token is not None:
             self.context.bus.undeclare(self._token)
             self._token = None
-        if self._queryable is not None:
-            self.context.bus.undeclare(self._queryable)
-            self._queryable = None
         self.online = False
 
 
@@ -287,16 +281,25 @@ class ConnectorContext:
         self.ratelog = RateLimitedLog(self.log, gateway.log_interval)
         self.robots: dict[tuple[str, str], RobotHandle] = {}
         self.on_publish: list[Callable[[str, BaseModel, bytes], None]] = []
+        # one command queryable per fleet, not per robot: each callback queryable costs Zenoh a thread
+        self._cmd_queryables: dict[str, Any] = {}
 
     def robot(self, robot_id: str, fleet: str | None = None) -> RobotHandle:
-        """The handle of a robot (created, with its command queryable, on first use)."""
+        """The handle of a robot (created on first use; its commands are answered from then on)."""
         fleet = fleet or self.config.fleet
         handle = self.robots.get((fleet, robot_id))
         if handle is None:
             handle = RobotHandle(self, fleet, robot_id)
             self.robots[(fleet, robot_id)] = handle
-            handle._serve_commands()
+            if fleet not in self._cmd_queryables:
+                self._cmd_queryables[fleet] = self.bus.queryable(keys.fleet_cmds(fleet), self._answer_command)
         return handle
+
+    async def _answer_command(self, query: zenoh.Query) -> None:
+        parsed = keys.parse_robot_key(str(query.key_expr))
+        handle = self.robots.get((parsed.fleet, parsed.robot_id)) if parsed else None
+        if handle is not None:  # robots of other connectors or gateways are theirs to answer
+            await handle.answer_command(query)
 
     def publish(self, key: str, model: BaseModel) -> None:
         """Publish on the bus and remember it in the last-value cache."""
@@ -312,9 +315,12 @@ class ConnectorContext:
             handle.set_offline(reason)
 
     def close(self) -> None:
-        """Withdraw every robot's token and queryable."""
+        """Withdraw every robot's token and the command queryables."""
         for handle in self.robots.values():
             handle.close()
+        for queryable in self._cmd_queryables.values():
+            self.bus.undeclare(queryable)
+        self._cmd_queryables.clear()
 
     async def dispatch(self, robot: RobotHandle, payload: bytes, issuer: str | None) -> CommandReply:
         """Everything between a command's bytes and its reply, but the vendor part."""
@@ -346,7 +352,9 @@ class ConnectorContext:
             if timeout <= 0:
                 return reply(command, CommandStatus.TIMEOUT, "deadline already passed")
         try:
-            return await asyncio.wait_for(self.connector.handle_command(robot, command), timeout)
+            # asyncio.timeout, not wait_for: on 3.11 wait_for can swallow a cancellation (CPython gh-86296)
+            async with asyncio.timeout(timeout):
+                return await self.connector.handle_command(robot, command)
         except TimeoutError:
             return reply(command, CommandStatus.TIMEOUT, f"no outcome within {timeout:.1f} s")
         except Exception as exc:

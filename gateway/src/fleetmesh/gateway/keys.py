@@ -79,6 +79,11 @@ def cmd(fleet: str, robot_id: str) -> str:
     return f"{robot(fleet, robot_id)}/cmd"
 
 
+def fleet_cmds(fleet: str) -> str:
+    """Every command key of one fleet (a connector answers its robots' commands there)."""
+    return f"{ROBOT}/{check_segment(fleet, 'fleet')}/*/cmd"
+
+
 def service(name: str, *rest: str) -> str:
     """A key under a bus service."""
     return "/".join((SERVICE, check_segment(name, "service name"), *rest))

@@ -17,7 +17,14 @@ import requests
 from requests.adapters import HTTPAdapter
 from requests.auth import AuthBase, HTTPBasicAuth
 
-from fleetmesh.connectors.rest.config import Auth, BasicAuth, BearerAuth, HeaderAuth, Timeouts, TlsConfig
+from fleetmesh.connectors.rest.config import (
+    Auth,
+    BasicAuth,
+    BearerAuth,
+    HeaderAuth,
+    Timeouts,
+    TlsConfig,
+)
 from fleetmesh.connectors.rest.errors import (
     AuthenticationError,
     BadResponse,

@@ -9,7 +9,7 @@ from fleetmesh.connectors.rest.client import HttpReply, describe_body
 from fleetmesh.connectors.rest.config import CommandConfig
 from fleetmesh.connectors.rest.errors import RequestError, RequestTimeout, RobotUnreachable
 from fleetmesh.connectors.rest.link import RobotLink
-from fleetmesh.gateway.connector import command_context, reply
+from fleetmesh.gateway.connector import RobotHandle, command_context, reply
 from fleetmesh.gateway.mapping import MappingError, compile_mapping
 from fleetmesh.schemas import Command, CommandReply, CommandStatus
 from fleetmesh.schemas.models import action_name
@@ -25,16 +25,17 @@ class CommandRunner:
         self._messages = {name: compile_mapping({"message": c.message}) for name, c in commands.items()
                           if c.message is not None}
 
-    async def run(self, link: RobotLink, command: Command) -> CommandReply:
-        """One command; every outcome is an explicit reply."""
+    async def run(self, robot: RobotHandle, link: RobotLink | None, command: Command) -> CommandReply:
+        """One command to ``robot`` (``link`` is None for a robot known from pushes only); every outcome
+        is an explicit reply."""
         name = action_name(command.action)
         spec = self.commands.get(name)
         if spec is None:
             known = ", ".join(sorted(self.commands)) or "none"
             return reply(command, CommandStatus.REJECTED, f"action {name!r} is not supported here (configured: {known})")
-        if link.client is None:
+        if link is None or link.client is None:
             return reply(command, CommandStatus.REJECTED,
-                         f"{link.handle.fleet}/{link.handle.robot_id} has no base_url to send commands to")
+                         f"{robot.fleet}/{robot.robot_id} has no base_url to send commands to")
         ctx = {**link.vars, **command_context(command)}
         try:
             path = str(spec.path.render(ctx))

@@ -27,7 +27,15 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, PrivateAttr, SecretStr, field_validator, model_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    PrivateAttr,
+    SecretStr,
+    field_validator,
+    model_validator,
+)
 
 from fleetmesh.gateway import keys
 from fleetmesh.gateway.config import ConnectorConfig
@@ -52,8 +60,7 @@ __all__ = [
 
 
 class _Strict(BaseModel):
-    # arbitrary_types_allowed: TemplateField wraps a plain class that pydantic cannot otherwise build a schema for
-    model_config = ConfigDict(extra="forbid", populate_by_name=True, arbitrary_types_allowed=True)
+    model_config = ConfigDict(extra="forbid", populate_by_name=True)
 
 
 # --------------------------------------------------------------------------- auth
@@ -139,9 +146,7 @@ class EndpointConfig(_Strict):
     period: float = Field(1.0, gt=0, le=86400, description="Seconds between polls.")
     state: MappingSpec | None = Field(None, description="Mapping into RobotState (merged with the other endpoints').")
     telemetry: TelemetrySpec = Field(default_factory=dict, description="Telemetry streams: name -> reading -> spec.")
-    replace: bool | None = Field(
-        None, description="Replace the state's fields instead of merging them over the other sources' "
-                          "(default: replace when this is the only source of state).")
+    replace: bool = Field(False, description="Drop the fields the other sources mapped when this one is read.")
 
     @model_validator(mode="after")
     def _maps_something(self) -> EndpointConfig:

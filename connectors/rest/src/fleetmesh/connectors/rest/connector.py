@@ -33,8 +33,7 @@ class RestConnector(Connector):
     def __init__(self, config: RestConfig):
         super().__init__(config)
         self.config: RestConfig = config
-        sources = sum(e.state is not None for e in config.endpoints) + bool(config.push and config.push.state)
-        self.endpoints = [CompiledEndpoint(e, only_state_source=sources == 1) for e in config.endpoints]
+        self.endpoints = [CompiledEndpoint(e) for e in config.endpoints]
         self.runner = CommandRunner(config.commands)
         self.links: dict[str, RobotLink] = {}
         self.stats = PollStats()
@@ -44,7 +43,7 @@ class RestConnector(Connector):
     @property
     def push_port(self) -> int | None:
         """The port the push endpoint listens on, once it does."""
-        return self.push_server.port if self.push_server is not None and self.push_server._server else None
+        return self.push_server.port if self.push_server is not None and self.push_server.listening else None
 
     async def run(self, context: ConnectorContext) -> None:
         cfg = self.config
@@ -63,10 +62,8 @@ class RestConnector(Connector):
                         poller = EndpointPoller(link, ep, j)
                         tg.create_task(poller.run(offset=ep.config.period * i / len(links)),
                                        name=f"rest {link.handle.robot_id} {ep.config.label}")
-                if cfg.push is not None and not self.endpoints:
+                if cfg.push is not None and (not self.endpoints or not links):
                     tg.create_task(self._watch_pushes(cfg.push.stale_after), name="rest push watchdog")
-                if not tg._tasks:  # push only, nothing to watch: serve until cancelled
-                    await asyncio.Event().wait()
         finally:
             await self._shutdown()
 
@@ -93,8 +90,7 @@ class RestConnector(Connector):
                 link = self._link(context, target)
             link.last_push = time.monotonic()
 
-        replace = not any(e.state is not None for e in self.endpoints)
-        receiver = PushReceiver(push, context, set(self.links), pushed, replace=replace)
+        receiver = PushReceiver(push, context, set(self.links), pushed)
         self.push_server = PushServer(push.host, push.port, receiver.handle, push.max_body)
         port = await self.push_server.start()
         context.log.info("push endpoint on http://%s:%d%s", push.host, port, receiver.prefix or "/")
@@ -110,11 +106,7 @@ class RestConnector(Connector):
                     link.handle.failure(silent, "stale")
 
     async def handle_command(self, robot: RobotHandle, command: Command) -> CommandReply:
-        link = self.links.get(robot.robot_id)
-        if link is None:
-            link = RobotLink(robot, RobotTarget(robot.robot_id, 0, None), None, self.pool,  # type: ignore[arg-type]
-                             self.config.backoff, self.config.offline_after, self.config.timeouts.overall, self.stats)
-        return await self.runner.run(link, command)
+        return await self.runner.run(robot, self.links.get(robot.robot_id), command)
 
     async def _shutdown(self) -> None:
         if self.push_server is not None:

@@ -34,8 +34,11 @@ class HttpPool:
     async def run(self, fn: Callable[..., T], *args: Any, timeout: float) -> T:
         """``fn(*args)`` on the pool; :class:`RequestTimeout` past ``timeout`` (the thread finishes on its own)."""
         future = asyncio.get_running_loop().run_in_executor(self._executor, fn, *args)
+        # asyncio.timeout, not wait_for: on 3.11 wait_for can swallow a cancellation that lands as the
+        # call completes (CPython gh-86296), and a poller that survives cancellation hangs the gateway's stop
         try:
-            return await asyncio.wait_for(future, timeout)
+            async with asyncio.timeout(timeout):
+                return await future
         except TimeoutError:
             raise RequestTimeout(f"no complete answer within {timeout:.1f} s") from None
 

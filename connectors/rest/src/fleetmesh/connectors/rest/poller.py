@@ -17,9 +17,8 @@ __all__ = ["CompiledEndpoint", "EndpointPoller"]
 class CompiledEndpoint:
     """An endpoint's config with its normalizers compiled once, shared by every robot."""
 
-    def __init__(self, config: EndpointConfig, only_state_source: bool = False):
+    def __init__(self, config: EndpointConfig):
         self.config = config
-        self.replace = config.replace if config.replace is not None else only_state_source
         self.state = StateNormalizer(config.state) if config.state is not None else None
         self.telemetry = TelemetryNormalizer(config.telemetry) if config.telemetry else None
 
@@ -57,7 +56,7 @@ class EndpointPoller:
             return False
         link.reachable()
         ep = self.endpoint
-        ok = link.handle.ingest(doc, state=ep.state, telemetry=ep.telemetry, replace=ep.replace)
+        ok = link.handle.ingest(doc, state=ep.state, telemetry=ep.telemetry, replace=ep.config.replace)
         if ok:
             stats.ok += 1
         else:

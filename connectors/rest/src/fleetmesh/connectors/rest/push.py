@@ -50,9 +50,8 @@ class PushReceiver:
     """Turns pushed requests into robot states: the part of push mode that knows the bus."""
 
     def __init__(self, config: PushConfig, context: ConnectorContext, known: set[str],
-                 on_push: Callable[[RobotHandle], None] | None = None, replace: bool = False):
+                 on_push: Callable[[RobotHandle], None] | None = None):
         self.config = config
-        self.replace = replace
         self.context = context
         self.known = known
         self.on_push = on_push
@@ -101,7 +100,7 @@ class PushReceiver:
             handle = self.context.robot(rid)
             if self.on_push is not None:
                 self.on_push(handle)
-            if not handle.ingest(item, state=self.state, telemetry=self.telemetry, replace=self.replace):
+            if not handle.ingest(item, state=self.state, telemetry=self.telemetry):
                 problems.append(f"{rid}: {handle.counters.last_error}")
         if problems:
             return 422, {"error": "; ".join(problems)[:1000]}
@@ -137,6 +136,11 @@ class PushServer:
         self._server: asyncio.Server | None = None
         self._writers: set[asyncio.StreamWriter] = set()
 
+    @property
+    def listening(self) -> bool:
+        """Whether the server accepts connections."""
+        return self._server is not None
+
     async def start(self) -> int:
         """Listen; returns the port (useful with port 0)."""
         self._server = await asyncio.start_server(self._serve, self.host, self.port)
@@ -150,7 +154,8 @@ class PushServer:
             for w in list(self._writers):
                 w.close()
             with contextlib.suppress(Exception):
-                await asyncio.wait_for(self._server.wait_closed(), 2.0)
+                async with asyncio.timeout(2.0):
+                    await self._server.wait_closed()
             self._server = None
 
     async def _serve(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
@@ -158,7 +163,8 @@ class PushServer:
         try:
             while True:
                 try:
-                    req = await asyncio.wait_for(read_request(reader, writer, self.max_body), IDLE_TIMEOUT)
+                    async with asyncio.timeout(IDLE_TIMEOUT):
+                        req = await read_request(reader, writer, self.max_body)
                 except PushError as exc:
                     writer.write(render_response(exc.status, {"error": exc.message}, close=True))
                     await writer.drain()

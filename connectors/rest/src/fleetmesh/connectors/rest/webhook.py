@@ -1,1 +1,174 @@
-"""rest egress for platforms (being written)."""
+"""The ``webhook`` egress: a platform's robots POSTed to its HTTP endpoint, its commands taken on ours.
+
+Out: every ``buffer.batch`` buffered messages (or fewer, as they come) are one
+``POST <url>`` with the JSON body::
+
+    {"platform": "wms", "gateway": "site-a",
+     "messages": [{"key": "fleetmesh/robot/mir/mir-1/state", "data": {...RobotState...}}, ...]}
+
+A 2xx answer delivers the batch. A connection error, a timeout, a 408, 429
+or 5xx leaves it buffered and retried with backoff, in order. Any other 4xx
+is the platform refusing the content: the batch is counted
+(``refused_by_platform``), logged and skipped, so one bad message cannot block
+the feed forever.
+
+In (``listen:``, optional): ``POST /commands`` with a Command (the bus's JSON)
+answers with its CommandReply (200), after the gateway's command path with the
+platform as issuer. When the platform has a ``token_env``, the request must
+carry ``Authorization: Bearer <secret>`` (401 otherwise).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import hmac
+import json
+from typing import Any, Literal
+
+import requests
+from pydantic import BaseModel, Field, SecretStr, field_validator
+
+from fleetmesh.connectors.rest.http11 import HttpRequest, read_request, render_response
+from fleetmesh.gateway.egress import Egress, EgressConfig, EgressContext, EgressUnavailable
+from fleetmesh.gateway.hookspecs import hookimpl
+from fleetmesh.gateway.routing import PlatformConfig
+
+__all__ = ["WebhookEgress", "WebhookEgressConfig", "fleetmesh_egresses"]
+
+_RETRY = {408, 429}
+
+
+class WebhookEgressConfig(EgressConfig):
+    """A platform reached by HTTP POSTs."""
+
+    type: Literal["webhook"] = "webhook"
+    url: str = Field(..., description="Where batches are POSTed (http:// or https://).")
+    headers: dict[str, SecretStr] = Field(default_factory=dict,
+                                          description="Extra request headers, e.g. Authorization (use ${ENV}).")
+    timeout: float = Field(5.0, gt=0, description="Seconds per POST.")
+    verify: bool | str = Field(True, description="TLS verification: true, false, or a CA bundle path.")
+    listen: str | None = Field(None, description="host:port of the command endpoint (POST /commands); none = "
+                                                 "out only.")
+    max_body: int = Field(1_048_576, ge=1024, description="Largest accepted command body, bytes.")
+
+    @field_validator("url")
+    @classmethod
+    def _url(cls, value: str) -> str:
+        if not value.startswith(("http://", "https://")):
+            raise ValueError(f"bad webhook URL {value!r}: expected http:// or https://")
+        return value
+
+    @field_validator("listen")
+    @classmethod
+    def _listen(cls, value: str | None) -> str | None:
+        if value is not None:
+            host, sep, port = value.rpartition(":")
+            if not sep or not host or not port.isdigit() or not 0 <= int(port) <= 65535:
+                raise ValueError(f"bad listen address {value!r}: expected host:port, e.g. 127.0.0.1:8088")
+        return value
+
+
+class WebhookEgress(Egress):
+    """POSTs batches to the platform; serves ``POST /commands`` when ``listen`` is set."""
+
+    type_name = "webhook"
+    Config = WebhookEgressConfig
+
+    def __init__(self, platform: PlatformConfig, config: EgressConfig, context: EgressContext):
+        super().__init__(platform, config, context)
+        assert isinstance(config, WebhookEgressConfig)
+        self.cfg: WebhookEgressConfig = config
+        self.session = requests.Session()
+        self.session.headers.update({k: v.get_secret_value() for k, v in config.headers.items()})
+        self.session.headers["Content-Type"] = "application/json"
+        self.refused_by_platform = 0
+        self.server: asyncio.Server | None = None
+        self.port: int | None = None
+
+    def encode(self, key: str, model: BaseModel) -> list[tuple[str, bytes]]:
+        return [(key, model.__pydantic_serializer__.to_json(model, exclude_none=True))]
+
+    async def open(self) -> None:
+        if self.cfg.listen:
+            host, _, port = self.cfg.listen.rpartition(":")
+            self.server = await asyncio.start_server(self._serve, host, int(port))
+            self.port = int(self.server.sockets[0].getsockname()[1])
+            self.log.info("platform %s commands on http://%s:%d/commands", self.platform.id, host, self.port)
+        self.up(True, f"posting to {self.cfg.url}")
+
+    async def deliver(self, items: list[tuple[str, bytes]]) -> None:
+        body = b"".join([
+            b'{"platform":', json.dumps(self.platform.id).encode(), b',"gateway":',
+            json.dumps(self.context.gateway.id).encode(), b',"messages":[',
+            b",".join(b'{"key":' + json.dumps(k).encode() + b',"data":' + p + b"}" for k, p in items), b"]}"])
+        loop = asyncio.get_running_loop()
+        try:
+            resp = await loop.run_in_executor(None, lambda: self.session.post(
+                self.cfg.url, data=body, timeout=self.cfg.timeout, verify=self.cfg.verify))
+        except requests.RequestException as exc:
+            raise EgressUnavailable(f"POST {self.cfg.url}: {type(exc).__name__}: {exc}") from exc
+        if resp.status_code >= 500 or resp.status_code in _RETRY:
+            raise EgressUnavailable(f"POST {self.cfg.url}: HTTP {resp.status_code}")
+        if resp.status_code >= 300:
+            self.refused_by_platform += len(items)
+            self.context.ratelog.warning("refused", "platform %s refused %d messages: HTTP %d %s",
+                                         self.platform.id, len(items), resp.status_code, resp.text[:200])
+
+    def stats(self) -> dict[str, Any]:
+        return {**super().stats(), "refused_by_platform": self.refused_by_platform}
+
+    async def close_transport(self) -> None:
+        if self.server is not None:
+            self.server.close()
+            with contextlib.suppress(Exception):
+                await asyncio.wait_for(self.server.wait_closed(), 2.0)
+            self.server = None
+        self.session.close()
+
+    # ------------------------------------------------------------------ commands in
+
+    async def _serve(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        try:
+            while True:
+                try:
+                    req = await asyncio.wait_for(read_request(reader, writer, self.cfg.max_body), 30.0)
+                except TimeoutError:
+                    return
+                except Exception as exc:  # PushError carries the status
+                    status = getattr(exc, "status", 400)
+                    writer.write(render_response(status, {"error": str(getattr(exc, "message", exc))}, close=True))
+                    await writer.drain()
+                    return
+                if req is None:
+                    return
+                status, doc = await self._handle(req)
+                writer.write(render_response(status, doc, close=not req.keep_alive))
+                await writer.drain()
+                if not req.keep_alive:
+                    return
+        except (ConnectionError, OSError):
+            return
+        finally:
+            writer.close()
+
+    async def _handle(self, req: HttpRequest) -> tuple[int, Any]:
+        if req.path.split("?", 1)[0].rstrip("/") != "/commands":
+            return 404, {"error": "POST commands to /commands"}
+        if req.method != "POST":
+            return 405, {"error": "use POST"}
+        secret = self.platform.secret()
+        if self.platform.token_env:
+            given = req.headers.get("authorization", "")
+            if secret is None or not hmac.compare_digest(given, f"Bearer {secret}"):
+                self.context.ratelog.warning("auth", "refused a command for %s: bad or missing bearer token",
+                                             self.platform.id)
+                return 401, {"error": "bad or missing bearer token"}
+        result = await self.context.command(req.body)
+        return 200, result.model_dump(mode="json", exclude_none=True)
+
+
+@hookimpl
+def fleetmesh_egresses() -> list[type[Egress]]:
+    """The ``webhook`` egress."""
+    return [WebhookEgress]
