@@ -37,7 +37,7 @@ from fleetmesh.gateway import keys
 from fleetmesh.gateway.bus import Bus, encoding_for
 from fleetmesh.gateway.config import ConnectorConfig, GatewaySection
 from fleetmesh.gateway.counters import Counters, GatewayStats
-from fleetmesh.gateway.mapping import MappingError
+from fleetmesh.gateway.mapping import MappingError, merge_fields
 from fleetmesh.gateway.normalize import StateNormalizer, TelemetryNormalizer
 from fleetmesh.gateway.ratelimit import RateLimitedLog
 from fleetmesh.schemas import (
@@ -83,17 +83,6 @@ def command_context(command: Command) -> dict[str, Any]:
     return ctx
 
 
-def _merged(old: dict[str, Any], new: dict[str, Any]) -> dict[str, Any]:
-    """``new`` over ``old``, nested dicts merged key by key (``old`` is left unchanged)."""
-    if not old:
-        return new
-    out = dict(old)
-    for key, value in new.items():
-        prev = out.get(key)
-        out[key] = _merged(prev, value) if isinstance(value, dict) and isinstance(prev, dict) else value
-    return out
-
-
 class RobotHandle:
     """One robot as the bus sees it: its keys, presence, last state and counters."""
 
@@ -108,7 +97,7 @@ class RobotHandle:
         self.failures = 0
         self.last_state: RobotState | None = None
         self.fields: dict[str, Any] = {}
-        self._parts: dict[int, dict[str, Any]] = {}
+        self._parts: dict[object, dict[str, Any]] = {}
         self._token: Any = None
         self._offline_published = False
         self.vars: dict[str, Any] = {"robot_id": robot_id, "fleet": fleet}
@@ -191,19 +180,7 @@ class RobotHandle:
         self.counters.receive()
         variables = {**self.vars, **ctx} if ctx else self.vars
         try:
-            new_state = None
-            if state is not None:
-                fields = state.partial(doc, variables)
-                if replace:
-                    self._parts.clear()
-                self._parts[id(state)] = fields
-                merged = fields
-                if len(self._parts) > 1:  # several sources (endpoints, topics) each own their fields
-                    merged = {}
-                    for part in self._parts.values():
-                        merged = _merged(merged, part)
-                new_state = self._validate_state(merged)
-                self.fields = merged
+            new_state = self._combine(state, state.partial(doc, variables), replace) if state is not None else None
             messages = telemetry(doc, variables, robot_id=self.robot_id, fleet=self.fleet) if telemetry else []
         except MappingError as exc:
             self.reject("mapping", str(exc))
@@ -213,6 +190,37 @@ class RobotHandle:
         for t in messages:
             self.publish_telemetry(t)
         return True
+
+    def update(self, fields: Mapping[str, Any]) -> bool:
+        """Merge already-mapped state fields over the ones this call fed before, and publish.
+
+        For connectors that learn a state piece by piece (a line protocol: one
+        line the pose, the next the battery). False (counted, logged) when the
+        result does not validate; the fields stay as they were.
+        """
+        self.counters.receive()
+        try:
+            state = self._combine(self, merge_fields(self._parts.get(self, {}), fields), False)
+        except MappingError as exc:
+            self.reject("mapping", str(exc))
+            return False
+        self.publish_state(state)
+        return True
+
+    def _combine(self, source: object, fields: dict[str, Any], replace: bool) -> RobotState:
+        """Validate the state made of ``source``'s new fields and every other source's latest ones;
+        only a valid result is kept."""
+        parts = {} if replace else dict(self._parts)
+        parts[source] = fields
+        merged = fields
+        if len(parts) > 1:  # several sources (endpoints, topics) each own their fields
+            merged = {}
+            for part in parts.values():
+                merged = merge_fields(merged, part)
+        state = self._validate_state(merged)
+        self._parts = parts
+        self.fields = merged
+        return state
 
     def _validate_state(self, fields: dict[str, Any]) -> RobotState:
         try:

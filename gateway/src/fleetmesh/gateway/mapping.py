@@ -71,6 +71,7 @@ __all__ = [
     "TemplateField",
     "compile_mapping",
     "compile_path",
+    "merge_fields",
 ]
 
 _MISSING: Any = object()
@@ -341,6 +342,17 @@ class CompiledMapping:
 
 
 _EMPTY: Mapping[str, Any] = {}
+
+
+def merge_fields(old: Mapping[str, Any], new: Mapping[str, Any]) -> dict[str, Any]:
+    """Mapped fields ``new`` over ``old``, nested dicts merged key by key; neither is changed."""
+    if not old:
+        return dict(new)
+    out = dict(old)
+    for key, value in new.items():
+        prev = out.get(key)
+        out[key] = merge_fields(prev, value) if isinstance(value, dict) and isinstance(prev, dict) else value
+    return out
 
 
 def compile_mapping(spec: MappingSpec | Mapping[str, Any]) -> CompiledMapping:

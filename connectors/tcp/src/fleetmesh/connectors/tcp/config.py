@@ -12,10 +12,18 @@ import re
 import struct
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, PrivateAttr, SecretStr, field_validator, model_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    PrivateAttr,
+    SecretStr,
+    field_validator,
+    model_validator,
+)
 
 from fleetmesh.gateway.config import ConnectorConfig
-from fleetmesh.gateway.mapping import FieldSpec, MappingSpec, TemplateField
+from fleetmesh.gateway.mapping import MappingSpec, TemplateField
 from fleetmesh.gateway.normalize import TelemetrySpec
 
 __all__ = [
@@ -139,7 +147,8 @@ class BinaryFraming(_Strict):
         if (self.fields is None) == (self.format is None):
             raise ValueError("give the body as either 'fields' or 'format' (with 'names')")
         if self.fields is not None:
-            fmt, names = self.byte_order, []
+            fmt: str = self.byte_order
+            names: list[str | None] = []
             for f in self.fields:
                 n = _count(self.byte_order + f.format, f"field {f.name or f.format!r}")
                 if n > 1:
@@ -267,13 +276,15 @@ class SessionConfig(_Strict):
 
 
 class PollConfig(_Strict):
-    """A query sent on a period; its reply is collected until ``until``, a ``quiet`` gap, or ``timeout``."""
+    """A query sent on a period; its reply is collected until ``until`` matches, ``count`` lines came, a
+    ``quiet`` gap, or ``timeout``, whichever is first."""
 
     send: str = Field(..., min_length=1, description="The query line (e.g. 'status').")
     period: float = Field(1.0, gt=0, description="Seconds between queries.")
     until: str | None = Field(None, description="Regex of the reply's last line.")
     quiet: float | None = Field(None, gt=0, description="The reply ends after this many seconds without a line "
-                                                        "(default 0.25 without 'until').")
+                                                        "(default 0.25 without 'until' or 'count').")
+    count: int | None = Field(None, ge=1, description="The reply ends after this many lines (or frames).")
     timeout: float = Field(5.0, gt=0, description="The reply ends after this long; no line at all is a failure.")
 
     _until: re.Pattern[str] | None = PrivateAttr(None)
@@ -282,7 +293,7 @@ class PollConfig(_Strict):
     def _compile(self) -> PollConfig:
         if self.until is not None:
             self._until = _regex(self.until, "until regex")
-        elif self.quiet is None:
+        elif self.quiet is None and self.count is None:
             self.quiet = 0.25
         return self
 
@@ -326,9 +337,6 @@ class CommandSpec(_Strict):
     line: rejected, failed, succeeded, accepted. With no ``succeeded`` (and no
     ``accepted``) pattern the command succeeds once its line is written.
     """
-
-    # TemplateField wraps a plain class pydantic builds no schema for by itself (see the README's core notes)
-    model_config = ConfigDict(extra="forbid", arbitrary_types_allowed=True)
 
     send: TemplateField = Field(..., description="Line template, e.g. 'goto ${goal}'.")
     succeeded: list[str] = Field(default_factory=list, description="Patterns of success.")
@@ -417,6 +425,8 @@ class TcpConfig(ConnectorConfig):
     poll: list[PollConfig] = Field(default_factory=list, description="Queries sent on a period.")
     patterns: list[LinePattern] = Field(default_factory=list, description="Line patterns and what they feed.")
     frames: FrameMapping | None = Field(None, description="Binary framing: what each frame feeds.")
+    coalesce: bool = Field(True, description="Lines that arrive together (one read) make one state update; "
+                                             "false: one per line. Commands and telemetry see every line.")
     commands: dict[str, CommandSpec] = Field(default_factory=dict, description="Action name -> command.")
     command_errors: list[str] = Field(default_factory=list,
                                       description="Patterns that reject whichever command is outstanding "
@@ -464,6 +474,19 @@ class TcpConfig(ConnectorConfig):
         return self
 
     @model_validator(mode="after")
+    def _encodable(self) -> TcpConfig:
+        encoding = "latin-1" if isinstance(self.framing, BinaryFraming) else self.framing.encoding
+        sends = [("poll", p.send) for p in self.poll]
+        sends += [("session.keepalive.send", self.session.keepalive.send or "")]
+        sends += [("session.login", s.send.get_secret_value()) for s in self.session.login if s.send is not None]
+        for where, text in sends:
+            try:
+                text.encode(encoding)
+            except UnicodeEncodeError:
+                raise ValueError(f"{where}: a line that is not {encoding} text") from None
+        return self
+
+    @model_validator(mode="after")
     def _framing_fits(self) -> TcpConfig:
         if isinstance(self.framing, BinaryFraming):
             if self.patterns or self.commands or self.command_errors:
@@ -484,4 +507,3 @@ class TcpConfig(ConnectorConfig):
         return self
 
 
-FieldSpec.model_rebuild()

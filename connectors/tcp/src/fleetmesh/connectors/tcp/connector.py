@@ -4,7 +4,8 @@ Client mode dials every listed robot and keeps each connection up: connect,
 run the login script, then read, poll and keep alive; a lost connection or a
 failed login counts a failure (offline after ``offline_after``) and is retried
 with the shared :class:`~fleetmesh.gateway.backoff.Backoff`, reset once a
-session is established. Server mode listens, identifies each robot that dials
+session is established (something arrived after the login; with polls, the
+robot is online only from then on). Server mode listens, identifies each robot that dials
 in (its peer address, or a handshake line), runs the same session, and
 publishes the robot offline when its connection ends; a robot that dials in
 again replaces its old connection.
@@ -86,10 +87,11 @@ class TcpConnector(Connector):
     async def _run_session(self, session: Session, reason: str, *, dialed_in: bool) -> bool:
         """Login and serve ``session`` until it ends; whether it got established."""
         robot = session.robot
+        session.online_reason = reason
         try:
             await session.login()
             self.sessions[robot.robot_id] = session
-            robot.set_online(reason)
+            session.logged_in()
             await session.serve()
         except TcpError as exc:
             self._ended(session, f"{session.peer}: {exc}", exc.category, dialed_in)

@@ -76,6 +76,10 @@ class LineReader:
         await self._fill()
         return self._pop()
 
+    def buffered(self) -> str | None:
+        """The next complete line already received, or None (never waits)."""
+        return self._pop()
+
     def partial(self) -> str:
         """The unterminated tail received so far (a prompt, say)."""
         return self._buf.decode(self._encoding, errors="replace").rstrip("\r")

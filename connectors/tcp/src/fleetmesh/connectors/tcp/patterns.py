@@ -12,37 +12,19 @@ from collections.abc import Callable, Mapping
 from typing import Any
 
 from fleetmesh.connectors.tcp.config import FrameMapping, LinePattern
-from fleetmesh.gateway.mapping import CompiledMapping, MappingError, Template, compile_mapping
+from fleetmesh.gateway.mapping import (
+    CompiledMapping,
+    MappingError,
+    Template,
+    compile_mapping,
+    merge_fields,
+)
 from fleetmesh.gateway.normalize import StateNormalizer, TelemetryNormalizer
 from fleetmesh.schemas import Telemetry
 
-__all__ = ["ASSEMBLED", "CompiledPatterns", "FrameFeed", "RegexTemplate", "deep_merge"]
+__all__ = ["CompiledPatterns", "FrameFeed", "RegexTemplate"]
 
 _FIELD_RE = re.compile(r"\$\{[^}]*\}")
-
-
-def deep_merge(into: dict[str, Any], new: Mapping[str, Any]) -> None:
-    """Merge nested ``new`` into ``into`` (later values win)."""
-    for key, value in new.items():
-        current = into.get(key)
-        if isinstance(value, dict) and isinstance(current, dict):
-            deep_merge(current, value)
-        else:
-            into[key] = value
-
-
-class _Assembled(StateNormalizer):
-    """For fields already mapped (line by line): ``RobotHandle.ingest`` merges and validates them as they are."""
-
-    def __init__(self) -> None:
-        super().__init__({})
-
-    def partial(self, doc: Any, ctx: Mapping[str, Any]) -> dict[str, Any]:
-        return dict(doc)
-
-
-ASSEMBLED = _Assembled()
-"""Pass to ``robot.ingest(fields, state=ASSEMBLED)`` to publish fields mapped beforehand."""
 
 
 class _Pattern:
@@ -77,7 +59,7 @@ class CompiledPatterns:
             doc["line"] = line
             try:
                 if p.state is not None:
-                    deep_merge(fields, p.state(doc, ctx))
+                    fields = merge_fields(fields, p.state(doc, ctx))
                 if p.telemetry is not None:
                     telemetry.extend(p.telemetry(doc, ctx, robot_id=robot_id, fleet=fleet))
             except MappingError as exc:

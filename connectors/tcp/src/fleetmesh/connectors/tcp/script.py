@@ -15,7 +15,12 @@ import re
 from collections.abc import Awaitable, Callable, Sequence
 
 from fleetmesh.connectors.tcp.config import ScriptStep, SessionConfig
-from fleetmesh.connectors.tcp.errors import ConnectionClosed, HandshakeError, IdentifyError, LoginRefused
+from fleetmesh.connectors.tcp.errors import (
+    ConnectionClosed,
+    HandshakeError,
+    IdentifyError,
+    LoginRefused,
+)
 from fleetmesh.connectors.tcp.framing import LineReader
 
 __all__ = ["expect", "redact", "run_login"]
@@ -54,17 +59,23 @@ async def expect(
         seen = f"; last line: {redact(last[:200], secrets)!r}" if last is not None else "; nothing received"
         return f"{what} while waiting for {regex.pattern!r}{seen}"
 
+    check_tail = True  # what was read before this step may already hold the prompt
     while True:
-        remaining = deadline - loop.time()
-        if remaining <= 0:
-            raise error(problem(f"no match within {timeout:g} s"))
-        try:
-            line = await asyncio.wait_for(reader.next_event(), remaining)
-        except TimeoutError:
-            raise error(problem(f"no match within {timeout:g} s")) from None
-        except ConnectionClosed:
-            raise error(problem("the robot closed the connection")) from None
+        line = reader.buffered()
+        if line is None and not check_tail:
+            remaining = deadline - loop.time()
+            if remaining <= 0:
+                raise error(problem(f"no match within {timeout:g} s"))
+            try:
+                line = await asyncio.wait_for(reader.next_event(), remaining)
+            except TimeoutError:
+                raise error(problem(f"no match within {timeout:g} s")) from None
+            except ConnectionClosed:
+                raise error(problem("the robot closed the connection")) from None
+        check_tail = line is not None  # after a line, the tail behind it may be the prompt
         text = line if line is not None else reader.partial()
+        if not text:
+            continue
         for f in fail:
             if f.search(text):
                 raise LoginRefused(f"the robot refused the login: {redact(text[:200], secrets)!r}")

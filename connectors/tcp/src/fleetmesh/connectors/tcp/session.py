@@ -12,6 +12,7 @@ sees every line.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import socket
 import time
 from dataclasses import dataclass, field
@@ -21,9 +22,10 @@ from fleetmesh.connectors.tcp.commands import CommandTracker, CompiledCommand
 from fleetmesh.connectors.tcp.config import BinaryFraming, KeepaliveConfig, PollConfig, TcpConfig
 from fleetmesh.connectors.tcp.errors import ConnectionClosed, RobotUnresponsive
 from fleetmesh.connectors.tcp.framing import FrameReader, LineReader
-from fleetmesh.connectors.tcp.patterns import ASSEMBLED, CompiledPatterns, FrameFeed, deep_merge
+from fleetmesh.connectors.tcp.patterns import CompiledPatterns, FrameFeed
 from fleetmesh.connectors.tcp.script import run_login
 from fleetmesh.gateway.connector import RobotHandle, command_context
+from fleetmesh.gateway.mapping import merge_fields
 from fleetmesh.schemas import Command, CommandReply
 
 __all__ = ["Profile", "Session", "enable_tcp_keepalive"]
@@ -58,10 +60,8 @@ def enable_tcp_keepalive(writer: asyncio.StreamWriter, keepalive: KeepaliveConfi
     for name, value in (("TCP_KEEPIDLE", idle), ("TCP_KEEPINTVL", max(1, idle // 3)), ("TCP_KEEPCNT", 3)):
         opt = getattr(socket, name, None)
         if opt is not None:
-            try:
+            with contextlib.suppress(OSError):  # not every platform takes every option
                 sock.setsockopt(socket.IPPROTO_TCP, opt, value)
-            except OSError:  # not every platform takes every option
-                pass
 
 
 @dataclass
@@ -73,7 +73,16 @@ class _Reply:
     last: float = 0.0
     frames: int = 0
     fields: dict[str, Any] = field(default_factory=dict)
-    done: asyncio.Event = field(default_factory=asyncio.Event)
+    done: bool = False
+    changed: asyncio.Event = field(default_factory=asyncio.Event)
+
+    def note(self, now: float) -> None:
+        """One more line or frame of the reply."""
+        self.frames += 1
+        self.last = now
+        if self.poll.count is not None and self.frames >= self.poll.count:
+            self.done = True
+        self.changed.set()
 
 
 class Session:
@@ -88,10 +97,15 @@ class Session:
         self.writer = writer
         self.peer = peer
         self.tracker = CommandTracker()
+        self.frames = 0
+        """Lines (or binary frames) received after the login."""
         self.established = False
-        """True once something arrived after the login (the backoff resets then)."""
+        """True once something arrived after the login: the backoff resets, and with polls configured the
+        robot is online only from then on (a robot that logs in but never answers is not reachable)."""
+        self.online_reason = f"connected to {peer}"
         self.last_rx = time.monotonic()
         self._reply: _Reply | None = None
+        self._unsolicited: dict[str, Any] | None = None  # coalesce: the fields of the current read
         self._poll_lock = asyncio.Lock()
         self._unanswered = 0
         self._ctx = robot.vars
@@ -142,6 +156,15 @@ class Session:
             await asyncio.gather(*tasks, return_exceptions=True)
             self.tracker.abort("the connection to the robot was lost")
 
+    def logged_in(self) -> None:
+        """The login went through: without polls to wait for, the robot is online now."""
+        if not self.config.poll:
+            self.robot.set_online(self.online_reason)
+
+    def _establish(self) -> None:
+        self.established = True
+        self.robot.set_online(self.online_reason)
+
     def close(self) -> None:
         """Close the connection (the outstanding command, if any, fails)."""
         self.tracker.abort("the connection to the robot was closed")
@@ -156,46 +179,66 @@ class Session:
     # ------------------------------------------------------------------ reading
 
     async def _pump(self) -> None:
-        read = self.reader.read
-        if isinstance(self.reader, FrameReader):
+        reader = self.reader
+        if isinstance(reader, FrameReader):
             while True:
-                self._on_frame(await read())
+                self._on_frame(await reader.read())
+        read = reader.read
+        if not self.config.coalesce:
+            while True:
+                self._on_line(await read())
+        buffered = reader.buffered
         while True:
+            # the lines of one read are one update: their fields merge, the state is published once
+            self._unsolicited = {}
             self._on_line(await read())
+            while (line := buffered()) is not None:
+                self._on_line(line)
+            if self._unsolicited:
+                self.robot.update(self._unsolicited)
+            await asyncio.sleep(0)  # a flooding robot must not starve the others
 
     def _on_line(self, line: str) -> None:
+        self.frames += 1
         self.last_rx = now = time.monotonic()
-        self.established = True
+        if not self.established:
+            self._establish()
         robot = self.robot
         fields = None
         if self.profile.patterns:
             fields, telemetry = self.profile.patterns.apply(
                 line, self._ctx, robot_id=robot.robot_id, fleet=robot.fleet,
-                on_error=lambda detail: robot.reject("mapping", detail))
+                on_error=self._mapping_error)
             for t in telemetry:
                 robot.publish_telemetry(t)
         pending = self._reply
         if pending is not None:
-            pending.frames += 1
-            pending.last = now
             if fields:
-                deep_merge(pending.fields, fields)
+                pending.fields = merge_fields(pending.fields, fields)
             until = pending.poll._until
             if until is not None and until.search(line):
-                pending.done.set()
+                pending.done = True
+            pending.note(now)
         elif fields:
-            robot.ingest(fields, state=ASSEMBLED)
+            if self._unsolicited is not None:
+                self._unsolicited = merge_fields(self._unsolicited, fields)
+            else:
+                robot.update(fields)
         self.tracker.feed(line)
 
+    def _mapping_error(self, detail: str) -> None:
+        self.robot.reject("mapping", detail)
+
     def _on_frame(self, doc: dict[str, Any]) -> None:
+        self.frames += 1
         self.last_rx = now = time.monotonic()
-        self.established = True
+        if not self.established:
+            self._establish()
         feed = self.profile.frames
         assert feed is not None
         self.robot.ingest(doc, state=feed.state, telemetry=feed.telemetry)
         if self._reply is not None:
-            self._reply.frames += 1
-            self._reply.last = now
+            self._reply.note(now)
 
     # ------------------------------------------------------------------ periodic
 
@@ -216,21 +259,20 @@ class Session:
         try:
             await self.send(poll.send)
             deadline = pending.started + poll.timeout
-            while not pending.done.is_set():
+            while not pending.done:
                 wake = deadline
                 if pending.frames and poll.quiet is not None:
                     wake = min(wake, pending.last + poll.quiet)
                 remaining = wake - time.monotonic()
                 if remaining <= 0:
                     break
-                try:
-                    await asyncio.wait_for(pending.done.wait(), remaining)
-                except TimeoutError:
-                    pass
+                pending.changed.clear()
+                with contextlib.suppress(TimeoutError):
+                    await asyncio.wait_for(pending.changed.wait(), remaining)
         finally:
             self._reply = None
         if pending.fields:
-            self.robot.ingest(pending.fields, state=ASSEMBLED)
+            self.robot.update(pending.fields)
         if pending.frames:
             self._unanswered = 0
             return

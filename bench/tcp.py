@@ -1,0 +1,162 @@
+"""TCP line throughput: ARCL-style lines -> fleetmesh tcp connector -> Zenoh bus, against a raw asyncio reader.
+
+A separate process serves the same stream to every connection: ``--lines``
+ARCL status lines (``Status:``, ``StateOfCharge:``, ``Location:``,
+``LocalizationScore:``) written as fast as the socket takes them. In the same
+run, three readers consume it, each timed from the connection to its last line:
+
+* raw: ``asyncio.open_connection`` + ``reader.readline()``, counting lines;
+* framer: the connector's bounded LineReader alone (``max_length`` 4096);
+* connector: the gateway's tcp connector with examples/configs/arcl.yaml's
+  patterns: every line matched, mapped (mm -> m, deg -> rad, percent),
+  merged into the robot's state, validated and published on the Zenoh bus
+  (timed until the connector has handled every line), once with one state
+  per line (``coalesce: false``) and once with the default, one state per
+  read (the lines that arrived together).
+
+    uv run python bench/tcp.py            # about a minute
+    uv run python bench/tcp.py --quick    # about 20 s
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+REPO = Path(__file__).resolve().parents[1]
+LINES = [
+    b"Status: Going to goal_3\r\n",
+    b"StateOfCharge: 87.5\r\n",
+    b"Location: 1200 -3400 92\r\n",
+    b"LocalizationScore: 0.953\r\n",
+]
+
+
+# --------------------------------------------------------------------------- the line source (child process)
+
+
+async def _serve(count: int) -> None:
+    payload = b"".join(LINES[i % len(LINES)] for i in range(count))
+
+    async def flood(reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        writer.write(payload)
+        await writer.drain()
+        await reader.read()  # until the reader hangs up
+        writer.close()
+
+    server = await asyncio.start_server(flood, "127.0.0.1", 0)
+    print(json.dumps({"port": server.sockets[0].getsockname()[1]}), flush=True)
+    await server.serve_forever()
+
+
+# --------------------------------------------------------------------------- readers
+
+
+async def raw_reader(port: int, count: int) -> float:
+    """Lines per second through asyncio's own readline."""
+    start = time.perf_counter()
+    reader, writer = await asyncio.open_connection("127.0.0.1", port)
+    for _ in range(count):
+        if not await reader.readline():
+            raise RuntimeError("stream ended early")
+    elapsed = time.perf_counter() - start
+    writer.close()
+    return count / elapsed
+
+
+async def framer_reader(port: int, count: int) -> float:
+    """Lines per second through the connector's LineReader alone."""
+    from fleetmesh.connectors.tcp.config import LineFraming
+    from fleetmesh.connectors.tcp.framing import LineReader
+
+    start = time.perf_counter()
+    stream, writer = await asyncio.open_connection("127.0.0.1", port)
+    reader = LineReader(stream, LineFraming(max_length=4096), lambda category, detail: None)
+    for _ in range(count):
+        await reader.read()
+    elapsed = time.perf_counter() - start
+    writer.close()
+    return count / elapsed
+
+
+def connector_block(port: int) -> dict[str, Any]:
+    block = yaml.safe_load((REPO / "examples" / "configs" / "arcl.yaml").read_text())["connectors"][0]
+    block.update(name="bench", fleet="bench", robots=[{"id": "r1", "host": "127.0.0.1", "port": port}], poll=[],
+                 session={"keepalive": {"tcp": True}})
+    return block
+
+
+async def connector_reader(port: int, count: int, coalesce: bool) -> tuple[float, float, int]:
+    """Lines and states per second through the gateway's tcp connector, until every line is handled."""
+    from fleetmesh.gateway.testing import running_gateway
+
+    block = {**connector_block(port), "coalesce": coalesce}
+    text = yaml.safe_dump({"gateway": {"id": "bench-tcp"}, "connectors": [block]})
+    async with running_gateway(text) as gw:
+        connector = gw.connectors[0]
+        counters = gw.stats.connector("bench")
+        start = time.perf_counter()
+        deadline = start + 300
+        while (session := connector.sessions.get("r1")) is None or session.frames < count:  # type: ignore[attr-defined]
+            if time.perf_counter() > deadline:
+                raise RuntimeError(f"only {session.frames if session else 0} of {count} lines handled")
+            await asyncio.sleep(0.001)
+        elapsed = time.perf_counter() - start
+        rejected = sum(counters.rejected.values())
+        published = counters.normalized
+    return count / elapsed, published / elapsed, rejected
+
+
+# --------------------------------------------------------------------------- main
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--quick", action="store_true", help="fewer lines and rounds (about 20 s)")
+    p.add_argument("--lines", type=int, default=None, help="lines per run (default 200000, quick 50000)")
+    p.add_argument("--rounds", type=int, default=None, help="rounds per reader; the best is kept (default 3)")
+    p.add_argument("--serve", type=int, default=None, help=argparse.SUPPRESS)
+    args = p.parse_args(argv)
+    if args.serve is not None:
+        asyncio.run(_serve(args.serve))
+        return 0
+    count = args.lines or (50_000 if args.quick else 200_000)
+    rounds = args.rounds or (2 if args.quick else 3)
+    source = subprocess.Popen([sys.executable, __file__, "--serve", str(count)], stdout=subprocess.PIPE, text=True)
+    try:
+        assert source.stdout is not None
+        port = json.loads(source.stdout.readline())["port"]
+        return asyncio.run(_run(port, count, rounds))
+    finally:
+        source.terminate()
+        source.wait(10)
+
+
+async def _run(port: int, count: int, rounds: int) -> int:
+    import logging
+
+    logging.basicConfig(level=logging.WARNING)
+    raw = max([await raw_reader(port, count) for _ in range(rounds)])
+    framer = max([await framer_reader(port, count) for _ in range(rounds)])
+    print(f"tcp lines, {count} ARCL status lines per run, best of {rounds} (loopback)")
+    print(f"  {'raw asyncio readline':<46}{raw:10,.0f} lines/s")
+    print(f"  {'fleetmesh LineReader alone':<46}{framer:10,.0f} lines/s   {framer / raw:5.2f}x raw")
+    for coalesce, label in ((False, "one state per line"), (True, "one state per read (default)")):
+        results = [await connector_reader(port, count, coalesce) for _ in range(rounds)]
+        best = max(results)
+        rejected = sum(r[2] for r in results)
+        print(f"  {'tcp connector, ' + label:<46}{best[0]:10,.0f} lines/s   {best[0] / raw:5.2f}x raw   "
+              f"({best[1]:,.0f} states/s on Zenoh, {rejected} rejected)")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

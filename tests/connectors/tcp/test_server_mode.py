@@ -1,0 +1,108 @@
+"""Server mode: robots dial in (ARCL's outgoing mode), identified by a handshake line or their address."""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+from typing import Any
+
+import pytest
+
+from fleetmesh.gateway import keys
+from fleetmesh.gateway.client import FleetClient
+from fleetmesh.gateway.testing import consumer_bus, free_port, running_gateway, wait_until
+from fleetmesh.schemas import CommandStatus, MoveToGoal, OperationalState, PresenceStatus
+
+pytestmark = pytest.mark.timeout(60)
+
+
+def server_block(connector_block: Any, port: int, **overrides: Any) -> dict[str, Any]:
+    block = connector_block(None, mode="server", listen={"host": "127.0.0.1", "port": port}, **overrides)
+    del block["robots"]
+    block.update(overrides)
+    return block
+
+
+async def presence_of(client: FleetClient, rid: str) -> PresenceStatus | None:
+    p = (await client.presence()).get(keys.presence("arcl", rid))
+    return p.status if p else None
+
+
+async def test_robots_dial_in_by_handshake_line(arcl: Any, password: str, connector_block: Any,
+                                                config_text: Any) -> None:
+    port = free_port()
+    block = server_block(connector_block, port, identify={"line": r"^Name: (?P<robot_id>[\w.-]+)$", "timeout": 0.5})
+    robots = [arcl.ArclRobot(password=password, name=name, speed=8000.0, start=(x, 0.0, 0.0))
+              for name, x in (("ld-7", 7000.0), ("ld-8", 8000.0))]
+    async with running_gateway(config_text(block)) as gw, consumer_bus(gw) as bus:
+        client = FleetClient(bus)
+        dials = [asyncio.create_task(r.dial("127.0.0.1", port, retry=0.1)) for r in robots]
+        try:
+            for rid, x in (("ld-7", 7.0), ("ld-8", 8.0)):
+                async def at_x(rid: str = rid, x: float = x) -> bool:
+                    s = (await client.states(keys.state("arcl", rid))).get(keys.state("arcl", rid))
+                    return s is not None and s.pose is not None and s.pose.x == pytest.approx(x)
+
+                await wait_until(at_x, timeout=15, message=f"{rid} dialed in and polled")
+            r = await client.send("arcl", "ld-8", MoveToGoal(goal="goal_2"))
+            assert (r.status, r.message) == (CommandStatus.SUCCEEDED, "Arrived at goal_2")
+            assert robots[0].received.count("goto goal_2") == 0
+
+            # a stranger that never says who it is is dropped, counted
+            reader, writer = await asyncio.open_connection("127.0.0.1", port)
+            writer.write(b"hello\r\n")
+            assert await asyncio.wait_for(reader.read(), 10) == b""  # closed by the gateway
+            writer.close()
+            assert gw.stats.connectors["arcl"].rejected["identify"] == 1
+
+            # ld-7 hangs up: offline at once (it is up to the robot to dial again)
+            dials[0].cancel()
+            await robots[0].close()
+            await wait_until(lambda: _eq(presence_of(client, "ld-7"), PresenceStatus.OFFLINE), timeout=15,
+                             message="ld-7 offline")
+            states = await client.states(keys.state("arcl", "ld-7"))
+            assert states[keys.state("arcl", "ld-7")].operational_state is OperationalState.OFFLINE
+            assert await presence_of(client, "ld-8") is PresenceStatus.ONLINE
+        finally:
+            for d in dials:
+                d.cancel()
+            for r in robots:
+                await r.close()
+            with contextlib.suppress(asyncio.CancelledError):
+                await asyncio.gather(*dials)
+
+
+async def test_robot_identified_by_peer_address(arcl: Any, password: str, connector_block: Any,
+                                                config_text: Any) -> None:
+    port = free_port()
+    block = server_block(connector_block, port, identify={"peers": {"127.0.0.1": "ld-p"}},
+                         robots=[{"id": "ld-p"}])
+    robot = arcl.ArclRobot(password=password, name="whatever", speed=8000.0)
+    async with running_gateway(config_text(block)) as gw, consumer_bus(gw) as bus:
+        client = FleetClient(bus)
+        # listed robots are offline until they dial in
+        await wait_until(lambda: _eq(presence_of(client, "ld-p"), PresenceStatus.OFFLINE), message="offline first")
+        dial = asyncio.create_task(robot.dial("127.0.0.1", port, retry=0.1))
+        try:
+            await wait_until(lambda: _eq(presence_of(client, "ld-p"), PresenceStatus.ONLINE), timeout=15,
+                             message="ld-p online")
+            r = await client.send("arcl", "ld-p", MoveToGoal(goal="goal_1"))
+            assert r.status is CommandStatus.SUCCEEDED
+            # the robot dials again (a new connection): it replaces the old one, and stays online
+            for c in list(robot.clients):
+                c.writer.transport.abort()
+            await wait_until(lambda: robot.logins >= 2, timeout=15, message="a second login")
+            await wait_until(lambda: _eq(presence_of(client, "ld-p"), PresenceStatus.ONLINE), timeout=15,
+                             message="ld-p online again")
+            r = await client.send("arcl", "ld-p", MoveToGoal(goal="goal_3"))
+            assert r.status is CommandStatus.SUCCEEDED
+            assert gw.stats.robots["arcl/ld-p"].rejected == {}
+        finally:
+            dial.cancel()
+            await robot.close()
+            with contextlib.suppress(asyncio.CancelledError):
+                await dial
+
+
+async def _eq(value: Any, wanted: Any) -> bool:
+    return await value is wanted
