@@ -20,10 +20,12 @@ answered with an error.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import json
 import logging
 from collections.abc import AsyncIterator, Awaitable, Callable
 from dataclasses import dataclass
+from datetime import timedelta
 from typing import Any, TypeVar
 
 import zenoh
@@ -148,16 +150,12 @@ class Bus:
         if self.session is None:
             return
         for pub in self._publishers.values():
-            try:
+            with contextlib.suppress(Exception):
                 pub.undeclare()
-            except Exception:
-                pass
         self._publishers.clear()
         for entity in reversed(self._declared):
-            try:
+            with contextlib.suppress(Exception):  # already gone with its session
                 entity.undeclare()
-            except Exception:  # already gone with its session
-                pass
         self._declared.clear()
         for task in list(self._tasks):
             task.cancel()
@@ -206,7 +204,7 @@ class Bus:
         assert loop is not None
 
         def callback(obj: Any) -> None:
-            try:
+            try:  # noqa: SIM105 (hot path: a bare try costs nothing, contextlib.suppress does)
                 loop.call_soon_threadsafe(self._dispatch, handler, convert(obj))
             except RuntimeError:  # the loop closed while Zenoh still delivered
                 pass
@@ -241,7 +239,8 @@ class Bus:
         pub = zenoh.ext.declare_advanced_publisher(
             self._session, key, encoding=encoding, congestion_control=zenoh.CongestionControl.BLOCK,
             cache=zenoh.ext.CacheConfig(self._history),
-            sample_miss_detection=zenoh.ext.MissDetectionConfig(), publisher_detection=True,
+            sample_miss_detection=zenoh.ext.MissDetectionConfig(),  # type: ignore[call-arg]
+            publisher_detection=True,
         )
         self._publishers[key] = pub
         return pub
@@ -250,10 +249,8 @@ class Bus:
         """Undeclare the advanced publisher of ``key`` (a robot removed for good); its cache goes too."""
         pub = self._publishers.pop(key, None)
         if pub is not None:
-            try:
+            with contextlib.suppress(Exception):
                 pub.undeclare()
-            except Exception:
-                pass
 
     def subscribe_advanced(self, keyexpr: str, handler: Handler, *, history: bool = True,
                            recovery_period: float | None = 1.0) -> Any:
@@ -263,8 +260,9 @@ class Bus:
         sub = zenoh.ext.declare_advanced_subscriber(
             self._session, keyexpr, self._to_loop(handler, _message),
             history=zenoh.ext.HistoryConfig(detect_late_publishers=True) if history else None,
-            recovery=zenoh.ext.RecoveryConfig(periodic_queries=recovery_period) if recovery_period else
-            zenoh.ext.RecoveryConfig(),
+            # the stubs say float; zenoh 1.10 wants a timedelta
+            recovery=zenoh.ext.RecoveryConfig(periodic_queries=timedelta(seconds=recovery_period))  # type: ignore[call-arg, arg-type]
+            if recovery_period else zenoh.ext.RecoveryConfig(),  # type: ignore[call-arg]
             subscriber_detection=True,
         )
         self._declared.append(sub)
@@ -296,10 +294,8 @@ class Bus:
         """Undeclare a subscriber, queryable or token made by this bus."""
         if entity in self._declared:
             self._declared.remove(entity)
-        try:
+        with contextlib.suppress(Exception):
             entity.undeclare()
-        except Exception:
-            pass
 
     # ------------------------------------------------------------------ queries
 
@@ -318,10 +314,8 @@ class Bus:
                     await result
             except Exception as exc:
                 log.exception("queryable %s failed", keyexpr)
-                try:
+                with contextlib.suppress(Exception):
                     query.reply_err(json.dumps({"error": str(exc)}))
-                except Exception:
-                    pass
             finally:
                 query.drop()
 

@@ -301,6 +301,10 @@ def config_json_schema(registry: Registry) -> dict[str, Any]:
     schema["properties"]["services"]["items"] = items(registry.services)
     plat = PlatformConfig.model_json_schema(ref_template="#/$defs/{model}")
     defs.update(plat.pop("$defs", {}))
+    egress_items = items(registry.egresses)
+    plat.setdefault("properties", {})["egress"] = {
+        "anyOf": [egress_items, {"type": "null"}],
+        "description": plat.get("properties", {}).get("egress", {}).get("description", "")}
     defs["PlatformConfig"] = plat
     schema["properties"]["platforms"]["items"] = {"$ref": "#/$defs/PlatformConfig"}
     schema["$schema"] = "https://json-schema.org/draft/2020-12/schema"

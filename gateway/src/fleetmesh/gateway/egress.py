@@ -42,6 +42,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import functools
 import logging
 import time
 from collections import Counter
@@ -57,7 +58,15 @@ from fleetmesh.gateway.buffer import DiskBuffer, Row
 from fleetmesh.gateway.bus import Message, QueryError, encoding_for
 from fleetmesh.gateway.ratelimit import RateLimitedLog
 from fleetmesh.gateway.routing import PlatformConfig, credentials
-from fleetmesh.schemas import Command, CommandReply, CommandStatus, OccupancyGrid, Presence, RobotState, Telemetry
+from fleetmesh.schemas import (
+    Command,
+    CommandReply,
+    CommandStatus,
+    OccupancyGrid,
+    Presence,
+    RobotState,
+    Telemetry,
+)
 
 if TYPE_CHECKING:
     from fleetmesh.gateway.runtime import Gateway
@@ -75,6 +84,7 @@ __all__ = [
 log = logging.getLogger(__name__)
 
 Stream = Literal["state", "presence", "telemetry", "map"]
+_DEFAULT_STREAMS: list[Stream] = ["state", "presence"]
 
 _MODELS: dict[str, type[BaseModel]] = {"state": RobotState, "presence": Presence, "telemetry": Telemetry,
                                        "map": OccupancyGrid}
@@ -113,7 +123,7 @@ class EgressConfig(BaseModel):
     source: Literal["local", "bus"] = Field(
         "local", description="local: this gateway's robots; bus: every robot on the bus (the union of all "
                              "gateways; configure such an egress on one gateway only).")
-    streams: list[Stream] = Field(default_factory=lambda: ["state", "presence"],
+    streams: list[Stream] = Field(default_factory=lambda: list(_DEFAULT_STREAMS),
                                   description="What to re-publish: state, presence, telemetry, map.")
     buffer: BufferConfig = Field(default_factory=BufferConfig, description="The disk buffer.")
     backoff: BackoffConfig = Field(default_factory=lambda: BackoffConfig(initial=0.2, maximum=10.0),
@@ -253,7 +263,7 @@ class Egress:
         if self.config.source == "local":
             for ctx in gw.contexts.values():
                 ctx.on_publish.append(self._on_publish)
-                self._unhook.append(lambda c=ctx: c.on_publish.remove(self._on_publish))
+                self._unhook.append(functools.partial(ctx.on_publish.remove, self._on_publish))
         else:
             sub = gw.bus.subscribe(f"{keys.ROBOT}/**", self._on_bus)
             self._unhook.append(lambda: gw.bus.undeclare(sub))

@@ -145,8 +145,8 @@ class Authorizer:
         secret = platform.secret()
         if platform.token_env and (secret is None or not hmac.compare_digest(str(creds.get("token", "")), secret)):
             return f"bad credentials for platform {pid!r}"
-        command.issuer = pid
-        return self.permitted(command, pid)
+        command.issuer = platform.id
+        return self.permitted(command, platform.id)
 
     def permitted(self, command: Command, platform_id: str) -> str | None:
         """The permission part alone, for an already authenticated platform: None when allowed."""

@@ -1,0 +1,48 @@
+# A gateway that is also the site's Zenoh router, with user/password authentication and access control.
+#   FLEETMESH_ROUTER_PASSWORD=... FLEETMESH_USERS_FILE=/etc/fleetmesh/users.txt fleetmesh run examples/configs/secure.yaml
+# users.txt has one "user:password" per line (see docs/security.md); platforms connect in client mode with
+#   transport.auth.usrpwd {user, password}. No credentials, or wrong ones: the session is refused.
+gateway:
+  id: secure-site
+
+bus:
+  mode: router
+  listen: [tcp/127.0.0.1:7447]   # add TLS in production: tls/0.0.0.0:7447 and transport.link.tls (docs/security.md)
+  zenoh:
+    transport:
+      auth:
+        usrpwd:
+          user: gateway
+          password: ${FLEETMESH_ROUTER_PASSWORD}
+          dictionary_file: ${FLEETMESH_USERS_FILE}
+    access_control:
+      enabled: true
+      default_permission: allow
+      rules:
+        # Commands are queries on the cmd keys: the router drops the dashboard's before any gateway sees them.
+        - id: no-commands
+          permission: deny
+          flows: [ingress]
+          messages: [query, put, delete]
+          key_exprs: ["fleetmesh/robot/*/*/cmd"]
+        # And it may not subscribe to the fleet it has no business reading.
+        - id: not-fleet-mir
+          permission: deny
+          flows: [ingress]
+          messages: [declare_subscriber, query]
+          key_exprs: ["fleetmesh/robot/mir/**"]
+      subjects:
+        - id: dashboards
+          usernames: [dash]
+      policies:
+        - rules: [no-commands, not-fleet-mir]
+          subjects: [dashboards]
+
+connectors:
+  - {type: sim, fleet: sim, robots: 2, rate: 5}
+
+platforms:
+  - id: fm
+    command: ["**"]
+  - id: dash
+    read: ["sim/*"]
