@@ -17,7 +17,7 @@ connectors:
     offline_after: 2
     backoff: {initial: 0.5, maximum: 15}
     robots:
-      - {id: ld-1, host: 127.0.0.1, port: 7171}
+      - {id: ld-1, host: 127.0.0.1, port: "${ARCL_PORT:-7171}"}
     framing: {terminator: "\r\n", max_length: 4096}
     session:
       timeout: 5

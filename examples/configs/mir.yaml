@@ -16,7 +16,7 @@ connectors:
     vendor: MiR
     model: MiR250
     # one simulator process, one path per robot; ${n} is each robot's number
-    base_url: "http://127.0.0.1:8081/robots/${n}"
+    base_url: "http://127.0.0.1:${MIR_PORT:-8081}/robots/${n}"
     robots: {count: 3, id: "mir-${n}"}
     # or a list, each robot with its own address:
     # robots:

@@ -1,0 +1,25 @@
+# VDA 5050 v2 AGVs on an MQTT broker, through the built-in profile.
+#   python -c "from fleetmesh.connectors.mqtt.broker import start_broker; import time; b = start_broker(1883); time.sleep(1e9)"
+#   uv run python examples/robots/vda5050_agv.py --broker mqtt://127.0.0.1:1883 --count 3
+#   uv run fleetmesh run examples/configs/vda5050.yaml
+#   uv run fleetmesh send agv/agv-1 move_to x=3 y=2
+gateway:
+  id: vda-gateway
+bus:
+  mode: peer
+  listen: [tcp/127.0.0.1:7447]
+connectors:
+  - type: mqtt
+    name: vda
+    fleet: agv
+    vendor: acme
+    broker: mqtt://127.0.0.1:1883
+    # username: ${MQTT_USER}
+    # password: ${MQTT_PASSWORD}
+    profile: vda5050
+    vda5050:
+      interface_name: uagv
+      manufacturer: acme
+      serials: []            # empty: every AGV seen on uagv/v2/acme/+/...
+      wait_for_completion: true
+      timeout: 120
