@@ -18,9 +18,9 @@ connectors:
     offline_after: 3
     backoff: {initial: 0.5, maximum: 10}
     profiles:
-      # one file per robot model, relative to the working directory (run from the repo root)
-      agv-x: examples/configs/profiles/agv-x.yaml
+      # one file per robot model, relative to this config file
+      agv-x: profiles/agv-x.yaml
     devices:
-      - {id: agv-1, host: 127.0.0.1, port: 5020, unit: 1, profile: agv-x}
-      - {id: agv-2, host: 127.0.0.1, port: 5020, unit: 2, profile: agv-x}
-      - {id: agv-3, host: 127.0.0.1, port: 5020, unit: 3, profile: agv-x}
+      - {id: agv-1, host: 127.0.0.1, port: "${MODBUS_PORT:-5020}", unit: 1, profile: agv-x}
+      - {id: agv-2, host: 127.0.0.1, port: "${MODBUS_PORT:-5020}", unit: 2, profile: agv-x}
+      - {id: agv-3, host: 127.0.0.1, port: "${MODBUS_PORT:-5020}", unit: 3, profile: agv-x}

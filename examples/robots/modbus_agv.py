@@ -28,12 +28,14 @@ Register map (the AGV-X profile, ``examples/configs/profiles/agv-x.yaml``)::
 
 Run ``python examples/robots/modbus_agv.py --port 5020 --units 3`` (unit ids 1..3 on
 one port) or ``--ports 4`` (ports 5020..5023); it binds 127.0.0.1 unless told otherwise.
+``--latency 2`` answers every request after 2 ms, like a PLC's scan cycle.
 """
 
 from __future__ import annotations
 
 import argparse
 import asyncio
+import contextlib
 import math
 import struct
 import sys
@@ -64,8 +66,10 @@ def _value(fmt: str, words: Sequence[int]) -> Any:
 class Agv:
     """One AGV's kinematics and its Modbus memory (the server's own register lists)."""
 
-    def __init__(self, unit: int, x: float = 0.0, y: float = 0.0):
+    def __init__(self, unit: int, x: float = 0.0, y: float = 0.0, latency: float = 0.0):
         self.unit = unit
+        self.latency = latency
+        """Seconds each request waits before it is answered (a PLC's scan cycle)."""
         self.x, self.y, self.heading = x, y, 0.0
         self.target: tuple[float, float, float] | None = None
         self.battery = 0.9
@@ -107,6 +111,8 @@ class Agv:
     async def _action(self, fc: int, start: int, address: int, count: int, registers: list[int],
                       values: list[int] | list[bool] | None) -> None:
         self.requests[fc] += 1
+        if self.latency:
+            await asyncio.sleep(self.latency)
         if values is None:
             return None
         if fc in (5, 15) and address == 0 and values[0]:
@@ -195,9 +201,10 @@ class Agv:
 class AgvServer:
     """One Modbus TCP server on ``host:port`` serving AGVs with unit ids ``units``."""
 
-    def __init__(self, port: int, units: Sequence[int] = (1,), host: str = "127.0.0.1", rate: float = 20.0):
+    def __init__(self, port: int, units: Sequence[int] = (1,), host: str = "127.0.0.1", rate: float = 20.0,
+                 latency: float = 0.0):
         self.host, self.port, self.rate = host, port, rate
-        self.agvs = {u: Agv(u, x=1000.0 * (u - 1)) for u in units}
+        self.agvs = {u: Agv(u, x=1000.0 * (u - 1), latency=latency) for u in units}
         self.server: ModbusTcpServer | None = None
         self._task: asyncio.Task[None] | None = None
 
@@ -237,9 +244,9 @@ class AgvServer:
         await self.stop()
 
 
-async def serve(host: str, port: int, ports: int, units: int, rate: float) -> None:
+async def serve(host: str, port: int, ports: int, units: int, rate: float, latency: float = 0.0) -> None:
     """Run ``ports`` servers with ``units`` AGVs each until cancelled."""
-    servers = [await AgvServer(port + i, range(1, units + 1), host, rate).start() for i in range(ports)]
+    servers = [await AgvServer(port + i, range(1, units + 1), host, rate, latency).start() for i in range(ports)]
     last = f"..{port + ports - 1}" if ports > 1 else ""
     print(f"modbus AGV sim on {host}:{port}{last}, units 1..{units}", flush=True)
     try:
@@ -257,11 +264,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--ports", type=int, default=1, help="how many consecutive ports (default 1)")
     p.add_argument("--units", type=int, default=1, help="AGVs per port, unit ids 1..N (default 1)")
     p.add_argument("--rate", type=float, default=20.0, help="simulation steps per second (default 20)")
+    p.add_argument("--latency", type=float, default=0.0, help="milliseconds before each answer (default 0)")
     args = p.parse_args(argv)
-    try:
-        asyncio.run(serve(args.host, args.port, args.ports, args.units, args.rate))
-    except KeyboardInterrupt:
-        pass
+    with contextlib.suppress(KeyboardInterrupt):
+        asyncio.run(serve(args.host, args.port, args.ports, args.units, args.rate, args.latency / 1000.0))
     return 0
 
 

@@ -193,7 +193,7 @@ def _validate_blocks(
             )
             continue
         try:
-            cfg = cls.Config.model_validate(block)
+            cfg = cls.Config.model_validate(block, context={"config_dir": Path(smap.file).parent})
         except ValidationError as exc:
             issues.extend(validation_issues(exc, smap, path, cls.Config))
             continue

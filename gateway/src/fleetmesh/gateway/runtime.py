@@ -31,6 +31,9 @@ __all__ = ["Gateway"]
 
 log = logging.getLogger(__name__)
 
+STOP_TIMEOUT = 10.0
+"""Seconds the gateway waits for its tasks to stop."""
+
 
 class Gateway:
     """A running gateway: ``async with Gateway(config) as gw: await gw.wait()``."""
@@ -103,7 +106,10 @@ class Gateway:
         self._stopped.set()
         for task in self._tasks:
             task.cancel()
-        await asyncio.gather(*self._tasks, return_exceptions=True)
+        if self._tasks:
+            _, stuck = await asyncio.wait(self._tasks, timeout=STOP_TIMEOUT)
+            for task in stuck:  # a task that swallowed its cancellation must not hang the shutdown
+                log.error("%s did not stop within %.0f s; leaving it", task.get_name(), STOP_TIMEOUT)
         for connector, context in zip(self.connectors, self.contexts.values(), strict=True):
             try:
                 await connector.close()

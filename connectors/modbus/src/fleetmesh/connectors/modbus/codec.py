@@ -17,7 +17,7 @@ import math
 import struct
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from enum import Enum
+from enum import StrEnum
 from typing import Any, Literal
 
 from fleetmesh.connectors.modbus.errors import EncodeError
@@ -36,7 +36,7 @@ __all__ = [
 Order = Literal["big", "little"]
 
 
-class Table(str, Enum):
+class Table(StrEnum):
     """The four Modbus data tables."""
 
     COILS = "coils"

@@ -16,7 +16,11 @@ from dataclasses import dataclass
 from typing import Any
 
 from fleetmesh.connectors.modbus.codec import FieldCodec, Table
-from fleetmesh.connectors.modbus.errors import EncodeError, ModbusExceptionResponse, ModbusRequestError
+from fleetmesh.connectors.modbus.errors import (
+    EncodeError,
+    ModbusExceptionResponse,
+    ModbusRequestError,
+)
 from fleetmesh.connectors.modbus.link import Link
 from fleetmesh.gateway.mapping import Template
 

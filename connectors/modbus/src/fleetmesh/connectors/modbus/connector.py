@@ -9,7 +9,13 @@ from fleetmesh.connectors.modbus.config import ModbusConfig
 from fleetmesh.connectors.modbus.device import Device
 from fleetmesh.connectors.modbus.errors import EncodeError
 from fleetmesh.connectors.modbus.link import Link
-from fleetmesh.gateway.connector import Connector, ConnectorContext, RobotHandle, command_context, reply
+from fleetmesh.gateway.connector import (
+    Connector,
+    ConnectorContext,
+    RobotHandle,
+    command_context,
+    reply,
+)
 from fleetmesh.gateway.mapping import MappingError
 from fleetmesh.schemas import Command, CommandReply, CommandStatus
 from fleetmesh.schemas.models import action_name

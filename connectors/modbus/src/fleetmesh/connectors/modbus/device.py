@@ -61,24 +61,34 @@ class Device:
     async def run(self) -> None:
         """Poll until cancelled: online while it answers, offline after ``offline_after`` failures in a row."""
         loop = asyncio.get_running_loop()
+        task = asyncio.current_task()
         robot = self.robot
         next_at = loop.time()
         while True:
+            if task is not None and task.cancelling():
+                # asyncio.wait_for (inside pymodbus) can swallow a cancel that lands as the response
+                # arrives (Python < 3.12); without this check a back-to-back poll loop never stops
+                raise asyncio.CancelledError
             try:
                 doc = await self.poll()
             except (ModbusUnreachable, ModbusExceptionResponse) as exc:
                 category = exc.category if isinstance(exc, ModbusUnreachable) else exc.name
+                robot.counters.reject(category)
                 robot.failure(f"{self._where}: {exc}", category=category)
                 await self._backoff.wait()
                 next_at = loop.time()
                 continue
-            self._backoff.reset()
+            if self._backoff.failures:
+                robot.counters.reconnect()
+                self._backoff.reset()
             self.polls += 1
             robot.set_online(self._where)
             if doc:
-                robot.ingest(doc, state=self._state, telemetry=self._telemetry)
+                # each poll reads the whole map: its state replaces the last one, nothing stale survives
+                robot.ingest(doc, state=self._state, telemetry=self._telemetry, replace=True)
             next_at += self.period
             now = loop.time()
-            if next_at < now:
-                next_at = now
-            await asyncio.sleep(next_at - now)
+            if next_at > now:
+                await asyncio.sleep(next_at - now)
+            else:
+                next_at = now  # behind (or period 0): poll again at once; the reads themselves yield

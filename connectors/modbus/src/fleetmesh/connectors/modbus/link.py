@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import asyncio
 import time
-from collections.abc import Awaitable, Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -21,7 +21,12 @@ from pymodbus.client import AsyncModbusTcpClient
 from pymodbus.exceptions import ConnectionException, ModbusException, ModbusIOException
 
 from fleetmesh.connectors.modbus.codec import Table
-from fleetmesh.connectors.modbus.errors import ModbusConnectError, ModbusExceptionResponse, ModbusTimeout
+from fleetmesh.connectors.modbus.errors import (
+    ModbusConnectError,
+    ModbusExceptionResponse,
+    ModbusTimeout,
+    ModbusUnreachable,
+)
 from fleetmesh.gateway.backoff import Backoff, BackoffConfig
 
 __all__ = ["Link", "LinkStats"]
@@ -75,10 +80,7 @@ class Link:
         """Whether the TCP connection is up right now."""
         return self._client is not None and self._client.connected
 
-    async def _connected_client(self) -> AsyncModbusTcpClient:
-        client = self._client
-        if client is not None and client.connected:
-            return client
+    async def _connect(self) -> AsyncModbusTcpClient:
         async with self._lock:
             if self._client is not None and self._client.connected:
                 return self._client
@@ -105,63 +107,82 @@ class Link:
             self._client = client
             return client
 
-    def _drop(self) -> None:
-        if self._client is not None:
+    def _drop(self, client: AsyncModbusTcpClient | None = None) -> None:
+        """Close the connection; given ``client``, only if it is still the current one (a late failure
+        of a replaced connection must not close its successor)."""
+        if self._client is not None and (client is None or client is self._client):
             self._client.close()
             self._client = None
 
-    async def _execute(self, what: str, call: Callable[[AsyncModbusTcpClient], Awaitable[Any]]) -> Any:
-        client = await self._connected_client()
+    def _failed(self, client: AsyncModbusTcpClient, exc: BaseException, where: tuple[str, Table, int, int, int]
+                ) -> ModbusUnreachable:
+        """The error for a request that got no answer; the connection is dropped (and reopened on demand)."""
+        self._drop(client)
+        if isinstance(exc, ModbusIOException):
+            self.stats.timeouts += 1
+            return ModbusTimeout(_what(*where), f"no response within {self.timeout:g} s")
+        if isinstance(exc, ConnectionException | OSError):
+            return ModbusConnectError(_what(*where), f"connection lost ({exc})")
+        return ModbusConnectError(_what(*where), f"protocol error ({exc})")
+
+    def _refused(self, response: Any, where: tuple[str, Table, int, int, int]) -> ModbusExceptionResponse:
+        error = ModbusExceptionResponse(_what(*where), int(getattr(response, "exception_code", 0)))
+        self.stats.exceptions[error.name] = self.stats.exceptions.get(error.name, 0) + 1
+        return error
+
+    async def _execute(self, where: tuple[str, Table, int, int, int], method: str, *args: Any, **kwargs: Any) -> Any:
+        """Call ``client.<method>(*args, **kwargs)``; ``where`` describes the request in errors (built lazily)."""
+        client = self._client
+        if client is None or not client.connected:
+            client = await self._connect()
         self.stats.requests += 1
         try:
-            response = await call(client)
-        except ModbusIOException:
-            self.stats.timeouts += 1
-            self._drop()
-            raise ModbusTimeout(what, f"no response within {self.timeout:g} s") from None
-        except (ConnectionException, OSError) as exc:
-            self._drop()
-            raise ModbusConnectError(what, f"connection lost ({exc})") from None
-        except ModbusException as exc:
-            self._drop()
-            raise ModbusConnectError(what, f"protocol error ({exc})") from None
+            response = await getattr(client, method)(*args, **kwargs)
+        except (ModbusException, OSError) as exc:
+            raise self._failed(client, exc, where) from None
         self.stats.responses += 1
         if response.isError():
-            error = ModbusExceptionResponse(what, int(getattr(response, "exception_code", 0)))
-            self.stats.exceptions[error.name] = self.stats.exceptions.get(error.name, 0) + 1
-            raise error
+            raise self._refused(response, where)
         return response
 
     async def read(self, table: Table, address: int, count: int, unit: int) -> list[Any]:
         """Read ``count`` registers (or bits) of ``table`` from ``address`` on unit ``unit``."""
-        reader = _READERS[table]
-        response = await self._execute(_what(table, address, count, unit),
-                                       lambda c: getattr(c, reader)(address, count=count, device_id=unit))
+        # _execute inlined: this is the poll loop's hot path
+        client = self._client
+        if client is None or not client.connected:
+            client = await self._connect()
+        self.stats.requests += 1
+        try:
+            response = await getattr(client, _READERS[table])(address, count=count, device_id=unit)
+        except (ModbusException, OSError) as exc:
+            raise self._failed(client, exc, ("", table, address, count, unit)) from None
+        self.stats.responses += 1
+        if response.isError():
+            raise self._refused(response, ("", table, address, count, unit))
         if table.bits:
             return list(response.bits[:count])
         return response.registers  # type: ignore[no-any-return]
 
     async def write_registers(self, address: int, words: Sequence[int], unit: int) -> None:
         """Write holding registers: function 6 for one, 16 for several."""
-        what = f"write {_what(Table.HOLDING_REGISTERS, address, len(words), unit)}"
+        where = ("write ", Table.HOLDING_REGISTERS, address, len(words), unit)
         if len(words) == 1:
-            await self._execute(what, lambda c: c.write_register(address, words[0], device_id=unit))
+            await self._execute(where, "write_register", address, words[0], device_id=unit)
         else:
-            await self._execute(what, lambda c: c.write_registers(address, list(words), device_id=unit))
+            await self._execute(where, "write_registers", address, list(words), device_id=unit)
 
     async def write_coils(self, address: int, bits: Sequence[bool], unit: int) -> None:
         """Write coils: function 5 for one, 15 for several."""
-        what = f"write {_what(Table.COILS, address, len(bits), unit)}"
+        where = ("write ", Table.COILS, address, len(bits), unit)
         if len(bits) == 1:
-            await self._execute(what, lambda c: c.write_coil(address, bits[0], device_id=unit))
+            await self._execute(where, "write_coil", address, bits[0], device_id=unit)
         else:
-            await self._execute(what, lambda c: c.write_coils(address, list(bits), device_id=unit))
+            await self._execute(where, "write_coils", address, list(bits), device_id=unit)
 
     async def mask_write(self, address: int, and_mask: int, or_mask: int, unit: int) -> None:
         """Change some bits of one holding register (function 22): ``(current & and) | (or & ~and)``."""
-        what = f"mask write {_what(Table.HOLDING_REGISTERS, address, 1, unit)}"
-        await self._execute(what, lambda c: c.mask_write_register(address=address, and_mask=and_mask,
-                                                                   or_mask=or_mask, device_id=unit))
+        await self._execute(("mask write ", Table.HOLDING_REGISTERS, address, 1, unit), "mask_write_register",
+                            address=address, and_mask=and_mask, or_mask=or_mask, device_id=unit)
 
     async def close(self) -> None:
         """Close the connection (it reopens on the next request)."""
@@ -169,6 +190,6 @@ class Link:
             self._drop()
 
 
-def _what(table: Table, address: int, count: int, unit: int) -> str:
+def _what(action: str, table: Table, address: int, count: int, unit: int) -> str:
     span = f"{address}" if count == 1 else f"{address}..{address + count - 1}"
-    return f"unit {unit} {table.value} {span}"
+    return f"{action}unit {unit} {table.value} {span}"

@@ -28,7 +28,14 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_valida
 from pydantic_core import InitErrorDetails, PydanticCustomError
 
 from fleetmesh.connectors.modbus.blocks import MAX_BITS, MAX_REGISTERS, Block, plan_blocks
-from fleetmesh.connectors.modbus.codec import TYPE_WIDTH, WRITABLE_TABLES, DataType, FieldCodec, Order, Table
+from fleetmesh.connectors.modbus.codec import (
+    TYPE_WIDTH,
+    WRITABLE_TABLES,
+    DataType,
+    FieldCodec,
+    Order,
+    Table,
+)
 from fleetmesh.connectors.modbus.commands import CommandPlan, group_writes
 from fleetmesh.gateway.mapping import MappingSpec, TemplateField
 from fleetmesh.gateway.normalize import ReadingSpec, StateNormalizer, TelemetryNormalizer
