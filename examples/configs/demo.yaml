@@ -11,8 +11,10 @@ connectors:
     fleet: mir
   - <<: !include vda5050.yaml#/connectors/0      # MQTT: VDA 5050 AGVs
     fleet: vda
+    broker: ${MQTT_URL}
   - <<: !include air_sensor.yaml#/connectors/0   # MQTT: air-quality sensor
     fleet: sensors
+    broker: ${MQTT_URL}
   - <<: !include arcl.yaml#/connectors/0         # TCP: ARCL robot
     fleet: arcl
   - <<: !include modbus_agv.yaml#/connectors/0   # Modbus TCP AGVs

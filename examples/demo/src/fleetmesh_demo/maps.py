@@ -7,6 +7,7 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
+
 from fleetmesh.gateway import keys
 from fleetmesh.gateway.bus import Bus
 from fleetmesh.mapmerge.generate import LidarConfig, cast_rays, known_bbox, plan_route, warehouse

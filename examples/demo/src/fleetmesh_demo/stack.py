@@ -24,7 +24,16 @@ from fleetmesh.gateway.config import BusConfig, ConfigError, load_config
 from fleetmesh.gateway.runtime import Gateway
 from fleetmesh.gateway.testing import free_port
 from fleetmesh.gateway.watch import RobotTable
-from fleetmesh.schemas import MoveTo, MoveToGoal, OccupancyGrid, Pause, Presence, Resume, RobotState
+from fleetmesh.schemas import (
+    MoveTo,
+    MoveToGoal,
+    OccupancyGrid,
+    Pause,
+    Presence,
+    Resume,
+    RobotState,
+    Telemetry,
+)
 
 __all__ = ["EXAMPLES", "Processes", "run_demo"]
 
@@ -84,44 +93,56 @@ class Status:
     report: dict[str, Any] = field(default_factory=dict)
     merges: int = 0
     events: list[str] = field(default_factory=list)
+    telemetry: dict[str, str] = field(default_factory=dict)
     started: float = field(default_factory=time.monotonic)
 
     def event(self, text: str) -> None:
         self.events.append(f"[{time.monotonic() - self.started:5.1f}s] {text}")
-        del self.events[:-8]
+        del self.events[:-12]
 
 
 def render(table: RobotTable, status: Status, feeder_progress: float) -> str:
     lines = ["fleetmesh demo: robots on the bus (Ctrl-C to stop)", "", table.render(), ""]
     if status.merged is not None:
         rep = status.report
-        merged = len(rep.get("inputs", [])) - len(rep.get("left_out", []))
+        merged = int(rep.get("inputs", 0)) - len(rep.get("left_out", []))
         lines.append(f"merged map: {status.merged.width}x{status.merged.height} cells at "
                      f"{status.merged.resolution:.2f} m, {merged} robot maps merged, {status.merges} merges, "
                      f"exploration {feeder_progress:.0%}")
         for item in rep.get("left_out", [])[:3]:
-            lines.append(f"  left out: {item}")
+            lines.append(f"  left out: {item.get('name') or item.get('index')}: {item.get('reason')}")
     else:
         lines.append(f"merged map: waiting for the robots' maps (exploration {feeder_progress:.0%})")
+    lines += ["", "telemetry:"] + [f"  {k}: {v}" for k, v in sorted(status.telemetry.items())]
     lines += ["", "commands:"] + [f"  {e}" for e in status.events]
     return "\n".join(lines)
 
 
+PLAN: list[tuple[float, str, str, Any]] = [
+    (2, "mir", "mir-1", MoveToGoal(goal="A")),
+    (3, "vda", "agv-1", MoveTo(pose={"x": 6.0, "y": 3.0, "theta": 1.57})),
+    (4, "mir", "mir-2", Pause()),
+    (5, "modbus", "agv-1", MoveTo(pose={"x": 2.0, "y": 1.5, "theta": 1.57})),
+    (6, "arcl", "ld-1", MoveToGoal(goal="goal_2")),
+    (7, "vda", "agv-2", MoveTo(pose={"x": 4.0, "y": 2.0, "theta": 0.0})),
+    (9, "mir", "mir-2", Resume()),
+    (10, "mir", "mir-3", MoveToGoal(goal="B")),
+    (12, "sensors", "air-1", Pause()),  # a sensor takes no such command: an explicit refusal
+]
+"""When (seconds into the demo) each command is sent, to whom."""
+
+
 async def choreography(client: FleetClient, status: Status) -> None:
-    """A few commands that show each protocol taking orders."""
-    plan: list[tuple[float, str, str, Any]] = [
-        (4, "mir", "mir-2", Pause()),
-        (6, "arcl", "ld-1", MoveToGoal(goal="goal_2")),
-        (7, "vda", "agv-2", MoveTo(pose={"x": 4.0, "y": 2.0, "theta": 0.0})),
-        (8, "modbus", "agv-1", MoveTo(pose={"x": 2.0, "y": 1.5, "theta": 1.57})),
-        (10, "mir", "mir-2", Resume()),
-        (12, "mir", "mir-3", MoveToGoal(goal="B")),
-    ]
-    for at, fleet, rid, action in plan:
+    """A few commands that show each protocol taking orders; each runs on its own, as platforms' would."""
+
+    async def one(at: float, fleet: str, rid: str, action: Any) -> None:
         await asyncio.sleep(max(0.0, at - (time.monotonic() - status.started)))
-        reply = await client.send(fleet, rid, action, timeout=15)
+        status.event(f"{action.type:<13} -> {fleet}/{rid}: sent")
+        reply = await client.send(fleet, rid, action, timeout=60)
         status.event(f"{action.type:<13} -> {fleet}/{rid}: {reply.status.value}"
-                     f"{' (' + reply.message + ')' if reply.message else ''}")
+                     f"{' (' + reply.message[:70] + ')' if reply.message else ''}")
+
+    await asyncio.gather(*(one(*step) for step in PLAN))
 
 
 async def demo(args: argparse.Namespace) -> int:
@@ -146,7 +167,7 @@ async def demo(args: argparse.Namespace) -> int:
         procs.spawn("air_sensor", [py, str(robots / "air_sensor.py"), "--broker", broker.url, "--count", "1"])
         procs.spawn("arcl_robot", [py, str(robots / "arcl_robot.py"), "--port", env["ARCL_PORT"],
                                    "--password", env["ARCL_PASSWORD"]])
-        procs.spawn("modbus_agv", [py, str(robots / "modbus_agv.py"), "--port", env["MODBUS_PORT"], "--units", "2"])
+        procs.spawn("modbus_agv", [py, str(robots / "modbus_agv.py"), "--port", env["MODBUS_PORT"], "--units", "3"])
         for port in ("MIR_PORT", "ARCL_PORT", "MODBUS_PORT"):
             wait_port(int(env[port]))
         try:
@@ -188,11 +209,18 @@ async def _run(args: argparse.Namespace, config: Any, procs: Processes, out: Pat
         def on_report(m: Message) -> None:
             status.report = m.json()
 
+        def on_telemetry(m: Message) -> None:
+            t = m.model(Telemetry)
+            status.telemetry[f"{t.fleet}/{t.robot_id} {t.name}"] = ", ".join(
+                f"{r.name} {r.value:g}{(' ' + r.unit) if r.unit else ''}" if isinstance(r.value, int | float)
+                else f"{r.name} {r.value}" for r in t.readings)
+
         consumer.subscribe(keys.ALL_STATES, on_state)
         consumer.subscribe(keys.ALL_PRESENCE, lambda m: table.on_presence(m.model(Presence)))
         consumer.watch_liveliness(keys.ALL_ROBOTS, table.on_alive)
         consumer.subscribe(keys.service("mapmerge", "map"), on_map)
         consumer.subscribe(keys.service("mapmerge", "report"), on_report)
+        consumer.subscribe(keys.ALL_TELEMETRY, on_telemetry)
         feeder = MapFeeder(gateway.bus, MAPPING_ROBOTS)
         tasks.append(asyncio.create_task(choreography(FleetClient(consumer), status)))
         tty = sys.stdout.isatty() and not args.plain
@@ -227,6 +255,7 @@ def _write_outputs(out: Path, table: RobotTable, status: Status) -> None:
                                 "protocol": (table.presence.get((f, r)).protocol  # type: ignore[union-attr]
                                              if (f, r) in table.presence else None)}
                    for (f, r), s in sorted(table.states.items())},
+        "telemetry": status.telemetry,
         "merges": status.merges,
         "commands": status.events,
     }
