@@ -18,6 +18,7 @@ from types import SimpleNamespace
 import cv2
 import numpy as np
 import pytest
+
 from fleetmesh.mapmerge.grid import GridMap
 
 RES = 0.05

@@ -10,6 +10,7 @@ import sys
 from pathlib import Path
 
 import pytest
+
 from fleetmesh.mapmerge import GridMap, load_map, plugin, save_map
 
 

@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+
 from fleetmesh.mapmerge import baselines, evaluate, generate
 
 REAL_MAPS = Path(__file__).resolve().parents[3] / ".." / "shared" / "datasets" / "maps"
@@ -121,6 +122,12 @@ def test_tiny_evaluation_writes_csv_markdown_and_plots(tmp_path: Path) -> None:
     assert "### explored-random: success by overlap" in md
     for png in ("success_rotation.png", "success_overlap.png", "success_by_sweep.png"):
         assert (tmp_path / png).stat().st_size > 1000
+    assert not (tmp_path / "results.partial.csv").exists()
+    # the summary can be re-rendered from the CSV alone
+    again = tmp_path / "again"
+    assert evaluate.main(["--from-csv", str(tmp_path / "results.csv"), "--out", str(again),
+                          "--real", "none", "--no-plots"]) == 0
+    assert "| crop-rotation |" in (again / "summary.md").read_text()
 
 
 def test_cli_options_build_a_config(tmp_path: Path) -> None:

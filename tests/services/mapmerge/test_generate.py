@@ -7,6 +7,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+
 from fleetmesh.mapmerge import generate as g
 from fleetmesh.mapmerge.grid import GridMap, load_map
 

@@ -10,6 +10,7 @@ from types import SimpleNamespace
 import cv2
 import numpy as np
 import pytest
+
 from fleetmesh.mapmerge import (
     DEFAULT_DETECTOR,
     DETECTORS,
@@ -114,6 +115,25 @@ def test_fixed_scale_rejects_a_scaled_map_that_free_scale_accepts(synth: SimpleN
     assert free.accepted, free.reason
     assert free.scale == pytest.approx(1 / 1.6, rel=0.02)
     assert correct(synth, free.transform, synth.pair_gt(a, b), b.grid)[0]
+
+
+@pytest.mark.parametrize("factor", [3.0, 4.5])
+def test_scale_search_finds_a_large_unknown_scale(synth: SimpleNamespace, robots, factor: float) -> None:
+    # the structure image is not scale-invariant: beyond ~2x only the scale search matches
+    _, parts = robots
+    a, b = synth.view(parts[0]), synth.view(parts[1], 0.0, factor)  # same declared resolution, image scaled
+    est = estimate_pair(a.grid, b.grid, scale="free")
+    assert est.accepted, est.reason
+    assert est.scale == pytest.approx(1 / factor, rel=0.02)
+    assert correct(synth, est.transform, synth.pair_gt(a, b), b.grid)[0]
+
+
+def test_wall_thickness_grows_with_the_image_scale(synth: SimpleNamespace, robots) -> None:
+    from fleetmesh.mapmerge.features import wall_thickness
+
+    _, parts = robots
+    one, three = synth.view(parts[0]).grid, synth.view(parts[0], 0.0, 3.0).grid
+    assert wall_thickness(three) / wall_thickness(one) == pytest.approx(3.0, rel=0.35)
 
 
 def test_resolutions_are_trusted_when_they_differ(synth: SimpleNamespace, robots) -> None:

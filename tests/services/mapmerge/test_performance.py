@@ -7,6 +7,7 @@ from types import SimpleNamespace
 
 import cv2
 import numpy as np
+
 from fleetmesh.mapmerge import GridMap, merge
 
 

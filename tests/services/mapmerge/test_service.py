@@ -7,6 +7,7 @@ import json
 
 import numpy as np
 import pytest
+
 from fleetmesh.gateway import keys
 from fleetmesh.gateway.bus import QueryError
 from fleetmesh.gateway.testing import consumer_bus, running_gateway, wait_until

@@ -23,6 +23,7 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
+
 from fleetmesh.mapmerge.grid import FREE_MAX, OCCUPIED_MIN, GridMap
 
 __all__ = [

@@ -38,6 +38,7 @@ from typing import Any, Literal
 
 import cv2
 import numpy as np
+
 from fleetmesh.mapmerge import baselines
 from fleetmesh.mapmerge.generate import (
     BasePair,
@@ -154,16 +155,16 @@ class Sweep:
 
 
 def full_sweeps() -> tuple[Sweep, ...]:
-    """The full protocol (about half an hour on 2 cores with every detector)."""
+    """The full protocol (about half an hour on 2 idle cores with every detector)."""
     return (
-        Sweep("explored-random", "explored", "random", pairs=10, max_side=800,
+        Sweep("explored-random", "explored", "random", pairs=6, max_side=500,
               declare_true_resolution=True, scale_mode="auto", min_overlap=0.2),
-        Sweep("explored-random-free", "explored", "random", pairs=5, max_side=800,
+        Sweep("explored-random-free", "explored", "random", pairs=3, max_side=500,
               scale_mode="free", min_overlap=0.2),
-        Sweep("explored-rotation", "explored", "rotation", REPORT_ROTATIONS, max_side=800),
-        Sweep("explored-scale", "explored", "scale", REPORT_SCALES, max_side=400),
-        Sweep("crop-rotation", "crop", "rotation", REPORT_ROTATIONS, max_side=800),
-        Sweep("crop-scale", "crop", "scale", REPORT_SCALES, max_side=400),
+        Sweep("explored-rotation", "explored", "rotation", REPORT_ROTATIONS, max_side=500),
+        Sweep("explored-scale", "explored", "scale", REPORT_SCALES, max_side=320),
+        Sweep("crop-rotation", "crop", "rotation", REPORT_ROTATIONS, max_side=500),
+        Sweep("crop-scale", "crop", "scale", REPORT_SCALES, max_side=320),
     )
 
 
@@ -259,25 +260,39 @@ def _stable(*parts: Any) -> int:
     return zlib.crc32("|".join(map(str, parts)).encode()) & 0x7FFFFFFF
 
 
-def build_cases(src: MapSource, sweep: Sweep, seed: int, lidar: LidarConfig) -> list[PairCase]:
-    """The cases of ``sweep`` on map ``src`` (deterministic in ``seed``)."""
-    full = src.load()
-    cases: list[PairCase] = []
+def case_count(sweep: Sweep) -> int:
+    """How many cases ``sweep`` makes on one map."""
+    return sweep.pairs if sweep.mode == "random" else len(sweep.values)
+
+
+@lru_cache(maxsize=8)
+def _base(
+    src: MapSource, kind: Kind, seed: int, max_side: int | None, lidar: LidarConfig,
+    min_overlap: float,
+) -> BasePair:
+    return base_pair(src.load(), kind, seed, max_side, lidar, min_overlap)
+
+
+def build_case(src: MapSource, sweep: Sweep, index: int, seed: int, lidar: LidarConfig) -> PairCase:
+    """Case ``index`` of ``sweep`` on map ``src`` (deterministic in ``seed``).  Rotation and
+    scale sweeps apply their values to one base pair per map (cached)."""
     if sweep.mode == "random":
-        for i in range(sweep.pairs):
-            s = _stable(seed, src.name, sweep.name, i)
-            rng = np.random.default_rng(s)
-            pair = base_pair(full, sweep.kind, s, sweep.max_side, lidar, sweep.min_overlap)
-            rot = round(float(rng.uniform(*sweep.rotation_range)), 2)
-            scale = round(float(rng.uniform(*sweep.scale_range)), 3)
-            cases.append(make_pair(pair, rot, scale, sweep.name, sweep.declare_true_resolution))
-        return cases
+        s = _stable(seed, src.name, sweep.name, index)
+        rng = np.random.default_rng(s)
+        pair = base_pair(src.load(), sweep.kind, s, sweep.max_side, lidar, sweep.min_overlap)
+        rot = round(float(rng.uniform(*sweep.rotation_range)), 2)
+        scale = round(float(rng.uniform(*sweep.scale_range)), 3)
+        return make_pair(pair, rot, scale, sweep.name, sweep.declare_true_resolution)
     s = _stable(seed, src.name, sweep.kind, sweep.max_side)
-    bp: BasePair = base_pair(full, sweep.kind, s, sweep.max_side, lidar, sweep.min_overlap)
-    for v in sweep.values:
-        rot, scale = (v, 1.0) if sweep.mode == "rotation" else (0.0, v)
-        cases.append(make_pair(bp, rot, scale, sweep.name, sweep.declare_true_resolution))
-    return cases
+    pair = _base(src, sweep.kind, s, sweep.max_side, lidar, sweep.min_overlap)
+    v = sweep.values[index]
+    rot, scale = (v, 1.0) if sweep.mode == "rotation" else (0.0, v)
+    return make_pair(pair, rot, scale, sweep.name, sweep.declare_true_resolution)
+
+
+def build_cases(src: MapSource, sweep: Sweep, seed: int, lidar: LidarConfig) -> list[PairCase]:
+    """All cases of ``sweep`` on map ``src``."""
+    return [build_case(src, sweep, i, seed, lidar) for i in range(case_count(sweep))]
 
 
 @dataclass
@@ -399,12 +414,12 @@ def _num(x: float) -> float | str:
     return round(float(x), 4)
 
 
-def _task(args: tuple[MapSource, Sweep, int, LidarConfig, tuple[tuple[str, str], ...]]) -> list:
-    src, sweep, seed, lidar, runs = args
-    rows = []
-    for case in build_cases(src, sweep, seed, lidar):
-        rows.extend(score_case(case, runs, sweep.scale_mode))
-    return rows
+Task = tuple[MapSource, Sweep, int, int, LidarConfig, tuple[tuple[str, str], ...]]
+
+
+def _task(args: Task) -> list[dict]:
+    src, sweep, index, seed, lidar, runs = args
+    return score_case(build_case(src, sweep, index, seed, lidar), runs, sweep.scale_mode)
 
 
 def _init_worker() -> None:
@@ -438,35 +453,64 @@ def evaluate(cfg: EvalConfig, log: Callable[[str], None] = print) -> list[dict]:
         log(f"warning: our merger does not import ({why}); evaluating baselines only")
         methods = tuple(m for m in methods if m != "ours")
     runs = tuple(method_runs(methods, cfg.detectors))
-    tasks = [(src, sw, cfg.seed, cfg.lidar, runs) for sw in cfg.sweeps for src in cfg.sources]
+    tasks: list[Task] = [
+        (src, sw, i, cfg.seed, cfg.lidar, runs)
+        for sw in cfg.sweeps for src in cfg.sources for i in range(case_count(sw))
+    ]
     rows: list[dict] = []
     t0 = time.perf_counter()
+    every = max(1, len(tasks) // 40)
+    cfg.out_dir.mkdir(parents=True, exist_ok=True)
+    partial = cfg.out_dir / "results.partial.csv"  # rows as they come, for interrupted runs
+    write_csv([], partial)
+
+    def progress(i: int, part: list[dict]) -> None:
+        with partial.open("a", newline="") as fh:
+            csv.DictWriter(fh, fieldnames=list(CSV_COLUMNS)).writerows(part)
+        if i % every == 0 or i == len(tasks):
+            first = part[0] if part else {}
+            log(f"[{i}/{len(tasks)}] {first.get('case_id', '?')} ({time.perf_counter() - t0:.0f}s)")
+
     if cfg.jobs <= 1 or len(tasks) <= 1:
         _init_worker()
         for i, t in enumerate(tasks, 1):
-            rows.extend(_task(t))
-            log(f"[{i}/{len(tasks)}] {t[1].name} on {t[0].name} ({time.perf_counter() - t0:.0f}s)")
+            part = _task(t)
+            rows.extend(part)
+            progress(i, part)
     else:
         ctx = mp.get_context("spawn")
         with ctx.Pool(min(cfg.jobs, 2), initializer=_init_worker) as pool:
             for i, part in enumerate(pool.imap_unordered(_task, tasks), 1):
                 rows.extend(part)
-                first = part[0] if part else {}
-                log(f"[{i}/{len(tasks)}] {first.get('sweep', '?')} on {first.get('map', '?')}"
-                    f" ({time.perf_counter() - t0:.0f}s)")
-    order = {s.name: i for i, s in enumerate(cfg.sweeps)}
-    rows.sort(key=lambda r: (order.get(r["sweep"], 99), r["map"], r["case_id"], r["method"],
-                             r["detector"]))
-    cfg.out_dir.mkdir(parents=True, exist_ok=True)
-    write_csv(rows, cfg.out_dir / "results.csv")
+                progress(i, part)
+    partial.unlink(missing_ok=True)
+    report(rows, cfg.out_dir, [s.name for s in cfg.sweeps], describe(cfg), cfg.plots)
+    return rows
+
+
+def report(
+    rows: list[dict], out_dir: Path, sweeps: Sequence[str], description: str = "",
+    plots: bool = True,
+) -> None:
+    """Write ``results.csv`` (sorted), ``summary.md`` and the plots for ``rows``."""
     from fleetmesh.mapmerge import evalreport
 
+    order = {s: i for i, s in enumerate(sweeps)}
+    rows.sort(key=lambda r: (order.get(r["sweep"], 99), r["map"], r["case_id"], r["method"],
+                             r["detector"]))
+    out_dir.mkdir(parents=True, exist_ok=True)
+    write_csv(rows, out_dir / "results.csv")
     _, default = our_detectors()
-    text = evalreport.summary_markdown(rows, [s.name for s in cfg.sweeps], default, describe(cfg))
-    (cfg.out_dir / "summary.md").write_text(text)
-    if cfg.plots:
-        evalreport.plots(rows, cfg.out_dir)
-    return rows
+    text = evalreport.summary_markdown(rows, list(sweeps), default, description)
+    (out_dir / "summary.md").write_text(text)
+    if plots:
+        evalreport.plots(rows, out_dir)
+
+
+def read_csv(path: Path) -> list[dict]:
+    """Rows of a ``results.csv`` (or ``results.partial.csv``) written by :func:`evaluate`."""
+    with path.open(newline="") as fh:
+        return list(csv.DictReader(fh))
 
 
 def describe(cfg: EvalConfig) -> str:
@@ -571,7 +615,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="comma-separated real map folders to use (default: all; "
                              "quick: a small subset); 'none' for synthetic only")
     parser.add_argument("--synthetic", type=int, default=None,
-                        help="number of synthetic warehouses (default 4; quick 2)")
+                        help="number of synthetic warehouses (default 3; quick 2)")
     parser.add_argument("--detectors", default=None,
                         help="comma-separated detectors (default: all)")
     parser.add_argument("--methods", default=",".join(METHODS),
@@ -583,6 +627,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--timing", action=argparse.BooleanOptionalAction, default=False,
                         help="also time merging four 2000x2000 maps")
     parser.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
+    parser.add_argument("--from-csv", type=Path, default=None,
+                        help="only re-render summary.md and plots from this results CSV "
+                             "(e.g. the results.partial.csv of an interrupted run)")
 
 
 QUICK_REAL = ("mit_building_31", "nav2_depot")
@@ -602,7 +649,7 @@ def config_from_args(args: argparse.Namespace) -> EvalConfig:
     else:
         names = args.real.split(",") if args.real else (QUICK_REAL if args.quick else None)
         real = real_sources(maps_dir, names)
-    n_syn = args.synthetic if args.synthetic is not None else (2 if args.quick else 4)
+    n_syn = args.synthetic if args.synthetic is not None else (2 if args.quick else 3)
     ours, _ = our_detectors()
     detectors = tuple(args.detectors.split(",")) if args.detectors else ours
     return EvalConfig(
@@ -622,8 +669,13 @@ def run(args: argparse.Namespace) -> int:
     cfg = config_from_args(args)
     t0 = time.perf_counter()
     log = lambda s: print(s, file=sys.stderr, flush=True)  # noqa: E731
-    log(f"maps: {', '.join(s.name for s in cfg.sources)}")
-    rows = evaluate(cfg, log)
+    if args.from_csv is not None:
+        rows = read_csv(args.from_csv)
+        names = list(dict.fromkeys([s.name for s in cfg.sweeps] + [r["sweep"] for r in rows]))
+        report(rows, cfg.out_dir, names, f"Re-rendered from {args.from_csv}.", cfg.plots)
+    else:
+        log(f"maps: {', '.join(s.name for s in cfg.sources)}")
+        rows = evaluate(cfg, log)
     text = (cfg.out_dir / "summary.md").read_text()
     if args.timing:
         if ours_available() is None:

@@ -8,7 +8,8 @@ by the known/unknown frontier (free cells next to unknown ones, the image
 border counting as unknown) are rejected, as are keypoints that sit almost
 entirely in unknown space.
 
-Detection runs at a reduced *working scale* (``work_scale`` <= 1) for speed;
+Detection runs at a *working scale* (``work_scale`` < 1 for speed; small maps
+may be upsampled, up to :data:`MAX_WORK_SCALE`);
 keypoint positions are returned in full-resolution pixel coordinates of the map.
 """
 
@@ -18,6 +19,7 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
+
 from fleetmesh.mapmerge.errors import MergeConfigError
 from fleetmesh.mapmerge.grid import GridMap
 
@@ -28,6 +30,7 @@ __all__ = [
     "detect_features",
     "frontier_image",
     "structure_image",
+    "wall_thickness",
     "working_size",
 ]
 
@@ -41,6 +44,8 @@ FRONTIER_MAX = 0.6
 UNKNOWN_MAX = 0.9
 #: Range (working px) of the distance field the structure image renders.
 FIELD_RANGE = 25.0
+#: Largest working scale (small maps may be detected upsampled).
+MAX_WORK_SCALE = 2.0
 
 _BINARY = {"akaze", "brisk", "orb"}
 
@@ -113,13 +118,29 @@ def structure_image(grid: GridMap, work_scale: float = 1.0) -> np.ndarray:
     size = working_size(grid, work_scale)
     if size != (grid.width, grid.height):
         cov = cv2.resize(occ, size, interpolation=cv2.INTER_AREA)
-        boost = max(grid.width / size[0], grid.height / size[1])
+        boost = max(1.0, grid.width / size[0], grid.height / size[1])
         occ = np.minimum(cov * boost, 1.0)
     walls = np.where(occ > 0.3, 0, 255).astype(np.uint8)
     dist = cv2.distanceTransform(walls, cv2.DIST_L2, 5)
     field = 1.0 - np.minimum(dist, FIELD_RANGE) / FIELD_RANGE
     img = cv2.GaussianBlur(field, (0, 0), 1.0)
     return np.clip(img * 255.0, 0, 255).astype(np.uint8)
+
+
+def wall_thickness(grid: GridMap) -> float:
+    """Mean thickness (px) of the occupied structure: twice its area over its perimeter.
+
+    A wall of thickness t and length L has area t*L and a perimeter of about 2*L, so
+    the ratio grows linearly with the image's scale; used as a prior on the relative
+    scale of two maps (it is only a prior: clutter and grey levels bias it).
+    """
+    occ = grid.occupied_mask().astype(np.uint8)
+    area = int(np.count_nonzero(occ))
+    if area == 0:
+        return 1.0
+    contours, _ = cv2.findContours(occ, cv2.RETR_LIST, cv2.CHAIN_APPROX_NONE)
+    perimeter = sum(cv2.arcLength(c, True) for c in contours)
+    return max(2.0 * area / max(perimeter, 1.0), 0.5)
 
 
 def frontier_image(grid: GridMap, work_scale: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
@@ -165,14 +186,15 @@ def detect_features(
     Args:
         grid: the map.
         detector: one of :data:`DETECTORS`.
-        work_scale: working px per map px (<= 1 downsamples for speed).
+        work_scale: working px per map px (< 1 downsamples for speed; up to
+            :data:`MAX_WORK_SCALE` upsamples a small map for more keypoints).
         max_keypoints: keep at most this many keypoints (strongest first).
 
     Returns:
         :class:`Features` with positions in full-resolution pixel coordinates.
     """
     name = check_detector(detector)
-    work_scale = float(min(max(work_scale, 1e-3), 1.0))
+    work_scale = float(min(max(work_scale, 1e-3), MAX_WORK_SCALE))
     img = structure_image(grid, work_scale)
     det = _make_detector(name, max_keypoints)
     kps = list(det.detect(img, None))

@@ -21,6 +21,7 @@ from collections.abc import Sequence
 
 import cv2
 import numpy as np
+
 from fleetmesh.mapmerge.errors import MergeConfigError
 from fleetmesh.mapmerge.grid import FREE_MAX, OCCUPIED_MIN, GridMap
 from fleetmesh.mapmerge.match import apply, compose

@@ -24,6 +24,7 @@ from typing import Literal
 
 import cv2
 import numpy as np
+
 from fleetmesh.mapmerge.grid import FREE, FREE_MAX, OCCUPIED, OCCUPIED_MIN, UNKNOWN, GridMap
 
 Kind = Literal["crop", "explored"]

@@ -17,6 +17,7 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
+
 from fleetmesh.mapmerge.match import apply, compose, invert
 
 __all__ = ["LOOP_TOLERANCE", "Edge", "GraphSolution", "components", "solve_poses"]

@@ -28,6 +28,7 @@ from typing import Any, Literal
 import cv2
 import numpy as np
 import yaml
+
 from fleetmesh.mapmerge.errors import InvalidMapError, MapFileError
 
 __all__ = [

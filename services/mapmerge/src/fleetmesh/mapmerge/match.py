@@ -14,6 +14,7 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
+
 from fleetmesh.mapmerge.features import Features
 
 __all__ = [

@@ -17,6 +17,16 @@ common metric working resolution (so features of the same wall look alike);
 with ``"free"`` each map is scaled to fit :data:`WORK_MAX_SIDE`. In ``"auto"``
 a pair that fails at the metric scales is retried at the per-map ones when
 they differ (images scaled while their declared resolutions are the same).
+
+Scale search: the structure image features are detected on is not scale-invariant
+(wall thickness and the distance field's range are in working pixels), so two maps whose
+contents differ in scale by more than about 2x do not match even with a scale-invariant
+detector. When the scale is estimated (``"free"``, and ``"auto"``'s retry) and the first
+attempt fails, the pair is retried with the moving map detected at working scales that
+undo a relative content scale taken from :data:`SCALE_LADDER` (in both directions),
+nearest first to the ratio of the maps' wall thicknesses; the first candidate whose
+transform verifies wins (verification is unchanged, so a wrong scale cannot pass it any
+more easily than a wrong rotation).
 """
 
 from __future__ import annotations
@@ -29,6 +39,7 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 import numpy as np
+
 from fleetmesh.mapmerge.errors import MergeConfigError
 from fleetmesh.mapmerge.features import (
     DETECTORS,
@@ -36,12 +47,18 @@ from fleetmesh.mapmerge.features import (
     Features,
     check_detector,
     detect_features,
+    wall_thickness,
 )
 from fleetmesh.mapmerge.fuse import FUSION_RULES, canvas_bounds, fuse
 from fleetmesh.mapmerge.graph import Edge, GraphSolution, components, solve_poses
 from fleetmesh.mapmerge.grid import GridMap
 from fleetmesh.mapmerge.match import compose, similarity_params, to3
-from fleetmesh.mapmerge.pair import PairEstimate, check_scale_mode, estimate_from_features
+from fleetmesh.mapmerge.pair import (
+    AMBIGUOUS,
+    PairEstimate,
+    check_scale_mode,
+    estimate_from_features,
+)
 from fleetmesh.mapmerge.refine import ChamferField, chamfer_field, occupied_points
 from fleetmesh.mapmerge.report import (
     LeftOut,
@@ -68,6 +85,14 @@ DEFAULT_DETECTOR = "akaze"
 WORK_MAX_SIDE = 1000
 #: In "auto" mode, retry a failed pair at per-map working scales when they differ by more than this ratio.
 RETRY_RATIO = 1.25
+#: Relative content scales (moving map px per fixed map px, and their inverses) the scale search tries.
+SCALE_LADDER = (1.0, 1.5, 2.2, 3.3, 5.0, 7.0)
+#: A ladder rung within this ratio of a relative scale already tried is skipped.
+LADDER_SKIP = 1.2
+#: The scale search does not shrink a map's working image below this many px (longer side).
+MIN_WORK_SIDE = 96
+#: Small maps (working side at most WORK_MAX_SIDE when zoomed) are also tried upsampled by this factor.
+MAX_ZOOM = 2.0
 
 
 @dataclass
@@ -114,6 +139,13 @@ class _Context:
         self.fields: dict[int, ChamferField] = {}
         self.points: dict[int, np.ndarray] = {}
 
+        self.thickness: dict[int, float] = {}
+
+    def wall_thickness(self, k: int) -> float:
+        if k not in self.thickness:
+            self.thickness[k] = wall_thickness(self.maps[k])
+        return self.thickness[k]
+
     def _prepare_one(self, job: tuple[int, float]) -> None:
         k, s = job
         if (k, s) not in self.features:
@@ -131,7 +163,8 @@ class _Context:
             for j in todo:
                 self._prepare_one(j)
 
-    def estimate(self, i: int, j: int, si: float, sj: float, mode: str) -> PairEstimate:
+    def estimate(self, i: int, j: int, si: float, sj: float, mode: str, *, allow_weak: bool = True) -> PairEstimate:
+        si, sj = round(si, 6), round(sj, 6)
         self.prepare([(i, si), (j, sj)])
         return estimate_from_features(
             self.maps[i],
@@ -141,7 +174,45 @@ class _Context:
             scale=mode,
             field_a=self.fields[i],
             points_b=self.points[j],
+            allow_weak=allow_weak,
         )
+
+
+def _ladder_scales(
+    ctx: _Context, i: int, j: int, base_i: float, ratios: Sequence[float], tried: list[tuple[float, float]]
+) -> list[tuple[float, float]]:
+    """Working scales (si, sj) for the fallback attempts of a pair, in the order to try them.
+
+    For every relative content scale ``r`` in ``ratios`` (j's content is r times as large
+    as i's), nearest to the wall-thickness prior first, j is detected at ``si / r``
+    (when that would upsample j past :data:`MAX_ZOOM`, i is detected smaller instead);
+    small maps are also tried at :data:`MAX_ZOOM` times that (upsampled: more keypoints
+    on maps of a few hundred cells). Candidates close to one already tried are skipped.
+    """
+    gi, gj = ctx.maps[i], ctx.maps[j]
+    side_i, side_j = max(gi.width, gi.height), max(gj.width, gj.height)
+    rungs = sorted(set(ratios))
+    if len(rungs) > 1:
+        prior = ctx.wall_thickness(j) / max(ctx.wall_thickness(i), 1e-6)
+        rungs.sort(key=lambda r: (abs(math.log(r / prior)), r))
+    out: list[tuple[float, float]] = []
+    for r in rungs:
+        for zoom in (1.0, MAX_ZOOM):
+            si, sj = base_i * zoom, base_i * zoom / r
+            if sj > MAX_ZOOM:
+                si, sj = si * MAX_ZOOM / sj, MAX_ZOOM
+            if zoom > 1.0 and max(si * side_i, sj * side_j) > WORK_MAX_SIDE:
+                continue  # only small maps are upsampled
+            if sj * side_j > WORK_MAX_SIDE * 1.5:  # keep the working images small
+                shrink = WORK_MAX_SIDE * 1.5 / (sj * side_j)
+                si, sj = si * shrink, sj * shrink
+            if si * side_i < MIN_WORK_SIDE or sj * side_j < MIN_WORK_SIDE:
+                continue
+            if any(max(si / ti, ti / si) < LADDER_SKIP and max(sj / tj, tj / sj) < LADDER_SKIP for ti, tj in tried):
+                continue
+            tried.append((si, sj))
+            out.append((si, sj))
+    return out
 
 
 def _estimate_pair_ctx(
@@ -149,14 +220,37 @@ def _estimate_pair_ctx(
 ) -> PairEstimate:
     scales = free if mode == "free" else metric
     est = ctx.estimate(i, j, scales[i], scales[j], mode)
-    if mode == "auto" and not est.accepted:
+    if est.accepted or mode == "fixed" or est.reason.startswith(AMBIGUOUS):
+        return est
+    spent = est.seconds
+    tried = [(scales[i], scales[j])]
+    if mode == "auto":
+        # trust the resolutions: the metric scales' ratio, and the per-map scales' when they differ
+        ratios = [metric[i] / metric[j]]
         r_metric = metric[j] / metric[i]
         r_free = free[j] / free[i]
         if max(r_metric / r_free, r_free / r_metric) > RETRY_RATIO:
             retry = ctx.estimate(i, j, free[i], free[j], mode)
-            if retry.accepted:
-                retry.seconds += est.seconds
+            spent += retry.seconds
+            if retry.accepted or retry.reason.startswith(AMBIGUOUS):
+                retry.seconds = spent
                 return retry
+            tried.append((free[i], free[j]))
+            ratios.append(free[i] / free[j])
+        candidates = _ladder_scales(ctx, i, j, metric[i], ratios, tried)
+    else:
+        ratios = [free[i] / free[j], *(r for x in SCALE_LADDER for r in (x, 1.0 / x))]
+        candidates = _ladder_scales(ctx, i, j, free[i], ratios, tried)
+    for si, sj in candidates:
+        cand = ctx.estimate(i, j, si, sj, mode, allow_weak=False)
+        spent += cand.seconds
+        if cand.accepted:
+            cand.seconds = spent
+            return cand
+        if cand.reason.startswith(AMBIGUOUS):
+            # a repetitive layout seen at any scale: no later attempt may override it
+            cand.seconds = spent
+            return cand
     return est
 
 

@@ -7,7 +7,10 @@ cell agreement. Up to :data:`MAX_HYPOTHESES` hypotheses are tried (each on the
 matches the previous ones did not explain); the verified one whose cells agree
 best wins, but when a *different* alignment verifies about as well
 (:data:`AMBIGUITY_MARGIN`), the pair is ambiguous (a repetitive warehouse) and
-is rejected.
+is rejected. A hypothesis with fewer than :data:`MIN_INLIERS` inliers (but at
+least :data:`WEAK_MIN_INLIERS`: small or sparse overlaps) must pass stricter
+verification thresholds, and still counts as a rival in the ambiguity check when
+it passes only the normal ones.
 
 Scale modes (``scale=``):
 
@@ -26,6 +29,7 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
+
 from fleetmesh.mapmerge.errors import MergeConfigError
 from fleetmesh.mapmerge.features import Features
 from fleetmesh.mapmerge.grid import GridMap
@@ -50,8 +54,13 @@ __all__ = [
 ]
 
 SCALE_MODES: tuple[str, ...] = ("auto", "fixed", "free")
-#: A hypothesis needs at least this many RANSAC inliers to be considered.
+#: A hypothesis with at least this many RANSAC inliers is verified with the normal thresholds.
 MIN_INLIERS = 8
+#: A hypothesis with fewer inliers (but at least this many) must pass the stricter
+#: :data:`WEAK_MIN_ACCEPTANCE` and :data:`WEAK_MIN_WALL_AGREEMENT` (small or sparse overlaps).
+WEAK_MIN_INLIERS = 5
+WEAK_MIN_ACCEPTANCE = 0.97
+WEAK_MIN_WALL_AGREEMENT = 0.9
 #: Relative deviation of the estimated scale from the declared one still taken as "the same".
 SCALE_TOLERANCE = 0.1
 #: RANSAC reprojection threshold, in working pixels of map a.
@@ -62,6 +71,8 @@ MAX_HYPOTHESES = 3
 DIFFERENT_PX = 8.0
 #: A different verified alignment whose wall agreement is within this of the best makes the pair ambiguous.
 AMBIGUITY_MARGIN = 0.1
+#: How the reason of an ambiguous (repetitive) pair starts.
+AMBIGUOUS = "ambiguous"
 #: Inlier correspondences kept per accepted pair for the global refinement.
 MAX_CORRESPONDENCES = 64
 
@@ -147,11 +158,14 @@ def estimate_from_features(
     scale: str = "auto",
     field_a: ChamferField | None = None,
     points_b: np.ndarray | None = None,
+    allow_weak: bool = True,
 ) -> PairEstimate:
     """Estimate, refine and verify the b -> a transform from detected features.
 
     ``field_a`` (:func:`chamfer_field` of a) and ``points_b``
-    (:func:`occupied_points` of b) may be passed in when cached.
+    (:func:`occupied_points` of b) may be passed in when cached. With
+    ``allow_weak`` False, hypotheses need :data:`MIN_INLIERS` (the merger's
+    fallback attempts: the more attempts, the less a weak one may be trusted).
     """
     t0 = time.perf_counter()
     mode = check_scale_mode(scale)
@@ -175,7 +189,7 @@ def estimate_from_features(
             scale=similarity_params(m)[3] if m is not None else None,
         )
 
-    if n_matches < MIN_INLIERS:
+    if n_matches < (WEAK_MIN_INLIERS if allow_weak else MIN_INLIERS):
         return fail(f"too few feature matches ({n_matches})")
     expected = b.resolution / a.resolution
     threshold = RANSAC_THRESHOLD / max(fa.work_scale, 1e-3)
@@ -184,12 +198,14 @@ def estimate_from_features(
     if points_b is None:
         points_b = occupied_points(b)
 
+    weakest = WEAK_MIN_INLIERS if allow_weak else MIN_INLIERS
     remaining = np.ones(n_matches, dtype=bool)
     candidates: list[_Candidate] = []
+    rivals: list[tuple[np.ndarray, float]] = []
     first_failure: tuple[str, np.ndarray | None, int, Verification | None] | None = None
     for k in range(MAX_HYPOTHESES):
         idx = np.flatnonzero(remaining)
-        if len(idx) < MIN_INLIERS:
+        if len(idx) < weakest:
             break
         hyp = ransac_similarity(pts_a[idx], pts_b[idx], threshold, seed=12345 + k)
         if hyp is None:
@@ -197,7 +213,8 @@ def estimate_from_features(
         inl_idx = idx[hyp.inliers]
         n_inl = len(inl_idx)
         remaining[inl_idx] = False
-        if n_inl < MIN_INLIERS:
+        weak = n_inl < MIN_INLIERS
+        if n_inl < weakest:
             if first_failure is None:
                 first_failure = (f"too few RANSAC inliers ({n_inl} of {n_matches} matches)", hyp.transform, n_inl, None)
             break
@@ -220,6 +237,15 @@ def estimate_from_features(
         m0 = fit_rigid(src, dst, expected) if rigid else fit_similarity(src, dst)
         m, rms, _used = refine_transform(field_a, points_b, m0, scale=expected if rigid else None, start_tolerance=max(4.0, threshold * 1.5))
         v = verify_pair(a, b, m)
+        if v.ok and weak and (
+            (v.acceptance or 0.0) < WEAK_MIN_ACCEPTANCE or (v.wall_agreement or 0.0) < WEAK_MIN_WALL_AGREEMENT
+        ):
+            rivals.append((m, v.wall_agreement or 0.0))  # still counts against the best's uniqueness
+            v.ok = False
+            v.reason = (
+                f"only {n_inl} RANSAC inliers and the cells agree too little for so few "
+                f"(acceptance {v.acceptance or 0.0:.3f}, wall agreement {v.wall_agreement or 0.0:.3f})"
+            )
         if not v.ok:
             if first_failure is None:
                 first_failure = (f"not verified: {v.reason}", m, n_inl, v)
@@ -237,13 +263,12 @@ def estimate_from_features(
     # the best verified alignment is the one the cells agree with most; another, different
     # alignment that verifies about as well means the overlap is ambiguous (repetitive layout)
     best = max(candidates, key=lambda c: (c.verification.wall_agreement or 0.0, c.inliers))
-    for other in candidates:
-        if other is best:
-            continue
-        close = (other.verification.wall_agreement or 0.0) >= (best.verification.wall_agreement or 0.0) - AMBIGUITY_MARGIN
-        if close and _mean_shift(best.transform, other.transform, best.support) > DIFFERENT_PX:
+    others = [(c.transform, c.verification.wall_agreement or 0.0) for c in candidates if c is not best] + rivals
+    for other_m, other_wall in others:
+        close = other_wall >= (best.verification.wall_agreement or 0.0) - AMBIGUITY_MARGIN
+        if close and _mean_shift(best.transform, other_m, best.support) > DIFFERENT_PX:
             return fail(
-                "ambiguous: two different alignments verify about equally well (repetitive structure?)",
+                f"{AMBIGUOUS}: two different alignments verify about equally well (repetitive structure?)",
                 best.transform,
                 best.inliers,
                 best.verification,

@@ -14,6 +14,7 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
+
 from fleetmesh.mapmerge.grid import GridMap
 from fleetmesh.mapmerge.match import apply
 

@@ -25,6 +25,8 @@ import hashlib
 import json
 from typing import Any, ClassVar, Literal
 
+from pydantic import Field
+
 from fleetmesh.gateway import keys
 from fleetmesh.gateway.bus import Message
 from fleetmesh.gateway.config import ServiceConfig
@@ -32,7 +34,6 @@ from fleetmesh.gateway.service import Service, ServiceContext
 from fleetmesh.mapmerge.errors import MapMergeError
 from fleetmesh.mapmerge.grid import GridMap, from_occupancy_grid, to_occupancy_grid
 from fleetmesh.mapmerge.merge import DEFAULT_DETECTOR, MergeResult, merge
-from pydantic import Field
 
 __all__ = ["MapMergeConfig", "MapMergeService", "merge_reply"]
 
