@@ -40,6 +40,7 @@ __all__ = ["Bus", "BusError", "Message", "QueryError", "decode", "encoding_for",
 log = logging.getLogger(__name__)
 
 M = TypeVar("M", bound=BaseModel)
+T = TypeVar("T")
 
 _SCHEMA_OF: dict[type[BaseModel], str] = {cls: name for name, cls in MESSAGES.items()}
 _ENCODINGS: dict[str, zenoh.Encoding] = {
@@ -199,7 +200,7 @@ class Bus:
         if not task.cancelled() and task.exception() is not None:
             log.error("bus handler failed", exc_info=task.exception())
 
-    def _to_loop(self, handler: Handler, convert: Callable[[Any], Any]) -> Callable[[Any], None]:
+    def _to_loop(self, handler: Callable[[T], Awaitable[None] | None], convert: Callable[[Any], T]) -> Callable[[Any], None]:
         loop = self._loop
         assert loop is not None
 
