@@ -74,7 +74,7 @@ class AGV:
         self.client.will_set(f"{self.base}/connection", self.connection("CONNECTIONBROKEN"), qos=1, retain=True)
         self.client.on_connect = self.on_connect
         self.client.on_message = self.on_message
-        self.client.reconnect_delay_set(0.2, 2.0)
+        self.client.reconnect_delay_set(0.2, 2.0)  # type: ignore[arg-type]  # floats work
         self.client.connect_async(url.hostname or "127.0.0.1", url.port or 1883, keepalive=10)
         self.client.loop_start()
 
@@ -98,7 +98,7 @@ class AGV:
 
     def on_message(self, client: mqtt.Client, userdata: Any, msg: mqtt.MQTTMessage) -> None:
         with self.lock:
-            self.inbox.append((msg.topic.rsplit("/", 1)[-1], msg.payload))
+            self.inbox.append((msg.topic.rsplit("/", 1)[-1], bytes(msg.payload)))
 
     def shutdown(self) -> None:
         info = self.client.publish(f"{self.base}/connection", self.connection("OFFLINE"), qos=1, retain=True)

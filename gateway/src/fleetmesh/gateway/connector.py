@@ -98,6 +98,7 @@ class RobotHandle:
         self.last_state: RobotState | None = None
         self.fields: dict[str, Any] = {}
         self._parts: dict[object, dict[str, Any]] = {}
+        self._telemetry_keys: dict[str, str] = {}
         self._token: Any = None
         self._offline_published = False
         self.vars: dict[str, Any] = {"robot_id": robot_id, "fleet": fleet}
@@ -239,7 +240,10 @@ class RobotHandle:
     def publish_telemetry(self, telemetry: Telemetry) -> None:
         """Publish a Telemetry message under this robot."""
         self.set_online()
-        self.context.publish(keys.telemetry(self.fleet, self.robot_id, telemetry.name), telemetry)
+        key = self._telemetry_keys.get(telemetry.name)
+        if key is None:
+            key = self._telemetry_keys[telemetry.name] = keys.telemetry(self.fleet, self.robot_id, telemetry.name)
+        self.context.publish(key, telemetry)
         self.counters.normalize()
 
     def publish_map(self, grid: OccupancyGrid) -> None:
@@ -316,6 +320,13 @@ class ConnectorContext:
             self.cache.update(key, data, encoding_for(type(model)))
         for hook in self.on_publish:
             hook(key, model, data)
+
+    def reject(self, category: str, detail: str) -> None:
+        """Count and log (rate-limited) a message that names no robot (undecodable, unknown sender)."""
+        self.counters.receive()
+        self.counters.reject(category)
+        self.counters.error(f"{category}: {detail}")
+        self.ratelog.warning(f"{self.name}:{category}", "%s: rejected (%s): %s", self.name, category, detail)
 
     def all_offline(self, reason: str) -> None:
         """Publish every robot of this connector as offline (its connection is gone)."""

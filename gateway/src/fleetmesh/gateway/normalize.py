@@ -13,7 +13,7 @@ from pydantic import Field, TypeAdapter, ValidationError
 
 from fleetmesh.gateway.mapping import FieldSpec, MappingError, MappingSpec, compile_mapping
 from fleetmesh.gateway.units import UNITS
-from fleetmesh.schemas import Reading, RobotState, Telemetry
+from fleetmesh.schemas import RobotState, Telemetry
 
 __all__ = ["ReadingSpec", "StateNormalizer", "TelemetryNormalizer", "TelemetrySpec"]
 
@@ -30,6 +30,7 @@ TelemetrySpec = dict[str, dict[str, ReadingSpec]]
 """Telemetry stream name -> reading name -> ReadingSpec."""
 
 _TELEMETRY: TypeAdapter[TelemetrySpec] = TypeAdapter(TelemetrySpec)
+_validate_telemetry = Telemetry.__pydantic_validator__.validate_python
 
 
 def _first_error(exc: ValidationError) -> str:
@@ -79,9 +80,11 @@ class TelemetryNormalizer:
             values = mapping(doc, ctx)
             if not values:
                 continue
-            try:
-                readings = [Reading(name=r, value=v, unit=symbols[r]) for r, v in values.items()]
-                out.append(Telemetry(robot_id=robot_id, fleet=fleet, name=name, readings=readings))
+            try:  # one validation per message, not one model per reading
+                out.append(_validate_telemetry({
+                    "robot_id": robot_id, "fleet": fleet, "name": name,
+                    "readings": [{"name": r, "value": v, "unit": symbols[r]} for r, v in values.items()],
+                }))
             except ValidationError as exc:
                 raise MappingError(f"telemetry {name}: {_first_error(exc)}") from None
         return out

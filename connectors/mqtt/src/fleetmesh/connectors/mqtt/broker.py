@@ -18,6 +18,7 @@ default preference.
 from __future__ import annotations
 
 import contextlib
+import getpass
 import os
 import shutil
 import socket
@@ -87,6 +88,7 @@ class Broker:
                 "max_queued_messages 0\n"
                 "max_inflight_messages 100\n"
                 "persistence false\n"
+                f"user {getpass.getuser()}\n"  # as root it would switch to a 'mosquitto' user otherwise
                 "log_dest stderr\n"
                 "log_type error\nlog_type warning\nlog_type notice\n"
             )

@@ -17,6 +17,7 @@ backoff delay and starts over.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import logging
 import ssl
 import threading
@@ -38,8 +39,23 @@ __all__ = ["ClientSettings", "Incoming", "MQTTClient"]
 
 log = logging.getLogger(__name__)
 
+_PAHO_LOG = logging.getLogger("fleetmesh.connectors.mqtt.paho")
+
+
+class _QuietClosedSocket(logging.Filter):
+    """paho logs an ERROR each time its loop runs once more after the socket closed: routine here."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        return not str(record.msg).startswith("Client is not connected")
+
+
+_PAHO_LOG.addFilter(_QuietClosedSocket())
+
 _BATCH = 512
 """Messages handled per loop callback before yielding to other tasks."""
+
+_LINGER = 0.002
+"""Seconds the loop keeps collecting after a batch before it needs a wake-up from paho's thread again."""
 
 
 @dataclass(slots=True)
@@ -128,7 +144,7 @@ class MQTTClient:
         if not self.v5:
             kwargs["clean_session"] = s.clean_session
         client = paho.Client(CallbackAPIVersion.VERSION2, **kwargs)
-        client.enable_logger(logging.getLogger("fleetmesh.connectors.mqtt.paho"))
+        client.enable_logger(_PAHO_LOG)
         if s.username is not None:
             client.username_pw_set(s.username, s.password)
         if s.address.tls or s.tls is not None:
@@ -159,10 +175,8 @@ class MQTTClient:
         loop = self._loop
         if loop is None:
             return
-        try:
+        with contextlib.suppress(RuntimeError):  # the loop is closed: we are shutting down
             loop.call_soon_threadsafe(fn, *args)
-        except RuntimeError:  # the loop is closed: we are shutting down
-            pass
 
     def _on_connect(self, client: paho.Client, userdata: Any, flags: Any, reason: ReasonCode,
                     properties: Properties | None) -> None:
@@ -179,7 +193,7 @@ class MQTTClient:
 
     def _on_message(self, client: paho.Client, userdata: Any, msg: paho.MQTTMessage) -> None:
         try:
-            item = Incoming(msg.topic, msg.payload, msg.qos, msg.retain, msg.properties if self.v5 else None)
+            item = Incoming(msg.topic, bytes(msg.payload), msg.qos, msg.retain, msg.properties if self.v5 else None)
         except Exception:  # a topic that is not UTF-8
             self.log.warning("dropped a message whose topic is not UTF-8: %r", msg._topic[:80])
             return
@@ -214,15 +228,27 @@ class MQTTClient:
             batch = self._buffer[:_BATCH]
             del self._buffer[:_BATCH]
             more = bool(self._buffer)
-            self._scheduled = more
             if len(self._buffer) < self.settings.max_buffer:
                 self._room.set()
         try:
             self.on_messages(batch)
         except Exception:
             self.log.exception("MQTT message handler failed on a batch of %d", len(batch))
-        if more and self._loop is not None:
+        if self._loop is None:
+            return
+        if more:
             self._loop.call_soon(self._drain)
+        else:
+            # Stay scheduled a moment: what arrives meanwhile is taken in one go, without a
+            # cross-thread wake-up per message when the loop keeps up with the network.
+            self._loop.call_later(_LINGER, self._linger)
+
+    def _linger(self) -> None:
+        with self._lock:
+            if not self._buffer:
+                self._scheduled = False
+                return
+        self._drain()
 
     def _connack_arrived(self, reason: ReasonCode) -> None:
         if self._connack is not None and not self._connack.done():

@@ -18,7 +18,6 @@ from fleetmesh.connectors.mqtt.client import Incoming, MQTTClient
 from fleetmesh.connectors.mqtt.config import CommandConfig, ReplyConfig
 from fleetmesh.connectors.mqtt.errors import NotConnectedError, PayloadError, PublishError
 from fleetmesh.connectors.mqtt.payload import make_decoder
-from fleetmesh.connectors.mqtt.routes import reject_unattributed
 from fleetmesh.connectors.mqtt.topics import check_topic
 from fleetmesh.gateway.connector import ConnectorContext, RobotHandle, command_context, reply
 from fleetmesh.gateway.mapping import MappingError, compile_mapping
@@ -52,15 +51,14 @@ class ReplyRoute:
         self._message = compile_mapping({"m": cfg.message}) if cfg.message is not None else None
         self.pending: dict[str, asyncio.Future[tuple[CommandStatus, str]]] = {}
 
-    def handle(self, msg: Incoming) -> None:
+    def handle(self, msg: Incoming, ctx: Mapping[str, Any]) -> None:
         """Resolve the command a reply belongs to; replies to nobody we wait for are ignored."""
         if not self.pending:
             return
-        ctx = {"topic": msg.topic.split("/"), "topic_name": msg.topic}
         try:
             doc = self.decode(msg.payload)
         except PayloadError as exc:
-            reject_unattributed(self.context, f"reply_{exc.category}", f"{msg.topic}: {exc}")
+            self.context.reject(f"reply_{exc.category}", f"{msg.topic}: {exc}")
             return
         if self.cfg.correlate == "mqtt5":
             data = getattr(msg.properties, "CorrelationData", None) if msg.properties is not None else None
@@ -88,7 +86,7 @@ class ReplyRoute:
         except MappingError as exc:
             return CommandStatus.FAILED, f"unreadable reply: {exc}"
         try:
-            return CommandStatus(raw), message
+            return CommandStatus(str(raw)), message
         except ValueError:
             return CommandStatus.FAILED, f"reply status {raw!r} is not one of {[s.value for s in CommandStatus]}"
 

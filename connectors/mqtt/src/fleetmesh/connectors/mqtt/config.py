@@ -11,12 +11,12 @@ import re
 from pathlib import Path
 from typing import Any, Literal
 
-from pydantic import ConfigDict, Field, SecretStr, field_validator, model_validator
+from pydantic import Field, SecretStr, field_validator, model_validator
 
 from fleetmesh.connectors.mqtt.address import BrokerAddress, parse_broker_url
 from fleetmesh.connectors.mqtt.topics import check_filter, template_filter
 from fleetmesh.gateway.config import ConnectorConfig, StrictModel
-from fleetmesh.gateway.mapping import FieldSpec, MappingSpec, TemplateField
+from fleetmesh.gateway.mapping import FieldSpec, MappingSpec, Template, TemplateField
 from fleetmesh.gateway.normalize import ReadingSpec
 from fleetmesh.schemas import ACTION_NAMES
 
@@ -31,9 +31,6 @@ __all__ = [
 ]
 
 QoS = Literal[0, 1, 2]
-
-# TemplateField wraps a plain class pydantic builds no schema for without arbitrary_types_allowed.
-_WITH_TEMPLATES = ConfigDict(extra="forbid", populate_by_name=True, arbitrary_types_allowed=True)
 
 
 class TLSConfig(StrictModel):
@@ -132,8 +129,6 @@ class SubscriptionConfig(PayloadFormat):
 class ReplyConfig(PayloadFormat):
     """Where a command's reply comes back and how it is matched to the command."""
 
-    model_config = _WITH_TEMPLATES
-
     topic: TemplateField = Field(
         ..., description="Reply topic template, e.g. robots/${robot_id}/reply; levels with ${...} "
                          "are subscribed as '+'.")
@@ -143,7 +138,7 @@ class ReplyConfig(PayloadFormat):
     correlation: FieldSpec = Field(
         default_factory=lambda: FieldSpec(path="id"), description="Where the reply payload carries the correlation.")
     correlation_value: TemplateField = Field(
-        "${id}", description="The correlation the command carries (rendered from the command).")
+        default_factory=lambda: Template("${id}"), description="The correlation the command carries (rendered from the command).")
     status: FieldSpec | None = Field(
         None, description="Reply value mapped to a CommandStatus (succeeded, failed, rejected, accepted); "
                           "absent: every reply means succeeded. 'accepted' waits on for a final reply.")
@@ -167,8 +162,6 @@ class ReplyConfig(PayloadFormat):
 
 class CommandConfig(StrictModel):
     """How one action becomes an MQTT publish."""
-
-    model_config = _WITH_TEMPLATES
 
     topic: TemplateField = Field(..., description="Topic template, e.g. robots/${robot_id}/cmd.")
     payload: TemplateField = Field(

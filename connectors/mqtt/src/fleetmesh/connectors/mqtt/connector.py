@@ -5,15 +5,15 @@ from __future__ import annotations
 import asyncio
 import secrets
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from typing import Any
 
 from paho.mqtt.client import topic_matches_sub
 
 from fleetmesh.connectors.mqtt.client import ClientSettings, Incoming, MQTTClient
 from fleetmesh.connectors.mqtt.commands import CommandSet
-from fleetmesh.connectors.mqtt.config import MQTTConfig
-from fleetmesh.connectors.mqtt.routes import Route
+from fleetmesh.connectors.mqtt.config import MQTTConfig, SubscriptionConfig
+from fleetmesh.connectors.mqtt.routes import After, Derive, Route
 from fleetmesh.connectors.mqtt.vda5050 import VDA5050Profile, derive
 from fleetmesh.gateway.connector import Connector, ConnectorContext, RobotHandle, reply
 from fleetmesh.schemas import Command, CommandReply, CommandStatus
@@ -21,7 +21,7 @@ from fleetmesh.schemas.models import action_name
 
 __all__ = ["MQTTConnector"]
 
-Handler = Callable[[Incoming], None]
+Handler = Callable[[Incoming, Mapping[str, Any]], None]
 
 _TOPIC_CACHE = 50_000
 """Topics whose matching handlers are remembered (cleared when full)."""
@@ -44,7 +44,7 @@ class MQTTConnector(Connector):
         self.routes: list[tuple[str, Handler]] = []
         self.commands: CommandSet | None = None
         self.last_seen: dict[RobotHandle, float] = {}
-        self._topics: dict[str, tuple[Handler, ...]] = {}
+        self._topics: dict[str, tuple[tuple[Handler, ...], Mapping[str, Any]]] = {}
 
     # ------------------------------------------------------------------ wiring
 
@@ -69,7 +69,8 @@ class MQTTConnector(Connector):
         self.routes = []
         self._topics = {}
         self.last_seen = {}
-        subs = [(s, None, None) for s in cfg.subscriptions]
+        subs: list[tuple[SubscriptionConfig, Derive | None, After | None]] = [
+            (s, None, None) for s in cfg.subscriptions]
         if self.profile is not None:
             for s in self.profile.subscriptions():
                 if s.state is not None:
@@ -78,8 +79,8 @@ class MQTTConnector(Connector):
                     subs.append((s, None, self.profile.seen))
         client = MQTTClient(self._settings(), self._on_messages, self._on_connection, context.log)
         for sub, hook, after in subs:
-            route = Route(sub, context, max_payload=cfg.max_payload, last_seen=self.last_seen,
-                          derive=hook, after=after)
+            route = Route(sub, context, max_payload=cfg.max_payload,
+                          last_seen=self.last_seen if cfg.stale_after else None, derive=hook, after=after)
             self.routes.append((route.filter, route.handle))
             client.subscribe(route.filter, route.qos)
         self.commands = CommandSet(cfg.commands, context, cfg.max_payload)
@@ -103,19 +104,20 @@ class MQTTConnector(Connector):
                 watchdog.cancel()
             await self.client.close()
 
-    def _handlers(self, topic: str) -> tuple[Handler, ...]:
-        handlers = self._topics.get(topic)
-        if handlers is None:
-            if len(self._topics) >= _TOPIC_CACHE:
-                self._topics.clear()
-            handlers = tuple(h for f, h in self.routes if topic_matches_sub(f, topic))
-            self._topics[topic] = handlers
-        return handlers
+    def _match(self, topic: str) -> tuple[tuple[Handler, ...], Mapping[str, Any]]:
+        """The handlers of a topic and its context (levels and name), computed once per topic."""
+        if len(self._topics) >= _TOPIC_CACHE:
+            self._topics.clear()
+        handlers = tuple(h for f, h in self.routes if topic_matches_sub(f, topic))
+        entry = self._topics[topic] = (handlers, {"topic": topic.split("/"), "topic_name": topic})
+        return entry
 
     def _on_messages(self, batch: list[Incoming]) -> None:
+        topics = self._topics
         for msg in batch:
-            for handle in self._handlers(msg.topic):
-                handle(msg)
+            handlers, ctx = topics.get(msg.topic) or self._match(msg.topic)
+            for handle in handlers:
+                handle(msg, ctx)
 
     def _on_connection(self, up: bool, reason: str) -> None:
         context = self.context
@@ -156,9 +158,3 @@ class MQTTConnector(Connector):
     async def close(self) -> None:
         if self.client is not None:
             await self.client.close()
-
-    def stats(self) -> dict[str, Any]:
-        """Connection figures for diagnostics."""
-        client = self.client
-        return {"connected": bool(client and client.connected), "connects": client.connects if client else 0,
-                "subscriptions": dict(client.subscriptions) if client else {}}

@@ -7,6 +7,8 @@ import re
 from collections.abc import Callable
 from typing import Any
 
+import orjson
+
 from fleetmesh.connectors.mqtt.config import PayloadFormat
 from fleetmesh.connectors.mqtt.errors import PayloadDecodeError
 
@@ -24,13 +26,17 @@ def _preview(payload: bytes, limit: int = 60) -> str:
 def make_decoder(fmt: PayloadFormat, max_payload: int) -> Decoder:
     """Compile a decoder for ``fmt``: JSON, or the named groups of a regex over text or bytes."""
     if fmt.format == "json":
-        loads = json.loads
+        fast = orjson.loads
 
         def decode_json(payload: bytes) -> Any:
             if len(payload) > max_payload:
                 raise PayloadDecodeError(f"payload of {len(payload)} bytes exceeds {max_payload}", "too_large")
             try:
-                return loads(payload)
+                return fast(payload)
+            except orjson.JSONDecodeError:
+                pass
+            try:  # the stdlib also takes NaN and Infinity, and words its errors better
+                return json.loads(payload)
             except (ValueError, UnicodeDecodeError) as exc:
                 raise PayloadDecodeError(f"not JSON ({exc}): {_preview(payload)}", "bad_json") from None
 

@@ -8,6 +8,7 @@ every problem is counted and logged, rate-limited.
 
 from __future__ import annotations
 
+import re
 import time
 from collections.abc import Callable, Mapping
 from typing import Any
@@ -21,35 +22,33 @@ from fleetmesh.gateway.connector import ConnectorContext, RobotHandle
 from fleetmesh.gateway.mapping import MappingError, compile_mapping, compile_path
 from fleetmesh.gateway.normalize import StateNormalizer, TelemetryNormalizer
 
-__all__ = ["Route", "reject_unattributed"]
+__all__ = ["Route"]
 
 Derive = Callable[[Any], Mapping[str, Any]]
 """Extra context variables computed from a decoded document (a profile's hook)."""
 After = Callable[[RobotHandle, Any, Mapping[str, Any]], None]
 """Called with (robot, document, context) after a message was mapped (a profile's hook)."""
 
+_TOPIC_LEVEL = re.compile(r"\$topic\[(-?\d+)\]")
+
 _ONLINE = {"online", "true", "1", "connected", "up"}
 _OFFLINE = {"offline", "false", "0", "disconnected", "down"}
-
-
-def reject_unattributed(context: ConnectorContext, category: str, detail: str) -> None:
-    """Count and log (rate-limited) a message no robot can be named for."""
-    context.counters.receive()
-    context.counters.reject(category)
-    context.counters.error(f"{category}: {detail}")
-    context.ratelog.warning(f"{context.name}:{category}", "%s: rejected (%s): %s", context.name, category, detail)
 
 
 class Route:
     """One subscription, compiled."""
 
     def __init__(self, cfg: SubscriptionConfig, context: ConnectorContext, *, max_payload: int,
-                 last_seen: dict[RobotHandle, float], derive: Derive | None = None, after: After | None = None):
+                 last_seen: dict[RobotHandle, float] | None = None, derive: Derive | None = None,
+                 after: After | None = None):
         self.filter = cfg.topic
         self.qos = cfg.qos
         self.context = context
         self.decode = make_decoder(cfg, max_payload)
         self._robot_id = compile_mapping({"robot_id": cfg.robot_id})
+        level = _TOPIC_LEVEL.fullmatch(cfg.robot_id.path or "")
+        # The common case, a bare topic level, skips the mapping machinery.
+        self._level = int(level.group(1)) if level and cfg.robot_id.model_fields_set == {"path"} else None
         self.state = StateNormalizer(cfg.state) if cfg.state is not None else None
         self.telemetry = TelemetryNormalizer(cfg.telemetry) if cfg.telemetry else None
         self.presence = compile_mapping({"presence": cfg.presence}) if cfg.presence is not None else None
@@ -62,6 +61,14 @@ class Route:
 
     def robot_id(self, doc: Any, ctx: Mapping[str, Any]) -> str:
         """The robot id of a message; raises RobotIdError."""
+        if self._level is not None:
+            try:
+                value = ctx["topic"][self._level]
+            except IndexError:
+                raise RobotIdError(f"no robot id: the topic has no level {self._level}") from None
+            if not value:
+                raise RobotIdError(f"no robot id: topic level {self._level} is empty")
+            return str(value)
         try:
             value = self._robot_id(doc, ctx).get("robot_id")
         except MappingError as exc:
@@ -80,9 +87,12 @@ class Route:
             handle = self._robots[robot_id] = self.context.robot(robot_id)
         return handle
 
-    def handle(self, msg: Incoming) -> None:
-        """Map one message and publish what it yields; problems are counted, never raised."""
-        ctx: dict[str, Any] = {"topic": msg.topic.split("/"), "topic_name": msg.topic}
+    def handle(self, msg: Incoming, ctx: Mapping[str, Any]) -> None:
+        """Map one message and publish what it yields; problems are counted, never raised.
+
+        ``ctx`` holds the topic's levels (``$topic[n]``) and name (``$topic_name``); it is shared by
+        every message on that topic and not changed here.
+        """
         try:
             doc = self.decode(msg.payload)
         except PayloadError as exc:
@@ -91,12 +101,13 @@ class Route:
         try:
             robot = self._robot(self.robot_id(doc, ctx))
         except RobotIdError as exc:
-            reject_unattributed(self.context, exc.category, f"{msg.topic}: {exc}")
+            self.context.reject(exc.category, f"{msg.topic}: {exc}")
             return
-        self.last_seen[robot] = time.monotonic()
+        if self.last_seen is not None:
+            self.last_seen[robot] = time.monotonic()
         if self.derive is not None:
             try:
-                ctx.update(self.derive(doc))
+                ctx = {**ctx, **self.derive(doc)}
             except Exception as exc:  # a profile hook must not take the connector down
                 robot.counters.receive()
                 robot.reject("mapping", f"{msg.topic}: {type(exc).__name__}: {exc}")
@@ -115,7 +126,7 @@ class Route:
         try:  # the robot id may come from the topic alone: then the robot gets the blame
             robot = self._robot(self.robot_id(None, ctx))
         except RobotIdError:
-            reject_unattributed(self.context, exc.category, f"{msg.topic}: {exc}")
+            self.context.reject(exc.category, f"{msg.topic}: {exc}")
             return
         robot.counters.receive()
         robot.reject(exc.category, f"{msg.topic}: {exc}")

@@ -86,15 +86,23 @@ _INSTANT: dict[type, tuple[str, str]] = {
 }
 
 
+def _dict(value: Any) -> dict[str, Any]:
+    return value if isinstance(value, dict) else {}
+
+
+def _list(value: Any) -> list[Any]:
+    return value if isinstance(value, list) else []
+
+
 def derive(doc: Any) -> dict[str, Any]:
     """Context variables for :data:`STATE_MAPPING`: ``vda.mode`` (the operational state), ``vda.order_id``
     (None when empty) and ``vda.nodes_left``."""
     if not isinstance(doc, dict):
         return {}
-    safety = doc.get("safetyState") if isinstance(doc.get("safetyState"), dict) else {}
-    errors = doc.get("errors") if isinstance(doc.get("errors"), list) else []
-    battery = doc.get("batteryState") if isinstance(doc.get("batteryState"), dict) else {}
-    nodes = doc.get("nodeStates") if isinstance(doc.get("nodeStates"), list) else []
+    safety = _dict(doc.get("safetyState"))
+    errors = _list(doc.get("errors"))
+    battery = _dict(doc.get("batteryState"))
+    nodes = _list(doc.get("nodeStates"))
     if safety.get("eStop") not in (None, "NONE"):
         mode = "emergency_stop"
     elif any(isinstance(e, dict) and e.get("errorLevel") == "FATAL" for e in errors):

@@ -174,9 +174,7 @@ class TcpConnector(Connector):
         where = f"{peer[0]}:{peer[1]}"
 
         def unidentified(category: str, detail: str) -> None:
-            context.counters.reject(category)
-            context.ratelog.warning(f"{where}:{category}", "%s (not identified yet): rejected (%s): %s",
-                                    where, category, detail)
+            context.reject(category, f"{where} (not identified yet): {detail}")
 
         try:
             enable_tcp_keepalive(writer, self.config.session.keepalive)
@@ -184,9 +182,7 @@ class TcpConnector(Connector):
             try:
                 robot_id = await self._identify(reader, str(peer[0]), int(peer[1]))
             except IdentifyError as exc:
-                context.counters.reject("identify")
-                context.counters.error(f"{where}: {exc}")
-                context.ratelog.warning(f"identify:{peer[0]}", "%s: dropped: %s", where, exc)
+                context.reject("identify", f"{where}: dropped: {exc}")
                 return
             robot = context.robot(robot_id)
             old = self._latest.get(robot_id)

@@ -1,0 +1,130 @@
+"""Fixtures for the MQTT connector tests: a real broker process, a real publishing client, simulators."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import threading
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any
+
+import paho.mqtt.client as paho
+import pytest
+from paho.mqtt.enums import CallbackAPIVersion, MQTTProtocolVersion
+
+from fleetmesh.connectors.mqtt.broker import Broker, mosquitto_path, start_broker
+from fleetmesh.gateway.bus import Bus, Message
+
+REPO = Path(__file__).resolve().parents[3]
+ROBOTS = REPO / "examples" / "robots"
+
+
+
+def pytest_generate_tests(metafunc: pytest.Metafunc) -> None:
+    """Every test that uses a broker runs against Mosquitto and against the amqtt fallback
+    (only the one named by ``$FLEETMESH_BROKER`` when it is set)."""
+    if "broker_kind" in metafunc.fixturenames:
+        chosen = os.environ.get("FLEETMESH_BROKER")
+        metafunc.parametrize("broker_kind", [chosen] if chosen else ["mosquitto", "amqtt"])
+
+
+@pytest.fixture
+def broker(broker_kind: str) -> Iterator[Broker]:
+    """A broker process on 127.0.0.1, fresh for each test; ``broker_kind`` is mosquitto or amqtt."""
+    if broker_kind == "mosquitto" and mosquitto_path() is None:
+        pytest.skip("mosquitto is not installed (apt-get install mosquitto)")
+    with start_broker(prefer=broker_kind) as b:  # type: ignore[arg-type]
+        assert b.kind == broker_kind
+        yield b
+
+
+class Publisher:
+    """A real paho client on the test broker, publishing what a device would."""
+
+    def __init__(self, broker: Broker, protocol: str = "3.1.1"):
+        version = MQTTProtocolVersion.MQTTv5 if protocol == "5" else MQTTProtocolVersion.MQTTv311
+        self.client = paho.Client(CallbackAPIVersion.VERSION2, protocol=version)
+        self.client.reconnect_delay_set(0.1, 0.5)  # type: ignore[arg-type]  # floats work
+        self.received: list[paho.MQTTMessage] = []
+        self._lock = threading.Lock()
+        self.client.on_message = self._on_message
+        self.client.connect(broker.host, broker.port, keepalive=10)
+        self.client.loop_start()
+
+    def _on_message(self, client: paho.Client, userdata: Any, msg: paho.MQTTMessage) -> None:
+        with self._lock:
+            self.received.append(msg)
+
+    def publish(self, topic: str, payload: Any, qos: int = 1, retain: bool = False) -> None:
+        """Publish (dicts as JSON) and wait until the broker has it."""
+        if not isinstance(payload, str | bytes):
+            payload = json.dumps(payload)
+        info = self.client.publish(topic, payload, qos, retain)
+        if qos:
+            info.wait_for_publish(5)
+
+    def subscribe(self, topic: str) -> None:
+        result, _ = self.client.subscribe(topic, 1)
+        assert result == 0
+
+    def messages(self, topic_prefix: str = "") -> list[paho.MQTTMessage]:
+        with self._lock:
+            return [m for m in self.received if m.topic.startswith(topic_prefix)]
+
+    def close(self) -> None:
+        self.client.disconnect()
+        self.client.loop_stop()
+
+
+@pytest.fixture
+def publisher(broker: Broker) -> Iterator[Publisher]:
+    """A paho client connected to the test broker."""
+    p = Publisher(broker)
+    yield p
+    p.close()
+
+
+@pytest.fixture
+def spawn() -> Iterator[Callable[..., subprocess.Popen[bytes]]]:
+    """Start an example robot (``spawn("vda5050_agv.py", "--broker", url)``); every one is stopped after the test."""
+    procs: list[subprocess.Popen[bytes]] = []
+
+    def start(script: str, *args: str) -> subprocess.Popen[bytes]:
+        proc = subprocess.Popen([sys.executable, str(ROBOTS / script), *args], stdout=subprocess.DEVNULL,
+                                stderr=subprocess.PIPE)
+        procs.append(proc)
+        return proc
+
+    yield start
+    for proc in procs:
+        if proc.poll() is None:
+            proc.terminate()
+            try:
+                proc.wait(5)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+
+
+class Recorder:
+    """Every bus message on a key expression, in arrival order."""
+
+    def __init__(self, bus: Bus, keyexpr: str):
+        self.messages: list[Message] = []
+        bus.subscribe(keyexpr, self.messages.append)
+
+    def json(self, key_suffix: str = "") -> list[Any]:
+        return [m.json() for m in self.messages if m.key.endswith(key_suffix)]
+
+    def last(self, key_suffix: str = "") -> Any:
+        docs = self.json(key_suffix)
+        return docs[-1] if docs else None
+
+
+@pytest.fixture
+def record() -> Callable[[Bus, str], Recorder]:
+    """``record(bus, keyexpr)``: a Recorder."""
+    return Recorder

@@ -1,0 +1,136 @@
+"""Broker restarts, malformed payloads and QoS 1 delivery, against real broker processes."""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+from typing import Any
+
+import pytest
+
+from fleetmesh.gateway.testing import consumer_bus, running_gateway, wait_until
+
+
+def config(broker_url: str, subscriptions: str, **extra: Any) -> str:
+    lines = "".join(f"        {k}: {v}\n" for k, v in extra.items())
+    return f"""
+    gateway: {{log_interval: 30}}
+    connectors:
+      - type: mqtt
+        name: dev
+        fleet: lab
+        broker: {broker_url}
+        offline_after: 1
+        keepalive: 5
+        backoff: {{initial: 0.1, maximum: 0.5}}
+{lines}        subscriptions:
+{subscriptions}
+    """
+
+
+def connected(gw: Any) -> bool:
+    client = gw.contexts["dev"].connector.client
+    return client is not None and client.connected
+
+
+TELEMETRY = """          - topic: dev/+/data
+            robot_id: {topic_level: 1}
+            qos: 1
+            telemetry: {seq: {n: {path: n}}}
+"""
+
+
+async def test_broker_restart_reconnects_and_resubscribes(broker: Any, publisher: Any, record: Any) -> None:
+    async with running_gateway(config(broker.url, TELEMETRY)) as gw, consumer_bus(gw) as bus:
+        seq = record(bus, "fleetmesh/robot/lab/dev-1/telemetry/seq")
+        presence = record(bus, "fleetmesh/robot/lab/dev-1/presence")
+        counters = gw.stats.connector("dev")
+
+        def seen(n: int) -> bool:
+            return any(r["readings"][0]["value"] == n for r in seq.json())
+
+        def publish_until_seen(n: int) -> bool:
+            publisher.client.publish("dev/dev-1/data", json.dumps({"n": n}), qos=0)
+            return seen(n)
+
+        await wait_until(lambda: publish_until_seen(1), timeout=10, message="first message")
+        assert presence.last()["status"] == "online"
+
+        broker.stop()
+        await wait_until(lambda: (presence.last() or {}).get("status") == "offline", timeout=15,
+                         message="dev-1 offline while the broker is down")
+        assert "lost" in presence.last()["reason"]
+        broker.start()
+        await wait_until(lambda: counters.reconnects >= 1, timeout=15, message="reconnect")
+        await wait_until(lambda: publish_until_seen(2), timeout=15, message="a message after the restart")
+        assert presence.last()["status"] == "online"
+        assert counters.restarts == 0
+
+
+MALFORMED = """          - topic: dev/+/json
+            robot_id: {topic_level: 1}
+            state:
+              battery.percent: {path: batt, unit: fraction}
+              operational_state: {path: mode, map: {RUN: moving, IDLE: idle}}
+          - topic: ids/json
+            robot_id: {path: id}
+            telemetry: {t: {v: value}}
+          - topic: dev/+/line
+            format: text
+            pattern: 'v=(?P<v>\\d+)'
+            robot_id: {topic_level: 1}
+            telemetry: {t: {v: {path: v, type: int}}}
+"""
+
+
+async def test_malformed_payloads_are_counted_and_logged_rate_limited(
+        broker: Any, publisher: Any, record: Any, caplog: pytest.LogCaptureFixture) -> None:
+    caplog.set_level(logging.WARNING, logger="fleetmesh.connector.dev")
+    async with running_gateway(config(broker.url, MALFORMED, max_payload=1000)) as gw, consumer_bus(gw) as bus:
+        states = record(bus, "fleetmesh/robot/lab/d1/state")
+        await wait_until(lambda: connected(gw), timeout=10, message="connected")
+        time.sleep(0.2)
+        for payload in (b"{not json", b"[1, 2]", json.dumps({"batt": "lots", "mode": "RUN"}),
+                        json.dumps({"batt": 0.5, "mode": "FLYING"}), json.dumps({"x": "y" * 2000})):
+            publisher.publish("dev/d1/json", payload)
+        publisher.publish("dev/d1/line", "garbage")
+        publisher.publish("ids/json", {"value": 1})
+        publisher.publish("ids/json", {"id": "bad id/x", "value": 1})
+        publisher.publish("ids/json", b"\xff\xfe")
+        for _ in range(50):
+            publisher.publish("dev/d1/json", b"{still not json", qos=0)
+        publisher.publish("dev/d1/json", {"batt": 0.25, "mode": "IDLE"})
+
+        await wait_until(lambda: states.last(), timeout=10, message="the good state after the bad ones")
+        assert states.last()["battery"]["percent"] == 25.0 and states.last()["operational_state"] == "idle"
+        robot = gw.stats.robot("dev", "lab", "d1")
+        assert dict(robot.rejected) == {"bad_json": 51, "mapping": 3, "too_large": 1, "no_match": 1}
+        assert robot.received == 57 and robot.normalized == 1
+        connector = gw.stats.connector("dev")
+        assert connector.rejected["robot_id"] == 2 and connector.rejected["bad_json"] == 52
+        assert connector.restarts == 0
+        assert "not JSON" in str(robot.last_error)
+
+    bad_json_lines = [r for r in caplog.records if "lab/d1: rejected (bad_json)" in r.getMessage()]
+    assert len(bad_json_lines) == 1, "51 bad payloads within the log interval: one line"
+    assert any("(mapping)" in r.getMessage() and "missing 'batt'" in r.getMessage() for r in caplog.records)
+    assert any("(robot_id)" in r.getMessage() for r in caplog.records)
+
+
+async def test_qos1_loses_nothing_between_broker_and_bus(broker: Any, publisher: Any, record: Any) -> None:
+    devices, per_device = 5, 1000
+    async with running_gateway(config(broker.url, TELEMETRY)) as gw, consumer_bus(gw) as bus:
+        seq = record(bus, "fleetmesh/robot/lab/*/telemetry/seq")
+        await wait_until(lambda: connected(gw), timeout=10, message="connected")
+        time.sleep(0.3)
+        infos = [publisher.client.publish(f"dev/load-{d}/data", json.dumps({"n": i}), qos=1)
+                 for i in range(per_device) for d in range(devices)]
+        for info in infos:
+            info.wait_for_publish(30)
+        total = devices * per_device
+        await wait_until(lambda: len(seq.messages) >= total, timeout=60,
+                         message=f"{total} messages on the bus")
+        got = {(m.key.split("/")[3], m.json()["readings"][0]["value"]) for m in seq.messages}
+        assert len(seq.messages) == total and len(got) == total
+        assert gw.stats.connector("dev").received == total and gw.stats.connector("dev").normalized == total

@@ -1,0 +1,212 @@
+"""The VDA 5050 profile end to end: a real broker, crafted AGV messages and the AGV simulator."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import math
+import signal
+from typing import Any
+
+import pytest
+
+from fleetmesh.gateway import keys
+from fleetmesh.gateway.client import FleetClient
+from fleetmesh.gateway.testing import consumer_bus, running_gateway, wait_until
+from fleetmesh.schemas import CommandStatus, OperationalState, RobotState, Severity
+from fleetmesh.schemas.models import (
+    Cancel,
+    Custom,
+    Dock,
+    MoveTo,
+    MoveToGoal,
+    Pause,
+    Pose,
+    Resume,
+    Teleop,
+)
+
+
+def config(broker_url: str, extra: str = "") -> str:
+    return f"""
+    gateway: {{command_timeout: 20}}
+    connectors:
+      - type: mqtt
+        name: vda
+        fleet: agv
+        vendor: acme
+        broker: {broker_url}
+        offline_after: 1
+        backoff: {{initial: 0.1, maximum: 0.5}}
+        profile: vda5050
+        vda5050:
+          manufacturer: acme
+          timeout: 15
+{extra}
+    """
+
+
+def vda_state(**over: Any) -> dict[str, Any]:
+    doc: dict[str, Any] = {
+        "headerId": 1, "timestamp": "2024-01-01T00:00:00.000Z", "version": "2.0.0", "manufacturer": "acme",
+        "serialNumber": "t1", "orderId": "", "orderUpdateId": 0, "lastNodeId": "", "lastNodeSequenceId": 0,
+        "driving": False, "paused": False, "operatingMode": "AUTOMATIC", "nodeStates": [], "edgeStates": [],
+        "agvPosition": {"x": 1.5, "y": -2.25, "theta": math.pi / 2, "mapId": "hall-3", "positionInitialized": True},
+        "velocity": {"vx": 0.0, "vy": 0.0, "omega": 0.0},
+        "actionStates": [], "errors": [], "loads": [], "information": [],
+        "batteryState": {"batteryCharge": 76.5, "batteryVoltage": 48.2, "charging": False},
+        "safetyState": {"eStop": "NONE", "fieldViolation": False},
+    }
+    doc.update(over)
+    return doc
+
+
+STATE = "uagv/v2/acme/t1/state"
+
+
+async def test_states_are_normalized(broker: Any, publisher: Any, record: Any) -> None:
+    async with running_gateway(config(broker.url)) as gw, consumer_bus(gw) as bus:
+        states = record(bus, keys.state("agv", "t1"))
+        await asyncio.sleep(0.3)  # the connector subscribes once connected
+
+        async def publish_and_get(**over: Any) -> RobotState:
+            n = len(states.messages)
+            publisher.publish(STATE, vda_state(**over), qos=1)
+            await wait_until(lambda: len(states.messages) > n, timeout=10, message="a state on the bus")
+            return RobotState.model_validate(states.last())
+
+        s = await publish_and_get()
+        assert s.vendor == "acme" and s.robot_id == "t1" and s.fleet == "agv"
+        assert s.pose is not None and (s.pose.x, s.pose.y, s.pose.frame_id) == (1.5, -2.25, "hall-3")
+        assert s.pose.theta == pytest.approx(math.pi / 2)
+        assert s.battery is not None and (s.battery.percent, s.battery.voltage, s.battery.charging) == (76.5, 48.2, False)
+        assert s.operational_state is OperationalState.IDLE and s.task_id is None and s.errors == []
+        assert s.extra["operating_mode"] == "AUTOMATIC"
+
+        s = await publish_and_get(driving=True, velocity={"vx": 0.8, "vy": 0.1, "omega": -0.2}, orderId="o-7",
+                                  nodeStates=[{"nodeId": "n1", "sequenceId": 0, "released": True}])
+        assert s.operational_state is OperationalState.MOVING and s.task_id == "o-7"
+        assert s.velocity is not None and (s.velocity.linear, s.velocity.lateral, s.velocity.angular) == (0.8, 0.1, -0.2)
+        assert s.extra["nodes_left"] == 1
+
+        s = await publish_and_get(driving=True, paused=True)
+        assert s.operational_state is OperationalState.PAUSED
+
+        s = await publish_and_get(batteryState={"batteryCharge": 12.0, "charging": True})
+        assert s.operational_state is OperationalState.CHARGING
+        assert s.battery is not None and s.battery.charging is True and s.battery.voltage is None
+
+        s = await publish_and_get(errors=[
+            {"errorType": "lowBattery", "errorLevel": "WARNING", "errorDescription": "battery below 15 %"},
+            {"errorType": "laserFault", "errorLevel": "FATAL"}])
+        assert [(e.code, e.severity, e.message) for e in s.errors] == [
+            ("lowBattery", Severity.WARNING, "battery below 15 %"), ("laserFault", Severity.FATAL, "")]
+        assert s.operational_state is OperationalState.ERROR
+
+        s = await publish_and_get(safetyState={"eStop": "MANUAL", "fieldViolation": False})
+        assert s.operational_state is OperationalState.EMERGENCY_STOP
+        s = await publish_and_get(operatingMode="MANUAL")
+        assert s.operational_state is OperationalState.MANUAL
+
+        # A state without the mandatory batteryState is rejected and counted; the next good one passes.
+        counters = gw.stats.robot("vda", "agv", "t1")
+        publisher.publish(STATE, vda_state(batteryState=None), qos=1)
+        await wait_until(lambda: counters.rejected["mapping"] == 1, timeout=10, message="a mapping rejection")
+        assert "batteryState.batteryCharge" in (counters.last_error or "")
+        s = await publish_and_get(agvPosition={"x": 0, "y": 0, "theta": -3.0, "mapId": "m"})
+        assert s.pose is not None and s.pose.theta == -3.0
+
+
+async def test_presence_follows_connection_messages_and_the_last_will(broker: Any, publisher: Any, spawn: Any,
+                                                                      record: Any) -> None:
+    # Listed serials: t1 (crafted messages) and agv-1 (the simulator); agv-2 runs but is not ours.
+    extra = "          serials: [t1, agv-1]"
+    async with running_gateway(config(broker.url, extra)) as gw, consumer_bus(gw) as bus:
+        presence = record(bus, "fleetmesh/robot/agv/*/presence")
+        await asyncio.sleep(0.3)
+        conn = "uagv/v2/acme/t1/connection"
+
+        def last(robot: str) -> Any:
+            return presence.last(f"/{robot}/presence")
+
+        publisher.publish(conn, {"headerId": 0, "connectionState": "ONLINE"}, retain=True)
+        await wait_until(lambda: (last("t1") or {}).get("status") == "online", timeout=10, message="t1 online")
+        publisher.publish(conn, {"headerId": 1, "connectionState": "OFFLINE"}, retain=True)
+        await wait_until(lambda: (last("t1") or {}).get("status") == "offline", timeout=10, message="t1 offline")
+        assert "OFFLINE" in last("t1")["reason"]
+
+        agv = spawn("vda5050_agv.py", "--broker", broker.url, "--count", "2", "--rate", "5")
+        await wait_until(lambda: (last("agv-1") or {}).get("status") == "online", timeout=15, message="agv-1 online")
+        await wait_until(lambda: gw.contexts["vda"].robots[("agv", "agv-1")].last_state is not None, timeout=10,
+                         message="agv-1 state")
+        agv.send_signal(signal.SIGKILL)  # no clean OFFLINE: the broker publishes the last will
+        agv.wait()
+        await wait_until(lambda: (last("agv-1") or {}).get("status") == "offline", timeout=20,
+                         message="agv-1 offline by its last will")
+        assert "CONNECTIONBROKEN" in last("agv-1")["reason"]
+        assert ("agv", "agv-2") not in gw.contexts["vda"].robots
+        state = (await FleetClient(bus).states())[keys.state("agv", "agv-1")]
+        assert state.operational_state is OperationalState.OFFLINE
+
+
+async def test_commands_reach_the_agv_and_its_state_decides_the_reply(broker: Any, publisher: Any, spawn: Any,
+                                                                      record: Any) -> None:
+    spawn("vda5050_agv.py", "--broker", broker.url, "--rate", "5", "--speed", "4")
+    publisher.subscribe("uagv/v2/acme/agv-1/#")
+    async with running_gateway(config(broker.url)) as gw, consumer_bus(gw) as bus:
+        client = FleetClient(bus)
+        handle = await wait_until(lambda: gw.contexts["vda"].robots.get(("agv", "agv-1")), timeout=15,
+                                  message="agv-1")
+        await wait_until(lambda: handle.online and handle.last_state is not None, timeout=15, message="agv-1 state")
+
+        r = await client.send("agv", "agv-1", Pause())
+        assert (r.status, r.message) == (CommandStatus.SUCCEEDED, "startPause finished")
+        assert handle.last_state.operational_state is OperationalState.PAUSED
+        r = await client.send("agv", "agv-1", Resume())
+        assert r.status is CommandStatus.SUCCEEDED
+
+        r = await client.send("agv", "agv-1", MoveTo(pose=Pose(x=3.0, y=2.0, theta=1.0)))
+        assert r.status is CommandStatus.SUCCEEDED, r.message
+        assert r.message.startswith("reached node fm-")
+        pose = handle.last_state.pose
+        assert (pose.x, pose.y, pose.theta, pose.frame_id) == (3.0, 2.0, 1.0, "warehouse")
+
+        r = await client.send("agv", "agv-1", MoveToGoal(goal="B"))
+        assert (r.status, r.message) == (CommandStatus.SUCCEEDED, "reached node B")
+        r = await client.send("agv", "agv-1", MoveToGoal(goal="nowhere"))
+        assert r.status is CommandStatus.FAILED and "noRouteError" in r.message
+
+        # Cancelling a running order: the cancel succeeds, the order fails.
+        move = asyncio.create_task(client.send("agv", "agv-1", MoveTo(pose=Pose(x=-40.0, y=0.0))))
+        await wait_until(lambda: handle.last_state.operational_state is OperationalState.MOVING, timeout=10,
+                         message="driving")
+        r = await client.send("agv", "agv-1", Cancel())
+        assert r.status is CommandStatus.SUCCEEDED
+        r = await move
+        assert r.status is CommandStatus.FAILED and "ended before node" in r.message
+
+        r = await client.send("agv", "agv-1", Cancel())  # nothing left to cancel: the AGV says FAILED
+        assert r.status is CommandStatus.FAILED and "noOrderToCancel" in r.message
+        r = await client.send("agv", "agv-1", Custom(name="liftUp", params={"height": 0.2}))
+        assert (r.status, r.message) == (CommandStatus.FAILED, "unsupported actionType 'liftUp'")
+        r = await client.send("agv", "agv-1", Teleop(linear=0.5))
+        assert r.status is CommandStatus.REJECTED and "no equivalent" in r.message
+        r = await client.send("agv", "agv-1", Dock())
+        assert r.status is CommandStatus.SUCCEEDED
+        await wait_until(lambda: handle.last_state.operational_state is OperationalState.CHARGING, timeout=10,
+                         message="charging")
+
+    # What went over the wire: headerIds count up per topic, the order has one positioned node.
+    sent = [json.loads(m.payload) for m in publisher.messages("uagv/v2/acme/agv-1/instantActions")]
+    assert [m["headerId"] for m in sent] == [0, 1, 2, 3, 4, 5]
+    assert [a["actionType"] for m in sent for a in m["actions"]] == [
+        "startPause", "stopPause", "cancelOrder", "cancelOrder", "liftUp", "startCharging"]
+    assert sent[4]["actions"][0]["actionParameters"] == [{"key": "height", "value": 0.2}]
+    orders = [json.loads(m.payload) for m in publisher.messages("uagv/v2/acme/agv-1/order")]
+    assert [m["headerId"] for m in orders] == [0, 1, 2, 3]
+    first = orders[0]
+    assert first["orderUpdateId"] == 0 and first["serialNumber"] == "agv-1" and first["manufacturer"] == "acme"
+    assert first["nodes"][0]["nodePosition"] == {"x": 3.0, "y": 2.0, "theta": 1.0, "mapId": "warehouse",
+                                                 "allowedDeviationXY": 0.5}
+    assert orders[1]["nodes"][0]["nodeId"] == "B" and "nodePosition" not in orders[1]["nodes"][0]
+    assert len({o["orderId"] for o in orders}) == 4
