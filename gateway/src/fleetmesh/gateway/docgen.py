@@ -55,7 +55,7 @@ def _default(field: FieldInfo) -> str:
     if value is PydanticUndefined:
         return ""
     if isinstance(value, BaseModel):
-        return "(see below)" if value.model_fields else "{}"
+        return "(see below)" if type(value).model_fields else "{}"
     if hasattr(value, "root"):
         return "(built in)"
     text = repr(value) if not isinstance(value, str) else f'"{value}"'
@@ -111,13 +111,13 @@ def render(reg: Registry | None = None) -> str:
     out += _table(GatewaySection, seen, 2, "`gateway:`")
     out += _table(BusConfig, seen, 2, "`bus:`")
     out += _table(PlatformConfig, seen, 2, "`platforms[]`")
-    for kind, table in (("connectors", reg.connectors), ("services", reg.services),
-                        ("egress", getattr(reg, "egresses", {}))):
+    for kind, table in (("connectors[]", reg.connectors), ("services[]", reg.services),
+                        ("platforms[].egress", reg.egresses)):
         for typ, cls in sorted(table.items()):
             config = getattr(cls, "Config", None)
             if config is None:
                 continue
-            out += _table(config, seen, 2, f"`{kind}[]` with `type: {typ}`")
+            out += _table(config, seen, 2, f"`{kind}` with `type: {typ}`")
     out += _table(FieldSpec, set(), 2, "Mapping field spec (every connector's `state:`/`telemetry:` entries)")
     return "\n".join(out).rstrip() + "\n"
 
