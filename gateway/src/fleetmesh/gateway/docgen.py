@@ -7,6 +7,7 @@ models say.
 
 from __future__ import annotations
 
+import json
 import sys
 import types
 import typing
@@ -58,7 +59,7 @@ def _default(field: FieldInfo) -> str:
         return "(see below)" if type(value).model_fields else "{}"
     if hasattr(value, "root"):
         return "(built in)"
-    text = repr(value) if not isinstance(value, str) else f'"{value}"'
+    text = repr(value) if not isinstance(value, str) else json.dumps(value)
     return f"`{text}`" if len(text) < 60 else "(built in)"
 
 
