@@ -97,7 +97,7 @@ def test_bad_specs_are_rejected_at_load() -> None:
 
 def test_state_validation_errors_become_mapping_errors() -> None:
     norm = StateNormalizer({"battery.percent": "b"})
-    with pytest.raises(MappingError, match="battery.percent"):
+    with pytest.raises(MappingError, match=r"battery\.percent"):
         norm({"b": 250}, {}, robot_id="r", fleet="f")
 
 

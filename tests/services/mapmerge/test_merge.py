@@ -308,3 +308,35 @@ def test_real_map_pieces_merge(synth: SimpleNamespace, real_maps: Path, folder: 
     ok, mean, worst = correct(synth, est.transform, synth.pair_gt(a, b), b.grid)
     print(f"\n{folder} halves at {angle} deg: mean {mean:.2f} px, max {worst:.2f} px")
     assert ok
+
+
+# ----------------------------------------------------------------------------- fallback attempts
+
+
+def test_dense_detection_finds_more_keypoints(synth: SimpleNamespace, robots: tuple[np.ndarray, list[np.ndarray]]) -> None:
+    from fleetmesh.mapmerge.features import detect_features
+
+    grid = synth.view(robots[1][0], 0.0).grid
+    normal = detect_features(grid, "akaze")
+    dense = detect_features(grid, "akaze", dense=True)
+    assert len(dense) > len(normal) > 0
+
+
+@pytest.mark.parametrize("mode", ["fixed", "free"])
+def test_dense_fallback_rescues_a_pair_with_too_few_normal_features(
+    synth: SimpleNamespace, three: list, monkeypatch: pytest.MonkeyPatch, mode: str
+) -> None:
+    # normal detection all but blind: only the dense fallback attempt (verified as strictly) can merge
+    from fleetmesh.mapmerge import features
+
+    real = features._make_detector
+
+    def blind(name: str, max_keypoints: int, dense: bool = False) -> cv2.Feature2D:
+        return real(name, max_keypoints, dense) if dense else cv2.AKAZE_create(threshold=0.5)
+
+    monkeypatch.setattr(features, "_make_detector", blind)
+    a, b = three[0], three[1]
+    est = estimate_pair(a.grid, b.grid, scale=mode)
+    assert est.accepted, est.reason
+    ok, mean, worst = correct(synth, est.transform, synth.pair_gt(a, b), b.grid)
+    assert ok, (mean, worst)
