@@ -340,3 +340,15 @@ def test_dense_fallback_rescues_a_pair_with_too_few_normal_features(
     assert est.accepted, est.reason
     ok, mean, worst = correct(synth, est.transform, synth.pair_gt(a, b), b.grid)
     assert ok, (mean, worst)
+
+
+def test_tiny_maps_get_no_upsampled_or_dense_fallbacks() -> None:
+    import importlib
+
+    mm = importlib.import_module("fleetmesh.mapmerge.merge")
+    small = GridMap(np.zeros((60, 60), np.int8), 0.05)  # 3600 known cells
+    big = GridMap(np.zeros((300, 300), np.int8), 0.05)
+    for maps, zoomed in (([small, small], False), ([big, big], True)):
+        ctx = mm._Context(maps, "akaze", 100, 1)
+        cands = mm._ladder_scales(ctx, 0, 1, 1.0, [1.0, 2.2], [(1.0, 1.0)])
+        assert any(si > 1.0 for si, _ in cands) == zoomed

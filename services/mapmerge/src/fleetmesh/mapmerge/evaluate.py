@@ -672,7 +672,8 @@ def run(args: argparse.Namespace) -> int:
     if args.from_csv is not None:
         rows = read_csv(args.from_csv)
         names = list(dict.fromkeys([s.name for s in cfg.sweeps] + [r["sweep"] for r in rows]))
-        report(rows, cfg.out_dir, names, f"Re-rendered from {args.from_csv}.", cfg.plots)
+        text = f"{describe(cfg)} Rendered from {args.from_csv}."
+        report(rows, cfg.out_dir, names, text, cfg.plots)
     else:
         log(f"maps: {', '.join(s.name for s in cfg.sources)}")
         rows = evaluate(cfg, log)

@@ -24,6 +24,7 @@ from fleetmesh.mapmerge.errors import MergeConfigError
 from fleetmesh.mapmerge.grid import GridMap
 
 __all__ = [
+    "DENSE_THRESHOLD",
     "DETECTORS",
     "MAX_KEYPOINTS",
     "Features",
@@ -44,6 +45,8 @@ FRONTIER_MAX = 0.6
 UNKNOWN_MAX = 0.9
 #: Range (working px) of the distance field the structure image renders.
 FIELD_RANGE = 25.0
+#: AKAZE / KAZE response threshold of the dense fallback detection (the normal one is 0.0005).
+DENSE_THRESHOLD = 0.0001
 #: Largest working scale (small maps may be detected upsampled).
 MAX_WORK_SCALE = 2.0
 
@@ -83,17 +86,18 @@ def check_detector(detector: str) -> str:
     return name
 
 
-def _make_detector(name: str, max_keypoints: int) -> cv2.Feature2D:
+def _make_detector(name: str, max_keypoints: int, dense: bool = False) -> cv2.Feature2D:
+    # dense: lower response thresholds (several times the keypoints), for the fallback attempts
     if name == "sift":
-        return cv2.SIFT_create(nfeatures=max_keypoints * 2, contrastThreshold=0.02)
+        return cv2.SIFT_create(nfeatures=max_keypoints * 2, contrastThreshold=0.01 if dense else 0.02)
     if name == "orb":
-        return cv2.ORB_create(nfeatures=max_keypoints * 2, scaleFactor=1.2, nlevels=8, fastThreshold=10)
+        return cv2.ORB_create(nfeatures=max_keypoints * 2, scaleFactor=1.2, nlevels=8, fastThreshold=5 if dense else 10)
     if name == "brisk":
-        return cv2.BRISK_create(thresh=20, octaves=4)
+        return cv2.BRISK_create(thresh=10 if dense else 20, octaves=4)
     if name == "akaze":
-        return cv2.AKAZE_create(threshold=0.0005)
+        return cv2.AKAZE_create(threshold=DENSE_THRESHOLD if dense else 0.0005)
     if name == "kaze":
-        return cv2.KAZE_create(threshold=0.0005)
+        return cv2.KAZE_create(threshold=DENSE_THRESHOLD if dense else 0.0005)
     raise MergeConfigError(f"unknown detector {name!r}")  # pragma: no cover - checked before
 
 
@@ -180,6 +184,7 @@ def detect_features(
     *,
     work_scale: float = 1.0,
     max_keypoints: int = MAX_KEYPOINTS,
+    dense: bool = False,
 ) -> Features:
     """Detect and describe keypoints of ``grid`` on its structure image.
 
@@ -189,6 +194,8 @@ def detect_features(
         work_scale: working px per map px (< 1 downsamples for speed; up to
             :data:`MAX_WORK_SCALE` upsamples a small map for more keypoints).
         max_keypoints: keep at most this many keypoints (strongest first).
+        dense: detect with lower response thresholds (many more, weaker keypoints: the
+            merger's fallback for small or sparse maps).
 
     Returns:
         :class:`Features` with positions in full-resolution pixel coordinates.
@@ -196,7 +203,7 @@ def detect_features(
     name = check_detector(detector)
     work_scale = float(min(max(work_scale, 1e-3), MAX_WORK_SCALE))
     img = structure_image(grid, work_scale)
-    det = _make_detector(name, max_keypoints)
+    det = _make_detector(name, max_keypoints, dense)
     kps = list(det.detect(img, None))
     detected = len(kps)
     norm = cv2.NORM_HAMMING if name in _BINARY else cv2.NORM_L2

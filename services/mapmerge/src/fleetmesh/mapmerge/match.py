@@ -18,6 +18,7 @@ import numpy as np
 from fleetmesh.mapmerge.features import Features
 
 __all__ = [
+    "LOOSE_RATIO",
     "RATIO",
     "Hypothesis",
     "compose",
@@ -31,6 +32,8 @@ __all__ = [
 
 #: Lowe's ratio: keep a match when its distance is below RATIO x the second best.
 RATIO = 0.8
+#: The looser ratio of the merger's fallback attempts (their hypotheses are verified as strictly).
+LOOSE_RATIO = 0.9
 
 
 @dataclass

@@ -27,6 +27,27 @@ undo a relative content scale taken from :data:`SCALE_LADDER` (in both direction
 nearest first to the ratio of the maps' wall thicknesses; the first candidate whose
 transform verifies wins (verification is unchanged, so a wrong scale cannot pass it any
 more easily than a wrong rotation).
+
+Declared resolutions (``"auto"``): the metric working scales are capped at 1 (no
+upsampling), so two maps of different declared resolutions may be detected at different
+content scales; a failed pair is first retried with the declared ratio undone at detection.
+
+Dense fallback: small or sparse maps give the normal detection too few keypoints (a few
+dozen) to match. Every failed attempt's scales are therefore retried with *dense* features
+(:func:`~fleetmesh.mapmerge.features.detect_features` with ``dense=True``: lower response
+thresholds) and a looser ratio test (:data:`~fleetmesh.mapmerge.match.LOOSE_RATIO`), also
+upsampled by :data:`MAX_ZOOM` for small maps, then with :data:`SECOND_DETECTOR`; weak
+hypotheses are admitted under the stricter checks of :mod:`~fleetmesh.mapmerge.pair`. This
+applies in every scale mode, ``"fixed"`` included; in ``"free"`` mode the scale search runs
+dense attempts after the normal one at every rung, and a last dense-only search tries finer
+rungs (:data:`FINE_STEP`) around the wall-thickness prior.
+
+Guards: pairs with a map knowing fewer than :data:`DENSE_MIN_KNOWN` cells get neither dense
+nor upsampled attempts (a tiny symmetric room's twin alignment verifies as well as the true
+one). A weak result (fewer than :data:`~fleetmesh.mapmerge.pair.MIN_INLIERS` inliers) of a
+fallback attempt is rejected when it contradicts a well-supported transform that an earlier
+attempt found and that failed verification only narrowly (its acceptance index passed).
+Fallbacks run only when the fast path failed: the fast path is unchanged.
 """
 
 from __future__ import annotations
@@ -52,9 +73,11 @@ from fleetmesh.mapmerge.features import (
 from fleetmesh.mapmerge.fuse import FUSION_RULES, canvas_bounds, fuse
 from fleetmesh.mapmerge.graph import Edge, GraphSolution, components, solve_poses
 from fleetmesh.mapmerge.grid import GridMap
-from fleetmesh.mapmerge.match import compose, similarity_params, to3
+from fleetmesh.mapmerge.match import LOOSE_RATIO, RATIO, apply, compose, similarity_params, to3
 from fleetmesh.mapmerge.pair import (
     AMBIGUOUS,
+    DIFFERENT_PX,
+    MIN_INLIERS,
     PairEstimate,
     check_scale_mode,
     estimate_from_features,
@@ -68,6 +91,7 @@ from fleetmesh.mapmerge.report import (
     PairReport,
     WorldPose,
 )
+from fleetmesh.mapmerge.verify import MIN_ACCEPTANCE
 
 __all__ = [
     "DEFAULT_DETECTOR",
@@ -89,6 +113,17 @@ RETRY_RATIO = 1.25
 SCALE_LADDER = (1.0, 1.5, 2.2, 3.3, 5.0, 7.0)
 #: A ladder rung within this ratio of a relative scale already tried is skipped.
 LADDER_SKIP = 1.2
+#: Finer rungs of the last, dense-only scale search: the prior times FINE_STEP**k for k in FINE_STEPS ...
+FINE_STEP = 1.15
+FINE_STEPS = (-2, -1, 0, 1, 2, 3)
+#: ... skipping rungs within this ratio of a dense attempt already made.
+FINE_SKIP = 1.07
+#: The detector of the fallback attempt after the dense ones (at the first attempt's scales).
+SECOND_DETECTOR = "kaze"
+#: The dense and upsampled fallback attempts need both maps to know at least this many cells:
+#: on a map of a few descriptor windows (a 100x100 room), the few matches they add cannot be
+#: told from the twin alignment a symmetric layout offers (both verify).
+DENSE_MIN_KNOWN = 12000
 #: The scale search does not shrink a map's working image below this many px (longer side).
 MIN_WORK_SIDE = 96
 #: Small maps (working side at most WORK_MAX_SIDE when zoomed) are also tried upsampled by this factor.
@@ -128,14 +163,14 @@ def _free_scales(maps: Sequence[GridMap]) -> list[float]:
 
 
 class _Context:
-    """Per-map caches (features by working scale, chamfer fields, occupied points)."""
+    """Per-map caches (features by working scale and density, chamfer fields, occupied points)."""
 
     def __init__(self, maps: Sequence[GridMap], detector: str, max_keypoints: int, workers: int) -> None:
         self.maps = list(maps)
         self.detector = detector
         self.max_keypoints = max_keypoints
         self.workers = workers
-        self.features: dict[tuple[int, float], Features] = {}
+        self.features: dict[tuple[int, float, bool, str], Features] = {}
         self.fields: dict[int, ChamferField] = {}
         self.points: dict[int, np.ndarray] = {}
 
@@ -146,15 +181,17 @@ class _Context:
             self.thickness[k] = wall_thickness(self.maps[k])
         return self.thickness[k]
 
-    def _prepare_one(self, job: tuple[int, float]) -> None:
-        k, s = job
-        if (k, s) not in self.features:
-            self.features[(k, s)] = detect_features(self.maps[k], self.detector, work_scale=s, max_keypoints=self.max_keypoints)
+    def _prepare_one(self, job: tuple[int, float, bool, str]) -> None:
+        k, s, dense, det = job
+        if job not in self.features:
+            self.features[job] = detect_features(
+                self.maps[k], det, work_scale=s, max_keypoints=self.max_keypoints, dense=dense
+            )
         if k not in self.fields:
             self.fields[k] = chamfer_field(self.maps[k])
             self.points[k] = occupied_points(self.maps[k])
 
-    def prepare(self, jobs: list[tuple[int, float]]) -> None:
+    def prepare(self, jobs: list[tuple[int, float, bool, str]]) -> None:
         todo = [j for j in jobs if j not in self.features]
         if self.workers > 1 and len(todo) > 1:
             with ThreadPoolExecutor(max_workers=self.workers) as pool:
@@ -163,23 +200,43 @@ class _Context:
             for j in todo:
                 self._prepare_one(j)
 
-    def estimate(self, i: int, j: int, si: float, sj: float, mode: str, *, allow_weak: bool = True) -> PairEstimate:
+    def estimate(
+        self,
+        i: int,
+        j: int,
+        si: float,
+        sj: float,
+        mode: str,
+        *,
+        allow_weak: bool = True,
+        dense: bool = False,
+        detector: str | None = None,
+    ) -> PairEstimate:
+        """One attempt; ``dense`` and a ``detector`` other than the chosen one also loosen the ratio test."""
         si, sj = round(si, 6), round(sj, 6)
-        self.prepare([(i, si), (j, sj)])
+        det = detector or self.detector
+        self.prepare([(i, si, dense, det), (j, sj, dense, det)])
         return estimate_from_features(
             self.maps[i],
             self.maps[j],
-            self.features[(i, si)],
-            self.features[(j, sj)],
+            self.features[(i, si, dense, det)],
+            self.features[(j, sj, dense, det)],
             scale=mode,
             field_a=self.fields[i],
             points_b=self.points[j],
             allow_weak=allow_weak,
+            ratio=LOOSE_RATIO if dense or det != self.detector else RATIO,
         )
 
 
 def _ladder_scales(
-    ctx: _Context, i: int, j: int, base_i: float, ratios: Sequence[float], tried: list[tuple[float, float]]
+    ctx: _Context,
+    i: int,
+    j: int,
+    base_i: float,
+    ratios: Sequence[float],
+    tried: list[tuple[float, float]],
+    skip: float = LADDER_SKIP,
 ) -> list[tuple[float, float]]:
     """Working scales (si, sj) for the fallback attempts of a pair, in the order to try them.
 
@@ -196,8 +253,9 @@ def _ladder_scales(
         prior = ctx.wall_thickness(j) / max(ctx.wall_thickness(i), 1e-6)
         rungs.sort(key=lambda r: (abs(math.log(r / prior)), r))
     out: list[tuple[float, float]] = []
+    tiny = min(gi.known_cells(), gj.known_cells()) < DENSE_MIN_KNOWN
     for r in rungs:
-        for zoom in (1.0, MAX_ZOOM):
+        for zoom in (1.0,) if tiny else (1.0, MAX_ZOOM):
             si, sj = base_i * zoom, base_i * zoom / r
             if sj > MAX_ZOOM:
                 si, sj = si * MAX_ZOOM / sj, MAX_ZOOM
@@ -208,10 +266,19 @@ def _ladder_scales(
                 si, sj = si * shrink, sj * shrink
             if si * side_i < MIN_WORK_SIDE or sj * side_j < MIN_WORK_SIDE:
                 continue
-            if any(max(si / ti, ti / si) < LADDER_SKIP and max(sj / tj, tj / sj) < LADDER_SKIP for ti, tj in tried):
+            if any(max(si / ti, ti / si) < skip and max(sj / tj, tj / sj) < skip for ti, tj in tried):
                 continue
             tried.append((si, sj))
             out.append((si, sj))
+    return out
+
+
+def _zoomed(ctx: _Context, i: int, j: int, si: float, sj: float) -> list[tuple[float, float]]:
+    """(si, sj), and both upsampled by :data:`MAX_ZOOM` when the maps are small."""
+    gi, gj = ctx.maps[i], ctx.maps[j]
+    out = [(si, sj)]
+    if max(si * max(gi.width, gi.height), sj * max(gj.width, gj.height)) * MAX_ZOOM <= WORK_MAX_SIDE:
+        out.append((si * MAX_ZOOM, sj * MAX_ZOOM))
     return out
 
 
@@ -220,37 +287,102 @@ def _estimate_pair_ctx(
 ) -> PairEstimate:
     scales = free if mode == "free" else metric
     est = ctx.estimate(i, j, scales[i], scales[j], mode)
-    if est.accepted or mode == "fixed" or est.reason.startswith(AMBIGUOUS):
+    if est.accepted or est.reason.startswith(AMBIGUOUS):
         return est
     spent = est.seconds
+    dense_tried: list[tuple[float, float]] = []
+    dense_ok = min(ctx.maps[i].known_cells(), ctx.maps[j].known_cells()) >= DENSE_MIN_KNOWN
+
+    points_b = ctx.points[j]
+    # plausible, well-supported transforms of failed attempts: weak evidence must not contradict them
+    strong: list[np.ndarray] = []
+
+    def note(cand: PairEstimate) -> None:
+        if not cand.accepted and cand.transform is not None and cand.inliers >= MIN_INLIERS and (
+            cand.acceptance or 0.0
+        ) >= MIN_ACCEPTANCE:
+            strong.append(cand.transform)
+
+    note(est)
+
+    def final(cand: PairEstimate) -> PairEstimate | None:
+        # accepted, or ambiguous (a repetitive layout seen at any attempt: no later one may override it)
+        nonlocal spent
+        spent += cand.seconds
+        note(cand)
+        if cand.accepted and cand.inliers < MIN_INLIERS:
+            for m in strong:
+                shift = np.linalg.norm(apply(m, points_b) - apply(cand.transform, points_b), axis=1).mean()
+                if shift > DIFFERENT_PX:
+                    cand.accepted = False
+                    cand.reason = (
+                        f"only {cand.inliers} RANSAC inliers, against a better-supported alignment "
+                        "an earlier attempt found"
+                    )
+                    break
+        if cand.accepted or cand.reason.startswith(AMBIGUOUS):
+            cand.seconds = spent
+            return cand
+        return None
+
+    def dense(si: float, sj: float) -> PairEstimate | None:
+        key = (round(si, 6), round(sj, 6))
+        if not dense_ok or key in dense_tried:
+            return None
+        dense_tried.append(key)
+        return final(ctx.estimate(i, j, si, sj, mode, dense=True))
+
     tried = [(scales[i], scales[j])]
+    ratios = [free[i] / free[j]]
     if mode == "auto":
         # trust the resolutions: the metric scales' ratio, and the per-map scales' when they differ
         ratios = [metric[i] / metric[j]]
         r_metric = metric[j] / metric[i]
         r_free = free[j] / free[i]
         if max(r_metric / r_free, r_free / r_metric) > RETRY_RATIO:
-            retry = ctx.estimate(i, j, free[i], free[j], mode)
-            spent += retry.seconds
-            if retry.accepted or retry.reason.startswith(AMBIGUOUS):
-                retry.seconds = spent
-                return retry
+            if (done := final(ctx.estimate(i, j, free[i], free[j], mode))) is not None:
+                return done
             tried.append((free[i], free[j]))
             ratios.append(free[i] / free[j])
+        # the metric scales are capped at 1 (no upsampling), so maps of different declared
+        # resolutions can be left at different content scales: undo the declared ratio
+        r_decl = ctx.maps[i].resolution / ctx.maps[j].resolution
+        si, sj = (metric[i], metric[i] / r_decl) if r_decl >= 1.0 else (metric[j] * r_decl, metric[j])
+        far = all(max(si / ti, ti / si, sj / tj, tj / sj) >= LADDER_SKIP for ti, tj in tried)
+        if far and min(si * max(ctx.maps[i].width, ctx.maps[i].height), sj * max(ctx.maps[j].width, ctx.maps[j].height)) >= MIN_WORK_SIDE:
+            if (done := final(ctx.estimate(i, j, si, sj, mode))) is not None:
+                return done
+            tried.append((si, sj))
+    # dense features and a looser ratio test at the scales already tried (upsampled too when small)
+    for si, sj in [z for t in tried for z in _zoomed(ctx, i, j, *t)]:
+        if (done := dense(si, sj)) is not None:
+            return done
+    if dense_ok and ctx.detector != SECOND_DETECTOR:
+        # a second detector (its keypoints and descriptors fail differently), at the scales tried
+        for si, sj in tried:
+            if (done := final(ctx.estimate(i, j, si, sj, mode, detector=SECOND_DETECTOR))) is not None:
+                return done
+    if mode == "fixed":
+        return est
+    if mode == "auto":
         candidates = _ladder_scales(ctx, i, j, metric[i], ratios, tried)
     else:
-        ratios = [free[i] / free[j], *(r for x in SCALE_LADDER for r in (x, 1.0 / x))]
+        ratios += [r for x in SCALE_LADDER for r in (x, 1.0 / x)]
         candidates = _ladder_scales(ctx, i, j, free[i], ratios, tried)
     for si, sj in candidates:
-        cand = ctx.estimate(i, j, si, sj, mode, allow_weak=False)
-        spent += cand.seconds
-        if cand.accepted:
-            cand.seconds = spent
-            return cand
-        if cand.reason.startswith(AMBIGUOUS):
-            # a repetitive layout seen at any scale: no later attempt may override it
-            cand.seconds = spent
-            return cand
+        # normal features first (no weak hypotheses this far down), then dense ones at the same scales
+        if (done := final(ctx.estimate(i, j, si, sj, mode, allow_weak=False))) is not None:
+            return done
+        if (done := dense(si, sj)) is not None:
+            return done
+    if mode == "free" and dense_ok:
+        # the coarse ladder's rungs are too far apart for sparse maps' dense features: finer
+        # rungs around the wall-thickness prior (which runs low on explored maps)
+        prior = ctx.wall_thickness(j) / max(ctx.wall_thickness(i), 1e-6)
+        fine = [prior * FINE_STEP**k for k in FINE_STEPS]
+        for si, sj in _ladder_scales(ctx, i, j, free[i], fine, list(dense_tried), skip=FINE_SKIP):
+            if (done := dense(si, sj)) is not None:
+                return done
     return est
 
 
@@ -342,7 +474,7 @@ def merge(
     t = time.perf_counter()
     if n > 1:
         first = free if mode == "free" else metric
-        ctx.prepare([(k, first[k]) for k in order])
+        ctx.prepare([(k, first[k], False, det) for k in order])
     timings["detect"] = time.perf_counter() - t
 
     t = time.perf_counter()

@@ -34,6 +34,7 @@ from fleetmesh.mapmerge.errors import MergeConfigError
 from fleetmesh.mapmerge.features import Features
 from fleetmesh.mapmerge.grid import GridMap
 from fleetmesh.mapmerge.match import (
+    RATIO,
     apply,
     fit_rigid,
     fit_similarity,
@@ -159,6 +160,7 @@ def estimate_from_features(
     field_a: ChamferField | None = None,
     points_b: np.ndarray | None = None,
     allow_weak: bool = True,
+    ratio: float = RATIO,
 ) -> PairEstimate:
     """Estimate, refine and verify the b -> a transform from detected features.
 
@@ -166,11 +168,12 @@ def estimate_from_features(
     (:func:`occupied_points` of b) may be passed in when cached. With
     ``allow_weak`` False, hypotheses need :data:`MIN_INLIERS` (the merger's
     fallback attempts: the more attempts, the less a weak one may be trusted).
+    ``ratio`` is the matcher's ratio test (:data:`~fleetmesh.mapmerge.match.RATIO`).
     """
     t0 = time.perf_counter()
     mode = check_scale_mode(scale)
     keypoints = (len(fa), len(fb))
-    pts_a, pts_b = match_features(fa, fb)
+    pts_a, pts_b = match_features(fa, fb, ratio)
     n_matches = len(pts_a)
 
     def fail(reason: str, m: np.ndarray | None = None, inliers: int = 0, v: Verification | None = None) -> PairEstimate:
