@@ -167,6 +167,7 @@ class _Context:
 
     def __init__(self, maps: Sequence[GridMap], detector: str, max_keypoints: int, workers: int) -> None:
         self.maps = list(maps)
+        self.known = [g.known_cells() for g in self.maps]
         self.detector = detector
         self.max_keypoints = max_keypoints
         self.workers = workers
@@ -214,6 +215,8 @@ class _Context:
     ) -> PairEstimate:
         """One attempt; ``dense`` and a ``detector`` other than the chosen one also loosen the ratio test."""
         si, sj = round(si, 6), round(sj, 6)
+        if min(self.known[i], self.known[j]) < DENSE_MIN_KNOWN:
+            allow_weak = False  # a tiny symmetric room's twin alignment verifies with a handful of inliers
         det = detector or self.detector
         self.prepare([(i, si, dense, det), (j, sj, dense, det)])
         return estimate_from_features(
@@ -253,7 +256,7 @@ def _ladder_scales(
         prior = ctx.wall_thickness(j) / max(ctx.wall_thickness(i), 1e-6)
         rungs.sort(key=lambda r: (abs(math.log(r / prior)), r))
     out: list[tuple[float, float]] = []
-    tiny = min(gi.known_cells(), gj.known_cells()) < DENSE_MIN_KNOWN
+    tiny = min(ctx.known[i], ctx.known[j]) < DENSE_MIN_KNOWN
     for r in rungs:
         for zoom in (1.0,) if tiny else (1.0, MAX_ZOOM):
             si, sj = base_i * zoom, base_i * zoom / r
