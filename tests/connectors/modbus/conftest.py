@@ -7,8 +7,6 @@ and run in-process, so the tests can count the requests it serves;
 
 from __future__ import annotations
 
-import importlib.util
-import sys
 from collections import Counter
 from collections.abc import Sequence
 from pathlib import Path
@@ -19,7 +17,7 @@ import pytest
 from pymodbus.server import ModbusTcpServer
 from pymodbus.simulator import DataType, SimData, SimDevice
 
-from fleetmesh.gateway.testing import free_port
+from fleetmesh.gateway.testing import free_port, import_script
 
 REPO = Path(__file__).resolve().parents[3]
 SIMULATOR = REPO / "examples" / "robots" / "modbus_agv.py"
@@ -28,15 +26,7 @@ EXAMPLE = REPO / "examples" / "configs" / "modbus_agv.yaml"
 
 
 def _load_simulator() -> ModuleType:
-    name = "fleetmesh_example_modbus_agv"
-    if name in sys.modules:
-        return sys.modules[name]
-    spec = importlib.util.spec_from_file_location(name, SIMULATOR)
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[name] = module
-    spec.loader.exec_module(module)
-    return module
+    return import_script(SIMULATOR, "fleetmesh_example_modbus_agv")
 
 
 @pytest.fixture(scope="session")

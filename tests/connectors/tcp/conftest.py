@@ -3,8 +3,6 @@ from examples/configs/arcl.yaml."""
 
 from __future__ import annotations
 
-import importlib.util
-import sys
 from collections.abc import AsyncIterator, Callable
 from pathlib import Path
 from types import ModuleType
@@ -13,6 +11,8 @@ from typing import Any
 import pytest
 import yaml
 
+from fleetmesh.gateway.testing import import_script
+
 REPO = Path(__file__).resolve().parents[3]
 ROBOT_SCRIPT = REPO / "examples" / "robots" / "arcl_robot.py"
 ARCL_YAML = REPO / "examples" / "configs" / "arcl.yaml"
@@ -20,15 +20,7 @@ PASSWORD = "s3cr3t-pw"
 
 
 def _load_robot_module() -> ModuleType:
-    name = "fleetmesh_example_arcl_robot"
-    if name in sys.modules:
-        return sys.modules[name]
-    spec = importlib.util.spec_from_file_location(name, ROBOT_SCRIPT)
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[name] = module
-    spec.loader.exec_module(module)
-    return module
+    return import_script(ROBOT_SCRIPT, "fleetmesh_example_arcl_robot")
 
 
 @pytest.fixture

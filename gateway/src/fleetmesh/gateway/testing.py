@@ -13,11 +13,14 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import importlib.util
 import socket
+import sys
 import textwrap
 import time
 from collections.abc import AsyncIterator, Awaitable, Callable
 from pathlib import Path
+from types import ModuleType
 from typing import Any
 
 from fleetmesh.gateway.bus import Bus
@@ -25,7 +28,19 @@ from fleetmesh.gateway.config import BusConfig, load_config
 from fleetmesh.gateway.plugins import Registry
 from fleetmesh.gateway.runtime import Gateway
 
-__all__ = ["consumer_bus", "free_port", "running_gateway", "wait_until"]
+__all__ = ["consumer_bus", "free_port", "import_script", "running_gateway", "wait_until"]
+
+
+def import_script(path: Path, name: str) -> ModuleType:
+    """Import a script that is not in a package (a simulated robot in examples/) as module ``name``, once."""
+    if name in sys.modules:
+        return sys.modules[name]
+    spec = importlib.util.spec_from_file_location(name, path)
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[name] = module
+    spec.loader.exec_module(module)
+    return module
 
 
 def free_port() -> int:
