@@ -5,13 +5,14 @@ from __future__ import annotations
 
 import asyncio
 import json
+from collections.abc import Awaitable, Callable
 from dataclasses import dataclass
 from typing import Any
 from urllib.parse import unquote, urlsplit
 
 from fleetmesh.connectors.rest.errors import PushError
 
-__all__ = ["HttpRequest", "read_request", "render_response"]
+__all__ = ["HttpRequest", "read_request", "render_response", "serve_connection"]
 
 REASONS = {200: "OK", 202: "Accepted", 204: "No Content", 400: "Bad Request", 401: "Unauthorized",
            404: "Not Found", 405: "Method Not Allowed", 408: "Request Timeout", 411: "Length Required",
@@ -113,3 +114,37 @@ def render_response(status: int, doc: Any = None, *, close: bool = False,
     if close:
         lines.append("Connection: close")
     return ("\r\n".join(lines) + "\r\n\r\n").encode("latin-1") + body
+
+
+async def serve_connection(
+    reader: asyncio.StreamReader,
+    writer: asyncio.StreamWriter,
+    handle: Callable[[HttpRequest], Awaitable[tuple[int, Any]]],
+    *,
+    max_body: int,
+    idle_timeout: float,
+) -> None:
+    """Serve one HTTP/1.1 connection: requests in turn (keep-alive) until the client closes, asks to
+    close, sends a malformed request (answered with its status) or is idle for ``idle_timeout``."""
+    try:
+        while True:
+            try:
+                async with asyncio.timeout(idle_timeout):
+                    req = await read_request(reader, writer, max_body)
+            except PushError as exc:
+                writer.write(render_response(exc.status, {"error": exc.message}, close=True))
+                await writer.drain()
+                return
+            except TimeoutError:
+                return
+            if req is None:
+                return
+            status, doc = await handle(req)
+            writer.write(render_response(status, doc, close=not req.keep_alive))
+            await writer.drain()
+            if not req.keep_alive:
+                return
+    except (ConnectionError, OSError):
+        return
+    finally:
+        writer.close()

@@ -21,7 +21,7 @@ from typing import Any
 
 from fleetmesh.connectors.rest.config import Auth, BasicAuth, BearerAuth, HeaderAuth, PushConfig
 from fleetmesh.connectors.rest.errors import PushError
-from fleetmesh.connectors.rest.http11 import HttpRequest, read_request, render_response
+from fleetmesh.connectors.rest.http11 import HttpRequest, serve_connection
 from fleetmesh.gateway import keys
 from fleetmesh.gateway.connector import ConnectorContext, RobotHandle
 from fleetmesh.gateway.mapping import MappingError, compile_mapping
@@ -161,32 +161,17 @@ class PushServer:
     async def _serve(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
         self._writers.add(writer)
         try:
-            while True:
-                try:
-                    async with asyncio.timeout(IDLE_TIMEOUT):
-                        req = await read_request(reader, writer, self.max_body)
-                except PushError as exc:
-                    writer.write(render_response(exc.status, {"error": exc.message}, close=True))
-                    await writer.drain()
-                    return
-                except TimeoutError:
-                    return
-                if req is None:
-                    return
-                started = time.monotonic()
-                try:
-                    status, doc = self.handler(req)
-                except Exception:
-                    log.exception("push handler failed on %s %s", req.method, req.path[:100])
-                    status, doc = 500, {"error": "internal error"}
-                if time.monotonic() - started > 1.0:
-                    log.warning("push of %d bytes took %.1f s to handle", len(req.body), time.monotonic() - started)
-                writer.write(render_response(status, doc, close=not req.keep_alive))
-                await writer.drain()
-                if not req.keep_alive:
-                    return
-        except (ConnectionError, OSError):
-            return
+            await serve_connection(reader, writer, self._handle, max_body=self.max_body, idle_timeout=IDLE_TIMEOUT)
         finally:
             self._writers.discard(writer)
-            writer.close()
+
+    async def _handle(self, req: HttpRequest) -> tuple[int, Any]:
+        started = time.monotonic()
+        try:
+            status, doc = self.handler(req)
+        except Exception:
+            log.exception("push handler failed on %s %s", req.method, req.path[:100])
+            status, doc = 500, {"error": "internal error"}
+        if time.monotonic() - started > 1.0:
+            log.warning("push of %d bytes took %.1f s to handle", len(req.body), time.monotonic() - started)
+        return status, doc

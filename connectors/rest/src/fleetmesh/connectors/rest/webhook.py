@@ -29,7 +29,7 @@ from typing import Any, Literal
 import requests
 from pydantic import BaseModel, Field, SecretStr, field_validator
 
-from fleetmesh.connectors.rest.http11 import HttpRequest, read_request, render_response
+from fleetmesh.connectors.rest.http11 import HttpRequest, serve_connection
 from fleetmesh.gateway.egress import Egress, EgressConfig, EgressContext, EgressUnavailable
 from fleetmesh.gateway.hookspecs import hookimpl
 from fleetmesh.gateway.routing import PlatformConfig
@@ -129,28 +129,7 @@ class WebhookEgress(Egress):
     # ------------------------------------------------------------------ commands in
 
     async def _serve(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
-        try:
-            while True:
-                try:
-                    req = await asyncio.wait_for(read_request(reader, writer, self.cfg.max_body), 30.0)
-                except TimeoutError:
-                    return
-                except Exception as exc:  # PushError carries the status
-                    status = getattr(exc, "status", 400)
-                    writer.write(render_response(status, {"error": str(getattr(exc, "message", exc))}, close=True))
-                    await writer.drain()
-                    return
-                if req is None:
-                    return
-                status, doc = await self._handle(req)
-                writer.write(render_response(status, doc, close=not req.keep_alive))
-                await writer.drain()
-                if not req.keep_alive:
-                    return
-        except (ConnectionError, OSError):
-            return
-        finally:
-            writer.close()
+        await serve_connection(reader, writer, self._handle, max_body=self.cfg.max_body, idle_timeout=30.0)
 
     async def _handle(self, req: HttpRequest) -> tuple[int, Any]:
         if req.path.split("?", 1)[0].rstrip("/") != "/commands":
