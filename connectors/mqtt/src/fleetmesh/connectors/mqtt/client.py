@@ -1,11 +1,17 @@
-"""An asyncio face on one paho-mqtt 2.x client.
+"""An asyncio face on one paho-mqtt 2.x client, driven by the event loop itself.
 
-paho runs its network loop on its own thread (``loop_start``). Incoming
-messages are appended to a buffer under a lock and handed to the event loop
-in batches with ``loop.call_soon_threadsafe``: one wake-up carries every
-message that arrived meanwhile, so the loop is not woken per message. A full
-buffer (``max_buffer``) makes the network thread wait, which pushes back on
-the broker through TCP instead of dropping anything.
+paho's network loop does not get a thread: its socket is watched by the
+event loop (paho's external-loop callbacks: ``add_reader`` for
+``loop_read``, ``add_writer`` while paho has bytes to send, ``loop_misc``
+once a second for keepalive). Messages are handed to ``on_messages`` in
+batches, on the loop, as they are read: no locks, no cross-thread wake-ups,
+and a slow handler pushes back on the broker through TCP by not reading.
+
+The socket paho gets is wrapped in a read buffer (:class:`_BufferedSocket`,
+the same ``SocketLike`` seam paho uses for WebSockets): paho reads a packet
+as three ``recv`` calls (type byte, length, body), which would be three
+system calls per message; the wrapper makes it one 64 KiB read per few
+hundred messages.
 
 Reconnection is driven from asyncio with the gateway's :class:`Backoff`
 (paho's own reconnect is off): :meth:`MQTTClient.run` connects, waits for the
@@ -43,7 +49,7 @@ _PAHO_LOG = logging.getLogger("fleetmesh.connectors.mqtt.paho")
 
 
 class _QuietClosedSocket(logging.Filter):
-    """paho logs an ERROR each time its loop runs once more after the socket closed: routine here."""
+    """paho logs an ERROR when asked to read once more after the socket closed: routine here."""
 
     def filter(self, record: logging.LogRecord) -> bool:
         return not str(record.msg).startswith("Client is not connected")
@@ -51,16 +57,57 @@ class _QuietClosedSocket(logging.Filter):
 
 _PAHO_LOG.addFilter(_QuietClosedSocket())
 
-_BATCH = 512
-"""Messages handled per loop callback before yielding to other tasks."""
+_READ_SIZE = 65536
+"""Bytes asked of the kernel per read."""
 
-_LINGER = 0.002
-"""Seconds the loop keeps collecting after a batch before it needs a wake-up from paho's thread again."""
+_PACKETS_PER_TURN = 1000
+"""Packets read (and their messages handled) per loop turn before yielding to other tasks."""
+
+_MISC_PERIOD = 1.0
+"""Seconds between paho's keepalive checks."""
+
+
+class _BufferedSocket:
+    """A socket whose reads come from a buffer refilled one large ``recv`` at a time.
+
+    Everything else is the wrapped socket's (plain or TLS). ``pending()`` counts
+    buffered bytes too, so a reader knows to go on without the selector's help.
+    """
+
+    __slots__ = ("_buf", "_pos", "_sock")
+
+    def __init__(self, sock: Any):
+        self._sock = sock
+        self._buf = b""
+        self._pos = 0
+
+    def recv(self, bufsize: int) -> bytes:
+        buf, pos = self._buf, self._pos
+        if pos >= len(buf):
+            buf = self._sock.recv(_READ_SIZE)  # BlockingIOError / SSLWantReadError propagate to paho
+            if not buf:
+                return b""
+            self._buf, pos = buf, 0
+        end = min(pos + bufsize, len(buf))
+        self._pos = end
+        return buf[pos:end]
+
+    def pending(self) -> int:
+        inner = self._sock.pending() if isinstance(self._sock, ssl.SSLSocket) else 0
+        return len(self._buf) - self._pos + inner
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._sock, name)
+
+
+class _Client(paho.Client):
+    def _create_socket(self) -> Any:
+        return _BufferedSocket(super()._create_socket())
 
 
 @dataclass(slots=True)
 class Incoming:
-    """One received message, copied out of paho's object on the network thread."""
+    """One received message, copied out of paho's object."""
 
     topic: str
     payload: bytes
@@ -83,7 +130,6 @@ class ClientSettings:
     clean_session: bool = True
     connect_timeout: float = 10.0
     backoff: BackoffConfig | None = None
-    max_buffer: int = 100_000
     will: tuple[str, bytes, int, bool] | None = None
     """(topic, payload, qos, retain) the broker publishes if we vanish."""
 
@@ -124,15 +170,13 @@ class MQTTClient:
         self.connects = 0
         self.subscriptions: dict[str, int] = {}
         self._loop: asyncio.AbstractEventLoop | None = None
-        self._buffer: list[Incoming] = []
-        self._lock = threading.Lock()
-        self._scheduled = False
-        self._room = threading.Event()
-        self._room.set()
+        self._loop_thread: int | None = None
+        self._batch: list[Incoming] = []
+        self._fd: int | None = None
+        self._misc: asyncio.Task[None] | None = None
         self._connack: asyncio.Future[ReasonCode] | None = None
         self._lost: asyncio.Event = asyncio.Event()
         self._acks: dict[int, asyncio.Future[ReasonCode | None]] = {}
-        self._closing = False
         self._client = self._make_client()
 
     # ------------------------------------------------------------------ setup
@@ -143,7 +187,7 @@ class MQTTClient:
         kwargs: dict[str, Any] = {"client_id": s.client_id, "protocol": protocol, "reconnect_on_failure": False}
         if not self.v5:
             kwargs["clean_session"] = s.clean_session
-        client = paho.Client(CallbackAPIVersion.VERSION2, **kwargs)
+        client = _Client(CallbackAPIVersion.VERSION2, **kwargs)
         client.enable_logger(_PAHO_LOG)
         if s.username is not None:
             client.username_pw_set(s.username, s.password)
@@ -160,6 +204,10 @@ class MQTTClient:
         client.on_message = self._on_message
         client.on_publish = self._on_publish
         client.on_subscribe = self._on_subscribe
+        client.on_socket_open = self._on_socket_open
+        client.on_socket_close = self._on_socket_close
+        client.on_socket_register_write = self._on_register_write
+        client.on_socket_unregister_write = self._on_unregister_write
         return client
 
     def subscribe(self, topic_filter: str, qos: int) -> None:
@@ -169,51 +217,52 @@ class MQTTClient:
         if self.connected:
             self._client.subscribe(topic_filter, qos)
 
-    # ------------------------------------------------------------------ paho thread
+    # ------------------------------------------------------------------ paho callbacks
 
-    def _call(self, fn: Callable[..., Any], *args: Any) -> None:
+    def _on_loop(self, fn: Callable[..., Any], *args: Any) -> None:
+        """Run ``fn`` on the event loop: now when called there, else soon (connect runs in a worker thread)."""
         loop = self._loop
         if loop is None:
+            return
+        if threading.get_ident() == self._loop_thread:
+            fn(*args)
             return
         with contextlib.suppress(RuntimeError):  # the loop is closed: we are shutting down
             loop.call_soon_threadsafe(fn, *args)
 
+    def _on_socket_open(self, client: paho.Client, userdata: Any, sock: Any) -> None:
+        self._on_loop(self._watch, sock.fileno())
+
+    def _on_socket_close(self, client: paho.Client, userdata: Any, sock: Any) -> None:
+        self._on_loop(self._unwatch, sock.fileno())
+
+    def _on_register_write(self, client: paho.Client, userdata: Any, sock: Any) -> None:
+        self._on_loop(self._watch_write, sock.fileno())
+
+    def _on_unregister_write(self, client: paho.Client, userdata: Any, sock: Any) -> None:
+        self._on_loop(self._unwatch_write, sock.fileno())
+
     def _on_connect(self, client: paho.Client, userdata: Any, flags: Any, reason: ReasonCode,
                     properties: Properties | None) -> None:
-        try:
-            if not reason.is_failure and self.subscriptions:
-                client.subscribe([(f, q) for f, q in self.subscriptions.items()])
-            self._call(self._connack_arrived, reason)
-        except Exception:  # never let an exception kill paho's thread
-            self.log.exception("MQTT on_connect failed")
+        if not reason.is_failure and self.subscriptions:
+            client.subscribe([(f, q) for f, q in self.subscriptions.items()])
+        self._connack_arrived(reason)
 
     def _on_disconnect(self, client: paho.Client, userdata: Any, flags: Any, reason: ReasonCode,
                        properties: Properties | None) -> None:
-        self._call(self._disconnected, str(reason))
+        self._on_loop(self._disconnected, str(reason))
 
     def _on_message(self, client: paho.Client, userdata: Any, msg: paho.MQTTMessage) -> None:
         try:
-            item = Incoming(msg.topic, bytes(msg.payload), msg.qos, msg.retain, msg.properties if self.v5 else None)
-        except Exception:  # a topic that is not UTF-8
+            topic = msg.topic
+        except UnicodeDecodeError:
             self.log.warning("dropped a message whose topic is not UTF-8: %r", msg._topic[:80])
             return
-        while True:
-            with self._lock:
-                if len(self._buffer) < self.settings.max_buffer or self._closing:
-                    self._buffer.append(item)
-                    wake = not self._scheduled
-                    self._scheduled = True
-                    break
-                self._room.clear()
-            self._room.wait(0.5)
-        if wake:
-            self._call(self._drain)
+        self._batch.append(Incoming(topic, msg.payload, msg.qos, msg.retain, msg.properties if self.v5 else None))
 
     def _on_publish(self, client: paho.Client, userdata: Any, mid: int, reason: ReasonCode,
                     properties: Properties | None) -> None:
-        # No lock here: paho holds its own out-message lock while calling this. The waiter is
-        # registered on the loop before it yields, so this scheduled call always finds it.
-        self._call(self._acked, mid, reason)
+        self._acked(mid, reason)
 
     def _on_subscribe(self, client: paho.Client, userdata: Any, mid: int, reasons: list[ReasonCode],
                       properties: Properties | None) -> None:
@@ -221,34 +270,56 @@ class MQTTClient:
             if rc.is_failure:
                 self.log.error("the broker refused a subscription: %s", rc)
 
-    # ------------------------------------------------------------------ loop side
+    # ------------------------------------------------------------------ the loop's side of the socket
 
-    def _drain(self) -> None:
-        with self._lock:
-            batch = self._buffer[:_BATCH]
-            del self._buffer[:_BATCH]
-            more = bool(self._buffer)
-            if len(self._buffer) < self.settings.max_buffer:
-                self._room.set()
-        try:
-            self.on_messages(batch)
-        except Exception:
-            self.log.exception("MQTT message handler failed on a batch of %d", len(batch))
-        if self._loop is None:
+    def _watch(self, fd: int) -> None:
+        assert self._loop is not None
+        self._fd = fd
+        self._loop.add_reader(fd, self._read)
+        if self._misc is None:
+            self._misc = self._loop.create_task(self._keepalive())
+
+    def _unwatch(self, fd: int) -> None:
+        assert self._loop is not None
+        if fd < 0:  # already closed
             return
-        if more:
-            self._loop.call_soon(self._drain)
-        else:
-            # Stay scheduled a moment: what arrives meanwhile is taken in one go, without a
-            # cross-thread wake-up per message when the loop keeps up with the network.
-            self._loop.call_later(_LINGER, self._linger)
+        self._loop.remove_reader(fd)
+        self._loop.remove_writer(fd)
+        if self._fd == fd:
+            self._fd = None
+            if self._misc is not None:
+                self._misc.cancel()
+                self._misc = None
 
-    def _linger(self) -> None:
-        with self._lock:
-            if not self._buffer:
-                self._scheduled = False
-                return
-        self._drain()
+    def _watch_write(self, fd: int) -> None:
+        if self._loop is not None and fd == self._fd:
+            self._loop.add_writer(fd, self._client.loop_write)
+
+    def _unwatch_write(self, fd: int) -> None:
+        if self._loop is not None and fd >= 0:
+            self._loop.remove_writer(fd)
+
+    def _read(self) -> None:
+        client = self._client
+        for _ in range(_PACKETS_PER_TURN):
+            rc = client.loop_read()
+            sock = client.socket()
+            if rc != MQTTErrorCode.MQTT_ERR_SUCCESS or sock is None or not sock.pending():
+                break
+        else:  # bytes are left in our buffer, where the selector cannot see them
+            assert self._loop is not None
+            self._loop.call_soon(self._read)
+        batch, self._batch = self._batch, []
+        if batch:
+            try:
+                self.on_messages(batch)
+            except Exception:
+                self.log.exception("MQTT message handler failed on a batch of %d", len(batch))
+
+    async def _keepalive(self) -> None:
+        while True:
+            await asyncio.sleep(_MISC_PERIOD)
+            self._client.loop_misc()
 
     def _connack_arrived(self, reason: ReasonCode) -> None:
         if self._connack is not None and not self._connack.done():
@@ -256,6 +327,7 @@ class MQTTClient:
 
     def _disconnected(self, reason: str) -> None:
         self._lost.set()
+        self.connected = False
         if self._connack is not None and not self._connack.done():
             self._connack.set_exception(BrokerConnectError(f"connection closed before CONNACK: {reason}"))
         for fut in self._acks.values():
@@ -273,36 +345,46 @@ class MQTTClient:
     async def connect(self) -> None:
         """Connect once and wait for a successful CONNACK; raise BrokerConnectError otherwise."""
         self._loop = asyncio.get_running_loop()
+        self._loop_thread = threading.get_ident()
         s = self.settings
         self._lost.clear()
         self._connack = self._loop.create_future()
         kwargs: dict[str, Any] = {}
         if self.v5:
             kwargs["clean_start"] = s.clean_session
-        try:
+        try:  # a blocking TCP connect and TLS handshake: off the loop
             await self._loop.run_in_executor(
                 None, lambda: self._client.connect(s.address.host, s.address.port, s.keepalive, **kwargs))
         except (OSError, ssl.SSLError, ValueError) as exc:
+            await self._drop()
             raise BrokerConnectError(f"cannot connect to {s.address.url}: {exc}") from exc
-        self._client.loop_start()
         try:
             reason = await asyncio.wait_for(self._connack, s.connect_timeout)
         except TimeoutError:
-            await self._stop_loop()
+            await self._drop()
             raise BrokerConnectError(f"no CONNACK from {s.address.url} within {s.connect_timeout} s") from None
         except BrokerConnectError:
-            await self._stop_loop()
+            await self._drop()
             raise
         if reason.is_failure:
-            await self._stop_loop()
+            await self._drop()
             raise BrokerConnectError(f"{s.address.url} refused the connection: {reason}")
         self.connected = True
         self.connects += 1
 
-    async def _stop_loop(self) -> None:
+    async def _drop(self) -> None:
+        """Close the socket, politely when it is still up (a DISCONNECT first, so no last will)."""
         self.connected = False
-        loop = asyncio.get_running_loop()
-        await loop.run_in_executor(None, self._client.loop_stop)
+        if self._client.socket() is None:
+            return
+        if self._client.disconnect() == MQTTErrorCode.MQTT_ERR_SUCCESS:
+            with contextlib.suppress(TimeoutError):
+                await asyncio.wait_for(self._lost.wait(), 2.0)
+        sock = self._client.socket()
+        if sock is not None:  # the DISCONNECT could not be written: close it ourselves
+            self._unwatch(sock.fileno())
+            with contextlib.suppress(OSError):
+                sock.close()
 
     async def run(self) -> None:
         """Stay connected until cancelled: connect, wait for the loss, back off, reconnect."""
@@ -317,7 +399,7 @@ class MQTTClient:
             backoff.reset()
             self._notify(True, f"connected to {self.settings.address.url}")
             await self._lost.wait()
-            await self._stop_loop()
+            await self._drop()
             self._notify(False, f"connection to {self.settings.address.url} lost")
             await backoff.wait()
 
@@ -329,12 +411,8 @@ class MQTTClient:
                 self.log.exception("MQTT connection handler failed")
 
     async def close(self) -> None:
-        """Disconnect cleanly and stop paho's thread."""
-        self._closing = True
-        self._room.set()
-        if self.connected:
-            self._client.disconnect()
-        await self._stop_loop()
+        """Disconnect cleanly."""
+        await self._drop()
 
     # ------------------------------------------------------------------ publish
 
