@@ -258,7 +258,7 @@ class MQTTClient:
         except UnicodeDecodeError:
             self.log.warning("dropped a message whose topic is not UTF-8: %r", msg._topic[:80])
             return
-        self._batch.append(Incoming(topic, msg.payload, msg.qos, msg.retain, msg.properties if self.v5 else None))
+        self._batch.append(Incoming(topic, bytes(msg.payload), msg.qos, msg.retain, msg.properties if self.v5 else None))
 
     def _on_publish(self, client: paho.Client, userdata: Any, mid: int, reason: ReasonCode,
                     properties: Properties | None) -> None:
@@ -303,7 +303,7 @@ class MQTTClient:
         client = self._client
         for _ in range(_PACKETS_PER_TURN):
             rc = client.loop_read()
-            sock = client.socket()
+            sock: Any = client.socket()
             if rc != MQTTErrorCode.MQTT_ERR_SUCCESS or sock is None or not sock.pending():
                 break
         else:  # bytes are left in our buffer, where the selector cannot see them

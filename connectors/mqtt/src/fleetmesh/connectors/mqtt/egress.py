@@ -302,8 +302,9 @@ class MQTTEgress(Egress):
 
     async def _command(self, msg: Incoming) -> None:
         reply_to = self.reply_topic
-        if msg.properties is not None and getattr(msg.properties, "ResponseTopic", None):
-            reply_to = msg.properties.ResponseTopic
+        response_topic = getattr(msg.properties, "ResponseTopic", None) if msg.properties is not None else None
+        if response_topic:
+            reply_to = response_topic
         if self.vda is not None:
             try:
                 commands = self.vda.commands(msg.topic, json.loads(msg.payload))
