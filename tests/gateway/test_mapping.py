@@ -3,14 +3,16 @@
 from __future__ import annotations
 
 import math
+from datetime import UTC, datetime
 
 import pytest
 from pydantic import ValidationError
 
+from fleetmesh.gateway.encoded import to_json
 from fleetmesh.gateway.mapping import MappingError, MappingSpec, Template, compile_mapping
 from fleetmesh.gateway.normalize import StateNormalizer, TelemetryNormalizer
 from fleetmesh.gateway.units import from_si, to_si
-from fleetmesh.schemas import OperationalState, Severity
+from fleetmesh.schemas import OperationalState, Severity, Telemetry
 
 MIR_LIKE = {
     "pose.x": "position.x",
@@ -106,7 +108,7 @@ def test_telemetry_readings_get_si_units() -> None:
                                        "temperature": {"path": "t", "scale": 0.1, "symbol": "degC"},
                                        "range": {"path": "d", "unit": "mm"}}})
     [msg] = tel({"pm25": 12, "t": 215, "d": 1500}, {}, robot_id="s1", fleet="sensors")
-    readings = {r.name: (r.value, r.unit) for r in msg.readings}
+    readings = {r.name: (r.value, r.unit) for r in msg.model().readings}
     assert readings == {"pm2_5": (12, "ug/m3"), "temperature": (21.5, "degC"), "range": (1.5, "m")}
 
 
@@ -125,3 +127,31 @@ def test_templates_keep_types_and_convert_units() -> None:
     with pytest.raises(ValueError, match="unknown template filter"):
         Template("${x|shout}")
     assert Template("${pose.theta|deg|round:1}").render({"pose": {"theta": math.pi}}) == 180.0
+
+
+@pytest.mark.parametrize("value", [12, -3, 0, 2**63 - 1, 21.5, 1e16, 1e-7, 0.1 + 0.2, float("nan"), float("inf"),
+                                   True, False, "ok", "", "é\u2028\"\\", 2**70, {"nested": 1}, [1, 2]])
+def test_telemetry_json_is_the_models_json(value: object) -> None:
+    """The direct JSON path writes what validating and serializing the model would, byte for byte;
+    what the model refuses is still refused, with its reason."""
+    tel = TelemetryNormalizer({"s": {"v": {"path": "v"}, "w": {"path": "w", "symbol": "%"}}})
+    try:
+        expected = Telemetry.model_validate({"robot_id": "r", "fleet": "f", "name": "s", "readings": [
+            {"name": "v", "value": value}, {"name": "w", "value": 1, "unit": "%"}]})
+    except ValidationError:
+        with pytest.raises(MappingError, match=r"telemetry s: readings\.0\.value"):
+            tel({"v": value, "w": 1}, {}, robot_id="r", fleet="f")
+        return
+    [msg] = tel({"v": value, "w": 1}, {}, robot_id="r", fleet="f")
+    got = msg.model()
+    expected.timestamp = got.timestamp
+    assert msg.data == to_json(expected)
+    assert msg.name == "s" and got == Telemetry.model_validate_json(to_json(expected))  # NaN and inf: null
+
+
+def test_telemetry_json_with_a_whole_second_timestamp(monkeypatch: pytest.MonkeyPatch) -> None:
+    whole = datetime(2026, 1, 2, 3, 4, 5, tzinfo=UTC)
+    monkeypatch.setattr("fleetmesh.gateway.normalize.utcnow", lambda: whole)
+    [msg] = TelemetryNormalizer({"s": {"v": {"path": "v"}}})({"v": 1.5}, {}, robot_id="r", fleet="f")
+    model = Telemetry(robot_id="r", fleet="f", name="s", timestamp=whole, readings=[{"name": "v", "value": 1.5}])
+    assert msg.data == to_json(model)

@@ -33,6 +33,7 @@ import zenoh.ext
 from pydantic import BaseModel
 
 from fleetmesh.gateway.config import BusConfig
+from fleetmesh.gateway.encoded import Encoded, to_json
 from fleetmesh.schemas import MESSAGES
 
 __all__ = ["Bus", "BusError", "Message", "QueryError", "decode", "encoding_for", "zenoh_config"]
@@ -221,19 +222,23 @@ class Bus:
             congestion_control=zenoh.CongestionControl.BLOCK,
         )
 
-    def publish(self, key: str, model: BaseModel) -> bytes:
-        """Publish a schema message as JSON with its schema-named encoding; returns the bytes sent.
+    def publish(self, key: str, message: BaseModel | Encoded[Any]) -> bytes:
+        """Publish a schema message (a model, or its JSON already) with its schema-named encoding;
+        returns the bytes sent.
 
         With ``history`` on, through the key's advanced publisher (recoverable by advanced subscribers).
         """
-        data = model.__pydantic_serializer__.to_json(model, exclude_none=True)
+        if isinstance(message, Encoded):
+            data, kind = message.data, message.kind
+        else:
+            data, kind = to_json(message), type(message)
         if self._history:
             pub = self._publishers.get(key)
             if pub is None:
-                pub = self._advanced_publisher(key, encoding_for(type(model)))
+                pub = self._advanced_publisher(key, encoding_for(kind))
             pub.put(data)
         else:
-            self.put(key, data, encoding=encoding_for(type(model)))
+            self.put(key, data, encoding=encoding_for(kind))
         return data
 
     def _advanced_publisher(self, key: str, encoding: zenoh.Encoding) -> Any:

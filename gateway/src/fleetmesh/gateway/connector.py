@@ -37,6 +37,7 @@ from fleetmesh.gateway import keys
 from fleetmesh.gateway.bus import Bus, encoding_for
 from fleetmesh.gateway.config import ConnectorConfig, GatewaySection
 from fleetmesh.gateway.counters import Counters, GatewayStats
+from fleetmesh.gateway.encoded import Encoded, EncodedTelemetry
 from fleetmesh.gateway.mapping import MappingError, merge_fields
 from fleetmesh.gateway.normalize import StateNormalizer, TelemetryNormalizer
 from fleetmesh.gateway.ratelimit import RateLimitedLog
@@ -237,8 +238,8 @@ class RobotHandle:
         self.context.publish(self.state_key, state)
         self.counters.normalize()
 
-    def publish_telemetry(self, telemetry: Telemetry) -> None:
-        """Publish a Telemetry message under this robot."""
+    def publish_telemetry(self, telemetry: Telemetry | EncodedTelemetry) -> None:
+        """Publish a Telemetry message (a model or its JSON) under this robot."""
         self.set_online()
         key = self._telemetry_keys.get(telemetry.name)
         if key is None:
@@ -313,13 +314,16 @@ class ConnectorContext:
         if handle is not None:  # robots of other connectors or gateways are theirs to answer
             await handle.answer_command(query)
 
-    def publish(self, key: str, model: BaseModel) -> None:
+    def publish(self, key: str, message: BaseModel | Encoded[Any]) -> None:
         """Publish on the bus and remember it in the last-value cache."""
-        data = self.bus.publish(key, model)
+        data = self.bus.publish(key, message)
         if self.cache is not None:
-            self.cache.update(key, data, encoding_for(type(model)))
-        for hook in self.on_publish:
-            hook(key, model, data)
+            kind = message.kind if isinstance(message, Encoded) else type(message)
+            self.cache.update(key, data, encoding_for(kind))
+        if self.on_publish:
+            model = message.model() if isinstance(message, Encoded) else message
+            for hook in self.on_publish:
+                hook(key, model, data)
 
     def reject(self, category: str, detail: str) -> None:
         """Count and log (rate-limited) a message that names no robot (undecodable, unknown sender)."""

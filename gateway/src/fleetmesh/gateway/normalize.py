@@ -9,11 +9,14 @@ from __future__ import annotations
 from collections.abc import Mapping
 from typing import Any
 
+import orjson
 from pydantic import Field, TypeAdapter, ValidationError
 
+from fleetmesh.gateway.encoded import EncodedTelemetry
 from fleetmesh.gateway.mapping import FieldSpec, MappingError, MappingSpec, compile_mapping
 from fleetmesh.gateway.units import UNITS
 from fleetmesh.schemas import RobotState, Telemetry
+from fleetmesh.schemas.models import SCHEMA_VERSION, utcnow
 
 __all__ = ["ReadingSpec", "StateNormalizer", "TelemetryNormalizer", "TelemetrySpec"]
 
@@ -59,7 +62,14 @@ class StateNormalizer:
 
 
 class TelemetryNormalizer:
-    """Maps a document to one Telemetry message per configured stream."""
+    """Maps a document to one Telemetry message per configured stream, as its JSON.
+
+    When every mapped value is a plain scalar (what a JSON document or a
+    regex match yields) the message is valid by construction: its JSON is
+    written directly, exactly as the model would serialize it (a test holds
+    the two to the same bytes), without building the model. Anything else
+    takes the model's validation, and its error.
+    """
 
     def __init__(self, spec: TelemetrySpec):
         self._streams = []
@@ -74,17 +84,40 @@ class TelemetryNormalizer:
     def __bool__(self) -> bool:
         return bool(self._streams)
 
-    def __call__(self, doc: Any, ctx: Mapping[str, Any], *, robot_id: str, fleet: str) -> list[Telemetry]:
+    def __call__(self, doc: Any, ctx: Mapping[str, Any], *, robot_id: str,
+                 fleet: str) -> list[EncodedTelemetry]:
         out = []
         for name, mapping, symbols in self._streams:
             values = mapping(doc, ctx)
             if not values:
                 continue
+            readings = [{"name": r, "value": v, "unit": symbols[r]} for r, v in values.items()]
+            fast = _telemetry_json(robot_id, fleet, name, readings)
+            if fast is not None:
+                out.append(EncodedTelemetry(fast, name))
+                continue
             try:  # one validation per message, not one model per reading
-                out.append(_validate_telemetry({
-                    "robot_id": robot_id, "fleet": fleet, "name": name,
-                    "readings": [{"name": r, "value": v, "unit": symbols[r]} for r, v in values.items()],
-                }))
+                model = _validate_telemetry({"robot_id": robot_id, "fleet": fleet, "name": name,
+                                             "readings": readings})
             except ValidationError as exc:
                 raise MappingError(f"telemetry {name}: {_first_error(exc)}") from None
+            out.append(EncodedTelemetry.of_telemetry(model))
         return out
+
+
+_PLAIN = frozenset({str, int, float, bool})
+
+
+def _telemetry_json(robot_id: str, fleet: str, name: str, readings: list[dict[str, Any]]) -> bytes | None:
+    """Telemetry's JSON (``exclude_none``, as :func:`~fleetmesh.gateway.encoded.to_json` writes it)
+    when every value is a plain scalar; None otherwise."""
+    for r in readings:
+        if type(r["value"]) not in _PLAIN:
+            return None
+        if r["unit"] is None:
+            del r["unit"]
+    try:
+        return orjson.dumps({"schema_version": SCHEMA_VERSION, "robot_id": robot_id, "fleet": fleet, "name": name,
+                             "timestamp": utcnow(), "readings": readings}, option=orjson.OPT_UTC_Z)
+    except orjson.JSONEncodeError:  # an integer past 64 bits, a lone surrogate: the model's way
+        return None

@@ -7,11 +7,13 @@ once a second for keepalive). Messages are handed to ``on_messages`` in
 batches, on the loop, as they are read: no locks, no cross-thread wake-ups,
 and a slow handler pushes back on the broker through TCP by not reading.
 
-The socket paho gets is wrapped in a read buffer (:class:`_BufferedSocket`,
-the same ``SocketLike`` seam paho uses for WebSockets): paho reads a packet
-as three ``recv`` calls (type byte, length, body), which would be three
-system calls per message; the wrapper makes it one 64 KiB read per few
-hundred messages.
+The socket paho gets is wrapped (:class:`_PacketReader`, through the same
+``SocketLike`` seam paho uses for WebSockets) so that the loop reads the
+stream in 64 KiB pieces and takes whole packets off it: QoS 0 PUBLISH
+packets of MQTT 3.1.1, the bulk of telemetry, are decoded right there;
+every other packet is handed to paho's parser whole. paho on its own would
+make three system calls per message and build a message object with a
+condition variable for each.
 
 Reconnection is driven from asyncio with the gateway's :class:`Backoff`
 (paho's own reconnect is off): :meth:`MQTTClient.run` connects, waits for the
@@ -67,34 +69,98 @@ _MISC_PERIOD = 1.0
 """Seconds between paho's keepalive checks."""
 
 
-class _BufferedSocket:
-    """A socket whose reads come from a buffer refilled one large ``recv`` at a time.
+class _PacketReader:
+    """The socket paho is given: it reads the stream itself, a packet at a time, for the event loop.
 
-    Everything else is the wrapped socket's (plain or TLS). ``pending()`` counts
-    buffered bytes too, so a reader knows to go on without the selector's help.
+    The loop's reader (:meth:`MQTTClient._read`) takes whole packets off the
+    buffer: the common one, an MQTT 3.1.1 PUBLISH at QoS 0 (no acknowledgement,
+    no state), it decodes directly; every other packet it lets paho read, by
+    allowing exactly that packet's bytes to paho's ``recv``. So paho's parser
+    always starts on a packet boundary and never sees a partial packet, and
+    acknowledgements, pings, QoS 1 and 2 and every MQTT 5 packet stay paho's.
+
+    One ``recv`` of up to 64 KiB serves a few hundred small messages. A read
+    error or the end of the stream is kept and handed to paho on its next
+    read, so that paho closes the connection its usual way. Everything else
+    (``send``, ``fileno``, ``close``, TLS) is the wrapped socket's.
     """
 
-    __slots__ = ("_buf", "_pos", "_sock")
+    __slots__ = ("_allowed", "_error", "_sock", "buf", "pos")
 
     def __init__(self, sock: Any):
         self._sock = sock
-        self._buf = b""
-        self._pos = 0
+        self.buf = bytearray()
+        self.pos = 0
+        self._allowed = 0
+        self._error: BaseException | None = None
+
+    def fill(self) -> bool:
+        """Read what the kernel has; False when nothing came (would block, closed or failed)."""
+        if self._error is not None:
+            return False
+        try:
+            data = self._sock.recv(_READ_SIZE)
+        except (BlockingIOError, ssl.SSLWantReadError, ssl.SSLWantWriteError):
+            return False
+        except OSError as exc:
+            self._error = exc
+            return False
+        if not data:
+            self._error = EOFError()
+            return False
+        if self.pos:
+            del self.buf[:self.pos]
+            self.pos = 0
+        self.buf += data
+        return True
+
+    @property
+    def failed(self) -> bool:
+        """The stream ended or broke: paho's next read will say so."""
+        return self._error is not None
+
+    def packet(self) -> tuple[int, int, int] | None:
+        """(first byte, start of the variable header, end) of the whole packet at the head, or None."""
+        buf, pos = self.buf, self.pos
+        n = len(buf)
+        if n - pos < 2:
+            return None
+        length, mult, i = 0, 1, pos + 1
+        while True:
+            if i >= n:
+                return None
+            byte = buf[i]
+            length += (byte & 127) * mult
+            i += 1
+            if byte < 128:
+                break
+            mult *= 128
+            if i - pos > 4:  # a malformed length: paho reads it and reports the protocol error
+                return buf[pos], n, n
+        end = i + length
+        return (buf[pos], i, end) if end <= n else None
+
+    def allow(self, end: int) -> None:
+        """Let paho's ``recv`` take the bytes up to ``end``."""
+        self._allowed = end - self.pos
 
     def recv(self, bufsize: int) -> bytes:
-        buf, pos = self._buf, self._pos
-        if pos >= len(buf):
-            buf = self._sock.recv(_READ_SIZE)  # BlockingIOError / SSLWantReadError propagate to paho
-            if not buf:
+        if self._allowed <= 0:
+            if self._error is None:
+                raise BlockingIOError
+            del self.buf[:]  # a packet cut short by the end of the stream is no packet
+            self.pos = 0
+            if isinstance(self._error, EOFError):
                 return b""
-            self._buf, pos = buf, 0
-        end = min(pos + bufsize, len(buf))
-        self._pos = end
-        return buf[pos:end]
+            raise self._error
+        take = min(bufsize, self._allowed)
+        data = bytes(self.buf[self.pos:self.pos + take])
+        self.pos += take
+        self._allowed -= take
+        return data
 
     def pending(self) -> int:
-        inner = self._sock.pending() if isinstance(self._sock, ssl.SSLSocket) else 0
-        return len(self._buf) - self._pos + inner
+        return 0  # nothing for paho's own select loop: the event loop reads
 
     def __getattr__(self, name: str) -> Any:
         return getattr(self._sock, name)
@@ -102,7 +168,7 @@ class _BufferedSocket:
 
 class _Client(paho.Client):
     def _create_socket(self) -> Any:
-        return _BufferedSocket(super()._create_socket())
+        return _PacketReader(super()._create_socket())
 
 
 @dataclass(slots=True)
@@ -301,16 +367,42 @@ class MQTTClient:
 
     def _read(self) -> None:
         client = self._client
+        reader: Any = client.socket()
+        if not isinstance(reader, _PacketReader):
+            return
+        batch = self._batch
+        fast = not self.v5
         for _ in range(_PACKETS_PER_TURN):
-            rc = client.loop_read()
-            sock: Any = client.socket()
-            if rc != MQTTErrorCode.MQTT_ERR_SUCCESS or sock is None or not sock.pending():
+            head = reader.packet()
+            if head is None:
+                if reader.fill():
+                    continue
+                if reader.failed:  # paho finds out on its read and closes the connection
+                    client.loop_read()
                 break
-        else:  # bytes are left in our buffer, where the selector cannot see them
+            first, start, end = head
+            if fast and first & 0xF6 == 0x30 and end - start >= 2:  # PUBLISH, QoS 0, any DUP and RETAIN
+                buf = reader.buf
+                topic_end = start + 2 + (buf[start] << 8 | buf[start + 1])
+                if topic_end <= end:  # else malformed: paho's parser reports it
+                    reader.pos = end
+                    try:
+                        topic = buf[start + 2:topic_end].decode()
+                    except UnicodeDecodeError:
+                        self.log.warning("dropped a message whose topic is not UTF-8: %r",
+                                         bytes(buf[start + 2:topic_end][:80]))
+                        continue
+                    batch.append(Incoming(topic, bytes(buf[topic_end:end]), 0, bool(first & 1)))
+                    continue
+            reader.allow(end)
+            client.loop_read()
+            if client.socket() is not reader:  # the connection closed (a protocol error)
+                break
+        else:  # the budget is spent but bytes are left in the buffer, where the selector cannot see them
             assert self._loop is not None
             self._loop.call_soon(self._read)
-        batch, self._batch = self._batch, []
         if batch:
+            self._batch = []
             try:
                 self.on_messages(batch)
             except Exception:

@@ -12,6 +12,7 @@ from collections.abc import Callable, Mapping
 from typing import Any
 
 from fleetmesh.connectors.tcp.config import FrameMapping, LinePattern
+from fleetmesh.gateway.encoded import EncodedTelemetry
 from fleetmesh.gateway.mapping import (
     CompiledMapping,
     MappingError,
@@ -20,7 +21,6 @@ from fleetmesh.gateway.mapping import (
     merge_fields,
 )
 from fleetmesh.gateway.normalize import StateNormalizer, TelemetryNormalizer
-from fleetmesh.schemas import Telemetry
 
 __all__ = ["CompiledPatterns", "FrameFeed", "RegexTemplate"]
 
@@ -47,10 +47,10 @@ class CompiledPatterns:
         return bool(self._patterns)
 
     def apply(self, line: str, ctx: Mapping[str, Any], *, robot_id: str, fleet: str,
-              on_error: Callable[[str], None]) -> tuple[dict[str, Any], list[Telemetry]]:
+              on_error: Callable[[str], None]) -> tuple[dict[str, Any], list[EncodedTelemetry]]:
         """The state fields and telemetry ``line`` yields; a mapping that fails calls ``on_error`` and is skipped."""
         fields: dict[str, Any] = {}
-        telemetry: list[Telemetry] = []
+        telemetry: list[EncodedTelemetry] = []
         for p in self._patterns:
             m = p.search(line)
             if m is None:

@@ -1,0 +1,261 @@
+"""The event-loop MQTT client: what it reads off the stream, from real brokers and from a scripted peer.
+
+The client decodes MQTT 3.1.1 QoS 0 PUBLISH packets itself and hands every
+other packet to paho whole. Against a real broker these tests check that
+every size, flag and QoS arrives intact and in order, on both protocols;
+against a scripted peer on a real socket they check what no broker sends:
+packets split at every byte, a topic that is not UTF-8, a malformed length,
+the stream ending inside a packet.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import socket
+import threading
+from collections.abc import AsyncIterator, Iterator
+
+import pytest
+
+from fleetmesh.connectors.mqtt.address import parse_broker_url
+from fleetmesh.connectors.mqtt.broker import Broker
+from fleetmesh.connectors.mqtt.client import ClientSettings, Incoming, MQTTClient
+from fleetmesh.gateway.backoff import BackoffConfig
+from fleetmesh.gateway.testing import wait_until
+
+from .conftest import Publisher
+
+FAST = BackoffConfig(initial=0.05, maximum=0.2, jitter=0)
+
+
+class Received:
+    """Every batch the client delivered, and every connection change."""
+
+    def __init__(self) -> None:
+        self.messages: list[Incoming] = []
+        self.batches = 0
+        self.changes: list[bool] = []
+
+    def on_messages(self, batch: list[Incoming]) -> None:
+        self.batches += 1
+        self.messages.extend(batch)
+
+    def on_connection(self, up: bool, reason: str) -> None:
+        self.changes.append(up)
+
+
+@contextlib.asynccontextmanager
+async def running_client(url: str, protocol: str = "3.1.1", filters: tuple[str, ...] = ("t/#",),
+                         qos: int = 1) -> AsyncIterator[tuple[MQTTClient, Received]]:
+    got = Received()
+    client = MQTTClient(ClientSettings(parse_broker_url(url), "reader-test", protocol=protocol, backoff=FAST,
+                                       connect_timeout=3.0), got.on_messages, got.on_connection)
+    for f in filters:
+        client.subscribe(f, qos)
+    task = asyncio.create_task(client.run())
+    try:
+        await wait_until(lambda: client.connected, message="connected")
+        yield client, got
+    finally:
+        task.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await task
+        await client.close()
+
+
+SIZES = [0, 1, 2, 126, 127, 128, 16_383, 16_384, 70_000, 200_000]
+
+
+@pytest.mark.parametrize("protocol", ["3.1.1", "5"])
+async def test_every_size_qos_and_flag_arrives_intact_and_in_order(broker: Broker, protocol: str) -> None:
+    if protocol == "5" and broker.kind == "amqtt":
+        pytest.skip("amqtt does not speak MQTT 5")
+    sent: list[tuple[str, bytes, int]] = []
+    async with running_client(broker.url, protocol) as (_, got):
+        pub = Publisher(broker)
+        await asyncio.sleep(0.2)  # the subscription is in place
+        try:
+            for i, size in enumerate(SIZES * 2):
+                qos = i % 2  # QoS 0 and 1 interleaved on one topic: one order
+                payload = bytes((i + k) % 256 for k in range(size))
+                topic = "t/ünï/çødé" if i % 3 == 0 else f"t/{i}"
+                pub.publish(topic, payload, qos=qos)
+                sent.append((topic, payload, qos))
+            await wait_until(lambda: len(got.messages) >= len(sent), message="every message")
+        finally:
+            pub.close()
+    assert [(m.topic, m.payload) for m in got.messages] == [(t, p) for t, p, _ in sent]
+    if broker.kind == "amqtt":  # amqtt delivers at the subscription's QoS, not min(publish, subscription)
+        assert all(m.qos >= q for m, (_, _, q) in zip(got.messages, sent, strict=True))
+    else:
+        assert [m.qos for m in got.messages] == [q for _, _, q in sent]
+    assert not any(m.retain for m in got.messages)
+
+
+async def test_retained_messages_carry_the_flag(broker: Broker) -> None:
+    pub = Publisher(broker)
+    try:
+        pub.publish("t/kept", b"old", qos=1, retain=True)
+        async with running_client(broker.url, qos=0) as (_, got):
+            await wait_until(lambda: got.messages, message="the retained message")
+            pub.publish("t/live", b"new", qos=0)
+            await wait_until(lambda: len(got.messages) == 2, message="the live message")
+    finally:
+        pub.close()
+    assert [(m.topic, m.payload, m.retain) for m in got.messages] == [("t/kept", b"old", True), ("t/live", b"new", False)]
+
+
+async def test_a_burst_is_delivered_in_batches(broker: Broker) -> None:
+    async with running_client(broker.url, qos=0) as (_, got):
+        pub = Publisher(broker)
+        await asyncio.sleep(0.2)
+        try:
+            for i in range(3000):
+                pub.client.publish("t/burst", str(i), 0)
+            await wait_until(lambda: len(got.messages) == 3000, message="the burst")
+        finally:
+            pub.close()
+    assert [m.payload for m in got.messages] == [str(i).encode() for i in range(3000)]
+    assert got.batches < 3000
+
+
+# --------------------------------------------------------------------------- a scripted peer
+
+
+def _remaining(n: int) -> bytes:
+    out = bytearray()
+    while True:
+        byte, n = n % 128, n // 128
+        out.append(byte | (128 if n else 0))
+        if not n:
+            return bytes(out)
+
+
+def publish_packet(topic: bytes, payload: bytes, retain: bool = False) -> bytes:
+    body = len(topic).to_bytes(2, "big") + topic + payload
+    return bytes([0x30 | int(retain)]) + _remaining(len(body)) + body
+
+
+class ScriptedPeer:
+    """A TCP server on 127.0.0.1 that answers CONNECT and SUBSCRIBE like a broker, then sends what a
+    test scripts, as slowly as it likes. Each connection runs ``script(conn)`` after the SUBACK."""
+
+    def __init__(self) -> None:
+        self.server = socket.create_server(("127.0.0.1", 0))
+        self.port = self.server.getsockname()[1]
+        self.scripts: list[object] = []
+        self.connections = 0
+        self._thread = threading.Thread(target=self._serve, daemon=True)
+        self._thread.start()
+
+    @property
+    def url(self) -> str:
+        return f"mqtt://127.0.0.1:{self.port}"
+
+    def _read_packet(self, conn: socket.socket) -> tuple[int, bytes]:
+        first = conn.recv(1)
+        if not first:
+            raise EOFError
+        length, mult = 0, 1
+        while True:
+            byte = conn.recv(1)[0]
+            length += (byte & 127) * mult
+            mult *= 128
+            if byte < 128:
+                break
+        body = b""
+        while len(body) < length:
+            body += conn.recv(length - len(body))
+        return first[0], body
+
+    def _serve(self) -> None:
+        while True:
+            try:
+                conn, _ = self.server.accept()
+            except OSError:
+                return
+            self.connections += 1
+            script = self.scripts.pop(0) if self.scripts else None
+            threading.Thread(target=self._session, args=(conn, script), daemon=True).start()
+
+    def _session(self, conn: socket.socket, script: object) -> None:
+        with conn:
+            try:
+                kind, _ = self._read_packet(conn)
+                assert kind >> 4 == 1  # CONNECT
+                conn.sendall(b"\x20\x02\x00\x00")  # CONNACK, accepted
+                kind, body = self._read_packet(conn)
+                assert kind >> 4 == 8  # SUBSCRIBE
+                conn.sendall(b"\x90\x03" + body[:2] + b"\x00")  # SUBACK, QoS 0
+                if callable(script):
+                    script(conn)
+                while True:  # answer pings until the client goes
+                    kind, _ = self._read_packet(conn)
+                    if kind >> 4 == 12:
+                        conn.sendall(b"\xd0\x00")
+                    elif kind >> 4 == 14:
+                        return
+            except (EOFError, OSError, IndexError):
+                return
+
+    def close(self) -> None:
+        self.server.close()
+
+
+@pytest.fixture
+def peer() -> Iterator[ScriptedPeer]:
+    p = ScriptedPeer()
+    yield p
+    p.close()
+
+
+async def test_packets_split_at_every_byte_are_reassembled(peer: ScriptedPeer) -> None:
+    stream = b"".join(publish_packet(f"t/{i}".encode(), bytes([i]) * (i * 40), retain=i == 2) for i in range(6))
+
+    def dribble(conn: socket.socket) -> None:
+        for k in range(len(stream)):
+            conn.sendall(stream[k:k + 1])
+            if k % 7 == 0:
+                threading.Event().wait(0.001)
+
+    peer.scripts.append(dribble)
+    async with running_client(peer.url, qos=0) as (_, got):
+        await wait_until(lambda: len(got.messages) == 6, message="six messages")
+    assert [(m.topic, m.payload, m.retain) for m in got.messages] == [
+        (f"t/{i}", bytes([i]) * (i * 40), i == 2) for i in range(6)]
+
+
+async def test_a_topic_that_is_not_utf8_is_dropped_and_logged(peer: ScriptedPeer,
+                                                               caplog: pytest.LogCaptureFixture) -> None:
+    peer.scripts.append(lambda conn: conn.sendall(
+        publish_packet(b"t/\xff\xfe", b"bad") + publish_packet(b"t/ok", b"good")))
+    with caplog.at_level(logging.WARNING):
+        async with running_client(peer.url, qos=0) as (_, got):
+            await wait_until(lambda: got.messages, message="the good message")
+            await asyncio.sleep(0.1)
+    assert [(m.topic, m.payload) for m in got.messages] == [("t/ok", b"good")]
+    assert "not UTF-8" in caplog.text
+
+
+@pytest.mark.parametrize("ending", ["cut inside a packet", "malformed length"])
+async def test_a_broken_stream_loses_the_connection_and_it_comes_back(peer: ScriptedPeer, ending: str) -> None:
+    whole = publish_packet(b"t/a", b"before")
+    if ending == "cut inside a packet":
+        tail = publish_packet(b"t/b", b"x" * 500)[:100]
+    else:
+        tail = b"\x30\xff\xff\xff\xff\xff"
+
+    def script(conn: socket.socket) -> None:
+        conn.sendall(whole + tail)
+        if ending == "cut inside a packet":
+            conn.shutdown(socket.SHUT_WR)
+
+    peer.scripts.append(script)
+    peer.scripts.append(lambda conn: conn.sendall(publish_packet(b"t/c", b"after")))
+    async with running_client(peer.url, qos=0) as (client, got):
+        await wait_until(lambda: [m.payload for m in got.messages] == [b"before", b"after"], timeout=15,
+                         message="the message before the break and the one after the reconnect")
+        assert got.changes[:3] == [True, False, True]
+        assert client.connects == 2 and peer.connections == 2
