@@ -117,7 +117,7 @@ async def publish(mode: str, endpoint: str, count: int, rate: float | None) -> N
         await asyncio.sleep(1.0)
 
 
-def pct(values: list[float], q: float) -> float:
+def pct(values: list[float], q: int) -> float:
     return statistics.quantiles(values, n=100, method="inclusive")[q - 1] if len(values) > 1 else values[0]
 
 

@@ -30,6 +30,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 from pymodbus.client import AsyncModbusTcpClient
 
@@ -110,7 +111,7 @@ connectors:
 {devices}
 """
     async with running_gateway(yaml_text) as gw:
-        connector = gw.connectors[0]
+        connector: Any = gw.connectors[0]  # a ModbusConnector
         stats = gw.stats
         deadline = time.monotonic() + 10
         while len(connector.devices) < len(ports) * units or not all(d.polls for d in connector.devices.values()):

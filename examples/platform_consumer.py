@@ -18,6 +18,7 @@ import os
 import threading
 import time
 import uuid
+from typing import Any
 
 import zenoh
 
@@ -41,7 +42,7 @@ def send(session: zenoh.Session, robot: str, action: dict, platform: str | None,
     """Send one Command and return its CommandReply (or an 'unreachable' of our own when nobody answers)."""
     fleet, robot_id = robot.split("/", 1)
     command = {"id": uuid.uuid4().hex[:12], "robot_id": robot_id, "fleet": fleet, "action": action}
-    kwargs = {"payload": json.dumps(command), "timeout": 30.0}
+    kwargs: dict[str, Any] = {"payload": json.dumps(command), "timeout": 30.0}
     if platform:
         kwargs["attachment"] = json.dumps({"platform": platform, "token": token})
     for reply in session.get(f"fleetmesh/robot/{fleet}/{robot_id}/cmd", **kwargs):

@@ -184,7 +184,7 @@ class Bus:
 
     # ------------------------------------------------------------------ threading
 
-    def _dispatch(self, handler: Handler, msg: Any) -> None:
+    def _dispatch(self, handler: Callable[[Any], Awaitable[None] | None], msg: Any) -> None:
         """Runs on the loop: call the handler, scheduling it when it is a coroutine."""
         try:
             result = handler(msg)

@@ -576,13 +576,14 @@ def time_four_maps(
     worst = 0.0
     merged = 0
     ref = next((i for i, t in enumerate(result.transforms) if t is not None), None)
+    t_ref = result.transforms[ref] if ref is not None else None
     for i, (grid, truth) in enumerate(parts):
         t_i = result.transforms[i]
-        if t_i is None or ref is None:
+        if t_i is None or ref is None or t_ref is None:
             continue
         merged += 1
         # i -> ref via the merged frame, against the truth i -> full -> ref
-        est = np.linalg.inv(_to3(result.transforms[ref])) @ _to3(t_i)
+        est = np.linalg.inv(_to3(t_ref)) @ _to3(t_i)
         true = np.linalg.inv(_to3(parts[ref][1])) @ _to3(truth)
         _, mx = transform_error(est[:2], true[:2], eval_points(grid, 5000))
         worst = max(worst, mx)

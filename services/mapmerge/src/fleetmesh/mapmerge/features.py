@@ -15,6 +15,7 @@ keypoint positions are returned in full-resolution pixel coordinates of the map.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import cv2
@@ -154,15 +155,15 @@ def frontier_image(grid: GridMap, work_scale: float = 1.0) -> tuple[np.ndarray, 
     as unknown); ``unknown`` marks cells that are mostly unknown.
     """
     size = working_size(grid, work_scale)
-    unknown = (~grid.known_mask()).astype(np.float32)
-    free = grid.free_mask().astype(np.float32)
+    unknown: np.ndarray = (~grid.known_mask()).astype(np.float32)
+    free: np.ndarray = grid.free_mask().astype(np.float32)
     if size != (grid.width, grid.height):
         unknown = cv2.resize(unknown, size, interpolation=cv2.INTER_AREA)
         free = cv2.resize(free, size, interpolation=cv2.INTER_AREA)
     unk = (unknown > 0.5).astype(np.uint8)
     fr = (free >= 0.5).astype(np.uint8)
     padded = cv2.copyMakeBorder(unk, 1, 1, 1, 1, cv2.BORDER_CONSTANT, value=1)
-    near_unknown = cv2.dilate(padded, np.ones((3, 3), np.uint8))[1:-1, 1:-1]
+    near_unknown: np.ndarray = cv2.dilate(padded, np.ones((3, 3), np.uint8))[1:-1, 1:-1]
     frontier = (fr & near_unknown).astype(np.uint8)
     return frontier, unk
 
@@ -228,7 +229,7 @@ def detect_features(
     idx = np.flatnonzero(keep)
     responses = np.array([kps[i].response for i in idx], dtype=np.float64)
     order = idx[np.lexsort((pts[idx, 1], pts[idx, 0], -responses))][:max_keypoints]
-    kept = [kps[i] for i in order]
+    kept: Sequence[cv2.KeyPoint] = [kps[i] for i in order]
     if not kept:
         empty.rejected = rejected
         return empty

@@ -302,7 +302,7 @@ def save_map(
     occupied_thresh, free_thresh = 0.65, 0.196
     cells = grid.cells
     if mode == "trinary":
-        img = np.full(cells.shape, 205, dtype=np.uint8)
+        img: np.ndarray = np.full(cells.shape, 205, dtype=np.uint8)
         img[(cells >= 0) & (cells <= FREE_MAX)] = 254
         img[cells >= OCCUPIED_MIN] = 0
     elif mode == "scale":

@@ -58,6 +58,7 @@ import time
 from collections.abc import Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
+from typing import Literal
 
 import numpy as np
 
@@ -104,7 +105,7 @@ __all__ = [
 ]
 
 #: The detector used unless another is named (chosen by the evaluation).
-DEFAULT_DETECTOR = "akaze"
+DEFAULT_DETECTOR: Literal["akaze"] = "akaze"
 #: Maps are detected at a working scale whose longer side is at most this many px.
 WORK_MAX_SIDE = 1000
 #: In "auto" mode, retry a failed pair at per-map working scales when they differ by more than this ratio.
@@ -313,7 +314,7 @@ def _estimate_pair_ctx(
         nonlocal spent
         spent += cand.seconds
         note(cand)
-        if cand.accepted and cand.inliers < MIN_INLIERS:
+        if cand.accepted and cand.inliers < MIN_INLIERS and cand.transform is not None:
             for m in strong:
                 shift = np.linalg.norm(apply(m, points_b) - apply(cand.transform, points_b), axis=1).mean()
                 if shift > DIFFERENT_PX:
@@ -514,10 +515,9 @@ def merge(
     poses = {order[p]: m for p, m in solution.poses.items()}
     x0, y0, width, height = canvas_bounds([maps[k] for k in members], [poses[k] for k in members])
     shift = np.array([[1.0, 0.0, -x0], [0.0, 1.0, -y0]])
-    transforms: list[np.ndarray | None] = [None] * n
-    for k in members:
-        transforms[k] = compose(shift, poses[k])
-    cells = fuse([maps[k] for k in members], [transforms[k] for k in members], (width, height), rule)
+    placed = {k: compose(shift, poses[k]) for k in members}
+    transforms: list[np.ndarray | None] = [placed.get(k) for k in range(n)]
+    cells = fuse([maps[k] for k in members], [placed[k] for k in members], (width, height), rule)
     rg = maps[ref]
     ox, oy, yaw = rg.origin
     lx, ly = x0 * rg.resolution, (rg.height - y0 - height) * rg.resolution

@@ -261,8 +261,7 @@ def estimate_from_features(
     if not candidates:
         if first_failure is None:
             return fail("RANSAC found no transform")
-        reason, m, n_inl, v = first_failure
-        return fail(reason, m, n_inl, v)
+        return fail(*first_failure)
     # the best verified alignment is the one the cells agree with most; another, different
     # alignment that verifies about as well means the overlap is ambiguous (repetitive layout)
     best = max(candidates, key=lambda c: (c.verification.wall_agreement or 0.0, c.inliers))

@@ -43,7 +43,7 @@ GLOBAL_MAP_ID = "global"
 class MapMergeConfig(ServiceConfig):
     """Config block of the ``mapmerge`` service."""
 
-    detector: Literal["akaze", "brisk", "kaze", "orb", "sift"] = Field(DEFAULT_DETECTOR, description="Feature detector.")  # type: ignore[assignment]
+    detector: Literal["akaze", "brisk", "kaze", "orb", "sift"] = Field(DEFAULT_DETECTOR, description="Feature detector.")
     scale: Literal["auto", "fixed", "free"] = Field("auto", description="Scale mode (see fleetmesh.mapmerge.pair).")
     rule: Literal["max", "vote"] = Field("max", description="Fusion rule (see fleetmesh.mapmerge.fuse).")
     continuous: bool = Field(True, description="Merge robot maps as they change and publish the global map.")
