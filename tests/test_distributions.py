@@ -31,12 +31,14 @@ pytestmark = pytest.mark.skipif(UV is None, reason="uv is needed to build the wh
 
 @pytest.fixture(scope="module")
 def wheels(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    assert UV is not None
     out = tmp_path_factory.mktemp("wheels")
     subprocess.run([UV, "build", "--all-packages", "--wheel", "--out-dir", str(out), "--quiet"], cwd=REPO, check=True)
     return out
 
 
 def _venv(tmp_path: Path, wheels: Path, *packages: str) -> Path:
+    assert UV is not None
     venv = tmp_path / "venv"
     subprocess.run([UV, "venv", "--quiet", str(venv)], check=True)
     python = venv / "bin" / "python"

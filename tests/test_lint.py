@@ -1,4 +1,4 @@
-"""The tree stays ruff-clean (the config is in the root pyproject.toml)."""
+"""The tree stays ruff- and mypy-clean (the config is in the root pyproject.toml)."""
 
 from __future__ import annotations
 
@@ -17,4 +17,12 @@ def test_ruff_is_clean() -> None:
     if not Path(ruff).exists():
         pytest.skip("ruff is not installed")
     res = subprocess.run([ruff, "check", "--quiet", "."], cwd=REPO, capture_output=True, text=True)
+    assert res.returncode == 0, res.stdout + res.stderr
+
+
+def test_mypy_is_clean() -> None:
+    """Sources, tests, examples and benchmarks type-check (config in the root pyproject.toml)."""
+    pytest.importorskip("mypy")
+    res = subprocess.run([sys.executable, "-m", "mypy", "--no-error-summary", "."], cwd=REPO,
+                         capture_output=True, text=True)
     assert res.returncode == 0, res.stdout + res.stderr

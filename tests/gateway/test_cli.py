@@ -31,8 +31,8 @@ connectors:
     try:
         deadline = time.monotonic() + 20
         while time.monotonic() < deadline:  # wait for the gateway to listen
-            out = subprocess.run([*CLI, "watch", "--once", "-e", endpoint], capture_output=True, text=True)
-            if "3 robots, 3 online" in out.stdout:
+            probe = subprocess.run([*CLI, "watch", "--once", "-e", endpoint], capture_output=True, text=True)
+            if "3 robots, 3 online" in probe.stdout:
                 break
             time.sleep(0.3)
         yield endpoint

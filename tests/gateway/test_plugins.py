@@ -7,9 +7,11 @@ import re
 import subprocess
 import sys
 from pathlib import Path
+from typing import cast
 
 from fleetmesh.gateway import hookspecs
 from fleetmesh.gateway.plugins import Registry, get_plugin_manager
+from fleetmesh.gateway.service import Service
 
 REPO = Path(__file__).resolve().parents[2]
 HOOKS = sorted(n for n in dir(hookspecs) if n.startswith("fleetmesh_"))
@@ -44,7 +46,8 @@ def test_fleetmesh_connectors_and_cli_hooks_reach_the_cli() -> None:
 
     parser = build_parser()
     sub = next(a for a in parser._actions if a.dest == "command")
-    assert {"run", "validate", "plugins", "schema", "watch", "send"} <= set(sub.choices)  # type: ignore[attr-defined]
+    assert sub.choices is not None
+    assert {"run", "validate", "plugins", "schema", "watch", "send"} <= set(sub.choices)
     # fleetmesh_cli_commands: every implementation adds its commands
     pm = get_plugin_manager()
     added = [impl.plugin_name for impl in pm.hook.fleetmesh_cli_commands.get_hookimpls()]
@@ -52,7 +55,7 @@ def test_fleetmesh_connectors_and_cli_hooks_reach_the_cli() -> None:
     # fleetmesh_services: the services of installed plugins are registered by type
     reg = Registry(pm)
     for impl in pm.hook.fleetmesh_services.get_hookimpls():
-        for cls in impl.function():
+        for cls in cast("list[type[Service]]", impl.function()):
             assert reg.services[cls.type_name] is cls
 
 

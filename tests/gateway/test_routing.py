@@ -9,7 +9,7 @@ import threading
 from collections import defaultdict
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import paho.mqtt.client as paho
 import pytest
@@ -22,6 +22,7 @@ from fleetmesh.gateway.buffer import DiskBuffer
 from fleetmesh.gateway.bus import Bus, Message
 from fleetmesh.gateway.client import FleetClient
 from fleetmesh.gateway.config import BusConfig, ConfigError, load_config
+from fleetmesh.gateway.sim import SimConnector
 from fleetmesh.gateway.testing import consumer_bus, free_port, running_gateway, wait_until
 from fleetmesh.schemas import Command, CommandReply, CommandStatus, Pause, RobotState
 
@@ -35,7 +36,7 @@ class MQTTConsumer:
     """A platform on the MQTT side: a real paho client collecting messages by topic."""
 
     def __init__(self, port: int, *topics: str):
-        self.messages: defaultdict[str, list[bytes]] = defaultdict(list)
+        self.messages: defaultdict[str, list[bytes | bytearray]] = defaultdict(list)
         self.lock = threading.Lock()
         self.client = paho.Client(CallbackAPIVersion.VERSION2, client_id=f"consumer-{free_port()}")
         self.client.on_message = self._on_message
@@ -161,7 +162,7 @@ async def test_commands_carry_the_issuer_and_refusals_are_rejected(monkeypatch: 
         assert forged.status == CommandStatus.REJECTED and "bad credentials" in forged.message
         anonymous = await FleetClient(bus).send("a", "sim-1", Pause())
         assert anonymous.status == CommandStatus.REJECTED
-        assert gw.contexts["sim"].connector.sims["sim-1"].paused is False
+        assert cast(SimConnector, gw.contexts["sim"].connector).sims["sim-1"].paused is False
         assert "refused command" in caplog.text
 
 
@@ -199,7 +200,7 @@ async def test_mqtt_egress_publishes_readable_robots_and_takes_commands(broker: 
             assert replies["c1"]["status"] == "succeeded"
             assert replies["c2"]["status"] == "rejected" and "not permitted" in replies["c2"]["message"]
             assert replies["?"]["status"] == "rejected" and "malformed" in replies["?"]["message"]
-            assert gw.contexts["sim"].connector.sims["sim-0"].paused and not gw.contexts["sim"].connector.sims["sim-1"].paused
+            assert cast(SimConnector, gw.contexts["sim"].connector).sims["sim-0"].paused and not cast(SimConnector, gw.contexts["sim"].connector).sims["sim-1"].paused
             stats = gw.stats_dict()["egress"]["wms"]
             assert stats["connected"] and stats["commands"] == {"succeeded": 1, "rejected": 2}
     finally:
@@ -221,7 +222,7 @@ async def test_mqtt_egress_buffers_on_disk_while_the_broker_is_down(broker: Any,
     published: defaultdict[str, list[str]] = defaultdict(list)
     async with running_gateway(config) as gw:
         gw.contexts["sim"].on_publish.append(
-            lambda key, model, data: published[key].append(model.timestamp.isoformat())
+            lambda key, model, data: published[key].append(cast(RobotState, model).timestamp.isoformat())
             if key.endswith("/state") else None)
         wms = MQTTConsumer(broker.port, "fleetmesh/wms/#")
         await wait_until(lambda: wms.json("fleetmesh/wms/a/sim-2/state"), message="first states")
@@ -290,7 +291,7 @@ async def test_mqtt_egress_vda5050_state_and_instant_actions(broker: Any, tmp_pa
 
             done = await wait_until(lambda: len(action_states()) == 2 and action_states(), message="actionStates")
             assert done == {"a-1": "FINISHED", "a-2": "FAILED"}  # the sim refuses custom actions
-            assert gw.contexts["sim"].connector.sims["sim-0"].paused
+            assert cast(SimConnector, gw.contexts["sim"].connector).sims["sim-0"].paused
             assert {r["id"] for r in fm.json("fleetmesh/fm/reply")} == {"a-1", "a-2"}
             assert fm.json("uagv/v2/acme/sim-0/state")[-1]["paused"] is True
     finally:
@@ -353,7 +354,7 @@ async def test_webhook_egress_posts_batches_and_serves_commands(tmp_path: Path,
             ok = await loop.run_in_executor(None, lambda: requests.post(
                 url, data=body, timeout=5, headers={"Authorization": "Bearer tok"}))
             assert ok.status_code == 200 and ok.json()["status"] == "succeeded"
-            assert gw.contexts["sim"].connector.sims["sim-0"].paused
+            assert cast(SimConnector, gw.contexts["sim"].connector).sims["sim-0"].paused
     finally:
         server.shutdown()
 
@@ -434,10 +435,10 @@ async def test_zenoh_usrpwd_and_access_control_from_our_config(repo: Path, tmp_p
 
         dash = await loop.run_in_executor(None, ask, "dash", "dash-pass")
         assert dash == []  # the router never lets the dashboard's command through
-        assert gw.contexts["sim"].connector.sims["sim-0"].paused is False
+        assert cast(SimConnector, gw.contexts["sim"].connector).sims["sim-0"].paused is False
         [fm] = await loop.run_in_executor(None, ask, "fm", "fm-pass")
         assert CommandReply.model_validate_json(fm).status == CommandStatus.SUCCEEDED
-        assert gw.contexts["sim"].connector.sims["sim-0"].paused is True
+        assert cast(SimConnector, gw.contexts["sim"].connector).sims["sim-0"].paused is True
 
 
 def test_bus_history_config_is_optional() -> None:

@@ -31,18 +31,20 @@ class FlakyConfig(ConnectorConfig):
 
 
 class FlakyConnector(Connector):
-    """Publishes a few states, then crashes; counts its runs."""
+    """Publishes a few states (unless ``quiet``), then crashes; counts its runs."""
 
     type_name = "flaky"
     protocol = "test"
     Config = FlakyConfig
     runs = 0
+    quiet = False
 
     async def run(self, context: ConnectorContext) -> None:
         type(self).runs += 1
         robot = context.robot("f1")
         for i in range(self.config.crash_after):  # type: ignore[attr-defined]
-            robot.publish_state(RobotState(robot_id="f1", fleet=robot.fleet, task_id=f"run{self.runs}-{i}"))
+            if not self.quiet:
+                robot.publish_state(RobotState(robot_id="f1", fleet=robot.fleet, task_id=f"run{self.runs}-{i}"))
             await asyncio.sleep(0.02)
         raise RuntimeError("boom")
 
@@ -60,6 +62,7 @@ class _Plugin:
 
 @pytest.fixture
 def plugins() -> Registry:
+    FlakyConnector.quiet = False
     pm = get_plugin_manager()
     pm.register(_Plugin(), name="test-flaky")
     return Registry(pm)
@@ -143,6 +146,7 @@ async def test_command_timeout_and_unreachable(plugins: Registry) -> None:
         await wait_until(lambda: client.states(), message="a state")
         r = await client.send("t", "f1", Pause())  # the handler sleeps past the timeout
         assert r.status is CommandStatus.TIMEOUT
+        FlakyConnector.quiet = True  # else its next state brings it back online before the command
         gw.contexts["flaky"].robot("f1").set_offline("test")
         r = await client.send("t", "f1", Resume())
         assert r.status is CommandStatus.UNREACHABLE and "offline" in r.message

@@ -259,3 +259,30 @@ async def test_a_broken_stream_loses_the_connection_and_it_comes_back(peer: Scri
                          message="the message before the break and the one after the reconnect")
         assert got.changes[:3] == [True, False, True]
         assert client.connects == 2 and peer.connections == 2
+
+
+async def test_mqtt5_properties_arrive_and_order_holds(broker: Broker) -> None:
+    """MQTT 5 messages with properties go through paho's parser, those without through ours: one order."""
+    if broker.kind == "amqtt":
+        pytest.skip("amqtt does not speak MQTT 5")
+    from paho.mqtt.packettypes import PacketTypes
+    from paho.mqtt.properties import Properties
+
+    async with running_client(broker.url, "5", qos=0) as (_, got):
+        pub = Publisher(broker, protocol="5")
+        await asyncio.sleep(0.2)
+        try:
+            for i in range(6):
+                props = None
+                if i % 2:
+                    props = Properties(PacketTypes.PUBLISH)
+                    props.ResponseTopic = f"t/reply/{i}"
+                    props.CorrelationData = bytes([i])
+                pub.client.publish(f"t/{i}", str(i), 0, properties=props)
+            await wait_until(lambda: len(got.messages) == 6, message="six messages")
+        finally:
+            pub.close()
+    assert [m.payload for m in got.messages] == [str(i).encode() for i in range(6)]
+    for i, m in enumerate(got.messages):
+        assert getattr(m.properties, "ResponseTopic", None) == (f"t/reply/{i}" if i % 2 else None)
+        assert getattr(m.properties, "CorrelationData", None) == (bytes([i]) if i % 2 else None)

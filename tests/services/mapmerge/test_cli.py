@@ -57,7 +57,9 @@ def test_map_merge_reports_left_out_maps_and_bad_files(tmp_path: Path, synth, ro
 
 
 def test_map_evaluate_is_wired() -> None:
-    sub = next(a for a in parser()._subparsers._actions if isinstance(a, argparse._SubParsersAction))
+    subparsers = parser()._subparsers
+    assert subparsers is not None
+    sub = next(a for a in subparsers._actions if isinstance(a, argparse._SubParsersAction))
     map_parser = sub.choices["map"]
     map_sub = next(a for a in map_parser._subparsers._actions if isinstance(a, argparse._SubParsersAction))
     assert {"merge", "evaluate"} <= set(map_sub.choices)

@@ -74,7 +74,7 @@ def test_baselines_run_and_merge_an_easy_crop(case: generate.PairCase) -> None:
     sift = baselines.report_stitcher(case.a, case.b, "sift")
     assert sift.accepted and evaluate.is_correct(*evaluate.transform_error(sift.transform, case.truth, pts))
     m = baselines.mexplore(case.a, case.b, confidence=1.0)
-    assert m.accepted and m.transform.shape == (2, 3)
+    assert m.accepted and m.transform is not None and m.transform.shape == (2, 3)
     assert evaluate.is_correct(*evaluate.transform_error(m.transform, case.truth, pts))
     assert m.confidence == pytest.approx(m.inliers / (8 + 0.3 * m.matches), rel=1e-3)
 
@@ -160,7 +160,7 @@ def test_run_through_the_cli_entry_point(tmp_path: Path, capsys: pytest.CaptureF
 def test_real_maps_are_found_not_copied() -> None:
     sources = evaluate.real_sources(REAL_MAPS.resolve())
     assert len(sources) >= 5
-    assert all(Path(s.yaml_path).is_file() for s in sources)
+    assert all(s.yaml_path is not None and Path(s.yaml_path).is_file() for s in sources)
     cases = evaluate.build_cases(
         next(s for s in sources if s.name == "nav2_depot"),
         evaluate.Sweep("crop-scale", "crop", "scale", (1.0, 2.0), max_side=300),

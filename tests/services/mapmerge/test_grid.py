@@ -46,6 +46,7 @@ def test_trinary_roundtrip_keeps_cells_origin_and_resolution(tmp_path: Path, fmt
     assert back.name == "m"
     assert (tmp_path / f"m.{fmt}").is_file()
     img = cv2.imread(str(tmp_path / f"m.{fmt}"), cv2.IMREAD_UNCHANGED)
+    assert img is not None
     assert set(np.unique(img)) <= {0, 205, 254}
     assert (img[0] == 0).all()  # row 0 of the cells is the top row of the image
 
@@ -147,10 +148,10 @@ def test_occupancy_grid_roundtrip_flips_rows_to_ros_order() -> None:
 def test_pixel_world_convention_matches_map_server() -> None:
     grid = GridMap(np.zeros((10, 20), np.int8), 0.5, (1.0, 2.0, 0.0))
     # bottom-left cell's centre is half a cell from the origin
-    assert grid.pixel_to_world([[0, 9]])[0] == pytest.approx((1.25, 2.25))
-    assert grid.pixel_to_world([[19, 0]])[0] == pytest.approx((1.0 + 19.5 * 0.5, 2.0 + 9.5 * 0.5))
+    assert grid.pixel_to_world(np.asarray([[0, 9]]))[0] == pytest.approx((1.25, 2.25))
+    assert grid.pixel_to_world(np.asarray([[19, 0]]))[0] == pytest.approx((1.0 + 19.5 * 0.5, 2.0 + 9.5 * 0.5))
     rot = GridMap(np.zeros((10, 20), np.int8), 0.5, (1.0, 2.0, math.pi / 2))
-    assert rot.pixel_to_world([[0, 9]])[0] == pytest.approx((1.0 - 0.25, 2.0 + 0.25))
+    assert rot.pixel_to_world(np.asarray([[0, 9]]))[0] == pytest.approx((1.0 - 0.25, 2.0 + 0.25))
     pts = np.array([[3.0, 4.0], [17.5, 0.25]])
     assert rot.world_to_pixel(rot.pixel_to_world(pts)) == pytest.approx(pts)
 
@@ -167,6 +168,7 @@ def test_real_maps_load_with_their_encodings(real_maps: Path) -> None:
         grid = load_map(yaml_path)
         doc_img = next(p for p in yaml_path.parent.iterdir() if p.suffix in (".pgm", ".png") and p.stem == yaml_path.stem)
         img = cv2.imread(str(doc_img), cv2.IMREAD_GRAYSCALE)
+        assert img is not None
         assert img.shape == grid.cells.shape
         assert (grid.cells[img == unknown_grey] == -1).all()
         assert (grid.cells[img >= 250] == 0).all() and (grid.cells[img <= 10] == 100).all()

@@ -64,6 +64,7 @@ def test_pairs_are_accurate_and_never_confidently_wrong(synth: SimpleNamespace) 
         assert est.confidence == pytest.approx(est.inliers / (8 + 0.3 * est.matches))
         if est.accepted:
             accepted += 1
+            assert est.transform is not None
             ok, mean, worst = correct(synth, est.transform, synth.pair_gt(a, b), b.grid)
             errors.append(mean)
             if not ok:
@@ -78,10 +79,12 @@ def test_estimate_pair_contract(synth: SimpleNamespace, three: list) -> None:
     a, b = three[0], three[1]
     est = estimate_pair(a.grid, b.grid, detector=DEFAULT_DETECTOR, scale="auto")
     assert est.accepted, est.reason
+    assert est.transform is not None
     assert est.transform.shape == (2, 3)
     assert correct(synth, est.transform, synth.pair_gt(a, b), b.grid)[0]
     assert est.rigid and est.scale == pytest.approx(1.0)
     assert isinstance(est.keypoints, tuple) and est.seconds > 0
+    assert est.acceptance is not None
     assert 0.95 <= est.acceptance <= 1.0
 
 
@@ -92,6 +95,7 @@ def test_every_detector_runs_and_is_never_wrong(synth: SimpleNamespace, three: l
     est = estimate_pair(a.grid, b.grid, detector=detector)
     assert est.keypoints[0] > 0
     if est.accepted:
+        assert est.transform is not None
         assert correct(synth, est.transform, synth.pair_gt(a, b), b.grid)[0]
 
 
@@ -114,6 +118,7 @@ def test_fixed_scale_rejects_a_scaled_map_that_free_scale_accepts(synth: SimpleN
     free = estimate_pair(a.grid, b.grid, scale="free")
     assert free.accepted, free.reason
     assert free.scale == pytest.approx(1 / 1.6, rel=0.02)
+    assert free.transform is not None
     assert correct(synth, free.transform, synth.pair_gt(a, b), b.grid)[0]
 
 
@@ -125,6 +130,7 @@ def test_scale_search_finds_a_large_unknown_scale(synth: SimpleNamespace, robots
     est = estimate_pair(a.grid, b.grid, scale="free")
     assert est.accepted, est.reason
     assert est.scale == pytest.approx(1 / factor, rel=0.02)
+    assert est.transform is not None
     assert correct(synth, est.transform, synth.pair_gt(a, b), b.grid)[0]
 
 
@@ -143,6 +149,7 @@ def test_resolutions_are_trusted_when_they_differ(synth: SimpleNamespace, robots
     est = estimate_pair(a.grid, b.grid, scale="fixed")
     assert est.accepted, est.reason
     assert est.rigid and est.scale == pytest.approx(2.0)
+    assert est.transform is not None
     assert correct(synth, est.transform, synth.pair_gt(a, b), b.grid)[0]
 
 
@@ -154,16 +161,21 @@ def test_three_robots_merge_accurately(synth: SimpleNamespace, three: list) -> N
     assert result.left_out == [] and result.report.left_out == []
     errs = []
     for k, v in enumerate(three):
-        ok, mean, worst = correct(synth, result.transforms[k], merged_gt(synth, three, result, k), v.grid)
+        t_k = result.transforms[k]
+        assert t_k is not None
+        ok, mean, worst = correct(synth, t_k, merged_gt(synth, three, result, k), v.grid)
         errs.append((round(mean, 2), round(worst, 2)))
         assert ok, (k, mean, worst)
     print(f"\nthree-robot merge errors (mean, max px): {errs}; {result.report.seconds:.2f} s")
     assert sum(p.used for p in result.report.pairs) >= 2
     merged = result.merged
+    assert merged is not None
     # the fused map holds every input's known cells: unknown never overwrote known
     for k, v in enumerate(three):
         ys, xs = np.nonzero(v.grid.known_mask())
-        pts = np.column_stack([xs, ys]).astype(float) @ result.transforms[k][:, :2].T + result.transforms[k][:, 2]
+        t_k = result.transforms[k]
+        assert t_k is not None
+        pts = np.column_stack([xs, ys]).astype(float) @ t_k[:, :2].T + t_k[:, 2]
         px = np.rint(pts).astype(int)
         inside = (px[:, 0] >= 0) & (px[:, 0] < merged.width) & (px[:, 1] >= 0) & (px[:, 1] < merged.height)
         assert inside.mean() > 0.99
@@ -174,12 +186,16 @@ def test_three_robots_merge_accurately(synth: SimpleNamespace, three: list) -> N
 def test_merge_is_independent_of_input_order(three: list) -> None:
     grids = [v.grid for v in three]
     base = merge(grids)
+    assert base.merged is not None
     for perm in ([2, 0, 1], [1, 2, 0]):
         other = merge([grids[p] for p in perm])
+        assert other.merged is not None
         assert np.array_equal(other.merged.cells, base.merged.cells)
         assert other.merged.origin == pytest.approx(base.merged.origin)
         for new_index, old_index in enumerate(perm):
-            assert np.allclose(other.transforms[new_index], base.transforms[old_index], atol=1e-9)
+            t_new, t_old = other.transforms[new_index], base.transforms[old_index]
+            assert t_new is not None and t_old is not None
+            assert np.allclose(t_new, t_old, atol=1e-9)
 
 
 def test_world_frame_of_the_report(three: list) -> None:
@@ -189,22 +205,32 @@ def test_world_frame_of_the_report(three: list) -> None:
     doc = json.loads(json.dumps(report.model_dump(mode="json")))
     assert MergeReport.model_validate(doc) == report
     ref = report.reference
+    assert ref is not None
     place = report.maps[ref]
+    assert place.world_transform is not None
     assert place.reference and place.world_transform.scale == pytest.approx(1.0)
     assert (place.world_transform.x, place.world_transform.y, place.world_transform.yaw) == pytest.approx((0, 0, 0), abs=1e-9)
     # a reference pixel keeps its world position in the merged map
     p = np.array([[10.0, 20.0]])
-    q = p @ result.transforms[ref][:, :2].T + result.transforms[ref][:, 2]
-    assert result.merged.pixel_to_world(q) == pytest.approx(grids[ref].pixel_to_world(p))
+    t_ref = result.transforms[ref]
+    assert t_ref is not None
+    merged = result.merged
+    assert merged is not None
+    q = p @ t_ref[:, :2].T + t_ref[:, 2]
+    assert merged.pixel_to_world(q) == pytest.approx(grids[ref].pixel_to_world(p))
     # every input's world transform carries its own world coordinates where the merged map has them
     for k, g in enumerate(grids):
         w = report.maps[k].world_transform
+        assert w is not None
         c, s = math.cos(w.yaw) * w.scale, math.sin(w.yaw) * w.scale
         world_in = g.pixel_to_world(p)
         world_out = world_in @ np.array([[c, -s], [s, c]]).T + [w.x, w.y]
-        q = p @ result.transforms[k][:, :2].T + result.transforms[k][:, 2]
-        assert world_out == pytest.approx(result.merged.pixel_to_world(q))
-    assert report.merged.width == result.merged.width
+        t_k = result.transforms[k]
+        assert t_k is not None
+        q = p @ t_k[:, :2].T + t_k[:, 2]
+        assert world_out == pytest.approx(merged.pixel_to_world(q))
+    assert report.merged is not None
+    assert report.merged.width == merged.width
     assert [m.index for m in report.maps] == [0, 1, 2]
 
 
@@ -247,8 +273,10 @@ def test_repetitive_warehouse_is_not_merged_confidently_wrong(synth: SimpleNames
         pb = synth.explore(canvas, synth.free_viewpoints(canvas, (x1[0], 20, x1[1], 380), 14, 20 + k))
         a, b = synth.view(pa), synth.view(pb, 90.0)
         est = estimate_pair(a.grid, b.grid)
-        if est.accepted and not correct(synth, est.transform, synth.pair_gt(a, b), b.grid)[0]:
-            wrong += 1
+        if est.accepted:
+            assert est.transform is not None
+            if not correct(synth, est.transform, synth.pair_gt(a, b), b.grid)[0]:
+                wrong += 1
     assert wrong == 0
 
 
@@ -256,13 +284,17 @@ def test_single_map_merges_to_itself(three: list) -> None:
     g = GridMap(three[0].grid.cells, 0.05, (3.0, 4.0, 0.5), name="only")
     result = merge([g])
     assert result.left_out == []
-    x0, y0 = -result.transforms[0][0, 2], -result.transforms[0][1, 2]
+    t0 = result.transforms[0]
+    assert t0 is not None
+    x0, y0 = -t0[0, 2], -t0[1, 2]
     ys, xs = np.nonzero(g.known_mask())
     assert (x0, y0) == (xs.min(), ys.min())
     crop = g.cells[ys.min() : ys.max() + 1, xs.min() : xs.max() + 1]
-    assert np.array_equal(result.merged.cells, crop)
+    merged = result.merged
+    assert merged is not None
+    assert np.array_equal(merged.cells, crop)
     p = np.array([[xs.min() + 5.0, ys.min() + 7.0]])
-    assert result.merged.pixel_to_world(p - [x0, y0]) == pytest.approx(g.pixel_to_world(p))
+    assert merged.pixel_to_world(p - [x0, y0]) == pytest.approx(g.pixel_to_world(p))
 
 
 # ----------------------------------------------------------------------------- fusion
@@ -305,6 +337,7 @@ def test_real_map_pieces_merge(synth: SimpleNamespace, real_maps: Path, folder: 
     b = synth.View(GridMap(b0.grid.cells, grid.resolution, name="right"), shift @ b0.gt)
     est = estimate_pair(a.grid, b.grid)
     assert est.accepted, est.reason
+    assert est.transform is not None
     ok, mean, worst = correct(synth, est.transform, synth.pair_gt(a, b), b.grid)
     print(f"\n{folder} halves at {angle} deg: mean {mean:.2f} px, max {worst:.2f} px")
     assert ok
@@ -332,12 +365,13 @@ def test_dense_fallback_rescues_a_pair_with_too_few_normal_features(
     real = features._make_detector
 
     def blind(name: str, max_keypoints: int, dense: bool = False) -> cv2.Feature2D:
-        return real(name, max_keypoints, dense) if dense else cv2.AKAZE_create(threshold=0.5)
+        return real(name, max_keypoints, dense) if dense else cv2.AKAZE_create(threshold=0.5)  # type: ignore[attr-defined]  # opencv's stubs miss the detector factories
 
     monkeypatch.setattr(features, "_make_detector", blind)
     a, b = three[0], three[1]
     est = estimate_pair(a.grid, b.grid, scale=mode)
     assert est.accepted, est.reason
+    assert est.transform is not None
     ok, mean, worst = correct(synth, est.transform, synth.pair_gt(a, b), b.grid)
     assert ok, (mean, worst)
 

@@ -36,14 +36,18 @@ def test_four_2000x2000_maps_timing_printout(synth: SimpleNamespace) -> None:
     t = time.perf_counter()
     result = merge(maps)
     seconds = time.perf_counter() - t
-    errors = []
+    errors: list[tuple[float, ...] | None] = []
     ref = result.report.reference
     for k in range(4):
-        if result.transforms[k] is None:
+        t_k = result.transforms[k]
+        if t_k is None:
             errors.append(None)
             continue
-        gt = (np.vstack([result.transforms[ref], [0, 0, 1]]) @ np.linalg.inv(gts[ref]) @ gts[k])[:2]
-        errors.append(tuple(round(e, 2) for e in synth.transform_error(result.transforms[k], gt, maps[k])))
+        assert ref is not None
+        t_ref = result.transforms[ref]
+        assert t_ref is not None
+        gt = (np.vstack([t_ref, [0, 0, 1]]) @ np.linalg.inv(gts[ref]) @ gts[k])[:2]
+        errors.append(tuple(round(e, 2) for e in synth.transform_error(t_k, gt, maps[k])))
     print(f"\nfour 2000x2000 maps: {seconds:.2f} s wall ({result.report.timings}), left out {result.left_out}, errors {errors}")
     assert result.left_out == []
     assert all(e is not None and e[0] <= 3 and e[1] <= 8 for e in errors)

@@ -71,7 +71,8 @@ class TelemetryNormalizer:
     takes the model's validation, and its error.
     """
 
-    def __init__(self, spec: TelemetrySpec):
+    def __init__(self, spec: TelemetrySpec | Mapping[str, Mapping[str, Any]]):
+        """``spec``: stream -> reading -> ReadingSpec (or its config dict, validated here)."""
         self._streams = []
         for name, readings in _TELEMETRY.validate_python(spec).items():
             mapping = compile_mapping(readings)

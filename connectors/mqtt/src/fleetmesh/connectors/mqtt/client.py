@@ -10,7 +10,8 @@ and a slow handler pushes back on the broker through TCP by not reading.
 The socket paho gets is wrapped (:class:`_PacketReader`, through the same
 ``SocketLike`` seam paho uses for WebSockets) so that the loop reads the
 stream in 64 KiB pieces and takes whole packets off it: QoS 0 PUBLISH
-packets of MQTT 3.1.1, the bulk of telemetry, are decoded right there;
+packets (on MQTT 5, those without properties), the bulk of telemetry, are
+decoded right there;
 every other packet is handed to paho's parser whole. paho on its own would
 make three system calls per message and build a message object with a
 condition variable for each.
@@ -73,11 +74,12 @@ class _PacketReader:
     """The socket paho is given: it reads the stream itself, a packet at a time, for the event loop.
 
     The loop's reader (:meth:`MQTTClient._read`) takes whole packets off the
-    buffer: the common one, an MQTT 3.1.1 PUBLISH at QoS 0 (no acknowledgement,
-    no state), it decodes directly; every other packet it lets paho read, by
-    allowing exactly that packet's bytes to paho's ``recv``. So paho's parser
-    always starts on a packet boundary and never sees a partial packet, and
-    acknowledgements, pings, QoS 1 and 2 and every MQTT 5 packet stay paho's.
+    buffer: the common one, a PUBLISH at QoS 0 (no acknowledgement, no state;
+    on MQTT 5, one without properties), it decodes directly; every other
+    packet it lets paho read, by allowing exactly that packet's bytes to paho's
+    ``recv``. So paho's parser always starts on a packet boundary and never
+    sees a partial packet, and acknowledgements, pings, QoS 1 and 2 and MQTT 5
+    properties stay paho's.
 
     One ``recv`` of up to 64 KiB serves a few hundred small messages. A read
     error or the end of the stream is kept and handed to paho on its next
@@ -371,7 +373,7 @@ class MQTTClient:
         if not isinstance(reader, _PacketReader):
             return
         batch = self._batch
-        fast = not self.v5
+        v5 = self.v5
         for _ in range(_PACKETS_PER_TURN):
             head = reader.packet()
             if head is None:
@@ -381,10 +383,13 @@ class MQTTClient:
                     client.loop_read()
                 break
             first, start, end = head
-            if fast and first & 0xF6 == 0x30 and end - start >= 2:  # PUBLISH, QoS 0, any DUP and RETAIN
+            if first & 0xF6 == 0x30 and end - start >= 2:  # PUBLISH, QoS 0, any DUP and RETAIN
                 buf = reader.buf
                 topic_end = start + 2 + (buf[start] << 8 | buf[start + 1])
-                if topic_end <= end:  # else malformed: paho's parser reports it
+                body = topic_end
+                if v5:  # only without properties (no topic alias, no correlation data): paho takes the rest
+                    body = topic_end + 1 if topic_end < end and buf[topic_end] == 0 else end + 1
+                if body <= end:  # else malformed, or MQTT 5 properties: paho's parser
                     reader.pos = end
                     try:
                         topic = buf[start + 2:topic_end].decode()
@@ -392,7 +397,7 @@ class MQTTClient:
                         self.log.warning("dropped a message whose topic is not UTF-8: %r",
                                          bytes(buf[start + 2:topic_end][:80]))
                         continue
-                    batch.append(Incoming(topic, bytes(buf[topic_end:end]), 0, bool(first & 1)))
+                    batch.append(Incoming(topic, bytes(buf[body:end]), 0, bool(first & 1)))
                     continue
             reader.allow(end)
             client.loop_read()
