@@ -32,6 +32,18 @@ def test_every_hook_is_implemented_and_tested_somewhere() -> None:
         assert tests.count(hook) >= 2, f"{hook} is not exercised by a test"
 
 
+def test_a_plugin_registered_at_run_time_adds_its_connectors() -> None:
+    from fleetmesh.gateway.sim import SimConnector
+    from fleetmesh.gateway.testing import registry_with
+
+    class Echo(SimConnector):
+        type_name = "echo-test"
+
+    reg = registry_with(Echo, name="echo-plugin")
+    assert reg.connectors["echo-test"] is Echo and reg.connectors["sim"] is SimConnector
+    assert any(Echo in classes for classes in reg.pm.hook.fleetmesh_connectors())
+
+
 def test_installed_plugins_are_found_with_their_distribution() -> None:
     reg = Registry(get_plugin_manager())
     infos = {i.name: i for i in reg.pm.infos}

@@ -12,8 +12,8 @@ from fleetmesh.gateway import keys
 from fleetmesh.gateway.client import FleetClient
 from fleetmesh.gateway.config import ConnectorConfig
 from fleetmesh.gateway.connector import Connector, ConnectorContext, RobotHandle, reply
-from fleetmesh.gateway.plugins import Registry, get_plugin_manager
-from fleetmesh.gateway.testing import consumer_bus, running_gateway, wait_until
+from fleetmesh.gateway.plugins import Registry
+from fleetmesh.gateway.testing import consumer_bus, registry_with, running_gateway, wait_until
 from fleetmesh.schemas import (
     Command,
     CommandReply,
@@ -54,18 +54,10 @@ class FlakyConnector(Connector):
         return reply(command, CommandStatus.SUCCEEDED)
 
 
-class _Plugin:
-    @staticmethod
-    def fleetmesh_connectors() -> list[type[Connector]]:
-        return [FlakyConnector]
-
-
 @pytest.fixture
 def plugins() -> Registry:
     FlakyConnector.quiet = False
-    pm = get_plugin_manager()
-    pm.register(_Plugin(), name="test-flaky")
-    return Registry(pm)
+    return registry_with(FlakyConnector)
 
 
 async def test_crashing_connector_is_restarted_and_its_robots_go_offline(plugins: Registry) -> None:

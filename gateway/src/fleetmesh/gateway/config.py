@@ -85,6 +85,16 @@ class GatewaySection(StrictModel):
     )
 
 
+class PublishPolicy(StrictModel):
+    """When a connector publishes what its robots report."""
+
+    on_change: bool = Field(
+        False, description="Publish a RobotState or Telemetry only when it differs from the last one at its key "
+                           "(the timestamp aside), or when the heartbeat is due.")
+    heartbeat: float = Field(
+        10.0, gt=0, description="With on_change: seconds after which an unchanged message is published anyway.")
+
+
 class ConnectorConfig(StrictModel):
     """Fields every connector block has; each plugin's ``Config`` extends this."""
 
@@ -95,6 +105,7 @@ class ConnectorConfig(StrictModel):
     model: str | None = Field(None, description="Robot model reported in every RobotState.")
     offline_after: int = Field(3, ge=1, description="Consecutive failures before a robot is published offline.")
     backoff: BackoffConfig = Field(default_factory=BackoffConfig, description="Reconnect and retry pacing while down.")
+    publish: PublishPolicy = Field(default_factory=PublishPolicy, description="Every message, or only changes.")
 
 
 class ServiceConfig(StrictModel):

@@ -40,6 +40,7 @@ from fleetmesh.gateway.counters import Counters, GatewayStats
 from fleetmesh.gateway.encoded import Encoded, EncodedTelemetry
 from fleetmesh.gateway.mapping import MappingError, merge_fields
 from fleetmesh.gateway.normalize import StateNormalizer, TelemetryNormalizer
+from fleetmesh.gateway.onchange import ChangeFilter
 from fleetmesh.gateway.ratelimit import RateLimitedLog
 from fleetmesh.schemas import (
     Command,
@@ -106,6 +107,7 @@ class RobotHandle:
         cfg = context.config
         self._state_ids = {"robot_id": self.robot_id, "fleet": self.fleet}
         self._state_defaults = {k: v for k, v in (("vendor", cfg.vendor), ("model", cfg.model)) if v}
+        self._changes = ChangeFilter(cfg.publish.heartbeat) if cfg.publish.on_change else None
 
     # ------------------------------------------------------------------ presence
 
@@ -136,6 +138,8 @@ class RobotHandle:
                                         "timestamp": datetime.now(UTC)})
         self.last_state = state
         self.context.publish(self.state_key, state)
+        if self._changes is not None:
+            self._changes.forget(self.state_key)
         if was_online:
             self.context.log.warning("%s/%s offline: %s", self.fleet, self.robot_id, reason)
 
@@ -235,8 +239,7 @@ class RobotHandle:
         """Publish a RobotState (and count it normalized); the robot is online from then on."""
         self.last_state = state
         self.set_online()
-        self.context.publish(self.state_key, state)
-        self.counters.normalize()
+        self._publish_data(self.state_key, state)
 
     def publish_telemetry(self, telemetry: Telemetry | EncodedTelemetry) -> None:
         """Publish a Telemetry message (a model or its JSON) under this robot."""
@@ -244,7 +247,16 @@ class RobotHandle:
         key = self._telemetry_keys.get(telemetry.name)
         if key is None:
             key = self._telemetry_keys[telemetry.name] = keys.telemetry(self.fleet, self.robot_id, telemetry.name)
-        self.context.publish(key, telemetry)
+        self._publish_data(key, telemetry)
+
+    def _publish_data(self, key: str, message: BaseModel | Encoded[Any]) -> None:
+        if self._changes is not None:
+            if not isinstance(message, Encoded):
+                message = Encoded.of(message)
+            if not self._changes.admit(key, message.data):
+                self.counters.unchange()
+                return
+        self.context.publish(key, message)
         self.counters.normalize()
 
     def publish_map(self, grid: OccupancyGrid) -> None:

@@ -16,6 +16,7 @@ class Counters:
 
     received: int = 0
     normalized: int = 0
+    unchanged: int = 0
     rejected: Counter[str] = field(default_factory=Counter)
     commands: Counter[str] = field(default_factory=Counter)
     reconnects: int = 0
@@ -35,6 +36,12 @@ class Counters:
         self.normalized += n
         if self.parent:
             self.parent.normalize(n)
+
+    def unchange(self, n: int = 1) -> None:
+        """``n`` schema messages were not published: they said what the last one said (``on_change``)."""
+        self.unchanged += n
+        if self.parent:
+            self.parent.unchange(n)
 
     def reject(self, reason: str) -> None:
         """A message was refused; ``reason`` is a short category (``bad_json``, ``mapping``, ...)."""
@@ -66,6 +73,7 @@ class Counters:
         return {
             "received": self.received,
             "normalized": self.normalized,
+            "unchanged": self.unchanged,
             "rejected": dict(self.rejected),
             "commands": dict(self.commands),
             "reconnects": self.reconnects,

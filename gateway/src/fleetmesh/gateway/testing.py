@@ -25,10 +25,12 @@ from typing import Any
 
 from fleetmesh.gateway.bus import Bus
 from fleetmesh.gateway.config import BusConfig, load_config
-from fleetmesh.gateway.plugins import Registry
+from fleetmesh.gateway.connector import Connector
+from fleetmesh.gateway.hookspecs import hookimpl
+from fleetmesh.gateway.plugins import Registry, get_plugin_manager
 from fleetmesh.gateway.runtime import Gateway
 
-__all__ = ["consumer_bus", "free_port", "import_script", "running_gateway", "wait_until"]
+__all__ = ["consumer_bus", "free_port", "import_script", "registry_with", "running_gateway", "wait_until"]
 
 
 def import_script(path: Path, name: str) -> ModuleType:
@@ -41,6 +43,20 @@ def import_script(path: Path, name: str) -> ModuleType:
     sys.modules[name] = module
     spec.loader.exec_module(module)
     return module
+
+
+def registry_with(*connectors: type[Connector], name: str = "test-connectors") -> Registry:
+    """The installed plugins plus ``connectors`` (test-only connector classes), for ``running_gateway(plugins=)``."""
+
+    class _Plugin:
+        @staticmethod
+        @hookimpl
+        def fleetmesh_connectors() -> list[type[Connector]]:
+            return list(connectors)
+
+    pm = get_plugin_manager()
+    pm.register(_Plugin(), name=name)
+    return Registry(pm)
 
 
 def free_port() -> int:
