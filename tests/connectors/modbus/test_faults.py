@@ -55,7 +55,7 @@ async def test_device_restart_goes_offline_and_comes_back(agv_sim, port):
             state = (await client.states())[STATE]
             assert state.operational_state == OperationalState.OFFLINE
             counters = gw.stats.robots["agv/agv-1"]
-            assert counters.rejected["connect"] + counters.rejected["timeout"] >= 2
+            assert counters.failures["connect"] + counters.failures["timeout"] >= 2
             refused = await client.send("agv", "agv-1", Pause(), timeout=10)
             assert refused.status == CommandStatus.UNREACHABLE
             await asyncio.sleep(0.5)  # a few backoff rounds against a closed port
@@ -90,7 +90,7 @@ async def test_silent_device_times_out_and_goes_offline(port):
             presence = await _presence(client)
             assert "no response within 0.2 s" in presence.reason
             counters = gw.stats.robots["agv/agv-1"]
-            assert counters.rejected["timeout"] >= 2
+            assert counters.failures["timeout"] >= 2
             assert gw.connectors[0].links[("127.0.0.1", port)].stats.timeouts >= 2
     finally:
         server.close()
@@ -133,7 +133,7 @@ async def test_unknown_unit_is_a_device_failure(agv_sim, port):
         await wait_until(lambda: _status_is(client, PresenceStatus.OFFLINE), timeout=15, message="offline")
         presence = await _presence(client)
         assert "unit 7" in presence.reason and "device failure" in presence.reason
-        assert gw.stats.robots["agv/agv-1"].rejected["device_failure"] >= 2
+        assert gw.stats.robots["agv/agv-1"].failures["device_failure"] >= 2
 
 
 @pytest.mark.timeout(60)

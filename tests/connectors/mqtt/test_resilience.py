@@ -61,6 +61,7 @@ async def test_broker_restart_reconnects_and_resubscribes(broker: Any, publisher
         await wait_until(lambda: (presence.last() or {}).get("status") == "offline", timeout=15,
                          message="dev-1 offline while the broker is down")
         assert "lost" in presence.last()["reason"]
+        assert counters.failures["broker"] >= 1 and not counters.rejected  # a lost broker is no bad payload
         broker.start()
         await wait_until(lambda: counters.reconnects >= 1, timeout=15, message="reconnect")
         await wait_until(lambda: publish_until_seen(2), timeout=15, message="a message after the restart")

@@ -29,7 +29,7 @@ async def test_killed_and_restarted_robot_comes_back_by_itself(sim, gw_yaml):
         assert presence.status == PresenceStatus.OFFLINE and "attempts failed" in presence.reason
         assert await bus.alive("fleetmesh/robot/mir/mir-1") == []
         counters = gw.stats.robots["mir/mir-1"]
-        assert counters.rejected["connection"] >= 2
+        assert counters.failures["connection"] >= 2 and not counters.rejected
         assert "Connection refused" in counters.last_error
         sim.start()
         await wait_until(lambda: _opstate_is(client, "mir-1", OperationalState.IDLE), timeout=15, message="back")
@@ -55,7 +55,7 @@ async def test_garbage_is_counted_and_survived(sim, gw_yaml, caplog):
         robots = gw.stats.robots
         await wait_until(lambda: robots["mir/mir-1"].rejected["bad_json"] >= 3
                          and robots["mir/mir-2"].rejected["mapping"] >= 3
-                         and robots["mir/mir-3"].rejected["http_500"] >= 3, timeout=15, message="counted faults")
+                         and robots["mir/mir-3"].failures["http_500"] >= 3, timeout=15, message="counted faults")
         assert "not JSON" in robots["mir/mir-1"].last_error and "Oops" in robots["mir/mir-1"].last_error
         assert "missing 'position.x'" in robots["mir/mir-2"].last_error
         assert "HTTP 500" in robots["mir/mir-3"].last_error
@@ -82,7 +82,7 @@ async def test_bad_credentials_are_a_clear_error(sim, gw_yaml, monkeypatch, capl
         client = FleetClient(bus)
         await wait_until(lambda: _opstate_is(client, "mir-1", OperationalState.OFFLINE), timeout=15, message="offline")
         counters = gw.stats.robots["mir/mir-1"]
-        assert counters.rejected["auth"] >= 2 and counters.normalized == 0
+        assert counters.failures["auth"] >= 2 and counters.normalized == 0
         assert "authentication failed (HTTP 401" in counters.last_error
         assert "Unauthorized" in counters.last_error
         text = "\n".join(r.getMessage() for r in caplog.records)
@@ -98,6 +98,6 @@ async def test_slow_robot_times_out(sim_factory, gw_yaml):
         client = FleetClient(bus)
         await wait_until(lambda: _opstate_is(client, "mir-1", OperationalState.OFFLINE), timeout=15, message="offline")
         counters = gw.stats.robots["mir/mir-1"]
-        assert counters.rejected["timeout"] >= 2 and "no answer within 0.3 s" in counters.last_error
+        assert counters.failures["timeout"] >= 2 and "no answer within 0.3 s" in counters.last_error
         slow.admin(1, fail=None)
         await wait_until(lambda: _opstate_is(client, "mir-1", OperationalState.IDLE), timeout=15, message="back")

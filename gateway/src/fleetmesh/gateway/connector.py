@@ -146,6 +146,7 @@ class RobotHandle:
     def failure(self, reason: str, category: str = "unreachable") -> None:
         """One failed attempt to reach the robot; offline after ``offline_after`` in a row."""
         self.failures += 1
+        self.counters.fail(category)
         self.counters.error(reason)
         self.context.ratelog.warning(f"{self.prefix}:{category}", "%s/%s: %s", self.fleet, self.robot_id, reason)
         if self.failures >= self.context.config.offline_after:

@@ -18,6 +18,7 @@ class Counters:
     normalized: int = 0
     unchanged: int = 0
     rejected: Counter[str] = field(default_factory=Counter)
+    failures: Counter[str] = field(default_factory=Counter)
     commands: Counter[str] = field(default_factory=Counter)
     reconnects: int = 0
     restarts: int = 0
@@ -49,6 +50,12 @@ class Counters:
         if self.parent:
             self.parent.reject(reason)
 
+    def fail(self, category: str) -> None:
+        """An attempt to reach a robot failed (``connection``, ``timeout``, ``broker``, ``stale``, ...)."""
+        self.failures[category] += 1
+        if self.parent:
+            self.parent.fail(category)
+
     def command(self, status: str) -> None:
         """A command ended with ``status``."""
         self.commands[status] += 1
@@ -75,6 +82,7 @@ class Counters:
             "normalized": self.normalized,
             "unchanged": self.unchanged,
             "rejected": dict(self.rejected),
+            "failures": dict(self.failures),
             "commands": dict(self.commands),
             "reconnects": self.reconnects,
             "restarts": self.restarts,

@@ -49,11 +49,12 @@ class RobotTable:
         for gw, stats in sorted(self.stats.items()):
             for name, c in sorted(stats.get("connectors", {}).items()):
                 rejected = sum(c.get("rejected", {}).values())
+                failures = sum(c.get("failures", {}).values())
                 commands = ", ".join(f"{k} {v}" for k, v in sorted(c.get("commands", {}).items())) or "none"
                 err = f"; last error: {c['last_error'][:60]}" if c.get("last_error") else ""
                 unchanged = f" (+{c['unchanged']} unchanged)" if c.get("unchanged") else ""
                 lines.append(f"{gw}/{name}: received {c.get('received', 0)}, normalized {c.get('normalized', 0)}"
-                             f"{unchanged}, rejected {rejected}, reconnects {c.get('reconnects', 0)}, restarts "
+                             f"{unchanged}, rejected {rejected}, failures {failures}, reconnects {c.get('reconnects', 0)}, restarts "
                              f"{c.get('restarts', 0)}, commands: {commands}{err}")
         return lines
 

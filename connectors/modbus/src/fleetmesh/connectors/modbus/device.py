@@ -73,7 +73,6 @@ class Device:
                 doc = await self.poll()
             except (ModbusUnreachable, ModbusExceptionResponse) as exc:
                 category = exc.category if isinstance(exc, ModbusUnreachable) else exc.name
-                robot.counters.reject(category)
                 robot.failure(f"{self._where}: {exc}", category=category)
                 await self._backoff.wait()
                 next_at = loop.time()

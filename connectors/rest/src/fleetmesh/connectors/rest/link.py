@@ -97,7 +97,6 @@ class RobotLink:
 
     def failed(self, exc: RequestError) -> None:
         """The robot gave no usable answer: counted, logged (rate-limited), offline after ``offline_after``."""
-        self.handle.counters.reject(exc.category)
         self.handle.failure(str(exc), exc.category)
         if self.handle.failures >= self.offline_after and not self.down:
             self.down = True
