@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import re
 from datetime import UTC, datetime
 
 import pytest
@@ -155,3 +156,62 @@ def test_telemetry_json_with_a_whole_second_timestamp(monkeypatch: pytest.Monkey
     [msg] = TelemetryNormalizer({"s": {"v": {"path": "v"}}})({"v": 1.5}, {}, robot_id="r", fleet="f")
     model = Telemetry(robot_id="r", fleet="f", name="s", timestamp=whole, readings=[{"name": "v", "value": 1.5}])
     assert msg.data == to_json(model)
+
+
+VDA_LIKE_STATE = {
+    "operational_state": {"first": [
+        {"when": {"path": "safetyState.eStop", "not_in": ["NONE"]}, "const": "emergency_stop"},
+        {"when": {"path": "errors", "any": {"path": "errorLevel", "equals": "FATAL"}}, "const": "error"},
+        {"when": {"path": "operatingMode", "in": ["MANUAL", "SERVICE"]}, "const": "manual"},
+        {"when": {"path": "paused"}, "const": "paused"},
+        {"when": [{"path": "driving"}, {"path": "nodeStates"}], "const": "moving"},
+        {"when": {"path": "nodeStates"}, "const": "waiting"},
+        {"const": "idle"},
+    ]},
+    "battery.percent": {"first": [
+        {"when": {"path": "batteryState.batteryCharge", "missing": True}, "path": "soc", "scale": 100},
+        {"path": "batteryState.batteryCharge"},
+    ]},
+}
+
+
+@pytest.mark.parametrize(("doc", "expected"), [
+    ({"safetyState": {"eStop": "MANUAL"}, "errors": [{"errorLevel": "FATAL"}], "paused": True}, "emergency_stop"),
+    ({"safetyState": {"eStop": "NONE"}, "errors": [{"errorLevel": "WARNING"}, {"errorLevel": "FATAL"}]}, "error"),
+    ({"errors": [{"errorLevel": "WARNING"}], "operatingMode": "SERVICE", "paused": True}, "manual"),
+    ({"operatingMode": "AUTOMATIC", "paused": True, "driving": True}, "paused"),
+    ({"paused": False, "driving": True, "nodeStates": [{"nodeId": "n1"}]}, "moving"),
+    ({"driving": True, "nodeStates": []}, "idle"),  # every condition of a list must hold
+    ({"driving": False, "nodeStates": [{"nodeId": "n1"}]}, "waiting"),
+    ({"safetyState": {}, "errors": "not a list"}, "idle"),
+])
+def test_first_takes_the_first_case_whose_conditions_hold(doc: dict[str, object], expected: str) -> None:
+    out = compile_mapping(VDA_LIKE_STATE)({**doc, "batteryState": {"batteryCharge": 50}})
+    assert out["operational_state"] == expected
+    assert out["battery"]["percent"] == 50
+
+
+def test_a_case_is_a_whole_field_spec() -> None:
+    m = compile_mapping(VDA_LIKE_STATE)
+    assert m({"soc": 0.5})["battery"]["percent"] == 50.0  # the 'missing' case, with its scale
+    strict = compile_mapping({"mode": {"first": [{"when": {"path": "a", "equals": 1}, "path": "code",
+                                                  "map": {7: "busy"}, "default": "other"}]}})
+    assert strict({"a": "1", "code": 7}) == {"mode": "busy"}  # equals compares as text, like map keys
+    assert strict({"a": 1, "code": 8}) == {"mode": "other"}
+    with pytest.raises(MappingError, match="mode: no case of 'first' holds"):
+        strict({"a": 2})
+    lenient = compile_mapping({"mode": {"first": [{"when": {"path": "a"}, "const": "x"}], "optional": True},
+                               "n": {"first": [{"when": {"path": "a"}, "const": 1}], "default": 0}})
+    assert lenient({}) == {"n": 0}
+
+
+def test_bad_first_specs_are_rejected_at_load() -> None:
+    for spec, message in [
+        ({"x": {"path": "a", "first": [{"const": 1}]}}, "exactly one of 'path', 'const' or 'first'"),
+        ({"x": {"first": [{"const": 1}], "unit": "mm"}}, "put 'map', 'each'"),
+        ({"x": {"first": [{"when": {"path": "a", "equals": 1, "in": [2]}, "const": 1}]}}, "at most one of"),
+        ({"x": {"first": [{"when": {"path": "a[x"}, "const": 1}]}}, "bad path"),
+        ({"x": {"first": [{"when": {"path": "a", "bogus": 1}, "const": 1}]}}, "Extra inputs"),
+    ]:
+        with pytest.raises(ValidationError, match=re.escape(message)):
+            MappingSpec.model_validate(spec)

@@ -2,14 +2,17 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 import pytest
 
 from fleetmesh.connectors.mqtt.config import MQTTConfig
 from fleetmesh.connectors.mqtt.errors import PayloadDecodeError, PayloadError
 from fleetmesh.connectors.mqtt.payload import make_decoder
 from fleetmesh.connectors.mqtt.topics import check_filter, template_filter
-from fleetmesh.connectors.mqtt.vda5050 import derive
+from fleetmesh.connectors.mqtt.vda5050 import STATE_MAPPING, derive
 from fleetmesh.gateway.config import ConfigError, load_config
+from fleetmesh.gateway.mapping import compile_mapping
 
 BASE = """
 connectors:
@@ -124,18 +127,27 @@ def test_topic_helpers() -> None:
 
 
 def test_vda5050_operational_state_precedence() -> None:
-    base = {"driving": True, "paused": False, "operatingMode": "AUTOMATIC", "batteryState": {"charging": False},
-            "errors": [], "safetyState": {"eStop": "NONE"}, "nodeStates": [{"nodeId": "n"}], "orderId": "o1"}
-    assert derive(base)["vda"] == {"mode": "moving", "order_id": "o1", "nodes_left": 1}
-    assert derive({**base, "driving": False})["vda"]["mode"] == "waiting"
-    assert derive({**base, "paused": True})["vda"]["mode"] == "paused"
-    assert derive({**base, "operatingMode": "MANUAL", "paused": True})["vda"]["mode"] == "manual"
-    assert derive({**base, "errors": [{"errorLevel": "FATAL"}], "operatingMode": "MANUAL"})["vda"]["mode"] == "error"
-    assert derive({**base, "safetyState": {"eStop": "MANUAL"}, "errors": [{"errorLevel": "FATAL"}]}
-                  )["vda"]["mode"] == "emergency_stop"
-    assert derive({**base, "driving": False, "nodeStates": [], "orderId": ""})["vda"] == {
-        "mode": "idle", "order_id": None, "nodes_left": 0}
-    assert derive("not a dict") == {}
+    mapping = compile_mapping(STATE_MAPPING)
+    base = {"driving": True, "paused": False, "operatingMode": "AUTOMATIC",
+            "batteryState": {"charging": False, "batteryCharge": 80}, "errors": [], "safetyState": {"eStop": "NONE"},
+            "nodeStates": [{"nodeId": "n"}], "orderId": "o1"}
+
+    def state(**changes: Any) -> dict[str, Any]:
+        doc = {**base, **changes}
+        return mapping(doc, derive(doc))
+
+    assert state()["operational_state"] == "moving" and state()["task_id"] == "o1"
+    assert state()["extra"]["nodes_left"] == 1
+    assert state(driving=False)["operational_state"] == "waiting"
+    assert state(driving=False, batteryState={"charging": True, "batteryCharge": 80})["operational_state"] == "charging"
+    assert state(paused=True)["operational_state"] == "paused"
+    assert state(operatingMode="MANUAL", paused=True)["operational_state"] == "manual"
+    assert state(errors=[{"errorLevel": "FATAL"}], operatingMode="MANUAL")["operational_state"] == "error"
+    assert state(safetyState={"eStop": "MANUAL"}, errors=[{"errorLevel": "FATAL"}]
+                 )["operational_state"] == "emergency_stop"
+    idle = state(driving=False, nodeStates=[], orderId="")
+    assert idle["operational_state"] == "idle" and "task_id" not in idle and idle["extra"]["nodes_left"] == 0
+    assert derive("not a dict") == {"vda": {"nodes_left": 0}}
 
 
 def test_the_example_configs_load() -> None:

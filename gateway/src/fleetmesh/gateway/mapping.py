@@ -35,6 +35,25 @@ Field spec keys (the same in every connector):
     Missing without default: leave the field out instead of rejecting the message.
 ``each``
     For a list: a nested mapping applied to every item.
+``first``
+    Cases tried in order, instead of ``path`` or ``const``: each is a field
+    spec with a ``when`` condition, and the first whose condition holds gives
+    the value (a case without ``when`` always holds)::
+
+        operational_state:
+          first:
+            - {when: {path: safetyState.eStop, not_in: [NONE]}, const: emergency_stop}
+            - {when: {path: errors, any: {path: errorLevel, equals: FATAL}}, const: error}
+            - {when: {path: paused}, const: paused}
+            - {const: idle}
+
+    A condition reads ``path`` and holds when the value is present and
+    ``equals`` it, is ``in`` (or ``not_in``) a list (compared as text, like
+    ``map`` keys), or, with none of these, when it is truthy (true, non-zero,
+    non-empty). ``any`` holds when some item of a list satisfies the nested
+    condition (its path relative to the item); ``missing: true`` holds when
+    the path is absent. A list of conditions must all hold. No case holding
+    counts as a missing path (``default``, ``optional``, else an error).
 
 A mapping is compiled once, when its config loads, into one generated Python
 function (paths become subscripts); nothing is interpreted per message. Templates (``${path|filter}``) go the
@@ -63,7 +82,9 @@ from pydantic_core import CoreSchema, core_schema
 from fleetmesh.gateway.units import UNITS, check_unit, from_si
 
 __all__ = [
+    "Case",
     "CompiledMapping",
+    "Condition",
     "FieldSpec",
     "MappingError",
     "MappingSpec",
@@ -133,6 +154,32 @@ def compile_path(path: str) -> Callable[[Any, Mapping[str, Any]], Any]:
 # --------------------------------------------------------------------------- specs
 
 
+class Condition(BaseModel):
+    """A test on one source value, for the ``when`` of a ``first`` case."""
+
+    model_config = ConfigDict(extra="forbid", populate_by_name=True)
+
+    path: str = Field(..., description="Source path of the value tested (relative to the item inside 'any').")
+    equals: Any = Field(None, description="Holds when the value equals this (compared as text).")
+    in_: list[Any] | None = Field(None, alias="in", description="Holds when the value is one of these (as text).")
+    not_in: list[Any] | None = Field(None, description="Holds when the value is present and none of these.")
+    any: Condition | None = Field(None, description="Holds when some item of the list satisfies this condition.")
+    missing: bool = Field(False, description="Holds when the path is absent (or null) instead.")
+
+    @field_validator("path")
+    @classmethod
+    def _check_path(cls, value: str) -> str:
+        _parse_path(value)
+        return value
+
+    @model_validator(mode="after")
+    def _one_test(self) -> Condition:
+        tests = [k for k in ("equals", "in_", "not_in", "any") if k in self.model_fields_set]
+        if len(tests) > 1 or (self.missing and tests):
+            raise ValueError("give at most one of 'equals', 'in', 'not_in', 'any' or 'missing'")
+        return self
+
+
 class FieldSpec(BaseModel):
     """How one target field is computed from a source document."""
 
@@ -148,6 +195,7 @@ class FieldSpec(BaseModel):
     default: Any = Field(None, description="Value when the path is missing or the value unmapped.")
     optional: bool = Field(False, description="Leave the field out when missing, instead of rejecting the message.")
     each: MappingSpec | None = Field(None, description="Mapping applied to every item of a list.")
+    first: list[Case] | None = Field(None, description="Cases tried in order; the first whose 'when' holds gives the value.")
 
     @model_validator(mode="before")
     @classmethod
@@ -177,10 +225,24 @@ class FieldSpec(BaseModel):
 
     @model_validator(mode="after")
     def _one_source(self) -> FieldSpec:
-        has_const = "const" in self.model_fields_set
-        if (self.path is None) == (not has_const):
-            raise ValueError("give exactly one of 'path' or 'const'")
+        sources = (self.path is not None) + ("const" in self.model_fields_set) + (self.first is not None)
+        if sources != 1:
+            raise ValueError("give exactly one of 'path', 'const' or 'first'")
+        if self.first is not None and (self.map is not None or self.each is not None or self.type is not None
+                                       or self.scale is not None or self.offset is not None or self.unit):
+            raise ValueError("with 'first', put 'map', 'each', 'type', 'scale', 'offset' and 'unit' in its cases")
         return self
+
+
+class Case(FieldSpec):
+    """One case of ``first``: a field spec and the condition under which it applies."""
+
+    when: list[Condition] | None = Field(None, description="A condition, or a list of them that must all hold.")
+
+    @field_validator("when", mode="before")
+    @classmethod
+    def _one_or_many(cls, value: Any) -> Any:
+        return [value] if isinstance(value, dict) else value
 
 
 class MappingSpec(RootModel[dict[str, FieldSpec]]):
@@ -196,6 +258,7 @@ class MappingSpec(RootModel[dict[str, FieldSpec]]):
 
 
 FieldSpec.model_rebuild()
+Case.model_rebuild()
 
 
 def _key_text(value: Any) -> str:
@@ -259,6 +322,57 @@ def _compile_post(target: str, spec: FieldSpec) -> Callable[[Any, Mapping[str, A
     return post
 
 
+def _compile_condition(cond: Condition) -> Callable[[Any, Mapping[str, Any]], bool]:
+    get = compile_path(cond.path)
+    if cond.missing:
+        return lambda doc, ctx: (v := get(doc, ctx)) is _MISSING or v is None
+    if "equals" in cond.model_fields_set:
+        want = _key_text(cond.equals)
+        return lambda doc, ctx: (v := get(doc, ctx)) is not _MISSING and v is not None and _key_text(v) == want
+    if cond.in_ is not None:
+        within = frozenset(_key_text(x) for x in cond.in_)
+        return lambda doc, ctx: (v := get(doc, ctx)) is not _MISSING and v is not None and _key_text(v) in within
+    if cond.not_in is not None:
+        outside = frozenset(_key_text(x) for x in cond.not_in)
+        return lambda doc, ctx: (
+            (v := get(doc, ctx)) is not _MISSING and v is not None and _key_text(v) not in outside)
+    if cond.any is not None:
+        item_holds = _compile_condition(cond.any)
+        return lambda doc, ctx: isinstance(v := get(doc, ctx), list) and any(item_holds(i, ctx) for i in v)
+    return lambda doc, ctx: (v := get(doc, ctx)) is not _MISSING and bool(v)
+
+
+def _compile_first(target: str, cases: list[Case]) -> Callable[[Any, Mapping[str, Any]], Any]:
+    """``value(doc, ctx)`` of the first case whose conditions hold; the sentinel when none does."""
+    compiled = []
+    for case in cases:
+        tests = tuple(_compile_condition(w) for w in case.when or ())
+        value_spec = FieldSpec.model_validate(case.model_dump(exclude={"when"}, exclude_unset=True, by_alias=True))
+        compiled.append((tests, compile_mapping({target: value_spec})))
+
+    def first(doc: Any, ctx: Mapping[str, Any]) -> Any:
+        for tests, value in compiled:
+            if all(t(doc, ctx) for t in tests):
+                out: Any = value(doc, ctx)
+                for part in target.split("."):
+                    out = out.get(part, _MISSING) if isinstance(out, dict) else _MISSING
+                return out
+        return _MISSING
+
+    return first
+
+
+def _when_missing(env: dict[str, Any], i: int, spec: FieldSpec, slot: str, message: str) -> str:
+    """The generated line for a missing value: the default, nothing (optional), or the error."""
+    if "default" in spec.model_fields_set:
+        env[f"dflt{i}"] = spec.default
+        return f"        {slot} = dflt{i}"
+    if spec.optional:
+        return "        pass"
+    env[f"msg{i}"] = message
+    return f"        raise _E(msg{i})"
+
+
 def _generate(specs: dict[str, FieldSpec]) -> Callable[[Any, Mapping[str, Any]], dict[str, Any]]:
     """Generate one Python function for the whole mapping: paths are inlined as subscripts, and only the
     fields that need more than a lookup (maps, coercion, lists) call a helper. Built once per config."""
@@ -271,6 +385,12 @@ def _generate(specs: dict[str, FieldSpec]) -> Callable[[Any, Mapping[str, Any]],
             containers.setdefault(parts[:depth], f"d{len(containers)}")
         holder = containers[parts[:-1]]
         slot = f"{holder}[{parts[-1]!r}]"
+        if spec.first is not None:
+            env[f"f{i}"] = _compile_first(target, spec.first)
+            lines += [f"    raw = f{i}(doc, ctx)", "    if raw is None or raw is _M:",
+                      _when_missing(env, i, spec, slot, f"{target}: no case of 'first' holds"),
+                      "    else:", f"        {slot} = raw"]
+            continue
         if spec.path is None:
             env[f"c{i}"] = spec.const
             lines.append(f"    {slot} = c{i}")
@@ -279,15 +399,8 @@ def _generate(specs: dict[str, FieldSpec]) -> Callable[[Any, Mapping[str, Any]],
         env[f"g{i}"] = compile_path(spec.path)
         subscript = ("ctx" if from_context else "doc") + "".join(f"[{step!r}]" for step in steps)
         lines += ["    try:", f"        raw = {subscript}", "    except (KeyError, IndexError, TypeError):",
-                  f"        raw = g{i}(doc, ctx)", "    if raw is None or raw is _M:"]
-        if "default" in spec.model_fields_set:
-            env[f"dflt{i}"] = spec.default
-            lines.append(f"        {slot} = dflt{i}")
-        elif spec.optional:
-            lines.append("        pass")
-        else:
-            env[f"msg{i}"] = f"{target}: missing {spec.path!r}"
-            lines.append(f"        raise _E(msg{i})")
+                  f"        raw = g{i}(doc, ctx)", "    if raw is None or raw is _M:",
+                  _when_missing(env, i, spec, slot, f"{target}: missing {spec.path!r}")]
         plain = spec.map is None and spec.each is None and spec.type is None
         factor = UNITS[spec.unit].factor if spec.unit else None
         if plain and spec.scale is None and spec.offset is None and factor is None:

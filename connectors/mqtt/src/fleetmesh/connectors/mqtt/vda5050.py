@@ -4,10 +4,11 @@ Topics are ``<interface>/<major>/<manufacturer>/<serial>/<topic>``; the robot id
 is the serial number. The profile is built from the connector's own parts:
 
 * ``state`` becomes a subscription whose mapping (:data:`STATE_MAPPING`, in the
-  shared mapping language) fills RobotState. ``operational_state`` needs a
-  precedence over several fields (eStop, FATAL errors, operating mode, paused,
-  charging, driving), which one field spec cannot say, so :func:`derive`
-  computes it into the context as ``$vda.mode`` first.
+  shared mapping language) fills RobotState; ``operational_state`` is a
+  ``first`` over the fields in order of precedence (eStop, FATAL errors,
+  operating mode, paused, charging, driving, nodes left). :func:`derive` adds
+  the one thing the language cannot say, the number of nodes left, as
+  ``$vda.nodes_left``.
 * ``connection`` (retained; the AGV's last will says CONNECTIONBROKEN) becomes
   a presence subscription: ONLINE online, OFFLINE and CONNECTIONBROKEN offline.
 * Commands become ``instantActions`` (pause: startPause, resume: stopPause,
@@ -52,13 +53,22 @@ STATE_MAPPING: dict[str, Any] = {
     "battery.percent": {"path": "batteryState.batteryCharge", "unit": "percent"},
     "battery.voltage": {"path": "batteryState.batteryVoltage", "unit": "V", "optional": True},
     "battery.charging": {"path": "batteryState.charging", "type": "bool", "default": False},
-    "operational_state": {"path": "$vda.mode"},
+    "operational_state": {"first": [
+        {"when": {"path": "safetyState.eStop", "not_in": ["NONE"]}, "const": "emergency_stop"},
+        {"when": {"path": "errors", "any": {"path": "errorLevel", "equals": "FATAL"}}, "const": "error"},
+        {"when": {"path": "operatingMode", "in": ["MANUAL", "SERVICE", "TEACHIN"]}, "const": "manual"},
+        {"when": {"path": "paused"}, "const": "paused"},
+        {"when": {"path": "batteryState.charging"}, "const": "charging"},
+        {"when": {"path": "driving"}, "const": "moving"},
+        {"when": {"path": "nodeStates"}, "const": "waiting"},
+        {"const": "idle"},
+    ]},
     "errors": {"path": "errors", "default": [], "each": {
         "code": {"path": "errorType", "type": "str", "default": "unknown"},
         "severity": {"path": "errorLevel", "map": {"WARNING": "warning", "FATAL": "fatal"}, "default": "warning"},
         "message": {"path": "errorDescription", "type": "str", "default": ""},
     }},
-    "task_id": {"path": "$vda.order_id", "optional": True},
+    "task_id": {"first": [{"when": {"path": "orderId"}, "path": "orderId"}], "optional": True},
     "extra.operating_mode": {"path": "operatingMode"},
     "extra.driving": {"path": "driving", "type": "bool"},
     "extra.paused": {"path": "paused", "type": "bool", "default": False},
@@ -76,8 +86,6 @@ CONNECTION_PRESENCE: dict[str, Any] = {
 }
 """VDA 5050 ``connection`` to presence."""
 
-_MANUAL_MODES = {"MANUAL", "SERVICE", "TEACHIN"}
-
 _INSTANT: dict[type, tuple[str, str]] = {
     Pause: ("startPause", "HARD"),
     Resume: ("stopPause", "HARD"),
@@ -86,40 +94,10 @@ _INSTANT: dict[type, tuple[str, str]] = {
 }
 
 
-def _dict(value: Any) -> dict[str, Any]:
-    return value if isinstance(value, dict) else {}
-
-
-def _list(value: Any) -> list[Any]:
-    return value if isinstance(value, list) else []
-
-
 def derive(doc: Any) -> dict[str, Any]:
-    """Context variables for :data:`STATE_MAPPING`: ``vda.mode`` (the operational state), ``vda.order_id``
-    (None when empty) and ``vda.nodes_left``."""
-    if not isinstance(doc, dict):
-        return {}
-    safety = _dict(doc.get("safetyState"))
-    errors = _list(doc.get("errors"))
-    battery = _dict(doc.get("batteryState"))
-    nodes = _list(doc.get("nodeStates"))
-    if safety.get("eStop") not in (None, "NONE"):
-        mode = "emergency_stop"
-    elif any(isinstance(e, dict) and e.get("errorLevel") == "FATAL" for e in errors):
-        mode = "error"
-    elif doc.get("operatingMode") in _MANUAL_MODES:
-        mode = "manual"
-    elif doc.get("paused"):
-        mode = "paused"
-    elif battery.get("charging"):
-        mode = "charging"
-    elif doc.get("driving"):
-        mode = "moving"
-    elif nodes:
-        mode = "waiting"
-    else:
-        mode = "idle"
-    return {"vda": {"mode": mode, "order_id": doc.get("orderId") or None, "nodes_left": len(nodes)}}
+    """Context variables for :data:`STATE_MAPPING`: ``vda.nodes_left``, the length of ``nodeStates``."""
+    nodes = doc.get("nodeStates") if isinstance(doc, dict) else None
+    return {"vda": {"nodes_left": len(nodes) if isinstance(nodes, list) else 0}}
 
 
 def _now() -> str:
