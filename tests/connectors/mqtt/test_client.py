@@ -286,3 +286,38 @@ async def test_mqtt5_properties_arrive_and_order_holds(broker: Broker) -> None:
     for i, m in enumerate(got.messages):
         assert getattr(m.properties, "ResponseTopic", None) == (f"t/reply/{i}" if i % 2 else None)
         assert getattr(m.properties, "CorrelationData", None) == (bytes([i]) if i % 2 else None)
+
+
+async def test_an_oversized_publish_is_skipped_without_buffering_it(peer: ScriptedPeer) -> None:
+    big = publish_packet(b"t/big", b"z" * 3_000_000)
+    stream = big + publish_packet(b"t/after", b"ok")
+    peak = [0]
+
+    def trickle(conn: socket.socket) -> None:
+        for k in range(0, len(stream), 50_000):
+            conn.sendall(stream[k:k + 50_000])
+            threading.Event().wait(0.002)
+
+    peer.scripts.append(trickle)
+    got = Received()
+    client = MQTTClient(ClientSettings(parse_broker_url(peer.url), "oversize", backoff=FAST, max_packet=10_000),
+                        got.on_messages, got.on_connection)
+    client.subscribe("t/#", 0)
+    task = asyncio.create_task(client.run())
+    try:
+        async def watched() -> bool:
+            reader = client._client.socket()
+            if reader is not None:
+                peak[0] = max(peak[0], len(reader.buf))  # type: ignore[attr-defined]
+            return len(got.messages) == 2
+        await wait_until(watched, timeout=20, interval=0.001, message="the skipped message and the next one")
+    finally:
+        task.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await task
+        await client.close()
+    skipped, after = got.messages
+    assert (skipped.topic, skipped.payload, skipped.oversize) == ("t/big", b"", 3_000_000)
+    assert (after.topic, after.payload, after.oversize) == ("t/after", b"ok", 0)
+    assert client.connects == 1  # no reconnect: the stream stayed in step
+    assert peak[0] < 200_000  # a few reads' worth, never the 3 MB message

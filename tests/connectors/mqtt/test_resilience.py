@@ -96,6 +96,7 @@ async def test_malformed_payloads_are_counted_and_logged_rate_limited(
                         json.dumps({"batt": 0.5, "mode": "FLYING"}), json.dumps({"x": "y" * 2000})):
             publisher.publish("dev/d1/json", payload)
         publisher.publish("dev/d1/line", "garbage")
+        publisher.publish("dev/d1/json", b"[" + b"1," * 100_000 + b"1]", qos=0)  # dropped unbuffered by the client
         publisher.publish("ids/json", {"value": 1})
         publisher.publish("ids/json", {"id": "bad id/x", "value": 1})
         publisher.publish("ids/json", b"\xff\xfe")
@@ -106,8 +107,8 @@ async def test_malformed_payloads_are_counted_and_logged_rate_limited(
         await wait_until(lambda: states.last(), timeout=10, message="the good state after the bad ones")
         assert states.last()["battery"]["percent"] == 25.0 and states.last()["operational_state"] == "idle"
         robot = gw.stats.robot("dev", "lab", "d1")
-        assert dict(robot.rejected) == {"bad_json": 51, "mapping": 3, "too_large": 1, "no_match": 1}
-        assert robot.received == 57 and robot.normalized == 1
+        assert dict(robot.rejected) == {"bad_json": 51, "mapping": 3, "too_large": 2, "no_match": 1}
+        assert robot.received == 58 and robot.normalized == 1
         connector = gw.stats.connector("dev")
         assert connector.rejected["robot_id"] == 2 and connector.rejected["bad_json"] == 52
         assert connector.restarts == 0

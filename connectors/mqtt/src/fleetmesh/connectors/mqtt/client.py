@@ -81,19 +81,24 @@ class _PacketReader:
     sees a partial packet, and acknowledgements, pings, QoS 1 and 2 and MQTT 5
     properties stay paho's.
 
+    A QoS 0 PUBLISH longer than ``max_packet`` is never buffered whole: its
+    topic is kept, the rest dropped as it arrives (:meth:`skip`), so a flood
+    of oversized messages cannot grow memory.
+
     One ``recv`` of up to 64 KiB serves a few hundred small messages. A read
     error or the end of the stream is kept and handed to paho on its next
     read, so that paho closes the connection its usual way. Everything else
     (``send``, ``fileno``, ``close``, TLS) is the wrapped socket's.
     """
 
-    __slots__ = ("_allowed", "_error", "_sock", "buf", "pos")
+    __slots__ = ("_allowed", "_error", "_skip", "_sock", "buf", "pos")
 
     def __init__(self, sock: Any):
         self._sock = sock
         self.buf = bytearray()
         self.pos = 0
         self._allowed = 0
+        self._skip = 0
         self._error: BaseException | None = None
 
     def fill(self) -> bool:
@@ -110,6 +115,10 @@ class _PacketReader:
         if not data:
             self._error = EOFError()
             return False
+        if self._skip:
+            dropped = min(self._skip, len(data))
+            self._skip -= dropped
+            data = data[dropped:]
         if self.pos:
             del self.buf[:self.pos]
             self.pos = 0
@@ -121,8 +130,18 @@ class _PacketReader:
         """The stream ended or broke: paho's next read will say so."""
         return self._error is not None
 
-    def packet(self) -> tuple[int, int, int] | None:
-        """(first byte, start of the variable header, end) of the whole packet at the head, or None."""
+    def skip(self, end: int) -> None:
+        """Drop the packet at the head, up to ``end``: what is buffered now, the rest as it arrives."""
+        if end <= len(self.buf):
+            self.pos = end
+            return
+        self._skip = end - len(self.buf)
+        del self.buf[:]
+        self.pos = 0
+
+    def header(self) -> tuple[int, int, int] | None:
+        """(first byte, start of the variable header, end) of the packet at the head, whole or not;
+        None until its fixed header is in."""
         buf, pos = self.buf, self.pos
         n = len(buf)
         if n - pos < 2:
@@ -139,8 +158,7 @@ class _PacketReader:
             mult *= 128
             if i - pos > 4:  # a malformed length: paho reads it and reports the protocol error
                 return buf[pos], n, n
-        end = i + length
-        return (buf[pos], i, end) if end <= n else None
+        return buf[pos], i, i + length
 
     def allow(self, end: int) -> None:
         """Let paho's ``recv`` take the bytes up to ``end``."""
@@ -182,6 +200,8 @@ class Incoming:
     qos: int
     retain: bool
     properties: Properties | None = None
+    oversize: int = 0
+    """Bytes of a payload longer than the client's ``max_packet``, dropped unread (``payload`` is empty)."""
 
 
 @dataclass
@@ -200,6 +220,9 @@ class ClientSettings:
     backoff: BackoffConfig | None = None
     will: tuple[str, bytes, int, bool] | None = None
     """(topic, payload, qos, retain) the broker publishes if we vanish."""
+    max_packet: int | None = None
+    """QoS 0 publishes longer than this are skipped unbuffered and delivered with ``oversize`` set
+    (the broker is not told a Maximum Packet Size: it would drop them uncounted)."""
 
 
 def _tls_context(tls: TLSConfig | None) -> ssl.SSLContext:
@@ -374,15 +397,23 @@ class MQTTClient:
             return
         batch = self._batch
         v5 = self.v5
+        limit = self.settings.max_packet
         for _ in range(_PACKETS_PER_TURN):
-            head = reader.packet()
+            head = reader.header()
+            if head is not None:
+                first, start, end = head
+                if limit is not None and end - reader.pos > limit and first & 0xF6 == 0x30:
+                    if self._oversized(reader, first, start, end):
+                        continue
+                    head = None  # its topic is not in yet
+                elif end > len(reader.buf):
+                    head = None
             if head is None:
                 if reader.fill():
                     continue
                 if reader.failed:  # paho finds out on its read and closes the connection
                     client.loop_read()
                 break
-            first, start, end = head
             if first & 0xF6 == 0x30 and end - start >= 2:  # PUBLISH, QoS 0, any DUP and RETAIN
                 buf = reader.buf
                 topic_end = start + 2 + (buf[start] << 8 | buf[start + 1])
@@ -412,6 +443,18 @@ class MQTTClient:
                 self.on_messages(batch)
             except Exception:
                 self.log.exception("MQTT message handler failed on a batch of %d", len(batch))
+
+    def _oversized(self, reader: _PacketReader, first: int, start: int, end: int) -> bool:
+        """Skip a QoS 0 PUBLISH longer than ``max_packet``, delivering its topic and size; False while
+        its topic is not buffered yet."""
+        buf = reader.buf
+        if start + 2 > len(buf) or start + 2 + (buf[start] << 8 | buf[start + 1]) > len(buf):
+            return False
+        topic_end = start + 2 + (buf[start] << 8 | buf[start + 1])
+        topic = buf[start + 2:topic_end].decode(errors="replace")
+        reader.skip(end)
+        self._batch.append(Incoming(topic, b"", 0, bool(first & 1), oversize=end - topic_end))
+        return True
 
     async def _keepalive(self) -> None:
         while True:

@@ -56,7 +56,7 @@ class ReplyRoute:
         if not self.pending:
             return
         try:
-            doc = self.decode(msg.payload)
+            doc = self.decode(msg.payload, msg.oversize or None)
         except PayloadError as exc:
             self.context.reject(f"reply_{exc.category}", f"{msg.topic}: {exc}")
             return

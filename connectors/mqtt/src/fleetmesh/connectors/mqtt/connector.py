@@ -23,6 +23,9 @@ __all__ = ["MQTTConnector"]
 
 Handler = Callable[[Incoming, Mapping[str, Any]], None]
 
+_TOPIC_ROOM = 65_545
+"""Bytes of an MQTT 3.1.1 PUBLISH besides its payload, at most: fixed header, topic length and topic."""
+
 _TOPIC_CACHE = 50_000
 """Topics whose matching handlers are remembered (cleared when full)."""
 
@@ -61,6 +64,7 @@ class MQTTConnector(Connector):
             clean_session=cfg.clean_session,
             connect_timeout=cfg.connect_timeout,
             backoff=cfg.backoff,
+            max_packet=cfg.max_payload + _TOPIC_ROOM,
         )
 
     def _build(self, context: ConnectorContext) -> MQTTClient:

@@ -14,8 +14,9 @@ from fleetmesh.connectors.mqtt.errors import PayloadDecodeError
 
 __all__ = ["Decoder", "make_decoder"]
 
-Decoder = Callable[[bytes], Any]
-"""``decode(payload) -> document``; raises PayloadDecodeError."""
+Decoder = Callable[..., Any]
+"""``decode(payload, size=None) -> document``; raises PayloadDecodeError. ``size`` is the payload's
+length when it was dropped unread (too long to buffer, see ``Incoming.oversize``)."""
 
 
 def _preview(payload: bytes, limit: int = 60) -> str:
@@ -24,13 +25,24 @@ def _preview(payload: bytes, limit: int = 60) -> str:
 
 
 def make_decoder(fmt: PayloadFormat, max_payload: int) -> Decoder:
-    """Compile a decoder for ``fmt``: JSON, or the named groups of a regex over text or bytes."""
+    """Compile a decoder for ``fmt``: JSON, or the named groups of a regex over text or bytes;
+    a payload longer than ``max_payload`` is ``too_large``."""
+    parse = _parser(fmt)
+
+    def decode(payload: bytes, size: int | None = None) -> Any:
+        n = len(payload) if size is None else size
+        if n > max_payload:
+            raise PayloadDecodeError(f"payload of {n} bytes exceeds {max_payload}", "too_large")
+        return parse(payload)
+
+    return decode
+
+
+def _parser(fmt: PayloadFormat) -> Callable[[bytes], Any]:
     if fmt.format == "json":
         fast = orjson.loads
 
         def decode_json(payload: bytes) -> Any:
-            if len(payload) > max_payload:
-                raise PayloadDecodeError(f"payload of {len(payload)} bytes exceeds {max_payload}", "too_large")
             try:
                 return fast(payload)
             except orjson.JSONDecodeError:
@@ -48,8 +60,6 @@ def make_decoder(fmt: PayloadFormat, max_payload: int) -> Decoder:
         bregex = re.compile(fmt.pattern.encode("latin-1"), re.DOTALL)
 
         def decode_bytes(payload: bytes) -> Any:
-            if len(payload) > max_payload:
-                raise PayloadDecodeError(f"payload of {len(payload)} bytes exceeds {max_payload}", "too_large")
             m = bregex.search(payload)
             if m is None:
                 raise PayloadDecodeError(f"no match for the pattern: {payload[:40].hex()}", "no_match")
@@ -60,8 +70,6 @@ def make_decoder(fmt: PayloadFormat, max_payload: int) -> Decoder:
     regex = re.compile(fmt.pattern) if fmt.pattern is not None else None
 
     def decode_text(payload: bytes) -> Any:
-        if len(payload) > max_payload:
-            raise PayloadDecodeError(f"payload of {len(payload)} bytes exceeds {max_payload}", "too_large")
         try:
             text = payload.decode(encoding).strip()
         except UnicodeDecodeError as exc:

@@ -94,7 +94,7 @@ class Route:
         every message on that topic and not changed here.
         """
         try:
-            doc = self.decode(msg.payload)
+            doc = self.decode(msg.payload, msg.oversize or None)
         except PayloadError as exc:
             self._reject_undecodable(msg, ctx, exc)
             return
