@@ -5,7 +5,11 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+import time
+import urllib.error
+import urllib.request
 from pathlib import Path
+from typing import Any
 
 from fleetmesh.gateway.testing import free_port
 from fleetmesh.mapmerge.grid import load_map
@@ -18,14 +22,50 @@ EXPECTED = {
 }
 
 
+def _get(url: str) -> tuple[int, str, bytes]:
+    try:
+        with urllib.request.urlopen(url, timeout=5) as r:
+            return r.status, r.headers.get("Content-Type", ""), r.read()
+    except urllib.error.HTTPError as exc:
+        return exc.code, exc.headers.get("Content-Type", ""), exc.read()
+    except OSError:
+        return 0, "", b""
+
+
 def test_demo_runs_every_protocol_and_merges_the_maps(tmp_path: Path) -> None:
     out = tmp_path / "demo"
-    res = subprocess.run(
+    web = f"http://127.0.0.1:{free_port()}"
+    log = (tmp_path / "stdout.txt").open("w+")
+    proc = subprocess.Popen(
         [sys.executable, "-m", "fleetmesh.gateway.cli", "demo", "--duration", "30", "--plain",
-         "--out", str(out), "--port", str(free_port())],
-        capture_output=True, text=True, timeout=240,
+         "--out", str(out), "--port", str(free_port()), "--web", web.rsplit(":", 1)[1]],
+        stdout=log, stderr=subprocess.STDOUT, text=True,
     )
-    assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
+    # while it runs, the web view serves the page, the same view as the terminal, and the merged map
+    view: dict[str, Any] = {}
+    page, png = b"", b""
+    deadline = time.monotonic() + 120
+    while proc.poll() is None and time.monotonic() < deadline and not (png and len(view.get("robots", [])) >= 10):
+        status, ctype, body = _get(web + "/api/view")
+        if status == 200:
+            view = json.loads(body)
+            if not page:
+                status, ctype, page = _get(web + "/")
+                assert status == 200 and ctype.startswith("text/html"), (status, ctype)
+            if view["merged"] and not png:
+                status, ctype, png = _get(web + "/map.png")
+                assert status == 200 and ctype == "image/png" and png.startswith(b"\x89PNG"), (status, ctype)
+        time.sleep(0.5)
+    proc.wait(timeout=240)
+    log.seek(0)
+    res = subprocess.CompletedProcess(proc.args, proc.returncode, log.read(), "")
+    log.close()
+    assert res.returncode == 0, res.stdout[-3000:]
+    assert f"in a browser: {web}/" in res.stdout
+    assert b"/api/view" in page and b"/map.png" in page
+    assert png, f"the web view never served a merged map; last view: {view}"
+    assert {r["FLEET"] + "/" + r["ROBOT"] for r in view["robots"]} >= set(EXPECTED)
+    assert view["header"][:2] == ["FLEET", "ROBOT"] and view["merged"]["inputs"] >= 1
     summary = json.loads((out / "summary.json").read_text())
     robots = summary["robots"]
     for robot, protocol in EXPECTED.items():

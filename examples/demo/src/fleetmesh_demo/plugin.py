@@ -21,6 +21,8 @@ def fleetmesh_cli_commands(subparsers: Any) -> None:
     p.add_argument("--out", default="demo-out", help="folder for the merged map and the logs (default: demo-out)")
     p.add_argument("--port", type=int, default=7447, help="Zenoh port the gateway listens on (127.0.0.1)")
     p.add_argument("--plain", action="store_true", help="print snapshots instead of redrawing the screen")
+    p.add_argument("--web", type=int, default=8765, metavar="PORT",
+                   help="port of the web view on 127.0.0.1 (default 8765, another free one when taken; -1: none)")
     p.set_defaults(func=_run)
 
 

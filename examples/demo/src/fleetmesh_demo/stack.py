@@ -95,6 +95,7 @@ class Status:
     events: list[str] = field(default_factory=list)
     telemetry: dict[str, str] = field(default_factory=dict)
     started: float = field(default_factory=time.monotonic)
+    web: str | None = None
 
     def event(self, text: str) -> None:
         self.events.append(f"[{time.monotonic() - self.started:5.1f}s] {text}")
@@ -102,7 +103,10 @@ class Status:
 
 
 def render(table: RobotTable, status: Status, feeder_progress: float) -> str:
-    lines = ["fleetmesh demo: robots on the bus (Ctrl-C to stop)", "", table.render(), ""]
+    title = "fleetmesh demo: robots on the bus (Ctrl-C to stop)"
+    if status.web:
+        title += f"; in a browser: {status.web}"
+    lines = [title, "", table.render(), ""]
     if status.merged is not None:
         rep = status.report
         merged = int(rep.get("inputs", 0)) - len(rep.get("left_out", []))
@@ -184,6 +188,7 @@ async def demo(args: argparse.Namespace) -> int:
 
 async def _run(args: argparse.Namespace, config: Any, procs: Processes, out: Path) -> int:
     from fleetmesh_demo.maps import MapFeeder
+    from fleetmesh_demo.web import WebView
 
     gateway = Gateway(config)
     await gateway.start()
@@ -196,8 +201,15 @@ async def _run(args: argparse.Namespace, config: Any, procs: Processes, out: Pat
         loop.call_later(args.duration, stop.set)
     consumer = Bus(BusConfig(mode="client", listen=[], connect=config.bus.listen))
     tasks: list[asyncio.Task[Any]] = []
+    feeder = MapFeeder(gateway.bus, MAPPING_ROBOTS)
+    web = WebView(table, status, feeder.progress)
     try:
         await consumer.open()
+        if args.web >= 0:
+            try:
+                status.web = await web.start(args.web)
+            except OSError:  # the port is taken: any free one will do
+                status.web = await web.start(0)
 
         def on_state(m: Message) -> None:
             table.on_state(m.model(RobotState))
@@ -221,7 +233,11 @@ async def _run(args: argparse.Namespace, config: Any, procs: Processes, out: Pat
         consumer.subscribe(keys.service("mapmerge", "map"), on_map)
         consumer.subscribe(keys.service("mapmerge", "report"), on_report)
         consumer.subscribe(keys.ALL_TELEMETRY, on_telemetry)
-        feeder = MapFeeder(gateway.bus, MAPPING_ROBOTS)
+        # what was published before these subscriptions (a robot's presence comes once): the gateway's cache
+        for m in await consumer.get(keys.ALL_PRESENCE, timeout=2.0):
+            table.on_presence(m.model(Presence))
+        for m in await consumer.get(keys.ALL_STATES, timeout=2.0):
+            on_state(m)
         tasks.append(asyncio.create_task(choreography(FleetClient(consumer), status)))
         tty = sys.stdout.isatty() and not args.plain
         next_map = next_draw = 0.0
@@ -243,6 +259,7 @@ async def _run(args: argparse.Namespace, config: Any, procs: Processes, out: Pat
     finally:
         for t in tasks:
             t.cancel()
+        await web.close()
         await consumer.close()
         await gateway.stop()
 

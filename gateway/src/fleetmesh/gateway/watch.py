@@ -58,11 +58,13 @@ class RobotTable:
                              f"{c.get('restarts', 0)}, commands: {commands}{err}")
         return lines
 
-    def render(self) -> str:
-        """The table as text, robots sorted by fleet and id, then the gateways' counters."""
-        header = ("FLEET", "ROBOT", "PROTOCOL", "PRESENCE", "STATE", "X [m]", "Y [m]", "θ [deg]", "BATTERY", "TASK",
-                  "AGE [s]")
-        rows = []
+    HEADER = ("FLEET", "ROBOT", "PROTOCOL", "PRESENCE", "STATE", "X [m]", "Y [m]", "θ [deg]", "BATTERY", "TASK",
+              "AGE [s]")
+    """The columns of :meth:`rows`."""
+
+    def rows(self) -> list[tuple[str, ...]]:
+        """One row of display text per robot (columns :attr:`HEADER`), sorted by fleet and id."""
+        rows: list[tuple[str, ...]] = []
         now = time.monotonic()
         for key in sorted(set(self.states) | set(self.presence) | self.alive):
             s = self.states.get(key)
@@ -78,6 +80,12 @@ class RobotTable:
                 f"{batt:5.1f}%" if batt is not None else "-", (s.task_id if s else None) or "-",
                 f"{now - self.updated[key]:.1f}" if key in self.updated else "-",
             ))
+        return rows
+
+    def render(self) -> str:
+        """The table as text, robots sorted by fleet and id, then the gateways' counters."""
+        header = self.HEADER
+        rows = self.rows()
         widths = [max(len(str(r[i])) for r in [header, *rows]) for i in range(len(header))]
         lines = ["  ".join(str(c).ljust(w) for c, w in zip(r, widths, strict=True)).rstrip() for r in [header, *rows]]
         lines.append(f"{len(rows)} robots, {sum(1 for r in rows if r[3] == 'online')} online")

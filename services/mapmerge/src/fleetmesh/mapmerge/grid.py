@@ -40,6 +40,7 @@ __all__ = [
     "GridMap",
     "from_occupancy_grid",
     "load_map",
+    "map_image",
     "save_map",
     "to_occupancy_grid",
 ]
@@ -53,6 +54,9 @@ OCCUPIED_MIN = 65
 FREE_MAX = 25
 
 _MODES = ("trinary", "scale", "raw")
+
+_SAVE_THRESHOLDS = (0.65, 0.196)
+"""(occupied, free) thresholds written with saved maps (map_saver's)."""
 
 
 @dataclass(eq=False)
@@ -283,31 +287,20 @@ def load_map(yaml_path: str | Path) -> GridMap:
     return GridMap(cells=cells, resolution=resolution, origin=(ox, oy, oyaw), name=path.stem)
 
 
-def save_map(
-    grid: GridMap,
-    yaml_path: str | Path,
-    image_format: Literal["pgm", "png"] = "pgm",
-    mode: Literal["trinary", "scale"] = "trinary",
-) -> Path:
-    """Write ``grid`` as a map_server map: ``yaml_path`` plus an image beside it.
+def map_image(grid: GridMap, mode: Literal["trinary", "scale"] = "trinary") -> np.ndarray:
+    """The map_server image of ``grid`` (row 0 at the top, as written to disk).
 
-    The image is named after the YAML (``<stem>.pgm`` or ``<stem>.png``).
-    Trinary mode writes 254 free (<= 25), 0 occupied (>= 65) and 205 otherwise,
-    with thresholds 0.65/0.196 (map_saver's). Scale mode (PNG only) keeps probabilities as grey
-    levels and marks unknown cells transparent. Returns the YAML's path.
+    Trinary mode: 254 free (<= 25), 0 occupied (>= 65) and 205 otherwise, with
+    thresholds 0.65/0.196 (map_saver's); one channel. Scale mode keeps
+    probabilities as grey levels and marks unknown cells transparent (BGRA).
     """
-    path = Path(yaml_path)
-    if image_format not in ("pgm", "png"):
-        raise InvalidMapError(f"image_format must be 'pgm' or 'png', got {image_format!r}")
-    occupied_thresh, free_thresh = 0.65, 0.196
+    occupied_thresh, free_thresh = _SAVE_THRESHOLDS
     cells = grid.cells
     if mode == "trinary":
         img: np.ndarray = np.full(cells.shape, 205, dtype=np.uint8)
         img[(cells >= 0) & (cells <= FREE_MAX)] = 254
         img[cells >= OCCUPIED_MIN] = 0
     elif mode == "scale":
-        if image_format != "png":
-            raise InvalidMapError("scale mode needs an alpha channel for unknown cells: use image_format='png'")
         occ = np.where(
             cells < 0,
             (occupied_thresh + free_thresh) / 2.0,  # mid grey and transparent: unknown to map_server
@@ -332,6 +325,27 @@ def save_map(
         img = cv2.merge([grey, grey, grey, alpha])
     else:
         raise InvalidMapError(f"mode must be 'trinary' or 'scale', got {mode!r}")
+    return img
+
+
+def save_map(
+    grid: GridMap,
+    yaml_path: str | Path,
+    image_format: Literal["pgm", "png"] = "pgm",
+    mode: Literal["trinary", "scale"] = "trinary",
+) -> Path:
+    """Write ``grid`` as a map_server map: ``yaml_path`` plus an image beside it.
+
+    The image is named after the YAML (``<stem>.pgm`` or ``<stem>.png``); see
+    :func:`map_image` for the grey levels. Returns the YAML's path.
+    """
+    path = Path(yaml_path)
+    if image_format not in ("pgm", "png"):
+        raise InvalidMapError(f"image_format must be 'pgm' or 'png', got {image_format!r}")
+    if mode == "scale" and image_format != "png":
+        raise InvalidMapError("scale mode needs an alpha channel for unknown cells: use image_format='png'")
+    occupied_thresh, free_thresh = _SAVE_THRESHOLDS
+    img = map_image(grid, mode)
     image_path = path.with_suffix(f".{image_format}")
     path.parent.mkdir(parents=True, exist_ok=True)
     ok, buf = cv2.imencode(f".{image_format}", img)

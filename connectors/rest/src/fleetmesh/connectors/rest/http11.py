@@ -12,12 +12,20 @@ from urllib.parse import unquote, urlsplit
 
 from fleetmesh.connectors.rest.errors import PushError
 
-__all__ = ["HttpRequest", "read_request", "render_response", "serve_connection"]
+__all__ = ["HttpRequest", "Raw", "read_request", "render_response", "serve_connection"]
 
 REASONS = {200: "OK", 202: "Accepted", 204: "No Content", 400: "Bad Request", 401: "Unauthorized",
            404: "Not Found", 405: "Method Not Allowed", 408: "Request Timeout", 411: "Length Required",
            413: "Payload Too Large", 422: "Unprocessable Content", 431: "Request Header Fields Too Large",
            500: "Internal Server Error", 505: "HTTP Version Not Supported"}
+
+
+@dataclass(frozen=True)
+class Raw:
+    """A response body that is not JSON: bytes and their media type."""
+
+    body: bytes
+    content_type: str
 
 
 @dataclass
@@ -104,10 +112,13 @@ async def _read_chunked(reader: asyncio.StreamReader, max_body: int) -> bytes:
 
 def render_response(status: int, doc: Any = None, *, close: bool = False,
                     headers: tuple[tuple[str, str], ...] = ()) -> bytes:
-    """An HTTP/1.1 response with a JSON body (none for 204)."""
+    """An HTTP/1.1 response with a JSON body (none for 204), or a :class:`Raw` one."""
     lines = [f"HTTP/1.1 {status} {REASONS.get(status, 'Status')}"]
     body = b""
-    if status != 204:
+    if isinstance(doc, Raw):
+        body = doc.body
+        lines += [f"Content-Type: {doc.content_type}", f"Content-Length: {len(body)}"]
+    elif status != 204:
         body = json.dumps(doc if doc is not None else {}, separators=(",", ":")).encode()
         lines += ["Content-Type: application/json", f"Content-Length: {len(body)}"]
     lines += [f"{k}: {v}" for k, v in headers]
