@@ -4,15 +4,20 @@ from __future__ import annotations
 
 import asyncio
 import json
+import shutil
+from pathlib import Path
 
 import cv2
 import numpy as np
+import pytest
 
 from fleetmesh.gateway.watch import RobotTable
 from fleetmesh.mapmerge.grid import GridMap, to_occupancy_grid
 from fleetmesh.schemas import Presence, PresenceStatus, RobotState
 from fleetmesh_demo.stack import Status
-from fleetmesh_demo.web import WebView
+from fleetmesh_demo.web import PAGE, WebView
+
+HARNESS = Path(__file__).with_name("page_harness.js")
 
 
 async def _request(url: str, method: str = "GET") -> tuple[int, dict[str, str], bytes]:
@@ -72,3 +77,36 @@ async def test_the_web_view_serves_page_view_and_map() -> None:
         assert (await _request(url, "POST"))[0] == 405
     finally:
         await web.close()
+
+
+async def test_the_page_script_renders_the_view(tmp_path: Path) -> None:
+    """The page's own script, run by Node against the live server, shows the robots, telemetry and map."""
+    node = shutil.which("node")
+    if node is None:
+        pytest.skip("node is not installed")
+    table, status = RobotTable(), Status()
+    table.on_state(RobotState(robot_id="r1", fleet="f", pose={"x": 1.5, "y": 2.0, "theta": 0.0}))
+    table.on_presence(Presence(robot_id="r1", fleet="f", status=PresenceStatus.OFFLINE, protocol="mqtt"))
+    status.telemetry["f/r1 env"] = "temperature 21.5 degC"
+    status.merged = to_occupancy_grid(GridMap(np.zeros((20, 30), np.int8), 0.05, (0.0, 0.0, 0.0)))
+    status.merges, status.report = 3, {"inputs": 2, "left_out": []}
+    web = WebView(table, status, lambda: 0.5)
+    url = await web.start(0)
+    script = tmp_path / "page.js"
+    script.write_text(PAGE.split("<script>")[1].split("</script>")[0])
+    try:
+        proc = await asyncio.create_subprocess_exec(node, str(HARNESS), url, str(script),
+                                                    stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.PIPE)
+        out, err = await asyncio.wait_for(proc.communicate(), 30)
+    finally:
+        await web.close()
+    assert proc.returncode == 0, err.decode()
+    shown = json.loads(out)
+    header, [row] = shown["rows"][0], shown["rows"][1:]
+    assert [text for text, _ in header] == list(RobotTable.HEADER)
+    cells = dict(zip(RobotTable.HEADER, row, strict=True))
+    assert cells["ROBOT"] == ["r1", ""] and cells["PRESENCE"] == ["offline", "offline"]
+    assert shown["summary"] == "1 robots, 0 online"
+    assert shown["telemetry"] == "f/r1 env: temperature 21.5 degC"
+    assert shown["mapinfo"].startswith("30x20 cells at 0.05 m, 2 robot maps merged, 3 merges, exploration 50%")
+    assert shown["mapimg"] == "/map.png?n=3"
