@@ -48,10 +48,10 @@ class Received:
 
 @contextlib.asynccontextmanager
 async def running_client(url: str, protocol: str = "3.1.1", filters: tuple[str, ...] = ("t/#",),
-                         qos: int = 1) -> AsyncIterator[tuple[MQTTClient, Received]]:
+                         qos: int = 1, max_packet: int | None = None) -> AsyncIterator[tuple[MQTTClient, Received]]:
     got = Received()
     client = MQTTClient(ClientSettings(parse_broker_url(url), "reader-test", protocol=protocol, backoff=FAST,
-                                       connect_timeout=3.0), got.on_messages, got.on_connection)
+                                       connect_timeout=3.0, max_packet=max_packet), got.on_messages, got.on_connection)
     for f in filters:
         client.subscribe(f, qos)
     task = asyncio.create_task(client.run())
@@ -239,13 +239,15 @@ async def test_a_topic_that_is_not_utf8_is_dropped_and_logged(peer: ScriptedPeer
     assert "not UTF-8" in caplog.text
 
 
+@pytest.mark.parametrize("max_packet", [None, 50])
 @pytest.mark.parametrize("ending", ["cut inside a packet", "malformed length"])
-async def test_a_broken_stream_loses_the_connection_and_it_comes_back(peer: ScriptedPeer, ending: str) -> None:
+async def test_a_broken_stream_loses_the_connection_and_it_comes_back(peer: ScriptedPeer, ending: str,
+                                                                     max_packet: int | None) -> None:
     whole = publish_packet(b"t/a", b"before")
     if ending == "cut inside a packet":
         tail = publish_packet(b"t/b", b"x" * 500)[:100]
     else:
-        tail = b"\x30\xff\xff\xff\xff\xff"
+        tail = b"\x30\xff\xff\xff\xff\xff" + b"j" * 100
 
     def script(conn: socket.socket) -> None:
         conn.sendall(whole + tail)
@@ -254,8 +256,10 @@ async def test_a_broken_stream_loses_the_connection_and_it_comes_back(peer: Scri
 
     peer.scripts.append(script)
     peer.scripts.append(lambda conn: conn.sendall(publish_packet(b"t/c", b"after")))
-    async with running_client(peer.url, qos=0) as (client, got):
-        await wait_until(lambda: [m.payload for m in got.messages] == [b"before", b"after"], timeout=15,
+    async with running_client(peer.url, qos=0, max_packet=max_packet) as (client, got):
+        # (with a 50-byte max_packet, the cut 500-byte message is reported as oversized: left out here)
+        await wait_until(lambda: [m.payload for m in got.messages if not m.oversize] == [b"before", b"after"],
+                         timeout=15,
                          message="the message before the break and the one after the reconnect")
         assert got.changes[:3] == [True, False, True]
         assert client.connects == 2 and peer.connections == 2

@@ -402,7 +402,8 @@ class MQTTClient:
             head = reader.header()
             if head is not None:
                 first, start, end = head
-                if limit is not None and end - reader.pos > limit and first & 0xF6 == 0x30:
+                # (start < end: not a malformed length, which paho must see to report it)
+                if limit is not None and end - reader.pos > limit and first & 0xF6 == 0x30 and start < end:
                     if self._oversized(reader, first, start, end):
                         continue
                     head = None  # its topic is not in yet
