@@ -7,7 +7,8 @@ Thin wrapper over :mod:`fleetmesh.mapmerge.evaluate` (the code behind
     uv run python bench/mapmerge.py                # full protocol
     uv run python bench/mapmerge.py --no-timing --sweeps explored-random
 
-Results (CSV, summary.md, PNG plots) go to bench/results/mapmerge/ unless --out says otherwise.
+Results (CSV, summary.md, PNG plots) go to bench/results/mapmerge/ (with --quick to
+bench/results/mapmerge-quick/, not committed) unless --out says otherwise.
 """
 
 from __future__ import annotations

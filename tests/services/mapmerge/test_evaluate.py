@@ -141,6 +141,10 @@ def test_cli_options_build_a_config(tmp_path: Path) -> None:
     assert all(s.yaml_path is None for s in cfg.sources) and len(cfg.sources) == 2
     assert cfg.sweeps[0].kind == "explored"  # explored maps lead
     full = evaluate.config_from_args(parser.parse_args(["--real", "none"]))
+    # a quick run never replaces the committed full results
+    assert full.out_dir == Path("bench/results/mapmerge")
+    assert evaluate.config_from_args(parser.parse_args(["--quick", "--real", "none"])).out_dir == Path(
+        "bench/results/mapmerge-quick")
     rot = next(s for s in full.sweeps if s.name == "crop-rotation")
     scale = next(s for s in full.sweeps if s.name == "crop-scale")
     assert rot.values == tuple(float(v) for v in range(0, 181, 15))

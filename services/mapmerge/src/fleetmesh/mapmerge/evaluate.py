@@ -607,8 +607,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Options of ``fleetmesh map evaluate`` and ``bench/mapmerge.py``."""
     parser.add_argument("--quick", action="store_true",
                         help="few maps, coarse sweeps (about 1-2 minutes)")
-    parser.add_argument("--out", type=Path, default=Path("bench/results/mapmerge"),
-                        help="output folder (default: bench/results/mapmerge)")
+    parser.add_argument("--out", type=Path, default=None,
+                        help="output folder (default: bench/results/mapmerge, or bench/results/mapmerge-quick "
+                             "with --quick, so that a quick run never replaces the full results)")
     parser.add_argument("--maps-dir", type=Path, default=None,
                         help="real ROS maps (default: <repo>/../shared/datasets/maps; "
                              "skipped when absent)")
@@ -653,8 +654,10 @@ def config_from_args(args: argparse.Namespace) -> EvalConfig:
     n_syn = args.synthetic if args.synthetic is not None else (2 if args.quick else 3)
     ours, _ = our_detectors()
     detectors = tuple(args.detectors.split(",")) if args.detectors else ours
+    out = args.out if args.out is not None else Path(
+        "bench/results/mapmerge-quick" if args.quick else "bench/results/mapmerge")
     return EvalConfig(
-        out_dir=args.out,
+        out_dir=out,
         sources=tuple(synthetic_sources(n_syn, args.seed) + real),
         sweeps=sweeps,
         detectors=detectors,
