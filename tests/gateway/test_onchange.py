@@ -117,5 +117,5 @@ def test_the_filter_compares_everything_but_the_timestamp() -> None:
     assert not f.admit("k", b)
     now[0] = 5.0  # the heartbeat is counted from the last message let through
     assert f.admit("k", b)
-    f.forget("k")
-    assert f.admit("k", b)
+    f.clear()
+    assert f.admit("k", b) and f.admit("other", a_later)

@@ -138,8 +138,8 @@ class RobotHandle:
                                         "timestamp": datetime.now(UTC)})
         self.last_state = state
         self.context.publish(self.state_key, state)
-        if self._changes is not None:
-            self._changes.forget(self.state_key)
+        if self._changes is not None:  # back online, its first state and readings go out whatever they say
+            self._changes.clear()
         if was_online:
             self.context.log.warning("%s/%s offline: %s", self.fleet, self.robot_id, reason)
 

@@ -38,6 +38,6 @@ class ChangeFilter:
         self._last[key] = (content, now)
         return True
 
-    def forget(self, key: str) -> None:
-        """Let the next message at ``key`` through whatever it says (something else was published there)."""
-        self._last.pop(key, None)
+    def clear(self) -> None:
+        """Let the next message at every key through whatever it says (the robot went offline)."""
+        self._last.clear()
