@@ -78,7 +78,7 @@ async def test_every_size_qos_and_flag_arrives_intact_and_in_order(broker: Broke
         await asyncio.sleep(0.2)  # the subscription is in place
         try:
             for i, size in enumerate(SIZES * 2):
-                qos = i % 2  # QoS 0 and 1 interleaved on one topic: one order
+                qos = i % 2  # interleaved; each QoS 1 publish is acknowledged before the next: one order
                 payload = bytes((i + k) % 256 for k in range(size))
                 topic = "t/ünï/çødé" if i % 3 == 0 else f"t/{i}"
                 pub.publish(topic, payload, qos=qos)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import asyncio
+import contextlib
 import getpass
 import json
 import shutil
@@ -17,7 +19,10 @@ import paho.mqtt.client as paho
 import pytest
 from paho.mqtt.enums import CallbackAPIVersion
 
+from fleetmesh.connectors.mqtt.address import parse_broker_url
 from fleetmesh.connectors.mqtt.broker import mosquitto_path
+from fleetmesh.connectors.mqtt.client import ClientSettings, Incoming, MQTTClient
+from fleetmesh.connectors.mqtt.config import TLSConfig
 from fleetmesh.gateway.testing import consumer_bus, free_port, running_gateway, wait_until
 
 
@@ -117,3 +122,41 @@ async def test_a_refused_handshake_is_retried_and_reported(tls_broker: tuple[int
         await wait_until(lambda: counters.last_error_at != first, timeout=10, message="a retry")
         assert not gw.contexts["nocert"].connector.client.connected  # type: ignore[attr-defined]
         assert counters.restarts == 0
+
+
+async def test_a_burst_and_large_messages_over_tls_arrive_whole_and_in_order(tls_broker: tuple[int, Path]) -> None:
+    """TLS hands the reader records of up to 16 KiB and keeps decrypted bytes of its own: every
+    message of a burst, small and large, QoS 0 and 1, still arrives whole and in order."""
+    port, pki = tls_broker
+    tls = TLSConfig(ca_file=pki / "ca.crt", cert_file=pki / "client.crt", key_file=pki / "client.key")
+    got: list[Incoming] = []
+    client = MQTTClient(ClientSettings(parse_broker_url(f"mqtts://127.0.0.1:{port}"), "tls-burst", tls=tls),
+                        got.extend)
+    client.subscribe("b/#", 1)
+    task = asyncio.create_task(client.run())
+    pub = paho.Client(CallbackAPIVersion.VERSION2)
+    pub.tls_set(ca_certs=str(pki / "ca.crt"), certfile=str(pki / "client.crt"), keyfile=str(pki / "client.key"),
+                cert_reqs=ssl.CERT_REQUIRED)
+    pub.connect("127.0.0.1", port)
+    pub.loop_start()
+    try:
+        await wait_until(lambda: client.connected, timeout=10, message="TLS connect")
+        await asyncio.sleep(0.3)
+        sent = [(f"b/{i % 7}", bytes([i % 256]) * (50_000 if i % 100 == 0 else 40 + i % 300), i % 3 == 0)
+                for i in range(2000)]
+        for topic, payload, qos1 in sent:
+            pub.publish(topic, payload, 1 if qos1 else 0)
+        await wait_until(lambda: len(got) >= len(sent), timeout=30, message="the whole burst")
+    finally:
+        pub.disconnect()
+        pub.loop_stop()
+        task.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await task
+        await client.close()
+    # MQTT orders messages per topic and QoS (QoS 1 ones wait for the broker's in-flight window)
+    assert sorted((m.topic, m.payload) for m in got) == sorted((t, p) for t, p, _ in sent)
+    for topic in {t for t, _, _ in sent}:
+        for qos in (0, 1):
+            assert [m.payload for m in got if m.topic == topic and m.qos == qos] == [
+                p for t, p, q1 in sent if t == topic and int(q1) == qos]
