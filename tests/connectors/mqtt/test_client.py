@@ -325,3 +325,26 @@ async def test_an_oversized_publish_is_skipped_without_buffering_it(peer: Script
     assert (after.topic, after.payload, after.oversize) == ("t/after", b"ok", 0)
     assert client.connects == 1  # no reconnect: the stream stayed in step
     assert peak[0] < 200_000  # a few reads' worth, never the 3 MB message
+
+
+async def test_a_peer_that_stops_answering_pings_is_left_and_the_client_reconnects(peer: ScriptedPeer) -> None:
+    """Keepalive runs on the event loop: a broker that freezes (no PINGRESP) is noticed within about
+    twice the keepalive, the connection dropped and made again."""
+    frozen = threading.Event()
+    peer.scripts.append(lambda conn: frozen.wait(20))  # reads nothing, answers nothing
+    peer.scripts.append(lambda conn: conn.sendall(publish_packet(b"t/back", b"again")))
+    got = Received()
+    client = MQTTClient(ClientSettings(parse_broker_url(peer.url), "keepalive", keepalive=1, backoff=FAST),
+                        got.on_messages, got.on_connection)
+    client.subscribe("t/#", 0)
+    task = asyncio.create_task(client.run())
+    try:
+        await wait_until(lambda: got.messages, timeout=15, message="a message on the second connection")
+    finally:
+        frozen.set()
+        task.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await task
+        await client.close()
+    assert got.changes[:3] == [True, False, True]
+    assert [m.payload for m in got.messages] == [b"again"] and peer.connections == 2
