@@ -10,7 +10,13 @@ import pytest
 from pydantic import ValidationError
 
 from fleetmesh.gateway.encoded import to_json
-from fleetmesh.gateway.mapping import MappingError, MappingSpec, Template, compile_mapping
+from fleetmesh.gateway.mapping import (
+    MappingError,
+    MappingSpec,
+    RegexTemplate,
+    Template,
+    compile_mapping,
+)
 from fleetmesh.gateway.normalize import StateNormalizer, TelemetryNormalizer
 from fleetmesh.gateway.units import from_si, to_si
 from fleetmesh.schemas import OperationalState, Severity, Telemetry
@@ -215,3 +221,14 @@ def test_bad_first_specs_are_rejected_at_load() -> None:
     ]:
         with pytest.raises(ValidationError, match=re.escape(message)):
             MappingSpec.model_validate(spec)
+
+
+def test_regex_templates_match_filled_values_literally() -> None:
+    t = RegexTemplate(r"^Arrived at ${goal}\.?$")
+    assert t.compile({"goal": "dock.1"}).match("Arrived at dock.1.")
+    assert not t.compile({"goal": "dock.1"}).match("Arrived at dockX1")  # the value's '.' is literal
+    assert t.compile({"goal": "a+b"}).match("Arrived at a+b")
+    static = RegexTemplate(r"^Error: (?P<why>.+)$")
+    assert static.compile({}) is static.compile({"x": 1})  # compiled once
+    with pytest.raises(MappingError, match="goal"):
+        t.compile({})

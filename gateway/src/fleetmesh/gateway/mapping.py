@@ -88,6 +88,7 @@ __all__ = [
     "FieldSpec",
     "MappingError",
     "MappingSpec",
+    "RegexTemplate",
     "Template",
     "TemplateField",
     "compile_mapping",
@@ -519,6 +520,19 @@ def _compile_expr(expr: str) -> Callable[[Mapping[str, Any]], Any]:
     return evaluate
 
 
+def _split_template(text: str) -> list[str | Callable[[Mapping[str, Any]], Any]]:
+    """The literal text and the compiled ``${...}`` fields of ``text``, in order (``$$`` is a literal ``$``)."""
+    escaped = text.replace("$$", "\x00")
+    pieces: list[str | Callable[[Mapping[str, Any]], Any]] = []
+    pos = 0
+    for m in _EXPR_RE.finditer(escaped):
+        pieces.append(escaped[pos : m.start()].replace("\x00", "$"))
+        pieces.append(_compile_expr(m.group(1)))
+        pos = m.end()
+    pieces.append(escaped[pos:].replace("\x00", "$"))
+    return pieces
+
+
 class Template:
     """A payload template: strings with ``${path|filter...}`` inside any JSON-like structure.
 
@@ -546,17 +560,10 @@ class Template:
 
     @staticmethod
     def _compile_str(text: str) -> Callable[[Mapping[str, Any]], Any]:
-        escaped = text.replace("$$", "\x00")
-        whole = _EXPR_RE.fullmatch(escaped)
+        whole = _EXPR_RE.fullmatch(text.replace("$$", "\x00"))
         if whole:
             return _compile_expr(whole.group(1))
-        pieces: list[str | Callable[[Mapping[str, Any]], Any]] = []
-        pos = 0
-        for m in _EXPR_RE.finditer(escaped):
-            pieces.append(escaped[pos : m.start()].replace("\x00", "$"))
-            pieces.append(_compile_expr(m.group(1)))
-            pos = m.end()
-        pieces.append(escaped[pos:].replace("\x00", "$"))
+        pieces = _split_template(text)
         if len(pieces) == 1:
             const = pieces[0]
             return lambda ctx: const
@@ -584,6 +591,25 @@ class Template:
     def __repr__(self) -> str:
         return f"Template({self.source!r})"
 
+
+
+class RegexTemplate:
+    """A regex holding ``${path|filter}`` fields of the template language: the text around the fields
+    is a regex, the values filled in are matched literally (for a reply that echoes a command's value)."""
+
+    def __init__(self, source: str):
+        self.source = source
+        self._pieces = _split_template(source)
+        self._static = re.compile(source.replace("$$", "$")) if len(self._pieces) == 1 else None
+
+    def compile(self, ctx: Mapping[str, Any]) -> re.Pattern[str]:
+        """The regex for ``ctx``; raises MappingError when ``ctx`` lacks a field."""
+        if self._static is not None:
+            return self._static
+        return re.compile("".join(p if isinstance(p, str) else re.escape(str(p(ctx))) for p in self._pieces))
+
+    def __repr__(self) -> str:
+        return f"RegexTemplate({self.source!r})"
 
 TemplateField = Template
 """A config field holding a :class:`Template`, compiled when the config is validated."""

@@ -17,9 +17,8 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from fleetmesh.connectors.tcp.config import CommandSpec
-from fleetmesh.connectors.tcp.patterns import RegexTemplate
 from fleetmesh.gateway.connector import reply
-from fleetmesh.gateway.mapping import MappingError
+from fleetmesh.gateway.mapping import MappingError, RegexTemplate
 from fleetmesh.schemas import Command, CommandReply, CommandStatus
 
 __all__ = ["CommandTracker", "CompiledCommand", "Outstanding"]

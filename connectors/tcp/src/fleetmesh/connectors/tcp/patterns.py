@@ -1,4 +1,4 @@
-"""Line patterns into schema fields, and regex patterns with ``${...}`` command fields.
+"""Line patterns and binary frames into schema fields.
 
 A line is searched with every configured pattern; each match's named groups
 (plus ``line``) are a document for that pattern's mapping, in the shared
@@ -7,7 +7,6 @@ mapping language. The fields of all matches merge into one partial RobotState.
 
 from __future__ import annotations
 
-import re
 from collections.abc import Callable, Mapping
 from typing import Any
 
@@ -16,15 +15,12 @@ from fleetmesh.gateway.encoded import EncodedTelemetry
 from fleetmesh.gateway.mapping import (
     CompiledMapping,
     MappingError,
-    Template,
     compile_mapping,
     merge_fields,
 )
 from fleetmesh.gateway.normalize import StateNormalizer, TelemetryNormalizer
 
-__all__ = ["CompiledPatterns", "FrameFeed", "RegexTemplate"]
-
-_FIELD_RE = re.compile(r"\$\{[^}]*\}")
+__all__ = ["CompiledPatterns", "FrameFeed"]
 
 
 class _Pattern:
@@ -73,32 +69,3 @@ class FrameFeed:
     def __init__(self, spec: FrameMapping):
         self.state = StateNormalizer(spec.state) if spec.state is not None else None
         self.telemetry = TelemetryNormalizer(spec.telemetry) if spec.telemetry else None
-
-
-class RegexTemplate:
-    """A regex holding ``${path|filter}`` command fields: the filled values are matched literally.
-
-    The fields use the shared template language (:class:`~fleetmesh.gateway.mapping.Template`);
-    the text around them is a regex.
-    """
-
-    def __init__(self, source: str):
-        self.source = source
-        self._pieces: list[str | Template] = []
-        pos = 0
-        for m in _FIELD_RE.finditer(source):
-            self._pieces.append(source[pos:m.start()])
-            self._pieces.append(Template(m.group(0)))
-            pos = m.end()
-        self._pieces.append(source[pos:])
-        self._static = re.compile(source) if len(self._pieces) == 1 else None
-
-    def compile(self, ctx: Mapping[str, Any]) -> re.Pattern[str]:
-        """The regex for one command; raises MappingError when the command lacks a field."""
-        if self._static is not None:
-            return self._static
-        text = "".join(p if isinstance(p, str) else re.escape(str(p.render(ctx))) for p in self._pieces)
-        return re.compile(text)
-
-    def __repr__(self) -> str:
-        return f"RegexTemplate({self.source!r})"
