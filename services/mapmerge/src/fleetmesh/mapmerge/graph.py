@@ -14,6 +14,7 @@ part is then projected back to the tree's scale and translations re-solved.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -87,44 +88,62 @@ def _edge_residual(e: Edge, poses: dict[int, np.ndarray]) -> float:
     return float(np.sqrt(np.mean(np.sum(d * d, axis=1))))
 
 
-def _least_squares(
-    nodes: list[int], reference: int, edges: list[Edge], poses: dict[int, np.ndarray], rigid: bool
-) -> dict[int, np.ndarray]:
-    free = [k for k in nodes if k != reference]
-    if not free:
-        return poses
-    col = {k: 4 * n for n, k in enumerate(free)}
+Terms = Callable[[int, np.ndarray, float, np.ndarray, np.ndarray, np.ndarray, np.ndarray, int | None], None]
+"""``terms(node, points, sign, ax, ay, bx, by, column)`` adds one side of an edge's equations."""
+
+
+def _linear_solve(edges: list[Edge], free: list[int], unknowns: int, terms: Terms) -> dict[int, np.ndarray]:
+    """Weighted linear least squares over every edge's point correspondences.
+
+    For each edge the points of node ``j`` (``p``) and the same points mapped
+    into node ``i``'s frame (``q``) must land on the same spot: ``terms`` writes
+    each side's contribution (``+`` for i, ``-`` for j) into the x and y rows,
+    with ``column`` the first of the node's ``unknowns`` parameters (None for
+    the reference, whose pose is fixed). Returns each free node's parameters.
+    """
+    col = {k: unknowns * n for n, k in enumerate(free)}
     rows: list[np.ndarray] = []
     rhs: list[np.ndarray] = []
     for e in edges:
         p = e.points_j
         q = apply(e.transform, p)
         w = math.sqrt(max(e.weight, 1e-3) / len(p))
-        ax = np.zeros((len(p), 4 * len(free)))
-        ay = np.zeros((len(p), 4 * len(free)))
+        ax = np.zeros((len(p), unknowns * len(free)))
+        ay = np.zeros((len(p), unknowns * len(free)))
         bx = np.zeros(len(p))
         by = np.zeros(len(p))
         for node, pts, sign in ((e.i, q, 1.0), (e.j, p, -1.0)):
-            x, y = pts[:, 0], pts[:, 1]
-            if node == reference:
-                bx -= sign * x
-                by -= sign * y
-                continue
-            c = col[node]
-            ax[:, c] += sign * x
-            ax[:, c + 1] += -sign * y
-            ax[:, c + 2] += sign
-            ay[:, c] += sign * y
-            ay[:, c + 1] += sign * x
-            ay[:, c + 3] += sign
+            terms(node, pts, sign, ax, ay, bx, by, col.get(node))
         rows += [w * ax, w * ay]
         rhs += [w * bx, w * by]
-    a_mat = np.vstack(rows)
-    b_vec = np.concatenate(rhs)
-    sol, *_ = np.linalg.lstsq(a_mat, b_vec, rcond=None)
+    sol, *_ = np.linalg.lstsq(np.vstack(rows), np.concatenate(rhs), rcond=None)
+    return {k: sol[col[k] : col[k] + unknowns] for k in free}
+
+
+def _similarity_terms(node: int, pts: np.ndarray, sign: float, ax: np.ndarray, ay: np.ndarray,
+                      bx: np.ndarray, by: np.ndarray, c: int | None) -> None:
+    # unknowns (a, b, tx, ty) of [[a, -b, tx], [b, a, ty]]
+    x, y = pts[:, 0], pts[:, 1]
+    if c is None:
+        bx -= sign * x
+        by -= sign * y
+        return
+    ax[:, c] += sign * x
+    ax[:, c + 1] += -sign * y
+    ax[:, c + 2] += sign
+    ay[:, c] += sign * y
+    ay[:, c + 1] += sign * x
+    ay[:, c + 3] += sign
+
+
+def _least_squares(
+    nodes: list[int], reference: int, edges: list[Edge], poses: dict[int, np.ndarray], rigid: bool
+) -> dict[int, np.ndarray]:
+    free = [k for k in nodes if k != reference]
+    if not free:
+        return poses
     out = dict(poses)
-    for k in free:
-        a, b, tx, ty = sol[col[k] : col[k] + 4]
+    for k, (a, b, tx, ty) in _linear_solve(edges, free, 4, _similarity_terms).items():
         out[k] = np.array([[a, -b, tx], [b, a, ty]])
     if rigid:
         # hold each pose's scale at the tree's (the resolutions' ratio) and re-solve translations
@@ -133,28 +152,19 @@ def _least_squares(
             a, b = out[k][0, 0], out[k][1, 0]
             norm = math.hypot(a, b) or 1.0
             out[k][:, :2] = np.array([[a, -b], [b, a]]) * (s_tree / norm)
-        col2 = {k: 2 * n for n, k in enumerate(free)}
-        rows, rhs = [], []
-        for e in edges:
-            p = e.points_j
-            q = apply(e.transform, p)
-            w = math.sqrt(max(e.weight, 1e-3) / len(p))
-            ax = np.zeros((len(p), 2 * len(free)))
-            ay = np.zeros((len(p), 2 * len(free)))
-            bx = np.zeros(len(p))
-            by = np.zeros(len(p))
-            for node, pts, sign in ((e.i, q, 1.0), (e.j, p, -1.0)):
-                rot = (pts @ out[node][:, :2].T) if node != reference else pts
-                bx -= sign * rot[:, 0]
-                by -= sign * rot[:, 1]
-                if node != reference:
-                    ax[:, col2[node]] += sign
-                    ay[:, col2[node] + 1] += sign
-            rows += [w * ax, w * ay]
-            rhs += [w * bx, w * by]
-        sol2, *_ = np.linalg.lstsq(np.vstack(rows), np.concatenate(rhs), rcond=None)
-        for k in free:
-            out[k][:, 2] = sol2[col2[k] : col2[k] + 2]
+
+        def translation_terms(node: int, pts: np.ndarray, sign: float, ax: np.ndarray, ay: np.ndarray,
+                              bx: np.ndarray, by: np.ndarray, c: int | None) -> None:
+            # unknowns (tx, ty); the linear part is held
+            rot = (pts @ out[node][:, :2].T) if c is not None else pts
+            bx -= sign * rot[:, 0]
+            by -= sign * rot[:, 1]
+            if c is not None:
+                ax[:, c] += sign
+                ay[:, c + 1] += sign
+
+        for k, t in _linear_solve(edges, free, 2, translation_terms).items():
+            out[k][:, 2] = t
     return out
 
 
