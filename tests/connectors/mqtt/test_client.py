@@ -133,9 +133,10 @@ def _remaining(n: int) -> bytes:
             return bytes(out)
 
 
-def publish_packet(topic: bytes, payload: bytes, retain: bool = False) -> bytes:
-    body = len(topic).to_bytes(2, "big") + topic + payload
-    return bytes([0x30 | int(retain)]) + _remaining(len(body)) + body
+def publish_packet(topic: bytes, payload: bytes, retain: bool = False, mid: int | None = None) -> bytes:
+    """A PUBLISH; with ``mid``, at QoS 1."""
+    body = len(topic).to_bytes(2, "big") + topic + (mid.to_bytes(2, "big") if mid is not None else b"") + payload
+    return bytes([0x30 | (2 if mid is not None else 0) | int(retain)]) + _remaining(len(body)) + body
 
 
 class ScriptedPeer:
@@ -147,6 +148,7 @@ class ScriptedPeer:
         self.port = self.server.getsockname()[1]
         self.scripts: list[object] = []
         self.connections = 0
+        self.received: list[tuple[int, bytes]] = []  # (first byte, rest) of what the client sent after SUBACK
         self._thread = threading.Thread(target=self._serve, daemon=True)
         self._thread.start()
 
@@ -192,7 +194,8 @@ class ScriptedPeer:
                 if callable(script):
                     script(conn)
                 while True:  # answer pings until the client goes
-                    kind, _ = self._read_packet(conn)
+                    kind, rest = self._read_packet(conn)
+                    self.received.append((kind, rest))
                     if kind >> 4 == 12:
                         conn.sendall(b"\xd0\x00")
                     elif kind >> 4 == 14:
@@ -348,3 +351,18 @@ async def test_a_peer_that_stops_answering_pings_is_left_and_the_client_reconnec
         await client.close()
     assert got.changes[:3] == [True, False, True]
     assert [m.payload for m in got.messages] == [b"again"] and peer.connections == 2
+
+
+async def test_qos1_messages_are_acknowledged_once_handled(peer: ScriptedPeer) -> None:
+    """Every QoS 1 message gets its PUBACK, after the batch it came in was handed over, and a
+    dropped one (a topic that is not UTF-8) is acknowledged too, or the broker's window would stall."""
+    stream = b"".join(publish_packet(f"t/{i}".encode(), f"m{i}".encode(), mid=100 + i) for i in range(4))
+    stream += publish_packet(b"t/\xff", b"bad", mid=200) + publish_packet(b"t/zero", b"q0")
+    peer.scripts.append(lambda conn: conn.sendall(stream))
+    async with running_client(peer.url, qos=1) as (_, got):
+        await wait_until(lambda: len(got.messages) == 5, message="five messages")
+        await wait_until(lambda: len([k for k, _ in peer.received if k >> 4 == 4]) == 5, message="five PUBACKs")
+    assert [(m.payload, m.qos, m.mid) for m in got.messages] == [
+        (b"m0", 1, 100), (b"m1", 1, 101), (b"m2", 1, 102), (b"m3", 1, 103), (b"q0", 0, 0)]
+    pubacks = [int.from_bytes(rest[:2], "big") for k, rest in peer.received if k >> 4 == 4]
+    assert sorted(pubacks) == [100, 101, 102, 103, 200]

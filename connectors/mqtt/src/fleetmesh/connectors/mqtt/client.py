@@ -9,12 +9,13 @@ and a slow handler pushes back on the broker through TCP by not reading.
 
 The socket paho gets is wrapped (:class:`_PacketReader`, through the same
 ``SocketLike`` seam paho uses for WebSockets) so that the loop reads the
-stream in 64 KiB pieces and takes whole packets off it: QoS 0 PUBLISH
-packets (on MQTT 5, those without properties), the bulk of telemetry, are
-decoded right there;
-every other packet is handed to paho's parser whole. paho on its own would
-make three system calls per message and build a message object with a
-condition variable for each.
+stream in 64 KiB pieces and takes whole packets off it: QoS 0 and 1
+PUBLISH packets (on MQTT 5, those without properties), the bulk of
+telemetry, are decoded right there; every other packet is handed to paho's
+parser whole. paho on its own would make three system calls per message and
+build a message object with a condition variable for each. QoS 1 and 2
+messages are acknowledged (paho's manual acks) once handled, that is, once
+they are on the bus, not merely received.
 
 Reconnection is driven from asyncio with the gateway's :class:`Backoff`
 (paho's own reconnect is off): :meth:`MQTTClient.run` connects, waits for the
@@ -74,12 +75,13 @@ class _PacketReader:
     """The socket paho is given: it reads the stream itself, a packet at a time, for the event loop.
 
     The loop's reader (:meth:`MQTTClient._read`) takes whole packets off the
-    buffer: the common one, a PUBLISH at QoS 0 (no acknowledgement, no state;
-    on MQTT 5, one without properties), it decodes directly; every other
-    packet it lets paho read, by allowing exactly that packet's bytes to paho's
-    ``recv``. So paho's parser always starts on a packet boundary and never
-    sees a partial packet, and acknowledgements, pings, QoS 1 and 2 and MQTT 5
-    properties stay paho's.
+    buffer: the common ones, PUBLISH at QoS 0 and 1 (on MQTT 5, without
+    properties), it decodes directly; every other packet it lets paho read,
+    by allowing exactly that packet's bytes to paho's ``recv``. So paho's
+    parser always starts on a packet boundary and never sees a partial
+    packet, and pings, acknowledgements of our publishes, QoS 2 and MQTT 5
+    properties stay paho's. QoS 1 and 2 messages, whichever way they came,
+    are acknowledged through paho's manual acks once their batch is handled.
 
     A QoS 0 PUBLISH longer than ``max_packet`` is never buffered whole: its
     topic is kept, the rest dropped as it arrives (:meth:`skip`), so a flood
@@ -202,6 +204,8 @@ class Incoming:
     properties: Properties | None = None
     oversize: int = 0
     """Bytes of a payload longer than the client's ``max_packet``, dropped unread (``payload`` is empty)."""
+    mid: int = 0
+    """Packet identifier (QoS 1 and 2): the client acknowledges it once the batch is handled."""
 
 
 @dataclass
@@ -290,6 +294,7 @@ class MQTTClient:
             topic, payload, qos, retain = s.will
             client.will_set(topic, payload, qos, retain)
         client.max_queued_messages_set(0)
+        client.manual_ack_set(True)  # acknowledged after handling: see _read
         client.on_connect = self._on_connect
         client.on_disconnect = self._on_disconnect
         client.on_message = self._on_message
@@ -348,8 +353,11 @@ class MQTTClient:
             topic = msg.topic
         except UnicodeDecodeError:
             self.log.warning("dropped a message whose topic is not UTF-8: %r", msg._topic[:80])
+            if msg.qos:
+                client.ack(msg.mid, msg.qos)
             return
-        self._batch.append(Incoming(topic, bytes(msg.payload), msg.qos, msg.retain, msg.properties if self.v5 else None))
+        self._batch.append(Incoming(topic, bytes(msg.payload), msg.qos, msg.retain,
+                                    msg.properties if self.v5 else None, mid=msg.mid))
 
     def _on_publish(self, client: paho.Client, userdata: Any, mid: int, reason: ReasonCode,
                     properties: Properties | None) -> None:
@@ -415,21 +423,25 @@ class MQTTClient:
                 if reader.failed:  # paho finds out on its read and closes the connection
                     client.loop_read()
                 break
-            if first & 0xF6 == 0x30 and end - start >= 2:  # PUBLISH, QoS 0, any DUP and RETAIN
+            qos = (first >> 1) & 3
+            if first & 0xF0 == 0x30 and qos < 2 and end - start >= 2:  # PUBLISH at QoS 0 or 1, any DUP, RETAIN
                 buf = reader.buf
                 topic_end = start + 2 + (buf[start] << 8 | buf[start + 1])
-                body = topic_end
+                body = topic_end + 2 * qos  # past the packet identifier
                 if v5:  # only without properties (no topic alias, no correlation data): paho takes the rest
-                    body = topic_end + 1 if topic_end < end and buf[topic_end] == 0 else end + 1
+                    body = body + 1 if body < end and buf[body] == 0 else end + 1
                 if body <= end:  # else malformed, or MQTT 5 properties: paho's parser
+                    mid = buf[topic_end] << 8 | buf[topic_end + 1] if qos else 0
                     reader.pos = end
                     try:
                         topic = buf[start + 2:topic_end].decode()
                     except UnicodeDecodeError:
                         self.log.warning("dropped a message whose topic is not UTF-8: %r",
                                          bytes(buf[start + 2:topic_end][:80]))
+                        if qos:
+                            client.ack(mid, qos)
                         continue
-                    batch.append(Incoming(topic, bytes(buf[body:end]), 0, bool(first & 1)))
+                    batch.append(Incoming(topic, bytes(buf[body:end]), qos, bool(first & 1), mid=mid))
                     continue
             reader.allow(end)
             client.loop_read()
@@ -444,6 +456,13 @@ class MQTTClient:
                 self.on_messages(batch)
             except Exception:
                 self.log.exception("MQTT message handler failed on a batch of %d", len(batch))
+            acked = False
+            for m in batch:  # acknowledged once handled (on the bus), not merely received
+                if m.qos:
+                    client.ack(m.mid, m.qos)
+                    acked = True
+            if acked and client.want_write():
+                client.loop_write()  # now, not a loop turn later: the broker's in-flight window waits on them
 
     def _oversized(self, reader: _PacketReader, first: int, start: int, end: int) -> bool:
         """Skip a QoS 0 PUBLISH longer than ``max_packet``, delivering its topic and size; False while
