@@ -232,3 +232,10 @@ def test_regex_templates_match_filled_values_literally() -> None:
     assert static.compile({}) is static.compile({"x": 1})  # compiled once
     with pytest.raises(MappingError, match="goal"):
         t.compile({})
+
+
+def test_a_reading_without_a_value_is_left_out() -> None:
+    tel = TelemetryNormalizer({"s": {"a": {"path": "a", "default": None}, "b": {"path": "b", "optional": True}}})
+    [msg] = tel({"b": 2}, {}, robot_id="r", fleet="f")
+    assert [(r.name, r.value) for r in Telemetry.model_validate_json(msg.data).readings] == [("b", 2)]
+    assert tel({}, {}, robot_id="r", fleet="f") == []  # nothing to say: no message

@@ -89,10 +89,12 @@ class TelemetryNormalizer:
                  fleet: str) -> list[EncodedTelemetry]:
         out = []
         for name, mapping, symbols in self._streams:
-            values = mapping(doc, ctx)
-            if not values:
+            # a reading without a value (a null default) is left out: on the bus, where None fields are
+            # not written, it would lose its required value
+            readings = [{"name": r, "value": v, "unit": symbols[r]}
+                        for r, v in mapping(doc, ctx).items() if v is not None]
+            if not readings:
                 continue
-            readings = [{"name": r, "value": v, "unit": symbols[r]} for r, v in values.items()]
             fast = _telemetry_json(robot_id, fleet, name, readings)
             if fast is not None:
                 out.append(EncodedTelemetry(fast, name))
