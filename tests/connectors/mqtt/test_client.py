@@ -13,6 +13,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
+import signal
 import socket
 import threading
 from collections.abc import AsyncIterator, Iterator
@@ -330,27 +331,40 @@ async def test_an_oversized_publish_is_skipped_without_buffering_it(peer: Script
     assert peak[0] < 200_000  # a few reads' worth, never the 3 MB message
 
 
-async def test_a_peer_that_stops_answering_pings_is_left_and_the_client_reconnects(peer: ScriptedPeer) -> None:
-    """Keepalive runs on the event loop: a broker that freezes (no PINGRESP) is noticed within about
-    twice the keepalive, the connection dropped and made again."""
-    frozen = threading.Event()
-    peer.scripts.append(lambda conn: frozen.wait(20))  # reads nothing, answers nothing
-    peer.scripts.append(lambda conn: conn.sendall(publish_packet(b"t/back", b"again")))
+async def test_a_frozen_broker_is_left_after_the_keepalive_and_the_client_reconnects(broker: Broker) -> None:
+    """Keepalive runs on the event loop: a broker that freezes (SIGSTOP: no PINGRESP, nothing) is
+    noticed within about twice the keepalive, the connection dropped, and made again once it thaws."""
+    assert broker.process is not None
     got = Received()
-    client = MQTTClient(ClientSettings(parse_broker_url(peer.url), "keepalive", keepalive=1, backoff=FAST),
-                        got.on_messages, got.on_connection)
+    client = MQTTClient(ClientSettings(parse_broker_url(broker.url), "keepalive", keepalive=1, backoff=FAST,
+                                       connect_timeout=2.0), got.on_messages, got.on_connection)
     client.subscribe("t/#", 0)
     task = asyncio.create_task(client.run())
+    pub: Publisher | None = None
     try:
-        await wait_until(lambda: got.messages, timeout=15, message="a message on the second connection")
+        await wait_until(lambda: client.connected, message="connected")
+        broker.process.send_signal(signal.SIGSTOP)
+        try:
+            await wait_until(lambda: False in got.changes, timeout=15, message="the frozen broker noticed")
+        finally:
+            broker.process.send_signal(signal.SIGCONT)
+        await wait_until(lambda: client.connected and got.changes[-1], timeout=20, message="connected again")
+        pub = Publisher(broker)
+
+        def publish_until_seen() -> bool:
+            assert pub is not None
+            pub.client.publish("t/back", b"again", 0)
+            return any(m.payload == b"again" for m in got.messages)
+
+        await wait_until(publish_until_seen, timeout=10, message="a message on the new connection")
     finally:
-        frozen.set()
+        if pub is not None:
+            pub.close()
         task.cancel()
         with contextlib.suppress(asyncio.CancelledError):
             await task
         await client.close()
-    assert got.changes[:3] == [True, False, True]
-    assert [m.payload for m in got.messages] == [b"again"] and peer.connections == 2
+    assert got.changes[:2] == [True, False] and client.connects >= 2
 
 
 async def test_qos1_messages_are_acknowledged_once_handled(peer: ScriptedPeer) -> None:
