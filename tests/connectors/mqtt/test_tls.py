@@ -71,6 +71,16 @@ def tls_broker(tmp_path: Path) -> Iterator[tuple[int, Path]]:
         proc.wait(5)
 
 
+def tls_publisher(port: int, pki: Path) -> paho.Client:
+    """A paho client on the TLS broker with the client certificate, its network loop running."""
+    pub = paho.Client(CallbackAPIVersion.VERSION2)
+    pub.tls_set(ca_certs=str(pki / "ca.crt"), certfile=str(pki / "client.crt"), keyfile=str(pki / "client.key"),
+                cert_reqs=ssl.CERT_REQUIRED)
+    pub.connect("127.0.0.1", port)
+    pub.loop_start()
+    return pub
+
+
 def config(port: int, pki: Path, name: str, client_cert: bool) -> str:
     cert = f"cert_file: {pki / 'client.crt'}, key_file: {pki / 'client.key'}, " if client_cert else ""
     return f"""
@@ -90,11 +100,7 @@ def config(port: int, pki: Path, name: str, client_cert: bool) -> str:
 
 async def test_mqtts_with_a_client_certificate(tls_broker: tuple[int, Path], record: Any) -> None:
     port, pki = tls_broker
-    pub = paho.Client(CallbackAPIVersion.VERSION2)
-    pub.tls_set(ca_certs=str(pki / "ca.crt"), certfile=str(pki / "client.crt"), keyfile=str(pki / "client.key"),
-                cert_reqs=ssl.CERT_REQUIRED)
-    pub.connect("127.0.0.1", port)
-    pub.loop_start()
+    pub = tls_publisher(port, pki)
     try:
         async with running_gateway(config(port, pki, "tls", True)) as gw, consumer_bus(gw) as bus:
             seen = record(bus, "fleetmesh/robot/secure/s1/telemetry/t")
@@ -134,11 +140,7 @@ async def test_a_burst_and_large_messages_over_tls_arrive_whole_and_in_order(tls
                         got.extend)
     client.subscribe("b/#", 1)
     task = asyncio.create_task(client.run())
-    pub = paho.Client(CallbackAPIVersion.VERSION2)
-    pub.tls_set(ca_certs=str(pki / "ca.crt"), certfile=str(pki / "client.crt"), keyfile=str(pki / "client.key"),
-                cert_reqs=ssl.CERT_REQUIRED)
-    pub.connect("127.0.0.1", port)
-    pub.loop_start()
+    pub = tls_publisher(port, pki)
     try:
         await wait_until(lambda: client.connected, timeout=10, message="TLS connect")
         await asyncio.sleep(0.3)

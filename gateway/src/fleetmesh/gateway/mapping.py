@@ -351,11 +351,13 @@ def _compile_first(target: str, cases: list[Case]) -> Callable[[Any, Mapping[str
         value_spec = FieldSpec.model_validate(case.model_dump(exclude={"when"}, exclude_unset=True, by_alias=True))
         compiled.append((tests, compile_mapping({target: value_spec})))
 
+    parts = target.split(".")
+
     def first(doc: Any, ctx: Mapping[str, Any]) -> Any:
         for tests, value in compiled:
             if all(t(doc, ctx) for t in tests):
                 out: Any = value(doc, ctx)
-                for part in target.split("."):
+                for part in parts:
                     out = out.get(part, _MISSING) if isinstance(out, dict) else _MISSING
                 return out
         return _MISSING

@@ -352,9 +352,7 @@ class MQTTClient:
         try:
             topic = msg.topic
         except UnicodeDecodeError:
-            self.log.warning("dropped a message whose topic is not UTF-8: %r", msg._topic[:80])
-            if msg.qos:
-                client.ack(msg.mid, msg.qos)
+            self._drop_bad_topic(msg._topic, msg.qos, msg.mid)
             return
         self._batch.append(Incoming(topic, bytes(msg.payload), msg.qos, msg.retain,
                                     msg.properties if self.v5 else None, mid=msg.mid))
@@ -436,10 +434,7 @@ class MQTTClient:
                     try:
                         topic = buf[start + 2:topic_end].decode()
                     except UnicodeDecodeError:
-                        self.log.warning("dropped a message whose topic is not UTF-8: %r",
-                                         bytes(buf[start + 2:topic_end][:80]))
-                        if qos:
-                            client.ack(mid, qos)
+                        self._drop_bad_topic(bytes(buf[start + 2:topic_end]), qos, mid)
                         continue
                     batch.append(Incoming(topic, bytes(buf[body:end]), qos, bool(first & 1), mid=mid))
                     continue
@@ -464,13 +459,22 @@ class MQTTClient:
             if acked and client.want_write():
                 client.loop_write()  # now, not a loop turn later: the broker's in-flight window waits on them
 
+    def _drop_bad_topic(self, raw: bytes, qos: int, mid: int) -> None:
+        """A message whose topic is not UTF-8: logged and dropped, and acknowledged (QoS 1, 2) so
+        that the broker's in-flight window does not wait on it."""
+        self.log.warning("dropped a message whose topic is not UTF-8: %r", raw[:80])
+        if qos:
+            self._client.ack(mid, qos)
+
     def _oversized(self, reader: _PacketReader, first: int, start: int, end: int) -> bool:
         """Skip a QoS 0 PUBLISH longer than ``max_packet``, delivering its topic and size; False while
         its topic is not buffered yet."""
         buf = reader.buf
-        if start + 2 > len(buf) or start + 2 + (buf[start] << 8 | buf[start + 1]) > len(buf):
+        if start + 2 > len(buf):
             return False
         topic_end = start + 2 + (buf[start] << 8 | buf[start + 1])
+        if topic_end > len(buf):
+            return False
         topic = buf[start + 2:topic_end].decode(errors="replace")
         reader.skip(end)
         self._batch.append(Incoming(topic, b"", 0, bool(first & 1), oversize=end - topic_end))
