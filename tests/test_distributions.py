@@ -7,6 +7,7 @@ installed beside the gateway and must show up in `fleetmesh plugins`.
 from __future__ import annotations
 
 import json
+import os
 import shutil
 import subprocess
 from pathlib import Path
@@ -25,8 +26,14 @@ DISTRIBUTIONS = {
     "fleetmesh-mapmerge": ["fleetmesh.mapmerge", "fleetmesh.mapmerge.plugin"],
 }
 
-UV = shutil.which("uv")
-pytestmark = pytest.mark.skipif(UV is None, reason="uv is needed to build the wheels")
+UV = os.environ.get("FLEETMESH_UV") or shutil.which("uv")
+"""uv builds the wheels: the one ./run bootstrapped (it exports FLEETMESH_UV), else the one on PATH."""
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _uv() -> None:
+    if UV is None:
+        pytest.fail("uv is needed to build the wheels: run the suite with ./run test (it bootstraps uv)")
 
 
 @pytest.fixture(scope="module")

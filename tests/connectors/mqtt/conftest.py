@@ -23,19 +23,41 @@ ROBOTS = REPO / "examples" / "robots"
 
 
 
+BROKERS = ("mosquitto", "amqtt")
+MQTT5_BROKERS = ("mosquitto",)
+"""amqtt speaks MQTT 3.1.1 only."""
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    config.addinivalue_line("markers", "brokers(*kinds): the brokers a test applies to (default: every one)")
+
+
 def pytest_generate_tests(metafunc: pytest.Metafunc) -> None:
     """Every test that uses a broker runs against Mosquitto and against the amqtt fallback
-    (only the one named by ``$FLEETMESH_BROKER`` when it is set)."""
-    if "broker_kind" in metafunc.fixturenames:
+    (only the one named by ``$FLEETMESH_BROKER`` when it is set), or against the brokers its
+    ``brokers`` marker names: a combination that does not apply is never generated, not skipped."""
+    explicit = any("broker_kind" in str(m.args[0]) for m in metafunc.definition.iter_markers("parametrize"))
+    if "broker_kind" in metafunc.fixturenames and not explicit:
+        marker = metafunc.definition.get_closest_marker("brokers")
+        kinds = list(marker.args) if marker else list(BROKERS)
         chosen = os.environ.get("FLEETMESH_BROKER")
-        metafunc.parametrize("broker_kind", [chosen] if chosen else ["mosquitto", "amqtt"])
+        if chosen:
+            kinds = [k for k in kinds if k == chosen]
+        metafunc.parametrize("broker_kind", kinds)
+
+
+def broker_protocols() -> list[tuple[str, str]]:
+    """(broker, MQTT version) pairs for tests that run on both versions: MQTT 5 only where the broker has it."""
+    chosen = os.environ.get("FLEETMESH_BROKER")
+    pairs = [(b, "3.1.1") for b in BROKERS] + [(b, "5") for b in MQTT5_BROKERS]
+    return [(b, v) for b, v in pairs if not chosen or b == chosen]
 
 
 @pytest.fixture
 def broker(broker_kind: str) -> Iterator[Broker]:
     """A broker process on 127.0.0.1, fresh for each test; ``broker_kind`` is mosquitto or amqtt."""
     if broker_kind == "mosquitto" and mosquitto_path() is None:
-        pytest.skip("mosquitto is not installed (apt-get install mosquitto)")
+        pytest.fail("mosquitto is not installed: ./run test installs it as root (apt-get install mosquitto)")
     with start_broker(prefer=broker_kind) as b:  # type: ignore[arg-type]
         assert b.kind == broker_kind
         yield b

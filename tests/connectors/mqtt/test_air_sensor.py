@@ -14,6 +14,8 @@ from fleetmesh.gateway.testing import consumer_bus, running_gateway, wait_until
 from fleetmesh.schemas import CommandStatus, Telemetry
 from fleetmesh.schemas.models import Custom, Pause
 
+from .conftest import MQTT5_BROKERS
+
 EXAMPLE = Path(__file__).resolve().parents[3] / "examples" / "configs" / "air_sensor.yaml"
 
 
@@ -73,9 +75,9 @@ async def test_json_and_regex_telemetry_presence_and_commands(broker: Any, spawn
         assert r.status is CommandStatus.UNREACHABLE
 
 
+@pytest.mark.brokers(*MQTT5_BROKERS)
 async def test_mqtt5_correlation_data_and_reply_timeout(broker: Any, spawn: Any) -> None:
-    if not broker.supports_mqtt5:
-        pytest.skip(f"{broker.kind} does not speak MQTT 5")
+    assert broker.supports_mqtt5
     commands = {
         "calibrate": {"topic": "site/wh1/air/${robot_id}/cmd", "payload": {"op": "calibrate"},
                       "reply": {"topic": "fleetmesh/replies/${robot_id}", "correlate": "mqtt5",

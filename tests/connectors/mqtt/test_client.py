@@ -26,7 +26,7 @@ from fleetmesh.connectors.mqtt.client import ClientSettings, Incoming, MQTTClien
 from fleetmesh.gateway.backoff import BackoffConfig
 from fleetmesh.gateway.testing import wait_until
 
-from .conftest import Publisher
+from .conftest import MQTT5_BROKERS, Publisher, broker_protocols
 
 FAST = BackoffConfig(initial=0.05, maximum=0.2, jitter=0)
 
@@ -69,10 +69,8 @@ async def running_client(url: str, protocol: str = "3.1.1", filters: tuple[str, 
 SIZES = [0, 1, 2, 126, 127, 128, 16_383, 16_384, 70_000, 200_000]
 
 
-@pytest.mark.parametrize("protocol", ["3.1.1", "5"])
+@pytest.mark.parametrize(("broker_kind", "protocol"), broker_protocols())
 async def test_every_size_qos_and_flag_arrives_intact_and_in_order(broker: Broker, protocol: str) -> None:
-    if protocol == "5" and broker.kind == "amqtt":
-        pytest.skip("amqtt does not speak MQTT 5")
     sent: list[tuple[str, bytes, int]] = []
     async with running_client(broker.url, protocol) as (_, got):
         pub = Publisher(broker)
@@ -269,10 +267,9 @@ async def test_a_broken_stream_loses_the_connection_and_it_comes_back(peer: Scri
         assert client.connects == 2 and peer.connections == 2
 
 
+@pytest.mark.brokers(*MQTT5_BROKERS)
 async def test_mqtt5_properties_arrive_and_order_holds(broker: Broker) -> None:
     """MQTT 5 messages with properties go through paho's parser, those without through ours: one order."""
-    if broker.kind == "amqtt":
-        pytest.skip("amqtt does not speak MQTT 5")
     from paho.mqtt.packettypes import PacketTypes
     from paho.mqtt.properties import Properties
 
