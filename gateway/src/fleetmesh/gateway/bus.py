@@ -13,6 +13,12 @@ itself (publisher detection), so an advanced subscriber
 (:meth:`Bus.subscribe_advanced`) that missed samples over a short outage, or
 joined late, gets them back from that cache.
 
+A queryable that acts (a robot's ``cmd``, a service's request) is declared
+``exact=True``: a query whose key expression has a wildcard (``*``, ``**``,
+``$*``) merely intersects its key and would slip past an access-control rule
+written for that key, so it is refused with an error reply
+``{"status": "rejected", "error": ...}``, counted and logged (rate-limited).
+
 Exceptions: :class:`BusError` is the root; :class:`QueryError` when a get is
 answered with an error.
 """
@@ -23,6 +29,7 @@ import asyncio
 import contextlib
 import json
 import logging
+from collections import Counter
 from collections.abc import AsyncIterator, Awaitable, Callable
 from dataclasses import dataclass
 from datetime import timedelta
@@ -34,9 +41,10 @@ from pydantic import BaseModel
 
 from fleetmesh.gateway.config import BusConfig
 from fleetmesh.gateway.encoded import Encoded, to_json
+from fleetmesh.gateway.ratelimit import RateLimitedLog
 from fleetmesh.schemas import MESSAGES
 
-__all__ = ["Bus", "BusError", "Message", "QueryError", "decode", "encoding_for", "zenoh_config"]
+__all__ = ["Bus", "BusError", "Message", "QueryError", "decode", "encoding_for", "is_concrete", "zenoh_config"]
 
 log = logging.getLogger(__name__)
 
@@ -55,6 +63,11 @@ class BusError(Exception):
 
 class QueryError(BusError):
     """A get was answered with an error reply."""
+
+
+def is_concrete(keyexpr: str | zenoh.KeyExpr) -> bool:
+    """Whether a key expression names one key: no ``*``, ``**`` or ``$*`` (every wildcard has a ``*``)."""
+    return "*" not in str(keyexpr)
 
 
 def encoding_for(model: type[BaseModel]) -> zenoh.Encoding:
@@ -133,6 +146,9 @@ class Bus:
         self._tasks: set[asyncio.Task[Any]] = set()
         self._publishers: dict[str, Any] = {}
         self._history = self.config.history
+        self.rejected_wildcards: Counter[str] = Counter()
+        """Wildcard queries refused by ``exact`` queryables, by the queryable's key expression."""
+        self._ratelog = RateLimitedLog(log, 10.0)
 
     # ------------------------------------------------------------------ lifecycle
 
@@ -306,15 +322,20 @@ class Bus:
     # ------------------------------------------------------------------ queries
 
     def queryable(self, keyexpr: str, handler: Callable[[zenoh.Query], Awaitable[None] | None],
-                  *, complete: bool = False) -> Any:
+                  *, complete: bool = False, exact: bool = False) -> Any:
         """Answer gets on ``keyexpr`` with ``handler(query)`` on the loop.
 
         The handler replies with ``query.reply(key, payload, encoding=...)``;
         the query is finalized (``query.drop()``) when the handler returns.
+        With ``exact``, only queries on a concrete key reach the handler; one with a wildcard is
+        answered ``rejected`` (see the module doc).
         """
 
         async def run(query: zenoh.Query) -> None:
             try:
+                if exact and not is_concrete(query.key_expr):
+                    self._reject_wildcard(keyexpr, query)
+                    return
                 result = handler(query)
                 if asyncio.iscoroutine(result):
                     await result
@@ -328,6 +349,14 @@ class Bus:
         q = self._session.declare_queryable(keyexpr, self._to_loop(run, lambda q: q), complete=complete)
         self._declared.append(q)
         return q
+
+    def _reject_wildcard(self, keyexpr: str, query: zenoh.Query) -> None:
+        asked = str(query.key_expr)
+        self.rejected_wildcards[keyexpr] += 1
+        self._ratelog.warning(f"wildcard:{keyexpr}", "rejected a query on %.200s: %s answers exact keys only "
+                              "(%d refused so far)", asked, keyexpr, self.rejected_wildcards[keyexpr])
+        query.reply_err(json.dumps({"status": "rejected", "error": f"{asked[:200]} has a wildcard: {keyexpr} "
+                                    "answers queries on an exact key only"}))
 
     async def get(self, selector: str, payload: bytes | str | None = None, *, timeout: float = 5.0,
                   encoding: zenoh.Encoding | None = None, attachment: str | None = None) -> list[Message]:

@@ -318,7 +318,8 @@ class ConnectorContext:
             handle = RobotHandle(self, fleet, robot_id)
             self.robots[(fleet, robot_id)] = handle
             if fleet not in self._cmd_queryables:
-                self._cmd_queryables[fleet] = self.bus.queryable(keys.fleet_cmds(fleet), self._answer_command)
+                self._cmd_queryables[fleet] = self.bus.queryable(keys.fleet_cmds(fleet), self._answer_command,
+                                                                  exact=True)
         return handle
 
     async def _answer_command(self, query: zenoh.Query) -> None:

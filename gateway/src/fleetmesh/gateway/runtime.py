@@ -90,6 +90,7 @@ class Gateway:
         """Every counter of this gateway, the egresses' (per platform) included."""
         data = self.stats.as_dict()
         data["egress"] = {e.platform.id: e.stats() for e in self.extensions if hasattr(e, "stats")}
+        data["bus"] = {"rejected_wildcard_queries": dict(self.bus.rejected_wildcards)}
         return data
 
     def _answer_stats(self, query: zenoh.Query) -> None:

@@ -190,7 +190,7 @@ class MapMergeService(Service):
         """Declare the queryable, follow robot maps (continuous mode) and serve until cancelled."""
         self._bus = context.bus
         self._log = context.log
-        context.bus.queryable(f"{self.base}/merge", self._answer)
+        context.bus.queryable(f"{self.base}/merge", self._answer, exact=True)
         if not self.cfg.continuous:
             await asyncio.Event().wait()
             return

@@ -1,0 +1,148 @@
+"""docs/security.md's promises, against real parts: a gateway that is the site's Zenoh router with usrpwd
+authentication and access control (examples/configs/secure.yaml), real client sessions, real commands."""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+from collections.abc import AsyncIterator
+from pathlib import Path
+from typing import Any, cast
+
+import pytest
+import zenoh
+
+from fleetmesh.gateway import keys
+from fleetmesh.gateway.runtime import Gateway
+from fleetmesh.gateway.sim import SimConnector
+from fleetmesh.gateway.testing import free_port, running_gateway, wait_until
+from fleetmesh.schemas import Command, CommandReply, CommandStatus, Pause
+
+SECURE = "examples/configs/secure.yaml"
+FM_TOKEN = "fm-token-7f3a9c"  # a test secret: the secrets fixture checks it never reaches a log
+
+# Every way a key expression can name sim-0's command key without being it. The first three are the
+# ones the router's ACL (a rule on fleetmesh/robot/*/*/cmd) does not match: only the gateway can refuse them.
+WILDCARD_COMMAND_KEYS = [
+    "fleetmesh/robot/sim/sim-0/cmd/**",
+    "fleetmesh/robot/sim/sim-0/**",
+    "fleetmesh/robot/sim/sim-0/c$*",
+    "fleetmesh/robot/sim/**",
+    "fleetmesh/robot/**/cmd",
+    "fleetmesh/**",
+    "**",
+    "fleetmesh/robot/sim/*/cmd",
+    "fleetmesh/robot/*/sim-0/cmd",
+    "fleetmesh/robot/sim/sim-$*/cmd",
+]
+
+
+def zenoh_client(endpoint: str, user: str | None = None, password: str | None = None) -> zenoh.Session:
+    """A platform's own Zenoh session in client mode, with usrpwd credentials when given."""
+    conf: dict[str, Any] = {"mode": "client", "connect": {"endpoints": [endpoint]},
+                            "scouting": {"multicast": {"enabled": False}}}
+    if user:
+        conf["transport"] = {"auth": {"usrpwd": {"user": user, "password": password}}}
+    return zenoh.open(zenoh.Config.from_json5(json.dumps(conf)))
+
+
+@contextlib.asynccontextmanager
+async def secure_gateway(repo: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> AsyncIterator[Gateway]:
+    """examples/configs/secure.yaml on a free port, users fm and dash, robots online; ``gw.endpoint``."""
+    (tmp_path / "users.txt").write_text("fm:fm-pass\ndash:dash-pass\n")
+    monkeypatch.setenv("FLEETMESH_USERS_FILE", str(tmp_path / "users.txt"))
+    monkeypatch.setenv("FLEETMESH_ROUTER_PASSWORD", "gw-pass")
+    monkeypatch.setenv("FM_TOKEN", FM_TOKEN)
+    port = free_port()
+    text = (repo / SECURE).read_text().replace("tcp/127.0.0.1:7447", f"tcp/127.0.0.1:{port}")
+    async with running_gateway(text, path=repo / SECURE) as gw:
+        gw.endpoint = f"tcp/127.0.0.1:{port}"  # type: ignore[attr-defined]
+        await wait_until(lambda: gw.contexts["sim"].robots and all(r.online for r in gw.contexts["sim"].robots.values()),
+                         message="robots online")
+        yield gw
+
+
+def ask(endpoint: str, user: str, password: str, selector: str, payload: str,
+        attachment: dict[str, Any]) -> tuple[dict[str, str], list[str]]:
+    """One get from a fresh authenticated session: ({key: payload} of the ok replies, error payloads)."""
+    s = zenoh_client(endpoint, user, password)
+    try:
+        oks, errs = {}, []
+        for r in s.get(selector, payload=payload, attachment=json.dumps(attachment), timeout=3):
+            if r.ok is not None:
+                oks[str(r.ok.key_expr)] = r.ok.payload.to_string()
+            else:
+                errs.append(r.err.payload.to_string())
+        return oks, errs
+    finally:
+        s.close()
+
+
+def paused(gw: Gateway, robot: str) -> bool:
+    return cast(SimConnector, gw.contexts["sim"].connector).sims[robot].paused
+
+
+# ---------------------------------------------------------------------- promise 1: exact command keys only
+
+
+async def test_wildcard_command_keys_are_rejected_behind_the_acl(repo: Path, tmp_path: Path,
+                                                                monkeypatch: pytest.MonkeyPatch) -> None:
+    async with secure_gateway(repo, tmp_path, monkeypatch) as gw:
+        loop = asyncio.get_running_loop()
+        endpoint = gw.endpoint  # type: ignore[attr-defined]
+        cmd = Command(id="w1", fleet="sim", robot_id="sim-0", action=Pause()).model_dump_json()
+        fm = {"platform": "fm", "token": FM_TOKEN}  # even with the fleet manager's credentials
+        for selector in WILDCARD_COMMAND_KEYS:
+            for user in ("dash", "fm"):
+                oks, errs = await loop.run_in_executor(None, ask, endpoint, user, f"{user}-pass", selector, cmd, fm)
+                # the only answers are reads (latest values, counters), which the ACL governs
+                reads = [zenoh.KeyExpr(c) for c in (*keys.CACHED, keys.ALL_STATS)]
+                assert all(any(r.intersects(zenoh.KeyExpr(k)) for r in reads) for k in oks), (user, selector, list(oks))
+                assert not paused(gw, "sim-0"), (user, selector)
+                assert all(json.loads(e)["status"] == "rejected" for e in errs), (user, selector, errs)
+                if selector in WILDCARD_COMMAND_KEYS[:3] or user == "fm":  # it reached the gateway: a clear no
+                    assert errs and "exact key" in json.loads(errs[0])["error"], (user, selector, errs)
+        stats = gw.stats_dict()["bus"]["rejected_wildcard_queries"]
+        assert stats[keys.fleet_cmds("sim")] >= len(WILDCARD_COMMAND_KEYS)
+        # the exact key still works for the fleet manager, and the ACL still stops the dashboard on it
+        oks, _ = await loop.run_in_executor(None, ask, endpoint, "dash", "dash-pass", keys.cmd("sim", "sim-0"), cmd, fm)
+        assert oks == {} and not paused(gw, "sim-0")
+        oks, _ = await loop.run_in_executor(None, ask, endpoint, "fm", "fm-pass", keys.cmd("sim", "sim-0"), cmd, fm)
+        [ok] = oks.values()
+        assert CommandReply.model_validate_json(ok).status == CommandStatus.SUCCEEDED and paused(gw, "sim-0")
+
+
+async def test_service_queryables_refuse_wildcards_stats_and_cache_answer_them(repo: Path, tmp_path: Path) -> None:
+    config = """
+        gateway: {id: gw1}
+        connectors:
+          - {type: sim, fleet: a, robots: 1, rate: 20}
+        services:
+          - {type: mapmerge, continuous: false}
+    """
+    async with running_gateway(config) as gw:
+        await wait_until(lambda: gw.cache.get(keys.state("a", "sim-0")), message="a cached state")
+        loop = asyncio.get_running_loop()
+        endpoint = gw.endpoint  # type: ignore[attr-defined]
+
+        def get(selector: str) -> tuple[list[str], list[str]]:
+            s = zenoh_client(endpoint)
+            try:
+                oks, errs = [], []
+                for r in s.get(selector, payload="{}", timeout=3):
+                    (oks if r.ok is not None else errs).append((r.ok or r.err).payload.to_string())
+                return oks, errs
+            finally:
+                s.close()
+
+        # the merge service acts (merges and answers) on its exact key only
+        _, errs = await loop.run_in_executor(None, get, keys.service("mapmerge", "merge"))
+        assert errs and "no maps to merge" in errs[0]
+        _, errs = await loop.run_in_executor(None, get, "fleetmesh/service/**")
+        assert errs and json.loads(errs[0])["status"] == "rejected" and "exact key" in errs[0]
+        # reading stays a wildcard's job: every gateway's counters, every robot's latest state
+        oks, _ = await loop.run_in_executor(None, get, keys.ALL_STATS)
+        assert [json.loads(o)["gateway"] for o in oks] == ["gw1"]
+        oks, _ = await loop.run_in_executor(None, get, "fleetmesh/robot/a/**")
+        assert any(json.loads(o).get("robot_id") == "sim-0" for o in oks)
