@@ -1,6 +1,7 @@
 # Several platforms on one bus: a fleet manager, a dashboard and a WMS.
 #   fleetmesh run examples/configs/platforms.yaml
-# Secrets come from the environment: FM_TOKEN, WMS_TOKEN (and WMS_MQTT_PASSWORD when the broker wants one).
+# Secrets come from the environment: FM_TOKEN, WMS_TOKEN, ERP_TOKEN (and WMS_MQTT_PASSWORD when the broker wants one).
+# Every platform that may command has a token_env: without one any peer could send its id (a load error).
 gateway:
   id: site-a
 
@@ -46,6 +47,7 @@ platforms:
 
   # An ERP that wants batches over HTTP and sends commands to our endpoint.
   - id: erp
+    token_env: ERP_TOKEN         # on the bus and as the webhook's Bearer token
     read: ["agv/*"]
     command: ["agv/*"]
     egress:

@@ -1,5 +1,6 @@
 # A gateway that is also the site's Zenoh router, with user/password authentication and access control.
-#   FLEETMESH_ROUTER_PASSWORD=... FLEETMESH_USERS_FILE=/etc/fleetmesh/users.txt fleetmesh run examples/configs/secure.yaml
+#   FLEETMESH_ROUTER_PASSWORD=... FLEETMESH_USERS_FILE=/etc/fleetmesh/users.txt FM_TOKEN=... \
+#     fleetmesh run examples/configs/secure.yaml
 # users.txt has one "user:password" per line (see docs/security.md); platforms connect in client mode with
 #   transport.auth.usrpwd {user, password}. No credentials, or wrong ones: the session is refused.
 gateway:
@@ -43,6 +44,7 @@ connectors:
 
 platforms:
   - id: fm
+    token_env: FM_TOKEN          # its commands carry this secret: no other peer can claim to be fm
     command: ["**"]
   - id: dash
     read: ["sim/*"]

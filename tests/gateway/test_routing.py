@@ -103,6 +103,7 @@ def test_egress_block_is_validated_by_its_plugin_with_positions(tmp_path: Path) 
 def test_valid_platforms_load_typed(repo: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setenv("FLEETMESH_ROUTER_PASSWORD", "x")
     monkeypatch.setenv("FLEETMESH_USERS_FILE", "/dev/null")
+    monkeypatch.setenv("FM_TOKEN", "fm-token")
     from fleetmesh.connectors.mqtt.egress import MQTTEgressConfig
 
     cfg = load_config(repo / "examples/configs/platforms.yaml")
@@ -257,12 +258,15 @@ async def test_mqtt_egress_buffers_on_disk_while_the_broker_is_down(broker: Any,
             wms.close()
 
 
-async def test_mqtt_egress_vda5050_state_and_instant_actions(broker: Any, tmp_path: Path) -> None:
+async def test_mqtt_egress_vda5050_state_and_instant_actions(broker: Any, tmp_path: Path,
+                                                             monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("FM_TOKEN", "fm-vda-token")
     config = f"""
         connectors:
           - {{type: sim, fleet: acme, robots: 1, rate: 10}}
         platforms:
           - id: fm
+            token_env: FM_TOKEN
             command: ["**"]
             egress:
               type: mqtt
@@ -411,6 +415,7 @@ async def test_zenoh_usrpwd_and_access_control_from_our_config(repo: Path, tmp_p
     (tmp_path / "users.txt").write_text("fm:fm-pass\ndash:dash-pass\n")
     monkeypatch.setenv("FLEETMESH_USERS_FILE", str(tmp_path / "users.txt"))
     monkeypatch.setenv("FLEETMESH_ROUTER_PASSWORD", "gw-pass")
+    monkeypatch.setenv("FM_TOKEN", "fm-token")
     port = free_port()
     text = (repo / "examples/configs/secure.yaml").read_text().replace("tcp/127.0.0.1:7447", f"tcp/127.0.0.1:{port}")
     async with running_gateway(text, path=repo / "examples/configs/secure.yaml") as gw:
@@ -427,7 +432,7 @@ async def test_zenoh_usrpwd_and_access_control_from_our_config(repo: Path, tmp_p
         def ask(user: str, password: str) -> list[str]:
             s = _zenoh_client(endpoint, user, password)
             try:
-                att = json.dumps({"platform": user})
+                att = json.dumps({"platform": user, "token": "fm-token"})
                 return [r.ok.payload.to_string() for r in s.get(keys.cmd("sim", "sim-0"), payload=cmd,
                                                                  attachment=att, timeout=3) if r.ok]
             finally:

@@ -6,6 +6,8 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import json
+import subprocess
+import sys
 from collections.abc import AsyncIterator
 from pathlib import Path
 from typing import Any, cast
@@ -14,6 +16,7 @@ import pytest
 import zenoh
 
 from fleetmesh.gateway import keys
+from fleetmesh.gateway.config import ConfigError, load_config
 from fleetmesh.gateway.runtime import Gateway
 from fleetmesh.gateway.sim import SimConnector
 from fleetmesh.gateway.testing import free_port, running_gateway, wait_until
@@ -146,3 +149,44 @@ async def test_service_queryables_refuse_wildcards_stats_and_cache_answer_them(r
         assert [json.loads(o)["gateway"] for o in oks] == ["gw1"]
         oks, _ = await loop.run_in_executor(None, get, "fleetmesh/robot/a/**")
         assert any(json.loads(o).get("robot_id") == "sim-0" for o in oks)
+
+
+# ---------------------------------------------------------------------- promise 2: no commanding without credentials
+
+
+def test_a_platform_that_may_command_without_credentials_is_refused_at_load(tmp_path: Path) -> None:
+    cfg = tmp_path / "p.yaml"
+    cfg.write_text(
+        "platforms:\n"
+        "  - id: erp\n"
+        "    command: [\"agv/*\"]\n"
+        "  - {id: dash, read: [\"**\"]}\n"
+        "  - {id: fm, token_env: FM_TOKEN, command: [\"**\"]}\n"
+    )
+    with pytest.raises(ConfigError) as err:
+        load_config(cfg)
+    text = str(err.value)
+    assert f"{cfg}:3:14: platforms[0].command" in text and "'erp' may command robots without credentials" in text
+    assert "token_env" in text and "insecure: true" in text
+    assert "platforms[1]" not in text and "platforms[2]" not in text
+    run = subprocess.run([sys.executable, "-m", "fleetmesh.gateway.cli", "validate", str(cfg)],
+                         capture_output=True, text=True, timeout=60)
+    assert run.returncode == 1 and f"{cfg}:3:14:" in run.stderr and "without credentials" in run.stderr
+    cfg.write_text("platforms:\n  - {id: erp, insecure: true, command: [\"agv/*\"]}\n")
+    assert load_config(cfg).platforms[0].insecure is True
+    run = subprocess.run([sys.executable, "-m", "fleetmesh.gateway.cli", "validate", str(cfg)],
+                         capture_output=True, text=True, timeout=60)
+    assert run.returncode == 0 and "ok" in run.stdout
+    assert "platform 'erp' may command without credentials (insecure: true)" in run.stdout
+
+
+async def test_a_forged_platform_id_cannot_command(repo: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    async with secure_gateway(repo, tmp_path, monkeypatch) as gw:
+        loop = asyncio.get_running_loop()
+        cmd = Command(id="f1", fleet="sim", robot_id="sim-0", action=Pause()).model_dump_json()
+        for creds in ({"platform": "fm"}, {"platform": "fm", "token": "guess"}, {"platform": "fm", "token": None}):
+            oks, _ = await loop.run_in_executor(None, ask, gw.endpoint, "fm", "fm-pass",  # type: ignore[attr-defined]
+                                                keys.cmd("sim", "sim-0"), cmd, creds)
+            [reply] = [CommandReply.model_validate_json(p) for p in oks.values()]
+            assert reply.status == CommandStatus.REJECTED and "bad credentials" in reply.message, creds
+            assert not paused(gw, "sim-0")

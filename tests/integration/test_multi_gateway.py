@@ -37,6 +37,7 @@ platforms:
   - {id: fm, token_env: FM_TOKEN, command: ["**"]}
   - {id: dash, read: ["**"]}
   - id: wms
+    insecure: true               # commands only through its MQTT egress, on a loopback test broker
     read: ["sima/*"]
     command: ["sima/*"]
 """

@@ -113,6 +113,9 @@ def cmd_validate(args: argparse.Namespace) -> int:
             continue
         print(f"{path}: ok ({len(cfg.connectors)} connectors, {len(cfg.services)} services, "
               f"{len(cfg.platforms)} platforms)")
+        for platform in cfg.platforms:
+            if platform.uncredentialed:
+                print(f"{path}: warning: platform {platform.id!r} may command without credentials (insecure: true)")
     return status
 
 

@@ -256,6 +256,10 @@ def _validate_platforms(
             continue
         if platform.id in ids:
             issues.append(smap.issue((*path, "id"), f"platform {platform.id!r} already defined at platforms[{ids[platform.id]}]"))
+        if platform.uncredentialed and not platform.insecure:
+            issues.append(smap.issue((*path, "command"), (
+                f"platform {platform.id!r} may command robots without credentials: any peer could send its id; "
+                "set token_env (the variable holding its secret), or insecure: true on a closed test bus")))
         ids[platform.id] = i
         if ok:
             platform.egress = egress

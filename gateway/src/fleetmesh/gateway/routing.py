@@ -3,8 +3,11 @@
 A platform identifies itself on a command with the Zenoh query attachment
 ``{"platform": "<id>", "token": "<secret>"}`` (the ``fleetmesh send``
 command and :mod:`fleetmesh.gateway.client` do this). Its secret comes from the
-environment variable named by ``token_env``, never from the YAML. With no
-platforms configured, every command is allowed (a single-tenant bus).
+environment variable named by ``token_env``, never from the YAML. A platform
+that may command needs a ``token_env``: without one, any peer could claim its
+id, so such a config is refused at load unless the platform says
+``insecure: true`` (a closed test bus). With no platforms configured, every
+command is allowed (a single-tenant bus).
 
 Robot selectors are ``<fleet>/<robot>`` patterns with Zenoh wildcards
 (``mir/*``, ``*/agv-7``, ``**``), or whole key expressions starting with
@@ -83,6 +86,10 @@ class PlatformConfig(BaseModel):
         None, pattern=r"^[A-Z_][A-Z0-9_]*$",
         description="Environment variable holding the platform's secret; commands must carry it.",
     )
+    insecure: bool = Field(
+        False, description="Allow `command` without `token_env`: any peer may then claim this platform's id "
+                           "(only for a closed test bus).",
+    )
     read: list[str] = Field(default_factory=lambda: ["**"], description="Robots it may read: <fleet>/<robot> patterns.")
     command: list[str] = Field(default_factory=list, description="Robots it may command: <fleet>/<robot> patterns.")
     actions: list[str] | None = Field(None, description="Actions it may send (default: all).")
@@ -107,6 +114,11 @@ class PlatformConfig(BaseModel):
     def egress_config(self) -> EgressConfig | None:
         """The egress block, typed."""
         return self.egress  # type: ignore[no-any-return]
+
+    @property
+    def uncredentialed(self) -> bool:
+        """Whether it may command without credentials (no ``token_env``)."""
+        return bool(self.command) and self.token_env is None
 
     def secret(self) -> str | None:
         """The platform's secret, read from the environment now."""
