@@ -307,7 +307,7 @@ async def test_mqtt_egress_vda5050_state_and_instant_actions(broker: Any, tmp_pa
 
 async def test_webhook_egress_posts_batches_and_serves_commands(tmp_path: Path,
                                                                monkeypatch: pytest.MonkeyPatch) -> None:
-    monkeypatch.setenv("DASH_TOKEN", "tok")
+    monkeypatch.setenv("DASH_TOKEN", "dash-webhook-token")
     received: list[dict[str, Any]] = []
     fail = {"on": True}
 
@@ -356,7 +356,7 @@ async def test_webhook_egress_posts_batches_and_serves_commands(tmp_path: Path,
             denied = await loop.run_in_executor(None, lambda: requests.post(url, data=body, timeout=5))
             assert denied.status_code == 401
             ok = await loop.run_in_executor(None, lambda: requests.post(
-                url, data=body, timeout=5, headers={"Authorization": "Bearer tok"}))
+                url, data=body, timeout=5, headers={"Authorization": "Bearer dash-webhook-token"}))
             assert ok.status_code == 200 and ok.json()["status"] == "succeeded"
             assert cast(SimConnector, gw.contexts["sim"].connector).sims["sim-0"].paused
     finally:

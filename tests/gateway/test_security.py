@@ -6,6 +6,8 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import json
+import logging
+import shutil
 import subprocess
 import sys
 from collections.abc import AsyncIterator
@@ -16,11 +18,12 @@ import pytest
 import zenoh
 
 from fleetmesh.gateway import keys
+from fleetmesh.gateway.client import FleetClient
 from fleetmesh.gateway.config import ConfigError, load_config
 from fleetmesh.gateway.runtime import Gateway
 from fleetmesh.gateway.sim import SimConnector
-from fleetmesh.gateway.testing import free_port, running_gateway, wait_until
-from fleetmesh.schemas import Command, CommandReply, CommandStatus, Pause
+from fleetmesh.gateway.testing import consumer_bus, free_port, running_gateway, wait_until
+from fleetmesh.schemas import Command, CommandReply, CommandStatus, Pause, Resume
 
 SECURE = "examples/configs/secure.yaml"
 FM_TOKEN = "fm-token-7f3a9c"  # a test secret: the secrets fixture checks it never reaches a log
@@ -66,16 +69,18 @@ async def secure_gateway(repo: Path, tmp_path: Path, monkeypatch: pytest.MonkeyP
         yield gw
 
 
-def ask(endpoint: str, user: str, password: str, selector: str, payload: str,
-        attachment: dict[str, Any]) -> tuple[dict[str, str], list[str]]:
-    """One get from a fresh authenticated session: ({key: payload} of the ok replies, error payloads)."""
-    s = zenoh_client(endpoint, user, password)
+def ask(endpoint: str, selector: str, payload: str, attachment: dict[str, Any] | None = None,
+        user: str | None = None) -> tuple[dict[str, str], list[str]]:
+    """One get from a fresh session (as ``user``, password ``<user>-pass``): ({key: payload} of the ok replies,
+    error payloads)."""
+    s = zenoh_client(endpoint, user, f"{user}-pass")
     try:
         oks, errs = {}, []
-        for r in s.get(selector, payload=payload, attachment=json.dumps(attachment), timeout=3):
+        kwargs: dict[str, Any] = {"attachment": json.dumps(attachment)} if attachment else {}
+        for r in s.get(selector, payload=payload, timeout=3, **kwargs):
             if r.ok is not None:
                 oks[str(r.ok.key_expr)] = r.ok.payload.to_string()
-            else:
+            elif r.err is not None:
                 errs.append(r.err.payload.to_string())
         return oks, errs
     finally:
@@ -98,7 +103,7 @@ async def test_wildcard_command_keys_are_rejected_behind_the_acl(repo: Path, tmp
         fm = {"platform": "fm", "token": FM_TOKEN}  # even with the fleet manager's credentials
         for selector in WILDCARD_COMMAND_KEYS:
             for user in ("dash", "fm"):
-                oks, errs = await loop.run_in_executor(None, ask, endpoint, user, f"{user}-pass", selector, cmd, fm)
+                oks, errs = await loop.run_in_executor(None, ask, endpoint, selector, cmd, fm, user)
                 # the only answers are reads (latest values, counters), which the ACL governs
                 reads = [zenoh.KeyExpr(c) for c in (*keys.CACHED, keys.ALL_STATS)]
                 assert all(any(r.intersects(zenoh.KeyExpr(k)) for r in reads) for k in oks), (user, selector, list(oks))
@@ -109,9 +114,9 @@ async def test_wildcard_command_keys_are_rejected_behind_the_acl(repo: Path, tmp
         stats = gw.stats_dict()["bus"]["rejected_wildcard_queries"]
         assert stats[keys.fleet_cmds("sim")] >= len(WILDCARD_COMMAND_KEYS)
         # the exact key still works for the fleet manager, and the ACL still stops the dashboard on it
-        oks, _ = await loop.run_in_executor(None, ask, endpoint, "dash", "dash-pass", keys.cmd("sim", "sim-0"), cmd, fm)
+        oks, _ = await loop.run_in_executor(None, ask, endpoint, keys.cmd("sim", "sim-0"), cmd, fm, "dash")
         assert oks == {} and not paused(gw, "sim-0")
-        oks, _ = await loop.run_in_executor(None, ask, endpoint, "fm", "fm-pass", keys.cmd("sim", "sim-0"), cmd, fm)
+        oks, _ = await loop.run_in_executor(None, ask, endpoint, keys.cmd("sim", "sim-0"), cmd, fm, "fm")
         [ok] = oks.values()
         assert CommandReply.model_validate_json(ok).status == CommandStatus.SUCCEEDED and paused(gw, "sim-0")
 
@@ -129,15 +134,8 @@ async def test_service_queryables_refuse_wildcards_stats_and_cache_answer_them(r
         loop = asyncio.get_running_loop()
         endpoint = gw.endpoint  # type: ignore[attr-defined]
 
-        def get(selector: str) -> tuple[list[str], list[str]]:
-            s = zenoh_client(endpoint)
-            try:
-                oks, errs = [], []
-                for r in s.get(selector, payload="{}", timeout=3):
-                    (oks if r.ok is not None else errs).append((r.ok or r.err).payload.to_string())
-                return oks, errs
-            finally:
-                s.close()
+        def get(selector: str) -> tuple[dict[str, str], list[str]]:
+            return ask(endpoint, selector, "{}")
 
         # the merge service acts (merges and answers) on its exact key only
         _, errs = await loop.run_in_executor(None, get, keys.service("mapmerge", "merge"))
@@ -146,9 +144,9 @@ async def test_service_queryables_refuse_wildcards_stats_and_cache_answer_them(r
         assert errs and json.loads(errs[0])["status"] == "rejected" and "exact key" in errs[0]
         # reading stays a wildcard's job: every gateway's counters, every robot's latest state
         oks, _ = await loop.run_in_executor(None, get, keys.ALL_STATS)
-        assert [json.loads(o)["gateway"] for o in oks] == ["gw1"]
+        assert [json.loads(o)["gateway"] for o in oks.values()] == ["gw1"]
         oks, _ = await loop.run_in_executor(None, get, "fleetmesh/robot/a/**")
-        assert any(json.loads(o).get("robot_id") == "sim-0" for o in oks)
+        assert any(json.loads(o).get("robot_id") == "sim-0" for o in oks.values())
 
 
 # ---------------------------------------------------------------------- promise 2: no commanding without credentials
@@ -185,8 +183,58 @@ async def test_a_forged_platform_id_cannot_command(repo: Path, tmp_path: Path, m
         loop = asyncio.get_running_loop()
         cmd = Command(id="f1", fleet="sim", robot_id="sim-0", action=Pause()).model_dump_json()
         for creds in ({"platform": "fm"}, {"platform": "fm", "token": "guess"}, {"platform": "fm", "token": None}):
-            oks, _ = await loop.run_in_executor(None, ask, gw.endpoint, "fm", "fm-pass",  # type: ignore[attr-defined]
-                                                keys.cmd("sim", "sim-0"), cmd, creds)
+            oks, _ = await loop.run_in_executor(None, ask, gw.endpoint,  # type: ignore[attr-defined]
+                                                keys.cmd("sim", "sim-0"), cmd, creds, "fm")
             [reply] = [CommandReply.model_validate_json(p) for p in oks.values()]
             assert reply.status == CommandStatus.REJECTED and "bad credentials" in reply.message, creds
             assert not paused(gw, "sim-0")
+
+
+# ---------------------------------------------------------------------- promise 3: no secret in any log
+
+
+async def test_no_secret_valid_or_tried_in_any_log_line_or_reply(monkeypatch: pytest.MonkeyPatch,
+                                                                  caplog: pytest.LogCaptureFixture) -> None:
+    caplog.set_level(logging.DEBUG)
+    monkeypatch.setenv("FM_TOKEN", FM_TOKEN)
+    tried = "tried-token-5d1e0b"
+    config = """
+        connectors:
+          - {type: sim, fleet: a, robots: 2, rate: 20}
+        platforms:
+          - {id: fm, token_env: FM_TOKEN, command: ["a/sim-0"], actions: [pause]}
+    """
+    async with running_gateway(config) as gw, consumer_bus(gw) as bus:
+        await wait_until(lambda: len(gw.contexts["sim"].robots) == 2, message="robots")
+        refused = [
+            await FleetClient(bus, "fm", FM_TOKEN).send("a", "sim-0", Resume()),  # an action it may not send
+            await FleetClient(bus, "fm", FM_TOKEN).send("a", "sim-1", Pause()),  # a robot it may not command
+            await FleetClient(bus, "fm", tried).send("a", "sim-0", Pause()),  # a wrong token
+            await FleetClient(bus, "erp", tried).send("a", "sim-0", Pause()),  # an unknown platform
+        ]
+        for r in refused:
+            assert r.status == CommandStatus.REJECTED and tried not in r.message and FM_TOKEN not in r.message, r
+        # ... and a tried token sent as garbage attachment, straight over Zenoh
+        await bus.get(keys.cmd("a", "sim-0"), Command(id="g", fleet="a", robot_id="sim-0", action=Pause())
+                      .model_dump_json(), attachment=f"not json {tried}")
+    text = caplog.text
+    assert "refused command" in text and "from 'fm'" in text and "from 'erp'" in text  # one line per platform
+    assert tried not in text and FM_TOKEN not in text
+
+
+def test_the_secret_check_fails_a_test_that_logs_its_token(repo: Path, tmp_path: Path) -> None:
+    """The conftest plugin itself: a test that logs an env token errors, and the report masks the token."""
+    shutil.copy(repo / "tests/conftest.py", tmp_path / "conftest.py")
+    (tmp_path / "test_leak.py").write_text(
+        "import logging\n"
+        "def test_leaks(monkeypatch):\n"
+        "    monkeypatch.setenv('LEAK_TOKEN', 'leaky-value-91')\n"
+        "    logging.getLogger('x').info('connecting with %s', 'leaky-value-91')\n"
+        "def test_clean(monkeypatch):\n"
+        "    monkeypatch.setenv('LEAK_TOKEN', 'leaky-value-91')\n"
+        "    logging.getLogger('x').info('connecting with a token')\n")
+    run = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "--rootdir", str(tmp_path),
+                          "-o", "addopts=", str(tmp_path)], capture_output=True, text=True, timeout=120, cwd=tmp_path)
+    assert "2 passed, 1 error" in run.stdout and "ERROR at teardown of test_leaks" in run.stdout, run.stdout
+    assert "the secret of LEAK_TOKEN appears" in run.stdout and "connecting with ***" in run.stdout
+    assert "leaky-value-91" not in run.stdout  # the report masks it too

@@ -42,6 +42,7 @@ from fleetmesh.gateway.mapping import MappingError, merge_fields
 from fleetmesh.gateway.normalize import StateNormalizer, TelemetryNormalizer
 from fleetmesh.gateway.onchange import ChangeFilter
 from fleetmesh.gateway.ratelimit import RateLimitedLog
+from fleetmesh.gateway.routing import claimed_platform
 from fleetmesh.schemas import (
     Command,
     CommandReply,
@@ -372,8 +373,9 @@ class ConnectorContext:
             result = reply(command, CommandStatus.REJECTED,
                            f"command for {command.fleet}/{command.robot_id} sent to {robot.fleet}/{robot.robot_id}")
         elif self.authorize is not None and (why := self.authorize(command, issuer)) is not None:
-            self.log.warning("refused command %s from %s to %s/%s: %s", command.id, issuer or command.issuer,
-                             robot.fleet, robot.robot_id, why)
+            who = claimed_platform(issuer)
+            self.ratelog.warning(f"{self.name}:refused:{who}", "refused command %s from %s to %s/%s: %s", command.id,
+                                 who, robot.fleet, robot.robot_id, why)
             result = reply(command, CommandStatus.REJECTED, f"not permitted: {why}")
         elif not robot.online:
             result = reply(command, CommandStatus.UNREACHABLE, f"{robot.fleet}/{robot.robot_id} is offline")

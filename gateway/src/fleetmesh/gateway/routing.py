@@ -34,7 +34,7 @@ from fleetmesh.schemas import Command
 if TYPE_CHECKING:
     from fleetmesh.gateway.egress import EgressConfig
 
-__all__ = ["Authorizer", "PlatformConfig", "Selector", "credentials"]
+__all__ = ["Authorizer", "PlatformConfig", "Selector", "claimed_platform", "credentials"]
 
 log = logging.getLogger(__name__)
 
@@ -130,6 +130,21 @@ def credentials(platform: PlatformConfig) -> str:
     return json.dumps({"platform": platform.id, "token": platform.secret() or ""})
 
 
+def _claims(attachment: str | None) -> dict[str, Any]:
+    try:
+        creds = json.loads(attachment) if attachment else {}
+    except ValueError:
+        return {}
+    return creds if isinstance(creds, dict) else {}
+
+
+def claimed_platform(attachment: str | None) -> str:
+    """Who a command's attachment says it is from, unverified and shortened, for logs and replies: the
+    platform id only, never the token (the attachment itself must never be logged)."""
+    pid = _claims(attachment).get("platform")
+    return repr(pid[:64]) if isinstance(pid, str) else "no platform"
+
+
 class Authorizer:
     """Decides whether a command may be carried out, from the platform config.
 
@@ -146,14 +161,11 @@ class Authorizer:
         """None when allowed, else the reason it is refused. Sets ``command.issuer`` from the credentials."""
         if not self.platforms:
             return None
-        try:
-            creds = json.loads(attachment) if attachment else {}
-        except ValueError:
-            creds = {}
-        pid = creds.get("platform") if isinstance(creds, dict) else None
+        creds = _claims(attachment)
+        pid = creds.get("platform")
         platform = self.platforms.get(pid) if isinstance(pid, str) else None
         if platform is None:
-            return f"unknown platform {pid!r}" if pid else "no platform credentials"
+            return f"unknown platform {claimed_platform(attachment)}" if pid else "no platform credentials"
         secret = platform.secret()
         if platform.token_env and (secret is None or not hmac.compare_digest(str(creds.get("token", "")), secret)):
             return f"bad credentials for platform {pid!r}"
