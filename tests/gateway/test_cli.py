@@ -2,15 +2,20 @@
 
 from __future__ import annotations
 
+import asyncio
 import json
+import socket
 import subprocess
 import sys
 import time
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import pytest
 
+from fleetmesh.gateway.bus import Bus
+from fleetmesh.gateway.config import BusConfig
 from fleetmesh.gateway.testing import free_port
 
 CLI = [sys.executable, "-m", "fleetmesh.gateway.cli"]
@@ -90,3 +95,86 @@ def test_every_command_has_help() -> None:
         out = subprocess.run([*CLI, cmd, "--help"], capture_output=True, text=True, check=True)
         assert out.stdout.startswith(f"usage: fleetmesh {cmd}")
         assert len(out.stdout.splitlines()) > 4
+
+
+# ---------------------------------------------------------------------- a failed start
+
+
+def _corrupt_buffer(tmp_path: Path) -> tuple[str, str]:
+    path = tmp_path / "erp.sqlite"
+    path.write_bytes(b"this is no SQLite database " * 200)
+    return f"buffer: {{path: {path}}}", str(path)
+
+
+def _unusable_folder(tmp_path: Path) -> tuple[str, str]:
+    (tmp_path / "a-file").write_text("not a folder")
+    return f"buffer: {{path: {tmp_path}/a-file/erp.sqlite}}", str(tmp_path / "a-file")
+
+
+def _busy_port(tmp_path: Path) -> tuple[str, str]:
+    port = free_port()
+    busy = socket.socket()
+    busy.bind(("127.0.0.1", port))
+    busy.listen()
+    _held.append(busy)
+    return f"listen: 127.0.0.1:{port}\n      buffer: {{path: {tmp_path}/erp.sqlite}}", str(port)
+
+
+_held: list[socket.socket] = []
+
+
+@pytest.mark.parametrize("cause", [_corrupt_buffer, _unusable_folder, _busy_port], ids=lambda f: f.__name__[1:])
+@pytest.mark.parametrize("level", ["error", "info"])
+def test_a_failed_start_stops_everything_and_exits_with_one_line(tmp_path: Path, cause: Any, level: str) -> None:
+    """A corrupt buffer file, an unusable buffer folder or a busy port: the start fails after the connectors and
+    the bus are up; the process must undo all of it and exit non-zero with one line naming the culprit."""
+    egress, culprit = cause(tmp_path)
+    observer_port, gw_port = free_port(), free_port()
+    config = tmp_path / "gw.yaml"
+    config.write_text(f"""
+gateway: {{id: failing}}
+bus: {{listen: [tcp/127.0.0.1:{gw_port}], connect: [tcp/127.0.0.1:{observer_port}]}}
+connectors:
+  - {{type: sim, fleet: demo, robots: 3, rate: 50}}
+platforms:
+  - id: erp
+    read: ["**"]
+    egress:
+      type: webhook
+      url: http://127.0.0.1:{free_port()}/hook
+      {egress}
+""")
+    seen: list[tuple[str, bool]] = []
+
+    async def observe() -> tuple[subprocess.CompletedProcess[str], list[str], list[str]]:
+        async with Bus(BusConfig(mode="router", listen=[f"tcp/127.0.0.1:{observer_port}"])) as bus:
+            bus.watch_liveliness("fleetmesh/**", lambda key, alive: seen.append((key, alive)))
+            proc = await asyncio.create_subprocess_exec(*CLI, "run", str(config), "--log-level", level,
+                                                        stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.PIPE)
+            try:
+                async with asyncio.timeout(30):  # a hang is the defect: bounded
+                    out, err = await proc.communicate()
+            finally:
+                if proc.returncode is None:
+                    proc.kill()
+                    await proc.wait()
+            await asyncio.sleep(0.5)  # let token withdrawals that are still on the way arrive
+            done = subprocess.CompletedProcess(["fleetmesh", "run"], proc.returncode or 0, out.decode(), err.decode())
+            return done, await bus.alive("fleetmesh/**"), [k for k, alive in seen if alive]
+
+    try:
+        run, alive, appeared = asyncio.run(observe())
+    finally:
+        for s in _held:
+            s.close()
+        _held.clear()
+    assert run.returncode == 1, run
+    assert "Traceback" not in run.stderr
+    errors = [line for line in run.stderr.splitlines() if line.startswith("fleetmesh: cannot start")]
+    assert len(errors) == 1 and culprit in errors[0] and "erp" in errors[0], run.stderr
+    if level == "error":
+        assert run.stderr.splitlines() == errors  # nothing else on stderr
+    assert alive == []  # no robot, no gateway left "online" on the bus
+    assert "fleetmesh/gateway/failing" in appeared  # (the session had joined the observer's bus)
+    with socket.socket() as probe:  # the bus port is free again
+        probe.bind(("127.0.0.1", gw_port))

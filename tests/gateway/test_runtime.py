@@ -4,16 +4,28 @@ from __future__ import annotations
 
 import asyncio
 import json
+from pathlib import Path
 from typing import Any, Literal
 
 import pytest
+from pydantic import BaseModel
 
 from fleetmesh.gateway import keys
+from fleetmesh.gateway.bus import Bus
 from fleetmesh.gateway.client import FleetClient
-from fleetmesh.gateway.config import ConnectorConfig
+from fleetmesh.gateway.config import BusConfig, ConnectorConfig
 from fleetmesh.gateway.connector import Connector, ConnectorContext, RobotHandle, reply
-from fleetmesh.gateway.plugins import Registry
-from fleetmesh.gateway.testing import consumer_bus, registry_with, running_gateway, wait_until
+from fleetmesh.gateway.egress import Egress, EgressConfig
+from fleetmesh.gateway.hookspecs import hookimpl
+from fleetmesh.gateway.plugins import Registry, get_plugin_manager
+from fleetmesh.gateway.runtime import StartError
+from fleetmesh.gateway.testing import (
+    consumer_bus,
+    free_port,
+    registry_with,
+    running_gateway,
+    wait_until,
+)
 from fleetmesh.schemas import (
     Command,
     CommandReply,
@@ -153,3 +165,61 @@ async def test_stats_count_messages() -> None:
         data = await wait_until(enough, message="20 normalized")
         assert data["robots"]["s/sim-0"]["received"] >= 10
         assert data["connectors"]["sim"]["rejected"] == {}
+
+
+class LateFailureConfig(EgressConfig):
+    type: Literal["late-failure"] = "late-failure"
+
+
+class LateFailureEgress(Egress):
+    """Fails to open its transport, but only once every robot of the gateway is online (the worst moment)."""
+
+    type_name = "late-failure"
+    Config = LateFailureConfig
+
+    async def open(self) -> None:
+        gw = self.context.gateway
+        await wait_until(lambda: all(c.robots and all(r.online for r in c.robots.values())
+                                     for c in gw.contexts.values()), message="robots online")
+        raise OSError("cannot bind 127.0.0.1:65000: address already in use")
+
+    def encode(self, key: str, model: BaseModel) -> list[tuple[str, bytes]]:
+        return []
+
+
+async def test_a_failed_start_withdraws_every_token_and_closes_the_bus(tmp_path: Path) -> None:
+    class _Plugin:
+        @staticmethod
+        @hookimpl
+        def fleetmesh_egresses() -> list[type[Egress]]:
+            return [LateFailureEgress]
+
+    pm = get_plugin_manager()
+    pm.register(_Plugin(), name="late-failure-egress")
+    observer = f"tcp/127.0.0.1:{free_port()}"
+    config = f"""
+        gateway: {{id: late}}
+        bus: {{connect: [{observer}]}}
+        connectors:
+          - {{type: sim, fleet: a, robots: 3, rate: 20}}
+        platforms:
+          - id: erp
+            read: ["**"]
+            egress: {{type: late-failure, buffer: {{path: {tmp_path}/erp.sqlite}}}}
+    """
+    try:
+        async with Bus(BusConfig(mode="router", listen=[observer])) as bus:
+            events: list[tuple[str, bool]] = []
+            bus.watch_liveliness("fleetmesh/**", lambda key, alive: events.append((key, alive)))
+            with pytest.raises(StartError) as err:
+                async with running_gateway(config, plugins=Registry(pm)):
+                    pytest.fail("the gateway started")
+            assert str(err.value) == ("platform erp: egress late-failure: "
+                                      "cannot bind 127.0.0.1:65000: address already in use")
+            robots = {keys.robot("a", f"sim-{i}") for i in range(3)}
+            await wait_until(lambda: robots <= {k for k, alive in events if alive}, message="robots were online")
+            await wait_until(lambda: robots | {keys.gateway("late")} <= {k for k, alive in events if not alive},
+                             message="every token withdrawn")
+            assert await bus.alive("fleetmesh/**") == []
+    finally:
+        pm.unregister(name="late-failure-egress")

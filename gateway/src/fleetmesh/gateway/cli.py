@@ -78,7 +78,7 @@ async def _until_signal(gateway_wait: Any, duration: float | None) -> None:
 
 def cmd_run(args: argparse.Namespace) -> int:
     from fleetmesh.gateway.config import ConfigError, load_config
-    from fleetmesh.gateway.runtime import Gateway
+    from fleetmesh.gateway.runtime import Gateway, StartError
 
     try:
         config = load_config(args.config)
@@ -96,7 +96,11 @@ def cmd_run(args: argparse.Namespace) -> int:
         finally:
             await gateway.stop()
 
-    asyncio.run(go())
+    try:
+        asyncio.run(go())
+    except StartError as exc:  # everything started is stopped again; a supervisor restarts us
+        print(f"fleetmesh: cannot start: {exc}", file=sys.stderr)
+        return 1
     return 0
 
 

@@ -44,6 +44,7 @@ import asyncio
 import contextlib
 import functools
 import logging
+import sqlite3
 import time
 from collections import Counter
 from collections.abc import Callable
@@ -258,7 +259,10 @@ class Egress:
 
     async def start(self) -> None:
         """Open the buffer, hook the source, start the transport and the sender."""
-        self.buffer.open()
+        try:
+            self.buffer.open()
+        except (sqlite3.Error, OSError) as exc:  # the file is named: neither error says which it was
+            raise OSError(f"buffer {self.buffer.path}: {exc}") from exc
         gw = self.context.gateway
         if self.config.source == "local":
             for ctx in gw.contexts.values():
@@ -376,10 +380,14 @@ async def start_egress(gateway: Gateway) -> list[Egress]:
         started = time.monotonic()
         try:
             await egress.start()
-        except BaseException:
+        except BaseException as exc:
             await egress.close()
             for e in out:
                 await e.close()
+            if isinstance(exc, Exception):
+                from fleetmesh.gateway.runtime import StartError  # runtime imports this module
+
+                raise StartError(f"platform {platform.id}: egress {cfg.type}: {exc}") from exc
             raise
         log.info("egress %s for platform %s up in %.2f s", cfg.type, platform.id, time.monotonic() - started)
         out.append(egress)

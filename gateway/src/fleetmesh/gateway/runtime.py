@@ -5,6 +5,11 @@ cache and the stats queryable, then runs each connector and service as an
 asyncio task under :func:`~fleetmesh.gateway.supervisor.supervise`: a crash is
 logged, the connector's robots are published offline, and it is restarted
 with exponential backoff and jitter.
+
+A start that fails part-way (the bus port taken, a connector that cannot be
+built, an egress whose buffer file is corrupt or whose port is busy) stops
+everything already started, robots' and the gateway's liveliness tokens
+included, then raises :class:`StartError` with one line naming what failed.
 """
 
 from __future__ import annotations
@@ -27,12 +32,20 @@ from fleetmesh.gateway.routing import Authorizer
 from fleetmesh.gateway.service import Service, ServiceContext
 from fleetmesh.gateway.supervisor import supervise
 
-__all__ = ["Gateway"]
+__all__ = ["Gateway", "StartError"]
 
 log = logging.getLogger(__name__)
 
 STOP_TIMEOUT = 10.0
 """Seconds the gateway waits for its tasks to stop."""
+
+
+class StartError(Exception):
+    """The gateway could not start; what it had started is stopped. The message is one line: what failed, why."""
+
+
+def _one_line(exc: BaseException) -> str:
+    return " ".join(str(exc).split()) or type(exc).__name__
 
 
 class Gateway:
@@ -54,12 +67,26 @@ class Gateway:
         self._stopped = asyncio.Event()
 
     async def start(self) -> None:
-        """Open the bus and start every connector and service."""
+        """Open the bus and start every connector, service and egress; on failure, stop them and raise
+        :class:`StartError`."""
+        self._step = "bus"
+        try:
+            await self._start()
+        except BaseException as exc:
+            await self.stop()
+            if isinstance(exc, StartError):
+                raise StartError(_one_line(exc)) from exc.__cause__
+            if isinstance(exc, Exception):
+                raise StartError(f"{self._step}: {_one_line(exc)}") from exc
+            raise
+
+    async def _start(self) -> None:
         await self.bus.open()
         self.cache.start()
         self.bus.queryable(keys.stats(self.id), self._answer_stats)
         self.bus.token(keys.gateway(self.id))
         for cfg in self.config.connectors:
+            self._step = f"connector {cfg.name}"
             connector = self.registry.connectors[cfg.type](cfg)
             context = ConnectorContext(connector, self.bus, self.stats, self.config.gateway, self.cache, self.authorizer)
             self.connectors.append(connector)
@@ -67,12 +94,14 @@ class Gateway:
             self._spawn(f"connector {context.name}", lambda c=connector, x=context: c.run(x),
                         on_crash=lambda exc, delay, x=context: self._connector_crashed(x, exc, delay))
         for scfg in self.config.services:
+            self._step = f"service {scfg.name}"
             service = self.registry.services[scfg.type](scfg)
             sctx = ServiceContext(service, self.bus, self.config.gateway, self.stats.connector(f"service:{service.name}"))
             self.services.append(service)
             self._spawn(f"service {service.name}", lambda s=service, x=sctx: s.run(x))
         from fleetmesh.gateway.egress import start_egress
 
+        self._step = "egress"
         self.extensions = await start_egress(self)
         log.info("gateway %s up: %d connectors, %d services, bus %s (zid %s)", self.id, len(self.connectors),
                  len(self.services), self.config.bus.mode, self.bus.zid)
