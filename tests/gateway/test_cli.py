@@ -77,6 +77,20 @@ def test_watch_and_send(gateway_process: str) -> None:
     assert nobody.returncode == 1 and json.loads(nobody.stdout)["status"] == "unreachable"
 
 
+def test_watch_into_a_pipe_closed_early_exits_quietly(gateway_process: str) -> None:
+    """``fleetmesh watch | head -n 3``: the reader goes away; watch stops without a BrokenPipe traceback."""
+    shell = subprocess.run(f"{' '.join(CLI)} watch --interval 0.05 -e {gateway_process} | head -n 3",
+                           shell=True, capture_output=True, text=True, timeout=60)
+    assert shell.stdout.splitlines()[0].startswith("FLEET")
+    assert shell.stderr == "", shell.stderr
+    watch = subprocess.Popen([*CLI, "watch", "--interval", "0.05", "-e", gateway_process],
+                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    assert watch.stdout is not None and watch.stdout.readline().startswith("FLEET")
+    watch.stdout.close()
+    _, err = watch.communicate(timeout=30)
+    assert watch.returncode == 0 and err == "", err
+
+
 def test_schema_and_version() -> None:
     out = subprocess.run([*CLI, "schema", "robot_state"], capture_output=True, text=True, check=True)
     assert json.loads(out.stdout)["title"] == "RobotState"
