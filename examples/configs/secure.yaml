@@ -26,21 +26,28 @@ bus:
           flows: [ingress]
           messages: [query, put, delete]
           key_exprs: ["fleetmesh/robot/*/*/cmd"]
-        # And it may not subscribe to the fleet it has no business reading.
+        # And it may not read the fleet it has no business reading. A rule on what it asks for
+        # (ingress: subscriptions, queries) misses a wider key such as fleetmesh/robot/**; one on what the
+        # router hands it (egress: samples, replies, tokens, whose keys are concrete) does not.
         - id: not-fleet-mir
           permission: deny
           flows: [ingress]
-          messages: [declare_subscriber, query]
+          messages: [declare_subscriber, query, declare_liveliness_subscriber, liveliness_query]
+          key_exprs: ["fleetmesh/robot/mir/**"]
+        - id: no-samples-of-fleet-mir
+          permission: deny
+          flows: [egress]
+          messages: [put, delete, reply, liveliness_token]
           key_exprs: ["fleetmesh/robot/mir/**"]
       subjects:
         - id: dashboards
           usernames: [dash]
       policies:
-        - rules: [no-commands, not-fleet-mir]
+        - rules: [no-commands, not-fleet-mir, no-samples-of-fleet-mir]
           subjects: [dashboards]
 
 connectors:
-  - {type: sim, fleet: sim, robots: 2, rate: 5}
+  - {type: sim, name: sim, fleet: sim, robots: 2, rate: 5}
 
 platforms:
   - id: fm

@@ -54,7 +54,8 @@ def zenoh_client(endpoint: str, user: str | None = None, password: str | None = 
 
 
 @contextlib.asynccontextmanager
-async def secure_gateway(repo: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> AsyncIterator[Gateway]:
+async def secure_gateway(repo: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                         extra_connector: str | None = None) -> AsyncIterator[Gateway]:
     """examples/configs/secure.yaml on a free port, users fm and dash, robots online; ``gw.endpoint``."""
     (tmp_path / "users.txt").write_text("fm:fm-pass\ndash:dash-pass\n")
     monkeypatch.setenv("FLEETMESH_USERS_FILE", str(tmp_path / "users.txt"))
@@ -62,9 +63,11 @@ async def secure_gateway(repo: Path, tmp_path: Path, monkeypatch: pytest.MonkeyP
     monkeypatch.setenv("FM_TOKEN", FM_TOKEN)
     port = free_port()
     text = (repo / SECURE).read_text().replace("tcp/127.0.0.1:7447", f"tcp/127.0.0.1:{port}")
+    if extra_connector:
+        text = text.replace("connectors:\n", f"connectors:\n  - {extra_connector}\n")
     async with running_gateway(text, path=repo / SECURE) as gw:
         gw.endpoint = f"tcp/127.0.0.1:{port}"  # type: ignore[attr-defined]
-        await wait_until(lambda: gw.contexts["sim"].robots and all(r.online for r in gw.contexts["sim"].robots.values()),
+        await wait_until(lambda: all(c.robots and all(r.online for r in c.robots.values()) for c in gw.contexts.values()),
                          message="robots online")
         yield gw
 
@@ -77,7 +80,9 @@ def ask(endpoint: str, selector: str, payload: str, attachment: dict[str, Any] |
     try:
         oks, errs = {}, []
         kwargs: dict[str, Any] = {"attachment": json.dumps(attachment)} if attachment else {}
-        for r in s.get(selector, payload=payload, timeout=3, **kwargs):
+        if payload:
+            kwargs["payload"] = payload
+        for r in s.get(selector, timeout=3, **kwargs):
             if r.ok is not None:
                 oks[str(r.ok.key_expr)] = r.ok.payload.to_string()
             elif r.err is not None:
@@ -238,3 +243,43 @@ def test_the_secret_check_fails_a_test_that_logs_its_token(repo: Path, tmp_path:
     assert "2 passed, 1 error" in run.stdout and "ERROR at teardown of test_leaks" in run.stdout, run.stdout
     assert "the secret of LEAK_TOKEN appears" in run.stdout and "connecting with ***" in run.stdout
     assert "leaky-value-91" not in run.stdout  # the report masks it too
+
+
+# ---------------------------------------------------------------------- promise: reads denied by the ACL stay denied
+
+
+async def test_the_dashboard_never_reads_fleet_mir_even_through_a_wider_key(repo: Path, tmp_path: Path,
+                                                                            monkeypatch: pytest.MonkeyPatch) -> None:
+    async with secure_gateway(repo, tmp_path, monkeypatch, extra_connector="{type: sim, name: mir, fleet: mir, "
+                                                                            "robots: 1, rate: 20}") as gw:
+        endpoint = gw.endpoint  # type: ignore[attr-defined]
+        await wait_until(lambda: gw.cache.get(keys.state("mir", "sim-0")), message="a mir state")
+        loop = asyncio.get_running_loop()
+        got: dict[str, list[str]] = {"dash": [], "fm": []}
+        sessions = {u: await loop.run_in_executor(None, zenoh_client, endpoint, u, f"{u}-pass") for u in got}
+        try:
+            for user, s in sessions.items():
+                for sub_key in ("fleetmesh/robot/**", "fleetmesh/robot/mir/**", "**"):
+                    s.declare_subscriber(sub_key, lambda sample, u=user: got[u].append(str(sample.key_expr)))
+            await wait_until(lambda: any("/mir/" in k for k in got["fm"]) and any("/sim/" in k for k in got["dash"]),
+                             message="fm sees mir, dash sees sim")
+            await asyncio.sleep(0.5)
+            assert not [k for k in got["dash"] if "/mir/" in k]
+            for selector in ("fleetmesh/robot/**", "fleetmesh/robot/mir/*/state", "**"):
+                oks, _ = await loop.run_in_executor(None, ask, endpoint, selector, "", None, "dash")
+                assert not [k for k in oks if "/mir/" in k], (selector, list(oks))
+                assert "/mir/" in selector or [k for k in oks if "/sim/" in k], selector  # sim yes, mir never
+                oks, _ = await loop.run_in_executor(None, ask, endpoint, selector, "", None, "fm")
+                assert [k for k in oks if "/mir/" in k], selector
+
+            def tokens(user: str) -> list[str]:
+                return [str(r.ok.key_expr) for r in sessions[user].liveliness().get("fleetmesh/robot/**", timeout=2)
+                        if r.ok is not None]
+
+            dash_tokens, fm_tokens = await loop.run_in_executor(None, tokens, "dash"), \
+                await loop.run_in_executor(None, tokens, "fm")
+            assert keys.robot("sim", "sim-0") in dash_tokens and keys.robot("mir", "sim-0") not in dash_tokens
+            assert keys.robot("mir", "sim-0") in fm_tokens
+        finally:
+            for s in sessions.values():
+                s.close()
