@@ -7,6 +7,7 @@ import asyncio
 import contextlib
 import json
 import logging
+import os
 import shutil
 import subprocess
 import sys
@@ -283,3 +284,39 @@ async def test_the_dashboard_never_reads_fleet_mir_even_through_a_wider_key(repo
         finally:
             for s in sessions.values():
                 s.close()
+
+
+# ---------------------------------------------------------------------- promise: loopback only by default
+
+
+def _own_sockets() -> list[tuple[str, str, str]]:
+    """(protocol, local address hex, state hex) of every TCP/UDP socket this process holds (from /proc)."""
+    inodes = set()
+    for fd in Path("/proc/self/fd").iterdir():
+        with contextlib.suppress(OSError):
+            link = os.readlink(fd)
+            if link.startswith("socket:["):
+                inodes.add(link[8:-1])
+    out = []
+    for proto in ("tcp", "tcp6", "udp", "udp6"):
+        for line in Path(f"/proc/self/net/{proto}").read_text().splitlines()[1:]:
+            fields = line.split()
+            if fields[9] in inodes:
+                out.append((proto, fields[1].rsplit(":", 1)[0], fields[3]))
+    return out
+
+
+async def test_a_default_gateway_listens_on_loopback_only_and_does_not_scout() -> None:
+    config = load_config("<test>.yaml", text="connectors: [{type: sim, fleet: a, robots: 1}]\n")
+    before = set(_own_sockets())
+    gw = Gateway(config)
+    await gw.start()
+    try:
+        opened = [s for s in _own_sockets() if s not in before]
+    finally:
+        await gw.stop()
+    loopback = {"0100007F", "00000000000000000000000001000000"}
+    # it listens, on loopback only (a wider bind or multicast scouting shows as 00000000 / a UDP socket)
+    assert [s for s in opened if s[0] == "tcp" and s[2] == "0A" and s[1] in loopback], opened
+    assert [s for s in opened if s[1] not in loopback] == []
+    assert not [s for s in opened if s[0].startswith("udp")]
