@@ -320,3 +320,83 @@ async def test_a_default_gateway_listens_on_loopback_only_and_does_not_scout() -
     assert [s for s in opened if s[0] == "tcp" and s[2] == "0A" and s[1] in loopback], opened
     assert [s for s in opened if s[1] not in loopback] == []
     assert not [s for s in opened if s[0].startswith("udp")]
+
+
+# ---------------------------------------------------------------------- promise: TLS with client certificates
+
+
+def _certificates(folder: Path, *names: str) -> None:
+    """A CA (ca.pem) and, signed by it, a certificate <name>.pem/.key per name (CN=name, SAN localhost), with
+    the real openssl; plus a rogue CA's certificate rogue.pem/.key."""
+    def run(*args: str) -> None:
+        subprocess.run(["openssl", *args], cwd=folder, check=True, capture_output=True, timeout=60)
+
+    for ca in ("ca", "rogue-ca"):
+        run("req", "-x509", "-newkey", "rsa:2048", "-nodes", "-keyout", f"{ca}.key", "-out", f"{ca}.pem",
+            "-days", "2", "-subj", f"/CN={ca}")
+    for name, ca in [*((n, "ca") for n in names), ("rogue", "rogue-ca")]:
+        (folder / f"{name}.ext").write_text("subjectAltName=DNS:localhost\nbasicConstraints=CA:FALSE\n")
+        run("req", "-newkey", "rsa:2048", "-nodes", "-keyout", f"{name}.key", "-out", f"{name}.csr", "-subj", f"/CN={name}")
+        run("x509", "-req", "-in", f"{name}.csr", "-CA", f"{ca}.pem", "-CAkey", f"{ca}.key", "-CAcreateserial",
+            "-out", f"{name}.pem", "-days", "2", "-extfile", f"{name}.ext")
+
+
+async def test_tls_with_client_certificates_and_their_common_names_in_the_acl(tmp_path: Path) -> None:
+    _certificates(tmp_path, "gateway", "fm", "dash")
+    port = free_port()
+    config = f"""
+        bus:
+          mode: router
+          listen: [tls/localhost:{port}]
+          zenoh:
+            transport:
+              link:
+                tls:
+                  listen_private_key: {tmp_path}/gateway.key
+                  listen_certificate: {tmp_path}/gateway.pem
+                  root_ca_certificate: {tmp_path}/ca.pem
+                  enable_mtls: true
+            access_control:
+              enabled: true
+              default_permission: allow
+              rules:
+                - {{id: no-commands, permission: deny, flows: [ingress], messages: [query],
+                    key_exprs: ["fleetmesh/robot/*/*/cmd"]}}
+              subjects:
+                - {{id: dashboards, cert_common_names: [dash]}}
+              policies:
+                - {{rules: [no-commands], subjects: [dashboards]}}
+        connectors:
+          - {{type: sim, name: sim, fleet: sim, robots: 1, rate: 20}}
+    """
+
+    def session(tls: dict[str, Any]) -> zenoh.Session:
+        conf = {"mode": "client", "connect": {"endpoints": [f"tls/localhost:{port}"]},
+                "scouting": {"multicast": {"enabled": False}}, "transport": {"link": {"tls": tls}}}
+        return zenoh.open(zenoh.Config.from_json5(json.dumps(conf)))
+
+    def as_(name: str, ca: str = "ca") -> dict[str, Any]:
+        return {"root_ca_certificate": f"{tmp_path}/{ca}.pem", "connect_private_key": f"{tmp_path}/{name}.key",
+                "connect_certificate": f"{tmp_path}/{name}.pem", "enable_mtls": True}
+
+    def command(tls: dict[str, Any]) -> list[str]:
+        s = session(tls)
+        try:
+            cmd = Command(id="t1", fleet="sim", robot_id="sim-0", action=Pause()).model_dump_json()
+            return [r.ok.payload.to_string() for r in s.get(keys.cmd("sim", "sim-0"), payload=cmd, timeout=3) if r.ok]
+        finally:
+            s.close()
+
+    async with running_gateway(config) as gw:
+        await wait_until(lambda: all(r.online for r in gw.contexts["sim"].robots.values()) and gw.contexts["sim"].robots,
+                         message="robots online")
+        loop = asyncio.get_running_loop()
+        for refused in ({"root_ca_certificate": f"{tmp_path}/ca.pem"},  # no client certificate
+                        as_("rogue"),  # a certificate of another CA
+                        {}):  # trusting nobody: the gateway's certificate is unknown
+            with pytest.raises(zenoh.ZError):
+                await loop.run_in_executor(None, session, refused)
+        assert await loop.run_in_executor(None, command, as_("dash")) == []  # the dashboard's CN may not command
+        assert not paused(gw, "sim-0")
+        [ok] = await loop.run_in_executor(None, command, as_("fm"))
+        assert CommandReply.model_validate_json(ok).status == CommandStatus.SUCCEEDED and paused(gw, "sim-0")
