@@ -3,11 +3,13 @@ authentication and access control (examples/configs/secure.yaml), real client se
 
 from __future__ import annotations
 
+import ast
 import asyncio
 import contextlib
 import json
 import logging
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -400,3 +402,22 @@ async def test_tls_with_client_certificates_and_their_common_names_in_the_acl(tm
         assert not paused(gw, "sim-0")
         [ok] = await loop.run_in_executor(None, command, as_("fm"))
         assert CommandReply.model_validate_json(ok).status == CommandStatus.SUCCEEDED and paused(gw, "sim-0")
+
+
+# ---------------------------------------------------------------------- the promises name real tests
+
+
+def test_every_promise_names_a_test_that_exists(repo: Path) -> None:
+    text = (repo / "docs/security.md").read_text()
+    promises = re.findall(r"^(\d+)\. (.*?)(?=^\d+\. |^\S|\Z)", text.split("## Promises", 1)[1].split("\n## ", 1)[0],
+                          re.MULTILINE | re.DOTALL)
+    assert [int(n) for n, _ in promises] == list(range(1, len(promises) + 1)) and len(promises) >= 10
+    defined: dict[str, set[str]] = {}
+    for number, body in promises:
+        named = re.findall(r"`(tests/[\w/]+\.py)::(test_\w+)`", body)
+        assert named, f"promise {number} names no test"
+        for path, name in named:
+            if path not in defined:
+                tree = ast.parse((repo / path).read_text())
+                defined[path] = {n.name for n in ast.walk(tree) if isinstance(n, ast.FunctionDef | ast.AsyncFunctionDef)}
+            assert name in defined[path], f"promise {number}: {path}::{name} does not exist"
