@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import json
+import os
 import socket
 import subprocess
 import sys
@@ -135,6 +136,7 @@ def _busy_port(tmp_path: Path) -> tuple[str, str]:
 
 
 _held: list[socket.socket] = []
+ERP_TOKEN = "erp-token-c41f7e"  # the platform's secret, in the gateway's environment only
 
 
 @pytest.mark.parametrize("cause", [_corrupt_buffer, _unusable_folder, _busy_port], ids=lambda f: f.__name__[1:])
@@ -152,7 +154,9 @@ connectors:
   - {{type: sim, fleet: demo, robots: 3, rate: 50}}
 platforms:
   - id: erp
+    token_env: ERP_TOKEN
     read: ["**"]
+    command: ["**"]
     egress:
       type: webhook
       url: http://127.0.0.1:{free_port()}/hook
@@ -164,6 +168,7 @@ platforms:
         async with Bus(BusConfig(mode="router", listen=[f"tcp/127.0.0.1:{observer_port}"])) as bus:
             bus.watch_liveliness("fleetmesh/**", lambda key, alive: seen.append((key, alive)))
             proc = await asyncio.create_subprocess_exec(*CLI, "run", str(config), "--log-level", level,
+                                                        env={**os.environ, "ERP_TOKEN": ERP_TOKEN},
                                                         stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.PIPE)
             try:
                 async with asyncio.timeout(30):  # a hang is the defect: bounded
@@ -183,7 +188,7 @@ platforms:
             s.close()
         _held.clear()
     assert run.returncode == 1, run
-    assert "Traceback" not in run.stderr
+    assert "Traceback" not in run.stderr and ERP_TOKEN not in run.stderr + run.stdout
     errors = [line for line in run.stderr.splitlines() if line.startswith("fleetmesh: cannot start")]
     assert len(errors) == 1 and culprit in errors[0] and "erp" in errors[0], run.stderr
     if level == "error":
