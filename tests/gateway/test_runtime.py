@@ -223,3 +223,20 @@ async def test_a_failed_start_withdraws_every_token_and_closes_the_bus(tmp_path:
             assert await bus.alive("fleetmesh/**") == []
     finally:
         pm.unregister(name="late-failure-egress")
+
+
+async def test_a_platform_whose_token_variable_is_unset_is_named_at_start_and_refused(
+        monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture) -> None:
+    monkeypatch.delenv("UNSET_FM_TOKEN", raising=False)
+    config = """
+        connectors:
+          - {type: sim, fleet: a, robots: 1, rate: 20}
+        platforms:
+          - {id: fm, token_env: UNSET_FM_TOKEN, command: ["**"]}
+    """
+    async with running_gateway(config) as gw, consumer_bus(gw) as bus:
+        assert "platform fm: UNSET_FM_TOKEN is not set; every command of this platform is refused" in caplog.text
+        await wait_until(lambda: gw.contexts["sim"].robots, message="a robot")
+        for token in (None, "", "None"):
+            r = await FleetClient(bus, "fm", token).send("a", "sim-0", Pause())
+            assert r.status is CommandStatus.REJECTED and "bad credentials" in r.message, token

@@ -81,6 +81,10 @@ class Gateway:
             raise
 
     async def _start(self) -> None:
+        for platform in self.config.platforms:
+            if platform.token_env and platform.secret() is None:
+                log.warning("platform %s: %s is not set; every command of this platform is refused",
+                            platform.id, platform.token_env)
         await self.bus.open()
         self.cache.start()
         self.bus.queryable(keys.stats(self.id), self._answer_stats)
