@@ -2,7 +2,7 @@
 
 Keys (``<base>`` is ``fleetmesh/service/<name>``, name defaulting to ``mapmerge``):
 
-* ``<base>/merge`` - queryable. The get's payload is JSON, one of
+* ``<base>/merge`` - queryable, on its exact key (a wildcard get is refused). The get's payload is JSON, one of
   ``{"maps": [OccupancyGrid, ...]}`` (maps given inline),
   ``{"keys": ["fleetmesh/robot/<fleet>/<robot>/map", ...]}`` (key expressions of
   robot maps, fetched with a get, falling back to the maps this service has
