@@ -9,6 +9,7 @@
     fleetmesh/robot/<fleet>/<robot>/cmd               queryable: get with a Command, one CommandReply back
     fleetmesh/robot/<fleet>/<robot>                   liveliness token while the robot is reachable
     fleetmesh/service/<name>/...                      bus services
+    fleetmesh/site/<site>/frame/<fleet>/<robot>       SiteRegistration (JSON): the robot's map in the site frame
     fleetmesh/gateway/<id>/stats                      queryable: a gateway's counters
     fleetmesh/gateway/<id>                            liveliness token while the gateway runs
 
@@ -25,6 +26,7 @@ ROOT = "fleetmesh"
 ROBOT = f"{ROOT}/robot"
 SERVICE = f"{ROOT}/service"
 GATEWAY = f"{ROOT}/gateway"
+SITE = f"{ROOT}/site"
 
 ALL_STATES = f"{ROBOT}/*/*/state"
 ALL_TELEMETRY = f"{ROBOT}/*/*/telemetry/*"
@@ -33,10 +35,13 @@ ALL_PRESENCE = f"{ROBOT}/*/*/presence"
 ALL_ROBOTS = f"{ROBOT}/*/*"
 """Liveliness key expression matching every robot token."""
 
+ALL_REGISTRATIONS = f"{SITE}/*/frame/*/*"
+"""Every robot's SiteRegistration, of every site."""
+
 ALL_STATS = f"{GATEWAY}/*/stats"
 """Every gateway's counters queryable."""
 
-CACHED = (ALL_STATES, ALL_TELEMETRY, ALL_MAPS, ALL_PRESENCE)
+CACHED = (ALL_STATES, ALL_TELEMETRY, ALL_MAPS, ALL_PRESENCE, ALL_REGISTRATIONS)
 """Key expressions whose last values a gateway answers gets for."""
 
 _SEGMENT_RE = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.\-]*$")
@@ -82,6 +87,11 @@ def cmd(fleet: str, robot_id: str) -> str:
 def fleet_cmds(fleet: str) -> str:
     """Every command key of one fleet (a connector answers its robots' commands there)."""
     return f"{ROBOT}/{check_segment(fleet, 'fleet')}/*/cmd"
+
+
+def registration(site: str, fleet: str, robot_id: str) -> str:
+    """Where the SiteRegistration of a robot's map in ``site`` is published."""
+    return f"{SITE}/{check_segment(site, 'site')}/frame/{check_segment(fleet, 'fleet')}/{check_segment(robot_id, 'robot id')}"
 
 
 def service(name: str, *rest: str) -> str:

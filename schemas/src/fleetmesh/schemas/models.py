@@ -95,6 +95,9 @@ class RobotState(_Model):
     model: str | None = Field(None, description="Robot model.")
     timestamp: AwareDatetime = Field(default_factory=utcnow, description="When the state was observed, UTC.")
     pose: Pose | None = Field(None, description="Current pose, metres and radians.")
+    site_pose: Pose | None = Field(
+        None, description="The pose in the site frame (``frame_id`` = the site), added by the gateway once the "
+        "robot's map is registered; absent while it is not (never guessed).")
     velocity: Velocity | None = Field(None, description="Current velocity, m/s and rad/s.")
     battery: Battery | None = Field(None, description="Battery condition.")
     operational_state: OperationalState = Field(OperationalState.UNKNOWN, description="What the robot is doing.")
@@ -297,6 +300,53 @@ class Presence(_Model):
         return value[:500]
 
 
+class Transform2D(_Model):
+    """A rigid planar transform: a point p of the source frame is ``R(theta) p + (x, y)`` in the target."""
+
+    x: float = Field(0.0, description="Translation along the target's x, metres.")
+    y: float = Field(0.0, description="Translation along the target's y, metres.")
+    theta: float = Field(0.0, description="Rotation, radians, counter-clockwise.")
+
+
+class RegistrationStatus(enum.StrEnum):
+    """Whether a robot's map has a verified transform into the site frame."""
+
+    REGISTERED = "registered"
+    UNREGISTERED = "unregistered"
+
+
+class RegistrationSource(enum.StrEnum):
+    """Where a registration's transform comes from."""
+
+    REFERENCE = "reference"
+    """The robot's map is the site frame (the operator's reference or the first well-connected map)."""
+    MERGED = "merged"
+    """Found and verified by map merging."""
+    PINNED = "pinned"
+    """Given by the operator in config (a transform or anchor points); wins over merging."""
+    PERSISTED = "persisted"
+    """Restored from the last run, until merging confirms or replaces it."""
+
+
+class SiteRegistration(_Model):
+    """How one robot's map sits in a site frame; published by the site registration service."""
+
+    schema_version: Literal["1.0"] = SCHEMA_VERSION
+    site: str = Field(..., description="Site frame name (also the ``frame_id`` of site poses).")
+    robot_id: str = Field(..., description="The robot whose map this is.")
+    fleet: str = Field(..., description="That robot's fleet.")
+    map_id: str | None = Field(None, description="The robot's map id the transform holds for.")
+    status: RegistrationStatus = Field(..., description="registered or unregistered.")
+    transform: Transform2D | None = Field(
+        None, description="Robot map frame to site frame; present only when registered.")
+    score: float | None = Field(None, ge=0, le=1, description="Verification score of the transform, 0-1.")
+    source: RegistrationSource | None = Field(None, description="reference, merged, pinned or persisted.")
+    since: AwareDatetime | None = Field(None, description="Since when this transform holds, UTC.")
+    reason: str = Field("", description="Why unregistered, or a warning on a registered one (e.g. a pinned "
+                        "transform the maps disagree with).")
+    timestamp: AwareDatetime = Field(default_factory=utcnow, description="When this was published, UTC.")
+
+
 MESSAGES: dict[str, type[BaseModel]] = {
     "robot_state": RobotState,
     "telemetry": Telemetry,
@@ -304,5 +354,6 @@ MESSAGES: dict[str, type[BaseModel]] = {
     "command_reply": CommandReply,
     "occupancy_grid": OccupancyGrid,
     "presence": Presence,
+    "site_registration": SiteRegistration,
 }
 """Every bus message by its schema name (also the JSON Schema file name under ``schemas/``)."""
