@@ -15,6 +15,7 @@ from datetime import UTC, datetime
 from typing import Annotated, Any, Literal
 
 from pydantic import AwareDatetime, BaseModel, ConfigDict, Field, field_validator
+from pydantic import model_validator
 
 SCHEMA_VERSION: Literal["1.0"] = "1.0"
 
@@ -136,6 +137,34 @@ class MoveToGoal(_Model):
     goal: str = Field(..., description="Named goal, station or node id.")
 
 
+class Waypoint(_Model):
+    """One stop of a route: a pose, a node the robot knows by id, or both."""
+
+    node_id: str | None = Field(None, min_length=1, description="Node or station id, when the stop has one.")
+    pose: Pose | None = Field(None, description="Where the stop is, metres and radians.")
+
+    @model_validator(mode="after")
+    def _somewhere(self) -> Waypoint:
+        if self.node_id is None and self.pose is None:
+            raise ValueError("a waypoint needs a node_id, a pose or both")
+        return self
+
+
+class FollowRoute(_Model):
+    """Drive through several stops in order; done when the last one is reached."""
+
+    type: Literal["follow_route"] = Field("follow_route", description="Action discriminator.")
+    waypoints: list[Waypoint] = Field(..., min_length=1, max_length=1000, description="The stops, in order.")
+
+
+class InitPosition(_Model):
+    """Tell the robot where it is (localize it)."""
+
+    type: Literal["init_position"] = Field("init_position", description="Action discriminator.")
+    pose: Pose = Field(..., description="The robot's pose, metres and radians.")
+    node_id: str | None = Field(None, min_length=1, description="The node the robot stands on, when known.")
+
+
 class Teleop(_Model):
     """Command a velocity for a short time."""
 
@@ -179,11 +208,12 @@ class Custom(_Model):
 
 
 Action = Annotated[
-    MoveTo | MoveToGoal | Teleop | Pause | Resume | Cancel | Dock | Custom,
+    MoveTo | MoveToGoal | Teleop | Pause | Resume | Cancel | Dock | Custom | FollowRoute | InitPosition,
     Field(discriminator="type"),
 ]
 
-ACTION_NAMES: tuple[str, ...] = ("move_to", "move_to_goal", "velocity", "pause", "resume", "cancel", "dock", "custom")
+ACTION_NAMES: tuple[str, ...] = ("move_to", "move_to_goal", "velocity", "pause", "resume", "cancel", "dock", "custom",
+                                 "follow_route", "init_position")
 
 
 def action_name(action: BaseModel) -> str:
