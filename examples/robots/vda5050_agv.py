@@ -10,7 +10,9 @@ Each AGV is its own MQTT connection (its own last will) and talks on
   nodes give a ``noRouteError`` that references the order.
 * ``instantActions``: startPause, stopPause, cancelOrder (FAILED with
   ``noOrderToCancel`` when there is none), startCharging (FAILED while
-  driving), stopCharging; any other actionType FAILS as unsupported.
+  driving), stopCharging, stateRequest, factsheetRequest (a retained
+  ``factsheet`` listing these actions), initPosition; any other actionType
+  FAILS as unsupported.
 * ``state`` at ``--rate`` Hz and on every change: agvPosition, velocity,
   batteryState, driving, paused, operatingMode, orderId, nodeStates,
   actionStates, errors, safetyState.
@@ -173,6 +175,17 @@ class AGV:
             self.charging = True
         elif kind == "stopCharging":
             self.charging = False
+        elif kind == "stateRequest":
+            self.changed = True
+        elif kind == "factsheetRequest":
+            self.publish_factsheet()
+        elif kind == "initPosition":
+            params = {p.get("key"): p.get("value") for p in action.get("actionParameters") or []}
+            try:
+                self.x, self.y, self.theta = float(params["x"]), float(params["y"]), float(params.get("theta", 0.0))
+            except (KeyError, TypeError, ValueError):
+                return "FAILED", "initPosition needs numeric x and y"
+            self.last_node_id = str(params.get("lastNodeId") or "")
         else:
             return "FAILED", f"unsupported actionType {kind!r}"
         return "FINISHED", ""
@@ -240,6 +253,23 @@ class AGV:
             "information": [],
             "safetyState": {"eStop": "NONE", "fieldViolation": False},
         }
+
+    def publish_factsheet(self) -> None:
+        """A short factsheet: the actions this simulator takes, the limits it keeps."""
+        actions = [{"actionType": t, "actionScopes": ["INSTANT"], "blockingTypes": ["HARD", "NONE"]}
+                   for t in ("startPause", "stopPause", "cancelOrder", "startCharging", "stopCharging",
+                             "stateRequest", "factsheetRequest", "initPosition")]
+        doc = {**self.header("factsheet"),
+               "typeSpecification": {"seriesName": "fleetmesh-sim-agv", "agvKinematic": "DIFF",
+                                     "agvClass": "CARRIER", "maxLoadMass": 0.0, "localizationTypes": ["NATURAL"],
+                                     "navigationTypes": ["AUTONOMOUS"]},
+               "physicalParameters": {"speedMin": 0.0, "speedMax": self.args.speed, "accelerationMax": 1.0,
+                                      "decelerationMax": 1.0, "heightMin": 0.3, "heightMax": 0.3, "width": 0.6,
+                                      "length": 0.9},
+               "protocolLimits": {"maxStringLens": {}, "maxArrayLens": {}, "timing": {}},
+               "protocolFeatures": {"optionalParameters": [], "agvActions": actions},
+               "agvGeometry": {}, "loadSpecification": {}}
+        self.client.publish(f"{self.base}/factsheet", json.dumps(doc), qos=1, retain=True)
 
     def publish_state(self) -> None:
         self.client.publish(f"{self.base}/state", json.dumps(self.state()), qos=0)

@@ -187,8 +187,9 @@ async def test_commands_reach_the_agv_and_its_state_decides_the_reply(broker: An
 
         r = await client.send("agv", "agv-1", Cancel())  # nothing left to cancel: the AGV says FAILED
         assert r.status is CommandStatus.FAILED and "noOrderToCancel" in r.message
+        # The AGV's factsheet (asked for when it came online) does not list liftUp: refused before sending.
         r = await client.send("agv", "agv-1", Custom(name="liftUp", params={"height": 0.2}))
-        assert (r.status, r.message) == (CommandStatus.FAILED, "unsupported actionType 'liftUp'")
+        assert r.status is CommandStatus.REJECTED and "factsheet does not list 'liftUp'" in r.message
         r = await client.send("agv", "agv-1", Teleop(linear=0.5))
         assert r.status is CommandStatus.REJECTED and "no equivalent" in r.message
         r = await client.send("agv", "agv-1", Dock())
@@ -200,13 +201,15 @@ async def test_commands_reach_the_agv_and_its_state_decides_the_reply(broker: An
     sent = [json.loads(m.payload) for m in publisher.messages("uagv/v2/acme/agv-1/instantActions")]
     assert [m["headerId"] for m in sent] == [0, 1, 2, 3, 4, 5]
     assert [a["actionType"] for m in sent for a in m["actions"]] == [
-        "startPause", "stopPause", "cancelOrder", "cancelOrder", "liftUp", "startCharging"]
-    assert sent[4]["actions"][0]["actionParameters"] == [{"key": "height", "value": 0.2}]
+        "factsheetRequest", "startPause", "stopPause", "cancelOrder", "cancelOrder", "startCharging"]
     orders = [json.loads(m.payload) for m in publisher.messages("uagv/v2/acme/agv-1/order")]
     assert [m["headerId"] for m in orders] == [0, 1, 2, 3]
     first = orders[0]
     assert first["orderUpdateId"] == 0 and first["serialNumber"] == "agv-1" and first["manufacturer"] == "acme"
-    assert first["nodes"][0]["nodePosition"] == {"x": 3.0, "y": 2.0, "theta": 1.0, "mapId": "warehouse",
+    # The first node is where the AGV stands, the second the goal, joined by one edge.
+    assert [n["sequenceId"] for n in first["nodes"]] == [0, 2] and first["edges"][0]["sequenceId"] == 1
+    assert first["nodes"][1]["nodePosition"] == {"x": 3.0, "y": 2.0, "theta": 1.0, "mapId": "warehouse",
                                                  "allowedDeviationXY": 0.5}
-    assert orders[1]["nodes"][0]["nodeId"] == "B" and "nodePosition" not in orders[1]["nodes"][0]
+    assert orders[1]["nodes"][-1]["nodeId"] == "B" and "nodePosition" not in orders[1]["nodes"][-1]
+    assert orders[1]["nodes"][0]["nodeId"] == first["nodes"][-1]["nodeId"]  # it stood on the last goal
     assert len({o["orderId"] for o in orders}) == 4

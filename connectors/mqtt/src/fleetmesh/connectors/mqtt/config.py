@@ -184,7 +184,8 @@ class VDA5050Config(StrictModel):
 
     interface_name: str = Field("uagv", description="First topic level.")
     major_version: str = Field("v2", description="Second topic level.")
-    version: str = Field("2.0.0", description="Protocol version written into every message we send.")
+    version: Literal["2.0.0", "2.1.0"] = Field(
+        "2.0.0", description="Protocol version written into every message we send (2.0.0 or 2.1.0).")
     manufacturer: str | None = Field(None, description="AGV manufacturer (third level); none = any.")
     serials: list[str] = Field(
         default_factory=list, description="Serial numbers to serve; empty = every AGV seen on the topics.")
@@ -201,6 +202,16 @@ class VDA5050Config(StrictModel):
         None, description="Extra or replacement fields of the built-in state mapping (same keys win).")
     telemetry: dict[str, dict[str, ReadingSpec]] | None = Field(
         None, description="Telemetry streams mapped from the state message.")
+    release_ahead: int | None = Field(
+        None, ge=1, le=1000, description="Nodes of a route released ahead of the AGV's last node; the rest is "
+                                         "sent as horizon and released by order updates as the AGV advances "
+                                         "(default: the whole route released at once).")
+    request_factsheet: bool = Field(
+        True, description="Send a factsheetRequest when an AGV comes online and no factsheet is known.")
+    instant_actions_key: Literal["actions", "both"] = Field(
+        "actions", description="Where instantActions carry their list: 'actions' (the schema); 'both' also "
+                               "writes 'instantActions' (what vda-5050-lib 1.x reads).")
+    visualization: bool = Field(True, description="Map the visualization topic to the 'pose' telemetry stream.")
 
     @field_validator("interface_name", "major_version", "manufacturer")
     @classmethod

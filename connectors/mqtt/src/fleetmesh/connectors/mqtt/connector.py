@@ -14,7 +14,7 @@ from fleetmesh.connectors.mqtt.client import ClientSettings, Incoming, MQTTClien
 from fleetmesh.connectors.mqtt.commands import CommandSet
 from fleetmesh.connectors.mqtt.config import MQTTConfig, SubscriptionConfig
 from fleetmesh.connectors.mqtt.routes import After, Derive, Route
-from fleetmesh.connectors.mqtt.vda5050 import VDA5050Profile, derive
+from fleetmesh.connectors.mqtt.vda5050 import VDA5050Profile, derive, derive_factsheet
 from fleetmesh.gateway.connector import Connector, ConnectorContext, RobotHandle, reply
 from fleetmesh.schemas import Command, CommandReply, CommandStatus
 from fleetmesh.schemas.models import action_name
@@ -76,12 +76,14 @@ class MQTTConnector(Connector):
         subs: list[tuple[SubscriptionConfig, Derive | None, After | None]] = [
             (s, None, None) for s in cfg.subscriptions]
         if self.profile is not None:
-            for s in self.profile.subscriptions():
-                if s.state is not None:
-                    subs.append((s, derive, self.profile.on_state))
-                else:
-                    subs.append((s, None, self.profile.seen))
+            p = self.profile
+            hooks: dict[str, tuple[Derive | None, After]] = {
+                "state": (derive, p.on_state), "connection": (None, p.on_connection),
+                "factsheet": (derive_factsheet, p.on_factsheet), "visualization": (None, p.seen)}
+            subs.extend((s, *hooks[kind]) for s, kind in p.subscriptions())
         client = MQTTClient(self._settings(), self._on_messages, self._on_connection, context.log)
+        if self.profile is not None:
+            self.profile.client = client
         for sub, hook, after in subs:
             route = Route(sub, context, max_payload=cfg.max_payload,
                           last_seen=self.last_seen if cfg.stale_after else None, derive=hook, after=after)

@@ -1,25 +1,38 @@
-"""The built-in VDA 5050 v2 profile (``profile: vda5050``).
+"""The built-in VDA 5050 v2 profile (``profile: vda5050``): fleetmesh as the master control of AGVs.
 
 Topics are ``<interface>/<major>/<manufacturer>/<serial>/<topic>``; the robot id
-is the serial number. The profile is built from the connector's own parts:
+is the serial number; ``vda5050.version`` (2.0.0 or 2.1.0) goes into every
+header. The profile is built from the connector's own parts:
 
 * ``state`` becomes a subscription whose mapping (:data:`STATE_MAPPING`, in the
-  shared mapping language) fills RobotState; ``operational_state`` is a
+  shared mapping language) fills RobotState: ``operational_state`` is a
   ``first`` over the fields in order of precedence (eStop, FATAL errors,
-  operating mode, paused, charging, driving, nodes left). :func:`derive` adds
-  the one thing the language cannot say, the number of nodes left, as
-  ``$vda.nodes_left``.
+  operating mode, paused, charging, driving, nodes left); the order's progress
+  (``lastNodeId``, ``lastNodeSequenceId``, ``nodeStates``, ``edgeStates``,
+  ``actionStates``, ``newBaseRequest``) goes into ``extra``. :func:`derive`
+  adds the number of nodes left as ``$vda.nodes_left``.
 * ``connection`` (retained; the AGV's last will says CONNECTIONBROKEN) becomes
   a presence subscription: ONLINE online, OFFLINE and CONNECTIONBROKEN offline.
+  An AGV that comes online without a known factsheet is sent a
+  ``factsheetRequest``.
+* ``factsheet`` becomes the ``factsheet`` telemetry stream, and its
+  ``agvActions`` decide which instant actions the AGV is sent: one it does
+  not list is refused here, with the factsheet as the reason.
+* ``visualization`` becomes the ``pose`` telemetry stream.
 * Commands become ``instantActions`` (pause: startPause, resume: stopPause,
-  cancel: cancelOrder, dock: startCharging, a custom action: its name with
-  ``params`` as actionParameters) or a one-node ``order`` (move_to with a
-  nodePosition, move_to_goal with the goal as nodeId). Each message has a
-  headerId counted per topic per AGV. The outcome is read from later state
-  messages: the action's actionStatus (FINISHED succeeded, FAILED failed with
-  its resultDescription), or for an order: node reached with no nodeStates
-  left is succeeded; an error that references the order, another order, or an
-  order ended elsewhere is failed.
+  cancel: cancelOrder, dock: startCharging, init_position: initPosition, a
+  custom action: its name with ``params`` as actionParameters) or an
+  ``order``: move_to, move_to_goal and follow_route become a route whose first
+  node is where the AGV stands (its lastNodeId at its agvPosition), then one
+  node per stop, joined by edges. With ``release_ahead`` only that many nodes
+  are released at first (the rest is the horizon); as the AGV reports
+  progress, order updates (same orderId, orderUpdateId + 1, stitched at the
+  last released node) release more. Each message has a headerId counted per
+  topic per AGV. The outcome is read from later state messages: the action's
+  actionStatus (FINISHED succeeded, FAILED failed with its
+  resultDescription), or for an order: its last node reached with no
+  nodeStates left is succeeded; an error that references the order, another
+  order, or an order ended elsewhere is failed.
 """
 
 from __future__ import annotations
@@ -30,17 +43,29 @@ import json
 import uuid
 from collections import defaultdict
 from collections.abc import Callable, Mapping
-from datetime import UTC, datetime
 from typing import Any
 
 from fleetmesh.connectors.mqtt.client import MQTTClient
 from fleetmesh.connectors.mqtt.config import MQTTConfig, SubscriptionConfig, VDA5050Config
-from fleetmesh.connectors.mqtt.errors import NotConnectedError, PublishError
+from fleetmesh.connectors.mqtt.errors import MQTTError, NotConnectedError, PublishError
+from fleetmesh.connectors.mqtt.vda5050_common import HeaderIds, param_list
 from fleetmesh.gateway.connector import RobotHandle, reply
 from fleetmesh.schemas import Command, CommandReply, CommandStatus
-from fleetmesh.schemas.models import Cancel, Custom, Dock, MoveTo, MoveToGoal, Pause, Resume
+from fleetmesh.schemas.models import (
+    Cancel,
+    Custom,
+    Dock,
+    FollowRoute,
+    InitPosition,
+    MoveTo,
+    MoveToGoal,
+    Pause,
+    Pose,
+    Resume,
+)
 
-__all__ = ["STATE_MAPPING", "VDA5050Profile", "derive"]
+__all__ = ["FACTSHEET_TELEMETRY", "POSE_TELEMETRY", "STATE_MAPPING", "VDA5050Profile", "derive",
+           "derive_factsheet"]
 
 STATE_MAPPING: dict[str, Any] = {
     "pose.x": {"path": "agvPosition.x", "unit": "m", "optional": True},
@@ -74,11 +99,50 @@ STATE_MAPPING: dict[str, Any] = {
     "extra.paused": {"path": "paused", "type": "bool", "default": False},
     "extra.order_update_id": {"path": "orderUpdateId", "optional": True},
     "extra.last_node_id": {"path": "lastNodeId", "optional": True},
+    "extra.last_node_sequence_id": {"path": "lastNodeSequenceId", "optional": True},
     "extra.nodes_left": {"path": "$vda.nodes_left"},
-    "extra.action_states": {"path": "actionStates", "default": []},
+    "extra.node_states": {"path": "nodeStates", "default": [], "each": {
+        "node_id": {"path": "nodeId", "type": "str", "default": ""},
+        "sequence_id": {"path": "sequenceId", "type": "int", "optional": True},
+        "released": {"path": "released", "type": "bool", "default": True},
+    }},
+    "extra.edge_states": {"path": "edgeStates", "default": [], "each": {
+        "edge_id": {"path": "edgeId", "type": "str", "default": ""},
+        "sequence_id": {"path": "sequenceId", "type": "int", "optional": True},
+        "released": {"path": "released", "type": "bool", "default": True},
+    }},
+    "extra.action_states": {"path": "actionStates", "default": [], "each": {
+        "action_id": {"path": "actionId", "type": "str", "default": ""},
+        "action_type": {"path": "actionType", "type": "str", "default": ""},
+        "status": {"path": "actionStatus", "type": "str", "default": ""},
+        "result": {"path": "resultDescription", "type": "str", "default": ""},
+    }},
+    "extra.new_base_request": {"path": "newBaseRequest", "type": "bool", "default": False},
     "extra.e_stop": {"path": "safetyState.eStop", "optional": True},
 }
 """VDA 5050 v2 ``state`` to RobotState, in the shared mapping language."""
+
+POSE_TELEMETRY: dict[str, dict[str, Any]] = {"pose": {
+    "x": {"path": "agvPosition.x", "unit": "m", "optional": True},
+    "y": {"path": "agvPosition.y", "unit": "m", "optional": True},
+    "theta": {"path": "agvPosition.theta", "unit": "rad", "optional": True},
+    "map_id": {"path": "agvPosition.mapId", "type": "str", "optional": True},
+    "vx": {"path": "velocity.vx", "unit": "m/s", "optional": True},
+    "vy": {"path": "velocity.vy", "unit": "m/s", "optional": True},
+    "omega": {"path": "velocity.omega", "unit": "rad/s", "optional": True},
+}}
+"""VDA 5050 ``visualization`` to the ``pose`` telemetry stream."""
+
+FACTSHEET_TELEMETRY: dict[str, dict[str, Any]] = {"factsheet": {
+    "series_name": {"path": "typeSpecification.seriesName", "type": "str", "optional": True},
+    "agv_kinematic": {"path": "typeSpecification.agvKinematic", "type": "str", "optional": True},
+    "agv_class": {"path": "typeSpecification.agvClass", "type": "str", "optional": True},
+    "speed_max": {"path": "physicalParameters.speedMax", "unit": "m/s", "optional": True},
+    "length": {"path": "physicalParameters.length", "unit": "m", "optional": True},
+    "width": {"path": "physicalParameters.width", "unit": "m", "optional": True},
+    "actions": {"path": "$vda.actions", "type": "str"},
+}}
+"""VDA 5050 ``factsheet`` to the ``factsheet`` telemetry stream (``actions``: the agvActions, comma-separated)."""
 
 CONNECTION_PRESENCE: dict[str, Any] = {
     "path": "connectionState",
@@ -86,11 +150,13 @@ CONNECTION_PRESENCE: dict[str, Any] = {
 }
 """VDA 5050 ``connection`` to presence."""
 
+
 _INSTANT: dict[type, tuple[str, str]] = {
     Pause: ("startPause", "HARD"),
     Resume: ("stopPause", "HARD"),
     Cancel: ("cancelOrder", "NONE"),
     Dock: ("startCharging", "HARD"),
+    InitPosition: ("initPosition", "HARD"),
 }
 
 
@@ -100,8 +166,22 @@ def derive(doc: Any) -> dict[str, Any]:
     return {"vda": {"nodes_left": len(nodes) if isinstance(nodes, list) else 0}}
 
 
-def _now() -> str:
-    return datetime.now(UTC).isoformat(timespec="milliseconds").replace("+00:00", "Z")
+def agv_actions(doc: Any) -> dict[str, set[str]]:
+    """A factsheet's ``protocolFeatures.agvActions``: actionType to its scopes (INSTANT, NODE, EDGE)."""
+    features = doc.get("protocolFeatures") if isinstance(doc, dict) else None
+    listed = features.get("agvActions") if isinstance(features, dict) else None
+    out: dict[str, set[str]] = {}
+    for a in listed if isinstance(listed, list) else []:
+        if isinstance(a, dict) and isinstance(a.get("actionType"), str):
+            scopes = a.get("actionScopes")
+            out.setdefault(a["actionType"], set()).update(
+                str(x).upper() for x in (scopes if isinstance(scopes, list) else []))
+    return out
+
+
+def derive_factsheet(doc: Any) -> dict[str, Any]:
+    """Context variables for :data:`FACTSHEET_TELEMETRY`: ``vda.actions``, the agvActions' types."""
+    return {"vda": {"actions": ",".join(sorted(agv_actions(doc)))}}
 
 
 def _references(error: Any, key: str, value: str) -> bool:
@@ -144,14 +224,55 @@ class ActionWatch:
         return None
 
 
-class OrderWatch:
-    """Follows a one-node order until its node is reached (or it fails)."""
+class OrderRun:
+    """One order: its nodes and edges, what is released, and its outcome read from state messages.
 
-    def __init__(self, order_id: str, node_id: str, wait: bool):
+    Node ``i`` has sequenceId ``2 i``, the edge from node ``i`` to ``i + 1`` has ``2 i + 1``.
+    """
+
+    def __init__(self, order_id: str, stops: list[tuple[str, dict[str, Any] | None]], release_ahead: int | None,
+                 wait: bool):
         self.order_id = order_id
-        self.node_id = node_id
+        self.update_id = 0
+        self.nodes: list[dict[str, Any]] = []
+        for i, (node_id, position) in enumerate(stops):
+            node: dict[str, Any] = {"nodeId": node_id, "sequenceId": 2 * i, "released": True, "actions": []}
+            if position is not None:
+                node["nodePosition"] = position
+            self.nodes.append(node)
+        self.edges = [{"edgeId": f"{order_id}-e{i}", "sequenceId": 2 * i + 1, "startNodeId": a["nodeId"],
+                       "endNodeId": b["nodeId"], "released": True, "actions": []}
+                      for i, (a, b) in enumerate(itertools.pairwise(self.nodes))]
+        last = len(self.nodes) - 1
+        self.release_ahead = release_ahead
+        self.base_end = last if release_ahead is None else min(last, release_ahead)
         self.wait = wait
         self.seen = False
+
+    @property
+    def goal(self) -> dict[str, Any]:
+        """The last node."""
+        return self.nodes[-1]
+
+    def body(self, first: int = 0) -> dict[str, Any]:
+        """The order's fields (no header) from node ``first`` on, released up to the base end."""
+        nodes = [{**n, "released": i <= self.base_end} for i, n in enumerate(self.nodes) if i >= first]
+        edges = [{**e, "released": i + 1 <= self.base_end} for i, e in enumerate(self.edges) if i >= first]
+        return {"orderId": self.order_id, "orderUpdateId": self.update_id, "nodes": nodes, "edges": edges}
+
+    def progress(self, doc: Mapping[str, Any]) -> dict[str, Any] | None:
+        """The order update to send after this state (more of the horizon released), or None."""
+        if self.release_ahead is None or self.base_end == len(self.nodes) - 1 or doc.get("orderId") != self.order_id:
+            return None
+        seq = doc.get("lastNodeSequenceId")
+        if not isinstance(seq, int) or isinstance(seq, bool) or doc.get("orderUpdateId") != self.update_id:
+            return None
+        want = min(len(self.nodes) - 1, seq // 2 + self.release_ahead)
+        if want <= self.base_end:
+            return None
+        stitch, self.base_end = self.base_end, want
+        self.update_id += 1
+        return self.body(stitch)
 
     def __call__(self, doc: Mapping[str, Any]) -> Outcome:
         for err in doc.get("errors") or []:
@@ -163,13 +284,17 @@ class OrderWatch:
                 return CommandStatus.FAILED, f"order {self.order_id} was replaced by {current or 'no order'}"
             return None
         self.seen = True
+        goal = self.goal
         if not doc.get("nodeStates"):
-            if doc.get("lastNodeId") == self.node_id:
-                return CommandStatus.SUCCEEDED, f"reached node {self.node_id}"
-            return CommandStatus.FAILED, f"order {self.order_id} ended before node {self.node_id} was reached"
+            if doc.get("lastNodeId") == goal["nodeId"] and doc.get("lastNodeSequenceId") == goal["sequenceId"]:
+                return CommandStatus.SUCCEEDED, f"reached node {goal['nodeId']}"
+            return CommandStatus.FAILED, f"order {self.order_id} ended before node {goal['nodeId']} was reached"
         if not self.wait:
             return CommandStatus.ACCEPTED, f"order {self.order_id} taken"
         return None
+
+
+Watch = Callable[[Mapping[str, Any]], Outcome]
 
 
 class VDA5050Profile:
@@ -178,10 +303,14 @@ class VDA5050Profile:
     def __init__(self, config: MQTTConfig):
         self.cfg: VDA5050Config = config.vda5050
         self.connector_config = config
-        self._header_ids: defaultdict[tuple[str, str], itertools.count[int]] = defaultdict(itertools.count)
+        self.client: MQTTClient | None = None
+        self._ids = HeaderIds()
         self._manufacturers: dict[str, str] = {}
-        self._watches: defaultdict[RobotHandle, list[tuple[Callable[[Mapping[str, Any]], Outcome],
-                                                           asyncio.Future[tuple[CommandStatus, str]]]]] = \
+        self.factsheets: dict[str, dict[str, set[str]]] = {}
+        self._max_nodes: dict[str, int] = {}
+        self._asked: set[str] = set()
+        self._tasks: set[asyncio.Task[None]] = set()
+        self._watches: defaultdict[RobotHandle, list[tuple[Watch, asyncio.Future[tuple[CommandStatus, str]]]]] = \
             defaultdict(list)
 
     # ------------------------------------------------------------------ topics
@@ -198,29 +327,68 @@ class VDA5050Profile:
             raise ValueError(f"the manufacturer of {serial} is not known yet; set vda5050.manufacturer")
         return f"{c.interface_name}/{c.major_version}/{manufacturer}/{serial}/{topic}"
 
-    def subscriptions(self) -> list[SubscriptionConfig]:
-        """The state and connection subscriptions, as ordinary subscription configs."""
+    def subscriptions(self) -> list[tuple[SubscriptionConfig, str]]:
+        """The subscriptions as ordinary subscription configs, each with its kind (state, connection,
+        factsheet, visualization)."""
         state: dict[str, Any] = {**STATE_MAPPING, **(self.cfg.state.root if self.cfg.state else {})}
         out = []
+        level = {"topic_level": 3}
         for serial in self.cfg.serials or ["+"]:
-            out.append(SubscriptionConfig.model_validate({
-                "topic": self._filter(serial, "state"), "qos": self.cfg.qos, "robot_id": {"topic_level": 3},
-                "state": state, "telemetry": self.cfg.telemetry, "replace": True}))
-            out.append(SubscriptionConfig.model_validate({
-                "topic": self._filter(serial, "connection"), "qos": 1, "robot_id": {"topic_level": 3},
-                "presence": CONNECTION_PRESENCE}))
+            out.append((SubscriptionConfig.model_validate({
+                "topic": self._filter(serial, "state"), "qos": self.cfg.qos, "robot_id": level,
+                "state": state, "telemetry": self.cfg.telemetry, "replace": True}), "state"))
+            out.append((SubscriptionConfig.model_validate({
+                "topic": self._filter(serial, "connection"), "qos": 1, "robot_id": level,
+                "presence": CONNECTION_PRESENCE}), "connection"))
+            out.append((SubscriptionConfig.model_validate({
+                "topic": self._filter(serial, "factsheet"), "qos": 1, "robot_id": level,
+                "telemetry": FACTSHEET_TELEMETRY}), "factsheet"))
+            if self.cfg.visualization:
+                out.append((SubscriptionConfig.model_validate({
+                    "topic": self._filter(serial, "visualization"), "qos": 0, "robot_id": level,
+                    "telemetry": POSE_TELEMETRY}), "visualization"))
         return out
 
     # ------------------------------------------------------------------ hooks
 
     def seen(self, robot: RobotHandle, doc: Any, ctx: Mapping[str, Any]) -> None:
-        """After a connection message: remember the AGV's manufacturer."""
+        """After any message: remember the AGV's manufacturer."""
         levels = ctx.get("topic")
         if isinstance(levels, list) and len(levels) > 2:
             self._manufacturers[robot.robot_id] = levels[2]
 
+    def on_connection(self, robot: RobotHandle, doc: Any, ctx: Mapping[str, Any]) -> None:
+        """After a connection message: ask an AGV that came online for its factsheet, once."""
+        self.seen(robot, doc, ctx)
+        serial = robot.robot_id
+        online = isinstance(doc, dict) and doc.get("connectionState") == "ONLINE"
+        if not online:
+            self._asked.discard(serial)
+            return
+        if self.cfg.request_factsheet and serial not in self.factsheets and serial not in self._asked:
+            self._asked.add(serial)
+            try:
+                message = self.instant_action(serial, "factsheetRequest", f"fm-{uuid.uuid4().hex[:12]}", "NONE")
+                self._send(self.topic(serial, "instantActions"), message)
+            except ValueError:
+                self._asked.discard(serial)
+
+    def on_factsheet(self, robot: RobotHandle, doc: Any, ctx: Mapping[str, Any]) -> None:
+        """After a factsheet: what the AGV can do decides which of our actions it is sent."""
+        self.seen(robot, doc, ctx)
+        if not isinstance(doc, dict):
+            return
+        self.factsheets[robot.robot_id] = agv_actions(doc)
+        limits = doc.get("protocolLimits")
+        lens = limits.get("maxArrayLens") if isinstance(limits, dict) else None
+        nodes = lens.get("order.nodes") if isinstance(lens, dict) else None
+        if isinstance(nodes, int) and not isinstance(nodes, bool) and nodes > 0:
+            self._max_nodes[robot.robot_id] = nodes
+        else:
+            self._max_nodes.pop(robot.robot_id, None)
+
     def on_state(self, robot: RobotHandle, doc: Any, ctx: Mapping[str, Any]) -> None:
-        """After a state message: remember the manufacturer and settle the commands it decides."""
+        """After a state message: release more of an order, settle the commands it decides."""
         self.seen(robot, doc, ctx)
         watches = self._watches.get(robot)
         if not watches or not isinstance(doc, dict):
@@ -231,6 +399,9 @@ class VDA5050Profile:
                 watches.remove(entry)
                 continue
             try:
+                if isinstance(check, OrderRun) and (update := check.progress(doc)) is not None:
+                    self._send(self.topic(robot.robot_id, "order"),
+                               {**self.header(robot.robot_id, "order"), **update})
                 outcome = check(doc)
             except Exception as exc:  # a malformed state must not wedge the command
                 outcome = CommandStatus.FAILED, f"unreadable state: {type(exc).__name__}: {exc}"
@@ -238,40 +409,44 @@ class VDA5050Profile:
                 fut.set_result(outcome)
                 watches.remove(entry)
 
+    def _send(self, topic: str, message: dict[str, Any]) -> None:
+        """Publish from a callback (an order update, a factsheetRequest); a failure is logged."""
+        client = self.client
+        if client is None:
+            return
+
+        async def send() -> None:
+            try:
+                await client.publish(topic, json.dumps(message, separators=(",", ":")), self.cfg.qos)
+            except MQTTError as exc:
+                client.log.warning("cannot publish %s: %s", topic, exc)
+
+        task = asyncio.ensure_future(send())
+        self._tasks.add(task)
+        task.add_done_callback(self._tasks.discard)
+
     # ------------------------------------------------------------------ messages
 
     def header(self, serial: str, topic: str) -> dict[str, Any]:
         """The VDA 5050 header, with the next headerId of this topic of this AGV."""
-        return {
-            "headerId": next(self._header_ids[(serial, topic)]),
-            "timestamp": _now(),
-            "version": self.cfg.version,
-            "manufacturer": self.cfg.manufacturer or self._manufacturers.get(serial, ""),
-            "serialNumber": serial,
-        }
+        return self._ids.header((serial, topic), self.cfg.version,
+                                self.cfg.manufacturer or self._manufacturers.get(serial, ""), serial)
 
     def instant_action(self, serial: str, action_type: str, action_id: str, blocking: str,
                        parameters: Mapping[str, Any] | None = None) -> dict[str, Any]:
         """An ``instantActions`` message with one action."""
-        params = [{"key": k, "value": v} for k, v in (parameters or {}).items()]
-        return {**self.header(serial, "instantActions"), "actions": [
-            {"actionType": action_type, "actionId": action_id, "blockingType": blocking,
-             "actionParameters": params}]}
+        actions = [{"actionType": action_type, "actionId": action_id, "blockingType": blocking,
+                    "actionParameters": param_list(parameters or {})}]
+        doc = {**self.header(serial, "instantActions"), "actions": actions}
+        if self.cfg.instant_actions_key == "both":
+            doc["instantActions"] = actions
+        return doc
 
-    def order(self, serial: str, order_id: str, node_id: str, position: dict[str, Any] | None) -> dict[str, Any]:
-        """A one-node ``order`` (orderUpdateId 0)."""
-        node: dict[str, Any] = {"nodeId": node_id, "sequenceId": 0, "released": True, "actions": []}
-        if position is not None:
-            node["nodePosition"] = position
-        return {**self.header(serial, "order"), "orderId": order_id, "orderUpdateId": 0, "nodes": [node],
-                "edges": []}
-
-    def _position(self, robot: RobotHandle, action: MoveTo) -> dict[str, Any]:
-        pose = action.pose
+    def _position(self, robot: RobotHandle, pose: Pose) -> dict[str, Any]:
         last = robot.last_state.pose if robot.last_state is not None else None
         map_id = pose.frame_id or self.cfg.map_id or (last.frame_id if last is not None else None)
         if not map_id:
-            raise ValueError("move_to needs a mapId: give pose.frame_id or set vda5050.map_id")
+            raise ValueError("a pose needs a mapId: give pose.frame_id or set vda5050.map_id")
         pos: dict[str, Any] = {"x": pose.x, "y": pose.y, "theta": pose.theta, "mapId": map_id}
         if self.cfg.allowed_deviation_xy is not None:
             pos["allowedDeviationXY"] = self.cfg.allowed_deviation_xy
@@ -279,35 +454,76 @@ class VDA5050Profile:
             pos["allowedDeviationTheta"] = self.cfg.allowed_deviation_theta
         return pos
 
+    def route(self, robot: RobotHandle, action: MoveTo | MoveToGoal | FollowRoute, order_id: str) -> OrderRun:
+        """The order of a move: the AGV's own position first, then one node per stop."""
+        state = robot.last_state
+        if state is None or state.pose is None:
+            raise ValueError(f"the position of {robot.robot_id} is not known yet (no state with agvPosition)")
+        here = state.pose
+        start_id = str(state.extra.get("last_node_id") or f"{order_id}-start")
+        start = {"x": here.x, "y": here.y, "theta": here.theta, "mapId": here.frame_id or self.cfg.map_id or ""}
+        if self.cfg.allowed_deviation_xy is not None:
+            start["allowedDeviationXY"] = self.cfg.allowed_deviation_xy
+        stops: list[tuple[str, dict[str, Any] | None]] = [(start_id, start)]
+        if isinstance(action, MoveTo):
+            stops.append((f"{order_id}-goal", self._position(robot, action.pose)))
+        elif isinstance(action, MoveToGoal):
+            stops.append((action.goal, None))
+        else:
+            for i, w in enumerate(action.waypoints):
+                stops.append((w.node_id or f"{order_id}-n{i + 1}",
+                              self._position(robot, w.pose) if w.pose is not None else None))
+        limit = self._max_nodes.get(robot.robot_id)
+        if limit is not None and self.cfg.release_ahead is None and len(stops) > limit:
+            raise ValueError(f"the route has {len(stops)} nodes; {robot.robot_id}'s factsheet allows {limit} "
+                             "(set vda5050.release_ahead to send it in parts)")
+        return OrderRun(order_id, stops, self.cfg.release_ahead, self.cfg.wait_for_completion)
+
+    def _refusal(self, serial: str, action_type: str) -> str | None:
+        """Why the AGV's factsheet says it cannot take this instant action (None: it can, or no factsheet)."""
+        actions = self.factsheets.get(serial)
+        if not actions:
+            return None
+        scopes = actions.get(action_type)
+        if scopes is None:
+            return f"{serial}'s factsheet does not list {action_type!r} (it lists {', '.join(sorted(actions))})"
+        if scopes and "INSTANT" not in scopes:
+            return f"{serial}'s factsheet does not allow {action_type!r} as an instant action"
+        return None
+
     # ------------------------------------------------------------------ commands
 
     async def handle_command(self, client: MQTTClient, robot: RobotHandle, command: Command) -> CommandReply:
         """Send a command as an instant action or an order and wait for the AGV's verdict."""
         action = command.action
         serial = robot.robot_id
-        wait = self.cfg.wait_for_completion
+        self.client = client
+        watch: Watch
         try:
-            if isinstance(action, MoveTo | MoveToGoal):
-                order_id = f"fm-{uuid.uuid4().hex[:12]}"
-                if isinstance(action, MoveTo):
-                    node_id, position = f"{order_id}-goal", self._position(robot, action)
-                else:
-                    node_id, position = action.goal, None
-                topic, message = self.topic(serial, "order"), self.order(serial, order_id, node_id, position)
-                watch: Callable[[Mapping[str, Any]], Outcome] = OrderWatch(order_id, node_id, wait)
+            if isinstance(action, MoveTo | MoveToGoal | FollowRoute):
+                run = self.route(robot, action, f"fm-{uuid.uuid4().hex[:12]}")
+                topic, message = self.topic(serial, "order"), {**self.header(serial, "order"), **run.body()}
+                watch = run
             elif type(action) in _INSTANT or isinstance(action, Custom):
+                params: dict[str, Any] = {}
                 if isinstance(action, Custom):
                     action_type, blocking = action.name, str(action.params.get("blockingType", "NONE"))
                     params = {k: v for k, v in action.params.items() if k != "blockingType"}
                 else:
-                    (action_type, blocking), params = _INSTANT[type(action)], {}
+                    action_type, blocking = _INSTANT[type(action)]
+                    if isinstance(action, InitPosition):
+                        pos = self._position(robot, action.pose)
+                        params = {"x": pos["x"], "y": pos["y"], "theta": pos["theta"], "mapId": pos["mapId"],
+                                  "lastNodeId": action.node_id or ""}
+                why = self._refusal(serial, action_type)
+                if why is not None:
+                    return reply(command, CommandStatus.REJECTED, why)
                 action_id = f"fm-{uuid.uuid4().hex[:12]}"
                 topic = self.topic(serial, "instantActions")
                 message = self.instant_action(serial, action_type, action_id, blocking, params)
-                watch = ActionWatch(action_id, action_type, wait)
+                watch = ActionWatch(action_id, action_type, self.cfg.wait_for_completion)
             else:
-                return reply(command, CommandStatus.REJECTED,
-                             f"VDA 5050 has no equivalent of {action.type!r}")
+                return reply(command, CommandStatus.REJECTED, f"VDA 5050 has no equivalent of {action.type!r}")
         except ValueError as exc:
             return reply(command, CommandStatus.REJECTED, str(exc))
         fut: asyncio.Future[tuple[CommandStatus, str]] = asyncio.get_running_loop().create_future()
@@ -321,7 +537,8 @@ class VDA5050Profile:
             except PublishError as exc:
                 return reply(command, CommandStatus.FAILED, str(exc))
             try:
-                status, text = await asyncio.wait_for(fut, self.cfg.timeout)
+                async with asyncio.timeout(self.cfg.timeout):
+                    status, text = await fut
             except TimeoutError:
                 return reply(command, CommandStatus.TIMEOUT, f"no outcome from {serial} within {self.cfg.timeout:g} s")
             return reply(command, status, text)

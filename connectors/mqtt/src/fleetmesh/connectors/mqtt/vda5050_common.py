@@ -1,0 +1,66 @@
+"""What both VDA 5050 directions share: headers, errors, action parameters, instant-action lists.
+
+The ingest (:mod:`.vda5050`, fleetmesh as master control) and the egress
+(:mod:`.vda5050_agv`, any robot presented as an AGV) build their messages
+from these pieces, so a header or an error looks the same whichever side
+wrote it.
+"""
+
+from __future__ import annotations
+
+import itertools
+from collections import defaultdict
+from collections.abc import Hashable, Mapping
+from datetime import UTC, datetime
+from typing import Any
+
+__all__ = ["VERSIONS", "HeaderIds", "action_params", "error", "instant_actions", "now", "param_list"]
+
+VERSIONS = ("2.0.0", "2.1.0")
+"""The protocol versions fleetmesh writes (the ``version`` of every header)."""
+
+
+def now() -> str:
+    """The current UTC time as VDA 5050 writes it (ISO 8601, milliseconds, ``Z``)."""
+    return datetime.now(UTC).isoformat(timespec="milliseconds").replace("+00:00", "Z")
+
+
+class HeaderIds:
+    """``headerId`` counters, one per key (an AGV and a topic): 0, 1, 2, ..."""
+
+    def __init__(self) -> None:
+        self._ids: defaultdict[Hashable, itertools.count[int]] = defaultdict(itertools.count)
+
+    def header(self, key: Hashable, version: str, manufacturer: str, serial: str) -> dict[str, Any]:
+        """The header of the next message under ``key``."""
+        return {"headerId": next(self._ids[key]), "timestamp": now(), "version": version,
+                "manufacturer": manufacturer, "serialNumber": serial}
+
+
+def error(kind: str, description: str, level: str = "WARNING", **refs: Any) -> dict[str, Any]:
+    """A VDA 5050 error with ``errorReferences`` from ``refs`` (values written as text)."""
+    return {"errorType": kind, "errorLevel": level, "errorDescription": description,
+            "errorReferences": [{"referenceKey": k, "referenceValue": str(v)} for k, v in refs.items()]}
+
+
+def action_params(action: Mapping[str, Any]) -> dict[str, Any]:
+    """An action's ``actionParameters`` as a dict (entries without a text key are skipped)."""
+    params = action.get("actionParameters")
+    if not isinstance(params, list):
+        return {}
+    return {p["key"]: p.get("value") for p in params if isinstance(p, dict) and isinstance(p.get("key"), str)}
+
+
+def param_list(params: Mapping[str, Any]) -> list[dict[str, Any]]:
+    """A dict as ``actionParameters``."""
+    return [{"key": k, "value": v} for k, v in params.items()]
+
+
+def instant_actions(doc: Mapping[str, Any]) -> list[Any]:
+    """The actions of an ``instantActions`` message: under ``actions`` (the schema's key) or under
+    ``instantActions`` (what vda-5050-lib 1.x sends)."""
+    for key in ("actions", "instantActions"):
+        value = doc.get(key)
+        if isinstance(value, list):
+            return value
+    raise ValueError("an instantActions message without an 'actions' list")
