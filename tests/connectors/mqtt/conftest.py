@@ -128,3 +128,45 @@ class Recorder:
 def record() -> Callable[[Bus, str], Recorder]:
     """``record(bus, keyexpr)``: a Recorder."""
     return Recorder
+
+
+VDA5050_SCHEMAS = Path(__file__).resolve().parent / "vda5050_schemas"
+
+
+class VDA5050Schemas:
+    """The official VDA 5050 JSON schemas (vendored under vda5050_schemas/), one validator per version and topic."""
+
+    def __init__(self) -> None:
+        import re
+
+        from jsonschema import Draft202012Validator
+
+        self.validators: dict[tuple[str, str], Draft202012Validator] = {}
+        for folder in sorted(p for p in VDA5050_SCHEMAS.iterdir() if p.is_dir()):
+            for file in folder.glob("*.schema"):
+                # 2.0.0/state.schema has a trailing comma in a list: the one repair, made here
+                schema = json.loads(re.sub(r",(\s*[\]}])", r"\1", file.read_text()))
+                Draft202012Validator.check_schema(schema)
+                self.validators[(folder.name, file.stem)] = Draft202012Validator(schema)
+
+    def errors(self, version: str, topic: str, doc: Any) -> list[str]:
+        """Every violation of ``doc`` against the schema of ``topic`` in ``version``."""
+        return [f"{'/'.join(map(str, e.absolute_path))}: {e.message}"
+                for e in self.validators[(version, topic)].iter_errors(doc)]
+
+    def check(self, version: str, topic: str, doc: Any) -> None:
+        """Fail with every violation when ``doc`` does not validate."""
+        problems = self.errors(version, topic, doc)
+        assert not problems, f"{topic} ({version}) does not validate: {problems}\n{json.dumps(doc)[:2000]}"
+
+    def check_messages(self, version: str, messages: list[paho.MQTTMessage]) -> int:
+        """Validate MQTT messages by their topic's last level; returns how many were checked."""
+        for m in messages:
+            self.check(version, m.topic.rsplit("/", 1)[-1], json.loads(m.payload))
+        return len(messages)
+
+
+@pytest.fixture(scope="session")
+def vda_schemas() -> VDA5050Schemas:
+    """The official VDA 5050 2.0.0 and 2.1.0 schemas as validators."""
+    return VDA5050Schemas()

@@ -155,6 +155,8 @@ class SimConnector(Connector):
     type_name = "sim"
     protocol = "sim"
     Config = SimConfig
+    supported_actions = ("move_to", "follow_route", "init_position", "pause", "resume", "cancel")
+    """What handle_command takes (an egress's VDA 5050 factsheet lists these)."""
 
     def __init__(self, config: SimConfig):
         super().__init__(config)
