@@ -256,7 +256,7 @@ class AGV:
 
     def publish_factsheet(self) -> None:
         """A short factsheet: the actions this simulator takes, the limits it keeps."""
-        actions = [{"actionType": t, "actionScopes": ["INSTANT"], "blockingTypes": ["HARD", "NONE"]}
+        actions = [{"actionType": t, "actionScopes": ["INSTANT"]}
                    for t in ("startPause", "stopPause", "cancelOrder", "startCharging", "stopCharging",
                              "stateRequest", "factsheetRequest", "initPosition")]
         doc = {**self.header("factsheet"),

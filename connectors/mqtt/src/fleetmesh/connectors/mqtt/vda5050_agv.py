@@ -334,20 +334,23 @@ class VDA5050Encoder:
         return rows
 
     def agv_actions(self, agv: AGV) -> list[dict[str, Any]]:
-        """The factsheet's agvActions: what the robot's connector takes, plus what the egress answers."""
+        """The factsheet's agvActions: what the robot's connector takes, plus what the egress answers.
+
+        No ``blockingTypes``: both official schemas declare it an array with a string ``enum`` on
+        the array itself, so no value of it validates."""
         known = self.actions_of(agv.fleet, agv.robot_id)
         ours = {v: k for k, v in _INSTANT.items()}
         out: list[dict[str, Any]] = []
         for name in known if known is not None else [*_INSTANT.values()]:
             if name == "pause":
-                out += [{"actionType": "startPause", "actionScopes": ["INSTANT"], "blockingTypes": ["HARD"]},
-                        {"actionType": "stopPause", "actionScopes": ["INSTANT"], "blockingTypes": ["HARD"]}]
+                out += [{"actionType": "startPause", "actionScopes": ["INSTANT"]},
+                        {"actionType": "stopPause", "actionScopes": ["INSTANT"]}]
             elif name in ours and name != "resume":
                 scopes = ["INSTANT"] if name == "cancel" else ["INSTANT", "NODE"]
-                out.append({"actionType": ours[name], "actionScopes": scopes, "blockingTypes": ["HARD"]})
+                out.append({"actionType": ours[name], "actionScopes": scopes})
             elif name not in ours and name not in ("move_to", "move_to_goal", "follow_route", "velocity"):
                 out.append({"actionType": name, "actionScopes": ["INSTANT", "NODE", "EDGE"]})
-        out += [{"actionType": t, "actionScopes": ["INSTANT"], "blockingTypes": ["NONE"]} for t in _LOCAL]
+        out += [{"actionType": t, "actionScopes": ["INSTANT"]} for t in _LOCAL]
         return out
 
     def factsheet(self, agv: AGV) -> Row:

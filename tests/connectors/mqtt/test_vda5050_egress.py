@@ -1,0 +1,215 @@
+"""A non-VDA robot (the sim) presented as a VDA 5050 AGV by the mqtt egress, against a real broker.
+
+Every message the egress publishes is validated against the official schema of the configured version.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import math
+import signal
+import subprocess
+import sys
+from pathlib import Path
+from typing import Any, cast
+
+import pytest
+
+from fleetmesh.gateway.sim import SimConnector
+from fleetmesh.gateway.testing import running_gateway, wait_until
+
+BASE = "uagv/v2/acme/sim-0"
+
+
+def gateway_config(broker_url: str, version: str, buffer: Path, extra: str = "") -> str:
+    return f"""
+        gateway: {{command_timeout: 30}}
+        connectors:
+          - {{type: sim, fleet: acme, robots: 1, rate: 20, speed: 4}}
+        platforms:
+          - id: mc
+            command: ["**"]
+            egress:
+              type: mqtt
+              url: {broker_url}
+              format: vda5050
+              buffer: {{path: {buffer}}}
+              vda5050:
+                version: "{version}"
+                map_id: hall
+                factsheet: {{series_name: sim-carrier, speed_max: 4.0}}
+{extra}
+    """
+
+
+def header(n: int, version: str) -> dict[str, Any]:
+    return {"headerId": n, "timestamp": "2026-01-01T00:00:00.000Z", "version": version, "manufacturer": "acme",
+            "serialNumber": "sim-0"}
+
+
+def node(node_id: str, seq: int, x: float, y: float, released: bool = True,
+         actions: list[dict[str, Any]] | None = None) -> dict[str, Any]:
+    return {"nodeId": node_id, "sequenceId": seq, "released": released, "actions": actions or [],
+            "nodePosition": {"x": x, "y": y, "theta": 0.0, "mapId": "hall"}}
+
+
+def edge(a: dict[str, Any], b: dict[str, Any]) -> dict[str, Any]:
+    return {"edgeId": f"{a['nodeId']}-{b['nodeId']}", "sequenceId": a["sequenceId"] + 1, "startNodeId": a["nodeId"],
+            "endNodeId": b["nodeId"], "released": b["released"], "actions": []}
+
+
+def order(order_id: str, update: int, nodes: list[dict[str, Any]], version: str, n: int) -> dict[str, Any]:
+    return {**header(n, version), "orderId": order_id, "orderUpdateId": update, "nodes": nodes,
+            "edges": [edge(a, b) for a, b in zip(nodes, nodes[1:], strict=False)]}
+
+
+def instant(actions: list[dict[str, Any]], version: str, n: int, key: str = "actions") -> dict[str, Any]:
+    return {**header(n, version), key: [{"blockingType": "HARD", **a} for a in actions]}
+
+
+class AGVView:
+    """What a master control sees of sim-0: the egress's messages, decoded."""
+
+    def __init__(self, publisher: Any):
+        self.p = publisher
+        publisher.subscribe(f"{BASE}/#")
+
+    def docs(self, topic: str) -> list[dict[str, Any]]:
+        return [json.loads(m.payload) for m in self.p.messages(f"{BASE}/{topic}")]
+
+    def state(self) -> dict[str, Any]:
+        states = self.docs("state")
+        return states[-1] if states else {}
+
+    def action(self, action_id: str) -> dict[str, Any]:
+        return next((a for a in self.state().get("actionStates", []) if a["actionId"] == action_id), {})
+
+    def error(self, kind: str) -> dict[str, Any] | None:
+        return next((e for e in self.state().get("errors", []) if e["errorType"] == kind), None)
+
+
+@pytest.mark.parametrize("version", ["2.0.0", "2.1.0"])
+async def test_sim_robot_as_agv_drives_orders_node_by_node(broker: Any, publisher: Any, vda_schemas: Any,
+                                                          tmp_path: Path, version: str) -> None:
+    view = AGVView(publisher)
+    async with running_gateway(gateway_config(broker.url, version, tmp_path / "mc.sqlite")) as gw:
+        await wait_until(lambda: view.state().get("agvPosition"), timeout=15, message="a state with a position")
+        sim = cast(SimConnector, gw.contexts["sim"].connector).sims["sim-0"]
+        assert view.docs("connection")[-1]["connectionState"] == "ONLINE"
+        fs = await wait_until(lambda: view.docs("factsheet"), message="the factsheet")
+        assert fs[-1]["typeSpecification"]["seriesName"] == "sim-carrier"
+        assert fs[-1]["physicalParameters"]["speedMax"] == 4.0
+        listed = {a["actionType"] for a in fs[-1]["protocolFeatures"]["agvActions"]}
+        assert {"startPause", "stopPause", "cancelOrder", "initPosition", "stateRequest",
+                "factsheetRequest"} <= listed and "startCharging" not in listed  # the sim cannot dock
+        assert view.docs("visualization")[-1]["agvPosition"]["mapId"] == "hall"
+
+        # initPosition (sent under 'instantActions', as vda-5050-lib does): the robot stands at (0, 0) on n0.
+        publisher.publish(f"{BASE}/instantActions", instant([{
+            "actionId": "init", "actionType": "initPosition", "actionParameters": [
+                {"key": "x", "value": 0.0}, {"key": "y", "value": 0.0}, {"key": "theta", "value": 0.0},
+                {"key": "mapId", "value": "hall"}, {"key": "lastNodeId", "value": "n0"}]}], version, 0,
+            key="instantActions"))
+        await wait_until(lambda: view.action("init").get("actionStatus") == "FINISHED", message="initPosition")
+        assert view.state()["lastNodeId"] == "n0" and not sim.looping
+        await wait_until(lambda: math.hypot(view.state()["agvPosition"]["x"], view.state()["agvPosition"]["y"]) < 1e-6,
+                         message="the robot at (0, 0)")
+
+        # A three-node order: driven node by node, each reported as reached.
+        nodes = [node("n0", 0, 0.0, 0.0), node("n1", 2, 2.0, 0.0), node("n2", 4, 2.0, 2.0)]
+        publisher.publish(f"{BASE}/order", order("o-1", 0, nodes, version, 0))
+        at_n1 = await wait_until(lambda: view.state().get("lastNodeId") == "n1" and view.state(), message="n1 reached")
+        assert [n["nodeId"] for n in at_n1["nodeStates"]] == ["n2"] and at_n1["orderId"] == "o-1"
+        assert [e["edgeId"] for e in at_n1["edgeStates"]] == ["n1-n2"]
+        done = await wait_until(lambda: view.state().get("lastNodeId") == "n2" and view.state(), message="n2 reached")
+        assert (done["nodeStates"], done["edgeStates"], done["lastNodeSequenceId"]) == ([], [], 4)
+        assert any(s["driving"] for s in view.docs("state"))
+        await wait_until(lambda: not view.state()["driving"], message="standing at n2")
+        assert (sim.x, sim.y) == pytest.approx((2000.0, 2000.0))
+
+        # The spec's rejections: a lower orderUpdateId, a first node away from the robot, a malformed order.
+        publisher.publish(f"{BASE}/order", order("o-1", 1, [node("n2", 4, 2.0, 2.0), node("n3", 6, 0.0, 2.0)],
+                                                 version, 1))
+        await wait_until(lambda: view.state().get("lastNodeId") == "n3", message="the update driven")
+        publisher.publish(f"{BASE}/order", order("o-1", 0, nodes, version, 2))
+        err = await wait_until(lambda: view.error("orderUpdateError"), message="orderUpdateError")
+        assert "lower than the current 1" in err["errorDescription"]
+        assert {"referenceKey": "orderId", "referenceValue": "o-1"} in err["errorReferences"]
+        publisher.publish(f"{BASE}/order", order("o-2", 0, [node("far", 0, 9.0, 9.0)], version, 3))
+        err = await wait_until(lambda: view.error("noRouteError"), message="noRouteError")
+        assert "far" in err["errorDescription"]
+        bad = order("o-3", 0, nodes, version, 4)
+        bad["edges"][0]["endNodeId"] = "elsewhere"
+        publisher.publish(f"{BASE}/order", bad)
+        err = await wait_until(lambda: view.error("validationError"), message="validationError")
+        assert "edge n0-n1 must join n0 and n1" in err["errorDescription"]
+        assert view.state()["orderId"] == "o-1"  # none of them replaced the order
+
+        # Base and horizon: the robot stops at the base end and asks for more; the update releases the rest.
+        base = [node("n3", 0, 0.0, 2.0), node("m1", 2, 0.0, 0.0, actions=[
+                    {"actionId": "pause-at-m1", "actionType": "startPause", "blockingType": "HARD"}]),
+                node("m2", 4, 2.0, 0.0, released=False)]
+        publisher.publish(f"{BASE}/order", order("o-4", 0, base, version, 5))
+        wait_base = await wait_until(lambda: view.state().get("newBaseRequest") and view.state(), message="base end")
+        assert wait_base["lastNodeId"] == "m1" and wait_base["nodeStates"][0]["released"] is False
+        await wait_until(lambda: view.action("pause-at-m1").get("actionStatus") == "FINISHED", message="node action")
+        assert sim.paused
+        publisher.publish(f"{BASE}/instantActions", instant([{"actionId": "go", "actionType": "stopPause"}], version, 6))
+        await wait_until(lambda: view.action("go").get("actionStatus") == "FINISHED", message="stopPause")
+        update = [node("m1", 2, 0.0, 0.0), node("m2", 4, 2.0, 0.0)]
+        publisher.publish(f"{BASE}/order", order("o-4", 1, update, version, 7))
+        await wait_until(lambda: view.state().get("lastNodeId") == "m2" and not view.state()["nodeStates"],
+                         message="the horizon driven after its release")
+
+        # Cancelling a running order; cancelling with none left; stateRequest and factsheetRequest.
+        publisher.publish(f"{BASE}/order", order("o-5", 0, [node("m2", 0, 2.0, 0.0), node("z", 2, -30.0, 0.0)],
+                                                 version, 8))
+        await wait_until(lambda: view.state().get("driving"), message="driving o-5")
+        publisher.publish(f"{BASE}/instantActions", instant([{"actionId": "stop", "actionType": "cancelOrder"}],
+                                                            version, 9))
+        await wait_until(lambda: view.action("stop").get("actionStatus") == "FINISHED", message="cancelOrder")
+        await wait_until(lambda: not view.state()["driving"] and not view.state()["nodeStates"], message="stopped")
+        assert view.state()["lastNodeId"] == "m2"
+        n_facts = len(view.docs("factsheet"))
+        publisher.publish(f"{BASE}/instantActions", instant([
+            {"actionId": "again", "actionType": "cancelOrder"}, {"actionId": "st", "actionType": "stateRequest"},
+            {"actionId": "fs", "actionType": "factsheetRequest"}, {"actionId": "lift", "actionType": "liftUp"}],
+            version, 10))
+        await wait_until(lambda: all(view.action(a).get("actionStatus") in ("FINISHED", "FAILED")
+                                     for a in ("again", "st", "fs", "lift")), message="four actions")
+        assert [view.action(a)["actionStatus"] for a in ("again", "st", "fs", "lift")] == [
+            "FAILED", "FINISHED", "FINISHED", "FAILED"]
+        assert view.error("noOrderToCancel") is not None and len(view.docs("factsheet")) == n_facts + 1
+
+    # Header ids count up per topic; every message validates against the official schema.
+    states = view.docs("state")
+    assert [s["headerId"] for s in states] == list(range(states[0]["headerId"], states[0]["headerId"] + len(states)))
+    checked = sum(vda_schemas.check_messages(version, [m for m in publisher.messages(f"{BASE}/{t}")])
+                  for t in ("state", "visualization", "connection", "factsheet"))
+    assert checked > 50
+    assert {m["version"] for m in states} == {version}
+    assert view.docs("connection")[-1]["connectionState"] == "OFFLINE"  # a clean stop says so
+
+
+async def test_a_killed_gateway_leaves_connectionbroken_by_last_will(broker: Any, publisher: Any, vda_schemas: Any,
+                                                                     tmp_path: Path) -> None:
+    cfg = tmp_path / "gw.yaml"
+    cfg.write_text(gateway_config(broker.url, "2.1.0", tmp_path / "mc.sqlite").replace("\n        ", "\n"))
+    view = AGVView(publisher)
+    fleetmesh = Path(sys.executable).parent / "fleetmesh"
+    proc = subprocess.Popen([str(fleetmesh), "run", str(cfg)], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    try:
+        await wait_until(lambda: view.docs("connection") and view.docs("connection")[-1]["connectionState"] == "ONLINE",
+                         timeout=30, message="ONLINE")
+        await asyncio.sleep(1.0)  # the robot's own connection (with the will) is up by now
+        proc.send_signal(signal.SIGKILL)
+        proc.wait()
+        last = await wait_until(lambda: view.docs("connection")[-1]["connectionState"] == "CONNECTIONBROKEN"
+                                and view.docs("connection")[-1], timeout=30, message="CONNECTIONBROKEN")
+        assert last["serialNumber"] == "sim-0" and last["manufacturer"] == "acme"
+        vda_schemas.check("2.1.0", "connection", last)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
