@@ -293,7 +293,8 @@ async def test_mqtt_egress_vda5050_state_and_instant_actions(broker: Any, tmp_pa
             assert done == {"a-1": "FINISHED", "a-2": "FAILED"}  # the sim refuses custom actions
             assert cast(SimConnector, gw.contexts["sim"].connector).sims["sim-0"].paused
             assert {r["id"] for r in fm.json("fleetmesh/fm/reply")} == {"a-1", "a-2"}
-            assert fm.json("uagv/v2/acme/sim-0/state")[-1]["paused"] is True
+            # the robot's next state says so (the one sent with the actionState may precede it)
+            await wait_until(lambda: fm.json("uagv/v2/acme/sim-0/state")[-1]["paused"] is True, message="paused")
     finally:
         fm.close()
 
