@@ -18,12 +18,15 @@ from fleetmesh.schemas.models import (
     Cancel,
     Custom,
     Dock,
+    FollowRoute,
+    InitPosition,
     MoveTo,
     MoveToGoal,
     Pause,
     Pose,
     Resume,
     Teleop,
+    Waypoint,
 )
 
 
@@ -150,7 +153,7 @@ async def test_presence_follows_connection_messages_and_the_last_will(broker: An
 
 
 async def test_commands_reach_the_agv_and_its_state_decides_the_reply(broker: Any, publisher: Any, spawn: Any,
-                                                                      record: Any) -> None:
+                                                                      record: Any, vda_schemas: Any) -> None:
     spawn("vda5050_agv.py", "--broker", broker.url, "--rate", "5", "--speed", "4")
     publisher.subscribe("uagv/v2/acme/agv-1/#")
     async with running_gateway(config(broker.url)) as gw, consumer_bus(gw) as bus:
@@ -213,3 +216,37 @@ async def test_commands_reach_the_agv_and_its_state_decides_the_reply(broker: An
     assert orders[1]["nodes"][-1]["nodeId"] == "B" and "nodePosition" not in orders[1]["nodes"][-1]
     assert orders[1]["nodes"][0]["nodeId"] == first["nodes"][-1]["nodeId"]  # it stood on the last goal
     assert len({o["orderId"] for o in orders}) == 4
+    # Every message the ingest sent validates against the official 2.0.0 schema.
+    assert vda_schemas.check_messages("2.0.0", publisher.messages("uagv/v2/acme/agv-1/order")
+                                      + publisher.messages("uagv/v2/acme/agv-1/instantActions")) == 10
+
+
+async def test_version_2_1_routes_and_init_position(broker: Any, publisher: Any, spawn: Any,
+                                                    vda_schemas: Any) -> None:
+    """With version 2.1.0 configured, a route, an initPosition and a pause go out as 2.1.0 messages."""
+    spawn("vda5050_agv.py", "--broker", broker.url, "--rate", "5", "--speed", "5")
+    publisher.subscribe("uagv/v2/acme/agv-1/#")
+    extra = '          version: "2.1.0"\n          release_ahead: 1'
+    async with running_gateway(config(broker.url, extra)) as gw, consumer_bus(gw) as bus:
+        client = FleetClient(bus)
+        handle = await wait_until(lambda: gw.contexts["vda"].robots.get(("agv", "agv-1")), timeout=15,
+                                  message="agv-1")
+        await wait_until(lambda: handle.online and handle.last_state is not None, timeout=15, message="agv-1 state")
+        r = await client.send("agv", "agv-1", InitPosition(pose=Pose(x=1.0, y=1.0, frame_id="warehouse"),
+                                                           node_id="home"))
+        assert r.status is CommandStatus.SUCCEEDED, r.message
+        await wait_until(lambda: handle.last_state.extra["last_node_id"] == "home", message="localised")
+        route = FollowRoute(waypoints=[Waypoint(pose=Pose(x=3.0, y=1.0)), Waypoint(node_id="B"),
+                                       Waypoint(pose=Pose(x=0.0, y=0.0, theta=1.0))])
+        r = await client.send("agv", "agv-1", route)
+        assert r.status is CommandStatus.SUCCEEDED, r.message
+        assert handle.last_state.pose is not None and (handle.last_state.pose.x, handle.last_state.pose.y) == (0, 0)
+        r = await client.send("agv", "agv-1", Pause())
+        assert r.status is CommandStatus.SUCCEEDED
+    orders = [json.loads(m.payload) for m in publisher.messages("uagv/v2/acme/agv-1/order")]
+    # release_ahead 1: the start and one stop released, then one more per update, each stitched at the base end.
+    assert [o["orderUpdateId"] for o in orders] == [0, 1, 2]
+    assert orders[0]["nodes"][0]["nodeId"] == "home" and [n["nodeId"] for n in orders[1]["nodes"]][1] == "B"
+    sent = publisher.messages("uagv/v2/acme/agv-1/order") + publisher.messages("uagv/v2/acme/agv-1/instantActions")
+    assert vda_schemas.check_messages("2.1.0", sent) == len(sent) >= 6
+    assert {json.loads(m.payload)["version"] for m in sent} == {"2.1.0"}
