@@ -503,13 +503,18 @@ class VDA5050Encoder:
                                       message=why))
             agv.reply_id = None
 
-    def _run_actions(self, agv: AGV, item: Mapping[str, Any]) -> None:
-        """Start the actions of a node (reached) or an edge (entered)."""
+    def _run_actions(self, agv: AGV, item: Mapping[str, Any]) -> list[asyncio.Task[None]]:
+        """Start the actions of a node (reached) or an edge (entered); returns those that block driving
+        (blockingType SOFT or HARD)."""
+        blocking = []
         for a in item.get("actions") or []:
             if isinstance(a, dict) and a.get("actionId"):
                 task = asyncio.ensure_future(self._order_action(agv, a, agv.generation))
                 agv.tasks.add(task)
                 task.add_done_callback(agv.tasks.discard)
+                if a.get("blockingType", "HARD") != "NONE":
+                    blocking.append(task)
+        return blocking
 
     async def _order_action(self, agv: AGV, action: dict[str, Any], generation: int) -> None:
         state = agv.order_actions.get(action["actionId"])
@@ -548,7 +553,12 @@ class VDA5050Encoder:
                 if edge is not None:
                     agv.edges.pop(0)
                 agv.last_node_id, agv.last_node_seq = node["nodeId"], node["sequenceId"]
-                self._run_actions(agv, node)
+                blocking = self._run_actions(agv, node)
+                if blocking:
+                    self._publish_state(agv)
+                    await asyncio.gather(*blocking)  # SOFT and HARD actions hold the robot at the node
+                    if agv.generation != generation:
+                        break
                 if not agv.nodes:
                     self._end_order(agv, f"order {agv.order_id} done", CommandStatus.SUCCEEDED)
                 self._publish_state(agv)
