@@ -132,6 +132,11 @@ class MQTTEgress(Egress):
                 listed = getattr(connector, "supported_actions", None)
                 if listed is not None:
                     return list(listed)
+                devices = getattr(connector, "devices", None)  # modbus: the plans of the device's profile
+                device = devices.get((fleet, robot_id)) if isinstance(devices, dict) else None
+                plans = getattr(getattr(device, "profile", None), "plans", None)
+                if isinstance(plans, dict):
+                    return list(plans)
                 commands = getattr(connector.config, "commands", None)
                 return list(commands) if isinstance(commands, dict) else None
         return None

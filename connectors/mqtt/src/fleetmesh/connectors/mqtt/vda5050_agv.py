@@ -597,6 +597,8 @@ class VDA5050Encoder:
                 pose = Pose(x=params["x"], y=params["y"], theta=params.get("theta", 0.0), frame_id=params.get("mapId"))
             except (KeyError, ValueError) as exc:
                 return "FAILED", f"initPosition needs x and y: {exc}"
+            if not all(math.isfinite(v) for v in (pose.x, pose.y, pose.theta)):
+                return "FAILED", "initPosition needs finite x, y and theta"
             body = {"type": "init_position", "pose": pose.model_dump(), "node_id": params.get("lastNodeId") or None}
         elif kind in _INSTANT:
             body = {"type": _INSTANT[kind]}

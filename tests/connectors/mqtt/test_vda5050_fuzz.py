@@ -1,0 +1,100 @@
+"""Hostile VDA 5050 input: the egress's order checks and message handling, the ingest's factsheet reading.
+
+Whatever JSON a master control or an AGV sends, the code answers with the spec's error or ignores it;
+nothing else escapes, and what the egress then publishes still validates against the schema.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import math
+from typing import Any
+
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from fleetmesh.connectors.mqtt.vda5050 import agv_actions, derive_factsheet
+from fleetmesh.connectors.mqtt.vda5050_agv import VDA5050EgressConfig, VDA5050Encoder, check_order
+from fleetmesh.schemas import CommandReply, CommandStatus, OperationalState, RobotState
+from fleetmesh.schemas.models import Command, Pose
+
+from .conftest import VDA5050Schemas
+
+SCHEMAS = VDA5050Schemas()
+
+json_values = st.recursive(
+    st.none() | st.booleans() | st.integers(-2**63, 2**63) | st.floats(allow_nan=True, allow_infinity=True)
+    | st.text(max_size=20),
+    lambda inner: st.lists(inner, max_size=5) | st.dictionaries(st.text(max_size=12), inner, max_size=6),
+    max_leaves=30)
+
+node_like = st.fixed_dictionaries({
+    "nodeId": st.one_of(st.sampled_from(["a", "b", "c"]), json_values),
+    "sequenceId": st.one_of(st.integers(-2, 8), json_values),
+    "released": st.one_of(st.booleans(), json_values),
+    "actions": st.one_of(st.just([]), json_values),
+}, optional={"nodePosition": st.one_of(st.fixed_dictionaries({
+    "x": st.floats(allow_nan=True, allow_infinity=True), "y": st.floats(-5, 5), "mapId": st.just("m")}), json_values)})
+
+orders = st.fixed_dictionaries({
+    "orderId": st.one_of(st.sampled_from(["o", "p"]), json_values),
+    "orderUpdateId": st.one_of(st.integers(-1, 3), json_values),
+    "nodes": st.one_of(st.lists(node_like, max_size=4), json_values),
+    "edges": st.one_of(st.lists(st.dictionaries(st.sampled_from(
+        ["edgeId", "sequenceId", "startNodeId", "endNodeId", "released", "actions"]), json_values), max_size=3),
+        json_values),
+})
+
+
+@given(st.one_of(orders, json_values))
+@settings(max_examples=400, suppress_health_check=[HealthCheck.too_slow])
+def test_check_order_says_why_or_none_and_never_raises(doc: Any) -> None:
+    why = check_order(doc)
+    assert why is None or (isinstance(why, str) and why)
+    if why is None:  # an accepted order is the shape the driver relies on
+        assert doc["nodes"] and len(doc["edges"]) == len(doc["nodes"]) - 1
+        assert all(isinstance(n["nodeId"], str) and isinstance(n["sequenceId"], int) for n in doc["nodes"])
+        for n in doc["nodes"]:
+            if "nodePosition" in n:
+                assert math.isfinite(n["nodePosition"]["x"]) and math.isfinite(n["nodePosition"]["y"])
+
+
+@given(st.lists(st.tuples(st.sampled_from(["order", "instantActions", "state", "x/y"]),
+                          st.one_of(orders, json_values,
+                                    st.fixed_dictionaries({"actions": json_values}),
+                                    st.fixed_dictionaries({"instantActions": st.lists(st.dictionaries(
+                                        st.sampled_from(["actionId", "actionType", "actionParameters"]),
+                                        json_values), max_size=3)}))),
+                min_size=1, max_size=4))
+@settings(max_examples=100, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+def test_the_egress_survives_any_message_and_keeps_valid_state(messages: list[tuple[str, Any]]) -> None:
+    published: list[tuple[str, bytes]] = []
+
+    async def robot(command: Command) -> CommandReply:  # a robot that does what it is told at once
+        return CommandReply(id=command.id, status=CommandStatus.SUCCEEDED, message="done")
+
+    async def run() -> None:
+        enc = VDA5050Encoder(VDA5050EgressConfig(), emit=published.extend, send=robot)
+        published.extend(enc.on_state(RobotState(robot_id="r", fleet="f", pose=Pose(),
+                                                 operational_state=OperationalState.IDLE)))
+        for kind, doc in messages:
+            try:
+                await enc.handle(f"uagv/v2/f/r/{kind}", doc)
+            except ValueError:
+                pass  # unusable: counted and answered by the egress
+            await asyncio.sleep(0)
+        await asyncio.sleep(0)
+        await enc.close()
+
+    asyncio.run(run())
+    for topic, payload in published:
+        SCHEMAS.check("2.0.0", topic.rsplit("/", 1)[-1], json.loads(payload))
+
+
+@given(json_values)
+@settings(max_examples=300)
+def test_any_factsheet_reads_as_actions_or_nothing(doc: Any) -> None:
+    actions = agv_actions(doc)
+    assert all(isinstance(k, str) and isinstance(v, set) for k, v in actions.items())
+    assert derive_factsheet(doc)["vda"]["actions"] == ",".join(sorted(actions))
