@@ -6,6 +6,7 @@ Every message the egress publishes is validated against the official schema of t
 from __future__ import annotations
 
 import asyncio
+import itertools
 import json
 import math
 import signal
@@ -61,7 +62,7 @@ def edge(a: dict[str, Any], b: dict[str, Any]) -> dict[str, Any]:
 
 def order(order_id: str, update: int, nodes: list[dict[str, Any]], version: str, n: int) -> dict[str, Any]:
     return {**header(n, version), "orderId": order_id, "orderUpdateId": update, "nodes": nodes,
-            "edges": [edge(a, b) for a, b in zip(nodes, nodes[1:], strict=False)]}
+            "edges": [edge(a, b) for a, b in itertools.pairwise(nodes)]}
 
 
 def instant(actions: list[dict[str, Any]], version: str, n: int, key: str = "actions") -> dict[str, Any]:

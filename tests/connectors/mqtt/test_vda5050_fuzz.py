@@ -7,6 +7,7 @@ nothing else escapes, and what the egress then publishes still validates against
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import json
 import math
 from typing import Any
@@ -79,10 +80,8 @@ def test_the_egress_survives_any_message_and_keeps_valid_state(messages: list[tu
         published.extend(enc.on_state(RobotState(robot_id="r", fleet="f", pose=Pose(),
                                                  operational_state=OperationalState.IDLE)))
         for kind, doc in messages:
-            try:
+            with contextlib.suppress(ValueError):  # unusable: counted and answered by the egress
                 await enc.handle(f"uagv/v2/f/r/{kind}", doc)
-            except ValueError:
-                pass  # unusable: counted and answered by the egress
             await asyncio.sleep(0)
         await asyncio.sleep(0)
         await enc.close()

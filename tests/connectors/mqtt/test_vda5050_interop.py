@@ -13,16 +13,18 @@ validated against the official 2.0.0 schema (the library speaks 1.1 and 2.0, not
 from __future__ import annotations
 
 import asyncio
+import itertools
 import json
 import shutil
 import subprocess
 from collections.abc import Iterator
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import pytest
 
 from fleetmesh.connectors.mqtt.broker import Broker, start_broker
+from fleetmesh.connectors.mqtt.connector import MQTTConnector
 from fleetmesh.gateway import keys
 from fleetmesh.gateway.client import FleetClient
 from fleetmesh.gateway.testing import consumer_bus, running_gateway, wait_until
@@ -120,7 +122,8 @@ async def test_our_ingest_drives_the_libs_virtual_agv(mosquitto: Broker, node: A
                                       message="virt-1 seen")
             await wait_until(lambda: handle.online and handle.last_state is not None
                              and handle.last_state.pose is not None, timeout=20, message="virt-1 online with a pose")
-            profile = gw.contexts["vda"].connector.profile
+            profile = cast(MQTTConnector, gw.contexts["vda"].connector).profile
+            assert profile is not None
             # Its factsheet, asked for when it came online: the virtual adapter's actions.
             actions = await wait_until(lambda: profile.factsheets.get("virt-1"), timeout=20, message="factsheet")
             assert {"pick", "drop", "initPosition", "startPause", "stopPause", "noop"} <= set(actions)
@@ -138,7 +141,7 @@ async def test_our_ingest_drives_the_libs_virtual_agv(mosquitto: Broker, node: A
             orders = [json.loads(m.payload) for m in wire.messages("uagv/v2/coaty/virt-1/order")]
             assert [o["orderUpdateId"] for o in orders] == [0, 1, 2, 3]
             assert [sum(n["released"] for n in o["nodes"]) for o in orders] == [3, 2, 2, 2]
-            for before, after in zip(orders, orders[1:], strict=False):  # each update starts at the base end
+            for before, after in itertools.pairwise(orders):  # each update starts at the base end
                 base_end = [n for n in before["nodes"] if n["released"]][-1]
                 assert (after["nodes"][0]["nodeId"], after["nodes"][0]["sequenceId"]) == (
                     base_end["nodeId"], base_end["sequenceId"])
