@@ -146,6 +146,7 @@ async def test_sim_robot_as_agv_drives_orders_node_by_node(broker: Any, publishe
         err = await wait_until(lambda: view.error("validationError"), message="validationError")
         assert "edge n0-n1 must join n0 and n1" in err["errorDescription"]
         assert view.state()["orderId"] == "o-1"  # none of them replaced the order
+        assert gw.stats_dict()["egress"]["mc"]["commands"]["rejected"] == 3
 
         # Base and horizon: the robot stops at the base end and asks for more; the update releases the rest.
         base = [node("n3", 0, 0.0, 2.0), node("m1", 2, 0.0, 0.0, actions=[
@@ -190,6 +191,9 @@ async def test_sim_robot_as_agv_drives_orders_node_by_node(broker: Any, publishe
                   for t in ("state", "visualization", "connection", "factsheet"))
     assert checked > 50
     assert {m["version"] for m in states} == {version}
+    # theta in the spec's range [-pi, pi] (the schemas leave it open; the sim's heading runs 0..2 pi)
+    thetas = [s["agvPosition"]["theta"] for s in states + view.docs("visualization") if "agvPosition" in s]
+    assert all(-math.pi <= t <= math.pi for t in thetas) and min(thetas) < 0
     assert view.docs("connection")[-1]["connectionState"] == "OFFLINE"  # a clean stop says so
 
 

@@ -4,7 +4,8 @@
   connector's vda5050 profile): multi-node orders with a horizon released by order updates, instant
   actions, its factsheet read. It validates every message we send; it must drop none.
 * Its master controller (vda_js/master.js) drives a sim robot through our egress: an initPosition, then a
-  four-node order that must complete with no message dropped on its side.
+  four-node order, then an order with a horizon and the update that releases it, each completing with
+  no message dropped on its side.
 
 Both run as subprocesses against a real Mosquitto on a free port; every message we publish is also
 validated against the official 2.0.0 schema (the library speaks 1.1 and 2.0, not 2.1).
@@ -222,6 +223,13 @@ async def test_the_libs_master_controller_drives_a_sim_robot_through_our_egress(
             assert done["byCancelation"] is False and done["active"] is False and done["lastNodeId"] == "n3"
             assert (round(done["position"]["x"], 3), round(done["position"]["y"], 3)) == (0.0, 2.0)
             assert done["dropped"] == [], f"vda-5050-lib refused our messages: {done['dropped']}"
+            base = (await read_line(master, 70)).get("base")
+            assert base is not None and base["active"] is True and base["newBaseRequest"] is True  # at the base end
+            assert base["lastNodeId"] == "n4"
+            update = (await read_line(master, 70)).get("update")
+            assert update is not None and update["active"] is False and update["lastNodeId"] == "n5"
+            assert update["traversed"][-3:] == ["n3", "n4", "n5"] and update["dropped"] == []
+            assert (round(update["position"]["x"], 3), round(update["position"]["y"], 3)) == (2.0, 0.0)
             master.wait(10)
             assert master.returncode == 0
     finally:

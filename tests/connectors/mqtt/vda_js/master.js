@@ -44,19 +44,34 @@ async function main() {
         edgeId: `e${i}`, sequenceId: 2 * i + 1, startNodeId: nodes[i].nodeId, endNodeId: n.nodeId, released: true,
         actions: [],
     }));
-    const processed = new Promise((resolve, reject) => {
-        master.assignOrder(agvId, { orderId: "interop-1", orderUpdateId: 0, nodes, edges }, {
+    const assign = (order) => new Promise((resolve, reject) => {
+        master.assignOrder(agvId, order, {
             onOrderProcessed: (withError, byCancelation, active, ctx) => {
                 if (withError) reject(new Error(`order failed: ${JSON.stringify(withError)}`));
                 else resolve({ byCancelation, active, lastNodeId: ctx.state.lastNodeId,
-                               position: ctx.state.agvPosition });
+                               position: ctx.state.agvPosition, newBaseRequest: ctx.state.newBaseRequest });
             },
             onNodeTraversed: (node) => seen.traversed.push(node.nodeId),
             onEdgeTraversed: (edge) => seen.edges.push(edge.edgeId),
         }).catch(reject);
     });
-    const result = await withTimeout(processed, 60000, "order processed");
+    const result = await withTimeout(assign({ orderId: "interop-1", orderUpdateId: 0, nodes, edges }), 60000,
+                                     "order processed");
     say({ done: { ...result, ...seen, dropped } });
+
+    // Base and horizon, then an order update that releases the horizon (stitched at the base end).
+    const node = (nodeId, seq, x, y, released) => ({ nodeId, sequenceId: seq, released, actions: [],
+        nodePosition: { x, y, theta: 0, mapId: "hall" } });
+    const edge = (a, b) => ({ edgeId: `${a.nodeId}-${b.nodeId}`, sequenceId: a.sequenceId + 1, startNodeId: a.nodeId,
+        endNodeId: b.nodeId, released: b.released, actions: [] });
+    const base = [node("n3", 0, 0, 2, true), node("n4", 2, 0, 0, true), node("n5", 4, 2, 0, false)];
+    const first = await withTimeout(assign({ orderId: "interop-2", orderUpdateId: 0, nodes: base,
+        edges: [edge(base[0], base[1]), edge(base[1], base[2])] }), 60000, "base processed");
+    say({ base: first });
+    const update = [node("n4", 2, 0, 0, true), node("n5", 4, 2, 0, true)];
+    const second = await withTimeout(assign({ orderId: "interop-2", orderUpdateId: 1, nodes: update,
+        edges: [edge(update[0], update[1])] }), 60000, "update processed");
+    say({ update: { ...second, traversed: seen.traversed, dropped } });
     await master.stop();
     process.exit(0);
 }

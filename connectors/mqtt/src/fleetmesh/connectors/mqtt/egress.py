@@ -90,7 +90,7 @@ class MQTTEgress(Egress):
         self.command_topic = config.command_topic or f"{self.prefix}/cmd"
         self.reply_topic = config.reply_topic or f"{self.prefix}/reply"
         self.vda = VDA5050Encoder(config.vda5050, emit=self._emit, send=context.command,
-                                  replied=lambda r: self._reply(self.reply_topic, r),
+                                  replied=self._vda_replied,
                                   actions_of=self._actions_of) if config.format == "vda5050" else None
         gateway_id = context.gateway.id
         self.settings = ClientSettings(
@@ -118,6 +118,14 @@ class MQTTEgress(Egress):
             return []
         tail = key[len(keys.ROBOT) + 1:]
         return [(f"{self.prefix}/{tail}", model.__pydantic_serializer__.to_json(model, exclude_none=True))]
+
+    def _vda_replied(self, result: CommandReply) -> None:
+        """An order's or instant action's outcome to the reply topic; a refused order is counted and logged."""
+        if result.status is CommandStatus.REJECTED:
+            self.context.commands["rejected"] += 1
+            self.context.ratelog.warning("vda-order", "refused order %s for %s: %s", result.id, result.robot_id,
+                                         result.message)
+        self._reply(self.reply_topic, result)
 
     def _emit(self, rows: list[tuple[str, bytes]]) -> None:
         """Rows made outside the bus path (an order's progress), into the buffer now."""

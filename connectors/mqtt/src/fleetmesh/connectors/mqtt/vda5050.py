@@ -48,7 +48,7 @@ from typing import Any
 from fleetmesh.connectors.mqtt.client import MQTTClient
 from fleetmesh.connectors.mqtt.config import MQTTConfig, SubscriptionConfig, VDA5050Config
 from fleetmesh.connectors.mqtt.errors import MQTTError, NotConnectedError, PublishError
-from fleetmesh.connectors.mqtt.vda5050_common import HeaderIds, param_list
+from fleetmesh.connectors.mqtt.vda5050_common import HeaderIds, angle, param_list
 from fleetmesh.gateway.connector import RobotHandle, reply
 from fleetmesh.schemas import Command, CommandReply, CommandStatus
 from fleetmesh.schemas.models import (
@@ -447,7 +447,7 @@ class VDA5050Profile:
         map_id = pose.frame_id or self.cfg.map_id or (last.frame_id if last is not None else None)
         if not map_id:
             raise ValueError("a pose needs a mapId: give pose.frame_id or set vda5050.map_id")
-        pos: dict[str, Any] = {"x": pose.x, "y": pose.y, "theta": pose.theta, "mapId": map_id}
+        pos: dict[str, Any] = {"x": pose.x, "y": pose.y, "theta": angle(pose.theta), "mapId": map_id}
         if self.cfg.allowed_deviation_xy is not None:
             pos["allowedDeviationXY"] = self.cfg.allowed_deviation_xy
         if self.cfg.allowed_deviation_theta is not None:
@@ -461,7 +461,7 @@ class VDA5050Profile:
             raise ValueError(f"the position of {robot.robot_id} is not known yet (no state with agvPosition)")
         here = state.pose
         start_id = str(state.extra.get("last_node_id") or f"{order_id}-start")
-        start = {"x": here.x, "y": here.y, "theta": here.theta, "mapId": here.frame_id or self.cfg.map_id or ""}
+        start = {"x": here.x, "y": here.y, "theta": angle(here.theta), "mapId": here.frame_id or self.cfg.map_id or ""}
         if self.cfg.allowed_deviation_xy is not None:
             start["allowedDeviationXY"] = self.cfg.allowed_deviation_xy
         stops: list[tuple[str, dict[str, Any] | None]] = [(start_id, start)]

@@ -44,6 +44,7 @@ from fleetmesh.connectors.mqtt.commands import encode_payload
 from fleetmesh.connectors.mqtt.vda5050_common import (
     HeaderIds,
     action_params,
+    angle,
     error,
     instant_actions,
 )
@@ -266,7 +267,7 @@ class VDA5050Encoder:
     def _position(self, s: RobotState) -> dict[str, Any] | None:
         if s.pose is None:
             return None
-        return {"x": s.pose.x, "y": s.pose.y, "theta": s.pose.theta, "mapId": s.pose.frame_id or self.cfg.map_id,
+        return {"x": s.pose.x, "y": s.pose.y, "theta": angle(s.pose.theta), "mapId": s.pose.frame_id or self.cfg.map_id,
                 "positionInitialized": True}
 
     def _velocity(self, s: RobotState) -> dict[str, Any] | None:

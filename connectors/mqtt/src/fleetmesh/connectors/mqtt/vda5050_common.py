@@ -9,12 +9,13 @@ wrote it.
 from __future__ import annotations
 
 import itertools
+import math
 from collections import defaultdict
 from collections.abc import Hashable, Mapping
 from datetime import UTC, datetime
 from typing import Any
 
-__all__ = ["VERSIONS", "HeaderIds", "action_params", "error", "instant_actions", "now", "param_list"]
+__all__ = ["VERSIONS", "HeaderIds", "action_params", "angle", "error", "instant_actions", "now", "param_list"]
 
 VERSIONS = ("2.0.0", "2.1.0")
 """The protocol versions fleetmesh writes (the ``version`` of every header)."""
@@ -23,6 +24,12 @@ VERSIONS = ("2.0.0", "2.1.0")
 def now() -> str:
     """The current UTC time as VDA 5050 writes it (ISO 8601, milliseconds, ``Z``)."""
     return datetime.now(UTC).isoformat(timespec="milliseconds").replace("+00:00", "Z")
+
+
+def angle(theta: float) -> float:
+    """An angle in VDA 5050's range, [-pi, pi] (the schemas leave it open, the spec and vda-5050-lib do not)."""
+    wrapped = math.remainder(theta, math.tau)
+    return wrapped if math.isfinite(wrapped) else theta
 
 
 class HeaderIds:
