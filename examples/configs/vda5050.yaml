@@ -21,5 +21,8 @@ connectors:
       interface_name: uagv
       manufacturer: acme
       serials: []            # empty: every AGV seen on uagv/v2/acme/+/...
+      version: "2.0.0"       # or "2.1.0": written into every header we send
+      release_ahead: 3       # nodes released ahead of the AGV; the rest goes as horizon, released by order updates
       wait_for_completion: true
       timeout: 120
+# Mapping of every topic and field: docs/vda5050.md
