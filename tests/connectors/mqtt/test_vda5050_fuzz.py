@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import itertools
 import json
 import math
 from typing import Any
@@ -36,7 +37,8 @@ node_like = st.fixed_dictionaries({
     "released": st.one_of(st.booleans(), json_values),
     "actions": st.one_of(st.just([]), json_values),
 }, optional={"nodePosition": st.one_of(st.fixed_dictionaries({
-    "x": st.floats(allow_nan=True, allow_infinity=True), "y": st.floats(-5, 5), "mapId": st.just("m")}), json_values)})
+    "x": st.floats(allow_nan=True, allow_infinity=True), "y": st.floats(-5, 5), "mapId": st.just("m")}, optional={
+    "theta": json_values | st.floats(), "allowedDeviationXY": json_values | st.floats(0, 1)}), json_values)})
 
 orders = st.fixed_dictionaries({
     "orderId": st.one_of(st.sampled_from(["o", "p"]), json_values),
@@ -46,6 +48,38 @@ orders = st.fixed_dictionaries({
         ["edgeId", "sequenceId", "startNodeId", "endNodeId", "released", "actions"]), json_values), max_size=3),
         json_values),
 })
+
+
+actions_like = st.lists(st.fixed_dictionaries({
+    "actionId": st.text(min_size=1, max_size=4),
+    "actionType": st.sampled_from(["startPause", "stopPause", "cancelOrder", "initPosition", "factsheetRequest",
+                                   "stateRequest", "lift"]),
+    "blockingType": st.sampled_from(["NONE", "SOFT", "HARD"]),
+    "actionParameters": st.one_of(json_values, st.lists(st.fixed_dictionaries(
+        {"key": st.sampled_from(["x", "y", "theta", "mapId", "lastNodeId"]), "value": json_values}), max_size=5)),
+}), max_size=2)
+
+
+@st.composite
+def well_formed_orders(draw: st.DrawFn) -> dict[str, Any]:
+    """Orders that pass check_order (a chain of nodes and edges), with anything in the free parts."""
+    count = draw(st.integers(1, 4))
+    released = draw(st.integers(1, count))
+    ids = draw(st.lists(st.sampled_from(["a", "b", "c", "d"]), min_size=count, max_size=count))
+    first = draw(st.integers(0, 2)) * 2
+    nodes = []
+    for i, node_id in enumerate(ids):
+        n: dict[str, Any] = {"nodeId": node_id, "sequenceId": first + 2 * i, "released": i < released,
+                             "actions": draw(actions_like)}
+        if draw(st.booleans()):
+            n["nodePosition"] = {"x": draw(st.floats(-3, 3)), "y": draw(st.floats(-3, 3)), "mapId": "m",
+                                 "theta": draw(st.floats(-10, 10))}
+        nodes.append(n)
+    edges = [{"edgeId": f"e{i}", "sequenceId": a["sequenceId"] + 1, "startNodeId": a["nodeId"],
+              "endNodeId": b["nodeId"], "released": b["released"], "actions": draw(actions_like)}
+             for i, (a, b) in enumerate(itertools.pairwise(nodes))]
+    return {"orderId": draw(st.sampled_from(["o", "p"])), "orderUpdateId": draw(st.integers(0, 2)),
+            "nodes": nodes, "edges": edges}
 
 
 @given(st.one_of(orders, json_values))
@@ -58,17 +92,18 @@ def test_check_order_says_why_or_none_and_never_raises(doc: Any) -> None:
         assert all(isinstance(n["nodeId"], str) and isinstance(n["sequenceId"], int) for n in doc["nodes"])
         for n in doc["nodes"]:
             if "nodePosition" in n:
-                assert math.isfinite(n["nodePosition"]["x"]) and math.isfinite(n["nodePosition"]["y"])
+                pos = n["nodePosition"]
+                assert all(math.isfinite(pos[k]) for k in ("x", "y", "theta", "allowedDeviationXY") if k in pos)
 
 
-@given(st.lists(st.tuples(st.sampled_from(["order", "instantActions", "state", "x/y"]),
-                          st.one_of(orders, json_values,
+@given(st.lists(st.tuples(st.sampled_from(["order", "order", "instantActions", "state", "x/y"]),
+                          st.one_of(orders, well_formed_orders(), well_formed_orders(), json_values,
                                     st.fixed_dictionaries({"actions": json_values}),
                                     st.fixed_dictionaries({"instantActions": st.lists(st.dictionaries(
                                         st.sampled_from(["actionId", "actionType", "actionParameters"]),
                                         json_values), max_size=3)}))),
                 min_size=1, max_size=4))
-@settings(max_examples=100, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 def test_the_egress_survives_any_message_and_keeps_valid_state(messages: list[tuple[str, Any]]) -> None:
     published: list[tuple[str, bytes]] = []
 
@@ -82,8 +117,12 @@ def test_the_egress_survives_any_message_and_keeps_valid_state(messages: list[tu
         for kind, doc in messages:
             with contextlib.suppress(ValueError):  # unusable: counted and answered by the egress
                 await enc.handle(f"uagv/v2/f/r/{kind}", doc)
-            await asyncio.sleep(0)
-        await asyncio.sleep(0)
+            for _ in range(5):  # let the driver and the actions run
+                await asyncio.sleep(0)
+        agv = enc.agvs[("f", "r")]
+        for task in (agv.driver, *agv.tasks):  # nothing the messages did may have crashed a task
+            if task is not None and task.done():
+                assert task.exception() is None
         await enc.close()
 
     asyncio.run(run())

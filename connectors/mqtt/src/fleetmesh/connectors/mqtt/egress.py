@@ -212,6 +212,12 @@ class MQTTEgress(Egress):
                 self.context.ratelog.warning("vda-command", "unusable message on %s: %s", msg.topic, exc)
                 self._reply(reply_to, CommandReply(id="?", status=CommandStatus.REJECTED,
                                                    message=f"unusable VDA 5050 message: {exc}"))
+            except Exception as exc:  # a message we could not handle must not take the egress down
+                self.context.commands["failed"] += 1
+                self.context.ratelog.warning("vda-command", "cannot handle the message on %s: %s: %s", msg.topic,
+                                             type(exc).__name__, exc)
+                self._reply(reply_to, CommandReply(id="?", status=CommandStatus.FAILED,
+                                                   message=f"cannot handle the message: {type(exc).__name__}"))
             return
         self._reply(reply_to, await self.context.command(msg.payload))
 

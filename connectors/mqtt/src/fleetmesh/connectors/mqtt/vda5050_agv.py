@@ -117,6 +117,13 @@ def _is_int(value: Any) -> bool:
     return isinstance(value, int) and not isinstance(value, bool)
 
 
+_OPTIONAL_NUMBERS = ("theta", "allowedDeviationXY", "allowedDeviationTheta")
+
+
+def _finite(value: Any) -> bool:
+    return isinstance(value, int | float) and not isinstance(value, bool) and math.isfinite(value)
+
+
 def check_order(doc: Any) -> str | None:
     """Why an order is malformed (the spec's validationError), or None."""
     if not isinstance(doc, dict):
@@ -142,10 +149,11 @@ def check_order(doc: Any) -> str | None:
         if i and n["sequenceId"] != nodes[i - 1]["sequenceId"] + 2:
             return f"node {n['nodeId']}: sequenceIds of nodes go up by 2"
         pos = n.get("nodePosition")
-        if pos is not None and not (isinstance(pos, dict) and all(
-                isinstance(pos.get(k), int | float) and not isinstance(pos.get(k), bool) and math.isfinite(pos[k])
-                for k in ("x", "y")) and isinstance(pos.get("mapId"), str)):
+        if pos is not None and not (isinstance(pos, dict) and all(_finite(pos.get(k)) for k in ("x", "y"))
+                                    and isinstance(pos.get("mapId"), str)):
             return f"node {n['nodeId']}: nodePosition needs finite x, y and a mapId"
+        if pos is not None and not all(_finite(pos[k]) for k in _OPTIONAL_NUMBERS if k in pos):
+            return f"node {n['nodeId']}: {', '.join(_OPTIONAL_NUMBERS)} must be finite numbers"
     if not nodes[0]["released"]:
         return "the first node must be released"
     for i, e in enumerate(edges):
@@ -521,7 +529,10 @@ class VDA5050Encoder:
         state = agv.order_actions.get(action["actionId"])
         if state is None:
             return
-        status, text = await self._execute(agv, action)
+        try:
+            status, text = await self._execute(agv, action)
+        except Exception as exc:  # one action's failure stays with that action
+            status, text = "FAILED", f"{type(exc).__name__}: {exc}"
         if agv.generation == generation:
             state.update(actionStatus=status, resultDescription=text)
             self._publish_state(agv)
