@@ -7,7 +7,8 @@ Each AGV is its own MQTT connection (its own last will) and talks on
   exit; the broker publishes the last will CONNECTIONBROKEN if the process dies.
 * ``order``: drives node to node (at ``--speed`` m/s) to each ``nodePosition``,
   or to a known station when a node has no position (``--stations``); unknown
-  nodes give a ``noRouteError`` that references the order.
+  nodes give a ``noRouteError`` that references the order. Unreleased nodes
+  (the horizon) wait for an order update that releases them.
 * ``instantActions``: startPause, stopPause, cancelOrder (FAILED with
   ``noOrderToCancel`` when there is none), startCharging (FAILED while
   driving), stopCharging, stateRequest, factsheetRequest (a retained
@@ -170,7 +171,7 @@ class AGV:
                 return "FAILED", "no order to cancel"
             self.nodes = []
         elif kind == "startCharging":
-            if self.nodes and not self.paused:
+            if self.nodes and self.nodes[0]["released"] and not self.paused:  # the horizon waits for an update
                 return "FAILED", "cannot charge while driving an order"
             self.charging = True
         elif kind == "stopCharging":
@@ -210,7 +211,7 @@ class AGV:
             self.errors = [(t, e) for t, e in self.errors if t >= now]
             self.changed = True
         self.speed = 0.0
-        if self.nodes and not self.paused:
+        if self.nodes and self.nodes[0]["released"] and not self.paused:  # the horizon waits for an update
             tx, ty, ttheta = self.nodes[0]["target"]
             dx, dy = tx - self.x, ty - self.y
             dist = math.hypot(dx, dy)

@@ -250,3 +250,21 @@ async def test_version_2_1_routes_and_init_position(broker: Any, publisher: Any,
     sent = publisher.messages("uagv/v2/acme/agv-1/order") + publisher.messages("uagv/v2/acme/agv-1/instantActions")
     assert vda_schemas.check_messages("2.1.0", sent) == len(sent) >= 6
     assert {json.loads(m.payload)["version"] for m in sent} == {"2.1.0"}
+
+
+async def test_the_horizon_is_released_after_an_accepted_reply(broker: Any, publisher: Any, spawn: Any) -> None:
+    """wait_for_completion false: the reply comes once the AGV has the order; its updates keep coming."""
+    spawn("vda5050_agv.py", "--broker", broker.url, "--rate", "5", "--speed", "5")
+    publisher.subscribe("uagv/v2/acme/agv-1/order")
+    extra = "          release_ahead: 1\n          wait_for_completion: false"
+    async with running_gateway(config(broker.url, extra)) as gw, consumer_bus(gw) as bus:
+        handle = await wait_until(lambda: gw.contexts["vda"].robots.get(("agv", "agv-1")), timeout=15,
+                                  message="agv-1")
+        await wait_until(lambda: handle.online and handle.last_state is not None, timeout=15, message="agv-1 state")
+        route = FollowRoute(waypoints=[Waypoint(node_id=f"w{i}", pose=Pose(x=float(i), y=1.0)) for i in range(4)])
+        r = await FleetClient(bus).send("agv", "agv-1", route)
+        assert r.status is CommandStatus.ACCEPTED, r.message
+        await wait_until(lambda: handle.last_state.extra.get("last_node_id") == "w3"
+                         and handle.last_state.extra["nodes_left"] == 0, timeout=20, message="w3 reached")
+    orders = [json.loads(m.payload) for m in publisher.messages("uagv/v2/acme/agv-1/order")]
+    assert [o["orderUpdateId"] for o in orders] == [0, 1, 2, 3]  # one more node released per update

@@ -310,6 +310,8 @@ class VDA5050Profile:
         self._max_nodes: dict[str, int] = {}
         self._asked: set[str] = set()
         self._tasks: set[asyncio.Task[None]] = set()
+        self._runs: dict[RobotHandle, OrderRun] = {}
+        """The order of each AGV whose horizon is still being released."""
         self._watches: defaultdict[RobotHandle, list[tuple[Watch, asyncio.Future[tuple[CommandStatus, str]]]]] = \
             defaultdict(list)
 
@@ -390,8 +392,11 @@ class VDA5050Profile:
     def on_state(self, robot: RobotHandle, doc: Any, ctx: Mapping[str, Any]) -> None:
         """After a state message: release more of an order, settle the commands it decides."""
         self.seen(robot, doc, ctx)
+        if not isinstance(doc, dict):
+            return
+        self._release(robot, doc)
         watches = self._watches.get(robot)
-        if not watches or not isinstance(doc, dict):
+        if not watches:
             return
         for entry in list(watches):
             check, fut = entry
@@ -399,15 +404,27 @@ class VDA5050Profile:
                 watches.remove(entry)
                 continue
             try:
-                if isinstance(check, OrderRun) and (update := check.progress(doc)) is not None:
-                    self._send(self.topic(robot.robot_id, "order"),
-                               {**self.header(robot.robot_id, "order"), **update})
                 outcome = check(doc)
             except Exception as exc:  # a malformed state must not wedge the command
                 outcome = CommandStatus.FAILED, f"unreadable state: {type(exc).__name__}: {exc}"
             if outcome is not None:
                 fut.set_result(outcome)
                 watches.remove(entry)
+
+    def _release(self, robot: RobotHandle, doc: Mapping[str, Any]) -> None:
+        """Send the order update this state calls for (also after a reply of 'accepted')."""
+        run = self._runs.get(robot)
+        if run is None:
+            return
+        if run.base_end == len(run.nodes) - 1 or (doc.get("orderId") != run.order_id and run.seen):
+            del self._runs[robot]  # all released, or the order is over
+            return
+        try:
+            update = run.progress(doc)
+            if update is not None:
+                self._send(self.topic(robot.robot_id, "order"), {**self.header(robot.robot_id, "order"), **update})
+        except Exception as exc:  # a malformed state must not stop the connector
+            robot.reject("mapping", f"order update of {run.order_id}: {type(exc).__name__}: {exc}")
 
     def _send(self, topic: str, message: dict[str, Any]) -> None:
         """Publish from a callback (an order update, a factsheetRequest); a failure is logged."""
@@ -504,6 +521,7 @@ class VDA5050Profile:
                 run = self.route(robot, action, f"fm-{uuid.uuid4().hex[:12]}")
                 topic, message = self.topic(serial, "order"), {**self.header(serial, "order"), **run.body()}
                 watch = run
+                self._runs[robot] = run
             elif type(action) in _INSTANT or isinstance(action, Custom):
                 params: dict[str, Any] = {}
                 if isinstance(action, Custom):
