@@ -16,9 +16,12 @@ from pathlib import Path
 from typing import Any, cast
 
 import pytest
+import yaml
 
 from fleetmesh.gateway.sim import SimConnector
-from fleetmesh.gateway.testing import running_gateway, wait_until
+from fleetmesh.gateway.testing import free_port, running_gateway, wait_until
+
+from .conftest import REPO
 
 BASE = "uagv/v2/acme/sim-0"
 
@@ -218,3 +221,53 @@ async def test_a_killed_gateway_leaves_connectionbroken_by_last_will(broker: Any
         if proc.poll() is None:
             proc.kill()
             proc.wait()
+
+
+async def test_a_mir_like_rest_robot_drives_an_order_whose_moves_are_only_accepted(
+        broker: Any, publisher: Any, vda_schemas: Any, tmp_path: Path) -> None:
+    """The MiR connector answers a move 'accepted' (a queued mission): the egress waits for the robot to
+    report standing at each node before it sends the next."""
+    port = free_port()
+    sim = subprocess.Popen([sys.executable, str(REPO / "examples" / "robots" / "rest_robot.py"), "--port", str(port),
+                            "--robots", "1", "--speed", "4"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    mir = yaml.safe_load((REPO / "examples" / "configs" / "mir.yaml").read_text())["connectors"][0]
+    mir.pop("auth")
+    mir.update(base_url=f"http://127.0.0.1:{port}/robots/${{n}}", robots={"count": 1, "id": "mir-${n}"})
+    mir["endpoints"][0]["period"] = 0.1
+    cfg = {"gateway": {"command_timeout": 30}, "connectors": [mir], "platforms": [{
+        "id": "mc", "command": ["**"], "egress": {
+            "type": "mqtt", "url": broker.url, "format": "vda5050", "buffer": {"path": str(tmp_path / "mc.sqlite")},
+            "vda5050": {"version": "2.1.0", "map_id": "floor"}}}]}
+    base = "uagv/v2/mir/mir-1"
+    publisher.subscribe(f"{base}/#")
+
+    def state() -> dict[str, Any]:
+        states = publisher.messages(f"{base}/state")
+        return json.loads(states[-1].payload) if states else {}
+
+    try:
+        async with running_gateway(yaml.safe_dump(cfg)):
+            here = (await wait_until(lambda: state().get("agvPosition"), timeout=20, message="a MiR state"))
+            fs = json.loads((await wait_until(lambda: publisher.messages(f"{base}/factsheet"), message="factsheet"))[-1]
+                            .payload)
+            listed = {a["actionType"] for a in fs["protocolFeatures"]["agvActions"]}
+            assert {"startPause", "stopPause", "cancelOrder", "startCharging"} <= listed  # its configured commands
+            assert "initPosition" not in listed and fs["typeSpecification"]["seriesName"] == "MiR250"
+            x, y = here["x"], here["y"]
+            nodes = [node("p0", 0, x, y), node("p1", 2, x + 2.0, y), node("p2", 4, x + 2.0, y + 2.0)]
+            for n in nodes:
+                n["nodePosition"]["mapId"] = "floor"
+            publisher.publish(f"{base}/order", order("mir-o1", 0, nodes, "2.1.0", 0) | {"manufacturer": "mir",
+                                                                                       "serialNumber": "mir-1"})
+            done = await wait_until(lambda: state().get("lastNodeId") == "p2" and state(), timeout=40,
+                                    message="p2 reached")
+            assert done["nodeStates"] == [] and done["errors"] == []
+            at = done["agvPosition"]
+            assert math.hypot(at["x"] - (x + 2.0), at["y"] - (y + 2.0)) <= 0.5
+            reached = [json.loads(m.payload)["lastNodeId"] for m in publisher.messages(f"{base}/state")]
+            assert reached.index("p1") < reached.index("p2")  # node by node
+    finally:
+        sim.terminate()
+        sim.wait(10)
+    assert vda_schemas.check_messages("2.1.0", [m for m in publisher.messages(f"{base}/")
+                                                if not m.topic.endswith(("/order", "/instantActions"))]) > 10

@@ -99,6 +99,9 @@ class VDA5050EgressConfig(StrictModel):
     unknown_nodes: Literal["goal", "reject"] = Field(
         "goal", description="A node with no nodePosition and not in 'nodes': goal: a move_to_goal to its nodeId "
                             "(the robot's own named goals); reject: the order is refused with noRouteError.")
+    arrival_timeout: float = Field(
+        300.0, gt=0, description="Seconds a robot whose connector only accepts a move (MiR missions, ARCL goals) has "
+                                 "to report standing at the node before the node fails.")
     visualization: bool = Field(True, description="Publish a visualization message with every pose.")
     connection_will: bool = Field(
         True, description="Give every robot an MQTT connection of its own whose last will is CONNECTIONBROKEN.")
@@ -192,6 +195,8 @@ class AGV:
         self.generation = 0
         """Counts orders cancelled or replaced: a move that comes back to an older one is dropped."""
         self.wake = asyncio.Event()
+        self.changed = asyncio.Event()
+        """Set by every RobotState."""
         self.driver: asyncio.Task[None] | None = None
         self.tasks: set[asyncio.Task[None]] = set()
 
@@ -266,8 +271,11 @@ class VDA5050Encoder:
     def on_state(self, s: RobotState) -> list[Row]:
         """``state`` (and ``visualization``) for a RobotState."""
         agv = self.agv(s.fleet, s.robot_id)
-        agv.last = s
+        first, agv.last = agv.last is None, s
+        agv.changed.set()
         rows = [self.state(agv)]
+        if first:  # the factsheet names the robot's model, known from its first state on
+            rows.append(self.factsheet(agv))
         if self.cfg.visualization and s.pose is not None:
             rows.append(self.visualization(agv))
         return rows
@@ -334,11 +342,11 @@ class VDA5050Encoder:
         return self._row(agv, "connection", {**self.header(agv, "connection"), "connectionState": state})
 
     def on_presence(self, p: Presence) -> list[Row]:
-        """``connection`` for a Presence (and the factsheet when the robot comes online)."""
+        """``connection`` for a Presence (and the factsheet when a robot with a known state comes back online)."""
         agv = self.agv(p.fleet, p.robot_id)
         online = p.status == PresenceStatus.ONLINE
         rows = [self.connection(agv, "ONLINE" if online else "OFFLINE")]
-        if online:
+        if online and agv.last is not None:
             rows.append(self.factsheet(agv))
         return rows
 
@@ -551,6 +559,8 @@ class VDA5050Encoder:
                 action: dict[str, Any] = {"type": "move_to", "pose": pose.model_dump()} if pose is not None else {
                     "type": "move_to_goal", "goal": node["nodeId"]}
                 result = await self._command(agv, f"{agv.order_id}:{node['nodeId']}:{node['sequenceId']}", action)
+                if result.status is CommandStatus.ACCEPTED and agv.generation == generation:
+                    result = await self._arrival(agv, node, pose)
                 if agv.generation != generation:
                     break  # cancelled or replaced meanwhile
                 if result.status is not CommandStatus.SUCCEEDED:
@@ -574,6 +584,35 @@ class VDA5050Encoder:
                 if not agv.nodes:
                     self._end_order(agv, f"order {agv.order_id} done", CommandStatus.SUCCEEDED)
                 self._publish_state(agv)
+
+    async def _arrival(self, agv: AGV, node: Mapping[str, Any], pose: Pose | None) -> CommandReply:
+        """After a move the connector only accepted: wait until the robot reports standing at the node
+        (within its allowedDeviationXY, else ``deviation_xy``; a node without a pose: moving, then stopped)."""
+        limit = (node.get("nodePosition") or {}).get("allowedDeviationXY") or self.cfg.deviation_xy
+        generation, moved = agv.generation, False
+        try:
+            async with asyncio.timeout(self.cfg.arrival_timeout):
+                while agv.generation == generation:
+                    agv.changed.clear()
+                    await agv.changed.wait()
+                    s = agv.last
+                    if s is None:
+                        continue
+                    op = s.operational_state
+                    if op in (OperationalState.ERROR, OperationalState.EMERGENCY_STOP, OperationalState.OFFLINE):
+                        return CommandReply(id=node["nodeId"], status=CommandStatus.FAILED, message=f"robot {op}")
+                    if op in (OperationalState.MOVING, OperationalState.DOCKING, OperationalState.PAUSED):
+                        moved = True
+                        continue
+                    if pose is not None and s.pose is not None:
+                        if math.hypot(s.pose.x - pose.x, s.pose.y - pose.y) <= limit:
+                            return CommandReply(id=node["nodeId"], status=CommandStatus.SUCCEEDED, message="arrived")
+                    elif pose is None and moved:
+                        return CommandReply(id=node["nodeId"], status=CommandStatus.SUCCEEDED, message="stopped")
+        except TimeoutError:
+            pass
+        return CommandReply(id=node["nodeId"], status=CommandStatus.FAILED,
+                            message=f"not at the node within {self.cfg.arrival_timeout:g} s")
 
     async def _command(self, agv: AGV, command_id: str, action: dict[str, Any]) -> CommandReply:
         command = Command(id=command_id, robot_id=agv.robot_id, fleet=agv.fleet, action=action)  # type: ignore[arg-type]
