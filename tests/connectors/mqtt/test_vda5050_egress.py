@@ -42,7 +42,7 @@ def gateway_config(broker_url: str, version: str, buffer: Path, extra: str = "")
               vda5050:
                 version: "{version}"
                 map_id: hall
-                factsheet: {{series_name: sim-carrier, speed_max: 4.0}}
+                factsheet: {{series_name: sim-carrier, speed_max: 4.0, max_order_nodes: 5}}
 {extra}
     """
 
@@ -150,6 +150,11 @@ async def test_sim_robot_as_agv_drives_orders_node_by_node(broker: Any, publishe
         assert "edge n0-n1 must join n0 and n1" in err["errorDescription"]
         assert view.state()["orderId"] == "o-1"  # none of them replaced the order
         assert gw.stats_dict()["egress"]["mc"]["commands"]["rejected"] == 3
+        long = order("o-6", 0, [node(f"k{i}", 2 * i, 2.0, 0.0) for i in range(6)], version, 5)
+        publisher.publish(f"{BASE}/order", long)  # the factsheet says 5 nodes at most
+        err = await wait_until(lambda: "6 nodes" in (view.error("validationError") or {}).get("errorDescription", ""),
+                               message="too many nodes")
+        assert fs[-1]["protocolLimits"]["maxArrayLens"]["order.nodes"] == 5
 
         # Base and horizon: the robot stops at the base end and asks for more; the update releases the rest.
         base = [node("n3", 0, 0.0, 2.0), node("m1", 2, 0.0, 0.0, actions=[
@@ -248,11 +253,16 @@ async def test_a_mir_like_rest_robot_drives_an_order_whose_moves_are_only_accept
     try:
         async with running_gateway(yaml.safe_dump(cfg)):
             here = (await wait_until(lambda: state().get("agvPosition"), timeout=20, message="a MiR state"))
-            fs = json.loads((await wait_until(lambda: publisher.messages(f"{base}/factsheet"), message="factsheet"))[-1]
-                            .payload)
+            def factsheet() -> dict[str, Any]:
+                sheets = publisher.messages(f"{base}/factsheet")
+                return json.loads(sheets[-1].payload) if sheets else {}
+
+            # the series is the robot's model, from its state (a first poll that failed knew only the fleet)
+            fs = await wait_until(lambda: factsheet().get("typeSpecification", {}).get("seriesName") == "MiR250"
+                                  and factsheet(), message="the factsheet naming the model")
             listed = {a["actionType"] for a in fs["protocolFeatures"]["agvActions"]}
             assert {"startPause", "stopPause", "cancelOrder", "startCharging"} <= listed  # its configured commands
-            assert "initPosition" not in listed and fs["typeSpecification"]["seriesName"] == "MiR250"
+            assert "initPosition" not in listed
             x, y = here["x"], here["y"]
             nodes = [node("p0", 0, x, y), node("p1", 2, x + 2.0, y), node("p2", 4, x + 2.0, y + 2.0)]
             for n in nodes:

@@ -112,6 +112,10 @@ _INSTANT = {"startPause": "pause", "stopPause": "resume", "cancelOrder": "cancel
             "initPosition": "init_position"}
 """VDA 5050 instant actions that are fleetmesh actions."""
 
+_NOT_DRIVABLE = (OperationalState.EMERGENCY_STOP, OperationalState.MANUAL, OperationalState.ERROR,
+                 OperationalState.OFFLINE)
+"""States in which an order is refused (orderError), as the spec's AGVs do."""
+
 _LOCAL = ("stateRequest", "factsheetRequest")
 """Instant actions the egress answers itself."""
 
@@ -190,6 +194,8 @@ class AGV:
         self.order_actions: dict[str, dict[str, Any]] = {}
         self.instant: deque[dict[str, Any]] = deque(maxlen=keep or None)
         self.errors: list[dict[str, Any]] = []
+        self.series: str | None = None
+        """The seriesName of the last factsheet sent."""
         self.reply_id: str | None = None
         """The order whose outcome the platform is still owed."""
         self.generation = 0
@@ -271,10 +277,10 @@ class VDA5050Encoder:
     def on_state(self, s: RobotState) -> list[Row]:
         """``state`` (and ``visualization``) for a RobotState."""
         agv = self.agv(s.fleet, s.robot_id)
-        first, agv.last = agv.last is None, s
+        agv.last = s
         agv.changed.set()
         rows = [self.state(agv)]
-        if first:  # the factsheet names the robot's model, known from its first state on
+        if agv.series != self._series(agv):  # the factsheet names the robot's model: known from its states
             rows.append(self.factsheet(agv))
         if self.cfg.visualization and s.pose is not None:
             rows.append(self.visualization(agv))
@@ -370,12 +376,15 @@ class VDA5050Encoder:
         out += [{"actionType": t, "actionScopes": ["INSTANT"]} for t in _LOCAL]
         return out
 
+    def _series(self, agv: AGV) -> str:
+        s = agv.last
+        return self.cfg.factsheet.series_name or (s.model if s is not None and s.model else None) or (
+            s.vendor if s is not None and s.vendor else None) or agv.fleet
+
     def factsheet(self, agv: AGV) -> Row:
         """The AGV's ``factsheet``, from the config and the robot's connector."""
         f = self.cfg.factsheet
-        s = agv.last
-        series = f.series_name or (s.model if s is not None and s.model else None) or (
-            s.vendor if s is not None and s.vendor else None) or agv.fleet
+        series = agv.series = self._series(agv)
         doc = {
             **self.header(agv, "factsheet"),
             "typeSpecification": {"seriesName": series, "agvKinematic": f.agv_kinematic, "agvClass": f.agv_class,
@@ -439,8 +448,15 @@ class VDA5050Encoder:
 
     def _order(self, agv: AGV, doc: dict[str, Any]) -> None:
         why = check_order(doc)
+        max_nodes = self.cfg.factsheet.max_order_nodes
+        if why is None and len(doc["nodes"]) > max_nodes:
+            why = f"{len(doc['nodes'])} nodes; the factsheet allows {max_nodes}"
         if why is not None:
             self._reject(agv, "validationError", why, doc)
+            return
+        op = agv.last.operational_state if agv.last is not None else None
+        if op in _NOT_DRIVABLE:
+            self._reject(agv, "orderError", f"the robot cannot take orders now: {op}", doc)
             return
         order_id, update_id, nodes, edges = doc["orderId"], doc["orderUpdateId"], doc["nodes"], doc["edges"]
         first = nodes[0]
