@@ -16,7 +16,7 @@ from typing import Any
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from fleetmesh.connectors.mqtt.vda5050 import agv_actions, derive_factsheet
+from fleetmesh.connectors.mqtt.vda5050 import OrderRun, agv_actions, derive_factsheet
 from fleetmesh.connectors.mqtt.vda5050_agv import VDA5050EgressConfig, VDA5050Encoder, check_order
 from fleetmesh.schemas import CommandReply, CommandStatus, OperationalState, RobotState
 from fleetmesh.schemas.models import Command, Pose
@@ -136,3 +136,27 @@ def test_any_factsheet_reads_as_actions_or_nothing(doc: Any) -> None:
     actions = agv_actions(doc)
     assert all(isinstance(k, str) and isinstance(v, set) for k, v in actions.items())
     assert derive_factsheet(doc)["vda"]["actions"] == ",".join(sorted(actions))
+
+
+states = st.fixed_dictionaries({}, optional={
+    "orderId": st.one_of(st.just("o"), json_values), "orderUpdateId": st.one_of(st.integers(0, 3), json_values),
+    "lastNodeId": st.one_of(st.sampled_from(["a", "o-n1", "o-n3"]), json_values),
+    "lastNodeSequenceId": st.one_of(st.integers(-2, 10), json_values),
+    "nodeStates": st.one_of(st.just([]), json_values), "errors": json_values, "actionStates": json_values})
+
+
+@given(st.lists(states, min_size=1, max_size=6))
+@settings(max_examples=300)
+def test_an_order_run_reads_any_state_sequence(docs: list[dict[str, Any]]) -> None:
+    """The ingest's order tracking: updates only ever release more, stitched at the base end."""
+    run = OrderRun("o", [(f"o-n{i}", None) for i in range(5)], release_ahead=1, wait=True)
+    sent = [run.body()]
+    for doc in docs:
+        update = run.progress(doc)
+        run(doc)
+        if update is not None:
+            before = [n for n in sent[-1]["nodes"] if n["released"]][-1]
+            assert update["nodes"][0]["nodeId"] == before["nodeId"]
+            assert update["orderUpdateId"] == sent[-1]["orderUpdateId"] + 1
+            sent.append(update)
+    assert [n["sequenceId"] for n in sent[0]["nodes"]] == [0, 2, 4, 6, 8]

@@ -184,6 +184,12 @@ def derive_factsheet(doc: Any) -> dict[str, Any]:
     return {"vda": {"actions": ",".join(sorted(agv_actions(doc)))}}
 
 
+def _items(doc: Mapping[str, Any], key: str) -> list[Any]:
+    """A list field of a state (anything else: none)."""
+    value = doc.get(key)
+    return value if isinstance(value, list) else []
+
+
 def _references(error: Any, key: str, value: str) -> bool:
     refs = error.get("errorReferences") if isinstance(error, dict) else None
     return isinstance(refs, list) and any(
@@ -207,10 +213,10 @@ class ActionWatch:
         self.wait = wait
 
     def __call__(self, doc: Mapping[str, Any]) -> Outcome:
-        for err in doc.get("errors") or []:
+        for err in _items(doc, "errors"):
             if _references(err, "actionId", self.action_id) and err.get("errorLevel") in ("WARNING", "FATAL"):
                 return CommandStatus.FAILED, _error_text(err)
-        for state in doc.get("actionStates") or []:
+        for state in _items(doc, "actionStates"):
             if not isinstance(state, dict) or state.get("actionId") != self.action_id:
                 continue
             status = state.get("actionStatus")
@@ -275,7 +281,7 @@ class OrderRun:
         return self.body(stitch)
 
     def __call__(self, doc: Mapping[str, Any]) -> Outcome:
-        for err in doc.get("errors") or []:
+        for err in _items(doc, "errors"):
             if _references(err, "orderId", self.order_id):
                 return CommandStatus.FAILED, _error_text(err)
         current = doc.get("orderId")
