@@ -125,6 +125,9 @@ async def test_sim_robot_as_agv_drives_orders_node_by_node(broker: Any, publishe
         publisher.publish(f"{BASE}/order", order("o-1", 0, nodes, version, 0))
         at_n1 = await wait_until(lambda: view.state().get("lastNodeId") == "n1" and view.state(), message="n1 reached")
         assert [n["nodeId"] for n in at_n1["nodeStates"]] == ["n2"] and at_n1["orderId"] == "o-1"
+        halfway = await wait_until(lambda: view.state().get("lastNodeId") == "n1"
+                                   and view.state()["distanceSinceLastNode"] > 0.5 and view.state(), message="halfway")
+        assert halfway["distanceSinceLastNode"] < 2.5  # n1 to n2 is 2 m (and the next state may be at n2)
         assert [e["edgeId"] for e in at_n1["edgeStates"]] == ["n1-n2"]
         done = await wait_until(lambda: view.state().get("lastNodeId") == "n2" and view.state(), message="n2 reached")
         assert (done["nodeStates"], done["edgeStates"], done["lastNodeSequenceId"]) == ([], [], 4)

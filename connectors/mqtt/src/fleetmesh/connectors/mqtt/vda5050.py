@@ -118,6 +118,7 @@ STATE_MAPPING: dict[str, Any] = {
         "result": {"path": "resultDescription", "type": "str", "default": ""},
     }},
     "extra.new_base_request": {"path": "newBaseRequest", "type": "bool", "default": False},
+    "extra.distance_since_last_node": {"path": "distanceSinceLastNode", "unit": "m", "optional": True},
     "extra.e_stop": {"path": "safetyState.eStop", "optional": True},
 }
 """VDA 5050 v2 ``state`` to RobotState, in the shared mapping language."""

@@ -194,6 +194,8 @@ class AGV:
         self.order_actions: dict[str, dict[str, Any]] = {}
         self.instant: deque[dict[str, Any]] = deque(maxlen=keep or None)
         self.errors: list[dict[str, Any]] = []
+        self.distance = 0.0
+        """Metres driven since the last node (summed over the reported poses)."""
         self.series: str | None = None
         """The seriesName of the last factsheet sent."""
         self.reply_id: str | None = None
@@ -277,6 +279,10 @@ class VDA5050Encoder:
     def on_state(self, s: RobotState) -> list[Row]:
         """``state`` (and ``visualization``) for a RobotState."""
         agv = self.agv(s.fleet, s.robot_id)
+        if agv.last is not None and agv.last.pose is not None and s.pose is not None:
+            step = math.hypot(s.pose.x - agv.last.pose.x, s.pose.y - agv.last.pose.y)
+            if math.isfinite(step):
+                agv.distance += step
         agv.last = s
         agv.changed.set()
         rows = [self.state(agv)]
@@ -312,6 +318,7 @@ class VDA5050Encoder:
             "driving": op == OperationalState.MOVING,
             "paused": op == OperationalState.PAUSED,
             "newBaseRequest": bool(agv.nodes) and not agv.active,
+            "distanceSinceLastNode": round(agv.distance, 3),
             "operatingMode": "MANUAL" if op == OperationalState.MANUAL else "AUTOMATIC",
             "actionStates": [*agv.order_actions.values(), *agv.instant],
             "batteryState": {"batteryCharge": battery.percent if battery and battery.percent is not None else 0.0,
@@ -504,6 +511,7 @@ class VDA5050Encoder:
             agv.nodes = [dict(n) for n in nodes[1:]]
             agv.edges = [dict(e) for e in edges]
             agv.last_node_id, agv.last_node_seq = first["nodeId"], first["sequenceId"]
+            agv.distance = 0.0
             agv.order_actions = {}
             agv.reply_id = order_id
             self._run_actions(agv, first)
@@ -591,6 +599,7 @@ class VDA5050Encoder:
                 if edge is not None:
                     agv.edges.pop(0)
                 agv.last_node_id, agv.last_node_seq = node["nodeId"], node["sequenceId"]
+                agv.distance = 0.0
                 blocking = self._run_actions(agv, node)
                 if blocking:
                     self._publish_state(agv)
@@ -674,6 +683,7 @@ class VDA5050Encoder:
         result = await self._command(agv, action_id, body)
         if result.status is CommandStatus.SUCCEEDED and kind == "initPosition":
             agv.last_node_id, agv.last_node_seq = str(params.get("lastNodeId") or ""), 0
+            agv.distance = 0.0
         done = result.status in (CommandStatus.SUCCEEDED, CommandStatus.ACCEPTED)
         return ("FINISHED" if done else "FAILED"), result.message
 
