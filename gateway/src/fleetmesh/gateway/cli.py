@@ -11,7 +11,6 @@ import asyncio
 import contextlib
 import importlib.metadata as md
 import json
-import logging
 import os
 import signal
 import sys
@@ -54,9 +53,10 @@ def _bus_config(args: argparse.Namespace, base: Any = None) -> Any:
     return cfg
 
 
-def _setup_logging(level: str) -> None:
-    logging.basicConfig(level=level.upper(), format="%(asctime)s %(levelname)-7s %(name)s: %(message)s",
-                        datefmt="%H:%M:%S")
+def _setup_logging(level: str, fmt: Any = "text") -> None:
+    from fleetmesh.gateway.logformat import configure
+
+    configure(level, fmt)
 
 
 async def _until_signal(gateway_wait: Any, duration: float | None) -> None:
@@ -86,7 +86,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         print(exc, file=sys.stderr)
         return 1
     config.bus = _bus_config(args, config.bus)
-    _setup_logging(args.log_level or config.gateway.log_level)
+    _setup_logging(args.log_level or config.gateway.log_level, args.log_format or config.gateway.log_format)
 
     async def go() -> None:
         gateway = Gateway(config)
@@ -209,6 +209,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("config", help="gateway config (YAML)")
     p.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
     p.add_argument("--log-level", choices=["debug", "info", "warning", "error"], default=None)
+    p.add_argument("--log-format", choices=["text", "json"], default=None,
+                   help="text, or one JSON object a line (default: the config's gateway.log_format)")
     _bus_options(p)
     p.set_defaults(func=cmd_run)
 

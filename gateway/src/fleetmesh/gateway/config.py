@@ -77,6 +77,9 @@ class GatewaySection(StrictModel):
 
     id: str = Field("gateway", pattern=_NAME_RE, description="Gateway id, used in fleetmesh/gateway/<id>/... keys.")
     log_level: Literal["debug", "info", "warning", "error"] = Field("info", description="Log level.")
+    log_format: Literal["text", "json"] = Field(
+        "text", description="text, or json: one object a line (time, level, logger, connector, robot, category, "
+                            "message); see docs/deployment.md.")
     log_interval: float = Field(10.0, gt=0, description="Seconds between repeats of the same warning (rate limit).")
     command_timeout: float = Field(30.0, gt=0, description="Default seconds before a command replies 'timeout'.")
     restart: BackoffConfig = Field(

@@ -38,6 +38,7 @@ from fleetmesh.gateway.bus import Bus, encoding_for
 from fleetmesh.gateway.config import ConnectorConfig, GatewaySection
 from fleetmesh.gateway.counters import Counters, GatewayStats
 from fleetmesh.gateway.encoded import Encoded, EncodedTelemetry
+from fleetmesh.gateway.logformat import log_fields
 from fleetmesh.gateway.mapping import MappingError, merge_fields
 from fleetmesh.gateway.normalize import StateNormalizer, TelemetryNormalizer
 from fleetmesh.gateway.onchange import ChangeFilter
@@ -104,6 +105,8 @@ class RobotHandle:
         self._token: Any = None
         self._offline_published = False
         self.vars: dict[str, Any] = {"robot_id": robot_id, "fleet": fleet}
+        self.log_extra = {"connector": context.name, "robot": f"{fleet}/{robot_id}"}
+        """What this robot's log records carry (the JSON log's fields)."""
         cfg = context.config
         self._state_ids = {"robot_id": self.robot_id, "fleet": self.fleet}
         self._state_defaults = {k: v for k, v in (("vendor", cfg.vendor), ("model", cfg.model)) if v}
@@ -120,7 +123,7 @@ class RobotHandle:
         self._offline_published = False
         self._token = self.context.bus.token(self.prefix)
         self._presence(PresenceStatus.ONLINE, reason)
-        self.context.log.info("%s/%s online: %s", self.fleet, self.robot_id, reason)
+        self.context.log.info("%s/%s online: %s", self.fleet, self.robot_id, reason, extra=self.log_extra)
 
     def set_offline(self, reason: str) -> None:
         """Mark the robot unreachable: token withdrawn, offline Presence and an offline RobotState."""
@@ -141,14 +144,15 @@ class RobotHandle:
         if self._changes is not None:  # back online, its first state and readings go out whatever they say
             self._changes.clear()
         if was_online:
-            self.context.log.warning("%s/%s offline: %s", self.fleet, self.robot_id, reason)
+            self.context.log.warning("%s/%s offline: %s", self.fleet, self.robot_id, reason, extra=self.log_extra)
 
     def failure(self, reason: str, category: str = "unreachable") -> None:
         """One failed attempt to reach the robot; offline after ``offline_after`` in a row."""
         self.failures += 1
         self.counters.fail(category)
         self.counters.error(reason)
-        self.context.ratelog.warning(f"{self.prefix}:{category}", "%s/%s: %s", self.fleet, self.robot_id, reason)
+        self.context.ratelog.warning(f"{self.prefix}:{category}", "%s/%s: %s", self.fleet, self.robot_id, reason,
+                                     extra={**self.log_extra, "category": category})
         if self.failures >= self.context.config.offline_after:
             self.set_offline(f"{self.failures} attempts failed: {reason}")
 
@@ -166,7 +170,8 @@ class RobotHandle:
         self.counters.reject(category)
         self.counters.error(f"{category}: {detail}")
         self.context.ratelog.warning(f"{self.prefix}:{category}", "%s/%s: rejected (%s): %s",
-                                     self.fleet, self.robot_id, category, detail)
+                                     self.fleet, self.robot_id, category, detail,
+                                     extra={**self.log_extra, "category": category})
 
     def ingest(
         self,
@@ -343,7 +348,8 @@ class ConnectorContext:
         self.counters.receive()
         self.counters.reject(category)
         self.counters.error(f"{category}: {detail}")
-        self.ratelog.warning(f"{self.name}:{category}", "%s: rejected (%s): %s", self.name, category, detail)
+        self.ratelog.warning(f"{self.name}:{category}", "%s: rejected (%s): %s", self.name, category, detail,
+                             extra={"connector": self.name, "category": category})
 
     def all_offline(self, reason: str) -> None:
         """Publish every robot of this connector as offline (its connection is gone)."""
@@ -372,7 +378,7 @@ class ConnectorContext:
                            f"command for {command.fleet}/{command.robot_id} sent to {robot.fleet}/{robot.robot_id}")
         elif self.authorize is not None and (why := self.authorize(command, issuer)) is not None:
             self.log.warning("refused command %s from %s to %s/%s: %s", command.id, issuer or command.issuer,
-                             robot.fleet, robot.robot_id, why)
+                             robot.fleet, robot.robot_id, why, extra={**robot.log_extra, "category": "not_permitted"})
             result = reply(command, CommandStatus.REJECTED, f"not permitted: {why}")
         elif not robot.online:
             result = reply(command, CommandStatus.UNREACHABLE, f"{robot.fleet}/{robot.robot_id} is offline")
@@ -390,11 +396,13 @@ class ConnectorContext:
         try:
             # asyncio.timeout, not wait_for: on 3.11 wait_for can swallow a cancellation (CPython gh-86296)
             async with asyncio.timeout(timeout):
-                return await self.connector.handle_command(robot, command)
+                with log_fields(**robot.log_extra):  # what the handler logs names the robot
+                    return await self.connector.handle_command(robot, command)
         except TimeoutError:
             return reply(command, CommandStatus.TIMEOUT, f"no outcome within {timeout:.1f} s")
         except Exception as exc:
-            self.log.exception("command %s to %s/%s failed", command.id, robot.fleet, robot.robot_id)
+            self.log.exception("command %s to %s/%s failed", command.id, robot.fleet, robot.robot_id,
+                               extra={**robot.log_extra, "category": "command_failed"})
             return reply(command, CommandStatus.FAILED, f"{type(exc).__name__}: {exc}")
 
 

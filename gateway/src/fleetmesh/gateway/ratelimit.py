@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import logging
 import time
+from collections.abc import Mapping
 
 __all__ = ["RateLimitedLog"]
 
@@ -17,8 +18,12 @@ class RateLimitedLog:
         self.max_keys = max_keys
         self._last: dict[str, tuple[float, int]] = {}
 
-    def log(self, level: int, key: str, msg: str, *args: object) -> bool:
-        """Log ``msg`` unless ``key`` was logged within the interval; returns whether it was logged."""
+    def log(self, level: int, key: str, msg: str, *args: object, extra: Mapping[str, object] | None = None) -> bool:
+        """Log ``msg`` unless ``key`` was logged within the interval; returns whether it was logged.
+
+        ``extra`` goes into the record (``connector``, ``robot``, ``category``: the JSON log's fields);
+        the count of suppressed repeats is in its ``suppressed``.
+        """
         now = time.monotonic()
         last, suppressed = self._last.get(key, (float("-inf"), 0))
         if now - last < self.interval:
@@ -30,13 +35,13 @@ class RateLimitedLog:
         if suppressed:
             msg += " (%d similar suppressed)"
             args = (*args, suppressed)
-        self.logger.log(level, msg, *args)
+        self.logger.log(level, msg, *args, extra={**(extra or {}), "suppressed": suppressed})
         return True
 
-    def warning(self, key: str, msg: str, *args: object) -> bool:
+    def warning(self, key: str, msg: str, *args: object, extra: Mapping[str, object] | None = None) -> bool:
         """:meth:`log` at WARNING."""
-        return self.log(logging.WARNING, key, msg, *args)
+        return self.log(logging.WARNING, key, msg, *args, extra=extra)
 
-    def error(self, key: str, msg: str, *args: object) -> bool:
+    def error(self, key: str, msg: str, *args: object, extra: Mapping[str, object] | None = None) -> bool:
         """:meth:`log` at ERROR."""
-        return self.log(logging.ERROR, key, msg, *args)
+        return self.log(logging.ERROR, key, msg, *args, extra=extra)

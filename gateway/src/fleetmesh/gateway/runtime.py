@@ -21,6 +21,7 @@ from fleetmesh.gateway.bus import Bus
 from fleetmesh.gateway.config import LoadedConfig
 from fleetmesh.gateway.connector import Connector, ConnectorContext
 from fleetmesh.gateway.counters import GatewayStats
+from fleetmesh.gateway.logformat import bound
 from fleetmesh.gateway.lvc import LastValueCache
 from fleetmesh.gateway.plugins import Registry, registry
 from fleetmesh.gateway.routing import Authorizer
@@ -64,7 +65,7 @@ class Gateway:
             context = ConnectorContext(connector, self.bus, self.stats, self.config.gateway, self.cache, self.authorizer)
             self.connectors.append(connector)
             self.contexts[context.name] = context
-            self._spawn(f"connector {context.name}", lambda c=connector, x=context: c.run(x),
+            self._spawn(f"connector {context.name}", lambda c=connector, x=context: bound(c.run(x), connector=x.name),
                         on_crash=lambda exc, delay, x=context: self._connector_crashed(x, exc, delay))
         for scfg in self.config.services:
             service = self.registry.services[scfg.type](scfg)

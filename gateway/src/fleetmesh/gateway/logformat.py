@@ -1,0 +1,110 @@
+"""How the gateway's log lines look: plain text for people, or one JSON object a line for collectors.
+
+``fleetmesh run --log-format json`` (or ``gateway.log_format: json``) writes
+lines like::
+
+    {"time": "2026-12-17T18:30:00.123Z", "level": "warning", "logger": "fleetmesh.connector.agv",
+     "connector": "agv", "robot": "mir/mir-1", "category": "bad_json",
+     "message": "mir/mir-1: rejected (bad_json): ..."}
+
+``connector``, ``robot``, ``category`` and ``platform`` come, in this order of
+precedence, from the record's ``extra`` (what the code logging it passes), from
+the fields bound to the running task with :func:`bind` / :func:`log_fields`,
+and from the logger's name (``fleetmesh.connector.<name>``,
+``fleetmesh.egress.<platform>``); a field nobody knows is null. Rate limiting
+is :class:`~fleetmesh.gateway.ratelimit.RateLimitedLog`'s, the same whatever
+the format; a line that stands for suppressed repeats says how many in
+``suppressed``.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import contextvars
+import logging
+import sys
+import traceback
+from collections.abc import Awaitable, Iterator
+from datetime import UTC, datetime
+from typing import Any, Literal, TypeVar
+
+import orjson
+
+__all__ = ["FIELDS", "JsonFormatter", "LogFormat", "bind", "bound", "configure", "log_fields"]
+
+LogFormat = Literal["text", "json"]
+
+FIELDS = ("connector", "robot", "category", "platform")
+"""The context fields of every JSON line (null when unknown)."""
+
+TEXT_FORMAT = "%(asctime)s %(levelname)-7s %(name)s: %(message)s"
+
+_bound: contextvars.ContextVar[dict[str, str] | None] = contextvars.ContextVar("fleetmesh_log_fields", default=None)
+_LOGGER_FIELDS = {"fleetmesh.connector.": "connector", "fleetmesh.egress.": "platform"}
+
+T = TypeVar("T")
+
+
+def bind(**fields: str) -> None:
+    """Add ``fields`` to every record logged from the current context (an asyncio task's, for its life)."""
+    _bound.set({**(_bound.get() or {}), **fields})
+
+
+async def bound(awaitable: Awaitable[T], **fields: str) -> T:
+    """Await ``awaitable`` with ``fields`` bound; they stay bound to the calling task afterwards, so that
+    what its supervisor logs about the outcome carries them too."""
+    bind(**fields)
+    return await awaitable
+
+
+@contextlib.contextmanager
+def log_fields(**fields: str) -> Iterator[None]:
+    """Bind ``fields`` for the duration of a ``with`` block."""
+    token = _bound.set({**(_bound.get() or {}), **fields})
+    try:
+        yield
+    finally:
+        _bound.reset(token)
+
+
+class JsonFormatter(logging.Formatter):
+    """One JSON object a line: time (UTC, ISO 8601), level, logger, the context fields, message."""
+
+    def format(self, record: logging.LogRecord) -> str:
+        """The record as one line of JSON (newlines in the message or a traceback are escaped)."""
+        line: dict[str, Any] = {
+            "time": datetime.fromtimestamp(record.created, UTC).isoformat(timespec="milliseconds")
+                    .replace("+00:00", "Z"),
+            "level": record.levelname.lower(),
+            "logger": record.name,
+        }
+        context = _bound.get() or {}
+        from_name = _fields_from_name(record.name)
+        for name in FIELDS:
+            value = getattr(record, name, None)
+            if value is None:
+                value = context.get(name, from_name.get(name))
+            line[name] = value
+        line["message"] = record.getMessage()
+        suppressed = getattr(record, "suppressed", None)
+        if suppressed:
+            line["suppressed"] = suppressed
+        if record.exc_info:
+            line["exception"] = "".join(traceback.format_exception(*record.exc_info)).rstrip()
+        if record.stack_info:
+            line["stack"] = record.stack_info
+        return orjson.dumps(line, default=str).decode()
+
+
+def _fields_from_name(logger: str) -> dict[str, str]:
+    for prefix, name in _LOGGER_FIELDS.items():
+        if logger.startswith(prefix):
+            return {name: logger[len(prefix):]}
+    return {}
+
+
+def configure(level: str, fmt: LogFormat = "text") -> None:
+    """Set up the root logger: ``level`` and the ``text`` or ``json`` format, on stderr."""
+    handler = logging.StreamHandler(sys.stderr)
+    handler.setFormatter(JsonFormatter() if fmt == "json" else logging.Formatter(TEXT_FORMAT, "%H:%M:%S"))
+    logging.basicConfig(level=level.upper(), handlers=[handler])
