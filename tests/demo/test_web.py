@@ -79,6 +79,24 @@ async def test_the_web_view_serves_page_view_and_map() -> None:
         await web.close()
 
 
+async def test_a_malformed_request_gets_400_and_the_view_goes_on() -> None:
+    web = WebView(RobotTable(), Status(), lambda: 0.0)
+    url = await web.start(0)
+    port = int(url.split(":")[2].strip("/"))
+    try:
+        for bad in (b"GET / HTTP/1.1\r\nHost: x\r\nContent-Length: 0\r\nContent-Length: 1\r\n\r\n",
+                    b"GET / HTTP/1.1\r\nHost : x\r\n\r\n",
+                    b"GET / HTTP/1.1\r\nHost: x\r\nTransfer-Encoding: xchunked\r\n\r\n0\r\n\r\n"):
+            reader, writer = await asyncio.open_connection("127.0.0.1", port)
+            writer.write(bad)
+            raw = await asyncio.wait_for(reader.read(), 5)  # read() returns: the server closed
+            writer.close()
+            assert raw.startswith(b"HTTP/1.1 400 ") and b"malformed request" in raw
+        assert (await _request(url + "api/view"))[0] == 200
+    finally:
+        await web.close()
+
+
 async def test_the_page_script_renders_the_view(tmp_path: Path) -> None:
     """The page's own script, run by Node against the live server, shows the robots, telemetry and map."""
     node = shutil.which("node")

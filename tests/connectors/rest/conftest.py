@@ -137,3 +137,47 @@ def sim_factory() -> Iterator[Any]:
     yield make
     for fleet in made:
         fleet.kill()
+
+
+class RawReply:
+    """What a server sent back on a raw socket until it closed (or ``wait`` passed)."""
+
+    def __init__(self, data: bytes, closed: bool):
+        self.data = data
+        self.closed = closed
+        head, _, self.body = data.partition(b"\r\n\r\n")
+        lines = head.decode("latin-1").split("\r\n")
+        parts = lines[0].split(" ", 2)
+        self.status = int(parts[1]) if len(parts) > 1 and parts[1].isdigit() else None
+        self.headers = {k.strip().lower(): v.strip() for k, _, v in (ln.partition(":") for ln in lines[1:])}
+
+    def json(self) -> Any:
+        return json.loads(self.body)
+
+
+async def raw_exchange(port: int, data: bytes, wait: float = 5.0) -> RawReply:
+    """Send ``data`` as is on a new connection to 127.0.0.1:``port``; read until the server closes."""
+    import asyncio
+
+    reader, writer = await asyncio.open_connection("127.0.0.1", port)
+    try:
+        writer.write(data)
+        await writer.drain()
+        got = b""
+        try:
+            async with asyncio.timeout(wait):
+                while chunk := await reader.read(65536):
+                    got += chunk
+            return RawReply(got, closed=True)
+        except TimeoutError:
+            return RawReply(got, closed=False)
+        except ConnectionResetError:
+            return RawReply(got, closed=True)
+    finally:
+        writer.close()
+
+
+@pytest.fixture
+def raw_http() -> Any:
+    """``await raw_http(port, bytes)``: a :class:`RawReply` (see :func:`raw_exchange`)."""
+    return raw_exchange

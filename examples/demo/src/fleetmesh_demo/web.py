@@ -1,6 +1,6 @@
 """The demo's web view: the live table, telemetry, commands and the merged map in a browser.
 
-A small HTTP server on 127.0.0.1 (the REST connector's HTTP/1.1 loop):
+A small HTTP server on 127.0.0.1 (the gateway's :mod:`fleetmesh.gateway.http`):
 
 * ``GET /``: one self-contained page that polls ``/api/view`` every second;
 * ``GET /api/view``: the same data as the terminal view, as JSON;
@@ -10,17 +10,16 @@ A small HTTP server on 127.0.0.1 (the REST connector's HTTP/1.1 loop):
 from __future__ import annotations
 
 import asyncio
-import contextlib
 from collections.abc import Callable
 from typing import Any
 
-from fleetmesh.connectors.rest.http11 import HttpRequest, Raw, serve_connection
+from fleetmesh.gateway.http import HttpLimits, HttpServer, Request, Response
 from fleetmesh.gateway.watch import RobotTable
 
 __all__ = ["WebView"]
 
-_IDLE = 30.0
-"""Seconds an idle browser connection is kept open."""
+_LIMITS = HttpLimits(max_connections=64, idle_timeout=30.0)
+"""A browser or two: few connections, idle ones kept 30 s."""
 
 
 class WebView:
@@ -31,37 +30,34 @@ class WebView:
         self.status = status
         self.progress = progress
         self.url = ""
-        self._server: asyncio.Server | None = None
+        self._server: HttpServer | None = None
         self._png: tuple[int, bytes] | None = None
 
     async def start(self, port: int) -> str:
         """Listen on 127.0.0.1:``port`` (0: any free port); returns the page's URL."""
-        self._server = await asyncio.start_server(self._connection, "127.0.0.1", port)
-        bound = self._server.sockets[0].getsockname()[1]
+        self._server = HttpServer(self.handle, host="127.0.0.1", port=port, limits=_LIMITS, max_body=0,
+                                  name="demo web")
+        bound = await self._server.start()
         self.url = f"http://127.0.0.1:{bound}/"
         return self.url
 
     async def close(self) -> None:
         if self._server is not None:
-            self._server.close()
-            with contextlib.suppress(Exception):
-                await asyncio.wait_for(self._server.wait_closed(), 2.0)
+            await self._server.close()
+            self._server = None
 
-    async def _connection(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
-        await serve_connection(reader, writer, self.handle, max_body=0, idle_timeout=_IDLE)
-
-    async def handle(self, req: HttpRequest) -> tuple[int, Any]:
+    async def handle(self, req: Request) -> Response:
         """One request: the page, the view as JSON, or the map image."""
         if req.method != "GET":
-            return 405, {"error": "only GET"}
+            return Response.error(405, "only GET")
         if req.path == "/":
-            return 200, Raw(PAGE.encode(), "text/html; charset=utf-8")
+            return Response(200, PAGE.encode(), "text/html; charset=utf-8")
         if req.path == "/api/view":
-            return 200, self.view()
+            return Response.json(200, self.view())
         if req.path == "/map.png":
             png = await self.map_png()
-            return (200, Raw(png, "image/png")) if png is not None else (404, {"error": "no merged map yet"})
-        return 404, {"error": f"no such page: {req.path}"}
+            return Response(200, png, "image/png") if png is not None else Response.error(404, "no merged map yet")
+        return Response.error(404, f"no such page: {req.path}")
 
     def view(self) -> dict[str, Any]:
         """Everything the page shows."""

@@ -39,6 +39,7 @@ from pydantic import (
 
 from fleetmesh.gateway import keys
 from fleetmesh.gateway.config import ConnectorConfig
+from fleetmesh.gateway.http import HttpLimits
 from fleetmesh.gateway.mapping import FieldSpec, MappingError, MappingSpec, Template, TemplateField
 from fleetmesh.gateway.normalize import TelemetrySpec
 
@@ -230,6 +231,8 @@ class PushConfig(_Strict):
     accept_unknown: bool = Field(False, description="Accept robots that are not in 'robots'.")
     stale_after: float = Field(10.0, gt=0, description="Seconds without a push that count as one failure (push-only robots).")
     max_body: int = Field(1 << 20, ge=1024, description="Largest body accepted, bytes.")
+    limits: HttpLimits = Field(default_factory=HttpLimits, description="Connections, head size and times "
+                                                                       "(slow or idle clients are cut off).")
 
     @model_validator(mode="after")
     def _maps_something(self) -> PushConfig:

@@ -10,8 +10,9 @@ from fleetmesh.connectors.rest.commands import CommandRunner
 from fleetmesh.connectors.rest.config import RestConfig, RobotTarget
 from fleetmesh.connectors.rest.link import HttpPool, PollStats, RobotLink
 from fleetmesh.connectors.rest.poller import CompiledEndpoint, EndpointPoller
-from fleetmesh.connectors.rest.push import PushReceiver, PushServer
+from fleetmesh.connectors.rest.push import PushReceiver, push_server
 from fleetmesh.gateway.connector import Connector, ConnectorContext, RobotHandle
+from fleetmesh.gateway.http import HttpServer
 from fleetmesh.schemas import Command, CommandReply
 
 __all__ = ["RestConnector", "default_workers"]
@@ -38,7 +39,7 @@ class RestConnector(Connector):
         self.links: dict[str, RobotLink] = {}
         self.stats = PollStats()
         self.pool: HttpPool | None = None
-        self.push_server: PushServer | None = None
+        self.push_server: HttpServer | None = None
 
     @property
     def push_port(self) -> int | None:
@@ -91,7 +92,7 @@ class RestConnector(Connector):
             link.last_push = time.monotonic()
 
         receiver = PushReceiver(push, context, set(self.links), pushed)
-        self.push_server = PushServer(push.host, push.port, receiver.handle, push.max_body)
+        self.push_server = push_server(push, receiver, self.name)
         port = await self.push_server.start()
         context.log.info("push endpoint on http://%s:%d%s", push.host, port, receiver.prefix or "/")
 

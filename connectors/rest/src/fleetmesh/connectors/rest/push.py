@@ -9,30 +9,22 @@ mapping (the reason in the body).
 
 from __future__ import annotations
 
-import asyncio
 import base64
-import contextlib
 import hmac
-import json
-import logging
-import time
 from collections.abc import Callable
 from typing import Any
 
+import orjson
+
 from fleetmesh.connectors.rest.config import Auth, BasicAuth, BearerAuth, HeaderAuth, PushConfig
 from fleetmesh.connectors.rest.errors import PushError
-from fleetmesh.connectors.rest.http11 import HttpRequest, serve_connection
 from fleetmesh.gateway import keys
 from fleetmesh.gateway.connector import ConnectorContext, RobotHandle
+from fleetmesh.gateway.http import HttpServer, Request, Response
 from fleetmesh.gateway.mapping import MappingError, compile_mapping
 from fleetmesh.gateway.normalize import StateNormalizer, TelemetryNormalizer
 
-__all__ = ["PushReceiver", "PushServer", "expected_credentials"]
-
-log = logging.getLogger(__name__)
-
-IDLE_TIMEOUT = 60.0
-"""Seconds a keep-alive connection may stay silent."""
+__all__ = ["PushReceiver", "expected_credentials", "push_server"]
 
 
 def expected_credentials(auth: Auth) -> tuple[str, bytes]:
@@ -61,21 +53,25 @@ class PushReceiver:
         self.robot_id = compile_mapping({"id": config.robot_id}) if config.robot_id is not None else None
         self.credentials = expected_credentials(config.auth) if config.auth is not None else None
 
-    def handle(self, req: HttpRequest) -> tuple[int, Any]:
-        """The status and JSON answer to one pushed request."""
+    async def serve(self, req: Request) -> Response:
+        """The answer to one pushed request (the :class:`HttpServer` handler)."""
+        return self.handle(req)
+
+    def handle(self, req: Request) -> Response:
+        """The answer to one pushed request."""
         try:
-            return self._handle(req)
+            status, doc = self._handle(req)
         except PushError as exc:
             self.context.counters.reject(f"push_{exc.status}")
             self.context.ratelog.warning(f"push:{exc.status}", "push %s %s refused: %s", req.method, req.path[:100],
                                          exc.message)
-            return exc.status, {"error": exc.message}
+            return Response.error(exc.status, exc.message)
+        return Response.json(status, doc)
 
-    def _handle(self, req: HttpRequest) -> tuple[int, Any]:
+    def _handle(self, req: Request) -> tuple[int, Any]:
         if self.credentials is not None:
             header, value = self.credentials
-            given = req.headers.get(header, "").encode("latin-1", "replace")
-            if not hmac.compare_digest(given, value):
+            if not hmac.compare_digest(req.header(header) or b"", value):
                 raise PushError(401, "bad or missing credentials")
         if req.path != self.prefix and not req.path.startswith(self.prefix + "/"):
             raise PushError(404, f"nothing at {req.path[:100]}; push to {self.prefix}/<robot_id>")
@@ -86,13 +82,14 @@ class PushReceiver:
         if path_id is not None and "/" in path_id:
             raise PushError(404, f"nothing at {req.path[:100]}")
         try:
-            doc = json.loads(req.body)
-        except (ValueError, UnicodeDecodeError):
+            doc = orjson.loads(req.body)
+        except orjson.JSONDecodeError as exc:
+            why = f"the body is not JSON: {exc}"
             if path_id is not None and path_id in self.known:
                 handle = self.context.robot(path_id)
                 handle.counters.receive()
-                handle.reject("bad_json", "pushed body is not JSON")
-            raise PushError(400, "the body is not JSON") from None
+                handle.reject("bad_json", why)
+            raise PushError(400, why) from None
         docs = doc if isinstance(doc, list) and self.robot_id is not None and path_id is None else [doc]
         problems = []
         for item in docs:
@@ -125,53 +122,8 @@ class PushReceiver:
         return rid
 
 
-class PushServer:
-    """A small asyncio HTTP/1.1 server around a request handler."""
-
-    def __init__(self, host: str, port: int, handler: Callable[[HttpRequest], tuple[int, Any]], max_body: int):
-        self.host = host
-        self.port = port
-        self.handler = handler
-        self.max_body = max_body
-        self._server: asyncio.Server | None = None
-        self._writers: set[asyncio.StreamWriter] = set()
-
-    @property
-    def listening(self) -> bool:
-        """Whether the server accepts connections."""
-        return self._server is not None
-
-    async def start(self) -> int:
-        """Listen; returns the port (useful with port 0)."""
-        self._server = await asyncio.start_server(self._serve, self.host, self.port)
-        self.port = int(self._server.sockets[0].getsockname()[1])
-        return self.port
-
-    async def close(self) -> None:
-        """Stop listening and drop the open connections."""
-        if self._server is not None:
-            self._server.close()
-            for w in list(self._writers):
-                w.close()
-            with contextlib.suppress(Exception):
-                async with asyncio.timeout(2.0):
-                    await self._server.wait_closed()
-            self._server = None
-
-    async def _serve(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
-        self._writers.add(writer)
-        try:
-            await serve_connection(reader, writer, self._handle, max_body=self.max_body, idle_timeout=IDLE_TIMEOUT)
-        finally:
-            self._writers.discard(writer)
-
-    async def _handle(self, req: HttpRequest) -> tuple[int, Any]:
-        started = time.monotonic()
-        try:
-            status, doc = self.handler(req)
-        except Exception:
-            log.exception("push handler failed on %s %s", req.method, req.path[:100])
-            status, doc = 500, {"error": "internal error"}
-        if time.monotonic() - started > 1.0:
-            log.warning("push of %d bytes took %.1f s to handle", len(req.body), time.monotonic() - started)
-        return status, doc
+def push_server(config: PushConfig, receiver: PushReceiver, name: str) -> HttpServer:
+    """The HTTP server of a push endpoint (not started)."""
+    ctx = receiver.context
+    return HttpServer(receiver.serve, host=config.host, port=config.port, limits=config.limits,
+                      max_body=config.max_body, name=f"{name} push", log=ctx.log, log_interval=ctx.ratelog.interval)

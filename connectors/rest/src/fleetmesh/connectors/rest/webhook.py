@@ -12,16 +12,22 @@ is the platform refusing the content: the batch is counted
 (``refused_by_platform``), logged and skipped, so one bad message cannot block
 the feed forever.
 
+``connected`` (in the gateway's stats) is true only while POSTs get answers:
+it starts false, and after a failed POST the egress probes the platform with
+an empty batch (``"messages": []``) under the backoff until it answers, then
+delivers what was buffered meanwhile. The POSTs run on a thread of the
+egress's own, never on the event loop's default executor.
+
 In (``listen:``, optional): ``POST /commands`` with a Command (the bus's JSON)
 answers with its CommandReply (200), after the gateway's command path with the
 platform as issuer. When the platform has a ``token_env``, the request must
-carry ``Authorization: Bearer <secret>`` (401 otherwise).
+carry ``Authorization: Bearer <secret>`` (401 otherwise). The endpoint is the
+gateway's HTTP server (:mod:`fleetmesh.gateway.http`), bounded by ``limits``.
 """
 
 from __future__ import annotations
 
 import asyncio
-import contextlib
 import hmac
 import json
 from typing import Any, Literal
@@ -29,9 +35,12 @@ from typing import Any, Literal
 import requests
 from pydantic import BaseModel, Field, SecretStr, field_validator
 
-from fleetmesh.connectors.rest.http11 import HttpRequest, serve_connection
+from fleetmesh.connectors.rest.errors import RequestTimeout
+from fleetmesh.connectors.rest.link import HttpPool
+from fleetmesh.gateway.backoff import Backoff
 from fleetmesh.gateway.egress import Egress, EgressConfig, EgressContext, EgressUnavailable
 from fleetmesh.gateway.hookspecs import hookimpl
+from fleetmesh.gateway.http import HttpLimits, HttpServer, Request, Response
 from fleetmesh.gateway.routing import PlatformConfig
 
 __all__ = ["WebhookEgress", "WebhookEgressConfig", "fleetmesh_egresses"]
@@ -51,6 +60,7 @@ class WebhookEgressConfig(EgressConfig):
     listen: str | None = Field(None, description="host:port of the command endpoint (POST /commands); none = "
                                                  "out only.")
     max_body: int = Field(1_048_576, ge=1024, description="Largest accepted command body, bytes.")
+    limits: HttpLimits = Field(default_factory=HttpLimits, description="Bounds of the command endpoint.")
 
     @field_validator("url")
     @classmethod
@@ -82,9 +92,12 @@ class WebhookEgress(Egress):
         self.session = requests.Session()
         self.session.headers.update({k: v.get_secret_value() for k, v in config.headers.items()})
         self.session.headers["Content-Type"] = "application/json"
+        self.pool = HttpPool(1, f"webhook-{platform.id}")
         self.refused_by_platform = 0
-        self.server: asyncio.Server | None = None
+        self.server: HttpServer | None = None
         self.port: int | None = None
+        self._down = asyncio.Event()
+        self._down.set()  # unknown until the platform answers once
 
     def encode(self, key: str, model: BaseModel) -> list[tuple[str, bytes]]:
         return [(key, model.__pydantic_serializer__.to_json(model, exclude_none=True))]
@@ -92,59 +105,86 @@ class WebhookEgress(Egress):
     async def open(self) -> None:
         if self.cfg.listen:
             host, _, port = self.cfg.listen.rpartition(":")
-            self.server = await asyncio.start_server(self._serve, host, int(port))
-            self.port = int(self.server.sockets[0].getsockname()[1])
+            self.server = HttpServer(self._handle, host=host, port=int(port), limits=self.cfg.limits,
+                                     max_body=self.cfg.max_body, name=f"webhook {self.platform.id}", log=self.log,
+                                     log_interval=self.context.ratelog.interval)
+            self.port = await self.server.start()
             self.log.info("platform %s commands on http://%s:%d/commands", self.platform.id, host, self.port)
-        self.up(True, f"posting to {self.cfg.url}")
+        self.spawn(self._probe(), "probe")
 
     async def deliver(self, items: list[tuple[str, bytes]]) -> None:
-        body = b"".join([
-            b'{"platform":', json.dumps(self.platform.id).encode(), b',"gateway":',
-            json.dumps(self.context.gateway.id).encode(), b',"messages":[',
-            b",".join(b'{"key":' + json.dumps(k).encode() + b',"data":' + p + b"}" for k, p in items), b"]}"])
-        loop = asyncio.get_running_loop()
         try:
-            resp = await loop.run_in_executor(None, lambda: self.session.post(
-                self.cfg.url, data=body, timeout=self.cfg.timeout, verify=self.cfg.verify))
-        except requests.RequestException as exc:
-            raise EgressUnavailable(f"POST {self.cfg.url}: {type(exc).__name__}: {exc}") from exc
-        if resp.status_code >= 500 or resp.status_code in _RETRY:
-            raise EgressUnavailable(f"POST {self.cfg.url}: HTTP {resp.status_code}")
+            resp = await self._post(items)
+        except EgressUnavailable as exc:
+            self.up(False, str(exc))
+            self._down.set()
+            raise
         if resp.status_code >= 300:
             self.refused_by_platform += len(items)
             self.context.ratelog.warning("refused", "platform %s refused %d messages: HTTP %d %s",
                                          self.platform.id, len(items), resp.status_code, resp.text[:200])
+
+    async def _post(self, items: list[tuple[str, bytes]]) -> requests.Response:
+        """One POST of ``items`` (none: a probe); EgressUnavailable when the platform gave no usable answer."""
+        body = b"".join([
+            b'{"platform":', json.dumps(self.platform.id).encode(), b',"gateway":',
+            json.dumps(self.context.gateway.id).encode(), b',"messages":[',
+            b",".join(b'{"key":' + json.dumps(k).encode() + b',"data":' + p + b"}" for k, p in items), b"]}"])
+        cfg = self.cfg
+        try:
+            resp = await self.pool.run(lambda: self.session.post(cfg.url, data=body, timeout=cfg.timeout,
+                                                                 verify=cfg.verify), timeout=2 * cfg.timeout + 1)
+        except requests.RequestException as exc:
+            raise EgressUnavailable(f"POST {cfg.url}: {type(exc).__name__}: {exc}") from exc
+        except RequestTimeout as exc:
+            raise EgressUnavailable(f"POST {cfg.url}: {exc}") from exc
+        if resp.status_code >= 500 or resp.status_code in _RETRY:
+            raise EgressUnavailable(f"POST {cfg.url}: HTTP {resp.status_code}")
+        return resp
+
+    async def _probe(self) -> None:
+        """While the platform is down (or not yet heard from): an empty batch under the backoff until it answers."""
+        backoff = Backoff(self.config.backoff)
+        while True:
+            await self._down.wait()
+            try:
+                await self._post([])
+            except EgressUnavailable as exc:
+                self.up(False, str(exc))
+                self.context.ratelog.warning("probe", "platform %s unreachable (%d buffered): %s",
+                                             self.platform.id, len(self.buffer), exc)
+                await backoff.wait()
+                continue
+            backoff.reset()
+            self._down.clear()
+            self.up(True, f"posting to {self.cfg.url}")
 
     def stats(self) -> dict[str, Any]:
         return {**super().stats(), "refused_by_platform": self.refused_by_platform}
 
     async def close_transport(self) -> None:
         if self.server is not None:
-            self.server.close()
-            with contextlib.suppress(Exception):
-                await asyncio.wait_for(self.server.wait_closed(), 2.0)
+            await self.server.close()
             self.server = None
+        self.pool.close()
         self.session.close()
 
     # ------------------------------------------------------------------ commands in
 
-    async def _serve(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
-        await serve_connection(reader, writer, self._handle, max_body=self.cfg.max_body, idle_timeout=30.0)
-
-    async def _handle(self, req: HttpRequest) -> tuple[int, Any]:
-        if req.path.split("?", 1)[0].rstrip("/") != "/commands":
-            return 404, {"error": "POST commands to /commands"}
+    async def _handle(self, req: Request) -> Response:
+        if req.path.rstrip("/") != "/commands":
+            return Response.error(404, "POST commands to /commands")
         if req.method != "POST":
-            return 405, {"error": "use POST"}
-        secret = self.platform.secret()
+            return Response.error(405, "use POST")
         if self.platform.token_env:
-            given = req.headers.get("authorization", "")
-            if secret is None or not hmac.compare_digest(given, f"Bearer {secret}"):
+            secret = self.platform.secret()
+            given = req.header("authorization") or b""
+            if secret is None or not hmac.compare_digest(given, f"Bearer {secret}".encode()):
                 self.context.ratelog.warning("auth", "refused a command for %s: bad or missing bearer token",
                                              self.platform.id)
-                return 401, {"error": "bad or missing bearer token"}
+                return Response.error(401, "bad or missing bearer token")
         result = await self.context.command(req.body)
-        return 200, result.model_dump(mode="json", exclude_none=True)
+        return Response.json(200, result.model_dump(mode="json", exclude_none=True))
 
 
 @hookimpl

@@ -1,0 +1,452 @@
+"""The gateway's HTTP/1.1 server: h11 (a maintained sans-I/O parser) under asyncio streams.
+
+One server for every HTTP endpoint the gateway offers (the REST push
+endpoint, the webhook command endpoint, the demo's web view)::
+
+    async def handle(req: Request) -> Response:
+        return Response.json(200, {"path": req.path})
+
+    server = HttpServer(handle, host="127.0.0.1", port=0, limits=HttpLimits(), ssl=None, name="push")
+    port = await server.start()
+    ...
+    await server.close()
+
+What it guarantees, whatever the clients send:
+
+* a malformed request (two Content-Length values, whitespace before a colon, a
+  transfer coding other than ``chunked``, a bad request line, ...) is answered
+  ``400`` with a JSON ``{"error": ...}`` and the connection is closed;
+  a head over ``max_header_bytes`` gets ``431``, a body over ``max_body`` ``413``;
+* at most ``max_connections`` connections are open; a new one past the cap
+  closes the connection that has waited longest for a request head (an idle
+  keep-alive or a slow client), or is itself closed when every connection is
+  busy with a request;
+* a request head must be complete ``header_timeout`` seconds after its first
+  byte (or after the connection opened), a body ``body_timeout`` seconds after
+  its head; a kept-alive connection may be silent ``idle_timeout`` seconds;
+* accept errors (``EMFILE`` when the process is out of file descriptors) are
+  logged at most once per ``log_interval`` and accepting pauses briefly;
+* a handler that raises answers ``500`` (logged, rate-limited); the server
+  goes on.
+
+TLS: pass an :class:`ssl.SSLContext` (its ``verify_mode`` decides whether
+clients must present a certificate); :attr:`Request.peercert` is the client's
+verified certificate, if any. The handshake shares ``header_timeout``.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import errno
+import logging
+import socket
+import ssl as ssl_module
+import time
+from collections.abc import Awaitable, Callable
+from dataclasses import dataclass, field
+from http import HTTPStatus
+from typing import Any
+from urllib.parse import unquote, urlsplit
+
+import h11
+import orjson
+from pydantic import BaseModel, ConfigDict, Field
+
+from fleetmesh.gateway.ratelimit import RateLimitedLog
+
+__all__ = ["HttpError", "HttpLimits", "HttpServer", "Request", "Response"]
+
+_READ = 65536
+_ACCEPT_PAUSE = 0.5
+"""Seconds accepting pauses after an accept error (out of file descriptors, memory, buffers)."""
+_RESOURCE_ERRNOS = {errno.EMFILE, errno.ENFILE, errno.ENOBUFS, errno.ENOMEM}
+
+
+class HttpLimits(BaseModel):
+    """Bounds of one HTTP endpoint: connections, sizes and times."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    max_connections: int = Field(256, ge=1, le=65536, description="Connections open at once (keep it well under "
+                                                                  "the process's file-descriptor limit).")
+    max_header_bytes: int = Field(16384, ge=1024, le=1 << 20, description="Largest request head (431 past it).")
+    header_timeout: float = Field(10.0, gt=0, description="Seconds to send a whole request head.")
+    body_timeout: float = Field(30.0, gt=0, description="Seconds to send a request body after its head.")
+    idle_timeout: float = Field(60.0, gt=0, description="Seconds a kept-alive connection may stay silent.")
+
+
+class HttpError(Exception):
+    """Raised by a handler to answer ``status`` with ``{"error": message}``."""
+
+    def __init__(self, status: int, message: str):
+        self.status = status
+        self.message = message
+        super().__init__(f"{status}: {message}")
+
+
+@dataclass(frozen=True, slots=True)
+class Request:
+    """One complete request: names lowercased, values as sent (bytes)."""
+
+    method: str
+    target: str
+    headers: tuple[tuple[bytes, bytes], ...]
+    body: bytes
+    peer: Any = None
+    peercert: dict[str, Any] | None = None
+
+    @property
+    def path(self) -> str:
+        """The target's path, percent-decoded, without the query."""
+        return unquote(urlsplit(self.target).path or "/")
+
+    @property
+    def query(self) -> str:
+        """The target's query string (raw)."""
+        return urlsplit(self.target).query
+
+    def header(self, name: str) -> bytes | None:
+        """The value of header ``name`` (repeated headers joined by ``, ``); None when absent."""
+        key = name.lower().encode("ascii")
+        values = [v for k, v in self.headers if k == key]
+        return b", ".join(values) if values else None
+
+
+@dataclass(frozen=True, slots=True)
+class Response:
+    """What a handler answers."""
+
+    status: int
+    body: bytes = b""
+    content_type: str | None = None
+    headers: tuple[tuple[str, str], ...] = field(default=())
+
+    @classmethod
+    def json(cls, status: int, doc: Any = None, headers: tuple[tuple[str, str], ...] = ()) -> Response:
+        """A JSON answer (no body for 204 and 304)."""
+        if status in (204, 304):
+            return cls(status, headers=headers)
+        return cls(status, orjson.dumps(doc if doc is not None else {}), "application/json", headers)
+
+    @classmethod
+    def error(cls, status: int, message: str) -> Response:
+        """``{"error": message}``."""
+        return cls.json(status, {"error": message})
+
+
+Handler = Callable[[Request], Awaitable[Response]]
+
+
+class _Timeout(Exception):
+    def __init__(self, status: int | None, message: str):
+        self.status = status
+        self.message = message
+
+
+class _Conn:
+    """One connection, for the cap: whether it waits for a request head, since when."""
+
+    __slots__ = ("since", "task", "waiting")
+
+    def __init__(self) -> None:
+        self.waiting = True
+        self.since = time.monotonic()
+        self.task: asyncio.Task[None] | None = None
+
+
+class HttpServer:
+    """An HTTP/1.1 server around one request handler; see the module docstring."""
+
+    def __init__(self, handler: Handler, *, host: str = "127.0.0.1", port: int = 0, limits: HttpLimits | None = None,
+                 max_body: int = 1 << 20, ssl: ssl_module.SSLContext | None = None, name: str = "http",
+                 log: logging.Logger | None = None, log_interval: float = 10.0):
+        self.handler = handler
+        self.host = host
+        self.port = port
+        self.limits = limits or HttpLimits()
+        self.max_body = max_body
+        self.ssl = ssl
+        self.name = name
+        self.log = log or logging.getLogger(f"fleetmesh.http.{name}")
+        self.ratelog = RateLimitedLog(self.log, log_interval)
+        self.counts: dict[str, int] = dict.fromkeys(
+            ("accepted", "requests", "malformed", "timeouts", "evicted", "refused", "accept_errors", "errors"), 0)
+        self._sock: socket.socket | None = None
+        self._acceptor: asyncio.Task[None] | None = None
+        self._conns: set[_Conn] = set()
+
+    @property
+    def listening(self) -> bool:
+        """Whether the server accepts connections."""
+        return self._acceptor is not None
+
+    @property
+    def connections(self) -> int:
+        """Connections open now."""
+        return len(self._conns)
+
+    def stats(self) -> dict[str, int]:
+        """JSON-ready counters: accepted, requests, malformed, timeouts, evicted, refused, accept_errors, errors."""
+        return {**self.counts, "open": len(self._conns)}
+
+    async def start(self) -> int:
+        """Listen; returns the port (useful with port 0). Raises OSError when the address is busy."""
+        infos = await asyncio.get_running_loop().getaddrinfo(self.host, self.port, type=socket.SOCK_STREAM,
+                                                             flags=socket.AI_PASSIVE)
+        family, type_, proto, _, addr = infos[0]
+        sock = socket.socket(family, type_, proto)
+        try:
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            sock.bind(addr)
+            sock.listen(min(1024, self.limits.max_connections))
+            sock.setblocking(False)
+        except BaseException:
+            sock.close()
+            raise
+        self._sock = sock
+        self.port = int(sock.getsockname()[1])
+        self._acceptor = asyncio.create_task(self._accept(sock), name=f"http {self.name} accept")
+        return self.port
+
+    async def close(self) -> None:
+        """Stop listening and drop the open connections."""
+        if self._acceptor is not None:
+            self._acceptor.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await self._acceptor
+            self._acceptor = None
+        if self._sock is not None:
+            self._sock.close()
+            self._sock = None
+        tasks = [c.task for c in self._conns if c.task is not None]
+        for t in tasks:
+            t.cancel()
+        with contextlib.suppress(Exception):
+            async with asyncio.timeout(2.0):
+                await asyncio.gather(*tasks, return_exceptions=True)
+
+    # ------------------------------------------------------------------ accepting
+
+    async def _accept(self, sock: socket.socket) -> None:
+        loop = asyncio.get_running_loop()
+        while True:
+            try:
+                client, _ = await loop.sock_accept(sock)
+            except OSError as exc:
+                self.counts["accept_errors"] += 1
+                self.ratelog.warning("accept", "%s endpoint cannot accept a connection: %s", self.name,
+                                     exc.strerror or exc)
+                await asyncio.sleep(_ACCEPT_PAUSE if exc.errno in _RESOURCE_ERRNOS else 0.05)
+                continue
+            if len(self._conns) >= self.limits.max_connections and not self._evict():
+                self.counts["refused"] += 1
+                self.ratelog.warning("full", "%s endpoint at its %d-connection cap with every connection busy: "
+                                     "closed a new one", self.name, self.limits.max_connections)
+                client.close()
+                continue
+            self.counts["accepted"] += 1
+            conn = _Conn()
+            self._conns.add(conn)
+            conn.task = asyncio.create_task(self._connection(conn, client), name=f"http {self.name} connection")
+            conn.task.add_done_callback(self._ended)
+
+    def _ended(self, task: asyncio.Task[None]) -> None:
+        exc = None if task.cancelled() else task.exception()
+        if exc is not None:
+            self.counts["errors"] += 1
+            self.ratelog.error("connection", "%s endpoint: a connection failed: %s: %s", self.name,
+                               type(exc).__name__, exc)
+
+    def _evict(self) -> bool:
+        """Close the connection that has waited longest for a request head; False when none waits."""
+        waiting = [c for c in self._conns if c.waiting]
+        if not waiting:
+            return False
+        oldest = min(waiting, key=lambda c: c.since)
+        self.counts["evicted"] += 1
+        self.ratelog.warning("evict", "%s endpoint at its %d-connection cap: closed the longest idle one",
+                             self.name, self.limits.max_connections)
+        self._conns.discard(oldest)
+        if oldest.task is not None:
+            oldest.task.cancel()
+        return True
+
+    async def _connection(self, conn: _Conn, client: socket.socket) -> None:
+        try:
+            await self._open(conn, client)
+        finally:
+            self._conns.discard(conn)
+
+    async def _open(self, conn: _Conn, client: socket.socket) -> None:
+        try:
+            reader, writer = await self._streams(client)
+        except (OSError, TimeoutError) as exc:  # ssl.SSLError is an OSError
+            client.close()
+            self.counts["timeouts" if isinstance(exc, TimeoutError) else "malformed"] += 1
+            self.ratelog.warning("handshake", "%s endpoint: connection setup failed: %s", self.name,
+                                 type(exc).__name__)
+            return
+        except BaseException:
+            client.close()
+            raise
+        try:
+            await self._serve(conn, reader, writer)
+        except (ConnectionError, OSError, TimeoutError):
+            pass
+        finally:
+            writer.close()
+            with contextlib.suppress(Exception):
+                async with asyncio.timeout(1.0):
+                    await writer.wait_closed()
+
+    async def _streams(self, client: socket.socket) -> tuple[asyncio.StreamReader, asyncio.StreamWriter]:
+        """Streams over an accepted socket, after the TLS handshake when there is one."""
+        loop = asyncio.get_running_loop()
+        reader = asyncio.StreamReader(limit=_READ, loop=loop)
+        protocol = asyncio.StreamReaderProtocol(reader, loop=loop)
+        async with asyncio.timeout(self.limits.header_timeout):
+            transport, _ = await loop.connect_accepted_socket(
+                lambda: protocol, client, ssl=self.ssl,
+                ssl_handshake_timeout=self.limits.header_timeout if self.ssl is not None else None)
+        return reader, asyncio.StreamWriter(transport, protocol, reader, loop)
+
+    # ------------------------------------------------------------------ one connection
+
+    async def _serve(self, conn: _Conn, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        h = h11.Connection(h11.SERVER, max_incomplete_event_size=self.limits.max_header_bytes)
+        peer = writer.get_extra_info("peername")
+        peercert = writer.get_extra_info("peercert") if self.ssl is not None else None
+        first = True
+        while True:
+            conn.waiting, conn.since = True, time.monotonic()
+            try:
+                req = await self._read_request(conn, h, reader, writer, first, peer, peercert)
+            except h11.RemoteProtocolError as exc:
+                self.counts["malformed"] += 1
+                status = 431 if exc.error_status_hint == 431 else 400
+                self.ratelog.warning("malformed", "%s endpoint: malformed request from %s: %s", self.name,
+                                     _host(peer), exc)
+                await self._send(h, writer, Response.error(status, f"malformed request: {exc}"), close=True)
+                return
+            except _Timeout as exc:
+                self.counts["timeouts"] += 1
+                if exc.status is not None:
+                    await self._send(h, writer, Response.error(exc.status, exc.message), close=True)
+                return
+            except HttpError as exc:
+                self.counts["malformed"] += 1
+                await self._send(h, writer, Response.error(exc.status, exc.message), close=True)
+                return
+            if req is None:
+                return
+            first = False
+            self.counts["requests"] += 1
+            response = await self._answer(req)
+            await self._send(h, writer, response, head_only=req.method == "HEAD")
+            if h.our_state is h11.MUST_CLOSE or h.their_state is not h11.DONE:
+                return
+            h.start_next_cycle()
+
+    async def _read_request(self, conn: _Conn, h: h11.Connection, reader: asyncio.StreamReader, writer: asyncio.StreamWriter,
+                            first: bool, peer: Any, peercert: Any) -> Request | None:
+        limits = self.limits
+        loop = asyncio.get_running_loop()
+        started = False
+        head: h11.Request | None = None
+        body = bytearray()
+        timeout = limits.header_timeout if first else limits.idle_timeout
+        try:
+            async with asyncio.timeout(timeout) as deadline:
+                while True:
+                    event = h.next_event()
+                    if event is h11.NEED_DATA:
+                        if h.they_are_waiting_for_100_continue:
+                            writer.write(h.send(h11.InformationalResponse(status_code=100, headers=[])))
+                        data = await reader.read(_READ)
+                        if data and not started:
+                            started = True
+                            if not first:
+                                deadline.reschedule(loop.time() + limits.header_timeout)
+                        h.receive_data(data)
+                        continue
+                    if isinstance(event, h11.Request):
+                        head = event
+                        self._check_head(event)
+                        deadline.reschedule(loop.time() + limits.body_timeout)
+                        conn.waiting = False  # busy with a request: not one to evict
+                    elif isinstance(event, h11.Data):
+                        body += event.data
+                        if len(body) > self.max_body:
+                            raise HttpError(413, f"body over the {self.max_body}-byte limit")
+                    elif isinstance(event, h11.EndOfMessage):
+                        assert head is not None
+                        return Request(head.method.decode("ascii").upper(), head.target.decode("ascii", "replace"),
+                                       tuple(head.headers), bytes(body), peer, peercert)
+                    elif isinstance(event, h11.ConnectionClosed):
+                        if head is not None or started:
+                            raise h11.RemoteProtocolError("connection closed in the middle of a request")
+                        return None
+                    else:  # PAUSED cannot happen before we answer
+                        return None
+        except TimeoutError:
+            if head is not None:
+                raise _Timeout(408, f"body not complete within {limits.body_timeout:g} s") from None
+            if started:
+                raise _Timeout(408, f"request head not complete within {limits.header_timeout:g} s") from None
+            raise _Timeout(None, "idle") from None
+
+    def _check_head(self, head: h11.Request) -> None:
+        names = {name for name, _ in head.headers}
+        if b"content-length" in names and b"transfer-encoding" in names:
+            # RFC 9112 6.1: both framings in one request is how requests are smuggled past proxies
+            raise h11.RemoteProtocolError("both Content-Length and Transfer-Encoding")
+        for name, value in head.headers:
+            if name == b"content-length" and int(value) > self.max_body:
+                raise HttpError(413, f"body of {int(value)} bytes is over the {self.max_body}-byte limit")
+
+    async def _answer(self, req: Request) -> Response:
+        try:
+            return await self.handler(req)
+        except HttpError as exc:
+            return Response.error(exc.status, exc.message)
+        except Exception:
+            self.counts["errors"] += 1
+            if self.ratelog.error("handler", "%s endpoint: the handler failed on %s %s", self.name, req.method,
+                                  req.path[:100]):
+                self.log.debug("handler traceback", exc_info=True)
+            return Response.error(500, "internal error")
+
+    async def _send(self, h: h11.Connection, writer: asyncio.StreamWriter, response: Response, *,
+                    close: bool = False, head_only: bool = False) -> None:
+        if h.our_state not in (h11.IDLE, h11.SEND_RESPONSE):
+            return
+        headers = [("content-length", str(len(response.body)))]
+        if response.content_type:
+            headers.append(("content-type", response.content_type))
+        headers += list(response.headers)
+        if close:
+            headers.append(("connection", "close"))
+        try:
+            out = h.send(h11.Response(status_code=response.status, headers=headers, reason=_reason(response.status)))
+            if response.body and not head_only:
+                out += h.send(h11.Data(data=response.body))
+            out += h.send(h11.EndOfMessage())
+        except h11.LocalProtocolError:
+            return  # the peer's protocol error left nothing we may send
+        writer.write(out)
+        async with asyncio.timeout(self.limits.body_timeout):
+            await writer.drain()
+
+
+def _reason(status: int) -> bytes:
+    try:
+        return HTTPStatus(status).phrase.encode("ascii")
+    except ValueError:
+        return b""
+
+
+def _host(peer: Any) -> str:
+    return str(peer[0]) if isinstance(peer, tuple) and peer else "?"
+
+

@@ -1,0 +1,125 @@
+"""Malformed HTTP on raw sockets, at the push endpoint and the webhook command endpoint: a clear 400 (or 401),
+the connection closed, and the endpoint goes on serving everyone else."""
+
+from __future__ import annotations
+
+import json
+import threading
+from collections.abc import Iterator
+from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from fleetmesh.gateway.testing import free_port, running_gateway, wait_until
+
+from .test_push import TOKEN, push_yaml
+
+GOOD = json.dumps({"position": {"x": 1, "y": 2, "orientation": 0}, "battery_percentage": 50, "state_id": 3,
+                   "errors": []}).encode()
+AUTH = f"Authorization: Bearer {TOKEN}\r\n".encode()
+
+
+def _post(path: str, extra: bytes, body: bytes) -> bytes:
+    return b"POST " + path.encode() + b" HTTP/1.1\r\nHost: gw\r\n" + extra + b"\r\n" + body
+
+
+MALFORMED = {
+    "two Content-Length values": _post("/push/mir-1", AUTH + b"Content-Length: 5\r\nContent-Length: %d\r\n"
+                                       % len(GOOD), GOOD),
+    "space before the colon": _post("/push/mir-1", AUTH + b"Content-Length : %d\r\n" % len(GOOD), GOOD),
+    "xchunked": _post("/push/mir-1", AUTH + b"Transfer-Encoding: xchunked\r\n",
+                      b"%x\r\n%s\r\n0\r\n\r\n" % (len(GOOD), GOOD)),
+    "chunked and a length": _post("/push/mir-1", AUTH + b"Transfer-Encoding: chunked\r\nContent-Length: 3\r\n",
+                                  b"%x\r\n%s\r\n0\r\n\r\n" % (len(GOOD), GOOD)),
+    "bad request line": b"POST /push/mir-1 HTTP/1.1 extra\r\nHost: gw\r\n\r\n",
+    "bare LF in a header name": _post("/push/mir-1", AUTH + b"Content\nLength: 2\r\n", b"{}"),
+    "bad chunk size": _post("/push/mir-1", AUTH + b"Transfer-Encoding: chunked\r\n", b"zz\r\n{}\r\n0\r\n\r\n"),
+}
+
+
+@pytest.fixture
+def push_port(monkeypatch: pytest.MonkeyPatch) -> int:
+    monkeypatch.setenv("PUSH_TOKEN", TOKEN)
+    return free_port()
+
+
+@pytest.mark.parametrize("case", list(MALFORMED))
+async def test_a_malformed_push_gets_400_and_a_closed_connection(example, push_port, raw_http, case):
+    async with running_gateway(push_yaml(example, push_port)) as gw:
+        await wait_until(lambda: gw.connectors[0].push_port, message="push endpoint")
+        reply = await raw_http(push_port, MALFORMED[case])
+        assert reply.status == 400, reply.data[:300]
+        assert "error" in reply.json() and reply.closed
+        assert reply.headers.get("connection") == "close"
+        robot = gw.stats.robots["mir/mir-1"]
+        assert robot.normalized == 0  # nothing of the malformed request was taken
+        ok = await raw_http(push_port, _post("/push/mir-1", AUTH + b"Content-Length: %d\r\nConnection: close\r\n"
+                                             % len(GOOD), GOOD))
+        assert ok.status == 204 and robot.normalized == 1
+
+
+async def test_a_non_ascii_bearer_token_is_refused_at_the_push_endpoint(example, push_port, raw_http):
+    async with running_gateway(push_yaml(example, push_port)) as gw:
+        await wait_until(lambda: gw.connectors[0].push_port, message="push endpoint")
+        body = _post("/push/mir-1", "Authorization: Bearer tökén\r\nContent-Length: 2\r\n".encode(), b"{}")
+        reply = await raw_http(push_port, body, wait=2.0)
+        assert reply.status == 401
+        assert gw.stats.connectors["mir-push"].rejected["push_401"] == 1
+
+
+@pytest.fixture
+def hook() -> Iterator[int]:
+    """A platform's HTTP endpoint that takes every batch."""
+
+    class Hook(BaseHTTPRequestHandler):
+        def do_POST(self) -> None:
+            self.rfile.read(int(self.headers["Content-Length"]))
+            self.send_response(204)
+            self.end_headers()
+
+        def log_message(self, *args: Any) -> None:
+            pass
+
+    server = ThreadingHTTPServer(("127.0.0.1", 0), Hook)
+    threading.Thread(target=server.serve_forever, daemon=True).start()
+    yield server.server_port
+    server.shutdown()
+
+
+def webhook_yaml(tmp_path: Path, hook_port: int, cmd_port: int) -> str:
+    return f"""
+        connectors:
+          - {{type: sim, fleet: a, robots: 1, rate: 5}}
+        platforms:
+          - id: dash
+            token_env: DASH_TOKEN
+            command: ["a/*"]
+            egress:
+              type: webhook
+              url: http://127.0.0.1:{hook_port}/hook
+              listen: 127.0.0.1:{cmd_port}
+              backoff: {{initial: 0.1, maximum: 0.2}}
+              buffer: {{path: {tmp_path}/dash.sqlite}}
+    """
+
+
+COMMAND = json.dumps({"id": "c1", "fleet": "a", "robot_id": "sim-0", "action": {"type": "pause"}}).encode()
+
+
+@pytest.mark.parametrize("token", ["tökén", "tok\x00en"])
+async def test_the_webhook_endpoint_refuses_odd_tokens_and_goes_on(tmp_path, hook, raw_http, monkeypatch, token):
+    monkeypatch.setenv("DASH_TOKEN", "tok")
+    cmd_port = free_port()
+    async with running_gateway(webhook_yaml(tmp_path, hook, cmd_port)) as gw:
+        await wait_until(lambda: gw.extensions and gw.extensions[0].port, message="command endpoint")
+        head = f"Authorization: Bearer {token}\r\nContent-Length: {len(COMMAND)}\r\n".encode()
+        reply = await raw_http(cmd_port, _post("/commands", head, COMMAND), wait=2.0)
+        assert reply.status in (400, 401), reply.data[:200]
+        for case in ("two Content-Length values", "xchunked"):
+            bad = await raw_http(cmd_port, MALFORMED[case].replace(b"/push/mir-1", b"/commands"))
+            assert bad.status == 400 and bad.closed
+        good = await raw_http(cmd_port, _post("/commands", b"Authorization: Bearer tok\r\nConnection: close\r\n"
+                                              b"Content-Length: %d\r\n" % len(COMMAND), COMMAND))
+        assert good.status == 200 and good.json()["status"] == "succeeded"
