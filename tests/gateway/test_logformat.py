@@ -12,7 +12,7 @@ from collections import Counter
 from datetime import datetime
 from pathlib import Path
 
-from fleetmesh.gateway.logformat import FIELDS, JsonFormatter, bind, bound, log_fields
+from fleetmesh.gateway.logformat import FIELDS, JsonFormatter, bind, log_fields
 from fleetmesh.gateway.testing import free_port
 
 CLI = [sys.executable, "-m", "fleetmesh.gateway.cli"]
@@ -90,12 +90,13 @@ async def test_fields_bound_to_a_task_stay_in_that_task() -> None:
     fmt = JsonFormatter()
     seen: dict[str, dict[str, object]] = {}
 
-    async def work(name: str) -> None:
+    async def work(name: str, **fields: str) -> None:
+        bind(**fields)
         await asyncio.sleep(0)
         seen[name] = json.loads(fmt.format(_record("m")))
 
-    await asyncio.gather(asyncio.create_task(bound(work("a"), connector="a")),
-                         asyncio.create_task(bound(work("b"), connector="b", robot="f/r")))
+    await asyncio.gather(asyncio.create_task(work("a", connector="a")),
+                         asyncio.create_task(work("b", connector="b", robot="f/r")))
     assert (seen["a"]["connector"], seen["a"]["robot"]) == ("a", None)
     assert (seen["b"]["connector"], seen["b"]["robot"]) == ("b", "f/r")
     assert json.loads(fmt.format(_record("m")))["connector"] is None  # nothing leaked into this task

@@ -16,6 +16,7 @@ from typing import TYPE_CHECKING, Any, Literal
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
 from fleetmesh.gateway.backoff import BackoffConfig
+from fleetmesh.gateway.tls import ServerTls
 from fleetmesh.gateway.yamlsource import ConfigError, ConfigIssue, SourceMap, load_yaml
 
 if TYPE_CHECKING:
@@ -28,6 +29,7 @@ __all__ = [
     "GatewayConfig",
     "GatewaySection",
     "LoadedConfig",
+    "MetricsConfig",
     "ServiceConfig",
     "load_config",
     "validation_issues",
@@ -118,11 +120,27 @@ class ServiceConfig(StrictModel):
     name: str | None = Field(None, pattern=_NAME_RE, description="Service name (default: its type).")
 
 
+class MetricsConfig(StrictModel):
+    """The operations endpoint: Prometheus ``/metrics``, ``/healthz`` and ``/readyz`` on one listener."""
+
+    listen: str = Field("127.0.0.1:9464", pattern=r"^(\[[0-9A-Fa-f:.]+\]|[^:\s]+):\d{1,5}$",
+                        description="host:port to serve on (loopback by default; port 0 picks a free one).")
+    per_robot: bool = Field(False, description="Also export per-robot series (a label per robot: many series "
+                                               "on a large fleet).")
+    tls: ServerTls | None = Field(None, description="Serve HTTPS (certificate, key, optional client certificates).")
+    max_loop_lag: float = Field(5.0, gt=0, description="/healthz fails when the event loop fell this many seconds "
+                                                       "behind within the last lag_window.")
+    lag_window: float = Field(30.0, gt=0, description="Seconds the worst event-loop lag is remembered.")
+    egress_stall_after: float = Field(60.0, gt=0, description="/readyz fails when an egress holds messages and "
+                                                              "delivered none for this many seconds.")
+
+
 class GatewayConfig(StrictModel):
     """The whole file, before the plugin blocks are validated by their own models."""
 
     gateway: GatewaySection = Field(default_factory=GatewaySection)
     bus: BusConfig = Field(default_factory=BusConfig)
+    metrics: MetricsConfig | None = Field(None, description="Metrics, health and readiness over HTTP (off when absent).")
     connectors: list[dict[str, Any]] = Field(default_factory=list, description="Connector blocks.")
     services: list[dict[str, Any]] = Field(default_factory=list, description="Service blocks.")
     platforms: list[dict[str, Any]] = Field(default_factory=list, description="Platforms and their permissions.")
@@ -139,6 +157,7 @@ class LoadedConfig:
     services: list[ServiceConfig] = field(default_factory=list)
     platforms: list[Any] = field(default_factory=list)
     source: SourceMap | None = None
+    metrics: MetricsConfig | None = None
 
 
 def _describe(err: Any, model: type[BaseModel] | None) -> str:
@@ -276,7 +295,7 @@ def load_config(path: str | Path, registry: Registry | None = None, text: str | 
         raise ConfigError([smap.issue((), "the config must be a mapping (key: value) at the top level")])
     issues: list[ConfigIssue] = []
     try:
-        top = GatewayConfig.model_validate(data)
+        top = GatewayConfig.model_validate(data, context={"config_dir": Path(smap.file).parent})
     except ValidationError as exc:
         issues.extend(validation_issues(exc, smap, model=GatewayConfig))
         # keep validating the plugin blocks, so that one run reports every problem
@@ -290,7 +309,7 @@ def load_config(path: str | Path, registry: Registry | None = None, text: str | 
     platforms = _validate_platforms(top.platforms, reg, smap, issues)
     if issues:
         raise ConfigError(issues)
-    return LoadedConfig(Path(path), top.gateway, top.bus, connectors, services, platforms, smap)
+    return LoadedConfig(Path(path), top.gateway, top.bus, connectors, services, platforms, smap, top.metrics)
 
 
 def config_json_schema(registry: Registry) -> dict[str, Any]:

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import time
 from collections.abc import Callable, Mapping
 from datetime import UTC, datetime
 from typing import TYPE_CHECKING, Any, ClassVar
@@ -366,11 +367,12 @@ class ConnectorContext:
 
     async def dispatch(self, robot: RobotHandle, payload: bytes, issuer: str | None) -> CommandReply:
         """Everything between a command's bytes and its reply, but the vendor part."""
+        started = time.monotonic()
         try:
             command = Command.model_validate_json(payload)
         except ValidationError as exc:
             err = exc.errors()[0]
-            self.counters.command("rejected")
+            self.counters.command("rejected", time.monotonic() - started)
             return CommandReply(id="?", robot_id=robot.robot_id, fleet=robot.fleet, status=CommandStatus.REJECTED,
                                 message=f"malformed command: {'.'.join(map(str, err['loc']))}: {err['msg']}")
         if (command.fleet, command.robot_id) != (robot.fleet, robot.robot_id):
@@ -384,7 +386,7 @@ class ConnectorContext:
             result = reply(command, CommandStatus.UNREACHABLE, f"{robot.fleet}/{robot.robot_id} is offline")
         else:
             result = await self._execute(robot, command)
-        robot.counters.command(result.status.value)
+        robot.counters.command(result.status.value, time.monotonic() - started)
         return result
 
     async def _execute(self, robot: RobotHandle, command: Command) -> CommandReply:

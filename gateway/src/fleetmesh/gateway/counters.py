@@ -2,12 +2,36 @@
 
 from __future__ import annotations
 
+import bisect
 import time
 from collections import Counter
 from dataclasses import dataclass, field
 from typing import Any
 
-__all__ = ["Counters", "GatewayStats"]
+__all__ = ["COMMAND_BUCKETS", "Counters", "GatewayStats", "Histogram"]
+
+COMMAND_BUCKETS = (0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 30.0, 60.0)
+"""Upper bounds (seconds) of the command-latency buckets: from a local sim's reply to a robot's slow job."""
+
+
+@dataclass
+class Histogram:
+    """Counts of observations per bucket (not cumulative), their sum and count; the last bucket is +Inf."""
+
+    bounds: tuple[float, ...] = COMMAND_BUCKETS
+    counts: list[int] = field(default_factory=lambda: [0] * (len(COMMAND_BUCKETS) + 1))
+    sum: float = 0.0
+    count: int = 0
+
+    def __post_init__(self) -> None:
+        if len(self.counts) != len(self.bounds) + 1:
+            self.counts = [0] * (len(self.bounds) + 1)
+
+    def observe(self, value: float) -> None:
+        """Count one observation."""
+        self.counts[bisect.bisect_left(self.bounds, value)] += 1
+        self.sum += value
+        self.count += 1
 
 
 @dataclass
@@ -20,6 +44,7 @@ class Counters:
     rejected: Counter[str] = field(default_factory=Counter)
     failures: Counter[str] = field(default_factory=Counter)
     commands: Counter[str] = field(default_factory=Counter)
+    command_seconds: Histogram = field(default_factory=Histogram)
     reconnects: int = 0
     restarts: int = 0
     last_error: str | None = None
@@ -56,11 +81,13 @@ class Counters:
         if self.parent:
             self.parent.fail(category)
 
-    def command(self, status: str) -> None:
-        """A command ended with ``status``."""
+    def command(self, status: str, seconds: float | None = None) -> None:
+        """A command ended with ``status``, ``seconds`` after it arrived."""
         self.commands[status] += 1
+        if seconds is not None:
+            self.command_seconds.observe(seconds)
         if self.parent:
-            self.parent.command(status)
+            self.parent.command(status, seconds)
 
     def reconnect(self) -> None:
         """A connection was re-established or retried."""

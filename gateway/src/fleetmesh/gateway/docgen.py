@@ -18,7 +18,7 @@ from pydantic import BaseModel
 from pydantic.fields import FieldInfo
 from pydantic_core import PydanticUndefined
 
-from fleetmesh.gateway.config import BusConfig, GatewaySection
+from fleetmesh.gateway.config import BusConfig, GatewaySection, MetricsConfig
 from fleetmesh.gateway.mapping import FieldSpec
 from fleetmesh.gateway.plugins import Registry, registry
 
@@ -111,6 +111,7 @@ def render(reg: Registry | None = None) -> str:
     ]
     out += _table(GatewaySection, seen, 2, "`gateway:`")
     out += _table(BusConfig, seen, 2, "`bus:`")
+    out += _table(MetricsConfig, seen, 2, "`metrics:`")
     out += _table(PlatformConfig, seen, 2, "`platforms[]`")
     for kind, table in (("connectors[]", reg.connectors), ("services[]", reg.services),
                         ("platforms[].egress", reg.egresses)):

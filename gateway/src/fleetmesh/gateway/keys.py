@@ -10,6 +10,7 @@
     fleetmesh/robot/<fleet>/<robot>                   liveliness token while the robot is reachable
     fleetmesh/service/<name>/...                      bus services
     fleetmesh/gateway/<id>/stats                      queryable: a gateway's counters
+    fleetmesh/gateway/<id>/health                     queryable: its health and readiness (exact key only)
     fleetmesh/gateway/<id>                            liveliness token while the gateway runs
 
 Payloads are JSON with the Zenoh encoding ``application/json;fleetmesh.<schema>``
@@ -97,6 +98,11 @@ def gateway(gateway_id: str, *rest: str) -> str:
 def stats(gateway_id: str) -> str:
     """A gateway's counters queryable."""
     return gateway(gateway_id, "stats")
+
+
+def health(gateway_id: str) -> str:
+    """A gateway's health and readiness queryable."""
+    return gateway(gateway_id, "health")
 
 
 class RobotKey(NamedTuple):

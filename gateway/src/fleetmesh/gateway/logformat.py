@@ -9,7 +9,8 @@ lines like::
 
 ``connector``, ``robot``, ``category`` and ``platform`` come, in this order of
 precedence, from the record's ``extra`` (what the code logging it passes), from
-the fields bound to the running task with :func:`bind` / :func:`log_fields`,
+the fields bound to the running task with :func:`bind` (the runtime binds each connector's
+task to it) or :func:`log_fields`,
 and from the logger's name (``fleetmesh.connector.<name>``,
 ``fleetmesh.egress.<platform>``); a field nobody knows is null. Rate limiting
 is :class:`~fleetmesh.gateway.ratelimit.RateLimitedLog`'s, the same whatever
@@ -24,13 +25,13 @@ import contextvars
 import logging
 import sys
 import traceback
-from collections.abc import Awaitable, Iterator
+from collections.abc import Iterator
 from datetime import UTC, datetime
-from typing import Any, Literal, TypeVar
+from typing import Any, Literal
 
 import orjson
 
-__all__ = ["FIELDS", "JsonFormatter", "LogFormat", "bind", "bound", "configure", "log_fields"]
+__all__ = ["FIELDS", "JsonFormatter", "LogFormat", "bind", "configure", "log_fields"]
 
 LogFormat = Literal["text", "json"]
 
@@ -42,19 +43,9 @@ TEXT_FORMAT = "%(asctime)s %(levelname)-7s %(name)s: %(message)s"
 _bound: contextvars.ContextVar[dict[str, str] | None] = contextvars.ContextVar("fleetmesh_log_fields", default=None)
 _LOGGER_FIELDS = {"fleetmesh.connector.": "connector", "fleetmesh.egress.": "platform"}
 
-T = TypeVar("T")
-
-
 def bind(**fields: str) -> None:
     """Add ``fields`` to every record logged from the current context (an asyncio task's, for its life)."""
     _bound.set({**(_bound.get() or {}), **fields})
-
-
-async def bound(awaitable: Awaitable[T], **fields: str) -> T:
-    """Await ``awaitable`` with ``fields`` bound; they stay bound to the calling task afterwards, so that
-    what its supervisor logs about the outcome carries them too."""
-    bind(**fields)
-    return await awaitable
 
 
 @contextlib.contextmanager

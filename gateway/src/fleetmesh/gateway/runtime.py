@@ -21,7 +21,7 @@ from fleetmesh.gateway.bus import Bus
 from fleetmesh.gateway.config import LoadedConfig
 from fleetmesh.gateway.connector import Connector, ConnectorContext
 from fleetmesh.gateway.counters import GatewayStats
-from fleetmesh.gateway.logformat import bound
+from fleetmesh.gateway.health import Health
 from fleetmesh.gateway.lvc import LastValueCache
 from fleetmesh.gateway.plugins import Registry, registry
 from fleetmesh.gateway.routing import Authorizer
@@ -53,19 +53,28 @@ class Gateway:
         self.extensions: list[Any] = []
         self._tasks: list[asyncio.Task[None]] = []
         self._stopped = asyncio.Event()
+        self.health = Health(self)
+        self.ops: Any = None
+        """The /metrics, /healthz, /readyz endpoint (an OpsEndpoint) when the config has a ``metrics:`` section."""
 
     async def start(self) -> None:
         """Open the bus and start every connector and service."""
         await self.bus.open()
         self.cache.start()
         self.bus.queryable(keys.stats(self.id), self._answer_stats)
+        self.bus.queryable(keys.health(self.id), self.health.answer)
+        if self.config.metrics is not None:
+            from fleetmesh.gateway.ops import OpsEndpoint
+
+            self.ops = OpsEndpoint(self, self.config.metrics)
+            await self.ops.start()
         self.bus.token(keys.gateway(self.id))
         for cfg in self.config.connectors:
             connector = self.registry.connectors[cfg.type](cfg)
             context = ConnectorContext(connector, self.bus, self.stats, self.config.gateway, self.cache, self.authorizer)
             self.connectors.append(connector)
             self.contexts[context.name] = context
-            self._spawn(f"connector {context.name}", lambda c=connector, x=context: bound(c.run(x), connector=x.name),
+            self._spawn(f"connector {context.name}", lambda c=connector, x=context: self.health.run(x.name, c.run(x)),
                         on_crash=lambda exc, delay, x=context: self._connector_crashed(x, exc, delay))
         for scfg in self.config.services:
             service = self.registry.services[scfg.type](scfg)
@@ -75,6 +84,7 @@ class Gateway:
         from fleetmesh.gateway.egress import start_egress
 
         self.extensions = await start_egress(self)
+        self.health.start()
         log.info("gateway %s up: %d connectors, %d services, bus %s (zid %s)", self.id, len(self.connectors),
                  len(self.services), self.config.bus.mode, self.bus.zid)
 
@@ -105,6 +115,7 @@ class Gateway:
         if self._stopped.is_set():
             return
         self._stopped.set()
+        await self.health.stop()
         for task in self._tasks:
             task.cancel()
         if self._tasks:
@@ -129,6 +140,8 @@ class Gateway:
                 await service.close()
             except Exception:
                 log.exception("closing service %s failed", service.name)
+        if self.ops is not None:
+            await self.ops.close()
         await self.bus.close()
 
     async def __aenter__(self) -> Gateway:

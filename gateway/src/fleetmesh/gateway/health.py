@@ -1,0 +1,267 @@
+"""Health and readiness of a running gateway: what ``/healthz``, ``/readyz`` and ``fleetmesh status`` report.
+
+* **healthy**: the process runs and its event loop is responsive: the worst
+  lag of a ticker (how late its sleeps wake up) over the last ``lag_window``
+  seconds is under ``max_loop_lag``.
+* **ready**: it started and is not stopping, the bus session is up (in client
+  mode, or with ``connect`` endpoints, connected to a router or peer), every
+  configured connector is running (not crashed and waiting to restart, not
+  ended), and no egress is stalled (holding messages without delivering any
+  for ``egress_stall_after`` seconds).
+
+Each report is a JSON-ready dict whose ``problems`` list says, in words, what is
+not healthy or not ready. The same reports answer the bus query
+``fleetmesh/gateway/<id>/health`` (on that exact key only).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import logging
+import time
+from collections import deque
+from collections.abc import Awaitable
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any, TypeVar
+
+import zenoh
+
+from fleetmesh.gateway import keys
+from fleetmesh.gateway.config import MetricsConfig
+from fleetmesh.gateway.egress import Egress
+from fleetmesh.gateway.logformat import bind
+
+if TYPE_CHECKING:
+    from fleetmesh.gateway.runtime import Gateway
+
+__all__ = ["TICK", "Health", "LoopMonitor"]
+
+log = logging.getLogger(__name__)
+
+TICK = 0.25
+"""Seconds between the loop monitor's wake-ups."""
+
+T = TypeVar("T")
+
+
+class LoopMonitor:
+    """Measures how late the event loop runs a sleeping task: its lag, now and at worst within a window."""
+
+    def __init__(self, window: float, interval: float = TICK):
+        self.window = window
+        self.interval = interval
+        self.lag = 0.0
+        self.last_tick = time.monotonic()
+        self._samples: deque[tuple[float, float]] = deque()
+        self._task: asyncio.Task[None] | None = None
+        self.on_tick: list[Any] = []
+
+    def start(self) -> None:
+        """Start ticking (on the running loop)."""
+        if self._task is None:
+            self.last_tick = time.monotonic()
+            self._task = asyncio.create_task(self._run(), name="loop monitor")
+
+    async def stop(self) -> None:
+        """Stop ticking."""
+        if self._task is not None:
+            self._task.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await self._task
+            self._task = None
+
+    @property
+    def running(self) -> bool:
+        """Whether the ticker task is alive."""
+        return self._task is not None and not self._task.done()
+
+    def worst(self) -> float:
+        """The largest lag within the window, the lag of a tick that is overdue now included."""
+        now = time.monotonic()
+        overdue = max(0.0, now - self.last_tick - self.interval)
+        recent = [lag for t, lag in self._samples if now - t <= self.window]
+        return max([overdue, *recent])
+
+    def record(self, now: float, lag: float) -> None:
+        """Remember one measured lag (the ticker does; tests may too)."""
+        self.lag = lag
+        self.last_tick = now
+        self._samples.append((now, lag))
+        while self._samples and now - self._samples[0][0] > self.window:
+            self._samples.popleft()
+
+    async def _run(self) -> None:
+        while True:
+            planned = time.monotonic() + self.interval
+            await asyncio.sleep(self.interval)
+            now = time.monotonic()
+            self.record(now, max(0.0, now - planned))
+            for hook in self.on_tick:
+                try:
+                    hook(now)
+                except Exception:
+                    log.exception("loop monitor hook failed")
+
+
+@dataclass
+class _Run:
+    """What a supervised connector is doing."""
+
+    state: str = "starting"
+    detail: str = ""
+    since: float = 0.0
+
+
+class Health:
+    """The health and readiness of one gateway; see the module docstring."""
+
+    def __init__(self, gateway: Gateway):
+        self.gateway = gateway
+        self.config = gateway.config.metrics or MetricsConfig()
+        self.monitor = LoopMonitor(self.config.lag_window)
+        self.monitor.on_tick.append(self._watch_egress)
+        self.runs: dict[str, _Run] = {}
+        self.started = False
+        self.stopping = False
+        self._progress: dict[str, tuple[int, float]] = {}
+        """Per platform: the egress's delivered count, and when it last moved (or its buffer was empty)."""
+
+    # ------------------------------------------------------------------ lifecycle
+
+    def start(self) -> None:
+        """The gateway finished starting: start the loop monitor."""
+        self.started = True
+        self.monitor.start()
+
+    async def stop(self) -> None:
+        """The gateway is stopping: not ready from now on."""
+        self.stopping = True
+        await self.monitor.stop()
+
+    async def run(self, name: str, awaitable: Awaitable[T]) -> T:
+        """Await one run of connector ``name``, tracking it: running, then crashed or finished.
+
+        Its log lines carry the connector (:func:`~fleetmesh.gateway.logformat.bind`).
+        """
+        bind(connector=name)
+        run = self.runs[name] = _Run("running", "", time.monotonic())
+        try:
+            result = await awaitable
+        except asyncio.CancelledError:
+            run.state, run.since = "stopped", time.monotonic()
+            raise
+        except Exception as exc:
+            run.state, run.detail, run.since = "crashed", f"{type(exc).__name__}: {exc}"[:300], time.monotonic()
+            raise
+        run.state, run.since = "finished", time.monotonic()
+        return result
+
+    # ------------------------------------------------------------------ reports
+
+    def healthz(self) -> dict[str, Any]:
+        """Liveness: the event loop's lag (worst within the window) against ``max_loop_lag``."""
+        problems = []
+        worst = self.monitor.worst()
+        if worst > self.config.max_loop_lag:
+            problems.append(f"event loop lagged {worst:.2f} s within the last {self.config.lag_window:g} s "
+                            f"(limit {self.config.max_loop_lag:g} s)")
+        if self.started and not self.stopping and not self.monitor.running:
+            problems.append("the loop monitor is not running")
+        return {"gateway": self.gateway.id, "healthy": not problems, "problems": problems,
+                "loop_lag_seconds": round(self.monitor.lag, 6), "loop_lag_worst_seconds": round(worst, 6),
+                "uptime_seconds": round(time.time() - self.gateway.stats.started, 3)}
+
+    def readyz(self) -> dict[str, Any]:
+        """Readiness: started, bus up, every connector running, no egress stalled."""
+        problems: list[str] = []
+        if self.stopping:
+            problems.append("gateway stopping")
+        elif not self.started:
+            problems.append("gateway starting")
+        bus = self._bus(problems)
+        connectors = self._connectors(problems)
+        egress = self._egress(problems)
+        return {"gateway": self.gateway.id, "ready": not problems, "problems": problems, "bus": bus,
+                "connectors": connectors, "egress": egress}
+
+    def report(self) -> dict[str, Any]:
+        """Both, as the bus query answers them."""
+        return {"gateway": self.gateway.id, "health": self.healthz(), "readiness": self.readyz()}
+
+    def answer(self, query: zenoh.Query) -> None:
+        """Answer ``fleetmesh/gateway/<id>/health``; a query on any other key expression (a wildcard that
+        merely intersects it) is answered with an error."""
+        key = keys.health(self.gateway.id)
+        asked = str(query.key_expr)
+        if asked != key:
+            query.reply_err(json.dumps({"error": f"{asked[:200]}: ask {key} exactly"}))
+            return
+        query.reply(key, json.dumps(self.report()), encoding=zenoh.Encoding.APPLICATION_JSON)
+
+    # ------------------------------------------------------------------ checks
+
+    def _bus(self, problems: list[str]) -> dict[str, Any]:
+        bus = self.gateway.bus
+        cfg = bus.config
+        session = bus.session
+        if session is None or session.is_closed():
+            problems.append("bus session closed")
+            return {"open": False, "mode": cfg.mode}
+        routers, peers = len(session.info.routers_zid()), len(session.info.peers_zid())
+        if cfg.mode == "client" and not routers:
+            problems.append(f"bus: not connected to a router ({', '.join(cfg.connect) or 'scouting'})")
+        elif cfg.mode == "peer" and cfg.connect and not (routers or peers):
+            problems.append(f"bus: none of {', '.join(cfg.connect)} connected")
+        return {"open": True, "mode": cfg.mode, "routers": routers, "peers": peers}
+
+    def _connectors(self, problems: list[str]) -> dict[str, Any]:
+        out: dict[str, Any] = {}
+        now = time.monotonic()
+        names = [c.name or c.type for c in self.gateway.config.connectors]
+        for name in names:
+            context = self.gateway.contexts.get(name)
+            if context is None:
+                problems.append(f"connector {name}: not created")
+                out[name] = {"state": "not created"}
+                continue
+            run = self.runs.get(name, _Run(since=now))
+            robots = list(context.robots.values())
+            out[name] = {"state": run.state, "for_seconds": round(now - run.since, 3), "restarts":
+                         context.counters.restarts, "robots": len(robots),
+                         "online": sum(1 for r in robots if r.online)}
+            if run.detail:
+                out[name]["error"] = run.detail
+            if run.state != "running" and not self.stopping:
+                what = {"crashed": f"crashed ({run.detail}), restarting", "starting": "not started yet"}
+                problems.append(f"connector {name}: {what.get(run.state, run.state)}")
+        return out
+
+    def _egress(self, problems: list[str]) -> dict[str, Any]:
+        now = time.monotonic()
+        self._watch_egress(now)
+        out: dict[str, Any] = {}
+        for egress in self.gateway.extensions:
+            if not isinstance(egress, Egress):
+                continue
+            pid = egress.platform.id
+            rows = egress.buffer.rows
+            idle = now - self._progress[pid][1]
+            stalled = rows > 0 and idle > self.config.egress_stall_after
+            out[pid] = {"type": egress.type_name, "connected": egress.connected, "buffered": rows,
+                        "seconds_without_delivery": round(idle, 3) if rows else 0.0, "stalled": stalled}
+            if stalled:
+                problems.append(f"egress {pid}: {rows} messages held, none delivered for {idle:.0f} s"
+                                f"{'' if egress.connected else ' (platform unreachable)'}")
+        return out
+
+    def _watch_egress(self, now: float) -> None:
+        for egress in self.gateway.extensions:
+            if not isinstance(egress, Egress):
+                continue
+            pid = egress.platform.id
+            delivered = egress.buffer.stats.delivered
+            last = self._progress.get(pid)
+            if last is None or last[0] != delivered or egress.buffer.rows == 0:
+                self._progress[pid] = (delivered, now)
