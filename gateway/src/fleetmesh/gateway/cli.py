@@ -191,6 +191,12 @@ def cmd_watch(args: argparse.Namespace) -> int:
                              duration=args.duration))
 
 
+def cmd_status(args: argparse.Namespace) -> int:
+    from fleetmesh.gateway.status import status
+
+    return asyncio.run(status(_bus_config(args), args.gateway, args.json, args.timeout))
+
+
 # ---------------------------------------------------------------------- parser
 
 
@@ -251,6 +257,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--token-env", default=None, help="environment variable holding the platform's secret")
     _bus_options(p, mode="client")
     p.set_defaults(func=cmd_send)
+
+    p = sub.add_parser("status", help="health and readiness of the gateways on a bus",
+                       description="Ask every gateway on the bus (or --gateway ID) for its health and readiness; "
+                                   "exit 0 when all are healthy and ready, 1 when one is not, 2 when none answers.")
+    p.add_argument("--gateway", "-g", default=None, metavar="ID", help="only this gateway")
+    p.add_argument("--json", action="store_true", help="print the full reports as JSON")
+    p.add_argument("--timeout", type=float, default=3.0, help="seconds to wait for answers")
+    _bus_options(p, mode="client")
+    p.set_defaults(func=cmd_status)
 
     from fleetmesh.gateway.plugins import registry
 

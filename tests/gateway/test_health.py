@@ -1,0 +1,225 @@
+"""/healthz, /readyz and ``fleetmesh status`` against real gateways: a real HTTP listener (TLS with openssl-made
+certificates), a real bus, a connector that cannot bind its port, a platform that stops taking deliveries."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import socket
+import ssl
+import subprocess
+import sys
+import time
+import urllib.error
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from fleetmesh.gateway import keys
+from fleetmesh.gateway.bus import QueryError
+from fleetmesh.gateway.testing import consumer_bus, free_port, running_gateway, wait_until
+
+from .conftest import Platform, http_get
+
+CLI = [sys.executable, "-m", "fleetmesh.gateway.cli"]
+
+
+def sim(name: str = "good") -> str:
+    return f"  - {{type: sim, name: {name}, fleet: demo, robots: 2, rate: 10}}\n"
+
+
+def gateway_yaml(port: int, connectors: str, extra: str = "", metrics: str = "") -> str:
+    return (f"gateway: {{id: health-test, restart: {{initial: 0.1, maximum: 0.3}}}}\n"
+            f"metrics: {{listen: \"127.0.0.1:{port}\"{metrics}}}\n"
+            f"connectors:\n{connectors}{extra}")
+
+
+async def probe(port: int, path: str) -> tuple[int, dict[str, Any]]:
+    reply = await http_get(f"http://127.0.0.1:{port}{path}")
+    assert reply.headers["content-type"] == "application/json"
+    return reply.status, reply.json()
+
+
+async def cli_status(endpoint: str, *args: str) -> tuple[int, str]:
+    """``fleetmesh status`` in another process, while this test's loop keeps the gateway running."""
+    proc = await asyncio.create_subprocess_exec(*CLI, "status", "-e", endpoint, *args,
+                                                stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.STDOUT)
+    out, _ = await proc.communicate()
+    assert proc.returncode is not None
+    return proc.returncode, out.decode()
+
+
+async def test_ready_after_start_and_the_same_on_the_bus() -> None:
+    port = free_port()
+    async with running_gateway(gateway_yaml(port, sim())) as gw, consumer_bus(gw) as bus:
+        status, ready = await probe(port, "/readyz")
+        assert (status, ready["ready"], ready["problems"]) == (200, True, [])
+        assert ready["connectors"] == {"good": {"state": "running", "for_seconds": ready["connectors"]["good"]
+                                                ["for_seconds"], "restarts": 0, "robots": 2, "online": 2}}
+        status, health = await probe(port, "/healthz")
+        assert (status, health["healthy"]) == (200, True)
+        assert 0 <= health["loop_lag_worst_seconds"] < 5
+        head = await http_get(f"http://127.0.0.1:{port}/readyz")
+        assert head.status == 200
+
+        report = (await bus.get(keys.health("health-test")))[0].json()
+        assert report["readiness"]["ready"] and report["health"]["healthy"]
+        with pytest.raises(QueryError, match="exactly"):  # a wildcard that intersects the key is refused
+            await bus.get(f"{keys.GATEWAY}/*/health")
+        code, out = await cli_status(gw.endpoint)  # type: ignore[attr-defined]
+        assert code == 0, out
+        assert out.split() == ["health-test", "healthy", "ready"]
+        code, out = await cli_status(gw.endpoint, "--json", "--gateway", "health-test")  # type: ignore[attr-defined]
+        assert code == 0 and json.loads(out)["health-test"]["readiness"]["connectors"]["good"]["state"] == "running"
+    code, out = await cli_status(gw.endpoint, "--timeout", "1")  # type: ignore[attr-defined]
+    assert code == 2 and "cannot open the Zenoh session" in out  # nobody answers any more
+
+
+@pytest.fixture
+def taken_port() -> Iterator[socket.socket]:
+    """A port somebody else listens on."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        s.listen()
+        yield s
+
+
+async def test_not_ready_while_a_connector_cannot_start_and_ready_once_it_can(taken_port: socket.socket) -> None:
+    port = free_port()
+    busy = taken_port.getsockname()[1]
+    pushy = (f"  - type: rest\n    name: pushy\n    fleet: pushed\n    robots: [p1]\n"
+             f"    push: {{port: {busy}, state: {{pose.x: {{path: x}}, pose.y: {{path: y}}}}}}\n")
+    async with running_gateway(gateway_yaml(port, sim() + pushy)) as gw:
+        await wait_until(lambda: gw.contexts["pushy"].counters.restarts >= 1, message="a crash")
+        status, ready = await probe(port, "/readyz")
+        assert status == 503 and not ready["ready"]
+        [problem] = ready["problems"]
+        assert problem.startswith("connector pushy: crashed (OSError") and "restarting" in problem
+        assert ready["connectors"]["good"]["state"] == "running"
+        assert ready["connectors"]["pushy"]["state"] == "crashed"
+        assert (await probe(port, "/healthz"))[0] == 200  # alive all the same: a restart would not help
+        code, out = await cli_status(gw.endpoint)  # type: ignore[attr-defined]
+        assert code == 1
+        assert out.splitlines()[0].split() == ["health-test", "healthy", "NOT", "READY"]
+        assert out.splitlines()[1].startswith("  - connector pushy: crashed (OSError")
+
+        taken_port.close()  # the port is free now: the next restart binds it
+
+        async def ready_now() -> bool:
+            return (await probe(port, "/readyz"))[0] == 200
+
+        await wait_until(ready_now, timeout=20, message="ready after the connector's restart")
+
+
+async def test_not_ready_while_an_egress_is_stalled(tmp_path: Path, platform: Platform) -> None:
+    port = free_port()
+    platform.status = 503  # the platform answers, but takes nothing: delivery is retried, rows pile up
+    egress = (f"platforms:\n  - id: wms\n    egress:\n      type: webhook\n      url: {platform.url}\n"
+              f"      backoff: {{initial: 0.05, maximum: 0.1}}\n      buffer: {{path: {tmp_path}/wms.sqlite}}\n")
+    async with running_gateway(gateway_yaml(port, sim(), egress, ", egress_stall_after: 1.0")) as gw:
+
+        async def readyz() -> tuple[int, dict[str, Any]]:
+            return await probe(port, "/readyz")
+
+        _, ready = await wait_until(lambda: _first_of(readyz, 503), timeout=20, message="stalled")
+        [problem] = ready["problems"]
+        assert problem.startswith("egress wms: ") and "messages held, none delivered for" in problem
+        assert ready["egress"]["wms"]["stalled"] is True and ready["egress"]["wms"]["buffered"] > 0
+        assert (await probe(port, "/healthz"))[0] == 200
+        platform.status = 204
+        _, ready = await wait_until(lambda: _first_of(readyz, 200), timeout=20, message="delivering again")
+        assert ready["egress"]["wms"]["stalled"] is False and gw.extensions[0].buffer.stats.delivered > 0
+
+
+async def _first_of(call, status: int):  # type: ignore[no-untyped-def]
+    got = await call()
+    return got if got[0] == status else None
+
+
+async def test_a_blocked_event_loop_fails_healthz_until_the_window_passes() -> None:
+    port = free_port()
+    async with running_gateway(gateway_yaml(port, sim(), metrics=", max_loop_lag: 0.5, lag_window: 2")):
+        await wait_until(lambda: _healthy(port), message="healthy")
+        time.sleep(1.2)  # the gateway's loop is this test's: block it as a stuck handler would
+        status, health = await probe(port, "/healthz")
+        assert status == 503 and not health["healthy"]
+        assert health["loop_lag_worst_seconds"] >= 1.2 - 0.25  # less the part of a tick that was due anyway
+        assert health["problems"][0].startswith("event loop lagged ")
+        assert (await probe(port, "/readyz"))[0] == 200  # readiness is about the parts, not the loop
+        await wait_until(lambda: _healthy(port), timeout=15, message="healthy again")
+
+
+async def _healthy(port: int) -> bool:
+    return (await probe(port, "/healthz"))[0] == 200
+
+
+# ---------------------------------------------------------------------- TLS
+
+
+@pytest.fixture(scope="module")
+def pki(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A CA, a server certificate for 127.0.0.1 and a client certificate, made by openssl."""
+    d = tmp_path_factory.mktemp("pki")
+
+    def run(*args: str) -> None:
+        subprocess.run(["openssl", *args], cwd=d, check=True, capture_output=True)
+
+    run("req", "-x509", "-newkey", "rsa:2048", "-nodes", "-keyout", "ca.key", "-out", "ca.pem", "-days", "2",
+        "-subj", "/CN=fleetmesh test CA")
+    for name, ext in (("server", "subjectAltName=IP:127.0.0.1\nextendedKeyUsage=serverAuth"),
+                      ("client", "extendedKeyUsage=clientAuth")):
+        (d / f"{name}.ext").write_text(ext + "\n")
+        run("req", "-newkey", "rsa:2048", "-nodes", "-keyout", f"{name}.key", "-out", f"{name}.csr",
+            "-subj", f"/CN={name}")
+        run("x509", "-req", "-in", f"{name}.csr", "-CA", "ca.pem", "-CAkey", "ca.key", "-CAcreateserial",
+            "-out", f"{name}.pem", "-days", "2", "-extfile", f"{name}.ext")
+    return d
+
+
+def client_context(pki: Path, with_cert: bool) -> ssl.SSLContext:
+    ctx = ssl.create_default_context(cafile=str(pki / "ca.pem"))
+    if with_cert:
+        ctx.load_cert_chain(pki / "client.pem", pki / "client.key")
+    return ctx
+
+
+async def test_tls_with_required_client_certificates(pki: Path) -> None:
+    port = free_port()
+    tls = f", tls: {{cert: {pki}/server.pem, key: {pki}/server.key, client_ca: {pki}/ca.pem}}"
+    async with running_gateway(gateway_yaml(port, sim(), metrics=tls)) as gw:
+        assert gw.ops.url == f"https://127.0.0.1:{port}"
+        ok = await http_get(f"https://127.0.0.1:{port}/readyz", context=client_context(pki, True))
+        assert ok.status == 200 and ok.json()["ready"]
+        scraped = await http_get(f"https://127.0.0.1:{port}/metrics", context=client_context(pki, True))
+        assert b"fleetmesh_connector_messages_received_total" in scraped.body
+        with pytest.raises((urllib.error.URLError, ssl.SSLError, ConnectionError)):
+            await http_get(f"https://127.0.0.1:{port}/readyz", context=client_context(pki, False))
+        with pytest.raises((urllib.error.URLError, ConnectionError)):
+            await http_get(f"http://127.0.0.1:{port}/readyz")  # plain HTTP gets no answer
+        untrusting = ssl.create_default_context()  # the system's CAs do not know the server
+        untrusting.load_cert_chain(pki / "client.pem", pki / "client.key")
+        with pytest.raises(urllib.error.URLError, match="CERTIFICATE_VERIFY_FAILED"):
+            await http_get(f"https://127.0.0.1:{port}/readyz", context=untrusting)
+        assert (await http_get(f"https://127.0.0.1:{port}/healthz", context=client_context(pki, True))).status == 200
+
+
+async def test_tls_with_optional_client_certificates(pki: Path, tmp_path: Path) -> None:
+    port = free_port()
+    (tmp_path / "tls").mkdir()
+    for name in ("server.pem", "server.key", "ca.pem"):  # relative paths: from the config file's folder
+        (tmp_path / "tls" / name).write_bytes((pki / name).read_bytes())
+    tls = ", tls: {cert: tls/server.pem, key: tls/server.key, client_ca: tls/ca.pem, client_cert: false}"
+    async with running_gateway(gateway_yaml(port, sim(), metrics=tls), path=tmp_path / "gw.yaml"):
+        for with_cert in (True, False):
+            reply = await http_get(f"https://127.0.0.1:{port}/healthz", context=client_context(pki, with_cert))
+            assert reply.status == 200
+
+
+def test_a_missing_certificate_is_a_config_error(tmp_path: Path) -> None:
+    config = tmp_path / "gw.yaml"
+    config.write_text(gateway_yaml(free_port(), sim(), metrics=", tls: {cert: nope.pem, key: nope.key}"))
+    res = subprocess.run([*CLI, "validate", str(config)], capture_output=True, text=True)
+    assert res.returncode == 1
+    assert "metrics.tls.cert" in res.stderr and f"no such file: {tmp_path}/nope.pem" in res.stderr
