@@ -189,7 +189,7 @@ async def test_tls_with_required_client_certificates(pki: Path) -> None:
     port = free_port()
     tls = f", tls: {{cert: {pki}/server.pem, key: {pki}/server.key, client_ca: {pki}/ca.pem}}"
     async with running_gateway(gateway_yaml(port, sim(), metrics=tls)) as gw:
-        assert gw.ops.url == f"https://127.0.0.1:{port}"
+        assert gw.ops is not None and gw.ops.url == f"https://127.0.0.1:{port}"
         ok = await http_get(f"https://127.0.0.1:{port}/readyz", context=client_context(pki, True))
         assert ok.status == 200 and ok.json()["ready"]
         scraped = await http_get(f"https://127.0.0.1:{port}/metrics", context=client_context(pki, True))

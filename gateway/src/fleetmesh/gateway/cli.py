@@ -89,8 +89,11 @@ def cmd_run(args: argparse.Namespace) -> int:
     _setup_logging(args.log_level or config.gateway.log_level, args.log_format or config.gateway.log_format)
 
     async def go() -> None:
+        from fleetmesh.gateway.reload import install_sighup
+
         gateway = Gateway(config)
         await gateway.start()
+        install_sighup(gateway)  # reload the connectors from the file on SIGHUP
         try:
             await _until_signal(gateway.wait(), args.duration)
         finally:

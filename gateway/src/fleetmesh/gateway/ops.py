@@ -54,7 +54,10 @@ class OpsEndpoint:
 
     async def start(self) -> int:
         """Listen; returns the port. Raises OSError when the address is taken."""
-        port = await self.server.start()
+        try:
+            port = await self.server.start()
+        except OSError as exc:
+            raise OSError(exc.errno, f"metrics endpoint: cannot listen on {self.config.listen}: {exc.strerror}") from exc
         log.info("metrics and health on %s (/metrics, /healthz, /readyz)", self.url)
         return port
 

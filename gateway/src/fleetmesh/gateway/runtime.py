@@ -12,7 +12,7 @@ from __future__ import annotations
 import asyncio
 import json
 import logging
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import zenoh
 
@@ -27,6 +27,9 @@ from fleetmesh.gateway.plugins import Registry, registry
 from fleetmesh.gateway.routing import Authorizer
 from fleetmesh.gateway.service import Service, ServiceContext
 from fleetmesh.gateway.supervisor import supervise
+
+if TYPE_CHECKING:
+    from fleetmesh.gateway.ops import OpsEndpoint
 
 __all__ = ["Gateway"]
 
@@ -54,8 +57,8 @@ class Gateway:
         self._tasks: list[asyncio.Task[None]] = []
         self._stopped = asyncio.Event()
         self.health = Health(self)
-        self.ops: Any = None
-        """The /metrics, /healthz, /readyz endpoint (an OpsEndpoint) when the config has a ``metrics:`` section."""
+        self.ops: OpsEndpoint | None = None
+        """The /metrics, /healthz, /readyz endpoint when the config has a ``metrics:`` section."""
 
     async def start(self) -> None:
         """Open the bus and start every connector and service."""
