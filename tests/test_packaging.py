@@ -199,6 +199,7 @@ def test_systemd_unit_is_sandboxed_and_restarts_on_failure() -> None:
                 "PrivateTmp": "yes", "PrivateDevices": "yes", "Restart": "on-failure", "LimitNOFILE": "65536",
                 "CapabilityBoundingSet": "", "StateDirectory": "fleetmesh/%i"}
     assert {k: service.get(k) for k in expected} == expected
+    assert service["ExecReload"] == "/bin/kill -HUP $MAINPID"  # systemctl reload: SIGHUP, a config reload
     start = shlex.split(service["ExecStart"])
     assert start[0] == "/opt/fleetmesh/bin/fleetmesh"
     args = build_parser().parse_args(start[1:])
