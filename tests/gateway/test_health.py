@@ -18,7 +18,8 @@ from typing import Any
 import pytest
 
 from fleetmesh.gateway import keys
-from fleetmesh.gateway.bus import QueryError
+from fleetmesh.gateway.bus import Bus, QueryError
+from fleetmesh.gateway.config import BusConfig
 from fleetmesh.gateway.testing import consumer_bus, free_port, running_gateway, wait_until
 
 from .conftest import Platform, http_get
@@ -223,3 +224,20 @@ def test_a_missing_certificate_is_a_config_error(tmp_path: Path) -> None:
     res = subprocess.run([*CLI, "validate", str(config)], capture_output=True, text=True)
     assert res.returncode == 1
     assert "metrics.tls.cert" in res.stderr and f"no such file: {tmp_path}/nope.pem" in res.stderr
+
+
+async def test_not_ready_until_the_router_it_connects_to_is_up() -> None:
+    port, router_port = free_port(), free_port()
+    config = (gateway_yaml(port, sim()) +
+              f"bus: {{mode: peer, listen: [tcp/127.0.0.1:{free_port()}], connect: [tcp/127.0.0.1:{router_port}]}}\n")
+    async with running_gateway(config):
+        status, ready = await probe(port, "/readyz")
+        assert status == 503 and ready["problems"] == [f"bus: none of tcp/127.0.0.1:{router_port} connected"]
+        assert ready["bus"] == {"open": True, "mode": "peer", "routers": 0, "peers": 0}
+        router = Bus(BusConfig(mode="router", listen=[f"tcp/127.0.0.1:{router_port}"]))  # type: ignore[arg-type]
+        async with router:
+
+            async def ready_now() -> bool:
+                return (await probe(port, "/readyz"))[0] == 200
+
+            await wait_until(ready_now, timeout=30, message="connected to the router")
