@@ -80,7 +80,7 @@ class LoopMonitor:
     def worst(self) -> float:
         """The largest lag within the window, the lag of a tick that is overdue now included."""
         now = time.monotonic()
-        overdue = max(0.0, now - self.last_tick - self.interval)
+        overdue = max(0.0, now - self.last_tick - self.interval) if self.running else 0.0
         recent = [lag for t, lag in self._samples if now - t <= self.window]
         return max([overdue, *recent])
 
