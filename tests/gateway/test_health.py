@@ -16,6 +16,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+from prometheus_client.parser import text_string_to_metric_families
 
 from fleetmesh.gateway import keys
 from fleetmesh.gateway.bus import Bus, QueryError
@@ -101,6 +102,13 @@ async def test_not_ready_while_a_connector_cannot_start_and_ready_once_it_can(ta
         assert ready["connectors"]["good"]["state"] == "running"
         assert ready["connectors"]["pushy"]["state"] == "crashed"
         assert (await probe(port, "/healthz"))[0] == 200  # alive all the same: a restart would not help
+        scraped = await http_get(f"http://127.0.0.1:{port}/metrics")
+        samples = {(m.name, tuple(sorted(m.labels.items()))): m.value
+                   for f in text_string_to_metric_families(scraped.body.decode()) for m in f.samples}
+        assert samples[("fleetmesh_gateway_ready", ())] == 0
+        assert samples[("fleetmesh_connector_restarts_total", (("connector", "pushy"),))] >= 1
+        assert samples[("fleetmesh_connector_restarts_total", (("connector", "good"),))] == 0
+        assert samples[("fleetmesh_connector_last_error_timestamp_seconds", (("connector", "pushy"),))] > 0
         code, out = await cli_status(gw.endpoint)  # type: ignore[attr-defined]
         assert code == 1
         assert out.splitlines()[0].split() == ["health-test", "healthy", "NOT", "READY"]
