@@ -68,7 +68,7 @@ async def test_ready_after_start_and_the_same_on_the_bus() -> None:
 
         report = (await bus.get(keys.health("health-test")))[0].json()
         assert report["readiness"]["ready"] and report["health"]["healthy"]
-        with pytest.raises(QueryError, match="exactly"):  # a wildcard that intersects the key is refused
+        with pytest.raises(QueryError, match="exact key only"):  # a wildcard that intersects the key is refused
             await bus.get(f"{keys.GATEWAY}/*/health")
         code, out = await cli_status(gw.endpoint)  # type: ignore[attr-defined]
         assert code == 0, out
