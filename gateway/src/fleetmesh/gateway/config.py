@@ -9,6 +9,7 @@ was expected; :func:`load_config` raises :class:`ConfigError` with all of them.
 from __future__ import annotations
 
 import re
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Literal
@@ -138,9 +139,9 @@ class LoadedConfig:
     source: SourceMap | None = None
 
 
-def _describe(err: Any, model: type[BaseModel] | None) -> str:
+def _describe(err: Any, model: type[BaseModel] | None, given: Any) -> str:
+    """The message of one pydantic error; ``given`` is the value as it may be shown."""
     kind = err["type"]
-    given = err.get("input")
     if kind == "extra_forbidden":
         return "unknown key" + _known_keys(err, model)
     if kind == "missing":
@@ -149,7 +150,8 @@ def _describe(err: Any, model: type[BaseModel] | None) -> str:
     if kind == "value_error":
         msg = msg.removeprefix("Value error, ")
     elif given is not None and not isinstance(given, dict | list):
-        msg = f"{msg} (got {given!r})"
+        shown = repr(given)
+        msg = f"{msg} (got {shown if len(shown) <= 80 else shown[:77] + '...'})"
     return msg
 
 
@@ -174,11 +176,13 @@ def _known_keys(err: Any, model: type[BaseModel] | None) -> str:
 def validation_issues(
     exc: ValidationError, smap: SourceMap, prefix: tuple[Any, ...] = (), model: type[BaseModel] | None = None
 ) -> list[ConfigIssue]:
-    """Turn a pydantic ValidationError into ConfigIssues positioned with ``smap``."""
+    """Turn a pydantic ValidationError into ConfigIssues positioned with ``smap``; a value that came from
+    the environment is shown as written (``${NAME}``), never as its value."""
     issues = []
     for err in exc.errors():
         loc = tuple(p for p in err["loc"] if not (isinstance(p, str) and p in ("function-after", "root")))
-        issues.append(smap.issue((*prefix, *loc), _describe(err, model)))
+        path = (*prefix, *loc)
+        issues.append(smap.issue(path, _describe(err, model, smap.written(path, err.get("input")))))
     return issues
 
 
@@ -263,12 +267,18 @@ def _validate_platforms(
     return out
 
 
-def load_config(path: str | Path, registry: Registry | None = None, text: str | None = None) -> LoadedConfig:
-    """Load and validate a gateway config file; raises ConfigError listing every problem."""
+def load_config(path: str | Path, registry: Registry | None = None, text: str | None = None, *,
+                env: Mapping[str, str] | None = None,
+                include_dirs: Iterable[str | Path] | None = None) -> LoadedConfig:
+    """Load and validate a gateway config file; raises ConfigError listing every problem.
+
+    ``env`` is what ``${NAME}`` reads (default: the process environment); ``include_dirs`` are
+    folders besides the file's own that ``!include`` may read (see :func:`load_yaml`).
+    """
     from fleetmesh.gateway.plugins import registry as default_registry
 
     reg = registry or default_registry()
-    data, smap = load_yaml(path, text=text)
+    data, smap = load_yaml(path, env=env, text=text, include_dirs=include_dirs)
     if not isinstance(data, dict):
         raise ConfigError([smap.issue((), "the config must be a mapping (key: value) at the top level")])
     issues: list[ConfigIssue] = []
