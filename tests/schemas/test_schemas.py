@@ -98,3 +98,37 @@ def test_occupancy_grid_cells_round_trip() -> None:
     assert len(json.loads(grid.model_dump_json())["data"]) < 100
     with pytest.raises(ValueError):
         OccupancyGrid.from_cells(cells, map_id="m", resolution=0.05, width=4, height=2)
+
+
+@pytest.mark.parametrize("doc", [
+    {"robot_id": "r", "fleet": "f", "pose": {"x": math.nan}},
+    {"robot_id": "r", "fleet": "f", "velocity": {"linear": math.inf}},
+    {"robot_id": "r", "fleet": "f", "battery": {"voltage": -math.inf}},
+    {"robot_id": "r", "fleet": "f", "extra": {"seq": math.nan}},
+    {"robot_id": "r", "fleet": "f", "extra": {"a": [{"b": [math.inf]}]}},
+])
+def test_robot_state_refuses_non_finite_numbers_anywhere(doc: dict) -> None:
+    with pytest.raises(ValidationError, match="finite"):
+        RobotState.model_validate(doc)
+
+
+def test_free_form_values_are_bounded_in_depth() -> None:
+    from fleetmesh.schemas.models import MAX_FREE_DEPTH
+
+    deep: dict = {}
+    node = deep
+    for _ in range(MAX_FREE_DEPTH + 5):
+        node["a"] = {}
+        node = node["a"]
+    with pytest.raises(ValidationError, match="nested deeper"):
+        RobotState(robot_id="r", fleet="f", extra=deep)
+    assert RobotState(robot_id="r", fleet="f", extra={"a": {"b": [1, 2.5, "x", None]}}).extra["a"]["b"][1] == 2.5
+
+
+def test_telemetry_readings_are_finite_and_the_json_schema_says_so() -> None:
+    from fleetmesh.schemas import Telemetry
+
+    with pytest.raises(ValidationError):
+        Telemetry(robot_id="r", fleet="f", name="t", readings=[{"name": "v", "value": math.nan}])
+    for name in MESSAGES:
+        assert "finite" in schema_of(name)["$comment"]

@@ -17,6 +17,7 @@ from typing import TYPE_CHECKING, Any, Literal
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
 from fleetmesh.gateway.backoff import BackoffConfig
+from fleetmesh.gateway.limits import MotionLimits
 from fleetmesh.gateway.yamlsource import ConfigError, ConfigIssue, SourceMap, load_yaml
 
 if TYPE_CHECKING:
@@ -107,6 +108,10 @@ class ConnectorConfig(StrictModel):
     offline_after: int = Field(3, ge=1, description="Consecutive failures before a robot is published offline.")
     backoff: BackoffConfig = Field(default_factory=BackoffConfig, description="Reconnect and retry pacing while down.")
     publish: PublishPolicy = Field(default_factory=PublishPolicy, description="Every message, or only changes.")
+    limits: MotionLimits = Field(
+        default_factory=MotionLimits,
+        description="What a command may ask of these robots (speeds, duration, goal area); checked before the "
+                    "connector sees it, a command beyond them is rejected saying why.")
 
 
 class ServiceConfig(StrictModel):

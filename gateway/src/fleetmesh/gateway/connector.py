@@ -374,6 +374,10 @@ class ConnectorContext:
             self.log.warning("refused command %s from %s to %s/%s: %s", command.id, issuer or command.issuer,
                              robot.fleet, robot.robot_id, why)
             result = reply(command, CommandStatus.REJECTED, f"not permitted: {why}")
+        elif (beyond := self.config.limits.violation(command.action)) is not None:
+            self.ratelog.warning(f"{robot.prefix}:limits", "refused command %s to %s/%s: %s", command.id,
+                                 robot.fleet, robot.robot_id, beyond)
+            result = reply(command, CommandStatus.REJECTED, f"beyond the limits of {self.name}: {beyond}")
         elif not robot.online:
             result = reply(command, CommandStatus.UNREACHABLE, f"{robot.fleet}/{robot.robot_id} is offline")
         else:

@@ -3,20 +3,26 @@
 All quantities are SI: metres, radians, seconds, metres per second, radians per
 second; battery charge in percent (0-100); timestamps are timezone-aware UTC.
 Every model carries ``schema_version`` so consumers can refuse what they do not
-understand.
+understand. Every number is finite: NaN and infinities are refused wherever
+they appear (in free-form ``extra`` and ``params`` too), so nothing that JSON
+cannot write reaches the bus or a robot.
 """
 
 from __future__ import annotations
 
 import base64
 import enum
+import math
 import zlib
 from datetime import UTC, datetime
 from typing import Annotated, Any, Literal
 
-from pydantic import AwareDatetime, BaseModel, ConfigDict, Field, field_validator
+from pydantic import AfterValidator, AwareDatetime, BaseModel, ConfigDict, Field, field_validator
 
 SCHEMA_VERSION: Literal["1.0"] = "1.0"
+
+MAX_FREE_DEPTH = 32
+"""Deepest nesting of the free-form ``extra`` and ``params`` values."""
 
 
 def utcnow() -> datetime:
@@ -25,7 +31,27 @@ def utcnow() -> datetime:
 
 
 class _Model(BaseModel):
-    model_config = ConfigDict(extra="forbid", populate_by_name=True, use_enum_values=False)
+    model_config = ConfigDict(extra="forbid", populate_by_name=True, use_enum_values=False, allow_inf_nan=False)
+
+
+def _finite_tree(value: dict[str, Any]) -> dict[str, Any]:
+    """Refuse a non-finite float anywhere inside a free-form value, and nesting past MAX_FREE_DEPTH
+    (walked without recursion: the value may come straight from a robot)."""
+    stack: list[tuple[Any, int]] = [(value, 1)]
+    while stack:
+        node, depth = stack.pop()
+        if isinstance(node, float):
+            if not math.isfinite(node):
+                raise ValueError(f"{node} is not a finite number")
+        elif isinstance(node, dict | list | tuple):
+            if depth > MAX_FREE_DEPTH:
+                raise ValueError(f"nested deeper than {MAX_FREE_DEPTH} levels")
+            stack.extend((v, depth + 1) for v in (node.values() if isinstance(node, dict) else node))
+    return value
+
+
+FreeForm = Annotated[dict[str, Any], AfterValidator(_finite_tree)]
+"""A free-form JSON object: any keys and values, but finite numbers and bounded nesting."""
 
 
 class Pose(_Model):
@@ -100,7 +126,7 @@ class RobotState(_Model):
     operational_state: OperationalState = Field(OperationalState.UNKNOWN, description="What the robot is doing.")
     errors: list[RobotError] = Field(default_factory=list, description="Active errors and warnings.")
     task_id: str | None = Field(None, description="Current task, order or mission id.")
-    extra: dict[str, Any] = Field(default_factory=dict, description="Vendor fields with no home in the schema.")
+    extra: FreeForm = Field(default_factory=dict, description="Vendor fields with no home in the schema.")
 
 
 class Reading(_Model):
@@ -175,7 +201,7 @@ class Custom(_Model):
 
     type: Literal["custom"] = Field("custom", description="Action discriminator.")
     name: str = Field(..., description="Action name, as the connector's config knows it.")
-    params: dict[str, Any] = Field(default_factory=dict, description="Action parameters.")
+    params: FreeForm = Field(default_factory=dict, description="Action parameters.")
 
 
 Action = Annotated[

@@ -1,0 +1,167 @@
+"""Hostile commands: NaN, infinities and values past a robot model's limits never reach the robot.
+
+A real HTTP robot (a ThreadingHTTPServer on loopback recording every request) behind the real REST
+connector, commands sent as raw bytes over a real Zenoh bus.
+"""
+
+from __future__ import annotations
+
+import json
+import threading
+from collections.abc import Iterator
+from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+from typing import Any
+
+import pytest
+from pydantic import ValidationError
+
+from fleetmesh.gateway import keys
+from fleetmesh.gateway.bus import Bus
+from fleetmesh.gateway.client import FleetClient
+from fleetmesh.gateway.testing import consumer_bus, running_gateway, wait_until
+from fleetmesh.schemas import Command, CommandReply, CommandStatus, MoveTo, Pose, Teleop
+
+
+class Robot:
+    """An HTTP robot: GET /status answers a pose, every POST body is recorded."""
+
+    def __init__(self) -> None:
+        self.received: list[tuple[str, Any]] = []
+        robot = self
+
+        class Handler(BaseHTTPRequestHandler):
+            def do_GET(self) -> None:
+                self._answer({"x": 1.0, "y": 2.0})
+
+            def do_POST(self) -> None:
+                body = self.rfile.read(int(self.headers.get("Content-Length") or 0))
+                robot.received.append((self.path, json.loads(body) if body else None))
+                self._answer({"ok": True})
+
+            def _answer(self, doc: Any) -> None:
+                data = json.dumps(doc).encode()
+                self.send_response(200)
+                self.send_header("Content-Type", "application/json")
+                self.send_header("Content-Length", str(len(data)))
+                self.end_headers()
+                self.wfile.write(data)
+
+            def log_message(self, *args: Any) -> None:
+                pass
+
+        self.server = ThreadingHTTPServer(("127.0.0.1", 0), Handler)
+        self.port = self.server.server_address[1]
+
+
+@pytest.fixture
+def robot() -> Iterator[Robot]:
+    r = Robot()
+    thread = threading.Thread(target=r.server.serve_forever, daemon=True)
+    thread.start()
+    yield r
+    r.server.shutdown()
+    r.server.server_close()
+
+
+def config(port: int, limits: str = "") -> str:
+    return f"""
+        gateway: {{command_timeout: 5}}
+        connectors:
+          - type: rest
+            fleet: f
+            base_url: http://127.0.0.1:{port}
+            robots: [r1]
+            {limits}
+            endpoints:
+              - {{path: /status, period: 0.2, state: {{pose.x: x, pose.y: y}}}}
+            commands:
+              move_to: {{path: /move, body: {{x: "${{pose.x}}", y: "${{pose.y}}", theta: "${{pose.theta}}"}}}}
+              velocity: {{path: /vel, body: {{v: "${{linear}}", w: "${{angular}}", t: "${{duration}}"}}}}
+              custom: {{path: /custom, body: "${{params|json}}"}}
+    """
+
+
+def raw_command(action: str, cid: str) -> bytes:
+    """A command whose action is raw JSON text (NaN and Infinity are what some JSON writers emit)."""
+    return f'{{"id": "{cid}", "robot_id": "r1", "fleet": "f", "action": {action}}}'.encode()
+
+
+async def send_raw(bus: Bus, payload: bytes) -> CommandReply:
+    [answer] = await bus.get(keys.cmd("f", "r1"), payload)
+    return answer.model(CommandReply)
+
+
+NON_FINITE = {
+    "nan_pose": '{"type": "move_to", "pose": {"x": NaN, "y": Infinity}}',
+    "inf_theta": '{"type": "move_to", "pose": {"x": 1, "y": 1, "theta": -Infinity}}',
+    "overflow_pose": '{"type": "move_to", "pose": {"x": 1e999, "y": 0}}',
+    "huge_int_pose": '{"type": "move_to", "pose": {"x": 1' + "0" * 400 + ', "y": 0}}',
+    "nan_velocity": '{"type": "velocity", "linear": NaN, "angular": 0}',
+    "inf_duration": '{"type": "velocity", "linear": 0.1, "duration": Infinity}',
+    "nan_in_params": '{"type": "custom", "name": "custom", "params": {"a": [1, {"b": NaN}]}}',
+}
+
+
+async def test_non_finite_commands_are_rejected_and_never_reach_the_robot(robot: Robot) -> None:
+    async with running_gateway(config(robot.port)) as gw, consumer_bus(gw) as bus:
+        client = FleetClient(bus)
+        await wait_until(lambda: client.states(), message="r1's state")
+        for name, action in NON_FINITE.items():
+            answer = await send_raw(bus, raw_command(action, name))
+            assert answer.status is CommandStatus.REJECTED, (name, answer)
+            assert "malformed command" in answer.message and "finite" in answer.message, (name, answer.message)
+        ok = await client.send("f", "r1", MoveTo(pose=Pose(x=3.0, y=4.0)))
+        assert ok.status is CommandStatus.SUCCEEDED, ok.message
+        assert robot.received == [("/move", {"x": 3.0, "y": 4.0, "theta": 0.0})]
+
+
+LIMITS = "limits: {max_speed: 1.5, max_angular_speed: 1.0, max_duration: 2, area: {x: [-10, 10], y: [0, 20]}}"
+
+
+async def test_commands_beyond_the_model_limits_are_rejected_saying_why(robot: Robot) -> None:
+    async with running_gateway(config(robot.port, LIMITS)) as gw, consumer_bus(gw) as bus:
+        client = FleetClient(bus)
+        await wait_until(lambda: client.states(), message="r1's state")
+        refused = {
+            "huge_velocity": (Teleop(linear=1e308), "velocity.linear 1e+308 m/s is beyond max_speed 1.5 m/s"),
+            "backwards_too_fast": (Teleop(linear=-2.0), "velocity.linear -2 m/s is beyond max_speed 1.5 m/s"),
+            "spin": (Teleop(angular=3.0), "velocity.angular 3 rad/s is beyond max_angular_speed 1 rad/s"),
+            "long": (Teleop(linear=0.5, duration=60), "velocity.duration 60 s is beyond max_duration 2 s"),
+            "far_x": (MoveTo(pose=Pose(x=1e308, y=5)), "move_to.pose.x 1e+308 m is outside the area's x [-10, 10]"),
+            "below_y": (MoveTo(pose=Pose(x=0, y=-0.5)), "move_to.pose.y -0.5 m is outside the area's y [0, 20]"),
+        }
+        for name, (action, why) in refused.items():
+            answer = await client.send("f", "r1", action, command_id=name)
+            assert answer.status is CommandStatus.REJECTED, (name, answer)
+            assert answer.id == name and answer.message == f"beyond the limits of rest: {why}", answer.message
+        assert robot.received == []
+        within = await client.send("f", "r1", Teleop(linear=1.5, angular=-1.0, duration=2))
+        assert within.status is CommandStatus.SUCCEEDED, within.message
+        edge = await client.send("f", "r1", MoveTo(pose=Pose(x=-10, y=20)))
+        assert edge.status is CommandStatus.SUCCEEDED, edge.message
+        assert robot.received == [("/vel", {"v": 1.5, "w": -1.0, "t": 2.0}), ("/move", {"x": -10.0, "y": 20.0,
+                                                                                    "theta": 0.0})]
+        stats = (await bus.get(keys.stats(gw.id)))[0].json()
+        assert stats["robots"]["f/r1"]["commands"] == {"rejected": len(refused), "succeeded": 2}
+
+
+def test_the_schema_refuses_non_finite_numbers_everywhere() -> None:
+    for name, action in NON_FINITE.items():
+        with pytest.raises(ValidationError, match="finite"):
+            Command.model_validate_json(raw_command(action, name))
+    with pytest.raises(ValidationError, match="finite"):
+        Teleop(linear=float("inf"))
+
+
+@pytest.mark.parametrize("limits", [
+    "limits: {area: {x: [5, -5], y: [0, 1]}}",
+    "limits: {max_speed: .nan}",
+    "limits: {max_speed: 0}",
+    "limits: {top_speed: 1}",
+])
+async def test_bad_limits_are_config_errors(robot: Robot, limits: str) -> None:
+    from fleetmesh.gateway.config import ConfigError
+
+    with pytest.raises(ConfigError, match=r"connectors\[0\]\.limits"):
+        async with running_gateway(config(robot.port, limits)):
+            pass
