@@ -153,7 +153,7 @@ def test_telemetry_json_is_the_models_json(value: object) -> None:
     got = msg.model()
     expected.timestamp = got.timestamp
     assert msg.data == to_json(expected)
-    assert msg.name == "s" and got == Telemetry.model_validate_json(to_json(expected))  # NaN and inf: null
+    assert msg.name == "s" and got == Telemetry.model_validate_json(to_json(expected))
 
 
 def test_telemetry_json_with_a_whole_second_timestamp(monkeypatch: pytest.MonkeyPatch) -> None:

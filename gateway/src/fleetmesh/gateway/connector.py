@@ -190,7 +190,7 @@ class RobotHandle:
             new_state = self._combine(state, state.partial(doc, variables), replace) if state is not None else None
             messages = telemetry(doc, variables, robot_id=self.robot_id, fleet=self.fleet) if telemetry else []
         except MappingError as exc:
-            self.reject("mapping", str(exc))
+            self.reject(exc.reason, str(exc))
             return False
         if new_state is not None:
             self.publish_state(new_state)
@@ -209,7 +209,7 @@ class RobotHandle:
         try:
             state = self._combine(self, merge_fields(self._parts.get(self, {}), fields), False)
         except MappingError as exc:
-            self.reject("mapping", str(exc))
+            self.reject(exc.reason, str(exc))
             return False
         self.publish_state(state)
         return True
@@ -233,8 +233,7 @@ class RobotHandle:
         try:
             return _validate_robot_state({**self._state_defaults, **fields, **self._state_ids})
         except ValidationError as exc:
-            err = exc.errors()[0]
-            raise MappingError(f"{'.'.join(map(str, err['loc']))}: {err['msg']}") from None
+            raise MappingError.invalid(exc) from None
 
     def publish_state(self, state: RobotState) -> None:
         """Publish a RobotState (and count it normalized); the robot is online from then on."""

@@ -74,6 +74,7 @@ from pydantic import (
     GetCoreSchemaHandler,
     GetJsonSchemaHandler,
     RootModel,
+    ValidationError,
     field_validator,
     model_validator,
 )
@@ -100,7 +101,27 @@ _MISSING: Any = object()
 
 
 class MappingError(ValueError):
-    """A source document does not fit a mapping (a missing path, an unmapped value, a bad type)."""
+    """A source document does not fit a mapping (a missing path, an unmapped value, a bad type).
+
+    ``reason`` is the rejection counter it counts under: ``mapping``, or ``non_finite`` for a NaN or
+    an infinity (which the schema refuses wherever it appears).
+    """
+
+    def __init__(self, message: str, reason: str = "mapping"):
+        super().__init__(message)
+        self.reason = reason
+
+    @classmethod
+    def invalid(cls, exc: ValidationError, what: str = "") -> MappingError:
+        """The error of a schema validation that failed: its first problem, or its first non-finite number."""
+        errors = exc.errors()
+        # a NaN or an infinity, or an integer too large for any float
+        non_finite = [e for e in errors if "finite number" in e["msg"]
+                      or (e["type"] == "float_type" and isinstance(e.get("input"), int))]
+        err = (non_finite or errors)[0]
+        loc = ".".join(str(p) for p in err["loc"])
+        text = f"{loc}: {err['msg']}" if loc else err["msg"]
+        return cls(f"{what}: {text}" if what else text, "non_finite" if non_finite else "mapping")
 
 
 # --------------------------------------------------------------------------- paths
@@ -262,6 +283,12 @@ FieldSpec.model_rebuild()
 Case.model_rebuild()
 
 
+def _preview(value: Any) -> str:
+    """A value for an error message, cut short (it may be a 400-digit number or a whole document)."""
+    text = repr(value)
+    return text if len(text) <= 60 else text[:57] + "..."
+
+
 def _key_text(value: Any) -> str:
     if isinstance(value, bool):
         return "true" if value else "false"
@@ -299,7 +326,7 @@ def _compile_post(target: str, spec: FieldSpec) -> Callable[[Any, Mapping[str, A
                 return vmap[key]
             if has_default:
                 return default
-            raise MappingError(f"{target}: value {raw!r} at {path!r} is not in the map")
+            raise MappingError(f"{target}: value {_preview(raw)} at {path!r} is not in the map")
         if each is not None:
             if not isinstance(raw, list):
                 raise MappingError(f"{target}: {path!r} is not a list")
@@ -317,7 +344,10 @@ def _compile_post(target: str, spec: FieldSpec) -> Callable[[Any, Mapping[str, A
                 if factor is not None:
                     raw = raw * factor
         except (TypeError, ValueError) as exc:
-            raise MappingError(f"{target}: {raw!r} at {path!r} is not a number") from exc
+            raise MappingError(f"{target}: {_preview(raw)} at {path!r} is not a number") from exc
+        except OverflowError as exc:
+            raise MappingError(f"{target}: {_preview(raw)} at {path!r} is too large for a number",
+                               "non_finite") from exc
         return raw
 
     return post
@@ -418,7 +448,10 @@ def _generate(specs: dict[str, FieldSpec]) -> Callable[[Any, Mapping[str, Any]],
                 expr = f"({expr} + {spec.offset!r})"
             if factor is not None:
                 expr = f"({expr} * {factor!r})"
-            lines += ["    elif type(raw) is float or type(raw) is int:", f"        {slot} = {expr}"]
+            env[f"big{i}"] = f"{target}: the value at {spec.path!r} is too large for a number"
+            lines += ["    elif type(raw) is float or type(raw) is int:", "        try:", f"            {slot} = {expr}",
+                      "        except OverflowError:",  # an int past any float: free unless raised
+                      f"            raise _E(big{i}, 'non_finite') from None"]
         lines += ["    else:", f"        {slot} = p{i}(raw, ctx)"]
     prologue = [f"    {name} = {{}}" for name in containers.values()]
     epilogue = []

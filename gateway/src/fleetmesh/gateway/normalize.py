@@ -6,6 +6,7 @@ built from their config at load time and call them per message.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping
 from typing import Any
 
@@ -36,12 +37,6 @@ _TELEMETRY: TypeAdapter[TelemetrySpec] = TypeAdapter(TelemetrySpec)
 _validate_telemetry = Telemetry.__pydantic_validator__.validate_python
 
 
-def _first_error(exc: ValidationError) -> str:
-    err = exc.errors()[0]
-    loc = ".".join(str(p) for p in err["loc"])
-    return f"{loc}: {err['msg']}" if loc else err["msg"]
-
-
 class StateNormalizer:
     """Maps a document to a validated RobotState; raises MappingError with the reason."""
 
@@ -54,7 +49,7 @@ class StateNormalizer:
         try:
             return RobotState.model_validate(fields)
         except ValidationError as exc:
-            raise MappingError(_first_error(exc)) from None
+            raise MappingError.invalid(exc) from None
 
     def partial(self, doc: Any, ctx: Mapping[str, Any]) -> dict[str, Any]:
         """The mapped fields alone, unvalidated: for connectors that assemble a state from several sources."""
@@ -95,7 +90,7 @@ class TelemetryNormalizer:
                         for r, v in mapping(doc, ctx).items() if v is not None]
             if not readings:
                 continue
-            fast = _telemetry_json(robot_id, fleet, name, readings)
+            fast = _telemetry_json(robot_id, fleet, name, readings)  # raises on a non-finite value
             if fast is not None:
                 out.append(EncodedTelemetry(fast, name))
                 continue
@@ -103,7 +98,7 @@ class TelemetryNormalizer:
                 model = _validate_telemetry({"robot_id": robot_id, "fleet": fleet, "name": name,
                                              "readings": readings})
             except ValidationError as exc:
-                raise MappingError(f"telemetry {name}: {_first_error(exc)}") from None
+                raise MappingError.invalid(exc, f"telemetry {name}") from None
             out.append(EncodedTelemetry.of_telemetry(model))
         return out
 
@@ -113,10 +108,15 @@ _PLAIN = frozenset({str, int, float, bool})
 
 def _telemetry_json(robot_id: str, fleet: str, name: str, readings: list[dict[str, Any]]) -> bytes | None:
     """Telemetry's JSON (``exclude_none``, as :func:`~fleetmesh.gateway.encoded.to_json` writes it)
-    when every value is a plain scalar; None otherwise."""
-    for r in readings:
-        if type(r["value"]) not in _PLAIN:
+    when every value is a plain scalar; None otherwise. A NaN or an infinity, which the model refuses
+    (and orjson would write as null), raises MappingError here."""
+    for i, r in enumerate(readings):
+        value = r["value"]
+        if type(value) not in _PLAIN:
             return None
+        if type(value) is float and not math.isfinite(value):
+            raise MappingError(f"telemetry {name}: readings.{i}.value: {r['name']} is {value}, not a finite number",
+                               "non_finite")
         if r["unit"] is None:
             del r["unit"]
     try:
