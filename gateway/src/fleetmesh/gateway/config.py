@@ -108,6 +108,10 @@ class ConnectorConfig(StrictModel):
     offline_after: int = Field(3, ge=1, description="Consecutive failures before a robot is published offline.")
     backoff: BackoffConfig = Field(default_factory=BackoffConfig, description="Reconnect and retry pacing while down.")
     publish: PublishPolicy = Field(default_factory=PublishPolicy, description="Every message, or only changes.")
+    max_robots: int = Field(
+        10_000, ge=1, le=1_000_000,
+        description="Most robots this connector serves, configured or learned from ids on the wire; a message "
+                    "naming one more is rejected (counted under rejected.max_robots, logged once per interval).")
     limits: MotionLimits = Field(
         default_factory=MotionLimits,
         description="What a command may ask of these robots (speeds, duration, goal area); checked before the "

@@ -28,7 +28,7 @@ import asyncio
 import logging
 from collections.abc import Callable, Mapping
 from datetime import UTC, datetime
-from typing import TYPE_CHECKING, Any, ClassVar
+from typing import TYPE_CHECKING, Any, ClassVar, NoReturn
 
 import zenoh
 from pydantic import BaseModel, ValidationError
@@ -59,12 +59,26 @@ if TYPE_CHECKING:
 
 _validate_robot_state = RobotState.__pydantic_validator__.validate_python
 
-__all__ = ["Connector", "ConnectorContext", "RobotHandle", "command_context", "reply"]
+__all__ = ["Connector", "ConnectorContext", "RobotHandle", "RobotRefused", "command_context", "reply"]
 
 log = logging.getLogger(__name__)
 
 Authorizer = Callable[[Command, str | None], str | None]
 """``(command, issuer) -> reason`` when refused, None when allowed."""
+
+
+class RobotRefused(ValueError):
+    """:meth:`ConnectorContext.robot` would not make a robot of an id; the message was already counted
+    under ``rejected.<category>`` (``robot_id``: not a usable key segment; ``max_robots``: one too many)."""
+
+    def __init__(self, message: str, category: str):
+        super().__init__(message)
+        self.category = category
+
+
+def _preview(value: object) -> str:
+    text = repr(value)
+    return text if len(text) <= 60 else text[:57] + "..."
 
 
 def reply(command: Command, status: CommandStatus, message: str = "") -> CommandReply:
@@ -310,15 +324,30 @@ class ConnectorContext:
         self._cmd_queryables: dict[str, Any] = {}
 
     def robot(self, robot_id: str, fleet: str | None = None) -> RobotHandle:
-        """The handle of a robot (created on first use; its commands are answered from then on)."""
+        """The handle of a robot (created on first use; its commands are answered from then on).
+
+        Raises :class:`RobotRefused`, already counted and logged (rate-limited), for an id that cannot
+        be a key segment (``a/b``, ``*``, ``$*``, empty, not ASCII) or past the connector's ``max_robots``.
+        """
         fleet = fleet or self.config.fleet
         handle = self.robots.get((fleet, robot_id))
         if handle is None:
+            for value, what in ((fleet, "fleet"), (robot_id, "robot id")):
+                if not isinstance(value, str) or not keys.is_segment(value):
+                    self._refuse("robot_id", f"{what} {_preview(value)} is not a valid key segment: "
+                                             f"use letters, digits, '_', '.', '-' (at most {keys.MAX_SEGMENT})")
+            if len(self.robots) >= self.config.max_robots:
+                self._refuse("max_robots", f"robot {fleet}/{robot_id} refused: this connector serves "
+                                           f"max_robots={self.config.max_robots} already")
             handle = RobotHandle(self, fleet, robot_id)
             self.robots[(fleet, robot_id)] = handle
             if fleet not in self._cmd_queryables:
                 self._cmd_queryables[fleet] = self.bus.queryable(keys.fleet_cmds(fleet), self._answer_command)
         return handle
+
+    def _refuse(self, category: str, detail: str) -> NoReturn:
+        self.reject(category, detail)
+        raise RobotRefused(detail, category)
 
     async def _answer_command(self, query: zenoh.Query) -> None:
         parsed = keys.parse_robot_key(str(query.key_expr))

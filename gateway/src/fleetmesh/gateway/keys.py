@@ -42,10 +42,22 @@ CACHED = (ALL_STATES, ALL_TELEMETRY, ALL_MAPS, ALL_PRESENCE)
 _SEGMENT_RE = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.\-]*$")
 
 
+MAX_SEGMENT = 256
+"""Longest key segment (a robot id, a fleet, a telemetry name)."""
+
+
+def is_segment(value: str) -> bool:
+    """Whether ``value`` is safe as one key segment (no ``/``, wildcards, ``$``, spaces, newlines,
+    non-ASCII; at most MAX_SEGMENT characters)."""
+    return len(value) <= MAX_SEGMENT and _SEGMENT_RE.fullmatch(value) is not None
+
+
 def check_segment(value: str, what: str = "segment") -> str:
     """Return ``value`` if it is safe as one key segment (no ``/``, wildcards, ``$``, spaces)."""
-    if not _SEGMENT_RE.match(value):
-        raise ValueError(f"{what} {value!r} is not a valid key segment: use letters, digits, '_', '.', '-'")
+    if not is_segment(value):
+        shown = repr(value) if len(value) <= 60 else repr(value[:57]) + "..."
+        raise ValueError(f"{what} {shown} is not a valid key segment: use letters, digits, '_', '.', '-' "
+                         f"(at most {MAX_SEGMENT})")
     return value
 
 

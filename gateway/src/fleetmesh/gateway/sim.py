@@ -15,7 +15,7 @@ import math
 import time
 from typing import Any, Literal
 
-from pydantic import Field
+from pydantic import Field, model_validator
 
 from fleetmesh.gateway.config import ConnectorConfig
 from fleetmesh.gateway.connector import Connector, ConnectorContext, RobotHandle, reply
@@ -48,6 +48,12 @@ class SimConfig(ConnectorConfig):
     rate: float = Field(2.0, gt=0, le=1000, description="State updates per second per robot.")
     state: MappingSpec = Field(default_factory=lambda: MappingSpec.model_validate(SIM_MAPPING),
                                description="Mapping from the vendor document to RobotState.")
+
+    @model_validator(mode="after")
+    def _within_max_robots(self) -> SimConfig:
+        if self.robots > self.max_robots:
+            raise ValueError(f"robots {self.robots} is more than max_robots {self.max_robots}")
+        return self
 
 
 class SimRobot:

@@ -18,7 +18,7 @@ from fleetmesh.connectors.mqtt.config import SubscriptionConfig
 from fleetmesh.connectors.mqtt.errors import PayloadError, RobotIdError
 from fleetmesh.connectors.mqtt.payload import make_decoder
 from fleetmesh.gateway import keys
-from fleetmesh.gateway.connector import ConnectorContext, RobotHandle
+from fleetmesh.gateway.connector import ConnectorContext, RobotHandle, RobotRefused
 from fleetmesh.gateway.mapping import MappingError, compile_mapping, compile_path
 from fleetmesh.gateway.normalize import StateNormalizer, TelemetryNormalizer
 
@@ -103,6 +103,8 @@ class Route:
         except RobotIdError as exc:
             self.context.reject(exc.category, f"{msg.topic}: {exc}")
             return
+        except RobotRefused:  # one past max_robots: counted and logged there
+            return
         if self.last_seen is not None:
             self.last_seen[robot] = time.monotonic()
         if self.derive is not None:
@@ -127,6 +129,8 @@ class Route:
             robot = self._robot(self.robot_id(None, ctx))
         except RobotIdError:
             self.context.reject(exc.category, f"{msg.topic}: {exc}")
+            return
+        except RobotRefused:
             return
         robot.counters.receive()
         robot.reject(exc.category, f"{msg.topic}: {exc}")

@@ -23,7 +23,7 @@ from fleetmesh.connectors.rest.config import Auth, BasicAuth, BearerAuth, Header
 from fleetmesh.connectors.rest.errors import PushError
 from fleetmesh.connectors.rest.http11 import HttpRequest, serve_connection
 from fleetmesh.gateway import keys
-from fleetmesh.gateway.connector import ConnectorContext, RobotHandle
+from fleetmesh.gateway.connector import ConnectorContext, RobotHandle, RobotRefused
 from fleetmesh.gateway.mapping import MappingError, compile_mapping
 from fleetmesh.gateway.normalize import StateNormalizer, TelemetryNormalizer
 
@@ -97,7 +97,11 @@ class PushReceiver:
         problems = []
         for item in docs:
             rid = self._robot_id(item, path_id)
-            handle = self.context.robot(rid)
+            try:
+                handle = self.context.robot(rid)
+            except RobotRefused as exc:  # one past max_robots: counted and logged there
+                problems.append(f"{rid}: {exc}")
+                continue
             if self.on_push is not None:
                 self.on_push(handle)
             if not handle.ingest(item, state=self.state, telemetry=self.telemetry):

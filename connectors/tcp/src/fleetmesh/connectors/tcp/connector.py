@@ -23,7 +23,13 @@ from fleetmesh.connectors.tcp.framing import LineReader, make_reader
 from fleetmesh.connectors.tcp.script import expect
 from fleetmesh.connectors.tcp.session import Profile, Session, enable_tcp_keepalive
 from fleetmesh.gateway.backoff import Backoff
-from fleetmesh.gateway.connector import Connector, ConnectorContext, RobotHandle, reply
+from fleetmesh.gateway.connector import (
+    Connector,
+    ConnectorContext,
+    RobotHandle,
+    RobotRefused,
+    reply,
+)
 from fleetmesh.schemas import Command, CommandReply, CommandStatus
 from fleetmesh.schemas.models import action_name
 
@@ -184,7 +190,10 @@ class TcpConnector(Connector):
             except IdentifyError as exc:
                 context.reject("identify", f"{where}: dropped: {exc}")
                 return
-            robot = context.robot(robot_id)
+            try:
+                robot = context.robot(robot_id)
+            except RobotRefused:  # one past max_robots: counted and logged there
+                return
             old = self._latest.get(robot_id)
             session = Session(self.profile, robot, reader, writer, where)
             self._latest[robot_id] = session
