@@ -5,16 +5,14 @@ from __future__ import annotations
 
 import asyncio
 import logging
-import urllib.error
-import urllib.request
-from collections.abc import Iterator
+from collections.abc import Callable
 from typing import Any, Literal
 
 import paho.mqtt.client as paho
 import pytest
 from paho.mqtt.enums import CallbackAPIVersion
 
-from fleetmesh.connectors.mqtt.broker import Broker, start_broker
+from fleetmesh.connectors.mqtt.broker import Broker
 from fleetmesh.gateway import keys
 from fleetmesh.gateway.config import ConfigError, ConnectorConfig
 from fleetmesh.gateway.connector import Connector, ConnectorContext, RobotRefused
@@ -73,11 +71,6 @@ async def test_unusable_and_surplus_ids_are_refused_typed_counted_and_logged_onc
     assert "x" * 100 not in caplog.text  # a long id is cut short in the log
 
 
-@pytest.fixture
-def broker() -> Iterator[Broker]:
-    with start_broker(prefer="mosquitto") as b:
-        yield b
-
 
 async def test_many_ids_on_one_mqtt_filter_are_bounded_by_max_robots(
         broker: Broker, caplog: pytest.LogCaptureFixture) -> None:
@@ -125,7 +118,7 @@ async def test_many_ids_on_one_mqtt_filter_are_bounded_by_max_robots(
     assert sum("rejected (max_robots)" in r.getMessage() for r in caplog.records) == 1
 
 
-async def test_rest_push_from_unknown_robots_is_bounded() -> None:
+async def test_rest_push_from_unknown_robots_is_bounded(post: Callable[[str, bytes], int]) -> None:
     port = free_port()
     config = f"""
         connectors:
@@ -137,19 +130,11 @@ async def test_rest_push_from_unknown_robots_is_bounded() -> None:
     """
     async with running_gateway(config) as gw:
         await wait_until(lambda: gw.connectors[0].push_port, message="push endpoint")  # type: ignore[attr-defined]
-        codes = [await asyncio.to_thread(_push, port, f"r{i}") for i in range(5)]
+        codes = [await asyncio.to_thread(post, f"http://127.0.0.1:{port}/push/r{i}", b'{"x": 1}') for i in range(5)]
         assert codes == [204, 204, 422, 422, 422]
         assert len(gw.contexts["p"].robots) == 2
         assert gw.stats.connectors["p"].rejected == {"max_robots": 3}
 
-
-def _push(port: int, rid: str) -> int:
-    req = urllib.request.Request(f"http://127.0.0.1:{port}/push/{rid}", data=b'{"x": 1}', method="POST")
-    try:
-        with urllib.request.urlopen(req, timeout=5) as resp:
-            return int(resp.status)
-    except urllib.error.HTTPError as exc:
-        return int(exc.code)
 
 
 def test_a_sim_with_more_robots_than_max_robots_is_a_config_error() -> None:

@@ -8,17 +8,14 @@ from __future__ import annotations
 
 import asyncio
 import json
-import urllib.error
-import urllib.request
-from collections.abc import Iterator
+from collections.abc import Callable
 from typing import Any
 
 import orjson
 import paho.mqtt.client as paho
-import pytest
 from paho.mqtt.enums import CallbackAPIVersion
 
-from fleetmesh.connectors.mqtt.broker import Broker, start_broker
+from fleetmesh.connectors.mqtt.broker import Broker
 from fleetmesh.gateway import keys
 from fleetmesh.gateway.bus import Bus, Message
 from fleetmesh.gateway.testing import consumer_bus, free_port, running_gateway, wait_until
@@ -82,11 +79,6 @@ STATE = ("{pose.x: {path: x, unit: km}, pose.y: y, extra.seq: seq, "
 TELEMETRY = "{t: {v: {path: v, optional: true}}}"
 
 
-@pytest.fixture
-def broker() -> Iterator[Broker]:
-    with start_broker(prefer="mosquitto") as b:
-        yield b
-
 
 async def test_mqtt_payloads_with_non_finite_numbers_are_rejected_and_counted(broker: Broker) -> None:
     config = f"""
@@ -133,7 +125,7 @@ def _published(pub: paho.Client, doc: str) -> bool:
     return True
 
 
-async def test_rest_pushes_with_non_finite_numbers_are_refused_and_counted() -> None:
+async def test_rest_pushes_with_non_finite_numbers_are_refused_and_counted(post: Callable[[str, bytes], int]) -> None:
     port = free_port()
     config = f"""
         gateway: {{id: gw-push}}
@@ -146,10 +138,11 @@ async def test_rest_pushes_with_non_finite_numbers_are_refused_and_counted() -> 
     """
     async with running_gateway(config) as gw, consumer_bus(gw) as bus:
         record = BusRecord(bus)
+        url = f"http://127.0.0.1:{port}/push/r1"
         await wait_until(lambda: gw.connectors[0].push_port, message="push endpoint")  # type: ignore[attr-defined]
-        assert await asyncio.to_thread(_push, port, '{"x": 0.5, "y": 2, "seq": 100, "v": 3.5}') == 204
+        assert await asyncio.to_thread(post, url, b'{"x": 0.5, "y": 2, "seq": 100, "v": 3.5}') == 204
         for doc in HOSTILE_DOCS:
-            status = await asyncio.to_thread(_push, port, doc)
+            status = await asyncio.to_thread(post, url, doc.encode())
             assert status == 422, doc
         await wait_until(lambda: record.docs("/r1/state"), message="the good state")
         await asyncio.sleep(0.3)  # anything wrongly published would have arrived by now
@@ -158,12 +151,3 @@ async def test_rest_pushes_with_non_finite_numbers_are_refused_and_counted() -> 
     assert [d["extra"]["seq"] for d in record.docs("/r1/state")] == [100]
     assert stats["robots"]["f/r1"]["rejected"] == {"non_finite": len(HOSTILE_DOCS)}
 
-
-def _push(port: int, body: str) -> int:
-    req = urllib.request.Request(f"http://127.0.0.1:{port}/push/r1", data=body.encode(), method="POST",
-                                 headers={"Content-Type": "application/json"})
-    try:
-        with urllib.request.urlopen(req, timeout=5) as resp:
-            return int(resp.status)
-    except urllib.error.HTTPError as exc:
-        return int(exc.code)
