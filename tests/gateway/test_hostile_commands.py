@@ -7,19 +7,33 @@ connector, commands sent as raw bytes over a real Zenoh bus.
 from __future__ import annotations
 
 import json
+import os
 import threading
+import time
 from collections.abc import Iterator
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from typing import Any
 
 import pytest
+import zenoh
+from hypothesis import event, given, settings
+from hypothesis import strategies as st
 from pydantic import ValidationError
 
 from fleetmesh.gateway import keys
-from fleetmesh.gateway.bus import Bus
+from fleetmesh.gateway.bus import Bus, zenoh_config
 from fleetmesh.gateway.client import FleetClient
-from fleetmesh.gateway.testing import consumer_bus, running_gateway, wait_until
-from fleetmesh.schemas import Command, CommandReply, CommandStatus, MoveTo, Pose, Teleop
+from fleetmesh.gateway.config import BusConfig
+from fleetmesh.gateway.testing import GatewayThread, consumer_bus, running_gateway, wait_until
+from fleetmesh.schemas import (
+    ACTION_NAMES,
+    Command,
+    CommandReply,
+    CommandStatus,
+    MoveTo,
+    Pose,
+    Teleop,
+)
 
 
 class Robot:
@@ -165,3 +179,129 @@ async def test_bad_limits_are_config_errors(robot: Robot, limits: str) -> None:
     with pytest.raises(ConfigError, match=r"connectors\[0\]\.limits"):
         async with running_gateway(config(robot.port, limits)):
             pass
+
+
+# ---------------------------------------------------------------------------- fuzzing
+
+FUZZ = settings.get_profile("fuzz-slow" if os.environ.get("FLEETMESH_FUZZ") == "slow" else "fuzz")
+
+FUZZ_CONFIG = """
+    gateway: {{command_timeout: 5}}
+    connectors:
+      - type: sim
+        fleet: s
+        robots: 1
+        rate: 5
+      - type: rest
+        fleet: f
+        base_url: http://127.0.0.1:{port}
+        robots: [r1]
+        endpoints:
+          - {{path: /status, period: 0.5, state: {{pose.x: x, pose.y: y}}}}
+        commands:
+          move_to: {{path: /move, body: {{x: "${{pose.x|mm|int}}", y: "${{pose.y|cm}}", t: "${{pose.theta|deg|round:1}}"}}}}
+          velocity: {{path: "/vel/${{linear|fmt:.3f}}", body: {{w: "${{angular|deg/s}}", t: "${{duration|ms|int}}"}}}}
+          move_to_goal: {{path: "/goal/${{goal}}"}}
+          dock: {{path: /dock, body: {{station: "${{station?none}}"}}}}
+          custom: {{path: /custom, body: {{p: "${{params|json}}", n: "${{n?0|int}}"}}}}
+"""
+
+
+class Target:
+    """The real gateway (sim and REST connectors) on its own loop, a real HTTP robot, and a Zenoh
+    session of the test's own that sends the fuzzed command bytes."""
+
+    def __init__(self, robot: Robot):
+        self.robot = robot
+        self.gateway = GatewayThread(FUZZ_CONFIG.format(port=robot.port))
+        self.session = zenoh.open(zenoh_config(BusConfig(mode="client", listen=[], connect=[self.gateway.endpoint])))
+
+    def send(self, key: str, payload: bytes, attachment: str | None) -> list[CommandReply]:
+        kwargs: dict[str, Any] = {"payload": payload, "timeout": 10.0}
+        if attachment is not None:
+            kwargs["attachment"] = attachment
+        out = []
+        for answer in self.session.get(key, **kwargs):
+            assert answer.ok is not None, answer.err.payload.to_string()
+            out.append(CommandReply.model_validate_json(answer.ok.payload.to_bytes()))
+        return out
+
+    def close(self) -> None:
+        self.session.close()
+        self.gateway.close()
+
+
+@pytest.fixture(scope="module")
+def target() -> Iterator[Target]:
+    r = Robot()
+    thread = threading.Thread(target=r.server.serve_forever, daemon=True)
+    thread.start()
+    t = Target(r)
+    deadline = time.monotonic() + 15
+    while not all(h.online for h in (t.gateway.gateway.contexts["rest"].robots.get(("f", "r1")),
+                                     t.gateway.gateway.contexts["sim"].robots.get(("s", "sim-0"))) if h):
+        assert time.monotonic() < deadline, "robots not online"
+        time.sleep(0.05)
+    yield t
+    t.close()
+    r.server.shutdown()
+    r.server.server_close()
+
+
+number = (st.floats() | st.integers() | st.sampled_from([1e308, -1e308, 1e306, 2**63, 10**400, 0, -0.0])
+          | st.text(max_size=4))
+scalar = st.none() | st.booleans() | number | st.text(max_size=10)
+anything = st.recursive(scalar, lambda c: st.lists(c, max_size=3) | st.dictionaries(st.text(max_size=6), c,
+                                                                                      max_size=3), max_leaves=10)
+pose = st.fixed_dictionaries({}, optional={"x": number, "y": number, "theta": number, "frame_id": scalar})
+action = st.fixed_dictionaries(
+    {"type": st.sampled_from([*ACTION_NAMES, "fly", ""]) | scalar},
+    optional={"pose": pose | anything, "linear": number, "angular": number, "duration": number,
+              "goal": st.text(max_size=8) | scalar, "station": scalar, "name": st.sampled_from(["custom", "x"]),
+              "params": st.dictionaries(st.sampled_from(["n", "a", "params"]), anything, max_size=3) | anything})
+command = st.fixed_dictionaries(
+    {"id": st.text(min_size=1, max_size=8), "robot_id": st.sampled_from(["r1", "sim-0", "other"]),
+     "fleet": st.sampled_from(["f", "s"]), "action": action | anything},
+    optional={"schema_version": st.sampled_from(["1.0", "2.0"]), "issuer": scalar,
+              "deadline": st.sampled_from(["2000-01-01T00:00:00Z", "2999-01-01T00:00:00Z", "now", ""]) | scalar,
+              "timestamp": scalar, "extra": anything})
+real = st.floats(-1e4, 1e4) | st.floats(-1e4, 1e4) | number
+plausible_action = st.one_of(
+    st.fixed_dictionaries({"type": st.just("move_to"), "pose": st.fixed_dictionaries(
+        {"x": real, "y": real}, optional={"theta": real})}),
+    st.fixed_dictionaries({"type": st.just("velocity")}, optional={"linear": real, "angular": real,
+                                                                  "duration": st.floats(0.01, 5) | number}),
+    st.fixed_dictionaries({"type": st.sampled_from(["move_to_goal"]), "goal": st.text(max_size=8)}),
+    st.fixed_dictionaries({"type": st.sampled_from(["pause", "resume", "cancel", "dock"])},
+                          optional={"station": st.text(max_size=5)}),
+    st.fixed_dictionaries({"type": st.just("custom"), "name": st.just("custom")},
+                          optional={"params": st.dictionaries(st.sampled_from(["n", "a"]), anything, max_size=2)}),
+)
+
+
+def plausible(robot: tuple[str, str]) -> st.SearchStrategy[bytes]:
+    """A command for ``robot`` that is often valid, with hostile numbers and text mixed in."""
+    return st.fixed_dictionaries({"id": st.text(min_size=1, max_size=8), "fleet": st.just(robot[0]),
+                                  "robot_id": st.just(robot[1]), "action": plausible_action}).map(
+        lambda c: json.dumps(c).encode())
+
+
+payloads = (command.map(lambda c: json.dumps(c).encode())  # json writes NaN and Infinity as such
+            | anything.map(lambda v: json.dumps(v).encode()) | st.binary(max_size=64))
+ROBOTS = [("f", "r1"), ("s", "sim-0")]
+
+
+@FUZZ
+@given(robot=st.sampled_from(ROBOTS), data=st.data(),
+       attachment=st.none() | st.text(max_size=20) | st.just('{"platform": "x", "token": 1}'))
+def test_fuzz_command_payloads_on_the_bus_get_one_reply(target: Target, robot: tuple[str, str], data: st.DataObject,
+                                                        attachment: str | None) -> None:
+    payload = data.draw(st.integers(0, 2).flatmap(lambda i: payloads if i == 0 else plausible(robot)), "payload")
+    sent = len(target.robot.received)
+    [answer] = target.send(keys.cmd(*robot), payload, attachment)
+    event(answer.status.value)
+    assert answer.status is not CommandStatus.FAILED, answer.message  # a handler raised
+    if answer.status is CommandStatus.REJECTED and len(target.robot.received) == sent:
+        return
+    for _, body in target.robot.received[sent:]:  # what reached the robot is finite JSON
+        json.dumps(body, allow_nan=False)

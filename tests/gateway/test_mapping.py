@@ -239,3 +239,11 @@ def test_a_reading_without_a_value_is_left_out() -> None:
     [msg] = tel({"b": 2}, {}, robot_id="r", fleet="f")
     assert [(r.name, r.value) for r in Telemetry.model_validate_json(msg.data).readings] == [("b", 2)]
     assert tel({}, {}, robot_id="r", fleet="f") == []  # nothing to say: no message
+
+
+@pytest.mark.parametrize(("template", "value"), [("${x|mm|int}", 1e308), ("${x|mm}", 1e306), ("${x|int}", "abc"),
+                                                 ("${x|round:2}", [1]), ("${x|fmt:d}", 1.5)])
+def test_a_template_value_that_cannot_be_written_is_a_mapping_error(template: str, value: object) -> None:
+    """Not an OverflowError or a TypeError out of the connector's command handler, nor an infinity sent."""
+    with pytest.raises(MappingError, match="template field 'x'"):
+        Template(template).render({"x": value})

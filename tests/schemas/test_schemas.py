@@ -132,3 +132,15 @@ def test_telemetry_readings_are_finite_and_the_json_schema_says_so() -> None:
         Telemetry(robot_id="r", fleet="f", name="t", readings=[{"name": "v", "value": math.nan}])
     for name in MESSAGES:
         assert "finite" in schema_of(name)["$comment"]
+
+
+def test_integers_past_a_double_are_refused() -> None:
+    from fleetmesh.schemas import Telemetry
+
+    for value in (10**400, -(10**309)):
+        with pytest.raises(ValidationError, match="finite"):
+            Telemetry(robot_id="r", fleet="f", name="t", readings=[{"name": "v", "value": value}])
+        with pytest.raises(ValidationError, match="finite"):
+            RobotState(robot_id="r", fleet="f", extra={"n": [value]})
+    ok = Telemetry(robot_id="r", fleet="f", name="t", readings=[{"name": "v", "value": 2**64}])
+    assert ok.readings[0].value == 2**64

@@ -200,9 +200,9 @@ class RobotHandle:
         """
         self.counters.receive()
         variables = {**self.vars, **ctx} if ctx else self.vars
-        try:
-            new_state = self._combine(state, state.partial(doc, variables), replace) if state is not None else None
+        try:  # telemetry first: the state's fields are kept only once the whole message is good
             messages = telemetry(doc, variables, robot_id=self.robot_id, fleet=self.fleet) if telemetry else []
+            new_state = self._combine(state, state.partial(doc, variables), replace) if state is not None else None
         except MappingError as exc:
             self.reject(exc.reason, str(exc))
             return False

@@ -63,6 +63,7 @@ other way, from a Command into a vendor payload.
 from __future__ import annotations
 
 import json
+import math
 import re
 from collections.abc import Callable, Mapping
 from typing import Any, Literal
@@ -117,7 +118,7 @@ class MappingError(ValueError):
         errors = exc.errors()
         # a NaN or an infinity, or an integer too large for any float
         non_finite = [e for e in errors if "finite number" in e["msg"]
-                      or (e["type"] == "float_type" and isinstance(e.get("input"), int))]
+                      or (e["type"] == "float_type" and type(e.get("input")) is int)]
         err = (non_finite or errors)[0]
         loc = ".".join(str(p) for p in err["loc"])
         text = f"{loc}: {err['msg']}" if loc else err["msg"]
@@ -548,8 +549,13 @@ def _compile_expr(expr: str) -> Callable[[Mapping[str, Any]], Any]:
             if has_fallback:
                 return fallback
             raise MappingError(f"template needs {name!r}, which the command does not carry")
-        for f in filters:
-            value = f(value)
+        try:
+            for f in filters:
+                value = f(value)
+        except (TypeError, ValueError, OverflowError) as exc:
+            raise MappingError(f"template field {name!r}: {_preview(value)}: {exc}") from None
+        if isinstance(value, float) and not math.isfinite(value):  # 1e306 m in mm: nothing a robot should get
+            raise MappingError(f"template field {name!r} is {value}, not a finite number", "non_finite")
         return value
 
     return evaluate

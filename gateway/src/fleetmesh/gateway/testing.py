@@ -17,11 +17,12 @@ import importlib.util
 import socket
 import sys
 import textwrap
+import threading
 import time
 from collections.abc import AsyncIterator, Awaitable, Callable
 from pathlib import Path
 from types import ModuleType
-from typing import Any
+from typing import Any, TypeVar
 
 from fleetmesh.gateway.bus import Bus
 from fleetmesh.gateway.config import BusConfig, load_config
@@ -30,7 +31,10 @@ from fleetmesh.gateway.hookspecs import hookimpl
 from fleetmesh.gateway.plugins import Registry, get_plugin_manager
 from fleetmesh.gateway.runtime import Gateway
 
-__all__ = ["consumer_bus", "free_port", "import_script", "registry_with", "running_gateway", "wait_until"]
+__all__ = ["GatewayThread", "consumer_bus", "free_port", "import_script", "registry_with", "running_gateway",
+           "wait_until"]
+
+T = TypeVar("T")
 
 
 def import_script(path: Path, name: str) -> ModuleType:
@@ -96,6 +100,42 @@ async def running_gateway(yaml_text: str, path: str | Path = "<test>.yaml", port
         yield gateway
     finally:
         await gateway.stop()
+
+
+class GatewayThread:
+    """A gateway (:func:`running_gateway`) on an event loop of its own thread, for synchronous tests
+    such as hypothesis properties: :meth:`call` runs a coroutine there, :meth:`run` a plain function."""
+
+    def __init__(self, yaml_text: str, plugins: Registry | None = None):
+        self.loop = asyncio.new_event_loop()
+        self._thread = threading.Thread(target=self.loop.run_forever, name="gateway-loop", daemon=True)
+        self._thread.start()
+        self._running = running_gateway(yaml_text, plugins=plugins)
+        self.gateway: Gateway = self.call(self._running.__aenter__())
+        self.endpoint: str = self.gateway.endpoint  # type: ignore[attr-defined]
+
+    def call(self, coro: Awaitable[T], timeout: float = 30.0) -> T:
+        """Run ``coro`` on the gateway's loop and return its result."""
+        async def wrapped() -> T:
+            return await coro
+
+        return asyncio.run_coroutine_threadsafe(wrapped(), self.loop).result(timeout)
+
+    def run(self, fn: Callable[..., T], *args: Any) -> T:
+        """Call ``fn(*args)`` on the gateway's loop (where connectors and robot handles live)."""
+        async def call() -> T:
+            return fn(*args)
+
+        return self.call(call())
+
+    def close(self) -> None:
+        """Stop the gateway and its loop."""
+        try:
+            self.call(self._running.__aexit__(None, None, None))
+        finally:
+            self.loop.call_soon_threadsafe(self.loop.stop)
+            self._thread.join(10)
+            self.loop.close()
 
 
 def consumer_bus(target: Gateway | str, mode: str = "client") -> Bus:

@@ -311,7 +311,9 @@ class _Builder:
     def scalar(self, loader: _Loader, node: yaml.Node, path: tuple[Any, ...]) -> Any:
         try:
             return loader.construct_object(node, deep=True)
-        except (ValueError, TypeError, OverflowError) as exc:  # e.g. a date 2024-13-45, which YAML calls a timestamp
+        except yaml.YAMLError:
+            raise
+        except Exception as exc:  # PyYAML's constructors raise what they meet: a date 2024-13-45, `!!int ''`
             file, line, col = _mark(node)
             self.issues.append(ConfigIssue(file, line, col, format_path(path), f"bad {node.tag} value: {exc}"))
             return None
@@ -337,7 +339,7 @@ class _Builder:
             resolved = loader.resolve(yaml.ScalarNode, value, (True, False))
             if resolved != "tag:yaml.org,2002:str":
                 # a value that does not construct stays text; the field's own validation says what it needed
-                with contextlib.suppress(ValueError, TypeError, OverflowError, yaml.YAMLError):
+                with contextlib.suppress(Exception):
                     value = loader.construct_object(yaml.ScalarNode(resolved, value), deep=True)
         return value
 

@@ -4,8 +4,9 @@ All quantities are SI: metres, radians, seconds, metres per second, radians per
 second; battery charge in percent (0-100); timestamps are timezone-aware UTC.
 Every model carries ``schema_version`` so consumers can refuse what they do not
 understand. Every number is finite: NaN and infinities are refused wherever
-they appear (in free-form ``extra`` and ``params`` too), so nothing that JSON
-cannot write reaches the bus or a robot.
+they appear (in free-form ``extra`` and ``params`` too), and so are integers
+too large for a double, so nothing that JSON cannot write (or that its
+readers would turn into an infinity) reaches the bus or a robot.
 """
 
 from __future__ import annotations
@@ -13,6 +14,7 @@ from __future__ import annotations
 import base64
 import enum
 import math
+import sys
 import zlib
 from datetime import UTC, datetime
 from typing import Annotated, Any, Literal
@@ -34,15 +36,31 @@ class _Model(BaseModel):
     model_config = ConfigDict(extra="forbid", populate_by_name=True, use_enum_values=False, allow_inf_nan=False)
 
 
+_FLOAT_MAX = sys.float_info.max
+
+
+def _double_sized(value: int) -> int:
+    """Refuse an integer no double can hold: most JSON readers would make it an infinity."""
+    if not -_FLOAT_MAX <= value <= _FLOAT_MAX:
+        raise ValueError(f"an integer of {len(str(abs(value)))} digits is not a finite number")
+    return value
+
+
+DoubleInt = Annotated[int, AfterValidator(_double_sized)]
+"""An integer within the range of a double (about ±1.8e308)."""
+
+
 def _finite_tree(value: dict[str, Any]) -> dict[str, Any]:
-    """Refuse a non-finite float anywhere inside a free-form value, and nesting past MAX_FREE_DEPTH
-    (walked without recursion: the value may come straight from a robot)."""
+    """Refuse a non-finite float (or an integer past any double) anywhere inside a free-form value,
+    and nesting past MAX_FREE_DEPTH (walked without recursion: the value may come straight from a robot)."""
     stack: list[tuple[Any, int]] = [(value, 1)]
     while stack:
         node, depth = stack.pop()
         if isinstance(node, float):
             if not math.isfinite(node):
                 raise ValueError(f"{node} is not a finite number")
+        elif isinstance(node, int) and not isinstance(node, bool):
+            _double_sized(node)
         elif isinstance(node, dict | list | tuple):
             if depth > MAX_FREE_DEPTH:
                 raise ValueError(f"nested deeper than {MAX_FREE_DEPTH} levels")
@@ -133,7 +151,7 @@ class Reading(_Model):
     """One named measurement."""
 
     name: str = Field(..., description="What is measured, e.g. 'pm2_5' or 'temperature'.")
-    value: float | int | bool | str | None = Field(..., description="The value, in ``unit``.")
+    value: float | DoubleInt | bool | str | None = Field(..., description="The value, in ``unit``.")
     unit: str | None = Field(None, description="Unit symbol (SI or UCUM), e.g. 'degC', 'ug/m3', '%'.")
 
 
