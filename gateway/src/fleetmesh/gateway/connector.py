@@ -200,14 +200,14 @@ class RobotHandle:
         """
         self.counters.receive()
         variables = {**self.vars, **ctx} if ctx else self.vars
-        try:  # telemetry first: the state's fields are kept only once the whole message is good
+        try:
+            combined = self._combine(state, state.partial(doc, variables), replace) if state is not None else None
             messages = telemetry(doc, variables, robot_id=self.robot_id, fleet=self.fleet) if telemetry else []
-            new_state = self._combine(state, state.partial(doc, variables), replace) if state is not None else None
         except MappingError as exc:
             self.reject(exc.reason, str(exc))
             return False
-        if new_state is not None:
-            self.publish_state(new_state)
+        if combined is not None:  # the state's fields are kept only once the whole message is good
+            self.publish_state(self._keep(combined))
         for t in messages:
             self.publish_telemetry(t)
         return True
@@ -221,16 +221,17 @@ class RobotHandle:
         """
         self.counters.receive()
         try:
-            state = self._combine(self, merge_fields(self._parts.get(self, {}), fields), False)
+            combined = self._combine(self, merge_fields(self._parts.get(self, {}), fields), False)
         except MappingError as exc:
             self.reject(exc.reason, str(exc))
             return False
-        self.publish_state(state)
+        self.publish_state(self._keep(combined))
         return True
 
-    def _combine(self, source: object, fields: dict[str, Any], replace: bool) -> RobotState:
-        """Validate the state made of ``source``'s new fields and every other source's latest ones;
-        only a valid result is kept."""
+    def _combine(self, source: object, fields: dict[str, Any],
+                 replace: bool) -> tuple[RobotState, dict[object, dict[str, Any]], dict[str, Any]]:
+        """Validate the state made of ``source``'s new fields and every other source's latest ones:
+        the state, and the parts and merged fields that :meth:`_keep` keeps."""
         parts = {} if replace else dict(self._parts)
         parts[source] = fields
         merged = fields
@@ -238,9 +239,10 @@ class RobotHandle:
             merged = {}
             for part in parts.values():
                 merged = merge_fields(merged, part)
-        state = self._validate_state(merged)
-        self._parts = parts
-        self.fields = merged
+        return self._validate_state(merged), parts, merged
+
+    def _keep(self, combined: tuple[RobotState, dict[object, dict[str, Any]], dict[str, Any]]) -> RobotState:
+        state, self._parts, self.fields = combined
         return state
 
     def _validate_state(self, fields: dict[str, Any]) -> RobotState:
