@@ -131,11 +131,12 @@ class GatewayThread:
     def close(self) -> None:
         """Stop the gateway and its loop."""
         try:
-            self.call(self._running.__aexit__(None, None, None))
+            self.call(self._running.__aexit__(None, None, None), timeout=120)
         finally:
             self.loop.call_soon_threadsafe(self.loop.stop)
-            self._thread.join(10)
-            self.loop.close()
+            self._thread.join(30)
+            if not self._thread.is_alive():
+                self.loop.close()
 
 
 def consumer_bus(target: Gateway | str, mode: str = "client") -> Bus:
