@@ -124,6 +124,7 @@ async def test_non_finite_commands_are_rejected_and_never_reach_the_robot(robot:
             answer = await send_raw(bus, raw_command(action, name))
             assert answer.status is CommandStatus.REJECTED, (name, answer)
             assert "malformed command" in answer.message and "finite" in answer.message, (name, answer.message)
+            assert answer.id == name  # the sender can match the rejection
         ok = await client.send("f", "r1", MoveTo(pose=Pose(x=3.0, y=4.0)))
         assert ok.status is CommandStatus.SUCCEEDED, ok.message
         assert robot.received == [("/move", {"x": 3.0, "y": 4.0, "theta": 0.0})]

@@ -25,6 +25,7 @@ raises; the handler only does the vendor part.
 from __future__ import annotations
 
 import asyncio
+import json
 import logging
 from collections.abc import Callable, Mapping
 from datetime import UTC, datetime
@@ -79,6 +80,17 @@ class RobotRefused(ValueError):
 def _preview(value: object) -> str:
     text = repr(value)
     return text if len(text) <= 60 else text[:57] + "..."
+
+
+def _command_id(payload: bytes) -> str:
+    """The id of a command that did not validate, when it has a readable one (so that its sender can
+    match the rejection); ``?`` otherwise."""
+    try:
+        doc = json.loads(payload)  # the stdlib: it reads the NaN that made the command invalid
+    except (ValueError, RecursionError):
+        return "?"
+    cid = doc.get("id") if isinstance(doc, dict) else None
+    return cid if isinstance(cid, str) and 0 < len(cid) <= 200 else "?"
 
 
 def reply(command: Command, status: CommandStatus, message: str = "") -> CommandReply:
@@ -395,7 +407,8 @@ class ConnectorContext:
         except ValidationError as exc:
             err = exc.errors()[0]
             self.counters.command("rejected")
-            return CommandReply(id="?", robot_id=robot.robot_id, fleet=robot.fleet, status=CommandStatus.REJECTED,
+            return CommandReply(id=_command_id(payload), robot_id=robot.robot_id, fleet=robot.fleet,
+                                status=CommandStatus.REJECTED,
                                 message=f"malformed command: {'.'.join(map(str, err['loc']))}: {err['msg']}")
         if (command.fleet, command.robot_id) != (robot.fleet, robot.robot_id):
             result = reply(command, CommandStatus.REJECTED,
