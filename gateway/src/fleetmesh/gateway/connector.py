@@ -25,11 +25,12 @@ raises; the handler only does the vendor part.
 from __future__ import annotations
 
 import asyncio
+import json
 import logging
 import time
 from collections.abc import Callable, Mapping
 from datetime import UTC, datetime
-from typing import TYPE_CHECKING, Any, ClassVar
+from typing import TYPE_CHECKING, Any, ClassVar, NoReturn
 
 import zenoh
 from pydantic import BaseModel, ValidationError
@@ -62,12 +63,37 @@ if TYPE_CHECKING:
 
 _validate_robot_state = RobotState.__pydantic_validator__.validate_python
 
-__all__ = ["Connector", "ConnectorContext", "RobotHandle", "command_context", "reply"]
+__all__ = ["Connector", "ConnectorContext", "RobotHandle", "RobotRefused", "command_context", "reply"]
 
 log = logging.getLogger(__name__)
 
 Authorizer = Callable[[Command, str | None], str | None]
 """``(command, issuer) -> reason`` when refused, None when allowed."""
+
+
+class RobotRefused(ValueError):
+    """:meth:`ConnectorContext.robot` would not make a robot of an id; the message was already counted
+    under ``rejected.<category>`` (``robot_id``: not a usable key segment; ``max_robots``: one too many)."""
+
+    def __init__(self, message: str, category: str):
+        super().__init__(message)
+        self.category = category
+
+
+def _preview(value: object) -> str:
+    text = repr(value)
+    return text if len(text) <= 60 else text[:57] + "..."
+
+
+def _command_id(payload: bytes) -> str:
+    """The id of a command that did not validate, when it has a readable one (so that its sender can
+    match the rejection); ``?`` otherwise."""
+    try:
+        doc = json.loads(payload)  # the stdlib: it reads the NaN that made the command invalid
+    except (ValueError, RecursionError):
+        return "?"
+    cid = doc.get("id") if isinstance(doc, dict) else None
+    return cid if isinstance(cid, str) and 0 < len(cid) <= 200 else "?"
 
 
 def reply(command: Command, status: CommandStatus, message: str = "") -> CommandReply:
@@ -194,13 +220,13 @@ class RobotHandle:
         self.counters.receive()
         variables = {**self.vars, **ctx} if ctx else self.vars
         try:
-            new_state = self._combine(state, state.partial(doc, variables), replace) if state is not None else None
+            combined = self._combine(state, state.partial(doc, variables), replace) if state is not None else None
             messages = telemetry(doc, variables, robot_id=self.robot_id, fleet=self.fleet) if telemetry else []
         except MappingError as exc:
-            self.reject("mapping", str(exc))
+            self.reject(exc.reason, str(exc))
             return False
-        if new_state is not None:
-            self.publish_state(new_state)
+        if combined is not None:  # the state's fields are kept only once the whole message is good
+            self.publish_state(self._keep(combined))
         for t in messages:
             self.publish_telemetry(t)
         return True
@@ -214,16 +240,17 @@ class RobotHandle:
         """
         self.counters.receive()
         try:
-            state = self._combine(self, merge_fields(self._parts.get(self, {}), fields), False)
+            combined = self._combine(self, merge_fields(self._parts.get(self, {}), fields), False)
         except MappingError as exc:
-            self.reject("mapping", str(exc))
+            self.reject(exc.reason, str(exc))
             return False
-        self.publish_state(state)
+        self.publish_state(self._keep(combined))
         return True
 
-    def _combine(self, source: object, fields: dict[str, Any], replace: bool) -> RobotState:
-        """Validate the state made of ``source``'s new fields and every other source's latest ones;
-        only a valid result is kept."""
+    def _combine(self, source: object, fields: dict[str, Any],
+                 replace: bool) -> tuple[RobotState, dict[object, dict[str, Any]], dict[str, Any]]:
+        """Validate the state made of ``source``'s new fields and every other source's latest ones:
+        the state, and the parts and merged fields that :meth:`_keep` keeps."""
         parts = {} if replace else dict(self._parts)
         parts[source] = fields
         merged = fields
@@ -231,17 +258,17 @@ class RobotHandle:
             merged = {}
             for part in parts.values():
                 merged = merge_fields(merged, part)
-        state = self._validate_state(merged)
-        self._parts = parts
-        self.fields = merged
+        return self._validate_state(merged), parts, merged
+
+    def _keep(self, combined: tuple[RobotState, dict[object, dict[str, Any]], dict[str, Any]]) -> RobotState:
+        state, self._parts, self.fields = combined
         return state
 
     def _validate_state(self, fields: dict[str, Any]) -> RobotState:
         try:
             return _validate_robot_state({**self._state_defaults, **fields, **self._state_ids})
         except ValidationError as exc:
-            err = exc.errors()[0]
-            raise MappingError(f"{'.'.join(map(str, err['loc']))}: {err['msg']}") from None
+            raise MappingError.invalid(exc) from None
 
     def publish_state(self, state: RobotState) -> None:
         """Publish a RobotState (and count it normalized); the robot is online from then on."""
@@ -318,16 +345,31 @@ class ConnectorContext:
         self._cmd_queryables: dict[str, Any] = {}
 
     def robot(self, robot_id: str, fleet: str | None = None) -> RobotHandle:
-        """The handle of a robot (created on first use; its commands are answered from then on)."""
+        """The handle of a robot (created on first use; its commands are answered from then on).
+
+        Raises :class:`RobotRefused`, already counted and logged (rate-limited), for an id that cannot
+        be a key segment (``a/b``, ``*``, ``$*``, empty, not ASCII) or past the connector's ``max_robots``.
+        """
         fleet = fleet or self.config.fleet
         handle = self.robots.get((fleet, robot_id))
         if handle is None:
+            for value, what in ((fleet, "fleet"), (robot_id, "robot id")):
+                if not isinstance(value, str) or not keys.is_segment(value):
+                    self._refuse("robot_id", f"{what} {_preview(value)} is not a valid key segment: "
+                                             f"use letters, digits, '_', '.', '-' (at most {keys.MAX_SEGMENT})")
+            if len(self.robots) >= self.config.max_robots:
+                self._refuse("max_robots", f"robot {fleet}/{robot_id} refused: this connector serves "
+                                           f"max_robots={self.config.max_robots} already")
             handle = RobotHandle(self, fleet, robot_id)
             self.robots[(fleet, robot_id)] = handle
             if fleet not in self._cmd_queryables:
                 self._cmd_queryables[fleet] = self.bus.queryable(keys.fleet_cmds(fleet), self._answer_command,
                                                                   exact=True)
         return handle
+
+    def _refuse(self, category: str, detail: str) -> NoReturn:
+        self.reject(category, detail)
+        raise RobotRefused(detail, category)
 
     async def _answer_command(self, query: zenoh.Query) -> None:
         parsed = keys.parse_robot_key(str(query.key_expr))
@@ -375,7 +417,8 @@ class ConnectorContext:
         except ValidationError as exc:
             err = exc.errors()[0]
             self.counters.command("rejected", time.monotonic() - started)
-            return CommandReply(id="?", robot_id=robot.robot_id, fleet=robot.fleet, status=CommandStatus.REJECTED,
+            return CommandReply(id=_command_id(payload), robot_id=robot.robot_id, fleet=robot.fleet,
+                                status=CommandStatus.REJECTED,
                                 message=f"malformed command: {'.'.join(map(str, err['loc']))}: {err['msg']}")
         if (command.fleet, command.robot_id) != (robot.fleet, robot.robot_id):
             result = reply(command, CommandStatus.REJECTED,
@@ -386,6 +429,10 @@ class ConnectorContext:
                                  who, robot.fleet, robot.robot_id, why,
                                  extra={**robot.log_extra, "category": "not_permitted"})
             result = reply(command, CommandStatus.REJECTED, f"not permitted: {why}")
+        elif (beyond := self.config.limits.violation(command.action)) is not None:
+            self.ratelog.warning(f"{robot.prefix}:limits", "refused command %s to %s/%s: %s", command.id,
+                                 robot.fleet, robot.robot_id, beyond)
+            result = reply(command, CommandStatus.REJECTED, f"beyond the limits of {self.name}: {beyond}")
         elif not robot.online:
             result = reply(command, CommandStatus.UNREACHABLE, f"{robot.fleet}/{robot.robot_id} is offline")
         else:

@@ -23,7 +23,7 @@ import time
 from collections import deque
 from typing import Any, Literal
 
-from pydantic import Field
+from pydantic import Field, model_validator
 
 from fleetmesh.gateway.config import ConnectorConfig
 from fleetmesh.gateway.connector import Connector, ConnectorContext, RobotHandle, reply
@@ -58,6 +58,12 @@ class SimConfig(ConnectorConfig):
     speed: float = Field(1.0, gt=0, le=100, description="Driving speed of move_to and follow_route, m/s.")
     state: MappingSpec = Field(default_factory=lambda: MappingSpec.model_validate(SIM_MAPPING),
                                description="Mapping from the vendor document to RobotState.")
+
+    @model_validator(mode="after")
+    def _within_max_robots(self) -> SimConfig:
+        if self.robots > self.max_robots:
+            raise ValueError(f"robots {self.robots} is more than max_robots {self.max_robots}")
+        return self
 
 
 class SimRobot:

@@ -3,20 +3,36 @@
 All quantities are SI: metres, radians, seconds, metres per second, radians per
 second; battery charge in percent (0-100); timestamps are timezone-aware UTC.
 Every model carries ``schema_version`` so consumers can refuse what they do not
-understand.
+understand. Every number is finite: NaN and infinities are refused wherever
+they appear (in free-form ``extra`` and ``params`` too), and so are integers
+too large for a double, so nothing that JSON cannot write (or that its
+readers would turn into an infinity) reaches the bus or a robot.
 """
 
 from __future__ import annotations
 
 import base64
 import enum
+import math
+import sys
 import zlib
 from datetime import UTC, datetime
 from typing import Annotated, Any, Literal
 
-from pydantic import AwareDatetime, BaseModel, ConfigDict, Field, field_validator, model_validator
+from pydantic import (
+    AfterValidator,
+    AwareDatetime,
+    BaseModel,
+    ConfigDict,
+    Field,
+    field_validator,
+    model_validator,
+)
 
 SCHEMA_VERSION: Literal["1.0"] = "1.0"
+
+MAX_FREE_DEPTH = 32
+"""Deepest nesting of the free-form ``extra`` and ``params`` values."""
 
 
 def utcnow() -> datetime:
@@ -25,7 +41,43 @@ def utcnow() -> datetime:
 
 
 class _Model(BaseModel):
-    model_config = ConfigDict(extra="forbid", populate_by_name=True, use_enum_values=False)
+    model_config = ConfigDict(extra="forbid", populate_by_name=True, use_enum_values=False, allow_inf_nan=False)
+
+
+_FLOAT_MAX = sys.float_info.max
+
+
+def _double_sized(value: int) -> int:
+    """Refuse an integer no double can hold: most JSON readers would make it an infinity."""
+    if not -_FLOAT_MAX <= value <= _FLOAT_MAX:
+        raise ValueError(f"an integer of {len(str(abs(value)))} digits is not a finite number")
+    return value
+
+
+DoubleInt = Annotated[int, AfterValidator(_double_sized)]
+"""An integer within the range of a double (about ±1.8e308)."""
+
+
+def _finite_tree(value: dict[str, Any]) -> dict[str, Any]:
+    """Refuse a non-finite float (or an integer past any double) anywhere inside a free-form value,
+    and nesting past MAX_FREE_DEPTH (walked without recursion: the value may come straight from a robot)."""
+    stack: list[tuple[Any, int]] = [(value, 1)]
+    while stack:
+        node, depth = stack.pop()
+        if isinstance(node, float):
+            if not math.isfinite(node):
+                raise ValueError(f"{node} is not a finite number")
+        elif isinstance(node, int) and not isinstance(node, bool):
+            _double_sized(node)
+        elif isinstance(node, dict | list | tuple):
+            if depth > MAX_FREE_DEPTH:
+                raise ValueError(f"nested deeper than {MAX_FREE_DEPTH} levels")
+            stack.extend((v, depth + 1) for v in (node.values() if isinstance(node, dict) else node))
+    return value
+
+
+FreeForm = Annotated[dict[str, Any], AfterValidator(_finite_tree)]
+"""A free-form JSON object: any keys and values, but finite numbers and bounded nesting."""
 
 
 class Pose(_Model):
@@ -103,14 +155,14 @@ class RobotState(_Model):
     operational_state: OperationalState = Field(OperationalState.UNKNOWN, description="What the robot is doing.")
     errors: list[RobotError] = Field(default_factory=list, description="Active errors and warnings.")
     task_id: str | None = Field(None, description="Current task, order or mission id.")
-    extra: dict[str, Any] = Field(default_factory=dict, description="Vendor fields with no home in the schema.")
+    extra: FreeForm = Field(default_factory=dict, description="Vendor fields with no home in the schema.")
 
 
 class Reading(_Model):
     """One named measurement."""
 
     name: str = Field(..., description="What is measured, e.g. 'pm2_5' or 'temperature'.")
-    value: float | int | bool | str | None = Field(..., description="The value, in ``unit``.")
+    value: float | DoubleInt | bool | str | None = Field(..., description="The value, in ``unit``.")
     unit: str | None = Field(None, description="Unit symbol (SI or UCUM), e.g. 'degC', 'ug/m3', '%'.")
 
 
@@ -206,7 +258,7 @@ class Custom(_Model):
 
     type: Literal["custom"] = Field("custom", description="Action discriminator.")
     name: str = Field(..., description="Action name, as the connector's config knows it.")
-    params: dict[str, Any] = Field(default_factory=dict, description="Action parameters.")
+    params: FreeForm = Field(default_factory=dict, description="Action parameters.")
 
 
 Action = Annotated[
