@@ -1,0 +1,1 @@
+"""fleetmesh-connector-ros2 plugin registration."""
