@@ -32,3 +32,7 @@ class EncodeError(Ros2Error, ValueError):
 
 class ServiceError(Ros2Error):
     """A service or action call that got no usable reply (none in time, or not decodable)."""
+
+    def __init__(self, message: str, *, no_reply: bool = False):
+        super().__init__(message)
+        self.no_reply = no_reply

@@ -233,7 +233,7 @@ class TypeRegistry:
                                                              else set())
         if unknown:
             raise EncodeError(f"{typename} has no field {sorted(unknown)[0]!r}")
-        args = {name: self._value(desc, value[name] if name in value else None, f"{typename}.{name}")
+        args = {name: self._value(desc, value.get(name), f"{typename}.{name}")
                 for name, desc in fields}
         if typename == "geometry_msgs/msg/Quaternion":
             if "yaw" in value and not {"z", "w"} & set(value):

@@ -1,0 +1,180 @@
+"""The connector's Zenoh session towards the robots, used from asyncio.
+
+It is not the fleet bus: ROS 2 robots live on their own Zenoh network (an
+rmw_zenoh router, or zenoh-bridge-ros2dds), joined per the ``zenoh:`` block.
+Zenoh calls back on its own threads; every sample is copied out and handed
+to the loop.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+from collections.abc import Callable
+from dataclasses import dataclass
+from datetime import timedelta
+from typing import Any
+
+import zenoh
+
+from fleetmesh.connectors.ros2.errors import ServiceError
+from fleetmesh.gateway.bus import zenoh_config
+from fleetmesh.gateway.config import BusConfig
+
+__all__ = ["Reply", "RosLink", "Sample"]
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True, slots=True)
+class Sample:
+    """A received sample, copied out of Zenoh's objects."""
+
+    key: str
+    payload: bytes
+    attachment: bytes | None
+
+
+@dataclass(frozen=True, slots=True)
+class Reply:
+    """A service reply: payload and attachment."""
+
+    payload: bytes
+    attachment: bytes | None
+
+
+SampleHandler = Callable[[Sample], None]
+
+
+def _sample(s: zenoh.Sample) -> Sample:
+    att = s.attachment
+    return Sample(str(s.key_expr), s.payload.to_bytes(), att.to_bytes() if att is not None else None)
+
+
+class RosLink:
+    """One Zenoh session towards the ROS 2 side."""
+
+    def __init__(self, config: BusConfig):
+        self.config = config
+        self.session: zenoh.Session | None = None
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._declared: list[Any] = []
+        self._publishers: dict[str, Any] = {}
+
+    async def open(self) -> RosLink:
+        """Open the session."""
+        self._loop = asyncio.get_running_loop()
+        self.session = await self._loop.run_in_executor(None, zenoh.open, zenoh_config(self.config))
+        return self
+
+    async def close(self) -> None:
+        """Undeclare everything and close the session (idempotent)."""
+        session, self.session = self.session, None
+        if session is None:
+            return
+        for entity in reversed([*self._declared, *self._publishers.values()]):
+            with contextlib.suppress(Exception):
+                entity.undeclare()
+        self._declared.clear()
+        self._publishers.clear()
+        assert self._loop is not None
+        await self._loop.run_in_executor(None, session.close)
+
+    @property
+    def _session(self) -> zenoh.Session:
+        if self.session is None:
+            raise ServiceError("the Zenoh session towards the robots is not open")
+        return self.session
+
+    def _to_loop(self, handler: Callable[[Any], None], convert: Callable[[Any], Any]) -> Callable[[Any], None]:
+        loop = self._loop
+        assert loop is not None
+
+        def callback(obj: Any) -> None:
+            try:  # noqa: SIM105 (hot path)
+                loop.call_soon_threadsafe(handler, convert(obj))
+            except RuntimeError:  # the loop closed while Zenoh still delivered
+                pass
+
+        return callback
+
+    # ------------------------------------------------------------------ topics
+
+    def subscribe(self, keyexpr: str, handler: SampleHandler, *, transient_local: bool = False) -> Any:
+        """Call ``handler(Sample)`` on the loop for every sample on ``keyexpr``.
+
+        ``transient_local``: an advanced subscriber that also queries the publishers' caches, now and
+        when a publisher appears (how rmw_zenoh and the bridge serve late joiners)."""
+        sub: Any
+        if transient_local:
+            sub = zenoh.ext.declare_advanced_subscriber(
+                self._session, keyexpr, self._to_loop(handler, _sample),
+                history=zenoh.ext.HistoryConfig(detect_late_publishers=True),
+                recovery=zenoh.ext.RecoveryConfig(periodic_queries=timedelta(seconds=1)),  # type: ignore[call-arg, arg-type]
+                subscriber_detection=True,
+            )
+        else:
+            sub = self._session.declare_subscriber(keyexpr, self._to_loop(handler, _sample))
+        self._declared.append(sub)
+        return sub
+
+    def put(self, key: str, payload: bytes, attachment: bytes | None = None) -> None:
+        """Publish at ``key`` through a declared publisher (reliable, blocking on congestion)."""
+        pub = self._publishers.get(key)
+        if pub is None:
+            pub = self._publishers[key] = self._session.declare_publisher(
+                key, congestion_control=zenoh.CongestionControl.BLOCK, reliability=zenoh.Reliability.RELIABLE)
+        pub.put(payload, attachment=attachment)
+
+    # ------------------------------------------------------------------ services
+
+    async def call(self, key: str, payload: bytes, attachment: bytes | None, timeout: float) -> Reply:
+        """Send a query (a service request) and return the first OK reply; ServiceError otherwise.
+
+        Callback-based: a long wait (an action's get_result) holds no thread."""
+        loop = self._loop
+        assert loop is not None
+        done: asyncio.Future[Reply] = loop.create_future()
+        errors: list[str] = []
+
+        def settle(result: Reply | None, error: str | None = None) -> None:
+            if done.done():
+                return
+            if result is not None:
+                done.set_result(result)
+            elif error is not None:
+                errors.append(error)
+            else:
+                done.set_exception(ServiceError("; ".join(errors)) if errors else ServiceError(
+                    f"no reply from {key} within {timeout:g} s", no_reply=True))
+
+        def on_reply(reply: zenoh.Reply) -> None:
+            if reply.ok is not None:
+                att = reply.ok.attachment
+                result = Reply(reply.ok.payload.to_bytes(), att.to_bytes() if att is not None else None)
+                loop.call_soon_threadsafe(settle, result)
+            elif reply.err is not None:
+                loop.call_soon_threadsafe(settle, None, reply.err.payload.to_string())
+
+        def on_done() -> None:
+            with contextlib.suppress(RuntimeError):  # the loop closed meanwhile
+                loop.call_soon_threadsafe(settle, None)
+
+        kwargs: dict[str, Any] = {"payload": payload, "timeout": timeout, "target": zenoh.QueryTarget.ALL_COMPLETE}
+        if attachment is not None:
+            kwargs["attachment"] = attachment
+        self._session.get(key, zenoh.handlers.Callback(on_reply, on_done), **kwargs)
+        return await done
+
+    # ------------------------------------------------------------------ liveliness
+
+    def watch_liveliness(self, keyexpr: str, handler: Callable[[tuple[str, bool]], None]) -> Any:
+        """Call ``handler((key, alive))`` on the loop as tokens appear (with those already there) and vanish."""
+
+        def convert(sample: zenoh.Sample) -> tuple[str, bool]:
+            return str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT
+
+        sub = self._session.liveliness().declare_subscriber(keyexpr, self._to_loop(handler, convert), history=True)
+        self._declared.append(sub)
+        return sub
