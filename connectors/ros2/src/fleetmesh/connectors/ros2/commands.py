@@ -59,6 +59,7 @@ class RobotCommands:
                         for name, c in self.custom.items()}
         self.goals: dict[bytes, str] = {}
         """Goal id -> command id, for the goals this connector sent and that have not ended."""
+        robot.vars.update(operational_state="idle", task_id=None)
 
     def start(self) -> None:
         """Subscribe the actions' feedback."""
@@ -113,7 +114,7 @@ class RobotCommands:
     def _goal_started(self, goal_id: bytes, command_id: str, client: ActionClient) -> None:
         self.goals[goal_id] = command_id
         client.feedback[goal_id] = self._feedback
-        self.robot.update({"operational_state": "moving", "task_id": command_id})
+        self._activity("moving", command_id)
 
     async def _finish(self, goal_id: bytes, client: ActionClient) -> GoalOutcome | ServiceError:
         try:
@@ -124,7 +125,13 @@ class RobotCommands:
             client.feedback.pop(goal_id, None)
             self.goals.pop(goal_id, None)
             if not self.goals:
-                self.robot.update({"operational_state": "idle", "task_id": None})
+                self._activity("idle", None)
+
+    def _activity(self, state: str, task_id: str | None) -> None:
+        """What the robot does, as the state's ``operational_state`` and ``task_id`` (now, and in every
+        state the profile maps from then on: ``$operational_state``, ``$task_id``)."""
+        self.robot.vars.update(operational_state=state, task_id=task_id)
+        self.robot.update({"operational_state": state, "task_id": task_id})
 
     def _feedback(self, feedback: dict[str, Any]) -> None:
         """Nav2's feedback as the ``navigation`` telemetry stream: the goal's progress."""

@@ -37,6 +37,9 @@ _VELOCITY: dict[str, Any] = {
     "velocity.linear": "twist.twist.linear.x",
     "velocity.lateral": "twist.twist.linear.y",
     "velocity.angular": "twist.twist.angular.z",
+    # what the connector knows of the robot's goals (moving while one runs): context variables it keeps
+    "operational_state": "$operational_state",
+    "task_id": {"path": "$task_id", "optional": True},
 }
 _BATTERY: dict[str, Any] = {
     "battery.percent": {"path": "percentage", "unit": "fraction"},
