@@ -102,8 +102,18 @@ def robot_process(router: str) -> Iterator[Callable[..., RobotProcess]]:
         p.stop()
 
 
-def gateway_yaml(router: str, robots: str, extra: str = "", fleet: str = "amr") -> str:
-    """A gateway config with one ros2 connector towards ``router``; ``robots`` is the YAML list body."""
+@pytest.fixture
+def gateway_yaml(router: str) -> Callable[..., str]:
+    """``make(robots, extra="")``: a gateway config with one ros2 connector (``nav2``, fleet ``amr``) towards
+    the router; ``robots`` is the YAML list body, ``extra`` more keys of the connector block."""
+
+    def make(robots: str, extra: str = "", fleet: str = "amr") -> str:
+        return _gateway_yaml(router, robots, extra, fleet)
+
+    return make
+
+
+def _gateway_yaml(router: str, robots: str, extra: str, fleet: str) -> str:
     return f"""
 gateway: {{id: gw-ros2, command_timeout: 20}}
 connectors:

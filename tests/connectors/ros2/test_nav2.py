@@ -1,0 +1,179 @@
+"""Nav2 robots end to end: stand-in robots on a real Zenoh router, the connector in a real gateway,
+a consumer on the bus. rmw_zenoh and the bridge, several namespaced robots."""
+
+from __future__ import annotations
+
+import asyncio
+import math
+from collections.abc import Callable
+from typing import Any
+
+import pytest
+
+from fleetmesh.gateway import keys
+from fleetmesh.gateway.bus import Message
+from fleetmesh.gateway.client import FleetClient
+from fleetmesh.gateway.testing import consumer_bus, running_gateway, wait_until
+from fleetmesh.schemas import Cancel, CommandStatus, Custom, MoveTo, OccupancyGrid, OperationalState, Pose, Teleop
+from fleetmesh.schemas import Telemetry as TelemetryMsg
+
+pytestmark = pytest.mark.timeout(120)
+
+TRIGGER = '"std_srvs/srv/Trigger": "---\\nbool success\\nstring message\\n"'
+NAV2 = f"""
+    profile: nav2
+    messages: {{{TRIGGER}}}
+    commands:
+      dock: {{service: dock, type: std_srvs/srv/Trigger, success: success, message: message}}
+"""
+
+
+def robots_yaml(*entries: str) -> str:
+    return "\n".join(f"      - {e}" for e in entries)
+
+
+async def states(client: FleetClient) -> dict[str, Any]:
+    return {s.robot_id: s for s in (await client.states()).values()}
+
+
+async def test_several_namespaced_robots_on_both_transports(robots: Callable[..., Any], gateway_yaml: Callable[..., str]) -> None:
+    r1 = robots("robot1", x=1.0)
+    r2 = robots("robot2", x=2.0)
+    r3 = robots("robot3", transport="bridge", x=3.0)
+    r3.battery = 0.1  # low: its diagnostics say WARN
+    yaml = gateway_yaml(robots_yaml("{id: robot1, namespace: /robot1}", "{id: robot2, namespace: robot2}",
+                                            "{id: robot3, namespace: /robot3, transport: bridge}"), NAV2)
+    async with running_gateway(yaml) as gw, consumer_bus(gw) as bus:
+        client = FleetClient(bus)
+
+        async def all_three() -> dict[str, Any] | None:
+            s = await states(client)
+            return s if {"robot1", "robot2", "robot3"} <= set(s) and all(
+                st.battery is not None and st.errors for st in s.values()) else None
+
+        s = await wait_until(all_three, timeout=20, message="three robots with pose, battery and diagnostics")
+        for rid, robot in (("robot1", r1), ("robot2", r2), ("robot3", r3)):
+            st = s[rid]
+            assert st.pose.x == pytest.approx(robot.x) and st.pose.frame_id == "map"  # from amcl_pose
+            assert st.velocity is not None and st.velocity.linear == 0.0
+            assert st.battery.percent == pytest.approx(robot.battery * 100, abs=0.5)
+            assert st.battery.voltage == pytest.approx(24.1) and st.battery.charging is False
+            assert st.operational_state is OperationalState.IDLE
+        assert [(e.code, e.severity.value, e.message) for e in s["robot3"].errors] == [("battery", "warning", "low")]
+        assert s["robot1"].errors[0].severity.value == "info"
+        pres = {p.robot_id: p for p in (await client.presence()).values()}
+        assert pres["robot1"].status.value == "online" and "node" in pres["robot1"].reason  # liveliness
+        assert pres["robot3"].status.value == "online" and pres["robot3"].protocol == "ros2"
+        counters = gw.stats.robot("nav2", "amr", "robot1")
+        assert counters.normalized > 0 and not counters.rejected
+
+
+async def test_map_is_queried_on_start_and_patched_by_updates(robots: Callable[..., Any], gateway_yaml: Callable[..., str]) -> None:
+    robot = robots("robot1", map_size=40)  # publishes its map before the gateway exists
+    await asyncio.sleep(0.5)
+    yaml = gateway_yaml(robots_yaml("{id: robot1, namespace: /robot1}"), NAV2)
+    maps: list[OccupancyGrid] = []
+    async with running_gateway(yaml) as gw, consumer_bus(gw) as bus:
+        bus.subscribe(keys.map_("amr", "robot1"), lambda m: maps.append(m.model(OccupancyGrid)))
+        await wait_until(lambda: maps, timeout=20, message="the transient local map")
+        grid = maps[-1]
+        assert (grid.width, grid.height, grid.resolution) == (40, 20, pytest.approx(0.05))
+        assert grid.map_id == "amr-robot1" and grid.origin.x == pytest.approx(-1.0)
+        assert grid.cells() == robot.map_cells().tobytes()
+        robot.publish_map_update(5, 3, 4, 2, 77)
+        await wait_until(lambda: len(maps) >= 2, timeout=10, message="the patched map")
+        cells = bytearray(robot.map_cells().tobytes())
+        for row in (3, 4):
+            cells[row * 40 + 5: row * 40 + 9] = bytes([77]) * 4
+        assert maps[-1].cells() == bytes(cells)
+        robot.publish_map_update(38, 0, 4, 1, 0)  # past the right edge: rejected, the map stays
+        await wait_until(lambda: gw.stats.robot("nav2", "amr", "robot1").rejected.get("map"), timeout=10,
+                         message="the out-of-bounds update rejected")
+        assert maps[-1].cells() == bytes(cells)
+
+
+@pytest.mark.parametrize("transport", ["rmw_zenoh", "bridge"])
+async def test_move_to_accepted_fed_back_and_finished(robots: Callable[..., Any], gateway_yaml: Callable[..., str],
+                                                      transport: str) -> None:
+    robot = robots("robot1", transport=transport, speed=2.0)
+    yaml = gateway_yaml(robots_yaml(f"{{id: robot1, namespace: /robot1, transport: {transport}}}"), NAV2)
+    feedback: list[TelemetryMsg] = []
+    async with running_gateway(yaml) as gw, consumer_bus(gw) as bus:
+        client = FleetClient(bus)
+        bus.subscribe(keys.telemetry("amr", "robot1", "navigation"), lambda m: feedback.append(m.model(TelemetryMsg)))
+        await wait_until(lambda: gw.stats.robot("nav2", "amr", "robot1").normalized, timeout=20)
+        moving: list[Any] = []
+
+        def on_state(m: Message) -> None:
+            from fleetmesh.schemas import RobotState
+            st = m.model(RobotState)
+            if st.operational_state is OperationalState.MOVING:
+                moving.append(st)
+
+        bus.subscribe(keys.state("amr", "robot1"), on_state)
+        result = await client.send("amr", "robot1", MoveTo(pose=Pose(x=3.0, y=1.0, theta=0.5)), command_id="goal-1")
+        assert result.status is CommandStatus.SUCCEEDED, result.message
+        assert (robot.x, robot.y, robot.theta) == (pytest.approx(3.0), pytest.approx(1.0), pytest.approx(0.5))
+        goal = robot.goals_received[-1]
+        assert goal["pose"]["header"]["frame_id"] == "map"
+        assert math.atan2(goal["pose"]["pose"]["orientation"]["z"], goal["pose"]["pose"]["orientation"]["w"]) * 2 \
+            == pytest.approx(0.5)
+        assert feedback, "feedback published as progress"
+        distances = [next(r.value for r in t.readings if r.name == "distance_remaining") for t in feedback]
+        assert distances[0] > distances[-1] > 0
+        assert moving and moving[0].task_id == "goal-1"
+        s = await states(client)
+        await wait_until(lambda: robot.x == pytest.approx(3.0), timeout=5)
+        assert s["robot1"].operational_state is OperationalState.IDLE and s["robot1"].task_id is None
+
+
+async def test_cancel_rejected_and_aborted_goals(robots: Callable[..., Any], gateway_yaml: Callable[..., str]) -> None:
+    robot = robots("robot1", speed=0.5)
+    yaml = gateway_yaml(robots_yaml("{id: robot1, namespace: /robot1}"), NAV2)
+    async with running_gateway(yaml) as gw, consumer_bus(gw) as bus:
+        client = FleetClient(bus)
+        await wait_until(lambda: gw.stats.robot("nav2", "amr", "robot1").normalized, timeout=20)
+        move = asyncio.ensure_future(client.send("amr", "robot1", MoveTo(pose=Pose(x=20.0, y=0.0))))
+        await wait_until(lambda: robot.goal is not None, timeout=10, message="the goal running")
+        canceled = await client.send("amr", "robot1", Cancel())
+        assert canceled.status is CommandStatus.SUCCEEDED and "1 goal" in canceled.message
+        result = await move
+        assert result.status is CommandStatus.FAILED and "canceled" in result.message
+        assert robot.goal is None and robot.x < 20.0
+
+        rejected = await client.send("amr", "robot1", MoveTo(pose=Pose(x=1.0, y=0.0, frame_id="odom")))
+        assert rejected.status is CommandStatus.REJECTED and "rejected" in rejected.message
+        aborted = await client.send("amr", "robot1", MoveTo(pose=Pose(x=500.0, y=0.0)))
+        assert aborted.status is CommandStatus.FAILED and "aborted" in aborted.message and "9999" in aborted.message
+
+
+async def test_teleop_drives_cmd_vel_then_zero(robots: Callable[..., Any], gateway_yaml: Callable[..., str]) -> None:
+    robot = robots("robot1")
+    yaml = gateway_yaml(robots_yaml("{id: robot1, namespace: /robot1}"), NAV2)
+    async with running_gateway(yaml) as gw, consumer_bus(gw) as bus:
+        client = FleetClient(bus)
+        await wait_until(lambda: gw.stats.robot("nav2", "amr", "robot1").normalized, timeout=20)
+        result = await client.send("amr", "robot1", Teleop(linear=0.4, angular=0.2, duration=0.6))
+        assert result.status is CommandStatus.SUCCEEDED, result.message
+        await wait_until(lambda: robot.received_cmd_vel and robot.received_cmd_vel[-1] == (0.0, 0.0), timeout=5)
+        driving = [c for c in robot.received_cmd_vel if c != (0.0, 0.0)]
+        assert len(driving) >= 4 and all(c == (pytest.approx(0.4), pytest.approx(0.2)) for c in driving)
+        assert robot.x > 0.05  # it moved
+
+
+async def test_custom_service_command(robots: Callable[..., Any], gateway_yaml: Callable[..., str]) -> None:
+    robot = robots("robot1", speed=0.2)
+    yaml = gateway_yaml(robots_yaml("{id: robot1, namespace: /robot1}"), NAV2)
+    async with running_gateway(yaml) as gw, consumer_bus(gw) as bus:
+        client = FleetClient(bus)
+        await wait_until(lambda: gw.stats.robot("nav2", "amr", "robot1").normalized, timeout=20)
+        ok = await client.send("amr", "robot1", Custom(name="dock"))
+        assert ok.status is CommandStatus.SUCCEEDED and ok.message == "docking"
+        move = asyncio.ensure_future(client.send("amr", "robot1", MoveTo(pose=Pose(x=5.0, y=0.0))))
+        await wait_until(lambda: robot.goal is not None, timeout=10)
+        busy = await client.send("amr", "robot1", Custom(name="dock"))
+        assert busy.status is CommandStatus.FAILED and busy.message == "busy navigating"
+        unknown = await client.send("amr", "robot1", Custom(name="fly"))
+        assert unknown.status is CommandStatus.REJECTED and "dock" in unknown.message
+        await client.send("amr", "robot1", Cancel())
+        assert (await move).status is CommandStatus.FAILED
