@@ -1,0 +1,70 @@
+"""Presence: from rmw_zenoh liveliness (a robot whose node vanishes is offline at once) or from message age
+(the bridge). The vanishing robots run in their own process with their own Zenoh sessions."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+import pytest
+
+from fleetmesh.gateway import keys
+from fleetmesh.gateway.client import FleetClient
+from fleetmesh.gateway.testing import consumer_bus, running_gateway, wait_until
+from fleetmesh.schemas import CommandStatus, MoveTo, OperationalState, Pose, Presence
+
+pytestmark = pytest.mark.timeout(120)
+
+
+async def test_killed_robot_goes_offline_at_once_and_others_stay(robot_process: Callable[..., Any],
+                                                                 gateway_yaml: Callable[..., str]) -> None:
+    doomed = robot_process("--namespace", "robot1")
+    robot_process("--namespace", "robot2")
+    yaml = gateway_yaml("      - {id: robot1, namespace: /robot1}\n      - {id: robot2, namespace: /robot2}",
+                        "    profile: nav2\n    stale_after: 60")
+    seen: list[Presence] = []
+    async with running_gateway(yaml) as gw, consumer_bus(gw) as bus:
+        bus.subscribe(keys.presence("amr", "robot1"), lambda m: seen.append(m.model(Presence)))
+        client = FleetClient(bus)
+        await wait_until(lambda: gw.stats.robot("nav2", "amr", "robot1").normalized
+                         and gw.stats.robot("nav2", "amr", "robot2").normalized, timeout=30)
+        handle = gw.contexts["nav2"].robots[("amr", "robot1")]
+        assert handle.online
+        doomed.kill()
+        await wait_until(lambda: not handle.online, timeout=15, message="robot1 offline")
+        off = await wait_until(lambda: [p for p in seen if p.status.value == "offline"], timeout=5)
+        assert "gone from /robot1" in off[-1].reason  # its node's token went: not the 60 s message age
+        st = {s.robot_id: s for s in (await client.states()).values()}
+        assert st["robot1"].operational_state is OperationalState.OFFLINE
+        assert st["robot2"].operational_state is not OperationalState.OFFLINE
+        reply = await client.send("amr", "robot1", MoveTo(pose=Pose(x=1.0, y=0.0)))
+        assert reply.status is CommandStatus.UNREACHABLE
+
+
+async def test_robot_back_after_its_nodes_return(robots: Callable[..., Any],
+                                                 gateway_yaml: Callable[..., str]) -> None:
+    first = robots("robot1")
+    yaml = gateway_yaml("      - {id: robot1, namespace: /robot1, presence_nodes: [bt_navigator]}",
+                        "    profile: nav2")
+    async with running_gateway(yaml) as gw:
+        ctx = next(iter(gw.contexts.values()))
+        await wait_until(lambda: any(h.online for h in ctx.robots.values()), timeout=20)
+        handle = next(iter(ctx.robots.values()))
+        first.close()  # a clean shutdown: the tokens are withdrawn
+        await wait_until(lambda: not handle.online, timeout=10, message="offline on shutdown")
+        robots("robot1")
+        await wait_until(lambda: handle.online, timeout=20, message="online again")
+
+
+async def test_bridge_robot_goes_offline_when_messages_stop(robots: Callable[..., Any],
+                                                            gateway_yaml: Callable[..., str]) -> None:
+    robot = robots("robot1", transport="bridge")
+    yaml = gateway_yaml("      - {id: robot1, namespace: /robot1, transport: bridge, stale_after: 1.0}",
+                        "    profile: nav2")
+    async with running_gateway(yaml) as gw:
+        ctx = next(iter(gw.contexts.values()))
+        await wait_until(lambda: any(h.online for h in ctx.robots.values()), timeout=20)
+        handle = next(iter(ctx.robots.values()))
+        robot.close()
+        await wait_until(lambda: not handle.online, timeout=10, message="offline after stale_after")
+        assert gw.stats.robot("nav2", "amr", "robot1").normalized > 0
