@@ -190,6 +190,7 @@ class Robot:
 
     def _publisher(self, node: str, name: str, typename: str, cache: int = 0) -> None:
         key = self.key(name, typename)
+        pub: Any
         if cache:  # transient local: rmw_zenoh (and the bridge) use an advanced publisher with a cache
             pub = zenoh.ext.declare_advanced_publisher(
                 self.session, key, cache=zenoh.ext.CacheConfig(cache), publisher_detection=True)

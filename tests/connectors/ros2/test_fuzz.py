@@ -11,6 +11,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from fleetmesh.connectors.ros2.connector import Ros2Connector
 from fleetmesh.connectors.ros2.inbound import TopicRoute
 from fleetmesh.connectors.ros2.link import Sample
 from fleetmesh.connectors.ros2.types import TypeRegistry, yaw_of
@@ -37,6 +38,7 @@ async def routes(gateway_yaml: Callable[..., str]) -> Any:
                         " telemetry: {odo: {speed: twist.twist.linear.x, x: pose.pose.position.x}}}]}")
     async with running_gateway(yaml) as gw:
         connector = gw.connectors[0]
+        assert isinstance(connector, Ros2Connector)
         await wait_until(lambda: len(connector.robots) == 2, timeout=20, message="the connector serving")
         by_id = {r.cfg.id: r for r in connector.robots.values()}
         yield {rid: next(t for t in r.topics if t.topic == "odom") for rid, r in by_id.items()}, gw
@@ -83,7 +85,7 @@ async def test_mutated_cdr_never_crashes(routes: Any, jazzy: TypeRegistry) -> No
 
 
 async def test_non_finite_values_are_rejected_not_published(routes: Any, jazzy: TypeRegistry) -> None:
-    by_id, gw = routes
+    by_id, _ = routes
 
     @FUZZ
     @given(floats, floats, floats, floats, floats, st.text(max_size=20))

@@ -14,7 +14,16 @@ from fleetmesh.gateway import keys
 from fleetmesh.gateway.bus import Message
 from fleetmesh.gateway.client import FleetClient
 from fleetmesh.gateway.testing import consumer_bus, running_gateway, wait_until
-from fleetmesh.schemas import Cancel, CommandStatus, Custom, MoveTo, OccupancyGrid, OperationalState, Pose, Teleop
+from fleetmesh.schemas import (
+    Cancel,
+    CommandStatus,
+    Custom,
+    MoveTo,
+    OccupancyGrid,
+    OperationalState,
+    Pose,
+    Teleop,
+)
 from fleetmesh.schemas import Telemetry as TelemetryMsg
 
 pytestmark = pytest.mark.timeout(120)
@@ -119,7 +128,8 @@ async def test_move_to_accepted_fed_back_and_finished(robots: Callable[..., Any]
         assert math.atan2(goal["pose"]["pose"]["orientation"]["z"], goal["pose"]["pose"]["orientation"]["w"]) * 2 \
             == pytest.approx(0.5)
         assert feedback, "feedback published as progress"
-        distances = [next(r.value for r in t.readings if r.name == "distance_remaining") for t in feedback]
+        distances = [float(next(r.value for r in t.readings if r.name == "distance_remaining") or 0.0)
+                     for t in feedback]
         assert distances[0] > distances[-1] > 0
         assert moving and moving[0].task_id == "goal-1"
         s = await states(client)
@@ -177,3 +187,39 @@ async def test_custom_service_command(robots: Callable[..., Any], gateway_yaml: 
         assert unknown.status is CommandStatus.REJECTED and "dock" in unknown.message
         await client.send("amr", "robot1", Cancel())
         assert (await move).status is CommandStatus.FAILED
+
+
+async def test_humble_robots_use_keys_without_type_hash(robots: Callable[..., Any],
+                                                         gateway_yaml: Callable[..., str]) -> None:
+    robot = robots("robot1", distro="humble", speed=3.0)
+    yaml = gateway_yaml(robots_yaml("{id: robot1, namespace: /robot1}"), NAV2 + "    distro: humble\n")
+    async with running_gateway(yaml) as gw, consumer_bus(gw) as bus:
+        client = FleetClient(bus)
+        await wait_until(lambda: gw.stats.robot("nav2", "amr", "robot1").normalized, timeout=20)
+        assert robot.key("odom", "nav_msgs/msg/Odometry").endswith("/TypeHashNotSupported")
+        result = await client.send("amr", "robot1", MoveTo(pose=Pose(x=1.0, y=1.0)))
+        assert result.status is CommandStatus.SUCCEEDED, result.message
+
+
+async def test_the_hash_a_robot_advertises_wins(robots: Callable[..., Any], ros2: Any,
+                                                gateway_yaml: Callable[..., str]) -> None:
+    """A robot built from another NavigateToPose revision (same wire layout, other field name, so another
+    RIHS01 hash) is still reached: the connector takes the hash from the robot's liveliness tokens."""
+    from fleetmesh.connectors.ros2.types import TypeRegistry
+
+    other = TypeRegistry("jazzy", {**ros2.INTERFACES, "nav2_msgs/action/NavigateToPose": (
+        "geometry_msgs/PoseStamped pose\nstring behavior_tree\n---\nuint16 error_code\nstring error_message\n---\n"
+        "geometry_msgs/PoseStamped current_pose\nbuiltin_interfaces/Duration navigation_time\n"
+        "builtin_interfaces/Duration estimated_time_remaining\nint16 number_of_recoveries\n"
+        "float32 distance_remaining\n")})
+    mine = TypeRegistry("jazzy")
+    get_result = "nav2_msgs/action/NavigateToPose_GetResult"  # its result is in the description
+    assert other.type_hash(get_result) != mine.type_hash(get_result)
+    robot = robots("robot1", types=other, speed=3.0)
+    yaml = gateway_yaml(robots_yaml("{id: robot1, namespace: /robot1}"), NAV2)
+    async with running_gateway(yaml) as gw, consumer_bus(gw) as bus:
+        client = FleetClient(bus)
+        await wait_until(lambda: gw.stats.robot("nav2", "amr", "robot1").normalized, timeout=20)
+        result = await client.send("amr", "robot1", MoveTo(pose=Pose(x=1.0, y=0.5)))
+        assert result.status is CommandStatus.SUCCEEDED, result.message
+        assert robot.x == pytest.approx(1.0)

@@ -10,7 +10,13 @@ import pytest
 
 from fleetmesh.connectors.ros2.errors import DecodeError
 from fleetmesh.connectors.ros2.types import TypeRegistry, dds_type_name
-from fleetmesh.connectors.ros2.wire import Attachment, fully_qualified, liveliness_token, parse_token, topic_key
+from fleetmesh.connectors.ros2.wire import (
+    Attachment,
+    fully_qualified,
+    liveliness_token,
+    parse_token,
+    topic_key,
+)
 
 # Copied from rmw_zenoh's docs/design.md ("Topic and Service name mapping to Zenoh key expressions",
 # "Graph Cache").

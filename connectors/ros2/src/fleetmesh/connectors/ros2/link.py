@@ -11,6 +11,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
+import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from datetime import timedelta
@@ -137,6 +138,7 @@ class RosLink:
         assert loop is not None
         done: asyncio.Future[Reply] = loop.create_future()
         errors: list[str] = []
+        started = time.monotonic()
 
         def settle(result: Reply | None, error: str | None = None) -> None:
             if done.done():
@@ -146,8 +148,7 @@ class RosLink:
             elif error is not None:
                 errors.append(error)
             else:
-                done.set_exception(ServiceError("; ".join(errors)) if errors else ServiceError(
-                    f"no reply from {key} within {timeout:g} s", no_reply=True))
+                done.set_exception(self._no_reply(key, errors, time.monotonic() - started, timeout))
 
         def on_reply(reply: zenoh.Reply) -> None:
             if reply.ok is not None:
@@ -166,6 +167,14 @@ class RosLink:
             kwargs["attachment"] = attachment
         self._session.get(key, zenoh.handlers.Callback(on_reply, on_done), **kwargs)
         return await done
+
+    @staticmethod
+    def _no_reply(key: str, errors: list[str], elapsed: float, timeout: float) -> ServiceError:
+        if errors:
+            return ServiceError("; ".join(errors))
+        if elapsed < 0.9 * timeout:  # the query ended early: nothing serves that key
+            return ServiceError(f"no server answers {key}")
+        return ServiceError(f"no reply from {key} within {timeout:g} s", no_reply=True)
 
     # ------------------------------------------------------------------ liveliness
 

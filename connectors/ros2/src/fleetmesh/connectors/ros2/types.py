@@ -75,9 +75,19 @@ def parse_definitions(text: str, typename: str) -> dict[str, Any]:
     try:
         parsed = get_types_from_msg(text, typename)
     except Exception as exc:  # rosbags raises its own parse errors; one clear message here
-        raise UnknownTypeError(f"{typename}: bad message definition: {exc}") from None
+        detail = " ".join(str(exc).split())
+        raise UnknownTypeError(f"{typename}: bad message definition: {detail}") from None
     return {_fix_name(k): (consts, [(n, _fix_desc(d)) for n, d in fields])
             for k, (consts, fields) in parsed.items()}
+
+
+def _unknown_reference(desc: Any, known: Mapping[str, Any]) -> str | None:
+    kind, rest = desc
+    if kind == Nodetype.NAME:
+        return None if rest in known else str(rest)
+    if kind in (Nodetype.ARRAY, Nodetype.SEQUENCE):
+        return _unknown_reference(rest[0], known)
+    return None
 
 
 def _hash_desc(desc: Any) -> Any:
@@ -106,6 +116,11 @@ class TypeRegistry:
             for part, part_text in composed.items():
                 extra.update(parse_definitions(part_text, part))
         self.store.register({k: v for k, v in extra.items() if k not in self.store.fielddefs})
+        for name in extra:
+            for field, desc in self.store.fielddefs[name][1]:
+                missing = _unknown_reference(desc, self.store.fielddefs)
+                if missing:
+                    raise UnknownTypeError(f"{name}.{field}: unknown type {missing!r}")
         self._decoders: dict[str, Callable[[bytes | memoryview], dict[str, Any]]] = {}
         self._to_dict: dict[str, Callable[[Any], Any]] = {}
         self._hashes: dict[str, str] = {}
