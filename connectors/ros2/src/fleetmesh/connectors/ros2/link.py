@@ -12,6 +12,7 @@ import asyncio
 import contextlib
 import logging
 import time
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
 from datetime import timedelta
@@ -89,14 +90,31 @@ class RosLink:
         return self.session
 
     def _to_loop(self, handler: Callable[[Any], None], convert: Callable[[Any], Any]) -> Callable[[Any], None]:
+        """A Zenoh callback handing ``convert(obj)`` to ``handler`` on the loop.
+
+        Samples queue up and one scheduled drain hands over all that arrived meanwhile: at 1,000
+        samples a second the loop wakes for batches, not for each sample."""
         loop = self._loop
         assert loop is not None
+        pending: deque[Any] = deque()
+        scheduled = [False]
+
+        def drain() -> None:
+            scheduled[0] = False  # before draining: what arrives from now on schedules another drain
+            while pending:
+                try:
+                    handler(pending.popleft())
+                except Exception:  # one bad handler call must not drop the rest of the batch
+                    log.exception("handler of a Zenoh sample failed")
 
         def callback(obj: Any) -> None:
-            try:  # noqa: SIM105 (hot path)
-                loop.call_soon_threadsafe(handler, convert(obj))
-            except RuntimeError:  # the loop closed while Zenoh still delivered
-                pass
+            pending.append(convert(obj))
+            if not scheduled[0]:
+                scheduled[0] = True
+                try:
+                    loop.call_soon_threadsafe(drain)
+                except RuntimeError:  # the loop closed while Zenoh still delivered
+                    pending.clear()
 
         return callback
 

@@ -16,6 +16,7 @@ language reads it by path; every ``geometry_msgs/msg/Quaternion`` also carries
 
 from __future__ import annotations
 
+import keyword
 import math
 import re
 from collections.abc import Callable, Mapping
@@ -192,33 +193,37 @@ class TypeRegistry:
             raise DecodeError(f"not a {typename}: {type(exc).__name__}: {exc}") from None
 
     def _converter(self, typename: str) -> Callable[[Any], Any]:
+        """One generated function per type: the whole message as one nested dict expression
+        (compiled once; attribute reads only, no call per field)."""
         conv = self._to_dict.get(typename)
-        if conv is not None:
-            return conv
-        _, fields = self.store.fielddefs[typename]
-        steps = [(name, self._field_converter(desc)) for name, desc in fields]
-        quaternion = typename == "geometry_msgs/msg/Quaternion"
+        if conv is None:
+            env: dict[str, Any] = {"_L": _array_to_list, "_Y": _yaw_of_msg}
+            source = f"def convert(m):\n    return {self._expr(typename, 'm', 0)}\n"
+            exec(compile(source, f"<ros2 {typename}>", "exec"), env)
+            conv = self._to_dict[typename] = env["convert"]
+        return conv
 
-        def convert(msg: Any) -> dict[str, Any]:
-            out = {name: (fn(getattr(msg, name)) if fn else getattr(msg, name)) for name, fn in steps}
-            if quaternion:
-                out["yaw"] = yaw_of(out)
-            return out
+    def _expr(self, typename: str, var: str, depth: int) -> str:
+        items = []
+        for name, desc in self.store.fielddefs[typename][1]:
+            attr = f"{var}.{name}" if name.isidentifier() and not keyword.iskeyword(name) \
+                else f"getattr({var}, {name!r})"
+            items.append(f"{name!r}: {self._field_expr(desc, attr, depth)}")
+        if typename == "geometry_msgs/msg/Quaternion":
+            items.append(f"'yaw': _Y({var})")
+        return "{" + ", ".join(items) + "}"
 
-        self._to_dict[typename] = convert
-        return convert
-
-    def _field_converter(self, desc: Any) -> Callable[[Any], Any] | None:
+    def _field_expr(self, desc: Any, attr: str, depth: int) -> str:
         kind, rest = desc
         if kind == Nodetype.NAME:
-            sub = rest
-            return lambda v: self._converter(sub)(v)
+            return self._expr(rest, attr, depth)
         if kind in (Nodetype.ARRAY, Nodetype.SEQUENCE):
-            inner = self._field_converter(rest[0])
-            if inner is not None:
-                return lambda v: [inner(x) for x in v]
-            return _array_to_list
-        return None
+            inner = rest[0]
+            if inner[0] == Nodetype.NAME:
+                item = f"i{depth}"
+                return f"[{self._expr(inner[1], item, depth + 1)} for {item} in {attr}]"
+            return f"_L({attr})"
+        return attr
 
     # ------------------------------------------------------------------ encode
 
@@ -297,6 +302,10 @@ def _primitive(kind: str, value: Any, where: str) -> Any:
         return int(value)
     except (TypeError, ValueError):
         raise EncodeError(f"{where}: {value!r} is not a {kind}") from None
+
+
+def _yaw_of_msg(q: Any) -> float:
+    return yaw_of({"x": q.x, "y": q.y, "z": q.z, "w": q.w})
 
 
 def _array_to_list(value: Any) -> Any:
