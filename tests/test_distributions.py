@@ -22,6 +22,7 @@ DISTRIBUTIONS = {
     "fleetmesh-connector-mqtt": ["fleetmesh.connectors.mqtt.plugin"],
     "fleetmesh-connector-tcp": ["fleetmesh.connectors.tcp.plugin"],
     "fleetmesh-connector-modbus": ["fleetmesh.connectors.modbus.plugin"],
+    "fleetmesh-connector-ros2": ["fleetmesh.connectors.ros2.plugin"],
     "fleetmesh-mapmerge": ["fleetmesh.mapmerge", "fleetmesh.mapmerge.plugin"],
 }
 

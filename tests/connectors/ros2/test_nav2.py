@@ -34,6 +34,12 @@ NAV2 = f"""
     messages: {{{TRIGGER}}}
     commands:
       dock: {{service: dock, type: std_srvs/srv/Trigger, success: success, message: message}}
+      halt: {{topic: cmd_vel, type: geometry_msgs/msg/Twist, request: {{angular: {{z: "${{spin|float}}"}}}}}}
+      goto:
+        action: navigate_to_pose
+        type: nav2_msgs/action/NavigateToPose
+        request: {{pose: {{header: {{frame_id: map}}, pose: {{position: {{x: "${{x|float}}"}}}}}}}}
+      nowhere: {{service: no_such_service, type: std_srvs/srv/Trigger}}
 """
 
 
@@ -48,10 +54,10 @@ async def states(client: FleetClient) -> dict[str, Any]:
 async def test_several_namespaced_robots_on_both_transports(robots: Callable[..., Any], gateway_yaml: Callable[..., str]) -> None:
     r1 = robots("robot1", x=1.0)
     r2 = robots("robot2", x=2.0)
-    r3 = robots("robot3", transport="bridge", x=3.0)
+    r3 = robots("robot3", transport="bridge", x=3.0, bridge_prefix="site-a")
     r3.battery = 0.1  # low: its diagnostics say WARN
     yaml = gateway_yaml(robots_yaml("{id: robot1, namespace: /robot1}", "{id: robot2, namespace: robot2}",
-                                            "{id: robot3, namespace: /robot3, transport: bridge}"), NAV2)
+                                            "{id: robot3, namespace: /robot3, transport: bridge, bridge_prefix: site-a}"), NAV2)
     async with running_gateway(yaml) as gw, consumer_bus(gw) as bus:
         client = FleetClient(bus)
 
@@ -187,6 +193,23 @@ async def test_custom_service_command(robots: Callable[..., Any], gateway_yaml: 
         assert unknown.status is CommandStatus.REJECTED and "dock" in unknown.message
         await client.send("amr", "robot1", Cancel())
         assert (await move).status is CommandStatus.FAILED
+        nothing = await client.send("amr", "robot1", Custom(name="nowhere"))
+        assert nothing.status is CommandStatus.FAILED and "no server answers" in nothing.message
+
+
+async def test_custom_topic_and_action_commands(robots: Callable[..., Any],
+                                                gateway_yaml: Callable[..., str]) -> None:
+    robot = robots("robot1", speed=3.0)
+    yaml = gateway_yaml(robots_yaml("{id: robot1, namespace: /robot1}"), NAV2)
+    async with running_gateway(yaml) as gw, consumer_bus(gw) as bus:
+        client = FleetClient(bus)
+        await wait_until(lambda: gw.stats.robot("nav2", "amr", "robot1").normalized, timeout=20)
+        sent = await client.send("amr", "robot1", Custom(name="halt", params={"spin": 0.25}))
+        assert sent.status is CommandStatus.ACCEPTED and "/robot1/cmd_vel" in sent.message
+        await wait_until(lambda: (0.0, 0.25) in robot.received_cmd_vel, timeout=5)
+        done = await client.send("amr", "robot1", Custom(name="goto", params={"x": 2}))
+        assert done.status is CommandStatus.SUCCEEDED, done.message
+        assert robot.x == pytest.approx(2.0)
 
 
 async def test_humble_robots_use_keys_without_type_hash(robots: Callable[..., Any],

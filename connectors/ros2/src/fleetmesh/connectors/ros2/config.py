@@ -189,7 +189,7 @@ class RobotConfig(RobotSettings):
         return _ros_name(value)
 
 
-class Ros2Config(ConnectorConfig, RobotSettings):
+class Ros2Config(RobotSettings, ConnectorConfig):
     """ROS 2 robots over Zenoh (rmw_zenoh or zenoh-bridge-ros2dds): topics mapped, Nav2 commanded."""
 
     type: Literal["ros2"] = "ros2"
