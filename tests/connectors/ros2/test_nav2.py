@@ -246,3 +246,19 @@ async def test_the_hash_a_robot_advertises_wins(robots: Callable[..., Any], ros2
         result = await client.send("amr", "robot1", MoveTo(pose=Pose(x=1.0, y=0.5)))
         assert result.status is CommandStatus.SUCCEEDED, result.message
         assert robot.x == pytest.approx(1.0)
+
+
+async def test_any_topic_to_telemetry(robots: Callable[..., Any], gateway_yaml: Callable[..., str]) -> None:
+    robots("robot1")
+    topics = ("[{topic: battery_state, type: sensor_msgs/msg/BatteryState, telemetry: {power: "
+              "{voltage: {path: voltage, symbol: V}, charge: {path: percentage, unit: fraction}, "
+              "first_cell: {path: 'cell_voltage[0]', optional: true}}}}]")
+    yaml = gateway_yaml(robots_yaml(f"{{id: robot1, namespace: /robot1, topics: {topics}}}"))
+    got: list[TelemetryMsg] = []
+    async with running_gateway(yaml) as gw, consumer_bus(gw) as bus:
+        bus.subscribe(keys.telemetry("amr", "robot1", "power"), lambda m: got.append(m.model(TelemetryMsg)))
+        await wait_until(lambda: got, timeout=20, message="the power telemetry")
+        readings = {r.name: (r.value, r.unit) for r in got[-1].readings}
+        assert readings["voltage"] == (pytest.approx(24.1), "V")
+        assert readings["charge"][1] == "%" and 0 < float(readings["charge"][0] or 0) <= 100
+        assert "first_cell" not in readings  # the stand-in reports no cells: an optional reading is left out
