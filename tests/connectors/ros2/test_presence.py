@@ -68,3 +68,22 @@ async def test_bridge_robot_goes_offline_when_messages_stop(robots: Callable[...
         robot.close()
         await wait_until(lambda: not handle.online, timeout=10, message="offline after stale_after")
         assert gw.stats.robot("nav2", "amr", "robot1").normalized > 0
+
+
+async def test_a_token_that_is_not_rmw_zenohs_is_a_counted_rejection(
+        robots: Callable[..., Any], router: str, ros2: Any, gateway_yaml: Callable[..., str]) -> None:
+    import zenoh
+
+    robots("robot1")
+    other = zenoh.open(ros2.zenoh_conf([], [router], "client"))
+    token = other.liveliness().declare_token("@ros2_lv/0/not/an/rmw/token")
+    try:
+        yaml = gateway_yaml("      - {id: robot1, namespace: /robot1}", "    profile: nav2")
+        async with running_gateway(yaml) as gw:
+            await wait_until(lambda: gw.stats.connector("nav2").rejected.get("liveliness"), timeout=20,
+                             message="the odd token counted")
+            ctx = gw.contexts["nav2"]
+            await wait_until(lambda: ctx.robots[("amr", "robot1")].online, timeout=20)  # the rest still works
+    finally:
+        token.undeclare()
+        other.close()

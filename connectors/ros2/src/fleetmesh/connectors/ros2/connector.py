@@ -37,7 +37,8 @@ class Ros2Connector(Connector):
         try:
             settings = [cfg.settings(r) for r in cfg.robots]
             if any(s.transport == "rmw_zenoh" for s in settings):
-                self.graph = Graph(cfg.domain_id)
+                self.graph = Graph(cfg.domain_id, lambda key: context.reject(
+                    "liveliness", f"not an rmw_zenoh liveliness token: {key[:200]!r}"))
             self.robots = {}
             for s in settings:
                 robot = Ros2Robot(s, context, link, self.types, domain_id=cfg.domain_id,

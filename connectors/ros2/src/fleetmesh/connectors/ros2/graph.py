@@ -25,13 +25,12 @@ or goes."""
 class Graph:
     """Nodes per namespace and advertised endpoint hashes of one ROS domain."""
 
-    def __init__(self, domain_id: int):
+    def __init__(self, domain_id: int, on_reject: Callable[[str], None] | None = None):
         self.domain_id = domain_id
+        self.on_reject = on_reject
         self.nodes: dict[str, dict[str, Entity]] = defaultdict(dict)
         self.hashes: dict[tuple[str, str, str], dict[str, str]] = defaultdict(dict)
         self.listeners: dict[str, list[NodesListener]] = defaultdict(list)
-        self.tokens_seen = 0
-        self.tokens_rejected = 0
         self._sub: object | None = None
 
     def watch(self, link: RosLink) -> None:
@@ -53,10 +52,10 @@ class Graph:
 
     def _on_token(self, event: tuple[str, bool]) -> None:
         key, alive = event
-        self.tokens_seen += 1
         entity = parse_token(key)
         if entity is None or entity.domain_id != self.domain_id:
-            self.tokens_rejected += 1
+            if self.on_reject is not None:  # another rmw_zenoh version's layout, or garbage
+                self.on_reject(key)
             return
         if entity.kind == "NN":
             self._node(key, entity, alive)

@@ -65,7 +65,9 @@ def nav2_topics(cfg: Nav2Config) -> list[TopicConfig]:
     if cfg.pose_topic == "odom":
         odom_state.update(_POSE)
     else:
-        topics.append(TopicConfig(topic=cfg.amcl_pose, type=POSE_COV, state=_POSE))  # type: ignore[arg-type]
+        # amcl publishes amcl_pose transient local (and only when it updates): ask for the last one
+        topics.append(TopicConfig(topic=cfg.amcl_pose, type=POSE_COV, state=_POSE,  # type: ignore[arg-type]
+                                  transient_local=True))
     topics.append(TopicConfig(topic=cfg.odom, type=ODOMETRY, state=odom_state))  # type: ignore[arg-type]
     if cfg.battery_state:
         topics.append(TopicConfig(topic=cfg.battery_state, type=BATTERY, state=_BATTERY))  # type: ignore[arg-type]

@@ -45,9 +45,9 @@ class Ros2Robot:
         self.endpoints = Endpoints(link, types, transport=cfg.transport, namespace=cfg.namespace,
                                    domain_id=domain_id, bridge_prefix=cfg.bridge_prefix, graph=graph)
         self.last_seen = time.monotonic()
+        self.topic_configs = _topics(cfg)
         self.topics = [TopicRoute(t, self.handle, types, max_payload=max_payload, seen=self._seen)
-                       for t in _topics(cfg)]
-        self._transient = {t.topic for t in _topics(cfg) if t.transient_local}
+                       for t in self.topic_configs]
         map_cfg = _map(cfg)
         self.map = MapRoute(map_cfg, self.handle, types, self._seen) if map_cfg is not None else None
         self.commands = RobotCommands(cfg, self.handle, self.endpoints)
@@ -59,9 +59,9 @@ class Ros2Robot:
     def start(self) -> None:
         """Subscribe everything and follow the robot's presence."""
         ep = self.endpoints
-        for route, cfg in zip(self.topics, _topics(self.cfg), strict=True):
+        for route, cfg in zip(self.topics, self.topic_configs, strict=True):
             ep.link.subscribe(ep.key(cfg.topic, cfg.type, subscribe=True), route.handle,
-                              transient_local=cfg.topic in self._transient)
+                              transient_local=cfg.transient_local)
         if self.map is not None:
             ep.link.subscribe(ep.key(self.map.cfg.topic, GRID, subscribe=True), self.map.handle_map,
                               transient_local=True)
