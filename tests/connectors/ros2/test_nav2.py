@@ -177,9 +177,11 @@ async def test_teleop_drives_cmd_vel_then_zero(robots: Callable[..., Any], gatew
         assert robot.x > 0.05  # it moved
 
 
-async def test_custom_service_command(robots: Callable[..., Any], gateway_yaml: Callable[..., str]) -> None:
-    robot = robots("robot1", speed=0.2)
-    yaml = gateway_yaml(robots_yaml("{id: robot1, namespace: /robot1}"), NAV2)
+@pytest.mark.parametrize("transport", ["rmw_zenoh", "bridge"])
+async def test_custom_service_command(robots: Callable[..., Any], gateway_yaml: Callable[..., str],
+                                      transport: str) -> None:
+    robot = robots("robot1", speed=0.2, transport=transport)
+    yaml = gateway_yaml(robots_yaml(f"{{id: robot1, namespace: /robot1, transport: {transport}}}"), NAV2)
     async with running_gateway(yaml) as gw, consumer_bus(gw) as bus:
         client = FleetClient(bus)
         await wait_until(lambda: gw.stats.robot("nav2", "amr", "robot1").normalized, timeout=20)
