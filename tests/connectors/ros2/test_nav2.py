@@ -264,3 +264,18 @@ async def test_any_topic_to_telemetry(robots: Callable[..., Any], gateway_yaml: 
         assert readings["voltage"] == (pytest.approx(24.1), "V")
         assert readings["charge"][1] == "%" and 0 < float(readings["charge"][0] or 0) <= 100
         assert "first_cell" not in readings  # the stand-in reports no cells: an optional reading is left out
+
+
+async def test_move_to_replies_at_acceptance_when_asked(robots: Callable[..., Any],
+                                                        gateway_yaml: Callable[..., str]) -> None:
+    robot = robots("robot1", speed=4.0)
+    yaml = gateway_yaml(robots_yaml("{id: robot1, namespace: /robot1, nav2: {wait_for_completion: false}}"), NAV2)
+    async with running_gateway(yaml) as gw, consumer_bus(gw) as bus:
+        client = FleetClient(bus)
+        await wait_until(lambda: gw.stats.robot("nav2", "amr", "robot1").normalized, timeout=20)
+        reply = await client.send("amr", "robot1", MoveTo(pose=Pose(x=2.0, y=0.0)), command_id="quick")
+        assert reply.status is CommandStatus.ACCEPTED and "accepted goal" in reply.message
+        handle = gw.contexts["nav2"].robots[("amr", "robot1")]
+        await wait_until(lambda: handle.vars["operational_state"] == "idle" and robot.x == pytest.approx(2.0),
+                         timeout=15, message="the goal ended")
+        assert handle.last_state is not None and handle.last_state.task_id is None

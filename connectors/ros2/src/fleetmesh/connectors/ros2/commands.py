@@ -60,6 +60,7 @@ class RobotCommands:
         self.goals: dict[bytes, str] = {}
         """Goal id -> command id, for the goals this connector sent and that have not ended."""
         robot.vars.update(operational_state="idle", task_id=None)
+        self._background: set[asyncio.Future[Any]] = set()
 
     def start(self) -> None:
         """Subscribe the actions' feedback."""
@@ -106,7 +107,8 @@ class RobotCommands:
         self._goal_started(goal_id, command.id, self.navigate)
         if not self.nav2.wait_for_completion:
             task = asyncio.ensure_future(self._finish(goal_id, self.navigate))
-            task.add_done_callback(lambda t: t.cancelled() or t.exception())
+            self._background.add(task)  # held: the loop keeps only a weak reference to a task
+            task.add_done_callback(self._background.discard)
             return reply(command, CommandStatus.ACCEPTED, f"Nav2 accepted goal {goal_id.hex()}")
         outcome = await self._finish(goal_id, self.navigate)
         return self._outcome(command, outcome, "navigate_to_pose")
