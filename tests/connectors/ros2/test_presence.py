@@ -87,3 +87,39 @@ async def test_a_token_that_is_not_rmw_zenohs_is_a_counted_rejection(
     finally:
         token.undeclare()
         other.close()
+
+
+async def test_robots_router_restart(robots: Callable[..., Any], ros2: Any) -> None:
+    """The robots' router goes away: every robot offline at once; it comes back: so do they (both Zenoh
+    clients reconnect by themselves)."""
+    import zenoh
+
+    from fleetmesh.gateway.testing import free_port
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    router = zenoh.open(ros2.zenoh_conf([endpoint], [], "router"))
+    robot = ros2.Robot("robot1", connect=[endpoint])
+    yaml = f"""
+gateway: {{id: gw-ros2}}
+connectors:
+  - type: ros2
+    name: nav2
+    fleet: amr
+    profile: nav2
+    zenoh: {{mode: client, connect: [{endpoint}], listen: []}}
+    robots:
+      - {{id: robot1, namespace: /robot1}}
+"""
+    try:
+        async with running_gateway(yaml) as gw:
+            ctx = gw.contexts["nav2"]
+            await wait_until(lambda: ctx.robots.get(("amr", "robot1")) and ctx.robots[("amr", "robot1")].online,
+                             timeout=20)
+            handle = ctx.robots[("amr", "robot1")]
+            router.close()
+            await wait_until(lambda: not handle.online, timeout=30, message="offline with the router gone")
+            router = zenoh.open(ros2.zenoh_conf([endpoint], [], "router"))
+            await wait_until(lambda: handle.online, timeout=60, message="online with the router back")
+    finally:
+        robot.close()
+        router.close()
