@@ -15,7 +15,8 @@ ROS install. Each robot, under its namespace (``/robot1``...):
   ``send_goal`` accepts a goal in frame ``map`` (rejects others), drives
   there at ``--speed`` m/s with feedback at 5 Hz, answers ``get_result`` when
   it arrives (SUCCEEDED), is canceled (CANCELED) by ``cancel_goal``, aborts
-  (ABORTED, error 9999) a goal farther than 100 m;
+  (ABORTED, error 9999) a goal farther than 100 m; and
+  ``navigate_through_poses`` alike, pose after pose;
 * follows ``cmd_vel`` (geometry_msgs/Twist) when no goal runs.
 
 rmw_zenoh (``--transport rmw_zenoh``): keys ``<domain>/<name>/<type>/<hash>``,
@@ -49,6 +50,8 @@ from fleetmesh.connectors.ros2.types import TypeRegistry
 
 TICK = 0.05
 NAV = "nav2_msgs/action/NavigateToPose"
+THROUGH = "nav2_msgs/action/NavigateThroughPoses"
+ACTIONS = {"navigate_to_pose": NAV, "navigate_through_poses": THROUGH}
 QOS_DEFAULT = "::,10:,:,:,,"
 QOS_TRANSIENT = ":1:,1:,:,:,,"
 """rmw_zenoh's compact QoS (empty fields are the defaults): transient local (1), depth 1."""
@@ -91,9 +94,8 @@ def zenoh_conf(listen: list[str], connect: list[str], mode: str) -> zenoh.Config
 @dataclass
 class Goal:
     goal_id: bytes
-    x: float
-    y: float
-    theta: float
+    waypoints: list[tuple[float, float, float]]
+    action: str = "navigate_to_pose"
     status: int = EXECUTING
     started: float = 0.0
     result_queries: list[Any] | None = None
@@ -178,13 +180,16 @@ class Robot:
         self._publisher("amcl", "amcl_pose", "geometry_msgs/msg/PoseWithCovarianceStamped", cache=1)
         self._publisher("map_server", "map", "nav_msgs/msg/OccupancyGrid", cache=1)
         self._publisher("map_server", "map_updates", "map_msgs/msg/OccupancyGridUpdate")
-        self._publisher("bt_navigator", "navigate_to_pose/_action/feedback", f"{NAV}_FeedbackMessage")
-        self._publisher("bt_navigator", "navigate_to_pose/_action/status", "action_msgs/msg/GoalStatusArray")
+        for action, typename in ACTIONS.items():
+            self._publisher("bt_navigator", f"{action}/_action/feedback", f"{typename}_FeedbackMessage")
+            self._publisher("bt_navigator", f"{action}/_action/status", "action_msgs/msg/GoalStatusArray")
         self._subscriber("controller_server", "cmd_vel", "geometry_msgs/msg/Twist", self._on_cmd_vel)
-        self._service("bt_navigator", "navigate_to_pose/_action/send_goal", f"{NAV}_SendGoal", self._send_goal)
-        self._service("bt_navigator", "navigate_to_pose/_action/get_result", f"{NAV}_GetResult", self._get_result)
-        self._service("bt_navigator", "navigate_to_pose/_action/cancel_goal", "action_msgs/srv/CancelGoal",
-                      self._cancel_goal)
+        for action, typename in ACTIONS.items():
+            self._service("bt_navigator", f"{action}/_action/send_goal", f"{typename}_SendGoal",
+                          lambda req, respond, a=action: self._send_goal(req, respond, a))
+            self._service("bt_navigator", f"{action}/_action/get_result", f"{typename}_GetResult", self._get_result)
+            self._service("bt_navigator", f"{action}/_action/cancel_goal", "action_msgs/srv/CancelGoal",
+                          self._cancel_goal)
         self._service("robot_base", "dock", "std_srvs/srv/Trigger", self._dock)
         self.publish_map()
 
@@ -254,15 +259,15 @@ class Robot:
 
     # ------------------------------------------------------------------ Nav2
 
-    def _send_goal(self, request: dict[str, Any], respond: Any) -> bool:
+    def _send_goal(self, request: dict[str, Any], respond: Any, action: str = "navigate_to_pose") -> bool:
         goal_id = bytes(request["goal_id"]["uuid"])
-        pose = request["goal"]["pose"]
+        poses = request["goal"]["poses"] if action == "navigate_through_poses" else [request["goal"]["pose"]]
         self.goals_received.append(request["goal"])
-        accepted = pose["header"]["frame_id"] == "map"
+        accepted = bool(poses) and all(p["header"]["frame_id"] == "map" for p in poses)
         if accepted:
-            p = pose["pose"]
-            goal = Goal(goal_id, p["position"]["x"], p["position"]["y"], p["orientation"]["yaw"],
-                        started=time.monotonic(), result_queries=[])
+            waypoints = [(p["pose"]["position"]["x"], p["pose"]["position"]["y"], p["pose"]["orientation"]["yaw"])
+                         for p in poses]
+            goal = Goal(goal_id, waypoints, action, started=time.monotonic(), result_queries=[])
             with self.lock:
                 if self.goal is not None and self.goal.status in (EXECUTING, CANCELING):
                     self._end(self.goal, ABORTED)  # Nav2 preempts the running goal
@@ -332,27 +337,33 @@ class Robot:
         """Advance the kinematics; returns feedback for the running goal, if any."""
         with self.lock:
             goal = self.goal
-            feedback = None
+            feedback: dict[str, Any] | None = None
             if goal is not None:
-                dx, dy = goal.x - self.x, goal.y - self.y
+                gx, gy, gtheta = goal.waypoints[0]
+                dx, dy = gx - self.x, gy - self.y
                 dist = math.hypot(dx, dy)
                 if dist > 100.0:
                     self._end(goal, ABORTED)
                 elif dist <= self.speed * dt:
-                    self.x, self.y, self.theta = goal.x, goal.y, goal.theta
-                    self._end(goal, SUCCEEDED)
+                    self.x, self.y, self.theta = gx, gy, gtheta
+                    goal.waypoints.pop(0)
+                    if not goal.waypoints:
+                        self._end(goal, SUCCEEDED)
                 else:
                     self.theta = math.atan2(dy, dx)
                     self.v, self.w = self.speed, 0.0
                     self.x += self.speed * dt * math.cos(self.theta)
                     self.y += self.speed * dt * math.sin(self.theta)
                     elapsed = time.monotonic() - goal.started
-                    feedback = {"goal_id": {"uuid": list(goal.goal_id)}, "feedback": {
-                        "current_pose": {"header": {"frame_id": "map", "stamp": stamp()},
-                                         "pose": self._pose()},
+                    fb: dict[str, Any] = {
+                        "current_pose": {"header": {"frame_id": "map", "stamp": stamp()}, "pose": self._pose()},
                         "navigation_time": {"sec": int(elapsed), "nanosec": int((elapsed % 1) * 1e9)},
                         "estimated_time_remaining": {"sec": int(dist / self.speed)},
-                        "number_of_recoveries": 0, "distance_remaining": dist}}
+                        "number_of_recoveries": 0, "distance_remaining": dist}
+                    if goal.action == "navigate_through_poses":
+                        fb["number_of_poses_remaining"] = len(goal.waypoints)
+                    feedback = {"goal_id": {"uuid": list(goal.goal_id)}, "feedback": fb}
+                    feedback["action"] = goal.action
             else:
                 if time.monotonic() > self.cmd_until:
                     self.v = self.w = 0.0
@@ -383,7 +394,8 @@ class Robot:
                     self.publish_slow()
                     next_slow += 1.0
                 if feedback is not None and now >= next_feedback:
-                    self.publish("navigate_to_pose/_action/feedback", f"{NAV}_FeedbackMessage", feedback)
+                    action = feedback.pop("action")
+                    self.publish(f"{action}/_action/feedback", f"{ACTIONS[action]}_FeedbackMessage", feedback)
                     next_feedback = now + 0.2
             except zenoh.ZError:
                 return  # the session closed under us

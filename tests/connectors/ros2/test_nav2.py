@@ -83,26 +83,29 @@ async def test_several_namespaced_robots_on_both_transports(robots: Callable[...
         assert counters.normalized > 0 and not counters.rejected
 
 
-async def test_map_is_queried_on_start_and_patched_by_updates(robots: Callable[..., Any], gateway_yaml: Callable[..., str]) -> None:
+async def test_map_is_queried_on_start_and_patched_by_updates(robots: Callable[..., Any],
+                                                              gateway_yaml: Callable[..., str]) -> None:
     robot = robots("robot1", map_size=40)  # publishes its map before the gateway exists
     await asyncio.sleep(0.5)
     yaml = gateway_yaml(robots_yaml("{id: robot1, namespace: /robot1}"), NAV2)
     maps: list[OccupancyGrid] = []
     async with running_gateway(yaml) as gw, consumer_bus(gw) as bus:
-        bus.subscribe(keys.map_("amr", "robot1"), lambda m: maps.append(m.model(OccupancyGrid)))
+        # with history: the connector may have the map on the bus before this subscriber exists
+        bus.subscribe_advanced(keys.map_("amr", "robot1"), lambda m: maps.append(m.model(OccupancyGrid)))
         await wait_until(lambda: maps, timeout=20, message="the transient local map")
         grid = maps[-1]
         assert (grid.width, grid.height, grid.resolution) == (40, 20, pytest.approx(0.05))
         assert grid.map_id == "amr-robot1" and grid.origin.x == pytest.approx(-1.0)
         assert grid.cells() == robot.map_cells().tobytes()
-        robot.publish_map_update(5, 3, 4, 2, 77)
-        await wait_until(lambda: len(maps) >= 2, timeout=10, message="the patched map")
         cells = bytearray(robot.map_cells().tobytes())
         for row in (3, 4):
             cells[row * 40 + 5: row * 40 + 9] = bytes([77]) * 4
-        assert maps[-1].cells() == bytes(cells)
-        robot.publish_map_update(38, 0, 4, 1, 0)  # past the right edge: rejected, the map stays
-        await wait_until(lambda: gw.stats.robot("nav2", "amr", "robot1").rejected.get("map"), timeout=10,
+        # the same patch again while waiting (idempotent): a first one may beat the subscription's routing
+        await wait_until(lambda: robot.publish_map_update(5, 3, 4, 2, 77) or maps[-1].cells() == bytes(cells),
+                         timeout=10, interval=0.2, message="the patched map")
+        # past the right edge: rejected, the map stays
+        await wait_until(lambda: robot.publish_map_update(38, 0, 4, 1, 0)
+                         or gw.stats.robot("nav2", "amr", "robot1").rejected.get("map"), timeout=10, interval=0.2,
                          message="the out-of-bounds update rejected")
         assert maps[-1].cells() == bytes(cells)
 
@@ -279,3 +282,26 @@ async def test_move_to_replies_at_acceptance_when_asked(robots: Callable[..., An
         await wait_until(lambda: handle.vars["operational_state"] == "idle" and robot.x == pytest.approx(2.0),
                          timeout=15, message="the goal ended")
         assert handle.last_state is not None and handle.last_state.task_id is None
+
+
+@pytest.mark.parametrize("transport", ["rmw_zenoh", "bridge"])
+async def test_a_route_through_several_poses(robots: Callable[..., Any], gateway_yaml: Callable[..., str],
+                                             transport: str) -> None:
+    robot = robots("robot1", speed=4.0, transport=transport)
+    yaml = gateway_yaml(robots_yaml(f"{{id: robot1, namespace: /robot1, transport: {transport}}}"), NAV2)
+    async with running_gateway(yaml) as gw, consumer_bus(gw) as bus:
+        client = FleetClient(bus)
+        await wait_until(lambda: gw.stats.robot("nav2", "amr", "robot1").normalized, timeout=20)
+        poses = [{"x": 1.0, "y": 0.0}, {"x": 1.0, "y": 1.0}, {"x": 0.0, "y": 1.0, "theta": 3.0}]
+        done = await client.send("amr", "robot1", Custom(name="navigate_through_poses", params={"poses": poses}))
+        assert done.status is CommandStatus.SUCCEEDED and "navigate_through_poses" in done.message
+        assert (robot.x, robot.y, robot.theta) == (pytest.approx(0.0), pytest.approx(1.0), pytest.approx(3.0))
+        sent = robot.goals_received[-1]["poses"]
+        assert [(p["pose"]["position"]["x"], p["pose"]["position"]["y"]) for p in sent] == [(1, 0), (1, 1), (0, 1)]
+        bad = await client.send("amr", "robot1", Custom(name="navigate_through_poses", params={"poses": []}))
+        assert bad.status is CommandStatus.REJECTED
+        long = asyncio.ensure_future(client.send("amr", "robot1", Custom(
+            name="navigate_through_poses", params={"poses": [{"x": 50.0, "y": 0.0}, {"x": 0.0, "y": 0.0}]})))
+        await wait_until(lambda: robot.goal is not None, timeout=10)
+        assert (await client.send("amr", "robot1", Cancel())).status is CommandStatus.SUCCEEDED
+        assert (await long).status is CommandStatus.FAILED

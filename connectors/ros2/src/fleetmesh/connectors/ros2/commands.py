@@ -1,6 +1,8 @@
 """A ROS 2 robot's commands: Nav2 goals, teleop on cmd_vel, cancel, and configured services, topics, actions.
 
-``move_to`` sends a NavigateToPose goal: rejected when Nav2 refuses it;
+``move_to`` sends a NavigateToPose goal (the custom action
+``navigate_through_poses`` with ``params.poses`` a NavigateThroughPoses goal):
+rejected when Nav2 refuses it;
 while it runs, its feedback is published as the ``navigation`` telemetry
 stream and the state says ``moving`` with the command's id as ``task_id``;
 the reply is ``succeeded`` when the goal succeeds, ``failed`` when it is
@@ -19,19 +21,23 @@ import time
 from collections.abc import Mapping
 from typing import Any
 
+from pydantic import ValidationError
+
 from fleetmesh.connectors.ros2.actions import ActionClient, GoalOutcome, GoalStatus
 from fleetmesh.connectors.ros2.config import CommandConfig, Nav2Config, RobotConfig
 from fleetmesh.connectors.ros2.endpoints import Endpoints
 from fleetmesh.connectors.ros2.errors import EncodeError, ServiceError
-from fleetmesh.connectors.ros2.interfaces import NAVIGATE_TO_POSE
+from fleetmesh.connectors.ros2.interfaces import NAVIGATE_THROUGH_POSES, NAVIGATE_TO_POSE
 from fleetmesh.gateway.connector import RobotHandle, command_context, reply
 from fleetmesh.gateway.mapping import MappingError, compile_mapping
-from fleetmesh.schemas import Command, CommandReply, CommandStatus, Reading, Telemetry
-from fleetmesh.schemas.models import Cancel, MoveTo, Teleop, action_name
+from fleetmesh.schemas import Command, CommandReply, CommandStatus, Pose, Reading, Telemetry
+from fleetmesh.schemas.models import Cancel, Custom, MoveTo, Teleop, action_name
 
 __all__ = ["RobotCommands"]
 
 TWIST = "geometry_msgs/msg/Twist"
+ROUTE = "navigate_through_poses"
+"""The custom action a nav2 robot takes for a route: ``params.poses`` through NavigateThroughPoses."""
 _CALL_TIMEOUT = 10.0
 _RESULT_TIMEOUT = 24 * 3600.0
 """get_result is answered when the goal ends; the command's own deadline bounds the wait."""
@@ -51,20 +57,22 @@ class RobotCommands:
         self.nav2: Nav2Config | None = cfg.nav2 if cfg.profile == "nav2" else None
         self.navigate = (ActionClient(endpoints, self.nav2.navigate_to_pose, NAVIGATE_TO_POSE,
                                       on_reject=self._reject_feedback) if self.nav2 is not None else None)
+        self.route = (ActionClient(endpoints, self.nav2.navigate_through_poses, NAVIGATE_THROUGH_POSES,
+                                   on_reject=self._reject_feedback) if self.nav2 is not None else None)
         self.actions: dict[str, ActionClient] = {
             name: ActionClient(endpoints, c.target, c.type, on_reject=self._reject_feedback)
             for name, c in self.custom.items() if c.action is not None}
         self._checks = {name: (compile_mapping({"v": c.success}) if c.success is not None else None,
                                compile_mapping({"v": c.message}) if c.message is not None else None)
                         for name, c in self.custom.items()}
-        self.goals: dict[bytes, str] = {}
-        """Goal id -> command id, for the goals this connector sent and that have not ended."""
+        self.goals: dict[bytes, tuple[str, ActionClient]] = {}
+        """Goal id -> (command id, its action), for the goals this connector sent that have not ended."""
         robot.vars.update(operational_state="idle", task_id=None)
         self._background: set[asyncio.Future[Any]] = set()
 
     def start(self) -> None:
         """Subscribe the actions' feedback."""
-        for client in [self.navigate, *self.actions.values()]:
+        for client in [self.navigate, self.route, *self.actions.values()]:
             if client is not None:
                 client.start()
 
@@ -80,41 +88,61 @@ class RobotCommands:
         if self.nav2 is not None:
             if isinstance(command.action, MoveTo):
                 return await self._move_to(command, command.action)
+            if isinstance(command.action, Custom) and name == ROUTE:
+                return await self._route(command, command.action)
             if isinstance(command.action, Teleop):
                 return await self._teleop(command, command.action, self.nav2)
             if isinstance(command.action, Cancel):
                 return await self._cancel(command)
-        known = sorted({*self.custom, *(("move_to", "velocity", "cancel") if self.nav2 else ())})
+        known = sorted({*self.custom, *(("move_to", "velocity", "cancel", ROUTE) if self.nav2 else ())})
         return reply(command, CommandStatus.REJECTED,
                      f"action {name!r} is not configured (configured: {', '.join(known) or 'none'})")
 
     # ------------------------------------------------------------------ Nav2
 
+    def _pose_stamped(self, pose: Pose) -> dict[str, Any]:
+        assert self.nav2 is not None
+        sec, nsec = divmod(time.time_ns(), 1_000_000_000)
+        return {"header": {"frame_id": pose.frame_id or self.nav2.frame_id, "stamp": {"sec": sec, "nanosec": nsec}},
+                "pose": {"position": {"x": pose.x, "y": pose.y}, "orientation": {"yaw": pose.theta}}}
+
     async def _move_to(self, command: Command, action: MoveTo) -> CommandReply:
         assert self.nav2 is not None and self.navigate is not None
-        pose = action.pose
-        sec, nsec = divmod(time.time_ns(), 1_000_000_000)
-        goal = {"pose": {"header": {"frame_id": pose.frame_id or self.nav2.frame_id,
-                                    "stamp": {"sec": sec, "nanosec": nsec}},
-                         "pose": {"position": {"x": pose.x, "y": pose.y}, "orientation": {"yaw": pose.theta}}},
-                "behavior_tree": self.nav2.behavior_tree}
+        goal = {"pose": self._pose_stamped(action.pose), "behavior_tree": self.nav2.behavior_tree}
+        return await self._navigate(command, self.navigate, goal, "navigate_to_pose")
+
+    async def _route(self, command: Command, action: Custom) -> CommandReply:
+        """The custom action ``navigate_through_poses``: ``params.poses``, a list of poses, as one goal."""
+        assert self.nav2 is not None and self.route is not None
+        raw = action.params.get("poses")
         try:
-            goal_id, accepted = await self.navigate.send_goal(goal, _CALL_TIMEOUT)
+            poses = [Pose.model_validate(p) for p in raw] if isinstance(raw, list) and raw else None
+        except ValidationError as exc:
+            return reply(command, CommandStatus.REJECTED, f"bad pose in params.poses: {exc.errors()[0]['msg']}")
+        if poses is None:
+            return reply(command, CommandStatus.REJECTED, "params.poses must be a non-empty list of poses")
+        goal = {"poses": [self._pose_stamped(p) for p in poses], "behavior_tree": self.nav2.behavior_tree}
+        return await self._navigate(command, self.route, goal, ROUTE)
+
+    async def _navigate(self, command: Command, client: ActionClient, goal: dict[str, Any],
+                        what: str) -> CommandReply:
+        assert self.nav2 is not None
+        try:
+            goal_id, accepted = await client.send_goal(goal, _CALL_TIMEOUT)
         except ServiceError as exc:
             return self._service_failure(command, exc)
         if not accepted:
             return reply(command, CommandStatus.REJECTED, "Nav2 rejected the goal")
-        self._goal_started(goal_id, command.id, self.navigate)
+        self._goal_started(goal_id, command.id, client)
         if not self.nav2.wait_for_completion:
-            task = asyncio.ensure_future(self._finish(goal_id, self.navigate))
+            task = asyncio.ensure_future(self._finish(goal_id, client))
             self._background.add(task)  # held: the loop keeps only a weak reference to a task
             task.add_done_callback(self._background.discard)
             return reply(command, CommandStatus.ACCEPTED, f"Nav2 accepted goal {goal_id.hex()}")
-        outcome = await self._finish(goal_id, self.navigate)
-        return self._outcome(command, outcome, "navigate_to_pose")
+        return self._outcome(command, await self._finish(goal_id, client), what)
 
     def _goal_started(self, goal_id: bytes, command_id: str, client: ActionClient) -> None:
-        self.goals[goal_id] = command_id
+        self.goals[goal_id] = (command_id, client)
         client.feedback[goal_id] = self._feedback
         self._activity("moving", command_id)
 
@@ -166,11 +194,12 @@ class RobotCommands:
 
     async def _cancel(self, command: Command) -> CommandReply:
         assert self.navigate is not None
-        targets: list[bytes | None] = list(self.goals) or [None]
+        targets: list[tuple[bytes | None, ActionClient]] = [(g, c) for g, (_, c) in self.goals.items()] or [
+            (None, self.navigate)]
         canceling = 0
         try:
-            for goal_id in targets:
-                code, n = await self.navigate.cancel(goal_id, _CALL_TIMEOUT)
+            for goal_id, client in targets:
+                code, n = await client.cancel(goal_id, _CALL_TIMEOUT)
                 if code not in (0, 3):  # ERROR_NONE, or ERROR_GOAL_TERMINATED: it ended meanwhile
                     return reply(command, CommandStatus.FAILED, f"cancel_goal returned {code}")
                 canceling += n

@@ -134,6 +134,9 @@ class Nav2Config(StrictModel):
     diagnostics: str | None = Field("diagnostics", description="diagnostic_msgs/DiagnosticArray topic (errors).")
     map: MapConfig | None = Field(default_factory=MapConfig, description="The map; none: no map.")
     navigate_to_pose: str = Field("navigate_to_pose", description="The NavigateToPose action.")
+    navigate_through_poses: str = Field(
+        "navigate_through_poses", description="The NavigateThroughPoses action (the custom action "
+                                              "navigate_through_poses, params {poses: [{x, y, theta}, ...]}).")
     cmd_vel: str = Field("cmd_vel", description="geometry_msgs/Twist topic for teleop.")
     frame_id: str = Field("map", description="Frame of move_to goals when the pose names none.")
     behavior_tree: str = Field("", description="Behavior tree for goals (empty: bt_navigator's default).")

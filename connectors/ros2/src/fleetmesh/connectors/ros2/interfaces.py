@@ -9,13 +9,16 @@ from __future__ import annotations
 
 import re
 
-__all__ = ["NAVIGATE_TO_POSE", "interface_definitions", "standard_definitions"]
+__all__ = ["NAVIGATE_THROUGH_POSES", "NAVIGATE_TO_POSE", "interface_definitions", "standard_definitions"]
 
 NAVIGATE_TO_POSE = "nav2_msgs/action/NavigateToPose"
+NAVIGATE_THROUGH_POSES = "nav2_msgs/action/NavigateThroughPoses"
 
 _SEPARATOR = re.compile(r"^---\s*$", re.MULTILINE)
 
 _NAV2_GOAL = "geometry_msgs/PoseStamped pose\nstring behavior_tree\n"
+_NAV2_ROUTE = "geometry_msgs/PoseStamped[] poses\nstring behavior_tree\n"
+"""NavigateThroughPoses' goal up to Jazzy (Kilted made it a nav2_msgs/PoseStampedArray)."""
 _NAV2_FEEDBACK = """geometry_msgs/PoseStamped current_pose
 builtin_interfaces/Duration navigation_time
 builtin_interfaces/Duration estimated_time_remaining
@@ -26,7 +29,8 @@ _NAV2_RESULT = {
     "humble": "std_msgs/Empty result\n",
     "jazzy": "uint16 NONE=0\nuint16 UNKNOWN=9000\nuint16 error_code\nstring error_msg\n",
 }
-"""What Nav2's NavigateToPose result holds on each distro (the hash the robot advertises wins, see
+"""What Nav2's NavigateToPose and NavigateThroughPoses results hold on each distro (the hash the robot
+advertises wins, see
 :mod:`.graph`)."""
 
 _CANCEL_GOAL = """action_msgs/GoalInfo goal_info
@@ -94,9 +98,13 @@ def interface_definitions(typename: str, text: str, distro: str) -> dict[str, st
 
 
 def standard_definitions(distro: str) -> dict[str, str]:
-    """Nav2's NavigateToPose, action_msgs' CancelGoal and map_msgs' OccupancyGridUpdate."""
+    """Nav2's NavigateToPose and NavigateThroughPoses, action_msgs' CancelGoal and map_msgs'
+    OccupancyGridUpdate."""
     out: dict[str, str] = {"map_msgs/msg/OccupancyGridUpdate": _GRID_UPDATE}
     out.update(interface_definitions("action_msgs/srv/CancelGoal", _CANCEL_GOAL, distro))
     out.update(interface_definitions(
         NAVIGATE_TO_POSE, f"{_NAV2_GOAL}---\n{_NAV2_RESULT[distro]}---\n{_NAV2_FEEDBACK}", distro))
+    out.update(interface_definitions(
+        NAVIGATE_THROUGH_POSES,
+        f"{_NAV2_ROUTE}---\n{_NAV2_RESULT[distro]}---\n{_NAV2_FEEDBACK}int16 number_of_poses_remaining\n", distro))
     return out
