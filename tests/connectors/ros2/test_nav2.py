@@ -4,15 +4,17 @@ a consumer on the bus. rmw_zenoh and the bridge, several namespaced robots."""
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import math
-from collections.abc import Callable
-from typing import Any
+from collections.abc import AsyncIterator, Callable
+from typing import Any, NamedTuple
 
 import pytest
 
 from fleetmesh.gateway import keys
-from fleetmesh.gateway.bus import Message
+from fleetmesh.gateway.bus import Bus, Message
 from fleetmesh.gateway.client import FleetClient
+from fleetmesh.gateway.runtime import Gateway
 from fleetmesh.gateway.testing import consumer_bus, running_gateway, wait_until
 from fleetmesh.schemas import (
     Cancel,
@@ -45,6 +47,21 @@ NAV2 = f"""
 
 def robots_yaml(*entries: str) -> str:
     return "\n".join(f"      - {e}" for e in entries)
+
+
+class Served(NamedTuple):
+    gw: Gateway
+    bus: Bus
+    client: FleetClient
+
+
+@contextlib.asynccontextmanager
+async def serving(yaml: str) -> AsyncIterator[Served]:
+    """A gateway from ``yaml`` and a consumer on its bus, once robot1's first state is through."""
+    async with running_gateway(yaml) as gw, consumer_bus(gw) as bus:
+        await wait_until(lambda: gw.stats.robot("nav2", "amr", "robot1").normalized, timeout=20,
+                         message="robot1's first state")
+        yield Served(gw, bus, FleetClient(bus))
 
 
 async def states(client: FleetClient) -> dict[str, Any]:
@@ -116,10 +133,8 @@ async def test_move_to_accepted_fed_back_and_finished(robots: Callable[..., Any]
     robot = robots("robot1", transport=transport, speed=2.0)
     yaml = gateway_yaml(robots_yaml(f"{{id: robot1, namespace: /robot1, transport: {transport}}}"), NAV2)
     feedback: list[TelemetryMsg] = []
-    async with running_gateway(yaml) as gw, consumer_bus(gw) as bus:
-        client = FleetClient(bus)
-        bus.subscribe(keys.telemetry("amr", "robot1", "navigation"), lambda m: feedback.append(m.model(TelemetryMsg)))
-        await wait_until(lambda: gw.stats.robot("nav2", "amr", "robot1").normalized, timeout=20)
+    async with serving(yaml) as s:
+        s.bus.subscribe(keys.telemetry("amr", "robot1", "navigation"), lambda m: feedback.append(m.model(TelemetryMsg)))
         moving: list[Any] = []
 
         def on_state(m: Message) -> None:
@@ -128,8 +143,8 @@ async def test_move_to_accepted_fed_back_and_finished(robots: Callable[..., Any]
             if st.operational_state is OperationalState.MOVING:
                 moving.append(st)
 
-        bus.subscribe(keys.state("amr", "robot1"), on_state)
-        result = await client.send("amr", "robot1", MoveTo(pose=Pose(x=3.0, y=1.0, theta=0.5)), command_id="goal-1")
+        s.bus.subscribe(keys.state("amr", "robot1"), on_state)
+        result = await s.client.send("amr", "robot1", MoveTo(pose=Pose(x=3.0, y=1.0, theta=0.5)), command_id="goal-1")
         assert result.status is CommandStatus.SUCCEEDED, result.message
         assert (robot.x, robot.y, robot.theta) == (pytest.approx(3.0), pytest.approx(1.0), pytest.approx(0.5))
         goal = robot.goals_received[-1]
@@ -141,38 +156,33 @@ async def test_move_to_accepted_fed_back_and_finished(robots: Callable[..., Any]
                      for t in feedback]
         assert distances[0] > distances[-1] > 0
         assert moving and moving[0].task_id == "goal-1"
-        s = await states(client)
-        await wait_until(lambda: robot.x == pytest.approx(3.0), timeout=5)
-        assert s["robot1"].operational_state is OperationalState.IDLE and s["robot1"].task_id is None
+        now = await states(s.client)
+        assert now["robot1"].operational_state is OperationalState.IDLE and now["robot1"].task_id is None
 
 
 async def test_cancel_rejected_and_aborted_goals(robots: Callable[..., Any], gateway_yaml: Callable[..., str]) -> None:
     robot = robots("robot1", speed=0.5)
     yaml = gateway_yaml(robots_yaml("{id: robot1, namespace: /robot1}"), NAV2)
-    async with running_gateway(yaml) as gw, consumer_bus(gw) as bus:
-        client = FleetClient(bus)
-        await wait_until(lambda: gw.stats.robot("nav2", "amr", "robot1").normalized, timeout=20)
-        move = asyncio.ensure_future(client.send("amr", "robot1", MoveTo(pose=Pose(x=20.0, y=0.0))))
+    async with serving(yaml) as s:
+        move = asyncio.ensure_future(s.client.send("amr", "robot1", MoveTo(pose=Pose(x=20.0, y=0.0))))
         await wait_until(lambda: robot.goal is not None, timeout=10, message="the goal running")
-        canceled = await client.send("amr", "robot1", Cancel())
+        canceled = await s.client.send("amr", "robot1", Cancel())
         assert canceled.status is CommandStatus.SUCCEEDED and "1 goal" in canceled.message
         result = await move
         assert result.status is CommandStatus.FAILED and "canceled" in result.message
         assert robot.goal is None and robot.x < 20.0
 
-        rejected = await client.send("amr", "robot1", MoveTo(pose=Pose(x=1.0, y=0.0, frame_id="odom")))
+        rejected = await s.client.send("amr", "robot1", MoveTo(pose=Pose(x=1.0, y=0.0, frame_id="odom")))
         assert rejected.status is CommandStatus.REJECTED and "rejected" in rejected.message
-        aborted = await client.send("amr", "robot1", MoveTo(pose=Pose(x=500.0, y=0.0)))
+        aborted = await s.client.send("amr", "robot1", MoveTo(pose=Pose(x=500.0, y=0.0)))
         assert aborted.status is CommandStatus.FAILED and "aborted" in aborted.message and "9999" in aborted.message
 
 
 async def test_teleop_drives_cmd_vel_then_zero(robots: Callable[..., Any], gateway_yaml: Callable[..., str]) -> None:
     robot = robots("robot1")
     yaml = gateway_yaml(robots_yaml("{id: robot1, namespace: /robot1}"), NAV2)
-    async with running_gateway(yaml) as gw, consumer_bus(gw) as bus:
-        client = FleetClient(bus)
-        await wait_until(lambda: gw.stats.robot("nav2", "amr", "robot1").normalized, timeout=20)
-        result = await client.send("amr", "robot1", Teleop(linear=0.4, angular=0.2, duration=0.6))
+    async with serving(yaml) as s:
+        result = await s.client.send("amr", "robot1", Teleop(linear=0.4, angular=0.2, duration=0.6))
         assert result.status is CommandStatus.SUCCEEDED, result.message
         await wait_until(lambda: robot.received_cmd_vel and robot.received_cmd_vel[-1] == (0.0, 0.0), timeout=5)
         driving = [c for c in robot.received_cmd_vel if c != (0.0, 0.0)]
@@ -185,20 +195,18 @@ async def test_custom_service_command(robots: Callable[..., Any], gateway_yaml: 
                                       transport: str) -> None:
     robot = robots("robot1", speed=0.2, transport=transport)
     yaml = gateway_yaml(robots_yaml(f"{{id: robot1, namespace: /robot1, transport: {transport}}}"), NAV2)
-    async with running_gateway(yaml) as gw, consumer_bus(gw) as bus:
-        client = FleetClient(bus)
-        await wait_until(lambda: gw.stats.robot("nav2", "amr", "robot1").normalized, timeout=20)
-        ok = await client.send("amr", "robot1", Custom(name="dock"))
+    async with serving(yaml) as s:
+        ok = await s.client.send("amr", "robot1", Custom(name="dock"))
         assert ok.status is CommandStatus.SUCCEEDED and ok.message == "docking"
-        move = asyncio.ensure_future(client.send("amr", "robot1", MoveTo(pose=Pose(x=5.0, y=0.0))))
+        move = asyncio.ensure_future(s.client.send("amr", "robot1", MoveTo(pose=Pose(x=5.0, y=0.0))))
         await wait_until(lambda: robot.goal is not None, timeout=10)
-        busy = await client.send("amr", "robot1", Custom(name="dock"))
+        busy = await s.client.send("amr", "robot1", Custom(name="dock"))
         assert busy.status is CommandStatus.FAILED and busy.message == "busy navigating"
-        unknown = await client.send("amr", "robot1", Custom(name="fly"))
+        unknown = await s.client.send("amr", "robot1", Custom(name="fly"))
         assert unknown.status is CommandStatus.REJECTED and "dock" in unknown.message
-        await client.send("amr", "robot1", Cancel())
+        await s.client.send("amr", "robot1", Cancel())
         assert (await move).status is CommandStatus.FAILED
-        nothing = await client.send("amr", "robot1", Custom(name="nowhere"))
+        nothing = await s.client.send("amr", "robot1", Custom(name="nowhere"))
         assert nothing.status is CommandStatus.FAILED and "no server answers" in nothing.message
 
 
@@ -206,13 +214,11 @@ async def test_custom_topic_and_action_commands(robots: Callable[..., Any],
                                                 gateway_yaml: Callable[..., str]) -> None:
     robot = robots("robot1", speed=3.0)
     yaml = gateway_yaml(robots_yaml("{id: robot1, namespace: /robot1}"), NAV2)
-    async with running_gateway(yaml) as gw, consumer_bus(gw) as bus:
-        client = FleetClient(bus)
-        await wait_until(lambda: gw.stats.robot("nav2", "amr", "robot1").normalized, timeout=20)
-        sent = await client.send("amr", "robot1", Custom(name="halt", params={"spin": 0.25}))
+    async with serving(yaml) as s:
+        sent = await s.client.send("amr", "robot1", Custom(name="halt", params={"spin": 0.25}))
         assert sent.status is CommandStatus.ACCEPTED and "/robot1/cmd_vel" in sent.message
         await wait_until(lambda: (0.0, 0.25) in robot.received_cmd_vel, timeout=5)
-        done = await client.send("amr", "robot1", Custom(name="goto", params={"x": 2}))
+        done = await s.client.send("amr", "robot1", Custom(name="goto", params={"x": 2}))
         assert done.status is CommandStatus.SUCCEEDED, done.message
         assert robot.x == pytest.approx(2.0)
 
@@ -221,11 +227,9 @@ async def test_humble_robots_use_keys_without_type_hash(robots: Callable[..., An
                                                          gateway_yaml: Callable[..., str]) -> None:
     robot = robots("robot1", distro="humble", speed=3.0)
     yaml = gateway_yaml(robots_yaml("{id: robot1, namespace: /robot1}"), NAV2 + "    distro: humble\n")
-    async with running_gateway(yaml) as gw, consumer_bus(gw) as bus:
-        client = FleetClient(bus)
-        await wait_until(lambda: gw.stats.robot("nav2", "amr", "robot1").normalized, timeout=20)
+    async with serving(yaml) as s:
         assert robot.key("odom", "nav_msgs/msg/Odometry").endswith("/TypeHashNotSupported")
-        result = await client.send("amr", "robot1", MoveTo(pose=Pose(x=1.0, y=1.0)))
+        result = await s.client.send("amr", "robot1", MoveTo(pose=Pose(x=1.0, y=1.0)))
         assert result.status is CommandStatus.SUCCEEDED, result.message
 
 
@@ -245,10 +249,8 @@ async def test_the_hash_a_robot_advertises_wins(robots: Callable[..., Any], ros2
     assert other.type_hash(get_result) != mine.type_hash(get_result)
     robot = robots("robot1", types=other, speed=3.0)
     yaml = gateway_yaml(robots_yaml("{id: robot1, namespace: /robot1}"), NAV2)
-    async with running_gateway(yaml) as gw, consumer_bus(gw) as bus:
-        client = FleetClient(bus)
-        await wait_until(lambda: gw.stats.robot("nav2", "amr", "robot1").normalized, timeout=20)
-        result = await client.send("amr", "robot1", MoveTo(pose=Pose(x=1.0, y=0.5)))
+    async with serving(yaml) as s:
+        result = await s.client.send("amr", "robot1", MoveTo(pose=Pose(x=1.0, y=0.5)))
         assert result.status is CommandStatus.SUCCEEDED, result.message
         assert robot.x == pytest.approx(1.0)
 
@@ -273,12 +275,10 @@ async def test_move_to_replies_at_acceptance_when_asked(robots: Callable[..., An
                                                         gateway_yaml: Callable[..., str]) -> None:
     robot = robots("robot1", speed=4.0)
     yaml = gateway_yaml(robots_yaml("{id: robot1, namespace: /robot1, nav2: {wait_for_completion: false}}"), NAV2)
-    async with running_gateway(yaml) as gw, consumer_bus(gw) as bus:
-        client = FleetClient(bus)
-        await wait_until(lambda: gw.stats.robot("nav2", "amr", "robot1").normalized, timeout=20)
-        reply = await client.send("amr", "robot1", MoveTo(pose=Pose(x=2.0, y=0.0)), command_id="quick")
+    async with serving(yaml) as s:
+        reply = await s.client.send("amr", "robot1", MoveTo(pose=Pose(x=2.0, y=0.0)), command_id="quick")
         assert reply.status is CommandStatus.ACCEPTED and "accepted goal" in reply.message
-        handle = gw.contexts["nav2"].robots[("amr", "robot1")]
+        handle = s.gw.contexts["nav2"].robots[("amr", "robot1")]
         await wait_until(lambda: handle.vars["operational_state"] == "idle" and robot.x == pytest.approx(2.0),
                          timeout=15, message="the goal ended")
         assert handle.last_state is not None and handle.last_state.task_id is None
@@ -289,19 +289,17 @@ async def test_a_route_through_several_poses(robots: Callable[..., Any], gateway
                                              transport: str) -> None:
     robot = robots("robot1", speed=4.0, transport=transport)
     yaml = gateway_yaml(robots_yaml(f"{{id: robot1, namespace: /robot1, transport: {transport}}}"), NAV2)
-    async with running_gateway(yaml) as gw, consumer_bus(gw) as bus:
-        client = FleetClient(bus)
-        await wait_until(lambda: gw.stats.robot("nav2", "amr", "robot1").normalized, timeout=20)
+    async with serving(yaml) as s:
         poses = [{"x": 1.0, "y": 0.0}, {"x": 1.0, "y": 1.0}, {"x": 0.0, "y": 1.0, "theta": 3.0}]
-        done = await client.send("amr", "robot1", Custom(name="navigate_through_poses", params={"poses": poses}))
+        done = await s.client.send("amr", "robot1", Custom(name="navigate_through_poses", params={"poses": poses}))
         assert done.status is CommandStatus.SUCCEEDED and "navigate_through_poses" in done.message
         assert (robot.x, robot.y, robot.theta) == (pytest.approx(0.0), pytest.approx(1.0), pytest.approx(3.0))
         sent = robot.goals_received[-1]["poses"]
         assert [(p["pose"]["position"]["x"], p["pose"]["position"]["y"]) for p in sent] == [(1, 0), (1, 1), (0, 1)]
-        bad = await client.send("amr", "robot1", Custom(name="navigate_through_poses", params={"poses": []}))
+        bad = await s.client.send("amr", "robot1", Custom(name="navigate_through_poses", params={"poses": []}))
         assert bad.status is CommandStatus.REJECTED
-        long = asyncio.ensure_future(client.send("amr", "robot1", Custom(
+        long = asyncio.ensure_future(s.client.send("amr", "robot1", Custom(
             name="navigate_through_poses", params={"poses": [{"x": 50.0, "y": 0.0}, {"x": 0.0, "y": 0.0}]})))
         await wait_until(lambda: robot.goal is not None, timeout=10)
-        assert (await client.send("amr", "robot1", Cancel())).status is CommandStatus.SUCCEEDED
+        assert (await s.client.send("amr", "robot1", Cancel())).status is CommandStatus.SUCCEEDED
         assert (await long).status is CommandStatus.FAILED
