@@ -120,11 +120,14 @@ def counter(endpoint: str, keyexpr: str, kind: str, ready: Any, result: Any, idl
 
 def gateway(router: str, bus: str, robots: int, ready: Any, stop: Any) -> None:
     """Runs in its own process: a gateway with the ros2 connector serving ``robots`` robots."""
+    import logging
+
     from fleetmesh.gateway.testing import running_gateway, wait_until
 
+    logging.getLogger("fleetmesh").setLevel(logging.ERROR)  # not the 50 "offline: gateway stopping" at the end
     entries = "\n".join(f"      - {{id: robot{i + 1}, namespace: /robot{i + 1}}}" for i in range(robots))
     yaml = f"""
-gateway: {{id: bench-ros2, log_level: error}}
+gateway: {{id: bench-ros2}}
 bus: {{mode: peer, listen: [{bus}]}}
 connectors:
   - type: ros2

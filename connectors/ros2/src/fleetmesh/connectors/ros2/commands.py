@@ -129,6 +129,8 @@ class RobotCommands:
         assert self.nav2 is not None
         try:
             goal_id, accepted = await client.send_goal(goal, _CALL_TIMEOUT)
+        except EncodeError as exc:
+            return reply(command, CommandStatus.REJECTED, f"cannot build the goal: {exc}")
         except ServiceError as exc:
             return self._service_failure(command, exc)
         if not accepted:
