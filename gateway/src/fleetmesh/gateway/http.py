@@ -201,6 +201,9 @@ class HttpServer:
             sock.bind(addr)
             sock.listen(min(1024, self.limits.max_connections))
             sock.setblocking(False)
+        except OSError as exc:
+            sock.close()
+            raise OSError(exc.errno, f"cannot listen on {self.host}:{self.port}: {exc.strerror}") from exc
         except BaseException:
             sock.close()
             raise
