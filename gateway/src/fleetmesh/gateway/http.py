@@ -199,7 +199,7 @@ class HttpServer:
         try:
             sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
             sock.bind(addr)
-            sock.listen(min(1024, self.limits.max_connections))
+            sock.listen(1024)  # a burst of connections waits in the kernel, not in a SYN retry
             sock.setblocking(False)
         except BaseException:
             sock.close()
@@ -237,9 +237,12 @@ class HttpServer:
                 self.counts["accept_errors"] += 1
                 self.ratelog.warning("accept", "%s endpoint cannot accept a connection: %s", self.name,
                                      exc.strerror or exc)
-                await asyncio.sleep(_ACCEPT_PAUSE if exc.errno in _RESOURCE_ERRNOS else 0.05)
+                # out of descriptors: shed the longest idle connection so the next accept can succeed
+                shed = exc.errno in _RESOURCE_ERRNOS and self._evict("out of file descriptors")
+                await asyncio.sleep(0.01 if shed else _ACCEPT_PAUSE)
                 continue
-            if len(self._conns) >= self.limits.max_connections and not self._evict():
+            if len(self._conns) >= self.limits.max_connections and not self._evict(
+                    f"at its {self.limits.max_connections}-connection cap"):
                 self.counts["refused"] += 1
                 self.ratelog.warning("full", "%s endpoint at its %d-connection cap with every connection busy: "
                                      "closed a new one", self.name, self.limits.max_connections)
@@ -258,15 +261,14 @@ class HttpServer:
             self.ratelog.error("connection", "%s endpoint: a connection failed: %s: %s", self.name,
                                type(exc).__name__, exc)
 
-    def _evict(self) -> bool:
+    def _evict(self, why: str) -> bool:
         """Close the connection that has waited longest for a request head; False when none waits."""
         waiting = [c for c in self._conns if c.waiting]
         if not waiting:
             return False
         oldest = min(waiting, key=lambda c: c.since)
         self.counts["evicted"] += 1
-        self.ratelog.warning("evict", "%s endpoint at its %d-connection cap: closed the longest idle one",
-                             self.name, self.limits.max_connections)
+        self.ratelog.warning("evict", "%s endpoint %s: closed the longest idle connection", self.name, why)
         self._conns.discard(oldest)
         if oldest.task is not None:
             oldest.task.cancel()

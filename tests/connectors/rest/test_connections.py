@@ -1,0 +1,138 @@
+"""Many idle or slow connections at the push endpoint: real pushes still get in, and the log stays small."""
+
+from __future__ import annotations
+
+import resource
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import requests
+import yaml
+
+from fleetmesh.gateway.testing import free_port
+
+from .test_malformed import GOOD
+from .test_push import TOKEN, push_yaml
+
+FD_LIMIT = 512
+IDLE = 700
+
+
+def _limit_fds() -> None:
+    resource.setrlimit(resource.RLIMIT_NOFILE, (FD_LIMIT, FD_LIMIT))
+
+
+def _wait_listening(port: int, proc: subprocess.Popen[bytes], log: Path) -> None:
+    deadline = time.monotonic() + 30
+    while time.monotonic() < deadline:
+        assert proc.poll() is None, log.read_text()[-2000:]
+        with socket.socket() as s:
+            if s.connect_ex(("127.0.0.1", port)) == 0:
+                return
+        time.sleep(0.1)
+    raise AssertionError("the push endpoint never listened")
+
+
+def test_idle_connections_past_the_fd_limit_do_not_starve_pushes(example, tmp_path, monkeypatch):
+    """A gateway under a 512-descriptor limit, 700 connections that never send a byte: every push goes through,
+    and the accept errors are a few lines, not one per attempt."""
+    monkeypatch.setenv("PUSH_TOKEN", TOKEN)
+    port = free_port()
+    doc = yaml.safe_load(push_yaml(example, port))
+    doc["bus"] = {"listen": [f"tcp/127.0.0.1:{free_port()}"]}
+    config = tmp_path / "gw.yaml"
+    config.write_text(yaml.safe_dump(doc))
+    log = tmp_path / "gw.log"
+    with log.open("wb") as out:
+        proc = subprocess.Popen([sys.executable, "-m", "fleetmesh.gateway.cli", "run", str(config)], stdout=out,
+                                stderr=subprocess.STDOUT, preexec_fn=_limit_fds)
+    idle: list[socket.socket] = []
+    try:
+        _wait_listening(port, proc, log)
+        for _ in range(IDLE):
+            s = socket.socket()
+            s.setblocking(False)
+            s.connect_ex(("127.0.0.1", port))
+            idle.append(s)
+        time.sleep(1.0)  # let the gateway take them in
+        codes = []
+        for _ in range(18):
+            try:
+                r = requests.post(f"http://127.0.0.1:{port}/push/mir-1", data=GOOD, timeout=3,
+                                  headers={"Authorization": f"Bearer {TOKEN}", "Connection": "close"})
+                codes.append(r.status_code)
+            except requests.RequestException as exc:
+                codes.append(type(exc).__name__)
+        time.sleep(1.0)
+        assert proc.poll() is None, "the gateway died"
+    finally:
+        for s in idle:
+            s.close()
+        proc.terminate()
+        try:
+            proc.wait(20)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(5)
+    text = log.read_text(errors="replace")
+    assert codes == [204] * 18, codes
+    assert text.count("Too many open files") <= 5, text[-3000:]
+    assert len(text) < 20_000, f"{len(text)} bytes of log"
+
+
+@pytest.mark.parametrize("slow", ["head", "body"])
+def test_slow_clients_are_cut_off_and_pushes_go_on(example, tmp_path, monkeypatch, slow):
+    """Clients that dribble a head or a body never finish: cut off with 408 after the configured time."""
+    monkeypatch.setenv("PUSH_TOKEN", TOKEN)
+    port = free_port()
+    limits = {"max_connections": 8, "header_timeout": 0.5, "body_timeout": 0.5, "idle_timeout": 1.0}
+    doc = yaml.safe_load(push_yaml(example, port, limits=limits))
+    doc["bus"] = {"listen": [f"tcp/127.0.0.1:{free_port()}"]}
+    config = tmp_path / "gw.yaml"
+    config.write_text(yaml.safe_dump(doc))
+    log = tmp_path / "gw.log"
+    with log.open("wb") as out:
+        proc = subprocess.Popen([sys.executable, "-m", "fleetmesh.gateway.cli", "run", str(config)], stdout=out,
+                                stderr=subprocess.STDOUT)
+    try:
+        _wait_listening(port, proc, log)
+        start = b"POST /push/mir-1 HTTP/1.1\r\nHost: gw\r\n"
+        if slow == "body":
+            start += f"Authorization: Bearer {TOKEN}\r\nContent-Length: {len(GOOD)}\r\n\r\n".encode()
+        dribblers = []
+        for _ in range(16):  # twice the cap: the newest evict the oldest idle ones
+            s = socket.create_connection(("127.0.0.1", port), timeout=10)
+            s.sendall(start[:-2] if slow == "head" else start)
+            dribblers.append(s)
+        replies = []
+        for s in dribblers[-4:]:  # each sends a byte now and then, never the whole request
+            got = b""
+            try:
+                for _ in range(40):
+                    s.sendall(b"x" if slow == "body" else b"X-Slow: 1\r\n")
+                    time.sleep(0.1)
+                    s.settimeout(0.01)
+                    try:
+                        chunk = s.recv(4096)
+                    except TimeoutError:
+                        continue
+                    got += chunk
+                    if not chunk or b"\r\n\r\n" in got:
+                        break
+            except OSError:
+                pass
+            replies.append(got)
+        r = requests.post(f"http://127.0.0.1:{port}/push/mir-1", data=GOOD, timeout=5,
+                          headers={"Authorization": f"Bearer {TOKEN}"})
+        assert r.status_code == 204
+        for s in dribblers:
+            s.close()
+    finally:
+        proc.terminate()
+        proc.wait(20)
+    assert all(g.startswith(b"HTTP/1.1 408 ") for g in replies), replies
+    assert b"not complete within 0.5 s" in replies[0]
