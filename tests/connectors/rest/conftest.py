@@ -181,3 +181,26 @@ async def raw_exchange(port: int, data: bytes, wait: float = 5.0) -> RawReply:
 def raw_http() -> Any:
     """``await raw_http(port, bytes)``: a :class:`RawReply` (see :func:`raw_exchange`)."""
     return raw_exchange
+
+
+def _openssl(d: Path, *args: str) -> None:
+    subprocess.run(["openssl", *args], cwd=d, check=True, capture_output=True)
+
+
+@pytest.fixture
+def pki(tmp_path: Path) -> Path:
+    """A folder with a CA (ca.crt), a server and a client certificate it signed for 127.0.0.1, and a
+    self-signed certificate nobody trusts (self.crt); each with its .key."""
+    d = tmp_path / "pki"
+    d.mkdir()
+    _openssl(d, "req", "-x509", "-newkey", "rsa:2048", "-nodes", "-days", "2", "-subj", "/CN=fleetmesh-test-ca",
+             "-keyout", "ca.key", "-out", "ca.crt")
+    (d / "san.ext").write_text("subjectAltName=IP:127.0.0.1,DNS:localhost\n")
+    for name in ("server", "client"):
+        _openssl(d, "req", "-newkey", "rsa:2048", "-nodes", "-subj", f"/CN={name}", "-keyout", f"{name}.key",
+                 "-out", f"{name}.csr")
+        _openssl(d, "x509", "-req", "-in", f"{name}.csr", "-CA", "ca.crt", "-CAkey", "ca.key", "-CAcreateserial",
+                 "-days", "2", "-extfile", "san.ext", "-out", f"{name}.crt")
+    _openssl(d, "req", "-x509", "-newkey", "rsa:2048", "-nodes", "-days", "2", "-subj", "/CN=127.0.0.1",
+             "-addext", "subjectAltName=IP:127.0.0.1", "-keyout", "self.key", "-out", "self.crt")
+    return d

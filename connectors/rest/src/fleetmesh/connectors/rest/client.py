@@ -9,10 +9,12 @@ from __future__ import annotations
 
 import json
 import re
+import ssl
 from dataclasses import dataclass
 from typing import Any
 from urllib.parse import urlsplit, urlunsplit
 
+import orjson
 import requests
 from requests.adapters import HTTPAdapter
 from requests.auth import AuthBase, HTTPBasicAuth
@@ -27,17 +29,22 @@ from fleetmesh.connectors.rest.config import (
 )
 from fleetmesh.connectors.rest.errors import (
     AuthenticationError,
+    BadEncoding,
     BadResponse,
+    BodyTooLarge,
     HttpStatusError,
     RequestError,
     RequestTimeout,
     RobotUnreachable,
+    TlsFailure,
 )
 from fleetmesh.gateway.mapping import FieldSpec, MappingError, compile_mapping
 
-__all__ = ["HttpReply", "RobotClient", "describe_body", "redact"]
+__all__ = ["HttpReply", "RobotClient", "decode_json", "describe_body", "redact"]
 
 USER_AGENT = "fleetmesh-connector-rest/0.1"
+MAX_RESPONSE = 8 << 20
+"""Default largest answer body read from a robot, bytes."""
 _ERROR_KEYS = ("error_human", "message", "error_message", "error", "detail", "description", "reason")
 
 
@@ -68,13 +75,24 @@ class HttpReply:
 
     def json(self) -> Any:
         """The body as JSON (None when empty); :class:`BadResponse` when it is not JSON."""
-        if not self.body.strip():
+        return decode_json(self.body, f"{self.url} answered {self.status} with a body that "
+                                      f"({self.content_type or 'no content type'})")
+
+
+def decode_json(body: bytes, what: str = "the body") -> Any:
+    """``body`` as JSON (None when blank). :class:`BadEncoding` when it is not UTF-8, :class:`BadResponse`
+    when it is not JSON, which includes NaN, Infinity, numbers past a double and nesting past 1024 levels
+    (none of them can become a valid state)."""
+    try:
+        return orjson.loads(body)
+    except orjson.JSONDecodeError as exc:
+        if not body.strip():
             return None
         try:
-            return json.loads(self.body)
-        except (ValueError, UnicodeDecodeError):
-            raise BadResponse(f"{self.url} answered {self.status} with a body that is not JSON "
-                              f"({self.content_type or 'no content type'}): {_snippet(self.body)}") from None
+            body.decode("utf-8")
+        except UnicodeDecodeError:
+            raise BadEncoding(f"{what} is not UTF-8: {_snippet(body)}") from None
+        raise BadResponse(f"{what} is not JSON ({exc}): {_snippet(body)}") from None
 
 
 def _snippet(body: bytes, limit: int = 120) -> str:
@@ -85,8 +103,8 @@ def _snippet(body: bytes, limit: int = 120) -> str:
 def describe_body(reply: HttpReply, spec: FieldSpec | None = None) -> str:
     """The robot's own words in an answer: ``spec``'s field, a usual error key, or the text itself."""
     try:
-        doc = json.loads(reply.body) if reply.body.strip() else None
-    except (ValueError, UnicodeDecodeError):
+        doc = decode_json(reply.body)
+    except BadResponse:
         doc = None
     if doc is not None and spec is not None:
         try:
@@ -137,6 +155,7 @@ class RobotClient:
         tls: TlsConfig | None = None,
         trust_env: bool = False,
         pool_size: int = 4,
+        max_response: int = MAX_RESPONSE,
     ):
         self.base_url = base_url.rstrip("/")
         self.timeouts = timeouts or Timeouts()
@@ -153,6 +172,7 @@ class RobotClient:
         if tls.client_cert is not None:
             session.cert = (str(tls.client_cert), str(tls.client_key)) if tls.client_key else str(tls.client_cert)
         self.session = session
+        self.max_response = max_response
         self._timeout = (self.timeouts.connect, self.timeouts.read)
 
     def url(self, path: str) -> str:
@@ -165,7 +185,7 @@ class RobotClient:
         """One exchange; raises :class:`RequestError` subclasses when there is no answer at all."""
         url = self.url(path)
         shown = redact(url)
-        kwargs: dict[str, Any] = {"timeout": self._timeout, "allow_redirects": False}
+        kwargs: dict[str, Any] = {"timeout": self._timeout, "allow_redirects": False, "stream": True}
         if isinstance(body, str | bytes):
             kwargs["data"] = body
         elif body is not None:
@@ -173,17 +193,40 @@ class RobotClient:
             kwargs["headers"] = {"Content-Type": "application/json"}
         try:
             r = self.session.request(method, url, **kwargs)
+            try:
+                content = self._read(r, f"{method} {shown}")
+            finally:
+                r.close()
         except requests.exceptions.ConnectTimeout:
             raise RequestTimeout(f"{method} {shown}: no connection within {self.timeouts.connect} s") from None
         except requests.exceptions.ReadTimeout:
             raise RequestTimeout(f"{method} {shown}: no answer within {self.timeouts.read} s") from None
         except requests.exceptions.SSLError as exc:
-            raise RobotUnreachable(f"{method} {shown}: TLS failed: {_reason(exc)}") from None
+            raise TlsFailure(f"{method} {shown}: TLS failed: {_reason(exc)}") from None
         except requests.exceptions.ConnectionError as exc:
             raise RobotUnreachable(f"{method} {shown}: {_reason(exc)}") from None
         except requests.RequestException as exc:
             raise RequestError(f"{method} {shown}: {type(exc).__name__}: {_reason(exc)}") from None
-        return HttpReply(r.status_code, r.content, r.headers.get("Content-Type", ""), shown)
+        except RequestError:
+            raise
+        except Exception as exc:  # a library's surprise is this robot's failed request, never the connector's
+            raise RequestError(f"{method} {shown}: unexpected {type(exc).__name__}") from None
+        return HttpReply(r.status_code, content, r.headers.get("Content-Type", ""), shown)
+
+    def _read(self, r: requests.Response, what: str) -> bytes:
+        """The answer's body, at most ``max_response`` bytes (:class:`BodyTooLarge` past it)."""
+        limit = self.max_response
+        declared = r.headers.get("Content-Length", "")
+        if declared.isdigit() and int(declared) > limit:
+            raise BodyTooLarge(f"{what}: the answer of {int(declared)} bytes is over the {limit}-byte limit")
+        chunks: list[bytes] = []
+        size = 0
+        for chunk in r.iter_content(65536):
+            size += len(chunk)
+            if size > limit:
+                raise BodyTooLarge(f"{what}: the answer is over the {limit}-byte limit")
+            chunks.append(chunk)
+        return b"".join(chunks)
 
     def fetch_json(self, method: str, path: str, body: Any = None) -> Any:
         """The decoded JSON of a 2xx answer; non-2xx raise :class:`HttpStatusError`, bad bodies :class:`BadResponse`."""
@@ -209,13 +252,17 @@ def _reason(exc: BaseException) -> str:
     """The innermost useful reason of a requests/urllib3 exception, without the URL noise."""
     text = str(exc.args[0] if exc.args else exc)
     inner = exc
-    while inner.__context__ is not None or getattr(inner, "reason", None) is not None:
-        nxt = getattr(inner, "reason", None) or inner.__context__
+    for _ in range(16):  # urllib3 nests reasons a few levels deep; never loop on a cycle
+        nxt = getattr(inner, "reason", None)
+        if not isinstance(nxt, BaseException):  # ssl.SSLError.reason is a string
+            nxt = inner.__context__
         if nxt is None or nxt is inner:
             break
-        inner = nxt  # type: ignore[assignment]
+        inner = nxt
+    if isinstance(inner, ssl.SSLCertVerificationError) and inner.verify_message:
+        return f"certificate verify failed: {inner.verify_message}"
     if isinstance(inner, OSError) and inner.strerror:
-        return inner.strerror
+        return str(inner.strerror)
     m = re.search(r"\[Errno -?\d+\] ([^')\]]+)", text)
     if m:
         return m.group(1)

@@ -256,6 +256,8 @@ class RestConfig(ConnectorConfig):
     tls: TlsConfig = Field(default_factory=TlsConfig, description="Certificate checks for https:// robots.")
     trust_env: bool = Field(False, description="Use proxies, netrc and CA settings from the environment.")
     workers: int | None = Field(None, ge=1, le=512, description="Threads doing HTTP (default: sized for the robots).")
+    max_response: int = Field(8 << 20, ge=1024, description="Largest answer body read from a robot, bytes "
+                                                           "(past it: rejected as too_large).")
     endpoints: list[EndpointConfig] = Field(default_factory=list, description="What to poll, each with its period.")
     commands: dict[str, CommandConfig] = Field(default_factory=dict, description="Action name -> request.")
     push: PushConfig | None = Field(None, description="Accept pushed states on an HTTP endpoint.")

@@ -74,7 +74,8 @@ class RestConnector(Connector):
         client = None
         if target.base_url is not None:
             client = RobotClient(target.base_url, auth=target.auth, headers=cfg.headers, timeouts=cfg.timeouts,
-                                 tls=cfg.tls, trust_env=cfg.trust_env, pool_size=len(self.endpoints) + 2)
+                                 tls=cfg.tls, trust_env=cfg.trust_env, pool_size=len(self.endpoints) + 2,
+                                 max_response=cfg.max_response)
         link = RobotLink(context.robot(target.id), target, client, self.pool, cfg.backoff, cfg.offline_after,
                          cfg.timeouts.overall, self.stats)
         self.links[target.id] = link

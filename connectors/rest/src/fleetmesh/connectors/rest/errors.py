@@ -4,28 +4,35 @@ Hierarchy::
 
     RestError                    root of everything this package raises
     ├── RequestError             one HTTP exchange with a robot did not give a usable answer
-    │   ├── RobotUnreachable     no connection: refused, reset, DNS, TLS handshake
+    │   ├── RobotUnreachable     no connection: refused, reset, DNS
+    │   │   └── TlsFailure       the TLS handshake failed (bad or untrusted certificate, protocol)
     │   ├── RequestTimeout       no answer within the configured timeouts
     │   ├── HttpStatusError      an answer whose status code is not a success
     │   │   └── AuthenticationError   401 or 403: the credentials are wrong or missing
     │   └── BadResponse          a success whose body is not JSON
+    │       ├── BadEncoding      ... because it is not UTF-8
+    │       └── BodyTooLarge     ... because it is over the connector's max_response
     └── PushError                a pushed request that the push endpoint refuses (carries its status)
 
 Each :class:`RequestError` has a short ``category`` (``timeout``, ``connection``,
-``http_500``, ``auth``, ``bad_json``) used as the counter and log key.
+``tls``, ``http_500``, ``auth``, ``bad_json``, ``bad_encoding``, ``too_large``,
+``request``) used as the counter and log key.
 """
 
 from __future__ import annotations
 
 __all__ = [
     "AuthenticationError",
+    "BadEncoding",
     "BadResponse",
+    "BodyTooLarge",
     "HttpStatusError",
     "PushError",
     "RequestError",
     "RequestTimeout",
     "RestError",
     "RobotUnreachable",
+    "TlsFailure",
 ]
 
 
@@ -43,6 +50,12 @@ class RobotUnreachable(RequestError):
     """The robot could not be connected to (refused, reset, name resolution, TLS handshake)."""
 
     category = "connection"
+
+
+class TlsFailure(RobotUnreachable):
+    """The TLS handshake with the robot failed (its certificate is not trusted, expired, for another name...)."""
+
+    category = "tls"
 
 
 class RequestTimeout(RequestError):
@@ -82,6 +95,18 @@ class BadResponse(RequestError):
     """A success whose body is not JSON."""
 
     category = "bad_json"
+
+
+class BadEncoding(BadResponse):
+    """A success whose body is not UTF-8 (so not JSON)."""
+
+    category = "bad_encoding"
+
+
+class BodyTooLarge(BadResponse):
+    """A success whose body is over the connector's ``max_response``."""
+
+    category = "too_large"
 
 
 class PushError(RestError):

@@ -54,9 +54,17 @@ class EndpointPoller:
             link.failed(exc)
             stats.failed += 1
             return False
+        except Exception as exc:  # a surprise stays this robot's failure: the other robots go on
+            link.failed(RequestError(f"{self.method} {self.path}: unexpected {type(exc).__name__}: {exc}"[:300]))
+            stats.failed += 1
+            return False
         link.reachable()
         ep = self.endpoint
-        ok = link.handle.ingest(doc, state=ep.state, telemetry=ep.telemetry, replace=ep.config.replace)
+        try:
+            ok = link.handle.ingest(doc, state=ep.state, telemetry=ep.telemetry, replace=ep.config.replace)
+        except Exception as exc:
+            link.handle.reject("internal", f"cannot map the answer: {type(exc).__name__}: {exc}"[:300])
+            ok = False
         if ok:
             stats.ok += 1
         else:

@@ -14,10 +14,9 @@ import hmac
 from collections.abc import Callable
 from typing import Any
 
-import orjson
-
+from fleetmesh.connectors.rest.client import decode_json
 from fleetmesh.connectors.rest.config import Auth, BasicAuth, BearerAuth, HeaderAuth, PushConfig
-from fleetmesh.connectors.rest.errors import PushError
+from fleetmesh.connectors.rest.errors import BadResponse, PushError
 from fleetmesh.gateway import keys
 from fleetmesh.gateway.connector import ConnectorContext, RobotHandle
 from fleetmesh.gateway.http import HttpServer, Request, Response
@@ -66,6 +65,11 @@ class PushReceiver:
             self.context.ratelog.warning(f"push:{exc.status}", "push %s %s refused: %s", req.method, req.path[:100],
                                          exc.message)
             return Response.error(exc.status, exc.message)
+        except Exception as exc:  # counted here, answered 500; the endpoint and the other robots go on
+            self.context.counters.reject("push_500")
+            self.context.ratelog.error("push:500", "push %s %s failed: %s: %s", req.method, req.path[:100],
+                                       type(exc).__name__, exc)
+            return Response.error(500, "internal error")
         return Response.json(status, doc)
 
     def _handle(self, req: Request) -> tuple[int, Any]:
@@ -82,14 +86,13 @@ class PushReceiver:
         if path_id is not None and "/" in path_id:
             raise PushError(404, f"nothing at {req.path[:100]}")
         try:
-            doc = orjson.loads(req.body)
-        except orjson.JSONDecodeError as exc:
-            why = f"the body is not JSON: {exc}"
+            doc = decode_json(req.body, "the body")
+        except BadResponse as exc:
             if path_id is not None and path_id in self.known:
                 handle = self.context.robot(path_id)
                 handle.counters.receive()
-                handle.reject("bad_json", why)
-            raise PushError(400, why) from None
+                handle.reject(exc.category, str(exc))
+            raise PushError(400, str(exc)) from None
         docs = doc if isinstance(doc, list) and self.robot_id is not None and path_id is None else [doc]
         problems = []
         for item in docs:

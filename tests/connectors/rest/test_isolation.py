@@ -1,0 +1,128 @@
+"""One broken robot of every kind next to healthy ones, all on real servers: each failure stays that robot's,
+counted under its own category; the healthy robots publish every state and the connector never restarts."""
+
+from __future__ import annotations
+
+import contextlib
+import socket
+import ssl
+import threading
+from collections.abc import Iterator
+from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from fleetmesh.gateway.client import FleetClient
+from fleetmesh.gateway.testing import consumer_bus, free_port, running_gateway, wait_until
+from fleetmesh.schemas import OperationalState
+
+MAX_RESPONSE = 65536
+
+
+class Misbehaving(BaseHTTPRequestHandler):
+    """A robot per first path segment, each wrong in its own way."""
+
+    def do_GET(self) -> None:
+        kind = self.path.strip("/").split("/")[0]
+        if kind == "garbage":
+            self._answer(200, b"Oops <html>not json</html>", "text/html")
+        elif kind == "500":
+            self._answer(500, b'{"error_human": "Oops, internal"}')
+        elif kind == "auth":
+            self._answer(401, b'{"error_human": "Unauthorized"}')
+        elif kind == "latin1":
+            self._answer(200, b'{"position": {"x": 1, "y": 2, "orientation": 0}, "name": "caf\xe9"}')
+        elif kind == "huge":  # no Content-Length: the body streams until the client gives up
+            self.send_response(200)
+            self.send_header("Content-Type", "application/json")
+            self.end_headers()
+            with contextlib.suppress(OSError):
+                self.wfile.write(b"[" + b"1," * (8 * MAX_RESPONSE))
+        else:
+            self._answer(404, b"{}")
+
+    def _answer(self, status: int, body: bytes, ctype: str = "application/json") -> None:
+        self.send_response(status)
+        self.send_header("Content-Type", ctype)
+        self.send_header("Content-Length", str(len(body)))
+        self.end_headers()
+        self.wfile.write(body)
+
+    def log_message(self, *args: Any) -> None:
+        pass
+
+
+def _serve(server: ThreadingHTTPServer) -> ThreadingHTTPServer:
+    server.daemon_threads = True
+    threading.Thread(target=server.serve_forever, daemon=True).start()
+    return server
+
+
+@pytest.fixture
+def broken(pki: Path) -> Iterator[dict[str, str]]:
+    """Base URLs of the broken robots, by the category each must be counted under."""
+    plain = _serve(ThreadingHTTPServer(("127.0.0.1", 0), Misbehaving))
+    tls = ThreadingHTTPServer(("127.0.0.1", 0), Misbehaving)
+    ctx = ssl.SSLContext(ssl.PROTOCOL_TLS_SERVER)
+    ctx.load_cert_chain(pki / "self.crt", pki / "self.key")
+    tls.socket = ctx.wrap_socket(tls.socket, server_side=True)
+    _serve(tls)
+    frozen = socket.socket()  # accepts (in the kernel) and never answers
+    frozen.bind(("127.0.0.1", 0))
+    frozen.listen(64)
+    p = plain.server_port
+    yield {
+        "tls": f"https://127.0.0.1:{tls.server_port}/garbage",
+        "connection": f"http://127.0.0.1:{free_port()}",
+        "timeout": f"http://127.0.0.1:{frozen.getsockname()[1]}",
+        "bad_json": f"http://127.0.0.1:{p}/garbage",
+        "http_500": f"http://127.0.0.1:{p}/500",
+        "auth": f"http://127.0.0.1:{p}/auth",
+        "bad_encoding": f"http://127.0.0.1:{p}/latin1",
+        "too_large": f"http://127.0.0.1:{p}/huge",
+    }
+    for s in (plain, tls):
+        s.shutdown()
+        s.server_close()
+    frozen.close()
+
+
+REJECTED = {"bad_json", "bad_encoding", "too_large"}  # the robot answered, the answer was unusable
+
+
+async def test_each_broken_robot_fails_alone(sim_factory, gw_yaml, broken, example):
+    sim = sim_factory(robots=2)
+    robots: list[dict[str, Any]] = [{"id": f"ok-{n}", "base_url": f"{sim.url}/robots/{n}"} for n in (1, 2)]
+    robots += [{"id": f"bad-{kind.replace('_', '-')}", "base_url": url} for kind, url in broken.items()]
+    text = gw_yaml(sim.port, robots=robots, max_response=MAX_RESPONSE, timeouts={"connect": 0.5, "read": 0.5})
+    async with running_gateway(text) as gw, consumer_bus(gw) as bus:
+        client = FleetClient(bus)
+        stats = gw.stats.robots
+
+        def counted() -> bool:
+            return all((stats[f"mir/bad-{k.replace('_', '-')}"].rejected if k in REJECTED
+                        else stats[f"mir/bad-{k.replace('_', '-')}"].failures)[k] >= 3 for k in broken)
+
+        await wait_until(counted, timeout=30, message="every broken robot counted under its category")
+        seen = {n: stats[f"mir/ok-{n}"].received for n in (1, 2)}
+        await wait_until(lambda: all(stats[f"mir/ok-{n}"].received >= seen[n] + 10 for n in (1, 2)), timeout=15,
+                         message="the healthy robots polled on")
+        assert gw.stats.connectors["mir"].restarts == 0
+        for kind in broken:
+            c = stats[f"mir/bad-{kind.replace('_', '-')}"]
+            counts = c.rejected if kind in REJECTED else c.failures
+            assert set(counts) == {kind}, (kind, c.as_dict())
+        assert "certificate verify failed" in stats["mir/bad-tls"].last_error
+        assert "not UTF-8" in stats["mir/bad-bad-encoding"].last_error
+        assert f"over the {MAX_RESPONSE}-byte limit" in stats["mir/bad-too-large"].last_error
+        for n in (1, 2):
+            c = stats[f"mir/ok-{n}"]
+            # every answer became a state (published, or the same as the last one): nothing lost, nothing failed
+            assert not c.failures and not c.rejected and c.last_error is None, c.as_dict()
+            per_answer = 1 + len(example["connectors"][0]["endpoints"][0]["telemetry"])  # the state + telemetry
+            assert c.normalized + c.unchanged == c.received * per_answer
+            state = (await client.states())[f"fleetmesh/robot/mir/ok-{n}/state"]
+            assert state.operational_state == OperationalState.IDLE
+            assert (await client.presence())[f"fleetmesh/robot/mir/ok-{n}/presence"].status.value == "online"
