@@ -1,0 +1,123 @@
+"""The webhook egress says truthfully whether the platform answers, and its POSTs never hold the loop's
+default executor."""
+
+from __future__ import annotations
+
+import asyncio
+import socket
+import threading
+from collections.abc import Iterator
+from concurrent.futures import ThreadPoolExecutor
+from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from fleetmesh.gateway.testing import free_port, running_gateway, wait_until
+
+
+def webhook_yaml(tmp_path: Path, url: str, timeout: float = 1.0) -> str:
+    return f"""
+        connectors:
+          - {{type: sim, fleet: a, robots: 1, rate: 20}}
+        platforms:
+          - id: dash
+            read: ["a/*"]
+            egress:
+              type: webhook
+              url: {url}
+              timeout: {timeout}
+              backoff: {{initial: 0.1, maximum: 0.2}}
+              buffer: {{path: {tmp_path}/dash.sqlite}}
+    """
+
+
+class Platform:
+    """A platform endpoint that answers 503 while ``failing``, else 204, recording the batches it took."""
+
+    def __init__(self) -> None:
+        self.failing = True
+        self.batches: list[bytes] = []
+        outer = self
+
+        class Hook(BaseHTTPRequestHandler):
+            def do_POST(self) -> None:
+                body = self.rfile.read(int(self.headers["Content-Length"]))
+                if outer.failing:
+                    self.send_response(503)
+                else:
+                    outer.batches.append(body)
+                    self.send_response(204)
+                self.end_headers()
+
+            def log_message(self, *args: Any) -> None:
+                pass
+
+        self.server = ThreadingHTTPServer(("127.0.0.1", 0), Hook)
+        threading.Thread(target=self.server.serve_forever, daemon=True).start()
+        self.url = f"http://127.0.0.1:{self.server.server_port}/hook"
+
+
+@pytest.fixture
+def platform() -> Iterator[Platform]:
+    p = Platform()
+    yield p
+    p.server.shutdown()
+    p.server.server_close()
+
+
+async def test_connected_follows_the_platform(tmp_path, platform):
+    async with running_gateway(webhook_yaml(tmp_path, platform.url)) as gw:
+        egress = gw.extensions[0]
+        await wait_until(lambda: len(egress.buffer) > 20, message="states buffered while the platform fails")
+        assert egress.stats()["connected"] is False
+        platform.failing = False
+        await wait_until(lambda: egress.stats()["connected"] and len(egress.buffer) == 0, message="delivered")
+        assert any(b'"messages":[{' in b for b in platform.batches)
+        platform.failing = True
+        await wait_until(lambda: egress.stats()["connected"] is False, message="down again")
+        platform.failing = False
+        await wait_until(lambda: egress.stats()["connected"], message="up again")
+
+
+async def test_nobody_listening_is_not_connected(tmp_path):
+    async with running_gateway(webhook_yaml(tmp_path, f"http://127.0.0.1:{free_port()}/hook")) as gw:
+        egress = gw.extensions[0]
+        await wait_until(lambda: len(egress.buffer) > 20, message="states buffered")
+        assert egress.stats()["connected"] is False
+
+
+async def test_a_frozen_platform_does_not_hold_the_default_executor(tmp_path):
+    """A platform that accepts and never answers: while a POST hangs, the loop's default executor (one thread
+    here) still runs other work."""
+    asyncio.get_running_loop().set_default_executor(ThreadPoolExecutor(1))
+    frozen = socket.socket()
+    frozen.bind(("127.0.0.1", 0))
+    frozen.listen(8)
+    in_flight = threading.Event()
+    held: list[socket.socket] = []
+
+    def accept() -> None:
+        conn, _ = frozen.accept()
+        held.append(conn)
+        in_flight.set()
+        try:
+            while conn.recv(65536):  # read the POST, never answer; b"" when the egress gives up
+                pass
+        except OSError:
+            pass
+        in_flight.clear()
+
+    threading.Thread(target=accept, daemon=True).start()
+    url = f"http://127.0.0.1:{frozen.getsockname()[1]}/hook"
+    try:
+        async with running_gateway(webhook_yaml(tmp_path, url, timeout=5.0)) as gw:
+            await wait_until(in_flight.is_set, timeout=15, message="a POST hanging on the frozen platform")
+            ran_while_posting = await asyncio.get_running_loop().run_in_executor(None, in_flight.is_set)
+            assert ran_while_posting, "the default executor waited for the webhook's POST"
+            assert gw.extensions[0].stats()["connected"] is False
+    finally:
+        frozen.close()
+        for c in held:
+            c.close()
