@@ -88,6 +88,14 @@ async def test_nobody_listening_is_not_connected(tmp_path):
         assert egress.stats()["connected"] is False
 
 
+def _still_open(conn: socket.socket) -> bool:
+    """Whether the peer of ``conn`` has not closed it (read without taking anything)."""
+    try:
+        return conn.recv(1, socket.MSG_PEEK | socket.MSG_DONTWAIT) != b""
+    except BlockingIOError:
+        return True
+
+
 async def test_a_frozen_platform_does_not_hold_the_default_executor(tmp_path):
     """A platform that accepts and never answers: while a POST hangs, the loop's default executor (one thread
     here) still runs other work."""
@@ -95,29 +103,16 @@ async def test_a_frozen_platform_does_not_hold_the_default_executor(tmp_path):
     frozen = socket.socket()
     frozen.bind(("127.0.0.1", 0))
     frozen.listen(8)
-    in_flight = threading.Event()
-    held: list[socket.socket] = []
-
-    def accept() -> None:
-        conn, _ = frozen.accept()
-        held.append(conn)
-        in_flight.set()
-        try:
-            while conn.recv(65536):  # read the POST, never answer; b"" when the egress gives up
-                pass
-        except OSError:
-            pass
-        in_flight.clear()
-
-    threading.Thread(target=accept, daemon=True).start()
     url = f"http://127.0.0.1:{frozen.getsockname()[1]}/hook"
+    frozen.settimeout(15)
     try:
         async with running_gateway(webhook_yaml(tmp_path, url, timeout=5.0)) as gw:
-            await wait_until(in_flight.is_set, timeout=15, message="a POST hanging on the frozen platform")
-            ran_while_posting = await asyncio.get_running_loop().run_in_executor(None, in_flight.is_set)
-            assert ran_while_posting, "the default executor waited for the webhook's POST"
-            assert gw.extensions[0].stats()["connected"] is False
+            conn, _ = await asyncio.to_thread(frozen.accept)  # the first POST (or probe), never answered
+            try:
+                ran_while_posting = await asyncio.get_running_loop().run_in_executor(None, _still_open, conn)
+                assert ran_while_posting, "the default executor waited for the webhook's POST"
+                assert gw.extensions[0].stats()["connected"] is False
+            finally:
+                conn.close()
     finally:
         frozen.close()
-        for c in held:
-            c.close()
