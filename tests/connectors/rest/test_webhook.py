@@ -107,9 +107,11 @@ async def test_a_frozen_platform_does_not_hold_the_default_executor(tmp_path):
     frozen.settimeout(15)
     try:
         async with running_gateway(webhook_yaml(tmp_path, url, timeout=5.0)) as gw:
-            conn, _ = await asyncio.to_thread(frozen.accept)  # the first POST (or probe), never answered
+            loop = asyncio.get_running_loop()
+            with ThreadPoolExecutor(1) as own:  # not the default executor: that one is what is tested
+                conn, _ = await loop.run_in_executor(own, frozen.accept)  # the first POST, never answered
             try:
-                ran_while_posting = await asyncio.get_running_loop().run_in_executor(None, _still_open, conn)
+                ran_while_posting = await loop.run_in_executor(None, _still_open, conn)
                 assert ran_while_posting, "the default executor waited for the webhook's POST"
                 assert gw.extensions[0].stats()["connected"] is False
             finally:
