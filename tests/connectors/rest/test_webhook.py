@@ -88,17 +88,9 @@ async def test_nobody_listening_is_not_connected(tmp_path):
         assert egress.stats()["connected"] is False
 
 
-def _still_open(conn: socket.socket) -> bool:
-    """Whether the peer of ``conn`` has not closed it (read without taking anything)."""
-    try:
-        return conn.recv(1, socket.MSG_PEEK | socket.MSG_DONTWAIT) != b""
-    except BlockingIOError:
-        return True
-
-
 async def test_a_frozen_platform_does_not_hold_the_default_executor(tmp_path):
-    """A platform that accepts and never answers: while a POST hangs, the loop's default executor (one thread
-    here) still runs other work."""
+    """A platform that accepts and never answers: while a POST hangs (it cannot end before its 30 s timeout),
+    the loop's default executor (one thread here) still runs other work."""
     asyncio.get_running_loop().set_default_executor(ThreadPoolExecutor(1))
     frozen = socket.socket()
     frozen.bind(("127.0.0.1", 0))
@@ -106,13 +98,16 @@ async def test_a_frozen_platform_does_not_hold_the_default_executor(tmp_path):
     url = f"http://127.0.0.1:{frozen.getsockname()[1]}/hook"
     frozen.settimeout(15)
     try:
-        async with running_gateway(webhook_yaml(tmp_path, url, timeout=5.0)) as gw:
+        async with running_gateway(webhook_yaml(tmp_path, url, timeout=30.0)) as gw:
             loop = asyncio.get_running_loop()
             with ThreadPoolExecutor(1) as own:  # not the default executor: that one is what is tested
                 conn, _ = await loop.run_in_executor(own, frozen.accept)  # the first POST, never answered
             try:
-                ran_while_posting = await loop.run_in_executor(None, _still_open, conn)
-                assert ran_while_posting, "the default executor waited for the webhook's POST"
+                try:
+                    async with asyncio.timeout(10):  # a third of the POST's timeout: the POST is still on
+                        await loop.run_in_executor(None, lambda: None)
+                except TimeoutError:
+                    raise AssertionError("the default executor waits for the webhook's POST") from None
                 assert gw.extensions[0].stats()["connected"] is False
             finally:
                 conn.close()
