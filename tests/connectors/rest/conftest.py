@@ -204,3 +204,17 @@ def pki(tmp_path: Path) -> Path:
     _openssl(d, "req", "-x509", "-newkey", "rsa:2048", "-nodes", "-days", "2", "-subj", "/CN=127.0.0.1",
              "-addext", "subjectAltName=IP:127.0.0.1", "-keyout", "self.key", "-out", "self.crt")
     return d
+
+
+def _hypothesis_profiles() -> None:
+    """A ``slow`` profile (10,000 inputs per property) unless the suite's root conftest registered one."""
+    from hypothesis import settings
+    from hypothesis.errors import InvalidArgument
+
+    try:
+        settings.get_profile("slow")
+    except InvalidArgument:
+        settings.register_profile("slow", max_examples=10_000)
+
+
+_hypothesis_profiles()

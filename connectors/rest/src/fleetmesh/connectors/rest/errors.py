@@ -110,9 +110,11 @@ class BodyTooLarge(BadResponse):
 
 
 class PushError(RestError):
-    """A pushed request the push endpoint refuses; ``status`` is the HTTP status it answers with."""
+    """A pushed request the push endpoint refuses; ``status`` is the HTTP status it answers with;
+    ``counted`` when a robot's counters already hold the rejection."""
 
-    def __init__(self, status: int, message: str):
+    def __init__(self, status: int, message: str, counted: bool = False):
         self.status = status
         self.message = message
+        self.counted = counted
         super().__init__(f"{status}: {message}")

@@ -61,7 +61,8 @@ class PushReceiver:
         try:
             status, doc = self._handle(req)
         except PushError as exc:
-            self.context.counters.reject(f"push_{exc.status}")
+            if not exc.counted:
+                self.context.counters.reject(f"push_{exc.status}")
             self.context.ratelog.warning(f"push:{exc.status}", "push %s %s refused: %s", req.method, req.path[:100],
                                          exc.message)
             return Response.error(exc.status, exc.message)
@@ -88,11 +89,12 @@ class PushReceiver:
         try:
             doc = decode_json(req.body, "the body")
         except BadResponse as exc:
-            if path_id is not None and path_id in self.known:
-                handle = self.context.robot(path_id)
+            known = path_id is not None and path_id in self.known
+            if known:
+                handle = self.context.robot(str(path_id))
                 handle.counters.receive()
                 handle.reject(exc.category, str(exc))
-            raise PushError(400, str(exc)) from None
+            raise PushError(400, str(exc), counted=known) from None
         docs = doc if isinstance(doc, list) and self.robot_id is not None and path_id is None else [doc]
         problems = []
         for item in docs:
