@@ -399,6 +399,10 @@ class HttpServer:
             raise _Timeout(None, "idle") from None
 
     def _check_head(self, head: h11.Request) -> None:
+        # h11 bounds only a head still incomplete in its buffer; one that came whole is measured here
+        size = len(head.method) + len(head.target) + sum(len(n) + len(v) + 4 for n, v in head.headers)
+        if size > self.limits.max_header_bytes:
+            raise HttpError(431, f"request head over the {self.limits.max_header_bytes}-byte limit")
         names = {name for name, _ in head.headers}
         if b"content-length" in names and b"transfer-encoding" in names:
             # RFC 9112 6.1: both framings in one request is how requests are smuggled past proxies
