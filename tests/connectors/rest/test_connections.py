@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import contextlib
 import resource
 import socket
 import subprocess
 import sys
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
@@ -26,6 +28,31 @@ def _limit_fds() -> None:
     resource.setrlimit(resource.RLIMIT_NOFILE, (FD_LIMIT, FD_LIMIT))
 
 
+@contextlib.contextmanager
+def gateway_process(tmp_path: Path, text: str, port: int, limit_fds: bool = False) -> Iterator[Path]:
+    """A gateway in its own process (its own descriptor limit) from ``text``, its push endpoint on ``port``
+    listening; yields the log file, stops it at the end."""
+    doc = yaml.safe_load(text)
+    doc["bus"] = {"listen": [f"tcp/127.0.0.1:{free_port()}"]}
+    config = tmp_path / "gw.yaml"
+    config.write_text(yaml.safe_dump(doc))
+    log = tmp_path / "gw.log"
+    with log.open("wb") as out:
+        proc = subprocess.Popen([sys.executable, "-m", "fleetmesh.gateway.cli", "run", str(config)], stdout=out,
+                                stderr=subprocess.STDOUT, preexec_fn=_limit_fds if limit_fds else None)
+    try:
+        _wait_listening(port, proc, log)
+        yield log
+        assert proc.poll() is None, "the gateway died"
+    finally:
+        proc.terminate()
+        try:
+            proc.wait(20)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(5)
+
+
 def _wait_listening(port: int, proc: subprocess.Popen[bytes], log: Path) -> None:
     deadline = time.monotonic() + 30
     while time.monotonic() < deadline:
@@ -42,42 +69,26 @@ def test_idle_connections_past_the_fd_limit_do_not_starve_pushes(example, tmp_pa
     and the accept errors are a few lines, not one per attempt."""
     monkeypatch.setenv("PUSH_TOKEN", TOKEN)
     port = free_port()
-    doc = yaml.safe_load(push_yaml(example, port))
-    doc["bus"] = {"listen": [f"tcp/127.0.0.1:{free_port()}"]}
-    config = tmp_path / "gw.yaml"
-    config.write_text(yaml.safe_dump(doc))
-    log = tmp_path / "gw.log"
-    with log.open("wb") as out:
-        proc = subprocess.Popen([sys.executable, "-m", "fleetmesh.gateway.cli", "run", str(config)], stdout=out,
-                                stderr=subprocess.STDOUT, preexec_fn=_limit_fds)
     idle: list[socket.socket] = []
-    try:
-        _wait_listening(port, proc, log)
-        for _ in range(IDLE):
-            s = socket.socket()
-            s.setblocking(False)
-            s.connect_ex(("127.0.0.1", port))
-            idle.append(s)
-        time.sleep(1.0)  # let the gateway take them in
-        codes = []
-        for _ in range(18):
-            try:
-                r = requests.post(f"http://127.0.0.1:{port}/push/mir-1", data=GOOD, timeout=3,
-                                  headers={"Authorization": f"Bearer {TOKEN}", "Connection": "close"})
-                codes.append(r.status_code)
-            except requests.RequestException as exc:
-                codes.append(type(exc).__name__)
-        time.sleep(1.0)
-        assert proc.poll() is None, "the gateway died"
-    finally:
-        for s in idle:
-            s.close()
-        proc.terminate()
+    with gateway_process(tmp_path, push_yaml(example, port), port, limit_fds=True) as log:
         try:
-            proc.wait(20)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(5)
+            for _ in range(IDLE):
+                s = socket.socket()
+                s.setblocking(False)
+                s.connect_ex(("127.0.0.1", port))
+                idle.append(s)
+            time.sleep(1.0)  # let the gateway take them in
+            codes: list[int | str] = []
+            for _ in range(18):
+                try:
+                    r = requests.post(f"http://127.0.0.1:{port}/push/mir-1", data=GOOD, timeout=3,
+                                      headers={"Authorization": f"Bearer {TOKEN}", "Connection": "close"})
+                    codes.append(r.status_code)
+                except requests.RequestException as exc:
+                    codes.append(type(exc).__name__)
+        finally:
+            for s in idle:
+                s.close()
     text = log.read_text(errors="replace")
     assert codes == [204] * 18, codes
     assert text.count("Too many open files") <= 5, text[-3000:]
@@ -90,21 +101,14 @@ def test_slow_clients_are_cut_off_and_pushes_go_on(example, tmp_path, monkeypatc
     monkeypatch.setenv("PUSH_TOKEN", TOKEN)
     port = free_port()
     limits = {"max_connections": 8, "header_timeout": 0.5, "body_timeout": 0.5, "idle_timeout": 1.0}
-    doc = yaml.safe_load(push_yaml(example, port, limits=limits))
-    doc["bus"] = {"listen": [f"tcp/127.0.0.1:{free_port()}"]}
-    config = tmp_path / "gw.yaml"
-    config.write_text(yaml.safe_dump(doc))
-    log = tmp_path / "gw.log"
-    with log.open("wb") as out:
-        proc = subprocess.Popen([sys.executable, "-m", "fleetmesh.gateway.cli", "run", str(config)], stdout=out,
-                                stderr=subprocess.STDOUT)
-    try:
-        _wait_listening(port, proc, log)
+    with gateway_process(tmp_path, push_yaml(example, port, limits=limits), port):
         start = b"POST /push/mir-1 HTTP/1.1\r\nHost: gw\r\n"
         if slow == "body":
             start += f"Authorization: Bearer {TOKEN}\r\nContent-Length: {len(GOOD)}\r\n\r\n".encode()
         dribblers = []
-        for _ in range(16):  # twice the cap: the newest evict the oldest idle ones
+        # heads: twice the cap (the newest evict the oldest still in their heads); bodies: under the cap (a
+        # connection sending its body is busy with a request, not one to evict)
+        for _ in range(16 if slow == "head" else 4):
             s = socket.create_connection(("127.0.0.1", port), timeout=10)
             s.sendall(start[:-2] if slow == "head" else start)
             dribblers.append(s)
@@ -131,8 +135,5 @@ def test_slow_clients_are_cut_off_and_pushes_go_on(example, tmp_path, monkeypatc
         assert r.status_code == 204
         for s in dribblers:
             s.close()
-    finally:
-        proc.terminate()
-        proc.wait(20)
     assert all(g.startswith(b"HTTP/1.1 408 ") for g in replies), replies
     assert b"not complete within 0.5 s" in replies[0]

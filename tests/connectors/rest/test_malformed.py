@@ -4,17 +4,14 @@ the connection closed, and the endpoint goes on serving everyone else."""
 from __future__ import annotations
 
 import json
-import threading
 from collections.abc import Iterator
-from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
-from pathlib import Path
-from typing import Any
 
 import pytest
 
 from fleetmesh.gateway.testing import free_port, running_gateway, wait_until
 
 from .test_push import TOKEN, push_yaml
+from .test_webhook import Platform, webhook_yaml
 
 GOOD = json.dumps({"position": {"x": 1, "y": 2, "orientation": 0}, "battery_percentage": 50, "state_id": 3,
                    "errors": []}).encode()
@@ -72,37 +69,11 @@ async def test_a_non_ascii_bearer_token_is_refused_at_the_push_endpoint(example,
 @pytest.fixture
 def hook() -> Iterator[int]:
     """A platform's HTTP endpoint that takes every batch."""
-
-    class Hook(BaseHTTPRequestHandler):
-        def do_POST(self) -> None:
-            self.rfile.read(int(self.headers["Content-Length"]))
-            self.send_response(204)
-            self.end_headers()
-
-        def log_message(self, *args: Any) -> None:
-            pass
-
-    server = ThreadingHTTPServer(("127.0.0.1", 0), Hook)
-    threading.Thread(target=server.serve_forever, daemon=True).start()
-    yield server.server_port
-    server.shutdown()
-
-
-def webhook_yaml(tmp_path: Path, hook_port: int, cmd_port: int) -> str:
-    return f"""
-        connectors:
-          - {{type: sim, fleet: a, robots: 1, rate: 5}}
-        platforms:
-          - id: dash
-            token_env: DASH_TOKEN
-            command: ["a/*"]
-            egress:
-              type: webhook
-              url: http://127.0.0.1:{hook_port}/hook
-              listen: 127.0.0.1:{cmd_port}
-              backoff: {{initial: 0.1, maximum: 0.2}}
-              buffer: {{path: {tmp_path}/dash.sqlite}}
-    """
+    platform = Platform()
+    platform.failing = False
+    yield platform.server.server_port
+    platform.server.shutdown()
+    platform.server.server_close()
 
 
 COMMAND = json.dumps({"id": "c1", "fleet": "a", "robot_id": "sim-0", "action": {"type": "pause"}}).encode()
@@ -112,7 +83,7 @@ COMMAND = json.dumps({"id": "c1", "fleet": "a", "robot_id": "sim-0", "action": {
 async def test_the_webhook_endpoint_refuses_odd_tokens_and_goes_on(tmp_path, hook, raw_http, monkeypatch, token):
     monkeypatch.setenv("DASH_TOKEN", "tok")
     cmd_port = free_port()
-    async with running_gateway(webhook_yaml(tmp_path, hook, cmd_port)) as gw:
+    async with running_gateway(webhook_yaml(tmp_path, f"http://127.0.0.1:{hook}/hook", listen=cmd_port)) as gw:
         await wait_until(lambda: gw.extensions and gw.extensions[0].port, message="command endpoint")
         head = f"Authorization: Bearer {token}\r\nContent-Length: {len(COMMAND)}\r\n".encode()
         reply = await raw_http(cmd_port, _post("/commands", head, COMMAND), wait=2.0)

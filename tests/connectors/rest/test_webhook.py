@@ -17,17 +17,21 @@ import pytest
 from fleetmesh.gateway.testing import free_port, running_gateway, wait_until
 
 
-def webhook_yaml(tmp_path: Path, url: str, timeout: float = 1.0) -> str:
+def webhook_yaml(tmp_path: Path, url: str, timeout: float = 1.0, listen: int | None = None) -> str:
+    """A sim robot fed to platform ``dash`` by webhook; with ``listen``, its commands taken on that port
+    (token from DASH_TOKEN)."""
+    commands = "token_env: DASH_TOKEN\n            command: [\"a/*\"]" if listen else "read: [\"a/*\"]"
+    endpoint = f"\n              listen: 127.0.0.1:{listen}" if listen else ""
     return f"""
         connectors:
           - {{type: sim, fleet: a, robots: 1, rate: 20}}
         platforms:
           - id: dash
-            read: ["a/*"]
+            {commands}
             egress:
               type: webhook
               url: {url}
-              timeout: {timeout}
+              timeout: {timeout}{endpoint}
               backoff: {{initial: 0.1, maximum: 0.2}}
               buffer: {{path: {tmp_path}/dash.sqlite}}
     """
