@@ -101,14 +101,20 @@ def robot() -> Iterator[tuple[int, list[bytes]]]:
         def log_message(self, *args: Any) -> None:
             pass
 
-    server = ThreadingHTTPServer(("127.0.0.1", 0), Robot)
-    server.daemon_threads = True
+    class Server(ThreadingHTTPServer):
+        daemon_threads = True
+
+        def handle_error(self, request: Any, client_address: Any) -> None:
+            pass  # the client dropping a huge answer half-way is expected
+
+    server = Server(("127.0.0.1", 0), Robot)
     threading.Thread(target=server.serve_forever, daemon=True).start()
     yield server.server_port, body
     server.shutdown()
     server.server_close()
 
 
+@pytest.mark.timeout(3600)  # the slow profile's 10,000 polls
 async def test_polled_answers_become_valid_states_or_counted_rejections(robot, gw_yaml):
     port, body = robot
     text = gw_yaml(port, robots=[{"id": "fz-1", "base_url": f"http://127.0.0.1:{port}/r"}], period=3600,
@@ -139,6 +145,7 @@ async def test_polled_answers_become_valid_states_or_counted_rejections(robot, g
         assert gw.stats.connectors[connector.name].restarts == 0
 
 
+@pytest.mark.timeout(3600)
 async def test_pushed_bodies_become_valid_states_or_counted_rejections(example, monkeypatch):
     monkeypatch.setenv("PUSH_TOKEN", TOKEN)
     from fleetmesh.gateway.testing import free_port
