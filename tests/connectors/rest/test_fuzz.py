@@ -90,6 +90,7 @@ def robot() -> Iterator[tuple[int, list[bytes]]]:
 
     class Robot(BaseHTTPRequestHandler):
         protocol_version = "HTTP/1.1"
+        disable_nagle_algorithm = True  # head and body leave at once, not 40 ms apart
 
         def do_GET(self) -> None:
             self.send_response(200)
