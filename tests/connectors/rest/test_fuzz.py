@@ -128,10 +128,12 @@ async def test_polled_answers_become_valid_states_or_counted_rejections(robot, g
         poller = EndpointPoller(connector.links["fz-1"], connector.endpoints[0], 0)
         counters = gw.stats.robots["mir/fz-1"]
         loop = asyncio.get_running_loop()
+        tried: list[int] = []
 
         @FUZZ
         @given(bodies)
         def poll(answer: bytes) -> None:
+            tried.append(len(answer))
             body[0] = answer
             before, outcomes, sent = counters.received, _outcomes(counters), published.count
             ok = asyncio.run_coroutine_threadsafe(poller.poll_once(), loop).result(30)
@@ -143,6 +145,7 @@ async def test_polled_answers_become_valid_states_or_counted_rejections(robot, g
             assert not published.invalid, published.invalid[:3]
 
         await asyncio.to_thread(poll)
+        print(f"{len(tried)} polled answers, up to {max(tried)} bytes")
         assert gw.stats.connectors[connector.name].restarts == 0
 
 
@@ -161,10 +164,12 @@ async def test_pushed_bodies_become_valid_states_or_counted_rejections(example, 
         url = f"http://127.0.0.1:{port}/push/mir-1"
         session = requests.Session()
         session.headers["Authorization"] = f"Bearer {TOKEN}"
+        tried: list[int] = []
 
         @FUZZ
         @given(bodies)
         def push(doc: bytes) -> None:
+            tried.append(len(doc))
             outcomes, sent = _outcomes(conn_counters, failures=False), published.count
             r = session.post(url, data=doc, timeout=30)
             if r.status_code == 204:
@@ -180,6 +185,7 @@ async def test_pushed_bodies_become_valid_states_or_counted_rejections(example, 
             await asyncio.to_thread(push)
         finally:
             session.close()
+        print(f"{len(tried)} pushed bodies, up to {max(tried)} bytes")
         server = connector.push_server
         assert server is not None and server.stats()["errors"] == 0
         assert gw.stats.connectors[connector.name].restarts == 0
