@@ -87,6 +87,8 @@ class PushReceiver:
         if path_id is not None and "/" in path_id:
             raise PushError(404, f"nothing at {req.path[:100]}")
         try:
+            if not req.body.strip():  # a poll's empty answer may mean "nothing new"; a push must carry JSON
+                raise BadResponse("the body is empty, not JSON")
             doc = decode_json(req.body, "the body")
         except BadResponse as exc:
             known = path_id is not None and path_id in self.known
