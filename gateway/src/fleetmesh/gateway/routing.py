@@ -3,8 +3,11 @@
 A platform identifies itself on a command with the Zenoh query attachment
 ``{"platform": "<id>", "token": "<secret>"}`` (the ``fleetmesh send``
 command and :mod:`fleetmesh.gateway.client` do this). Its secret comes from the
-environment variable named by ``token_env``, never from the YAML. With no
-platforms configured, every command is allowed (a single-tenant bus).
+environment variable named by ``token_env``, never from the YAML. A platform
+that may command needs a ``token_env``: without one, any peer could claim its
+id, so such a config is refused at load unless the platform says
+``insecure: true`` (a closed test bus). With no platforms configured, every
+command is allowed (a single-tenant bus).
 
 Robot selectors are ``<fleet>/<robot>`` patterns with Zenoh wildcards
 (``mir/*``, ``*/agv-7``, ``**``), or whole key expressions starting with
@@ -31,7 +34,7 @@ from fleetmesh.schemas import Command
 if TYPE_CHECKING:
     from fleetmesh.gateway.egress import EgressConfig
 
-__all__ = ["Authorizer", "PlatformConfig", "Selector", "credentials"]
+__all__ = ["Authorizer", "PlatformConfig", "Selector", "claimed_platform", "credentials"]
 
 log = logging.getLogger(__name__)
 
@@ -83,6 +86,10 @@ class PlatformConfig(BaseModel):
         None, pattern=r"^[A-Z_][A-Z0-9_]*$",
         description="Environment variable holding the platform's secret; commands must carry it.",
     )
+    insecure: bool = Field(
+        False, description="Allow `command` without `token_env`: any peer may then claim this platform's id "
+                           "(only for a closed test bus).",
+    )
     read: list[str] = Field(default_factory=lambda: ["**"], description="Robots it may read: <fleet>/<robot> patterns.")
     command: list[str] = Field(default_factory=list, description="Robots it may command: <fleet>/<robot> patterns.")
     actions: list[str] | None = Field(None, description="Actions it may send (default: all).")
@@ -108,6 +115,11 @@ class PlatformConfig(BaseModel):
         """The egress block, typed."""
         return self.egress  # type: ignore[no-any-return]
 
+    @property
+    def uncredentialed(self) -> bool:
+        """Whether it may command without credentials (no ``token_env``)."""
+        return bool(self.command) and self.token_env is None
+
     def secret(self) -> str | None:
         """The platform's secret, read from the environment now."""
         return os.environ.get(self.token_env) if self.token_env else None
@@ -116,6 +128,21 @@ class PlatformConfig(BaseModel):
 def credentials(platform: PlatformConfig) -> str:
     """The query attachment a platform's own commands carry (used by egresses on its behalf)."""
     return json.dumps({"platform": platform.id, "token": platform.secret() or ""})
+
+
+def _claims(attachment: str | None) -> dict[str, Any]:
+    try:
+        creds = json.loads(attachment) if attachment else {}
+    except ValueError:
+        return {}
+    return creds if isinstance(creds, dict) else {}
+
+
+def claimed_platform(attachment: str | None) -> str:
+    """Who a command's attachment says it is from, unverified and shortened, for logs and replies: the
+    platform id only, never the token (the attachment itself must never be logged)."""
+    pid = _claims(attachment).get("platform")
+    return repr(pid[:64]) if isinstance(pid, str) else "no platform"
 
 
 class Authorizer:
@@ -134,14 +161,11 @@ class Authorizer:
         """None when allowed, else the reason it is refused. Sets ``command.issuer`` from the credentials."""
         if not self.platforms:
             return None
-        try:
-            creds = json.loads(attachment) if attachment else {}
-        except ValueError:
-            creds = {}
-        pid = creds.get("platform") if isinstance(creds, dict) else None
+        creds = _claims(attachment)
+        pid = creds.get("platform")
         platform = self.platforms.get(pid) if isinstance(pid, str) else None
         if platform is None:
-            return f"unknown platform {pid!r}" if pid else "no platform credentials"
+            return f"unknown platform {claimed_platform(attachment)}" if pid else "no platform credentials"
         secret = platform.secret()
         if platform.token_env and (secret is None or not hmac.compare_digest(str(creds.get("token", "")), secret)):
             return f"bad credentials for platform {pid!r}"

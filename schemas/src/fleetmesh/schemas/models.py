@@ -14,7 +14,7 @@ import zlib
 from datetime import UTC, datetime
 from typing import Annotated, Any, Literal
 
-from pydantic import AwareDatetime, BaseModel, ConfigDict, Field, field_validator
+from pydantic import AwareDatetime, BaseModel, ConfigDict, Field, field_validator, model_validator
 
 SCHEMA_VERSION: Literal["1.0"] = "1.0"
 
@@ -95,6 +95,9 @@ class RobotState(_Model):
     model: str | None = Field(None, description="Robot model.")
     timestamp: AwareDatetime = Field(default_factory=utcnow, description="When the state was observed, UTC.")
     pose: Pose | None = Field(None, description="Current pose, metres and radians.")
+    site_pose: Pose | None = Field(
+        None, description="The pose in the site frame (``frame_id`` = the site), added by the gateway once the "
+        "robot's map is registered; absent while it is not (never guessed).")
     velocity: Velocity | None = Field(None, description="Current velocity, m/s and rad/s.")
     battery: Battery | None = Field(None, description="Battery condition.")
     operational_state: OperationalState = Field(OperationalState.UNKNOWN, description="What the robot is doing.")
@@ -134,6 +137,34 @@ class MoveToGoal(_Model):
 
     type: Literal["move_to_goal"] = Field("move_to_goal", description="Action discriminator.")
     goal: str = Field(..., description="Named goal, station or node id.")
+
+
+class Waypoint(_Model):
+    """One stop of a route: a pose, a node the robot knows by id, or both."""
+
+    node_id: str | None = Field(None, min_length=1, description="Node or station id, when the stop has one.")
+    pose: Pose | None = Field(None, description="Where the stop is, metres and radians.")
+
+    @model_validator(mode="after")
+    def _somewhere(self) -> Waypoint:
+        if self.node_id is None and self.pose is None:
+            raise ValueError("a waypoint needs a node_id, a pose or both")
+        return self
+
+
+class FollowRoute(_Model):
+    """Drive through several stops in order; done when the last one is reached."""
+
+    type: Literal["follow_route"] = Field("follow_route", description="Action discriminator.")
+    waypoints: list[Waypoint] = Field(..., min_length=1, max_length=1000, description="The stops, in order.")
+
+
+class InitPosition(_Model):
+    """Tell the robot where it is (localize it)."""
+
+    type: Literal["init_position"] = Field("init_position", description="Action discriminator.")
+    pose: Pose = Field(..., description="The robot's pose, metres and radians.")
+    node_id: str | None = Field(None, min_length=1, description="The node the robot stands on, when known.")
 
 
 class Teleop(_Model):
@@ -179,11 +210,12 @@ class Custom(_Model):
 
 
 Action = Annotated[
-    MoveTo | MoveToGoal | Teleop | Pause | Resume | Cancel | Dock | Custom,
+    MoveTo | MoveToGoal | Teleop | Pause | Resume | Cancel | Dock | Custom | FollowRoute | InitPosition,
     Field(discriminator="type"),
 ]
 
-ACTION_NAMES: tuple[str, ...] = ("move_to", "move_to_goal", "velocity", "pause", "resume", "cancel", "dock", "custom")
+ACTION_NAMES: tuple[str, ...] = ("move_to", "move_to_goal", "velocity", "pause", "resume", "cancel", "dock", "custom",
+                                 "follow_route", "init_position")
 
 
 def action_name(action: BaseModel) -> str:
@@ -297,6 +329,53 @@ class Presence(_Model):
         return value[:500]
 
 
+class Transform2D(_Model):
+    """A rigid planar transform: a point p of the source frame is ``R(theta) p + (x, y)`` in the target."""
+
+    x: float = Field(0.0, description="Translation along the target's x, metres.")
+    y: float = Field(0.0, description="Translation along the target's y, metres.")
+    theta: float = Field(0.0, description="Rotation, radians, counter-clockwise.")
+
+
+class RegistrationStatus(enum.StrEnum):
+    """Whether a robot's map has a verified transform into the site frame."""
+
+    REGISTERED = "registered"
+    UNREGISTERED = "unregistered"
+
+
+class RegistrationSource(enum.StrEnum):
+    """Where a registration's transform comes from."""
+
+    REFERENCE = "reference"
+    """The robot's map is the site frame (the operator's reference or the first well-connected map)."""
+    MERGED = "merged"
+    """Found and verified by map merging."""
+    PINNED = "pinned"
+    """Given by the operator in config (a transform or anchor points); wins over merging."""
+    PERSISTED = "persisted"
+    """Restored from the last run, until merging confirms or replaces it."""
+
+
+class SiteRegistration(_Model):
+    """How one robot's map sits in a site frame; published by the site registration service."""
+
+    schema_version: Literal["1.0"] = SCHEMA_VERSION
+    site: str = Field(..., description="Site frame name (also the ``frame_id`` of site poses).")
+    robot_id: str = Field(..., description="The robot whose map this is.")
+    fleet: str = Field(..., description="That robot's fleet.")
+    map_id: str | None = Field(None, description="The robot's map id the transform holds for.")
+    status: RegistrationStatus = Field(..., description="registered or unregistered.")
+    transform: Transform2D | None = Field(
+        None, description="Robot map frame to site frame; present only when registered.")
+    score: float | None = Field(None, ge=0, le=1, description="Verification score of the transform, 0-1.")
+    source: RegistrationSource | None = Field(None, description="reference, merged, pinned or persisted.")
+    since: AwareDatetime | None = Field(None, description="Since when this transform holds, UTC.")
+    reason: str = Field("", description="Why unregistered, or a warning on a registered one (e.g. a pinned "
+                        "transform the maps disagree with).")
+    timestamp: AwareDatetime = Field(default_factory=utcnow, description="When this was published, UTC.")
+
+
 MESSAGES: dict[str, type[BaseModel]] = {
     "robot_state": RobotState,
     "telemetry": Telemetry,
@@ -304,5 +383,6 @@ MESSAGES: dict[str, type[BaseModel]] = {
     "command_reply": CommandReply,
     "occupancy_grid": OccupancyGrid,
     "presence": Presence,
+    "site_registration": SiteRegistration,
 }
 """Every bus message by its schema name (also the JSON Schema file name under ``schemas/``)."""
