@@ -133,3 +133,26 @@ async def test_robot_id_in_the_body_and_batches(example, monkeypatch):
 
         reply = await client.send("mir", "amr-1", Pause())
         assert reply.status.value == "rejected" and "no base_url" in reply.message
+
+
+async def test_push_over_https_with_robot_certificates(example, monkeypatch, pki):
+    """With push.tls and a client_ca, only robots presenting a certificate the CA signed get to push."""
+    monkeypatch.setenv("PUSH_TOKEN", TOKEN)
+    port = free_port()
+    tls = {"cert": str(pki / "server.crt"), "key": str(pki / "server.key"), "client_ca": str(pki / "ca.crt")}
+    good = {"position": {"x": 1, "y": 2, "orientation": 0}, "battery_percentage": 50, "state_id": 3}
+    url = f"https://127.0.0.1:{port}/push/mir-1"
+    auth = {"Authorization": f"Bearer {TOKEN}"}
+    async with running_gateway(push_yaml(example, port, tls=tls)) as gw, consumer_bus(gw):
+        await _listening(gw)
+        r = await _call(requests.post, url, json=good, headers=auth, verify=str(pki / "ca.crt"),
+                        cert=(str(pki / "client.crt"), str(pki / "client.key")))
+        assert r.status_code == 204
+        try:
+            await _call(requests.post, url, json=good, headers=auth, verify=str(pki / "ca.crt"))
+            refused = False
+        except requests.RequestException:  # no certificate: no TLS session, no push
+            refused = True
+        assert refused
+        assert gw.stats.robots["mir/mir-1"].normalized >= 1
+        assert gw.connectors[0].push_server.stats()["malformed"] >= 1

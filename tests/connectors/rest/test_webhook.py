@@ -4,6 +4,7 @@ default executor."""
 from __future__ import annotations
 
 import asyncio
+import json
 import socket
 import threading
 from collections.abc import Iterator
@@ -13,15 +14,19 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+import requests
 
 from fleetmesh.gateway.testing import free_port, running_gateway, wait_until
 
 
-def webhook_yaml(tmp_path: Path, url: str, timeout: float = 1.0, listen: int | None = None) -> str:
+def webhook_yaml(tmp_path: Path, url: str, timeout: float = 1.0, listen: int | None = None,
+                 listen_tls: dict[str, str] | None = None) -> str:
     """A sim robot fed to platform ``dash`` by webhook; with ``listen``, its commands taken on that port
     (token from DASH_TOKEN)."""
     commands = "token_env: DASH_TOKEN\n            command: [\"a/*\"]" if listen else "read: [\"a/*\"]"
     endpoint = f"\n              listen: 127.0.0.1:{listen}" if listen else ""
+    if listen_tls:
+        endpoint += f"\n              listen_tls: {json.dumps(listen_tls)}"
     return f"""
         connectors:
           - {{type: sim, fleet: a, robots: 1, rate: 20}}
@@ -117,3 +122,19 @@ async def test_a_frozen_platform_does_not_hold_the_default_executor(tmp_path):
                 conn.close()
     finally:
         frozen.close()
+
+
+async def test_commands_over_https_with_a_platform_certificate(tmp_path, platform, pki, monkeypatch):
+    monkeypatch.setenv("DASH_TOKEN", "tok")
+    cmd_port = free_port()
+    tls = {"cert": str(pki / "server.crt"), "key": str(pki / "server.key"), "client_ca": str(pki / "ca.crt")}
+    command = json.dumps({"id": "c1", "fleet": "a", "robot_id": "sim-0", "action": {"type": "pause"}})
+    url = f"https://127.0.0.1:{cmd_port}/commands"
+    async with running_gateway(webhook_yaml(tmp_path, platform.url, listen=cmd_port, listen_tls=tls)):
+        r = await asyncio.to_thread(requests.post, url, data=command, timeout=5, verify=str(pki / "ca.crt"),
+                                    cert=(str(pki / "client.crt"), str(pki / "client.key")),
+                                    headers={"Authorization": "Bearer tok"})
+        assert r.status_code == 200 and r.json()["status"] == "succeeded"
+        with pytest.raises(requests.RequestException):  # no platform certificate: no session
+            await asyncio.to_thread(requests.post, url, data=command, timeout=5, verify=str(pki / "ca.crt"),
+                                    headers={"Authorization": "Bearer tok"})

@@ -42,6 +42,7 @@ from fleetmesh.gateway.config import ConnectorConfig
 from fleetmesh.gateway.http import HttpLimits
 from fleetmesh.gateway.mapping import FieldSpec, MappingError, MappingSpec, Template, TemplateField
 from fleetmesh.gateway.normalize import TelemetrySpec
+from fleetmesh.gateway.tls import ServerTls
 
 __all__ = [
     "Auth",
@@ -233,6 +234,8 @@ class PushConfig(_Strict):
     max_body: int = Field(1 << 20, ge=1024, description="Largest body accepted, bytes.")
     limits: HttpLimits = Field(default_factory=HttpLimits, description="Connections, head size and times "
                                                                        "(slow or idle clients are cut off).")
+    tls: ServerTls | None = Field(None, description="Serve HTTPS (certificate, key; client_ca: robots present "
+                                                    "certificates).")
 
     @model_validator(mode="after")
     def _maps_something(self) -> PushConfig:

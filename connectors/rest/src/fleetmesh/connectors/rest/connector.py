@@ -95,7 +95,8 @@ class RestConnector(Connector):
         receiver = PushReceiver(push, context, set(self.links), pushed)
         self.push_server = push_server(push, receiver, self.name)
         port = await self.push_server.start()
-        context.log.info("push endpoint on http://%s:%d%s", push.host, port, receiver.prefix or "/")
+        context.log.info("push endpoint on %s://%s:%d%s", "https" if push.tls else "http", push.host, port,
+                         receiver.prefix or "/")
 
     async def _watch_pushes(self, stale_after: float) -> None:
         while True:

@@ -133,4 +133,5 @@ def push_server(config: PushConfig, receiver: PushReceiver, name: str) -> HttpSe
     """The HTTP server of a push endpoint (not started)."""
     ctx = receiver.context
     return HttpServer(receiver.serve, host=config.host, port=config.port, limits=config.limits,
-                      max_body=config.max_body, name=f"{name} push", log=ctx.log, log_interval=ctx.ratelog.interval)
+                      max_body=config.max_body, ssl=config.tls.context() if config.tls else None,
+                      name=f"{name} push", log=ctx.log, log_interval=ctx.ratelog.interval)

@@ -42,6 +42,7 @@ from fleetmesh.gateway.egress import Egress, EgressConfig, EgressContext, Egress
 from fleetmesh.gateway.hookspecs import hookimpl
 from fleetmesh.gateway.http import HttpLimits, HttpServer, Request, Response
 from fleetmesh.gateway.routing import PlatformConfig
+from fleetmesh.gateway.tls import ServerTls
 
 __all__ = ["WebhookEgress", "WebhookEgressConfig", "fleetmesh_egresses"]
 
@@ -61,6 +62,8 @@ class WebhookEgressConfig(EgressConfig):
                                                  "out only.")
     max_body: int = Field(1_048_576, ge=1024, description="Largest accepted command body, bytes.")
     limits: HttpLimits = Field(default_factory=HttpLimits, description="Bounds of the command endpoint.")
+    listen_tls: ServerTls | None = Field(None, description="Serve the command endpoint over HTTPS (certificate, "
+                                                          "key; client_ca: the platform presents one).")
 
     @field_validator("url")
     @classmethod
@@ -107,9 +110,11 @@ class WebhookEgress(Egress):
             host, _, port = self.cfg.listen.rpartition(":")
             self.server = HttpServer(self._handle, host=host, port=int(port), limits=self.cfg.limits,
                                      max_body=self.cfg.max_body, name=f"webhook {self.platform.id}", log=self.log,
+                                     ssl=self.cfg.listen_tls.context() if self.cfg.listen_tls else None,
                                      log_interval=self.context.ratelog.interval)
             self.port = await self.server.start()
-            self.log.info("platform %s commands on http://%s:%d/commands", self.platform.id, host, self.port)
+            scheme = "https" if self.cfg.listen_tls else "http"
+            self.log.info("platform %s commands on %s://%s:%d/commands", self.platform.id, scheme, host, self.port)
         self.spawn(self._probe(), "probe")
 
     async def deliver(self, items: list[tuple[str, bytes]]) -> None:
