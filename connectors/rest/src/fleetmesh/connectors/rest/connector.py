@@ -74,7 +74,8 @@ class RestConnector(Connector):
         client = None
         if target.base_url is not None:
             client = RobotClient(target.base_url, auth=target.auth, headers=cfg.headers, timeouts=cfg.timeouts,
-                                 tls=cfg.tls, trust_env=cfg.trust_env, pool_size=len(self.endpoints) + 2)
+                                 tls=cfg.tls, trust_env=cfg.trust_env, pool_size=len(self.endpoints) + 2,
+                                 max_response=cfg.max_response)
         link = RobotLink(context.robot(target.id), target, client, self.pool, cfg.backoff, cfg.offline_after,
                          cfg.timeouts.overall, self.stats)
         self.links[target.id] = link
@@ -94,7 +95,8 @@ class RestConnector(Connector):
         receiver = PushReceiver(push, context, set(self.links), pushed)
         self.push_server = push_server(push, receiver, self.name)
         port = await self.push_server.start()
-        context.log.info("push endpoint on http://%s:%d%s", push.host, port, receiver.prefix or "/")
+        context.log.info("push endpoint on %s://%s:%d%s", "https" if push.tls else "http", push.host, port,
+                         receiver.prefix or "/")
 
     async def _watch_pushes(self, stale_after: float) -> None:
         while True:
