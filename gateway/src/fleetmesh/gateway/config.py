@@ -83,6 +83,10 @@ class GatewaySection(StrictModel):
         default_factory=lambda: BackoffConfig(initial=1.0, maximum=60.0),
         description="Backoff for restarting a connector that crashed.",
     )
+    sites: list[str] = Field(
+        default_factory=list,
+        description="Site frames (see docs/site.md): a move_to whose pose.frame_id names one is refused until the "
+                    "robot is registered there; sites seen in registrations on the bus count too.")
 
 
 class PublishPolicy(StrictModel):

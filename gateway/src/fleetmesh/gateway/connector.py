@@ -57,6 +57,7 @@ from fleetmesh.schemas import (
 
 if TYPE_CHECKING:
     from fleetmesh.gateway.lvc import LastValueCache
+    from fleetmesh.gateway.site import SiteFrames
 
 _validate_robot_state = RobotState.__pydantic_validator__.validate_python
 
@@ -238,7 +239,11 @@ class RobotHandle:
             raise MappingError(f"{'.'.join(map(str, err['loc']))}: {err['msg']}") from None
 
     def publish_state(self, state: RobotState) -> None:
-        """Publish a RobotState (and count it normalized); the robot is online from then on."""
+        """Publish a RobotState (and count it normalized); the robot is online from then on.
+
+        A robot registered in a site frame gets its ``site_pose`` added here."""
+        if self.context.site is not None:
+            state = self.context.site.place(state)
         self.last_state = state
         self.set_online()
         self._publish_data(self.state_key, state)
@@ -293,6 +298,7 @@ class ConnectorContext:
         gateway: GatewaySection,
         cache: LastValueCache | None = None,
         authorize: Authorizer | None = None,
+        site: SiteFrames | None = None,
     ):
         self.connector = connector
         self.config: ConnectorConfig = connector.config
@@ -303,6 +309,7 @@ class ConnectorContext:
         self.gateway = gateway
         self.cache = cache
         self.authorize = authorize
+        self.site = site
         self.counters = stats.connector(self.name)
         self.log = logging.getLogger(f"fleetmesh.connector.{self.name}")
         self.ratelog = RateLimitedLog(self.log, gateway.log_interval)
@@ -380,7 +387,8 @@ class ConnectorContext:
         elif not robot.online:
             result = reply(command, CommandStatus.UNREACHABLE, f"{robot.fleet}/{robot.robot_id} is offline")
         else:
-            result = await self._execute(robot, command)
+            local, why = self.site.localize(command) if self.site is not None else (command, None)
+            result = reply(command, CommandStatus.REJECTED, why) if why else await self._execute(robot, local)
         robot.counters.command(result.status.value)
         return result
 

@@ -30,6 +30,7 @@ from fleetmesh.gateway.lvc import LastValueCache
 from fleetmesh.gateway.plugins import Registry, registry
 from fleetmesh.gateway.routing import Authorizer
 from fleetmesh.gateway.service import Service, ServiceContext
+from fleetmesh.gateway.site import SiteFrames
 from fleetmesh.gateway.supervisor import supervise
 
 __all__ = ["Gateway", "StartError"]
@@ -59,6 +60,7 @@ class Gateway:
         self.stats = GatewayStats(self.id)
         self.cache = LastValueCache(self.bus)
         self.authorizer = Authorizer(config.platforms)
+        self.sites = SiteFrames(self.bus, config.gateway.sites)
         self.connectors: list[Connector] = []
         self.contexts: dict[str, ConnectorContext] = {}
         self.services: list[Service] = []
@@ -89,10 +91,12 @@ class Gateway:
         self.cache.start()
         self.bus.queryable(keys.stats(self.id), self._answer_stats)
         self.bus.token(keys.gateway(self.id))
+        await self.sites.start()
         for cfg in self.config.connectors:
             self._step = f"connector {cfg.name}"
             connector = self.registry.connectors[cfg.type](cfg)
-            context = ConnectorContext(connector, self.bus, self.stats, self.config.gateway, self.cache, self.authorizer)
+            context = ConnectorContext(connector, self.bus, self.stats, self.config.gateway, self.cache, self.authorizer,
+                                       self.sites)
             self.connectors.append(connector)
             self.contexts[context.name] = context
             self._spawn(f"connector {context.name}", lambda c=connector, x=context: c.run(x),
@@ -162,6 +166,7 @@ class Gateway:
                 await service.close()
             except Exception:
                 log.exception("closing service %s failed", service.name)
+        self.sites.close()
         await self.bus.close()
 
     async def __aenter__(self) -> Gateway:

@@ -18,10 +18,11 @@ __all__ = ["fleetmesh_cli_commands", "fleetmesh_services"]
 
 @hookimpl
 def fleetmesh_services() -> list[type[Any]]:
-    """The map-merging bus service."""
+    """The map-merging and the site registration bus services."""
     from fleetmesh.mapmerge.service import MapMergeService
+    from fleetmesh.mapmerge.site import SiteService
 
-    return [MapMergeService]
+    return [MapMergeService, SiteService]
 
 
 def _missing(name: str, exc: Exception) -> Any:

@@ -1,0 +1,198 @@
+"""Site frames on the gateway: robots' poses in site coordinates, and site commands in the robot's own frame.
+
+The site registration service (``type: site`` in fleetmesh-mapmerge) publishes one
+:class:`~fleetmesh.schemas.SiteRegistration` per robot map on
+``fleetmesh/site/<site>/frame/<fleet>/<robot>``. :class:`SiteFrames` follows them
+(and reads what is already there at start), and the connector context uses it to
+
+* add ``site_pose`` to every RobotState of a registered robot (:meth:`SiteFrames.place`);
+* turn a ``move_to`` whose ``pose.frame_id`` names a site into the robot's own frame, or refuse it
+  when the robot has no verified transform there (:meth:`SiteFrames.localize`).
+
+Nothing is guessed: a robot without a registration in a site gets no site pose there, and a
+site command for it is refused. The transform math lives here once (:func:`apply`,
+:func:`invert`, :func:`compose`); the registration service uses the same functions.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import math
+from typing import TYPE_CHECKING, Any
+
+from pydantic import ValidationError
+
+from fleetmesh.gateway import keys
+from fleetmesh.gateway.bus import Message
+from fleetmesh.schemas import Command, MoveTo, Pose, RegistrationStatus, RobotState, SiteRegistration, Transform2D
+
+if TYPE_CHECKING:
+    from fleetmesh.gateway.bus import Bus
+
+__all__ = ["SiteFrames", "apply", "compose", "invert", "wrap"]
+
+log = logging.getLogger(__name__)
+
+START_TIMEOUT = 2.0
+"""Seconds :meth:`SiteFrames.start` waits for the registrations already published."""
+
+
+def wrap(theta: float) -> float:
+    """An angle in (-pi, pi]."""
+    wrapped = math.remainder(theta, 2.0 * math.pi)
+    return math.pi if wrapped == -math.pi else wrapped
+
+
+def apply(t: Transform2D, x: float, y: float, theta: float = 0.0) -> tuple[float, float, float]:
+    """The pose ``(x, y, theta)`` of the transform's source frame, in its target frame (theta wrapped)."""
+    c, s = math.cos(t.theta), math.sin(t.theta)
+    return c * x - s * y + t.x, s * x + c * y + t.y, wrap(theta + t.theta)
+
+
+def invert(t: Transform2D) -> Transform2D:
+    """The transform from ``t``'s target frame back to its source frame."""
+    c, s = math.cos(t.theta), math.sin(t.theta)
+    return Transform2D(x=-(c * t.x + s * t.y), y=s * t.x - c * t.y, theta=wrap(-t.theta))
+
+
+def compose(a: Transform2D, b: Transform2D) -> Transform2D:
+    """``a`` after ``b``: a point goes through ``b`` first, then ``a``."""
+    x, y, theta = apply(a, b.x, b.y, b.theta)
+    return Transform2D(x=x, y=y, theta=theta)
+
+
+def _pose_in(t: Transform2D, pose: Pose, frame_id: str | None) -> Pose:
+    x, y, theta = apply(t, pose.x, pose.y, pose.theta)
+    return Pose(x=x, y=y, theta=theta, frame_id=frame_id)
+
+
+class SiteFrames:
+    """The registrations of every site on the bus, as the gateway applies them.
+
+    ``sites`` names sites that exist even before any registration of them was seen: a site
+    command for such a site is refused rather than passed through in the robot's frame.
+    """
+
+    def __init__(self, bus: Bus | None = None, sites: list[str] | tuple[str, ...] = ()):
+        self.bus = bus
+        self.sites: set[str] = set(sites)
+        # (fleet, robot) -> {site: registration}, registered ones only: what the hot path reads
+        self._registered: dict[tuple[str, str], dict[str, SiteRegistration]] = {}
+        self._latest: dict[tuple[str, str, str], SiteRegistration] = {}
+        self._sub: Any = None
+        self._catch_up: asyncio.Task[int] | None = None
+        self.rejected = 0
+
+    # ------------------------------------------------------------------ following the bus
+
+    async def start(self) -> None:
+        """Subscribe to every registration; the ones already published are read in the background
+        (the gateway's start does not wait for them)."""
+        assert self.bus is not None
+        self._sub = self.bus.subscribe(keys.ALL_REGISTRATIONS, self.on_message)
+        self._catch_up = asyncio.create_task(self.read_published(), name="site frames: catch up")
+
+    async def read_published(self) -> int:
+        """Read the registrations already on the bus (the registration service answers gets); how many."""
+        assert self.bus is not None
+        try:
+            replies = await self.bus.get(keys.ALL_REGISTRATIONS, timeout=START_TIMEOUT)
+        except Exception as exc:  # nobody answers yet: the subscription fills in
+            log.debug("no site registrations at start: %s", exc)
+            return 0
+        for msg in replies:
+            self.on_message(msg)
+        return len(replies)
+
+    def close(self) -> None:
+        """Stop following registrations."""
+        if self._catch_up is not None:
+            self._catch_up.cancel()
+            self._catch_up = None
+        if self._sub is not None and self.bus is not None:
+            self.bus.undeclare(self._sub)
+            self._sub = None
+
+    def on_message(self, msg: Message) -> None:
+        """Take one registration sample (a malformed one is counted and ignored)."""
+        if msg.deleted:
+            return
+        try:
+            reg = SiteRegistration.model_validate_json(msg.payload)
+        except ValidationError as exc:
+            self.rejected += 1
+            log.warning("ignoring a malformed site registration at %.200s: %s", msg.key, exc.errors()[0]["msg"])
+            return
+        try:
+            expected = keys.registration(reg.site, reg.fleet, reg.robot_id)
+        except ValueError:
+            expected = None
+        if expected != msg.key:
+            self.rejected += 1
+            log.warning("ignoring a site registration at %.200s that names %s/%s in site %s", msg.key, reg.fleet,
+                        reg.robot_id, reg.site)
+            return
+        self.update(reg)
+
+    def update(self, reg: SiteRegistration) -> None:
+        """Apply one registration (newer than what is held for that robot and site, or ignored)."""
+        ident = (reg.site, reg.fleet, reg.robot_id)
+        held = self._latest.get(ident)
+        if held is not None and held.timestamp > reg.timestamp:
+            return
+        self._latest[ident] = reg
+        self.sites.add(reg.site)
+        robot = (reg.fleet, reg.robot_id)
+        if reg.status == RegistrationStatus.REGISTERED and reg.transform is not None:
+            self._registered.setdefault(robot, {})[reg.site] = reg
+        else:
+            by_site = self._registered.get(robot)
+            if by_site is not None:
+                by_site.pop(reg.site, None)
+                if not by_site:
+                    del self._registered[robot]
+
+    def registration(self, site: str, fleet: str, robot_id: str) -> SiteRegistration | None:
+        """The latest registration of a robot in a site (registered or not), if any."""
+        return self._latest.get((site, fleet, robot_id))
+
+    # ------------------------------------------------------------------ states
+
+    def place(self, state: RobotState) -> RobotState:
+        """``state`` with ``site_pose`` set when the robot is registered (unchanged otherwise)."""
+        by_site = self._registered.get((state.fleet, state.robot_id))
+        if by_site is None or state.pose is None:
+            return state
+        # one site per robot is the usual case; with several, the first by name
+        site = min(by_site) if len(by_site) > 1 else next(iter(by_site))
+        reg = by_site[site]
+        pose = state.pose
+        if pose.frame_id == site:
+            site_pose = pose
+        elif pose.frame_id is not None and reg.map_id is not None and pose.frame_id != reg.map_id:
+            return state  # the robot says it is on another map than the registered one
+        else:
+            assert reg.transform is not None
+            site_pose = _pose_in(reg.transform, pose, site)
+        return state.model_copy(update={"site_pose": site_pose})
+
+    # ------------------------------------------------------------------ commands
+
+    def localize(self, command: Command) -> tuple[Command, str | None]:
+        """``command`` in the robot's own frame, or a reason to refuse it.
+
+        Only a ``move_to`` whose ``pose.frame_id`` names a site is changed: its pose is
+        transformed into the robot's map frame (``frame_id`` becomes the registered map id).
+        """
+        action = command.action
+        if not isinstance(action, MoveTo) or action.pose.frame_id is None or action.pose.frame_id not in self.sites:
+            return command, None
+        site = action.pose.frame_id
+        reg = self._latest.get((site, command.fleet, command.robot_id))
+        if reg is None or reg.status != RegistrationStatus.REGISTERED or reg.transform is None:
+            why = reg.reason if reg is not None and reg.reason else "no registration yet"
+            return command, (f"{command.fleet}/{command.robot_id} is not registered in site {site!r} ({why}); "
+                             "a site move_to needs a verified transform")
+        local = _pose_in(invert(reg.transform), action.pose, reg.map_id)
+        return command.model_copy(update={"action": MoveTo(pose=local)}), None

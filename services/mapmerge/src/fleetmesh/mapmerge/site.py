@@ -1,0 +1,330 @@
+"""The site registration service (``type: site``): every robot's map in one site frame, on the bus.
+
+It follows every robot map (``maps_keyexpr``, ``fleetmesh/robot/*/*/map`` by default) and
+every robot's presence, merges the maps after ``debounce`` seconds of quiet (through
+:func:`fleetmesh.mapmerge.merge.merge`, in a worker thread), decides with
+:class:`~fleetmesh.mapmerge.site_registry.SiteRegistry` and publishes, per robot, a
+:class:`~fleetmesh.schemas.SiteRegistration` on ``fleetmesh/site/<site>/frame/<fleet>/<robot>``
+whenever it changes (and all of them every ``republish`` seconds). It answers gets on those keys
+with what it holds, and keeps its registrations in ``state_file`` so a restart starts from them.
+See docs/site.md.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import hashlib
+import json
+import os
+import re
+import time
+from pathlib import Path
+from typing import Any, ClassVar, Literal
+
+import zenoh
+from pydantic import Field, field_validator, model_validator
+
+from fleetmesh.gateway import keys
+from fleetmesh.gateway.bus import Message, encoding_for
+from fleetmesh.gateway.config import ServiceConfig, StrictModel
+from fleetmesh.gateway.service import Service, ServiceContext
+from fleetmesh.mapmerge.errors import MapMergeError
+from fleetmesh.mapmerge.grid import GridMap, from_occupancy_grid, load_map
+from fleetmesh.mapmerge.merge import DEFAULT_DETECTOR
+from fleetmesh.mapmerge.site_registry import SITE_MAP, Pin, Policy, SiteRegistry
+from fleetmesh.mapmerge.site_solve import GroupsResult, map_extent, merge_groups, solve_anchors
+from fleetmesh.schemas import OccupancyGrid, Presence, SiteRegistration, Transform2D
+
+__all__ = ["AnchorPair", "PinConfig", "SiteConfig", "SiteService"]
+
+_ROBOT_RE = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.\-]*/[A-Za-z0-9_][A-Za-z0-9_.\-]*$")
+
+
+class AnchorPair(StrictModel):
+    """One point seen in both frames (as Open-RMF's reference_coordinates)."""
+
+    robot: tuple[float, float] = Field(..., description="The point in the robot's map frame, metres.")
+    site: tuple[float, float] = Field(..., description="The same point in the site frame, metres.")
+
+
+class PinConfig(StrictModel):
+    """An operator-given transform of one robot's map into the site frame: x/y/theta, or anchor points."""
+
+    x: float | None = Field(None, description="Translation along the site's x, metres.")
+    y: float | None = Field(None, description="Translation along the site's y, metres.")
+    theta: float | None = Field(None, description="Rotation, radians.")
+    anchors: list[AnchorPair] = Field(
+        default_factory=list, description="Two or more points in both frames; the transform is their least-squares "
+                                          "rigid fit (instead of x/y/theta).")
+    map_id: str | None = Field(None, description="Only for this map id of the robot (default: whatever map it has).")
+
+    @model_validator(mode="after")
+    def _one_way(self) -> PinConfig:
+        given = [v is not None for v in (self.x, self.y, self.theta)]
+        if self.anchors and any(given):
+            raise ValueError("give either x/y/theta or anchors, not both")
+        if not self.anchors and not any(given):
+            raise ValueError("give x/y/theta or at least two anchors")
+        if self.anchors:
+            solve_anchors([(a.robot, a.site) for a in self.anchors])  # raises on too few or degenerate points
+        return self
+
+    def transform(self) -> tuple[Transform2D, float]:
+        """The pinned transform and its anchor residual (0 for x/y/theta)."""
+        if self.anchors:
+            return solve_anchors([(a.robot, a.site) for a in self.anchors])
+        return Transform2D(x=self.x or 0.0, y=self.y or 0.0, theta=self.theta or 0.0), 0.0
+
+
+class SiteConfig(ServiceConfig):
+    """Config block of the ``site`` service."""
+
+    site: str = Field("site", pattern=r"^[A-Za-z0-9_][A-Za-z0-9_.-]*$",
+                      description="The site frame's name: the frame_id of site poses and site commands.")
+    floor_plan: str | None = Field(
+        None, description="A map_server YAML (floor plan or site map) whose frame is the site frame.")
+    reference_robot: str | None = Field(
+        None, description="<fleet>/<robot> whose (first) map frame is the site frame, instead of a floor plan.")
+    pins: dict[str, PinConfig] = Field(
+        default_factory=dict, description="Operator-given transforms by <fleet>/<robot>; a pin wins over merging.")
+    state_file: str | None = Field(
+        None, description="Where the registrations are kept across restarts (JSON); none: not kept.")
+    maps_keyexpr: str = Field(keys.ALL_MAPS, description="Robot maps to follow.")
+    debounce: float = Field(1.0, ge=0, description="Seconds of quiet after a map change before merging again.")
+    republish: float = Field(10.0, ge=0, description="Seconds between republishing every registration; 0: on change only.")
+    detector: Literal["akaze", "brisk", "kaze", "orb", "sift"] = Field(DEFAULT_DETECTOR, description="Feature detector.")
+    scale: Literal["auto", "fixed", "free"] = Field("auto", description="Scale mode of merging.")
+    tolerance: float = Field(0.15, gt=0, description="Metres (over a map's extent) within which two transforms "
+                                                     "are the same one.")
+    margin: float = Field(0.02, ge=0, le=1, description="How much better a different transform must verify to "
+                                                        "replace a merged one.")
+    confirmations: int = Field(2, ge=1, description="Merges in a row that must find that different transform.")
+
+    @field_validator("reference_robot")
+    @classmethod
+    def _robot(cls, value: str | None) -> str | None:
+        if value is not None and not _ROBOT_RE.match(value):
+            raise ValueError(f"expected <fleet>/<robot>, got {value!r}")
+        return value
+
+    @field_validator("pins")
+    @classmethod
+    def _pins(cls, value: dict[str, PinConfig]) -> dict[str, PinConfig]:
+        for name in value:
+            if not _ROBOT_RE.match(name):
+                raise ValueError(f"pins: expected <fleet>/<robot> keys, got {name!r}")
+        return value
+
+    @model_validator(mode="after")
+    def _one_site_map(self) -> SiteConfig:
+        if self.floor_plan and self.reference_robot:
+            raise ValueError("give floor_plan or reference_robot, not both")
+        return self
+
+
+def _robot_name(key: str) -> str | None:
+    parsed = keys.parse_robot_key(key)
+    return f"{parsed.fleet}/{parsed.robot_id}" if parsed else None
+
+
+class SiteService(Service):
+    """Registers every robot's map in one site frame; see the module doc."""
+
+    type_name: ClassVar[str] = "site"
+    Config: ClassVar[type[ServiceConfig]] = SiteConfig
+
+    def __init__(self, config: ServiceConfig) -> None:
+        super().__init__(config)
+        cfg = config if isinstance(config, SiteConfig) else SiteConfig.model_validate(config.model_dump())
+        self.cfg = cfg
+        pins = {name: Pin(p.transform()[0], p.map_id) for name, p in cfg.pins.items()}
+        self.registry = SiteRegistry(
+            cfg.site, floor_plan=cfg.floor_plan is not None, reference_robot=cfg.reference_robot, pins=pins,
+            policy=Policy(tolerance=cfg.tolerance, margin=cfg.margin, confirmations=cfg.confirmations))
+        self.maps: dict[str, GridMap] = {}
+        self._digests: dict[str, str] = {}
+        self._merged_digests: dict[str, str] | None = None
+        self._floor: GridMap | None = None
+        self._published: dict[str, str] = {}
+        self._changed = asyncio.Event()
+        self.merges = 0
+        self.last: GroupsResult | None = None
+        self.merge_done = asyncio.Condition()
+        """Notified after every round of merging (tests and the benchmark wait on it)."""
+
+    # ------------------------------------------------------------------ state
+
+    def _load_state(self) -> None:
+        if not self.cfg.state_file:
+            return
+        path = Path(self.cfg.state_file)
+        if not path.exists():
+            return
+        try:
+            n = self.registry.load(json.loads(path.read_text(encoding="utf-8")))
+        except (OSError, ValueError, KeyError, TypeError) as exc:
+            self._log.error("site %s: ignoring the state file %s: %s", self.cfg.site, path, exc)
+            return
+        self._log.info("site %s: %d registrations restored from %s", self.cfg.site, n, path)
+
+    def _save_state(self) -> None:
+        if not self.cfg.state_file:
+            return
+        path = Path(self.cfg.state_file)
+        tmp = path.with_name(path.name + ".tmp")
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            tmp.write_text(json.dumps(self.registry.dump(), indent=1), encoding="utf-8")
+            os.replace(tmp, path)
+        except OSError as exc:
+            self._log.error("site %s: cannot write the state file %s: %s", self.cfg.site, path, exc)
+
+    # ------------------------------------------------------------------ inputs
+
+    def _on_map(self, msg: Message) -> None:
+        name = _robot_name(msg.key)
+        if name is None or msg.deleted:
+            return
+        digest = hashlib.sha1(msg.payload).hexdigest()
+        if self._digests.get(name) == digest:
+            return
+        try:
+            grid_msg = OccupancyGrid.model_validate_json(msg.payload)
+            grid = from_occupancy_grid(grid_msg)
+        except Exception as exc:
+            self._log.warning("site %s: ignoring the map at %.200s: %s", self.cfg.site, msg.key, exc)
+            return
+        grid.name = name
+        self._digests[name] = digest
+        self.maps[name] = grid
+        self.registry.saw_map(name, grid_msg.map_id, map_extent(grid))
+        self._publish_changes()
+        self._changed.set()
+
+    def _on_presence(self, msg: Message) -> None:
+        try:
+            p = Presence.model_validate_json(msg.payload)
+        except Exception:
+            return
+        name = f"{p.fleet}/{p.robot_id}"
+        if name not in self.registry.entries:
+            self.registry.saw_robot(name)
+            self._publish_changes()
+
+    # ------------------------------------------------------------------ outputs
+
+    def _publish_changes(self, everything: bool = False) -> int:
+        n = 0
+        for name in self.registry.robots():
+            reg = self.registry.registration(name)
+            digest = reg.model_dump_json(exclude={"timestamp"})
+            if not everything and self._published.get(name) == digest:
+                continue
+            self._published[name] = digest
+            self._bus.publish(keys.registration(reg.site, reg.fleet, reg.robot_id), reg)
+            n += 1
+        return n
+
+    def _answer(self, query: zenoh.Query) -> None:
+        asked = zenoh.KeyExpr(str(query.key_expr))
+        for name in self.registry.robots():
+            reg = self.registry.registration(name)
+            key = keys.registration(reg.site, reg.fleet, reg.robot_id)
+            if asked.intersects(zenoh.KeyExpr(key)):
+                query.reply(key, reg.model_dump_json(exclude_none=True), encoding=encoding_for(SiteRegistration))
+
+    # ------------------------------------------------------------------ merging
+
+    def _inputs(self) -> dict[str, GridMap]:
+        maps = dict(self.maps)
+        if self._floor is not None:
+            maps[SITE_MAP] = self._floor
+        return maps
+
+    async def merge_now(self) -> GroupsResult | None:
+        """One round: merge the maps (unless none changed since the last round), decide, publish."""
+        if self._merged_digests == self._digests:
+            return None
+        digests = dict(self._digests)
+        maps = self._inputs()
+        if len(maps) < 2:
+            return None
+        t0 = time.monotonic()
+        try:
+            result = await asyncio.to_thread(merge_groups, maps, detector=self.cfg.detector, scale=self.cfg.scale)
+        except MapMergeError as exc:
+            self._log.error("site %s: merge failed: %s", self.cfg.site, exc)
+            return None
+        self._merged_digests = digests
+        self.registry.apply(result)
+        self.merges += 1
+        self.last = result
+        changed = self._publish_changes()
+        if changed:
+            self._save_state()
+        self._log.info("site %s: merged %d maps in %.1f s (%d merge calls, %d groups), %d registrations changed",
+                       self.cfg.site, len(maps), time.monotonic() - t0, result.merges, len(result.groups), changed)
+        async with self.merge_done:
+            self.merge_done.notify_all()
+        return result
+
+    async def _merging(self) -> None:
+        while True:
+            await self._changed.wait()
+            while True:  # debounce: wait for a quiet period
+                self._changed.clear()
+                try:
+                    async with asyncio.timeout(self.cfg.debounce):
+                        await self._changed.wait()
+                except TimeoutError:
+                    break
+            self._changed.clear()
+            await self.merge_now()
+
+    async def _republishing(self) -> None:
+        while True:
+            await asyncio.sleep(self.cfg.republish)
+            self._publish_changes(everything=True)
+
+    # ------------------------------------------------------------------ lifecycle
+
+    async def run(self, context: ServiceContext) -> None:
+        """Restore the state, follow maps and presence, merge and publish until cancelled."""
+        self._bus = context.bus
+        self._log = context.log
+        if self.cfg.floor_plan:
+            self._floor = load_map(self.cfg.floor_plan)
+            self._floor.name = SITE_MAP
+        self._load_state()
+        for name, pin in self.cfg.pins.items():
+            t, residual = pin.transform()
+            self._log.info("site %s: %s pinned at (%.3f, %.3f, %.4f rad)%s", self.cfg.site, name, t.x, t.y, t.theta,
+                           f", anchor residual {residual:.3f} m" if pin.anchors else "")
+        context.bus.queryable(f"{keys.SITE}/{self.cfg.site}/frame/*/*", self._answer)
+        self._publish_changes(everything=True)
+        context.bus.subscribe(self.cfg.maps_keyexpr, self._on_map)
+        context.bus.subscribe(keys.ALL_PRESENCE, self._on_presence)
+        for expr, handler in ((self.cfg.maps_keyexpr, self._on_map), (keys.ALL_PRESENCE, self._on_presence)):
+            with contextlib.suppress(Exception):  # nothing cached yet
+                for msg in await context.bus.get(expr, timeout=2.0):
+                    handler(msg)
+        tasks = [asyncio.create_task(self._merging(), name=f"site {self.cfg.site}: merging")]
+        if self.cfg.republish > 0:
+            tasks.append(asyncio.create_task(self._republishing(), name=f"site {self.cfg.site}: republish"))
+        try:
+            await asyncio.gather(*tasks)
+        finally:
+            for t in tasks:
+                t.cancel()
+            self._save_state()
+
+    def registration(self, robot: str) -> SiteRegistration:
+        """The current registration of ``robot`` (``fleet/robot``)."""
+        return self.registry.registration(robot)
+
+    def status(self) -> dict[str, Any]:
+        """Counts for logs and tests."""
+        regs = [self.registry.registration(n) for n in self.registry.robots()]
+        return {"merges": self.merges, "robots": len(regs),
+                "registered": sum(r.status.value == "registered" for r in regs)}
