@@ -186,8 +186,9 @@ class SiteRun:
             grid = robot.grid()
             ctx.robot(rid).publish_map(to_occupancy_grid(grid, map_id=f"{fleet}-{rid}-map", robot_id=rid, fleet=fleet))
 
-    async def explore(self, poses_per_tick: int, max_ticks: int) -> None:
-        """Grow the maps in lockstep with the service's merges, until every robot is registered."""
+    async def explore(self, poses_per_tick: int, max_ticks: int, until: Any = None) -> None:
+        """Grow the maps in lockstep with the service's merges, until every robot is registered
+        (and ``until()`` holds, when given)."""
         for tick in range(max_ticks):
             for robot in self.site.robots:
                 robot.advance(poses_per_tick)
@@ -203,7 +204,7 @@ class SiteRun:
                 await wait_until(lambda n=name: n in self.first_registered, timeout=30,
                                  message=f"{name}'s registration on the bus")
                 self.results.link_latency[name] = self.first_registered[name] - published
-            if all(n in self.results.link_latency for n in NAMES):
+            if all(n in self.results.link_latency for n in NAMES) and (until is None or until()):
                 return
         raise AssertionError(f"not all registered after {max_ticks} ticks: "
                              f"{ {n: self.service.registry.entry(n).reason for n in NAMES} }")
