@@ -60,7 +60,7 @@ class Gateway:
         self.stats = GatewayStats(self.id)
         self.cache = LastValueCache(self.bus)
         self.authorizer = Authorizer(config.platforms)
-        self.sites = SiteFrames(self.bus, config.gateway.sites)
+        self.sites = SiteFrames(self.bus, config.gateway.sites, config.gateway.log_interval)
         self.connectors: list[Connector] = []
         self.contexts: dict[str, ConnectorContext] = {}
         self.services: list[Service] = []

@@ -25,6 +25,7 @@ from pydantic import ValidationError
 
 from fleetmesh.gateway import keys
 from fleetmesh.gateway.bus import Message
+from fleetmesh.gateway.ratelimit import RateLimitedLog
 from fleetmesh.schemas import Command, MoveTo, Pose, RegistrationStatus, RobotState, SiteRegistration, Transform2D
 
 if TYPE_CHECKING:
@@ -74,7 +75,7 @@ class SiteFrames:
     command for such a site is refused rather than passed through in the robot's frame.
     """
 
-    def __init__(self, bus: Bus | None = None, sites: list[str] | tuple[str, ...] = ()):
+    def __init__(self, bus: Bus | None = None, sites: list[str] | tuple[str, ...] = (), log_interval: float = 10.0):
         self.bus = bus
         self.sites: set[str] = set(sites)
         # (fleet, robot) -> {site: registration}, registered ones only: what the hot path reads
@@ -83,6 +84,8 @@ class SiteFrames:
         self._sub: Any = None
         self._catch_up: asyncio.Task[int] | None = None
         self.rejected = 0
+        """Registrations ignored: malformed, at a key that is not theirs, or with a non-finite transform."""
+        self._ratelog = RateLimitedLog(log, log_interval)
 
     # ------------------------------------------------------------------ following the bus
 
@@ -121,19 +124,25 @@ class SiteFrames:
         try:
             reg = SiteRegistration.model_validate_json(msg.payload)
         except ValidationError as exc:
-            self.rejected += 1
-            log.warning("ignoring a malformed site registration at %.200s: %s", msg.key, exc.errors()[0]["msg"])
+            self._reject(msg.key, f"malformed: {exc.errors()[0]['msg']}")
             return
         try:
             expected = keys.registration(reg.site, reg.fleet, reg.robot_id)
         except ValueError:
             expected = None
         if expected != msg.key:
-            self.rejected += 1
-            log.warning("ignoring a site registration at %.200s that names %s/%s in site %s", msg.key, reg.fleet,
-                        reg.robot_id, reg.site)
+            self._reject(msg.key, f"it names {reg.fleet}/{reg.robot_id} in site {reg.site}")
+            return
+        t = reg.transform
+        if t is not None and not all(math.isfinite(v) for v in (t.x, t.y, t.theta)):
+            self._reject(msg.key, "its transform is not finite")
             return
         self.update(reg)
+
+    def _reject(self, key: str, why: str) -> None:
+        self.rejected += 1
+        self._ratelog.warning(f"site:{why[:20]}", "ignoring the site registration at %.200s: %s (%d ignored so far)",
+                              key, why, self.rejected)
 
     def update(self, reg: SiteRegistration) -> None:
         """Apply one registration (newer than what is held for that robot and site, or ignored)."""
