@@ -196,6 +196,12 @@ class SiteRegistry:
                     if not e.registered:
                         e.reason = f"not linked to the site frame (its group: {members})"
                     continue
+                if e.source == RegistrationSource.PINNED:
+                    # checked against the other members: through itself, a pin always agrees
+                    check = self._established_frame(group.links, exclude=name)
+                    if check is not None:
+                        self._check_pin(e, compose(check, link.transform), link.score)
+                    continue
                 self._decide(e, compose(frame, link.transform), link.score, now)
         for name, reason in result.problems.items():
             if name == SITE_MAP or name in placed:
@@ -206,17 +212,9 @@ class SiteRegistry:
 
     def _group_frame(self, links: Mapping[str, Link], reference: str, now: datetime) -> Transform2D | None:
         """The transform from the group's frame into the site frame, through its best established member."""
-        if SITE_MAP in links:
-            return invert(links[SITE_MAP].transform)
-        rank = {RegistrationSource.REFERENCE: 0, RegistrationSource.PINNED: 1, RegistrationSource.MERGED: 2,
-                RegistrationSource.PERSISTED: 3}
-        known = [(rank[e.source], -(e.score or 0.0), name) for name in links
-                 if (e := self.entries.get(name)) is not None and e.transform is not None and e.source is not None]
-        if known:
-            _, _, best = min(known)
-            e = self.entries[best]
-            assert e.transform is not None
-            return compose(e.transform, invert(links[best].transform))
+        frame = self._established_frame(links)
+        if frame is not None:
+            return frame
         if self.floor_plan or self.reference_robot is not None or self.anchor is not None:
             return None  # the site frame is elsewhere; this group does not reach it (yet)
         # no site frame yet: the first map that links to another defines it
@@ -226,21 +224,37 @@ class SiteRegistry:
         self._set(e, IDENTITY, links[reference].score, RegistrationSource.REFERENCE, now)
         return invert(links[reference].transform)
 
+    def _established_frame(self, links: Mapping[str, Link], exclude: str | None = None) -> Transform2D | None:
+        """The group's frame in the site frame through the floor plan or its best registered member."""
+        if SITE_MAP in links:
+            return invert(links[SITE_MAP].transform)
+        rank = {RegistrationSource.REFERENCE: 0, RegistrationSource.PINNED: 1, RegistrationSource.MERGED: 2,
+                RegistrationSource.PERSISTED: 3}
+        known = [(rank[e.source], -(e.score or 0.0), name) for name in links
+                 if name != exclude and (e := self.entries.get(name)) is not None and e.transform is not None
+                 and e.source is not None]
+        if not known:
+            return None
+        _, _, best = min(known)
+        t = self.entries[best].transform
+        assert t is not None
+        return compose(t, invert(links[best].transform))
+
+    def _check_pin(self, e: Entry, cand: Transform2D, score: float) -> None:
+        assert e.transform is not None
+        off = disagreement(e.transform, cand, e.extent)
+        warning = (f"warning: the maps place it at {_fmt(cand)}, {off:.2f} m from the pinned transform "
+                   f"(score {score:.3f})") if off > self.policy.tolerance else ""
+        if warning and not e.reason.startswith("warning"):
+            log.warning("site %s: %s: %s", self.site, e.robot, warning)
+        e.reason = warning
+
     def _set(self, e: Entry, t: Transform2D, score: float | None, source: RegistrationSource, now: datetime | None) -> None:
         e.transform, e.score, e.source, e.since = t, score, source, now or utcnow()
         e.reason, e.pending = "", None
 
     def _decide(self, e: Entry, cand: Transform2D, score: float, now: datetime) -> None:
         pol = self.policy
-        if e.source == RegistrationSource.PINNED:
-            assert e.transform is not None
-            off = disagreement(e.transform, cand, e.extent)
-            warning = (f"warning: the maps place it at {_fmt(cand)}, {off:.2f} m from the pinned transform "
-                       f"(score {score:.3f})") if off > pol.tolerance else ""
-            if warning and warning.split(",")[0] != e.reason.split(",")[0]:
-                log.warning("site %s: %s: %s", self.site, e.robot, warning)
-            e.reason = warning
-            return
         if e.source == RegistrationSource.REFERENCE:
             return
         if e.transform is None or e.source is None:

@@ -1,0 +1,282 @@
+"""Site registration: groups from real merges, the site frame, stability rules, pins, map changes, persistence."""
+
+from __future__ import annotations
+
+import json
+import math
+from datetime import UTC, datetime, timedelta
+
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+from pydantic import ValidationError
+
+from fleetmesh.gateway import keys
+from fleetmesh.gateway.site import apply, compose, invert
+from fleetmesh.gateway.testing import consumer_bus, running_gateway, wait_until
+from fleetmesh.mapmerge.generate import explore, warehouse
+from fleetmesh.mapmerge.site import PinConfig, SiteConfig
+from fleetmesh.mapmerge.site_registry import SITE_MAP, Pin, SiteRegistry, disagreement
+from fleetmesh.mapmerge.site_scenario import site_with_robots
+from fleetmesh.mapmerge.site_solve import Group, GroupsResult, Link, merge_groups, solve_anchors
+from fleetmesh.schemas import RegistrationSource, RegistrationStatus, SiteRegistration, Transform2D
+
+NAMES = ["a/r1", "b/r2", "c/r3"]
+T0 = datetime(2026, 1, 1, tzinfo=UTC)
+
+
+@pytest.fixture(scope="module")
+def explored():
+    site = site_with_robots(NAMES, seed=7)
+    for robot in site.robots:
+        robot.advance(10**6)
+    return site
+
+
+def test_a_real_merge_registers_every_robot_within_centimetres_of_the_truth(explored):
+    result = merge_groups({r.name: r.grid() for r in explored.robots})
+    reg = SiteRegistry("plant")
+    for r in explored.robots:
+        reg.saw_map(r.name, f"{r.name}-map")
+    reg.apply(result)
+    assert reg.anchor is not None
+    anchor = explored.robot(reg.anchor[0]).truth
+    sources = []
+    for r in explored.robots:
+        e = reg.entries[r.name]
+        assert e.transform is not None, e.reason
+        truth = compose(invert(anchor), r.truth)  # the site frame is the anchor robot's map frame
+        assert disagreement(e.transform, truth, e.extent) < 0.10
+        assert e.score is not None and 0.8 <= e.score <= 1.0
+        sources.append(e.source)
+    assert sorted(sources) == sorted([RegistrationSource.REFERENCE, RegistrationSource.MERGED, RegistrationSource.MERGED])
+
+
+def test_a_map_of_another_building_is_never_placed(explored):
+    other = explore(warehouse(seed=99, size_m=(20.0, 20.0)), seed=3, name="x/stranger").grid
+    maps = {r.name: r.grid() for r in explored.robots[:2]}
+    maps["x/stranger"] = other
+    result = merge_groups(maps)
+    reg = SiteRegistry("plant")
+    for name in maps:
+        reg.saw_map(name, "m")
+    reg.apply(result)
+    e = reg.entries["x/stranger"]
+    assert e.transform is None
+    assert e.reason.startswith(("not linked", "ambiguous"))
+    r = reg.registration("x/stranger")
+    assert r.status == RegistrationStatus.UNREGISTERED and r.transform is None and r.score is None
+
+
+def test_a_floor_plan_is_the_site_frame(explored):
+    maps = {r.name: r.grid() for r in explored.robots}
+    maps[SITE_MAP] = explored.building
+    reg = SiteRegistry("plant", floor_plan=True)
+    for r in explored.robots:
+        reg.saw_map(r.name, "m")
+    reg.apply(merge_groups(maps))
+    assert reg.anchor is None
+    for r in explored.robots:
+        e = reg.entries[r.name]
+        assert e.source == RegistrationSource.MERGED
+        assert e.transform is not None and disagreement(e.transform, r.truth, e.extent) < 0.10
+
+
+# ------------------------------------------------------------------------------------ stability (hand-made groups)
+
+
+def one_group(**links: tuple[Transform2D, float]) -> GroupsResult:
+    """A merge outcome: the named maps placed together (the group's frame is the first one's)."""
+    names = list(links)
+    return GroupsResult(groups=[Group(reference=names[0].replace("_", "/"), links={
+        n.replace("_", "/"): Link(n.replace("_", "/"), t, s) for n, (t, s) in links.items()})])
+
+
+def shifted(t: Transform2D, dx: float = 0.0, dtheta: float = 0.0) -> Transform2D:
+    return Transform2D(x=t.x + dx, y=t.y, theta=t.theta + dtheta)
+
+
+T_R2 = Transform2D(x=4.0, y=1.0, theta=0.3)
+
+
+@pytest.fixture
+def reg() -> SiteRegistry:
+    r = SiteRegistry("plant")
+    r.saw_map("a/r1", "m1")
+    r.saw_map("b/r2", "m2")
+    r.apply(one_group(a_r1=(Transform2D(), 1.0), b_r2=(T_R2, 0.96)), now=T0)
+    assert r.entries["a/r1"].source == RegistrationSource.REFERENCE
+    assert r.entries["b/r2"].transform == T_R2 and r.entries["b/r2"].since == T0
+    return r
+
+
+def test_noise_and_equal_evidence_never_move_a_registration(reg):
+    for k, (dx, score) in enumerate([(0.05, 0.95), (-0.04, 0.97), (1.5, 0.965), (2.0, 0.96), (1.5, 0.97)]):
+        reg.apply(one_group(a_r1=(Transform2D(), 1.0), b_r2=(shifted(T_R2, dx), score)), now=T0 + timedelta(k + 1))
+        e = reg.entries["b/r2"]
+        assert e.transform == T_R2 and e.since == T0 and e.source == RegistrationSource.MERGED
+
+
+def test_a_clearly_better_transform_wins_only_when_confirmed(reg):
+    better = shifted(T_R2, 1.5, 0.05)
+    reg.apply(one_group(a_r1=(Transform2D(), 1.0), b_r2=(better, 0.995)), now=T0 + timedelta(1))
+    assert reg.entries["b/r2"].transform == T_R2  # once is not enough
+    reg.apply(one_group(a_r1=(Transform2D(), 1.0), b_r2=(T_R2, 0.96)), now=T0 + timedelta(2))
+    reg.apply(one_group(a_r1=(Transform2D(), 1.0), b_r2=(better, 0.995)), now=T0 + timedelta(3))
+    assert reg.entries["b/r2"].transform == T_R2  # not in a row
+    reg.apply(one_group(a_r1=(Transform2D(), 1.0), b_r2=(better, 0.995)), now=T0 + timedelta(4))
+    e = reg.entries["b/r2"]
+    assert e.transform == better and e.since == T0 + timedelta(4) and e.score == 0.995
+
+
+def test_a_group_without_the_site_frame_stays_unplaced(reg):
+    reg.saw_map("c/r3", "m3")
+    reg.saw_map("d/r4", "m4")
+    reg.apply(one_group(c_r3=(Transform2D(), 0.99), d_r4=(T_R2, 0.99)))
+    for name in ("c/r3", "d/r4"):
+        assert reg.entries[name].transform is None
+        assert reg.entries[name].reason == "not linked to the site frame (its group: c/r3, d/r4)"
+    # linked later through a registered robot: placed via its transform
+    reg.apply(one_group(b_r2=(Transform2D(), 0.99), c_r3=(Transform2D(x=1.0), 0.98)))
+    e = reg.entries["c/r3"]
+    assert e.transform is not None
+    x, y, _ = apply(e.transform, 0.0, 0.0)
+    ex, ey, _ = apply(T_R2, 1.0, 0.0)
+    assert math.isclose(x, ex) and math.isclose(y, ey)
+
+
+def test_a_new_map_id_replaces_the_old_map(reg):
+    reg.saw_map("b/r2", "m2-rebuilt")
+    e = reg.entries["b/r2"]
+    assert e.transform is None and e.map_id == "m2-rebuilt"
+    assert e.reason == "its map changed from m2 to m2-rebuilt; waiting for a merge that links the new map"
+    other = Transform2D(x=-3.0, y=2.0, theta=-1.0)
+    reg.apply(one_group(a_r1=(Transform2D(), 1.0), b_r2=(other, 0.9)))
+    assert reg.entries["b/r2"].transform == other  # the new map registers on its own evidence
+    assert reg.registration("b/r2").map_id == "m2-rebuilt"
+
+
+def test_a_pinned_transform_wins_and_a_disagreeing_merge_is_a_warning():
+    pin = Transform2D(x=4.0, y=1.0, theta=0.3)
+    reg = SiteRegistry("plant", pins={"b/r2": Pin(pin)})
+    assert reg.registration("b/r2").status == RegistrationStatus.REGISTERED  # before any map
+    assert reg.registration("b/r2").source == RegistrationSource.PINNED
+    reg.saw_map("a/r1", "m1")
+    reg.saw_map("b/r2", "m2")
+    # the pinned robot is the group's established member: the other robot is placed through it
+    reg.apply(one_group(b_r2=(Transform2D(), 1.0), a_r1=(Transform2D(x=1.0), 0.97)))
+    e1 = reg.entries["a/r1"]
+    assert e1.transform is not None and math.isclose(apply(e1.transform, 0, 0)[0], apply(pin, 1.0, 0.0)[0])
+    reg.apply(one_group(a_r1=(Transform2D(), 1.0), b_r2=(Transform2D(x=-1.0 + 0.8), 0.99)))
+    e2 = reg.entries["b/r2"]
+    assert e2.transform == pin and e2.source == RegistrationSource.PINNED
+    assert e2.reason.startswith("warning: the maps place it at")
+    reg.apply(one_group(a_r1=(Transform2D(), 1.0), b_r2=(Transform2D(x=-1.0), 0.99)))
+    assert reg.entries["b/r2"].reason == ""  # agrees again (the robot frame's origin lands where the pin says)
+
+
+def test_a_pin_for_another_map_does_not_apply():
+    reg = SiteRegistry("plant", pins={"b/r2": Pin(Transform2D(x=1.0), map_id="m2")})
+    reg.saw_map("b/r2", "m9")
+    e = reg.entries["b/r2"]
+    assert e.transform is None and e.reason == "pinned for map m2, but the robot's map is m9"
+
+
+def test_the_reference_robot_is_the_site_frame_from_its_first_map():
+    reg = SiteRegistry("plant", reference_robot="a/r1")
+    reg.saw_map("b/r2", "m2")
+    reg.saw_map("c/r3", "m3")
+    reg.apply(one_group(b_r2=(Transform2D(), 1.0), c_r3=(T_R2, 0.99)))
+    assert reg.entries["b/r2"].transform is None  # the reference has no map yet: nothing to place them in
+    reg.saw_map("a/r1", "m1")
+    assert reg.entries["a/r1"].transform == Transform2D() and reg.anchor == ("a/r1", "m1")
+    reg.apply(one_group(a_r1=(Transform2D(), 1.0), b_r2=(T_R2, 0.99)))
+    assert reg.entries["b/r2"].transform == T_R2
+
+
+def test_persisted_frames_come_back_and_are_confirmed_or_replaced(reg):
+    doc = json.loads(json.dumps(reg.dump()))
+    back = SiteRegistry("plant")
+    assert back.load(doc) == 2
+    assert back.anchor == ("a/r1", "m1")
+    assert back.entries["a/r1"].source == RegistrationSource.REFERENCE
+    e = back.entries["b/r2"]
+    assert e.source == RegistrationSource.PERSISTED and e.transform == T_R2 and e.since == T0
+    back.saw_map("b/r2", "m2")  # the same map: still persisted
+    assert back.entries["b/r2"].source == RegistrationSource.PERSISTED
+    back.apply(one_group(a_r1=(Transform2D(), 1.0), b_r2=(shifted(T_R2, 0.03), 0.95)), now=T0 + timedelta(9))
+    e = back.entries["b/r2"]
+    assert e.source == RegistrationSource.MERGED and e.transform == T_R2 and e.since == T0
+    with pytest.raises(ValueError):
+        SiteRegistry("other-site").load(doc)
+
+    # a persisted transform that merging contradicts, twice, is replaced (without the score margin)
+    again = SiteRegistry("plant")
+    again.load(doc)
+    far = shifted(T_R2, 3.0)
+    for _ in range(2):
+        again.apply(one_group(a_r1=(Transform2D(), 1.0), b_r2=(far, 0.9)))
+    assert again.entries["b/r2"].transform == far and again.entries["b/r2"].source == RegistrationSource.MERGED
+
+
+# ------------------------------------------------------------------------------------ anchors and config
+
+
+@given(st.floats(-50, 50), st.floats(-50, 50), st.floats(-3.1, 3.1))
+def test_anchor_points_recover_the_transform(x, y, theta):
+    t = Transform2D(x=x, y=y, theta=theta)
+    pts = [(0.0, 0.0), (10.0, 0.0), (3.0, 7.0)]
+    pairs = [(p, apply(t, *p)[:2]) for p in pts]
+    got, residual = solve_anchors(pairs)
+    assert residual < 1e-6
+    assert disagreement(got, t, pts) < 1e-6
+
+
+def test_bad_anchors_and_pins_are_config_errors():
+    with pytest.raises(ValueError, match="at least two"):
+        solve_anchors([((0.0, 0.0), (1.0, 1.0))])
+    with pytest.raises(ValueError, match="must not all be the same"):
+        solve_anchors([((1.0, 1.0), (0.0, 0.0)), ((1.0, 1.0), (5.0, 5.0))])
+    for bad in ({}, {"x": 1.0, "anchors": [{"robot": [0, 0], "site": [1, 1]}, {"robot": [1, 0], "site": [2, 1]}]},
+                {"anchors": [{"robot": [0, 0], "site": [1, 1]}]},
+                {"anchors": [{"robot": [float("nan"), 0], "site": [1, 1]}, {"robot": [1, 0], "site": [2, 1]}]}):
+        with pytest.raises(ValidationError):
+            PinConfig.model_validate(bad)
+    with pytest.raises(ValidationError, match="floor_plan or reference_robot"):
+        SiteConfig.model_validate({"type": "site", "floor_plan": "x.yaml", "reference_robot": "a/r1"})
+    with pytest.raises(ValidationError, match="fleet>/<robot"):
+        SiteConfig.model_validate({"type": "site", "pins": {"no-slash": {"x": 1.0}}})
+    t, residual = PinConfig.model_validate(
+        {"anchors": [{"robot": [0, 0], "site": [5, 5]}, {"robot": [2, 0], "site": [5, 7.02]}]}).transform()
+    assert math.isclose(t.theta, math.pi / 2, abs_tol=0.02) and residual > 0  # least squares, not exact
+
+
+# ------------------------------------------------------------------------------------ the service on a bus
+
+
+@pytest.mark.timeout(60)
+async def test_the_service_answers_gets_publishes_pins_and_survives_a_corrupt_state_file(tmp_path):
+    state = tmp_path / "state.json"
+    state.write_text("{ not json")
+    yaml_text = f"""
+    gateway: {{id: gw-site-svc}}
+    services:
+      - type: site
+        site: plant
+        state_file: {state}
+        pins:
+          a/r1: {{anchors: [{{robot: [0, 0], site: [10, 0]}}, {{robot: [1, 0], site: [10, 1]}}]}}
+    """
+    async with running_gateway(yaml_text) as gw, consumer_bus(gw) as bus:
+        async def fetched() -> list[SiteRegistration]:
+            return [m.model(SiteRegistration) for m in await bus.get(keys.ALL_REGISTRATIONS, timeout=2)]
+
+        regs = await wait_until(fetched, message="the pinned registration")
+        assert len(regs) == 1
+        r = regs[0]
+        assert (r.site, r.fleet, r.robot_id, r.status, r.source) == ("plant", "a", "r1", RegistrationStatus.REGISTERED,
+                                                                      RegistrationSource.PINNED)
+        assert r.transform is not None and math.isclose(r.transform.theta, math.pi / 2, abs_tol=1e-9)
+        assert math.isclose(r.transform.x, 10.0, abs_tol=1e-9)
+        # the gateway's own site frames picked it up: nothing to configure on the gateway side
+        await wait_until(lambda: gw.sites.registration("plant", "a", "r1") is not None, message="gateway frames")
