@@ -41,12 +41,26 @@ from fleetmesh.gateway.bus import Bus, Message
 from fleetmesh.gateway.client import FleetClient
 from fleetmesh.gateway.runtime import Gateway
 from fleetmesh.gateway.site import apply, compose, invert, wrap
-from fleetmesh.gateway.testing import consumer_bus, free_port, import_script, running_gateway, wait_until
+from fleetmesh.gateway.testing import (
+    consumer_bus,
+    free_port,
+    import_script,
+    running_gateway,
+    wait_until,
+)
 from fleetmesh.mapmerge.grid import save_map, to_occupancy_grid
 from fleetmesh.mapmerge.site import SiteService
 from fleetmesh.mapmerge.site_registry import disagreement
 from fleetmesh.mapmerge.site_scenario import MappingRobot, Site, site_with_robots
-from fleetmesh.schemas import CommandReply, MoveTo, Pose, RegistrationStatus, RobotState, SiteRegistration, Transform2D
+from fleetmesh.schemas import (
+    CommandReply,
+    MoveTo,
+    Pose,
+    RegistrationStatus,
+    RobotState,
+    SiteRegistration,
+    Transform2D,
+)
 
 REPO = Path(__file__).resolve().parents[1]
 ROBOTS = REPO / "examples" / "robots"
@@ -197,17 +211,22 @@ class SiteRun:
             published = time.monotonic()
             self.publish_maps()
             self.results.ticks = tick + 1
-            await wait_until(lambda m=merges: self.service.merges > m, timeout=120, message="a merge")
+            await self._merged_after(merges)
             newly = [n for n in NAMES if self.service.registry.entry(n).registered
                      and n not in self.results.link_latency]
             for name in newly:
-                await wait_until(lambda n=name: n in self.first_registered, timeout=30,
-                                 message=f"{name}'s registration on the bus")
+                await self._registration_seen(name)
                 self.results.link_latency[name] = self.first_registered[name] - published
             if all(n in self.results.link_latency for n in NAMES) and (until is None or until()):
                 return
         raise AssertionError(f"not all registered after {max_ticks} ticks: "
                              f"{ {n: self.service.registry.entry(n).reason for n in NAMES} }")
+
+    async def _merged_after(self, merges: int) -> None:
+        await wait_until(lambda: self.service.merges > merges, timeout=120, message="a merge")
+
+    async def _registration_seen(self, name: str) -> None:
+        await wait_until(lambda: name in self.first_registered, timeout=30, message=f"{name}'s registration on the bus")
 
     def truth_site_pose(self, name: str, pose: Pose) -> tuple[float, float, float]:
         return apply(self.true_transform(self.site.robot(name)), pose.x, pose.y, pose.theta)

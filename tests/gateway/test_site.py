@@ -131,7 +131,7 @@ def test_a_site_move_to_is_turned_into_the_robots_frame():
 
 def test_a_site_move_to_for_an_unregistered_robot_is_refused_with_the_reason():
     frames = SiteFrames(sites=["plant"])
-    cmd, why = frames.localize(move(1.0, 1.0))
+    _cmd, why = frames.localize(move(1.0, 1.0))
     assert why is not None and "not registered in site 'plant' (no registration yet)" in why
     frames.update(unregistered(reason="ambiguous: against f/r2: ambiguous twin alignment"))
     _, why = frames.localize(move(1.0, 1.0))

@@ -64,8 +64,8 @@ async def test_three_protocols_registered_placed_and_commanded_in_the_site_frame
         agv = run.agvs[1]
         plain = await run.client.send("modbus", "agv-1", MoveTo(pose=Pose(x=0.5, y=-0.25, theta=0.0)), timeout=15)
         assert plain.status == CommandStatus.SUCCEEDED, plain.message
-        await wait_until(lambda: agv.target is not None and abs(agv.target[0] - 500.0) < 1 or agv.arrived
-                         and abs(agv.x - 500.0) < 1, timeout=10, message="the AGV's own-frame target")
+        await wait_until(lambda: (agv.target is not None and abs(agv.target[0] - 500.0) < 1) or (agv.arrived
+                         and abs(agv.x - 500.0) < 1), timeout=10, message="the AGV's own-frame target")
 
 
 @pytest.mark.timeout(300)

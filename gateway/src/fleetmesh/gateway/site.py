@@ -26,7 +26,15 @@ from pydantic import ValidationError
 from fleetmesh.gateway import keys
 from fleetmesh.gateway.bus import Message
 from fleetmesh.gateway.ratelimit import RateLimitedLog
-from fleetmesh.schemas import Command, MoveTo, Pose, RegistrationStatus, RobotState, SiteRegistration, Transform2D
+from fleetmesh.schemas import (
+    Command,
+    MoveTo,
+    Pose,
+    RegistrationStatus,
+    RobotState,
+    SiteRegistration,
+    Transform2D,
+)
 
 if TYPE_CHECKING:
     from fleetmesh.gateway.bus import Bus

@@ -315,8 +315,8 @@ class SiteService(Service):
         try:
             await asyncio.gather(*tasks)
         finally:
-            for t in tasks:
-                t.cancel()
+            for task in tasks:
+                task.cancel()
             self._save_state()
 
     def registration(self, robot: str) -> SiteRegistration:

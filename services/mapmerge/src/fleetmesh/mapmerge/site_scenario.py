@@ -54,7 +54,7 @@ class MappingRobot:
         inv = invert(self.truth)
         local = np.array([apply(inv, float(x), float(y))[:2] for x, y in corners])
         lo, hi = local.min(axis=0), local.max(axis=0)
-        self._size = (int(math.ceil((hi[0] - lo[0]) / b.resolution)), int(math.ceil((hi[1] - lo[1]) / b.resolution)))
+        self._size = (math.ceil((hi[0] - lo[0]) / b.resolution), math.ceil((hi[1] - lo[1]) / b.resolution))
         self._canvas = GridMap(cells=np.zeros((self._size[1], self._size[0]), np.int8), resolution=b.resolution,
                                origin=(float(lo[0]), float(lo[1]), 0.0))
         # robot canvas pixel -> robot world -> site world -> building pixel
