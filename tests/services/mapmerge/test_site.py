@@ -237,7 +237,7 @@ def test_bad_anchors_and_pins_are_config_errors():
         solve_anchors([((0.0, 0.0), (1.0, 1.0))])
     with pytest.raises(ValueError, match="must not all be the same"):
         solve_anchors([((1.0, 1.0), (0.0, 0.0)), ((1.0, 1.0), (5.0, 5.0))])
-    for bad in ({}, {"x": 1.0, "anchors": [{"robot": [0, 0], "site": [1, 1]}, {"robot": [1, 0], "site": [2, 1]}]},
+    for bad in ({}, {"x": float("nan")}, {"theta": float("inf")}, {"x": 1.0, "anchors": [{"robot": [0, 0], "site": [1, 1]}, {"robot": [1, 0], "site": [2, 1]}]},
                 {"anchors": [{"robot": [0, 0], "site": [1, 1]}]},
                 {"anchors": [{"robot": [float("nan"), 0], "site": [1, 1]}, {"robot": [1, 0], "site": [2, 1]}]}):
         with pytest.raises(ValidationError):

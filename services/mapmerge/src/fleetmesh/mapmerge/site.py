@@ -51,9 +51,9 @@ class AnchorPair(StrictModel):
 class PinConfig(StrictModel):
     """An operator-given transform of one robot's map into the site frame: x/y/theta, or anchor points."""
 
-    x: float | None = Field(None, description="Translation along the site's x, metres.")
-    y: float | None = Field(None, description="Translation along the site's y, metres.")
-    theta: float | None = Field(None, description="Rotation, radians.")
+    x: float | None = Field(None, allow_inf_nan=False, description="Translation along the site's x, metres.")
+    y: float | None = Field(None, allow_inf_nan=False, description="Translation along the site's y, metres.")
+    theta: float | None = Field(None, allow_inf_nan=False, description="Rotation, radians.")
     anchors: list[AnchorPair] = Field(
         default_factory=list, description="Two or more points in both frames; the transform is their least-squares "
                                           "rigid fit (instead of x/y/theta).")
