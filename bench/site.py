@@ -13,7 +13,8 @@ Measured (targets from issue 14):
   (target: within 10 s);
 * site poses against the truth: share within 0.10 m and 2 deg (target >= 95 %);
 * robots ever placed with a wrong transform (more than 0.25 m or 2 deg off over their map): target 0;
-* a site ``move_to``: the own-frame target the REST robot drove to and the Modbus AGV received.
+* a site ``move_to``: the own-frame target the REST robot drove to and the Modbus AGV received;
+* the published site map: share of its walls on the building's walls (through the true site frame).
 
     uv run python bench/site.py [--quick] [--floor-plan]
 """
@@ -34,6 +35,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import cv2
+import numpy as np
 import yaml
 
 from fleetmesh.gateway import keys
@@ -48,13 +51,14 @@ from fleetmesh.gateway.testing import (
     running_gateway,
     wait_until,
 )
-from fleetmesh.mapmerge.grid import save_map, to_occupancy_grid
+from fleetmesh.mapmerge.grid import from_occupancy_grid, save_map, to_occupancy_grid
 from fleetmesh.mapmerge.site import SiteService
 from fleetmesh.mapmerge.site_registry import disagreement
 from fleetmesh.mapmerge.site_scenario import MappingRobot, Site, site_with_robots
 from fleetmesh.schemas import (
     CommandReply,
     MoveTo,
+    OccupancyGrid,
     Pose,
     RegistrationStatus,
     RobotState,
@@ -105,6 +109,7 @@ class Results:
     worst_transform: dict[str, float] = field(default_factory=dict)
     move_to: dict[str, Any] = field(default_factory=dict)
     refused: str = ""
+    site_map_walls: float = 0.0
     merges: int = 0
     ticks: int = 0
     seconds: float = 0.0
@@ -122,7 +127,7 @@ class Results:
             "max_pose_error_m": round(max((d for _, d, _ in self.pose_errors), default=0.0), 4),
             "max_pose_error_deg": round(math.degrees(max((a for _, _, a in self.pose_errors), default=0.0)), 3),
             "wrong_transforms": self.wrong, "worst_transform_m": {k: round(v, 4) for k, v in self.worst_transform.items()},
-            "move_to": self.move_to, "refused": self.refused,
+            "move_to": self.move_to, "refused": self.refused, "site_map_walls_on_building_walls": self.site_map_walls,
         }
 
 
@@ -262,6 +267,25 @@ class SiteRun:
                 seen += 1
             await asyncio.sleep(0.2)
 
+    async def site_map_agreement(self) -> float:
+        """Share of the published site map's walls that lie on the building's walls (within 2 cells), through
+        the true site frame: the site map is in site coordinates."""
+        replies = await self.bus.get(keys.site_map(SITE), timeout=5)
+        assert replies, "no site map"
+        grid = from_occupancy_grid(replies[0].model(OccupancyGrid))
+        rows, cols = np.nonzero(grid.occupied_mask())
+        world = grid.pixel_to_world(np.stack([cols, rows], axis=1))
+        back = invert(self.site_from_building())
+        building = np.array([apply(back, float(x), float(y))[:2] for x, y in world])
+        b = self.site.building
+        px = np.rint(b.world_to_pixel(building)).astype(int)
+        walls = cv2.dilate(b.occupied_mask().astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
+        inside = (px[:, 0] >= 0) & (px[:, 0] < b.width) & (px[:, 1] >= 0) & (px[:, 1] < b.height)
+        hits = np.zeros(len(px), bool)
+        hits[inside] = walls[px[inside, 1], px[inside, 0]]
+        self.results.site_map_walls = round(float(hits.mean()), 4) if len(hits) else 0.0
+        return self.results.site_map_walls
+
     async def site_move_to(self) -> None:
         """A site move_to to the REST robot and the Modbus AGV, checked at the robots; one refused."""
         for name in ("mir/mir-1", "modbus/agv-1"):
@@ -341,6 +365,7 @@ async def bench(quick: bool, floor_plan: bool) -> Results:
             await wait_until(lambda: all(n in run.states for n in NAMES), timeout=30, message="every robot's state")
             await run.explore(poses_per_tick=12 if quick else 6, max_ticks=40)
             await run.poses(per_robot=10 if quick else 40)
+            await run.site_map_agreement()
             await run.site_move_to()
             run.results.merges = run.service.merges
             run.results.seconds = time.monotonic() - t0

@@ -53,6 +53,9 @@ async def test_three_protocols_registered_placed_and_commanded_in_the_site_frame
         assert run.results.within() >= 0.95, run.results.pose_errors
         assert {n for n, _, _ in run.results.pose_errors} == set(bench.NAMES)
 
+        # the site map is in site coordinates: its walls are the building's walls
+        assert await run.site_map_agreement() >= 0.9
+
         await run.site_move_to()
         for name in ("mir/mir-1", "modbus/agv-1"):
             got = run.results.move_to[name]

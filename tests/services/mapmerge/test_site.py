@@ -68,6 +68,16 @@ def test_a_map_of_another_building_is_never_placed(explored):
     assert r.status == RegistrationStatus.UNREGISTERED and r.transform is None and r.score is None
 
 
+def test_a_lone_map_waits_for_another_and_is_not_placed(explored):
+    reg = SiteRegistry("plant")
+    reg.saw_robot("z/no-map")
+    reg.saw_map("a/r1", "m1")
+    reg.apply(merge_groups({"a/r1": explored.robots[0].grid()}))
+    assert reg.entries["a/r1"].transform is None and reg.anchor is None
+    assert reg.entries["a/r1"].reason == "not linked: no other map to match yet"
+    assert reg.registration("z/no-map").reason == "no map yet"
+
+
 def test_a_floor_plan_is_the_site_frame(explored):
     maps = {r.name: r.grid() for r in explored.robots}
     maps[SITE_MAP] = explored.building

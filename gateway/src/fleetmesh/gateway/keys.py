@@ -10,6 +10,7 @@
     fleetmesh/robot/<fleet>/<robot>                   liveliness token while the robot is reachable
     fleetmesh/service/<name>/...                      bus services
     fleetmesh/site/<site>/frame/<fleet>/<robot>       SiteRegistration (JSON): the robot's map in the site frame
+    fleetmesh/site/<site>/map                         OccupancyGrid: the robots' maps merged, in the site frame
     fleetmesh/gateway/<id>/stats                      queryable: a gateway's counters
     fleetmesh/gateway/<id>                            liveliness token while the gateway runs
 
@@ -92,6 +93,11 @@ def fleet_cmds(fleet: str) -> str:
 def registration(site: str, fleet: str, robot_id: str) -> str:
     """Where the SiteRegistration of a robot's map in ``site`` is published."""
     return f"{SITE}/{check_segment(site, 'site')}/frame/{check_segment(fleet, 'fleet')}/{check_segment(robot_id, 'robot id')}"
+
+
+def site_map(site: str) -> str:
+    """Where the merged map of ``site``, in the site frame, is published."""
+    return f"{SITE}/{check_segment(site, 'site')}/map"
 
 
 def service(name: str, *rest: str) -> str:

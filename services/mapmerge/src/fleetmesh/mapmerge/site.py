@@ -5,8 +5,10 @@ every robot's presence, merges the maps after ``debounce`` seconds of quiet (thr
 :func:`fleetmesh.mapmerge.merge.merge`, in a worker thread), decides with
 :class:`~fleetmesh.mapmerge.site_registry.SiteRegistry` and publishes, per robot, a
 :class:`~fleetmesh.schemas.SiteRegistration` on ``fleetmesh/site/<site>/frame/<fleet>/<robot>``
-whenever it changes (and all of them every ``republish`` seconds). It answers gets on those keys
-with what it holds, and keeps its registrations in ``state_file`` so a restart starts from them.
+whenever it changes (and all of them every ``republish`` seconds), and the largest group of maps placed
+in the site frame, fused, on ``fleetmesh/site/<site>/map`` (an OccupancyGrid whose origin is in site
+coordinates). It answers gets on those keys with what it holds, and keeps its registrations in
+``state_file`` so a restart starts from them.
 See docs/site.md.
 """
 
@@ -29,11 +31,18 @@ from fleetmesh.gateway import keys
 from fleetmesh.gateway.bus import Message, encoding_for
 from fleetmesh.gateway.config import ServiceConfig, StrictModel
 from fleetmesh.gateway.service import Service, ServiceContext
+from fleetmesh.gateway.site import apply
 from fleetmesh.mapmerge.errors import MapMergeError
-from fleetmesh.mapmerge.grid import GridMap, from_occupancy_grid, load_map
+from fleetmesh.mapmerge.grid import GridMap, from_occupancy_grid, load_map, to_occupancy_grid
 from fleetmesh.mapmerge.merge import DEFAULT_DETECTOR
 from fleetmesh.mapmerge.site_registry import SITE_MAP, Pin, Policy, SiteRegistry
-from fleetmesh.mapmerge.site_solve import GroupsResult, map_extent, merge_groups, solve_anchors
+from fleetmesh.mapmerge.site_solve import (
+    Group,
+    GroupsResult,
+    map_extent,
+    merge_groups,
+    solve_anchors,
+)
 from fleetmesh.schemas import OccupancyGrid, Presence, SiteRegistration, Transform2D
 
 __all__ = ["AnchorPair", "PinConfig", "SiteConfig", "SiteService"]
@@ -150,6 +159,8 @@ class SiteService(Service):
         self._changed = asyncio.Event()
         self.merges = 0
         self.last: GroupsResult | None = None
+        self.site_map: OccupancyGrid | None = None
+        """The latest merged map in the site frame (published on ``fleetmesh/site/<site>/map``)."""
         self.merge_done = asyncio.Condition()
         """Notified after every round of merging (tests and the benchmark wait on it)."""
 
@@ -208,7 +219,11 @@ class SiteService(Service):
         except Exception:
             return
         name = f"{p.fleet}/{p.robot_id}"
-        if name not in self.registry.entries:
+        try:
+            followed = self._maps_expr.intersects(zenoh.KeyExpr(keys.map_(p.fleet, p.robot_id)))
+        except ValueError:
+            return
+        if followed and name not in self.registry.entries:
             self.registry.saw_robot(name)
             self._publish_changes()
 
@@ -225,6 +240,24 @@ class SiteService(Service):
             self._bus.publish(keys.registration(reg.site, reg.fleet, reg.robot_id), reg)
             n += 1
         return n
+
+    def _publish_site_map(self, framed: list[tuple[Group, Transform2D]]) -> None:
+        """The largest group placed in the site frame, fused, with its origin in site coordinates."""
+        best = max(framed, key=lambda gf: (len(gf[0].links), SITE_MAP in gf[0].links), default=None)
+        if best is None or best[0].merged is None:
+            return
+        group, frame = best
+        merged = group.merged
+        assert merged is not None
+        origin = apply(frame, *merged.origin)
+        grid = GridMap(cells=merged.cells, resolution=merged.resolution, origin=origin, name=f"site-{self.cfg.site}")
+        self.site_map = to_occupancy_grid(grid)
+        self._bus.publish(keys.site_map(self.cfg.site), self.site_map)
+
+    def _answer_map(self, query: zenoh.Query) -> None:
+        if self.site_map is not None:
+            query.reply(keys.site_map(self.cfg.site), self.site_map.model_dump_json(exclude_none=True),
+                        encoding=encoding_for(OccupancyGrid))
 
     def _answer(self, query: zenoh.Query) -> None:
         asked = zenoh.KeyExpr(str(query.key_expr))
@@ -248,7 +281,7 @@ class SiteService(Service):
             return None
         digests = dict(self._digests)
         maps = self._inputs()
-        if len(maps) < 2:
+        if not maps:
             return None
         t0 = time.monotonic()
         try:
@@ -257,7 +290,8 @@ class SiteService(Service):
             self._log.error("site %s: merge failed: %s", self.cfg.site, exc)
             return None
         self._merged_digests = digests
-        self.registry.apply(result)
+        framed = self.registry.apply(result)
+        self._publish_site_map(framed)
         self.merges += 1
         self.last = result
         changed = self._publish_changes()
@@ -293,6 +327,7 @@ class SiteService(Service):
         """Restore the state, follow maps and presence, merge and publish until cancelled."""
         self._bus = context.bus
         self._log = context.log
+        self._maps_expr = zenoh.KeyExpr(self.cfg.maps_keyexpr)
         if self.cfg.floor_plan:
             self._floor = load_map(self.cfg.floor_plan)
             self._floor.name = SITE_MAP
@@ -302,6 +337,7 @@ class SiteService(Service):
             self._log.info("site %s: %s pinned at (%.3f, %.3f, %.4f rad)%s", self.cfg.site, name, t.x, t.y, t.theta,
                            f", anchor residual {residual:.3f} m" if pin.anchors else "")
         context.bus.queryable(f"{keys.SITE}/{self.cfg.site}/frame/*/*", self._answer)
+        context.bus.queryable(keys.site_map(self.cfg.site), self._answer_map)
         self._publish_changes(everything=True)
         context.bus.subscribe(self.cfg.maps_keyexpr, self._on_map)
         context.bus.subscribe(keys.ALL_PRESENCE, self._on_presence)

@@ -30,7 +30,7 @@ from datetime import datetime
 from typing import Any
 
 from fleetmesh.gateway.site import apply, compose, invert
-from fleetmesh.mapmerge.site_solve import GroupsResult, Link
+from fleetmesh.mapmerge.site_solve import Group, GroupsResult, Link
 from fleetmesh.schemas import (
     RegistrationSource,
     RegistrationStatus,
@@ -180,12 +180,17 @@ class SiteRegistry:
 
     # ------------------------------------------------------------------ merging
 
-    def apply(self, result: GroupsResult, now: datetime | None = None) -> None:
-        """Take one round of merging: place every group that reaches the site frame."""
+    def apply(self, result: GroupsResult, now: datetime | None = None) -> list[tuple[Group, Transform2D]]:
+        """Take one round of merging: place every group that reaches the site frame.
+
+        Returns those groups, each with the transform from its frame into the site frame."""
         now = now or utcnow()
         placed: set[str] = set()
+        framed: list[tuple[Group, Transform2D]] = []
         for group in result.groups:
             frame = self._group_frame(group.links, group.reference, now)
+            if frame is not None:
+                framed.append((group, frame))
             members = ", ".join(sorted(n for n in group.links if n != SITE_MAP))
             for name, link in sorted(group.links.items()):
                 if name == SITE_MAP:
@@ -209,6 +214,7 @@ class SiteRegistry:
             e = self.entry(name)
             if not e.registered:
                 e.reason = reason
+        return framed
 
     def _group_frame(self, links: Mapping[str, Link], reference: str, now: datetime) -> Transform2D | None:
         """The transform from the group's frame into the site frame, through its best established member."""

@@ -48,6 +48,8 @@ class Group:
 
     reference: str
     links: dict[str, Link] = field(default_factory=dict)
+    merged: GridMap | None = None
+    """The group's maps fused, in the group's frame."""
 
 
 @dataclass
@@ -107,6 +109,8 @@ def merge_groups(maps: Mapping[str, GridMap], *, detector: str = DEFAULT_DETECTO
         out.seconds += result.report.seconds
         report = result.report
         group = _group(report, remaining, out.problems)
+        if group is not None:
+            group.merged = result.merged
         left = [remaining[lo.index] for lo in report.left_out]
         for lo in report.left_out:
             out.problems[remaining[lo.index]] = _problem(report, remaining, lo.index, lo.reason)
