@@ -43,7 +43,7 @@ from fleetmesh.gateway import keys
 from fleetmesh.gateway.bus import Bus, Message
 from fleetmesh.gateway.client import FleetClient
 from fleetmesh.gateway.runtime import Gateway
-from fleetmesh.gateway.site import apply, compose, invert, wrap
+from fleetmesh.gateway.site import SiteFrames, apply, compose, invert, wrap
 from fleetmesh.gateway.testing import (
     consumer_bus,
     free_port,
@@ -372,13 +372,26 @@ async def bench(quick: bool, floor_plan: bool) -> Results:
             return run.results
 
 
+def hot_path_cost(n: int = 20_000) -> dict[str, float]:
+    """Microseconds :meth:`SiteFrames.place` adds to a state of an unregistered and of a registered robot."""
+    import timeit
+
+    frames = SiteFrames()
+    state = RobotState(robot_id="r1", fleet="f", pose=Pose(x=1.0, y=2.0, theta=0.5))
+    other = RobotState(robot_id="r2", fleet="f", pose=Pose(x=1.0, y=2.0, theta=0.5))
+    frames.update(SiteRegistration(site=SITE, fleet="f", robot_id="r1", status=RegistrationStatus.REGISTERED,
+                                   transform=Transform2D(x=1.0, y=2.0, theta=0.3)))
+    return {"unregistered_us": round(min(timeit.repeat(lambda: frames.place(other), number=n, repeat=5)) / n * 1e6, 2),
+            "registered_us": round(min(timeit.repeat(lambda: frames.place(state), number=n, repeat=5)) / n * 1e6, 2)}
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--quick", action="store_true", help="bigger map steps, fewer pose samples")
     parser.add_argument("--floor-plan", action="store_true", help="give the building's map as the site map")
     args = parser.parse_args()
     results = asyncio.run(bench(args.quick, args.floor_plan))
-    summary = results.summary()
+    summary = {**results.summary(), "site_pose_cost": hot_path_cost()}
     print(json.dumps(summary, indent=2))
     ok = (all(v <= 10.0 for v in results.link_latency.values()) and results.within() >= 0.95
           and not results.wrong and all(m["error_m"] <= 0.10 for m in results.move_to.values()))

@@ -71,9 +71,12 @@ def compose(a: Transform2D, b: Transform2D) -> Transform2D:
     return Transform2D(x=x, y=y, theta=theta)
 
 
+_validate_pose = Pose.__pydantic_validator__.validate_python  # the hot path: cheaper than Pose(**kwargs)
+
+
 def _pose_in(t: Transform2D, pose: Pose, frame_id: str | None) -> Pose:
     x, y, theta = apply(t, pose.x, pose.y, pose.theta)
-    return Pose(x=x, y=y, theta=theta, frame_id=frame_id)
+    return _validate_pose({"x": x, "y": y, "theta": theta, "frame_id": frame_id})
 
 
 class SiteFrames:
