@@ -31,6 +31,7 @@ from fleetmesh.gateway.lvc import LastValueCache
 from fleetmesh.gateway.plugins import Registry, registry
 from fleetmesh.gateway.routing import Authorizer
 from fleetmesh.gateway.service import Service, ServiceContext
+from fleetmesh.gateway.site import SiteFrames
 from fleetmesh.gateway.supervisor import supervise
 
 if TYPE_CHECKING:
@@ -63,6 +64,7 @@ class Gateway:
         self.stats = GatewayStats(self.id)
         self.cache = LastValueCache(self.bus)
         self.authorizer = Authorizer(config.platforms)
+        self.sites = SiteFrames(self.bus, config.gateway.sites, config.gateway.log_interval)
         self.connectors: list[Connector] = []
         self.contexts: dict[str, ConnectorContext] = {}
         self.services: list[Service] = []
@@ -102,10 +104,12 @@ class Gateway:
             self.ops = OpsEndpoint(self, self.config.metrics)
             await self.ops.start()
         self.bus.token(keys.gateway(self.id))
+        await self.sites.start()
         for cfg in self.config.connectors:
             self._step = f"connector {cfg.name}"
             connector = self.registry.connectors[cfg.type](cfg)
-            context = ConnectorContext(connector, self.bus, self.stats, self.config.gateway, self.cache, self.authorizer)
+            context = ConnectorContext(connector, self.bus, self.stats, self.config.gateway, self.cache, self.authorizer,
+                                       self.sites)
             self.connectors.append(connector)
             self.contexts[context.name] = context
             self._spawn(f"connector {context.name}", lambda c=connector, x=context: self.health.run(x.name, c.run(x)),
@@ -179,6 +183,7 @@ class Gateway:
                 log.exception("closing service %s failed", service.name)
         if self.ops is not None:
             await self.ops.close()
+        self.sites.close()
         await self.bus.close()
 
     async def __aenter__(self) -> Gateway:
