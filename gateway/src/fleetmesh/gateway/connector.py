@@ -436,17 +436,23 @@ class ConnectorContext:
                                  who, robot.fleet, robot.robot_id, why,
                                  extra={**robot.log_extra, "category": "not_permitted"})
             result = reply(command, CommandStatus.REJECTED, f"not permitted: {why}")
-        elif (beyond := self.config.limits.violation(command.action)) is not None:
-            self.ratelog.warning(f"{robot.prefix}:limits", "refused command %s to %s/%s: %s", command.id,
-                                 robot.fleet, robot.robot_id, beyond)
-            result = reply(command, CommandStatus.REJECTED, f"beyond the limits of {self.name}: {beyond}")
-        elif not robot.online:
-            result = reply(command, CommandStatus.UNREACHABLE, f"{robot.fleet}/{robot.robot_id} is offline")
         else:
-            local, why = self.site.localize(command) if self.site is not None else (command, None)
-            result = reply(command, CommandStatus.REJECTED, why) if why else await self._execute(robot, local)
+            result = await self._localized(robot, command)
         robot.counters.command(result.status.value, time.monotonic() - started)
         return result
+
+    async def _localized(self, robot: RobotHandle, command: Command) -> CommandReply:
+        """An authorised command: into the robot's own frame (a site pose), within its limits, to the connector."""
+        local, why = self.site.localize(command) if self.site is not None else (command, None)
+        if why:
+            return reply(command, CommandStatus.REJECTED, why)
+        if (beyond := self.config.limits.violation(local.action)) is not None:
+            self.ratelog.warning(f"{robot.prefix}:limits", "refused command %s to %s/%s: %s", command.id,
+                                 robot.fleet, robot.robot_id, beyond)
+            return reply(command, CommandStatus.REJECTED, f"beyond the limits of {self.name}: {beyond}")
+        if not robot.online:
+            return reply(command, CommandStatus.UNREACHABLE, f"{robot.fleet}/{robot.robot_id} is offline")
+        return await self._execute(robot, local)
 
     async def _execute(self, robot: RobotHandle, command: Command) -> CommandReply:
         timeout = self.gateway.command_timeout
