@@ -137,3 +137,84 @@ def sim_factory() -> Iterator[Any]:
     yield make
     for fleet in made:
         fleet.kill()
+
+
+class RawReply:
+    """What a server sent back on a raw socket until it closed (or ``wait`` passed)."""
+
+    def __init__(self, data: bytes, closed: bool):
+        self.data = data
+        self.closed = closed
+        head, _, self.body = data.partition(b"\r\n\r\n")
+        lines = head.decode("latin-1").split("\r\n")
+        parts = lines[0].split(" ", 2)
+        self.status = int(parts[1]) if len(parts) > 1 and parts[1].isdigit() else None
+        self.headers = {k.strip().lower(): v.strip() for k, _, v in (ln.partition(":") for ln in lines[1:])}
+
+    def json(self) -> Any:
+        return json.loads(self.body)
+
+
+async def raw_exchange(port: int, data: bytes, wait: float = 5.0) -> RawReply:
+    """Send ``data`` as is on a new connection to 127.0.0.1:``port``; read until the server closes."""
+    import asyncio
+
+    reader, writer = await asyncio.open_connection("127.0.0.1", port)
+    try:
+        writer.write(data)
+        await writer.drain()
+        got = b""
+        try:
+            async with asyncio.timeout(wait):
+                while chunk := await reader.read(65536):
+                    got += chunk
+            return RawReply(got, closed=True)
+        except TimeoutError:
+            return RawReply(got, closed=False)
+        except ConnectionResetError:
+            return RawReply(got, closed=True)
+    finally:
+        writer.close()
+
+
+@pytest.fixture
+def raw_http() -> Any:
+    """``await raw_http(port, bytes)``: a :class:`RawReply` (see :func:`raw_exchange`)."""
+    return raw_exchange
+
+
+def _openssl(d: Path, *args: str) -> None:
+    subprocess.run(["openssl", *args], cwd=d, check=True, capture_output=True)
+
+
+@pytest.fixture
+def pki(tmp_path: Path) -> Path:
+    """A folder with a CA (ca.crt), a server and a client certificate it signed for 127.0.0.1, and a
+    self-signed certificate nobody trusts (self.crt); each with its .key."""
+    d = tmp_path / "pki"
+    d.mkdir()
+    _openssl(d, "req", "-x509", "-newkey", "rsa:2048", "-nodes", "-days", "2", "-subj", "/CN=fleetmesh-test-ca",
+             "-keyout", "ca.key", "-out", "ca.crt")
+    (d / "san.ext").write_text("subjectAltName=IP:127.0.0.1,DNS:localhost\n")
+    for name in ("server", "client"):
+        _openssl(d, "req", "-newkey", "rsa:2048", "-nodes", "-subj", f"/CN={name}", "-keyout", f"{name}.key",
+                 "-out", f"{name}.csr")
+        _openssl(d, "x509", "-req", "-in", f"{name}.csr", "-CA", "ca.crt", "-CAkey", "ca.key", "-CAcreateserial",
+                 "-days", "2", "-extfile", "san.ext", "-out", f"{name}.crt")
+    _openssl(d, "req", "-x509", "-newkey", "rsa:2048", "-nodes", "-days", "2", "-subj", "/CN=127.0.0.1",
+             "-addext", "subjectAltName=IP:127.0.0.1", "-keyout", "self.key", "-out", "self.crt")
+    return d
+
+
+def _hypothesis_profiles() -> None:
+    """A ``slow`` profile (10,000 inputs per property) unless the suite's root conftest registered one."""
+    from hypothesis import settings
+    from hypothesis.errors import InvalidArgument
+
+    try:
+        settings.get_profile("slow")
+    except InvalidArgument:
+        settings.register_profile("slow", max_examples=10_000)
+
+
+_hypothesis_profiles()

@@ -39,6 +39,7 @@ from pydantic import (
 
 from fleetmesh.gateway import keys
 from fleetmesh.gateway.config import ConnectorConfig
+from fleetmesh.gateway.http import HttpLimits
 from fleetmesh.gateway.mapping import FieldSpec, MappingError, MappingSpec, Template, TemplateField
 from fleetmesh.gateway.normalize import TelemetrySpec
 
@@ -230,6 +231,8 @@ class PushConfig(_Strict):
     accept_unknown: bool = Field(False, description="Accept robots that are not in 'robots'.")
     stale_after: float = Field(10.0, gt=0, description="Seconds without a push that count as one failure (push-only robots).")
     max_body: int = Field(1 << 20, ge=1024, description="Largest body accepted, bytes.")
+    limits: HttpLimits = Field(default_factory=HttpLimits, description="Connections, head size and times "
+                                                                       "(slow or idle clients are cut off).")
 
     @model_validator(mode="after")
     def _maps_something(self) -> PushConfig:
@@ -253,6 +256,8 @@ class RestConfig(ConnectorConfig):
     tls: TlsConfig = Field(default_factory=TlsConfig, description="Certificate checks for https:// robots.")
     trust_env: bool = Field(False, description="Use proxies, netrc and CA settings from the environment.")
     workers: int | None = Field(None, ge=1, le=512, description="Threads doing HTTP (default: sized for the robots).")
+    max_response: int = Field(8 << 20, ge=1024, description="Largest answer body read from a robot, bytes "
+                                                           "(past it: rejected as too_large).")
     endpoints: list[EndpointConfig] = Field(default_factory=list, description="What to poll, each with its period.")
     commands: dict[str, CommandConfig] = Field(default_factory=dict, description="Action name -> request.")
     push: PushConfig | None = Field(None, description="Accept pushed states on an HTTP endpoint.")

@@ -1,0 +1,119 @@
+"""The webhook egress says truthfully whether the platform answers, and its POSTs never hold the loop's
+default executor."""
+
+from __future__ import annotations
+
+import asyncio
+import socket
+import threading
+from collections.abc import Iterator
+from concurrent.futures import ThreadPoolExecutor
+from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from fleetmesh.gateway.testing import free_port, running_gateway, wait_until
+
+
+def webhook_yaml(tmp_path: Path, url: str, timeout: float = 1.0, listen: int | None = None) -> str:
+    """A sim robot fed to platform ``dash`` by webhook; with ``listen``, its commands taken on that port
+    (token from DASH_TOKEN)."""
+    commands = "token_env: DASH_TOKEN\n            command: [\"a/*\"]" if listen else "read: [\"a/*\"]"
+    endpoint = f"\n              listen: 127.0.0.1:{listen}" if listen else ""
+    return f"""
+        connectors:
+          - {{type: sim, fleet: a, robots: 1, rate: 20}}
+        platforms:
+          - id: dash
+            {commands}
+            egress:
+              type: webhook
+              url: {url}
+              timeout: {timeout}{endpoint}
+              backoff: {{initial: 0.1, maximum: 0.2}}
+              buffer: {{path: {tmp_path}/dash.sqlite}}
+    """
+
+
+class Platform:
+    """A platform endpoint that answers 503 while ``failing``, else 204, recording the batches it took."""
+
+    def __init__(self) -> None:
+        self.failing = True
+        self.batches: list[bytes] = []
+        outer = self
+
+        class Hook(BaseHTTPRequestHandler):
+            def do_POST(self) -> None:
+                body = self.rfile.read(int(self.headers["Content-Length"]))
+                if outer.failing:
+                    self.send_response(503)
+                else:
+                    outer.batches.append(body)
+                    self.send_response(204)
+                self.end_headers()
+
+            def log_message(self, *args: Any) -> None:
+                pass
+
+        self.server = ThreadingHTTPServer(("127.0.0.1", 0), Hook)
+        threading.Thread(target=self.server.serve_forever, daemon=True).start()
+        self.url = f"http://127.0.0.1:{self.server.server_port}/hook"
+
+
+@pytest.fixture
+def platform() -> Iterator[Platform]:
+    p = Platform()
+    yield p
+    p.server.shutdown()
+    p.server.server_close()
+
+
+async def test_connected_follows_the_platform(tmp_path, platform):
+    async with running_gateway(webhook_yaml(tmp_path, platform.url)) as gw:
+        egress = gw.extensions[0]
+        await wait_until(lambda: len(egress.buffer) > 20, message="states buffered while the platform fails")
+        assert egress.stats()["connected"] is False
+        platform.failing = False
+        await wait_until(lambda: egress.stats()["connected"] and len(egress.buffer) == 0, message="delivered")
+        assert any(b'"messages":[{' in b for b in platform.batches)
+        platform.failing = True
+        await wait_until(lambda: egress.stats()["connected"] is False, message="down again")
+        platform.failing = False
+        await wait_until(lambda: egress.stats()["connected"], message="up again")
+
+
+async def test_nobody_listening_is_not_connected(tmp_path):
+    async with running_gateway(webhook_yaml(tmp_path, f"http://127.0.0.1:{free_port()}/hook")) as gw:
+        egress = gw.extensions[0]
+        await wait_until(lambda: len(egress.buffer) > 20, message="states buffered")
+        assert egress.stats()["connected"] is False
+
+
+async def test_a_frozen_platform_does_not_hold_the_default_executor(tmp_path):
+    """A platform that accepts and never answers: while a POST hangs (it cannot end before its 30 s timeout),
+    the loop's default executor (one thread here) still runs other work."""
+    asyncio.get_running_loop().set_default_executor(ThreadPoolExecutor(1))
+    frozen = socket.socket()
+    frozen.bind(("127.0.0.1", 0))
+    frozen.listen(8)
+    url = f"http://127.0.0.1:{frozen.getsockname()[1]}/hook"
+    frozen.settimeout(15)
+    try:
+        async with running_gateway(webhook_yaml(tmp_path, url, timeout=30.0)) as gw:
+            loop = asyncio.get_running_loop()
+            with ThreadPoolExecutor(1) as own:  # not the default executor: that one is what is tested
+                conn, _ = await loop.run_in_executor(own, frozen.accept)  # the first POST, never answered
+            try:
+                try:
+                    async with asyncio.timeout(10):  # a third of the POST's timeout: the POST is still on
+                        await loop.run_in_executor(None, lambda: None)
+                except TimeoutError:
+                    raise AssertionError("the default executor waits for the webhook's POST") from None
+                assert gw.extensions[0].stats()["connected"] is False
+            finally:
+                conn.close()
+    finally:
+        frozen.close()
