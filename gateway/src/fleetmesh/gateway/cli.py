@@ -54,6 +54,12 @@ def _bus_config(args: argparse.Namespace, base: Any = None) -> Any:
     return cfg
 
 
+add_bus_options = _bus_options
+"""For plugins' commands: the ``-e/-l/--mode`` options of ``fleetmesh watch``."""
+bus_config_from_args = _bus_config
+"""For plugins' commands: the BusConfig those options give."""
+
+
 def _setup_logging(level: str) -> None:
     logging.basicConfig(level=level.upper(), format="%(asctime)s %(levelname)-7s %(name)s: %(message)s",
                         datefmt="%H:%M:%S")

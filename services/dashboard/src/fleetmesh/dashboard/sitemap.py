@@ -1,0 +1,85 @@
+"""One occupancy grid in the site frame, composed from grids that each sit in the site by a transform.
+
+Each layer is an :class:`~fleetmesh.schemas.OccupancyGrid` (its cells placed by its own ``origin``)
+and the :class:`~fleetmesh.schemas.Transform2D` that takes its frame into the site frame (a robot's
+registration, or the identity for a map already in the site frame). The result is axis-aligned in
+the site frame: every site cell takes the most occupied known value any layer has there (a wall seen
+by one robot is not erased by another's free space), unknown where no layer knows.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from fleetmesh.schemas import OccupancyGrid, Transform2D
+
+__all__ = ["MAX_CELLS", "SiteGrid", "compose"]
+
+MAX_CELLS = 4_000_000
+"""The composed grid is coarsened until it has at most this many cells (the browser draws it whole)."""
+
+
+@dataclass(frozen=True, slots=True)
+class SiteGrid:
+    """An axis-aligned grid in the site frame: row 0 is the lowest y, cells int8 as in OccupancyGrid."""
+
+    cells: np.ndarray
+    resolution: float
+    origin_x: float
+    origin_y: float
+
+    @property
+    def width(self) -> int:
+        return int(self.cells.shape[1])
+
+    @property
+    def height(self) -> int:
+        return int(self.cells.shape[0])
+
+
+def _chain(t: Transform2D, grid: OccupancyGrid) -> tuple[float, float, float]:
+    """Site pose of the grid's cell (0, 0) corner: ``t`` after the grid's own origin."""
+    o = grid.origin
+    c, s = math.cos(t.theta), math.sin(t.theta)
+    return c * o.x - s * o.y + t.x, s * o.x + c * o.y + t.y, t.theta + o.theta
+
+
+def compose(layers: list[tuple[OccupancyGrid, Transform2D]], max_cells: int = MAX_CELLS) -> SiteGrid | None:
+    """The layers in one site grid at the finest layer resolution (coarser past ``max_cells``); None for none."""
+    placed = []
+    for grid, t in layers:
+        if grid.width == 0 or grid.height == 0:
+            continue
+        cells = np.frombuffer(grid.cells(), np.int8).reshape(grid.height, grid.width)
+        x, y, th = _chain(t, grid)
+        placed.append((cells, grid.resolution, x, y, th))
+    if not placed:
+        return None
+    corners = []
+    for cells, res, x, y, th in placed:
+        w, h = cells.shape[1] * res, cells.shape[0] * res
+        c, s = math.cos(th), math.sin(th)
+        corners += [(x + c * u - s * v, y + s * u + c * v) for u, v in ((0, 0), (w, 0), (0, h), (w, h))]
+    xs, ys = [p[0] for p in corners], [p[1] for p in corners]
+    res = min(p[1] for p in placed)
+    span_x, span_y = max(xs) - min(xs), max(ys) - min(ys)
+    while math.ceil(span_x / res) * math.ceil(span_y / res) > max_cells:
+        res *= 1.5
+    width, height = max(1, math.ceil(span_x / res)), max(1, math.ceil(span_y / res))
+    ox, oy = min(xs), min(ys)
+    out = np.full((height, width), -1, np.int16)
+    # the site-frame centre of every output cell, taken back into each layer's cells
+    gx, gy = np.meshgrid(ox + (np.arange(width) + 0.5) * res, oy + (np.arange(height) + 0.5) * res)
+    for cells, lres, x, y, th in placed:
+        c, s = math.cos(th), math.sin(th)
+        dx, dy = gx - x, gy - y
+        col = np.floor((c * dx + s * dy) / lres).astype(np.int64)
+        row = np.floor((-s * dx + c * dy) / lres).astype(np.int64)
+        inside = (col >= 0) & (col < cells.shape[1]) & (row >= 0) & (row < cells.shape[0])
+        values = np.full(out.shape, -1, np.int16)
+        values[inside] = cells[row[inside], col[inside]]
+        np.maximum(out, values, out=out)
+    return SiteGrid(out.astype(np.int8), res, ox, oy)
