@@ -51,12 +51,13 @@ class Access(Protocol):
 
 
 class BusAccess:
-    """A platform on the bus by id and secret; ``read_only`` (or no platform on a shared bus) offers nothing."""
+    """A platform on the bus by id and secret; read-only (offers no commands) when told so, by default
+    when no platform is named."""
 
-    def __init__(self, bus: Bus, platform: str | None = None, token: str | None = None, read_only: bool = False,
-                 timeout: float = 60.0):
+    def __init__(self, bus: Bus, platform: str | None = None, token: str | None = None,
+                 read_only: bool | None = None, timeout: float = 60.0):
         self.platform = platform
-        self.read_only = read_only
+        self.read_only = platform is None if read_only is None else read_only
         self.timeout = timeout
         self._client = FleetClient(bus, platform, token)
 
