@@ -86,12 +86,14 @@ def expected_px(extent: tuple[float, float, float, float], x: float, y: float) -
     return ox + (x - x0) * scale, oy + (h - (y - y0)) * scale
 
 
-def room(width_m: float, height_m: float, res: float = 0.05, map_id: str = "m1", **ids: Any) -> OccupancyGrid:
-    """A robot's own map: free inside, occupied along its x = 0 edge (two cells), origin (0, 0)."""
+def room(width_m: float, height_m: float, res: float = 0.05, map_id: str = "m1", origin: tuple[float, float] = (0, 0),
+         **ids: Any) -> OccupancyGrid:
+    """A robot's own map: free inside, occupied along its left edge (two cells); cell (0, 0) at ``origin``."""
     w, h = round(width_m / res), round(height_m / res)
     cells = np.zeros((h, w), np.int8)
     cells[:, :2] = 100
-    return OccupancyGrid.from_cells(cells.tobytes(), map_id=map_id, resolution=res, width=w, height=h, **ids)
+    return OccupancyGrid.from_cells(cells.tobytes(), map_id=map_id, resolution=res, width=w, height=h,
+                                    origin=Pose(x=origin[0], y=origin[1]), **ids)
 
 
 def registration(fleet: str, robot_id: str, t: Transform2D | None, site: str = "site", map_id: str | None = "m1",
