@@ -16,7 +16,7 @@ __all__ = ["add_arguments", "run"]
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     """The command's options."""
-    p.add_argument("--listen", default="127.0.0.1:8080", metavar="HOST:PORT",
+    p.add_argument("--http", default="127.0.0.1:8080", metavar="HOST:PORT",
                    help="where the page is served (default 127.0.0.1:8080, loopback; port 0: any free one)")
     p.add_argument("--site", default="site", help="the site frame drawn (default: site)")
     p.add_argument("--map-key", default=None, metavar="KEY",
@@ -36,7 +36,7 @@ def run(args: argparse.Namespace) -> int:
     from fleetmesh.gateway.bus import Bus
 
     try:
-        parse_listen(args.listen)
+        parse_listen(args.http)
     except ValueError as exc:
         print(f"fleetmesh dashboard: {exc}", file=sys.stderr)
         return 2
@@ -56,11 +56,11 @@ def run(args: argparse.Namespace) -> int:
             loop.call_later(args.duration, stop.set)
         async with Bus(bus_config_from_args(args)) as bus:
             dash = Dashboard(bus, BusAccess(bus, args.platform, token, read_only=read_only),
-                             site=args.site, map_key=args.map_key, listen=args.listen)
+                             site=args.site, map_key=args.map_key, listen=args.http)
             try:
                 url = await dash.start()
             except OSError as exc:
-                print(f"fleetmesh dashboard: cannot listen on {args.listen}: {exc.strerror or exc}", file=sys.stderr)
+                print(f"fleetmesh dashboard: cannot listen on {args.http}: {exc.strerror or exc}", file=sys.stderr)
                 return 1
             print(f"fleetmesh dashboard: {url} (site {args.site}, "
                   f"{'read-only' if read_only else 'commands as ' + str(args.platform)})", flush=True)
