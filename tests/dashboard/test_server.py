@@ -1,0 +1,148 @@
+"""The dashboard's server over real HTTP and a real bus, without a browser: what it serves, what it refuses, and
+hostile input (bodies, bus messages) refused clearly without harm."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import math
+import re
+from importlib.resources import files
+
+import pytest
+import requests
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from fleetmesh.dashboard.access import BusAccess
+from fleetmesh.dashboard.server import Dashboard
+from fleetmesh.dashboard.sitemap import compose
+from fleetmesh.dashboard.view import FleetView
+from fleetmesh.gateway import keys
+from fleetmesh.gateway.bus import Message
+from fleetmesh.gateway.testing import consumer_bus, running_gateway
+from fleetmesh.schemas import Pose, RobotState, Transform2D
+
+from .conftest import registration, room, state, wait_until
+from .test_page import EMPTY_GATEWAY
+
+FUZZ = settings(deadline=None, database=None, suppress_health_check=list(HealthCheck), max_examples=300)
+
+
+def test_every_static_file_is_ours_no_cdn() -> None:
+    folder = files("fleetmesh.dashboard") / "static"
+    names = sorted(f.name for f in folder.iterdir())
+    assert names == ["dashboard.css", "dashboard.js", "index.html"]
+    for f in folder.iterdir():
+        text = f.read_text()
+        assert not re.search(r"(https?:)?//[a-z0-9.-]+\.[a-z]{2,}/", text, re.I), f"{f.name} loads from elsewhere"
+    html = (folder / "index.html").read_text()
+    assert re.findall(r'(?:src|href)="([^"]+)"', html) == ["/static/dashboard.css", "/static/dashboard.js"]
+
+
+def test_compose_places_a_rotated_map_exactly() -> None:
+    # a 1 m x 0.5 m map turned a quarter turn at (2, 0): it covers x 1.5..2, y 0..1, its wall (x = 0 edge) at y 0..0.1
+    grid = room(1.0, 0.5, res=0.05)
+    site = compose([(grid, Transform2D(x=2.0, y=0.0, theta=math.pi / 2))])
+    assert site is not None
+    assert (site.width, site.height, site.resolution) == (10, 20, 0.05)
+    assert site.origin_x == pytest.approx(1.5) and site.origin_y == pytest.approx(0.0)
+    assert (site.cells[:2] == 100).all() and (site.cells[2:] == 0).all()
+    assert compose([]) is None
+
+
+def test_compose_keeps_walls_over_free_space_and_bounds_its_size() -> None:
+    free = room(2.0, 2.0)
+    walls = room(2.0, 2.0)
+    site = compose([(free, Transform2D(x=0.05)), (walls, Transform2D())])
+    assert site is not None
+    assert (site.cells[:, :2] == 100).all()  # walls' edge kept where the other map is free or unknown
+    big = compose([(room(100.0, 100.0, res=0.05), Transform2D())], max_cells=10_000)
+    assert big is not None and big.width * big.height <= 10_000 and big.resolution > 0.05
+
+
+@FUZZ
+@given(payload=st.one_of(
+    st.binary(max_size=300),
+    st.recursive(st.none() | st.booleans() | st.floats() | st.text(max_size=20),
+                 lambda inner: st.lists(inner, max_size=4) | st.dictionaries(st.text(max_size=10), inner, max_size=4),
+                 max_leaves=20).map(lambda d: json.dumps(d).encode()),
+    st.builds(lambda x, y, t: state("f", "r", (x, y, t)).model_dump_json().encode(),
+              st.floats(), st.floats(), st.floats()),
+))
+def test_hostile_bus_messages_are_counted_and_never_placed(payload: bytes) -> None:
+    view = FleetView("site")
+    for key, handler in ((keys.state("f", "r"), view.on_state), (keys.registration("site", "f", "r"),
+                                                                   view.on_registration),
+                         (keys.map_("f", "r"), view.on_robot_map), (keys.presence("f", "r"), view.on_presence),
+                         (keys.telemetry("f", "r", "env"), view.on_telemetry)):
+        handler(Message(key, payload, "application/json"))
+    placed, _ = view.robots(lambda f, r: True)
+    for r in placed:
+        p = r["site_pose"]
+        assert all(math.isfinite(p[k]) for k in ("x", "y", "theta"))
+    view.site_map()
+    json.dumps(view.snapshot(lambda f, r: True), allow_nan=False)
+
+
+def test_a_message_at_another_robots_key_is_refused() -> None:
+    view = FleetView("site")
+    view.on_state(Message(keys.state("f", "other"), state("f", "r", (1.0, 1.0, 0.0)).model_dump_json().encode(), ""))
+    view.on_registration(Message(keys.registration("site", "f", "other"),
+                                 registration("f", "r", Transform2D()).model_dump_json().encode(), ""))
+    assert view.table.states == {} and view.registrations == {} and view.rejected == {"state": 1}
+
+
+async def test_the_server_refuses_what_it_must() -> None:
+    async with running_gateway(EMPTY_GATEWAY) as gw, consumer_bus(gw) as bus, consumer_bus(gw) as pub:
+        dash = Dashboard(bus, BusAccess(bus, "ops", "t"), listen="127.0.0.1:0")
+        url = await dash.start()
+        try:
+            pub.publish(keys.state("f", "placed"), state("f", "placed", (1.0, 2.0, 0.0)))
+            pub.publish(keys.state("f", "lost"), RobotState(fleet="f", robot_id="lost", pose=Pose()))
+            await wait_until(lambda: len(dash.view.table.states) == 2)
+            await asyncio.to_thread(_refusals, url, dash.port)
+        finally:
+            await dash.close()
+
+
+def _refusals(url: str, port: int) -> None:
+    s = requests.Session()
+    page = s.get(url, timeout=10)
+    assert page.status_code == 200 and page.headers["content-type"].startswith("text/html")
+    assert s.get(url + "static/dashboard.js", timeout=10).headers["content-type"].startswith("text/javascript")
+    view = s.get(url + "api/view", timeout=10).json()
+    assert [r["robot_id"] for r in view["robots"]] == ["placed"]
+    assert [(r["robot_id"], r["reason"]) for r in view["unregistered"]] == [("lost", "no registration in site 'site' yet")]
+    assert s.get(url + "api/map", timeout=10).json() == {"version": 0, "cells": None}
+    assert s.get(url + "nowhere", timeout=10).status_code == 404
+    assert s.put(url + "api/view", timeout=10).status_code == 405
+    assert s.get(url + "api/command", timeout=10).status_code == 405
+    # another name for this address (DNS rebinding): refused
+    assert s.get(url, headers={"Host": f"evil.example:{port}"}, timeout=10).status_code == 421
+    cmd = url + "api/command"
+
+    def post(body: bytes, **headers: str) -> requests.Response:
+        return s.post(cmd, data=body, headers={"Content-Type": "application/json", **headers}, timeout=10)
+
+    ok = {"fleet": "f", "robot_id": "placed", "x": 1.0, "y": 1.0}
+    assert post(json.dumps(ok).encode()).status_code == 202
+    assert post(json.dumps(ok).encode(), Origin="http://evil.example").status_code == 403
+    assert post(json.dumps({**ok, "robot_id": "lost"}).encode()).status_code == 409
+    for bad in (b"{", b"[]", b'{"fleet": "f"}', b'{"fleet": "f", "robot_id": "placed", "x": NaN}',
+                json.dumps({**ok, "x": 1e300}).encode(), json.dumps({**ok, "robot_id": "*"}).encode(),
+                b"\xff\xfe", json.dumps({**ok, "y": "north"}).encode()):
+        r = post(bad)
+        assert r.status_code == 400 and "error" in r.json(), (bad, r.status_code, r.text)
+    assert post(b"x" * 5000).status_code == 413
+
+    @FUZZ
+    @given(st.dictionaries(st.sampled_from(["fleet", "robot_id", "x", "y", "theta", "other"]),
+                           st.none() | st.booleans() | st.integers() | st.floats() | st.text(max_size=30),
+                           max_size=6))
+    def fuzz(body: dict[str, object]) -> None:
+        r = post(json.dumps(body).encode())
+        assert r.status_code in (202, 400, 403, 409, 429), (body, r.status_code, r.text)
+        assert ("id" if r.status_code == 202 else "error") in r.json()
+
+    fuzz()
