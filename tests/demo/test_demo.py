@@ -32,6 +32,11 @@ def _get(url: str) -> tuple[int, str, bytes]:
         return 0, "", b""
 
 
+def _robots(view: dict[str, Any]) -> set[str]:
+    """Every robot the dashboard lists, on the site map or not."""
+    return {f"{r['fleet']}/{r['robot_id']}" for r in view.get("robots", []) + view.get("unregistered", [])}
+
+
 def test_demo_runs_every_protocol_and_merges_the_maps(tmp_path: Path) -> None:
     out = tmp_path / "demo"
     web = f"http://127.0.0.1:{free_port()}"
@@ -41,20 +46,21 @@ def test_demo_runs_every_protocol_and_merges_the_maps(tmp_path: Path) -> None:
          "--out", str(out), "--port", str(free_port()), "--web", web.rsplit(":", 1)[1]],
         stdout=log, stderr=subprocess.STDOUT, text=True,
     )
-    # while it runs, the web view serves the page, the same view as the terminal, and the merged map
+    # while it runs, the web view (the dashboard) serves the page, the robots and the merged map under them
     view: dict[str, Any] = {}
-    page, png = b"", b""
+    page, site_map = b"", None
     deadline = time.monotonic() + 120
-    while proc.poll() is None and time.monotonic() < deadline and not (png and len(view.get("robots", [])) >= 10):
+    while proc.poll() is None and time.monotonic() < deadline and not (site_map and len(_robots(view)) >= 10):
         status, ctype, body = _get(web + "/api/view")
         if status == 200:
             view = json.loads(body)
             if not page:
                 status, ctype, page = _get(web + "/")
                 assert status == 200 and ctype.startswith("text/html"), (status, ctype)
-            if view["merged"] and not png:
-                status, ctype, png = _get(web + "/map.png")
-                assert status == 200 and ctype == "image/png" and png.startswith(b"\x89PNG"), (status, ctype)
+            if view["map"] and not site_map:
+                status, ctype, body = _get(web + "/api/map")
+                assert status == 200 and ctype == "application/json", (status, ctype)
+                site_map = json.loads(body)
         time.sleep(0.5)
     proc.wait(timeout=240)
     log.seek(0)
@@ -62,10 +68,12 @@ def test_demo_runs_every_protocol_and_merges_the_maps(tmp_path: Path) -> None:
     log.close()
     assert res.returncode == 0, res.stdout[-3000:]
     assert f"in a browser: {web}/" in res.stdout
-    assert b"/api/view" in page and b"/map.png" in page
-    assert png, f"the web view never served a merged map; last view: {view}"
-    assert {r["FLEET"] + "/" + r["ROBOT"] for r in view["robots"]} >= set(EXPECTED)
-    assert view["header"][:2] == ["FLEET", "ROBOT"] and view["merged"]["inputs"] >= 1
+    assert b"/static/dashboard.js" in page
+    assert site_map and site_map["cells"], f"the web view never served the merged map; last view: {view}"
+    assert view["map"]["source"] == "fleetmesh/service/mapmerge/map"
+    assert _robots(view) >= set(EXPECTED)
+    assert view["header"][:2] == ["FLEET", "ROBOT"]
+    assert any("exploration" in line for line in view["notes"]["Map merging"])
     summary = json.loads((out / "summary.json").read_text())
     robots = summary["robots"]
     for robot, protocol in EXPECTED.items():

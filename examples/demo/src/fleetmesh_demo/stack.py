@@ -202,7 +202,7 @@ async def _run(args: argparse.Namespace, config: Any, procs: Processes, out: Pat
     consumer = Bus(BusConfig(mode="client", listen=[], connect=config.bus.listen))
     tasks: list[asyncio.Task[Any]] = []
     feeder = MapFeeder(gateway.bus, MAPPING_ROBOTS)
-    web = WebView(table, status, feeder.progress)
+    web = WebView(consumer, status, feeder.progress)
     try:
         await consumer.open()
         if args.web >= 0:
