@@ -24,6 +24,7 @@ DISTRIBUTIONS = {
     "fleetmesh-connector-tcp": ["fleetmesh.connectors.tcp.plugin"],
     "fleetmesh-connector-modbus": ["fleetmesh.connectors.modbus.plugin"],
     "fleetmesh-mapmerge": ["fleetmesh.mapmerge", "fleetmesh.mapmerge.plugin"],
+    "fleetmesh-dashboard": ["fleetmesh.dashboard.plugin", "fleetmesh.dashboard.egress", "fleetmesh.dashboard.cli"],
 }
 
 UV = os.environ.get("FLEETMESH_UV") or shutil.which("uv")

@@ -23,7 +23,8 @@ from pydantic import Field, field_validator
 
 from fleetmesh.dashboard.access import PlatformAccess
 from fleetmesh.dashboard.server import Dashboard, parse_listen
-from fleetmesh.gateway.egress import Egress, EgressConfig, EgressContext
+from fleetmesh.gateway.backoff import BackoffConfig
+from fleetmesh.gateway.egress import BufferConfig, Egress, EgressConfig, EgressContext, Stream
 from fleetmesh.gateway.routing import PlatformConfig
 
 __all__ = ["DashboardConfig", "DashboardEgress"]
@@ -34,6 +35,9 @@ class DashboardConfig(EgressConfig):
 
     type: Literal["dashboard"] = "dashboard"
     source: Literal["bus"] = Field("bus", description="The dashboard always shows the whole bus.")
+    streams: list[Stream] = Field(default_factory=list, description="Not used: the page shows every stream.")
+    buffer: BufferConfig = Field(default_factory=BufferConfig, description="Not used: the dashboard keeps no buffer.")
+    backoff: BackoffConfig = Field(default_factory=BackoffConfig, description="Not used.")
     listen: str = Field("127.0.0.1:8080", description="host:port of the page (loopback by default; port 0: any).")
     site: str = Field("site", pattern=r"^[A-Za-z0-9_][A-Za-z0-9_.-]*$",
                       description="The site frame drawn: robots appear at their site_pose in it.")
