@@ -19,7 +19,7 @@ from fleetmesh.gateway.runtime import Gateway
 from fleetmesh.gateway.testing import consumer_bus, running_gateway
 from fleetmesh.schemas import Pause, Transform2D
 
-from .conftest import expected_px, open_page, registration, room, screenshot, wait_until
+from .conftest import expected_px, open_page, registration, room, screenshot
 
 TOKEN = "dash-ops-secret-7781"
 SITE_SHIFT = Transform2D(x=3.0, y=2.0, theta=0.0)

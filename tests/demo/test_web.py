@@ -86,7 +86,7 @@ async def test_the_demo_page_is_the_dashboard_with_the_demos_panels(tmp_path: Pa
                     assert "temperature 21.5 degC" in await page_.inner_text("#telemetry")
                     assert "pause -> f/r1: succeeded" in await page_.inner_text("#notes")
                     assert "f/r1: no registration in site 'site' yet" in await page_.inner_text("#unregistered")
-                    assert (await page_.inner_text("#mapinfo")).startswith(f"{MERGED_MAP}: 60×40 cells")
+                    assert (await page_.inner_text("#mapinfo")).startswith(f"{MERGED_MAP}: 60x40 cells")
                     path = tmp_path / "demo-page.png"
                     await page_.screenshot(path=str(path), full_page=True)
                     print(f"screenshot: {path}")

@@ -81,7 +81,7 @@ class PlatformAccess:
 
     def __init__(self, context: EgressContext):
         self.context = context
-        self.platform = context.platform.id
+        self.platform: str | None = context.platform.id
         self._authorizer = context.gateway.authorizer
 
     def _probe(self, fleet: str, robot_id: str) -> Command:
@@ -98,7 +98,7 @@ class PlatformAccess:
     def may_command(self, fleet: str, robot_id: str) -> bool:
         if not self.commands:
             return False
-        return self._authorizer.permitted(self._probe(fleet, robot_id), self.platform) is None
+        return self._authorizer.permitted(self._probe(fleet, robot_id), self.context.platform.id) is None
 
     async def send(self, command: Command) -> CommandReply:
         return await self.context.command(command)

@@ -169,7 +169,7 @@
       (view.platform && !view.commands ? ` (platform ${view.platform})` : "");
     const m = view.map;
     $("mapinfo").textContent = m
-      ? `${m.source}: ${m.width}×${m.height} cells at ${m.resolution.toFixed(3)} m, origin (${m.origin.x.toFixed(2)}, ${m.origin.y.toFixed(2)})`
+      ? `${m.source}: ${m.width}x${m.height} cells at ${m.resolution.toFixed(3)} m, origin (${m.origin.x.toFixed(2)}, ${m.origin.y.toFixed(2)})`
       : "no site map yet (robots drawn on a blank site)";
     renderTable(view);
     $("unregistered").replaceChildren(...view.unregistered.map((r) =>
