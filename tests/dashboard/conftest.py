@@ -10,8 +10,9 @@ from typing import Any
 
 import numpy as np
 import pytest
-from playwright.async_api import Browser, Page, async_playwright
+from playwright.async_api import Browser, Page
 
+from fleetmesh.dashboard.testing import chromium
 from fleetmesh.gateway import keys
 from fleetmesh.gateway.bus import Bus
 from fleetmesh.gateway.testing import wait_until
@@ -27,9 +28,6 @@ from fleetmesh.schemas import (
     Transform2D,
 )
 
-CHROMIUM = Path("/usr/bin/chromium")
-CHROMIUM_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-background-networking", "--disable-component-update",
-                 "--disable-sync", "--no-first-run"]
 COLORS = {"idle": (0x2E, 0x7D, 0x32), "moving": (0x15, 0x65, 0xC0), "paused": (0xF9, 0xA8, 0x25)}
 """The page's state colours (dashboard.js), as RGB."""
 CANVAS = (800, 560)
@@ -39,13 +37,8 @@ CANVAS = (800, 560)
 @pytest.fixture
 async def browser() -> AsyncIterator[Browser]:
     """Chromium from the system packages (./run test installs it); never a downloaded one."""
-    assert CHROMIUM.exists(), f"{CHROMIUM} is missing: run the tests with ./run test (it installs chromium as root)"
-    async with async_playwright() as pw:
-        b = await pw.chromium.launch(executable_path=str(CHROMIUM), args=CHROMIUM_ARGS)
-        try:
-            yield b
-        finally:
-            await b.close()
+    async with chromium() as b:
+        yield b
 
 
 async def open_page(browser: Browser, url: str) -> Page:

@@ -8,8 +8,8 @@ import json
 from pathlib import Path
 
 import numpy as np
-from playwright.async_api import async_playwright
 
+from fleetmesh.dashboard.testing import chromium
 from fleetmesh.gateway import keys
 from fleetmesh.gateway.testing import consumer_bus, running_gateway, wait_until
 from fleetmesh.mapmerge.grid import GridMap, to_occupancy_grid
@@ -21,8 +21,6 @@ GATEWAY = """
 gateway: {id: gw-demo-web}
 bus: {mode: peer, listen: ["tcp/127.0.0.1:0"]}
 """
-CHROMIUM_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-background-networking", "--disable-component-update",
-                 "--disable-sync", "--no-first-run"]
 
 
 async def _request(url: str, method: str = "GET") -> tuple[int, dict[str, str], bytes]:
@@ -77,21 +75,17 @@ async def test_the_demo_page_is_the_dashboard_with_the_demos_panels(tmp_path: Pa
             assert (await _request(url + "nowhere"))[0] == 404
             assert (await _request(url, "POST"))[0] == 405
 
-            async with async_playwright() as pw:
-                browser = await pw.chromium.launch(executable_path="/usr/bin/chromium", args=CHROMIUM_ARGS)
-                try:
-                    page_ = await browser.new_page(viewport={"width": 1500, "height": 900})
-                    await page_.goto(url)
-                    await page_.wait_for_function("window.fleetmesh && window.fleetmesh.map", timeout=15_000)
-                    assert "temperature 21.5 degC" in await page_.inner_text("#telemetry")
-                    assert "pause -> f/r1: succeeded" in await page_.inner_text("#notes")
-                    assert "f/r1: no registration in site 'site' yet" in await page_.inner_text("#unregistered")
-                    assert (await page_.inner_text("#mapinfo")).startswith(f"{MERGED_MAP}: 60x40 cells")
-                    path = tmp_path / "demo-page.png"
-                    await page_.screenshot(path=str(path), full_page=True)
-                    print(f"screenshot: {path}")
-                finally:
-                    await browser.close()
+            async with chromium() as browser:
+                page_ = await browser.new_page(viewport={"width": 1500, "height": 900})
+                await page_.goto(url)
+                await page_.wait_for_function("window.fleetmesh && window.fleetmesh.map", timeout=15_000)
+                assert "temperature 21.5 degC" in await page_.inner_text("#telemetry")
+                assert "pause -> f/r1: succeeded" in await page_.inner_text("#notes")
+                assert "f/r1: no registration in site 'site' yet" in await page_.inner_text("#unregistered")
+                assert (await page_.inner_text("#mapinfo")).startswith(f"{MERGED_MAP}: 60x40 cells")
+                path = tmp_path / "demo-page.png"
+                await page_.screenshot(path=str(path), full_page=True)
+                print(f"screenshot: {path}")
         finally:
             await web.close()
 
