@@ -81,7 +81,7 @@ def test_hostile_bus_messages_are_counted_and_never_placed(payload: bytes) -> No
     for r in placed:
         p = r["site_pose"]
         assert all(math.isfinite(p[k]) for k in ("x", "y", "theta"))
-    view.site_map()
+    view.compose()()
     json.dumps(view.snapshot(lambda f, r: True), allow_nan=False)
 
 

@@ -46,6 +46,8 @@ MAX_PENDING = 32
 """Commands in flight at once; more are answered 429."""
 STATS_PERIOD = 2.0
 """Seconds between reads of the gateways' counters."""
+COMPOSE_PERIOD = 0.25
+"""Seconds between checks whether the site map must be composed again."""
 START_TIMEOUT = 2.0
 """Seconds each start-up read of the gateways' last-value caches may take."""
 LIMITS = HttpLimits(max_connections=64, idle_timeout=30.0)
@@ -122,6 +124,7 @@ class Dashboard:
         # what was published before these subscriptions: the gateways' last-value caches answer
         await asyncio.gather(*(self._catch_up(expr, handler) for expr, handler in follow))
         self._spawn(self._poll_stats(), "stats")
+        self._spawn(self._compose(), "site map")
         self._server = HttpServer(self.handle, host=self.host, port=self.port, limits=LIMITS, max_body=4096,
                                   name="dashboard", log_interval=self.log_interval)
         bound = await self._server.start()
@@ -148,6 +151,16 @@ class Dashboard:
             except Exception as exc:  # a gateway that answers badly must not stop the page
                 self._ratelog.warning("stats", "reading the gateways' counters failed: %s", exc)
             await asyncio.sleep(STATS_PERIOD)
+
+    async def _compose(self) -> None:
+        while True:
+            if self.view.stale():
+                try:
+                    await asyncio.to_thread(self.view.compose())
+                except Exception:  # a bug must not stop the page: the old map stays
+                    if self._ratelog.error("compose", "composing the site map failed"):
+                        log.debug("compose traceback", exc_info=True)
+            await asyncio.sleep(COMPOSE_PERIOD)
 
     def _spawn(self, coro: Any, name: str) -> asyncio.Task[Any]:
         task = asyncio.create_task(coro, name=f"dashboard {name}")

@@ -18,7 +18,7 @@ from fleetmesh.schemas import OccupancyGrid, Transform2D
 
 __all__ = ["MAX_CELLS", "SiteGrid", "compose"]
 
-MAX_CELLS = 4_000_000
+MAX_CELLS = 1_000_000
 """The composed grid is coarsened until it has at most this many cells (the browser draws it whole)."""
 
 
@@ -72,7 +72,8 @@ def compose(layers: list[tuple[OccupancyGrid, Transform2D]], max_cells: int = MA
     ox, oy = min(xs), min(ys)
     out = np.full((height, width), -1, np.int16)
     # the site-frame centre of every output cell, taken back into each layer's cells
-    gx, gy = np.meshgrid(ox + (np.arange(width) + 0.5) * res, oy + (np.arange(height) + 0.5) * res)
+    gx, gy = np.meshgrid((ox + (np.arange(width) + 0.5) * res).astype(np.float32),
+                         (oy + (np.arange(height) + 0.5) * res).astype(np.float32))
     for cells, lres, x, y, th in placed:
         c, s = math.cos(th), math.sin(th)
         dx, dy = gx - x, gy - y

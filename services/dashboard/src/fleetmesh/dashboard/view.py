@@ -205,16 +205,27 @@ class FleetView:
         return out
 
     def site_map(self) -> SiteGrid | None:
-        """The site grid, composed again only when a map or registration changed."""
-        if self._grid is None or self._grid[0] != self.map_version:
-            version = self.map_version
+        """The site grid as last composed (see :meth:`stale` and :meth:`compose`)."""
+        return self._grid[1] if self._grid is not None else None
+
+    def stale(self) -> bool:
+        """Whether a map or registration changed since the site grid was last composed."""
+        return self._grid is None or self._grid[0] != self.map_version
+
+    def compose(self) -> Callable[[], None]:
+        """Take what the site grid is made of now; the returned call composes it (in a worker thread, as
+        it may take a while for big maps) and keeps the result."""
+        version, layers = self.map_version, self.layers()
+
+        def run() -> None:
             try:
-                grid = compose(self.layers())
+                grid = compose(layers)
             except ValueError as exc:  # cells that do not match their width and height
                 self._ratelog.warning("compose", "cannot compose the site map: %s", exc)
                 grid = None
             self._grid = (version, grid)
-        return self._grid[1]
+
+        return run
 
     def map_json(self) -> dict[str, Any]:
         """The site grid for the page: size, resolution, origin, cells (int8, base64); ``cells`` null when none."""
