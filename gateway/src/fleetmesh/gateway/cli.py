@@ -11,7 +11,6 @@ import asyncio
 import contextlib
 import importlib.metadata as md
 import json
-import logging
 import os
 import signal
 import sys
@@ -60,9 +59,10 @@ bus_config_from_args = _bus_config
 """For plugins' commands: the BusConfig those options give."""
 
 
-def _setup_logging(level: str) -> None:
-    logging.basicConfig(level=level.upper(), format="%(asctime)s %(levelname)-7s %(name)s: %(message)s",
-                        datefmt="%H:%M:%S")
+def _setup_logging(level: str, fmt: Any = "text") -> None:
+    from fleetmesh.gateway.logformat import configure
+
+    configure(level, fmt)
 
 
 async def _until_signal(gateway_wait: Any, duration: float | None) -> None:
@@ -92,11 +92,14 @@ def cmd_run(args: argparse.Namespace) -> int:
         print(exc, file=sys.stderr)
         return 1
     config.bus = _bus_config(args, config.bus)
-    _setup_logging(args.log_level or config.gateway.log_level)
+    _setup_logging(args.log_level or config.gateway.log_level, args.log_format or config.gateway.log_format)
 
     async def go() -> None:
+        from fleetmesh.gateway.reload import install_sighup
+
         gateway = Gateway(config)
         await gateway.start()
+        install_sighup(gateway)  # reload the connectors from the file on SIGHUP
         try:
             await _until_signal(gateway.wait(), args.duration)
         finally:
@@ -204,6 +207,12 @@ def cmd_watch(args: argparse.Namespace) -> int:
                              duration=args.duration))
 
 
+def cmd_status(args: argparse.Namespace) -> int:
+    from fleetmesh.gateway.status import status
+
+    return asyncio.run(status(_bus_config(args), args.gateway, args.json, args.timeout))
+
+
 # ---------------------------------------------------------------------- parser
 
 
@@ -222,6 +231,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("config", help="gateway config (YAML)")
     p.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
     p.add_argument("--log-level", choices=["debug", "info", "warning", "error"], default=None)
+    p.add_argument("--log-format", choices=["text", "json"], default=None,
+                   help="text, or one JSON object a line (default: the config's gateway.log_format)")
     _bus_options(p)
     p.set_defaults(func=cmd_run)
 
@@ -262,6 +273,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--token-env", default=None, help="environment variable holding the platform's secret")
     _bus_options(p, mode="client")
     p.set_defaults(func=cmd_send)
+
+    p = sub.add_parser("status", help="health and readiness of the gateways on a bus",
+                       description="Ask every gateway on the bus (or --gateway ID) for its health and readiness; "
+                                   "exit 0 when all are healthy and ready, 1 when one is not, 2 when none answers.")
+    p.add_argument("--gateway", "-g", default=None, metavar="ID", help="only this gateway")
+    p.add_argument("--json", action="store_true", help="print the full reports as JSON")
+    p.add_argument("--timeout", type=float, default=3.0, help="seconds to wait for answers")
+    _bus_options(p, mode="client")
+    p.set_defaults(func=cmd_status)
 
     from fleetmesh.gateway.plugins import registry
 

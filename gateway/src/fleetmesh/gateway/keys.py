@@ -11,6 +11,7 @@
     fleetmesh/service/<name>/...                      bus services
     fleetmesh/site/<site>/frame/<fleet>/<robot>       SiteRegistration (JSON): the robot's map in the site frame
     fleetmesh/gateway/<id>/stats                      queryable: a gateway's counters
+    fleetmesh/gateway/<id>/health                     queryable: its health and readiness (exact key only)
     fleetmesh/gateway/<id>                            liveliness token while the gateway runs
 
 Payloads are JSON with the Zenoh encoding ``application/json;fleetmesh.<schema>``
@@ -107,6 +108,11 @@ def gateway(gateway_id: str, *rest: str) -> str:
 def stats(gateway_id: str) -> str:
     """A gateway's counters queryable."""
     return gateway(gateway_id, "stats")
+
+
+def health(gateway_id: str) -> str:
+    """A gateway's health and readiness queryable."""
+    return gateway(gateway_id, "health")
 
 
 class RobotKey(NamedTuple):

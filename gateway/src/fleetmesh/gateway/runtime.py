@@ -17,7 +17,7 @@ from __future__ import annotations
 import asyncio
 import json
 import logging
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import zenoh
 
@@ -26,11 +26,15 @@ from fleetmesh.gateway.bus import Bus
 from fleetmesh.gateway.config import LoadedConfig
 from fleetmesh.gateway.connector import Connector, ConnectorContext
 from fleetmesh.gateway.counters import GatewayStats
+from fleetmesh.gateway.health import Health
 from fleetmesh.gateway.lvc import LastValueCache
 from fleetmesh.gateway.plugins import Registry, registry
 from fleetmesh.gateway.routing import Authorizer
 from fleetmesh.gateway.service import Service, ServiceContext
 from fleetmesh.gateway.supervisor import supervise
+
+if TYPE_CHECKING:
+    from fleetmesh.gateway.ops import OpsEndpoint
 
 __all__ = ["Gateway", "StartError"]
 
@@ -65,6 +69,9 @@ class Gateway:
         self.extensions: list[Any] = []
         self._tasks: list[asyncio.Task[None]] = []
         self._stopped = asyncio.Event()
+        self.health = Health(self)
+        self.ops: OpsEndpoint | None = None
+        """The /metrics, /healthz, /readyz endpoint when the config has a ``metrics:`` section."""
 
     async def start(self) -> None:
         """Open the bus and start every connector, service and egress; on failure, stop them and raise
@@ -88,6 +95,12 @@ class Gateway:
         await self.bus.open()
         self.cache.start()
         self.bus.queryable(keys.stats(self.id), self._answer_stats)
+        self.bus.queryable(keys.health(self.id), self.health.answer, exact=True)
+        if self.config.metrics is not None:
+            from fleetmesh.gateway.ops import OpsEndpoint
+
+            self.ops = OpsEndpoint(self, self.config.metrics)
+            await self.ops.start()
         self.bus.token(keys.gateway(self.id))
         for cfg in self.config.connectors:
             self._step = f"connector {cfg.name}"
@@ -95,7 +108,7 @@ class Gateway:
             context = ConnectorContext(connector, self.bus, self.stats, self.config.gateway, self.cache, self.authorizer)
             self.connectors.append(connector)
             self.contexts[context.name] = context
-            self._spawn(f"connector {context.name}", lambda c=connector, x=context: c.run(x),
+            self._spawn(f"connector {context.name}", lambda c=connector, x=context: self.health.run(x.name, c.run(x)),
                         on_crash=lambda exc, delay, x=context: self._connector_crashed(x, exc, delay))
         for scfg in self.config.services:
             self._step = f"service {scfg.name}"
@@ -107,6 +120,7 @@ class Gateway:
 
         self._step = "egress"
         self.extensions = await start_egress(self)
+        self.health.start()
         log.info("gateway %s up: %d connectors, %d services, bus %s (zid %s)", self.id, len(self.connectors),
                  len(self.services), self.config.bus.mode, self.bus.zid)
 
@@ -138,6 +152,7 @@ class Gateway:
         if self._stopped.is_set():
             return
         self._stopped.set()
+        await self.health.stop()
         for task in self._tasks:
             task.cancel()
         if self._tasks:
@@ -162,6 +177,8 @@ class Gateway:
                 await service.close()
             except Exception:
                 log.exception("closing service %s failed", service.name)
+        if self.ops is not None:
+            await self.ops.close()
         await self.bus.close()
 
     async def __aenter__(self) -> Gateway:

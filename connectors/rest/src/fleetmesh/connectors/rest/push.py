@@ -87,6 +87,8 @@ class PushReceiver:
         if path_id is not None and "/" in path_id:
             raise PushError(404, f"nothing at {req.path[:100]}")
         try:
+            if not req.body.strip():  # a poll's empty answer may mean "nothing new"; a push must carry JSON
+                raise BadResponse("the body is empty, not JSON")
             doc = decode_json(req.body, "the body")
         except BadResponse as exc:
             known = path_id is not None and path_id in self.known
@@ -131,4 +133,5 @@ def push_server(config: PushConfig, receiver: PushReceiver, name: str) -> HttpSe
     """The HTTP server of a push endpoint (not started)."""
     ctx = receiver.context
     return HttpServer(receiver.serve, host=config.host, port=config.port, limits=config.limits,
-                      max_body=config.max_body, name=f"{name} push", log=ctx.log, log_interval=ctx.ratelog.interval)
+                      max_body=config.max_body, ssl=config.tls.context() if config.tls else None,
+                      name=f"{name} push", log=ctx.log, log_interval=ctx.ratelog.interval)
