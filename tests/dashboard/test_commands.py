@@ -17,7 +17,8 @@ from fleetmesh.gateway import keys
 from fleetmesh.gateway.client import FleetClient
 from fleetmesh.gateway.runtime import Gateway
 from fleetmesh.gateway.testing import consumer_bus, running_gateway
-from fleetmesh.schemas import Pause, Transform2D
+from fleetmesh.schemas import Pose, Transform2D
+from fleetmesh.schemas.models import InitPosition
 
 from .conftest import expected_px, open_page, registration, room, screenshot
 
@@ -90,12 +91,12 @@ async def test_a_click_on_the_map_sends_a_site_move_to_and_the_reply_shows(
     monkeypatch.setenv("DASH_OPS_TOKEN", TOKEN)
     async with running_gateway(SIM_GATEWAY) as gw, consumer_bus(gw) as bus:
         await publish_registrations(gw)
-        # sim-0 stands still, so the test can see where it is
-        paused = await FleetClient(bus, "ops", TOKEN).send("sim", "sim-0", Pause(), timeout=10)
-        assert paused.status.value == "succeeded", paused
+        # sim-0 stands still at its own origin (site (3, 2)), so the test can see where it is
+        placed = await FleetClient(bus, "ops", TOKEN).send("sim", "sim-0", InitPosition(pose=Pose()), timeout=10)
+        assert placed.status.value == "succeeded", placed
         page = await open_page(browser, dashboard_url(gw, "ops"))
         await page.wait_for_function("""window.fleetmesh.drawn.length === 2 && window.fleetmesh.map &&
-            window.fleetmesh.view.robots.some(r => r.robot_id === 'sim-0' && r.state === 'paused')""", timeout=15_000)
+            window.fleetmesh.view.robots.some(r => r.robot_id === 'sim-0' && r.state === 'idle')""", timeout=15_000)
         assert await page.inner_text("#who") == "site site · commands as ops"
 
         await page.click('tr[data-key="sim/sim-0"]')
@@ -112,9 +113,8 @@ async def test_a_click_on_the_map_sends_a_site_move_to_and_the_reply_shows(
         assert (record["fleet"], record["robot_id"], record["action"], target["frame_id"]) == (
             "sim", "sim-0", "move_to", "site")
         assert abs(target["x"] - 1.0) < 0.05 and abs(target["y"] - 1.5) < 0.05, target
-        # the sim robot itself answered (not a permission refusal, not unreachable): it drove there, or says it
-        # cannot drive to poses (a sim without move_to)
-        assert record["status"] == "succeeded" or "do not support 'move_to'" in record["message"], record
+        # the sim robot itself answered, once it got there (not a permission refusal, not unreachable)
+        assert record["status"] == "succeeded" and record["message"].startswith("reached ("), record
         shown = await page.inner_text("#replies")
         assert "sim/sim-0" in shown and record["status"] in shown and record["message"] in shown
         await screenshot(page, tmp_path, "command-reply")
