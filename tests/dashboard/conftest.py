@@ -28,7 +28,8 @@ from fleetmesh.schemas import (
     Transform2D,
 )
 
-COLORS = {"idle": (0x2E, 0x7D, 0x32), "moving": (0x15, 0x65, 0xC0), "paused": (0xF9, 0xA8, 0x25)}
+COLORS = {"idle": (0x2E, 0x7D, 0x32), "moving": (0x15, 0x65, 0xC0), "paused": (0xF9, 0xA8, 0x25),
+          "offline": (0x75, 0x75, 0x75)}
 """The page's state colours (dashboard.js), as RGB."""
 CANVAS = (800, 560)
 """The map canvas, CSS pixels (dashboard.css)."""

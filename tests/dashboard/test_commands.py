@@ -117,6 +117,10 @@ async def test_a_click_on_the_map_sends_a_site_move_to_and_the_reply_shows(
         assert record["status"] == "succeeded" and record["message"].startswith("reached ("), record
         shown = await page.inner_text("#replies")
         assert "sim/sim-0" in shown and record["status"] in shown and record["message"] in shown
+        # the gateway's counters, read from its stats queryable, count the commands the robot took
+        await page.wait_for_function(
+            "document.getElementById('counters').textContent.includes('commands: succeeded 2')", timeout=10_000)
+        assert "gw-dash-sim/sim: received" in await page.inner_text("#counters")
         await screenshot(page, tmp_path, "command-reply")
 
         # sim-1 is shown, but ops may not command it: no command offered, and a forged one is refused

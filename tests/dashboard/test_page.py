@@ -10,8 +10,9 @@ from playwright.async_api import Browser
 
 from fleetmesh.dashboard.access import BusAccess
 from fleetmesh.dashboard.server import Dashboard
+from fleetmesh.gateway import keys
 from fleetmesh.gateway.testing import consumer_bus, running_gateway
-from fleetmesh.schemas import Transform2D
+from fleetmesh.schemas import Presence, PresenceStatus, Transform2D
 
 from .conftest import (
     COLORS,
@@ -82,6 +83,13 @@ async def test_robots_appear_at_their_site_poses(browser: Browser, tmp_path: Pat
             trail = next(r["trail"] for r in (await page.evaluate("window.fleetmesh.view"))["robots"]
                          if r["robot_id"] == "a1")
             assert trail == [[2.0, 1.0], [3.0, 2.0]]
+            # presence: b1 goes offline and is drawn grey, still at its last site pose
+            pub.publish(keys.presence("b", "b1"), Presence(fleet="b", robot_id="b1", status=PresenceStatus.OFFLINE,
+                                                           reason="3 polls failed"))
+            await page.wait_for_function("window.fleetmesh.drawn.some(d => d.key === 'b/b1' && d.color === '#757575')")
+            robots = await drawn(page, 2)
+            assert await pixel(page, robots["b/b1"]["x"], robots["b/b1"]["y"]) == COLORS["offline"]
+            assert await page.inner_text('tr[data-key="b/b1"] td.offline') == "offline"
             await screenshot(page, tmp_path, "site-map-moved")
             assert page.errors == []  # type: ignore[attr-defined]
         finally:
