@@ -7,6 +7,7 @@ import asyncio
 import json
 import math
 import re
+import socket
 from importlib.resources import files
 
 import pytest
@@ -20,6 +21,8 @@ from fleetmesh.dashboard.sitemap import compose
 from fleetmesh.dashboard.view import FleetView
 from fleetmesh.gateway import keys
 from fleetmesh.gateway.bus import Message
+from fleetmesh.gateway.config import ConfigError, load_config
+from fleetmesh.gateway.runtime import StartError
 from fleetmesh.gateway.testing import consumer_bus, running_gateway
 from fleetmesh.schemas import Pose, RobotState, Transform2D
 
@@ -146,3 +149,24 @@ def _refusals(url: str, port: int) -> None:
         assert ("id" if r.status_code == 202 else "error") in r.json()
 
     fuzz()
+
+
+def test_a_bad_listen_address_fails_the_config_with_its_place() -> None:
+    text = "platforms:\n  - id: viewer\n    egress: {type: dashboard, listen: nowhere}\n"
+    with pytest.raises(ConfigError) as err:
+        load_config("dash.yaml", text=text)
+    assert "dash.yaml:3" in str(err.value) and "listen must be host:port" in str(err.value)
+
+
+async def test_a_busy_port_stops_the_gateway_start_naming_the_platform() -> None:
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        with pytest.raises(StartError, match=r"platform viewer: egress dashboard: .*in use"):
+            async with running_gateway(EMPTY_GATEWAY + f"""
+platforms:
+  - id: viewer
+    egress: {{type: dashboard, listen: "127.0.0.1:{port}"}}
+"""):
+                pass
