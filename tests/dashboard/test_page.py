@@ -46,7 +46,8 @@ async def test_robots_appear_at_their_site_poses(browser: Browser, tmp_path: Pat
             publish_site(pub, "a", "a1", room(5, 4), Transform2D(), (2.0, 1.0, 0.0), "idle")
             publish_site(pub, "b", "b1", room(5, 4, fleet="b", robot_id="b1"), B_IN_SITE, (6.0, 4.0, math.pi / 2),
                      "moving")
-            publish_site(pub, "c", "c1", room(3, 3), None, None, "idle", reason="its map overlaps no other map")
+            publish_site(pub, "c", "c1", room(3, 3), None, None, "idle",
+                         reason="its map overlaps no other map <img src=x onerror=window.pwned=1>")
 
             robots = await drawn(page, 2)
             view = await page.evaluate("window.fleetmesh.view")
@@ -69,7 +70,9 @@ async def test_robots_appear_at_their_site_poses(browser: Browser, tmp_path: Pat
             # the unregistered robot is listed, with the registration service's reason, and not drawn
             assert "c/c1" not in robots
             listed = await page.inner_text("#unregistered")
-            assert "c/c1: unregistered: its map overlaps no other map" in listed
+            # bus text is shown as text, never run as HTML
+            assert "c/c1: unregistered: its map overlaps no other map <img src=x onerror=window.pwned=1>" in listed
+            assert await page.evaluate("window.pwned === undefined && !document.querySelector('#unregistered img')")
             assert len(await page.query_selector_all("#robots tr[data-key]")) == 3
             await screenshot(page, tmp_path, "site-map")
 
