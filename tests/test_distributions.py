@@ -25,6 +25,7 @@ DISTRIBUTIONS = {
     "fleetmesh-connector-modbus": ["fleetmesh.connectors.modbus.plugin"],
     "fleetmesh-connector-ros2": ["fleetmesh.connectors.ros2.plugin"],
     "fleetmesh-mapmerge": ["fleetmesh.mapmerge", "fleetmesh.mapmerge.plugin"],
+    "fleetmesh-dashboard": ["fleetmesh.dashboard.plugin", "fleetmesh.dashboard.egress", "fleetmesh.dashboard.cli"],
 }
 
 UV = os.environ.get("FLEETMESH_UV") or shutil.which("uv")
