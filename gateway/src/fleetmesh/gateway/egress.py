@@ -251,8 +251,13 @@ class Egress:
     def spawn(self, coro: Any, name: str) -> asyncio.Task[None]:
         """Run a background task, cancelled by :meth:`close`."""
         task = asyncio.create_task(coro, name=f"egress {self.platform.id}: {name}")
+        task.add_done_callback(self._task_ended)
         self._tasks.append(task)
         return task
+
+    def _task_ended(self, task: asyncio.Task[None]) -> None:
+        if not task.cancelled() and task.exception() is not None:
+            self.log.error("%s stopped: %r", task.get_name(), task.exception())
 
     # ------------------------------------------------------------------ pipeline
 
@@ -301,7 +306,7 @@ class Egress:
         self._on_publish(msg.key, model, msg.payload)
 
     def flush(self) -> None:
-        """Move what was gathered in memory to the disk buffer now."""
+        """Move what was gathered in memory to the disk buffer now (what cannot be written is counted lost)."""
         if self._pending:
             pending, self._pending = self._pending, []
             self.buffer.append(pending)
@@ -313,8 +318,8 @@ class Egress:
             await asyncio.sleep(interval)
             try:
                 self.flush()
-            except Exception:
-                self.log.exception("cannot write the buffer of %s", self.platform.id)
+            except Exception as exc:  # a bug, not a disk error (the buffer counts those): keep flushing
+                self.context.ratelog.error("flush", "cannot write the buffer of %s: %r", self.platform.id, exc)
 
     async def _sender(self) -> None:
         backoff = Backoff(self.config.backoff)
@@ -323,19 +328,23 @@ class Egress:
             if not self.connected:
                 self._wake.clear()
                 continue
-            rows: list[Row] = self.buffer.peek(self.config.buffer.batch)
-            if not rows:
-                self._wake.clear()
-                continue
             try:
+                rows: list[Row] = self.buffer.peek(self.config.buffer.batch)
+                if not rows:
+                    self._wake.clear()
+                    continue
                 await self.deliver([(topic, bytes(payload)) for _, topic, payload in rows])
+                self.buffer.ack(rows)
             except EgressUnavailable as exc:
                 self.context.ratelog.warning("deliver", "cannot deliver to %s (%d buffered): %s",
                                              self.platform.id, len(self.buffer), exc)
-                await backoff.wait()
+            except Exception as exc:  # a read error of the buffer or a bug in deliver(): retry, never die
+                self.context.ratelog.error("send", "sending to %s failed (%d buffered): %r", self.platform.id,
+                                           len(self.buffer), exc)
+            else:
+                backoff.reset()
                 continue
-            backoff.reset()
-            self.buffer.ack(rows)
+            await backoff.wait()
 
     # ------------------------------------------------------------------ lifecycle
 
@@ -356,8 +365,8 @@ class Egress:
         self._tasks.clear()
         try:
             self.flush()
-        except Exception:
-            self.log.exception("cannot write the buffer of %s", self.platform.id)
+        except Exception as exc:
+            self.log.error("cannot write the buffer of %s: %r", self.platform.id, exc)
         try:
             await self.close_transport()
         finally:
