@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import socket
 import subprocess
 import sys
 import threading
@@ -128,3 +129,100 @@ class Recorder:
 def record() -> Callable[[Bus, str], Recorder]:
     """``record(bus, keyexpr)``: a Recorder."""
     return Recorder
+
+
+# --------------------------------------------------------------------------- a scripted peer
+
+
+def _remaining(n: int) -> bytes:
+    out = bytearray()
+    while True:
+        byte, n = n % 128, n // 128
+        out.append(byte | (128 if n else 0))
+        if not n:
+            return bytes(out)
+
+
+def publish_packet(topic: bytes, payload: bytes, retain: bool = False, mid: int | None = None) -> bytes:
+    """A PUBLISH; with ``mid``, at QoS 1."""
+    body = len(topic).to_bytes(2, "big") + topic + (mid.to_bytes(2, "big") if mid is not None else b"") + payload
+    return bytes([0x30 | (2 if mid is not None else 0) | int(retain)]) + _remaining(len(body)) + body
+
+
+class ScriptedPeer:
+    """A TCP server on 127.0.0.1 that answers CONNECT and SUBSCRIBE like a broker, then sends what a
+    test scripts, as slowly as it likes. Each connection runs ``script(conn)`` after the SUBACK."""
+
+    def __init__(self) -> None:
+        self.server = socket.create_server(("127.0.0.1", 0))
+        self.port = self.server.getsockname()[1]
+        self.scripts: list[object] = []
+        self.connections = 0
+        self.received: list[tuple[int, bytes]] = []  # (first byte, rest) of what the client sent after SUBACK
+        self._thread = threading.Thread(target=self._serve, daemon=True)
+        self._thread.start()
+
+    @property
+    def url(self) -> str:
+        return f"mqtt://127.0.0.1:{self.port}"
+
+    def _read_packet(self, conn: socket.socket) -> tuple[int, bytes]:
+        first = conn.recv(1)
+        if not first:
+            raise EOFError
+        length, mult = 0, 1
+        while True:
+            byte = conn.recv(1)[0]
+            length += (byte & 127) * mult
+            mult *= 128
+            if byte < 128:
+                break
+        body = b""
+        while len(body) < length:
+            body += conn.recv(length - len(body))
+        return first[0], body
+
+    def _serve(self) -> None:
+        while True:
+            try:
+                conn, _ = self.server.accept()
+            except OSError:
+                return
+            self.connections += 1
+            script = self.scripts.pop(0) if self.scripts else None
+            threading.Thread(target=self._session, args=(conn, script), daemon=True).start()
+
+    def _session(self, conn: socket.socket, script: object) -> None:
+        with conn:
+            try:
+                kind, _ = self._read_packet(conn)
+                assert kind >> 4 == 1  # CONNECT
+                conn.sendall(b"\x20\x02\x00\x00")  # CONNACK, accepted
+                kind, body = self._read_packet(conn)
+                assert kind >> 4 == 8  # SUBSCRIBE
+                conn.sendall(b"\x90\x03" + body[:2] + b"\x00")  # SUBACK, QoS 0
+                if callable(script):
+                    script(conn)
+                while True:  # answer pings until the client goes
+                    kind, rest = self._read_packet(conn)
+                    self.received.append((kind, rest))
+                    if kind >> 4 == 12:
+                        conn.sendall(b"\xd0\x00")
+                    elif kind >> 4 == 14:
+                        return
+            except (EOFError, OSError, IndexError):
+                return
+
+    def pubacks(self) -> list[int]:
+        """Packet identifiers of the PUBACKs received, in order."""
+        return [int.from_bytes(rest[:2], "big") for kind, rest in list(self.received) if kind >> 4 == 4]
+
+    def close(self) -> None:
+        self.server.close()
+
+
+@pytest.fixture
+def peer() -> Iterator[ScriptedPeer]:
+    p = ScriptedPeer()
+    yield p
+    p.close()

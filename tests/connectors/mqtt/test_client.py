@@ -16,7 +16,7 @@ import logging
 import signal
 import socket
 import threading
-from collections.abc import AsyncIterator, Iterator
+from collections.abc import AsyncIterator
 
 import pytest
 
@@ -26,7 +26,7 @@ from fleetmesh.connectors.mqtt.client import ClientSettings, Incoming, MQTTClien
 from fleetmesh.gateway.backoff import BackoffConfig
 from fleetmesh.gateway.testing import wait_until
 
-from .conftest import Publisher
+from .conftest import Publisher, ScriptedPeer, publish_packet
 
 FAST = BackoffConfig(initial=0.05, maximum=0.2, jitter=0)
 
@@ -122,99 +122,6 @@ async def test_a_burst_is_delivered_in_batches(broker: Broker) -> None:
     assert got.batches < 3000
 
 
-# --------------------------------------------------------------------------- a scripted peer
-
-
-def _remaining(n: int) -> bytes:
-    out = bytearray()
-    while True:
-        byte, n = n % 128, n // 128
-        out.append(byte | (128 if n else 0))
-        if not n:
-            return bytes(out)
-
-
-def publish_packet(topic: bytes, payload: bytes, retain: bool = False, mid: int | None = None) -> bytes:
-    """A PUBLISH; with ``mid``, at QoS 1."""
-    body = len(topic).to_bytes(2, "big") + topic + (mid.to_bytes(2, "big") if mid is not None else b"") + payload
-    return bytes([0x30 | (2 if mid is not None else 0) | int(retain)]) + _remaining(len(body)) + body
-
-
-class ScriptedPeer:
-    """A TCP server on 127.0.0.1 that answers CONNECT and SUBSCRIBE like a broker, then sends what a
-    test scripts, as slowly as it likes. Each connection runs ``script(conn)`` after the SUBACK."""
-
-    def __init__(self) -> None:
-        self.server = socket.create_server(("127.0.0.1", 0))
-        self.port = self.server.getsockname()[1]
-        self.scripts: list[object] = []
-        self.connections = 0
-        self.received: list[tuple[int, bytes]] = []  # (first byte, rest) of what the client sent after SUBACK
-        self._thread = threading.Thread(target=self._serve, daemon=True)
-        self._thread.start()
-
-    @property
-    def url(self) -> str:
-        return f"mqtt://127.0.0.1:{self.port}"
-
-    def _read_packet(self, conn: socket.socket) -> tuple[int, bytes]:
-        first = conn.recv(1)
-        if not first:
-            raise EOFError
-        length, mult = 0, 1
-        while True:
-            byte = conn.recv(1)[0]
-            length += (byte & 127) * mult
-            mult *= 128
-            if byte < 128:
-                break
-        body = b""
-        while len(body) < length:
-            body += conn.recv(length - len(body))
-        return first[0], body
-
-    def _serve(self) -> None:
-        while True:
-            try:
-                conn, _ = self.server.accept()
-            except OSError:
-                return
-            self.connections += 1
-            script = self.scripts.pop(0) if self.scripts else None
-            threading.Thread(target=self._session, args=(conn, script), daemon=True).start()
-
-    def _session(self, conn: socket.socket, script: object) -> None:
-        with conn:
-            try:
-                kind, _ = self._read_packet(conn)
-                assert kind >> 4 == 1  # CONNECT
-                conn.sendall(b"\x20\x02\x00\x00")  # CONNACK, accepted
-                kind, body = self._read_packet(conn)
-                assert kind >> 4 == 8  # SUBSCRIBE
-                conn.sendall(b"\x90\x03" + body[:2] + b"\x00")  # SUBACK, QoS 0
-                if callable(script):
-                    script(conn)
-                while True:  # answer pings until the client goes
-                    kind, rest = self._read_packet(conn)
-                    self.received.append((kind, rest))
-                    if kind >> 4 == 12:
-                        conn.sendall(b"\xd0\x00")
-                    elif kind >> 4 == 14:
-                        return
-            except (EOFError, OSError, IndexError):
-                return
-
-    def close(self) -> None:
-        self.server.close()
-
-
-@pytest.fixture
-def peer() -> Iterator[ScriptedPeer]:
-    p = ScriptedPeer()
-    yield p
-    p.close()
-
-
 async def test_packets_split_at_every_byte_are_reassembled(peer: ScriptedPeer) -> None:
     stream = b"".join(publish_packet(f"t/{i}".encode(), bytes([i]) * (i * 40), retain=i == 2) for i in range(6))
 
@@ -296,9 +203,13 @@ async def test_mqtt5_properties_arrive_and_order_holds(broker: Broker) -> None:
         assert getattr(m.properties, "CorrelationData", None) == (bytes([i]) if i % 2 else None)
 
 
-async def test_an_oversized_publish_is_skipped_without_buffering_it(peer: ScriptedPeer) -> None:
-    big = publish_packet(b"t/big", b"z" * 3_000_000)
-    stream = big + publish_packet(b"t/after", b"ok")
+@pytest.mark.parametrize("qos", [0, 1])
+async def test_an_oversized_publish_is_skipped_without_buffering_it(peer: ScriptedPeer, qos: int) -> None:
+    """QoS 0 and 1 alike: the payload is dropped as it arrives, its topic and size delivered, and at
+    QoS 1 it is acknowledged (after the batch), or the broker's in-flight window would stall on it."""
+    mids = (7, 8) if qos else (None, None)
+    big = publish_packet(b"t/big", b"z" * 3_000_000, mid=mids[0])
+    stream = big + publish_packet(b"t/after", b"ok", mid=mids[1])
     peak = [0]
 
     def trickle(conn: socket.socket) -> None:
@@ -310,7 +221,7 @@ async def test_an_oversized_publish_is_skipped_without_buffering_it(peer: Script
     got = Received()
     client = MQTTClient(ClientSettings(parse_broker_url(peer.url), "oversize", backoff=FAST, max_packet=10_000),
                         got.on_messages, got.on_connection)
-    client.subscribe("t/#", 0)
+    client.subscribe("t/#", qos)
     task = asyncio.create_task(client.run())
     try:
         async def watched() -> bool:
@@ -319,16 +230,58 @@ async def test_an_oversized_publish_is_skipped_without_buffering_it(peer: Script
                 peak[0] = max(peak[0], len(reader.buf))  # type: ignore[attr-defined]
             return len(got.messages) == 2
         await wait_until(watched, timeout=20, interval=0.001, message="the skipped message and the next one")
+        if qos:
+            await wait_until(lambda: len(peer.pubacks()) == 2, message="both acknowledged")
     finally:
         task.cancel()
         with contextlib.suppress(asyncio.CancelledError):
             await task
         await client.close()
     skipped, after = got.messages
-    assert (skipped.topic, skipped.payload, skipped.oversize) == ("t/big", b"", 3_000_000)
+    assert (skipped.topic, skipped.payload, skipped.oversize, skipped.qos) == ("t/big", b"", 3_000_000, qos)
     assert (after.topic, after.payload, after.oversize) == ("t/after", b"ok", 0)
     assert client.connects == 1  # no reconnect: the stream stayed in step
     assert peak[0] < 200_000  # a few reads' worth, never the 3 MB message
+    if qos:
+        assert skipped.mid == 7 and peer.pubacks() == [7, 8]
+
+
+async def test_a_batch_whose_handler_fails_is_not_acknowledged(peer: ScriptedPeer,
+                                                              caplog: pytest.LogCaptureFixture) -> None:
+    """Only what was handed over is acknowledged: a batch its handler raised on is not (the connector
+    isolates each message's failure, so this is its last line of defence)."""
+    first_handled = threading.Event()
+
+    def script(conn: socket.socket) -> None:
+        conn.sendall(publish_packet(b"t/a", b"boom", mid=1) + publish_packet(b"t/b", b"x", mid=2))
+        first_handled.wait(10)
+        conn.sendall(publish_packet(b"t/c", b"fine", mid=3))
+
+    peer.scripts.append(script)
+    got = Received()
+
+    def on_messages(batch: list[Incoming]) -> None:
+        got.on_messages(batch)
+        if any(m.payload == b"boom" for m in batch):
+            first_handled.set()
+            raise RuntimeError("handler bug")
+
+    client = MQTTClient(ClientSettings(parse_broker_url(peer.url), "failing", backoff=FAST), on_messages,
+                        got.on_connection)
+    client.subscribe("t/#", 1)
+    task = asyncio.create_task(client.run())
+    try:
+        with caplog.at_level(logging.ERROR):
+            await wait_until(lambda: len(got.messages) == 3, message="three messages")
+            await wait_until(lambda: peer.pubacks(), message="a PUBACK")
+            await asyncio.sleep(0.1)
+    finally:
+        task.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await task
+        await client.close()
+    assert peer.pubacks() == [3] and client.connects == 1
+    assert "handler failed on a batch of 2" in caplog.text
 
 
 async def test_a_frozen_broker_is_left_after_the_keepalive_and_the_client_reconnects(broker: Broker) -> None:
@@ -378,5 +331,4 @@ async def test_qos1_messages_are_acknowledged_once_handled(peer: ScriptedPeer) -
         await wait_until(lambda: len([k for k, _ in peer.received if k >> 4 == 4]) == 5, message="five PUBACKs")
     assert [(m.payload, m.qos, m.mid) for m in got.messages] == [
         (b"m0", 1, 100), (b"m1", 1, 101), (b"m2", 1, 102), (b"m3", 1, 103), (b"q0", 0, 0)]
-    pubacks = [int.from_bytes(rest[:2], "big") for k, rest in peer.received if k >> 4 == 4]
-    assert sorted(pubacks) == [100, 101, 102, 103, 200]
+    assert sorted(peer.pubacks()) == [100, 101, 102, 103, 200]

@@ -4,12 +4,16 @@ from __future__ import annotations
 
 import json
 import logging
+import socket
+import threading
 import time
 from typing import Any
 
 import pytest
 
 from fleetmesh.gateway.testing import consumer_bus, running_gateway, wait_until
+
+from .conftest import publish_packet
 
 
 def config(broker_url: str, subscriptions: str, **extra: Any) -> str:
@@ -136,3 +140,55 @@ async def test_qos1_loses_nothing_between_broker_and_bus(broker: Any, publisher:
         got = {(m.key.split("/")[3], m.json()["readings"][0]["value"]) for m in seq.messages}
         assert len(seq.messages) == total and len(got) == total
         assert gw.stats.connector("dev").received == total and gw.stats.connector("dev").normalized == total
+
+
+DEEP = b'{"n": ' + b"[" * 100_000 + b"]" * 100_000 + b"}"
+"""Too deep for any JSON parser's recursion (orjson refuses it, the stdlib's raised RecursionError)."""
+
+
+async def test_a_poison_message_loses_none_of_its_read_batch(peer: Any, record: Any) -> None:
+    """One read batch (a scripted peer sends it in one write): 3 good QoS 1 messages, a deeply nested
+    one, 3 good ones. The bad one is counted; the 6 good ones reach the bus; all 7 are acknowledged."""
+    go = threading.Event()
+    stream = b"".join(publish_packet(b"dev/d1/data", json.dumps({"n": i}).encode(), mid=1 + i) for i in range(3))
+    stream += publish_packet(b"dev/d1/data", DEEP, mid=4)
+    stream += b"".join(publish_packet(b"dev/d1/data", json.dumps({"n": i}).encode(), mid=2 + i) for i in range(3, 6))
+
+    def script(conn: socket.socket) -> None:
+        go.wait(10)
+        conn.sendall(stream)
+
+    peer.scripts.append(script)
+    async with running_gateway(config(peer.url, TELEMETRY, max_payload=300_000)) as gw, \
+            consumer_bus(gw) as bus:
+        seq = record(bus, "fleetmesh/robot/lab/d1/telemetry/seq")
+        await wait_until(lambda: connected(gw), timeout=10, message="connected")
+        go.set()
+        await wait_until(lambda: len(peer.pubacks()) == 7, timeout=10, message="seven PUBACKs")
+        await wait_until(lambda: len(seq.messages) == 6, timeout=10, message="the six good messages")
+        robot = gw.stats.robot("dev", "lab", "d1")
+        assert dict(robot.rejected) == {"too_deep": 1} and robot.received == 7
+        assert gw.stats.connector("dev").restarts == 0
+    assert [m["readings"][0]["value"] for m in seq.json()] == list(range(6))
+    assert sorted(peer.pubacks()) == list(range(1, 8))
+
+
+async def test_bad_and_oversized_qos1_messages_do_not_stall_their_neighbours(
+        broker: Any, publisher: Any, record: Any) -> None:
+    """Against a real broker, one burst: good, deep, 25 oversized (more than the broker's in-flight
+    window of 20: each must be acknowledged once dropped and counted), good."""
+    async with running_gateway(config(broker.url, TELEMETRY, max_payload=10_000)) as gw, consumer_bus(gw) as bus:
+        seq = record(bus, "fleetmesh/robot/lab/d1/telemetry/seq")
+        await wait_until(lambda: connected(gw), timeout=10, message="connected")
+        time.sleep(0.2)
+        infos = [publisher.client.publish("dev/d1/data", json.dumps({"n": i}), qos=1) for i in range(3)]
+        infos.append(publisher.client.publish("dev/d1/data", b"[" * 3000 + b"]" * 3000, qos=1))
+        infos += [publisher.client.publish("dev/d1/data", b"x" * 200_000, qos=1) for _ in range(25)]
+        infos += [publisher.client.publish("dev/d1/data", json.dumps({"n": i}), qos=1) for i in range(3, 6)]
+        for info in infos:
+            info.wait_for_publish(30)
+        await wait_until(lambda: len(seq.messages) == 6, timeout=20, message="the six good messages")
+        robot = gw.stats.robot("dev", "lab", "d1")
+        await wait_until(lambda: robot.received == 32, timeout=10, message="all 32 counted")
+        assert dict(robot.rejected) == {"too_deep": 1, "too_large": 25}
+    assert [m["readings"][0]["value"] for m in seq.json()] == list(range(6))

@@ -83,9 +83,9 @@ class _PacketReader:
     properties stay paho's. QoS 1 and 2 messages, whichever way they came,
     are acknowledged through paho's manual acks once their batch is handled.
 
-    A QoS 0 PUBLISH longer than ``max_packet`` is never buffered whole: its
-    topic is kept, the rest dropped as it arrives (:meth:`skip`), so a flood
-    of oversized messages cannot grow memory.
+    A QoS 0 or 1 PUBLISH longer than ``max_packet`` is never buffered whole:
+    its topic (and packet id) is kept, the rest dropped as it arrives
+    (:meth:`skip`), so a flood of oversized messages cannot grow memory.
 
     One ``recv`` of up to 64 KiB serves a few hundred small messages. A read
     error or the end of the stream is kept and handed to paho on its next
@@ -225,7 +225,7 @@ class ClientSettings:
     will: tuple[str, bytes, int, bool] | None = None
     """(topic, payload, qos, retain) the broker publishes if we vanish."""
     max_packet: int | None = None
-    """QoS 0 publishes longer than this are skipped unbuffered and delivered with ``oversize`` set
+    """QoS 0 and 1 publishes longer than this are skipped unbuffered and delivered with ``oversize`` set
     (the broker is not told a Maximum Packet Size: it would drop them uncounted)."""
 
 
@@ -409,7 +409,8 @@ class MQTTClient:
             if head is not None:
                 first, start, end = head
                 # (start < end: not a malformed length, which paho must see to report it)
-                if limit is not None and end - reader.pos > limit and first & 0xF6 == 0x30 and start < end:
+                if limit is not None and end - reader.pos > limit and first & 0xF0 == 0x30 and first & 6 < 4 \
+                        and start < end:
                     if self._oversized(reader, first, start, end):
                         continue
                     head = None  # its topic is not in yet
@@ -449,10 +450,11 @@ class MQTTClient:
             self._batch = []
             try:
                 self.on_messages(batch)
-            except Exception:
+            except Exception:  # not handed over: not acknowledged (the handler isolates each message itself)
                 self.log.exception("MQTT message handler failed on a batch of %d", len(batch))
+                return
             acked = False
-            for m in batch:  # acknowledged once handled (on the bus), not merely received
+            for m in batch:  # acknowledged once handled (on the bus or counted), not merely received
                 if m.qos:
                     client.ack(m.mid, m.qos)
                     acked = True
@@ -467,17 +469,25 @@ class MQTTClient:
             self._client.ack(mid, qos)
 
     def _oversized(self, reader: _PacketReader, first: int, start: int, end: int) -> bool:
-        """Skip a QoS 0 PUBLISH longer than ``max_packet``, delivering its topic and size; False while
-        its topic is not buffered yet."""
+        """Skip a QoS 0 or 1 PUBLISH longer than ``max_packet``, delivering its topic and size (a QoS 1
+        one is acknowledged with its batch); False while its topic and packet id are not buffered yet."""
         buf = reader.buf
         if start + 2 > len(buf):
             return False
         topic_end = start + 2 + (buf[start] << 8 | buf[start + 1])
-        if topic_end > len(buf):
+        qos = (first >> 1) & 3
+        body = topic_end + 2 * qos
+        if body > len(buf):
             return False
-        topic = buf[start + 2:topic_end].decode(errors="replace")
+        mid = buf[topic_end] << 8 | buf[topic_end + 1] if qos else 0
+        raw = bytes(buf[start + 2:topic_end])
         reader.skip(end)
-        self._batch.append(Incoming(topic, b"", 0, bool(first & 1), oversize=end - topic_end))
+        try:
+            topic = raw.decode()
+        except UnicodeDecodeError:
+            self._drop_bad_topic(raw, qos, mid)
+            return True
+        self._batch.append(Incoming(topic, b"", qos, bool(first & 1), oversize=end - body, mid=mid))
         return True
 
     async def _keepalive(self) -> None:

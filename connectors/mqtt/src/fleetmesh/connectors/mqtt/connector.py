@@ -117,11 +117,17 @@ class MQTTConnector(Connector):
         return entry
 
     def _on_messages(self, batch: list[Incoming]) -> None:
-        topics = self._topics
+        """Hand each message to its routes; one message's failure is counted and stays its own (the
+        client then acknowledges the batch: each message is on the bus or counted)."""
+        topics, context = self._topics, self.context
+        assert context is not None
         for msg in batch:
             handlers, ctx = topics.get(msg.topic) or self._match(msg.topic)
             for handle in handlers:
-                handle(msg, ctx)
+                try:
+                    handle(msg, ctx)
+                except Exception as exc:  # a route counts what it expects; this is what it did not
+                    context.reject("internal", f"{msg.topic}: {type(exc).__name__}: {exc}")
 
     def _on_connection(self, up: bool, reason: str) -> None:
         context = self.context

@@ -11,8 +11,8 @@ Hierarchy::
     │   └── RobotIdError          no robot id in it, or one that is not a valid key segment
     └── BrokerStartError          the test/demo broker (:mod:`.broker`) did not start
 
-Each :class:`PayloadError` has a short ``category`` (``bad_json``, ``bad_text``,
-``no_match``, ``too_large``, ``robot_id``) used as the counter and log key.
+Each :class:`PayloadError` has a short ``category`` (``bad_json``, ``too_deep``,
+``bad_text``, ``no_match``, ``too_large``, ``robot_id``) used as the counter and log key.
 """
 
 from __future__ import annotations
@@ -57,7 +57,8 @@ class PayloadError(MQTTError, ValueError):
 
 
 class PayloadDecodeError(PayloadError):
-    """A payload is not in the declared format (bad JSON, bad text encoding, no regex match, too large)."""
+    """A payload is not in the declared format (bad or too deeply nested JSON, bad text encoding, no regex
+    match, too large)."""
 
     category = "bad_payload"
 

@@ -51,6 +51,8 @@ def _parser(fmt: PayloadFormat) -> Callable[[bytes], Any]:
                 return json.loads(payload)
             except (ValueError, UnicodeDecodeError) as exc:
                 raise PayloadDecodeError(f"not JSON ({exc}): {_preview(payload)}", "bad_json") from None
+            except RecursionError:  # orjson stops at 1024 levels; the stdlib runs out of stack
+                raise PayloadDecodeError(f"JSON nested too deeply: {_preview(payload)}", "too_deep") from None
 
         return decode_json
 
