@@ -175,6 +175,31 @@ async def test_unsolicited_estop(robot: Any, connector_block: Any, config_text: 
         await wait_until(lambda: robot.received.count("echo") >= 2, message="keepalive lines")
 
 
+@pytest.mark.parametrize("keepalive", ["ping", "status"])
+async def test_a_keepalive_error_is_not_the_reply_of_the_outstanding_command(
+        robot: Any, connector_block: Any, config_text: Any, keepalive: str) -> None:
+    """A reply belongs to the request that caused it: the keepalive's ``CommandError: ping`` (its line
+    matches ``command_errors``) does not reject the goto driving meanwhile, nor do a poll's lines."""
+    block = connector_block(robot.port)
+    block["session"]["keepalive"] = {"send": keepalive, "period": 0.05}
+    if keepalive == "status":  # a poll that errors, next to the normal one
+        block["poll"].append({"send": "ping", "period": 0.05, "timeout": 0.5, "quiet": 0.05})
+        block["session"]["keepalive"] = {"send": "echo", "period": 0.05}
+    robot.speed = 2000.0  # goal_1 is 2 m away: a second of keepalives and polls while it drives
+    async with running_gateway(config_text(block)) as gw, consumer_bus(gw) as bus:
+        client = FleetClient(bus)
+        await state_where(client, lambda s: s.pose is not None, "the robot online")
+        r = await client.send(FLEET, RID, MoveToGoal(goal="goal_1"))
+        assert (r.status, r.message) == (CommandStatus.SUCCEEDED, "Arrived at goal_1")
+        assert robot.received.count("ping") >= 5
+        # a real error of the command is still its reply, keepalives and polls in flight or not
+        for _ in range(5):
+            r = await client.send(FLEET, RID, MoveToGoal(goal="nowhere"))
+            assert (r.status, r.message) == (CommandStatus.REJECTED, "CommandError: goto nowhere")
+        r = await client.send(FLEET, RID, MoveToGoal(goal="goal_2"))
+        assert (r.status, r.message) == (CommandStatus.SUCCEEDED, "Arrived at goal_2")
+
+
 async def test_garbage_and_overlong_lines(connector_block: Any, config_text: Any, password: str) -> None:
     """A peer that sends undecodable bytes, a value out of range, and a 10 MB line without a newline."""
     done = asyncio.Event()

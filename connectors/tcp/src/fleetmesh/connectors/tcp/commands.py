@@ -4,7 +4,9 @@ One command is outstanding per robot. A new one either takes over (the old
 one replies ``failed``, superseded) or is refused, as its ``busy`` says. Each
 received line is checked against the outstanding command's patterns in the
 order rejected, failed, succeeded, accepted; the robot's line is the reply's
-message. Without an outcome within ``timeout`` the reply is ``accepted`` if an
+message. A line matching the connector's ``command_errors`` rejects the
+command only when it is the command's (the session tells: see
+:mod:`.requests`). Without an outcome within ``timeout`` the reply is ``accepted`` if an
 accepted pattern matched, else ``timeout``.
 """
 
@@ -12,6 +14,7 @@ from __future__ import annotations
 
 import asyncio
 import re
+import time
 from collections.abc import Awaitable, Callable, Mapping
 from dataclasses import dataclass, field
 from typing import Any
@@ -30,7 +33,8 @@ class CompiledCommand:
     def __init__(self, action: str, spec: CommandSpec, errors: list[str]):
         self.action = action
         self.spec = spec
-        self.rejected = [RegexTemplate(p) for p in [*spec.rejected, *errors]]
+        self.rejected = [RegexTemplate(p) for p in spec.rejected]
+        self.errors = [RegexTemplate(p) for p in errors]
         self.failed = [RegexTemplate(p) for p in spec.failed]
         self.succeeded = [RegexTemplate(p) for p in spec.succeeded]
         self.accepted = [RegexTemplate(p) for p in spec.accepted]
@@ -39,7 +43,9 @@ class CompiledCommand:
         """The line to send and the patterns to watch; raises MappingError when the command lacks a field."""
         line = str(self.spec.send.render(ctx))
         out = Outstanding(
+            line=line,
             rejected=[t.compile(ctx) for t in self.rejected],
+            errors=[t.compile(ctx) for t in self.errors],
             failed=[t.compile(ctx) for t in self.failed],
             succeeded=[t.compile(ctx) for t in self.succeeded],
             accepted=[t.compile(ctx) for t in self.accepted],
@@ -51,7 +57,10 @@ class CompiledCommand:
 class Outstanding:
     """A command waiting for its outcome line."""
 
+    line: str
     rejected: list[re.Pattern[str]]
+    errors: list[re.Pattern[str]]
+    """The connector's ``command_errors``: they reject the command when the error line is its."""
     failed: list[re.Pattern[str]]
     succeeded: list[re.Pattern[str]]
     accepted: list[re.Pattern[str]]
@@ -59,6 +68,9 @@ class Outstanding:
     outcome: asyncio.Future[tuple[CommandStatus, str]] = field(
         default_factory=lambda: asyncio.get_running_loop().create_future())
     accepted_line: str | None = None
+    sent_at: float = 0.0
+    answered: bool = False
+    """One of its patterns matched a line: the robot answered it."""
 
     @property
     def waits(self) -> bool:
@@ -70,18 +82,25 @@ class Outstanding:
         if not self.outcome.done():
             self.outcome.set_result((status, message))
 
-    def feed(self, line: str) -> None:
-        """Check one received line."""
+    def is_error(self, line: str) -> bool:
+        """Whether ``line`` matches one of the connector's ``command_errors``."""
+        return any(rx.search(line) for rx in self.errors)
+
+    def feed(self, line: str, errors: bool = True) -> None:
+        """Check one received line (``errors``: the ``command_errors`` apply, the line is the command's)."""
         if self.outcome.done():
             return
-        for status, patterns in ((CommandStatus.REJECTED, self.rejected), (CommandStatus.FAILED, self.failed),
-                                 (CommandStatus.SUCCEEDED, self.succeeded)):
+        for status, patterns in ((CommandStatus.REJECTED, self.rejected),
+                                 (CommandStatus.REJECTED, self.errors if errors else ()),
+                                 (CommandStatus.FAILED, self.failed), (CommandStatus.SUCCEEDED, self.succeeded)):
             for rx in patterns:
                 if rx.search(line):
+                    self.answered = True
                     self.finish(status, line)
                     return
         for rx in self.accepted:
             if rx.search(line):
+                self.answered = True
                 self.accepted_line = line
                 if not self.succeeded:
                     self.finish(CommandStatus.ACCEPTED, line)
@@ -97,10 +116,10 @@ class CommandTracker:
     def __init__(self) -> None:
         self.pending: Outstanding | None = None
 
-    def feed(self, line: str) -> None:
-        """Check one received line against the outstanding command, if any."""
+    def feed(self, line: str, errors: bool = True) -> None:
+        """Check one received line against the outstanding command, if any (see :meth:`Outstanding.feed`)."""
         if self.pending is not None:
-            self.pending.feed(line)
+            self.pending.feed(line, errors)
 
     def abort(self, reason: str) -> None:
         """The session ended: the outstanding command fails with ``reason``."""
@@ -123,6 +142,7 @@ class CommandTracker:
                 return reply(command, CommandStatus.REJECTED, f"busy with command {busy_id}")
             current.finish(CommandStatus.FAILED, f"superseded by command {command.id} ({compiled.action})")
         watch.command = command
+        watch.sent_at = time.monotonic()
         self.pending = watch
         try:
             await send(line)

@@ -429,7 +429,8 @@ class TcpConfig(ConnectorConfig):
                                              "false: one per line. Commands and telemetry see every line.")
     commands: dict[str, CommandSpec] = Field(default_factory=dict, description="Action name -> command.")
     command_errors: list[str] = Field(default_factory=list,
-                                      description="Patterns that reject whichever command is outstanding "
+                                      description="Patterns that reject the outstanding command when the "
+                                                  "error line is its reply, not a keepalive's or a poll's "
                                                   "(e.g. '^CommandError:').")
 
     @field_validator("framing", mode="before")

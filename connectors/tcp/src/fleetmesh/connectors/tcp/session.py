@@ -6,7 +6,7 @@ the connector decides what follows (reconnect with backoff, or wait for the
 robot to dial in again). Incoming frames are handled in one place,
 :meth:`Session._on_line` / :meth:`Session._on_frame`: patterns feed the state,
 an open poll reply collects them into one update, and the outstanding command
-sees every line.
+sees every line (an error line only when it is the command's: :mod:`.requests`).
 """
 
 from __future__ import annotations
@@ -23,6 +23,7 @@ from fleetmesh.connectors.tcp.config import BinaryFraming, KeepaliveConfig, Poll
 from fleetmesh.connectors.tcp.errors import ConnectionClosed, RobotUnresponsive
 from fleetmesh.connectors.tcp.framing import FrameReader, LineReader
 from fleetmesh.connectors.tcp.patterns import CompiledPatterns, FrameFeed
+from fleetmesh.connectors.tcp.requests import Requests
 from fleetmesh.connectors.tcp.script import run_login
 from fleetmesh.gateway.connector import RobotHandle, command_context
 from fleetmesh.gateway.mapping import merge_fields
@@ -97,6 +98,8 @@ class Session:
         self.writer = writer
         self.peer = peer
         self.tracker = CommandTracker()
+        own = [p.send for p in self.config.poll] + [self.config.session.keepalive.send or ""]
+        self.requests = Requests(own, self.config.session.timeout)
         self.frames = 0
         """Lines (or binary frames) received after the login."""
         self.established = False
@@ -224,7 +227,13 @@ class Session:
                 self._unsolicited = merge_fields(self._unsolicited, fields)
             else:
                 robot.update(fields)
-        self.tracker.feed(line)
+        command = self.tracker.pending
+        if command is not None and command.is_error(line):
+            mine = self.requests.commands_error(line, command.line, command.sent_at, command.answered)
+            self.tracker.feed(line, errors=mine)
+        else:
+            self.requests.received()
+            self.tracker.feed(line)
 
     def _mapping_error(self, detail: str) -> None:
         self.robot.reject("mapping", detail)
@@ -256,6 +265,7 @@ class Session:
     async def _poll_once(self, poll: PollConfig) -> None:
         pending = _Reply(poll, time.monotonic())
         self._reply = pending
+        asked = self.requests.asked(poll.send, poll=True)
         try:
             await self.send(poll.send)
             deadline = pending.started + poll.timeout
@@ -271,6 +281,7 @@ class Session:
                     await asyncio.wait_for(pending.changed.wait(), remaining)
         finally:
             self._reply = None
+            self.requests.answered(asked)
         if pending.fields:
             self.robot.update(pending.fields)
         if pending.frames:
@@ -284,6 +295,7 @@ class Session:
     async def _keepalive(self, line: str, period: float) -> None:
         while True:
             await asyncio.sleep(period)
+            self.requests.asked(line)
             await self.send(line)
 
     async def _watchdog(self, idle: float) -> None:
