@@ -8,7 +8,7 @@ import logging
 import pytest
 
 from fleetmesh.gateway.client import FleetClient
-from fleetmesh.gateway.testing import consumer_bus, running_gateway, wait_until
+from fleetmesh.gateway.testing import consumer_bus, free_port, running_gateway, wait_until
 from fleetmesh.schemas import CommandStatus, OperationalState, Pause, PresenceStatus
 
 from .conftest import PROFILE
@@ -152,3 +152,24 @@ async def test_back_to_back_polling_stops_promptly(agv_sim, port):
             polls = device.polls
             await asyncio.sleep(0.2)
             assert device.polls == polls
+
+
+@pytest.mark.timeout(60)
+async def test_failed_reconnects_log_a_bounded_number_of_lines(caplog):
+    """pymodbus warns once per failed connect attempt ("Failed to connect ..."; it only folds a line
+    repeated back to back): with three endpoints down, those go through our rate-limited log, so 60
+    failed reconnects within the log interval make a line or two, not 60."""
+    caplog.set_level(logging.WARNING)
+    ports = [free_port() for _ in range(3)]
+    devices = ", ".join(f"{{id: agv-{i}, port: {p}, unit: 1, profile: agv-x}}" for i, p in enumerate(ports))
+    config = fast_yaml(ports[0]).replace("log_interval: 0.5", "log_interval: 60")
+    config = config[:config.index("    devices:")] + f"    devices: [{devices}]\n"
+    async with running_gateway(config) as gw:
+        def failures() -> int:
+            stats = gw.contexts["modbus"].connector.stats().values()
+            return sum(int(d["connect_failures"]) for d in stats)
+
+        await wait_until(lambda: failures() >= 60, timeout=30, message="60 failed connects")
+    pymodbus_lines = [r for r in caplog.records if "Failed to connect" in r.getMessage()]
+    assert 1 <= len(pymodbus_lines) <= 2, [r.getMessage() for r in pymodbus_lines]
+    assert all(r.name.startswith("fleetmesh") for r in pymodbus_lines)

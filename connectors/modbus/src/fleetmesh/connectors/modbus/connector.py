@@ -9,6 +9,7 @@ from fleetmesh.connectors.modbus.config import ModbusConfig
 from fleetmesh.connectors.modbus.device import Device
 from fleetmesh.connectors.modbus.errors import EncodeError
 from fleetmesh.connectors.modbus.link import Link
+from fleetmesh.connectors.modbus.pymodbus_log import route_pymodbus_log
 from fleetmesh.gateway.connector import (
     Connector,
     ConnectorContext,
@@ -51,6 +52,7 @@ class ModbusConnector(Connector):
 
     async def run(self, context: ConnectorContext) -> None:
         cfg = self.config
+        route_pymodbus_log(context.ratelog.interval)
         await self.close()
         self.devices = {}
         for dev, profile in cfg.device_profiles():
