@@ -17,8 +17,9 @@ import importlib.util
 import socket
 import sys
 import textwrap
+import threading
 import time
-from collections.abc import AsyncIterator, Awaitable, Callable
+from collections.abc import AsyncIterator, Awaitable, Callable, Iterator
 from pathlib import Path
 from types import ModuleType
 from typing import Any
@@ -30,7 +31,8 @@ from fleetmesh.gateway.hookspecs import hookimpl
 from fleetmesh.gateway.plugins import Registry, get_plugin_manager
 from fleetmesh.gateway.runtime import Gateway
 
-__all__ = ["consumer_bus", "free_port", "import_script", "registry_with", "running_gateway", "wait_until"]
+__all__ = ["LoopThread", "Published", "consumer_bus", "free_port", "gateway_thread", "import_script", "registry_with",
+           "running_gateway", "wait_until"]
 
 
 def import_script(path: Path, name: str) -> ModuleType:
@@ -102,3 +104,77 @@ def consumer_bus(target: Gateway | str, mode: str = "client") -> Bus:
     """A Bus that connects to a gateway (or an endpoint) from this process."""
     endpoint = target if isinstance(target, str) else target.endpoint  # type: ignore[attr-defined]
     return Bus(BusConfig(mode=mode, listen=[], connect=[endpoint]))  # type: ignore[arg-type]
+
+
+class LoopThread:
+    """An event loop in a thread of its own, for tests driven synchronously (hypothesis examples)::
+
+        with LoopThread() as loop:
+            value = loop.run(some_coroutine())   # runs on that loop, returns its result
+    """
+
+    def __init__(self) -> None:
+        self.loop = asyncio.new_event_loop()
+        self._thread = threading.Thread(target=self.loop.run_forever, name="test loop", daemon=True)
+
+    def __enter__(self) -> LoopThread:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.loop.call_soon_threadsafe(self.loop.stop)
+        self._thread.join(10)
+        self.loop.close()
+
+    def run(self, coro: Awaitable[Any], timeout: float = 30.0) -> Any:
+        """Run ``coro`` on the thread's loop and wait for its result (exceptions are raised here)."""
+        async def wrapped() -> Any:
+            return await coro
+        return asyncio.run_coroutine_threadsafe(wrapped(), self.loop).result(timeout)
+
+
+@contextlib.contextmanager
+def gateway_thread(yaml_text: str, plugins: Registry | None = None) -> Iterator[tuple[Gateway, LoopThread]]:
+    """:func:`running_gateway` on a :class:`LoopThread`: the gateway and the loop to reach it with."""
+    with LoopThread() as thread:
+        gate: contextlib.AbstractAsyncContextManager[Gateway] = running_gateway(yaml_text, plugins=plugins)
+        gateway = thread.run(gate.__aenter__())
+        try:
+            yield gateway, thread
+        finally:
+            thread.run(gate.__aexit__(None, None, None))
+
+
+class Published:
+    """What a connector publishes, exactly as it goes on the bus, hooked on its context's ``on_publish``
+    (called as it publishes: a test knows what one input produced, no waiting on the bus)."""
+
+    def __init__(self, gateway: Gateway, connector: str):
+        self._lock = threading.Lock()
+        self._items: list[tuple[str, bytes]] = []
+        gateway.contexts[connector].on_publish.append(self._hook)
+
+    def _hook(self, key: str, model: Any, data: bytes) -> None:
+        with self._lock:
+            self._items.append((key, data))
+
+    def drain(self) -> list[tuple[str, bytes]]:
+        """``(key, payload)`` published since the last drain."""
+        with self._lock:
+            out, self._items = self._items, []
+        return out
+
+    def assert_valid(self) -> int:
+        """Every state, presence and telemetry payload published since the last drain validates against its
+        schema (raises pydantic's ValidationError otherwise); returns how many there were."""
+        from fleetmesh.gateway import keys
+        from fleetmesh.schemas import Presence, RobotState, Telemetry
+
+        models: dict[str, Any] = {"state": RobotState, "presence": Presence, "telemetry": Telemetry}
+        items = self.drain()
+        for key, data in items:
+            parsed = keys.parse_robot_key(key)
+            model = models.get(parsed.kind) if parsed else None
+            if model is not None:
+                model.model_validate_json(data)
+        return len(items)
