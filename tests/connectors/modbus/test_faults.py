@@ -4,14 +4,24 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import sys
 
 import pytest
 
 from fleetmesh.gateway.client import FleetClient
-from fleetmesh.gateway.testing import consumer_bus, free_port, running_gateway, wait_until
+from fleetmesh.gateway.testing import (
+    FAULTS,
+    PeerProcess,
+    Relay,
+    consumer_bus,
+    fault,
+    free_port,
+    running_gateway,
+    wait_until,
+)
 from fleetmesh.schemas import CommandStatus, OperationalState, Pause, PresenceStatus
 
-from .conftest import PROFILE
+from .conftest import PROFILE, SIMULATOR
 
 STATE = "fleetmesh/robot/agv/agv-1/state"
 PRESENCE = "fleetmesh/robot/agv/agv-1/presence"
@@ -173,3 +183,45 @@ async def test_failed_reconnects_log_a_bounded_number_of_lines(caplog):
     pymodbus_lines = [r for r in caplog.records if "Failed to connect" in r.getMessage()]
     assert 1 <= len(pymodbus_lines) <= 2, [r.getMessage() for r in pymodbus_lines]
     assert all(r.name.startswith("fleetmesh") for r in pymodbus_lines)
+
+
+@pytest.mark.timeout(90)
+@pytest.mark.parametrize("kind", FAULTS)
+async def test_fault_matrix(kind, port):
+    """The example AGV as a real process behind a relay: killed (then restarted), frozen (SIGSTOP), slow
+    (each chunk 0.1 s late, within the 0.5 s timeout) or sending garbage (bytes that are no Modbus reply).
+    Figures: a killed or frozen device goes offline, counted, and comes back by itself; a slow one stays
+    online with no failure; garbage costs at most a dropped connection, counted, and polling goes on."""
+    peer = await PeerProcess([sys.executable, str(SIMULATOR), "--port", str(port)], port).start()
+    relay = await Relay(port).start()
+    try:
+        async with running_gateway(fast_yaml(relay.port)) as gw, consumer_bus(gw) as bus:
+            client = FleetClient(bus)
+            await wait_until(lambda: _status_is(client, PresenceStatus.ONLINE), timeout=15, message="online")
+            counters = gw.stats.robots["agv/agv-1"]
+            device = gw.contexts["modbus"].connector.devices[("agv", "agv-1")]
+            failures = sum(counters.failures.values())
+            async with fault(kind, peer, relay, slow=0.1, garbage=b"\x00\x01\x00\x00\x00\xff" + b"\xee" * 300):
+                if kind in ("killed", "frozen"):
+                    await wait_until(lambda: _status_is(client, PresenceStatus.OFFLINE), timeout=15,
+                                     message="offline")
+                    state = (await client.states())[STATE]
+                    assert state.operational_state == OperationalState.OFFLINE
+                else:
+                    polls = device.polls
+                    await wait_until(lambda: device.polls > polls + 5, timeout=15, message="polls go on")
+            await wait_until(lambda: _status_is(client, PresenceStatus.ONLINE), timeout=20,
+                             message="online after the fault")
+            polls = device.polls
+            await wait_until(lambda: device.polls > polls + 5, timeout=15, message="polling after the fault")
+            if kind in ("killed", "frozen"):
+                assert sum(counters.failures.values()) >= failures + 2 and counters.reconnects >= 1
+                assert relay.connections >= 2
+            elif kind == "slow":
+                assert sum(counters.failures.values()) == failures and relay.connections == 1
+            else:
+                assert sum(counters.failures.values()) <= failures + 1  # one failed poll, if any
+            assert gw.stats.connector("modbus").restarts == 0
+    finally:
+        await relay.close()
+        peer.close()

@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import asyncio
 import json
 import logging
+import signal
 import socket
 import threading
 import time
@@ -11,12 +13,20 @@ from typing import Any
 
 import pytest
 
-from fleetmesh.gateway.testing import consumer_bus, running_gateway, wait_until
+from fleetmesh.gateway.testing import (
+    FAULTS,
+    Relay,
+    consumer_bus,
+    fault,
+    running_gateway,
+    wait_until,
+)
 
 from .conftest import publish_packet
 
 
 def config(broker_url: str, subscriptions: str, **extra: Any) -> str:
+    extra = {"keepalive": 5, **extra}
     lines = "".join(f"        {k}: {v}\n" for k, v in extra.items())
     return f"""
     gateway: {{log_interval: 30}}
@@ -26,7 +36,6 @@ def config(broker_url: str, subscriptions: str, **extra: Any) -> str:
         fleet: lab
         broker: {broker_url}
         offline_after: 1
-        keepalive: 5
         backoff: {{initial: 0.1, maximum: 0.5}}
 {lines}        subscriptions:
 {subscriptions}
@@ -45,32 +54,86 @@ TELEMETRY = """          - topic: dev/+/data
 """
 
 
-async def test_broker_restart_reconnects_and_resubscribes(broker: Any, publisher: Any, record: Any) -> None:
-    async with running_gateway(config(broker.url, TELEMETRY)) as gw, consumer_bus(gw) as bus:
-        seq = record(bus, "fleetmesh/robot/lab/dev-1/telemetry/seq")
-        presence = record(bus, "fleetmesh/robot/lab/dev-1/presence")
-        counters = gw.stats.connector("dev")
+class BrokerPeer:
+    """The test broker as the fault matrix's peer (a real process: killed, frozen, thawed, started again)."""
 
-        def seen(n: int) -> bool:
-            return any(r["readings"][0]["value"] == n for r in seq.json())
+    def __init__(self, broker: Any):
+        self.broker = broker
 
-        def publish_until_seen(n: int) -> bool:
-            publisher.client.publish("dev/dev-1/data", json.dumps({"n": n}), qos=0)
-            return seen(n)
+    def kill(self) -> None:
+        self.broker.process.kill()
+        self.broker.process.wait(10)
+        self.broker.process = None
 
-        await wait_until(lambda: publish_until_seen(1), timeout=10, message="first message")
-        assert presence.last()["status"] == "online"
+    def freeze(self) -> None:
+        self.broker.process.send_signal(signal.SIGSTOP)
 
-        broker.stop()
-        await wait_until(lambda: (presence.last() or {}).get("status") == "offline", timeout=15,
-                         message="dev-1 offline while the broker is down")
-        assert "lost" in presence.last()["reason"]
-        assert counters.failures["broker"] >= 1 and not counters.rejected  # a lost broker is no bad payload
-        broker.start()
-        await wait_until(lambda: counters.reconnects >= 1, timeout=15, message="reconnect")
-        await wait_until(lambda: publish_until_seen(2), timeout=15, message="a message after the restart")
-        assert presence.last()["status"] == "online"
-        assert counters.restarts == 0
+    def thaw(self) -> None:
+        self.broker.process.send_signal(signal.SIGCONT)
+
+    async def start(self) -> None:
+        await asyncio.to_thread(self.broker.start)
+
+
+@pytest.mark.parametrize("kind", FAULTS)
+async def test_fault_matrix(kind: str, broker: Any, publisher: Any, record: Any) -> None:
+    """The broker killed (then restarted), frozen (SIGSTOP), slow (each chunk 0.3 s late through a relay)
+    or sending garbage (a malformed packet). QoS 1 messages numbered 0..149: 50 before, 50 during, 50
+    after the fault. Figures: never a duplicate; nothing lost before or after; during the fault nothing
+    lost on a slow link (no reconnect), and a broken connection is noticed (offline, counted), comes back
+    by itself and is resubscribed: every message published once it is back arrives."""
+    relay = await Relay(broker.port).start()
+    extra = {"keepalive": 5, "connect_timeout": 2}
+    try:
+        async with running_gateway(config(f"mqtt://127.0.0.1:{relay.port}", TELEMETRY, **extra)) as gw, \
+                consumer_bus(gw) as bus:
+            seq = record(bus, "fleetmesh/robot/lab/dev-1/telemetry/seq")
+            presence = record(bus, "fleetmesh/robot/lab/dev-1/presence")
+            counters = gw.stats.connector("dev")
+            client = gw.contexts["dev"].connector.client
+
+            def values() -> list[int]:
+                return [r["readings"][0]["value"] for r in seq.json()]
+
+            def publish(numbers: range) -> None:
+                infos = [publisher.client.publish("dev/dev-1/data", json.dumps({"n": n}), qos=1) for n in numbers]
+                for info in infos:
+                    info.wait_for_publish(30)
+
+            def publish_until_seen(marker: int) -> bool:
+                publisher.client.publish("dev/dev-1/data", json.dumps({"n": marker}), qos=0)
+                return marker in values()
+
+            await wait_until(lambda: publish_until_seen(-1), timeout=10, message="subscribed")
+            publish(range(0, 50))
+            await wait_until(lambda: set(range(50)) <= set(values()), timeout=15, message="0..49")
+            async with fault(kind, BrokerPeer(broker), relay, garbage=b"\xf0\x00" * 8):
+                if kind in ("slow", "garbage"):
+                    publish(range(50, 100))
+                if kind != "slow":
+                    await wait_until(lambda: (presence.last() or {}).get("status") == "offline", timeout=15,
+                                     message="offline while the connection is broken")
+                else:
+                    await wait_until(lambda: set(range(50, 100)) <= set(values()), timeout=30,
+                                     message="50..99 through the slow link")
+            await wait_until(lambda: client.connected and publish_until_seen(-2), timeout=30,
+                             message="connected and subscribed again")
+            publish(range(100, 150))
+            await wait_until(lambda: set(range(100, 150)) <= set(values()), timeout=15, message="100..149")
+            got = [n for n in values() if n >= 0]
+            lost = sorted(set(range(150)) - set(got))
+            assert len(got) == len(set(got)), "a duplicate"
+            assert got == sorted(got), "out of order"
+            if kind == "slow":
+                assert lost == [] and client.connects == 1 and counters.failures["broker"] == 0
+            else:
+                assert all(50 <= n < 100 for n in lost)  # only what was sent while the link was broken
+                assert counters.failures["broker"] >= 1 and counters.reconnects >= 1
+                assert "lost" in next(p for p in presence.json() if p["status"] == "offline")["reason"]
+                assert presence.last()["status"] == "online"
+            assert counters.restarts == 0 and not counters.rejected  # a lost broker is no bad payload
+    finally:
+        await relay.close()
 
 
 MALFORMED = """          - topic: dev/+/json

@@ -14,7 +14,9 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import importlib.util
+import signal
 import socket
+import subprocess
 import sys
 import textwrap
 import threading
@@ -31,8 +33,8 @@ from fleetmesh.gateway.hookspecs import hookimpl
 from fleetmesh.gateway.plugins import Registry, get_plugin_manager
 from fleetmesh.gateway.runtime import Gateway
 
-__all__ = ["LoopThread", "Published", "consumer_bus", "free_port", "gateway_thread", "import_script", "registry_with",
-           "running_gateway", "wait_until"]
+__all__ = ["FAULTS", "LoopThread", "PeerProcess", "Published", "Relay", "consumer_bus", "fault", "free_port",
+           "gateway_thread", "import_script", "registry_with", "running_gateway", "wait_until"]
 
 
 def import_script(path: Path, name: str) -> ModuleType:
@@ -178,3 +180,145 @@ class Published:
             if model is not None:
                 model.model_validate_json(data)
         return len(items)
+
+
+# ---------------------------------------------------------------------- faults
+
+FAULTS = ("killed", "frozen", "slow", "garbage")
+"""The fault matrix: the peer SIGKILLed (then restarted), frozen (SIGSTOP, then SIGCONT), slow (every
+chunk delayed on the way), or sending garbage (bytes injected into what the connector reads)."""
+
+
+class PeerProcess:
+    """A peer (robot, broker) as a real process listening on ``port``: killed, frozen, thawed, restarted."""
+
+    def __init__(self, argv: list[str], port: int):
+        self.argv = argv
+        self.port = port
+        self.process: subprocess.Popen[bytes] | None = None
+
+    async def start(self) -> PeerProcess:
+        """Start it and wait until its port accepts connections."""
+        self.process = subprocess.Popen(self.argv, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
+                                        stderr=subprocess.DEVNULL)
+
+        def listening() -> bool:
+            with socket.socket() as s:
+                s.settimeout(0.2)
+                return s.connect_ex(("127.0.0.1", self.port)) == 0
+        await wait_until(listening, timeout=15, message=f"{self.argv[0]} listening on {self.port}")
+        return self
+
+    def kill(self) -> None:
+        """SIGKILL, and reap it."""
+        if self.process is not None:
+            self.process.kill()
+            self.process.wait(10)
+
+    def freeze(self) -> None:
+        """SIGSTOP: the process answers nothing, its sockets stay open."""
+        assert self.process is not None
+        self.process.send_signal(signal.SIGSTOP)
+
+    def thaw(self) -> None:
+        """SIGCONT."""
+        assert self.process is not None
+        self.process.send_signal(signal.SIGCONT)
+
+    def close(self) -> None:
+        """Thaw and kill it if it still runs."""
+        if self.process is not None and self.process.poll() is None:
+            self.thaw()
+            self.kill()
+
+
+class Relay:
+    """A TCP relay on 127.0.0.1 (``port``) to ``target_port``: the slow link and the garbage of the fault matrix.
+
+    ``delay`` seconds pass before each chunk is forwarded (both ways); :meth:`inject` writes bytes to every
+    open connection's connector side, as if the peer had sent them. A side that closes closes the other.
+    """
+
+    def __init__(self, target_port: int):
+        self.target_port = target_port
+        self.delay = 0.0
+        self.port = 0
+        self.connections = 0
+        self._server: asyncio.Server | None = None
+        self._downstream: set[asyncio.StreamWriter] = set()
+        self._tasks: set[asyncio.Task[None]] = set()
+
+    async def start(self) -> Relay:
+        self._server = await asyncio.start_server(self._accept, "127.0.0.1", 0)
+        self.port = int(self._server.sockets[0].getsockname()[1])
+        return self
+
+    async def _accept(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        try:
+            up_reader, up_writer = await asyncio.open_connection("127.0.0.1", self.target_port)
+        except OSError:
+            writer.close()
+            return
+        self.connections += 1
+        self._downstream.add(writer)
+        pumps = [asyncio.create_task(self._pump(reader, up_writer)), asyncio.create_task(self._pump(up_reader, writer))]
+        self._tasks.update(pumps)
+        try:
+            await asyncio.wait(pumps, return_when=asyncio.FIRST_COMPLETED)
+        finally:
+            for task in pumps:
+                task.cancel()
+                self._tasks.discard(task)
+            self._downstream.discard(writer)
+            for w in (writer, up_writer):
+                w.close()
+
+    async def _pump(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        with contextlib.suppress(OSError):
+            while data := await reader.read(65536):
+                if self.delay:
+                    await asyncio.sleep(self.delay)
+                writer.write(data)
+                await writer.drain()
+
+    def inject(self, data: bytes) -> None:
+        """Send ``data`` to every connected connector, as from the peer."""
+        for writer in list(self._downstream):
+            writer.write(data)
+
+    async def close(self) -> None:
+        if self._server is not None:
+            self._server.close()
+        for writer in list(self._downstream):
+            writer.close()
+        for task in list(self._tasks):
+            task.cancel()
+
+
+@contextlib.asynccontextmanager
+async def fault(kind: str, peer: Any, relay: Relay, garbage: bytes = b"\xff" * 64, slow: float = 0.3
+                ) -> AsyncIterator[None]:
+    """Apply one fault of :data:`FAULTS` for the ``async with`` body, and clear it on exit: a killed peer
+    is started again (``await peer.start()``), a frozen one thawed, the relay sped up. ``peer`` has
+    ``kill``, ``freeze``, ``thaw`` and ``start`` (a :class:`PeerProcess`, or an adapter)."""
+    if kind == "killed":
+        peer.kill()
+        yield
+        await peer.start()
+    elif kind == "frozen":
+        peer.freeze()
+        try:
+            yield
+        finally:
+            peer.thaw()
+    elif kind == "slow":
+        relay.delay = slow
+        try:
+            yield
+        finally:
+            relay.delay = 0.0
+    elif kind == "garbage":
+        relay.inject(garbage)
+        yield
+    else:
+        raise ValueError(f"unknown fault {kind!r} (one of {', '.join(FAULTS)})")
