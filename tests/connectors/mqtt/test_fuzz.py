@@ -6,13 +6,20 @@ with a real broker connection behind it. Whatever the batch holds (JSON with NaN
 numbers, deep nesting; bytes that are no text; payloads past ``max_payload``; robot ids that are no
 key segment), nothing escapes the connector, nothing it counts as its own failure (``internal``)
 happens, every matched message is received and then counted (on the bus, unchanged or rejected),
-and what reaches the bus validates against our schema. ``--hypothesis-profile=slow``: 10,000 batches.
+and what reaches the bus validates against our schema.
+
+Below the connector, the client's own parser gets packet streams on a real socket from a scripted peer:
+topics of any bytes (most not UTF-8), payloads past ``max_packet``, QoS 0 and 1.
+``--hypothesis-profile=slow``: 10,000 examples each.
 """
 
 from __future__ import annotations
 
+import asyncio
 import json
 import math
+import queue
+import threading
 from collections.abc import Iterator
 from typing import Any
 
@@ -21,11 +28,15 @@ from hypothesis import example, given
 from hypothesis import strategies as st
 from paho.mqtt.client import topic_matches_sub
 
+from fleetmesh.connectors.mqtt.address import parse_broker_url
 from fleetmesh.connectors.mqtt.broker import start_broker
-from fleetmesh.connectors.mqtt.client import Incoming
+from fleetmesh.connectors.mqtt.client import ClientSettings, Incoming, MQTTClient
+from fleetmesh.gateway.backoff import BackoffConfig
 from fleetmesh.gateway.counters import Counters
 from fleetmesh.gateway.runtime import Gateway
 from fleetmesh.gateway.testing import LoopThread, Published, gateway_thread, wait_until
+
+from .conftest import ScriptedPeer, publish_packet
 
 MAX_PAYLOAD = 4096
 FILTERS = ("fz/+/json", "fz/+/text", "ids/json")
@@ -146,3 +157,102 @@ def test_fuzzed_batches_reach_the_bus_valid_or_are_counted(harness: Harness, bat
     outcomes = counters.normalized + counters.unchanged + sum(counters.rejected.values()) - before[1]
     assert outcomes >= matched, counters.as_dict()
     harness.published.assert_valid()
+
+
+# --------------------------------------------------------------------------- the wire, below the connector
+
+MAX_PACKET = 2000
+
+
+class Wire:
+    """One long connection from a scripted peer (a real socket) to the event-loop client, fed packet
+    streams by the test; the client's deliveries and the peer's PUBACKs are recorded."""
+
+    def __init__(self) -> None:
+        self.peer = ScriptedPeer()
+        self.outbox: queue.Queue[bytes | None] = queue.Queue()
+        self.peer.scripts.append(self._script)
+        self.got: list[Incoming] = []
+        self.thread = LoopThread()
+        self.client = MQTTClient(ClientSettings(parse_broker_url(self.peer.url), "fuzz-wire", max_packet=MAX_PACKET,
+                                                backoff=BackoffConfig(initial=0.05, maximum=0.2, jitter=0)),
+                                 self.got.extend)
+        self.client.subscribe("#", 1)
+
+    def _script(self, conn: Any) -> None:
+        def send() -> None:
+            while (data := self.outbox.get()) is not None:
+                conn.sendall(data)
+        threading.Thread(target=send, daemon=True).start()
+
+    def send(self, data: bytes, sync: int) -> list[Incoming]:
+        """Send ``data`` then a sync message; returns what the client delivered before the sync."""
+        start = len(self.got)
+        self.outbox.put(data + publish_packet(b"sync", str(sync).encode()))
+
+        async def synced() -> None:
+            await wait_until(lambda: self.got and self.got[-1].topic == "sync"
+                             and self.got[-1].payload == str(sync).encode(), timeout=10, interval=0.001,
+                             message=f"sync {sync}")
+        self.thread.run(synced())
+        return self.got[start:-1]
+
+
+@pytest.fixture(scope="module")
+def wire() -> Iterator[Wire]:
+    w = Wire()
+    with w.thread:
+        task = asyncio.run_coroutine_threadsafe(w.client.run(), w.thread.loop)
+
+        async def connected() -> None:
+            await wait_until(lambda: w.client.connected, message="connected")
+        w.thread.run(connected())
+        try:
+            yield w
+        finally:
+            w.outbox.put(None)
+            task.cancel()
+            w.thread.run(w.client.close())
+            w.peer.close()
+
+
+packets = st.tuples(
+    st.binary(max_size=24) | st.text(max_size=24).map(lambda t: t.encode("utf-8", "surrogatepass")),
+    st.binary(max_size=200) | st.integers(MAX_PACKET - 40, MAX_PACKET + 300).map(lambda n: b"p" * n),
+    st.sampled_from([0, 1]), st.booleans(), st.integers(1, 0xFFFF))
+_syncs = iter(range(10**9))
+
+
+def _utf8(raw: bytes) -> str | None:
+    try:
+        return raw.decode()
+    except UnicodeDecodeError:
+        return None
+
+
+@given(stream=st.lists(packets, max_size=12))
+def test_fuzzed_publish_packets_arrive_whole_or_dropped_and_all_acknowledged(
+        wire: Wire, stream: list[tuple[bytes, bytes, int, bool, int]]) -> None:
+    """Any topic bytes (most not UTF-8), any payload (some past ``max_packet``), QoS 0 and 1, in one
+    stream: each message arrives intact and in order, oversized ones as their size only, a topic that is
+    not UTF-8 is dropped; every QoS 1 message is acknowledged; the connection never drops."""
+    data = b"".join(publish_packet(t, p, retain=r, mid=mid if q else None) for t, p, q, r, mid in stream)
+    acks_before = len(wire.peer.pubacks())
+    got = wire.send(data, next(_syncs))
+    expected = []
+    for topic, payload, qos, retain, _mid in stream:
+        name = _utf8(topic)
+        if name is None:
+            continue
+        size = len(publish_packet(topic, payload, mid=1 if qos else None))
+        big = size > MAX_PACKET
+        expected.append((name, b"" if big else payload, qos, retain, len(payload) if big else 0))
+    assert [(m.topic, m.payload, m.qos, m.retain, m.oversize) for m in got] == expected
+    mids = sorted(mid for _t, _p, q, _r, mid in stream if q)
+
+    async def acked() -> None:
+        await wait_until(lambda: len(wire.peer.pubacks()) >= acks_before + len(mids), timeout=10, interval=0.001,
+                         message="the PUBACKs")
+    wire.thread.run(acked())
+    assert sorted(wire.peer.pubacks()[acks_before:]) == mids
+    assert wire.client.connects == 1
