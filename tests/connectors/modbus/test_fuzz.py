@@ -22,6 +22,8 @@ from fleetmesh.gateway.testing import LoopThread, Published, free_port, gateway_
 
 from .conftest import RegisterServer
 
+pytestmark = pytest.mark.timeout(1800)  # the slow profile runs 10,000 examples
+
 WORDS = 32
 PROFILE = """
 description: every codec type, for fuzzing

@@ -38,6 +38,8 @@ from fleetmesh.gateway.testing import LoopThread, Published, gateway_thread, wai
 
 from .conftest import ScriptedPeer, publish_packet
 
+pytestmark = pytest.mark.timeout(1800)  # the slow profile runs 10,000 examples
+
 MAX_PAYLOAD = 4096
 FILTERS = ("fz/+/json", "fz/+/text", "ids/json")
 CONFIG = """

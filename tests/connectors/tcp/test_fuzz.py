@@ -25,6 +25,8 @@ from fleetmesh.gateway.testing import LoopThread, Published, gateway_thread, wai
 
 from .conftest import arcl_connector
 
+pytestmark = pytest.mark.timeout(1800)  # the slow profile runs 10,000 examples
+
 MAX_LINE = 512
 
 
