@@ -1,5 +1,6 @@
 # A gateway that is also the site's Zenoh router, with user/password authentication and access control.
-#   FLEETMESH_ROUTER_PASSWORD=... FLEETMESH_USERS_FILE=/etc/fleetmesh/users.txt fleetmesh run examples/configs/secure.yaml
+#   FLEETMESH_ROUTER_PASSWORD=... FLEETMESH_USERS_FILE=/etc/fleetmesh/users.txt FM_TOKEN=... \
+#     fleetmesh run examples/configs/secure.yaml
 # users.txt has one "user:password" per line (see docs/security.md); platforms connect in client mode with
 #   transport.auth.usrpwd {user, password}. No credentials, or wrong ones: the session is refused.
 gateway:
@@ -25,24 +26,32 @@ bus:
           flows: [ingress]
           messages: [query, put, delete]
           key_exprs: ["fleetmesh/robot/*/*/cmd"]
-        # And it may not subscribe to the fleet it has no business reading.
+        # And it may not read the fleet it has no business reading. A rule on what it asks for
+        # (ingress: subscriptions, queries) misses a wider key such as fleetmesh/robot/**; one on what the
+        # router hands it (egress: samples, replies, tokens, whose keys are concrete) does not.
         - id: not-fleet-mir
           permission: deny
           flows: [ingress]
-          messages: [declare_subscriber, query]
+          messages: [declare_subscriber, query, declare_liveliness_subscriber, liveliness_query]
+          key_exprs: ["fleetmesh/robot/mir/**"]
+        - id: no-samples-of-fleet-mir
+          permission: deny
+          flows: [egress]
+          messages: [put, delete, reply, liveliness_token]
           key_exprs: ["fleetmesh/robot/mir/**"]
       subjects:
         - id: dashboards
           usernames: [dash]
       policies:
-        - rules: [no-commands, not-fleet-mir]
+        - rules: [no-commands, not-fleet-mir, no-samples-of-fleet-mir]
           subjects: [dashboards]
 
 connectors:
-  - {type: sim, fleet: sim, robots: 2, rate: 5}
+  - {type: sim, name: sim, fleet: sim, robots: 2, rate: 5}
 
 platforms:
   - id: fm
+    token_env: FM_TOKEN          # its commands carry this secret: no other peer can claim to be fm
     command: ["**"]
   - id: dash
     read: ["sim/*"]

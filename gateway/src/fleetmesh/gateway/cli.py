@@ -78,7 +78,7 @@ async def _until_signal(gateway_wait: Any, duration: float | None) -> None:
 
 def cmd_run(args: argparse.Namespace) -> int:
     from fleetmesh.gateway.config import ConfigError, load_config
-    from fleetmesh.gateway.runtime import Gateway
+    from fleetmesh.gateway.runtime import Gateway, StartError
 
     try:
         config = load_config(args.config)
@@ -96,7 +96,11 @@ def cmd_run(args: argparse.Namespace) -> int:
         finally:
             await gateway.stop()
 
-    asyncio.run(go())
+    try:
+        asyncio.run(go())
+    except StartError as exc:  # everything started is stopped again; a supervisor restarts us
+        print(f"fleetmesh: cannot start: {exc}", file=sys.stderr)
+        return 1
     return 0
 
 
@@ -113,6 +117,9 @@ def cmd_validate(args: argparse.Namespace) -> int:
             continue
         print(f"{path}: ok ({len(cfg.connectors)} connectors, {len(cfg.services)} services, "
               f"{len(cfg.platforms)} platforms)")
+        for platform in cfg.platforms:
+            if platform.uncredentialed:
+                print(f"{path}: warning: platform {platform.id!r} may command without credentials (insecure: true)")
     return status
 
 
@@ -267,6 +274,16 @@ def main(argv: Sequence[str] | None = None) -> int:
         return int(args.func(args) or 0)
     except KeyboardInterrupt:
         return 130
+    except BrokenPipeError:  # `fleetmesh watch | head`: the reader is gone, which is no error
+        _silence_stdout()
+        return 0
+
+
+def _silence_stdout() -> None:
+    """Point stdout at /dev/null, so the interpreter's last flush does not fail on the closed pipe again."""
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    os.dup2(devnull, sys.stdout.fileno())
+    os.close(devnull)
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -2,7 +2,7 @@
 
 Keys (``<base>`` is ``fleetmesh/service/<name>``, name defaulting to ``mapmerge``):
 
-* ``<base>/merge`` - queryable. The get's payload is JSON, one of
+* ``<base>/merge`` - queryable, on its exact key (a wildcard get is refused). The get's payload is JSON, one of
   ``{"maps": [OccupancyGrid, ...]}`` (maps given inline),
   ``{"keys": ["fleetmesh/robot/<fleet>/<robot>/map", ...]}`` (key expressions of
   robot maps, fetched with a get, falling back to the maps this service has
@@ -190,7 +190,7 @@ class MapMergeService(Service):
         """Declare the queryable, follow robot maps (continuous mode) and serve until cancelled."""
         self._bus = context.bus
         self._log = context.log
-        context.bus.queryable(f"{self.base}/merge", self._answer)
+        context.bus.queryable(f"{self.base}/merge", self._answer, exact=True)
         if not self.cfg.continuous:
             await asyncio.Event().wait()
             return
