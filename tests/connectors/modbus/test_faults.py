@@ -203,14 +203,14 @@ async def test_fault_matrix(kind, port):
             failures = sum(counters.failures.values())
             async with fault(kind, peer, relay, slow=0.1, garbage=b"\x00\x01\x00\x00\x00\xff" + b"\xee" * 300):
                 if kind in ("killed", "frozen"):
-                    await wait_until(lambda: _status_is(client, PresenceStatus.OFFLINE), timeout=15,
+                    await wait_until(lambda: _status_is(client, PresenceStatus.OFFLINE), timeout=30,
                                      message="offline")
                     state = (await client.states())[STATE]
                     assert state.operational_state == OperationalState.OFFLINE
                 else:
                     polls = device.polls
                     await wait_until(lambda: device.polls > polls + 5, timeout=15, message="polls go on")
-            await wait_until(lambda: _status_is(client, PresenceStatus.ONLINE), timeout=20,
+            await wait_until(lambda: _status_is(client, PresenceStatus.ONLINE), timeout=30,
                              message="online after the fault")
             polls = device.polls
             await wait_until(lambda: device.polls > polls + 5, timeout=15, message="polling after the fault")

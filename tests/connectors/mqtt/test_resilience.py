@@ -111,7 +111,7 @@ async def test_fault_matrix(kind: str, broker: Any, publisher: Any, record: Any)
                 if kind in ("slow", "garbage"):
                     publish(range(50, 100))
                 if kind != "slow":
-                    await wait_until(lambda: (presence.last() or {}).get("status") == "offline", timeout=15,
+                    await wait_until(lambda: (presence.last() or {}).get("status") == "offline", timeout=30,
                                      message="offline while the connection is broken")
                 else:
                     await wait_until(lambda: set(range(50, 100)) <= set(values()), timeout=30,

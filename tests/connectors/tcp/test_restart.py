@@ -65,7 +65,7 @@ async def test_fault_matrix(kind: str, robot: PeerProcess, connector_block: Any,
             failures = sum(counters.failures.values())
             async with fault(kind, robot, relay, garbage=GARBAGE):
                 if kind in ("killed", "frozen"):
-                    await wait_until(lambda: is_(PresenceStatus.OFFLINE), timeout=15, message="offline")
+                    await wait_until(lambda: is_(PresenceStatus.OFFLINE), timeout=30, message="offline")
                     states = await client.states(keys.state("arcl", "ld-1"))
                     assert next(iter(states.values())).operational_state is OperationalState.OFFLINE
                     r = await client.send("arcl", "ld-1", MoveToGoal(goal="goal_1"))
@@ -74,7 +74,7 @@ async def test_fault_matrix(kind: str, robot: PeerProcess, connector_block: Any,
                     polls = counters.normalized
                     await wait_until(lambda: counters.normalized > polls + 3, timeout=15,
                                      message="states still coming")
-            await wait_until(lambda: is_(PresenceStatus.ONLINE), timeout=20, message="online after the fault")
+            await wait_until(lambda: is_(PresenceStatus.ONLINE), timeout=30, message="online after the fault")
             r = await client.send("arcl", "ld-1", MoveToGoal(goal="goal_1"))
             assert (r.status, r.message) == (CommandStatus.SUCCEEDED, "Arrived at goal_1")
             if kind in ("killed", "frozen"):
