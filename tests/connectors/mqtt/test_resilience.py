@@ -90,7 +90,7 @@ async def test_fault_matrix(kind: str, broker: Any, publisher: Any, record: Any)
             seq = record(bus, "fleetmesh/robot/lab/dev-1/telemetry/seq")
             presence = record(bus, "fleetmesh/robot/lab/dev-1/presence")
             counters = gw.stats.connector("dev")
-            client = gw.contexts["dev"].connector.client
+            client = gw.contexts["dev"].connector.client  # type: ignore[attr-defined]
 
             def values() -> list[int]:
                 return [r["readings"][0]["value"] for r in seq.json()]
