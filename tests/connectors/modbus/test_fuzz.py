@@ -18,7 +18,7 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from fleetmesh.gateway.testing import LoopThread, Published, free_port, gateway_thread, wait_until
+from fleetmesh.gateway.testing import GatewayThread, LoopThread, Published, free_port, wait_until
 
 from .conftest import RegisterServer
 
@@ -63,12 +63,12 @@ telemetry:
 
 
 class Harness:
-    def __init__(self, server: RegisterServer, gw: Any, thread: LoopThread):
+    def __init__(self, server: RegisterServer, gt: GatewayThread):
         self.server = server
-        self.gw = gw
-        self.thread = thread
-        self.connector: Any = gw.contexts["modbus"].connector
-        self.published = Published(gw, "modbus")
+        self.gt = gt
+        self.gw = gt.gateway
+        self.connector: Any = self.gw.contexts["modbus"].connector
+        self.published = Published(self.gw, "modbus")
 
     def device(self) -> Any:
         return self.connector.devices.get(("fz", "agv-1"))
@@ -79,11 +79,8 @@ class Harness:
         _start, _n, registers, _flags = self.server.server.context.devices[1].block["h"]  # type: ignore[union-attr]
         registers[:len(words)] = words
         polls = self.device().polls
-
-        async def two_polls() -> None:
-            await wait_until(lambda: self.device().polls >= polls + 2, timeout=10, interval=0.001,
-                             message="two polls")
-        self.thread.run(two_polls())
+        self.gt.call(wait_until(lambda: self.device().polls >= polls + 2, timeout=10, interval=0.001,
+                                message="two polls"))
 
 
 @pytest.fixture(scope="module")
@@ -103,15 +100,13 @@ connectors:
 """
     with LoopThread() as server_loop:
         server = server_loop.run(RegisterServer(port, [0] * WORDS).start())
+        gt = GatewayThread(config)
         try:
-            with gateway_thread(config) as (gw, thread):
-                h = Harness(server, gw, thread)
-
-                async def polling() -> None:
-                    await wait_until(lambda: h.device() is not None and h.device().polls > 2, message="polling")
-                thread.run(polling())
-                yield h
+            h = Harness(server, gt)
+            gt.call(wait_until(lambda: h.device() is not None and h.device().polls > 2, message="polling"))
+            yield h
         finally:
+            gt.close()
             server_loop.run(server.stop())
 
 

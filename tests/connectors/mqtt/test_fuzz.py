@@ -33,8 +33,7 @@ from fleetmesh.connectors.mqtt.broker import start_broker
 from fleetmesh.connectors.mqtt.client import ClientSettings, Incoming, MQTTClient
 from fleetmesh.gateway.backoff import BackoffConfig
 from fleetmesh.gateway.counters import Counters
-from fleetmesh.gateway.runtime import Gateway
-from fleetmesh.gateway.testing import LoopThread, Published, gateway_thread, wait_until
+from fleetmesh.gateway.testing import GatewayThread, LoopThread, Published, wait_until
 
 from .conftest import ScriptedPeer, publish_packet
 
@@ -76,30 +75,28 @@ connectors:
 class Harness:
     """The gateway in its thread, every bus message it publishes, and its MQTT connector."""
 
-    def __init__(self, gw: Gateway, thread: LoopThread):
-        self.gw = gw
-        self.thread = thread
+    def __init__(self, gt: GatewayThread):
+        gw = self.gw = gt.gateway
+        self.gt = gt
         self.connector: Any = gw.contexts["dev"].connector
         self.counters: Counters = gw.stats.connector("dev")
         self.published = Published(gw, "dev")
 
     def feed(self, batch: list[Incoming]) -> None:
-        async def handle() -> None:
-            self.connector._on_messages(batch)
-        self.thread.run(handle())
+        self.gt.run(self.connector._on_messages, batch)
 
 
 @pytest.fixture(scope="module")
 def harness() -> Iterator[Harness]:
-    with start_broker(prefer="mosquitto") as broker, \
-            gateway_thread(CONFIG.format(url=broker.url, max_payload=MAX_PAYLOAD)) as (gw, thread):
-        h = Harness(gw, thread)
-
-        async def connected() -> None:
-            await wait_until(lambda: h.connector.client is not None and h.connector.client.connected,
-                             message="connected to the broker")
-        thread.run(connected())
-        yield h
+    with start_broker(prefer="mosquitto") as broker:
+        gt = GatewayThread(CONFIG.format(url=broker.url, max_payload=MAX_PAYLOAD))
+        try:
+            h = Harness(gt)
+            gt.call(wait_until(lambda: h.connector.client is not None and h.connector.client.connected,
+                               message="connected to the broker"))
+            yield h
+        finally:
+            gt.close()
 
 
 json_leaves = (st.none() | st.booleans() | st.integers() | st.integers(min_value=10**30, max_value=10**400)

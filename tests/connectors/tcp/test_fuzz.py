@@ -21,7 +21,7 @@ import yaml
 from hypothesis import given
 from hypothesis import strategies as st
 
-from fleetmesh.gateway.testing import LoopThread, Published, gateway_thread, wait_until
+from fleetmesh.gateway.testing import GatewayThread, LoopThread, Published, wait_until
 
 from .conftest import arcl_connector
 
@@ -100,11 +100,14 @@ def harness(block_for: Any) -> Iterator[Robot]:
         robot_loop.run(robot.start())
         text = yaml.safe_dump({"gateway": {"id": "fuzz-tcp", "log_interval": 3600},
                                "connectors": [block_for(robot.port)]}, sort_keys=False)
-        with gateway_thread(text) as (gw, _):
-            robot.gw = gw
-            robot.published = Published(gw, "arcl")
-            gw.contexts["arcl"].on_publish.append(robot.on_publish)
+        gt = GatewayThread(text)
+        try:
+            robot.gw = gt.gateway
+            robot.published = Published(gt.gateway, "arcl")
+            gt.gateway.contexts["arcl"].on_publish.append(robot.on_publish)
             yield robot
+        finally:
+            gt.close()
 
 
 @pytest.fixture(scope="module")

@@ -21,10 +21,10 @@ import sys
 import textwrap
 import threading
 import time
-from collections.abc import AsyncIterator, Awaitable, Callable, Iterator
+from collections.abc import AsyncIterator, Awaitable, Callable
 from pathlib import Path
 from types import ModuleType
-from typing import Any
+from typing import Any, TypeVar
 
 from fleetmesh.gateway.bus import Bus
 from fleetmesh.gateway.config import BusConfig, load_config
@@ -33,8 +33,10 @@ from fleetmesh.gateway.hookspecs import hookimpl
 from fleetmesh.gateway.plugins import Registry, get_plugin_manager
 from fleetmesh.gateway.runtime import Gateway
 
-__all__ = ["FAULTS", "LoopThread", "PeerProcess", "Published", "Relay", "consumer_bus", "fault", "free_port",
-           "gateway_thread", "import_script", "registry_with", "running_gateway", "wait_until"]
+__all__ = ["FAULTS", "GatewayThread", "LoopThread", "PeerProcess", "Published", "Relay", "consumer_bus", "fault",
+           "free_port", "import_script", "registry_with", "running_gateway", "wait_until"]
+
+T = TypeVar("T")
 
 
 def import_script(path: Path, name: str) -> ModuleType:
@@ -102,6 +104,43 @@ async def running_gateway(yaml_text: str, path: str | Path = "<test>.yaml", port
         await gateway.stop()
 
 
+class GatewayThread:
+    """A gateway (:func:`running_gateway`) on an event loop of its own thread, for synchronous tests
+    such as hypothesis properties: :meth:`call` runs a coroutine there, :meth:`run` a plain function."""
+
+    def __init__(self, yaml_text: str, plugins: Registry | None = None):
+        self.loop = asyncio.new_event_loop()
+        self._thread = threading.Thread(target=self.loop.run_forever, name="gateway-loop", daemon=True)
+        self._thread.start()
+        self._running = running_gateway(yaml_text, plugins=plugins)
+        self.gateway: Gateway = self.call(self._running.__aenter__())
+        self.endpoint: str = self.gateway.endpoint  # type: ignore[attr-defined]
+
+    def call(self, coro: Awaitable[T], timeout: float = 30.0) -> T:
+        """Run ``coro`` on the gateway's loop and return its result."""
+        async def wrapped() -> T:
+            return await coro
+
+        return asyncio.run_coroutine_threadsafe(wrapped(), self.loop).result(timeout)
+
+    def run(self, fn: Callable[..., T], *args: Any) -> T:
+        """Call ``fn(*args)`` on the gateway's loop (where connectors and robot handles live)."""
+        async def call() -> T:
+            return fn(*args)
+
+        return self.call(call())
+
+    def close(self) -> None:
+        """Stop the gateway and its loop."""
+        try:
+            self.call(self._running.__aexit__(None, None, None), timeout=120)
+        finally:
+            self.loop.call_soon_threadsafe(self.loop.stop)
+            self._thread.join(30)
+            if not self._thread.is_alive():
+                self.loop.close()
+
+
 def consumer_bus(target: Gateway | str, mode: str = "client") -> Bus:
     """A Bus that connects to a gateway (or an endpoint) from this process."""
     endpoint = target if isinstance(target, str) else target.endpoint  # type: ignore[attr-defined]
@@ -109,7 +148,8 @@ def consumer_bus(target: Gateway | str, mode: str = "client") -> Bus:
 
 
 class LoopThread:
-    """An event loop in a thread of its own, for tests driven synchronously (hypothesis examples)::
+    """An event loop in a thread of its own, with no gateway on it (a robot or broker played by a test that
+    hypothesis drives synchronously; :class:`GatewayThread` is the gateway's)::
 
         with LoopThread() as loop:
             value = loop.run(some_coroutine())   # runs on that loop, returns its result
@@ -133,18 +173,6 @@ class LoopThread:
         async def wrapped() -> Any:
             return await coro
         return asyncio.run_coroutine_threadsafe(wrapped(), self.loop).result(timeout)
-
-
-@contextlib.contextmanager
-def gateway_thread(yaml_text: str, plugins: Registry | None = None) -> Iterator[tuple[Gateway, LoopThread]]:
-    """:func:`running_gateway` on a :class:`LoopThread`: the gateway and the loop to reach it with."""
-    with LoopThread() as thread:
-        gate: contextlib.AbstractAsyncContextManager[Gateway] = running_gateway(yaml_text, plugins=plugins)
-        gateway = thread.run(gate.__aenter__())
-        try:
-            yield gateway, thread
-        finally:
-            thread.run(gate.__aexit__(None, None, None))
 
 
 class Published:
