@@ -16,12 +16,12 @@ from hypothesis import HealthCheck, settings
 REPO = Path(__file__).resolve().parents[1]
 SHARED_MAPS = REPO.parent / "shared" / "datasets" / "maps"
 
-# Fuzzing (hypothesis): a small fixed sample in the default suite; the slow profile
-# (pytest --hypothesis-profile=slow) runs at least 10,000 examples per fuzz test.
+# Fuzzing (hypothesis): a small fixed sample in the default suite; the slow profile (FLEETMESH_FUZZ=slow,
+# as for tests/gateway's fuzz tests, or pytest --hypothesis-profile=slow) runs 10,000 examples per test.
 _FUZZ = {"deadline": None, "suppress_health_check": [HealthCheck.too_slow, HealthCheck.data_too_large]}
 settings.register_profile("default", max_examples=100, derandomize=True, **_FUZZ)  # type: ignore[arg-type]
 settings.register_profile("slow", max_examples=10_000, **_FUZZ)  # type: ignore[arg-type]
-settings.load_profile("default")
+settings.load_profile("slow" if os.environ.get("FLEETMESH_FUZZ") == "slow" else "default")
 
 
 @pytest.fixture
@@ -109,8 +109,10 @@ def _mask(text: str, secrets: dict[str, str]) -> str:
 def pytest_sessionfinish(session: pytest.Session, exitstatus: int) -> None:
     """In CI nothing may skip: a skip there means a missing tool or data set, and fails the run."""
     reporter = session.config.pluginmanager.get_plugin("terminalreporter")
-    skipped = reporter.stats.get("skipped", []) if reporter is not None else []
-    if reporter is not None and os.environ.get("CI") and skipped and exitstatus == pytest.ExitCode.OK:
+    if reporter is None:
+        return
+    skipped = reporter.stats.get("skipped", [])
+    if os.environ.get("CI") and skipped and exitstatus == pytest.ExitCode.OK:
         reporter.ensure_newline()
         reporter.write_line(f"CI: {len(skipped)} test(s) skipped; in CI every test must run", red=True)
         session.exitstatus = pytest.ExitCode.TESTS_FAILED

@@ -7,10 +7,13 @@ Each AGV is its own MQTT connection (its own last will) and talks on
   exit; the broker publishes the last will CONNECTIONBROKEN if the process dies.
 * ``order``: drives node to node (at ``--speed`` m/s) to each ``nodePosition``,
   or to a known station when a node has no position (``--stations``); unknown
-  nodes give a ``noRouteError`` that references the order.
+  nodes give a ``noRouteError`` that references the order. Unreleased nodes
+  (the horizon) wait for an order update that releases them.
 * ``instantActions``: startPause, stopPause, cancelOrder (FAILED with
   ``noOrderToCancel`` when there is none), startCharging (FAILED while
-  driving), stopCharging; any other actionType FAILS as unsupported.
+  driving), stopCharging, stateRequest, factsheetRequest (a retained
+  ``factsheet`` listing these actions), initPosition; any other actionType
+  FAILS as unsupported.
 * ``state`` at ``--rate`` Hz and on every change: agvPosition, velocity,
   batteryState, driving, paused, operatingMode, orderId, nodeStates,
   actionStates, errors, safetyState.
@@ -168,11 +171,22 @@ class AGV:
                 return "FAILED", "no order to cancel"
             self.nodes = []
         elif kind == "startCharging":
-            if self.nodes and not self.paused:
+            if self.nodes and self.nodes[0]["released"] and not self.paused:  # the horizon waits for an update
                 return "FAILED", "cannot charge while driving an order"
             self.charging = True
         elif kind == "stopCharging":
             self.charging = False
+        elif kind == "stateRequest":
+            self.changed = True
+        elif kind == "factsheetRequest":
+            self.publish_factsheet()
+        elif kind == "initPosition":
+            params = {p.get("key"): p.get("value") for p in action.get("actionParameters") or []}
+            try:
+                self.x, self.y, self.theta = float(params["x"]), float(params["y"]), float(params.get("theta", 0.0))
+            except (KeyError, TypeError, ValueError):
+                return "FAILED", "initPosition needs numeric x and y"
+            self.last_node_id = str(params.get("lastNodeId") or "")
         else:
             return "FAILED", f"unsupported actionType {kind!r}"
         return "FINISHED", ""
@@ -197,7 +211,7 @@ class AGV:
             self.errors = [(t, e) for t, e in self.errors if t >= now]
             self.changed = True
         self.speed = 0.0
-        if self.nodes and not self.paused:
+        if self.nodes and self.nodes[0]["released"] and not self.paused:  # the horizon waits for an update
             tx, ty, ttheta = self.nodes[0]["target"]
             dx, dy = tx - self.x, ty - self.y
             dist = math.hypot(dx, dy)
@@ -240,6 +254,23 @@ class AGV:
             "information": [],
             "safetyState": {"eStop": "NONE", "fieldViolation": False},
         }
+
+    def publish_factsheet(self) -> None:
+        """A short factsheet: the actions this simulator takes, the limits it keeps."""
+        actions = [{"actionType": t, "actionScopes": ["INSTANT"]}
+                   for t in ("startPause", "stopPause", "cancelOrder", "startCharging", "stopCharging",
+                             "stateRequest", "factsheetRequest", "initPosition")]
+        doc = {**self.header("factsheet"),
+               "typeSpecification": {"seriesName": "fleetmesh-sim-agv", "agvKinematic": "DIFF",
+                                     "agvClass": "CARRIER", "maxLoadMass": 0.0, "localizationTypes": ["NATURAL"],
+                                     "navigationTypes": ["AUTONOMOUS"]},
+               "physicalParameters": {"speedMin": 0.0, "speedMax": self.args.speed, "accelerationMax": 1.0,
+                                      "decelerationMax": 1.0, "heightMin": 0.3, "heightMax": 0.3, "width": 0.6,
+                                      "length": 0.9},
+               "protocolLimits": {"maxStringLens": {}, "maxArrayLens": {}, "timing": {}},
+               "protocolFeatures": {"optionalParameters": [], "agvActions": actions},
+               "agvGeometry": {}, "loadSpecification": {}}
+        self.client.publish(f"{self.base}/factsheet", json.dumps(doc), qos=1, retain=True)
 
     def publish_state(self) -> None:
         self.client.publish(f"{self.base}/state", json.dumps(self.state()), qos=0)

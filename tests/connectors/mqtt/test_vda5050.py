@@ -18,12 +18,15 @@ from fleetmesh.schemas.models import (
     Cancel,
     Custom,
     Dock,
+    FollowRoute,
+    InitPosition,
     MoveTo,
     MoveToGoal,
     Pause,
     Pose,
     Resume,
     Teleop,
+    Waypoint,
 )
 
 
@@ -150,7 +153,7 @@ async def test_presence_follows_connection_messages_and_the_last_will(broker: An
 
 
 async def test_commands_reach_the_agv_and_its_state_decides_the_reply(broker: Any, publisher: Any, spawn: Any,
-                                                                      record: Any) -> None:
+                                                                      record: Any, vda_schemas: Any) -> None:
     spawn("vda5050_agv.py", "--broker", broker.url, "--rate", "5", "--speed", "4")
     publisher.subscribe("uagv/v2/acme/agv-1/#")
     async with running_gateway(config(broker.url)) as gw, consumer_bus(gw) as bus:
@@ -187,8 +190,9 @@ async def test_commands_reach_the_agv_and_its_state_decides_the_reply(broker: An
 
         r = await client.send("agv", "agv-1", Cancel())  # nothing left to cancel: the AGV says FAILED
         assert r.status is CommandStatus.FAILED and "noOrderToCancel" in r.message
+        # The AGV's factsheet (asked for when it came online) does not list liftUp: refused before sending.
         r = await client.send("agv", "agv-1", Custom(name="liftUp", params={"height": 0.2}))
-        assert (r.status, r.message) == (CommandStatus.FAILED, "unsupported actionType 'liftUp'")
+        assert r.status is CommandStatus.REJECTED and "factsheet does not list 'liftUp'" in r.message
         r = await client.send("agv", "agv-1", Teleop(linear=0.5))
         assert r.status is CommandStatus.REJECTED and "no equivalent" in r.message
         r = await client.send("agv", "agv-1", Dock())
@@ -200,13 +204,67 @@ async def test_commands_reach_the_agv_and_its_state_decides_the_reply(broker: An
     sent = [json.loads(m.payload) for m in publisher.messages("uagv/v2/acme/agv-1/instantActions")]
     assert [m["headerId"] for m in sent] == [0, 1, 2, 3, 4, 5]
     assert [a["actionType"] for m in sent for a in m["actions"]] == [
-        "startPause", "stopPause", "cancelOrder", "cancelOrder", "liftUp", "startCharging"]
-    assert sent[4]["actions"][0]["actionParameters"] == [{"key": "height", "value": 0.2}]
+        "factsheetRequest", "startPause", "stopPause", "cancelOrder", "cancelOrder", "startCharging"]
     orders = [json.loads(m.payload) for m in publisher.messages("uagv/v2/acme/agv-1/order")]
     assert [m["headerId"] for m in orders] == [0, 1, 2, 3]
     first = orders[0]
     assert first["orderUpdateId"] == 0 and first["serialNumber"] == "agv-1" and first["manufacturer"] == "acme"
-    assert first["nodes"][0]["nodePosition"] == {"x": 3.0, "y": 2.0, "theta": 1.0, "mapId": "warehouse",
+    # The first node is where the AGV stands, the second the goal, joined by one edge.
+    assert [n["sequenceId"] for n in first["nodes"]] == [0, 2] and first["edges"][0]["sequenceId"] == 1
+    assert first["nodes"][1]["nodePosition"] == {"x": 3.0, "y": 2.0, "theta": 1.0, "mapId": "warehouse",
                                                  "allowedDeviationXY": 0.5}
-    assert orders[1]["nodes"][0]["nodeId"] == "B" and "nodePosition" not in orders[1]["nodes"][0]
+    assert orders[1]["nodes"][-1]["nodeId"] == "B" and "nodePosition" not in orders[1]["nodes"][-1]
+    assert orders[1]["nodes"][0]["nodeId"] == first["nodes"][-1]["nodeId"]  # it stood on the last goal
     assert len({o["orderId"] for o in orders}) == 4
+    # Every message the ingest sent validates against the official 2.0.0 schema.
+    assert vda_schemas.check_messages("2.0.0", publisher.messages("uagv/v2/acme/agv-1/order")
+                                      + publisher.messages("uagv/v2/acme/agv-1/instantActions")) == 10
+
+
+async def test_version_2_1_routes_and_init_position(broker: Any, publisher: Any, spawn: Any,
+                                                    vda_schemas: Any) -> None:
+    """With version 2.1.0 configured, a route, an initPosition and a pause go out as 2.1.0 messages."""
+    spawn("vda5050_agv.py", "--broker", broker.url, "--rate", "5", "--speed", "5")
+    publisher.subscribe("uagv/v2/acme/agv-1/#")
+    extra = '          version: "2.1.0"\n          release_ahead: 1'
+    async with running_gateway(config(broker.url, extra)) as gw, consumer_bus(gw) as bus:
+        client = FleetClient(bus)
+        handle = await wait_until(lambda: gw.contexts["vda"].robots.get(("agv", "agv-1")), timeout=15,
+                                  message="agv-1")
+        await wait_until(lambda: handle.online and handle.last_state is not None, timeout=15, message="agv-1 state")
+        r = await client.send("agv", "agv-1", InitPosition(pose=Pose(x=1.0, y=1.0, frame_id="warehouse"),
+                                                           node_id="home"))
+        assert r.status is CommandStatus.SUCCEEDED, r.message
+        await wait_until(lambda: handle.last_state.extra["last_node_id"] == "home", message="localised")
+        route = FollowRoute(waypoints=[Waypoint(pose=Pose(x=3.0, y=1.0)), Waypoint(node_id="B"),
+                                       Waypoint(pose=Pose(x=0.0, y=0.0, theta=1.0))])
+        r = await client.send("agv", "agv-1", route)
+        assert r.status is CommandStatus.SUCCEEDED, r.message
+        assert handle.last_state.pose is not None and (handle.last_state.pose.x, handle.last_state.pose.y) == (0, 0)
+        r = await client.send("agv", "agv-1", Pause())
+        assert r.status is CommandStatus.SUCCEEDED
+    orders = [json.loads(m.payload) for m in publisher.messages("uagv/v2/acme/agv-1/order")]
+    # release_ahead 1: the start and one stop released, then one more per update, each stitched at the base end.
+    assert [o["orderUpdateId"] for o in orders] == [0, 1, 2]
+    assert orders[0]["nodes"][0]["nodeId"] == "home" and [n["nodeId"] for n in orders[1]["nodes"]][1] == "B"
+    sent = publisher.messages("uagv/v2/acme/agv-1/order") + publisher.messages("uagv/v2/acme/agv-1/instantActions")
+    assert vda_schemas.check_messages("2.1.0", sent) == len(sent) >= 6
+    assert {json.loads(m.payload)["version"] for m in sent} == {"2.1.0"}
+
+
+async def test_the_horizon_is_released_after_an_accepted_reply(broker: Any, publisher: Any, spawn: Any) -> None:
+    """wait_for_completion false: the reply comes once the AGV has the order; its updates keep coming."""
+    spawn("vda5050_agv.py", "--broker", broker.url, "--rate", "5", "--speed", "5")
+    publisher.subscribe("uagv/v2/acme/agv-1/order")
+    extra = "          release_ahead: 1\n          wait_for_completion: false"
+    async with running_gateway(config(broker.url, extra)) as gw, consumer_bus(gw) as bus:
+        handle = await wait_until(lambda: gw.contexts["vda"].robots.get(("agv", "agv-1")), timeout=15,
+                                  message="agv-1")
+        await wait_until(lambda: handle.online and handle.last_state is not None, timeout=15, message="agv-1 state")
+        route = FollowRoute(waypoints=[Waypoint(node_id=f"w{i}", pose=Pose(x=float(i), y=1.0)) for i in range(4)])
+        r = await FleetClient(bus).send("agv", "agv-1", route)
+        assert r.status is CommandStatus.ACCEPTED, r.message
+        await wait_until(lambda: handle.last_state.extra.get("last_node_id") == "w3"
+                         and handle.last_state.extra["nodes_left"] == 0, timeout=20, message="w3 reached")
+    orders = [json.loads(m.payload) for m in publisher.messages("uagv/v2/acme/agv-1/order")]
+    assert [o["orderUpdateId"] for o in orders] == [0, 1, 2, 3]  # one more node released per update

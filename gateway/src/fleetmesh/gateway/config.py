@@ -9,6 +9,7 @@ was expected; :func:`load_config` raises :class:`ConfigError` with all of them.
 from __future__ import annotations
 
 import re
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Literal
@@ -16,6 +17,8 @@ from typing import TYPE_CHECKING, Any, Literal
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
 from fleetmesh.gateway.backoff import BackoffConfig
+from fleetmesh.gateway.limits import MotionLimits
+from fleetmesh.gateway.tls import ServerTls
 from fleetmesh.gateway.yamlsource import ConfigError, ConfigIssue, SourceMap, load_yaml
 
 if TYPE_CHECKING:
@@ -28,6 +31,7 @@ __all__ = [
     "GatewayConfig",
     "GatewaySection",
     "LoadedConfig",
+    "MetricsConfig",
     "ServiceConfig",
     "load_config",
     "validation_issues",
@@ -77,6 +81,9 @@ class GatewaySection(StrictModel):
 
     id: str = Field("gateway", pattern=_NAME_RE, description="Gateway id, used in fleetmesh/gateway/<id>/... keys.")
     log_level: Literal["debug", "info", "warning", "error"] = Field("info", description="Log level.")
+    log_format: Literal["text", "json"] = Field(
+        "text", description="text, or json: one object a line (time, level, logger, connector, robot, category, "
+                            "message); see docs/deployment.md.")
     log_interval: float = Field(10.0, gt=0, description="Seconds between repeats of the same warning (rate limit).")
     command_timeout: float = Field(30.0, gt=0, description="Default seconds before a command replies 'timeout'.")
     restart: BackoffConfig = Field(
@@ -106,6 +113,14 @@ class ConnectorConfig(StrictModel):
     offline_after: int = Field(3, ge=1, description="Consecutive failures before a robot is published offline.")
     backoff: BackoffConfig = Field(default_factory=BackoffConfig, description="Reconnect and retry pacing while down.")
     publish: PublishPolicy = Field(default_factory=PublishPolicy, description="Every message, or only changes.")
+    max_robots: int = Field(
+        10_000, ge=1, le=1_000_000,
+        description="Most robots this connector serves, configured or learned from ids on the wire; a message "
+                    "naming one more is rejected (counted under rejected.max_robots, logged once per interval).")
+    limits: MotionLimits = Field(
+        default_factory=MotionLimits,
+        description="What a command may ask of these robots (speeds, duration, goal area); checked before the "
+                    "connector sees it, a command beyond them is rejected saying why.")
 
 
 class ServiceConfig(StrictModel):
@@ -115,11 +130,27 @@ class ServiceConfig(StrictModel):
     name: str | None = Field(None, pattern=_NAME_RE, description="Service name (default: its type).")
 
 
+class MetricsConfig(StrictModel):
+    """The operations endpoint: Prometheus ``/metrics``, ``/healthz`` and ``/readyz`` on one listener."""
+
+    listen: str = Field("127.0.0.1:9464", pattern=r"^(\[[0-9A-Fa-f:.]+\]|[^:\s]+):\d{1,5}$",
+                        description="host:port to serve on (loopback by default; port 0 picks a free one).")
+    per_robot: bool = Field(False, description="Also export per-robot series (a label per robot: many series "
+                                               "on a large fleet).")
+    tls: ServerTls | None = Field(None, description="Serve HTTPS (certificate, key, optional client certificates).")
+    max_loop_lag: float = Field(5.0, gt=0, description="/healthz fails when the event loop fell this many seconds "
+                                                       "behind within the last lag_window.")
+    lag_window: float = Field(30.0, gt=0, description="Seconds the worst event-loop lag is remembered.")
+    egress_stall_after: float = Field(60.0, gt=0, description="/readyz fails when an egress holds messages and "
+                                                              "delivered none for this many seconds.")
+
+
 class GatewayConfig(StrictModel):
     """The whole file, before the plugin blocks are validated by their own models."""
 
     gateway: GatewaySection = Field(default_factory=GatewaySection)
     bus: BusConfig = Field(default_factory=BusConfig)
+    metrics: MetricsConfig | None = Field(None, description="Metrics, health and readiness over HTTP (off when absent).")
     connectors: list[dict[str, Any]] = Field(default_factory=list, description="Connector blocks.")
     services: list[dict[str, Any]] = Field(default_factory=list, description="Service blocks.")
     platforms: list[dict[str, Any]] = Field(default_factory=list, description="Platforms and their permissions.")
@@ -136,11 +167,12 @@ class LoadedConfig:
     services: list[ServiceConfig] = field(default_factory=list)
     platforms: list[Any] = field(default_factory=list)
     source: SourceMap | None = None
+    metrics: MetricsConfig | None = None
 
 
-def _describe(err: Any, model: type[BaseModel] | None) -> str:
+def _describe(err: Any, model: type[BaseModel] | None, given: Any) -> str:
+    """The message of one pydantic error; ``given`` is the value as it may be shown."""
     kind = err["type"]
-    given = err.get("input")
     if kind == "extra_forbidden":
         return "unknown key" + _known_keys(err, model)
     if kind == "missing":
@@ -149,7 +181,8 @@ def _describe(err: Any, model: type[BaseModel] | None) -> str:
     if kind == "value_error":
         msg = msg.removeprefix("Value error, ")
     elif given is not None and not isinstance(given, dict | list):
-        msg = f"{msg} (got {given!r})"
+        shown = repr(given)
+        msg = f"{msg} (got {shown if len(shown) <= 80 else shown[:77] + '...'})"
     return msg
 
 
@@ -174,11 +207,13 @@ def _known_keys(err: Any, model: type[BaseModel] | None) -> str:
 def validation_issues(
     exc: ValidationError, smap: SourceMap, prefix: tuple[Any, ...] = (), model: type[BaseModel] | None = None
 ) -> list[ConfigIssue]:
-    """Turn a pydantic ValidationError into ConfigIssues positioned with ``smap``."""
+    """Turn a pydantic ValidationError into ConfigIssues positioned with ``smap``; a value that came from
+    the environment is shown as written (``${NAME}``), never as its value."""
     issues = []
     for err in exc.errors():
         loc = tuple(p for p in err["loc"] if not (isinstance(p, str) and p in ("function-after", "root")))
-        issues.append(smap.issue((*prefix, *loc), _describe(err, model)))
+        path = (*prefix, *loc)
+        issues.append(smap.issue(path, _describe(err, model, smap.written(path, err.get("input")))))
     return issues
 
 
@@ -267,17 +302,23 @@ def _validate_platforms(
     return out
 
 
-def load_config(path: str | Path, registry: Registry | None = None, text: str | None = None) -> LoadedConfig:
-    """Load and validate a gateway config file; raises ConfigError listing every problem."""
+def load_config(path: str | Path, registry: Registry | None = None, text: str | None = None, *,
+                env: Mapping[str, str] | None = None,
+                include_dirs: Iterable[str | Path] | None = None) -> LoadedConfig:
+    """Load and validate a gateway config file; raises ConfigError listing every problem.
+
+    ``env`` is what ``${NAME}`` reads (default: the process environment); ``include_dirs`` are
+    folders besides the file's own that ``!include`` may read (see :func:`load_yaml`).
+    """
     from fleetmesh.gateway.plugins import registry as default_registry
 
     reg = registry or default_registry()
-    data, smap = load_yaml(path, text=text)
+    data, smap = load_yaml(path, env=env, text=text, include_dirs=include_dirs)
     if not isinstance(data, dict):
         raise ConfigError([smap.issue((), "the config must be a mapping (key: value) at the top level")])
     issues: list[ConfigIssue] = []
     try:
-        top = GatewayConfig.model_validate(data)
+        top = GatewayConfig.model_validate(data, context={"config_dir": Path(smap.file).parent})
     except ValidationError as exc:
         issues.extend(validation_issues(exc, smap, model=GatewayConfig))
         # keep validating the plugin blocks, so that one run reports every problem
@@ -291,7 +332,7 @@ def load_config(path: str | Path, registry: Registry | None = None, text: str | 
     platforms = _validate_platforms(top.platforms, reg, smap, issues)
     if issues:
         raise ConfigError(issues)
-    return LoadedConfig(Path(path), top.gateway, top.bus, connectors, services, platforms, smap)
+    return LoadedConfig(Path(path), top.gateway, top.bus, connectors, services, platforms, smap, top.metrics)
 
 
 def config_json_schema(registry: Registry) -> dict[str, Any]:

@@ -25,10 +25,12 @@ raises; the handler only does the vendor part.
 from __future__ import annotations
 
 import asyncio
+import json
 import logging
+import time
 from collections.abc import Callable, Mapping
 from datetime import UTC, datetime
-from typing import TYPE_CHECKING, Any, ClassVar
+from typing import TYPE_CHECKING, Any, ClassVar, NoReturn
 
 import zenoh
 from pydantic import BaseModel, ValidationError
@@ -38,6 +40,7 @@ from fleetmesh.gateway.bus import Bus, encoding_for
 from fleetmesh.gateway.config import ConnectorConfig, GatewaySection
 from fleetmesh.gateway.counters import Counters, GatewayStats
 from fleetmesh.gateway.encoded import Encoded, EncodedTelemetry
+from fleetmesh.gateway.logformat import log_fields
 from fleetmesh.gateway.mapping import MappingError, merge_fields
 from fleetmesh.gateway.normalize import StateNormalizer, TelemetryNormalizer
 from fleetmesh.gateway.onchange import ChangeFilter
@@ -60,12 +63,37 @@ if TYPE_CHECKING:
 
 _validate_robot_state = RobotState.__pydantic_validator__.validate_python
 
-__all__ = ["Connector", "ConnectorContext", "RobotHandle", "command_context", "reply"]
+__all__ = ["Connector", "ConnectorContext", "RobotHandle", "RobotRefused", "command_context", "reply"]
 
 log = logging.getLogger(__name__)
 
 Authorizer = Callable[[Command, str | None], str | None]
 """``(command, issuer) -> reason`` when refused, None when allowed."""
+
+
+class RobotRefused(ValueError):
+    """:meth:`ConnectorContext.robot` would not make a robot of an id; the message was already counted
+    under ``rejected.<category>`` (``robot_id``: not a usable key segment; ``max_robots``: one too many)."""
+
+    def __init__(self, message: str, category: str):
+        super().__init__(message)
+        self.category = category
+
+
+def _preview(value: object) -> str:
+    text = repr(value)
+    return text if len(text) <= 60 else text[:57] + "..."
+
+
+def _command_id(payload: bytes) -> str:
+    """The id of a command that did not validate, when it has a readable one (so that its sender can
+    match the rejection); ``?`` otherwise."""
+    try:
+        doc = json.loads(payload)  # the stdlib: it reads the NaN that made the command invalid
+    except (ValueError, RecursionError):
+        return "?"
+    cid = doc.get("id") if isinstance(doc, dict) else None
+    return cid if isinstance(cid, str) and 0 < len(cid) <= 200 else "?"
 
 
 def reply(command: Command, status: CommandStatus, message: str = "") -> CommandReply:
@@ -105,6 +133,8 @@ class RobotHandle:
         self._token: Any = None
         self._offline_published = False
         self.vars: dict[str, Any] = {"robot_id": robot_id, "fleet": fleet}
+        self.log_extra = {"connector": context.name, "robot": f"{fleet}/{robot_id}"}
+        """What this robot's log records carry (the JSON log's fields)."""
         cfg = context.config
         self._state_ids = {"robot_id": self.robot_id, "fleet": self.fleet}
         self._state_defaults = {k: v for k, v in (("vendor", cfg.vendor), ("model", cfg.model)) if v}
@@ -121,7 +151,7 @@ class RobotHandle:
         self._offline_published = False
         self._token = self.context.bus.token(self.prefix)
         self._presence(PresenceStatus.ONLINE, reason)
-        self.context.log.info("%s/%s online: %s", self.fleet, self.robot_id, reason)
+        self.context.log.info("%s/%s online: %s", self.fleet, self.robot_id, reason, extra=self.log_extra)
 
     def set_offline(self, reason: str) -> None:
         """Mark the robot unreachable: token withdrawn, offline Presence and an offline RobotState."""
@@ -142,14 +172,15 @@ class RobotHandle:
         if self._changes is not None:  # back online, its first state and readings go out whatever they say
             self._changes.clear()
         if was_online:
-            self.context.log.warning("%s/%s offline: %s", self.fleet, self.robot_id, reason)
+            self.context.log.warning("%s/%s offline: %s", self.fleet, self.robot_id, reason, extra=self.log_extra)
 
     def failure(self, reason: str, category: str = "unreachable") -> None:
         """One failed attempt to reach the robot; offline after ``offline_after`` in a row."""
         self.failures += 1
         self.counters.fail(category)
         self.counters.error(reason)
-        self.context.ratelog.warning(f"{self.prefix}:{category}", "%s/%s: %s", self.fleet, self.robot_id, reason)
+        self.context.ratelog.warning(f"{self.prefix}:{category}", "%s/%s: %s", self.fleet, self.robot_id, reason,
+                                     extra={**self.log_extra, "category": category})
         if self.failures >= self.context.config.offline_after:
             self.set_offline(f"{self.failures} attempts failed: {reason}")
 
@@ -167,7 +198,8 @@ class RobotHandle:
         self.counters.reject(category)
         self.counters.error(f"{category}: {detail}")
         self.context.ratelog.warning(f"{self.prefix}:{category}", "%s/%s: rejected (%s): %s",
-                                     self.fleet, self.robot_id, category, detail)
+                                     self.fleet, self.robot_id, category, detail,
+                                     extra={**self.log_extra, "category": category})
 
     def ingest(
         self,
@@ -188,13 +220,13 @@ class RobotHandle:
         self.counters.receive()
         variables = {**self.vars, **ctx} if ctx else self.vars
         try:
-            new_state = self._combine(state, state.partial(doc, variables), replace) if state is not None else None
+            combined = self._combine(state, state.partial(doc, variables), replace) if state is not None else None
             messages = telemetry(doc, variables, robot_id=self.robot_id, fleet=self.fleet) if telemetry else []
         except MappingError as exc:
-            self.reject("mapping", str(exc))
+            self.reject(exc.reason, str(exc))
             return False
-        if new_state is not None:
-            self.publish_state(new_state)
+        if combined is not None:  # the state's fields are kept only once the whole message is good
+            self.publish_state(self._keep(combined))
         for t in messages:
             self.publish_telemetry(t)
         return True
@@ -208,16 +240,17 @@ class RobotHandle:
         """
         self.counters.receive()
         try:
-            state = self._combine(self, merge_fields(self._parts.get(self, {}), fields), False)
+            combined = self._combine(self, merge_fields(self._parts.get(self, {}), fields), False)
         except MappingError as exc:
-            self.reject("mapping", str(exc))
+            self.reject(exc.reason, str(exc))
             return False
-        self.publish_state(state)
+        self.publish_state(self._keep(combined))
         return True
 
-    def _combine(self, source: object, fields: dict[str, Any], replace: bool) -> RobotState:
-        """Validate the state made of ``source``'s new fields and every other source's latest ones;
-        only a valid result is kept."""
+    def _combine(self, source: object, fields: dict[str, Any],
+                 replace: bool) -> tuple[RobotState, dict[object, dict[str, Any]], dict[str, Any]]:
+        """Validate the state made of ``source``'s new fields and every other source's latest ones:
+        the state, and the parts and merged fields that :meth:`_keep` keeps."""
         parts = {} if replace else dict(self._parts)
         parts[source] = fields
         merged = fields
@@ -225,17 +258,17 @@ class RobotHandle:
             merged = {}
             for part in parts.values():
                 merged = merge_fields(merged, part)
-        state = self._validate_state(merged)
-        self._parts = parts
-        self.fields = merged
+        return self._validate_state(merged), parts, merged
+
+    def _keep(self, combined: tuple[RobotState, dict[object, dict[str, Any]], dict[str, Any]]) -> RobotState:
+        state, self._parts, self.fields = combined
         return state
 
     def _validate_state(self, fields: dict[str, Any]) -> RobotState:
         try:
             return _validate_robot_state({**self._state_defaults, **fields, **self._state_ids})
         except ValidationError as exc:
-            err = exc.errors()[0]
-            raise MappingError(f"{'.'.join(map(str, err['loc']))}: {err['msg']}") from None
+            raise MappingError.invalid(exc) from None
 
     def publish_state(self, state: RobotState) -> None:
         """Publish a RobotState (and count it normalized); the robot is online from then on."""
@@ -312,16 +345,31 @@ class ConnectorContext:
         self._cmd_queryables: dict[str, Any] = {}
 
     def robot(self, robot_id: str, fleet: str | None = None) -> RobotHandle:
-        """The handle of a robot (created on first use; its commands are answered from then on)."""
+        """The handle of a robot (created on first use; its commands are answered from then on).
+
+        Raises :class:`RobotRefused`, already counted and logged (rate-limited), for an id that cannot
+        be a key segment (``a/b``, ``*``, ``$*``, empty, not ASCII) or past the connector's ``max_robots``.
+        """
         fleet = fleet or self.config.fleet
         handle = self.robots.get((fleet, robot_id))
         if handle is None:
+            for value, what in ((fleet, "fleet"), (robot_id, "robot id")):
+                if not isinstance(value, str) or not keys.is_segment(value):
+                    self._refuse("robot_id", f"{what} {_preview(value)} is not a valid key segment: "
+                                             f"use letters, digits, '_', '.', '-' (at most {keys.MAX_SEGMENT})")
+            if len(self.robots) >= self.config.max_robots:
+                self._refuse("max_robots", f"robot {fleet}/{robot_id} refused: this connector serves "
+                                           f"max_robots={self.config.max_robots} already")
             handle = RobotHandle(self, fleet, robot_id)
             self.robots[(fleet, robot_id)] = handle
             if fleet not in self._cmd_queryables:
                 self._cmd_queryables[fleet] = self.bus.queryable(keys.fleet_cmds(fleet), self._answer_command,
                                                                   exact=True)
         return handle
+
+    def _refuse(self, category: str, detail: str) -> NoReturn:
+        self.reject(category, detail)
+        raise RobotRefused(detail, category)
 
     async def _answer_command(self, query: zenoh.Query) -> None:
         parsed = keys.parse_robot_key(str(query.key_expr))
@@ -345,7 +393,8 @@ class ConnectorContext:
         self.counters.receive()
         self.counters.reject(category)
         self.counters.error(f"{category}: {detail}")
-        self.ratelog.warning(f"{self.name}:{category}", "%s: rejected (%s): %s", self.name, category, detail)
+        self.ratelog.warning(f"{self.name}:{category}", "%s: rejected (%s): %s", self.name, category, detail,
+                             extra={"connector": self.name, "category": category})
 
     def all_offline(self, reason: str) -> None:
         """Publish every robot of this connector as offline (its connection is gone)."""
@@ -362,12 +411,14 @@ class ConnectorContext:
 
     async def dispatch(self, robot: RobotHandle, payload: bytes, issuer: str | None) -> CommandReply:
         """Everything between a command's bytes and its reply, but the vendor part."""
+        started = time.monotonic()
         try:
             command = Command.model_validate_json(payload)
         except ValidationError as exc:
             err = exc.errors()[0]
-            self.counters.command("rejected")
-            return CommandReply(id="?", robot_id=robot.robot_id, fleet=robot.fleet, status=CommandStatus.REJECTED,
+            self.counters.command("rejected", time.monotonic() - started)
+            return CommandReply(id=_command_id(payload), robot_id=robot.robot_id, fleet=robot.fleet,
+                                status=CommandStatus.REJECTED,
                                 message=f"malformed command: {'.'.join(map(str, err['loc']))}: {err['msg']}")
         if (command.fleet, command.robot_id) != (robot.fleet, robot.robot_id):
             result = reply(command, CommandStatus.REJECTED,
@@ -375,13 +426,18 @@ class ConnectorContext:
         elif self.authorize is not None and (why := self.authorize(command, issuer)) is not None:
             who = claimed_platform(issuer)
             self.ratelog.warning(f"{self.name}:refused:{who}", "refused command %s from %s to %s/%s: %s", command.id,
-                                 who, robot.fleet, robot.robot_id, why)
+                                 who, robot.fleet, robot.robot_id, why,
+                                 extra={**robot.log_extra, "category": "not_permitted"})
             result = reply(command, CommandStatus.REJECTED, f"not permitted: {why}")
+        elif (beyond := self.config.limits.violation(command.action)) is not None:
+            self.ratelog.warning(f"{robot.prefix}:limits", "refused command %s to %s/%s: %s", command.id,
+                                 robot.fleet, robot.robot_id, beyond)
+            result = reply(command, CommandStatus.REJECTED, f"beyond the limits of {self.name}: {beyond}")
         elif not robot.online:
             result = reply(command, CommandStatus.UNREACHABLE, f"{robot.fleet}/{robot.robot_id} is offline")
         else:
             result = await self._execute(robot, command)
-        robot.counters.command(result.status.value)
+        robot.counters.command(result.status.value, time.monotonic() - started)
         return result
 
     async def _execute(self, robot: RobotHandle, command: Command) -> CommandReply:
@@ -393,11 +449,13 @@ class ConnectorContext:
         try:
             # asyncio.timeout, not wait_for: on 3.11 wait_for can swallow a cancellation (CPython gh-86296)
             async with asyncio.timeout(timeout):
-                return await self.connector.handle_command(robot, command)
+                with log_fields(**robot.log_extra):  # what the handler logs names the robot
+                    return await self.connector.handle_command(robot, command)
         except TimeoutError:
             return reply(command, CommandStatus.TIMEOUT, f"no outcome within {timeout:.1f} s")
         except Exception as exc:
-            self.log.exception("command %s to %s/%s failed", command.id, robot.fleet, robot.robot_id)
+            self.log.exception("command %s to %s/%s failed", command.id, robot.fleet, robot.robot_id,
+                               extra={**robot.log_extra, "category": "command_failed"})
             return reply(command, CommandStatus.FAILED, f"{type(exc).__name__}: {exc}")
 
 

@@ -11,6 +11,7 @@
     fleetmesh/service/<name>/...                      bus services
     fleetmesh/site/<site>/frame/<fleet>/<robot>       SiteRegistration (JSON): the robot's map in the site frame
     fleetmesh/gateway/<id>/stats                      queryable: a gateway's counters
+    fleetmesh/gateway/<id>/health                     queryable: its health and readiness (exact key only)
     fleetmesh/gateway/<id>                            liveliness token while the gateway runs
 
 Payloads are JSON with the Zenoh encoding ``application/json;fleetmesh.<schema>``
@@ -47,10 +48,22 @@ CACHED = (ALL_STATES, ALL_TELEMETRY, ALL_MAPS, ALL_PRESENCE, ALL_REGISTRATIONS)
 _SEGMENT_RE = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.\-]*$")
 
 
+MAX_SEGMENT = 256
+"""Longest key segment (a robot id, a fleet, a telemetry name)."""
+
+
+def is_segment(value: str) -> bool:
+    """Whether ``value`` is safe as one key segment (no ``/``, wildcards, ``$``, spaces, newlines,
+    non-ASCII; at most MAX_SEGMENT characters)."""
+    return len(value) <= MAX_SEGMENT and _SEGMENT_RE.fullmatch(value) is not None
+
+
 def check_segment(value: str, what: str = "segment") -> str:
     """Return ``value`` if it is safe as one key segment (no ``/``, wildcards, ``$``, spaces)."""
-    if not _SEGMENT_RE.match(value):
-        raise ValueError(f"{what} {value!r} is not a valid key segment: use letters, digits, '_', '.', '-'")
+    if not is_segment(value):
+        shown = repr(value) if len(value) <= 60 else repr(value[:57]) + "..."
+        raise ValueError(f"{what} {shown} is not a valid key segment: use letters, digits, '_', '.', '-' "
+                         f"(at most {MAX_SEGMENT})")
     return value
 
 
@@ -107,6 +120,11 @@ def gateway(gateway_id: str, *rest: str) -> str:
 def stats(gateway_id: str) -> str:
     """A gateway's counters queryable."""
     return gateway(gateway_id, "stats")
+
+
+def health(gateway_id: str) -> str:
+    """A gateway's health and readiness queryable."""
+    return gateway(gateway_id, "health")
 
 
 class RobotKey(NamedTuple):

@@ -1,0 +1,305 @@
+"""Nav2 robots end to end: stand-in robots on a real Zenoh router, the connector in a real gateway,
+a consumer on the bus. rmw_zenoh and the bridge, several namespaced robots."""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import math
+from collections.abc import AsyncIterator, Callable
+from typing import Any, NamedTuple
+
+import pytest
+
+from fleetmesh.gateway import keys
+from fleetmesh.gateway.bus import Bus, Message
+from fleetmesh.gateway.client import FleetClient
+from fleetmesh.gateway.runtime import Gateway
+from fleetmesh.gateway.testing import consumer_bus, running_gateway, wait_until
+from fleetmesh.schemas import (
+    Cancel,
+    CommandStatus,
+    Custom,
+    MoveTo,
+    OccupancyGrid,
+    OperationalState,
+    Pose,
+    Teleop,
+)
+from fleetmesh.schemas import Telemetry as TelemetryMsg
+
+pytestmark = pytest.mark.timeout(120)
+
+TRIGGER = '"std_srvs/srv/Trigger": "---\\nbool success\\nstring message\\n"'
+NAV2 = f"""
+    profile: nav2
+    messages: {{{TRIGGER}}}
+    commands:
+      dock: {{service: dock, type: std_srvs/srv/Trigger, success: success, message: message}}
+      halt: {{topic: cmd_vel, type: geometry_msgs/msg/Twist, request: {{angular: {{z: "${{spin|float}}"}}}}}}
+      goto:
+        action: navigate_to_pose
+        type: nav2_msgs/action/NavigateToPose
+        request: {{pose: {{header: {{frame_id: map}}, pose: {{position: {{x: "${{x|float}}"}}}}}}}}
+      nowhere: {{service: no_such_service, type: std_srvs/srv/Trigger}}
+"""
+
+
+def robots_yaml(*entries: str) -> str:
+    return "\n".join(f"      - {e}" for e in entries)
+
+
+class Served(NamedTuple):
+    gw: Gateway
+    bus: Bus
+    client: FleetClient
+
+
+@contextlib.asynccontextmanager
+async def serving(yaml: str) -> AsyncIterator[Served]:
+    """A gateway from ``yaml`` and a consumer on its bus, once robot1's first state is through."""
+    async with running_gateway(yaml) as gw, consumer_bus(gw) as bus:
+        await wait_until(lambda: gw.stats.robot("nav2", "amr", "robot1").normalized, timeout=20,
+                         message="robot1's first state")
+        yield Served(gw, bus, FleetClient(bus))
+
+
+async def states(client: FleetClient) -> dict[str, Any]:
+    return {s.robot_id: s for s in (await client.states()).values()}
+
+
+async def test_several_namespaced_robots_on_both_transports(robots: Callable[..., Any], gateway_yaml: Callable[..., str]) -> None:
+    r1 = robots("robot1", x=1.0)
+    r2 = robots("robot2", x=2.0)
+    r3 = robots("robot3", transport="bridge", x=3.0, bridge_prefix="site-a")
+    r3.battery = 0.1  # low: its diagnostics say WARN
+    yaml = gateway_yaml(robots_yaml("{id: robot1, namespace: /robot1}", "{id: robot2, namespace: robot2}",
+                                            "{id: robot3, namespace: /robot3, transport: bridge, bridge_prefix: site-a}"), NAV2)
+    async with running_gateway(yaml) as gw, consumer_bus(gw) as bus:
+        client = FleetClient(bus)
+
+        async def all_three() -> dict[str, Any] | None:
+            s = await states(client)
+            return s if {"robot1", "robot2", "robot3"} <= set(s) and all(
+                st.battery is not None and st.errors for st in s.values()) else None
+
+        s = await wait_until(all_three, timeout=20, message="three robots with pose, battery and diagnostics")
+        for rid, robot in (("robot1", r1), ("robot2", r2), ("robot3", r3)):
+            st = s[rid]
+            assert st.pose.x == pytest.approx(robot.x) and st.pose.frame_id == "map"  # from amcl_pose
+            assert st.velocity is not None and st.velocity.linear == 0.0
+            assert st.battery.percent == pytest.approx(robot.battery * 100, abs=0.5)
+            assert st.battery.voltage == pytest.approx(24.1) and st.battery.charging is False
+            assert st.operational_state is OperationalState.IDLE
+        assert [(e.code, e.severity.value, e.message) for e in s["robot3"].errors] == [("battery", "warning", "low")]
+        assert s["robot1"].errors[0].severity.value == "info"
+        pres = {p.robot_id: p for p in (await client.presence()).values()}
+        assert pres["robot1"].status.value == "online" and "node" in pres["robot1"].reason  # liveliness
+        assert pres["robot3"].status.value == "online" and pres["robot3"].protocol == "ros2"
+        counters = gw.stats.robot("nav2", "amr", "robot1")
+        assert counters.normalized > 0 and not counters.rejected
+
+
+async def test_map_is_queried_on_start_and_patched_by_updates(robots: Callable[..., Any],
+                                                              gateway_yaml: Callable[..., str]) -> None:
+    robot = robots("robot1", map_size=40)  # publishes its map before the gateway exists
+    await asyncio.sleep(0.5)
+    yaml = gateway_yaml(robots_yaml("{id: robot1, namespace: /robot1}"), NAV2)
+    maps: list[OccupancyGrid] = []
+    async with running_gateway(yaml) as gw, consumer_bus(gw) as bus:
+        # with history: the connector may have the map on the bus before this subscriber exists
+        bus.subscribe_advanced(keys.map_("amr", "robot1"), lambda m: maps.append(m.model(OccupancyGrid)))
+        await wait_until(lambda: maps, timeout=20, message="the transient local map")
+        grid = maps[-1]
+        assert (grid.width, grid.height, grid.resolution) == (40, 20, pytest.approx(0.05))
+        assert grid.map_id == "amr-robot1" and grid.origin.x == pytest.approx(-1.0)
+        assert grid.cells() == robot.map_cells().tobytes()
+        cells = bytearray(robot.map_cells().tobytes())
+        for row in (3, 4):
+            cells[row * 40 + 5: row * 40 + 9] = bytes([77]) * 4
+        # the same patch again while waiting (idempotent): a first one may beat the subscription's routing
+        await wait_until(lambda: robot.publish_map_update(5, 3, 4, 2, 77) or maps[-1].cells() == bytes(cells),
+                         timeout=10, interval=0.2, message="the patched map")
+        # past the right edge: rejected, the map stays
+        await wait_until(lambda: robot.publish_map_update(38, 0, 4, 1, 0)
+                         or gw.stats.robot("nav2", "amr", "robot1").rejected.get("map"), timeout=10, interval=0.2,
+                         message="the out-of-bounds update rejected")
+        assert maps[-1].cells() == bytes(cells)
+
+
+@pytest.mark.parametrize("transport", ["rmw_zenoh", "bridge"])
+async def test_move_to_accepted_fed_back_and_finished(robots: Callable[..., Any], gateway_yaml: Callable[..., str],
+                                                      transport: str) -> None:
+    robot = robots("robot1", transport=transport, speed=2.0)
+    yaml = gateway_yaml(robots_yaml(f"{{id: robot1, namespace: /robot1, transport: {transport}}}"), NAV2)
+    feedback: list[TelemetryMsg] = []
+    async with serving(yaml) as s:
+        s.bus.subscribe(keys.telemetry("amr", "robot1", "navigation"), lambda m: feedback.append(m.model(TelemetryMsg)))
+        moving: list[Any] = []
+
+        def on_state(m: Message) -> None:
+            from fleetmesh.schemas import RobotState
+            st = m.model(RobotState)
+            if st.operational_state is OperationalState.MOVING:
+                moving.append(st)
+
+        s.bus.subscribe(keys.state("amr", "robot1"), on_state)
+        result = await s.client.send("amr", "robot1", MoveTo(pose=Pose(x=3.0, y=1.0, theta=0.5)), command_id="goal-1")
+        assert result.status is CommandStatus.SUCCEEDED, result.message
+        assert (robot.x, robot.y, robot.theta) == (pytest.approx(3.0), pytest.approx(1.0), pytest.approx(0.5))
+        goal = robot.goals_received[-1]
+        assert goal["pose"]["header"]["frame_id"] == "map"
+        assert math.atan2(goal["pose"]["pose"]["orientation"]["z"], goal["pose"]["pose"]["orientation"]["w"]) * 2 \
+            == pytest.approx(0.5)
+        assert feedback, "feedback published as progress"
+        distances = [float(next(r.value for r in t.readings if r.name == "distance_remaining") or 0.0)
+                     for t in feedback]
+        assert distances[0] > distances[-1] > 0
+        assert moving and moving[0].task_id == "goal-1"
+        now = await states(s.client)
+        assert now["robot1"].operational_state is OperationalState.IDLE and now["robot1"].task_id is None
+
+
+async def test_cancel_rejected_and_aborted_goals(robots: Callable[..., Any], gateway_yaml: Callable[..., str]) -> None:
+    robot = robots("robot1", speed=0.5)
+    yaml = gateway_yaml(robots_yaml("{id: robot1, namespace: /robot1}"), NAV2)
+    async with serving(yaml) as s:
+        move = asyncio.ensure_future(s.client.send("amr", "robot1", MoveTo(pose=Pose(x=20.0, y=0.0))))
+        await wait_until(lambda: robot.goal is not None, timeout=10, message="the goal running")
+        canceled = await s.client.send("amr", "robot1", Cancel())
+        assert canceled.status is CommandStatus.SUCCEEDED and "1 goal" in canceled.message
+        result = await move
+        assert result.status is CommandStatus.FAILED and "canceled" in result.message
+        assert robot.goal is None and robot.x < 20.0
+
+        rejected = await s.client.send("amr", "robot1", MoveTo(pose=Pose(x=1.0, y=0.0, frame_id="odom")))
+        assert rejected.status is CommandStatus.REJECTED and "rejected" in rejected.message
+        aborted = await s.client.send("amr", "robot1", MoveTo(pose=Pose(x=500.0, y=0.0)))
+        assert aborted.status is CommandStatus.FAILED and "aborted" in aborted.message and "9999" in aborted.message
+
+
+async def test_teleop_drives_cmd_vel_then_zero(robots: Callable[..., Any], gateway_yaml: Callable[..., str]) -> None:
+    robot = robots("robot1")
+    yaml = gateway_yaml(robots_yaml("{id: robot1, namespace: /robot1}"), NAV2)
+    async with serving(yaml) as s:
+        result = await s.client.send("amr", "robot1", Teleop(linear=0.4, angular=0.2, duration=0.6))
+        assert result.status is CommandStatus.SUCCEEDED, result.message
+        await wait_until(lambda: robot.received_cmd_vel and robot.received_cmd_vel[-1] == (0.0, 0.0), timeout=5)
+        driving = [c for c in robot.received_cmd_vel if c != (0.0, 0.0)]
+        assert len(driving) >= 4 and all(c == (pytest.approx(0.4), pytest.approx(0.2)) for c in driving)
+        assert robot.x > 0.05  # it moved
+
+
+@pytest.mark.parametrize("transport", ["rmw_zenoh", "bridge"])
+async def test_custom_service_command(robots: Callable[..., Any], gateway_yaml: Callable[..., str],
+                                      transport: str) -> None:
+    robot = robots("robot1", speed=0.2, transport=transport)
+    yaml = gateway_yaml(robots_yaml(f"{{id: robot1, namespace: /robot1, transport: {transport}}}"), NAV2)
+    async with serving(yaml) as s:
+        ok = await s.client.send("amr", "robot1", Custom(name="dock"))
+        assert ok.status is CommandStatus.SUCCEEDED and ok.message == "docking"
+        move = asyncio.ensure_future(s.client.send("amr", "robot1", MoveTo(pose=Pose(x=5.0, y=0.0))))
+        await wait_until(lambda: robot.goal is not None, timeout=10)
+        busy = await s.client.send("amr", "robot1", Custom(name="dock"))
+        assert busy.status is CommandStatus.FAILED and busy.message == "busy navigating"
+        unknown = await s.client.send("amr", "robot1", Custom(name="fly"))
+        assert unknown.status is CommandStatus.REJECTED and "dock" in unknown.message
+        await s.client.send("amr", "robot1", Cancel())
+        assert (await move).status is CommandStatus.FAILED
+        nothing = await s.client.send("amr", "robot1", Custom(name="nowhere"))
+        assert nothing.status is CommandStatus.FAILED and "no server answers" in nothing.message
+
+
+async def test_custom_topic_and_action_commands(robots: Callable[..., Any],
+                                                gateway_yaml: Callable[..., str]) -> None:
+    robot = robots("robot1", speed=3.0)
+    yaml = gateway_yaml(robots_yaml("{id: robot1, namespace: /robot1}"), NAV2)
+    async with serving(yaml) as s:
+        sent = await s.client.send("amr", "robot1", Custom(name="halt", params={"spin": 0.25}))
+        assert sent.status is CommandStatus.ACCEPTED and "/robot1/cmd_vel" in sent.message
+        await wait_until(lambda: (0.0, 0.25) in robot.received_cmd_vel, timeout=5)
+        done = await s.client.send("amr", "robot1", Custom(name="goto", params={"x": 2}))
+        assert done.status is CommandStatus.SUCCEEDED, done.message
+        assert robot.x == pytest.approx(2.0)
+
+
+async def test_humble_robots_use_keys_without_type_hash(robots: Callable[..., Any],
+                                                         gateway_yaml: Callable[..., str]) -> None:
+    robot = robots("robot1", distro="humble", speed=3.0)
+    yaml = gateway_yaml(robots_yaml("{id: robot1, namespace: /robot1}"), NAV2 + "    distro: humble\n")
+    async with serving(yaml) as s:
+        assert robot.key("odom", "nav_msgs/msg/Odometry").endswith("/TypeHashNotSupported")
+        result = await s.client.send("amr", "robot1", MoveTo(pose=Pose(x=1.0, y=1.0)))
+        assert result.status is CommandStatus.SUCCEEDED, result.message
+
+
+async def test_the_hash_a_robot_advertises_wins(robots: Callable[..., Any], ros2: Any,
+                                                gateway_yaml: Callable[..., str]) -> None:
+    """A robot built from another NavigateToPose revision (same wire layout, other field name, so another
+    RIHS01 hash) is still reached: the connector takes the hash from the robot's liveliness tokens."""
+    from fleetmesh.connectors.ros2.types import TypeRegistry
+
+    other = TypeRegistry("jazzy", {**ros2.INTERFACES, "nav2_msgs/action/NavigateToPose": (
+        "geometry_msgs/PoseStamped pose\nstring behavior_tree\n---\nuint16 error_code\nstring error_message\n---\n"
+        "geometry_msgs/PoseStamped current_pose\nbuiltin_interfaces/Duration navigation_time\n"
+        "builtin_interfaces/Duration estimated_time_remaining\nint16 number_of_recoveries\n"
+        "float32 distance_remaining\n")})
+    mine = TypeRegistry("jazzy")
+    get_result = "nav2_msgs/action/NavigateToPose_GetResult"  # its result is in the description
+    assert other.type_hash(get_result) != mine.type_hash(get_result)
+    robot = robots("robot1", types=other, speed=3.0)
+    yaml = gateway_yaml(robots_yaml("{id: robot1, namespace: /robot1}"), NAV2)
+    async with serving(yaml) as s:
+        result = await s.client.send("amr", "robot1", MoveTo(pose=Pose(x=1.0, y=0.5)))
+        assert result.status is CommandStatus.SUCCEEDED, result.message
+        assert robot.x == pytest.approx(1.0)
+
+
+async def test_any_topic_to_telemetry(robots: Callable[..., Any], gateway_yaml: Callable[..., str]) -> None:
+    robots("robot1")
+    topics = ("[{topic: battery_state, type: sensor_msgs/msg/BatteryState, telemetry: {power: "
+              "{voltage: {path: voltage, symbol: V}, charge: {path: percentage, unit: fraction}, "
+              "first_cell: {path: 'cell_voltage[0]', optional: true}}}}]")
+    yaml = gateway_yaml(robots_yaml(f"{{id: robot1, namespace: /robot1, topics: {topics}}}"))
+    got: list[TelemetryMsg] = []
+    async with running_gateway(yaml) as gw, consumer_bus(gw) as bus:
+        bus.subscribe(keys.telemetry("amr", "robot1", "power"), lambda m: got.append(m.model(TelemetryMsg)))
+        await wait_until(lambda: got, timeout=20, message="the power telemetry")
+        readings = {r.name: (r.value, r.unit) for r in got[-1].readings}
+        assert readings["voltage"] == (pytest.approx(24.1), "V")
+        assert readings["charge"][1] == "%" and 0 < float(readings["charge"][0] or 0) <= 100
+        assert "first_cell" not in readings  # the stand-in reports no cells: an optional reading is left out
+
+
+async def test_move_to_replies_at_acceptance_when_asked(robots: Callable[..., Any],
+                                                        gateway_yaml: Callable[..., str]) -> None:
+    robot = robots("robot1", speed=4.0)
+    yaml = gateway_yaml(robots_yaml("{id: robot1, namespace: /robot1, nav2: {wait_for_completion: false}}"), NAV2)
+    async with serving(yaml) as s:
+        reply = await s.client.send("amr", "robot1", MoveTo(pose=Pose(x=2.0, y=0.0)), command_id="quick")
+        assert reply.status is CommandStatus.ACCEPTED and "accepted goal" in reply.message
+        handle = s.gw.contexts["nav2"].robots[("amr", "robot1")]
+        await wait_until(lambda: handle.vars["operational_state"] == "idle" and robot.x == pytest.approx(2.0),
+                         timeout=15, message="the goal ended")
+        assert handle.last_state is not None and handle.last_state.task_id is None
+
+
+@pytest.mark.parametrize("transport", ["rmw_zenoh", "bridge"])
+async def test_a_route_through_several_poses(robots: Callable[..., Any], gateway_yaml: Callable[..., str],
+                                             transport: str) -> None:
+    robot = robots("robot1", speed=4.0, transport=transport)
+    yaml = gateway_yaml(robots_yaml(f"{{id: robot1, namespace: /robot1, transport: {transport}}}"), NAV2)
+    async with serving(yaml) as s:
+        poses = [{"x": 1.0, "y": 0.0}, {"x": 1.0, "y": 1.0}, {"x": 0.0, "y": 1.0, "theta": 3.0}]
+        done = await s.client.send("amr", "robot1", Custom(name="navigate_through_poses", params={"poses": poses}))
+        assert done.status is CommandStatus.SUCCEEDED and "navigate_through_poses" in done.message
+        assert (robot.x, robot.y, robot.theta) == (pytest.approx(0.0), pytest.approx(1.0), pytest.approx(3.0))
+        sent = robot.goals_received[-1]["poses"]
+        assert [(p["pose"]["position"]["x"], p["pose"]["position"]["y"]) for p in sent] == [(1, 0), (1, 1), (0, 1)]
+        bad = await s.client.send("amr", "robot1", Custom(name="navigate_through_poses", params={"poses": []}))
+        assert bad.status is CommandStatus.REJECTED
+        long = asyncio.ensure_future(s.client.send("amr", "robot1", Custom(
+            name="navigate_through_poses", params={"poses": [{"x": 50.0, "y": 0.0}, {"x": 0.0, "y": 0.0}]})))
+        await wait_until(lambda: robot.goal is not None, timeout=10)
+        assert (await s.client.send("amr", "robot1", Cancel())).status is CommandStatus.SUCCEEDED
+        assert (await long).status is CommandStatus.FAILED
