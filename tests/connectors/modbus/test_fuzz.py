@@ -5,7 +5,7 @@ uint64, float32 and float64 in both word orders (NaN, Infinity, subnormals), str
 bits and masks); the gateway, in a thread of its own (hypothesis drives examples synchronously),
 polls it back to back. After two more polls with the example's words: the connector never restarted,
 the device is still polled, nothing was counted as the connector's own failure, and every state and
-telemetry message on the bus validates against our schema. ``--hypothesis-profile=slow``: 10,000.
+telemetry message on the bus validates against our schema. ``FLEETMESH_FUZZ=slow`` (or ``--hypothesis-profile=slow``): 10,000.
 """
 
 from __future__ import annotations

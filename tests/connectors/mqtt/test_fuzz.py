@@ -10,7 +10,7 @@ and what reaches the bus validates against our schema.
 
 Below the connector, the client's own parser gets packet streams on a real socket from a scripted peer:
 topics of any bytes (most not UTF-8), payloads past ``max_packet``, QoS 0 and 1.
-``--hypothesis-profile=slow``: 10,000 examples each.
+``FLEETMESH_FUZZ=slow`` (or ``--hypothesis-profile=slow``): 10,000 examples each.
 """
 
 from __future__ import annotations

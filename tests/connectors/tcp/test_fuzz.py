@@ -5,7 +5,7 @@ the test on a real loopback socket. Each example writes arbitrary bytes (lines w
 keys and huge or odd numbers, bytes that are no text, overlong lines; frames of any size and content)
 and then a sync line or frame; once the sync is on the bus, nothing may have escaped: the connection
 is the first one still (no session ended on an exception), the connector never restarted, and what
-reached the bus validates against our schema. ``--hypothesis-profile=slow``: 10,000 examples each.
+reached the bus validates against our schema. ``FLEETMESH_FUZZ=slow`` (or ``--hypothesis-profile=slow``): 10,000 examples each.
 """
 
 from __future__ import annotations
