@@ -11,9 +11,17 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+from hypothesis import HealthCheck, settings
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED_MAPS = REPO.parent / "shared" / "datasets" / "maps"
+
+# Fuzzing (hypothesis): a small fixed sample in the default suite; the slow profile (FLEETMESH_FUZZ=slow,
+# as for tests/gateway's fuzz tests, or pytest --hypothesis-profile=slow) runs 10,000 examples per test.
+_FUZZ = {"deadline": None, "suppress_health_check": [HealthCheck.too_slow, HealthCheck.data_too_large]}
+settings.register_profile("default", max_examples=100, derandomize=True, **_FUZZ)  # type: ignore[arg-type]
+settings.register_profile("slow", max_examples=10_000, **_FUZZ)  # type: ignore[arg-type]
+settings.load_profile("slow" if os.environ.get("FLEETMESH_FUZZ") == "slow" else "default")
 
 
 @pytest.fixture
