@@ -143,11 +143,22 @@ async def test_rest_pushes_with_non_finite_numbers_are_refused_and_counted(post:
         assert await asyncio.to_thread(post, url, b'{"x": 0.5, "y": 2, "seq": 100, "v": 3.5}') == 204
         for doc in HOSTILE_DOCS:
             status = await asyncio.to_thread(post, url, doc.encode())
-            assert status == 422, doc
+            assert status == (422 if _strict_json(doc) else 400), doc
         await wait_until(lambda: record.docs("/r1/state"), message="the good state")
         await asyncio.sleep(0.3)  # anything wrongly published would have arrived by now
         stats = await _stats(bus, gw.id)
     assert record.invalid == []
     assert [d["extra"]["seq"] for d in record.docs("/r1/state")] == [100]
-    assert stats["robots"]["f/r1"]["rejected"] == {"non_finite": len(HOSTILE_DOCS)}
+    not_json = sum(not _strict_json(doc) for doc in HOSTILE_DOCS)
+    assert stats["robots"]["f/r1"]["rejected"] == {"non_finite": len(HOSTILE_DOCS) - not_json, "bad_json": not_json}
 
+
+
+def _strict_json(doc: str) -> bool:
+    """Whether the push endpoint's parser takes ``doc`` as JSON (400 otherwise): RFC 8259 has no NaN or
+    Infinity, and numbers past a double or a 64-bit integer are refused too; the schema refuses the rest (422)."""
+    try:
+        orjson.loads(doc)
+    except orjson.JSONDecodeError:
+        return False
+    return True

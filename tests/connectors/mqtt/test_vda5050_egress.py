@@ -33,6 +33,7 @@ def gateway_config(broker_url: str, version: str, buffer: Path, extra: str = "")
           - {{type: sim, fleet: acme, robots: 1, rate: 20, speed: 4}}
         platforms:
           - id: mc
+            insecure: true  # commands only through its egress; no token on the bus
             command: ["**"]
             egress:
               type: mqtt
@@ -243,7 +244,7 @@ async def test_a_mir_like_rest_robot_drives_an_order_whose_moves_are_only_accept
     mir.update(base_url=f"http://127.0.0.1:{port}/robots/${{n}}", robots={"count": 1, "id": "mir-${n}"})
     mir["endpoints"][0]["period"] = 0.1
     cfg = {"gateway": {"command_timeout": 30}, "connectors": [mir], "platforms": [{
-        "id": "mc", "command": ["**"], "egress": {
+        "id": "mc", "insecure": True, "command": ["**"], "egress": {
             "type": "mqtt", "url": broker.url, "format": "vda5050", "buffer": {"path": str(tmp_path / "mc.sqlite")},
             "vda5050": {"version": "2.1.0", "map_id": "floor"}}}]}
     base = "uagv/v2/mir/mir-1"

@@ -197,6 +197,7 @@ def egress_config(url: str, buffer: Path) -> str:
       - {{type: sim, fleet: acme, robots: 1, rate: 20, speed: 4}}
     platforms:
       - id: mc
+        insecure: true  # commands only through its egress; no token on the bus
         command: ["**"]
         egress:
           type: mqtt
