@@ -199,7 +199,7 @@ class HttpServer:
         try:
             sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
             sock.bind(addr)
-            sock.listen(min(1024, self.limits.max_connections))
+            sock.listen(1024)  # a burst of connections waits in the kernel, not in a SYN retry
             sock.setblocking(False)
         except BaseException:
             sock.close()
@@ -237,9 +237,12 @@ class HttpServer:
                 self.counts["accept_errors"] += 1
                 self.ratelog.warning("accept", "%s endpoint cannot accept a connection: %s", self.name,
                                      exc.strerror or exc)
-                await asyncio.sleep(_ACCEPT_PAUSE if exc.errno in _RESOURCE_ERRNOS else 0.05)
+                # out of descriptors: shed the longest idle connection so the next accept can succeed
+                shed = exc.errno in _RESOURCE_ERRNOS and self._evict("out of file descriptors")
+                await asyncio.sleep(0.01 if shed else _ACCEPT_PAUSE)
                 continue
-            if len(self._conns) >= self.limits.max_connections and not self._evict():
+            if len(self._conns) >= self.limits.max_connections and not self._evict(
+                    f"at its {self.limits.max_connections}-connection cap"):
                 self.counts["refused"] += 1
                 self.ratelog.warning("full", "%s endpoint at its %d-connection cap with every connection busy: "
                                      "closed a new one", self.name, self.limits.max_connections)
@@ -258,15 +261,14 @@ class HttpServer:
             self.ratelog.error("connection", "%s endpoint: a connection failed: %s: %s", self.name,
                                type(exc).__name__, exc)
 
-    def _evict(self) -> bool:
+    def _evict(self, why: str) -> bool:
         """Close the connection that has waited longest for a request head; False when none waits."""
         waiting = [c for c in self._conns if c.waiting]
         if not waiting:
             return False
         oldest = min(waiting, key=lambda c: c.since)
         self.counts["evicted"] += 1
-        self.ratelog.warning("evict", "%s endpoint at its %d-connection cap: closed the longest idle one",
-                             self.name, self.limits.max_connections)
+        self.ratelog.warning("evict", "%s endpoint %s: closed the longest idle connection", self.name, why)
         self._conns.discard(oldest)
         if oldest.task is not None:
             oldest.task.cancel()
@@ -397,6 +399,10 @@ class HttpServer:
             raise _Timeout(None, "idle") from None
 
     def _check_head(self, head: h11.Request) -> None:
+        # h11 bounds only a head still incomplete in its buffer; one that came whole is measured here
+        size = len(head.method) + len(head.target) + sum(len(n) + len(v) + 4 for n, v in head.headers)
+        if size > self.limits.max_header_bytes:
+            raise HttpError(431, f"request head over the {self.limits.max_header_bytes}-byte limit")
         names = {name for name, _ in head.headers}
         if b"content-length" in names and b"transfer-encoding" in names:
             # RFC 9112 6.1: both framings in one request is how requests are smuggled past proxies
