@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""A simulated fleet of robots with a MiR-like REST API (standard library only).
+"""A simulated fleet of robots with a MiR-like REST API (standard library only, but for the maps).
 
 One process serves many robots, either under one port by path::
 
@@ -21,6 +21,16 @@ API of each robot (MiR semantics, JSON bodies)::
     GET    /api/v2.0.0/mission_queue  [{id, mission_id, state, url}]
     DELETE /api/v2.0.0/mission_queue  abort the running mission and clear the queue
 
+Maps (``--map-robots K``: the first K robots explore one building with a ray-cast lidar, see
+explorer.py; needs numpy, OpenCV and fleetmesh-mapmerge, as in the workspace)::
+
+    GET    /api/v2.0.0/maps           [{guid, name, url}]
+    GET    /api/v2.0.0/maps/<guid>    guid, name, map (base64 PNG, map_saver's grey levels), resolution,
+                                      origin_x, origin_y, origin_theta: the map so far, in the robot's own
+                                      frame; the status names it in ``map_id``
+
+An exploring robot drives its route whenever it has no mission (state Executing, "Exploring").
+
 Basic auth when a password is set (``--password`` or ``MIR_PASSWORD``; user ``--username`` or
 ``MIR_USERNAME``, default ``admin``). Refusals carry ``{"error_code", "error_human"}`` like MiR.
 
@@ -30,7 +40,9 @@ there every ``--push-period`` seconds, as robots of vendors that push do.
 Admin (no auth, for tests and demos)::
 
     POST /admin/robots/<n>   {"fail": "500" | "garbage" | "partial" | "slow" | "close" | null,
-                              "state_id": 10, "errors": [...], "battery": 12.5, "position": {...}}
+                              "state_id": 10, "errors": [...], "battery": 12.5, "position": {...},
+                              "new_map": true (re-map: a new guid), "map_doc": {...} | null (served
+                              instead of the map, for hostile-input tests)}
     GET  /admin/stats        requests served, by robot
 
 The robots move at ``--speed`` m/s toward their mission goal and drain their battery. The
@@ -115,6 +127,9 @@ class SimRobot:
     started: float = field(default_factory=time.monotonic)
     next_mission: int = 1
     requests: int = 0
+    explorer: Any = None
+    explore_speed: float = 1.0
+    map_doc: Any = None
 
     def __post_init__(self) -> None:
         self.x = float((self.n - 1) % 10)
@@ -128,6 +143,8 @@ class SimRobot:
         if dt <= 0:
             return
         running = self.queue[0] if self.queue and self.queue[0].state in ("Pending", "Executing") else None
+        if running is None and self.explorer is not None and self._explore(dt):
+            return
         if self.state_id in (10, 11, 12) or self.paused or running is None:
             self.battery = max(0.0, self.battery - self.drain * 0.1 * dt)
             if running is None and self.state_id == 5:
@@ -151,6 +168,18 @@ class SimRobot:
             self.moving = self.speed
         self.battery = max(0.0, self.battery - self.drain * dt)
 
+    def _explore(self, dt: float) -> bool:
+        """Drive the exploration route (no mission queued); False when there is nothing to explore now."""
+        if self.state_id in (10, 11, 12) or self.paused or self.explorer.done:
+            return False
+        self.x, self.y, heading = self.explorer.follow(self.x, self.y, self.explore_speed * dt)
+        if heading is not None:
+            self.heading = heading
+        self.moving = self.explore_speed
+        self.state_id = 5
+        self.battery = max(0.0, self.battery - self.drain * dt)
+        return True
+
     # ------------------------------------------------------------------ API
 
     def status(self) -> dict[str, Any]:
@@ -159,6 +188,8 @@ class SimRobot:
             text = f"Paused: moving to {MISSIONS.get(running.guid, running.guid)}"
         elif running is not None:
             text = f"Moving to {MISSIONS.get(running.guid, running.guid)}"
+        elif self.explorer is not None and self.state_id == 5:
+            text = "Exploring"
         else:
             text = "Waiting for new missions..."
         state_id = 4 if self.paused and self.state_id in (3, 5) else self.state_id
@@ -177,7 +208,15 @@ class SimRobot:
             "mission_queue_id": running.id if running else None,
             "errors": list(self.errors),
             "uptime": int(time.monotonic() - self.started),
+            **({"map_id": self.explorer.guid} if self.explorer is not None else {}),
         }
+
+    def map_document(self, guid: str) -> dict[str, Any]:
+        if self.map_doc is not None:
+            return dict(self.map_doc)
+        if self.explorer is None or guid != self.explorer.guid:
+            raise HttpError(404, f"no map with guid {guid!r}")
+        return dict(self.explorer.mir_document())
 
     def set_state(self, body: Any) -> dict[str, Any]:
         state_id = body.get("state_id") if isinstance(body, dict) else None
@@ -234,6 +273,10 @@ class SimRobot:
             self.errors = list(body["errors"])
         if "battery" in body:
             self.battery = float(body["battery"])
+        if body.get("new_map") and self.explorer is not None:
+            self.explorer.rebuild()
+        if "map_doc" in body:
+            self.map_doc = body["map_doc"]
         if "position" in body:
             pos = body["position"]
             self.x, self.y = float(pos.get("x", self.x)), float(pos.get("y", self.y))
@@ -274,10 +317,19 @@ class Simulator:
     """Routes requests to robots; shared by every port it listens on."""
 
     def __init__(self, robots: int, speed: float, drain: float, auth: str | None, fail: str | None,
-                 per_port: bool, slow: float):
+                 per_port: bool, slow: float, maps: argparse.Namespace | None = None):
         self.robots = {n: SimRobot(n, speed, drain) for n in range(1, robots + 1)}
         for r in self.robots.values():
             r.fail = fail
+        if maps is not None and maps.map_robots > 0:
+            from explorer import Explorer  # beside this script; numpy, OpenCV and mapmerge only when mapping
+
+            bands = maps.map_bands or maps.map_robots
+            for n in range(1, min(robots, maps.map_robots) + 1):
+                r = self.robots[n]
+                r.explorer = Explorer(maps.map_seed, maps.map_band_start + n - 1, bands, name=f"MiR_{n} map")
+                r.x = r.y = r.heading = 0.0
+                r.explore_speed = maps.explore_speed or speed
         self.auth = auth
         self.per_port = per_port
         self.slow = slow
@@ -348,6 +400,11 @@ class Simulator:
             if method == "DELETE":
                 robot.clear_queue()
                 return Response(204)
+        elif path == f"{API}/maps" and method == "GET":
+            maps = [robot.explorer] if robot.explorer is not None else []
+            return _json(200, [{"guid": e.guid, "name": e.name, "url": f"/v2.0.0/maps/{e.guid}"} for e in maps])
+        elif path.startswith(f"{API}/maps/") and method == "GET":
+            return _json(200, robot.map_document(path.rsplit("/", 1)[1]))
         elif path == f"{API}/missions":
             if method == "GET":
                 return _json(200, [{"guid": g, "name": n, "url": f"/v2.0.0/missions/{g}"} for g, n in MISSIONS.items()])
@@ -494,7 +551,8 @@ async def serve(args: argparse.Namespace, ready: Callable[[list[int]], None] | N
     auth = None
     if password:
         auth = "Basic " + base64.b64encode(f"{username}:{password}".encode()).decode()
-    sim = Simulator(args.robots, args.speed, args.drain, auth, args.fail, args.base_port is not None, args.slow)
+    sim = Simulator(args.robots, args.speed, args.drain, auth, args.fail, args.base_port is not None, args.slow,
+                    args)
     loop = asyncio.get_running_loop()
     servers = []
 
@@ -542,6 +600,12 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                    help="also POST each robot's status to URL ({n} is the robot number), e.g. "
                         "http://127.0.0.1:8090/push/mir-{n}")
     p.add_argument("--push-period", type=float, default=0.5, help="seconds between pushes")
+    p.add_argument("--map-robots", type=int, default=0, help="the first K robots explore and serve maps")
+    p.add_argument("--map-seed", type=int, default=7, help="which building they explore")
+    p.add_argument("--map-bands", type=int, default=None,
+                   help="the building is split into this many overlapping strips (default: --map-robots)")
+    p.add_argument("--map-band-start", type=int, default=0, help="robot 1 explores this strip, robot 2 the next...")
+    p.add_argument("--explore-speed", type=float, default=None, help="exploring speed, m/s (default --speed)")
     p.add_argument("--push-token", default=os.environ.get("PUSH_TOKEN"), help="bearer token for pushes (or PUSH_TOKEN)")
     return p.parse_args(argv)
 

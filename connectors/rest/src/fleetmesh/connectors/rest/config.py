@@ -39,6 +39,7 @@ from pydantic import (
 
 from fleetmesh.gateway import keys
 from fleetmesh.gateway.config import ConnectorConfig
+from fleetmesh.connectors.rest.maps import RestMapConfig
 from fleetmesh.gateway.http import HttpLimits
 from fleetmesh.gateway.mapping import FieldSpec, MappingError, MappingSpec, Template, TemplateField
 from fleetmesh.gateway.normalize import TelemetrySpec
@@ -261,6 +262,7 @@ class RestConfig(ConnectorConfig):
     endpoints: list[EndpointConfig] = Field(default_factory=list, description="What to poll, each with its period.")
     commands: dict[str, CommandConfig] = Field(default_factory=dict, description="Action name -> request.")
     push: PushConfig | None = Field(None, description="Accept pushed states on an HTTP endpoint.")
+    map: RestMapConfig | None = Field(None, description="Where the robots serve their own maps, fetched on change.")
 
     _targets: list[RobotTarget] = PrivateAttr(default_factory=list)
 
@@ -269,7 +271,7 @@ class RestConfig(ConnectorConfig):
         self._targets = resolve_robots(self)
         if not self._targets and not (self.push and self.push.accept_unknown):
             raise ValueError("no robots: list them in 'robots' (or accept pushes from any with push.accept_unknown)")
-        if self.endpoints or self.commands:
+        if self.endpoints or self.commands or self.map is not None:
             missing = [t.id for t in self._targets if t.base_url is None]
             if missing:
                 raise ValueError(f"robot {missing[0]!r} has no base_url: set base_url on the connector or the robot")
@@ -283,6 +285,8 @@ class RestConfig(ConnectorConfig):
                     raise ValueError(f"endpoints[{i}] for robot {t.id!r}: {exc}") from None
         if not self.endpoints and self.push is None:
             raise ValueError("nothing to read: give 'endpoints' to poll, or 'push'")
+        if self.map is not None:
+            self.map.endpoint_index([e.label for e in self.endpoints], [str(e.path.source) for e in self.endpoints])
         return self
 
     @property

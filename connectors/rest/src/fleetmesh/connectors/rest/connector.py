@@ -4,14 +4,18 @@ from __future__ import annotations
 
 import asyncio
 import time
+from collections.abc import Callable
+from typing import Any
 
 from fleetmesh.connectors.rest.client import RobotClient
 from fleetmesh.connectors.rest.commands import CommandRunner
 from fleetmesh.connectors.rest.config import RestConfig, RobotTarget
 from fleetmesh.connectors.rest.link import HttpPool, PollStats, RobotLink
+from fleetmesh.connectors.rest.maps import MapWatcher
 from fleetmesh.connectors.rest.poller import CompiledEndpoint, EndpointPoller
 from fleetmesh.connectors.rest.push import PushReceiver, push_server
 from fleetmesh.gateway.connector import Connector, ConnectorContext, RobotHandle
+from fleetmesh.gateway.gridcodec import GridDecoder
 from fleetmesh.gateway.http import HttpServer
 from fleetmesh.schemas import Command, CommandReply
 
@@ -40,6 +44,9 @@ class RestConnector(Connector):
         self.stats = PollStats()
         self.pool: HttpPool | None = None
         self.push_server: HttpServer | None = None
+        self.map_decoder = GridDecoder(config.map) if config.map is not None else None
+        self.maps: dict[str, MapWatcher] = {}
+        """Each robot's map watcher (with a ``map`` section)."""
 
     @property
     def push_port(self) -> int | None:
@@ -59,14 +66,30 @@ class RestConnector(Connector):
             async with asyncio.TaskGroup() as tg:
                 links = list(self.links.values())
                 for i, link in enumerate(links):
+                    observer = self._watch_map(tg, link)
                     for j, ep in enumerate(self.endpoints):
-                        poller = EndpointPoller(link, ep, j)
+                        poller = EndpointPoller(link, ep, j, observer if j == self._map_endpoint else None)
                         tg.create_task(poller.run(offset=ep.config.period * i / len(links)),
                                        name=f"rest {link.handle.robot_id} {ep.config.label}")
                 if cfg.push is not None and (not self.endpoints or not links):
                     tg.create_task(self._watch_pushes(cfg.push.stale_after), name="rest push watchdog")
         finally:
             await self._shutdown()
+
+    @property
+    def _map_endpoint(self) -> int:
+        cfg = self.config
+        if cfg.map is None:
+            return -1
+        return cfg.map.endpoint_index([e.label for e in cfg.endpoints], [str(e.path.source) for e in cfg.endpoints])
+
+    def _watch_map(self, tg: asyncio.TaskGroup, link: RobotLink) -> Callable[[Any], None] | None:
+        """Start ``link``'s map watcher (with a ``map`` section); returns what the status poller feeds it."""
+        if self.config.map is None or self.map_decoder is None:
+            return None
+        watcher = self.maps[link.handle.robot_id] = MapWatcher(link, self.config.map, self.map_decoder)
+        tg.create_task(watcher.run(), name=f"rest {link.handle.robot_id} map")
+        return watcher.observe
 
     def _link(self, context: ConnectorContext, target: RobotTarget) -> RobotLink:
         cfg = self.config

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import time
+from collections.abc import Callable
 from typing import Any
 
 from fleetmesh.connectors.rest.config import EndpointConfig
@@ -27,8 +28,11 @@ class EndpointPoller:
     """Polls one endpoint of one robot every ``period``; while the robot is down only the first endpoint
     probes it, paced by the robot's backoff, and the others wait until it answers again."""
 
-    def __init__(self, link: RobotLink, endpoint: CompiledEndpoint, index: int):
+    def __init__(self, link: RobotLink, endpoint: CompiledEndpoint, index: int,
+                 observer: Callable[[Any], None] | None = None):
         self.link = link
+        self.observer = observer
+        """Also given every answer (the map watcher reads the current map id from the status)."""
         self.endpoint = endpoint
         self.index = index
         cfg = endpoint.config
@@ -62,6 +66,8 @@ class EndpointPoller:
         ep = self.endpoint
         try:
             ok = link.handle.ingest(doc, state=ep.state, telemetry=ep.telemetry, replace=ep.config.replace)
+            if self.observer is not None:
+                self.observer(doc)
         except Exception as exc:
             link.handle.reject("internal", f"cannot map the answer: {type(exc).__name__}: {exc}"[:300])
             ok = False
