@@ -61,6 +61,21 @@ connectors:
           battery:
             percent: {path: battery_percentage, unit: percent}
             time_remaining: {path: battery_time_remaining, unit: s}
+    # the robots' own maps (rest_robot.py --map-robots 2): fetched when the status names another map,
+    # and every 2 s while it grows; published as mir/<robot>/map, in the robot's own frame
+    map:
+      path: /api/v2.0.0/maps/${map_id}
+      id: {path: map_id, optional: true}   # robots that serve no map say no map_id
+      endpoint: status
+      period: 2.0
+      fields:
+        data: map                          # base64 PNG, read as map_server reads it
+        resolution: resolution
+        origin.x: origin_x
+        origin.y: origin_y
+        origin.theta: {path: origin_theta, unit: deg}
+      image: {negate: false, occupied_thresh: 0.65, free_thresh: 0.196}
+      max_pixels: 16000000
     commands:
       pause: {method: PUT, path: /api/v2.0.0/status, body: {state_id: 4}}
       resume: {method: PUT, path: /api/v2.0.0/status, body: {state_id: 3}}

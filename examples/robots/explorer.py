@@ -49,7 +49,7 @@ class Explorer:
         c0 = int(max(0, (band / bands - 0.12) * w))
         c1 = int(min(w, ((band + 1) / bands + 0.12) * w))
         rng = np.random.default_rng([seed, band])
-        self.route = plan_route(self.full, rng, (0, c0, h, c1), n_waypoints=6, lidar=LIDAR)  # pixels (x, y)
+        self.route = plan_route(self.full, rng, (0, c0, h, c1), n_waypoints=10, lidar=LIDAR)  # pixels (x, y)
         self.turn = math.radians(FRAME_TURNS[band % len(FRAME_TURNS)])
         sx, sy = self._metres(self.route[0]) if len(self.route) else (0.0, 0.0)
         self.start = (sx, sy)
