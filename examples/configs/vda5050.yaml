@@ -25,4 +25,19 @@ connectors:
       release_ahead: 3       # nodes released ahead of the AGV; the rest goes as horizon, released by order updates
       wait_for_completion: true
       timeout: 120
+    # the AGVs' own maps (vda5050_agv.py --map-robots 1): one retained JSON message per map on
+    # uagv/v2/acme/<serial>/map, published as agv/<serial>/map, in the AGV's own frame
+    map:
+      topic: uagv/v2/acme/+/map
+      robot_id: {topic_level: 3}
+      fields:
+        map_id: mapId
+        stamp: {path: mapVersion, optional: true}   # a repeated version is not decoded again
+        data: map                                    # base64 PNG (vda5050_agv.py --map-format cells: 'cells')
+        resolution: resolution
+        origin.x: origin.x
+        origin.y: origin.y
+        origin.theta: {path: origin.theta, default: 0.0}
+        width: {path: width, optional: true}
+        height: {path: height, optional: true}
 # Mapping of every topic and field: docs/vda5050.md

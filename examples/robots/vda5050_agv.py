@@ -18,6 +18,12 @@ Each AGV is its own MQTT connection (its own last will) and talks on
   batteryState, driving, paused, operatingMode, orderId, nodeStates,
   actionStates, errors, safetyState.
 
+* ``map`` (``--map-robots K``: the first K AGVs explore one building with a ray-cast lidar, see
+  explorer.py): the map so far, in the AGV's own frame, retained, every ``--map-period`` s while it
+  grows: mapId, mapVersion, map (base64 PNG, map_saver's grey levels; or, with ``--map-format cells``,
+  cells: a ROS-order array with width and height), resolution, origin {x, y, theta}. An exploring
+  AGV drives its route whenever it has no order; its agvPosition.mapId is that map's id.
+
 Run: ``python examples/robots/vda5050_agv.py --broker mqtt://127.0.0.1:1883 --count 3``.
 """
 
@@ -71,6 +77,14 @@ class AGV:
         self.pending: list[dict[str, Any]] = []
         self.errors: list[tuple[float, dict[str, Any]]] = []
         self.changed = True
+        self.explorer: Any = None
+        self.map_sent = -1
+        if index < args.map_robots:
+            from explorer import Explorer  # beside this script; numpy, OpenCV and mapmerge only when mapping
+
+            self.explorer = Explorer(args.map_seed, args.map_band_start + index, args.map_bands or args.map_robots,
+                                     name=f"{serial} map")
+            self.x = self.y = 0.0
         self.connected = threading.Event()
         url = urlsplit(args.broker)
         self.client = mqtt.Client(CallbackAPIVersion.VERSION2, client_id=f"agv-{args.manufacturer}-{serial}")
@@ -228,6 +242,11 @@ class AGV:
                 self.x += dx / dist * step
                 self.y += dy / dist * step
                 self.speed = self.args.speed
+        elif not self.nodes and not self.paused and self.explorer is not None and not self.explorer.done:
+            self.x, self.y, heading = self.explorer.follow(self.x, self.y, (self.args.explore_speed or self.args.speed) * dt)
+            if heading is not None:
+                self.theta = math.radians(heading)
+            self.speed = self.args.explore_speed or self.args.speed
         if self.charging:
             self.battery = min(100.0, self.battery + 2.0 * dt)
         else:
@@ -244,7 +263,8 @@ class AGV:
                            for n in self.nodes],
             "edgeStates": [],
             "agvPosition": {"x": round(self.x, 4), "y": round(self.y, 4), "theta": round(self.theta, 4),
-                            "mapId": self.args.map, "positionInitialized": True},
+                            "mapId": self.explorer.guid if self.explorer else self.args.map,
+                            "positionInitialized": True},
             "velocity": {"vx": self.speed, "vy": 0.0, "omega": 0.0},
             "loads": [],
             "actionStates": list(self.actions),
@@ -272,6 +292,20 @@ class AGV:
                "agvGeometry": {}, "loadSpecification": {}}
         self.client.publish(f"{self.base}/factsheet", json.dumps(doc), qos=1, retain=True)
 
+    def publish_map(self) -> None:
+        """The map so far, retained, when it changed since the last one sent."""
+        e = self.explorer
+        if e is None or e.version == self.map_sent:
+            return
+        if self.args.map_format == "cells":
+            doc = {**self.header("map"), **e.cells_document()}
+        else:
+            mir = e.mir_document()
+            doc = {**self.header("map"), "mapId": e.guid, "mapVersion": str(e.version), "map": mir["map"],
+                   "resolution": mir["resolution"], "origin": {"x": mir["origin_x"], "y": mir["origin_y"], "theta": 0.0}}
+        self.client.publish(f"{self.base}/map", json.dumps(doc), qos=1, retain=True)
+        self.map_sent = e.version
+
     def publish_state(self) -> None:
         self.client.publish(f"{self.base}/state", json.dumps(self.state()), qos=0)
         self.changed = False
@@ -286,7 +320,15 @@ def main() -> int:
     parser.add_argument("--interface", default="uagv")
     parser.add_argument("--rate", type=float, default=2.0, help="state messages per second (1-5)")
     parser.add_argument("--speed", type=float, default=1.0, help="driving speed, m/s")
-    parser.add_argument("--map", default="warehouse", help="mapId")
+    parser.add_argument("--map", default="warehouse", help="mapId (of the AGVs that do not explore)")
+    parser.add_argument("--map-robots", type=int, default=0, help="the first K AGVs explore and publish maps")
+    parser.add_argument("--map-seed", type=int, default=7, help="which building they explore")
+    parser.add_argument("--map-bands", type=int, default=None,
+                        help="the building is split into this many overlapping strips (default: --map-robots)")
+    parser.add_argument("--map-band-start", type=int, default=0, help="AGV 1 explores this strip, AGV 2 the next...")
+    parser.add_argument("--explore-speed", type=float, default=None, help="exploring speed, m/s (default --speed)")
+    parser.add_argument("--map-period", type=float, default=2.0, help="seconds between map messages while it grows")
+    parser.add_argument("--map-format", choices=("png", "cells"), default="png", help="how the map is sent")
     args = parser.parse_args()
 
     agvs = [AGV(args, f"{args.serial_prefix}{i + 1}", i) for i in range(args.count)]
@@ -297,7 +339,7 @@ def main() -> int:
         agv.connected.wait(10)
     print(f"{len(agvs)} AGVs up on {args.broker}", flush=True)
     period = 1.0 / max(0.2, args.rate)
-    next_state = time.monotonic()
+    next_state = next_map = time.monotonic()
     last = time.monotonic()
     while not stop.is_set():
         now = time.monotonic()
@@ -305,10 +347,15 @@ def main() -> int:
         due = now >= next_state
         if due:
             next_state += period
+        map_due = now >= next_map
+        if map_due:
+            next_map = now + args.map_period
         for agv in agvs:
             agv.step(dt)
             if (due or agv.changed) and agv.connected.is_set():
                 agv.publish_state()
+            if map_due and agv.connected.is_set():
+                agv.publish_map()
         stop.wait(TICK)
     for agv in agvs:
         agv.shutdown()

@@ -16,6 +16,7 @@ from pydantic import Field, SecretStr, field_validator, model_validator
 from fleetmesh.connectors.mqtt.address import BrokerAddress, parse_broker_url
 from fleetmesh.connectors.mqtt.topics import check_filter, template_filter
 from fleetmesh.gateway.config import ConnectorConfig, StrictModel
+from fleetmesh.gateway.gridcodec import GridFormat
 from fleetmesh.gateway.mapping import FieldSpec, MappingSpec, Template, TemplateField
 from fleetmesh.gateway.normalize import ReadingSpec
 from fleetmesh.schemas import ACTION_NAMES
@@ -23,6 +24,7 @@ from fleetmesh.schemas import ACTION_NAMES
 __all__ = [
     "CommandConfig",
     "MQTTConfig",
+    "MqttMapConfig",
     "PayloadFormat",
     "ReplyConfig",
     "SubscriptionConfig",
@@ -221,6 +223,26 @@ class VDA5050Config(StrictModel):
         return value
 
 
+class MqttMapConfig(GridFormat):
+    """A topic whose messages are robots' maps (the ``map:`` section; see :mod:`.maps`)."""
+
+    topic: str = Field(..., description="Topic filter of the maps; '+' and '#' wildcards allowed.")
+    qos: QoS = Field(1, description="Subscription QoS.")
+    robot_id: FieldSpec = Field(
+        ..., description="Where the robot id is: {topic_level: N} (0-based), a payload path, or {const: id}.")
+    max_payload: int = Field(16 << 20, ge=1024, description="Larger map messages are rejected, bytes.")
+
+    @field_validator("robot_id", mode="before")
+    @classmethod
+    def _robot_id(cls, value: Any) -> Any:
+        return _robot_id_spec(value)
+
+    @field_validator("topic")
+    @classmethod
+    def _filter(cls, value: str) -> str:
+        return check_filter(value)
+
+
 class MQTTConfig(ConnectorConfig):
     """Devices on an MQTT broker: JSON, text or binary payloads mapped into the schema."""
 
@@ -243,6 +265,7 @@ class MQTTConfig(ConnectorConfig):
         default_factory=dict, description="Action name (move_to, pause, ..., or a custom name) -> publish.")
     profile: Literal["vda5050"] | None = Field(None, description="A built-in profile: vda5050.")
     vda5050: VDA5050Config = Field(default_factory=VDA5050Config, description="Settings of the vda5050 profile.")
+    map: MqttMapConfig | None = Field(None, description="A topic carrying the robots' own maps.")
 
     @field_validator("protocol", mode="before")
     @classmethod
@@ -261,8 +284,8 @@ class MQTTConfig(ConnectorConfig):
 
     @model_validator(mode="after")
     def _consistent(self) -> MQTTConfig:
-        if self.profile is None and not self.subscriptions:
-            raise ValueError("give 'subscriptions' (or a profile such as vda5050)")
+        if self.profile is None and not self.subscriptions and self.map is None:
+            raise ValueError("give 'subscriptions' (or a profile such as vda5050, or a 'map')")
         if self.profile is None and "vda5050" in self.model_fields_set:
             raise ValueError("the 'vda5050' block needs 'profile: vda5050'")
         for name, cmd in self.commands.items():

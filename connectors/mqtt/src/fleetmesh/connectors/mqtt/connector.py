@@ -13,6 +13,7 @@ from paho.mqtt.client import topic_matches_sub
 from fleetmesh.connectors.mqtt.client import ClientSettings, Incoming, MQTTClient
 from fleetmesh.connectors.mqtt.commands import CommandSet
 from fleetmesh.connectors.mqtt.config import MQTTConfig, SubscriptionConfig
+from fleetmesh.connectors.mqtt.maps import MapRoute
 from fleetmesh.connectors.mqtt.routes import After, Derive, Route
 from fleetmesh.connectors.mqtt.vda5050 import VDA5050Profile, derive, derive_factsheet
 from fleetmesh.gateway.connector import Connector, ConnectorContext, RobotHandle, reply
@@ -48,6 +49,8 @@ class MQTTConnector(Connector):
         self.commands: CommandSet | None = None
         self.last_seen: dict[RobotHandle, float] = {}
         self._topics: dict[str, tuple[tuple[Handler, ...], Mapping[str, Any]]] = {}
+        self.maps: MapRoute | None = None
+        """The ``map:`` subscription, when configured."""
 
     # ------------------------------------------------------------------ wiring
 
@@ -64,7 +67,7 @@ class MQTTConnector(Connector):
             clean_session=cfg.clean_session,
             connect_timeout=cfg.connect_timeout,
             backoff=cfg.backoff,
-            max_packet=cfg.max_payload + _TOPIC_ROOM,
+            max_packet=max(cfg.max_payload, cfg.map.max_payload if cfg.map else 0) + _TOPIC_ROOM,
         )
 
     def _build(self, context: ConnectorContext) -> MQTTClient:
@@ -89,6 +92,10 @@ class MQTTConnector(Connector):
                           last_seen=self.last_seen if cfg.stale_after else None, derive=hook, after=after)
             self.routes.append((route.filter, route.handle))
             client.subscribe(route.filter, route.qos)
+        if cfg.map is not None:
+            self.maps = MapRoute(cfg.map, context)
+            self.routes.append((self.maps.filter, self.maps.handle))
+            client.subscribe(self.maps.filter, self.maps.qos)
         self.commands = CommandSet(cfg.commands, context, cfg.max_payload)
         for r in self.commands.replies.values():
             self.routes.append((r.filter, r.handle))
@@ -108,6 +115,8 @@ class MQTTConnector(Connector):
         finally:
             if watchdog is not None:
                 watchdog.cancel()
+            if self.maps is not None:
+                self.maps.close()
             await self.client.close()
 
     def _match(self, topic: str) -> tuple[tuple[Handler, ...], Mapping[str, Any]]:

@@ -1,0 +1,101 @@
+"""Robots' own maps from an MQTT topic, published as each robot's ``map`` (the ``map:`` section).
+
+::
+
+    map:
+      topic: uagv/v2/+/+/map            # each message is one robot's whole map (JSON)
+      robot_id: {topic_level: 3}
+      fields:                           # see fleetmesh.gateway.gridcodec
+        map_id: mapId
+        stamp: {path: mapVersion, optional: true}
+        data: map                       # base64 PNG/PGM, or a JSON array of cells
+        resolution: resolution
+        origin.x: origin.x
+        origin.y: origin.y
+        origin.theta: origin.theta
+
+Maps are decoded off the event loop, one at a time, in the order they came; a
+grid is published only when it differs from the robot's last one (a new
+``map_id`` replaces the old map on the bus). Bad maps are counted and logged
+(rate-limited) like any rejected payload.
+"""
+
+from __future__ import annotations
+
+import asyncio
+from collections.abc import Mapping
+from concurrent.futures import ThreadPoolExecutor
+from typing import Any
+
+from fleetmesh.connectors.mqtt.client import Incoming
+from fleetmesh.connectors.mqtt.config import MqttMapConfig, PayloadFormat
+from fleetmesh.connectors.mqtt.errors import PayloadError
+from fleetmesh.connectors.mqtt.payload import make_decoder
+from fleetmesh.gateway import keys
+from fleetmesh.gateway.connector import ConnectorContext
+from fleetmesh.gateway.gridcodec import Decoded, GridDecoder, MapPublisher
+from fleetmesh.gateway.mapping import MappingError, compile_mapping
+
+__all__ = ["MapRoute"]
+
+
+class MapRoute:
+    """The ``map:`` subscription, compiled: messages in, each robot's map on the bus."""
+
+    def __init__(self, cfg: MqttMapConfig, context: ConnectorContext):
+        self.filter = cfg.topic
+        self.qos = cfg.qos
+        self.context = context
+        self.decode = make_decoder(PayloadFormat(), cfg.max_payload)
+        self.decoder = GridDecoder(cfg)
+        self._robot_id = compile_mapping({"robot_id": cfg.robot_id})
+        self.publishers: dict[str, MapPublisher] = {}
+        """Each robot's map stream, by robot id."""
+        self._pool = ThreadPoolExecutor(1, thread_name_prefix=f"fleetmesh-{context.name}-maps")
+
+    def _publisher(self, doc: Any, ctx: Mapping[str, Any]) -> MapPublisher:
+        try:
+            value = self._robot_id(doc, ctx).get("robot_id")
+        except MappingError as exc:
+            raise PayloadError(f"no robot id: {exc}", "robot_id") from None
+        if value is None or isinstance(value, dict | list) or value == "":
+            raise PayloadError(f"no robot id (got {value!r})", "robot_id")
+        robot_id = str(value)
+        publisher = self.publishers.get(robot_id)
+        if publisher is None:
+            try:
+                keys.check_segment(robot_id, "robot id")
+            except ValueError as exc:
+                raise PayloadError(str(exc), "robot_id") from None
+            publisher = self.publishers[robot_id] = MapPublisher(self.decoder, self.context.robot(robot_id))
+        return publisher
+
+    def handle(self, msg: Incoming, ctx: Mapping[str, Any]) -> None:
+        """Hand one map message to the decoding thread; what cannot be read is counted at once."""
+        try:
+            doc = self.decode(msg.payload, msg.oversize or None)
+        except PayloadError as exc:
+            try:  # a robot id from the topic alone: that robot's rejection
+                publisher = self._publisher(None, ctx)
+            except PayloadError:
+                self.context.reject(f"map_{exc.category}", f"{msg.topic}: {exc}")
+                return
+            publisher.handle.counters.receive()
+            publisher.handle.reject(f"map_{exc.category}", f"{msg.topic}: {exc}")
+            return
+        try:
+            publisher = self._publisher(doc, ctx)
+        except PayloadError as exc:
+            self.context.reject(exc.category, f"{msg.topic}: {exc}")
+            return
+        future = asyncio.get_running_loop().run_in_executor(self._pool, publisher.prepare, doc, ctx)
+        future.add_done_callback(lambda f, p=publisher: self._done(p, f))
+
+    @staticmethod
+    def _done(publisher: MapPublisher, future: asyncio.Future[Decoded]) -> None:
+        if not future.cancelled():
+            publisher.accept(future.result())
+
+    def close(self) -> None:
+        """Stop the decoding thread (maps in flight are dropped)."""
+        self._pool.shutdown(wait=False, cancel_futures=True)
