@@ -7,9 +7,9 @@ bus:
   mode: peer
   listen: [tcp/127.0.0.1:7447]
 connectors:
-  - <<: !include mir.yaml#/connectors/0          # REST: MiR-like robots
+  - <<: !include mir.yaml#/connectors/0          # REST: MiR-like robots (mir-1, mir-2 serve their maps)
     fleet: mir
-  - <<: !include vda5050.yaml#/connectors/0      # MQTT: VDA 5050 AGVs
+  - <<: !include vda5050.yaml#/connectors/0      # MQTT: VDA 5050 AGVs (agv-1 publishes its map)
     fleet: vda
     broker: ${MQTT_URL}
   - <<: !include air_sensor.yaml#/connectors/0   # MQTT: air-quality sensor

@@ -40,8 +40,11 @@ __all__ = ["EXAMPLES", "Processes", "run_demo"]
 EXAMPLES = Path(__file__).resolve().parents[3]
 """The examples/ folder of the checkout this demo runs from."""
 
-MAPPING_ROBOTS = [("mir", "mir-1"), ("vda", "agv-1"), ("arcl", "ld-1")]
-"""The robots whose exploration feeds map merging."""
+MAPPING_ROBOTS = [("mir", "mir-1"), ("mir", "mir-2"), ("vda", "agv-1")]
+"""The robots that explore the building and serve their maps (REST and MQTT), which map merging merges."""
+
+EXPLORE_SPEED = "3"
+"""Metres per second the mapping robots explore at: fast enough for a merged map within half a minute."""
 
 
 class Processes:
@@ -90,6 +93,8 @@ class Status:
     """What the view shows besides the robots."""
 
     merged: OccupancyGrid | None = None
+    robot_maps: dict[tuple[str, str], str] = field(default_factory=dict)
+    """The map id each robot has on the bus (through its connector's ``map:`` section)."""
     report: dict[str, Any] = field(default_factory=dict)
     merges: int = 0
     events: list[str] = field(default_factory=list)
@@ -102,7 +107,7 @@ class Status:
         del self.events[:-12]
 
 
-def render(table: RobotTable, status: Status, feeder_progress: float) -> str:
+def render(table: RobotTable, status: Status, maps_progress: float) -> str:
     title = "fleetmesh demo: robots on the bus (Ctrl-C to stop)"
     if status.web:
         title += f"; in a browser: {status.web}"
@@ -112,11 +117,11 @@ def render(table: RobotTable, status: Status, feeder_progress: float) -> str:
         merged = int(rep.get("inputs", 0)) - len(rep.get("left_out", []))
         lines.append(f"merged map: {status.merged.width}x{status.merged.height} cells at "
                      f"{status.merged.resolution:.2f} m, {merged} robot maps merged, {status.merges} merges, "
-                     f"exploration {feeder_progress:.0%}")
+                     f"robot maps {maps_progress:.0%}")
         for item in rep.get("left_out", [])[:3]:
             lines.append(f"  left out: {item.get('name') or item.get('index')}: {item.get('reason')}")
     else:
-        lines.append(f"merged map: waiting for the robots' maps (exploration {feeder_progress:.0%})")
+        lines.append(f"merged map: waiting for the robots' maps (robot maps {maps_progress:.0%})")
     lines += ["", "telemetry:"] + [f"  {k}: {v}" for k, v in sorted(status.telemetry.items())]
     lines += ["", "commands:"] + [f"  {e}" for e in status.events]
     return "\n".join(lines)
@@ -166,8 +171,12 @@ async def demo(args: argparse.Namespace) -> int:
     os.environ.update(env)
     py = sys.executable
     try:
-        procs.spawn("rest_robot", [py, str(robots / "rest_robot.py"), "--port", env["MIR_PORT"], "--robots", "3"])
-        procs.spawn("vda5050_agv", [py, str(robots / "vda5050_agv.py"), "--broker", broker.url, "--count", "2"])
+        # mir-1, mir-2 and agv-1 explore one building, each its strip and in its own frame, and serve their maps
+        procs.spawn("rest_robot", [py, str(robots / "rest_robot.py"), "--port", env["MIR_PORT"], "--robots", "3",
+                                   "--map-robots", "2", "--map-bands", "3", "--explore-speed", EXPLORE_SPEED])
+        procs.spawn("vda5050_agv", [py, str(robots / "vda5050_agv.py"), "--broker", broker.url, "--count", "2",
+                                    "--map-robots", "1", "--map-bands", "3", "--map-band-start", "2",
+                                    "--explore-speed", EXPLORE_SPEED, "--map-period", "1"])
         procs.spawn("air_sensor", [py, str(robots / "air_sensor.py"), "--broker", broker.url, "--count", "1"])
         procs.spawn("arcl_robot", [py, str(robots / "arcl_robot.py"), "--port", env["ARCL_PORT"],
                                    "--password", env["ARCL_PASSWORD"]])
@@ -187,7 +196,6 @@ async def demo(args: argparse.Namespace) -> int:
 
 
 async def _run(args: argparse.Namespace, config: Any, procs: Processes, out: Path) -> int:
-    from fleetmesh_demo.maps import MapFeeder
     from fleetmesh_demo.web import WebView
 
     gateway = Gateway(config)
@@ -201,8 +209,11 @@ async def _run(args: argparse.Namespace, config: Any, procs: Processes, out: Pat
         loop.call_later(args.duration, stop.set)
     consumer = Bus(BusConfig(mode="client", listen=[], connect=config.bus.listen))
     tasks: list[asyncio.Task[Any]] = []
-    feeder = MapFeeder(gateway.bus, MAPPING_ROBOTS)
-    web = WebView(table, status, feeder.progress)
+
+    def progress() -> float:
+        return len(set(status.robot_maps) & set(MAPPING_ROBOTS)) / len(MAPPING_ROBOTS)
+
+    web = WebView(table, status, progress)
     try:
         await consumer.open()
         if args.web >= 0:
@@ -218,6 +229,10 @@ async def _run(args: argparse.Namespace, config: Any, procs: Processes, out: Pat
             status.merged = m.model(OccupancyGrid)
             status.merges += 1
 
+        def on_robot_map(m: Message) -> None:
+            grid = m.model(OccupancyGrid)
+            status.robot_maps[(str(grid.fleet), str(grid.robot_id))] = grid.map_id
+
         def on_report(m: Message) -> None:
             status.report = m.json()
 
@@ -231,6 +246,7 @@ async def _run(args: argparse.Namespace, config: Any, procs: Processes, out: Pat
         consumer.subscribe(keys.ALL_PRESENCE, lambda m: table.on_presence(m.model(Presence)))
         consumer.watch_liveliness(keys.ALL_ROBOTS, table.on_alive)
         consumer.subscribe(keys.service("mapmerge", "map"), on_map)
+        consumer.subscribe(keys.ALL_MAPS, on_robot_map)
         consumer.subscribe(keys.service("mapmerge", "report"), on_report)
         consumer.subscribe(keys.ALL_TELEMETRY, on_telemetry)
         # what was published before these subscriptions (a robot's presence comes once): the gateway's cache
@@ -240,20 +256,17 @@ async def _run(args: argparse.Namespace, config: Any, procs: Processes, out: Pat
             on_state(m)
         tasks.append(asyncio.create_task(choreography(FleetClient(consumer), status)))
         tty = sys.stdout.isatty() and not args.plain
-        next_map = next_draw = 0.0
+        next_draw = 0.0
         while not stop.is_set():
             now = time.monotonic()
-            if now >= next_map and not feeder.done:
-                await asyncio.to_thread(feeder.tick)
-                next_map = now + 1.0
             if now >= next_draw:
                 procs.check()
-                text = render(table, status, feeder.progress())
+                text = render(table, status, progress())
                 print(("\x1b[H\x1b[2J" if tty else "\n") + text, flush=True)
                 next_draw = now + (1.0 if tty else 5.0)
             with contextlib.suppress(TimeoutError):
                 await asyncio.wait_for(stop.wait(), 0.2)
-        print(render(table, status, feeder.progress()), flush=True)
+        print(render(table, status, progress()), flush=True)
         _write_outputs(out, table, status)
         return 0
     finally:
