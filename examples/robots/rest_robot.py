@@ -322,7 +322,8 @@ class Simulator:
         for r in self.robots.values():
             r.fail = fail
         if maps is not None and maps.map_robots > 0:
-            from explorer import Explorer  # beside this script; numpy, OpenCV and mapmerge only when mapping
+            # explorer.py is beside this script; it needs numpy, OpenCV and mapmerge, so only when mapping
+            from explorer import Explorer
 
             bands = maps.map_bands or maps.map_robots
             for n in range(1, min(robots, maps.map_robots) + 1):

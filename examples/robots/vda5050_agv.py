@@ -80,7 +80,8 @@ class AGV:
         self.explorer: Any = None
         self.map_sent = -1
         if index < args.map_robots:
-            from explorer import Explorer  # beside this script; numpy, OpenCV and mapmerge only when mapping
+            # explorer.py is beside this script; it needs numpy, OpenCV and mapmerge, so only when mapping
+            from explorer import Explorer
 
             self.explorer = Explorer(args.map_seed, args.map_band_start + index, args.map_bands or args.map_robots,
                                      name=f"{serial} map")

@@ -4,6 +4,7 @@ section of examples/configs/vda5050.yaml, and maps as cell arrays, changed, repe
 from __future__ import annotations
 
 import base64
+import functools
 import json
 from pathlib import Path
 from typing import Any
@@ -13,6 +14,7 @@ import numpy as np
 import pytest
 import yaml
 
+from fleetmesh.gateway.counters import Counters
 from fleetmesh.gateway.testing import consumer_bus, running_gateway, wait_until
 from fleetmesh.schemas import OccupancyGrid
 
@@ -27,6 +29,14 @@ def _grids(recorder: Any, robot: str) -> list[OccupancyGrid]:
     return [m.model(OccupancyGrid) for m in recorder.messages if m.key.endswith(f"/{robot}/map")]
 
 
+def _more_rejected(counters: Counters, category: str, before: int) -> bool:
+    return counters.rejected[category] > before
+
+
+def _more_unchanged(counters: Counters, before: int) -> bool:
+    return counters.unchanged > before
+
+
 def _cells(grid: OccupancyGrid) -> np.ndarray:
     return np.frombuffer(grid.cells(), np.int8).reshape(grid.height, grid.width)
 
@@ -34,6 +44,7 @@ def _cells(grid: OccupancyGrid) -> np.ndarray:
 def _png_cells(text: str) -> np.ndarray:
     """A served PNG read independently (OpenCV; map_saver's grey levels), in ROS row order."""
     img = cv2.imdecode(np.frombuffer(base64.b64decode(text), np.uint8), cv2.IMREAD_UNCHANGED)
+    assert img is not None
     cells = np.full(img.shape, -1, np.int8)
     cells[img == 254] = 0
     cells[img == 0] = 100
@@ -129,7 +140,7 @@ async def test_cell_maps_change_repeat_and_hostile_input(broker: Any, publisher:
         for version in (1, 2):
             before = counters.unchanged
             publisher.publish("lab/r1/map", _doc(first, version=version))
-            await wait_until(lambda b=before: counters.unchanged > b, timeout=10, message="an unchanged map")
+            await wait_until(functools.partial(_more_unchanged, counters, before), timeout=10, message="an unchanged map")
         assert count() == 1
         publisher.publish("lab/r1/map", _doc(grown, version=3))  # grown: published
         await wait_until(lambda: count() == 2, timeout=10, message="the grown map")
@@ -163,7 +174,7 @@ async def test_cell_maps_change_repeat_and_hostile_input(broker: Any, publisher:
         for category, payload in hostile:
             before = counters.rejected[category]
             publisher.publish("lab/r1/map", payload)
-            await wait_until(lambda c=category, b=before: counters.rejected[c] > b, timeout=10,
+            await wait_until(functools.partial(_more_rejected, counters, category, before), timeout=10,
                              message=f"a {category} rejection of {str(payload)[:60]}")
         assert count() == 3  # nothing bad reached the bus
         publisher.publish("lab/r1/map", _doc(first, map_id="m3", version=1))

@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import base64
+import functools
 import json
 import urllib.request
 from typing import Any
@@ -14,6 +15,7 @@ import pytest
 import yaml
 
 from fleetmesh.gateway.bus import Message
+from fleetmesh.gateway.counters import Counters
 from fleetmesh.gateway.testing import consumer_bus, running_gateway, wait_until
 from fleetmesh.schemas import OccupancyGrid
 
@@ -29,6 +31,10 @@ def _map_yaml(gw_yaml: Any, port: int, **changes: Any) -> str:
     return json.dumps(doc)
 
 
+def _more_rejected(counters: Counters, category: str, before: int) -> bool:
+    return counters.rejected[category] > before
+
+
 def _served(sim: SimFleet, n: int) -> dict[str, Any]:
     """The map robot ``n`` serves now, read directly."""
     guid = sim.status(n)["map_id"]
@@ -41,6 +47,7 @@ def _served(sim: SimFleet, n: int) -> dict[str, Any]:
 def _cells_of(doc: dict[str, Any]) -> np.ndarray:
     """The served PNG read independently (OpenCV; map_saver's grey levels), in ROS row order."""
     img = cv2.imdecode(np.frombuffer(base64.b64decode(doc["map"]), np.uint8), cv2.IMREAD_UNCHANGED)
+    assert img is not None
     cells = np.full(img.shape, -1, np.int8)
     cells[img == 254] = 0
     cells[img == 0] = 100
@@ -166,7 +173,7 @@ async def test_bad_maps_are_rejected_and_counted_and_the_good_map_stays(mapping_
         for category, doc in BAD_MAPS:
             before = counters.rejected[category]
             sim.admin(1, map_doc=doc)
-            await wait_until(lambda c=category, b=before: counters.rejected[c] > b, timeout=10,
+            await wait_until(functools.partial(_more_rejected, counters, category, before), timeout=10,
                              message=f"a {category} rejection of {str(doc)[:60]}")
         sim.admin(1, map_doc=None, state_id=3)
         state = (await bus.get("fleetmesh/robot/mir/mir-1/state", timeout=2))[0].json()

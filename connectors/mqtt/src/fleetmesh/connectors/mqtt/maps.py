@@ -23,6 +23,7 @@ grid is published only when it differs from the robot's last one (a new
 from __future__ import annotations
 
 import asyncio
+import functools
 from collections.abc import Mapping
 from concurrent.futures import ThreadPoolExecutor
 from typing import Any
@@ -89,7 +90,7 @@ class MapRoute:
             self.context.reject(exc.category, f"{msg.topic}: {exc}")
             return
         future = asyncio.get_running_loop().run_in_executor(self._pool, publisher.prepare, doc, ctx)
-        future.add_done_callback(lambda f, p=publisher: self._done(p, f))
+        future.add_done_callback(functools.partial(self._done, publisher))
 
     @staticmethod
     def _done(publisher: MapPublisher, future: asyncio.Future[Decoded]) -> None:

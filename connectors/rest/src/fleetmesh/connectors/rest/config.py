@@ -37,9 +37,9 @@ from pydantic import (
     model_validator,
 )
 
+from fleetmesh.connectors.rest.maps import RestMapConfig
 from fleetmesh.gateway import keys
 from fleetmesh.gateway.config import ConnectorConfig
-from fleetmesh.connectors.rest.maps import RestMapConfig
 from fleetmesh.gateway.http import HttpLimits
 from fleetmesh.gateway.mapping import FieldSpec, MappingError, MappingSpec, Template, TemplateField
 from fleetmesh.gateway.normalize import TelemetrySpec
