@@ -65,8 +65,7 @@ connectors:
     # and every 2 s while it grows; published as mir/<robot>/map, in the robot's own frame
     map:
       path: /api/v2.0.0/maps/${map_id}
-      id: {path: map_id, optional: true}   # robots that serve no map say no map_id
-      endpoint: status
+      id: {path: map_id, optional: true}   # in the first endpoint's answers; robots that serve no map say none
       period: 2.0
       fields:
         data: map                          # base64 PNG, read as map_server reads it

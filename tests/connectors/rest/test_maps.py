@@ -183,3 +183,20 @@ async def test_bad_maps_are_rejected_and_counted_and_the_good_map_stays(mapping_
         # the robot's map grows again and comes through once the bad documents are gone
         count = len(maps.by_robot["mir-1"])
         await wait_until(lambda: len(maps.by_robot["mir-1"]) > count, timeout=20, message="a good map again")
+
+
+@pytest.mark.parametrize(("changes", "error"), [
+    ({"id": None, "period": None}, "say when to fetch the map"),
+    ({"id": None}, "uses \\$\\{map_id\\}: give 'id'"),
+    ({"endpoint": "nowhere"}, "map.endpoint 'nowhere' is not one of the endpoints"),
+    ({"fields": {"data": "map"}}, "need 'resolution'"),
+    ({"fields": {"data": "map", "resolution": "r", "colour": "c"}}, "unknown map field 'colour'"),
+    ({"image": {"free_thresh": 0.9}}, "free_thresh must not exceed occupied_thresh"),
+    ({"max_pixels": 0}, "max_pixels"),
+])
+def test_a_map_section_that_cannot_work_is_refused_when_the_config_loads(gw_yaml: Any, changes: dict[str, Any],
+                                                                          error: str) -> None:
+    from fleetmesh.gateway.config import ConfigError, load_config
+
+    with pytest.raises(ConfigError, match=error):
+        load_config("t.yaml", text=_map_yaml(gw_yaml, 8081, **changes))
