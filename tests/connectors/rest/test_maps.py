@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import asyncio
 import base64
 import functools
 import json
@@ -128,6 +129,9 @@ async def test_a_new_map_id_replaces_the_map(mapping_sim: SimFleet, gw_yaml: Any
     async with running_gateway(_map_yaml(gw_yaml, sim.port, period=None)) as gw, consumer_bus(gw) as bus:
         bus.subscribe("fleetmesh/robot/mir/mir-1/map", maps)
         first = await wait_until(lambda: maps.last("mir-1"), timeout=20, message="mir-1's first map")
+        watcher = gw.connectors[0].maps["mir-1"]  # type: ignore[attr-defined]
+        await asyncio.sleep(1.5)  # the map grows, the status names the same map: not fetched again
+        assert watcher.fetches == 1 and len(maps.by_robot["mir-1"]) == 1
         sim.admin(1, new_map=True)
         new_id = sim.status(1)["map_id"]
         assert new_id != first.map_id
@@ -137,6 +141,22 @@ async def test_a_new_map_id_replaces_the_map(mapping_sim: SimFleet, gw_yaml: Any
         cached = await bus.get("fleetmesh/robot/mir/mir-1/map", timeout=2)  # the gateway's cache: the new one
         assert [m.model(OccupancyGrid).map_id for m in cached] == [new_id]
         assert not gw.stats.robots["mir/mir-1"].rejected
+
+
+async def test_a_new_stamp_in_the_status_fetches_the_map_again(mapping_sim: SimFleet, gw_yaml: Any) -> None:
+    sim = mapping_sim
+    maps = Maps()
+    # the simulator's uptime (whole seconds) stands in for a map's update stamp; no period
+    yaml_text = _map_yaml(gw_yaml, sim.port, period=None, stamp={"path": "uptime"})
+    async with running_gateway(yaml_text) as gw, consumer_bus(gw) as bus:
+        bus.subscribe("fleetmesh/robot/mir/mir-1/map", maps)
+        await wait_until(lambda: maps.last("mir-1"), timeout=20, message="mir-1's map")
+        watcher = gw.connectors[0].maps["mir-1"]  # type: ignore[attr-defined]
+        stamps = {watcher.wanted}
+        await wait_until(lambda: watcher.fetches >= 3, timeout=20, message="fetches on new stamps")
+        stamps.add(watcher.wanted)
+        assert len(stamps) >= 2 and len({s[0] for s in stamps if s}) == 1  # the same map id, new stamps
+        assert len(maps.by_robot["mir-1"]) >= 2  # it grew in between: published again
 
 
 def _png(shape: tuple[int, int], value: int = 254) -> str:

@@ -26,6 +26,7 @@ from __future__ import annotations
 import asyncio
 import time
 from typing import TYPE_CHECKING, Any
+from urllib.parse import quote
 
 from pydantic import Field, model_validator
 
@@ -145,7 +146,9 @@ class MapWatcher:
         self.fetches += 1
         self._failed = True
         try:
-            path = str(cfg.path.render({**link.vars, "map_id": map_id} if map_id is not None else link.vars))
+            # the id is the robot's word: quoted, it stays one path segment of the robot's own URL
+            ids = {"map_id": quote(map_id, safe="")} if map_id is not None else {}
+            path = str(cfg.path.render({**link.vars, **ids}))
             doc = await link.call("GET", path)
         except MappingError as exc:
             handle.reject("map_id", f"map path: {exc}")
