@@ -143,6 +143,9 @@ def _pixels(img: Image.Image) -> np.ndarray:
 
 def image_cells(pixels: np.ndarray, opts: ImageOptions) -> np.ndarray:
     """int8 cells (image row order) of ``pixels``, exactly as ROS map_server's loader computes them."""
+    if pixels.ndim == 2 and pixels.dtype == np.uint8 and pixels.size > 256:
+        # a grey pixel's cell depends on its grey level alone: the 256 levels once, then a lookup
+        return image_cells(np.arange(256, dtype=np.uint8)[None, :], opts)[0][pixels]
     if pixels.ndim == 2:
         avg = pixels.astype(np.float64)
         alpha = None
