@@ -3,6 +3,7 @@
 gateway:
   id: demo
   command_timeout: 20
+  sites: [site]          # a move_to in frame "site" goes to the robot in its own frame
 bus:
   mode: peer
   listen: [tcp/127.0.0.1:7447]
@@ -20,6 +21,9 @@ connectors:
   - <<: !include modbus_agv.yaml#/connectors/0   # Modbus TCP AGVs
     fleet: modbus
 services:
+  - type: site           # the robots' own maps registered into one site frame: site poses, site commands
+    site: site
+    debounce: 1.0
   - type: mapmerge
     continuous: true
     debounce: 1.0

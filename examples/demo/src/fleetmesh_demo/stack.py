@@ -6,6 +6,7 @@ import argparse
 import asyncio
 import contextlib
 import json
+import math
 import os
 import secrets
 import signal
@@ -30,8 +31,10 @@ from fleetmesh.schemas import (
     OccupancyGrid,
     Pause,
     Presence,
+    RegistrationStatus,
     Resume,
     RobotState,
+    SiteRegistration,
     Telemetry,
 )
 
@@ -96,6 +99,8 @@ class Status:
     robot_maps: dict[tuple[str, str], str] = field(default_factory=dict)
     """The map id each robot has on the bus (through its connector's ``map:`` section)."""
     report: dict[str, Any] = field(default_factory=dict)
+    registrations: dict[tuple[str, str], SiteRegistration] = field(default_factory=dict)
+    """Each robot's registration in the demo's site frame (the site service)."""
     merges: int = 0
     events: list[str] = field(default_factory=list)
     telemetry: dict[str, str] = field(default_factory=dict)
@@ -122,6 +127,17 @@ def render(table: RobotTable, status: Status, maps_progress: float) -> str:
             lines.append(f"  left out: {item.get('name') or item.get('index')}: {item.get('reason')}")
     else:
         lines.append(f"merged map: waiting for the robots' maps (robot maps {maps_progress:.0%})")
+    lines += ["", "site frame (robots' own maps registered; site poses from the gateway):"]
+    for (fleet, robot), reg in sorted(status.registrations.items()):
+        state = table.states.get((fleet, robot))
+        site = state.site_pose if state is not None else None
+        if reg.status is RegistrationStatus.REGISTERED and reg.transform is not None:
+            t = reg.transform
+            where = f", now at {site.x:.2f}, {site.y:.2f} m" if site is not None else ""
+            lines.append(f"  {fleet}/{robot}: registered ({reg.source}, score {reg.score or 0:.2f}), map frame -> site: "
+                         f"{t.x:.2f}, {t.y:.2f} m, {math.degrees(t.theta):.0f} deg{where}")
+        else:
+            lines.append(f"  {fleet}/{robot}: unregistered: {reg.reason}")
     lines += ["", "telemetry:"] + [f"  {k}: {v}" for k, v in sorted(status.telemetry.items())]
     lines += ["", "commands:"] + [f"  {e}" for e in status.events]
     return "\n".join(lines)
@@ -233,6 +249,10 @@ async def _run(args: argparse.Namespace, config: Any, procs: Processes, out: Pat
             grid = m.model(OccupancyGrid)
             status.robot_maps[(str(grid.fleet), str(grid.robot_id))] = grid.map_id
 
+        def on_registration(m: Message) -> None:
+            reg = m.model(SiteRegistration)
+            status.registrations[(reg.fleet, reg.robot_id)] = reg
+
         def on_report(m: Message) -> None:
             status.report = m.json()
 
@@ -249,6 +269,7 @@ async def _run(args: argparse.Namespace, config: Any, procs: Processes, out: Pat
         consumer.subscribe(keys.ALL_MAPS, on_robot_map)
         consumer.subscribe(keys.service("mapmerge", "report"), on_report)
         consumer.subscribe(keys.ALL_TELEMETRY, on_telemetry)
+        consumer.subscribe(keys.ALL_REGISTRATIONS, on_registration)
         # what was published before these subscriptions (a robot's presence comes once): the gateway's cache
         for m in await consumer.get(keys.ALL_PRESENCE, timeout=2.0):
             table.on_presence(m.model(Presence))

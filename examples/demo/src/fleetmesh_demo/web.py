@@ -3,7 +3,8 @@
 The page is the product's dashboard (see docs/dashboard.md): the site map with every robot that has a
 site pose, the robot table, telemetry, command replies, the gateway's counters, and a click on the map
 sends a site ``move_to``. The demo adds two panels: its own scripted commands, and the map merging's
-progress. The merged map (``fleetmesh/service/mapmerge/map``) is drawn under the robots.
+progress. The site map (``fleetmesh/site/site/map``, the robots' maps fused in the site frame) is drawn
+under the robots, each at its site pose.
 """
 
 from __future__ import annotations
@@ -18,8 +19,10 @@ from fleetmesh.gateway.bus import Bus
 
 __all__ = ["MERGED_MAP", "WebView"]
 
-MERGED_MAP = keys.service("mapmerge", "map")
-"""The map the demo's page draws: the merge service's global map."""
+SITE = "site"
+"""The demo's site frame (examples/configs/demo.yaml)."""
+MERGED_MAP = keys.site_map(SITE)
+"""The map the demo's page draws: the site registration service's fused site map."""
 
 
 class WebView:
@@ -45,7 +48,7 @@ class WebView:
 
     async def start(self, port: int) -> str:
         """Serve on 127.0.0.1:``port`` (0: any free port); returns the page's URL."""
-        self.dashboard = Dashboard(self.bus, BusAccess(self.bus, read_only=False), map_key=MERGED_MAP,
+        self.dashboard = Dashboard(self.bus, BusAccess(self.bus, read_only=False), site=SITE, map_key=MERGED_MAP,
                                    listen=f"127.0.0.1:{port}", title="fleetmesh demo", notes=self.notes)
         try:
             self.url = await self.dashboard.start()
