@@ -17,7 +17,7 @@ from fleetmesh.gateway import keys
 from fleetmesh.gateway.client import FleetClient
 from fleetmesh.gateway.runtime import Gateway
 from fleetmesh.gateway.testing import consumer_bus, running_gateway
-from fleetmesh.schemas import Pose, Transform2D
+from fleetmesh.schemas import Pose, RobotState, Transform2D
 from fleetmesh.schemas.models import InitPosition
 
 from .conftest import expected_px, open_page, registration, room, screenshot
@@ -26,11 +26,10 @@ TOKEN = "dash-ops-secret-7781"
 SITE_SHIFT = Transform2D(x=3.0, y=2.0, theta=0.0)
 """Where the sim robots' own frame sits in the site."""
 
-# The sim robots' states carry site_pose = own pose shifted by SITE_SHIFT, as a gateway with site frames adds it
-# for the registration the test publishes (the mapping stands in for the gateway's site frames here; with them the
-# gateway computes the same site_pose from that registration).
+# The gateway follows site "site": from the registrations the test publishes (as the site registration service
+# would) it adds each sim robot's site_pose, and turns a site move_to into the robot's own frame.
 SIM_GATEWAY = """
-gateway: {id: gw-dash-sim}
+gateway: {id: gw-dash-sim, sites: [site]}
 bus: {mode: peer, listen: ["tcp/127.0.0.1:0"]}
 connectors:
   - type: sim
@@ -41,10 +40,6 @@ connectors:
       pose.x: {path: pos.x_mm, unit: mm}
       pose.y: {path: pos.y_mm, unit: mm}
       pose.theta: {path: pos.heading_deg, unit: deg}
-      site_pose.x: {path: pos.x_mm, unit: mm, offset: 3000}
-      site_pose.y: {path: pos.y_mm, unit: mm, offset: 2000}
-      site_pose.theta: {path: pos.heading_deg, unit: deg}
-      site_pose.frame_id: {const: site}
       operational_state: {path: status, map: {RUNNING: moving, IDLE: idle, PAUSED: paused}, default: unknown}
 platforms:
   - id: ops
@@ -115,6 +110,11 @@ async def test_a_click_on_the_map_sends_a_site_move_to_and_the_reply_shows(
         assert abs(target["x"] - 1.0) < 0.05 and abs(target["y"] - 1.5) < 0.05, target
         # the sim robot itself answered, once it got there (not a permission refusal, not unreachable)
         assert record["status"] == "succeeded" and record["message"].startswith("reached ("), record
+        # where it went, in its own frame: the clicked site point less the site shift (site (1, 1.5) is own (-2, -0.5))
+        [state] = [m.model(RobotState) for m in await bus.get(keys.state("sim", "sim-0"), timeout=5)]
+        assert state.pose is not None and state.site_pose is not None
+        assert abs(state.pose.x - (1.0 - SITE_SHIFT.x)) < 0.1 and abs(state.pose.y - (1.5 - SITE_SHIFT.y)) < 0.1, state
+        assert abs(state.site_pose.x - 1.0) < 0.1 and abs(state.site_pose.y - 1.5) < 0.1, state
         shown = await page.inner_text("#replies")
         assert "sim/sim-0" in shown and record["status"] in shown and record["message"] in shown
         # the gateway's counters, read from its stats queryable, count the commands the robot took
