@@ -3,6 +3,11 @@
 Exit codes: 0 every input merged; 3 the merged map was written but some inputs
 were left out (see the report); 1 an input could not be read or an option is
 invalid.
+
+Outputs are checked before any work: ``-o`` (its YAML or the image written beside
+it) or ``--report`` naming an input's YAML or image, or each other, is refused, and
+their folders are created (an uncreatable folder is refused), so nothing is half
+written and no input is overwritten.
 """
 
 from __future__ import annotations
@@ -15,7 +20,7 @@ from pathlib import Path
 from fleetmesh.mapmerge.errors import MapMergeError
 from fleetmesh.mapmerge.features import DETECTORS
 from fleetmesh.mapmerge.fuse import FUSION_RULES
-from fleetmesh.mapmerge.grid import load_map, save_map
+from fleetmesh.mapmerge.grid import image_path_of, load_map, save_map
 from fleetmesh.mapmerge.merge import DEFAULT_DETECTOR, merge
 from fleetmesh.mapmerge.pair import SCALE_MODES
 
@@ -40,22 +45,64 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--format", choices=("pgm", "png"), default="pgm", help="image format of the output (default pgm)")
 
 
+def _same(p: Path, q: Path) -> bool:
+    try:
+        return p.resolve() == q.resolve() or (p.exists() and q.exists() and p.samefile(q))
+    except OSError:
+        return False
+
+
+def _check_outputs(args: argparse.Namespace) -> str | None:
+    """Why the outputs cannot be written as asked (before any work), or None; creates their folders."""
+    out_yaml = Path(args.output)
+    out_image = out_yaml.with_suffix(f".{args.format}")
+    outputs = {"-o": out_yaml, f"the image -o writes ({out_image.name})": out_image}
+    if args.report and args.report != "-":
+        outputs["--report"] = Path(args.report)
+    inputs: list[tuple[str, Path]] = []
+    for p in args.maps:
+        inputs += [(p, Path(p)), (f"{p}'s image", image_path_of(p))]
+    for what, path in outputs.items():
+        for name, inp in inputs:
+            if _same(path, inp):
+                return f"{what} {path} would overwrite the input {name}; write the merged map elsewhere"
+    if "--report" in outputs and any(_same(outputs["--report"], q) for q in (out_yaml, out_image)):
+        return f"--report {args.report} is the merged map's own file"
+    for what, path in outputs.items():
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            return f"{what}: cannot create the folder {path.parent}: {exc.strerror or exc}"
+        if path.is_dir():
+            return f"{what} {path} is a folder"
+    return None
+
+
 def run(args: argparse.Namespace) -> int:
     """Run ``map merge`` with parsed ``args``; returns the exit code."""
+
+    def error(message: object) -> int:
+        print(f"fleetmesh map merge: error: {message}", file=sys.stderr)
+        return 1
+
+    if (problem := _check_outputs(args)) is not None:
+        return error(problem)
     try:
         maps = [load_map(p) for p in args.maps]
         result = merge(maps, detector=args.detector, scale=args.scale, rule=args.rule)
     except MapMergeError as exc:
-        print(f"fleetmesh map merge: error: {exc}", file=sys.stderr)
-        return 1
+        return error(exc)
     report = result.report
     assert result.merged is not None
-    out = save_map(result.merged, Path(args.output), image_format=args.format)
     doc = report.model_dump(mode="json")
+    try:
+        out = save_map(result.merged, Path(args.output), image_format=args.format)
+        if args.report and args.report != "-":
+            Path(args.report).write_text(json.dumps(doc, indent=2) + "\n", encoding="utf-8")
+    except (OSError, MapMergeError) as exc:
+        return error(f"cannot write the output: {exc}")
     if args.report == "-":
         print(json.dumps(doc, indent=2))
-    elif args.report:
-        Path(args.report).write_text(json.dumps(doc, indent=2) + "\n", encoding="utf-8")
     stream = sys.stderr if args.report == "-" else sys.stdout
     merged = report.merged
     assert merged is not None

@@ -119,17 +119,28 @@ def structure_image(grid: GridMap, work_scale: float = 1.0) -> np.ndarray:
     known/unknown frontier leaves no trace; the field gives descriptors texture
     that encodes the layout of nearby walls rather than only their corners.
     """
-    occ = grid.occupied_mask().astype(np.float32)
     size = working_size(grid, work_scale)
+    occ = _coverage(grid.occupied_mask(), size)
     if size != (grid.width, grid.height):
-        cov = cv2.resize(occ, size, interpolation=cv2.INTER_AREA)
         boost = max(1.0, grid.width / size[0], grid.height / size[1])
-        occ = np.minimum(cov * boost, 1.0)
+        occ = np.minimum(occ * boost, 1.0)
     walls = np.where(occ > 0.3, 0, 255).astype(np.uint8)
     dist = cv2.distanceTransform(walls, cv2.DIST_L2, 5)
     field = 1.0 - np.minimum(dist, FIELD_RANGE) / FIELD_RANGE
     img = cv2.GaussianBlur(field, (0, 0), 1.0)
     return np.clip(img * 255.0, 0, 255).astype(np.uint8)
+
+
+def _coverage(mask: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """The fraction of each working pixel ``mask`` covers (float32 at ``size``).
+
+    Area-averaged from a uint8 image (1/255 steps), so a 6000x6000 map costs 36 MB here,
+    not the 144 MB of a float32 copy at full size.
+    """
+    u8 = mask.view(np.uint8) * np.uint8(255)
+    if size != (mask.shape[1], mask.shape[0]):
+        u8 = cv2.resize(u8, size, interpolation=cv2.INTER_AREA)
+    return u8.astype(np.float32) / 255.0
 
 
 def wall_thickness(grid: GridMap) -> float:
@@ -155,11 +166,8 @@ def frontier_image(grid: GridMap, work_scale: float = 1.0) -> tuple[np.ndarray, 
     as unknown); ``unknown`` marks cells that are mostly unknown.
     """
     size = working_size(grid, work_scale)
-    unknown: np.ndarray = (~grid.known_mask()).astype(np.float32)
-    free: np.ndarray = grid.free_mask().astype(np.float32)
-    if size != (grid.width, grid.height):
-        unknown = cv2.resize(unknown, size, interpolation=cv2.INTER_AREA)
-        free = cv2.resize(free, size, interpolation=cv2.INTER_AREA)
+    unknown = _coverage(grid.cells < 0, size)
+    free = _coverage(grid.free_mask(), size)
     unk = (unknown > 0.5).astype(np.uint8)
     fr = (free >= 0.5).astype(np.uint8)
     padded = cv2.copyMakeBorder(unk, 1, 1, 1, 1, cv2.BORDER_CONSTANT, value=1)

@@ -38,7 +38,9 @@ __all__ = [
     "OCCUPIED_MIN",
     "UNKNOWN",
     "GridMap",
+    "coarsened",
     "from_occupancy_grid",
+    "image_path_of",
     "load_map",
     "map_image",
     "save_map",
@@ -77,6 +79,7 @@ class GridMap:
     origin: tuple[float, float, float] = (0.0, 0.0, 0.0)
     name: str = ""
     _hash: str | None = field(default=None, init=False, repr=False, compare=False)
+    _known: int | None = field(default=None, init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         cells = np.asarray(self.cells)
@@ -122,8 +125,10 @@ class GridMap:
         return self.cells >= 0
 
     def known_cells(self) -> int:
-        """How many cells are known."""
-        return int(np.count_nonzero(self.cells >= 0))
+        """How many cells are known (counted once: cells are not changed after construction)."""
+        if self._known is None:
+            self._known = int(self.cells.size - np.count_nonzero(self.cells.view(np.uint8) == 255))
+        return self._known
 
     def content_hash(self) -> str:
         """SHA-1 of the cells, shape and resolution (not name or origin)."""
@@ -190,36 +195,64 @@ def _read_image(path: Path) -> np.ndarray:
 def _interpret(
     img: np.ndarray, *, mode: str, negate: bool, occupied_thresh: float, free_thresh: float
 ) -> np.ndarray:
-    """Pixels -> int8 cells exactly as ROS map_server's image loader does."""
+    """Pixels -> int8 cells exactly as ROS map_server's image loader does.
+
+    The rule is evaluated once per possible channel sum (a lookup table), never as float
+    images: a 6000x6000 map costs its int8 cells and a uint16 sum, not 600 MB of float64.
+    """
+    alpha = None
     if img.ndim == 2:
-        avg = img.astype(np.float64)
-        alpha = None
+        total, colours = img, 1
     else:
         channels = img.shape[2]
         has_alpha = channels in (2, 4)
-        # map_server: trinary mode averages alpha in with the colours
-        avg_channels = channels if (mode == "trinary" or not has_alpha) else channels - 1
-        avg = img[:, :, :avg_channels].astype(np.float64).mean(axis=2)
+        # the colour channels only, as nav2 reads them: ROS 1's trinary rule averaged alpha in
+        # too, which turns every opaque unknown pixel (205) free ((3*205+255)/4 = 217.5)
+        colours = channels - 1 if has_alpha else channels
+        total = img[:, :, 0].astype(np.uint16)
+        for c in range(1, colours):
+            total += img[:, :, c]
         alpha = img[:, :, channels - 1] if has_alpha else None
+    avg = np.arange(255 * colours + 1, dtype=np.float64) / colours
     if negate:
         avg = 255.0 - avg
     if mode == "raw":
         raw = np.floor(avg).astype(np.int16)
         # values are used as they are; bytes above 100 are not valid occupancies: unknown (255 is -1 in ROS)
-        return np.where(raw <= 100, raw, -1).astype(np.int8)
+        return np.where(raw <= 100, raw, -1).astype(np.int8)[total]
     occ = (255.0 - avg) / 255.0
-    cells = np.full(avg.shape, UNKNOWN, dtype=np.int8)
+    lut = np.full(avg.shape, UNKNOWN, dtype=np.int8)
     occupied = occ > occupied_thresh
     free = occ < free_thresh
-    cells[occupied] = OCCUPIED
-    cells[free & ~occupied] = FREE
+    lut[occupied] = OCCUPIED
+    lut[free & ~occupied] = FREE
+    middle = ~occupied & ~free
     if mode == "scale":
-        middle = ~occupied & ~free
-        if alpha is not None:
-            middle &= alpha == 255
         ratio = (occ - free_thresh) / (occupied_thresh - free_thresh)
-        cells[middle] = (1.0 + 98.0 * ratio[middle]).astype(np.int8)
+        lut[middle] = (1.0 + 98.0 * ratio[middle]).astype(np.int8)
+    cells = lut[total]
+    if mode == "scale" and alpha is not None:
+        cells[middle[total] & (alpha != 255)] = UNKNOWN
     return cells
+
+
+def image_path_of(yaml_path: str | Path, image: str | None = None) -> Path:
+    """The image file a map YAML names (``image`` relative to the YAML's folder).
+
+    With ``image`` None the YAML is read for it; a YAML that cannot be read gives
+    the path of an image beside it named after the YAML (``<stem>.pgm``).
+    """
+    path = Path(yaml_path)
+    if image is None:
+        try:
+            doc = yaml.safe_load(path.read_text(encoding="utf-8"))
+            image = doc.get("image") if isinstance(doc, dict) else None
+        except (OSError, UnicodeDecodeError, yaml.YAMLError):
+            image = None
+        if not isinstance(image, str) or not image:
+            return path.with_suffix(".pgm")
+    image_path = Path(image)
+    return image_path if image_path.is_absolute() else path.parent / image_path
 
 
 def load_map(yaml_path: str | Path) -> GridMap:
@@ -228,8 +261,10 @@ def load_map(yaml_path: str | Path) -> GridMap:
     Follows the YAML as map_server does: ``image`` (relative to the YAML),
     ``resolution``, ``origin`` (x, y, yaw), ``negate``, ``occupied_thresh``,
     ``free_thresh`` and ``mode`` (trinary, scale or raw; default trinary).
-    Colour images are averaged over their channels, and in scale mode a pixel
-    that is not fully opaque is unknown. Raw mode takes the grey value as the
+    Colour images are averaged over their colour channels (alpha is not averaged
+    in, as in nav2), and in scale mode a pixel that is not fully opaque is unknown.
+    Thresholds outside 0..1, or ``occupied_thresh`` not above ``free_thresh``, are
+    refused. Raw mode takes the grey value as the
     cell (values above 100 become unknown). Scale mode maps grey levels between the
     thresholds to ``1 + 98 * ratio`` (ROS 1's rule).
 
@@ -266,6 +301,16 @@ def load_map(yaml_path: str | Path) -> GridMap:
         raise MapFileError(path, f"'origin' must hold numbers, got {origin!r}") from None
     occupied_thresh = _yaml_float(doc, "occupied_thresh", 0.65, path)
     free_thresh = _yaml_float(doc, "free_thresh", 0.196, path)
+    if not (0.0 <= free_thresh <= 1.0 and 0.0 <= occupied_thresh <= 1.0):
+        raise MapFileError(
+            path, f"'free_thresh' and 'occupied_thresh' must lie in 0..1, got {free_thresh} and {occupied_thresh}"
+        )
+    if occupied_thresh <= free_thresh:
+        # map_server would read every pixel as occupied or free with no unknown in between (or
+        # both at once): a swapped pair, never a map anyone meant
+        raise MapFileError(
+            path, f"'occupied_thresh' ({occupied_thresh}) must be greater than 'free_thresh' ({free_thresh})"
+        )
     mode = str(doc.get("mode", "trinary")).strip().lower()
     if mode not in _MODES:
         raise MapFileError(path, f"'mode' must be one of {', '.join(_MODES)}, got {doc.get('mode')!r}")
@@ -279,12 +324,40 @@ def load_map(yaml_path: str | Path) -> GridMap:
     else:
         raise MapFileError(path, f"'negate' must be 0 or 1, got {negate_raw!r}")
 
-    image_path = Path(image)
-    if not image_path.is_absolute():
-        image_path = path.parent / image_path
-    img = _read_image(image_path)
+    img = _read_image(image_path_of(path, image))
     cells = _interpret(img, mode=mode, negate=negate, occupied_thresh=occupied_thresh, free_thresh=free_thresh)
     return GridMap(cells=cells, resolution=resolution, origin=(ox, oy, oyaw), name=path.stem)
+
+
+def coarsened(grid: GridMap, resolution: float) -> tuple[GridMap, np.ndarray]:
+    """``grid`` resampled to the coarser ``resolution``, and the 2x3 pixel transform into it.
+
+    Every coarse cell takes the most telling value of the fine cells it covers
+    (occupied over any probability over free over unknown), so one-cell walls
+    survive. The transform maps pixel coords (x, y) of ``grid`` to pixel coords of
+    the result: ``x' = (x + 0.5) / k - 0.5`` with ``k = resolution / grid.resolution``.
+    The origin is moved so every coarse cell keeps its world position. A
+    ``resolution`` not coarser than the grid's returns the grid itself.
+    """
+    k = float(resolution) / grid.resolution
+    if not math.isfinite(k) or k <= 1.0 + 1e-9:
+        return grid, np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
+    h, w = grid.height, grid.width
+    hc, wc = max(1, math.ceil(h / k)), max(1, math.ceil(w / k))
+    n = math.ceil(k)
+    code = (grid.cells.astype(np.int16) + 1).astype(np.uint8)  # 0 unknown, 1 free .. 101 occupied
+    padded = cv2.copyMakeBorder(code, 0, n, 0, n, cv2.BORDER_CONSTANT, value=0)
+    # max over the n x n window whose top-left corner is the sampled cell
+    big = cv2.dilate(padded, np.ones((n, n), np.uint8), anchor=(0, 0), borderType=cv2.BORDER_CONSTANT, borderValue=0)
+    ys = np.floor(np.arange(hc) * k).astype(np.int64)
+    xs = np.floor(np.arange(wc) * k).astype(np.int64)
+    cells = (big[np.ix_(ys, xs)].astype(np.int16) - 1).astype(np.int8)
+    ox, oy, yaw = grid.origin
+    drop = (hc * k - h) * grid.resolution  # the coarse grid reaches this far below the fine one
+    origin = (ox + math.sin(yaw) * drop, oy - math.cos(yaw) * drop, yaw)
+    out = GridMap(cells=cells, resolution=float(resolution), origin=origin, name=grid.name)
+    to = np.array([[1.0 / k, 0.0, 0.5 / k - 0.5], [0.0, 1.0 / k, 0.5 / k - 0.5]])
+    return out, to
 
 
 def map_image(grid: GridMap, mode: Literal["trinary", "scale"] = "trinary") -> np.ndarray:

@@ -48,6 +48,19 @@ one). A weak result (fewer than :data:`~fleetmesh.mapmerge.pair.MIN_INLIERS` inl
 fallback attempt is rejected when it contradicts a well-supported transform that an earlier
 attempt found and that failed verification only narrowly (its acceptance index passed).
 Fallbacks run only when the fast path failed: the fast path is unchanged.
+
+Mixed declared resolutions (``"auto"`` and ``"fixed"``): every map finer than the coarsest
+is first resampled to the coarsest resolution (:func:`~fleetmesh.mapmerge.grid.coarsened`,
+walls kept), and pairs are estimated and verified there; the transforms are carried back
+to each map's own pixels for the graph and the fusion, which use the maps as given. Detail
+finer than the coarser map cannot be checked against it anyway, and this way a pair at
+0.05 and 0.10 m/cell is judged exactly as the same pair at equal resolution (before, the
+scale retries and the upsampled verification let through alignments the equal-resolution
+pair rejects).
+
+Maps without structure: a map with fewer than :data:`MIN_STRUCTURE` occupied cells (a
+wall-less, all-free grid) has nothing to align on. It is never matched, never the
+reference, and is left out with that reason, so a blank map cannot push the real one out.
 """
 
 from __future__ import annotations
@@ -73,8 +86,16 @@ from fleetmesh.mapmerge.features import (
 )
 from fleetmesh.mapmerge.fuse import FUSION_RULES, canvas_bounds, fuse
 from fleetmesh.mapmerge.graph import Edge, GraphSolution, components, solve_poses
-from fleetmesh.mapmerge.grid import GridMap
-from fleetmesh.mapmerge.match import LOOSE_RATIO, RATIO, apply, compose, similarity_params, to3
+from fleetmesh.mapmerge.grid import GridMap, coarsened
+from fleetmesh.mapmerge.match import (
+    LOOSE_RATIO,
+    RATIO,
+    apply,
+    compose,
+    invert,
+    similarity_params,
+    to3,
+)
 from fleetmesh.mapmerge.pair import (
     AMBIGUOUS,
     DIFFERENT_PX,
@@ -92,7 +113,7 @@ from fleetmesh.mapmerge.report import (
     PairReport,
     WorldPose,
 )
-from fleetmesh.mapmerge.verify import MIN_ACCEPTANCE
+from fleetmesh.mapmerge.verify import MIN_ACCEPTANCE, MIN_OCCUPIED_OVERLAP
 
 __all__ = [
     "DEFAULT_DETECTOR",
@@ -129,6 +150,11 @@ DENSE_MIN_KNOWN = 12000
 MIN_WORK_SIDE = 96
 #: Small maps (working side at most WORK_MAX_SIDE when zoomed) are also tried upsampled by this factor.
 MAX_ZOOM = 2.0
+#: A map with fewer occupied cells than this has nothing to align on (the overlap verification
+#: needs as many occupied cells, :data:`~fleetmesh.mapmerge.verify.MIN_OCCUPIED_OVERLAP`).
+MIN_STRUCTURE = MIN_OCCUPIED_OVERLAP
+#: Declared resolutions further apart than this ratio are brought to the coarsest before matching.
+SAME_RESOLUTION = 1.01
 
 
 @dataclass
@@ -390,6 +416,45 @@ def _estimate_pair_ctx(
     return est
 
 
+def _common_resolution(maps: Sequence[GridMap], mode: str) -> tuple[list[GridMap], list[np.ndarray]]:
+    """The maps pairs are estimated on, and each input's pixel transform into its working map.
+
+    In ``"auto"`` and ``"fixed"`` mode maps of different declared resolutions are brought
+    to the coarsest one (see the module docstring); otherwise the maps are used as given.
+    """
+    identity = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
+    coarsest = max(g.resolution for g in maps)
+    if mode == "free" or coarsest / min(g.resolution for g in maps) <= SAME_RESOLUTION:
+        return list(maps), [identity] * len(maps)
+    out = [coarsened(g, coarsest) if coarsest / g.resolution > SAME_RESOLUTION else (g, identity) for g in maps]
+    return [g for g, _ in out], [t for _, t in out]
+
+
+def _to_inputs(est: PairEstimate, to_i: np.ndarray, to_j: np.ndarray) -> PairEstimate:
+    """Carry an estimate made on working maps back to the inputs' pixels (j's px -> i's px)."""
+    if est.transform is not None:
+        est.transform = compose(invert(to_i), compose(est.transform, to_j))
+        est.scale = similarity_params(est.transform)[3]
+    if est.correspondences is not None:
+        est.correspondences = apply(invert(to_j), est.correspondences)
+    return est
+
+
+def _structure_fault(grid: GridMap) -> str | None:
+    """Why ``grid`` cannot be aligned at all (too few occupied cells), or None."""
+    occupied = int(np.count_nonzero(grid.occupied_mask()))
+    if occupied >= MIN_STRUCTURE:
+        return None
+    return (
+        f"it has no walls or other structure to align on ({occupied} occupied cells, "
+        f"at least {MIN_STRUCTURE} needed)"
+    )
+
+
+def _unaligned(reason: str, keypoints: tuple[int, int] = (0, 0)) -> PairEstimate:
+    return PairEstimate(None, 0, 0, 0.0, None, False, reason, keypoints, 0.0)
+
+
 def _workers(n: int) -> int:
     return max(1, min(n, os.cpu_count() or 1, 4))
 
@@ -413,9 +478,12 @@ def estimate_pair(
     t0 = time.perf_counter()
     det = check_detector(detector)
     mode = check_scale_mode(scale)
-    maps = [a, b]
+    fault = _structure_fault(a) or _structure_fault(b)
+    if fault is not None:
+        return _unaligned(f"not aligned: {'a' if _structure_fault(a) else 'b'}: {fault}")
+    maps, to_work = _common_resolution([a, b], mode)
     ctx = _Context(maps, det, MAX_KEYPOINTS, _workers(2))
-    est = _estimate_pair_ctx(ctx, 0, 1, _metric_scales(maps), _free_scales(maps), mode)
+    est = _to_inputs(_estimate_pair_ctx(ctx, 0, 1, _metric_scales(maps), _free_scales(maps), mode), *to_work)
     est.seconds = time.perf_counter() - t0
     return est
 
@@ -469,24 +537,34 @@ def merge(
     if n == 0:
         raise MergeConfigError("no maps to merge")
     known = [g.known_cells() for g in maps]
-    order = sorted(range(n), key=lambda k: (-known[k], maps[k].content_hash(), k))
+    faults = [_structure_fault(g) for g in maps]
+    # maps with structure first: a blank map is never the reference
+    order = sorted(range(n), key=lambda k: (faults[k] is not None, -known[k], maps[k].content_hash(), k))
     rank = {k: p for p, k in enumerate(order)}
     timings: dict[str, float] = {}
 
-    metric, free = _metric_scales(maps), _free_scales(maps)
-    ctx = _Context(maps, det, max_keypoints, _workers(n))
+    work, to_work = _common_resolution(maps, mode)
+    metric, free = _metric_scales(work), _free_scales(work)
+    ctx = _Context(work, det, max_keypoints, _workers(n))
     t = time.perf_counter()
     if n > 1:
         first = free if mode == "free" else metric
-        ctx.prepare([(k, first[k], False, det) for k in order])
+        ctx.prepare([(k, first[k], False, det) for k in order if faults[k] is None])
     timings["detect"] = time.perf_counter() - t
+
+    def one_pair(ij: tuple[int, int]) -> PairEstimate:
+        i, j = ij
+        fault = next(((k, f) for k in ij if (f := faults[k]) is not None), None)
+        if fault is not None:
+            return _unaligned(f"not aligned: {_label(maps, fault[0])}: {fault[1]}")
+        return _to_inputs(_estimate_pair_ctx(ctx, i, j, metric, free, mode), to_work[i], to_work[j])
 
     t = time.perf_counter()
     pair_keys = [(order[p], order[q]) for p in range(n) for q in range(p + 1, n)]
     pairs: dict[tuple[int, int], PairEstimate] = {}
     if pair_keys:
         with ThreadPoolExecutor(max_workers=_workers(len(pair_keys))) as pool:
-            results = list(pool.map(lambda ij: _estimate_pair_ctx(ctx, ij[0], ij[1], metric, free, mode), pair_keys))
+            results = list(pool.map(one_pair, pair_keys))
         pairs = dict(zip(pair_keys, results, strict=True))
     timings["pairs"] = time.perf_counter() - t
 
@@ -505,7 +583,10 @@ def merge(
         if est.accepted and est.transform is not None
     ]
     comps = components(n, edges)
-    chosen = max(comps, key=lambda c: (len(c), sum(known[order[p]] for p in c), -c[0]))
+    chosen = max(
+        comps,
+        key=lambda c: (len(c), any(faults[order[p]] is None for p in c), sum(known[order[p]] for p in c), -c[0]),
+    )
     solution = solve_poses(chosen, chosen[0], edges)
     timings["graph"] = time.perf_counter() - t
 
@@ -525,7 +606,7 @@ def merge(
     merged = GridMap(cells=cells, resolution=rg.resolution, origin=origin, name="merged")
     timings["fuse"] = time.perf_counter() - t
 
-    report = _report(maps, order, pairs, solution, members, ref, transforms, merged, comps, det, mode, rule)
+    report = _report(maps, order, pairs, solution, members, ref, transforms, merged, comps, det, mode, rule, faults)
     report.timings = {k: round(v, 4) for k, v in timings.items()}
     report.seconds = round(time.perf_counter() - t_start, 4)
     left = [k for k in range(n) if transforms[k] is None]
@@ -549,6 +630,7 @@ def _report(
     detector: str,
     mode: str,
     rule: str,
+    faults: list[str | None],
 ) -> MergeReport:
     rank = {k: p for p, k in enumerate(order)}
     member_set = set(members)
@@ -602,7 +684,9 @@ def _report(
         if k in member_set:
             continue
         mine = [(ij, est) for ij, est in pairs.items() if k in ij]
-        if any(est.accepted for _, est in mine):
+        if (fault := faults[k]) is not None:
+            reason = f"not aligned: {fault}"
+        elif any(est.accepted for _, est in mine):
             group = sorted(comp_of[k])
             others = ", ".join(_label(maps, g) for g in group)
             reason = (

@@ -23,23 +23,50 @@ __all__ = ["ChamferField", "chamfer_field", "occupied_points", "refine_transform
 MAX_POINTS = 4000
 
 
+#: The distance field is stored as uint16 in 1/DIST_STEPS px, truncated at 65535 / DIST_STEPS px:
+#: a quarter of the memory of float32 (a 6000x6000 map: 72 MB, not 3 x 144 MB with the gradients).
+DIST_STEPS = 256.0
+
+
 @dataclass
 class ChamferField:
-    """Distance transform of a map's occupied cells and its gradient, in px."""
+    """Truncated distance (px) from every cell to the nearest occupied cell, in fixed point.
+
+    ``dist`` holds ``min(d, 255.99) * DIST_STEPS`` as uint16; :meth:`sample` and
+    :meth:`gradient` read it at sub-pixel positions (bilinear), the gradient by
+    central differences, so no gradient images are stored.
+    """
 
     dist: np.ndarray
-    gx: np.ndarray
-    gy: np.ndarray
-    known: np.ndarray  # uint8 0/1
+
+    def sample(self, pts: np.ndarray) -> np.ndarray:
+        """Distances (px) at (N, 2) points (x, y)."""
+        return _sample(self.dist, pts) / DIST_STEPS
+
+    def gradient(self, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(d/dx, d/dy) of the distance at (N, 2) points: the 3x3 Sobel derivative, sampled.
+
+        Sobel's smoothing across the derivative matters: plain central differences
+        converge less well near the field's ridges.
+        """
+        gx = np.zeros(len(pts))
+        gy = np.zeros(len(pts))
+        for off, wgt in ((-1.0, 1.0), (0.0, 2.0), (1.0, 1.0)):
+            across_x = np.array([0.0, off])
+            across_y = np.array([off, 0.0])
+            gx += wgt * (self.sample(pts + across_x + [1.0, 0.0]) - self.sample(pts + across_x - [1.0, 0.0]))
+            gy += wgt * (self.sample(pts + across_y + [0.0, 1.0]) - self.sample(pts + across_y - [0.0, 1.0]))
+        return gx / 8.0, gy / 8.0
 
 
 def chamfer_field(grid: GridMap) -> ChamferField:
-    """Distance (px) from every cell to the nearest occupied cell, with gradients."""
-    src = np.where(grid.occupied_mask(), 0, 255).astype(np.uint8)
+    """Distance (px) from every cell to the nearest occupied cell (see :class:`ChamferField`)."""
+    src = np.where(grid.occupied_mask(), np.uint8(0), np.uint8(255))
     dist = cv2.distanceTransform(src, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
-    gx = cv2.Sobel(dist, cv2.CV_32F, 1, 0, ksize=3, scale=0.125)
-    gy = cv2.Sobel(dist, cv2.CV_32F, 0, 1, ksize=3, scale=0.125)
-    return ChamferField(dist=dist, gx=gx, gy=gy, known=grid.known_mask().astype(np.uint8))
+    del src
+    np.minimum(dist, 65535.0 / DIST_STEPS, out=dist)
+    np.multiply(dist, DIST_STEPS, out=dist)
+    return ChamferField(dist=dist.astype(np.uint16))
 
 
 def occupied_points(grid: GridMap, max_points: int = MAX_POINTS) -> np.ndarray:
@@ -83,7 +110,7 @@ def refine_transform(
         points within ``end_tolerance`` and how many there are. The initial
         transform is returned unchanged when too few points support it.
     """
-    h, w = field.dist.shape
+    h, w = field.dist.shape[:2]
     m = np.asarray(transform, np.float64).copy()
     a_, b_ = m[0, 0], m[1, 0]
     theta = math.atan2(b_, a_)
@@ -102,11 +129,11 @@ def refine_transform(
         inside = (p[:, 0] >= 0) & (p[:, 0] <= w - 1) & (p[:, 1] >= 0) & (p[:, 1] <= h - 1)
         if inside.sum() < 30:
             break
-        d = _sample(field.dist, p)
+        d = field.sample(p)
         use = inside & (d < tol)
         if use.sum() < 30:
             break
-        gx, gy = _sample(field.gx, p[use]), _sample(field.gy, p[use])
+        gx, gy = field.gradient(p[use])
         r = d[use]
         xu, yu = x[use], y[use]
         c, sn = s * math.cos(theta), s * math.sin(theta)
@@ -128,7 +155,7 @@ def refine_transform(
     refined = build()
     p = apply(refined, points_b)
     inside = (p[:, 0] >= 0) & (p[:, 0] <= w - 1) & (p[:, 1] >= 0) & (p[:, 1] <= h - 1)
-    d = _sample(field.dist, p[inside]) if inside.any() else np.zeros(0)
+    d = field.sample(p[inside]) if inside.any() else np.zeros(0)
     close = d[d < end_tolerance]
     if len(close) < 30:
         return np.asarray(transform, np.float64).copy(), float("nan"), len(close)

@@ -48,6 +48,8 @@ MIN_ACCEPTANCE = 0.95
 MIN_WALL_AGREEMENT = 0.8
 #: Walls this many px apart (finer frame) still agree.
 TOLERANCE = 2
+#: The overlap is compared in strips of this many rows (bounded memory on large maps).
+STRIP_ROWS = 512
 
 
 @dataclass
@@ -96,6 +98,32 @@ def _classes(u8: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return occ, free
 
 
+def _strip_counts(fixed: np.ndarray, moving: np.ndarray, top: int) -> np.ndarray:
+    """(overlap, free agree, occupied agree, disagree, occupied overlap) over rows top..top+STRIP_ROWS.
+
+    The strip is read with TOLERANCE rows of margin so the dilation sees across its edges.
+    """
+    lo, hi = max(0, top - TOLERANCE), min(fixed.shape[0], top + STRIP_ROWS + TOLERANCE)
+    occ1, free1 = _classes(fixed[lo:hi])
+    occ2, free2 = _classes(moving[lo:hi])
+    k = np.ones((2 * TOLERANCE + 1, 2 * TOLERANCE + 1), np.uint8)
+    near1 = cv2.dilate(occ1.view(np.uint8), k).view(bool)
+    near2 = cv2.dilate(occ2.view(np.uint8), k).view(bool)
+    rows = slice(top - lo, top - lo + min(STRIP_ROWS, fixed.shape[0] - top))
+    occ1, free1, occ2, free2, near1, near2 = (x[rows] for x in (occ1, free1, occ2, free2, near1, near2))
+    both = (occ1 | free1) & (occ2 | free2)
+    return np.array(
+        [
+            np.count_nonzero(both),
+            np.count_nonzero(free1 & free2),
+            np.count_nonzero(occ1 & near2 & both) + np.count_nonzero(occ2 & near1 & both),
+            np.count_nonzero(occ1 & free2 & ~near2) + np.count_nonzero(occ2 & free1 & ~near1),
+            np.count_nonzero((occ1 | occ2) & both),
+        ],
+        np.int64,
+    )
+
+
 def verify_pair(a: GridMap, b: GridMap, transform: np.ndarray) -> Verification:
     """Check a b -> a pixel transform by the agreement of the maps' cells in their overlap."""
     m = np.asarray(transform, np.float64)
@@ -108,19 +136,12 @@ def verify_pair(a: GridMap, b: GridMap, transform: np.ndarray) -> Verification:
         known_fixed, known_moving = b.known_cells(), a.known_cells() / (scale * scale)
     if fixed_crop.size == 0:
         return Verification(None, None, 0, 0.0, 0, False, "the transform leaves no overlap")
-    occ1, free1 = _classes(fixed_crop)
-    occ2, free2 = _classes(warped)
-    both = (occ1 | free1) & (occ2 | free2)
-    overlap = int(np.count_nonzero(both))
+    counts = np.zeros(5, np.int64)
+    for top in range(0, fixed_crop.shape[0], STRIP_ROWS):
+        counts += _strip_counts(fixed_crop, warped, top)
+    overlap, free_agree, occ_agree, disagree, occupied_overlap = (int(c) for c in counts)
     smaller = max(1.0, min(known_fixed, known_moving))
     fraction = overlap / smaller
-    k = np.ones((2 * TOLERANCE + 1, 2 * TOLERANCE + 1), np.uint8)
-    near1 = cv2.dilate(occ1.view(np.uint8), k).astype(bool)
-    near2 = cv2.dilate(occ2.view(np.uint8), k).astype(bool)
-    free_agree = int(np.count_nonzero(free1 & free2))
-    occ_agree = int(np.count_nonzero(occ1 & near2 & both)) + int(np.count_nonzero(occ2 & near1 & both))
-    disagree = int(np.count_nonzero(occ1 & free2 & ~near2)) + int(np.count_nonzero(occ2 & free1 & ~near1))
-    occupied_overlap = int(np.count_nonzero((occ1 | occ2) & both))
     total = free_agree + occ_agree + disagree
     acceptance = (free_agree + occ_agree) / total if total else None
     walls = occ_agree + disagree

@@ -1,0 +1,169 @@
+"""Bad input to ``fleetmesh map merge`` and the loader: each gets a clear refusal or a correct result."""
+
+from __future__ import annotations
+
+import argparse
+import tracemalloc
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from fleetmesh.mapmerge import GridMap, MapFileError, load_map, merge, plugin, save_map
+from fleetmesh.mapmerge.grid import coarsened
+from fleetmesh.mapmerge.match import apply, to3
+from fleetmesh.mapmerge.refine import chamfer_field
+
+
+def run_cli(argv: list[str]) -> int:
+    p = argparse.ArgumentParser(prog="fleetmesh")
+    plugin.fleetmesh_cli_commands(subparsers=p.add_subparsers(dest="command"))
+    args = p.parse_args(["map", "merge", *argv])
+    return int(args.func(args))
+
+
+@pytest.fixture(scope="module")
+def two_maps(tmp_path_factory: pytest.TempPathFactory, robots) -> list[Path]:
+    _, parts = robots
+    tmp = tmp_path_factory.mktemp("inputs")
+    return [save_map(GridMap(p, 0.05), tmp / f"robot{k}.yaml") for k, p in enumerate(parts[:2])]
+
+
+def test_report_into_a_missing_folder_is_written(tmp_path: Path, two_maps: list[Path]) -> None:
+    rep = tmp_path / "no" / "such" / "folder" / "report.json"
+    assert run_cli([*map(str, two_maps), "-o", str(tmp_path / "m.yaml"), "--report", str(rep)]) == 0
+    assert rep.is_file() and '"left_out": []' in rep.read_text()
+
+
+def test_an_unwritable_report_is_refused_before_any_work(tmp_path: Path, two_maps: list[Path], capsys) -> None:
+    blocker = tmp_path / "file"
+    blocker.write_text("x")
+    out = tmp_path / "m.yaml"
+    assert run_cli([*map(str, two_maps), "-o", str(out), "--report", str(blocker / "r.json")]) == 1
+    assert "cannot create the folder" in capsys.readouterr().err
+    assert not out.exists()  # nothing half written
+
+
+def test_output_naming_an_input_is_refused(tmp_path: Path, two_maps: list[Path], capsys) -> None:
+    before = [p.read_bytes() for p in two_maps] + [p.with_suffix(".pgm").read_bytes() for p in two_maps]
+    assert run_cli([*map(str, two_maps), "-o", str(two_maps[1])]) == 1
+    assert "would overwrite the input" in capsys.readouterr().err
+    # another YAML name whose image is an input's image
+    assert run_cli([*map(str, two_maps), "-o", str(two_maps[0].with_suffix(".yaml").with_name("robot0.yaml"))]) == 1
+    capsys.readouterr()
+    # the report onto an input
+    assert run_cli([*map(str, two_maps), "-o", str(tmp_path / "m.yaml"), "--report", str(two_maps[0])]) == 1
+    assert "would overwrite the input" in capsys.readouterr().err
+    after = [p.read_bytes() for p in two_maps] + [p.with_suffix(".pgm").read_bytes() for p in two_maps]
+    assert after == before
+
+
+def test_output_image_naming_an_input_image_is_refused(tmp_path: Path, robots, capsys) -> None:
+    _, parts = robots
+    src = save_map(GridMap(parts[0], 0.05), tmp_path / "a.yaml")
+    other = tmp_path / "b.yaml"  # b.yaml's image is 'merged.pgm'
+    cv2.imwrite(str(tmp_path / "merged.pgm"), cv2.imread(str(src.with_suffix(".pgm")), cv2.IMREAD_UNCHANGED))
+    other.write_text("image: merged.pgm\nresolution: 0.05\norigin: [0, 0, 0]\n")
+    assert run_cli([str(src), str(other), "-o", str(tmp_path / "merged.yaml")]) == 1
+    assert "merged.pgm" in capsys.readouterr().err
+
+
+def test_a_wall_less_map_never_displaces_the_real_one(tmp_path: Path, robots, capsys) -> None:
+    _, parts = robots
+    real = GridMap(parts[0], 0.05, name="real")
+    blank = GridMap(np.zeros((800, 800), np.int8), 0.05, name="blank")  # more known cells than the real map
+    assert blank.known_cells() > real.known_cells()
+    result = merge([blank, real])
+    assert result.left_out == [0]
+    assert result.report.reference == 1
+    assert "no walls" in result.report.left_out[0].reason
+    assert result.merged is not None and result.merged.known_cells() == real.known_cells()
+    paths = [save_map(blank, tmp_path / "blank.yaml"), save_map(real, tmp_path / "real.yaml")]
+    assert run_cli([*map(str, paths), "-o", str(tmp_path / "m.yaml")]) == 3
+    out = capsys.readouterr().out
+    assert "(reference)" in out.split("left out")[0] and "real.yaml" in out.split("(reference)")[0]
+
+
+@pytest.mark.parametrize(("occ", "free"), [(0.2, 0.6), (0.5, 0.5), (1.5, 0.1), (0.65, -0.1)])
+def test_impossible_thresholds_are_refused(tmp_path: Path, occ: float, free: float) -> None:
+    cv2.imwrite(str(tmp_path / "m.pgm"), np.full((20, 20), 205, np.uint8))
+    y = tmp_path / "m.yaml"
+    y.write_text(f"image: m.pgm\nresolution: 0.05\norigin: [0, 0, 0]\noccupied_thresh: {occ}\nfree_thresh: {free}\n")
+    with pytest.raises(MapFileError, match="thresh"):
+        load_map(y)
+
+
+def test_an_opaque_rgba_png_keeps_its_unknown_cells(tmp_path: Path) -> None:
+    grey = np.full((30, 40), 205, np.uint8)
+    grey[:, :10] = 254
+    grey[:, 10:12] = 0
+    rgba = cv2.merge([grey, grey, grey, np.full_like(grey, 255)])
+    cv2.imwrite(str(tmp_path / "m.png"), rgba)
+    (tmp_path / "m.yaml").write_text("image: m.png\nresolution: 0.05\norigin: [0, 0, 0]\nfree_thresh: 0.196\n")
+    cells = load_map(tmp_path / "m.yaml").cells
+    assert (cells[:, :10] == 0).all() and (cells[:, 10:12] == 100).all()
+    assert (cells[:, 12:] == -1).all()  # ROS 1 averaged alpha in: (3 * 205 + 255) / 4 reads as free
+
+
+def test_the_shared_rgba_map_has_unknown_space(real_maps: Path) -> None:
+    cells = load_map(real_maps / "uos_cic" / "map.yaml").cells
+    assert (cells == -1).mean() > 0.3  # alpha averaged in made every unknown pixel free
+
+
+def test_coarsened_keeps_walls_and_world_positions() -> None:
+    rng = np.random.default_rng(3)
+    cells = np.where(rng.random((101, 77)) < 0.5, 0, -1).astype(np.int8)
+    cells[40, :] = 100  # a one-cell wall
+    g = GridMap(cells, 0.05, (1.0, -2.0, 0.7))
+    c, to = coarsened(g, 0.1)
+    assert c.resolution == 0.1 and c.cells.shape == (51, 39)
+    assert (c.cells[20, :] == 100).all()
+    pts = np.array([[0.5, 0.5], [10.5, 40.5], [76.5, 100.5]])  # corners of 2x2 blocks: coarse cell centres
+    coarse = pts @ to[:, :2].T + to[:, 2]
+    assert np.allclose(g.pixel_to_world(pts), c.pixel_to_world(coarse))
+
+
+def test_mixed_resolutions_are_judged_as_equal_resolutions(robots) -> None:
+    """b at 0.05 and at 0.10 m/cell: the same verdict, and when merged the same, correct placement."""
+    _, parts = robots
+    a = GridMap(coarsened(GridMap(parts[0], 0.05), 0.1)[0].cells, 0.1, name="a")
+    b_fine = GridMap(parts[1], 0.05, name="b")
+    b_coarse, to = coarsened(b_fine, 0.1)
+    same = merge([a, b_coarse])
+    mixed = merge([a, b_fine])
+    assert mixed.left_out == same.left_out
+    if not same.left_out:
+        # b's pixels -> a's pixels (the merged frames differ: the reference may differ)
+        t_same, t_mixed = (np.linalg.inv(to3(r.transforms[0])) @ to3(r.transforms[1]) for r in (same, mixed))  # type: ignore[arg-type]
+        pts = np.argwhere(b_fine.cells >= 0)[:, ::-1].astype(float)
+        via_coarse = apply(t_same, apply(to, pts))
+        direct = apply(t_mixed, pts)
+        assert np.abs(via_coarse - direct).max() < 1.0
+
+
+def test_large_maps_stay_within_a_few_bytes_per_cell(tmp_path: Path) -> None:
+    side = 3000
+    cells = np.full((side, side), -1, np.int8)
+    cells[100:2900, 100:2900] = 0
+    for k in range(150, 2900, 211):
+        cells[k : k + 3, 100:2900] = 100
+        cells[100:2900, k : k + 3] = 100
+    cv2.imwrite(str(tmp_path / "big.pgm"), np.where(cells < 0, 205, np.where(cells == 0, 254, 0)).astype(np.uint8))
+    (tmp_path / "big.yaml").write_text("image: big.pgm\nresolution: 0.05\norigin: [0, 0, 0]\n")
+    tracemalloc.start()
+    try:
+        tracemalloc.reset_peak()
+        grid = load_map(tmp_path / "big.yaml")
+        load_peak = tracemalloc.get_traced_memory()[1]
+        tracemalloc.reset_peak()
+        base = tracemalloc.get_traced_memory()[0]
+        field = chamfer_field(grid)
+        field_held = tracemalloc.get_traced_memory()[0] - base
+    finally:
+        tracemalloc.stop()
+    n = side * side
+    assert load_peak < 6 * n  # was ~20 bytes/cell (float64 images)
+    assert field_held <= 2.1 * n  # was 12 bytes/cell (float32 distance and two gradients)
+    assert field.sample(np.array([[500.0, 151.0]]))[0] == pytest.approx(0.0, abs=0.01)
+    assert field.sample(np.array([[500.0, 160.0]]))[0] == pytest.approx(8.0, abs=0.05)
