@@ -63,7 +63,7 @@ def test_output_image_naming_an_input_image_is_refused(tmp_path: Path, robots, c
     _, parts = robots
     src = save_map(GridMap(parts[0], 0.05), tmp_path / "a.yaml")
     other = tmp_path / "b.yaml"  # b.yaml's image is 'merged.pgm'
-    cv2.imwrite(str(tmp_path / "merged.pgm"), cv2.imread(str(src.with_suffix(".pgm")), cv2.IMREAD_UNCHANGED))
+    (tmp_path / "merged.pgm").write_bytes(src.with_suffix(".pgm").read_bytes())
     other.write_text("image: merged.pgm\nresolution: 0.05\norigin: [0, 0, 0]\n")
     assert run_cli([str(src), str(other), "-o", str(tmp_path / "merged.yaml")]) == 1
     assert "merged.pgm" in capsys.readouterr().err

@@ -137,7 +137,7 @@ def _coverage(mask: np.ndarray, size: tuple[int, int]) -> np.ndarray:
     Area-averaged from a uint8 image (1/255 steps), so a 6000x6000 map costs 36 MB here,
     not the 144 MB of a float32 copy at full size.
     """
-    u8 = mask.view(np.uint8) * np.uint8(255)
+    u8: np.ndarray = mask.view(np.uint8) * np.uint8(255)
     if size != (mask.shape[1], mask.shape[0]):
         u8 = cv2.resize(u8, size, interpolation=cv2.INTER_AREA)
     return u8.astype(np.float32) / 255.0
