@@ -138,7 +138,8 @@ def test_cli_options_build_a_config(tmp_path: Path) -> None:
     cfg = evaluate.config_from_args(args)
     assert cfg.jobs == 2  # never more than two cores
     assert cfg.detectors == ("orb",)
-    assert all(s.yaml_path is None for s in cfg.sources) and len(cfg.sources) == 2
+    assert all(s.yaml_path is None for s in cfg.sources) and len(cfg.sources) == 2 + 3  # + office, hotel, hospital
+    assert {s.kind for s in cfg.sources} == {"warehouse", "office", "hotel", "hospital"}
     assert cfg.sweeps[0].kind == "explored"  # explored maps lead
     full = evaluate.config_from_args(parser.parse_args(["--real", "none"]))
     # a quick run never replaces the committed full results
@@ -152,7 +153,7 @@ def test_cli_options_build_a_config(tmp_path: Path) -> None:
 
 
 def test_run_through_the_cli_entry_point(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
-    rc = evaluate.main(["--real", "none", "--synthetic", "1", "--sweeps", "crop-rotation",
+    rc = evaluate.main(["--real", "none", "--synthetic", "1", "--buildings", "0", "--sweeps", "crop-rotation",
                         "--detectors", "orb", "--methods", "report", "--out", str(tmp_path),
                         "--no-plots", "--jobs", "1"])
     assert rc == 0

@@ -178,3 +178,18 @@ def test_real_map_explored_pair_truth() -> None:
     base = g.base_pair(full, "explored", seed=0, max_side=400, min_overlap=0.3)
     n, agree = agreement(g.make_pair(base, 90.0))
     assert n > 1000 and agree == 1.0
+
+
+@pytest.mark.parametrize("kind", g.BUILDING_KINDS)
+def test_buildings_have_rows_of_equal_rooms(kind: str) -> None:
+    grid = g.building(kind, seed=3)
+    again = g.building(kind, seed=3)
+    assert np.array_equal(grid.cells, again.cells)  # deterministic in the seed
+    occ = grid.occupied_mask()
+    assert 0.01 < occ.mean() < 0.2 and (grid.cells == 0).mean() > 0.6
+    # repetition: the wall layout correlates strongly with itself shifted along the floor
+    cols = occ.mean(axis=0)
+    walls = np.flatnonzero(cols > 0.3)
+    gaps = np.diff(walls[np.diff(walls, prepend=-10) > 1])
+    same = max(int(np.count_nonzero(np.abs(gaps - w) <= 2)) for w in gaps)
+    assert same >= 5  # at least five rooms of one width in a row

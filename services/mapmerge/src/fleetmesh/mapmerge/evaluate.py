@@ -41,12 +41,14 @@ import numpy as np
 
 from fleetmesh.mapmerge import baselines
 from fleetmesh.mapmerge.generate import (
+    BUILDING_KINDS,
     BasePair,
     Kind,
     LidarConfig,
     PairCase,
     apply,
     base_pair,
+    building,
     make_pair,
     multi_partials,
     warehouse,
@@ -83,7 +85,7 @@ REPORT_ROTATIONS = tuple(float(r) for r in range(0, 181, 15))
 REPORT_SCALES = tuple(1.0 + 0.5 * i for i in range(9))
 
 CSV_COLUMNS: tuple[str, ...] = (
-    "sweep", "kind", "map", "case_id", "seed", "rotation_deg", "scale", "overlap", "iou",
+    "sweep", "kind", "building", "map", "case_id", "seed", "rotation_deg", "scale", "overlap", "iou",
     "size_a", "size_b", "method", "detector", "accepted", "correct", "success", "wrong",
     "mean_err", "max_err", "matches", "inliers", "confidence", "kp_a", "kp_b", "detect_s",
     "us_per_kp", "seconds", "reason",
@@ -181,14 +183,35 @@ def quick_sweeps() -> tuple[Sweep, ...]:
     )
 
 
+#: The kind of building each shared real map shows (for the per-kind tables).
+REAL_KINDS: dict[str, str] = {
+    "aws_small_warehouse_002": "warehouse", "aws_small_warehouse_005": "warehouse",
+    "nav2_warehouse": "warehouse", "nav2_depot": "warehouse", "nav2_tb3_sandbox": "other",
+    "willow_garage": "office", "pal_office_7th_floor": "office", "rail_ilab": "lab",
+    "mit_building_31": "institutional", "mit_stata_basement": "institutional",
+    "ucsd_atkinson_1f": "institutional", "ucsd_atkinson_6f": "institutional",
+    "uos_rilo": "institutional", "uos_cic": "institutional", "utexas_gdc_3f": "institutional",
+    "aws_bookstore": "retail", "aws_small_house": "house", "aws_hospital": "hospital",
+}
+
+
 @dataclass(frozen=True)
 class MapSource:
-    """A full map to cut cases from: a synthetic warehouse (``seed``) or a map file."""
+    """A full map to cut cases from: a synthetic building (``building`` is "warehouse" or one
+    of :data:`~fleetmesh.mapmerge.generate.BUILDING_KINDS`, drawn from ``seed``) or a map file."""
 
     name: str
     yaml_path: str | None = None
     seed: int = 0
     size_m: tuple[float, float] = (30.0, 40.0)
+    building: str = "warehouse"
+
+    @property
+    def kind(self) -> str:
+        """The building kind, for reports (real maps: :data:`REAL_KINDS`)."""
+        if self.yaml_path is None:
+            return self.building
+        return REAL_KINDS.get(self.name, "other")
 
     def load(self) -> GridMap:
         """The full map."""
@@ -198,6 +221,8 @@ class MapSource:
 @lru_cache(maxsize=4)
 def _load_source(src: MapSource) -> GridMap:
     if src.yaml_path is None:
+        if src.building != "warehouse":
+            return building(src.building, src.seed, src.size_m, name=src.name)
         return warehouse(src.seed, src.size_m, name=src.name)
     from fleetmesh.mapmerge.grid import load_map
 
@@ -244,12 +269,16 @@ def real_sources(maps_dir: Path | None, names: Sequence[str] | None = None) -> l
     return out
 
 
-def synthetic_sources(count: int, seed: int = 0) -> list[MapSource]:
-    """``count`` synthetic warehouses, alternating two sizes."""
+def synthetic_sources(count: int, seed: int = 0, buildings: int = 0) -> list[MapSource]:
+    """``count`` synthetic warehouses, alternating two sizes, and ``buildings`` buildings of
+    every kind in :data:`~fleetmesh.mapmerge.generate.BUILDING_KINDS` (offices, hotels and
+    hospitals with rows of equal rooms)."""
     sizes = ((30.0, 40.0), (36.0, 28.0))
-    return [
-        MapSource(f"synthetic_{seed + i}", None, seed + i, sizes[i % 2]) for i in range(count)
-    ]
+    out = [MapSource(f"synthetic_{seed + i}", None, seed + i, sizes[i % 2]) for i in range(count)]
+    floors = ((24.0, 48.0), (30.0, 36.0))
+    for i in range(buildings):
+        out += [MapSource(f"{k}_{seed + i}", None, seed + i, floors[i % 2], k) for k in BUILDING_KINDS]
+    return out
 
 
 # --------------------------------------------------------------------------------------------
@@ -366,7 +395,9 @@ def run_method(case: PairCase, method: str, detector: str, scale_mode: str) -> O
     raise ValueError(f"unknown method {method!r}")
 
 
-def score_case(case: PairCase, runs: Sequence[tuple[str, str]], scale_mode: str) -> list[dict]:
+def score_case(
+    case: PairCase, runs: Sequence[tuple[str, str]], scale_mode: str, building_kind: str = ""
+) -> list[dict]:
     """Rows (see :data:`CSV_COLUMNS`) for every run on ``case``."""
     pts = eval_points(case.b)
     rows = []
@@ -378,6 +409,7 @@ def score_case(case: PairCase, runs: Sequence[tuple[str, str]], scale_mode: str)
         rows.append({
             "sweep": case.sweep,
             "kind": case.kind,
+            "building": building_kind,
             "map": case.map_name,
             "case_id": case.case_id,
             "seed": case.seed,
@@ -419,7 +451,7 @@ Task = tuple[MapSource, Sweep, int, int, LidarConfig, tuple[tuple[str, str], ...
 
 def _task(args: Task) -> list[dict]:
     src, sweep, index, seed, lidar, runs = args
-    return score_case(build_case(src, sweep, index, seed, lidar), runs, sweep.scale_mode)
+    return score_case(build_case(src, sweep, index, seed, lidar), runs, sweep.scale_mode, src.kind)
 
 
 def _init_worker() -> None:
@@ -618,6 +650,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "quick: a small subset); 'none' for synthetic only")
     parser.add_argument("--synthetic", type=int, default=None,
                         help="number of synthetic warehouses (default 3; quick 2)")
+    parser.add_argument("--buildings", type=int, default=None,
+                        help="synthetic buildings of each kind (office, hotel, hospital; default 2; quick 1)")
     parser.add_argument("--detectors", default=None,
                         help="comma-separated detectors (default: all)")
     parser.add_argument("--methods", default=",".join(METHODS),
@@ -652,13 +686,14 @@ def config_from_args(args: argparse.Namespace) -> EvalConfig:
         names = args.real.split(",") if args.real else (QUICK_REAL if args.quick else None)
         real = real_sources(maps_dir, names)
     n_syn = args.synthetic if args.synthetic is not None else (2 if args.quick else 3)
+    n_bld = args.buildings if args.buildings is not None else (1 if args.quick else 2)
     ours, _ = our_detectors()
     detectors = tuple(args.detectors.split(",")) if args.detectors else ours
     out = args.out if args.out is not None else Path(
         "bench/results/mapmerge-quick" if args.quick else "bench/results/mapmerge")
     return EvalConfig(
         out_dir=out,
-        sources=tuple(synthetic_sources(n_syn, args.seed) + real),
+        sources=tuple(synthetic_sources(n_syn, args.seed, n_bld) + real),
         sweeps=sweeps,
         detectors=detectors,
         methods=tuple(m.strip() for m in args.methods.split(",") if m.strip()),

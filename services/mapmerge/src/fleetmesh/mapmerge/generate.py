@@ -160,6 +160,142 @@ def warehouse(
 
 
 # --------------------------------------------------------------------------------------------
+# synthetic buildings with repeated rooms (offices, hotels, hospitals)
+
+#: Building kinds :func:`building` draws (besides :func:`warehouse`).
+BUILDING_KINDS: tuple[str, ...] = ("office", "hotel", "hospital")
+
+
+def _room_row(
+    occ: np.ndarray,
+    x0: int,
+    x1: int,
+    y_corridor: int,
+    depth: int,
+    width: int,
+    door: int,
+    wall: int,
+    up: bool,
+    mirror: bool,
+    bath: int = 0,
+) -> None:
+    """A row of equal rooms along a corridor wall at ``y_corridor``, ``depth`` deep (upwards
+    when ``up``), ``width`` wide, each with a door of ``door`` cells near its left end (right
+    end in every other room when ``mirror``) and optionally a ``bath`` x ``bath`` bathroom box
+    beside the door."""
+    y_far = y_corridor - depth if up else y_corridor + depth
+    ya, yb = min(y_corridor, y_far), max(y_corridor, y_far)
+    cv2.rectangle(occ, (x0, y_far - wall // 2), (x1, y_far + wall // 2), 1, -1)
+    cv2.rectangle(occ, (x0, y_corridor - wall // 2), (x1, y_corridor + wall // 2), 1, -1)
+    k = 0
+    for rx in range(x0, x1 - width + 1, width):
+        cv2.rectangle(occ, (rx - wall // 2, ya), (rx + wall // 2, yb), 1, -1)
+        flip = mirror and k % 2 == 1
+        dx = rx + width - 2 * wall - door if flip else rx + 2 * wall
+        cv2.rectangle(occ, (dx, y_corridor - wall), (dx + door, y_corridor + wall), 0, -1)
+        if bath:
+            bx = rx + width - wall - bath if not flip else rx + wall
+            by = y_corridor - wall - bath if up else y_corridor + wall
+            cv2.rectangle(occ, (bx, by), (bx + bath, by + bath), 1, 1)
+        k += 1
+    last = x0 + k * width
+    cv2.rectangle(occ, (last - wall // 2, ya), (last + wall // 2, yb), 1, -1)
+
+
+def building(
+    kind: str,
+    seed: int = 0,
+    size_m: tuple[float, float] = (24.0, 48.0),
+    resolution: float = 0.05,
+    name: str | None = None,
+) -> GridMap:
+    """Draw a synthetic building with rows of equal rooms, deterministic in ``seed``.
+
+    ``kind`` is one of :data:`BUILDING_KINDS`; ``size_m`` is (height, width) in metres:
+
+    * ``"office"``: a corridor along the floor with equal offices on both sides, a stair core
+      and a meeting room; few rooms are furnished (drawn floor plans have no furniture).
+    * ``"hotel"``: a double-loaded corridor of identical narrow rooms, mirrored in pairs, each
+      with a bathroom box, and a lift lobby in the middle (the floor is nearly point-symmetric).
+    * ``"hospital"``: a racetrack of two corridors round a core of service rooms, equal wards on
+      both outer sides, a nurses' station.
+
+    These are the hard case for map merging: a shift by one room, or a half turn, lines most
+    walls up again.
+    """
+    if kind not in BUILDING_KINDS:
+        raise ValueError(f"unknown building kind {kind!r}; choose one of {', '.join(BUILDING_KINDS)}")
+    rng = np.random.default_rng(seed)
+    h, w = round(size_m[0] / resolution), round(size_m[1] / resolution)
+
+    def c(metres: float) -> int:
+        return max(1, round(metres / resolution))
+
+    occ = np.zeros((h, w), np.uint8)
+    inside = np.zeros((h, w), np.uint8)
+    m, wall = c(0.6), c(0.15)
+    x0, y0, x1, y1 = m, m, w - 1 - m, h - 1 - m
+    cv2.rectangle(inside, (x0, y0), (x1, y1), 1, -1)
+    cv2.rectangle(occ, (x0, y0), (x1, y1), 1, wall)
+    door = c(0.9)
+    if kind == "office":
+        corridor = c(rng.uniform(1.8, 2.4))
+        yc = (y0 + y1) // 2 + int(rng.integers(-c(1.0), c(1.0) + 1))
+        width = c(rng.uniform(3.0, 4.2))
+        core = c(rng.uniform(5.0, 7.0))
+        cx = x0 + int(rng.uniform(0.2, 0.7) * (x1 - x0))
+        _room_row(occ, x0, cx, yc - corridor // 2, yc - corridor // 2 - y0, width, door, wall, True, False)
+        _room_row(occ, cx + core, x1, yc - corridor // 2, yc - corridor // 2 - y0, width, door, wall, True, False)
+        _room_row(occ, x0, x1, yc + corridor // 2, y1 - yc - corridor // 2, width, door, wall, False, False)
+        # the stair core: a closed block with a stair's treads
+        cv2.rectangle(occ, (cx, y0), (cx + core, yc - corridor // 2), 1, wall)
+        for t in range(y0 + c(1.0), yc - corridor // 2 - c(1.0), c(0.3)):
+            cv2.line(occ, (cx + c(0.5), t), (cx + core // 2 - c(0.2), t), 1, 1)
+        for _ in range(int(rng.integers(1, 4))):  # a little furniture
+            fx, fy = int(rng.integers(x0 + c(1), x1 - c(2))), int(rng.integers(y0 + c(1), y1 - c(2)))
+            if abs(fy - yc) > corridor:
+                cv2.rectangle(occ, (fx, fy), (fx + c(1.2), fy + c(0.6)), 1, -1)
+    elif kind == "hotel":
+        corridor = c(rng.uniform(1.6, 2.0))
+        yc = (y0 + y1) // 2
+        width = c(rng.uniform(3.4, 4.0))
+        lobby = c(rng.uniform(6.0, 8.0))
+        mid = (x0 + x1) // 2
+        for up, y_wall, depth in ((True, yc - corridor // 2, yc - corridor // 2 - y0), (False, yc + corridor // 2, y1 - yc - corridor // 2)):
+            _room_row(occ, x0, mid - lobby // 2, y_wall, depth, width, door, wall, up, True, c(1.6))
+            _room_row(occ, mid + lobby // 2, x1, y_wall, depth, width, door, wall, up, True, c(1.6))
+        # lifts: two shafts on one side of the lobby
+        for k in range(2):
+            lx = mid - lobby // 2 + c(0.5) + k * c(2.2)
+            cv2.rectangle(occ, (lx, y0), (lx + c(2.0), y0 + c(2.0)), 1, wall)
+    else:  # hospital
+        corridor = c(rng.uniform(2.2, 2.6))
+        core_h = c(rng.uniform(5.0, 6.5))
+        yc = (y0 + y1) // 2
+        ya, yb = yc - core_h // 2, yc + core_h // 2
+        width = c(rng.uniform(3.8, 4.6))
+        end = c(rng.uniform(3.0, 5.0))
+        _room_row(occ, x0, x1, ya - corridor, ya - corridor - y0, width, door, wall, True, False, c(1.4))
+        _room_row(occ, x0, x1, yb + corridor, y1 - yb - corridor, width, door, wall, False, False, c(1.4))
+        # the core between the corridors: service rooms of random widths
+        cv2.rectangle(occ, (x0 + end, ya), (x1 - end, yb), 1, wall)
+        x = x0 + end
+        while x < x1 - end - c(3.0):
+            nx = min(x + c(rng.uniform(2.5, 6.0)), x1 - end)
+            cv2.line(occ, (nx, ya), (nx, yb), 1, wall)
+            dy = ya if rng.random() < 0.5 else yb - wall
+            cv2.rectangle(occ, (x + c(0.6), dy - wall), (x + c(0.6) + door, dy + 2 * wall), 0, -1)
+            x = nx
+        # the nurses' station: a counter in one corridor
+        sx = x0 + int(rng.uniform(0.2, 0.7) * (x1 - x0))
+        cv2.rectangle(occ, (sx, ya - corridor // 2 - c(0.3)), (sx + c(3.0), ya - corridor // 2 + c(0.3)), 1, -1)
+    cells = np.full((h, w), UNKNOWN, np.int8)
+    cells[inside > 0] = FREE
+    cells[(occ > 0) & (inside > 0)] = OCCUPIED
+    return GridMap(cells=cells, resolution=resolution, name=name or f"{kind}_{seed}")
+
+
+# --------------------------------------------------------------------------------------------
 # partial maps
 
 

@@ -5,9 +5,12 @@ similarity, a rigid or similarity least-squares fit on the inliers (see the
 scale modes below), chamfer refinement at full resolution and verification by
 cell agreement. Up to :data:`MAX_HYPOTHESES` hypotheses are tried (each on the
 matches the previous ones did not explain); the verified one whose cells agree
-best wins, but when a *different* alignment verifies about as well
-(:data:`AMBIGUITY_MARGIN`), the pair is ambiguous (a repetitive warehouse) and
-is rejected. A hypothesis with fewer than :data:`MIN_INLIERS` inliers (but at
+best wins. Every *different* alignment found, by RANSAC or by the rival search of
+:mod:`~fleetmesh.mapmerge.ambiguity` (the quarter-turned twins and the shifts by
+a room that RANSAC does not propose), must then be proved wrong by contradicting
+walls (:func:`~fleetmesh.mapmerge.ambiguity.indistinguishable`); one that is not
+makes the pair ambiguous (a symmetric floor, a row of equal rooms), and it is
+rejected with that reason. A hypothesis with fewer than :data:`MIN_INLIERS` inliers (but at
 least :data:`WEAK_MIN_INLIERS`: small or sparse overlaps) must pass stricter
 verification thresholds, and still counts as a rival in the ambiguity check when
 it passes only the normal ones.
@@ -24,12 +27,19 @@ Scale modes (``scale=``):
 
 from __future__ import annotations
 
+import copy
 import math
 import time
 from dataclasses import dataclass, field
 
 import numpy as np
 
+from fleetmesh.mapmerge.ambiguity import (
+    MIN_CONTRADICTION_M,
+    contradiction_gap_m,
+    find_rivals,
+    indistinguishable,
+)
 from fleetmesh.mapmerge.errors import MergeConfigError
 from fleetmesh.mapmerge.features import Features
 from fleetmesh.mapmerge.grid import GridMap
@@ -70,8 +80,6 @@ RANSAC_THRESHOLD = 3.0
 MAX_HYPOTHESES = 3
 #: Two hypotheses whose mean displacement of b's cells differs by more than this (px of a) are different.
 DIFFERENT_PX = 8.0
-#: A different verified alignment whose wall agreement is within this of the best makes the pair ambiguous.
-AMBIGUITY_MARGIN = 0.1
 #: How the reason of an ambiguous (repetitive) pair starts.
 AMBIGUOUS = "ambiguous"
 #: Inlier correspondences kept per accepted pair for the global refinement.
@@ -204,7 +212,7 @@ def estimate_from_features(
     weakest = WEAK_MIN_INLIERS if allow_weak else MIN_INLIERS
     remaining = np.ones(n_matches, dtype=bool)
     candidates: list[_Candidate] = []
-    rivals: list[tuple[np.ndarray, float]] = []
+    weak_rivals: list[tuple[np.ndarray, Verification]] = []
     first_failure: tuple[str, np.ndarray | None, int, Verification | None] | None = None
     for k in range(MAX_HYPOTHESES):
         idx = np.flatnonzero(remaining)
@@ -243,7 +251,7 @@ def estimate_from_features(
         if v.ok and weak and (
             (v.acceptance or 0.0) < WEAK_MIN_ACCEPTANCE or (v.wall_agreement or 0.0) < WEAK_MIN_WALL_AGREEMENT
         ):
-            rivals.append((m, v.wall_agreement or 0.0))  # still counts against the best's uniqueness
+            weak_rivals.append((m, copy.copy(v)))  # still counts against the best's uniqueness
             v.ok = False
             v.reason = (
                 f"only {n_inl} RANSAC inliers and the cells agree too little for so few "
@@ -265,12 +273,25 @@ def estimate_from_features(
     # the best verified alignment is the one the cells agree with most; another, different
     # alignment that verifies about as well means the overlap is ambiguous (repetitive layout)
     best = max(candidates, key=lambda c: (c.verification.wall_agreement or 0.0, c.inliers))
-    others = [(c.transform, c.verification.wall_agreement or 0.0) for c in candidates if c is not best] + rivals
-    for other_m, other_wall in others:
-        close = other_wall >= (best.verification.wall_agreement or 0.0) - AMBIGUITY_MARGIN
-        if close and _mean_shift(best.transform, other_m, best.support) > DIFFERENT_PX:
+    # every other alignment found, by RANSAC (verified, or weak) or by the rival search (the twins
+    # RANSAC did not propose: quarter turns, a shift by a room; ambiguity.py), must be proved wrong
+    # by contradicting walls. A rival is never taken instead (a larger wrong overlap can collect
+    # more support than the true, partial one): it can only make the pair ambiguous.
+    others = [(c.transform, c.verification, 0) for c in candidates if c is not best]
+    others += [(m, v, 0) for m, v in weak_rivals]
+    others += [
+        (r.transform, r.verification, r.quarter_turns)
+        for r in find_rivals(
+            a, b, best.transform, field_a, points_b, scale=expected if best.rigid else None, different_px=DIFFERENT_PX
+        )
+    ]
+    for other_m, rv, turns in others:
+        if _mean_shift(best.transform, other_m, points_b) > DIFFERENT_PX and indistinguishable(best.verification, rv):
             return fail(
-                f"{AMBIGUOUS}: two different alignments verify about equally well (repetitive structure?)",
+                f"{AMBIGUOUS}: a rival alignment ({90 * turns} deg turn, "
+                f"{_mean_shift(best.transform, other_m, points_b):.0f} px away) fits about as well: "
+                f"it contradicts {contradiction_gap_m(best.verification, rv):.1f} m of wall more "
+                f"({MIN_CONTRADICTION_M:g} m needed to tell them apart)",
                 best.transform,
                 best.inliers,
                 best.verification,

@@ -63,6 +63,23 @@ class Verification:
     occupied_overlap: int
     ok: bool
     reason: str
+    #: cells where one map's wall meets the other's free space (no wall within the tolerance)
+    contradictions: int = 0
+    #: metres per cell of the frame compared in (the finer map's)
+    cell_m: float = 0.0
+    #: wall cells of either map with a wall of the other within the tolerance
+    support: int = 0
+
+    @property
+    def evidence_m(self) -> float:
+        """Net wall evidence, in metres: supported minus contradicted wall cells, halved (both
+        maps' cells are counted) and scaled by :attr:`cell_m`."""
+        return (self.support - self.contradictions) * self.cell_m / 2.0
+
+    @property
+    def acceptance_ok(self) -> bool:
+        """Whether the acceptance index reaches :data:`MIN_ACCEPTANCE`."""
+        return self.acceptance is not None and self.acceptance >= MIN_ACCEPTANCE
 
 
 def _warp_into(moving: GridMap, m: np.ndarray, fixed: GridMap) -> tuple[np.ndarray, np.ndarray, int, int]:
@@ -131,9 +148,11 @@ def verify_pair(a: GridMap, b: GridMap, transform: np.ndarray) -> Verification:
     if scale >= 1.0:
         fixed_crop, warped, _, _ = _warp_into(b, m, a)
         known_fixed, known_moving = a.known_cells(), b.known_cells() * scale * scale
+        cell_m = a.resolution
     else:
         fixed_crop, warped, _, _ = _warp_into(a, invert(m), b)
         known_fixed, known_moving = b.known_cells(), a.known_cells() / (scale * scale)
+        cell_m = b.resolution
     if fixed_crop.size == 0:
         return Verification(None, None, 0, 0.0, 0, False, "the transform leaves no overlap")
     counts = np.zeros(5, np.int64)
@@ -148,7 +167,9 @@ def verify_pair(a: GridMap, b: GridMap, transform: np.ndarray) -> Verification:
     wall_agreement = occ_agree / walls if walls else None
 
     def result(ok: bool, reason: str) -> Verification:
-        return Verification(acceptance, wall_agreement, overlap, fraction, occupied_overlap, ok, reason)
+        return Verification(
+            acceptance, wall_agreement, overlap, fraction, occupied_overlap, ok, reason, disagree, cell_m, occ_agree
+        )
 
     if overlap < MIN_OVERLAP_CELLS or fraction < MIN_OVERLAP_FRACTION:
         return result(False, f"overlap too small ({overlap} cells, {fraction:.1%} of the smaller map)")

@@ -1,0 +1,201 @@
+"""Rival alignments of a verified pair: can the accepted transform be told apart from its twins?
+
+Feature matching proposes one alignment, and verification checks that alignment alone. On a
+floor with rows of equal rooms, or a floor that is (nearly) symmetric under a half or quarter
+turn, a *different* alignment can fit the overlap as well: a shift by one room, or the turned
+twin. RANSAC rarely proposes those (the descriptors of the true match win), so the ambiguity
+must be looked for on purpose. :func:`find_rivals` does it as a correlative scan matcher
+(Olson, *Real-time correlative scan matching*, 2009) over the whole of map a:
+
+1. b, placed by the accepted transform, and a are rendered at a coarse search resolution
+   (:data:`SEARCH_SIDE` px for a's longer side) as three layers: walls, walls within the
+   tolerance, and free space away from walls.
+2. For b as placed and turned by 90, 180 and 270 degrees (the near-symmetries of a floor
+   plan), one FFT correlation scores every translation at once:
+   ``walls of b on walls of a - free of b on walls of a - walls of b on free of a``, i.e. the
+   evidence for an alignment minus its free-space contradictions (a wall seen through
+   free space cannot be there).
+3. The best-scoring translations other than the accepted one (non-maximum suppressed, at
+   least :data:`RIVAL_SHARE` of the accepted alignment's score) are refined by chamfer
+   alignment at full resolution and verified like any hypothesis.
+
+:func:`indistinguishable` then asks whether the walls *prove* the rival wrong. Support (a wall
+of one map on a wall of the other) only shows that an alignment is consistent, and a larger
+overlap collects more of it, right or wrong: on partial maps the turned twin of a floor often
+covers more of a's known area than the true, partial overlap. What rules an alignment out is a
+*contradiction*: a wall of one map where the other map saw free space, with no wall within the
+tolerance (the lidar saw through where the wall would be). So a rival that passes verification
+on its own (it could have been accepted instead: enough overlap, walls and agreement) is told
+apart only if it contradicts at least :data:`MIN_CONTRADICTION_M` metres of wall more than the
+accepted one; otherwise the pair is ambiguous and refused with its reason. A rival is never
+taken *instead* (its larger overlap may be what makes it look better): it can only
+refuse. The bar is in metres, not a share, so it is stricter the less the overlap shows: a
+small overlap holds few walls for a rival to contradict, and that is where every wrong merge of
+symmetric floors was found (overlap 5-12 %). Repeated rooms are resolved when the overlap holds
+walls that differ (a row's end, a door placed otherwise, a stair core).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from fleetmesh.mapmerge.grid import GridMap, coarsened
+from fleetmesh.mapmerge.match import apply, compose, invert, similarity_params
+from fleetmesh.mapmerge.refine import ChamferField, refine_transform
+from fleetmesh.mapmerge.verify import TOLERANCE, Verification, verify_pair
+
+__all__ = [
+    "MIN_CONTRADICTION_M",
+    "RIVAL_SHARE",
+    "SEARCH_SIDE",
+    "Rival",
+    "contradiction_gap_m",
+    "find_rivals",
+    "indistinguishable",
+]
+
+#: a's longer side, in px of the coarse search grid.
+SEARCH_SIDE = 256
+#: A translation scoring at least this share of the accepted alignment's score is a candidate rival.
+RIVAL_SHARE = 0.25
+#: Candidate rivals refined and verified per pair (the best-scoring ones).
+MAX_RIVALS = 8
+#: A rival is told apart only when it contradicts at least this many metres of wall more than the accepted one.
+MIN_CONTRADICTION_M = 1.0
+
+
+
+@dataclass
+class Rival:
+    """A rival alignment: its b -> a transform, the quarter turn it came from and its verification."""
+
+    transform: np.ndarray
+    quarter_turns: int
+    verification: Verification
+
+
+def _layers(grid: GridMap) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(walls, walls dilated by one px, free away from walls) as float32 0/1 images."""
+    occ = grid.occupied_mask().view(np.uint8)
+    near = cv2.dilate(occ, np.ones((3, 3), np.uint8))
+    free = (grid.free_mask() & (near == 0)).view(np.uint8)
+    return occ.astype(np.float32), near.astype(np.float32), free.astype(np.float32)
+
+
+def _rot90(k: int, w: int, h: int) -> np.ndarray:
+    """The 2x3 pixel map of ``np.rot90(img, k)`` for an image w wide and h high (old -> new)."""
+    m = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
+    for _ in range(k % 4):
+        m = compose(np.array([[0.0, 1.0, 0.0], [-1.0, 0.0, w - 1.0]]), m)  # (x, y) -> (y, w - 1 - x)
+        w, h = h, w
+    return m
+
+
+def _correlate(fixed: np.ndarray, moving: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+    """C[t] = sum_x fixed[x + t] * moving[x], for every shift t (wrapped), via FFT of ``shape``."""
+    fa = np.fft.rfft2(fixed, shape)
+    fb = np.fft.rfft2(moving, shape)
+    return np.fft.irfft2(fa * np.conj(fb), shape)
+
+
+def find_rivals(
+    a: GridMap,
+    b: GridMap,
+    accepted: np.ndarray,
+    field_a: ChamferField,
+    points_b: np.ndarray,
+    *,
+    scale: float | None,
+    different_px: float,
+) -> list[Rival]:
+    """Rival alignments of b on a (see the module docstring), each refined and verified.
+
+    ``accepted`` is the verified b -> a pixel transform; ``scale`` holds the refinement's
+    scale (rigid) or None; rivals whose mean displacement of b's occupied points from the
+    accepted transform is within ``different_px`` (a px) are the same alignment and skipped.
+    """
+    s = similarity_params(accepted)[3]
+    f = max(1.0, max(a.width, a.height) / SEARCH_SIDE)  # a px per coarse px
+    ca, to_ca = coarsened(a, a.resolution * f)
+    # b at the coarse scale, placed by the accepted transform (rotation and scale applied)
+    cb, to_cb = coarsened(b, b.resolution * max(1.0, f / max(s, 1e-6)))
+    place = compose(to_ca, compose(accepted, invert(to_cb)))  # coarse b px -> coarse a px
+    corners = np.array([[0, 0], [cb.width, 0], [0, cb.height], [cb.width, cb.height]], float) - 0.5
+    moved = apply(place, corners)
+    lo = np.floor(moved.min(axis=0))
+    size = (int(np.ceil(moved.max(axis=0)[0] - lo[0])) + 1, int(np.ceil(moved.max(axis=0)[1] - lo[1])) + 1)
+    crop = compose(np.array([[1.0, 0.0, -lo[0]], [0.0, 1.0, -lo[1]]]), place)
+    warped = cv2.warpAffine(
+        cb.cells.view(np.uint8), crop, size, flags=cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=255
+    ).view(np.int8)
+    pb = GridMap(warped, ca.resolution)
+    a_occ, a_near, a_free = _layers(ca)
+    b_occ, _, b_free = _layers(pb)
+    side = max(pb.height, pb.width)  # room for every shift of b turned any way, without wrapping
+    shape = (ca.height + side + 2, ca.width + side + 2)
+    # the accepted alignment puts pb's pixel (0, 0) at lo in coarse a px
+    base = (round(float(lo[1])) % shape[0], round(float(lo[0])) % shape[1])
+
+    cands: list[tuple[float, int, np.ndarray]] = []
+    best_score = 0.0
+    radius = max(1, math.ceil(different_px / f))
+    for k in range(4):
+        bo, bf = np.rot90(b_occ, k), np.rot90(b_free, k)
+        score = (_correlate(a_near, bo, shape) - _correlate(a_occ, bf, shape) - _correlate(a_free, bo, shape)).astype(
+            np.float32
+        )
+        if k == 0:
+            best_score = float(score[base])
+            if best_score <= 0:
+                return []
+            # the accepted alignment and its immediate neighbourhood are not rivals
+            y, x = base
+            score[max(0, y - radius) : y + radius + 1, max(0, x - radius) : x + radius + 1] = -np.inf
+        peaks = (score == cv2.dilate(score, np.ones((2 * radius + 1,) * 2, np.uint8))) & (
+            score >= RIVAL_SHARE * best_score
+        )
+        h_k, w_k = bo.shape
+        turn = _rot90(k, pb.width, pb.height)
+        for y, x in zip(*np.nonzero(peaks), strict=True):
+            ty = y if y < shape[0] - h_k else y - shape[0]
+            tx = x if x < shape[1] - w_k else x - shape[1]
+            shift = np.array([[1.0, 0.0, float(tx)], [0.0, 1.0, float(ty)]])
+            # b px -> coarse b px -> cropped, turned, shifted coarse a px -> a px
+            coarse = compose(shift, compose(turn, compose(crop, to_cb)))
+            cands.append((float(score[y, x]), k, compose(invert(to_ca), coarse)))
+    cands.sort(key=lambda c: -c[0])
+    # greedy suppression: a plateau of equal scores is one peak
+    picked: list[tuple[int, np.ndarray]] = []
+    for _, k, m0 in cands:
+        if len(picked) == MAX_RIVALS:
+            break
+        if not any(kk == k and np.abs(mm[:, 2] - m0[:, 2]).max() <= different_px for kk, mm in picked):
+            picked.append((k, m0))
+    rivals: list[Rival] = []
+    for k, m0 in picked:
+        m, _, _ = refine_transform(field_a, points_b, m0, scale=scale, start_tolerance=max(4.0, 2.0 * f + TOLERANCE))
+        shift_px = float(np.linalg.norm(apply(m, points_b) - apply(accepted, points_b), axis=1).mean())
+        if shift_px <= different_px or any(
+            float(np.linalg.norm(apply(m, points_b) - apply(r.transform, points_b), axis=1).mean()) <= different_px
+            for r in rivals
+        ):
+            continue
+        rivals.append(Rival(m, k, verify_pair(a, b, m)))
+    return rivals
+
+
+def contradiction_gap_m(best: Verification, rival: Verification) -> float:
+    """How many metres more wall ``rival`` contradicts than ``best`` (cells of the finer frame,
+    halved: walls are about two cells thick)."""
+    return (rival.contradictions - best.contradictions) * best.cell_m / 2.0
+
+
+def indistinguishable(best: Verification, rival: Verification) -> bool:
+    """Whether ``rival`` explains the maps about as well as ``best`` (module docstring): it
+    passes verification on its own (it could have been accepted instead) and contradicts fewer
+    than :data:`MIN_CONTRADICTION_M` metres of wall more than ``best``."""
+    return rival.ok and contradiction_gap_m(best, rival) < MIN_CONTRADICTION_M

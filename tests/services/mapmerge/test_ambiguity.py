@@ -1,0 +1,89 @@
+"""Symmetric floors and rows of equal rooms: a merge the walls cannot tell from a rival is refused."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from fleetmesh.mapmerge import GridMap, estimate_pair
+from fleetmesh.mapmerge.ambiguity import find_rivals
+from fleetmesh.mapmerge.refine import chamfer_field, occupied_points
+from fleetmesh.mapmerge.verify import verify_pair
+
+
+def corridor(rooms: int, width: int = 70, depth: int = 120, core_at: int | None = None) -> np.ndarray:
+    """A corridor with ``rooms`` equal rooms on each side (doors at the same place), optionally a
+    stair core (treads drawn) replacing the room pair ``core_at``. 0 free, 100 wall."""
+    h, w = 2 * depth + 50, rooms * width + 20
+    occ = np.zeros((h, w), np.uint8)
+    cv2.rectangle(occ, (5, 5), (w - 6, h - 6), 1, 3)
+    yc0, yc1 = 5 + depth, 5 + depth + 40
+    for y in (yc0, yc1):
+        cv2.line(occ, (5, y), (w - 6, y), 1, 3)
+    for k in range(rooms + 1):
+        x = 10 + k * width
+        cv2.line(occ, (x, 5), (x, yc0), 1, 3)
+        cv2.line(occ, (x, yc1), (x, h - 6), 1, 3)
+        if k < rooms:
+            for y in (yc0, yc1):
+                cv2.rectangle(occ, (x + 10, y - 2), (x + 28, y + 2), 0, -1)  # doors
+    if core_at is not None:
+        x = 10 + core_at * width
+        for t in range(20, yc0 - 10, 6):
+            cv2.line(occ, (x + 8, t), (x + width // 2, t), 1, 1)
+        cv2.rectangle(occ, (x + width // 2 + 5, 30), (x + width - 10, 60), 1, -1)
+    return np.where(occ > 0, 100, 0).astype(np.int8)
+
+
+def rotate180(cells: np.ndarray) -> np.ndarray:
+    return np.ascontiguousarray(cells[::-1, ::-1])
+
+
+def test_a_point_symmetric_overlap_is_refused_not_merged() -> None:
+    floor = corridor(12)
+    w = floor.shape[1]
+    # a: the middle of the floor; b: the middle too, turned half a turn. The floor is symmetric
+    # under that turn, so the true alignment (a half turn) and the identity both fit every wall.
+    a = GridMap(floor[:, w // 4 : 3 * w // 4].copy(), 0.05)
+    b = GridMap(rotate180(floor[:, w // 4 + 35 : 3 * w // 4 + 35]), 0.05)
+    est = estimate_pair(a, b)
+    assert not est.accepted, est.reason
+    assert est.reason.startswith("ambiguous"), est.reason
+
+
+def test_a_shift_by_one_room_is_found_as_a_rival() -> None:
+    floor = corridor(10)
+    a = GridMap(floor[:, :430].copy(), 0.05)
+    b = GridMap(floor[:, 210:640].copy(), 0.05)
+    truth = np.array([[1.0, 0.0, 210.0], [0.0, 1.0, 0.0]])
+    rivals = find_rivals(a, b, truth, chamfer_field(a), occupied_points(b), scale=1.0, different_px=8.0)
+    unturned = [r.transform for r in rivals if abs(r.transform[0, 0] - 1.0) < 0.01]
+    along = [float(m[0, 2]) - 210.0 for m in unturned if abs(m[1, 2]) < 3.0]
+    assert len(along) >= 3, unturned
+    assert all(min(abs(s) % 70, 70 - abs(s) % 70) <= 3 for s in along), along  # whole rooms
+    assert any(r.quarter_turns == 2 for r in rivals)  # and the half-turned twin
+    assert all(r.verification.overlap > 0 for r in rivals)
+
+
+def test_equal_rooms_at_low_overlap_are_refused() -> None:
+    floor = corridor(14)
+    a = GridMap(floor[:, :400].copy(), 0.05)
+    b = GridMap(floor[:, 300:700].copy(), 0.05)  # they share a room and a half
+    est = estimate_pair(a, b)
+    if est.accepted:  # never wrongly
+        assert est.transform is not None
+        assert abs(est.transform[0, 2] - 300.0) < 3.0 and abs(est.transform[1, 2]) < 3.0, est.reason
+    else:
+        assert est.reason.startswith("ambiguous") or "overlap" in est.reason, est.reason
+
+
+def test_equal_rooms_are_resolved_when_the_overlap_holds_what_differs() -> None:
+    floor = corridor(10, core_at=4)
+    a = GridMap(floor[:, :480].copy(), 0.05)
+    b = GridMap(floor[:, 180:700].copy(), 0.05)
+    est = estimate_pair(a, b)
+    assert est.accepted, est.reason
+    assert est.transform is not None
+    assert abs(est.transform[0, 2] - 180.0) < 3.0 and abs(est.transform[1, 2]) < 3.0
+    v = verify_pair(a, b, est.transform)
+    assert v.ok and v.contradictions <= v.support * 0.05
