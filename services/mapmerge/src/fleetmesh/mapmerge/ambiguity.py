@@ -11,7 +11,7 @@ must be looked for on purpose. :func:`find_rivals` does it as a correlative scan
    (:data:`SEARCH_SIDE` px for a's longer side) as three layers: walls, walls within the
    tolerance, and free space away from walls.
 2. For b as placed and turned by 90, 180 and 270 degrees (the near-symmetries of a floor
-   plan), one FFT correlation scores every translation at once:
+   plan), one correlation (DFTs, a's computed once) scores every translation at once:
    ``walls of b on walls of a - free of b on walls of a - walls of b on free of a``, i.e. the
    evidence for an alignment minus its free-space contradictions (a wall seen through
    free space cannot be there).
@@ -95,11 +95,22 @@ def _rot90(k: int, w: int, h: int) -> np.ndarray:
     return m
 
 
-def _correlate(fixed: np.ndarray, moving: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
-    """C[t] = sum_x fixed[x + t] * moving[x], for every shift t (wrapped), via FFT of ``shape``."""
-    fa = np.fft.rfft2(fixed, shape)
-    fb = np.fft.rfft2(moving, shape)
-    return np.fft.irfft2(fa * np.conj(fb), shape)
+def _spectrum(img: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+    """The DFT (OpenCV's packed real format) of ``img`` zero-padded to ``shape``."""
+    padded = np.zeros(shape, np.float32)
+    padded[: img.shape[0], : img.shape[1]] = img
+    return cv2.dft(padded)
+
+
+def _correlation(terms: list[tuple[np.ndarray, np.ndarray, float]]) -> np.ndarray:
+    """sum of ``weight * C`` over (fixed spectrum, moving spectrum, weight), where
+    ``C[t] = sum_x fixed[x + t] * moving[x]`` for every shift t (wrapped): one inverse DFT."""
+    total = None
+    for fa, fb, weight in terms:
+        part = cv2.mulSpectrums(fa, fb, 0, conjB=True) * np.float32(weight)
+        total = part if total is None else total + part
+    assert total is not None
+    return cv2.idft(total, flags=cv2.DFT_SCALE | cv2.DFT_REAL_OUTPUT)
 
 
 def find_rivals(
@@ -136,7 +147,8 @@ def find_rivals(
     a_occ, a_near, a_free = _layers(ca)
     b_occ, _, b_free = _layers(pb)
     side = max(pb.height, pb.width)  # room for every shift of b turned any way, without wrapping
-    shape = (ca.height + side + 2, ca.width + side + 2)
+    shape = (cv2.getOptimalDFTSize(ca.height + side + 2), cv2.getOptimalDFTSize(ca.width + side + 2))
+    sa_near, sa_occ, sa_free = (_spectrum(x, shape) for x in (a_near, a_occ, a_free))
     # the accepted alignment puts pb's pixel (0, 0) at lo in coarse a px
     base = (round(float(lo[1])) % shape[0], round(float(lo[0])) % shape[1])
 
@@ -145,9 +157,8 @@ def find_rivals(
     radius = max(1, math.ceil(different_px / f))
     for k in range(4):
         bo, bf = np.rot90(b_occ, k), np.rot90(b_free, k)
-        score = (_correlate(a_near, bo, shape) - _correlate(a_occ, bf, shape) - _correlate(a_free, bo, shape)).astype(
-            np.float32
-        )
+        sbo, sbf = _spectrum(bo, shape), _spectrum(bf, shape)
+        score = _correlation([(sa_near, sbo, 1.0), (sa_occ, sbf, -1.0), (sa_free, sbo, -1.0)])
         if k == 0:
             best_score = float(score[base])
             if best_score <= 0:

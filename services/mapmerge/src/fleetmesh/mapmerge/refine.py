@@ -49,13 +49,12 @@ class ChamferField:
         Sobel's smoothing across the derivative matters: plain central differences
         converge less well near the field's ridges.
         """
+        ring = {(dx, dy): self.sample(pts + [float(dx), float(dy)]) for dx in (-1, 0, 1) for dy in (-1, 0, 1) if dx or dy}
         gx = np.zeros(len(pts))
         gy = np.zeros(len(pts))
-        for off, wgt in ((-1.0, 1.0), (0.0, 2.0), (1.0, 1.0)):
-            across_x = np.array([0.0, off])
-            across_y = np.array([off, 0.0])
-            gx += wgt * (self.sample(pts + across_x + [1.0, 0.0]) - self.sample(pts + across_x - [1.0, 0.0]))
-            gy += wgt * (self.sample(pts + across_y + [0.0, 1.0]) - self.sample(pts + across_y - [0.0, 1.0]))
+        for off, wgt in ((-1, 1.0), (0, 2.0), (1, 1.0)):
+            gx += wgt * (ring[(1, off)] - ring[(-1, off)])
+            gy += wgt * (ring[(off, 1)] - ring[(off, -1)])
         return gx / 8.0, gy / 8.0
 
 
