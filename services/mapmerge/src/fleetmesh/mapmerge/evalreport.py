@@ -17,7 +17,7 @@ import numpy as np
 __all__ = ["OVERLAP_BINS", "group_stats", "plots", "summary_markdown"]
 
 #: Overlap bins of the explored-map tables: [lo, hi).
-OVERLAP_BINS: tuple[tuple[float, float], ...] = ((0.0, 0.3), (0.3, 0.5), (0.5, 0.7), (0.7, 1.01))
+OVERLAP_BINS: tuple[tuple[float, float], ...] = ((0.0, 0.2), (0.2, 0.3), (0.3, 0.5), (0.5, 0.7), (0.7, 1.01))
 
 BASELINES = {
     "report": "report stitcher",
@@ -97,6 +97,67 @@ def best_detector(rows: Sequence[dict], sweep: str = "explored-random") -> str |
     g = _by(rows, "sweep", "method", "detector")
     b = _best(g, sweep, "ours")
     return b[0] if b else None
+
+
+def _runs(methods: Sequence[str], default_detector: str) -> list[tuple[str, str]]:
+    """(method, detector) columns: ours and the report's stitcher with the default detector,
+    m-explore with AKAZE."""
+    return [(m, default_detector if m in ("ours", "report") else "akaze") for m in methods]
+
+
+def _kind_table(rows: Sequence[dict], methods: Sequence[str], default_detector: str) -> list[str]:
+    """Success and wrong merges per building kind, on the explored pairs with >= 30 % overlap,
+    the low-overlap pairs and the rotation and scale sweeps."""
+    if not any(r.get("building") for r in rows):
+        return []
+    groups = (
+        ("explored, overlap >= 30%", lambda r: r["kind"] == "explored" and "random" in r["sweep"]
+         and _f(r, "overlap") >= 0.3),
+        ("explored, overlap < 20%", lambda r: r["kind"] == "explored" and _f(r, "overlap") < 0.2
+         and r["sweep"] in ("explored-random", "explored-random-free", "explored-low")),
+        ("rotation sweeps", lambda r: r["sweep"].endswith("-rotation")),
+        ("scale sweeps", lambda r: r["sweep"].endswith("-scale")),
+    )
+    runs = _runs(methods, default_detector)
+    out = ["## Per building kind", "",
+           "Success (wrong merges) per kind of building; each cell: success rate, n, wrong.", ""]
+    head = ["building", "cases in"] + [f"{BASELINES.get(m, m)} ({d})" if m != "ours" else f"ours ({d})"
+                                       for m, d in runs]
+    for title, pick in groups:
+        sub = [r for r in rows if pick(r)]
+        if not sub:
+            continue
+        out += [f"### {title}", "", "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+        for kind in sorted({r.get("building", "") for r in sub}):
+            cells = [kind or "-", title]
+            for m, d in runs:
+                st = group_stats([r for r in sub if r.get("building", "") == kind
+                                  and r["method"] == m and r["detector"] == d])
+                cells.append(f"{_pct(st['rate'])} of {st['n']}, {st['wrong']} wrong" if st["n"] else "-")
+            out.append("| " + " | ".join(cells) + " |")
+        out.append("")
+    return out
+
+
+def _time_table(rows: Sequence[dict], methods: Sequence[str], default_detector: str) -> list[str]:
+    """Median and 90th-percentile seconds per pair, per method, on the explored sweeps and on all
+    (same run, same cases, one OpenCV thread per worker)."""
+    runs = _runs(methods, default_detector)
+    out = ["## Time per pair", "",
+           "Seconds per pair (median / 90th percentile), measured in the same run on the same cases "
+           "with one OpenCV thread per worker process (each method's own call: detection, matching, "
+           "estimation and verification; no process start-up).", "",
+           "| cases | " + " | ".join(f"{m} ({d})" for m, d in runs) + " |",
+           "|---|" + "---|" * len(runs)]
+    for title, pick in (("explored", lambda r: r["kind"] == "explored"), ("all", lambda r: True)):
+        cells = [title]
+        for m, d in runs:
+            t = [_f(r, "seconds") for r in rows if pick(r) and r["method"] == m and r["detector"] == d]
+            t = [x for x in t if math.isfinite(x)]
+            cells.append(f"{np.median(t):.2f} / {np.percentile(t, 90):.2f} (n={len(t)})" if t else "-")
+        out.append("| " + " | ".join(cells) + " |")
+    out.append("")
+    return out
 
 
 def summary_markdown(
@@ -198,6 +259,9 @@ def summary_markdown(
             cells.append(f"{_pct(above['rate'])} ({above['n']})")
             out.append("| " + " | ".join(cells) + " |")
         out.append("")
+
+    out += _kind_table(rows, methods, default_detector)
+    out += _time_table(rows, methods, default_detector)
 
     # per sweep detail
     out += ["## Detail per sweep, method and detector", ""]

@@ -10,6 +10,8 @@ Sweeps, led by partial maps made by simulated lidar exploration (crops overstate
 * ``explored-random``: random rotation 0-360 deg and scale 1-2x; the scaled map declares its
   true (finer) resolution and we merge with ``scale="auto"``.
 * ``explored-random-free``: the same but the resolution is not declared (``scale="free"``).
+* ``explored-low``: like ``explored-random`` but the two robots share only a narrow strip
+  (overlap 2-20 %): where wrong merges of symmetric floors hide; refusing is right there.
 * ``explored-rotation`` / ``crop-rotation``: the report's rotation sweep, 0-180 deg by 15.
 * ``explored-scale`` / ``crop-scale``: the report's scale sweep, 1.0-5.0 by 0.5, with the
   declared resolution unchanged (``scale="free"``).
@@ -154,6 +156,7 @@ class Sweep:
     declare_true_resolution: bool = False
     scale_mode: str = "free"
     min_overlap: float = 0.3
+    max_overlap: float = 1.0
 
 
 def full_sweeps() -> tuple[Sweep, ...]:
@@ -163,6 +166,8 @@ def full_sweeps() -> tuple[Sweep, ...]:
               declare_true_resolution=True, scale_mode="auto", min_overlap=0.2),
         Sweep("explored-random-free", "explored", "random", pairs=3, max_side=500,
               scale_mode="free", min_overlap=0.2),
+        Sweep("explored-low", "explored", "random", pairs=3, max_side=500,
+              declare_true_resolution=True, scale_mode="auto", min_overlap=0.02, max_overlap=0.2),
         Sweep("explored-rotation", "explored", "rotation", REPORT_ROTATIONS, max_side=500),
         Sweep("explored-scale", "explored", "scale", REPORT_SCALES, max_side=320),
         Sweep("crop-rotation", "crop", "rotation", REPORT_ROTATIONS, max_side=500),
@@ -175,6 +180,8 @@ def quick_sweeps() -> tuple[Sweep, ...]:
     return (
         Sweep("explored-random", "explored", "random", pairs=3, max_side=500,
               declare_true_resolution=True, scale_mode="auto", min_overlap=0.2),
+        Sweep("explored-low", "explored", "random", pairs=2, max_side=500,
+              declare_true_resolution=True, scale_mode="auto", min_overlap=0.02, max_overlap=0.2),
         Sweep("explored-rotation", "explored", "rotation", (0.0, 60.0, 135.0, 180.0),
               max_side=500),
         Sweep("explored-scale", "explored", "scale", (1.0, 2.5, 4.0), max_side=350),
@@ -308,7 +315,8 @@ def build_case(src: MapSource, sweep: Sweep, index: int, seed: int, lidar: Lidar
     if sweep.mode == "random":
         s = _stable(seed, src.name, sweep.name, index)
         rng = np.random.default_rng(s)
-        pair = base_pair(src.load(), sweep.kind, s, sweep.max_side, lidar, sweep.min_overlap)
+        pair = base_pair(src.load(), sweep.kind, s, sweep.max_side, lidar, sweep.min_overlap,
+                         max_overlap=sweep.max_overlap)
         rot = round(float(rng.uniform(*sweep.rotation_range)), 2)
         scale = round(float(rng.uniform(*sweep.scale_range)), 3)
         return make_pair(pair, rot, scale, sweep.name, sweep.declare_true_resolution)
@@ -340,8 +348,9 @@ class Outcome:
 
 
 def _ours(case: PairCase, detector: str, scale_mode: str) -> Outcome:
-    from fleetmesh.mapmerge import estimate_pair
+    from fleetmesh.mapmerge import cache, estimate_pair
 
+    cache.clear()  # cold: nothing reused from an earlier case (a of a sweep repeats)
     t0 = time.perf_counter()
     est = estimate_pair(case.a, case.b, detector=detector, scale=scale_mode)
     wall = time.perf_counter() - t0

@@ -651,11 +651,12 @@ def _world_window(
 
 
 def split_regions(
-    window: tuple[int, int, int, int], rng: np.random.Generator, kind: Kind
+    window: tuple[int, int, int, int], rng: np.random.Generator, kind: Kind, low: bool = False
 ) -> tuple[tuple[int, int, int, int], tuple[int, int, int, int]]:
-    """Two overlapping regions of ``window`` along its longer axis (robot or crop windows)."""
+    """Two overlapping regions of ``window`` along its longer axis (robot or crop windows);
+    ``low``: regions that share only a narrow strip (low-overlap cases)."""
     r0, c0, r1, c1 = window
-    lo_f, hi_f = (0.55, 0.8) if kind == "crop" else (0.45, 0.75)
+    lo_f, hi_f = (0.5, 0.62) if low else (0.55, 0.8) if kind == "crop" else (0.45, 0.75)
     fa, fb = rng.uniform(lo_f, hi_f), rng.uniform(lo_f, hi_f)
     # jitter the cross axis a little so crops do not share both edges
     ja, jb = rng.uniform(0.0, 0.1, size=2), rng.uniform(0.0, 0.1, size=2)
@@ -680,12 +681,14 @@ def base_pair(
     lidar: LidarConfig = LidarConfig(),
     min_overlap: float = 0.0,
     tries: int = 6,
+    max_overlap: float = 1.0,
 ) -> BasePair:
     """Two overlapping partial maps of ``full``: rectangular crops or lidar-explored maps,
     both inside one window of at most ``max_side`` x ``max_side`` cells of ``full``.
 
-    Retries with derived seeds (up to ``tries``) until the overlap reaches ``min_overlap``;
-    returns the best attempt otherwise."""
+    Retries with derived seeds (up to ``tries``) until the overlap lies in ``min_overlap`` ..
+    ``max_overlap``; returns the best attempt otherwise (``max_overlap`` < 1 asks for
+    low-overlap pairs: regions sharing a narrow strip)."""
     best: BasePair | None = None
     for attempt in range(tries):
         rng = np.random.default_rng([seed, attempt])
@@ -693,7 +696,7 @@ def base_pair(
         # work inside the window only: robots, rays and crops never leave it
         world = crop(full, window, full.name).grid
         h, w = world.cells.shape
-        ra, rb = split_regions((0, 0, h, w), rng, kind)
+        ra, rb = split_regions((0, 0, h, w), rng, kind, low=max_overlap < 1.0)
         if kind == "crop":
             pa, pb = crop(world, ra, "a"), crop(world, rb, "b")
         else:
@@ -702,9 +705,12 @@ def base_pair(
             pb = explore(world, s + 1, rb, lidar=lidar, name="b")
         ov, iou = overlap(pa, pb, (h, w))
         cand = BasePair(full.name, kind, pa, pb, ov, iou, seed, (h, w), window)
-        if best is None or cand.overlap > best.overlap:
+        def fit(p: BasePair) -> float:  # distance from the asked-for overlap band
+            return max(min_overlap - p.overlap, p.overlap - max_overlap, 0.0)
+
+        if best is None or fit(cand) < fit(best) or (fit(cand) == fit(best) and cand.overlap > best.overlap):
             best = cand
-        if ov >= min_overlap and _known(pa) > 500 and _known(pb) > 500:
+        if min_overlap <= ov <= max_overlap and _known(pa) > 500 and _known(pb) > 500:
             return cand
     assert best is not None
     return best

@@ -58,6 +58,10 @@ finer than the coarser map cannot be checked against it anyway, and this way a p
 scale retries and the upsampled verification let through alignments the equal-resolution
 pair rejects).
 
+Reuse: features and pair estimates are cached per process by the maps' content
+(:mod:`~fleetmesh.mapmerge.cache`), so merging again after one map changed (the service's
+continuous mode) detects only that map and estimates only its pairs.
+
 Maps without structure: a map with fewer than :data:`MIN_STRUCTURE` occupied cells (a
 wall-less, all-free grid) has nothing to align on. It is never matched, never the
 reference, and is left out with that reason, so a blank map cannot push the real one out.
@@ -75,6 +79,7 @@ from typing import Literal
 
 import numpy as np
 
+from fleetmesh.mapmerge import cache
 from fleetmesh.mapmerge.errors import MergeConfigError
 from fleetmesh.mapmerge.features import (
     DETECTORS,
@@ -212,8 +217,10 @@ class _Context:
     def _prepare_one(self, job: tuple[int, float, bool, str]) -> None:
         k, s, dense, det = job
         if job not in self.features:
-            self.features[job] = detect_features(
-                self.maps[k], det, work_scale=s, max_keypoints=self.max_keypoints, dense=dense
+            grid = self.maps[k]
+            self.features[job] = cache.FEATURES.get_or_make(
+                (grid.content_hash(), s, dense, det, self.max_keypoints),
+                lambda: detect_features(grid, det, work_scale=s, max_keypoints=self.max_keypoints, dense=dense),
             )
         if k not in self.fields:
             self.fields[k] = chamfer_field(self.maps[k])
@@ -557,7 +564,12 @@ def merge(
         fault = next(((k, f) for k in ij if (f := faults[k]) is not None), None)
         if fault is not None:
             return _unaligned(f"not aligned: {_label(maps, fault[0])}: {fault[1]}")
-        return _to_inputs(_estimate_pair_ctx(ctx, i, j, metric, free, mode), to_work[i], to_work[j])
+        gi, gj = work[i], work[j]
+        key = (gi.content_hash(), gj.content_hash(), metric[i], metric[j], free[i], free[j], mode, det, max_keypoints)
+        t0 = time.perf_counter()
+        est = cache.PAIRS.get_or_make(key, lambda: _estimate_pair_ctx(ctx, i, j, metric, free, mode))
+        est.seconds = time.perf_counter() - t0  # a cache hit costs (almost) nothing
+        return _to_inputs(est, to_work[i], to_work[j])
 
     t = time.perf_counter()
     pair_keys = [(order[p], order[q]) for p in range(n) for q in range(p + 1, n)]

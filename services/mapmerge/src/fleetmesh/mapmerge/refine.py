@@ -49,7 +49,7 @@ class ChamferField:
         Sobel's smoothing across the derivative matters: plain central differences
         converge less well near the field's ridges.
         """
-        ring = {(dx, dy): self.sample(pts + [float(dx), float(dy)]) for dx in (-1, 0, 1) for dy in (-1, 0, 1) if dx or dy}
+        ring = {(dx, dy): self.sample(pts + np.array([dx, dy], np.float64)) for dx in (-1, 0, 1) for dy in (-1, 0, 1) if dx or dy}
         gx = np.zeros(len(pts))
         gy = np.zeros(len(pts))
         for off, wgt in ((-1, 1.0), (0, 2.0), (1, 1.0)):
