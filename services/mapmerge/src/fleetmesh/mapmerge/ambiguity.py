@@ -59,11 +59,15 @@ __all__ = [
 ]
 
 #: a's longer side, in px of the coarse search grid.
-SEARCH_SIDE = 256
+SEARCH_SIDE = 160
 #: A translation scoring at least this share of the accepted alignment's score is a candidate rival.
 RIVAL_SHARE = 0.25
 #: Candidate rivals refined and verified per pair (the best-scoring ones).
 MAX_RIVALS = 8
+#: A rival is refined on at most this many of b's occupied points, for this many steps: it only
+#: has to reach its local optimum well enough to be verified (walls agree within 2 px).
+RIVAL_POINTS = 1500
+RIVAL_STEPS = 10
 #: A rival is told apart only when it contradicts at least this many metres of wall more than the accepted one.
 MIN_CONTRADICTION_M = 1.0
 
@@ -187,8 +191,11 @@ def find_rivals(
         if not any(kk == k and np.abs(mm[:, 2] - m0[:, 2]).max() <= different_px for kk, mm in picked):
             picked.append((k, m0))
     rivals: list[Rival] = []
+    few = points_b[np.linspace(0, len(points_b) - 1, min(len(points_b), RIVAL_POINTS)).astype(np.int64)]
     for k, m0 in picked:
-        m, _, _ = refine_transform(field_a, points_b, m0, scale=scale, start_tolerance=max(4.0, 2.0 * f + TOLERANCE))
+        m, _, _ = refine_transform(
+            field_a, few, m0, scale=scale, start_tolerance=max(4.0, 2.0 * f + TOLERANCE), iterations=RIVAL_STEPS
+        )
         shift_px = float(np.linalg.norm(apply(m, points_b) - apply(accepted, points_b), axis=1).mean())
         if shift_px <= different_px or any(
             float(np.linalg.norm(apply(m, points_b) - apply(r.transform, points_b), axis=1).mean()) <= different_px

@@ -352,7 +352,7 @@ def _ours(case: PairCase, detector: str, scale_mode: str) -> Outcome:
 
     cache.clear()  # cold: nothing reused from an earlier case (a of a sweep repeats)
     t0 = time.perf_counter()
-    est = estimate_pair(case.a, case.b, detector=detector, scale=scale_mode)
+    est = estimate_pair(case.a, case.b, detector=detector, scale=scale_mode, threads=1)  # one thread, as the baselines
     wall = time.perf_counter() - t0
     t = None if est.transform is None else np.asarray(est.transform, float)
     return Outcome(

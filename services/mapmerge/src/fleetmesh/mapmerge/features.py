@@ -52,6 +52,8 @@ DENSE_THRESHOLD = 0.0001
 MAX_WORK_SCALE = 2.0
 
 _BINARY = {"akaze", "brisk", "orb"}
+#: Detectors whose descriptors come from the scale space detection built (described in the same pass).
+_SCALE_SPACE = {"akaze", "kaze"}
 
 
 @dataclass
@@ -213,7 +215,14 @@ def detect_features(
     work_scale = float(min(max(work_scale, 1e-3), MAX_WORK_SCALE))
     img = structure_image(grid, work_scale)
     det = _make_detector(name, max_keypoints, dense)
-    kps = list(det.detect(img, None))
+    all_desc = None
+    if name in _SCALE_SPACE:
+        # their compute() builds the nonlinear scale space again: describe every keypoint in
+        # the one pass and drop the rejected ones' descriptors (half the detection time)
+        found, all_desc = det.detectAndCompute(img, None)
+        kps = list(found)
+    else:
+        kps = list(det.detect(img, None))
     detected = len(kps)
     norm = cv2.NORM_HAMMING if name in _BINARY else cv2.NORM_L2
     empty = Features(
@@ -241,7 +250,10 @@ def detect_features(
     if not kept:
         empty.rejected = rejected
         return empty
-    kept, desc = det.compute(img, kept)
+    if all_desc is not None:
+        desc = all_desc[order]
+    else:
+        kept, desc = det.compute(img, kept)
     if desc is None or not kept:
         empty.rejected = rejected
         return empty

@@ -467,7 +467,7 @@ def _workers(n: int) -> int:
 
 
 def estimate_pair(
-    a: GridMap, b: GridMap, *, detector: str = DEFAULT_DETECTOR, scale: str = "auto"
+    a: GridMap, b: GridMap, *, detector: str = DEFAULT_DETECTOR, scale: str = "auto", threads: int | None = None
 ) -> PairEstimate:
     """Estimate and verify the transform between two maps.
 
@@ -476,6 +476,7 @@ def estimate_pair(
         b: the moving map.
         detector: one of :data:`DETECTORS`.
         scale: ``"auto"``, ``"fixed"`` or ``"free"`` (see :mod:`fleetmesh.mapmerge.pair`).
+        threads: detect the two maps on this many threads (default: up to 2, as the cores allow).
 
     Returns:
         :class:`PairEstimate` whose ``transform`` (2x3) maps PIXEL coords
@@ -489,7 +490,7 @@ def estimate_pair(
     if fault is not None:
         return _unaligned(f"not aligned: {'a' if _structure_fault(a) else 'b'}: {fault}")
     maps, to_work = _common_resolution([a, b], mode)
-    ctx = _Context(maps, det, MAX_KEYPOINTS, _workers(2))
+    ctx = _Context(maps, det, MAX_KEYPOINTS, _workers(2) if threads is None else max(1, threads))
     est = _to_inputs(_estimate_pair_ctx(ctx, 0, 1, _metric_scales(maps), _free_scales(maps), mode), *to_work)
     est.seconds = time.perf_counter() - t0
     return est
