@@ -132,8 +132,11 @@ __all__ = [
 
 #: The detector used unless another is named (chosen by the evaluation).
 DEFAULT_DETECTOR: Literal["akaze"] = "akaze"
-#: Maps are detected at a working scale whose longer side is at most this many px.
-WORK_MAX_SIDE = 1000
+#: Maps are detected at a working scale whose longer side is at most this many px (coarse to
+#: fine: features only have to find the alignment to a few px, the chamfer refinement and the
+#: verification work at full resolution). 600 detects about 2.8x fewer pixels than 1000 did
+#: for the same success on the quick evaluation (median time per pair 0.30 s, not 0.56 s).
+WORK_MAX_SIDE = 600
 #: In "auto" mode, retry a failed pair at per-map working scales when they differ by more than this ratio.
 RETRY_RATIO = 1.25
 #: Relative content scales (moving map px per fixed map px, and their inverses) the scale search tries.
