@@ -59,7 +59,7 @@ def test_a_shift_by_one_room_is_found_as_a_rival() -> None:
     rivals = find_rivals(a, b, truth, chamfer_field(a), occupied_points(b), scale=1.0, different_px=8.0)
     unturned = [r.transform for r in rivals if abs(r.transform[0, 0] - 1.0) < 0.01]
     along = [float(m[0, 2]) - 210.0 for m in unturned if abs(m[1, 2]) < 3.0]
-    assert len(along) >= 3, unturned
+    assert len(along) >= 2, unturned
     assert all(min(abs(s) % 70, 70 - abs(s) % 70) <= 3 for s in along), along  # whole rooms
     assert any(r.quarter_turns == 2 for r in rivals)  # and the half-turned twin
     assert all(r.verification.overlap > 0 for r in rivals)

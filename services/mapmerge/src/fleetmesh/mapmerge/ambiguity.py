@@ -156,9 +156,10 @@ def find_rivals(
     # the accepted alignment puts pb's pixel (0, 0) at lo in coarse a px
     base = (round(float(lo[1])) % shape[0], round(float(lo[0])) % shape[1])
 
-    cands: list[tuple[float, int, np.ndarray]] = []
+    cands: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = []  # score, turn, y, x
     best_score = 0.0
     radius = max(1, math.ceil(different_px / f))
+    turned: list[tuple[int, int, np.ndarray]] = []
     for k in range(4):
         bo, bf = np.rot90(b_occ, k), np.rot90(b_free, k)
         sbo, sbf = _spectrum(bo, shape), _spectrum(bf, shape)
@@ -173,23 +174,26 @@ def find_rivals(
         peaks = (score == cv2.dilate(score, np.ones((2 * radius + 1,) * 2, np.uint8))) & (
             score >= RIVAL_SHARE * best_score
         )
-        h_k, w_k = bo.shape
-        turn = _rot90(k, pb.width, pb.height)
-        for y, x in zip(*np.nonzero(peaks), strict=True):
-            ty = y if y < shape[0] - h_k else y - shape[0]
-            tx = x if x < shape[1] - w_k else x - shape[1]
-            shift = np.array([[1.0, 0.0, float(tx)], [0.0, 1.0, float(ty)]])
-            # b px -> coarse b px -> cropped, turned, shifted coarse a px -> a px
-            coarse = compose(shift, compose(turn, compose(crop, to_cb)))
-            cands.append((float(score[y, x]), k, compose(invert(to_ca), coarse)))
-    cands.sort(key=lambda c: -c[0])
-    # greedy suppression: a plateau of equal scores is one peak
+        ys, xs = np.nonzero(peaks)
+        cands.append((score[ys, xs], np.full(len(ys), k), ys, xs))
+        turned.append((bo.shape[0], bo.shape[1], _rot90(k, pb.width, pb.height)))
+    scores, turns, ys, xs = (np.concatenate(c) for c in zip(*cands, strict=True))
+    # greedy suppression, best first: a plateau of equal scores is one peak
     picked: list[tuple[int, np.ndarray]] = []
-    for _, k, m0 in cands:
+    kept: list[tuple[int, int, int]] = []
+    for i in np.argsort(-scores, kind="stable"):
         if len(picked) == MAX_RIVALS:
             break
-        if not any(kk == k and np.abs(mm[:, 2] - m0[:, 2]).max() <= different_px for kk, mm in picked):
-            picked.append((k, m0))
+        k, y, x = int(turns[i]), int(ys[i]), int(xs[i])
+        if any(kk == k and abs(yy - y) <= radius and abs(xx - x) <= radius for kk, yy, xx in kept):
+            continue
+        kept.append((k, y, x))
+        h_k, w_k, turn = turned[k]
+        ty = y if y < shape[0] - h_k else y - shape[0]
+        tx = x if x < shape[1] - w_k else x - shape[1]
+        shift = np.array([[1.0, 0.0, float(tx)], [0.0, 1.0, float(ty)]])
+        # b px -> coarse b px -> cropped, turned, shifted coarse a px -> a px
+        picked.append((k, compose(invert(to_ca), compose(shift, compose(turn, compose(crop, to_cb))))))
     rivals: list[Rival] = []
     few = points_b[np.linspace(0, len(points_b) - 1, min(len(points_b), RIVAL_POINTS)).astype(np.int64)]
     for k, m0 in picked:

@@ -609,7 +609,10 @@ def time_four_maps(
     maps = [g for g, _ in parts]
     times = []
     result = None
+    from fleetmesh.mapmerge import cache
+
     for _ in range(repeats):
+        cache.clear()  # every repeat cold: a warm one only looks the pairs up
         t = time.perf_counter()
         result = merge(maps, detector=detector)
         times.append(time.perf_counter() - t)
