@@ -10,6 +10,8 @@ Sweeps, led by partial maps made by simulated lidar exploration (crops overstate
 * ``explored-random``: random rotation 0-360 deg and scale 1-2x; the scaled map declares its
   true (finer) resolution and we merge with ``scale="auto"``.
 * ``explored-random-free``: the same but the resolution is not declared (``scale="free"``).
+* ``explored-low``: like ``explored-random`` but the two robots share only a narrow strip
+  (overlap 2-20 %): where wrong merges of symmetric floors hide; refusing is right there.
 * ``explored-rotation`` / ``crop-rotation``: the report's rotation sweep, 0-180 deg by 15.
 * ``explored-scale`` / ``crop-scale``: the report's scale sweep, 1.0-5.0 by 0.5, with the
   declared resolution unchanged (``scale="free"``).
@@ -41,12 +43,14 @@ import numpy as np
 
 from fleetmesh.mapmerge import baselines
 from fleetmesh.mapmerge.generate import (
+    BUILDING_KINDS,
     BasePair,
     Kind,
     LidarConfig,
     PairCase,
     apply,
     base_pair,
+    building,
     make_pair,
     multi_partials,
     warehouse,
@@ -83,7 +87,7 @@ REPORT_ROTATIONS = tuple(float(r) for r in range(0, 181, 15))
 REPORT_SCALES = tuple(1.0 + 0.5 * i for i in range(9))
 
 CSV_COLUMNS: tuple[str, ...] = (
-    "sweep", "kind", "map", "case_id", "seed", "rotation_deg", "scale", "overlap", "iou",
+    "sweep", "kind", "building", "map", "case_id", "seed", "rotation_deg", "scale", "overlap", "iou",
     "size_a", "size_b", "method", "detector", "accepted", "correct", "success", "wrong",
     "mean_err", "max_err", "matches", "inliers", "confidence", "kp_a", "kp_b", "detect_s",
     "us_per_kp", "seconds", "reason",
@@ -152,6 +156,7 @@ class Sweep:
     declare_true_resolution: bool = False
     scale_mode: str = "free"
     min_overlap: float = 0.3
+    max_overlap: float = 1.0
 
 
 def full_sweeps() -> tuple[Sweep, ...]:
@@ -161,6 +166,8 @@ def full_sweeps() -> tuple[Sweep, ...]:
               declare_true_resolution=True, scale_mode="auto", min_overlap=0.2),
         Sweep("explored-random-free", "explored", "random", pairs=3, max_side=500,
               scale_mode="free", min_overlap=0.2),
+        Sweep("explored-low", "explored", "random", pairs=3, max_side=500,
+              declare_true_resolution=True, scale_mode="auto", min_overlap=0.02, max_overlap=0.2),
         Sweep("explored-rotation", "explored", "rotation", REPORT_ROTATIONS, max_side=500),
         Sweep("explored-scale", "explored", "scale", REPORT_SCALES, max_side=320),
         Sweep("crop-rotation", "crop", "rotation", REPORT_ROTATIONS, max_side=500),
@@ -173,6 +180,8 @@ def quick_sweeps() -> tuple[Sweep, ...]:
     return (
         Sweep("explored-random", "explored", "random", pairs=3, max_side=500,
               declare_true_resolution=True, scale_mode="auto", min_overlap=0.2),
+        Sweep("explored-low", "explored", "random", pairs=2, max_side=500,
+              declare_true_resolution=True, scale_mode="auto", min_overlap=0.02, max_overlap=0.2),
         Sweep("explored-rotation", "explored", "rotation", (0.0, 60.0, 135.0, 180.0),
               max_side=500),
         Sweep("explored-scale", "explored", "scale", (1.0, 2.5, 4.0), max_side=350),
@@ -181,14 +190,35 @@ def quick_sweeps() -> tuple[Sweep, ...]:
     )
 
 
+#: The kind of building each shared real map shows (for the per-kind tables).
+REAL_KINDS: dict[str, str] = {
+    "aws_small_warehouse_002": "warehouse", "aws_small_warehouse_005": "warehouse",
+    "nav2_warehouse": "warehouse", "nav2_depot": "warehouse", "nav2_tb3_sandbox": "other",
+    "willow_garage": "office", "pal_office_7th_floor": "office", "rail_ilab": "lab",
+    "mit_building_31": "institutional", "mit_stata_basement": "institutional",
+    "ucsd_atkinson_1f": "institutional", "ucsd_atkinson_6f": "institutional",
+    "uos_rilo": "institutional", "uos_cic": "institutional", "utexas_gdc_3f": "institutional",
+    "aws_bookstore": "retail", "aws_small_house": "house", "aws_hospital": "hospital",
+}
+
+
 @dataclass(frozen=True)
 class MapSource:
-    """A full map to cut cases from: a synthetic warehouse (``seed``) or a map file."""
+    """A full map to cut cases from: a synthetic building (``building`` is "warehouse" or one
+    of :data:`~fleetmesh.mapmerge.generate.BUILDING_KINDS`, drawn from ``seed``) or a map file."""
 
     name: str
     yaml_path: str | None = None
     seed: int = 0
     size_m: tuple[float, float] = (30.0, 40.0)
+    building: str = "warehouse"
+
+    @property
+    def kind(self) -> str:
+        """The building kind, for reports (real maps: :data:`REAL_KINDS`)."""
+        if self.yaml_path is None:
+            return self.building
+        return REAL_KINDS.get(self.name, "other")
 
     def load(self) -> GridMap:
         """The full map."""
@@ -198,6 +228,8 @@ class MapSource:
 @lru_cache(maxsize=4)
 def _load_source(src: MapSource) -> GridMap:
     if src.yaml_path is None:
+        if src.building != "warehouse":
+            return building(src.building, src.seed, src.size_m, name=src.name)
         return warehouse(src.seed, src.size_m, name=src.name)
     from fleetmesh.mapmerge.grid import load_map
 
@@ -244,12 +276,16 @@ def real_sources(maps_dir: Path | None, names: Sequence[str] | None = None) -> l
     return out
 
 
-def synthetic_sources(count: int, seed: int = 0) -> list[MapSource]:
-    """``count`` synthetic warehouses, alternating two sizes."""
+def synthetic_sources(count: int, seed: int = 0, buildings: int = 0) -> list[MapSource]:
+    """``count`` synthetic warehouses, alternating two sizes, and ``buildings`` buildings of
+    every kind in :data:`~fleetmesh.mapmerge.generate.BUILDING_KINDS` (offices, hotels and
+    hospitals with rows of equal rooms)."""
     sizes = ((30.0, 40.0), (36.0, 28.0))
-    return [
-        MapSource(f"synthetic_{seed + i}", None, seed + i, sizes[i % 2]) for i in range(count)
-    ]
+    out = [MapSource(f"synthetic_{seed + i}", None, seed + i, sizes[i % 2]) for i in range(count)]
+    floors = ((24.0, 48.0), (30.0, 36.0))
+    for i in range(buildings):
+        out += [MapSource(f"{k}_{seed + i}", None, seed + i, floors[i % 2], k) for k in BUILDING_KINDS]
+    return out
 
 
 # --------------------------------------------------------------------------------------------
@@ -279,7 +315,8 @@ def build_case(src: MapSource, sweep: Sweep, index: int, seed: int, lidar: Lidar
     if sweep.mode == "random":
         s = _stable(seed, src.name, sweep.name, index)
         rng = np.random.default_rng(s)
-        pair = base_pair(src.load(), sweep.kind, s, sweep.max_side, lidar, sweep.min_overlap)
+        pair = base_pair(src.load(), sweep.kind, s, sweep.max_side, lidar, sweep.min_overlap,
+                         max_overlap=sweep.max_overlap)
         rot = round(float(rng.uniform(*sweep.rotation_range)), 2)
         scale = round(float(rng.uniform(*sweep.scale_range)), 3)
         return make_pair(pair, rot, scale, sweep.name, sweep.declare_true_resolution)
@@ -311,10 +348,11 @@ class Outcome:
 
 
 def _ours(case: PairCase, detector: str, scale_mode: str) -> Outcome:
-    from fleetmesh.mapmerge import estimate_pair
+    from fleetmesh.mapmerge import cache, estimate_pair
 
+    cache.clear()  # cold: nothing reused from an earlier case (a of a sweep repeats)
     t0 = time.perf_counter()
-    est = estimate_pair(case.a, case.b, detector=detector, scale=scale_mode)
+    est = estimate_pair(case.a, case.b, detector=detector, scale=scale_mode, threads=1)  # one thread, as the baselines
     wall = time.perf_counter() - t0
     t = None if est.transform is None else np.asarray(est.transform, float)
     return Outcome(
@@ -366,7 +404,9 @@ def run_method(case: PairCase, method: str, detector: str, scale_mode: str) -> O
     raise ValueError(f"unknown method {method!r}")
 
 
-def score_case(case: PairCase, runs: Sequence[tuple[str, str]], scale_mode: str) -> list[dict]:
+def score_case(
+    case: PairCase, runs: Sequence[tuple[str, str]], scale_mode: str, building_kind: str = ""
+) -> list[dict]:
     """Rows (see :data:`CSV_COLUMNS`) for every run on ``case``."""
     pts = eval_points(case.b)
     rows = []
@@ -378,6 +418,7 @@ def score_case(case: PairCase, runs: Sequence[tuple[str, str]], scale_mode: str)
         rows.append({
             "sweep": case.sweep,
             "kind": case.kind,
+            "building": building_kind,
             "map": case.map_name,
             "case_id": case.case_id,
             "seed": case.seed,
@@ -419,7 +460,7 @@ Task = tuple[MapSource, Sweep, int, int, LidarConfig, tuple[tuple[str, str], ...
 
 def _task(args: Task) -> list[dict]:
     src, sweep, index, seed, lidar, runs = args
-    return score_case(build_case(src, sweep, index, seed, lidar), runs, sweep.scale_mode)
+    return score_case(build_case(src, sweep, index, seed, lidar), runs, sweep.scale_mode, src.kind)
 
 
 def _init_worker() -> None:
@@ -568,7 +609,10 @@ def time_four_maps(
     maps = [g for g, _ in parts]
     times = []
     result = None
+    from fleetmesh.mapmerge import cache
+
     for _ in range(repeats):
+        cache.clear()  # every repeat cold: a warm one only looks the pairs up
         t = time.perf_counter()
         result = merge(maps, detector=detector)
         times.append(time.perf_counter() - t)
@@ -618,6 +662,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "quick: a small subset); 'none' for synthetic only")
     parser.add_argument("--synthetic", type=int, default=None,
                         help="number of synthetic warehouses (default 3; quick 2)")
+    parser.add_argument("--buildings", type=int, default=None,
+                        help="synthetic buildings of each kind (office, hotel, hospital; default 2; quick 1)")
     parser.add_argument("--detectors", default=None,
                         help="comma-separated detectors (default: all)")
     parser.add_argument("--methods", default=",".join(METHODS),
@@ -652,13 +698,14 @@ def config_from_args(args: argparse.Namespace) -> EvalConfig:
         names = args.real.split(",") if args.real else (QUICK_REAL if args.quick else None)
         real = real_sources(maps_dir, names)
     n_syn = args.synthetic if args.synthetic is not None else (2 if args.quick else 3)
+    n_bld = args.buildings if args.buildings is not None else (1 if args.quick else 2)
     ours, _ = our_detectors()
     detectors = tuple(args.detectors.split(",")) if args.detectors else ours
     out = args.out if args.out is not None else Path(
         "bench/results/mapmerge-quick" if args.quick else "bench/results/mapmerge")
     return EvalConfig(
         out_dir=out,
-        sources=tuple(synthetic_sources(n_syn, args.seed) + real),
+        sources=tuple(synthetic_sources(n_syn, args.seed, n_bld) + real),
         sweeps=sweeps,
         detectors=detectors,
         methods=tuple(m.strip() for m in args.methods.split(",") if m.strip()),
