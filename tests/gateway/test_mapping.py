@@ -213,7 +213,7 @@ def test_a_case_is_a_whole_field_spec() -> None:
 
 def test_bad_first_specs_are_rejected_at_load() -> None:
     for spec, message in [
-        ({"x": {"path": "a", "first": [{"const": 1}]}}, "exactly one of 'path', 'const' or 'first'"),
+        ({"x": {"path": "a", "first": [{"const": 1}]}}, "exactly one of 'path', 'const', 'first' or 'items'"),
         ({"x": {"first": [{"const": 1}], "unit": "mm"}}, "put 'map', 'each'"),
         ({"x": {"first": [{"when": {"path": "a", "equals": 1, "in": [2]}, "const": 1}]}}, "at most one of"),
         ({"x": {"first": [{"when": {"path": "a[x"}, "const": 1}]}}, "bad path"),

@@ -136,12 +136,10 @@ def test_a_profile_file_error_names_the_file_and_its_line(tmp_path):
     config.write_text(EXAMPLE.read_text().replace("profiles/agv-x.yaml", str(profile)))
     with pytest.raises(ConfigError) as info:
         load_config(config)
-    (issue,) = info.value.issues
-    assert issue.file == str(config) and issue.path == "connectors[0].profiles.agv-x"
-    assert issue.line == line_of(config.read_text(), "agv-x: ")
-    y_line = line_of(profile.read_text(), "  y: ")
-    assert f"{profile}:{y_line}:" in issue.message and "registers.y.address: y (input_registers 1..2) overlaps x" \
-        in issue.message
+    (issue,) = info.value.issues  # read like an !include: the issue sits in the profile file itself
+    assert (issue.file, issue.line) == (str(profile), line_of(profile.read_text(), "  y: "))
+    assert issue.path == "connectors[0].profiles.agv-x.registers.y.address"
+    assert issue.message == "y (input_registers 1..2) overlaps x (input_registers 0..1)"
 
 
 def test_fleetmesh_validate_prints_file_line_col(tmp_path):
@@ -163,6 +161,22 @@ def test_devices_share_one_compiled_profile_file():
     cfg = load_config(EXAMPLE)  # the example names its profile relative to itself
     profiles = [p for _, p in cfg.connectors[0].device_profiles()]
     assert len(profiles) == 3 and profiles[0] is profiles[1] is profiles[2]
-    inline = load_config(EXAMPLE.parent / "x.yaml", text=EXAMPLE.read_text().replace(
-        "profile: agv-x}", f"profile: {PROFILE}}}"))
-    assert inline.connectors[0].device_profiles()[0][1] is profiles[0]
+    direct = load_config(EXAMPLE.parent / "x.yaml", text=EXAMPLE.read_text().replace(
+        "profile: agv-x}", f"profile: {PROFILE}}}"))  # devices naming the file itself share it too
+    shared = [p for _, p in direct.connectors[0].device_profiles()]
+    assert len(shared) == 3 and shared[0] is shared[1] is shared[2]
+    assert shared[0].model_dump() == profiles[0].model_dump()
+
+
+@pytest.mark.parametrize("form", ["{path}", "!include {path}"])
+def test_a_misspelt_target_in_a_profile_file_is_named_at_its_own_line(tmp_path, form):
+    profile = tmp_path / "agv-z.yaml"
+    profile.write_text(PROFILE.read_text().replace("battery.percent:", "battery.precent:"))
+    config = tmp_path / "fleet.yaml"
+    config.write_text(EXAMPLE.read_text().replace("profiles/agv-x.yaml", form.format(path=profile.name)))
+    with pytest.raises(ConfigError) as info:
+        load_config(config)
+    (issue,) = info.value.issues
+    assert (issue.file, issue.line) == (str(profile), line_of(profile.read_text(), "battery.precent:"))
+    assert issue.path == "connectors[0].profiles.agv-x.state.battery.precent"
+    assert "did you mean 'battery.percent'?" in issue.message

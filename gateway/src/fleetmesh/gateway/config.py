@@ -12,14 +12,20 @@ import re
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Literal
+from typing import TYPE_CHECKING, Any, ClassVar, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
 from fleetmesh.gateway.backoff import BackoffConfig
 from fleetmesh.gateway.limits import MotionLimits
 from fleetmesh.gateway.tls import ServerTls
-from fleetmesh.gateway.yamlsource import ConfigError, ConfigIssue, SourceMap, load_yaml
+from fleetmesh.gateway.yamlsource import (
+    ConfigError,
+    ConfigIssue,
+    SourceMap,
+    include_file,
+    load_yaml,
+)
 
 if TYPE_CHECKING:
     from fleetmesh.gateway.plugins import Registry
@@ -104,6 +110,10 @@ class PublishPolicy(StrictModel):
 
 class ConnectorConfig(StrictModel):
     """Fields every connector block has; each plugin's ``Config`` extends this."""
+
+    file_keys: ClassVar[tuple[str, ...]] = ()
+    """Keys (dotted, ``*`` for every entry) whose text value names a YAML file holding the value: the
+    loader reads it as if written ``!include FILE``, so errors inside name the file's own lines."""
 
     type: str = Field(..., description="Connector plugin type, as listed by `fleetmesh plugins`.")
     name: str | None = Field(None, pattern=_NAME_RE, description="Connector name (default: its type and index).")
@@ -217,12 +227,49 @@ def validation_issues(
     return issues
 
 
+def _file_refs(node: Any, parts: list[str], at: tuple[Any, ...] = ()) -> Iterable[tuple[tuple[Any, ...], str]]:
+    """The text values at the dotted key ``parts`` (``*``: every entry) under ``node``, with their paths."""
+    if not parts:
+        if isinstance(node, str):
+            yield at, node
+        return
+    head, rest = parts[0], parts[1:]
+    if isinstance(node, dict):
+        for key in (node if head == "*" else [head] if head in node else []):
+            yield from _file_refs(node[key], rest, (*at, key))
+
+
+def _include_files(block: dict[str, Any], keys: tuple[str, ...], path: tuple[Any, ...], smap: SourceMap,
+                   issues: list[ConfigIssue], files: dict[str, Any]) -> dict[str, Any]:
+    """``block`` with the file named at each of ``keys`` read in place (see ConnectorConfig.file_keys)."""
+    for key in keys:
+        for at, ref in list(_file_refs(block, key.split("."))):
+            base = Path(smap.locate((*path, *at))[0]).parent
+            if not (base / ref).exists() and Path(ref).exists():
+                ref = str(Path(ref).resolve())  # as before: a path relative to the working directory
+            try:
+                value = include_file(smap, (*path, *at), ref, anywhere=True, **files)
+            except ConfigError as exc:
+                issues.extend(exc.issues)
+                continue
+            block = _replaced(block, at, value)
+    return block
+
+
+def _replaced(node: dict[str, Any], at: tuple[Any, ...], value: Any) -> dict[str, Any]:
+    """A copy of ``node`` with the value at ``at`` replaced (the loaded data itself is not changed)."""
+    out = dict(node)
+    out[at[0]] = value if len(at) == 1 else _replaced(node[at[0]], at[1:], value)
+    return out
+
+
 def _validate_blocks(
     blocks: list[dict[str, Any]],
     kind: str,
     table: dict[str, type[Any]],
     smap: SourceMap,
     issues: list[ConfigIssue],
+    files: dict[str, Any] | None = None,
 ) -> list[Any]:
     out = []
     names: dict[str, int] = {}
@@ -238,6 +285,12 @@ def _validate_blocks(
                 smap.issue((*path, "type"), f"no {kind[:-1]} plugin {typ!r}; installed: {', '.join(sorted(table)) or 'none'}")
             )
             continue
+        keys = getattr(cls.Config, "file_keys", ())
+        if keys:
+            before = len(issues)
+            block = _include_files(block, keys, path, smap, issues, files or {})
+            if len(issues) > before:
+                continue
         try:
             cfg = cls.Config.model_validate(block, context={"config_dir": Path(smap.file).parent})
         except ValidationError as exc:
@@ -327,7 +380,8 @@ def load_config(path: str | Path, registry: Registry | None = None, text: str | 
             for k in ("connectors", "services", "platforms")
         }
         top = GatewayConfig.model_construct(gateway=GatewaySection(), bus=BusConfig(), **blocks)
-    connectors = _validate_blocks(top.connectors, "connectors", reg.connectors, smap, issues)
+    files = {"env": env, "include_dirs": include_dirs}
+    connectors = _validate_blocks(top.connectors, "connectors", reg.connectors, smap, issues, files)
     services = _validate_blocks(top.services, "services", reg.services, smap, issues)
     platforms = _validate_platforms(top.platforms, reg, smap, issues)
     if issues:

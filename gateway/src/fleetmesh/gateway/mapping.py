@@ -54,6 +54,20 @@ Field spec keys (the same in every connector):
     condition (its path relative to the item); ``missing: true`` holds when
     the path is absent. A list of conditions must all hold. No case holding
     counts as a missing path (``default``, ``optional``, else an error).
+``items``
+    A list built item by item, instead of ``path``, ``const`` or ``first``:
+    each entry is a nested mapping over the whole document (``fields``) with
+    an optional ``when``; the list holds the entries whose conditions hold, in
+    order (an empty list when none does). A numeric error register becomes an
+    error entry this way::
+
+        errors:
+          items:
+            - when: {path: fault_code, not_in: [0]}
+              fields:
+                code: {path: fault_code, type: str}
+                severity: {const: fatal}
+                message: {path: fault_code, map: {1: motor overheat, 2: bumper}, default: drive fault}
 
 A mapping is compiled once, when its config loads, into one generated Python
 function (paths become subscripts); nothing is interpreted per message. Templates (``${path|filter}``) go the
@@ -87,6 +101,7 @@ __all__ = [
     "Case",
     "CompiledMapping",
     "Condition",
+    "Entry",
     "FieldSpec",
     "MappingError",
     "MappingSpec",
@@ -219,6 +234,8 @@ class FieldSpec(BaseModel):
     optional: bool = Field(False, description="Leave the field out when missing, instead of rejecting the message.")
     each: MappingSpec | None = Field(None, description="Mapping applied to every item of a list.")
     first: list[Case] | None = Field(None, description="Cases tried in order; the first whose 'when' holds gives the value.")
+    items: list[Entry] | None = Field(
+        None, description="A list of mapped entries over the whole document; those whose 'when' holds are kept.")
 
     @model_validator(mode="before")
     @classmethod
@@ -248,12 +265,16 @@ class FieldSpec(BaseModel):
 
     @model_validator(mode="after")
     def _one_source(self) -> FieldSpec:
-        sources = (self.path is not None) + ("const" in self.model_fields_set) + (self.first is not None)
+        sources = ((self.path is not None) + ("const" in self.model_fields_set) + (self.first is not None)
+                   + (self.items is not None))
         if sources != 1:
-            raise ValueError("give exactly one of 'path', 'const' or 'first'")
-        if self.first is not None and (self.map is not None or self.each is not None or self.type is not None
-                                       or self.scale is not None or self.offset is not None or self.unit):
+            raise ValueError("give exactly one of 'path', 'const', 'first' or 'items'")
+        processed = (self.map is not None or self.each is not None or self.type is not None
+                     or self.scale is not None or self.offset is not None or self.unit)
+        if self.first is not None and processed:
             raise ValueError("with 'first', put 'map', 'each', 'type', 'scale', 'offset' and 'unit' in its cases")
+        if self.items is not None and processed:
+            raise ValueError("with 'items', put 'map', 'type', 'scale', 'offset' and 'unit' in its entries' fields")
         return self
 
 
@@ -265,7 +286,26 @@ class Case(FieldSpec):
     @field_validator("when", mode="before")
     @classmethod
     def _one_or_many(cls, value: Any) -> Any:
-        return [value] if isinstance(value, dict) else value
+        return _listed(value)
+
+
+def _listed(value: Any) -> Any:
+    """A ``when`` of one condition as a list of one."""
+    return [value] if isinstance(value, dict) else value
+
+
+class Entry(BaseModel):
+    """One entry of ``items``: a nested mapping over the whole document, kept when ``when`` holds."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    when: list[Condition] | None = Field(None, description="A condition, or a list of them that must all hold.")
+    fields: MappingSpec = Field(..., description="The entry's fields: target field -> spec, over the document.")
+
+    @field_validator("when", mode="before")
+    @classmethod
+    def _one_or_many(cls, value: Any) -> Any:
+        return _listed(value)
 
 
 class MappingSpec(RootModel[dict[str, FieldSpec]]):
@@ -282,6 +322,7 @@ class MappingSpec(RootModel[dict[str, FieldSpec]]):
 
 FieldSpec.model_rebuild()
 Case.model_rebuild()
+Entry.model_rebuild()
 
 
 def _preview(value: Any) -> str:
@@ -396,6 +437,17 @@ def _compile_first(target: str, cases: list[Case]) -> Callable[[Any, Mapping[str
     return first
 
 
+def _compile_items(entries: list[Entry]) -> Callable[[Any, Mapping[str, Any]], list[dict[str, Any]]]:
+    """``value(doc, ctx)``: the mapped entries whose conditions hold, in order."""
+    compiled = [(tuple(_compile_condition(w) for w in entry.when or ()), compile_mapping(entry.fields))
+                for entry in entries]
+
+    def items(doc: Any, ctx: Mapping[str, Any]) -> list[dict[str, Any]]:
+        return [fields(doc, ctx) for tests, fields in compiled if all(t(doc, ctx) for t in tests)]
+
+    return items
+
+
 def _when_missing(env: dict[str, Any], i: int, spec: FieldSpec, slot: str, message: str) -> str:
     """The generated line for a missing value: the default, nothing (optional), or the error."""
     if "default" in spec.model_fields_set:
@@ -424,6 +476,10 @@ def _generate(specs: dict[str, FieldSpec]) -> Callable[[Any, Mapping[str, Any]],
             lines += [f"    raw = f{i}(doc, ctx)", "    if raw is None or raw is _M:",
                       _when_missing(env, i, spec, slot, f"{target}: no case of 'first' holds"),
                       "    else:", f"        {slot} = raw"]
+            continue
+        if spec.items is not None:
+            env[f"l{i}"] = _compile_items(spec.items)
+            lines.append(f"    {slot} = l{i}(doc, ctx)")
             continue
         if spec.path is None:
             env[f"c{i}"] = spec.const

@@ -27,8 +27,8 @@ from pydantic import Field, model_validator
 
 from fleetmesh.gateway.config import ConnectorConfig
 from fleetmesh.gateway.connector import Connector, ConnectorContext, RobotHandle, reply
-from fleetmesh.gateway.mapping import MappingSpec
 from fleetmesh.gateway.normalize import StateNormalizer
+from fleetmesh.gateway.targets import StateMapping
 from fleetmesh.schemas import Command, CommandReply, CommandStatus
 from fleetmesh.schemas.models import FollowRoute, InitPosition, MoveTo, Pose
 
@@ -56,7 +56,7 @@ class SimConfig(ConnectorConfig):
     prefix: str = Field("sim-", description="Robot ids are <prefix><n>.")
     rate: float = Field(2.0, gt=0, le=1000, description="State updates per second per robot.")
     speed: float = Field(1.0, gt=0, le=100, description="Driving speed of move_to and follow_route, m/s.")
-    state: MappingSpec = Field(default_factory=lambda: MappingSpec.model_validate(SIM_MAPPING),
+    state: StateMapping = Field(default_factory=lambda: StateMapping.model_validate(SIM_MAPPING),
                                description="Mapping from the vendor document to RobotState.")
 
     @model_validator(mode="after")

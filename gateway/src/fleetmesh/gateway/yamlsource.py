@@ -48,6 +48,7 @@ __all__ = [
     "SourceMap",
     "Substitution",
     "format_path",
+    "include_file",
     "load_yaml",
 ]
 
@@ -391,6 +392,30 @@ class _Builder:
 def _include_roots(path: str | Path, env: Mapping[str, str], include_dirs: Iterable[str | Path] | None) -> list[Path]:
     extra = include_dirs if include_dirs is not None else [d for d in env.get(INCLUDE_DIRS_ENV, "").split(os.pathsep) if d]
     return [Path(path).parent.resolve(), *(Path(d).resolve() for d in extra)]
+
+
+def include_file(smap: SourceMap, path: tuple[Any, ...], ref: str, *, env: Mapping[str, str] | None = None,
+                 include_dirs: Iterable[str | Path] | None = None, anywhere: bool = False) -> Any:
+    """The value at ``path`` loaded from ``ref`` (``FILE#/pointer``) as if it were written ``!include ref``:
+    relative to the file holding ``path``, its values' positions recorded in ``smap`` under ``path``.
+
+    For a config key whose plain string names a file (a Modbus profile). ``anywhere`` lets the file lie
+    outside the include folders, as such a key always could. Raises ConfigError, positioned.
+    """
+    env = os.environ if env is None else env
+    file, line, col = smap.locate(path)
+    roots = _include_roots(smap.file, env, include_dirs)
+    if anywhere:
+        roots.append((Path(file).parent / ref.partition("#")[0]).resolve().parent)
+    mark = yaml.Mark(file, 0, (line or 1) - 1, (col or 1) - 1, None, 0)
+    builder = _Builder(smap, env, roots)
+    try:
+        data = builder.include(yaml.ScalarNode("!include", ref, start_mark=mark), path, ())
+    except yaml.YAMLError as exc:
+        raise _yaml_error(exc, file) from None
+    if builder.issues:
+        raise ConfigError(builder.issues)
+    return data
 
 
 def load_yaml(path: str | Path, env: Mapping[str, str] | None = None, text: str | None = None,

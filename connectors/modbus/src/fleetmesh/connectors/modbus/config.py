@@ -70,6 +70,8 @@ def _is_path(text: str) -> bool:
 class ModbusConfig(ConnectorConfig):
     """Modbus TCP devices polled through their profiles."""
 
+    file_keys = ("profiles.*",)  # a profile file's errors name its own lines
+
     type: Literal["modbus"] = "modbus"
     period: float = Field(1.0, ge=0, description="Seconds between polls of each device (0: back to back).")
     timeout: float = Field(1.0, gt=0, description="Seconds to wait for a connection or a response.")

@@ -25,7 +25,6 @@ from pathlib import Path
 from typing import Any
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
-from pydantic_core import InitErrorDetails, PydanticCustomError
 
 from fleetmesh.connectors.modbus.blocks import MAX_BITS, MAX_REGISTERS, Block, plan_blocks
 from fleetmesh.connectors.modbus.codec import (
@@ -37,26 +36,14 @@ from fleetmesh.connectors.modbus.codec import (
     Table,
 )
 from fleetmesh.connectors.modbus.commands import CommandPlan, group_writes
-from fleetmesh.gateway.mapping import MappingSpec, TemplateField
+from fleetmesh.gateway.mapping import TemplateField
 from fleetmesh.gateway.normalize import ReadingSpec, StateNormalizer, TelemetryNormalizer
+from fleetmesh.gateway.targets import StateMapping, located_error
 
 __all__ = ["CommandSpec", "Profile", "RegisterSpec", "WriteSpec", "load_profile_file", "located_error"]
 
 _NAME_RE = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*$")
 _MASKABLE = {"bool", "uint16", "uint32", "uint64"}
-
-
-def located_error(errors: list[tuple[tuple[Any, ...], str, Any]], title: str = "modbus profile") -> ValidationError:
-    """A ValidationError whose errors sit at the given locations (relative to the model raising it).
-
-    Raised from a validator, pydantic prefixes each location with the model's
-    own path, so ``load_config`` can point at the offending key's YAML line.
-    """
-    return ValidationError.from_exception_data(title, [
-        InitErrorDetails(type=PydanticCustomError("value_error", message.replace("{", "{{").replace("}", "}}")),
-                         loc=loc, input=value)
-        for loc, message, value in errors
-    ])
 
 
 class RegisterSpec(BaseModel):
@@ -173,7 +160,7 @@ class Profile(BaseModel):
     max_registers: int = Field(MAX_REGISTERS, ge=1, le=MAX_REGISTERS, description="Most registers per read.")
     max_bits: int = Field(MAX_BITS, ge=1, le=MAX_BITS, description="Most bits per read.")
     registers: dict[str, RegisterSpec] = Field(..., min_length=1, description="Field name -> register spec.")
-    state: MappingSpec | None = Field(None, description="RobotState mapping over the decoded fields.")
+    state: StateMapping | None = Field(None, description="RobotState mapping over the decoded fields.")
     telemetry: dict[str, dict[str, ReadingSpec]] = Field(
         default_factory=dict, description="Telemetry stream -> reading -> spec, over the decoded fields.")
     commands: dict[str, CommandSpec] = Field(
@@ -196,7 +183,7 @@ class Profile(BaseModel):
         errors += self._mapping_paths()
         errors += self._command_errors()
         if errors:
-            raise located_error(errors)
+            raise located_error(errors, "modbus profile")
         return self
 
     def _overlaps(self) -> list[tuple[tuple[Any, ...], str, Any]]:

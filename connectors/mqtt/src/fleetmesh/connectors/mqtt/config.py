@@ -16,8 +16,9 @@ from pydantic import Field, SecretStr, field_validator, model_validator
 from fleetmesh.connectors.mqtt.address import BrokerAddress, parse_broker_url
 from fleetmesh.connectors.mqtt.topics import check_filter, template_filter
 from fleetmesh.gateway.config import ConnectorConfig, StrictModel
-from fleetmesh.gateway.mapping import FieldSpec, MappingSpec, Template, TemplateField
+from fleetmesh.gateway.mapping import FieldSpec, Template, TemplateField
 from fleetmesh.gateway.normalize import ReadingSpec
+from fleetmesh.gateway.targets import StateMapping
 from fleetmesh.schemas import ACTION_NAMES
 
 __all__ = [
@@ -102,7 +103,7 @@ class SubscriptionConfig(PayloadFormat):
     qos: QoS = Field(1, description="Subscription QoS.")
     robot_id: FieldSpec = Field(
         ..., description="Where the robot id is: {topic_level: N} (0-based), a payload path, or {const: id}.")
-    state: MappingSpec | None = Field(None, description="Mapping into RobotState.")
+    state: StateMapping | None = Field(None, description="Mapping into RobotState.")
     telemetry: dict[str, dict[str, ReadingSpec]] | None = Field(
         None, description="Telemetry stream name -> reading name -> field spec.")
     presence: FieldSpec | None = Field(
@@ -198,7 +199,7 @@ class VDA5050Config(StrictModel):
         True, description="Reply when the order or action ends; false: reply 'accepted' once the AGV reports it.")
     timeout: float | None = Field(
         None, gt=0, description="Seconds before a command replies 'timeout' (default: the gateway's).")
-    state: MappingSpec | None = Field(
+    state: StateMapping | None = Field(
         None, description="Extra or replacement fields of the built-in state mapping (same keys win).")
     telemetry: dict[str, dict[str, ReadingSpec]] | None = Field(
         None, description="Telemetry streams mapped from the state message.")

@@ -40,8 +40,9 @@ from pydantic import (
 from fleetmesh.gateway import keys
 from fleetmesh.gateway.config import ConnectorConfig
 from fleetmesh.gateway.http import HttpLimits
-from fleetmesh.gateway.mapping import FieldSpec, MappingError, MappingSpec, Template, TemplateField
+from fleetmesh.gateway.mapping import FieldSpec, MappingError, Template, TemplateField
 from fleetmesh.gateway.normalize import TelemetrySpec
+from fleetmesh.gateway.targets import StateMapping
 
 __all__ = [
     "Auth",
@@ -145,7 +146,7 @@ class EndpointConfig(_Strict):
     method: Literal["GET", "POST"] = Field("GET", description="HTTP method of the poll.")
     body: TemplateField | None = Field(None, description="JSON body of a POST poll (a template).")
     period: float = Field(1.0, gt=0, le=86400, description="Seconds between polls.")
-    state: MappingSpec | None = Field(None, description="Mapping into RobotState (merged with the other endpoints').")
+    state: StateMapping | None = Field(None, description="Mapping into RobotState (merged with the other endpoints').")
     telemetry: TelemetrySpec = Field(default_factory=dict, description="Telemetry streams: name -> reading -> spec.")
     replace: bool = Field(False, description="Drop the fields the other sources mapped when this one is read.")
 
@@ -225,7 +226,7 @@ class PushConfig(_Strict):
     port: int = Field(8090, ge=0, le=65535, description="Port (0 picks a free one).")
     path: str = Field("/push", pattern=r"^/[^?#]*$", description="POST <path>/<robot_id>, or <path> with the id in the body.")
     robot_id: FieldSpec | None = Field(None, description="Where the body carries the robot id (default: the path).")
-    state: MappingSpec | None = Field(None, description="Mapping of a pushed document into RobotState.")
+    state: StateMapping | None = Field(None, description="Mapping of a pushed document into RobotState.")
     telemetry: TelemetrySpec = Field(default_factory=dict, description="Telemetry streams of a pushed document.")
     auth: Auth | None = Field(None, description="Credentials a pushing robot must present.")
     accept_unknown: bool = Field(False, description="Accept robots that are not in 'robots'.")

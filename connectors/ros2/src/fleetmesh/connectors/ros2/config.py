@@ -17,8 +17,9 @@ from pydantic import Field, field_validator, model_validator
 
 from fleetmesh.gateway import keys
 from fleetmesh.gateway.config import BusConfig, ConnectorConfig, StrictModel
-from fleetmesh.gateway.mapping import FieldSpec, MappingSpec, Template, TemplateField
+from fleetmesh.gateway.mapping import FieldSpec, Template, TemplateField
 from fleetmesh.gateway.normalize import ReadingSpec
+from fleetmesh.gateway.targets import StateMapping
 from fleetmesh.schemas import ACTION_NAMES
 
 __all__ = [
@@ -55,7 +56,7 @@ class TopicConfig(StrictModel):
 
     topic: str = Field(..., description="Topic name, relative to the robot's namespace (odom) or absolute (/tf).")
     type: str = Field(..., description="Message type, e.g. nav_msgs/msg/Odometry.")
-    state: MappingSpec | None = Field(None, description="Mapping of the decoded message into RobotState.")
+    state: StateMapping | None = Field(None, description="Mapping of the decoded message into RobotState.")
     telemetry: dict[str, dict[str, ReadingSpec]] | None = Field(
         None, description="Telemetry stream name -> reading name -> field spec.")
     transient_local: bool = Field(

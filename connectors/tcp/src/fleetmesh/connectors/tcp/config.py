@@ -25,6 +25,7 @@ from pydantic import (
 from fleetmesh.gateway.config import ConnectorConfig
 from fleetmesh.gateway.mapping import MappingSpec, TemplateField
 from fleetmesh.gateway.normalize import TelemetrySpec
+from fleetmesh.gateway.targets import StateMapping
 
 __all__ = [
     "BinaryFraming",
@@ -306,7 +307,7 @@ class LinePattern(_Strict):
     """
 
     match: str = Field(..., description="Regex; its named groups are the fields the mapping reads.")
-    state: MappingSpec | None = Field(None, description="Mapping from the groups to RobotState fields.")
+    state: StateMapping | None = Field(None, description="Mapping from the groups to RobotState fields.")
     telemetry: TelemetrySpec | None = Field(None, description="Telemetry streams from the groups.")
 
     _regex: re.Pattern[str] = PrivateAttr()
@@ -325,7 +326,7 @@ class LinePattern(_Strict):
 class FrameMapping(_Strict):
     """What every decoded binary frame feeds (its document: the named struct values)."""
 
-    state: MappingSpec | None = Field(None, description="Mapping from the frame's fields to RobotState.")
+    state: StateMapping | None = Field(None, description="Mapping from the frame's fields to RobotState.")
     telemetry: TelemetrySpec | None = Field(None, description="Telemetry streams from the frame's fields.")
 
 
