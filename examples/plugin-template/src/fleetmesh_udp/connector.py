@@ -10,9 +10,10 @@ from typing import Literal
 from pydantic import Field
 
 from fleetmesh.gateway.config import ConnectorConfig
-from fleetmesh.gateway.connector import Connector, ConnectorContext
-from fleetmesh.gateway.mapping import FieldSpec, MappingError, MappingSpec, compile_mapping
+from fleetmesh.gateway.connector import Connector, ConnectorContext, RobotRefused
+from fleetmesh.gateway.mapping import FieldSpec, MappingError, compile_mapping
 from fleetmesh.gateway.normalize import StateNormalizer
+from fleetmesh.gateway.targets import StateMapping
 
 
 class UdpJsonConfig(ConnectorConfig):
@@ -22,11 +23,11 @@ class UdpJsonConfig(ConnectorConfig):
     bind: str = Field("127.0.0.1", description="Address to listen on.")
     port: int = Field(..., ge=1, le=65535, description="UDP port to listen on.")
     robot_id: FieldSpec = Field(..., description="Where the robot id is in the document.")
-    state: MappingSpec = Field(..., description="Mapping from the document to RobotState.")
+    state: StateMapping = Field(..., description="Mapping from the document to RobotState.")
     silence: float = Field(5.0, gt=0, description="Seconds without a datagram before a robot is offline.")
 
 
-class UdpJsonConnector(Connector):
+class UdpJsonConnector(Connector[UdpJsonConfig]):
     """Listens for datagrams; a robot silent for ``silence`` seconds goes offline."""
 
     type_name = "udpjson"
@@ -35,7 +36,6 @@ class UdpJsonConnector(Connector):
 
     def __init__(self, config: UdpJsonConfig):
         super().__init__(config)
-        self.config: UdpJsonConfig = config
         self.state = StateNormalizer(config.state)
         self.robot_id = compile_mapping({"id": config.robot_id})
         self.last_seen: dict[str, float] = {}
@@ -55,7 +55,8 @@ class UdpJsonConnector(Connector):
         try:
             while True:
                 try:
-                    data = await asyncio.wait_for(queue.get(), timeout=1.0)
+                    async with asyncio.timeout(1.0):
+                        data = await queue.get()
                 except TimeoutError:
                     self._expire(context)
                     continue
@@ -72,7 +73,10 @@ class UdpJsonConnector(Connector):
             context.counters.reject("bad_datagram")
             context.ratelog.warning("bad_datagram", "unusable datagram: %s", exc)
             return
-        robot = context.robot(rid)
+        try:
+            robot = context.robot(rid)
+        except RobotRefused:  # an id like 'a/b', or one past max_robots: counted and logged there
+            return
         if robot.ingest(doc, state=self.state):
             self.last_seen[rid] = time.monotonic()
 

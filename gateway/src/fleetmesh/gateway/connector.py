@@ -30,7 +30,7 @@ import logging
 import time
 from collections.abc import Callable, Mapping
 from datetime import UTC, datetime
-from typing import TYPE_CHECKING, Any, ClassVar, NoReturn
+from typing import TYPE_CHECKING, Any, ClassVar, Generic, NoReturn, TypeVar
 
 import zenoh
 from pydantic import BaseModel, ValidationError
@@ -40,6 +40,7 @@ from fleetmesh.gateway.bus import Bus, encoding_for
 from fleetmesh.gateway.config import ConnectorConfig, GatewaySection
 from fleetmesh.gateway.counters import Counters, GatewayStats
 from fleetmesh.gateway.encoded import Encoded, EncodedTelemetry
+from fleetmesh.gateway.errors import ConnectorError
 from fleetmesh.gateway.logformat import log_fields
 from fleetmesh.gateway.mapping import MappingError, merge_fields
 from fleetmesh.gateway.normalize import StateNormalizer, TelemetryNormalizer
@@ -71,7 +72,7 @@ Authorizer = Callable[[Command, str | None], str | None]
 """``(command, issuer) -> reason`` when refused, None when allowed."""
 
 
-class RobotRefused(ValueError):
+class RobotRefused(ConnectorError, ValueError):
     """:meth:`ConnectorContext.robot` would not make a robot of an id; the message was already counted
     under ``rejected.<category>`` (``robot_id``: not a usable key segment; ``max_robots``: one too many)."""
 
@@ -126,6 +127,8 @@ class RobotHandle:
         self.counters: Counters = context.stats.robot(context.name, fleet, robot_id)
         self.online = False
         self.failures = 0
+        self.down = False
+        """``offline_after`` attempts in a row failed; :meth:`succeeded` ends it."""
         self.last_state: RobotState | None = None
         self.fields: dict[str, Any] = {}
         self._parts: dict[object, dict[str, Any]] = {}
@@ -144,7 +147,7 @@ class RobotHandle:
 
     def set_online(self, reason: str = "connected") -> None:
         """Mark the robot reachable: liveliness token and an online Presence (idempotent)."""
-        self.failures = 0
+        self.succeeded()
         if self.online:
             return
         self.online = True
@@ -182,7 +185,15 @@ class RobotHandle:
         self.context.ratelog.warning(f"{self.prefix}:{category}", "%s/%s: %s", self.fleet, self.robot_id, reason,
                                      extra={**self.log_extra, "category": category})
         if self.failures >= self.context.config.offline_after:
+            self.down = True
             self.set_offline(f"{self.failures} attempts failed: {reason}")
+
+    def succeeded(self) -> bool:
+        """One attempt reached the robot: its failures are forgotten. True when that ends a :attr:`down`
+        spell (a recovery: time to reset a backoff)."""
+        self.failures = 0
+        recovered, self.down = self.down, False
+        return recovered
 
     def _presence(self, status: PresenceStatus, reason: str) -> None:
         self.context.publish(
@@ -193,8 +204,11 @@ class RobotHandle:
 
     # ------------------------------------------------------------------ data
 
-    def reject(self, category: str, detail: str) -> None:
-        """Count and log (rate-limited) a payload that could not be used."""
+    def reject(self, category: str, detail: str, *, counted: bool = False) -> None:
+        """Count (as received and rejected) and log (rate-limited) a payload that could not be used;
+        ``counted``: the payload was already counted as received (a part of it failed)."""
+        if not counted:
+            self.counters.receive()
         self.counters.reject(category)
         self.counters.error(f"{category}: {detail}")
         self.context.ratelog.warning(f"{self.prefix}:{category}", "%s/%s: rejected (%s): %s",
@@ -223,7 +237,7 @@ class RobotHandle:
             combined = self._combine(state, state.partial(doc, variables), replace) if state is not None else None
             messages = telemetry(doc, variables, robot_id=self.robot_id, fleet=self.fleet) if telemetry else []
         except MappingError as exc:
-            self.reject(exc.reason, str(exc))
+            self.reject(exc.reason, str(exc), counted=True)
             return False
         if combined is not None:  # the state's fields are kept only once the whole message is good
             self.publish_state(self._keep(combined))
@@ -242,7 +256,7 @@ class RobotHandle:
         try:
             combined = self._combine(self, merge_fields(self._parts.get(self, {}), fields), False)
         except MappingError as exc:
-            self.reject(exc.reason, str(exc))
+            self.reject(exc.reason, str(exc), counted=True)
             return False
         self.publish_state(self._keep(combined))
         return True
@@ -320,7 +334,7 @@ class ConnectorContext:
 
     def __init__(
         self,
-        connector: Connector,
+        connector: Connector[Any],
         bus: Bus,
         stats: GatewayStats,
         gateway: GatewaySection,
@@ -459,15 +473,23 @@ class ConnectorContext:
             return reply(command, CommandStatus.FAILED, f"{type(exc).__name__}: {exc}")
 
 
-class Connector:
-    """Base class of every connector plugin; see the module docstring."""
+ConfigT = TypeVar("ConfigT", bound=ConnectorConfig)
+"""The config model of a connector plugin (its ``Config``)."""
+
+
+class Connector(Generic[ConfigT]):
+    """Base class of every connector plugin; see the module docstring.
+
+    Parametrised by its config model, ``class MyConnector(Connector[MyConfig])``, ``self.config`` is
+    typed as that model (the runtime builds the connector from the block its ``Config`` validated).
+    """
 
     type_name: ClassVar[str] = ""
     protocol: ClassVar[str] = ""
     Config: ClassVar[type[ConnectorConfig]] = ConnectorConfig
 
-    def __init__(self, config: ConnectorConfig):
-        self.config = config
+    def __init__(self, config: ConfigT):
+        self.config: ConfigT = config
         self.name = config.name or self.type_name
 
     async def run(self, context: ConnectorContext) -> None:
@@ -481,7 +503,7 @@ class Connector:
     async def close(self) -> None:
         """Release connections; called once when the gateway stops."""
 
-    async def __aenter__(self) -> Connector:
+    async def __aenter__(self) -> Connector[ConfigT]:
         return self
 
     async def __aexit__(self, *exc: object) -> None:

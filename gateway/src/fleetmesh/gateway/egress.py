@@ -49,7 +49,7 @@ import time
 from collections import Counter
 from collections.abc import Callable
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, ClassVar, Literal
+from typing import TYPE_CHECKING, Any, ClassVar, Generic, Literal, TypeVar
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
@@ -203,15 +203,20 @@ class EgressContext:
         return replies[0].model(CommandReply)
 
 
-class Egress:
-    """Base class of egress plugins; see the module docstring."""
+EgressConfigT = TypeVar("EgressConfigT", bound="EgressConfig")
+"""The config model of an egress plugin (its ``Config``)."""
+
+
+class Egress(Generic[EgressConfigT]):
+    """Base class of egress plugins; see the module docstring. ``class MyEgress(Egress[MyConfig])``
+    types ``self.config`` as the plugin's own config model."""
 
     type_name: ClassVar[str] = ""
     Config: ClassVar[type[EgressConfig]] = EgressConfig
 
-    def __init__(self, platform: PlatformConfig, config: EgressConfig, context: EgressContext):
+    def __init__(self, platform: PlatformConfig, config: EgressConfigT, context: EgressContext):
         self.platform = platform
-        self.config = config
+        self.config: EgressConfigT = config
         self.context = context
         self.buffer = context.buffer
         self.log = context.log
@@ -368,9 +373,9 @@ class Egress:
             self.buffer.close()
 
 
-async def start_egress(gateway: Gateway) -> list[Egress]:
+async def start_egress(gateway: Gateway) -> list[Egress[Any]]:
     """Start the egress of every platform that has one; returns them (closed on stop)."""
-    out: list[Egress] = []
+    out: list[Egress[Any]] = []
     for platform in gateway.config.platforms:
         cfg = platform.egress_config
         if cfg is None:

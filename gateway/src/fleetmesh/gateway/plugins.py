@@ -19,6 +19,7 @@ from fleetmesh.gateway.hookspecs import PROJECT, hookimpl
 
 if TYPE_CHECKING:
     from fleetmesh.gateway.connector import Connector
+    from fleetmesh.gateway.egress import Egress
     from fleetmesh.gateway.service import Service
 
 __all__ = ["PluginInfo", "Registry", "get_plugin_manager", "hookimpl", "registry"]
@@ -80,7 +81,7 @@ class Registry:
         self.pm = pm
         self.connectors: dict[str, type[Connector]] = {}
         self.services: dict[str, type[Service]] = {}
-        self.egresses: dict[str, type[Any]] = {}
+        self.egresses: dict[str, type[Egress[Any]]] = {}
         by_plugin = {info.name: info for info in pm.infos}
         for name, plugin in pm.list_name_plugin():
             info = by_plugin.get(name)

@@ -34,6 +34,7 @@ from fleetmesh.gateway.service import Service, ServiceContext
 from fleetmesh.gateway.supervisor import supervise
 
 if TYPE_CHECKING:
+    from fleetmesh.gateway.egress import Egress
     from fleetmesh.gateway.ops import OpsEndpoint
 
 __all__ = ["Gateway", "StartError"]
@@ -63,10 +64,10 @@ class Gateway:
         self.stats = GatewayStats(self.id)
         self.cache = LastValueCache(self.bus)
         self.authorizer = Authorizer(config.platforms)
-        self.connectors: list[Connector] = []
+        self.connectors: list[Connector[Any]] = []
         self.contexts: dict[str, ConnectorContext] = {}
         self.services: list[Service] = []
-        self.extensions: list[Any] = []
+        self.extensions: list[Egress[Any]] = []
         self._tasks: list[asyncio.Task[None]] = []
         self._stopped = asyncio.Event()
         self.health = Health(self)

@@ -155,7 +155,7 @@ class SimRobot:
         }
 
 
-class SimConnector(Connector):
+class SimConnector(Connector[SimConfig]):
     """Publishes ``robots`` simulated robots at ``rate`` Hz; takes pause, resume and cancel."""
 
     type_name = "sim"
@@ -166,7 +166,6 @@ class SimConnector(Connector):
 
     def __init__(self, config: SimConfig):
         super().__init__(config)
-        self.config: SimConfig = config
         self.normalizer = StateNormalizer(config.state)
         self.sims: dict[str, SimRobot] = {}
 

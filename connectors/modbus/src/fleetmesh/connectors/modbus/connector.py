@@ -25,7 +25,7 @@ __all__ = ["ModbusConnector"]
 _STATUS = {"succeeded": CommandStatus.SUCCEEDED, "rejected": CommandStatus.REJECTED, "failed": CommandStatus.FAILED}
 
 
-class ModbusConnector(Connector):
+class ModbusConnector(Connector[ModbusConfig]):
     """Modbus TCP devices: one poll task per device, one connection per ``host:port``.
 
     ``async with ModbusConnector(config) as c`` closes the connections on exit.
@@ -37,7 +37,6 @@ class ModbusConnector(Connector):
 
     def __init__(self, config: ModbusConfig):
         super().__init__(config)
-        self.config: ModbusConfig = config
         self.links: dict[tuple[str, int], Link] = {}
         self.devices: dict[tuple[str, str], Device] = {}
 

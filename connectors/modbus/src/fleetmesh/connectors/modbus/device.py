@@ -49,10 +49,11 @@ class Device:
             except ModbusExceptionResponse as exc:
                 if exc.device_down:
                     raise
-                self.robot.reject(exc.name, f"{exc}; fields {', '.join(block.names)} left out")
+                self.robot.reject(exc.name, f"{exc}; fields {', '.join(block.names)} left out", counted=True)
                 continue
             if len(data) < block.count:
-                self.robot.reject("short_response", f"{block.describe()}: {len(data)} of {block.count} values")
+                self.robot.reject("short_response", f"{block.describe()}: {len(data)} of {block.count} values",
+                                  counted=True)
                 continue
             for name, offset, decode in block.fields:
                 doc[name] = decode(data, offset)

@@ -13,6 +13,8 @@
 
 from __future__ import annotations
 
+from fleetmesh.gateway.errors import ConnectorError
+
 __all__ = [
     "EXCEPTION_NAMES",
     "EncodeError",
@@ -40,8 +42,10 @@ EXCEPTION_NAMES: dict[int, str] = {
 _DEVICE_DOWN_CODES = frozenset({4, 6, 10, 11})
 
 
-class ModbusConnectorError(Exception):
+class ModbusConnectorError(ConnectorError):
     """Root of every error this package raises."""
+
+    category = "modbus"
 
 
 class ModbusRequestError(ModbusConnectorError):

@@ -30,7 +30,7 @@ _TOPIC_CACHE = 50_000
 """Topics whose matching handlers are remembered (cleared when full)."""
 
 
-class MQTTConnector(Connector):
+class MQTTConnector(Connector[MQTTConfig]):
     """Subscribes the configured topic filters (and the VDA 5050 profile's), maps every message into
     RobotState, Telemetry and presence, and publishes commands as configured."""
 
@@ -40,7 +40,6 @@ class MQTTConnector(Connector):
 
     def __init__(self, config: MQTTConfig):
         super().__init__(config)
-        self.config: MQTTConfig = config
         self.profile = VDA5050Profile(config) if config.profile == "vda5050" else None
         self.client: MQTTClient | None = None
         self.context: ConnectorContext | None = None

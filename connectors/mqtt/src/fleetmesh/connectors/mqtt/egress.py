@@ -76,16 +76,14 @@ class MQTTEgressConfig(EgressConfig):
         return parse_broker_url(self.url)
 
 
-class MQTTEgress(Egress):
+class MQTTEgress(Egress[MQTTEgressConfig]):
     """Publishes a platform's robots on its broker, takes its commands, replies on its reply topic."""
 
     type_name = "mqtt"
     Config = MQTTEgressConfig
 
-    def __init__(self, platform: PlatformConfig, config: EgressConfig, context: EgressContext):
+    def __init__(self, platform: PlatformConfig, config: MQTTEgressConfig, context: EgressContext):
         super().__init__(platform, config, context)
-        assert isinstance(config, MQTTEgressConfig)
-        self.cfg: MQTTEgressConfig = config
         self.prefix = config.prefix.format(platform=platform.id)
         self.command_topic = config.command_topic or f"{self.prefix}/cmd"
         self.reply_topic = config.reply_topic or f"{self.prefix}/reply"
@@ -160,16 +158,16 @@ class MQTTEgress(Egress):
         self.spawn(client.run(), f"connection of {agv.robot_id}")
 
     async def open(self) -> None:
-        if self.cfg.commands:
+        if self.config.commands:
             for f in self.vda.command_filters() if self.vda else [self.command_topic]:
-                self.client.subscribe(f, max(1, self.cfg.qos))
+                self.client.subscribe(f, max(1, self.config.qos))
         self.spawn(self.client.run(), "mqtt")
 
     def _on_connection(self, up: bool, reason: str) -> None:
         self.up(up, reason)
 
     async def deliver(self, items: list[tuple[str, bytes]]) -> None:
-        qos = self.cfg.qos
+        qos = self.config.qos
         try:
             await asyncio.gather(*(
                 self.client.publish(topic, payload, qos, retain=topic.rsplit("/", 1)[-1] in self._retained)

@@ -17,6 +17,8 @@ Each :class:`PayloadError` has a short ``category`` (``bad_json``, ``bad_text``,
 
 from __future__ import annotations
 
+from fleetmesh.gateway.errors import ConnectorError
+
 __all__ = [
     "BrokerConnectError",
     "BrokerStartError",
@@ -29,8 +31,10 @@ __all__ = [
 ]
 
 
-class MQTTError(Exception):
+class MQTTError(ConnectorError):
     """Root of the MQTT connector's errors."""
+
+    category = "mqtt"
 
 
 class BrokerConnectError(MQTTError):

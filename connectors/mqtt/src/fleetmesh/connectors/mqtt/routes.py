@@ -111,7 +111,6 @@ class Route:
             try:
                 ctx = {**ctx, **self.derive(doc)}
             except Exception as exc:  # a profile hook must not take the connector down
-                robot.counters.receive()
                 robot.reject("mapping", f"{msg.topic}: {type(exc).__name__}: {exc}")
                 return
         if self.state is not None or self.telemetry is not None:
@@ -132,7 +131,6 @@ class Route:
             return
         except RobotRefused:
             return
-        robot.counters.receive()
         robot.reject(exc.category, f"{msg.topic}: {exc}")
 
     def _apply_presence(self, robot: RobotHandle, doc: Any, ctx: Mapping[str, Any], topic: str) -> None:
@@ -140,7 +138,7 @@ class Route:
         try:
             value = self.presence(doc, ctx).get("presence")
         except MappingError as exc:
-            robot.reject("presence", f"{topic}: {exc}")
+            robot.reject("presence", f"{topic}: {exc}", counted=True)
             return
         if value is None:
             return
@@ -154,4 +152,5 @@ class Route:
         elif text in _OFFLINE:
             robot.set_offline(reason)
         else:
-            robot.reject("presence", f"{topic}: presence value {value!r} is neither online nor offline")
+            robot.reject("presence", f"{topic}: presence value {value!r} is neither online nor offline",
+                         counted=True)

@@ -431,7 +431,8 @@ class VDA5050Profile:
             if update is not None:
                 self._send(self.topic(robot.robot_id, "order"), {**self.header(robot.robot_id, "order"), **update})
         except Exception as exc:  # a malformed state must not stop the connector
-            robot.reject("mapping", f"order update of {run.order_id}: {type(exc).__name__}: {exc}")
+            robot.reject("mapping", f"order update of {run.order_id}: {type(exc).__name__}: {exc}",
+                         counted=True)
 
     def _send(self, topic: str, message: dict[str, Any]) -> None:
         """Publish from a callback (an order update, a factsheetRequest); a failure is logged."""

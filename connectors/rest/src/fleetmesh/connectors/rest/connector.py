@@ -23,7 +23,7 @@ def default_workers(polls: int) -> int:
     return max(4, min(32, polls))
 
 
-class RestConnector(Connector):
+class RestConnector(Connector[RestConfig]):
     """Polls each robot's endpoints on their periods, maps them into RobotState and Telemetry,
     sends commands as configured requests and, with ``push``, accepts states robots POST."""
 
@@ -33,7 +33,6 @@ class RestConnector(Connector):
 
     def __init__(self, config: RestConfig):
         super().__init__(config)
-        self.config: RestConfig = config
         self.endpoints = [CompiledEndpoint(e) for e in config.endpoints]
         self.runner = CommandRunner(config.commands)
         self.links: dict[str, RobotLink] = {}

@@ -17,6 +17,8 @@ Each :class:`RequestError` has a short ``category`` (``timeout``, ``connection``
 
 from __future__ import annotations
 
+from fleetmesh.gateway.errors import ConnectorError
+
 __all__ = [
     "AuthenticationError",
     "BadResponse",
@@ -29,8 +31,10 @@ __all__ = [
 ]
 
 
-class RestError(Exception):
+class RestError(ConnectorError):
     """Root of the REST connector's errors."""
+
+    category = "rest"
 
 
 class RequestError(RestError):

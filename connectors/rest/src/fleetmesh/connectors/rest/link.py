@@ -74,11 +74,15 @@ class RobotLink:
         self.offline_after = offline_after
         self.timeout = timeout
         self.stats = stats
-        self.down = False
         self.recovered = asyncio.Event()
         self.recovered.set()
         self.last_push: float | None = None
         handle.vars.update(target.vars)
+
+    @property
+    def down(self) -> bool:
+        """``offline_after`` polls in a row failed: the first endpoint probes with backoff, the others wait."""
+        return self.handle.down
 
     @property
     def vars(self) -> dict[str, Any]:
@@ -98,15 +102,12 @@ class RobotLink:
     def failed(self, exc: RequestError) -> None:
         """The robot gave no usable answer: counted, logged (rate-limited), offline after ``offline_after``."""
         self.handle.failure(str(exc), exc.category)
-        if self.handle.failures >= self.offline_after and not self.down:
-            self.down = True
+        if self.handle.down:
             self.recovered.clear()
 
     def reachable(self) -> None:
         """The robot answered: forget the failures, end the backoff."""
-        self.handle.failures = 0
-        if self.down:
-            self.down = False
+        if self.handle.succeeded():
             self.backoff.reset()
             self.handle.counters.reconnect()
             self.recovered.set()

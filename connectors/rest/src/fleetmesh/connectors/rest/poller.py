@@ -46,7 +46,6 @@ class EndpointPoller:
             doc = await link.call(self.method, self.path, self.body)
         except BadResponse as exc:
             link.reachable()
-            link.handle.counters.receive()
             link.handle.reject(exc.category, str(exc))
             stats.failed += 1
             return False

@@ -87,7 +87,6 @@ class PushReceiver:
             why = f"the body is not JSON: {exc}"
             if path_id is not None and path_id in self.known:
                 handle = self.context.robot(path_id)
-                handle.counters.receive()
                 handle.reject("bad_json", why)
             raise PushError(400, why) from None
         docs = doc if isinstance(doc, list) and self.robot_id is not None and path_id is None else [doc]

@@ -79,16 +79,14 @@ class WebhookEgressConfig(EgressConfig):
         return value
 
 
-class WebhookEgress(Egress):
+class WebhookEgress(Egress[WebhookEgressConfig]):
     """POSTs batches to the platform; serves ``POST /commands`` when ``listen`` is set."""
 
     type_name = "webhook"
     Config = WebhookEgressConfig
 
-    def __init__(self, platform: PlatformConfig, config: EgressConfig, context: EgressContext):
+    def __init__(self, platform: PlatformConfig, config: WebhookEgressConfig, context: EgressContext):
         super().__init__(platform, config, context)
-        assert isinstance(config, WebhookEgressConfig)
-        self.cfg: WebhookEgressConfig = config
         self.session = requests.Session()
         self.session.headers.update({k: v.get_secret_value() for k, v in config.headers.items()})
         self.session.headers["Content-Type"] = "application/json"
@@ -103,10 +101,10 @@ class WebhookEgress(Egress):
         return [(key, model.__pydantic_serializer__.to_json(model, exclude_none=True))]
 
     async def open(self) -> None:
-        if self.cfg.listen:
-            host, _, port = self.cfg.listen.rpartition(":")
-            self.server = HttpServer(self._handle, host=host, port=int(port), limits=self.cfg.limits,
-                                     max_body=self.cfg.max_body, name=f"webhook {self.platform.id}", log=self.log,
+        if self.config.listen:
+            host, _, port = self.config.listen.rpartition(":")
+            self.server = HttpServer(self._handle, host=host, port=int(port), limits=self.config.limits,
+                                     max_body=self.config.max_body, name=f"webhook {self.platform.id}", log=self.log,
                                      log_interval=self.context.ratelog.interval)
             self.port = await self.server.start()
             self.log.info("platform %s commands on http://%s:%d/commands", self.platform.id, host, self.port)
@@ -130,7 +128,7 @@ class WebhookEgress(Egress):
             b'{"platform":', json.dumps(self.platform.id).encode(), b',"gateway":',
             json.dumps(self.context.gateway.id).encode(), b',"messages":[',
             b",".join(b'{"key":' + json.dumps(k).encode() + b',"data":' + p + b"}" for k, p in items), b"]}"])
-        cfg = self.cfg
+        cfg = self.config
         try:
             resp = await self.pool.run(lambda: self.session.post(cfg.url, data=body, timeout=cfg.timeout,
                                                                  verify=cfg.verify), timeout=2 * cfg.timeout + 1)
@@ -157,7 +155,7 @@ class WebhookEgress(Egress):
                 continue
             backoff.reset()
             self._down.clear()
-            self.up(True, f"posting to {self.cfg.url}")
+            self.up(True, f"posting to {self.config.url}")
 
     def stats(self) -> dict[str, Any]:
         return {**super().stats(), "refused_by_platform": self.refused_by_platform}

@@ -77,7 +77,6 @@ class RobotCommands:
                 client.start()
 
     def _reject_feedback(self, detail: str) -> None:
-        self.robot.counters.receive()
         self.robot.reject("bad_cdr", detail)
 
     async def handle(self, command: Command) -> CommandReply:

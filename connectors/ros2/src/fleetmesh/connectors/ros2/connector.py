@@ -16,7 +16,7 @@ from fleetmesh.schemas import Command, CommandReply, CommandStatus
 __all__ = ["Ros2Connector"]
 
 
-class Ros2Connector(Connector):
+class Ros2Connector(Connector[Ros2Config]):
     """Opens a Zenoh session towards the robots, follows the rmw_zenoh graph, and serves every robot."""
 
     type_name = "ros2"
@@ -25,7 +25,6 @@ class Ros2Connector(Connector):
 
     def __init__(self, config: Ros2Config):
         super().__init__(config)
-        self.config: Ros2Config = config
         self.types = TypeRegistry(config.distro, config.definitions())
         self.link: RosLink | None = None
         self.graph: Graph | None = None

@@ -11,11 +11,15 @@ Hierarchy::
 
 from __future__ import annotations
 
+from fleetmesh.gateway.errors import ConnectorError
+
 __all__ = ["DecodeError", "EncodeError", "Ros2Error", "ServiceError", "UnknownTypeError"]
 
 
-class Ros2Error(Exception):
+class Ros2Error(ConnectorError):
     """Root of the ROS 2 connector's errors."""
+
+    category = "ros2"
 
 
 class UnknownTypeError(Ros2Error, ValueError):

@@ -65,20 +65,18 @@ class TopicRoute:
         """Map one sample and publish what it yields; problems are counted, never raised."""
         robot = self.robot
         if len(sample.payload) > self.max_payload:
-            robot.counters.receive()
             robot.reject("too_large", f"{self.topic}: {len(sample.payload)} bytes")
             return
         try:
             doc = self.decode(sample.payload)
         except DecodeError as exc:
-            robot.counters.receive()
             robot.reject("bad_cdr", f"{self.topic}: {exc}")
             return
         self.seen()
         try:
             self._publish(doc)
         except Exception as exc:  # a bug here must not take the connector down: count it, keep going
-            robot.reject("internal", f"{self.topic}: {type(exc).__name__}: {exc}")
+            robot.reject("internal", f"{self.topic}: {type(exc).__name__}: {exc}", counted=True)
 
     def _publish(self, doc: dict[str, Any]) -> None:
         robot = self.robot
@@ -86,26 +84,22 @@ class TopicRoute:
         if self.telemetry is not None:
             bad = first_non_finite(doc)
             if bad is not None and self.state is None:
-                robot.counters.receive()
                 robot.reject("non_finite", f"{self.topic}: {bad} is not a finite number")
                 return
             if bad is None:
                 try:
                     messages = self.telemetry(doc, robot.vars, robot_id=robot.robot_id, fleet=robot.fleet)
                 except MappingError as exc:
-                    robot.counters.receive()
                     robot.reject("mapping", f"{self.topic}: {exc}")
                     return
         if self.state is not None:
             try:
                 fields = self.state.partial(doc, robot.vars)
             except MappingError as exc:
-                robot.counters.receive()
                 robot.reject("mapping", f"{self.topic}: {exc}")
                 return
             bad = first_non_finite(fields)
             if bad is not None:
-                robot.counters.receive()
                 robot.reject("non_finite", f"{self.topic}: {bad} is not a finite number")
                 return
             if not robot.update(fields):
@@ -150,7 +144,6 @@ class MapRoute:
                 cells, map_id=self.map_id, robot_id=self.robot.robot_id, fleet=self.robot.fleet, resolution=res,
                 origin=Pose(**origin, frame_id=msg.header.frame_id or None), width=width, height=height)
         except (DecodeError, ValueError) as exc:
-            self.robot.counters.receive()
             self.robot.reject("map", f"{self.cfg.topic}: {exc}")
             return
         self.seen()
@@ -170,7 +163,6 @@ class MapRoute:
             if x < 0 or y < 0 or x + w > self.grid.width or y + h > self.grid.height:
                 raise ValueError(f"update {w}x{h} at ({x}, {y}) outside the {self.grid.width}x{self.grid.height} map")
         except (DecodeError, ValueError) as exc:
-            self.robot.counters.receive()
             self.robot.reject("map", f"{self.cfg.updates}: {exc}")
             return
         self.seen()

@@ -38,7 +38,7 @@ __all__ = ["TcpConnector"]
 _ID_RE = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.-]*$")
 
 
-class TcpConnector(Connector):
+class TcpConnector(Connector[TcpConfig]):
     """Robots over TCP (ARCL-style line protocols, packed binary frames), as a client or a server."""
 
     type_name = "tcp"
@@ -47,7 +47,6 @@ class TcpConnector(Connector):
 
     def __init__(self, config: TcpConfig):
         super().__init__(config)
-        self.config: TcpConfig = config
         self.profile = Profile(config)
         self.sessions: dict[str, Session] = {}
         """The live, logged-in session of each robot, by robot id."""

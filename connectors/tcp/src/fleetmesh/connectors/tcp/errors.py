@@ -22,6 +22,8 @@ the wrong size) is never raised: it is counted with ``robot.reject``.
 
 from __future__ import annotations
 
+from fleetmesh.gateway.errors import ConnectorError
+
 __all__ = [
     "ConnectionClosed",
     "FramingError",
@@ -34,7 +36,7 @@ __all__ = [
 ]
 
 
-class TcpError(Exception):
+class TcpError(ConnectorError):
     """Root of the tcp connector's errors."""
 
     category = "tcp"

@@ -227,7 +227,7 @@ class Session:
         self.tracker.feed(line)
 
     def _mapping_error(self, detail: str) -> None:
-        self.robot.reject("mapping", detail)
+        self.robot.reject("mapping", detail, counted=True)
 
     def _on_frame(self, doc: dict[str, Any]) -> None:
         self.frames += 1
