@@ -86,8 +86,8 @@ async def raw_phase(ports: list[int], units: int, blocks: list[tuple[str, int, i
 
     start, cpu = time.monotonic(), time.process_time()
     try:
-        await asyncio.wait_for(asyncio.gather(*(device(c, u) for c in clients for u in range(1, units + 1))),
-                               duration + WATCHDOG)
+        async with asyncio.timeout(duration + WATCHDOG):
+            await asyncio.gather(*(device(c, u) for c in clients for u in range(1, units + 1)))
     finally:
         for c in clients:
             c.close()
@@ -157,8 +157,8 @@ async def regime(args: argparse.Namespace, latency_ms: float, per_field: bool) -
         published = 0
         for r in range(args.rounds):
             raw.append(await raw_phase(ports, args.units, blocks, args.duration))
-            rate, cpu, pub = await asyncio.wait_for(fleetmesh_phase(ports, args.units, args.duration),
-                                                    args.duration + WATCHDOG)
+            async with asyncio.timeout(args.duration + WATCHDOG):
+                rate, cpu, pub = await fleetmesh_phase(ports, args.units, args.duration)
             ours.append((rate, cpu))
             published += pub
             print(f"round {r + 1}: raw {raw[-1][0]:7.0f} polls/s   fleetmesh {rate:7.0f} polls/s   "

@@ -89,7 +89,8 @@ async def test_a_malformed_request_gets_400_and_the_view_goes_on() -> None:
                     b"GET / HTTP/1.1\r\nHost: x\r\nTransfer-Encoding: xchunked\r\n\r\n0\r\n\r\n"):
             reader, writer = await asyncio.open_connection("127.0.0.1", port)
             writer.write(bad)
-            raw = await asyncio.wait_for(reader.read(), 5)  # read() returns: the server closed
+            async with asyncio.timeout(5):
+                raw = await reader.read()  # read() returns: the server closed
             writer.close()
             assert raw.startswith(b"HTTP/1.1 400 ") and b"malformed request" in raw
         assert (await _request(url + "api/view"))[0] == 200
@@ -115,7 +116,8 @@ async def test_the_page_script_renders_the_view(tmp_path: Path) -> None:
     try:
         proc = await asyncio.create_subprocess_exec(node, str(HARNESS), url, str(script),
                                                     stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.PIPE)
-        out, err = await asyncio.wait_for(proc.communicate(), 30)
+        async with asyncio.timeout(30):
+            out, err = await proc.communicate()
     finally:
         await web.close()
     assert proc.returncode == 0, err.decode()

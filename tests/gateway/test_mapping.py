@@ -19,7 +19,7 @@ from fleetmesh.gateway.mapping import (
 )
 from fleetmesh.gateway.normalize import StateNormalizer, TelemetryNormalizer
 from fleetmesh.gateway.units import from_si, to_si
-from fleetmesh.schemas import OperationalState, Severity, Telemetry
+from fleetmesh.schemas import OperationalState, RobotState, Severity, Telemetry
 
 MIR_LIKE = {
     "pose.x": "position.x",
@@ -42,8 +42,16 @@ DOC = {
 }
 
 
+def state_of(norm: StateNormalizer, doc: dict[str, object]) -> RobotState:
+    """The state a robot handle would make of ``doc``'s fields (its validation, its error)."""
+    try:
+        return RobotState.model_validate({**norm.partial(doc, {}), "robot_id": "r1", "fleet": "mir"})
+    except ValidationError as exc:
+        raise MappingError.invalid(exc) from None
+
+
 def test_mapping_produces_state_with_conversions() -> None:
-    state = StateNormalizer(MIR_LIKE)(DOC, {}, robot_id="r1", fleet="mir")
+    state = state_of(StateNormalizer(MIR_LIKE), DOC)
     assert state.pose is not None and state.pose.x == 1.5 and state.pose.y == -2.0
     assert state.pose.theta == pytest.approx(math.pi / 2)
     assert state.battery is not None and state.battery.percent == 87.5
@@ -107,7 +115,7 @@ def test_bad_specs_are_rejected_at_load() -> None:
 def test_state_validation_errors_become_mapping_errors() -> None:
     norm = StateNormalizer({"battery.percent": "b"})
     with pytest.raises(MappingError, match=r"battery\.percent"):
-        norm({"b": 250}, {}, robot_id="r", fleet="f")
+        state_of(norm, {"b": 250})
 
 
 def test_telemetry_readings_get_si_units() -> None:
@@ -247,3 +255,21 @@ def test_a_template_value_that_cannot_be_written_is_a_mapping_error(template: st
     """Not an OverflowError or a TypeError out of the connector's command handler, nor an infinity sent."""
     with pytest.raises(MappingError, match="template field 'x'"):
         Template(template).render({"x": value})
+
+
+@pytest.mark.parametrize("raw", [7, 2.5, -1e300, 10**400, True])
+def test_scaling_is_the_same_inline_and_after_a_coercion(raw: object) -> None:
+    spec = {"path": "v", "scale": 0.1, "offset": 2.0, "unit": "mm"}
+    inline = compile_mapping({"x": spec})
+    coerced = compile_mapping({"x": {**spec, "type": "float"}})
+    text = compile_mapping({"x": {**spec, "type": "float"}})
+    try:
+        expected = (float(raw) * 0.1 + 2.0) * 0.001  # type: ignore[arg-type]
+    except OverflowError:
+        for m in (inline, coerced):
+            with pytest.raises(MappingError, match="too large") as info:
+                m({"v": raw})
+            assert info.value.reason == "non_finite"
+        return
+    assert inline({"v": raw}) == coerced({"v": raw}) == text({"v": str(raw)} if raw is not True else {"v": 1}) \
+        == {"x": expected}

@@ -148,7 +148,8 @@ async def test_back_to_back_polling_stops_promptly(agv_sim, port):
                              timeout=15, message="50 polls")
             device = connector.devices[("agv", "agv-1")]
             # a cancel swallowed inside pymodbus would keep this poll loop (and the stop) going forever
-            await asyncio.wait_for(gateway.__aexit__(None, None, None), 15)
+            async with asyncio.timeout(15):
+                await gateway.__aexit__(None, None, None)
             polls = device.polls
             await asyncio.sleep(0.2)
             assert device.polls == polls

@@ -51,7 +51,9 @@ async def test_robots_dial_in_by_handshake_line(arcl: Any, password: str, connec
             # a stranger that never says who it is is dropped, counted
             reader, writer = await asyncio.open_connection("127.0.0.1", port)
             writer.write(b"hello\r\n")
-            assert await asyncio.wait_for(reader.read(), 10) == b""  # closed by the gateway
+            async with asyncio.timeout(10):
+                result = await reader.read()
+            assert result == b""  # closed by the gateway
             writer.close()
             assert gw.stats.connectors["arcl"].rejected["identify"] == 1
 

@@ -252,7 +252,8 @@ async def _run(args: argparse.Namespace, config: Any, procs: Processes, out: Pat
                 print(("\x1b[H\x1b[2J" if tty else "\n") + text, flush=True)
                 next_draw = now + (1.0 if tty else 5.0)
             with contextlib.suppress(TimeoutError):
-                await asyncio.wait_for(stop.wait(), 0.2)
+                async with asyncio.timeout(0.2):
+                    await stop.wait()
         print(render(table, status, feeder.progress()), flush=True)
         _write_outputs(out, table, status)
         return 0

@@ -33,7 +33,7 @@ from collections import Counter
 from collections.abc import AsyncIterator, Awaitable, Callable
 from dataclasses import dataclass
 from datetime import timedelta
-from typing import Any, TypeVar
+from typing import TYPE_CHECKING, Any, TypeAlias, TypeVar
 
 import zenoh
 import zenoh.ext
@@ -47,6 +47,11 @@ from fleetmesh.schemas import MESSAGES
 __all__ = ["Bus", "BusError", "Message", "QueryError", "decode", "encoding_for", "is_concrete", "zenoh_config"]
 
 log = logging.getLogger(__name__)
+
+if TYPE_CHECKING:
+    Declared: TypeAlias = (zenoh.Subscriber[None] | zenoh.ext.AdvancedSubscriber[None] | zenoh.Queryable[None]
+                           | zenoh.LivelinessToken)
+    """What the bus declares for its caller, until :meth:`Bus.undeclare`."""
 
 M = TypeVar("M", bound=BaseModel)
 T = TypeVar("T")
@@ -126,6 +131,13 @@ def _message(sample: zenoh.Sample) -> Message:
     )
 
 
+def _reply(reply: zenoh.Reply) -> Message | str:
+    """A query's reply copied out of Zenoh's objects: the Message, or the text of an error reply."""
+    if reply.ok is not None:
+        return _message(reply.ok)
+    return reply.err.payload.to_string() if reply.err is not None else "an empty reply"
+
+
 def decode(payload: bytes | Message, cls: type[M]) -> M:
     """Validate a payload (or a Message) as ``cls``."""
     raw = payload.payload if isinstance(payload, Message) else payload
@@ -142,7 +154,7 @@ class Bus:
         self.config = config or BusConfig()
         self.session: zenoh.Session | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
-        self._declared: list[Any] = []
+        self._declared: list[Declared] = []
         self._tasks: set[asyncio.Task[Any]] = set()
         self._publishers: dict[str, Any] = {}
         self._history = self.config.history
@@ -275,7 +287,7 @@ class Bus:
                 pub.undeclare()
 
     def subscribe_advanced(self, keyexpr: str, handler: Handler, *, history: bool = True,
-                           recovery_period: float | None = 1.0) -> Any:
+                           recovery_period: float | None = 1.0) -> Declared:
         """Like :meth:`subscribe`, but recovering from the publishers' caches: what was missed over a short
         outage (sequence gaps, and every ``recovery_period`` seconds a query for the latest) and, with
         ``history``, what was cached before this subscriber (or a late publisher) appeared."""
@@ -290,7 +302,7 @@ class Bus:
         self._declared.append(sub)
         return sub
 
-    def subscribe(self, keyexpr: str, handler: Handler) -> Any:
+    def subscribe(self, keyexpr: str, handler: Handler) -> Declared:
         """Call ``handler(Message)`` on the loop for every sample on ``keyexpr``; returns the subscriber."""
         sub = self._session.declare_subscriber(keyexpr, self._to_loop(handler, _message))
         self._declared.append(sub)
@@ -312,7 +324,7 @@ class Bus:
         finally:
             self.undeclare(sub)
 
-    def undeclare(self, entity: Any) -> None:
+    def undeclare(self, entity: Declared) -> None:
         """Undeclare a subscriber, queryable or token made by this bus."""
         if entity in self._declared:
             self._declared.remove(entity)
@@ -322,7 +334,7 @@ class Bus:
     # ------------------------------------------------------------------ queries
 
     def queryable(self, keyexpr: str, handler: Callable[[zenoh.Query], Awaitable[None] | None],
-                  *, complete: bool = False, exact: bool = False) -> Any:
+                  *, complete: bool = False, exact: bool = False) -> Declared:
         """Answer gets on ``keyexpr`` with ``handler(query)`` on the loop.
 
         The handler replies with ``query.reply(key, payload, encoding=...)``;
@@ -361,39 +373,50 @@ class Bus:
     async def get(self, selector: str, payload: bytes | str | None = None, *, timeout: float = 5.0,
                   encoding: zenoh.Encoding | None = None, attachment: str | None = None) -> list[Message]:
         """Query ``selector``; returns every OK reply. Raises QueryError when every reply is an error."""
+        kwargs: dict[str, Any] = {"timeout": timeout}
+        if payload is not None:
+            kwargs["payload"] = payload
+            kwargs["encoding"] = encoding or zenoh.Encoding.APPLICATION_JSON
+        if attachment is not None:
+            kwargs["attachment"] = attachment
         session = self._session
-
-        def run() -> tuple[list[Message], list[str]]:
-            kwargs: dict[str, Any] = {"timeout": timeout}
-            if payload is not None:
-                kwargs["payload"] = payload
-                kwargs["encoding"] = encoding or zenoh.Encoding.APPLICATION_JSON
-            if attachment is not None:
-                kwargs["attachment"] = attachment
-            oks, errs = [], []
-            for reply in session.get(selector, **kwargs):
-                if reply.ok is not None:
-                    oks.append(_message(reply.ok))
-                else:
-                    errs.append(reply.err.payload.to_string())
-            return oks, errs
-
-        assert self._loop is not None
-        oks, errs = await self._loop.run_in_executor(None, run)
+        replies = await self._replies(lambda handler: session.get(selector, handler, **kwargs), _reply)
+        oks = [r for r in replies if isinstance(r, Message)]
+        errs = [r for r in replies if isinstance(r, str)]
         if errs and not oks:
             raise QueryError("; ".join(errs))
         return oks
 
+    def _replies(self, query: Callable[[zenoh.handlers.Callback[zenoh.Reply]], None],
+                 convert: Callable[[zenoh.Reply], T]) -> asyncio.Future[list[T]]:
+        """The replies of a query, converted on Zenoh's thread and handed to the loop when Zenoh ends
+        the query (all answered, or its timeout): no thread waits for them."""
+        loop = self._loop
+        assert loop is not None
+        done: asyncio.Future[list[T]] = loop.create_future()
+        replies: list[T] = []
+
+        def settle() -> None:  # on the loop
+            if not done.done():  # the caller may have been cancelled meanwhile
+                done.set_result(replies)
+
+        def ended() -> None:  # on Zenoh's thread, once, after the last reply
+            with contextlib.suppress(RuntimeError):  # the loop closed while the query ran
+                loop.call_soon_threadsafe(settle)
+
+        query(zenoh.handlers.Callback(lambda reply: replies.append(convert(reply)), ended))
+        return done
+
     # ------------------------------------------------------------------ liveliness
 
-    def token(self, key: str) -> Any:
+    def token(self, key: str) -> Declared:
         """Declare a liveliness token at ``key``; undeclare it with :meth:`undeclare`."""
         token = self._session.liveliness().declare_token(key)
         self._declared.append(token)
         return token
 
     def watch_liveliness(self, keyexpr: str, handler: Callable[[str, bool], Awaitable[None] | None],
-                         *, history: bool = True) -> Any:
+                         *, history: bool = True) -> Declared:
         """Call ``handler(key, alive)`` on the loop as tokens matching ``keyexpr`` appear and vanish."""
 
         def convert(sample: zenoh.Sample) -> tuple[str, bool]:
@@ -407,10 +430,7 @@ class Bus:
 
     async def alive(self, keyexpr: str, *, timeout: float = 2.0) -> list[str]:
         """Keys of the liveliness tokens currently matching ``keyexpr``."""
-        session = self._session
-
-        def run() -> list[str]:
-            return [str(r.ok.key_expr) for r in session.liveliness().get(keyexpr, timeout=timeout) if r.ok]
-
-        assert self._loop is not None
-        return await self._loop.run_in_executor(None, run)
+        liveliness = self._session.liveliness()
+        keys = await self._replies(lambda handler: liveliness.get(keyexpr, handler, timeout=timeout),
+                                   lambda reply: str(reply.ok.key_expr) if reply.ok is not None else None)
+        return [k for k in keys if k is not None]

@@ -107,7 +107,6 @@ __all__ = [
     "MappingSpec",
     "RegexTemplate",
     "Template",
-    "TemplateField",
     "compile_mapping",
     "compile_path",
     "merge_fields",
@@ -349,17 +348,29 @@ _COERCE: dict[str, Callable[[Any], Any]] = {
 }
 
 
+def _scaling(spec: FieldSpec, n: int) -> tuple[str, dict[str, float]]:
+    """The one implementation of ``scale``, ``offset`` and ``unit``: the expression over ``raw`` (just
+    ``raw`` when there are none) and the constants it names, suffixed ``n`` to share a namespace."""
+    expr, consts = "raw", {}
+    factor = UNITS[spec.unit].factor if spec.unit else None
+    for op, name, value in (("*", "sc", spec.scale), ("+", "of", spec.offset), ("*", "fa", factor)):
+        if value is not None:
+            consts[f"{name}{n}"] = value
+            expr = f"({expr} {op} {name}{n})"
+    return expr, consts
+
+
 def _compile_post(target: str, spec: FieldSpec) -> Callable[[Any, Mapping[str, Any]], Any]:
     """The processing of a present raw value: map, list items, coercion, scale, offset, unit."""
     path = spec.path
     vmap = spec.map
     coerce = _COERCE[spec.type] if spec.type else None
-    scale, offset = spec.scale, spec.offset
-    factor = UNITS[spec.unit].factor if spec.unit else None
     has_default = "default" in spec.model_fields_set
     default = spec.default
     each = compile_mapping(spec.each) if spec.each is not None else None
-    numeric = scale is not None or offset is not None or factor is not None
+    expr, consts = _scaling(spec, 0)
+    # the expression the generated function inlines for plain numbers, here after the coercion
+    numeric: Callable[[Any], Any] | None = eval(f"lambda raw: {expr}", consts) if consts else None
 
     def post(raw: Any, ctx: Mapping[str, Any]) -> Any:
         if vmap is not None:
@@ -376,15 +387,10 @@ def _compile_post(target: str, spec: FieldSpec) -> Callable[[Any, Mapping[str, A
         try:
             if coerce is not None:
                 raw = coerce(raw)
-            if numeric:
+            if numeric is not None:
                 if isinstance(raw, bool) or not isinstance(raw, int | float):
                     raw = float(raw)
-                if scale is not None:
-                    raw = raw * scale
-                if offset is not None:
-                    raw = raw + offset
-                if factor is not None:
-                    raw = raw * factor
+                raw = numeric(raw)
         except (TypeError, ValueError) as exc:
             raise MappingError(f"{target}: {_preview(raw)} at {path!r} is not a number") from exc
         except OverflowError as exc:
@@ -492,19 +498,13 @@ def _generate(specs: dict[str, FieldSpec]) -> Callable[[Any, Mapping[str, Any]],
                   f"        raw = g{i}(doc, ctx)", "    if raw is None or raw is _M:",
                   _when_missing(env, i, spec, slot, f"{target}: missing {spec.path!r}")]
         plain = spec.map is None and spec.each is None and spec.type is None
-        factor = UNITS[spec.unit].factor if spec.unit else None
-        if plain and spec.scale is None and spec.offset is None and factor is None:
+        expr, consts = _scaling(spec, i)
+        if plain and not consts:
             lines += ["    else:", f"        {slot} = raw"]
             continue
         env[f"p{i}"] = _compile_post(target, spec)
         if plain:
-            expr = "raw"
-            if spec.scale is not None:
-                expr = f"({expr} * {spec.scale!r})"
-            if spec.offset is not None:
-                expr = f"({expr} + {spec.offset!r})"
-            if factor is not None:
-                expr = f"({expr} * {factor!r})"
+            env.update(consts)
             env[f"big{i}"] = f"{target}: the value at {spec.path!r} is too large for a number"
             lines += ["    elif type(raw) is float or type(raw) is int:", "        try:", f"            {slot} = {expr}",
                       "        except OverflowError:",  # an int past any float: free unless raised
@@ -708,5 +708,3 @@ class RegexTemplate:
     def __repr__(self) -> str:
         return f"RegexTemplate({self.source!r})"
 
-TemplateField = Template
-"""A config field holding a :class:`Template`, compiled when the config is validated."""

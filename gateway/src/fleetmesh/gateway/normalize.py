@@ -16,7 +16,7 @@ from pydantic import Field, TypeAdapter, ValidationError
 from fleetmesh.gateway.encoded import EncodedTelemetry
 from fleetmesh.gateway.mapping import FieldSpec, MappingError, MappingSpec, compile_mapping
 from fleetmesh.gateway.units import UNITS
-from fleetmesh.schemas import RobotState, Telemetry
+from fleetmesh.schemas import Telemetry
 from fleetmesh.schemas.models import SCHEMA_VERSION, utcnow
 
 __all__ = ["ReadingSpec", "StateNormalizer", "TelemetryNormalizer", "TelemetrySpec"]
@@ -38,18 +38,11 @@ _validate_telemetry = Telemetry.__pydantic_validator__.validate_python
 
 
 class StateNormalizer:
-    """Maps a document to a validated RobotState; raises MappingError with the reason."""
+    """Maps a document to RobotState fields (a robot handle validates them, with the other sources' fields);
+    raises MappingError with the reason."""
 
     def __init__(self, spec: MappingSpec | Mapping[str, Any]):
         self._mapping = compile_mapping(spec)
-
-    def __call__(self, doc: Any, ctx: Mapping[str, Any], **fixed: Any) -> RobotState:
-        fields = self._mapping(doc, ctx)
-        fields.update(fixed)
-        try:
-            return RobotState.model_validate(fields)
-        except ValidationError as exc:
-            raise MappingError.invalid(exc) from None
 
     def partial(self, doc: Any, ctx: Mapping[str, Any]) -> dict[str, Any]:
         """The mapped fields alone, unvalidated: for connectors that assemble a state from several sources."""

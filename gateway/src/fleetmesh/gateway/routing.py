@@ -79,7 +79,7 @@ def _check_patterns(value: list[str]) -> list[str]:
 class PlatformConfig(BaseModel):
     """A platform that uses the bus: what it may read and command, its credentials, its egress."""
 
-    model_config = ConfigDict(extra="forbid", arbitrary_types_allowed=True)
+    model_config = ConfigDict(extra="forbid")
 
     id: str = Field(..., pattern=r"^[A-Za-z0-9_][A-Za-z0-9_.-]*$", description="Platform id, sent with its commands.")
     token_env: str | None = Field(

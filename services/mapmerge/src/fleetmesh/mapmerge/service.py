@@ -164,7 +164,8 @@ class MapMergeService(Service):
             while True:
                 self._changed.clear()
                 try:
-                    await asyncio.wait_for(self._changed.wait(), timeout=self.cfg.debounce)
+                    async with asyncio.timeout(self.cfg.debounce):
+                        await self._changed.wait()
                 except TimeoutError:
                     break
             self._changed.clear()

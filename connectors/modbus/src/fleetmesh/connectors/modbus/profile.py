@@ -36,7 +36,7 @@ from fleetmesh.connectors.modbus.codec import (
     Table,
 )
 from fleetmesh.connectors.modbus.commands import CommandPlan, group_writes
-from fleetmesh.gateway.mapping import TemplateField
+from fleetmesh.gateway.mapping import Template
 from fleetmesh.gateway.normalize import ReadingSpec, StateNormalizer, TelemetryNormalizer
 from fleetmesh.gateway.targets import StateMapping, located_error
 
@@ -124,12 +124,11 @@ class RegisterSpec(BaseModel):
 class WriteSpec(BaseModel):
     """One write of a command: a register-map field and the value for it."""
 
-    # arbitrary types: Template (the mapping's TemplateField) has no pydantic schema of its own
-    model_config = ConfigDict(extra="forbid", arbitrary_types_allowed=True, populate_by_name=True)
+    model_config = ConfigDict(extra="forbid", populate_by_name=True)
 
     target: str = Field(..., alias="register",
                         description="Name of a coils or holding_registers field of the register map.")
-    value: TemplateField = Field(..., description="Constant or template, e.g. '${pose.x|mm|int}'.")
+    value: Template = Field(..., description="Constant or template, e.g. '${pose.x|mm|int}'.")
 
 
 class CommandSpec(BaseModel):

@@ -523,7 +523,8 @@ class MQTTClient:
             await self._drop()
             raise BrokerConnectError(f"cannot connect to {s.address.url}: {exc}") from exc
         try:
-            reason = await asyncio.wait_for(self._connack, s.connect_timeout)
+            async with asyncio.timeout(s.connect_timeout):
+                reason = await self._connack
         except TimeoutError:
             await self._drop()
             raise BrokerConnectError(f"no CONNACK from {s.address.url} within {s.connect_timeout} s") from None
@@ -543,7 +544,8 @@ class MQTTClient:
             return
         if self._client.disconnect() == MQTTErrorCode.MQTT_ERR_SUCCESS:
             with contextlib.suppress(TimeoutError):
-                await asyncio.wait_for(self._lost.wait(), 2.0)
+                async with asyncio.timeout(2.0):
+                    await self._lost.wait()
         sock = self._client.socket()
         if sock is not None:  # the DISCONNECT could not be written: close it ourselves
             self._unwatch(sock.fileno())
@@ -594,7 +596,8 @@ class MQTTClient:
         fut: asyncio.Future[ReasonCode | None] = self._loop.create_future()
         self._acks[info.mid] = fut
         try:
-            reason = await asyncio.wait_for(fut, timeout)
+            async with asyncio.timeout(timeout):
+                reason = await fut
         except TimeoutError:
             self._acks.pop(info.mid, None)
             raise PublishError(f"the broker did not acknowledge the publish to {topic} within {timeout} s") from None

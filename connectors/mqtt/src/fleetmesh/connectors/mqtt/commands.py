@@ -134,7 +134,8 @@ class CommandSet:
             if failed is not None:
                 return failed
             try:
-                status, message = await asyncio.wait_for(fut, route.cfg.timeout)
+                async with asyncio.timeout(route.cfg.timeout):
+                    status, message = await fut
             except TimeoutError:
                 return reply(command, CommandStatus.TIMEOUT,
                              f"no reply on {route.filter} within {route.cfg.timeout:g} s")

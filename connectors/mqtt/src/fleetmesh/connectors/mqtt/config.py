@@ -2,7 +2,7 @@
 
 Every model forbids unknown keys. Mappings are the gateway's shared mapping
 language (:mod:`fleetmesh.gateway.mapping`); payload templates are its
-``TemplateField``. Secrets come from the environment through ``${ENV}``.
+``Template``. Secrets come from the environment through ``${ENV}``.
 """
 
 from __future__ import annotations
@@ -16,7 +16,7 @@ from pydantic import Field, SecretStr, field_validator, model_validator
 from fleetmesh.connectors.mqtt.address import BrokerAddress, parse_broker_url
 from fleetmesh.connectors.mqtt.topics import check_filter, template_filter
 from fleetmesh.gateway.config import ConnectorConfig, StrictModel
-from fleetmesh.gateway.mapping import FieldSpec, Template, TemplateField
+from fleetmesh.gateway.mapping import FieldSpec, Template
 from fleetmesh.gateway.normalize import ReadingSpec
 from fleetmesh.gateway.targets import StateMapping
 from fleetmesh.schemas import ACTION_NAMES
@@ -130,7 +130,7 @@ class SubscriptionConfig(PayloadFormat):
 class ReplyConfig(PayloadFormat):
     """Where a command's reply comes back and how it is matched to the command."""
 
-    topic: TemplateField = Field(
+    topic: Template = Field(
         ..., description="Reply topic template, e.g. robots/${robot_id}/reply; levels with ${...} "
                          "are subscribed as '+'.")
     correlate: Literal["payload", "mqtt5"] = Field(
@@ -138,7 +138,7 @@ class ReplyConfig(PayloadFormat):
                                "mqtt5: MQTT 5 correlation data and response topic.")
     correlation: FieldSpec = Field(
         default_factory=lambda: FieldSpec(path="id"), description="Where the reply payload carries the correlation.")
-    correlation_value: TemplateField = Field(
+    correlation_value: Template = Field(
         default_factory=lambda: Template("${id}"), description="The correlation the command carries (rendered from the command).")
     status: FieldSpec | None = Field(
         None, description="Reply value mapped to a CommandStatus (succeeded, failed, rejected, accepted); "
@@ -164,8 +164,8 @@ class ReplyConfig(PayloadFormat):
 class CommandConfig(StrictModel):
     """How one action becomes an MQTT publish."""
 
-    topic: TemplateField = Field(..., description="Topic template, e.g. robots/${robot_id}/cmd.")
-    payload: TemplateField = Field(
+    topic: Template = Field(..., description="Topic template, e.g. robots/${robot_id}/cmd.")
+    payload: Template = Field(
         ..., description="Payload template: a structure is sent as JSON, a text as it renders.")
     qos: QoS = Field(1, description="Publish QoS.")
     retain: bool = Field(False, description="Publish retained.")

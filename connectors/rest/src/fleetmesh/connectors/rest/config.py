@@ -40,7 +40,7 @@ from pydantic import (
 from fleetmesh.gateway import keys
 from fleetmesh.gateway.config import ConnectorConfig
 from fleetmesh.gateway.http import HttpLimits
-from fleetmesh.gateway.mapping import FieldSpec, MappingError, Template, TemplateField
+from fleetmesh.gateway.mapping import FieldSpec, MappingError, Template
 from fleetmesh.gateway.normalize import TelemetrySpec
 from fleetmesh.gateway.targets import StateMapping
 
@@ -142,9 +142,9 @@ class EndpointConfig(_Strict):
     """One resource polled periodically and mapped into the state and/or telemetry."""
 
     name: str | None = Field(None, description="Name in logs (default: the path).")
-    path: TemplateField = Field(..., description="Path below the robot's base_url (a template), or a full URL.")
+    path: Template = Field(..., description="Path below the robot's base_url (a template), or a full URL.")
     method: Literal["GET", "POST"] = Field("GET", description="HTTP method of the poll.")
-    body: TemplateField | None = Field(None, description="JSON body of a POST poll (a template).")
+    body: Template | None = Field(None, description="JSON body of a POST poll (a template).")
     period: float = Field(1.0, gt=0, le=86400, description="Seconds between polls.")
     state: StateMapping | None = Field(None, description="Mapping into RobotState (merged with the other endpoints').")
     telemetry: TelemetrySpec = Field(default_factory=dict, description="Telemetry streams: name -> reading -> spec.")
@@ -166,8 +166,8 @@ class CommandConfig(_Strict):
     """How one action becomes an HTTP request, and how the answer becomes a reply."""
 
     method: HttpMethod = Field("POST", description="HTTP method.")
-    path: TemplateField = Field(..., description="Path below base_url (a template over the command's fields).")
-    body: TemplateField | None = Field(None, description="JSON body (a template); none for no body.")
+    path: Template = Field(..., description="Path below base_url (a template over the command's fields).")
+    body: Template | None = Field(None, description="JSON body (a template); none for no body.")
     success: list[int] = Field(default_factory=lambda: [200, 201, 202, 204],
                                description="Status codes that mean the robot took the command.")
     outcome: Literal["accepted", "succeeded"] = Field(

@@ -2,7 +2,7 @@
 
 Every model forbids unknown keys. Topic mappings are the gateway's shared
 mapping language over the decoded message (a dict of its fields, see
-:mod:`.types`); request and goal templates are its ``TemplateField``.
+:mod:`.types`); request and goal templates are its ``Template``.
 Settings given at the connector level (``transport``, ``profile``,
 ``topics``, ``commands``...) apply to every robot that does not set its own.
 """
@@ -17,7 +17,7 @@ from pydantic import Field, field_validator, model_validator
 
 from fleetmesh.gateway import keys
 from fleetmesh.gateway.config import BusConfig, ConnectorConfig, StrictModel
-from fleetmesh.gateway.mapping import FieldSpec, Template, TemplateField
+from fleetmesh.gateway.mapping import FieldSpec, Template
 from fleetmesh.gateway.normalize import ReadingSpec
 from fleetmesh.gateway.targets import StateMapping
 from fleetmesh.schemas import ACTION_NAMES
@@ -101,7 +101,7 @@ class CommandConfig(StrictModel):
     topic: str | None = Field(None, description="Topic to publish one message on.")
     action: str | None = Field(None, description="Action to send a goal to (its result is the reply).")
     type: str = Field(..., description="Type: pkg/srv/X for a service, pkg/msg/X for a topic, pkg/action/X.")
-    request: TemplateField = Field(
+    request: Template = Field(
         default_factory=lambda: Template({}), description="Request, message or goal template (${...} from the command).")
     success: FieldSpec | None = Field(
         None, description="Field of the service response or action result that says it worked (falsy: failed).")

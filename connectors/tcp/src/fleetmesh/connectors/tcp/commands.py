@@ -129,7 +129,8 @@ class CommandTracker:
             if not watch.waits:
                 return reply(command, CommandStatus.SUCCEEDED, f"sent {line!r}")
             try:
-                status, message = await asyncio.wait_for(asyncio.shield(watch.outcome), compiled.spec.timeout)
+                async with asyncio.timeout(compiled.spec.timeout):
+                    status, message = await asyncio.shield(watch.outcome)
             except TimeoutError:
                 if watch.accepted_line is not None:
                     return reply(command, CommandStatus.ACCEPTED,

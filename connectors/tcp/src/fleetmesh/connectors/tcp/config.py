@@ -23,7 +23,7 @@ from pydantic import (
 )
 
 from fleetmesh.gateway.config import ConnectorConfig
-from fleetmesh.gateway.mapping import MappingSpec, TemplateField
+from fleetmesh.gateway.mapping import MappingSpec, Template
 from fleetmesh.gateway.normalize import TelemetrySpec
 from fleetmesh.gateway.targets import StateMapping
 
@@ -339,7 +339,7 @@ class CommandSpec(_Strict):
     ``accepted``) pattern the command succeeds once its line is written.
     """
 
-    send: TemplateField = Field(..., description="Line template, e.g. 'goto ${goal}'.")
+    send: Template = Field(..., description="Line template, e.g. 'goto ${goal}'.")
     succeeded: list[str] = Field(default_factory=list, description="Patterns of success.")
     failed: list[str] = Field(default_factory=list, description="Patterns of failure (reply 'failed').")
     rejected: list[str] = Field(default_factory=list, description="Patterns of refusal (reply 'rejected').")

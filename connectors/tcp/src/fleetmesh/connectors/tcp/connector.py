@@ -134,8 +134,8 @@ class TcpConnector(Connector[TcpConfig]):
         cfg = self.config
         where = f"{entry.host}:{entry.port}"
         try:
-            stream, writer = await asyncio.wait_for(asyncio.open_connection(entry.host, entry.port),
-                                                    cfg.session.connect_timeout)
+            async with asyncio.timeout(cfg.session.connect_timeout):
+                stream, writer = await asyncio.open_connection(entry.host, entry.port)
         except TimeoutError:
             robot.failure(f"cannot connect to {where}: no answer within {cfg.session.connect_timeout:g} s", "connect")
             return False

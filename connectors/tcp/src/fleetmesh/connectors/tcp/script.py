@@ -67,7 +67,8 @@ async def expect(
             if remaining <= 0:
                 raise error(problem(f"no match within {timeout:g} s"))
             try:
-                line = await asyncio.wait_for(reader.next_event(), remaining)
+                async with asyncio.timeout(remaining):
+                    line = await reader.next_event()
             except TimeoutError:
                 raise error(problem(f"no match within {timeout:g} s")) from None
             except ConnectionClosed:

@@ -120,7 +120,8 @@ class Session:
             raise ConnectionClosed("the connection is closed")
         self.writer.write(text.encode(self.profile.encoding) + self.profile.terminator)
         try:
-            await asyncio.wait_for(self.writer.drain(), self.config.session.timeout)
+            async with asyncio.timeout(self.config.session.timeout):
+                await self.writer.drain()
         except TimeoutError:
             raise RobotUnresponsive(f"the robot read nothing for {self.config.session.timeout:g} s") from None
         except OSError as exc:
@@ -268,7 +269,8 @@ class Session:
                     break
                 pending.changed.clear()
                 with contextlib.suppress(TimeoutError):
-                    await asyncio.wait_for(pending.changed.wait(), remaining)
+                    async with asyncio.timeout(remaining):
+                        await pending.changed.wait()
         finally:
             self._reply = None
         if pending.fields:

@@ -1,0 +1,69 @@
+"""Bus.get and Bus.alive wait for their replies without holding a thread (the default executor stays free)."""
+
+from __future__ import annotations
+
+import asyncio
+import threading
+
+import pytest
+import zenoh
+
+from fleetmesh.gateway.bus import Bus, QueryError
+from fleetmesh.gateway.config import BusConfig
+from fleetmesh.gateway.testing import free_port, wait_until
+
+QUERIES = 40  # more than any default executor has threads (at most 32)
+
+
+@pytest.fixture
+async def buses():
+    port = free_port()
+    async with Bus(BusConfig(listen=[f"tcp/127.0.0.1:{port}"])) as server, \
+            Bus(BusConfig(listen=[], connect=[f"tcp/127.0.0.1:{port}"])) as client:
+        yield server, client
+
+
+async def test_pending_queries_leave_the_default_executor_free(buses: tuple[Bus, Bus]) -> None:
+    server, client = buses
+    held: list[zenoh.Query] = []  # a query lives (unanswered) while its Query object does
+    assert server.session is not None
+    queryable = server.session.declare_queryable("t/silent", held.append)
+    server.token("t/live/a")
+    await wait_until(lambda: client.alive("t/live/**"), message="the token")
+    gets = [asyncio.ensure_future(client.get("t/silent", timeout=30)) for _ in range(QUERIES)]
+    await wait_until(lambda: len(held) == QUERIES, message="every query arrived")
+    loop = asyncio.get_running_loop()
+    name = await loop.run_in_executor(None, lambda: threading.current_thread().name)
+    assert name and not any(t.done() for t in gets)  # the executor ran while every query waited
+    held.clear()  # dropping the queries ends them: no replies
+    queryable.undeclare()
+    assert await asyncio.gather(*gets) == [[]] * QUERIES
+
+
+async def test_a_cancelled_query_is_no_error_when_zenoh_ends_it(buses: tuple[Bus, Bus]) -> None:
+    server, client = buses
+    held: list[zenoh.Query] = []
+    assert server.session is not None
+    queryable = server.session.declare_queryable("t/slow", held.append)
+    get = asyncio.ensure_future(client.get("t/slow", timeout=30))
+    await wait_until(lambda: held, message="the query")
+    get.cancel()
+    held.clear()
+    queryable.undeclare()
+    await asyncio.sleep(0.2)  # Zenoh ends the query now; settling a cancelled wait must not raise
+    assert get.cancelled()
+    assert await client.get("t/slow", timeout=0.5) == []
+
+
+async def test_replies_errors_and_liveliness(buses: tuple[Bus, Bus]) -> None:
+    server, client = buses
+    server.queryable("t/ok", lambda q: q.reply("t/ok", b'{"a": 1}'))
+    server.queryable("t/err", lambda q: q.reply_err(b"refused"))
+    server.token("t/live/b")
+    await wait_until(lambda: client.alive("t/live/**"), message="the token")
+    [msg] = await client.get("t/ok")
+    assert (msg.key, msg.json()) == ("t/ok", {"a": 1})
+    with pytest.raises(QueryError, match="refused"):
+        await client.get("t/err")
+    assert await client.alive("t/live/**") == ["t/live/b"]
+    assert await client.get("t/nobody", timeout=0.5) == []
