@@ -60,6 +60,7 @@ from fleetmesh.schemas import (
 )
 
 if TYPE_CHECKING:
+    from fleetmesh.gateway.bus import Declared
     from fleetmesh.gateway.lvc import LastValueCache
 
 _validate_robot_state = RobotState.__pydantic_validator__.validate_python
@@ -133,7 +134,7 @@ class RobotHandle:
         self.fields: dict[str, Any] = {}
         self._parts: dict[object, dict[str, Any]] = {}
         self._telemetry_keys: dict[str, str] = {}
-        self._token: Any = None
+        self._token: Declared | None = None
         self._offline_published = False
         self.vars: dict[str, Any] = {"robot_id": robot_id, "fleet": fleet}
         self.log_extra = {"connector": context.name, "robot": f"{fleet}/{robot_id}"}
@@ -356,7 +357,7 @@ class ConnectorContext:
         self.robots: dict[tuple[str, str], RobotHandle] = {}
         self.on_publish: list[Callable[[str, BaseModel, bytes], None]] = []
         # one command queryable per fleet, not per robot: each callback queryable costs Zenoh a thread
-        self._cmd_queryables: dict[str, Any] = {}
+        self._cmd_queryables: dict[str, Declared] = {}
 
     def robot(self, robot_id: str, fleet: str | None = None) -> RobotHandle:
         """The handle of a robot (created on first use; its commands are answered from then on).

@@ -7,12 +7,15 @@ like) with every cached key the selector intersects.
 
 from __future__ import annotations
 
-from typing import Any
+from typing import TYPE_CHECKING
 
 import zenoh
 
 from fleetmesh.gateway import keys
 from fleetmesh.gateway.bus import Bus
+
+if TYPE_CHECKING:
+    from fleetmesh.gateway.bus import Declared
 
 __all__ = ["LastValueCache"]
 
@@ -23,7 +26,7 @@ class LastValueCache:
     def __init__(self, bus: Bus):
         self.bus = bus
         self._values: dict[str, tuple[bytes, zenoh.Encoding]] = {}
-        self._queryables: list[Any] = []
+        self._queryables: list[Declared] = []
 
     def start(self) -> None:
         """Declare the queryables."""
