@@ -54,6 +54,20 @@ Field spec keys (the same in every connector):
     condition (its path relative to the item); ``missing: true`` holds when
     the path is absent. A list of conditions must all hold. No case holding
     counts as a missing path (``default``, ``optional``, else an error).
+``items``
+    A list built item by item, instead of ``path``, ``const`` or ``first``:
+    each entry is a nested mapping over the whole document (``fields``) with
+    an optional ``when``; the list holds the entries whose conditions hold, in
+    order (an empty list when none does). A numeric error register becomes an
+    error entry this way::
+
+        errors:
+          items:
+            - when: {path: fault_code, not_in: [0]}
+              fields:
+                code: {path: fault_code, type: str}
+                severity: {const: fatal}
+                message: {path: fault_code, map: {1: motor overheat, 2: bumper}, default: drive fault}
 
 A mapping is compiled once, when its config loads, into one generated Python
 function (paths become subscripts); nothing is interpreted per message. Templates (``${path|filter}``) go the
@@ -87,12 +101,12 @@ __all__ = [
     "Case",
     "CompiledMapping",
     "Condition",
+    "Entry",
     "FieldSpec",
     "MappingError",
     "MappingSpec",
     "RegexTemplate",
     "Template",
-    "TemplateField",
     "compile_mapping",
     "compile_path",
     "merge_fields",
@@ -219,6 +233,8 @@ class FieldSpec(BaseModel):
     optional: bool = Field(False, description="Leave the field out when missing, instead of rejecting the message.")
     each: MappingSpec | None = Field(None, description="Mapping applied to every item of a list.")
     first: list[Case] | None = Field(None, description="Cases tried in order; the first whose 'when' holds gives the value.")
+    items: list[Entry] | None = Field(
+        None, description="A list of mapped entries over the whole document; those whose 'when' holds are kept.")
 
     @model_validator(mode="before")
     @classmethod
@@ -248,12 +264,16 @@ class FieldSpec(BaseModel):
 
     @model_validator(mode="after")
     def _one_source(self) -> FieldSpec:
-        sources = (self.path is not None) + ("const" in self.model_fields_set) + (self.first is not None)
+        sources = ((self.path is not None) + ("const" in self.model_fields_set) + (self.first is not None)
+                   + (self.items is not None))
         if sources != 1:
-            raise ValueError("give exactly one of 'path', 'const' or 'first'")
-        if self.first is not None and (self.map is not None or self.each is not None or self.type is not None
-                                       or self.scale is not None or self.offset is not None or self.unit):
+            raise ValueError("give exactly one of 'path', 'const', 'first' or 'items'")
+        processed = (self.map is not None or self.each is not None or self.type is not None
+                     or self.scale is not None or self.offset is not None or self.unit)
+        if self.first is not None and processed:
             raise ValueError("with 'first', put 'map', 'each', 'type', 'scale', 'offset' and 'unit' in its cases")
+        if self.items is not None and processed:
+            raise ValueError("with 'items', put 'map', 'type', 'scale', 'offset' and 'unit' in its entries' fields")
         return self
 
 
@@ -265,7 +285,26 @@ class Case(FieldSpec):
     @field_validator("when", mode="before")
     @classmethod
     def _one_or_many(cls, value: Any) -> Any:
-        return [value] if isinstance(value, dict) else value
+        return _listed(value)
+
+
+def _listed(value: Any) -> Any:
+    """A ``when`` of one condition as a list of one."""
+    return [value] if isinstance(value, dict) else value
+
+
+class Entry(BaseModel):
+    """One entry of ``items``: a nested mapping over the whole document, kept when ``when`` holds."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    when: list[Condition] | None = Field(None, description="A condition, or a list of them that must all hold.")
+    fields: MappingSpec = Field(..., description="The entry's fields: target field -> spec, over the document.")
+
+    @field_validator("when", mode="before")
+    @classmethod
+    def _one_or_many(cls, value: Any) -> Any:
+        return _listed(value)
 
 
 class MappingSpec(RootModel[dict[str, FieldSpec]]):
@@ -282,6 +321,7 @@ class MappingSpec(RootModel[dict[str, FieldSpec]]):
 
 FieldSpec.model_rebuild()
 Case.model_rebuild()
+Entry.model_rebuild()
 
 
 def _preview(value: Any) -> str:
@@ -308,17 +348,29 @@ _COERCE: dict[str, Callable[[Any], Any]] = {
 }
 
 
+def _scaling(spec: FieldSpec, n: int) -> tuple[str, dict[str, float]]:
+    """The one implementation of ``scale``, ``offset`` and ``unit``: the expression over ``raw`` (just
+    ``raw`` when there are none) and the constants it names, suffixed ``n`` to share a namespace."""
+    expr, consts = "raw", {}
+    factor = UNITS[spec.unit].factor if spec.unit else None
+    for op, name, value in (("*", "sc", spec.scale), ("+", "of", spec.offset), ("*", "fa", factor)):
+        if value is not None:
+            consts[f"{name}{n}"] = value
+            expr = f"({expr} {op} {name}{n})"
+    return expr, consts
+
+
 def _compile_post(target: str, spec: FieldSpec) -> Callable[[Any, Mapping[str, Any]], Any]:
     """The processing of a present raw value: map, list items, coercion, scale, offset, unit."""
     path = spec.path
     vmap = spec.map
     coerce = _COERCE[spec.type] if spec.type else None
-    scale, offset = spec.scale, spec.offset
-    factor = UNITS[spec.unit].factor if spec.unit else None
     has_default = "default" in spec.model_fields_set
     default = spec.default
     each = compile_mapping(spec.each) if spec.each is not None else None
-    numeric = scale is not None or offset is not None or factor is not None
+    expr, consts = _scaling(spec, 0)
+    # the expression the generated function inlines for plain numbers, here after the coercion
+    numeric: Callable[[Any], Any] | None = eval(f"lambda raw: {expr}", consts) if consts else None
 
     def post(raw: Any, ctx: Mapping[str, Any]) -> Any:
         if vmap is not None:
@@ -335,15 +387,10 @@ def _compile_post(target: str, spec: FieldSpec) -> Callable[[Any, Mapping[str, A
         try:
             if coerce is not None:
                 raw = coerce(raw)
-            if numeric:
+            if numeric is not None:
                 if isinstance(raw, bool) or not isinstance(raw, int | float):
                     raw = float(raw)
-                if scale is not None:
-                    raw = raw * scale
-                if offset is not None:
-                    raw = raw + offset
-                if factor is not None:
-                    raw = raw * factor
+                raw = numeric(raw)
         except (TypeError, ValueError) as exc:
             raise MappingError(f"{target}: {_preview(raw)} at {path!r} is not a number") from exc
         except OverflowError as exc:
@@ -396,6 +443,17 @@ def _compile_first(target: str, cases: list[Case]) -> Callable[[Any, Mapping[str
     return first
 
 
+def _compile_items(entries: list[Entry]) -> Callable[[Any, Mapping[str, Any]], list[dict[str, Any]]]:
+    """``value(doc, ctx)``: the mapped entries whose conditions hold, in order."""
+    compiled = [(tuple(_compile_condition(w) for w in entry.when or ()), compile_mapping(entry.fields))
+                for entry in entries]
+
+    def items(doc: Any, ctx: Mapping[str, Any]) -> list[dict[str, Any]]:
+        return [fields(doc, ctx) for tests, fields in compiled if all(t(doc, ctx) for t in tests)]
+
+    return items
+
+
 def _when_missing(env: dict[str, Any], i: int, spec: FieldSpec, slot: str, message: str) -> str:
     """The generated line for a missing value: the default, nothing (optional), or the error."""
     if "default" in spec.model_fields_set:
@@ -425,6 +483,10 @@ def _generate(specs: dict[str, FieldSpec]) -> Callable[[Any, Mapping[str, Any]],
                       _when_missing(env, i, spec, slot, f"{target}: no case of 'first' holds"),
                       "    else:", f"        {slot} = raw"]
             continue
+        if spec.items is not None:
+            env[f"l{i}"] = _compile_items(spec.items)
+            lines.append(f"    {slot} = l{i}(doc, ctx)")
+            continue
         if spec.path is None:
             env[f"c{i}"] = spec.const
             lines.append(f"    {slot} = c{i}")
@@ -436,19 +498,13 @@ def _generate(specs: dict[str, FieldSpec]) -> Callable[[Any, Mapping[str, Any]],
                   f"        raw = g{i}(doc, ctx)", "    if raw is None or raw is _M:",
                   _when_missing(env, i, spec, slot, f"{target}: missing {spec.path!r}")]
         plain = spec.map is None and spec.each is None and spec.type is None
-        factor = UNITS[spec.unit].factor if spec.unit else None
-        if plain and spec.scale is None and spec.offset is None and factor is None:
+        expr, consts = _scaling(spec, i)
+        if plain and not consts:
             lines += ["    else:", f"        {slot} = raw"]
             continue
         env[f"p{i}"] = _compile_post(target, spec)
         if plain:
-            expr = "raw"
-            if spec.scale is not None:
-                expr = f"({expr} * {spec.scale!r})"
-            if spec.offset is not None:
-                expr = f"({expr} + {spec.offset!r})"
-            if factor is not None:
-                expr = f"({expr} * {factor!r})"
+            env.update(consts)
             env[f"big{i}"] = f"{target}: the value at {spec.path!r} is too large for a number"
             lines += ["    elif type(raw) is float or type(raw) is int:", "        try:", f"            {slot} = {expr}",
                       "        except OverflowError:",  # an int past any float: free unless raised
@@ -652,5 +708,3 @@ class RegexTemplate:
     def __repr__(self) -> str:
         return f"RegexTemplate({self.source!r})"
 
-TemplateField = Template
-"""A config field holding a :class:`Template`, compiled when the config is validated."""

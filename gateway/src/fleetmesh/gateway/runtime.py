@@ -35,6 +35,7 @@ from fleetmesh.gateway.site import SiteFrames
 from fleetmesh.gateway.supervisor import supervise
 
 if TYPE_CHECKING:
+    from fleetmesh.gateway.egress import Egress
     from fleetmesh.gateway.ops import OpsEndpoint
 
 __all__ = ["Gateway", "StartError"]
@@ -65,10 +66,10 @@ class Gateway:
         self.cache = LastValueCache(self.bus)
         self.authorizer = Authorizer(config.platforms)
         self.sites = SiteFrames(self.bus, config.gateway.sites, config.gateway.log_interval)
-        self.connectors: list[Connector] = []
+        self.connectors: list[Connector[Any]] = []
         self.contexts: dict[str, ConnectorContext] = {}
         self.services: list[Service] = []
-        self.extensions: list[Any] = []
+        self.extensions: list[Egress[Any]] = []
         self._tasks: list[asyncio.Task[None]] = []
         self._stopped = asyncio.Event()
         self.health = Health(self)

@@ -41,8 +41,9 @@ from fleetmesh.connectors.rest.maps import RestMapConfig
 from fleetmesh.gateway import keys
 from fleetmesh.gateway.config import ConnectorConfig
 from fleetmesh.gateway.http import HttpLimits
-from fleetmesh.gateway.mapping import FieldSpec, MappingError, MappingSpec, Template, TemplateField
+from fleetmesh.gateway.mapping import FieldSpec, MappingError, Template
 from fleetmesh.gateway.normalize import TelemetrySpec
+from fleetmesh.gateway.targets import StateMapping
 from fleetmesh.gateway.tls import ServerTls
 
 __all__ = [
@@ -143,11 +144,11 @@ class EndpointConfig(_Strict):
     """One resource polled periodically and mapped into the state and/or telemetry."""
 
     name: str | None = Field(None, description="Name in logs (default: the path).")
-    path: TemplateField = Field(..., description="Path below the robot's base_url (a template), or a full URL.")
+    path: Template = Field(..., description="Path below the robot's base_url (a template), or a full URL.")
     method: Literal["GET", "POST"] = Field("GET", description="HTTP method of the poll.")
-    body: TemplateField | None = Field(None, description="JSON body of a POST poll (a template).")
+    body: Template | None = Field(None, description="JSON body of a POST poll (a template).")
     period: float = Field(1.0, gt=0, le=86400, description="Seconds between polls.")
-    state: MappingSpec | None = Field(None, description="Mapping into RobotState (merged with the other endpoints').")
+    state: StateMapping | None = Field(None, description="Mapping into RobotState (merged with the other endpoints').")
     telemetry: TelemetrySpec = Field(default_factory=dict, description="Telemetry streams: name -> reading -> spec.")
     replace: bool = Field(False, description="Drop the fields the other sources mapped when this one is read.")
 
@@ -167,8 +168,8 @@ class CommandConfig(_Strict):
     """How one action becomes an HTTP request, and how the answer becomes a reply."""
 
     method: HttpMethod = Field("POST", description="HTTP method.")
-    path: TemplateField = Field(..., description="Path below base_url (a template over the command's fields).")
-    body: TemplateField | None = Field(None, description="JSON body (a template); none for no body.")
+    path: Template = Field(..., description="Path below base_url (a template over the command's fields).")
+    body: Template | None = Field(None, description="JSON body (a template); none for no body.")
     success: list[int] = Field(default_factory=lambda: [200, 201, 202, 204],
                                description="Status codes that mean the robot took the command.")
     outcome: Literal["accepted", "succeeded"] = Field(
@@ -227,7 +228,7 @@ class PushConfig(_Strict):
     port: int = Field(8090, ge=0, le=65535, description="Port (0 picks a free one).")
     path: str = Field("/push", pattern=r"^/[^?#]*$", description="POST <path>/<robot_id>, or <path> with the id in the body.")
     robot_id: FieldSpec | None = Field(None, description="Where the body carries the robot id (default: the path).")
-    state: MappingSpec | None = Field(None, description="Mapping of a pushed document into RobotState.")
+    state: StateMapping | None = Field(None, description="Mapping of a pushed document into RobotState.")
     telemetry: TelemetrySpec = Field(default_factory=dict, description="Telemetry streams of a pushed document.")
     auth: Auth | None = Field(None, description="Credentials a pushing robot must present.")
     accept_unknown: bool = Field(False, description="Accept robots that are not in 'robots'.")

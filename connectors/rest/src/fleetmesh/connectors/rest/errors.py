@@ -21,6 +21,8 @@ Each :class:`RequestError` has a short ``category`` (``timeout``, ``connection``
 
 from __future__ import annotations
 
+from fleetmesh.gateway.errors import ConnectorError
+
 __all__ = [
     "AuthenticationError",
     "BadEncoding",
@@ -36,8 +38,10 @@ __all__ = [
 ]
 
 
-class RestError(Exception):
+class RestError(ConnectorError):
     """Root of the REST connector's errors."""
+
+    category = "rest"
 
 
 class RequestError(RestError):

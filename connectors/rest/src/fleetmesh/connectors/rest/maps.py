@@ -32,7 +32,7 @@ from pydantic import Field, model_validator
 
 from fleetmesh.connectors.rest.errors import BadResponse, HttpStatusError, RequestError
 from fleetmesh.gateway.gridcodec import GridDecoder, GridFormat, MapPublisher
-from fleetmesh.gateway.mapping import FieldSpec, MappingError, TemplateField, compile_mapping
+from fleetmesh.gateway.mapping import FieldSpec, MappingError, Template, compile_mapping
 
 if TYPE_CHECKING:
     from fleetmesh.connectors.rest.link import RobotLink
@@ -43,7 +43,7 @@ __all__ = ["MapWatcher", "RestMapConfig"]
 class RestMapConfig(GridFormat):
     """Where a robot serves its map and when to fetch it."""
 
-    path: TemplateField = Field(..., description="The map resource below base_url: a template over the robot's "
+    path: Template = Field(..., description="The map resource below base_url: a template over the robot's "
                                                  "variables and map_id (the id its status names).")
     id: FieldSpec | None = Field(None, description="Where the status endpoint's answer names the current map.")
     stamp: FieldSpec | None = Field(None, description="Where it says when that map last changed (a new value "

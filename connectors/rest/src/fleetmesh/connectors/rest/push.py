@@ -94,7 +94,6 @@ class PushReceiver:
             known = path_id is not None and path_id in self.known
             if known:
                 handle = self.context.robot(str(path_id))
-                handle.counters.receive()
                 handle.reject(exc.category, str(exc))
             raise PushError(400, str(exc), counted=known) from None
         docs = doc if isinstance(doc, list) and self.robot_id is not None and path_id is None else [doc]

@@ -23,8 +23,9 @@ from pydantic import (
 )
 
 from fleetmesh.gateway.config import ConnectorConfig
-from fleetmesh.gateway.mapping import MappingSpec, TemplateField
+from fleetmesh.gateway.mapping import MappingSpec, Template
 from fleetmesh.gateway.normalize import TelemetrySpec
+from fleetmesh.gateway.targets import StateMapping
 
 __all__ = [
     "BinaryFraming",
@@ -306,7 +307,7 @@ class LinePattern(_Strict):
     """
 
     match: str = Field(..., description="Regex; its named groups are the fields the mapping reads.")
-    state: MappingSpec | None = Field(None, description="Mapping from the groups to RobotState fields.")
+    state: StateMapping | None = Field(None, description="Mapping from the groups to RobotState fields.")
     telemetry: TelemetrySpec | None = Field(None, description="Telemetry streams from the groups.")
 
     _regex: re.Pattern[str] = PrivateAttr()
@@ -325,7 +326,7 @@ class LinePattern(_Strict):
 class FrameMapping(_Strict):
     """What every decoded binary frame feeds (its document: the named struct values)."""
 
-    state: MappingSpec | None = Field(None, description="Mapping from the frame's fields to RobotState.")
+    state: StateMapping | None = Field(None, description="Mapping from the frame's fields to RobotState.")
     telemetry: TelemetrySpec | None = Field(None, description="Telemetry streams from the frame's fields.")
 
 
@@ -338,7 +339,7 @@ class CommandSpec(_Strict):
     ``accepted``) pattern the command succeeds once its line is written.
     """
 
-    send: TemplateField = Field(..., description="Line template, e.g. 'goto ${goal}'.")
+    send: Template = Field(..., description="Line template, e.g. 'goto ${goal}'.")
     succeeded: list[str] = Field(default_factory=list, description="Patterns of success.")
     failed: list[str] = Field(default_factory=list, description="Patterns of failure (reply 'failed').")
     rejected: list[str] = Field(default_factory=list, description="Patterns of refusal (reply 'rejected').")

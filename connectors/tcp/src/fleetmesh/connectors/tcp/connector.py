@@ -38,7 +38,7 @@ __all__ = ["TcpConnector"]
 _ID_RE = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.-]*$")
 
 
-class TcpConnector(Connector):
+class TcpConnector(Connector[TcpConfig]):
     """Robots over TCP (ARCL-style line protocols, packed binary frames), as a client or a server."""
 
     type_name = "tcp"
@@ -47,7 +47,6 @@ class TcpConnector(Connector):
 
     def __init__(self, config: TcpConfig):
         super().__init__(config)
-        self.config: TcpConfig = config
         self.profile = Profile(config)
         self.sessions: dict[str, Session] = {}
         """The live, logged-in session of each robot, by robot id."""
@@ -135,8 +134,8 @@ class TcpConnector(Connector):
         cfg = self.config
         where = f"{entry.host}:{entry.port}"
         try:
-            stream, writer = await asyncio.wait_for(asyncio.open_connection(entry.host, entry.port),
-                                                    cfg.session.connect_timeout)
+            async with asyncio.timeout(cfg.session.connect_timeout):
+                stream, writer = await asyncio.open_connection(entry.host, entry.port)
         except TimeoutError:
             robot.failure(f"cannot connect to {where}: no answer within {cfg.session.connect_timeout:g} s", "connect")
             return False

@@ -123,7 +123,8 @@ class Session:
             raise ConnectionClosed("the connection is closed")
         self.writer.write(text.encode(self.profile.encoding) + self.profile.terminator)
         try:
-            await asyncio.wait_for(self.writer.drain(), self.config.session.timeout)
+            async with asyncio.timeout(self.config.session.timeout):
+                await self.writer.drain()
         except TimeoutError:
             raise RobotUnresponsive(f"the robot read nothing for {self.config.session.timeout:g} s") from None
         except OSError as exc:
@@ -236,7 +237,7 @@ class Session:
             self.tracker.feed(line)
 
     def _mapping_error(self, detail: str) -> None:
-        self.robot.reject("mapping", detail)
+        self.robot.reject("mapping", detail, counted=True)
 
     def _on_frame(self, doc: dict[str, Any]) -> None:
         self.frames += 1
@@ -278,7 +279,8 @@ class Session:
                     break
                 pending.changed.clear()
                 with contextlib.suppress(TimeoutError):
-                    await asyncio.wait_for(pending.changed.wait(), remaining)
+                    async with asyncio.timeout(remaining):
+                        await pending.changed.wait()
         finally:
             self._reply = None
             self.requests.answered(asked)
