@@ -361,10 +361,10 @@ class MapPublisher:
     def accept(self, result: Decoded) -> bool:
         """Count ``result`` and publish its grid if it is new; True when a grid was published."""
         handle = self.handle
-        handle.counters.receive()
         if result.error is not None:
             handle.reject(result.error.category, str(result.error))
             return False
+        handle.counters.receive()
         grid = result.grid
         if grid is None:
             handle.counters.unchange()

@@ -81,7 +81,6 @@ class MapRoute:
             except PayloadError:
                 self.context.reject(f"map_{exc.category}", f"{msg.topic}: {exc}")
                 return
-            publisher.handle.counters.receive()
             publisher.handle.reject(f"map_{exc.category}", f"{msg.topic}: {exc}")
             return
         try:

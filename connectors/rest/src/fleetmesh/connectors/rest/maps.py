@@ -154,7 +154,6 @@ class MapWatcher:
             handle.reject("map_id", f"map path: {exc}")
             return False
         except (BadResponse, HttpStatusError) as exc:
-            handle.counters.receive()
             handle.reject(f"map_{exc.category}", f"map {map_id or ''}: {exc}")
             return False
         except RequestError as exc:  # the status polls decide whether the robot is down
@@ -167,7 +166,6 @@ class MapWatcher:
             result = await link.pool.run(self.publisher.prepare, doc, link.vars, map_id, change_key,
                                          timeout=max(link.timeout, 30.0))
         except RequestError as exc:  # the decoder's thread did not finish in time
-            handle.counters.receive()
             handle.reject("map_timeout", f"map {map_id or ''}: decoding: {exc}")
             return False
         self._failed = False
