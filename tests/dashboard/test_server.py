@@ -70,7 +70,7 @@ def test_compose_keeps_walls_over_free_space_and_bounds_its_size() -> None:
     st.recursive(st.none() | st.booleans() | st.floats() | st.text(max_size=20),
                  lambda inner: st.lists(inner, max_size=4) | st.dictionaries(st.text(max_size=10), inner, max_size=4),
                  max_leaves=20).map(lambda d: json.dumps(d).encode()),
-    st.builds(lambda x, y, t: state("f", "r", (x, y, t)).model_dump_json().encode(),
+    st.builds(lambda x, y, t: _state_json(state("f", "r", (0.0, 0.0, 0.0)), x, y, t),
               st.floats(), st.floats(), st.floats()),
 ))
 def test_hostile_bus_messages_are_counted_and_never_placed(payload: bytes) -> None:
@@ -86,6 +86,13 @@ def test_hostile_bus_messages_are_counted_and_never_placed(payload: bytes) -> No
         assert all(math.isfinite(p[k]) for k in ("x", "y", "theta"))
     view.compose()()
     json.dumps(view.snapshot(lambda f, r: True), allow_nan=False)
+
+
+def _state_json(template: RobotState, x: float, y: float, theta: float) -> bytes:
+    """A state document whose site pose may hold what no model allows (NaN, Infinity): written as a peer could."""
+    doc = template.model_dump(mode="json", exclude_none=True)
+    doc["site_pose"].update(x=x, y=y, theta=theta)
+    return json.dumps(doc).encode()
 
 
 def test_a_message_at_another_robots_key_is_refused() -> None:

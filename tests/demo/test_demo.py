@@ -70,7 +70,8 @@ def test_demo_runs_every_protocol_and_merges_the_maps(tmp_path: Path) -> None:
     assert f"in a browser: {web}/" in res.stdout
     assert b"/static/dashboard.js" in page
     assert site_map and site_map["cells"], f"the web view never served the merged map; last view: {view}"
-    assert view["map"]["source"] == "fleetmesh/service/mapmerge/map"
+    assert view["map"]["source"] == "fleetmesh/site/site/map"  # the site registration service's map
+    assert "registered (" in res.stdout, "no robot was registered in the site frame"
     assert _robots(view) >= set(EXPECTED)
     assert view["header"][:2] == ["FLEET", "ROBOT"]
     assert any("exploration" in line for line in view["notes"]["Map merging"])
