@@ -18,8 +18,10 @@ from typing import Any, cast
 import pytest
 import yaml
 
+from fleetmesh.gateway import keys
 from fleetmesh.gateway.sim import SimConnector
-from fleetmesh.gateway.testing import free_port, running_gateway, wait_until
+from fleetmesh.gateway.testing import consumer_bus, free_port, running_gateway, wait_until
+from fleetmesh.schemas import RegistrationSource, RegistrationStatus, SiteRegistration, Transform2D
 
 from .conftest import REPO
 
@@ -285,3 +287,40 @@ async def test_a_mir_like_rest_robot_drives_an_order_whose_moves_are_only_accept
         sim.wait(10)
     assert vda_schemas.check_messages("2.1.0", [m for m in publisher.messages(f"{base}/")
                                                 if not m.topic.endswith(("/order", "/instantActions"))]) > 10
+
+
+async def test_site_frame_positions_and_orders(broker: Any, publisher: Any, vda_schemas: Any, tmp_path: Path) -> None:
+    """With ``frame: site`` the AGV reports its site pose (mapId = the site) once registered, nothing before; an
+    order node given in the site frame is driven in the robot's own frame."""
+    view = AGVView(publisher)
+    shift = Transform2D(x=10.0, y=-5.0, theta=math.pi / 2)
+    config = gateway_config(broker.url, "2.0.0", tmp_path / "mc.sqlite").replace(
+        "map_id: hall", "map_id: hall\n                frame: site")
+    async with running_gateway(config) as gw, consumer_bus(gw) as bus:
+        await wait_until(lambda: view.docs("visualization"), timeout=15, message="a visualization")
+        assert all("agvPosition" not in d for d in view.docs("state"))  # unregistered: no position is guessed
+        bus.publish(keys.registration("plant", "acme", "sim-0"), SiteRegistration(
+            site="plant", fleet="acme", robot_id="sim-0", status=RegistrationStatus.REGISTERED, transform=shift,
+            score=0.99, source=RegistrationSource.PINNED))
+        pos = (await wait_until(lambda: view.state().get("agvPosition"), timeout=15, message="a site position"))
+        assert pos["mapId"] == "plant"
+        vda_schemas.check("2.0.0", "state", view.state())
+        # the robot stands at its own (0, 0), site (10, -5); a node at site (10, -3) is own (2, 0):
+        # site = R(90 deg) own + (10, -5)
+        publisher.publish(f"{BASE}/instantActions", instant([{
+            "actionId": "init", "actionType": "initPosition", "actionParameters": [
+                {"key": "x", "value": 0.0}, {"key": "y", "value": 0.0}, {"key": "theta", "value": 0.0},
+                {"key": "mapId", "value": "hall"}, {"key": "lastNodeId", "value": "start"}]}], "2.0.0", 1))
+        await wait_until(lambda: view.action("init").get("actionStatus") == "FINISHED", message="initPosition")
+        site_node = {"x": 10.0, "y": -3.0, "theta": 0.0, "mapId": "plant"}
+        start = {**node("start", 0, 10.0, -5.0), "nodePosition": {**site_node, "y": -5.0}}
+        publisher.publish(f"{BASE}/order", order("o-site", 0, [start, {**node("a", 2, 0, 0), "nodePosition": site_node}],
+                                                 "2.0.0", 2))
+        sim = cast(SimConnector, gw.contexts["sim"].connector).sims["sim-0"]
+        try:
+            await wait_until(lambda: view.state().get("lastNodeId") == "a", timeout=30, message="the site node")
+        except AssertionError:
+            raise AssertionError(json.dumps(view.state())[:3000]) from None
+        assert abs(sim.x - 2000.0) < 100 and abs(sim.y) < 100, (sim.x, sim.y)  # the sim counts in mm
+        last = view.state()["agvPosition"]
+        assert abs(last["x"] - 10.0) < 0.1 and abs(last["y"] + 3.0) < 0.1, last

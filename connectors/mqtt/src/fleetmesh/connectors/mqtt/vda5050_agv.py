@@ -92,6 +92,10 @@ class VDA5050EgressConfig(StrictModel):
     manufacturer: str | None = Field(None, description="Manufacturer of every robot (default: its fleet).")
     action_states: int = Field(20, ge=0, le=1000, description="Finished instant actions kept in state, per robot.")
     map_id: str = Field("map", description="mapId of a robot whose pose names no frame.")
+    frame: Literal["own", "site"] = Field(
+        "own", description="own: agvPosition is the robot's own pose; site: its site pose (mapId = the site, see "
+        "docs/site.md), and no agvPosition while the robot is not registered. Order nodes whose mapId is a site "
+        "are driven in the robot's own frame by the gateway either way.")
     deviation_xy: float = Field(0.5, gt=0, description="How far (m) the robot may be from the first node of a "
                                                        "new order when the node gives no allowedDeviationXY.")
     nodes: dict[str, Pose] = Field(default_factory=dict,
@@ -293,10 +297,18 @@ class VDA5050Encoder:
         return rows
 
     def _position(self, s: RobotState) -> dict[str, Any] | None:
-        if s.pose is None:
+        pose = s.site_pose if self.cfg.frame == "site" else s.pose
+        if pose is None:
             return None
-        return {"x": s.pose.x, "y": s.pose.y, "theta": angle(s.pose.theta), "mapId": s.pose.frame_id or self.cfg.map_id,
+        return {"x": pose.x, "y": pose.y, "theta": angle(pose.theta), "mapId": pose.frame_id or self.cfg.map_id,
                 "positionInitialized": True}
+
+    @staticmethod
+    def _pose_in(s: RobotState, frame: str | None) -> Pose | None:
+        """The robot's pose in ``frame``: its site pose when the frame is that site's, else its own pose."""
+        if frame is not None and s.site_pose is not None and s.site_pose.frame_id == frame:
+            return s.site_pose
+        return s.pose
 
     def _velocity(self, s: RobotState) -> dict[str, Any] | None:
         v = s.velocity
@@ -499,7 +511,7 @@ class VDA5050Encoder:
             agv.reply_id = order_id
         else:
             pose = self._node_pose(first)
-            here = agv.last.pose if agv.last is not None else None
+            here = self._pose_in(agv.last, pose.frame_id) if agv.last is not None and pose is not None else None
             if pose is not None and here is not None:
                 limit = first.get("nodePosition", {}).get("allowedDeviationXY") or self.cfg.deviation_xy
                 off = math.hypot(pose.x - here.x, pose.y - here.y)
@@ -629,8 +641,9 @@ class VDA5050Encoder:
                     if op in (OperationalState.MOVING, OperationalState.DOCKING, OperationalState.PAUSED):
                         moved = True
                         continue
-                    if pose is not None and s.pose is not None:
-                        if math.hypot(s.pose.x - pose.x, s.pose.y - pose.y) <= limit:
+                    here = self._pose_in(s, pose.frame_id) if pose is not None else None
+                    if pose is not None and here is not None:
+                        if math.hypot(here.x - pose.x, here.y - pose.y) <= limit:
                             return CommandReply(id=node["nodeId"], status=CommandStatus.SUCCEEDED, message="arrived")
                     elif pose is None and moved:
                         return CommandReply(id=node["nodeId"], status=CommandStatus.SUCCEEDED, message="stopped")
