@@ -28,6 +28,7 @@ def _version() -> str:
 
 
 def _bus_options(parser: argparse.ArgumentParser, mode: str = "peer") -> None:
+    """Add the ``-e/-l/--mode`` options that join the bus to ``parser`` (``mode``: the default session mode)."""
     g = parser.add_argument_group("bus", "how to join the Zenoh bus")
     g.add_argument("--connect", "-e", action="append", default=None, metavar="ENDPOINT",
                    help="endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable)")
@@ -39,6 +40,7 @@ def _bus_options(parser: argparse.ArgumentParser, mode: str = "peer") -> None:
 
 
 def _bus_config(args: argparse.Namespace, base: Any = None) -> Any:
+    """The BusConfig those options give, over ``base`` (a config's own) when given."""
     from fleetmesh.gateway.config import BusConfig
 
     cfg = base.model_copy() if base is not None else BusConfig(mode=args.default_mode, listen=[])

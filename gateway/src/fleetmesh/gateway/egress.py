@@ -49,14 +49,15 @@ import time
 from collections import Counter
 from collections.abc import Callable
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, ClassVar, Literal
+from typing import TYPE_CHECKING, Any, ClassVar
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ValidationError
 
 from fleetmesh.gateway import keys
-from fleetmesh.gateway.backoff import Backoff, BackoffConfig
+from fleetmesh.gateway.backoff import Backoff
 from fleetmesh.gateway.buffer import DiskBuffer, Row
 from fleetmesh.gateway.bus import Message, QueryError, encoding_for
+from fleetmesh.gateway.egressconfig import BufferConfig, EgressConfig, Stream
 from fleetmesh.gateway.ratelimit import RateLimitedLog
 from fleetmesh.gateway.routing import PlatformConfig, credentials
 from fleetmesh.schemas import (
@@ -79,13 +80,11 @@ __all__ = [
     "EgressContext",
     "EgressError",
     "EgressUnavailable",
+    "Stream",
     "start_egress",
 ]
 
 log = logging.getLogger(__name__)
-
-Stream = Literal["state", "presence", "telemetry", "map"]
-_DEFAULT_STREAMS: list[Stream] = ["state", "presence"]
 
 _MODELS: dict[str, type[BaseModel]] = {"state": RobotState, "presence": Presence, "telemetry": Telemetry,
                                        "map": OccupancyGrid}
@@ -97,38 +96,6 @@ class EgressError(Exception):
 
 class EgressUnavailable(EgressError):
     """The platform cannot be reached now; what was being delivered stays buffered."""
-
-
-class BufferConfig(BaseModel):
-    """The platform's disk buffer (one SQLite file in WAL mode)."""
-
-    model_config = ConfigDict(extra="forbid")
-
-    path: str | None = Field(
-        None, description="SQLite file; relative paths are relative to the config file's folder "
-                          "(default: fleetmesh-buffer/<gateway>-<platform>.sqlite there).")
-    max_rows: int = Field(100_000, ge=1, description="At most this many messages kept for the platform.")
-    max_bytes: int = Field(64 * 1024 * 1024, ge=1024, description="At most this many payload bytes kept.")
-    overflow: Literal["drop_oldest", "refuse_newest"] = Field(
-        "drop_oldest", description="When full: drop the oldest messages, or refuse the newest (both counted).")
-    flush_interval: float = Field(0.05, gt=0, le=5, description="Seconds new messages are gathered before a write.")
-    batch: int = Field(200, ge=1, le=10_000, description="Messages per delivery.")
-
-
-class EgressConfig(BaseModel):
-    """Fields every egress block has; each egress plugin's ``Config`` extends this."""
-
-    model_config = ConfigDict(extra="forbid")
-
-    type: str = Field(..., description="Egress plugin type (mqtt, webhook).")
-    source: Literal["local", "bus"] = Field(
-        "local", description="local: this gateway's robots; bus: every robot on the bus (the union of all "
-                             "gateways; configure such an egress on one gateway only).")
-    streams: list[Stream] = Field(default_factory=lambda: list(_DEFAULT_STREAMS),
-                                  description="What to re-publish: state, presence, telemetry, map.")
-    buffer: BufferConfig = Field(default_factory=BufferConfig, description="The disk buffer.")
-    backoff: BackoffConfig = Field(default_factory=lambda: BackoffConfig(initial=0.2, maximum=10.0),
-                                   description="Pacing of delivery retries while the platform is away.")
 
 
 class EgressContext:

@@ -23,16 +23,14 @@ import hmac
 import json
 import logging
 import os
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import zenoh
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from fleetmesh.gateway import keys
+from fleetmesh.gateway.egressconfig import EgressConfig
 from fleetmesh.schemas import Command
-
-if TYPE_CHECKING:
-    from fleetmesh.gateway.egress import EgressConfig
 
 __all__ = ["Authorizer", "PlatformConfig", "Selector", "claimed_platform", "credentials"]
 
@@ -104,8 +102,6 @@ class PlatformConfig(BaseModel):
     @field_validator("egress")
     @classmethod
     def _egress_validated(cls, value: Any) -> Any:
-        from fleetmesh.gateway.egress import EgressConfig
-
         if value is not None and not isinstance(value, EgressConfig):
             raise ValueError("egress must be validated by its plugin's Config (load the file with load_config)")
         return value
