@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 import socket
 
-from fleetmesh.gateway.client import FleetClient
+from fleetmesh.gateway.sdk import FleetClient
 from fleetmesh.gateway.testing import consumer_bus, free_port, running_gateway, wait_until
 
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from typing import Any
 
-from fleetmesh.gateway.hookspecs import hookimpl
+from fleetmesh.gateway.sdk import hookimpl
 
 
 @hookimpl

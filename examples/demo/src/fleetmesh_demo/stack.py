@@ -18,13 +18,18 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from fleetmesh.gateway import keys
-from fleetmesh.gateway.bus import Bus, Message
-from fleetmesh.gateway.client import FleetClient
-from fleetmesh.gateway.config import BusConfig, ConfigError, load_config
+from fleetmesh.gateway.config import load_config
 from fleetmesh.gateway.runtime import Gateway
+from fleetmesh.gateway.sdk import (
+    Bus,
+    BusConfig,
+    ConfigError,
+    FleetClient,
+    Message,
+    RobotTable,
+    keys,
+)
 from fleetmesh.gateway.testing import free_port
-from fleetmesh.gateway.watch import RobotTable
 from fleetmesh.schemas import (
     MoveTo,
     MoveToGoal,

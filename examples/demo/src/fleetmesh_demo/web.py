@@ -14,8 +14,7 @@ from typing import Any
 
 from fleetmesh.dashboard.access import BusAccess
 from fleetmesh.dashboard.server import Dashboard
-from fleetmesh.gateway import keys
-from fleetmesh.gateway.bus import Bus
+from fleetmesh.gateway.sdk import Bus, keys
 
 __all__ = ["MERGED_MAP", "WebView"]
 

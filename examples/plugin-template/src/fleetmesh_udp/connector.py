@@ -9,10 +9,16 @@ from typing import Literal
 
 from pydantic import Field
 
-from fleetmesh.gateway.config import ConnectorConfig
-from fleetmesh.gateway.connector import Connector, ConnectorContext
-from fleetmesh.gateway.mapping import FieldSpec, MappingError, MappingSpec, compile_mapping
-from fleetmesh.gateway.normalize import StateNormalizer
+from fleetmesh.gateway.sdk import (
+    Connector,
+    ConnectorConfig,
+    ConnectorContext,
+    FieldSpec,
+    MappingError,
+    MappingSpec,
+    StateNormalizer,
+    compile_mapping,
+)
 
 
 class UdpJsonConfig(ConnectorConfig):

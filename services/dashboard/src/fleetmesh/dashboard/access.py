@@ -17,12 +17,11 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING, Protocol
 
-from fleetmesh.gateway.bus import Bus
-from fleetmesh.gateway.client import FleetClient
+from fleetmesh.gateway.sdk import Bus, FleetClient
 from fleetmesh.schemas import Command, CommandReply, MoveTo, Pose
 
 if TYPE_CHECKING:
-    from fleetmesh.gateway.egress import EgressContext
+    from fleetmesh.gateway.sdk import EgressContext
 
 __all__ = ["Access", "BusAccess", "PlatformAccess"]
 

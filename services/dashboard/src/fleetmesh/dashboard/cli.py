@@ -9,7 +9,7 @@ import os
 import signal
 import sys
 
-from fleetmesh.gateway.cli import add_bus_options, bus_config_from_args
+from fleetmesh.gateway.sdk import add_bus_options, bus_config_from_args
 
 __all__ = ["add_arguments", "run"]
 
@@ -33,7 +33,7 @@ def run(args: argparse.Namespace) -> int:
     """Serve until SIGINT/SIGTERM (or ``--duration``)."""
     from fleetmesh.dashboard.access import BusAccess
     from fleetmesh.dashboard.server import Dashboard, parse_listen
-    from fleetmesh.gateway.bus import Bus
+    from fleetmesh.gateway.sdk import Bus
 
     try:
         parse_listen(args.http)

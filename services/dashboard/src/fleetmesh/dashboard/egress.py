@@ -23,9 +23,15 @@ from pydantic import Field, field_validator
 
 from fleetmesh.dashboard.access import PlatformAccess
 from fleetmesh.dashboard.server import Dashboard, parse_listen
-from fleetmesh.gateway.backoff import BackoffConfig
-from fleetmesh.gateway.egress import BufferConfig, Egress, EgressConfig, EgressContext, Stream
-from fleetmesh.gateway.routing import PlatformConfig
+from fleetmesh.gateway.sdk import (
+    BackoffConfig,
+    BufferConfig,
+    Egress,
+    EgressConfig,
+    EgressContext,
+    PlatformConfig,
+    Stream,
+)
 
 __all__ = ["DashboardConfig", "DashboardEgress"]
 

@@ -32,10 +32,16 @@ import orjson
 
 from fleetmesh.dashboard.access import Access
 from fleetmesh.dashboard.view import FleetView
-from fleetmesh.gateway import keys
-from fleetmesh.gateway.bus import Bus
-from fleetmesh.gateway.http import HttpError, HttpLimits, HttpServer, Request, Response
-from fleetmesh.gateway.ratelimit import RateLimitedLog
+from fleetmesh.gateway.sdk import (
+    Bus,
+    HttpError,
+    HttpLimits,
+    HttpServer,
+    RateLimitedLog,
+    Request,
+    Response,
+    keys,
+)
 from fleetmesh.schemas import Command, CommandReply, CommandStatus, MoveTo, Pose
 
 __all__ = ["MAX_PENDING", "Dashboard", "parse_listen"]

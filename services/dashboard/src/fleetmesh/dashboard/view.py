@@ -20,10 +20,7 @@ from typing import Any
 from pydantic import BaseModel, ValidationError
 
 from fleetmesh.dashboard.sitemap import SiteGrid, compose
-from fleetmesh.gateway import keys
-from fleetmesh.gateway.bus import Message
-from fleetmesh.gateway.ratelimit import RateLimitedLog
-from fleetmesh.gateway.watch import RobotTable
+from fleetmesh.gateway.sdk import Message, RateLimitedLog, RobotTable, keys
 from fleetmesh.schemas import (
     CommandReply,
     OccupancyGrid,

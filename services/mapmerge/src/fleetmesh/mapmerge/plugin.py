@@ -11,7 +11,7 @@ import importlib
 import sys
 from typing import Any
 
-from fleetmesh.gateway.hookspecs import hookimpl
+from fleetmesh.gateway.sdk import hookimpl
 
 __all__ = ["fleetmesh_cli_commands", "fleetmesh_services"]
 

@@ -27,10 +27,7 @@ from typing import Any, ClassVar, Literal
 
 from pydantic import Field
 
-from fleetmesh.gateway import keys
-from fleetmesh.gateway.bus import Message
-from fleetmesh.gateway.config import ServiceConfig
-from fleetmesh.gateway.service import Service, ServiceContext
+from fleetmesh.gateway.sdk import Message, Service, ServiceConfig, ServiceContext, keys
 from fleetmesh.mapmerge.errors import MapMergeError
 from fleetmesh.mapmerge.grid import GridMap, from_occupancy_grid, to_occupancy_grid
 from fleetmesh.mapmerge.merge import DEFAULT_DETECTOR, MergeResult, merge

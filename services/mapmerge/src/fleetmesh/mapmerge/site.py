@@ -27,11 +27,16 @@ from typing import Any, ClassVar, Literal
 import zenoh
 from pydantic import Field, field_validator, model_validator
 
-from fleetmesh.gateway import keys
-from fleetmesh.gateway.bus import Message, encoding_for
-from fleetmesh.gateway.config import ServiceConfig, StrictModel
-from fleetmesh.gateway.service import Service, ServiceContext
-from fleetmesh.gateway.site import apply
+from fleetmesh.gateway.sdk import (
+    Message,
+    Service,
+    ServiceConfig,
+    ServiceContext,
+    StrictModel,
+    encoding_for,
+    keys,
+)
+from fleetmesh.gateway.sdk import apply_transform as apply
 from fleetmesh.mapmerge.errors import MapMergeError
 from fleetmesh.mapmerge.grid import GridMap, from_occupancy_grid, load_map, to_occupancy_grid
 from fleetmesh.mapmerge.merge import DEFAULT_DETECTOR

@@ -29,7 +29,9 @@ from dataclasses import dataclass, field
 from datetime import datetime
 from typing import Any
 
-from fleetmesh.gateway.site import apply, compose, invert
+from fleetmesh.gateway.sdk import apply_transform as apply
+from fleetmesh.gateway.sdk import compose_transforms as compose
+from fleetmesh.gateway.sdk import invert_transform as invert
 from fleetmesh.mapmerge.site_solve import Group, GroupsResult, Link
 from fleetmesh.schemas import (
     RegistrationSource,

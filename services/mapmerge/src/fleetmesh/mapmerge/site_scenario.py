@@ -17,7 +17,8 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from fleetmesh.gateway.site import apply, invert
+from fleetmesh.gateway.sdk import apply_transform as apply
+from fleetmesh.gateway.sdk import invert_transform as invert
 from fleetmesh.mapmerge.generate import LidarConfig, cast_rays, known_bbox, plan_route, warehouse
 from fleetmesh.mapmerge.grid import UNKNOWN, GridMap
 from fleetmesh.schemas import Transform2D

@@ -22,7 +22,7 @@ from fleetmesh.connectors.modbus.errors import (
     ModbusRequestError,
 )
 from fleetmesh.connectors.modbus.link import Link
-from fleetmesh.gateway.mapping import Template
+from fleetmesh.gateway.sdk import Template
 
 __all__ = ["CommandPlan", "Outcome", "WriteGroup", "group_writes"]
 

@@ -33,7 +33,7 @@ from pydantic import (
 )
 
 from fleetmesh.connectors.modbus.profile import Profile, load_profile_file, located_error
-from fleetmesh.gateway.config import ConnectorConfig
+from fleetmesh.gateway.sdk import ConnectorConfig
 
 __all__ = ["DeviceConfig", "ModbusConfig"]
 

@@ -10,14 +10,14 @@ from fleetmesh.connectors.modbus.device import Device
 from fleetmesh.connectors.modbus.errors import EncodeError
 from fleetmesh.connectors.modbus.link import Link
 from fleetmesh.connectors.modbus.pymodbus_log import route_pymodbus_log
-from fleetmesh.gateway.connector import (
+from fleetmesh.gateway.sdk import (
     Connector,
     ConnectorContext,
+    MappingError,
     RobotHandle,
     command_context,
     reply,
 )
-from fleetmesh.gateway.mapping import MappingError
 from fleetmesh.schemas import Command, CommandReply, CommandStatus
 from fleetmesh.schemas.models import action_name
 

@@ -9,8 +9,7 @@ from fleetmesh.connectors.modbus.config import DeviceConfig
 from fleetmesh.connectors.modbus.errors import ModbusExceptionResponse, ModbusUnreachable
 from fleetmesh.connectors.modbus.link import Link
 from fleetmesh.connectors.modbus.profile import Profile
-from fleetmesh.gateway.backoff import Backoff, BackoffConfig
-from fleetmesh.gateway.connector import RobotHandle
+from fleetmesh.gateway.sdk import Backoff, BackoffConfig, RobotHandle
 
 __all__ = ["Device"]
 

@@ -27,7 +27,7 @@ from fleetmesh.connectors.modbus.errors import (
     ModbusTimeout,
     ModbusUnreachable,
 )
-from fleetmesh.gateway.backoff import Backoff, BackoffConfig
+from fleetmesh.gateway.sdk import Backoff, BackoffConfig
 
 __all__ = ["Link", "LinkStats"]
 

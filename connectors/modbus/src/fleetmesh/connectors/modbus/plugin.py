@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from fleetmesh.gateway.hookspecs import hookimpl
+from fleetmesh.gateway.sdk import hookimpl
 
 
 @hookimpl

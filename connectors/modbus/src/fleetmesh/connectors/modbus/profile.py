@@ -37,8 +37,13 @@ from fleetmesh.connectors.modbus.codec import (
     Table,
 )
 from fleetmesh.connectors.modbus.commands import CommandPlan, group_writes
-from fleetmesh.gateway.mapping import MappingSpec, TemplateField
-from fleetmesh.gateway.normalize import ReadingSpec, StateNormalizer, TelemetryNormalizer
+from fleetmesh.gateway.sdk import (
+    MappingSpec,
+    ReadingSpec,
+    StateNormalizer,
+    TelemetryNormalizer,
+    TemplateField,
+)
 
 __all__ = ["CommandSpec", "Profile", "RegisterSpec", "WriteSpec", "load_profile_file", "located_error"]
 
@@ -312,8 +317,7 @@ _FILE_CACHE: dict[tuple[Path, float], Profile] = {}
 
 def load_profile_file(path: str | Path, base: Path | None = None) -> Profile:
     """Load a profile file (cached by path and mtime); raises ValueError naming file:line:col."""
-    from fleetmesh.gateway.config import validation_issues
-    from fleetmesh.gateway.yamlsource import ConfigError, load_yaml
+    from fleetmesh.gateway.sdk import ConfigError, load_yaml, validation_issues
 
     p = Path(path)
     if not p.is_absolute() and base is not None and (base / p).exists():

@@ -12,7 +12,7 @@ from __future__ import annotations
 import logging
 import re
 
-from fleetmesh.gateway.ratelimit import RateLimitedLog
+from fleetmesh.gateway.sdk import RateLimitedLog
 
 __all__ = ["route_pymodbus_log"]
 

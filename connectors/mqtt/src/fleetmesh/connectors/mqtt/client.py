@@ -43,7 +43,7 @@ from paho.mqtt.reasoncodes import ReasonCode
 from fleetmesh.connectors.mqtt.address import BrokerAddress
 from fleetmesh.connectors.mqtt.config import TLSConfig
 from fleetmesh.connectors.mqtt.errors import BrokerConnectError, NotConnectedError, PublishError
-from fleetmesh.gateway.backoff import Backoff, BackoffConfig
+from fleetmesh.gateway.sdk import Backoff, BackoffConfig
 
 __all__ = ["ClientSettings", "Incoming", "MQTTClient"]
 

@@ -19,8 +19,14 @@ from fleetmesh.connectors.mqtt.config import CommandConfig, ReplyConfig
 from fleetmesh.connectors.mqtt.errors import NotConnectedError, PayloadError, PublishError
 from fleetmesh.connectors.mqtt.payload import make_decoder
 from fleetmesh.connectors.mqtt.topics import check_topic
-from fleetmesh.gateway.connector import ConnectorContext, RobotHandle, command_context, reply
-from fleetmesh.gateway.mapping import MappingError, compile_mapping
+from fleetmesh.gateway.sdk import (
+    ConnectorContext,
+    MappingError,
+    RobotHandle,
+    command_context,
+    compile_mapping,
+    reply,
+)
 from fleetmesh.schemas import Command, CommandReply, CommandStatus
 from fleetmesh.schemas.models import action_name
 

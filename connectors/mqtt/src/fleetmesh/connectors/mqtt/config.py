@@ -15,10 +15,16 @@ from pydantic import Field, SecretStr, field_validator, model_validator
 
 from fleetmesh.connectors.mqtt.address import BrokerAddress, parse_broker_url
 from fleetmesh.connectors.mqtt.topics import check_filter, template_filter
-from fleetmesh.gateway.config import ConnectorConfig, StrictModel
-from fleetmesh.gateway.gridcodec import GridFormat
-from fleetmesh.gateway.mapping import FieldSpec, MappingSpec, Template, TemplateField
-from fleetmesh.gateway.normalize import ReadingSpec
+from fleetmesh.gateway.sdk import (
+    ConnectorConfig,
+    FieldSpec,
+    GridFormat,
+    MappingSpec,
+    ReadingSpec,
+    StrictModel,
+    Template,
+    TemplateField,
+)
 from fleetmesh.schemas import ACTION_NAMES
 
 __all__ = [

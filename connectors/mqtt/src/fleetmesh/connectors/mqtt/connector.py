@@ -16,7 +16,7 @@ from fleetmesh.connectors.mqtt.config import MQTTConfig, SubscriptionConfig
 from fleetmesh.connectors.mqtt.maps import MapRoute
 from fleetmesh.connectors.mqtt.routes import After, Derive, Route
 from fleetmesh.connectors.mqtt.vda5050 import VDA5050Profile, derive, derive_factsheet
-from fleetmesh.gateway.connector import Connector, ConnectorContext, RobotHandle, reply
+from fleetmesh.gateway.sdk import Connector, ConnectorContext, RobotHandle, reply
 from fleetmesh.schemas import Command, CommandReply, CommandStatus
 from fleetmesh.schemas.models import action_name
 

@@ -33,10 +33,15 @@ from fleetmesh.connectors.mqtt.client import ClientSettings, Incoming, MQTTClien
 from fleetmesh.connectors.mqtt.config import TLSConfig
 from fleetmesh.connectors.mqtt.errors import MQTTError
 from fleetmesh.connectors.mqtt.vda5050_agv import AGV, VDA5050EgressConfig, VDA5050Encoder
-from fleetmesh.gateway import keys
-from fleetmesh.gateway.egress import Egress, EgressConfig, EgressContext, EgressUnavailable
-from fleetmesh.gateway.hookspecs import hookimpl
-from fleetmesh.gateway.routing import PlatformConfig
+from fleetmesh.gateway.sdk import (
+    Egress,
+    EgressConfig,
+    EgressContext,
+    EgressUnavailable,
+    PlatformConfig,
+    hookimpl,
+    keys,
+)
 from fleetmesh.schemas import CommandReply, CommandStatus, Presence, RobotState
 
 __all__ = ["MQTTEgress", "MQTTEgressConfig", "VDA5050EgressConfig", "VDA5050Encoder", "fleetmesh_egresses"]

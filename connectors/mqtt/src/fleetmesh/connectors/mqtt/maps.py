@@ -32,10 +32,15 @@ from fleetmesh.connectors.mqtt.client import Incoming
 from fleetmesh.connectors.mqtt.config import MqttMapConfig, PayloadFormat
 from fleetmesh.connectors.mqtt.errors import PayloadError
 from fleetmesh.connectors.mqtt.payload import make_decoder
-from fleetmesh.gateway import keys
-from fleetmesh.gateway.connector import ConnectorContext
-from fleetmesh.gateway.gridcodec import Decoded, GridDecoder, MapPublisher
-from fleetmesh.gateway.mapping import MappingError, compile_mapping
+from fleetmesh.gateway.sdk import (
+    ConnectorContext,
+    Decoded,
+    GridDecoder,
+    MappingError,
+    MapPublisher,
+    compile_mapping,
+    keys,
+)
 
 __all__ = ["MapRoute"]
 

@@ -17,10 +17,17 @@ from fleetmesh.connectors.mqtt.client import Incoming
 from fleetmesh.connectors.mqtt.config import SubscriptionConfig
 from fleetmesh.connectors.mqtt.errors import PayloadError, RobotIdError
 from fleetmesh.connectors.mqtt.payload import make_decoder
-from fleetmesh.gateway import keys
-from fleetmesh.gateway.connector import ConnectorContext, RobotHandle, RobotRefused
-from fleetmesh.gateway.mapping import MappingError, compile_mapping, compile_path
-from fleetmesh.gateway.normalize import StateNormalizer, TelemetryNormalizer
+from fleetmesh.gateway.sdk import (
+    ConnectorContext,
+    MappingError,
+    RobotHandle,
+    RobotRefused,
+    StateNormalizer,
+    TelemetryNormalizer,
+    compile_mapping,
+    compile_path,
+    keys,
+)
 
 __all__ = ["Route"]
 

@@ -49,7 +49,7 @@ from fleetmesh.connectors.mqtt.client import MQTTClient
 from fleetmesh.connectors.mqtt.config import MQTTConfig, SubscriptionConfig, VDA5050Config
 from fleetmesh.connectors.mqtt.errors import MQTTError, NotConnectedError, PublishError
 from fleetmesh.connectors.mqtt.vda5050_common import HeaderIds, angle, param_list
-from fleetmesh.gateway.connector import RobotHandle, reply
+from fleetmesh.gateway.sdk import RobotHandle, reply
 from fleetmesh.schemas import Command, CommandReply, CommandStatus
 from fleetmesh.schemas.models import (
     Cancel,

@@ -48,7 +48,7 @@ from fleetmesh.connectors.mqtt.vda5050_common import (
     error,
     instant_actions,
 )
-from fleetmesh.gateway.config import StrictModel
+from fleetmesh.gateway.sdk import StrictModel
 from fleetmesh.schemas import (
     Command,
     CommandReply,

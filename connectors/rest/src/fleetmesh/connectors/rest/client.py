@@ -38,7 +38,7 @@ from fleetmesh.connectors.rest.errors import (
     RobotUnreachable,
     TlsFailure,
 )
-from fleetmesh.gateway.mapping import FieldSpec, MappingError, compile_mapping
+from fleetmesh.gateway.sdk import FieldSpec, MappingError, compile_mapping
 
 __all__ = ["HttpReply", "RobotClient", "decode_json", "describe_body", "redact"]
 

@@ -9,8 +9,7 @@ from fleetmesh.connectors.rest.client import HttpReply, describe_body
 from fleetmesh.connectors.rest.config import CommandConfig
 from fleetmesh.connectors.rest.errors import RequestError, RequestTimeout, RobotUnreachable
 from fleetmesh.connectors.rest.link import RobotLink
-from fleetmesh.gateway.connector import RobotHandle, command_context, reply
-from fleetmesh.gateway.mapping import MappingError, compile_mapping
+from fleetmesh.gateway.sdk import MappingError, RobotHandle, command_context, compile_mapping, reply
 from fleetmesh.schemas import Command, CommandReply, CommandStatus
 from fleetmesh.schemas.models import action_name
 

@@ -38,12 +38,18 @@ from pydantic import (
 )
 
 from fleetmesh.connectors.rest.maps import RestMapConfig
-from fleetmesh.gateway import keys
-from fleetmesh.gateway.config import ConnectorConfig
-from fleetmesh.gateway.http import HttpLimits
-from fleetmesh.gateway.mapping import FieldSpec, MappingError, MappingSpec, Template, TemplateField
-from fleetmesh.gateway.normalize import TelemetrySpec
-from fleetmesh.gateway.tls import ServerTls
+from fleetmesh.gateway.sdk import (
+    ConnectorConfig,
+    FieldSpec,
+    HttpLimits,
+    MappingError,
+    MappingSpec,
+    ServerTls,
+    TelemetrySpec,
+    Template,
+    TemplateField,
+    keys,
+)
 
 __all__ = [
     "Auth",

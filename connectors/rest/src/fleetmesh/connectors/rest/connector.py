@@ -14,9 +14,7 @@ from fleetmesh.connectors.rest.link import HttpPool, PollStats, RobotLink
 from fleetmesh.connectors.rest.maps import MapWatcher
 from fleetmesh.connectors.rest.poller import CompiledEndpoint, EndpointPoller
 from fleetmesh.connectors.rest.push import PushReceiver, push_server
-from fleetmesh.gateway.connector import Connector, ConnectorContext, RobotHandle
-from fleetmesh.gateway.gridcodec import GridDecoder
-from fleetmesh.gateway.http import HttpServer
+from fleetmesh.gateway.sdk import Connector, ConnectorContext, GridDecoder, HttpServer, RobotHandle
 from fleetmesh.schemas import Command, CommandReply
 
 __all__ = ["RestConnector", "default_workers"]

@@ -16,8 +16,7 @@ from typing import Any, TypeVar
 from fleetmesh.connectors.rest.client import RobotClient
 from fleetmesh.connectors.rest.config import RobotTarget
 from fleetmesh.connectors.rest.errors import RequestError, RequestTimeout
-from fleetmesh.gateway.backoff import Backoff, BackoffConfig
-from fleetmesh.gateway.connector import RobotHandle
+from fleetmesh.gateway.sdk import Backoff, BackoffConfig, RobotHandle
 
 __all__ = ["HttpPool", "PollStats", "RobotLink"]
 

@@ -31,8 +31,15 @@ from urllib.parse import quote
 from pydantic import Field, model_validator
 
 from fleetmesh.connectors.rest.errors import BadResponse, HttpStatusError, RequestError
-from fleetmesh.gateway.gridcodec import GridDecoder, GridFormat, MapPublisher
-from fleetmesh.gateway.mapping import FieldSpec, MappingError, TemplateField, compile_mapping
+from fleetmesh.gateway.sdk import (
+    FieldSpec,
+    GridDecoder,
+    GridFormat,
+    MappingError,
+    MapPublisher,
+    TemplateField,
+    compile_mapping,
+)
 
 if TYPE_CHECKING:
     from fleetmesh.connectors.rest.link import RobotLink

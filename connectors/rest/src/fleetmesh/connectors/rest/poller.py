@@ -10,7 +10,7 @@ from typing import Any
 from fleetmesh.connectors.rest.config import EndpointConfig
 from fleetmesh.connectors.rest.errors import BadResponse, RequestError
 from fleetmesh.connectors.rest.link import RobotLink
-from fleetmesh.gateway.normalize import StateNormalizer, TelemetryNormalizer
+from fleetmesh.gateway.sdk import StateNormalizer, TelemetryNormalizer
 
 __all__ = ["CompiledEndpoint", "EndpointPoller"]
 

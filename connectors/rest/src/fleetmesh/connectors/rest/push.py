@@ -17,11 +17,19 @@ from typing import Any
 from fleetmesh.connectors.rest.client import decode_json
 from fleetmesh.connectors.rest.config import Auth, BasicAuth, BearerAuth, HeaderAuth, PushConfig
 from fleetmesh.connectors.rest.errors import BadResponse, PushError
-from fleetmesh.gateway import keys
-from fleetmesh.gateway.connector import ConnectorContext, RobotHandle, RobotRefused
-from fleetmesh.gateway.http import HttpServer, Request, Response
-from fleetmesh.gateway.mapping import MappingError, compile_mapping
-from fleetmesh.gateway.normalize import StateNormalizer, TelemetryNormalizer
+from fleetmesh.gateway.sdk import (
+    ConnectorContext,
+    HttpServer,
+    MappingError,
+    Request,
+    Response,
+    RobotHandle,
+    RobotRefused,
+    StateNormalizer,
+    TelemetryNormalizer,
+    compile_mapping,
+    keys,
+)
 
 __all__ = ["PushReceiver", "expected_credentials", "push_server"]
 

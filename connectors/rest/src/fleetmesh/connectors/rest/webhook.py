@@ -37,12 +37,20 @@ from pydantic import BaseModel, Field, SecretStr, field_validator
 
 from fleetmesh.connectors.rest.errors import RequestTimeout
 from fleetmesh.connectors.rest.link import HttpPool
-from fleetmesh.gateway.backoff import Backoff
-from fleetmesh.gateway.egress import Egress, EgressConfig, EgressContext, EgressUnavailable
-from fleetmesh.gateway.hookspecs import hookimpl
-from fleetmesh.gateway.http import HttpLimits, HttpServer, Request, Response
-from fleetmesh.gateway.routing import PlatformConfig
-from fleetmesh.gateway.tls import ServerTls
+from fleetmesh.gateway.sdk import (
+    Backoff,
+    Egress,
+    EgressConfig,
+    EgressContext,
+    EgressUnavailable,
+    HttpLimits,
+    HttpServer,
+    PlatformConfig,
+    Request,
+    Response,
+    ServerTls,
+    hookimpl,
+)
 
 __all__ = ["WebhookEgress", "WebhookEgressConfig", "fleetmesh_egresses"]
 

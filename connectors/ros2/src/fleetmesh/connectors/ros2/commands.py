@@ -28,8 +28,7 @@ from fleetmesh.connectors.ros2.config import CommandConfig, Nav2Config, RobotCon
 from fleetmesh.connectors.ros2.endpoints import Endpoints
 from fleetmesh.connectors.ros2.errors import EncodeError, ServiceError
 from fleetmesh.connectors.ros2.interfaces import NAVIGATE_THROUGH_POSES, NAVIGATE_TO_POSE
-from fleetmesh.gateway.connector import RobotHandle, command_context, reply
-from fleetmesh.gateway.mapping import MappingError, compile_mapping
+from fleetmesh.gateway.sdk import MappingError, RobotHandle, command_context, compile_mapping, reply
 from fleetmesh.schemas import Command, CommandReply, CommandStatus, Pose, Reading, Telemetry
 from fleetmesh.schemas.models import Cancel, Custom, MoveTo, Teleop, action_name
 

@@ -15,10 +15,17 @@ from typing import Literal
 
 from pydantic import Field, field_validator, model_validator
 
-from fleetmesh.gateway import keys
-from fleetmesh.gateway.config import BusConfig, ConnectorConfig, StrictModel
-from fleetmesh.gateway.mapping import FieldSpec, MappingSpec, Template, TemplateField
-from fleetmesh.gateway.normalize import ReadingSpec
+from fleetmesh.gateway.sdk import (
+    BusConfig,
+    ConnectorConfig,
+    FieldSpec,
+    MappingSpec,
+    ReadingSpec,
+    StrictModel,
+    Template,
+    TemplateField,
+    keys,
+)
 from fleetmesh.schemas import ACTION_NAMES
 
 __all__ = [

@@ -10,7 +10,7 @@ from fleetmesh.connectors.ros2.graph import Graph
 from fleetmesh.connectors.ros2.link import RosLink
 from fleetmesh.connectors.ros2.robot import Ros2Robot
 from fleetmesh.connectors.ros2.types import TypeRegistry
-from fleetmesh.gateway.connector import Connector, ConnectorContext, RobotHandle, reply
+from fleetmesh.gateway.sdk import Connector, ConnectorContext, RobotHandle, reply
 from fleetmesh.schemas import Command, CommandReply, CommandStatus
 
 __all__ = ["Ros2Connector"]

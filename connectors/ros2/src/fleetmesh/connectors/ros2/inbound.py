@@ -18,9 +18,7 @@ from fleetmesh.connectors.ros2.config import MapConfig, TopicConfig
 from fleetmesh.connectors.ros2.errors import DecodeError
 from fleetmesh.connectors.ros2.link import Sample
 from fleetmesh.connectors.ros2.types import TypeRegistry, yaw_of
-from fleetmesh.gateway.connector import RobotHandle
-from fleetmesh.gateway.mapping import MappingError
-from fleetmesh.gateway.normalize import StateNormalizer, TelemetryNormalizer
+from fleetmesh.gateway.sdk import MappingError, RobotHandle, StateNormalizer, TelemetryNormalizer
 from fleetmesh.schemas import OccupancyGrid, Pose
 
 __all__ = ["MapRoute", "TopicRoute", "first_non_finite"]

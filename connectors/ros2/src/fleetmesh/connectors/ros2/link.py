@@ -21,8 +21,7 @@ from typing import Any
 import zenoh
 
 from fleetmesh.connectors.ros2.errors import ServiceError
-from fleetmesh.gateway.bus import zenoh_config
-from fleetmesh.gateway.config import BusConfig
+from fleetmesh.gateway.sdk import BusConfig, zenoh_config
 
 __all__ = ["Reply", "RosLink", "Sample"]
 

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from fleetmesh.connectors.ros2.connector import Ros2Connector
-from fleetmesh.gateway.hookspecs import hookimpl
+from fleetmesh.gateway.sdk import hookimpl
 
 
 @hookimpl

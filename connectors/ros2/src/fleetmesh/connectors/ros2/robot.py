@@ -13,7 +13,7 @@ from fleetmesh.connectors.ros2.inbound import GRID, GRID_UPDATE, MapRoute, Topic
 from fleetmesh.connectors.ros2.link import RosLink
 from fleetmesh.connectors.ros2.profile import nav2_topics
 from fleetmesh.connectors.ros2.types import TypeRegistry
-from fleetmesh.gateway.connector import ConnectorContext, RobotHandle
+from fleetmesh.gateway.sdk import ConnectorContext, RobotHandle
 from fleetmesh.schemas import Command, CommandReply
 
 __all__ = ["Ros2Robot"]

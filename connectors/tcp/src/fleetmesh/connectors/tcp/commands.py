@@ -20,8 +20,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from fleetmesh.connectors.tcp.config import CommandSpec
-from fleetmesh.gateway.connector import reply
-from fleetmesh.gateway.mapping import MappingError, RegexTemplate
+from fleetmesh.gateway.sdk import MappingError, RegexTemplate, reply
 from fleetmesh.schemas import Command, CommandReply, CommandStatus
 
 __all__ = ["CommandTracker", "CompiledCommand", "Outstanding"]

@@ -22,9 +22,7 @@ from pydantic import (
     model_validator,
 )
 
-from fleetmesh.gateway.config import ConnectorConfig
-from fleetmesh.gateway.mapping import MappingSpec, TemplateField
-from fleetmesh.gateway.normalize import TelemetrySpec
+from fleetmesh.gateway.sdk import ConnectorConfig, MappingSpec, TelemetrySpec, TemplateField
 
 __all__ = [
     "BinaryFraming",

@@ -22,8 +22,8 @@ from fleetmesh.connectors.tcp.errors import IdentifyError, TcpError
 from fleetmesh.connectors.tcp.framing import LineReader, make_reader
 from fleetmesh.connectors.tcp.script import expect
 from fleetmesh.connectors.tcp.session import Profile, Session, enable_tcp_keepalive
-from fleetmesh.gateway.backoff import Backoff
-from fleetmesh.gateway.connector import (
+from fleetmesh.gateway.sdk import (
+    Backoff,
     Connector,
     ConnectorContext,
     RobotHandle,

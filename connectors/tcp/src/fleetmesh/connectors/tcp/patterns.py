@@ -11,14 +11,15 @@ from collections.abc import Callable, Mapping
 from typing import Any
 
 from fleetmesh.connectors.tcp.config import FrameMapping, LinePattern
-from fleetmesh.gateway.encoded import EncodedTelemetry
-from fleetmesh.gateway.mapping import (
+from fleetmesh.gateway.sdk import (
     CompiledMapping,
+    EncodedTelemetry,
     MappingError,
+    StateNormalizer,
+    TelemetryNormalizer,
     compile_mapping,
     merge_fields,
 )
-from fleetmesh.gateway.normalize import StateNormalizer, TelemetryNormalizer
 
 __all__ = ["CompiledPatterns", "FrameFeed"]
 

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from fleetmesh.connectors.tcp.connector import TcpConnector
-from fleetmesh.gateway.hookspecs import hookimpl
+from fleetmesh.gateway.sdk import hookimpl
 
 
 @hookimpl

@@ -25,8 +25,7 @@ from fleetmesh.connectors.tcp.framing import FrameReader, LineReader
 from fleetmesh.connectors.tcp.patterns import CompiledPatterns, FrameFeed
 from fleetmesh.connectors.tcp.requests import Requests
 from fleetmesh.connectors.tcp.script import run_login
-from fleetmesh.gateway.connector import RobotHandle, command_context
-from fleetmesh.gateway.mapping import merge_fields
+from fleetmesh.gateway.sdk import RobotHandle, command_context, merge_fields
 from fleetmesh.schemas import Command, CommandReply
 
 __all__ = ["Profile", "Session", "enable_tcp_keepalive"]
