@@ -9,11 +9,17 @@ from typing import Literal
 
 from pydantic import Field
 
-from fleetmesh.gateway.config import ConnectorConfig
-from fleetmesh.gateway.connector import Connector, ConnectorContext, RobotRefused
-from fleetmesh.gateway.mapping import FieldSpec, MappingError, compile_mapping
-from fleetmesh.gateway.normalize import StateNormalizer
-from fleetmesh.gateway.targets import StateMapping
+from fleetmesh.gateway.sdk import (
+    Connector,
+    ConnectorConfig,
+    ConnectorContext,
+    FieldSpec,
+    MappingError,
+    RobotRefused,
+    StateMapping,
+    StateNormalizer,
+    compile_mapping,
+)
 
 
 class UdpJsonConfig(ConnectorConfig):

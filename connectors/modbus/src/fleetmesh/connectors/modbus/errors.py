@@ -13,7 +13,7 @@
 
 from __future__ import annotations
 
-from fleetmesh.gateway.errors import ConnectorError
+from fleetmesh.gateway.sdk import ConnectorError
 
 __all__ = [
     "EXCEPTION_NAMES",

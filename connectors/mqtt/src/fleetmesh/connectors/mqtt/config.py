@@ -15,11 +15,15 @@ from pydantic import Field, SecretStr, field_validator, model_validator
 
 from fleetmesh.connectors.mqtt.address import BrokerAddress, parse_broker_url
 from fleetmesh.connectors.mqtt.topics import check_filter, template_filter
-from fleetmesh.gateway.config import ConnectorConfig, StrictModel
-from fleetmesh.gateway.gridcodec import GridFormat
-from fleetmesh.gateway.mapping import FieldSpec, Template
-from fleetmesh.gateway.normalize import ReadingSpec
-from fleetmesh.gateway.targets import StateMapping
+from fleetmesh.gateway.sdk import (
+    ConnectorConfig,
+    FieldSpec,
+    GridFormat,
+    ReadingSpec,
+    StateMapping,
+    StrictModel,
+    Template,
+)
 from fleetmesh.schemas import ACTION_NAMES
 
 __all__ = [

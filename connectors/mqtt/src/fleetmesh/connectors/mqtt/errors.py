@@ -17,7 +17,7 @@ Each :class:`PayloadError` has a short ``category`` (``bad_json``, ``too_deep``,
 
 from __future__ import annotations
 
-from fleetmesh.gateway.errors import ConnectorError
+from fleetmesh.gateway.sdk import ConnectorError
 
 __all__ = [
     "BrokerConnectError",

@@ -38,13 +38,17 @@ from pydantic import (
 )
 
 from fleetmesh.connectors.rest.maps import RestMapConfig
-from fleetmesh.gateway import keys
-from fleetmesh.gateway.config import ConnectorConfig
-from fleetmesh.gateway.http import HttpLimits
-from fleetmesh.gateway.mapping import FieldSpec, MappingError, Template
-from fleetmesh.gateway.normalize import TelemetrySpec
-from fleetmesh.gateway.targets import StateMapping
-from fleetmesh.gateway.tls import ServerTls
+from fleetmesh.gateway.sdk import (
+    ConnectorConfig,
+    FieldSpec,
+    HttpLimits,
+    MappingError,
+    ServerTls,
+    StateMapping,
+    TelemetrySpec,
+    Template,
+    keys,
+)
 
 __all__ = [
     "Auth",

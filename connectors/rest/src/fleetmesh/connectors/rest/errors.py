@@ -21,7 +21,7 @@ Each :class:`RequestError` has a short ``category`` (``timeout``, ``connection``
 
 from __future__ import annotations
 
-from fleetmesh.gateway.errors import ConnectorError
+from fleetmesh.gateway.sdk import ConnectorError
 
 __all__ = [
     "AuthenticationError",

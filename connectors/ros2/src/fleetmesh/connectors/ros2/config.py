@@ -15,11 +15,16 @@ from typing import Literal
 
 from pydantic import Field, field_validator, model_validator
 
-from fleetmesh.gateway import keys
-from fleetmesh.gateway.config import BusConfig, ConnectorConfig, StrictModel
-from fleetmesh.gateway.mapping import FieldSpec, Template
-from fleetmesh.gateway.normalize import ReadingSpec
-from fleetmesh.gateway.targets import StateMapping
+from fleetmesh.gateway.sdk import (
+    BusConfig,
+    ConnectorConfig,
+    FieldSpec,
+    ReadingSpec,
+    StateMapping,
+    StrictModel,
+    Template,
+    keys,
+)
 from fleetmesh.schemas import ACTION_NAMES
 
 __all__ = [

@@ -11,7 +11,7 @@ Hierarchy::
 
 from __future__ import annotations
 
-from fleetmesh.gateway.errors import ConnectorError
+from fleetmesh.gateway.sdk import ConnectorError
 
 __all__ = ["DecodeError", "EncodeError", "Ros2Error", "ServiceError", "UnknownTypeError"]
 

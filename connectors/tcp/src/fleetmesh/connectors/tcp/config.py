@@ -22,10 +22,13 @@ from pydantic import (
     model_validator,
 )
 
-from fleetmesh.gateway.config import ConnectorConfig
-from fleetmesh.gateway.mapping import MappingSpec, Template
-from fleetmesh.gateway.normalize import TelemetrySpec
-from fleetmesh.gateway.targets import StateMapping
+from fleetmesh.gateway.sdk import (
+    ConnectorConfig,
+    MappingSpec,
+    StateMapping,
+    TelemetrySpec,
+    Template,
+)
 
 __all__ = [
     "BinaryFraming",

@@ -22,7 +22,7 @@ the wrong size) is never raised: it is counted with ``robot.reject``.
 
 from __future__ import annotations
 
-from fleetmesh.gateway.errors import ConnectorError
+from fleetmesh.gateway.sdk import ConnectorError
 
 __all__ = [
     "ConnectionClosed",
