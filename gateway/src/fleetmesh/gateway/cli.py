@@ -95,11 +95,11 @@ def cmd_run(args: argparse.Namespace) -> int:
     _setup_logging(args.log_level or config.gateway.log_level, args.log_format or config.gateway.log_format)
 
     async def go() -> None:
-        from fleetmesh.gateway.reload import install_sighup
+        from fleetmesh.gateway.reload import install_reload
 
         gateway = Gateway(config)
         await gateway.start()
-        install_sighup(gateway)  # reload the connectors from the file on SIGHUP
+        install_reload(gateway, args.watch_config or None)  # on SIGHUP, and on a changed file when asked
         try:
             await _until_signal(gateway.wait(), args.duration)
         finally:
@@ -233,6 +233,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--log-level", choices=["debug", "info", "warning", "error"], default=None)
     p.add_argument("--log-format", choices=["text", "json"], default=None,
                    help="text, or one JSON object a line (default: the config's gateway.log_format)")
+    p.add_argument("--watch-config", action="store_true",
+                   help="reload when the config file or a file it includes changes (gateway.reload.watch)")
     _bus_options(p)
     p.set_defaults(func=cmd_run)
 

@@ -38,6 +38,7 @@ __all__ = [
     "GatewaySection",
     "LoadedConfig",
     "MetricsConfig",
+    "ReloadSection",
     "ServiceConfig",
     "load_config",
     "validation_issues",
@@ -82,6 +83,15 @@ class BusConfig(StrictModel):
         return value
 
 
+class ReloadSection(StrictModel):
+    """Reloading the config without a restart (SIGHUP always reloads)."""
+
+    watch: bool = Field(False, description="Also reload when the config file or a file it includes changes "
+                                           "(polled; the CLI flag --watch-config turns it on too).")
+    interval: float = Field(1.0, gt=0, le=3600, description="Seconds between two looks at the files; a change is "
+                                                            "applied once the files stayed the same for one more.")
+
+
 class GatewaySection(StrictModel):
     """The gateway itself."""
 
@@ -96,6 +106,8 @@ class GatewaySection(StrictModel):
         default_factory=lambda: BackoffConfig(initial=1.0, maximum=60.0),
         description="Backoff for restarting a connector that crashed.",
     )
+    reload: ReloadSection = Field(default_factory=ReloadSection,
+                                  description="Config reload: watch the files (see docs/deployment.md).")
     sites: list[str] = Field(
         default_factory=list,
         description="Site frames (see docs/site.md): a move_to whose pose.frame_id names one is refused until the "

@@ -70,6 +70,7 @@ from fleetmesh.schemas import (
 )
 
 if TYPE_CHECKING:
+    from fleetmesh.gateway.connector import ConnectorContext
     from fleetmesh.gateway.runtime import Gateway
 
 __all__ = [
@@ -79,6 +80,7 @@ __all__ = [
     "EgressContext",
     "EgressError",
     "EgressUnavailable",
+    "open_egress",
     "start_egress",
 ]
 
@@ -276,8 +278,7 @@ class Egress(Generic[EgressConfigT]):
         gw = self.context.gateway
         if self.config.source == "local":
             for ctx in gw.contexts.values():
-                ctx.on_publish.append(self._on_publish)
-                self._unhook.append(functools.partial(ctx.on_publish.remove, self._on_publish))
+                self.attach(ctx)
         else:
             sub = gw.bus.subscribe(f"{keys.ROBOT}/**", self._on_bus)
             self._unhook.append(lambda: gw.bus.undeclare(sub))
@@ -286,6 +287,12 @@ class Egress(Generic[EgressConfigT]):
         self.spawn(self._sender(), "send")
         if len(self.buffer):
             self._wake.set()
+
+    def attach(self, context: ConnectorContext) -> None:
+        """Hear what a connector publishes (a ``source: local`` egress; one started later too), until closed."""
+        if self.config.source == "local":
+            context.on_publish.append(self._on_publish)
+            self._unhook.append(functools.partial(context.on_publish.remove, self._on_publish))
 
     def _on_publish(self, key: str, model: BaseModel, data: bytes) -> None:
         parsed = keys.parse_robot_key(key)
@@ -382,27 +389,38 @@ class Egress(Generic[EgressConfigT]):
             self.buffer.close()
 
 
+async def open_egress(gateway: Gateway, platform: PlatformConfig) -> Egress[Any] | None:
+    """Start the egress of one platform (None when it has none); on failure it is closed again and
+    :class:`~fleetmesh.gateway.runtime.StartError` names the platform. At start and on a reload."""
+    cfg = platform.egress_config
+    if cfg is None:
+        return None
+    cls = gateway.registry.egresses[cfg.type]
+    egress = cls(platform, cfg, EgressContext(gateway, platform, cfg))
+    started = time.monotonic()
+    try:
+        await egress.start()
+    except BaseException as exc:
+        await egress.close()
+        if isinstance(exc, Exception):
+            from fleetmesh.gateway.runtime import StartError  # runtime imports this module
+
+            raise StartError(f"platform {platform.id}: egress {cfg.type}: {exc}") from exc
+        raise
+    log.info("egress %s for platform %s up in %.2f s", cfg.type, platform.id, time.monotonic() - started)
+    return egress
+
+
 async def start_egress(gateway: Gateway) -> list[Egress[Any]]:
     """Start the egress of every platform that has one; returns them (closed on stop)."""
     out: list[Egress[Any]] = []
     for platform in gateway.config.platforms:
-        cfg = platform.egress_config
-        if cfg is None:
-            continue
-        cls = gateway.registry.egresses[cfg.type]
-        egress = cls(platform, cfg, EgressContext(gateway, platform, cfg))
-        started = time.monotonic()
         try:
-            await egress.start()
-        except BaseException as exc:
-            await egress.close()
+            egress = await open_egress(gateway, platform)
+        except BaseException:
             for e in out:
                 await e.close()
-            if isinstance(exc, Exception):
-                from fleetmesh.gateway.runtime import StartError  # runtime imports this module
-
-                raise StartError(f"platform {platform.id}: egress {cfg.type}: {exc}") from exc
             raise
-        log.info("egress %s for platform %s up in %.2f s", cfg.type, platform.id, time.monotonic() - started)
-        out.append(egress)
+        if egress is not None:
+            out.append(egress)
     return out

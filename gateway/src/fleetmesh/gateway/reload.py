@@ -1,50 +1,55 @@
-"""Config reload without a restart: on SIGHUP, re-read the config and restart only the connectors that changed.
+"""Config reload without a restart: on SIGHUP or a changed file, apply only the sections that changed.
 
 The new file is validated fully first (the same :func:`~fleetmesh.gateway.config.load_config`
 as at start); when it does not validate, the gateway keeps running the old
-config and logs every error. Otherwise, connector by connector (by name):
+config and logs every error. Otherwise, block by block (connectors and
+services by name, platforms by id):
 
 * unchanged blocks keep running untouched: their robots stay online, their
-  streams go on without a gap;
-* a changed block's connector is stopped (its robots published offline with
-  the reason ``reconfigured``) and started again from the new block;
-* a removed block's connector is stopped; a new block's is started.
+  streams and their egresses' connections go on without a gap;
+* platforms: the permissions and tokens of all of them are replaced at once
+  (every command from then on is judged by the new rules); a changed
+  platform's egress is closed (what it held is written to its disk buffer)
+  and started again from the new block on the same buffer file, a removed
+  platform's egress is closed, a new one's started;
+* a changed connector is stopped (its robots published offline with the
+  reason ``reconfigured``) and started again, a removed one stopped, a new
+  one started; the same for services.
 
-Other sections (``gateway``, ``bus``, ``metrics``, ``platforms``, ``services``)
-are not applied by a reload: a change there is logged as needing a restart.
-Counters carry on (Prometheus sees no reset).
+``gateway``, ``bus`` and ``metrics`` are not applied by a reload: a change
+there is logged as needing a restart. Counters carry on (Prometheus sees no
+reset). :func:`install_reload` reloads on SIGHUP and, opt-in, when the files
+change (:class:`FileWatch`).
 """
 
 from __future__ import annotations
 
 import asyncio
 import contextlib
+import hashlib
 import logging
 import signal
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from fleetmesh.gateway.config import ConfigError, LoadedConfig, load_config
-from fleetmesh.gateway.connector import ConnectorContext
-from fleetmesh.gateway.egress import Egress
+from fleetmesh.gateway.egress import open_egress
 
 if TYPE_CHECKING:
     from fleetmesh.gateway.runtime import Gateway
 
-__all__ = ["ReloadResult", "install_sighup", "reload"]
+__all__ = ["FileWatch", "ReloadResult", "Reloader", "install_reload", "reload", "watched_files"]
 
 log = logging.getLogger(__name__)
-
-STOP_TIMEOUT = 10.0
-"""Seconds a stopping connector gets."""
 
 _NOT_RELOADED = ("gateway", "bus", "metrics")
 
 
 @dataclass
 class ReloadResult:
-    """What a reload did."""
+    """What a reload did; block names are ``<name>`` for connectors, ``service <name>`` and ``platform <id>``."""
 
     ok: bool
     error: str = ""
@@ -52,19 +57,44 @@ class ReloadResult:
     restarted: list[str] = field(default_factory=list)
     stopped: list[str] = field(default_factory=list)
     unchanged: list[str] = field(default_factory=list)
+    failed: list[str] = field(default_factory=list)
     needs_restart: list[str] = field(default_factory=list)
 
 
 def _dump(model: Any) -> Any:
-    return model.model_dump(mode="json") if model is not None else None
+    # gateway.reload is read once at start: a change there alone needs no reload
+    return model.model_dump(mode="json", exclude={"reload"}) if model is not None else None
 
 
-def _blocks(config: LoadedConfig) -> dict[str, Any]:
-    return {cfg.name or cfg.type: cfg for cfg in config.connectors}
+@dataclass
+class _Diff:
+    """Blocks of one section compared by name: what to stop (changed or removed) and to start (changed or new)."""
+
+    before: dict[str, Any]
+    after: dict[str, Any]
+
+    def changed(self, name: str) -> bool:
+        return name in self.before and name in self.after and _dump(self.before[name]) != _dump(self.after[name])
+
+    def to_stop(self) -> list[str]:
+        return [n for n in self.before if n not in self.after or self.changed(n)]
+
+    def to_start(self) -> list[str]:
+        return [n for n in self.after if n not in self.before or self.changed(n)]
+
+    def record(self, result: ReloadResult, label: Callable[[str], str]) -> None:
+        for n in self.before:
+            (result.stopped if n not in self.after else result.restarted if self.changed(n)
+             else result.unchanged).append(label(n))
+        result.started.extend(label(n) for n in self.after if n not in self.before)
+
+
+def _by_name(blocks: Iterable[Any], key: str = "name") -> dict[str, Any]:
+    return {getattr(b, key) or b.type: b for b in blocks}
 
 
 async def reload(gateway: Gateway, path: str | Path | None = None) -> ReloadResult:
-    """Re-read ``path`` (default: the file the gateway was started from) and apply its connectors."""
+    """Re-read ``path`` (default: the file the gateway was started from) and apply what changed."""
     path = Path(path or gateway.config.path)
     try:
         new = load_config(path, registry=gateway.registry)
@@ -74,25 +104,10 @@ async def reload(gateway: Gateway, path: str | Path | None = None) -> ReloadResu
     old = gateway.config
     result = ReloadResult(True)
     result.needs_restart = [s for s in _NOT_RELOADED if _dump(getattr(old, s)) != _dump(getattr(new, s))]
-    for section in ("platforms", "services"):
-        if [_dump(b) for b in getattr(old, section)] != [_dump(b) for b in getattr(new, section)]:
-            result.needs_restart.append(section)
-    before, after = _blocks(old), _blocks(new)
-    for name, cfg in before.items():
-        if name not in after:
-            await _stop(gateway, name, "removed from the config")
-            result.stopped.append(name)
-        elif _dump(cfg) != _dump(after[name]):
-            await _stop(gateway, name, "reconfigured")
-            result.restarted.append(name)
-        else:
-            result.unchanged.append(name)
-    old.connectors = new.connectors
-    for name, cfg in after.items():
-        if name in result.restarted or name not in before:
-            _start(gateway, cfg)
-            if name not in before:
-                result.started.append(name)
+    await _platforms(gateway, old, new, result)
+    await _connectors(gateway, old, new, result)
+    await _services(gateway, old, new, result)
+    old.source = new.source  # the files a watch looks at
     if result.needs_restart:
         log.warning("reload of %s: %s changed; restart the gateway to apply", path, ", ".join(result.needs_restart))
     log.info("reloaded %s: started %s, restarted %s, stopped %s, unchanged %s", path,
@@ -100,61 +115,158 @@ async def reload(gateway: Gateway, path: str | Path | None = None) -> ReloadResu
     return result
 
 
-async def _stop(gateway: Gateway, name: str, reason: str) -> None:
-    context = gateway.contexts.pop(name)
-    tasks = [t for t in gateway._tasks if t.get_name() == f"connector {name}"]
-    for task in tasks:
-        task.cancel()
-        gateway._tasks.remove(task)
-    if tasks:
-        _, stuck = await asyncio.wait(tasks, timeout=STOP_TIMEOUT)
-        for task in stuck:
-            log.error("%s did not stop within %.0f s; leaving it", task.get_name(), STOP_TIMEOUT)
-    gateway.connectors.remove(context.connector)
-    try:
-        await context.connector.close()
-    except Exception:
-        log.exception("closing connector %s failed", name)
-    context.all_offline(f"connector {name} {reason}")
-    context.close()
-    gateway.health.runs.pop(name, None)
-
-
-def _start(gateway: Gateway, cfg: Any) -> None:
-    # the same steps as Gateway.start for one block
-    connector = gateway.registry.connectors[cfg.type](cfg)
-    context = ConnectorContext(connector, gateway.bus, gateway.stats, gateway.config.gateway, gateway.cache,
-                               gateway.authorizer)
-    for egress in gateway.extensions:  # a local egress hears every connector's robots
-        if isinstance(egress, Egress) and egress.config.source == "local":
-            context.on_publish.append(egress._on_publish)
-    gateway.connectors.append(connector)
-    gateway.contexts[context.name] = context
-    gateway._spawn(f"connector {context.name}", lambda: gateway.health.run(context.name, connector.run(context)),
-                   on_crash=lambda exc, delay: gateway._connector_crashed(context, exc, delay))
-
-
-def install_sighup(gateway: Gateway) -> None:
-    """Reload on SIGHUP (one reload at a time; a signal during one reloads again after it)."""
-    loop = asyncio.get_running_loop()
-    state: dict[str, Any] = {"task": None, "again": False}
-
-    async def run() -> None:
-        while True:
-            state["again"] = False
+async def _platforms(gateway: Gateway, old: LoadedConfig, new: LoadedConfig, result: ReloadResult) -> None:
+    diff = _Diff(_by_name(old.platforms, "id"), _by_name(new.platforms, "id"))
+    gateway.authorizer.replace(new.platforms)  # first: commands are judged by the new rules from here on
+    for pid in diff.to_stop():
+        for egress in [e for e in gateway.extensions if e.platform.id == pid]:
+            gateway.extensions.remove(egress)
             try:
-                await reload(gateway)
+                await egress.close()
+            except Exception:
+                log.exception("closing the egress of platform %s failed", pid)
+    old.platforms = new.platforms
+    for pid in diff.to_start():
+        try:
+            egress = await open_egress(gateway, diff.after[pid])
+        except Exception as exc:  # the platform goes without its egress; the rest of the reload goes on
+            log.error("reload: the egress of platform %s did not start: %s", pid, exc)
+            result.failed.append(f"platform {pid}")
+            continue
+        if egress is not None:
+            gateway.extensions.append(egress)
+    diff.record(result, lambda n: f"platform {n}")
+
+
+async def _connectors(gateway: Gateway, old: LoadedConfig, new: LoadedConfig, result: ReloadResult) -> None:
+    diff = _Diff(_by_name(old.connectors), _by_name(new.connectors))
+    for name in diff.to_stop():
+        await gateway.stop_connector(name, "removed from the config" if name not in diff.after else "reconfigured")
+    old.connectors = new.connectors
+    for name in diff.to_start():
+        gateway.start_connector(diff.after[name])
+    diff.record(result, str)
+
+
+async def _services(gateway: Gateway, old: LoadedConfig, new: LoadedConfig, result: ReloadResult) -> None:
+    diff = _Diff(_by_name(old.services), _by_name(new.services))
+    for name in diff.to_stop():
+        await gateway.stop_service(name)
+    old.services = new.services
+    for name in diff.to_start():
+        gateway.start_service(diff.after[name])
+    diff.record(result, lambda n: f"service {n}")
+
+
+class Reloader:
+    """One reload at a time: a request during one reloads once more after it."""
+
+    def __init__(self, gateway: Gateway):
+        self.gateway = gateway
+        self._lock = asyncio.Lock()
+        self._task: asyncio.Task[None] | None = None
+        self._again = False
+
+    async def reload(self) -> ReloadResult | None:
+        """Reload now (after a running one); None when it raised (logged)."""
+        async with self._lock:
+            try:
+                return await reload(self.gateway)
             except Exception:
                 log.exception("reload failed")
-            if not state["again"]:
-                break
-        state["task"] = None
+                return None
 
-    def on_signal() -> None:
-        if state["task"] is not None:
-            state["again"] = True
+    def request(self) -> None:
+        """Reload soon, from a signal handler: requests during a reload fold into one more."""
+        if self._task is not None:
+            self._again = True
             return
-        state["task"] = loop.create_task(run(), name="config reload")
+        self._task = asyncio.get_running_loop().create_task(self._run(), name="config reload")
 
+    async def _run(self) -> None:
+        try:
+            while True:
+                self._again = False
+                await self.reload()
+                if not self._again:
+                    break
+        finally:
+            self._task = None
+
+
+def watched_files(config: LoadedConfig) -> list[Path]:
+    """The config file and every file it includes (``!include`` and file-naming keys)."""
+    names = {str(config.path)}
+    if config.source is not None:
+        names.update(mark[0] for mark in config.source.marks.values())
+    return sorted({Path(n).resolve() for n in names if not n.startswith("<")})
+
+
+class FileWatch:
+    """Polls files for a change: (mtime, size) first, then a hash of the content, so a touch is no change."""
+
+    def __init__(self, files: Iterable[Path]):
+        self._stat: dict[Path, tuple[int, int] | None] = {}
+        self._hash: dict[Path, str | None] = {}
+        self.reset(files)
+
+    def reset(self, files: Iterable[Path]) -> None:
+        """Look at these files from now on, their present content as the baseline."""
+        self._stat, self._hash = {}, {}
+        for path in files:
+            self._stat[path], self._hash[path] = self._look(path)
+
+    @staticmethod
+    def _look(path: Path) -> tuple[tuple[int, int] | None, str | None]:
+        try:
+            st = path.stat()
+            return (st.st_mtime_ns, st.st_size), hashlib.sha256(path.read_bytes()).hexdigest()
+        except OSError:
+            return None, None
+
+    def changed(self) -> bool:
+        """Whether some file's content differs from the baseline (which then moves on)."""
+        changed = False
+        for path, stat in list(self._stat.items()):
+            try:
+                st = path.stat()
+                now: tuple[int, int] | None = (st.st_mtime_ns, st.st_size)
+            except OSError:
+                now = None
+            if now == stat:
+                continue
+            self._stat[path], digest = self._look(path)
+            if digest != self._hash[path]:
+                self._hash[path] = digest
+                changed = True
+        return changed
+
+
+async def watch(gateway: Gateway, reloader: Reloader, interval: float) -> None:
+    """Reload when the config's files change and then stayed the same for one more ``interval`` (an editor
+    that writes in pieces); a refused edit is logged once by the reload and ignored until the next change."""
+    files = FileWatch(watched_files(gateway.config))
+    while True:
+        await asyncio.sleep(interval)
+        if not files.changed():
+            continue
+        await asyncio.sleep(interval)
+        while files.changed():  # debounce: until the files stayed the same for one interval
+            await asyncio.sleep(interval)
+        log.info("config files changed; reloading")
+        result = await reloader.reload()
+        if result is not None and result.ok:
+            files.reset(watched_files(gateway.config))
+
+
+def install_reload(gateway: Gateway, watch_files: bool | None = None) -> Reloader:
+    """Reload on SIGHUP and, when ``watch_files`` (default: the config's ``gateway.reload.watch``), when the
+    files change; the watch is a task of the gateway, stopped with it."""
+    reloader = Reloader(gateway)
     with contextlib.suppress(NotImplementedError, RuntimeError, AttributeError):
-        loop.add_signal_handler(signal.SIGHUP, on_signal)
+        asyncio.get_running_loop().add_signal_handler(signal.SIGHUP, reloader.request)
+    settings = gateway.config.gateway.reload
+    if watch_files or (watch_files is None and settings.watch):
+        log.info("watching %s for changes", ", ".join(map(str, watched_files(gateway.config))))
+        gateway._spawn("config watch", lambda: watch(gateway, reloader, settings.interval))
+    return reloader

@@ -153,38 +153,59 @@ class Authorizer:
     """
 
     def __init__(self, platforms: list[PlatformConfig]):
-        self.platforms = {p.id: p for p in platforms}
-        self._command = {p.id: Selector(p.command) for p in platforms}
-        self._read = {p.id: Selector(p.read) for p in platforms}
+        self._rules = _Rules(platforms)
+
+    def replace(self, platforms: list[PlatformConfig]) -> None:
+        """Judge by these platforms from now on (a config reload). One assignment: a command is judged
+        wholly by the old rules or wholly by the new, never by a mix."""
+        self._rules = _Rules(platforms)
+
+    @property
+    def platforms(self) -> dict[str, PlatformConfig]:
+        """The platforms by id."""
+        return self._rules.platforms
 
     def __call__(self, command: Command, attachment: str | None) -> str | None:
         """None when allowed, else the reason it is refused. Sets ``command.issuer`` from the credentials."""
-        if not self.platforms:
+        rules = self._rules
+        if not rules.platforms:
             return None
         creds = _claims(attachment)
         pid = creds.get("platform")
-        platform = self.platforms.get(pid) if isinstance(pid, str) else None
+        platform = rules.platforms.get(pid) if isinstance(pid, str) else None
         if platform is None:
             return f"unknown platform {claimed_platform(attachment)}" if pid else "no platform credentials"
         secret = platform.secret()
         if platform.token_env and (secret is None or not hmac.compare_digest(str(creds.get("token", "")), secret)):
             return f"bad credentials for platform {pid!r}"
         command.issuer = platform.id
-        return self.permitted(command, platform.id)
+        return rules.permitted(command, platform.id)
 
     def permitted(self, command: Command, platform_id: str) -> str | None:
         """The permission part alone, for an already authenticated platform: None when allowed."""
+        return self._rules.permitted(command, platform_id)
+
+    def may_read(self, platform_id: str, fleet: str, robot_id: str) -> bool:
+        """Whether the platform may read ``fleet/robot_id``."""
+        sel = self._rules.read.get(platform_id)
+        return sel is not None and sel.matches(fleet, robot_id)
+
+
+class _Rules:
+    """One generation of platform rules, never changed once built."""
+
+    def __init__(self, platforms: list[PlatformConfig]):
+        self.platforms = {p.id: p for p in platforms}
+        self.command = {p.id: Selector(p.command) for p in platforms}
+        self.read = {p.id: Selector(p.read) for p in platforms}
+
+    def permitted(self, command: Command, platform_id: str) -> str | None:
         platform = self.platforms.get(platform_id)
         if platform is None:
             return f"unknown platform {platform_id!r}"
-        if not self._command[platform_id].matches(command.fleet, command.robot_id):
+        if not self.command[platform_id].matches(command.fleet, command.robot_id):
             return f"platform {platform_id!r} may not command {command.fleet}/{command.robot_id}"
         action = getattr(command.action, "type", "")
         if platform.actions is not None and action not in platform.actions:
             return f"platform {platform_id!r} may not send {action!r}"
         return None
-
-    def may_read(self, platform_id: str, fleet: str, robot_id: str) -> bool:
-        """Whether the platform may read ``fleet/robot_id``."""
-        sel = self._read.get(platform_id)
-        return sel is not None and sel.matches(fleet, robot_id)

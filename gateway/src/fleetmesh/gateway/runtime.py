@@ -23,7 +23,7 @@ import zenoh
 
 from fleetmesh.gateway import keys
 from fleetmesh.gateway.bus import Bus
-from fleetmesh.gateway.config import LoadedConfig
+from fleetmesh.gateway.config import ConnectorConfig, LoadedConfig, ServiceConfig
 from fleetmesh.gateway.connector import Connector, ConnectorContext
 from fleetmesh.gateway.counters import GatewayStats
 from fleetmesh.gateway.health import Health
@@ -108,19 +108,10 @@ class Gateway:
         await self.sites.start()
         for cfg in self.config.connectors:
             self._step = f"connector {cfg.name}"
-            connector = self.registry.connectors[cfg.type](cfg)
-            context = ConnectorContext(connector, self.bus, self.stats, self.config.gateway, self.cache, self.authorizer,
-                                       self.sites)
-            self.connectors.append(connector)
-            self.contexts[context.name] = context
-            self._spawn(f"connector {context.name}", lambda c=connector, x=context: self.health.run(x.name, c.run(x)),
-                        on_crash=lambda exc, delay, x=context: self._connector_crashed(x, exc, delay))
+            self.start_connector(cfg)
         for scfg in self.config.services:
             self._step = f"service {scfg.name}"
-            service = self.registry.services[scfg.type](scfg)
-            sctx = ServiceContext(service, self.bus, self.config.gateway, self.stats.connector(f"service:{service.name}"))
-            self.services.append(service)
-            self._spawn(f"service {service.name}", lambda s=service, x=sctx: s.run(x))
+            self.start_service(scfg)
         from fleetmesh.gateway.egress import start_egress
 
         self._step = "egress"
@@ -128,6 +119,60 @@ class Gateway:
         self.health.start()
         log.info("gateway %s up: %d connectors, %d services, bus %s (zid %s)", self.id, len(self.connectors),
                  len(self.services), self.config.bus.mode, self.bus.zid)
+
+    def start_connector(self, cfg: ConnectorConfig) -> ConnectorContext:
+        """Build and run the connector of one block (at start and on a reload); a local egress hears it."""
+        connector = self.registry.connectors[cfg.type](cfg)
+        context = ConnectorContext(connector, self.bus, self.stats, self.config.gateway, self.cache, self.authorizer,
+                                   self.sites)
+        for egress in self.extensions:
+            egress.attach(context)
+        self.connectors.append(connector)
+        self.contexts[context.name] = context
+        self._spawn(f"connector {context.name}", lambda: self.health.run(context.name, connector.run(context)),
+                    on_crash=lambda exc, delay: self._connector_crashed(context, exc, delay))
+        return context
+
+    async def stop_connector(self, name: str, reason: str) -> None:
+        """Stop one running connector: its task, its connection, its robots published offline with ``reason``."""
+        context = self.contexts.pop(name)
+        await self._cancel(f"connector {name}")
+        self.connectors.remove(context.connector)
+        try:
+            await context.connector.close()
+        except Exception:
+            log.exception("closing connector %s failed", name)
+        context.all_offline(f"connector {name} {reason}")
+        context.close()
+        self.health.runs.pop(name, None)
+
+    def start_service(self, cfg: ServiceConfig) -> Service:
+        """Build and run the service of one block (at start and on a reload)."""
+        service = self.registry.services[cfg.type](cfg)
+        context = ServiceContext(service, self.bus, self.config.gateway, self.stats.connector(f"service:{service.name}"))
+        self.services.append(service)
+        self._spawn(f"service {service.name}", lambda: service.run(context))
+        return service
+
+    async def stop_service(self, name: str) -> None:
+        """Stop one running service and close it."""
+        service = next(s for s in self.services if s.name == name)
+        await self._cancel(f"service {name}")
+        self.services.remove(service)
+        try:
+            await service.close()
+        except Exception:
+            log.exception("closing service %s failed", name)
+
+    async def _cancel(self, name: str) -> None:
+        tasks = [t for t in self._tasks if t.get_name() == name]
+        for task in tasks:
+            task.cancel()
+            self._tasks.remove(task)
+        if tasks:
+            _, stuck = await asyncio.wait(tasks, timeout=STOP_TIMEOUT)
+            for task in stuck:
+                log.error("%s did not stop within %.0f s; leaving it", task.get_name(), STOP_TIMEOUT)
 
     def _spawn(self, name: str, run: Any, on_crash: Any = None) -> None:
         task = asyncio.create_task(supervise(name, run, self.config.gateway.restart, on_crash), name=name)
