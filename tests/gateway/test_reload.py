@@ -4,7 +4,10 @@ In-process over a real bus (the reload logic), and once through SIGHUP to a real
 
 from __future__ import annotations
 
+import asyncio
+import copy
 import json
+import logging
 import os
 import signal
 import subprocess
@@ -14,12 +17,23 @@ import time
 from collections import Counter
 from collections.abc import Callable
 from pathlib import Path
+from typing import ClassVar, Literal
 
+import paho.mqtt.client as paho
+import pytest
+from paho.mqtt.enums import CallbackAPIVersion
+
+from fleetmesh.connectors.mqtt.broker import start_broker
 from fleetmesh.gateway import keys
 from fleetmesh.gateway.bus import Message
-from fleetmesh.gateway.reload import reload
+from fleetmesh.gateway.client import FleetClient
+from fleetmesh.gateway.config import ServiceConfig
+from fleetmesh.gateway.plugins import registry
+from fleetmesh.gateway.reload import install_reload, reload, watched_files
+from fleetmesh.gateway.service import Service, ServiceContext
+from fleetmesh.gateway.sim import SIM_MAPPING
 from fleetmesh.gateway.testing import consumer_bus, free_port, running_gateway, wait_until
-from fleetmesh.schemas import Presence
+from fleetmesh.schemas import CommandStatus, Pause, Presence, Resume, RobotState
 
 CLI = [sys.executable, "-m", "fleetmesh.gateway.cli"]
 
@@ -144,3 +158,219 @@ def test_sighup_reloads_a_running_gateway(tmp_path: Path) -> None:
     assert "started none, restarted a, stopped none, unchanged b" in done
     offline = [x["robot"] for x in lines if x["message"].endswith("offline: connector a reconfigured")]
     assert sorted(offline) == ["fa/sim-0", "fa/sim-1", "fa/sim-2"]  # b's robots were never offline
+
+
+# ---------------------------------------------------------------------- under load, platforms, services, watch
+
+SEQ_MAPPING = json.dumps({**SIM_MAPPING, "extra.seq": {"path": "seq", "type": "int"}})
+"""The sim's mapping plus its per-robot document counter, so a consumer can tell a lost state."""
+
+
+def loaded(port: int, a: str) -> str:
+    return (f"gateway: {{id: reload-load}}\n"
+            f"bus: {{listen: [tcp/127.0.0.1:{port}]}}\n"
+            f"connectors:\n"
+            f"  - {{type: sim, name: a, fleet: fa, robots: 2, {a}}}\n"
+            f"  - {{type: sim, name: b, fleet: fb, robots: 3, rate: 200, state: {SEQ_MAPPING}}}\n")
+
+
+async def test_under_load_the_untouched_connector_loses_not_one_state(tmp_path: Path) -> None:
+    port = free_port()
+    path = tmp_path / "gw.yaml"
+    path.write_text(loaded(port, "rate: 50"))
+    async with running_gateway(path.read_text(), path=path, port=port) as gw, consumer_bus(gw) as bus:
+        seqs: dict[str, list[int]] = {f"sim-{i}": [] for i in range(3)}
+        a_states: Counter[str] = Counter()
+
+        def on_state(m: Message) -> None:
+            state = m.model(RobotState)
+            if state.fleet == "fb":
+                seqs[state.robot_id].append(int(state.extra["seq"]))
+            else:
+                a_states.update([state.robot_id])
+
+        bus.subscribe("fleetmesh/robot/*/*/state", on_state)
+        await wait_until(lambda: all(len(s) > 50 for s in seqs.values()), message="b streaming")
+        for n, change in enumerate(("rate: 100, prefix: x-", "rate: 50, prefix: y-")):
+            path.write_text(loaded(port, change))
+            result = await reload(gw)
+            assert (result.restarted, result.unchanged) == (["a"], ["b"])
+            prefix = change.split("prefix: ")[1]
+            await wait_until(lambda p=prefix: a_states[f"{p}1"] > 10, message=f"a's new robots, reload {n}")
+        marks = {r: len(s) for r, s in seqs.items()}
+        await wait_until(lambda: all(len(seqs[r]) > marks[r] + 100 for r in seqs), message="b streaming on")
+        for robot, got in seqs.items():
+            # every state b made, in order, none missing, none twice: b was never stopped (a new connector
+            # would count from 1 again) and nothing it published was lost around the two reloads
+            assert got == list(range(got[0], got[0] + len(got))), robot
+            assert len(got) > 150
+        assert gw.stats.connectors["b"].restarts == 0
+
+
+def platforms(port: int, broker_url: str, tmp: Path, fm: str, wms_prefix: str) -> str:
+    return f"""gateway: {{id: reload-platforms}}
+bus: {{listen: [tcp/127.0.0.1:{port}]}}
+connectors:
+  - {{type: sim, name: a, fleet: a, robots: 2, rate: 20}}
+platforms:
+  - {{id: fm, token_env: FM_TOKEN, command: {fm}}}
+  - id: wms
+    egress: {{type: mqtt, url: "{broker_url}", prefix: {wms_prefix}, buffer: {{path: {tmp}/wms.sqlite}}}}
+  - id: dash
+    egress: {{type: mqtt, url: "{broker_url}", prefix: dash, buffer: {{path: {tmp}/dash.sqlite}}}}
+"""
+
+
+async def test_platforms_reload_permissions_at_once_and_only_changed_egresses(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("FM_TOKEN", "s3cret")
+    port = free_port()
+    path = tmp_path / "gw.yaml"
+    broker = start_broker()
+    topics: Counter[str] = Counter()
+    client = paho.Client(CallbackAPIVersion.VERSION2, client_id=f"receiver-{port}")
+    client.on_message = lambda c, u, msg: topics.update([msg.topic])
+    client.on_connect = lambda c, u, f, rc, p: c.subscribe("#", qos=1)
+    client.connect("127.0.0.1", broker.port)
+    client.loop_start()
+    try:
+        path.write_text(platforms(port, broker.url, tmp_path, '["a/*"]', "wms"))
+        async with running_gateway(path.read_text(), path=path, port=port) as gw, consumer_bus(gw) as bus:
+            await wait_until(lambda: topics["wms/a/sim-1/state"] and topics["dash/a/sim-1/state"],
+                             message="both egresses publishing")
+            fm = FleetClient(bus, "fm", "s3cret")
+            assert (await fm.send("a", "sim-0", Pause())).status == CommandStatus.SUCCEEDED
+            dash = next(e for e in gw.extensions if e.platform.id == "dash")
+            wms = next(e for e in gw.extensions if e.platform.id == "wms")
+            dash_connected: list[bool] = []
+            sampling = True
+
+            async def sample() -> None:
+                while sampling:
+                    dash_connected.append(dash.connected)
+                    await asyncio.sleep(0.005)
+
+            sampler = asyncio.create_task(sample())
+            path.write_text(platforms(port, broker.url, tmp_path, '["a/sim-1"]', "wms2"))
+            result = await reload(gw)
+            sampling = False
+            await sampler
+            assert result.ok and result.failed == []
+            assert sorted(result.restarted) == ["platform fm", "platform wms"]
+            assert sorted(result.unchanged) == ["a", "platform dash"] and result.needs_restart == []
+            # the permission removed is enforced on the next command; what is still allowed still works
+            refused = await fm.send("a", "sim-0", Resume())
+            assert refused.status == CommandStatus.REJECTED and "may not command a/sim-0" in refused.message
+            assert (await fm.send("a", "sim-1", Pause())).status == CommandStatus.SUCCEEDED
+            # the changed egress is a new one on the same buffer file, and its receiver gets messages again
+            new_wms = next(e for e in gw.extensions if e.platform.id == "wms")
+            assert new_wms is not wms and new_wms.buffer.path == wms.buffer.path
+            await wait_until(lambda: topics["wms2/a/sim-1/state"] > 3, message="wms under its new prefix")
+            # the untouched one is the same egress, never closed, connected all along
+            assert next(e for e in gw.extensions if e.platform.id == "dash") is dash
+            assert dash_connected and all(dash_connected)
+            assert dash._tasks and not any(t.done() for t in dash._tasks)
+            mark = topics["dash/a/sim-1/state"]
+            await wait_until(lambda: topics["dash/a/sim-1/state"] > mark + 3, message="dash streaming on")
+
+            path.write_text(platforms(port, broker.url, tmp_path, '["a/sim-1"]', "wms2").split("  - id: wms")[0])
+            result = await reload(gw)
+            assert sorted(result.stopped) == ["platform dash", "platform wms"]
+            assert gw.extensions == [] and sorted(gw.authorizer.platforms) == ["fm"]
+            assert not dash._tasks
+    finally:
+        client.loop_stop()
+        client.disconnect()
+        broker.close()
+
+
+class TickConfig(ServiceConfig):
+    """A test service: counts its runs."""
+
+    type: Literal["tick"] = "tick"
+    period: float = 0.01
+
+
+class TickService(Service):
+    """Ticks until cancelled; records every start and close in ``events``."""
+
+    type_name = "tick"
+    Config = TickConfig
+    events: ClassVar[list[str]] = []
+
+    async def run(self, context: ServiceContext) -> None:
+        self.events.append(f"run {self.name}")
+        while True:
+            await asyncio.sleep(self.config.period)  # type: ignore[attr-defined]
+
+    async def close(self) -> None:
+        self.events.append(f"close {self.name}")
+
+
+def services(port: int, *blocks: str) -> str:
+    return (f"bus: {{listen: [tcp/127.0.0.1:{port}]}}\n"
+            f"connectors: [{{type: sim, name: a, fleet: a, robots: 1}}]\n"
+            f"services:\n" + "".join(f"  - {{type: tick, {b}}}\n" for b in blocks))
+
+
+async def test_a_changed_service_restarts_alone(tmp_path: Path) -> None:
+    plugins = copy.copy(registry())
+    plugins.services = {**plugins.services, "tick": TickService}
+    TickService.events.clear()
+    port = free_port()
+    path = tmp_path / "gw.yaml"
+    path.write_text(services(port, "name: s1", "name: s2"))
+    async with running_gateway(path.read_text(), path=path, port=port, plugins=plugins) as gw:
+        await wait_until(lambda: len(TickService.events) == 2, message="both services running")
+        s2_task = next(t for t in gw._tasks if t.get_name() == "service s2")
+        connector_task = next(t for t in gw._tasks if t.get_name() == "connector a")
+        path.write_text(services(port, "name: s1, period: 0.02", "name: s2", "name: s3"))
+        result = await reload(gw)
+        assert (result.restarted, result.started) == (["service s1"], ["service s3"])
+        assert sorted(result.unchanged) == ["a", "service s2"]
+        await wait_until(lambda: TickService.events.count("run s1") == 2 and "run s3" in TickService.events,
+                         message="s1 again and s3")
+        assert TickService.events.count("close s1") == 1 and "close s2" not in TickService.events
+        assert next(t for t in gw._tasks if t.get_name() == "service s2") is s2_task and not s2_task.done()
+        assert next(t for t in gw._tasks if t.get_name() == "connector a") is connector_task
+        assert sorted(s.name for s in gw.services) == ["s1", "s2", "s3"]
+        path.write_text(services(port, "name: s1, period: 0.02", "name: s2"))
+        result = await reload(gw)
+        assert result.stopped == ["service s3"] and "close s3" in TickService.events
+        assert not [t for t in gw._tasks if t.get_name() == "service s3"]
+
+
+async def test_the_watch_reloads_on_a_changed_include_and_reports_a_bad_edit_once(
+        tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+    port = free_port()
+    path = tmp_path / "gw.yaml"
+    part = tmp_path / "a.yaml"
+    part.write_text("{type: sim, name: a, fleet: fa, robots: 1, rate: 20}\n")
+    path.write_text(f"gateway: {{id: watch-test, reload: {{watch: true, interval: 0.05}}}}\n"
+                    f"bus: {{listen: [tcp/127.0.0.1:{port}]}}\n"
+                    f"connectors:\n  - !include a.yaml\n  - {{type: sim, name: b, fleet: fb, robots: 1}}\n")
+    caplog.set_level(logging.INFO, "fleetmesh.gateway.reload")
+    async with running_gateway(path.read_text(), path=path, port=port) as gw:
+        assert watched_files(gw.config) == sorted([path.resolve(), part.resolve()])
+        install_reload(gw)
+        b_task = next(t for t in gw._tasks if t.get_name() == "connector b")
+
+        def messages(start: str) -> list[str]:
+            return [r.getMessage() for r in caplog.records if r.getMessage().startswith(start)]
+
+        _replace(part, "{type: sim, name: a, fleet: fa, robots: 2, rate: 20}\n")
+        await wait_until(lambda: len(gw.contexts["a"].robots) == 2, message="the included change applied")
+        assert len(messages("reloaded ")) == 1
+        _replace(part, "{type: sim, name: a, fleet: fa, robots: -1}\n")
+        await wait_until(lambda: messages("reload of "), message="the refusal")
+        os.utime(part)  # touched, the same content: no change
+        _replace(path, path.read_text().replace("robots: 1}", "robots: 3}"))  # fix b... with a still bad
+        await wait_until(lambda: len(messages("reload of ")) == 2, message="the next change looked at")
+        _replace(part, "{type: sim, name: a, fleet: fa, robots: 3, rate: 20}\n")
+        await wait_until(lambda: len(gw.contexts["a"].robots) == 3 and len(gw.contexts["b"].robots) == 3,
+                         message="both applied")
+        refusals = messages("reload of ")
+        # one refusal per change looked at: the bad edit, then the main file's change (a still bad); never repeated
+        assert len(refusals) == 2 and all("robots" in r for r in refusals)
+        assert len(messages("reloaded ")) == 2
+        assert next(t for t in gw._tasks if t.get_name() == "connector b") is not b_task

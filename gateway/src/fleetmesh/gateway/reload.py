@@ -242,10 +242,9 @@ class FileWatch:
         return changed
 
 
-async def watch(gateway: Gateway, reloader: Reloader, interval: float) -> None:
+async def watch(gateway: Gateway, reloader: Reloader, files: FileWatch, interval: float) -> None:
     """Reload when the config's files change and then stayed the same for one more ``interval`` (an editor
     that writes in pieces); a refused edit is logged once by the reload and ignored until the next change."""
-    files = FileWatch(watched_files(gateway.config))
     while True:
         await asyncio.sleep(interval)
         if not files.changed():
@@ -267,6 +266,8 @@ def install_reload(gateway: Gateway, watch_files: bool | None = None) -> Reloade
         asyncio.get_running_loop().add_signal_handler(signal.SIGHUP, reloader.request)
     settings = gateway.config.gateway.reload
     if watch_files or (watch_files is None and settings.watch):
-        log.info("watching %s for changes", ", ".join(map(str, watched_files(gateway.config))))
-        gateway._spawn("config watch", lambda: watch(gateway, reloader, settings.interval))
+        files = watched_files(gateway.config)
+        log.info("watching %s for changes", ", ".join(map(str, files)))
+        baseline = FileWatch(files)  # now: a change made before the task first runs is still one
+        gateway._spawn("config watch", lambda: watch(gateway, reloader, baseline, settings.interval))
     return reloader

@@ -82,6 +82,8 @@ class SimRobot:
         self.stops: deque[tuple[float, float, float]] = deque()
         self.arrived: asyncio.Future[tuple[CommandStatus, str]] | None = None
         self._t: float | None = None
+        self.seq = 0
+        """Documents made so far (``seq`` in each: a gap in what a consumer got is a lost message)."""
 
     def go(self, stops: list[Pose]) -> asyncio.Future[tuple[CommandStatus, str]]:
         """Drive to ``stops`` in order; the future settles when the last is reached or the move ends."""
@@ -134,6 +136,7 @@ class SimRobot:
         """The vendor document at time ``t``."""
         dt = 0.0 if self._t is None else max(0.0, t - self._t)
         self._t = t
+        self.seq += 1
         if self.looping:
             x, y, heading = self._loop_pose(t)
             moving = not self.paused
@@ -152,6 +155,7 @@ class SimRobot:
             "batt": self.battery,
             "status": status,
             "job": self.job,
+            "seq": self.seq,
         }
 
 
