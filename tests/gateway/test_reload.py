@@ -196,7 +196,7 @@ async def test_under_load_the_untouched_connector_loses_not_one_state(tmp_path: 
             result = await reload(gw)
             assert (result.restarted, result.unchanged) == (["a"], ["b"])
             prefix = change.split("prefix: ")[1]
-            await wait_until(lambda p=prefix: a_states[f"{p}1"] > 10, message=f"a's new robots, reload {n}")
+            await wait_until(lambda: a_states[f"{prefix}1"] > 10, message=f"a's new robots, reload {n}")  # noqa: B023
         marks = {r: len(s) for r, s in seqs.items()}
         await wait_until(lambda: all(len(seqs[r]) > marks[r] + 100 for r in seqs), message="b streaming on")
         for robot, got in seqs.items():

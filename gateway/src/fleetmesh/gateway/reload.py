@@ -128,13 +128,13 @@ async def _platforms(gateway: Gateway, old: LoadedConfig, new: LoadedConfig, res
     old.platforms = new.platforms
     for pid in diff.to_start():
         try:
-            egress = await open_egress(gateway, diff.after[pid])
+            started = await open_egress(gateway, diff.after[pid])
         except Exception as exc:  # the platform goes without its egress; the rest of the reload goes on
             log.error("reload: the egress of platform %s did not start: %s", pid, exc)
             result.failed.append(f"platform {pid}")
             continue
-        if egress is not None:
-            gateway.extensions.append(egress)
+        if started is not None:
+            gateway.extensions.append(started)
     diff.record(result, lambda n: f"platform {n}")
 
 
