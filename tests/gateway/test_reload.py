@@ -119,11 +119,18 @@ def _replace(path: Path, text: str) -> None:
     os.replace(tmp, path)
 
 
-def test_sighup_reloads_a_running_gateway(tmp_path: Path) -> None:
+@pytest.mark.parametrize("trigger", ["sighup", "--watch-config"])
+def test_sighup_or_the_watch_reloads_a_running_gateway(tmp_path: Path, trigger: str) -> None:
     port = free_port()
     path = tmp_path / "gw.yaml"
     path.write_text(config(port))
-    proc = subprocess.Popen([*CLI, "run", str(path), "--log-format", "json"], stderr=subprocess.PIPE, text=True)
+    flags = [trigger] if trigger.startswith("--") else []
+    proc = subprocess.Popen([*CLI, "run", str(path), "--log-format", "json", *flags], stderr=subprocess.PIPE,
+                            text=True)
+
+    def hup() -> None:  # with the watch, the changed file alone is the trigger
+        if trigger == "sighup":
+            proc.send_signal(signal.SIGHUP)
     lines: list[dict[str, str]] = []
     reader = threading.Thread(target=lambda: lines.extend(json.loads(x) for x in proc.stderr), daemon=True)  # type: ignore[union-attr]
     reader.start()
@@ -141,12 +148,12 @@ def test_sighup_reloads_a_running_gateway(tmp_path: Path) -> None:
     try:
         wait_for(lambda: sum("online" in x["message"] for x in list(lines)) >= 6, "six robots online")
         _replace(path, "connectors: [nope")  # broken: the running config stays
-        proc.send_signal(signal.SIGHUP)
+        hup()
         wait_for(lambda: logged("reload of "), "the refusal")
         assert "refused, the running config stays" in logged("reload of ")[0]
         assert "YAML syntax error" in logged("reload of ")[0]
         _replace(path, config(port, a="robots: 1, rate: 20, prefix: hup-"))
-        proc.send_signal(signal.SIGHUP)
+        hup()
         wait_for(lambda: logged("reloaded "), "the reload")
         wait_for(lambda: any(x["message"] == "fa/hup-0 online: connected" for x in list(lines)), "the new robot")
     finally:
