@@ -381,3 +381,36 @@ async def test_the_watch_reloads_on_a_changed_include_and_reports_a_bad_edit_onc
         assert len(refusals) == 2 and all("robots" in r for r in refusals)
         assert len(messages("reloaded ")) == 2
         assert next(t for t in gw._tasks if t.get_name() == "connector b") is not b_task
+
+
+async def test_a_changed_egress_delivers_what_the_old_one_held(tmp_path: Path) -> None:
+    port = free_port()
+    path = tmp_path / "gw.yaml"
+    broker = start_broker()
+    nowhere = f"mqtt://127.0.0.1:{free_port()}"  # nothing listens: the egress buffers
+    got: list[str] = []
+    client = paho.Client(CallbackAPIVersion.VERSION2, client_id=f"receiver-{port}")
+    client.on_message = lambda c, u, msg: got.append(json.loads(msg.payload)["timestamp"])
+    client.on_connect = lambda c, u, f, rc, p: c.subscribe("wms/a/sim-0/state", qos=1)
+    client.connect("127.0.0.1", broker.port)
+    client.loop_start()
+    try:
+        path.write_text(platforms(port, nowhere, tmp_path, "[]", "wms").split("  - id: dash")[0])
+        async with running_gateway(path.read_text(), path=path, port=port) as gw:
+            held: list[str] = []
+            gw.contexts["a"].on_publish.append(
+                lambda key, model, data: held.append(json.loads(data)["timestamp"])
+                if key == keys.state("a", "sim-0") else None)
+            old = gw.extensions[0]
+            await wait_until(lambda: len(held) > 10 and len(old.buffer) > 20, message="rows held while away")
+            path.write_text(platforms(port, broker.url, tmp_path, "[]", "wms").split("  - id: dash")[0])
+            result = await reload(gw)
+            assert result.restarted == ["platform wms"]
+            new = gw.extensions[0]
+            await wait_until(lambda: new.connected and len(new.buffer) == 0, message="the buffer delivered")
+            # every state published while the platform was away reached it, through the new egress
+            await wait_until(lambda: set(held[:10]) <= set(got), message="what the old egress held")
+    finally:
+        client.loop_stop()
+        client.disconnect()
+        broker.close()
