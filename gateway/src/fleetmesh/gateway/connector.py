@@ -39,7 +39,7 @@ from fleetmesh.gateway import keys
 from fleetmesh.gateway.bus import Bus, encoding_for
 from fleetmesh.gateway.config import ConnectorConfig, GatewaySection
 from fleetmesh.gateway.counters import Counters, GatewayStats
-from fleetmesh.gateway.encoded import Encoded, EncodedTelemetry
+from fleetmesh.gateway.encoded import DirectJson, Encoded, EncodedTelemetry
 from fleetmesh.gateway.logformat import log_fields
 from fleetmesh.gateway.mapping import MappingError, merge_fields
 from fleetmesh.gateway.normalize import StateNormalizer, TelemetryNormalizer
@@ -62,6 +62,7 @@ if TYPE_CHECKING:
     from fleetmesh.gateway.lvc import LastValueCache
 
 _validate_robot_state = RobotState.__pydantic_validator__.validate_python
+_state_json = DirectJson(RobotState)
 
 __all__ = ["Connector", "ConnectorContext", "RobotHandle", "RobotRefused", "command_context", "reply"]
 
@@ -126,7 +127,7 @@ class RobotHandle:
         self.counters: Counters = context.stats.robot(context.name, fleet, robot_id)
         self.online = False
         self.failures = 0
-        self.last_state: RobotState | None = None
+        self._last_state: RobotState | Encoded[RobotState] | None = None
         self.fields: dict[str, Any] = {}
         self._parts: dict[object, dict[str, Any]] = {}
         self._telemetry_keys: dict[str, str] = {}
@@ -139,6 +140,18 @@ class RobotHandle:
         self._state_ids = {"robot_id": self.robot_id, "fleet": self.fleet}
         self._state_defaults = {k: v for k, v in (("vendor", cfg.vendor), ("model", cfg.model)) if v}
         self._changes = ChangeFilter(cfg.publish.heartbeat) if cfg.publish.on_change else None
+
+    @property
+    def last_state(self) -> RobotState | None:
+        """The state last published (its model is built on first use after each publish)."""
+        last = self._last_state
+        if isinstance(last, Encoded):
+            last = self._last_state = last.model()
+        return last
+
+    @last_state.setter
+    def last_state(self, state: RobotState | None) -> None:
+        self._last_state = state
 
     # ------------------------------------------------------------------ presence
 
@@ -248,7 +261,7 @@ class RobotHandle:
         return True
 
     def _combine(self, source: object, fields: dict[str, Any],
-                 replace: bool) -> tuple[RobotState, dict[object, dict[str, Any]], dict[str, Any]]:
+                 replace: bool) -> tuple[Encoded[RobotState], dict[object, dict[str, Any]], dict[str, Any]]:
         """Validate the state made of ``source``'s new fields and every other source's latest ones:
         the state, and the parts and merged fields that :meth:`_keep` keeps."""
         parts = {} if replace else dict(self._parts)
@@ -260,19 +273,24 @@ class RobotHandle:
                 merged = merge_fields(merged, part)
         return self._validate_state(merged), parts, merged
 
-    def _keep(self, combined: tuple[RobotState, dict[object, dict[str, Any]], dict[str, Any]]) -> RobotState:
+    def _keep(self, combined: tuple[Encoded[RobotState], dict[object, dict[str, Any]],
+                                    dict[str, Any]]) -> Encoded[RobotState]:
         state, self._parts, self.fields = combined
         return state
 
-    def _validate_state(self, fields: dict[str, Any]) -> RobotState:
+    def _validate_state(self, fields: dict[str, Any]) -> Encoded[RobotState]:
+        doc = {**self._state_defaults, **fields, **self._state_ids}
+        data = _state_json(doc)  # plain fields: valid by construction, no model needed
+        if data is not None:
+            return Encoded(RobotState, data)
         try:
-            return _validate_robot_state({**self._state_defaults, **fields, **self._state_ids})
+            return Encoded.of(_validate_robot_state(doc))
         except ValidationError as exc:
             raise MappingError.invalid(exc) from None
 
-    def publish_state(self, state: RobotState) -> None:
-        """Publish a RobotState (and count it normalized); the robot is online from then on."""
-        self.last_state = state
+    def publish_state(self, state: RobotState | Encoded[RobotState]) -> None:
+        """Publish a RobotState, or its JSON (and count it normalized); the robot is online from then on."""
+        self._last_state = state
         self.set_online()
         self._publish_data(self.state_key, state)
 

@@ -9,13 +9,21 @@ prove its output valid writes the JSON itself and wraps it in an
 
 from __future__ import annotations
 
-from typing import Generic, TypeVar
+import enum
+import math
+import types
+import typing
+from collections.abc import Callable
+from typing import Any, Generic, Literal, TypeVar
 
+import annotated_types
+import orjson
 from pydantic import BaseModel
 
 from fleetmesh.schemas import Telemetry
+from fleetmesh.schemas.models import _double_sized, _finite_tree
 
-__all__ = ["Encoded", "EncodedTelemetry", "to_json"]
+__all__ = ["DirectJson", "Encoded", "EncodedTelemetry", "to_json"]
 
 M = TypeVar("M", bound=BaseModel)
 
@@ -63,3 +71,304 @@ class EncodedTelemetry(Encoded[Telemetry]):
     def of_telemetry(cls, model: Telemetry) -> EncodedTelemetry:
         """Serialize a Telemetry model."""
         return cls(to_json(model), model.name, model)
+
+
+# --------------------------------------------------------------------------- JSON valid by construction
+
+_NO: Any = object()
+"""What a field converter returns for a value it cannot prove valid (the model decides instead)."""
+
+_INT_EXACT = 2**53  # an int a double holds exactly: float() of it is what the model makes of it
+_INT_LOW, _INT_HIGH = -(2**63), 2**64 - 1  # an int kept as it is: what orjson writes (the model writes it alike)
+_PLAIN_EXTRA = (str, bool, int, float)
+
+Convert = Callable[[Any], Any]
+
+
+def _float(metadata: list[Any]) -> Convert | None:
+    lo = hi = None
+    for m in metadata:
+        if isinstance(m, annotated_types.Ge):
+            lo = float(m.ge)  # type: ignore[arg-type]
+        elif isinstance(m, annotated_types.Le):
+            hi = float(m.le)  # type: ignore[arg-type]
+        else:
+            return None
+
+    def conv(v: Any) -> Any:
+        t = type(v)
+        if t is float:
+            if not math.isfinite(v):
+                return _NO
+        elif t is int:
+            if not -_INT_EXACT <= v <= _INT_EXACT:
+                return _NO
+            v = float(v)
+        else:
+            return _NO
+        if (lo is not None and v < lo) or (hi is not None and v > hi):
+            return _NO
+        return v
+
+    return conv
+
+
+def _exact(tp: type) -> Convert:
+    return lambda v: v if type(v) is tp else _NO
+
+
+def _int(v: Any) -> Any:
+    return v if type(v) is int and _INT_LOW <= v <= _INT_HIGH else _NO
+
+
+def _free_value(v: Any) -> bool:
+    t = type(v)
+    if t is float:
+        return math.isfinite(v)
+    if t is int:
+        return _INT_LOW <= v <= _INT_HIGH
+    return t is str or t is bool
+
+
+def _free_form(v: Any) -> Any:
+    """A flat free-form object of plain values (nesting, None and the like: the model decides)."""
+    if type(v) is not dict:
+        return _NO
+    for key, value in v.items():
+        if type(key) is not str or not _free_value(value):
+            return _NO
+    return v
+
+
+def _converter(annotation: Any, metadata: list[Any]) -> Convert | None:
+    """How a value of ``annotation`` is checked and written; None when this is not one of the plain shapes."""
+    origin = typing.get_origin(annotation)
+    if origin is typing.Annotated:
+        inner, *extra = typing.get_args(annotation)
+        return _converter(inner, [*metadata, *extra])
+    if origin in (typing.Union, types.UnionType):
+        args = [a for a in typing.get_args(annotation) if a is not type(None)]
+        convs = [_converter(a, metadata) for a in args]
+        if any(c is None for c in convs):
+            return None
+        nullable = len(args) < len(typing.get_args(annotation))
+        if len(convs) == 1:
+            one = convs[0]
+            assert one is not None
+            return (lambda v: None if v is None else one(v)) if nullable else one
+        scalar = {float, int, bool, str}
+        plain = [typing.get_args(a)[0] if typing.get_origin(a) is typing.Annotated else a for a in args]
+        if not set(plain) <= scalar:
+            return None
+        # a union of scalars: the model keeps a value of exactly one of its types as it is
+        by_type = dict(zip(plain, convs, strict=True))
+
+        def union(v: Any) -> Any:
+            if v is None:
+                return None if nullable else _NO
+            c = by_type.get(type(v))
+            return _NO if c is None else c(v)
+
+        return union
+    for m in metadata:
+        func = getattr(m, "func", None)
+        if func is _double_sized and annotation is int:
+            return _int
+        if func is _finite_tree and origin is dict:
+            return _free_form
+    if annotation is float:
+        return _float(metadata)
+    if metadata:
+        return None
+    if annotation in (str, bool):
+        return _exact(annotation)
+    if origin is Literal:
+        allowed = {a: a for a in typing.get_args(annotation) if type(a) is str}
+        return lambda v: allowed.get(v, _NO) if type(v) is str else _NO
+    if isinstance(annotation, type) and issubclass(annotation, enum.Enum):
+        values = {m.value: m.value for m in annotation}
+        return lambda v: values.get(v, _NO) if type(v) is str or type(v) is annotation else _NO
+    if isinstance(annotation, type) and issubclass(annotation, BaseModel):
+        return _compile_object(annotation)
+    if origin is list:
+        (item,) = typing.get_args(annotation)
+        each = _converter(item, [])
+        if each is None:
+            return None
+
+        def items(v: Any) -> Any:
+            if type(v) is not list:
+                return _NO
+            out = [each(x) for x in v]
+            return _NO if any(x is _NO for x in out) else out
+
+        return items
+    return None
+
+
+_Field = tuple[str, Convert | None, Any, Callable[[], Any] | None]
+
+
+def _model_fields(model: type[BaseModel]) -> tuple[_Field, ...] | None:
+    """Each field's name, converter (None: only its default can be proved), default and default factory;
+    None for a model whose validators or aliases this cannot follow."""
+    decorators = model.__pydantic_decorators__
+    if (decorators.validators or decorators.field_validators or decorators.root_validators
+            or decorators.model_validators or decorators.field_serializers or decorators.model_serializers
+            or decorators.computed_fields or model.model_config.get("extra") != "forbid"):
+        return None
+    out: list[_Field] = []
+    for name, info in model.model_fields.items():
+        if info.alias is not None or info.serialization_alias is not None:
+            return None
+        conv = _converter(info.annotation, list(info.metadata))
+        if info.default_factory is not None:
+            out.append((name, conv, _NO, info.default_factory))  # type: ignore[arg-type]
+        else:
+            default = _NO if info.is_required() else info.default
+            out.append((name, conv, default.value if isinstance(default, enum.Enum) else default, None))
+    return tuple(out)
+
+
+def _strip_optional(annotation: Any) -> tuple[Any, bool]:
+    if typing.get_origin(annotation) in (typing.Union, types.UnionType):
+        args = [a for a in typing.get_args(annotation) if a is not type(None)]
+        if len(args) == 1 and len(args) < len(typing.get_args(annotation)):
+            return args[0], True
+    return annotation, False
+
+
+class _Gen:
+    """Writes one function that checks and fills a dict of a model's fields, the checks of plain fields
+    inlined (a call per field costs more than the check): ``obj(doc)`` returns the dict to write, or _NO."""
+
+    def __init__(self) -> None:
+        self.env: dict[str, Any] = {"_NO": _NO, "_B": _INT_EXACT}
+        self.lines: list[str] = []
+        self.n = 0
+
+    def name(self, prefix: str, value: Any = None) -> str:
+        self.n += 1
+        key = f"{prefix}{self.n}"
+        if value is not None:
+            self.env[key] = value
+        return key
+
+    def model(self, model: type[BaseModel], doc: str, out: str, pad: str) -> bool:
+        fields = _model_fields(model)
+        if fields is None:
+            return False
+        names = self.name("names", frozenset(name for name, *_ in fields))
+        emit = self.lines.append
+        emit(f"{pad}if not {names}.issuperset({doc}):")
+        emit(f"{pad}    return _NO")
+        emit(f"{pad}{out} = {{}}")
+        for field, conv, default, factory in fields:
+            info = model.model_fields[field]
+            v = self.name("v")
+            slot = f"{out}[{field!r}]"
+            emit(f"{pad}{v} = {doc}.get({field!r}, _NO)")
+            if factory is not None:
+                emit(f"{pad}if {v} is _NO:")
+                emit(f"{pad}    {slot} = {self.name('f', factory)}()")
+            elif default is _NO:
+                emit(f"{pad}if {v} is _NO:")
+                emit(f"{pad}    return _NO")
+            elif default is None:  # None is left out, given or not
+                self.lines[-1] = f"{pad}{v} = {doc}.get({field!r})"
+                emit(f"{pad}if {v} is None:")
+                emit(f"{pad}    pass")
+            else:
+                emit(f"{pad}if {v} is _NO:")
+                emit(f"{pad}    {slot} = {self.name('d', default)}")
+            if not self.value(info.annotation, list(info.metadata), conv, v, slot, pad, default is None,
+                              default is _NO and factory is None):
+                return False
+        return True
+
+    def value(self, annotation: Any, metadata: list[Any], conv: Convert | None, v: str, slot: str,
+              pad: str, none_handled: bool, required: bool) -> bool:
+        """The ``elif`` branches that write a present ``v`` to ``slot`` (the last one: return _NO)."""
+        emit = self.lines.append
+        inner, nullable = _strip_optional(annotation)
+        if nullable and none_handled is False:
+            emit(f"{pad}elif {v} is None:")
+            emit(f"{pad}    pass")
+        if inner is float and conv is not None:
+            checks = [f"{v} - {v} == 0.0"]  # false for a NaN or an infinity
+            for m in metadata:
+                if isinstance(m, annotated_types.Ge):
+                    checks.append(f"{v} >= {float(m.ge)!r}")  # type: ignore[arg-type]
+                elif isinstance(m, annotated_types.Le):
+                    checks.append(f"{v} <= {float(m.le)!r}")  # type: ignore[arg-type]
+            bounds = " and ".join(checks[1:])
+            emit(f"{pad}elif type({v}) is float and {' and '.join(checks)}:")
+            emit(f"{pad}    {slot} = {v}")
+            emit(f"{pad}elif type({v}) is int and -_B <= {v} <= _B{' and ' + bounds if bounds else ''}:")
+            emit(f"{pad}    {slot} = float({v})")
+        elif inner in (str, bool) and not metadata:
+            emit(f"{pad}elif type({v}) is {inner.__name__}:")
+            emit(f"{pad}    {slot} = {v}")
+        elif isinstance(inner, type) and issubclass(inner, enum.Enum) and not metadata:
+            values = self.name("e", {m.value: m.value for m in inner})
+            emit(f"{pad}elif (type({v}) is str or type({v}) is {self.name('t', inner)}) and {v} in {values}:")
+            emit(f"{pad}    {slot} = {values}[{v}]")
+        elif isinstance(inner, type) and issubclass(inner, BaseModel) and not metadata:
+            sub = self.name("o")
+            emit(f"{pad}elif type({v}) is dict:")
+            if not self.model(inner, v, sub, pad + "    "):
+                return False
+            emit(f"{pad}    {slot} = {sub}")
+        elif conv is not None:
+            w = self.name("w")
+            if required:  # a required None would be left out of the JSON, which then fails the schema
+                emit(f"{pad}elif ({w} := {self.name('c', conv)}({v})) is not _NO and {w} is not None:")
+                emit(f"{pad}    {slot} = {w}")
+            else:
+                emit(f"{pad}elif ({w} := {self.name('c', conv)}({v})) is not _NO:")
+                emit(f"{pad}    if {w} is not None:")  # exclude_none
+                emit(f"{pad}        {slot} = {w}")
+        emit(f"{pad}else:")
+        emit(f"{pad}    return _NO")
+        return True
+
+
+def _compile_object(model: type[BaseModel]) -> Convert | None:
+    """``model``'s dict checker, generated once (like the mapping compiler: nothing interpreted per
+    message); None for a model whose validators or aliases this cannot follow."""
+    gen = _Gen()
+    gen.lines.append("def obj(doc):")
+    if not gen.model(model, "doc", "out", "    "):
+        return None
+    gen.lines.append("    return out")
+    exec(compile("\n".join(gen.lines) + "\n", f"<fleetmesh json {model.__name__}>", "exec"), gen.env)
+    fn: Callable[[Any], Any] = gen.env["obj"]
+    return lambda v: fn(v) if type(v) is dict else _NO
+
+
+class DirectJson:
+    """The JSON of a schema message written straight from plain fields, when they are valid by construction.
+
+    Built once per schema from its fields' types: exact str, bool, enum values, finite floats (an int
+    that a double holds exactly becomes a float, as the model makes it), nested objects, lists, flat
+    free-form objects of plain values; defaults are filled in and ``None`` fields left out. The bytes
+    are those :func:`to_json` writes for the validated model (a test holds the two equal). Anything
+    else (a NaN, a string for a number, a nested ``extra``, a given timestamp) gets None: the model
+    then validates it, with its own error.
+    """
+
+    def __init__(self, model: type[BaseModel]):
+        obj = _compile_object(model)
+        if obj is None:
+            raise TypeError(f"{model.__name__} has validators or aliases: its JSON cannot be written directly")
+        self._object = obj
+
+    def __call__(self, fields: dict[str, Any]) -> bytes | None:
+        """The message's JSON, or None when the model must decide."""
+        doc = self._object(fields)
+        if doc is _NO:
+            return None
+        try:
+            return orjson.dumps(doc, option=orjson.OPT_UTC_Z)
+        except orjson.JSONEncodeError:  # a lone surrogate: the model's way
+            return None
