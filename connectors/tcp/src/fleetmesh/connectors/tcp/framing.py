@@ -76,6 +76,21 @@ class LineReader:
         await self._fill()
         return self._pop()
 
+    async def read_lines(self) -> list[str]:
+        """Every complete line received so far (at least one: waits for it), decoded in one go."""
+        while not self._lines:
+            await self._fill()
+        raw = list(self._lines)
+        self._lines.clear()
+        try:
+            return [line.decode(self._encoding) for line in raw]
+        except UnicodeDecodeError:  # one of them is not: each on its own, that one counted
+            self._lines.extend(raw)
+            out = []
+            while (line := self._pop()) is not None:
+                out.append(line)
+            return out
+
     def buffered(self) -> str | None:
         """The next complete line already received, or None (never waits)."""
         return self._pop()

@@ -25,7 +25,6 @@ from fleetmesh.connectors.tcp.framing import FrameReader, LineReader
 from fleetmesh.connectors.tcp.patterns import CompiledPatterns, FrameFeed
 from fleetmesh.connectors.tcp.script import run_login
 from fleetmesh.gateway.connector import RobotHandle, command_context
-from fleetmesh.gateway.mapping import merge_fields
 from fleetmesh.schemas import Command, CommandReply
 
 __all__ = ["Profile", "Session", "enable_tcp_keepalive"]
@@ -183,47 +182,41 @@ class Session:
         if isinstance(reader, FrameReader):
             while True:
                 self._on_frame(await reader.read())
-        read = reader.read
-        if not self.config.coalesce:
-            while True:
-                self._on_line(await read())
-        buffered = reader.buffered
+        read_lines, on_line, coalesce = reader.read_lines, self._on_line, self.config.coalesce
         while True:
-            # the lines of one read are one update: their fields merge, the state is published once
-            self._unsolicited = {}
-            self._on_line(await read())
-            while (line := buffered()) is not None:
-                self._on_line(line)
+            lines = await read_lines()  # every line of one read, handled as one batch
+            self.last_rx = time.monotonic()
+            if coalesce:  # the lines of one read are one update: their fields merge, the state is published once
+                self._unsolicited = {}
+            for line in lines:
+                on_line(line)
             if self._unsolicited:
                 self.robot.update(self._unsolicited)
             await asyncio.sleep(0)  # a flooding robot must not starve the others
 
     def _on_line(self, line: str) -> None:
         self.frames += 1
-        self.last_rx = now = time.monotonic()
+        now = self.last_rx  # set once per read
         if not self.established:
             self._establish()
         robot = self.robot
+        pending = self._reply
         fields = None
         if self.profile.patterns:
+            # a poll reply's lines, or one read's (coalesce), collect into one dict
+            into = pending.fields if pending is not None else self._unsolicited
             fields, telemetry = self.profile.patterns.apply(
                 line, self._ctx, robot_id=robot.robot_id, fleet=robot.fleet,
-                on_error=self._mapping_error)
+                on_error=self._mapping_error, into=into)
             for t in telemetry:
                 robot.publish_telemetry(t)
-        pending = self._reply
         if pending is not None:
-            if fields:
-                pending.fields = merge_fields(pending.fields, fields)
             until = pending.poll._until
             if until is not None and until.search(line):
                 pending.done = True
             pending.note(now)
-        elif fields:
-            if self._unsolicited is not None:
-                self._unsolicited = merge_fields(self._unsolicited, fields)
-            else:
-                robot.update(fields)
+        elif fields and self._unsolicited is None:
+            robot.update(fields)
         self.tracker.feed(line)
 
     def _mapping_error(self, detail: str) -> None:
