@@ -76,6 +76,10 @@ class CompiledPatterns:
 
     def __init__(self, specs: list[LinePattern]):
         self._patterns = tuple(_Pattern(s) for s in specs)
+        # by a line's first character, the patterns that can match it, in their order
+        self._anywhere = tuple(p for p in self._patterns if not p.prefix)
+        self._by_first = {c: tuple(p for p in self._patterns if not p.prefix or p.prefix[0] == c)
+                          for c in {p.prefix[0] for p in self._patterns if p.prefix}}
 
     def __bool__(self) -> bool:
         return bool(self._patterns)
@@ -90,7 +94,7 @@ class CompiledPatterns:
         """
         fields: dict[str, Any] = {} if into is None else into
         telemetry: list[EncodedTelemetry] = []
-        for p in self._patterns:
+        for p in self._by_first.get(line[:1], self._anywhere):
             if p.prefix and not line.startswith(p.prefix):  # cannot match: skip the regex
                 continue
             m = p.search(line)
