@@ -267,23 +267,29 @@ class _Gen:
             info = model.model_fields[field]
             v = self.name("v")
             slot = f"{out}[{field!r}]"
-            emit(f"{pad}{v} = {doc}.get({field!r}, _NO)")
+            # `in` and a subscript, not .get(): a method call per field costs more than the checks
+            emit(f"{pad}if {field!r} not in {doc}:")
             if factory is not None:
-                emit(f"{pad}if {v} is _NO:")
                 emit(f"{pad}    {slot} = {self.name('f', factory)}()")
             elif default is _NO:
-                emit(f"{pad}if {v} is _NO:")
                 emit(f"{pad}    return _NO")
             elif default is None:  # None is left out, given or not
-                self.lines[-1] = f"{pad}{v} = {doc}.get({field!r})"
-                emit(f"{pad}if {v} is None:")
                 emit(f"{pad}    pass")
             else:
-                emit(f"{pad}if {v} is _NO:")
                 emit(f"{pad}    {slot} = {self.name('d', default)}")
-            if not self.value(info.annotation, list(info.metadata), conv, v, slot, pad, default is None,
+            emit(f"{pad}else:")
+            emit(f"{pad}    {v} = {doc}[{field!r}]")
+            inner = pad + "    "
+            first = len(self.lines)
+            if default is None:
+                emit(f"{inner}if {v} is None:")
+                emit(f"{inner}    pass")
+            if not self.value(info.annotation, list(info.metadata), conv, v, slot, inner, default is None,
                               default is _NO and factory is None):
                 return False
+            head = self.lines[first]  # the first branch opens the chain (no branch at all: refused when given)
+            self.lines[first] = (f"{inner}if True:" if head == f"{inner}else:"
+                                 else head.replace(f"{inner}elif ", f"{inner}if ", 1))
         return True
 
     def value(self, annotation: Any, metadata: list[Any], conv: Convert | None, v: str, slot: str,
