@@ -11,7 +11,8 @@ advanced publisher per key (declared on first use, then cached): it keeps the
 key's last N samples, numbers them (sample miss detection) and announces
 itself (publisher detection), so an advanced subscriber
 (:meth:`Bus.subscribe_advanced`) that missed samples over a short outage, or
-joined late, gets them back from that cache.
+joined late, gets them back from that cache. With ``history: 0`` it is a plain
+Zenoh publisher per key, also declared once and reused.
 
 A queryable that acts (a robot's ``cmd``, a service's request) is declared
 ``exact=True``: a query whose key expression has a wildcard (``*``, ``**``,
@@ -242,20 +243,26 @@ class Bus:
         """Publish a schema message (a model, or its JSON already) with its schema-named encoding;
         returns the bytes sent.
 
-        With ``history`` on, through the key's advanced publisher (recoverable by advanced subscribers).
+        Through the key's publisher, declared on first use; with ``history`` on, an advanced publisher
+        (recoverable by advanced subscribers).
         """
         if isinstance(message, Encoded):
             data, kind = message.data, message.kind
         else:
             data, kind = to_json(message), type(message)
-        if self._history:
-            pub = self._publishers.get(key)
-            if pub is None:
-                pub = self._advanced_publisher(key, encoding_for(kind))
-            pub.put(data)
-        else:
-            self.put(key, data, encoding=encoding_for(kind))
+        pub = self._publishers.get(key)
+        if pub is None:
+            pub = self._publisher(key, encoding_for(kind))
+        pub.put(data)
         return data
+
+    def _publisher(self, key: str, encoding: zenoh.Encoding) -> Any:
+        """The key's publisher, declared once and reused (no key expression resolved per put)."""
+        if self._history:
+            return self._advanced_publisher(key, encoding)
+        pub = self._session.declare_publisher(key, encoding=encoding, congestion_control=zenoh.CongestionControl.BLOCK)
+        self._publishers[key] = pub
+        return pub
 
     def _advanced_publisher(self, key: str, encoding: zenoh.Encoding) -> Any:
         pub = zenoh.ext.declare_advanced_publisher(
@@ -268,7 +275,7 @@ class Bus:
         return pub
 
     def forget_publisher(self, key: str) -> None:
-        """Undeclare the advanced publisher of ``key`` (a robot removed for good); its cache goes too."""
+        """Undeclare the publisher of ``key`` (a robot removed for good); an advanced one's cache goes too."""
         pub = self._publishers.pop(key, None)
         if pub is not None:
             with contextlib.suppress(Exception):
