@@ -8,7 +8,7 @@
 
 It prints throughput of both (messages received per second at the subscriber),
 their ratio, and p50/p99 latency of both at a paced 1,000 msg/s.
-Targets: ratio >= 0.5, gateway p99 < 5 ms at 1,000 msg/s.
+Targets: ratio >= 0.8, gateway p99 < 5 ms at 1,000 msg/s.
 
     uv run python bench/bus.py [--quick] [--count N]
 """
@@ -146,7 +146,7 @@ def main() -> None:
     for name, r in rows.items():
         print(f"{name:<10}{r['msgs_per_s']:>12,.0f}{r['received']:>8}/{r['sent']:<6}{r['p50_ms']:>9.3f}{r['p99_ms']:>10.3f}")
     ratio = gw["msgs_per_s"] / raw["msgs_per_s"]
-    print(f"ratio gateway/raw throughput: {ratio:.2f}x (target >= 0.5x); gateway p99 {gw['p99_ms']:.2f} ms "
+    print(f"ratio gateway/raw throughput: {ratio:.2f}x (target >= 0.8x); gateway p99 {gw['p99_ms']:.2f} ms "
           f"(target < 5 ms)")
 
 

@@ -12,7 +12,7 @@ run, three readers consume it, each timed from the connection to its last line:
   merged into the robot's state, validated and published on the Zenoh bus
   (timed until the connector has handled every line), once with one state
   per line (``coalesce: false``) and once with the default, one state per
-  read (the lines that arrived together).
+  read (the lines that arrived together). Target: the default at >= 0.5x raw.
 
     uv run python bench/tcp.py            # about a minute
     uv run python bench/tcp.py --quick    # about 20 s
