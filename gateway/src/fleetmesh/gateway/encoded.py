@@ -14,11 +14,12 @@ import math
 import types
 import typing
 from collections.abc import Callable
+from datetime import UTC, datetime
 from typing import Any, Generic, Literal, TypeVar
 
 import annotated_types
 import orjson
-from pydantic import BaseModel
+from pydantic import AwareDatetime, BaseModel
 
 from fleetmesh.schemas import Telemetry
 from fleetmesh.schemas.models import _double_sized, _finite_tree
@@ -238,6 +239,34 @@ def _strip_optional(annotation: Any) -> tuple[Any, bool]:
     return annotation, False
 
 
+def _list_of_model(annotation: Any) -> type[BaseModel] | None:
+    if typing.get_origin(annotation) is list:
+        (item,) = typing.get_args(annotation)
+        if isinstance(item, type) and issubclass(item, BaseModel):
+            return item
+    return None
+
+
+def _scalar_union(annotation: Any) -> set[str] | None:
+    """The scalar types of a union of str, bool, float and int (a DoubleInt), when int comes with float
+    (a float-only union would turn an int into a float); None for any other union."""
+    if typing.get_origin(annotation) not in (typing.Union, types.UnionType):
+        return None
+    kinds = set()
+    for arg in typing.get_args(annotation):
+        if arg is type(None):
+            continue
+        if typing.get_origin(arg) is typing.Annotated:
+            inner, *extra = typing.get_args(arg)
+            if inner is not int or any(getattr(m, "func", None) is not _double_sized for m in extra):
+                return None
+            arg = inner
+        if arg not in (str, bool, float, int):
+            return None
+        kinds.add(arg.__name__)
+    return None if "float" in kinds and "int" not in kinds else kinds
+
+
 class _Gen:
     """Writes one function that checks and fills a dict of a model's fields, the checks of plain fields
     inlined (a call per field costs more than the check): ``obj(doc)`` returns the dict to write, or _NO."""
@@ -312,6 +341,10 @@ class _Gen:
             emit(f"{pad}    {slot} = {v}")
             emit(f"{pad}elif type({v}) is int and -_B <= {v} <= _B{' and ' + bounds if bounds else ''}:")
             emit(f"{pad}    {slot} = float({v})")
+        elif inner is AwareDatetime and not metadata:  # a UTC time: orjson writes it as the model does
+            env = self.name("utc", UTC), self.name("dt", datetime)
+            emit(f"{pad}elif type({v}) is {env[1]} and {v}.tzinfo is {env[0]}:")
+            emit(f"{pad}    {slot} = {v}")
         elif inner in (str, bool) and not metadata:
             emit(f"{pad}elif type({v}) is {inner.__name__}:")
             emit(f"{pad}    {slot} = {v}")
@@ -325,6 +358,32 @@ class _Gen:
             if not self.model(inner, v, sub, pad + "    "):
                 return False
             emit(f"{pad}    {slot} = {sub}")
+        elif (item := _list_of_model(inner)) is not None and not metadata:
+            items, it, sub = self.name("l"), self.name("i"), self.name("o")
+            emit(f"{pad}elif type({v}) is list:")
+            emit(f"{pad}    {items} = []")
+            emit(f"{pad}    for {it} in {v}:")
+            emit(f"{pad}        if type({it}) is not dict:")
+            emit(f"{pad}            return _NO")
+            if not self.model(item, it, sub, pad + "        "):
+                return False
+            emit(f"{pad}        {items}.append({sub})")
+            emit(f"{pad}    {slot} = {items}")
+        elif (kinds := _scalar_union(inner)) is not None and not metadata:
+            # each value of exactly one of the union's types stays as it is (pydantic's smart union)
+            if not required and type(None) in typing.get_args(inner):
+                emit(f"{pad}elif {v} is None:")
+                emit(f"{pad}    pass")
+            exact = [k for k in ("str", "bool") if k in kinds]
+            if exact:
+                emit(f"{pad}elif {' or '.join(f'type({v}) is {k}' for k in exact)}:")
+                emit(f"{pad}    {slot} = {v}")
+            if "float" in kinds:
+                emit(f"{pad}elif type({v}) is float and {v} - {v} == 0.0:")
+                emit(f"{pad}    {slot} = {v}")
+            if "int" in kinds:
+                emit(f"{pad}elif type({v}) is int and {_INT_LOW} <= {v} <= {_INT_HIGH}:")
+                emit(f"{pad}    {slot} = {v}")
         elif conv is not None:
             w = self.name("w")
             if required:  # a required None would be left out of the JSON, which then fails the schema
@@ -357,9 +416,9 @@ class DirectJson:
 
     Built once per schema from its fields' types: exact str, bool, enum values, finite floats (an int
     that a double holds exactly becomes a float, as the model makes it), nested objects, lists, flat
-    free-form objects of plain values; defaults are filled in and ``None`` fields left out. The bytes
+    free-form objects of plain values, UTC datetimes; defaults are filled in and ``None`` fields left out. The bytes
     are those :func:`to_json` writes for the validated model (a test holds the two equal). Anything
-    else (a NaN, a string for a number, a nested ``extra``, a given timestamp) gets None: the model
+    else (a NaN, a string for a number, a nested ``extra``, a timestamp as text) gets None: the model
     then validates it, with its own error.
     """
 
