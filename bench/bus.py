@@ -6,8 +6,9 @@
   validation into RobotState, encoding, put (with the last-value cache and
   counters), and a subscriber in another process validating RobotState.
 
-It prints throughput of both (messages received per second at the subscriber),
-their ratio, and p50/p99 latency of both at a paced 1,000 msg/s.
+It prints throughput of both (messages received per second at the subscriber,
+the best of ``--rounds`` alternating rounds), their ratio, and p50/p99 latency
+of both at a paced 1,000 msg/s.
 Targets: ratio >= 0.8, gateway p99 < 5 ms at 1,000 msg/s.
 
     uv run python bench/bus.py [--quick] [--count N]
@@ -125,19 +126,27 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--count", type=int, default=50_000, help="messages per throughput run")
     parser.add_argument("--paced", type=int, default=5_000, help="messages per latency run at 1,000 msg/s")
+    parser.add_argument("--rounds", type=int, default=3, help="throughput rounds per path, alternating; the best is kept")
     parser.add_argument("--quick", action="store_true", help="short runs")
     args = parser.parse_args()
     if args.quick:
         args.count, args.paced = 10_000, 2_000
+    # raw and gateway alternate, so that a burst of load elsewhere on the machine does not favour one of them
+    best: dict[str, dict[str, Any]] = {}
+    for _ in range(args.rounds):
+        for mode in ("raw", "gateway"):
+            run = run_side(mode, f"tcp/127.0.0.1:{free_port()}", args.count, None)
+            rate = run["n"] / run["seconds"] if run["seconds"] > 0 else 0.0
+            if mode not in best or rate > best[mode]["rate"]:
+                best[mode] = {**run, "rate": rate}
     rows = {}
     for mode in ("raw", "gateway"):
-        endpoint = f"tcp/127.0.0.1:{free_port()}"
-        thr = run_side(mode, endpoint, args.count, None)
+        thr = best[mode]
         endpoint = f"tcp/127.0.0.1:{free_port()}"
         lat = run_side(mode, endpoint, args.paced, 1000.0)
         rows[mode] = {
             "received": thr["n"], "sent": args.count,
-            "msgs_per_s": thr["n"] / thr["seconds"] if thr["seconds"] > 0 else float("nan"),
+            "msgs_per_s": thr["rate"] or float("nan"),
             "p50_ms": pct(lat["latency_ms"], 50), "p99_ms": pct(lat["latency_ms"], 99),
             "paced_received": lat["n"],
         }
