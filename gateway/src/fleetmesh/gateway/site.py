@@ -179,6 +179,10 @@ class SiteFrames:
 
     # ------------------------------------------------------------------ states
 
+    def registered(self, fleet: str, robot_id: str) -> bool:
+        """Whether the robot is registered in any site frame (so :meth:`place` would add a site pose)."""
+        return (fleet, robot_id) in self._registered
+
     def place(self, state: RobotState) -> RobotState:
         """``state`` with ``site_pose`` set when the robot is registered (unchanged otherwise)."""
         by_site = self._registered.get((state.fleet, state.robot_id))
