@@ -24,6 +24,7 @@ DISTRIBUTIONS = {
     "fleetmesh-connector-tcp": ["fleetmesh.connectors.tcp.plugin"],
     "fleetmesh-connector-modbus": ["fleetmesh.connectors.modbus.plugin"],
     "fleetmesh-connector-ros2": ["fleetmesh.connectors.ros2.plugin"],
+    "fleetmesh-egress-massrobotics": ["fleetmesh.connectors.massrobotics.egress"],
     "fleetmesh-mapmerge": ["fleetmesh.mapmerge", "fleetmesh.mapmerge.plugin"],
     "fleetmesh-dashboard": ["fleetmesh.dashboard.plugin", "fleetmesh.dashboard.egress", "fleetmesh.dashboard.cli"],
 }

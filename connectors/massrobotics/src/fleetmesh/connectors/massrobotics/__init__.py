@@ -1,0 +1,1 @@
+"""fleetmesh-egress-massrobotics: robots as MassRobotics AMR Interoperability Standard reports over WebSocket."""

@@ -1,0 +1,158 @@
+"""The ``massrobotics`` egress: a platform's robots as MassRobotics AMR Interop reports on its WebSocket.
+
+Out only (the standard defines no messages to the robot): every robot the
+platform may read is one AMR with a stable ``uuid`` (uuid5 of fleet and robot
+id). Its ``identityReport`` goes first on every connection, before its first
+``statusReport`` there, and again when its vendor or model changes; status
+reports follow RobotState, at most one per ``status_interval`` per robot
+unless its operationalState or errorCodes change; a robot that goes offline
+gets one ``offline`` status at its last location.
+
+Delivery is the gateway's egress pipeline (:mod:`fleetmesh.gateway.egress`):
+reports are buffered on disk and sent in order; while the WebSocket is down
+they accumulate and are sent when it is back (reconnecting under
+``backoff``). A batch counts as delivered once the platform answered a ping
+sent after it (WebSocket pongs come in order, after the frames before them);
+a batch cut by a lost connection is sent again (at-least-once). What the
+platform sends us is read and ignored (counted ``ignored``).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import ssl
+from collections import Counter
+from typing import Any
+from urllib.parse import urlsplit
+
+from pydantic import BaseModel
+from websockets.asyncio.client import ClientConnection, connect
+from websockets.exceptions import ConnectionClosed, InvalidHandshake, InvalidURI
+
+from fleetmesh.connectors.massrobotics.config import MassRoboticsEgressConfig
+from fleetmesh.connectors.massrobotics.report import ReportEncoder
+from fleetmesh.gateway.backoff import Backoff
+from fleetmesh.gateway.egress import Egress, EgressConfig, EgressContext, EgressUnavailable
+from fleetmesh.gateway.hookspecs import hookimpl
+from fleetmesh.gateway.routing import PlatformConfig
+from fleetmesh.schemas import Presence, RobotState
+
+__all__ = ["MassRoboticsEgress", "MassRoboticsEgressConfig", "fleetmesh_egresses"]
+
+MAX_INCOMING = 65_536
+"""Largest message accepted from the platform (it should send none); a larger one closes the connection."""
+
+
+def _shown(url: str) -> str:
+    """The URL without user information (it may hold a password)."""
+    parts = urlsplit(url)
+    return parts._replace(netloc=parts.netloc.rpartition("@")[2]).geturl()
+
+
+class MassRoboticsEgress(Egress):
+    """Sends identity and status reports over one WebSocket, reconnecting while the platform is away."""
+
+    type_name = "massrobotics"
+    Config = MassRoboticsEgressConfig
+
+    def __init__(self, platform: PlatformConfig, config: EgressConfig, context: EgressContext):
+        super().__init__(platform, config, context)
+        assert isinstance(config, MassRoboticsEgressConfig)
+        self.cfg: MassRoboticsEgressConfig = config
+        self.reports = ReportEncoder(config)
+        self.ws: ClientConnection | None = None
+        self.identities: dict[str, bytes] = {}
+        """uuid -> the latest identityReport."""
+        self.identified: dict[str, bytes] = {}
+        """uuid -> the identityReport sent on the current connection."""
+        self.sent: Counter[str] = Counter()
+        self.connections = 0
+
+    # ------------------------------------------------------------------ data out
+
+    def encode(self, key: str, model: BaseModel) -> list[tuple[str, bytes]]:
+        if isinstance(model, RobotState):
+            return self.reports.on_state(model)
+        if isinstance(model, Presence):
+            return self.reports.on_presence(model)
+        return []
+
+    async def deliver(self, items: list[tuple[str, bytes]]) -> None:
+        ws = self.ws
+        if ws is None:
+            raise EgressUnavailable(f"not connected to {_shown(self.cfg.url)}")
+        try:
+            for topic, payload in items:
+                kind, _, robot = topic.partition("/")
+                if kind == "identityReport":
+                    self.identities[robot] = payload
+                    if self.identified.get(robot) != payload:
+                        await self._send(ws, kind, robot, payload)
+                    continue
+                known = self.identities.get(robot)
+                if robot not in self.identified and known is not None:  # a new connection: identity first
+                    await self._send(ws, "identityReport", robot, known)
+                await self._send(ws, kind, robot, payload)
+            async with asyncio.timeout(self.cfg.ack_timeout):
+                await (await ws.ping())
+        except ConnectionClosed as exc:
+            raise EgressUnavailable(f"connection to {_shown(self.cfg.url)} lost: {exc}") from exc
+        except TimeoutError as exc:
+            raise EgressUnavailable(f"{_shown(self.cfg.url)} did not answer within {self.cfg.ack_timeout} s") \
+                from exc
+
+    async def _send(self, ws: ClientConnection, kind: str, robot: str, payload: bytes) -> None:
+        await ws.send(payload.decode())  # text frames: the standard's messages are JSON text
+        if kind == "identityReport":
+            self.identified[robot] = payload
+        self.sent[kind] += 1
+
+    # ------------------------------------------------------------------ the connection
+
+    async def open(self) -> None:
+        self.spawn(self._connection(), "websocket")
+
+    def _ssl(self) -> ssl.SSLContext | None:
+        if not self.cfg.url.startswith("wss://"):
+            return None
+        return ssl.create_default_context(cafile=self.cfg.ca_file)
+
+    async def _connection(self) -> None:
+        backoff = Backoff(self.config.backoff)
+        url, shown = self.cfg.url, _shown(self.cfg.url)
+        headers = {k: v.get_secret_value() for k, v in self.cfg.headers.items()}
+        while True:
+            try:
+                async with connect(url, additional_headers=headers, ssl=self._ssl(), max_size=MAX_INCOMING,
+                                   open_timeout=self.cfg.open_timeout, compression=None) as ws:
+                    self.ws, self.identified = ws, {}
+                    self.connections += 1
+                    backoff.reset()
+                    self.up(True, f"connected to {shown}")
+                    async for _ in ws:
+                        self.reports.counts["ignored"] += 1
+                reason = f"{shown} closed the connection"
+            except ConnectionClosed as exc:
+                reason = f"{shown}: {exc}"
+            except (OSError, TimeoutError, InvalidHandshake, InvalidURI) as exc:
+                reason = f"cannot connect to {shown}: {type(exc).__name__}: {exc}"
+            self.ws = None
+            self.up(False, reason)
+            self.context.ratelog.warning("connect", "platform %s: %s (%d buffered)", self.platform.id, reason,
+                                         len(self.buffer))
+            await backoff.wait()
+
+    def stats(self) -> dict[str, Any]:
+        return {**super().stats(), "connections": self.connections, "sent": dict(self.sent),
+                "reports": dict(self.reports.counts)}
+
+    async def close_transport(self) -> None:
+        ws, self.ws = self.ws, None
+        if ws is not None:
+            await ws.close()
+
+
+@hookimpl
+def fleetmesh_egresses() -> list[type[Egress]]:
+    """The ``massrobotics`` egress."""
+    return [MassRoboticsEgress]
