@@ -1,0 +1,110 @@
+"""A MassRobotics platform for the tests: a real WebSocket server (websockets) on 127.0.0.1 that records what
+it receives, and the JSON Schemas every received message must satisfy."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import uuid
+from collections.abc import AsyncIterator
+from datetime import datetime
+from pathlib import Path
+from typing import Any
+from urllib.parse import urlsplit
+
+import jsonschema
+import pytest
+from websockets.asyncio.server import Server, ServerConnection, serve
+
+from fleetmesh.gateway.testing import free_port
+
+HERE = Path(__file__).resolve().parent
+OWN_SCHEMA = HERE / "amr_interop_schema.json"
+"""Our schema of the two messages we send, written from the standard's definitions (see its $comment)."""
+OFFICIAL_SCHEMA = HERE.parents[2].parent / "shared" / "standards" / "massrobotics" / "AMR_Interop_Standard.json"
+"""The standard's own schema, when someone placed it there (it has no licence, so it is not in the repository)."""
+
+FORMATS = jsonschema.FormatChecker()
+
+
+@FORMATS.checks("date-time", raises=ValueError)
+def _date_time(value: object) -> bool:
+    return not isinstance(value, str) or (datetime.fromisoformat(value).tzinfo is not None and "T" in value)
+
+
+@FORMATS.checks("uuid", raises=ValueError)
+def _uuid(value: object) -> bool:
+    return not isinstance(value, str) or bool(uuid.UUID(value))
+
+
+@FORMATS.checks("uri", raises=ValueError)
+def _uri(value: object) -> bool:
+    return not isinstance(value, str) or bool(urlsplit(value).scheme)
+
+
+def validators() -> dict[str, jsonschema.protocols.Validator]:
+    """Name -> validator: ours always, the official schema as well when it is present."""
+    out: dict[str, Any] = {"own": jsonschema.Draft202012Validator(json.loads(OWN_SCHEMA.read_text()),
+                                                                  format_checker=FORMATS)}
+    if OFFICIAL_SCHEMA.is_file():
+        official = json.loads(OFFICIAL_SCHEMA.read_text())
+        cls = jsonschema.validators.validator_for(official, default=jsonschema.Draft7Validator)
+        out["official"] = cls(official, format_checker=FORMATS)
+    return out
+
+
+VALIDATORS = validators()
+
+
+def check(message: dict[str, Any]) -> None:
+    """Raise unless ``message`` is valid under every schema at hand."""
+    for validator in VALIDATORS.values():
+        validator.validate(message)
+
+
+class Platform:
+    """The platform's WebSocket server; ``messages`` holds every JSON message received, in order, with the
+    number of the connection it came on."""
+
+    def __init__(self) -> None:
+        self.port = free_port()
+        self.url = f"ws://127.0.0.1:{self.port}/"
+        self.messages: list[tuple[int, dict[str, Any]]] = []
+        self.connections = 0
+        self.server: Server | None = None
+
+    async def _handler(self, ws: ServerConnection) -> None:
+        self.connections += 1
+        number = self.connections
+        async for raw in ws:
+            assert isinstance(raw, str), "the standard's messages are text frames"
+            self.messages.append((number, json.loads(raw)))
+
+    async def start(self) -> None:
+        self.server = await serve(self._handler, "127.0.0.1", self.port)
+
+    async def kill(self) -> None:
+        """Stop listening and drop every connection at once (no closing handshake)."""
+        assert self.server is not None
+        self.server.close(close_connections=False)
+        for conn in list(self.server.connections):
+            conn.transport.abort()
+        await self.server.wait_closed()
+        self.server = None
+
+    def of(self, kind: str, robot_uuid: str | None = None, connection: int | None = None) -> list[dict[str, Any]]:
+        """The messages of one kind (identityReport: has manufacturerName), optionally of one robot/connection."""
+        return [m for n, m in self.messages
+                if ("manufacturerName" in m) == (kind == "identityReport")
+                and (robot_uuid is None or m["uuid"] == robot_uuid) and (connection is None or n == connection)]
+
+
+@pytest.fixture
+async def platform() -> AsyncIterator[Platform]:
+    p = Platform()
+    await p.start()
+    yield p
+    if p.server is not None:
+        p.server.close()
+        async with asyncio.timeout(5):
+            await p.server.wait_closed()
