@@ -81,6 +81,7 @@ class Platform:
             self.messages.append((number, json.loads(raw)))
 
     async def start(self) -> None:
+        """Listen (again, on the same port)."""
         self.server = await serve(self._handler, "127.0.0.1", self.port)
 
     async def kill(self) -> None:
@@ -105,6 +106,4 @@ async def platform() -> AsyncIterator[Platform]:
     await p.start()
     yield p
     if p.server is not None:
-        p.server.close()
-        async with asyncio.timeout(5):
-            await p.server.wait_closed()
+        await p.kill()

@@ -23,7 +23,7 @@ def amr(fleet: str, robot_id: str) -> str:
     return str(uuid.uuid5(NAMESPACE, f"robot/{fleet}/{robot_id}"))
 
 
-def config(tmp_path: Path, url: str, interval: float = 0.0, extra: str = "") -> str:
+def config(tmp_path: Path, url: str, interval: float = 0.0) -> str:
     """Fleet a (2 sim robots) readable by platform coord; fleet b (1 robot) not."""
     return f"""
         gateway: {{sites: [plant]}}
@@ -46,7 +46,7 @@ def config(tmp_path: Path, url: str, interval: float = 0.0, extra: str = "") -> 
                   manufacturer_name: Acme
                   mapping:
                     robot_serial_number: {{path: $robot_id}}
-                    robot_model: {{const: AMR-7}}{extra}
+                    robot_model: {{const: AMR-7}}
     """
 
 

@@ -1,0 +1,70 @@
+"""Arbitrary RobotStates and Presences through the report mapping: every message is JSON that validates."""
+
+from __future__ import annotations
+
+import json
+from datetime import UTC, datetime, timedelta, timezone
+
+from hypothesis import given
+from hypothesis import strategies as st
+
+from fleetmesh.connectors.massrobotics.config import MassRoboticsEgressConfig
+from fleetmesh.connectors.massrobotics.report import ReportEncoder, robot_uuid
+from fleetmesh.schemas import (
+    Battery,
+    OperationalState,
+    Presence,
+    PresenceStatus,
+    RobotError,
+    RobotState,
+    Severity,
+    Velocity,
+)
+from fleetmesh.schemas.models import Pose
+
+from .conftest import VALIDATORS, check
+
+CFG = MassRoboticsEgressConfig(type="massrobotics", url="ws://127.0.0.1:1/", status_interval=0)
+
+numbers = st.floats(allow_nan=False, allow_infinity=False) | st.integers(-(2**53), 2**53)
+segment = st.from_regex(r"[A-Za-z0-9_][A-Za-z0-9_.-]{0,30}", fullmatch=True)
+text = st.text(max_size=40)
+poses = st.builds(Pose, x=numbers, y=numbers, theta=numbers, frame_id=st.none() | text)
+states = st.builds(
+    RobotState, robot_id=segment, fleet=segment, vendor=st.none() | text, model=st.none() | text,
+    timestamp=st.datetimes(min_value=datetime(1970, 1, 2), max_value=datetime(9998, 1, 1),
+                           timezones=st.sampled_from([UTC, *(timezone(timedelta(hours=h)) for h in (-12, -5, 14))])),
+    pose=st.none() | poses, site_pose=st.none() | poses,
+    velocity=st.none() | st.builds(Velocity, linear=numbers, lateral=numbers, angular=numbers),
+    battery=st.none() | st.builds(Battery, percent=st.none() | st.floats(0, 100), charging=st.none() | st.booleans()),
+    operational_state=st.sampled_from(OperationalState),
+    errors=st.lists(st.builds(RobotError, code=text, severity=st.sampled_from(Severity), message=text), max_size=5))
+
+
+@given(st.lists(states, min_size=1, max_size=5))
+def test_every_report_of_arbitrary_states_validates(batch: list[RobotState]) -> None:
+    encoder = ReportEncoder(CFG)
+    for state in batch:
+        rows = encoder.on_state(state)
+        kinds = [topic.split("/")[0] for topic, _ in rows]
+        assert kinds.count("statusReport") == (state.pose is not None or bool(state.site_pose
+                                                                             and state.site_pose.frame_id))
+        for topic, payload in rows:
+            message = json.loads(payload)
+            check(message)
+            assert topic.endswith(message["uuid"]) and message["uuid"] == robot_uuid(state.fleet, state.robot_id)
+        offline = encoder.on_presence(Presence(robot_id=state.robot_id, fleet=state.fleet,
+                                               status=PresenceStatus.OFFLINE))
+        for _, payload in offline:
+            check(json.loads(payload))
+            assert json.loads(payload)["operationalState"] == "offline"
+
+
+def test_the_schemas_at_hand() -> None:
+    """Ours always; the standard's own as well when it is placed under ../shared/standards/massrobotics/."""
+    from .conftest import OFFICIAL_SCHEMA
+
+    assert set(VALIDATORS) == ({"own", "official"} if OFFICIAL_SCHEMA.is_file() else {"own"})
+    bad = {"uuid": "not-a-uuid", "timestamp": "yesterday", "operationalState": "moving",
+           "location": {"x": 0, "y": 0, "angle": {"x": 0, "y": 0, "z": 0, "w": 1}, "planarDatum": "x"}}
+    assert not VALIDATORS["own"].is_valid(bad), "our schema checks the enum and the formats"
