@@ -3,7 +3,6 @@ it receives, and the JSON Schemas every received message must satisfy."""
 
 from __future__ import annotations
 
-import asyncio
 import json
 import uuid
 from collections.abc import AsyncIterator
