@@ -4,6 +4,7 @@ it receives, and the JSON Schemas every received message must satisfy."""
 from __future__ import annotations
 
 import json
+import logging
 import uuid
 from collections.abc import AsyncIterator
 from datetime import datetime
@@ -15,6 +16,7 @@ import jsonschema
 import pytest
 from websockets.asyncio.server import Server, ServerConnection, serve
 
+from fleetmesh.connectors.massrobotics.egress import HeaderMask
 from fleetmesh.gateway.testing import free_port
 
 HERE = Path(__file__).resolve().parent
@@ -24,6 +26,8 @@ OFFICIAL_SCHEMA = HERE.parents[2].parent / "shared" / "standards" / "massrobotic
 """The standard's own schema, when someone placed it there (it has no licence, so it is not in the repository)."""
 
 FORMATS = jsonschema.FormatChecker()
+SERVER_LOG = logging.getLogger("tests.massrobotics.platform")
+SERVER_LOG.addFilter(HeaderMask([]))  # the platform's side of the handshake is logged too
 
 
 @FORMATS.checks("date-time", raises=ValueError)
@@ -70,18 +74,21 @@ class Platform:
         self.url = f"ws://127.0.0.1:{self.port}/"
         self.messages: list[tuple[int, dict[str, Any]]] = []
         self.connections = 0
+        self.authorization: list[str | None] = []
+        """The Authorization header of every connection."""
         self.server: Server | None = None
 
     async def _handler(self, ws: ServerConnection) -> None:
         self.connections += 1
         number = self.connections
+        self.authorization.append(ws.request.headers.get("Authorization") if ws.request else None)
         async for raw in ws:
             assert isinstance(raw, str), "the standard's messages are text frames"
             self.messages.append((number, json.loads(raw)))
 
     async def start(self) -> None:
         """Listen (again, on the same port)."""
-        self.server = await serve(self._handler, "127.0.0.1", self.port)
+        self.server = await serve(self._handler, "127.0.0.1", self.port, logger=SERVER_LOG)
 
     async def kill(self) -> None:
         """Stop listening and drop every connection at once (no closing handshake)."""

@@ -36,6 +36,7 @@ def config(tmp_path: Path, url: str, interval: float = 0.0) -> str:
             egress:
               type: massrobotics
               url: {url}
+              headers: {{Authorization: "Bearer ${{MR_TOKEN}}"}}
               status_interval: {interval}
               backoff: {{initial: 0.05, maximum: 0.2}}
               buffer: {{path: {tmp_path}/coord.sqlite, flush_interval: 0.02}}
@@ -50,6 +51,11 @@ def config(tmp_path: Path, url: str, interval: float = 0.0) -> str:
     """
 
 
+@pytest.fixture(autouse=True)
+def _token(monkeypatch):
+    monkeypatch.setenv("MR_TOKEN", "s3cret-token")  # checked by the suite: never in a log line
+
+
 async def test_identity_once_then_status_reports_that_validate(tmp_path, platform: Platform):
     async with running_gateway(config(tmp_path, platform.url)):
         await wait_until(lambda: all(len(platform.of("statusReport", amr("a", r))) >= 5 for r in ("sim-0", "sim-1")),
@@ -62,6 +68,7 @@ async def test_identity_once_then_status_reports_that_validate(tmp_path, platfor
         assert len(ids) == 1, "one identity per robot and connection"
         assert received.index(amr("a", robot)) == platform.messages.index((1, ids[0])), "identity first"
     assert amr("b", "sim-0") not in received, "a robot the platform may not read is never reported"
+    assert platform.authorization == ["Bearer s3cret-token"], "the handshake carries the header from the environment"
     default, grouped = platform.of("identityReport", amr("a", "sim-0"))[0], platform.of("identityReport",
                                                                                        amr("a", "sim-1"))[0]
     assert default["robotSerialNumber"] == "sim-0" and default["baseRobotEnvelope"] == {"x": 0.9, "y": 0.6}

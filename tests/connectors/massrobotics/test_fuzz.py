@@ -55,6 +55,8 @@ def test_every_report_of_arbitrary_states_validates(batch: list[RobotState]) -> 
             assert topic.endswith(message["uuid"]) and message["uuid"] == robot_uuid(state.fleet, state.robot_id)
         offline = encoder.on_presence(Presence(robot_id=state.robot_id, fleet=state.fleet,
                                                status=PresenceStatus.OFFLINE))
+        assert len(offline) == (1 if kinds.count("statusReport") or encoder.robots[(state.fleet, state.robot_id)].location
+                                else 0)
         for _, payload in offline:
             check(json.loads(payload))
             assert json.loads(payload)["operationalState"] == "offline"
