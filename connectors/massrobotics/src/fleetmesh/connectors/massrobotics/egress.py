@@ -20,6 +20,7 @@ platform sends us is read and ignored (counted ``ignored``).
 from __future__ import annotations
 
 import asyncio
+import logging
 import ssl
 from collections import Counter
 from typing import Any
@@ -37,10 +38,25 @@ from fleetmesh.gateway.hookspecs import hookimpl
 from fleetmesh.gateway.routing import PlatformConfig
 from fleetmesh.schemas import Presence, RobotState
 
-__all__ = ["MassRoboticsEgress", "MassRoboticsEgressConfig", "fleetmesh_egresses"]
+__all__ = ["HeaderMask", "MassRoboticsEgress", "MassRoboticsEgressConfig", "fleetmesh_egresses"]
 
 MAX_INCOMING = 65_536
 """Largest message accepted from the platform (it should send none); a larger one closes the connection."""
+
+
+class HeaderMask(logging.Filter):
+    """Masks the values of some headers in websockets' debug lines of the handshake (they may hold secrets)."""
+
+    def __init__(self, names: list[str]):
+        super().__init__()
+        self.names = {n.lower() for n in names} | {"authorization", "proxy-authorization", "cookie"}
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        args = record.args
+        if (record.msg in ("> %s: %s", "< %s: %s") and isinstance(args, tuple) and len(args) == 2
+                and str(args[0]).lower() in self.names):
+            record.args = (args[0], "***")
+        return True
 
 
 def _shown(url: str) -> str:
@@ -67,6 +83,10 @@ class MassRoboticsEgress(Egress):
         """uuid -> the identityReport sent on the current connection."""
         self.sent: Counter[str] = Counter()
         self.connections = 0
+        self.ws_log = logging.getLogger(f"fleetmesh.egress.{platform.id}.websockets")
+        for old in [f for f in self.ws_log.filters if isinstance(f, HeaderMask)]:  # a reload: the new headers
+            self.ws_log.removeFilter(old)
+        self.ws_log.addFilter(HeaderMask(list(config.headers)))
 
     # ------------------------------------------------------------------ data out
 
@@ -124,7 +144,7 @@ class MassRoboticsEgress(Egress):
         while True:
             try:
                 async with connect(url, additional_headers=headers, ssl=self._ssl(), max_size=MAX_INCOMING,
-                                   open_timeout=self.cfg.open_timeout, compression=None) as ws:
+                                   open_timeout=self.cfg.open_timeout, compression=None, logger=self.ws_log) as ws:
                     self.ws, self.identified = ws, {}
                     self.connections += 1
                     backoff.reset()
