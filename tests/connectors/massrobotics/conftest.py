@@ -3,6 +3,7 @@ it receives, and the JSON Schemas every received message must satisfy."""
 
 from __future__ import annotations
 
+import asyncio
 import json
 import logging
 import uuid
@@ -15,6 +16,8 @@ from urllib.parse import urlsplit
 import jsonschema
 import pytest
 from websockets.asyncio.server import Server, ServerConnection, serve
+from websockets.http11 import Request
+from websockets.server import ServerProtocol
 
 from fleetmesh.connectors.massrobotics.egress import HeaderMask
 from fleetmesh.gateway.testing import free_port
@@ -113,3 +116,38 @@ async def platform() -> AsyncIterator[Platform]:
     yield p
     if p.server is not None:
         await p.kill()
+
+
+class DeafPlatform:
+    """Accepts the WebSocket handshake (websockets' sans-I/O ServerProtocol does it), then reads nothing more:
+    what the egress sends sits unread and no ping is ever answered. ``kill`` drops the connections."""
+
+    def __init__(self, port: int) -> None:
+        self.port = port
+        self.writers: list[asyncio.StreamWriter] = []
+        self.server: asyncio.Server | None = None
+
+    async def _handle(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        self.writers.append(writer)
+        protocol = ServerProtocol(logger=SERVER_LOG)
+        events: list[Any] = []
+        while not events:
+            protocol.receive_data(await reader.read(4096))
+            events = protocol.events_received()  # drains: each event is returned once
+        request = events[0]
+        assert isinstance(request, Request)
+        protocol.send_response(protocol.accept(request))
+        for data in protocol.data_to_send():
+            writer.write(data)
+        await writer.drain()
+
+    async def start(self) -> None:
+        self.server = await asyncio.start_server(self._handle, "127.0.0.1", self.port)
+
+    async def kill(self) -> None:
+        assert self.server is not None
+        self.server.close()
+        for writer in self.writers:
+            writer.transport.abort()
+        await self.server.wait_closed()
+        self.server = None

@@ -14,7 +14,7 @@ from fleetmesh.gateway.config import ConfigError, load_config
 from fleetmesh.gateway.testing import running_gateway, wait_until
 from fleetmesh.schemas import RegistrationSource, RegistrationStatus, SiteRegistration, Transform2D
 
-from .conftest import Platform, check
+from .conftest import DeafPlatform, Platform, check
 
 PLANT_DATUM = "6f1c2f7e-0d4e-4a51-9a43-2f3f5b0b7c11"
 
@@ -23,7 +23,7 @@ def amr(fleet: str, robot_id: str) -> str:
     return str(uuid.uuid5(NAMESPACE, f"robot/{fleet}/{robot_id}"))
 
 
-def config(tmp_path: Path, url: str, interval: float = 0.0) -> str:
+def config(tmp_path: Path, url: str, interval: float = 0.0, ack_timeout: float = 5.0) -> str:
     """Fleet a (2 sim robots) readable by platform coord; fleet b (1 robot) not."""
     return f"""
         gateway: {{sites: [plant]}}
@@ -38,6 +38,7 @@ def config(tmp_path: Path, url: str, interval: float = 0.0) -> str:
               url: {url}
               headers: {{Authorization: "Bearer ${{MR_TOKEN}}"}}
               status_interval: {interval}
+              ack_timeout: {ack_timeout}
               backoff: {{initial: 0.05, maximum: 0.2}}
               buffer: {{path: {tmp_path}/coord.sqlite, flush_interval: 0.02}}
               planar_datums: {{plant: {PLANT_DATUM}}}
@@ -150,6 +151,26 @@ async def test_server_killed_and_restarted_buffered_reports_arrive_in_order(tmp_
     missed = [m for m in platform.of("statusReport", connection=2) if last_seen < _at(m) < restarted]
     assert len(missed) >= 40, "what was made while the platform was away is delivered, not only new reports"
     assert egress.stats()["connections"] == 2
+
+
+async def test_reports_the_platform_never_answered_are_sent_again(tmp_path, platform: Platform):
+    """A platform that takes the connection, reads nothing and dies: what went into the socket without a pong
+    after it is not taken as delivered, and goes out on the next connection."""
+    await platform.kill()
+    deaf = DeafPlatform(platform.port)
+    await deaf.start()
+    async with running_gateway(config(tmp_path, platform.url, interval=3600, ack_timeout=0.3)) as gw:
+        egress = gw.extensions[0]
+        await wait_until(lambda: egress.sent["statusReport"] >= 4, message="reports written twice, never answered")
+        assert egress.buffer.as_dict()["delivered"] == 0, "nothing unanswered counts as delivered"
+        await deaf.kill()
+        await platform.start()
+        await wait_until(lambda: all(platform.of("statusReport", amr("a", r)) for r in ("sim-0", "sim-1")),
+                         message="the first reports, on the new connection")
+        await wait_until(lambda: len(egress.buffer) == 0, message="delivered")
+    for robot in ("sim-0", "sim-1"):  # rate-limited for an hour: these are the reports made at the start
+        assert len(platform.of("identityReport", amr("a", robot))) == 1
+        assert len(platform.of("statusReport", amr("a", robot))) == 1
 
 
 @pytest.mark.parametrize(("block", "error"), [
