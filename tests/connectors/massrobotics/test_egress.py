@@ -5,9 +5,11 @@ from __future__ import annotations
 import uuid
 from datetime import UTC, datetime
 from pathlib import Path
+from typing import cast
 
 import pytest
 
+from fleetmesh.connectors.massrobotics.egress import MassRoboticsEgress
 from fleetmesh.connectors.massrobotics.report import NAMESPACE
 from fleetmesh.gateway import keys
 from fleetmesh.gateway.config import ConfigError, load_config
@@ -83,7 +85,7 @@ async def test_identity_once_then_status_reports_that_validate(tmp_path, platfor
 
 async def test_status_reports_are_rate_limited_per_robot(tmp_path, platform: Platform):
     async with running_gateway(config(tmp_path, platform.url, interval=3600)) as gw:
-        egress = gw.extensions[0]
+        egress = cast(MassRoboticsEgress, gw.extensions[0])
         await wait_until(lambda: egress.reports.counts["rate_limited"] > 100, message="states held back")
         await wait_until(lambda: len(egress.buffer) == 0, message="delivered")
     for robot in ("sim-0", "sim-1"):
@@ -127,7 +129,7 @@ def _unique(messages: list[dict]) -> list[dict]:
 
 async def test_server_killed_and_restarted_buffered_reports_arrive_in_order(tmp_path, platform: Platform):
     async with running_gateway(config(tmp_path, platform.url)) as gw:
-        egress = gw.extensions[0]
+        egress = cast(MassRoboticsEgress, gw.extensions[0])
         await wait_until(lambda: len(platform.of("statusReport")) >= 10, message="first connection delivers")
         await platform.kill()
         await wait_until(lambda: not egress.connected, message="the egress notices")
@@ -160,7 +162,7 @@ async def test_reports_the_platform_never_answered_are_sent_again(tmp_path, plat
     deaf = DeafPlatform(platform.port)
     await deaf.start()
     async with running_gateway(config(tmp_path, platform.url, interval=3600, ack_timeout=0.3)) as gw:
-        egress = gw.extensions[0]
+        egress = cast(MassRoboticsEgress, gw.extensions[0])
         await wait_until(lambda: egress.sent["statusReport"] >= 4, message="reports written twice, never answered")
         assert egress.buffer.as_dict()["delivered"] == 0, "nothing unanswered counts as delivered"
         await deaf.kill()

@@ -65,7 +65,8 @@ class Selector:
         return parsed is not None and self.matches(parsed.fleet, parsed.robot_id)
 
 
-def _check_patterns(value: list[str]) -> list[str]:
+def check_selectors(value: list[str]) -> list[str]:
+    """``value`` when every entry is a valid robot selector (``<fleet>/<robot>`` pattern or key expression)."""
     for p in value:
         try:
             zenoh.KeyExpr(_expr(p))
@@ -97,7 +98,7 @@ class PlatformConfig(BaseModel):
         json_schema_extra={"type": "object"},
     )
 
-    _check_read = field_validator("read", "command")(classmethod(lambda cls, v: _check_patterns(v)))
+    _check_read = field_validator("read", "command")(classmethod(lambda cls, v: check_selectors(v)))
 
     @field_validator("egress")
     @classmethod

@@ -30,6 +30,7 @@ Egresses (re-publishing to a platform in its own protocol)
     EgressUnavailable     the platform cannot be reached now; what was being delivered stays buffered
     PlatformConfig        a platform block: id, credentials, read/command permissions, egress
     Selector              ``<fleet>/<robot>`` patterns with Zenoh wildcards, matched per robot
+    check_selectors       a list of such patterns, validated (a config validator's body)
 
 Config bases and validation
     StrictModel           pydantic base of config blocks: unknown keys are errors

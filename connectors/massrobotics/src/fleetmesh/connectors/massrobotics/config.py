@@ -19,10 +19,7 @@ from typing import Any, Literal
 
 from pydantic import AnyUrl, Field, SecretStr, field_validator
 
-from fleetmesh.gateway.config import StrictModel
-from fleetmesh.gateway.egress import EgressConfig
-from fleetmesh.gateway.mapping import MappingSpec
-from fleetmesh.gateway.routing import _check_patterns
+from fleetmesh.gateway.sdk import EgressConfig, MappingSpec, StrictModel, check_selectors
 
 __all__ = ["Envelope", "Identity", "IdentityGroup", "MassRoboticsEgressConfig"]
 
@@ -70,7 +67,7 @@ class IdentityGroup(Identity):
         None, description="Identity fields (snake_case, as above) mapped from the robot's RobotState JSON, e.g. "
                           "robot_serial_number: {path: extra.serial, default: ${robot_id}}.")
 
-    _check_robots = field_validator("robots")(classmethod(lambda cls, v: _check_patterns(v)))
+    _check_robots = field_validator("robots")(classmethod(lambda cls, v: check_selectors(v)))
 
     @field_validator("mapping")
     @classmethod

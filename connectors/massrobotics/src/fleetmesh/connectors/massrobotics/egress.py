@@ -32,10 +32,15 @@ from websockets.exceptions import ConnectionClosed, InvalidHandshake, InvalidURI
 
 from fleetmesh.connectors.massrobotics.config import MassRoboticsEgressConfig
 from fleetmesh.connectors.massrobotics.report import ReportEncoder
-from fleetmesh.gateway.backoff import Backoff
-from fleetmesh.gateway.egress import Egress, EgressConfig, EgressContext, EgressUnavailable
-from fleetmesh.gateway.hookspecs import hookimpl
-from fleetmesh.gateway.routing import PlatformConfig
+from fleetmesh.gateway.sdk import (
+    Backoff,
+    Egress,
+    EgressConfig,
+    EgressContext,
+    EgressUnavailable,
+    PlatformConfig,
+    hookimpl,
+)
 from fleetmesh.schemas import Presence, RobotState
 
 __all__ = ["HeaderMask", "MassRoboticsEgress", "MassRoboticsEgressConfig", "fleetmesh_egresses"]

@@ -15,8 +15,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from fleetmesh.connectors.massrobotics.config import Identity, MassRoboticsEgressConfig
-from fleetmesh.gateway.mapping import CompiledMapping, compile_mapping, merge_fields
-from fleetmesh.gateway.routing import Selector
+from fleetmesh.gateway.sdk import CompiledMapping, Selector, compile_mapping, merge_fields
 from fleetmesh.schemas import OperationalState, Presence, PresenceStatus, RobotState
 
 __all__ = ["NAMESPACE", "ReportEncoder", "datum_uuid", "quaternion", "robot_uuid", "status_report"]
