@@ -157,7 +157,7 @@ from fleetmesh.gateway.normalize import (
     TelemetrySpec,
 )
 from fleetmesh.gateway.ratelimit import RateLimitedLog
-from fleetmesh.gateway.routing import PlatformConfig, Selector
+from fleetmesh.gateway.routing import PlatformConfig, Selector, check_selectors
 from fleetmesh.gateway.service import Service, ServiceContext
 from fleetmesh.gateway.site import apply as apply_transform
 from fleetmesh.gateway.site import compose as compose_transforms
