@@ -225,7 +225,7 @@ __all__ = [  # grouped in the module docstring
     "Template",
     "add_bus_options",
     "apply_transform",
-    "bus_config_from_args",
+    "bus_config_from_args", "check_selectors",
     "command_context",
     "compile_mapping",
     "compile_path",
