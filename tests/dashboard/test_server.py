@@ -8,7 +8,11 @@ import json
 import math
 import re
 import socket
+import ssl
+import urllib.error
+import urllib.request
 from importlib.resources import files
+from pathlib import Path
 
 import pytest
 import requests
@@ -23,7 +27,7 @@ from fleetmesh.gateway import keys
 from fleetmesh.gateway.bus import Message
 from fleetmesh.gateway.config import ConfigError, load_config
 from fleetmesh.gateway.runtime import StartError
-from fleetmesh.gateway.testing import consumer_bus, running_gateway
+from fleetmesh.gateway.testing import client_context, consumer_bus, make_pki, running_gateway
 from fleetmesh.schemas import Pose, RobotState, Transform2D
 
 from .conftest import registration, room, state, wait_until
@@ -177,3 +181,31 @@ platforms:
     egress: {{type: dashboard, listen: "127.0.0.1:{port}"}}
 """):
                 pass
+
+
+async def test_a_platform_dashboard_over_tls_with_client_certificates(tmp_path: Path) -> None:
+    """``tls:`` serves the page over HTTPS like the gateway's other endpoints; with ``client_ca`` a client
+    without a certificate signed by it gets no page."""
+    pki = make_pki(tmp_path)
+    config = EMPTY_GATEWAY + f"""
+platforms:
+  - id: viewer
+    read: ["**"]
+    egress:
+      type: dashboard
+      listen: "127.0.0.1:0"
+      tls: {{cert: {pki}/server.pem, key: {pki}/server.key, client_ca: {pki}/ca.pem}}
+"""
+    async with running_gateway(config) as gw:
+        [egress] = gw.extensions
+        url = egress.dashboard.url  # type: ignore[attr-defined]
+        assert url.startswith("https://127.0.0.1:")
+
+        def fetch(with_cert: bool) -> bytes:
+            with urllib.request.urlopen(url + "api/view", context=client_context(pki, with_cert), timeout=10) as r:
+                return bytes(r.read())
+
+        view = json.loads(await asyncio.to_thread(fetch, True))
+        assert view["site"] == "site"
+        with pytest.raises((urllib.error.URLError, ssl.SSLError, ConnectionError)):
+            await asyncio.to_thread(fetch, False)

@@ -21,7 +21,14 @@ from prometheus_client.parser import text_string_to_metric_families
 from fleetmesh.gateway import keys
 from fleetmesh.gateway.bus import Bus, QueryError
 from fleetmesh.gateway.config import BusConfig
-from fleetmesh.gateway.testing import consumer_bus, free_port, running_gateway, wait_until
+from fleetmesh.gateway.testing import (
+    client_context,
+    consumer_bus,
+    free_port,
+    make_pki,
+    running_gateway,
+    wait_until,
+)
 
 from .conftest import Platform, http_get
 
@@ -170,28 +177,7 @@ async def _healthy(port: int) -> bool:
 @pytest.fixture(scope="module")
 def pki(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A CA, a server certificate for 127.0.0.1 and a client certificate, made by openssl."""
-    d = tmp_path_factory.mktemp("pki")
-
-    def run(*args: str) -> None:
-        subprocess.run(["openssl", *args], cwd=d, check=True, capture_output=True)
-
-    run("req", "-x509", "-newkey", "rsa:2048", "-nodes", "-keyout", "ca.key", "-out", "ca.pem", "-days", "2",
-        "-subj", "/CN=fleetmesh test CA")
-    for name, ext in (("server", "subjectAltName=IP:127.0.0.1\nextendedKeyUsage=serverAuth"),
-                      ("client", "extendedKeyUsage=clientAuth")):
-        (d / f"{name}.ext").write_text(ext + "\n")
-        run("req", "-newkey", "rsa:2048", "-nodes", "-keyout", f"{name}.key", "-out", f"{name}.csr",
-            "-subj", f"/CN={name}")
-        run("x509", "-req", "-in", f"{name}.csr", "-CA", "ca.pem", "-CAkey", "ca.key", "-CAcreateserial",
-            "-out", f"{name}.pem", "-days", "2", "-extfile", f"{name}.ext")
-    return d
-
-
-def client_context(pki: Path, with_cert: bool) -> ssl.SSLContext:
-    ctx = ssl.create_default_context(cafile=str(pki / "ca.pem"))
-    if with_cert:
-        ctx.load_cert_chain(pki / "client.pem", pki / "client.key")
-    return ctx
+    return make_pki(tmp_path_factory.mktemp("pki"))
 
 
 async def test_tls_with_required_client_certificates(pki: Path) -> None:

@@ -16,6 +16,7 @@ import contextlib
 import importlib.util
 import signal
 import socket
+import ssl
 import subprocess
 import sys
 import textwrap
@@ -33,8 +34,9 @@ from fleetmesh.gateway.hookspecs import hookimpl
 from fleetmesh.gateway.plugins import Registry, get_plugin_manager
 from fleetmesh.gateway.runtime import Gateway
 
-__all__ = ["FAULTS", "GatewayThread", "LoopThread", "PeerProcess", "Published", "Relay", "consumer_bus", "fault",
-           "free_port", "import_script", "registry_with", "running_gateway", "wait_until"]
+__all__ = ["FAULTS", "GatewayThread", "LoopThread", "PeerProcess", "Published", "Relay", "client_context",
+           "consumer_bus", "fault", "free_port", "import_script", "make_pki", "registry_with", "running_gateway",
+           "wait_until"]
 
 T = TypeVar("T")
 
@@ -350,3 +352,30 @@ async def fault(kind: str, peer: Any, relay: Relay, garbage: bytes = b"\xff" * 6
         yield
     else:
         raise ValueError(f"unknown fault {kind!r} (one of {', '.join(FAULTS)})")
+
+
+def make_pki(folder: Path) -> Path:
+    """A test PKI made by openssl in ``folder``: ``ca.pem`` (and its key), ``server.pem``/``server.key`` for
+    127.0.0.1, ``client.pem``/``client.key`` for client authentication. Returns ``folder``."""
+
+    def run(*args: str) -> None:
+        subprocess.run(["openssl", *args], cwd=folder, check=True, capture_output=True)
+
+    run("req", "-x509", "-newkey", "rsa:2048", "-nodes", "-keyout", "ca.key", "-out", "ca.pem", "-days", "2",
+        "-subj", "/CN=fleetmesh test CA")
+    for name, ext in (("server", "subjectAltName=IP:127.0.0.1\nextendedKeyUsage=serverAuth"),
+                      ("client", "extendedKeyUsage=clientAuth")):
+        (folder / f"{name}.ext").write_text(ext + "\n")
+        run("req", "-newkey", "rsa:2048", "-nodes", "-keyout", f"{name}.key", "-out", f"{name}.csr",
+            "-subj", f"/CN={name}")
+        run("x509", "-req", "-in", f"{name}.csr", "-CA", "ca.pem", "-CAkey", "ca.key", "-CAcreateserial",
+            "-out", f"{name}.pem", "-days", "2", "-extfile", f"{name}.ext")
+    return folder
+
+
+def client_context(pki: Path, with_cert: bool = True) -> ssl.SSLContext:
+    """A TLS client context trusting :func:`make_pki`'s CA, presenting its client certificate when asked."""
+    ctx = ssl.create_default_context(cafile=str(pki / "ca.pem"))
+    if with_cert:
+        ctx.load_cert_chain(pki / "client.pem", pki / "client.key")
+    return ctx

@@ -30,6 +30,7 @@ from fleetmesh.gateway.sdk import (
     EgressConfig,
     EgressContext,
     PlatformConfig,
+    ServerTls,
     Stream,
 )
 
@@ -52,6 +53,8 @@ class DashboardConfig(EgressConfig):
                           "fleetmesh/service/mapmerge/map when that is the site frame); default: every "
                           "registered robot's own map, placed by its registration.")
     title: str = Field("fleetmesh dashboard", max_length=200, description="The page's title.")
+    tls: ServerTls | None = Field(None, description="Serve the page over HTTPS (certificate, key, optional "
+                                                    "client certificates), as the gateway's other endpoints.")
 
     @field_validator("listen")
     @classmethod
@@ -71,7 +74,8 @@ class DashboardEgress(Egress):
         cfg: DashboardConfig = config  # type: ignore[assignment]
         self.dashboard = Dashboard(context.bus, PlatformAccess(context), site=cfg.site, map_key=cfg.map_key,
                                    listen=cfg.listen, title=cfg.title,
-                                   log_interval=context.gateway.config.gateway.log_interval)
+                                   log_interval=context.gateway.config.gateway.log_interval,
+                                   tls=cfg.tls.context() if cfg.tls else None)
 
     async def start(self) -> None:
         url = await self.dashboard.start()

@@ -22,6 +22,7 @@ import contextlib
 import ipaddress
 import logging
 import math
+import ssl
 import time
 import uuid
 from collections.abc import Callable
@@ -94,8 +95,10 @@ class Dashboard:
 
     def __init__(self, bus: Bus, access: Access, *, site: str = "site", map_key: str | None = None,
                  listen: str = "127.0.0.1:8080", title: str = "fleetmesh dashboard",
-                 notes: Callable[[], dict[str, list[str]]] | None = None, log_interval: float = 10.0):
+                 notes: Callable[[], dict[str, list[str]]] | None = None, log_interval: float = 10.0,
+                 tls: ssl.SSLContext | None = None):
         self.bus = bus
+        self.tls = tls
         self.access = access
         self.host, self.port = parse_listen(listen)
         self.title = title
@@ -132,10 +135,10 @@ class Dashboard:
         self._spawn(self._poll_stats(), "stats")
         self._spawn(self._compose(), "site map")
         self._server = HttpServer(self.handle, host=self.host, port=self.port, limits=LIMITS, max_body=4096,
-                                  name="dashboard", log_interval=self.log_interval)
+                                  name="dashboard", log_interval=self.log_interval, ssl=self.tls)
         bound = await self._server.start()
         shown = f"[{self.host}]" if ":" in self.host else self.host
-        self.url = f"http://{shown}:{bound}/"
+        self.url = f"{'https' if self.tls else 'http'}://{shown}:{bound}/"
         self.port = bound
         log.info("dashboard for site %s at %s (platform %s, %s)", v.site, self.url, self.access.platform or "-",
                  "commands" if self.access.commands else "read-only")
