@@ -198,7 +198,8 @@ def find_rivals(
     few = points_b[np.linspace(0, len(points_b) - 1, min(len(points_b), RIVAL_POINTS)).astype(np.int64)]
     for k, m0 in picked:
         m, _, _ = refine_transform(
-            field_a, few, m0, scale=scale, start_tolerance=max(4.0, 2.0 * f + TOLERANCE), iterations=RIVAL_STEPS
+            field_a, few, m0, scale=scale, start_tolerance=max(4.0, 2.0 * f + TOLERANCE), iterations=RIVAL_STEPS,
+            observed_only=False,
         )
         shift_px = float(np.linalg.norm(apply(m, points_b) - apply(accepted, points_b), axis=1).mean())
         if shift_px <= different_px or any(

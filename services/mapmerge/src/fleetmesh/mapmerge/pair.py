@@ -10,7 +10,9 @@ best wins. Every *different* alignment found, by RANSAC or by the rival search o
 a room that RANSAC does not propose), must then be proved wrong by contradicting
 walls (:func:`~fleetmesh.mapmerge.ambiguity.indistinguishable`); one that is not
 makes the pair ambiguous (a symmetric floor, a row of equal rooms), and it is
-rejected with that reason. A hypothesis with fewer than :data:`MIN_INLIERS` inliers (but at
+rejected with that reason. The surviving best alignment is then refined finely and must
+prove it is placed within the merge's tolerance (:func:`~fleetmesh.mapmerge.accuracy.settle`:
+restarts just outside the tolerance that fit as well refuse it as imprecise). A hypothesis with fewer than :data:`MIN_INLIERS` inliers (but at
 least :data:`WEAK_MIN_INLIERS`: small or sparse overlaps) must pass stricter
 verification thresholds, and still counts as a rival in the ambiguity check when
 it passes only the normal ones.
@@ -34,6 +36,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from fleetmesh.mapmerge.accuracy import settle
 from fleetmesh.mapmerge.ambiguity import (
     MIN_CONTRADICTION_M,
     contradiction_gap_m,
@@ -246,7 +249,7 @@ def estimate_from_features(
         if mode == "auto" and deviates:
             note = f" (scale {s_est:.3f} estimated: the declared resolutions' ratio is {expected:.3f})"
         m0 = fit_rigid(src, dst, expected) if rigid else fit_similarity(src, dst)
-        m, rms, _used = refine_transform(field_a, points_b, m0, scale=expected if rigid else None, start_tolerance=max(4.0, threshold * 1.5))
+        m, rms, _used = refine_transform(field_a, points_b, m0, scale=expected if rigid else None, start_tolerance=max(4.0, threshold * 1.5), observed_only=False)
         v = verify_pair(a, b, m)
         if v.ok and weak and (
             (v.acceptance or 0.0) < WEAK_MIN_ACCEPTANCE or (v.wall_agreement or 0.0) < WEAK_MIN_WALL_AGREEMENT
@@ -296,6 +299,11 @@ def estimate_from_features(
                 best.inliers,
                 best.verification,
             )
+    # the final refinement, and the check that the overlap fixes b within tolerance (accuracy.py)
+    final = settle(a, b, field_a, points_b, best.transform, best.verification, scale=expected if best.rigid else None)
+    if not final.ok:
+        return fail(final.reason, final.transform, best.inliers, final.verification)
+    best.transform, best.verification = final.transform, final.verification
     # hypotheses that agree with the best are the same alignment, split by RANSAC: pool them
     same = [c for c in candidates if _mean_shift(best.transform, c.transform, best.support) <= DIFFERENT_PX]
     n_inliers = sum(c.inliers for c in same)

@@ -5,6 +5,15 @@ to a working pixel or two. :func:`refine_transform` then aligns b's occupied
 cells with a's at full resolution: it minimises the (truncated) distance from
 each transformed occupied cell of b to the nearest occupied cell of a, by
 Gauss-Newton on a's distance transform, shrinking the truncation as it goes.
+
+Only where a has *observed* (known cells) does its distance field
+say anything: a wall of b that lands in a's unknown area is a wall a never saw, and pulling
+it onto a's nearest wall drags a correct alignment off (on a partial map most of b's walls
+lie there). The field marks unobserved cells (:meth:`ChamferField.observed`) and the
+final refinement (:mod:`~fleetmesh.mapmerge.accuracy`) uses only b's points on observed
+cells. Hypotheses and their rivals are refined on all of b's walls (``observed_only=False``):
+a coarse hypothesis is pulled to its nearest optimum, and the ambiguity check compares
+alignments refined alike.
 """
 
 from __future__ import annotations
@@ -34,10 +43,22 @@ class ChamferField:
 
     ``dist`` holds ``min(d, 255.99) * DIST_STEPS`` as uint16; :meth:`sample` and
     :meth:`gradient` read it at sub-pixel positions (bilinear), the gradient by
-    central differences, so no gradient images are stored.
+    central differences, so no gradient images are stored. The lowest bit of a
+    cell is set where the map has not observed it (:meth:`observed`): no
+    second image, and the distance loses only 1/128 px.
     """
 
     dist: np.ndarray
+
+    def observed(self, pts: np.ndarray) -> np.ndarray:
+        """Whether the map observed the cell under each (N, 2) point (x, y); False outside it."""
+        h, w = self.dist.shape[:2]
+        xi = np.rint(pts[:, 0]).astype(np.int64)
+        yi = np.rint(pts[:, 1]).astype(np.int64)
+        inside = (xi >= 0) & (xi < w) & (yi >= 0) & (yi < h)
+        out = np.zeros(len(pts), dtype=bool)
+        out[inside] = (self.dist[yi[inside], xi[inside]] & 1) == 0
+        return out
 
     def sample(self, pts: np.ndarray) -> np.ndarray:
         """Distances (px) at (N, 2) points (x, y)."""
@@ -65,7 +86,13 @@ def chamfer_field(grid: GridMap) -> ChamferField:
     del src
     np.minimum(dist, 65535.0 / DIST_STEPS, out=dist)
     np.multiply(dist, DIST_STEPS, out=dist)
-    return ChamferField(dist=dist.astype(np.uint16))
+    field = dist.astype(np.uint16)
+    del dist
+    field &= np.uint16(0xFFFE)
+    # observed: known cells only. Not their neighbours: a wall of b just beyond a's known
+    # area is one a never saw, and counting it drags the alignment (measured: by 3 px mean)
+    field |= (~grid.known_mask()).view(np.uint8).astype(np.uint16)
+    return ChamferField(dist=field)
 
 
 def occupied_points(grid: GridMap, max_points: int = MAX_POINTS) -> np.ndarray:
@@ -93,6 +120,7 @@ def refine_transform(
     start_tolerance: float = 6.0,
     end_tolerance: float = 2.0,
     iterations: int = 20,
+    observed_only: bool = True,
 ) -> tuple[np.ndarray, float, int]:
     """Refine a b -> a transform by chamfer alignment of b's occupied points onto a.
 
@@ -103,6 +131,9 @@ def refine_transform(
         scale: hold the scale at this value (rigid refinement) or None to refine it too.
         start_tolerance / end_tolerance: truncation distance (a px), shrinking per iteration.
         iterations: Gauss-Newton steps.
+        observed_only: use only points on cells a observed (module docstring); False also
+            pulls b's walls in a's unknown area onto a's nearest wall (a coarse hypothesis
+            whose overlap is mostly unknown to a still reaches the nearest optimum).
 
     Returns:
         (transform, rms, used): the refined transform, the RMS distance of the
@@ -129,7 +160,7 @@ def refine_transform(
         if inside.sum() < 30:
             break
         d = field.sample(p)
-        use = inside & (d < tol)
+        use = inside & (d < tol) & (field.observed(p) if observed_only else True)
         if use.sum() < 30:
             break
         gx, gy = field.gradient(p[use])
@@ -154,7 +185,8 @@ def refine_transform(
     refined = build()
     p = apply(refined, points_b)
     inside = (p[:, 0] >= 0) & (p[:, 0] <= w - 1) & (p[:, 1] >= 0) & (p[:, 1] <= h - 1)
-    d = field.sample(p[inside]) if inside.any() else np.zeros(0)
+    seen = field.observed(p) if observed_only else inside
+    d = field.sample(p[seen]) if seen.any() else np.zeros(0)
     close = d[d < end_tolerance]
     if len(close) < 30:
         return np.asarray(transform, np.float64).copy(), float("nan"), len(close)

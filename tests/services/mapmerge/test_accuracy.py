@@ -1,0 +1,103 @@
+"""The final refinement places b to sub-pixel accuracy, and an overlap that cannot fix b within
+tolerance is refused (accuracy.py); a's unknown area carries no evidence (refine.py)."""
+
+from __future__ import annotations
+
+import math
+
+import cv2
+import numpy as np
+
+from fleetmesh.mapmerge import GridMap
+from fleetmesh.mapmerge.accuracy import IMPRECISE, MAX_TOL_PX, displacement, known_points, settle
+from fleetmesh.mapmerge.refine import chamfer_field, occupied_points, refine_transform
+from fleetmesh.mapmerge.verify import verify_pair
+
+RES = 0.05
+
+
+def rooms_world() -> np.ndarray:
+    """A 300x400 floor of unequal rooms and boxes (0 free, 100 wall): every direction is pinned."""
+    occ = np.zeros((300, 400), np.uint8)
+    cv2.rectangle(occ, (5, 5), (394, 294), 1, 2)
+    cv2.line(occ, (130, 5), (130, 180), 1, 2)
+    cv2.line(occ, (250, 120), (250, 294), 1, 2)
+    cv2.line(occ, (5, 180), (90, 180), 1, 2)
+    cv2.line(occ, (290, 90), (394, 90), 1, 2)
+    cv2.rectangle(occ, (40, 40), (70, 60), 1, -1)
+    cv2.rectangle(occ, (180, 220), (215, 235), 1, -1)
+    cv2.circle(occ, (320, 200), 12, 1, -1)
+    cv2.rectangle(occ, (160, 60), (175, 100), 1, -1)
+    return np.where(occ > 0, 100, 0).astype(np.int8)
+
+
+def corridor_world() -> np.ndarray:
+    """A long straight corridor, nothing else: nothing fixes the position along it."""
+    cells = np.full((200, 900), -1, np.int8)
+    cells[90:111, :] = 0
+    cells[88:90, :] = 100
+    cells[111:113, :] = 100
+    return cells
+
+
+def window(world: np.ndarray, x0: int, x1: int) -> np.ndarray:
+    """The world known only in columns x0..x1 (unknown elsewhere)."""
+    cells = np.full_like(world, -1)
+    cells[:, x0:x1] = world[:, x0:x1]
+    return cells
+
+
+def nudged(m: np.ndarray, deg: float, dx: float, dy: float) -> np.ndarray:
+    c, s = math.cos(math.radians(deg)), math.sin(math.radians(deg))
+    r = np.array([[c, -s], [s, c]])
+    return np.column_stack([r @ m[:, :2], r @ m[:, 2] + [dx, dy]])
+
+
+IDENTITY = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
+
+
+def test_settle_places_a_well_pinned_overlap_to_sub_pixel_accuracy() -> None:
+    world = rooms_world()
+    a, b = GridMap(window(world, 0, 260), RES), GridMap(window(world, 120, 400), RES)
+    start = nudged(IDENTITY, 0.6, 1.8, -1.4)
+    v = verify_pair(a, b, start)
+    assert v.ok
+    out = settle(a, b, chamfer_field(a), occupied_points(b), start, v, scale=1.0)
+    assert out.ok, out.reason
+    mean, worst = displacement(out.transform, IDENTITY, known_points(b))
+    assert mean < 0.5 and worst < 1.0, (mean, worst)
+
+
+def test_settle_refuses_an_overlap_that_does_not_fix_b_within_tolerance() -> None:
+    world = corridor_world()
+    a, b = GridMap(window(world, 0, 500), RES), GridMap(window(world, 300, 900), RES)
+    v = verify_pair(a, b, IDENTITY)
+    assert v.ok  # every wall in the overlap agrees: verification alone would merge it
+    out = settle(a, b, chamfer_field(a), occupied_points(b), IDENTITY, v, scale=1.0)
+    assert not out.ok
+    assert out.reason.startswith(IMPRECISE)
+    assert out.local_rivals >= 1
+
+
+def test_probed_alignments_are_measured_on_b_known_cells() -> None:
+    world = rooms_world()
+    b = GridMap(window(world, 120, 400), RES)
+    mean, worst = displacement(IDENTITY, nudged(IDENTITY, 0.0, MAX_TOL_PX, 0.0), known_points(b))
+    assert math.isclose(mean, MAX_TOL_PX) and math.isclose(worst, MAX_TOL_PX)
+
+
+def test_walls_in_a_unknown_area_do_not_drag_the_refinement() -> None:
+    # b saw a wall just beyond the edge of a's known area, 7 px from a wall a did see: pulled onto
+    # a's wall, the refinement would slide b off the true alignment
+    world = rooms_world()
+    world_b = world.copy()
+    world_b[20:280, 258:260] = 100  # a wall just past where a stopped seeing
+    a, b = GridMap(window(world, 0, 256), RES), GridMap(window(world_b, 120, 400), RES)
+    field = chamfer_field(a)
+    assert not field.observed(np.array([[258.0, 100.0]]))[0] and field.observed(np.array([[200.0, 100.0]]))[0]
+    pts = occupied_points(b, 100000)
+    seen, _, _ = refine_transform(field, pts, IDENTITY, scale=1.0, start_tolerance=8.0, end_tolerance=1.0)
+    blind, _, _ = refine_transform(field, pts, IDENTITY, scale=1.0, start_tolerance=8.0, end_tolerance=1.0, observed_only=False)
+    known = known_points(b)
+    assert displacement(seen, IDENTITY, known)[0] < 0.5
+    assert displacement(blind, IDENTITY, known)[0] > displacement(seen, IDENTITY, known)[0]
