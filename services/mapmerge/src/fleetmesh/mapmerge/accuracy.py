@@ -44,7 +44,7 @@ from fleetmesh.mapmerge.match import apply
 from fleetmesh.mapmerge.refine import ChamferField, refine_transform
 from fleetmesh.mapmerge.verify import Verification, verify_pair
 
-__all__ = ["MAX_TOL_PX", "MEAN_TOL_PX", "IMPRECISE", "Settled", "displacement", "known_points", "settle"]
+__all__ = ["IMPRECISE", "MAX_TOL_PX", "MEAN_TOL_PX", "Settled", "displacement", "known_points", "settle"]
 
 #: A placement within this mean displacement of b's known cells (px of a) is "the same".
 MEAN_TOL_PX = 3.0
