@@ -52,6 +52,10 @@ MEAN_TOL_PX = 3.0
 MAX_TOL_PX = 8.0
 #: How the reason of a refused (imprecise) pair starts.
 IMPRECISE = "imprecise"
+#: A restart is refined on at most this many of b's walls, for this many steps: it only has to
+#: show which basin it falls into (the final pass uses them all).
+PROBE_POINTS = 1500
+PROBE_STEPS = 15
 #: Known cells of b sampled to measure displacements (plus the convex hull, where they peak).
 KNOWN_SAMPLES = 2000
 
@@ -73,10 +77,15 @@ def known_points(grid: GridMap) -> np.ndarray:
     ys, xs = np.nonzero(grid.known_mask())
     if xs.size == 0:
         return np.array([[0.0, 0.0], [grid.width - 1.0, grid.height - 1.0]])
-    pts = np.column_stack([xs, ys]).astype(np.float32)
+    step = max(1, len(xs) // KNOWN_SAMPLES)
+    # the hull of every known cell costs more than the rest of the check; each row's first and
+    # last known cell hold it
+    first = np.r_[True, ys[1:] != ys[:-1]]
+    last = np.r_[ys[1:] != ys[:-1], True]
+    edge = first | last
+    pts = np.column_stack([np.r_[xs[::step], xs[edge]], np.r_[ys[::step], ys[edge]]]).astype(np.float32)
     hull = cv2.convexHull(pts).reshape(-1, 2)
-    step = max(1, len(pts) // KNOWN_SAMPLES)
-    return np.concatenate([pts[::step], hull]).astype(np.float64)
+    return np.concatenate([pts[: len(xs[::step])], hull]).astype(np.float64)
 
 
 def displacement(m1: np.ndarray, m2: np.ndarray, pts: np.ndarray) -> tuple[float, float]:
@@ -125,8 +134,10 @@ def _probes(field: ChamferField, points_b: np.ndarray, known_b: np.ndarray, m: n
     return out
 
 
-def _fine(field: ChamferField, points_b: np.ndarray, m: np.ndarray, scale: float | None, start: float) -> np.ndarray:
-    refined, _, _ = refine_transform(field, points_b, m, scale=scale, start_tolerance=start, end_tolerance=1.0, iterations=30)
+def _fine(
+    field: ChamferField, points_b: np.ndarray, m: np.ndarray, scale: float | None, start: float, steps: int = 30
+) -> np.ndarray:
+    refined, _, _ = refine_transform(field, points_b, m, scale=scale, start_tolerance=start, end_tolerance=1.0, iterations=steps)
     return refined
 
 
@@ -148,8 +159,9 @@ def settle(
     if not best_v.ok:  # the fine pass left the verified basin: keep the verified transform
         best, best_v = np.asarray(transform, np.float64).copy(), verification
     rivals: list[tuple[np.ndarray, Verification]] = []
+    few = points_b[np.linspace(0, len(points_b) - 1, min(len(points_b), PROBE_POINTS)).astype(np.int64)]
     for start in _probes(field_a, points_b, known_b, best):
-        m = _fine(field_a, points_b, start, scale, 4.0)
+        m = _fine(field_a, few, start, scale, 4.0, PROBE_STEPS)
         if _within(m, best, known_b) or any(_within(m, r, known_b) for r, _ in rivals):
             continue
         rivals.append((m, verify_pair(a, b, m)))

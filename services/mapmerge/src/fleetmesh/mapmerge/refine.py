@@ -37,6 +37,16 @@ MAX_POINTS = 4000
 DIST_STEPS = 256.0
 
 
+#: The 8 neighbour offsets (dx, dy) the Sobel gradient samples, and which of them enter it.
+_OFFSETS = [(dx, dy) for dx in (-1, 0, 1) for dy in (-1, 0, 1) if dx or dy]
+_RING = np.array(_OFFSETS, np.float64)
+_GX_POS = [_OFFSETS.index((1, o)) for o in (-1, 0, 1)]
+_GX_NEG = [_OFFSETS.index((-1, o)) for o in (-1, 0, 1)]
+_GY_POS = [_OFFSETS.index((o, 1)) for o in (-1, 0, 1)]
+_GY_NEG = [_OFFSETS.index((o, -1)) for o in (-1, 0, 1)]
+_SOBEL = np.array([1.0, 2.0, 1.0]) / 8.0
+
+
 @dataclass
 class ChamferField:
     """Truncated distance (px) from every cell to the nearest occupied cell, in fixed point.
@@ -70,13 +80,13 @@ class ChamferField:
         Sobel's smoothing across the derivative matters: plain central differences
         converge less well near the field's ridges.
         """
-        ring = {(dx, dy): self.sample(pts + np.array([dx, dy], np.float64)) for dx in (-1, 0, 1) for dy in (-1, 0, 1) if dx or dy}
-        gx = np.zeros(len(pts))
-        gy = np.zeros(len(pts))
-        for off, wgt in ((-1, 1.0), (0, 2.0), (1, 1.0)):
-            gx += wgt * (ring[(1, off)] - ring[(-1, off)])
-            gy += wgt * (ring[(off, 1)] - ring[(off, -1)])
-        return gx / 8.0, gy / 8.0
+        n = len(pts)
+        # the 8 neighbours in one remap: per-call overhead dominates at a few thousand points
+        ring_pts = (pts[None, :, :] + _RING[:, None, :]).reshape(-1, 2)
+        ring = self.sample(ring_pts).reshape(len(_RING), n)
+        gx = _SOBEL @ ring[_GX_POS] - _SOBEL @ ring[_GX_NEG]
+        gy = _SOBEL @ ring[_GY_POS] - _SOBEL @ ring[_GY_NEG]
+        return gx, gy
 
 
 def chamfer_field(grid: GridMap) -> ChamferField:
@@ -106,9 +116,18 @@ def occupied_points(grid: GridMap, max_points: int = MAX_POINTS) -> np.ndarray:
 
 
 def _sample(img: np.ndarray, pts: np.ndarray) -> np.ndarray:
-    mx = pts[:, 0].astype(np.float32).reshape(-1, 1)
-    my = pts[:, 1].astype(np.float32).reshape(-1, 1)
-    return cv2.remap(img, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE).ravel().astype(np.float64)
+    # remap wants maps no side of which reaches 32767: lay the points out in rows of 4096
+    n = len(pts)
+    if n == 0:
+        return np.zeros(0)
+    cols = min(n, 4096)
+    rows = -(-n // cols)
+    mx = np.zeros(rows * cols, np.float32)
+    my = np.zeros(rows * cols, np.float32)
+    mx[:n] = pts[:, 0]
+    my[:n] = pts[:, 1]
+    out = cv2.remap(img, mx.reshape(rows, cols), my.reshape(rows, cols), cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    return out.ravel()[:n].astype(np.float64)
 
 
 def refine_transform(
