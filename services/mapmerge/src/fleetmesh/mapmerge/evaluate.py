@@ -42,6 +42,7 @@ import cv2
 import numpy as np
 
 from fleetmesh.mapmerge import baselines
+from fleetmesh.mapmerge.accuracy import MAX_TOL_PX, MEAN_TOL_PX
 from fleetmesh.mapmerge.generate import (
     BUILDING_KINDS,
     BasePair,
@@ -77,10 +78,11 @@ __all__ = [
     "transform_error",
 ]
 
-#: Mean displacement (px, in ``a``'s pixels) a correct transform may have.
-MEAN_TOL = 3.0
+#: Mean displacement (px, in ``a``'s pixels) a correct transform may have: the accuracy the
+#: merger promises and checks (:mod:`fleetmesh.mapmerge.accuracy`).
+MEAN_TOL = MEAN_TOL_PX
 #: Largest displacement (px) a correct transform may have.
-MAX_TOL = 8.0
+MAX_TOL = MAX_TOL_PX
 
 METHODS: tuple[str, ...] = ("ours", "report", "mexplore", "mexplore-c0.3")
 REPORT_ROTATIONS = tuple(float(r) for r in range(0, 181, 15))
