@@ -5,6 +5,15 @@ to a working pixel or two. :func:`refine_transform` then aligns b's occupied
 cells with a's at full resolution: it minimises the (truncated) distance from
 each transformed occupied cell of b to the nearest occupied cell of a, by
 Gauss-Newton on a's distance transform, shrinking the truncation as it goes.
+
+Only where a has *observed* (known cells) does its distance field
+say anything: a wall of b that lands in a's unknown area is a wall a never saw, and pulling
+it onto a's nearest wall drags a correct alignment off (on a partial map most of b's walls
+lie there). The field marks unobserved cells (:meth:`ChamferField.observed`) and the
+final refinement (:mod:`~fleetmesh.mapmerge.accuracy`) uses only b's points on observed
+cells. Hypotheses and their rivals are refined on all of b's walls (``observed_only=False``):
+a coarse hypothesis is pulled to its nearest optimum, and the ambiguity check compares
+alignments refined alike.
 """
 
 from __future__ import annotations
@@ -28,16 +37,38 @@ MAX_POINTS = 4000
 DIST_STEPS = 256.0
 
 
+#: The 8 neighbour offsets (dx, dy) the Sobel gradient samples, and which of them enter it.
+_OFFSETS = [(dx, dy) for dx in (-1, 0, 1) for dy in (-1, 0, 1) if dx or dy]
+_RING = np.array(_OFFSETS, np.float64)
+_GX_POS = [_OFFSETS.index((1, o)) for o in (-1, 0, 1)]
+_GX_NEG = [_OFFSETS.index((-1, o)) for o in (-1, 0, 1)]
+_GY_POS = [_OFFSETS.index((o, 1)) for o in (-1, 0, 1)]
+_GY_NEG = [_OFFSETS.index((o, -1)) for o in (-1, 0, 1)]
+_SOBEL = np.array([1.0, 2.0, 1.0]) / 8.0
+
+
 @dataclass
 class ChamferField:
     """Truncated distance (px) from every cell to the nearest occupied cell, in fixed point.
 
     ``dist`` holds ``min(d, 255.99) * DIST_STEPS`` as uint16; :meth:`sample` and
     :meth:`gradient` read it at sub-pixel positions (bilinear), the gradient by
-    central differences, so no gradient images are stored.
+    central differences, so no gradient images are stored. The lowest bit of a
+    cell is set where the map has not observed it (:meth:`observed`): no
+    second image, and the distance loses only 1/128 px.
     """
 
     dist: np.ndarray
+
+    def observed(self, pts: np.ndarray) -> np.ndarray:
+        """Whether the map observed the cell under each (N, 2) point (x, y); False outside it."""
+        h, w = self.dist.shape[:2]
+        xi = np.rint(pts[:, 0]).astype(np.int64)
+        yi = np.rint(pts[:, 1]).astype(np.int64)
+        inside = (xi >= 0) & (xi < w) & (yi >= 0) & (yi < h)
+        out = np.zeros(len(pts), dtype=bool)
+        out[inside] = (self.dist[yi[inside], xi[inside]] & 1) == 0
+        return out
 
     def sample(self, pts: np.ndarray) -> np.ndarray:
         """Distances (px) at (N, 2) points (x, y)."""
@@ -49,13 +80,13 @@ class ChamferField:
         Sobel's smoothing across the derivative matters: plain central differences
         converge less well near the field's ridges.
         """
-        ring = {(dx, dy): self.sample(pts + np.array([dx, dy], np.float64)) for dx in (-1, 0, 1) for dy in (-1, 0, 1) if dx or dy}
-        gx = np.zeros(len(pts))
-        gy = np.zeros(len(pts))
-        for off, wgt in ((-1, 1.0), (0, 2.0), (1, 1.0)):
-            gx += wgt * (ring[(1, off)] - ring[(-1, off)])
-            gy += wgt * (ring[(off, 1)] - ring[(off, -1)])
-        return gx / 8.0, gy / 8.0
+        n = len(pts)
+        # the 8 neighbours in one remap: per-call overhead dominates at a few thousand points
+        ring_pts = (pts[None, :, :] + _RING[:, None, :]).reshape(-1, 2)
+        ring = self.sample(ring_pts).reshape(len(_RING), n)
+        gx = _SOBEL @ ring[_GX_POS] - _SOBEL @ ring[_GX_NEG]
+        gy = _SOBEL @ ring[_GY_POS] - _SOBEL @ ring[_GY_NEG]
+        return gx, gy
 
 
 def chamfer_field(grid: GridMap) -> ChamferField:
@@ -65,7 +96,13 @@ def chamfer_field(grid: GridMap) -> ChamferField:
     del src
     np.minimum(dist, 65535.0 / DIST_STEPS, out=dist)
     np.multiply(dist, DIST_STEPS, out=dist)
-    return ChamferField(dist=dist.astype(np.uint16))
+    field = dist.astype(np.uint16)
+    del dist
+    field &= np.uint16(0xFFFE)
+    # observed: known cells only. Not their neighbours: a wall of b just beyond a's known
+    # area is one a never saw, and counting it drags the alignment (measured: by 3 px mean)
+    field |= (~grid.known_mask()).view(np.uint8).astype(np.uint16)
+    return ChamferField(dist=field)
 
 
 def occupied_points(grid: GridMap, max_points: int = MAX_POINTS) -> np.ndarray:
@@ -79,9 +116,18 @@ def occupied_points(grid: GridMap, max_points: int = MAX_POINTS) -> np.ndarray:
 
 
 def _sample(img: np.ndarray, pts: np.ndarray) -> np.ndarray:
-    mx = pts[:, 0].astype(np.float32).reshape(-1, 1)
-    my = pts[:, 1].astype(np.float32).reshape(-1, 1)
-    return cv2.remap(img, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE).ravel().astype(np.float64)
+    # remap wants maps no side of which reaches 32767: lay the points out in rows of 4096
+    n = len(pts)
+    if n == 0:
+        return np.zeros(0)
+    cols = min(n, 4096)
+    rows = -(-n // cols)
+    mx = np.zeros(rows * cols, np.float32)
+    my = np.zeros(rows * cols, np.float32)
+    mx[:n] = pts[:, 0]
+    my[:n] = pts[:, 1]
+    out = cv2.remap(img, mx.reshape(rows, cols), my.reshape(rows, cols), cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    return out.ravel()[:n].astype(np.float64)
 
 
 def refine_transform(
@@ -93,6 +139,7 @@ def refine_transform(
     start_tolerance: float = 6.0,
     end_tolerance: float = 2.0,
     iterations: int = 20,
+    observed_only: bool = True,
 ) -> tuple[np.ndarray, float, int]:
     """Refine a b -> a transform by chamfer alignment of b's occupied points onto a.
 
@@ -103,6 +150,9 @@ def refine_transform(
         scale: hold the scale at this value (rigid refinement) or None to refine it too.
         start_tolerance / end_tolerance: truncation distance (a px), shrinking per iteration.
         iterations: Gauss-Newton steps.
+        observed_only: use only points on cells a observed (module docstring); False also
+            pulls b's walls in a's unknown area onto a's nearest wall (a coarse hypothesis
+            whose overlap is mostly unknown to a still reaches the nearest optimum).
 
     Returns:
         (transform, rms, used): the refined transform, the RMS distance of the
@@ -129,7 +179,7 @@ def refine_transform(
         if inside.sum() < 30:
             break
         d = field.sample(p)
-        use = inside & (d < tol)
+        use = inside & (d < tol) & (field.observed(p) if observed_only else True)
         if use.sum() < 30:
             break
         gx, gy = field.gradient(p[use])
@@ -154,7 +204,8 @@ def refine_transform(
     refined = build()
     p = apply(refined, points_b)
     inside = (p[:, 0] >= 0) & (p[:, 0] <= w - 1) & (p[:, 1] >= 0) & (p[:, 1] <= h - 1)
-    d = field.sample(p[inside]) if inside.any() else np.zeros(0)
+    seen = field.observed(p) if observed_only else inside
+    d = field.sample(p[seen]) if seen.any() else np.zeros(0)
     close = d[d < end_tolerance]
     if len(close) < 30:
         return np.asarray(transform, np.float64).copy(), float("nan"), len(close)
