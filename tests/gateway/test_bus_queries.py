@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import threading
+from typing import Any
 
 import pytest
 import zenoh
@@ -45,8 +46,17 @@ async def test_a_cancelled_query_is_no_error_when_zenoh_ends_it(buses: tuple[Bus
     held: list[zenoh.Query] = []
     assert server.session is not None
     queryable = server.session.declare_queryable("t/slow", held.append)
-    get = asyncio.ensure_future(client.get("t/slow", timeout=30))
-    await wait_until(lambda: held, message="the query")
+    gets: list[asyncio.Future[Any]] = []
+
+    async def asked() -> list[zenoh.Query]:
+        # until the queryable's declaration reaches the client, a get finds no one and ends empty: ask again
+        if not gets or gets[-1].done():
+            gets.append(asyncio.ensure_future(client.get("t/slow", timeout=30)))
+        await asyncio.sleep(0.05)
+        return held
+
+    await wait_until(asked, message="the query")
+    get = gets[-1]
     get.cancel()
     held.clear()
     queryable.undeclare()
