@@ -102,19 +102,13 @@ def _robot_id_spec(value: Any) -> Any:
     return value
 
 
-class SubscriptionConfig(PayloadFormat):
-    """One topic filter and what its messages map to."""
+class TopicFilter(StrictModel):
+    """A subscribed topic filter and where its messages' robot id is (subscriptions and the ``map:`` topic)."""
 
     topic: str = Field(..., description="Topic filter; '+' and '#' wildcards allowed.")
     qos: QoS = Field(1, description="Subscription QoS.")
     robot_id: FieldSpec = Field(
         ..., description="Where the robot id is: {topic_level: N} (0-based), a payload path, or {const: id}.")
-    state: StateMapping | None = Field(None, description="Mapping into RobotState.")
-    telemetry: dict[str, dict[str, ReadingSpec]] | None = Field(
-        None, description="Telemetry stream name -> reading name -> field spec.")
-    presence: FieldSpec | None = Field(
-        None, description="A value mapped to online/offline (or true/false) sets the robot's presence.")
-    replace: bool = Field(False, description="Each state message replaces the previous fields instead of merging.")
 
     @field_validator("robot_id", mode="before")
     @classmethod
@@ -125,6 +119,17 @@ class SubscriptionConfig(PayloadFormat):
     @classmethod
     def _filter(cls, value: str) -> str:
         return check_filter(value)
+
+
+class SubscriptionConfig(TopicFilter, PayloadFormat):
+    """One topic filter and what its messages map to."""
+
+    state: StateMapping | None = Field(None, description="Mapping into RobotState.")
+    telemetry: dict[str, dict[str, ReadingSpec]] | None = Field(
+        None, description="Telemetry stream name -> reading name -> field spec.")
+    presence: FieldSpec | None = Field(
+        None, description="A value mapped to online/offline (or true/false) sets the robot's presence.")
+    replace: bool = Field(False, description="Each state message replaces the previous fields instead of merging.")
 
     @model_validator(mode="after")
     def _does_something(self) -> SubscriptionConfig:
@@ -228,24 +233,10 @@ class VDA5050Config(StrictModel):
         return value
 
 
-class MqttMapConfig(GridFormat):
+class MqttMapConfig(TopicFilter, GridFormat):
     """A topic whose messages are robots' maps (the ``map:`` section; see :mod:`.maps`)."""
 
-    topic: str = Field(..., description="Topic filter of the maps; '+' and '#' wildcards allowed.")
-    qos: QoS = Field(1, description="Subscription QoS.")
-    robot_id: FieldSpec = Field(
-        ..., description="Where the robot id is: {topic_level: N} (0-based), a payload path, or {const: id}.")
     max_payload: int = Field(16 << 20, ge=1024, description="Larger map messages are rejected, bytes.")
-
-    @field_validator("robot_id", mode="before")
-    @classmethod
-    def _robot_id(cls, value: Any) -> Any:
-        return _robot_id_spec(value)
-
-    @field_validator("topic")
-    @classmethod
-    def _filter(cls, value: str) -> str:
-        return check_filter(value)
 
 
 class MQTTConfig(ConnectorConfig):
