@@ -120,8 +120,11 @@ async def test_sim_robot_as_agv_drives_orders_node_by_node(broker: Any, publishe
             key="instantActions"))
         await wait_until(lambda: view.action("init").get("actionStatus") == "FINISHED", message="initPosition")
         assert view.state()["lastNodeId"] == "n0" and not sim.looping
-        await wait_until(lambda: math.hypot(view.state()["agvPosition"]["x"], view.state()["agvPosition"]["y"]) < 1e-6,
-                         message="the robot at (0, 0)")
+        # FINISHED comes with the new position, never with one from before (an order sent on FINISHED is
+        # checked against it: vda-5050-lib's master controller does exactly that).
+        finished = next(s for s in view.docs("state") for a in s["actionStates"]
+                        if a["actionId"] == "init" and a["actionStatus"] == "FINISHED")
+        assert math.hypot(finished["agvPosition"]["x"], finished["agvPosition"]["y"]) < 1e-6
 
         # A three-node order: driven node by node, each reported as reached.
         nodes = [node("n0", 0, 0.0, 0.0), node("n1", 2, 2.0, 0.0), node("n2", 4, 2.0, 2.0)]

@@ -32,6 +32,7 @@ Each robot a platform may read is one AGV, ``<interface>/<major>/<manufacturer>/
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import math
 import uuid
 from collections import deque
@@ -106,6 +107,9 @@ class VDA5050EgressConfig(StrictModel):
     arrival_timeout: float = Field(
         300.0, gt=0, description="Seconds a robot whose connector only accepts a move (MiR missions, ARCL goals) has "
                                  "to report standing at the node before the node fails.")
+    placed_timeout: float = Field(
+        5.0, gt=0, description="Seconds initPosition waits, after the robot accepted it, for a state at the new "
+                               "position before it reports FINISHED anyway.")
     visualization: bool = Field(True, description="Publish a visualization message with every pose.")
     connection_will: bool = Field(
         True, description="Give every robot an MQTT connection of its own whose last will is CONNECTIONBROKEN.")
@@ -695,10 +699,26 @@ class VDA5050Encoder:
             body = {"type": "custom", "name": kind, "params": params}
         result = await self._command(agv, action_id, body)
         if result.status is CommandStatus.SUCCEEDED and kind == "initPosition":
+            await self._placed(agv, body["pose"])
             agv.last_node_id, agv.last_node_seq = str(params.get("lastNodeId") or ""), 0
             agv.distance = 0.0
         done = result.status in (CommandStatus.SUCCEEDED, CommandStatus.ACCEPTED)
         return ("FINISHED" if done else "FAILED"), result.message
+
+    async def _placed(self, agv: AGV, placed: Mapping[str, Any]) -> None:
+        """Wait (a bounded time) until the robot's state shows it where initPosition put it, so that
+        FINISHED is never followed by a state from before the move: an order sent on FINISHED is checked
+        against the new position."""
+        pose = Pose.model_validate(placed)
+        limit = self.cfg.deviation_xy
+        with contextlib.suppress(TimeoutError):
+            async with asyncio.timeout(self.cfg.placed_timeout):
+                while True:
+                    here = self._pose_in(agv.last, pose.frame_id) if agv.last is not None else None
+                    if here is not None and math.hypot(here.x - pose.x, here.y - pose.y) <= limit:
+                        return
+                    agv.changed.clear()
+                    await agv.changed.wait()
 
     async def _instant(self, agv: AGV, action: Any) -> None:
         if not isinstance(action, dict) or not isinstance(action.get("actionType"), str):
