@@ -165,10 +165,12 @@ def _remaining(n: int) -> bytes:
             return bytes(out)
 
 
-def publish_packet(topic: bytes, payload: bytes, retain: bool = False, mid: int | None = None) -> bytes:
-    """A PUBLISH; with ``mid``, at QoS 1."""
+def publish_packet(topic: bytes, payload: bytes, retain: bool = False, mid: int | None = None,
+                   qos: int | None = None) -> bytes:
+    """A PUBLISH; with ``mid``, at QoS 1 (or ``qos``)."""
+    qos = qos if qos is not None else 1 if mid is not None else 0
     body = len(topic).to_bytes(2, "big") + topic + (mid.to_bytes(2, "big") if mid is not None else b"") + payload
-    return bytes([0x30 | (2 if mid is not None else 0) | int(retain)]) + _remaining(len(body)) + body
+    return bytes([0x30 | qos << 1 | int(retain)]) + _remaining(len(body)) + body
 
 
 class ScriptedPeer:
@@ -230,14 +232,17 @@ class ScriptedPeer:
                     self.received.append((kind, rest))
                     if kind >> 4 == 12:
                         conn.sendall(b"\xd0\x00")
+                    elif kind >> 4 == 5:  # PUBREC of a QoS 2 message: release it
+                        conn.sendall(b"\x62\x02" + rest[:2])
                     elif kind >> 4 == 14:
                         return
             except (EOFError, OSError, IndexError):
                 return
 
-    def pubacks(self) -> list[int]:
-        """Packet identifiers of the PUBACKs received, in order."""
-        return [int.from_bytes(rest[:2], "big") for kind, rest in list(self.received) if kind >> 4 == 4]
+    def pubacks(self, kind: int = 4) -> list[int]:
+        """Packet identifiers of the PUBACKs received (or of another acknowledgement ``kind``: 7,
+        PUBCOMP, ends a QoS 2 message), in order."""
+        return [int.from_bytes(rest[:2], "big") for first, rest in list(self.received) if first >> 4 == kind]
 
     def close(self) -> None:
         self.server.close()

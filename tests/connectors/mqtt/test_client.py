@@ -200,13 +200,14 @@ async def test_mqtt5_properties_arrive_and_order_holds(broker: Broker) -> None:
         assert getattr(m.properties, "CorrelationData", None) == (bytes([i]) if i % 2 else None)
 
 
-@pytest.mark.parametrize("qos", [0, 1])
+@pytest.mark.parametrize("qos", [0, 1, 2])
 async def test_an_oversized_publish_is_skipped_without_buffering_it(peer: ScriptedPeer, qos: int) -> None:
-    """QoS 0 and 1 alike: the payload is dropped as it arrives, its topic and size delivered, and at
-    QoS 1 it is acknowledged (after the batch), or the broker's in-flight window would stall on it."""
+    """QoS 0, 1 and 2 alike: the payload is dropped as it arrives, its topic and size delivered, and at
+    QoS 1 and 2 it is acknowledged (after the batch), or the broker's in-flight window would stall on it."""
     mids = (7, 8) if qos else (None, None)
-    big = publish_packet(b"t/big", b"z" * 3_000_000, mid=mids[0])
-    stream = big + publish_packet(b"t/after", b"ok", mid=mids[1])
+    big = publish_packet(b"t/big", b"z" * 3_000_000, mid=mids[0], qos=qos)
+    stream = big + publish_packet(b"t/after", b"ok", mid=mids[1], qos=qos)
+    ack = {1: 4, 2: 7}.get(qos, 4)  # PUBACK, or PUBCOMP once the broker released the message
     peak = [0]
 
     def trickle(conn: socket.socket) -> None:
@@ -228,7 +229,7 @@ async def test_an_oversized_publish_is_skipped_without_buffering_it(peer: Script
             return len(got.messages) == 2
         await wait_until(watched, timeout=20, interval=0.001, message="the skipped message and the next one")
         if qos:
-            await wait_until(lambda: len(peer.pubacks()) == 2, message="both acknowledged")
+            await wait_until(lambda: len(peer.pubacks(ack)) == 2, message="both acknowledged")
     finally:
         task.cancel()
         with contextlib.suppress(asyncio.CancelledError):
@@ -240,7 +241,7 @@ async def test_an_oversized_publish_is_skipped_without_buffering_it(peer: Script
     assert client.connects == 1  # no reconnect: the stream stayed in step
     assert peak[0] < 200_000  # a few reads' worth, never the 3 MB message
     if qos:
-        assert skipped.mid == 7 and peer.pubacks() == [7, 8]
+        assert skipped.mid == 7 and peer.pubacks(ack) == [7, 8]
 
 
 async def test_a_batch_whose_handler_fails_is_not_acknowledged(peer: ScriptedPeer,

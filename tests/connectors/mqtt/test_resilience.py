@@ -236,18 +236,21 @@ async def test_a_poison_message_loses_none_of_its_read_batch(peer: Any, record: 
     assert sorted(peer.pubacks()) == list(range(1, 8))
 
 
-async def test_bad_and_oversized_qos1_messages_do_not_stall_their_neighbours(
-        broker: Any, publisher: Any, record: Any) -> None:
-    """Against a real broker, one burst: good, deep, 25 oversized (more than the broker's in-flight
-    window of 20: each must be acknowledged once dropped and counted), good."""
-    async with running_gateway(config(broker.url, TELEMETRY, max_payload=10_000)) as gw, consumer_bus(gw) as bus:
+@pytest.mark.parametrize("qos", [1, 2])
+async def test_bad_and_oversized_messages_do_not_stall_their_neighbours(
+        broker: Any, publisher: Any, record: Any, qos: int) -> None:
+    """Against a real broker, one burst at QoS 1 or 2: good, deep, 25 oversized (more than the broker's
+    in-flight window of 20: each must be acknowledged once dropped and counted), good."""
+    subscriptions = TELEMETRY.replace("qos: 1", f"qos: {qos}")
+    async with running_gateway(config(broker.url, subscriptions, max_payload=10_000)) as gw, \
+            consumer_bus(gw) as bus:
         seq = record(bus, "fleetmesh/robot/lab/d1/telemetry/seq")
         await wait_until(lambda: connected(gw), timeout=10, message="connected")
         time.sleep(0.2)
-        infos = [publisher.client.publish("dev/d1/data", json.dumps({"n": i}), qos=1) for i in range(3)]
-        infos.append(publisher.client.publish("dev/d1/data", b"[" * 3000 + b"]" * 3000, qos=1))
-        infos += [publisher.client.publish("dev/d1/data", b"x" * 200_000, qos=1) for _ in range(25)]
-        infos += [publisher.client.publish("dev/d1/data", json.dumps({"n": i}), qos=1) for i in range(3, 6)]
+        infos = [publisher.client.publish("dev/d1/data", json.dumps({"n": i}), qos=qos) for i in range(3)]
+        infos.append(publisher.client.publish("dev/d1/data", b"[" * 3000 + b"]" * 3000, qos=qos))
+        infos += [publisher.client.publish("dev/d1/data", b"x" * 200_000, qos=qos) for _ in range(25)]
+        infos += [publisher.client.publish("dev/d1/data", json.dumps({"n": i}), qos=qos) for i in range(3, 6)]
         for info in infos:
             info.wait_for_publish(30)
         await wait_until(lambda: len(seq.messages) == 6, timeout=20, message="the six good messages")

@@ -83,9 +83,11 @@ class _PacketReader:
     properties stay paho's. QoS 1 and 2 messages, whichever way they came,
     are acknowledged through paho's manual acks once their batch is handled.
 
-    A QoS 0 or 1 PUBLISH longer than ``max_packet`` is never buffered whole:
-    its topic (and packet id) is kept, the rest dropped as it arrives
-    (:meth:`skip`), so a flood of oversized messages cannot grow memory.
+    A PUBLISH longer than ``max_packet`` is never buffered whole: its topic
+    (and packet id) is kept, the rest dropped as it arrives (:meth:`skip`),
+    so a flood of oversized messages cannot grow memory. At QoS 2 the packet
+    is replaced by the same PUBLISH without payload (:meth:`replace_head`),
+    so that paho still runs the QoS 2 handshake for it.
 
     One ``recv`` of up to 64 KiB serves a few hundred small messages. A read
     error or the end of the stream is kept and handed to paho on its next
@@ -140,6 +142,15 @@ class _PacketReader:
         self._skip = end - len(self.buf)
         del self.buf[:]
         self.pos = 0
+
+    def replace_head(self, end: int, packet: bytes) -> None:
+        """Put ``packet`` in place of the packet at the head, which ends at ``end`` (its bytes not
+        buffered yet are dropped as they arrive)."""
+        if end <= len(self.buf):
+            self.buf[self.pos:end] = packet
+            return
+        self._skip = end - len(self.buf)
+        self.buf[self.pos:] = packet
 
     def header(self) -> tuple[int, int, int] | None:
         """(first byte, start of the variable header, end) of the packet at the head, whole or not;
@@ -229,6 +240,16 @@ class ClientSettings:
     (the broker is not told a Maximum Packet Size: it would drop them uncounted)."""
 
 
+def _remaining_length(n: int) -> bytes:
+    """MQTT's variable-length encoding of a packet's remaining length."""
+    out = bytearray()
+    while True:
+        n, digit = n >> 7, n & 127
+        out.append(digit | (128 if n else 0))
+        if not n:
+            return bytes(out)
+
+
 def _tls_context(tls: TLSConfig | None) -> ssl.SSLContext:
     ctx = ssl.create_default_context(cafile=str(tls.ca_file) if tls and tls.ca_file else None)
     if tls is not None:
@@ -267,6 +288,8 @@ class MQTTClient:
         self._loop: asyncio.AbstractEventLoop | None = None
         self._loop_thread: int | None = None
         self._batch: list[Incoming] = []
+        self._oversize_mids: dict[int, int] = {}
+        """Sizes of QoS 2 messages handed to paho without their payload, by packet id."""
         self._fd: int | None = None
         self._misc: asyncio.Task[None] | None = None
         self._connack: asyncio.Future[ReasonCode] | None = None
@@ -354,8 +377,10 @@ class MQTTClient:
         except UnicodeDecodeError:
             self._drop_bad_topic(msg._topic, msg.qos, msg.mid)
             return
+        oversize = self._oversize_mids.pop(msg.mid, 0) if msg.qos == 2 else 0
         self._batch.append(Incoming(topic, bytes(msg.payload), msg.qos, msg.retain,
-                                    msg.properties if self.v5 else None, mid=msg.mid))
+                                    msg.properties if self.v5 and not oversize else None, oversize=oversize,
+                                    mid=msg.mid))
 
     def _on_publish(self, client: paho.Client, userdata: Any, mid: int, reason: ReasonCode,
                     properties: Properties | None) -> None:
@@ -409,7 +434,7 @@ class MQTTClient:
             if head is not None:
                 first, start, end = head
                 # (start < end: not a malformed length, which paho must see to report it)
-                if limit is not None and end - reader.pos > limit and first & 0xF0 == 0x30 and first & 6 < 4 \
+                if limit is not None and end - reader.pos > limit and first & 0xF0 == 0x30 and first & 6 < 6 \
                         and start < end:
                     if self._oversized(reader, first, start, end):
                         continue
@@ -469,17 +494,22 @@ class MQTTClient:
             self._client.ack(mid, qos)
 
     def _oversized(self, reader: _PacketReader, first: int, start: int, end: int) -> bool:
-        """Skip a QoS 0 or 1 PUBLISH longer than ``max_packet``, delivering its topic and size (a QoS 1
-        one is acknowledged with its batch); False while its topic and packet id are not buffered yet."""
+        """Skip a PUBLISH longer than ``max_packet``, delivering its topic and size (a QoS 1 or 2 one is
+        acknowledged with its batch); False while its topic and packet id are not buffered yet."""
         buf = reader.buf
         if start + 2 > len(buf):
             return False
         topic_end = start + 2 + (buf[start] << 8 | buf[start + 1])
         qos = (first >> 1) & 3
-        body = topic_end + 2 * qos
+        body = topic_end + 2 * (qos > 0)
         if body > len(buf):
             return False
         mid = buf[topic_end] << 8 | buf[topic_end + 1] if qos else 0
+        if qos == 2:  # paho keeps the handshake's state: it gets the message without its payload
+            head = bytes(buf[start:body]) + (b"\x00" if self.v5 else b"")  # (MQTT 5: no properties)
+            self._oversize_mids[mid] = end - body
+            reader.replace_head(end, bytes([first]) + _remaining_length(len(head)) + head)
+            return True
         raw = bytes(buf[start + 2:topic_end])
         reader.skip(end)
         try:
@@ -546,6 +576,7 @@ class MQTTClient:
             raise BrokerConnectError(f"{s.address.url} refused the connection: {reason}")
         self.connected = True
         self.connects += 1
+        self._oversize_mids.clear()  # packet ids are the connection's: a resent message is marked again
 
     async def _drop(self) -> None:
         """Close the socket, politely when it is still up (a DISCONNECT first, so no last will)."""
