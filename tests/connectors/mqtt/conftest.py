@@ -295,3 +295,27 @@ class VDA5050Schemas:
 def vda_schemas() -> VDA5050Schemas:
     """The official VDA 5050 2.0.0 and 2.1.0 schemas as validators."""
     return VDA5050Schemas()
+
+
+def vda_egress_config(broker_url: str, version: str, buffer: Path, extra: str = "") -> str:
+    """A gateway with one sim robot (acme/sim-0) and a platform ``mc`` that sees it through a VDA 5050
+    egress to ``broker_url``: the robot as a VDA 5050 AGV, commanded by orders."""
+    return f"""
+        gateway: {{command_timeout: 30}}
+        connectors:
+          - {{type: sim, fleet: acme, robots: 1, rate: 20, speed: 4}}
+        platforms:
+          - id: mc
+            insecure: true  # commands only through its egress; no token on the bus
+            command: ["**"]
+            egress:
+              type: mqtt
+              url: {broker_url}
+              format: vda5050
+              buffer: {{path: {buffer}}}
+              vda5050:
+                version: "{version}"
+                map_id: hall
+                factsheet: {{series_name: sim-carrier, speed_max: 4.0, max_order_nodes: 5}}
+{extra}
+    """

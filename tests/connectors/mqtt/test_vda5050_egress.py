@@ -23,31 +23,9 @@ from fleetmesh.gateway.sim import SimConnector
 from fleetmesh.gateway.testing import consumer_bus, free_port, running_gateway, wait_until
 from fleetmesh.schemas import RegistrationSource, RegistrationStatus, SiteRegistration, Transform2D
 
-from .conftest import REPO
+from .conftest import REPO, vda_egress_config
 
 BASE = "uagv/v2/acme/sim-0"
-
-
-def gateway_config(broker_url: str, version: str, buffer: Path, extra: str = "") -> str:
-    return f"""
-        gateway: {{command_timeout: 30}}
-        connectors:
-          - {{type: sim, fleet: acme, robots: 1, rate: 20, speed: 4}}
-        platforms:
-          - id: mc
-            insecure: true  # commands only through its egress; no token on the bus
-            command: ["**"]
-            egress:
-              type: mqtt
-              url: {broker_url}
-              format: vda5050
-              buffer: {{path: {buffer}}}
-              vda5050:
-                version: "{version}"
-                map_id: hall
-                factsheet: {{series_name: sim-carrier, speed_max: 4.0, max_order_nodes: 5}}
-{extra}
-    """
 
 
 def header(n: int, version: str) -> dict[str, Any]:
@@ -100,7 +78,7 @@ class AGVView:
 async def test_sim_robot_as_agv_drives_orders_node_by_node(broker: Any, publisher: Any, vda_schemas: Any,
                                                           tmp_path: Path, version: str) -> None:
     view = AGVView(publisher)
-    async with running_gateway(gateway_config(broker.url, version, tmp_path / "mc.sqlite")) as gw:
+    async with running_gateway(vda_egress_config(broker.url, version, tmp_path / "mc.sqlite")) as gw:
         await wait_until(lambda: view.state().get("agvPosition"), timeout=15, message="a state with a position")
         sim = cast(SimConnector, gw.contexts["sim"].connector).sims["sim-0"]
         assert view.docs("connection")[-1]["connectionState"] == "ONLINE"
@@ -217,7 +195,7 @@ async def test_sim_robot_as_agv_drives_orders_node_by_node(broker: Any, publishe
 async def test_a_killed_gateway_leaves_connectionbroken_by_last_will(broker: Any, publisher: Any, vda_schemas: Any,
                                                                      tmp_path: Path) -> None:
     cfg = tmp_path / "gw.yaml"
-    cfg.write_text(gateway_config(broker.url, "2.1.0", tmp_path / "mc.sqlite").replace("\n        ", "\n"))
+    cfg.write_text(vda_egress_config(broker.url, "2.1.0", tmp_path / "mc.sqlite").replace("\n        ", "\n"))
     view = AGVView(publisher)
     fleetmesh = Path(sys.executable).parent / "fleetmesh"
     proc = subprocess.Popen([str(fleetmesh), "run", str(cfg)], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
@@ -297,7 +275,7 @@ async def test_site_frame_positions_and_orders(broker: Any, publisher: Any, vda_
     order node given in the site frame is driven in the robot's own frame."""
     view = AGVView(publisher)
     shift = Transform2D(x=10.0, y=-5.0, theta=math.pi / 2)
-    config = gateway_config(broker.url, "2.0.0", tmp_path / "mc.sqlite").replace(
+    config = vda_egress_config(broker.url, "2.0.0", tmp_path / "mc.sqlite").replace(
         "map_id: hall", "map_id: hall\n                frame: site")
     async with running_gateway(config) as gw, consumer_bus(gw) as bus:
         await wait_until(lambda: view.docs("visualization"), timeout=15, message="a visualization")

@@ -43,7 +43,7 @@ from fleetmesh.schemas.models import (
     Waypoint,
 )
 
-from .conftest import Publisher
+from .conftest import Publisher, vda_egress_config
 
 JS = Path(__file__).resolve().parent / "vda_js"
 
@@ -190,30 +190,12 @@ async def test_our_ingest_drives_the_libs_virtual_agv(mosquitto: Broker, node: A
     assert vda_schemas.check_messages("2.0.0", sent) >= 12
 
 
-def egress_config(url: str, buffer: Path) -> str:
-    return f"""
-    gateway: {{command_timeout: 30}}
-    connectors:
-      - {{type: sim, fleet: acme, robots: 1, rate: 20, speed: 4}}
-    platforms:
-      - id: mc
-        insecure: true  # commands only through its egress; no token on the bus
-        command: ["**"]
-        egress:
-          type: mqtt
-          url: {url}
-          format: vda5050
-          buffer: {{path: {buffer}}}
-          vda5050: {{version: "2.0.0", map_id: hall}}
-    """
-
-
 async def test_the_libs_master_controller_drives_a_sim_robot_through_our_egress(
         mosquitto: Broker, node: Any, vda_schemas: Any, tmp_path: Path) -> None:
     wire = Publisher(mosquitto)
     wire.subscribe("uagv/v2/acme/sim-0/#")
     try:
-        async with running_gateway(egress_config(mosquitto.url, tmp_path / "mc.sqlite")):
+        async with running_gateway(vda_egress_config(mosquitto.url, "2.0.0", tmp_path / "mc.sqlite")):
             await wait_until(lambda: wire.messages("uagv/v2/acme/sim-0/state"), timeout=15, message="sim-0 state")
             master = node("master.js", mosquitto.url, "acme", "sim-0")
             assert (await read_line(master, 40)).get("positioned") is True
