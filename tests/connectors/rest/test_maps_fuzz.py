@@ -89,8 +89,12 @@ def test_any_document_is_a_valid_grid_or_one_map_error(doc: Any, spec: GridForma
 
 
 @settings(deadline=None)
-@given(cells=cell_grids, fmt=st.sampled_from(["PNG", "PPM"]), mode=st.sampled_from(["L", "RGB"]))
-def test_map_saver_images_decode_exactly(cells: np.ndarray, fmt: str, mode: str) -> None:
+@given(cells=cell_grids, fmt_mode=st.sampled_from([("PNG", "L"), ("PNG", "RGB"), ("PNG", "LA"), ("PNG", "RGBA"),
+                                                    ("PPM", "L"), ("PPM", "RGB")]))
+def test_map_saver_images_decode_exactly(cells: np.ndarray, fmt_mode: tuple[str, str]) -> None:
+    """Grey, colour, and opaque grey+alpha or RGBA images alike: alpha is not averaged in (as nav2 reads
+    them; the ROS 1 rule turned an opaque unknown 205 free)."""
+    fmt, mode = fmt_mode
     decoder = GridDecoder(GridFormat.model_validate({"fields": FIELDS}))
     doc = {"map": base64.b64encode(_image(cells, fmt, mode)).decode(), "resolution": 0.05,
            "width": cells.shape[1], "height": cells.shape[0]}

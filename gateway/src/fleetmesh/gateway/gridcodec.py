@@ -142,38 +142,46 @@ def _pixels(img: Image.Image) -> np.ndarray:
 
 
 def image_cells(pixels: np.ndarray, opts: ImageOptions) -> np.ndarray:
-    """int8 cells (image row order) of ``pixels``, exactly as ROS map_server's loader computes them."""
-    if pixels.ndim == 2 and pixels.dtype == np.uint8 and pixels.size > 256:
-        # a grey pixel's cell depends on its grey level alone: the 256 levels once, then a lookup
-        return image_cells(np.arange(256, dtype=np.uint8)[None, :], opts)[0][pixels]
+    """int8 cells (image row order) of uint8 ``pixels``, as nav2's map_server reads an image.
+
+    The colour channels only count (ROS 1 averaged alpha in too, which turns every opaque
+    unknown pixel free: (3*205 + 255)/4 = 217.5); in ``scale`` mode a pixel that is not fully
+    opaque and lies between the thresholds is unknown. The rule is evaluated once per possible
+    channel sum (a lookup table), never on float images: a 6000x6000 map costs its int8 cells
+    and a uint16 sum, not 600 MB of float64. mapmerge's map files are read by this too.
+    """
+    alpha = None
     if pixels.ndim == 2:
-        avg = pixels.astype(np.float64)
-        alpha = None
+        total, colours = pixels, 1
     else:
         channels = pixels.shape[2]
         has_alpha = channels in (2, 4)
-        # map_server averages alpha in with the colours in trinary mode
-        used = channels if (opts.mode == "trinary" or not has_alpha) else channels - 1
-        avg = pixels[:, :, :used].astype(np.float64).mean(axis=2)
+        colours = channels - 1 if has_alpha else channels
+        total = pixels[:, :, 0].astype(np.uint16)
+        for c in range(1, colours):
+            total += pixels[:, :, c]
         alpha = pixels[:, :, channels - 1] if has_alpha else None
+    avg = np.arange(255 * colours + 1, dtype=np.float64) / colours
     if opts.negate:
         avg = 255.0 - avg
     if opts.mode == "raw":
         raw = np.floor(avg).astype(np.int16)
-        return np.where(raw <= 100, raw, -1).astype(np.int8)
+        # values are used as they are; above 100 they are no occupancy: unknown (255 is -1 in ROS)
+        return np.where(raw <= 100, raw, -1).astype(np.int8)[total]
     occ = (255.0 - avg) / 255.0
-    cells = np.full(avg.shape, -1, np.int8)
+    lut = np.full(avg.shape, -1, dtype=np.int8)
     occupied = occ > opts.occupied_thresh
     free = occ < opts.free_thresh
-    cells[occupied] = 100
-    cells[free & ~occupied] = 0
+    lut[occupied] = 100
+    lut[free & ~occupied] = 0
+    middle = ~occupied & ~free
     if opts.mode == "scale":
-        middle = ~occupied & ~free
-        if alpha is not None:
-            middle &= alpha == 255
         span = opts.occupied_thresh - opts.free_thresh
         ratio = (occ - opts.free_thresh) / span if span > 0 else np.zeros_like(occ)
-        cells[middle] = (1.0 + 98.0 * ratio[middle]).astype(np.int8)
+        lut[middle] = (1.0 + 98.0 * ratio[middle]).astype(np.int8)
+    cells = lut[total]
+    if opts.mode == "scale" and alpha is not None:
+        cells[middle[total] & (alpha != 255)] = -1
     return cells
 
 

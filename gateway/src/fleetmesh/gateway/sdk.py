@@ -70,6 +70,8 @@ Maps (the grid codec)
     MapPublisher          one robot's map stream: decodes documents, rejects bad ones (counted)
     Decoded               what ``MapPublisher.prepare`` made of a document: a grid, a rejection, or nothing new
     MapError              a map document that cannot become a grid (``category``: its counter key)
+    ImageOptions          how image pixels become cells (a ROS map YAML's mode, negate, thresholds)
+    image_cells           an image's pixels -> int8 cells, as nav2's map_server reads them
 
 Motion limits
     MotionLimits          what a command may ask of a robot model (speeds, duration, area)
@@ -135,7 +137,15 @@ from fleetmesh.gateway.egress import Egress, EgressContext, EgressError, EgressU
 from fleetmesh.gateway.egressconfig import BufferConfig, EgressConfig, Stream
 from fleetmesh.gateway.encoded import EncodedTelemetry
 from fleetmesh.gateway.errors import ConnectorError
-from fleetmesh.gateway.gridcodec import Decoded, GridDecoder, GridFormat, MapError, MapPublisher
+from fleetmesh.gateway.gridcodec import (
+    Decoded,
+    GridDecoder,
+    GridFormat,
+    ImageOptions,
+    MapError,
+    MapPublisher,
+    image_cells,
+)
 from fleetmesh.gateway.hookspecs import hookimpl
 from fleetmesh.gateway.http import HttpError, HttpLimits, HttpServer, Request, Response
 from fleetmesh.gateway.limits import Area, MotionLimits
@@ -195,6 +205,7 @@ __all__ = [  # grouped in the module docstring
     "HttpError",
     "HttpLimits",
     "HttpServer",
+    "ImageOptions",
     "MapError",
     "MapPublisher",
     "MappingError",
@@ -232,6 +243,7 @@ __all__ = [  # grouped in the module docstring
     "compose_transforms",
     "encoding_for",
     "hookimpl",
+    "image_cells",
     "invert_transform",
     "keys",
     "load_yaml",

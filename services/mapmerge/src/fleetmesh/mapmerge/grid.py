@@ -29,6 +29,7 @@ import cv2
 import numpy as np
 import yaml
 
+from fleetmesh.gateway.sdk import ImageOptions, image_cells
 from fleetmesh.mapmerge.errors import InvalidMapError, MapFileError
 
 __all__ = [
@@ -192,50 +193,6 @@ def _read_image(path: Path) -> np.ndarray:
     return img
 
 
-def _interpret(
-    img: np.ndarray, *, mode: str, negate: bool, occupied_thresh: float, free_thresh: float
-) -> np.ndarray:
-    """Pixels -> int8 cells exactly as ROS map_server's image loader does.
-
-    The rule is evaluated once per possible channel sum (a lookup table), never as float
-    images: a 6000x6000 map costs its int8 cells and a uint16 sum, not 600 MB of float64.
-    """
-    alpha = None
-    if img.ndim == 2:
-        total, colours = img, 1
-    else:
-        channels = img.shape[2]
-        has_alpha = channels in (2, 4)
-        # the colour channels only, as nav2 reads them: ROS 1's trinary rule averaged alpha in
-        # too, which turns every opaque unknown pixel (205) free ((3*205+255)/4 = 217.5)
-        colours = channels - 1 if has_alpha else channels
-        total = img[:, :, 0].astype(np.uint16)
-        for c in range(1, colours):
-            total += img[:, :, c]
-        alpha = img[:, :, channels - 1] if has_alpha else None
-    avg = np.arange(255 * colours + 1, dtype=np.float64) / colours
-    if negate:
-        avg = 255.0 - avg
-    if mode == "raw":
-        raw = np.floor(avg).astype(np.int16)
-        # values are used as they are; bytes above 100 are not valid occupancies: unknown (255 is -1 in ROS)
-        return np.where(raw <= 100, raw, -1).astype(np.int8)[total]
-    occ = (255.0 - avg) / 255.0
-    lut = np.full(avg.shape, UNKNOWN, dtype=np.int8)
-    occupied = occ > occupied_thresh
-    free = occ < free_thresh
-    lut[occupied] = OCCUPIED
-    lut[free & ~occupied] = FREE
-    middle = ~occupied & ~free
-    if mode == "scale":
-        ratio = (occ - free_thresh) / (occupied_thresh - free_thresh)
-        lut[middle] = (1.0 + 98.0 * ratio[middle]).astype(np.int8)
-    cells = lut[total]
-    if mode == "scale" and alpha is not None:
-        cells[middle[total] & (alpha != 255)] = UNKNOWN
-    return cells
-
-
 def image_path_of(yaml_path: str | Path, image: str | None = None) -> Path:
     """The image file a map YAML names (``image`` relative to the YAML's folder).
 
@@ -325,7 +282,9 @@ def load_map(yaml_path: str | Path) -> GridMap:
         raise MapFileError(path, f"'negate' must be 0 or 1, got {negate_raw!r}")
 
     img = _read_image(image_path_of(path, image))
-    cells = _interpret(img, mode=mode, negate=negate, occupied_thresh=occupied_thresh, free_thresh=free_thresh)
+    # (the thresholds were checked above, with the file named: constructed, not validated again)
+    cells = image_cells(img, ImageOptions.model_construct(mode=mode, negate=negate, occupied_thresh=occupied_thresh,
+                                                          free_thresh=free_thresh))
     return GridMap(cells=cells, resolution=resolution, origin=(ox, oy, oyaw), name=path.stem)
 
 
