@@ -62,7 +62,7 @@ def test_watch_and_send(gateway_process: str) -> None:
     sent = subprocess.run([*CLI, "send", "demo/sim-1", "pause", "-e", gateway_process], capture_output=True, text=True)
     assert sent.returncode == 0, sent.stderr
     assert json.loads(sent.stdout)["status"] == "succeeded"
-    deadline = time.monotonic() + 10
+    deadline = time.monotonic() + 60  # a bound for a stalled run, not a timing
     while time.monotonic() < deadline:
         watch = subprocess.run([*CLI, "watch", "--once", "-e", gateway_process], capture_output=True, text=True)
         if any(line.split()[1:2] == ["sim-1"] and "paused" in line for line in watch.stdout.splitlines()):

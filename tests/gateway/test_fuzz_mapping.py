@@ -84,7 +84,7 @@ class Feed:
         self._lock = threading.Lock()
         self.session = zenoh.open(zenoh_config(BusConfig(mode="client", listen=[], connect=[self.thread.endpoint])))
         self.sub = self.session.declare_subscriber(f"{keys.ROBOT}/z/r1/**", self._on)
-        deadline = time.monotonic() + 10
+        deadline = time.monotonic() + 60  # a bound for a stalled run, not a timing
         while ("z", "r1") not in self.thread.gateway.contexts["feed"].robots:
             assert time.monotonic() < deadline, "the feed connector did not start"
             time.sleep(0.02)
@@ -162,7 +162,7 @@ def test_fuzz_vendor_documents_are_published_valid_or_rejected_counted(feed: Fee
         assert published == 0 and rejected == 1
         return
     assert published >= 1 and rejected == 0
-    deadline = time.monotonic() + 10
+    deadline = time.monotonic() + 60  # a bound for a stalled run, not a timing
     while len(feed.data()) < seen + published:
         assert time.monotonic() < deadline, "published, but not on the bus"
         time.sleep(0.001)

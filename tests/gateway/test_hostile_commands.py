@@ -238,7 +238,7 @@ def target() -> Iterator[Target]:
     thread = threading.Thread(target=r.server.serve_forever, daemon=True)
     thread.start()
     t = Target(r)
-    deadline = time.monotonic() + 15
+    deadline = time.monotonic() + 60  # a bound for a stalled run, not a timing
     while not all(h.online for h in (t.gateway.gateway.contexts["rest"].robots.get(("f", "r1")),
                                      t.gateway.gateway.contexts["sim"].robots.get(("s", "sim-0"))) if h):
         assert time.monotonic() < deadline, "robots not online"

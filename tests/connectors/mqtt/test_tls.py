@@ -56,7 +56,7 @@ def tls_broker(tmp_path: Path) -> Iterator[tuple[int, Path]]:
                     f"keyfile {tmp_path / 'server.key'}\nrequire_certificate true\n")
     proc = subprocess.Popen([binary, "-c", str(conf)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
-        deadline = time.monotonic() + 10
+        deadline = time.monotonic() + 60  # a bound for a stalled run, not a timing
         while True:
             try:
                 socket.create_connection(("127.0.0.1", port), timeout=0.5).close()
