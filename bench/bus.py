@@ -27,7 +27,7 @@ from typing import Any
 import zenoh
 
 from fleetmesh.gateway.bus import Bus
-from fleetmesh.gateway.config import BusConfig, GatewaySection
+from fleetmesh.gateway.configmodels import BusConfig, GatewaySection
 from fleetmesh.gateway.connector import ConnectorContext
 from fleetmesh.gateway.counters import GatewayStats
 from fleetmesh.gateway.lvc import LastValueCache

@@ -28,6 +28,7 @@ SDK = "fleetmesh.gateway.sdk"
 TESTING = "fleetmesh.gateway.testing"
 APPLICATION = {REPO / "examples" / "demo": {("fleetmesh.gateway.runtime", "Gateway"),
                                               ("fleetmesh.gateway.config", "load_config"),
+                                              ("fleetmesh.gateway.plugins", "registry"),
                                               ("fleetmesh.gateway.testing", "free_port")}}
 """What an application (not a plugin) may take from the internals: the demo runs a gateway in-process."""
 

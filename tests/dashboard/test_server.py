@@ -26,6 +26,7 @@ from fleetmesh.dashboard.view import FleetView
 from fleetmesh.gateway import keys
 from fleetmesh.gateway.bus import Message
 from fleetmesh.gateway.config import ConfigError, load_config
+from fleetmesh.gateway.plugins import registry
 from fleetmesh.gateway.runtime import StartError
 from fleetmesh.gateway.testing import client_context, consumer_bus, make_pki, running_gateway
 from fleetmesh.schemas import Pose, RobotState, Transform2D
@@ -165,7 +166,7 @@ def _refusals(url: str, port: int) -> None:
 def test_a_bad_listen_address_fails_the_config_with_its_place() -> None:
     text = "platforms:\n  - id: viewer\n    egress: {type: dashboard, listen: nowhere}\n"
     with pytest.raises(ConfigError) as err:
-        load_config("dash.yaml", text=text)
+        load_config("dash.yaml", registry(), text=text)
     assert "dash.yaml:3" in str(err.value) and "listen must be host:port" in str(err.value)
 
 

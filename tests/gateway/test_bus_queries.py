@@ -10,7 +10,7 @@ import pytest
 import zenoh
 
 from fleetmesh.gateway.bus import Bus, QueryError
-from fleetmesh.gateway.config import BusConfig
+from fleetmesh.gateway.configmodels import BusConfig
 from fleetmesh.gateway.testing import free_port, wait_until
 
 QUERIES = 40  # more than any default executor has threads (at most 32)

@@ -16,7 +16,7 @@ from typing import Any
 import pytest
 
 from fleetmesh.gateway.bus import Bus
-from fleetmesh.gateway.config import BusConfig
+from fleetmesh.gateway.configmodels import BusConfig
 from fleetmesh.gateway.testing import free_port
 
 CLI = [sys.executable, "-m", "fleetmesh.gateway.cli"]

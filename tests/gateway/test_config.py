@@ -10,6 +10,7 @@ from pathlib import Path
 import pytest
 
 from fleetmesh.gateway.config import ConfigError, load_config
+from fleetmesh.gateway.plugins import registry
 from fleetmesh.gateway.yamlsource import load_yaml
 
 
@@ -21,7 +22,7 @@ def write(tmp_path: Path, text: str) -> Path:
 
 def issues(path: Path) -> list[str]:
     with pytest.raises(ConfigError) as info:
-        load_config(path)
+        load_config(path, registry())
     return [str(i) for i in info.value.issues]
 
 
@@ -33,7 +34,7 @@ def test_valid_config_loads(tmp_path: Path) -> None:
           - type: sim
             robots: 2
     """)
-    cfg = load_config(path)
+    cfg = load_config(path, registry())
     assert cfg.gateway.id == "site-a" and cfg.bus.mode == "client"
     assert cfg.connectors[0].name == "sim" and cfg.connectors[0].robots == 2  # type: ignore[attr-defined]
 
@@ -126,7 +127,7 @@ def test_include_reuses_a_block_and_errors_name_the_included_file(tmp_path: Path
         connectors:
           - !include fleet.yaml#/connectors/0
     """)
-    cfg = load_config(main)
+    cfg = load_config(main, registry())
     assert cfg.connectors[0].robots == 2  # type: ignore[attr-defined]
     bad = tmp_path / "bad.yaml"
     bad.write_text("connectors:\n  - !include fleet.yaml#/connectors/1\n")
@@ -146,5 +147,5 @@ def test_merge_include_lets_local_keys_override(tmp_path: Path) -> None:
             fleet: b
             name: copy
     """)
-    [cfg] = load_config(main).connectors
+    [cfg] = load_config(main, registry()).connectors
     assert (cfg.fleet, cfg.name, cfg.robots, cfg.rate) == ("b", "copy", 2, 5)  # type: ignore[attr-defined]

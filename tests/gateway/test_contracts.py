@@ -7,7 +7,7 @@ import importlib
 import pytest
 
 from fleetmesh.gateway.bus import Bus
-from fleetmesh.gateway.config import BusConfig, GatewaySection
+from fleetmesh.gateway.configmodels import BusConfig, GatewaySection
 from fleetmesh.gateway.connector import ConnectorContext, RobotRefused
 from fleetmesh.gateway.counters import GatewayStats
 from fleetmesh.gateway.errors import ConnectorError

@@ -12,6 +12,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from fleetmesh.gateway.config import ConfigError, LoadedConfig, load_config
+from fleetmesh.gateway.plugins import registry
 
 FUZZ = settings.get_profile("fuzz-slow" if os.environ.get("FLEETMESH_FUZZ") == "slow" else "fuzz")
 
@@ -46,7 +47,7 @@ files = (yaml_like.map(lambda t: t.encode("utf-8", "surrogatepass"))
 
 def check(path: Path) -> None:
     try:
-        cfg = load_config(path, env={"FM_FUZZ": "fuzzed"})
+        cfg = load_config(path, registry(), env={"FM_FUZZ": "fuzzed"})
     except ConfigError as exc:
         assert exc.issues
         for issue in exc.issues:

@@ -22,7 +22,7 @@ from hypothesis import strategies as st
 
 from fleetmesh.gateway import keys
 from fleetmesh.gateway.bus import zenoh_config
-from fleetmesh.gateway.config import BusConfig, ConnectorConfig
+from fleetmesh.gateway.configmodels import BusConfig, ConnectorConfig
 from fleetmesh.gateway.connector import Connector, ConnectorContext, RobotHandle
 from fleetmesh.gateway.normalize import StateNormalizer, TelemetryNormalizer
 from fleetmesh.gateway.testing import GatewayThread, registry_with

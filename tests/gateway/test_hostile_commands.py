@@ -23,7 +23,7 @@ from pydantic import ValidationError
 from fleetmesh.gateway import keys
 from fleetmesh.gateway.bus import Bus, zenoh_config
 from fleetmesh.gateway.client import FleetClient
-from fleetmesh.gateway.config import BusConfig
+from fleetmesh.gateway.configmodels import BusConfig
 from fleetmesh.gateway.testing import GatewayThread, consumer_bus, running_gateway, wait_until
 from fleetmesh.schemas import (
     ACTION_NAMES,

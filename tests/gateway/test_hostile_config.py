@@ -12,6 +12,7 @@ from pathlib import Path
 import pytest
 
 from fleetmesh.gateway.config import ConfigError, load_config
+from fleetmesh.gateway.plugins import registry
 from fleetmesh.gateway.yamlsource import INCLUDE_DIRS_ENV, MAX_DEPTH, MAX_NODES, load_yaml
 
 
@@ -74,7 +75,7 @@ def test_a_bomb_is_refused_where_its_expansion_passes_the_limit(tmp_path: Path) 
     path = tmp_path / "bomb.yaml"
     path.write_text(alias_bomb())
     with pytest.raises(ConfigError) as info:
-        load_config(path)
+        load_config(path, registry())
     [issue] = info.value.issues
     assert (issue.file, issue.line) == (str(path), 1) and "aliases are expanded" in issue.message
 
@@ -118,8 +119,8 @@ def test_include_dirs_allow_a_further_folder(tmp_path: Path) -> None:
     main = cfg / "gw.yaml"
     main.write_text(f"connectors:\n  - !include {shared / 'sim.yaml'}#/block\n")
     with pytest.raises(ConfigError):
-        load_config(main)
-    assert load_config(main, include_dirs=[shared]).connectors[0].robots == 4  # type: ignore[attr-defined]
+        load_config(main, registry())
+    assert load_config(main, registry(), include_dirs=[shared]).connectors[0].robots == 4  # type: ignore[attr-defined]
     assert validate(main).returncode == 1
     res = validate(main, env={INCLUDE_DIRS_ENV: str(shared)})
     assert res.returncode == 0 and "ok (1 connectors" in res.stdout, res.stderr
@@ -173,5 +174,5 @@ def test_a_value_as_written_is_still_shown(tmp_path: Path) -> None:
     path = tmp_path / "gw.yaml"
     path.write_text("connectors:\n  - type: sim\n    robots: ${FM_T_UNSET:-many}\n")
     with pytest.raises(ConfigError) as info:
-        load_config(path, env={})
+        load_config(path, registry(), env={})
     assert "(got 'many')" in str(info.value)  # a fallback is part of the file, not a secret

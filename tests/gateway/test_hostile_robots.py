@@ -14,8 +14,10 @@ from paho.mqtt.enums import CallbackAPIVersion
 
 from fleetmesh.connectors.mqtt.broker import Broker
 from fleetmesh.gateway import keys
-from fleetmesh.gateway.config import ConfigError, ConnectorConfig
+from fleetmesh.gateway.config import ConfigError
+from fleetmesh.gateway.configmodels import ConnectorConfig
 from fleetmesh.gateway.connector import Connector, ConnectorContext, RobotRefused
+from fleetmesh.gateway.plugins import registry
 from fleetmesh.gateway.testing import (
     consumer_bus,
     free_port,
@@ -141,4 +143,4 @@ def test_a_sim_with_more_robots_than_max_robots_is_a_config_error() -> None:
     from fleetmesh.gateway.config import load_config
 
     with pytest.raises(ConfigError, match="robots 20 is more than max_robots 10"):
-        load_config("gw.yaml", text="connectors: [{type: sim, robots: 20, max_robots: 10}]")
+        load_config("gw.yaml", registry(), text="connectors: [{type: sim, robots: 20, max_robots: 10}]")

@@ -9,7 +9,7 @@ from typing import Any, Literal, cast
 import pytest
 
 from fleetmesh.gateway.bus import Message
-from fleetmesh.gateway.config import ConnectorConfig
+from fleetmesh.gateway.configmodels import ConnectorConfig
 from fleetmesh.gateway.connector import Connector, ConnectorContext, RobotHandle, reply
 from fleetmesh.gateway.normalize import StateNormalizer, TelemetryNormalizer
 from fleetmesh.gateway.onchange import ChangeFilter

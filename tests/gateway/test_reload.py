@@ -27,7 +27,7 @@ from fleetmesh.connectors.mqtt.broker import start_broker
 from fleetmesh.gateway import keys
 from fleetmesh.gateway.bus import Message
 from fleetmesh.gateway.client import FleetClient
-from fleetmesh.gateway.config import ServiceConfig
+from fleetmesh.gateway.configmodels import ServiceConfig
 from fleetmesh.gateway.plugins import registry
 from fleetmesh.gateway.reload import install_reload, reload, watched_files
 from fleetmesh.gateway.service import Service, ServiceContext

@@ -21,7 +21,9 @@ from fleetmesh.gateway import keys
 from fleetmesh.gateway.buffer import DiskBuffer
 from fleetmesh.gateway.bus import Bus, Message
 from fleetmesh.gateway.client import FleetClient
-from fleetmesh.gateway.config import BusConfig, ConfigError, load_config
+from fleetmesh.gateway.config import ConfigError, load_config
+from fleetmesh.gateway.configmodels import BusConfig
+from fleetmesh.gateway.plugins import registry
 from fleetmesh.gateway.sim import SimConnector
 from fleetmesh.gateway.testing import consumer_bus, free_port, running_gateway, wait_until
 from fleetmesh.schemas import Command, CommandReply, CommandStatus, Pause, RobotState
@@ -91,7 +93,7 @@ def test_egress_block_is_validated_by_its_plugin_with_positions(tmp_path: Path) 
         "  - id: wms\n"
     )
     with pytest.raises(ConfigError) as err:
-        load_config(cfg)
+        load_config(cfg, registry())
     text = str(err.value)
     assert f"{cfg}:6:15" in text and "platforms[0].egress.format" in text
     assert f"{cfg}:7:" in text and "platforms[0].egress.buffer.max_rows" in text
@@ -106,11 +108,11 @@ def test_valid_platforms_load_typed(repo: Path, monkeypatch: pytest.MonkeyPatch)
     monkeypatch.setenv("FM_TOKEN", "fm-token")
     from fleetmesh.connectors.mqtt.egress import MQTTEgressConfig
 
-    cfg = load_config(repo / "examples/configs/platforms.yaml")
+    cfg = load_config(repo / "examples/configs/platforms.yaml", registry())
     by_id = {p.id: p for p in cfg.platforms}
     assert isinstance(by_id["wms"].egress, MQTTEgressConfig) and by_id["wms"].egress.format == "vda5050"
     assert by_id["dashboard"].command == []
-    load_config(repo / "examples/configs/secure.yaml")
+    load_config(repo / "examples/configs/secure.yaml", registry())
 
 
 # ---------------------------------------------------------------------- disk buffer

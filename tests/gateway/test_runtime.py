@@ -13,7 +13,7 @@ from pydantic import BaseModel
 from fleetmesh.gateway import keys
 from fleetmesh.gateway.bus import Bus
 from fleetmesh.gateway.client import FleetClient
-from fleetmesh.gateway.config import BusConfig, ConnectorConfig
+from fleetmesh.gateway.configmodels import BusConfig, ConnectorConfig
 from fleetmesh.gateway.connector import Connector, ConnectorContext, RobotHandle, reply
 from fleetmesh.gateway.egress import Egress, EgressConfig
 from fleetmesh.gateway.hookspecs import hookimpl

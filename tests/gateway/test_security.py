@@ -23,6 +23,7 @@ import zenoh
 from fleetmesh.gateway import keys
 from fleetmesh.gateway.client import FleetClient
 from fleetmesh.gateway.config import ConfigError, load_config
+from fleetmesh.gateway.plugins import registry
 from fleetmesh.gateway.runtime import Gateway
 from fleetmesh.gateway.sim import SimConnector
 from fleetmesh.gateway.testing import consumer_bus, free_port, running_gateway, wait_until
@@ -170,7 +171,7 @@ def test_a_platform_that_may_command_without_credentials_is_refused_at_load(tmp_
         "  - {id: fm, token_env: FM_TOKEN, command: [\"**\"]}\n"
     )
     with pytest.raises(ConfigError) as err:
-        load_config(cfg)
+        load_config(cfg, registry())
     text = str(err.value)
     assert f"{cfg}:3:14: platforms[0].command" in text and "'erp' may command robots without credentials" in text
     assert "token_env" in text and "insecure: true" in text
@@ -179,7 +180,7 @@ def test_a_platform_that_may_command_without_credentials_is_refused_at_load(tmp_
                          capture_output=True, text=True, timeout=60)
     assert run.returncode == 1 and f"{cfg}:3:14:" in run.stderr and "without credentials" in run.stderr
     cfg.write_text("platforms:\n  - {id: erp, insecure: true, command: [\"agv/*\"]}\n")
-    assert load_config(cfg).platforms[0].insecure is True
+    assert load_config(cfg, registry()).platforms[0].insecure is True
     run = subprocess.run([sys.executable, "-m", "fleetmesh.gateway.cli", "validate", str(cfg)],
                          capture_output=True, text=True, timeout=60)
     assert run.returncode == 0 and "ok" in run.stdout
@@ -309,7 +310,7 @@ def _own_sockets() -> list[tuple[str, str, str]]:
 
 
 async def test_a_default_gateway_listens_on_loopback_only_and_does_not_scout() -> None:
-    config = load_config("<test>.yaml", text="connectors: [{type: sim, fleet: a, robots: 1}]\n")
+    config = load_config("<test>.yaml", registry(), text="connectors: [{type: sim, fleet: a, robots: 1}]\n")
     before = set(_own_sockets())
     gw = Gateway(config)
     await gw.start()

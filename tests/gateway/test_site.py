@@ -14,7 +14,7 @@ from hypothesis import strategies as st
 from fleetmesh.gateway import keys
 from fleetmesh.gateway.bus import Message
 from fleetmesh.gateway.client import FleetClient
-from fleetmesh.gateway.config import ConnectorConfig
+from fleetmesh.gateway.configmodels import ConnectorConfig
 from fleetmesh.gateway.connector import Connector, ConnectorContext, RobotHandle, reply
 from fleetmesh.gateway.site import SiteFrames, apply, compose, invert, wrap
 from fleetmesh.gateway.testing import consumer_bus, registry_with, running_gateway, wait_until

@@ -14,10 +14,10 @@ from pydantic import ValidationError
 from fleetmesh.gateway import keys
 from fleetmesh.gateway.backoff import Backoff, BackoffConfig
 from fleetmesh.gateway.bus import Bus
-from fleetmesh.gateway.config import BusConfig
+from fleetmesh.gateway.configmodels import BusConfig, PlatformConfig
 from fleetmesh.gateway.lvc import LastValueCache
 from fleetmesh.gateway.ratelimit import RateLimitedLog
-from fleetmesh.gateway.routing import PlatformConfig, Selector
+from fleetmesh.gateway.routing import Selector
 from fleetmesh.gateway.supervisor import supervise
 from fleetmesh.gateway.testing import free_port, wait_until
 

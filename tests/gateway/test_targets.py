@@ -10,6 +10,7 @@ import pytest
 from fleetmesh.gateway.config import ConfigError, load_config
 from fleetmesh.gateway.mapping import MappingError, compile_mapping
 from fleetmesh.gateway.normalize import StateNormalizer
+from fleetmesh.gateway.plugins import registry
 from fleetmesh.gateway.targets import StateMapping
 from fleetmesh.schemas import RobotState, Severity
 
@@ -18,7 +19,7 @@ def problems(tmp_path: Path, state: str) -> list[str]:
     path = tmp_path / "gw.yaml"
     path.write_text("connectors:\n  - type: sim\n    state:\n" + textwrap.indent(textwrap.dedent(state), "      "))
     with pytest.raises(ConfigError) as info:
-        load_config(path)
+        load_config(path, registry())
     return [str(i) for i in info.value.issues]
 
 

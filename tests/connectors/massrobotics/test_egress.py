@@ -13,6 +13,7 @@ from fleetmesh.connectors.massrobotics.egress import MassRoboticsEgress
 from fleetmesh.connectors.massrobotics.report import NAMESPACE
 from fleetmesh.gateway import keys
 from fleetmesh.gateway.config import ConfigError, load_config
+from fleetmesh.gateway.plugins import registry
 from fleetmesh.gateway.testing import running_gateway, wait_until
 from fleetmesh.schemas import RegistrationSource, RegistrationStatus, SiteRegistration, Transform2D
 
@@ -196,4 +197,4 @@ platforms:
         {block}
 """
     with pytest.raises(ConfigError, match=error):
-        load_config("x.yaml", text=text)
+        load_config("x.yaml", registry(), text=text)

@@ -9,6 +9,7 @@ import textwrap
 import pytest
 
 from fleetmesh.gateway.config import ConfigError, load_config
+from fleetmesh.gateway.plugins import registry
 
 from .conftest import EXAMPLE, PROFILE, REPO
 
@@ -30,7 +31,7 @@ TAIL = """\
 def issues(registers: str, tail: str = TAIL, head: str = HEAD) -> list:
     text = head + textwrap.indent(textwrap.dedent(registers), " " * 10) + tail
     with pytest.raises(ConfigError) as info:
-        load_config("robots.yaml", text=text)
+        load_config("robots.yaml", registry(), text=text)
     return info.value.issues
 
 
@@ -60,7 +61,7 @@ def test_bit_fields_may_share_a_register_but_not_bits():
         clash: {table: input_registers, address: 9, type: uint16, mask: 0x0003}
         """)[0].path.endswith("registers.clash.address")
     # same addresses in different tables do not overlap
-    cfg = load_config("ok.yaml", text=HEAD + "          x: {table: coils, address: 0}\n"
+    cfg = load_config("ok.yaml", registry(), text=HEAD + "          x: {table: coils, address: 0}\n"
                       "          y: {table: discrete_inputs, address: 0}\n" + TAIL)
     assert [b.table.value for b in cfg.connectors[0].device_profiles()[0][1].blocks] == ["coils", "discrete_inputs"]
 
@@ -135,7 +136,7 @@ def test_a_profile_file_error_names_the_file_and_its_line(tmp_path):
     config = tmp_path / "fleet.yaml"
     config.write_text(EXAMPLE.read_text().replace("profiles/agv-x.yaml", str(profile)))
     with pytest.raises(ConfigError) as info:
-        load_config(config)
+        load_config(config, registry())
     (issue,) = info.value.issues  # read like an !include: the issue sits in the profile file itself
     assert (issue.file, issue.line) == (str(profile), line_of(profile.read_text(), "  y: "))
     assert issue.path == "connectors[0].profiles.agv-x.registers.y.address"
@@ -158,10 +159,10 @@ def test_fleetmesh_validate_prints_file_line_col(tmp_path):
 
 
 def test_devices_share_one_compiled_profile_file():
-    cfg = load_config(EXAMPLE)  # the example names its profile relative to itself
+    cfg = load_config(EXAMPLE, registry())  # the example names its profile relative to itself
     profiles = [p for _, p in cfg.connectors[0].device_profiles()]
     assert len(profiles) == 3 and profiles[0] is profiles[1] is profiles[2]
-    direct = load_config(EXAMPLE.parent / "x.yaml", text=EXAMPLE.read_text().replace(
+    direct = load_config(EXAMPLE.parent / "x.yaml", registry(), text=EXAMPLE.read_text().replace(
         "profile: agv-x}", f"profile: {PROFILE}}}"))  # devices naming the file itself share it too
     shared = [p for _, p in direct.connectors[0].device_profiles()]
     assert len(shared) == 3 and shared[0] is shared[1] is shared[2]
@@ -175,7 +176,7 @@ def test_a_misspelt_target_in_a_profile_file_is_named_at_its_own_line(tmp_path, 
     config = tmp_path / "fleet.yaml"
     config.write_text(EXAMPLE.read_text().replace("profiles/agv-x.yaml", form.format(path=profile.name)))
     with pytest.raises(ConfigError) as info:
-        load_config(config)
+        load_config(config, registry())
     (issue,) = info.value.issues
     assert (issue.file, issue.line) == (str(profile), line_of(profile.read_text(), "battery.precent:"))
     assert issue.path == "connectors[0].profiles.agv-x.state.battery.precent"

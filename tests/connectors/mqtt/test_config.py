@@ -13,6 +13,7 @@ from fleetmesh.connectors.mqtt.topics import check_filter, template_filter
 from fleetmesh.connectors.mqtt.vda5050 import STATE_MAPPING, derive
 from fleetmesh.gateway.config import ConfigError, load_config
 from fleetmesh.gateway.mapping import compile_mapping
+from fleetmesh.gateway.plugins import registry
 
 BASE = """
 connectors:
@@ -29,7 +30,7 @@ SUB = """    subscriptions:
 
 
 def load(extra: str, broker: str = "mqtt://127.0.0.1:1883") -> MQTTConfig:
-    cfg = load_config("<t>.yaml", text=BASE.format(extra=extra, broker=broker)).connectors[0]
+    cfg = load_config("<t>.yaml", registry(), text=BASE.format(extra=extra, broker=broker)).connectors[0]
     assert isinstance(cfg, MQTTConfig)
     return cfg
 
@@ -154,7 +155,7 @@ def test_the_example_configs_load() -> None:
     from pathlib import Path
 
     examples = Path(__file__).resolve().parents[3] / "examples" / "configs"
-    vda = load_config(examples / "vda5050.yaml").connectors[0]
+    vda = load_config(examples / "vda5050.yaml", registry()).connectors[0]
     assert isinstance(vda, MQTTConfig) and vda.profile == "vda5050" and vda.vda5050.manufacturer == "acme"
-    air = load_config(examples / "air_sensor.yaml").connectors[0]
+    air = load_config(examples / "air_sensor.yaml", registry()).connectors[0]
     assert isinstance(air, MQTTConfig) and [s.format for s in air.subscriptions] == ["json", "text", "text"]

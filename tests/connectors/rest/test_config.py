@@ -8,6 +8,7 @@ import pytest
 
 from fleetmesh.connectors.rest.config import BasicAuth, RestConfig
 from fleetmesh.gateway.config import ConfigError, load_config
+from fleetmesh.gateway.plugins import registry
 
 from .conftest import EXAMPLE, PASSWORD
 
@@ -24,11 +25,11 @@ STATUS = """    endpoints:
 
 
 def load(body: str):
-    return load_config("t.yaml", text=BASE.format(body=textwrap.indent(textwrap.dedent(body), "    ")))
+    return load_config("t.yaml", registry(), text=BASE.format(body=textwrap.indent(textwrap.dedent(body), "    ")))
 
 
 def test_example_validates_with_the_password_from_the_environment():
-    cfg = load_config(EXAMPLE)
+    cfg = load_config(EXAMPLE, registry())
     rest = cfg.connectors[0]
     assert isinstance(rest, RestConfig)
     assert [t.id for t in rest.targets] == ["mir-1", "mir-2", "mir-3"]
@@ -40,7 +41,7 @@ def test_example_validates_with_the_password_from_the_environment():
 def test_example_needs_the_password(monkeypatch):
     monkeypatch.delenv("MIR_PASSWORD")
     with pytest.raises(ConfigError, match=r"mir.yaml:\d+:\d+: connectors\[0\].auth.password: environment variable MIR_PASSWORD"):
-        load_config(EXAMPLE)
+        load_config(EXAMPLE, registry())
 
 
 def test_robot_list_with_own_urls_vars_and_auth(monkeypatch):

@@ -17,6 +17,7 @@ import yaml
 
 from fleetmesh.gateway.bus import Message
 from fleetmesh.gateway.counters import Counters
+from fleetmesh.gateway.plugins import registry
 from fleetmesh.gateway.testing import consumer_bus, running_gateway, wait_until
 from fleetmesh.schemas import OccupancyGrid
 
@@ -219,4 +220,4 @@ def test_a_map_section_that_cannot_work_is_refused_when_the_config_loads(gw_yaml
     from fleetmesh.gateway.config import ConfigError, load_config
 
     with pytest.raises(ConfigError, match=error):
-        load_config("t.yaml", text=_map_yaml(gw_yaml, 8081, **changes))
+        load_config("t.yaml", registry(), text=_map_yaml(gw_yaml, 8081, **changes))

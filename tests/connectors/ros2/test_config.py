@@ -12,6 +12,7 @@ from fleetmesh.connectors.ros2.config import Ros2Config
 from fleetmesh.connectors.ros2.errors import EncodeError, UnknownTypeError
 from fleetmesh.connectors.ros2.types import TypeRegistry
 from fleetmesh.gateway.config import load_config
+from fleetmesh.gateway.plugins import registry
 
 REPO = Path(__file__).resolve().parents[3]
 
@@ -90,6 +91,6 @@ def test_humble_and_jazzy_nav2_results_differ() -> None:
 
 def test_the_example_configs_load() -> None:
     for name in ("ros2_rmw_zenoh.yaml", "ros2_bridge.yaml"):
-        loaded = load_config(REPO / "examples" / "configs" / name)
+        loaded = load_config(REPO / "examples" / "configs" / name, registry())
         block = loaded.connectors[0]
         assert isinstance(block, Ros2Config) and block.robots

@@ -8,10 +8,11 @@ import pytest
 import yaml
 
 from fleetmesh.gateway.config import ConfigError, load_config
+from fleetmesh.gateway.plugins import registry
 
 
 def load(block: dict[str, Any]) -> Any:
-    return load_config("t.yaml", text=yaml.safe_dump({"connectors": [block]}))
+    return load_config("t.yaml", registry(), text=yaml.safe_dump({"connectors": [block]}))
 
 
 def test_example_config_loads_with_the_password_hidden(connector_block: Any, password: str) -> None:

@@ -19,6 +19,7 @@ from pathlib import Path
 from typing import Any
 
 from fleetmesh.gateway.config import load_config
+from fleetmesh.gateway.plugins import registry
 from fleetmesh.gateway.runtime import Gateway
 from fleetmesh.gateway.sdk import (
     Bus,
@@ -205,7 +206,7 @@ async def demo(args: argparse.Namespace) -> int:
         for port in ("MIR_PORT", "ARCL_PORT", "MODBUS_PORT"):
             wait_port(int(env[port]))
         try:
-            config = load_config(EXAMPLES / "configs" / "demo.yaml")
+            config = load_config(EXAMPLES / "configs" / "demo.yaml", registry())
         except ConfigError as exc:
             print(exc, file=sys.stderr)
             return 1

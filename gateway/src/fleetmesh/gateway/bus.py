@@ -40,7 +40,7 @@ import zenoh
 import zenoh.ext
 from pydantic import BaseModel
 
-from fleetmesh.gateway.config import BusConfig
+from fleetmesh.gateway.configmodels import BusConfig
 from fleetmesh.gateway.encoded import Encoded, to_json
 from fleetmesh.gateway.ratelimit import RateLimitedLog
 from fleetmesh.schemas import MESSAGES

@@ -41,7 +41,7 @@ def _bus_options(parser: argparse.ArgumentParser, mode: str = "peer") -> None:
 
 def _bus_config(args: argparse.Namespace, base: Any = None) -> Any:
     """The BusConfig those options give, over ``base`` (a config's own) when given."""
-    from fleetmesh.gateway.config import BusConfig
+    from fleetmesh.gateway.configmodels import BusConfig
 
     cfg = base.model_copy() if base is not None else BusConfig(mode=args.default_mode, listen=[])
     if args.mode:
@@ -86,10 +86,12 @@ async def _until_signal(gateway_wait: Any, duration: float | None) -> None:
 
 def cmd_run(args: argparse.Namespace) -> int:
     from fleetmesh.gateway.config import ConfigError, load_config
+    from fleetmesh.gateway.plugins import registry
     from fleetmesh.gateway.runtime import Gateway, StartError
 
+    plugins = registry()
     try:
-        config = load_config(args.config)
+        config = load_config(args.config, plugins)
     except ConfigError as exc:
         print(exc, file=sys.stderr)
         return 1
@@ -99,7 +101,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     async def go() -> None:
         from fleetmesh.gateway.reload import install_reload
 
-        gateway = Gateway(config)
+        gateway = Gateway(config, plugins)
         await gateway.start()
         install_reload(gateway, args.watch_config or None)  # on SIGHUP, and on a changed file when asked
         try:
@@ -117,11 +119,12 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 def cmd_validate(args: argparse.Namespace) -> int:
     from fleetmesh.gateway.config import ConfigError, load_config
+    from fleetmesh.gateway.plugins import registry
 
     status = 0
     for path in args.config:
         try:
-            cfg = load_config(path)
+            cfg = load_config(path, registry())
         except ConfigError as exc:
             print(exc, file=sys.stderr)
             status = 1

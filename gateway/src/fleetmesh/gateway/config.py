@@ -1,24 +1,32 @@
-"""The gateway's YAML config: models, loading and validation with file positions.
+"""Loading the gateway's YAML config: reading, ``${ENV}`` substitution, plugin lookup, validation with positions.
 
-One file holds the bus, the connectors (a list; ``type`` names the plugin),
-the platforms and their permissions, and the services. Every error names the
-file, line and column, the path (``connectors[2].mapping.pose.x``) and what
-was expected; :func:`load_config` raises :class:`ConfigError` with all of them.
+The models live in :mod:`fleetmesh.gateway.configmodels` (a leaf); this module reads a file into them. One
+file holds the bus, the connectors (a list; ``type`` names the plugin), the platforms and their permissions,
+and the services. Every error names the file, line and column, the path (``connectors[2].mapping.pose.x``)
+and what was expected; :func:`load_config` raises :class:`ConfigError` with all of them.
+
+The plugins are passed in (a :class:`~fleetmesh.gateway.plugins.Registry`, or anything with its three
+tables): loading never looks them up itself, so this module imports nothing of the plugin host or runtime.
 """
 
 from __future__ import annotations
 
-import re
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, ClassVar, Literal
+from typing import Any, Protocol
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+from pydantic import BaseModel, ValidationError
 
-from fleetmesh.gateway.backoff import BackoffConfig
-from fleetmesh.gateway.limits import MotionLimits
-from fleetmesh.gateway.tls import ServerTls
+from fleetmesh.gateway.configmodels import (
+    BusConfig,
+    ConnectorConfig,
+    GatewayConfig,
+    GatewaySection,
+    MetricsConfig,
+    PlatformConfig,
+    ServiceConfig,
+)
 from fleetmesh.gateway.yamlsource import (
     ConfigError,
     ConfigIssue,
@@ -27,159 +35,27 @@ from fleetmesh.gateway.yamlsource import (
     load_yaml,
 )
 
-if TYPE_CHECKING:
-    from fleetmesh.gateway.plugins import Registry
-
 __all__ = [
-    "BusConfig",
     "ConfigError",
-    "ConnectorConfig",
-    "GatewayConfig",
-    "GatewaySection",
     "LoadedConfig",
-    "MetricsConfig",
-    "ReloadSection",
-    "ServiceConfig",
+    "PluginTables",
+    "config_json_schema",
     "load_config",
     "validation_issues",
 ]
 
-_NAME_RE = r"^[A-Za-z0-9_][A-Za-z0-9_.-]*$"
 
+class PluginTables(Protocol):
+    """What loading needs of the plugin registry: the plugin classes by ``type``, each with its ``Config``."""
 
-class StrictModel(BaseModel):
-    """Base of every config model: unknown keys are errors."""
+    @property
+    def connectors(self) -> Mapping[str, type[Any]]: ...
 
-    model_config = ConfigDict(extra="forbid", populate_by_name=True)
+    @property
+    def services(self) -> Mapping[str, type[Any]]: ...
 
-
-class BusConfig(StrictModel):
-    """How the gateway joins the Zenoh bus. Safe by default: loopback only, no multicast scouting."""
-
-    mode: Literal["peer", "client", "router"] = Field("peer", description="Zenoh session mode.")
-    listen: list[str] = Field(
-        default_factory=lambda: ["tcp/127.0.0.1:0"],
-        description="Endpoints to listen on, e.g. tcp/0.0.0.0:7447 (the default is loopback, ephemeral port).",
-    )
-    connect: list[str] = Field(default_factory=list, description="Endpoints to connect to (routers or peers).")
-    multicast_scouting: bool = Field(False, description="Discover peers by UDP multicast (Zenoh's own default is on).")
-    gossip_scouting: bool = Field(False, description="Discover peers through the peers already connected.")
-    history: int = Field(
-        16, ge=0, le=10_000,
-        description="Samples each published key keeps for advanced subscribers to recover after a short outage "
-                    "(Zenoh advanced publishers); 0 = plain puts.",
-    )
-    zenoh: dict[str, Any] = Field(
-        default_factory=dict,
-        description="Raw Zenoh config merged over the above (access control, TLS, user/password); see docs/security.md.",
-    )
-
-    @field_validator("listen", "connect")
-    @classmethod
-    def _endpoints(cls, value: list[str]) -> list[str]:
-        for ep in value:
-            if not re.match(r"^(tcp|udp|tls|quic|ws|unixsock-stream)/.+", ep):
-                raise ValueError(f"bad endpoint {ep!r}: expected like tcp/127.0.0.1:7447")
-        return value
-
-
-class ReloadSection(StrictModel):
-    """Reloading the config without a restart (SIGHUP always reloads)."""
-
-    watch: bool = Field(False, description="Also reload when the config file or a file it includes changes "
-                                           "(polled; the CLI flag --watch-config turns it on too).")
-    interval: float = Field(1.0, gt=0, le=3600, description="Seconds between two looks at the files; a change is "
-                                                            "applied once the files stayed the same for one more.")
-
-
-class GatewaySection(StrictModel):
-    """The gateway itself."""
-
-    id: str = Field("gateway", pattern=_NAME_RE, description="Gateway id, used in fleetmesh/gateway/<id>/... keys.")
-    log_level: Literal["debug", "info", "warning", "error"] = Field("info", description="Log level.")
-    log_format: Literal["text", "json"] = Field(
-        "text", description="text, or json: one object a line (time, level, logger, connector, robot, category, "
-                            "message); see docs/deployment.md.")
-    log_interval: float = Field(10.0, gt=0, description="Seconds between repeats of the same warning (rate limit).")
-    command_timeout: float = Field(30.0, gt=0, description="Default seconds before a command replies 'timeout'.")
-    restart: BackoffConfig = Field(
-        default_factory=lambda: BackoffConfig(initial=1.0, maximum=60.0),
-        description="Backoff for restarting a connector that crashed.",
-    )
-    reload: ReloadSection = Field(default_factory=ReloadSection,
-                                  description="Config reload: watch the files (see docs/deployment.md).")
-    sites: list[str] = Field(
-        default_factory=list,
-        description="Site frames (see docs/site.md): a move_to whose pose.frame_id names one is refused until the "
-                    "robot is registered there; sites seen in registrations on the bus count too.")
-
-
-class PublishPolicy(StrictModel):
-    """When a connector publishes what its robots report."""
-
-    on_change: bool = Field(
-        False, description="Publish a RobotState or Telemetry only when it differs from the last one at its key "
-                           "(the timestamp aside), or when the heartbeat is due.")
-    heartbeat: float = Field(
-        10.0, gt=0, description="With on_change: seconds after which an unchanged message is published anyway.")
-
-
-class ConnectorConfig(StrictModel):
-    """Fields every connector block has; each plugin's ``Config`` extends this."""
-
-    file_keys: ClassVar[tuple[str, ...]] = ()
-    """Keys (dotted, ``*`` for every entry) whose text value names a YAML file holding the value: the
-    loader reads it as if written ``!include FILE``, so errors inside name the file's own lines."""
-
-    type: str = Field(..., description="Connector plugin type, as listed by `fleetmesh plugins`.")
-    name: str | None = Field(None, pattern=_NAME_RE, description="Connector name (default: its type and index).")
-    fleet: str = Field("default", pattern=_NAME_RE, description="Fleet of the robots this connector serves.")
-    vendor: str | None = Field(None, description="Vendor reported in every RobotState.")
-    model: str | None = Field(None, description="Robot model reported in every RobotState.")
-    offline_after: int = Field(3, ge=1, description="Consecutive failures before a robot is published offline.")
-    backoff: BackoffConfig = Field(default_factory=BackoffConfig, description="Reconnect and retry pacing while down.")
-    publish: PublishPolicy = Field(default_factory=PublishPolicy, description="Every message, or only changes.")
-    max_robots: int = Field(
-        10_000, ge=1, le=1_000_000,
-        description="Most robots this connector serves, configured or learned from ids on the wire; a message "
-                    "naming one more is rejected (counted under rejected.max_robots, logged once per interval).")
-    limits: MotionLimits = Field(
-        default_factory=MotionLimits,
-        description="What a command may ask of these robots (speeds, duration, goal area); checked before the "
-                    "connector sees it, a command beyond them is rejected saying why.")
-
-
-class ServiceConfig(StrictModel):
-    """Fields every service block has; each service's ``Config`` extends this."""
-
-    type: str = Field(..., description="Service type, as listed by `fleetmesh plugins`.")
-    name: str | None = Field(None, pattern=_NAME_RE, description="Service name (default: its type).")
-
-
-class MetricsConfig(StrictModel):
-    """The operations endpoint: Prometheus ``/metrics``, ``/healthz`` and ``/readyz`` on one listener."""
-
-    listen: str = Field("127.0.0.1:9464", pattern=r"^(\[[0-9A-Fa-f:.]+\]|[^:\s]+):\d{1,5}$",
-                        description="host:port to serve on (loopback by default; port 0 picks a free one).")
-    per_robot: bool = Field(False, description="Also export per-robot series (a label per robot: many series "
-                                               "on a large fleet).")
-    tls: ServerTls | None = Field(None, description="Serve HTTPS (certificate, key, optional client certificates).")
-    max_loop_lag: float = Field(5.0, gt=0, description="/healthz fails when the event loop fell this many seconds "
-                                                       "behind within the last lag_window.")
-    lag_window: float = Field(30.0, gt=0, description="Seconds the worst event-loop lag is remembered.")
-    egress_stall_after: float = Field(60.0, gt=0, description="/readyz fails when an egress holds messages and "
-                                                              "delivered none for this many seconds.")
-
-
-class GatewayConfig(StrictModel):
-    """The whole file, before the plugin blocks are validated by their own models."""
-
-    gateway: GatewaySection = Field(default_factory=GatewaySection)
-    bus: BusConfig = Field(default_factory=BusConfig)
-    metrics: MetricsConfig | None = Field(None, description="Metrics, health and readiness over HTTP (off when absent).")
-    connectors: list[dict[str, Any]] = Field(default_factory=list, description="Connector blocks.")
-    services: list[dict[str, Any]] = Field(default_factory=list, description="Service blocks.")
-    platforms: list[dict[str, Any]] = Field(default_factory=list, description="Platforms and their permissions.")
+    @property
+    def egresses(self) -> Mapping[str, type[Any]]: ...
 
 
 @dataclass
@@ -191,7 +67,7 @@ class LoadedConfig:
     bus: BusConfig
     connectors: list[ConnectorConfig] = field(default_factory=list)
     services: list[ServiceConfig] = field(default_factory=list)
-    platforms: list[Any] = field(default_factory=list)
+    platforms: list[PlatformConfig] = field(default_factory=list)
     source: SourceMap | None = None
     metrics: MetricsConfig | None = None
 
@@ -282,7 +158,7 @@ def _replaced(node: dict[str, Any], at: tuple[Any, ...], value: Any) -> dict[str
 def _validate_blocks(
     blocks: list[dict[str, Any]],
     kind: str,
-    table: dict[str, type[Any]],
+    table: Mapping[str, type[Any]],
     smap: SourceMap,
     issues: list[ConfigIssue],
     files: dict[str, Any] | None = None,
@@ -322,12 +198,10 @@ def _validate_blocks(
 
 
 def _validate_platforms(
-    blocks: list[dict[str, Any]], reg: Registry, smap: SourceMap, issues: list[ConfigIssue]
-) -> list[Any]:
+    blocks: list[dict[str, Any]], egresses: Mapping[str, type[Any]], smap: SourceMap, issues: list[ConfigIssue]
+) -> list[PlatformConfig]:
     """Each platform block as a PlatformConfig, its ``egress`` block validated by the egress plugin's Config."""
-    from fleetmesh.gateway.routing import PlatformConfig
-
-    out: list[Any] = []
+    out: list[PlatformConfig] = []
     ids: dict[str, int] = {}
     for i, block in enumerate(blocks):
         path: tuple[Any, ...] = ("platforms", i)
@@ -336,7 +210,7 @@ def _validate_platforms(
         ok = True
         if egress is not None:
             egress_path = (*path, "egress")
-            table = reg.egresses
+            table = egresses
             typ = egress.get("type") if isinstance(egress, dict) else None
             if not isinstance(egress, dict):
                 issues.append(smap.issue(egress_path, "egress must be a mapping with a 'type'"))
@@ -371,17 +245,17 @@ def _validate_platforms(
     return out
 
 
-def load_config(path: str | Path, registry: Registry | None = None, text: str | None = None, *,
+def load_config(path: str | Path, registry: PluginTables, text: str | None = None, *,
                 env: Mapping[str, str] | None = None,
                 include_dirs: Iterable[str | Path] | None = None) -> LoadedConfig:
     """Load and validate a gateway config file; raises ConfigError listing every problem.
 
-    ``env`` is what ``${NAME}`` reads (default: the process environment); ``include_dirs`` are
-    folders besides the file's own that ``!include`` may read (see :func:`load_yaml`).
+    ``registry`` holds the plugins whose blocks the file may name (the caller's
+    :func:`fleetmesh.gateway.plugins.registry`, or a test's own); ``text`` is the file's content when
+    it is not to be read from ``path``. ``env`` is what ``${NAME}`` reads (default: the process
+    environment); ``include_dirs`` are folders besides the file's own that ``!include`` may read (see
+    :func:`load_yaml`).
     """
-    from fleetmesh.gateway.plugins import registry as default_registry
-
-    reg = registry or default_registry()
     data, smap = load_yaml(path, env=env, text=text, include_dirs=include_dirs)
     if not isinstance(data, dict):
         raise ConfigError([smap.issue((), "the config must be a mapping (key: value) at the top level")])
@@ -397,22 +271,20 @@ def load_config(path: str | Path, registry: Registry | None = None, text: str | 
         }
         top = GatewayConfig.model_construct(gateway=GatewaySection(), bus=BusConfig(), **blocks)
     files = {"env": env, "include_dirs": include_dirs}
-    connectors = _validate_blocks(top.connectors, "connectors", reg.connectors, smap, issues, files)
-    services = _validate_blocks(top.services, "services", reg.services, smap, issues)
-    platforms = _validate_platforms(top.platforms, reg, smap, issues)
+    connectors = _validate_blocks(top.connectors, "connectors", registry.connectors, smap, issues, files)
+    services = _validate_blocks(top.services, "services", registry.services, smap, issues)
+    platforms = _validate_platforms(top.platforms, registry.egresses, smap, issues)
     if issues:
         raise ConfigError(issues)
     return LoadedConfig(Path(path), top.gateway, top.bus, connectors, services, platforms, smap, top.metrics)
 
 
-def config_json_schema(registry: Registry) -> dict[str, Any]:
+def config_json_schema(registry: PluginTables) -> dict[str, Any]:
     """JSON Schema of the whole config file, every installed plugin's block included."""
-    from fleetmesh.gateway.routing import PlatformConfig
-
     schema = GatewayConfig.model_json_schema()
     defs = schema.setdefault("$defs", {})
 
-    def items(table: dict[str, type[Any]]) -> dict[str, Any]:
+    def items(table: Mapping[str, type[Any]]) -> dict[str, Any]:
         variants = []
         for typ, cls in sorted(table.items()):
             sub = cls.Config.model_json_schema(ref_template="#/$defs/{model}")

@@ -37,7 +37,7 @@ from pydantic import BaseModel, ValidationError
 
 from fleetmesh.gateway import keys
 from fleetmesh.gateway.bus import Bus, encoding_for
-from fleetmesh.gateway.config import ConnectorConfig, GatewaySection
+from fleetmesh.gateway.configmodels import ConnectorConfig, GatewaySection
 from fleetmesh.gateway.counters import Counters, GatewayStats
 from fleetmesh.gateway.encoded import DirectJson, Encoded, EncodedTelemetry
 from fleetmesh.gateway.errors import ConnectorError

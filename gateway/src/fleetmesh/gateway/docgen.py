@@ -18,7 +18,7 @@ from pydantic import BaseModel
 from pydantic.fields import FieldInfo
 from pydantic_core import PydanticUndefined
 
-from fleetmesh.gateway.config import BusConfig, GatewaySection, MetricsConfig
+from fleetmesh.gateway.configmodels import BusConfig, GatewaySection, MetricsConfig, PlatformConfig
 from fleetmesh.gateway.mapping import FieldSpec
 from fleetmesh.gateway.plugins import Registry, registry
 
@@ -97,8 +97,6 @@ def _table(model: type[BaseModel], seen: set[type[BaseModel]], level: int, title
 
 def render(reg: Registry | None = None) -> str:
     """The whole reference as markdown."""
-    from fleetmesh.gateway.routing import PlatformConfig
-
     reg = reg or registry()
     seen: set[type[BaseModel]] = set()
     out = [

@@ -57,9 +57,9 @@ from fleetmesh.gateway import keys
 from fleetmesh.gateway.backoff import Backoff
 from fleetmesh.gateway.buffer import DiskBuffer, Row
 from fleetmesh.gateway.bus import Message, QueryError, encoding_for
-from fleetmesh.gateway.egressconfig import BufferConfig, EgressConfig, Stream
+from fleetmesh.gateway.configmodels import BufferConfig, EgressConfig, PlatformConfig, Stream
 from fleetmesh.gateway.ratelimit import RateLimitedLog
-from fleetmesh.gateway.routing import PlatformConfig, credentials
+from fleetmesh.gateway.routing import credentials
 from fleetmesh.schemas import (
     Command,
     CommandReply,
@@ -359,7 +359,7 @@ class Egress(Generic[EgressConfigT]):
 async def open_egress(gateway: Gateway, platform: PlatformConfig) -> Egress[Any] | None:
     """Start the egress of one platform (None when it has none); on failure it is closed again and
     :class:`~fleetmesh.gateway.runtime.StartError` names the platform. At start and on a reload."""
-    cfg = platform.egress_config
+    cfg = platform.egress
     if cfg is None:
         return None
     cls = gateway.registry.egresses[cfg.type]

@@ -41,7 +41,7 @@ import numpy as np
 from PIL import Image
 from pydantic import Field, field_validator, model_validator
 
-from fleetmesh.gateway.config import StrictModel
+from fleetmesh.gateway.configmodels import StrictModel
 from fleetmesh.gateway.mapping import CompiledMapping, MappingError, MappingSpec, compile_mapping
 from fleetmesh.schemas import OccupancyGrid, Pose
 

@@ -29,7 +29,7 @@ from typing import TYPE_CHECKING, Any, TypeVar
 import zenoh
 
 from fleetmesh.gateway import keys
-from fleetmesh.gateway.config import MetricsConfig
+from fleetmesh.gateway.configmodels import MetricsConfig
 from fleetmesh.gateway.egress import Egress
 from fleetmesh.gateway.logformat import bind
 

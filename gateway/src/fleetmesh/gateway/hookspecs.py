@@ -8,7 +8,7 @@ is documented in ``docs/plugins.md``; a test fails when one is not.
 from __future__ import annotations
 
 import argparse
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import pluggy
 
@@ -24,7 +24,7 @@ hookimpl = pluggy.HookimplMarker(PROJECT)
 
 
 @hookspec
-def fleetmesh_connectors() -> list[type[Connector]]:
+def fleetmesh_connectors() -> list[type[Connector[Any]]]:
     """Return the connector classes this plugin provides.
 
     Each class has a unique ``type_name`` (the ``type:`` a config's connector
@@ -34,7 +34,7 @@ def fleetmesh_connectors() -> list[type[Connector]]:
 
 
 @hookspec
-def fleetmesh_services() -> list[type[Service]]:
+def fleetmesh_services() -> list[type[Service[Any]]]:
     """Return the bus service classes this plugin provides.
 
     Each class has a unique ``type_name`` (the ``type:`` in the config's
@@ -44,7 +44,7 @@ def fleetmesh_services() -> list[type[Service]]:
 
 
 @hookspec
-def fleetmesh_egresses() -> list[type[Egress]]:
+def fleetmesh_egresses() -> list[type[Egress[Any]]]:
     """Return the egress classes this plugin provides.
 
     An egress re-publishes the robots a platform may read to that platform in

@@ -12,7 +12,7 @@ from __future__ import annotations
 import logging
 from typing import TYPE_CHECKING
 
-from fleetmesh.gateway.config import MetricsConfig
+from fleetmesh.gateway.configmodels import MetricsConfig
 from fleetmesh.gateway.http import HttpLimits, HttpServer, Request, Response
 from fleetmesh.gateway.metrics import exposition, gateway_registry
 

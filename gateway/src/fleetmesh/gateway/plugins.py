@@ -79,8 +79,8 @@ class Registry:
 
     def __init__(self, pm: PluginManager) -> None:
         self.pm = pm
-        self.connectors: dict[str, type[Connector]] = {}
-        self.services: dict[str, type[Service]] = {}
+        self.connectors: dict[str, type[Connector[Any]]] = {}
+        self.services: dict[str, type[Service[Any]]] = {}
         self.egresses: dict[str, type[Egress[Any]]] = {}
         by_plugin = {info.name: info for info in pm.infos}
         for name, plugin in pm.list_name_plugin():

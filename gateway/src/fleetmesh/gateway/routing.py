@@ -22,23 +22,17 @@ from __future__ import annotations
 import hmac
 import json
 import logging
-import os
 from typing import Any
 
 import zenoh
-from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from fleetmesh.gateway import keys
-from fleetmesh.gateway.egressconfig import EgressConfig
+from fleetmesh.gateway.configmodels import PlatformConfig, selector_expr
 from fleetmesh.schemas import Command
 
-__all__ = ["Authorizer", "PlatformConfig", "Selector", "claimed_platform", "credentials"]
+__all__ = ["Authorizer", "Selector", "claimed_platform", "credentials"]
 
 log = logging.getLogger(__name__)
-
-
-def _expr(pattern: str) -> str:
-    return pattern if pattern.startswith(f"{keys.ROBOT}/") else f"{keys.ROBOT}/{pattern}"
 
 
 class Selector:
@@ -46,7 +40,7 @@ class Selector:
 
     def __init__(self, patterns: list[str]):
         self.patterns = patterns
-        self._exprs = [zenoh.KeyExpr(_expr(p)) for p in patterns]
+        self._exprs = [zenoh.KeyExpr(selector_expr(p)) for p in patterns]
         self._memo: dict[tuple[str, str], bool] = {}
 
     def matches(self, fleet: str, robot_id: str) -> bool:
@@ -63,63 +57,6 @@ class Selector:
         """Whether a robot key (``fleetmesh/robot/<fleet>/<robot>/...``) belongs to a selected robot."""
         parsed = keys.parse_robot_key(key)
         return parsed is not None and self.matches(parsed.fleet, parsed.robot_id)
-
-
-def check_selectors(value: list[str]) -> list[str]:
-    """``value`` when every entry is a valid robot selector (``<fleet>/<robot>`` pattern or key expression)."""
-    for p in value:
-        try:
-            zenoh.KeyExpr(_expr(p))
-        except Exception as exc:
-            raise ValueError(f"bad robot selector {p!r}: {exc}") from None
-    return value
-
-
-class PlatformConfig(BaseModel):
-    """A platform that uses the bus: what it may read and command, its credentials, its egress."""
-
-    model_config = ConfigDict(extra="forbid")
-
-    id: str = Field(..., pattern=r"^[A-Za-z0-9_][A-Za-z0-9_.-]*$", description="Platform id, sent with its commands.")
-    token_env: str | None = Field(
-        None, pattern=r"^[A-Z_][A-Z0-9_]*$",
-        description="Environment variable holding the platform's secret; commands must carry it.",
-    )
-    insecure: bool = Field(
-        False, description="Allow `command` without `token_env`: any peer may then claim this platform's id "
-                           "(only for a closed test bus).",
-    )
-    read: list[str] = Field(default_factory=lambda: ["**"], description="Robots it may read: <fleet>/<robot> patterns.")
-    command: list[str] = Field(default_factory=list, description="Robots it may command: <fleet>/<robot> patterns.")
-    actions: list[str] | None = Field(None, description="Actions it may send (default: all).")
-    egress: Any = Field(
-        None, description="Re-publish its robots in its own protocol: a block whose `type` names an egress plugin "
-                          "(mqtt, webhook); see docs/deployment.md.",
-        json_schema_extra={"type": "object"},
-    )
-
-    _check_read = field_validator("read", "command")(classmethod(lambda cls, v: check_selectors(v)))
-
-    @field_validator("egress")
-    @classmethod
-    def _egress_validated(cls, value: Any) -> Any:
-        if value is not None and not isinstance(value, EgressConfig):
-            raise ValueError("egress must be validated by its plugin's Config (load the file with load_config)")
-        return value
-
-    @property
-    def egress_config(self) -> EgressConfig | None:
-        """The egress block, typed."""
-        return self.egress  # type: ignore[no-any-return]
-
-    @property
-    def uncredentialed(self) -> bool:
-        """Whether it may command without credentials (no ``token_env``)."""
-        return bool(self.command) and self.token_env is None
-
-    def secret(self) -> str | None:
-        """The platform's secret, read from the environment now."""
-        return os.environ.get(self.token_env) if self.token_env else None
 
 
 def credentials(platform: PlatformConfig) -> str:

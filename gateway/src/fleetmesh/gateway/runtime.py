@@ -23,7 +23,8 @@ import zenoh
 
 from fleetmesh.gateway import keys
 from fleetmesh.gateway.bus import Bus
-from fleetmesh.gateway.config import ConnectorConfig, LoadedConfig, ServiceConfig
+from fleetmesh.gateway.config import LoadedConfig
+from fleetmesh.gateway.configmodels import ConnectorConfig, ServiceConfig
 from fleetmesh.gateway.connector import Connector, ConnectorContext
 from fleetmesh.gateway.counters import GatewayStats
 from fleetmesh.gateway.health import Health
@@ -68,7 +69,7 @@ class Gateway:
         self.sites = SiteFrames(self.bus, config.gateway.sites, config.gateway.log_interval)
         self.connectors: list[Connector[Any]] = []
         self.contexts: dict[str, ConnectorContext] = {}
-        self.services: list[Service] = []
+        self.services: list[Service[Any]] = []
         self.extensions: list[Egress[Any]] = []
         self._tasks: list[asyncio.Task[None]] = []
         self._stopped = asyncio.Event()

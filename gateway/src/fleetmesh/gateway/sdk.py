@@ -116,12 +116,17 @@ from fleetmesh.gateway.backoff import Backoff, BackoffConfig
 from fleetmesh.gateway.bus import Bus, Message, encoding_for, zenoh_config
 from fleetmesh.gateway.cli import add_bus_options, bus_config_from_args
 from fleetmesh.gateway.client import FleetClient
-from fleetmesh.gateway.config import (
+from fleetmesh.gateway.config import validation_issues
+from fleetmesh.gateway.configmodels import (
+    BufferConfig,
     BusConfig,
     ConnectorConfig,
+    EgressConfig,
+    PlatformConfig,
     ServiceConfig,
+    Stream,
     StrictModel,
-    validation_issues,
+    check_selectors,
 )
 from fleetmesh.gateway.connector import (
     Connector,
@@ -132,7 +137,6 @@ from fleetmesh.gateway.connector import (
     reply,
 )
 from fleetmesh.gateway.egress import Egress, EgressContext, EgressError, EgressUnavailable
-from fleetmesh.gateway.egressconfig import BufferConfig, EgressConfig, Stream
 from fleetmesh.gateway.encoded import EncodedTelemetry
 from fleetmesh.gateway.errors import ConnectorError
 from fleetmesh.gateway.gridcodec import Decoded, GridDecoder, GridFormat, MapError, MapPublisher
@@ -157,7 +161,7 @@ from fleetmesh.gateway.normalize import (
     TelemetrySpec,
 )
 from fleetmesh.gateway.ratelimit import RateLimitedLog
-from fleetmesh.gateway.routing import PlatformConfig, Selector, check_selectors
+from fleetmesh.gateway.routing import Selector
 from fleetmesh.gateway.service import Service, ServiceContext
 from fleetmesh.gateway.site import apply as apply_transform
 from fleetmesh.gateway.site import compose as compose_transforms

@@ -3,10 +3,10 @@
 from __future__ import annotations
 
 import logging
-from typing import ClassVar
+from typing import Any, ClassVar, Generic, TypeVar, cast
 
 from fleetmesh.gateway.bus import Bus
-from fleetmesh.gateway.config import GatewaySection, ServiceConfig
+from fleetmesh.gateway.configmodels import GatewaySection, ServiceConfig
 from fleetmesh.gateway.counters import Counters
 
 __all__ = ["Service", "ServiceContext"]
@@ -15,7 +15,7 @@ __all__ = ["Service", "ServiceContext"]
 class ServiceContext:
     """What the runtime gives a running service."""
 
-    def __init__(self, service: Service, bus: Bus, gateway: GatewaySection, counters: Counters):
+    def __init__(self, service: Service[Any], bus: Bus, gateway: GatewaySection, counters: Counters):
         self.service = service
         self.bus = bus
         self.gateway = gateway
@@ -24,15 +24,26 @@ class ServiceContext:
         self.log = logging.getLogger(f"fleetmesh.service.{self.name}")
 
 
-class Service:
-    """Base class of bus services; ``run`` serves until cancelled, raising is a crash (restarted with backoff)."""
+ServiceConfigT = TypeVar("ServiceConfigT", bound=ServiceConfig)
+"""The config model of a service plugin (its ``Config``)."""
+
+
+class Service(Generic[ServiceConfigT]):
+    """Base class of bus services; ``run`` serves until cancelled, raising is a crash (restarted with backoff).
+
+    Parametrised by its config model, ``class MyService(Service[MyConfig])`` with ``Config = MyConfig``:
+    ``self.config`` is that model. A block validated by another model (a bare :class:`ServiceConfig`, as a
+    test may pass) is validated again by ``Config``, so its checks always ran.
+    """
 
     type_name: ClassVar[str] = ""
     Config: ClassVar[type[ServiceConfig]] = ServiceConfig
 
     def __init__(self, config: ServiceConfig):
-        self.config = config
-        self.name = config.name or self.type_name
+        model = type(self).Config
+        valid = config if isinstance(config, model) else model.model_validate(config.model_dump())
+        self.config = cast(ServiceConfigT, valid)  # Config is the model ServiceConfigT names
+        self.name = valid.name or self.type_name
 
     async def run(self, context: ServiceContext) -> None:
         """Serve until cancelled."""

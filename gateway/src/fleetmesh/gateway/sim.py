@@ -25,7 +25,7 @@ from typing import Any, Literal
 
 from pydantic import Field, model_validator
 
-from fleetmesh.gateway.config import ConnectorConfig
+from fleetmesh.gateway.configmodels import ConnectorConfig
 from fleetmesh.gateway.connector import Connector, ConnectorContext, RobotHandle, reply
 from fleetmesh.gateway.normalize import StateNormalizer
 from fleetmesh.gateway.targets import StateMapping

@@ -13,7 +13,7 @@ from typing import Any
 
 from fleetmesh.gateway import keys
 from fleetmesh.gateway.bus import Bus, BusError, QueryError
-from fleetmesh.gateway.config import BusConfig
+from fleetmesh.gateway.configmodels import BusConfig
 
 __all__ = ["gateway_reports", "render", "status"]
 

@@ -28,10 +28,11 @@ from types import ModuleType
 from typing import Any, TypeVar
 
 from fleetmesh.gateway.bus import Bus
-from fleetmesh.gateway.config import BusConfig, load_config
+from fleetmesh.gateway.config import load_config
+from fleetmesh.gateway.configmodels import BusConfig
 from fleetmesh.gateway.connector import Connector
 from fleetmesh.gateway.hookspecs import hookimpl
-from fleetmesh.gateway.plugins import Registry, get_plugin_manager
+from fleetmesh.gateway.plugins import Registry, get_plugin_manager, registry
 from fleetmesh.gateway.runtime import Gateway
 
 __all__ = ["FAULTS", "GatewayThread", "LoopThread", "PeerProcess", "Published", "Relay", "client_context",
@@ -93,7 +94,8 @@ async def wait_until(predicate: Callable[[], Any | Awaitable[Any]], timeout: flo
 async def running_gateway(yaml_text: str, path: str | Path = "<test>.yaml", port: int | None = None,
                           plugins: Registry | None = None) -> AsyncIterator[Gateway]:
     """Run a gateway in this process from a YAML text, listening on 127.0.0.1 (``gw.endpoint``)."""
-    config = load_config(path, registry=plugins, text=textwrap.dedent(yaml_text))
+    plugins = plugins or registry()
+    config = load_config(path, plugins, text=textwrap.dedent(yaml_text))
     port = port or free_port()
     if config.bus.listen == ["tcp/127.0.0.1:0"]:
         config.bus.listen = [f"tcp/127.0.0.1:{port}"]

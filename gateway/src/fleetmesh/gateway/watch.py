@@ -10,7 +10,7 @@ from typing import Any, TextIO
 
 from fleetmesh.gateway import keys
 from fleetmesh.gateway.bus import Bus, Message
-from fleetmesh.gateway.config import BusConfig
+from fleetmesh.gateway.configmodels import BusConfig
 from fleetmesh.gateway.ratelimit import RateLimitedLog
 from fleetmesh.schemas import Presence, RobotState
 

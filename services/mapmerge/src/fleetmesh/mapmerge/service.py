@@ -62,7 +62,7 @@ def merge_reply(result: MergeResult) -> dict[str, Any]:
     return {"map": grid, "report": result.report.model_dump(mode="json")}
 
 
-class MapMergeService(Service):
+class MapMergeService(Service[MapMergeConfig]):
     """Merges robot maps on request and, in continuous mode, as they change."""
 
     type_name: ClassVar[str] = "mapmerge"
@@ -70,8 +70,6 @@ class MapMergeService(Service):
 
     def __init__(self, config: ServiceConfig) -> None:
         super().__init__(config)
-        cfg = config if isinstance(config, MapMergeConfig) else MapMergeConfig.model_validate(config.model_dump())
-        self.cfg = cfg
         self.maps: dict[str, GridMap] = {}
         self._digests: dict[str, str] = {}
         self._changed = asyncio.Event()
@@ -89,7 +87,7 @@ class MapMergeService(Service):
     # ------------------------------------------------------------------ merging
 
     async def _merge(self, grids: list[GridMap], options: dict[str, Any] | None = None) -> MergeResult:
-        opts = {"detector": self.cfg.detector, "scale": self.cfg.scale, "rule": self.cfg.rule, **(options or {})}
+        opts = {"detector": self.config.detector, "scale": self.config.scale, "rule": self.config.rule, **(options or {})}
         async with self._lock:
             return await asyncio.to_thread(merge, grids, **opts)
 
@@ -116,7 +114,7 @@ class MapMergeService(Service):
         found: dict[str, GridMap] = {}
         for expr in keyexprs:
             try:
-                replies = await self._bus.get(expr, timeout=self.cfg.query_timeout)
+                replies = await self._bus.get(expr, timeout=self.config.query_timeout)
             except Exception:
                 replies = []
             for msg in replies:
@@ -161,7 +159,7 @@ class MapMergeService(Service):
             while True:
                 self._changed.clear()
                 try:
-                    async with asyncio.timeout(self.cfg.debounce):
+                    async with asyncio.timeout(self.config.debounce):
                         await self._changed.wait()
                 except TimeoutError:
                     break
@@ -189,12 +187,12 @@ class MapMergeService(Service):
         self._bus = context.bus
         self._log = context.log
         context.bus.queryable(f"{self.base}/merge", self._answer, exact=True)
-        if not self.cfg.continuous:
+        if not self.config.continuous:
             await asyncio.Event().wait()
             return
-        context.bus.subscribe(self.cfg.maps_keyexpr, self._on_map)
+        context.bus.subscribe(self.config.maps_keyexpr, self._on_map)
         try:
-            for msg in await context.bus.get(self.cfg.maps_keyexpr, timeout=1.0):
+            for msg in await context.bus.get(self.config.maps_keyexpr, timeout=1.0):
                 self._on_map(msg)
         except Exception:  # nothing cached yet
             pass

@@ -142,7 +142,7 @@ def _robot_name(key: str) -> str | None:
     return f"{parsed.fleet}/{parsed.robot_id}" if parsed else None
 
 
-class SiteService(Service):
+class SiteService(Service[SiteConfig]):
     """Registers every robot's map in one site frame; see the module doc."""
 
     type_name: ClassVar[str] = "site"
@@ -150,8 +150,7 @@ class SiteService(Service):
 
     def __init__(self, config: ServiceConfig) -> None:
         super().__init__(config)
-        cfg = config if isinstance(config, SiteConfig) else SiteConfig.model_validate(config.model_dump())
-        self.cfg = cfg
+        cfg = self.config
         pins = {name: Pin(p.transform()[0], p.map_id) for name, p in cfg.pins.items()}
         self.registry = SiteRegistry(
             cfg.site, floor_plan=cfg.floor_plan is not None, reference_robot=cfg.reference_robot, pins=pins,
@@ -172,29 +171,29 @@ class SiteService(Service):
     # ------------------------------------------------------------------ state
 
     def _load_state(self) -> None:
-        if not self.cfg.state_file:
+        if not self.config.state_file:
             return
-        path = Path(self.cfg.state_file)
+        path = Path(self.config.state_file)
         if not path.exists():
             return
         try:
             n = self.registry.load(json.loads(path.read_text(encoding="utf-8")))
         except (OSError, ValueError, KeyError, TypeError) as exc:
-            self._log.error("site %s: ignoring the state file %s: %s", self.cfg.site, path, exc)
+            self._log.error("site %s: ignoring the state file %s: %s", self.config.site, path, exc)
             return
-        self._log.info("site %s: %d registrations restored from %s", self.cfg.site, n, path)
+        self._log.info("site %s: %d registrations restored from %s", self.config.site, n, path)
 
     def _save_state(self) -> None:
-        if not self.cfg.state_file:
+        if not self.config.state_file:
             return
-        path = Path(self.cfg.state_file)
+        path = Path(self.config.state_file)
         tmp = path.with_name(path.name + ".tmp")
         try:
             path.parent.mkdir(parents=True, exist_ok=True)
             tmp.write_text(json.dumps(self.registry.dump(), indent=1), encoding="utf-8")
             os.replace(tmp, path)
         except OSError as exc:
-            self._log.error("site %s: cannot write the state file %s: %s", self.cfg.site, path, exc)
+            self._log.error("site %s: cannot write the state file %s: %s", self.config.site, path, exc)
 
     # ------------------------------------------------------------------ inputs
 
@@ -209,7 +208,7 @@ class SiteService(Service):
             grid_msg = OccupancyGrid.model_validate_json(msg.payload)
             grid = from_occupancy_grid(grid_msg)
         except Exception as exc:
-            self._log.warning("site %s: ignoring the map at %.200s: %s", self.cfg.site, msg.key, exc)
+            self._log.warning("site %s: ignoring the map at %.200s: %s", self.config.site, msg.key, exc)
             return
         grid.name = name
         self._digests[name] = digest
@@ -255,13 +254,13 @@ class SiteService(Service):
         merged = group.merged
         assert merged is not None
         origin = apply(frame, *merged.origin)
-        grid = GridMap(cells=merged.cells, resolution=merged.resolution, origin=origin, name=f"site-{self.cfg.site}")
+        grid = GridMap(cells=merged.cells, resolution=merged.resolution, origin=origin, name=f"site-{self.config.site}")
         self.site_map = to_occupancy_grid(grid)
-        self._bus.publish(keys.site_map(self.cfg.site), self.site_map)
+        self._bus.publish(keys.site_map(self.config.site), self.site_map)
 
     def _answer_map(self, query: zenoh.Query) -> None:
         if self.site_map is not None:
-            query.reply(keys.site_map(self.cfg.site), self.site_map.model_dump_json(exclude_none=True),
+            query.reply(keys.site_map(self.config.site), self.site_map.model_dump_json(exclude_none=True),
                         encoding=encoding_for(OccupancyGrid))
 
     def _answer(self, query: zenoh.Query) -> None:
@@ -290,9 +289,9 @@ class SiteService(Service):
             return None
         t0 = time.monotonic()
         try:
-            result = await asyncio.to_thread(merge_groups, maps, detector=self.cfg.detector, scale=self.cfg.scale)
+            result = await asyncio.to_thread(merge_groups, maps, detector=self.config.detector, scale=self.config.scale)
         except MapMergeError as exc:
-            self._log.error("site %s: merge failed: %s", self.cfg.site, exc)
+            self._log.error("site %s: merge failed: %s", self.config.site, exc)
             return None
         self._merged_digests = digests
         framed = self.registry.apply(result)
@@ -303,7 +302,7 @@ class SiteService(Service):
         if changed:
             self._save_state()
         self._log.info("site %s: merged %d maps in %.1f s (%d merge calls, %d groups), %d registrations changed",
-                       self.cfg.site, len(maps), time.monotonic() - t0, result.merges, len(result.groups), changed)
+                       self.config.site, len(maps), time.monotonic() - t0, result.merges, len(result.groups), changed)
         async with self.merge_done:
             self.merge_done.notify_all()
         return result
@@ -314,7 +313,7 @@ class SiteService(Service):
             while True:  # debounce: wait for a quiet period
                 self._changed.clear()
                 try:
-                    async with asyncio.timeout(self.cfg.debounce):
+                    async with asyncio.timeout(self.config.debounce):
                         await self._changed.wait()
                 except TimeoutError:
                     break
@@ -323,7 +322,7 @@ class SiteService(Service):
 
     async def _republishing(self) -> None:
         while True:
-            await asyncio.sleep(self.cfg.republish)
+            await asyncio.sleep(self.config.republish)
             self._publish_changes(everything=True)
 
     # ------------------------------------------------------------------ lifecycle
@@ -332,27 +331,27 @@ class SiteService(Service):
         """Restore the state, follow maps and presence, merge and publish until cancelled."""
         self._bus = context.bus
         self._log = context.log
-        self._maps_expr = zenoh.KeyExpr(self.cfg.maps_keyexpr)
-        if self.cfg.floor_plan:
-            self._floor = load_map(self.cfg.floor_plan)
+        self._maps_expr = zenoh.KeyExpr(self.config.maps_keyexpr)
+        if self.config.floor_plan:
+            self._floor = load_map(self.config.floor_plan)
             self._floor.name = SITE_MAP
         self._load_state()
-        for name, pin in self.cfg.pins.items():
+        for name, pin in self.config.pins.items():
             t, residual = pin.transform()
-            self._log.info("site %s: %s pinned at (%.3f, %.3f, %.4f rad)%s", self.cfg.site, name, t.x, t.y, t.theta,
+            self._log.info("site %s: %s pinned at (%.3f, %.3f, %.4f rad)%s", self.config.site, name, t.x, t.y, t.theta,
                            f", anchor residual {residual:.3f} m" if pin.anchors else "")
-        context.bus.queryable(f"{keys.SITE}/{self.cfg.site}/frame/*/*", self._answer)
-        context.bus.queryable(keys.site_map(self.cfg.site), self._answer_map)
+        context.bus.queryable(f"{keys.SITE}/{self.config.site}/frame/*/*", self._answer)
+        context.bus.queryable(keys.site_map(self.config.site), self._answer_map)
         self._publish_changes(everything=True)
-        context.bus.subscribe(self.cfg.maps_keyexpr, self._on_map)
+        context.bus.subscribe(self.config.maps_keyexpr, self._on_map)
         context.bus.subscribe(keys.ALL_PRESENCE, self._on_presence)
-        for expr, handler in ((self.cfg.maps_keyexpr, self._on_map), (keys.ALL_PRESENCE, self._on_presence)):
+        for expr, handler in ((self.config.maps_keyexpr, self._on_map), (keys.ALL_PRESENCE, self._on_presence)):
             with contextlib.suppress(Exception):  # nothing cached yet
                 for msg in await context.bus.get(expr, timeout=2.0):
                     handler(msg)
-        tasks = [asyncio.create_task(self._merging(), name=f"site {self.cfg.site}: merging")]
-        if self.cfg.republish > 0:
-            tasks.append(asyncio.create_task(self._republishing(), name=f"site {self.cfg.site}: republish"))
+        tasks = [asyncio.create_task(self._merging(), name=f"site {self.config.site}: merging")]
+        if self.config.republish > 0:
+            tasks.append(asyncio.create_task(self._republishing(), name=f"site {self.config.site}: republish"))
         try:
             await asyncio.gather(*tasks)
         finally:
