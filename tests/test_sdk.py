@@ -204,3 +204,89 @@ def test_every_module_imports_first_alone(tmp_path: Path) -> None:
             "fleetmesh.schemas", "fleetmesh_udp.connector", "fleetmesh_demo.stack"} <= set(modules)
     failures = _import_each_first(modules, tmp_path)
     assert not failures, "\n\n".join(f"{name}:\n{err}" for name, err in failures.items())
+
+
+# ---------------------------------------------------------------------- the config models are a leaf
+
+MODELS = "fleetmesh.gateway.configmodels"
+MODEL_LEAVES = {"fleetmesh.gateway.keys", "fleetmesh.gateway.backoff", "fleetmesh.gateway.limits",
+                "fleetmesh.gateway.tls"}
+"""All the gateway modules the config models may import: helpers that import no other gateway module."""
+LOADING_AND_RUNTIME = {"fleetmesh.gateway.config", "fleetmesh.gateway.yamlsource", "fleetmesh.gateway.plugins",
+                       "fleetmesh.gateway.hookspecs", "fleetmesh.gateway.runtime", "fleetmesh.gateway.reload",
+                       "fleetmesh.gateway.connector", "fleetmesh.gateway.service", "fleetmesh.gateway.egress",
+                       "fleetmesh.gateway.routing", "fleetmesh.gateway.bus", "fleetmesh.gateway.cli"}
+
+
+def _source_of(module: str, roots: list[Path]) -> Path | None:
+    for root in roots:
+        base = root.joinpath(*module.split("."))
+        for f in (base.with_suffix(".py"), base / "__init__.py"):
+            if f.is_file():
+                return f
+    return None
+
+
+def imported_modules(module: str, roots: list[Path], package: str) -> set[str]:
+    """The modules under ``package`` that ``module``'s source imports anywhere in it (module level, in a
+    function, under TYPE_CHECKING): ``from package import name`` counts as ``package.name`` when that is one."""
+    f = _source_of(module, roots)
+    if f is None:
+        return set()
+    out: set[str] = set()
+    inside = (lambda m: m == package or m.startswith(package + "."))
+    for node in ast.walk(ast.parse(f.read_text())):
+        if isinstance(node, ast.Import):
+            out |= {a.name for a in node.names if inside(a.name)}
+        elif isinstance(node, ast.ImportFrom) and node.module and inside(node.module):
+            out.add(node.module)
+            out |= {f"{node.module}.{a.name}" for a in node.names
+                    if _source_of(f"{node.module}.{a.name}", roots) is not None}
+    out.discard(package)  # the namespace package itself holds nothing
+    return out
+
+
+def import_closure(module: str, roots: list[Path], package: str) -> dict[str, set[str]]:
+    """Every module under ``package`` that importing ``module`` can reach, each with who imports it."""
+    seen: dict[str, set[str]] = {}
+    todo = [module]
+    while todo:
+        current = todo.pop()
+        for dep in imported_modules(current, roots, package):
+            if dep not in seen:
+                todo.append(dep)
+            seen.setdefault(dep, set()).add(current)
+    return seen
+
+
+def test_the_import_graph_check_sees_lazy_and_type_checking_imports(tmp_path: Path) -> None:
+    pkg = tmp_path / "pkg"
+    pkg.mkdir()
+    (pkg / "__init__.py").write_text("")
+    (pkg / "models.py").write_text("from pkg import leaf\n")
+    (pkg / "leaf.py").write_text("from typing import TYPE_CHECKING\nif TYPE_CHECKING:\n    from pkg.plugins import R\n")
+    (pkg / "plugins.py").write_text("def f():\n    import pkg.runtime\n")
+    (pkg / "runtime.py").write_text("import json\n")
+    assert import_closure("pkg.models", [tmp_path], "pkg") == {
+        "pkg.leaf": {"pkg.models"}, "pkg.plugins": {"pkg.leaf"}, "pkg.runtime": {"pkg.plugins"}}
+    assert import_closure("pkg.runtime", [tmp_path], "pkg") == {}
+
+
+def test_the_config_models_import_nothing_of_loading_or_the_runtime() -> None:
+    closure = import_closure(MODELS, SOURCE_ROOTS, "fleetmesh.gateway")
+    assert set(closure) <= MODEL_LEAVES, {m: sorted(by) for m, by in closure.items() if m not in MODEL_LEAVES}
+    for leaf in MODEL_LEAVES:  # they really are leaves: nothing else of the gateway behind them
+        assert not imported_modules(leaf, SOURCE_ROOTS, "fleetmesh.gateway"), leaf
+    # the same seen from a fresh interpreter: importing the models loads no other gateway module
+    probe = (f"import sys, {MODELS}; print(sorted(m for m in sys.modules if m.startswith('fleetmesh.gateway.')))")
+    res = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=120, cwd=REPO)
+    assert res.returncode == 0, res.stderr
+    loaded = set(json.loads(res.stdout.strip().replace("'", '"')))
+    assert MODELS in loaded and loaded - {MODELS} <= MODEL_LEAVES
+    assert not loaded & LOADING_AND_RUNTIME
+
+
+def test_config_loading_imports_neither_the_plugin_host_nor_the_runtime() -> None:
+    # load_config is handed the plugin registry by its callers: nothing in loading reaches for it
+    closure = import_closure("fleetmesh.gateway.config", SOURCE_ROOTS, "fleetmesh.gateway")
+    assert set(closure) <= MODEL_LEAVES | {MODELS, "fleetmesh.gateway.yamlsource"}, sorted(closure)

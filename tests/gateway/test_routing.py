@@ -16,13 +16,14 @@ import pytest
 import requests
 import zenoh
 from paho.mqtt.enums import CallbackAPIVersion
+from pydantic import ValidationError
 
 from fleetmesh.gateway import keys
 from fleetmesh.gateway.buffer import DiskBuffer
 from fleetmesh.gateway.bus import Bus, Message
 from fleetmesh.gateway.client import FleetClient
 from fleetmesh.gateway.config import ConfigError, load_config
-from fleetmesh.gateway.configmodels import BusConfig
+from fleetmesh.gateway.configmodels import BusConfig, PlatformConfig
 from fleetmesh.gateway.plugins import registry
 from fleetmesh.gateway.sim import SimConnector
 from fleetmesh.gateway.testing import consumer_bus, free_port, running_gateway, wait_until
@@ -113,6 +114,37 @@ def test_valid_platforms_load_typed(repo: Path, monkeypatch: pytest.MonkeyPatch)
     assert isinstance(by_id["wms"].egress, MQTTEgressConfig) and by_id["wms"].egress.format == "vda5050"
     assert by_id["dashboard"].command == []
     load_config(repo / "examples/configs/secure.yaml", registry())
+
+
+
+def test_a_platforms_egress_is_its_plugins_config_dumped_whole(tmp_path: Path) -> None:
+    from fleetmesh.connectors.mqtt.egress import MQTTEgressConfig
+
+    text = ("platforms:\n  - id: wms\n    egress: {type: mqtt, url: 'mqtt://127.0.0.1:1883', format: vda5050,"
+            " buffer: {path: %s}}\n" % (tmp_path / "b.sqlite"))
+    [wms] = load_config(tmp_path / "p.yaml", registry(), text=text).platforms
+    assert type(wms.egress) is MQTTEgressConfig
+    # a reload compares platforms by their dump: the plugin's own fields are in it, not only the base's
+    dumped = wms.model_dump(mode="json")["egress"]
+    assert dumped["url"] == "mqtt://127.0.0.1:1883" and dumped["format"] == "vda5050"
+    # a plain mapping would become a bare EgressConfig no plugin runs: refused, pointing at load_config
+    with pytest.raises(ValidationError, match="validated by its plugin's Config"):
+        PlatformConfig(id="p", egress={"type": "mqtt"})
+    assert PlatformConfig(id="p", egress=wms.egress).egress is wms.egress
+
+
+def test_load_config_uses_the_registry_it_is_given(tmp_path: Path) -> None:
+    from fleetmesh.gateway.plugins import Registry, get_plugin_manager
+
+    text = ("connectors: [{type: sim, robots: 1}]\n"
+            "platforms: [{id: p, egress: {type: mqtt, url: 'mqtt://127.0.0.1:1883', buffer: {path: %s}}}]\n"
+            % (tmp_path / "b.sqlite"))
+    loaded = load_config(tmp_path / "gw.yaml", registry(), text=text)
+    assert loaded.connectors[0].type == "sim" and loaded.platforms[0].egress is not None
+    with pytest.raises(ConfigError) as err:
+        load_config(tmp_path / "gw.yaml", Registry(get_plugin_manager(load_entry_points=False)), text=text)
+    assert "no connector plugin 'sim'; installed: none" in str(err.value)
+    assert "no egress plugin 'mqtt'; installed: none" in str(err.value)
 
 
 # ---------------------------------------------------------------------- disk buffer
