@@ -35,8 +35,12 @@ APPLICATION = {REPO / "examples" / "demo": {("fleetmesh.gateway.runtime", "Gatew
 SOURCE_ROOTS = sorted(p for p in REPO.glob("*/src") if p.is_dir()) + sorted(REPO.glob("*/*/src"))
 
 
+def _inside(module: str, package: str) -> bool:
+    return module == package or module.startswith(package + ".")
+
+
 def _gateway(module: str) -> bool:
-    return module == "fleetmesh.gateway" or module.startswith("fleetmesh.gateway.")
+    return _inside(module, "fleetmesh.gateway")
 
 
 def forbidden_imports(source: str, in_tests: bool = False, allowed: Collection[tuple[str, str]] = ()) -> list[str]:
@@ -234,11 +238,10 @@ def imported_modules(module: str, roots: list[Path], package: str) -> set[str]:
     if f is None:
         return set()
     out: set[str] = set()
-    inside = (lambda m: m == package or m.startswith(package + "."))
     for node in ast.walk(ast.parse(f.read_text())):
         if isinstance(node, ast.Import):
-            out |= {a.name for a in node.names if inside(a.name)}
-        elif isinstance(node, ast.ImportFrom) and node.module and inside(node.module):
+            out |= {a.name for a in node.names if _inside(a.name, package)}
+        elif isinstance(node, ast.ImportFrom) and node.module and _inside(node.module, package):
             out.add(node.module)
             out |= {f"{node.module}.{a.name}" for a in node.names
                     if _source_of(f"{node.module}.{a.name}", roots) is not None}

@@ -6,13 +6,14 @@ import re
 from pathlib import Path
 
 from fleetmesh.gateway.docgen import render
+from fleetmesh.gateway.plugins import registry
 
 REPO = Path(__file__).resolve().parents[2]
 
 
 def test_config_reference_is_generated_from_the_models() -> None:
     committed = (REPO / "docs" / "config-reference.md").read_text(encoding="utf-8")
-    assert committed == render(), (
+    assert committed == render(registry()), (
         "docs/config-reference.md drifted: run `uv run python -m fleetmesh.gateway.docgen docs/config-reference.md`"
     )
 

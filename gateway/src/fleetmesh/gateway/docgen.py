@@ -95,9 +95,8 @@ def _table(model: type[BaseModel], seen: set[type[BaseModel]], level: int, title
     return lines
 
 
-def render(reg: Registry | None = None) -> str:
-    """The whole reference as markdown."""
-    reg = reg or registry()
+def render(reg: Registry) -> str:
+    """The whole reference as markdown, every plugin of ``reg`` included."""
     seen: set[type[BaseModel]] = set()
     out = [
         "# Config reference",
@@ -124,5 +123,5 @@ def render(reg: Registry | None = None) -> str:
 
 if __name__ == "__main__":  # pragma: no cover
     target = Path(sys.argv[1] if len(sys.argv) > 1 else "docs/config-reference.md")
-    target.write_text(render(), encoding="utf-8")
+    target.write_text(render(registry()), encoding="utf-8")
     print(target)
