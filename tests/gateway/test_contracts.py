@@ -5,13 +5,15 @@ from __future__ import annotations
 import importlib
 
 import pytest
+from pydantic import Field, ValidationError
 
 from fleetmesh.gateway.bus import Bus
-from fleetmesh.gateway.configmodels import BusConfig, GatewaySection
+from fleetmesh.gateway.configmodels import BusConfig, GatewaySection, ServiceConfig
 from fleetmesh.gateway.connector import ConnectorContext, RobotRefused
 from fleetmesh.gateway.counters import GatewayStats
 from fleetmesh.gateway.errors import ConnectorError
 from fleetmesh.gateway.normalize import StateNormalizer
+from fleetmesh.gateway.service import Service
 from fleetmesh.gateway.sim import SimConfig, SimConnector
 from fleetmesh.gateway.testing import free_port
 
@@ -69,3 +71,33 @@ def test_every_connector_error_has_the_one_base_and_a_category(module: str, root
 
 def test_a_refused_robot_id_is_a_connector_error() -> None:
     assert issubclass(RobotRefused, ConnectorError) and issubclass(RobotRefused, ValueError)
+
+
+class _EveryConfig(ServiceConfig):
+    every: float = Field(1.0, gt=0)
+    site: str
+
+
+class _OtherConfig(ServiceConfig):
+    """Another service's model holding the same keys (what a block validated elsewhere may be)."""
+
+    every: float
+    site: str
+
+
+class _EveryService(Service[_EveryConfig]):
+    type_name = "every"
+    Config = _EveryConfig
+
+
+def test_a_service_gets_its_own_config_model_from_the_base() -> None:
+    own = _EveryConfig(type="every", name="tick", every=2.5, site="hall")
+    assert _EveryService(own).config is own  # already its model: kept as it is
+    # a block validated by another model is validated again by the service's Config: its checks ran
+    again = _EveryService(_OtherConfig(type="every", name="tick", site="hall", every=3.0))
+    assert type(again.config) is _EveryConfig and (again.config.every, again.config.site, again.name) == (
+        3.0, "hall", "tick")
+    with pytest.raises(ValidationError, match="greater than 0"):
+        _EveryService(_OtherConfig(type="every", name="tick", site="hall", every=-1.0))
+    with pytest.raises(ValidationError, match="site"):
+        _EveryService(ServiceConfig(type="every", name="tick"))
