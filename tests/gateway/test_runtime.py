@@ -177,13 +177,17 @@ class LateFailureEgress(Egress):
     type_name = "late-failure"
     Config = LateFailureConfig
 
+    def __init__(self, *args: Any) -> None:
+        super().__init__(*args)
+        self.seen: set[str] = set()
+
     async def open(self) -> None:
-        gw = self.context.gateway
-        await wait_until(lambda: all(c.robots and all(r.online for r in c.robots.values())
-                                     for c in gw.contexts.values()), message="robots online")
+        await wait_until(lambda: len(self.seen) == 3, message="every robot online (a state of each heard)")
         raise OSError("cannot bind 127.0.0.1:65000: address already in use")
 
     def encode(self, key: str, model: BaseModel) -> list[tuple[str, bytes]]:
+        if isinstance(model, RobotState):
+            self.seen.add(model.robot_id)
         return []
 
 

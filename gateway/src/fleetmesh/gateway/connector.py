@@ -25,9 +25,7 @@ raises; the handler only does the vendor part.
 from __future__ import annotations
 
 import asyncio
-import json
 import logging
-import time
 from collections.abc import Callable, Mapping
 from datetime import UTC, datetime
 from typing import TYPE_CHECKING, Any, ClassVar, Generic, NoReturn, TypeVar
@@ -37,6 +35,7 @@ from pydantic import BaseModel, ValidationError
 
 from fleetmesh.gateway import keys
 from fleetmesh.gateway.bus import Bus, encoding_for
+from fleetmesh.gateway.commands import CommandPath, reply
 from fleetmesh.gateway.config import ConnectorConfig, GatewaySection
 from fleetmesh.gateway.counters import Counters, GatewayStats
 from fleetmesh.gateway.encoded import DirectJson, Encoded, EncodedTelemetry
@@ -46,7 +45,6 @@ from fleetmesh.gateway.mapping import MappingError, merge_fields
 from fleetmesh.gateway.normalize import StateNormalizer, TelemetryNormalizer
 from fleetmesh.gateway.onchange import ChangeFilter
 from fleetmesh.gateway.ratelimit import RateLimitedLog
-from fleetmesh.gateway.routing import claimed_platform
 from fleetmesh.schemas import (
     Command,
     CommandReply,
@@ -63,6 +61,7 @@ if TYPE_CHECKING:
     from fleetmesh.gateway.bus import Declared
     from fleetmesh.gateway.lvc import LastValueCache
     from fleetmesh.gateway.site import SiteFrames
+    from fleetmesh.gateway.tap import PublishTap
 
 _validate_robot_state = RobotState.__pydantic_validator__.validate_python
 _state_json = DirectJson(RobotState)
@@ -70,10 +69,6 @@ _state_json = DirectJson(RobotState)
 __all__ = ["Connector", "ConnectorContext", "RobotHandle", "RobotRefused", "command_context", "reply"]
 
 log = logging.getLogger(__name__)
-
-Authorizer = Callable[[Command, str | None], str | None]
-"""``(command, issuer) -> reason`` when refused, None when allowed."""
-
 
 class RobotRefused(ConnectorError, ValueError):
     """:meth:`ConnectorContext.robot` would not make a robot of an id; the message was already counted
@@ -87,22 +82,6 @@ class RobotRefused(ConnectorError, ValueError):
 def _preview(value: object) -> str:
     text = repr(value)
     return text if len(text) <= 60 else text[:57] + "..."
-
-
-def _command_id(payload: bytes) -> str:
-    """The id of a command that did not validate, when it has a readable one (so that its sender can
-    match the rejection); ``?`` otherwise."""
-    try:
-        doc = json.loads(payload)  # the stdlib: it reads the NaN that made the command invalid
-    except (ValueError, RecursionError):
-        return "?"
-    cid = doc.get("id") if isinstance(doc, dict) else None
-    return cid if isinstance(cid, str) and 0 < len(cid) <= 200 else "?"
-
-
-def reply(command: Command, status: CommandStatus, message: str = "") -> CommandReply:
-    """A CommandReply to ``command``."""
-    return CommandReply(id=command.id, robot_id=command.robot_id, fleet=command.fleet, status=status, message=message)
 
 
 def command_context(command: Command) -> dict[str, Any]:
@@ -340,9 +319,9 @@ class RobotHandle:
     # ------------------------------------------------------------------ commands
 
     async def answer_command(self, query: zenoh.Query) -> None:
-        """Answer one get on this robot's ``cmd`` key with its CommandReply."""
-        result = await self.context.dispatch(self, query.payload.to_bytes() if query.payload else b"",
-                                             query.attachment.to_string() if query.attachment else None)
+        """Answer one get on this robot's ``cmd`` key with its CommandReply (through the command path)."""
+        result = await self.context.commands.from_bus(self, query.payload.to_bytes() if query.payload else b"",
+                                                      query.attachment.to_string() if query.attachment else None)
         query.reply(str(query.key_expr), result.model_dump_json(exclude_none=True),
                     encoding=encoding_for(CommandReply))
 
@@ -364,8 +343,9 @@ class ConnectorContext:
         stats: GatewayStats,
         gateway: GatewaySection,
         cache: LastValueCache | None = None,
-        authorize: Authorizer | None = None,
+        commands: CommandPath | None = None,
         site: SiteFrames | None = None,
+        tap: PublishTap | None = None,
     ):
         self.connector = connector
         self.config: ConnectorConfig = connector.config
@@ -375,13 +355,18 @@ class ConnectorContext:
         self.stats = stats
         self.gateway = gateway
         self.cache = cache
-        self.authorize = authorize
         self.site = site
+        self.tap = tap
+        """The runtime's publish tap (egresses hear what this connector publishes through it)."""
         self.counters = stats.connector(self.name)
         self.log = logging.getLogger(f"fleetmesh.connector.{self.name}")
         self.ratelog = RateLimitedLog(self.log, gateway.log_interval)
         self.robots: dict[tuple[str, str], RobotHandle] = {}
         self.on_publish: list[Callable[[str, BaseModel, bytes], None]] = []
+        """Hooks handed every published message as a model (tests and tools; egresses use the tap)."""
+        self.commands = commands or CommandPath(bus, None, {self.name: self}, lambda: gateway.command_timeout,
+                                                gateway.log_interval)
+        """The gateway's one command path (alone, without a runtime: this context's robots, no platforms)."""
         # one command queryable per fleet, not per robot: each callback queryable costs Zenoh a thread
         self._cmd_queryables: dict[str, Declared] = {}
 
@@ -424,6 +409,8 @@ class ConnectorContext:
         if self.cache is not None:
             kind = message.kind if isinstance(message, Encoded) else type(message)
             self.cache.update(key, data, encoding_for(kind))
+        if self.tap is not None:
+            self.tap.published(key, message)
         if self.on_publish:
             model = message.model() if isinstance(message, Encoded) else message
             for hook in self.on_publish:
@@ -451,32 +438,13 @@ class ConnectorContext:
         self._cmd_queryables.clear()
 
     async def dispatch(self, robot: RobotHandle, payload: bytes, issuer: str | None) -> CommandReply:
-        """Everything between a command's bytes and its reply, but the vendor part."""
-        started = time.monotonic()
-        try:
-            command = Command.model_validate_json(payload)
-        except ValidationError as exc:
-            err = exc.errors()[0]
-            self.counters.command("rejected", time.monotonic() - started)
-            return CommandReply(id=_command_id(payload), robot_id=robot.robot_id, fleet=robot.fleet,
-                                status=CommandStatus.REJECTED,
-                                message=f"malformed command: {'.'.join(map(str, err['loc']))}: {err['msg']}")
-        if (command.fleet, command.robot_id) != (robot.fleet, robot.robot_id):
-            result = reply(command, CommandStatus.REJECTED,
-                           f"command for {command.fleet}/{command.robot_id} sent to {robot.fleet}/{robot.robot_id}")
-        elif self.authorize is not None and (why := self.authorize(command, issuer)) is not None:
-            who = claimed_platform(issuer)
-            self.ratelog.warning(f"{self.name}:refused:{who}", "refused command %s from %s to %s/%s: %s", command.id,
-                                 who, robot.fleet, robot.robot_id, why,
-                                 extra={**robot.log_extra, "category": "not_permitted"})
-            result = reply(command, CommandStatus.REJECTED, f"not permitted: {why}")
-        else:
-            result = await self._localized(robot, command)
-        robot.counters.command(result.status.value, time.monotonic() - started)
-        return result
+        """A command's bytes to its reply, as a ``get`` on the robot's ``cmd`` key with attachment ``issuer``
+        (through the gateway's one command path: parsed, authorised, executed)."""
+        return await self.commands.from_bus(robot, payload, issuer)
 
-    async def _localized(self, robot: RobotHandle, command: Command) -> CommandReply:
-        """An authorised command: into the robot's own frame (a site pose), within its limits, to the connector."""
+    async def execute(self, robot: RobotHandle, command: Command) -> CommandReply:
+        """An authorised command, as it is: into the robot's own frame (a site pose), within its limits, to the
+        connector. The command path calls it; it neither parses nor authorises again."""
         local, why = self.site.localize(command) if self.site is not None else (command, None)
         if why:
             return reply(command, CommandStatus.REJECTED, why)
@@ -529,6 +497,15 @@ class Connector(Generic[ConfigT]):
     async def run(self, context: ConnectorContext) -> None:
         """Serve the robots until cancelled. Raising is a crash: the runtime restarts it with backoff."""
         raise NotImplementedError
+
+    def actions_of(self, robot: RobotHandle) -> list[str] | None:
+        """The action names this connector takes for ``robot`` (an egress's VDA 5050 factsheet lists them);
+        None when it cannot tell. By default its ``supported_actions``, else its config's ``commands``."""
+        listed = getattr(self, "supported_actions", None)
+        if listed is not None:
+            return list(listed)
+        commands = getattr(self.config, "commands", None)
+        return list(commands) if isinstance(commands, dict) else None
 
     async def handle_command(self, robot: RobotHandle, command: Command) -> CommandReply:
         """Carry out one command on an online robot; by default every command is refused."""

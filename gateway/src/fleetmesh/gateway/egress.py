@@ -20,6 +20,8 @@ The pipeline, the same for every egress:
 1. Every message the gateway publishes (``source: local``, the default) or
    every message on the bus (``source: bus``: the union of all gateways) of a
    robot the platform may ``read``, of the kinds in ``streams``, is encoded.
+   The runtime's tap (:mod:`fleetmesh.gateway.tap`) asks kind and permission
+   first: what the platform does not take is never decoded for it.
 2. Encoded rows are gathered in memory for ``buffer.flush_interval`` and
    appended to the platform's :class:`~fleetmesh.gateway.buffer.DiskBuffer`
    (SQLite, bounded, counted overflow).
@@ -29,10 +31,13 @@ The pipeline, the same for every egress:
    connection is sent again).
 
 Commands from the platform (an MQTT topic, an HTTP endpoint) go through
-:meth:`EgressContext.command`: the platform is the issuer and its permissions
-apply exactly as on the bus; a local robot is dispatched through its
-connector's :meth:`~fleetmesh.gateway.connector.ConnectorContext.dispatch`, a
-robot of another gateway through the bus (whose gateway checks again).
+:meth:`EgressContext.command`, into the gateway's one command path
+(:mod:`fleetmesh.gateway.commands`): the platform is the issuer and its
+permissions apply exactly as on the bus; the command is parsed and authorised
+once and goes, as it is, to the local robot's connector or over the bus to the
+gateway that serves it (which checks again). An egress that overrides
+:meth:`Egress.on_command` also sees every command sent to a robot its platform
+may read, whoever sent it.
 
 Exceptions: :class:`EgressError` is the root; :class:`EgressUnavailable`
 when the platform cannot be reached now (the rows stay buffered).
@@ -42,7 +47,6 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import functools
 import logging
 import sqlite3
 import time
@@ -51,27 +55,19 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, ClassVar, Generic, TypeVar
 
-from pydantic import BaseModel, ValidationError
+from pydantic import BaseModel
 
-from fleetmesh.gateway import keys
 from fleetmesh.gateway.backoff import Backoff
 from fleetmesh.gateway.buffer import DiskBuffer, Row
-from fleetmesh.gateway.bus import Message, QueryError, encoding_for
+from fleetmesh.gateway.bus import Bus
+from fleetmesh.gateway.commands import CommandObserver, CommandPath
 from fleetmesh.gateway.egressconfig import BufferConfig, EgressConfig, Stream
 from fleetmesh.gateway.ratelimit import RateLimitedLog
-from fleetmesh.gateway.routing import PlatformConfig, credentials
-from fleetmesh.schemas import (
-    Command,
-    CommandReply,
-    CommandStatus,
-    OccupancyGrid,
-    Presence,
-    RobotState,
-    Telemetry,
-)
+from fleetmesh.gateway.routing import Authorizer, PlatformConfig
+from fleetmesh.gateway.tap import PublishTap
+from fleetmesh.schemas import Command, CommandReply
 
 if TYPE_CHECKING:
-    from fleetmesh.gateway.connector import ConnectorContext
     from fleetmesh.gateway.runtime import Gateway
 
 __all__ = [
@@ -82,15 +78,13 @@ __all__ = [
     "EgressError",
     "EgressUnavailable",
     "Stream",
+    "buffer_path",
+    "egress_context",
     "open_egress",
     "start_egress",
 ]
 
 log = logging.getLogger(__name__)
-
-_MODELS: dict[str, type[BaseModel]] = {"state": RobotState, "presence": Presence, "telemetry": Telemetry,
-                                       "map": OccupancyGrid}
-
 
 class EgressError(Exception):
     """Root of the egress errors."""
@@ -101,75 +95,80 @@ class EgressUnavailable(EgressError):
 
 
 class EgressContext:
-    """What the runtime gives an egress: its platform, the gateway, the buffer and the command path."""
+    """What the runtime gives an egress, and no more: its platform and config, the bus, its buffer and logs,
+    the platform's read and command permissions, the command path and the publish tap.
 
-    def __init__(self, gateway: Gateway, platform: PlatformConfig, config: EgressConfig):
-        self.gateway = gateway
+    It holds no reference to the gateway: an egress reaches robots only as its platform may.
+    """
+
+    def __init__(self, platform: PlatformConfig, config: EgressConfig, *, bus: Bus, commands: CommandPath,
+                 tap: PublishTap, authorizer: Authorizer, gateway_id: str, log_interval: float,
+                 buffer_path: Path):
         self.platform = platform
         self.config = config
-        self.bus = gateway.bus
+        self.bus = bus
+        """The gateway's bus (an egress that reads it whole, like the dashboard)."""
+        self.gateway_id = gateway_id
+        self.log_interval = log_interval
         self.log = logging.getLogger(f"fleetmesh.egress.{platform.id}")
-        self.ratelog = RateLimitedLog(self.log, gateway.config.gateway.log_interval)
+        self.ratelog = RateLimitedLog(self.log, log_interval)
         self.commands: Counter[str] = Counter()
-        self.buffer = DiskBuffer(self._buffer_path(), max_rows=config.buffer.max_rows,
-                                 max_bytes=config.buffer.max_bytes, overflow=config.buffer.overflow,
-                                 log=self.log, log_interval=gateway.config.gateway.log_interval)
-
-    def _buffer_path(self) -> Path:
-        cfg = self.gateway.config
-        base = cfg.path.parent if cfg.path.name and not str(cfg.path).startswith("<") else Path.cwd()
-        raw = self.config.buffer.path or f"fleetmesh-buffer/{cfg.gateway.id}-{self.platform.id}.sqlite"
-        path = Path(raw).expanduser()
-        return path if path.is_absolute() else base / path
+        """The platform's commands by outcome (``rejected``, ``succeeded``, ...)."""
+        self.buffer = DiskBuffer(buffer_path, max_rows=config.buffer.max_rows, max_bytes=config.buffer.max_bytes,
+                                 overflow=config.buffer.overflow, log=self.log, log_interval=log_interval)
+        self._path = commands
+        self._tap = tap
+        self._authorizer = authorizer
 
     def may_read(self, fleet: str, robot_id: str) -> bool:
         """Whether the platform may read this robot."""
-        return self.gateway.authorizer.may_read(self.platform.id, fleet, robot_id)
+        return self._authorizer.may_read(self.platform.id, fleet, robot_id)
+
+    def permitted(self, command: Command) -> str | None:
+        """Whether the platform may send this command: None when it may, else why not (nothing is sent)."""
+        return self._authorizer.permitted(command, self.platform.id)
 
     async def command(self, payload: bytes | Command) -> CommandReply:
-        """Carry out a command from the platform (issuer: the platform) and return its reply."""
-        pid = self.platform.id
-        if isinstance(payload, Command):
-            command = payload
-        else:
-            try:
-                command = Command.model_validate_json(payload)
-            except ValidationError as exc:
-                err = exc.errors()[0]
-                self.commands["rejected"] += 1
-                return CommandReply(id="?", status=CommandStatus.REJECTED,
-                                    message=f"malformed command: {'.'.join(map(str, err['loc']))}: {err['msg']}")
-        command.issuer = pid
-        why = self.gateway.authorizer.permitted(command, pid) if self.gateway.authorizer.platforms else None
-        if why is not None:
-            self.log.warning("refused command %s from %s to %s/%s: %s", command.id, pid, command.fleet,
-                             command.robot_id, why)
-            result = CommandReply(id=command.id, robot_id=command.robot_id, fleet=command.fleet,
-                                  status=CommandStatus.REJECTED, message=f"not permitted: {why}")
-        else:
-            result = await self._route(command)
+        """Carry out a command from the platform (issuer: the platform) and return its reply. A Command
+        goes through as it is; bytes are parsed once. Counted in :attr:`commands` by outcome."""
+        result = await self._path.from_platform(self.platform, payload, self.log)
         self.commands[result.status.value] += 1
         return result
 
-    async def _route(self, command: Command) -> CommandReply:
-        data = command.model_dump_json(exclude_none=True).encode()
-        attachment = credentials(self.platform)
-        for context in self.gateway.contexts.values():
-            handle = context.robots.get((command.fleet, command.robot_id))
-            if handle is not None:
-                return await context.dispatch(handle, data, attachment)
-        timeout = self.gateway.config.gateway.command_timeout + 1.0
-        try:
-            replies = await self.bus.get(keys.cmd(command.fleet, command.robot_id), data, timeout=timeout,
-                                         encoding=encoding_for(Command), attachment=attachment)
-        except QueryError as exc:
-            return CommandReply(id=command.id, robot_id=command.robot_id, fleet=command.fleet,
-                                status=CommandStatus.FAILED, message=str(exc))
-        if not replies:
-            return CommandReply(id=command.id, robot_id=command.robot_id, fleet=command.fleet,
-                                status=CommandStatus.UNREACHABLE,
-                                message=f"no gateway serves {command.fleet}/{command.robot_id}")
-        return replies[0].model(CommandReply)
+    def actions_of(self, fleet: str, robot_id: str) -> list[str] | None:
+        """The actions the robot's connector takes, when this gateway serves it and can tell."""
+        handle = self._path.robot(fleet, robot_id)
+        return handle.context.connector.actions_of(handle) if handle is not None else None
+
+    def listen(self, hear: Callable[[str, BaseModel], None],
+               unreadable: Callable[[], None] | None = None) -> Callable[[], None]:
+        """Have ``hear(key, model)`` called for every message of the egress's ``source`` and ``streams`` of a
+        robot the platform may read (filtered before anything is decoded); ``unreadable()`` for one of those
+        that does not decode (logged by the tap). Returns what stops it."""
+        return self._tap.listen(self.config.source, self.config.streams, self.may_read, hear, unreadable)
+
+    def observe(self, observer: CommandObserver) -> Callable[[], None]:
+        """Have ``observer(command, reply)`` called for commands sent to robots the platform may read
+        (``reply`` None when the command sets off); returns what stops it."""
+        return self._path.observe(self.may_read, observer)
+
+
+def buffer_path(gateway: Gateway, platform: PlatformConfig, config: EgressConfig) -> Path:
+    """Where a platform's disk buffer lives: its ``buffer.path`` (relative to the config file's folder),
+    by default ``fleetmesh-buffer/<gateway>-<platform>.sqlite``."""
+    cfg = gateway.config
+    base = cfg.path.parent if cfg.path.name and not str(cfg.path).startswith("<") else Path.cwd()
+    raw = config.buffer.path or f"fleetmesh-buffer/{cfg.gateway.id}-{platform.id}.sqlite"
+    path = Path(raw).expanduser()
+    return path if path.is_absolute() else base / path
+
+
+def egress_context(gateway: Gateway, platform: PlatformConfig, config: EgressConfig) -> EgressContext:
+    """The narrow context the runtime gives one platform's egress."""
+    return EgressContext(platform, config, bus=gateway.bus, commands=gateway.commands, tap=gateway.tap,
+                         authorizer=gateway.authorizer, gateway_id=gateway.id,
+                         log_interval=gateway.config.gateway.log_interval,
+                         buffer_path=buffer_path(gateway, platform, config))
 
 
 EgressConfigT = TypeVar("EgressConfigT", bound="EgressConfig")
@@ -194,7 +193,6 @@ class Egress(Generic[EgressConfigT]):
         self._wake = asyncio.Event()
         self._tasks: list[asyncio.Task[None]] = []
         self._unhook: list[Callable[[], None]] = []
-        self._streams = set(config.streams)
         self.encode_errors = 0
 
     # ------------------------------------------------------------------ for subclasses
@@ -236,36 +234,30 @@ class Egress(Generic[EgressConfigT]):
 
     # ------------------------------------------------------------------ pipeline
 
+    def on_command(self, command: Command, reply: CommandReply | None) -> None:
+        """A command to a robot the platform may read, from anyone: ``reply`` None when it sets off, then its
+        outcome. Override to use it (only an overriding egress is told)."""
+
     async def start(self) -> None:
         """Open the buffer, hook the source, start the transport and the sender."""
         try:
             self.buffer.open()
         except (sqlite3.Error, OSError) as exc:  # the file is named: neither error says which it was
             raise OSError(f"buffer {self.buffer.path}: {exc}") from exc
-        gw = self.context.gateway
-        if self.config.source == "local":
-            for ctx in gw.contexts.values():
-                self.attach(ctx)
-        else:
-            sub = gw.bus.subscribe(f"{keys.ROBOT}/**", self._on_bus)
-            self._unhook.append(lambda: gw.bus.undeclare(sub))
+        self._unhook.append(self.context.listen(self._on_publish, self._unreadable))
+        if type(self).on_command is not Egress.on_command:
+            self._unhook.append(self.context.observe(self.on_command))
         await self.open()
         self.spawn(self._flusher(), "flush")
         self.spawn(self._sender(), "send")
         if len(self.buffer):
             self._wake.set()
 
-    def attach(self, context: ConnectorContext) -> None:
-        """Hear what a connector publishes (a ``source: local`` egress; one started later too), until closed."""
-        if self.config.source == "local":
-            context.on_publish.append(self._on_publish)
-            self._unhook.append(functools.partial(context.on_publish.remove, self._on_publish))
+    def _unreadable(self) -> None:
+        self.encode_errors += 1
 
-    def _on_publish(self, key: str, model: BaseModel, data: bytes) -> None:
-        parsed = keys.parse_robot_key(key)
-        if parsed is None or parsed.kind not in self._streams or not self.context.may_read(parsed.fleet,
-                                                                                           parsed.robot_id):
-            return
+    def _on_publish(self, key: str, model: BaseModel) -> None:
+        """One message the platform takes (the tap checked its kind and the platform's read permission)."""
         try:
             rows = self.encode(key, model)
         except Exception as exc:
@@ -273,20 +265,6 @@ class Egress(Generic[EgressConfigT]):
             self.context.ratelog.warning("encode", "cannot encode %s for %s: %s", key, self.platform.id, exc)
             return
         self._pending.extend(rows)
-
-    def _on_bus(self, msg: Message) -> None:
-        parsed = keys.parse_robot_key(msg.key)
-        if parsed is None or msg.deleted or parsed.kind not in self._streams:
-            return
-        if not self.context.may_read(parsed.fleet, parsed.robot_id):
-            return
-        try:
-            model = msg.model(_MODELS[parsed.kind])
-        except (ValueError, KeyError) as exc:
-            self.encode_errors += 1
-            self.context.ratelog.warning("decode", "unreadable %s: %s", msg.key, exc)
-            return
-        self._on_publish(msg.key, model, msg.payload)
 
     def flush(self) -> None:
         """Move what was gathered in memory to the disk buffer now (what cannot be written is counted lost)."""
@@ -363,7 +341,7 @@ async def open_egress(gateway: Gateway, platform: PlatformConfig) -> Egress[Any]
     if cfg is None:
         return None
     cls = gateway.registry.egresses[cfg.type]
-    egress = cls(platform, cfg, EgressContext(gateway, platform, cfg))
+    egress = cls(platform, cfg, egress_context(gateway, platform, cfg))
     started = time.monotonic()
     try:
         await egress.start()

@@ -182,6 +182,15 @@ class Authorizer:
         """The permission part alone, for an already authenticated platform: None when allowed."""
         return self._rules.permitted(command, platform_id)
 
+    def speaks_for(self, command: Command, platform: PlatformConfig) -> str | None:
+        """For a command an egress carries on behalf of ``platform`` (its own credentials): None when
+        allowed, else why not (its permissions, then a secret that is not set: such a platform's commands
+        are all refused, wherever they come from)."""
+        why = self._rules.permitted(command, platform.id)
+        if why is None and platform.token_env and platform.secret() is None:
+            why = f"bad credentials for platform {platform.id!r}"
+        return why
+
     def may_read(self, platform_id: str, fleet: str, robot_id: str) -> bool:
         """Whether the platform may read ``fleet/robot_id``."""
         sel = self._rules.read.get(platform_id)

@@ -23,6 +23,7 @@ import zenoh
 
 from fleetmesh.gateway import keys
 from fleetmesh.gateway.bus import Bus
+from fleetmesh.gateway.commands import CommandPath
 from fleetmesh.gateway.config import ConnectorConfig, LoadedConfig, ServiceConfig
 from fleetmesh.gateway.connector import Connector, ConnectorContext
 from fleetmesh.gateway.counters import GatewayStats
@@ -33,6 +34,7 @@ from fleetmesh.gateway.routing import Authorizer
 from fleetmesh.gateway.service import Service, ServiceContext
 from fleetmesh.gateway.site import SiteFrames
 from fleetmesh.gateway.supervisor import supervise
+from fleetmesh.gateway.tap import PublishTap
 
 if TYPE_CHECKING:
     from fleetmesh.gateway.egress import Egress
@@ -68,6 +70,11 @@ class Gateway:
         self.sites = SiteFrames(self.bus, config.gateway.sites, config.gateway.log_interval)
         self.connectors: list[Connector[Any]] = []
         self.contexts: dict[str, ConnectorContext] = {}
+        self.commands = CommandPath(self.bus, self.authorizer, self.contexts,
+                                    lambda: self.config.gateway.command_timeout, config.gateway.log_interval)
+        """The one command path: the bus's command queryables and every egress send through it."""
+        self.tap = PublishTap(self.bus, config.gateway.log_interval)
+        """What connectors publish (and the bus carries), fanned out to the egresses."""
         self.services: list[Service] = []
         self.extensions: list[Egress[Any]] = []
         self._tasks: list[asyncio.Task[None]] = []
@@ -121,12 +128,11 @@ class Gateway:
                  len(self.services), self.config.bus.mode, self.bus.zid)
 
     def start_connector(self, cfg: ConnectorConfig) -> ConnectorContext:
-        """Build and run the connector of one block (at start and on a reload); a local egress hears it."""
+        """Build and run the connector of one block (at start and on a reload); the egresses hear it
+        through the tap, its robots' commands come through the command path."""
         connector = self.registry.connectors[cfg.type](cfg)
-        context = ConnectorContext(connector, self.bus, self.stats, self.config.gateway, self.cache, self.authorizer,
-                                   self.sites)
-        for egress in self.extensions:
-            egress.attach(context)
+        context = ConnectorContext(connector, self.bus, self.stats, self.config.gateway, self.cache,
+                                   commands=self.commands, site=self.sites, tap=self.tap)
         self.connectors.append(connector)
         self.contexts[context.name] = context
         self._spawn(f"connector {context.name}", lambda: self.health.run(context.name, connector.run(context)),
@@ -227,6 +233,7 @@ class Gateway:
                 await service.close()
             except Exception:
                 log.exception("closing service %s failed", service.name)
+        self.tap.close()
         if self.ops is not None:
             await self.ops.close()
         self.sites.close()

@@ -81,7 +81,6 @@ class PlatformAccess:
     def __init__(self, context: EgressContext):
         self.context = context
         self.platform: str | None = context.platform.id
-        self._authorizer = context.gateway.authorizer
 
     def _probe(self, fleet: str, robot_id: str) -> Command:
         return Command(id="probe", fleet=fleet, robot_id=robot_id, action=MoveTo(pose=Pose()))
@@ -97,7 +96,7 @@ class PlatformAccess:
     def may_command(self, fleet: str, robot_id: str) -> bool:
         if not self.commands:
             return False
-        return self._authorizer.permitted(self._probe(fleet, robot_id), self.context.platform.id) is None
+        return self.context.permitted(self._probe(fleet, robot_id)) is None
 
     async def send(self, command: Command) -> CommandReply:
         return await self.context.command(command)

@@ -74,7 +74,7 @@ class DashboardEgress(Egress):
         cfg: DashboardConfig = config  # type: ignore[assignment]
         self.dashboard = Dashboard(context.bus, PlatformAccess(context), site=cfg.site, map_key=cfg.map_key,
                                    listen=cfg.listen, title=cfg.title,
-                                   log_interval=context.gateway.config.gateway.log_interval,
+                                   log_interval=context.log_interval,
                                    tls=cfg.tls.context() if cfg.tls else None)
 
     async def start(self) -> None:

@@ -66,6 +66,11 @@ class ModbusConnector(Connector[ModbusConfig]):
         finally:
             await self.close()
 
+    def actions_of(self, robot: RobotHandle) -> list[str] | None:
+        """The plans of the device's profile."""
+        device = self.devices.get((robot.fleet, robot.robot_id))
+        return list(device.profile.plans) if device is not None else None
+
     async def handle_command(self, robot: RobotHandle, command: Command) -> CommandReply:
         device = self.devices.get((robot.fleet, robot.robot_id))
         if device is None:

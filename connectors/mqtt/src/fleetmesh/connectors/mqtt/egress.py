@@ -94,8 +94,8 @@ class MQTTEgress(Egress[MQTTEgressConfig]):
         self.reply_topic = config.reply_topic or f"{self.prefix}/reply"
         self.vda = VDA5050Encoder(config.vda5050, emit=self._emit, send=context.command,
                                   replied=self._vda_replied,
-                                  actions_of=self._actions_of) if config.format == "vda5050" else None
-        gateway_id = context.gateway.id
+                                  actions_of=context.actions_of) if config.format == "vda5050" else None
+        gateway_id = context.gateway_id
         self.settings = ClientSettings(
             address=config.address, client_id=config.client_id or f"fleetmesh-{gateway_id}-{platform.id}",
             protocol=config.protocol, username=config.username,
@@ -134,23 +134,6 @@ class MQTTEgress(Egress[MQTTEgressConfig]):
         """Rows made outside the bus path (an order's progress), into the buffer now."""
         self._pending.extend(rows)
         self.flush()
-
-    def _actions_of(self, fleet: str, robot_id: str) -> list[str] | None:
-        """The actions the robot's connector takes, when this gateway serves it and can tell."""
-        for ctx in self.context.gateway.contexts.values():
-            if (fleet, robot_id) in ctx.robots:
-                connector = ctx.connector
-                listed = getattr(connector, "supported_actions", None)
-                if listed is not None:
-                    return list(listed)
-                devices = getattr(connector, "devices", None)  # modbus: the plans of the device's profile
-                device = devices.get((fleet, robot_id)) if isinstance(devices, dict) else None
-                plans = getattr(getattr(device, "profile", None), "plans", None)
-                if isinstance(plans, dict):
-                    return list(plans)
-                commands = getattr(connector.config, "commands", None)
-                return list(commands) if isinstance(commands, dict) else None
-        return None
 
     def _robot_connection(self, agv: AGV) -> None:
         """A connection of the robot's own, whose last will tells the platform it broke off."""

@@ -139,7 +139,7 @@ class WebhookEgress(Egress[WebhookEgressConfig]):
         """One POST of ``items`` (none: a probe); EgressUnavailable when the platform gave no usable answer."""
         body = b"".join([
             b'{"platform":', json.dumps(self.platform.id).encode(), b',"gateway":',
-            json.dumps(self.context.gateway.id).encode(), b',"messages":[',
+            json.dumps(self.context.gateway_id).encode(), b',"messages":[',
             b",".join(b'{"key":' + json.dumps(k).encode() + b',"data":' + p + b"}" for k, p in items), b"]}"])
         cfg = self.config
         try:

@@ -1,0 +1,198 @@
+"""The one command path: every command parsed once, authorised once, routed once.
+
+Commands come in two ways:
+
+* :meth:`CommandPath.from_bus`: a ``get`` on a robot's ``cmd`` key that this
+  gateway serves (its attachment carries the platform's credentials);
+* :meth:`CommandPath.from_platform`: an egress on behalf of its platform (an
+  MQTT topic, an HTTP endpoint, the dashboard), the platform being the issuer.
+
+Either way the command is parsed once (a :class:`~fleetmesh.schemas.Command`
+object goes through as it is), judged once by the
+:class:`~fleetmesh.gateway.routing.Authorizer`, and then handed, still the
+same object, to the connector that serves the robot
+(:meth:`~fleetmesh.gateway.connector.ConnectorContext.execute`), or, for a
+robot of another gateway, sent over the bus once (whose gateway judges it
+again: it trusts no one).
+
+Egresses may watch the commands to robots their platform may read (whoever
+sent them): an observer is called with ``(command, None)`` once the command is
+authorised and on its way, and with ``(command, reply)`` when its outcome is
+known.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+from collections.abc import Callable, Mapping
+from typing import TYPE_CHECKING, Protocol
+
+from pydantic import ValidationError
+
+from fleetmesh.gateway import keys
+from fleetmesh.gateway.bus import Bus, QueryError, encoding_for
+from fleetmesh.gateway.ratelimit import RateLimitedLog
+from fleetmesh.gateway.routing import Authorizer, PlatformConfig, claimed_platform, credentials
+from fleetmesh.schemas import Command, CommandReply, CommandStatus
+
+if TYPE_CHECKING:
+    from fleetmesh.gateway.connector import ConnectorContext, RobotHandle
+
+__all__ = ["CommandObserver", "CommandPath", "command_id", "parse_command", "reply"]
+
+log = logging.getLogger(__name__)
+
+CommandObserver = Callable[[Command, CommandReply | None], None]
+"""``(command, None)`` when an authorised command sets off, ``(command, reply)`` when its outcome is known."""
+
+
+class _MayRead(Protocol):
+    def __call__(self, fleet: str, robot_id: str) -> bool: ...
+
+
+def reply(command: Command, status: CommandStatus, message: str = "") -> CommandReply:
+    """A CommandReply to ``command``."""
+    return CommandReply(id=command.id, robot_id=command.robot_id, fleet=command.fleet, status=status, message=message)
+
+
+def command_id(payload: bytes) -> str:
+    """The id of a command that did not validate, when it has a readable one (so that its sender can
+    match the rejection); ``?`` otherwise."""
+    try:
+        doc = json.loads(payload)  # the stdlib: it reads the NaN that made the command invalid
+    except (ValueError, RecursionError):
+        return "?"
+    cid = doc.get("id") if isinstance(doc, dict) else None
+    return cid if isinstance(cid, str) and 0 < len(cid) <= 200 else "?"
+
+
+def parse_command(payload: bytes | Command, *, echo_id: bool = True) -> Command | CommandReply:
+    """The Command of a payload (a Command as it is), or the ``rejected`` reply saying why it is none (with
+    the payload's readable id when ``echo_id``, else ``?``)."""
+    if isinstance(payload, Command):
+        return payload
+    try:
+        return Command.model_validate_json(payload)
+    except ValidationError as exc:
+        err = exc.errors()[0]
+        return CommandReply(id=command_id(payload) if echo_id else "?", status=CommandStatus.REJECTED,
+                            message=f"malformed command: {'.'.join(map(str, err['loc']))}: {err['msg']}")
+
+
+class CommandPath:
+    """Parses, authorises and routes every command of one gateway; see the module docstring.
+
+    ``contexts`` is the runtime's live mapping of connector contexts (robots are looked up in it at each
+    command); ``command_timeout`` gives the gateway's current command timeout (it may change on a reload).
+    """
+
+    def __init__(self, bus: Bus, authorizer: Authorizer | None, contexts: Mapping[str, ConnectorContext],
+                 command_timeout: Callable[[], float], log_interval: float = 10.0):
+        self.bus = bus
+        self.authorizer = authorizer
+        self.contexts = contexts
+        self.command_timeout = command_timeout
+        self.parsed = 0
+        """Commands parsed from bytes so far (each command is parsed once)."""
+        self._observers: list[tuple[_MayRead, CommandObserver]] = []
+        self._ratelog = RateLimitedLog(log, log_interval)
+
+    # ------------------------------------------------------------------ observers
+
+    def observe(self, may_read: _MayRead, observer: CommandObserver) -> Callable[[], None]:
+        """Call ``observer`` for the commands to robots ``may_read`` admits; returns what stops it."""
+        entry = (may_read, observer)
+        self._observers.append(entry)
+        return lambda: self._observers.remove(entry) if entry in self._observers else None
+
+    def _notify(self, command: Command, result: CommandReply | None) -> None:
+        for may_read, observer in list(self._observers):
+            try:
+                if may_read(command.fleet, command.robot_id):
+                    observer(command, result)
+            except Exception as exc:  # an observer's bug stays its own
+                self._ratelog.error("observer", "a command observer failed on %s: %r", command.id, exc)
+
+    # ------------------------------------------------------------------ entries
+
+    def _parse(self, payload: bytes | Command, echo_id: bool = True) -> Command | CommandReply:
+        if not isinstance(payload, Command):
+            self.parsed += 1
+        return parse_command(payload, echo_id=echo_id)
+
+    async def from_bus(self, robot: RobotHandle, payload: bytes, attachment: str | None) -> CommandReply:
+        """A command from a ``get`` on ``robot``'s ``cmd`` key, with the query's attachment."""
+        started = time.monotonic()
+        context = robot.context
+        command = self._parse(payload)
+        if isinstance(command, CommandReply):
+            context.counters.command("rejected", time.monotonic() - started)
+            return command.model_copy(update={"robot_id": robot.robot_id, "fleet": robot.fleet})
+        if (command.fleet, command.robot_id) != (robot.fleet, robot.robot_id):
+            result = reply(command, CommandStatus.REJECTED,
+                           f"command for {command.fleet}/{command.robot_id} sent to {robot.fleet}/{robot.robot_id}")
+        elif self.authorizer is not None and (why := self.authorizer(command, attachment)) is not None:
+            who = claimed_platform(attachment)
+            context.ratelog.warning(f"{context.name}:refused:{who}", "refused command %s from %s to %s/%s: %s",
+                                    command.id, who, robot.fleet, robot.robot_id, why,
+                                    extra={**robot.log_extra, "category": "not_permitted"})
+            result = reply(command, CommandStatus.REJECTED, f"not permitted: {why}")
+        else:
+            result = await self._local(robot, command)
+        robot.counters.command(result.status.value, time.monotonic() - started)
+        return result
+
+    async def from_platform(self, platform: PlatformConfig, payload: bytes | Command,
+                            refused: logging.Logger | None = None) -> CommandReply:
+        """A command from an egress of ``platform`` (the issuer): to the local robot, else over the bus.
+        A refusal is logged on ``refused`` (the egress's log)."""
+        command = self._parse(payload, echo_id=False)  # as before: a platform's unreadable command is "?"
+        if isinstance(command, CommandReply):
+            return command
+        pid = command.issuer = platform.id
+        why = self.authorizer.speaks_for(command, platform) if self.authorizer is not None else None
+        if why is not None:
+            (refused or log).warning("refused command %s from %s to %s/%s: %s", command.id, pid, command.fleet,
+                                     command.robot_id, why)
+            return reply(command, CommandStatus.REJECTED, f"not permitted: {why}")
+        robot = self.robot(command.fleet, command.robot_id)
+        if robot is not None:
+            started = time.monotonic()
+            result = await self._local(robot, command)
+            robot.counters.command(result.status.value, time.monotonic() - started)
+            return result
+        self._notify(command, None)
+        result = await self._remote(command, platform)
+        self._notify(command, result)
+        return result
+
+    # ------------------------------------------------------------------ routes
+
+    def robot(self, fleet: str, robot_id: str) -> RobotHandle | None:
+        """The handle of the robot when a connector of this gateway serves it."""
+        for context in self.contexts.values():
+            handle = context.robots.get((fleet, robot_id))
+            if handle is not None:
+                return handle
+        return None
+
+    async def _local(self, robot: RobotHandle, command: Command) -> CommandReply:
+        self._notify(command, None)
+        result = await robot.context.execute(robot, command)
+        self._notify(command, result)
+        return result
+
+    async def _remote(self, command: Command, platform: PlatformConfig) -> CommandReply:
+        data = command.model_dump_json(exclude_none=True).encode()
+        try:
+            replies = await self.bus.get(keys.cmd(command.fleet, command.robot_id), data,
+                                         timeout=self.command_timeout() + 1.0, encoding=encoding_for(Command),
+                                         attachment=credentials(platform))
+        except QueryError as exc:
+            return reply(command, CommandStatus.FAILED, str(exc))
+        if not replies:
+            return reply(command, CommandStatus.UNREACHABLE,
+                         f"no gateway serves {command.fleet}/{command.robot_id}")
+        return replies[0].model(CommandReply)
