@@ -12,9 +12,19 @@ import pytest
 from fleetmesh.connectors.massrobotics.egress import MassRoboticsEgress
 from fleetmesh.connectors.massrobotics.report import NAMESPACE
 from fleetmesh.gateway import keys
+from fleetmesh.gateway.client import FleetClient
 from fleetmesh.gateway.config import ConfigError, load_config
-from fleetmesh.gateway.testing import running_gateway, wait_until
-from fleetmesh.schemas import RegistrationSource, RegistrationStatus, SiteRegistration, Transform2D
+from fleetmesh.gateway.testing import consumer_bus, running_gateway, wait_until
+from fleetmesh.schemas import (
+    CommandStatus,
+    MoveTo,
+    Pose,
+    RegistrationSource,
+    RegistrationStatus,
+    SiteRegistration,
+    Transform2D,
+)
+from fleetmesh.schemas.models import FollowRoute, Waypoint
 
 from .conftest import DeafPlatform, Platform, check
 
@@ -197,3 +207,61 @@ platforms:
 """
     with pytest.raises(ConfigError, match=error):
         load_config("x.yaml", text=text)
+
+
+def _moving_config(tmp_path: Path, url: str) -> str:
+    """Platform coord reads fleet a (massrobotics egress); platform fm commands it over the bus."""
+    return f"""
+        connectors:
+          - {{type: sim, name: a, fleet: a, robots: 2, rate: 20}}
+        platforms:
+          - id: coord
+            read: ["a/*"]
+            egress:
+              type: massrobotics
+              url: {url}
+              status_interval: 0.2
+              backoff: {{initial: 0.05, maximum: 0.2}}
+              buffer: {{path: {tmp_path}/coord.sqlite, flush_interval: 0.02}}
+          - {{id: fm, token_env: FM_TOKEN, command: ["a/*"]}}
+    """
+
+
+def _with_destinations(platform: Platform, robot: str) -> list[dict]:
+    return [m for m in platform.of("statusReport", amr("a", robot)) if "destinations" in m]
+
+
+async def test_a_robot_sent_on_a_move_reports_its_destinations_and_path_until_it_arrives(
+        tmp_path, platform: Platform, monkeypatch):
+    """A move sent by another platform over the bus: the robot's status reports carry the stops ahead with
+    their predicted arrival and its short-term path toward them, then none once it has arrived."""
+    monkeypatch.setenv("FM_TOKEN", "fm-secret")
+    async with running_gateway(_moving_config(tmp_path, platform.url)) as gw, consumer_bus(gw) as bus:
+        await wait_until(lambda: platform.of("statusReport", amr("a", "sim-0")), message="first reports")
+        client = FleetClient(bus, "fm", "fm-secret")
+        first = await client.send("a", "sim-0", MoveTo(pose=Pose(x=-3.0, y=-3.0, theta=0.5)), timeout=30)
+        assert first.status is CommandStatus.SUCCEEDED, first
+        moving = _with_destinations(platform, "sim-0")
+        assert len(moving) >= 3, "reports while it drove there"
+        route = FollowRoute(waypoints=[Waypoint(pose=Pose(x=-3.0, y=-1.0)), Waypoint(pose=Pose(x=-1.0, y=-1.0))])
+        second = await client.send("a", "sim-0", route, timeout=30)
+        assert second.status is CommandStatus.SUCCEEDED, second
+        done = len(platform.messages)
+        await wait_until(lambda: len(platform.messages) > done + 4, message="reports after the route")
+    for m in _with_destinations(platform, "sim-0"):
+        check(m)
+        assert 1 <= len(m["path"]) <= 10 and all(_at(p) > _at(m) for p in m["destinations"] + m["path"])
+        assert [_at(p) for p in m["path"]] == sorted(_at(p) for p in m["path"])
+        assert "planarDatumUUID" not in m["destinations"][0], "the robot's own frame: no datum named"
+    assert [(d["x"], d["y"]) for d in moving[0]["destinations"]] == [(-3.0, -3.0)]
+    here = moving[0]["location"]
+    step = moving[0]["path"][0]
+    assert abs(((step["x"] - here["x"]) ** 2 + (step["y"] - here["y"]) ** 2) ** 0.5 - 1.0) < 0.05, \
+        "one second ahead at the sim's 1 m/s"
+    on_route = [m for m in _with_destinations(platform, "sim-0") if m["destinations"][-1]["x"] == -1.0]
+    assert on_route, "reports along the route"
+    assert [(d["x"], d["y"]) for d in on_route[0]["destinations"]] == [(-3.0, -1.0), (-1.0, -1.0)]
+    assert [(d["x"], d["y"]) for d in on_route[-1]["destinations"]] == [(-1.0, -1.0)], "a stop reached leaves"
+    after = platform.of("statusReport", amr("a", "sim-0"))[-1]
+    assert "destinations" not in after and "path" not in after, "arrived: nothing ahead"
+    assert not _with_destinations(platform, "sim-1"), "only the robot that was sent"

@@ -110,7 +110,8 @@ async def test_sim_robot_as_agv_drives_orders_node_by_node(broker: Any, publishe
         listed = {a["actionType"] for a in fs[-1]["protocolFeatures"]["agvActions"]}
         assert {"startPause", "stopPause", "cancelOrder", "initPosition", "stateRequest",
                 "factsheetRequest"} <= listed and "startCharging" not in listed  # the sim cannot dock
-        assert view.docs("visualization")[-1]["agvPosition"]["mapId"] == "hall"
+        shown = await wait_until(lambda: view.docs("visualization"), message="a visualization")  # its own topic
+        assert shown[-1]["agvPosition"]["mapId"] == "hall"
 
         # initPosition (sent under 'instantActions', as vda-5050-lib does): the robot stands at (0, 0) on n0.
         publisher.publish(f"{BASE}/instantActions", instant([{

@@ -151,6 +151,9 @@ class CommandPath:
         command = self._parse(payload, echo_id=False)  # as before: a platform's unreadable command is "?"
         if isinstance(command, CommandReply):
             return command
+        if not (keys.is_segment(command.fleet) and keys.is_segment(command.robot_id)):  # e.g. a wildcard
+            return reply(command, CommandStatus.REJECTED,
+                         f"malformed command: {command.fleet[:60]!r}/{command.robot_id[:60]!r} is not one robot")
         pid = command.issuer = platform.id
         why = self.authorizer.speaks_for(command, platform) if self.authorizer is not None else None
         if why is not None:

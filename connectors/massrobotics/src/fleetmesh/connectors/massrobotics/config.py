@@ -95,6 +95,9 @@ class MassRoboticsEgressConfig(EgressConfig):
     ack_timeout: float = Field(5.0, gt=0, le=300, allow_inf_nan=False,
                                description="Seconds the platform has to answer the ping after each batch (what it "
                                            "answered is delivered; otherwise the batch is sent again).")
+    arrival_radius: float = Field(0.5, gt=0, le=100, allow_inf_nan=False,
+                                  description="Metres within which a stop of the robot's move counts as reached "
+                                              "(it leaves the status report's destinations and path).")
     map_id: str = Field("map", min_length=1, max_length=200,
                         description="Map id of a robot pose that names no frame (it names the planarDatum).")
     planar_datums: dict[str, uuid.UUID] = Field(

@@ -5,8 +5,11 @@ platform may read is one AMR with a stable ``uuid`` (uuid5 of fleet and robot
 id). Its ``identityReport`` goes first on every connection, before its first
 ``statusReport`` there, and again when its vendor or model changes; status
 reports follow RobotState, at most one per ``status_interval`` per robot
-unless its operationalState or errorCodes change; a robot that goes offline
-gets one ``offline`` status at its last location.
+unless its operationalState or errorCodes change (or a stop of its move is
+reached); a robot that goes offline gets one ``offline`` status at its last
+location. A robot sent on a move (``move_to``, ``follow_route``, through this
+gateway, by any platform) has the stops ahead as ``destinations`` and its
+short-term ``path`` in its status reports until the move ends.
 
 Delivery is the gateway's egress pipeline (:mod:`fleetmesh.gateway.egress`):
 reports are buffered on disk and sent in order; while the WebSocket is down
@@ -41,7 +44,7 @@ from fleetmesh.gateway.sdk import (
     PlatformConfig,
     hookimpl,
 )
-from fleetmesh.schemas import Presence, RobotState
+from fleetmesh.schemas import Command, CommandReply, Presence, RobotState
 
 __all__ = ["HeaderMask", "MassRoboticsEgress", "MassRoboticsEgressConfig", "fleetmesh_egresses"]
 
@@ -101,6 +104,11 @@ class MassRoboticsEgress(Egress):
         if isinstance(model, Presence):
             return self.reports.on_presence(model)
         return []
+
+    def on_command(self, command: Command, reply: CommandReply | None) -> None:
+        """A move sent to a robot (by any platform): its stops become the status reports' destinations and
+        path (see :mod:`fleetmesh.connectors.massrobotics.report`)."""
+        self.reports.on_command(command, reply)
 
     async def deliver(self, items: list[tuple[str, bytes]]) -> None:
         ws = self.ws

@@ -1,7 +1,17 @@
 """RobotState and Presence as MassRobotics AMR Interop ``identityReport`` and ``statusReport`` messages.
 
 Pure mapping plus the per-robot memory the egress needs (its UUID, the last
-identity sent, the last location, when its last status report went out); no I/O.
+identity sent, the last location, when its last status report went out, the
+stops of the move it was sent on); no I/O.
+
+``destinations`` and ``path`` come from the commands the gateway carried to the
+robot (``move_to``: one stop, ``follow_route``: its stops with a pose): the
+stops not reached yet (at most 10, the standard's limit) with the predicted
+time of arrival, and the short-term path, where the robot will be each second
+of the next ~10 s if it drives straight from stop to stop. Both assume its
+current speed (its ``maxSpeed`` when it stands, else 1 m/s); a stop counts as
+reached within ``arrival_radius``. The move's outcome (succeeded, failed,
+cancelled, refused) ends them, as does a ``cancel`` or ``init_position``.
 """
 
 from __future__ import annotations
@@ -12,13 +22,25 @@ import time
 import uuid
 from collections import Counter
 from dataclasses import dataclass
+from datetime import datetime, timedelta
 from typing import Any
 
 from fleetmesh.connectors.massrobotics.config import Identity, MassRoboticsEgressConfig
 from fleetmesh.gateway.sdk import CompiledMapping, Selector, compile_mapping, merge_fields
-from fleetmesh.schemas import OperationalState, Presence, PresenceStatus, RobotState
+from fleetmesh.schemas import (
+    Command,
+    CommandReply,
+    CommandStatus,
+    OperationalState,
+    Pose,
+    Presence,
+    PresenceStatus,
+    RobotState,
+)
+from fleetmesh.schemas.models import FollowRoute, MoveTo
 
-__all__ = ["NAMESPACE", "ReportEncoder", "datum_uuid", "quaternion", "robot_uuid", "status_report"]
+__all__ = ["NAMESPACE", "Plan", "ReportEncoder", "datum_uuid", "predicted", "quaternion", "robot_uuid",
+           "status_report"]
 
 NAMESPACE = uuid.UUID("1bc99927-8986-4109-92cb-78f67a84a84d")
 """fleetmesh's UUID namespace for MassRobotics ids (uuid5): the same robot has the same UUID on every gateway."""
@@ -65,21 +87,104 @@ def _finite(*values: float) -> bool:
     return all(math.isfinite(v) for v in values)
 
 
+def frames(state: RobotState, cfg: MassRoboticsEgressConfig) -> dict[str | None, tuple[Pose, str]]:
+    """The robot's finite poses by frame name, with their planarDatum: its own (also under None: a command
+    pose that names no frame is in the robot's own frame), and its site pose when registered."""
+    out: dict[str | None, tuple[Pose, str]] = {}
+    pose = state.pose
+    if pose is not None and _finite(pose.x, pose.y, pose.theta):
+        name = pose.frame_id or cfg.map_id
+        out[name] = out[None] = (pose, datum_uuid(f"map/{state.fleet}", name, cfg.planar_datums))
+    site = state.site_pose
+    if site is not None and site.frame_id and _finite(site.x, site.y, site.theta):
+        out[site.frame_id] = (site, datum_uuid("site", site.frame_id, cfg.planar_datums))
+    return out
+
+
 def location(state: RobotState, cfg: MassRoboticsEgressConfig) -> dict[str, Any] | None:
     """Where the robot is: its site pose (planarDatum: the site) when registered, else its own pose
     (planarDatum: its map); None without a finite pose."""
     site = state.site_pose
     if site is not None and site.frame_id:
+        if not _finite(site.x, site.y, site.theta):
+            return None
         pose, datum = site, datum_uuid("site", site.frame_id, cfg.planar_datums)
-    elif state.pose is not None:
-        pose = state.pose
-        name = pose.frame_id or cfg.map_id
-        datum = datum_uuid(f"map/{state.fleet}", name, cfg.planar_datums)
+    elif None in (known := frames(state, cfg)):
+        pose, datum = known[None]
     else:
         return None
-    if not _finite(pose.x, pose.y, pose.theta):
-        return None
     return {"x": pose.x, "y": pose.y, "z": 0.0, "angle": quaternion(pose.theta), "planarDatum": datum}
+
+
+PATH_HORIZON = 10
+"""Seconds of short-term path, one point a second (the standard: "~10 sec", at most 10 items)."""
+MAX_DESTINATIONS = 10
+"""The standard's limit of ``destinations``."""
+
+
+@dataclass
+class Plan:
+    """The stops of the move a robot was sent on, not reached yet, and the command that sent it."""
+
+    command: Command
+    stops: list[Pose]
+
+
+def plan_of(command: Command) -> Plan | None:
+    """The stops of a move command (a stop without a pose or with a non-finite one is left out)."""
+    action = command.action
+    if isinstance(action, MoveTo):
+        poses: list[Pose | None] = [action.pose]
+    elif isinstance(action, FollowRoute):
+        poses = [w.pose for w in action.waypoints]
+    else:
+        return None
+    return Plan(command, [p for p in poses if p is not None and _finite(p.x, p.y, p.theta)])
+
+
+def _point(moment: datetime, x: float, y: float, yaw: float, datum: str | None) -> dict[str, Any]:
+    out: dict[str, Any] = {"timestamp": _stamp(moment), "x": x, "y": y, "z": 0.0, "angle": quaternion(yaw)}
+    if datum is not None:
+        out["planarDatumUUID"] = datum
+    return out
+
+
+def predicted(state: RobotState, stops: list[Pose], cfg: MassRoboticsEgressConfig, speed: float,
+              reported_datum: str) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
+    """``destinations`` and ``path`` of a robot with these stops ahead (see the module docstring); stops in a
+    frame the robot has no pose in are left out. ``reported_datum``: the planarDatum of its reported location
+    (a point in another datum names its own)."""
+    known = frames(state, cfg)
+    destinations: list[dict[str, Any]] = []
+    path: list[dict[str, Any]] = []
+    placed = [(stop, known[stop.frame_id]) for stop in stops if stop.frame_id in known]
+    if not placed:
+        return destinations, path
+    start = state.timestamp
+    here, datum = placed[0][1]
+    x, y, travelled, tick = here.x, here.y, 0.0, 1
+    for stop, (robot_pose, stop_datum) in placed:
+        if stop_datum != datum:  # another frame: start again from where the robot is in that one
+            x, y, datum = robot_pose.x, robot_pose.y, stop_datum
+        named = None if datum == reported_datum else datum
+        length = math.hypot(stop.x - x, stop.y - y)
+        heading = math.atan2(stop.y - y, stop.x - x) if length > 0 else stop.theta
+        while len(path) < PATH_HORIZON and tick * speed <= travelled + length:
+            along = tick * speed - travelled
+            path.append(_point(start + timedelta(seconds=tick), x + (stop.x - x) * along / length,
+                               y + (stop.y - y) * along / length, heading, named))
+            tick += 1
+        travelled += length
+        if len(destinations) < MAX_DESTINATIONS:
+            destinations.append(_point(start + timedelta(seconds=travelled / speed), stop.x, stop.y, stop.theta,
+                                       named))
+        x, y = stop.x, stop.y
+    if len(path) < PATH_HORIZON:  # it gets there within the horizon: the path ends at the last stop
+        end = _point(start + timedelta(seconds=travelled / speed), x, y, placed[-1][0].theta,
+                     None if datum == reported_datum else datum)
+        if not path or path[-1] != end:
+            path.append(end)
+    return destinations, path
 
 
 def status_report(state: RobotState, cfg: MassRoboticsEgressConfig) -> dict[str, Any] | None:
@@ -112,7 +217,9 @@ class _Robot:
     identity: dict[str, Any] | None = None
     location: dict[str, Any] | None = None
     last_sent: float = -math.inf
-    last_key: tuple[str, tuple[str, ...]] | None = None
+    last_key: tuple[Any, ...] | None = None
+    plan: Plan | None = None
+    """The move it was sent on, while its stops are not all reached."""
 
 
 class ReportEncoder:
@@ -166,7 +273,8 @@ class ReportEncoder:
             self.counts["no_location"] += 1
             return rows
         robot.location = report["location"]
-        key = (report["operationalState"], tuple(report.get("errorCodes", ())))
+        ahead = self._ahead(robot, state, report)
+        key = (report["operationalState"], tuple(report.get("errorCodes", ())), ahead)
         now = time.monotonic()
         if key == robot.last_key and now - robot.last_sent < self.cfg.status_interval:
             self.counts["rate_limited"] += 1
@@ -174,6 +282,44 @@ class ReportEncoder:
         robot.last_sent, robot.last_key = now, key
         rows.append(self._row("statusReport", robot, report))
         return rows
+
+    def _ahead(self, robot: _Robot, state: RobotState, report: dict[str, Any]) -> int:
+        """Drop the stops the robot reached, add ``destinations`` and ``path`` to ``report``; how many stops
+        are ahead (a stop reached is a change: its report is not held back)."""
+        plan = robot.plan
+        if plan is None:
+            return 0
+        known = frames(state, self.cfg)
+        radius = self.cfg.arrival_radius
+        while plan.stops and (here := known.get(plan.stops[0].frame_id)) is not None and \
+                math.hypot(plan.stops[0].x - here[0].x, plan.stops[0].y - here[0].y) <= radius:
+            plan.stops.pop(0)
+        if not plan.stops:
+            return 0
+        v = state.velocity
+        speed = v.linear if v is not None and math.isfinite(v.linear) and v.linear > 0.05 else \
+            (robot.identity or {}).get("maxSpeed") or 1.0
+        destinations, path = predicted(state, plan.stops, self.cfg, speed, report["location"]["planarDatum"])
+        if destinations:
+            report["destinations"] = destinations
+            report["path"] = path
+        return len(plan.stops)
+
+    def on_command(self, command: Command, result: CommandReply | None) -> None:
+        """A command to a robot: a move sets its stops (``result`` None: on its way), its outcome or a
+        successful cancel or init_position ends them (an ``accepted`` move is still under way)."""
+        robot = self._robot(command.fleet, command.robot_id)
+        if result is None:
+            plan = plan_of(command)
+            if plan is not None:  # a new move replaces the last (one with no pose we can place: unknown stops)
+                robot.plan = plan if plan.stops else None
+                self.counts["moves"] += 1
+            return
+        current = robot.plan
+        move_ended = current is not None and current.command is command and result.status is not CommandStatus.ACCEPTED
+        stopped = command.action.type in ("cancel", "init_position") and result.status is CommandStatus.SUCCEEDED
+        if move_ended or stopped:
+            robot.plan = None
 
     def on_presence(self, presence: Presence) -> list[Row]:
         """An offline robot: a status report ``offline`` at its last location (none if it never had one)."""

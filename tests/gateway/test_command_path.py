@@ -1,0 +1,217 @@
+"""The one command path: a command from an egress or the bus is parsed once, authorised once, and reaches the
+connector as it is; egresses that ask are told of the commands to robots their platform may read; the publish
+tap decodes only what some egress takes."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+from pathlib import Path
+from typing import Any, ClassVar, Literal
+
+import pytest
+from pydantic import BaseModel
+
+from fleetmesh.gateway.bus import QueryError
+from fleetmesh.gateway.client import FleetClient
+from fleetmesh.gateway.config import ConnectorConfig
+from fleetmesh.gateway.connector import Connector, ConnectorContext, RobotHandle, reply
+from fleetmesh.gateway.egress import Egress, EgressConfig
+from fleetmesh.gateway.encoded import Encoded
+from fleetmesh.gateway.hookspecs import hookimpl
+from fleetmesh.gateway.plugins import Registry, get_plugin_manager
+from fleetmesh.gateway.runtime import Gateway
+from fleetmesh.gateway.testing import consumer_bus, running_gateway, wait_until
+from fleetmesh.schemas import Command, CommandReply, CommandStatus, Pause
+
+
+class KeeperConfig(ConnectorConfig):
+    type: Literal["keeper"] = "keeper"
+
+
+class KeeperConnector(Connector[KeeperConfig]):
+    """Two robots (k0, k1) that keep every command they get, as they got it."""
+
+    type_name = "keeper"
+    protocol = "test"
+    Config = KeeperConfig
+    got: ClassVar[list[Command]] = []
+
+    async def run(self, context: ConnectorContext) -> None:
+        robots = [context.robot("k0"), context.robot("k1")]
+        tick = 0
+        while True:
+            tick += 1
+            for robot in robots:
+                robot.update({"task_id": f"t{tick}"})  # JSON without a model (the direct path)
+            await asyncio.sleep(0.05)
+
+    async def handle_command(self, robot: RobotHandle, command: Command) -> CommandReply:
+        type(self).got.append(command)
+        return reply(command, CommandStatus.SUCCEEDED, "kept")
+
+
+class WatcherConfig(EgressConfig):
+    type: Literal["watcher"] = "watcher"
+
+
+class WatcherEgress(Egress[WatcherConfig]):
+    """Delivers nowhere; keeps what it encodes and the commands it is told of."""
+
+    type_name = "watcher"
+    Config = WatcherConfig
+
+    def __init__(self, *args: Any) -> None:
+        super().__init__(*args)
+        self.encoded: list[str] = []
+        self.seen: list[tuple[Command, CommandReply | None]] = []
+
+    def encode(self, key: str, model: BaseModel) -> list[tuple[str, bytes]]:
+        self.encoded.append(key)
+        return []
+
+    def on_command(self, command: Command, reply: CommandReply | None) -> None:
+        self.seen.append((command, reply))
+
+
+def _registry() -> Registry:
+    class _Plugin:
+        @staticmethod
+        @hookimpl
+        def fleetmesh_connectors() -> list[type[Connector[Any]]]:
+            return [KeeperConnector]
+
+        @staticmethod
+        @hookimpl
+        def fleetmesh_egresses() -> list[type[Egress[Any]]]:
+            return [WatcherEgress]
+
+    pm = get_plugin_manager()
+    pm.register(_Plugin(), name="command-path-test")
+    return Registry(pm)
+
+
+def _config(tmp_path: Path) -> str:
+    """wms may command and read k0 only; erp reads k1 only and commands nothing; fm commands all over the bus."""
+    return f"""
+        connectors:
+          - {{type: keeper, fleet: f}}
+        platforms:
+          - id: wms
+            insecure: true
+            read: ["f/k0"]
+            command: ["f/k0"]
+            egress: {{type: watcher, buffer: {{path: {tmp_path}/wms.sqlite}}}}
+          - id: erp
+            read: ["f/k1"]
+            egress: {{type: watcher, streams: [presence], buffer: {{path: {tmp_path}/erp.sqlite}}}}
+          - {{id: fm, token_env: FM_TOKEN, command: ["**"]}}
+    """
+
+
+def _egress(gw: Gateway, platform: str) -> WatcherEgress:
+    found = next(e for e in gw.extensions if e.platform.id == platform)
+    assert isinstance(found, WatcherEgress)
+    return found
+
+
+async def _online(gw: Gateway) -> None:
+    robots = gw.contexts["keeper"].robots
+    await wait_until(lambda: len(robots) == 2 and all(r.online for r in robots.values()), message="k0, k1 online")
+
+
+@pytest.fixture(autouse=True)
+def _fresh() -> None:
+    KeeperConnector.got = []
+
+
+async def test_a_command_object_from_an_egress_reaches_the_connector_as_it_is(tmp_path: Path) -> None:
+    async with running_gateway(_config(tmp_path), plugins=_registry()) as gw:
+        await _online(gw)
+        wms = _egress(gw, "wms")
+        command = Command(id="c1", fleet="f", robot_id="k0", action=Pause())
+        result = await wms.context.command(command)
+        assert result.status is CommandStatus.SUCCEEDED and result.message == "kept"
+        assert KeeperConnector.got == [command] and KeeperConnector.got[0] is command, "not re-encoded"
+        assert command.issuer == "wms"
+        assert gw.commands.parsed == 0, "a Command is never parsed"
+        refused = await wms.context.command(Command(id="c2", fleet="f", robot_id="k1", action=Pause()))
+        assert refused.status is CommandStatus.REJECTED
+        assert refused.message == "not permitted: platform 'wms' may not command f/k1"
+        assert KeeperConnector.got == [command], "a refused command never reaches the connector"
+        assert wms.stats()["commands"] == {"succeeded": 1, "rejected": 1}
+        stats = gw.stats_dict()["robots"]
+        assert stats["f/k0"]["commands"] == {"succeeded": 1} and not stats["f/k1"].get("commands")
+
+
+async def test_command_bytes_from_an_egress_are_parsed_once(tmp_path: Path) -> None:
+    async with running_gateway(_config(tmp_path), plugins=_registry()) as gw:
+        await _online(gw)
+        wms = _egress(gw, "wms")
+        payload = json.dumps({"id": "b1", "fleet": "f", "robot_id": "k0", "action": {"type": "pause"}}).encode()
+        result = await wms.context.command(payload)
+        assert result.status is CommandStatus.SUCCEEDED
+        assert gw.commands.parsed == 1, "bytes -> Command once, not bytes -> Command -> bytes -> Command"
+        assert [c.id for c in KeeperConnector.got] == ["b1"] and KeeperConnector.got[0].issuer == "wms"
+        bad = await wms.context.command(b'{"id": "b2", "fleet": "f", "robot_id": "k0", "action": {"type": 7}}')
+        assert bad.status is CommandStatus.REJECTED and bad.message.startswith("malformed command: action")
+        assert gw.commands.parsed == 2 and len(KeeperConnector.got) == 1
+
+
+async def test_wildcard_and_unknown_targets_behave_as_before(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("FM_TOKEN", "fm-secret")
+    async with running_gateway(_config(tmp_path), plugins=_registry()) as gw, consumer_bus(gw) as bus:
+        await _online(gw)
+        wms = _egress(gw, "wms")
+        for fleet, robot in (("f", "*"), ("f", "**"), ("*", "k0")):
+            result = await wms.context.command(Command(id="w", fleet=fleet, robot_id=robot, action=Pause()))
+            assert result.status is CommandStatus.REJECTED and "is not one robot" in result.message, (fleet, robot)
+        # a wildcard get reaches no robot: the queryables compare the key exactly, and say so
+        with pytest.raises(QueryError, match="exact key only"):
+            await bus.get("fleetmesh/robot/f/*/cmd", Command(id="w2", fleet="f", robot_id="k0", action=Pause())
+                          .model_dump_json(), timeout=2.0,
+                          attachment=json.dumps({"platform": "fm", "token": "fm-secret"}))
+        sent = await FleetClient(bus, "fm", "fm-secret").send("f", "k1", Pause(), command_id="ok")
+        assert sent.status is CommandStatus.SUCCEEDED
+        forged = await FleetClient(bus, "fm", "wrong").send("f", "k1", Pause(), command_id="forged")
+        assert forged.status is CommandStatus.REJECTED and "bad credentials" in forged.message
+        assert [c.id for c in KeeperConnector.got] == ["ok"]
+
+
+async def test_egresses_are_told_of_commands_to_robots_they_may_read(tmp_path: Path,
+                                                                    monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("FM_TOKEN", "fm-secret")
+    async with running_gateway(_config(tmp_path), plugins=_registry()) as gw, consumer_bus(gw) as bus:
+        await _online(gw)
+        wms, erp = _egress(gw, "wms"), _egress(gw, "erp")
+        client = FleetClient(bus, "fm", "fm-secret")
+        await client.send("f", "k0", Pause(), command_id="to-k0")
+        await client.send("f", "k1", Pause(), command_id="to-k1")
+        await wms.context.command(Command(id="own", fleet="f", robot_id="k0", action=Pause()))
+        await FleetClient(bus, "fm", "wrong").send("f", "k1", Pause(), command_id="refused")
+    assert [(c.id, r.status.value if r else None) for c, r in wms.seen] == [
+        ("to-k0", None), ("to-k0", "succeeded"), ("own", None), ("own", "succeeded")]
+    assert [(c.id, r.status.value if r else None) for c, r in erp.seen] == [("to-k1", None), ("to-k1", "succeeded")]
+    assert wms.seen[0][0] is wms.seen[1][0], "the same command object, set off and settled"
+
+
+async def test_the_tap_builds_no_model_for_what_no_egress_takes(tmp_path: Path,
+                                                                monkeypatch: pytest.MonkeyPatch) -> None:
+    built: list[str] = []
+    model = Encoded.model
+
+    def counting(self: Encoded[Any]) -> Any:
+        built.append(self.kind.__name__)
+        return model(self)
+
+    async with running_gateway(_config(tmp_path), plugins=_registry()) as gw:
+        wms, erp = _egress(gw, "wms"), _egress(gw, "erp")
+        await wait_until(lambda: len(wms.encoded) >= 20, message="states of k0 to wms")
+        monkeypatch.setattr(Encoded, "model", counting)
+        before = len(wms.encoded)
+        await wait_until(lambda: len(wms.encoded) >= before + 20, message="more states")
+        monkeypatch.undo()
+    assert {k.rsplit("/", 2)[-2] for k in wms.encoded} == {"k0"}, "wms reads k0 only"
+    assert all(k.endswith("/presence") and "/k1/" in k for k in erp.encoded), "erp: presence of k1 only"
+    # every state published meanwhile: k0's (taken by wms) and k1's (taken by nobody: erp takes presence only)
+    assert 0 < len(built) <= len(wms.encoded) - before + 2, "a model only for what an egress takes"
