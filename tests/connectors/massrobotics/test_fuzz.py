@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 from datetime import UTC, datetime, timedelta, timezone
+from typing import Any
 
 from hypothesis import given
 from hypothesis import strategies as st
@@ -12,6 +13,10 @@ from fleetmesh.connectors.massrobotics.config import MassRoboticsEgressConfig
 from fleetmesh.connectors.massrobotics.report import ReportEncoder, robot_uuid
 from fleetmesh.schemas import (
     Battery,
+    Command,
+    CommandReply,
+    CommandStatus,
+    MoveTo,
     OperationalState,
     Presence,
     PresenceStatus,
@@ -20,7 +25,7 @@ from fleetmesh.schemas import (
     Severity,
     Velocity,
 )
-from fleetmesh.schemas.models import Pose
+from fleetmesh.schemas.models import FollowRoute, Pose, Waypoint
 
 from .conftest import VALIDATORS, check
 
@@ -70,3 +75,29 @@ def test_the_schemas_at_hand() -> None:
     bad = {"uuid": "not-a-uuid", "timestamp": "yesterday", "operationalState": "moving",
            "location": {"x": 0, "y": 0, "angle": {"x": 0, "y": 0, "z": 0, "w": 1}, "planarDatum": "x"}}
     assert not VALIDATORS["own"].is_valid(bad), "our schema checks the enum and the formats"
+
+
+frames = st.none() | st.sampled_from(["map", "plant", "elsewhere"])
+command_poses = st.builds(Pose, x=numbers, y=numbers, theta=numbers, frame_id=frames)
+moves = st.builds(MoveTo, pose=command_poses) | st.builds(
+    FollowRoute, waypoints=st.lists(st.builds(Waypoint, pose=command_poses), min_size=1, max_size=30))
+outcomes = st.none() | st.sampled_from(CommandStatus)
+
+
+@given(st.lists(st.tuples(states, moves, outcomes), min_size=1, max_size=5))
+def test_every_report_of_arbitrary_moves_validates(batch: list[tuple[RobotState, Any, CommandStatus | None]]) -> None:
+    """Moves with any numbers (huge, tiny, far apart), in any frame, ending or not: every report validates,
+    destinations and path within the standard's 10 items."""
+    encoder = ReportEncoder(CFG)
+    for state, action, outcome in batch:
+        command = Command(id="m", fleet=state.fleet, robot_id=state.robot_id, action=action)
+        encoder.on_command(command, None)
+        for _, payload in encoder.on_state(state):
+            message = json.loads(payload)
+            check(message)
+            if "destinations" in message:
+                assert 1 <= len(message["destinations"]) <= 10 and 1 <= len(message["path"]) <= 10
+        if outcome is not None:
+            encoder.on_command(command, CommandReply(id="m", status=outcome))
+            if outcome is not CommandStatus.ACCEPTED:
+                assert encoder.robots[(state.fleet, state.robot_id)].plan is None, "the move ended"

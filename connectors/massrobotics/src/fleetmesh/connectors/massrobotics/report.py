@@ -149,41 +149,57 @@ def _point(moment: datetime, x: float, y: float, yaw: float, datum: str | None) 
     return out
 
 
+MAX_ETA = 1e6
+"""Seconds past which no arrival is predicted (a stop further than that is left out, with what follows)."""
+
+
+def _later(start: datetime, seconds: float) -> datetime | None:
+    try:
+        return start + timedelta(seconds=seconds) if seconds <= MAX_ETA else None
+    except OverflowError:  # a state stamped at the end of the calendar
+        return None
+
+
 def predicted(state: RobotState, stops: list[Pose], cfg: MassRoboticsEgressConfig, speed: float,
               reported_datum: str) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
-    """``destinations`` and ``path`` of a robot with these stops ahead (see the module docstring); stops in a
-    frame the robot has no pose in are left out. ``reported_datum``: the planarDatum of its reported location
-    (a point in another datum names its own)."""
+    """``destinations`` and ``path`` of a robot with these stops ahead at ``speed`` m/s (see the module
+    docstring). Stops in a frame the robot has no pose in, and one where it stands already, are left out.
+    ``reported_datum``: the planarDatum of its reported location (a point in another datum names its own)."""
     known = frames(state, cfg)
     destinations: list[dict[str, Any]] = []
     path: list[dict[str, Any]] = []
-    placed = [(stop, known[stop.frame_id]) for stop in stops if stop.frame_id in known]
-    if not placed:
-        return destinations, path
-    start = state.timestamp
-    here, datum = placed[0][1]
-    x, y, travelled, tick = here.x, here.y, 0.0, 1
-    for stop, (robot_pose, stop_datum) in placed:
-        if stop_datum != datum:  # another frame: start again from where the robot is in that one
+    x = y = travelled = 0.0
+    datum: str | None = None
+    tick = 1
+    end: dict[str, Any] | None = None
+    for stop in stops:
+        if stop.frame_id not in known:
+            continue
+        robot_pose, stop_datum = known[stop.frame_id]
+        if stop_datum != datum:  # the first stop, or another frame: from where the robot is in that one
             x, y, datum = robot_pose.x, robot_pose.y, stop_datum
         named = None if datum == reported_datum else datum
         length = math.hypot(stop.x - x, stop.y - y)
-        heading = math.atan2(stop.y - y, stop.x - x) if length > 0 else stop.theta
-        while len(path) < PATH_HORIZON and tick * speed <= travelled + length:
-            along = tick * speed - travelled
-            path.append(_point(start + timedelta(seconds=tick), x + (stop.x - x) * along / length,
-                               y + (stop.y - y) * along / length, heading, named))
+        if length == 0:
+            continue
+        arrival = _later(state.timestamp, (travelled + length) / speed) if math.isfinite(length) else None
+        if arrival is None:
+            break
+        heading = math.atan2(stop.y - y, stop.x - x)
+        while len(path) < PATH_HORIZON and tick * speed < travelled + length:
+            along = (tick * speed - travelled) / length
+            moment = _later(state.timestamp, tick)
+            if moment is None:  # never: it is before the arrival, which is in the calendar
+                break
+            path.append(_point(moment, x + (stop.x - x) * along, y + (stop.y - y) * along, heading, named))
             tick += 1
         travelled += length
+        end = _point(arrival, stop.x, stop.y, stop.theta, named)
         if len(destinations) < MAX_DESTINATIONS:
-            destinations.append(_point(start + timedelta(seconds=travelled / speed), stop.x, stop.y, stop.theta,
-                                       named))
+            destinations.append(end)
         x, y = stop.x, stop.y
-    if len(path) < PATH_HORIZON:  # it gets there within the horizon: the path ends at the last stop
-        end = _point(start + timedelta(seconds=travelled / speed), x, y, placed[-1][0].theta,
-                     None if datum == reported_datum else datum)
-        if not path or path[-1] != end:
-            path.append(end)
+    if end is not None and len(path) < PATH_HORIZON:  # it gets there within the horizon: the path ends there
+        path.append(end)
     return destinations, path
 
 
