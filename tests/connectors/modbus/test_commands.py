@@ -94,6 +94,11 @@ async def test_unsupported_and_unencodable_commands_are_rejected(agv_sim, port):
         teleop = await client.send("agv", "agv-1", Teleop(linear=0.5), timeout=10)
         assert teleop.status == CommandStatus.REJECTED
         assert "does not support 'velocity'" in teleop.message and "move_to" in teleop.message
+        # what it takes, as an egress asks (a VDA 5050 factsheet lists it): its profile's plans
+        handle = gw.commands.robot("agv", "agv-1")
+        assert handle is not None
+        taken = handle.context.connector.actions_of(handle)
+        assert taken is not None and "move_to" in taken and "velocity" not in taken
         custom = await client.send("agv", "agv-1", Custom(name="lift"), timeout=10)
         assert custom.status == CommandStatus.REJECTED and "'lift'" in custom.message
         far = await client.send("agv", "agv-1", MoveTo(pose=Pose(x=3e6, y=0.0)), timeout=10)
