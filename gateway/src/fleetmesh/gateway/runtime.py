@@ -23,6 +23,7 @@ import zenoh
 
 from fleetmesh.gateway import keys
 from fleetmesh.gateway.bus import Bus
+from fleetmesh.gateway.commands import CommandPath
 from fleetmesh.gateway.config import LoadedConfig
 from fleetmesh.gateway.configmodels import ConnectorConfig, ServiceConfig
 from fleetmesh.gateway.connector import Connector, ConnectorContext
@@ -34,6 +35,7 @@ from fleetmesh.gateway.routing import Authorizer
 from fleetmesh.gateway.service import Service, ServiceContext
 from fleetmesh.gateway.site import SiteFrames
 from fleetmesh.gateway.supervisor import supervise
+from fleetmesh.gateway.tap import PublishTap
 
 if TYPE_CHECKING:
     from fleetmesh.gateway.egress import Egress
@@ -69,6 +71,11 @@ class Gateway:
         self.sites = SiteFrames(self.bus, config.gateway.sites, config.gateway.log_interval)
         self.connectors: list[Connector[Any]] = []
         self.contexts: dict[str, ConnectorContext] = {}
+        self.commands = CommandPath(self.bus, self.authorizer, self.contexts,
+                                    lambda: self.config.gateway.command_timeout, config.gateway.log_interval)
+        """The one command path: the bus's command queryables and every egress send through it."""
+        self.tap = PublishTap(self.bus, config.gateway.log_interval)
+        """What connectors publish (and the bus carries), fanned out to the egresses."""
         self.services: list[Service[Any]] = []
         self.extensions: list[Egress[Any]] = []
         self._tasks: list[asyncio.Task[None]] = []
@@ -122,12 +129,11 @@ class Gateway:
                  len(self.services), self.config.bus.mode, self.bus.zid)
 
     def start_connector(self, cfg: ConnectorConfig) -> ConnectorContext:
-        """Build and run the connector of one block (at start and on a reload); a local egress hears it."""
+        """Build and run the connector of one block (at start and on a reload); the egresses hear it
+        through the tap, its robots' commands come through the command path."""
         connector = self.registry.connectors[cfg.type](cfg)
-        context = ConnectorContext(connector, self.bus, self.stats, self.config.gateway, self.cache, self.authorizer,
-                                   self.sites)
-        for egress in self.extensions:
-            egress.attach(context)
+        context = ConnectorContext(connector, self.bus, self.stats, self.config.gateway, self.cache,
+                                   commands=self.commands, site=self.sites, tap=self.tap)
         self.connectors.append(connector)
         self.contexts[context.name] = context
         self._spawn(f"connector {context.name}", lambda: self.health.run(context.name, connector.run(context)),
@@ -228,6 +234,7 @@ class Gateway:
                 await service.close()
             except Exception:
                 log.exception("closing service %s failed", service.name)
+        self.tap.close()
         if self.ops is not None:
             await self.ops.close()
         self.sites.close()

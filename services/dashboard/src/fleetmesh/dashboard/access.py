@@ -7,7 +7,7 @@ Two kinds, one interface (:class:`Access`):
   gateway checks the credentials and permissions.
 * :class:`PlatformAccess` (a platform's ``egress: {type: dashboard}`` in a gateway): the platform's
   configured ``read`` and ``command`` patterns decide what is shown and offered, and commands go
-  through the gateway's own permission check (:meth:`~fleetmesh.gateway.egress.EgressContext.command`).
+  through the gateway's one command path (:meth:`~fleetmesh.gateway.egress.EgressContext.command`).
 
 Either way the gateway that serves the robot has the last word: a command it refuses comes back
 ``rejected`` with its reason.
@@ -81,7 +81,6 @@ class PlatformAccess:
     def __init__(self, context: EgressContext):
         self.context = context
         self.platform: str | None = context.platform.id
-        self._authorizer = context.gateway.authorizer
 
     def _probe(self, fleet: str, robot_id: str) -> Command:
         return Command(id="probe", fleet=fleet, robot_id=robot_id, action=MoveTo(pose=Pose()))
@@ -97,7 +96,7 @@ class PlatformAccess:
     def may_command(self, fleet: str, robot_id: str) -> bool:
         if not self.commands:
             return False
-        return self._authorizer.permitted(self._probe(fleet, robot_id), self.context.platform.id) is None
+        return self.context.permitted(self._probe(fleet, robot_id)) is None
 
     async def send(self, command: Command) -> CommandReply:
         return await self.context.command(command)
