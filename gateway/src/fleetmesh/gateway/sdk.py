@@ -78,6 +78,9 @@ Motion limits
 Resilience and logging
     Backoff               delays for successive failures; ``reset()`` after a success
     BackoffConfig         retry pacing: ``initial * factor**n``, capped at ``maximum``, jittered
+    Poller                runs fetches on drift-corrected schedules, one task per target, backoff while down
+    PollTarget            one robot's fetch on one interval (``offset``, ``timeout``), its counts; ``poll_once()``
+    Reachability          one polled robot across its targets: failures via its RobotHandle, its backoff
     RateLimitedLog        logs each distinct key at most once per interval, then how many were suppressed
 
 Keys
@@ -156,6 +159,7 @@ from fleetmesh.gateway.normalize import (
     TelemetryNormalizer,
     TelemetrySpec,
 )
+from fleetmesh.gateway.poller import Poller, PollTarget, Reachability
 from fleetmesh.gateway.ratelimit import RateLimitedLog
 from fleetmesh.gateway.routing import PlatformConfig, Selector, check_selectors
 from fleetmesh.gateway.service import Service, ServiceContext
@@ -202,7 +206,10 @@ __all__ = [  # grouped in the module docstring
     "Message",
     "MotionLimits",
     "PlatformConfig",
+    "PollTarget",
+    "Poller",
     "RateLimitedLog",
+    "Reachability",
     "ReadingSpec",
     "RegexTemplate",
     "Request",

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import asyncio
 from typing import Any
 
 from fleetmesh.connectors.modbus.config import ModbusConfig
@@ -14,6 +13,7 @@ from fleetmesh.gateway.sdk import (
     Connector,
     ConnectorContext,
     MappingError,
+    Poller,
     RobotHandle,
     command_context,
     reply,
@@ -27,7 +27,8 @@ _STATUS = {"succeeded": CommandStatus.SUCCEEDED, "rejected": CommandStatus.REJEC
 
 
 class ModbusConnector(Connector[ModbusConfig]):
-    """Modbus TCP devices: one poll task per device, one connection per ``host:port``.
+    """Modbus TCP devices: one poll task per device (the gateway's :class:`Poller`), one connection per
+    ``host:port``.
 
     ``async with ModbusConnector(config) as c`` closes the connections on exit.
     """
@@ -59,10 +60,11 @@ class ModbusConnector(Connector[ModbusConfig]):
             period = cfg.period if dev.period is None else dev.period
             self.devices[(robot.fleet, robot.robot_id)] = Device(
                 dev, profile, self._link(dev.host, dev.port), robot, period=period, backoff=cfg.backoff)
+        poller = Poller()
+        for device in self.devices.values():
+            poller.add(device.target)
         try:
-            async with asyncio.TaskGroup() as group:
-                for device in self.devices.values():
-                    group.create_task(device.run(), name=f"modbus {device.robot.prefix}")
+            await poller.run()
         finally:
             await self.close()
 

@@ -89,6 +89,10 @@ class ModbusExceptionResponse(ModbusRequestError):
         super().__init__(what, f"Modbus exception {code} ({self.name.replace('_', ' ')})")
 
     @property
+    def category(self) -> str:  # type: ignore[override]
+        return self.name
+
+    @property
     def device_down(self) -> bool:
         """Whether the exception says the device (not the request) is the problem."""
         return self.code in _DEVICE_DOWN_CODES

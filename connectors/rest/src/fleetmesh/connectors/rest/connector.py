@@ -14,7 +14,14 @@ from fleetmesh.connectors.rest.link import HttpPool, PollStats, RobotLink
 from fleetmesh.connectors.rest.maps import MapWatcher
 from fleetmesh.connectors.rest.poller import CompiledEndpoint, EndpointPoller
 from fleetmesh.connectors.rest.push import PushReceiver, push_server
-from fleetmesh.gateway.sdk import Connector, ConnectorContext, GridDecoder, HttpServer, RobotHandle
+from fleetmesh.gateway.sdk import (
+    Connector,
+    ConnectorContext,
+    GridDecoder,
+    HttpServer,
+    Poller,
+    RobotHandle,
+)
 from fleetmesh.schemas import Command, CommandReply
 
 __all__ = ["RestConnector", "default_workers"]
@@ -44,6 +51,8 @@ class RestConnector(Connector[RestConfig]):
         self.map_decoder = GridDecoder(config.map) if config.map is not None else None
         self.maps: dict[str, MapWatcher] = {}
         """Each robot's map watcher (with a ``map`` section)."""
+        self.poller = Poller()
+        """Runs every robot's endpoints (a new one each run)."""
 
     @property
     def push_port(self) -> int | None:
@@ -60,14 +69,16 @@ class RestConnector(Connector[RestConfig]):
                 self._link(context, target)
             if cfg.push is not None:
                 await self._start_push(context)
+            self.poller = Poller()
             async with asyncio.TaskGroup() as tg:
                 links = list(self.links.values())
                 for i, link in enumerate(links):
                     observer = self._watch_map(tg, link)
                     for j, ep in enumerate(self.endpoints):
-                        poller = EndpointPoller(link, ep, j, observer if j == self._map_endpoint else None)
-                        tg.create_task(poller.run(offset=ep.config.period * i / len(links)),
-                                       name=f"rest {link.handle.robot_id} {ep.config.label}")
+                        poller = EndpointPoller(link, ep, j, observer if j == self._map_endpoint else None,
+                                                offset=ep.config.period * i / len(links))
+                        self.poller.add(poller.target)
+                tg.create_task(self.poller.run(), name="rest poller")
                 if cfg.push is not None and (not self.endpoints or not links):
                     tg.create_task(self._watch_pushes(cfg.push.stale_after), name="rest push watchdog")
         finally:

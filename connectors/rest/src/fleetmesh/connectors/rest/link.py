@@ -16,7 +16,7 @@ from typing import Any, TypeVar
 from fleetmesh.connectors.rest.client import RobotClient
 from fleetmesh.connectors.rest.config import RobotTarget
 from fleetmesh.connectors.rest.errors import RequestError, RequestTimeout
-from fleetmesh.gateway.sdk import Backoff, BackoffConfig, RobotHandle
+from fleetmesh.gateway.sdk import BackoffConfig, Reachability, RobotHandle
 
 __all__ = ["HttpPool", "PollStats", "RobotLink"]
 
@@ -48,20 +48,20 @@ class HttpPool:
 
 @dataclass
 class PollStats:
-    """Poll outcomes of one connector, for the benchmark and the logs."""
+    """Poll outcomes of one connector, for the benchmark and the logs (skipped slots: ``Poller.late``)."""
 
     attempts: int = 0
     ok: int = 0
     failed: int = 0
-    late: int = 0
 
     def as_dict(self) -> dict[str, int]:
         """JSON-ready view."""
-        return {"attempts": self.attempts, "ok": self.ok, "failed": self.failed, "late": self.late}
+        return {"attempts": self.attempts, "ok": self.ok, "failed": self.failed}
 
 
 class RobotLink:
-    """One robot's handle, client and health: down after ``offline_after`` failures, probed with backoff."""
+    """One robot's handle, client and health (:attr:`reach`: down after ``offline_after`` failures, probed
+    with backoff by the poller)."""
 
     def __init__(self, handle: RobotHandle, target: RobotTarget, client: RobotClient | None, pool: HttpPool,
                  backoff: BackoffConfig, offline_after: int, timeout: float, stats: PollStats):
@@ -69,12 +69,10 @@ class RobotLink:
         self.target = target
         self.client = client
         self.pool = pool
-        self.backoff = Backoff(backoff)
+        self.reach = Reachability(handle, backoff)
         self.offline_after = offline_after
         self.timeout = timeout
         self.stats = stats
-        self.recovered = asyncio.Event()
-        self.recovered.set()
         self.last_push: float | None = None
         handle.vars.update(target.vars)
 
@@ -100,16 +98,7 @@ class RobotLink:
 
     def failed(self, exc: RequestError) -> None:
         """The robot gave no usable answer: counted, logged (rate-limited), offline after ``offline_after``."""
-        self.handle.failure(str(exc), exc.category)
-        if self.handle.down:
-            self.recovered.clear()
-
-    def reachable(self) -> None:
-        """The robot answered: forget the failures, end the backoff."""
-        if self.handle.succeeded():
-            self.backoff.reset()
-            self.handle.counters.reconnect()
-            self.recovered.set()
+        self.reach.failed(str(exc), exc.category)
 
     def close(self) -> None:
         """Close the HTTP session."""

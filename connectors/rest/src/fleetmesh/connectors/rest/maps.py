@@ -135,7 +135,7 @@ class MapWatcher:
                 pass
             self._changed.clear()
             if self.link.down:
-                await self.link.recovered.wait()
+                await self.link.reach.wait_up()
                 continue
             if not self._due():
                 continue

@@ -2,15 +2,13 @@
 
 from __future__ import annotations
 
-import asyncio
-import time
 from collections.abc import Callable
 from typing import Any
 
 from fleetmesh.connectors.rest.config import EndpointConfig
-from fleetmesh.connectors.rest.errors import BadResponse, RequestError
+from fleetmesh.connectors.rest.errors import BadResponse
 from fleetmesh.connectors.rest.link import RobotLink
-from fleetmesh.gateway.sdk import StateNormalizer, TelemetryNormalizer
+from fleetmesh.gateway.sdk import PollTarget, StateNormalizer, TelemetryNormalizer
 
 __all__ = ["CompiledEndpoint", "EndpointPoller"]
 
@@ -25,43 +23,47 @@ class CompiledEndpoint:
 
 
 class EndpointPoller:
-    """Polls one endpoint of one robot every ``period``; while the robot is down only the first endpoint
-    probes it, paced by the robot's backoff, and the others wait until it answers again."""
+    """One endpoint of one robot as a :class:`PollTarget` of the gateway's :class:`Poller`, which keeps its
+    period; while the robot is down only its first endpoint probes it (paced by the backoff), the others wait
+    until it answers again."""
 
-    def __init__(self, link: RobotLink, endpoint: CompiledEndpoint, index: int,
-                 observer: Callable[[Any], None] | None = None):
+    def __init__(self, link: RobotLink, endpoint: CompiledEndpoint, index: int = 0,
+                 observer: Callable[[Any], None] | None = None, offset: float = 0.0):
         self.link = link
         self.observer = observer
         """Also given every answer (the map watcher reads the current map id from the status)."""
         self.endpoint = endpoint
         self.index = index
         cfg = endpoint.config
-        self.period = cfg.period
         self.method = cfg.method
         self.path = str(cfg.path.render(link.vars))
         self.body: Any = cfg.body.render(link.vars) if cfg.body is not None else None
+        self.target = PollTarget(link.reach, self.fetch, cfg.period, offset,
+                                 name=f"rest {link.handle.robot_id} {cfg.label}")
+        self._ok = False
 
     async def poll_once(self) -> bool:
-        """One poll: True when a document was mapped and published."""
+        """One poll now (failures counted as the poller counts them): True when a document was mapped and
+        published."""
+        self._ok = False
+        await self.target.poll_once()
+        return self._ok
+
+    async def fetch(self) -> None:
+        """Fetch, map and publish the endpoint's answer; raises :class:`RequestError` when the robot gave
+        none (the poller counts that failure), an answer that is no JSON is a counted rejection."""
         link = self.link
         stats = link.stats
         stats.attempts += 1
         try:
             doc = await link.call(self.method, self.path, self.body)
-        except BadResponse as exc:
-            link.reachable()
+        except BadResponse as exc:  # the robot answered: reachable, but the answer is of no use
             link.handle.reject(exc.category, str(exc))
             stats.failed += 1
-            return False
-        except RequestError as exc:
-            link.failed(exc)
+            return
+        except BaseException:
             stats.failed += 1
-            return False
-        except Exception as exc:  # a surprise stays this robot's failure: the other robots go on
-            link.failed(RequestError(f"{self.method} {self.path}: unexpected {type(exc).__name__}: {exc}"[:300]))
-            stats.failed += 1
-            return False
-        link.reachable()
+            raise
         ep = self.endpoint
         try:
             ok = link.handle.ingest(doc, state=ep.state, telemetry=ep.telemetry, replace=ep.config.replace)
@@ -74,27 +76,4 @@ class EndpointPoller:
             stats.ok += 1
         else:
             stats.failed += 1
-        return ok
-
-    async def run(self, offset: float = 0.0) -> None:
-        """Poll until cancelled, starting after ``offset`` seconds (spreads robots over the period)."""
-        link = self.link
-        if offset > 0:
-            await asyncio.sleep(offset)
-        due = time.monotonic()
-        while True:
-            if link.down and self.index != 0:
-                await link.recovered.wait()
-                due = time.monotonic()
-            await self.poll_once()
-            if link.down and self.index == 0:
-                await asyncio.sleep(link.backoff.next_delay())
-                due = time.monotonic()
-                continue
-            due += self.period
-            now = time.monotonic()
-            if due < now:
-                missed = int((now - due) / self.period) + 1
-                link.stats.late += missed
-                due += missed * self.period
-            await asyncio.sleep(due - now)
+        self._ok = ok
