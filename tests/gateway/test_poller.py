@@ -1,0 +1,315 @@
+"""The shared poller on real RobotHandles of a running gateway, on a clock of the test's own: fetches per
+slot, skipped slots after a slow fetch, backoff while down, the probe and its waiting targets,
+timeouts and cancellation. Nothing here measures time: the clock only moves when the poller sleeps."""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import itertools
+from collections.abc import AsyncIterator, Awaitable, Callable
+from typing import Literal
+
+import pytest
+
+from fleetmesh.gateway import keys
+from fleetmesh.gateway.client import FleetClient
+from fleetmesh.gateway.runtime import Gateway
+from fleetmesh.gateway.sdk import (
+    BackoffConfig,
+    Connector,
+    ConnectorConfig,
+    ConnectorContext,
+    ConnectorError,
+    Poller,
+    PollTarget,
+    Reachability,
+    RobotHandle,
+    reply,
+)
+from fleetmesh.gateway.testing import consumer_bus, registry_with, running_gateway, wait_until
+from fleetmesh.schemas import Command, CommandReply, CommandStatus, PresenceStatus, RobotState
+
+NO_JITTER = BackoffConfig(initial=1.0, maximum=4.0, factor=2.0, jitter=0.0)
+
+
+class IdleConfig(ConnectorConfig):
+    type: Literal["idle"] = "idle"
+
+
+class IdleConnector(Connector[IdleConfig]):
+    """Serves nothing itself: the test polls its robots."""
+
+    type_name = "idle"
+    protocol = "test"
+    Config = IdleConfig
+
+    async def run(self, context: ConnectorContext) -> None:
+        await asyncio.Event().wait()
+
+    async def handle_command(self, robot: RobotHandle, command: Command) -> CommandReply:
+        return reply(command, CommandStatus.SUCCEEDED)
+
+
+class Clock:
+    """Time that moves only when the poller sleeps; each sleep still yields to the loop."""
+
+    def __init__(self) -> None:
+        self.now = 0.0
+        self.sleeps: list[float] = []
+
+    def time(self) -> float:
+        return self.now
+
+    async def sleep(self, seconds: float) -> None:
+        self.sleeps.append(seconds)
+        self.now += max(0.0, seconds)
+        await asyncio.sleep(0)
+
+
+class Down(ConnectorError):
+    category = "gone"
+
+
+@pytest.fixture
+async def gateway() -> AsyncIterator[Gateway]:
+    """A running gateway with one connector (``offline_after: 3``) that polls nothing itself."""
+    config = "connectors: [{type: idle, fleet: p, offline_after: 3}]"
+    async with running_gateway(config, plugins=registry_with(IdleConnector)) as gw:
+        yield gw
+
+
+@pytest.fixture
+def context(gateway: Gateway) -> ConnectorContext:
+    """The idle connector's context, to make real robot handles."""
+    return gateway.contexts["idle"]
+
+
+async def poll_until(poller: Poller, done: Callable[[], bool]) -> None:
+    """Run ``poller`` until ``done()``; then cancel it (and see that it stopped)."""
+    task = asyncio.create_task(poller.run())
+    try:
+        await wait_until(done, interval=0.001, message="enough fetches")
+    finally:
+        task.cancel()
+        with pytest.raises(asyncio.CancelledError):
+            await task
+
+
+def recorder(clock: Clock, outcomes: Callable[[int], Awaitable[None] | None] | None = None
+             ) -> tuple[list[float], Callable[[], Awaitable[None]]]:
+    """A fetch that notes the clock at each call and then does what ``outcomes(n)`` says."""
+    calls: list[float] = []
+
+    async def fetch() -> None:
+        calls.append(clock.now)
+        if outcomes is not None:
+            result = outcomes(len(calls))
+            if result is not None:
+                await result
+
+    return calls, fetch
+
+
+async def test_a_target_is_fetched_once_per_interval_on_its_slots(context: ConnectorContext) -> None:
+    clock = Clock()
+    poller = Poller(clock=clock.time, sleep=clock.sleep)
+    calls, fetch = recorder(clock)
+    target = poller.poll(Reachability(context.robot("r1")), fetch, 2.0, offset=0.5)
+    await poll_until(poller, lambda: len(calls) >= 6)
+    assert calls[:6] == [0.5, 2.5, 4.5, 6.5, 8.5, 10.5]
+    assert target.attempts >= 6 and target.failures == 0 and target.late == 0
+
+
+async def test_a_slow_fetch_skips_the_slots_it_missed_instead_of_bursting(context: ConnectorContext) -> None:
+    clock = Clock()
+    poller = Poller(clock=clock.time, sleep=clock.sleep)
+
+    def slow_second(n: int) -> None:
+        if n == 2:
+            clock.now += 2.5  # the second fetch takes two and a half intervals
+
+    calls, fetch = recorder(clock, slow_second)
+    target = poller.poll(Reachability(context.robot("r1")), fetch, 1.0)
+    await poll_until(poller, lambda: len(calls) >= 5)
+    # slots 2 and 3 passed while the second fetch ran: the next fetch is slot 4, then on time again
+    assert calls[:5] == [0.0, 1.0, 4.0, 5.0, 6.0]
+    assert target.late == 2 and poller.late == 2
+
+
+async def test_failures_take_the_robot_offline_then_it_is_probed_with_backoff(
+        context: ConnectorContext) -> None:
+    robot = context.robot("r1")
+    clock = Clock()
+    poller = Poller(clock=clock.time, sleep=clock.sleep)
+    up_after = 6
+
+    def outcome(n: int) -> None:
+        if n <= up_after:
+            raise Down(f"no robot (attempt {n})")
+
+    calls, fetch = recorder(clock, outcome)
+    target = poller.poll(Reachability(robot, NO_JITTER), fetch, 10.0, label="r1 at test")
+    await poll_until(poller, lambda: len(calls) >= up_after + 3)
+    # before the third failure the slots come first (10 s > delays 1 and 2); down from the third on, the
+    # backoff paces the probe (4 s: its maximum); once it answers the schedule is the period again
+    gaps = [b - a for a, b in itertools.pairwise(calls)]
+    assert gaps[:2] == [10.0, 10.0]
+    assert gaps[2:up_after] == [4.0, 4.0, 4.0, 4.0]
+    assert gaps[up_after:up_after + 2] == [10.0, 10.0]
+    assert target.failures == up_after
+    counters = robot.counters
+    assert counters.failures["gone"] == up_after and counters.reconnects == 1
+    assert "r1 at test: no robot (attempt 6)" in (counters.last_error or "")
+    assert not robot.down and robot.failures == 0
+
+
+async def test_back_to_back_polling_backs_off_after_each_failure(context: ConnectorContext) -> None:
+    clock = Clock()
+    poller = Poller(clock=clock.time, sleep=clock.sleep)
+
+    def outcome(n: int) -> None:
+        if n in (3, 4):
+            raise Down("glitch")
+
+    calls, fetch = recorder(clock, outcome)
+    poller.poll(Reachability(context.robot("r1"), NO_JITTER), fetch, 0.0)
+    await poll_until(poller, lambda: len(calls) >= 7)
+    assert calls[:7] == [0.0, 0.0, 0.0, 1.0, 3.0, 3.0, 3.0]  # after a success the delays start again
+    assert clock.sleeps[:6] == [0.0, 0.0, 1.0, 2.0, 0.0, 0.0]
+
+
+async def test_while_down_only_the_probe_tries_and_the_others_wait_for_it(context: ConnectorContext) -> None:
+    robot = context.robot("r1")
+    poller = Poller()  # real time: the targets interleave on the loop
+    reach = Reachability(robot, BackoffConfig(initial=0.01, maximum=0.02))
+    alive = asyncio.Event()
+    probe_calls: list[bool] = []
+    other_calls: list[bool] = []
+
+    async def probe() -> None:
+        probe_calls.append(alive.is_set())
+        if not alive.is_set():
+            raise Down("no robot")
+
+    async def other() -> None:
+        other_calls.append(alive.is_set())
+        if not alive.is_set():
+            raise Down("no robot")
+
+    poller.poll(reach, probe, 0.01)
+    poller.poll(reach, other, 0.01)
+    task = asyncio.create_task(poller.run())
+    try:
+        await wait_until(lambda: robot.down and len(probe_calls) >= 10, message="down, probed")
+        waited = len(other_calls)
+        assert waited <= 3, "the other target stopped once the robot was down"
+        assert len(probe_calls) >= 10 and len(other_calls) == waited
+        alive.set()
+        await wait_until(lambda: len(other_calls) > waited + 2, message="the other target goes on")
+        assert other_calls[waited:] and all(other_calls[waited:])
+        assert robot.counters.reconnects == 1 and not robot.down
+    finally:
+        task.cancel()
+        with pytest.raises(asyncio.CancelledError):
+            await task
+
+
+async def test_offline_and_back_online_through_the_robots_presence(gateway: Gateway,
+                                                                   context: ConnectorContext) -> None:
+    robot = context.robot("r1")
+    alive = asyncio.Event()
+
+    async def fetch() -> None:
+        if not alive.is_set():
+            raise Down("unplugged")
+        robot.publish_state(RobotState(robot_id="r1", fleet="p"))
+
+    poller = Poller()
+    poller.poll(Reachability(robot, BackoffConfig(initial=0.01, maximum=0.05)), fetch, 0.01)
+    task = asyncio.create_task(poller.run())
+    try:
+        async with consumer_bus(gateway) as bus:
+            client = FleetClient(bus)
+
+            async def presence() -> tuple[PresenceStatus, str] | None:
+                p = (await client.presence()).get(keys.presence("p", "r1"))
+                return (p.status, p.reason) if p is not None else None
+
+            offline = await wait_until(presence, message="a presence")
+            assert offline == (PresenceStatus.OFFLINE, "3 attempts failed: unplugged")
+            alive.set()
+            await wait_until(lambda: _is(presence(), PresenceStatus.ONLINE), message="online again")
+    finally:
+        task.cancel()
+        with pytest.raises(asyncio.CancelledError):
+            await task
+    assert robot.counters.reconnects == 1
+
+
+async def _is(presence: Awaitable[tuple[PresenceStatus, str] | None], status: PresenceStatus) -> bool:
+    seen = await presence
+    return seen is not None and seen[0] == status
+
+
+async def test_a_fetch_past_its_timeout_is_a_timeout_failure(context: ConnectorContext) -> None:
+    robot = context.robot("r1")
+    hung = asyncio.Event()
+
+    async def fetch() -> None:
+        await hung.wait()  # never answers
+
+    target = PollTarget(Reachability(robot), fetch, 1.0, timeout=0.01, label="hung")
+    assert await target.poll_once() is False
+    assert robot.counters.failures["timeout"] == 1
+    assert "hung: no answer within 0.01 s" in (robot.counters.last_error or "")
+
+
+async def test_a_surprise_in_a_fetch_is_that_robots_failure(context: ConnectorContext) -> None:
+    robot, other = context.robot("r1"), context.robot("r2")
+    clock = Clock()
+    poller = Poller(clock=clock.time, sleep=clock.sleep)
+
+    async def broken() -> None:
+        raise KeyError("bug")
+
+    calls, fetch = recorder(clock)
+    poller.poll(Reachability(robot), broken, 1.0)
+    poller.poll(Reachability(other), fetch, 1.0)
+    await poll_until(poller, lambda: robot.down and len(calls) >= 5)
+    assert robot.counters.failures["internal"] >= 3
+    assert "unexpected KeyError" in (robot.counters.last_error or "")
+    assert other.counters.failures == {} and not other.down
+
+
+async def test_cancelling_stops_a_target_whose_fetch_swallows_the_cancel(context: ConnectorContext) -> None:
+    """A fetch that eats the CancelledError (wait_for inside a library, before 3.12), polling back to back:
+    without the poller's own check it would go on to the next fetch, which never returns."""
+    never = asyncio.Event()
+    inside = asyncio.Event()
+    polls = 0
+
+    async def swallowing() -> None:
+        nonlocal polls
+        polls += 1
+        inside.set()
+        with contextlib.suppress(asyncio.CancelledError):
+            await never.wait()
+
+    poller = Poller()
+    poller.poll(Reachability(context.robot("r1")), swallowing, 0.0)
+    task = asyncio.create_task(poller.run())
+    await inside.wait()
+    task.cancel()
+    async with asyncio.timeout(10):  # a guard against a hang, not a measurement
+        with pytest.raises(asyncio.CancelledError):
+            await task
+    assert polls == 1
+
+
+def test_a_target_refuses_a_negative_interval() -> None:
+    async def fetch() -> None:
+        return None
+
+    with pytest.raises(ValueError, match="interval"):
+        PollTarget(None, fetch, -1.0)  # type: ignore[arg-type]
