@@ -125,7 +125,7 @@ async def test_polled_answers_become_valid_states_or_counted_rejections(robot, g
         await wait_until(lambda: "fz-1" in connector.links, message="robot linked")
         published = Published()
         gw.contexts[connector.name].on_publish.append(published)
-        poller = EndpointPoller(connector.links["fz-1"], connector.endpoints[0], 0)
+        poller = EndpointPoller(connector.links["fz-1"], connector.endpoints[0])
         counters = gw.stats.robots["mir/fz-1"]
         loop = asyncio.get_running_loop()
         tried: list[int] = []

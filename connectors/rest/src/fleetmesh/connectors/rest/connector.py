@@ -75,7 +75,8 @@ class RestConnector(Connector[RestConfig]):
                 for i, link in enumerate(links):
                     observer = self._watch_map(tg, link)
                     for j, ep in enumerate(self.endpoints):
-                        poller = EndpointPoller(link, ep, j, observer if j == self._map_endpoint else None,
+                        # the first endpoint added for a robot is its probe while it is down
+                        poller = EndpointPoller(link, ep, observer if j == self._map_endpoint else None,
                                                 offset=ep.config.period * i / len(links))
                         self.poller.add(poller.target)
                 tg.create_task(self.poller.run(), name="rest poller")

@@ -27,13 +27,12 @@ class EndpointPoller:
     period; while the robot is down only its first endpoint probes it (paced by the backoff), the others wait
     until it answers again."""
 
-    def __init__(self, link: RobotLink, endpoint: CompiledEndpoint, index: int = 0,
+    def __init__(self, link: RobotLink, endpoint: CompiledEndpoint,
                  observer: Callable[[Any], None] | None = None, offset: float = 0.0):
         self.link = link
         self.observer = observer
         """Also given every answer (the map watcher reads the current map id from the status)."""
         self.endpoint = endpoint
-        self.index = index
         cfg = endpoint.config
         self.method = cfg.method
         self.path = str(cfg.path.render(link.vars))
