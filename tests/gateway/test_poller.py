@@ -125,16 +125,18 @@ async def test_a_slow_fetch_skips_the_slots_it_missed_instead_of_bursting(contex
     clock = Clock()
     poller = Poller(clock=clock.time, sleep=clock.sleep)
 
-    def slow_second(n: int) -> None:
+    def slow(n: int) -> None:
         if n == 2:
             clock.now += 2.5  # the second fetch takes two and a half intervals
+        if n == 4:
+            clock.now += 2.0  # the fourth exactly two: the slot it ends on is still on time
 
-    calls, fetch = recorder(clock, slow_second)
+    calls, fetch = recorder(clock, slow)
     target = poller.poll(Reachability(context.robot("r1")), fetch, 1.0)
-    await poll_until(poller, lambda: len(calls) >= 5)
+    await poll_until(poller, lambda: len(calls) >= 6)
     # slots 2 and 3 passed while the second fetch ran: the next fetch is slot 4, then on time again
-    assert calls[:5] == [0.0, 1.0, 4.0, 5.0, 6.0]
-    assert target.late == 2 and poller.late == 2
+    assert calls[:6] == [0.0, 1.0, 4.0, 5.0, 7.0, 8.0]
+    assert target.late == 3 and poller.late == 3
 
 
 async def test_failures_take_the_robot_offline_then_it_is_probed_with_backoff(

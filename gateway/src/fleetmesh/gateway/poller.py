@@ -26,6 +26,7 @@ owns what every connector used to write around its fetches:
 from __future__ import annotations
 
 import asyncio
+import math
 import time
 from collections.abc import Awaitable, Callable
 from dataclasses import dataclass
@@ -185,7 +186,7 @@ class Poller:
             now = clock()
             due += interval
             if due < now and interval > 0:
-                missed = int((now - due) / interval) + 1
+                missed = math.ceil((now - due) / interval)  # a slot at exactly now is still on time
                 target.late += missed
                 due += missed * interval
             elif due < now:
