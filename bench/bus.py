@@ -26,12 +26,12 @@ from typing import Any
 
 import zenoh
 
-from fleetmesh.gateway.bus import Bus
 from fleetmesh.gateway.configmodels import BusConfig, GatewaySection
-from fleetmesh.gateway.connector import ConnectorContext
-from fleetmesh.gateway.counters import GatewayStats
-from fleetmesh.gateway.lvc import LastValueCache
-from fleetmesh.gateway.sim import SIM_MAPPING, SimConfig, SimConnector
+from fleetmesh.gateway.contracts.connector import ConnectorContext
+from fleetmesh.gateway.engine.sim import SIM_MAPPING, SimConfig, SimConnector
+from fleetmesh.gateway.infra.bus import Bus
+from fleetmesh.gateway.infra.counters import GatewayStats
+from fleetmesh.gateway.infra.lvc import LastValueCache
 from fleetmesh.gateway.testing import free_port
 from fleetmesh.schemas import RobotState
 

@@ -53,7 +53,7 @@ def _session(endpoint: str) -> zenoh.Session:
 
 def sequence(doc: dict[str, Any]) -> int:
     """A state's number in its robot's sequence: the raw side sends it; a sim robot's battery drops by exactly
-    0.001 % per state from ``100 - (index % 7) * 5`` (see :class:`fleetmesh.gateway.sim.SimRobot`)."""
+    0.001 % per state from ``100 - (index % 7) * 5`` (see :class:`fleetmesh.gateway.engine.sim.SimRobot`)."""
     if "seq" in doc["extra"]:
         return int(doc["extra"]["seq"])
     index = int(doc["robot_id"].rsplit("-", 1)[1])

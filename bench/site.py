@@ -40,10 +40,10 @@ import numpy as np
 import yaml
 
 from fleetmesh.gateway import keys
-from fleetmesh.gateway.bus import Bus, Message
 from fleetmesh.gateway.client import FleetClient
-from fleetmesh.gateway.runtime import Gateway
-from fleetmesh.gateway.site import SiteFrames, apply, compose, invert, wrap
+from fleetmesh.gateway.engine.runtime import Gateway
+from fleetmesh.gateway.infra.bus import Bus, Message
+from fleetmesh.gateway.infra.site import SiteFrames, apply, compose, invert, wrap
 from fleetmesh.gateway.testing import (
     consumer_bus,
     free_port,

@@ -18,7 +18,7 @@ REPO = Path(__file__).resolve().parents[1]
 
 DISTRIBUTIONS = {
     "fleetmesh-schemas": ["fleetmesh.schemas", "fleetmesh.schemas.jsonschema"],
-    "fleetmesh-gateway": ["fleetmesh.gateway.cli", "fleetmesh.gateway.runtime", "fleetmesh.gateway.testing"],
+    "fleetmesh-gateway": ["fleetmesh.gateway.cli", "fleetmesh.gateway.engine.runtime", "fleetmesh.gateway.testing"],
     "fleetmesh-connector-rest": ["fleetmesh.connectors.rest.plugin"],
     "fleetmesh-connector-mqtt": ["fleetmesh.connectors.mqtt.plugin"],
     "fleetmesh-connector-tcp": ["fleetmesh.connectors.tcp.plugin"],

@@ -58,7 +58,7 @@ def test_run_build_makes_a_wheel_of_every_distribution(wheels: Path) -> None:
         names = z.namelist()
     requires = re.findall(r"^Requires-Dist: ([A-Za-z0-9_.-]+)", meta, re.M)
     assert {"prometheus-client", "h11", "eclipse-zenoh", "pydantic"} <= set(requires)
-    assert {"fleetmesh/gateway/metrics.py", "fleetmesh/gateway/health.py", "fleetmesh/gateway/logformat.py"} <= set(names)
+    assert {"fleetmesh/gateway/engine/metrics.py", "fleetmesh/gateway/engine/health.py", "fleetmesh/gateway/infra/logformat.py"} <= set(names)
 
 
 # ---------------------------------------------------------------------- the OCI image

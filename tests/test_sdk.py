@@ -26,9 +26,9 @@ PLUGIN_TREES = [*sorted(p.parent for p in REPO.glob("connectors/*/pyproject.toml
 
 SDK = "fleetmesh.gateway.sdk"
 TESTING = "fleetmesh.gateway.testing"
-APPLICATION = {REPO / "examples" / "demo": {("fleetmesh.gateway.runtime", "Gateway"),
+APPLICATION = {REPO / "examples" / "demo": {("fleetmesh.gateway.engine.runtime", "Gateway"),
                                               ("fleetmesh.gateway.config", "load_config"),
-                                              ("fleetmesh.gateway.plugins", "registry"),
+                                              ("fleetmesh.gateway.contracts.plugins", "registry"),
                                               ("fleetmesh.gateway.testing", "free_port")}}
 """What an application (not a plugin) may take from the internals: the demo runs a gateway in-process."""
 
@@ -63,21 +63,21 @@ def forbidden_imports(source: str, in_tests: bool = False, allowed: Collection[t
 def test_the_checker_finds_every_kind_of_gateway_import() -> None:
     source = textwrap.dedent("""
         from typing import TYPE_CHECKING
-        import fleetmesh.gateway.bus
+        import fleetmesh.gateway.infra.bus
         from fleetmesh.gateway import keys
         from fleetmesh.gateway.sdk import Connector
         from fleetmesh.gateway.testing import free_port
         from fleetmesh.schemas import RobotState
         if TYPE_CHECKING:
-            from fleetmesh.gateway.egress import EgressContext
+            from fleetmesh.gateway.contracts.egress import EgressContext
         def load():
             from fleetmesh.gateway.config import StrictModel
     """)
-    assert forbidden_imports(source) == ["3: import fleetmesh.gateway.bus", "4: fleetmesh.gateway.keys",
+    assert forbidden_imports(source) == ["3: import fleetmesh.gateway.infra.bus", "4: fleetmesh.gateway.keys",
                                          "6: fleetmesh.gateway.testing.free_port",
-                                         "9: fleetmesh.gateway.egress.EgressContext",
+                                         "9: fleetmesh.gateway.contracts.egress.EgressContext",
                                          "11: fleetmesh.gateway.config.StrictModel"]
-    assert forbidden_imports(source, in_tests=True)[2:] == ["9: fleetmesh.gateway.egress.EgressContext",
+    assert forbidden_imports(source, in_tests=True)[2:] == ["9: fleetmesh.gateway.contracts.egress.EgressContext",
                                                             "11: fleetmesh.gateway.config.StrictModel"]
     assert forbidden_imports("from fleetmesh.gateway.config import StrictModel",
                              allowed={("fleetmesh.gateway.config", "StrictModel")}) == []
@@ -204,7 +204,7 @@ def test_the_import_check_finds_a_cycle(tmp_path: Path) -> None:
 
 def test_every_module_imports_first_alone(tmp_path: Path) -> None:
     modules = _modules()
-    assert {"fleetmesh.gateway.routing", "fleetmesh.gateway.sdk", "fleetmesh.connectors.mqtt.egress",
+    assert {"fleetmesh.gateway.infra.routing", "fleetmesh.gateway.sdk", "fleetmesh.connectors.mqtt.egress",
             "fleetmesh.schemas", "fleetmesh_udp.connector", "fleetmesh_demo.stack"} <= set(modules)
     failures = _import_each_first(modules, tmp_path)
     assert not failures, "\n\n".join(f"{name}:\n{err}" for name, err in failures.items())
@@ -216,10 +216,10 @@ MODELS = "fleetmesh.gateway.configmodels"
 MODEL_LEAVES = {"fleetmesh.gateway.keys", "fleetmesh.gateway.backoff", "fleetmesh.gateway.limits",
                 "fleetmesh.gateway.tls"}
 """All the gateway modules the config models may import: helpers that import no other gateway module."""
-LOADING_AND_RUNTIME = {"fleetmesh.gateway.config", "fleetmesh.gateway.yamlsource", "fleetmesh.gateway.plugins",
-                       "fleetmesh.gateway.hookspecs", "fleetmesh.gateway.runtime", "fleetmesh.gateway.reload",
-                       "fleetmesh.gateway.connector", "fleetmesh.gateway.service", "fleetmesh.gateway.egress",
-                       "fleetmesh.gateway.routing", "fleetmesh.gateway.bus", "fleetmesh.gateway.cli"}
+LOADING_AND_RUNTIME = {"fleetmesh.gateway.config", "fleetmesh.gateway.yamlsource", "fleetmesh.gateway.contracts.plugins",
+                       "fleetmesh.gateway.contracts.hookspecs", "fleetmesh.gateway.engine.runtime", "fleetmesh.gateway.engine.reload",
+                       "fleetmesh.gateway.contracts.connector", "fleetmesh.gateway.contracts.service", "fleetmesh.gateway.contracts.egress",
+                       "fleetmesh.gateway.infra.routing", "fleetmesh.gateway.infra.bus", "fleetmesh.gateway.cli"}
 
 
 def _source_of(module: str, roots: list[Path]) -> Path | None:
@@ -293,3 +293,53 @@ def test_config_loading_imports_neither_the_plugin_host_nor_the_runtime() -> Non
     # load_config is handed the plugin registry by its callers: nothing in loading reaches for it
     closure = import_closure("fleetmesh.gateway.config", SOURCE_ROOTS, "fleetmesh.gateway")
     assert set(closure) <= MODEL_LEAVES | {MODELS, "fleetmesh.gateway.yamlsource"}, sorted(closure)
+
+
+GATEWAY_SRC = REPO / "gateway" / "src"
+LAYERS = ("leaves", "lang", "infra", "contracts", "engine", "tools")
+"""The gateway's layers, bottom up: each imports only from its own layer and those below it."""
+TOP_LEVEL_LAYER = {"keys": "leaves", "units": "leaves", "ratelimit": "leaves", "backoff": "leaves", "tls": "leaves",
+                   "limits": "leaves", "errors": "leaves", "configmodels": "leaves", "yamlsource": "leaves",
+                   "config": "leaves", "cli": "tools", "client": "tools", "docgen": "tools", "status": "tools",
+                   "watch": "tools", "testing": "tools", "sdk": "tools"}
+"""Modules directly in fleetmesh.gateway (the subpackages lang, infra, contracts, engine are layers themselves)."""
+
+
+def _layer_of(module: str) -> str:
+    parts = module.split(".")[2:]
+    return parts[0] if parts[0] in LAYERS else TOP_LEVEL_LAYER[parts[0]]
+
+
+def layer_violations(modules: list[str], roots: list[Path]) -> list[str]:
+    """Imports (anywhere in a module: lazy and TYPE_CHECKING ones too) that point up the layers."""
+    out = []
+    for module in modules:
+        for dep in imported_modules(module, roots, "fleetmesh.gateway"):
+            if dep.count(".") == 2 and dep.split(".")[2] in LAYERS:
+                continue  # a layer's package itself
+            if LAYERS.index(_layer_of(dep)) > LAYERS.index(_layer_of(module)):
+                out.append(f"{module} ({_layer_of(module)}) imports {dep} ({_layer_of(dep)})")
+    return out
+
+
+def test_gateway_imports_point_down_the_layers() -> None:
+    modules = []
+    for f in sorted((GATEWAY_SRC / "fleetmesh" / "gateway").rglob("*.py")):
+        parts = list(f.relative_to(GATEWAY_SRC).with_suffix("").parts)
+        if parts[-1] == "__init__":
+            parts = parts[:-1]
+        if len(parts) > 2:
+            modules.append(".".join(parts))
+    assert len(modules) > 40 and all(_layer_of(m) in LAYERS for m in modules)  # every module has its layer
+    assert layer_violations(modules, [GATEWAY_SRC]) == []
+
+
+def test_the_layer_check_sees_an_upward_type_import(tmp_path: Path) -> None:
+    pkg = tmp_path / "fleetmesh" / "gateway"
+    (pkg / "lang").mkdir(parents=True)
+    (pkg / "contracts").mkdir()
+    (pkg / "lang" / "codec.py").write_text(
+        "from typing import TYPE_CHECKING\nif TYPE_CHECKING:\n    from fleetmesh.gateway.contracts.connector import H\n")
+    (pkg / "contracts" / "connector.py").write_text("from fleetmesh.gateway.lang import codec\n")
+    assert layer_violations(["fleetmesh.gateway.lang.codec", "fleetmesh.gateway.contracts.connector"], [tmp_path]) == [
+        "fleetmesh.gateway.lang.codec (lang) imports fleetmesh.gateway.contracts.connector (contracts)"]

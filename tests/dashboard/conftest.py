@@ -14,7 +14,7 @@ from playwright.async_api import Browser, Page
 
 from fleetmesh.dashboard.testing import chromium
 from fleetmesh.gateway import keys
-from fleetmesh.gateway.bus import Bus
+from fleetmesh.gateway.infra.bus import Bus
 from fleetmesh.gateway.testing import wait_until
 from fleetmesh.schemas import (
     OccupancyGrid,

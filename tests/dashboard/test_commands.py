@@ -15,7 +15,7 @@ from playwright.async_api import Browser, Page
 from fleetmesh.dashboard.egress import DashboardEgress
 from fleetmesh.gateway import keys
 from fleetmesh.gateway.client import FleetClient
-from fleetmesh.gateway.runtime import Gateway
+from fleetmesh.gateway.engine.runtime import Gateway
 from fleetmesh.gateway.testing import consumer_bus, running_gateway
 from fleetmesh.schemas import Pose, RobotState, Transform2D
 from fleetmesh.schemas.models import InitPosition

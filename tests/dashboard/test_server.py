@@ -24,10 +24,10 @@ from fleetmesh.dashboard.server import Dashboard
 from fleetmesh.dashboard.sitemap import compose
 from fleetmesh.dashboard.view import FleetView
 from fleetmesh.gateway import keys
-from fleetmesh.gateway.bus import Message
 from fleetmesh.gateway.config import ConfigError, load_config
-from fleetmesh.gateway.plugins import registry
-from fleetmesh.gateway.runtime import StartError
+from fleetmesh.gateway.contracts.plugins import registry
+from fleetmesh.gateway.engine.runtime import StartError
+from fleetmesh.gateway.infra.bus import Message
 from fleetmesh.gateway.testing import client_context, consumer_bus, make_pki, running_gateway
 from fleetmesh.schemas import Pose, RobotState, Transform2D
 

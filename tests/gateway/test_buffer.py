@@ -16,7 +16,7 @@ from typing import Any
 import pytest
 
 from fleetmesh.gateway import keys
-from fleetmesh.gateway.buffer import DiskBuffer
+from fleetmesh.gateway.infra.buffer import DiskBuffer
 from fleetmesh.gateway.testing import running_gateway, wait_until
 
 

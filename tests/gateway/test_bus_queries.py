@@ -9,8 +9,8 @@ from typing import Any
 import pytest
 import zenoh
 
-from fleetmesh.gateway.bus import Bus, QueryError
 from fleetmesh.gateway.configmodels import BusConfig
+from fleetmesh.gateway.infra.bus import Bus, QueryError
 from fleetmesh.gateway.testing import free_port, wait_until
 
 QUERIES = 40  # more than any default executor has threads (at most 32)

@@ -15,8 +15,8 @@ from typing import Any
 
 import pytest
 
-from fleetmesh.gateway.bus import Bus
 from fleetmesh.gateway.configmodels import BusConfig
+from fleetmesh.gateway.infra.bus import Bus
 from fleetmesh.gateway.testing import free_port
 
 CLI = [sys.executable, "-m", "fleetmesh.gateway.cli"]

@@ -12,15 +12,15 @@ from typing import Any, ClassVar, Literal
 import pytest
 from pydantic import BaseModel
 
-from fleetmesh.gateway.bus import QueryError
 from fleetmesh.gateway.client import FleetClient
 from fleetmesh.gateway.configmodels import ConnectorConfig
-from fleetmesh.gateway.connector import Connector, ConnectorContext, RobotHandle, reply
-from fleetmesh.gateway.egress import Egress, EgressConfig
-from fleetmesh.gateway.encoded import Encoded
-from fleetmesh.gateway.hookspecs import hookimpl
-from fleetmesh.gateway.plugins import Registry, get_plugin_manager
-from fleetmesh.gateway.runtime import Gateway
+from fleetmesh.gateway.contracts.connector import Connector, ConnectorContext, RobotHandle, reply
+from fleetmesh.gateway.contracts.egress import Egress, EgressConfig
+from fleetmesh.gateway.contracts.hookspecs import hookimpl
+from fleetmesh.gateway.contracts.plugins import Registry, get_plugin_manager
+from fleetmesh.gateway.engine.runtime import Gateway
+from fleetmesh.gateway.infra.bus import QueryError
+from fleetmesh.gateway.lang.encoded import Encoded
 from fleetmesh.gateway.testing import consumer_bus, running_gateway, wait_until
 from fleetmesh.schemas import Command, CommandReply, CommandStatus, Pause
 

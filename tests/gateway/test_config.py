@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 
 from fleetmesh.gateway.config import ConfigError, load_config
-from fleetmesh.gateway.plugins import registry
+from fleetmesh.gateway.contracts.plugins import registry
 from fleetmesh.gateway.yamlsource import load_yaml
 
 

@@ -7,14 +7,14 @@ import importlib
 import pytest
 from pydantic import Field, ValidationError
 
-from fleetmesh.gateway.bus import Bus
 from fleetmesh.gateway.configmodels import BusConfig, GatewaySection, ServiceConfig
-from fleetmesh.gateway.connector import ConnectorContext, RobotRefused
-from fleetmesh.gateway.counters import GatewayStats
+from fleetmesh.gateway.contracts.connector import ConnectorContext, RobotRefused
+from fleetmesh.gateway.contracts.service import Service
+from fleetmesh.gateway.engine.sim import SimConfig, SimConnector
 from fleetmesh.gateway.errors import ConnectorError
-from fleetmesh.gateway.normalize import StateNormalizer
-from fleetmesh.gateway.service import Service
-from fleetmesh.gateway.sim import SimConfig, SimConnector
+from fleetmesh.gateway.infra.bus import Bus
+from fleetmesh.gateway.infra.counters import GatewayStats
+from fleetmesh.gateway.lang.normalize import StateNormalizer
 from fleetmesh.gateway.testing import free_port
 
 

@@ -13,7 +13,7 @@ from hypothesis import strategies as st
 from pydantic import ValidationError
 from pydantic_core import PydanticSerializationError
 
-from fleetmesh.gateway.encoded import DirectJson, to_json
+from fleetmesh.gateway.lang.encoded import DirectJson, to_json
 from fleetmesh.schemas import RobotState, Telemetry
 
 _STAMP = re.compile(rb'"timestamp":"[^"]*"')

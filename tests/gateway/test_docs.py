@@ -5,8 +5,8 @@ from __future__ import annotations
 import re
 from pathlib import Path
 
+from fleetmesh.gateway.contracts.plugins import registry
 from fleetmesh.gateway.docgen import render
-from fleetmesh.gateway.plugins import registry
 
 REPO = Path(__file__).resolve().parents[2]
 

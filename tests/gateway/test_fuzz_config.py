@@ -12,7 +12,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from fleetmesh.gateway.config import ConfigError, LoadedConfig, load_config
-from fleetmesh.gateway.plugins import registry
+from fleetmesh.gateway.contracts.plugins import registry
 
 FUZZ = settings.get_profile("fuzz-slow" if os.environ.get("FLEETMESH_FUZZ") == "slow" else "fuzz")
 

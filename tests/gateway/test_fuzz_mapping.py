@@ -21,10 +21,10 @@ from hypothesis import event, given, settings
 from hypothesis import strategies as st
 
 from fleetmesh.gateway import keys
-from fleetmesh.gateway.bus import zenoh_config
 from fleetmesh.gateway.configmodels import BusConfig, ConnectorConfig
-from fleetmesh.gateway.connector import Connector, ConnectorContext, RobotHandle
-from fleetmesh.gateway.normalize import StateNormalizer, TelemetryNormalizer
+from fleetmesh.gateway.contracts.connector import Connector, ConnectorContext, RobotHandle
+from fleetmesh.gateway.infra.bus import zenoh_config
+from fleetmesh.gateway.lang.normalize import StateNormalizer, TelemetryNormalizer
 from fleetmesh.gateway.testing import GatewayThread, registry_with
 from fleetmesh.schemas import MESSAGES
 

@@ -19,8 +19,8 @@ import pytest
 from prometheus_client.parser import text_string_to_metric_families
 
 from fleetmesh.gateway import keys
-from fleetmesh.gateway.bus import Bus, QueryError
 from fleetmesh.gateway.configmodels import BusConfig
+from fleetmesh.gateway.infra.bus import Bus, QueryError
 from fleetmesh.gateway.testing import (
     client_context,
     consumer_bus,

@@ -21,9 +21,9 @@ from hypothesis import strategies as st
 from pydantic import ValidationError
 
 from fleetmesh.gateway import keys
-from fleetmesh.gateway.bus import Bus, zenoh_config
 from fleetmesh.gateway.client import FleetClient
 from fleetmesh.gateway.configmodels import BusConfig
+from fleetmesh.gateway.infra.bus import Bus, zenoh_config
 from fleetmesh.gateway.testing import GatewayThread, consumer_bus, running_gateway, wait_until
 from fleetmesh.schemas import (
     ACTION_NAMES,

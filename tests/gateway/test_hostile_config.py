@@ -12,7 +12,7 @@ from pathlib import Path
 import pytest
 
 from fleetmesh.gateway.config import ConfigError, load_config
-from fleetmesh.gateway.plugins import registry
+from fleetmesh.gateway.contracts.plugins import registry
 from fleetmesh.gateway.yamlsource import INCLUDE_DIRS_ENV, MAX_DEPTH, MAX_NODES, load_yaml
 
 

@@ -16,8 +16,8 @@ from fleetmesh.connectors.mqtt.broker import Broker
 from fleetmesh.gateway import keys
 from fleetmesh.gateway.config import ConfigError
 from fleetmesh.gateway.configmodels import ConnectorConfig
-from fleetmesh.gateway.connector import Connector, ConnectorContext, RobotRefused
-from fleetmesh.gateway.plugins import registry
+from fleetmesh.gateway.contracts.connector import Connector, ConnectorContext, RobotRefused
+from fleetmesh.gateway.contracts.plugins import registry
 from fleetmesh.gateway.testing import (
     consumer_bus,
     free_port,

@@ -17,7 +17,7 @@ from paho.mqtt.enums import CallbackAPIVersion
 
 from fleetmesh.connectors.mqtt.broker import Broker
 from fleetmesh.gateway import keys
-from fleetmesh.gateway.bus import Bus, Message
+from fleetmesh.gateway.infra.bus import Bus, Message
 from fleetmesh.gateway.testing import consumer_bus, free_port, running_gateway, wait_until
 from fleetmesh.schemas import MESSAGES
 

@@ -12,7 +12,7 @@ from collections import Counter
 from datetime import datetime
 from pathlib import Path
 
-from fleetmesh.gateway.logformat import FIELDS, JsonFormatter, bind, log_fields
+from fleetmesh.gateway.infra.logformat import FIELDS, JsonFormatter, bind, log_fields
 from fleetmesh.gateway.testing import free_port
 
 CLI = [sys.executable, "-m", "fleetmesh.gateway.cli"]
@@ -66,9 +66,9 @@ connectors:
     assert sum(x.get("suppressed", 0) for x in rejected) >= 50
 
     # the supervisor's line names the connector it supervises (bound to the task, not passed by the caller)
-    crashed = [x for x in lines if x["logger"] == "fleetmesh.gateway.supervisor" and "crashed" in x["message"]]
+    crashed = [x for x in lines if x["logger"] == "fleetmesh.gateway.infra.supervisor" and "crashed" in x["message"]]
     assert crashed and all(x["connector"] == "pushy" and x["level"] == "error" for x in crashed)
-    assert all(x["connector"] is None for x in lines if x["logger"] == "fleetmesh.gateway.runtime")
+    assert all(x["connector"] is None for x in lines if x["logger"] == "fleetmesh.gateway.engine.runtime")
 
 
 def test_text_stays_the_default(tmp_path: Path) -> None:
@@ -77,7 +77,7 @@ def test_text_stays_the_default(tmp_path: Path) -> None:
     run = subprocess.run([*CLI, "run", str(config), "--duration", "0.5"], capture_output=True, text=True, timeout=60)
     assert run.returncode == 0, run.stderr
     first = run.stderr.splitlines()[0]
-    assert not first.startswith("{") and " INFO    fleetmesh.gateway.runtime: gateway gateway up" in first
+    assert not first.startswith("{") and " INFO    fleetmesh.gateway.engine.runtime: gateway gateway up" in first
 
 
 def _record(msg: str, name: str = "x", **extra: object) -> logging.LogRecord:

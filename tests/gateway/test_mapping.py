@@ -9,15 +9,15 @@ from datetime import UTC, datetime
 import pytest
 from pydantic import ValidationError
 
-from fleetmesh.gateway.encoded import to_json
-from fleetmesh.gateway.mapping import (
+from fleetmesh.gateway.lang.encoded import to_json
+from fleetmesh.gateway.lang.mapping import (
     MappingError,
     MappingSpec,
     RegexTemplate,
     Template,
     compile_mapping,
 )
-from fleetmesh.gateway.normalize import StateNormalizer, TelemetryNormalizer
+from fleetmesh.gateway.lang.normalize import StateNormalizer, TelemetryNormalizer
 from fleetmesh.gateway.units import from_si, to_si
 from fleetmesh.schemas import OperationalState, RobotState, Severity, Telemetry
 
@@ -166,7 +166,7 @@ def test_telemetry_json_is_the_models_json(value: object) -> None:
 
 def test_telemetry_json_with_a_whole_second_timestamp(monkeypatch: pytest.MonkeyPatch) -> None:
     whole = datetime(2026, 1, 2, 3, 4, 5, tzinfo=UTC)
-    monkeypatch.setattr("fleetmesh.gateway.normalize.utcnow", lambda: whole)
+    monkeypatch.setattr("fleetmesh.gateway.lang.normalize.utcnow", lambda: whole)
     [msg] = TelemetryNormalizer({"s": {"v": {"path": "v"}}})({"v": 1.5}, {}, robot_id="r", fleet="f")
     model = Telemetry(robot_id="r", fleet="f", name="s", timestamp=whole, readings=[{"name": "v", "value": 1.5}])
     assert msg.data == to_json(model)

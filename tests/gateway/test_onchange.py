@@ -8,12 +8,12 @@ from typing import Any, Literal, cast
 
 import pytest
 
-from fleetmesh.gateway.bus import Message
 from fleetmesh.gateway.configmodels import ConnectorConfig
-from fleetmesh.gateway.connector import Connector, ConnectorContext, RobotHandle, reply
-from fleetmesh.gateway.normalize import StateNormalizer, TelemetryNormalizer
-from fleetmesh.gateway.onchange import ChangeFilter
-from fleetmesh.gateway.plugins import Registry
+from fleetmesh.gateway.contracts.connector import Connector, ConnectorContext, RobotHandle, reply
+from fleetmesh.gateway.contracts.plugins import Registry
+from fleetmesh.gateway.infra.bus import Message
+from fleetmesh.gateway.lang.normalize import StateNormalizer, TelemetryNormalizer
+from fleetmesh.gateway.lang.onchange import ChangeFilter
 from fleetmesh.gateway.testing import consumer_bus, registry_with, running_gateway, wait_until
 from fleetmesh.schemas import Command, CommandReply, CommandStatus, RobotState, Telemetry
 

@@ -9,9 +9,9 @@ import sys
 from pathlib import Path
 from typing import cast
 
-from fleetmesh.gateway import hookspecs
-from fleetmesh.gateway.plugins import Registry, get_plugin_manager
-from fleetmesh.gateway.service import Service
+from fleetmesh.gateway.contracts import hookspecs
+from fleetmesh.gateway.contracts.plugins import Registry, get_plugin_manager
+from fleetmesh.gateway.contracts.service import Service
 
 REPO = Path(__file__).resolve().parents[2]
 HOOKS = sorted(n for n in dir(hookspecs) if n.startswith("fleetmesh_"))
@@ -33,7 +33,7 @@ def test_every_hook_is_implemented_and_tested_somewhere() -> None:
 
 
 def test_a_plugin_registered_at_run_time_adds_its_connectors() -> None:
-    from fleetmesh.gateway.sim import SimConnector
+    from fleetmesh.gateway.engine.sim import SimConnector
     from fleetmesh.gateway.testing import registry_with
 
     class Echo(SimConnector):

@@ -14,7 +14,7 @@ import pytest
 
 from fleetmesh.gateway import keys
 from fleetmesh.gateway.client import FleetClient
-from fleetmesh.gateway.runtime import Gateway
+from fleetmesh.gateway.engine.runtime import Gateway
 from fleetmesh.gateway.sdk import (
     BackoffConfig,
     Connector,

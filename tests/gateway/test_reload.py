@@ -25,13 +25,13 @@ from paho.mqtt.enums import CallbackAPIVersion
 
 from fleetmesh.connectors.mqtt.broker import start_broker
 from fleetmesh.gateway import keys
-from fleetmesh.gateway.bus import Message
 from fleetmesh.gateway.client import FleetClient
 from fleetmesh.gateway.configmodels import ServiceConfig
-from fleetmesh.gateway.plugins import registry
-from fleetmesh.gateway.reload import install_reload, reload, watched_files
-from fleetmesh.gateway.service import Service, ServiceContext
-from fleetmesh.gateway.sim import SIM_MAPPING
+from fleetmesh.gateway.contracts.plugins import registry
+from fleetmesh.gateway.contracts.service import Service, ServiceContext
+from fleetmesh.gateway.engine.reload import install_reload, reload, watched_files
+from fleetmesh.gateway.engine.sim import SIM_MAPPING
+from fleetmesh.gateway.infra.bus import Message
 from fleetmesh.gateway.testing import consumer_bus, free_port, running_gateway, wait_until
 from fleetmesh.schemas import CommandStatus, Pause, Presence, Resume, RobotState
 
@@ -136,7 +136,7 @@ def test_sighup_or_the_watch_reloads_a_running_gateway(tmp_path: Path, trigger: 
     reader.start()
 
     def logged(start: str) -> list[str]:
-        return [x["message"] for x in list(lines) if x["logger"] == "fleetmesh.gateway.reload"
+        return [x["message"] for x in list(lines) if x["logger"] == "fleetmesh.gateway.engine.reload"
                 and x["message"].startswith(start)]
 
     def wait_for(what: Callable[[], object], message: str) -> None:
@@ -356,7 +356,7 @@ async def test_the_watch_reloads_on_a_changed_include_and_reports_a_bad_edit_onc
     path.write_text(f"gateway: {{id: watch-test, reload: {{watch: true, interval: 0.05}}}}\n"
                     f"bus: {{listen: [tcp/127.0.0.1:{port}]}}\n"
                     f"connectors:\n  - !include a.yaml\n  - {{type: sim, name: b, fleet: fb, robots: 1}}\n")
-    caplog.set_level(logging.INFO, "fleetmesh.gateway.reload")
+    caplog.set_level(logging.INFO, "fleetmesh.gateway.engine.reload")
     async with running_gateway(path.read_text(), path=path, port=port) as gw:
         assert watched_files(gw.config) == sorted([path.resolve(), part.resolve()])
         install_reload(gw)

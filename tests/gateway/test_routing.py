@@ -19,13 +19,13 @@ from paho.mqtt.enums import CallbackAPIVersion
 from pydantic import ValidationError
 
 from fleetmesh.gateway import keys
-from fleetmesh.gateway.buffer import DiskBuffer
-from fleetmesh.gateway.bus import Bus, Message
 from fleetmesh.gateway.client import FleetClient
 from fleetmesh.gateway.config import ConfigError, load_config
 from fleetmesh.gateway.configmodels import BusConfig, PlatformConfig
-from fleetmesh.gateway.plugins import registry
-from fleetmesh.gateway.sim import SimConnector
+from fleetmesh.gateway.contracts.plugins import registry
+from fleetmesh.gateway.engine.sim import SimConnector
+from fleetmesh.gateway.infra.buffer import DiskBuffer
+from fleetmesh.gateway.infra.bus import Bus, Message
 from fleetmesh.gateway.testing import consumer_bus, free_port, running_gateway, wait_until
 from fleetmesh.schemas import Command, CommandReply, CommandStatus, Pause, RobotState
 
@@ -134,7 +134,7 @@ def test_a_platforms_egress_is_its_plugins_config_dumped_whole(tmp_path: Path) -
 
 
 def test_load_config_uses_the_registry_it_is_given(tmp_path: Path) -> None:
-    from fleetmesh.gateway.plugins import Registry, get_plugin_manager
+    from fleetmesh.gateway.contracts.plugins import Registry, get_plugin_manager
 
     text = ("connectors: [{type: sim, robots: 1}]\n"
             "platforms: [{id: p, egress: {type: mqtt, url: 'mqtt://127.0.0.1:1883', buffer: {path: %s}}}]\n"
@@ -487,8 +487,8 @@ def test_bus_history_config_is_optional() -> None:
 
 
 def test_fleetmesh_egresses_hook_provides_mqtt_and_webhook() -> None:
-    from fleetmesh.gateway.egress import Egress, EgressConfig
-    from fleetmesh.gateway.plugins import Registry, get_plugin_manager
+    from fleetmesh.gateway.contracts.egress import Egress, EgressConfig
+    from fleetmesh.gateway.contracts.plugins import Registry, get_plugin_manager
 
     pm = get_plugin_manager()
     provided = {cls.type_name: cls for classes in pm.hook.fleetmesh_egresses() for cls in classes}  # fleetmesh_egresses

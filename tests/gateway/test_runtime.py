@@ -11,14 +11,14 @@ import pytest
 from pydantic import BaseModel
 
 from fleetmesh.gateway import keys
-from fleetmesh.gateway.bus import Bus
 from fleetmesh.gateway.client import FleetClient
 from fleetmesh.gateway.configmodels import BusConfig, ConnectorConfig
-from fleetmesh.gateway.connector import Connector, ConnectorContext, RobotHandle, reply
-from fleetmesh.gateway.egress import Egress, EgressConfig
-from fleetmesh.gateway.hookspecs import hookimpl
-from fleetmesh.gateway.plugins import Registry, get_plugin_manager
-from fleetmesh.gateway.runtime import StartError
+from fleetmesh.gateway.contracts.connector import Connector, ConnectorContext, RobotHandle, reply
+from fleetmesh.gateway.contracts.egress import Egress, EgressConfig
+from fleetmesh.gateway.contracts.hookspecs import hookimpl
+from fleetmesh.gateway.contracts.plugins import Registry, get_plugin_manager
+from fleetmesh.gateway.engine.runtime import StartError
+from fleetmesh.gateway.infra.bus import Bus
 from fleetmesh.gateway.testing import (
     consumer_bus,
     free_port,

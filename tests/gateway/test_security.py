@@ -23,9 +23,9 @@ import zenoh
 from fleetmesh.gateway import keys
 from fleetmesh.gateway.client import FleetClient
 from fleetmesh.gateway.config import ConfigError, load_config
-from fleetmesh.gateway.plugins import registry
-from fleetmesh.gateway.runtime import Gateway
-from fleetmesh.gateway.sim import SimConnector
+from fleetmesh.gateway.contracts.plugins import registry
+from fleetmesh.gateway.engine.runtime import Gateway
+from fleetmesh.gateway.engine.sim import SimConnector
 from fleetmesh.gateway.testing import consumer_bus, free_port, running_gateway, wait_until
 from fleetmesh.schemas import Command, CommandReply, CommandStatus, Pause, Resume
 

@@ -12,11 +12,11 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from fleetmesh.gateway import keys
-from fleetmesh.gateway.bus import Message
 from fleetmesh.gateway.client import FleetClient
 from fleetmesh.gateway.configmodels import ConnectorConfig
-from fleetmesh.gateway.connector import Connector, ConnectorContext, RobotHandle, reply
-from fleetmesh.gateway.site import SiteFrames, apply, compose, invert, wrap
+from fleetmesh.gateway.contracts.connector import Connector, ConnectorContext, RobotHandle, reply
+from fleetmesh.gateway.infra.bus import Message
+from fleetmesh.gateway.infra.site import SiteFrames, apply, compose, invert, wrap
 from fleetmesh.gateway.testing import consumer_bus, registry_with, running_gateway, wait_until
 from fleetmesh.schemas import (
     Command,

@@ -13,12 +13,12 @@ from pydantic import ValidationError
 
 from fleetmesh.gateway import keys
 from fleetmesh.gateway.backoff import Backoff, BackoffConfig
-from fleetmesh.gateway.bus import Bus
 from fleetmesh.gateway.configmodels import BusConfig, PlatformConfig
-from fleetmesh.gateway.lvc import LastValueCache
+from fleetmesh.gateway.infra.bus import Bus
+from fleetmesh.gateway.infra.lvc import LastValueCache
+from fleetmesh.gateway.infra.routing import Selector
+from fleetmesh.gateway.infra.supervisor import supervise
 from fleetmesh.gateway.ratelimit import RateLimitedLog
-from fleetmesh.gateway.routing import Selector
-from fleetmesh.gateway.supervisor import supervise
 from fleetmesh.gateway.testing import free_port, wait_until
 
 # --------------------------------------------------------------------------- Backoff

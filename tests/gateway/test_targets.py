@@ -8,10 +8,10 @@ from pathlib import Path
 import pytest
 
 from fleetmesh.gateway.config import ConfigError, load_config
-from fleetmesh.gateway.mapping import MappingError, compile_mapping
-from fleetmesh.gateway.normalize import StateNormalizer
-from fleetmesh.gateway.plugins import registry
-from fleetmesh.gateway.targets import StateMapping
+from fleetmesh.gateway.contracts.plugins import registry
+from fleetmesh.gateway.lang.mapping import MappingError, compile_mapping
+from fleetmesh.gateway.lang.normalize import StateNormalizer
+from fleetmesh.gateway.lang.targets import StateMapping
 from fleetmesh.schemas import RobotState, Severity
 
 

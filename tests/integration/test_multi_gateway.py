@@ -24,9 +24,9 @@ import zenoh
 from paho.mqtt.enums import CallbackAPIVersion
 
 from fleetmesh.gateway import keys
-from fleetmesh.gateway.bus import Bus, Message
 from fleetmesh.gateway.client import FleetClient
 from fleetmesh.gateway.configmodels import BusConfig
+from fleetmesh.gateway.infra.bus import Bus, Message
 from fleetmesh.gateway.testing import free_port, wait_until
 from fleetmesh.schemas import CommandStatus, Pause
 

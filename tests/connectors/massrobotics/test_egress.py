@@ -14,7 +14,7 @@ from fleetmesh.connectors.massrobotics.report import NAMESPACE
 from fleetmesh.gateway import keys
 from fleetmesh.gateway.client import FleetClient
 from fleetmesh.gateway.config import ConfigError, load_config
-from fleetmesh.gateway.plugins import registry
+from fleetmesh.gateway.contracts.plugins import registry
 from fleetmesh.gateway.testing import consumer_bus, running_gateway, wait_until
 from fleetmesh.schemas import (
     CommandStatus,

@@ -9,7 +9,7 @@ import textwrap
 import pytest
 
 from fleetmesh.gateway.config import ConfigError, load_config
-from fleetmesh.gateway.plugins import registry
+from fleetmesh.gateway.contracts.plugins import registry
 
 from .conftest import EXAMPLE, PROFILE, REPO
 

@@ -17,7 +17,7 @@ import pytest
 from paho.mqtt.enums import CallbackAPIVersion, MQTTProtocolVersion
 
 from fleetmesh.connectors.mqtt.broker import Broker, mosquitto_path, start_broker
-from fleetmesh.gateway.bus import Bus, Message
+from fleetmesh.gateway.infra.bus import Bus, Message
 
 REPO = Path(__file__).resolve().parents[3]
 ROBOTS = REPO / "examples" / "robots"

@@ -12,8 +12,8 @@ from fleetmesh.connectors.mqtt.payload import make_decoder
 from fleetmesh.connectors.mqtt.topics import check_filter, template_filter
 from fleetmesh.connectors.mqtt.vda5050 import STATE_MAPPING, derive
 from fleetmesh.gateway.config import ConfigError, load_config
-from fleetmesh.gateway.mapping import compile_mapping
-from fleetmesh.gateway.plugins import registry
+from fleetmesh.gateway.contracts.plugins import registry
+from fleetmesh.gateway.lang.mapping import compile_mapping
 
 BASE = """
 connectors:

@@ -32,7 +32,7 @@ from fleetmesh.connectors.mqtt.address import parse_broker_url
 from fleetmesh.connectors.mqtt.broker import start_broker
 from fleetmesh.connectors.mqtt.client import ClientSettings, Incoming, MQTTClient
 from fleetmesh.gateway.backoff import BackoffConfig
-from fleetmesh.gateway.counters import Counters
+from fleetmesh.gateway.infra.counters import Counters
 from fleetmesh.gateway.testing import GatewayThread, LoopThread, Published, wait_until
 
 from .conftest import ScriptedPeer, publish_packet

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 import yaml
 
-from fleetmesh.gateway.counters import Counters
+from fleetmesh.gateway.infra.counters import Counters
 from fleetmesh.gateway.testing import consumer_bus, running_gateway, wait_until
 from fleetmesh.schemas import OccupancyGrid
 

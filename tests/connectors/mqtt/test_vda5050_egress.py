@@ -19,7 +19,7 @@ import pytest
 import yaml
 
 from fleetmesh.gateway import keys
-from fleetmesh.gateway.sim import SimConnector
+from fleetmesh.gateway.engine.sim import SimConnector
 from fleetmesh.gateway.testing import consumer_bus, free_port, running_gateway, wait_until
 from fleetmesh.schemas import RegistrationSource, RegistrationStatus, SiteRegistration, Transform2D
 

@@ -8,7 +8,7 @@ import pytest
 
 from fleetmesh.connectors.rest.config import BasicAuth, RestConfig
 from fleetmesh.gateway.config import ConfigError, load_config
-from fleetmesh.gateway.plugins import registry
+from fleetmesh.gateway.contracts.plugins import registry
 
 from .conftest import EXAMPLE, PASSWORD
 

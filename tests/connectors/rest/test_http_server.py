@@ -1,4 +1,4 @@
-"""The gateway's shared HTTP server (fleetmesh.gateway.http) on its own: framing, limits, errors and TLS with
+"""The gateway's shared HTTP server (fleetmesh.gateway.infra.http) on its own: framing, limits, errors and TLS with
 client certificates, over real sockets."""
 
 from __future__ import annotations
@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 import requests
 
-from fleetmesh.gateway.http import HttpError, HttpLimits, HttpServer, Request, Response
+from fleetmesh.gateway.infra.http import HttpError, HttpLimits, HttpServer, Request, Response
 
 
 async def _echo(req: Request) -> Response:

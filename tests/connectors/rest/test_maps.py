@@ -15,9 +15,9 @@ import numpy as np
 import pytest
 import yaml
 
-from fleetmesh.gateway.bus import Message
-from fleetmesh.gateway.counters import Counters
-from fleetmesh.gateway.plugins import registry
+from fleetmesh.gateway.contracts.plugins import registry
+from fleetmesh.gateway.infra.bus import Message
+from fleetmesh.gateway.infra.counters import Counters
 from fleetmesh.gateway.testing import consumer_bus, running_gateway, wait_until
 from fleetmesh.schemas import OccupancyGrid
 

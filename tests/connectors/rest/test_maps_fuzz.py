@@ -1,4 +1,4 @@
-"""Property-based fuzzing of the map decoding every ``map:`` section uses (fleetmesh.gateway.gridcodec):
+"""Property-based fuzzing of the map decoding every ``map:`` section uses (fleetmesh.gateway.lang.gridcodec):
 any document, any bytes inside its base64, mutated PNGs and PGMs, any cell arrays. Each either becomes a
 grid whose cells are valid, or is one MapError with a known category; nothing else is raised. And what a
 robot encodes (map_saver's grey levels as PNG or PGM, or cell arrays in either row order) decodes exactly.
@@ -16,7 +16,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from PIL import Image
 
-from fleetmesh.gateway.gridcodec import GridDecoder, GridFormat, MapError
+from fleetmesh.gateway.lang.gridcodec import GridDecoder, GridFormat, MapError
 
 CATEGORIES = {"map_fields", "map_base64", "map_image", "map_too_large", "map_size", "map_cells"}
 FIELDS = {"data": "map", "resolution": "resolution", "origin.x": {"path": "origin_x", "optional": True},

@@ -12,7 +12,7 @@ from fleetmesh.connectors.ros2.config import Ros2Config
 from fleetmesh.connectors.ros2.errors import EncodeError, UnknownTypeError
 from fleetmesh.connectors.ros2.types import TypeRegistry
 from fleetmesh.gateway.config import load_config
-from fleetmesh.gateway.plugins import registry
+from fleetmesh.gateway.contracts.plugins import registry
 
 REPO = Path(__file__).resolve().parents[3]
 

@@ -12,9 +12,9 @@ from typing import Any, NamedTuple
 import pytest
 
 from fleetmesh.gateway import keys
-from fleetmesh.gateway.bus import Bus, Message
 from fleetmesh.gateway.client import FleetClient
-from fleetmesh.gateway.runtime import Gateway
+from fleetmesh.gateway.engine.runtime import Gateway
+from fleetmesh.gateway.infra.bus import Bus, Message
 from fleetmesh.gateway.testing import consumer_bus, running_gateway, wait_until
 from fleetmesh.schemas import (
     Cancel,

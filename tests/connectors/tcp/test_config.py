@@ -8,7 +8,7 @@ import pytest
 import yaml
 
 from fleetmesh.gateway.config import ConfigError, load_config
-from fleetmesh.gateway.plugins import registry
+from fleetmesh.gateway.contracts.plugins import registry
 
 
 def load(block: dict[str, Any]) -> Any:

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from fleetmesh.gateway import keys
-from fleetmesh.gateway.bus import QueryError
+from fleetmesh.gateway.infra.bus import QueryError
 from fleetmesh.gateway.testing import consumer_bus, running_gateway, wait_until
 from fleetmesh.mapmerge import from_occupancy_grid, to_occupancy_grid
 from fleetmesh.mapmerge.service import MapMergeService

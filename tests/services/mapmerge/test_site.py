@@ -12,7 +12,7 @@ from hypothesis import strategies as st
 from pydantic import ValidationError
 
 from fleetmesh.gateway import keys
-from fleetmesh.gateway.site import apply, compose, invert
+from fleetmesh.gateway.infra.site import apply, compose, invert
 from fleetmesh.gateway.testing import consumer_bus, running_gateway, wait_until
 from fleetmesh.mapmerge.generate import explore, warehouse
 from fleetmesh.mapmerge.site import PinConfig, SiteConfig

@@ -19,8 +19,8 @@ from pathlib import Path
 from typing import Any
 
 from fleetmesh.gateway.config import load_config
-from fleetmesh.gateway.plugins import registry
-from fleetmesh.gateway.runtime import Gateway
+from fleetmesh.gateway.contracts.plugins import registry
+from fleetmesh.gateway.engine.runtime import Gateway
 from fleetmesh.gateway.sdk import (
     Bus,
     BusConfig,

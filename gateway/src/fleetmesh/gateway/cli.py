@@ -62,7 +62,7 @@ bus_config_from_args = _bus_config
 
 
 def _setup_logging(level: str, fmt: Any = "text") -> None:
-    from fleetmesh.gateway.logformat import configure
+    from fleetmesh.gateway.infra.logformat import configure
 
     configure(level, fmt)
 
@@ -86,8 +86,8 @@ async def _until_signal(gateway_wait: Any, duration: float | None) -> None:
 
 def cmd_run(args: argparse.Namespace) -> int:
     from fleetmesh.gateway.config import ConfigError, load_config
-    from fleetmesh.gateway.plugins import registry
-    from fleetmesh.gateway.runtime import Gateway, StartError
+    from fleetmesh.gateway.contracts.plugins import registry
+    from fleetmesh.gateway.engine.runtime import Gateway, StartError
 
     plugins = registry()
     try:
@@ -99,7 +99,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     _setup_logging(args.log_level or config.gateway.log_level, args.log_format or config.gateway.log_format)
 
     async def go() -> None:
-        from fleetmesh.gateway.reload import install_reload
+        from fleetmesh.gateway.engine.reload import install_reload
 
         gateway = Gateway(config, plugins)
         await gateway.start()
@@ -119,7 +119,7 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 def cmd_validate(args: argparse.Namespace) -> int:
     from fleetmesh.gateway.config import ConfigError, load_config
-    from fleetmesh.gateway.plugins import registry
+    from fleetmesh.gateway.contracts.plugins import registry
 
     status = 0
     for path in args.config:
@@ -138,7 +138,7 @@ def cmd_validate(args: argparse.Namespace) -> int:
 
 
 def cmd_plugins(args: argparse.Namespace) -> int:
-    from fleetmesh.gateway.plugins import registry
+    from fleetmesh.gateway.contracts.plugins import registry
 
     reg = registry()
     rows = [(i.name, i.distribution, i.version, ", ".join(i.provides) or "-", i.error or "ok")
@@ -160,7 +160,7 @@ def cmd_schema(args: argparse.Namespace) -> int:
 
     if args.name == "config":
         from fleetmesh.gateway.config import config_json_schema
-        from fleetmesh.gateway.plugins import registry
+        from fleetmesh.gateway.contracts.plugins import registry
 
         print(dumps(config_json_schema(registry())), end="")
         return 0
@@ -172,8 +172,8 @@ def cmd_schema(args: argparse.Namespace) -> int:
 
 
 def cmd_send(args: argparse.Namespace) -> int:
-    from fleetmesh.gateway.bus import Bus
     from fleetmesh.gateway.client import FleetClient, parse_action
+    from fleetmesh.gateway.infra.bus import Bus
 
     if "/" not in args.robot:
         print("ROBOT must be <fleet>/<robot>", file=sys.stderr)
@@ -290,7 +290,7 @@ def build_parser() -> argparse.ArgumentParser:
     _bus_options(p, mode="client")
     p.set_defaults(func=cmd_status)
 
-    from fleetmesh.gateway.plugins import registry
+    from fleetmesh.gateway.contracts.plugins import registry
 
     registry().pm.hook.fleetmesh_cli_commands(subparsers=sub)
     return parser

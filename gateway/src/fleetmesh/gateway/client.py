@@ -18,7 +18,7 @@ from typing import Any
 from pydantic import BaseModel, TypeAdapter
 
 from fleetmesh.gateway import keys
-from fleetmesh.gateway.bus import Bus, QueryError, encoding_for
+from fleetmesh.gateway.infra.bus import Bus, QueryError, encoding_for
 from fleetmesh.schemas import Action, Command, CommandReply, CommandStatus, Presence, RobotState
 
 __all__ = ["FleetClient", "parse_action"]

@@ -5,7 +5,7 @@ file holds the bus, the connectors (a list; ``type`` names the plugin), the plat
 and the services. Every error names the file, line and column, the path (``connectors[2].mapping.pose.x``)
 and what was expected; :func:`load_config` raises :class:`ConfigError` with all of them.
 
-The plugins are passed in (a :class:`~fleetmesh.gateway.plugins.Registry`, or anything with its three
+The plugins are passed in (a :class:`~fleetmesh.gateway.contracts.plugins.Registry`, or anything with its three
 tables): loading never looks them up itself, so this module imports nothing of the plugin host or runtime.
 """
 
@@ -251,7 +251,7 @@ def load_config(path: str | Path, registry: PluginTables, text: str | None = Non
     """Load and validate a gateway config file; raises ConfigError listing every problem.
 
     ``registry`` holds the plugins whose blocks the file may name (the caller's
-    :func:`fleetmesh.gateway.plugins.registry`, or a test's own); ``text`` is the file's content when
+    :func:`fleetmesh.gateway.contracts.plugins.registry`, or a test's own); ``text`` is the file's content when
     it is not to be read from ``path``. ``env`` is what ``${NAME}`` reads (default: the process
     environment); ``include_dirs`` are folders besides the file's own that ``!include`` may read (see
     :func:`load_yaml`).

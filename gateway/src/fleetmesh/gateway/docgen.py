@@ -19,8 +19,8 @@ from pydantic.fields import FieldInfo
 from pydantic_core import PydanticUndefined
 
 from fleetmesh.gateway.configmodels import BusConfig, GatewaySection, MetricsConfig, PlatformConfig
-from fleetmesh.gateway.mapping import FieldSpec
-from fleetmesh.gateway.plugins import Registry, registry
+from fleetmesh.gateway.contracts.plugins import Registry, registry
+from fleetmesh.gateway.lang.mapping import FieldSpec
 
 __all__ = ["render"]
 

@@ -118,7 +118,6 @@ from __future__ import annotations
 
 from fleetmesh.gateway import keys
 from fleetmesh.gateway.backoff import Backoff, BackoffConfig
-from fleetmesh.gateway.bus import Bus, Message, encoding_for, zenoh_config
 from fleetmesh.gateway.cli import add_bus_options, bus_config_from_args
 from fleetmesh.gateway.client import FleetClient
 from fleetmesh.gateway.config import validation_issues
@@ -133,7 +132,7 @@ from fleetmesh.gateway.configmodels import (
     StrictModel,
     check_selectors,
 )
-from fleetmesh.gateway.connector import (
+from fleetmesh.gateway.contracts.connector import (
     Connector,
     ConnectorContext,
     RobotHandle,
@@ -141,22 +140,27 @@ from fleetmesh.gateway.connector import (
     command_context,
     reply,
 )
-from fleetmesh.gateway.egress import Egress, EgressContext, EgressError, EgressUnavailable
-from fleetmesh.gateway.encoded import EncodedTelemetry
+from fleetmesh.gateway.contracts.egress import Egress, EgressContext, EgressError, EgressUnavailable
+from fleetmesh.gateway.contracts.hookspecs import hookimpl
+from fleetmesh.gateway.contracts.maps import Decoded, MapPublisher
+from fleetmesh.gateway.contracts.poller import Poller, PollTarget, Reachability
+from fleetmesh.gateway.contracts.service import Service, ServiceContext
 from fleetmesh.gateway.errors import ConnectorError
-from fleetmesh.gateway.gridcodec import (
-    Decoded,
+from fleetmesh.gateway.infra.bus import Bus, Message, encoding_for, zenoh_config
+from fleetmesh.gateway.infra.http import HttpError, HttpLimits, HttpServer, Request, Response
+from fleetmesh.gateway.infra.routing import Selector
+from fleetmesh.gateway.infra.site import apply as apply_transform
+from fleetmesh.gateway.infra.site import compose as compose_transforms
+from fleetmesh.gateway.infra.site import invert as invert_transform
+from fleetmesh.gateway.lang.encoded import EncodedTelemetry
+from fleetmesh.gateway.lang.gridcodec import (
     GridDecoder,
     GridFormat,
     ImageOptions,
     MapError,
-    MapPublisher,
     image_cells,
 )
-from fleetmesh.gateway.hookspecs import hookimpl
-from fleetmesh.gateway.http import HttpError, HttpLimits, HttpServer, Request, Response
-from fleetmesh.gateway.limits import Area, MotionLimits
-from fleetmesh.gateway.mapping import (
+from fleetmesh.gateway.lang.mapping import (
     CompiledMapping,
     FieldSpec,
     MappingError,
@@ -167,20 +171,15 @@ from fleetmesh.gateway.mapping import (
     compile_path,
     merge_fields,
 )
-from fleetmesh.gateway.normalize import (
+from fleetmesh.gateway.lang.normalize import (
     ReadingSpec,
     StateNormalizer,
     TelemetryNormalizer,
     TelemetrySpec,
 )
-from fleetmesh.gateway.poller import Poller, PollTarget, Reachability
+from fleetmesh.gateway.lang.targets import StateMapping, located_error
+from fleetmesh.gateway.limits import Area, MotionLimits
 from fleetmesh.gateway.ratelimit import RateLimitedLog
-from fleetmesh.gateway.routing import Selector
-from fleetmesh.gateway.service import Service, ServiceContext
-from fleetmesh.gateway.site import apply as apply_transform
-from fleetmesh.gateway.site import compose as compose_transforms
-from fleetmesh.gateway.site import invert as invert_transform
-from fleetmesh.gateway.targets import StateMapping, located_error
 from fleetmesh.gateway.tls import ServerTls
 from fleetmesh.gateway.watch import RobotTable
 from fleetmesh.gateway.yamlsource import ConfigError, ConfigIssue, SourceMap, load_yaml

@@ -12,8 +12,8 @@ import sys
 from typing import Any
 
 from fleetmesh.gateway import keys
-from fleetmesh.gateway.bus import Bus, BusError, QueryError
 from fleetmesh.gateway.configmodels import BusConfig
+from fleetmesh.gateway.infra.bus import Bus, BusError, QueryError
 
 __all__ = ["gateway_reports", "render", "status"]
 

@@ -27,13 +27,13 @@ from pathlib import Path
 from types import ModuleType
 from typing import Any, TypeVar
 
-from fleetmesh.gateway.bus import Bus
 from fleetmesh.gateway.config import load_config
 from fleetmesh.gateway.configmodels import BusConfig
-from fleetmesh.gateway.connector import Connector
-from fleetmesh.gateway.hookspecs import hookimpl
-from fleetmesh.gateway.plugins import Registry, get_plugin_manager, registry
-from fleetmesh.gateway.runtime import Gateway
+from fleetmesh.gateway.contracts.connector import Connector
+from fleetmesh.gateway.contracts.hookspecs import hookimpl
+from fleetmesh.gateway.contracts.plugins import Registry, get_plugin_manager, registry
+from fleetmesh.gateway.engine.runtime import Gateway
+from fleetmesh.gateway.infra.bus import Bus
 
 __all__ = ["FAULTS", "GatewayThread", "LoopThread", "PeerProcess", "Published", "Relay", "client_context",
            "consumer_bus", "fault", "free_port", "import_script", "make_pki", "registry_with", "running_gateway",

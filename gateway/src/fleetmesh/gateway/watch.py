@@ -9,8 +9,8 @@ import time
 from typing import Any, TextIO
 
 from fleetmesh.gateway import keys
-from fleetmesh.gateway.bus import Bus, Message
 from fleetmesh.gateway.configmodels import BusConfig
+from fleetmesh.gateway.infra.bus import Bus, Message
 from fleetmesh.gateway.ratelimit import RateLimitedLog
 from fleetmesh.schemas import Presence, RobotState
 

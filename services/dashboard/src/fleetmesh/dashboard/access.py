@@ -7,7 +7,7 @@ Two kinds, one interface (:class:`Access`):
   gateway checks the credentials and permissions.
 * :class:`PlatformAccess` (a platform's ``egress: {type: dashboard}`` in a gateway): the platform's
   configured ``read`` and ``command`` patterns decide what is shown and offered, and commands go
-  through the gateway's one command path (:meth:`~fleetmesh.gateway.egress.EgressContext.command`).
+  through the gateway's one command path (:meth:`~fleetmesh.gateway.contracts.egress.EgressContext.command`).
 
 Either way the gateway that serves the robot has the last word: a command it refuses comes back
 ``rejected`` with its reason.

@@ -1,6 +1,6 @@
 """The dashboard's server: follows the bus into a :class:`~fleetmesh.dashboard.view.FleetView`, serves the page.
 
-Over the gateway's shared HTTP server (:mod:`fleetmesh.gateway.http`), on loopback by default:
+Over the gateway's shared HTTP server (:mod:`fleetmesh.gateway.infra.http`), on loopback by default:
 
 * ``GET /`` the page; ``GET /static/<file>`` its script and style (package data, nothing from a CDN);
 * ``GET /api/view`` everything the page shows (polled twice a second), ``GET /api/map`` the site grid;

@@ -1,6 +1,6 @@
 """What the dashboard shows, fed by bus messages: robots, site poses, trails, telemetry, maps, replies, counters.
 
-:class:`FleetView` takes raw :class:`~fleetmesh.gateway.bus.Message` samples (its ``on_*`` methods
+:class:`FleetView` takes raw :class:`~fleetmesh.gateway.infra.bus.Message` samples (its ``on_*`` methods
 are bus handlers), validates each against the schema, keeps only the robots its platform may read,
 and answers :meth:`FleetView.snapshot` (the JSON the page polls) and :meth:`FleetView.site_map`
 (the site grid). A robot is drawn only at the ``site_pose`` its gateway put in its RobotState for

@@ -11,7 +11,7 @@ location. A robot sent on a move (``move_to``, ``follow_route``, through this
 gateway, by any platform) has the stops ahead as ``destinations`` and its
 short-term ``path`` in its status reports until the move ends.
 
-Delivery is the gateway's egress pipeline (:mod:`fleetmesh.gateway.egress`):
+Delivery is the gateway's egress pipeline (:mod:`fleetmesh.gateway.contracts.egress`):
 reports are buffered on disk and sent in order; while the WebSocket is down
 they accumulate and are sent when it is back (reconnecting under
 ``backoff``). A batch counts as delivered once the platform answered a ping

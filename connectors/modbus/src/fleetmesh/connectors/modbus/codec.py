@@ -3,7 +3,7 @@
 This is the register map's half of the work: turning the 16-bit words (or bits)
 of a table into one plain Python value per named field, and back for writes.
 Everything about meaning (scale, offset, units, enum maps) belongs to the shared
-mapping (:mod:`fleetmesh.gateway.mapping`) and is not done here.
+mapping (:mod:`fleetmesh.gateway.lang.mapping`) and is not done here.
 
 Byte order is the order of the two bytes inside each 16-bit register; word
 order is the order of the registers of a multi-register value. ``big``/``big``

@@ -12,7 +12,7 @@ Who does what:
   data type, string length and encoding, byte and word order, bit masks. It
   yields a document ``{field name: raw value}`` per poll;
 * the **mapping** (``state:``, ``telemetry:``, the shared language of
-  :mod:`fleetmesh.gateway.mapping`) does meaning: ``scale``/``offset``,
+  :mod:`fleetmesh.gateway.lang.mapping`) does meaning: ``scale``/``offset``,
   ``unit`` conversion to SI, enum ``map``, ``default``, ``type`` coercion.
 """
 

@@ -1,7 +1,7 @@
 """The ``type: mqtt`` connector block: broker, subscriptions, commands and the VDA 5050 profile.
 
 Every model forbids unknown keys. Mappings are the gateway's shared mapping
-language (:mod:`fleetmesh.gateway.mapping`); payload templates are its
+language (:mod:`fleetmesh.gateway.lang.mapping`); payload templates are its
 ``Template``. Secrets come from the environment through ``${ENV}``.
 """
 

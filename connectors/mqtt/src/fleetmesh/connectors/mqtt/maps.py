@@ -5,7 +5,7 @@
     map:
       topic: uagv/v2/+/+/map            # each message is one robot's whole map (JSON)
       robot_id: {topic_level: 3}
-      fields:                           # see fleetmesh.gateway.gridcodec
+      fields:                           # see fleetmesh.gateway.lang.gridcodec
         map_id: mapId
         stamp: {path: mapVersion, optional: true}
         data: map                       # base64 PNG/PGM, or a JSON array of cells

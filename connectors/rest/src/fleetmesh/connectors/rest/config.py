@@ -15,7 +15,7 @@
         pause: {method: PUT, path: /api/v2.0.0/status, body: {state_id: 4}}
 
 Templates (``base_url``, paths, bodies, robot ids) are the shared
-:class:`~fleetmesh.gateway.mapping.Template`: lower-case ``${name}`` reads a
+:class:`~fleetmesh.gateway.lang.mapping.Template`: lower-case ``${name}`` reads a
 variable, while upper-case ``${NAME}`` is the environment, substituted when the
 file loads. Each robot's variables are ``robot_id``, ``fleet``, ``n`` (its
 1-based number) and its own ``vars``.

@@ -8,7 +8,7 @@
       stamp: {path: map_changed, optional: true}   # and, if it does, when that map last changed
       endpoint: /api/v2.0.0/status         # the endpoint whose answers carry them (default: the first)
       period: 10                           # also fetch every 10 s (maps that grow without a stamp)
-      fields:                              # the map document (see fleetmesh.gateway.gridcodec)
+      fields:                              # the map document (see fleetmesh.gateway.lang.gridcodec)
         data: map
         resolution: resolution
         origin.x: origin_x

@@ -22,7 +22,7 @@ In (``listen:``, optional): ``POST /commands`` with a Command (the bus's JSON)
 answers with its CommandReply (200), after the gateway's command path with the
 platform as issuer. When the platform has a ``token_env``, the request must
 carry ``Authorization: Bearer <secret>`` (401 otherwise). The endpoint is the
-gateway's HTTP server (:mod:`fleetmesh.gateway.http`), bounded by ``limits``.
+gateway's HTTP server (:mod:`fleetmesh.gateway.infra.http`), bounded by ``limits``.
 """
 
 from __future__ import annotations

@@ -49,7 +49,7 @@ def _copy_dicts(value: Any) -> Any:
 
 
 def merge_into(target: dict[str, Any], new: Mapping[str, Any]) -> None:
-    """:func:`~fleetmesh.gateway.mapping.merge_fields` in place, for fields collected line by line: the
+    """:func:`~fleetmesh.gateway.lang.mapping.merge_fields` in place, for fields collected line by line: the
     dicts taken from ``new`` are copied (a mapping's constants must not change)."""
     for key, value in new.items():
         if type(value) is dict:

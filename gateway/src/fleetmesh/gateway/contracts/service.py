@@ -5,9 +5,9 @@ from __future__ import annotations
 import logging
 from typing import Any, ClassVar, Generic, TypeVar, cast
 
-from fleetmesh.gateway.bus import Bus
 from fleetmesh.gateway.configmodels import GatewaySection, ServiceConfig
-from fleetmesh.gateway.counters import Counters
+from fleetmesh.gateway.infra.bus import Bus
+from fleetmesh.gateway.infra.counters import Counters
 
 __all__ = ["Service", "ServiceContext"]
 

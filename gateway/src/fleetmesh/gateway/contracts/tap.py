@@ -18,13 +18,13 @@ from typing import TYPE_CHECKING, Any
 from pydantic import BaseModel
 
 from fleetmesh.gateway import keys
-from fleetmesh.gateway.bus import Bus, Message
-from fleetmesh.gateway.encoded import Encoded
+from fleetmesh.gateway.infra.bus import Bus, Message
+from fleetmesh.gateway.lang.encoded import Encoded
 from fleetmesh.gateway.ratelimit import RateLimitedLog
 from fleetmesh.schemas import OccupancyGrid, Presence, RobotState, Telemetry
 
 if TYPE_CHECKING:
-    from fleetmesh.gateway.bus import Declared
+    from fleetmesh.gateway.infra.bus import Declared
 
 __all__ = ["PublishTap", "TapListener"]
 

@@ -12,10 +12,10 @@ from typing import TYPE_CHECKING
 import zenoh
 
 from fleetmesh.gateway import keys
-from fleetmesh.gateway.bus import Bus
+from fleetmesh.gateway.infra.bus import Bus
 
 if TYPE_CHECKING:
-    from fleetmesh.gateway.bus import Declared
+    from fleetmesh.gateway.infra.bus import Declared
 
 __all__ = ["LastValueCache"]
 

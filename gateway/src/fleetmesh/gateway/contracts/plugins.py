@@ -14,13 +14,13 @@ from typing import TYPE_CHECKING, Any
 
 import pluggy
 
-from fleetmesh.gateway import hookspecs
-from fleetmesh.gateway.hookspecs import PROJECT, hookimpl
+from fleetmesh.gateway.contracts import hookspecs
+from fleetmesh.gateway.contracts.hookspecs import PROJECT, hookimpl
 
 if TYPE_CHECKING:
-    from fleetmesh.gateway.connector import Connector
-    from fleetmesh.gateway.egress import Egress
-    from fleetmesh.gateway.service import Service
+    from fleetmesh.gateway.contracts.connector import Connector
+    from fleetmesh.gateway.contracts.egress import Egress
+    from fleetmesh.gateway.contracts.service import Service
 
 __all__ = ["PluginInfo", "Registry", "get_plugin_manager", "hookimpl", "registry"]
 

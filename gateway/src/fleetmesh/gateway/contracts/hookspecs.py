@@ -13,9 +13,9 @@ from typing import TYPE_CHECKING, Any
 import pluggy
 
 if TYPE_CHECKING:
-    from fleetmesh.gateway.connector import Connector
-    from fleetmesh.gateway.egress import Egress
-    from fleetmesh.gateway.service import Service
+    from fleetmesh.gateway.contracts.connector import Connector
+    from fleetmesh.gateway.contracts.egress import Egress
+    from fleetmesh.gateway.contracts.service import Service
 
 PROJECT = "fleetmesh"
 
@@ -49,7 +49,7 @@ def fleetmesh_egresses() -> list[type[Egress[Any]]]:
 
     An egress re-publishes the robots a platform may read to that platform in
     its own protocol (``platforms[].egress.type`` names it) and takes the
-    platform's commands back; see :mod:`fleetmesh.gateway.egress`.
+    platform's commands back; see :mod:`fleetmesh.gateway.contracts.egress`.
     """
     raise NotImplementedError
 

@@ -19,7 +19,7 @@ from typing import Any
 from pydantic import BaseModel, ValidationError, model_validator
 from pydantic_core import InitErrorDetails, PydanticCustomError
 
-from fleetmesh.gateway.mapping import FieldSpec, MappingSpec
+from fleetmesh.gateway.lang.mapping import FieldSpec, MappingSpec
 from fleetmesh.schemas import RobotState
 
 __all__ = ["Problem", "StateMapping", "located_error", "target_problems"]

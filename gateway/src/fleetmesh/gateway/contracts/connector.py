@@ -34,16 +34,16 @@ import zenoh
 from pydantic import BaseModel, ValidationError
 
 from fleetmesh.gateway import keys
-from fleetmesh.gateway.bus import Bus, encoding_for
-from fleetmesh.gateway.commands import CommandPath, reply
 from fleetmesh.gateway.configmodels import ConnectorConfig, GatewaySection
-from fleetmesh.gateway.counters import Counters, GatewayStats
-from fleetmesh.gateway.encoded import DirectJson, Encoded, EncodedTelemetry
+from fleetmesh.gateway.contracts.commands import CommandPath, reply
 from fleetmesh.gateway.errors import ConnectorError
-from fleetmesh.gateway.logformat import log_fields
-from fleetmesh.gateway.mapping import MappingError, merge_fields
-from fleetmesh.gateway.normalize import StateNormalizer, TelemetryNormalizer
-from fleetmesh.gateway.onchange import ChangeFilter
+from fleetmesh.gateway.infra.bus import Bus, encoding_for
+from fleetmesh.gateway.infra.counters import Counters, GatewayStats
+from fleetmesh.gateway.infra.logformat import log_fields
+from fleetmesh.gateway.lang.encoded import DirectJson, Encoded, EncodedTelemetry
+from fleetmesh.gateway.lang.mapping import MappingError, merge_fields
+from fleetmesh.gateway.lang.normalize import StateNormalizer, TelemetryNormalizer
+from fleetmesh.gateway.lang.onchange import ChangeFilter
 from fleetmesh.gateway.ratelimit import RateLimitedLog
 from fleetmesh.schemas import (
     Command,
@@ -58,10 +58,10 @@ from fleetmesh.schemas import (
 )
 
 if TYPE_CHECKING:
-    from fleetmesh.gateway.bus import Declared
-    from fleetmesh.gateway.lvc import LastValueCache
-    from fleetmesh.gateway.site import SiteFrames
-    from fleetmesh.gateway.tap import PublishTap
+    from fleetmesh.gateway.contracts.tap import PublishTap
+    from fleetmesh.gateway.infra.bus import Declared
+    from fleetmesh.gateway.infra.lvc import LastValueCache
+    from fleetmesh.gateway.infra.site import SiteFrames
 
 _validate_robot_state = RobotState.__pydantic_validator__.validate_python
 _state_json = DirectJson(RobotState)

@@ -26,9 +26,9 @@ from typing import Any, Literal
 from pydantic import Field, model_validator
 
 from fleetmesh.gateway.configmodels import ConnectorConfig
-from fleetmesh.gateway.connector import Connector, ConnectorContext, RobotHandle, reply
-from fleetmesh.gateway.normalize import StateNormalizer
-from fleetmesh.gateway.targets import StateMapping
+from fleetmesh.gateway.contracts.connector import Connector, ConnectorContext, RobotHandle, reply
+from fleetmesh.gateway.lang.normalize import StateNormalizer
+from fleetmesh.gateway.lang.targets import StateMapping
 from fleetmesh.schemas import Command, CommandReply, CommandStatus
 from fleetmesh.schemas.models import FollowRoute, InitPosition, MoveTo, Pose
 

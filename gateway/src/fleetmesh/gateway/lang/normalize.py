@@ -13,8 +13,8 @@ from typing import Any
 import orjson
 from pydantic import Field, TypeAdapter, ValidationError
 
-from fleetmesh.gateway.encoded import EncodedTelemetry
-from fleetmesh.gateway.mapping import FieldSpec, MappingError, MappingSpec, compile_mapping
+from fleetmesh.gateway.lang.encoded import EncodedTelemetry
+from fleetmesh.gateway.lang.mapping import FieldSpec, MappingError, MappingSpec, compile_mapping
 from fleetmesh.gateway.units import UNITS
 from fleetmesh.schemas import Telemetry
 from fleetmesh.schemas.models import SCHEMA_VERSION, utcnow
@@ -100,7 +100,7 @@ _PLAIN = frozenset({str, int, float, bool})
 
 
 def _telemetry_json(robot_id: str, fleet: str, name: str, readings: list[dict[str, Any]]) -> bytes | None:
-    """Telemetry's JSON (``exclude_none``, as :func:`~fleetmesh.gateway.encoded.to_json` writes it)
+    """Telemetry's JSON (``exclude_none``, as :func:`~fleetmesh.gateway.lang.encoded.to_json` writes it)
     when every value is a plain scalar; None otherwise. A NaN or an infinity, which the model refuses
     (and orjson would write as null), raises MappingError here."""
     for i, r in enumerate(readings):

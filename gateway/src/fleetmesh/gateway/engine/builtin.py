@@ -2,8 +2,8 @@
 
 from __future__ import annotations
 
-from fleetmesh.gateway.hookspecs import hookimpl
-from fleetmesh.gateway.sim import SimConnector
+from fleetmesh.gateway.contracts.hookspecs import hookimpl
+from fleetmesh.gateway.engine.sim import SimConnector
 
 
 @hookimpl

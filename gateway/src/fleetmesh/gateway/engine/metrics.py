@@ -1,7 +1,7 @@
 """Prometheus metrics of a running gateway: a collector over its existing counters, read at scrape time.
 
 Nothing is counted twice: :class:`GatewayCollector` turns the gateway's
-:class:`~fleetmesh.gateway.counters.Counters` (per connector, per service and,
+:class:`~fleetmesh.gateway.infra.counters.Counters` (per connector, per service and,
 opt-in, per robot), the egresses' buffers and the health checks into metric
 families when Prometheus scrapes. Names follow the Prometheus conventions
 (``fleetmesh_`` prefix, ``_total`` counters, base units: seconds, bytes);
@@ -29,11 +29,11 @@ from prometheus_client.metrics_core import (
 )
 from prometheus_client.registry import Collector
 
-from fleetmesh.gateway.counters import Counters
-from fleetmesh.gateway.egress import Egress
+from fleetmesh.gateway.contracts.egress import Egress
+from fleetmesh.gateway.infra.counters import Counters
 
 if TYPE_CHECKING:
-    from fleetmesh.gateway.runtime import Gateway
+    from fleetmesh.gateway.engine.runtime import Gateway
 
 __all__ = ["GatewayCollector", "exposition", "gateway_registry"]
 

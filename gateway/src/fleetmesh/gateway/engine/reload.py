@@ -35,10 +35,10 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from fleetmesh.gateway.config import ConfigError, LoadedConfig, load_config
-from fleetmesh.gateway.egress import open_egress
+from fleetmesh.gateway.engine.egresses import open_egress
 
 if TYPE_CHECKING:
-    from fleetmesh.gateway.runtime import Gateway
+    from fleetmesh.gateway.engine.runtime import Gateway
 
 __all__ = ["FileWatch", "ReloadResult", "Reloader", "install_reload", "reload", "watched_files"]
 

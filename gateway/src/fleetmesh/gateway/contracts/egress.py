@@ -20,10 +20,10 @@ The pipeline, the same for every egress:
 1. Every message the gateway publishes (``source: local``, the default) or
    every message on the bus (``source: bus``: the union of all gateways) of a
    robot the platform may ``read``, of the kinds in ``streams``, is encoded.
-   The runtime's tap (:mod:`fleetmesh.gateway.tap`) asks kind and permission
+   The runtime's tap (:mod:`fleetmesh.gateway.contracts.tap`) asks kind and permission
    first: what the platform does not take is never decoded for it.
 2. Encoded rows are gathered in memory for ``buffer.flush_interval`` and
-   appended to the platform's :class:`~fleetmesh.gateway.buffer.DiskBuffer`
+   appended to the platform's :class:`~fleetmesh.gateway.infra.buffer.DiskBuffer`
    (SQLite, bounded, counted overflow).
 3. A sender delivers the oldest rows, in order, in batches; a row is deleted
    only once delivered. While the platform is away rows accumulate on disk and
@@ -32,7 +32,7 @@ The pipeline, the same for every egress:
 
 Commands from the platform (an MQTT topic, an HTTP endpoint) go through
 :meth:`EgressContext.command`, into the gateway's one command path
-(:mod:`fleetmesh.gateway.commands`): the platform is the issuer and its
+(:mod:`fleetmesh.gateway.contracts.commands`): the platform is the issuer and its
 permissions apply exactly as on the bus; the command is parsed and authorised
 once and goes, as it is, to the local robot's connector or over the bus to the
 gateway that serves it (which checks again). An egress that overrides
@@ -49,26 +49,22 @@ import asyncio
 import contextlib
 import logging
 import sqlite3
-import time
 from collections import Counter
 from collections.abc import Callable
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, ClassVar, Generic, TypeVar
+from typing import Any, ClassVar, Generic, TypeVar
 
 from pydantic import BaseModel
 
 from fleetmesh.gateway.backoff import Backoff
-from fleetmesh.gateway.buffer import DiskBuffer, Row
-from fleetmesh.gateway.bus import Bus
-from fleetmesh.gateway.commands import CommandObserver, CommandPath
 from fleetmesh.gateway.configmodels import BufferConfig, EgressConfig, PlatformConfig, Stream
+from fleetmesh.gateway.contracts.commands import CommandObserver, CommandPath
+from fleetmesh.gateway.contracts.tap import PublishTap
+from fleetmesh.gateway.infra.buffer import DiskBuffer, Row
+from fleetmesh.gateway.infra.bus import Bus
+from fleetmesh.gateway.infra.routing import Authorizer
 from fleetmesh.gateway.ratelimit import RateLimitedLog
-from fleetmesh.gateway.routing import Authorizer
-from fleetmesh.gateway.tap import PublishTap
 from fleetmesh.schemas import Command, CommandReply
-
-if TYPE_CHECKING:
-    from fleetmesh.gateway.runtime import Gateway
 
 __all__ = [
     "BufferConfig",
@@ -78,10 +74,6 @@ __all__ = [
     "EgressError",
     "EgressUnavailable",
     "Stream",
-    "buffer_path",
-    "egress_context",
-    "open_egress",
-    "start_egress",
 ]
 
 log = logging.getLogger(__name__)
@@ -151,24 +143,6 @@ class EgressContext:
         """Have ``observer(command, reply)`` called for commands sent to robots the platform may read
         (``reply`` None when the command sets off); returns what stops it."""
         return self._path.observe(self.may_read, observer)
-
-
-def buffer_path(gateway: Gateway, platform: PlatformConfig, config: EgressConfig) -> Path:
-    """Where a platform's disk buffer lives: its ``buffer.path`` (relative to the config file's folder),
-    by default ``fleetmesh-buffer/<gateway>-<platform>.sqlite``."""
-    cfg = gateway.config
-    base = cfg.path.parent if cfg.path.name and not str(cfg.path).startswith("<") else Path.cwd()
-    raw = config.buffer.path or f"fleetmesh-buffer/{cfg.gateway.id}-{platform.id}.sqlite"
-    path = Path(raw).expanduser()
-    return path if path.is_absolute() else base / path
-
-
-def egress_context(gateway: Gateway, platform: PlatformConfig, config: EgressConfig) -> EgressContext:
-    """The narrow context the runtime gives one platform's egress."""
-    return EgressContext(platform, config, bus=gateway.bus, commands=gateway.commands, tap=gateway.tap,
-                         authorizer=gateway.authorizer, gateway_id=gateway.id,
-                         log_interval=gateway.config.gateway.log_interval,
-                         buffer_path=buffer_path(gateway, platform, config))
 
 
 EgressConfigT = TypeVar("EgressConfigT", bound="EgressConfig")
@@ -332,40 +306,3 @@ class Egress(Generic[EgressConfigT]):
             await self.close_transport()
         finally:
             self.buffer.close()
-
-
-async def open_egress(gateway: Gateway, platform: PlatformConfig) -> Egress[Any] | None:
-    """Start the egress of one platform (None when it has none); on failure it is closed again and
-    :class:`~fleetmesh.gateway.runtime.StartError` names the platform. At start and on a reload."""
-    cfg = platform.egress
-    if cfg is None:
-        return None
-    cls = gateway.registry.egresses[cfg.type]
-    egress = cls(platform, cfg, egress_context(gateway, platform, cfg))
-    started = time.monotonic()
-    try:
-        await egress.start()
-    except BaseException as exc:
-        await egress.close()
-        if isinstance(exc, Exception):
-            from fleetmesh.gateway.runtime import StartError  # runtime imports this module
-
-            raise StartError(f"platform {platform.id}: egress {cfg.type}: {exc}") from exc
-        raise
-    log.info("egress %s for platform %s up in %.2f s", cfg.type, platform.id, time.monotonic() - started)
-    return egress
-
-
-async def start_egress(gateway: Gateway) -> list[Egress[Any]]:
-    """Start the egress of every platform that has one; returns them (closed on stop)."""
-    out: list[Egress[Any]] = []
-    for platform in gateway.config.platforms:
-        try:
-            egress = await open_egress(gateway, platform)
-        except BaseException:
-            for e in out:
-                await e.close()
-            raise
-        if egress is not None:
-            out.append(egress)
-    return out

@@ -2,7 +2,7 @@
 
 :class:`Gateway` opens the bus, declares its liveliness token, the last-value
 cache and the stats queryable, then runs each connector and service as an
-asyncio task under :func:`~fleetmesh.gateway.supervisor.supervise`: a crash is
+asyncio task under :func:`~fleetmesh.gateway.infra.supervisor.supervise`: a crash is
 logged, the connector's robots are published offline, and it is restarted
 with exponential backoff and jitter.
 
@@ -22,24 +22,24 @@ from typing import TYPE_CHECKING, Any
 import zenoh
 
 from fleetmesh.gateway import keys
-from fleetmesh.gateway.bus import Bus
-from fleetmesh.gateway.commands import CommandPath
 from fleetmesh.gateway.config import LoadedConfig
 from fleetmesh.gateway.configmodels import ConnectorConfig, ServiceConfig
-from fleetmesh.gateway.connector import Connector, ConnectorContext
-from fleetmesh.gateway.counters import GatewayStats
-from fleetmesh.gateway.health import Health
-from fleetmesh.gateway.lvc import LastValueCache
-from fleetmesh.gateway.plugins import Registry, registry
-from fleetmesh.gateway.routing import Authorizer
-from fleetmesh.gateway.service import Service, ServiceContext
-from fleetmesh.gateway.site import SiteFrames
-from fleetmesh.gateway.supervisor import supervise
-from fleetmesh.gateway.tap import PublishTap
+from fleetmesh.gateway.contracts.commands import CommandPath
+from fleetmesh.gateway.contracts.connector import Connector, ConnectorContext
+from fleetmesh.gateway.contracts.plugins import Registry, registry
+from fleetmesh.gateway.contracts.service import Service, ServiceContext
+from fleetmesh.gateway.contracts.tap import PublishTap
+from fleetmesh.gateway.engine.health import Health
+from fleetmesh.gateway.infra.bus import Bus
+from fleetmesh.gateway.infra.counters import GatewayStats
+from fleetmesh.gateway.infra.lvc import LastValueCache
+from fleetmesh.gateway.infra.routing import Authorizer
+from fleetmesh.gateway.infra.site import SiteFrames
+from fleetmesh.gateway.infra.supervisor import supervise
 
 if TYPE_CHECKING:
-    from fleetmesh.gateway.egress import Egress
-    from fleetmesh.gateway.ops import OpsEndpoint
+    from fleetmesh.gateway.contracts.egress import Egress
+    from fleetmesh.gateway.engine.ops import OpsEndpoint
 
 __all__ = ["Gateway", "StartError"]
 
@@ -108,7 +108,7 @@ class Gateway:
         self.bus.queryable(keys.stats(self.id), self._answer_stats)
         self.bus.queryable(keys.health(self.id), self.health.answer, exact=True)
         if self.config.metrics is not None:
-            from fleetmesh.gateway.ops import OpsEndpoint
+            from fleetmesh.gateway.engine.ops import OpsEndpoint
 
             self.ops = OpsEndpoint(self, self.config.metrics)
             await self.ops.start()
@@ -120,7 +120,7 @@ class Gateway:
         for scfg in self.config.services:
             self._step = f"service {scfg.name}"
             self.start_service(scfg)
-        from fleetmesh.gateway.egress import start_egress
+        from fleetmesh.gateway.engine.egresses import start_egress
 
         self._step = "egress"
         self.extensions = await start_egress(self)

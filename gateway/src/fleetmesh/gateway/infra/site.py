@@ -24,7 +24,7 @@ from typing import TYPE_CHECKING, Any
 from pydantic import ValidationError
 
 from fleetmesh.gateway import keys
-from fleetmesh.gateway.bus import Message
+from fleetmesh.gateway.infra.bus import Message
 from fleetmesh.gateway.ratelimit import RateLimitedLog
 from fleetmesh.schemas import (
     Command,
@@ -37,7 +37,7 @@ from fleetmesh.schemas import (
 )
 
 if TYPE_CHECKING:
-    from fleetmesh.gateway.bus import Bus
+    from fleetmesh.gateway.infra.bus import Bus
 
 __all__ = ["SiteFrames", "apply", "compose", "invert", "wrap"]
 

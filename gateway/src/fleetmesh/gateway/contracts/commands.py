@@ -9,9 +9,9 @@ Commands come in two ways:
 
 Either way the command is parsed once (a :class:`~fleetmesh.schemas.Command`
 object goes through as it is), judged once by the
-:class:`~fleetmesh.gateway.routing.Authorizer`, and then handed, still the
+:class:`~fleetmesh.gateway.infra.routing.Authorizer`, and then handed, still the
 same object, to the connector that serves the robot
-(:meth:`~fleetmesh.gateway.connector.ConnectorContext.execute`), or, for a
+(:meth:`~fleetmesh.gateway.contracts.connector.ConnectorContext.execute`), or, for a
 robot of another gateway, sent over the bus once (whose gateway judges it
 again: it trusts no one).
 
@@ -32,13 +32,18 @@ from typing import TYPE_CHECKING, Protocol
 from pydantic import ValidationError
 
 from fleetmesh.gateway import keys
-from fleetmesh.gateway.bus import Bus, QueryError, encoding_for
+from fleetmesh.gateway.infra.bus import Bus, QueryError, encoding_for
+from fleetmesh.gateway.infra.routing import (
+    Authorizer,
+    PlatformConfig,
+    claimed_platform,
+    credentials,
+)
 from fleetmesh.gateway.ratelimit import RateLimitedLog
-from fleetmesh.gateway.routing import Authorizer, PlatformConfig, claimed_platform, credentials
 from fleetmesh.schemas import Command, CommandReply, CommandStatus
 
 if TYPE_CHECKING:
-    from fleetmesh.gateway.connector import ConnectorContext, RobotHandle
+    from fleetmesh.gateway.contracts.connector import ConnectorContext, RobotHandle
 
 __all__ = ["CommandObserver", "CommandPath", "command_id", "parse_command", "reply"]
 

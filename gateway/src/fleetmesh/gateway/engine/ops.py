@@ -1,8 +1,8 @@
 """The operations endpoint: ``/metrics``, ``/healthz`` and ``/readyz`` on one listener (the ``metrics:`` section).
 
-Served by the gateway's shared :class:`~fleetmesh.gateway.http.HttpServer`,
+Served by the gateway's shared :class:`~fleetmesh.gateway.infra.http.HttpServer`,
 HTTPS when ``metrics.tls`` is set. ``/healthz`` and ``/readyz`` answer 200 or
-503 with the JSON report of :class:`~fleetmesh.gateway.health.Health`;
+503 with the JSON report of :class:`~fleetmesh.gateway.engine.health.Health`;
 ``/metrics`` the Prometheus text format (OpenMetrics when the scraper asks).
 ``GET`` and ``HEAD`` only.
 """
@@ -13,11 +13,11 @@ import logging
 from typing import TYPE_CHECKING
 
 from fleetmesh.gateway.configmodels import MetricsConfig
-from fleetmesh.gateway.http import HttpLimits, HttpServer, Request, Response
-from fleetmesh.gateway.metrics import exposition, gateway_registry
+from fleetmesh.gateway.engine.metrics import exposition, gateway_registry
+from fleetmesh.gateway.infra.http import HttpLimits, HttpServer, Request, Response
 
 if TYPE_CHECKING:
-    from fleetmesh.gateway.runtime import Gateway
+    from fleetmesh.gateway.engine.runtime import Gateway
 
 __all__ = ["OpsEndpoint", "split_hostport"]
 

@@ -36,7 +36,7 @@ from fleetmesh.gateway.backoff import Backoff, BackoffConfig
 from fleetmesh.gateway.errors import ConnectorError
 
 if TYPE_CHECKING:
-    from fleetmesh.gateway.connector import RobotHandle
+    from fleetmesh.gateway.contracts.connector import RobotHandle
 
 __all__ = ["Fetch", "PollTarget", "Poller", "Reachability"]
 

@@ -30,11 +30,11 @@ import zenoh
 
 from fleetmesh.gateway import keys
 from fleetmesh.gateway.configmodels import MetricsConfig
-from fleetmesh.gateway.egress import Egress
-from fleetmesh.gateway.logformat import bind
+from fleetmesh.gateway.contracts.egress import Egress
+from fleetmesh.gateway.infra.logformat import bind
 
 if TYPE_CHECKING:
-    from fleetmesh.gateway.runtime import Gateway
+    from fleetmesh.gateway.engine.runtime import Gateway
 
 __all__ = ["TICK", "Health", "LoopMonitor"]
 
@@ -143,7 +143,7 @@ class Health:
     async def run(self, name: str, awaitable: Awaitable[T]) -> T:
         """Await one run of connector ``name``, tracking it: running, then crashed or finished.
 
-        Its log lines carry the connector (:func:`~fleetmesh.gateway.logformat.bind`).
+        Its log lines carry the connector (:func:`~fleetmesh.gateway.infra.logformat.bind`).
         """
         bind(connector=name)
         run = self.runs[name] = _Run("running", "", time.monotonic())

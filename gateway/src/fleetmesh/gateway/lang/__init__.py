@@ -1,0 +1,3 @@
+"""The mapping language: how vendor documents become schema objects (and maps).
+
+Internal: plugins use :mod:`fleetmesh.gateway.sdk`."""
