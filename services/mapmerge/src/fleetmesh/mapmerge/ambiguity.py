@@ -82,7 +82,7 @@ class Rival:
     verification: Verification
 
 
-def _layers(grid: GridMap) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def layers(grid: GridMap) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(walls, walls dilated by one px, free away from walls) as float32 0/1 images."""
     occ = grid.occupied_mask().view(np.uint8)
     near = cv2.dilate(occ, np.ones((3, 3), np.uint8))
@@ -99,14 +99,14 @@ def _rot90(k: int, w: int, h: int) -> np.ndarray:
     return m
 
 
-def _spectrum(img: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+def spectrum(img: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
     """The DFT (OpenCV's packed real format) of ``img`` zero-padded to ``shape``."""
     padded = np.zeros(shape, np.float32)
     padded[: img.shape[0], : img.shape[1]] = img
     return cv2.dft(padded)
 
 
-def _correlation(terms: list[tuple[np.ndarray, np.ndarray, float]]) -> np.ndarray:
+def correlation(terms: list[tuple[np.ndarray, np.ndarray, float]]) -> np.ndarray:
     """sum of ``weight * C`` over (fixed spectrum, moving spectrum, weight), where
     ``C[t] = sum_x fixed[x + t] * moving[x]`` for every shift t (wrapped): one inverse DFT."""
     total = None
@@ -148,11 +148,11 @@ def find_rivals(
         cb.cells.view(np.uint8), crop, size, flags=cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=255
     ).view(np.int8)
     pb = GridMap(warped, ca.resolution)
-    a_occ, a_near, a_free = _layers(ca)
-    b_occ, _, b_free = _layers(pb)
+    a_occ, a_near, a_free = layers(ca)
+    b_occ, _, b_free = layers(pb)
     side = max(pb.height, pb.width)  # room for every shift of b turned any way, without wrapping
     shape = (cv2.getOptimalDFTSize(ca.height + side + 2), cv2.getOptimalDFTSize(ca.width + side + 2))
-    sa_near, sa_occ, sa_free = (_spectrum(x, shape) for x in (a_near, a_occ, a_free))
+    sa_near, sa_occ, sa_free = (spectrum(x, shape) for x in (a_near, a_occ, a_free))
     # the accepted alignment puts pb's pixel (0, 0) at lo in coarse a px
     base = (round(float(lo[1])) % shape[0], round(float(lo[0])) % shape[1])
 
@@ -162,8 +162,8 @@ def find_rivals(
     turned: list[tuple[int, int, np.ndarray]] = []
     for k in range(4):
         bo, bf = np.rot90(b_occ, k), np.rot90(b_free, k)
-        sbo, sbf = _spectrum(bo, shape), _spectrum(bf, shape)
-        score = _correlation([(sa_near, sbo, 1.0), (sa_occ, sbf, -1.0), (sa_free, sbo, -1.0)])
+        sbo, sbf = spectrum(bo, shape), spectrum(bf, shape)
+        score = correlation([(sa_near, sbo, 1.0), (sa_occ, sbf, -1.0), (sa_free, sbo, -1.0)])
         if k == 0:
             best_score = float(score[base])
             if best_score <= 0:

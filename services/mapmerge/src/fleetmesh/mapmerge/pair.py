@@ -56,6 +56,7 @@ from fleetmesh.mapmerge.match import (
     similarity_params,
 )
 from fleetmesh.mapmerge.refine import ChamferField, chamfer_field, occupied_points, refine_transform
+from fleetmesh.mapmerge.search import searched_candidates
 from fleetmesh.mapmerge.verify import Verification, verify_pair
 
 __all__ = [
@@ -203,8 +204,8 @@ def estimate_from_features(
             scale=similarity_params(m)[3] if m is not None else None,
         )
 
-    if n_matches < (WEAK_MIN_INLIERS if allow_weak else MIN_INLIERS):
-        return fail(f"too few feature matches ({n_matches})")
+    if mode == "free" and n_matches < (WEAK_MIN_INLIERS if allow_weak else MIN_INLIERS):
+        return fail(f"too few feature matches ({n_matches})")  # no known scale to search at
     expected = b.resolution / a.resolution
     threshold = RANSAC_THRESHOLD / max(fa.work_scale, 1e-3)
     if field_a is None:
@@ -217,7 +218,9 @@ def estimate_from_features(
     candidates: list[_Candidate] = []
     weak_rivals: list[tuple[np.ndarray, Verification]] = []
     first_failure: tuple[str, np.ndarray | None, int, Verification | None] | None = None
-    for k in range(MAX_HYPOTHESES):
+    if n_matches < weakest:
+        first_failure = (f"too few feature matches ({n_matches})", None, 0, None)
+    for k in range(MAX_HYPOTHESES if n_matches >= weakest else 0):
         idx = np.flatnonzero(remaining)
         if len(idx) < weakest:
             break
@@ -269,6 +272,11 @@ def estimate_from_features(
         if len(candidates) == 1 and len(idx) - n_inl < max(MIN_INLIERS, n_inl // 3):
             break
 
+    if not candidates and mode != "free":
+        # the features found nothing that verifies: search the walls themselves (search.py)
+        found, rivals = searched_candidates(a, b, field_a, points_b, expected)
+        candidates += [_Candidate(m, 0, True, rms, v, support, " (found by correlative search)") for m, rms, v, support in found]
+        weak_rivals += rivals
     if not candidates:
         if first_failure is None:
             return fail("RANSAC found no transform")
