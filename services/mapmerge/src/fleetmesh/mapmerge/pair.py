@@ -184,6 +184,7 @@ def estimate_from_features(
     """
     t0 = time.perf_counter()
     mode = check_scale_mode(scale)
+    weakest = WEAK_MIN_INLIERS if allow_weak else MIN_INLIERS
     keypoints = (len(fa), len(fb))
     pts_a, pts_b = match_features(fa, fb, ratio)
     n_matches = len(pts_a)
@@ -204,7 +205,7 @@ def estimate_from_features(
             scale=similarity_params(m)[3] if m is not None else None,
         )
 
-    if mode == "free" and n_matches < (WEAK_MIN_INLIERS if allow_weak else MIN_INLIERS):
+    if mode == "free" and n_matches < weakest:
         return fail(f"too few feature matches ({n_matches})")  # no known scale to search at
     expected = b.resolution / a.resolution
     threshold = RANSAC_THRESHOLD / max(fa.work_scale, 1e-3)
@@ -213,7 +214,6 @@ def estimate_from_features(
     if points_b is None:
         points_b = occupied_points(b)
 
-    weakest = WEAK_MIN_INLIERS if allow_weak else MIN_INLIERS
     remaining = np.ones(n_matches, dtype=bool)
     candidates: list[_Candidate] = []
     weak_rivals: list[tuple[np.ndarray, Verification]] = []
@@ -273,9 +273,11 @@ def estimate_from_features(
             break
 
     if not candidates and mode != "free":
-        # the features found nothing that verifies: search the walls themselves (search.py)
-        found, rivals = searched_candidates(a, b, field_a, points_b, expected)
-        candidates += [_Candidate(m, 0, True, rms, v, support, " (found by correlative search)") for m, rms, v, support in found]
+        # the features found nothing that verifies: search the walls themselves at the known
+        # scale (search.py; without a trusted scale the search finds twins more than the truth)
+        found, rivals = searched_candidates(a, b, field_a, points_b, (expected,), rigid=True)
+        note = " (found by correlative search)"
+        candidates += [_Candidate(m, 0, True, rms, v, sup, note) for m, rms, v, sup in found]
         weak_rivals += rivals
     if not candidates:
         if first_failure is None:

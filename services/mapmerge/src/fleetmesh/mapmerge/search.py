@@ -113,42 +113,46 @@ Found = tuple[np.ndarray, float, Verification, np.ndarray]
 _last: dict[tuple, tuple[list[Found], list[tuple[np.ndarray, Verification]]]] = {}
 
 
-def _key(a: GridMap, b: GridMap, scale: float) -> tuple:
-    return (a.cells.shape, b.cells.shape, zlib.crc32(a.cells.tobytes()), zlib.crc32(b.cells.tobytes()), round(scale, 9))
+def _key(a: GridMap, b: GridMap, scales: tuple[float, ...], rigid: bool) -> tuple:
+    crc = zlib.crc32
+    return (a.cells.shape, b.cells.shape, crc(a.cells.tobytes()), crc(b.cells.tobytes()), scales, rigid)
 
 
 def searched_candidates(
-    a: GridMap, b: GridMap, field_a: ChamferField, points_b: np.ndarray, scale: float
+    a: GridMap, b: GridMap, field_a: ChamferField, points_b: np.ndarray, scales: tuple[float, ...], *, rigid: bool
 ) -> tuple[list[Found], list[tuple[np.ndarray, Verification]]]:
-    """The poses of :func:`correlative_hypotheses`, refined rigidly at ``scale`` and verified.
+    """The poses of :func:`correlative_hypotheses` at each of ``scales`` (b -> a px), refined
+    (``rigid``: at that scale; else the scale too) and verified.
 
     Returns (found, rivals): found are (transform, rms, verification, supporting points of b)
     that pass the stricter thresholds above; rivals are (transform, verification) of the
     other poses, for the ambiguity check. The merger's later attempts on the same maps ask
     again with other features: the last answer is kept.
     """
-    key = _key(a, b, scale)
+    key = _key(a, b, tuple(round(x, 9) for x in scales), rigid)
     if key in _last:
         return _last[key]
     found: list[Found] = []
     rivals: list[tuple[np.ndarray, Verification]] = []
     f = max(1.0, max(a.width, a.height) / SEARCH_SIDE)
-    for m0 in correlative_hypotheses(a, b, scale):
-        m, rms, _ = refine_transform(
-            field_a, points_b, m0, scale=scale, start_tolerance=2.0 * f + 4.0, observed_only=False
-        )
-        v = verify_pair(a, b, m)
-        strong = (
-            v.ok
-            and (v.acceptance or 0.0) >= SEARCH_MIN_ACCEPTANCE
-            and (v.wall_agreement or 0.0) >= SEARCH_MIN_WALL_AGREEMENT
-            and v.overlap_fraction >= SEARCH_MIN_OVERLAP_FRACTION
-        )
-        if strong:
-            near = field_a.sample(apply(m, points_b)) <= TOLERANCE
-            found.append((m, rms, v, points_b[near]))
-        else:
-            rivals.append((m, v))
+    for scale in scales:
+        for m0 in correlative_hypotheses(a, b, scale):
+            m, rms, _ = refine_transform(
+                field_a, points_b, m0, scale=scale if rigid else None, start_tolerance=2.0 * f + 4.0,
+                observed_only=False,
+            )
+            v = verify_pair(a, b, m)
+            strong = (
+                v.ok
+                and (v.acceptance or 0.0) >= SEARCH_MIN_ACCEPTANCE
+                and (v.wall_agreement or 0.0) >= SEARCH_MIN_WALL_AGREEMENT
+                and v.overlap_fraction >= SEARCH_MIN_OVERLAP_FRACTION
+            )
+            if strong:
+                near = field_a.sample(apply(m, points_b)) <= TOLERANCE
+                found.append((m, rms, v, points_b[near]))
+            else:
+                rivals.append((m, v))
     _last.clear()
     _last[key] = (found, rivals)
     return found, rivals
