@@ -54,6 +54,7 @@ __all__ = [
     "SEARCH_SIDE",
     "Rival",
     "contradiction_gap_m",
+    "dominated",
     "find_rivals",
     "indistinguishable",
 ]
@@ -70,6 +71,10 @@ RIVAL_POINTS = 1500
 RIVAL_STEPS = 10
 #: A rival is told apart only when it contradicts at least this many metres of wall more than the accepted one.
 MIN_CONTRADICTION_M = 1.0
+#: ... or when the accepted alignment lays at least this share of the smaller map on the other's
+#: known cells and supports this many times the rival's walls, contradicting no more (dominated).
+DOMINANCE_MIN_OVERLAP = 0.5
+DOMINANCE = 2.5
 
 
 
@@ -217,8 +222,25 @@ def contradiction_gap_m(best: Verification, rival: Verification) -> float:
     return (rival.contradictions - best.contradictions) * best.cell_m / 2.0
 
 
+def dominated(best: Verification, rival: Verification) -> bool:
+    """Whether ``best`` explains the maps so much better than ``rival`` that the rival cannot be
+    the truth: ``best`` lays at least :data:`DOMINANCE_MIN_OVERLAP` of the smaller map on the
+    other's known cells, supports :data:`DOMINANCE` times the rival's wall cells and the rival
+    contradicts at least as many. A twin that covers more than a partial true overlap (the case
+    support alone misjudges) also collects the noise of its larger overlap and contradicts the
+    walls that differ, so the true rival, contradicting fewer, is not dominated by it; a rival
+    with far less support and no fewer contradictions is one whose walls fall mostly where the
+    other map has not looked, plus some it contradicts."""
+    return (
+        best.overlap_fraction >= DOMINANCE_MIN_OVERLAP
+        and best.support >= DOMINANCE * rival.support
+        and rival.contradictions >= best.contradictions
+    )
+
+
 def indistinguishable(best: Verification, rival: Verification) -> bool:
     """Whether ``rival`` explains the maps about as well as ``best`` (module docstring): it
-    passes verification on its own (it could have been accepted instead) and contradicts fewer
-    than :data:`MIN_CONTRADICTION_M` metres of wall more than ``best``."""
-    return rival.ok and contradiction_gap_m(best, rival) < MIN_CONTRADICTION_M
+    passes verification on its own (it could have been accepted instead), contradicts fewer
+    than :data:`MIN_CONTRADICTION_M` metres of wall more than ``best`` and is not
+    :func:`dominated` by it."""
+    return rival.ok and contradiction_gap_m(best, rival) < MIN_CONTRADICTION_M and not dominated(best, rival)
