@@ -57,6 +57,7 @@ __all__ = [
     "dominated",
     "find_rivals",
     "indistinguishable",
+    "refutes",
 ]
 
 #: a's longer side, in px of the coarse search grid.
@@ -75,6 +76,12 @@ MIN_CONTRADICTION_M = 1.0
 #: known cells and supports this many times the rival's walls, contradicting no more (dominated).
 DOMINANCE_MIN_OVERLAP = 0.5
 DOMINANCE = 2.5
+#: A rival refutes the accepted alignment (:func:`refutes`) only with this wall agreement and
+#: overlap (share of the smaller map), and when the accepted one's share of contradicted wall
+#: cells is at least this many times the rival's.
+REFUTE_MIN_WALL_AGREEMENT = 0.9
+REFUTE_MIN_OVERLAP = 0.25
+REFUTE_SHARE = 2.0
 
 
 
@@ -235,6 +242,27 @@ def dominated(best: Verification, rival: Verification) -> bool:
         best.overlap_fraction >= DOMINANCE_MIN_OVERLAP
         and best.support >= DOMINANCE * rival.support
         and rival.contradictions >= best.contradictions
+    )
+
+
+def _contradiction_share(v: Verification) -> float:
+    return v.contradictions / max(1, v.support + v.contradictions)
+
+
+def refutes(rival: Verification, best: Verification) -> bool:
+    """Whether ``rival`` proves ``best`` wrong: it passes verification with the stricter
+    thresholds of an alignment without feature support (:data:`REFUTE_MIN_WALL_AGREEMENT`,
+    :data:`REFUTE_MIN_OVERLAP`), and ``best`` contradicts at least :data:`MIN_CONTRADICTION_M`
+    metres of wall more *and* at least :data:`REFUTE_SHARE` times the rival's share of its wall
+    cells. The share matters: a smaller overlap contradicts fewer walls only by being smaller;
+    the true alignment's contradictions are the maps' noise, the same share anywhere, while a
+    wrong one adds the walls that differ."""
+    return (
+        rival.ok
+        and (rival.wall_agreement or 0.0) >= REFUTE_MIN_WALL_AGREEMENT
+        and rival.overlap_fraction >= REFUTE_MIN_OVERLAP
+        and contradiction_gap_m(rival, best) >= MIN_CONTRADICTION_M
+        and _contradiction_share(best) >= REFUTE_SHARE * _contradiction_share(rival)
     )
 
 

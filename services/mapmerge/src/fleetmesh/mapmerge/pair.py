@@ -42,6 +42,7 @@ from fleetmesh.mapmerge.ambiguity import (
     contradiction_gap_m,
     find_rivals,
     indistinguishable,
+    refutes,
 )
 from fleetmesh.mapmerge.errors import MergeConfigError
 from fleetmesh.mapmerge.features import Features
@@ -55,7 +56,13 @@ from fleetmesh.mapmerge.match import (
     ransac_similarity,
     similarity_params,
 )
-from fleetmesh.mapmerge.refine import ChamferField, chamfer_field, occupied_points, refine_transform
+from fleetmesh.mapmerge.refine import (
+    ChamferField,
+    chamfer_field,
+    occupied_points,
+    refine_transform,
+    wall_support,
+)
 from fleetmesh.mapmerge.search import searched_candidates
 from fleetmesh.mapmerge.verify import Verification, verify_pair
 
@@ -86,6 +93,10 @@ MAX_HYPOTHESES = 3
 DIFFERENT_PX = 8.0
 #: How the reason of an ambiguous (repetitive) pair starts.
 AMBIGUOUS = "ambiguous"
+#: Times the best alignment may be replaced by a rival that refutes it (ambiguity.refutes).
+MAX_SWAPS = 2
+#: The note of an alignment taken because it refuted the feature hypothesis.
+REFUTED = " (a rival alignment that refutes the feature hypothesis)"
 #: Inlier correspondences kept per accepted pair for the global refinement.
 MAX_CORRESPONDENCES = 64
 
@@ -288,20 +299,29 @@ def estimate_from_features(
     best = max(candidates, key=lambda c: (c.verification.wall_agreement or 0.0, c.inliers))
     # every other alignment found, by RANSAC (verified, or weak) or by the rival search (the twins
     # RANSAC did not propose: quarter turns, a shift by a room; ambiguity.py), must be proved wrong
-    # by contradicting walls. A rival is never taken instead (a larger wrong overlap can collect
-    # more support than the true, partial one): it can only make the pair ambiguous.
-    others = [(c.transform, c.verification, 0) for c in candidates if c is not best]
-    others += [(m, v, 0) for m, v in weak_rivals]
-    others += [
-        (r.transform, r.verification, r.quarter_turns)
-        for r in find_rivals(
-            a, b, best.transform, field_a, points_b, scale=expected if best.rigid else None, different_px=DIFFERENT_PX
-        )
-    ]
-    for other_m, rv, turns in others:
-        if _mean_shift(best.transform, other_m, points_b) > DIFFERENT_PX and indistinguishable(best.verification, rv):
+    # by contradicting walls. A rival is taken instead only when it refutes the best (far fewer
+    # contradictions, in number and in share: ambiguity.refutes), never for its support (a larger
+    # wrong overlap can collect more than the true, partial one); then it faces every other in turn.
+    scale_b = expected if best.rigid else None
+    others = [(c.transform, c.verification) for c in candidates if c is not best]
+    others += weak_rivals
+    for _ in range(MAX_SWAPS + 1):
+        others += [
+            (r.transform, r.verification)
+            for r in find_rivals(a, b, best.transform, field_a, points_b, scale=scale_b, different_px=DIFFERENT_PX)
+        ]
+        others = [(m, v) for m, v in others if _mean_shift(best.transform, m, points_b) > DIFFERENT_PX]
+        better = [(m, v) for m, v in others if refutes(v, best.verification)]
+        if not better or _ == MAX_SWAPS:
+            break
+        m, v = min(better, key=lambda o: o[1].contradictions)
+        others.append((best.transform, best.verification))
+        best = _Candidate(m, 0, best.rigid, math.nan, v, wall_support(field_a, points_b, m), REFUTED)
+    for other_m, rv in others:
+        if indistinguishable(best.verification, rv) or refutes(rv, best.verification):
+            turn = math.degrees(similarity_params(other_m)[2] - similarity_params(best.transform)[2]) % 360.0
             return fail(
-                f"{AMBIGUOUS}: a rival alignment ({90 * turns} deg turn, "
+                f"{AMBIGUOUS}: a rival alignment ({turn:.0f} deg turn, "
                 f"{_mean_shift(best.transform, other_m, points_b):.0f} px away) fits about as well: "
                 f"it contradicts {contradiction_gap_m(best.verification, rv):.1f} m of wall more "
                 f"({MIN_CONTRADICTION_M:g} m needed to tell them apart)",
@@ -315,7 +335,9 @@ def estimate_from_features(
         return fail(final.reason, final.transform, best.inliers, final.verification)
     best.transform, best.verification = final.transform, final.verification
     # hypotheses that agree with the best are the same alignment, split by RANSAC: pool them
-    same = [c for c in candidates if _mean_shift(best.transform, c.transform, best.support) <= DIFFERENT_PX]
+    same = [best] + [
+        c for c in candidates if c is not best and _mean_shift(best.transform, c.transform, best.support) <= DIFFERENT_PX
+    ]
     n_inliers = sum(c.inliers for c in same)
     support = np.vstack([c.support for c in same])
     if len(support) > MAX_CORRESPONDENCES:

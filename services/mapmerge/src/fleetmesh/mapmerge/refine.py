@@ -27,7 +27,7 @@ import numpy as np
 from fleetmesh.mapmerge.grid import GridMap
 from fleetmesh.mapmerge.match import apply
 
-__all__ = ["ChamferField", "chamfer_field", "occupied_points", "refine_transform"]
+__all__ = ["ChamferField", "chamfer_field", "occupied_points", "refine_transform", "wall_support"]
 
 MAX_POINTS = 4000
 
@@ -210,3 +210,9 @@ def refine_transform(
     if len(close) < 30:
         return np.asarray(transform, np.float64).copy(), float("nan"), len(close)
     return refined, float(np.sqrt(np.mean(close**2))), len(close)
+
+
+def wall_support(field: ChamferField, points_b: np.ndarray, transform: np.ndarray, tolerance: float = 2.0) -> np.ndarray:
+    """The points of ``points_b`` that ``transform`` lays within ``tolerance`` px of a wall of
+    the map ``field`` was made from (the correspondences of a pose found without features)."""
+    return points_b[field.sample(apply(transform, points_b)) <= tolerance]

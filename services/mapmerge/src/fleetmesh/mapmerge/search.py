@@ -21,9 +21,9 @@ import numpy as np
 
 from fleetmesh.mapmerge.ambiguity import SEARCH_SIDE, correlation, layers, spectrum
 from fleetmesh.mapmerge.grid import GridMap, coarsened
-from fleetmesh.mapmerge.match import apply, compose, invert
-from fleetmesh.mapmerge.refine import ChamferField, refine_transform
-from fleetmesh.mapmerge.verify import TOLERANCE, Verification, verify_pair
+from fleetmesh.mapmerge.match import compose, invert
+from fleetmesh.mapmerge.refine import ChamferField, refine_transform, wall_support
+from fleetmesh.mapmerge.verify import Verification, verify_pair
 
 __all__ = ["MAX_POSES", "ROTATION_STEP_DEG", "correlative_hypotheses", "searched_candidates"]
 
@@ -149,8 +149,7 @@ def searched_candidates(
                 and v.overlap_fraction >= SEARCH_MIN_OVERLAP_FRACTION
             )
             if strong:
-                near = field_a.sample(apply(m, points_b)) <= TOLERANCE
-                found.append((m, rms, v, points_b[near]))
+                found.append((m, rms, v, wall_support(field_a, points_b, m)))
             else:
                 rivals.append((m, v))
     _last.clear()
