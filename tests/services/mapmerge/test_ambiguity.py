@@ -9,13 +9,13 @@ import cv2
 import numpy as np
 
 from fleetmesh.mapmerge import GridMap, estimate_pair
-from fleetmesh.mapmerge.ambiguity import find_rivals
+from fleetmesh.mapmerge.ambiguity import dominated, find_rivals, indistinguishable, refutes
 from fleetmesh.mapmerge.features import Features
 from fleetmesh.mapmerge.match import apply, invert
 from fleetmesh.mapmerge.pair import estimate_from_features
 from fleetmesh.mapmerge.refine import chamfer_field, occupied_points
 from fleetmesh.mapmerge.search import correlative_hypotheses
-from fleetmesh.mapmerge.verify import verify_pair
+from fleetmesh.mapmerge.verify import Verification, verify_pair
 
 
 def corridor(rooms: int, width: int = 70, depth: int = 120, core_at: int | None = None) -> np.ndarray:
@@ -159,3 +159,43 @@ def test_a_symmetric_floor_found_by_the_search_is_refused() -> None:
     est = estimate_from_features(a, b, no_features(), no_features(), scale="fixed")
     assert not est.accepted
     assert est.reason.startswith("ambiguous"), est.reason
+
+
+def features_at(points: np.ndarray, seed: int = 7) -> Features:
+    """Keypoints at ``points`` with distinct random binary descriptors (the same seed gives the
+    same descriptors: two maps built so match point for point)."""
+    rng = np.random.default_rng(seed)
+    desc = rng.integers(0, 256, (len(points), 61), dtype=np.uint8)
+    return Features(np.asarray(points, np.float64), desc, cv2.NORM_HAMMING, 1.0, len(points), 0)
+
+
+def test_a_wrong_feature_hypothesis_is_replaced_by_the_rival_that_refutes_it() -> None:
+    # a row of equal rooms with a stair core: the features (as a repetitive layout can make them)
+    # all agree on a shift by one room, which fits every wall but the core's; the rival search
+    # finds the true shift, which contradicts no wall, and it is taken instead
+    floor = corridor(10, core_at=4)
+    a = GridMap(floor[:, :480].copy(), 0.05)
+    b = GridMap(floor[:, 180:700].copy(), 0.05)
+    wrong_shift = 180.0 + 70.0
+    rng = np.random.default_rng(3)
+    pts_b = np.column_stack([rng.uniform(20, 200, 14), rng.uniform(20, 270, 14)])
+    est = estimate_from_features(a, b, features_at(pts_b + np.array([wrong_shift, 0.0])), features_at(pts_b), scale="fixed")
+    assert est.accepted, est.reason
+    assert "refutes" in est.reason, est.reason
+    assert est.transform is not None
+    assert abs(est.transform[0, 2] - 180.0) < 3.0 and abs(est.transform[1, 2]) < 3.0
+
+
+def test_refutation_needs_a_higher_share_of_contradicted_walls_not_only_more() -> None:
+    def v(support: int, contradictions: int, fraction: float = 0.5) -> Verification:
+        wall = support / (support + contradictions)
+        return Verification(0.99, wall, 10000, fraction, 2000, True, "verified", contradictions, 0.05, support)
+
+    # 100 cells (2.5 m) more contradicted, but in the same share: a larger overlap, not a wrong one
+    assert not refutes(v(2000, 40), v(6000, 140))
+    assert refutes(v(2000, 0), v(6000, 140))
+    assert not refutes(v(2000, 0, fraction=0.1), v(6000, 140))  # too little overlap to judge
+    # a rival with far less support and no fewer contradictions is dominated, never ambiguous
+    assert dominated(v(6000, 5), v(2000, 8)) and not indistinguishable(v(6000, 5), v(2000, 8))
+    assert not dominated(v(6000, 5), v(2000, 2))  # it contradicts less: it might be the truth
+    assert not dominated(v(6000, 5, fraction=0.3), v(2000, 8))  # a partial overlap: undecided
