@@ -27,9 +27,10 @@ covers more of a's known area than the true, partial overlap. What rules an alig
 tolerance (the lidar saw through where the wall would be). So a rival that passes verification
 on its own (it could have been accepted instead: enough overlap, walls and agreement) is told
 apart only if it contradicts at least :data:`MIN_CONTRADICTION_M` metres of wall more than the
-accepted one; otherwise the pair is ambiguous and refused with its reason. A rival is never
-taken *instead* (its larger overlap may be what makes it look better): it can only
-refuse. The bar is in metres, not a share, so it is stricter the less the overlap shows: a
+accepted one, or is :func:`dominated` by it; otherwise the pair is ambiguous and refused with
+its reason. A rival is never taken instead for its support (its larger overlap may be what makes
+it look better); only one that :func:`refutes` the accepted alignment (far fewer contradictions,
+in number and in share) is. The bar is in metres, not a share, so it is stricter the less the overlap shows: a
 small overlap holds few walls for a rival to contradict, and that is where every wrong merge of
 symmetric floors was found (overlap 5-12 %). Repeated rooms are resolved when the overlap holds
 walls that differ (a row's end, a door placed otherwise, a stair core).

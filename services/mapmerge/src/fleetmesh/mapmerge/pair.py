@@ -10,7 +10,10 @@ best wins. Every *different* alignment found, by RANSAC or by the rival search o
 a room that RANSAC does not propose), must then be proved wrong by contradicting
 walls (:func:`~fleetmesh.mapmerge.ambiguity.indistinguishable`); one that is not
 makes the pair ambiguous (a symmetric floor, a row of equal rooms), and it is
-rejected with that reason. The surviving best alignment is then refined finely and must
+rejected with that reason, unless the best dominates it; a rival that *refutes* the best
+(:func:`~fleetmesh.mapmerge.ambiguity.refutes`) is taken instead and faces the others in turn.
+When no feature hypothesis verifies and the scale is known, the correlative search of
+:mod:`~fleetmesh.mapmerge.search` proposes poses from the walls alone (verified strictly). The surviving best alignment is then refined finely and must
 prove it is placed within the merge's tolerance (:func:`~fleetmesh.mapmerge.accuracy.settle`:
 restarts just outside the tolerance that fit as well refuse it as imprecise). A hypothesis with fewer than :data:`MIN_INLIERS` inliers (but at
 least :data:`WEAK_MIN_INLIERS`: small or sparse overlaps) must pass stricter
