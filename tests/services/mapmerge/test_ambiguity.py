@@ -193,9 +193,11 @@ def test_refutation_needs_a_higher_share_of_contradicted_walls_not_only_more() -
 
     # 100 cells (2.5 m) more contradicted, but in the same share: a larger overlap, not a wrong one
     assert not refutes(v(2000, 40), v(6000, 140))
-    assert refutes(v(2000, 0), v(6000, 140))
-    assert not refutes(v(2000, 0, fraction=0.1), v(6000, 140))  # too little overlap to judge
+    assert refutes(v(2000, 0), v(6000, 800))  # a seventh of the walls contradicted: refuted
+    assert not refutes(v(2000, 0, fraction=0.1), v(6000, 800))  # too little overlap to judge
+    # a best that fits well (2 % contradicted) is never replaced, however clean the rival
+    assert not refutes(v(2000, 0), v(6000, 140))
     # a rival with far less support and no fewer contradictions is dominated, never ambiguous
-    assert dominated(v(6000, 5), v(2000, 8)) and not indistinguishable(v(6000, 5), v(2000, 8))
-    assert not dominated(v(6000, 5), v(2000, 2))  # it contradicts less: it might be the truth
-    assert not dominated(v(6000, 5, fraction=0.3), v(2000, 8))  # a partial overlap: undecided
+    assert dominated(v(6000, 5, 0.9), v(2000, 8)) and not indistinguishable(v(6000, 5, 0.9), v(2000, 8))
+    assert not dominated(v(6000, 5, 0.9), v(2000, 2))  # it contradicts less: it might be the truth
+    assert not dominated(v(6000, 5, 0.5), v(2000, 8))  # a partial overlap: undecided

@@ -74,8 +74,9 @@ RIVAL_STEPS = 10
 #: A rival is told apart only when it contradicts at least this many metres of wall more than the accepted one.
 MIN_CONTRADICTION_M = 1.0
 #: ... or when the accepted alignment lays at least this share of the smaller map on the other's
-#: known cells and supports this many times the rival's walls, contradicting no more (dominated).
-DOMINANCE_MIN_OVERLAP = 0.5
+#: known cells (nearly all of it: a twin covering more than a partial true overlap is the case
+#: support misjudges) and supports this many times the rival's walls, contradicting no more.
+DOMINANCE_MIN_OVERLAP = 0.8
 DOMINANCE = 2.5
 #: A rival refutes the accepted alignment (:func:`refutes`) only with this wall agreement and
 #: overlap (share of the smaller map), and when the accepted one's share of contradicted wall
@@ -251,15 +252,18 @@ def _contradiction_share(v: Verification) -> float:
 
 
 def refutes(rival: Verification, best: Verification) -> bool:
-    """Whether ``rival`` proves ``best`` wrong: it passes verification with the stricter
-    thresholds of an alignment without feature support (:data:`REFUTE_MIN_WALL_AGREEMENT`,
-    :data:`REFUTE_MIN_OVERLAP`), and ``best`` contradicts at least :data:`MIN_CONTRADICTION_M`
-    metres of wall more *and* at least :data:`REFUTE_SHARE` times the rival's share of its wall
-    cells. The share matters: a smaller overlap contradicts fewer walls only by being smaller;
-    the true alignment's contradictions are the maps' noise, the same share anywhere, while a
-    wrong one adds the walls that differ."""
+    """Whether ``rival`` proves ``best`` wrong: ``best`` passed only the lenient wall agreement
+    (below :data:`REFUTE_MIN_WALL_AGREEMENT`: more than a tenth of its walls contradicted, more
+    than two maps of one building show at the true alignment), ``rival`` passes verification with
+    the stricter thresholds (that wall agreement, :data:`REFUTE_MIN_OVERLAP`), and ``best``
+    contradicts at least :data:`MIN_CONTRADICTION_M` metres of wall more *and* at least
+    :data:`REFUTE_SHARE` times the rival's share of its wall cells. The share matters: a smaller
+    overlap contradicts fewer walls only by being smaller. A best that fits well is never
+    replaced: lidar maps of one building contradict each other in places (walls seen from
+    opposite sides), and a smaller wrong overlap can miss those places."""
     return (
         rival.ok
+        and (best.wall_agreement or 0.0) < REFUTE_MIN_WALL_AGREEMENT
         and (rival.wall_agreement or 0.0) >= REFUTE_MIN_WALL_AGREEMENT
         and rival.overlap_fraction >= REFUTE_MIN_OVERLAP
         and contradiction_gap_m(rival, best) >= MIN_CONTRADICTION_M
