@@ -19,16 +19,19 @@ import zlib
 import cv2
 import numpy as np
 
-from fleetmesh.mapmerge.ambiguity import SEARCH_SIDE, correlation, layers, spectrum
+from fleetmesh.mapmerge.ambiguity import correlation, layers, spectrum
 from fleetmesh.mapmerge.grid import GridMap, coarsened
 from fleetmesh.mapmerge.match import compose, invert
 from fleetmesh.mapmerge.refine import ChamferField, refine_transform, wall_support
 from fleetmesh.mapmerge.verify import Verification, verify_pair
 
-__all__ = ["MAX_POSES", "ROTATION_STEP_DEG", "correlative_hypotheses", "searched_candidates"]
+__all__ = ["MAX_POSES", "ROTATION_STEP_DEG", "SEARCH_SIDE", "correlative_hypotheses", "searched_candidates"]
 
+#: a's longer side, in px of the coarse grid searched (coarser than the rival search's: every
+#: rotation is scored, and the refinement starts from a tolerance of two coarse px).
+SEARCH_SIDE = 96
 #: Rotation step of the search; the chamfer refinement absorbs the rest.
-ROTATION_STEP_DEG = 3.0
+ROTATION_STEP_DEG = 4.0
 #: Poses returned (the best-scoring, non-maximum suppressed across rotations).
 MAX_POSES = 6
 #: Two poses closer than this (coarse px, and twice the rotation step) are one peak.
@@ -58,7 +61,8 @@ def correlative_hypotheses(a: GridMap, b: GridMap, scale: float) -> list[np.ndar
     side = math.ceil(math.hypot(cb.width, cb.height) * s) + 2
     a_occ, a_near, a_free = layers(ca)
     shape = (cv2.getOptimalDFTSize(ca.height + side + 2), cv2.getOptimalDFTSize(ca.width + side + 2))
-    sa_near, sa_occ, sa_free = (spectrum(x, shape) for x in (a_near, a_occ, a_free))
+    # walls of b meet a's near-walls (+) or a's free space (-): one spectrum for both
+    sa_walls, sa_occ = spectrum(a_near - a_free, shape), spectrum(a_occ, shape)
     centre = ((cb.width - 1) / 2.0, (cb.height - 1) / 2.0)
     out_centre = ((side - 1) / 2.0, (side - 1) / 2.0)
     peaks: list[tuple[float, float, int, int]] = []  # score, deg, y, x
@@ -69,10 +73,7 @@ def correlative_hypotheses(a: GridMap, b: GridMap, scale: float) -> list[np.ndar
             borderMode=cv2.BORDER_CONSTANT, borderValue=255,
         ).view(np.int8)
         b_occ, _, b_free = layers(GridMap(warped, ca.resolution))
-        score = correlation(
-            [(sa_near, spectrum(b_occ, shape), 1.0), (sa_occ, spectrum(b_free, shape), -1.0),
-             (sa_free, spectrum(b_occ, shape), -1.0)]
-        )
+        score = correlation([(sa_walls, spectrum(b_occ, shape), 1.0), (sa_occ, spectrum(b_free, shape), -1.0)])
         # a few local maxima per rotation; the global suppression below picks among them
         local = score == cv2.dilate(score, np.ones((2 * SUPPRESS_PX + 1,) * 2, np.uint8))
         ys, xs = np.nonzero(local & (score > 0))
