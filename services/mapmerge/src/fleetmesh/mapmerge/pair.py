@@ -322,9 +322,9 @@ def estimate_from_features(
         best = _Candidate(m, 0, best.rigid, math.nan, v, wall_support(field_a, points_b, m), REFUTED)
     for other_m, rv in others:
         if indistinguishable(best.verification, rv) or refutes(rv, best.verification):
-            turn = math.degrees(similarity_params(other_m)[2] - similarity_params(best.transform)[2]) % 360.0
+            turn = round(math.degrees(similarity_params(other_m)[2] - similarity_params(best.transform)[2])) % 360
             return fail(
-                f"{AMBIGUOUS}: a rival alignment ({turn:.0f} deg turn, "
+                f"{AMBIGUOUS}: a rival alignment ({turn} deg turn, "
                 f"{_mean_shift(best.transform, other_m, points_b):.0f} px away) fits about as well: "
                 f"it contradicts {contradiction_gap_m(best.verification, rv):.1f} m of wall more "
                 f"({MIN_CONTRADICTION_M:g} m needed to tell them apart)",
