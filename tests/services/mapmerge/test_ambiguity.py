@@ -1,4 +1,7 @@
-"""Symmetric floors and rows of equal rooms: a merge the walls cannot tell from a rival is refused."""
+"""Symmetric floors and rows of equal rooms: a merge the walls cannot tell from a rival is refused.
+
+Also the correlative search (search.py): pairs with no usable features are aligned by their
+walls at the known scale, and a symmetric floor found that way is still refused."""
 
 from __future__ import annotations
 
@@ -6,9 +9,13 @@ import cv2
 import numpy as np
 
 from fleetmesh.mapmerge import GridMap, estimate_pair
-from fleetmesh.mapmerge.ambiguity import find_rivals
+from fleetmesh.mapmerge.ambiguity import dominated, find_rivals, indistinguishable, refutes
+from fleetmesh.mapmerge.features import Features
+from fleetmesh.mapmerge.match import apply, invert
+from fleetmesh.mapmerge.pair import estimate_from_features
 from fleetmesh.mapmerge.refine import chamfer_field, occupied_points
-from fleetmesh.mapmerge.verify import verify_pair
+from fleetmesh.mapmerge.search import correlative_hypotheses
+from fleetmesh.mapmerge.verify import Verification, verify_pair
 
 
 def corridor(rooms: int, width: int = 70, depth: int = 120, core_at: int | None = None) -> np.ndarray:
@@ -87,3 +94,110 @@ def test_equal_rooms_are_resolved_when_the_overlap_holds_what_differs() -> None:
     assert abs(est.transform[0, 2] - 180.0) < 3.0 and abs(est.transform[1, 2]) < 3.0
     v = verify_pair(a, b, est.transform)
     assert v.ok and v.contradictions <= v.support * 0.05
+
+
+def no_features() -> Features:
+    """What a detector returns on a map without distinctive corners."""
+    return Features(np.zeros((0, 2)), np.zeros((0, 61), np.uint8), cv2.NORM_HAMMING, 1.0, 0, 0)
+
+
+def sparse_room() -> np.ndarray:
+    """A walled room holding three boxes, placed without symmetry. 0 free, 100 wall."""
+    occ = np.zeros((180, 240), np.uint8)
+    cv2.rectangle(occ, (2, 2), (237, 177), 1, 3)
+    cv2.rectangle(occ, (40, 30), (60, 45), 1, -1)
+    cv2.rectangle(occ, (150, 100), (180, 110), 1, -1)
+    cv2.rectangle(occ, (90, 125), (100, 150), 1, -1)
+    return np.where(occ > 0, 100, 0).astype(np.int8)
+
+
+def turned(cells: np.ndarray, deg: float) -> tuple[np.ndarray, np.ndarray]:
+    """``cells`` turned by ``deg`` into a larger canvas (unknown around), and the truth b -> a."""
+    h, w = cells.shape
+    side = int(np.hypot(h, w)) + 4
+    m = cv2.getRotationMatrix2D(((w - 1) / 2, (h - 1) / 2), deg, 1.0)
+    m[:, 2] += ((side - w) / 2, (side - h) / 2)
+    out = cv2.warpAffine(
+        cells.view(np.uint8), m, (side, side), flags=cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT,
+        borderValue=255,
+    ).view(np.int8)
+    return np.ascontiguousarray(out), invert(m)
+
+
+def error_px(m: np.ndarray, truth: np.ndarray, b: GridMap) -> float:
+    pts = occupied_points(b)
+    return float(np.linalg.norm(apply(m, pts) - apply(truth, pts), axis=1).mean())
+
+
+def test_the_search_proposes_the_true_pose_of_a_turned_sparse_room() -> None:
+    a = GridMap(sparse_room(), 0.05)
+    cells, truth = turned(sparse_room(), 137.0)
+    b = GridMap(cells, 0.05)
+    poses = correlative_hypotheses(a, b, 1.0)
+    assert poses
+    assert min(error_px(m, truth, b) for m in poses) < 6.0
+
+
+def test_a_pair_without_features_is_merged_by_the_search_at_a_known_scale() -> None:
+    a = GridMap(sparse_room(), 0.05)
+    cells, truth = turned(sparse_room(), 61.0)
+    b = GridMap(cells, 0.05)
+    est = estimate_from_features(a, b, no_features(), no_features(), scale="auto")
+    assert est.accepted, est.reason
+    assert "correlative search" in est.reason
+    assert est.transform is not None and error_px(est.transform, truth, b) < 1.5
+    # without a trusted scale there is nothing to search at: refused as before
+    free = estimate_from_features(a, b, no_features(), no_features(), scale="free")
+    assert not free.accepted and free.reason.startswith("too few feature matches")
+
+
+def test_a_symmetric_floor_found_by_the_search_is_refused() -> None:
+    floor = corridor(12)
+    w = floor.shape[1]
+    a = GridMap(floor[:, w // 4 : 3 * w // 4].copy(), 0.05)
+    b = GridMap(rotate180(floor[:, w // 4 + 35 : 3 * w // 4 + 35]), 0.05)
+    est = estimate_from_features(a, b, no_features(), no_features(), scale="fixed")
+    assert not est.accepted
+    assert est.reason.startswith("ambiguous"), est.reason
+
+
+def features_at(points: np.ndarray, seed: int = 7) -> Features:
+    """Keypoints at ``points`` with distinct random binary descriptors (the same seed gives the
+    same descriptors: two maps built so match point for point)."""
+    rng = np.random.default_rng(seed)
+    desc = rng.integers(0, 256, (len(points), 61), dtype=np.uint8)
+    return Features(np.asarray(points, np.float64), desc, cv2.NORM_HAMMING, 1.0, len(points), 0)
+
+
+def test_a_wrong_feature_hypothesis_is_replaced_by_the_rival_that_refutes_it() -> None:
+    # a row of equal rooms with a stair core: the features (as a repetitive layout can make them)
+    # all agree on a shift by one room, which fits every wall but the core's; the rival search
+    # finds the true shift, which contradicts no wall, and it is taken instead
+    floor = corridor(10, core_at=4)
+    a = GridMap(floor[:, :480].copy(), 0.05)
+    b = GridMap(floor[:, 180:700].copy(), 0.05)
+    wrong_shift = 180.0 + 70.0
+    rng = np.random.default_rng(3)
+    pts_b = np.column_stack([rng.uniform(20, 200, 14), rng.uniform(20, 270, 14)])
+    est = estimate_from_features(a, b, features_at(pts_b + np.array([wrong_shift, 0.0])), features_at(pts_b), scale="fixed")
+    assert est.accepted, est.reason
+    assert "refutes" in est.reason, est.reason
+    assert est.transform is not None
+    assert abs(est.transform[0, 2] - 180.0) < 3.0 and abs(est.transform[1, 2]) < 3.0
+
+
+def test_refutation_needs_a_higher_share_of_contradicted_walls_not_only_more() -> None:
+    def v(support: int, contradictions: int, fraction: float = 0.5) -> Verification:
+        wall = support / (support + contradictions)
+        return Verification(0.99, wall, 10000, fraction, 2000, True, "verified", contradictions, 0.05, support)
+
+    # 100 cells (2.5 m) more contradicted, but in the same share: a larger overlap, not a wrong one
+    assert not refutes(v(2000, 40), v(6000, 140))
+    assert refutes(v(2000, 0), v(6000, 800))  # a seventh of the walls contradicted: refuted
+    assert not refutes(v(2000, 0, fraction=0.1), v(6000, 800))  # too little overlap to judge
+    # a best that fits well (2 % contradicted) is never replaced, however clean the rival
+    assert not refutes(v(2000, 0), v(6000, 140))
+    # a rival with far less support and no fewer contradictions is dominated, never ambiguous
+    assert dominated(v(6000, 5, 0.9), v(2000, 8)) and not indistinguishable(v(6000, 5, 0.9), v(2000, 8))
+    assert not dominated(v(6000, 5, 0.9), v(2000, 2))  # it contradicts less: it might be the truth
+    assert not dominated(v(6000, 5, 0.5), v(2000, 8))  # a partial overlap: undecided

@@ -27,9 +27,10 @@ covers more of a's known area than the true, partial overlap. What rules an alig
 tolerance (the lidar saw through where the wall would be). So a rival that passes verification
 on its own (it could have been accepted instead: enough overlap, walls and agreement) is told
 apart only if it contradicts at least :data:`MIN_CONTRADICTION_M` metres of wall more than the
-accepted one; otherwise the pair is ambiguous and refused with its reason. A rival is never
-taken *instead* (its larger overlap may be what makes it look better): it can only
-refuse. The bar is in metres, not a share, so it is stricter the less the overlap shows: a
+accepted one, or is :func:`dominated` by it; otherwise the pair is ambiguous and refused with
+its reason. A rival is never taken instead for its support (its larger overlap may be what makes
+it look better); only one that :func:`refutes` the accepted alignment (far fewer contradictions,
+in number and in share) is. The bar is in metres, not a share, so it is stricter the less the overlap shows: a
 small overlap holds few walls for a rival to contradict, and that is where every wrong merge of
 symmetric floors was found (overlap 5-12 %). Repeated rooms are resolved when the overlap holds
 walls that differ (a row's end, a door placed otherwise, a stair core).
@@ -54,8 +55,10 @@ __all__ = [
     "SEARCH_SIDE",
     "Rival",
     "contradiction_gap_m",
+    "dominated",
     "find_rivals",
     "indistinguishable",
+    "refutes",
 ]
 
 #: a's longer side, in px of the coarse search grid.
@@ -70,6 +73,17 @@ RIVAL_POINTS = 1500
 RIVAL_STEPS = 10
 #: A rival is told apart only when it contradicts at least this many metres of wall more than the accepted one.
 MIN_CONTRADICTION_M = 1.0
+#: ... or when the accepted alignment lays at least this share of the smaller map on the other's
+#: known cells (nearly all of it: a twin covering more than a partial true overlap is the case
+#: support misjudges) and supports this many times the rival's walls, contradicting no more.
+DOMINANCE_MIN_OVERLAP = 0.8
+DOMINANCE = 2.5
+#: A rival refutes the accepted alignment (:func:`refutes`) only with this wall agreement and
+#: overlap (share of the smaller map), and when the accepted one's share of contradicted wall
+#: cells is at least this many times the rival's.
+REFUTE_MIN_WALL_AGREEMENT = 0.9
+REFUTE_MIN_OVERLAP = 0.25
+REFUTE_SHARE = 2.0
 
 
 
@@ -82,7 +96,7 @@ class Rival:
     verification: Verification
 
 
-def _layers(grid: GridMap) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def layers(grid: GridMap) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(walls, walls dilated by one px, free away from walls) as float32 0/1 images."""
     occ = grid.occupied_mask().view(np.uint8)
     near = cv2.dilate(occ, np.ones((3, 3), np.uint8))
@@ -99,14 +113,14 @@ def _rot90(k: int, w: int, h: int) -> np.ndarray:
     return m
 
 
-def _spectrum(img: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+def spectrum(img: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
     """The DFT (OpenCV's packed real format) of ``img`` zero-padded to ``shape``."""
     padded = np.zeros(shape, np.float32)
     padded[: img.shape[0], : img.shape[1]] = img
     return cv2.dft(padded)
 
 
-def _correlation(terms: list[tuple[np.ndarray, np.ndarray, float]]) -> np.ndarray:
+def correlation(terms: list[tuple[np.ndarray, np.ndarray, float]]) -> np.ndarray:
     """sum of ``weight * C`` over (fixed spectrum, moving spectrum, weight), where
     ``C[t] = sum_x fixed[x + t] * moving[x]`` for every shift t (wrapped): one inverse DFT."""
     total = None
@@ -148,11 +162,11 @@ def find_rivals(
         cb.cells.view(np.uint8), crop, size, flags=cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=255
     ).view(np.int8)
     pb = GridMap(warped, ca.resolution)
-    a_occ, a_near, a_free = _layers(ca)
-    b_occ, _, b_free = _layers(pb)
+    a_occ, a_near, a_free = layers(ca)
+    b_occ, _, b_free = layers(pb)
     side = max(pb.height, pb.width)  # room for every shift of b turned any way, without wrapping
     shape = (cv2.getOptimalDFTSize(ca.height + side + 2), cv2.getOptimalDFTSize(ca.width + side + 2))
-    sa_near, sa_occ, sa_free = (_spectrum(x, shape) for x in (a_near, a_occ, a_free))
+    sa_near, sa_occ, sa_free = (spectrum(x, shape) for x in (a_near, a_occ, a_free))
     # the accepted alignment puts pb's pixel (0, 0) at lo in coarse a px
     base = (round(float(lo[1])) % shape[0], round(float(lo[0])) % shape[1])
 
@@ -162,8 +176,8 @@ def find_rivals(
     turned: list[tuple[int, int, np.ndarray]] = []
     for k in range(4):
         bo, bf = np.rot90(b_occ, k), np.rot90(b_free, k)
-        sbo, sbf = _spectrum(bo, shape), _spectrum(bf, shape)
-        score = _correlation([(sa_near, sbo, 1.0), (sa_occ, sbf, -1.0), (sa_free, sbo, -1.0)])
+        sbo, sbf = spectrum(bo, shape), spectrum(bf, shape)
+        score = correlation([(sa_near, sbo, 1.0), (sa_occ, sbf, -1.0), (sa_free, sbo, -1.0)])
         if k == 0:
             best_score = float(score[base])
             if best_score <= 0:
@@ -217,8 +231,49 @@ def contradiction_gap_m(best: Verification, rival: Verification) -> float:
     return (rival.contradictions - best.contradictions) * best.cell_m / 2.0
 
 
+def dominated(best: Verification, rival: Verification) -> bool:
+    """Whether ``best`` explains the maps so much better than ``rival`` that the rival cannot be
+    the truth: ``best`` lays at least :data:`DOMINANCE_MIN_OVERLAP` of the smaller map on the
+    other's known cells, supports :data:`DOMINANCE` times the rival's wall cells and the rival
+    contradicts at least as many. A twin that covers more than a partial true overlap (the case
+    support alone misjudges) also collects the noise of its larger overlap and contradicts the
+    walls that differ, so the true rival, contradicting fewer, is not dominated by it; a rival
+    with far less support and no fewer contradictions is one whose walls fall mostly where the
+    other map has not looked, plus some it contradicts."""
+    return (
+        best.overlap_fraction >= DOMINANCE_MIN_OVERLAP
+        and best.support >= DOMINANCE * rival.support
+        and rival.contradictions >= best.contradictions
+    )
+
+
+def _contradiction_share(v: Verification) -> float:
+    return v.contradictions / max(1, v.support + v.contradictions)
+
+
+def refutes(rival: Verification, best: Verification) -> bool:
+    """Whether ``rival`` proves ``best`` wrong: ``best`` passed only the lenient wall agreement
+    (below :data:`REFUTE_MIN_WALL_AGREEMENT`: more than a tenth of its walls contradicted, more
+    than two maps of one building show at the true alignment), ``rival`` passes verification with
+    the stricter thresholds (that wall agreement, :data:`REFUTE_MIN_OVERLAP`), and ``best``
+    contradicts at least :data:`MIN_CONTRADICTION_M` metres of wall more *and* at least
+    :data:`REFUTE_SHARE` times the rival's share of its wall cells. The share matters: a smaller
+    overlap contradicts fewer walls only by being smaller. A best that fits well is never
+    replaced: lidar maps of one building contradict each other in places (walls seen from
+    opposite sides), and a smaller wrong overlap can miss those places."""
+    return (
+        rival.ok
+        and (best.wall_agreement or 0.0) < REFUTE_MIN_WALL_AGREEMENT
+        and (rival.wall_agreement or 0.0) >= REFUTE_MIN_WALL_AGREEMENT
+        and rival.overlap_fraction >= REFUTE_MIN_OVERLAP
+        and contradiction_gap_m(rival, best) >= MIN_CONTRADICTION_M
+        and _contradiction_share(best) >= REFUTE_SHARE * _contradiction_share(rival)
+    )
+
+
 def indistinguishable(best: Verification, rival: Verification) -> bool:
     """Whether ``rival`` explains the maps about as well as ``best`` (module docstring): it
-    passes verification on its own (it could have been accepted instead) and contradicts fewer
-    than :data:`MIN_CONTRADICTION_M` metres of wall more than ``best``."""
-    return rival.ok and contradiction_gap_m(best, rival) < MIN_CONTRADICTION_M
+    passes verification on its own (it could have been accepted instead), contradicts fewer
+    than :data:`MIN_CONTRADICTION_M` metres of wall more than ``best`` and is not
+    :func:`dominated` by it."""
+    return rival.ok and contradiction_gap_m(best, rival) < MIN_CONTRADICTION_M and not dominated(best, rival)

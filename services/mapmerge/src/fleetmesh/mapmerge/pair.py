@@ -10,7 +10,10 @@ best wins. Every *different* alignment found, by RANSAC or by the rival search o
 a room that RANSAC does not propose), must then be proved wrong by contradicting
 walls (:func:`~fleetmesh.mapmerge.ambiguity.indistinguishable`); one that is not
 makes the pair ambiguous (a symmetric floor, a row of equal rooms), and it is
-rejected with that reason. The surviving best alignment is then refined finely and must
+rejected with that reason, unless the best dominates it; a rival that *refutes* the best
+(:func:`~fleetmesh.mapmerge.ambiguity.refutes`) is taken instead and faces the others in turn.
+When no feature hypothesis verifies and the scale is known, the correlative search of
+:mod:`~fleetmesh.mapmerge.search` proposes poses from the walls alone (verified strictly). The surviving best alignment is then refined finely and must
 prove it is placed within the merge's tolerance (:func:`~fleetmesh.mapmerge.accuracy.settle`:
 restarts just outside the tolerance that fit as well refuse it as imprecise). A hypothesis with fewer than :data:`MIN_INLIERS` inliers (but at
 least :data:`WEAK_MIN_INLIERS`: small or sparse overlaps) must pass stricter
@@ -42,6 +45,7 @@ from fleetmesh.mapmerge.ambiguity import (
     contradiction_gap_m,
     find_rivals,
     indistinguishable,
+    refutes,
 )
 from fleetmesh.mapmerge.errors import MergeConfigError
 from fleetmesh.mapmerge.features import Features
@@ -55,7 +59,14 @@ from fleetmesh.mapmerge.match import (
     ransac_similarity,
     similarity_params,
 )
-from fleetmesh.mapmerge.refine import ChamferField, chamfer_field, occupied_points, refine_transform
+from fleetmesh.mapmerge.refine import (
+    ChamferField,
+    chamfer_field,
+    occupied_points,
+    refine_transform,
+    wall_support,
+)
+from fleetmesh.mapmerge.search import searched_candidates
 from fleetmesh.mapmerge.verify import Verification, verify_pair
 
 __all__ = [
@@ -85,6 +96,10 @@ MAX_HYPOTHESES = 3
 DIFFERENT_PX = 8.0
 #: How the reason of an ambiguous (repetitive) pair starts.
 AMBIGUOUS = "ambiguous"
+#: Times the best alignment may be replaced by a rival that refutes it (ambiguity.refutes).
+MAX_SWAPS = 2
+#: The note of an alignment taken because it refuted the feature hypothesis.
+REFUTED = " (a rival alignment that refutes the feature hypothesis)"
 #: Inlier correspondences kept per accepted pair for the global refinement.
 MAX_CORRESPONDENCES = 64
 
@@ -183,6 +198,7 @@ def estimate_from_features(
     """
     t0 = time.perf_counter()
     mode = check_scale_mode(scale)
+    weakest = WEAK_MIN_INLIERS if allow_weak else MIN_INLIERS
     keypoints = (len(fa), len(fb))
     pts_a, pts_b = match_features(fa, fb, ratio)
     n_matches = len(pts_a)
@@ -203,8 +219,8 @@ def estimate_from_features(
             scale=similarity_params(m)[3] if m is not None else None,
         )
 
-    if n_matches < (WEAK_MIN_INLIERS if allow_weak else MIN_INLIERS):
-        return fail(f"too few feature matches ({n_matches})")
+    if mode == "free" and n_matches < weakest:
+        return fail(f"too few feature matches ({n_matches})")  # no known scale to search at
     expected = b.resolution / a.resolution
     threshold = RANSAC_THRESHOLD / max(fa.work_scale, 1e-3)
     if field_a is None:
@@ -212,12 +228,13 @@ def estimate_from_features(
     if points_b is None:
         points_b = occupied_points(b)
 
-    weakest = WEAK_MIN_INLIERS if allow_weak else MIN_INLIERS
     remaining = np.ones(n_matches, dtype=bool)
     candidates: list[_Candidate] = []
     weak_rivals: list[tuple[np.ndarray, Verification]] = []
     first_failure: tuple[str, np.ndarray | None, int, Verification | None] | None = None
-    for k in range(MAX_HYPOTHESES):
+    if n_matches < weakest:
+        first_failure = (f"too few feature matches ({n_matches})", None, 0, None)
+    for k in range(MAX_HYPOTHESES if n_matches >= weakest else 0):
         idx = np.flatnonzero(remaining)
         if len(idx) < weakest:
             break
@@ -269,6 +286,13 @@ def estimate_from_features(
         if len(candidates) == 1 and len(idx) - n_inl < max(MIN_INLIERS, n_inl // 3):
             break
 
+    if not candidates and mode != "free":
+        # the features found nothing that verifies: search the walls themselves at the known
+        # scale (search.py; without a trusted scale the search finds twins more than the truth)
+        found, rivals = searched_candidates(a, b, field_a, points_b, (expected,), rigid=True)
+        note = " (found by correlative search)"
+        candidates += [_Candidate(m, 0, True, rms, v, sup, note) for m, rms, v, sup in found]
+        weak_rivals += rivals
     if not candidates:
         if first_failure is None:
             return fail("RANSAC found no transform")
@@ -278,20 +302,29 @@ def estimate_from_features(
     best = max(candidates, key=lambda c: (c.verification.wall_agreement or 0.0, c.inliers))
     # every other alignment found, by RANSAC (verified, or weak) or by the rival search (the twins
     # RANSAC did not propose: quarter turns, a shift by a room; ambiguity.py), must be proved wrong
-    # by contradicting walls. A rival is never taken instead (a larger wrong overlap can collect
-    # more support than the true, partial one): it can only make the pair ambiguous.
-    others = [(c.transform, c.verification, 0) for c in candidates if c is not best]
-    others += [(m, v, 0) for m, v in weak_rivals]
-    others += [
-        (r.transform, r.verification, r.quarter_turns)
-        for r in find_rivals(
-            a, b, best.transform, field_a, points_b, scale=expected if best.rigid else None, different_px=DIFFERENT_PX
-        )
-    ]
-    for other_m, rv, turns in others:
-        if _mean_shift(best.transform, other_m, points_b) > DIFFERENT_PX and indistinguishable(best.verification, rv):
+    # by contradicting walls. A rival is taken instead only when it refutes the best (far fewer
+    # contradictions, in number and in share: ambiguity.refutes), never for its support (a larger
+    # wrong overlap can collect more than the true, partial one); then it faces every other in turn.
+    scale_b = expected if best.rigid else None
+    others = [(c.transform, c.verification) for c in candidates if c is not best]
+    others += weak_rivals
+    for _ in range(MAX_SWAPS + 1):
+        others += [
+            (r.transform, r.verification)
+            for r in find_rivals(a, b, best.transform, field_a, points_b, scale=scale_b, different_px=DIFFERENT_PX)
+        ]
+        others = [(m, v) for m, v in others if _mean_shift(best.transform, m, points_b) > DIFFERENT_PX]
+        better = [(m, v) for m, v in others if refutes(v, best.verification)]
+        if not better or _ == MAX_SWAPS:
+            break
+        m, v = min(better, key=lambda o: o[1].contradictions)
+        others.append((best.transform, best.verification))
+        best = _Candidate(m, 0, best.rigid, math.nan, v, wall_support(field_a, points_b, m), REFUTED)
+    for other_m, rv in others:
+        if indistinguishable(best.verification, rv) or refutes(rv, best.verification):
+            turn = round(math.degrees(similarity_params(other_m)[2] - similarity_params(best.transform)[2])) % 360
             return fail(
-                f"{AMBIGUOUS}: a rival alignment ({90 * turns} deg turn, "
+                f"{AMBIGUOUS}: a rival alignment ({turn} deg turn, "
                 f"{_mean_shift(best.transform, other_m, points_b):.0f} px away) fits about as well: "
                 f"it contradicts {contradiction_gap_m(best.verification, rv):.1f} m of wall more "
                 f"({MIN_CONTRADICTION_M:g} m needed to tell them apart)",
@@ -305,7 +338,9 @@ def estimate_from_features(
         return fail(final.reason, final.transform, best.inliers, final.verification)
     best.transform, best.verification = final.transform, final.verification
     # hypotheses that agree with the best are the same alignment, split by RANSAC: pool them
-    same = [c for c in candidates if _mean_shift(best.transform, c.transform, best.support) <= DIFFERENT_PX]
+    same = [best] + [
+        c for c in candidates if c is not best and _mean_shift(best.transform, c.transform, best.support) <= DIFFERENT_PX
+    ]
     n_inliers = sum(c.inliers for c in same)
     support = np.vstack([c.support for c in same])
     if len(support) > MAX_CORRESPONDENCES:
