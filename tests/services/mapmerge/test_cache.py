@@ -28,3 +28,36 @@ def test_a_second_merge_redoes_only_the_changed_maps_pairs(robots) -> None:
     )
     for t_cold, t_warm in zip(cold.transforms, second.transforms, strict=True):
         assert t_cold is not None and t_warm is not None and np.allclose(t_cold, t_warm)
+
+
+def test_normal_and_dense_features_are_cut_from_one_scale_space(robots, monkeypatch) -> None:
+    # the normal AKAZE features equal a detection at the normal threshold run on its own,
+    # and asking for the dense ones afterwards runs no second detection
+    import cv2
+
+    from fleetmesh.mapmerge import features
+
+    grid = GridMap(robots[1][0].copy(), 0.05, name="r0")
+    cache.clear()
+    shared = features.detect_features(grid, "akaze", work_scale=0.8)
+    alone = cv2.AKAZE_create(threshold=features._make_detector("akaze", 100, False).getThreshold())  # type: ignore[attr-defined]
+    found, desc = alone.detectAndCompute(features.structure_image(grid, 0.8), None)
+    by_pos = {(round(k.pt[0], 3), round(k.pt[1], 3)): d.tobytes() for k, d in zip(found, desc, strict=True)}
+    scale = features.working_size(grid, 0.8)[0] / grid.width
+    assert len(shared) > 50
+    for (x, y), d in zip(shared.points, shared.descriptors, strict=True):
+        work = (round((x + 0.5) * scale - 0.5, 3), round((y + 0.5) * scale - 0.5, 3))
+        assert by_pos.get(work) == d.tobytes()
+    calls: list[int] = []
+    render = features.structure_image
+
+    def counted(*args: object) -> np.ndarray:  # every detection renders one
+        calls.append(1)
+        return render(*args)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(features, "structure_image", counted)
+    dense = features.detect_features(grid, "akaze", work_scale=0.8, dense=True)
+    assert calls == [] and len(dense) > len(shared)
+    cache.clear()
+    assert len(features.detect_features(grid, "akaze", work_scale=0.8, dense=True)) == len(dense) and calls == [1]
+    cache.clear()

@@ -1,6 +1,7 @@
 """Per-process caches of what a map's content determines: features and pair estimates.
 
-A map that did not change has the same features and, against another unchanged map at the
+A map that did not change has the same scale-space detection (its normal and dense features
+are both cut from one), the same features and, against another unchanged map at the
 same working scales, the same pair estimate. The bus service merges again whenever one
 robot's map changes (continuous mode); with these caches only the pairs that involve the
 changed map are estimated again, and an unchanged map is never detected twice. Keys are
@@ -19,7 +20,7 @@ from collections import OrderedDict
 from collections.abc import Callable, Hashable
 from typing import Generic, TypeVar
 
-__all__ = ["FEATURES", "PAIRS", "Lru", "clear"]
+__all__ = ["DETECTIONS", "FEATURES", "PAIRS", "Lru", "clear"]
 
 V = TypeVar("V")
 
@@ -60,6 +61,10 @@ class Lru(Generic[V]):
             self._data.clear()
 
 
+#: Raw scale-space detections (:class:`~fleetmesh.mapmerge.features.Detection`) by (map hash,
+#: working scale, detector, its settings, threshold): the normal and the dense features of a
+#: map are both cut from one.
+DETECTIONS: Lru = Lru(32)
 #: Features by (map hash, working scale, dense, detector, max keypoints).
 FEATURES: Lru = Lru(64)
 #: Pair estimates by (hash of a, hash of b, their working scales, scale mode, detector, max keypoints).
@@ -68,5 +73,6 @@ PAIRS: Lru = Lru(512)
 
 def clear() -> None:
     """Empty every cache."""
+    DETECTIONS.clear()
     FEATURES.clear()
     PAIRS.clear()

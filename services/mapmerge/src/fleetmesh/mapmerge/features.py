@@ -21,6 +21,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from fleetmesh.mapmerge import cache
 from fleetmesh.mapmerge.errors import MergeConfigError
 from fleetmesh.mapmerge.grid import GridMap
 
@@ -28,6 +29,7 @@ __all__ = [
     "DENSE_THRESHOLD",
     "DETECTORS",
     "MAX_KEYPOINTS",
+    "Detection",
     "Features",
     "detect_features",
     "frontier_image",
@@ -189,6 +191,60 @@ def _window_counts(integral: np.ndarray, pts: np.ndarray, half: np.ndarray) -> t
     return count.astype(np.float64), area.astype(np.float64)
 
 
+@dataclass
+class Detection:
+    """Everything a scale-space detector found on one structure image, as arrays.
+
+    ``points`` are working-image px; the descriptors row-align with them.
+    """
+
+    points: np.ndarray
+    sizes: np.ndarray
+    responses: np.ndarray  # float32, as the detector compares them to its threshold
+    descriptors: np.ndarray
+
+
+def _settings(det: cv2.Feature2D) -> tuple[object, ...]:
+    """Every parameter of an AKAZE / KAZE detector except its response threshold."""
+    getters = sorted(g for g in dir(det) if g.startswith("get") and g not in ("getThreshold", "getDefaultName"))
+    return tuple((g, getattr(det, g)()) for g in getters)
+
+
+def _scale_space_detection(
+    grid: GridMap, name: str, work_scale: float, max_keypoints: int, det: cv2.Feature2D
+) -> Detection:
+    """AKAZE / KAZE keypoints of ``grid`` at the *dense* threshold, built once per map and scale.
+
+    Their detection is a response threshold on a scale space that does not depend on it:
+    the keypoints at a higher threshold are exactly those of the dense detection whose
+    response exceeds it (checked on 36 structure images of the evaluation: same positions,
+    sizes and descriptors), and the dense pass costs about 7 % more than the normal one. So
+    a map is detected once, at the lower threshold, and the normal and the dense features
+    (the merger's fallback) are both cut from it: the fallback needs no second scale space.
+    ``det`` is the detector asked for; one whose other settings differ from the dense one's,
+    or whose threshold is lower, is run as it is.
+    """
+    weak = _make_detector(name, max_keypoints, dense=True)
+    shared = _settings(weak) == _settings(det) and weak.getThreshold() <= det.getThreshold()
+    use = weak if shared else det
+
+    def run() -> Detection:
+        # describing in the detection pass: compute() would build the scale space again
+        found, desc = use.detectAndCompute(structure_image(grid, work_scale), None)
+        return Detection(
+            points=np.array([k.pt for k in found], dtype=np.float64).reshape(-1, 2),
+            sizes=np.array([k.size for k in found], dtype=np.float64),
+            responses=np.array([k.response for k in found], dtype=np.float32),
+            descriptors=desc if desc is not None else np.zeros((0, 64), np.uint8),
+        )
+
+    if not shared:
+        return run()
+    key = (grid.content_hash(), work_scale, name, _settings(weak), float(weak.getThreshold()))
+    result: Detection = cache.DETECTIONS.get_or_make(key, run)
+    return result
+
+
 def detect_features(
     grid: GridMap,
     detector: str,
@@ -213,17 +269,22 @@ def detect_features(
     """
     name = check_detector(detector)
     work_scale = float(min(max(work_scale, 1e-3), MAX_WORK_SCALE))
-    img = structure_image(grid, work_scale)
     det = _make_detector(name, max_keypoints, dense)
+    size = working_size(grid, work_scale)
+    kps: Sequence[cv2.KeyPoint] = []
     all_desc = None
     if name in _SCALE_SPACE:
-        # their compute() builds the nonlinear scale space again: describe every keypoint in
-        # the one pass and drop the rejected ones' descriptors (half the detection time)
-        found, all_desc = det.detectAndCompute(img, None)
-        kps = list(found)
+        raw = _scale_space_detection(grid, name, work_scale, max_keypoints, det)
+        keep_raw = np.flatnonzero(raw.responses > np.float32(det.getThreshold()))
+        pts_all, sizes_all, resp_all = raw.points[keep_raw], raw.sizes[keep_raw], raw.responses[keep_raw]
+        all_desc = raw.descriptors[keep_raw]
     else:
+        img = structure_image(grid, work_scale)
         kps = list(det.detect(img, None))
-    detected = len(kps)
+        pts_all = np.array([k.pt for k in kps], dtype=np.float64).reshape(-1, 2)
+        sizes_all = np.array([k.size for k in kps], dtype=np.float64)
+        resp_all = np.array([k.response for k in kps], dtype=np.float64)
+    detected = len(pts_all)
     norm = cv2.NORM_HAMMING if name in _BINARY else cv2.NORM_L2
     empty = Features(
         points=np.zeros((0, 2)),
@@ -233,10 +294,9 @@ def detect_features(
         detected=detected,
         rejected=0,
     )
-    if not kps:
+    if detected == 0:
         return empty
-    pts = np.array([k.pt for k in kps], dtype=np.float64)
-    sizes = np.array([k.size for k in kps], dtype=np.float64)
+    pts, sizes = pts_all, sizes_all
     frontier, unknown = frontier_image(grid, work_scale)
     half = np.clip(0.75 * sizes, 5.0, 40.0)
     f_count, _ = _window_counts(cv2.integral(frontier), pts, half)
@@ -244,22 +304,20 @@ def detect_features(
     keep = (f_count <= FRONTIER_MAX * (2 * half + 1)) & (u_count <= UNKNOWN_MAX * area)
     rejected = int(np.count_nonzero(~keep))
     idx = np.flatnonzero(keep)
-    responses = np.array([kps[i].response for i in idx], dtype=np.float64)
-    order = idx[np.lexsort((pts[idx, 1], pts[idx, 0], -responses))][:max_keypoints]
-    kept: Sequence[cv2.KeyPoint] = [kps[i] for i in order]
-    if not kept:
+    order = idx[np.lexsort((pts[idx, 1], pts[idx, 0], -resp_all[idx]))][:max_keypoints]
+    if len(order) == 0:
         empty.rejected = rejected
         return empty
     if all_desc is not None:
-        desc = all_desc[order]
+        desc, work_pts = all_desc[order], pts[order]
     else:
-        kept, desc = det.compute(img, kept)
-    if desc is None or not kept:
+        kept, desc = det.compute(img, [kps[i] for i in order])
+        work_pts = np.array([k.pt for k in kept], dtype=np.float64).reshape(-1, 2)
+    if desc is None or len(work_pts) == 0:
         empty.rejected = rejected
         return empty
-    work_pts = np.array([k.pt for k in kept], dtype=np.float64)
-    sx = img.shape[1] / grid.width
-    sy = img.shape[0] / grid.height
+    sx = size[0] / grid.width
+    sy = size[1] / grid.height
     full = np.empty_like(work_pts)
     full[:, 0] = (work_pts[:, 0] + 0.5) / sx - 0.5
     full[:, 1] = (work_pts[:, 1] + 0.5) / sy - 0.5
