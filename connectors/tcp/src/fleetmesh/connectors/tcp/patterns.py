@@ -21,7 +21,7 @@ from fleetmesh.gateway.sdk import (
     compile_mapping,
 )
 
-__all__ = ["CompiledPatterns", "FrameFeed"]
+__all__ = ["CompiledPatterns", "FrameFeed", "LineMapper", "replay"]
 
 
 def literal_prefix(regex: re.Pattern[str]) -> str:
@@ -72,6 +72,16 @@ class _Pattern:
         self.telemetry = TelemetryNormalizer(spec.telemetry) if spec.telemetry else None
 
 
+_Event = str | tuple[TelemetryNormalizer, dict[str, Any]]
+"""What a line yields besides state fields, each time it comes: a mapping error's message, or a telemetry
+normalizer and the match's document (telemetry is stamped with the time, so it is mapped every time)."""
+
+_Hit = tuple[tuple[dict[str, Any], ...], tuple[_Event, ...]]
+"""A line's state fields (each matching pattern's, merged in turn; never changed once made) and events."""
+
+_NOTHING: _Hit = ((), ())
+
+
 class CompiledPatterns:
     """Every line pattern of a connector, compiled once."""
 
@@ -85,16 +95,13 @@ class CompiledPatterns:
     def __bool__(self) -> bool:
         return bool(self._patterns)
 
-    def apply(self, line: str, ctx: Mapping[str, Any], *, robot_id: str, fleet: str,
-              on_error: Callable[[str], None],
-              into: dict[str, Any] | None = None) -> tuple[dict[str, Any], list[EncodedTelemetry]]:
-        """The state fields and telemetry ``line`` yields; a mapping that fails calls ``on_error`` and is skipped.
+    def match(self, line: str, ctx: Mapping[str, Any]) -> _Hit:
+        """What ``line`` yields: each matching pattern's state fields (one whose mapping fails: none), and
+        its events.
 
-        With ``into``, the fields are merged into it (and it is returned): the lines of one read, or of
-        one poll reply, collect into one dict instead of a new one per line.
-        """
-        fields: dict[str, Any] = {} if into is None else into
-        telemetry: list[EncodedTelemetry] = []
+        The same line and context give the same result (mappings are pure): :class:`LineMapper` reuses it."""
+        fields: list[dict[str, Any]] = []
+        events: list[_Event] = []
         for p in self._by_first.get(line[:1], self._anywhere):
             if p.prefix and not line.startswith(p.prefix):  # cannot match: skip the regex
                 continue
@@ -103,14 +110,119 @@ class CompiledPatterns:
                 continue
             doc = m.groupdict()
             doc["line"] = line
-            try:
-                if p.state is not None:
-                    merge_into(fields, p.state(doc, ctx))
-                if p.telemetry is not None:
-                    telemetry.extend(p.telemetry(doc, ctx, robot_id=robot_id, fleet=fleet))
-            except MappingError as exc:
-                on_error(f"{line[:200]!r}: {exc}")
-        return fields, telemetry
+            if p.state is not None:
+                try:
+                    mapped = p.state(doc, ctx)
+                except MappingError as exc:
+                    events.append(f"{line[:200]!r}: {exc}")
+                    continue
+                if mapped:
+                    fields.append(mapped)
+            if p.telemetry is not None:
+                events.append((p.telemetry, doc))
+        return (tuple(fields), tuple(events)) if fields or events else _NOTHING
+
+    def apply(self, line: str, ctx: Mapping[str, Any], *, robot_id: str, fleet: str,
+              on_error: Callable[[str], None],
+              into: dict[str, Any] | None = None) -> tuple[dict[str, Any], list[EncodedTelemetry]]:
+        """The state fields and telemetry ``line`` yields; a mapping that fails calls ``on_error`` and is skipped.
+
+        With ``into``, the fields are merged into it (and it is returned)."""
+        fields, events = self.match(line, ctx)
+        out: dict[str, Any] = {} if into is None else into
+        for part in fields:
+            merge_into(out, part)
+        return out, replay(line, events, ctx, robot_id=robot_id, fleet=fleet, on_error=on_error)
+
+
+def replay(line: str, events: tuple[_Event, ...], ctx: Mapping[str, Any], *, robot_id: str, fleet: str,
+           on_error: Callable[[str], None]) -> list[EncodedTelemetry]:
+    """One arrival of ``line``: its mapping errors reported, its telemetry mapped (returned)."""
+    telemetry: list[EncodedTelemetry] = []
+    for event in events:
+        if type(event) is str:
+            on_error(event)
+            continue
+        normalizer, doc = event
+        try:
+            telemetry.extend(normalizer(doc, ctx, robot_id=robot_id, fleet=fleet))
+        except MappingError as exc:
+            on_error(f"{line[:200]!r}: {exc}")
+    return telemetry
+
+
+class LineMapper:
+    """The patterns applied to one robot's lines, remembering what the lines seen lately yielded.
+
+    A status stream repeats its lines (``Status: Going to goal_3`` every poll), and a line's fields
+    depend on the line and the robot's context alone: each distinct line is matched and mapped once,
+    then only looked up (at most ``size`` lines of at most ``longest`` characters are kept).
+    """
+
+    def __init__(self, patterns: CompiledPatterns, ctx: Mapping[str, Any], *, robot_id: str, fleet: str,
+                 on_error: Callable[[str], None], on_telemetry: Callable[[EncodedTelemetry], None],
+                 size: int = 512, longest: int = 1024):
+        self._patterns = patterns
+        self._ctx = ctx
+        self._robot_id = robot_id
+        self._fleet = fleet
+        self._on_error = on_error
+        self._on_telemetry = on_telemetry
+        self._size = size
+        self._longest = longest
+        self._seen: dict[str, _Hit] = {}
+
+    def _hit(self, line: str) -> _Hit:
+        hit = self._seen.get(line)
+        if hit is None:
+            hit = self._patterns.match(line, self._ctx)
+            if len(line) <= self._longest:
+                if len(self._seen) >= self._size:
+                    self._seen.clear()  # many distinct lines (a changing value): start over
+                self._seen[line] = hit
+        return hit
+
+    def _arrived(self, line: str, events: tuple[_Event, ...]) -> None:
+        for t in replay(line, events, self._ctx, robot_id=self._robot_id, fleet=self._fleet,
+                        on_error=self._on_error):
+            self._on_telemetry(t)
+
+    def line(self, line: str) -> dict[str, Any]:
+        """One line: its errors and telemetry reported, its state fields returned (a new dict)."""
+        fields, events = self._hit(line)
+        if events:
+            self._arrived(line, events)
+        out: dict[str, Any] = {}
+        for part in fields:
+            merge_into(out, part)
+        return out
+
+    def lines(self, lines: list[str], into: dict[str, Any]) -> None:
+        """Lines in order, their fields merged into ``into`` (as :meth:`line` after line would): each
+        line's errors and telemetry reported every time it came, its fields merged once.
+
+        Merging a line's fields again after others only matters where they overwrote it: merging the
+        distinct lines in the order they first came (which keys are new when), then, when some came
+        again after others, in the order they last came (whose value wins), gives what merging every
+        line in turn gives (a test holds the two equal).
+        """
+        first = dict.fromkeys(lines)
+        hits = {line: self._hit(line) for line in first}
+        if any(events for _, events in hits.values()):
+            for line in lines:
+                events = hits[line][1]
+                if events:
+                    self._arrived(line, events)
+        for fields, _ in hits.values():
+            for part in fields:
+                merge_into(into, part)
+        if len(first) < len(lines):
+            last = list(dict.fromkeys(reversed(lines)))
+            last.reverse()
+            if last != list(first):
+                for line in last:
+                    for part in hits[line][0]:
+                        merge_into(into, part)
 
 
 class FrameFeed:

@@ -52,13 +52,14 @@ class Requests:
         if entry in self._open:
             self._open.remove(entry)
 
-    def received(self) -> None:
-        """A line that is no error came: it answers the oldest keepalive line still open."""
+    def received(self, lines: int = 1) -> None:
+        """Lines that are no error came: each answers the oldest keepalive line still open."""
         self._expire()
-        for entry in self._open:
-            if not entry.poll:
-                self._open.remove(entry)
-                return
+        if not self._open:
+            return
+        answered = [entry for entry in self._open if not entry.poll][:lines]
+        for entry in answered:
+            self._open.remove(entry)
 
     def commands_error(self, error: str, command_line: str, command_at: float, command_answered: bool) -> bool:
         """Whether ``error`` is the outstanding command's; if not, the request it answers is closed."""

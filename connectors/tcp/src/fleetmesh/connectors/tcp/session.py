@@ -4,7 +4,7 @@
 (:class:`ConnectionClosed`, :class:`RobotUnresponsive`, :class:`FramingError`);
 the connector decides what follows (reconnect with backoff, or wait for the
 robot to dial in again). Incoming frames are handled in one place,
-:meth:`Session._on_line` / :meth:`Session._on_frame`: patterns feed the state,
+:meth:`Session._on_lines` / :meth:`Session._on_frame`: patterns feed the state,
 an open poll reply collects them into one update, and the outstanding command
 sees every line (an error line only when it is the command's: :mod:`.requests`).
 """
@@ -22,7 +22,7 @@ from fleetmesh.connectors.tcp.commands import CommandTracker, CompiledCommand
 from fleetmesh.connectors.tcp.config import BinaryFraming, KeepaliveConfig, PollConfig, TcpConfig
 from fleetmesh.connectors.tcp.errors import ConnectionClosed, RobotUnresponsive
 from fleetmesh.connectors.tcp.framing import FrameReader, LineReader
-from fleetmesh.connectors.tcp.patterns import CompiledPatterns, FrameFeed
+from fleetmesh.connectors.tcp.patterns import CompiledPatterns, FrameFeed, LineMapper
 from fleetmesh.connectors.tcp.requests import Requests
 from fleetmesh.connectors.tcp.script import run_login
 from fleetmesh.gateway.sdk import RobotHandle, command_context
@@ -107,10 +107,11 @@ class Session:
         self.online_reason = f"connected to {peer}"
         self.last_rx = time.monotonic()
         self._reply: _Reply | None = None
-        self._unsolicited: dict[str, Any] | None = None  # coalesce: the fields of the current read
         self._poll_lock = asyncio.Lock()
         self._unanswered = 0
         self._ctx = robot.vars
+        self._mapper = LineMapper(profile.patterns, self._ctx, robot_id=robot.robot_id, fleet=robot.fleet,
+                                  on_error=self._mapping_error, on_telemetry=robot.publish_telemetry)
         reader.on_reject = robot.reject
 
     # ------------------------------------------------------------------ writing
@@ -186,48 +187,49 @@ class Session:
         if isinstance(reader, FrameReader):
             while True:
                 self._on_frame(await reader.read())
-        read_lines, on_line, coalesce = reader.read_lines, self._on_line, self.config.coalesce
+        read_lines = reader.read_lines
         while True:
             lines = await read_lines()  # every line of one read, handled as one batch
             self.last_rx = time.monotonic()
-            if coalesce:  # the lines of one read are one update: their fields merge, the state is published once
-                self._unsolicited = {}
-            for line in lines:
-                on_line(line)
-            if self._unsolicited:
-                self.robot.update(self._unsolicited)
+            self._on_lines(lines)
             await asyncio.sleep(0)  # a flooding robot must not starve the others
 
-    def _on_line(self, line: str) -> None:
-        self.frames += 1
-        now = self.last_rx  # set once per read
+    def _on_lines(self, lines: list[str]) -> None:
+        """The lines of one read. Nothing else runs meanwhile (no await), so the open poll reply and
+        the outstanding command are the same for all of them."""
+        self.frames += len(lines)
         if not self.established:
             self._establish()
-        robot = self.robot
         pending = self._reply
-        fields = None
         if self.profile.patterns:
-            # a poll reply's lines, or one read's (coalesce), collect into one dict
-            into = pending.fields if pending is not None else self._unsolicited
-            fields, telemetry = self.profile.patterns.apply(
-                line, self._ctx, robot_id=robot.robot_id, fleet=robot.fleet,
-                on_error=self._mapping_error, into=into)
-            for t in telemetry:
-                robot.publish_telemetry(t)
+            if pending is not None:  # a poll reply's lines collect into one update, published when it ends
+                self._mapper.lines(lines, pending.fields)
+            elif self.config.coalesce:  # the lines of one read are one update
+                fields: dict[str, Any] = {}
+                self._mapper.lines(lines, fields)
+                if fields:
+                    self.robot.update(fields)
+            else:
+                for line in lines:
+                    if fields := self._mapper.line(line):
+                        self.robot.update(fields)
         if pending is not None:
             until = pending.poll._until
-            if until is not None and until.search(line):
-                pending.done = True
-            pending.note(now)
-        elif fields and self._unsolicited is None:  # one read's lines were collected in place (into)
-            robot.update(fields)
+            for line in lines:
+                if until is not None and until.search(line):
+                    pending.done = True
+                pending.note(self.last_rx)
         command = self.tracker.pending
-        if command is not None and command.is_error(line):
-            mine = self.requests.commands_error(line, command.line, command.sent_at, command.answered)
-            self.tracker.feed(line, errors=mine)
-        else:
-            self.requests.received()
-            self.tracker.feed(line)
+        if command is None:
+            self.requests.received(len(lines))
+            return
+        for line in lines:
+            if command.is_error(line):
+                mine = self.requests.commands_error(line, command.line, command.sent_at, command.answered)
+                self.tracker.feed(line, errors=mine)
+            else:
+                self.requests.received()
+                self.tracker.feed(line)
 
     def _mapping_error(self, detail: str) -> None:
         self.robot.reject("mapping", detail, counted=True)
