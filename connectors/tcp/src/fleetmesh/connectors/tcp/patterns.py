@@ -140,7 +140,7 @@ def replay(line: str, events: tuple[_Event, ...], ctx: Mapping[str, Any], *, rob
     """One arrival of ``line``: its mapping errors reported, its telemetry mapped (returned)."""
     telemetry: list[EncodedTelemetry] = []
     for event in events:
-        if type(event) is str:
+        if isinstance(event, str):
             on_error(event)
             continue
         normalizer, doc = event
