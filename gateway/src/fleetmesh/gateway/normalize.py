@@ -10,14 +10,13 @@ import math
 from collections.abc import Mapping
 from typing import Any
 
-import orjson
 from pydantic import Field, TypeAdapter, ValidationError
 
-from fleetmesh.gateway.encoded import EncodedTelemetry
+from fleetmesh.gateway.encoded import DirectJson, EncodedTelemetry
 from fleetmesh.gateway.mapping import FieldSpec, MappingError, MappingSpec, compile_mapping
 from fleetmesh.gateway.units import UNITS
 from fleetmesh.schemas import Telemetry
-from fleetmesh.schemas.models import SCHEMA_VERSION, utcnow
+from fleetmesh.schemas.models import utcnow
 
 __all__ = ["ReadingSpec", "StateNormalizer", "TelemetryNormalizer", "TelemetrySpec"]
 
@@ -35,6 +34,7 @@ TelemetrySpec = dict[str, dict[str, ReadingSpec]]
 
 _TELEMETRY: TypeAdapter[TelemetrySpec] = TypeAdapter(TelemetrySpec)
 _validate_telemetry = Telemetry.__pydantic_validator__.validate_python
+_telemetry_json = DirectJson(Telemetry)
 
 
 class StateNormalizer:
@@ -54,7 +54,8 @@ class TelemetryNormalizer:
 
     When every mapped value is a plain scalar (what a JSON document or a
     regex match yields) the message is valid by construction: its JSON is
-    written directly, exactly as the model would serialize it (a test holds
+    written directly by :class:`~fleetmesh.gateway.encoded.DirectJson`, as
+    the state's is, exactly as the model would serialize it (a test holds
     the two to the same bytes), without building the model. Anything else
     takes the model's validation, and its error.
     """
@@ -83,13 +84,15 @@ class TelemetryNormalizer:
                         for r, v in mapping(doc, ctx).items() if v is not None]
             if not readings:
                 continue
-            fast = _telemetry_json(robot_id, fleet, name, readings)  # raises on a non-finite value
-            if fast is not None:
-                out.append(EncodedTelemetry(fast, name))
+            message = {"robot_id": robot_id, "fleet": fleet, "name": name, "timestamp": utcnow(),
+                       "readings": readings}
+            data = _telemetry_json(message)  # plain values: valid by construction, no model needed
+            if data is not None:
+                out.append(EncodedTelemetry(data, name))
                 continue
+            _refuse_non_finite(name, readings)
             try:  # one validation per message, not one model per reading
-                model = _validate_telemetry({"robot_id": robot_id, "fleet": fleet, "name": name,
-                                             "readings": readings})
+                model = _validate_telemetry(message)
             except ValidationError as exc:
                 raise MappingError.invalid(exc, f"telemetry {name}") from None
             out.append(EncodedTelemetry.of_telemetry(model))
@@ -99,21 +102,13 @@ class TelemetryNormalizer:
 _PLAIN = frozenset({str, int, float, bool})
 
 
-def _telemetry_json(robot_id: str, fleet: str, name: str, readings: list[dict[str, Any]]) -> bytes | None:
-    """Telemetry's JSON (``exclude_none``, as :func:`~fleetmesh.gateway.encoded.to_json` writes it)
-    when every value is a plain scalar; None otherwise. A NaN or an infinity, which the model refuses
-    (and orjson would write as null), raises MappingError here."""
+def _refuse_non_finite(name: str, readings: list[dict[str, Any]]) -> None:
+    """A NaN or an infinity among plain readings (up to the first value that is not plain: the model
+    decides from there) raises MappingError, naming the reading."""
     for i, r in enumerate(readings):
         value = r["value"]
         if type(value) not in _PLAIN:
-            return None
+            return
         if type(value) is float and not math.isfinite(value):
             raise MappingError(f"telemetry {name}: readings.{i}.value: {r['name']} is {value}, not a finite number",
                                "non_finite")
-        if r["unit"] is None:
-            del r["unit"]
-    try:
-        return orjson.dumps({"schema_version": SCHEMA_VERSION, "robot_id": robot_id, "fleet": fleet, "name": name,
-                             "timestamp": utcnow(), "readings": readings}, option=orjson.OPT_UTC_Z)
-    except orjson.JSONEncodeError:  # an integer past 64 bits, a lone surrogate: the model's way
-        return None

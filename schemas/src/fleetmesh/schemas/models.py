@@ -61,6 +61,20 @@ DoubleInt = Annotated[int, AfterValidator(_double_sized)]
 def _finite_tree(value: dict[str, Any]) -> dict[str, Any]:
     """Refuse a non-finite float (or an integer past any double) anywhere inside a free-form value,
     and nesting past MAX_FREE_DEPTH (walked without recursion: the value may come straight from a robot)."""
+    # the common case in one pass: a flat object of texts, booleans and finite numbers (anything else,
+    # a nested value or one refused, takes the walk, which says what is wrong)
+    for v in value.values():
+        t = type(v)
+        if t is str or t is bool or v is None:
+            continue
+        if t is float:
+            if v - v == 0.0:  # false for a NaN or an infinity
+                continue
+        elif t is int and -_FLOAT_MAX <= v <= _FLOAT_MAX:
+            continue
+        break
+    else:
+        return value
     stack: list[tuple[Any, int]] = [(value, 1)]
     while stack:
         node, depth = stack.pop()
