@@ -384,6 +384,18 @@ class _Gen:
             if "int" in kinds:
                 emit(f"{pad}elif type({v}) is int and {_INT_LOW} <= {v} <= {_INT_HIGH}:")
                 emit(f"{pad}    {slot} = {v}")
+        elif conv is _free_form:  # _free_form inlined: a flat object of plain values
+            key, x, t = self.name("k"), self.name("x"), self.name("t")
+            emit(f"{pad}elif type({v}) is dict:")
+            emit(f"{pad}    for {key}, {x} in {v}.items():")
+            emit(f"{pad}        {t} = type({x})")
+            emit(f"{pad}        if type({key}) is not str:")
+            emit(f"{pad}            return _NO")
+            emit(f"{pad}        if {t} is str or {t} is bool or ({t} is float and {x} - {x} == 0.0)"
+                 f" or ({t} is int and {_INT_LOW} <= {x} <= {_INT_HIGH}):")
+            emit(f"{pad}            continue")
+            emit(f"{pad}        return _NO")
+            emit(f"{pad}    {slot} = {v}")
         elif conv is not None:
             w = self.name("w")
             if required:  # a required None would be left out of the JSON, which then fails the schema
