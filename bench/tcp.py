@@ -14,6 +14,11 @@ run, three readers consume it, each timed from the connection to its last line:
   per line (``coalesce: false``) and once with the default, one state per
   read (the lines that arrived together). Target: the default at >= 0.5x raw.
 
+The four lines repeat, as a status stream's do, so the connector maps each
+distinct line once and then looks it up (its LineMapper); a last row serves a
+stream whose every ``Location:`` and ``StateOfCharge:`` line is new (half the
+lines mapped afresh), the default connector against raw readline on it.
+
     uv run python bench/tcp.py            # about a minute
     uv run python bench/tcp.py --quick    # about 20 s
 """
@@ -43,8 +48,18 @@ LINES = [
 # --------------------------------------------------------------------------- the line source (child process)
 
 
-async def _serve(count: int) -> None:
-    payload = b"".join(LINES[i % len(LINES)] for i in range(count))
+def distinct_line(i: int) -> bytes:
+    """Line ``i`` of the stream whose every Location and StateOfCharge line is new."""
+    kind = i % len(LINES)
+    if kind == 1:
+        return f"StateOfCharge: {i % 100000 / 1000:.3f}\r\n".encode()
+    if kind == 2:
+        return f"Location: {i} {-i // 2} {i % 360}\r\n".encode()
+    return LINES[kind]
+
+
+async def _serve(count: int, distinct: bool) -> None:
+    payload = b"".join(distinct_line(i) if distinct else LINES[i % len(LINES)] for i in range(count))
 
     async def flood(reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
         writer.write(payload)
@@ -124,23 +139,25 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--lines", type=int, default=None, help="lines per run (default 200000, quick 50000)")
     p.add_argument("--rounds", type=int, default=None, help="rounds per reader; the best is kept (default 3)")
     p.add_argument("--serve", type=int, default=None, help=argparse.SUPPRESS)
+    p.add_argument("--distinct", action="store_true", help=argparse.SUPPRESS)
     args = p.parse_args(argv)
     if args.serve is not None:
-        asyncio.run(_serve(args.serve))
+        asyncio.run(_serve(args.serve, args.distinct))
         return 0
     count = args.lines or (50_000 if args.quick else 200_000)
     rounds = args.rounds or (2 if args.quick else 3)
-    source = subprocess.Popen([sys.executable, __file__, "--serve", str(count)], stdout=subprocess.PIPE, text=True)
+    sources = [subprocess.Popen([sys.executable, __file__, "--serve", str(count), *flag], stdout=subprocess.PIPE,
+                                text=True) for flag in ([], ["--distinct"])]
     try:
-        assert source.stdout is not None
-        port = json.loads(source.stdout.readline())["port"]
-        return asyncio.run(_run(port, count, rounds))
+        port, distinct = (json.loads(s.stdout.readline())["port"] for s in sources if s.stdout is not None)
+        return asyncio.run(_run(port, distinct, count, rounds))
     finally:
-        source.terminate()
-        source.wait(10)
+        for source in sources:
+            source.terminate()
+            source.wait(10)
 
 
-async def _run(port: int, count: int, rounds: int) -> int:
+async def _run(port: int, distinct: int, count: int, rounds: int) -> int:
     import logging
 
     logging.basicConfig(level=logging.WARNING)
@@ -155,6 +172,11 @@ async def _run(port: int, count: int, rounds: int) -> int:
         rejected = sum(r[2] for r in results)
         print(f"  {'tcp connector, ' + label:<46}{best[0]:10,.0f} lines/s   {best[0] / raw:5.2f}x raw   "
               f"({best[1]:,.0f} states/s on Zenoh, {rejected} rejected)")
+    raw = max([await raw_reader(distinct, count) for _ in range(rounds)])
+    results = [await connector_reader(distinct, count, True) for _ in range(rounds)]
+    best = max(results)
+    print(f"  every Location and StateOfCharge line new: raw {raw:,.0f} lines/s, default connector "
+          f"{best[0]:,.0f} lines/s   {best[0] / raw:5.2f}x raw   ({sum(r[2] for r in results)} rejected)")
     return 0
 
 

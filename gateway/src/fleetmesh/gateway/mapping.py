@@ -504,11 +504,11 @@ def _generate(specs: dict[str, FieldSpec]) -> Callable[[Any, Mapping[str, Any]],
             continue
         env[f"p{i}"] = _compile_post(target, spec)
         # the common cases inlined, the rest (and every error) left to the helper: a text found in the map
-        # (a text is its own key text), a text that reads as a float
+        # (a text is its own key text), a text that reads as a number (what a regex group holds)
         if spec.map is not None:
             env[f"vm{i}"] = spec.map
             lines += [f"    elif type(raw) is str and raw in vm{i}:", f"        {slot} = vm{i}[raw]"]
-        elif spec.type == "float" and spec.each is None:
+        elif spec.each is None and spec.type in (None, "float"):
             env.update(consts)
             lines += ["    elif type(raw) is str:", "        try:", "            raw = float(raw)",
                       "        except ValueError:", f"            {slot} = p{i}(raw, ctx)",

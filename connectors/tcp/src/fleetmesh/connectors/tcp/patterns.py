@@ -201,10 +201,10 @@ class LineMapper:
         """Lines in order, their fields merged into ``into`` (as :meth:`line` after line would): each
         line's errors and telemetry reported every time it came, its fields merged once.
 
-        Merging a line's fields again after others only matters where they overwrote it: merging the
-        distinct lines in the order they first came (which keys are new when), then, when some came
-        again after others, in the order they last came (whose value wins), gives what merging every
-        line in turn gives (a test holds the two equal).
+        Merging a line's fields again after others only matters where they overwrote it: when lines
+        repeat, merging the distinct lines in the order they first came (which keys are new when), then,
+        when some came again after others, in the order they last came (whose value wins), gives what
+        merging every line in turn gives (a test holds the two equal).
         """
         first = dict.fromkeys(lines)
         hits = {line: self._hit(line) for line in first}
@@ -213,6 +213,11 @@ class LineMapper:
                 events = hits[line][1]
                 if events:
                     self._arrived(line, events)
+        if 2 * len(first) >= len(lines):  # few repeats: merging every line costs no more than twice each
+            for line in lines:
+                for part in hits[line][0]:
+                    merge_into(into, part)
+            return
         for fields, _ in hits.values():
             for part in fields:
                 merge_into(into, part)
