@@ -289,26 +289,32 @@ class _Gen:
             return False
         names = self.name("names", frozenset(name for name, *_ in fields))
         emit = self.lines.append
-        emit(f"{pad}if not {names}.issuperset({doc}):")
+        # a keys view compared with a set: no temporary set built from the dict, as issuperset() would
+        emit(f"{pad}if not {doc}.keys() <= {names}:")
         emit(f"{pad}    return _NO")
         emit(f"{pad}{out} = {{}}")
         for field, conv, default, factory in fields:
             info = model.model_fields[field]
             v = self.name("v")
             slot = f"{out}[{field!r}]"
-            # `in` and a subscript, not .get(): a method call per field costs more than the checks
-            emit(f"{pad}if {field!r} not in {doc}:")
-            if factory is not None:
-                emit(f"{pad}    {slot} = {self.name('f', factory)}()")
-            elif default is _NO:
+            if default is _NO and factory is None:  # required: one lookup (a try costs nothing until it fails)
+                emit(f"{pad}try:")
+                emit(f"{pad}    {v} = {doc}[{field!r}]")
+                emit(f"{pad}except KeyError:")
                 emit(f"{pad}    return _NO")
-            elif default is None:  # None is left out, given or not
-                emit(f"{pad}    pass")
+                inner = pad
             else:
-                emit(f"{pad}    {slot} = {self.name('d', default)}")
-            emit(f"{pad}else:")
-            emit(f"{pad}    {v} = {doc}[{field!r}]")
-            inner = pad + "    "
+                # `in` and a subscript, not .get(): a method call per field costs more than the checks
+                emit(f"{pad}if {field!r} not in {doc}:")
+                if factory is not None:
+                    emit(f"{pad}    {slot} = {self.name('f', factory)}()")
+                elif default is None:  # None is left out, given or not
+                    emit(f"{pad}    pass")
+                else:
+                    emit(f"{pad}    {slot} = {self.name('d', default)}")
+                emit(f"{pad}else:")
+                emit(f"{pad}    {v} = {doc}[{field!r}]")
+                inner = pad + "    "
             first = len(self.lines)
             if default is None:
                 emit(f"{inner}if {v} is None:")
@@ -410,8 +416,8 @@ class _Gen:
         return True
 
 
-def _compile_object(model: type[BaseModel]) -> Convert | None:
-    """``model``'s dict checker, generated once (like the mapping compiler: nothing interpreted per
+def _generate_object(model: type[BaseModel]) -> Convert | None:
+    """``model``'s checker of a dict, generated once (like the mapping compiler: nothing interpreted per
     message); None for a model whose validators or aliases this cannot follow."""
     gen = _Gen()
     gen.lines.append("def obj(doc):")
@@ -419,7 +425,15 @@ def _compile_object(model: type[BaseModel]) -> Convert | None:
         return None
     gen.lines.append("    return out")
     exec(compile("\n".join(gen.lines) + "\n", f"<fleetmesh json {model.__name__}>", "exec"), gen.env)
-    fn: Callable[[Any], Any] = gen.env["obj"]
+    fn: Convert = gen.env["obj"]
+    return fn
+
+
+def _compile_object(model: type[BaseModel]) -> Convert | None:
+    """:func:`_generate_object`'s checker, for any value (not a dict: _NO)."""
+    fn = _generate_object(model)
+    if fn is None:
+        return None
     return lambda v: fn(v) if type(v) is dict else _NO
 
 
@@ -435,13 +449,13 @@ class DirectJson:
     """
 
     def __init__(self, model: type[BaseModel]):
-        obj = _compile_object(model)
+        obj = _generate_object(model)
         if obj is None:
             raise TypeError(f"{model.__name__} has validators or aliases: its JSON cannot be written directly")
         self._object = obj
 
     def __call__(self, fields: dict[str, Any]) -> bytes | None:
-        """The message's JSON, or None when the model must decide."""
+        """The message's JSON (``fields``: a dict), or None when the model must decide."""
         doc = self._object(fields)
         if doc is _NO:
             return None

@@ -503,8 +503,14 @@ def _generate(specs: dict[str, FieldSpec]) -> Callable[[Any, Mapping[str, Any]],
             lines += ["    else:", f"        {slot} = raw"]
             continue
         env[f"p{i}"] = _compile_post(target, spec)
-        # the common cases inlined, the rest (and every error) left to the helper: a text found in the map
-        # (a text is its own key text), a text that reads as a number (what a regex group holds)
+        if plain:
+            env.update(consts)
+            env[f"big{i}"] = f"{target}: the value at {spec.path!r} is too large for a number"
+            lines += ["    elif type(raw) is float or type(raw) is int:", "        try:", f"            {slot} = {expr}",
+                      "        except OverflowError:",  # an int past any float: free unless raised
+                      f"            raise _E(big{i}, 'non_finite') from None"]
+        # the other common cases inlined, the rest (and every error) left to the helper: a text found in
+        # the map (a text is its own key text), a text that reads as a number (what a regex group holds)
         if spec.map is not None:
             env[f"vm{i}"] = spec.map
             lines += [f"    elif type(raw) is str and raw in vm{i}:", f"        {slot} = vm{i}[raw]"]
@@ -513,12 +519,6 @@ def _generate(specs: dict[str, FieldSpec]) -> Callable[[Any, Mapping[str, Any]],
             lines += ["    elif type(raw) is str:", "        try:", "            raw = float(raw)",
                       "        except ValueError:", f"            {slot} = p{i}(raw, ctx)",
                       "        else:", f"            {slot} = {expr}"]
-        if plain:
-            env.update(consts)
-            env[f"big{i}"] = f"{target}: the value at {spec.path!r} is too large for a number"
-            lines += ["    elif type(raw) is float or type(raw) is int:", "        try:", f"            {slot} = {expr}",
-                      "        except OverflowError:",  # an int past any float: free unless raised
-                      f"            raise _E(big{i}, 'non_finite') from None"]
         lines += ["    else:", f"        {slot} = p{i}(raw, ctx)"]
     prologue = [f"    {name} = {{}}" for name in containers.values()]
     epilogue = []
