@@ -24,7 +24,7 @@ from pydantic import AwareDatetime, BaseModel
 from fleetmesh.schemas import Telemetry
 from fleetmesh.schemas.models import _double_sized, _finite_tree
 
-__all__ = ["DirectJson", "Encoded", "EncodedTelemetry", "to_json"]
+__all__ = ["REFUSED", "DirectJson", "Encoded", "EncodedTelemetry", "to_json"]
 
 M = TypeVar("M", bound=BaseModel)
 
@@ -78,6 +78,7 @@ class EncodedTelemetry(Encoded[Telemetry]):
 
 _NO: Any = object()
 """What a field converter returns for a value it cannot prove valid (the model decides instead)."""
+REFUSED: Any = _NO
 
 _INT_EXACT = 2**53  # an int a double holds exactly: float() of it is what the model makes of it
 _INT_LOW, _INT_HIGH = -(2**63), 2**64 - 1  # an int kept as it is: what orjson writes (the model writes it alike)
@@ -453,6 +454,17 @@ class DirectJson:
         if obj is None:
             raise TypeError(f"{model.__name__} has validators or aliases: its JSON cannot be written directly")
         self._object = obj
+
+    @staticmethod
+    def field(model: type[BaseModel], name: str) -> Callable[[Any], Any]:
+        """The check of one field of ``model``, as the whole message's: ``check(value)`` is the value as
+        the JSON holds it, or :data:`REFUSED` when the model must decide. For a writer whose other fields
+        are fixed (a telemetry stream's names and units), which then checks only what varies."""
+        info = model.model_fields[name]
+        conv = _converter(info.annotation, list(info.metadata))
+        if conv is None:
+            raise TypeError(f"{model.__name__}.{name} cannot be written directly")
+        return conv
 
     def __call__(self, fields: dict[str, Any]) -> bytes | None:
         """The message's JSON (``fields``: a dict), or None when the model must decide."""

@@ -10,13 +10,14 @@ import math
 from collections.abc import Mapping
 from typing import Any
 
+import orjson
 from pydantic import Field, TypeAdapter, ValidationError
 
-from fleetmesh.gateway.encoded import DirectJson, EncodedTelemetry
+from fleetmesh.gateway.encoded import REFUSED, DirectJson, EncodedTelemetry
 from fleetmesh.gateway.mapping import FieldSpec, MappingError, MappingSpec, compile_mapping
 from fleetmesh.gateway.units import UNITS
-from fleetmesh.schemas import Telemetry
-from fleetmesh.schemas.models import utcnow
+from fleetmesh.schemas import Reading, Telemetry
+from fleetmesh.schemas.models import SCHEMA_VERSION, utcnow
 
 __all__ = ["ReadingSpec", "StateNormalizer", "TelemetryNormalizer", "TelemetrySpec"]
 
@@ -34,7 +35,7 @@ TelemetrySpec = dict[str, dict[str, ReadingSpec]]
 
 _TELEMETRY: TypeAdapter[TelemetrySpec] = TypeAdapter(TelemetrySpec)
 _validate_telemetry = Telemetry.__pydantic_validator__.validate_python
-_telemetry_json = DirectJson(Telemetry)
+_reading_value = DirectJson.field(Reading, "value")
 
 
 class StateNormalizer:
@@ -54,10 +55,12 @@ class TelemetryNormalizer:
 
     When every mapped value is a plain scalar (what a JSON document or a
     regex match yields) the message is valid by construction: its JSON is
-    written directly by :class:`~fleetmesh.gateway.encoded.DirectJson`, as
-    the state's is, exactly as the model would serialize it (a test holds
-    the two to the same bytes), without building the model. Anything else
-    takes the model's validation, and its error.
+    written directly, exactly as the model would serialize it (a test holds
+    the two to the same bytes), without building the model. What is valid
+    by construction is :class:`~fleetmesh.gateway.encoded.DirectJson`'s
+    rule, as for the state; only the values are checked per message (its
+    check of ``Reading.value``), the names, units and ids being fixed texts.
+    Anything else takes the model's validation, and its error.
     """
 
     def __init__(self, spec: TelemetrySpec | Mapping[str, Mapping[str, Any]]):
@@ -80,19 +83,31 @@ class TelemetryNormalizer:
         for name, mapping, symbols in self._streams:
             # a reading without a value (a null default) is left out: on the bus, where None fields are
             # not written, it would lose its required value
-            readings = [{"name": r, "value": v, "unit": symbols[r]}
-                        for r, v in mapping(doc, ctx).items() if v is not None]
+            readings = []
+            plain = True
+            for r, v in mapping(doc, ctx).items():
+                if v is None:
+                    continue
+                if _reading_value(v) is REFUSED:
+                    plain = False
+                unit = symbols[r]
+                readings.append({"name": r, "value": v, "unit": unit} if unit is not None else {"name": r, "value": v})
             if not readings:
                 continue
-            message = {"robot_id": robot_id, "fleet": fleet, "name": name, "timestamp": utcnow(),
-                       "readings": readings}
-            data = _telemetry_json(message)  # plain values: valid by construction, no model needed
-            if data is not None:
-                out.append(EncodedTelemetry(data, name))
-                continue
+            if plain:  # every value valid by construction (names and units are the config's texts)
+                try:
+                    data = orjson.dumps({"schema_version": SCHEMA_VERSION, "robot_id": robot_id, "fleet": fleet,
+                                         "name": name, "timestamp": utcnow(), "readings": readings},
+                                        option=orjson.OPT_UTC_Z)
+                except orjson.JSONEncodeError:  # a lone surrogate: the model's way
+                    pass
+                else:
+                    out.append(EncodedTelemetry(data, name))
+                    continue
             _refuse_non_finite(name, readings)
             try:  # one validation per message, not one model per reading
-                model = _validate_telemetry(message)
+                model = _validate_telemetry({"robot_id": robot_id, "fleet": fleet, "name": name,
+                                             "readings": readings})
             except ValidationError as exc:
                 raise MappingError.invalid(exc, f"telemetry {name}") from None
             out.append(EncodedTelemetry.of_telemetry(model))
