@@ -87,3 +87,18 @@ def test_the_fields_a_mapper_hands_out_are_its_callers() -> None:
     mapper.lines(["B1"], into)
     into["extra"]["b"] = 99
     assert mapper.line("B1") == {"extra": {"k": {"y": "1", "z": "B"}, "b": 1, "last": "B"}}
+
+
+def test_a_changed_context_maps_the_lines_again() -> None:
+    """A mapping may read the robot's context (``$name``): what a line yielded under the old one is
+    not reused."""
+    patterns = CompiledPatterns([LinePattern(match=r"^Task", state={"task_id": {"path": "$task"}})])
+    ctx = {"robot_id": "r1", "fleet": "f", "task": "t1"}
+    mapper = LineMapper(patterns, ctx, robot_id="r1", fleet="f", on_error=print, on_telemetry=print)
+    assert mapper.line("Task") == {"task_id": "t1"}
+    ctx["task"] = "t2"
+    assert mapper.line("Task") == {"task_id": "t2"}
+    into: dict[str, Any] = {}
+    ctx["task"] = "t3"
+    mapper.lines(["Task", "Task"], into)
+    assert into == {"task_id": "t3"}

@@ -156,7 +156,8 @@ class LineMapper:
 
     A status stream repeats its lines (``Status: Going to goal_3`` every poll), and a line's fields
     depend on the line and the robot's context alone: each distinct line is matched and mapped once,
-    then only looked up (at most ``size`` lines of at most ``longest`` characters are kept).
+    then only looked up (at most ``size`` lines of at most ``longest`` characters are kept; all are
+    forgotten when the context changes).
     """
 
     def __init__(self, patterns: CompiledPatterns, ctx: Mapping[str, Any], *, robot_id: str, fleet: str,
@@ -171,6 +172,13 @@ class LineMapper:
         self._size = size
         self._longest = longest
         self._seen: dict[str, _Hit] = {}
+        self._seen_ctx = dict(ctx)
+
+    def _fresh(self) -> None:
+        """Forget what was seen under another context (a mapping may read ``$name``)."""
+        if self._ctx != self._seen_ctx:
+            self._seen.clear()
+            self._seen_ctx = dict(self._ctx)
 
     def _hit(self, line: str) -> _Hit:
         hit = self._seen.get(line)
@@ -189,6 +197,7 @@ class LineMapper:
 
     def line(self, line: str) -> dict[str, Any]:
         """One line: its errors and telemetry reported, its state fields returned (a new dict)."""
+        self._fresh()
         fields, events = self._hit(line)
         if events:
             self._arrived(line, events)
@@ -206,6 +215,7 @@ class LineMapper:
         when some came again after others, in the order they last came (whose value wins), gives what
         merging every line in turn gives (a test holds the two equal).
         """
+        self._fresh()
         first = dict.fromkeys(lines)
         hits = {line: self._hit(line) for line in first}
         if any(events for _, events in hits.values()):
