@@ -24,7 +24,7 @@ from pydantic import AwareDatetime, BaseModel
 from fleetmesh.schemas import Telemetry
 from fleetmesh.schemas.models import _double_sized, _finite_tree
 
-__all__ = ["DirectJson", "Encoded", "EncodedTelemetry", "to_json"]
+__all__ = ["REFUSED", "DirectJson", "Encoded", "EncodedTelemetry", "to_json"]
 
 M = TypeVar("M", bound=BaseModel)
 
@@ -78,6 +78,7 @@ class EncodedTelemetry(Encoded[Telemetry]):
 
 _NO: Any = object()
 """What a field converter returns for a value it cannot prove valid (the model decides instead)."""
+REFUSED: Any = _NO
 
 _INT_EXACT = 2**53  # an int a double holds exactly: float() of it is what the model makes of it
 _INT_LOW, _INT_HIGH = -(2**63), 2**64 - 1  # an int kept as it is: what orjson writes (the model writes it alike)
@@ -289,26 +290,32 @@ class _Gen:
             return False
         names = self.name("names", frozenset(name for name, *_ in fields))
         emit = self.lines.append
-        emit(f"{pad}if not {names}.issuperset({doc}):")
+        # a keys view compared with a set: no temporary set built from the dict, as issuperset() would
+        emit(f"{pad}if not {doc}.keys() <= {names}:")
         emit(f"{pad}    return _NO")
         emit(f"{pad}{out} = {{}}")
         for field, conv, default, factory in fields:
             info = model.model_fields[field]
             v = self.name("v")
             slot = f"{out}[{field!r}]"
-            # `in` and a subscript, not .get(): a method call per field costs more than the checks
-            emit(f"{pad}if {field!r} not in {doc}:")
-            if factory is not None:
-                emit(f"{pad}    {slot} = {self.name('f', factory)}()")
-            elif default is _NO:
+            if default is _NO and factory is None:  # required: one lookup (a try costs nothing until it fails)
+                emit(f"{pad}try:")
+                emit(f"{pad}    {v} = {doc}[{field!r}]")
+                emit(f"{pad}except KeyError:")
                 emit(f"{pad}    return _NO")
-            elif default is None:  # None is left out, given or not
-                emit(f"{pad}    pass")
+                inner = pad
             else:
-                emit(f"{pad}    {slot} = {self.name('d', default)}")
-            emit(f"{pad}else:")
-            emit(f"{pad}    {v} = {doc}[{field!r}]")
-            inner = pad + "    "
+                # `in` and a subscript, not .get(): a method call per field costs more than the checks
+                emit(f"{pad}if {field!r} not in {doc}:")
+                if factory is not None:
+                    emit(f"{pad}    {slot} = {self.name('f', factory)}()")
+                elif default is None:  # None is left out, given or not
+                    emit(f"{pad}    pass")
+                else:
+                    emit(f"{pad}    {slot} = {self.name('d', default)}")
+                emit(f"{pad}else:")
+                emit(f"{pad}    {v} = {doc}[{field!r}]")
+                inner = pad + "    "
             first = len(self.lines)
             if default is None:
                 emit(f"{inner}if {v} is None:")
@@ -384,6 +391,18 @@ class _Gen:
             if "int" in kinds:
                 emit(f"{pad}elif type({v}) is int and {_INT_LOW} <= {v} <= {_INT_HIGH}:")
                 emit(f"{pad}    {slot} = {v}")
+        elif conv is _free_form:  # _free_form inlined: a flat object of plain values
+            key, x, t = self.name("k"), self.name("x"), self.name("t")
+            emit(f"{pad}elif type({v}) is dict:")
+            emit(f"{pad}    for {key}, {x} in {v}.items():")
+            emit(f"{pad}        {t} = type({x})")
+            emit(f"{pad}        if type({key}) is not str:")
+            emit(f"{pad}            return _NO")
+            emit(f"{pad}        if {t} is str or {t} is bool or ({t} is float and {x} - {x} == 0.0)"
+                 f" or ({t} is int and {_INT_LOW} <= {x} <= {_INT_HIGH}):")
+            emit(f"{pad}            continue")
+            emit(f"{pad}        return _NO")
+            emit(f"{pad}    {slot} = {v}")
         elif conv is not None:
             w = self.name("w")
             if required:  # a required None would be left out of the JSON, which then fails the schema
@@ -398,8 +417,8 @@ class _Gen:
         return True
 
 
-def _compile_object(model: type[BaseModel]) -> Convert | None:
-    """``model``'s dict checker, generated once (like the mapping compiler: nothing interpreted per
+def _generate_object(model: type[BaseModel]) -> Convert | None:
+    """``model``'s checker of a dict, generated once (like the mapping compiler: nothing interpreted per
     message); None for a model whose validators or aliases this cannot follow."""
     gen = _Gen()
     gen.lines.append("def obj(doc):")
@@ -407,7 +426,15 @@ def _compile_object(model: type[BaseModel]) -> Convert | None:
         return None
     gen.lines.append("    return out")
     exec(compile("\n".join(gen.lines) + "\n", f"<fleetmesh json {model.__name__}>", "exec"), gen.env)
-    fn: Callable[[Any], Any] = gen.env["obj"]
+    fn: Convert = gen.env["obj"]
+    return fn
+
+
+def _compile_object(model: type[BaseModel]) -> Convert | None:
+    """:func:`_generate_object`'s checker, for any value (not a dict: _NO)."""
+    fn = _generate_object(model)
+    if fn is None:
+        return None
     return lambda v: fn(v) if type(v) is dict else _NO
 
 
@@ -423,13 +450,24 @@ class DirectJson:
     """
 
     def __init__(self, model: type[BaseModel]):
-        obj = _compile_object(model)
+        obj = _generate_object(model)
         if obj is None:
             raise TypeError(f"{model.__name__} has validators or aliases: its JSON cannot be written directly")
         self._object = obj
 
+    @staticmethod
+    def field(model: type[BaseModel], name: str) -> Callable[[Any], Any]:
+        """The check of one field of ``model``, as the whole message's: ``check(value)`` is the value as
+        the JSON holds it, or :data:`REFUSED` when the model must decide. For a writer whose other fields
+        are fixed (a telemetry stream's names and units), which then checks only what varies."""
+        info = model.model_fields[name]
+        conv = _converter(info.annotation, list(info.metadata))
+        if conv is None:
+            raise TypeError(f"{model.__name__}.{name} cannot be written directly")
+        return conv
+
     def __call__(self, fields: dict[str, Any]) -> bytes | None:
-        """The message's JSON, or None when the model must decide."""
+        """The message's JSON (``fields``: a dict), or None when the model must decide."""
         doc = self._object(fields)
         if doc is _NO:
             return None

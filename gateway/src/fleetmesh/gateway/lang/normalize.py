@@ -13,10 +13,10 @@ from typing import Any
 import orjson
 from pydantic import Field, TypeAdapter, ValidationError
 
-from fleetmesh.gateway.lang.encoded import EncodedTelemetry
+from fleetmesh.gateway.lang.encoded import REFUSED, DirectJson, EncodedTelemetry
 from fleetmesh.gateway.lang.mapping import FieldSpec, MappingError, MappingSpec, compile_mapping
 from fleetmesh.gateway.units import UNITS
-from fleetmesh.schemas import Telemetry
+from fleetmesh.schemas import Reading, Telemetry
 from fleetmesh.schemas.models import SCHEMA_VERSION, utcnow
 
 __all__ = ["ReadingSpec", "StateNormalizer", "TelemetryNormalizer", "TelemetrySpec"]
@@ -35,6 +35,7 @@ TelemetrySpec = dict[str, dict[str, ReadingSpec]]
 
 _TELEMETRY: TypeAdapter[TelemetrySpec] = TypeAdapter(TelemetrySpec)
 _validate_telemetry = Telemetry.__pydantic_validator__.validate_python
+_reading_value = DirectJson.field(Reading, "value")
 
 
 class StateNormalizer:
@@ -55,8 +56,11 @@ class TelemetryNormalizer:
     When every mapped value is a plain scalar (what a JSON document or a
     regex match yields) the message is valid by construction: its JSON is
     written directly, exactly as the model would serialize it (a test holds
-    the two to the same bytes), without building the model. Anything else
-    takes the model's validation, and its error.
+    the two to the same bytes), without building the model. What is valid
+    by construction is :class:`~fleetmesh.gateway.lang.encoded.DirectJson`'s
+    rule, as for the state; only the values are checked per message (its
+    check of ``Reading.value``), the names, units and ids being fixed texts.
+    Anything else takes the model's validation, and its error.
     """
 
     def __init__(self, spec: TelemetrySpec | Mapping[str, Mapping[str, Any]]):
@@ -79,14 +83,28 @@ class TelemetryNormalizer:
         for name, mapping, symbols in self._streams:
             # a reading without a value (a null default) is left out: on the bus, where None fields are
             # not written, it would lose its required value
-            readings = [{"name": r, "value": v, "unit": symbols[r]}
-                        for r, v in mapping(doc, ctx).items() if v is not None]
+            readings = []
+            plain = True
+            for r, v in mapping(doc, ctx).items():
+                if v is None:
+                    continue
+                if _reading_value(v) is REFUSED:
+                    plain = False
+                unit = symbols[r]
+                readings.append({"name": r, "value": v, "unit": unit} if unit is not None else {"name": r, "value": v})
             if not readings:
                 continue
-            fast = _telemetry_json(robot_id, fleet, name, readings)  # raises on a non-finite value
-            if fast is not None:
-                out.append(EncodedTelemetry(fast, name))
-                continue
+            if plain:  # every value valid by construction (names and units are the config's texts)
+                try:
+                    data = orjson.dumps({"schema_version": SCHEMA_VERSION, "robot_id": robot_id, "fleet": fleet,
+                                         "name": name, "timestamp": utcnow(), "readings": readings},
+                                        option=orjson.OPT_UTC_Z)
+                except orjson.JSONEncodeError:  # a lone surrogate: the model's way
+                    pass
+                else:
+                    out.append(EncodedTelemetry(data, name))
+                    continue
+            _refuse_non_finite(name, readings)
             try:  # one validation per message, not one model per reading
                 model = _validate_telemetry({"robot_id": robot_id, "fleet": fleet, "name": name,
                                              "readings": readings})
@@ -99,21 +117,13 @@ class TelemetryNormalizer:
 _PLAIN = frozenset({str, int, float, bool})
 
 
-def _telemetry_json(robot_id: str, fleet: str, name: str, readings: list[dict[str, Any]]) -> bytes | None:
-    """Telemetry's JSON (``exclude_none``, as :func:`~fleetmesh.gateway.lang.encoded.to_json` writes it)
-    when every value is a plain scalar; None otherwise. A NaN or an infinity, which the model refuses
-    (and orjson would write as null), raises MappingError here."""
+def _refuse_non_finite(name: str, readings: list[dict[str, Any]]) -> None:
+    """A NaN or an infinity among plain readings (up to the first value that is not plain: the model
+    decides from there) raises MappingError, naming the reading."""
     for i, r in enumerate(readings):
         value = r["value"]
         if type(value) not in _PLAIN:
-            return None
+            return
         if type(value) is float and not math.isfinite(value):
             raise MappingError(f"telemetry {name}: readings.{i}.value: {r['name']} is {value}, not a finite number",
                                "non_finite")
-        if r["unit"] is None:
-            del r["unit"]
-    try:
-        return orjson.dumps({"schema_version": SCHEMA_VERSION, "robot_id": robot_id, "fleet": fleet, "name": name,
-                             "timestamp": utcnow(), "readings": readings}, option=orjson.OPT_UTC_Z)
-    except orjson.JSONEncodeError:  # an integer past 64 bits, a lone surrogate: the model's way
-        return None
