@@ -69,15 +69,23 @@ class RawDoc(_Raw):
 
 
 def vendor_doc(i: int) -> dict[str, Any]:
-    return {"pos": {"x_mm": 1234.5 + i % 100, "y_mm": -987.25, "heading_deg": 45.0 + i % 90},
-            "speed_mm_s": 512.0, "batt": 0.875, "status": "RUNNING", "job": f"job-{i % 1000}",
-            "sent": time.time_ns()}
+    return {
+        "pos": {"x_mm": 1234.5 + i % 100, "y_mm": -987.25, "heading_deg": 45.0 + i % 90},
+        "speed_mm_s": 512.0,
+        "batt": 0.875,
+        "status": "RUNNING",
+        "job": f"job-{i % 1000}",
+        "sent": time.time_ns(),
+    }
 
 
 def subscriber(endpoint: str, keyexpr: str, mode: str, expected: int, ready: Any, result: Any) -> None:
     """Runs in its own process: count, decode and time every sample."""
-    conf = {"mode": "peer", "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
-            "listen": {"endpoints": [endpoint]}}
+    conf = {
+        "mode": "peer",
+        "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
+        "listen": {"endpoints": [endpoint]},
+    }
     session = zenoh.open(zenoh.Config.from_json5(json.dumps(conf)))
     lat: list[float] = []
     state = {"n": 0, "first": 0.0, "last": 0.0}
@@ -128,6 +136,7 @@ async def publish(mode: str, endpoint: str, count: int, rate: float | None) -> N
     async with Bus(BusConfig(listen=[], connect=[endpoint])) as bus:
         await asyncio.sleep(0.5)
         if mode != "gateway":
+
             def send(i: int) -> None:
                 bus.put(RAW_KEY, json.dumps(vendor_doc(i)))
         else:
@@ -158,7 +167,9 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--count", type=int, default=50_000, help="messages per throughput run")
     parser.add_argument("--paced", type=int, default=5_000, help="messages per latency run at 1,000 msg/s")
-    parser.add_argument("--rounds", type=int, default=3, help="throughput rounds per path, alternating; the best is kept")
+    parser.add_argument(
+        "--rounds", type=int, default=3, help="throughput rounds per path, alternating; the best is kept"
+    )
     parser.add_argument("--quick", action="store_true", help="short runs")
     args = parser.parse_args()
     if args.quick:
@@ -177,21 +188,29 @@ def main() -> None:
         endpoint = f"tcp/127.0.0.1:{free_port()}"
         lat = run_side(mode, endpoint, args.paced, 1000.0)
         rows[mode] = {
-            "received": thr["n"], "sent": args.count,
+            "received": thr["n"],
+            "sent": args.count,
             "msgs_per_s": thr["rate"] or float("nan"),
-            "p50_ms": pct(lat["latency_ms"], 50), "p99_ms": pct(lat["latency_ms"], 99),
+            "p50_ms": pct(lat["latency_ms"], 50),
+            "p99_ms": pct(lat["latency_ms"], 99),
             "paced_received": lat["n"],
         }
     raw, model, gw = rows["raw"], rows["raw+model"], rows["gateway"]
     print(f"{'path':<11}{'msg/s':>11}{'recv/sent':>14}{'p50 ms':>10}{'p99 ms':>10}   (latency at 1,000 msg/s)")
     for name, r in rows.items():
-        print(f"{name:<11}{r['msgs_per_s']:>11,.0f}{r['received']:>8}/{r['sent']:<6}{r['p50_ms']:>9.3f}"
-              f"{r['p99_ms']:>10.3f}")
+        print(
+            f"{name:<11}{r['msgs_per_s']:>11,.0f}{r['received']:>8}/{r['sent']:<6}{r['p50_ms']:>9.3f}"
+            f"{r['p99_ms']:>10.3f}"
+        )
     ratio = gw["msgs_per_s"] / model["msgs_per_s"]
-    print(f"ratio gateway/raw throughput, both subscribers validating a model: {ratio:.2f}x (target >= 0.8x); "
-          f"gateway p99 {gw['p99_ms']:.2f} ms (target < 5 ms)")
-    print(f"ratio gateway/raw json.loads (the raw subscriber validates nothing): "
-          f"{gw['msgs_per_s'] / raw['msgs_per_s']:.2f}x")
+    print(
+        f"ratio gateway/raw throughput, both subscribers validating a model: {ratio:.2f}x (target >= 0.8x); "
+        f"gateway p99 {gw['p99_ms']:.2f} ms (target < 5 ms)"
+    )
+    print(
+        f"ratio gateway/raw json.loads (the raw subscriber validates nothing): "
+        f"{gw['msgs_per_s'] / raw['msgs_per_s']:.2f}x"
+    )
 
 
 if __name__ == "__main__":

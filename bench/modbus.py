@@ -43,8 +43,12 @@ SIMULATOR = REPO / "examples" / "robots" / "modbus_agv.py"
 PROFILE = REPO / "examples" / "configs" / "profiles" / "agv-x.yaml"
 WATCHDOG = 30.0
 """Seconds past a phase's duration before it counts as hung."""
-READERS = {"coils": "read_coils", "discrete_inputs": "read_discrete_inputs",
-           "input_registers": "read_input_registers", "holding_registers": "read_holding_registers"}
+READERS = {
+    "coils": "read_coils",
+    "discrete_inputs": "read_discrete_inputs",
+    "input_registers": "read_input_registers",
+    "holding_registers": "read_holding_registers",
+}
 
 
 def free_ports(n: int) -> int:
@@ -66,8 +70,9 @@ def _free(port: int) -> bool:
     return True
 
 
-async def raw_phase(ports: list[int], units: int, blocks: list[tuple[str, int, int]], duration: float
-                    ) -> tuple[float, float]:
+async def raw_phase(
+    ports: list[int], units: int, blocks: list[tuple[str, int, int]], duration: float
+) -> tuple[float, float]:
     """Polls per second reading ``blocks`` straight through pymodbus, and client CPU seconds per poll."""
     clients = [AsyncModbusTcpClient("127.0.0.1", port=p, timeout=2, retries=0, reconnect_delay=0) for p in ports]
     for c in clients:
@@ -97,8 +102,9 @@ async def raw_phase(ports: list[int], units: int, blocks: list[tuple[str, int, i
 
 async def fleetmesh_phase(ports: list[int], units: int, duration: float) -> tuple[float, float, int]:
     """Polls per second through a running gateway, client CPU seconds per poll, messages published."""
-    devices = "\n".join(f"      - {{id: agv-{p}-{u}, port: {p}, unit: {u}, profile: agv-x}}"
-                        for p in ports for u in range(1, units + 1))
+    devices = "\n".join(
+        f"      - {{id: agv-{p}-{u}, port: {p}, unit: {u}, profile: agv-x}}" for p in ports for u in range(1, units + 1)
+    )
     yaml_text = f"""
 gateway: {{id: bench-modbus, log_level: warning}}
 connectors:
@@ -142,9 +148,23 @@ async def regime(args: argparse.Namespace, latency_ms: float, per_field: bool) -
     fields = [(f.table.value, f.address, f.size) for f in profile.fields.values()]
     first = free_ports(args.ports)
     ports = [first + i for i in range(args.ports)]
-    sim = subprocess.Popen([sys.executable, str(SIMULATOR), "--port", str(first), "--ports", str(args.ports),
-                            "--units", str(args.units), "--latency", str(latency_ms)],
-                           stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+    sim = subprocess.Popen(
+        [
+            sys.executable,
+            str(SIMULATOR),
+            "--port",
+            str(first),
+            "--ports",
+            str(args.ports),
+            "--units",
+            str(args.units),
+            "--latency",
+            str(latency_ms),
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.DEVNULL,
+        text=True,
+    )
     try:
         assert sim.stdout is not None
         line = sim.stdout.readline()
@@ -161,13 +181,18 @@ async def regime(args: argparse.Namespace, latency_ms: float, per_field: bool) -
                 rate, cpu, pub = await fleetmesh_phase(ports, args.units, args.duration)
             ours.append((rate, cpu))
             published += pub
-            print(f"round {r + 1}: raw {raw[-1][0]:7.0f} polls/s   fleetmesh {rate:7.0f} polls/s   "
-                  f"ratio {rate / raw[-1][0]:.2f}", flush=True)
+            print(
+                f"round {r + 1}: raw {raw[-1][0]:7.0f} polls/s   fleetmesh {rate:7.0f} polls/s   "
+                f"ratio {rate / raw[-1][0]:.2f}",
+                flush=True,
+            )
         raw_rate = statistics.median(r for r, _ in raw)
         our_rate = statistics.median(r for r, _ in ours)
         ratio = statistics.median(o / r for (o, _), (r, _) in zip(ours, raw, strict=True))
-        rows = [("raw pymodbus (blocks)", raw_rate, len(blocks), statistics.median(c for _, c in raw)),
-                ("fleetmesh connector", our_rate, len(blocks), statistics.median(c for _, c in ours))]
+        rows = [
+            ("raw pymodbus (blocks)", raw_rate, len(blocks), statistics.median(c for _, c in raw)),
+            ("fleetmesh connector", our_rate, len(blocks), statistics.median(c for _, c in ours)),
+        ]
         if per_field:
             rate, cpu = await raw_phase(ports, args.units, fields, args.duration)
             rows.append(("raw pymodbus (per field)", rate, len(fields), cpu))
@@ -175,8 +200,10 @@ async def regime(args: argparse.Namespace, latency_ms: float, per_field: bool) -
         for name, rate, req, cpu in rows:
             print(f"{name:<26}{rate:>9.0f}{rate * req:>12.0f}{req:>10}{cpu * 1e6:>14.0f} us")
         verdict = "meets" if ratio >= 0.9 else "misses"
-        print(f"ratio fleetmesh / raw (median of rounds): {ratio:.2f}, {verdict} the 0.9 target; "
-              f"{published} messages published")
+        print(
+            f"ratio fleetmesh / raw (median of rounds): {ratio:.2f}, {verdict} the 0.9 target; "
+            f"{published} messages published"
+        )
         if per_field:
             print(f"coalescing: {raw_rate / rows[2][1]:.1f}x the polls/s of one request per field")
         return ratio
@@ -188,8 +215,10 @@ async def regime(args: argparse.Namespace, latency_ms: float, per_field: bool) -
 async def run(args: argparse.Namespace) -> int:
     profile = load_profile_file(PROFILE)
     blocks = block_spans(profile.blocks)
-    print(f"devices: {args.ports * args.units} ({args.ports} ports x {args.units} units), {len(profile.fields)} "
-          f"fields, {len(blocks)} requests per poll (uncoalesced: {len(profile.fields)})")
+    print(
+        f"devices: {args.ports * args.units} ({args.ports} ports x {args.units} units), {len(profile.fields)} "
+        f"fields, {len(blocks)} requests per poll (uncoalesced: {len(profile.fields)})"
+    )
     print(f"blocks: {', '.join(f'{t} {a}..{a + c - 1}' for t, a, c in blocks)}")
     ratios = []
     for i, latency in enumerate(args.latency):
@@ -204,8 +233,13 @@ def main() -> int:
     p.add_argument("--units", type=int, default=4, help="AGVs per server (unit ids)")
     p.add_argument("--duration", type=float, default=3.0, help="seconds per phase")
     p.add_argument("--rounds", type=int, default=5, help="alternating raw/fleetmesh rounds (medians reported)")
-    p.add_argument("--latency", type=float, nargs="+", default=[0.0, 1.0],
-                   help="device response times to run, ms (default: 0 and 1)")
+    p.add_argument(
+        "--latency",
+        type=float,
+        nargs="+",
+        default=[0.0, 1.0],
+        help="device response times to run, ms (default: 0 and 1)",
+    )
     p.add_argument("--quick", action="store_true", help="~25 s: 2 s phases, two rounds")
     args = p.parse_args()
     if args.quick:

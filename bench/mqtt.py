@@ -46,8 +46,20 @@ def role_publish(url: str, count: int, qos: int) -> None:
     client.max_inflight_messages_set(100)
     client.connect(host, int(port))
     client.loop_start()
-    payloads = [json.dumps({"device": {"id": f"air-{d}"}, "pm": {"pm2_5": 8.2, "pm10": 14.9}, "co2_ppm": 612,
-                            "temp_c": 21.4, "rh_pct": 44.0, "voc_ppb": 120, "n": 0}) for d in range(DEVICES)]
+    payloads = [
+        json.dumps(
+            {
+                "device": {"id": f"air-{d}"},
+                "pm": {"pm2_5": 8.2, "pm10": 14.9},
+                "co2_ppm": 612,
+                "temp_c": 21.4,
+                "rh_pct": 44.0,
+                "voc_ppb": 120,
+                "n": 0,
+            }
+        )
+        for d in range(DEVICES)
+    ]
     print(json.dumps({"start": time.monotonic()}), flush=True)
     info = None
     for i in range(count):
@@ -87,8 +99,7 @@ class _Count:
         while not self.done.wait(0.2):
             if self.n and time.monotonic() - self.last > idle:
                 break
-        return {"count": self.n, "first": self.first, "last": self.last,
-                "cpu": self.cpu_last - self.cpu_first}
+        return {"count": self.n, "first": self.first, "last": self.last, "cpu": self.cpu_last - self.cpu_first}
 
 
 def role_raw_sub(url: str, expect: int, qos: int, idle: float) -> None:
@@ -115,9 +126,15 @@ def role_bus_sub(endpoint: str, expect: int, idle: float) -> None:
     """Count Telemetry messages on the bus with a plain Zenoh subscriber."""
     import zenoh
 
-    conf = zenoh.Config.from_json5(json.dumps({
-        "mode": "client", "connect": {"endpoints": [endpoint]},
-        "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}}}))
+    conf = zenoh.Config.from_json5(
+        json.dumps(
+            {
+                "mode": "client",
+                "connect": {"endpoints": [endpoint]},
+                "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
+            }
+        )
+    )
     counter = _Count(expect)
     with zenoh.open(conf) as session:
         sub = session.declare_subscriber("fleetmesh/robot/bench/*/telemetry/air", lambda s: counter.hit())
@@ -176,8 +193,9 @@ class Child:
 async def one_run(path: str, url: str, count: int, qos: int, idle: float) -> dict[str, Any]:
     """Publish ``count`` messages through ``path`` (raw or fleetmesh); the consumer's figures."""
     if path == "raw":
-        consumer = Child("--role", "raw-sub", "--url", url, "--count", str(count), "--qos", str(qos),
-                         "--idle", str(idle))
+        consumer = Child(
+            "--role", "raw-sub", "--url", url, "--count", str(count), "--qos", str(qos), "--idle", str(idle)
+        )
         try:
             await consumer.aline()
             publisher = Child("--role", "publish", "--url", url, "--count", str(count), "--qos", str(qos))
@@ -194,8 +212,16 @@ async def one_run(path: str, url: str, count: int, qos: int, idle: float) -> dic
         while client is None or not client.connected:
             await asyncio.sleep(0.05)
             client = gw.connectors[0].client  # type: ignore[attr-defined]
-        consumer = Child("--role", "bus-sub", "--url", gw.endpoint, "--count", str(count),  # type: ignore[attr-defined]
-                         "--idle", str(idle))
+        consumer = Child(
+            "--role",
+            "bus-sub",
+            "--url",
+            gw.endpoint,  # type: ignore[attr-defined]
+            "--count",
+            str(count),
+            "--idle",
+            str(idle),
+        )
         try:
             await consumer.aline()
             cpu0 = time.process_time()
@@ -224,8 +250,10 @@ async def bench(args: argparse.Namespace) -> int:
 
     n0, n1, rounds = (5_000, 5_000, 2) if args.quick else (args.count, args.count_qos1, args.rounds)
     with start_broker(prefer=args.broker) as broker:
-        print(f"broker: {broker.kind} at {broker.url}; {os.cpu_count()} CPUs; payload: air-sensor JSON "
-              f"-> Telemetry (6 readings)")
+        print(
+            f"broker: {broker.kind} at {broker.url}; {os.cpu_count()} CPUs; payload: air-sensor JSON "
+            f"-> Telemetry (6 readings)"
+        )
         raw_rates: list[float] = []
         our_rates: list[float] = []
         raw_cpu: list[float] = []
@@ -239,9 +267,12 @@ async def bench(args: argparse.Namespace) -> int:
             our_rates.append(rate(ours))
             raw_cpu.append(raw["cpu"] / n0 * 1e6)
             our_cpu.append(ours["cpu"] / n0 * 1e6)
-            print(f"  QoS 0 round {i + 1}: raw paho {rate(raw):7.0f} msg/s ({raw['count']}/{n0}, "
-                  f"{raw_cpu[-1]:.0f} us CPU/msg); fleetmesh {rate(ours):7.0f} msg/s "
-                  f"({ours['count']}/{n0} on the bus, {our_cpu[-1]:.0f} us CPU/msg)", flush=True)
+            print(
+                f"  QoS 0 round {i + 1}: raw paho {rate(raw):7.0f} msg/s ({raw['count']}/{n0}, "
+                f"{raw_cpu[-1]:.0f} us CPU/msg); fleetmesh {rate(ours):7.0f} msg/s "
+                f"({ours['count']}/{n0} on the bus, {our_cpu[-1]:.0f} us CPU/msg)",
+                flush=True,
+            )
         raw_q1 = await one_run("raw", broker.url, n1, 1, args.idle)
         ours_q1 = await one_run("fleetmesh", broker.url, n1, 1, args.idle)
     raw_rate, our_rate = statistics.median(raw_rates), statistics.median(our_rates)
@@ -252,12 +283,16 @@ async def bench(args: argparse.Namespace) -> int:
     print(f"  raw paho -> broker -> paho:              {raw_rate:9.0f} msg/s")
     print(f"  broker -> fleetmesh connector -> bus:    {our_rate:9.0f} msg/s")
     print(f"  ratio fleetmesh / raw:                   {ratio:9.2f}x   (target >= 0.80)")
-    print(f"  CPU per message: raw subscriber {statistics.median(raw_cpu):.0f} us, "
-          f"gateway (paho + mapping + bus) {statistics.median(our_cpu):.0f} us")
+    print(
+        f"  CPU per message: raw subscriber {statistics.median(raw_cpu):.0f} us, "
+        f"gateway (paho + mapping + bus) {statistics.median(our_cpu):.0f} us"
+    )
     print(f"QoS 1, {n1} messages:")
     print(f"  raw paho:                                {rate(raw_q1):9.0f} msg/s, {raw_q1['count']} received")
-    print(f"  fleetmesh:                               {rate(ours_q1):9.0f} msg/s, {ours_q1['count']} on the bus "
-          f"({ours_q1['normalized']} normalized, {ours_q1['rejected']} rejected)")
+    print(
+        f"  fleetmesh:                               {rate(ours_q1):9.0f} msg/s, {ours_q1['count']} on the bus "
+        f"({ours_q1['normalized']} normalized, {ours_q1['rejected']} rejected)"
+    )
     print(f"  QoS 1 loss:                              {loss:9d}      (target 0)")
     return 0 if loss == 0 else 1
 

@@ -69,14 +69,18 @@ class Sample:
     def row(self, idle: Sample | None) -> str:
         per = ""
         if idle is not None and self.robots:
-            per = (f"{(self.rss - idle.rss) / self.robots * 100:>10.1f} {self.cpu / self.robots * 100:>10.1f}")
-        return (f"{self.protocol:<8} {self.robots:>6} {self.rate:>8g} {self.online:>6} {self.robots * self.rate:>8.0f} "
-                f"{self.messages:>9.0f} "
-                f"{self.rss:>8.1f} {self.cpu:>7.1f} {per}")
+            per = f"{(self.rss - idle.rss) / self.robots * 100:>10.1f} {self.cpu / self.robots * 100:>10.1f}"
+        return (
+            f"{self.protocol:<8} {self.robots:>6} {self.rate:>8g} {self.online:>6} {self.robots * self.rate:>8.0f} "
+            f"{self.messages:>9.0f} "
+            f"{self.rss:>8.1f} {self.cpu:>7.1f} {per}"
+        )
 
 
-HEADER = (f"{'protocol':<8} {'robots':>6} {'Hz/robot':>8} {'online':>6} {'asked/s':>8} {'msgs in/s':>9} {'RSS MiB':>8} "
-          f"{'CPU %':>7} {'MiB/100':>10} {'CPU%/100':>10}")
+HEADER = (
+    f"{'protocol':<8} {'robots':>6} {'Hz/robot':>8} {'online':>6} {'asked/s':>8} {'msgs in/s':>9} {'RSS MiB':>8} "
+    f"{'CPU %':>7} {'MiB/100':>10} {'CPU%/100':>10}"
+)
 
 
 # --------------------------------------------------------------------------- the gateway process
@@ -110,15 +114,22 @@ def scrape(port: int) -> dict[str, float]:
 def gateway(connectors: list[dict[str, Any]], workdir: Path, env: dict[str, str]) -> Iterator[tuple[int, int]]:
     """A ``fleetmesh run`` process; yields its pid and metrics port once it is ready."""
     port = free_port()
-    config = {"gateway": {"id": "bench-resources", "log_level": "warning"},
-              "bus": {"listen": [f"tcp/127.0.0.1:{free_port()}"]},
-              "metrics": {"listen": f"127.0.0.1:{port}"}, "connectors": connectors}
+    config = {
+        "gateway": {"id": "bench-resources", "log_level": "warning"},
+        "bus": {"listen": [f"tcp/127.0.0.1:{free_port()}"]},
+        "metrics": {"listen": f"127.0.0.1:{port}"},
+        "connectors": connectors,
+    }
     path = workdir / "gateway.yaml"
     path.write_text(yaml.safe_dump(config, sort_keys=False))
     logfile = workdir / "gateway.log"  # a file, not a pipe nobody reads while it runs
     with logfile.open("w") as log:
-        proc = subprocess.Popen([sys.executable, "-m", "fleetmesh.gateway.cli", "run", str(path)],
-                                env={**os.environ, **env}, stderr=log, text=True)
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "fleetmesh.gateway.cli", "run", str(path)],
+            env={**os.environ, **env},
+            stderr=log,
+            text=True,
+        )
     with running(proc):
         deadline = time.monotonic() + 60
         while True:
@@ -136,8 +147,15 @@ def gateway(connectors: list[dict[str, Any]], workdir: Path, env: dict[str, str]
         yield proc.pid, port
 
 
-def measure(protocol: str, robots: int, rate: float, connectors: list[dict[str, Any]], env: dict[str, str],
-            warmup: float, window: float) -> Sample:
+def measure(
+    protocol: str,
+    robots: int,
+    rate: float,
+    connectors: list[dict[str, Any]],
+    env: dict[str, str],
+    warmup: float,
+    window: float,
+) -> Sample:
     with tempfile.TemporaryDirectory() as tmp, gateway(connectors, Path(tmp), env) as (pid, port):
         deadline = time.monotonic() + 60
         while robots and scrape(port).get("fleetmesh_connector_robots_online", 0) < robots:
@@ -150,16 +168,24 @@ def measure(protocol: str, robots: int, rate: float, connectors: list[dict[str, 
         m1, c1, t1 = scrape(port), proc_cpu_seconds(pid), time.monotonic()
         rss = proc_rss_mib(pid)
     key = "fleetmesh_connector_messages_received_total"
-    return Sample(protocol, robots, rate, int(m1.get("fleetmesh_connector_robots_online", 0)),
-                  (m1.get(key, 0) - m0.get(key, 0)) / (t1 - t0), rss, (c1 - c0) / (t1 - t0) * 100)
+    return Sample(
+        protocol,
+        robots,
+        rate,
+        int(m1.get("fleetmesh_connector_robots_online", 0)),
+        (m1.get(key, 0) - m0.get(key, 0)) / (t1 - t0),
+        rss,
+        (c1 - c0) / (t1 - t0) * 100,
+    )
 
 
 # --------------------------------------------------------------------------- the robots of each protocol
 
 
 def _spawn(args: list[str], ready: str, env: dict[str, str] | None = None) -> subprocess.Popen[str]:
-    proc = subprocess.Popen([sys.executable, *args], stdout=subprocess.PIPE, text=True,
-                            env={**os.environ, **(env or {})})
+    proc = subprocess.Popen(
+        [sys.executable, *args], stdout=subprocess.PIPE, text=True, env={**os.environ, **(env or {})}
+    )
     assert proc.stdout is not None
     line = proc.stdout.readline()
     if ready not in line:
@@ -191,8 +217,9 @@ def bench_sim(n: int, measure_: Callable[..., Sample]) -> Sample:
 
 def bench_rest(n: int, measure_: Callable[..., Sample]) -> Sample:
     port = free_port()
-    sim = _spawn([str(ROBOTS / "rest_robot.py"), "--port", str(port), "--robots", str(n), "--password", PASSWORD],
-                 "rest_robot:")
+    sim = _spawn(
+        [str(ROBOTS / "rest_robot.py"), "--port", str(port), "--robots", str(n), "--password", PASSWORD], "rest_robot:"
+    )
     block = example_connector("mir.yaml")
     block["base_url"] = f"http://127.0.0.1:{port}/robots/${{n}}"
     block["robots"] = {"count": n, "id": "mir-${n}"}
@@ -204,8 +231,9 @@ def bench_mqtt(n: int, measure_: Callable[..., Sample]) -> Sample:
     from fleetmesh.connectors.mqtt.broker import start_broker
 
     with start_broker() as broker:
-        sim = _spawn([str(ROBOTS / "vda5050_agv.py"), "--broker", broker.url, "--count", str(n), "--rate", "1"],
-                     "AGVs up")
+        sim = _spawn(
+            [str(ROBOTS / "vda5050_agv.py"), "--broker", broker.url, "--count", str(n), "--rate", "1"], "AGVs up"
+        )
         block = example_connector("vda5050.yaml")
         block["broker"] = broker.url
         with running(sim):
@@ -226,12 +254,16 @@ def bench_modbus(n: int, measure_: Callable[..., Sample]) -> Sample:
     units = 10
     ports = -(-n // units)
     first = import_script(REPO / "bench" / "modbus.py", "bench_modbus").free_ports(ports)  # consecutive ports
-    sim = _spawn([str(ROBOTS / "modbus_agv.py"), "--port", str(first), "--ports", str(ports), "--units",
-                  str(units)], "modbus AGV sim")
+    sim = _spawn(
+        [str(ROBOTS / "modbus_agv.py"), "--port", str(first), "--ports", str(ports), "--units", str(units)],
+        "modbus AGV sim",
+    )
     block = example_connector("modbus_agv.yaml")
     block["profiles"] = {"agv-x": str(CONFIGS / "profiles" / "agv-x.yaml")}
-    block["devices"] = [{"id": f"agv-{i}", "host": "127.0.0.1", "port": first + i // units, "unit": 1 + i % units,
-                         "profile": "agv-x"} for i in range(n)]
+    block["devices"] = [
+        {"id": f"agv-{i}", "host": "127.0.0.1", "port": first + i // units, "unit": 1 + i % units, "profile": "agv-x"}
+        for i in range(n)
+    ]
     with running(sim):
         return measure_("modbus", n, 1.0 / block["period"], [block], {})
 
@@ -249,7 +281,12 @@ async def serve_arcl(n: int) -> None:
 
 
 PROTOCOLS: dict[str, Callable[[int, Callable[..., Sample]], Sample]] = {
-    "sim": bench_sim, "rest": bench_rest, "mqtt": bench_mqtt, "tcp": bench_tcp, "modbus": bench_modbus}
+    "sim": bench_sim,
+    "rest": bench_rest,
+    "mqtt": bench_mqtt,
+    "tcp": bench_tcp,
+    "modbus": bench_modbus,
+}
 
 
 def main() -> int:
@@ -268,12 +305,15 @@ def main() -> int:
     window = args.window or (5.0 if args.quick else 10.0)
     warmup = 3.0 if args.quick else 5.0
 
-    def measure_(protocol: str, robots: int, rate: float, connectors: list[dict[str, Any]],
-                 env: dict[str, str]) -> Sample:
+    def measure_(
+        protocol: str, robots: int, rate: float, connectors: list[dict[str, Any]], env: dict[str, str]
+    ) -> Sample:
         return measure(protocol, robots, rate, connectors, env, warmup, window)
 
-    print(f"gateway resources: {os.cpu_count()} cores, Python {sys.version.split()[0]}, "
-          f"{window:g} s CPU windows after {warmup:g} s warm-up; each gateway and each robot fleet in its own process")
+    print(
+        f"gateway resources: {os.cpu_count()} cores, Python {sys.version.split()[0]}, "
+        f"{window:g} s CPU windows after {warmup:g} s warm-up; each gateway and each robot fleet in its own process"
+    )
     print(HEADER)
     idle = measure_("idle", 0, 0, [], {})
     print(idle.row(None), flush=True)

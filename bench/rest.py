@@ -65,8 +65,11 @@ def cpu() -> float:
 
 def start_simulator(robots: int) -> tuple[subprocess.Popen[str], int]:
     port = free_port()
-    proc = subprocess.Popen([sys.executable, str(SIMULATOR), "--port", str(port), "--robots", str(robots),
-                             "--password", PASSWORD], stdout=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(
+        [sys.executable, str(SIMULATOR), "--port", str(port), "--robots", str(robots), "--password", PASSWORD],
+        stdout=subprocess.PIPE,
+        text=True,
+    )
     assert proc.stdout is not None
     line = proc.stdout.readline()
     if "rest_robot:" not in line:
@@ -149,8 +152,10 @@ async def gateway_poll(port: int, robots: int, workers: int | None, warmup: floa
 
 
 def row(label: str, r: Result) -> str:
-    return (f"{label:<10} {r.robots:>6} {r.asked:>8.0f} {r.achieved:>9.1f} {100 * r.achieved / r.asked:>6.1f}% "
-            f"{r.cpu_us:>9.0f} {r.failed:>6}")
+    return (
+        f"{label:<10} {r.robots:>6} {r.asked:>8.0f} {r.achieved:>9.1f} {100 * r.achieved / r.asked:>6.1f}% "
+        f"{r.cpu_us:>9.0f} {r.failed:>6}"
+    )
 
 
 def main() -> int:
@@ -166,8 +171,10 @@ def main() -> int:
     warmup = 1.5 if args.quick else 2.0
     from fleetmesh.connectors.rest.connector import default_workers
 
-    print(f"rest poll benchmark: {os.cpu_count()} cores, {RATE:g} Hz per robot, simulator in its own process, "
-          f"{window:g} s windows")
+    print(
+        f"rest poll benchmark: {os.cpu_count()} cores, {RATE:g} Hz per robot, simulator in its own process, "
+        f"{window:g} s windows"
+    )
     print(f"{'poller':<10} {'robots':>6} {'asked/s':>8} {'achieved':>9} {'rate':>7} {'cpu us/poll':>9} {'failed':>6}")
     best = 0
     ratios = []
@@ -188,8 +195,10 @@ def main() -> int:
         print(f"{'':<10} fleetmesh/raw: rate x{ratio:.2f}, cpu per poll x{cpu_ratio:.2f}")
         if ours.held:
             best = max(best, n)
-    print(f"\nmost robots held at >= {HELD:.0%} of {RATE:g} Hz by one gateway: {best or 'none of those tried'}"
-          f" (target 200: {'met' if best >= 200 else 'NOT met'})")
+    print(
+        f"\nmost robots held at >= {HELD:.0%} of {RATE:g} Hz by one gateway: {best or 'none of those tried'}"
+        f" (target 200: {'met' if best >= 200 else 'NOT met'})"
+    )
     print(f"fleetmesh/raw achieved-rate ratio: {', '.join(f'{r:.2f}' for r in ratios)}")
     return 0
 

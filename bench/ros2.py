@@ -38,9 +38,16 @@ ODOM = "nav_msgs/msg/Odometry"
 
 
 def _conf(mode: str, listen: list[str], connect: list[str]) -> zenoh.Config:
-    return zenoh.Config.from_json5(json.dumps({
-        "mode": mode, "listen": {"endpoints": listen}, "connect": {"endpoints": connect},
-        "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}}}))
+    return zenoh.Config.from_json5(
+        json.dumps(
+            {
+                "mode": mode,
+                "listen": {"endpoints": listen},
+                "connect": {"endpoints": connect},
+                "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
+            }
+        )
+    )
 
 
 def publisher(router: str, robots: int, rate: float, seconds: float, burst: int, go: Any, done: Any) -> None:
@@ -53,11 +60,17 @@ def publisher(router: str, robots: int, rate: float, seconds: float, burst: int,
     pubs = []
     for i in range(robots):
         key = topic_key(0, f"/robot{i + 1}/odom", dds_type_name(ODOM), types.type_hash(ODOM))
-        payload = types.encode({"header": {"frame_id": "odom"}, "pose": {"pose": {
-            "position": {"x": float(i), "y": 1.0}, "orientation": {"yaw": 0.5}}},
-            "twist": {"twist": {"linear": {"x": 0.3}, "angular": {"z": 0.1}}}}, ODOM)
-        pubs.append((session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK), payload,
-                     bytes([i]) * 16))
+        payload = types.encode(
+            {
+                "header": {"frame_id": "odom"},
+                "pose": {"pose": {"position": {"x": float(i), "y": 1.0}, "orientation": {"yaw": 0.5}}},
+                "twist": {"twist": {"linear": {"x": 0.3}, "angular": {"z": 0.1}}},
+            },
+            ODOM,
+        )
+        pubs.append(
+            (session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK), payload, bytes([i]) * 16)
+        )
     go.wait()
     time.sleep(0.5)
     seq = 0
@@ -179,8 +192,9 @@ def one_run(kind: str, args: argparse.Namespace, burst: int) -> tuple[int, float
             procs[-1].start()
             if not gw_ready.wait(60):
                 raise RuntimeError("the gateway did not start")
-            procs.append(ctx.Process(target=counter, args=(bus_ep, "fleetmesh/robot/bench/*/state", "bus", ready,
-                                                           result, 2.0)))
+            procs.append(
+                ctx.Process(target=counter, args=(bus_ep, "fleetmesh/robot/bench/*/state", "bus", ready, result, 2.0))
+            )
         procs[-1].start()
         if not ready.wait(60):
             raise RuntimeError("the counter did not start")
@@ -215,8 +229,10 @@ def main() -> None:
     if args.quick:
         args.seconds, args.burst = 4.0, 8_000
     print(f"{args.robots} robots, nav_msgs/Odometry over rmw_zenoh keys through a Zenoh router")
-    for label, burst in ((f"paced {args.robots} x {args.rate:g} Hz for {args.seconds:g} s", 0),
-                         (f"burst of {args.burst}", args.burst)):
+    for label, burst in (
+        (f"paced {args.robots} x {args.rate:g} Hz for {args.seconds:g} s", 0),
+        (f"burst of {args.burst}", args.burst),
+    ):
         raw_n, raw_rate, raw_pub = one_run("raw", args, burst)
         con_n, con_rate, con_pub = one_run("connector", args, burst)
         print(f"{label}:")
@@ -224,8 +240,10 @@ def main() -> None:
         print(f"  through the connector: {con_n}/{con_pub} delivered, {con_rate:,.0f} msg/s")
         delivered = (con_n / con_pub) / (raw_n / raw_pub) if raw_n and raw_pub and con_pub else 0.0
         speed = con_rate / raw_rate if raw_rate else 0.0
-        print(f"  ratio: {speed:.2f}x the rate, {delivered:.2f}x the messages delivered"
-              + ("  (target >= 0.8x)" if not burst else ""))
+        print(
+            f"  ratio: {speed:.2f}x the rate, {delivered:.2f}x the messages delivered"
+            + ("  (target >= 0.8x)" if not burst else "")
+        )
 
 
 if __name__ == "__main__":

@@ -46,8 +46,11 @@ RAW = "bench/raw/*/*/state"
 
 
 def _session(endpoint: str) -> zenoh.Session:
-    conf = {"mode": "client", "connect": {"endpoints": [endpoint]},
-            "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}}}
+    conf = {
+        "mode": "client",
+        "connect": {"endpoints": [endpoint]},
+        "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
+    }
     return zenoh.open(zenoh.Config.from_json5(json.dumps(conf)))
 
 
@@ -91,14 +94,29 @@ def subscriber(endpoint: str, keyexpr: str, window: Any, done: Any, ready: Any, 
 
 def raw_publisher(endpoint: str, robots: int, rate: float, stop: Any, window: Any, result: Any) -> None:
     """Own process: ``robots`` keys at ``rate`` Hz, in one burst per tick like the sim connector."""
-    session = zenoh.open(zenoh.Config.from_json5(json.dumps(
-        {"mode": "router", "listen": {"endpoints": [endpoint]},
-         "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}}})))
+    session = zenoh.open(
+        zenoh.Config.from_json5(
+            json.dumps(
+                {
+                    "mode": "router",
+                    "listen": {"endpoints": [endpoint]},
+                    "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
+                }
+            )
+        )
+    )
     keys = [f"bench/raw/sim/sim-{i}/state" for i in range(robots)]
-    base = {"schema_version": "1.0", "fleet": "sim", "pose": {"x": 1.2345, "y": -0.5, "theta": 1.57},
-            "velocity": {"linear": 0.5, "lateral": 0.0, "angular": 0.0},
-            "battery": {"percent": 87.5, "charging": False}, "operational_state": "moving",
-            "errors": [], "task_id": "job-1", "extra": {}}
+    base = {
+        "schema_version": "1.0",
+        "fleet": "sim",
+        "pose": {"x": 1.2345, "y": -0.5, "theta": 1.57},
+        "velocity": {"linear": 0.5, "lateral": 0.0, "angular": 0.0},
+        "battery": {"percent": 87.5, "charging": False},
+        "operational_state": "moving",
+        "errors": [],
+        "task_id": "job-1",
+        "extra": {},
+    }
     sent = 0
     period = 1.0 / rate
     start = time.monotonic()
@@ -165,7 +183,8 @@ def run_phase(name: str, args: argparse.Namespace) -> dict[str, Any]:
             cfg.write_text(
                 "gateway: {id: bench, log_level: error}\n"
                 f"bus: {{mode: router, listen: [{endpoint}]}}\n"
-                f"connectors:\n  - {{type: sim, name: sim, fleet: sim, robots: {args.robots}, rate: {args.rate}}}\n")
+                f"connectors:\n  - {{type: sim, name: sim, fleet: sim, robots: {args.robots}, rate: {args.rate}}}\n"
+            )
             gateway = subprocess.Popen([sys.executable, "-m", "fleetmesh.gateway.cli", "run", str(cfg)])
             keyexpr = STATES
         else:
@@ -210,10 +229,17 @@ def run_phase(name: str, args: argparse.Namespace) -> dict[str, Any]:
                 p.kill()
         tmp.cleanup()
     lat = [x for s in subs for x in s["latency_ms"]]
-    return {"name": name, "published": published, "received": [s["n"] for s in subs],
-            "p50": statistics.median(lat) if lat else float("nan"), "p99": _pct(lat, 0.99),
-            "max": max(lat) if lat else float("nan"), "rss_mb": rss, "gaps": [s["gaps"] for s in subs],
-            "robots": [s["robots"] for s in subs]}
+    return {
+        "name": name,
+        "published": published,
+        "received": [s["n"] for s in subs],
+        "p50": statistics.median(lat) if lat else float("nan"),
+        "p99": _pct(lat, 0.99),
+        "max": max(lat) if lat else float("nan"),
+        "rss_mb": rss,
+        "gaps": [s["gaps"] for s in subs],
+        "robots": [s["robots"] for s in subs],
+    }
 
 
 def main() -> None:
@@ -227,21 +253,29 @@ def main() -> None:
     args = parser.parse_args()
     if args.quick:
         args.duration, args.warmup = 8.0, 2.0
-    print(f"{args.robots} robots x {args.rate:g} Hz = {args.robots * args.rate:,.0f} msg/s to "
-          f"{args.subscribers} subscriber processes, {args.duration:g} s per phase ({os.cpu_count()} cores)")
+    print(
+        f"{args.robots} robots x {args.rate:g} Hz = {args.robots * args.rate:,.0f} msg/s to "
+        f"{args.subscribers} subscriber processes, {args.duration:g} s per phase ({os.cpu_count()} cores)"
+    )
     rows = [run_phase("gateway", args), run_phase("raw", args)]
-    print(f"{'path':<9}{'published':>11}  {'received per subscriber':<26}{'p50 ms':>8}{'p99 ms':>9}{'max ms':>9}"
-          f"{'RSS MB':>9}")
+    print(
+        f"{'path':<9}{'published':>11}  {'received per subscriber':<26}{'p50 ms':>8}{'p99 ms':>9}{'max ms':>9}"
+        f"{'RSS MB':>9}"
+    )
     for r in rows:
         recv = "/".join(str(n) for n in r["received"])
-        print(f"{r['name']:<9}{r['published']:>11,}  {recv:<26}{r['p50']:>8.2f}{r['p99']:>9.2f}{r['max']:>9.1f}"
-              f"{r['rss_mb']:>9.1f}")
+        print(
+            f"{r['name']:<9}{r['published']:>11,}  {recv:<26}{r['p50']:>8.2f}{r['p99']:>9.2f}{r['max']:>9.1f}"
+            f"{r['rss_mb']:>9.1f}"
+        )
     gw, raw = rows
     max(gw["gaps"])
-    print(f"gateway p99 {gw['p99']:.2f} ms (target < 50 ms); p99 ratio gateway/raw {gw['p99'] / raw['p99']:.2f}x; "
-          f"throughput ratio {min(gw['received']) / max(1, min(raw['received'])):.2f}x; "
-          f"gateway RSS {gw['rss_mb']:.0f} MB; lost (sequence gaps per subscriber): gateway {gw['gaps']}, "
-          f"raw {raw['gaps']}; robots seen {gw['robots']}")
+    print(
+        f"gateway p99 {gw['p99']:.2f} ms (target < 50 ms); p99 ratio gateway/raw {gw['p99'] / raw['p99']:.2f}x; "
+        f"throughput ratio {min(gw['received']) / max(1, min(raw['received'])):.2f}x; "
+        f"gateway RSS {gw['rss_mb']:.0f} MB; lost (sequence gaps per subscriber): gateway {gw['gaps']}, "
+        f"raw {raw['gaps']}; robots seen {gw['robots']}"
+    )
 
 
 if __name__ == "__main__":

@@ -78,8 +78,12 @@ WRONG = (0.25, math.radians(2.0))
 def gateway_yaml(rest_port: int, modbus_port: int, state_file: Path, floor_plan: Path | None) -> str:
     """The gateway: sim (2 robots: sim-1 never maps), REST, Modbus, and the site service."""
     mir = yaml.safe_load((REPO / "examples" / "configs" / "mir.yaml").read_text())["connectors"][0]
-    mir.update(base_url=f"http://127.0.0.1:{rest_port}/robots/${{n}}", robots={"count": 1, "id": "mir-${n}"},
-               auth={"type": "basic", "username": "admin", "password": PASSWORD}, offline_after=3)
+    mir.update(
+        base_url=f"http://127.0.0.1:{rest_port}/robots/${{n}}",
+        robots={"count": 1, "id": "mir-${n}"},
+        auth={"type": "basic", "username": "admin", "password": PASSWORD},
+        offline_after=3,
+    )
     for ep in mir["endpoints"]:
         ep["period"] = 0.1
     site: dict[str, Any] = {"type": "site", "site": SITE, "debounce": 0.3, "state_file": str(state_file)}
@@ -90,9 +94,14 @@ def gateway_yaml(rest_port: int, modbus_port: int, state_file: Path, floor_plan:
         "connectors": [
             {"type": "sim", "fleet": "sim", "robots": 2, "rate": 5},
             mir,
-            {"type": "modbus", "fleet": "modbus", "period": 0.05, "timeout": 1,
-             "profiles": {"agv-x": str(REPO / "examples" / "configs" / "profiles" / "agv-x.yaml")},
-             "devices": [{"id": "agv-1", "port": modbus_port, "unit": 1, "profile": "agv-x"}]},
+            {
+                "type": "modbus",
+                "fleet": "modbus",
+                "period": 0.05,
+                "timeout": 1,
+                "profiles": {"agv-x": str(REPO / "examples" / "configs" / "profiles" / "agv-x.yaml")},
+                "devices": [{"id": "agv-1", "port": modbus_port, "unit": 1, "profile": "agv-x"}],
+            },
         ],
         "services": [site],
     }
@@ -121,13 +130,19 @@ class Results:
 
     def summary(self) -> dict[str, Any]:
         return {
-            "ticks": self.ticks, "merges": self.merges, "seconds": round(self.seconds, 1),
+            "ticks": self.ticks,
+            "merges": self.merges,
+            "seconds": round(self.seconds, 1),
             "link_latency_s": {k: round(v, 2) for k, v in self.link_latency.items()},
-            "pose_samples": len(self.pose_errors), "within_0.10m_2deg": round(self.within(), 4),
+            "pose_samples": len(self.pose_errors),
+            "within_0.10m_2deg": round(self.within(), 4),
             "max_pose_error_m": round(max((d for _, d, _ in self.pose_errors), default=0.0), 4),
             "max_pose_error_deg": round(math.degrees(max((a for _, _, a in self.pose_errors), default=0.0)), 3),
-            "wrong_transforms": self.wrong, "worst_transform_m": {k: round(v, 4) for k, v in self.worst_transform.items()},
-            "move_to": self.move_to, "refused": self.refused, "site_map_walls_on_building_walls": self.site_map_walls,
+            "wrong_transforms": self.wrong,
+            "worst_transform_m": {k: round(v, 4) for k, v in self.worst_transform.items()},
+            "move_to": self.move_to,
+            "refused": self.refused,
+            "site_map_walls_on_building_walls": self.site_map_walls,
         }
 
 
@@ -217,15 +232,17 @@ class SiteRun:
             self.publish_maps()
             self.results.ticks = tick + 1
             await self._merged_after(merges)
-            newly = [n for n in NAMES if self.service.registry.entry(n).registered
-                     and n not in self.results.link_latency]
+            newly = [
+                n for n in NAMES if self.service.registry.entry(n).registered and n not in self.results.link_latency
+            ]
             for name in newly:
                 await self._registration_seen(name)
                 self.results.link_latency[name] = self.first_registered[name] - published
             if all(n in self.results.link_latency for n in NAMES) and (until is None or until()):
                 return
-        raise AssertionError(f"not all registered after {max_ticks} ticks: "
-                             f"{ {n: self.service.registry.entry(n).reason for n in NAMES} }")
+        raise AssertionError(
+            f"not all registered after {max_ticks} ticks: { {n: self.service.registry.entry(n).reason for n in NAMES} }"
+        )
 
     async def _merged_after(self, merges: int) -> None:
         await wait_until(lambda: self.service.merges > merges, timeout=120, message="a merge")
@@ -254,8 +271,12 @@ class SiteRun:
 
                 def at(n: str = name, px: float = x, py: float = y) -> RobotState | None:
                     s = self.states.get(n)
-                    ok = (s is not None and s.pose is not None and s.site_pose is not None
-                          and math.hypot(s.pose.x - px, s.pose.y - py) < 0.01)
+                    ok = (
+                        s is not None
+                        and s.pose is not None
+                        and s.site_pose is not None
+                        and math.hypot(s.pose.x - px, s.pose.y - py) < 0.01
+                    )
                     return s if ok else None
 
                 self.sample(name, await wait_until(at, timeout=10, message=f"{name} at pose {i}"))
@@ -296,11 +317,14 @@ class SiteRun:
             truth_own = robot.own_pose(j)
             fleet, rid = name.split("/")
             reply: CommandReply = await self.client.send(
-                fleet, rid, MoveTo(pose=Pose(x=target[0], y=target[1], theta=target[2], frame_id=SITE)), timeout=15)
+                fleet, rid, MoveTo(pose=Pose(x=target[0], y=target[1], theta=target[2], frame_id=SITE)), timeout=15
+            )
             got = await self._received(name, truth_own)
             self.results.move_to[name] = {
-                "reply": reply.status.value, "site_target": [round(v, 3) for v in target],
-                "own_truth": [round(v, 3) for v in truth_own], "received": [round(v, 3) for v in got],
+                "reply": reply.status.value,
+                "site_target": [round(v, 3) for v in target],
+                "own_truth": [round(v, 3) for v in truth_own],
+                "received": [round(v, 3) for v in got],
                 "error_m": round(math.hypot(got[0] - truth_own[0], got[1] - truth_own[1]), 4),
                 "error_deg": round(math.degrees(abs(wrap(got[2] - truth_own[2]))), 3),
             }
@@ -310,8 +334,11 @@ class SiteRun:
     async def _received(self, name: str, near: tuple[float, float, float]) -> tuple[float, float, float]:
         if name == "modbus/agv-1":
             agv = self.agvs[1]
-            target = await wait_until(lambda: agv.target if agv.target is not None or agv.arrived else None,
-                                      timeout=10, message="the AGV's target")
+            target = await wait_until(
+                lambda: agv.target if agv.target is not None or agv.arrived else None,
+                timeout=10,
+                message="the AGV's target",
+            )
             if target is True:
                 return agv.x / 1000.0, agv.y / 1000.0, agv.heading
             return target[0] / 1000.0, target[1] / 1000.0, target[2]
@@ -328,8 +355,9 @@ class SiteRun:
             p = doc["position"]
             return float(p["x"]), float(p["y"]), math.radians(float(p["orientation"]))
 
-        return await wait_until(lambda: asyncio.to_thread(arrived), timeout=30, interval=0.2,
-                                message="the REST robot at its goal")
+        return await wait_until(
+            lambda: asyncio.to_thread(arrived), timeout=30, interval=0.2, message="the REST robot at its goal"
+        )
 
 
 @contextlib.asynccontextmanager
@@ -339,16 +367,32 @@ async def site_run(workdir: Path, floor_plan: bool = False, seed: int = 7) -> An
     plan = save_map(site.building, workdir / "floor.yaml") if floor_plan else None
     agv_sim = import_script(ROBOTS / "modbus_agv.py", "fleetmesh_example_modbus_agv")
     rest_port, modbus_port = free_port(), free_port()
-    proc = subprocess.Popen([sys.executable, str(ROBOTS / "rest_robot.py"), "--port", str(rest_port), "--robots", "1",
-                             "--speed", "4", "--password", PASSWORD], stdout=subprocess.PIPE,
-                            stderr=subprocess.STDOUT, text=True)
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            str(ROBOTS / "rest_robot.py"),
+            "--port",
+            str(rest_port),
+            "--robots",
+            "1",
+            "--speed",
+            "4",
+            "--password",
+            PASSWORD,
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
     try:
         assert proc.stdout is not None
         line = proc.stdout.readline()
         assert "rest_robot:" in line, f"rest robot did not start: {line!r}"
-        async with agv_sim.AgvServer(modbus_port, units=(1,), rate=50) as agvs, \
-                running_gateway(gateway_yaml(rest_port, modbus_port, workdir / "site-state.json", plan)) as gw, \
-                consumer_bus(gw) as bus:
+        async with (
+            agv_sim.AgvServer(modbus_port, units=(1,), rate=50) as agvs,
+            running_gateway(gateway_yaml(rest_port, modbus_port, workdir / "site-state.json", plan)) as gw,
+            consumer_bus(gw) as bus,
+        ):
             run = SiteRun(site, gw, bus, f"http://127.0.0.1:{rest_port}", agvs.agvs, floor_plan)
             bus.subscribe(keys.ALL_REGISTRATIONS, run.on_registration)
             bus.subscribe(keys.ALL_STATES, run.on_state)
@@ -379,10 +423,19 @@ def hot_path_cost(n: int = 20_000) -> dict[str, float]:
     frames = SiteFrames()
     state = RobotState(robot_id="r1", fleet="f", pose=Pose(x=1.0, y=2.0, theta=0.5))
     other = RobotState(robot_id="r2", fleet="f", pose=Pose(x=1.0, y=2.0, theta=0.5))
-    frames.update(SiteRegistration(site=SITE, fleet="f", robot_id="r1", status=RegistrationStatus.REGISTERED,
-                                   transform=Transform2D(x=1.0, y=2.0, theta=0.3)))
-    return {"unregistered_us": round(min(timeit.repeat(lambda: frames.place(other), number=n, repeat=5)) / n * 1e6, 2),
-            "registered_us": round(min(timeit.repeat(lambda: frames.place(state), number=n, repeat=5)) / n * 1e6, 2)}
+    frames.update(
+        SiteRegistration(
+            site=SITE,
+            fleet="f",
+            robot_id="r1",
+            status=RegistrationStatus.REGISTERED,
+            transform=Transform2D(x=1.0, y=2.0, theta=0.3),
+        )
+    )
+    return {
+        "unregistered_us": round(min(timeit.repeat(lambda: frames.place(other), number=n, repeat=5)) / n * 1e6, 2),
+        "registered_us": round(min(timeit.repeat(lambda: frames.place(state), number=n, repeat=5)) / n * 1e6, 2),
+    }
 
 
 def main() -> int:
@@ -393,10 +446,16 @@ def main() -> int:
     results = asyncio.run(bench(args.quick, args.floor_plan))
     summary = {**results.summary(), "site_pose_cost": hot_path_cost()}
     print(json.dumps(summary, indent=2))
-    ok = (all(v <= 10.0 for v in results.link_latency.values()) and results.within() >= 0.95
-          and not results.wrong and all(m["error_m"] <= 0.10 for m in results.move_to.values()))
-    print(f"targets: registered within 10 s, >= 95 % of site poses within 0.10 m / 2 deg, 0 wrong transforms, "
-          f"site move_to at the robot within 0.10 m: {'met' if ok else 'NOT met'}")
+    ok = (
+        all(v <= 10.0 for v in results.link_latency.values())
+        and results.within() >= 0.95
+        and not results.wrong
+        and all(m["error_m"] <= 0.10 for m in results.move_to.values())
+    )
+    print(
+        f"targets: registered within 10 s, >= 95 % of site poses within 0.10 m / 2 deg, 0 wrong transforms, "
+        f"site move_to at the robot within 0.10 m: {'met' if ok else 'NOT met'}"
+    )
     return 0 if ok else 1
 
 

@@ -104,8 +104,13 @@ async def framer_reader(port: int, count: int) -> float:
 
 def connector_block(port: int) -> dict[str, Any]:
     block = yaml.safe_load((REPO / "examples" / "configs" / "arcl.yaml").read_text())["connectors"][0]
-    block.update(name="bench", fleet="bench", robots=[{"id": "r1", "host": "127.0.0.1", "port": port}], poll=[],
-                 session={"keepalive": {"tcp": True}})
+    block.update(
+        name="bench",
+        fleet="bench",
+        robots=[{"id": "r1", "host": "127.0.0.1", "port": port}],
+        poll=[],
+        session={"keepalive": {"tcp": True}},
+    )
     return block
 
 
@@ -146,8 +151,10 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     count = args.lines or (50_000 if args.quick else 200_000)
     rounds = args.rounds or (2 if args.quick else 3)
-    sources = [subprocess.Popen([sys.executable, __file__, "--serve", str(count), *flag], stdout=subprocess.PIPE,
-                                text=True) for flag in ([], ["--distinct"])]
+    sources = [
+        subprocess.Popen([sys.executable, __file__, "--serve", str(count), *flag], stdout=subprocess.PIPE, text=True)
+        for flag in ([], ["--distinct"])
+    ]
     try:
         port, distinct = (json.loads(s.stdout.readline())["port"] for s in sources if s.stdout is not None)
         return asyncio.run(_run(port, distinct, count, rounds))
@@ -170,13 +177,17 @@ async def _run(port: int, distinct: int, count: int, rounds: int) -> int:
         results = [await connector_reader(port, count, coalesce) for _ in range(rounds)]
         best = max(results)
         rejected = sum(r[2] for r in results)
-        print(f"  {'tcp connector, ' + label:<46}{best[0]:10,.0f} lines/s   {best[0] / raw:5.2f}x raw   "
-              f"({best[1]:,.0f} states/s on Zenoh, {rejected} rejected)")
+        print(
+            f"  {'tcp connector, ' + label:<46}{best[0]:10,.0f} lines/s   {best[0] / raw:5.2f}x raw   "
+            f"({best[1]:,.0f} states/s on Zenoh, {rejected} rejected)"
+        )
     raw = max([await raw_reader(distinct, count) for _ in range(rounds)])
     results = [await connector_reader(distinct, count, True) for _ in range(rounds)]
     best = max(results)
-    print(f"  every Location and StateOfCharge line new: raw {raw:,.0f} lines/s, default connector "
-          f"{best[0]:,.0f} lines/s   {best[0] / raw:5.2f}x raw   ({sum(r[2] for r in results)} rejected)")
+    print(
+        f"  every Location and StateOfCharge line new: raw {raw:,.0f} lines/s, default connector "
+        f"{best[0]:,.0f} lines/s   {best[0] / raw:5.2f}x raw   ({sum(r[2] for r in results)} rejected)"
+    )
     return 0
 
 

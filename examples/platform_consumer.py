@@ -24,8 +24,7 @@ import zenoh
 
 
 def open_session(endpoint: str) -> zenoh.Session:
-    conf = {"mode": "client", "connect": {"endpoints": [endpoint]},
-            "scouting": {"multicast": {"enabled": False}}}
+    conf = {"mode": "client", "connect": {"endpoints": [endpoint]}, "scouting": {"multicast": {"enabled": False}}}
     return zenoh.open(zenoh.Config.from_json5(json.dumps(conf)))
 
 
@@ -68,8 +67,10 @@ def main() -> None:
         print(f"{len(states)} robots:")
         for key, s in sorted(states.items()):
             pose = s.get("pose") or {}
-            print(f"  {key}: {s['operational_state']} at ({pose.get('x', 0):.2f}, {pose.get('y', 0):.2f}) "
-                  f"battery {((s.get('battery') or {}).get('percent'))}")
+            print(
+                f"  {key}: {s['operational_state']} at ({pose.get('x', 0):.2f}, {pose.get('y', 0):.2f}) "
+                f"battery {((s.get('battery') or {}).get('percent'))}"
+            )
 
         counts = {"states": 0}
         lock = threading.Lock()

@@ -95,8 +95,10 @@ def pytest_runtest_makereport(item: pytest.Item, call: pytest.CallInfo[None]) ->
     leaks = [(name, line) for text in texts for line in text.splitlines() for s, name in secrets.items() if s in line]
     if leaks:
         report.outcome = "failed"
-        report.longrepr = (f"the secret of {', '.join(sorted({n for n, _ in leaks}))} appears in {len(leaks)} log/output "
-                           "line(s):\n  " + "\n  ".join(_mask(line, secrets) for _, line in leaks[:5]))
+        report.longrepr = (
+            f"the secret of {', '.join(sorted({n for n, _ in leaks}))} appears in {len(leaks)} log/output "
+            "line(s):\n  " + "\n  ".join(_mask(line, secrets) for _, line in leaks[:5])
+        )
         report.sections = [(title, _mask(content, secrets)) for title, content in report.sections]
 
 

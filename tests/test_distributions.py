@@ -52,8 +52,9 @@ def _venv(tmp_path: Path, wheels: Path, *packages: str) -> Path:
     venv = tmp_path / "venv"
     subprocess.run([UV, "venv", "--quiet", str(venv)], check=True)
     python = venv / "bin" / "python"
-    subprocess.run([UV, "pip", "install", "--quiet", "--python", str(python), "--find-links", str(wheels),
-                    *packages], check=True)
+    subprocess.run(
+        [UV, "pip", "install", "--quiet", "--python", str(python), "--find-links", str(wheels), *packages], check=True
+    )
     return python
 
 
@@ -65,8 +66,9 @@ def test_distribution_installs_alone_and_imports(dist: str, wheels: Path, tmp_pa
     res = subprocess.run([str(python), "-c", code], capture_output=True, text=True)
     assert res.returncode == 0, res.stderr
     if dist != "fleetmesh-schemas":  # the namespace package: no __init__ at fleetmesh/
-        res = subprocess.run([str(python), "-c", "import fleetmesh; print(fleetmesh.__file__)"],
-                             capture_output=True, text=True)
+        res = subprocess.run(
+            [str(python), "-c", "import fleetmesh; print(fleetmesh.__file__)"], capture_output=True, text=True
+        )
         assert res.stdout.strip() == "None", "fleetmesh must stay a PEP 420 namespace package"
 
 

@@ -23,6 +23,7 @@ def test_ruff_is_clean() -> None:
 def test_mypy_is_clean() -> None:
     """Sources, tests, examples and benchmarks type-check (config in the root pyproject.toml)."""
     pytest.importorskip("mypy")
-    res = subprocess.run([sys.executable, "-m", "mypy", "--no-error-summary", "."], cwd=REPO,
-                         capture_output=True, text=True)
+    res = subprocess.run(
+        [sys.executable, "-m", "mypy", "--no-error-summary", "."], cwd=REPO, capture_output=True, text=True
+    )
     assert res.returncode == 0, res.stdout + res.stderr

@@ -58,7 +58,11 @@ def test_run_build_makes_a_wheel_of_every_distribution(wheels: Path) -> None:
         names = z.namelist()
     requires = re.findall(r"^Requires-Dist: ([A-Za-z0-9_.-]+)", meta, re.M)
     assert {"prometheus-client", "h11", "eclipse-zenoh", "pydantic"} <= set(requires)
-    assert {"fleetmesh/gateway/engine/metrics.py", "fleetmesh/gateway/engine/health.py", "fleetmesh/gateway/infra/logformat.py"} <= set(names)
+    assert {
+        "fleetmesh/gateway/engine/metrics.py",
+        "fleetmesh/gateway/engine/health.py",
+        "fleetmesh/gateway/infra/logformat.py",
+    } <= set(names)
 
 
 # ---------------------------------------------------------------------- the OCI image
@@ -92,15 +96,19 @@ def test_dockerfile_is_multi_stage_and_runs_as_a_non_root_user() -> None:
     cmd = [c.value for c in runtime if c.cmd == "CMD"][-1]
     assert entry == ("fleetmesh",)
     build_parser().parse_args(list(cmd))  # a valid `fleetmesh run` invocation
-    assert not any(c.cmd in ("RUN", "COPY") for c in runtime[[c.cmd for c in runtime].index("USER"):]), \
+    assert not any(c.cmd in ("RUN", "COPY") for c in runtime[[c.cmd for c in runtime].index("USER") :]), (
         "nothing is installed after dropping root"
+    )
     wheels_run = [c.value[0] for c in dict(stages)["wheels"] if c.cmd == "RUN"]
     assert any("uv build --all-packages --wheel" in r for r in wheels_run)  # what ./run build does
 
 
 def test_dockerignore_keeps_the_sources_and_drops_the_rest() -> None:
-    patterns = [line for line in (PACKAGING / "Dockerfile.dockerignore").read_text().splitlines()
-                if line.strip() and not line.startswith("#")]
+    patterns = [
+        line
+        for line in (PACKAGING / "Dockerfile.dockerignore").read_text().splitlines()
+        if line.strip() and not line.startswith("#")
+    ]
     assert {".git", ".venv", "uv.lock"} <= set(patterns)
     for path in ["pyproject.toml", *[str(p.relative_to(REPO)) for p in _members().values()]]:
         assert not any(path == p or path.startswith(p.rstrip("/") + "/") for p in patterns), path
@@ -123,14 +131,18 @@ def image_root(tmp_path: Path) -> tuple[Path, dict[str, str]]:
     return tmp_path / "opt-fleetmesh", env
 
 
-def test_the_install_stage_installs_only_the_plugins_asked_for(wheels: Path, image_root: tuple[Path, dict[str, str]]) -> None:
+def test_the_install_stage_installs_only_the_plugins_asked_for(
+    wheels: Path, image_root: tuple[Path, dict[str, str]]
+) -> None:
     prefix, env = image_root
     script = _install_script().replace("/opt/fleetmesh", str(prefix)).replace("/wheels", str(wheels))
-    res = subprocess.run(["sh", "-c", script], env={**env, "PLUGINS": "mqtt modbus"}, capture_output=True,
-                         text=True, timeout=600)
+    res = subprocess.run(
+        ["sh", "-c", script], env={**env, "PLUGINS": "mqtt modbus"}, capture_output=True, text=True, timeout=600
+    )
     assert res.returncode == 0, res.stdout + res.stderr
-    listed = subprocess.run([str(prefix / "bin" / "fleetmesh"), "plugins", "--json"], capture_output=True,
-                            text=True, check=True)
+    listed = subprocess.run(
+        [str(prefix / "bin" / "fleetmesh"), "plugins", "--json"], capture_output=True, text=True, check=True
+    )
     dists = {row["distribution"] for row in json.loads(listed.stdout)}
     assert dists == {"fleetmesh-gateway", "fleetmesh-connector-mqtt", "fleetmesh-connector-modbus"}
     assert (prefix / "bin" / "pip").exists()  # installed with pip alone, into a fresh venv
@@ -163,8 +175,12 @@ def test_compose_runs_zenohd_mosquitto_and_a_gateway_whose_config_validates(tmp_
     build_parser().parse_args(gw["command"])
 
     config_path = PACKAGING / "compose" / "gateway.yaml"
-    res = subprocess.run([sys.executable, "-m", "fleetmesh.gateway.cli", "validate", str(config_path)],
-                         env={**os.environ, "FM_TOKEN": "x"}, capture_output=True, text=True)
+    res = subprocess.run(
+        [sys.executable, "-m", "fleetmesh.gateway.cli", "validate", str(config_path)],
+        env={**os.environ, "FM_TOKEN": "x"},
+        capture_output=True,
+        text=True,
+    )
     assert res.returncode == 0, res.stderr
     config = yaml.safe_load(config_path.read_text())
     assert config["bus"]["connect"] == ["tcp/zenohd:7447"] and config["bus"]["mode"] == "client"
@@ -195,9 +211,18 @@ def _unit() -> configparser.ConfigParser:
 
 def test_systemd_unit_is_sandboxed_and_restarts_on_failure() -> None:
     service = _unit()["Service"]
-    expected = {"DynamicUser": "yes", "ProtectSystem": "strict", "ProtectHome": "yes", "NoNewPrivileges": "yes",
-                "PrivateTmp": "yes", "PrivateDevices": "yes", "Restart": "on-failure", "LimitNOFILE": "65536",
-                "CapabilityBoundingSet": "", "StateDirectory": "fleetmesh/%i"}
+    expected = {
+        "DynamicUser": "yes",
+        "ProtectSystem": "strict",
+        "ProtectHome": "yes",
+        "NoNewPrivileges": "yes",
+        "PrivateTmp": "yes",
+        "PrivateDevices": "yes",
+        "Restart": "on-failure",
+        "LimitNOFILE": "65536",
+        "CapabilityBoundingSet": "",
+        "StateDirectory": "fleetmesh/%i",
+    }
     assert {k: service.get(k) for k in expected} == expected
     assert service["ExecReload"] == "/bin/kill -HUP $MAINPID"  # systemctl reload: SIGHUP, a config reload
     start = shlex.split(service["ExecStart"])
@@ -216,8 +241,9 @@ def test_systemd_analyze_verifies_the_unit_and_rates_its_exposure_low(tmp_path: 
     instance.write_text(text.replace("/opt/fleetmesh", sys.prefix))
     verify = subprocess.run([tool, "verify", str(instance)], capture_output=True, text=True)
     assert verify.returncode == 0 and verify.stdout + verify.stderr == "", verify.stdout + verify.stderr
-    security = subprocess.run([tool, "security", "--offline=yes", "--threshold=15", str(instance)],
-                              capture_output=True, text=True)
+    security = subprocess.run(
+        [tool, "security", "--offline=yes", "--threshold=15", str(instance)], capture_output=True, text=True
+    )
     assert security.returncode == 0, security.stdout[-2000:]  # exposure 1.5 or less (of 10)
     exposure = float(re.findall(r"Overall exposure level for \S+: ([\d.]+)", security.stdout)[0])
     assert exposure <= 1.5

@@ -19,17 +19,24 @@ import fleetmesh.gateway.sdk as sdk
 
 REPO = Path(__file__).resolve().parents[1]
 
-PLUGIN_TREES = [*sorted(p.parent for p in REPO.glob("connectors/*/pyproject.toml")),
-                *sorted(p.parent for p in REPO.glob("services/*/pyproject.toml")),
-                REPO / "examples" / "plugin-template", REPO / "examples" / "demo"]
+PLUGIN_TREES = [
+    *sorted(p.parent for p in REPO.glob("connectors/*/pyproject.toml")),
+    *sorted(p.parent for p in REPO.glob("services/*/pyproject.toml")),
+    REPO / "examples" / "plugin-template",
+    REPO / "examples" / "demo",
+]
 """Every shipped plugin (and the demo application), each a distribution folder."""
 
 SDK = "fleetmesh.gateway.sdk"
 TESTING = "fleetmesh.gateway.testing"
-APPLICATION = {REPO / "examples" / "demo": {("fleetmesh.gateway.engine.runtime", "Gateway"),
-                                              ("fleetmesh.gateway.config", "load_config"),
-                                              ("fleetmesh.gateway.contracts.plugins", "registry"),
-                                              ("fleetmesh.gateway.testing", "free_port")}}
+APPLICATION = {
+    REPO / "examples" / "demo": {
+        ("fleetmesh.gateway.engine.runtime", "Gateway"),
+        ("fleetmesh.gateway.config", "load_config"),
+        ("fleetmesh.gateway.contracts.plugins", "registry"),
+        ("fleetmesh.gateway.testing", "free_port"),
+    }
+}
 """What an application (not a plugin) may take from the internals: the demo runs a gateway in-process."""
 
 SOURCE_ROOTS = sorted(p for p in REPO.glob("*/src") if p.is_dir()) + sorted(REPO.glob("*/*/src"))
@@ -50,13 +57,13 @@ def forbidden_imports(source: str, in_tests: bool = False, allowed: Collection[t
     out = []
     for node in ast.walk(ast.parse(source)):
         if isinstance(node, ast.Import):
-            out += [f"{node.lineno}: import {a.name}" for a in node.names
-                    if _gateway(a.name) and a.name not in surface]
+            out += [f"{node.lineno}: import {a.name}" for a in node.names if _gateway(a.name) and a.name not in surface]
         elif isinstance(node, ast.ImportFrom) and node.module and _gateway(node.module):
             if node.module in surface:
                 continue
-            out += [f"{node.lineno}: {node.module}.{a.name}" for a in node.names
-                    if (node.module, a.name) not in allowed]
+            out += [
+                f"{node.lineno}: {node.module}.{a.name}" for a in node.names if (node.module, a.name) not in allowed
+            ]
     return out
 
 
@@ -73,14 +80,23 @@ def test_the_checker_finds_every_kind_of_gateway_import() -> None:
         def load():
             from fleetmesh.gateway.config import StrictModel
     """)
-    assert forbidden_imports(source) == ["3: import fleetmesh.gateway.infra.bus", "4: fleetmesh.gateway.keys",
-                                         "6: fleetmesh.gateway.testing.free_port",
-                                         "9: fleetmesh.gateway.contracts.egress.EgressContext",
-                                         "11: fleetmesh.gateway.config.StrictModel"]
-    assert forbidden_imports(source, in_tests=True)[2:] == ["9: fleetmesh.gateway.contracts.egress.EgressContext",
-                                                            "11: fleetmesh.gateway.config.StrictModel"]
-    assert forbidden_imports("from fleetmesh.gateway.config import StrictModel",
-                             allowed={("fleetmesh.gateway.config", "StrictModel")}) == []
+    assert forbidden_imports(source) == [
+        "3: import fleetmesh.gateway.infra.bus",
+        "4: fleetmesh.gateway.keys",
+        "6: fleetmesh.gateway.testing.free_port",
+        "9: fleetmesh.gateway.contracts.egress.EgressContext",
+        "11: fleetmesh.gateway.config.StrictModel",
+    ]
+    assert forbidden_imports(source, in_tests=True)[2:] == [
+        "9: fleetmesh.gateway.contracts.egress.EgressContext",
+        "11: fleetmesh.gateway.config.StrictModel",
+    ]
+    assert (
+        forbidden_imports(
+            "from fleetmesh.gateway.config import StrictModel", allowed={("fleetmesh.gateway.config", "StrictModel")}
+        )
+        == []
+    )
 
 
 def test_shipped_plugins_import_the_gateway_only_through_the_sdk() -> None:
@@ -90,13 +106,13 @@ def test_shipped_plugins_import_the_gateway_only_through_the_sdk() -> None:
         seen[tree.name] = sum(SDK in f.read_text() for f in files)
         for f in files:
             rel = f.relative_to(tree)
-            found = forbidden_imports(f.read_text(), in_tests="tests" in rel.parts,
-                                      allowed=APPLICATION.get(tree, set()))
+            found = forbidden_imports(
+                f.read_text(), in_tests="tests" in rel.parts, allowed=APPLICATION.get(tree, set())
+            )
             offences += [f"{f.relative_to(REPO)}:{o}" for o in found]
     assert not offences, "import these through fleetmesh.gateway.sdk:\n" + "\n".join(offences)
     # the scan covered every plugin, and each of them does use the SDK
-    assert {"rest", "mqtt", "tcp", "modbus", "ros2", "mapmerge", "dashboard", "plugin-template",
-            "demo"} <= seen.keys()
+    assert {"rest", "mqtt", "tcp", "modbus", "ros2", "mapmerge", "dashboard", "plugin-template", "demo"} <= seen.keys()
     assert all(seen.values()), seen
 
 
@@ -183,8 +199,14 @@ print(json.dumps(failures))
 def _import_each_first(modules: list[str], cwd: Path, path: Path | None = None) -> dict[str, str]:
     """Module -> traceback of each module that fails to import first, alone (``path``: prepended to sys.path)."""
     env = {**os.environ, "PYTHONPATH": f"{path}{os.pathsep}{os.environ.get('PYTHONPATH', '')}"} if path else None
-    res = subprocess.run([sys.executable, "-c", _DRIVER, json.dumps(modules)], capture_output=True, text=True,
-                         timeout=600, cwd=cwd, env=env)
+    res = subprocess.run(
+        [sys.executable, "-c", _DRIVER, json.dumps(modules)],
+        capture_output=True,
+        text=True,
+        timeout=600,
+        cwd=cwd,
+        env=env,
+    )
     assert res.returncode == 0, res.stderr
     failures: dict[str, str] = json.loads(res.stdout.strip().splitlines()[-1])
     return failures
@@ -204,8 +226,14 @@ def test_the_import_check_finds_a_cycle(tmp_path: Path) -> None:
 
 def test_every_module_imports_first_alone(tmp_path: Path) -> None:
     modules = _modules()
-    assert {"fleetmesh.gateway.infra.routing", "fleetmesh.gateway.sdk", "fleetmesh.connectors.mqtt.egress",
-            "fleetmesh.schemas", "fleetmesh_udp.connector", "fleetmesh_demo.stack"} <= set(modules)
+    assert {
+        "fleetmesh.gateway.infra.routing",
+        "fleetmesh.gateway.sdk",
+        "fleetmesh.connectors.mqtt.egress",
+        "fleetmesh.schemas",
+        "fleetmesh_udp.connector",
+        "fleetmesh_demo.stack",
+    } <= set(modules)
     failures = _import_each_first(modules, tmp_path)
     assert not failures, "\n\n".join(f"{name}:\n{err}" for name, err in failures.items())
 
@@ -213,13 +241,27 @@ def test_every_module_imports_first_alone(tmp_path: Path) -> None:
 # ---------------------------------------------------------------------- the config models are a leaf
 
 MODELS = "fleetmesh.gateway.configmodels"
-MODEL_LEAVES = {"fleetmesh.gateway.keys", "fleetmesh.gateway.backoff", "fleetmesh.gateway.limits",
-                "fleetmesh.gateway.tls"}
+MODEL_LEAVES = {
+    "fleetmesh.gateway.keys",
+    "fleetmesh.gateway.backoff",
+    "fleetmesh.gateway.limits",
+    "fleetmesh.gateway.tls",
+}
 """All the gateway modules the config models may import: helpers that import no other gateway module."""
-LOADING_AND_RUNTIME = {"fleetmesh.gateway.config", "fleetmesh.gateway.yamlsource", "fleetmesh.gateway.contracts.plugins",
-                       "fleetmesh.gateway.contracts.hookspecs", "fleetmesh.gateway.engine.runtime", "fleetmesh.gateway.engine.reload",
-                       "fleetmesh.gateway.contracts.connector", "fleetmesh.gateway.contracts.service", "fleetmesh.gateway.contracts.egress",
-                       "fleetmesh.gateway.infra.routing", "fleetmesh.gateway.infra.bus", "fleetmesh.gateway.cli"}
+LOADING_AND_RUNTIME = {
+    "fleetmesh.gateway.config",
+    "fleetmesh.gateway.yamlsource",
+    "fleetmesh.gateway.contracts.plugins",
+    "fleetmesh.gateway.contracts.hookspecs",
+    "fleetmesh.gateway.engine.runtime",
+    "fleetmesh.gateway.engine.reload",
+    "fleetmesh.gateway.contracts.connector",
+    "fleetmesh.gateway.contracts.service",
+    "fleetmesh.gateway.contracts.egress",
+    "fleetmesh.gateway.infra.routing",
+    "fleetmesh.gateway.infra.bus",
+    "fleetmesh.gateway.cli",
+}
 
 
 def _source_of(module: str, roots: list[Path]) -> Path | None:
@@ -243,8 +285,11 @@ def imported_modules(module: str, roots: list[Path], package: str) -> set[str]:
             out |= {a.name for a in node.names if _inside(a.name, package)}
         elif isinstance(node, ast.ImportFrom) and node.module and _inside(node.module, package):
             out.add(node.module)
-            out |= {f"{node.module}.{a.name}" for a in node.names
-                    if _source_of(f"{node.module}.{a.name}", roots) is not None}
+            out |= {
+                f"{node.module}.{a.name}"
+                for a in node.names
+                if _source_of(f"{node.module}.{a.name}", roots) is not None
+            }
     out.discard(package)  # the namespace package itself holds nothing
     return out
 
@@ -271,7 +316,10 @@ def test_the_import_graph_check_sees_lazy_and_type_checking_imports(tmp_path: Pa
     (pkg / "plugins.py").write_text("def f():\n    import pkg.runtime\n")
     (pkg / "runtime.py").write_text("import json\n")
     assert import_closure("pkg.models", [tmp_path], "pkg") == {
-        "pkg.leaf": {"pkg.models"}, "pkg.plugins": {"pkg.leaf"}, "pkg.runtime": {"pkg.plugins"}}
+        "pkg.leaf": {"pkg.models"},
+        "pkg.plugins": {"pkg.leaf"},
+        "pkg.runtime": {"pkg.plugins"},
+    }
     assert import_closure("pkg.runtime", [tmp_path], "pkg") == {}
 
 
@@ -281,7 +329,7 @@ def test_the_config_models_import_nothing_of_loading_or_the_runtime() -> None:
     for leaf in MODEL_LEAVES:  # they really are leaves: nothing else of the gateway behind them
         assert not imported_modules(leaf, SOURCE_ROOTS, "fleetmesh.gateway"), leaf
     # the same seen from a fresh interpreter: importing the models loads no other gateway module
-    probe = (f"import sys, {MODELS}; print(sorted(m for m in sys.modules if m.startswith('fleetmesh.gateway.')))")
+    probe = f"import sys, {MODELS}; print(sorted(m for m in sys.modules if m.startswith('fleetmesh.gateway.')))"
     res = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=120, cwd=REPO)
     assert res.returncode == 0, res.stderr
     loaded = set(json.loads(res.stdout.strip().replace("'", '"')))
@@ -298,10 +346,25 @@ def test_config_loading_imports_neither_the_plugin_host_nor_the_runtime() -> Non
 GATEWAY_SRC = REPO / "gateway" / "src"
 LAYERS = ("leaves", "lang", "infra", "contracts", "engine", "tools")
 """The gateway's layers, bottom up: each imports only from its own layer and those below it."""
-TOP_LEVEL_LAYER = {"keys": "leaves", "units": "leaves", "ratelimit": "leaves", "backoff": "leaves", "tls": "leaves",
-                   "limits": "leaves", "errors": "leaves", "configmodels": "leaves", "yamlsource": "leaves",
-                   "config": "leaves", "cli": "tools", "client": "tools", "docgen": "tools", "status": "tools",
-                   "watch": "tools", "testing": "tools", "sdk": "tools"}
+TOP_LEVEL_LAYER = {
+    "keys": "leaves",
+    "units": "leaves",
+    "ratelimit": "leaves",
+    "backoff": "leaves",
+    "tls": "leaves",
+    "limits": "leaves",
+    "errors": "leaves",
+    "configmodels": "leaves",
+    "yamlsource": "leaves",
+    "config": "leaves",
+    "cli": "tools",
+    "client": "tools",
+    "docgen": "tools",
+    "status": "tools",
+    "watch": "tools",
+    "testing": "tools",
+    "sdk": "tools",
+}
 """Modules directly in fleetmesh.gateway (the subpackages lang, infra, contracts, engine are layers themselves)."""
 
 
@@ -339,7 +402,9 @@ def test_the_layer_check_sees_an_upward_type_import(tmp_path: Path) -> None:
     (pkg / "lang").mkdir(parents=True)
     (pkg / "contracts").mkdir()
     (pkg / "lang" / "codec.py").write_text(
-        "from typing import TYPE_CHECKING\nif TYPE_CHECKING:\n    from fleetmesh.gateway.contracts.connector import H\n")
+        "from typing import TYPE_CHECKING\nif TYPE_CHECKING:\n    from fleetmesh.gateway.contracts.connector import H\n"
+    )
     (pkg / "contracts" / "connector.py").write_text("from fleetmesh.gateway.lang import codec\n")
     assert layer_violations(["fleetmesh.gateway.lang.codec", "fleetmesh.gateway.contracts.connector"], [tmp_path]) == [
-        "fleetmesh.gateway.lang.codec (lang) imports fleetmesh.gateway.contracts.connector (contracts)"]
+        "fleetmesh.gateway.lang.codec (lang) imports fleetmesh.gateway.contracts.connector (contracts)"
+    ]

@@ -81,8 +81,9 @@ class Sensor:
                 result, message = "error", f"unknown op {op!r}"
         except (ValueError, AttributeError, TypeError) as exc:
             cmd, result, message = {}, "error", f"bad command: {exc}"
-        body = json.dumps({"id": cmd.get("id") if isinstance(cmd, dict) else None, "result": result,
-                           "message": message})
+        body = json.dumps(
+            {"id": cmd.get("id") if isinstance(cmd, dict) else None, "result": result, "message": message}
+        )
         props = msg.properties if self.v5 else None
         response_topic = getattr(props, "ResponseTopic", None)
         if response_topic:
@@ -107,11 +108,20 @@ class Sensor:
 
     def publish(self, t: float) -> None:
         r = self.readings(t)
-        doc = {"device": {"id": self.id}, "pm": {"pm2_5": r["pm2_5"], "pm10": r["pm10"]}, "co2_ppm": r["co2"],
-               "temp_c": r["temperature"], "rh_pct": r["humidity"], "voc_ppb": r["voc"], "ts": time.time()}
+        doc = {
+            "device": {"id": self.id},
+            "pm": {"pm2_5": r["pm2_5"], "pm10": r["pm10"]},
+            "co2_ppm": r["co2"],
+            "temp_c": r["temperature"],
+            "rh_pct": r["humidity"],
+            "voc_ppb": r["voc"],
+            "ts": time.time(),
+        }
         self.client.publish(f"{self.base}/reading", json.dumps(doc), qos=1)
-        line = (f"id={self.id};pm25={r['pm2_5']};pm10={r['pm10']};co2={r['co2']};t={r['temperature']};"
-                f"rh={r['humidity']};voc={r['voc']}")
+        line = (
+            f"id={self.id};pm25={r['pm2_5']};pm10={r['pm10']};co2={r['co2']};t={r['temperature']};"
+            f"rh={r['humidity']};voc={r['voc']}"
+        )
         self.client.publish(f"legacy/air/{self.id}", line, qos=1)
 
     def shutdown(self) -> None:

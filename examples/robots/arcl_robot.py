@@ -79,9 +79,16 @@ class _Client:
 class ArclRobot:
     """A simulated ARCL robot: pose, battery, goals, motion and emergency stop."""
 
-    def __init__(self, password: str, name: str = "ld-1", *, speed: float = 1000.0,
-                 start: tuple[float, float, float] = (1000.0, -2000.0, 90.0), charge: float = 87.5,
-                 goals: dict[str, tuple[float, float, float]] | None = None):
+    def __init__(
+        self,
+        password: str,
+        name: str = "ld-1",
+        *,
+        speed: float = 1000.0,
+        start: tuple[float, float, float] = (1000.0, -2000.0, 90.0),
+        charge: float = 87.5,
+        goals: dict[str, tuple[float, float, float]] | None = None,
+    ):
         self.password = password
         self.name = name
         self.speed = speed
@@ -332,8 +339,13 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--name", default="ld-1", help="robot name (sent first in --dial mode)")
     p.add_argument("--dial", metavar="HOST:PORT", help="connect out to a gateway instead of listening")
     p.add_argument("--speed", type=float, default=1000.0, help="driving speed, mm/s")
-    p.add_argument("--estop-every", type=float, default=0.0, metavar="S",
-                   help="press (then release) the emergency stop every S seconds")
+    p.add_argument(
+        "--estop-every",
+        type=float,
+        default=0.0,
+        metavar="S",
+        help="press (then release) the emergency stop every S seconds",
+    )
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
     with contextlib.suppress(KeyboardInterrupt):

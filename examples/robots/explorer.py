@@ -164,13 +164,27 @@ class Explorer:
     def mir_document(self) -> dict[str, Any]:
         """The map as a MiR robot serves it at ``GET /api/v2.0.0/maps/<guid>``."""
         _, ox, oy = self.grid()
-        return {"guid": self.guid, "name": self.name, "map": self.png(), "resolution": RESOLUTION,
-                "origin_x": round(ox, 6), "origin_y": round(oy, 6), "origin_theta": 0.0,
-                "created_by_name": "fleetmesh-sim", "url": f"/v2.0.0/maps/{self.guid}"}
+        return {
+            "guid": self.guid,
+            "name": self.name,
+            "map": self.png(),
+            "resolution": RESOLUTION,
+            "origin_x": round(ox, 6),
+            "origin_y": round(oy, 6),
+            "origin_theta": 0.0,
+            "created_by_name": "fleetmesh-sim",
+            "url": f"/v2.0.0/maps/{self.guid}",
+        }
 
     def cells_document(self) -> dict[str, Any]:
         """The map as a JSON array of cells (ROS order), with its size and origin."""
         cells, ox, oy = self.grid()
-        return {"mapId": self.guid, "mapVersion": str(self.version), "resolution": RESOLUTION,
-                "width": int(cells.shape[1]), "height": int(cells.shape[0]),
-                "origin": {"x": round(ox, 6), "y": round(oy, 6), "theta": 0.0}, "cells": cells.ravel().tolist()}
+        return {
+            "mapId": self.guid,
+            "mapVersion": str(self.version),
+            "resolution": RESOLUTION,
+            "width": int(cells.shape[1]),
+            "height": int(cells.shape[0]),
+            "origin": {"x": round(ox, 6), "y": round(oy, 6), "theta": 0.0},
+            "cells": cells.ravel().tolist(),
+        }

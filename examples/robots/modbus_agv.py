@@ -55,7 +55,7 @@ DOCK = (0.0, 0.0)
 
 def _words(fmt: str, value: Any, little_words: bool = False) -> list[int]:
     data = struct.pack(f">{fmt}", value)
-    words = [int.from_bytes(data[i:i + 2], "big") for i in range(0, len(data), 2)]
+    words = [int.from_bytes(data[i : i + 2], "big") for i in range(0, len(data), 2)]
     return words[::-1] if little_words else words
 
 
@@ -108,8 +108,9 @@ class Agv:
 
     # ------------------------------------------------------------------ requests
 
-    async def _action(self, fc: int, start: int, address: int, count: int, registers: list[int],
-                      values: list[int] | list[bool] | None) -> None:
+    async def _action(
+        self, fc: int, start: int, address: int, count: int, registers: list[int], values: list[int] | list[bool] | None
+    ) -> None:
         self.requests[fc] += 1
         if self.latency:
             await asyncio.sleep(self.latency)
@@ -125,7 +126,7 @@ class Agv:
         """Holding registers as the clients wrote them."""
         assert self._holding is not None
         off = address - HOLDING_START
-        return self._holding[off:off + count]
+        return self._holding[off : off + count]
 
     def go(self) -> None:
         """Start driving to the target registers."""
@@ -186,9 +187,16 @@ class Agv:
         heading = math.degrees(math.atan2(math.sin(self.heading), math.cos(self.heading)))
         flags = (self.state == CHARGING) | (self.arrived << 2) | (1 << 8)
         words = (
-            _words("i", round(self.x)) + _words("i", round(self.y)) + _words("h", round(heading * 100))
-            + [round(self.battery * 1000), self.state, 17 if self.battery < 0.1 else 0,
-               *_words("h", round(self.speed)), flags]
+            _words("i", round(self.x))
+            + _words("i", round(self.y))
+            + _words("h", round(heading * 100))
+            + [
+                round(self.battery * 1000),
+                self.state,
+                17 if self.battery < 0.1 else 0,
+                *_words("h", round(self.speed)),
+                flags,
+            ]
             + _words("f", 46.0 + 6.0 * self.battery, little_words=True)
             + _words("I", round(self.odometer) & 0xFFFFFFFF, little_words=True)
             + [0, 0]
@@ -201,8 +209,9 @@ class Agv:
 class AgvServer:
     """One Modbus TCP server on ``host:port`` serving AGVs with unit ids ``units``."""
 
-    def __init__(self, port: int, units: Sequence[int] = (1,), host: str = "127.0.0.1", rate: float = 20.0,
-                 latency: float = 0.0):
+    def __init__(
+        self, port: int, units: Sequence[int] = (1,), host: str = "127.0.0.1", rate: float = 20.0, latency: float = 0.0
+    ):
         self.host, self.port, self.rate = host, port, rate
         self.agvs = {u: Agv(u, x=1000.0 * (u - 1), latency=latency) for u in units}
         self.server: ModbusTcpServer | None = None

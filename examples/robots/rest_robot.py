@@ -70,10 +70,25 @@ from typing import Any
 from urllib.parse import urlsplit
 
 API = "/api/v2.0.0"
-STATE_TEXT = {1: "Starting", 2: "ShuttingDown", 3: "Ready", 4: "Pause", 5: "Executing", 6: "Aborted",
-              7: "Completed", 8: "Docked", 9: "Docking", 10: "EmergencyStop", 11: "ManualControl", 12: "Error"}
+STATE_TEXT = {
+    1: "Starting",
+    2: "ShuttingDown",
+    3: "Ready",
+    4: "Pause",
+    5: "Executing",
+    6: "Aborted",
+    7: "Completed",
+    8: "Docked",
+    9: "Docking",
+    10: "EmergencyStop",
+    11: "ManualControl",
+    12: "Error",
+}
 GOALS: dict[str, tuple[float, float, float]] = {
-    "A": (5.0, 0.0, 0.0), "B": (5.0, 5.0, 90.0), "C": (0.0, 5.0, 180.0), "charger": (0.0, 0.0, 270.0),
+    "A": (5.0, 0.0, 0.0),
+    "B": (5.0, 5.0, 90.0),
+    "C": (0.0, 5.0, 180.0),
+    "charger": (0.0, 0.0, 270.0),
 }
 MOVE = "move"
 
@@ -237,8 +252,9 @@ class SimRobot:
         if name is None:
             raise HttpError(400, f"Argument error: no mission with guid {key!r}")
         if name == MOVE:
-            params: dict[Any, Any] = {p.get("id"): p.get("value") for p in body.get("parameters") or []
-                                      if isinstance(p, dict)}
+            params: dict[Any, Any] = {
+                p.get("id"): p.get("value") for p in body.get("parameters") or [] if isinstance(p, dict)
+            }
             try:
                 goal = (float(params["x"]), float(params["y"]), float(params.get("orientation", 0.0)))
             except (KeyError, TypeError, ValueError):
@@ -248,12 +264,18 @@ class SimRobot:
         mission = Mission(self.next_mission, mission_guid(name), goal)
         self.next_mission += 1
         self.queue.append(mission)
-        return {"id": mission.id, "mission_id": mission.guid, "state": mission.state,
-                "url": f"/v2.0.0/mission_queue/{mission.id}"}
+        return {
+            "id": mission.id,
+            "mission_id": mission.guid,
+            "state": mission.state,
+            "url": f"/v2.0.0/mission_queue/{mission.id}",
+        }
 
     def list_queue(self) -> list[dict[str, Any]]:
-        return [{"id": m.id, "mission_id": m.guid, "state": m.state, "url": f"/v2.0.0/mission_queue/{m.id}"}
-                for m in self.queue]
+        return [
+            {"id": m.id, "mission_id": m.guid, "state": m.state, "url": f"/v2.0.0/mission_queue/{m.id}"}
+            for m in self.queue
+        ]
 
     def clear_queue(self) -> None:
         self.queue.clear()
@@ -287,9 +309,18 @@ class SimRobot:
 # --------------------------------------------------------------------------- HTTP
 
 
-_REASONS = {200: "OK", 201: "Created", 204: "No Content", 400: "Bad Request", 401: "Unauthorized",
-            404: "Not Found", 405: "Method Not Allowed", 409: "Conflict", 413: "Payload Too Large",
-            500: "Internal Server Error"}
+_REASONS = {
+    200: "OK",
+    201: "Created",
+    204: "No Content",
+    400: "Bad Request",
+    401: "Unauthorized",
+    404: "Not Found",
+    405: "Method Not Allowed",
+    409: "Conflict",
+    413: "Payload Too Large",
+    500: "Internal Server Error",
+}
 _ROBOT_PATH = re.compile(r"^/robots/(\d+)(/.*)$")
 _ADMIN_PATH = re.compile(r"^/admin/robots/(\d+)$")
 MAX_BODY = 1 << 20
@@ -316,8 +347,17 @@ def _error(status: int, human: str) -> Response:
 class Simulator:
     """Routes requests to robots; shared by every port it listens on."""
 
-    def __init__(self, robots: int, speed: float, drain: float, auth: str | None, fail: str | None,
-                 per_port: bool, slow: float, maps: argparse.Namespace | None = None):
+    def __init__(
+        self,
+        robots: int,
+        speed: float,
+        drain: float,
+        auth: str | None,
+        fail: str | None,
+        per_port: bool,
+        slow: float,
+        maps: argparse.Namespace | None = None,
+    ):
         self.robots = {n: SimRobot(n, speed, drain) for n in range(1, robots + 1)}
         for r in self.robots.values():
             r.fail = fail
@@ -336,8 +376,9 @@ class Simulator:
         self.slow = slow
         self.total = 0
 
-    def handle(self, method: str, target: str, headers: dict[str, str], body: bytes,
-               port_robot: int | None) -> Response:
+    def handle(
+        self, method: str, target: str, headers: dict[str, str], body: bytes, port_robot: int | None
+    ) -> Response:
         self.total += 1
         path = target.split("?", 1)[0]
         if path.startswith("/admin/"):
@@ -526,8 +567,10 @@ async def push_loop(sim: Simulator, url_template: str, period: float, token: str
             robot.advance(time.monotonic())
             body = json.dumps(robot.status(), separators=(",", ":")).encode()
             path = (parts.path or "/").replace("{n}", str(n))
-            head = (f"POST {path} HTTP/1.1\r\nHost: {host}:{port}\r\nContent-Type: application/json\r\n"
-                    f"{auth}Content-Length: {len(body)}\r\n\r\n").encode()
+            head = (
+                f"POST {path} HTTP/1.1\r\nHost: {host}:{port}\r\nContent-Type: application/json\r\n"
+                f"{auth}Content-Length: {len(body)}\r\n\r\n"
+            ).encode()
             try:
                 if n not in conns:
                     conns[n] = await asyncio.open_connection(host, port)
@@ -552,8 +595,7 @@ async def serve(args: argparse.Namespace, ready: Callable[[list[int]], None] | N
     auth = None
     if password:
         auth = "Basic " + base64.b64encode(f"{username}:{password}".encode()).decode()
-    sim = Simulator(args.robots, args.speed, args.drain, auth, args.fail, args.base_port is not None, args.slow,
-                    args)
+    sim = Simulator(args.robots, args.speed, args.drain, auth, args.fail, args.base_port is not None, args.slow, args)
     loop = asyncio.get_running_loop()
     servers = []
 
@@ -567,8 +609,7 @@ async def serve(args: argparse.Namespace, ready: Callable[[list[int]], None] | N
         servers.append(await loop.create_server(lambda: HttpProtocol(sim, None), args.host, args.port))
     ports = [s.sockets[0].getsockname()[1] for s in servers]
     where = f"ports {ports[0]}-{ports[-1]}" if len(ports) > 1 else f"port {ports[0]}"
-    print(f"rest_robot: {len(sim.robots)} robots on {args.host} {where}"
-          f"{' (basic auth)' if auth else ''}", flush=True)
+    print(f"rest_robot: {len(sim.robots)} robots on {args.host} {where}{' (basic auth)' if auth else ''}", flush=True)
     if ready is not None:
         ready(ports)
     pusher = None
@@ -597,14 +638,21 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--drain", type=float, default=0.05, help="battery drain while driving, percent per second")
     p.add_argument("--fail", choices=sorted(FAULTS), default=None, help="start every robot in this fault mode")
     p.add_argument("--slow", type=float, default=10.0, help="seconds a 'slow' robot takes to answer")
-    p.add_argument("--push", default=None, metavar="URL",
-                   help="also POST each robot's status to URL ({n} is the robot number), e.g. "
-                        "http://127.0.0.1:8090/push/mir-{n}")
+    p.add_argument(
+        "--push",
+        default=None,
+        metavar="URL",
+        help="also POST each robot's status to URL ({n} is the robot number), e.g. http://127.0.0.1:8090/push/mir-{n}",
+    )
     p.add_argument("--push-period", type=float, default=0.5, help="seconds between pushes")
     p.add_argument("--map-robots", type=int, default=0, help="the first K robots explore and serve maps")
     p.add_argument("--map-seed", type=int, default=7, help="which building they explore")
-    p.add_argument("--map-bands", type=int, default=None,
-                   help="the building is split into this many overlapping strips (default: --map-robots)")
+    p.add_argument(
+        "--map-bands",
+        type=int,
+        default=None,
+        help="the building is split into this many overlapping strips (default: --map-robots)",
+    )
     p.add_argument("--map-band-start", type=int, default=0, help="robot 1 explores this strip, robot 2 the next...")
     p.add_argument("--explore-speed", type=float, default=None, help="exploring speed, m/s (default --speed)")
     p.add_argument("--push-token", default=os.environ.get("PUSH_TOKEN"), help="bearer token for pushes (or PUSH_TOKEN)")

@@ -72,7 +72,7 @@ def attachment(seq: int, gid: bytes, ts: int | None = None) -> bytes:
 def parse_attachment(data: bytes) -> tuple[int, int, bytes]:
     """(sequence number, timestamp, GID) of an rmw_zenoh attachment."""
     seq, ts, n = struct.unpack_from("<qqB", data)
-    return seq, ts, data[17:17 + n]
+    return seq, ts, data[17 : 17 + n]
 
 
 def stamp() -> dict[str, int]:
@@ -104,9 +104,22 @@ class Goal:
 class Robot:
     """One simulated Nav2 robot with its own Zenoh session."""
 
-    def __init__(self, namespace: str, *, connect: list[str], transport: str = "rmw_zenoh", domain: int = 0,
-                 rate: float = 20.0, speed: float = 1.0, distro: str = "jazzy", bridge_prefix: str = "",
-                 x: float = 0.0, y: float = 0.0, map_size: int = 40, types: TypeRegistry | None = None):
+    def __init__(
+        self,
+        namespace: str,
+        *,
+        connect: list[str],
+        transport: str = "rmw_zenoh",
+        domain: int = 0,
+        rate: float = 20.0,
+        speed: float = 1.0,
+        distro: str = "jazzy",
+        bridge_prefix: str = "",
+        x: float = 0.0,
+        y: float = 0.0,
+        map_size: int = 40,
+        types: TypeRegistry | None = None,
+    ):
         self.ns = "/" + namespace.strip("/")
         self.transport = transport
         self.domain = domain
@@ -153,8 +166,9 @@ class Robot:
             return f"{self.prefix}/{fqn}" if self.prefix else fqn
         return f"{self.domain}/{fqn}/{self.dds(typename)}/{self.types.type_hash(typename)}"
 
-    def _token(self, node: str, kind: str, name: str | None = None, typename: str | None = None,
-               qos: str = QOS_DEFAULT) -> None:
+    def _token(
+        self, node: str, kind: str, name: str | None = None, typename: str | None = None, qos: str = QOS_DEFAULT
+    ) -> None:
         """A liveliness token as rmw_zenoh declares it (rmw_zenoh transport only)."""
         if self.transport != "rmw_zenoh":
             return
@@ -165,8 +179,10 @@ class Robot:
         else:
             assert name is not None and typename is not None
             self._eid += 1
-            key = (f"@ros2_lv/{self.domain}/{self.zid}/{nid}/{self._eid}/{kind}/%/{ns}/{node}/"
-                   f"{self.fqn(name).replace('/', '%')}/{self.dds(typename)}/{self.types.type_hash(typename)}/{qos}")
+            key = (
+                f"@ros2_lv/{self.domain}/{self.zid}/{nid}/{self._eid}/{kind}/%/{ns}/{node}/"
+                f"{self.fqn(name).replace('/', '%')}/{self.dds(typename)}/{self.types.type_hash(typename)}/{qos}"
+            )
         self.tokens.append(self.session.liveliness().declare_token(key))
 
     # ------------------------------------------------------------------ declarations
@@ -185,11 +201,16 @@ class Robot:
             self._publisher("bt_navigator", f"{action}/_action/status", "action_msgs/msg/GoalStatusArray")
         self._subscriber("controller_server", "cmd_vel", "geometry_msgs/msg/Twist", self._on_cmd_vel)
         for action, typename in ACTIONS.items():
-            self._service("bt_navigator", f"{action}/_action/send_goal", f"{typename}_SendGoal",
-                          lambda req, respond, a=action: self._send_goal(req, respond, a))
+            self._service(
+                "bt_navigator",
+                f"{action}/_action/send_goal",
+                f"{typename}_SendGoal",
+                lambda req, respond, a=action: self._send_goal(req, respond, a),
+            )
             self._service("bt_navigator", f"{action}/_action/get_result", f"{typename}_GetResult", self._get_result)
-            self._service("bt_navigator", f"{action}/_action/cancel_goal", "action_msgs/srv/CancelGoal",
-                          self._cancel_goal)
+            self._service(
+                "bt_navigator", f"{action}/_action/cancel_goal", "action_msgs/srv/CancelGoal", self._cancel_goal
+            )
         self._service("robot_base", "dock", "std_srvs/srv/Trigger", self._dock)
         self.publish_map()
 
@@ -198,7 +219,8 @@ class Robot:
         pub: Any
         if cache:  # transient local: rmw_zenoh (and the bridge) use an advanced publisher with a cache
             pub = zenoh.ext.declare_advanced_publisher(
-                self.session, key, cache=zenoh.ext.CacheConfig(cache), publisher_detection=True)
+                self.session, key, cache=zenoh.ext.CacheConfig(cache), publisher_detection=True
+            )
         else:
             pub = self.session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
         self.publishers[name] = (pub, secrets.token_bytes(16))
@@ -248,8 +270,9 @@ class Robot:
         self.entities.append(self.session.declare_queryable(key, on_query, complete=True))
         self._token(node, "SS", name, typename)
 
-    def _reply(self, query: zenoh.Query, key: str, typename: str, response: dict[str, Any],
-               request_att: bytes | None) -> None:
+    def _reply(
+        self, query: zenoh.Query, key: str, typename: str, response: dict[str, Any], request_att: bytes | None
+    ) -> None:
         payload = self.types.encode(response, f"{typename}_Response")
         if request_att is not None:
             seq, _, gid = parse_attachment(request_att)
@@ -265,8 +288,9 @@ class Robot:
         self.goals_received.append(request["goal"])
         accepted = bool(poses) and all(p["header"]["frame_id"] == "map" for p in poses)
         if accepted:
-            waypoints = [(p["pose"]["position"]["x"], p["pose"]["position"]["y"], p["pose"]["orientation"]["yaw"])
-                         for p in poses]
+            waypoints = [
+                (p["pose"]["position"]["x"], p["pose"]["position"]["y"], p["pose"]["orientation"]["yaw"]) for p in poses
+            ]
             goal = Goal(goal_id, waypoints, action, started=time.monotonic(), result_queries=[])
             with self.lock:
                 if self.goal is not None and self.goal.status in (EXECUTING, CANCELING):
@@ -359,7 +383,9 @@ class Robot:
                         "current_pose": {"header": {"frame_id": "map", "stamp": stamp()}, "pose": self._pose()},
                         "navigation_time": {"sec": int(elapsed), "nanosec": int((elapsed % 1) * 1e9)},
                         "estimated_time_remaining": {"sec": int(dist / self.speed)},
-                        "number_of_recoveries": 0, "distance_remaining": dist}
+                        "number_of_recoveries": 0,
+                        "distance_remaining": dist,
+                    }
                     if goal.action == "navigate_through_poses":
                         fb["number_of_poses_remaining"] = len(goal.waypoints)
                     feedback = {"goal_id": {"uuid": list(goal.goal_id)}, "feedback": fb}
@@ -377,9 +403,12 @@ class Robot:
         return {"position": {"x": self.x, "y": self.y}, "orientation": {"yaw": self.theta}}
 
     def odometry(self) -> dict[str, Any]:
-        return {"header": {"frame_id": "odom", "stamp": stamp()}, "child_frame_id": "base_link",
-                "pose": {"pose": self._pose()},
-                "twist": {"twist": {"linear": {"x": self.v}, "angular": {"z": self.w}}}}
+        return {
+            "header": {"frame_id": "odom", "stamp": stamp()},
+            "child_frame_id": "base_link",
+            "pose": {"pose": self._pose()},
+            "twist": {"twist": {"linear": {"x": self.v}, "angular": {"z": self.w}}},
+        }
 
     def _loop(self) -> None:
         next_odom = next_slow = next_feedback = time.monotonic()
@@ -403,20 +432,41 @@ class Robot:
 
     def publish_slow(self) -> None:
         """amcl_pose, battery_state and diagnostics (1 Hz)."""
-        self.publish("amcl_pose", "geometry_msgs/msg/PoseWithCovarianceStamped",
-                     {"header": {"frame_id": "map", "stamp": stamp()}, "pose": {"pose": self._pose()}})
-        self.publish("battery_state", "sensor_msgs/msg/BatteryState",
-                     {"header": {"stamp": stamp()}, "voltage": 24.1, "percentage": self.battery,
-                      "power_supply_status": 2, "present": True})
+        self.publish(
+            "amcl_pose",
+            "geometry_msgs/msg/PoseWithCovarianceStamped",
+            {"header": {"frame_id": "map", "stamp": stamp()}, "pose": {"pose": self._pose()}},
+        )
+        self.publish(
+            "battery_state",
+            "sensor_msgs/msg/BatteryState",
+            {
+                "header": {"stamp": stamp()},
+                "voltage": 24.1,
+                "percentage": self.battery,
+                "power_supply_status": 2,
+                "present": True,
+            },
+        )
         level = 0 if self.battery > 0.2 else 1
-        self.publish("diagnostics", "diagnostic_msgs/msg/DiagnosticArray",
-                     {"header": {"stamp": stamp()}, "status": [
-                         {"level": level, "name": "battery", "message": "ok" if level == 0 else "low",
-                          "hardware_id": "bms"}]})
+        self.publish(
+            "diagnostics",
+            "diagnostic_msgs/msg/DiagnosticArray",
+            {
+                "header": {"stamp": stamp()},
+                "status": [
+                    {"level": level, "name": "battery", "message": "ok" if level == 0 else "low", "hardware_id": "bms"}
+                ],
+            },
+        )
 
     def map_info(self) -> dict[str, Any]:
-        return {"resolution": 0.05, "width": self.map_size, "height": self.map_size // 2,
-                "origin": {"position": {"x": -1.0, "y": -0.5}, "orientation": {"w": 1.0}}}
+        return {
+            "resolution": 0.05,
+            "width": self.map_size,
+            "height": self.map_size // 2,
+            "origin": {"position": {"x": -1.0, "y": -0.5}, "orientation": {"w": 1.0}},
+        }
 
     def map_cells(self) -> np.ndarray:
         cells = np.zeros((self.map_size // 2, self.map_size), dtype=np.int8)
@@ -426,15 +476,30 @@ class Robot:
 
     def publish_map(self) -> None:
         """The whole map (cached for late subscribers)."""
-        self.publish("map", "nav_msgs/msg/OccupancyGrid",
-                     {"header": {"frame_id": "map", "stamp": stamp()}, "info": self.map_info(),
-                      "data": self.map_cells().ravel()})
+        self.publish(
+            "map",
+            "nav_msgs/msg/OccupancyGrid",
+            {
+                "header": {"frame_id": "map", "stamp": stamp()},
+                "info": self.map_info(),
+                "data": self.map_cells().ravel(),
+            },
+        )
 
     def publish_map_update(self, x: int, y: int, width: int, height: int, value: int) -> None:
         """A map_updates patch: a rectangle of cells set to ``value``."""
-        self.publish("map_updates", "map_msgs/msg/OccupancyGridUpdate",
-                     {"header": {"frame_id": "map", "stamp": stamp()}, "x": x, "y": y, "width": width,
-                      "height": height, "data": np.full(width * height, value, dtype=np.int8)})
+        self.publish(
+            "map_updates",
+            "map_msgs/msg/OccupancyGridUpdate",
+            {
+                "header": {"frame_id": "map", "stamp": stamp()},
+                "x": x,
+                "y": y,
+                "width": width,
+                "height": height,
+                "data": np.full(width * height, value, dtype=np.int8),
+            },
+        )
 
     def close(self) -> None:
         """Stop cleanly: tokens withdrawn, session closed."""
@@ -462,9 +527,21 @@ def main(argv: list[str] | None = None) -> int:
     connect = args.connect or args.listen
     types = TypeRegistry(args.distro, INTERFACES)
     names = args.namespace or [f"robot{i + 1}" for i in range(args.count)]
-    robots = [Robot(ns, connect=connect, transport=args.transport, domain=args.domain, rate=args.rate,
-                    speed=args.speed, distro=args.distro, bridge_prefix=args.bridge_prefix, x=float(i), types=types)
-              for i, ns in enumerate(names)]
+    robots = [
+        Robot(
+            ns,
+            connect=connect,
+            transport=args.transport,
+            domain=args.domain,
+            rate=args.rate,
+            speed=args.speed,
+            distro=args.distro,
+            bridge_prefix=args.bridge_prefix,
+            x=float(i),
+            types=types,
+        )
+        for i, ns in enumerate(names)
+    ]
     print(f"ready {len(robots)}", flush=True)
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())

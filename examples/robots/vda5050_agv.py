@@ -83,8 +83,9 @@ class AGV:
             # explorer.py is beside this script; it needs numpy, OpenCV and mapmerge, so only when mapping
             from explorer import Explorer
 
-            self.explorer = Explorer(args.map_seed, args.map_band_start + index, args.map_bands or args.map_robots,
-                                     name=f"{serial} map")
+            self.explorer = Explorer(
+                args.map_seed, args.map_band_start + index, args.map_bands or args.map_robots, name=f"{serial} map"
+            )
             self.x = self.y = 0.0
         self.connected = threading.Event()
         url = urlsplit(args.broker)
@@ -100,8 +101,13 @@ class AGV:
 
     def header(self, topic: str) -> dict[str, Any]:
         self.headers[topic] = self.headers.get(topic, -1) + 1
-        return {"headerId": self.headers[topic], "timestamp": now_iso(), "version": "2.0.0",
-                "manufacturer": self.args.manufacturer, "serialNumber": self.serial}
+        return {
+            "headerId": self.headers[topic],
+            "timestamp": now_iso(),
+            "version": "2.0.0",
+            "manufacturer": self.args.manufacturer,
+            "serialNumber": self.serial,
+        }
 
     def connection(self, state: str) -> str:
         return json.dumps({**self.header("connection"), "connectionState": state})
@@ -127,9 +133,17 @@ class AGV:
     # ------------------------------------------------------------------ protocol
 
     def error(self, kind: str, description: str, refs: dict[str, str], level: str = "WARNING") -> None:
-        self.errors.append((time.monotonic() + 5.0, {
-            "errorType": kind, "errorLevel": level, "errorDescription": description,
-            "errorReferences": [{"referenceKey": k, "referenceValue": v} for k, v in refs.items()]}))
+        self.errors.append(
+            (
+                time.monotonic() + 5.0,
+                {
+                    "errorType": kind,
+                    "errorLevel": level,
+                    "errorDescription": description,
+                    "errorReferences": [{"referenceKey": k, "referenceValue": v} for k, v in refs.items()],
+                },
+            )
+        )
 
     def handle(self, topic: str, payload: bytes) -> None:
         try:
@@ -142,8 +156,14 @@ class AGV:
         if topic == "instantActions":
             for action in doc.get("actions") or doc.get("instantActions") or []:
                 if isinstance(action, dict) and action.get("actionId"):
-                    self.actions.append({"actionId": action["actionId"], "actionType": action.get("actionType", ""),
-                                         "actionStatus": "WAITING", "resultDescription": ""})
+                    self.actions.append(
+                        {
+                            "actionId": action["actionId"],
+                            "actionType": action.get("actionType", ""),
+                            "actionStatus": "WAITING",
+                            "resultDescription": "",
+                        }
+                    )
                     self.pending.append(action)
             del self.actions[:-20]
         elif topic == "order":
@@ -165,11 +185,20 @@ class AGV:
             elif node.get("nodeId") in STATIONS:
                 target = (*STATIONS[node["nodeId"]], None)
             else:
-                self.error("noRouteError", f"no route to node {node.get('nodeId')!r}",
-                           {"orderId": order_id, "nodeId": str(node.get("nodeId"))})
+                self.error(
+                    "noRouteError",
+                    f"no route to node {node.get('nodeId')!r}",
+                    {"orderId": order_id, "nodeId": str(node.get("nodeId"))},
+                )
                 return
-            resolved.append({"nodeId": node.get("nodeId"), "sequenceId": node.get("sequenceId", 0),
-                             "released": node.get("released", True), "target": target})
+            resolved.append(
+                {
+                    "nodeId": node.get("nodeId"),
+                    "sequenceId": node.get("sequenceId", 0),
+                    "released": node.get("released", True),
+                    "target": target,
+                }
+            )
         self.order_id, self.order_update_id = order_id, int(doc.get("orderUpdateId", 0))
         self.nodes = resolved
         self.charging = False
@@ -244,7 +273,9 @@ class AGV:
                 self.y += dy / dist * step
                 self.speed = self.args.speed
         elif not self.nodes and not self.paused and self.explorer is not None and not self.explorer.done:
-            self.x, self.y, heading = self.explorer.follow(self.x, self.y, (self.args.explore_speed or self.args.speed) * dt)
+            self.x, self.y, heading = self.explorer.follow(
+                self.x, self.y, (self.args.explore_speed or self.args.speed) * dt
+            )
             if heading is not None:
                 self.theta = math.radians(heading)
             self.speed = self.args.explore_speed or self.args.speed
@@ -256,21 +287,35 @@ class AGV:
     def state(self) -> dict[str, Any]:
         return {
             **self.header("state"),
-            "orderId": self.order_id, "orderUpdateId": self.order_update_id, "zoneSetId": "",
-            "lastNodeId": self.last_node_id, "lastNodeSequenceId": self.last_node_seq,
-            "driving": self.speed > 0, "paused": self.paused, "newBaseRequest": False,
-            "distanceSinceLastNode": 0.0, "operatingMode": "AUTOMATIC",
-            "nodeStates": [{"nodeId": n["nodeId"], "sequenceId": n["sequenceId"], "released": n["released"]}
-                           for n in self.nodes],
+            "orderId": self.order_id,
+            "orderUpdateId": self.order_update_id,
+            "zoneSetId": "",
+            "lastNodeId": self.last_node_id,
+            "lastNodeSequenceId": self.last_node_seq,
+            "driving": self.speed > 0,
+            "paused": self.paused,
+            "newBaseRequest": False,
+            "distanceSinceLastNode": 0.0,
+            "operatingMode": "AUTOMATIC",
+            "nodeStates": [
+                {"nodeId": n["nodeId"], "sequenceId": n["sequenceId"], "released": n["released"]} for n in self.nodes
+            ],
             "edgeStates": [],
-            "agvPosition": {"x": round(self.x, 4), "y": round(self.y, 4), "theta": round(self.theta, 4),
-                            "mapId": self.explorer.guid if self.explorer else self.args.map,
-                            "positionInitialized": True},
+            "agvPosition": {
+                "x": round(self.x, 4),
+                "y": round(self.y, 4),
+                "theta": round(self.theta, 4),
+                "mapId": self.explorer.guid if self.explorer else self.args.map,
+                "positionInitialized": True,
+            },
             "velocity": {"vx": self.speed, "vy": 0.0, "omega": 0.0},
             "loads": [],
             "actionStates": list(self.actions),
-            "batteryState": {"batteryCharge": round(self.battery, 2), "batteryVoltage": 48.0,
-                             "charging": self.charging},
+            "batteryState": {
+                "batteryCharge": round(self.battery, 2),
+                "batteryVoltage": 48.0,
+                "charging": self.charging,
+            },
             "errors": [e for _, e in self.errors],
             "information": [],
             "safetyState": {"eStop": "NONE", "fieldViolation": False},
@@ -278,19 +323,44 @@ class AGV:
 
     def publish_factsheet(self) -> None:
         """A short factsheet: the actions this simulator takes, the limits it keeps."""
-        actions = [{"actionType": t, "actionScopes": ["INSTANT"]}
-                   for t in ("startPause", "stopPause", "cancelOrder", "startCharging", "stopCharging",
-                             "stateRequest", "factsheetRequest", "initPosition")]
-        doc = {**self.header("factsheet"),
-               "typeSpecification": {"seriesName": "fleetmesh-sim-agv", "agvKinematic": "DIFF",
-                                     "agvClass": "CARRIER", "maxLoadMass": 0.0, "localizationTypes": ["NATURAL"],
-                                     "navigationTypes": ["AUTONOMOUS"]},
-               "physicalParameters": {"speedMin": 0.0, "speedMax": self.args.speed, "accelerationMax": 1.0,
-                                      "decelerationMax": 1.0, "heightMin": 0.3, "heightMax": 0.3, "width": 0.6,
-                                      "length": 0.9},
-               "protocolLimits": {"maxStringLens": {}, "maxArrayLens": {}, "timing": {}},
-               "protocolFeatures": {"optionalParameters": [], "agvActions": actions},
-               "agvGeometry": {}, "loadSpecification": {}}
+        actions = [
+            {"actionType": t, "actionScopes": ["INSTANT"]}
+            for t in (
+                "startPause",
+                "stopPause",
+                "cancelOrder",
+                "startCharging",
+                "stopCharging",
+                "stateRequest",
+                "factsheetRequest",
+                "initPosition",
+            )
+        ]
+        doc = {
+            **self.header("factsheet"),
+            "typeSpecification": {
+                "seriesName": "fleetmesh-sim-agv",
+                "agvKinematic": "DIFF",
+                "agvClass": "CARRIER",
+                "maxLoadMass": 0.0,
+                "localizationTypes": ["NATURAL"],
+                "navigationTypes": ["AUTONOMOUS"],
+            },
+            "physicalParameters": {
+                "speedMin": 0.0,
+                "speedMax": self.args.speed,
+                "accelerationMax": 1.0,
+                "decelerationMax": 1.0,
+                "heightMin": 0.3,
+                "heightMax": 0.3,
+                "width": 0.6,
+                "length": 0.9,
+            },
+            "protocolLimits": {"maxStringLens": {}, "maxArrayLens": {}, "timing": {}},
+            "protocolFeatures": {"optionalParameters": [], "agvActions": actions},
+            "agvGeometry": {},
+            "loadSpecification": {},
+        }
         self.client.publish(f"{self.base}/factsheet", json.dumps(doc), qos=1, retain=True)
 
     def publish_map(self) -> None:
@@ -302,8 +372,14 @@ class AGV:
             doc = {**self.header("map"), **e.cells_document()}
         else:
             mir = e.mir_document()
-            doc = {**self.header("map"), "mapId": e.guid, "mapVersion": str(e.version), "map": mir["map"],
-                   "resolution": mir["resolution"], "origin": {"x": mir["origin_x"], "y": mir["origin_y"], "theta": 0.0}}
+            doc = {
+                **self.header("map"),
+                "mapId": e.guid,
+                "mapVersion": str(e.version),
+                "map": mir["map"],
+                "resolution": mir["resolution"],
+                "origin": {"x": mir["origin_x"], "y": mir["origin_y"], "theta": 0.0},
+            }
         self.client.publish(f"{self.base}/map", json.dumps(doc), qos=1, retain=True)
         self.map_sent = e.version
 
@@ -324,8 +400,12 @@ def main() -> int:
     parser.add_argument("--map", default="warehouse", help="mapId (of the AGVs that do not explore)")
     parser.add_argument("--map-robots", type=int, default=0, help="the first K AGVs explore and publish maps")
     parser.add_argument("--map-seed", type=int, default=7, help="which building they explore")
-    parser.add_argument("--map-bands", type=int, default=None,
-                        help="the building is split into this many overlapping strips (default: --map-robots)")
+    parser.add_argument(
+        "--map-bands",
+        type=int,
+        default=None,
+        help="the building is split into this many overlapping strips (default: --map-robots)",
+    )
     parser.add_argument("--map-band-start", type=int, default=0, help="AGV 1 explores this strip, AGV 2 the next...")
     parser.add_argument("--explore-speed", type=float, default=None, help="exploring speed, m/s (default --speed)")
     parser.add_argument("--map-period", type=float, default=2.0, help="seconds between map messages while it grows")

@@ -28,8 +28,12 @@ from fleetmesh.schemas import (
     Transform2D,
 )
 
-COLORS = {"idle": (0x2E, 0x7D, 0x32), "moving": (0x15, 0x65, 0xC0), "paused": (0xF9, 0xA8, 0x25),
-          "offline": (0x75, 0x75, 0x75)}
+COLORS = {
+    "idle": (0x2E, 0x7D, 0x32),
+    "moving": (0x15, 0x65, 0xC0),
+    "paused": (0xF9, 0xA8, 0x25),
+    "offline": (0x75, 0x75, 0x75),
+}
 """The page's state colours (dashboard.js), as RGB."""
 CANVAS = (800, 560)
 """The map canvas, CSS pixels (dashboard.css)."""
@@ -63,10 +67,13 @@ async def screenshot(page: Page, tmp_path: Path, name: str) -> Path:
 
 async def pixel(page: Page, x: float, y: float) -> tuple[int, int, int]:
     """The RGB of the map canvas at CSS pixel (x, y)."""
-    rgb = await page.evaluate("""([x, y]) => {
+    rgb = await page.evaluate(
+        """([x, y]) => {
         const c = document.getElementById('map'), d = window.devicePixelRatio || 1;
         return Array.from(c.getContext('2d').getImageData(Math.round(x * d), Math.round(y * d), 1, 1).data).slice(0, 3);
-    }""", [x, y])
+    }""",
+        [x, y],
+    )
     return int(rgb[0]), int(rgb[1]), int(rgb[2])
 
 
@@ -80,40 +87,64 @@ def expected_px(extent: tuple[float, float, float, float], x: float, y: float) -
     return ox + (x - x0) * scale, oy + (h - (y - y0)) * scale
 
 
-def room(width_m: float, height_m: float, res: float = 0.05, map_id: str = "m1", origin: tuple[float, float] = (0, 0),
-         **ids: Any) -> OccupancyGrid:
+def room(
+    width_m: float,
+    height_m: float,
+    res: float = 0.05,
+    map_id: str = "m1",
+    origin: tuple[float, float] = (0, 0),
+    **ids: Any,
+) -> OccupancyGrid:
     """A robot's own map: free inside, occupied along its left edge (two cells); cell (0, 0) at ``origin``."""
     w, h = round(width_m / res), round(height_m / res)
     cells = np.zeros((h, w), np.int8)
     cells[:, :2] = 100
-    return OccupancyGrid.from_cells(cells.tobytes(), map_id=map_id, resolution=res, width=w, height=h,
-                                    origin=Pose(x=origin[0], y=origin[1]), **ids)
+    return OccupancyGrid.from_cells(
+        cells.tobytes(), map_id=map_id, resolution=res, width=w, height=h, origin=Pose(x=origin[0], y=origin[1]), **ids
+    )
 
 
-def registration(fleet: str, robot_id: str, t: Transform2D | None, site: str = "site", map_id: str | None = "m1",
-                 reason: str = "") -> SiteRegistration:
+def registration(
+    fleet: str, robot_id: str, t: Transform2D | None, site: str = "site", map_id: str | None = "m1", reason: str = ""
+) -> SiteRegistration:
     """What the site registration service publishes for one robot."""
     return SiteRegistration(
-        site=site, fleet=fleet, robot_id=robot_id, map_id=map_id,
+        site=site,
+        fleet=fleet,
+        robot_id=robot_id,
+        map_id=map_id,
         status=RegistrationStatus.REGISTERED if t is not None else RegistrationStatus.UNREGISTERED,
-        transform=t, score=0.9 if t is not None else None, source=RegistrationSource.MERGED if t else None,
-        reason=reason)
+        transform=t,
+        score=0.9 if t is not None else None,
+        source=RegistrationSource.MERGED if t else None,
+        reason=reason,
+    )
 
 
-def state(fleet: str, robot_id: str, site_xyt: tuple[float, float, float] | None, op: str = "idle",
-          site: str = "site") -> RobotState:
+def state(
+    fleet: str, robot_id: str, site_xyt: tuple[float, float, float] | None, op: str = "idle", site: str = "site"
+) -> RobotState:
     """A RobotState as a gateway with site frames publishes it (own pose arbitrary, site_pose given)."""
     site_pose = Pose(x=site_xyt[0], y=site_xyt[1], theta=site_xyt[2], frame_id=site) if site_xyt else None
-    return RobotState(fleet=fleet, robot_id=robot_id, pose=Pose(x=1.0, y=1.0, theta=0.0), site_pose=site_pose,
-                      operational_state=op)  # type: ignore[arg-type]
+    return RobotState(
+        fleet=fleet, robot_id=robot_id, pose=Pose(x=1.0, y=1.0, theta=0.0), site_pose=site_pose, operational_state=op
+    )  # type: ignore[arg-type]
 
 
 def online(fleet: str, robot_id: str) -> Presence:
     return Presence(fleet=fleet, robot_id=robot_id, status=PresenceStatus.ONLINE, protocol="test")
 
 
-def publish_site(bus: Bus, fleet: str, robot_id: str, grid: OccupancyGrid | None, t: Transform2D | None,
-                 site_xyt: tuple[float, float, float] | None, op: str = "idle", reason: str = "") -> None:
+def publish_site(
+    bus: Bus,
+    fleet: str,
+    robot_id: str,
+    grid: OccupancyGrid | None,
+    t: Transform2D | None,
+    site_xyt: tuple[float, float, float] | None,
+    op: str = "idle",
+    reason: str = "",
+) -> None:
     """A robot's map, registration, presence and state on the bus."""
     if grid is not None:
         bus.publish(keys.map_(fleet, robot_id), grid)
@@ -124,8 +155,9 @@ def publish_site(bus: Bus, fleet: str, robot_id: str, grid: OccupancyGrid | None
 
 async def drawn(page: Page, count: int) -> dict[str, dict[str, Any]]:
     """The robots the page drew (CSS pixels), once there are ``count``."""
-    await page.wait_for_function(f"window.fleetmesh.drawn.length === {count} && window.fleetmesh.map !== null",
-                                 timeout=15_000)
+    await page.wait_for_function(
+        f"window.fleetmesh.drawn.length === {count} && window.fleetmesh.map !== null", timeout=15_000
+    )
     return {d["key"]: d for d in await page.evaluate("window.fleetmesh.drawn")}
 
 
@@ -133,5 +165,18 @@ def close_to(a: tuple[float, float], b: tuple[float, float], tol: float = 0.5) -
     return math.hypot(a[0] - b[0], a[1] - b[1]) <= tol
 
 
-__all__ = ["COLORS", "close_to", "drawn", "expected_px", "online", "open_page", "pixel", "publish_site",
-           "registration", "room", "screenshot", "state", "wait_until"]
+__all__ = [
+    "COLORS",
+    "close_to",
+    "drawn",
+    "expected_px",
+    "online",
+    "open_page",
+    "pixel",
+    "publish_site",
+    "registration",
+    "room",
+    "screenshot",
+    "state",
+    "wait_until",
+]

@@ -25,8 +25,9 @@ CLI = [sys.executable, "-m", "fleetmesh.gateway.cli", "dashboard"]
 @asynccontextmanager
 async def dashboard_process(*args: str, env: dict[str, str] | None = None) -> AsyncIterator[str]:
     """Run ``fleetmesh dashboard ARGS``; yields the URL it prints."""
-    proc = await asyncio.create_subprocess_exec(*CLI, *args, stdout=asyncio.subprocess.PIPE,
-                                                stderr=asyncio.subprocess.STDOUT, env={**os.environ, **(env or {})})
+    proc = await asyncio.create_subprocess_exec(
+        *CLI, *args, stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.STDOUT, env={**os.environ, **(env or {})}
+    )
     assert proc.stdout is not None
     try:
         async with asyncio.timeout(30):
@@ -45,13 +46,23 @@ async def dashboard_process(*args: str, env: dict[str, str] | None = None) -> As
 
 
 async def test_the_dashboard_command_acts_as_its_platform_and_the_gateway_decides(
-        browser: Browser, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    browser: Browser, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     monkeypatch.setenv("DASH_OPS_TOKEN", TOKEN)
     async with running_gateway(SIM_GATEWAY) as gw:
         await asyncio.sleep(0.5)  # the robots' presence is published once, before the dashboard starts
         listen = f"127.0.0.1:{free_port()}"
-        async with dashboard_process("-e", gw.endpoint, "--http", listen, "--platform", "ops",  # type: ignore[attr-defined]
-                                     "--token-env", "DASH_WRONG", env={"DASH_WRONG": "not-the-secret"}) as url:
+        async with dashboard_process(
+            "-e",
+            gw.endpoint,  # type: ignore[attr-defined]
+            "--http",
+            listen,
+            "--platform",
+            "ops",
+            "--token-env",
+            "DASH_WRONG",
+            env={"DASH_WRONG": "not-the-secret"},
+        ) as url:
             assert url == f"http://{listen}/"
             await publish_registrations(gw)
             page = await open_page(browser, url)
@@ -63,8 +74,9 @@ async def test_the_dashboard_command_acts_as_its_platform_and_the_gateway_decide
             assert box is not None
             px, py = expected_px(await extent(page), 0.5, 0.5)
             await page.mouse.click(box["x"] + px, box["y"] + py)
-            await page.wait_for_function("document.querySelector('#replies li.reply b')?.textContent === 'rejected'",
-                                         timeout=30_000)
+            await page.wait_for_function(
+                "document.querySelector('#replies li.reply b')?.textContent === 'rejected'", timeout=30_000
+            )
             [record] = (await page.evaluate("window.fleetmesh.view"))["replies"]
             assert record["message"] == "not permitted: bad credentials for platform 'ops'"
             await screenshot(page, tmp_path, "cli-refused")

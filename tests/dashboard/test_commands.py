@@ -68,10 +68,13 @@ async def publish_registrations(gw: Gateway) -> None:
 
 async def post(page: Page, body: Any, content_type: str = "application/json") -> tuple[int, Any]:
     """A command POST from inside the page (same origin), bypassing its controls."""
-    res = await page.evaluate("""async ([body, ctype]) => {
+    res = await page.evaluate(
+        """async ([body, ctype]) => {
         const r = await fetch('/api/command', {method: 'POST', headers: {'content-type': ctype}, body});
         return [r.status, await r.json()];
-    }""", [json.dumps(body), content_type])
+    }""",
+        [json.dumps(body), content_type],
+    )
     return int(res[0]), res[1]
 
 
@@ -82,7 +85,8 @@ async def extent(page: Page) -> tuple[float, float, float, float]:
 
 
 async def test_a_click_on_the_map_sends_a_site_move_to_and_the_reply_shows(
-        browser: Browser, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    browser: Browser, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     monkeypatch.setenv("DASH_OPS_TOKEN", TOKEN)
     async with running_gateway(SIM_GATEWAY) as gw, consumer_bus(gw) as bus:
         await publish_registrations(gw)
@@ -90,8 +94,11 @@ async def test_a_click_on_the_map_sends_a_site_move_to_and_the_reply_shows(
         placed = await FleetClient(bus, "ops", TOKEN).send("sim", "sim-0", InitPosition(pose=Pose()), timeout=10)
         assert placed.status.value == "succeeded", placed
         page = await open_page(browser, dashboard_url(gw, "ops"))
-        await page.wait_for_function("""window.fleetmesh.drawn.length === 2 && window.fleetmesh.map &&
-            window.fleetmesh.view.robots.some(r => r.robot_id === 'sim-0' && r.state === 'idle')""", timeout=15_000)
+        await page.wait_for_function(
+            """window.fleetmesh.drawn.length === 2 && window.fleetmesh.map &&
+            window.fleetmesh.view.robots.some(r => r.robot_id === 'sim-0' && r.state === 'idle')""",
+            timeout=15_000,
+        )
         assert await page.inner_text("#who") == "site site · commands as ops"
 
         await page.click('tr[data-key="sim/sim-0"]')
@@ -102,11 +109,17 @@ async def test_a_click_on_the_map_sends_a_site_move_to_and_the_reply_shows(
         await page.mouse.click(box["x"] + px, box["y"] + py)
         await page.wait_for_function(
             "document.querySelector('#replies li.reply b') && "
-            "document.querySelector('#replies li.reply b').textContent !== 'sent'", timeout=30_000)
+            "document.querySelector('#replies li.reply b').textContent !== 'sent'",
+            timeout=30_000,
+        )
         [record] = (await page.evaluate("window.fleetmesh.view"))["replies"]
         target = record["target"]
         assert (record["fleet"], record["robot_id"], record["action"], target["frame_id"]) == (
-            "sim", "sim-0", "move_to", "site")
+            "sim",
+            "sim-0",
+            "move_to",
+            "site",
+        )
         assert abs(target["x"] - 1.0) < 0.05 and abs(target["y"] - 1.5) < 0.05, target
         # the sim robot itself answered, once it got there (not a permission refusal, not unreachable)
         assert record["status"] == "succeeded" and record["message"].startswith("reached ("), record
@@ -119,7 +132,8 @@ async def test_a_click_on_the_map_sends_a_site_move_to_and_the_reply_shows(
         assert "sim/sim-0" in shown and record["status"] in shown and record["message"] in shown
         # the gateway's counters, read from its stats queryable, count the commands the robot took
         await page.wait_for_function(
-            "document.getElementById('counters').textContent.includes('commands: succeeded 2')", timeout=10_000)
+            "document.getElementById('counters').textContent.includes('commands: succeeded 2')", timeout=10_000
+        )
         assert "gw-dash-sim/sim: received" in await page.inner_text("#counters")
         await screenshot(page, tmp_path, "command-reply")
 
@@ -138,7 +152,8 @@ async def test_a_click_on_the_map_sends_a_site_move_to_and_the_reply_shows(
 
 
 async def test_a_read_only_platform_sees_no_controls_and_a_forged_command_is_refused(
-        browser: Browser, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    browser: Browser, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     monkeypatch.setenv("DASH_OPS_TOKEN", TOKEN)
     async with running_gateway(SIM_GATEWAY) as gw:
         await publish_registrations(gw)
@@ -161,9 +176,13 @@ async def test_a_read_only_platform_sees_no_controls_and_a_forged_command_is_ref
         status, body = await post(page, {"fleet": "sim", "robot_id": "sim-0", "x": 1.0, "y": 1.0, "theta": 0.0})
         assert status == 403 and "read-only" in body["error"]
         host, port = url.removeprefix("http://").strip("/").split(":")
-        raw = await _http(host, int(port), b"POST /api/command HTTP/1.1\r\nHost: %s:%s\r\n"
-                          b"Content-Type: application/json\r\nContent-Length: 47\r\nConnection: close\r\n\r\n"
-                          b'{"fleet":"sim","robot_id":"sim-0","x":1,"y":1} ' % (host.encode(), port.encode()))
+        raw = await _http(
+            host,
+            int(port),
+            b"POST /api/command HTTP/1.1\r\nHost: %s:%s\r\n"
+            b"Content-Type: application/json\r\nContent-Length: 47\r\nConnection: close\r\n\r\n"
+            b'{"fleet":"sim","robot_id":"sim-0","x":1,"y":1} ' % (host.encode(), port.encode()),
+        )
         assert raw.startswith(b"HTTP/1.1 403 ")
         stats = gw.stats_dict()
         assert stats["connectors"]["sim"]["commands"] == {}, stats["connectors"]["sim"]

@@ -44,10 +44,19 @@ async def test_robots_appear_at_their_site_poses(browser: Browser, tmp_path: Pat
         try:
             page = await open_page(browser, url)
             publish_site(pub, "a", "a1", room(5, 4), Transform2D(), (2.0, 1.0, 0.0), "idle")
-            publish_site(pub, "b", "b1", room(5, 4, fleet="b", robot_id="b1"), B_IN_SITE, (6.0, 4.0, math.pi / 2),
-                     "moving")
-            publish_site(pub, "c", "c1", room(3, 3), None, None, "idle",
-                         reason="its map overlaps no other map <img src=x onerror=window.pwned=1>")
+            publish_site(
+                pub, "b", "b1", room(5, 4, fleet="b", robot_id="b1"), B_IN_SITE, (6.0, 4.0, math.pi / 2), "moving"
+            )
+            publish_site(
+                pub,
+                "c",
+                "c1",
+                room(3, 3),
+                None,
+                None,
+                "idle",
+                reason="its map overlaps no other map <img src=x onerror=window.pwned=1>",
+            )
 
             robots = await drawn(page, 2)
             view = await page.evaluate("window.fleetmesh.view")
@@ -79,16 +88,20 @@ async def test_robots_appear_at_their_site_poses(browser: Browser, tmp_path: Pat
             # live: a1 moves, and its marker and trail follow
             publish_site(pub, "a", "a1", None, Transform2D(), (3.0, 2.0, math.pi), "paused")
             await page.wait_for_function(
-                "window.fleetmesh.drawn.some(d => d.key === 'a/a1' && Math.abs(d.theta - Math.PI) < 1e-6)")
+                "window.fleetmesh.drawn.some(d => d.key === 'a/a1' && Math.abs(d.theta - Math.PI) < 1e-6)"
+            )
             robots = await drawn(page, 2)
             assert close_to((robots["a/a1"]["x"], robots["a/a1"]["y"]), expected_px(EXTENT, 3.0, 2.0))
             assert await pixel(page, robots["a/a1"]["x"], robots["a/a1"]["y"]) == COLORS["paused"]
-            trail = next(r["trail"] for r in (await page.evaluate("window.fleetmesh.view"))["robots"]
-                         if r["robot_id"] == "a1")
+            trail = next(
+                r["trail"] for r in (await page.evaluate("window.fleetmesh.view"))["robots"] if r["robot_id"] == "a1"
+            )
             assert trail == [[2.0, 1.0], [3.0, 2.0]]
             # presence: b1 goes offline and is drawn grey, still at its last site pose
-            pub.publish(keys.presence("b", "b1"), Presence(fleet="b", robot_id="b1", status=PresenceStatus.OFFLINE,
-                                                           reason="3 polls failed"))
+            pub.publish(
+                keys.presence("b", "b1"),
+                Presence(fleet="b", robot_id="b1", status=PresenceStatus.OFFLINE, reason="3 polls failed"),
+            )
             await page.wait_for_function("window.fleetmesh.drawn.some(d => d.key === 'b/b1' && d.color === '#757575')")
             robots = await drawn(page, 2)
             assert await pixel(page, robots["b/b1"]["x"], robots["b/b1"]["y"]) == COLORS["offline"]

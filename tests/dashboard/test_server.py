@@ -70,20 +70,31 @@ def test_compose_keeps_walls_over_free_space_and_bounds_its_size() -> None:
 
 
 @FUZZ
-@given(payload=st.one_of(
-    st.binary(max_size=300),
-    st.recursive(st.none() | st.booleans() | st.floats() | st.text(max_size=20),
-                 lambda inner: st.lists(inner, max_size=4) | st.dictionaries(st.text(max_size=10), inner, max_size=4),
-                 max_leaves=20).map(lambda d: json.dumps(d).encode()),
-    st.builds(lambda x, y, t: _state_json(state("f", "r", (0.0, 0.0, 0.0)), x, y, t),
-              st.floats(), st.floats(), st.floats()),
-))
+@given(
+    payload=st.one_of(
+        st.binary(max_size=300),
+        st.recursive(
+            st.none() | st.booleans() | st.floats() | st.text(max_size=20),
+            lambda inner: st.lists(inner, max_size=4) | st.dictionaries(st.text(max_size=10), inner, max_size=4),
+            max_leaves=20,
+        ).map(lambda d: json.dumps(d).encode()),
+        st.builds(
+            lambda x, y, t: _state_json(state("f", "r", (0.0, 0.0, 0.0)), x, y, t),
+            st.floats(),
+            st.floats(),
+            st.floats(),
+        ),
+    )
+)
 def test_hostile_bus_messages_are_counted_and_never_placed(payload: bytes) -> None:
     view = FleetView("site")
-    for key, handler in ((keys.state("f", "r"), view.on_state), (keys.registration("site", "f", "r"),
-                                                                   view.on_registration),
-                         (keys.map_("f", "r"), view.on_robot_map), (keys.presence("f", "r"), view.on_presence),
-                         (keys.telemetry("f", "r", "env"), view.on_telemetry)):
+    for key, handler in (
+        (keys.state("f", "r"), view.on_state),
+        (keys.registration("site", "f", "r"), view.on_registration),
+        (keys.map_("f", "r"), view.on_robot_map),
+        (keys.presence("f", "r"), view.on_presence),
+        (keys.telemetry("f", "r", "env"), view.on_telemetry),
+    ):
         handler(Message(key, payload, "application/json"))
     placed, _ = view.robots(lambda f, r: True)
     for r in placed:
@@ -103,8 +114,13 @@ def _state_json(template: RobotState, x: float, y: float, theta: float) -> bytes
 def test_a_message_at_another_robots_key_is_refused() -> None:
     view = FleetView("site")
     view.on_state(Message(keys.state("f", "other"), state("f", "r", (1.0, 1.0, 0.0)).model_dump_json().encode(), ""))
-    view.on_registration(Message(keys.registration("site", "f", "other"),
-                                 registration("f", "r", Transform2D()).model_dump_json().encode(), ""))
+    view.on_registration(
+        Message(
+            keys.registration("site", "f", "other"),
+            registration("f", "r", Transform2D()).model_dump_json().encode(),
+            "",
+        )
+    )
     assert view.table.states == {} and view.registrations == {} and view.rejected == {"state": 1}
 
 
@@ -128,7 +144,9 @@ def _refusals(url: str, port: int) -> None:
     assert s.get(url + "static/dashboard.js", timeout=10).headers["content-type"].startswith("text/javascript")
     view = s.get(url + "api/view", timeout=10).json()
     assert [r["robot_id"] for r in view["robots"]] == ["placed"]
-    assert [(r["robot_id"], r["reason"]) for r in view["unregistered"]] == [("lost", "no registration in site 'site' yet")]
+    assert [(r["robot_id"], r["reason"]) for r in view["unregistered"]] == [
+        ("lost", "no registration in site 'site' yet")
+    ]
     assert s.get(url + "api/map", timeout=10).json() == {"version": 0, "cells": None}
     assert s.get(url + "nowhere", timeout=10).status_code == 404
     assert s.put(url + "api/view", timeout=10).status_code == 405
@@ -144,17 +162,28 @@ def _refusals(url: str, port: int) -> None:
     assert post(json.dumps(ok).encode()).status_code == 202
     assert post(json.dumps(ok).encode(), Origin="http://evil.example").status_code == 403
     assert post(json.dumps({**ok, "robot_id": "lost"}).encode()).status_code == 409
-    for bad in (b"{", b"[]", b'{"fleet": "f"}', b'{"fleet": "f", "robot_id": "placed", "x": NaN}',
-                json.dumps({**ok, "x": 1e300}).encode(), json.dumps({**ok, "robot_id": "*"}).encode(),
-                b"\xff\xfe", json.dumps({**ok, "y": "north"}).encode()):
+    for bad in (
+        b"{",
+        b"[]",
+        b'{"fleet": "f"}',
+        b'{"fleet": "f", "robot_id": "placed", "x": NaN}',
+        json.dumps({**ok, "x": 1e300}).encode(),
+        json.dumps({**ok, "robot_id": "*"}).encode(),
+        b"\xff\xfe",
+        json.dumps({**ok, "y": "north"}).encode(),
+    ):
         r = post(bad)
         assert r.status_code == 400 and "error" in r.json(), (bad, r.status_code, r.text)
     assert post(b"x" * 5000).status_code == 413
 
     @FUZZ
-    @given(st.dictionaries(st.sampled_from(["fleet", "robot_id", "x", "y", "theta", "other"]),
-                           st.none() | st.booleans() | st.integers() | st.floats() | st.text(max_size=30),
-                           max_size=6))
+    @given(
+        st.dictionaries(
+            st.sampled_from(["fleet", "robot_id", "x", "y", "theta", "other"]),
+            st.none() | st.booleans() | st.integers() | st.floats() | st.text(max_size=30),
+            max_size=6,
+        )
+    )
     def fuzz(body: dict[str, object]) -> None:
         r = post(json.dumps(body).encode())
         assert r.status_code in (202, 400, 403, 409, 429), (body, r.status_code, r.text)
@@ -176,11 +205,14 @@ async def test_a_busy_port_stops_the_gateway_start_naming_the_platform() -> None
         taken.listen()
         port = taken.getsockname()[1]
         with pytest.raises(StartError, match=r"platform viewer: egress dashboard: .*in use"):
-            async with running_gateway(EMPTY_GATEWAY + f"""
+            async with running_gateway(
+                EMPTY_GATEWAY
+                + f"""
 platforms:
   - id: viewer
     egress: {{type: dashboard, listen: "127.0.0.1:{port}"}}
-"""):
+"""
+            ):
                 pass
 
 
@@ -188,7 +220,9 @@ async def test_a_platform_dashboard_over_tls_with_client_certificates(tmp_path: 
     """``tls:`` serves the page over HTTPS like the gateway's other endpoints; with ``client_ca`` a client
     without a certificate signed by it gets no page."""
     pki = make_pki(tmp_path)
-    config = EMPTY_GATEWAY + f"""
+    config = (
+        EMPTY_GATEWAY
+        + f"""
 platforms:
   - id: viewer
     read: ["**"]
@@ -197,6 +231,7 @@ platforms:
       listen: "127.0.0.1:0"
       tls: {{cert: {pki}/server.pem, key: {pki}/server.key, client_ca: {pki}/ca.pem}}
 """
+    )
     async with running_gateway(config) as gw:
         [egress] = gw.extensions
         url = egress.dashboard.url  # type: ignore[attr-defined]

@@ -15,10 +15,15 @@ from fleetmesh.gateway.testing import free_port
 from fleetmesh.mapmerge.grid import load_map
 
 EXPECTED = {
-    "mir/mir-1": "rest", "mir/mir-2": "rest", "mir/mir-3": "rest",
-    "vda/agv-1": "mqtt", "vda/agv-2": "mqtt",
+    "mir/mir-1": "rest",
+    "mir/mir-2": "rest",
+    "mir/mir-3": "rest",
+    "vda/agv-1": "mqtt",
+    "vda/agv-2": "mqtt",
     "arcl/ld-1": "tcp",
-    "modbus/agv-1": "modbus", "modbus/agv-2": "modbus", "modbus/agv-3": "modbus",
+    "modbus/agv-1": "modbus",
+    "modbus/agv-2": "modbus",
+    "modbus/agv-3": "modbus",
 }
 
 
@@ -42,9 +47,24 @@ def test_demo_runs_every_protocol_and_merges_the_maps(tmp_path: Path) -> None:
     web = f"http://127.0.0.1:{free_port()}"
     log = (tmp_path / "stdout.txt").open("w+")
     proc = subprocess.Popen(
-        [sys.executable, "-m", "fleetmesh.gateway.cli", "demo", "--duration", "30", "--plain",
-         "--out", str(out), "--port", str(free_port()), "--web", web.rsplit(":", 1)[1]],
-        stdout=log, stderr=subprocess.STDOUT, text=True,
+        [
+            sys.executable,
+            "-m",
+            "fleetmesh.gateway.cli",
+            "demo",
+            "--duration",
+            "30",
+            "--plain",
+            "--out",
+            str(out),
+            "--port",
+            str(free_port()),
+            "--web",
+            web.rsplit(":", 1)[1],
+        ],
+        stdout=log,
+        stderr=subprocess.STDOUT,
+        text=True,
     )
     # while it runs, the web view (the dashboard) serves the page, the robots and the merged map under them
     view: dict[str, Any] = {}

@@ -47,10 +47,19 @@ async def test_the_demo_page_is_the_dashboard_with_the_demos_panels(tmp_path: Pa
             code, headers, page = await _request(url)
             assert code == 200 and headers["content-type"].startswith("text/html") and b"dashboard.js" in page
             pub.publish(keys.state("f", "r1"), RobotState(robot_id="r1", fleet="f", pose={"x": 1.5, "y": 2.0}))
-            pub.publish(keys.presence("f", "r1"), Presence(robot_id="r1", fleet="f", status=PresenceStatus.ONLINE,
-                                                           protocol="rest"))
-            pub.publish(keys.telemetry("f", "r1", "env"), Telemetry(robot_id="r1", fleet="f", name="env", readings=[
-                Reading(name="temperature", value=21.5, unit="degC")]))
+            pub.publish(
+                keys.presence("f", "r1"),
+                Presence(robot_id="r1", fleet="f", status=PresenceStatus.ONLINE, protocol="rest"),
+            )
+            pub.publish(
+                keys.telemetry("f", "r1", "env"),
+                Telemetry(
+                    robot_id="r1",
+                    fleet="f",
+                    name="env",
+                    readings=[Reading(name="temperature", value=21.5, unit="degC")],
+                ),
+            )
             cells = np.full((40, 60), -1, np.int8)
             cells[10:30, 10:50] = 0
             cells[10, 10:50] = 100
@@ -65,11 +74,16 @@ async def test_the_demo_page_is_the_dashboard_with_the_demos_panels(tmp_path: Pa
             view = await wait_until(shown, message="the robot, its telemetry and the merged map")
             [robot] = view["unregistered"]  # no site registration in this demo bus: listed, not drawn
             assert (robot["row"]["FLEET"], robot["row"]["ROBOT"], robot["row"]["PROTOCOL"], robot["row"]["X [m]"]) == (
-                "f", "r1", "rest", "1.50")
+                "f",
+                "r1",
+                "rest",
+                "1.50",
+            )
             assert view["telemetry"] == ["f/r1 env: temperature 21.5 degC"]
             assert view["notes"]["Demo script"][0].endswith("pause -> f/r1: succeeded")
-            assert view["notes"]["Map merging"] == ["60x40 cells at 0.05 m, 2 robot maps merged, 1 merges, "
-                                                    "exploration 25%"]
+            assert view["notes"]["Map merging"] == [
+                "60x40 cells at 0.05 m, 2 robot maps merged, 1 merges, exploration 25%"
+            ]
             assert (view["map"]["width"], view["map"]["height"], view["map"]["source"]) == (60, 40, MERGED_MAP)
             assert view["commands"] is True and view["title"] == "fleetmesh demo"
             assert (await _request(url + "nowhere"))[0] == 404
@@ -96,9 +110,11 @@ async def test_a_malformed_request_gets_400_and_the_view_goes_on() -> None:
         url = await web.start(0)
         port = int(url.split(":")[2].strip("/"))
         try:
-            for bad in (b"GET / HTTP/1.1\r\nHost: x\r\nContent-Length: 0\r\nContent-Length: 1\r\n\r\n",
-                        b"GET / HTTP/1.1\r\nHost : x\r\n\r\n",
-                        b"GET / HTTP/1.1\r\nHost: x\r\nTransfer-Encoding: xchunked\r\n\r\n0\r\n\r\n"):
+            for bad in (
+                b"GET / HTTP/1.1\r\nHost: x\r\nContent-Length: 0\r\nContent-Length: 1\r\n\r\n",
+                b"GET / HTTP/1.1\r\nHost : x\r\n\r\n",
+                b"GET / HTTP/1.1\r\nHost: x\r\nTransfer-Encoding: xchunked\r\n\r\n0\r\n\r\n",
+            ):
                 reader, writer = await asyncio.open_connection("127.0.0.1", port)
                 writer.write(bad)
                 async with asyncio.timeout(5):

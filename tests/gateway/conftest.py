@@ -34,8 +34,7 @@ class Reply:
         return json.loads(self.body)
 
 
-async def http_get(url: str, *, headers: dict[str, str] | None = None,
-                   context: ssl.SSLContext | None = None) -> Reply:
+async def http_get(url: str, *, headers: dict[str, str] | None = None, context: ssl.SSLContext | None = None) -> Reply:
     """GET ``url`` with urllib on a thread (a real client, off the gateway's loop); 4xx/5xx are replies too."""
 
     def run() -> Reply:
@@ -107,10 +106,21 @@ def _post(url: str, body: bytes) -> int:
 
 # The fuzz tests' sizes: a fixed sample in the default suite, ten thousand random inputs each with
 # FLEETMESH_FUZZ=slow (e.g. `FLEETMESH_FUZZ=slow ./run test tests/gateway -k fuzz`).
-settings.register_profile("fuzz", max_examples=200, derandomize=True, deadline=None, print_blob=True,
-                          suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
-settings.register_profile("fuzz-slow", max_examples=10_000, deadline=None, print_blob=True,
-                          suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
+settings.register_profile(
+    "fuzz",
+    max_examples=200,
+    derandomize=True,
+    deadline=None,
+    print_blob=True,
+    suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large],
+)
+settings.register_profile(
+    "fuzz-slow",
+    max_examples=10_000,
+    deadline=None,
+    print_blob=True,
+    suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large],
+)
 
 
 def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:

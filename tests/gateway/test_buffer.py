@@ -50,8 +50,9 @@ def state_changes(records: list[logging.LogRecord]) -> list[str]:
     return [r.getMessage() for r in records if "be written" in r.getMessage()]
 
 
-def test_full_disk_counts_every_loss_delivers_what_it_holds_and_recovers(small_disk: Path,
-                                                                         caplog: pytest.LogCaptureFixture) -> None:
+def test_full_disk_counts_every_loss_delivers_what_it_holds_and_recovers(
+    small_disk: Path, caplog: pytest.LogCaptureFixture
+) -> None:
     caplog.set_level(logging.INFO)
     buf = DiskBuffer(small_disk / "b.sqlite", max_rows=100_000, max_bytes=64 << 20).open()
     filler = fill(small_disk, leave=400_000)
@@ -137,7 +138,8 @@ class Hook:
 
 
 async def test_egress_on_a_full_disk_keeps_delivering_and_recovers_by_itself(
-        small_disk: Path, caplog: pytest.LogCaptureFixture) -> None:
+    small_disk: Path, caplog: pytest.LogCaptureFixture
+) -> None:
     caplog.set_level(logging.INFO)
     hook = Hook()
     config = f"""

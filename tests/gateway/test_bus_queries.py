@@ -19,8 +19,10 @@ QUERIES = 40  # more than any default executor has threads (at most 32)
 @pytest.fixture
 async def buses():
     port = free_port()
-    async with Bus(BusConfig(listen=[f"tcp/127.0.0.1:{port}"])) as server, \
-            Bus(BusConfig(listen=[], connect=[f"tcp/127.0.0.1:{port}"])) as client:
+    async with (
+        Bus(BusConfig(listen=[f"tcp/127.0.0.1:{port}"])) as server,
+        Bus(BusConfig(listen=[], connect=[f"tcp/127.0.0.1:{port}"])) as client,
+    ):
         yield server, client
 
 

@@ -71,21 +71,33 @@ def test_watch_and_send(gateway_process: str) -> None:
     else:
         pytest.fail(f"sim-1 never showed paused:\n{watch.stdout}")
 
-    refused = subprocess.run([*CLI, "send", "demo/sim-1", "dock", "-e", gateway_process], capture_output=True, text=True)
+    refused = subprocess.run(
+        [*CLI, "send", "demo/sim-1", "dock", "-e", gateway_process], capture_output=True, text=True
+    )
     assert refused.returncode == 1 and json.loads(refused.stdout)["status"] == "rejected"
-    nobody = subprocess.run([*CLI, "send", "demo/ghost", "pause", "--timeout", "1", "-e", gateway_process],
-                            capture_output=True, text=True)
+    nobody = subprocess.run(
+        [*CLI, "send", "demo/ghost", "pause", "--timeout", "1", "-e", gateway_process], capture_output=True, text=True
+    )
     assert nobody.returncode == 1 and json.loads(nobody.stdout)["status"] == "unreachable"
 
 
 def test_watch_into_a_pipe_closed_early_exits_quietly(gateway_process: str) -> None:
     """``fleetmesh watch | head -n 3``: the reader goes away; watch stops without a BrokenPipe traceback."""
-    shell = subprocess.run(f"{' '.join(CLI)} watch --interval 0.05 -e {gateway_process} | head -n 3",
-                           shell=True, capture_output=True, text=True, timeout=60)
+    shell = subprocess.run(
+        f"{' '.join(CLI)} watch --interval 0.05 -e {gateway_process} | head -n 3",
+        shell=True,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert shell.stdout.splitlines()[0].startswith("FLEET")
     assert shell.stderr == "", shell.stderr
-    watch = subprocess.Popen([*CLI, "watch", "--interval", "0.05", "-e", gateway_process],
-                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    watch = subprocess.Popen(
+        [*CLI, "watch", "--interval", "0.05", "-e", gateway_process],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     assert watch.stdout is not None and watch.stdout.readline().startswith("FLEET")
     watch.stdout.close()
     _, err = watch.communicate(timeout=30)
@@ -167,9 +179,16 @@ platforms:
     async def observe() -> tuple[subprocess.CompletedProcess[str], list[str], list[str]]:
         async with Bus(BusConfig(mode="router", listen=[f"tcp/127.0.0.1:{observer_port}"])) as bus:
             bus.watch_liveliness("fleetmesh/**", lambda key, alive: seen.append((key, alive)))
-            proc = await asyncio.create_subprocess_exec(*CLI, "run", str(config), "--log-level", level,
-                                                        env={**os.environ, "ERP_TOKEN": ERP_TOKEN},
-                                                        stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.PIPE)
+            proc = await asyncio.create_subprocess_exec(
+                *CLI,
+                "run",
+                str(config),
+                "--log-level",
+                level,
+                env={**os.environ, "ERP_TOKEN": ERP_TOKEN},
+                stdout=asyncio.subprocess.PIPE,
+                stderr=asyncio.subprocess.PIPE,
+            )
             try:
                 async with asyncio.timeout(30):  # a hang is the defect: bounded
                     out, err = await proc.communicate()

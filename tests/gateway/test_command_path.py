@@ -168,9 +168,12 @@ async def test_wildcard_and_unknown_targets_behave_as_before(tmp_path: Path, mon
             assert result.status is CommandStatus.REJECTED and "is not one robot" in result.message, (fleet, robot)
         # a wildcard get reaches no robot: the queryables compare the key exactly, and say so
         with pytest.raises(QueryError, match="exact key only"):
-            await bus.get("fleetmesh/robot/f/*/cmd", Command(id="w2", fleet="f", robot_id="k0", action=Pause())
-                          .model_dump_json(), timeout=2.0,
-                          attachment=json.dumps({"platform": "fm", "token": "fm-secret"}))
+            await bus.get(
+                "fleetmesh/robot/f/*/cmd",
+                Command(id="w2", fleet="f", robot_id="k0", action=Pause()).model_dump_json(),
+                timeout=2.0,
+                attachment=json.dumps({"platform": "fm", "token": "fm-secret"}),
+            )
         sent = await FleetClient(bus, "fm", "fm-secret").send("f", "k1", Pause(), command_id="ok")
         assert sent.status is CommandStatus.SUCCEEDED
         forged = await FleetClient(bus, "fm", "wrong").send("f", "k1", Pause(), command_id="forged")
@@ -178,8 +181,9 @@ async def test_wildcard_and_unknown_targets_behave_as_before(tmp_path: Path, mon
         assert [c.id for c in KeeperConnector.got] == ["ok"]
 
 
-async def test_egresses_are_told_of_commands_to_robots_they_may_read(tmp_path: Path,
-                                                                    monkeypatch: pytest.MonkeyPatch) -> None:
+async def test_egresses_are_told_of_commands_to_robots_they_may_read(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     monkeypatch.setenv("FM_TOKEN", "fm-secret")
     async with running_gateway(_config(tmp_path), plugins=_registry()) as gw, consumer_bus(gw) as bus:
         await _online(gw)
@@ -190,13 +194,18 @@ async def test_egresses_are_told_of_commands_to_robots_they_may_read(tmp_path: P
         await wms.context.command(Command(id="own", fleet="f", robot_id="k0", action=Pause()))
         await FleetClient(bus, "fm", "wrong").send("f", "k1", Pause(), command_id="refused")
     assert [(c.id, r.status.value if r else None) for c, r in wms.seen] == [
-        ("to-k0", None), ("to-k0", "succeeded"), ("own", None), ("own", "succeeded")]
+        ("to-k0", None),
+        ("to-k0", "succeeded"),
+        ("own", None),
+        ("own", "succeeded"),
+    ]
     assert [(c.id, r.status.value if r else None) for c, r in erp.seen] == [("to-k1", None), ("to-k1", "succeeded")]
     assert wms.seen[0][0] is wms.seen[1][0], "the same command object, set off and settled"
 
 
-async def test_the_tap_builds_no_model_for_what_no_egress_takes(tmp_path: Path,
-                                                                monkeypatch: pytest.MonkeyPatch) -> None:
+async def test_the_tap_builds_no_model_for_what_no_egress_takes(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     built: list[str] = []
     model = Encoded.model
 

@@ -27,20 +27,25 @@ def issues(path: Path) -> list[str]:
 
 
 def test_valid_config_loads(tmp_path: Path) -> None:
-    path = write(tmp_path, """
+    path = write(
+        tmp_path,
+        """
         gateway: {id: site-a}
         bus: {mode: client, connect: [tcp/127.0.0.1:7447]}
         connectors:
           - type: sim
             robots: 2
-    """)
+    """,
+    )
     cfg = load_config(path, registry())
     assert cfg.gateway.id == "site-a" and cfg.bus.mode == "client"
     assert cfg.connectors[0].name == "sim" and cfg.connectors[0].robots == 2  # type: ignore[attr-defined]
 
 
 def test_error_in_a_connector_mapping_names_line_column_and_path(tmp_path: Path) -> None:
-    path = write(tmp_path, """
+    path = write(
+        tmp_path,
+        """
         connectors:
           - type: sim
           - type: sim
@@ -49,14 +54,17 @@ def test_error_in_a_connector_mapping_names_line_column_and_path(tmp_path: Path)
             name: third
             state:
               pose.x: {path: pos.x_mm, unit: furlongs}
-    """)
+    """,
+    )
     [msg] = issues(path)
     assert msg.startswith(f"{path}:8:38: connectors[2].state.pose.x.unit: ")
     assert "unknown unit 'furlongs'" in msg
 
 
 def test_unknown_keys_and_types_are_errors_listing_what_is_expected(tmp_path: Path) -> None:
-    path = write(tmp_path, """
+    path = write(
+        tmp_path,
+        """
         gateway:
           id: gw
           colour: red
@@ -66,7 +74,8 @@ def test_unknown_keys_and_types_are_errors_listing_what_is_expected(tmp_path: Pa
           - type: sim
             robots: many
           - type: nosuch
-    """)
+    """,
+    )
     found = issues(path)
     assert any(m.startswith(f"{path}:3:11: gateway.colour: unknown key; expected one of: id,") for m in found)
     assert any(m.startswith(f"{path}:5:9: bus.mode:") and "'peer', 'client' or 'router'" in m for m in found)
@@ -83,8 +92,9 @@ def test_yaml_syntax_error_has_a_position(tmp_path: Path) -> None:
 def test_environment_substitution(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setenv("FM_ROBOTS", "4")
     monkeypatch.setenv("FM_GW", "from-env")
-    data, _ = load_yaml("x.yaml", text="a: ${FM_ROBOTS}\nb: 'id-${FM_GW}'\nc: ${FM_NOPE:-fallback}\nd: '${lower}'\n"
-                                       "e: $${FM_GW}\n")
+    data, _ = load_yaml(
+        "x.yaml", text="a: ${FM_ROBOTS}\nb: 'id-${FM_GW}'\nc: ${FM_NOPE:-fallback}\nd: '${lower}'\ne: $${FM_GW}\n"
+    )
     assert data == {"a": 4, "b": "id-from-env", "c": "fallback", "d": "${lower}", "e": "${FM_GW}"}
 
 
@@ -109,24 +119,29 @@ def test_duplicate_connector_names(tmp_path: Path) -> None:
 
 def test_validate_cli_exit_codes(tmp_path: Path) -> None:
     good = write(tmp_path, "connectors:\n  - type: sim\n")
-    ok = subprocess.run([sys.executable, "-m", "fleetmesh.gateway.cli", "validate", str(good)],
-                        capture_output=True, text=True)
+    ok = subprocess.run(
+        [sys.executable, "-m", "fleetmesh.gateway.cli", "validate", str(good)], capture_output=True, text=True
+    )
     assert ok.returncode == 0, ok.stderr
     assert "ok (1 connectors" in ok.stdout
     bad = tmp_path / "bad.yaml"
     bad.write_text("connectors:\n  - type: sim\n    rate: -1\n", encoding="utf-8")
-    res = subprocess.run([sys.executable, "-m", "fleetmesh.gateway.cli", "validate", str(bad)],
-                         capture_output=True, text=True)
+    res = subprocess.run(
+        [sys.executable, "-m", "fleetmesh.gateway.cli", "validate", str(bad)], capture_output=True, text=True
+    )
     assert res.returncode == 1
     assert f"{bad}:3:11: connectors[0].rate:" in res.stderr
 
 
 def test_include_reuses_a_block_and_errors_name_the_included_file(tmp_path: Path) -> None:
     (tmp_path / "fleet.yaml").write_text("connectors:\n  - type: sim\n    robots: 2\n  - type: sim\n    rate: fast\n")
-    main = write(tmp_path, """
+    main = write(
+        tmp_path,
+        """
         connectors:
           - !include fleet.yaml#/connectors/0
-    """)
+    """,
+    )
     cfg = load_config(main, registry())
     assert cfg.connectors[0].robots == 2  # type: ignore[attr-defined]
     bad = tmp_path / "bad.yaml"
@@ -141,11 +156,14 @@ def test_include_reuses_a_block_and_errors_name_the_included_file(tmp_path: Path
 
 def test_merge_include_lets_local_keys_override(tmp_path: Path) -> None:
     (tmp_path / "fleet.yaml").write_text("connectors:\n  - {type: sim, fleet: a, robots: 2, rate: 5}\n")
-    main = write(tmp_path, """
+    main = write(
+        tmp_path,
+        """
         connectors:
           - <<: !include fleet.yaml#/connectors/0
             fleet: b
             name: copy
-    """)
+    """,
+    )
     [cfg] = load_config(main, registry()).connectors
     assert (cfg.fleet, cfg.name, cfg.robots, cfg.rate) == ("b", "copy", 2, 5)  # type: ignore[attr-defined]

@@ -53,13 +53,16 @@ async def test_down_after_offline_after_failures_until_one_success(context: Conn
     assert (robot.failures, robot.down, robot.online) == (0, False, True)
 
 
-@pytest.mark.parametrize(("module", "root"), [
-    ("fleetmesh.connectors.rest.errors", "RestError"),
-    ("fleetmesh.connectors.mqtt.errors", "MQTTError"),
-    ("fleetmesh.connectors.tcp.errors", "TcpError"),
-    ("fleetmesh.connectors.modbus.errors", "ModbusConnectorError"),
-    ("fleetmesh.connectors.ros2.errors", "Ros2Error"),
-])
+@pytest.mark.parametrize(
+    ("module", "root"),
+    [
+        ("fleetmesh.connectors.rest.errors", "RestError"),
+        ("fleetmesh.connectors.mqtt.errors", "MQTTError"),
+        ("fleetmesh.connectors.tcp.errors", "TcpError"),
+        ("fleetmesh.connectors.modbus.errors", "ModbusConnectorError"),
+        ("fleetmesh.connectors.ros2.errors", "Ros2Error"),
+    ],
+)
 def test_every_connector_error_has_the_one_base_and_a_category(module: str, root: str) -> None:
     mod = importlib.import_module(module)
     classes = [getattr(mod, name) for name in mod.__all__ if isinstance(getattr(mod, name), type)]
@@ -96,7 +99,10 @@ def test_a_service_gets_its_own_config_model_from_the_base() -> None:
     # a block validated by another model is validated again by the service's Config: its checks ran
     again = _EveryService(_OtherConfig(type="every", name="tick", site="hall", every=3.0))
     assert type(again.config) is _EveryConfig and (again.config.every, again.config.site, again.name) == (
-        3.0, "hall", "tick")
+        3.0,
+        "hall",
+        "tick",
+    )
     with pytest.raises(ValidationError, match="greater than 0"):
         _EveryService(_OtherConfig(type="every", name="tick", site="hall", every=-1.0))
     with pytest.raises(ValidationError, match="site"):

@@ -10,8 +10,12 @@ TREES = ("gateway", "connectors", "services", "schemas", "examples", "bench", "t
 
 
 def python_files() -> list[Path]:
-    return [p for tree in TREES for p in (REPO / tree).rglob("*.py")
-            if "node_modules" not in p.parts and ".venv" not in p.parts]
+    return [
+        p
+        for tree in TREES
+        for p in (REPO / tree).rglob("*.py")
+        if "node_modules" not in p.parts and ".venv" not in p.parts
+    ]
 
 
 def test_timeouts_use_asyncio_timeout_not_wait_for() -> None:

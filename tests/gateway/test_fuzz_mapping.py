@@ -38,22 +38,29 @@ STATE: dict[str, Any] = {
     "velocity.angular": {"path": "w", "type": "int", "unit": "deg/s", "optional": True},
     "battery.percent": {"path": "batt", "unit": "fraction", "optional": True},
     "battery.charging": {"path": "charging", "type": "bool", "optional": True},
-    "operational_state": {"first": [
-        {"when": {"path": "estop"}, "const": "emergency_stop"},
-        {"when": {"path": "errs", "any": {"path": "level", "equals": "FATAL"}}, "const": "error"},
-        {"when": {"path": "mode", "in": [3, "PAUSED"]}, "const": "paused"},
-        {"path": "mode", "map": {1: "idle", 2: "moving", "x": "nonsense"}, "default": "unknown"},
-    ]},
-    "errors": {"path": "errs", "optional": True,
-               "each": {"code": {"path": "code", "type": "str"}, "message": {"path": "msg", "default": ""}}},
+    "operational_state": {
+        "first": [
+            {"when": {"path": "estop"}, "const": "emergency_stop"},
+            {"when": {"path": "errs", "any": {"path": "level", "equals": "FATAL"}}, "const": "error"},
+            {"when": {"path": "mode", "in": [3, "PAUSED"]}, "const": "paused"},
+            {"path": "mode", "map": {1: "idle", 2: "moving", "x": "nonsense"}, "default": "unknown"},
+        ]
+    },
+    "errors": {
+        "path": "errs",
+        "optional": True,
+        "each": {"code": {"path": "code", "type": "str"}, "message": {"path": "msg", "default": ""}},
+    },
     "task_id": {"path": "job", "type": "str", "optional": True},
     "extra.raw": {"path": "raw", "optional": True},
     "extra.second": {"path": "list[1]", "optional": True},
 }
 TELEMETRY: dict[str, Any] = {
-    "env": {"temp": {"path": "temp", "symbol": "degC", "optional": True},
-            "volts": {"path": "mv", "unit": "mV", "optional": True},
-            "label": {"path": "label", "optional": True}},
+    "env": {
+        "temp": {"path": "temp", "symbol": "degC", "optional": True},
+        "volts": {"path": "mv", "unit": "mV", "optional": True},
+        "label": {"path": "label", "optional": True},
+    },
 }
 
 
@@ -123,32 +130,73 @@ def feed() -> Iterator[Feed]:
     f.close()
 
 
-number = (st.floats() | st.integers() | st.sampled_from([1e308, -1e308, 2**63, 2**64, 10**400, -(10**400)])
-          | st.sampled_from(["12", "-3.5", "1e999", "nan", "inf", "", "abc", " 7 "]))
+number = (
+    st.floats()
+    | st.integers()
+    | st.sampled_from([1e308, -1e308, 2**63, 2**64, 10**400, -(10**400)])
+    | st.sampled_from(["12", "-3.5", "1e999", "nan", "inf", "", "abc", " 7 "])
+)
 scalar = st.none() | st.booleans() | number | st.text(max_size=12)
-anything = st.recursive(scalar, lambda c: st.lists(c, max_size=3) | st.dictionaries(st.text(max_size=6), c, max_size=3),
-                        max_leaves=12)
+anything = st.recursive(
+    scalar, lambda c: st.lists(c, max_size=3) | st.dictionaries(st.text(max_size=6), c, max_size=3), max_leaves=12
+)
 field = number | anything
 finite = st.floats(allow_nan=False, allow_infinity=False, min_value=-1e6, max_value=1e6) | st.integers(-9999, 9999)
-plausible = st.fixed_dictionaries({
-    "pos": st.fixed_dictionaries({"x": finite | number, "y": finite}, optional={"t": finite | field}),
-}, optional={
-    "v": finite | field, "w": finite | field, "batt": st.floats(0, 1) | field, "charging": st.booleans() | field,
-    "mode": st.sampled_from([1, 2, 3, "1", "PAUSED", "x", 9]) | field, "job": st.text(max_size=5) | field,
-    "errs": st.lists(st.fixed_dictionaries({"code": st.integers() | st.text(max_size=4)},
-                                           optional={"level": st.sampled_from(["FATAL", "WARN"]), "msg": field}),
-                     max_size=2),
-    "estop": st.booleans(), "raw": anything, "list": anything, "temp": finite | field, "mv": finite | field,
-    "label": st.text(max_size=6) | field,
-})
-wild = st.fixed_dictionaries({}, optional={
-    "pos": st.fixed_dictionaries({}, optional={"x": field, "y": field, "t": field}) | anything,
-    "v": field, "w": field, "batt": field, "charging": field, "estop": field, "mode": field, "job": field,
-    "errs": st.lists(st.fixed_dictionaries({}, optional={"level": st.sampled_from(["FATAL", "WARN"]) | anything,
-                                                        "code": field, "msg": field}) | anything, max_size=3)
+plausible = st.fixed_dictionaries(
+    {
+        "pos": st.fixed_dictionaries({"x": finite | number, "y": finite}, optional={"t": finite | field}),
+    },
+    optional={
+        "v": finite | field,
+        "w": finite | field,
+        "batt": st.floats(0, 1) | field,
+        "charging": st.booleans() | field,
+        "mode": st.sampled_from([1, 2, 3, "1", "PAUSED", "x", 9]) | field,
+        "job": st.text(max_size=5) | field,
+        "errs": st.lists(
+            st.fixed_dictionaries(
+                {"code": st.integers() | st.text(max_size=4)},
+                optional={"level": st.sampled_from(["FATAL", "WARN"]), "msg": field},
+            ),
+            max_size=2,
+        ),
+        "estop": st.booleans(),
+        "raw": anything,
+        "list": anything,
+        "temp": finite | field,
+        "mv": finite | field,
+        "label": st.text(max_size=6) | field,
+    },
+)
+wild = (
+    st.fixed_dictionaries(
+        {},
+        optional={
+            "pos": st.fixed_dictionaries({}, optional={"x": field, "y": field, "t": field}) | anything,
+            "v": field,
+            "w": field,
+            "batt": field,
+            "charging": field,
+            "estop": field,
+            "mode": field,
+            "job": field,
+            "errs": st.lists(
+                st.fixed_dictionaries(
+                    {}, optional={"level": st.sampled_from(["FATAL", "WARN"]) | anything, "code": field, "msg": field}
+                )
+                | anything,
+                max_size=3,
+            )
             | anything,
-    "raw": anything, "list": anything, "temp": field, "mv": field, "label": field,
-}) | anything
+            "raw": anything,
+            "list": anything,
+            "temp": field,
+            "mv": field,
+            "label": field,
+        },
+    )
+    | anything
+)
 vendor_doc = st.integers(0, 3).flatmap(lambda i: wild if i == 0 else plausible)  # mostly near-valid
 
 

@@ -40,9 +40,11 @@ def sim(name: str = "good") -> str:
 
 
 def gateway_yaml(port: int, connectors: str, extra: str = "", metrics: str = "") -> str:
-    return (f"gateway: {{id: health-test, restart: {{initial: 0.1, maximum: 0.3}}}}\n"
-            f"metrics: {{listen: \"127.0.0.1:{port}\"{metrics}}}\n"
-            f"connectors:\n{connectors}{extra}")
+    return (
+        f"gateway: {{id: health-test, restart: {{initial: 0.1, maximum: 0.3}}}}\n"
+        f'metrics: {{listen: "127.0.0.1:{port}"{metrics}}}\n'
+        f"connectors:\n{connectors}{extra}"
+    )
 
 
 async def probe(port: int, path: str) -> tuple[int, dict[str, Any]]:
@@ -53,8 +55,9 @@ async def probe(port: int, path: str) -> tuple[int, dict[str, Any]]:
 
 async def cli_status(endpoint: str, *args: str) -> tuple[int, str]:
     """``fleetmesh status`` in another process, while this test's loop keeps the gateway running."""
-    proc = await asyncio.create_subprocess_exec(*CLI, "status", "-e", endpoint, *args,
-                                                stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.STDOUT)
+    proc = await asyncio.create_subprocess_exec(
+        *CLI, "status", "-e", endpoint, *args, stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.STDOUT
+    )
     out, _ = await proc.communicate()
     assert proc.returncode is not None
     return proc.returncode, out.decode()
@@ -65,8 +68,15 @@ async def test_ready_after_start_and_the_same_on_the_bus() -> None:
     async with running_gateway(gateway_yaml(port, sim())) as gw, consumer_bus(gw) as bus:
         status, ready = await probe(port, "/readyz")
         assert (status, ready["ready"], ready["problems"]) == (200, True, [])
-        assert ready["connectors"] == {"good": {"state": "running", "for_seconds": ready["connectors"]["good"]
-                                                ["for_seconds"], "restarts": 0, "robots": 2, "online": 2}}
+        assert ready["connectors"] == {
+            "good": {
+                "state": "running",
+                "for_seconds": ready["connectors"]["good"]["for_seconds"],
+                "restarts": 0,
+                "robots": 2,
+                "online": 2,
+            }
+        }
         status, health = await probe(port, "/healthz")
         assert (status, health["healthy"]) == (200, True)
         assert 0 <= health["loop_lag_worst_seconds"] < 5
@@ -98,8 +108,10 @@ def taken_port() -> Iterator[socket.socket]:
 async def test_not_ready_while_a_connector_cannot_start_and_ready_once_it_can(taken_port: socket.socket) -> None:
     port = free_port()
     busy = taken_port.getsockname()[1]
-    pushy = (f"  - type: rest\n    name: pushy\n    fleet: pushed\n    robots: [p1]\n"
-             f"    push: {{port: {busy}, state: {{pose.x: {{path: x}}, pose.y: {{path: y}}}}}}\n")
+    pushy = (
+        f"  - type: rest\n    name: pushy\n    fleet: pushed\n    robots: [p1]\n"
+        f"    push: {{port: {busy}, state: {{pose.x: {{path: x}}, pose.y: {{path: y}}}}}}\n"
+    )
     async with running_gateway(gateway_yaml(port, sim() + pushy)) as gw:
         await wait_until(lambda: gw.contexts["pushy"].counters.restarts >= 1, message="a crash")
         status, ready = await probe(port, "/readyz")
@@ -110,8 +122,11 @@ async def test_not_ready_while_a_connector_cannot_start_and_ready_once_it_can(ta
         assert ready["connectors"]["pushy"]["state"] == "crashed"
         assert (await probe(port, "/healthz"))[0] == 200  # alive all the same: a restart would not help
         scraped = await http_get(f"http://127.0.0.1:{port}/metrics")
-        samples = {(m.name, tuple(sorted(m.labels.items()))): m.value
-                   for f in text_string_to_metric_families(scraped.body.decode()) for m in f.samples}
+        samples = {
+            (m.name, tuple(sorted(m.labels.items()))): m.value
+            for f in text_string_to_metric_families(scraped.body.decode())
+            for m in f.samples
+        }
         assert samples[("fleetmesh_gateway_ready", ())] == 0
         assert samples[("fleetmesh_connector_restarts_total", (("connector", "pushy"),))] >= 1
         assert samples[("fleetmesh_connector_restarts_total", (("connector", "good"),))] == 0
@@ -132,8 +147,10 @@ async def test_not_ready_while_a_connector_cannot_start_and_ready_once_it_can(ta
 async def test_not_ready_while_an_egress_is_stalled(tmp_path: Path, platform: Platform) -> None:
     port = free_port()
     platform.status = 503  # the platform answers, but takes nothing: delivery is retried, rows pile up
-    egress = (f"platforms:\n  - id: wms\n    egress:\n      type: webhook\n      url: {platform.url}\n"
-              f"      backoff: {{initial: 0.05, maximum: 0.1}}\n      buffer: {{path: {tmp_path}/wms.sqlite}}\n")
+    egress = (
+        f"platforms:\n  - id: wms\n    egress:\n      type: webhook\n      url: {platform.url}\n"
+        f"      backoff: {{initial: 0.05, maximum: 0.1}}\n      buffer: {{path: {tmp_path}/wms.sqlite}}\n"
+    )
     async with running_gateway(gateway_yaml(port, sim(), egress, ", egress_stall_after: 1.0")) as gw:
 
         async def readyz() -> tuple[int, dict[str, Any]]:
@@ -222,8 +239,10 @@ def test_a_missing_certificate_is_a_config_error(tmp_path: Path) -> None:
 
 async def test_not_ready_until_the_router_it_connects_to_is_up() -> None:
     port, router_port = free_port(), free_port()
-    config = (gateway_yaml(port, sim()) +
-              f"bus: {{mode: peer, listen: [tcp/127.0.0.1:{free_port()}], connect: [tcp/127.0.0.1:{router_port}]}}\n")
+    config = (
+        gateway_yaml(port, sim())
+        + f"bus: {{mode: peer, listen: [tcp/127.0.0.1:{free_port()}], connect: [tcp/127.0.0.1:{router_port}]}}\n"
+    )
     async with running_gateway(config):
         status, ready = await probe(port, "/readyz")
         assert status == 503 and ready["problems"] == [f"bus: none of tcp/127.0.0.1:{router_port} connected"]

@@ -154,8 +154,10 @@ async def test_commands_beyond_the_model_limits_are_rejected_saying_why(robot: R
         assert within.status is CommandStatus.SUCCEEDED, within.message
         edge = await client.send("f", "r1", MoveTo(pose=Pose(x=-10, y=20)))
         assert edge.status is CommandStatus.SUCCEEDED, edge.message
-        assert robot.received == [("/vel", {"v": 1.5, "w": -1.0, "t": 2.0}), ("/move", {"x": -10.0, "y": 20.0,
-                                                                                    "theta": 0.0})]
+        assert robot.received == [
+            ("/vel", {"v": 1.5, "w": -1.0, "t": 2.0}),
+            ("/move", {"x": -10.0, "y": 20.0, "theta": 0.0}),
+        ]
         stats = (await bus.get(keys.stats(gw.id)))[0].json()
         assert stats["robots"]["f/r1"]["commands"] == {"rejected": len(refused), "succeeded": 2}
 
@@ -168,12 +170,15 @@ def test_the_schema_refuses_non_finite_numbers_everywhere() -> None:
         Teleop(linear=float("inf"))
 
 
-@pytest.mark.parametrize("limits", [
-    "limits: {area: {x: [5, -5], y: [0, 1]}}",
-    "limits: {max_speed: .nan}",
-    "limits: {max_speed: 0}",
-    "limits: {top_speed: 1}",
-])
+@pytest.mark.parametrize(
+    "limits",
+    [
+        "limits: {area: {x: [5, -5], y: [0, 1]}}",
+        "limits: {max_speed: .nan}",
+        "limits: {max_speed: 0}",
+        "limits: {top_speed: 1}",
+    ],
+)
 async def test_bad_limits_are_config_errors(robot: Robot, limits: str) -> None:
     from fleetmesh.gateway.config import ConfigError
 
@@ -239,8 +244,14 @@ def target() -> Iterator[Target]:
     thread.start()
     t = Target(r)
     deadline = time.monotonic() + 60  # a bound for a stalled run, not a timing
-    while not all(h.online for h in (t.gateway.gateway.contexts["rest"].robots.get(("f", "r1")),
-                                     t.gateway.gateway.contexts["sim"].robots.get(("s", "sim-0"))) if h):
+    while not all(
+        h.online
+        for h in (
+            t.gateway.gateway.contexts["rest"].robots.get(("f", "r1")),
+            t.gateway.gateway.contexts["sim"].robots.get(("s", "sim-0")),
+        )
+        if h
+    ):
         assert time.monotonic() < deadline, "robots not online"
         time.sleep(0.05)
     yield t
@@ -249,54 +260,91 @@ def target() -> Iterator[Target]:
     r.server.server_close()
 
 
-number = (st.floats() | st.integers() | st.sampled_from([1e308, -1e308, 1e306, 2**63, 10**400, 0, -0.0])
-          | st.text(max_size=4))
+number = (
+    st.floats() | st.integers() | st.sampled_from([1e308, -1e308, 1e306, 2**63, 10**400, 0, -0.0]) | st.text(max_size=4)
+)
 scalar = st.none() | st.booleans() | number | st.text(max_size=10)
-anything = st.recursive(scalar, lambda c: st.lists(c, max_size=3) | st.dictionaries(st.text(max_size=6), c,
-                                                                                      max_size=3), max_leaves=10)
+anything = st.recursive(
+    scalar, lambda c: st.lists(c, max_size=3) | st.dictionaries(st.text(max_size=6), c, max_size=3), max_leaves=10
+)
 pose = st.fixed_dictionaries({}, optional={"x": number, "y": number, "theta": number, "frame_id": scalar})
 action = st.fixed_dictionaries(
     {"type": st.sampled_from([*ACTION_NAMES, "fly", ""]) | scalar},
-    optional={"pose": pose | anything, "linear": number, "angular": number, "duration": number,
-              "goal": st.text(max_size=8) | scalar, "station": scalar, "name": st.sampled_from(["custom", "x"]),
-              "params": st.dictionaries(st.sampled_from(["n", "a", "params"]), anything, max_size=3) | anything})
+    optional={
+        "pose": pose | anything,
+        "linear": number,
+        "angular": number,
+        "duration": number,
+        "goal": st.text(max_size=8) | scalar,
+        "station": scalar,
+        "name": st.sampled_from(["custom", "x"]),
+        "params": st.dictionaries(st.sampled_from(["n", "a", "params"]), anything, max_size=3) | anything,
+    },
+)
 command = st.fixed_dictionaries(
-    {"id": st.text(min_size=1, max_size=8), "robot_id": st.sampled_from(["r1", "sim-0", "other"]),
-     "fleet": st.sampled_from(["f", "s"]), "action": action | anything},
-    optional={"schema_version": st.sampled_from(["1.0", "2.0"]), "issuer": scalar,
-              "deadline": st.sampled_from(["2000-01-01T00:00:00Z", "2999-01-01T00:00:00Z", "now", ""]) | scalar,
-              "timestamp": scalar, "extra": anything})
+    {
+        "id": st.text(min_size=1, max_size=8),
+        "robot_id": st.sampled_from(["r1", "sim-0", "other"]),
+        "fleet": st.sampled_from(["f", "s"]),
+        "action": action | anything,
+    },
+    optional={
+        "schema_version": st.sampled_from(["1.0", "2.0"]),
+        "issuer": scalar,
+        "deadline": st.sampled_from(["2000-01-01T00:00:00Z", "2999-01-01T00:00:00Z", "now", ""]) | scalar,
+        "timestamp": scalar,
+        "extra": anything,
+    },
+)
 real = st.floats(-1e4, 1e4) | st.floats(-1e4, 1e4) | number
 plausible_action = st.one_of(
-    st.fixed_dictionaries({"type": st.just("move_to"), "pose": st.fixed_dictionaries(
-        {"x": real, "y": real}, optional={"theta": real})}),
-    st.fixed_dictionaries({"type": st.just("velocity")}, optional={"linear": real, "angular": real,
-                                                                  "duration": st.floats(0.01, 5) | number}),
+    st.fixed_dictionaries(
+        {"type": st.just("move_to"), "pose": st.fixed_dictionaries({"x": real, "y": real}, optional={"theta": real})}
+    ),
+    st.fixed_dictionaries(
+        {"type": st.just("velocity")},
+        optional={"linear": real, "angular": real, "duration": st.floats(0.01, 5) | number},
+    ),
     st.fixed_dictionaries({"type": st.sampled_from(["move_to_goal"]), "goal": st.text(max_size=8)}),
-    st.fixed_dictionaries({"type": st.sampled_from(["pause", "resume", "cancel", "dock"])},
-                          optional={"station": st.text(max_size=5)}),
-    st.fixed_dictionaries({"type": st.just("custom"), "name": st.just("custom")},
-                          optional={"params": st.dictionaries(st.sampled_from(["n", "a"]), anything, max_size=2)}),
+    st.fixed_dictionaries(
+        {"type": st.sampled_from(["pause", "resume", "cancel", "dock"])}, optional={"station": st.text(max_size=5)}
+    ),
+    st.fixed_dictionaries(
+        {"type": st.just("custom"), "name": st.just("custom")},
+        optional={"params": st.dictionaries(st.sampled_from(["n", "a"]), anything, max_size=2)},
+    ),
 )
 
 
 def plausible(robot: tuple[str, str]) -> st.SearchStrategy[bytes]:
     """A command for ``robot`` that is often valid, with hostile numbers and text mixed in."""
-    return st.fixed_dictionaries({"id": st.text(min_size=1, max_size=8), "fleet": st.just(robot[0]),
-                                  "robot_id": st.just(robot[1]), "action": plausible_action}).map(
-        lambda c: json.dumps(c).encode())
+    return st.fixed_dictionaries(
+        {
+            "id": st.text(min_size=1, max_size=8),
+            "fleet": st.just(robot[0]),
+            "robot_id": st.just(robot[1]),
+            "action": plausible_action,
+        }
+    ).map(lambda c: json.dumps(c).encode())
 
 
-payloads = (command.map(lambda c: json.dumps(c).encode())  # json writes NaN and Infinity as such
-            | anything.map(lambda v: json.dumps(v).encode()) | st.binary(max_size=64))
+payloads = (
+    command.map(lambda c: json.dumps(c).encode())  # json writes NaN and Infinity as such
+    | anything.map(lambda v: json.dumps(v).encode())
+    | st.binary(max_size=64)
+)
 ROBOTS = [("f", "r1"), ("s", "sim-0")]
 
 
 @FUZZ
-@given(robot=st.sampled_from(ROBOTS), data=st.data(),
-       attachment=st.none() | st.text(max_size=20) | st.just('{"platform": "x", "token": 1}'))
-def test_fuzz_command_payloads_on_the_bus_get_one_reply(target: Target, robot: tuple[str, str], data: st.DataObject,
-                                                        attachment: str | None) -> None:
+@given(
+    robot=st.sampled_from(ROBOTS),
+    data=st.data(),
+    attachment=st.none() | st.text(max_size=20) | st.just('{"platform": "x", "token": 1}'),
+)
+def test_fuzz_command_payloads_on_the_bus_get_one_reply(
+    target: Target, robot: tuple[str, str], data: st.DataObject, attachment: str | None
+) -> None:
     payload = data.draw(st.integers(0, 2).flatmap(lambda i: payloads if i == 0 else plausible(robot)), "payload")
     sent = len(target.robot.received)
     [answer] = target.send(keys.cmd(*robot), payload, attachment)

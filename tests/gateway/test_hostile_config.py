@@ -18,8 +18,13 @@ from fleetmesh.gateway.yamlsource import INCLUDE_DIRS_ENV, MAX_DEPTH, MAX_NODES,
 
 def validate(*paths: Path, env: dict[str, str] | None = None) -> subprocess.CompletedProcess[str]:
     """The real ``fleetmesh validate``, in its own process."""
-    return subprocess.run([sys.executable, "-m", "fleetmesh.gateway.cli", "validate", *map(str, paths)],
-                          capture_output=True, text=True, env={**os.environ, **(env or {})}, timeout=120)
+    return subprocess.run(
+        [sys.executable, "-m", "fleetmesh.gateway.cli", "validate", *map(str, paths)],
+        capture_output=True,
+        text=True,
+        env={**os.environ, **(env or {})},
+        timeout=120,
+    )
 
 
 def alias_bomb() -> str:
@@ -42,8 +47,10 @@ HOSTILE: dict[str, tuple[bytes, str]] = {
     "alias_bomb": (alias_bomb().encode(), f"more than {MAX_NODES} values once aliases are expanded"),
     "merge_bomb": (merge_bomb().encode(), f"more than {MAX_NODES} values once aliases are expanded"),
     "deep_flow": (b"gateway: " + b"[" * 5000 + b"]" * 5000 + b"\n", f"nested deeper than {MAX_DEPTH} levels"),
-    "deep_flow_map": (b"gateway: " + b"{a: " * 5000 + b"1" + b"}" * 5000 + b"\n",
-                      f"nested deeper than {MAX_DEPTH} levels"),
+    "deep_flow_map": (
+        b"gateway: " + b"{a: " * 5000 + b"1" + b"}" * 5000 + b"\n",
+        f"nested deeper than {MAX_DEPTH} levels",
+    ),
     "deep_block": ("".join(" " * i + "k:\n" for i in range(1500)).encode(), f"nested deeper than {MAX_DEPTH} levels"),
     "recursive_alias": (b"connectors: &a [*a]\n", f"nested deeper than {MAX_DEPTH} levels"),
     "not_utf8": (b"gateway:\n  id: \xff\xfe abc\n", "not UTF-8 text (byte 0xff)"),
@@ -82,15 +89,19 @@ def test_a_bomb_is_refused_where_its_expansion_passes_the_limit(tmp_path: Path) 
 
 def test_small_aliases_and_merges_still_work(tmp_path: Path) -> None:
     path = tmp_path / "gw.yaml"
-    path.write_text("base: &b {type: sim, robots: 2, fleet: a}\n"
-                    "connectors:\n  - *b\n  - {<<: *b, name: two, fleet: b}\n  - {<<: [{rate: 5}, *b], name: three}\n"
-                    .replace("base:", "x-base:"))
+    path.write_text(
+        "base: &b {type: sim, robots: 2, fleet: a}\n"
+        "connectors:\n  - *b\n  - {<<: *b, name: two, fleet: b}\n  - {<<: [{rate: 5}, *b], name: three}\n".replace(
+            "base:", "x-base:"
+        )
+    )
     data, _ = load_yaml(path)
     assert data["connectors"][1] == {"type": "sim", "robots": 2, "fleet": "b", "name": "two"}
     assert data["connectors"][2] == {"type": "sim", "robots": 2, "fleet": "a", "rate": 5, "name": "three"}
 
 
 # ---------------------------------------------------------------------------- includes
+
 
 def test_include_outside_the_config_folder_is_refused_and_never_read(tmp_path: Path) -> None:
     (tmp_path / "outside").mkdir()
@@ -99,8 +110,10 @@ def test_include_outside_the_config_folder_is_refused_and_never_read(tmp_path: P
     cfg.mkdir()
     (cfg / "link.yaml").symlink_to(tmp_path / "outside" / "other.yaml")
     main = cfg / "gw.yaml"
-    main.write_text("gateway:\n  id: !include /etc/passwd\nbus:\n  listen: !include ../outside/other.yaml#/id\n"
-                    "services: !include link.yaml#/id\n")
+    main.write_text(
+        "gateway:\n  id: !include /etc/passwd\nbus:\n  listen: !include ../outside/other.yaml#/id\n"
+        "services: !include link.yaml#/id\n"
+    )
     res = validate(main)
     assert res.returncode == 1
     assert "root:" not in res.stderr and "CONTENT-OF-ANOTHER-FILE" not in res.stderr
@@ -151,14 +164,20 @@ def test_an_include_chain_is_bounded(tmp_path: Path) -> None:
 
 # ---------------------------------------------------------------------------- secrets
 
-SECRETS = {"FM_T_ID": "hunter2 pass!", "FM_T_EP": "s3cr3t-endpoint", "FM_T_N": "s3kr1t-count",
-           "FM_T_RATE": "tooth-fairy"}
+SECRETS = {
+    "FM_T_ID": "hunter2 pass!",
+    "FM_T_EP": "s3cr3t-endpoint",
+    "FM_T_N": "s3kr1t-count",
+    "FM_T_RATE": "tooth-fairy",
+}
 
 
 def test_validate_never_prints_a_substituted_value(tmp_path: Path) -> None:
     path = tmp_path / "gw.yaml"
-    path.write_text('gateway:\n  id: "${FM_T_ID}"\nbus:\n  listen: ["${FM_T_EP}"]\n'
-                    "connectors:\n  - type: sim\n    robots: ${FM_T_N}\n    rate: x-${FM_T_RATE}-y\n")
+    path.write_text(
+        'gateway:\n  id: "${FM_T_ID}"\nbus:\n  listen: ["${FM_T_EP}"]\n'
+        "connectors:\n  - type: sim\n    robots: ${FM_T_N}\n    rate: x-${FM_T_RATE}-y\n"
+    )
     res = validate(path, env=SECRETS)
     assert res.returncode == 1
     for name, value in SECRETS.items():

@@ -26,8 +26,24 @@ from fleetmesh.gateway.testing import (
     wait_until,
 )
 
-HOSTILE_IDS: list[Any] = ["a/b", "*", "$*", "**", "", " ", "a b", "é", "\udcff", "abc\n", "x" * 300, "a?b",
-                          "-lead", b"bytes", 7, None]
+HOSTILE_IDS: list[Any] = [
+    "a/b",
+    "*",
+    "$*",
+    "**",
+    "",
+    " ",
+    "a b",
+    "é",
+    "\udcff",
+    "abc\n",
+    "x" * 300,
+    "a?b",
+    "-lead",
+    b"bytes",
+    7,
+    None,
+]
 
 
 class IdConfig(ConnectorConfig):
@@ -55,7 +71,8 @@ class IdConnector(Connector):
 
 
 async def test_unusable_and_surplus_ids_are_refused_typed_counted_and_logged_once(
-        caplog: pytest.LogCaptureFixture) -> None:
+    caplog: pytest.LogCaptureFixture,
+) -> None:
     IdConnector.outcomes, IdConnector.done = [], False
     caplog.set_level(logging.WARNING, "fleetmesh.connector.ids")
     config = "connectors: [{type: ids, fleet: f, max_robots: 3}]"
@@ -64,8 +81,13 @@ async def test_unusable_and_surplus_ids_are_refused_typed_counted_and_logged_onc
         stats = (await bus.get(keys.stats(gw.id)))[0].json()
         assert sorted(r for _, r in gw.contexts["ids"].robots) == ["ok-1", "ok-2", "ok-3"]
         assert gw.contexts["ids"].connector is gw.connectors[0]  # still the same run: nothing crashed
-    assert IdConnector.outcomes == [*((rid, "robot_id") for rid in HOSTILE_IDS), ("ok-1", "made"),
-                                    ("ok-2", "made"), ("ok-3", "made"), ("ok-4", "max_robots")]
+    assert IdConnector.outcomes == [
+        *((rid, "robot_id") for rid in HOSTILE_IDS),
+        ("ok-1", "made"),
+        ("ok-2", "made"),
+        ("ok-3", "made"),
+        ("ok-4", "max_robots"),
+    ]
     assert stats["connectors"]["ids"]["rejected"] == {"robot_id": len(HOSTILE_IDS), "max_robots": 1}
     assert stats["connectors"]["ids"]["restarts"] == 0
     refused = [r.getMessage() for r in caplog.records if "rejected (robot_id)" in r.getMessage()]
@@ -73,9 +95,9 @@ async def test_unusable_and_surplus_ids_are_refused_typed_counted_and_logged_onc
     assert "x" * 100 not in caplog.text  # a long id is cut short in the log
 
 
-
 async def test_many_ids_on_one_mqtt_filter_are_bounded_by_max_robots(
-        broker: Broker, caplog: pytest.LogCaptureFixture) -> None:
+    broker: Broker, caplog: pytest.LogCaptureFixture
+) -> None:
     caplog.set_level(logging.WARNING, "fleetmesh.connector.m")
     config = f"""
         gateway: {{id: gw-many}}
@@ -96,8 +118,13 @@ async def test_many_ids_on_one_mqtt_filter_are_bounded_by_max_robots(
         pub.connect(broker.host, broker.port)
         pub.loop_start()
         try:
-            await wait_until(lambda: pub.publish("robots/r0/state", '{"x": 1, "y": 2}', qos=1)
-                             and "r0" in {r for _, r in gw.contexts["m"].robots}, message="subscribed")
+            await wait_until(
+                lambda: (
+                    pub.publish("robots/r0/state", '{"x": 1, "y": 2}', qos=1)
+                    and "r0" in {r for _, r in gw.contexts["m"].robots}
+                ),
+                message="subscribed",
+            )
             for i in range(1, 300):
                 pub.publish(f"robots/r{i}/state", '{"x": 1, "y": 2}', qos=1).wait_for_publish(5)
             pub.publish("robots/r0/state", '{"x": 3, "y": 4}', qos=1).wait_for_publish(5)
@@ -108,6 +135,7 @@ async def test_many_ids_on_one_mqtt_filter_are_bounded_by_max_robots(
 
             counters = await wait_until(settled, message="260 refused")
             assert len(gw.contexts["m"].robots) == 40
+
             def r0_moved() -> bool:
                 state = gw.contexts["m"].robots[("f", "r0")].last_state
                 return state is not None and state.pose is not None and state.pose.x == 3
@@ -136,7 +164,6 @@ async def test_rest_push_from_unknown_robots_is_bounded(post: Callable[[str, byt
         assert codes == [204, 204, 422, 422, 422]
         assert len(gw.contexts["p"].robots) == 2
         assert gw.stats.connectors["p"].rejected == {"max_robots": 3}
-
 
 
 def test_a_sim_with_more_robots_than_max_robots_is_a_config_error() -> None:

@@ -74,10 +74,8 @@ HOSTILE_DOCS = [
 ]
 """Each must be refused as a whole: its state and its telemetry."""
 
-STATE = ("{pose.x: {path: x, unit: km}, pose.y: y, extra.seq: seq, "
-         "extra.tags: {path: tags, optional: true}}")
+STATE = "{pose.x: {path: x, unit: km}, pose.y: y, extra.seq: seq, extra.tags: {path: tags, optional: true}}"
 TELEMETRY = "{t: {v: {path: v, optional: true}}}"
-
 
 
 async def test_mqtt_payloads_with_non_finite_numbers_are_rejected_and_counted(broker: Broker) -> None:
@@ -102,13 +100,17 @@ async def test_mqtt_payloads_with_non_finite_numbers_are_rejected_and_counted(br
         pub.loop_start()
         try:
             good = '{"x": 0.5, "y": 2, "seq": 100, "v": 3.5}'
-            await wait_until(lambda: _published(pub, good) and record.docs("/r1/state"), timeout=15,
-                             message="the connector subscribed and publishing")
+            await wait_until(
+                lambda: _published(pub, good) and record.docs("/r1/state"),
+                timeout=15,
+                message="the connector subscribed and publishing",
+            )
             for doc in HOSTILE_DOCS:
                 _published(pub, doc)
             _published(pub, good.replace("100", "101"))
-            await wait_until(lambda: any(d["extra"]["seq"] == 101 for d in record.docs("/r1/state")),
-                             message="the last good state")
+            await wait_until(
+                lambda: any(d["extra"]["seq"] == 101 for d in record.docs("/r1/state")), message="the last good state"
+            )
             stats = await _stats(bus, gw.id)
         finally:
             pub.loop_stop()
@@ -151,7 +153,6 @@ async def test_rest_pushes_with_non_finite_numbers_are_refused_and_counted(post:
     assert [d["extra"]["seq"] for d in record.docs("/r1/state")] == [100]
     not_json = sum(not _strict_json(doc) for doc in HOSTILE_DOCS)
     assert stats["robots"]["f/r1"]["rejected"] == {"non_finite": len(HOSTILE_DOCS) - not_json, "bad_json": not_json}
-
 
 
 def _strict_json(doc: str) -> bool:

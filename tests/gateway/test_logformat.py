@@ -42,8 +42,12 @@ connectors:
     robots: [p1]
     push: {{port: {busy}, state: {{pose.x: {{path: x}}, pose.y: {{path: y}}}}}}
 """)
-        run = subprocess.run([*CLI, "run", str(config), "--duration", "3.5", "--log-format", "json"],
-                             capture_output=True, text=True, timeout=60)
+        run = subprocess.run(
+            [*CLI, "run", str(config), "--duration", "3.5", "--log-format", "json"],
+            capture_output=True,
+            text=True,
+            timeout=60,
+        )
     assert run.returncode == 0, run.stderr
     assert run.stdout == ""
     lines = [json.loads(line) for line in run.stderr.splitlines()]  # a line that is not JSON fails here
@@ -95,8 +99,9 @@ async def test_fields_bound_to_a_task_stay_in_that_task() -> None:
         await asyncio.sleep(0)
         seen[name] = json.loads(fmt.format(_record("m")))
 
-    await asyncio.gather(asyncio.create_task(work("a", connector="a")),
-                         asyncio.create_task(work("b", connector="b", robot="f/r")))
+    await asyncio.gather(
+        asyncio.create_task(work("a", connector="a")), asyncio.create_task(work("b", connector="b", robot="f/r"))
+    )
     assert (seen["a"]["connector"], seen["a"]["robot"]) == ("a", None)
     assert (seen["b"]["connector"], seen["b"]["robot"]) == ("b", "f/r")
     assert json.loads(fmt.format(_record("m")))["connector"] is None  # nothing leaked into this task

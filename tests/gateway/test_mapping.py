@@ -28,8 +28,10 @@ MIR_LIKE = {
     "battery.percent": {"path": "battery_percentage"},
     "operational_state": {"path": "state_id", "map": {3: "idle", 4: "paused", 5: "moving"}, "default": "unknown"},
     "task_id": {"path": "mission_text", "optional": True},
-    "errors": {"path": "errors", "each": {"code": {"path": "code", "type": "str"}, "message": "description",
-                                          "severity": {"const": "fatal"}}},
+    "errors": {
+        "path": "errors",
+        "each": {"code": {"path": "code", "type": "str"}, "message": "description", "severity": {"const": "fatal"}},
+    },
     "vendor": {"const": "MiR"},
     "extra.module": {"path": "errors[0].module", "optional": True},
 }
@@ -88,13 +90,15 @@ def test_non_numeric_value_is_an_error() -> None:
 
 
 def test_scale_offset_then_unit_and_context_paths() -> None:
-    m = compile_mapping({
-        "battery.percent": {"path": "raw", "scale": 0.1},
-        "battery.voltage": {"path": "mv", "unit": "mV"},
-        "pose.x": {"path": "x", "scale": 10, "offset": 5, "unit": "mm"},
-        "extra.id": {"path": "$topic[2]"},
-        "battery.charging": {"path": "chg", "type": "bool"},
-    })
+    m = compile_mapping(
+        {
+            "battery.percent": {"path": "raw", "scale": 0.1},
+            "battery.voltage": {"path": "mv", "unit": "mV"},
+            "pose.x": {"path": "x", "scale": 10, "offset": 5, "unit": "mm"},
+            "extra.id": {"path": "$topic[2]"},
+            "battery.charging": {"path": "chg", "type": "bool"},
+        }
+    )
     out = m({"raw": 875, "mv": 48200, "x": 100, "chg": "yes"}, {"topic": ["uagv", "v2", "agv-7"]})
     assert out["battery"] == {"percent": 87.5, "voltage": 48.2, "charging": True}
     assert out["pose"]["x"] == pytest.approx(1.005)
@@ -119,9 +123,15 @@ def test_state_validation_errors_become_mapping_errors() -> None:
 
 
 def test_telemetry_readings_get_si_units() -> None:
-    tel = TelemetryNormalizer({"air": {"pm2_5": {"path": "pm25", "symbol": "ug/m3"},
-                                       "temperature": {"path": "t", "scale": 0.1, "symbol": "degC"},
-                                       "range": {"path": "d", "unit": "mm"}}})
+    tel = TelemetryNormalizer(
+        {
+            "air": {
+                "pm2_5": {"path": "pm25", "symbol": "ug/m3"},
+                "temperature": {"path": "t", "scale": 0.1, "symbol": "degC"},
+                "range": {"path": "d", "unit": "mm"},
+            }
+        }
+    )
     [msg] = tel({"pm25": 12, "t": 215, "d": 1500}, {}, robot_id="s1", fleet="sensors")
     readings = {r.name: (r.value, r.unit) for r in msg.model().readings}
     assert readings == {"pm2_5": (12, "ug/m3"), "temperature": (21.5, "degC"), "range": (1.5, "m")}
@@ -133,8 +143,15 @@ def test_units_are_inverse() -> None:
 
 
 def test_templates_keep_types_and_convert_units() -> None:
-    t = Template({"x": "${pose.x|mm|int}", "goal": "goto ${goal}", "n": 3, "lit": "$${not}",
-                  "list": ["${id}", "${missing?none}"]})
+    t = Template(
+        {
+            "x": "${pose.x|mm|int}",
+            "goal": "goto ${goal}",
+            "n": 3,
+            "lit": "$${not}",
+            "list": ["${id}", "${missing?none}"],
+        }
+    )
     out = t.render({"pose": {"x": 1.2345}, "goal": "dock_1", "id": "c1"})
     assert out == {"x": 1234, "goal": "goto dock_1", "n": 3, "lit": "${not}", "list": ["c1", "none"]}
     with pytest.raises(MappingError, match="goal"):
@@ -144,15 +161,42 @@ def test_templates_keep_types_and_convert_units() -> None:
     assert Template("${pose.theta|deg|round:1}").render({"pose": {"theta": math.pi}}) == 180.0
 
 
-@pytest.mark.parametrize("value", [12, -3, 0, 2**63 - 1, 21.5, 1e16, 1e-7, 0.1 + 0.2, float("nan"), float("inf"),
-                                   True, False, "ok", "", "é\u2028\"\\", 2**70, {"nested": 1}, [1, 2]])
+@pytest.mark.parametrize(
+    "value",
+    [
+        12,
+        -3,
+        0,
+        2**63 - 1,
+        21.5,
+        1e16,
+        1e-7,
+        0.1 + 0.2,
+        float("nan"),
+        float("inf"),
+        True,
+        False,
+        "ok",
+        "",
+        'é\u2028"\\',
+        2**70,
+        {"nested": 1},
+        [1, 2],
+    ],
+)
 def test_telemetry_json_is_the_models_json(value: object) -> None:
     """The direct JSON path writes what validating and serializing the model would, byte for byte;
     what the model refuses is still refused, with its reason."""
     tel = TelemetryNormalizer({"s": {"v": {"path": "v"}, "w": {"path": "w", "symbol": "%"}}})
     try:
-        expected = Telemetry.model_validate({"robot_id": "r", "fleet": "f", "name": "s", "readings": [
-            {"name": "v", "value": value}, {"name": "w", "value": 1, "unit": "%"}]})
+        expected = Telemetry.model_validate(
+            {
+                "robot_id": "r",
+                "fleet": "f",
+                "name": "s",
+                "readings": [{"name": "v", "value": value}, {"name": "w", "value": 1, "unit": "%"}],
+            }
+        )
     except ValidationError:
         with pytest.raises(MappingError, match=r"telemetry s: readings\.0\.value"):
             tel({"v": value, "w": 1}, {}, robot_id="r", fleet="f")
@@ -173,32 +217,39 @@ def test_telemetry_json_with_a_whole_second_timestamp(monkeypatch: pytest.Monkey
 
 
 VDA_LIKE_STATE = {
-    "operational_state": {"first": [
-        {"when": {"path": "safetyState.eStop", "not_in": ["NONE"]}, "const": "emergency_stop"},
-        {"when": {"path": "errors", "any": {"path": "errorLevel", "equals": "FATAL"}}, "const": "error"},
-        {"when": {"path": "operatingMode", "in": ["MANUAL", "SERVICE"]}, "const": "manual"},
-        {"when": {"path": "paused"}, "const": "paused"},
-        {"when": [{"path": "driving"}, {"path": "nodeStates"}], "const": "moving"},
-        {"when": {"path": "nodeStates"}, "const": "waiting"},
-        {"const": "idle"},
-    ]},
-    "battery.percent": {"first": [
-        {"when": {"path": "batteryState.batteryCharge", "missing": True}, "path": "soc", "scale": 100},
-        {"path": "batteryState.batteryCharge"},
-    ]},
+    "operational_state": {
+        "first": [
+            {"when": {"path": "safetyState.eStop", "not_in": ["NONE"]}, "const": "emergency_stop"},
+            {"when": {"path": "errors", "any": {"path": "errorLevel", "equals": "FATAL"}}, "const": "error"},
+            {"when": {"path": "operatingMode", "in": ["MANUAL", "SERVICE"]}, "const": "manual"},
+            {"when": {"path": "paused"}, "const": "paused"},
+            {"when": [{"path": "driving"}, {"path": "nodeStates"}], "const": "moving"},
+            {"when": {"path": "nodeStates"}, "const": "waiting"},
+            {"const": "idle"},
+        ]
+    },
+    "battery.percent": {
+        "first": [
+            {"when": {"path": "batteryState.batteryCharge", "missing": True}, "path": "soc", "scale": 100},
+            {"path": "batteryState.batteryCharge"},
+        ]
+    },
 }
 
 
-@pytest.mark.parametrize(("doc", "expected"), [
-    ({"safetyState": {"eStop": "MANUAL"}, "errors": [{"errorLevel": "FATAL"}], "paused": True}, "emergency_stop"),
-    ({"safetyState": {"eStop": "NONE"}, "errors": [{"errorLevel": "WARNING"}, {"errorLevel": "FATAL"}]}, "error"),
-    ({"errors": [{"errorLevel": "WARNING"}], "operatingMode": "SERVICE", "paused": True}, "manual"),
-    ({"operatingMode": "AUTOMATIC", "paused": True, "driving": True}, "paused"),
-    ({"paused": False, "driving": True, "nodeStates": [{"nodeId": "n1"}]}, "moving"),
-    ({"driving": True, "nodeStates": []}, "idle"),  # every condition of a list must hold
-    ({"driving": False, "nodeStates": [{"nodeId": "n1"}]}, "waiting"),
-    ({"safetyState": {}, "errors": "not a list"}, "idle"),
-])
+@pytest.mark.parametrize(
+    ("doc", "expected"),
+    [
+        ({"safetyState": {"eStop": "MANUAL"}, "errors": [{"errorLevel": "FATAL"}], "paused": True}, "emergency_stop"),
+        ({"safetyState": {"eStop": "NONE"}, "errors": [{"errorLevel": "WARNING"}, {"errorLevel": "FATAL"}]}, "error"),
+        ({"errors": [{"errorLevel": "WARNING"}], "operatingMode": "SERVICE", "paused": True}, "manual"),
+        ({"operatingMode": "AUTOMATIC", "paused": True, "driving": True}, "paused"),
+        ({"paused": False, "driving": True, "nodeStates": [{"nodeId": "n1"}]}, "moving"),
+        ({"driving": True, "nodeStates": []}, "idle"),  # every condition of a list must hold
+        ({"driving": False, "nodeStates": [{"nodeId": "n1"}]}, "waiting"),
+        ({"safetyState": {}, "errors": "not a list"}, "idle"),
+    ],
+)
 def test_first_takes_the_first_case_whose_conditions_hold(doc: dict[str, object], expected: str) -> None:
     out = compile_mapping(VDA_LIKE_STATE)({**doc, "batteryState": {"batteryCharge": 50}})
     assert out["operational_state"] == expected
@@ -208,14 +259,23 @@ def test_first_takes_the_first_case_whose_conditions_hold(doc: dict[str, object]
 def test_a_case_is_a_whole_field_spec() -> None:
     m = compile_mapping(VDA_LIKE_STATE)
     assert m({"soc": 0.5})["battery"]["percent"] == 50.0  # the 'missing' case, with its scale
-    strict = compile_mapping({"mode": {"first": [{"when": {"path": "a", "equals": 1}, "path": "code",
-                                                  "map": {7: "busy"}, "default": "other"}]}})
+    strict = compile_mapping(
+        {
+            "mode": {
+                "first": [{"when": {"path": "a", "equals": 1}, "path": "code", "map": {7: "busy"}, "default": "other"}]
+            }
+        }
+    )
     assert strict({"a": "1", "code": 7}) == {"mode": "busy"}  # equals compares as text, like map keys
     assert strict({"a": 1, "code": 8}) == {"mode": "other"}
     with pytest.raises(MappingError, match="mode: no case of 'first' holds"):
         strict({"a": 2})
-    lenient = compile_mapping({"mode": {"first": [{"when": {"path": "a"}, "const": "x"}], "optional": True},
-                               "n": {"first": [{"when": {"path": "a"}, "const": 1}], "default": 0}})
+    lenient = compile_mapping(
+        {
+            "mode": {"first": [{"when": {"path": "a"}, "const": "x"}], "optional": True},
+            "n": {"first": [{"when": {"path": "a"}, "const": 1}], "default": 0},
+        }
+    )
     assert lenient({}) == {"n": 0}
 
 
@@ -249,8 +309,10 @@ def test_a_reading_without_a_value_is_left_out() -> None:
     assert tel({}, {}, robot_id="r", fleet="f") == []  # nothing to say: no message
 
 
-@pytest.mark.parametrize(("template", "value"), [("${x|mm|int}", 1e308), ("${x|mm}", 1e306), ("${x|int}", "abc"),
-                                                 ("${x|round:2}", [1]), ("${x|fmt:d}", 1.5)])
+@pytest.mark.parametrize(
+    ("template", "value"),
+    [("${x|mm|int}", 1e308), ("${x|mm}", 1e306), ("${x|int}", "abc"), ("${x|round:2}", [1]), ("${x|fmt:d}", 1.5)],
+)
 def test_a_template_value_that_cannot_be_written_is_a_mapping_error(template: str, value: object) -> None:
     """Not an OverflowError or a TypeError out of the connector's command handler, nor an infinity sent."""
     with pytest.raises(MappingError, match="template field 'x'"):
@@ -271,5 +333,9 @@ def test_scaling_is_the_same_inline_and_after_a_coercion(raw: object) -> None:
                 m({"v": raw})
             assert info.value.reason == "non_finite"
         return
-    assert inline({"v": raw}) == coerced({"v": raw}) == text({"v": str(raw)} if raw is not True else {"v": 1}) \
+    assert (
+        inline({"v": raw})
+        == coerced({"v": raw})
+        == text({"v": str(raw)} if raw is not True else {"v": 1})
         == {"x": expected}
+    )

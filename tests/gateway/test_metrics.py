@@ -76,8 +76,7 @@ async def test_metrics_move_as_messages_flow_and_commands_are_answered(tmp_path:
         first, types = await scrape(port)
         assert value(first, "fleetmesh_gateway_info", gateway="metrics-test", version="0.1.0") == 1
         assert value(first, "fleetmesh_gateway_ready") == 1
-        assert value(first, "fleetmesh_connector_info", connector="good", type="sim", protocol="sim",
-                     fleet="demo") == 1
+        assert value(first, "fleetmesh_connector_info", connector="good", type="sim", protocol="sim", fleet="demo") == 1
         assert value(first, "fleetmesh_connector_robots", connector="good") == 3
         assert value(first, "fleetmesh_connector_robots_online", connector="good") == 3
         assert value(first, "fleetmesh_connector_robots_online", connector="bad") == 0
@@ -137,16 +136,26 @@ async def test_per_robot_series_are_opt_in_and_openmetrics_is_negotiated(tmp_pat
     async with running_gateway(config(tmp_path, port, platform, per_robot=True)) as gw, consumer_bus(gw) as bus:
         await FleetClient(bus, "wms", TOKEN).send("demo", "sim-0", Pause())
         samples, _ = await scrape(port)
-        reply = await http_get(f"http://127.0.0.1:{port}/metrics",
-                               headers={"Accept": "application/openmetrics-text; version=1.0.0"})
+        reply = await http_get(
+            f"http://127.0.0.1:{port}/metrics", headers={"Accept": "application/openmetrics-text; version=1.0.0"}
+        )
         missing = await http_get(f"http://127.0.0.1:{port}/nope")
     assert value(samples, "fleetmesh_robot_online", connector="good", robot="demo/sim-0") == 1
     assert value(samples, "fleetmesh_robot_online", connector="bad", robot="broken/sim-0") == 0
     assert value(samples, "fleetmesh_robot_messages_received_total", connector="good", robot="demo/sim-2") > 0
-    assert value(samples, "fleetmesh_robot_messages_rejected_total", connector="bad", robot="broken/sim-0",
-                 category="mapping") > 0
-    assert value(samples, "fleetmesh_robot_commands_total", connector="good", robot="demo/sim-0",
-                 status="succeeded") == 1
+    assert (
+        value(
+            samples,
+            "fleetmesh_robot_messages_rejected_total",
+            connector="bad",
+            robot="broken/sim-0",
+            category="mapping",
+        )
+        > 0
+    )
+    assert (
+        value(samples, "fleetmesh_robot_commands_total", connector="good", robot="demo/sim-0", status="succeeded") == 1
+    )
     assert reply.status == 200 and reply.headers["content-type"].startswith("application/openmetrics-text")
     names = {f.name for f in parse_openmetrics(reply.body.decode())}
     assert {"fleetmesh_connector_messages_received", "fleetmesh_robot_online"} <= names
@@ -157,14 +166,16 @@ def _exported(families: Iterable[Metric]) -> set[str]:
     """Every sample name a family can have (counter _total/_created, histogram _bucket/_sum/_count, info _info)."""
     out = set()
     for f in families:
-        suffixes = {"counter": ("_total",), "histogram": ("_bucket", "_sum", "_count", ""),
-                    "info": ("_info",)}.get(f.type, ("",))
+        suffixes = {"counter": ("_total",), "histogram": ("_bucket", "_sum", "_count", ""), "info": ("_info",)}.get(
+            f.type, ("",)
+        )
         out |= {f.name + s for s in suffixes}
     return out
 
 
-async def test_the_docs_and_the_dashboard_name_only_exported_metrics(repo: Path, tmp_path: Path,
-                                                                     platform: Platform) -> None:
+async def test_the_docs_and_the_dashboard_name_only_exported_metrics(
+    repo: Path, tmp_path: Path, platform: Platform
+) -> None:
     port = free_port()
     async with running_gateway(config(tmp_path, port, platform, per_robot=True)):
         reply = await http_get(f"http://127.0.0.1:{port}/metrics")

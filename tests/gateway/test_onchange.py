@@ -82,8 +82,13 @@ async def test_unchanged_reports_are_held_back_until_a_change_or_the_heartbeat(p
 
         assert conn.robot is not None
         conn.robot.set_offline("test")  # offline, then the next (unchanged) report brings it back at once
-        await wait_until(lambda: states()[-1].operational_state.value != "offline"
-                         and any(s.operational_state.value == "offline" for s in states()), message="back online")
+        await wait_until(
+            lambda: (
+                states()[-1].operational_state.value != "offline"
+                and any(s.operational_state.value == "offline" for s in states())
+            ),
+            message="back online",
+        )
 
         counters = gw.stats.connector(conn.name)
         telemetry = [m.model(Telemetry) for m in seen if "/telemetry/" in m.key]
@@ -95,8 +100,10 @@ async def test_unchanged_reports_are_held_back_until_a_change_or_the_heartbeat(p
 
 
 async def test_without_on_change_every_report_is_published(plugins: Registry) -> None:
-    async with running_gateway("connectors: [{type: repeat, fleet: t}]", plugins=plugins) as gw, \
-            consumer_bus(gw) as bus:
+    async with (
+        running_gateway("connectors: [{type: repeat, fleet: t}]", plugins=plugins) as gw,
+        consumer_bus(gw) as bus,
+    ):
         seen: list[Message] = []
         bus.subscribe("fleetmesh/robot/t/r1/state", seen.append)
         await wait_until(lambda: len(seen) >= 5, message="five identical states")

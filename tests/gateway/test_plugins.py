@@ -78,14 +78,16 @@ def test_a_broken_plugin_is_reported_and_does_not_stop_the_others(tmp_path: Path
     (dist / "entry_points.txt").write_text("[fleetmesh]\nbroken = fleetmesh_broken_mod\n")
     (tmp_path / "fleetmesh_broken_mod.py").write_text("raise ImportError('needs libfoo')\n")
     env = {"PYTHONPATH": str(tmp_path), "PATH": "/usr/bin:/bin"}
-    res = subprocess.run([sys.executable, "-m", "fleetmesh.gateway.cli", "plugins", "--json"],
-                         capture_output=True, text=True, env=env)
+    res = subprocess.run(
+        [sys.executable, "-m", "fleetmesh.gateway.cli", "plugins", "--json"], capture_output=True, text=True, env=env
+    )
     assert res.returncode == 0, res.stderr
     rows = {r["name"]: r for r in json.loads(res.stdout)}
     assert rows["broken"]["distribution"] == "fleetmesh-broken" and rows["broken"]["version"] == "9.9"
     assert "needs libfoo" in rows["broken"]["status"]
     assert rows["core"]["status"] == "ok"
     assert "failed to load" in res.stderr and "fleetmesh-broken" in res.stderr
-    strict = subprocess.run([sys.executable, "-m", "fleetmesh.gateway.cli", "plugins", "--strict"],
-                            capture_output=True, text=True, env=env)
+    strict = subprocess.run(
+        [sys.executable, "-m", "fleetmesh.gateway.cli", "plugins", "--strict"], capture_output=True, text=True, env=env
+    )
     assert strict.returncode == 1

@@ -96,8 +96,9 @@ async def poll_until(poller: Poller, done: Callable[[], bool]) -> None:
             await task
 
 
-def recorder(clock: Clock, outcomes: Callable[[int], Awaitable[None] | None] | None = None
-             ) -> tuple[list[float], Callable[[], Awaitable[None]]]:
+def recorder(
+    clock: Clock, outcomes: Callable[[int], Awaitable[None] | None] | None = None
+) -> tuple[list[float], Callable[[], Awaitable[None]]]:
     """A fetch that notes the clock at each call and then does what ``outcomes(n)`` says."""
     calls: list[float] = []
 
@@ -139,8 +140,7 @@ async def test_a_slow_fetch_skips_the_slots_it_missed_instead_of_bursting(contex
     assert target.late == 3 and poller.late == 3
 
 
-async def test_failures_take_the_robot_offline_then_it_is_probed_with_backoff(
-        context: ConnectorContext) -> None:
+async def test_failures_take_the_robot_offline_then_it_is_probed_with_backoff(context: ConnectorContext) -> None:
     robot = context.robot("r1")
     clock = Clock()
     poller = Poller(clock=clock.time, sleep=clock.sleep)
@@ -158,7 +158,7 @@ async def test_failures_take_the_robot_offline_then_it_is_probed_with_backoff(
     gaps = [b - a for a, b in itertools.pairwise(calls)]
     assert gaps[:2] == [10.0, 10.0]
     assert gaps[2:up_after] == [4.0, 4.0, 4.0, 4.0]
-    assert gaps[up_after:up_after + 2] == [10.0, 10.0]
+    assert gaps[up_after : up_after + 2] == [10.0, 10.0]
     assert target.failures == up_after
     counters = robot.counters
     assert counters.failures["gone"] == up_after and counters.reconnects == 1
@@ -217,8 +217,7 @@ async def test_while_down_only_the_probe_tries_and_the_others_wait_for_it(contex
             await task
 
 
-async def test_offline_and_back_online_through_the_robots_presence(gateway: Gateway,
-                                                                   context: ConnectorContext) -> None:
+async def test_offline_and_back_online_through_the_robots_presence(gateway: Gateway, context: ConnectorContext) -> None:
     robot = context.robot("r1")
     alive = asyncio.Event()
 

@@ -39,11 +39,13 @@ CLI = [sys.executable, "-m", "fleetmesh.gateway.cli"]
 
 
 def config(port: int, a: str = "robots: 3, rate: 20", c: str = "") -> str:
-    return (f"gateway: {{id: reload-test}}\n"
-            f"bus: {{listen: [tcp/127.0.0.1:{port}]}}\n"
-            f"connectors:\n"
-            f"  - {{type: sim, name: a, fleet: fa, {a}}}\n"
-            f"  - {{type: sim, name: b, fleet: fb, robots: 3, rate: 20}}\n{c}")
+    return (
+        f"gateway: {{id: reload-test}}\n"
+        f"bus: {{listen: [tcp/127.0.0.1:{port}]}}\n"
+        f"connectors:\n"
+        f"  - {{type: sim, name: a, fleet: fa, {a}}}\n"
+        f"  - {{type: sim, name: b, fleet: fb, robots: 3, rate: 20}}\n{c}"
+    )
 
 
 async def test_a_changed_connector_restarts_and_the_others_lose_nothing(tmp_path: Path) -> None:
@@ -66,18 +68,24 @@ async def test_a_changed_connector_restarts_and_the_others_lose_nothing(tmp_path
         b_handles = dict(gw.contexts["b"].robots)
         b_before = gw.stats.connectors["b"].received
 
-        path.write_text(config(port, a="robots: 2, rate: 10, prefix: new-",
-                               c="  - {type: sim, name: c, fleet: fc, robots: 1}\n"))
+        path.write_text(
+            config(port, a="robots: 2, rate: 10, prefix: new-", c="  - {type: sim, name: c, fleet: fc, robots: 1}\n")
+        )
         result = await reload(gw)
         assert result.ok
         assert (result.restarted, result.started, result.stopped, result.unchanged) == (["a"], ["c"], [], ["b"])
 
-        await wait_until(lambda: states[keys.state("fa", "new-1")] and states[keys.state("fc", "sim-0")],
-                         message="the new robots")
+        await wait_until(
+            lambda: states[keys.state("fa", "new-1")] and states[keys.state("fc", "sim-0")], message="the new robots"
+        )
         await wait_until(lambda: {"fa/sim-0", "fa/sim-1", "fa/sim-2"} <= set(offline), message="a's old robots offline")
         b_mid = states.copy()
-        await wait_until(lambda: all(states[keys.state("fb", f"sim-{i}")] > b_mid[keys.state("fb", f"sim-{i}")] + 5
-                                     for i in range(3)), message="b streaming on")
+        await wait_until(
+            lambda: all(
+                states[keys.state("fb", f"sim-{i}")] > b_mid[keys.state("fb", f"sim-{i}")] + 5 for i in range(3)
+            ),
+            message="b streaming on",
+        )
         # b was never touched: same task, same robots, never offline, counting on
         assert next(t for t in gw._tasks if t.get_name() == "connector b") is b_task and not b_task.done()
         assert gw.contexts["b"].robots == b_handles and all(h.online for h in b_handles.values())
@@ -108,8 +116,9 @@ async def test_a_config_that_does_not_validate_changes_nothing(tmp_path: Path, c
         assert not result.ok and "robots" in result.error
         assert gw._tasks == tasks and all(not t.done() for t in tasks)
         assert gw.config.connectors[0].robots == 3  # type: ignore[attr-defined]
-        assert any("reload of" in r.message and "refused" in r.message and "gw.yaml:" in r.message
-                   for r in caplog.records)
+        assert any(
+            "reload of" in r.message and "refused" in r.message and "gw.yaml:" in r.message for r in caplog.records
+        )
 
 
 def _replace(path: Path, text: str) -> None:
@@ -125,19 +134,22 @@ def test_sighup_or_the_watch_reloads_a_running_gateway(tmp_path: Path, trigger: 
     path = tmp_path / "gw.yaml"
     path.write_text(config(port))
     flags = [trigger] if trigger.startswith("--") else []
-    proc = subprocess.Popen([*CLI, "run", str(path), "--log-format", "json", *flags], stderr=subprocess.PIPE,
-                            text=True)
+    proc = subprocess.Popen([*CLI, "run", str(path), "--log-format", "json", *flags], stderr=subprocess.PIPE, text=True)
 
     def hup() -> None:  # with the watch, the changed file alone is the trigger
         if trigger == "sighup":
             proc.send_signal(signal.SIGHUP)
+
     lines: list[dict[str, str]] = []
     reader = threading.Thread(target=lambda: lines.extend(json.loads(x) for x in proc.stderr), daemon=True)  # type: ignore[union-attr]
     reader.start()
 
     def logged(start: str) -> list[str]:
-        return [x["message"] for x in list(lines) if x["logger"] == "fleetmesh.gateway.engine.reload"
-                and x["message"].startswith(start)]
+        return [
+            x["message"]
+            for x in list(lines)
+            if x["logger"] == "fleetmesh.gateway.engine.reload" and x["message"].startswith(start)
+        ]
 
     def wait_for(what: Callable[[], object], message: str) -> None:
         deadline = time.monotonic() + 30
@@ -174,11 +186,13 @@ SEQ_MAPPING = json.dumps({**SIM_MAPPING, "extra.seq": {"path": "seq", "type": "i
 
 
 def loaded(port: int, a: str) -> str:
-    return (f"gateway: {{id: reload-load}}\n"
-            f"bus: {{listen: [tcp/127.0.0.1:{port}]}}\n"
-            f"connectors:\n"
-            f"  - {{type: sim, name: a, fleet: fa, robots: 2, {a}}}\n"
-            f"  - {{type: sim, name: b, fleet: fb, robots: 3, rate: 200, state: {SEQ_MAPPING}}}\n")
+    return (
+        f"gateway: {{id: reload-load}}\n"
+        f"bus: {{listen: [tcp/127.0.0.1:{port}]}}\n"
+        f"connectors:\n"
+        f"  - {{type: sim, name: a, fleet: fa, robots: 2, {a}}}\n"
+        f"  - {{type: sim, name: b, fleet: fb, robots: 3, rate: 200, state: {SEQ_MAPPING}}}\n"
+    )
 
 
 async def test_under_load_the_untouched_connector_loses_not_one_state(tmp_path: Path) -> None:
@@ -229,7 +243,8 @@ platforms:
 
 
 async def test_platforms_reload_permissions_at_once_and_only_changed_egresses(
-        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     monkeypatch.setenv("FM_TOKEN", "s3cret")
     port = free_port()
     path = tmp_path / "gw.yaml"
@@ -243,8 +258,9 @@ async def test_platforms_reload_permissions_at_once_and_only_changed_egresses(
     try:
         path.write_text(platforms(port, broker.url, tmp_path, '["a/*"]', "wms"))
         async with running_gateway(path.read_text(), path=path, port=port) as gw, consumer_bus(gw) as bus:
-            await wait_until(lambda: topics["wms/a/sim-1/state"] and topics["dash/a/sim-1/state"],
-                             message="both egresses publishing")
+            await wait_until(
+                lambda: topics["wms/a/sim-1/state"] and topics["dash/a/sim-1/state"], message="both egresses publishing"
+            )
             fm = FleetClient(bus, "fm", "s3cret")
             assert (await fm.send("a", "sim-0", Pause())).status == CommandStatus.SUCCEEDED
             dash = next(e for e in gw.extensions if e.platform.id == "dash")
@@ -315,9 +331,11 @@ class TickService(Service):
 
 
 def services(port: int, *blocks: str) -> str:
-    return (f"bus: {{listen: [tcp/127.0.0.1:{port}]}}\n"
-            f"connectors: [{{type: sim, name: a, fleet: a, robots: 1}}]\n"
-            f"services:\n" + "".join(f"  - {{type: tick, {b}}}\n" for b in blocks))
+    return (
+        f"bus: {{listen: [tcp/127.0.0.1:{port}]}}\n"
+        f"connectors: [{{type: sim, name: a, fleet: a, robots: 1}}]\n"
+        f"services:\n" + "".join(f"  - {{type: tick, {b}}}\n" for b in blocks)
+    )
 
 
 async def test_a_changed_service_restarts_alone(tmp_path: Path) -> None:
@@ -335,8 +353,10 @@ async def test_a_changed_service_restarts_alone(tmp_path: Path) -> None:
         result = await reload(gw)
         assert (result.restarted, result.started) == (["service s1"], ["service s3"])
         assert sorted(result.unchanged) == ["a", "service s2"]
-        await wait_until(lambda: TickService.events.count("run s1") == 2 and "run s3" in TickService.events,
-                         message="s1 again and s3")
+        await wait_until(
+            lambda: TickService.events.count("run s1") == 2 and "run s3" in TickService.events,
+            message="s1 again and s3",
+        )
         assert TickService.events.count("close s1") == 1 and "close s2" not in TickService.events
         assert next(t for t in gw._tasks if t.get_name() == "service s2") is s2_task and not s2_task.done()
         assert next(t for t in gw._tasks if t.get_name() == "connector a") is connector_task
@@ -348,14 +368,17 @@ async def test_a_changed_service_restarts_alone(tmp_path: Path) -> None:
 
 
 async def test_the_watch_reloads_on_a_changed_include_and_reports_a_bad_edit_once(
-        tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
     port = free_port()
     path = tmp_path / "gw.yaml"
     part = tmp_path / "a.yaml"
     part.write_text("{type: sim, name: a, fleet: fa, robots: 1, rate: 20}\n")
-    path.write_text(f"gateway: {{id: watch-test, reload: {{watch: true, interval: 0.05}}}}\n"
-                    f"bus: {{listen: [tcp/127.0.0.1:{port}]}}\n"
-                    f"connectors:\n  - !include a.yaml\n  - {{type: sim, name: b, fleet: fb, robots: 1}}\n")
+    path.write_text(
+        f"gateway: {{id: watch-test, reload: {{watch: true, interval: 0.05}}}}\n"
+        f"bus: {{listen: [tcp/127.0.0.1:{port}]}}\n"
+        f"connectors:\n  - !include a.yaml\n  - {{type: sim, name: b, fleet: fb, robots: 1}}\n"
+    )
     caplog.set_level(logging.INFO, "fleetmesh.gateway.engine.reload")
     async with running_gateway(path.read_text(), path=path, port=port) as gw:
         assert watched_files(gw.config) == sorted([path.resolve(), part.resolve()])
@@ -374,8 +397,9 @@ async def test_the_watch_reloads_on_a_changed_include_and_reports_a_bad_edit_onc
         _replace(path, path.read_text().replace("robots: 1}", "robots: 3}"))  # fix b... with a still bad
         await wait_until(lambda: len(messages("reload of ")) == 2, message="the next change looked at")
         _replace(part, "{type: sim, name: a, fleet: fa, robots: 3, rate: 20}\n")
-        await wait_until(lambda: len(gw.contexts["a"].robots) == 3 and len(gw.contexts["b"].robots) == 3,
-                         message="both applied")
+        await wait_until(
+            lambda: len(gw.contexts["a"].robots) == 3 and len(gw.contexts["b"].robots) == 3, message="both applied"
+        )
         refusals = messages("reload of ")
         # one refusal per change looked at: the bad edit, then the main file's change (a still bad); never repeated
         assert len(refusals) == 2 and all("robots" in r for r in refusals)
@@ -399,8 +423,10 @@ async def test_a_changed_egress_delivers_what_the_old_one_held(tmp_path: Path) -
         async with running_gateway(path.read_text(), path=path, port=port) as gw:
             held: list[str] = []
             gw.contexts["a"].on_publish.append(
-                lambda key, model, data: held.append(json.loads(data)["timestamp"])
-                if key == keys.state("a", "sim-0") else None)
+                lambda key, model, data: (
+                    held.append(json.loads(data)["timestamp"]) if key == keys.state("a", "sim-0") else None
+                )
+            )
             old = gw.extensions[0]
             await wait_until(lambda: len(held) > 10 and len(old.buffer) > 20, message="rows held while away")
             path.write_text(platforms(port, broker.url, tmp_path, "[]", "wms").split("  - id: dash")[0])

@@ -116,12 +116,13 @@ def test_valid_platforms_load_typed(repo: Path, monkeypatch: pytest.MonkeyPatch)
     load_config(repo / "examples/configs/secure.yaml", registry())
 
 
-
 def test_a_platforms_egress_is_its_plugins_config_dumped_whole(tmp_path: Path) -> None:
     from fleetmesh.connectors.mqtt.egress import MQTTEgressConfig
 
-    text = ("platforms:\n  - id: wms\n    egress: {type: mqtt, url: 'mqtt://127.0.0.1:1883', format: vda5050,"
-            " buffer: {path: %s}}\n" % (tmp_path / "b.sqlite"))
+    text = (
+        "platforms:\n  - id: wms\n    egress: {type: mqtt, url: 'mqtt://127.0.0.1:1883', format: vda5050,"
+        " buffer: {path: %s}}\n" % (tmp_path / "b.sqlite")
+    )
     [wms] = load_config(tmp_path / "p.yaml", registry(), text=text).platforms
     assert type(wms.egress) is MQTTEgressConfig
     # a reload compares platforms by their dump: the plugin's own fields are in it, not only the base's
@@ -136,9 +137,11 @@ def test_a_platforms_egress_is_its_plugins_config_dumped_whole(tmp_path: Path) -
 def test_load_config_uses_the_registry_it_is_given(tmp_path: Path) -> None:
     from fleetmesh.gateway.contracts.plugins import Registry, get_plugin_manager
 
-    text = ("connectors: [{type: sim, robots: 1}]\n"
-            "platforms: [{id: p, egress: {type: mqtt, url: 'mqtt://127.0.0.1:1883', buffer: {path: %s}}}]\n"
-            % (tmp_path / "b.sqlite"))
+    text = (
+        "connectors: [{type: sim, robots: 1}]\n"
+        "platforms: [{id: p, egress: {type: mqtt, url: 'mqtt://127.0.0.1:1883', buffer: {path: %s}}}]\n"
+        % (tmp_path / "b.sqlite")
+    )
     loaded = load_config(tmp_path / "gw.yaml", registry(), text=text)
     assert loaded.connectors[0].type == "sim" and loaded.platforms[0].egress is not None
     with pytest.raises(ConfigError) as err:
@@ -172,8 +175,9 @@ def test_buffer_keeps_order_bounds_and_counts_overflow(tmp_path: Path) -> None:
 # ---------------------------------------------------------------------- permissions on the bus
 
 
-async def test_commands_carry_the_issuer_and_refusals_are_rejected(monkeypatch: pytest.MonkeyPatch,
-                                                                  caplog: pytest.LogCaptureFixture) -> None:
+async def test_commands_carry_the_issuer_and_refusals_are_rejected(
+    monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture
+) -> None:
     monkeypatch.setenv("FM_TOKEN", "s3cret")
     config = """
         connectors:
@@ -184,8 +188,10 @@ async def test_commands_carry_the_issuer_and_refusals_are_rejected(monkeypatch: 
           - {id: dash, read: ["**"]}
     """
     async with running_gateway(config) as gw, consumer_bus(gw) as bus:
-        await wait_until(lambda: len(gw.contexts["sim"].robots) == 2 and all(
-            r.online for r in gw.contexts["sim"].robots.values()), message="robots online")
+        await wait_until(
+            lambda: len(gw.contexts["sim"].robots) == 2 and all(r.online for r in gw.contexts["sim"].robots.values()),
+            message="robots online",
+        )
         fm = FleetClient(bus, "fm", "s3cret")
         ok = await fm.send("a", "sim-0", Pause())
         assert ok.status == CommandStatus.SUCCEEDED
@@ -204,8 +210,9 @@ async def test_commands_carry_the_issuer_and_refusals_are_rejected(monkeypatch: 
 # ---------------------------------------------------------------------- MQTT egress
 
 
-async def test_mqtt_egress_publishes_readable_robots_and_takes_commands(broker: Any, tmp_path: Path,
-                                                                        monkeypatch: pytest.MonkeyPatch) -> None:
+async def test_mqtt_egress_publishes_readable_robots_and_takes_commands(
+    broker: Any, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     monkeypatch.setenv("WMS_TOKEN", "wms-secret")
     config = f"""
         connectors:
@@ -230,12 +237,19 @@ async def test_mqtt_egress_publishes_readable_robots_and_takes_commands(broker: 
             wms.publish("fleetmesh/wms/cmd", _command("a", "sim-0", {"type": "pause"}, "c1"))
             wms.publish("fleetmesh/wms/cmd", _command("a", "sim-1", {"type": "pause"}, "c2"))
             wms.publish("fleetmesh/wms/cmd", {"id": "c3", "nonsense": True})
-            replies = await wait_until(lambda: len(wms.json("fleetmesh/wms/reply")) >= 3 and
-                                       {r["id"]: r for r in wms.json("fleetmesh/wms/reply")}, message="replies")
+            replies = await wait_until(
+                lambda: (
+                    len(wms.json("fleetmesh/wms/reply")) >= 3 and {r["id"]: r for r in wms.json("fleetmesh/wms/reply")}
+                ),
+                message="replies",
+            )
             assert replies["c1"]["status"] == "succeeded"
             assert replies["c2"]["status"] == "rejected" and "not permitted" in replies["c2"]["message"]
             assert replies["?"]["status"] == "rejected" and "malformed" in replies["?"]["message"]
-            assert cast(SimConnector, gw.contexts["sim"].connector).sims["sim-0"].paused and not cast(SimConnector, gw.contexts["sim"].connector).sims["sim-1"].paused
+            assert (
+                cast(SimConnector, gw.contexts["sim"].connector).sims["sim-0"].paused
+                and not cast(SimConnector, gw.contexts["sim"].connector).sims["sim-1"].paused
+            )
             stats = gw.stats_dict()["egress"]["wms"]
             assert stats["connected"] and stats["commands"] == {"succeeded": 1, "rejected": 2}
     finally:
@@ -257,14 +271,18 @@ async def test_mqtt_egress_buffers_on_disk_while_the_broker_is_down(broker: Any,
     published: defaultdict[str, list[str]] = defaultdict(list)
     async with running_gateway(config) as gw:
         gw.contexts["sim"].on_publish.append(
-            lambda key, model, data: published[key].append(cast(RobotState, model).timestamp.isoformat())
-            if key.endswith("/state") else None)
+            lambda key, model, data: (
+                published[key].append(cast(RobotState, model).timestamp.isoformat()) if key.endswith("/state") else None
+            )
+        )
         wms = MQTTConsumer(broker.port, "fleetmesh/wms/#")
         await wait_until(lambda: wms.json("fleetmesh/wms/a/sim-2/state"), message="first states")
         broker.stop()
         wms.close()
-        last_before = {r: RobotState.model_validate(wms.json(f"fleetmesh/wms/a/{r}/state")[-1]).timestamp.isoformat()
-                       for r in ("sim-0", "sim-1", "sim-2")}
+        last_before = {
+            r: RobotState.model_validate(wms.json(f"fleetmesh/wms/a/{r}/state")[-1]).timestamp.isoformat()
+            for r in ("sim-0", "sim-1", "sim-2")
+        }
         egress = gw.extensions[0]
         await wait_until(lambda: not egress.connected and len(egress.buffer) > 40, message="rows buffered")
         broker.start()
@@ -278,7 +296,7 @@ async def test_mqtt_egress_buffers_on_disk_while_the_broker_is_down(broker: Any,
                 assert got, topic
                 sent = published[keys.state("a", robot)]
                 start = sent.index(got[0])
-                expected = sent[start:start + len(got)]
+                expected = sent[start : start + len(got)]
                 assert got == expected  # in order, nothing missing since the reconnect
                 # and what was published while the broker was down was replayed: the new consumer's first
                 # state is (nearly) the one after the last the old consumer saw; the few between were
@@ -292,8 +310,9 @@ async def test_mqtt_egress_buffers_on_disk_while_the_broker_is_down(broker: Any,
             wms.close()
 
 
-async def test_mqtt_egress_vda5050_state_and_instant_actions(broker: Any, tmp_path: Path,
-                                                             monkeypatch: pytest.MonkeyPatch) -> None:
+async def test_mqtt_egress_vda5050_state_and_instant_actions(
+    broker: Any, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     monkeypatch.setenv("FM_TOKEN", "fm-vda-token")
     config = f"""
         connectors:
@@ -314,18 +333,30 @@ async def test_mqtt_egress_vda5050_state_and_instant_actions(broker: Any, tmp_pa
             states = await wait_until(lambda: fm.json("uagv/v2/acme/sim-0/state"), message="VDA state")
             s = states[-1]
             assert s["serialNumber"] == "sim-0" and s["manufacturer"] == "acme" and s["driving"] is True
-            assert {"x", "y", "theta", "mapId"} <= set(s["agvPosition"]) and 0 < s["batteryState"]["batteryCharge"] <= 100
+            assert {"x", "y", "theta", "mapId"} <= set(s["agvPosition"]) and 0 < s["batteryState"][
+                "batteryCharge"
+            ] <= 100
             assert [h["headerId"] for h in states] == sorted(h["headerId"] for h in states)
             assert fm.json("uagv/v2/acme/sim-0/connection")[-1]["connectionState"] == "ONLINE"
-            fm.publish("uagv/v2/acme/sim-0/instantActions", {
-                "headerId": 0, "timestamp": "2024-01-01T00:00:00Z", "version": "2.0.0", "manufacturer": "acme",
-                "serialNumber": "sim-0", "actions": [
-                    {"actionType": "startPause", "actionId": "a-1", "blockingType": "HARD"},
-                    {"actionType": "liftFork", "actionId": "a-2", "blockingType": "NONE"}]})
+            fm.publish(
+                "uagv/v2/acme/sim-0/instantActions",
+                {
+                    "headerId": 0,
+                    "timestamp": "2024-01-01T00:00:00Z",
+                    "version": "2.0.0",
+                    "manufacturer": "acme",
+                    "serialNumber": "sim-0",
+                    "actions": [
+                        {"actionType": "startPause", "actionId": "a-1", "blockingType": "HARD"},
+                        {"actionType": "liftFork", "actionId": "a-2", "blockingType": "NONE"},
+                    ],
+                },
+            )
 
             def action_states() -> dict[str, str]:
-                return {a["actionId"]: a["actionStatus"]
-                        for a in fm.json("uagv/v2/acme/sim-0/state")[-1]["actionStates"]}
+                return {
+                    a["actionId"]: a["actionStatus"] for a in fm.json("uagv/v2/acme/sim-0/state")[-1]["actionStates"]
+                }
 
             done = await wait_until(lambda: len(action_states()) == 2 and action_states(), message="actionStates")
             assert done == {"a-1": "FINISHED", "a-2": "FAILED"}  # the sim refuses custom actions
@@ -340,8 +371,9 @@ async def test_mqtt_egress_vda5050_state_and_instant_actions(broker: Any, tmp_pa
 # ---------------------------------------------------------------------- webhook egress
 
 
-async def test_webhook_egress_posts_batches_and_serves_commands(tmp_path: Path,
-                                                               monkeypatch: pytest.MonkeyPatch) -> None:
+async def test_webhook_egress_posts_batches_and_serves_commands(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     monkeypatch.setenv("DASH_TOKEN", "dash-webhook-token")
     received: list[dict[str, Any]] = []
     fail = {"on": True}
@@ -390,8 +422,12 @@ async def test_webhook_egress_posts_batches_and_serves_commands(tmp_path: Path,
             loop = asyncio.get_running_loop()
             denied = await loop.run_in_executor(None, lambda: requests.post(url, data=body, timeout=5))
             assert denied.status_code == 401
-            ok = await loop.run_in_executor(None, lambda: requests.post(
-                url, data=body, timeout=5, headers={"Authorization": "Bearer dash-webhook-token"}))
+            ok = await loop.run_in_executor(
+                None,
+                lambda: requests.post(
+                    url, data=body, timeout=5, headers={"Authorization": "Bearer dash-webhook-token"}
+                ),
+            )
             assert ok.status_code == 200 and ok.json()["status"] == "succeeded"
             assert cast(SimConnector, gw.contexts["sim"].connector).sims["sim-0"].paused
     finally:
@@ -413,6 +449,7 @@ async def test_advanced_subscriber_recovers_what_it_missed(tmp_path: Path) -> No
         def record(into: defaultdict[str, list[str]]) -> Any:
             def on(msg: Message) -> None:
                 into[msg.key].append(msg.json()["timestamp"])
+
             return on
 
         async with consumer_bus(gw) as always:
@@ -424,12 +461,14 @@ async def test_advanced_subscriber_recovers_what_it_missed(tmp_path: Path) -> No
                 await wait_until(lambda: len(platform) == 2, message="platform fed")
             down_from = {k: len(v) for k, v in control.items()}
             await asyncio.sleep(1.0)  # the platform is away: ~20 states per robot go by
-            missed = {k: control[k][down_from[k]:] for k in control}
+            missed = {k: control[k][down_from[k] :] for k in control}
             assert all(len(v) >= 10 for v in missed.values())
             async with consumer_bus(gw) as back:
                 back.subscribe_advanced(keys.ALL_STATES, record(platform))
-                await wait_until(lambda: all(set(missed[k]) <= set(platform[k]) for k in missed),
-                                 message="missed states recovered from the publishers' caches")
+                await wait_until(
+                    lambda: all(set(missed[k]) <= set(platform[k]) for k in missed),
+                    message="missed states recovered from the publishers' caches",
+                )
             for k, got in platform.items():
                 assert got == sorted(got) or set(got) >= set(missed[k])
 
@@ -438,15 +477,19 @@ async def test_advanced_subscriber_recovers_what_it_missed(tmp_path: Path) -> No
 
 
 def _zenoh_client(endpoint: str, user: str | None = None, password: str | None = None) -> zenoh.Session:
-    conf: dict[str, Any] = {"mode": "client", "connect": {"endpoints": [endpoint]},
-                            "scouting": {"multicast": {"enabled": False}}}
+    conf: dict[str, Any] = {
+        "mode": "client",
+        "connect": {"endpoints": [endpoint]},
+        "scouting": {"multicast": {"enabled": False}},
+    }
     if user:
         conf["transport"] = {"auth": {"usrpwd": {"user": user, "password": password}}}
     return zenoh.open(zenoh.Config.from_json5(json.dumps(conf)))
 
 
-async def test_zenoh_usrpwd_and_access_control_from_our_config(repo: Path, tmp_path: Path,
-                                                               monkeypatch: pytest.MonkeyPatch) -> None:
+async def test_zenoh_usrpwd_and_access_control_from_our_config(
+    repo: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     (tmp_path / "users.txt").write_text("fm:fm-pass\ndash:dash-pass\n")
     monkeypatch.setenv("FLEETMESH_USERS_FILE", str(tmp_path / "users.txt"))
     monkeypatch.setenv("FLEETMESH_ROUTER_PASSWORD", "gw-pass")
@@ -455,8 +498,10 @@ async def test_zenoh_usrpwd_and_access_control_from_our_config(repo: Path, tmp_p
     text = (repo / "examples/configs/secure.yaml").read_text().replace("tcp/127.0.0.1:7447", f"tcp/127.0.0.1:{port}")
     async with running_gateway(text, path=repo / "examples/configs/secure.yaml") as gw:
         endpoint = f"tcp/127.0.0.1:{port}"
-        await wait_until(lambda: all(r.online for r in gw.contexts["sim"].robots.values()) and gw.contexts["sim"].robots,
-                         message="robots online")
+        await wait_until(
+            lambda: all(r.online for r in gw.contexts["sim"].robots.values()) and gw.contexts["sim"].robots,
+            message="robots online",
+        )
         loop = asyncio.get_running_loop()
         with pytest.raises(zenoh.ZError):  # no credentials: the session is refused
             await loop.run_in_executor(None, _zenoh_client, endpoint)
@@ -468,8 +513,11 @@ async def test_zenoh_usrpwd_and_access_control_from_our_config(repo: Path, tmp_p
             s = _zenoh_client(endpoint, user, password)
             try:
                 att = json.dumps({"platform": user, "token": "fm-token"})
-                return [r.ok.payload.to_string() for r in s.get(keys.cmd("sim", "sim-0"), payload=cmd,
-                                                                 attachment=att, timeout=3) if r.ok]
+                return [
+                    r.ok.payload.to_string()
+                    for r in s.get(keys.cmd("sim", "sim-0"), payload=cmd, attachment=att, timeout=3)
+                    if r.ok
+                ]
             finally:
                 s.close()
 

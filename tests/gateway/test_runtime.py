@@ -83,8 +83,10 @@ async def test_crashing_connector_is_restarted_and_its_robots_go_offline(plugins
         presence: list[Presence] = []
         bus.subscribe(keys.presence("t", "f1"), lambda m: presence.append(m.model(Presence)))
         await wait_until(lambda: FlakyConnector.runs >= 3, message="three runs")
-        await wait_until(lambda: any(p.status.value == "offline" and "crashed" in p.reason for p in presence),
-                         message="an offline presence after a crash")
+        await wait_until(
+            lambda: any(p.status.value == "offline" and "crashed" in p.reason for p in presence),
+            message="an offline presence after a crash",
+        )
         stats = (await bus.get(keys.stats(gw.id)))[0].json()
         assert stats["connectors"]["flaky"]["restarts"] >= 2
         assert "boom" in stats["connectors"]["flaky"]["last_error"]
@@ -120,8 +122,7 @@ async def test_commands_reach_the_connector_and_malformed_ones_are_rejected() ->
         await wait_until(lambda: client.states(), message="a state")
         r = await client.send("s", "sim-0", Pause())
         assert r.status is CommandStatus.SUCCEEDED
-        state = await wait_until(
-            lambda: _paused(client), message="the paused state on the bus")
+        state = await wait_until(lambda: _paused(client), message="the paused state on the bus")
         assert state
         r = await client.send("s", "sim-0", Resume())
         assert r.status is CommandStatus.SUCCEEDED
@@ -157,11 +158,15 @@ async def test_command_timeout_and_unreachable(plugins: Registry) -> None:
 
 
 async def test_stats_count_messages() -> None:
-    async with running_gateway("connectors: [{type: sim, fleet: s, robots: 2, rate: 50}]") as gw, \
-            consumer_bus(gw) as bus:
+    async with (
+        running_gateway("connectors: [{type: sim, fleet: s, robots: 2, rate: 50}]") as gw,
+        consumer_bus(gw) as bus,
+    ):
+
         async def enough() -> Any:
             data = json.loads((await bus.get(keys.stats(gw.id)))[0].payload)
             return data if data["connectors"]["sim"]["normalized"] >= 20 else None
+
         data = await wait_until(enough, message="20 normalized")
         assert data["robots"]["s/sim-0"]["received"] >= 10
         assert data["connectors"]["sim"]["rejected"] == {}
@@ -218,19 +223,23 @@ async def test_a_failed_start_withdraws_every_token_and_closes_the_bus(tmp_path:
             with pytest.raises(StartError) as err:
                 async with running_gateway(config, plugins=Registry(pm)):
                     pytest.fail("the gateway started")
-            assert str(err.value) == ("platform erp: egress late-failure: "
-                                      "cannot bind 127.0.0.1:65000: address already in use")
+            assert str(err.value) == (
+                "platform erp: egress late-failure: cannot bind 127.0.0.1:65000: address already in use"
+            )
             robots = {keys.robot("a", f"sim-{i}") for i in range(3)}
             await wait_until(lambda: robots <= {k for k, alive in events if alive}, message="robots were online")
-            await wait_until(lambda: robots | {keys.gateway("late")} <= {k for k, alive in events if not alive},
-                             message="every token withdrawn")
+            await wait_until(
+                lambda: robots | {keys.gateway("late")} <= {k for k, alive in events if not alive},
+                message="every token withdrawn",
+            )
             assert await bus.alive("fleetmesh/**") == []
     finally:
         pm.unregister(name="late-failure-egress")
 
 
 async def test_a_platform_whose_token_variable_is_unset_is_named_at_start_and_refused(
-        monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture) -> None:
+    monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture
+) -> None:
     monkeypatch.delenv("UNSET_FM_TOKEN", raising=False)
     config = """
         connectors:

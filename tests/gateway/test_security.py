@@ -50,16 +50,20 @@ WILDCARD_COMMAND_KEYS = [
 
 def zenoh_client(endpoint: str, user: str | None = None, password: str | None = None) -> zenoh.Session:
     """A platform's own Zenoh session in client mode, with usrpwd credentials when given."""
-    conf: dict[str, Any] = {"mode": "client", "connect": {"endpoints": [endpoint]},
-                            "scouting": {"multicast": {"enabled": False}}}
+    conf: dict[str, Any] = {
+        "mode": "client",
+        "connect": {"endpoints": [endpoint]},
+        "scouting": {"multicast": {"enabled": False}},
+    }
     if user:
         conf["transport"] = {"auth": {"usrpwd": {"user": user, "password": password}}}
     return zenoh.open(zenoh.Config.from_json5(json.dumps(conf)))
 
 
 @contextlib.asynccontextmanager
-async def secure_gateway(repo: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
-                         extra_connector: str | None = None) -> AsyncIterator[Gateway]:
+async def secure_gateway(
+    repo: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, extra_connector: str | None = None
+) -> AsyncIterator[Gateway]:
     """examples/configs/secure.yaml on a free port, users fm and dash, robots online; ``gw.endpoint``."""
     (tmp_path / "users.txt").write_text("fm:fm-pass\ndash:dash-pass\n")
     monkeypatch.setenv("FLEETMESH_USERS_FILE", str(tmp_path / "users.txt"))
@@ -71,13 +75,16 @@ async def secure_gateway(repo: Path, tmp_path: Path, monkeypatch: pytest.MonkeyP
         text = text.replace("connectors:\n", f"connectors:\n  - {extra_connector}\n")
     async with running_gateway(text, path=repo / SECURE) as gw:
         gw.endpoint = f"tcp/127.0.0.1:{port}"  # type: ignore[attr-defined]
-        await wait_until(lambda: all(c.robots and all(r.online for r in c.robots.values()) for c in gw.contexts.values()),
-                         message="robots online")
+        await wait_until(
+            lambda: all(c.robots and all(r.online for r in c.robots.values()) for c in gw.contexts.values()),
+            message="robots online",
+        )
         yield gw
 
 
-def ask(endpoint: str, selector: str, payload: str, attachment: dict[str, Any] | None = None,
-        user: str | None = None) -> tuple[dict[str, str], list[str]]:
+def ask(
+    endpoint: str, selector: str, payload: str, attachment: dict[str, Any] | None = None, user: str | None = None
+) -> tuple[dict[str, str], list[str]]:
     """One get from a fresh session (as ``user``, password ``<user>-pass``): ({key: payload} of the ok replies,
     error payloads)."""
     s = zenoh_client(endpoint, user, f"{user}-pass")
@@ -103,8 +110,9 @@ def paused(gw: Gateway, robot: str) -> bool:
 # ---------------------------------------------------------------------- promise 1: exact command keys only
 
 
-async def test_wildcard_command_keys_are_rejected_behind_the_acl(repo: Path, tmp_path: Path,
-                                                                monkeypatch: pytest.MonkeyPatch) -> None:
+async def test_wildcard_command_keys_are_rejected_behind_the_acl(
+    repo: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     async with secure_gateway(repo, tmp_path, monkeypatch) as gw:
         loop = asyncio.get_running_loop()
         endpoint = gw.endpoint  # type: ignore[attr-defined]
@@ -166,9 +174,9 @@ def test_a_platform_that_may_command_without_credentials_is_refused_at_load(tmp_
     cfg.write_text(
         "platforms:\n"
         "  - id: erp\n"
-        "    command: [\"agv/*\"]\n"
-        "  - {id: dash, read: [\"**\"]}\n"
-        "  - {id: fm, token_env: FM_TOKEN, command: [\"**\"]}\n"
+        '    command: ["agv/*"]\n'
+        '  - {id: dash, read: ["**"]}\n'
+        '  - {id: fm, token_env: FM_TOKEN, command: ["**"]}\n'
     )
     with pytest.raises(ConfigError) as err:
         load_config(cfg, registry())
@@ -176,13 +184,21 @@ def test_a_platform_that_may_command_without_credentials_is_refused_at_load(tmp_
     assert f"{cfg}:3:14: platforms[0].command" in text and "'erp' may command robots without credentials" in text
     assert "token_env" in text and "insecure: true" in text
     assert "platforms[1]" not in text and "platforms[2]" not in text
-    run = subprocess.run([sys.executable, "-m", "fleetmesh.gateway.cli", "validate", str(cfg)],
-                         capture_output=True, text=True, timeout=60)
+    run = subprocess.run(
+        [sys.executable, "-m", "fleetmesh.gateway.cli", "validate", str(cfg)],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert run.returncode == 1 and f"{cfg}:3:14:" in run.stderr and "without credentials" in run.stderr
-    cfg.write_text("platforms:\n  - {id: erp, insecure: true, command: [\"agv/*\"]}\n")
+    cfg.write_text('platforms:\n  - {id: erp, insecure: true, command: ["agv/*"]}\n')
     assert load_config(cfg, registry()).platforms[0].insecure is True
-    run = subprocess.run([sys.executable, "-m", "fleetmesh.gateway.cli", "validate", str(cfg)],
-                         capture_output=True, text=True, timeout=60)
+    run = subprocess.run(
+        [sys.executable, "-m", "fleetmesh.gateway.cli", "validate", str(cfg)],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert run.returncode == 0 and "ok" in run.stdout
     assert "platform 'erp' may command without credentials (insecure: true)" in run.stdout
 
@@ -192,8 +208,15 @@ async def test_a_forged_platform_id_cannot_command(repo: Path, tmp_path: Path, m
         loop = asyncio.get_running_loop()
         cmd = Command(id="f1", fleet="sim", robot_id="sim-0", action=Pause()).model_dump_json()
         for creds in ({"platform": "fm"}, {"platform": "fm", "token": "guess"}, {"platform": "fm", "token": None}):
-            oks, _ = await loop.run_in_executor(None, ask, gw.endpoint,  # type: ignore[attr-defined]
-                                                keys.cmd("sim", "sim-0"), cmd, creds, "fm")
+            oks, _ = await loop.run_in_executor(
+                None,
+                ask,
+                gw.endpoint,  # type: ignore[attr-defined]
+                keys.cmd("sim", "sim-0"),
+                cmd,
+                creds,
+                "fm",
+            )
             [reply] = [CommandReply.model_validate_json(p) for p in oks.values()]
             assert reply.status == CommandStatus.REJECTED and "bad credentials" in reply.message, creds
             assert not paused(gw, "sim-0")
@@ -202,8 +225,9 @@ async def test_a_forged_platform_id_cannot_command(repo: Path, tmp_path: Path, m
 # ---------------------------------------------------------------------- promise 3: no secret in any log
 
 
-async def test_no_secret_valid_or_tried_in_any_log_line_or_reply(monkeypatch: pytest.MonkeyPatch,
-                                                                  caplog: pytest.LogCaptureFixture) -> None:
+async def test_no_secret_valid_or_tried_in_any_log_line_or_reply(
+    monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture
+) -> None:
     caplog.set_level(logging.DEBUG)
     monkeypatch.setenv("FM_TOKEN", FM_TOKEN)
     tried = "tried-token-5d1e0b"
@@ -224,8 +248,11 @@ async def test_no_secret_valid_or_tried_in_any_log_line_or_reply(monkeypatch: py
         for r in refused:
             assert r.status == CommandStatus.REJECTED and tried not in r.message and FM_TOKEN not in r.message, r
         # ... and a tried token sent as garbage attachment, straight over Zenoh
-        await bus.get(keys.cmd("a", "sim-0"), Command(id="g", fleet="a", robot_id="sim-0", action=Pause())
-                      .model_dump_json(), attachment=f"not json {tried}")
+        await bus.get(
+            keys.cmd("a", "sim-0"),
+            Command(id="g", fleet="a", robot_id="sim-0", action=Pause()).model_dump_json(),
+            attachment=f"not json {tried}",
+        )
     text = caplog.text
     assert "refused command" in text and "from 'fm'" in text and "from 'erp'" in text  # one line per platform
     assert tried not in text and FM_TOKEN not in text
@@ -241,9 +268,27 @@ def test_the_secret_check_fails_a_test_that_logs_its_token(repo: Path, tmp_path:
         "    logging.getLogger('x').info('connecting with %s', 'leaky-value-91')\n"
         "def test_clean(monkeypatch):\n"
         "    monkeypatch.setenv('LEAK_TOKEN', 'leaky-value-91')\n"
-        "    logging.getLogger('x').info('connecting with a token')\n")
-    run = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "--rootdir", str(tmp_path),
-                          "-o", "addopts=", str(tmp_path)], capture_output=True, text=True, timeout=120, cwd=tmp_path)
+        "    logging.getLogger('x').info('connecting with a token')\n"
+    )
+    run = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "pytest",
+            "-q",
+            "-p",
+            "no:cacheprovider",
+            "--rootdir",
+            str(tmp_path),
+            "-o",
+            "addopts=",
+            str(tmp_path),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        cwd=tmp_path,
+    )
     assert "2 passed, 1 error" in run.stdout and "ERROR at teardown of test_leaks" in run.stdout, run.stdout
     assert "the secret of LEAK_TOKEN appears" in run.stdout and "connecting with ***" in run.stdout
     assert "leaky-value-91" not in run.stdout  # the report masks it too
@@ -252,10 +297,12 @@ def test_the_secret_check_fails_a_test_that_logs_its_token(repo: Path, tmp_path:
 # ---------------------------------------------------------------------- promise: reads denied by the ACL stay denied
 
 
-async def test_the_dashboard_never_reads_fleet_mir_even_through_a_wider_key(repo: Path, tmp_path: Path,
-                                                                            monkeypatch: pytest.MonkeyPatch) -> None:
-    async with secure_gateway(repo, tmp_path, monkeypatch, extra_connector="{type: sim, name: mir, fleet: mir, "
-                                                                            "robots: 1, rate: 20}") as gw:
+async def test_the_dashboard_never_reads_fleet_mir_even_through_a_wider_key(
+    repo: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    async with secure_gateway(
+        repo, tmp_path, monkeypatch, extra_connector="{type: sim, name: mir, fleet: mir, robots: 1, rate: 20}"
+    ) as gw:
         endpoint = gw.endpoint  # type: ignore[attr-defined]
         await wait_until(lambda: gw.cache.get(keys.state("mir", "sim-0")), message="a mir state")
         loop = asyncio.get_running_loop()
@@ -265,8 +312,10 @@ async def test_the_dashboard_never_reads_fleet_mir_even_through_a_wider_key(repo
             for user, s in sessions.items():
                 for sub_key in ("fleetmesh/robot/**", "fleetmesh/robot/mir/**", "**"):
                     s.declare_subscriber(sub_key, lambda sample, u=user: got[u].append(str(sample.key_expr)))
-            await wait_until(lambda: any("/mir/" in k for k in got["fm"]) and any("/sim/" in k for k in got["dash"]),
-                             message="fm sees mir, dash sees sim")
+            await wait_until(
+                lambda: any("/mir/" in k for k in got["fm"]) and any("/sim/" in k for k in got["dash"]),
+                message="fm sees mir, dash sees sim",
+            )
             await asyncio.sleep(0.5)
             assert not [k for k in got["dash"] if "/mir/" in k]
             for selector in ("fleetmesh/robot/**", "fleetmesh/robot/mir/*/state", "**"):
@@ -277,11 +326,16 @@ async def test_the_dashboard_never_reads_fleet_mir_even_through_a_wider_key(repo
                 assert [k for k in oks if "/mir/" in k], selector
 
             def tokens(user: str) -> list[str]:
-                return [str(r.ok.key_expr) for r in sessions[user].liveliness().get("fleetmesh/robot/**", timeout=2)
-                        if r.ok is not None]
+                return [
+                    str(r.ok.key_expr)
+                    for r in sessions[user].liveliness().get("fleetmesh/robot/**", timeout=2)
+                    if r.ok is not None
+                ]
 
-            dash_tokens, fm_tokens = await loop.run_in_executor(None, tokens, "dash"), \
-                await loop.run_in_executor(None, tokens, "fm")
+            dash_tokens, fm_tokens = (
+                await loop.run_in_executor(None, tokens, "dash"),
+                await loop.run_in_executor(None, tokens, "fm"),
+            )
             assert keys.robot("sim", "sim-0") in dash_tokens and keys.robot("mir", "sim-0") not in dash_tokens
             assert keys.robot("mir", "sim-0") in fm_tokens
         finally:
@@ -331,17 +385,57 @@ async def test_a_default_gateway_listens_on_loopback_only_and_does_not_scout() -
 def _certificates(folder: Path, *names: str) -> None:
     """A CA (ca.pem) and, signed by it, a certificate <name>.pem/.key per name (CN=name, SAN localhost), with
     the real openssl; plus a rogue CA's certificate rogue.pem/.key."""
+
     def run(*args: str) -> None:
         subprocess.run(["openssl", *args], cwd=folder, check=True, capture_output=True, timeout=60)
 
     for ca in ("ca", "rogue-ca"):
-        run("req", "-x509", "-newkey", "rsa:2048", "-nodes", "-keyout", f"{ca}.key", "-out", f"{ca}.pem",
-            "-days", "2", "-subj", f"/CN={ca}")
+        run(
+            "req",
+            "-x509",
+            "-newkey",
+            "rsa:2048",
+            "-nodes",
+            "-keyout",
+            f"{ca}.key",
+            "-out",
+            f"{ca}.pem",
+            "-days",
+            "2",
+            "-subj",
+            f"/CN={ca}",
+        )
     for name, ca in [*((n, "ca") for n in names), ("rogue", "rogue-ca")]:
         (folder / f"{name}.ext").write_text("subjectAltName=DNS:localhost\nbasicConstraints=CA:FALSE\n")
-        run("req", "-newkey", "rsa:2048", "-nodes", "-keyout", f"{name}.key", "-out", f"{name}.csr", "-subj", f"/CN={name}")
-        run("x509", "-req", "-in", f"{name}.csr", "-CA", f"{ca}.pem", "-CAkey", f"{ca}.key", "-CAcreateserial",
-            "-out", f"{name}.pem", "-days", "2", "-extfile", f"{name}.ext")
+        run(
+            "req",
+            "-newkey",
+            "rsa:2048",
+            "-nodes",
+            "-keyout",
+            f"{name}.key",
+            "-out",
+            f"{name}.csr",
+            "-subj",
+            f"/CN={name}",
+        )
+        run(
+            "x509",
+            "-req",
+            "-in",
+            f"{name}.csr",
+            "-CA",
+            f"{ca}.pem",
+            "-CAkey",
+            f"{ca}.key",
+            "-CAcreateserial",
+            "-out",
+            f"{name}.pem",
+            "-days",
+            "2",
+            "-extfile",
+            f"{name}.ext",
+        )
 
 
 async def test_tls_with_client_certificates_and_their_common_names_in_the_acl(tmp_path: Path) -> None:
@@ -374,13 +468,21 @@ async def test_tls_with_client_certificates_and_their_common_names_in_the_acl(tm
     """
 
     def session(tls: dict[str, Any]) -> zenoh.Session:
-        conf = {"mode": "client", "connect": {"endpoints": [f"tls/localhost:{port}"]},
-                "scouting": {"multicast": {"enabled": False}}, "transport": {"link": {"tls": tls}}}
+        conf = {
+            "mode": "client",
+            "connect": {"endpoints": [f"tls/localhost:{port}"]},
+            "scouting": {"multicast": {"enabled": False}},
+            "transport": {"link": {"tls": tls}},
+        }
         return zenoh.open(zenoh.Config.from_json5(json.dumps(conf)))
 
     def as_(name: str, ca: str = "ca") -> dict[str, Any]:
-        return {"root_ca_certificate": f"{tmp_path}/{ca}.pem", "connect_private_key": f"{tmp_path}/{name}.key",
-                "connect_certificate": f"{tmp_path}/{name}.pem", "enable_mtls": True}
+        return {
+            "root_ca_certificate": f"{tmp_path}/{ca}.pem",
+            "connect_private_key": f"{tmp_path}/{name}.key",
+            "connect_certificate": f"{tmp_path}/{name}.pem",
+            "enable_mtls": True,
+        }
 
     def command(tls: dict[str, Any]) -> list[str]:
         s = session(tls)
@@ -391,12 +493,16 @@ async def test_tls_with_client_certificates_and_their_common_names_in_the_acl(tm
             s.close()
 
     async with running_gateway(config) as gw:
-        await wait_until(lambda: all(r.online for r in gw.contexts["sim"].robots.values()) and gw.contexts["sim"].robots,
-                         message="robots online")
+        await wait_until(
+            lambda: all(r.online for r in gw.contexts["sim"].robots.values()) and gw.contexts["sim"].robots,
+            message="robots online",
+        )
         loop = asyncio.get_running_loop()
-        for refused in ({"root_ca_certificate": f"{tmp_path}/ca.pem"},  # no client certificate
-                        as_("rogue"),  # a certificate of another CA
-                        {}):  # trusting nobody: the gateway's certificate is unknown
+        for refused in (
+            {"root_ca_certificate": f"{tmp_path}/ca.pem"},  # no client certificate
+            as_("rogue"),  # a certificate of another CA
+            {},
+        ):  # trusting nobody: the gateway's certificate is unknown
             with pytest.raises(zenoh.ZError):
                 await loop.run_in_executor(None, session, refused)
         assert await loop.run_in_executor(None, command, as_("dash")) == []  # the dashboard's CN may not command
@@ -410,8 +516,11 @@ async def test_tls_with_client_certificates_and_their_common_names_in_the_acl(tm
 
 def test_every_promise_names_a_test_that_exists(repo: Path) -> None:
     text = (repo / "docs/security.md").read_text()
-    promises = re.findall(r"^(\d+)\. (.*?)(?=^\d+\. |^\S|\Z)", text.split("## Promises", 1)[1].split("\n## ", 1)[0],
-                          re.MULTILINE | re.DOTALL)
+    promises = re.findall(
+        r"^(\d+)\. (.*?)(?=^\d+\. |^\S|\Z)",
+        text.split("## Promises", 1)[1].split("\n## ", 1)[0],
+        re.MULTILINE | re.DOTALL,
+    )
     assert [int(n) for n, _ in promises] == list(range(1, len(promises) + 1)) and len(promises) >= 10
     defined: dict[str, set[str]] = {}
     for number, body in promises:
@@ -420,5 +529,7 @@ def test_every_promise_names_a_test_that_exists(repo: Path) -> None:
         for path, name in named:
             if path not in defined:
                 tree = ast.parse((repo / path).read_text())
-                defined[path] = {n.name for n in ast.walk(tree) if isinstance(n, ast.FunctionDef | ast.AsyncFunctionDef)}
+                defined[path] = {
+                    n.name for n in ast.walk(tree) if isinstance(n, ast.FunctionDef | ast.AsyncFunctionDef)
+                }
             assert name in defined[path], f"promise {number}: {path}::{name} does not exist"

@@ -37,16 +37,27 @@ angles = st.floats(min_value=-20.0, max_value=20.0, allow_nan=False)
 transforms = st.builds(Transform2D, x=finite, y=finite, theta=angles)
 
 
-def registered(site: str = "plant", fleet: str = "f", robot: str = "r1", t: Transform2D | None = None,
-               map_id: str | None = "m1") -> SiteRegistration:
-    return SiteRegistration(site=site, fleet=fleet, robot_id=robot, map_id=map_id, status=RegistrationStatus.REGISTERED,
-                            transform=t or Transform2D(x=10.0, y=-2.0, theta=math.pi / 2), score=0.99,
-                            source=RegistrationSource.MERGED)
+def registered(
+    site: str = "plant", fleet: str = "f", robot: str = "r1", t: Transform2D | None = None, map_id: str | None = "m1"
+) -> SiteRegistration:
+    return SiteRegistration(
+        site=site,
+        fleet=fleet,
+        robot_id=robot,
+        map_id=map_id,
+        status=RegistrationStatus.REGISTERED,
+        transform=t or Transform2D(x=10.0, y=-2.0, theta=math.pi / 2),
+        score=0.99,
+        source=RegistrationSource.MERGED,
+    )
 
 
-def unregistered(site: str = "plant", fleet: str = "f", robot: str = "r1", reason: str = "not linked") -> SiteRegistration:
-    return SiteRegistration(site=site, fleet=fleet, robot_id=robot, status=RegistrationStatus.UNREGISTERED,
-                            reason=reason)
+def unregistered(
+    site: str = "plant", fleet: str = "f", robot: str = "r1", reason: str = "not linked"
+) -> SiteRegistration:
+    return SiteRegistration(
+        site=site, fleet=fleet, robot_id=robot, status=RegistrationStatus.UNREGISTERED, reason=reason
+    )
 
 
 # ---------------------------------------------------------------------------------------------- math
@@ -141,8 +152,11 @@ def test_a_site_move_to_for_an_unregistered_robot_is_refused_with_the_reason():
 def test_commands_not_in_a_site_frame_pass_untouched():
     frames = SiteFrames(sites=["plant"])
     frames.update(registered())
-    for cmd in (move(1.0, 2.0, frame=None), move(1.0, 2.0, frame="m1"),
-                Command(id="c2", robot_id="r1", fleet="f", action=Pause())):
+    for cmd in (
+        move(1.0, 2.0, frame=None),
+        move(1.0, 2.0, frame="m1"),
+        Command(id="c2", robot_id="r1", fleet="f", action=Pause()),
+    ):
         assert frames.localize(cmd) == (cmd, None)
 
 

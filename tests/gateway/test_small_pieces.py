@@ -109,8 +109,12 @@ async def test_supervise_restarts_a_crashing_run_with_backoff_until_it_returns()
         if len(runs) < 3:
             raise RuntimeError(f"crash {len(runs)}")
 
-    await supervise("t", run, BackoffConfig(initial=0.01, maximum=0.02, jitter=0.0),
-                    on_crash=lambda exc, delay: crashes.append((str(exc), delay)))
+    await supervise(
+        "t",
+        run,
+        BackoffConfig(initial=0.01, maximum=0.02, jitter=0.0),
+        on_crash=lambda exc, delay: crashes.append((str(exc), delay)),
+    )
     assert runs == [0, 1, 2]
     assert crashes == [("crash 1", 0.01), ("crash 2", 0.02)]
 
@@ -134,8 +138,10 @@ async def test_supervise_lets_cancellation_through() -> None:
 
 async def test_the_last_value_cache_answers_what_a_selector_intersects() -> None:
     port = free_port()
-    async with Bus(BusConfig(listen=[f"tcp/127.0.0.1:{port}"])) as server, \
-            Bus(BusConfig(listen=[], connect=[f"tcp/127.0.0.1:{port}"])) as client:
+    async with (
+        Bus(BusConfig(listen=[f"tcp/127.0.0.1:{port}"])) as server,
+        Bus(BusConfig(listen=[], connect=[f"tcp/127.0.0.1:{port}"])) as client,
+    ):
         cache = LastValueCache(server)
         cache.start()
         json = zenoh.Encoding.APPLICATION_JSON
@@ -146,7 +152,9 @@ async def test_the_last_value_cache_answers_what_a_selector_intersects() -> None
         assert len(cache) == 3 and cache.get(keys.state("a", "r1")) == b'{"v": 2}'
         replies = await wait_until(lambda: client.get(keys.ALL_STATES), message="the cache answers")
         assert sorted((m.key, m.payload) for m in replies) == [
-            (keys.state("a", "r1"), b'{"v": 2}'), (keys.state("b", "r2"), b'{"v": 3}')]
+            (keys.state("a", "r1"), b'{"v": 2}'),
+            (keys.state("b", "r2"), b'{"v": 3}'),
+        ]
         [one] = await client.get(f"{keys.ROBOT}/b/*/state")
         assert one.key == keys.state("b", "r2")
         cache.forget(keys.robot("a", "r1"))
@@ -157,17 +165,20 @@ async def test_the_last_value_cache_answers_what_a_selector_intersects() -> None
 # --------------------------------------------------------------------------- Selector
 
 
-@pytest.mark.parametrize(("patterns", "robot", "selected"), [
-    (["**"], ("a", "r1"), True),
-    (["a/*"], ("a", "r1"), True),
-    (["a/*"], ("b", "r1"), False),
-    (["*/r1"], ("b", "r1"), True),
-    (["*/r1"], ("b", "r10"), False),
-    (["a/r-$*"], ("a", "r-7"), True),  # a chunk prefix is written with $*
-    ([], ("a", "r1"), False),
-    (["a/x", "b/*"], ("b", "y"), True),
-    ([f"{keys.ROBOT}/a/*"], ("a", "r1"), True),  # written as a whole key expression
-])
+@pytest.mark.parametrize(
+    ("patterns", "robot", "selected"),
+    [
+        (["**"], ("a", "r1"), True),
+        (["a/*"], ("a", "r1"), True),
+        (["a/*"], ("b", "r1"), False),
+        (["*/r1"], ("b", "r1"), True),
+        (["*/r1"], ("b", "r10"), False),
+        (["a/r-$*"], ("a", "r-7"), True),  # a chunk prefix is written with $*
+        ([], ("a", "r1"), False),
+        (["a/x", "b/*"], ("b", "y"), True),
+        ([f"{keys.ROBOT}/a/*"], ("a", "r1"), True),  # written as a whole key expression
+    ],
+)
 def test_selector_matches_robot_patterns(patterns: list[str], robot: tuple[str, str], selected: bool) -> None:
     selector = Selector(patterns)
     assert selector.matches(*robot) is selected

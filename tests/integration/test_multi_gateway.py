@@ -44,9 +44,11 @@ platforms:
 
 
 def _gateway_yaml(gid: str, router: str, connectors: str, egress: str = "") -> str:
-    return (f"gateway: {{id: {gid}, log_level: warning}}\n"
-            f"bus: {{mode: client, listen: [], connect: [{router}], history: 64}}\n"
-            f"connectors:\n{connectors}\n{PLATFORMS}{egress}")
+    return (
+        f"gateway: {{id: {gid}, log_level: warning}}\n"
+        f"bus: {{mode: client, listen: [], connect: [{router}], history: 64}}\n"
+        f"connectors:\n{connectors}\n{PLATFORMS}{egress}"
+    )
 
 
 class GatewayProcess:
@@ -60,8 +62,12 @@ class GatewayProcess:
 
     def start(self) -> None:
         with open(self.log, "ab") as log:
-            self.proc = subprocess.Popen([sys.executable, "-m", "fleetmesh.gateway.cli", "run", str(self.path)],
-                                         stdout=log, stderr=subprocess.STDOUT, env=self.env)
+            self.proc = subprocess.Popen(
+                [sys.executable, "-m", "fleetmesh.gateway.cli", "run", str(self.path)],
+                stdout=log,
+                stderr=subprocess.STDOUT,
+                env=self.env,
+            )
 
     def kill(self) -> None:
         if self.proc is not None and self.proc.poll() is None:
@@ -97,8 +103,11 @@ class UdpRobot(threading.Thread):
 @pytest.fixture
 def router() -> Iterator[str]:
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    conf = {"mode": "router", "listen": {"endpoints": [endpoint]},
-            "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}}}
+    conf = {
+        "mode": "router",
+        "listen": {"endpoints": [endpoint]},
+        "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
+    }
     session = zenoh.open(zenoh.Config.from_json5(json.dumps(conf)))
     try:
         yield endpoint
@@ -112,15 +121,24 @@ async def test_two_gateways_three_platforms_kill_and_restart(router: str, tmp_pa
     broker = broker_mod.start_broker()
     wms_buffer = tmp_path / "wms.sqlite"
     cfg_a = tmp_path / "a.yaml"
-    cfg_a.write_text(_gateway_yaml(
-        "site-a", router, "  - {type: sim, name: sima, fleet: sima, robots: 2, rate: 10}",
-        f"    egress: {{type: mqtt, url: '{broker.url}', backoff: {{initial: 0.2, maximum: 1}}, "
-        f"buffer: {{path: '{wms_buffer}'}}}}\n"))
+    cfg_a.write_text(
+        _gateway_yaml(
+            "site-a",
+            router,
+            "  - {type: sim, name: sima, fleet: sima, robots: 2, rate: 10}",
+            f"    egress: {{type: mqtt, url: '{broker.url}', backoff: {{initial: 0.2, maximum: 1}}, "
+            f"buffer: {{path: '{wms_buffer}'}}}}\n",
+        )
+    )
     cfg_b = tmp_path / "b.yaml"
-    cfg_b.write_text(_gateway_yaml(
-        "site-b", router,
-        f"  - type: udpjson\n    fleet: udp\n    port: {udp_port}\n    silence: 5\n"
-        "    robot_id: {path: id}\n    state: {pose.x: {path: x, unit: mm}, extra.seq: {path: seq}}"))
+    cfg_b.write_text(
+        _gateway_yaml(
+            "site-b",
+            router,
+            f"  - type: udpjson\n    fleet: udp\n    port: {udp_port}\n    silence: 5\n"
+            "    robot_id: {path: id}\n    state: {pose.x: {path: x, unit: mm}, extra.seq: {path: seq}}",
+        )
+    )
     gw_a, gw_b = GatewayProcess(cfg_a, env), GatewayProcess(cfg_b, env)
     robot = UdpRobot(udp_port)
     wms_msgs: list[tuple[str, Any]] = []
@@ -166,16 +184,24 @@ async def test_two_gateways_three_platforms_kill_and_restart(router: str, tmp_pa
             assert refused.status == CommandStatus.REJECTED and "not permitted" in refused.message
 
             # the WMS, through the MQTT egress: sima only, its commands with its own permissions
-            await wait_until(lambda: any(t == "fleetmesh/wms/sima/sim-0/state" for t, _ in wms_msgs),
-                             message="WMS gets states over MQTT")
+            await wait_until(
+                lambda: any(t == "fleetmesh/wms/sima/sim-0/state" for t, _ in wms_msgs),
+                message="WMS gets states over MQTT",
+            )
             assert not any("/udp/" in t for t, _ in wms_msgs)
             for cid, robot_id, fleet in (("w1", "sim-0", "sima"), ("w2", "u-1", "udp")):
-                wms.publish("fleetmesh/wms/cmd", json.dumps({"id": cid, "fleet": fleet, "robot_id": robot_id,
-                                                             "action": {"type": "pause"}}), qos=1)
-            replies = await wait_until(lambda: {d["id"]: d for t, d in wms_msgs if t == "fleetmesh/wms/reply"}
-                                       .keys() >= {"w1", "w2"} and
-                                       {d["id"]: d for t, d in wms_msgs if t == "fleetmesh/wms/reply"},
-                                       message="WMS replies")
+                wms.publish(
+                    "fleetmesh/wms/cmd",
+                    json.dumps({"id": cid, "fleet": fleet, "robot_id": robot_id, "action": {"type": "pause"}}),
+                    qos=1,
+                )
+            replies = await wait_until(
+                lambda: (
+                    {d["id"]: d for t, d in wms_msgs if t == "fleetmesh/wms/reply"}.keys() >= {"w1", "w2"}
+                    and {d["id"]: d for t, d in wms_msgs if t == "fleetmesh/wms/reply"}
+                ),
+                message="WMS replies",
+            )
             assert replies["w1"]["status"] == "succeeded"
             assert replies["w2"]["status"] == "rejected" and "not permitted" in replies["w2"]["message"]
 
@@ -200,8 +226,10 @@ async def test_two_gateways_three_platforms_kill_and_restart(router: str, tmp_pa
             assert not missing, f"site B lost {len(missing)} states: {missing[:10]}"
             # the WMS sees site A's robots again after the restart
             n = len(wms_msgs)
-            await wait_until(lambda: any(t.startswith("fleetmesh/wms/sima/") for t, _ in wms_msgs[n:]),
-                             message="WMS fed again after the restart")
+            await wait_until(
+                lambda: any(t.startswith("fleetmesh/wms/sima/") for t, _ in wms_msgs[n:]),
+                message="WMS fed again after the restart",
+            )
     finally:
         robot.stopped.set()
         wms.disconnect()

@@ -32,8 +32,9 @@ async def test_three_protocols_registered_placed_and_commanded_in_the_site_frame
         await wait_until(lambda: all(n in run.states for n in bench.NAMES), timeout=30, message="every state")
         # before any map: nobody is placed, and a site command is refused with the reason
         assert all(s.site_pose is None for s in run.states.values())
-        refused = await run.client.send("mir", "mir-1", MoveTo(pose=Pose(x=1.0, y=2.0, frame_id=bench.SITE)),
-                                        timeout=15)
+        refused = await run.client.send(
+            "mir", "mir-1", MoveTo(pose=Pose(x=1.0, y=2.0, frame_id=bench.SITE)), timeout=15
+        )
         assert refused.status == CommandStatus.REJECTED
         assert "not registered in site 'plant'" in refused.message
 
@@ -67,8 +68,13 @@ async def test_three_protocols_registered_placed_and_commanded_in_the_site_frame
         agv = run.agvs[1]
         plain = await run.client.send("modbus", "agv-1", MoveTo(pose=Pose(x=0.5, y=-0.25, theta=0.0)), timeout=15)
         assert plain.status == CommandStatus.SUCCEEDED, plain.message
-        await wait_until(lambda: (agv.target is not None and abs(agv.target[0] - 500.0) < 1) or (agv.arrived
-                         and abs(agv.x - 500.0) < 1), timeout=10, message="the AGV's own-frame target")
+        await wait_until(
+            lambda: (
+                (agv.target is not None and abs(agv.target[0] - 500.0) < 1) or (agv.arrived and abs(agv.x - 500.0) < 1)
+            ),
+            timeout=10,
+            message="the AGV's own-frame target",
+        )
 
 
 @pytest.mark.timeout(300)
@@ -90,8 +96,11 @@ async def test_a_restart_starts_from_the_persisted_frames_until_merging_confirms
             reg = run.regs[name]
             assert reg.status == RegistrationStatus.REGISTERED and reg.source == RegistrationSource.PERSISTED
             assert reg.transform == first[name]
-        await wait_until(lambda: all((s := run.states.get(n)) is not None and s.site_pose is not None
-                                     for n in bench.NAMES), timeout=30, message="site poses from persisted frames")
+        await wait_until(
+            lambda: all((s := run.states.get(n)) is not None and s.site_pose is not None for n in bench.NAMES),
+            timeout=30,
+            message="site poses from persisted frames",
+        )
         # merging the same maps again confirms them: same transforms, source merged
         confirmed = lambda: all(run.regs[n].source == RegistrationSource.MERGED for n in bench.NAMES)  # noqa: E731
         await run.explore(poses_per_tick=12, max_ticks=40, until=confirmed)

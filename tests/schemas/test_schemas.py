@@ -45,6 +45,7 @@ def test_every_field_is_documented() -> None:
             if name == "schema_version":
                 continue
             assert field.description, f"{model.__name__}.{name} has no description"
+
     from fleetmesh.schemas import models
 
     for obj in vars(models).values():
@@ -54,13 +55,28 @@ def test_every_field_is_documented() -> None:
 
 def test_operational_state_covers_massrobotics_and_rmf() -> None:
     names = {s.value for s in OperationalState}
-    assert {"idle", "moving", "charging", "docking", "paused", "waiting", "manual", "error",
-            "emergency_stop", "offline", "unknown"} <= names
+    assert {
+        "idle",
+        "moving",
+        "charging",
+        "docking",
+        "paused",
+        "waiting",
+        "manual",
+        "error",
+        "emergency_stop",
+        "offline",
+        "unknown",
+    } <= names
 
 
 def test_robot_state_round_trip_and_strictness() -> None:
-    state = RobotState(robot_id="r1", fleet="f", pose={"x": 1.0, "y": 2.0, "theta": math.pi},
-                       battery={"percent": 55.0, "charging": False})
+    state = RobotState(
+        robot_id="r1",
+        fleet="f",
+        pose={"x": 1.0, "y": 2.0, "theta": math.pi},
+        battery={"percent": 55.0, "charging": False},
+    )
     again = RobotState.model_validate_json(state.model_dump_json())
     assert again == state
     with pytest.raises(ValidationError):
@@ -82,8 +98,9 @@ def test_actions_are_discriminated() -> None:
 
 
 def test_command_and_reply() -> None:
-    cmd = Command(id="c1", robot_id="r", fleet="f", action={"type": "pause"},
-                  deadline=datetime.now(UTC) + timedelta(seconds=5))
+    cmd = Command(
+        id="c1", robot_id="r", fleet="f", action={"type": "pause"}, deadline=datetime.now(UTC) + timedelta(seconds=5)
+    )
     assert Command.model_validate_json(cmd.model_dump_json()).action.type == "pause"
     r = CommandReply(id="c1", status="unreachable", message="offline")
     assert r.status is CommandStatus.UNREACHABLE
@@ -100,13 +117,16 @@ def test_occupancy_grid_cells_round_trip() -> None:
         OccupancyGrid.from_cells(cells, map_id="m", resolution=0.05, width=4, height=2)
 
 
-@pytest.mark.parametrize("doc", [
-    {"robot_id": "r", "fleet": "f", "pose": {"x": math.nan}},
-    {"robot_id": "r", "fleet": "f", "velocity": {"linear": math.inf}},
-    {"robot_id": "r", "fleet": "f", "battery": {"voltage": -math.inf}},
-    {"robot_id": "r", "fleet": "f", "extra": {"seq": math.nan}},
-    {"robot_id": "r", "fleet": "f", "extra": {"a": [{"b": [math.inf]}]}},
-])
+@pytest.mark.parametrize(
+    "doc",
+    [
+        {"robot_id": "r", "fleet": "f", "pose": {"x": math.nan}},
+        {"robot_id": "r", "fleet": "f", "velocity": {"linear": math.inf}},
+        {"robot_id": "r", "fleet": "f", "battery": {"voltage": -math.inf}},
+        {"robot_id": "r", "fleet": "f", "extra": {"seq": math.nan}},
+        {"robot_id": "r", "fleet": "f", "extra": {"a": [{"b": [math.inf]}]}},
+    ],
+)
 def test_robot_state_refuses_non_finite_numbers_anywhere(doc: dict) -> None:
     with pytest.raises(ValidationError, match="finite"):
         RobotState.model_validate(doc)

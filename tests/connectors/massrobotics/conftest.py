@@ -50,8 +50,9 @@ def _uri(value: object) -> bool:
 
 def validators() -> dict[str, jsonschema.protocols.Validator]:
     """Name -> validator: ours always, the official schema as well when it is present."""
-    out: dict[str, Any] = {"own": jsonschema.Draft202012Validator(json.loads(OWN_SCHEMA.read_text()),
-                                                                  format_checker=FORMATS)}
+    out: dict[str, Any] = {
+        "own": jsonschema.Draft202012Validator(json.loads(OWN_SCHEMA.read_text()), format_checker=FORMATS)
+    }
     if OFFICIAL_SCHEMA.is_file():
         official = json.loads(OFFICIAL_SCHEMA.read_text())
         cls = jsonschema.validators.validator_for(official, default=jsonschema.Draft7Validator)
@@ -104,9 +105,13 @@ class Platform:
 
     def of(self, kind: str, robot_uuid: str | None = None, connection: int | None = None) -> list[dict[str, Any]]:
         """The messages of one kind (identityReport: has manufacturerName), optionally of one robot/connection."""
-        return [m for n, m in self.messages
-                if ("manufacturerName" in m) == (kind == "identityReport")
-                and (robot_uuid is None or m["uuid"] == robot_uuid) and (connection is None or n == connection)]
+        return [
+            m
+            for n, m in self.messages
+            if ("manufacturerName" in m) == (kind == "identityReport")
+            and (robot_uuid is None or m["uuid"] == robot_uuid)
+            and (connection is None or n == connection)
+        ]
 
 
 @pytest.fixture

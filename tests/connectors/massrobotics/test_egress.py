@@ -72,8 +72,10 @@ def _token(monkeypatch):
 
 async def test_identity_once_then_status_reports_that_validate(tmp_path, platform: Platform):
     async with running_gateway(config(tmp_path, platform.url)):
-        await wait_until(lambda: all(len(platform.of("statusReport", amr("a", r))) >= 5 for r in ("sim-0", "sim-1")),
-                         message="status reports of both robots")
+        await wait_until(
+            lambda: all(len(platform.of("statusReport", amr("a", r))) >= 5 for r in ("sim-0", "sim-1")),
+            message="status reports of both robots",
+        )
     for _, message in platform.messages:
         check(message)
     received = [m["uuid"] for _, m in platform.messages]
@@ -83,12 +85,17 @@ async def test_identity_once_then_status_reports_that_validate(tmp_path, platfor
         assert received.index(amr("a", robot)) == platform.messages.index((1, ids[0])), "identity first"
     assert amr("b", "sim-0") not in received, "a robot the platform may not read is never reported"
     assert platform.authorization == ["Bearer s3cret-token"], "the handshake carries the header from the environment"
-    default, grouped = platform.of("identityReport", amr("a", "sim-0"))[0], platform.of("identityReport",
-                                                                                       amr("a", "sim-1"))[0]
+    default, grouped = (
+        platform.of("identityReport", amr("a", "sim-0"))[0],
+        platform.of("identityReport", amr("a", "sim-1"))[0],
+    )
     assert default["robotSerialNumber"] == "sim-0" and default["baseRobotEnvelope"] == {"x": 0.9, "y": 0.6}
     assert default["maxSpeed"] == 1.2 and default["manufacturerName"] == "a"  # no vendor: the fleet
     assert (grouped["manufacturerName"], grouped["robotModel"], grouped["robotSerialNumber"]) == (
-        "Acme", "AMR-7", "sim-1")
+        "Acme",
+        "AMR-7",
+        "sim-1",
+    )
     status = platform.of("statusReport", amr("a", "sim-0"))[-1]
     assert status["operationalState"] == "navigating" and 0 <= status["batteryPercentage"] <= 100
     assert status["location"]["planarDatum"] == str(uuid.uuid5(NAMESPACE, "map/a/map"))
@@ -106,14 +113,22 @@ async def test_status_reports_are_rate_limited_per_robot(tmp_path, platform: Pla
 
 async def test_site_pose_and_site_datum_when_registered(tmp_path, platform: Platform):
     async with running_gateway(config(tmp_path, platform.url)) as gw:
-        reg = SiteRegistration(site="plant", fleet="a", robot_id="sim-0", map_id=None,
-                               status=RegistrationStatus.REGISTERED, transform=Transform2D(x=1000.0, y=-500.0),
-                               score=0.9, source=RegistrationSource.PINNED)
+        reg = SiteRegistration(
+            site="plant",
+            fleet="a",
+            robot_id="sim-0",
+            map_id=None,
+            status=RegistrationStatus.REGISTERED,
+            transform=Transform2D(x=1000.0, y=-500.0),
+            score=0.9,
+            source=RegistrationSource.PINNED,
+        )
         gw.bus.publish(keys.registration("plant", "a", "sim-0"), reg)
 
         def in_site() -> list[dict]:
-            return [m for m in platform.of("statusReport", amr("a", "sim-0"))
-                    if m["location"]["planarDatum"] == PLANT_DATUM]
+            return [
+                m for m in platform.of("statusReport", amr("a", "sim-0")) if m["location"]["planarDatum"] == PLANT_DATUM
+            ]
 
         await wait_until(lambda: len(in_site()) >= 3, message="site poses of sim-0")
         await wait_until(lambda: len(platform.of("statusReport", amr("a", "sim-1"))) >= 3, message="sim-1")
@@ -152,8 +167,10 @@ async def test_server_killed_and_restarted_buffered_reports_arrive_in_order(tmp_
         await platform.start()
         await wait_until(lambda: egress.connected and platform.connections == 2, message="reconnected")
         await wait_until(lambda: len(egress.buffer) == 0, message="the buffer drained")
-        await wait_until(lambda: all(platform.of("statusReport", amr("a", r), connection=2) for r in ("sim-0", "sim-1")),
-                         message="both robots on the new connection")
+        await wait_until(
+            lambda: all(platform.of("statusReport", amr("a", r), connection=2) for r in ("sim-0", "sim-1")),
+            message="both robots on the new connection",
+        )
     for robot in ("sim-0", "sim-1"):
         again = [m for n, m in platform.messages if n == 2 and m["uuid"] == amr("a", robot)]
         assert "manufacturerName" in again[0], "identity again first on the new connection"
@@ -178,25 +195,35 @@ async def test_reports_the_platform_never_answered_are_sent_again(tmp_path, plat
         assert egress.buffer.as_dict()["delivered"] == 0, "nothing unanswered counts as delivered"
         await deaf.kill()
         await platform.start()
-        await wait_until(lambda: all(platform.of("statusReport", amr("a", r)) for r in ("sim-0", "sim-1")),
-                         message="the first reports, on the new connection")
+        await wait_until(
+            lambda: all(platform.of("statusReport", amr("a", r)) for r in ("sim-0", "sim-1")),
+            message="the first reports, on the new connection",
+        )
         await wait_until(lambda: len(egress.buffer) == 0, message="delivered")
     for robot in ("sim-0", "sim-1"):  # rate-limited for an hour: these are the reports made at the start
         assert len(platform.of("identityReport", amr("a", robot))) == 1
         assert len(platform.of("statusReport", amr("a", robot))) == 1
 
 
-@pytest.mark.parametrize(("block", "error"), [
-    ("url: http://127.0.0.1:1/", r"x\.yaml:7:\d+: .*egress.url.*expected ws:// or wss://"),
-    ("url: ws://h/\n        status_interval: .nan", r"x\.yaml:8:\d+: .*status_interval"),
-    ("url: ws://h/\n        colour: red", r"x\.yaml:8:\d+: .*colour"),
-    ("url: ws://h/\n        streams: [map]", r"x\.yaml:8:\d+: .*state and presence only"),
-    ("url: ws://h/\n        planar_datums: {plant: not-a-uuid}", r"x\.yaml:8:\d+: .*planar_datums"),
-    ("url: ws://h/\n        identity: {base_robot_envelope: {x: -1, y: 1}}", r"x\.yaml:8:\d+: .*base_robot_envelope"),
-    ("url: ws://h/\n        groups: [{robots: ['a/*'], mapping: {colour: {const: 1}}}]",
-     r"x\.yaml:8:\d+: .*not an identity field"),
-    ("url: ws://h/\n        groups: [{robots: ['a//b']}]", r"x\.yaml:8:\d+: .*robots"),
-])
+@pytest.mark.parametrize(
+    ("block", "error"),
+    [
+        ("url: http://127.0.0.1:1/", r"x\.yaml:7:\d+: .*egress.url.*expected ws:// or wss://"),
+        ("url: ws://h/\n        status_interval: .nan", r"x\.yaml:8:\d+: .*status_interval"),
+        ("url: ws://h/\n        colour: red", r"x\.yaml:8:\d+: .*colour"),
+        ("url: ws://h/\n        streams: [map]", r"x\.yaml:8:\d+: .*state and presence only"),
+        ("url: ws://h/\n        planar_datums: {plant: not-a-uuid}", r"x\.yaml:8:\d+: .*planar_datums"),
+        (
+            "url: ws://h/\n        identity: {base_robot_envelope: {x: -1, y: 1}}",
+            r"x\.yaml:8:\d+: .*base_robot_envelope",
+        ),
+        (
+            "url: ws://h/\n        groups: [{robots: ['a/*'], mapping: {colour: {const: 1}}}]",
+            r"x\.yaml:8:\d+: .*not an identity field",
+        ),
+        ("url: ws://h/\n        groups: [{robots: ['a//b']}]", r"x\.yaml:8:\d+: .*robots"),
+    ],
+)
 def test_hostile_config_is_rejected_with_its_place(block: str, error: str):
     text = f"""connectors:
   - {{type: sim, fleet: a, robots: 1}}
@@ -233,7 +260,8 @@ def _with_destinations(platform: Platform, robot: str) -> list[dict]:
 
 
 async def test_a_robot_sent_on_a_move_reports_its_destinations_and_path_until_it_arrives(
-        tmp_path, platform: Platform, monkeypatch):
+    tmp_path, platform: Platform, monkeypatch
+):
     """A move sent by another platform over the bus: the robot's status reports carry the stops ahead with
     their predicted arrival and its short-term path toward them, then none once it has arrived."""
     monkeypatch.setenv("FM_TOKEN", "fm-secret")
@@ -257,8 +285,9 @@ async def test_a_robot_sent_on_a_move_reports_its_destinations_and_path_until_it
     assert [(d["x"], d["y"]) for d in moving[0]["destinations"]] == [(-3.0, -3.0)]
     here = moving[0]["location"]
     step = moving[0]["path"][0]
-    assert abs(((step["x"] - here["x"]) ** 2 + (step["y"] - here["y"]) ** 2) ** 0.5 - 1.0) < 0.05, \
+    assert abs(((step["x"] - here["x"]) ** 2 + (step["y"] - here["y"]) ** 2) ** 0.5 - 1.0) < 0.05, (
         "one second ahead at the sim's 1 m/s"
+    )
     on_route = [m for m in _with_destinations(platform, "sim-0") if m["destinations"][-1]["x"] == -1.0]
     assert on_route, "reports along the route"
     assert [(d["x"], d["y"]) for d in on_route[0]["destinations"]] == [(-3.0, -1.0), (-1.0, -1.0)]

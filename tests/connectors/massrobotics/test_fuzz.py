@@ -36,14 +36,23 @@ segment = st.from_regex(r"[A-Za-z0-9_][A-Za-z0-9_.-]{0,30}", fullmatch=True)
 text = st.text(max_size=40)
 poses = st.builds(Pose, x=numbers, y=numbers, theta=numbers, frame_id=st.none() | text)
 states = st.builds(
-    RobotState, robot_id=segment, fleet=segment, vendor=st.none() | text, model=st.none() | text,
-    timestamp=st.datetimes(min_value=datetime(1970, 1, 2), max_value=datetime(9998, 1, 1),
-                           timezones=st.sampled_from([UTC, *(timezone(timedelta(hours=h)) for h in (-12, -5, 14))])),
-    pose=st.none() | poses, site_pose=st.none() | poses,
+    RobotState,
+    robot_id=segment,
+    fleet=segment,
+    vendor=st.none() | text,
+    model=st.none() | text,
+    timestamp=st.datetimes(
+        min_value=datetime(1970, 1, 2),
+        max_value=datetime(9998, 1, 1),
+        timezones=st.sampled_from([UTC, *(timezone(timedelta(hours=h)) for h in (-12, -5, 14))]),
+    ),
+    pose=st.none() | poses,
+    site_pose=st.none() | poses,
     velocity=st.none() | st.builds(Velocity, linear=numbers, lateral=numbers, angular=numbers),
     battery=st.none() | st.builds(Battery, percent=st.none() | st.floats(0, 100), charging=st.none() | st.booleans()),
     operational_state=st.sampled_from(OperationalState),
-    errors=st.lists(st.builds(RobotError, code=text, severity=st.sampled_from(Severity), message=text), max_size=5))
+    errors=st.lists(st.builds(RobotError, code=text, severity=st.sampled_from(Severity), message=text), max_size=5),
+)
 
 
 @given(st.lists(states, min_size=1, max_size=5))
@@ -52,16 +61,19 @@ def test_every_report_of_arbitrary_states_validates(batch: list[RobotState]) -> 
     for state in batch:
         rows = encoder.on_state(state)
         kinds = [topic.split("/")[0] for topic, _ in rows]
-        assert kinds.count("statusReport") == (state.pose is not None or bool(state.site_pose
-                                                                             and state.site_pose.frame_id))
+        assert kinds.count("statusReport") == (
+            state.pose is not None or bool(state.site_pose and state.site_pose.frame_id)
+        )
         for topic, payload in rows:
             message = json.loads(payload)
             check(message)
             assert topic.endswith(message["uuid"]) and message["uuid"] == robot_uuid(state.fleet, state.robot_id)
-        offline = encoder.on_presence(Presence(robot_id=state.robot_id, fleet=state.fleet,
-                                               status=PresenceStatus.OFFLINE))
-        assert len(offline) == (1 if kinds.count("statusReport") or encoder.robots[(state.fleet, state.robot_id)].location
-                                else 0)
+        offline = encoder.on_presence(
+            Presence(robot_id=state.robot_id, fleet=state.fleet, status=PresenceStatus.OFFLINE)
+        )
+        assert len(offline) == (
+            1 if kinds.count("statusReport") or encoder.robots[(state.fleet, state.robot_id)].location else 0
+        )
         for _, payload in offline:
             check(json.loads(payload))
             assert json.loads(payload)["operationalState"] == "offline"
@@ -72,15 +84,20 @@ def test_the_schemas_at_hand() -> None:
     from .conftest import OFFICIAL_SCHEMA
 
     assert set(VALIDATORS) == ({"own", "official"} if OFFICIAL_SCHEMA.is_file() else {"own"})
-    bad = {"uuid": "not-a-uuid", "timestamp": "yesterday", "operationalState": "moving",
-           "location": {"x": 0, "y": 0, "angle": {"x": 0, "y": 0, "z": 0, "w": 1}, "planarDatum": "x"}}
+    bad = {
+        "uuid": "not-a-uuid",
+        "timestamp": "yesterday",
+        "operationalState": "moving",
+        "location": {"x": 0, "y": 0, "angle": {"x": 0, "y": 0, "z": 0, "w": 1}, "planarDatum": "x"},
+    }
     assert not VALIDATORS["own"].is_valid(bad), "our schema checks the enum and the formats"
 
 
 frames = st.none() | st.sampled_from(["map", "plant", "elsewhere"])
 command_poses = st.builds(Pose, x=numbers, y=numbers, theta=numbers, frame_id=frames)
 moves = st.builds(MoveTo, pose=command_poses) | st.builds(
-    FollowRoute, waypoints=st.lists(st.builds(Waypoint, pose=command_poses), min_size=1, max_size=30))
+    FollowRoute, waypoints=st.lists(st.builds(Waypoint, pose=command_poses), min_size=1, max_size=30)
+)
 outcomes = st.none() | st.sampled_from(CommandStatus)
 
 

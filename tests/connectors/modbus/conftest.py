@@ -54,8 +54,15 @@ class RegisterServer:
     ``clamp`` maps a holding address to the largest value a write may leave there (a device that clamps).
     """
 
-    def __init__(self, port: int, holding: Sequence[int], coils: Sequence[bool] = (), inputs: Sequence[bool] = (),
-                 unit: int = 1, clamp: dict[int, int] | None = None):
+    def __init__(
+        self,
+        port: int,
+        holding: Sequence[int],
+        coils: Sequence[bool] = (),
+        inputs: Sequence[bool] = (),
+        unit: int = 1,
+        clamp: dict[int, int] | None = None,
+    ):
         self.port = port
         self.unit = unit
         self.requests: Counter[int] = Counter()
@@ -65,8 +72,9 @@ class RegisterServer:
         self._inputs = _pad16(inputs)
         self.server: ModbusTcpServer | None = None
 
-    async def _action(self, fc: int, start: int, address: int, count: int, registers: list[int],
-                      values: list[Any] | None) -> None:
+    async def _action(
+        self, fc: int, start: int, address: int, count: int, registers: list[int], values: list[Any] | None
+    ) -> None:
         if fc == 22 and values is None:
             return None  # pymodbus calls back twice for a mask write: its read, then its write
         self.requests[fc] += 1
@@ -78,12 +86,16 @@ class RegisterServer:
         return None
 
     async def start(self) -> RegisterServer:
-        device = SimDevice(self.unit, simdata=(
-            [SimData(0, values=self._coils, datatype=DataType.BITS)],
-            [SimData(0, values=self._inputs, datatype=DataType.BITS)],
-            [SimData(0, values=self._holding, datatype=DataType.REGISTERS)],
-            [SimData(0, values=[0] * 8, datatype=DataType.REGISTERS)],
-        ), action=self._action)
+        device = SimDevice(
+            self.unit,
+            simdata=(
+                [SimData(0, values=self._coils, datatype=DataType.BITS)],
+                [SimData(0, values=self._inputs, datatype=DataType.BITS)],
+                [SimData(0, values=self._holding, datatype=DataType.REGISTERS)],
+                [SimData(0, values=[0] * 8, datatype=DataType.REGISTERS)],
+            ),
+            action=self._action,
+        )
         self.server = ModbusTcpServer([device], address=("127.0.0.1", self.port))
         await self.server.serve_forever(background=True)
         return self
@@ -92,7 +104,7 @@ class RegisterServer:
         """The server's holding registers, as stored."""
         assert self.server is not None
         _start, _n, registers, _flags = self.server.context.devices[self.unit].block["h"]  # type: ignore[union-attr]
-        return list(registers[address:address + count])
+        return list(registers[address : address + count])
 
     def reads(self) -> int:
         """Read requests served (functions 1-4)."""

@@ -14,8 +14,9 @@ from .conftest import PROFILE
 
 
 def profile(registers: dict[str, Any], **options: Any) -> Profile:
-    return Profile.model_validate({"registers": registers, "telemetry": {"t": {"v": {"path": next(iter(registers))}}},
-                                   **options})
+    return Profile.model_validate(
+        {"registers": registers, "telemetry": {"t": {"v": {"path": next(iter(registers))}}}, **options}
+    )
 
 
 def spans(p: Profile) -> list[tuple[str, int, int]]:
@@ -23,22 +24,34 @@ def spans(p: Profile) -> list[tuple[str, int, int]]:
 
 
 def test_neighbours_merge_and_far_fields_split():
-    p = profile({
-        "a": {"table": "holding_registers", "address": 0, "type": "int32"},
-        "b": {"table": "holding_registers", "address": 2},
-        "c": {"table": "holding_registers", "address": 5, "type": "float32"},   # gap of 2: same request
-        "d": {"table": "holding_registers", "address": 30},                     # gap of 23: a new one
-        "e": {"table": "input_registers", "address": 3},                        # another table
-        "f": {"table": "coils", "address": 0},
-        "g": {"table": "coils", "address": 64},
-        "h": {"table": "coils", "address": 300},
-    })
-    assert spans(p) == [("coils", 0, 65), ("coils", 300, 1), ("input_registers", 3, 1),
-                        ("holding_registers", 0, 7), ("holding_registers", 30, 1)]
+    p = profile(
+        {
+            "a": {"table": "holding_registers", "address": 0, "type": "int32"},
+            "b": {"table": "holding_registers", "address": 2},
+            "c": {"table": "holding_registers", "address": 5, "type": "float32"},  # gap of 2: same request
+            "d": {"table": "holding_registers", "address": 30},  # gap of 23: a new one
+            "e": {"table": "input_registers", "address": 3},  # another table
+            "f": {"table": "coils", "address": 0},
+            "g": {"table": "coils", "address": 64},
+            "h": {"table": "coils", "address": 300},
+        }
+    )
+    assert spans(p) == [
+        ("coils", 0, 65),
+        ("coils", 300, 1),
+        ("input_registers", 3, 1),
+        ("holding_registers", 0, 7),
+        ("holding_registers", 30, 1),
+    ]
     assert p.blocks[3].names == ("a", "b", "c")
-    strict = profile({"a": {"table": "holding_registers", "address": 0},
-                      "b": {"table": "holding_registers", "address": 1},
-                      "c": {"table": "holding_registers", "address": 3}}, max_gap=0)
+    strict = profile(
+        {
+            "a": {"table": "holding_registers", "address": 0},
+            "b": {"table": "holding_registers", "address": 1},
+            "c": {"table": "holding_registers", "address": 3},
+        },
+        max_gap=0,
+    )
     assert spans(strict) == [("holding_registers", 0, 2), ("holding_registers", 3, 1)]
 
 

@@ -38,8 +38,11 @@ async def _state(client: FleetClient, key: str = STATE):
 
 @pytest.mark.timeout(60)
 async def test_move_to_drives_the_agv_and_pause_resume_read_back(agv_sim, port):
-    async with agv_sim.AgvServer(port, units=(1, 2), rate=50) as sim, running_gateway(agv_yaml(port)) as gw, \
-            consumer_bus(gw) as bus:
+    async with (
+        agv_sim.AgvServer(port, units=(1, 2), rate=50) as sim,
+        running_gateway(agv_yaml(port)) as gw,
+        consumer_bus(gw) as bus,
+    ):
         client = FleetClient(bus)
         await wait_until(lambda: _state(client), timeout=15, message="agv-1 state")
         reply = await client.send("agv", "agv-1", MoveTo(pose=Pose(x=1.2, y=-0.8, theta=math.pi / 2)), timeout=10)
@@ -67,8 +70,13 @@ async def test_move_to_drives_the_agv_and_pause_resume_read_back(agv_sim, port):
 
         async def arrived():
             s = await _state(client)
-            return (s is not None and s.operational_state == OperationalState.IDLE and s.pose is not None
-                    and abs(s.pose.x - 1.2) < 1e-3 and abs(s.pose.y + 0.8) < 1e-3)
+            return (
+                s is not None
+                and s.operational_state == OperationalState.IDLE
+                and s.pose is not None
+                and abs(s.pose.x - 1.2) < 1e-3
+                and abs(s.pose.y + 0.8) < 1e-3
+            )
 
         await wait_until(arrived, timeout=15, message="arrival at (1.2, -0.8)")
         s = await _state(client)
@@ -86,8 +94,11 @@ async def test_move_to_drives_the_agv_and_pause_resume_read_back(agv_sim, port):
 
 
 async def test_unsupported_and_unencodable_commands_are_rejected(agv_sim, port):
-    async with agv_sim.AgvServer(port, units=(1, 2)) as sim, running_gateway(agv_yaml(port)) as gw, \
-            consumer_bus(gw) as bus:
+    async with (
+        agv_sim.AgvServer(port, units=(1, 2)) as sim,
+        running_gateway(agv_yaml(port)) as gw,
+        consumer_bus(gw) as bus,
+    ):
         client = FleetClient(bus)
         await wait_until(lambda: _state(client), timeout=15, message="agv-1 state")
         before = sim.agvs[1].requests.copy()
@@ -139,8 +150,11 @@ connectors:
     devices: [{{id: plc-1, port: {port}, profile: clamp}}]
 """
     # a device that clamps register 4 to 100; register 5 starts with other bits set
-    async with RegisterServer(port, [0, 0, 0, 0, 7, 0xAB02, 0, 0], clamp={4: 100}) as server, \
-            running_gateway(yaml_text) as gw, consumer_bus(gw) as bus:
+    async with (
+        RegisterServer(port, [0, 0, 0, 0, 7, 0xAB02, 0, 0], clamp={4: 100}) as server,
+        running_gateway(yaml_text) as gw,
+        consumer_bus(gw) as bus,
+    ):
         client = FleetClient(bus)
         await wait_until(lambda: _state(client, "fleetmesh/robot/plc/plc-1/state"), timeout=15, message="state")
         # the device keeps 100, not 500: the read-back says so

@@ -61,23 +61,36 @@ def test_bit_fields_may_share_a_register_but_not_bits():
         clash: {table: input_registers, address: 9, type: uint16, mask: 0x0003}
         """)[0].path.endswith("registers.clash.address")
     # same addresses in different tables do not overlap
-    cfg = load_config("ok.yaml", registry(), text=HEAD + "          x: {table: coils, address: 0}\n"
-                      "          y: {table: discrete_inputs, address: 0}\n" + TAIL)
+    cfg = load_config(
+        "ok.yaml",
+        registry(),
+        text=HEAD + "          x: {table: coils, address: 0}\n"
+        "          y: {table: discrete_inputs, address: 0}\n" + TAIL,
+    )
     assert [b.table.value for b in cfg.connectors[0].device_profiles()[0][1].blocks] == ["coils", "discrete_inputs"]
 
 
-@pytest.mark.parametrize(("registers", "where", "message"), [
-    ("x: {table: holding_registers, address: 65535, type: int32}", "registers.x", "run past 65535"),
-    ("x: {table: holding_registers, address: 0, type: string, length: 300}", "registers.x.length",
-     "less than or equal to 250"),
-    ("x: {table: holding_registers, address: 0, type: float32, mask: 0x0F}", "registers.x",
-     "bit mask applies to bool and unsigned types"),
-    ("x: {table: holding_registers, address: 0, type: bool}", "registers.x", "needs 'bit' or 'mask'"),
-    ("x: {table: coils, address: 0, type: int16}", "registers.x", "type must be bool"),
-    ("x: {table: holding_registers, address: 0, type: string}", "registers.x", "needs 'length'"),
-    ("x: {table: holding_registers, address: 0, bit: 16}", "registers.x.bit", "less than or equal to 15"),
-    ("x: {table: registers, address: 0}", "registers.x.table", "holding_registers"),
-])
+@pytest.mark.parametrize(
+    ("registers", "where", "message"),
+    [
+        ("x: {table: holding_registers, address: 65535, type: int32}", "registers.x", "run past 65535"),
+        (
+            "x: {table: holding_registers, address: 0, type: string, length: 300}",
+            "registers.x.length",
+            "less than or equal to 250",
+        ),
+        (
+            "x: {table: holding_registers, address: 0, type: float32, mask: 0x0F}",
+            "registers.x",
+            "bit mask applies to bool and unsigned types",
+        ),
+        ("x: {table: holding_registers, address: 0, type: bool}", "registers.x", "needs 'bit' or 'mask'"),
+        ("x: {table: coils, address: 0, type: int16}", "registers.x", "type must be bool"),
+        ("x: {table: holding_registers, address: 0, type: string}", "registers.x", "needs 'length'"),
+        ("x: {table: holding_registers, address: 0, bit: 16}", "registers.x.bit", "less than or equal to 15"),
+        ("x: {table: registers, address: 0}", "registers.x.table", "holding_registers"),
+    ],
+)
 def test_field_errors(registers, where, message):
     found = issues(registers + "\n")
     assert found[0].line == 6, found
@@ -102,10 +115,13 @@ def test_mapping_and_commands_must_name_known_writable_fields():
     devices:
       - {id: r1, profile: p}
 """
-    found = issues("""\
+    found = issues(
+        """\
         x: {table: input_registers, address: 0, type: int32}
         flags: {table: holding_registers, address: 0, type: uint32, mask: 0x00FF0000}
-        """, tail=tail)
+        """,
+        tail=tail,
+    )
     by_path = {i.path.removeprefix("connectors[0]."): (i.line, i.message) for i in found}
     assert by_path["profiles.p.state.pose.y.path"][0] == 10
     assert "'why' names no field" in by_path["profiles.p.state.pose.y.path"][1]
@@ -115,13 +131,16 @@ def test_mapping_and_commands_must_name_known_writable_fields():
 
 
 def test_devices_must_name_a_profile_and_be_unique():
-    tail = TAIL.replace("      - {id: r1, profile: p}\n", """\
+    tail = TAIL.replace(
+        "      - {id: r1, profile: p}\n",
+        """\
       - {id: r1, profile: p}
       - {id: r2, profile: q}
       - {id: r1, port: 503, profile: p}
       - {id: r4, profile: p}
       - {id: r5, profile: missing/agv.yaml}
-""")
+""",
+    )
     found = issues("x: {table: input_registers, address: 0}\n", tail=tail)
     by_path = {i.path.removeprefix("connectors[0]."): (i.line, i.message) for i in found}
     assert by_path["devices[1].profile"] == (11, "no profile 'q' (known: p; or give a .yaml path)")
@@ -145,16 +164,30 @@ def test_a_profile_file_error_names_the_file_and_its_line(tmp_path):
 
 def test_fleetmesh_validate_prints_file_line_col(tmp_path):
     config = tmp_path / "bad.yaml"
-    config.write_text(HEAD + "          x: {table: holding_registers, address: 0, type: int32}\n"
-                      "          y: {table: holding_registers, address: 1}\n" + TAIL)
-    run = subprocess.run([sys.executable, "-m", "fleetmesh.gateway.cli", "validate", str(config)],
-                         capture_output=True, text=True, timeout=60, cwd=REPO)
+    config.write_text(
+        HEAD + "          x: {table: holding_registers, address: 0, type: int32}\n"
+        "          y: {table: holding_registers, address: 1}\n" + TAIL
+    )
+    run = subprocess.run(
+        [sys.executable, "-m", "fleetmesh.gateway.cli", "validate", str(config)],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        cwd=REPO,
+    )
     assert run.returncode == 1
     col = config.read_text().splitlines()[6].index("address: 1") + len("address: ") + 1  # at the value itself
-    assert f"{config}:7:{col}: connectors[0].profiles.p.registers.y.address: y (holding_registers 1) overlaps x" \
+    assert (
+        f"{config}:7:{col}: connectors[0].profiles.p.registers.y.address: y (holding_registers 1) overlaps x"
         in run.stderr
-    ok = subprocess.run([sys.executable, "-m", "fleetmesh.gateway.cli", "validate", str(EXAMPLE)],
-                        capture_output=True, text=True, timeout=60, cwd=REPO)
+    )
+    ok = subprocess.run(
+        [sys.executable, "-m", "fleetmesh.gateway.cli", "validate", str(EXAMPLE)],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        cwd=REPO,
+    )
     assert ok.returncode == 0, ok.stderr
 
 
@@ -162,8 +195,11 @@ def test_devices_share_one_compiled_profile_file():
     cfg = load_config(EXAMPLE, registry())  # the example names its profile relative to itself
     profiles = [p for _, p in cfg.connectors[0].device_profiles()]
     assert len(profiles) == 3 and profiles[0] is profiles[1] is profiles[2]
-    direct = load_config(EXAMPLE.parent / "x.yaml", registry(), text=EXAMPLE.read_text().replace(
-        "profile: agv-x}", f"profile: {PROFILE}}}"))  # devices naming the file itself share it too
+    direct = load_config(
+        EXAMPLE.parent / "x.yaml",
+        registry(),
+        text=EXAMPLE.read_text().replace("profile: agv-x}", f"profile: {PROFILE}}}"),
+    )  # devices naming the file itself share it too
     shared = [p for _, p in direct.connectors[0].device_profiles()]
     assert len(shared) == 3 and shared[0] is shared[1] is shared[2]
     assert shared[0].model_dump() == profiles[0].model_dump()

@@ -20,7 +20,7 @@ from .conftest import RegisterServer
 def words(fmt: str, value: object, *, word_order: str = "big", byte_order: str = "big") -> list[int]:
     """``value`` packed as ``fmt``, as registers in the given orders."""
     data = struct.pack(f">{fmt}", value)
-    regs = [data[i:i + 2] for i in range(0, len(data), 2)]
+    regs = [data[i : i + 2] for i in range(0, len(data), 2)]
     if word_order == "little":
         regs.reverse()
     if byte_order == "little":
@@ -42,12 +42,19 @@ case("i16_bytes_little", "{type: int16, byte_order: little}", words("h", -2, byt
 case("u16", "type: uint16", words("H", 65000), 65000)
 case("i32_neg", "type: int32", words("i", -123456789), -123456789)
 case("u32_big", "type: uint32", words("I", 3_000_000_000), 3_000_000_000)
-case("u32_words_little", "{type: uint32, word_order: little}", words("I", 3_000_000_000, word_order="little"),
-     3_000_000_000)
-case("u32_all_little", "{type: uint32, word_order: little, byte_order: little}",
-     words("I", 0x11223344, word_order="little", byte_order="little"), 0x11223344)
-case("u32_bytes_little", "{type: uint32, byte_order: little}", words("I", 0xA1B2C3D4, byte_order="little"),
-     0xA1B2C3D4)
+case(
+    "u32_words_little",
+    "{type: uint32, word_order: little}",
+    words("I", 3_000_000_000, word_order="little"),
+    3_000_000_000,
+)
+case(
+    "u32_all_little",
+    "{type: uint32, word_order: little, byte_order: little}",
+    words("I", 0x11223344, word_order="little", byte_order="little"),
+    0x11223344,
+)
+case("u32_bytes_little", "{type: uint32, byte_order: little}", words("I", 0xA1B2C3D4, byte_order="little"), 0xA1B2C3D4)
 case("i64", "type: int64", words("q", -(2**40) - 7), -(2**40) - 7)
 case("u64_words_little", "{type: uint64, word_order: little}", words("Q", 2**63 + 5, word_order="little"), 2**63 + 5)
 case("f32", "type: float32", words("f", 3.14159), struct.unpack(">f", struct.pack(">f", 3.14159))[0])
@@ -55,8 +62,12 @@ case("f32_words_little", "{type: float32, word_order: little}", words("f", -0.5,
 case("f64", "type: float64", words("d", -2.718281828459045), -2.718281828459045)
 case("f64_bytes_little", "{type: float64, byte_order: little}", words("d", 1e-300, byte_order="little"), 1e-300)
 case("text", "{type: string, length: 10}", words("10s", b"AGV-X-42"), "AGV-X-42")
-case("text_bytes_little", "{type: string, length: 6, byte_order: little}", words("6s", b"hello!", byte_order="little"),
-     "hello!")
+case(
+    "text_bytes_little",
+    "{type: string, length: 6, byte_order: little}",
+    words("6s", b"hello!", byte_order="little"),
+    "hello!",
+)
 case("text_odd", "{type: string, length: 3}", words("4s", b"abc"), "abc")
 FLAGS = 0b1010_0101_1100_0011
 case("flags", "type: uint16", [FLAGS], FLAGS)
@@ -90,8 +101,17 @@ def layout() -> tuple[list[int], str]:
     return regs, "\n".join(lines)
 
 
-EXPECTED_BITS = {"bit0": True, "bit2": False, "bit15": True, "nibble": 0x5, "top": 0x2, "swapped_bit": True,
-                 "coil3": True, "coil4": False, "input1": True}
+EXPECTED_BITS = {
+    "bit0": True,
+    "bit2": False,
+    "bit15": True,
+    "nibble": 0x5,
+    "top": 0x2,
+    "swapped_bit": True,
+    "coil3": True,
+    "coil4": False,
+    "input1": True,
+}
 
 
 def gateway_yaml(port: int, registers: str, names: list[str]) -> str:
@@ -119,8 +139,11 @@ connectors:
 async def test_every_type_and_order_decodes(port):
     regs, registers = layout()
     names = [*CASES, *EXPECTED_BITS]
-    async with RegisterServer(port, regs, coils=[False, False, False, True, False], inputs=[False, True]), \
-            running_gateway(gateway_yaml(port, registers, names)) as gw, consumer_bus(gw) as bus:
+    async with (
+        RegisterServer(port, regs, coils=[False, False, False, True, False], inputs=[False, True]),
+        running_gateway(gateway_yaml(port, registers, names)) as gw,
+        consumer_bus(gw) as bus,
+    ):
         client = FleetClient(bus)
 
         async def state():

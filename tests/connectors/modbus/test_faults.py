@@ -113,11 +113,15 @@ async def test_exception_responses_are_counted_and_survived(agv_sim, port, tmp_p
     broken = PROFILE.read_text().replace(
         "  go:           {table: coils, address: 0}",
         "  go:           {table: coils, address: 0}\n"
-        "  ghost:        {table: input_registers, address: 500, type: uint32}")
+        "  ghost:        {table: input_registers, address: 500, type: uint32}",
+    )
     profile = tmp_path / "agv-x-broken.yaml"
     profile.write_text(broken)
-    async with agv_sim.AgvServer(port, units=(1,)), running_gateway(fast_yaml(port, profile=str(profile))) as gw, \
-            consumer_bus(gw) as bus:
+    async with (
+        agv_sim.AgvServer(port, units=(1,)),
+        running_gateway(fast_yaml(port, profile=str(profile))) as gw,
+        consumer_bus(gw) as bus,
+    ):
         client = FleetClient(bus)
         counters = gw.stats.robots["agv/agv-1"]
         await wait_until(lambda: counters.rejected["illegal_address"] >= 5, timeout=15, message="counted exceptions")
@@ -137,8 +141,11 @@ async def test_exception_responses_are_counted_and_survived(agv_sim, port, tmp_p
 
 @pytest.mark.timeout(60)
 async def test_unknown_unit_is_a_device_failure(agv_sim, port):
-    async with agv_sim.AgvServer(port, units=(1,)), running_gateway(fast_yaml(port, unit=7)) as gw, \
-            consumer_bus(gw) as bus:
+    async with (
+        agv_sim.AgvServer(port, units=(1,)),
+        running_gateway(fast_yaml(port, unit=7)) as gw,
+        consumer_bus(gw) as bus,
+    ):
         client = FleetClient(bus)
         await wait_until(lambda: _status_is(client, PresenceStatus.OFFLINE), timeout=15, message="offline")
         presence = await _presence(client)
@@ -154,8 +161,11 @@ async def test_back_to_back_polling_stops_promptly(agv_sim, port):
             gateway = running_gateway(yaml_text)
             gw = await gateway.__aenter__()
             connector = gw.connectors[0]
-            await wait_until(lambda c=connector: ("agv", "agv-1") in c.devices and c.devices[("agv", "agv-1")].polls >= 50,
-                             timeout=15, message="50 polls")
+            await wait_until(
+                lambda c=connector: ("agv", "agv-1") in c.devices and c.devices[("agv", "agv-1")].polls >= 50,
+                timeout=15,
+                message="50 polls",
+            )
             device = connector.devices[("agv", "agv-1")]
             # a cancel swallowed inside pymodbus would keep this poll loop (and the stop) going forever
             async with asyncio.timeout(15):
@@ -174,8 +184,9 @@ async def test_failed_reconnects_log_a_bounded_number_of_lines(caplog):
     ports = [free_port() for _ in range(3)]
     devices = ", ".join(f"{{id: agv-{i}, port: {p}, unit: 1, profile: agv-x}}" for i, p in enumerate(ports))
     config = fast_yaml(ports[0]).replace("log_interval: 0.5", "log_interval: 60")
-    config = config[:config.index("    devices:")] + f"    devices: [{devices}]\n"
+    config = config[: config.index("    devices:")] + f"    devices: [{devices}]\n"
     async with running_gateway(config) as gw:
+
         def failures() -> int:
             stats = gw.contexts["modbus"].connector.stats().values()
             return sum(int(d["connect_failures"]) for d in stats)
@@ -204,15 +215,15 @@ async def test_fault_matrix(kind, port):
             failures = sum(counters.failures.values())
             async with fault(kind, peer, relay, slow=0.1, garbage=b"\x00\x01\x00\x00\x00\xff" + b"\xee" * 300):
                 if kind in ("killed", "frozen"):
-                    await wait_until(lambda: _status_is(client, PresenceStatus.OFFLINE), timeout=30,
-                                     message="offline")
+                    await wait_until(lambda: _status_is(client, PresenceStatus.OFFLINE), timeout=30, message="offline")
                     state = (await client.states())[STATE]
                     assert state.operational_state == OperationalState.OFFLINE
                 else:
                     polls = device.polls
                     await wait_until(lambda: device.polls > polls + 5, timeout=15, message="polls go on")
-            await wait_until(lambda: _status_is(client, PresenceStatus.ONLINE), timeout=30,
-                             message="online after the fault")
+            await wait_until(
+                lambda: _status_is(client, PresenceStatus.ONLINE), timeout=30, message="online after the fault"
+            )
             polls = device.polls
             await wait_until(lambda: device.polls > polls + 5, timeout=15, message="polling after the fault")
             if kind in ("killed", "frozen"):

@@ -23,7 +23,6 @@ REPO = Path(__file__).resolve().parents[3]
 ROBOTS = REPO / "examples" / "robots"
 
 
-
 BROKERS = ("mosquitto", "amqtt")
 MQTT5_BROKERS = ("mosquitto",)
 """amqtt speaks MQTT 3.1.1 only."""
@@ -116,8 +115,9 @@ def spawn() -> Iterator[Callable[..., subprocess.Popen[bytes]]]:
     procs: list[subprocess.Popen[bytes]] = []
 
     def start(script: str, *args: str) -> subprocess.Popen[bytes]:
-        proc = subprocess.Popen([sys.executable, str(ROBOTS / script), *args], stdout=subprocess.DEVNULL,
-                                stderr=subprocess.PIPE)
+        proc = subprocess.Popen(
+            [sys.executable, str(ROBOTS / script), *args], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE
+        )
         procs.append(proc)
         return proc
 
@@ -165,8 +165,9 @@ def _remaining(n: int) -> bytes:
             return bytes(out)
 
 
-def publish_packet(topic: bytes, payload: bytes, retain: bool = False, mid: int | None = None,
-                   qos: int | None = None) -> bytes:
+def publish_packet(
+    topic: bytes, payload: bytes, retain: bool = False, mid: int | None = None, qos: int | None = None
+) -> bytes:
     """A PUBLISH; with ``mid``, at QoS 1 (or ``qos``)."""
     qos = qos if qos is not None else 1 if mid is not None else 0
     body = len(topic).to_bytes(2, "big") + topic + (mid.to_bytes(2, "big") if mid is not None else b"") + payload
@@ -276,8 +277,10 @@ class VDA5050Schemas:
 
     def errors(self, version: str, topic: str, doc: Any) -> list[str]:
         """Every violation of ``doc`` against the schema of ``topic`` in ``version``."""
-        return [f"{'/'.join(map(str, e.absolute_path))}: {e.message}"
-                for e in self.validators[(version, topic)].iter_errors(doc)]
+        return [
+            f"{'/'.join(map(str, e.absolute_path))}: {e.message}"
+            for e in self.validators[(version, topic)].iter_errors(doc)
+        ]
 
     def check(self, version: str, topic: str, doc: Any) -> None:
         """Fail with every violation when ``doc`` does not validate."""

@@ -45,14 +45,18 @@ async def test_json_and_regex_telemetry_presence_and_commands(broker: Any, spawn
         assert values["pm2_5"][1] == "ug/m3" and values["co2"][1] == "ppm" and values["temperature"][1] == "degC"
         assert 0 < values["pm2_5"][0] < 20 and 400 < values["co2"][0] < 800 and 15 < values["temperature"][0] < 25
 
-        legacy = await wait_until(lambda: telemetry.last("/air-1/telemetry/air_legacy"), timeout=10,
-                                  message="text telemetry")
+        legacy = await wait_until(
+            lambda: telemetry.last("/air-1/telemetry/air_legacy"), timeout=10, message="text telemetry"
+        )
         values = readings(legacy)
         assert set(values) == {"pm2_5", "co2", "temperature"}
         assert isinstance(values["co2"][0], int) and isinstance(values["pm2_5"][0], float)
 
-        await wait_until(lambda: (presence.last("/air-1/presence") or {}).get("status") == "online", timeout=10,
-                         message="air-1 online")
+        await wait_until(
+            lambda: (presence.last("/air-1/presence") or {}).get("status") == "online",
+            timeout=10,
+            message="air-1 online",
+        )
 
         client = FleetClient(bus)
         r = await client.send("sensors", "air-1", Custom(name="calibrate"))
@@ -68,8 +72,11 @@ async def test_json_and_regex_telemetry_presence_and_commands(broker: Any, spawn
 
         sensor.send_signal(signal.SIGKILL)
         sensor.wait()
-        await wait_until(lambda: (presence.last("/air-1/presence") or {}).get("status") == "offline", timeout=20,
-                         message="air-1 offline by its last will")
+        await wait_until(
+            lambda: (presence.last("/air-1/presence") or {}).get("status") == "offline",
+            timeout=20,
+            message="air-1 offline by its last will",
+        )
         assert presence.last("/air-1/presence")["reason"].endswith("offline")
         r = await client.send("sensors", "air-1", Custom(name="calibrate"))
         assert r.status is CommandStatus.UNREACHABLE
@@ -79,19 +86,31 @@ async def test_json_and_regex_telemetry_presence_and_commands(broker: Any, spawn
 async def test_mqtt5_correlation_data_and_reply_timeout(broker: Any, spawn: Any) -> None:
     assert broker.supports_mqtt5
     commands = {
-        "calibrate": {"topic": "site/wh1/air/${robot_id}/cmd", "payload": {"op": "calibrate"},
-                      "reply": {"topic": "fleetmesh/replies/${robot_id}", "correlate": "mqtt5",
-                                "status": {"path": "result", "map": {"ok": "succeeded", "error": "failed"}},
-                                "message": {"path": "message"}}},
-        "reboot": {"topic": "site/wh1/air/${robot_id}/nobody-listens", "payload": "reboot now",
-                   "reply": {"topic": "site/wh1/air/${robot_id}/reboot/reply", "timeout": 0.5}},
+        "calibrate": {
+            "topic": "site/wh1/air/${robot_id}/cmd",
+            "payload": {"op": "calibrate"},
+            "reply": {
+                "topic": "fleetmesh/replies/${robot_id}",
+                "correlate": "mqtt5",
+                "status": {"path": "result", "map": {"ok": "succeeded", "error": "failed"}},
+                "message": {"path": "message"},
+            },
+        },
+        "reboot": {
+            "topic": "site/wh1/air/${robot_id}/nobody-listens",
+            "payload": "reboot now",
+            "reply": {"topic": "site/wh1/air/${robot_id}/reboot/reply", "timeout": 0.5},
+        },
         "beep": {"topic": "site/wh1/air/${robot_id}/beep", "payload": "${robot_id}", "qos": 1},
     }
     text = example_config(broker.url, protocol="5", commands=commands)
     async with running_gateway(text) as gw, consumer_bus(gw) as bus:
         spawn("air_sensor.py", "--broker", broker.url, "--protocol", "5", "--rate", "5")
-        await wait_until(lambda: (h := gw.contexts["air"].robots.get(("sensors", "air-1"))) and h.online,
-                         timeout=15, message="air-1 online")
+        await wait_until(
+            lambda: (h := gw.contexts["air"].robots.get(("sensors", "air-1"))) and h.online,
+            timeout=15,
+            message="air-1 online",
+        )
         client = FleetClient(bus)
         # The payload has no id: only MQTT 5 correlation data ties the reply to the command.
         r = await client.send("sensors", "air-1", Custom(name="calibrate"))

@@ -54,8 +54,12 @@ def test_start_restart_stop(broker: Any, broker_kind: str) -> None:
 @pytest.mark.brokers("mosquitto")
 def test_mosquitto_config_keeps_qos1_messages(broker: Any, broker_kind: str) -> None:
     conf = (broker.log_path.parent / "mosquitto.conf").read_text()
-    for line in (f"listener {broker.port} 127.0.0.1", "allow_anonymous true", "max_queued_messages 0",
-                 "persistence false"):
+    for line in (
+        f"listener {broker.port} 127.0.0.1",
+        "allow_anonymous true",
+        "max_queued_messages 0",
+        "persistence false",
+    ):
         assert line in conf
 
 

@@ -48,11 +48,22 @@ class Received:
 
 
 @contextlib.asynccontextmanager
-async def running_client(url: str, protocol: str = "3.1.1", filters: tuple[str, ...] = ("t/#",),
-                         qos: int = 1, max_packet: int | None = None) -> AsyncIterator[tuple[MQTTClient, Received]]:
+async def running_client(
+    url: str, protocol: str = "3.1.1", filters: tuple[str, ...] = ("t/#",), qos: int = 1, max_packet: int | None = None
+) -> AsyncIterator[tuple[MQTTClient, Received]]:
     got = Received()
-    client = MQTTClient(ClientSettings(parse_broker_url(url), "reader-test", protocol=protocol, backoff=FAST,
-                                       connect_timeout=3.0, max_packet=max_packet), got.on_messages, got.on_connection)
+    client = MQTTClient(
+        ClientSettings(
+            parse_broker_url(url),
+            "reader-test",
+            protocol=protocol,
+            backoff=FAST,
+            connect_timeout=3.0,
+            max_packet=max_packet,
+        ),
+        got.on_messages,
+        got.on_connection,
+    )
     for f in filters:
         client.subscribe(f, qos)
     task = asyncio.create_task(client.run())
@@ -103,7 +114,10 @@ async def test_retained_messages_carry_the_flag(broker: Broker) -> None:
             await wait_until(lambda: len(got.messages) == 2, message="the live message")
     finally:
         pub.close()
-    assert [(m.topic, m.payload, m.retain) for m in got.messages] == [("t/kept", b"old", True), ("t/live", b"new", False)]
+    assert [(m.topic, m.payload, m.retain) for m in got.messages] == [
+        ("t/kept", b"old", True),
+        ("t/live", b"new", False),
+    ]
 
 
 async def test_a_burst_is_delivered_in_batches(broker: Broker) -> None:
@@ -125,7 +139,7 @@ async def test_packets_split_at_every_byte_are_reassembled(peer: ScriptedPeer) -
 
     def dribble(conn: socket.socket) -> None:
         for k in range(len(stream)):
-            conn.sendall(stream[k:k + 1])
+            conn.sendall(stream[k : k + 1])
             if k % 7 == 0:
                 threading.Event().wait(0.001)
 
@@ -133,13 +147,16 @@ async def test_packets_split_at_every_byte_are_reassembled(peer: ScriptedPeer) -
     async with running_client(peer.url, qos=0) as (_, got):
         await wait_until(lambda: len(got.messages) == 6, message="six messages")
     assert [(m.topic, m.payload, m.retain) for m in got.messages] == [
-        (f"t/{i}", bytes([i]) * (i * 40), i == 2) for i in range(6)]
+        (f"t/{i}", bytes([i]) * (i * 40), i == 2) for i in range(6)
+    ]
 
 
-async def test_a_topic_that_is_not_utf8_is_dropped_and_logged(peer: ScriptedPeer,
-                                                               caplog: pytest.LogCaptureFixture) -> None:
-    peer.scripts.append(lambda conn: conn.sendall(
-        publish_packet(b"t/\xff\xfe", b"bad") + publish_packet(b"t/ok", b"good")))
+async def test_a_topic_that_is_not_utf8_is_dropped_and_logged(
+    peer: ScriptedPeer, caplog: pytest.LogCaptureFixture
+) -> None:
+    peer.scripts.append(
+        lambda conn: conn.sendall(publish_packet(b"t/\xff\xfe", b"bad") + publish_packet(b"t/ok", b"good"))
+    )
     with caplog.at_level(logging.WARNING):
         async with running_client(peer.url, qos=0) as (_, got):
             await wait_until(lambda: got.messages, message="the good message")
@@ -150,8 +167,9 @@ async def test_a_topic_that_is_not_utf8_is_dropped_and_logged(peer: ScriptedPeer
 
 @pytest.mark.parametrize("max_packet", [None, 50])
 @pytest.mark.parametrize("ending", ["cut inside a packet", "malformed length"])
-async def test_a_broken_stream_loses_the_connection_and_it_comes_back(peer: ScriptedPeer, ending: str,
-                                                                     max_packet: int | None) -> None:
+async def test_a_broken_stream_loses_the_connection_and_it_comes_back(
+    peer: ScriptedPeer, ending: str, max_packet: int | None
+) -> None:
     whole = publish_packet(b"t/a", b"before")
     if ending == "cut inside a packet":
         tail = publish_packet(b"t/b", b"x" * 500)[:100]
@@ -167,9 +185,11 @@ async def test_a_broken_stream_loses_the_connection_and_it_comes_back(peer: Scri
     peer.scripts.append(lambda conn: conn.sendall(publish_packet(b"t/c", b"after")))
     async with running_client(peer.url, qos=0, max_packet=max_packet) as (client, got):
         # (with a 50-byte max_packet, the cut 500-byte message is reported as oversized: left out here)
-        await wait_until(lambda: [m.payload for m in got.messages if not m.oversize] == [b"before", b"after"],
-                         timeout=15,
-                         message="the message before the break and the one after the reconnect")
+        await wait_until(
+            lambda: [m.payload for m in got.messages if not m.oversize] == [b"before", b"after"],
+            timeout=15,
+            message="the message before the break and the one after the reconnect",
+        )
         assert got.changes[:3] == [True, False, True]
         assert client.connects == 2 and peer.connections == 2
 
@@ -212,21 +232,26 @@ async def test_an_oversized_publish_is_skipped_without_buffering_it(peer: Script
 
     def trickle(conn: socket.socket) -> None:
         for k in range(0, len(stream), 50_000):
-            conn.sendall(stream[k:k + 50_000])
+            conn.sendall(stream[k : k + 50_000])
             threading.Event().wait(0.002)
 
     peer.scripts.append(trickle)
     got = Received()
-    client = MQTTClient(ClientSettings(parse_broker_url(peer.url), "oversize", backoff=FAST, max_packet=10_000),
-                        got.on_messages, got.on_connection)
+    client = MQTTClient(
+        ClientSettings(parse_broker_url(peer.url), "oversize", backoff=FAST, max_packet=10_000),
+        got.on_messages,
+        got.on_connection,
+    )
     client.subscribe("t/#", qos)
     task = asyncio.create_task(client.run())
     try:
+
         async def watched() -> bool:
             reader = client._client.socket()
             if reader is not None:
                 peak[0] = max(peak[0], len(reader.buf))  # type: ignore[attr-defined]
             return len(got.messages) == 2
+
         await wait_until(watched, timeout=20, interval=0.001, message="the skipped message and the next one")
         if qos:
             await wait_until(lambda: len(peer.pubacks(ack)) == 2, message="both acknowledged")
@@ -244,8 +269,9 @@ async def test_an_oversized_publish_is_skipped_without_buffering_it(peer: Script
         assert skipped.mid == 7 and peer.pubacks(ack) == [7, 8]
 
 
-async def test_a_batch_whose_handler_fails_is_not_acknowledged(peer: ScriptedPeer,
-                                                              caplog: pytest.LogCaptureFixture) -> None:
+async def test_a_batch_whose_handler_fails_is_not_acknowledged(
+    peer: ScriptedPeer, caplog: pytest.LogCaptureFixture
+) -> None:
     """Only what was handed over is acknowledged: a batch its handler raised on is not (the connector
     isolates each message's failure, so this is its last line of defence)."""
     first_handled = threading.Event()
@@ -264,8 +290,9 @@ async def test_a_batch_whose_handler_fails_is_not_acknowledged(peer: ScriptedPee
             first_handled.set()
             raise RuntimeError("handler bug")
 
-    client = MQTTClient(ClientSettings(parse_broker_url(peer.url), "failing", backoff=FAST), on_messages,
-                        got.on_connection)
+    client = MQTTClient(
+        ClientSettings(parse_broker_url(peer.url), "failing", backoff=FAST), on_messages, got.on_connection
+    )
     client.subscribe("t/#", 1)
     task = asyncio.create_task(client.run())
     try:
@@ -287,8 +314,11 @@ async def test_a_frozen_broker_is_left_after_the_keepalive_and_the_client_reconn
     noticed within about twice the keepalive, the connection dropped, and made again once it thaws."""
     assert broker.process is not None
     got = Received()
-    client = MQTTClient(ClientSettings(parse_broker_url(broker.url), "keepalive", keepalive=1, backoff=FAST,
-                                       connect_timeout=2.0), got.on_messages, got.on_connection)
+    client = MQTTClient(
+        ClientSettings(parse_broker_url(broker.url), "keepalive", keepalive=1, backoff=FAST, connect_timeout=2.0),
+        got.on_messages,
+        got.on_connection,
+    )
     client.subscribe("t/#", 0)
     task = asyncio.create_task(client.run())
     pub: Publisher | None = None
@@ -328,5 +358,10 @@ async def test_qos1_messages_are_acknowledged_once_handled(peer: ScriptedPeer) -
         await wait_until(lambda: len(got.messages) == 5, message="five messages")
         await wait_until(lambda: len([k for k, _ in peer.received if k >> 4 == 4]) == 5, message="five PUBACKs")
     assert [(m.payload, m.qos, m.mid) for m in got.messages] == [
-        (b"m0", 1, 100), (b"m1", 1, 101), (b"m2", 1, 102), (b"m3", 1, 103), (b"q0", 0, 0)]
+        (b"m0", 1, 100),
+        (b"m1", 1, 101),
+        (b"m2", 1, 102),
+        (b"m3", 1, 103),
+        (b"q0", 0, 0),
+    ]
     assert sorted(peer.pubacks()) == [100, 101, 102, 103, 200]

@@ -53,9 +53,12 @@ def test_errors_name_the_line_and_the_problem() -> None:
     assert "'+' must be a whole level" in errors(SUB.replace("devices/+/data", "devices/a+/data"))
     assert "unknown key" in errors(SUB + "    brokr: mqtt://x\n")
     assert "needs at least one of state, telemetry or presence" in errors(
-        "    subscriptions:\n      - {topic: a/#, robot_id: {const: x}}\n")
+        "    subscriptions:\n      - {topic: a/#, robot_id: {const: x}}\n"
+    )
     assert "needs a 'pattern'" in errors(SUB.replace("robot_id:", "format: bytes\n        robot_id:"))
-    assert "named groups" in errors(SUB.replace("robot_id:", "format: text\n        pattern: '\\d+'\n        robot_id:"))
+    assert "named groups" in errors(
+        SUB.replace("robot_id:", "format: text\n        pattern: '\\d+'\n        robot_id:")
+    )
     assert "'vda5050' block needs 'profile: vda5050'" in errors(SUB + "    vda5050: {manufacturer: acme}\n")
     assert "give 'subscriptions'" in errors("")
 
@@ -129,9 +132,16 @@ def test_topic_helpers() -> None:
 
 def test_vda5050_operational_state_precedence() -> None:
     mapping = compile_mapping(STATE_MAPPING)
-    base = {"driving": True, "paused": False, "operatingMode": "AUTOMATIC",
-            "batteryState": {"charging": False, "batteryCharge": 80}, "errors": [], "safetyState": {"eStop": "NONE"},
-            "nodeStates": [{"nodeId": "n"}], "orderId": "o1"}
+    base = {
+        "driving": True,
+        "paused": False,
+        "operatingMode": "AUTOMATIC",
+        "batteryState": {"charging": False, "batteryCharge": 80},
+        "errors": [],
+        "safetyState": {"eStop": "NONE"},
+        "nodeStates": [{"nodeId": "n"}],
+        "orderId": "o1",
+    }
 
     def state(**changes: Any) -> dict[str, Any]:
         doc = {**base, **changes}
@@ -144,8 +154,10 @@ def test_vda5050_operational_state_precedence() -> None:
     assert state(paused=True)["operational_state"] == "paused"
     assert state(operatingMode="MANUAL", paused=True)["operational_state"] == "manual"
     assert state(errors=[{"errorLevel": "FATAL"}], operatingMode="MANUAL")["operational_state"] == "error"
-    assert state(safetyState={"eStop": "MANUAL"}, errors=[{"errorLevel": "FATAL"}]
-                 )["operational_state"] == "emergency_stop"
+    assert (
+        state(safetyState={"eStop": "MANUAL"}, errors=[{"errorLevel": "FATAL"}])["operational_state"]
+        == "emergency_stop"
+    )
     idle = state(driving=False, nodeStates=[], orderId="")
     assert idle["operational_state"] == "idle" and "task_id" not in idle and idle["extra"]["nodes_left"] == 0
     assert derive("not a dict") == {"vda": {"nodes_left": 0}}

@@ -71,7 +71,6 @@ connectors:
 """
 
 
-
 class Harness:
     """The gateway in its thread, every bus message it publishes, and its MQTT connector."""
 
@@ -92,24 +91,44 @@ def harness() -> Iterator[Harness]:
         gt = GatewayThread(CONFIG.format(url=broker.url, max_payload=MAX_PAYLOAD))
         try:
             h = Harness(gt)
-            gt.call(wait_until(lambda: h.connector.client is not None and h.connector.client.connected,
-                               message="connected to the broker"))
+            gt.call(
+                wait_until(
+                    lambda: h.connector.client is not None and h.connector.client.connected,
+                    message="connected to the broker",
+                )
+            )
             yield h
         finally:
             gt.close()
 
 
-json_leaves = (st.none() | st.booleans() | st.integers() | st.integers(min_value=10**30, max_value=10**400)
-               | st.floats(allow_nan=True, allow_infinity=True) | st.text(max_size=20))
-json_values = st.recursive(json_leaves, lambda inner: st.lists(inner, max_size=4)
-                           | st.dictionaries(st.text(max_size=8), inner, max_size=4), max_leaves=12)
+json_leaves = (
+    st.none()
+    | st.booleans()
+    | st.integers()
+    | st.integers(min_value=10**30, max_value=10**400)
+    | st.floats(allow_nan=True, allow_infinity=True)
+    | st.text(max_size=20)
+)
+json_values = st.recursive(
+    json_leaves,
+    lambda inner: st.lists(inner, max_size=4) | st.dictionaries(st.text(max_size=8), inner, max_size=4),
+    max_leaves=12,
+)
 odd_floats = st.sampled_from([math.nan, math.inf, -math.inf, 1e308, -1e308, 5e-324, -0.0])
 numbers = odd_floats | st.floats(allow_nan=True, allow_infinity=True) | st.floats(-1e3, 1e3) | json_values
-documents = st.fixed_dictionaries({"batt": st.floats(0, 1)}, optional={
-    "x": numbers, "y": numbers, "mode": st.sampled_from(["RUN", "IDLE", "FLY"]) | json_values, "v": numbers,
-    "id": st.sampled_from(["r1", "r2"]) | st.text(max_size=12) | json_values,
-    "online": st.sampled_from(["online", "offline", "maybe"]) | json_values, "value": numbers,
-}) | st.fixed_dictionaries({}, optional={"batt": numbers, "x": numbers, "v": numbers, "id": json_values})
+documents = st.fixed_dictionaries(
+    {"batt": st.floats(0, 1)},
+    optional={
+        "x": numbers,
+        "y": numbers,
+        "mode": st.sampled_from(["RUN", "IDLE", "FLY"]) | json_values,
+        "v": numbers,
+        "id": st.sampled_from(["r1", "r2"]) | st.text(max_size=12) | json_values,
+        "online": st.sampled_from(["online", "offline", "maybe"]) | json_values,
+        "value": numbers,
+    },
+) | st.fixed_dictionaries({}, optional={"batt": numbers, "x": numbers, "v": numbers, "id": json_values})
 payloads = st.one_of(
     documents.map(lambda d: json.dumps(d, allow_nan=True).encode()),
     json_values.map(lambda v: json.dumps(v, allow_nan=True).encode()),
@@ -129,22 +148,43 @@ topics = st.one_of(
 )
 chaos = st.builds(
     lambda topic, payload, qos, retain, oversize: Incoming(
-        topic, b"" if oversize else payload, qos, retain, oversize=MAX_PAYLOAD + oversize if oversize else 0,
-        mid=7 if qos else 0),
-    topics, payloads, st.sampled_from([0, 1]), st.booleans(), st.sampled_from([0, 0, 0, 1, 10**7]))
+        topic,
+        b"" if oversize else payload,
+        qos,
+        retain,
+        oversize=MAX_PAYLOAD + oversize if oversize else 0,
+        mid=7 if qos else 0,
+    ),
+    topics,
+    payloads,
+    st.sampled_from([0, 1]),
+    st.booleans(),
+    st.sampled_from([0, 0, 0, 1, 10**7]),
+)
 well_formed = st.one_of(  # what a real device sends, with odd values: most of them must get through
-    st.builds(lambda r, d: Incoming(f"fz/{r}/json", json.dumps(d, allow_nan=True).encode(), 1, False, mid=9),
-              st.sampled_from(["r1", "r2"]), documents),
-    st.builds(lambda r, v: Incoming(f"fz/{r}/text", f"v={v}".encode(), 0, False), st.sampled_from(["r1", "r2"]),
-              numbers.map(lambda x: json.dumps(x, allow_nan=True)) | st.integers(300, 400).map(lambda n: "9" * n)),
+    st.builds(
+        lambda r, d: Incoming(f"fz/{r}/json", json.dumps(d, allow_nan=True).encode(), 1, False, mid=9),
+        st.sampled_from(["r1", "r2"]),
+        documents,
+    ),
+    st.builds(
+        lambda r, v: Incoming(f"fz/{r}/text", f"v={v}".encode(), 0, False),
+        st.sampled_from(["r1", "r2"]),
+        numbers.map(lambda x: json.dumps(x, allow_nan=True)) | st.integers(300, 400).map(lambda n: "9" * n),
+    ),
     st.builds(lambda d: Incoming("ids/json", json.dumps(d, allow_nan=True).encode(), 0, False), documents),
 )
 messages = well_formed | chaos
 
 
 @example(batch=[Incoming("fz/r1/json", b'{"x": NaN, "y": Infinity, "batt": 0.5, "v": NaN}', 1, False, mid=1)])
-@example(batch=[Incoming("fz/r1/json", b'{"x": 1e999, "batt": 0.5}', 0, False),
-                Incoming("fz/r1/text", b"v=1e999", 0, False), Incoming("fz/r1/json", b"[" * 3000, 1, False, mid=2)])
+@example(
+    batch=[
+        Incoming("fz/r1/json", b'{"x": 1e999, "batt": 0.5}', 0, False),
+        Incoming("fz/r1/text", b"v=1e999", 0, False),
+        Incoming("fz/r1/json", b"[" * 3000, 1, False, mid=2),
+    ]
+)
 @given(batch=st.lists(messages, min_size=1, max_size=6))
 def test_fuzzed_batches_reach_the_bus_valid_or_are_counted(harness: Harness, batch: list[Incoming]) -> None:
     counters = harness.counters
@@ -173,15 +213,22 @@ class Wire:
         self.peer.scripts.append(self._script)
         self.got: list[Incoming] = []
         self.thread = LoopThread()
-        self.client = MQTTClient(ClientSettings(parse_broker_url(self.peer.url), "fuzz-wire", max_packet=MAX_PACKET,
-                                                backoff=BackoffConfig(initial=0.05, maximum=0.2, jitter=0)),
-                                 self.got.extend)
+        self.client = MQTTClient(
+            ClientSettings(
+                parse_broker_url(self.peer.url),
+                "fuzz-wire",
+                max_packet=MAX_PACKET,
+                backoff=BackoffConfig(initial=0.05, maximum=0.2, jitter=0),
+            ),
+            self.got.extend,
+        )
         self.client.subscribe("#", 1)
 
     def _script(self, conn: Any) -> None:
         def send() -> None:
             while (data := self.outbox.get()) is not None:
                 conn.sendall(data)
+
         threading.Thread(target=send, daemon=True).start()
 
     def send(self, data: bytes, sync: int) -> list[Incoming]:
@@ -190,9 +237,13 @@ class Wire:
         self.outbox.put(data + publish_packet(b"sync", str(sync).encode()))
 
         async def synced() -> None:
-            await wait_until(lambda: self.got and self.got[-1].topic == "sync"
-                             and self.got[-1].payload == str(sync).encode(), timeout=10, interval=0.001,
-                             message=f"sync {sync}")
+            await wait_until(
+                lambda: self.got and self.got[-1].topic == "sync" and self.got[-1].payload == str(sync).encode(),
+                timeout=10,
+                interval=0.001,
+                message=f"sync {sync}",
+            )
+
         self.thread.run(synced())
         return self.got[start:-1]
 
@@ -205,6 +256,7 @@ def wire() -> Iterator[Wire]:
 
         async def connected() -> None:
             await wait_until(lambda: w.client.connected, message="connected")
+
         w.thread.run(connected())
         try:
             yield w
@@ -218,7 +270,10 @@ def wire() -> Iterator[Wire]:
 packets = st.tuples(
     st.binary(max_size=24) | st.text(max_size=24).map(lambda t: t.encode("utf-8", "surrogatepass")),
     st.binary(max_size=200) | st.integers(MAX_PACKET - 40, MAX_PACKET + 300).map(lambda n: b"p" * n),
-    st.sampled_from([0, 1]), st.booleans(), st.integers(1, 0xFFFF))
+    st.sampled_from([0, 1]),
+    st.booleans(),
+    st.integers(1, 0xFFFF),
+)
 _syncs = iter(range(10**9))
 
 
@@ -231,7 +286,8 @@ def _utf8(raw: bytes) -> str | None:
 
 @given(stream=st.lists(packets, max_size=12))
 def test_fuzzed_publish_packets_arrive_whole_or_dropped_and_all_acknowledged(
-        wire: Wire, stream: list[tuple[bytes, bytes, int, bool, int]]) -> None:
+    wire: Wire, stream: list[tuple[bytes, bytes, int, bool, int]]
+) -> None:
     """Any topic bytes (most not UTF-8), any payload (some past ``max_packet``), QoS 0 and 1, in one
     stream: each message arrives intact and in order, oversized ones as their size only, a topic that is
     not UTF-8 is dropped; every QoS 1 message is acknowledged; the connection never drops."""
@@ -250,8 +306,13 @@ def test_fuzzed_publish_packets_arrive_whole_or_dropped_and_all_acknowledged(
     mids = sorted(mid for _t, _p, q, _r, mid in stream if q)
 
     async def acked() -> None:
-        await wait_until(lambda: len(wire.peer.pubacks()) >= acks_before + len(mids), timeout=10, interval=0.001,
-                         message="the PUBACKs")
+        await wait_until(
+            lambda: len(wire.peer.pubacks()) >= acks_before + len(mids),
+            timeout=10,
+            interval=0.001,
+            message="the PUBACKs",
+        )
+
     wire.thread.run(acked())
     assert sorted(wire.peer.pubacks()[acks_before:]) == mids
     assert wire.client.connects == 1

@@ -51,8 +51,7 @@ def _png_cells(text: str) -> np.ndarray:
     return np.flipud(cells)
 
 
-async def test_the_example_agv_publishes_its_growing_map_in_its_own_frame(broker: Any, spawn: Any,
-                                                                          record: Any) -> None:
+async def test_the_example_agv_publishes_its_growing_map_in_its_own_frame(broker: Any, spawn: Any, record: Any) -> None:
     doc = yaml.safe_load(EXAMPLE.read_text())
     doc.pop("bus")
     doc["connectors"][0].update(broker=broker.url)
@@ -61,8 +60,21 @@ async def test_the_example_agv_publishes_its_growing_map_in_its_own_frame(broker
     try:
         async with running_gateway(yaml.safe_dump(doc)) as gw, consumer_bus(gw) as bus:
             maps = record(bus, "fleetmesh/robot/agv/*/map")
-            spawn("vda5050_agv.py", "--broker", broker.url, "--count", "2", "--map-robots", "1", "--map-bands", "3",
-                  "--explore-speed", "2", "--map-period", "0.5")
+            spawn(
+                "vda5050_agv.py",
+                "--broker",
+                broker.url,
+                "--count",
+                "2",
+                "--map-robots",
+                "1",
+                "--map-bands",
+                "3",
+                "--explore-speed",
+                "2",
+                "--map-period",
+                "0.5",
+            )
             await wait_until(lambda: len(_grids(maps, "agv-1")) >= 3, timeout=40, message="agv-1's growing map")
             grids = _grids(maps, "agv-1")
             known = [int((_cells(g) != -1).sum()) for g in grids]
@@ -72,10 +84,12 @@ async def test_the_example_agv_publishes_its_growing_map_in_its_own_frame(broker
             # each grid on the bus is exactly one the AGV sent
             sent = [json.loads(m.payload) for m in wire.messages("uagv/v2/acme/agv-1/map")]
             for grid in grids[-2:]:
-                assert any(_png_cells(s["map"]).shape == _cells(grid).shape
-                           and np.array_equal(_png_cells(s["map"]), _cells(grid))
-                           and (s["origin"]["x"], s["origin"]["y"]) == (grid.origin.x, grid.origin.y)
-                           for s in sent), "a grid the AGV never sent"
+                assert any(
+                    _png_cells(s["map"]).shape == _cells(grid).shape
+                    and np.array_equal(_png_cells(s["map"]), _cells(grid))
+                    and (s["origin"]["x"], s["origin"]["y"]) == (grid.origin.x, grid.origin.y)
+                    for s in sent
+                ), "a grid the AGV never sent"
             assert not _grids(maps, "agv-2")  # it does not explore: no map
             assert not gw.stats.robots["agv/agv-1"].rejected
     finally:
@@ -108,8 +122,16 @@ connectors:
 
 
 def _doc(cells: np.ndarray, map_id: str = "m1", version: Any = 1, **extra: Any) -> dict[str, Any]:
-    return {"id": map_id, "version": version, "resolution": 0.1, "origin": {"x": -1.5, "y": 2.0, "theta": 0.3},
-            "width": int(cells.shape[1]), "height": int(cells.shape[0]), "cells": cells.ravel().tolist(), **extra}
+    return {
+        "id": map_id,
+        "version": version,
+        "resolution": 0.1,
+        "origin": {"x": -1.5, "y": 2.0, "theta": 0.3},
+        "width": int(cells.shape[1]),
+        "height": int(cells.shape[0]),
+        "cells": cells.ravel().tolist(),
+        **extra,
+    }
 
 
 def _png_b64(shape: tuple[int, int]) -> str:
@@ -140,7 +162,9 @@ async def test_cell_maps_change_repeat_and_hostile_input(broker: Any, publisher:
         for version in (1, 2):
             before = counters.unchanged
             publisher.publish("lab/r1/map", _doc(first, version=version))
-            await wait_until(functools.partial(_more_unchanged, counters, before), timeout=10, message="an unchanged map")
+            await wait_until(
+                functools.partial(_more_unchanged, counters, before), timeout=10, message="an unchanged map"
+            )
         assert count() == 1
         publisher.publish("lab/r1/map", _doc(grown, version=3))  # grown: published
         await wait_until(lambda: count() == 2, timeout=10, message="the grown map")
@@ -156,7 +180,7 @@ async def test_cell_maps_change_repeat_and_hostile_input(broker: Any, publisher:
 
         hostile: list[tuple[str, Any]] = [
             ("map_bad_json", b"{not json"),
-            ("map_too_large", b"[" + b"0," * 150_000 + b"0]"),                       # over max_payload
+            ("map_too_large", b"[" + b"0," * 150_000 + b"0]"),  # over max_payload
             ("map_fields", json.dumps(_doc(first)).replace('"resolution": 0.1', '"resolution": NaN')),
             ("map_fields", {**_doc(first), "resolution": 0}),
             ("map_size", {**_doc(first), "width": 41}),
@@ -167,15 +191,20 @@ async def test_cell_maps_change_repeat_and_hostile_input(broker: Any, publisher:
             ("map_cells", {**_doc(first), "cells": [-2] * 1200}),
             ("map_base64", {**_doc(first), "cells": "@@@ not base64"}),
             ("map_image", {**_doc(first), "cells": base64.b64encode(b"P5 bogus").decode()}),
-            ("map_too_large", {**_doc(first, version=9), "cells": _png_b64((1100, 1000)), "width": None,
-                               "height": None}),
+            (
+                "map_too_large",
+                {**_doc(first, version=9), "cells": _png_b64((1100, 1000)), "width": None, "height": None},
+            ),
             ("map_fields", {**_doc(first), "origin": {"x": "far"}}),
         ]
         for category, payload in hostile:
             before = counters.rejected[category]
             publisher.publish("lab/r1/map", payload)
-            await wait_until(functools.partial(_more_rejected, counters, category, before), timeout=10,
-                             message=f"a {category} rejection of {str(payload)[:60]}")
+            await wait_until(
+                functools.partial(_more_rejected, counters, category, before),
+                timeout=10,
+                message=f"a {category} rejection of {str(payload)[:60]}",
+            )
         assert count() == 3  # nothing bad reached the bus
         publisher.publish("lab/r1/map", _doc(first, map_id="m3", version=1))
         await wait_until(lambda: count() == 4, timeout=10, message="a good map after the bad ones")

@@ -85,8 +85,10 @@ async def test_fault_matrix(kind: str, broker: Any, publisher: Any, record: Any)
     relay = await Relay(broker.port).start()
     extra = {"keepalive": 5, "connect_timeout": 2}
     try:
-        async with running_gateway(config(f"mqtt://127.0.0.1:{relay.port}", TELEMETRY, **extra)) as gw, \
-                consumer_bus(gw) as bus:
+        async with (
+            running_gateway(config(f"mqtt://127.0.0.1:{relay.port}", TELEMETRY, **extra)) as gw,
+            consumer_bus(gw) as bus,
+        ):
             seq = record(bus, "fleetmesh/robot/lab/dev-1/telemetry/seq")
             presence = record(bus, "fleetmesh/robot/lab/dev-1/presence")
             counters = gw.stats.connector("dev")
@@ -111,13 +113,20 @@ async def test_fault_matrix(kind: str, broker: Any, publisher: Any, record: Any)
                 if kind in ("slow", "garbage"):
                     publish(range(50, 100))
                 if kind != "slow":
-                    await wait_until(lambda: (presence.last() or {}).get("status") == "offline", timeout=30,
-                                     message="offline while the connection is broken")
+                    await wait_until(
+                        lambda: (presence.last() or {}).get("status") == "offline",
+                        timeout=30,
+                        message="offline while the connection is broken",
+                    )
                 else:
-                    await wait_until(lambda: set(range(50, 100)) <= set(values()), timeout=30,
-                                     message="50..99 through the slow link")
-            await wait_until(lambda: client.connected and publish_until_seen(-2), timeout=30,
-                             message="connected and subscribed again")
+                    await wait_until(
+                        lambda: set(range(50, 100)) <= set(values()), timeout=30, message="50..99 through the slow link"
+                    )
+            await wait_until(
+                lambda: client.connected and publish_until_seen(-2),
+                timeout=30,
+                message="connected and subscribed again",
+            )
             publish(range(100, 150))
             await wait_until(lambda: set(range(100, 150)) <= set(values()), timeout=15, message="100..149")
             got = [n for n in values() if n >= 0]
@@ -153,14 +162,20 @@ MALFORMED = """          - topic: dev/+/json
 
 
 async def test_malformed_payloads_are_counted_and_logged_rate_limited(
-        broker: Any, publisher: Any, record: Any, caplog: pytest.LogCaptureFixture) -> None:
+    broker: Any, publisher: Any, record: Any, caplog: pytest.LogCaptureFixture
+) -> None:
     caplog.set_level(logging.WARNING, logger="fleetmesh.connector.dev")
     async with running_gateway(config(broker.url, MALFORMED, max_payload=1000)) as gw, consumer_bus(gw) as bus:
         states = record(bus, "fleetmesh/robot/lab/d1/state")
         await wait_until(lambda: connected(gw), timeout=10, message="connected")
         time.sleep(0.2)
-        for payload in (b"{not json", b"[1, 2]", json.dumps({"batt": "lots", "mode": "RUN"}),
-                        json.dumps({"batt": 0.5, "mode": "FLYING"}), json.dumps({"x": "y" * 2000})):
+        for payload in (
+            b"{not json",
+            b"[1, 2]",
+            json.dumps({"batt": "lots", "mode": "RUN"}),
+            json.dumps({"batt": 0.5, "mode": "FLYING"}),
+            json.dumps({"x": "y" * 2000}),
+        ):
             publisher.publish("dev/d1/json", payload)
         publisher.publish("dev/d1/line", "garbage")
         publisher.publish("dev/d1/json", b"[" + b"1," * 100_000 + b"1]", qos=0)  # dropped unbuffered by the client
@@ -193,13 +208,15 @@ async def test_qos1_loses_nothing_between_broker_and_bus(broker: Any, publisher:
         seq = record(bus, "fleetmesh/robot/lab/*/telemetry/seq")
         await wait_until(lambda: connected(gw), timeout=10, message="connected")
         time.sleep(0.3)
-        infos = [publisher.client.publish(f"dev/load-{d}/data", json.dumps({"n": i}), qos=1)
-                 for i in range(per_device) for d in range(devices)]
+        infos = [
+            publisher.client.publish(f"dev/load-{d}/data", json.dumps({"n": i}), qos=1)
+            for i in range(per_device)
+            for d in range(devices)
+        ]
         for info in infos:
             info.wait_for_publish(30)
         total = devices * per_device
-        await wait_until(lambda: len(seq.messages) >= total, timeout=60,
-                         message=f"{total} messages on the bus")
+        await wait_until(lambda: len(seq.messages) >= total, timeout=60, message=f"{total} messages on the bus")
         got = {(m.key.split("/")[3], m.json()["readings"][0]["value"]) for m in seq.messages}
         assert len(seq.messages) == total and len(got) == total
         assert gw.stats.connector("dev").received == total and gw.stats.connector("dev").normalized == total
@@ -222,8 +239,7 @@ async def test_a_poison_message_loses_none_of_its_read_batch(peer: Any, record: 
         conn.sendall(stream)
 
     peer.scripts.append(script)
-    async with running_gateway(config(peer.url, TELEMETRY, max_payload=300_000)) as gw, \
-            consumer_bus(gw) as bus:
+    async with running_gateway(config(peer.url, TELEMETRY, max_payload=300_000)) as gw, consumer_bus(gw) as bus:
         seq = record(bus, "fleetmesh/robot/lab/d1/telemetry/seq")
         await wait_until(lambda: connected(gw), timeout=10, message="connected")
         go.set()
@@ -238,12 +254,12 @@ async def test_a_poison_message_loses_none_of_its_read_batch(peer: Any, record: 
 
 @pytest.mark.parametrize("qos", [1, 2])
 async def test_bad_and_oversized_messages_do_not_stall_their_neighbours(
-        broker: Any, publisher: Any, record: Any, qos: int) -> None:
+    broker: Any, publisher: Any, record: Any, qos: int
+) -> None:
     """Against a real broker, one burst at QoS 1 or 2: good, deep, 25 oversized (more than the broker's
     in-flight window of 20: each must be acknowledged once dropped and counted), good."""
     subscriptions = TELEMETRY.replace("qos: 1", f"qos: {qos}")
-    async with running_gateway(config(broker.url, subscriptions, max_payload=10_000)) as gw, \
-            consumer_bus(gw) as bus:
+    async with running_gateway(config(broker.url, subscriptions, max_payload=10_000)) as gw, consumer_bus(gw) as bus:
         seq = record(bus, "fleetmesh/robot/lab/d1/telemetry/seq")
         await wait_until(lambda: connected(gw), timeout=10, message="connected")
         time.sleep(0.2)

@@ -32,14 +32,55 @@ def openssl(*args: str, cwd: Path) -> None:
 
 def make_pki(d: Path) -> None:
     """A CA, a server certificate for 127.0.0.1 and a client certificate, all signed by the CA."""
-    openssl("req", "-x509", "-newkey", "rsa:2048", "-nodes", "-days", "2", "-subj", "/CN=test-ca",
-            "-keyout", "ca.key", "-out", "ca.crt", cwd=d)
+    openssl(
+        "req",
+        "-x509",
+        "-newkey",
+        "rsa:2048",
+        "-nodes",
+        "-days",
+        "2",
+        "-subj",
+        "/CN=test-ca",
+        "-keyout",
+        "ca.key",
+        "-out",
+        "ca.crt",
+        cwd=d,
+    )
     (d / "san.ext").write_text("subjectAltName=IP:127.0.0.1,DNS:localhost\n")
     for name in ("server", "client"):
-        openssl("req", "-newkey", "rsa:2048", "-nodes", "-subj", f"/CN={name}", "-keyout", f"{name}.key",
-                "-out", f"{name}.csr", cwd=d)
-        openssl("x509", "-req", "-in", f"{name}.csr", "-CA", "ca.crt", "-CAkey", "ca.key", "-CAcreateserial",
-                "-days", "2", "-extfile", "san.ext", "-out", f"{name}.crt", cwd=d)
+        openssl(
+            "req",
+            "-newkey",
+            "rsa:2048",
+            "-nodes",
+            "-subj",
+            f"/CN={name}",
+            "-keyout",
+            f"{name}.key",
+            "-out",
+            f"{name}.csr",
+            cwd=d,
+        )
+        openssl(
+            "x509",
+            "-req",
+            "-in",
+            f"{name}.csr",
+            "-CA",
+            "ca.crt",
+            "-CAkey",
+            "ca.key",
+            "-CAcreateserial",
+            "-days",
+            "2",
+            "-extfile",
+            "san.ext",
+            "-out",
+            f"{name}.crt",
+            cwd=d,
+        )
 
 
 @pytest.fixture
@@ -51,9 +92,11 @@ def tls_broker(tmp_path: Path) -> Iterator[tuple[int, Path]]:
     port = free_port()
     conf = tmp_path / "mosquitto.conf"
     # run as ourselves: as root, mosquitto would switch to the mosquitto user, who cannot read tmp_path
-    conf.write_text(f"listener {port} 127.0.0.1\nallow_anonymous true\npersistence false\nuser {getpass.getuser()}\n"
-                    f"cafile {tmp_path / 'ca.crt'}\ncertfile {tmp_path / 'server.crt'}\n"
-                    f"keyfile {tmp_path / 'server.key'}\nrequire_certificate true\n")
+    conf.write_text(
+        f"listener {port} 127.0.0.1\nallow_anonymous true\npersistence false\nuser {getpass.getuser()}\n"
+        f"cafile {tmp_path / 'ca.crt'}\ncertfile {tmp_path / 'server.crt'}\n"
+        f"keyfile {tmp_path / 'server.key'}\nrequire_certificate true\n"
+    )
     proc = subprocess.Popen([binary, "-c", str(conf)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
         deadline = time.monotonic() + 60  # a bound for a stalled run, not a timing
@@ -74,8 +117,12 @@ def tls_broker(tmp_path: Path) -> Iterator[tuple[int, Path]]:
 def tls_publisher(port: int, pki: Path) -> paho.Client:
     """A paho client on the TLS broker with the client certificate, its network loop running."""
     pub = paho.Client(CallbackAPIVersion.VERSION2)
-    pub.tls_set(ca_certs=str(pki / "ca.crt"), certfile=str(pki / "client.crt"), keyfile=str(pki / "client.key"),
-                cert_reqs=ssl.CERT_REQUIRED)
+    pub.tls_set(
+        ca_certs=str(pki / "ca.crt"),
+        certfile=str(pki / "client.crt"),
+        keyfile=str(pki / "client.key"),
+        cert_reqs=ssl.CERT_REQUIRED,
+    )
     pub.connect("127.0.0.1", port)
     pub.loop_start()
     return pub
@@ -89,7 +136,7 @@ def config(port: int, pki: Path, name: str, client_cert: bool) -> str:
         name: {name}
         fleet: secure
         broker: mqtts://127.0.0.1:{port}
-        tls: {{ca_file: {pki / 'ca.crt'}, {cert}verify_hostname: true}}
+        tls: {{ca_file: {pki / "ca.crt"}, {cert}verify_hostname: true}}
         backoff: {{initial: 0.1, maximum: 0.3}}
         subscriptions:
           - topic: s/+/t
@@ -122,8 +169,11 @@ async def test_a_refused_handshake_is_retried_and_reported(tls_broker: tuple[int
     async with running_gateway(config(port, pki, "nocert", False)) as gw:
         counters = gw.stats.connector("nocert")
         # TLS 1.3: the broker checks the client certificate after the handshake, then hangs up
-        await wait_until(lambda: counters.last_error and "before CONNACK" in counters.last_error, timeout=10,
-                         message="the refused connection reported")
+        await wait_until(
+            lambda: counters.last_error and "before CONNACK" in counters.last_error,
+            timeout=10,
+            message="the refused connection reported",
+        )
         first = counters.last_error_at
         await wait_until(lambda: counters.last_error_at != first, timeout=10, message="a retry")
         assert not gw.contexts["nocert"].connector.client.connected  # type: ignore[attr-defined]
@@ -136,16 +186,17 @@ async def test_a_burst_and_large_messages_over_tls_arrive_whole_and_in_order(tls
     port, pki = tls_broker
     tls = TLSConfig(ca_file=pki / "ca.crt", cert_file=pki / "client.crt", key_file=pki / "client.key")
     got: list[Incoming] = []
-    client = MQTTClient(ClientSettings(parse_broker_url(f"mqtts://127.0.0.1:{port}"), "tls-burst", tls=tls),
-                        got.extend)
+    client = MQTTClient(ClientSettings(parse_broker_url(f"mqtts://127.0.0.1:{port}"), "tls-burst", tls=tls), got.extend)
     client.subscribe("b/#", 1)
     task = asyncio.create_task(client.run())
     pub = tls_publisher(port, pki)
     try:
         await wait_until(lambda: client.connected, timeout=10, message="TLS connect")
         await asyncio.sleep(0.3)
-        sent = [(f"b/{i % 7}", bytes([i % 256]) * (50_000 if i % 100 == 0 else 40 + i % 300), i % 3 == 0)
-                for i in range(2000)]
+        sent = [
+            (f"b/{i % 7}", bytes([i % 256]) * (50_000 if i % 100 == 0 else 40 + i % 300), i % 3 == 0)
+            for i in range(2000)
+        ]
         for topic, payload, qos1 in sent:
             pub.publish(topic, payload, 1 if qos1 else 0)
         await wait_until(lambda: len(got) >= len(sent), timeout=30, message="the whole burst")
@@ -161,4 +212,5 @@ async def test_a_burst_and_large_messages_over_tls_arrive_whole_and_in_order(tls
     for topic in {t for t, _, _ in sent}:
         for qos in (0, 1):
             assert [m.payload for m in got if m.topic == topic and m.qos == qos] == [
-                p for t, p, q1 in sent if t == topic and int(q1) == qos]
+                p for t, p, q1 in sent if t == topic and int(q1) == qos
+            ]

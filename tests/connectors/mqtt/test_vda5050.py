@@ -51,12 +51,26 @@ def config(broker_url: str, extra: str = "") -> str:
 
 def vda_state(**over: Any) -> dict[str, Any]:
     doc: dict[str, Any] = {
-        "headerId": 1, "timestamp": "2024-01-01T00:00:00.000Z", "version": "2.0.0", "manufacturer": "acme",
-        "serialNumber": "t1", "orderId": "", "orderUpdateId": 0, "lastNodeId": "", "lastNodeSequenceId": 0,
-        "driving": False, "paused": False, "operatingMode": "AUTOMATIC", "nodeStates": [], "edgeStates": [],
+        "headerId": 1,
+        "timestamp": "2024-01-01T00:00:00.000Z",
+        "version": "2.0.0",
+        "manufacturer": "acme",
+        "serialNumber": "t1",
+        "orderId": "",
+        "orderUpdateId": 0,
+        "lastNodeId": "",
+        "lastNodeSequenceId": 0,
+        "driving": False,
+        "paused": False,
+        "operatingMode": "AUTOMATIC",
+        "nodeStates": [],
+        "edgeStates": [],
         "agvPosition": {"x": 1.5, "y": -2.25, "theta": math.pi / 2, "mapId": "hall-3", "positionInitialized": True},
         "velocity": {"vx": 0.0, "vy": 0.0, "omega": 0.0},
-        "actionStates": [], "errors": [], "loads": [], "information": [],
+        "actionStates": [],
+        "errors": [],
+        "loads": [],
+        "information": [],
         "batteryState": {"batteryCharge": 76.5, "batteryVoltage": 48.2, "charging": False},
         "safetyState": {"eStop": "NONE", "fieldViolation": False},
     }
@@ -82,14 +96,26 @@ async def test_states_are_normalized(broker: Any, publisher: Any, record: Any) -
         assert s.vendor == "acme" and s.robot_id == "t1" and s.fleet == "agv"
         assert s.pose is not None and (s.pose.x, s.pose.y, s.pose.frame_id) == (1.5, -2.25, "hall-3")
         assert s.pose.theta == pytest.approx(math.pi / 2)
-        assert s.battery is not None and (s.battery.percent, s.battery.voltage, s.battery.charging) == (76.5, 48.2, False)
+        assert s.battery is not None and (s.battery.percent, s.battery.voltage, s.battery.charging) == (
+            76.5,
+            48.2,
+            False,
+        )
         assert s.operational_state is OperationalState.IDLE and s.task_id is None and s.errors == []
         assert s.extra["operating_mode"] == "AUTOMATIC"
 
-        s = await publish_and_get(driving=True, velocity={"vx": 0.8, "vy": 0.1, "omega": -0.2}, orderId="o-7",
-                                  nodeStates=[{"nodeId": "n1", "sequenceId": 0, "released": True}])
+        s = await publish_and_get(
+            driving=True,
+            velocity={"vx": 0.8, "vy": 0.1, "omega": -0.2},
+            orderId="o-7",
+            nodeStates=[{"nodeId": "n1", "sequenceId": 0, "released": True}],
+        )
         assert s.operational_state is OperationalState.MOVING and s.task_id == "o-7"
-        assert s.velocity is not None and (s.velocity.linear, s.velocity.lateral, s.velocity.angular) == (0.8, 0.1, -0.2)
+        assert s.velocity is not None and (s.velocity.linear, s.velocity.lateral, s.velocity.angular) == (
+            0.8,
+            0.1,
+            -0.2,
+        )
         assert s.extra["nodes_left"] == 1
 
         s = await publish_and_get(driving=True, paused=True)
@@ -99,11 +125,16 @@ async def test_states_are_normalized(broker: Any, publisher: Any, record: Any) -
         assert s.operational_state is OperationalState.CHARGING
         assert s.battery is not None and s.battery.charging is True and s.battery.voltage is None
 
-        s = await publish_and_get(errors=[
-            {"errorType": "lowBattery", "errorLevel": "WARNING", "errorDescription": "battery below 15 %"},
-            {"errorType": "laserFault", "errorLevel": "FATAL"}])
+        s = await publish_and_get(
+            errors=[
+                {"errorType": "lowBattery", "errorLevel": "WARNING", "errorDescription": "battery below 15 %"},
+                {"errorType": "laserFault", "errorLevel": "FATAL"},
+            ]
+        )
         assert [(e.code, e.severity, e.message) for e in s.errors] == [
-            ("lowBattery", Severity.WARNING, "battery below 15 %"), ("laserFault", Severity.FATAL, "")]
+            ("lowBattery", Severity.WARNING, "battery below 15 %"),
+            ("laserFault", Severity.FATAL, ""),
+        ]
         assert s.operational_state is OperationalState.ERROR
 
         s = await publish_and_get(safetyState={"eStop": "MANUAL", "fieldViolation": False})
@@ -120,8 +151,9 @@ async def test_states_are_normalized(broker: Any, publisher: Any, record: Any) -
         assert s.pose is not None and s.pose.theta == -3.0
 
 
-async def test_presence_follows_connection_messages_and_the_last_will(broker: Any, publisher: Any, spawn: Any,
-                                                                      record: Any) -> None:
+async def test_presence_follows_connection_messages_and_the_last_will(
+    broker: Any, publisher: Any, spawn: Any, record: Any
+) -> None:
     # Listed serials: t1 (crafted messages) and agv-1 (the simulator); agv-2 runs but is not ours.
     extra = "          serials: [t1, agv-1]"
     async with running_gateway(config(broker.url, extra)) as gw, consumer_bus(gw) as bus:
@@ -140,26 +172,32 @@ async def test_presence_follows_connection_messages_and_the_last_will(broker: An
 
         agv = spawn("vda5050_agv.py", "--broker", broker.url, "--count", "2", "--rate", "5")
         await wait_until(lambda: (last("agv-1") or {}).get("status") == "online", timeout=15, message="agv-1 online")
-        await wait_until(lambda: gw.contexts["vda"].robots[("agv", "agv-1")].last_state is not None, timeout=10,
-                         message="agv-1 state")
+        await wait_until(
+            lambda: gw.contexts["vda"].robots[("agv", "agv-1")].last_state is not None,
+            timeout=10,
+            message="agv-1 state",
+        )
         agv.send_signal(signal.SIGKILL)  # no clean OFFLINE: the broker publishes the last will
         agv.wait()
-        await wait_until(lambda: (last("agv-1") or {}).get("status") == "offline", timeout=20,
-                         message="agv-1 offline by its last will")
+        await wait_until(
+            lambda: (last("agv-1") or {}).get("status") == "offline",
+            timeout=20,
+            message="agv-1 offline by its last will",
+        )
         assert "CONNECTIONBROKEN" in last("agv-1")["reason"]
         assert ("agv", "agv-2") not in gw.contexts["vda"].robots
         state = (await FleetClient(bus).states())[keys.state("agv", "agv-1")]
         assert state.operational_state is OperationalState.OFFLINE
 
 
-async def test_commands_reach_the_agv_and_its_state_decides_the_reply(broker: Any, publisher: Any, spawn: Any,
-                                                                      record: Any, vda_schemas: Any) -> None:
+async def test_commands_reach_the_agv_and_its_state_decides_the_reply(
+    broker: Any, publisher: Any, spawn: Any, record: Any, vda_schemas: Any
+) -> None:
     spawn("vda5050_agv.py", "--broker", broker.url, "--rate", "5", "--speed", "4")
     publisher.subscribe("uagv/v2/acme/agv-1/#")
     async with running_gateway(config(broker.url)) as gw, consumer_bus(gw) as bus:
         client = FleetClient(bus)
-        handle = await wait_until(lambda: gw.contexts["vda"].robots.get(("agv", "agv-1")), timeout=15,
-                                  message="agv-1")
+        handle = await wait_until(lambda: gw.contexts["vda"].robots.get(("agv", "agv-1")), timeout=15, message="agv-1")
         await wait_until(lambda: handle.online and handle.last_state is not None, timeout=15, message="agv-1 state")
 
         r = await client.send("agv", "agv-1", Pause())
@@ -181,8 +219,9 @@ async def test_commands_reach_the_agv_and_its_state_decides_the_reply(broker: An
 
         # Cancelling a running order: the cancel succeeds, the order fails.
         move = asyncio.create_task(client.send("agv", "agv-1", MoveTo(pose=Pose(x=-40.0, y=0.0))))
-        await wait_until(lambda: handle.last_state.operational_state is OperationalState.MOVING, timeout=10,
-                         message="driving")
+        await wait_until(
+            lambda: handle.last_state.operational_state is OperationalState.MOVING, timeout=10, message="driving"
+        )
         r = await client.send("agv", "agv-1", Cancel())
         assert r.status is CommandStatus.SUCCEEDED
         r = await move
@@ -197,47 +236,68 @@ async def test_commands_reach_the_agv_and_its_state_decides_the_reply(broker: An
         assert r.status is CommandStatus.REJECTED and "no equivalent" in r.message
         r = await client.send("agv", "agv-1", Dock())
         assert r.status is CommandStatus.SUCCEEDED
-        await wait_until(lambda: handle.last_state.operational_state is OperationalState.CHARGING, timeout=10,
-                         message="charging")
+        await wait_until(
+            lambda: handle.last_state.operational_state is OperationalState.CHARGING, timeout=10, message="charging"
+        )
 
     # What went over the wire: headerIds count up per topic, the order has one positioned node.
     sent = [json.loads(m.payload) for m in publisher.messages("uagv/v2/acme/agv-1/instantActions")]
     assert [m["headerId"] for m in sent] == [0, 1, 2, 3, 4, 5]
     assert [a["actionType"] for m in sent for a in m["actions"]] == [
-        "factsheetRequest", "startPause", "stopPause", "cancelOrder", "cancelOrder", "startCharging"]
+        "factsheetRequest",
+        "startPause",
+        "stopPause",
+        "cancelOrder",
+        "cancelOrder",
+        "startCharging",
+    ]
     orders = [json.loads(m.payload) for m in publisher.messages("uagv/v2/acme/agv-1/order")]
     assert [m["headerId"] for m in orders] == [0, 1, 2, 3]
     first = orders[0]
     assert first["orderUpdateId"] == 0 and first["serialNumber"] == "agv-1" and first["manufacturer"] == "acme"
     # The first node is where the AGV stands, the second the goal, joined by one edge.
     assert [n["sequenceId"] for n in first["nodes"]] == [0, 2] and first["edges"][0]["sequenceId"] == 1
-    assert first["nodes"][1]["nodePosition"] == {"x": 3.0, "y": 2.0, "theta": 1.0, "mapId": "warehouse",
-                                                 "allowedDeviationXY": 0.5}
+    assert first["nodes"][1]["nodePosition"] == {
+        "x": 3.0,
+        "y": 2.0,
+        "theta": 1.0,
+        "mapId": "warehouse",
+        "allowedDeviationXY": 0.5,
+    }
     assert orders[1]["nodes"][-1]["nodeId"] == "B" and "nodePosition" not in orders[1]["nodes"][-1]
     assert orders[1]["nodes"][0]["nodeId"] == first["nodes"][-1]["nodeId"]  # it stood on the last goal
     assert len({o["orderId"] for o in orders}) == 4
     # Every message the ingest sent validates against the official 2.0.0 schema.
-    assert vda_schemas.check_messages("2.0.0", publisher.messages("uagv/v2/acme/agv-1/order")
-                                      + publisher.messages("uagv/v2/acme/agv-1/instantActions")) == 10
+    assert (
+        vda_schemas.check_messages(
+            "2.0.0",
+            publisher.messages("uagv/v2/acme/agv-1/order") + publisher.messages("uagv/v2/acme/agv-1/instantActions"),
+        )
+        == 10
+    )
 
 
-async def test_version_2_1_routes_and_init_position(broker: Any, publisher: Any, spawn: Any,
-                                                    vda_schemas: Any) -> None:
+async def test_version_2_1_routes_and_init_position(broker: Any, publisher: Any, spawn: Any, vda_schemas: Any) -> None:
     """With version 2.1.0 configured, a route, an initPosition and a pause go out as 2.1.0 messages."""
     spawn("vda5050_agv.py", "--broker", broker.url, "--rate", "5", "--speed", "5")
     publisher.subscribe("uagv/v2/acme/agv-1/#")
     extra = '          version: "2.1.0"\n          release_ahead: 1'
     async with running_gateway(config(broker.url, extra)) as gw, consumer_bus(gw) as bus:
         client = FleetClient(bus)
-        handle = await wait_until(lambda: gw.contexts["vda"].robots.get(("agv", "agv-1")), timeout=15,
-                                  message="agv-1")
+        handle = await wait_until(lambda: gw.contexts["vda"].robots.get(("agv", "agv-1")), timeout=15, message="agv-1")
         await wait_until(lambda: handle.online and handle.last_state is not None, timeout=15, message="agv-1 state")
-        r = await client.send("agv", "agv-1", InitPosition(pose=Pose(x=1.0, y=1.0, frame_id="warehouse"),
-                                                           node_id="home"))
+        r = await client.send(
+            "agv", "agv-1", InitPosition(pose=Pose(x=1.0, y=1.0, frame_id="warehouse"), node_id="home")
+        )
         assert r.status is CommandStatus.SUCCEEDED, r.message
         await wait_until(lambda: handle.last_state.extra["last_node_id"] == "home", message="localised")
-        route = FollowRoute(waypoints=[Waypoint(pose=Pose(x=3.0, y=1.0)), Waypoint(node_id="B"),
-                                       Waypoint(pose=Pose(x=0.0, y=0.0, theta=1.0))])
+        route = FollowRoute(
+            waypoints=[
+                Waypoint(pose=Pose(x=3.0, y=1.0)),
+                Waypoint(node_id="B"),
+                Waypoint(pose=Pose(x=0.0, y=0.0, theta=1.0)),
+            ]
+        )
         r = await client.send("agv", "agv-1", route)
         assert r.status is CommandStatus.SUCCEEDED, r.message
         assert handle.last_state.pose is not None and (handle.last_state.pose.x, handle.last_state.pose.y) == (0, 0)
@@ -258,13 +318,15 @@ async def test_the_horizon_is_released_after_an_accepted_reply(broker: Any, publ
     publisher.subscribe("uagv/v2/acme/agv-1/order")
     extra = "          release_ahead: 1\n          wait_for_completion: false"
     async with running_gateway(config(broker.url, extra)) as gw, consumer_bus(gw) as bus:
-        handle = await wait_until(lambda: gw.contexts["vda"].robots.get(("agv", "agv-1")), timeout=15,
-                                  message="agv-1")
+        handle = await wait_until(lambda: gw.contexts["vda"].robots.get(("agv", "agv-1")), timeout=15, message="agv-1")
         await wait_until(lambda: handle.online and handle.last_state is not None, timeout=15, message="agv-1 state")
         route = FollowRoute(waypoints=[Waypoint(node_id=f"w{i}", pose=Pose(x=float(i), y=1.0)) for i in range(4)])
         r = await FleetClient(bus).send("agv", "agv-1", route)
         assert r.status is CommandStatus.ACCEPTED, r.message
-        await wait_until(lambda: handle.last_state.extra.get("last_node_id") == "w3"
-                         and handle.last_state.extra["nodes_left"] == 0, timeout=20, message="w3 reached")
+        await wait_until(
+            lambda: handle.last_state.extra.get("last_node_id") == "w3" and handle.last_state.extra["nodes_left"] == 0,
+            timeout=20,
+            message="w3 reached",
+        )
     orders = [json.loads(m.payload) for m in publisher.messages("uagv/v2/acme/agv-1/order")]
     assert [o["orderUpdateId"] for o in orders] == [0, 1, 2, 3]  # one more node released per update

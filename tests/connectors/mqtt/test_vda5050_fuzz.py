@@ -26,38 +26,73 @@ from .conftest import VDA5050Schemas
 SCHEMAS = VDA5050Schemas()
 
 json_values = st.recursive(
-    st.none() | st.booleans() | st.integers(-2**63, 2**63) | st.floats(allow_nan=True, allow_infinity=True)
+    st.none()
+    | st.booleans()
+    | st.integers(-(2**63), 2**63)
+    | st.floats(allow_nan=True, allow_infinity=True)
     | st.text(max_size=20),
     lambda inner: st.lists(inner, max_size=5) | st.dictionaries(st.text(max_size=12), inner, max_size=6),
-    max_leaves=30)
+    max_leaves=30,
+)
 
-node_like = st.fixed_dictionaries({
-    "nodeId": st.one_of(st.sampled_from(["a", "b", "c"]), json_values),
-    "sequenceId": st.one_of(st.integers(-2, 8), json_values),
-    "released": st.one_of(st.booleans(), json_values),
-    "actions": st.one_of(st.just([]), json_values),
-}, optional={"nodePosition": st.one_of(st.fixed_dictionaries({
-    "x": st.floats(allow_nan=True, allow_infinity=True), "y": st.floats(-5, 5), "mapId": st.just("m")}, optional={
-    "theta": json_values | st.floats(), "allowedDeviationXY": json_values | st.floats(0, 1)}), json_values)})
+node_like = st.fixed_dictionaries(
+    {
+        "nodeId": st.one_of(st.sampled_from(["a", "b", "c"]), json_values),
+        "sequenceId": st.one_of(st.integers(-2, 8), json_values),
+        "released": st.one_of(st.booleans(), json_values),
+        "actions": st.one_of(st.just([]), json_values),
+    },
+    optional={
+        "nodePosition": st.one_of(
+            st.fixed_dictionaries(
+                {"x": st.floats(allow_nan=True, allow_infinity=True), "y": st.floats(-5, 5), "mapId": st.just("m")},
+                optional={"theta": json_values | st.floats(), "allowedDeviationXY": json_values | st.floats(0, 1)},
+            ),
+            json_values,
+        )
+    },
+)
 
-orders = st.fixed_dictionaries({
-    "orderId": st.one_of(st.sampled_from(["o", "p"]), json_values),
-    "orderUpdateId": st.one_of(st.integers(-1, 3), json_values),
-    "nodes": st.one_of(st.lists(node_like, max_size=4), json_values),
-    "edges": st.one_of(st.lists(st.dictionaries(st.sampled_from(
-        ["edgeId", "sequenceId", "startNodeId", "endNodeId", "released", "actions"]), json_values), max_size=3),
-        json_values),
-})
+orders = st.fixed_dictionaries(
+    {
+        "orderId": st.one_of(st.sampled_from(["o", "p"]), json_values),
+        "orderUpdateId": st.one_of(st.integers(-1, 3), json_values),
+        "nodes": st.one_of(st.lists(node_like, max_size=4), json_values),
+        "edges": st.one_of(
+            st.lists(
+                st.dictionaries(
+                    st.sampled_from(["edgeId", "sequenceId", "startNodeId", "endNodeId", "released", "actions"]),
+                    json_values,
+                ),
+                max_size=3,
+            ),
+            json_values,
+        ),
+    }
+)
 
 
-actions_like = st.lists(st.fixed_dictionaries({
-    "actionId": st.text(min_size=1, max_size=4),
-    "actionType": st.sampled_from(["startPause", "stopPause", "cancelOrder", "initPosition", "factsheetRequest",
-                                   "stateRequest", "lift"]),
-    "blockingType": st.sampled_from(["NONE", "SOFT", "HARD"]),
-    "actionParameters": st.one_of(json_values, st.lists(st.fixed_dictionaries(
-        {"key": st.sampled_from(["x", "y", "theta", "mapId", "lastNodeId"]), "value": json_values}), max_size=5)),
-}), max_size=2)
+actions_like = st.lists(
+    st.fixed_dictionaries(
+        {
+            "actionId": st.text(min_size=1, max_size=4),
+            "actionType": st.sampled_from(
+                ["startPause", "stopPause", "cancelOrder", "initPosition", "factsheetRequest", "stateRequest", "lift"]
+            ),
+            "blockingType": st.sampled_from(["NONE", "SOFT", "HARD"]),
+            "actionParameters": st.one_of(
+                json_values,
+                st.lists(
+                    st.fixed_dictionaries(
+                        {"key": st.sampled_from(["x", "y", "theta", "mapId", "lastNodeId"]), "value": json_values}
+                    ),
+                    max_size=5,
+                ),
+            ),
+        }
+    ),
+    max_size=2,
+)
 
 
 @st.composite
@@ -69,17 +104,37 @@ def well_formed_orders(draw: st.DrawFn) -> dict[str, Any]:
     first = draw(st.integers(0, 2)) * 2
     nodes = []
     for i, node_id in enumerate(ids):
-        n: dict[str, Any] = {"nodeId": node_id, "sequenceId": first + 2 * i, "released": i < released,
-                             "actions": draw(actions_like)}
+        n: dict[str, Any] = {
+            "nodeId": node_id,
+            "sequenceId": first + 2 * i,
+            "released": i < released,
+            "actions": draw(actions_like),
+        }
         if draw(st.booleans()):
-            n["nodePosition"] = {"x": draw(st.floats(-3, 3)), "y": draw(st.floats(-3, 3)), "mapId": "m",
-                                 "theta": draw(st.floats(-10, 10))}
+            n["nodePosition"] = {
+                "x": draw(st.floats(-3, 3)),
+                "y": draw(st.floats(-3, 3)),
+                "mapId": "m",
+                "theta": draw(st.floats(-10, 10)),
+            }
         nodes.append(n)
-    edges = [{"edgeId": f"e{i}", "sequenceId": a["sequenceId"] + 1, "startNodeId": a["nodeId"],
-              "endNodeId": b["nodeId"], "released": b["released"], "actions": draw(actions_like)}
-             for i, (a, b) in enumerate(itertools.pairwise(nodes))]
-    return {"orderId": draw(st.sampled_from(["o", "p"])), "orderUpdateId": draw(st.integers(0, 2)),
-            "nodes": nodes, "edges": edges}
+    edges = [
+        {
+            "edgeId": f"e{i}",
+            "sequenceId": a["sequenceId"] + 1,
+            "startNodeId": a["nodeId"],
+            "endNodeId": b["nodeId"],
+            "released": b["released"],
+            "actions": draw(actions_like),
+        }
+        for i, (a, b) in enumerate(itertools.pairwise(nodes))
+    ]
+    return {
+        "orderId": draw(st.sampled_from(["o", "p"])),
+        "orderUpdateId": draw(st.integers(0, 2)),
+        "nodes": nodes,
+        "edges": edges,
+    }
 
 
 @given(st.one_of(orders, json_values))
@@ -96,13 +151,32 @@ def test_check_order_says_why_or_none_and_never_raises(doc: Any) -> None:
                 assert all(math.isfinite(pos[k]) for k in ("x", "y", "theta", "allowedDeviationXY") if k in pos)
 
 
-@given(st.lists(st.tuples(st.sampled_from(["order", "order", "instantActions", "state", "x/y"]),
-                          st.one_of(orders, well_formed_orders(), well_formed_orders(), json_values,
-                                    st.fixed_dictionaries({"actions": json_values}),
-                                    st.fixed_dictionaries({"instantActions": st.lists(st.dictionaries(
-                                        st.sampled_from(["actionId", "actionType", "actionParameters"]),
-                                        json_values), max_size=3)}))),
-                min_size=1, max_size=4))
+@given(
+    st.lists(
+        st.tuples(
+            st.sampled_from(["order", "order", "instantActions", "state", "x/y"]),
+            st.one_of(
+                orders,
+                well_formed_orders(),
+                well_formed_orders(),
+                json_values,
+                st.fixed_dictionaries({"actions": json_values}),
+                st.fixed_dictionaries(
+                    {
+                        "instantActions": st.lists(
+                            st.dictionaries(
+                                st.sampled_from(["actionId", "actionType", "actionParameters"]), json_values
+                            ),
+                            max_size=3,
+                        )
+                    }
+                ),
+            ),
+        ),
+        min_size=1,
+        max_size=4,
+    )
+)
 @settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 def test_the_egress_survives_any_message_and_keeps_valid_state(messages: list[tuple[str, Any]]) -> None:
     published: list[tuple[str, bytes]] = []
@@ -112,8 +186,9 @@ def test_the_egress_survives_any_message_and_keeps_valid_state(messages: list[tu
 
     async def run() -> None:
         enc = VDA5050Encoder(VDA5050EgressConfig(), emit=published.extend, send=robot)
-        published.extend(enc.on_state(RobotState(robot_id="r", fleet="f", pose=Pose(),
-                                                 operational_state=OperationalState.IDLE)))
+        published.extend(
+            enc.on_state(RobotState(robot_id="r", fleet="f", pose=Pose(), operational_state=OperationalState.IDLE))
+        )
         for kind, doc in messages:
             with contextlib.suppress(ValueError):  # unusable: counted and answered by the egress
                 await enc.handle(f"uagv/v2/f/r/{kind}", doc)
@@ -138,11 +213,18 @@ def test_any_factsheet_reads_as_actions_or_nothing(doc: Any) -> None:
     assert derive_factsheet(doc)["vda"]["actions"] == ",".join(sorted(actions))
 
 
-states = st.fixed_dictionaries({}, optional={
-    "orderId": st.one_of(st.just("o"), json_values), "orderUpdateId": st.one_of(st.integers(0, 3), json_values),
-    "lastNodeId": st.one_of(st.sampled_from(["a", "o-n1", "o-n3"]), json_values),
-    "lastNodeSequenceId": st.one_of(st.integers(-2, 10), json_values),
-    "nodeStates": st.one_of(st.just([]), json_values), "errors": json_values, "actionStates": json_values})
+states = st.fixed_dictionaries(
+    {},
+    optional={
+        "orderId": st.one_of(st.just("o"), json_values),
+        "orderUpdateId": st.one_of(st.integers(0, 3), json_values),
+        "lastNodeId": st.one_of(st.sampled_from(["a", "o-n1", "o-n3"]), json_values),
+        "lastNodeSequenceId": st.one_of(st.integers(-2, 10), json_values),
+        "nodeStates": st.one_of(st.just([]), json_values),
+        "errors": json_values,
+        "actionStates": json_values,
+    },
+)
 
 
 @given(st.lists(states, min_size=1, max_size=6))

@@ -64,8 +64,9 @@ def node() -> Iterator[Any]:
     procs: list[subprocess.Popen[str]] = []
 
     def start(script: str, *args: str) -> subprocess.Popen[str]:
-        proc = subprocess.Popen(["node", str(JS / script), *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                                text=True, cwd=JS)
+        proc = subprocess.Popen(
+            ["node", str(JS / script), *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=JS
+        )
         procs.append(proc)
         return proc
 
@@ -108,8 +109,9 @@ def ingest_config(url: str) -> str:
     """
 
 
-async def test_our_ingest_drives_the_libs_virtual_agv(mosquitto: Broker, node: Any, vda_schemas: Any,
-                                                      record: Any) -> None:
+async def test_our_ingest_drives_the_libs_virtual_agv(
+    mosquitto: Broker, node: Any, vda_schemas: Any, record: Any
+) -> None:
     agv = node("agv.js", mosquitto.url, "coaty", "virt-1")
     assert (await read_line(agv)).get("ready") is True
     wire = Publisher(mosquitto)
@@ -119,10 +121,14 @@ async def test_our_ingest_drives_the_libs_virtual_agv(mosquitto: Broker, node: A
             client = FleetClient(bus)
             factsheet = record(bus, keys.telemetry("agv", "virt-1", "factsheet"))
             pose_stream = record(bus, keys.telemetry("agv", "virt-1", "pose"))
-            handle = await wait_until(lambda: gw.contexts["vda"].robots.get(("agv", "virt-1")), timeout=20,
-                                      message="virt-1 seen")
-            await wait_until(lambda: handle.online and handle.last_state is not None
-                             and handle.last_state.pose is not None, timeout=20, message="virt-1 online with a pose")
+            handle = await wait_until(
+                lambda: gw.contexts["vda"].robots.get(("agv", "virt-1")), timeout=20, message="virt-1 seen"
+            )
+            await wait_until(
+                lambda: handle.online and handle.last_state is not None and handle.last_state.pose is not None,
+                timeout=20,
+                message="virt-1 online with a pose",
+            )
             profile = cast(MQTTConnector, gw.contexts["vda"].connector).profile
             assert profile is not None
             # Its factsheet, asked for when it came online: the virtual adapter's actions.
@@ -131,8 +137,9 @@ async def test_our_ingest_drives_the_libs_virtual_agv(mosquitto: Broker, node: A
 
             # Five stops with two released at a time: the rest goes out in stitched order updates.
             stops = [(2.0, 0.0), (2.0, 2.0), (0.0, 2.0), (0.0, 4.0), (1.0, 4.0)]
-            route = FollowRoute(waypoints=[Waypoint(node_id=f"s{i}", pose=Pose(x=x, y=y))
-                                           for i, (x, y) in enumerate(stops)])
+            route = FollowRoute(
+                waypoints=[Waypoint(node_id=f"s{i}", pose=Pose(x=x, y=y)) for i, (x, y) in enumerate(stops)]
+            )
             r = await client.send("agv", "virt-1", route)
             assert (r.status, r.message) == (CommandStatus.SUCCEEDED, "reached node s4"), r.message
             s = handle.last_state
@@ -145,7 +152,9 @@ async def test_our_ingest_drives_the_libs_virtual_agv(mosquitto: Broker, node: A
             for before, after in itertools.pairwise(orders):  # each update starts at the base end
                 base_end = [n for n in before["nodes"] if n["released"]][-1]
                 assert (after["nodes"][0]["nodeId"], after["nodes"][0]["sequenceId"]) == (
-                    base_end["nodeId"], base_end["sequenceId"])
+                    base_end["nodeId"],
+                    base_end["sequenceId"],
+                )
 
             r = await client.send("agv", "virt-1", MoveTo(pose=Pose(x=0.0, y=0.0)))
             assert r.status is CommandStatus.SUCCEEDED, r.message
@@ -154,8 +163,9 @@ async def test_our_ingest_drives_the_libs_virtual_agv(mosquitto: Broker, node: A
             await wait_until(lambda: handle.last_state.extra["paused"], message="paused")
             assert (await client.send("agv", "virt-1", Resume())).status is CommandStatus.SUCCEEDED
 
-            r = await client.send("agv", "virt-1", InitPosition(pose=Pose(x=5.0, y=1.0, frame_id="hall"),
-                                                                node_id="dock"))
+            r = await client.send(
+                "agv", "virt-1", InitPosition(pose=Pose(x=5.0, y=1.0, frame_id="hall"), node_id="dock")
+            )
             assert r.status is CommandStatus.SUCCEEDED, r.message
             await wait_until(lambda: handle.last_state.extra["last_node_id"] == "dock", message="re-localised")
             assert (handle.last_state.pose.x, handle.last_state.pose.y) == (5.0, 1.0)
@@ -191,7 +201,8 @@ async def test_our_ingest_drives_the_libs_virtual_agv(mosquitto: Broker, node: A
 
 
 async def test_the_libs_master_controller_drives_a_sim_robot_through_our_egress(
-        mosquitto: Broker, node: Any, vda_schemas: Any, tmp_path: Path) -> None:
+    mosquitto: Broker, node: Any, vda_schemas: Any, tmp_path: Path
+) -> None:
     wire = Publisher(mosquitto)
     wire.subscribe("uagv/v2/acme/sim-0/#")
     try:
@@ -217,6 +228,9 @@ async def test_the_libs_master_controller_drives_a_sim_robot_through_our_egress(
             assert master.returncode == 0
     finally:
         wire.close()
-    ours = [m for m in wire.messages("uagv/v2/acme/sim-0/")
-            if m.topic.rsplit("/", 1)[-1] in ("state", "visualization", "connection", "factsheet")]
+    ours = [
+        m
+        for m in wire.messages("uagv/v2/acme/sim-0/")
+        if m.topic.rsplit("/", 1)[-1] in ("state", "visualization", "connection", "factsheet")
+    ]
     assert vda_schemas.check_messages("2.0.0", ours) > 20

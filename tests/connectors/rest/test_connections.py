@@ -38,8 +38,12 @@ def gateway_process(tmp_path: Path, text: str, port: int, limit_fds: bool = Fals
     config.write_text(yaml.safe_dump(doc))
     log = tmp_path / "gw.log"
     with log.open("wb") as out:
-        proc = subprocess.Popen([sys.executable, "-m", "fleetmesh.gateway.cli", "run", str(config)], stdout=out,
-                                stderr=subprocess.STDOUT, preexec_fn=_limit_fds if limit_fds else None)
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "fleetmesh.gateway.cli", "run", str(config)],
+            stdout=out,
+            stderr=subprocess.STDOUT,
+            preexec_fn=_limit_fds if limit_fds else None,
+        )
     try:
         _wait_listening(port, proc, log)
         yield log
@@ -81,8 +85,12 @@ def test_idle_connections_past_the_fd_limit_do_not_starve_pushes(example, tmp_pa
             codes: list[int | str] = []
             for _ in range(18):
                 try:
-                    r = requests.post(f"http://127.0.0.1:{port}/push/mir-1", data=GOOD, timeout=3,
-                                      headers={"Authorization": f"Bearer {TOKEN}", "Connection": "close"})
+                    r = requests.post(
+                        f"http://127.0.0.1:{port}/push/mir-1",
+                        data=GOOD,
+                        timeout=3,
+                        headers={"Authorization": f"Bearer {TOKEN}", "Connection": "close"},
+                    )
                     codes.append(r.status_code)
                 except requests.RequestException as exc:
                     codes.append(type(exc).__name__)
@@ -130,8 +138,9 @@ def test_slow_clients_are_cut_off_and_pushes_go_on(example, tmp_path, monkeypatc
             except OSError:
                 pass
             replies.append(got)
-        r = requests.post(f"http://127.0.0.1:{port}/push/mir-1", data=GOOD, timeout=5,
-                          headers={"Authorization": f"Bearer {TOKEN}"})
+        r = requests.post(
+            f"http://127.0.0.1:{port}/push/mir-1", data=GOOD, timeout=5, headers={"Authorization": f"Bearer {TOKEN}"}
+        )
         assert r.status_code == 204
         for s in dribblers:
             s.close()

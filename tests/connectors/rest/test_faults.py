@@ -47,20 +47,29 @@ async def test_garbage_is_counted_and_survived(sim, gw_yaml, caplog):
     async with running_gateway(gw_yaml(sim.port)) as gw, consumer_bus(gw) as bus:
         client = FleetClient(bus)
         for n in (1, 2, 3):
-            await wait_until(lambda n=n: _opstate_is(client, f"mir-{n}", OperationalState.IDLE), timeout=15,
-                             message=f"mir-{n} idle")
+            await wait_until(
+                lambda n=n: _opstate_is(client, f"mir-{n}", OperationalState.IDLE), timeout=15, message=f"mir-{n} idle"
+            )
         sim.admin(1, fail="garbage")
         sim.admin(2, fail="partial")
         sim.admin(3, fail="500")
         robots = gw.stats.robots
-        await wait_until(lambda: robots["mir/mir-1"].rejected["bad_json"] >= 3
-                         and robots["mir/mir-2"].rejected["mapping"] >= 3
-                         and robots["mir/mir-3"].failures["http_500"] >= 3, timeout=15, message="counted faults")
+        await wait_until(
+            lambda: (
+                robots["mir/mir-1"].rejected["bad_json"] >= 3
+                and robots["mir/mir-2"].rejected["mapping"] >= 3
+                and robots["mir/mir-3"].failures["http_500"] >= 3
+            ),
+            timeout=15,
+            message="counted faults",
+        )
         assert "not JSON" in robots["mir/mir-1"].last_error and "Oops" in robots["mir/mir-1"].last_error
         assert "missing 'position.x'" in robots["mir/mir-2"].last_error
         assert "HTTP 500" in robots["mir/mir-3"].last_error
         # a robot that answers 500 cannot report its state: offline; garbage keeps the last good state
-        await wait_until(lambda: _opstate_is(client, "mir-3", OperationalState.OFFLINE), timeout=15, message="500 -> offline")
+        await wait_until(
+            lambda: _opstate_is(client, "mir-3", OperationalState.OFFLINE), timeout=15, message="500 -> offline"
+        )
         assert await _opstate(client, "mir-1") == OperationalState.IDLE
         lines = [r for r in caplog.records if "mir-1" in r.getMessage() and "bad_json" in r.getMessage()]
         assert 1 <= len(lines) <= 3 + robots["mir/mir-1"].rejected["bad_json"] // 5
@@ -69,8 +78,13 @@ async def test_garbage_is_counted_and_survived(sim, gw_yaml, caplog):
 
         async def healed():
             states = await client.states()
-            return all((s := states.get(f"fleetmesh/robot/mir/mir-{n}/state")) and s.battery
-                       and s.battery.percent < 34 and s.operational_state == OperationalState.IDLE for n in (1, 2, 3))
+            return all(
+                (s := states.get(f"fleetmesh/robot/mir/mir-{n}/state"))
+                and s.battery
+                and s.battery.percent < 34
+                and s.operational_state == OperationalState.IDLE
+                for n in (1, 2, 3)
+            )
 
         await wait_until(healed, timeout=15, message="all three healthy again")
 

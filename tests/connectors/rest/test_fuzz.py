@@ -29,18 +29,36 @@ from .test_push import TOKEN, push_yaml
 
 MAX = 65536
 
-scalars = st.one_of(st.none(), st.booleans(), st.integers(min_value=-(2**70), max_value=2**70),
-                    st.floats(allow_nan=True, allow_infinity=True), st.text(max_size=20))
-json_values = st.recursive(scalars, lambda inner: st.lists(inner, max_size=4)
-                           | st.dictionaries(st.text(max_size=10), inner, max_size=4), max_leaves=20)
+scalars = st.one_of(
+    st.none(),
+    st.booleans(),
+    st.integers(min_value=-(2**70), max_value=2**70),
+    st.floats(allow_nan=True, allow_infinity=True),
+    st.text(max_size=20),
+)
+json_values = st.recursive(
+    scalars,
+    lambda inner: st.lists(inner, max_size=4) | st.dictionaries(st.text(max_size=10), inner, max_size=4),
+    max_leaves=20,
+)
 # near-misses of the example's MiR status document: the right keys, any values
 robot_docs = st.fixed_dictionaries(
-    {"position": st.one_of(json_values, st.fixed_dictionaries({"x": scalars, "y": scalars, "orientation": scalars})),
-     "battery_percentage": scalars, "state_id": st.one_of(st.sampled_from([3, 4, 5, 8, 10, 12]), scalars)},
-    optional={"errors": st.one_of(json_values, st.lists(st.fixed_dictionaries(
-        {"code": scalars, "description": scalars, "module": scalars}), max_size=3)),
-        "velocity": json_values, "battery_time_remaining": scalars, "mission_queue_id": scalars,
-        "state_text": scalars})
+    {
+        "position": st.one_of(json_values, st.fixed_dictionaries({"x": scalars, "y": scalars, "orientation": scalars})),
+        "battery_percentage": scalars,
+        "state_id": st.one_of(st.sampled_from([3, 4, 5, 8, 10, 12]), scalars),
+    },
+    optional={
+        "errors": st.one_of(
+            json_values,
+            st.lists(st.fixed_dictionaries({"code": scalars, "description": scalars, "module": scalars}), max_size=3),
+        ),
+        "velocity": json_values,
+        "battery_time_remaining": scalars,
+        "mission_queue_id": scalars,
+        "state_text": scalars,
+    },
+)
 
 
 def _dumps(doc: Any) -> bytes:
@@ -118,8 +136,13 @@ def robot() -> Iterator[tuple[int, list[bytes]]]:
 @pytest.mark.timeout(3600)  # the slow profile's 10,000 polls
 async def test_polled_answers_become_valid_states_or_counted_rejections(robot, gw_yaml):
     port, body = robot
-    text = gw_yaml(port, robots=[{"id": "fz-1", "base_url": f"http://127.0.0.1:{port}/r"}], period=3600,
-                   max_response=MAX, offline_after=1_000_000_000)
+    text = gw_yaml(
+        port,
+        robots=[{"id": "fz-1", "base_url": f"http://127.0.0.1:{port}/r"}],
+        period=3600,
+        max_response=MAX,
+        offline_after=1_000_000_000,
+    )
     async with running_gateway(text) as gw:
         connector = gw.connectors[0]
         await wait_until(lambda: "fz-1" in connector.links, message="robot linked")

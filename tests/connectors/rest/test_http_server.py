@@ -21,9 +21,17 @@ async def _echo(req: Request) -> Response:
         raise HttpError(418, "short and stout")
     cert = req.peercert or {}
     subject = dict(x[0] for x in cert.get("subject", ()))
-    return Response.json(200, {"method": req.method, "path": req.path, "query": req.query, "len": len(req.body),
-                               "auth": (req.header("authorization") or b"").decode("latin-1"),
-                               "client": subject.get("commonName")})
+    return Response.json(
+        200,
+        {
+            "method": req.method,
+            "path": req.path,
+            "query": req.query,
+            "len": len(req.body),
+            "auth": (req.header("authorization") or b"").decode("latin-1"),
+            "client": subject.get("commonName"),
+        },
+    )
 
 
 @pytest.fixture
@@ -35,9 +43,11 @@ async def server() -> AsyncIterator[HttpServer]:
 
 
 async def test_keep_alive_pipelining_head_and_100_continue(server, raw_http):
-    two = (b"GET /a?x=1 HTTP/1.1\r\nHost: h\r\n\r\n"
-           b"POST /b%20c HTTP/1.1\r\nHost: h\r\nContent-Length: 3\r\n\r\nabc"
-           b"HEAD /c HTTP/1.1\r\nHost: h\r\nConnection: close\r\n\r\n")
+    two = (
+        b"GET /a?x=1 HTTP/1.1\r\nHost: h\r\n\r\n"
+        b"POST /b%20c HTTP/1.1\r\nHost: h\r\nContent-Length: 3\r\n\r\nabc"
+        b"HEAD /c HTTP/1.1\r\nHost: h\r\nConnection: close\r\n\r\n"
+    )
     reply = await raw_http(server.port, two)
     assert reply.closed and reply.data.count(b"HTTP/1.1 200 OK") == 3
     assert b'"path":"/a","query":"x=1","len":0' in reply.data and b'"path":"/b c","query":"","len":3' in reply.data
@@ -63,8 +73,9 @@ async def test_limits_and_errors_are_answers_and_the_server_goes_on(server, raw_
     assert r.status == 500 and r.json() == {"error": "internal error"}
     r = await raw_http(server.port, b"GET /teapot HTTP/1.1\r\nHost: h\r\nConnection: close\r\n\r\n")
     assert r.status == 418 and r.json() == {"error": "short and stout"}
-    r = await raw_http(server.port, "GET / HTTP/1.1\r\nHost: h\r\nAuthorization: Bearer tökén\r\n"
-                       "Connection: close\r\n\r\n".encode())
+    r = await raw_http(
+        server.port, "GET / HTTP/1.1\r\nHost: h\r\nAuthorization: Bearer tökén\r\nConnection: close\r\n\r\n".encode()
+    )
     assert r.status == 200 and r.json()["auth"] == "Bearer tökén".encode().decode("latin-1")
     stats = server.stats()
     assert stats["errors"] == 1 and stats["malformed"] == 3 and stats["open"] == 0
@@ -78,15 +89,25 @@ async def test_tls_with_client_certificates(pki: Path):
     port = await s.start()
     url = f"https://127.0.0.1:{port}/x"
     try:
-        r = await asyncio.to_thread(requests.get, url, verify=str(pki / "ca.crt"),
-                                    cert=(str(pki / "client.crt"), str(pki / "client.key")), timeout=5)
+        r = await asyncio.to_thread(
+            requests.get,
+            url,
+            verify=str(pki / "ca.crt"),
+            cert=(str(pki / "client.crt"), str(pki / "client.key")),
+            timeout=5,
+        )
         assert r.status_code == 200 and r.json()["client"] == "client"
         with pytest.raises(requests.exceptions.RequestException):  # no client certificate: no session
             await asyncio.to_thread(requests.get, url, verify=str(pki / "ca.crt"), timeout=5)
         with pytest.raises(requests.exceptions.SSLError):  # the client does not trust a self-signed server
             await asyncio.to_thread(requests.get, url, timeout=5)
-        r = await asyncio.to_thread(requests.get, url, verify=str(pki / "ca.crt"),
-                                    cert=(str(pki / "client.crt"), str(pki / "client.key")), timeout=5)
+        r = await asyncio.to_thread(
+            requests.get,
+            url,
+            verify=str(pki / "ca.crt"),
+            cert=(str(pki / "client.crt"), str(pki / "client.key")),
+            timeout=5,
+        )
         assert r.status_code == 200  # failed handshakes cost the server nothing
         assert s.stats()["malformed"] >= 1
     finally:

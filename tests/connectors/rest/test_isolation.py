@@ -102,13 +102,23 @@ async def test_each_broken_robot_fails_alone(sim_factory, gw_yaml, broken, examp
         stats = gw.stats.robots
 
         def counted() -> bool:
-            return all((stats[f"mir/bad-{k.replace('_', '-')}"].rejected if k in REJECTED
-                        else stats[f"mir/bad-{k.replace('_', '-')}"].failures)[k] >= 3 for k in broken)
+            return all(
+                (
+                    stats[f"mir/bad-{k.replace('_', '-')}"].rejected
+                    if k in REJECTED
+                    else stats[f"mir/bad-{k.replace('_', '-')}"].failures
+                )[k]
+                >= 3
+                for k in broken
+            )
 
         await wait_until(counted, timeout=30, message="every broken robot counted under its category")
         seen = {n: stats[f"mir/ok-{n}"].received for n in (1, 2)}
-        await wait_until(lambda: all(stats[f"mir/ok-{n}"].received >= seen[n] + 10 for n in (1, 2)), timeout=15,
-                         message="the healthy robots polled on")
+        await wait_until(
+            lambda: all(stats[f"mir/ok-{n}"].received >= seen[n] + 10 for n in (1, 2)),
+            timeout=15,
+            message="the healthy robots polled on",
+        )
         assert gw.stats.connectors["mir"].restarts == 0
         for kind in broken:
             c = stats[f"mir/bad-{kind.replace('_', '-')}"]

@@ -13,8 +13,9 @@ from fleetmesh.gateway.testing import free_port, running_gateway, wait_until
 from .test_push import TOKEN, push_yaml
 from .test_webhook import Platform, webhook_yaml
 
-GOOD = json.dumps({"position": {"x": 1, "y": 2, "orientation": 0}, "battery_percentage": 50, "state_id": 3,
-                   "errors": []}).encode()
+GOOD = json.dumps(
+    {"position": {"x": 1, "y": 2, "orientation": 0}, "battery_percentage": 50, "state_id": 3, "errors": []}
+).encode()
 AUTH = f"Authorization: Bearer {TOKEN}\r\n".encode()
 
 
@@ -23,13 +24,18 @@ def _post(path: str, extra: bytes, body: bytes) -> bytes:
 
 
 MALFORMED = {
-    "two Content-Length values": _post("/push/mir-1", AUTH + b"Content-Length: 5\r\nContent-Length: %d\r\n"
-                                       % len(GOOD), GOOD),
+    "two Content-Length values": _post(
+        "/push/mir-1", AUTH + b"Content-Length: 5\r\nContent-Length: %d\r\n" % len(GOOD), GOOD
+    ),
     "space before the colon": _post("/push/mir-1", AUTH + b"Content-Length : %d\r\n" % len(GOOD), GOOD),
-    "xchunked": _post("/push/mir-1", AUTH + b"Transfer-Encoding: xchunked\r\n",
-                      b"%x\r\n%s\r\n0\r\n\r\n" % (len(GOOD), GOOD)),
-    "chunked and a length": _post("/push/mir-1", AUTH + b"Transfer-Encoding: chunked\r\nContent-Length: 3\r\n",
-                                  b"%x\r\n%s\r\n0\r\n\r\n" % (len(GOOD), GOOD)),
+    "xchunked": _post(
+        "/push/mir-1", AUTH + b"Transfer-Encoding: xchunked\r\n", b"%x\r\n%s\r\n0\r\n\r\n" % (len(GOOD), GOOD)
+    ),
+    "chunked and a length": _post(
+        "/push/mir-1",
+        AUTH + b"Transfer-Encoding: chunked\r\nContent-Length: 3\r\n",
+        b"%x\r\n%s\r\n0\r\n\r\n" % (len(GOOD), GOOD),
+    ),
     "bad request line": b"POST /push/mir-1 HTTP/1.1 extra\r\nHost: gw\r\n\r\n",
     "bare LF in a header name": _post("/push/mir-1", AUTH + b"Content\nLength: 2\r\n", b"{}"),
     "bad chunk size": _post("/push/mir-1", AUTH + b"Transfer-Encoding: chunked\r\n", b"zz\r\n{}\r\n0\r\n\r\n"),
@@ -52,8 +58,9 @@ async def test_a_malformed_push_gets_400_and_a_closed_connection(example, push_p
         assert reply.headers.get("connection") == "close"
         robot = gw.stats.robots["mir/mir-1"]
         assert robot.normalized == 0  # nothing of the malformed request was taken
-        ok = await raw_http(push_port, _post("/push/mir-1", AUTH + b"Content-Length: %d\r\nConnection: close\r\n"
-                                             % len(GOOD), GOOD))
+        ok = await raw_http(
+            push_port, _post("/push/mir-1", AUTH + b"Content-Length: %d\r\nConnection: close\r\n" % len(GOOD), GOOD)
+        )
         assert ok.status == 204 and robot.normalized == 1
 
 
@@ -91,6 +98,12 @@ async def test_the_webhook_endpoint_refuses_odd_tokens_and_goes_on(tmp_path, hoo
         for case in ("two Content-Length values", "xchunked"):
             bad = await raw_http(cmd_port, MALFORMED[case].replace(b"/push/mir-1", b"/commands"))
             assert bad.status == 400 and bad.closed
-        good = await raw_http(cmd_port, _post("/commands", b"Authorization: Bearer tok\r\nConnection: close\r\n"
-                                              b"Content-Length: %d\r\n" % len(COMMAND), COMMAND))
+        good = await raw_http(
+            cmd_port,
+            _post(
+                "/commands",
+                b"Authorization: Bearer tok\r\nConnection: close\r\nContent-Length: %d\r\n" % len(COMMAND),
+                COMMAND,
+            ),
+        )
         assert good.status == 200 and good.json()["status"] == "succeeded"

@@ -82,13 +82,17 @@ def mapping_sim(sim_factory: Any) -> SimFleet:
 
 
 async def test_growing_maps_arrive_decoded_exactly_and_are_republished_only_when_they_change(
-        mapping_sim: SimFleet, gw_yaml: Any) -> None:
+    mapping_sim: SimFleet, gw_yaml: Any
+) -> None:
     sim = mapping_sim
     maps = Maps()
     async with running_gateway(_map_yaml(gw_yaml, sim.port)) as gw, consumer_bus(gw) as bus:
         bus.subscribe("fleetmesh/robot/mir/*/map", maps)
-        await wait_until(lambda: len(maps.by_robot.get("mir-1", [])) >= 2 and maps.last("mir-2"),
-                         timeout=40, message=f"growing maps of mir-1 and mir-2 ({maps.by_robot.keys()})")
+        await wait_until(
+            lambda: len(maps.by_robot.get("mir-1", [])) >= 2 and maps.last("mir-2"),
+            timeout=40,
+            message=f"growing maps of mir-1 and mir-2 ({maps.by_robot.keys()})",
+        )
         grown = maps.by_robot["mir-1"]
         known = [int((_grid_cells(g) != -1).sum()) for g in grown]
         assert known[-1] > known[0], known  # the map grows as the robot drives
@@ -102,14 +106,21 @@ async def test_growing_maps_arrive_decoded_exactly_and_are_republished_only_when
 
             def same(served: dict[str, Any] = served, rid: str = rid) -> bool:
                 g = maps.last(rid)
-                return g is not None and g.width * g.height == _cells_of(served).size and bool(
-                    np.array_equal(_grid_cells(g), _cells_of(served)))
+                return (
+                    g is not None
+                    and g.width * g.height == _cells_of(served).size
+                    and bool(np.array_equal(_grid_cells(g), _cells_of(served)))
+                )
 
             await wait_until(same, timeout=15, message=f"{rid}'s served map on the bus")
             grid = maps.last(rid)
             assert grid is not None and grid.fleet == "mir" and grid.map_id == served["guid"]
             assert (grid.resolution, grid.origin.x, grid.origin.y, grid.origin.theta) == (
-                served["resolution"], served["origin_x"], served["origin_y"], 0.0)
+                served["resolution"],
+                served["origin_x"],
+                served["origin_y"],
+                0.0,
+            )
         # each robot in its own frame: the same building seen turned 0 and 90 degrees
         assert maps.last("mir-1").origin != maps.last("mir-2").origin  # type: ignore[union-attr]
 
@@ -136,8 +147,9 @@ async def test_a_new_map_id_replaces_the_map(mapping_sim: SimFleet, gw_yaml: Any
         sim.admin(1, new_map=True)
         new_id = sim.status(1)["map_id"]
         assert new_id != first.map_id
-        second = await wait_until(lambda: (g := maps.last("mir-1")) and g.map_id == new_id and g,
-                                  timeout=20, message="mir-1's new map")
+        second = await wait_until(
+            lambda: (g := maps.last("mir-1")) and g.map_id == new_id and g, timeout=20, message="mir-1's new map"
+        )
         assert _grid_cells(second).size <= _grid_cells(first).size or second.origin != first.origin
         cached = await bus.get("fleetmesh/robot/mir/mir-1/map", timeout=2)  # the gateway's cache: the new one
         assert [m.model(OccupancyGrid).map_id for m in cached] == [new_id]
@@ -183,8 +195,13 @@ BAD_MAPS: list[tuple[str, dict[str, Any]]] = [
 async def test_bad_maps_are_rejected_and_counted_and_the_good_map_stays(mapping_sim: SimFleet, gw_yaml: Any) -> None:
     sim = mapping_sim
     maps = Maps()
-    fields = {"data": "map", "resolution": "resolution", "origin.x": {"path": "origin_x", "default": 0.0},
-              "origin.y": {"path": "origin_y", "default": 0.0}, "width": {"path": "width", "optional": True}}
+    fields = {
+        "data": "map",
+        "resolution": "resolution",
+        "origin.x": {"path": "origin_x", "default": 0.0},
+        "origin.y": {"path": "origin_y", "default": 0.0},
+        "width": {"path": "width", "optional": True},
+    }
     yaml_text = _map_yaml(gw_yaml, sim.port, fields=fields, max_pixels=4_000_000)
     async with running_gateway(yaml_text) as gw, consumer_bus(gw) as bus:
         bus.subscribe("fleetmesh/robot/mir/mir-1/map", maps)
@@ -194,8 +211,11 @@ async def test_bad_maps_are_rejected_and_counted_and_the_good_map_stays(mapping_
         for category, doc in BAD_MAPS:
             before = counters.rejected[category]
             sim.admin(1, map_doc=doc)
-            await wait_until(functools.partial(_more_rejected, counters, category, before), timeout=10,
-                             message=f"a {category} rejection of {str(doc)[:60]}")
+            await wait_until(
+                functools.partial(_more_rejected, counters, category, before),
+                timeout=10,
+                message=f"a {category} rejection of {str(doc)[:60]}",
+            )
         sim.admin(1, map_doc=None, state_id=3)
         state = (await bus.get("fleetmesh/robot/mir/mir-1/state", timeout=2))[0].json()
         assert state["operational_state"] != "offline"
@@ -206,17 +226,21 @@ async def test_bad_maps_are_rejected_and_counted_and_the_good_map_stays(mapping_
         await wait_until(lambda: len(maps.by_robot["mir-1"]) > count, timeout=20, message="a good map again")
 
 
-@pytest.mark.parametrize(("changes", "error"), [
-    ({"id": None, "period": None}, "say when to fetch the map"),
-    ({"id": None}, "uses \\$\\{map_id\\}: give 'id'"),
-    ({"endpoint": "nowhere"}, "map.endpoint 'nowhere' is not one of the endpoints"),
-    ({"fields": {"data": "map"}}, "need 'resolution'"),
-    ({"fields": {"data": "map", "resolution": "r", "colour": "c"}}, "unknown map field 'colour'"),
-    ({"image": {"free_thresh": 0.9}}, "free_thresh must not exceed occupied_thresh"),
-    ({"max_pixels": 0}, "max_pixels"),
-])
-def test_a_map_section_that_cannot_work_is_refused_when_the_config_loads(gw_yaml: Any, changes: dict[str, Any],
-                                                                          error: str) -> None:
+@pytest.mark.parametrize(
+    ("changes", "error"),
+    [
+        ({"id": None, "period": None}, "say when to fetch the map"),
+        ({"id": None}, "uses \\$\\{map_id\\}: give 'id'"),
+        ({"endpoint": "nowhere"}, "map.endpoint 'nowhere' is not one of the endpoints"),
+        ({"fields": {"data": "map"}}, "need 'resolution'"),
+        ({"fields": {"data": "map", "resolution": "r", "colour": "c"}}, "unknown map field 'colour'"),
+        ({"image": {"free_thresh": 0.9}}, "free_thresh must not exceed occupied_thresh"),
+        ({"max_pixels": 0}, "max_pixels"),
+    ],
+)
+def test_a_map_section_that_cannot_work_is_refused_when_the_config_loads(
+    gw_yaml: Any, changes: dict[str, Any], error: str
+) -> None:
     from fleetmesh.gateway.config import ConfigError, load_config
 
     with pytest.raises(ConfigError, match=error):

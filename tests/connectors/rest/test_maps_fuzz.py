@@ -19,10 +19,16 @@ from PIL import Image
 from fleetmesh.gateway.lang.gridcodec import GridDecoder, GridFormat, MapError
 
 CATEGORIES = {"map_fields", "map_base64", "map_image", "map_too_large", "map_size", "map_cells"}
-FIELDS = {"data": "map", "resolution": "resolution", "origin.x": {"path": "origin_x", "optional": True},
-          "origin.y": {"path": "origin_y", "optional": True}, "origin.theta": {"path": "origin_theta", "optional": True},
-          "width": {"path": "width", "optional": True}, "height": {"path": "height", "optional": True},
-          "map_id": {"path": "guid", "optional": True}}
+FIELDS = {
+    "data": "map",
+    "resolution": "resolution",
+    "origin.x": {"path": "origin_x", "optional": True},
+    "origin.y": {"path": "origin_y", "optional": True},
+    "origin.theta": {"path": "origin_theta", "optional": True},
+    "width": {"path": "width", "optional": True},
+    "height": {"path": "height", "optional": True},
+    "map_id": {"path": "guid", "optional": True},
+}
 
 
 def _image(cells: np.ndarray, fmt: str, mode: str = "L") -> bytes:
@@ -36,7 +42,8 @@ def _image(cells: np.ndarray, fmt: str, mode: str = "L") -> bytes:
 
 
 cell_grids = st.tuples(st.integers(1, 24), st.integers(1, 24), st.integers(0, 2**32 - 1)).map(
-    lambda t: np.random.default_rng(t[2]).choice(np.array([-1, 0, 100], np.int8), size=(t[0], t[1])))
+    lambda t: np.random.default_rng(t[2]).choice(np.array([-1, 0, 100], np.int8), size=(t[0], t[1]))
+)
 valid_images = st.tuples(cell_grids, st.sampled_from(["PNG", "PPM"])).map(lambda t: _image(*t))
 
 
@@ -52,25 +59,58 @@ def mutated(draw: st.DrawFn) -> bytes:
     return bytes(raw) + draw(st.binary(max_size=8))
 
 
-scalars = st.one_of(st.none(), st.booleans(), st.integers(-(2**70), 2**70),
-                    st.floats(allow_nan=True, allow_infinity=True), st.text(max_size=12))
-json_values = st.recursive(scalars, lambda inner: st.lists(inner, max_size=5)
-                           | st.dictionaries(st.text(max_size=8), inner, max_size=4), max_leaves=25)
+scalars = st.one_of(
+    st.none(),
+    st.booleans(),
+    st.integers(-(2**70), 2**70),
+    st.floats(allow_nan=True, allow_infinity=True),
+    st.text(max_size=12),
+)
+json_values = st.recursive(
+    scalars,
+    lambda inner: st.lists(inner, max_size=5) | st.dictionaries(st.text(max_size=8), inner, max_size=4),
+    max_leaves=25,
+)
 b64 = st.one_of(valid_images, mutated(), st.binary(max_size=300)).map(lambda b: base64.b64encode(b).decode())
 map_data = st.one_of(
-    b64, b64.map(lambda t: "data:image/png;base64," + t), st.text(max_size=40), json_values,
-    st.lists(st.integers(-3, 130), max_size=80), st.lists(st.lists(st.integers(-1, 100), max_size=6), max_size=6),
-    st.lists(st.lists(st.lists(st.integers(-1, 100), max_size=2), max_size=2), max_size=2))
-documents = st.one_of(json_values, st.fixed_dictionaries(
-    {"map": map_data, "resolution": scalars},
-    optional={"origin_x": scalars, "origin_y": scalars, "origin_theta": scalars, "width": scalars,
-              "height": scalars, "guid": scalars}))
+    b64,
+    b64.map(lambda t: "data:image/png;base64," + t),
+    st.text(max_size=40),
+    json_values,
+    st.lists(st.integers(-3, 130), max_size=80),
+    st.lists(st.lists(st.integers(-1, 100), max_size=6), max_size=6),
+    st.lists(st.lists(st.lists(st.integers(-1, 100), max_size=2), max_size=2), max_size=2),
+)
+documents = st.one_of(
+    json_values,
+    st.fixed_dictionaries(
+        {"map": map_data, "resolution": scalars},
+        optional={
+            "origin_x": scalars,
+            "origin_y": scalars,
+            "origin_theta": scalars,
+            "width": scalars,
+            "height": scalars,
+            "guid": scalars,
+        },
+    ),
+)
 formats = st.builds(
     lambda fmt, rows, mode, negate, max_pixels: GridFormat.model_validate(
-        {"fields": FIELDS, "format": fmt, "rows": rows, "image": {"mode": mode, "negate": negate},
-         "max_pixels": max_pixels}),
-    st.sampled_from(["auto", "image", "cells"]), st.sampled_from(["bottom_up", "top_down"]),
-    st.sampled_from(["trinary", "scale", "raw"]), st.booleans(), st.sampled_from([50, 400, 10_000]))
+        {
+            "fields": FIELDS,
+            "format": fmt,
+            "rows": rows,
+            "image": {"mode": mode, "negate": negate},
+            "max_pixels": max_pixels,
+        }
+    ),
+    st.sampled_from(["auto", "image", "cells"]),
+    st.sampled_from(["bottom_up", "top_down"]),
+    st.sampled_from(["trinary", "scale", "raw"]),
+    st.booleans(),
+    st.sampled_from([50, 400, 10_000]),
+)
 
 
 @settings(deadline=None, suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
@@ -89,15 +129,23 @@ def test_any_document_is_a_valid_grid_or_one_map_error(doc: Any, spec: GridForma
 
 
 @settings(deadline=None)
-@given(cells=cell_grids, fmt_mode=st.sampled_from([("PNG", "L"), ("PNG", "RGB"), ("PNG", "LA"), ("PNG", "RGBA"),
-                                                    ("PPM", "L"), ("PPM", "RGB")]))
+@given(
+    cells=cell_grids,
+    fmt_mode=st.sampled_from(
+        [("PNG", "L"), ("PNG", "RGB"), ("PNG", "LA"), ("PNG", "RGBA"), ("PPM", "L"), ("PPM", "RGB")]
+    ),
+)
 def test_map_saver_images_decode_exactly(cells: np.ndarray, fmt_mode: tuple[str, str]) -> None:
     """Grey, colour, and opaque grey+alpha or RGBA images alike: alpha is not averaged in (as nav2 reads
     them; the ROS 1 rule turned an opaque unknown 205 free)."""
     fmt, mode = fmt_mode
     decoder = GridDecoder(GridFormat.model_validate({"fields": FIELDS}))
-    doc = {"map": base64.b64encode(_image(cells, fmt, mode)).decode(), "resolution": 0.05,
-           "width": cells.shape[1], "height": cells.shape[0]}
+    doc = {
+        "map": base64.b64encode(_image(cells, fmt, mode)).decode(),
+        "resolution": 0.05,
+        "width": cells.shape[1],
+        "height": cells.shape[0],
+    }
     grid = decoder.decode(decoder.fields(doc), map_id="m", robot_id="r", fleet="f")
     assert (grid.width, grid.height) == (cells.shape[1], cells.shape[0])
     assert np.array_equal(np.frombuffer(grid.cells(), np.int8).reshape(cells.shape), cells)
@@ -111,8 +159,12 @@ def test_scale_mode_reads_transparent_pixels_as_unknown(cells: np.ndarray) -> No
     out = io.BytesIO()
     Image.fromarray(np.ascontiguousarray(np.flipud(np.dstack([grey, grey, grey, alpha]))), "RGBA").save(out, "PNG")
     decoder = GridDecoder(GridFormat.model_validate({"fields": FIELDS, "image": {"mode": "scale"}}))
-    grid = decoder.decode(decoder.fields({"map": base64.b64encode(out.getvalue()).decode(), "resolution": 1}),
-                          map_id="m", robot_id="r", fleet="f")
+    grid = decoder.decode(
+        decoder.fields({"map": base64.b64encode(out.getvalue()).decode(), "resolution": 1}),
+        map_id="m",
+        robot_id="r",
+        fleet="f",
+    )
     got = np.frombuffer(grid.cells(), np.int8).reshape(cells.shape)
     # map_server's scale mode (map_saver's scale output): a transparent mid-grey pixel is unknown
     assert np.array_equal(got, cells)
@@ -123,7 +175,11 @@ def test_scale_mode_reads_transparent_pixels_as_unknown(cells: np.ndarray) -> No
 def test_cell_arrays_decode_exactly_in_either_row_order(cells: np.ndarray, rows: str, flat: bool) -> None:
     decoder = GridDecoder(GridFormat.model_validate({"fields": FIELDS, "rows": rows}))
     sent = cells if rows == "bottom_up" else np.flipud(cells)
-    doc = {"map": sent.ravel().tolist() if flat else sent.tolist(), "resolution": 0.1,
-           "width": cells.shape[1], "height": cells.shape[0]}
+    doc = {
+        "map": sent.ravel().tolist() if flat else sent.tolist(),
+        "resolution": 0.1,
+        "width": cells.shape[1],
+        "height": cells.shape[0],
+    }
     grid = decoder.decode(decoder.fields(doc), map_id="m", robot_id="r", fleet="f")
     assert np.array_equal(np.frombuffer(grid.cells(), np.int8).reshape(cells.shape), cells)

@@ -43,8 +43,12 @@ async def test_status_is_normalized(sim, gw_yaml):
 async def test_state_ids_and_errors(sim, gw_yaml):
     async with running_gateway(gw_yaml(sim.port)) as gw, consumer_bus(gw) as bus:
         client = FleetClient(bus)
-        for state_id, expected in [(10, OperationalState.EMERGENCY_STOP), (11, OperationalState.MANUAL),
-                                   (8, OperationalState.CHARGING), (3, OperationalState.IDLE)]:
+        for state_id, expected in [
+            (10, OperationalState.EMERGENCY_STOP),
+            (11, OperationalState.MANUAL),
+            (8, OperationalState.CHARGING),
+            (3, OperationalState.IDLE),
+        ]:
             sim.admin(1, state_id=state_id)
 
             async def reached(expected=expected):
@@ -53,10 +57,14 @@ async def test_state_ids_and_errors(sim, gw_yaml):
 
             state = await wait_until(reached, timeout=15, message=f"mir-1 {expected}")
             assert state.battery.charging is (state_id == 8)
-        sim.admin(3, state_id=12, errors=[
-            {"code": 3001, "description": "Localization lost", "module": "Navigation"},
-            {"code": 10, "description": "Battery low", "module": "Battery"},
-        ])
+        sim.admin(
+            3,
+            state_id=12,
+            errors=[
+                {"code": 3001, "description": "Localization lost", "module": "Navigation"},
+                {"code": 10, "description": "Battery low", "module": "Battery"},
+            ],
+        )
 
         async def errored():
             s = await _state(client, "mir-3")
@@ -64,12 +72,15 @@ async def test_state_ids_and_errors(sim, gw_yaml):
 
         state = await wait_until(errored, timeout=15, message="mir-3 in error")
         assert [(e.code, e.severity, e.message) for e in state.errors] == [
-            ("3001", Severity.FATAL, "Localization lost"), ("10", Severity.WARNING, "Battery low")]
+            ("3001", Severity.FATAL, "Localization lost"),
+            ("10", Severity.WARNING, "Battery low"),
+        ]
 
 
 async def test_telemetry_published(sim, gw_yaml):
     sim.admin(1, battery=77.0)
     async with running_gateway(gw_yaml(sim.port)) as gw, consumer_bus(gw) as bus:
+
         async def telemetry():
             msgs = await bus.get("fleetmesh/robot/mir/mir-1/telemetry/battery", timeout=2)
             return msgs[0].json() if msgs else None
@@ -84,10 +95,18 @@ async def test_endpoints_merge_into_one_state(sim, gw_yaml, example):
     """Two endpoints, each feeding part of the state, at different periods."""
     base = example["connectors"][0]["endpoints"][0]["state"]
     endpoints = [
-        {"name": "pose", "path": "/api/v2.0.0/status", "period": 0.1,
-         "state": {k: v for k, v in base.items() if k.startswith("pose.")}},
-        {"name": "battery", "path": "/api/v2.0.0/status", "period": 0.3,
-         "state": {"battery.percent": "battery_percentage", "operational_state": base["operational_state"]}},
+        {
+            "name": "pose",
+            "path": "/api/v2.0.0/status",
+            "period": 0.1,
+            "state": {k: v for k, v in base.items() if k.startswith("pose.")},
+        },
+        {
+            "name": "battery",
+            "path": "/api/v2.0.0/status",
+            "period": 0.3,
+            "state": {"battery.percent": "battery_percentage", "operational_state": base["operational_state"]},
+        },
     ]
     sim.admin(1, battery=55.0, position={"x": 1.5, "y": 2.5, "orientation": 180})
     async with running_gateway(gw_yaml(sim.port, endpoints=endpoints)) as gw, consumer_bus(gw) as bus:

@@ -18,10 +18,25 @@ TOKEN = "push-token-for-tests"
 
 def push_yaml(example, port: int, block_overrides: dict | None = None, **push_overrides) -> str:
     base = example["connectors"][0]
-    push = {"host": "127.0.0.1", "port": port, "path": "/push", "state": copy.deepcopy(base["endpoints"][0]["state"]),
-            "auth": {"type": "bearer", "token": "${PUSH_TOKEN}"}, "stale_after": 0.3, **push_overrides}
-    block = {"type": "rest", "name": "mir-push", "fleet": "mir", "vendor": "MiR", "offline_after": 2,
-             "robots": ["mir-1", "mir-2"], "push": push, **(block_overrides or {})}
+    push = {
+        "host": "127.0.0.1",
+        "port": port,
+        "path": "/push",
+        "state": copy.deepcopy(base["endpoints"][0]["state"]),
+        "auth": {"type": "bearer", "token": "${PUSH_TOKEN}"},
+        "stale_after": 0.3,
+        **push_overrides,
+    }
+    block = {
+        "type": "rest",
+        "name": "mir-push",
+        "fleet": "mir",
+        "vendor": "MiR",
+        "offline_after": 2,
+        "robots": ["mir-1", "mir-2"],
+        "push": push,
+        **(block_overrides or {}),
+    }
     return yaml.safe_dump({"gateway": {"id": "push-gw", "log_interval": 0.5}, "connectors": [block]})
 
 
@@ -45,8 +60,10 @@ async def test_pushed_states_from_the_simulator(example, sim_factory, monkeypatc
     async with running_gateway(push_yaml(example, port)) as gw, consumer_bus(gw) as bus:
         client = FleetClient(bus)
         await _listening(gw)
-        pusher = sim_factory(robots=2, extra=("--push", f"http://127.0.0.1:{port}/push/mir-{{n}}",
-                                              "--push-period", "0.1", "--push-token", TOKEN))
+        pusher = sim_factory(
+            robots=2,
+            extra=("--push", f"http://127.0.0.1:{port}/push/mir-{{n}}", "--push-period", "0.1", "--push-token", TOKEN),
+        )
         pusher.admin(2, position={"x": 1.0, "y": 2.0, "orientation": -90}, state_id=10)
 
         async def estopped():
@@ -95,8 +112,14 @@ async def test_bad_pushes_get_clear_answers(example, monkeypatch):
             r = await _call(s.post, f"{url}/mir-1", json=good, headers=auth)
             assert r.status_code == 204
             # chunked upload on the same keep-alive connection
-            r = await _call(s.post, f"{url}/mir-2", data=iter([b'{"position": {"x": 3, "y": 4, "orientation": 0},',
-                                                  b' "battery_percentage": 20, "state_id": 5}']), headers=auth)
+            r = await _call(
+                s.post,
+                f"{url}/mir-2",
+                data=iter(
+                    [b'{"position": {"x": 3, "y": 4, "orientation": 0},', b' "battery_percentage": 20, "state_id": 5}']
+                ),
+                headers=auth,
+            )
             assert r.status_code == 204
         robot = gw.stats.robots["mir/mir-1"]
         assert robot.rejected["bad_json"] == 1 and robot.rejected["mapping"] == 1 and robot.normalized == 1
@@ -118,8 +141,9 @@ async def test_robot_id_in_the_body_and_batches(example, monkeypatch):
         batch = [{**doc, "robot_name": f"amr-{i}"} for i in range(3)]
         r = await _call(requests.post, f"http://127.0.0.1:{port}/push", json=batch, headers=headers)
         assert r.status_code == 204, r.text
-        r = await _call(requests.post, f"http://127.0.0.1:{port}/push", json={**doc, "robot_name": "bad id!"},
-                          headers=headers)
+        r = await _call(
+            requests.post, f"http://127.0.0.1:{port}/push", json={**doc, "robot_name": "bad id!"}, headers=headers
+        )
         assert r.status_code == 400 and "not a valid key segment" in r.json()["error"]
 
         async def three():
@@ -145,8 +169,14 @@ async def test_push_over_https_with_robot_certificates(example, monkeypatch, pki
     auth = {"Authorization": f"Bearer {TOKEN}"}
     async with running_gateway(push_yaml(example, port, tls=tls)) as gw, consumer_bus(gw):
         await _listening(gw)
-        r = await _call(requests.post, url, json=good, headers=auth, verify=str(pki / "ca.crt"),
-                        cert=(str(pki / "client.crt"), str(pki / "client.key")))
+        r = await _call(
+            requests.post,
+            url,
+            json=good,
+            headers=auth,
+            verify=str(pki / "ca.crt"),
+            cert=(str(pki / "client.crt"), str(pki / "client.key")),
+        )
         assert r.status_code == 204
         try:
             await _call(requests.post, url, json=good, headers=auth, verify=str(pki / "ca.crt"))

@@ -19,11 +19,12 @@ import requests
 from fleetmesh.gateway.testing import free_port, running_gateway, wait_until
 
 
-def webhook_yaml(tmp_path: Path, url: str, timeout: float = 1.0, listen: int | None = None,
-                 listen_tls: dict[str, str] | None = None) -> str:
+def webhook_yaml(
+    tmp_path: Path, url: str, timeout: float = 1.0, listen: int | None = None, listen_tls: dict[str, str] | None = None
+) -> str:
     """A sim robot fed to platform ``dash`` by webhook; with ``listen``, its commands taken on that port
     (token from DASH_TOKEN)."""
-    commands = "token_env: DASH_TOKEN\n            command: [\"a/*\"]" if listen else "read: [\"a/*\"]"
+    commands = 'token_env: DASH_TOKEN\n            command: ["a/*"]' if listen else 'read: ["a/*"]'
     endpoint = f"\n              listen: 127.0.0.1:{listen}" if listen else ""
     if listen_tls:
         endpoint += f"\n              listen_tls: {json.dumps(listen_tls)}"
@@ -131,10 +132,22 @@ async def test_commands_over_https_with_a_platform_certificate(tmp_path, platfor
     command = json.dumps({"id": "c1", "fleet": "a", "robot_id": "sim-0", "action": {"type": "pause"}})
     url = f"https://127.0.0.1:{cmd_port}/commands"
     async with running_gateway(webhook_yaml(tmp_path, platform.url, listen=cmd_port, listen_tls=tls)):
-        r = await asyncio.to_thread(requests.post, url, data=command, timeout=5, verify=str(pki / "ca.crt"),
-                                    cert=(str(pki / "client.crt"), str(pki / "client.key")),
-                                    headers={"Authorization": "Bearer tok"})
+        r = await asyncio.to_thread(
+            requests.post,
+            url,
+            data=command,
+            timeout=5,
+            verify=str(pki / "ca.crt"),
+            cert=(str(pki / "client.crt"), str(pki / "client.key")),
+            headers={"Authorization": "Bearer tok"},
+        )
         assert r.status_code == 200 and r.json()["status"] == "succeeded"
         with pytest.raises(requests.RequestException):  # no platform certificate: no session
-            await asyncio.to_thread(requests.post, url, data=command, timeout=5, verify=str(pki / "ca.crt"),
-                                    headers={"Authorization": "Bearer tok"})
+            await asyncio.to_thread(
+                requests.post,
+                url,
+                data=command,
+                timeout=5,
+                verify=str(pki / "ca.crt"),
+                headers={"Authorization": "Bearer tok"},
+            )

@@ -29,29 +29,51 @@ def test_a_nav2_robot_needs_only_its_namespace() -> None:
 
 
 def test_robot_settings_win_over_the_connector_level() -> None:
-    c = cfg(profile="nav2", transport="bridge", robots=[{"id": "a", "namespace": "/a"},
-                                                        {"id": "b", "namespace": "/b", "transport": "rmw_zenoh"}])
+    c = cfg(
+        profile="nav2",
+        transport="bridge",
+        robots=[{"id": "a", "namespace": "/a"}, {"id": "b", "namespace": "/b", "transport": "rmw_zenoh"}],
+    )
     a, b = (c.settings(r) for r in c.robots)
     assert (a.transport, a.presence, a.stale_after) == ("bridge", "messages", 5.0)
     assert (b.transport, b.presence) == ("rmw_zenoh", "liveliness")
 
 
-@pytest.mark.parametrize("bad, words", [
-    ({"robots": []}, "at least 1"),
-    ({"robots": [{"id": "a"}]}, "give topics"),
-    ({"profile": "nav2", "robots": [{"id": "a"}, {"id": "a"}]}, "twice"),
-    ({"profile": "nav2", "robots": [{"id": "a/b"}]}, "robot id"),
-    ({"profile": "nav2", "robots": [{"id": "a", "namespace": "/a//b"}]}, "not a ROS name"),
-    ({"profile": "nav2", "robots": [{"id": "a", "transport": "bridge", "presence": "liveliness"}]}, "liveliness"),
-    ({"robots": [{"id": "a", "topics": [{"topic": "odom", "type": "nav_msgs/Odometry", "state": {"pose.x": "x"}}]}]},
-     "not a ROS 2 msg type"),
-    ({"robots": [{"id": "a", "topics": [{"topic": "odom", "type": "nav_msgs/msg/Odometry"}]}]}, "state or telemetry"),
-    ({"profile": "nav2", "robots": [{"id": "a", "commands": {"x": {"service": "s", "topic": "t",
-                                                                   "type": "a/srv/B"}}}]}, "exactly one"),
-    ({"profile": "nav2", "robots": [{"id": "a", "commands": {"x": {"service": "s", "type": "a/msg/B"}}}]},
-     "srv type"),
-    ({"profile": "nav2", "robots": [{"id": "a", "colour": "red"}]}, "Extra inputs"),
-])
+@pytest.mark.parametrize(
+    "bad, words",
+    [
+        ({"robots": []}, "at least 1"),
+        ({"robots": [{"id": "a"}]}, "give topics"),
+        ({"profile": "nav2", "robots": [{"id": "a"}, {"id": "a"}]}, "twice"),
+        ({"profile": "nav2", "robots": [{"id": "a/b"}]}, "robot id"),
+        ({"profile": "nav2", "robots": [{"id": "a", "namespace": "/a//b"}]}, "not a ROS name"),
+        ({"profile": "nav2", "robots": [{"id": "a", "transport": "bridge", "presence": "liveliness"}]}, "liveliness"),
+        (
+            {
+                "robots": [
+                    {"id": "a", "topics": [{"topic": "odom", "type": "nav_msgs/Odometry", "state": {"pose.x": "x"}}]}
+                ]
+            },
+            "not a ROS 2 msg type",
+        ),
+        (
+            {"robots": [{"id": "a", "topics": [{"topic": "odom", "type": "nav_msgs/msg/Odometry"}]}]},
+            "state or telemetry",
+        ),
+        (
+            {
+                "profile": "nav2",
+                "robots": [{"id": "a", "commands": {"x": {"service": "s", "topic": "t", "type": "a/srv/B"}}}],
+            },
+            "exactly one",
+        ),
+        (
+            {"profile": "nav2", "robots": [{"id": "a", "commands": {"x": {"service": "s", "type": "a/msg/B"}}}]},
+            "srv type",
+        ),
+        ({"profile": "nav2", "robots": [{"id": "a", "colour": "red"}]}, "Extra inputs"),
+    ],
+)
 def test_bad_configs_say_why(bad: dict[str, Any], words: str) -> None:
     with pytest.raises(ValidationError, match=words):
         cfg(**bad)
@@ -60,16 +82,34 @@ def test_bad_configs_say_why(bad: dict[str, Any], words: str) -> None:
 def test_custom_interfaces_from_config_and_files(tmp_path: Path) -> None:
     path = tmp_path / "Status.msg"
     path.write_text("uint8 IDLE=0\nuint8 mode\nfloat32 charge\nstring[] faults\n")
-    c = cfg(robots=[{"id": "a", "topics": [{"topic": "status", "type": "acme_msgs/msg/Status",
-                                             "state": {"battery.percent": {"path": "charge", "unit": "fraction"}}}]}],
-            message_files={"acme_msgs/msg/Status": str(path)},
-            messages={"acme_msgs/srv/Beep": "uint8 times\n---\nbool ok\n",
-                      "acme_msgs/action/Lift": "float32 height\n---\nbool done\n---\nfloat32 current\n"})
+    c = cfg(
+        robots=[
+            {
+                "id": "a",
+                "topics": [
+                    {
+                        "topic": "status",
+                        "type": "acme_msgs/msg/Status",
+                        "state": {"battery.percent": {"path": "charge", "unit": "fraction"}},
+                    }
+                ],
+            }
+        ],
+        message_files={"acme_msgs/msg/Status": str(path)},
+        messages={
+            "acme_msgs/srv/Beep": "uint8 times\n---\nbool ok\n",
+            "acme_msgs/action/Lift": "float32 height\n---\nbool done\n---\nfloat32 current\n",
+        },
+    )
     reg = TypeRegistry("jazzy", c.definitions())
     raw = reg.encode({"mode": 2, "charge": 0.5, "faults": ["a", "b"]}, "acme_msgs/msg/Status")
     assert reg.decode(raw, "acme_msgs/msg/Status") == {"mode": 2, "charge": 0.5, "faults": ["a", "b"]}
-    for part in ("acme_msgs/srv/Beep_Request", "acme_msgs/action/Lift_SendGoal_Request",
-                 "acme_msgs/action/Lift_FeedbackMessage", "acme_msgs/action/Lift_GetResult_Response"):
+    for part in (
+        "acme_msgs/srv/Beep_Request",
+        "acme_msgs/action/Lift_SendGoal_Request",
+        "acme_msgs/action/Lift_FeedbackMessage",
+        "acme_msgs/action/Lift_GetResult_Response",
+    ):
         assert part in reg
     assert reg.type_hash("acme_msgs/srv/Beep").startswith("RIHS01_")
     with pytest.raises(EncodeError, match="no field 'colour'"):

@@ -25,17 +25,21 @@ floats = st.floats(allow_nan=True, allow_infinity=True, width=64)
 
 
 def odometry(x: float, y: float, z: float, v: float, w: float, frame: str) -> dict[str, Any]:
-    return {"header": {"frame_id": frame}, "pose": {"pose": {"position": {"x": x, "y": y},
-                                                             "orientation": {"z": z, "w": 1.0}}},
-            "twist": {"twist": {"linear": {"x": v}, "angular": {"z": w}}}}
+    return {
+        "header": {"frame_id": frame},
+        "pose": {"pose": {"position": {"x": x, "y": y}, "orientation": {"z": z, "w": 1.0}}},
+        "twist": {"twist": {"linear": {"x": v}, "angular": {"z": w}}},
+    }
 
 
 @pytest.fixture
 async def routes(gateway_yaml: Callable[..., str]) -> Any:
     """The connector's compiled routes of one nav2 robot (pose from odom), in a running gateway."""
-    yaml = gateway_yaml("      - {id: robot1, namespace: /robot1, profile: nav2, nav2: {pose_topic: odom}}\n"
-                        "      - {id: robot2, namespace: /robot2, topics: [{topic: odom, type: nav_msgs/msg/Odometry,"
-                        " telemetry: {odo: {speed: twist.twist.linear.x, x: pose.pose.position.x}}}]}")
+    yaml = gateway_yaml(
+        "      - {id: robot1, namespace: /robot1, profile: nav2, nav2: {pose_topic: odom}}\n"
+        "      - {id: robot2, namespace: /robot2, topics: [{topic: odom, type: nav_msgs/msg/Odometry,"
+        " telemetry: {odo: {speed: twist.twist.linear.x, x: pose.pose.position.x}}}]}"
+    )
     async with running_gateway(yaml) as gw:
         connector = gw.connectors[0]
         assert isinstance(connector, Ros2Connector)
@@ -71,8 +75,9 @@ async def test_mutated_cdr_never_crashes(routes: Any, jazzy: TypeRegistry) -> No
     valid = jazzy.encode(odometry(1.0, 2.0, 0.3, 0.1, 0.0, "odom"), ODOM)
 
     @FUZZ
-    @given(st.integers(0, len(valid)), st.lists(st.tuples(st.integers(0, len(valid) - 1), st.integers(0, 255)),
-                                                max_size=8))
+    @given(
+        st.integers(0, len(valid)), st.lists(st.tuples(st.integers(0, len(valid) - 1), st.integers(0, 255)), max_size=8)
+    )
     def mutated(cut: int, flips: list[tuple[int, int]]) -> None:
         data = bytearray(valid[:cut] if cut < len(valid) else valid)
         for pos, byte in flips:
@@ -93,8 +98,10 @@ async def test_non_finite_values_are_rejected_not_published(routes: Any, jazzy: 
         payload = jazzy.encode(odometry(x, y, z, v, w, frame), ODOM)
         yaw = yaw_of({"x": 0.0, "y": 0.0, "z": z, "w": 1.0})
         # robot1 maps pose and velocity (yaw from the quaternion); robot2's telemetry reads the whole message
-        expect = {"robot1": all(math.isfinite(f) for f in (x, y, yaw, v, w)),
-                  "robot2": all(math.isfinite(f) for f in (x, y, z, v, w))}
+        expect = {
+            "robot1": all(math.isfinite(f) for f in (x, y, yaw, v, w)),
+            "robot2": all(math.isfinite(f) for f in (x, y, z, v, w)),
+        }
         for rid, route in by_id.items():
             finite = expect[rid]
             c = route.robot.counters
@@ -109,4 +116,5 @@ async def test_non_finite_values_are_rejected_not_published(routes: Any, jazzy: 
     values()
     robot1 = by_id["robot1"].robot
     assert robot1.last_state is None or all(
-        math.isfinite(f) for f in (robot1.last_state.pose.x, robot1.last_state.pose.y, robot1.last_state.pose.theta))
+        math.isfinite(f) for f in (robot1.last_state.pose.x, robot1.last_state.pose.y, robot1.last_state.pose.theta)
+    )

@@ -59,8 +59,9 @@ class Served(NamedTuple):
 async def serving(yaml: str) -> AsyncIterator[Served]:
     """A gateway from ``yaml`` and a consumer on its bus, once robot1's first state is through."""
     async with running_gateway(yaml) as gw, consumer_bus(gw) as bus:
-        await wait_until(lambda: gw.stats.robot("nav2", "amr", "robot1").normalized, timeout=20,
-                         message="robot1's first state")
+        await wait_until(
+            lambda: gw.stats.robot("nav2", "amr", "robot1").normalized, timeout=20, message="robot1's first state"
+        )
         yield Served(gw, bus, FleetClient(bus))
 
 
@@ -68,20 +69,32 @@ async def states(client: FleetClient) -> dict[str, Any]:
     return {s.robot_id: s for s in (await client.states()).values()}
 
 
-async def test_several_namespaced_robots_on_both_transports(robots: Callable[..., Any], gateway_yaml: Callable[..., str]) -> None:
+async def test_several_namespaced_robots_on_both_transports(
+    robots: Callable[..., Any], gateway_yaml: Callable[..., str]
+) -> None:
     r1 = robots("robot1", x=1.0)
     r2 = robots("robot2", x=2.0)
     r3 = robots("robot3", transport="bridge", x=3.0, bridge_prefix="site-a")
     r3.battery = 0.1  # low: its diagnostics say WARN
-    yaml = gateway_yaml(robots_yaml("{id: robot1, namespace: /robot1}", "{id: robot2, namespace: robot2}",
-                                            "{id: robot3, namespace: /robot3, transport: bridge, bridge_prefix: site-a}"), NAV2)
+    yaml = gateway_yaml(
+        robots_yaml(
+            "{id: robot1, namespace: /robot1}",
+            "{id: robot2, namespace: robot2}",
+            "{id: robot3, namespace: /robot3, transport: bridge, bridge_prefix: site-a}",
+        ),
+        NAV2,
+    )
     async with running_gateway(yaml) as gw, consumer_bus(gw) as bus:
         client = FleetClient(bus)
 
         async def all_three() -> dict[str, Any] | None:
             s = await states(client)
-            return s if {"robot1", "robot2", "robot3"} <= set(s) and all(
-                st.battery is not None and st.errors for st in s.values()) else None
+            return (
+                s
+                if {"robot1", "robot2", "robot3"} <= set(s)
+                and all(st.battery is not None and st.errors for st in s.values())
+                else None
+            )
 
         s = await wait_until(all_three, timeout=20, message="three robots with pose, battery and diagnostics")
         for rid, robot in (("robot1", r1), ("robot2", r2), ("robot3", r3)):
@@ -100,8 +113,9 @@ async def test_several_namespaced_robots_on_both_transports(robots: Callable[...
         assert counters.normalized > 0 and not counters.rejected
 
 
-async def test_map_is_queried_on_start_and_patched_by_updates(robots: Callable[..., Any],
-                                                              gateway_yaml: Callable[..., str]) -> None:
+async def test_map_is_queried_on_start_and_patched_by_updates(
+    robots: Callable[..., Any], gateway_yaml: Callable[..., str]
+) -> None:
     robot = robots("robot1", map_size=40)  # publishes its map before the gateway exists
     await asyncio.sleep(0.5)
     yaml = gateway_yaml(robots_yaml("{id: robot1, namespace: /robot1}"), NAV2)
@@ -116,20 +130,30 @@ async def test_map_is_queried_on_start_and_patched_by_updates(robots: Callable[.
         assert grid.cells() == robot.map_cells().tobytes()
         cells = bytearray(robot.map_cells().tobytes())
         for row in (3, 4):
-            cells[row * 40 + 5: row * 40 + 9] = bytes([77]) * 4
+            cells[row * 40 + 5 : row * 40 + 9] = bytes([77]) * 4
         # the same patch again while waiting (idempotent): a first one may beat the subscription's routing
-        await wait_until(lambda: robot.publish_map_update(5, 3, 4, 2, 77) or maps[-1].cells() == bytes(cells),
-                         timeout=10, interval=0.2, message="the patched map")
+        await wait_until(
+            lambda: robot.publish_map_update(5, 3, 4, 2, 77) or maps[-1].cells() == bytes(cells),
+            timeout=10,
+            interval=0.2,
+            message="the patched map",
+        )
         # past the right edge: rejected, the map stays
-        await wait_until(lambda: robot.publish_map_update(38, 0, 4, 1, 0)
-                         or gw.stats.robot("nav2", "amr", "robot1").rejected.get("map"), timeout=10, interval=0.2,
-                         message="the out-of-bounds update rejected")
+        await wait_until(
+            lambda: (
+                robot.publish_map_update(38, 0, 4, 1, 0) or gw.stats.robot("nav2", "amr", "robot1").rejected.get("map")
+            ),
+            timeout=10,
+            interval=0.2,
+            message="the out-of-bounds update rejected",
+        )
         assert maps[-1].cells() == bytes(cells)
 
 
 @pytest.mark.parametrize("transport", ["rmw_zenoh", "bridge"])
-async def test_move_to_accepted_fed_back_and_finished(robots: Callable[..., Any], gateway_yaml: Callable[..., str],
-                                                      transport: str) -> None:
+async def test_move_to_accepted_fed_back_and_finished(
+    robots: Callable[..., Any], gateway_yaml: Callable[..., str], transport: str
+) -> None:
     robot = robots("robot1", transport=transport, speed=2.0)
     yaml = gateway_yaml(robots_yaml(f"{{id: robot1, namespace: /robot1, transport: {transport}}}"), NAV2)
     feedback: list[TelemetryMsg] = []
@@ -139,6 +163,7 @@ async def test_move_to_accepted_fed_back_and_finished(robots: Callable[..., Any]
 
         def on_state(m: Message) -> None:
             from fleetmesh.schemas import RobotState
+
             st = m.model(RobotState)
             if st.operational_state is OperationalState.MOVING:
                 moving.append(st)
@@ -149,11 +174,13 @@ async def test_move_to_accepted_fed_back_and_finished(robots: Callable[..., Any]
         assert (robot.x, robot.y, robot.theta) == (pytest.approx(3.0), pytest.approx(1.0), pytest.approx(0.5))
         goal = robot.goals_received[-1]
         assert goal["pose"]["header"]["frame_id"] == "map"
-        assert math.atan2(goal["pose"]["pose"]["orientation"]["z"], goal["pose"]["pose"]["orientation"]["w"]) * 2 \
-            == pytest.approx(0.5)
+        assert math.atan2(
+            goal["pose"]["pose"]["orientation"]["z"], goal["pose"]["pose"]["orientation"]["w"]
+        ) * 2 == pytest.approx(0.5)
         assert feedback, "feedback published as progress"
-        distances = [float(next(r.value for r in t.readings if r.name == "distance_remaining") or 0.0)
-                     for t in feedback]
+        distances = [
+            float(next(r.value for r in t.readings if r.name == "distance_remaining") or 0.0) for t in feedback
+        ]
         assert distances[0] > distances[-1] > 0
         assert moving and moving[0].task_id == "goal-1"
         now = await states(s.client)
@@ -191,8 +218,9 @@ async def test_teleop_drives_cmd_vel_then_zero(robots: Callable[..., Any], gatew
 
 
 @pytest.mark.parametrize("transport", ["rmw_zenoh", "bridge"])
-async def test_custom_service_command(robots: Callable[..., Any], gateway_yaml: Callable[..., str],
-                                      transport: str) -> None:
+async def test_custom_service_command(
+    robots: Callable[..., Any], gateway_yaml: Callable[..., str], transport: str
+) -> None:
     robot = robots("robot1", speed=0.2, transport=transport)
     yaml = gateway_yaml(robots_yaml(f"{{id: robot1, namespace: /robot1, transport: {transport}}}"), NAV2)
     async with serving(yaml) as s:
@@ -210,8 +238,7 @@ async def test_custom_service_command(robots: Callable[..., Any], gateway_yaml: 
         assert nothing.status is CommandStatus.FAILED and "no server answers" in nothing.message
 
 
-async def test_custom_topic_and_action_commands(robots: Callable[..., Any],
-                                                gateway_yaml: Callable[..., str]) -> None:
+async def test_custom_topic_and_action_commands(robots: Callable[..., Any], gateway_yaml: Callable[..., str]) -> None:
     robot = robots("robot1", speed=3.0)
     yaml = gateway_yaml(robots_yaml("{id: robot1, namespace: /robot1}"), NAV2)
     async with serving(yaml) as s:
@@ -223,8 +250,9 @@ async def test_custom_topic_and_action_commands(robots: Callable[..., Any],
         assert robot.x == pytest.approx(2.0)
 
 
-async def test_humble_robots_use_keys_without_type_hash(robots: Callable[..., Any],
-                                                         gateway_yaml: Callable[..., str]) -> None:
+async def test_humble_robots_use_keys_without_type_hash(
+    robots: Callable[..., Any], gateway_yaml: Callable[..., str]
+) -> None:
     robot = robots("robot1", distro="humble", speed=3.0)
     yaml = gateway_yaml(robots_yaml("{id: robot1, namespace: /robot1}"), NAV2 + "    distro: humble\n")
     async with serving(yaml) as s:
@@ -233,17 +261,25 @@ async def test_humble_robots_use_keys_without_type_hash(robots: Callable[..., An
         assert result.status is CommandStatus.SUCCEEDED, result.message
 
 
-async def test_the_hash_a_robot_advertises_wins(robots: Callable[..., Any], ros2: Any,
-                                                gateway_yaml: Callable[..., str]) -> None:
+async def test_the_hash_a_robot_advertises_wins(
+    robots: Callable[..., Any], ros2: Any, gateway_yaml: Callable[..., str]
+) -> None:
     """A robot built from another NavigateToPose revision (same wire layout, other field name, so another
     RIHS01 hash) is still reached: the connector takes the hash from the robot's liveliness tokens."""
     from fleetmesh.connectors.ros2.types import TypeRegistry
 
-    other = TypeRegistry("jazzy", {**ros2.INTERFACES, "nav2_msgs/action/NavigateToPose": (
-        "geometry_msgs/PoseStamped pose\nstring behavior_tree\n---\nuint16 error_code\nstring error_message\n---\n"
-        "geometry_msgs/PoseStamped current_pose\nbuiltin_interfaces/Duration navigation_time\n"
-        "builtin_interfaces/Duration estimated_time_remaining\nint16 number_of_recoveries\n"
-        "float32 distance_remaining\n")})
+    other = TypeRegistry(
+        "jazzy",
+        {
+            **ros2.INTERFACES,
+            "nav2_msgs/action/NavigateToPose": (
+                "geometry_msgs/PoseStamped pose\nstring behavior_tree\n---\nuint16 error_code\nstring error_message\n---\n"
+                "geometry_msgs/PoseStamped current_pose\nbuiltin_interfaces/Duration navigation_time\n"
+                "builtin_interfaces/Duration estimated_time_remaining\nint16 number_of_recoveries\n"
+                "float32 distance_remaining\n"
+            ),
+        },
+    )
     mine = TypeRegistry("jazzy")
     get_result = "nav2_msgs/action/NavigateToPose_GetResult"  # its result is in the description
     assert other.type_hash(get_result) != mine.type_hash(get_result)
@@ -257,9 +293,11 @@ async def test_the_hash_a_robot_advertises_wins(robots: Callable[..., Any], ros2
 
 async def test_any_topic_to_telemetry(robots: Callable[..., Any], gateway_yaml: Callable[..., str]) -> None:
     robots("robot1")
-    topics = ("[{topic: battery_state, type: sensor_msgs/msg/BatteryState, telemetry: {power: "
-              "{voltage: {path: voltage, symbol: V}, charge: {path: percentage, unit: fraction}, "
-              "first_cell: {path: 'cell_voltage[0]', optional: true}}}}]")
+    topics = (
+        "[{topic: battery_state, type: sensor_msgs/msg/BatteryState, telemetry: {power: "
+        "{voltage: {path: voltage, symbol: V}, charge: {path: percentage, unit: fraction}, "
+        "first_cell: {path: 'cell_voltage[0]', optional: true}}}}]"
+    )
     yaml = gateway_yaml(robots_yaml(f"{{id: robot1, namespace: /robot1, topics: {topics}}}"))
     got: list[TelemetryMsg] = []
     async with running_gateway(yaml) as gw, consumer_bus(gw) as bus:
@@ -271,22 +309,27 @@ async def test_any_topic_to_telemetry(robots: Callable[..., Any], gateway_yaml: 
         assert "first_cell" not in readings  # the stand-in reports no cells: an optional reading is left out
 
 
-async def test_move_to_replies_at_acceptance_when_asked(robots: Callable[..., Any],
-                                                        gateway_yaml: Callable[..., str]) -> None:
+async def test_move_to_replies_at_acceptance_when_asked(
+    robots: Callable[..., Any], gateway_yaml: Callable[..., str]
+) -> None:
     robot = robots("robot1", speed=4.0)
     yaml = gateway_yaml(robots_yaml("{id: robot1, namespace: /robot1, nav2: {wait_for_completion: false}}"), NAV2)
     async with serving(yaml) as s:
         reply = await s.client.send("amr", "robot1", MoveTo(pose=Pose(x=2.0, y=0.0)), command_id="quick")
         assert reply.status is CommandStatus.ACCEPTED and "accepted goal" in reply.message
         handle = s.gw.contexts["nav2"].robots[("amr", "robot1")]
-        await wait_until(lambda: handle.vars["operational_state"] == "idle" and robot.x == pytest.approx(2.0),
-                         timeout=15, message="the goal ended")
+        await wait_until(
+            lambda: handle.vars["operational_state"] == "idle" and robot.x == pytest.approx(2.0),
+            timeout=15,
+            message="the goal ended",
+        )
         assert handle.last_state is not None and handle.last_state.task_id is None
 
 
 @pytest.mark.parametrize("transport", ["rmw_zenoh", "bridge"])
-async def test_a_route_through_several_poses(robots: Callable[..., Any], gateway_yaml: Callable[..., str],
-                                             transport: str) -> None:
+async def test_a_route_through_several_poses(
+    robots: Callable[..., Any], gateway_yaml: Callable[..., str], transport: str
+) -> None:
     robot = robots("robot1", speed=4.0, transport=transport)
     yaml = gateway_yaml(robots_yaml(f"{{id: robot1, namespace: /robot1, transport: {transport}}}"), NAV2)
     async with serving(yaml) as s:
@@ -298,8 +341,13 @@ async def test_a_route_through_several_poses(robots: Callable[..., Any], gateway
         assert [(p["pose"]["position"]["x"], p["pose"]["position"]["y"]) for p in sent] == [(1, 0), (1, 1), (0, 1)]
         bad = await s.client.send("amr", "robot1", Custom(name="navigate_through_poses", params={"poses": []}))
         assert bad.status is CommandStatus.REJECTED
-        long = asyncio.ensure_future(s.client.send("amr", "robot1", Custom(
-            name="navigate_through_poses", params={"poses": [{"x": 50.0, "y": 0.0}, {"x": 0.0, "y": 0.0}]})))
+        long = asyncio.ensure_future(
+            s.client.send(
+                "amr",
+                "robot1",
+                Custom(name="navigate_through_poses", params={"poses": [{"x": 50.0, "y": 0.0}, {"x": 0.0, "y": 0.0}]}),
+            )
+        )
         await wait_until(lambda: robot.goal is not None, timeout=10)
         assert (await s.client.send("amr", "robot1", Cancel())).status is CommandStatus.SUCCEEDED
         assert (await long).status is CommandStatus.FAILED

@@ -16,18 +16,26 @@ from fleetmesh.schemas import CommandStatus, MoveTo, OperationalState, Pose, Pre
 pytestmark = pytest.mark.timeout(120)
 
 
-async def test_killed_robot_goes_offline_at_once_and_others_stay(robot_process: Callable[..., Any],
-                                                                 gateway_yaml: Callable[..., str]) -> None:
+async def test_killed_robot_goes_offline_at_once_and_others_stay(
+    robot_process: Callable[..., Any], gateway_yaml: Callable[..., str]
+) -> None:
     doomed = robot_process("--namespace", "robot1")
     robot_process("--namespace", "robot2")
-    yaml = gateway_yaml("      - {id: robot1, namespace: /robot1}\n      - {id: robot2, namespace: /robot2}",
-                        "    profile: nav2\n    stale_after: 60")
+    yaml = gateway_yaml(
+        "      - {id: robot1, namespace: /robot1}\n      - {id: robot2, namespace: /robot2}",
+        "    profile: nav2\n    stale_after: 60",
+    )
     seen: list[Presence] = []
     async with running_gateway(yaml) as gw, consumer_bus(gw) as bus:
         bus.subscribe(keys.presence("amr", "robot1"), lambda m: seen.append(m.model(Presence)))
         client = FleetClient(bus)
-        await wait_until(lambda: gw.stats.robot("nav2", "amr", "robot1").normalized
-                         and gw.stats.robot("nav2", "amr", "robot2").normalized, timeout=30)
+        await wait_until(
+            lambda: (
+                gw.stats.robot("nav2", "amr", "robot1").normalized
+                and gw.stats.robot("nav2", "amr", "robot2").normalized
+            ),
+            timeout=30,
+        )
         handle = gw.contexts["nav2"].robots[("amr", "robot1")]
         assert handle.online
         doomed.kill()
@@ -41,11 +49,9 @@ async def test_killed_robot_goes_offline_at_once_and_others_stay(robot_process: 
         assert reply.status is CommandStatus.UNREACHABLE
 
 
-async def test_robot_back_after_its_nodes_return(robots: Callable[..., Any],
-                                                 gateway_yaml: Callable[..., str]) -> None:
+async def test_robot_back_after_its_nodes_return(robots: Callable[..., Any], gateway_yaml: Callable[..., str]) -> None:
     first = robots("robot1")
-    yaml = gateway_yaml("      - {id: robot1, namespace: /robot1, presence_nodes: [bt_navigator]}",
-                        "    profile: nav2")
+    yaml = gateway_yaml("      - {id: robot1, namespace: /robot1, presence_nodes: [bt_navigator]}", "    profile: nav2")
     async with running_gateway(yaml) as gw:
         ctx = next(iter(gw.contexts.values()))
         await wait_until(lambda: any(h.online for h in ctx.robots.values()), timeout=20)
@@ -56,11 +62,13 @@ async def test_robot_back_after_its_nodes_return(robots: Callable[..., Any],
         await wait_until(lambda: handle.online, timeout=20, message="online again")
 
 
-async def test_bridge_robot_goes_offline_when_messages_stop(robots: Callable[..., Any],
-                                                            gateway_yaml: Callable[..., str]) -> None:
+async def test_bridge_robot_goes_offline_when_messages_stop(
+    robots: Callable[..., Any], gateway_yaml: Callable[..., str]
+) -> None:
     robot = robots("robot1", transport="bridge")
-    yaml = gateway_yaml("      - {id: robot1, namespace: /robot1, transport: bridge, stale_after: 1.0}",
-                        "    profile: nav2")
+    yaml = gateway_yaml(
+        "      - {id: robot1, namespace: /robot1, transport: bridge, stale_after: 1.0}", "    profile: nav2"
+    )
     async with running_gateway(yaml) as gw:
         ctx = next(iter(gw.contexts.values()))
         await wait_until(lambda: any(h.online for h in ctx.robots.values()), timeout=20)
@@ -71,7 +79,8 @@ async def test_bridge_robot_goes_offline_when_messages_stop(robots: Callable[...
 
 
 async def test_a_token_that_is_not_rmw_zenohs_is_a_counted_rejection(
-        robots: Callable[..., Any], router: str, ros2: Any, gateway_yaml: Callable[..., str]) -> None:
+    robots: Callable[..., Any], router: str, ros2: Any, gateway_yaml: Callable[..., str]
+) -> None:
     import zenoh
 
     robots("robot1")
@@ -80,8 +89,11 @@ async def test_a_token_that_is_not_rmw_zenohs_is_a_counted_rejection(
     try:
         yaml = gateway_yaml("      - {id: robot1, namespace: /robot1}", "    profile: nav2")
         async with running_gateway(yaml) as gw:
-            await wait_until(lambda: gw.stats.connector("nav2").rejected.get("liveliness"), timeout=20,
-                             message="the odd token counted")
+            await wait_until(
+                lambda: gw.stats.connector("nav2").rejected.get("liveliness"),
+                timeout=20,
+                message="the odd token counted",
+            )
             ctx = gw.contexts["nav2"]
             await wait_until(lambda: ctx.robots[("amr", "robot1")].online, timeout=20)  # the rest still works
     finally:
@@ -113,8 +125,9 @@ connectors:
     try:
         async with running_gateway(yaml) as gw:
             ctx = gw.contexts["nav2"]
-            await wait_until(lambda: ctx.robots.get(("amr", "robot1")) and ctx.robots[("amr", "robot1")].online,
-                             timeout=20)
+            await wait_until(
+                lambda: ctx.robots.get(("amr", "robot1")) and ctx.robots[("amr", "robot1")].online, timeout=20
+            )
             handle = ctx.robots[("amr", "robot1")]
             router.close()
             await wait_until(lambda: not handle.online, timeout=30, message="offline with the router gone")

@@ -26,12 +26,18 @@ CHATTER_KEY = f"0/chatter/std_msgs::msg::dds_::String_/{STRING_HASH}"
 NAMESPACED_CHATTER_KEY = f"0/robot1/chatter/std_msgs::msg::dds_::String_/{STRING_HASH}"
 SERVICE_KEY = f"2/add_two_ints/example_interfaces::srv::dds_::AddTwoInts_/{ADD_TWO_INTS_HASH}"
 LISTENER_NODE = "@ros2_lv/2/aac3178e146ba6f1fc6e6a4085e77f21/0/0/NN/%/%/listener"
-LISTENER_SUB = ("@ros2_lv/2/aac3178e146ba6f1fc6e6a4085e77f21/0/10/MS/%/%/listener/%chatter/"
-                f"std_msgs::msg::dds_::String_/{STRING_HASH}/::,10:,:,:,,")
-TALKER_PUB = ("@ros2_lv/2/8b20917502ee955ac4476e0266340d5c/0/10/MP/%/%/talker/%chatter/"
-              f"std_msgs::msg::dds_::String_/{STRING_HASH}/::,7:,:,:,,")
-SERVER = ("@ros2_lv/2/f9980ee0495eaafb3e38f0d19e2eae12/0/10/SS/%/%/add_two_ints_server/%add_two_ints/"
-          f"example_interfaces::srv::dds_::AddTwoInts_/{ADD_TWO_INTS_HASH}/::,10:,:,:,,")
+LISTENER_SUB = (
+    "@ros2_lv/2/aac3178e146ba6f1fc6e6a4085e77f21/0/10/MS/%/%/listener/%chatter/"
+    f"std_msgs::msg::dds_::String_/{STRING_HASH}/::,10:,:,:,,"
+)
+TALKER_PUB = (
+    "@ros2_lv/2/8b20917502ee955ac4476e0266340d5c/0/10/MP/%/%/talker/%chatter/"
+    f"std_msgs::msg::dds_::String_/{STRING_HASH}/::,7:,:,:,,"
+)
+SERVER = (
+    "@ros2_lv/2/f9980ee0495eaafb3e38f0d19e2eae12/0/10/SS/%/%/add_two_ints_server/%add_two_ints/"
+    f"example_interfaces::srv::dds_::AddTwoInts_/{ADD_TWO_INTS_HASH}/::,10:,:,:,,"
+)
 ADD_TWO_INTS = {"example_interfaces/srv/AddTwoInts": "int64 a\nint64 b\n---\nint64 sum\n"}
 
 
@@ -51,21 +57,35 @@ def test_topic_and_service_keys_match_the_design_document() -> None:
     reg = TypeRegistry("jazzy", ADD_TWO_INTS)
     string = "std_msgs/msg/String"
     assert topic_key(0, "/chatter", dds_type_name(string), reg.type_hash(string)) == CHATTER_KEY
-    assert topic_key(0, fully_qualified("/robot1", "chatter"), dds_type_name(string),
-                     reg.type_hash(string)) == NAMESPACED_CHATTER_KEY
+    assert (
+        topic_key(0, fully_qualified("/robot1", "chatter"), dds_type_name(string), reg.type_hash(string))
+        == NAMESPACED_CHATTER_KEY
+    )
     srv = "example_interfaces/srv/AddTwoInts"
     assert topic_key(2, "/add_two_ints", dds_type_name(srv), reg.type_hash(srv)) == SERVICE_KEY
-    assert dds_type_name("nav2_msgs/action/NavigateToPose_SendGoal") == \
-        "nav2_msgs::action::dds_::NavigateToPose_SendGoal_"
+    assert (
+        dds_type_name("nav2_msgs/action/NavigateToPose_SendGoal") == "nav2_msgs::action::dds_::NavigateToPose_SendGoal_"
+    )
 
 
 @pytest.mark.parametrize("token", [LISTENER_NODE, LISTENER_SUB, TALKER_PUB, SERVER])
 def test_liveliness_tokens_of_the_design_document_parse_and_rebuild(token: str) -> None:
     e = parse_token(token)
     assert e is not None and e.domain_id == 2 and e.namespace == "/" and e.enclave == "/"
-    rebuilt = liveliness_token(e.domain_id, e.zid, e.nid, e.eid, e.kind, e.namespace, e.node, enclave=e.enclave,
-                               name=e.name, dds_type=e.dds_type, type_hash=e.type_hash,
-                               qos=e.qos or "::,10:,:,:,,")
+    rebuilt = liveliness_token(
+        e.domain_id,
+        e.zid,
+        e.nid,
+        e.eid,
+        e.kind,
+        e.namespace,
+        e.node,
+        enclave=e.enclave,
+        name=e.name,
+        dds_type=e.dds_type,
+        type_hash=e.type_hash,
+        qos=e.qos or "::,10:,:,:,,",
+    )
     assert rebuilt == token
 
 
@@ -73,14 +93,29 @@ def test_liveliness_token_fields() -> None:
     e = parse_token(SERVER)
     assert e is not None
     assert (e.kind, e.node, e.name, e.dds_type, e.type_hash) == (
-        "SS", "add_two_ints_server", "/add_two_ints", "example_interfaces::srv::dds_::AddTwoInts_", ADD_TWO_INTS_HASH)
+        "SS",
+        "add_two_ints_server",
+        "/add_two_ints",
+        "example_interfaces::srv::dds_::AddTwoInts_",
+        ADD_TWO_INTS_HASH,
+    )
     ns = parse_token("@ros2_lv/0/abc/3/3/NN/%/%robot1/amcl")
     assert ns is not None and ns.namespace == "/robot1" and ns.node == "amcl"
 
 
-@pytest.mark.parametrize("garbage", [
-    "", "@ros2_lv", "@ros2_lv/x/a/0/0/NN/%/%/n", "@ros2_lv/0/a/0/0/XX/%/%/n", "other/0/a/0/0/NN/%/%/n",
-    "@ros2_lv/0/a/0/0/NN/%/%/n/extra", "@ros2_lv/0/a/0/10/MP/%/%/n/%t/type", "@ros2_lv/0//0/0/NN/%/%/n"])
+@pytest.mark.parametrize(
+    "garbage",
+    [
+        "",
+        "@ros2_lv",
+        "@ros2_lv/x/a/0/0/NN/%/%/n",
+        "@ros2_lv/0/a/0/0/XX/%/%/n",
+        "other/0/a/0/0/NN/%/%/n",
+        "@ros2_lv/0/a/0/0/NN/%/%/n/extra",
+        "@ros2_lv/0/a/0/10/MP/%/%/n/%t/type",
+        "@ros2_lv/0//0/0/NN/%/%/n",
+    ],
+)
 def test_bad_tokens_are_none(garbage: str) -> None:
     assert parse_token(garbage) is None
 

@@ -62,8 +62,13 @@ def arcl_connector(port: int | None = None, **overrides: Any) -> dict[str, Any]:
 
 def gateway_yaml(*blocks: dict[str, Any], command_timeout: float = 20.0) -> str:
     """A gateway config text holding connector ``blocks``."""
-    return yaml.safe_dump({"gateway": {"id": "tcp-test", "command_timeout": command_timeout, "log_interval": 0.5},
-                           "connectors": list(blocks)}, sort_keys=False)
+    return yaml.safe_dump(
+        {
+            "gateway": {"id": "tcp-test", "command_timeout": command_timeout, "log_interval": 0.5},
+            "connectors": list(blocks),
+        },
+        sort_keys=False,
+    )
 
 
 @pytest.fixture

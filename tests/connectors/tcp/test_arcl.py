@@ -45,13 +45,17 @@ async def state_where(client: FleetClient, predicate: Any, what: str, timeout: f
     return await wait_until(check, timeout=timeout, interval=0.1, message=what)
 
 
-async def test_login_and_parsing(robot: Any, connector_block: Any, config_text: Any, password: str,
-                                 caplog: pytest.LogCaptureFixture) -> None:
+async def test_login_and_parsing(
+    robot: Any, connector_block: Any, config_text: Any, password: str, caplog: pytest.LogCaptureFixture
+) -> None:
     caplog.set_level(logging.DEBUG)
     async with running_gateway(config_text(connector_block(robot.port))) as gw, consumer_bus(gw) as bus:
         client = FleetClient(bus)
-        state = await state_where(client, lambda s: s.pose is not None and s.battery is not None
-                                  and s.extra.get("localization_score") is not None, "a full state")
+        state = await state_where(
+            client,
+            lambda s: s.pose is not None and s.battery is not None and s.extra.get("localization_score") is not None,
+            "a full state",
+        )
         assert robot.logins == 1
         assert state.pose is not None and state.battery is not None
         assert state.pose.x == pytest.approx(1.0)  # 1000 mm
@@ -63,8 +67,9 @@ async def test_login_and_parsing(robot: Any, connector_block: Any, config_text: 
         assert state.extra == {"status": "Idle", "localization_score": pytest.approx(0.953)}
         assert (state.vendor, state.model) == ("Omron", "LD")
 
-        tele = await wait_until(lambda: bus.get(keys.telemetry(FLEET, RID, "health"), timeout=2.0),
-                                message="health telemetry")
+        tele = await wait_until(
+            lambda: bus.get(keys.telemetry(FLEET, RID, "health"), timeout=2.0), message="health telemetry"
+        )
         reading = tele[0].model(Telemetry).readings[0]
         assert (reading.name, reading.unit) == ("temperature", "degC")
         assert 31 <= float(reading.value) <= 33  # type: ignore[arg-type]
@@ -75,8 +80,13 @@ async def test_login_and_parsing(robot: Any, connector_block: Any, config_text: 
     assert password not in caplog.text
 
 
-async def test_bad_password_backs_off(robot: Any, connector_block: Any, config_text: Any,
-                                      monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture) -> None:
+async def test_bad_password_backs_off(
+    robot: Any,
+    connector_block: Any,
+    config_text: Any,
+    monkeypatch: pytest.MonkeyPatch,
+    caplog: pytest.LogCaptureFixture,
+) -> None:
     caplog.set_level(logging.DEBUG)
     monkeypatch.setenv("ARCL_PASSWORD", "wrong-password-123")
     block = connector_block(robot.port, backoff={"initial": 0.1, "factor": 2.0, "maximum": 1.0, "jitter": 0.0})
@@ -107,8 +117,11 @@ async def test_commands_through_the_bus(robot: Any, connector_block: Any, config
 
         r = await client.send(FLEET, RID, MoveToGoal(goal="goal_1"))
         assert (r.status, r.message) == (CommandStatus.SUCCEEDED, "Arrived at goal_1")
-        await state_where(client, lambda s: s.pose is not None and s.pose.x == pytest.approx(2.0)
-                          and s.pose.y == pytest.approx(0.0), "the pose at goal_1")
+        await state_where(
+            client,
+            lambda s: s.pose is not None and s.pose.x == pytest.approx(2.0) and s.pose.y == pytest.approx(0.0),
+            "the pose at goal_1",
+        )
 
         r = await client.send(FLEET, RID, MoveToGoal(goal="goal_blocked"))
         assert (r.status, r.message) == (CommandStatus.FAILED, "Failed going to goal goal_blocked")
@@ -126,8 +139,15 @@ async def test_commands_through_the_bus(robot: Any, connector_block: Any, config
 
         r = await client.send(FLEET, RID, Dock())
         assert (r.status, r.message) == (CommandStatus.SUCCEEDED, "Arrived at dock")
-        await state_where(client, lambda s: s.battery is not None and s.battery.charging is True
-                          and s.operational_state is OperationalState.CHARGING, "docked and charging")
+        await state_where(
+            client,
+            lambda s: (
+                s.battery is not None
+                and s.battery.charging is True
+                and s.operational_state is OperationalState.CHARGING
+            ),
+            "docked and charging",
+        )
 
         # one outstanding command per robot: a cancel takes over from a goto still driving
         robot.speed = 400.0
@@ -164,8 +184,9 @@ async def test_unsolicited_estop(robot: Any, connector_block: Any, config_text: 
         await state_where(client, lambda s: s.operational_state is OperationalState.IDLE, "the robot idle")
 
         robot.press_estop()
-        await state_where(client, lambda s: s.operational_state is OperationalState.EMERGENCY_STOP,
-                          "emergency_stop on the bus")
+        await state_where(
+            client, lambda s: s.operational_state is OperationalState.EMERGENCY_STOP, "emergency_stop on the bus"
+        )
         r = await client.send(FLEET, RID, MoveToGoal(goal="goal_1"))
         assert r.status is CommandStatus.FAILED
         assert "emergency stop" in r.message
@@ -177,7 +198,8 @@ async def test_unsolicited_estop(robot: Any, connector_block: Any, config_text: 
 
 @pytest.mark.parametrize("keepalive", ["ping", "status"])
 async def test_a_keepalive_error_is_not_the_reply_of_the_outstanding_command(
-        robot: Any, connector_block: Any, config_text: Any, keepalive: str) -> None:
+    robot: Any, connector_block: Any, config_text: Any, keepalive: str
+) -> None:
     """A reply belongs to the request that caused it: the keepalive's ``CommandError: ping`` (its line
     matches ``command_errors``) does not reject the goto driving meanwhile, nor do a poll's lines."""
     block = connector_block(robot.port)
@@ -228,8 +250,9 @@ async def test_garbage_and_overlong_lines(connector_block: Any, config_text: Any
     try:
         async with running_gateway(config_text(block)) as gw, consumer_bus(gw) as bus:
             client = FleetClient(bus)
-            state = await state_where(client, lambda s: s.battery is not None and s.pose is not None,
-                                      "the lines after the garbage")
+            state = await state_where(
+                client, lambda s: s.battery is not None and s.pose is not None, "the lines after the garbage"
+            )
             assert state.battery is not None and state.battery.percent == pytest.approx(42.0)
             assert state.pose is not None and state.pose.y == pytest.approx(2.0)
             rejected = gw.stats.robots[f"{FLEET}/{RID}"].rejected
@@ -255,10 +278,12 @@ async def test_poll_reply_ends_on_quiet(robot: Any, connector_block: Any, config
         assert gw.stats.robots[f"{FLEET}/{RID}"].rejected == {}
 
 
-@pytest.mark.parametrize(("polled", "reason"), [(True, "polls in a row went unanswered"),
-                                                (False, "nothing received for")])
-async def test_silent_robot_is_dropped_and_redialed(connector_block: Any, config_text: Any, password: str,
-                                                    polled: bool, reason: str) -> None:
+@pytest.mark.parametrize(
+    ("polled", "reason"), [(True, "polls in a row went unanswered"), (False, "nothing received for")]
+)
+async def test_silent_robot_is_dropped_and_redialed(
+    connector_block: Any, config_text: Any, password: str, polled: bool, reason: str
+) -> None:
     """A robot that logs in, then says nothing more: unresponsive, and dialed again (with backoff)."""
     connections = 0
 

@@ -27,8 +27,9 @@ def frame(x: int, y: int, heading: int, soc: int, mode: int, task: bytes) -> byt
 
 
 @asynccontextmanager
-async def serving(handler: Callable[[asyncio.StreamReader, asyncio.StreamWriter], Awaitable[None]]
-                  ) -> AsyncIterator[int]:
+async def serving(
+    handler: Callable[[asyncio.StreamReader, asyncio.StreamWriter], Awaitable[None]],
+) -> AsyncIterator[int]:
     server = await asyncio.start_server(handler, "127.0.0.1", 0)
     try:
         yield server.sockets[0].getsockname()[1]
@@ -37,9 +38,15 @@ async def serving(handler: Callable[[asyncio.StreamReader, asyncio.StreamWriter]
 
 
 def block(port: int, **fields: Any) -> dict[str, Any]:
-    return {"type": "tcp", "name": "packed", "fleet": "packed", "offline_after": 2,
-            "backoff": {"initial": 0.1, "maximum": 0.5}, "robots": [{"id": "agv-1", "host": "127.0.0.1", "port": port}],
-            **fields}
+    return {
+        "type": "tcp",
+        "name": "packed",
+        "fleet": "packed",
+        "offline_after": 2,
+        "backoff": {"initial": 0.1, "maximum": 0.5},
+        "robots": [{"id": "agv-1", "host": "127.0.0.1", "port": port}],
+        **fields,
+    }
 
 
 async def state_where(client: FleetClient, predicate: Callable[[RobotState], bool], what: str) -> RobotState:
@@ -72,15 +79,26 @@ async def test_length_prefixed_frames(config_text: Any) -> None:
         writer.close()
 
     framing = {
-        "type": "binary", "header": "!H", "max_length": 256, "byte_order": "<",
-        "fields": [{"name": "x", "format": "i"}, {"name": "y", "format": "i"}, {"name": "heading", "format": "h"},
-                   {"name": "soc", "format": "B"}, {"name": "mode", "format": "B"}, {"format": "2x"},
-                   {"name": "task", "format": "8s"}],
+        "type": "binary",
+        "header": "!H",
+        "max_length": 256,
+        "byte_order": "<",
+        "fields": [
+            {"name": "x", "format": "i"},
+            {"name": "y", "format": "i"},
+            {"name": "heading", "format": "h"},
+            {"name": "soc", "format": "B"},
+            {"name": "mode", "format": "B"},
+            {"format": "2x"},
+            {"name": "task", "format": "8s"},
+        ],
     }
     frames = {
         "state": {
-            "pose.x": {"path": "x", "unit": "mm"}, "pose.y": {"path": "y", "unit": "mm"},
-            "pose.theta": {"path": "heading", "unit": "centideg"}, "battery.percent": {"path": "soc", "unit": "percent"},
+            "pose.x": {"path": "x", "unit": "mm"},
+            "pose.y": {"path": "y", "unit": "mm"},
+            "pose.theta": {"path": "heading", "unit": "centideg"},
+            "battery.percent": {"path": "soc", "unit": "percent"},
             "operational_state": {"path": "mode", "map": {0: "idle", 1: "moving", 2: "charging", 9: "emergency_stop"}},
             "task_id": {"path": "task", "optional": True},
         },
@@ -90,8 +108,9 @@ async def test_length_prefixed_frames(config_text: Any) -> None:
         text = config_text(block(port, framing=framing, frames=frames))
         async with running_gateway(text) as gw, consumer_bus(gw) as bus:
             client = FleetClient(bus)
-            s = await state_where(client, lambda s: s.operational_state is OperationalState.EMERGENCY_STOP,
-                                  "the second frame")
+            s = await state_where(
+                client, lambda s: s.operational_state is OperationalState.EMERGENCY_STOP, "the second frame"
+            )
             assert s.pose is not None and s.battery is not None
             assert (s.pose.x, s.pose.y) == (pytest.approx(2.5), pytest.approx(0.75))
             assert s.pose.theta == pytest.approx(-math.pi / 4)
@@ -103,8 +122,9 @@ async def test_length_prefixed_frames(config_text: Any) -> None:
             assert robot_counters.rejected["frame_size"] == 1
 
             desync.set()
-            s = await state_where(client, lambda s: s.operational_state is OperationalState.CHARGING,
-                                  "the frame after reconnecting")
+            s = await state_where(
+                client, lambda s: s.operational_state is OperationalState.CHARGING, "the frame after reconnecting"
+            )
             assert s.task_id == ""
             assert connections == 2
             assert "outside 0..256" in (robot_counters.last_error or "")
@@ -123,14 +143,22 @@ async def test_fixed_size_frames_polled(config_text: Any) -> None:
         writer.close()
 
     framing = {"type": "binary", "format": ">iiHB", "names": ["x", "y", "heading", "_"]}
-    frames = {"state": {"pose.x": {"path": "x", "unit": "mm"}, "pose.y": {"path": "y", "unit": "mm"},
-                        "pose.theta": {"path": "heading", "unit": "deg"}}}
+    frames = {
+        "state": {
+            "pose.x": {"path": "x", "unit": "mm"},
+            "pose.y": {"path": "y", "unit": "mm"},
+            "pose.theta": {"path": "heading", "unit": "deg"},
+        }
+    }
     poll = [{"send": "?", "period": 0.1, "count": 1, "timeout": 2}]
-    async with serving(robot) as port, \
-            running_gateway(config_text(block(port, framing=framing, frames=frames, poll=poll))) as gw, \
-            consumer_bus(gw) as bus:
-        s = await state_where(FleetClient(bus), lambda s: s.pose is not None and s.pose.x >= 0.03,
-                              "three polled frames")
+    async with (
+        serving(robot) as port,
+        running_gateway(config_text(block(port, framing=framing, frames=frames, poll=poll))) as gw,
+        consumer_bus(gw) as bus,
+    ):
+        s = await state_where(
+            FleetClient(bus), lambda s: s.pose is not None and s.pose.x >= 0.03, "three polled frames"
+        )
         assert s.pose is not None
         assert s.pose.y == pytest.approx(-s.pose.x / 10)
         assert s.pose.theta == pytest.approx(math.pi / 2)

@@ -23,28 +23,39 @@ def test_example_config_loads_with_the_password_hidden(connector_block: Any, pas
     assert password not in cfg.model_dump_json()
 
 
-@pytest.mark.parametrize(("change", "message"), [
-    ({"patterns": [{"match": "^Location: (?P<x>\\d+", "state": {"pose.x": "x"}}]}, "bad regex"),
-    ({"patterns": [{"match": "^Location: (?P<x>\\d+)", "state": {"pose.x": "xx"}}]},
-     "path 'xx' is not a group of the pattern"),
-    ({"patterns": [{"match": "^Location: (?P<x>\\d+)"}]}, "needs a 'state' or 'telemetry'"),
-    ({"commands": {"move_to_goal": {"send": "goto ${goal}", "succeeded": "Arrived at (${goal}"}}}, "bad pattern"),
-    ({"session": {"login": [{"expect": "a", "send": "b"}]}}, "exactly one of 'expect' or 'send'"),
-    ({"framing": {"terminator": "\n", "max_length": 4}}, "max_length"),
-    ({"framing": {"encoding": "klingon"}}, "unknown encoding"),
-    ({"robots": [{"id": "ld-1"}]}, "need a 'host' and a 'port'"),
-    ({"mode": "server", "listen": {"port": 0}}, "needs 'identify'"),
-    ({"mode": "server", "identify": {"line": "^Name: (?P<name>\\w+)"}, "listen": {"port": 0}},
-     "(?P<robot_id>...) group"),
-    ({"framing": {"type": "binary", "format": "<ii", "names": ["x"]}}, "holds 2 values but 1 names"),
-    ({"framing": {"type": "binary", "fields": [{"name": "x", "format": "2i"}]}}, "give one per field"),
-    ({"framing": {"type": "binary", "header": "!f", "fields": [{"name": "x", "format": "i"}]}},
-     "is not an integer length"),
-    ({"framing": {"type": "binary", "fields": [{"name": "x", "format": "i"}]}},
-     "binary framing takes 'frames', not line 'patterns'"),
-    ({"unknown_key": 1}, "unknown key"),
-    ({"framing": {"encoding": "ascii"}, "poll": [{"send": "statüs"}]}, "poll: a line that is not ascii text"),
-])
+@pytest.mark.parametrize(
+    ("change", "message"),
+    [
+        ({"patterns": [{"match": "^Location: (?P<x>\\d+", "state": {"pose.x": "x"}}]}, "bad regex"),
+        (
+            {"patterns": [{"match": "^Location: (?P<x>\\d+)", "state": {"pose.x": "xx"}}]},
+            "path 'xx' is not a group of the pattern",
+        ),
+        ({"patterns": [{"match": "^Location: (?P<x>\\d+)"}]}, "needs a 'state' or 'telemetry'"),
+        ({"commands": {"move_to_goal": {"send": "goto ${goal}", "succeeded": "Arrived at (${goal}"}}}, "bad pattern"),
+        ({"session": {"login": [{"expect": "a", "send": "b"}]}}, "exactly one of 'expect' or 'send'"),
+        ({"framing": {"terminator": "\n", "max_length": 4}}, "max_length"),
+        ({"framing": {"encoding": "klingon"}}, "unknown encoding"),
+        ({"robots": [{"id": "ld-1"}]}, "need a 'host' and a 'port'"),
+        ({"mode": "server", "listen": {"port": 0}}, "needs 'identify'"),
+        (
+            {"mode": "server", "identify": {"line": "^Name: (?P<name>\\w+)"}, "listen": {"port": 0}},
+            "(?P<robot_id>...) group",
+        ),
+        ({"framing": {"type": "binary", "format": "<ii", "names": ["x"]}}, "holds 2 values but 1 names"),
+        ({"framing": {"type": "binary", "fields": [{"name": "x", "format": "2i"}]}}, "give one per field"),
+        (
+            {"framing": {"type": "binary", "header": "!f", "fields": [{"name": "x", "format": "i"}]}},
+            "is not an integer length",
+        ),
+        (
+            {"framing": {"type": "binary", "fields": [{"name": "x", "format": "i"}]}},
+            "binary framing takes 'frames', not line 'patterns'",
+        ),
+        ({"unknown_key": 1}, "unknown key"),
+        ({"framing": {"encoding": "ascii"}, "poll": [{"send": "statüs"}]}, "poll: a line that is not ascii text"),
+    ],
+)
 def test_mistakes_are_load_errors(connector_block: Any, password: str, change: dict[str, Any], message: str) -> None:
     block = connector_block(7171)
     block.update(change)
@@ -55,8 +66,11 @@ def test_mistakes_are_load_errors(connector_block: Any, password: str, change: d
 
 
 def test_binary_frames_must_name_struct_fields(password: str) -> None:
-    block = {"type": "tcp", "robots": [{"id": "a", "host": "127.0.0.1", "port": 1}],
-             "framing": {"type": "binary", "header": "!H", "fields": [{"name": "x", "format": "i"}]},
-             "frames": {"state": {"pose.x": "y"}}}
+    block = {
+        "type": "tcp",
+        "robots": [{"id": "a", "host": "127.0.0.1", "port": 1}],
+        "framing": {"type": "binary", "header": "!H", "fields": [{"name": "x", "format": "i"}]},
+        "frames": {"state": {"pose.x": "y"}},
+    }
     with pytest.raises(ConfigError, match="path 'y' is not a field of the frame; known: length, x"):
         load(block)

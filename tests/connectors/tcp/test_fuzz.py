@@ -63,14 +63,17 @@ class Robot:
             self.writer.write(data)
             await self.writer.drain()
             await wait_until(lambda: self.sync == sync, timeout=10, interval=0.001, message=f"sync {sync}")
+
         self.thread.run(write())
 
 
 def line_block(port: int) -> dict[str, Any]:
     block = arcl_connector(port, framing={"terminator": "\r\n", "max_length": MAX_LINE}, poll=[])
     block["session"] = {"timeout": 5, "keepalive": {"tcp": False}}
-    block["patterns"] = [*copy.deepcopy(block["patterns"]),
-                         {"match": r"^SYNC (?P<n>\d+)$", "telemetry": {"sync": {"n": {"path": "n", "type": "int"}}}}]
+    block["patterns"] = [
+        *copy.deepcopy(block["patterns"]),
+        {"match": r"^SYNC (?P<n>\d+)$", "telemetry": {"sync": {"n": {"path": "n", "type": "int"}}}},
+    ]
     return block
 
 
@@ -78,19 +81,36 @@ FRAME = struct.Struct("<iihBB2x8sI")  # x mm, y mm, heading centideg, charge %, 
 
 
 def frame_block(port: int) -> dict[str, Any]:
-    fields = [{"name": "x", "format": "i"}, {"name": "y", "format": "i"}, {"name": "heading", "format": "h"},
-              {"name": "soc", "format": "B"}, {"name": "mode", "format": "B"}, {"format": "2x"},
-              {"name": "task", "format": "8s"}, {"name": "seq", "format": "I"}]
-    return {"type": "tcp", "name": "arcl", "fleet": "arcl", "offline_after": 2,
-            "backoff": {"initial": 0.1, "maximum": 0.5}, "robots": [{"id": "ld-1", "host": "127.0.0.1", "port": port}],
-            "framing": {"type": "binary", "header": "!H", "max_length": 64, "byte_order": "<", "fields": fields},
-            "frames": {"state": {
-                "pose.x": {"path": "x", "unit": "mm"}, "pose.y": {"path": "y", "unit": "mm"},
+    fields = [
+        {"name": "x", "format": "i"},
+        {"name": "y", "format": "i"},
+        {"name": "heading", "format": "h"},
+        {"name": "soc", "format": "B"},
+        {"name": "mode", "format": "B"},
+        {"format": "2x"},
+        {"name": "task", "format": "8s"},
+        {"name": "seq", "format": "I"},
+    ]
+    return {
+        "type": "tcp",
+        "name": "arcl",
+        "fleet": "arcl",
+        "offline_after": 2,
+        "backoff": {"initial": 0.1, "maximum": 0.5},
+        "robots": [{"id": "ld-1", "host": "127.0.0.1", "port": port}],
+        "framing": {"type": "binary", "header": "!H", "max_length": 64, "byte_order": "<", "fields": fields},
+        "frames": {
+            "state": {
+                "pose.x": {"path": "x", "unit": "mm"},
+                "pose.y": {"path": "y", "unit": "mm"},
                 "pose.theta": {"path": "heading", "unit": "centideg"},
                 "battery.percent": {"path": "soc", "unit": "percent"},
                 "operational_state": {"path": "mode", "map": {0: "idle", 1: "moving"}, "default": "unknown"},
-                "task_id": {"path": "task", "optional": True}},
-                "telemetry": {"sync": {"n": {"path": "seq"}}}}}
+                "task_id": {"path": "task", "optional": True},
+            },
+            "telemetry": {"sync": {"n": {"path": "seq"}}},
+        },
+    }
 
 
 def harness(block_for: Any) -> Iterator[Robot]:
@@ -98,8 +118,10 @@ def harness(block_for: Any) -> Iterator[Robot]:
     with LoopThread() as robot_loop:
         robot = Robot(robot_loop)
         robot_loop.run(robot.start())
-        text = yaml.safe_dump({"gateway": {"id": "fuzz-tcp", "log_interval": 3600},
-                               "connectors": [block_for(robot.port)]}, sort_keys=False)
+        text = yaml.safe_dump(
+            {"gateway": {"id": "fuzz-tcp", "log_interval": 3600}, "connectors": [block_for(robot.port)]},
+            sort_keys=False,
+        )
         gt = GatewayThread(text)
         try:
             robot.gw = gt.gateway
@@ -129,14 +151,36 @@ def assert_nothing_escaped(robot: Robot) -> None:
     robot.published.assert_valid()
 
 
-ARCL_KEYS = ["Status", "StateOfCharge", "Location", "LocalizationScore", "Temperature", "DockingState",
-             "EStop pressed", "Arrived at", "Going to", "Docked", "CommandError"]
-numbers = st.one_of(st.sampled_from(["nan", "inf", "-inf", "1e999", "1e308", "-0"]), st.integers().map(str), st.floats(allow_nan=True, allow_infinity=True).map(str),
-                    st.integers(300, 5000).map(lambda n: "9" * n), st.text("0123456789.-eE", max_size=30))
-arcl_lines = st.builds(lambda k, parts: f"{k}: {' '.join(parts)}", st.sampled_from(ARCL_KEYS),
-                       st.lists(numbers | st.text(max_size=10), max_size=4))
-digits = st.one_of(st.integers(-10**6, 10**6).map(str), st.integers(300, 2000).map(lambda n: "9" * n),
-                   st.builds(lambda a, b: f"{a}.{b}", st.integers(0, 10**4), st.integers(0, 10**4)))
+ARCL_KEYS = [
+    "Status",
+    "StateOfCharge",
+    "Location",
+    "LocalizationScore",
+    "Temperature",
+    "DockingState",
+    "EStop pressed",
+    "Arrived at",
+    "Going to",
+    "Docked",
+    "CommandError",
+]
+numbers = st.one_of(
+    st.sampled_from(["nan", "inf", "-inf", "1e999", "1e308", "-0"]),
+    st.integers().map(str),
+    st.floats(allow_nan=True, allow_infinity=True).map(str),
+    st.integers(300, 5000).map(lambda n: "9" * n),
+    st.text("0123456789.-eE", max_size=30),
+)
+arcl_lines = st.builds(
+    lambda k, parts: f"{k}: {' '.join(parts)}",
+    st.sampled_from(ARCL_KEYS),
+    st.lists(numbers | st.text(max_size=10), max_size=4),
+)
+digits = st.one_of(
+    st.integers(-(10**6), 10**6).map(str),
+    st.integers(300, 2000).map(lambda n: "9" * n),
+    st.builds(lambda a, b: f"{a}.{b}", st.integers(0, 10**4), st.integers(0, 10**4)),
+)
 arcl_values = st.one_of(  # what the example's patterns take, with numbers past any float
     st.builds(lambda x, y, t: f"Location: {x} {y} {t}", digits, digits, digits),
     st.builds(lambda d: f"StateOfCharge: {d}", digits),
@@ -144,14 +188,17 @@ arcl_values = st.one_of(  # what the example's patterns take, with numbers past 
     st.builds(lambda d: f"LocalizationScore: {d}", st.text("0123456789.", min_size=1, max_size=400)),
     st.builds(lambda t: f"Status: {t}", st.sampled_from(["Going to x", "Docked", "Idle", "EStop pressed", "Nope"])),
 )
-chunks = st.lists(st.one_of(
-    arcl_values.map(lambda s: s.encode() + b"\r\n"),
-    arcl_lines.map(lambda s: s.encode("utf-8", "surrogatepass") + b"\r\n"),
-    st.binary(max_size=200),
-    st.text(max_size=100).map(lambda s: s.encode("utf-8", "surrogatepass")),
-    st.integers(MAX_LINE - 2, MAX_LINE * 3).map(lambda n: b"L" * n + b"\r\n"),
-    st.sampled_from([b"\r", b"\n", b"\r\n\r\n", b"\x00" * 10, b"\xff\xfe\r\n", b"Status: \xe9\r\n"]),
-), max_size=8).map(b"".join)
+chunks = st.lists(
+    st.one_of(
+        arcl_values.map(lambda s: s.encode() + b"\r\n"),
+        arcl_lines.map(lambda s: s.encode("utf-8", "surrogatepass") + b"\r\n"),
+        st.binary(max_size=200),
+        st.text(max_size=100).map(lambda s: s.encode("utf-8", "surrogatepass")),
+        st.integers(MAX_LINE - 2, MAX_LINE * 3).map(lambda n: b"L" * n + b"\r\n"),
+        st.sampled_from([b"\r", b"\n", b"\r\n\r\n", b"\x00" * 10, b"\xff\xfe\r\n", b"Status: \xe9\r\n"]),
+    ),
+    max_size=8,
+).map(b"".join)
 
 _seq = iter(range(1, 10**9))
 
@@ -168,15 +215,25 @@ def _frame(size: int, body: bytes) -> bytes:
 
 
 frame_bodies = st.one_of(
-    st.builds(FRAME.pack, st.integers(-2**31, 2**31 - 1), st.integers(-2**31, 2**31 - 1),
-              st.integers(-2**15, 2**15 - 1), st.integers(0, 255), st.integers(0, 255), st.binary(max_size=8),
-              st.integers(2**31, 2**32 - 1)),
+    st.builds(
+        FRAME.pack,
+        st.integers(-(2**31), 2**31 - 1),
+        st.integers(-(2**31), 2**31 - 1),
+        st.integers(-(2**15), 2**15 - 1),
+        st.integers(0, 255),
+        st.integers(0, 255),
+        st.binary(max_size=8),
+        st.integers(2**31, 2**32 - 1),
+    ),
     st.binary(min_size=FRAME.size, max_size=FRAME.size).filter(lambda b: b[-1] & 0x80),
 )
-frame_streams = st.lists(st.one_of(
-    frame_bodies.map(lambda b: _frame(FRAME.size, b)),
-    st.builds(_frame, st.integers(0, 64).filter(lambda n: n != FRAME.size), st.binary(max_size=64)),
-), max_size=8).map(b"".join)
+frame_streams = st.lists(
+    st.one_of(
+        frame_bodies.map(lambda b: _frame(FRAME.size, b)),
+        st.builds(_frame, st.integers(0, 64).filter(lambda n: n != FRAME.size), st.binary(max_size=64)),
+    ),
+    max_size=8,
+).map(b"".join)
 
 
 @given(data=frame_streams)

@@ -43,14 +43,17 @@ def _one_by_one(patterns: CompiledPatterns, reads: list[list[str]], into: dict[s
 
 
 @settings(max_examples=400, deadline=None)
-@given(st.lists(st.lists(st.sampled_from(LINES), max_size=25), min_size=1, max_size=3),
-       st.integers(min_value=1, max_value=20))
+@given(
+    st.lists(st.lists(st.sampled_from(LINES), max_size=25), min_size=1, max_size=3),
+    st.integers(min_value=1, max_value=20),
+)
 def test_a_read_merged_once_per_line_equals_every_line_in_turn(reads: list[list[str]], size: int) -> None:
     patterns = CompiledPatterns(PATTERNS)
     errors: list[str] = []
     telemetry: list[EncodedTelemetry] = []
-    mapper = LineMapper(patterns, CTX, robot_id="r1", fleet="f", on_error=errors.append,
-                        on_telemetry=telemetry.append, size=size)  # a small cache: it is cleared on the way
+    mapper = LineMapper(
+        patterns, CTX, robot_id="r1", fleet="f", on_error=errors.append, on_telemetry=telemetry.append, size=size
+    )  # a small cache: it is cleared on the way
     into: dict[str, Any] = {"extra": {"k": "before"}}  # a poll reply's fields collect over several reads
     for read in reads:
         mapper.lines(read, into)
@@ -64,8 +67,9 @@ def test_line_by_line_equals_apply(lines: list[str]) -> None:
     patterns = CompiledPatterns(PATTERNS)
     errors: list[str] = []
     telemetry: list[EncodedTelemetry] = []
-    mapper = LineMapper(patterns, CTX, robot_id="r1", fleet="f", on_error=errors.append,
-                        on_telemetry=telemetry.append, size=4)
+    mapper = LineMapper(
+        patterns, CTX, robot_id="r1", fleet="f", on_error=errors.append, on_telemetry=telemetry.append, size=4
+    )
     states = [json.dumps(mapper.line(line)) for line in lines]
     ref_errors: list[str] = []
     ref_telemetry: list[EncodedTelemetry] = []
@@ -79,8 +83,7 @@ def test_line_by_line_equals_apply(lines: list[str]) -> None:
 
 def test_the_fields_a_mapper_hands_out_are_its_callers() -> None:
     """Changing the fields of one arrival of a line does not change what the next arrival yields."""
-    mapper = LineMapper(CompiledPatterns(PATTERNS), CTX, robot_id="r1", fleet="f", on_error=print,
-                        on_telemetry=print)
+    mapper = LineMapper(CompiledPatterns(PATTERNS), CTX, robot_id="r1", fleet="f", on_error=print, on_telemetry=print)
     first = mapper.line("B1")
     first["extra"]["k"]["y"] = "changed"
     into: dict[str, Any] = {}

@@ -35,8 +35,9 @@ GARBAGE = b"\xff\xfe\x00 not text\r\n" + b"L" * 10_000 + b"\r\n"
 @pytest.fixture
 async def robot(password: str) -> AsyncIterator[PeerProcess]:
     port = free_port()
-    peer = PeerProcess([sys.executable, str(ROBOT), "--port", str(port), "--password", password,
-                        "--speed", "8000"], port)
+    peer = PeerProcess(
+        [sys.executable, str(ROBOT), "--port", str(port), "--password", password, "--speed", "8000"], port
+    )
     await peer.start()
     try:
         yield peer
@@ -72,8 +73,7 @@ async def test_fault_matrix(kind: str, robot: PeerProcess, connector_block: Any,
                     assert r.status is CommandStatus.UNREACHABLE
                 else:  # a slow robot, or one that sent garbage, answers its polls still: it stays online
                     polls = counters.normalized
-                    await wait_until(lambda: counters.normalized > polls + 3, timeout=15,
-                                     message="states still coming")
+                    await wait_until(lambda: counters.normalized > polls + 3, timeout=15, message="states still coming")
             await wait_until(lambda: is_(PresenceStatus.ONLINE), timeout=30, message="online after the fault")
             r = await client.send("arcl", "ld-1", MoveToGoal(goal="goal_1"))
             assert (r.status, r.message) == (CommandStatus.SUCCEEDED, "Arrived at goal_1")

@@ -28,17 +28,21 @@ async def presence_of(client: FleetClient, rid: str) -> PresenceStatus | None:
     return p.status if p else None
 
 
-async def test_robots_dial_in_by_handshake_line(arcl: Any, password: str, connector_block: Any,
-                                                config_text: Any) -> None:
+async def test_robots_dial_in_by_handshake_line(
+    arcl: Any, password: str, connector_block: Any, config_text: Any
+) -> None:
     port = free_port()
     block = server_block(connector_block, port, identify={"line": r"^Name: (?P<robot_id>[\w.-]+)$", "timeout": 0.5})
-    robots = [arcl.ArclRobot(password=password, name=name, speed=8000.0, start=(x, 0.0, 0.0))
-              for name, x in (("ld-7", 7000.0), ("ld-8", 8000.0))]
+    robots = [
+        arcl.ArclRobot(password=password, name=name, speed=8000.0, start=(x, 0.0, 0.0))
+        for name, x in (("ld-7", 7000.0), ("ld-8", 8000.0))
+    ]
     async with running_gateway(config_text(block)) as gw, consumer_bus(gw) as bus:
         client = FleetClient(bus)
         dials = [asyncio.create_task(r.dial("127.0.0.1", port, retry=0.1)) for r in robots]
         try:
             for rid, x in (("ld-7", 7.0), ("ld-8", 8.0)):
+
                 async def at_x(rid: str = rid, x: float = x) -> bool:
                     s = (await client.states(keys.state("arcl", rid))).get(keys.state("arcl", rid))
                     return s is not None and s.pose is not None and s.pose.x == pytest.approx(x)
@@ -60,8 +64,9 @@ async def test_robots_dial_in_by_handshake_line(arcl: Any, password: str, connec
             # ld-7 hangs up: offline at once (it is up to the robot to dial again)
             dials[0].cancel()
             await robots[0].close()
-            await wait_until(lambda: _eq(presence_of(client, "ld-7"), PresenceStatus.OFFLINE), timeout=15,
-                             message="ld-7 offline")
+            await wait_until(
+                lambda: _eq(presence_of(client, "ld-7"), PresenceStatus.OFFLINE), timeout=15, message="ld-7 offline"
+            )
             states = await client.states(keys.state("arcl", "ld-7"))
             assert states[keys.state("arcl", "ld-7")].operational_state is OperationalState.OFFLINE
             assert await presence_of(client, "ld-8") is PresenceStatus.ONLINE
@@ -74,11 +79,11 @@ async def test_robots_dial_in_by_handshake_line(arcl: Any, password: str, connec
                 await asyncio.gather(*dials)
 
 
-async def test_robot_identified_by_peer_address(arcl: Any, password: str, connector_block: Any,
-                                                config_text: Any) -> None:
+async def test_robot_identified_by_peer_address(
+    arcl: Any, password: str, connector_block: Any, config_text: Any
+) -> None:
     port = free_port()
-    block = server_block(connector_block, port, identify={"peers": {"127.0.0.1": "ld-p"}},
-                         robots=[{"id": "ld-p"}])
+    block = server_block(connector_block, port, identify={"peers": {"127.0.0.1": "ld-p"}}, robots=[{"id": "ld-p"}])
     robot = arcl.ArclRobot(password=password, name="whatever", speed=8000.0)
     async with running_gateway(config_text(block)) as gw, consumer_bus(gw) as bus:
         client = FleetClient(bus)
@@ -86,16 +91,18 @@ async def test_robot_identified_by_peer_address(arcl: Any, password: str, connec
         await wait_until(lambda: _eq(presence_of(client, "ld-p"), PresenceStatus.OFFLINE), message="offline first")
         dial = asyncio.create_task(robot.dial("127.0.0.1", port, retry=0.1))
         try:
-            await wait_until(lambda: _eq(presence_of(client, "ld-p"), PresenceStatus.ONLINE), timeout=15,
-                             message="ld-p online")
+            await wait_until(
+                lambda: _eq(presence_of(client, "ld-p"), PresenceStatus.ONLINE), timeout=15, message="ld-p online"
+            )
             r = await client.send("arcl", "ld-p", MoveToGoal(goal="goal_1"))
             assert r.status is CommandStatus.SUCCEEDED
             # the robot dials again (a new connection): it replaces the old one, and stays online
             for c in list(robot.clients):
                 c.writer.transport.abort()
             await wait_until(lambda: robot.logins >= 2, timeout=15, message="a second login")
-            await wait_until(lambda: _eq(presence_of(client, "ld-p"), PresenceStatus.ONLINE), timeout=15,
-                             message="ld-p online again")
+            await wait_until(
+                lambda: _eq(presence_of(client, "ld-p"), PresenceStatus.ONLINE), timeout=15, message="ld-p online again"
+            )
             r = await client.send("arcl", "ld-p", MoveToGoal(goal="goal_3"))
             assert r.status is CommandStatus.SUCCEEDED
             assert gw.stats.robots["arcl/ld-p"].rejected == {}

@@ -12,17 +12,23 @@ from fleetmesh.gateway.sdk import hookimpl
 def fleetmesh_cli_commands(subparsers: Any) -> None:
     """The ``demo`` command."""
     p = subparsers.add_parser(
-        "demo", help="run the whole system on this machine",
+        "demo",
+        help="run the whole system on this machine",
         description="Start an MQTT broker, simulated robots of every protocol (REST, MQTT/VDA 5050, TCP/ARCL, "
-                    "Modbus), a gateway and map merging on loopback, show them live, send a few commands, "
-                    "and write the merged map. Ctrl-C stops everything.",
+        "Modbus), a gateway and map merging on loopback, show them live, send a few commands, "
+        "and write the merged map. Ctrl-C stops everything.",
     )
     p.add_argument("--duration", type=float, default=None, metavar="SECONDS", help="stop by itself after this long")
     p.add_argument("--out", default="demo-out", help="folder for the merged map and the logs (default: demo-out)")
     p.add_argument("--port", type=int, default=7447, help="Zenoh port the gateway listens on (127.0.0.1)")
     p.add_argument("--plain", action="store_true", help="print snapshots instead of redrawing the screen")
-    p.add_argument("--web", type=int, default=8765, metavar="PORT",
-                   help="port of the web view on 127.0.0.1 (default 8765, another free one when taken; -1: none)")
+    p.add_argument(
+        "--web",
+        type=int,
+        default=8765,
+        metavar="PORT",
+        help="port of the web view on 127.0.0.1 (default 8765, another free one when taken; -1: none)",
+    )
     p.set_defaults(func=_run)
 
 

@@ -65,8 +65,9 @@ class Processes:
 
     def spawn(self, name: str, argv: list[str], env: dict[str, str] | None = None) -> None:
         log = open(self.logs / f"{name}.log", "wb")  # noqa: SIM115 (kept open for the child's lifetime)
-        self.procs[name] = subprocess.Popen(argv, stdout=log, stderr=subprocess.STDOUT,
-                                            env={**os.environ, **(env or {})}, start_new_session=True)
+        self.procs[name] = subprocess.Popen(
+            argv, stdout=log, stderr=subprocess.STDOUT, env={**os.environ, **(env or {})}, start_new_session=True
+        )
 
     def check(self) -> None:
         for name, proc in self.procs.items():
@@ -126,9 +127,11 @@ def render(table: RobotTable, status: Status, maps_progress: float) -> str:
     if status.merged is not None:
         rep = status.report
         merged = int(rep.get("inputs", 0)) - len(rep.get("left_out", []))
-        lines.append(f"merged map: {status.merged.width}x{status.merged.height} cells at "
-                     f"{status.merged.resolution:.2f} m, {merged} robot maps merged, {status.merges} merges, "
-                     f"robot maps {maps_progress:.0%}")
+        lines.append(
+            f"merged map: {status.merged.width}x{status.merged.height} cells at "
+            f"{status.merged.resolution:.2f} m, {merged} robot maps merged, {status.merges} merges, "
+            f"robot maps {maps_progress:.0%}"
+        )
         for item in rep.get("left_out", [])[:3]:
             lines.append(f"  left out: {item.get('name') or item.get('index')}: {item.get('reason')}")
     else:
@@ -140,8 +143,10 @@ def render(table: RobotTable, status: Status, maps_progress: float) -> str:
         if reg.status is RegistrationStatus.REGISTERED and reg.transform is not None:
             t = reg.transform
             where = f", now at {site.x:.2f}, {site.y:.2f} m" if site is not None else ""
-            lines.append(f"  {fleet}/{robot}: registered ({reg.source}, score {reg.score or 0:.2f}), map frame -> site: "
-                         f"{t.x:.2f}, {t.y:.2f} m, {math.degrees(t.theta):.0f} deg{where}")
+            lines.append(
+                f"  {fleet}/{robot}: registered ({reg.source}, score {reg.score or 0:.2f}), map frame -> site: "
+                f"{t.x:.2f}, {t.y:.2f} m, {math.degrees(t.theta):.0f} deg{where}"
+            )
         else:
             lines.append(f"  {fleet}/{robot}: unregistered: {reg.reason}")
     lines += ["", "telemetry:"] + [f"  {k}: {v}" for k, v in sorted(status.telemetry.items())]
@@ -170,8 +175,10 @@ async def choreography(client: FleetClient, status: Status) -> None:
         await asyncio.sleep(max(0.0, at - (time.monotonic() - status.started)))
         status.event(f"{action.type:<13} -> {fleet}/{rid}: sent")
         reply = await client.send(fleet, rid, action, timeout=60)
-        status.event(f"{action.type:<13} -> {fleet}/{rid}: {reply.status.value}"
-                     f"{' (' + reply.message[:70] + ')' if reply.message else ''}")
+        status.event(
+            f"{action.type:<13} -> {fleet}/{rid}: {reply.status.value}"
+            f"{' (' + reply.message[:70] + ')' if reply.message else ''}"
+        )
 
     await asyncio.gather(*(one(*step) for step in PLAN))
 
@@ -185,23 +192,61 @@ async def demo(args: argparse.Namespace) -> int:
 
     broker = start_broker()
     env = {
-        "MIR_PORT": str(free_port()), "MIR_PASSWORD": secrets.token_hex(8),
-        "ARCL_PORT": str(free_port()), "ARCL_PASSWORD": secrets.token_hex(8),
-        "MODBUS_PORT": str(free_port()), "MQTT_URL": broker.url,
+        "MIR_PORT": str(free_port()),
+        "MIR_PASSWORD": secrets.token_hex(8),
+        "ARCL_PORT": str(free_port()),
+        "ARCL_PASSWORD": secrets.token_hex(8),
+        "MODBUS_PORT": str(free_port()),
+        "MQTT_URL": broker.url,
         "FLEETMESH_EXAMPLES": str(EXAMPLES),
     }
     os.environ.update(env)
     py = sys.executable
     try:
         # mir-1, mir-2 and agv-1 explore one building, each its strip and in its own frame, and serve their maps
-        procs.spawn("rest_robot", [py, str(robots / "rest_robot.py"), "--port", env["MIR_PORT"], "--robots", "3",
-                                   "--map-robots", "2", "--map-bands", "3", "--explore-speed", EXPLORE_SPEED])
-        procs.spawn("vda5050_agv", [py, str(robots / "vda5050_agv.py"), "--broker", broker.url, "--count", "2",
-                                    "--map-robots", "1", "--map-bands", "3", "--map-band-start", "2",
-                                    "--explore-speed", EXPLORE_SPEED, "--map-period", "1"])
+        procs.spawn(
+            "rest_robot",
+            [
+                py,
+                str(robots / "rest_robot.py"),
+                "--port",
+                env["MIR_PORT"],
+                "--robots",
+                "3",
+                "--map-robots",
+                "2",
+                "--map-bands",
+                "3",
+                "--explore-speed",
+                EXPLORE_SPEED,
+            ],
+        )
+        procs.spawn(
+            "vda5050_agv",
+            [
+                py,
+                str(robots / "vda5050_agv.py"),
+                "--broker",
+                broker.url,
+                "--count",
+                "2",
+                "--map-robots",
+                "1",
+                "--map-bands",
+                "3",
+                "--map-band-start",
+                "2",
+                "--explore-speed",
+                EXPLORE_SPEED,
+                "--map-period",
+                "1",
+            ],
+        )
         procs.spawn("air_sensor", [py, str(robots / "air_sensor.py"), "--broker", broker.url, "--count", "1"])
-        procs.spawn("arcl_robot", [py, str(robots / "arcl_robot.py"), "--port", env["ARCL_PORT"],
-                                   "--password", env["ARCL_PASSWORD"]])
+        procs.spawn(
+            "arcl_robot",
+            [py, str(robots / "arcl_robot.py"), "--port", env["ARCL_PORT"], "--password", env["ARCL_PASSWORD"]],
+        )
         procs.spawn("modbus_agv", [py, str(robots / "modbus_agv.py"), "--port", env["MODBUS_PORT"], "--units", "3"])
         for port in ("MIR_PORT", "ARCL_PORT", "MODBUS_PORT"):
             wait_port(int(env[port]))
@@ -265,8 +310,11 @@ async def _run(args: argparse.Namespace, config: Any, procs: Processes, out: Pat
         def on_telemetry(m: Message) -> None:
             t = m.model(Telemetry)
             status.telemetry[f"{t.fleet}/{t.robot_id} {t.name}"] = ", ".join(
-                f"{r.name} {r.value:g}{(' ' + r.unit) if r.unit else ''}" if isinstance(r.value, int | float)
-                else f"{r.name} {r.value}" for r in t.readings)
+                f"{r.name} {r.value:g}{(' ' + r.unit) if r.unit else ''}"
+                if isinstance(r.value, int | float)
+                else f"{r.name} {r.value}"
+                for r in t.readings
+            )
 
         consumer.subscribe(keys.ALL_STATES, on_state)
         consumer.subscribe(keys.ALL_PRESENCE, lambda m: table.on_presence(m.model(Presence)))
@@ -309,10 +357,17 @@ def _write_outputs(out: Path, table: RobotTable, status: Status) -> None:
     from fleetmesh.mapmerge.grid import from_occupancy_grid, save_map
 
     summary = {
-        "robots": {f"{f}/{r}": {"state": s.operational_state.value,
-                                "protocol": (table.presence.get((f, r)).protocol  # type: ignore[union-attr]
-                                             if (f, r) in table.presence else None)}
-                   for (f, r), s in sorted(table.states.items())},
+        "robots": {
+            f"{f}/{r}": {
+                "state": s.operational_state.value,
+                "protocol": (
+                    table.presence.get((f, r)).protocol  # type: ignore[union-attr]
+                    if (f, r) in table.presence
+                    else None
+                ),
+            }
+            for (f, r), s in sorted(table.states.items())
+        },
         "telemetry": status.telemetry,
         "merges": status.merges,
         "commands": status.events,
@@ -333,6 +388,9 @@ def run_demo(args: argparse.Namespace) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     # the gateway's log goes to a file: the terminal belongs to the live view
-    logging.basicConfig(level=logging.INFO, filename=str(out / "gateway.log"),
-                        format="%(asctime)s %(levelname)-7s %(name)s: %(message)s")
+    logging.basicConfig(
+        level=logging.INFO,
+        filename=str(out / "gateway.log"),
+        format="%(asctime)s %(levelname)-7s %(name)s: %(message)s",
+    )
     return asyncio.run(demo(args))

@@ -41,14 +41,23 @@ class WebView:
         if status.merged is not None:
             rep = status.report
             merged = int(rep.get("inputs", 0)) - len(rep.get("left_out", []))
-            merging = (f"{status.merged.width}x{status.merged.height} cells at {status.merged.resolution:.2f} m, "
-                       f"{merged} robot maps merged, {status.merges} merges, {merging}")
+            merging = (
+                f"{status.merged.width}x{status.merged.height} cells at {status.merged.resolution:.2f} m, "
+                f"{merged} robot maps merged, {status.merges} merges, {merging}"
+            )
         return {"Demo script": list(status.events), "Map merging": [merging]}
 
     async def start(self, port: int) -> str:
         """Serve on 127.0.0.1:``port`` (0: any free port); returns the page's URL."""
-        self.dashboard = Dashboard(self.bus, BusAccess(self.bus, read_only=False), site=SITE, map_key=MERGED_MAP,
-                                   listen=f"127.0.0.1:{port}", title="fleetmesh demo", notes=self.notes)
+        self.dashboard = Dashboard(
+            self.bus,
+            BusAccess(self.bus, read_only=False),
+            site=SITE,
+            map_key=MERGED_MAP,
+            listen=f"127.0.0.1:{port}",
+            title="fleetmesh demo",
+            notes=self.notes,
+        )
         try:
             self.url = await self.dashboard.start()
         except BaseException:

@@ -38,7 +38,7 @@ class Backoff:
     def next_delay(self) -> float:
         """The delay before the next attempt; counts one failure."""
         c = self.config
-        base = min(c.maximum, c.initial * (c.factor ** self.failures))
+        base = min(c.maximum, c.initial * (c.factor**self.failures))
         self.failures += 1
         spread = base * c.jitter
         return max(0.0, base + self._rng.uniform(-spread, spread))

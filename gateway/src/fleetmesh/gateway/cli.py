@@ -30,12 +30,23 @@ def _version() -> str:
 def _bus_options(parser: argparse.ArgumentParser, mode: str = "peer") -> None:
     """Add the ``-e/-l/--mode`` options that join the bus to ``parser`` (``mode``: the default session mode)."""
     g = parser.add_argument_group("bus", "how to join the Zenoh bus")
-    g.add_argument("--connect", "-e", action="append", default=None, metavar="ENDPOINT",
-                   help="endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable)")
-    g.add_argument("--listen", "-l", action="append", default=None, metavar="ENDPOINT",
-                   help="endpoint to listen on (repeatable)")
-    g.add_argument("--mode", choices=["peer", "client", "router"], default=None,
-                   help=f"Zenoh session mode (default: {mode}, or the config's)")
+    g.add_argument(
+        "--connect",
+        "-e",
+        action="append",
+        default=None,
+        metavar="ENDPOINT",
+        help="endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable)",
+    )
+    g.add_argument(
+        "--listen", "-l", action="append", default=None, metavar="ENDPOINT", help="endpoint to listen on (repeatable)"
+    )
+    g.add_argument(
+        "--mode",
+        choices=["peer", "client", "router"],
+        default=None,
+        help=f"Zenoh session mode (default: {mode}, or the config's)",
+    )
     parser.set_defaults(default_mode=mode)
 
 
@@ -129,8 +140,10 @@ def cmd_validate(args: argparse.Namespace) -> int:
             print(exc, file=sys.stderr)
             status = 1
             continue
-        print(f"{path}: ok ({len(cfg.connectors)} connectors, {len(cfg.services)} services, "
-              f"{len(cfg.platforms)} platforms)")
+        print(
+            f"{path}: ok ({len(cfg.connectors)} connectors, {len(cfg.services)} services, "
+            f"{len(cfg.platforms)} platforms)"
+        )
         for platform in cfg.platforms:
             if platform.uncredentialed:
                 print(f"{path}: warning: platform {platform.id!r} may command without credentials (insecure: true)")
@@ -141,11 +154,14 @@ def cmd_plugins(args: argparse.Namespace) -> int:
     from fleetmesh.gateway.contracts.plugins import registry
 
     reg = registry()
-    rows = [(i.name, i.distribution, i.version, ", ".join(i.provides) or "-", i.error or "ok")
-            for i in reg.pm.infos]
+    rows = [(i.name, i.distribution, i.version, ", ".join(i.provides) or "-", i.error or "ok") for i in reg.pm.infos]
     if args.json:
-        print(json.dumps([dict(zip(("name", "distribution", "version", "provides", "status"), r, strict=True))
-                          for r in rows], indent=2))
+        print(
+            json.dumps(
+                [dict(zip(("name", "distribution", "version", "provides", "status"), r, strict=True)) for r in rows],
+                indent=2,
+            )
+        )
         return 0
     header = ("PLUGIN", "DISTRIBUTION", "VERSION", "PROVIDES", "STATUS")
     widths = [max(len(str(r[i])) for r in [header, *rows]) for i in range(5)]
@@ -208,8 +224,9 @@ def cmd_send(args: argparse.Namespace) -> int:
 def cmd_watch(args: argparse.Namespace) -> int:
     from fleetmesh.gateway.watch import watch
 
-    return asyncio.run(watch(_bus_config(args), args.keyexpr, once=args.once, interval=args.interval,
-                             duration=args.duration))
+    return asyncio.run(
+        watch(_bus_config(args), args.keyexpr, once=args.once, interval=args.interval, duration=args.duration)
+    )
 
 
 def cmd_status(args: argparse.Namespace) -> int:
@@ -231,36 +248,58 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"fleetmesh {_version()}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
 
-    p = sub.add_parser("run", help="run a gateway from a config file",
-                       description="Run a gateway: join the bus and serve every configured connector and service.")
+    p = sub.add_parser(
+        "run",
+        help="run a gateway from a config file",
+        description="Run a gateway: join the bus and serve every configured connector and service.",
+    )
     p.add_argument("config", help="gateway config (YAML)")
     p.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
     p.add_argument("--log-level", choices=["debug", "info", "warning", "error"], default=None)
-    p.add_argument("--log-format", choices=["text", "json"], default=None,
-                   help="text, or one JSON object a line (default: the config's gateway.log_format)")
-    p.add_argument("--watch-config", action="store_true",
-                   help="reload when the config file or a file it includes changes (gateway.reload.watch)")
+    p.add_argument(
+        "--log-format",
+        choices=["text", "json"],
+        default=None,
+        help="text, or one JSON object a line (default: the config's gateway.log_format)",
+    )
+    p.add_argument(
+        "--watch-config",
+        action="store_true",
+        help="reload when the config file or a file it includes changes (gateway.reload.watch)",
+    )
     _bus_options(p)
     p.set_defaults(func=cmd_run)
 
-    p = sub.add_parser("validate", help="check config files",
-                       description="Validate config files; print every error with file:line:column and path.")
+    p = sub.add_parser(
+        "validate",
+        help="check config files",
+        description="Validate config files; print every error with file:line:column and path.",
+    )
     p.add_argument("config", nargs="+", help="config files")
     p.set_defaults(func=cmd_validate)
 
-    p = sub.add_parser("plugins", help="list installed plugins",
-                       description="List every plugin found in the 'fleetmesh' entry-point group.")
+    p = sub.add_parser(
+        "plugins",
+        help="list installed plugins",
+        description="List every plugin found in the 'fleetmesh' entry-point group.",
+    )
     p.add_argument("--json", action="store_true", help="print JSON")
     p.add_argument("--strict", action="store_true", help="exit 1 when a plugin failed to load")
     p.set_defaults(func=cmd_plugins)
 
-    p = sub.add_parser("schema", help="print a JSON Schema",
-                       description="Print the JSON Schema of a bus message, or of the whole config ('config').")
+    p = sub.add_parser(
+        "schema",
+        help="print a JSON Schema",
+        description="Print the JSON Schema of a bus message, or of the whole config ('config').",
+    )
     p.add_argument("name", help="config, robot_state, telemetry, command, command_reply, occupancy_grid, presence")
     p.set_defaults(func=cmd_schema)
 
-    p = sub.add_parser("watch", help="live table of the robots on a bus",
-                       description="Show every robot seen on the bus: state, pose, battery, presence.")
+    p = sub.add_parser(
+        "watch",
+        help="live table of the robots on a bus",
+        description="Show every robot seen on the bus: state, pose, battery, presence.",
+    )
     p.add_argument("keyexpr", nargs="?", default="fleetmesh/robot/*/*/state", help="state key expression")
     p.add_argument("--once", action="store_true", help="print one snapshot and exit")
     p.add_argument("--interval", type=float, default=1.0, help="refresh period, seconds")
@@ -268,10 +307,13 @@ def build_parser() -> argparse.ArgumentParser:
     _bus_options(p, mode="client")
     p.set_defaults(func=cmd_watch)
 
-    p = sub.add_parser("send", help="send a command to a robot and print the reply",
-                       description="Send ACTION to ROBOT (<fleet>/<robot>) and print the CommandReply. "
-                                   "Examples: send mir/mir-1 pause; send mir/mir-1 move_to x=3 y=1.5 theta=0; "
-                                   "send arcl/lynx-1 move_to_goal goal=goal_3")
+    p = sub.add_parser(
+        "send",
+        help="send a command to a robot and print the reply",
+        description="Send ACTION to ROBOT (<fleet>/<robot>) and print the CommandReply. "
+        "Examples: send mir/mir-1 pause; send mir/mir-1 move_to x=3 y=1.5 theta=0; "
+        "send arcl/lynx-1 move_to_goal goal=goal_3",
+    )
     p.add_argument("robot", help="<fleet>/<robot>")
     p.add_argument("action", help="move_to, move_to_goal, velocity, pause, resume, cancel, dock, or a custom name")
     p.add_argument("params", nargs="*", help="key=value parameters (values parsed as JSON when they can be)")
@@ -281,9 +323,12 @@ def build_parser() -> argparse.ArgumentParser:
     _bus_options(p, mode="client")
     p.set_defaults(func=cmd_send)
 
-    p = sub.add_parser("status", help="health and readiness of the gateways on a bus",
-                       description="Ask every gateway on the bus (or --gateway ID) for its health and readiness; "
-                                   "exit 0 when all are healthy and ready, 1 when one is not, 2 when none answers.")
+    p = sub.add_parser(
+        "status",
+        help="health and readiness of the gateways on a bus",
+        description="Ask every gateway on the bus (or --gateway ID) for its health and readiness; "
+        "exit 0 when all are healthy and ready, 1 when one is not, 2 when none answers.",
+    )
     p.add_argument("--gateway", "-g", default=None, metavar="ID", help="only this gateway")
     p.add_argument("--json", action="store_true", help="print the full reports as JSON")
     p.add_argument("--timeout", type=float, default=3.0, help="seconds to wait for answers")

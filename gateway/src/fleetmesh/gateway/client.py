@@ -60,21 +60,32 @@ class FleetClient:
         """Latest Presence of every robot, by key."""
         return {m.key: m.model(Presence) for m in await self.bus.get(keys.ALL_PRESENCE, timeout=timeout)}
 
-    async def send(self, fleet: str, robot_id: str, action: BaseModel, *, timeout: float = 30.0,
-                   command_id: str | None = None) -> CommandReply:
+    async def send(
+        self, fleet: str, robot_id: str, action: BaseModel, *, timeout: float = 30.0, command_id: str | None = None
+    ) -> CommandReply:
         """Send one command and wait for its reply; no answer at all is an ``unreachable`` reply."""
-        command = Command(id=command_id or uuid.uuid4().hex[:12], robot_id=robot_id, fleet=fleet,
-                          action=action, issuer=self.platform)  # type: ignore[arg-type]
+        command = Command(
+            id=command_id or uuid.uuid4().hex[:12], robot_id=robot_id, fleet=fleet, action=action, issuer=self.platform
+        )  # type: ignore[arg-type]
         attachment = json.dumps({"platform": self.platform, "token": self.token}) if self.platform else None
         try:
             replies = await self.bus.get(
-                keys.cmd(fleet, robot_id), command.model_dump_json(exclude_none=True), timeout=timeout,
-                encoding=encoding_for(Command), attachment=attachment,
+                keys.cmd(fleet, robot_id),
+                command.model_dump_json(exclude_none=True),
+                timeout=timeout,
+                encoding=encoding_for(Command),
+                attachment=attachment,
             )
         except QueryError as exc:
-            return CommandReply(id=command.id, robot_id=robot_id, fleet=fleet, status=CommandStatus.FAILED,
-                                message=str(exc))
+            return CommandReply(
+                id=command.id, robot_id=robot_id, fleet=fleet, status=CommandStatus.FAILED, message=str(exc)
+            )
         if not replies:
-            return CommandReply(id=command.id, robot_id=robot_id, fleet=fleet, status=CommandStatus.UNREACHABLE,
-                                message=f"no gateway serves {fleet}/{robot_id}")
+            return CommandReply(
+                id=command.id,
+                robot_id=robot_id,
+                fleet=fleet,
+                status=CommandStatus.UNREACHABLE,
+                message=f"no gateway serves {fleet}/{robot_id}",
+            )
         return replies[0].model(CommandReply)

@@ -100,7 +100,9 @@ def _known_keys(err: Any, model: type[BaseModel] | None) -> str:
         if f is None:
             return ""
         ann = f.annotation
-        node = next((a for a in getattr(ann, "__args__", (ann,)) if isinstance(a, type) and issubclass(a, BaseModel)), ann)
+        node = next(
+            (a for a in getattr(ann, "__args__", (ann,)) if isinstance(a, type) and issubclass(a, BaseModel)), ann
+        )
     if isinstance(node, type) and issubclass(node, BaseModel):
         return f"; expected one of: {', '.join(node.model_fields)}"
     return ""
@@ -127,12 +129,18 @@ def _file_refs(node: Any, parts: list[str], at: tuple[Any, ...] = ()) -> Iterabl
         return
     head, rest = parts[0], parts[1:]
     if isinstance(node, dict):
-        for key in (node if head == "*" else [head] if head in node else []):
+        for key in node if head == "*" else [head] if head in node else []:
             yield from _file_refs(node[key], rest, (*at, key))
 
 
-def _include_files(block: dict[str, Any], keys: tuple[str, ...], path: tuple[Any, ...], smap: SourceMap,
-                   issues: list[ConfigIssue], files: dict[str, Any]) -> dict[str, Any]:
+def _include_files(
+    block: dict[str, Any],
+    keys: tuple[str, ...],
+    path: tuple[Any, ...],
+    smap: SourceMap,
+    issues: list[ConfigIssue],
+    files: dict[str, Any],
+) -> dict[str, Any]:
     """``block`` with the file named at each of ``keys`` read in place (see ConnectorConfig.file_keys)."""
     for key in keys:
         for at, ref in list(_file_refs(block, key.split("."))):
@@ -174,7 +182,9 @@ def _validate_blocks(
         cls = table.get(typ)
         if cls is None:
             issues.append(
-                smap.issue((*path, "type"), f"no {kind[:-1]} plugin {typ!r}; installed: {', '.join(sorted(table)) or 'none'}")
+                smap.issue(
+                    (*path, "type"), f"no {kind[:-1]} plugin {typ!r}; installed: {', '.join(sorted(table)) or 'none'}"
+                )
             )
             continue
         keys = getattr(cls.Config, "file_keys", ())
@@ -233,11 +243,19 @@ def _validate_platforms(
             issues.extend(validation_issues(exc, smap, path, PlatformConfig))
             continue
         if platform.id in ids:
-            issues.append(smap.issue((*path, "id"), f"platform {platform.id!r} already defined at platforms[{ids[platform.id]}]"))
+            issues.append(
+                smap.issue((*path, "id"), f"platform {platform.id!r} already defined at platforms[{ids[platform.id]}]")
+            )
         if platform.uncredentialed and not platform.insecure:
-            issues.append(smap.issue((*path, "command"), (
-                f"platform {platform.id!r} may command robots without credentials: any peer could send its id; "
-                "set token_env (the variable holding its secret), or insecure: true on a closed test bus")))
+            issues.append(
+                smap.issue(
+                    (*path, "command"),
+                    (
+                        f"platform {platform.id!r} may command robots without credentials: any peer could send its id; "
+                        "set token_env (the variable holding its secret), or insecure: true on a closed test bus"
+                    ),
+                )
+            )
         ids[platform.id] = i
         if ok:
             platform.egress = egress
@@ -245,9 +263,14 @@ def _validate_platforms(
     return out
 
 
-def load_config(path: str | Path, registry: PluginTables, text: str | None = None, *,
-                env: Mapping[str, str] | None = None,
-                include_dirs: Iterable[str | Path] | None = None) -> LoadedConfig:
+def load_config(
+    path: str | Path,
+    registry: PluginTables,
+    text: str | None = None,
+    *,
+    env: Mapping[str, str] | None = None,
+    include_dirs: Iterable[str | Path] | None = None,
+) -> LoadedConfig:
     """Load and validate a gateway config file; raises ConfigError listing every problem.
 
     ``registry`` holds the plugins whose blocks the file may name (the caller's
@@ -302,7 +325,8 @@ def config_json_schema(registry: PluginTables) -> dict[str, Any]:
     egress_items = items(registry.egresses)
     plat.setdefault("properties", {})["egress"] = {
         "anyOf": [egress_items, {"type": "null"}],
-        "description": plat.get("properties", {}).get("egress", {}).get("description", "")}
+        "description": plat.get("properties", {}).get("egress", {}).get("description", ""),
+    }
     defs["PlatformConfig"] = plat
     schema["properties"]["platforms"]["items"] = {"$ref": "#/$defs/PlatformConfig"}
     schema["$schema"] = "https://json-schema.org/draft/2020-12/schema"

@@ -61,9 +61,11 @@ class BusConfig(StrictModel):
     multicast_scouting: bool = Field(False, description="Discover peers by UDP multicast (Zenoh's own default is on).")
     gossip_scouting: bool = Field(False, description="Discover peers through the peers already connected.")
     history: int = Field(
-        16, ge=0, le=10_000,
+        16,
+        ge=0,
+        le=10_000,
         description="Samples each published key keeps for advanced subscribers to recover after a short outage "
-                    "(Zenoh advanced publishers); 0 = plain puts.",
+        "(Zenoh advanced publishers); 0 = plain puts.",
     )
     zenoh: dict[str, Any] = Field(
         default_factory=dict,
@@ -82,10 +84,18 @@ class BusConfig(StrictModel):
 class ReloadSection(StrictModel):
     """Reloading the config without a restart (SIGHUP always reloads)."""
 
-    watch: bool = Field(False, description="Also reload when the config file or a file it includes changes "
-                                           "(polled; the CLI flag --watch-config turns it on too).")
-    interval: float = Field(1.0, gt=0, le=3600, description="Seconds between two looks at the files; a change is "
-                                                            "applied once the files stayed the same for one more.")
+    watch: bool = Field(
+        False,
+        description="Also reload when the config file or a file it includes changes "
+        "(polled; the CLI flag --watch-config turns it on too).",
+    )
+    interval: float = Field(
+        1.0,
+        gt=0,
+        le=3600,
+        description="Seconds between two looks at the files; a change is "
+        "applied once the files stayed the same for one more.",
+    )
 
 
 class GatewaySection(StrictModel):
@@ -94,30 +104,37 @@ class GatewaySection(StrictModel):
     id: str = Field("gateway", pattern=_NAME_RE, description="Gateway id, used in fleetmesh/gateway/<id>/... keys.")
     log_level: Literal["debug", "info", "warning", "error"] = Field("info", description="Log level.")
     log_format: Literal["text", "json"] = Field(
-        "text", description="text, or json: one object a line (time, level, logger, connector, robot, category, "
-                            "message); see docs/deployment.md.")
+        "text",
+        description="text, or json: one object a line (time, level, logger, connector, robot, category, "
+        "message); see docs/deployment.md.",
+    )
     log_interval: float = Field(10.0, gt=0, description="Seconds between repeats of the same warning (rate limit).")
     command_timeout: float = Field(30.0, gt=0, description="Default seconds before a command replies 'timeout'.")
     restart: BackoffConfig = Field(
         default_factory=lambda: BackoffConfig(initial=1.0, maximum=60.0),
         description="Backoff for restarting a connector that crashed.",
     )
-    reload: ReloadSection = Field(default_factory=ReloadSection,
-                                  description="Config reload: watch the files (see docs/deployment.md).")
+    reload: ReloadSection = Field(
+        default_factory=ReloadSection, description="Config reload: watch the files (see docs/deployment.md)."
+    )
     sites: list[str] = Field(
         default_factory=list,
         description="Site frames (see docs/site.md): a move_to whose pose.frame_id names one is refused until the "
-                    "robot is registered there; sites seen in registrations on the bus count too.")
+        "robot is registered there; sites seen in registrations on the bus count too.",
+    )
 
 
 class PublishPolicy(StrictModel):
     """When a connector publishes what its robots report."""
 
     on_change: bool = Field(
-        False, description="Publish a RobotState or Telemetry only when it differs from the last one at its key "
-                           "(the timestamp aside), or when the heartbeat is due.")
+        False,
+        description="Publish a RobotState or Telemetry only when it differs from the last one at its key "
+        "(the timestamp aside), or when the heartbeat is due.",
+    )
     heartbeat: float = Field(
-        10.0, gt=0, description="With on_change: seconds after which an unchanged message is published anyway.")
+        10.0, gt=0, description="With on_change: seconds after which an unchanged message is published anyway."
+    )
 
 
 class ConnectorConfig(StrictModel):
@@ -136,13 +153,17 @@ class ConnectorConfig(StrictModel):
     backoff: BackoffConfig = Field(default_factory=BackoffConfig, description="Reconnect and retry pacing while down.")
     publish: PublishPolicy = Field(default_factory=PublishPolicy, description="Every message, or only changes.")
     max_robots: int = Field(
-        10_000, ge=1, le=1_000_000,
+        10_000,
+        ge=1,
+        le=1_000_000,
         description="Most robots this connector serves, configured or learned from ids on the wire; a message "
-                    "naming one more is rejected (counted under rejected.max_robots, logged once per interval).")
+        "naming one more is rejected (counted under rejected.max_robots, logged once per interval).",
+    )
     limits: MotionLimits = Field(
         default_factory=MotionLimits,
         description="What a command may ask of these robots (speeds, duration, goal area); checked before the "
-                    "connector sees it, a command beyond them is rejected saying why.")
+        "connector sees it, a command beyond them is rejected saying why.",
+    )
 
 
 class ServiceConfig(StrictModel):
@@ -155,16 +176,24 @@ class ServiceConfig(StrictModel):
 class MetricsConfig(StrictModel):
     """The operations endpoint: Prometheus ``/metrics``, ``/healthz`` and ``/readyz`` on one listener."""
 
-    listen: str = Field("127.0.0.1:9464", pattern=r"^(\[[0-9A-Fa-f:.]+\]|[^:\s]+):\d{1,5}$",
-                        description="host:port to serve on (loopback by default; port 0 picks a free one).")
-    per_robot: bool = Field(False, description="Also export per-robot series (a label per robot: many series "
-                                               "on a large fleet).")
+    listen: str = Field(
+        "127.0.0.1:9464",
+        pattern=r"^(\[[0-9A-Fa-f:.]+\]|[^:\s]+):\d{1,5}$",
+        description="host:port to serve on (loopback by default; port 0 picks a free one).",
+    )
+    per_robot: bool = Field(
+        False, description="Also export per-robot series (a label per robot: many series on a large fleet)."
+    )
     tls: ServerTls | None = Field(None, description="Serve HTTPS (certificate, key, optional client certificates).")
-    max_loop_lag: float = Field(5.0, gt=0, description="/healthz fails when the event loop fell this many seconds "
-                                                       "behind within the last lag_window.")
+    max_loop_lag: float = Field(
+        5.0,
+        gt=0,
+        description="/healthz fails when the event loop fell this many seconds behind within the last lag_window.",
+    )
     lag_window: float = Field(30.0, gt=0, description="Seconds the worst event-loop lag is remembered.")
-    egress_stall_after: float = Field(60.0, gt=0, description="/readyz fails when an egress holds messages and "
-                                                              "delivered none for this many seconds.")
+    egress_stall_after: float = Field(
+        60.0, gt=0, description="/readyz fails when an egress holds messages and delivered none for this many seconds."
+    )
 
 
 class GatewayConfig(StrictModel):
@@ -172,7 +201,9 @@ class GatewayConfig(StrictModel):
 
     gateway: GatewaySection = Field(default_factory=GatewaySection)
     bus: BusConfig = Field(default_factory=BusConfig)
-    metrics: MetricsConfig | None = Field(None, description="Metrics, health and readiness over HTTP (off when absent).")
+    metrics: MetricsConfig | None = Field(
+        None, description="Metrics, health and readiness over HTTP (off when absent)."
+    )
     connectors: list[dict[str, Any]] = Field(default_factory=list, description="Connector blocks.")
     services: list[dict[str, Any]] = Field(default_factory=list, description="Service blocks.")
     platforms: list[dict[str, Any]] = Field(default_factory=list, description="Platforms and their permissions.")
@@ -190,12 +221,15 @@ class BufferConfig(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     path: str | None = Field(
-        None, description="SQLite file; relative paths are relative to the config file's folder "
-                          "(default: fleetmesh-buffer/<gateway>-<platform>.sqlite there).")
+        None,
+        description="SQLite file; relative paths are relative to the config file's folder "
+        "(default: fleetmesh-buffer/<gateway>-<platform>.sqlite there).",
+    )
     max_rows: int = Field(100_000, ge=1, description="At most this many messages kept for the platform.")
     max_bytes: int = Field(64 * 1024 * 1024, ge=1024, description="At most this many payload bytes kept.")
     overflow: Literal["drop_oldest", "refuse_newest"] = Field(
-        "drop_oldest", description="When full: drop the oldest messages, or refuse the newest (both counted).")
+        "drop_oldest", description="When full: drop the oldest messages, or refuse the newest (both counted)."
+    )
     flush_interval: float = Field(0.05, gt=0, le=5, description="Seconds new messages are gathered before a write.")
     batch: int = Field(200, ge=1, le=10_000, description="Messages per delivery.")
 
@@ -207,13 +241,19 @@ class EgressConfig(BaseModel):
 
     type: str = Field(..., description="Egress plugin type (mqtt, webhook).")
     source: Literal["local", "bus"] = Field(
-        "local", description="local: this gateway's robots; bus: every robot on the bus (the union of all "
-                             "gateways; configure such an egress on one gateway only).")
-    streams: list[Stream] = Field(default_factory=lambda: list(_DEFAULT_STREAMS),
-                                  description="What to re-publish: state, presence, telemetry, map.")
+        "local",
+        description="local: this gateway's robots; bus: every robot on the bus (the union of all "
+        "gateways; configure such an egress on one gateway only).",
+    )
+    streams: list[Stream] = Field(
+        default_factory=lambda: list(_DEFAULT_STREAMS),
+        description="What to re-publish: state, presence, telemetry, map.",
+    )
     buffer: BufferConfig = Field(default_factory=BufferConfig, description="The disk buffer.")
-    backoff: BackoffConfig = Field(default_factory=lambda: BackoffConfig(initial=0.2, maximum=10.0),
-                                   description="Pacing of delivery retries while the platform is away.")
+    backoff: BackoffConfig = Field(
+        default_factory=lambda: BackoffConfig(initial=0.2, maximum=10.0),
+        description="Pacing of delivery retries while the platform is away.",
+    )
 
 
 def selector_expr(pattern: str) -> str:
@@ -239,19 +279,22 @@ class PlatformConfig(BaseModel):
 
     id: str = Field(..., pattern=_NAME_RE, description="Platform id, sent with its commands.")
     token_env: str | None = Field(
-        None, pattern=r"^[A-Z_][A-Z0-9_]*$",
+        None,
+        pattern=r"^[A-Z_][A-Z0-9_]*$",
         description="Environment variable holding the platform's secret; commands must carry it.",
     )
     insecure: bool = Field(
-        False, description="Allow `command` without `token_env`: any peer may then claim this platform's id "
-                           "(only for a closed test bus).",
+        False,
+        description="Allow `command` without `token_env`: any peer may then claim this platform's id "
+        "(only for a closed test bus).",
     )
     read: list[str] = Field(default_factory=lambda: ["**"], description="Robots it may read: <fleet>/<robot> patterns.")
     command: list[str] = Field(default_factory=list, description="Robots it may command: <fleet>/<robot> patterns.")
     actions: list[str] | None = Field(None, description="Actions it may send (default: all).")
     egress: SerializeAsAny[EgressConfig] | None = Field(
-        None, description="Re-publish its robots in its own protocol: a block whose `type` names an egress plugin "
-                          "(mqtt, webhook); see docs/deployment.md.",
+        None,
+        description="Re-publish its robots in its own protocol: a block whose `type` names an egress plugin "
+        "(mqtt, webhook); see docs/deployment.md.",
     )
     """The egress block as its plugin's ``Config`` (an :class:`EgressConfig` subclass): the loader validates
     it by the plugin that ``type`` names; dumped with every field of that subclass (a reload compares them)."""
@@ -274,5 +317,3 @@ class PlatformConfig(BaseModel):
     def secret(self) -> str | None:
         """The platform's secret, read from the environment now."""
         return os.environ.get(self.token_env) if self.token_env else None
-
-

@@ -110,8 +110,11 @@ def render(reg: Registry) -> str:
     out += _table(BusConfig, seen, 2, "`bus:`")
     out += _table(MetricsConfig, seen, 2, "`metrics:`")
     out += _table(PlatformConfig, seen, 2, "`platforms[]`")
-    for kind, table in (("connectors[]", reg.connectors), ("services[]", reg.services),
-                        ("platforms[].egress", reg.egresses)):
+    for kind, table in (
+        ("connectors[]", reg.connectors),
+        ("services[]", reg.services),
+        ("platforms[].egress", reg.egresses),
+    ):
         for typ, cls in sorted(table.items()):
             config = getattr(cls, "Config", None)
             if config is None:

@@ -63,8 +63,9 @@ def check_segment(value: str, what: str = "segment") -> str:
     """Return ``value`` if it is safe as one key segment (no ``/``, wildcards, ``$``, spaces)."""
     if not is_segment(value):
         shown = repr(value) if len(value) <= 60 else repr(value[:57]) + "..."
-        raise ValueError(f"{what} {shown} is not a valid key segment: use letters, digits, '_', '.', '-' "
-                         f"(at most {MAX_SEGMENT})")
+        raise ValueError(
+            f"{what} {shown} is not a valid key segment: use letters, digits, '_', '.', '-' (at most {MAX_SEGMENT})"
+        )
     return value
 
 

@@ -45,8 +45,10 @@ def render(reports: dict[str, Any]) -> list[str]:
             lines.append(f"{gid.ljust(width)}  NO ANSWER: {report['error']}")
             continue
         health, ready = report["health"], report["readiness"]
-        lines.append(f"{gid.ljust(width)}  {'healthy' if health['healthy'] else 'NOT HEALTHY'}  "
-                     f"{'ready' if ready['ready'] else 'NOT READY'}")
+        lines.append(
+            f"{gid.ljust(width)}  {'healthy' if health['healthy'] else 'NOT HEALTHY'}  "
+            f"{'ready' if ready['ready'] else 'NOT READY'}"
+        )
         lines += [f"  - {p}" for p in [*health["problems"], *ready["problems"]]]
     return lines
 

@@ -35,9 +35,23 @@ from fleetmesh.gateway.contracts.plugins import Registry, get_plugin_manager, re
 from fleetmesh.gateway.engine.runtime import Gateway
 from fleetmesh.gateway.infra.bus import Bus
 
-__all__ = ["FAULTS", "GatewayThread", "LoopThread", "PeerProcess", "Published", "Relay", "client_context",
-           "consumer_bus", "fault", "free_port", "import_script", "make_pki", "registry_with", "running_gateway",
-           "wait_until"]
+__all__ = [
+    "FAULTS",
+    "GatewayThread",
+    "LoopThread",
+    "PeerProcess",
+    "Published",
+    "Relay",
+    "client_context",
+    "consumer_bus",
+    "fault",
+    "free_port",
+    "import_script",
+    "make_pki",
+    "registry_with",
+    "running_gateway",
+    "wait_until",
+]
 
 T = TypeVar("T")
 
@@ -75,8 +89,12 @@ def free_port() -> int:
         return int(s.getsockname()[1])
 
 
-async def wait_until(predicate: Callable[[], Any | Awaitable[Any]], timeout: float = 10.0,
-                     interval: float = 0.05, message: str = "condition") -> Any:
+async def wait_until(
+    predicate: Callable[[], Any | Awaitable[Any]],
+    timeout: float = 10.0,
+    interval: float = 0.05,
+    message: str = "condition",
+) -> Any:
     """Poll ``predicate`` until it returns something truthy; raise AssertionError after ``timeout``."""
     deadline = time.monotonic() + timeout
     while True:
@@ -91,8 +109,9 @@ async def wait_until(predicate: Callable[[], Any | Awaitable[Any]], timeout: flo
 
 
 @contextlib.asynccontextmanager
-async def running_gateway(yaml_text: str, path: str | Path = "<test>.yaml", port: int | None = None,
-                          plugins: Registry | None = None) -> AsyncIterator[Gateway]:
+async def running_gateway(
+    yaml_text: str, path: str | Path = "<test>.yaml", port: int | None = None, plugins: Registry | None = None
+) -> AsyncIterator[Gateway]:
     """Run a gateway in this process from a YAML text, listening on 127.0.0.1 (``gw.endpoint``)."""
     plugins = plugins or registry()
     config = load_config(path, plugins, text=textwrap.dedent(yaml_text))
@@ -122,6 +141,7 @@ class GatewayThread:
 
     def call(self, coro: Awaitable[T], timeout: float = 30.0) -> T:
         """Run ``coro`` on the gateway's loop and return its result."""
+
         async def wrapped() -> T:
             return await coro
 
@@ -129,6 +149,7 @@ class GatewayThread:
 
     def run(self, fn: Callable[..., T], *args: Any) -> T:
         """Call ``fn(*args)`` on the gateway's loop (where connectors and robot handles live)."""
+
         async def call() -> T:
             return fn(*args)
 
@@ -174,8 +195,10 @@ class LoopThread:
 
     def run(self, coro: Awaitable[Any], timeout: float = 30.0) -> Any:
         """Run ``coro`` on the thread's loop and wait for its result (exceptions are raised here)."""
+
         async def wrapped() -> Any:
             return await coro
+
         return asyncio.run_coroutine_threadsafe(wrapped(), self.loop).result(timeout)
 
 
@@ -231,13 +254,15 @@ class PeerProcess:
 
     async def start(self) -> PeerProcess:
         """Start it and wait until its port accepts connections."""
-        self.process = subprocess.Popen(self.argv, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
-                                        stderr=subprocess.DEVNULL)
+        self.process = subprocess.Popen(
+            self.argv, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
+        )
 
         def listening() -> bool:
             with socket.socket() as s:
                 s.settimeout(0.2)
                 return s.connect_ex(("127.0.0.1", self.port)) == 0
+
         await wait_until(listening, timeout=15, message=f"{self.argv[0]} listening on {self.port}")
         return self
 
@@ -328,8 +353,9 @@ class Relay:
 
 
 @contextlib.asynccontextmanager
-async def fault(kind: str, peer: Any, relay: Relay, garbage: bytes = b"\xff" * 64, slow: float = 0.3
-                ) -> AsyncIterator[None]:
+async def fault(
+    kind: str, peer: Any, relay: Relay, garbage: bytes = b"\xff" * 64, slow: float = 0.3
+) -> AsyncIterator[None]:
     """Apply one fault of :data:`FAULTS` for the ``async with`` body, and clear it on exit: a killed peer
     is started again (``await peer.start()``), a frozen one thawed, the relay sped up. ``peer`` has
     ``kill``, ``freeze``, ``thaw`` and ``start`` (a :class:`PeerProcess`, or an adapter)."""
@@ -363,15 +389,55 @@ def make_pki(folder: Path) -> Path:
     def run(*args: str) -> None:
         subprocess.run(["openssl", *args], cwd=folder, check=True, capture_output=True)
 
-    run("req", "-x509", "-newkey", "rsa:2048", "-nodes", "-keyout", "ca.key", "-out", "ca.pem", "-days", "2",
-        "-subj", "/CN=fleetmesh test CA")
-    for name, ext in (("server", "subjectAltName=IP:127.0.0.1\nextendedKeyUsage=serverAuth"),
-                      ("client", "extendedKeyUsage=clientAuth")):
+    run(
+        "req",
+        "-x509",
+        "-newkey",
+        "rsa:2048",
+        "-nodes",
+        "-keyout",
+        "ca.key",
+        "-out",
+        "ca.pem",
+        "-days",
+        "2",
+        "-subj",
+        "/CN=fleetmesh test CA",
+    )
+    for name, ext in (
+        ("server", "subjectAltName=IP:127.0.0.1\nextendedKeyUsage=serverAuth"),
+        ("client", "extendedKeyUsage=clientAuth"),
+    ):
         (folder / f"{name}.ext").write_text(ext + "\n")
-        run("req", "-newkey", "rsa:2048", "-nodes", "-keyout", f"{name}.key", "-out", f"{name}.csr",
-            "-subj", f"/CN={name}")
-        run("x509", "-req", "-in", f"{name}.csr", "-CA", "ca.pem", "-CAkey", "ca.key", "-CAcreateserial",
-            "-out", f"{name}.pem", "-days", "2", "-extfile", f"{name}.ext")
+        run(
+            "req",
+            "-newkey",
+            "rsa:2048",
+            "-nodes",
+            "-keyout",
+            f"{name}.key",
+            "-out",
+            f"{name}.csr",
+            "-subj",
+            f"/CN={name}",
+        )
+        run(
+            "x509",
+            "-req",
+            "-in",
+            f"{name}.csr",
+            "-CA",
+            "ca.pem",
+            "-CAkey",
+            "ca.key",
+            "-CAcreateserial",
+            "-out",
+            f"{name}.pem",
+            "-days",
+            "2",
+            "-extfile",
+            f"{name}.ext",
+        )
     return folder
 
 

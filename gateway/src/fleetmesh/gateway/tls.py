@@ -21,8 +21,11 @@ class ServerTls(BaseModel):
     cert: Path = Field(..., description="Server certificate chain (PEM).")
     key: Path = Field(..., description="Its private key (PEM, unencrypted: the file's permissions protect it).")
     client_ca: Path | None = Field(None, description="CA bundle (PEM) of the client certificates to accept.")
-    client_cert: bool = Field(True, description="With client_ca: require a client certificate (false: verify "
-                                                "one when offered, accept clients without).")
+    client_cert: bool = Field(
+        True,
+        description="With client_ca: require a client certificate (false: verify "
+        "one when offered, accept clients without).",
+    )
     minimum_version: str = Field("TLSv1_2", pattern=r"^TLSv1_[23]$", description="TLSv1_2 or TLSv1_3.")
 
     @field_validator("cert", "key", "client_ca")

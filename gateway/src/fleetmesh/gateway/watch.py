@@ -53,13 +53,26 @@ class RobotTable:
                 commands = ", ".join(f"{k} {v}" for k, v in sorted(c.get("commands", {}).items())) or "none"
                 err = f"; last error: {c['last_error'][:60]}" if c.get("last_error") else ""
                 unchanged = f" (+{c['unchanged']} unchanged)" if c.get("unchanged") else ""
-                lines.append(f"{gw}/{name}: received {c.get('received', 0)}, normalized {c.get('normalized', 0)}"
-                             f"{unchanged}, rejected {rejected}, failures {failures}, reconnects {c.get('reconnects', 0)}, restarts "
-                             f"{c.get('restarts', 0)}, commands: {commands}{err}")
+                lines.append(
+                    f"{gw}/{name}: received {c.get('received', 0)}, normalized {c.get('normalized', 0)}"
+                    f"{unchanged}, rejected {rejected}, failures {failures}, reconnects {c.get('reconnects', 0)}, restarts "
+                    f"{c.get('restarts', 0)}, commands: {commands}{err}"
+                )
         return lines
 
-    HEADER = ("FLEET", "ROBOT", "PROTOCOL", "PRESENCE", "STATE", "X [m]", "Y [m]", "θ [deg]", "BATTERY", "TASK",
-              "AGE [s]")
+    HEADER = (
+        "FLEET",
+        "ROBOT",
+        "PROTOCOL",
+        "PRESENCE",
+        "STATE",
+        "X [m]",
+        "Y [m]",
+        "θ [deg]",
+        "BATTERY",
+        "TASK",
+        "AGE [s]",
+    )
     """The columns of :meth:`rows`."""
 
     def rows(self) -> list[tuple[str, ...]]:
@@ -72,14 +85,21 @@ class RobotTable:
             pose = s.pose if s else None
             batt = s.battery.percent if s and s.battery and s.battery.percent is not None else None
             online = key in self.alive or (p is not None and p.status.value == "online" and not self.alive)
-            rows.append((
-                key[0], key[1], (p.protocol if p else None) or "-", "online" if online else "offline",
-                s.operational_state.value if s else "-",
-                f"{pose.x:8.2f}" if pose else "-", f"{pose.y:8.2f}" if pose else "-",
-                f"{math.degrees(pose.theta):7.1f}" if pose else "-",
-                f"{batt:5.1f}%" if batt is not None else "-", (s.task_id if s else None) or "-",
-                f"{now - self.updated[key]:.1f}" if key in self.updated else "-",
-            ))
+            rows.append(
+                (
+                    key[0],
+                    key[1],
+                    (p.protocol if p else None) or "-",
+                    "online" if online else "offline",
+                    s.operational_state.value if s else "-",
+                    f"{pose.x:8.2f}" if pose else "-",
+                    f"{pose.y:8.2f}" if pose else "-",
+                    f"{math.degrees(pose.theta):7.1f}" if pose else "-",
+                    f"{batt:5.1f}%" if batt is not None else "-",
+                    (s.task_id if s else None) or "-",
+                    f"{now - self.updated[key]:.1f}" if key in self.updated else "-",
+                )
+            )
         return rows
 
     def render(self) -> str:
@@ -95,8 +115,15 @@ class RobotTable:
         return "\n".join(lines)
 
 
-async def watch(bus_config: BusConfig, keyexpr: str = keys.ALL_STATES, *, once: bool = False,
-                interval: float = 1.0, duration: float | None = None, out: TextIO = sys.stdout) -> int:
+async def watch(
+    bus_config: BusConfig,
+    keyexpr: str = keys.ALL_STATES,
+    *,
+    once: bool = False,
+    interval: float = 1.0,
+    duration: float | None = None,
+    out: TextIO = sys.stdout,
+) -> int:
     """Follow the robots on the bus and redraw the table every ``interval`` seconds."""
     import logging
 

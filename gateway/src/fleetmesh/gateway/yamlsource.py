@@ -206,7 +206,9 @@ def _read_text(path: Path, regular_only: bool = False) -> str:
     except UnicodeDecodeError as exc:
         line = data.count(b"\n", 0, exc.start) + 1
         col = exc.start - (data.rfind(b"\n", 0, exc.start) + 1) + 1
-        raise ConfigError([ConfigIssue(name, line, col, "", f"not UTF-8 text (byte 0x{data[exc.start]:02x})")]) from None
+        raise ConfigError(
+            [ConfigIssue(name, line, col, "", f"not UTF-8 text (byte 0x{data[exc.start]:02x})")]
+        ) from None
 
 
 def _position(text: str, index: int) -> tuple[int, int]:
@@ -355,9 +357,13 @@ class _Builder:
             self.issues.append(self.smap.issue(path, f"!include {ref!r}: cannot resolve {target}: {exc}"))
             return None
         if not any(resolved.is_relative_to(root) for root in self.roots):
-            self.issues.append(self.smap.issue(
-                path, f"!include {ref!r}: {resolved} is outside the config's folder {self.roots[0]} "
-                      f"(allow further folders with {INCLUDE_DIRS_ENV})"))
+            self.issues.append(
+                self.smap.issue(
+                    path,
+                    f"!include {ref!r}: {resolved} is outside the config's folder {self.roots[0]} "
+                    f"(allow further folders with {INCLUDE_DIRS_ENV})",
+                )
+            )
             return None
         if str(resolved) in stack:
             self.issues.append(self.smap.issue(path, f"!include {ref!r} includes itself"))
@@ -390,12 +396,21 @@ class _Builder:
 
 
 def _include_roots(path: str | Path, env: Mapping[str, str], include_dirs: Iterable[str | Path] | None) -> list[Path]:
-    extra = include_dirs if include_dirs is not None else [d for d in env.get(INCLUDE_DIRS_ENV, "").split(os.pathsep) if d]
+    extra = (
+        include_dirs if include_dirs is not None else [d for d in env.get(INCLUDE_DIRS_ENV, "").split(os.pathsep) if d]
+    )
     return [Path(path).parent.resolve(), *(Path(d).resolve() for d in extra)]
 
 
-def include_file(smap: SourceMap, path: tuple[Any, ...], ref: str, *, env: Mapping[str, str] | None = None,
-                 include_dirs: Iterable[str | Path] | None = None, anywhere: bool = False) -> Any:
+def include_file(
+    smap: SourceMap,
+    path: tuple[Any, ...],
+    ref: str,
+    *,
+    env: Mapping[str, str] | None = None,
+    include_dirs: Iterable[str | Path] | None = None,
+    anywhere: bool = False,
+) -> Any:
     """The value at ``path`` loaded from ``ref`` (``FILE#/pointer``) as if it were written ``!include ref``:
     relative to the file holding ``path``, its values' positions recorded in ``smap`` under ``path``.
 
@@ -418,8 +433,12 @@ def include_file(smap: SourceMap, path: tuple[Any, ...], ref: str, *, env: Mappi
     return data
 
 
-def load_yaml(path: str | Path, env: Mapping[str, str] | None = None, text: str | None = None,
-              include_dirs: Iterable[str | Path] | None = None) -> tuple[Any, SourceMap]:
+def load_yaml(
+    path: str | Path,
+    env: Mapping[str, str] | None = None,
+    text: str | None = None,
+    include_dirs: Iterable[str | Path] | None = None,
+) -> tuple[Any, SourceMap]:
     """Parse one YAML file into plain data and its SourceMap; raises ConfigError, positioned, on any problem.
 
     ``include_dirs``: folders besides the file's own that ``!include`` may read (default: those

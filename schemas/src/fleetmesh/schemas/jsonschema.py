@@ -23,9 +23,11 @@ def schema_of(name: str) -> dict[str, Any]:
     schema = model.model_json_schema(mode="serialization")
     schema["$id"] = f"https://fleetmesh.dev/schemas/{SCHEMA_VERSION}/{name}.json"
     schema["$schema"] = "https://json-schema.org/draft/2020-12/schema"
-    schema["$comment"] = ("Every number is finite: NaN, Infinity and -Infinity (which JSON cannot write, "
-                          "and some parsers accept as literals) are refused, and so are integers past the range "
-                          "of a double (about 1.8e308), inside free-form objects too.")
+    schema["$comment"] = (
+        "Every number is finite: NaN, Infinity and -Infinity (which JSON cannot write, "
+        "and some parsers accept as literals) are refused, and so are integers past the range "
+        "of a double (about 1.8e308), inside free-form objects too."
+    )
     return schema
 
 

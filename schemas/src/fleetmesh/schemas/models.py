@@ -162,8 +162,10 @@ class RobotState(_Model):
     timestamp: AwareDatetime = Field(default_factory=utcnow, description="When the state was observed, UTC.")
     pose: Pose | None = Field(None, description="Current pose, metres and radians.")
     site_pose: Pose | None = Field(
-        None, description="The pose in the site frame (``frame_id`` = the site), added by the gateway once the "
-        "robot's map is registered; absent while it is not (never guessed).")
+        None,
+        description="The pose in the site frame (``frame_id`` = the site), added by the gateway once the "
+        "robot's map is registered; absent while it is not (never guessed).",
+    )
     velocity: Velocity | None = Field(None, description="Current velocity, m/s and rad/s.")
     battery: Battery | None = Field(None, description="Battery condition.")
     operational_state: OperationalState = Field(OperationalState.UNKNOWN, description="What the robot is doing.")
@@ -280,8 +282,18 @@ Action = Annotated[
     Field(discriminator="type"),
 ]
 
-ACTION_NAMES: tuple[str, ...] = ("move_to", "move_to_goal", "velocity", "pause", "resume", "cancel", "dock", "custom",
-                                 "follow_route", "init_position")
+ACTION_NAMES: tuple[str, ...] = (
+    "move_to",
+    "move_to_goal",
+    "velocity",
+    "pause",
+    "resume",
+    "cancel",
+    "dock",
+    "custom",
+    "follow_route",
+    "init_position",
+)
 
 
 def action_name(action: BaseModel) -> str:
@@ -433,12 +445,16 @@ class SiteRegistration(_Model):
     map_id: str | None = Field(None, description="The robot's map id the transform holds for.")
     status: RegistrationStatus = Field(..., description="registered or unregistered.")
     transform: Transform2D | None = Field(
-        None, description="Robot map frame to site frame; present only when registered.")
+        None, description="Robot map frame to site frame; present only when registered."
+    )
     score: float | None = Field(None, ge=0, le=1, description="Verification score of the transform, 0-1.")
     source: RegistrationSource | None = Field(None, description="reference, merged, pinned or persisted.")
     since: AwareDatetime | None = Field(None, description="Since when this transform holds, UTC.")
-    reason: str = Field("", description="Why unregistered, or a warning on a registered one (e.g. a pinned "
-                        "transform the maps disagree with).")
+    reason: str = Field(
+        "",
+        description="Why unregistered, or a warning on a registered one (e.g. a pinned "
+        "transform the maps disagree with).",
+    )
     timestamp: AwareDatetime = Field(default_factory=utcnow, description="When this was published, UTC.")
 
 

@@ -82,8 +82,11 @@ def parse_command(payload: bytes | Command, *, echo_id: bool = True) -> Command 
         return Command.model_validate_json(payload)
     except ValidationError as exc:
         err = exc.errors()[0]
-        return CommandReply(id=command_id(payload) if echo_id else "?", status=CommandStatus.REJECTED,
-                            message=f"malformed command: {'.'.join(map(str, err['loc']))}: {err['msg']}")
+        return CommandReply(
+            id=command_id(payload) if echo_id else "?",
+            status=CommandStatus.REJECTED,
+            message=f"malformed command: {'.'.join(map(str, err['loc']))}: {err['msg']}",
+        )
 
 
 class CommandPath:
@@ -93,8 +96,14 @@ class CommandPath:
     command); ``command_timeout`` gives the gateway's current command timeout (it may change on a reload).
     """
 
-    def __init__(self, bus: Bus, authorizer: Authorizer | None, contexts: Mapping[str, ConnectorContext],
-                 command_timeout: Callable[[], float], log_interval: float = 10.0):
+    def __init__(
+        self,
+        bus: Bus,
+        authorizer: Authorizer | None,
+        contexts: Mapping[str, ConnectorContext],
+        command_timeout: Callable[[], float],
+        log_interval: float = 10.0,
+    ):
         self.bus = bus
         self.authorizer = authorizer
         self.contexts = contexts
@@ -136,34 +145,49 @@ class CommandPath:
             context.counters.command("rejected", time.monotonic() - started)
             return command.model_copy(update={"robot_id": robot.robot_id, "fleet": robot.fleet})
         if (command.fleet, command.robot_id) != (robot.fleet, robot.robot_id):
-            result = reply(command, CommandStatus.REJECTED,
-                           f"command for {command.fleet}/{command.robot_id} sent to {robot.fleet}/{robot.robot_id}")
+            result = reply(
+                command,
+                CommandStatus.REJECTED,
+                f"command for {command.fleet}/{command.robot_id} sent to {robot.fleet}/{robot.robot_id}",
+            )
         elif self.authorizer is not None and (why := self.authorizer(command, attachment)) is not None:
             who = claimed_platform(attachment)
-            context.ratelog.warning(f"{context.name}:refused:{who}", "refused command %s from %s to %s/%s: %s",
-                                    command.id, who, robot.fleet, robot.robot_id, why,
-                                    extra={**robot.log_extra, "category": "not_permitted"})
+            context.ratelog.warning(
+                f"{context.name}:refused:{who}",
+                "refused command %s from %s to %s/%s: %s",
+                command.id,
+                who,
+                robot.fleet,
+                robot.robot_id,
+                why,
+                extra={**robot.log_extra, "category": "not_permitted"},
+            )
             result = reply(command, CommandStatus.REJECTED, f"not permitted: {why}")
         else:
             result = await self._local(robot, command)
         robot.counters.command(result.status.value, time.monotonic() - started)
         return result
 
-    async def from_platform(self, platform: PlatformConfig, payload: bytes | Command,
-                            refused: logging.Logger | None = None) -> CommandReply:
+    async def from_platform(
+        self, platform: PlatformConfig, payload: bytes | Command, refused: logging.Logger | None = None
+    ) -> CommandReply:
         """A command from an egress of ``platform`` (the issuer): to the local robot, else over the bus.
         A refusal is logged on ``refused`` (the egress's log)."""
         command = self._parse(payload, echo_id=False)  # as before: a platform's unreadable command is "?"
         if isinstance(command, CommandReply):
             return command
         if not (keys.is_segment(command.fleet) and keys.is_segment(command.robot_id)):  # e.g. a wildcard
-            return reply(command, CommandStatus.REJECTED,
-                         f"malformed command: {command.fleet[:60]!r}/{command.robot_id[:60]!r} is not one robot")
+            return reply(
+                command,
+                CommandStatus.REJECTED,
+                f"malformed command: {command.fleet[:60]!r}/{command.robot_id[:60]!r} is not one robot",
+            )
         pid = command.issuer = platform.id
         why = self.authorizer.speaks_for(command, platform) if self.authorizer is not None else None
         if why is not None:
-            (refused or log).warning("refused command %s from %s to %s/%s: %s", command.id, pid, command.fleet,
-                                     command.robot_id, why)
+            (refused or log).warning(
+                "refused command %s from %s to %s/%s: %s", command.id, pid, command.fleet, command.robot_id, why
+            )
             return reply(command, CommandStatus.REJECTED, f"not permitted: {why}")
         robot = self.robot(command.fleet, command.robot_id)
         if robot is not None:
@@ -195,12 +219,15 @@ class CommandPath:
     async def _remote(self, command: Command, platform: PlatformConfig) -> CommandReply:
         data = command.model_dump_json(exclude_none=True).encode()
         try:
-            replies = await self.bus.get(keys.cmd(command.fleet, command.robot_id), data,
-                                         timeout=self.command_timeout() + 1.0, encoding=encoding_for(Command),
-                                         attachment=credentials(platform))
+            replies = await self.bus.get(
+                keys.cmd(command.fleet, command.robot_id),
+                data,
+                timeout=self.command_timeout() + 1.0,
+                encoding=encoding_for(Command),
+                attachment=credentials(platform),
+            )
         except QueryError as exc:
             return reply(command, CommandStatus.FAILED, str(exc))
         if not replies:
-            return reply(command, CommandStatus.UNREACHABLE,
-                         f"no gateway serves {command.fleet}/{command.robot_id}")
+            return reply(command, CommandStatus.UNREACHABLE, f"no gateway serves {command.fleet}/{command.robot_id}")
         return replies[0].model(CommandReply)

@@ -70,6 +70,7 @@ __all__ = ["Connector", "ConnectorContext", "RobotHandle", "RobotRefused", "comm
 
 log = logging.getLogger(__name__)
 
+
 class RobotRefused(ConnectorError, ValueError):
     """:meth:`ConnectorContext.robot` would not make a robot of an id; the message was already counted
     under ``rejected.<category>`` (``robot_id``: not a usable key segment; ``max_robots``: one too many)."""
@@ -162,8 +163,7 @@ class RobotHandle:
             self._token = None
         self._presence(PresenceStatus.OFFLINE, reason)
         base = self.last_state or RobotState(robot_id=self.robot_id, fleet=self.fleet)
-        state = base.model_copy(update={"operational_state": OperationalState.OFFLINE,
-                                        "timestamp": datetime.now(UTC)})
+        state = base.model_copy(update={"operational_state": OperationalState.OFFLINE, "timestamp": datetime.now(UTC)})
         self.last_state = state
         self.context.publish(self.state_key, state)
         if self._changes is not None:  # back online, its first state and readings go out whatever they say
@@ -176,8 +176,14 @@ class RobotHandle:
         self.failures += 1
         self.counters.fail(category)
         self.counters.error(reason)
-        self.context.ratelog.warning(f"{self.prefix}:{category}", "%s/%s: %s", self.fleet, self.robot_id, reason,
-                                     extra={**self.log_extra, "category": category})
+        self.context.ratelog.warning(
+            f"{self.prefix}:{category}",
+            "%s/%s: %s",
+            self.fleet,
+            self.robot_id,
+            reason,
+            extra={**self.log_extra, "category": category},
+        )
         if self.failures >= self.context.config.offline_after:
             self.down = True
             self.set_offline(f"{self.failures} attempts failed: {reason}")
@@ -192,8 +198,14 @@ class RobotHandle:
     def _presence(self, status: PresenceStatus, reason: str) -> None:
         self.context.publish(
             keys.presence(self.fleet, self.robot_id),
-            Presence(robot_id=self.robot_id, fleet=self.fleet, status=status, reason=reason,
-                     connector=self.context.name, protocol=self.context.protocol),
+            Presence(
+                robot_id=self.robot_id,
+                fleet=self.fleet,
+                status=status,
+                reason=reason,
+                connector=self.context.name,
+                protocol=self.context.protocol,
+            ),
         )
 
     # ------------------------------------------------------------------ data
@@ -205,9 +217,15 @@ class RobotHandle:
             self.counters.receive()
         self.counters.reject(category)
         self.counters.error(f"{category}: {detail}")
-        self.context.ratelog.warning(f"{self.prefix}:{category}", "%s/%s: rejected (%s): %s",
-                                     self.fleet, self.robot_id, category, detail,
-                                     extra={**self.log_extra, "category": category})
+        self.context.ratelog.warning(
+            f"{self.prefix}:{category}",
+            "%s/%s: rejected (%s): %s",
+            self.fleet,
+            self.robot_id,
+            category,
+            detail,
+            extra={**self.log_extra, "category": category},
+        )
 
     def ingest(
         self,
@@ -255,8 +273,9 @@ class RobotHandle:
         self.publish_state(self._keep(combined))
         return True
 
-    def _combine(self, source: object, fields: dict[str, Any],
-                 replace: bool) -> tuple[Encoded[RobotState], dict[object, dict[str, Any]], dict[str, Any]]:
+    def _combine(
+        self, source: object, fields: dict[str, Any], replace: bool
+    ) -> tuple[Encoded[RobotState], dict[object, dict[str, Any]], dict[str, Any]]:
         """Validate the state made of ``source``'s new fields and every other source's latest ones:
         the state, and the parts and merged fields that :meth:`_keep` keeps."""
         parts = {} if replace else dict(self._parts)
@@ -268,8 +287,9 @@ class RobotHandle:
                 merged = merge_fields(merged, part)
         return self._validate_state(merged), parts, merged
 
-    def _keep(self, combined: tuple[Encoded[RobotState], dict[object, dict[str, Any]],
-                                    dict[str, Any]]) -> Encoded[RobotState]:
+    def _keep(
+        self, combined: tuple[Encoded[RobotState], dict[object, dict[str, Any]], dict[str, Any]]
+    ) -> Encoded[RobotState]:
         state, self._parts, self.fields = combined
         return state
 
@@ -320,10 +340,12 @@ class RobotHandle:
 
     async def answer_command(self, query: zenoh.Query) -> None:
         """Answer one get on this robot's ``cmd`` key with its CommandReply (through the command path)."""
-        result = await self.context.commands.from_bus(self, query.payload.to_bytes() if query.payload else b"",
-                                                      query.attachment.to_string() if query.attachment else None)
-        query.reply(str(query.key_expr), result.model_dump_json(exclude_none=True),
-                    encoding=encoding_for(CommandReply))
+        result = await self.context.commands.from_bus(
+            self,
+            query.payload.to_bytes() if query.payload else b"",
+            query.attachment.to_string() if query.attachment else None,
+        )
+        query.reply(str(query.key_expr), result.model_dump_json(exclude_none=True), encoding=encoding_for(CommandReply))
 
     def close(self) -> None:
         """Withdraw the robot's token."""
@@ -364,8 +386,9 @@ class ConnectorContext:
         self.robots: dict[tuple[str, str], RobotHandle] = {}
         self.on_publish: list[Callable[[str, BaseModel, bytes], None]] = []
         """Hooks handed every published message as a model (tests and tools; egresses use the tap)."""
-        self.commands = commands or CommandPath(bus, None, {self.name: self}, lambda: gateway.command_timeout,
-                                                gateway.log_interval)
+        self.commands = commands or CommandPath(
+            bus, None, {self.name: self}, lambda: gateway.command_timeout, gateway.log_interval
+        )
         """The gateway's one command path (alone, without a runtime: this context's robots, no platforms)."""
         # one command queryable per fleet, not per robot: each callback queryable costs Zenoh a thread
         self._cmd_queryables: dict[str, Declared] = {}
@@ -381,16 +404,23 @@ class ConnectorContext:
         if handle is None:
             for value, what in ((fleet, "fleet"), (robot_id, "robot id")):
                 if not isinstance(value, str) or not keys.is_segment(value):
-                    self._refuse("robot_id", f"{what} {_preview(value)} is not a valid key segment: "
-                                             f"use letters, digits, '_', '.', '-' (at most {keys.MAX_SEGMENT})")
+                    self._refuse(
+                        "robot_id",
+                        f"{what} {_preview(value)} is not a valid key segment: "
+                        f"use letters, digits, '_', '.', '-' (at most {keys.MAX_SEGMENT})",
+                    )
             if len(self.robots) >= self.config.max_robots:
-                self._refuse("max_robots", f"robot {fleet}/{robot_id} refused: this connector serves "
-                                           f"max_robots={self.config.max_robots} already")
+                self._refuse(
+                    "max_robots",
+                    f"robot {fleet}/{robot_id} refused: this connector serves "
+                    f"max_robots={self.config.max_robots} already",
+                )
             handle = RobotHandle(self, fleet, robot_id)
             self.robots[(fleet, robot_id)] = handle
             if fleet not in self._cmd_queryables:
-                self._cmd_queryables[fleet] = self.bus.queryable(keys.fleet_cmds(fleet), self._answer_command,
-                                                                  exact=True)
+                self._cmd_queryables[fleet] = self.bus.queryable(
+                    keys.fleet_cmds(fleet), self._answer_command, exact=True
+                )
         return handle
 
     def _refuse(self, category: str, detail: str) -> NoReturn:
@@ -421,8 +451,14 @@ class ConnectorContext:
         self.counters.receive()
         self.counters.reject(category)
         self.counters.error(f"{category}: {detail}")
-        self.ratelog.warning(f"{self.name}:{category}", "%s: rejected (%s): %s", self.name, category, detail,
-                             extra={"connector": self.name, "category": category})
+        self.ratelog.warning(
+            f"{self.name}:{category}",
+            "%s: rejected (%s): %s",
+            self.name,
+            category,
+            detail,
+            extra={"connector": self.name, "category": category},
+        )
 
     def all_offline(self, reason: str) -> None:
         """Publish every robot of this connector as offline (its connection is gone)."""
@@ -449,8 +485,14 @@ class ConnectorContext:
         if why:
             return reply(command, CommandStatus.REJECTED, why)
         if (beyond := self.config.limits.violation(local.action)) is not None:
-            self.ratelog.warning(f"{robot.prefix}:limits", "refused command %s to %s/%s: %s", command.id,
-                                 robot.fleet, robot.robot_id, beyond)
+            self.ratelog.warning(
+                f"{robot.prefix}:limits",
+                "refused command %s to %s/%s: %s",
+                command.id,
+                robot.fleet,
+                robot.robot_id,
+                beyond,
+            )
             return reply(command, CommandStatus.REJECTED, f"beyond the limits of {self.name}: {beyond}")
         if not robot.online:
             return reply(command, CommandStatus.UNREACHABLE, f"{robot.fleet}/{robot.robot_id} is offline")
@@ -470,8 +512,13 @@ class ConnectorContext:
         except TimeoutError:
             return reply(command, CommandStatus.TIMEOUT, f"no outcome within {timeout:.1f} s")
         except Exception as exc:
-            self.log.exception("command %s to %s/%s failed", command.id, robot.fleet, robot.robot_id,
-                               extra={**robot.log_extra, "category": "command_failed"})
+            self.log.exception(
+                "command %s to %s/%s failed",
+                command.id,
+                robot.fleet,
+                robot.robot_id,
+                extra={**robot.log_extra, "category": "command_failed"},
+            )
             return reply(command, CommandStatus.FAILED, f"{type(exc).__name__}: {exc}")
 
 

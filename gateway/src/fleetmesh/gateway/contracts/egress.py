@@ -78,6 +78,7 @@ __all__ = [
 
 log = logging.getLogger(__name__)
 
+
 class EgressError(Exception):
     """Root of the egress errors."""
 
@@ -93,9 +94,19 @@ class EgressContext:
     It holds no reference to the gateway: an egress reaches robots only as its platform may.
     """
 
-    def __init__(self, platform: PlatformConfig, config: EgressConfig, *, bus: Bus, commands: CommandPath,
-                 tap: PublishTap, authorizer: Authorizer, gateway_id: str, log_interval: float,
-                 buffer_path: Path):
+    def __init__(
+        self,
+        platform: PlatformConfig,
+        config: EgressConfig,
+        *,
+        bus: Bus,
+        commands: CommandPath,
+        tap: PublishTap,
+        authorizer: Authorizer,
+        gateway_id: str,
+        log_interval: float,
+        buffer_path: Path,
+    ):
         self.platform = platform
         self.config = config
         self.bus = bus
@@ -106,8 +117,14 @@ class EgressContext:
         self.ratelog = RateLimitedLog(self.log, log_interval)
         self.commands: Counter[str] = Counter()
         """The platform's commands by outcome (``rejected``, ``succeeded``, ...)."""
-        self.buffer = DiskBuffer(buffer_path, max_rows=config.buffer.max_rows, max_bytes=config.buffer.max_bytes,
-                                 overflow=config.buffer.overflow, log=self.log, log_interval=log_interval)
+        self.buffer = DiskBuffer(
+            buffer_path,
+            max_rows=config.buffer.max_rows,
+            max_bytes=config.buffer.max_bytes,
+            overflow=config.buffer.overflow,
+            log=self.log,
+            log_interval=log_interval,
+        )
         self._path = commands
         self._tap = tap
         self._authorizer = authorizer
@@ -132,8 +149,9 @@ class EgressContext:
         handle = self._path.robot(fleet, robot_id)
         return handle.context.connector.actions_of(handle) if handle is not None else None
 
-    def listen(self, hear: Callable[[str, BaseModel], None],
-               unreadable: Callable[[], None] | None = None) -> Callable[[], None]:
+    def listen(
+        self, hear: Callable[[str, BaseModel], None], unreadable: Callable[[], None] | None = None
+    ) -> Callable[[], None]:
         """Have ``hear(key, model)`` called for every message of the egress's ``source`` and ``streams`` of a
         robot the platform may read (filtered before anything is decoded); ``unreadable()`` for one of those
         that does not decode (logged by the tap). Returns what stops it."""
@@ -189,8 +207,11 @@ class Egress(Generic[EgressConfigT]):
         """Report the link to the platform up or down (the sender waits while it is down)."""
         if connected != self.connected:
             (self.log.info if connected else self.log.warning)(
-                "platform %s %s%s", self.platform.id, "reachable" if connected else "unreachable",
-                f": {reason}" if reason else "")
+                "platform %s %s%s",
+                self.platform.id,
+                "reachable" if connected else "unreachable",
+                f": {reason}" if reason else "",
+            )
         self.connected = connected
         if connected:
             self._wake.set()
@@ -271,11 +292,13 @@ class Egress(Generic[EgressConfigT]):
                 await self.deliver([(topic, bytes(payload)) for _, topic, payload in rows])
                 self.buffer.ack(rows)
             except EgressUnavailable as exc:
-                self.context.ratelog.warning("deliver", "cannot deliver to %s (%d buffered): %s",
-                                             self.platform.id, len(self.buffer), exc)
+                self.context.ratelog.warning(
+                    "deliver", "cannot deliver to %s (%d buffered): %s", self.platform.id, len(self.buffer), exc
+                )
             except Exception as exc:  # a read error of the buffer or a bug in deliver(): retry, never die
-                self.context.ratelog.error("send", "sending to %s failed (%d buffered): %r", self.platform.id,
-                                           len(self.buffer), exc)
+                self.context.ratelog.error(
+                    "send", "sending to %s failed (%d buffered): %r", self.platform.id, len(self.buffer), exc
+                )
             else:
                 backoff.reset()
                 continue
@@ -285,8 +308,13 @@ class Egress(Generic[EgressConfigT]):
 
     def stats(self) -> dict[str, Any]:
         """JSON-ready counters (served in the gateway's stats under ``egress``)."""
-        return {"type": self.type_name, "connected": self.connected, "buffer": self.buffer.as_dict(),
-                "encode_errors": self.encode_errors, "commands": dict(self.context.commands)}
+        return {
+            "type": self.type_name,
+            "connected": self.connected,
+            "buffer": self.buffer.as_dict(),
+            "encode_errors": self.encode_errors,
+            "commands": dict(self.context.commands),
+        }
 
     async def close(self) -> None:
         """Stop intake, write what is pending, stop the sender and the transport, close the buffer."""

@@ -43,8 +43,9 @@ class MapPublisher:
         self._digest: str | None = None
         self._key: tuple[Any, ...] | None = None
 
-    def prepare(self, doc: Any, ctx: Mapping[str, Any] | None = None, map_id: str | None = None,
-                change_key: Any = None) -> Decoded:
+    def prepare(
+        self, doc: Any, ctx: Mapping[str, Any] | None = None, map_id: str | None = None, change_key: Any = None
+    ) -> Decoded:
         """Decode ``doc`` (no side effects: safe on a worker thread); :meth:`accept` the result.
 
         ``map_id`` (the id the robot's status names) wins over the document's own; without either
@@ -83,8 +84,14 @@ class MapPublisher:
             handle.counters.unchange()
             return False
         if self.map_id is not None and grid.map_id != self.map_id:
-            handle.context.log.info("%s/%s: map %s replaces map %s", handle.fleet, handle.robot_id, grid.map_id,
-                                    self.map_id, extra=handle.log_extra)
+            handle.context.log.info(
+                "%s/%s: map %s replaces map %s",
+                handle.fleet,
+                handle.robot_id,
+                grid.map_id,
+                self.map_id,
+                extra=handle.log_extra,
+            )
         self._digest = digest
         self.map_id = grid.map_id
         handle.publish_map(grid)
@@ -92,7 +99,8 @@ class MapPublisher:
         self.published += 1
         return True
 
-    def offer(self, doc: Any, ctx: Mapping[str, Any] | None = None, map_id: str | None = None,
-              change_key: Any = None) -> bool:
+    def offer(
+        self, doc: Any, ctx: Mapping[str, Any] | None = None, map_id: str | None = None, change_key: Any = None
+    ) -> bool:
         """:meth:`prepare` and :meth:`accept` in one go (on the event loop)."""
         return self.accept(self.prepare(doc, ctx, map_id, change_key))

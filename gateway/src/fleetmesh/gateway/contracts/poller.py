@@ -137,8 +137,12 @@ class Poller:
     its own to count fetches per slot without timing anything.
     """
 
-    def __init__(self, *, clock: Callable[[], float] = time.monotonic,
-                 sleep: Callable[[float], Awaitable[object]] = asyncio.sleep):
+    def __init__(
+        self,
+        *,
+        clock: Callable[[], float] = time.monotonic,
+        sleep: Callable[[float], Awaitable[object]] = asyncio.sleep,
+    ):
         self.targets: list[PollTarget] = []
         self._clock = clock
         self._sleep = sleep
@@ -149,8 +153,17 @@ class Poller:
         self.targets.append(target)
         return target
 
-    def poll(self, reach: Reachability, fetch: Fetch, interval: float, *, offset: float = 0.0,
-             timeout: float | None = None, name: str = "", label: str = "") -> PollTarget:
+    def poll(
+        self,
+        reach: Reachability,
+        fetch: Fetch,
+        interval: float,
+        *,
+        offset: float = 0.0,
+        timeout: float | None = None,
+        name: str = "",
+        label: str = "",
+    ) -> PollTarget:
         """:meth:`add` the :class:`PollTarget` of these."""
         return self.add(PollTarget(reach, fetch, interval, offset, timeout, name, label))
 

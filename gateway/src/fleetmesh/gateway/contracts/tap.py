@@ -30,8 +30,12 @@ __all__ = ["PublishTap", "TapListener"]
 
 log = logging.getLogger(__name__)
 
-MODELS: dict[str, type[BaseModel]] = {"state": RobotState, "presence": Presence, "telemetry": Telemetry,
-                                      "map": OccupancyGrid}
+MODELS: dict[str, type[BaseModel]] = {
+    "state": RobotState,
+    "presence": Presence,
+    "telemetry": Telemetry,
+    "map": OccupancyGrid,
+}
 """The model of each robot message kind an egress can take."""
 
 
@@ -56,9 +60,14 @@ class PublishTap:
         self._subscriber: Declared | None = None
         self._ratelog = RateLimitedLog(log, log_interval)
 
-    def listen(self, source: str, kinds: Iterable[str], may_read: Callable[[str, str], bool],
-               hear: Callable[[str, BaseModel], None],
-               unreadable: Callable[[], None] | None = None) -> Callable[[], None]:
+    def listen(
+        self,
+        source: str,
+        kinds: Iterable[str],
+        may_read: Callable[[str, str], bool],
+        hear: Callable[[str, BaseModel], None],
+        unreadable: Callable[[], None] | None = None,
+    ) -> Callable[[], None]:
         """Hand ``hear(key, model)`` the messages of ``source`` of these kinds of robots ``may_read``
         admits (``unreadable()`` for one from the bus that does not decode); returns what stops it."""
         listener = TapListener(source, frozenset(kinds), may_read, hear, unreadable)

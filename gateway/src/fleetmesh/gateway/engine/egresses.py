@@ -35,10 +35,17 @@ def buffer_path(gateway: Gateway, platform: PlatformConfig, config: EgressConfig
 
 def egress_context(gateway: Gateway, platform: PlatformConfig, config: EgressConfig) -> EgressContext:
     """The narrow context the runtime gives one platform's egress."""
-    return EgressContext(platform, config, bus=gateway.bus, commands=gateway.commands, tap=gateway.tap,
-                         authorizer=gateway.authorizer, gateway_id=gateway.id,
-                         log_interval=gateway.config.gateway.log_interval,
-                         buffer_path=buffer_path(gateway, platform, config))
+    return EgressContext(
+        platform,
+        config,
+        bus=gateway.bus,
+        commands=gateway.commands,
+        tap=gateway.tap,
+        authorizer=gateway.authorizer,
+        gateway_id=gateway.id,
+        log_interval=gateway.config.gateway.log_interval,
+        buffer_path=buffer_path(gateway, platform, config),
+    )
 
 
 async def open_egress(gateway: Gateway, platform: PlatformConfig) -> Egress[Any] | None:

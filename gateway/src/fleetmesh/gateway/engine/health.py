@@ -165,13 +165,20 @@ class Health:
         problems = []
         worst = self.monitor.worst()
         if worst > self.config.max_loop_lag:
-            problems.append(f"event loop lagged {worst:.2f} s within the last {self.config.lag_window:g} s "
-                            f"(limit {self.config.max_loop_lag:g} s)")
+            problems.append(
+                f"event loop lagged {worst:.2f} s within the last {self.config.lag_window:g} s "
+                f"(limit {self.config.max_loop_lag:g} s)"
+            )
         if self.started and not self.stopping and not self.monitor.running:
             problems.append("the loop monitor is not running")
-        return {"gateway": self.gateway.id, "healthy": not problems, "problems": problems,
-                "loop_lag_seconds": round(self.monitor.lag, 6), "loop_lag_worst_seconds": round(worst, 6),
-                "uptime_seconds": round(time.time() - self.gateway.stats.started, 3)}
+        return {
+            "gateway": self.gateway.id,
+            "healthy": not problems,
+            "problems": problems,
+            "loop_lag_seconds": round(self.monitor.lag, 6),
+            "loop_lag_worst_seconds": round(worst, 6),
+            "uptime_seconds": round(time.time() - self.gateway.stats.started, 3),
+        }
 
     def readyz(self) -> dict[str, Any]:
         """Readiness: started, bus up, every connector running, no egress stalled."""
@@ -183,8 +190,14 @@ class Health:
         bus = self._bus(problems)
         connectors = self._connectors(problems)
         egress = self._egress(problems)
-        return {"gateway": self.gateway.id, "ready": not problems, "problems": problems, "bus": bus,
-                "connectors": connectors, "egress": egress}
+        return {
+            "gateway": self.gateway.id,
+            "ready": not problems,
+            "problems": problems,
+            "bus": bus,
+            "connectors": connectors,
+            "egress": egress,
+        }
 
     def report(self) -> dict[str, Any]:
         """Both, as the bus query answers them."""
@@ -223,9 +236,13 @@ class Health:
                 continue
             run = self.runs.get(name, _Run(since=now))
             robots = list(context.robots.values())
-            out[name] = {"state": run.state, "for_seconds": round(now - run.since, 3), "restarts":
-                         context.counters.restarts, "robots": len(robots),
-                         "online": sum(1 for r in robots if r.online)}
+            out[name] = {
+                "state": run.state,
+                "for_seconds": round(now - run.since, 3),
+                "restarts": context.counters.restarts,
+                "robots": len(robots),
+                "online": sum(1 for r in robots if r.online),
+            }
             if run.detail:
                 out[name]["error"] = run.detail
             if run.state != "running" and not self.stopping:
@@ -244,11 +261,18 @@ class Health:
             rows = egress.buffer.rows
             idle = now - self._progress[pid][1]
             stalled = rows > 0 and idle > self.config.egress_stall_after
-            out[pid] = {"type": egress.type_name, "connected": egress.connected, "buffered": rows,
-                        "seconds_without_delivery": round(idle, 3) if rows else 0.0, "stalled": stalled}
+            out[pid] = {
+                "type": egress.type_name,
+                "connected": egress.connected,
+                "buffered": rows,
+                "seconds_without_delivery": round(idle, 3) if rows else 0.0,
+                "stalled": stalled,
+            }
             if stalled:
-                problems.append(f"egress {pid}: {rows} messages held, none delivered for {idle:.0f} s"
-                                f"{'' if egress.connected else ' (platform unreachable)'}")
+                problems.append(
+                    f"egress {pid}: {rows} messages held, none delivered for {idle:.0f} s"
+                    f"{'' if egress.connected else ' (platform unreachable)'}"
+                )
         return out
 
     def _watch_egress(self, now: float) -> None:

@@ -48,16 +48,18 @@ def _version() -> str:
         return "unknown"
 
 
-def _counter(name: str, doc: str, labels: Sequence[str], series: Series,
-             value: Callable[[Counters], float]) -> CounterMetricFamily:
+def _counter(
+    name: str, doc: str, labels: Sequence[str], series: Series, value: Callable[[Counters], float]
+) -> CounterMetricFamily:
     family = CounterMetricFamily(name, doc, labels=list(labels))
     for values, counters in series:
         family.add_metric(list(values), value(counters))
     return family
 
 
-def _by_key(name: str, doc: str, labels: Sequence[str], key: str, series: Series,
-            table: Callable[[Counters], dict[str, int]]) -> CounterMetricFamily:
+def _by_key(
+    name: str, doc: str, labels: Sequence[str], key: str, series: Series, table: Callable[[Counters], dict[str, int]]
+) -> CounterMetricFamily:
     family = CounterMetricFamily(name, doc, labels=[*labels, key])
     for values, counters in series:
         for k, n in sorted(table(counters).items()):
@@ -77,29 +79,47 @@ def _histogram(name: str, doc: str, labels: Sequence[str], series: Series) -> Hi
     return family
 
 
-def counter_families(prefix: str, labels: Sequence[str], series: Series,
-                     restarts: bool = True) -> Iterator[Metric]:
+def counter_families(prefix: str, labels: Sequence[str], series: Series, restarts: bool = True) -> Iterator[Metric]:
     """The families of a group of Counters (connectors, services or robots), named ``<prefix>_...``."""
-    yield _counter(f"{prefix}_messages_received", "Vendor messages that arrived.", labels, series,
-                   lambda c: c.received)
-    yield _counter(f"{prefix}_messages_published", "Schema messages published on the bus.", labels, series,
-                   lambda c: c.normalized)
-    yield _counter(f"{prefix}_messages_unchanged", "Schema messages not published: unchanged (on_change).",
-                   labels, series, lambda c: c.unchanged)
-    yield _by_key(f"{prefix}_messages_rejected", "Messages refused, by category.", labels, "category", series,
-                  lambda c: c.rejected)
-    yield _by_key(f"{prefix}_failures", "Failed attempts to reach a robot, by category.", labels, "category",
-                  series, lambda c: c.failures)
-    yield _by_key(f"{prefix}_commands", "Command replies, by status.", labels, "status", series,
-                  lambda c: c.commands)
-    yield _histogram(f"{prefix}_command_duration_seconds", "Seconds from a command's arrival to its reply.",
-                     labels, series)
-    yield _counter(f"{prefix}_reconnects", "Connections re-established or retried.", labels, series,
-                   lambda c: c.reconnects)
+    yield _counter(f"{prefix}_messages_received", "Vendor messages that arrived.", labels, series, lambda c: c.received)
+    yield _counter(
+        f"{prefix}_messages_published", "Schema messages published on the bus.", labels, series, lambda c: c.normalized
+    )
+    yield _counter(
+        f"{prefix}_messages_unchanged",
+        "Schema messages not published: unchanged (on_change).",
+        labels,
+        series,
+        lambda c: c.unchanged,
+    )
+    yield _by_key(
+        f"{prefix}_messages_rejected",
+        "Messages refused, by category.",
+        labels,
+        "category",
+        series,
+        lambda c: c.rejected,
+    )
+    yield _by_key(
+        f"{prefix}_failures",
+        "Failed attempts to reach a robot, by category.",
+        labels,
+        "category",
+        series,
+        lambda c: c.failures,
+    )
+    yield _by_key(f"{prefix}_commands", "Command replies, by status.", labels, "status", series, lambda c: c.commands)
+    yield _histogram(
+        f"{prefix}_command_duration_seconds", "Seconds from a command's arrival to its reply.", labels, series
+    )
+    yield _counter(
+        f"{prefix}_reconnects", "Connections re-established or retried.", labels, series, lambda c: c.reconnects
+    )
     if restarts:
         yield _counter(f"{prefix}_restarts", "Restarts after a crash.", labels, series, lambda c: c.restarts)
-    last = GaugeMetricFamily(f"{prefix}_last_error_timestamp_seconds", "When the latest error happened (Unix time).",
-                             labels=list(labels))
+    last = GaugeMetricFamily(
+        f"{prefix}_last_error_timestamp_seconds", "When the latest error happened (Unix time).", labels=list(labels)
+    )
     for values, counters in series:
         if counters.last_error_at is not None:
             last.add_metric(list(values), counters.last_error_at)
@@ -119,33 +139,44 @@ class GatewayCollector(Collector):
         info = InfoMetricFamily("fleetmesh_gateway", "The gateway.")
         info.add_metric([], {"gateway": gw.id, "version": _version()})
         yield info
-        yield GaugeMetricFamily("fleetmesh_gateway_start_time_seconds", "When the gateway started (Unix time).",
-                                value=gw.stats.started)
+        yield GaugeMetricFamily(
+            "fleetmesh_gateway_start_time_seconds", "When the gateway started (Unix time).", value=gw.stats.started
+        )
         yield from self._health()
         yield from self._connectors()
-        services = [((name.removeprefix("service:"),), c) for name, c in gw.stats.connectors.items()
-                    if name.startswith("service:")]
+        services = [
+            ((name.removeprefix("service:"),), c)
+            for name, c in gw.stats.connectors.items()
+            if name.startswith("service:")
+        ]
         yield from counter_families("fleetmesh_service", ["service"], services)
         yield from self._egress()
 
     def _health(self) -> Iterator[Metric]:
         health = self.gateway.health
-        yield GaugeMetricFamily("fleetmesh_event_loop_lag_seconds", "How late the event loop ran a timer, "
-                                "last measured.", value=health.monitor.lag)
-        yield GaugeMetricFamily("fleetmesh_event_loop_lag_worst_seconds", "The worst event-loop lag within the "
-                                "health window.", value=health.monitor.worst())
-        yield GaugeMetricFamily("fleetmesh_gateway_ready", "1 when /readyz answers 200.",
-                                value=1.0 if health.readyz()["ready"] else 0.0)
+        yield GaugeMetricFamily(
+            "fleetmesh_event_loop_lag_seconds",
+            "How late the event loop ran a timer, last measured.",
+            value=health.monitor.lag,
+        )
+        yield GaugeMetricFamily(
+            "fleetmesh_event_loop_lag_worst_seconds",
+            "The worst event-loop lag within the health window.",
+            value=health.monitor.worst(),
+        )
+        yield GaugeMetricFamily(
+            "fleetmesh_gateway_ready", "1 when /readyz answers 200.", value=1.0 if health.readyz()["ready"] else 0.0
+        )
 
     def _connectors(self) -> Iterator[Metric]:
         contexts = list(self.gateway.contexts.values())
         info = InfoMetricFamily("fleetmesh_connector", "A configured connector.", labels=["connector"])
         robots = GaugeMetricFamily("fleetmesh_connector_robots", "Robots the connector serves.", labels=["connector"])
-        online = GaugeMetricFamily("fleetmesh_connector_robots_online", "Of those, online now.",
-                                   labels=["connector"])
+        online = GaugeMetricFamily("fleetmesh_connector_robots_online", "Of those, online now.", labels=["connector"])
         for ctx in contexts:
-            info.add_metric([ctx.name], {"type": ctx.connector.type_name, "protocol": ctx.protocol,
-                                         "fleet": ctx.config.fleet})
+            info.add_metric(
+                [ctx.name], {"type": ctx.connector.type_name, "protocol": ctx.protocol, "fleet": ctx.config.fleet}
+            )
             robots.add_metric([ctx.name], len(ctx.robots))
             online.add_metric([ctx.name], sum(1 for r in ctx.robots.values() if r.online))
         yield from (info, robots, online)
@@ -153,14 +184,18 @@ class GatewayCollector(Collector):
         if not self.per_robot:
             return
         handles = [(c.name, h) for c in contexts for h in c.robots.values()]
-        up = GaugeMetricFamily("fleetmesh_robot_online", "1 while the robot is reachable.",
-                               labels=["connector", "robot"])
+        up = GaugeMetricFamily(
+            "fleetmesh_robot_online", "1 while the robot is reachable.", labels=["connector", "robot"]
+        )
         for name, h in handles:
             up.add_metric([name, f"{h.fleet}/{h.robot_id}"], 1.0 if h.online else 0.0)
         yield up
-        yield from counter_families("fleetmesh_robot", ["connector", "robot"],
-                                    [((name, f"{h.fleet}/{h.robot_id}"), h.counters) for name, h in handles],
-                                    restarts=False)
+        yield from counter_families(
+            "fleetmesh_robot",
+            ["connector", "robot"],
+            [((name, f"{h.fleet}/{h.robot_id}"), h.counters) for name, h in handles],
+            restarts=False,
+        )
 
     def _egress(self) -> Iterator[Metric]:
         egresses = [e for e in self.gateway.extensions if isinstance(e, Egress)]
@@ -179,10 +214,14 @@ class GatewayCollector(Collector):
             return family
 
         info = InfoMetricFamily("fleetmesh_egress", "A platform's egress.", labels=label)
-        overflow = CounterMetricFamily("fleetmesh_egress_buffer_overflow", "Messages lost to a full buffer: the "
-                                       "oldest dropped, or the newest refused.", labels=[*label, "action"])
-        commands = CounterMetricFamily("fleetmesh_egress_commands", "Commands from the platform, by reply status.",
-                                       labels=[*label, "status"])
+        overflow = CounterMetricFamily(
+            "fleetmesh_egress_buffer_overflow",
+            "Messages lost to a full buffer: the oldest dropped, or the newest refused.",
+            labels=[*label, "action"],
+        )
+        commands = CounterMetricFamily(
+            "fleetmesh_egress_commands", "Commands from the platform, by reply status.", labels=[*label, "status"]
+        )
         for e in egresses:
             info.add_metric([e.platform.id], {"type": e.type_name})
             overflow.add_metric([e.platform.id, "dropped"], e.buffer.stats.dropped)
@@ -195,13 +234,20 @@ class GatewayCollector(Collector):
         yield gauge("fleetmesh_egress_buffer_bytes", "Payload bytes held for the platform.", lambda e: e.buffer.bytes)
         yield gauge("fleetmesh_egress_buffer_max_rows", "The buffer's bound in messages.", lambda e: e.buffer.max_rows)
         yield gauge("fleetmesh_egress_buffer_max_bytes", "The buffer's bound in bytes.", lambda e: e.buffer.max_bytes)
-        yield counter("fleetmesh_egress_messages_buffered", "Messages written to the buffer.",
-                      lambda e: e.buffer.stats.appended)
-        yield counter("fleetmesh_egress_messages_delivered", "Messages the platform acknowledged.",
-                      lambda e: e.buffer.stats.delivered)
+        yield counter(
+            "fleetmesh_egress_messages_buffered", "Messages written to the buffer.", lambda e: e.buffer.stats.appended
+        )
+        yield counter(
+            "fleetmesh_egress_messages_delivered",
+            "Messages the platform acknowledged.",
+            lambda e: e.buffer.stats.delivered,
+        )
         yield overflow
-        yield counter("fleetmesh_egress_encode_errors", "Messages that could not be encoded for the platform.",
-                      lambda e: e.encode_errors)
+        yield counter(
+            "fleetmesh_egress_encode_errors",
+            "Messages that could not be encoded for the platform.",
+            lambda e: e.encode_errors,
+        )
         yield commands
 
 

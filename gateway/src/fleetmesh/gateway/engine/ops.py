@@ -41,9 +41,16 @@ class OpsEndpoint:
         self.config = config
         self.registry = gateway_registry(gateway, per_robot=config.per_robot)
         host, port = split_hostport(config.listen)
-        self.server = HttpServer(self._handle, host=host, port=port, limits=_LIMITS, max_body=0,
-                                 ssl=config.tls.context() if config.tls else None, name="metrics",
-                                 log_interval=gateway.config.gateway.log_interval)
+        self.server = HttpServer(
+            self._handle,
+            host=host,
+            port=port,
+            limits=_LIMITS,
+            max_body=0,
+            ssl=config.tls.context() if config.tls else None,
+            name="metrics",
+            log_interval=gateway.config.gateway.log_interval,
+        )
 
     @property
     def url(self) -> str:
@@ -57,7 +64,9 @@ class OpsEndpoint:
         try:
             port = await self.server.start()
         except OSError as exc:
-            raise OSError(exc.errno, f"metrics endpoint: cannot listen on {self.config.listen}: {exc.strerror}") from exc
+            raise OSError(
+                exc.errno, f"metrics endpoint: cannot listen on {self.config.listen}: {exc.strerror}"
+            ) from exc
         log.info("metrics and health on %s (/metrics, /healthz, /readyz)", self.url)
         return port
 

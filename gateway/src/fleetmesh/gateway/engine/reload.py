@@ -84,8 +84,9 @@ class _Diff:
 
     def record(self, result: ReloadResult, label: Callable[[str], str]) -> None:
         for n in self.before:
-            (result.stopped if n not in self.after else result.restarted if self.changed(n)
-             else result.unchanged).append(label(n))
+            (
+                result.stopped if n not in self.after else result.restarted if self.changed(n) else result.unchanged
+            ).append(label(n))
         result.started.extend(label(n) for n in self.after if n not in self.before)
 
 
@@ -110,8 +111,11 @@ async def reload(gateway: Gateway, path: str | Path | None = None) -> ReloadResu
     old.source = new.source  # the files a watch looks at
     if result.needs_restart:
         log.warning("reload of %s: %s changed; restart the gateway to apply", path, ", ".join(result.needs_restart))
-    log.info("reloaded %s: started %s, restarted %s, stopped %s, unchanged %s", path,
-             *(", ".join(x) or "none" for x in (result.started, result.restarted, result.stopped, result.unchanged)))
+    log.info(
+        "reloaded %s: started %s, restarted %s, stopped %s, unchanged %s",
+        path,
+        *(", ".join(x) or "none" for x in (result.started, result.restarted, result.stopped, result.unchanged)),
+    )
     return result
 
 

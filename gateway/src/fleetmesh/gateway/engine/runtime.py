@@ -71,8 +71,13 @@ class Gateway:
         self.sites = SiteFrames(self.bus, config.gateway.sites, config.gateway.log_interval)
         self.connectors: list[Connector[Any]] = []
         self.contexts: dict[str, ConnectorContext] = {}
-        self.commands = CommandPath(self.bus, self.authorizer, self.contexts,
-                                    lambda: self.config.gateway.command_timeout, config.gateway.log_interval)
+        self.commands = CommandPath(
+            self.bus,
+            self.authorizer,
+            self.contexts,
+            lambda: self.config.gateway.command_timeout,
+            config.gateway.log_interval,
+        )
         """The one command path: the bus's command queryables and every egress send through it."""
         self.tap = PublishTap(self.bus, config.gateway.log_interval)
         """What connectors publish (and the bus carries), fanned out to the egresses."""
@@ -101,8 +106,11 @@ class Gateway:
     async def _start(self) -> None:
         for platform in self.config.platforms:
             if platform.token_env and platform.secret() is None:
-                log.warning("platform %s: %s is not set; every command of this platform is refused",
-                            platform.id, platform.token_env)
+                log.warning(
+                    "platform %s: %s is not set; every command of this platform is refused",
+                    platform.id,
+                    platform.token_env,
+                )
         await self.bus.open()
         self.cache.start()
         self.bus.queryable(keys.stats(self.id), self._answer_stats)
@@ -125,19 +133,36 @@ class Gateway:
         self._step = "egress"
         self.extensions = await start_egress(self)
         self.health.start()
-        log.info("gateway %s up: %d connectors, %d services, bus %s (zid %s)", self.id, len(self.connectors),
-                 len(self.services), self.config.bus.mode, self.bus.zid)
+        log.info(
+            "gateway %s up: %d connectors, %d services, bus %s (zid %s)",
+            self.id,
+            len(self.connectors),
+            len(self.services),
+            self.config.bus.mode,
+            self.bus.zid,
+        )
 
     def start_connector(self, cfg: ConnectorConfig) -> ConnectorContext:
         """Build and run the connector of one block (at start and on a reload); the egresses hear it
         through the tap, its robots' commands come through the command path."""
         connector = self.registry.connectors[cfg.type](cfg)
-        context = ConnectorContext(connector, self.bus, self.stats, self.config.gateway, self.cache,
-                                   commands=self.commands, site=self.sites, tap=self.tap)
+        context = ConnectorContext(
+            connector,
+            self.bus,
+            self.stats,
+            self.config.gateway,
+            self.cache,
+            commands=self.commands,
+            site=self.sites,
+            tap=self.tap,
+        )
         self.connectors.append(connector)
         self.contexts[context.name] = context
-        self._spawn(f"connector {context.name}", lambda: self.health.run(context.name, connector.run(context)),
-                    on_crash=lambda exc, delay: self._connector_crashed(context, exc, delay))
+        self._spawn(
+            f"connector {context.name}",
+            lambda: self.health.run(context.name, connector.run(context)),
+            on_crash=lambda exc, delay: self._connector_crashed(context, exc, delay),
+        )
         return context
 
     async def stop_connector(self, name: str, reason: str) -> None:
@@ -156,7 +181,9 @@ class Gateway:
     def start_service(self, cfg: ServiceConfig) -> Service:
         """Build and run the service of one block (at start and on a reload)."""
         service = self.registry.services[cfg.type](cfg)
-        context = ServiceContext(service, self.bus, self.config.gateway, self.stats.connector(f"service:{service.name}"))
+        context = ServiceContext(
+            service, self.bus, self.config.gateway, self.stats.connector(f"service:{service.name}")
+        )
         self.services.append(service)
         self._spawn(f"service {service.name}", lambda: service.run(context))
         return service

@@ -41,8 +41,11 @@ SIM_MAPPING: dict[str, Any] = {
     "velocity.linear": {"path": "speed_mm_s", "unit": "mm/s"},
     "battery.percent": {"path": "batt", "unit": "fraction"},
     "battery.charging": {"path": "status", "map": {"CHARGING": True}, "default": False},
-    "operational_state": {"path": "status", "map": {"RUNNING": "moving", "IDLE": "idle", "PAUSED": "paused",
-                                                    "CHARGING": "charging"}, "default": "unknown"},
+    "operational_state": {
+        "path": "status",
+        "map": {"RUNNING": "moving", "IDLE": "idle", "PAUSED": "paused", "CHARGING": "charging"},
+        "default": "unknown",
+    },
     "task_id": {"path": "job", "optional": True},
 }
 """The default mapping from the sim's vendor document to RobotState."""
@@ -56,8 +59,10 @@ class SimConfig(ConnectorConfig):
     prefix: str = Field("sim-", description="Robot ids are <prefix><n>.")
     rate: float = Field(2.0, gt=0, le=1000, description="State updates per second per robot.")
     speed: float = Field(1.0, gt=0, le=100, description="Driving speed of move_to and follow_route, m/s.")
-    state: StateMapping = Field(default_factory=lambda: StateMapping.model_validate(SIM_MAPPING),
-                               description="Mapping from the vendor document to RobotState.")
+    state: StateMapping = Field(
+        default_factory=lambda: StateMapping.model_validate(SIM_MAPPING),
+        description="Mapping from the vendor document to RobotState.",
+    )
 
     @model_validator(mode="after")
     def _within_max_robots(self) -> SimConfig:

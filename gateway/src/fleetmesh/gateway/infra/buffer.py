@@ -70,8 +70,16 @@ class DiskBuffer:
     docstring.
     """
 
-    def __init__(self, path: str | Path, *, max_rows: int, max_bytes: int, overflow: Overflow = "drop_oldest",
-                 log: logging.Logger | None = None, log_interval: float = 10.0):
+    def __init__(
+        self,
+        path: str | Path,
+        *,
+        max_rows: int,
+        max_bytes: int,
+        overflow: Overflow = "drop_oldest",
+        log: logging.Logger | None = None,
+        log_interval: float = 10.0,
+    ):
         self.path = Path(path)
         self.max_rows = max_rows
         self.max_bytes = max_bytes
@@ -94,8 +102,9 @@ class DiskBuffer:
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._connect()
         if self.rows:
-            self.log.info("buffer %s: %d messages (%d bytes) left from a previous run", self.path, self.rows,
-                          self.bytes)
+            self.log.info(
+                "buffer %s: %d messages (%d bytes) left from a previous run", self.path, self.rows, self.bytes
+            )
         return self
 
     def _connect(self) -> None:
@@ -104,8 +113,10 @@ class DiskBuffer:
             db.execute("PRAGMA journal_mode=WAL")
             db.execute("PRAGMA synchronous=NORMAL")
             db.execute(f"PRAGMA wal_autocheckpoint={_WAL_PAGES}")
-            db.execute("CREATE TABLE IF NOT EXISTS outbox (id INTEGER PRIMARY KEY AUTOINCREMENT, "
-                       "topic TEXT NOT NULL, payload BLOB NOT NULL, size INTEGER NOT NULL)")
+            db.execute(
+                "CREATE TABLE IF NOT EXISTS outbox (id INTEGER PRIMARY KEY AUTOINCREMENT, "
+                "topic TEXT NOT NULL, payload BLOB NOT NULL, size INTEGER NOT NULL)"
+            )
         except BaseException:
             db.close()
             raise
@@ -149,13 +160,19 @@ class DiskBuffer:
             refused = len(items) - keep
             if refused:
                 self.stats.refused += refused
-                self.ratelog.warning(f"{self.path}:refused", "buffer %s full (%d rows, %d bytes): refused %d "
-                                     "newest messages (%d in all)", self.path.name, self.rows, self.bytes,
-                                     refused, self.stats.refused)
+                self.ratelog.warning(
+                    f"{self.path}:refused",
+                    "buffer %s full (%d rows, %d bytes): refused %d newest messages (%d in all)",
+                    self.path.name,
+                    self.rows,
+                    self.bytes,
+                    refused,
+                    self.stats.refused,
+                )
             items = items[:keep]
         elif len(items) > self.max_rows:
             self._count_dropped(len(items) - self.max_rows)
-            items = items[-self.max_rows:]
+            items = items[-self.max_rows :]
         if not items:
             return 0
         try:
@@ -164,12 +181,12 @@ class DiskBuffer:
             db = self.db
             db.execute("BEGIN")
             self._purge()
-            db.executemany("INSERT INTO outbox (topic, payload, size) VALUES (?, ?, ?)",
-                           [(t, p, len(p)) for t, p in items])
+            db.executemany(
+                "INSERT INTO outbox (topic, payload, size) VALUES (?, ?, ?)", [(t, p, len(p)) for t, p in items]
+            )
             rows = self.rows + len(items)
             size = self.bytes + sum(len(p) for _, p in items)
-            dropped, freed = self._drop_oldest(rows, size) if rows > self.max_rows or size > self.max_bytes \
-                else (0, 0)
+            dropped, freed = self._drop_oldest(rows, size) if rows > self.max_rows or size > self.max_bytes else (0, 0)
             db.execute("COMMIT")
         except sqlite3.DatabaseError as exc:
             self._rollback()
@@ -189,14 +206,19 @@ class DiskBuffer:
         freed = 0
         excess_rows = rows - self.max_rows
         if excess_rows > 0:
-            cut = db.execute("SELECT id FROM outbox WHERE id > ? ORDER BY id LIMIT 1 OFFSET ?",
-                             (self._delivered_upto, excess_rows - 1)).fetchone()[0]
-            n, freed = db.execute("SELECT COUNT(*), COALESCE(SUM(size), 0) FROM outbox WHERE id > ? AND id <= ?",
-                                  (self._delivered_upto, cut)).fetchone()
+            cut = db.execute(
+                "SELECT id FROM outbox WHERE id > ? ORDER BY id LIMIT 1 OFFSET ?",
+                (self._delivered_upto, excess_rows - 1),
+            ).fetchone()[0]
+            n, freed = db.execute(
+                "SELECT COUNT(*), COALESCE(SUM(size), 0) FROM outbox WHERE id > ? AND id <= ?",
+                (self._delivered_upto, cut),
+            ).fetchone()
             db.execute("DELETE FROM outbox WHERE id <= ?", (cut,))
         while size - freed > self.max_bytes:
-            found = db.execute("SELECT id, size FROM outbox WHERE id > ? ORDER BY id LIMIT 256",
-                               (self._delivered_upto,)).fetchall()
+            found = db.execute(
+                "SELECT id, size FROM outbox WHERE id > ? ORDER BY id LIMIT 256", (self._delivered_upto,)
+            ).fetchall()
             if not found:
                 break
             for rid, row_size in found:
@@ -211,16 +233,23 @@ class DiskBuffer:
         if n <= 0:
             return
         self.stats.dropped += n
-        self.ratelog.warning(f"{self.path}:dropped", "buffer %s full: dropped the %d oldest messages (%d in all; "
-                             "bounds %d rows, %d bytes)", self.path.name, n, self.stats.dropped, self.max_rows,
-                             self.max_bytes)
+        self.ratelog.warning(
+            f"{self.path}:dropped",
+            "buffer %s full: dropped the %d oldest messages (%d in all; bounds %d rows, %d bytes)",
+            self.path.name,
+            n,
+            self.stats.dropped,
+            self.max_rows,
+            self.max_bytes,
+        )
 
     def peek(self, limit: int) -> list[Row]:
         """The oldest ``limit`` rows not delivered yet, in order (delivered ones are marked by :meth:`ack`)."""
         if not self.rows:
             return []
-        return self.db.execute("SELECT id, topic, payload FROM outbox WHERE id > ? ORDER BY id LIMIT ?",
-                               (self._delivered_upto, limit)).fetchall()
+        return self.db.execute(
+            "SELECT id, topic, payload FROM outbox WHERE id > ? ORDER BY id LIMIT ?", (self._delivered_upto, limit)
+        ).fetchall()
 
     def ack(self, rows: Sequence[Row]) -> None:
         """Forget rows that were delivered (the oldest ones, as returned by :meth:`peek`).
@@ -230,8 +259,9 @@ class DiskBuffer:
         if not rows:
             return
         last = rows[-1][0]
-        n, size = self.db.execute("SELECT COUNT(*), COALESCE(SUM(size), 0) FROM outbox WHERE id > ? AND id <= ?",
-                                  (self._delivered_upto, last)).fetchone()
+        n, size = self.db.execute(
+            "SELECT COUNT(*), COALESCE(SUM(size), 0) FROM outbox WHERE id > ? AND id <= ?", (self._delivered_upto, last)
+        ).fetchone()
         self._delivered_upto = max(self._delivered_upto, last)
         self.rows -= n
         self.bytes -= size
@@ -255,8 +285,9 @@ class DiskBuffer:
                 self._db.execute("ROLLBACK")
 
     def _recount(self) -> None:
-        self.rows, self.bytes = self.db.execute("SELECT COUNT(*), COALESCE(SUM(size), 0) FROM outbox WHERE id > ?",
-                                                (self._delivered_upto,)).fetchone()
+        self.rows, self.bytes = self.db.execute(
+            "SELECT COUNT(*), COALESCE(SUM(size), 0) FROM outbox WHERE id > ?", (self._delivered_upto,)
+        ).fetchone()
 
     def _reset(self) -> None:
         """Recreate the file: called only when nothing in it is held (all was delivered)."""
@@ -273,16 +304,23 @@ class DiskBuffer:
         if self.writable:
             self.writable = False
             self._lost_at_failure = self.stats.lost
-            self.log.warning("buffer %s cannot be written (%s): messages that cannot be written are counted as "
-                             "lost until there is room again; the %d held are still delivered", self.path, exc,
-                             self.rows)
+            self.log.warning(
+                "buffer %s cannot be written (%s): messages that cannot be written are counted as "
+                "lost until there is room again; the %d held are still delivered",
+                self.path,
+                exc,
+                self.rows,
+            )
 
     def _succeeded(self) -> None:
         self._write_failed = False
         if not self.writable and self._has_room():
             self.writable = True
-            self.log.info("buffer %s can be written again, with room (%d messages lost meanwhile)", self.path,
-                             self.stats.lost - self._lost_at_failure)
+            self.log.info(
+                "buffer %s can be written again, with room (%d messages lost meanwhile)",
+                self.path,
+                self.stats.lost - self._lost_at_failure,
+            )
 
     def _has_room(self) -> bool:
         """Whether the disk has room again: 1 MiB (a few times what the WAL reaches between checkpoints), or a
@@ -295,7 +333,17 @@ class DiskBuffer:
 
     def as_dict(self) -> dict[str, int | str | bool]:
         """JSON-ready counters and fill level."""
-        return {"path": str(self.path), "rows": self.rows, "bytes": self.bytes, "max_rows": self.max_rows,
-                "max_bytes": self.max_bytes, "overflow": self.overflow, "writable": self.writable,
-                "appended": self.stats.appended, "delivered": self.stats.delivered, "dropped": self.stats.dropped,
-                "refused": self.stats.refused, "lost": self.stats.lost}
+        return {
+            "path": str(self.path),
+            "rows": self.rows,
+            "bytes": self.bytes,
+            "max_rows": self.max_rows,
+            "max_bytes": self.max_bytes,
+            "overflow": self.overflow,
+            "writable": self.writable,
+            "appended": self.stats.appended,
+            "delivered": self.stats.delivered,
+            "dropped": self.stats.dropped,
+            "refused": self.stats.refused,
+            "lost": self.stats.lost,
+        }

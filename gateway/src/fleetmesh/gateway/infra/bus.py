@@ -50,8 +50,9 @@ __all__ = ["Bus", "BusError", "Message", "QueryError", "decode", "encoding_for",
 log = logging.getLogger(__name__)
 
 if TYPE_CHECKING:
-    Declared: TypeAlias = (zenoh.Subscriber[None] | zenoh.ext.AdvancedSubscriber[None] | zenoh.Queryable[None]
-                           | zenoh.LivelinessToken)
+    Declared: TypeAlias = (
+        zenoh.Subscriber[None] | zenoh.ext.AdvancedSubscriber[None] | zenoh.Queryable[None] | zenoh.LivelinessToken
+    )
     """What the bus declares for its caller, until :meth:`Bus.undeclare`."""
 
 M = TypeVar("M", bound=BaseModel)
@@ -230,7 +231,9 @@ class Bus:
         if not task.cancelled() and task.exception() is not None:
             log.error("bus handler failed", exc_info=task.exception())
 
-    def _to_loop(self, handler: Callable[[T], Awaitable[None] | None], convert: Callable[[Any], T]) -> Callable[[Any], None]:
+    def _to_loop(
+        self, handler: Callable[[T], Awaitable[None] | None], convert: Callable[[Any], T]
+    ) -> Callable[[Any], None]:
         loop = self._loop
         assert loop is not None
 
@@ -247,7 +250,9 @@ class Bus:
     def put(self, key: str, payload: bytes | str, *, encoding: zenoh.Encoding | None = None) -> None:
         """Publish raw bytes at ``key``."""
         self._session.put(
-            key, payload, encoding=encoding or zenoh.Encoding.APPLICATION_JSON,
+            key,
+            payload,
+            encoding=encoding or zenoh.Encoding.APPLICATION_JSON,
             congestion_control=zenoh.CongestionControl.BLOCK,
         )
 
@@ -278,7 +283,10 @@ class Bus:
 
     def _advanced_publisher(self, key: str, encoding: zenoh.Encoding) -> Any:
         pub = zenoh.ext.declare_advanced_publisher(
-            self._session, key, encoding=encoding, congestion_control=zenoh.CongestionControl.BLOCK,
+            self._session,
+            key,
+            encoding=encoding,
+            congestion_control=zenoh.CongestionControl.BLOCK,
             cache=zenoh.ext.CacheConfig(self._history),
             sample_miss_detection=zenoh.ext.MissDetectionConfig(),  # type: ignore[call-arg]
             publisher_detection=True,
@@ -293,17 +301,21 @@ class Bus:
             with contextlib.suppress(Exception):
                 pub.undeclare()
 
-    def subscribe_advanced(self, keyexpr: str, handler: Handler, *, history: bool = True,
-                           recovery_period: float | None = 1.0) -> Declared:
+    def subscribe_advanced(
+        self, keyexpr: str, handler: Handler, *, history: bool = True, recovery_period: float | None = 1.0
+    ) -> Declared:
         """Like :meth:`subscribe`, but recovering from the publishers' caches: what was missed over a short
         outage (sequence gaps, and every ``recovery_period`` seconds a query for the latest) and, with
         ``history``, what was cached before this subscriber (or a late publisher) appeared."""
         sub = zenoh.ext.declare_advanced_subscriber(
-            self._session, keyexpr, self._to_loop(handler, _message),
+            self._session,
+            keyexpr,
+            self._to_loop(handler, _message),
             history=zenoh.ext.HistoryConfig(detect_late_publishers=True) if history else None,
             # the stubs say float; zenoh 1.10 wants a timedelta
             recovery=zenoh.ext.RecoveryConfig(periodic_queries=timedelta(seconds=recovery_period))  # type: ignore[call-arg, arg-type]
-            if recovery_period else zenoh.ext.RecoveryConfig(),  # type: ignore[call-arg]
+            if recovery_period
+            else zenoh.ext.RecoveryConfig(),  # type: ignore[call-arg]
             subscriber_detection=True,
         )
         self._declared.append(sub)
@@ -340,8 +352,14 @@ class Bus:
 
     # ------------------------------------------------------------------ queries
 
-    def queryable(self, keyexpr: str, handler: Callable[[zenoh.Query], Awaitable[None] | None],
-                  *, complete: bool = False, exact: bool = False) -> Declared:
+    def queryable(
+        self,
+        keyexpr: str,
+        handler: Callable[[zenoh.Query], Awaitable[None] | None],
+        *,
+        complete: bool = False,
+        exact: bool = False,
+    ) -> Declared:
         """Answer gets on ``keyexpr`` with ``handler(query)`` on the loop.
 
         The handler replies with ``query.reply(key, payload, encoding=...)``;
@@ -372,13 +390,31 @@ class Bus:
     def _reject_wildcard(self, keyexpr: str, query: zenoh.Query) -> None:
         asked = str(query.key_expr)
         self.rejected_wildcards[keyexpr] += 1
-        self._ratelog.warning(f"wildcard:{keyexpr}", "rejected a query on %.200s: %s answers exact keys only "
-                              "(%d refused so far)", asked, keyexpr, self.rejected_wildcards[keyexpr])
-        query.reply_err(json.dumps({"status": "rejected", "error": f"{asked[:200]} has a wildcard: {keyexpr} "
-                                    "answers queries on an exact key only"}))
+        self._ratelog.warning(
+            f"wildcard:{keyexpr}",
+            "rejected a query on %.200s: %s answers exact keys only (%d refused so far)",
+            asked,
+            keyexpr,
+            self.rejected_wildcards[keyexpr],
+        )
+        query.reply_err(
+            json.dumps(
+                {
+                    "status": "rejected",
+                    "error": f"{asked[:200]} has a wildcard: {keyexpr} answers queries on an exact key only",
+                }
+            )
+        )
 
-    async def get(self, selector: str, payload: bytes | str | None = None, *, timeout: float = 5.0,
-                  encoding: zenoh.Encoding | None = None, attachment: str | None = None) -> list[Message]:
+    async def get(
+        self,
+        selector: str,
+        payload: bytes | str | None = None,
+        *,
+        timeout: float = 5.0,
+        encoding: zenoh.Encoding | None = None,
+        attachment: str | None = None,
+    ) -> list[Message]:
         """Query ``selector``; returns every OK reply. Raises QueryError when every reply is an error."""
         kwargs: dict[str, Any] = {"timeout": timeout}
         if payload is not None:
@@ -394,8 +430,9 @@ class Bus:
             raise QueryError("; ".join(errs))
         return oks
 
-    def _replies(self, query: Callable[[zenoh.handlers.Callback[zenoh.Reply]], None],
-                 convert: Callable[[zenoh.Reply], T]) -> asyncio.Future[list[T]]:
+    def _replies(
+        self, query: Callable[[zenoh.handlers.Callback[zenoh.Reply]], None], convert: Callable[[zenoh.Reply], T]
+    ) -> asyncio.Future[list[T]]:
         """The replies of a query, converted on Zenoh's thread and handed to the loop when Zenoh ends
         the query (all answered, or its timeout): no thread waits for them."""
         loop = self._loop
@@ -422,8 +459,9 @@ class Bus:
         self._declared.append(token)
         return token
 
-    def watch_liveliness(self, keyexpr: str, handler: Callable[[str, bool], Awaitable[None] | None],
-                         *, history: bool = True) -> Declared:
+    def watch_liveliness(
+        self, keyexpr: str, handler: Callable[[str, bool], Awaitable[None] | None], *, history: bool = True
+    ) -> Declared:
         """Call ``handler(key, alive)`` on the loop as tokens matching ``keyexpr`` appear and vanish."""
 
         def convert(sample: zenoh.Sample) -> tuple[str, bool]:
@@ -438,6 +476,8 @@ class Bus:
     async def alive(self, keyexpr: str, *, timeout: float = 2.0) -> list[str]:
         """Keys of the liveliness tokens currently matching ``keyexpr``."""
         liveliness = self._session.liveliness()
-        keys = await self._replies(lambda handler: liveliness.get(keyexpr, handler, timeout=timeout),
-                                   lambda reply: str(reply.ok.key_expr) if reply.ok is not None else None)
+        keys = await self._replies(
+            lambda handler: liveliness.get(keyexpr, handler, timeout=timeout),
+            lambda reply: str(reply.ok.key_expr) if reply.ok is not None else None,
+        )
         return [k for k in keys if k is not None]

@@ -68,8 +68,12 @@ class HttpLimits(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
 
-    max_connections: int = Field(256, ge=1, le=65536, description="Connections open at once (keep it well under "
-                                                                  "the process's file-descriptor limit).")
+    max_connections: int = Field(
+        256,
+        ge=1,
+        le=65536,
+        description="Connections open at once (keep it well under the process's file-descriptor limit).",
+    )
     max_header_bytes: int = Field(16384, ge=1024, le=1 << 20, description="Largest request head (431 past it).")
     header_timeout: float = Field(10.0, gt=0, description="Seconds to send a whole request head.")
     body_timeout: float = Field(30.0, gt=0, description="Seconds to send a request body after its head.")
@@ -158,9 +162,19 @@ class _Conn:
 class HttpServer:
     """An HTTP/1.1 server around one request handler; see the module docstring."""
 
-    def __init__(self, handler: Handler, *, host: str = "127.0.0.1", port: int = 0, limits: HttpLimits | None = None,
-                 max_body: int = 1 << 20, ssl: ssl_module.SSLContext | None = None, name: str = "http",
-                 log: logging.Logger | None = None, log_interval: float = 10.0):
+    def __init__(
+        self,
+        handler: Handler,
+        *,
+        host: str = "127.0.0.1",
+        port: int = 0,
+        limits: HttpLimits | None = None,
+        max_body: int = 1 << 20,
+        ssl: ssl_module.SSLContext | None = None,
+        name: str = "http",
+        log: logging.Logger | None = None,
+        log_interval: float = 10.0,
+    ):
         self.handler = handler
         self.host = host
         self.port = port
@@ -171,7 +185,8 @@ class HttpServer:
         self.log = log or logging.getLogger(f"fleetmesh.http.{name}")
         self.ratelog = RateLimitedLog(self.log, log_interval)
         self.counts: dict[str, int] = dict.fromkeys(
-            ("accepted", "requests", "malformed", "timeouts", "evicted", "refused", "accept_errors", "errors"), 0)
+            ("accepted", "requests", "malformed", "timeouts", "evicted", "refused", "accept_errors", "errors"), 0
+        )
         self._sock: socket.socket | None = None
         self._acceptor: asyncio.Task[None] | None = None
         self._conns: set[_Conn] = set()
@@ -192,8 +207,9 @@ class HttpServer:
 
     async def start(self) -> int:
         """Listen; returns the port (useful with port 0). Raises OSError when the address is busy."""
-        infos = await asyncio.get_running_loop().getaddrinfo(self.host, self.port, type=socket.SOCK_STREAM,
-                                                             flags=socket.AI_PASSIVE)
+        infos = await asyncio.get_running_loop().getaddrinfo(
+            self.host, self.port, type=socket.SOCK_STREAM, flags=socket.AI_PASSIVE
+        )
         family, type_, proto, _, addr = infos[0]
         sock = socket.socket(family, type_, proto)
         try:
@@ -238,17 +254,23 @@ class HttpServer:
                 client, _ = await loop.sock_accept(sock)
             except OSError as exc:
                 self.counts["accept_errors"] += 1
-                self.ratelog.warning("accept", "%s endpoint cannot accept a connection: %s", self.name,
-                                     exc.strerror or exc)
+                self.ratelog.warning(
+                    "accept", "%s endpoint cannot accept a connection: %s", self.name, exc.strerror or exc
+                )
                 # out of descriptors: shed the longest idle connection so the next accept can succeed
                 shed = exc.errno in _RESOURCE_ERRNOS and self._evict("out of file descriptors")
                 await asyncio.sleep(0.01 if shed else _ACCEPT_PAUSE)
                 continue
             if len(self._conns) >= self.limits.max_connections and not self._evict(
-                    f"at its {self.limits.max_connections}-connection cap"):
+                f"at its {self.limits.max_connections}-connection cap"
+            ):
                 self.counts["refused"] += 1
-                self.ratelog.warning("full", "%s endpoint at its %d-connection cap with every connection busy: "
-                                     "closed a new one", self.name, self.limits.max_connections)
+                self.ratelog.warning(
+                    "full",
+                    "%s endpoint at its %d-connection cap with every connection busy: closed a new one",
+                    self.name,
+                    self.limits.max_connections,
+                )
                 client.close()
                 continue
             self.counts["accepted"] += 1
@@ -261,8 +283,9 @@ class HttpServer:
         exc = None if task.cancelled() else task.exception()
         if exc is not None:
             self.counts["errors"] += 1
-            self.ratelog.error("connection", "%s endpoint: a connection failed: %s: %s", self.name,
-                               type(exc).__name__, exc)
+            self.ratelog.error(
+                "connection", "%s endpoint: a connection failed: %s: %s", self.name, type(exc).__name__, exc
+            )
 
     def _evict(self, why: str) -> bool:
         """Close the connection that has waited longest for a request head; False when none waits."""
@@ -289,8 +312,7 @@ class HttpServer:
         except (OSError, TimeoutError) as exc:  # ssl.SSLError is an OSError
             client.close()
             self.counts["timeouts" if isinstance(exc, TimeoutError) else "malformed"] += 1
-            self.ratelog.warning("handshake", "%s endpoint: connection setup failed: %s", self.name,
-                                 type(exc).__name__)
+            self.ratelog.warning("handshake", "%s endpoint: connection setup failed: %s", self.name, type(exc).__name__)
             return
         except BaseException:
             client.close()
@@ -312,8 +334,11 @@ class HttpServer:
         protocol = asyncio.StreamReaderProtocol(reader, loop=loop)
         async with asyncio.timeout(self.limits.header_timeout):
             transport, _ = await loop.connect_accepted_socket(
-                lambda: protocol, client, ssl=self.ssl,
-                ssl_handshake_timeout=self.limits.header_timeout if self.ssl is not None else None)
+                lambda: protocol,
+                client,
+                ssl=self.ssl,
+                ssl_handshake_timeout=self.limits.header_timeout if self.ssl is not None else None,
+            )
         return reader, asyncio.StreamWriter(transport, protocol, reader, loop)
 
     # ------------------------------------------------------------------ one connection
@@ -330,8 +355,9 @@ class HttpServer:
             except h11.RemoteProtocolError as exc:
                 self.counts["malformed"] += 1
                 status = 431 if exc.error_status_hint == 431 else 400
-                self.ratelog.warning("malformed", "%s endpoint: malformed request from %s: %s", self.name,
-                                     _host(peer), exc)
+                self.ratelog.warning(
+                    "malformed", "%s endpoint: malformed request from %s: %s", self.name, _host(peer), exc
+                )
                 await self._send(h, writer, Response.error(status, f"malformed request: {exc}"), close=True)
                 return
             except _Timeout as exc:
@@ -353,8 +379,16 @@ class HttpServer:
                 return
             h.start_next_cycle()
 
-    async def _read_request(self, conn: _Conn, h: h11.Connection, reader: asyncio.StreamReader, writer: asyncio.StreamWriter,
-                            first: bool, peer: Any, peercert: Any) -> Request | None:
+    async def _read_request(
+        self,
+        conn: _Conn,
+        h: h11.Connection,
+        reader: asyncio.StreamReader,
+        writer: asyncio.StreamWriter,
+        first: bool,
+        peer: Any,
+        peercert: Any,
+    ) -> Request | None:
         limits = self.limits
         loop = asyncio.get_running_loop()
         started = False
@@ -386,8 +420,14 @@ class HttpServer:
                             raise HttpError(413, f"body over the {self.max_body}-byte limit")
                     elif isinstance(event, h11.EndOfMessage):
                         assert head is not None
-                        return Request(head.method.decode("ascii").upper(), head.target.decode("ascii", "replace"),
-                                       tuple(head.headers), bytes(body), peer, peercert)
+                        return Request(
+                            head.method.decode("ascii").upper(),
+                            head.target.decode("ascii", "replace"),
+                            tuple(head.headers),
+                            bytes(body),
+                            peer,
+                            peercert,
+                        )
                     elif isinstance(event, h11.ConnectionClosed):
                         if head is not None or started:
                             raise h11.RemoteProtocolError("connection closed in the middle of a request")
@@ -421,13 +461,21 @@ class HttpServer:
             return Response.error(exc.status, exc.message)
         except Exception:
             self.counts["errors"] += 1
-            if self.ratelog.error("handler", "%s endpoint: the handler failed on %s %s", self.name, req.method,
-                                  req.path[:100]):
+            if self.ratelog.error(
+                "handler", "%s endpoint: the handler failed on %s %s", self.name, req.method, req.path[:100]
+            ):
                 self.log.debug("handler traceback", exc_info=True)
             return Response.error(500, "internal error")
 
-    async def _send(self, h: h11.Connection, writer: asyncio.StreamWriter, response: Response, *,
-                    close: bool = False, head_only: bool = False) -> None:
+    async def _send(
+        self,
+        h: h11.Connection,
+        writer: asyncio.StreamWriter,
+        response: Response,
+        *,
+        close: bool = False,
+        head_only: bool = False,
+    ) -> None:
         if h.our_state not in (h11.IDLE, h11.SEND_RESPONSE):
             return
         headers = [("content-length", str(len(response.body)))]
@@ -457,5 +505,3 @@ def _reason(status: int) -> bytes:
 
 def _host(peer: Any) -> str:
     return str(peer[0]) if isinstance(peer, tuple) and peer else "?"
-
-

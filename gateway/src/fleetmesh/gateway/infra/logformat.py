@@ -43,6 +43,7 @@ TEXT_FORMAT = "%(asctime)s %(levelname)-7s %(name)s: %(message)s"
 _bound: contextvars.ContextVar[dict[str, str] | None] = contextvars.ContextVar("fleetmesh_log_fields", default=None)
 _LOGGER_FIELDS = {"fleetmesh.connector.": "connector", "fleetmesh.egress.": "platform"}
 
+
 def bind(**fields: str) -> None:
     """Add ``fields`` to every record logged from the current context (an asyncio task's, for its life)."""
     _bound.set({**(_bound.get() or {}), **fields})
@@ -64,8 +65,9 @@ class JsonFormatter(logging.Formatter):
     def format(self, record: logging.LogRecord) -> str:
         """The record as one line of JSON (newlines in the message or a traceback are escaped)."""
         line: dict[str, Any] = {
-            "time": datetime.fromtimestamp(record.created, UTC).isoformat(timespec="milliseconds")
-                    .replace("+00:00", "Z"),
+            "time": datetime.fromtimestamp(record.created, UTC)
+            .isoformat(timespec="milliseconds")
+            .replace("+00:00", "Z"),
             "level": record.levelname.lower(),
             "logger": record.name,
         }
@@ -90,7 +92,7 @@ class JsonFormatter(logging.Formatter):
 def _fields_from_name(logger: str) -> dict[str, str]:
     for prefix, name in _LOGGER_FIELDS.items():
         if logger.startswith(prefix):
-            return {name: logger[len(prefix):]}
+            return {name: logger[len(prefix) :]}
     return {}
 
 

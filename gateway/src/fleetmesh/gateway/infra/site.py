@@ -152,8 +152,13 @@ class SiteFrames:
 
     def _reject(self, key: str, why: str) -> None:
         self.rejected += 1
-        self._ratelog.warning(f"site:{why[:20]}", "ignoring the site registration at %.200s: %s (%d ignored so far)",
-                              key, why, self.rejected)
+        self._ratelog.warning(
+            f"site:{why[:20]}",
+            "ignoring the site registration at %.200s: %s (%d ignored so far)",
+            key,
+            why,
+            self.rejected,
+        )
 
     def update(self, reg: SiteRegistration) -> None:
         """Apply one registration (newer than what is held for that robot and site, or ignored)."""
@@ -216,7 +221,9 @@ class SiteFrames:
         reg = self._latest.get((site, command.fleet, command.robot_id))
         if reg is None or reg.status != RegistrationStatus.REGISTERED or reg.transform is None:
             why = reg.reason if reg is not None and reg.reason else "no registration yet"
-            return command, (f"{command.fleet}/{command.robot_id} is not registered in site {site!r} ({why}); "
-                             "a site move_to needs a verified transform")
+            return command, (
+                f"{command.fleet}/{command.robot_id} is not registered in site {site!r} ({why}); "
+                "a site move_to needs a verified transform"
+            )
         local = _pose_in(invert(reg.transform), action.pose, reg.map_id)
         return command.model_copy(update={"action": MoveTo(pose=local)}), None

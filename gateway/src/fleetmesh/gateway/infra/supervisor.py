@@ -40,8 +40,14 @@ async def supervise(
             if time.monotonic() - started > STABLE_AFTER:
                 pacing.reset()
             delay = pacing.next_delay()
-            log.error("%s crashed (%s: %s); restarting in %.1f s", name, type(exc).__name__, exc, delay,
-                      exc_info=log.isEnabledFor(logging.DEBUG))
+            log.error(
+                "%s crashed (%s: %s); restarting in %.1f s",
+                name,
+                type(exc).__name__,
+                exc,
+                delay,
+                exc_info=log.isEnabledFor(logging.DEBUG),
+            )
             if on_crash is not None:
                 on_crash(exc, delay)
             await asyncio.sleep(delay)

@@ -215,9 +215,16 @@ def _model_fields(model: type[BaseModel]) -> tuple[_Field, ...] | None:
     """Each field's name, converter (None: only its default can be proved), default and default factory;
     None for a model whose validators or aliases this cannot follow."""
     decorators = model.__pydantic_decorators__
-    if (decorators.validators or decorators.field_validators or decorators.root_validators
-            or decorators.model_validators or decorators.field_serializers or decorators.model_serializers
-            or decorators.computed_fields or model.model_config.get("extra") != "forbid"):
+    if (
+        decorators.validators
+        or decorators.field_validators
+        or decorators.root_validators
+        or decorators.model_validators
+        or decorators.field_serializers
+        or decorators.model_serializers
+        or decorators.computed_fields
+        or model.model_config.get("extra") != "forbid"
+    ):
         return None
     out: list[_Field] = []
     for name, info in model.model_fields.items():
@@ -320,16 +327,34 @@ class _Gen:
             if default is None:
                 emit(f"{inner}if {v} is None:")
                 emit(f"{inner}    pass")
-            if not self.value(info.annotation, list(info.metadata), conv, v, slot, inner, default is None,
-                              default is _NO and factory is None):
+            if not self.value(
+                info.annotation,
+                list(info.metadata),
+                conv,
+                v,
+                slot,
+                inner,
+                default is None,
+                default is _NO and factory is None,
+            ):
                 return False
             head = self.lines[first]  # the first branch opens the chain (no branch at all: refused when given)
-            self.lines[first] = (f"{inner}if True:" if head == f"{inner}else:"
-                                 else head.replace(f"{inner}elif ", f"{inner}if ", 1))
+            self.lines[first] = (
+                f"{inner}if True:" if head == f"{inner}else:" else head.replace(f"{inner}elif ", f"{inner}if ", 1)
+            )
         return True
 
-    def value(self, annotation: Any, metadata: list[Any], conv: Convert | None, v: str, slot: str,
-              pad: str, none_handled: bool, required: bool) -> bool:
+    def value(
+        self,
+        annotation: Any,
+        metadata: list[Any],
+        conv: Convert | None,
+        v: str,
+        slot: str,
+        pad: str,
+        none_handled: bool,
+        required: bool,
+    ) -> bool:
         """The ``elif`` branches that write a present ``v`` to ``slot`` (the last one: return _NO)."""
         emit = self.lines.append
         inner, nullable = _strip_optional(annotation)
@@ -398,8 +423,10 @@ class _Gen:
             emit(f"{pad}        {t} = type({x})")
             emit(f"{pad}        if type({key}) is not str:")
             emit(f"{pad}            return _NO")
-            emit(f"{pad}        if {t} is str or {t} is bool or ({t} is float and {x} - {x} == 0.0)"
-                 f" or ({t} is int and {_INT_LOW} <= {x} <= {_INT_HIGH}):")
+            emit(
+                f"{pad}        if {t} is str or {t} is bool or ({t} is float and {x} - {x} == 0.0)"
+                f" or ({t} is int and {_INT_LOW} <= {x} <= {_INT_HIGH}):"
+            )
             emit(f"{pad}            continue")
             emit(f"{pad}        return _NO")
             emit(f"{pad}    {slot} = {v}")

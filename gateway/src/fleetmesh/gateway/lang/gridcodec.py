@@ -58,7 +58,8 @@ __all__ = [
 ]
 
 GRID_TARGETS = frozenset(
-    {"data", "resolution", "origin.x", "origin.y", "origin.theta", "map_id", "stamp", "width", "height"})
+    {"data", "resolution", "origin.x", "origin.y", "origin.theta", "map_id", "stamp", "width", "height"}
+)
 """The fields a map's ``fields`` mapping may fill."""
 
 MAX_PIXELS = 25_000_000
@@ -81,12 +82,15 @@ class ImageOptions(StrictModel):
     """How image pixels become cells, as in a ROS ``map_server`` YAML."""
 
     mode: Literal["trinary", "scale", "raw"] = Field(
-        "trinary", description="trinary: free/occupied/unknown; scale: grey levels between the thresholds "
-                               "become probabilities; raw: the grey value is the cell (above 100: unknown).")
+        "trinary",
+        description="trinary: free/occupied/unknown; scale: grey levels between the thresholds "
+        "become probabilities; raw: the grey value is the cell (above 100: unknown).",
+    )
     negate: bool = Field(False, description="White is occupied instead of free.")
     occupied_thresh: float = Field(0.65, ge=0, le=1, description="Occupancy above this is occupied.")
-    free_thresh: float = Field(0.196, ge=0, le=1, description="Occupancy below this is free (map_saver's "
-                                                              "0.196 keeps its grey 205 unknown).")
+    free_thresh: float = Field(
+        0.196, ge=0, le=1, description="Occupancy below this is free (map_saver's 0.196 keeps its grey 205 unknown)."
+    )
 
     @model_validator(mode="after")
     def _ordered(self) -> ImageOptions:
@@ -99,12 +103,16 @@ class GridFormat(StrictModel):
     """Where a map document holds its grid and how the grid is encoded (base of every ``map:`` section)."""
 
     fields: MappingSpec = Field(
-        ..., description="Mapping of the map document: data, resolution, origin.x/y/theta, and optionally "
-                         "map_id, stamp, width, height.")
+        ...,
+        description="Mapping of the map document: data, resolution, origin.x/y/theta, and optionally "
+        "map_id, stamp, width, height.",
+    )
     format: Literal["auto", "image", "cells"] = Field(
-        "auto", description="image: base64 PNG or PGM; cells: a JSON array; auto: by the value's type.")
+        "auto", description="image: base64 PNG or PGM; cells: a JSON array; auto: by the value's type."
+    )
     rows: Literal["bottom_up", "top_down"] = Field(
-        "bottom_up", description="Order of a cell array's rows: bottom_up (ROS) or top_down (image order).")
+        "bottom_up", description="Order of a cell array's rows: bottom_up (ROS) or top_down (image order)."
+    )
     image: ImageOptions = Field(default_factory=ImageOptions, description="How image pixels become cells.")
     max_pixels: int = Field(MAX_PIXELS, ge=1, le=400_000_000, description="Larger maps are rejected, cells.")
 
@@ -222,8 +230,9 @@ def _decode_cells(data: list[Any], width: int | None, height: int | None, rows: 
     except (ValueError, TypeError, OverflowError) as exc:
         raise MapError("map_cells", f"the cells are not a rectangular array of integers: {exc}"[:300]) from None
     if arr.dtype.kind not in "iu" or arr.size == 0:
-        raise MapError("map_cells", f"the cells must be integers -1..100 (got {arr.dtype.name} values)"
-                       if arr.size else "no cells")
+        raise MapError(
+            "map_cells", f"the cells must be integers -1..100 (got {arr.dtype.name} values)" if arr.size else "no cells"
+        )
     if arr.ndim == 1:
         if width is None or height is None:
             raise MapError("map_size", "a flat cell array needs width and height")
@@ -291,8 +300,11 @@ class GridDecoder:
         resolution = _number(fields, "resolution")
         if resolution <= 0:
             raise MapError("map_fields", f"resolution must be positive, got {fields['resolution']!r}")
-        origin = Pose(x=_number(fields, "origin.x", 0.0), y=_number(fields, "origin.y", 0.0),
-                      theta=_number(fields, "origin.theta", 0.0))
+        origin = Pose(
+            x=_number(fields, "origin.x", 0.0),
+            y=_number(fields, "origin.y", 0.0),
+            theta=_number(fields, "origin.theta", 0.0),
+        )
         width, height = _size(fields, "width"), _size(fields, "height")
         data = fields.get("data")
         kind = spec.format
@@ -309,5 +321,13 @@ class GridDecoder:
         h, w = cells.shape
         if (width is not None and width != w) or (height is not None and height != h):
             raise MapError("map_size", f"the map says {width}x{height} cells but holds {w}x{h}")
-        return OccupancyGrid.from_cells(cells.tobytes(), map_id=map_id[:200], robot_id=robot_id, fleet=fleet,
-                                        resolution=resolution, origin=origin, width=w, height=h)
+        return OccupancyGrid.from_cells(
+            cells.tobytes(),
+            map_id=map_id[:200],
+            robot_id=robot_id,
+            fleet=fleet,
+            resolution=resolution,
+            origin=origin,
+            width=w,
+            height=h,
+        )

@@ -131,8 +131,11 @@ class MappingError(ValueError):
         """The error of a schema validation that failed: its first problem, or its first non-finite number."""
         errors = exc.errors()
         # a NaN or an infinity, or an integer too large for any float
-        non_finite = [e for e in errors if "finite number" in e["msg"]
-                      or (e["type"] == "float_type" and type(e.get("input")) is int)]
+        non_finite = [
+            e
+            for e in errors
+            if "finite number" in e["msg"] or (e["type"] == "float_type" and type(e.get("input")) is int)
+        ]
         err = (non_finite or errors)[0]
         loc = ".".join(str(p) for p in err["loc"])
         text = f"{loc}: {err['msg']}" if loc else err["msg"]
@@ -232,9 +235,12 @@ class FieldSpec(BaseModel):
     default: Any = Field(None, description="Value when the path is missing or the value unmapped.")
     optional: bool = Field(False, description="Leave the field out when missing, instead of rejecting the message.")
     each: MappingSpec | None = Field(None, description="Mapping applied to every item of a list.")
-    first: list[Case] | None = Field(None, description="Cases tried in order; the first whose 'when' holds gives the value.")
+    first: list[Case] | None = Field(
+        None, description="Cases tried in order; the first whose 'when' holds gives the value."
+    )
     items: list[Entry] | None = Field(
-        None, description="A list of mapped entries over the whole document; those whose 'when' holds are kept.")
+        None, description="A list of mapped entries over the whole document; those whose 'when' holds are kept."
+    )
 
     @model_validator(mode="before")
     @classmethod
@@ -264,12 +270,22 @@ class FieldSpec(BaseModel):
 
     @model_validator(mode="after")
     def _one_source(self) -> FieldSpec:
-        sources = ((self.path is not None) + ("const" in self.model_fields_set) + (self.first is not None)
-                   + (self.items is not None))
+        sources = (
+            (self.path is not None)
+            + ("const" in self.model_fields_set)
+            + (self.first is not None)
+            + (self.items is not None)
+        )
         if sources != 1:
             raise ValueError("give exactly one of 'path', 'const', 'first' or 'items'")
-        processed = (self.map is not None or self.each is not None or self.type is not None
-                     or self.scale is not None or self.offset is not None or self.unit)
+        processed = (
+            self.map is not None
+            or self.each is not None
+            or self.type is not None
+            or self.scale is not None
+            or self.offset is not None
+            or self.unit
+        )
         if self.first is not None and processed:
             raise ValueError("with 'first', put 'map', 'each', 'type', 'scale', 'offset' and 'unit' in its cases")
         if self.items is not None and processed:
@@ -394,8 +410,9 @@ def _compile_post(target: str, spec: FieldSpec) -> Callable[[Any, Mapping[str, A
         except (TypeError, ValueError) as exc:
             raise MappingError(f"{target}: {_preview(raw)} at {path!r} is not a number") from exc
         except OverflowError as exc:
-            raise MappingError(f"{target}: {_preview(raw)} at {path!r} is too large for a number",
-                               "non_finite") from exc
+            raise MappingError(
+                f"{target}: {_preview(raw)} at {path!r} is too large for a number", "non_finite"
+            ) from exc
         return raw
 
     return post
@@ -413,8 +430,7 @@ def _compile_condition(cond: Condition) -> Callable[[Any, Mapping[str, Any]], bo
         return lambda doc, ctx: (v := get(doc, ctx)) is not _MISSING and v is not None and _key_text(v) in within
     if cond.not_in is not None:
         outside = frozenset(_key_text(x) for x in cond.not_in)
-        return lambda doc, ctx: (
-            (v := get(doc, ctx)) is not _MISSING and v is not None and _key_text(v) not in outside)
+        return lambda doc, ctx: (v := get(doc, ctx)) is not _MISSING and v is not None and _key_text(v) not in outside
     if cond.any is not None:
         item_holds = _compile_condition(cond.any)
         return lambda doc, ctx: isinstance(v := get(doc, ctx), list) and any(item_holds(i, ctx) for i in v)
@@ -445,8 +461,9 @@ def _compile_first(target: str, cases: list[Case]) -> Callable[[Any, Mapping[str
 
 def _compile_items(entries: list[Entry]) -> Callable[[Any, Mapping[str, Any]], list[dict[str, Any]]]:
     """``value(doc, ctx)``: the mapped entries whose conditions hold, in order."""
-    compiled = [(tuple(_compile_condition(w) for w in entry.when or ()), compile_mapping(entry.fields))
-                for entry in entries]
+    compiled = [
+        (tuple(_compile_condition(w) for w in entry.when or ()), compile_mapping(entry.fields)) for entry in entries
+    ]
 
     def items(doc: Any, ctx: Mapping[str, Any]) -> list[dict[str, Any]]:
         return [fields(doc, ctx) for tests, fields in compiled if all(t(doc, ctx) for t in tests)]
@@ -479,9 +496,13 @@ def _generate(specs: dict[str, FieldSpec]) -> Callable[[Any, Mapping[str, Any]],
         slot = f"{holder}[{parts[-1]!r}]"
         if spec.first is not None:
             env[f"f{i}"] = _compile_first(target, spec.first)
-            lines += [f"    raw = f{i}(doc, ctx)", "    if raw is None or raw is _M:",
-                      _when_missing(env, i, spec, slot, f"{target}: no case of 'first' holds"),
-                      "    else:", f"        {slot} = raw"]
+            lines += [
+                f"    raw = f{i}(doc, ctx)",
+                "    if raw is None or raw is _M:",
+                _when_missing(env, i, spec, slot, f"{target}: no case of 'first' holds"),
+                "    else:",
+                f"        {slot} = raw",
+            ]
             continue
         if spec.items is not None:
             env[f"l{i}"] = _compile_items(spec.items)
@@ -494,9 +515,14 @@ def _generate(specs: dict[str, FieldSpec]) -> Callable[[Any, Mapping[str, Any]],
         from_context, steps = _parse_path(spec.path)
         env[f"g{i}"] = compile_path(spec.path)
         subscript = ("ctx" if from_context else "doc") + "".join(f"[{step!r}]" for step in steps)
-        lines += ["    try:", f"        raw = {subscript}", "    except (KeyError, IndexError, TypeError):",
-                  f"        raw = g{i}(doc, ctx)", "    if raw is None or raw is _M:",
-                  _when_missing(env, i, spec, slot, f"{target}: missing {spec.path!r}")]
+        lines += [
+            "    try:",
+            f"        raw = {subscript}",
+            "    except (KeyError, IndexError, TypeError):",
+            f"        raw = g{i}(doc, ctx)",
+            "    if raw is None or raw is _M:",
+            _when_missing(env, i, spec, slot, f"{target}: missing {spec.path!r}"),
+        ]
         plain = spec.map is None and spec.each is None and spec.type is None
         expr, consts = _scaling(spec, i)
         if plain and not consts:
@@ -506,9 +532,13 @@ def _generate(specs: dict[str, FieldSpec]) -> Callable[[Any, Mapping[str, Any]],
         if plain:
             env.update(consts)
             env[f"big{i}"] = f"{target}: the value at {spec.path!r} is too large for a number"
-            lines += ["    elif type(raw) is float or type(raw) is int:", "        try:", f"            {slot} = {expr}",
-                      "        except OverflowError:",  # an int past any float: free unless raised
-                      f"            raise _E(big{i}, 'non_finite') from None"]
+            lines += [
+                "    elif type(raw) is float or type(raw) is int:",
+                "        try:",
+                f"            {slot} = {expr}",
+                "        except OverflowError:",  # an int past any float: free unless raised
+                f"            raise _E(big{i}, 'non_finite') from None",
+            ]
         # the other common cases inlined, the rest (and every error) left to the helper: a text found in
         # the map (a text is its own key text), a text that reads as a number (what a regex group holds)
         if spec.map is not None:
@@ -516,9 +546,15 @@ def _generate(specs: dict[str, FieldSpec]) -> Callable[[Any, Mapping[str, Any]],
             lines += [f"    elif type(raw) is str and raw in vm{i}:", f"        {slot} = vm{i}[raw]"]
         elif spec.each is None and spec.type in (None, "float"):
             env.update(consts)
-            lines += ["    elif type(raw) is str:", "        try:", "            raw = float(raw)",
-                      "        except ValueError:", f"            {slot} = p{i}(raw, ctx)",
-                      "        else:", f"            {slot} = {expr}"]
+            lines += [
+                "    elif type(raw) is str:",
+                "        try:",
+                "            raw = float(raw)",
+                "        except ValueError:",
+                f"            {slot} = p{i}(raw, ctx)",
+                "        else:",
+                f"            {slot} = {expr}",
+            ]
         lines += ["    else:", f"        {slot} = p{i}(raw, ctx)"]
     prologue = [f"    {name} = {{}}" for name in containers.values()]
     epilogue = []
@@ -699,7 +735,6 @@ class Template:
         return f"Template({self.source!r})"
 
 
-
 class RegexTemplate:
     """A regex holding ``${path|filter}`` fields of the template language: the text around the fields
     is a regex, the values filled in are matched literally (for a reply that echoes a command's value)."""
@@ -717,4 +752,3 @@ class RegexTemplate:
 
     def __repr__(self) -> str:
         return f"RegexTemplate({self.source!r})"
-

@@ -77,8 +77,7 @@ class TelemetryNormalizer:
     def __bool__(self) -> bool:
         return bool(self._streams)
 
-    def __call__(self, doc: Any, ctx: Mapping[str, Any], *, robot_id: str,
-                 fleet: str) -> list[EncodedTelemetry]:
+    def __call__(self, doc: Any, ctx: Mapping[str, Any], *, robot_id: str, fleet: str) -> list[EncodedTelemetry]:
         out = []
         for name, mapping, symbols in self._streams:
             # a reading without a value (a null default) is left out: on the bus, where None fields are
@@ -96,9 +95,17 @@ class TelemetryNormalizer:
                 continue
             if plain:  # every value valid by construction (names and units are the config's texts)
                 try:
-                    data = orjson.dumps({"schema_version": SCHEMA_VERSION, "robot_id": robot_id, "fleet": fleet,
-                                         "name": name, "timestamp": utcnow(), "readings": readings},
-                                        option=orjson.OPT_UTC_Z)
+                    data = orjson.dumps(
+                        {
+                            "schema_version": SCHEMA_VERSION,
+                            "robot_id": robot_id,
+                            "fleet": fleet,
+                            "name": name,
+                            "timestamp": utcnow(),
+                            "readings": readings,
+                        },
+                        option=orjson.OPT_UTC_Z,
+                    )
                 except orjson.JSONEncodeError:  # a lone surrogate: the model's way
                     pass
                 else:
@@ -106,8 +113,7 @@ class TelemetryNormalizer:
                     continue
             _refuse_non_finite(name, readings)
             try:  # one validation per message, not one model per reading
-                model = _validate_telemetry({"robot_id": robot_id, "fleet": fleet, "name": name,
-                                             "readings": readings})
+                model = _validate_telemetry({"robot_id": robot_id, "fleet": fleet, "name": name, "readings": readings})
             except ValidationError as exc:
                 raise MappingError.invalid(exc, f"telemetry {name}") from None
             out.append(EncodedTelemetry.of_telemetry(model))
@@ -125,5 +131,6 @@ def _refuse_non_finite(name: str, readings: list[dict[str, Any]]) -> None:
         if type(value) not in _PLAIN:
             return
         if type(value) is float and not math.isfinite(value):
-            raise MappingError(f"telemetry {name}: readings.{i}.value: {r['name']} is {value}, not a finite number",
-                               "non_finite")
+            raise MappingError(
+                f"telemetry {name}: readings.{i}.value: {r['name']} is {value}, not a finite number", "non_finite"
+            )

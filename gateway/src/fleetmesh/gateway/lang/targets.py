@@ -34,11 +34,17 @@ def located_error(errors: list[Problem], title: str = "config") -> ValidationErr
     Raised from a validator, pydantic prefixes each location with the model's
     own path, so ``load_config`` can point at the offending key's YAML line.
     """
-    return ValidationError.from_exception_data(title, [
-        InitErrorDetails(type=PydanticCustomError("value_error", message.replace("{", "{{").replace("}", "}}")),
-                         loc=loc, input=value)
-        for loc, message, value in errors
-    ])
+    return ValidationError.from_exception_data(
+        title,
+        [
+            InitErrorDetails(
+                type=PydanticCustomError("value_error", message.replace("{", "{{").replace("}", "}}")),
+                loc=loc,
+                input=value,
+            )
+            for loc, message, value in errors
+        ],
+    )
 
 
 _FREE = object()  # a node below which any key is accepted (a free-form dict, Any)
@@ -80,8 +86,10 @@ def _walk(target: str, model: type[BaseModel]) -> tuple[Any, str | None]:
         if node is _FREE:
             return _FREE, None
         if isinstance(node, tuple):
-            return None, (f"{'.'.join(done)} is a list: map its items with 'each' (over a source list) "
-                          "or 'items' (entries over the document)")
+            return None, (
+                f"{'.'.join(done)} is a list: map its items with 'each' (over a source list) "
+                "or 'items' (entries over the document)"
+            )
         if node is _LEAF:
             return None, f"{'.'.join(done)} is a single value, it has no field {part!r}"
         names = _names(node)
@@ -89,15 +97,13 @@ def _walk(target: str, model: type[BaseModel]) -> tuple[Any, str | None]:
             where = f" of {'.'.join(done)}" if done else ""
             close = difflib.get_close_matches(part, names, n=1)
             hint = f"; did you mean {'.'.join([*done, close[0]])!r}?" if close else ""
-            return None, (f"no field {part!r}{where} in {node.__name__} (known: {', '.join(node.model_fields)})"
-                          f"{hint}")
+            return None, (f"no field {part!r}{where} in {node.__name__} (known: {', '.join(node.model_fields)}){hint}")
         node = _node(names[part])
         done.append(part)
     return node, None
 
 
-def target_problems(specs: Mapping[str, FieldSpec], model: type[BaseModel],
-                    loc: tuple[Any, ...] = ()) -> list[Problem]:
+def target_problems(specs: Mapping[str, FieldSpec], model: type[BaseModel], loc: tuple[Any, ...] = ()) -> list[Problem]:
     """Every target of ``specs`` that names no field of ``model``, at ``(*loc, target)``; nested mappings
     (``each``, ``first`` cases, ``items`` entries) are checked against the model of the list's items."""
     problems: list[Problem] = []

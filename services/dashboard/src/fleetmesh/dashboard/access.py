@@ -53,8 +53,14 @@ class BusAccess:
     """A platform on the bus by id and secret; read-only (offers no commands) when told so, by default
     when no platform is named."""
 
-    def __init__(self, bus: Bus, platform: str | None = None, token: str | None = None,
-                 read_only: bool | None = None, timeout: float = 60.0):
+    def __init__(
+        self,
+        bus: Bus,
+        platform: str | None = None,
+        token: str | None = None,
+        read_only: bool | None = None,
+        timeout: float = 60.0,
+    ):
         self.platform = platform
         self.read_only = platform is None if read_only is None else read_only
         self.timeout = timeout
@@ -71,8 +77,9 @@ class BusAccess:
         return not self.read_only
 
     async def send(self, command: Command) -> CommandReply:
-        return await self._client.send(command.fleet, command.robot_id, command.action, timeout=self.timeout,
-                                       command_id=command.id)
+        return await self._client.send(
+            command.fleet, command.robot_id, command.action, timeout=self.timeout, command_id=command.id
+        )
 
 
 class PlatformAccess:

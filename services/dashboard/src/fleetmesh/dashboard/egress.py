@@ -46,15 +46,23 @@ class DashboardConfig(EgressConfig):
     buffer: BufferConfig = Field(default_factory=BufferConfig, description="Not used: the dashboard keeps no buffer.")
     backoff: BackoffConfig = Field(default_factory=BackoffConfig, description="Not used.")
     listen: str = Field("127.0.0.1:8080", description="host:port of the page (loopback by default; port 0: any).")
-    site: str = Field("site", pattern=r"^[A-Za-z0-9_][A-Za-z0-9_.-]*$",
-                      description="The site frame drawn: robots appear at their site_pose in it.")
+    site: str = Field(
+        "site",
+        pattern=r"^[A-Za-z0-9_][A-Za-z0-9_.-]*$",
+        description="The site frame drawn: robots appear at their site_pose in it.",
+    )
     map_key: str | None = Field(
-        None, description="An OccupancyGrid key in the site frame to draw (e.g. a floor plan, or "
-                          "fleetmesh/service/mapmerge/map when that is the site frame); default: every "
-                          "registered robot's own map, placed by its registration.")
+        None,
+        description="An OccupancyGrid key in the site frame to draw (e.g. a floor plan, or "
+        "fleetmesh/service/mapmerge/map when that is the site frame); default: every "
+        "registered robot's own map, placed by its registration.",
+    )
     title: str = Field("fleetmesh dashboard", max_length=200, description="The page's title.")
-    tls: ServerTls | None = Field(None, description="Serve the page over HTTPS (certificate, key, optional "
-                                                    "client certificates), as the gateway's other endpoints.")
+    tls: ServerTls | None = Field(
+        None,
+        description="Serve the page over HTTPS (certificate, key, optional "
+        "client certificates), as the gateway's other endpoints.",
+    )
 
     @field_validator("listen")
     @classmethod
@@ -72,10 +80,16 @@ class DashboardEgress(Egress):
     def __init__(self, platform: PlatformConfig, config: EgressConfig, context: EgressContext):
         super().__init__(platform, config, context)
         cfg: DashboardConfig = config  # type: ignore[assignment]
-        self.dashboard = Dashboard(context.bus, PlatformAccess(context), site=cfg.site, map_key=cfg.map_key,
-                                   listen=cfg.listen, title=cfg.title,
-                                   log_interval=context.log_interval,
-                                   tls=cfg.tls.context() if cfg.tls else None)
+        self.dashboard = Dashboard(
+            context.bus,
+            PlatformAccess(context),
+            site=cfg.site,
+            map_key=cfg.map_key,
+            listen=cfg.listen,
+            title=cfg.title,
+            log_interval=context.log_interval,
+            tls=cfg.tls.context() if cfg.tls else None,
+        )
 
     async def start(self) -> None:
         url = await self.dashboard.start()
@@ -85,5 +99,9 @@ class DashboardEgress(Egress):
         await self.dashboard.close()
 
     def stats(self) -> dict[str, Any]:
-        return {"type": self.type_name, "connected": self.connected, "url": self.dashboard.url,
-                **self.dashboard.stats()}
+        return {
+            "type": self.type_name,
+            "connected": self.connected,
+            "url": self.dashboard.url,
+            **self.dashboard.stats(),
+        }

@@ -24,9 +24,11 @@ def fleetmesh_cli_commands(subparsers: argparse._SubParsersAction) -> None:  # t
     from fleetmesh.dashboard import cli
 
     p = subparsers.add_parser(
-        "dashboard", help="web dashboard of the robots on a bus",
+        "dashboard",
+        help="web dashboard of the robots on a bus",
         description="Serve the web dashboard of a bus: the site map with every robot at its site pose, the robot "
-                    "table, telemetry, counters; a click on the map sends a site move_to as --platform. "
-                    "Read-only without --platform. See docs/dashboard.md.")
+        "table, telemetry, counters; a click on the map sends a site move_to as --platform. "
+        "Read-only without --platform. See docs/dashboard.md.",
+    )
     cli.add_arguments(p)
     p.set_defaults(func=cli.run)

@@ -59,8 +59,11 @@ START_TIMEOUT = 2.0
 """Seconds each start-up read of the gateways' last-value caches may take."""
 LIMITS = HttpLimits(max_connections=64, idle_timeout=30.0)
 """A few browsers: few connections, idle ones kept 30 s."""
-_TYPES = {".html": "text/html; charset=utf-8", ".js": "text/javascript; charset=utf-8",
-          ".css": "text/css; charset=utf-8"}
+_TYPES = {
+    ".html": "text/html; charset=utf-8",
+    ".js": "text/javascript; charset=utf-8",
+    ".css": "text/css; charset=utf-8",
+}
 _NO_STORE = (("cache-control", "no-store"),)
 
 
@@ -83,8 +86,11 @@ def _is_loopback(host: str) -> bool:
 
 def _static() -> dict[str, tuple[bytes, str]]:
     folder = files("fleetmesh.dashboard") / "static"
-    return {f.name: (f.read_bytes(), _TYPES[ext]) for f in folder.iterdir()
-            if (ext := f.name[f.name.rfind("."):]) in _TYPES}
+    return {
+        f.name: (f.read_bytes(), _TYPES[ext])
+        for f in folder.iterdir()
+        if (ext := f.name[f.name.rfind(".") :]) in _TYPES
+    }
 
 
 class Dashboard:
@@ -93,10 +99,19 @@ class Dashboard:
     ``notes`` adds panels to the page: a callable returning ``{title: [lines]}`` (the demo's script).
     """
 
-    def __init__(self, bus: Bus, access: Access, *, site: str = "site", map_key: str | None = None,
-                 listen: str = "127.0.0.1:8080", title: str = "fleetmesh dashboard",
-                 notes: Callable[[], dict[str, list[str]]] | None = None, log_interval: float = 10.0,
-                 tls: ssl.SSLContext | None = None):
+    def __init__(
+        self,
+        bus: Bus,
+        access: Access,
+        *,
+        site: str = "site",
+        map_key: str | None = None,
+        listen: str = "127.0.0.1:8080",
+        title: str = "fleetmesh dashboard",
+        notes: Callable[[], dict[str, list[str]]] | None = None,
+        log_interval: float = 10.0,
+        tls: ssl.SSLContext | None = None,
+    ):
         self.bus = bus
         self.tls = tls
         self.access = access
@@ -119,12 +134,19 @@ class Dashboard:
     async def start(self) -> str:
         """Follow the bus, read what the gateways hold already, listen; returns the page's URL."""
         if not _is_loopback(self.host):
-            log.warning("dashboard listens on %s, beyond loopback: anyone who reaches it acts as platform %s",
-                        self.host, self.access.platform or "(none)")
+            log.warning(
+                "dashboard listens on %s, beyond loopback: anyone who reaches it acts as platform %s",
+                self.host,
+                self.access.platform or "(none)",
+            )
         v, bus = self.view, self.bus
-        follow = [(keys.ALL_STATES, v.on_state), (keys.ALL_PRESENCE, v.on_presence),
-                  (keys.ALL_TELEMETRY, v.on_telemetry), (keys.ALL_MAPS, v.on_robot_map),
-                  (keys.ALL_REGISTRATIONS, v.on_registration)]
+        follow = [
+            (keys.ALL_STATES, v.on_state),
+            (keys.ALL_PRESENCE, v.on_presence),
+            (keys.ALL_TELEMETRY, v.on_telemetry),
+            (keys.ALL_MAPS, v.on_robot_map),
+            (keys.ALL_REGISTRATIONS, v.on_registration),
+        ]
         if v.map_key is not None:
             follow.append((v.map_key, v.on_background))
         for expr, handler in follow:
@@ -134,14 +156,27 @@ class Dashboard:
         await asyncio.gather(*(self._catch_up(expr, handler) for expr, handler in follow))
         self._spawn(self._poll_stats(), "stats")
         self._spawn(self._compose(), "site map")
-        self._server = HttpServer(self.handle, host=self.host, port=self.port, limits=LIMITS, max_body=4096,
-                                  name="dashboard", log_interval=self.log_interval, ssl=self.tls)
+        self._server = HttpServer(
+            self.handle,
+            host=self.host,
+            port=self.port,
+            limits=LIMITS,
+            max_body=4096,
+            name="dashboard",
+            log_interval=self.log_interval,
+            ssl=self.tls,
+        )
         bound = await self._server.start()
         shown = f"[{self.host}]" if ":" in self.host else self.host
         self.url = f"{'https' if self.tls else 'http'}://{shown}:{bound}/"
         self.port = bound
-        log.info("dashboard for site %s at %s (platform %s, %s)", v.site, self.url, self.access.platform or "-",
-                 "commands" if self.access.commands else "read-only")
+        log.info(
+            "dashboard for site %s at %s (platform %s, %s)",
+            v.site,
+            self.url,
+            self.access.platform or "-",
+            "commands" if self.access.commands else "read-only",
+        )
         return self.url
 
     async def _catch_up(self, expr: str, handler: Callable[[Any], None]) -> None:
@@ -191,8 +226,11 @@ class Dashboard:
 
     def stats(self) -> dict[str, Any]:
         """JSON-ready counters: commands sent, refused, busy; bad messages; the HTTP server's."""
-        return {**self.counts, "rejected_messages": dict(self.view.rejected),
-                "http": self._server.stats() if self._server is not None else {}}
+        return {
+            **self.counts,
+            "rejected_messages": dict(self.view.rejected),
+            "http": self._server.stats() if self._server is not None else {},
+        }
 
     # ------------------------------------------------------------------ HTTP
 
@@ -228,8 +266,14 @@ class Dashboard:
     def page_view(self) -> dict[str, Any]:
         """The view as the page gets it: the fleet, who the page acts as, and the notes."""
         doc = self.view.snapshot(self.access.may_command)
-        doc.update(title=self.title, platform=self.access.platform, commands=self.access.commands,
-                   notes=self.notes() if self.notes is not None else {}, dashboard=self.stats(), now=time.time())
+        doc.update(
+            title=self.title,
+            platform=self.access.platform,
+            commands=self.access.commands,
+            notes=self.notes() if self.notes is not None else {},
+            dashboard=self.stats(),
+            now=time.time(),
+        )
         return doc
 
     # ------------------------------------------------------------------ commands
@@ -260,16 +304,32 @@ class Dashboard:
             return self._refuse(403, f"platform {self.access.platform or '-'} may not command {fleet}/{robot_id}")
         state = self.view.table.states.get((fleet, robot_id))
         if state is None or self.view.site_pose(state) is None:
-            return self._refuse(409, f"{fleet}/{robot_id} has no pose in site {self.view.site!r}: "
-                                     f"{self.view.why_unplaced((fleet, robot_id), state)}")
+            return self._refuse(
+                409,
+                f"{fleet}/{robot_id} has no pose in site {self.view.site!r}: "
+                f"{self.view.why_unplaced((fleet, robot_id), state)}",
+            )
         if self._pending >= MAX_PENDING:
             self.counts["busy"] += 1
             return Response.error(429, f"{MAX_PENDING} commands are in flight already")
-        command = Command(id=uuid.uuid4().hex[:12], fleet=fleet, robot_id=robot_id, issuer=self.access.platform,
-                          action=MoveTo(pose=Pose(x=x, y=y, theta=theta, frame_id=self.view.site)))
-        record = {"id": command.id, "fleet": fleet, "robot_id": robot_id, "action": "move_to",
-                  "target": {"x": x, "y": y, "theta": theta, "frame_id": self.view.site},
-                  "status": "sent", "message": "", "sent": time.time(), "replied": None}
+        command = Command(
+            id=uuid.uuid4().hex[:12],
+            fleet=fleet,
+            robot_id=robot_id,
+            issuer=self.access.platform,
+            action=MoveTo(pose=Pose(x=x, y=y, theta=theta, frame_id=self.view.site)),
+        )
+        record = {
+            "id": command.id,
+            "fleet": fleet,
+            "robot_id": robot_id,
+            "action": "move_to",
+            "target": {"x": x, "y": y, "theta": theta, "frame_id": self.view.site},
+            "status": "sent",
+            "message": "",
+            "sent": time.time(),
+            "replied": None,
+        }
         self.view.on_reply(record, None)
         self.counts["sent"] += 1
         self._pending += 1
@@ -280,8 +340,13 @@ class Dashboard:
         try:
             reply = await self.access.send(command)
         except Exception as exc:  # the reply says what went wrong; the dashboard goes on
-            reply = CommandReply(id=command.id, robot_id=command.robot_id, fleet=command.fleet,
-                                 status=CommandStatus.FAILED, message=f"{type(exc).__name__}: {exc}")
+            reply = CommandReply(
+                id=command.id,
+                robot_id=command.robot_id,
+                fleet=command.fleet,
+                status=CommandStatus.FAILED,
+                message=f"{type(exc).__name__}: {exc}",
+            )
         finally:
             self._pending -= 1
         self.view.on_reply(record, reply)

@@ -72,8 +72,10 @@ def compose(layers: list[tuple[OccupancyGrid, Transform2D]], max_cells: int = MA
     ox, oy = min(xs), min(ys)
     out = np.full((height, width), -1, np.int16)
     # the site-frame centre of every output cell, taken back into each layer's cells
-    gx, gy = np.meshgrid((ox + (np.arange(width) + 0.5) * res).astype(np.float32),
-                         (oy + (np.arange(height) + 0.5) * res).astype(np.float32))
+    gx, gy = np.meshgrid(
+        (ox + (np.arange(width) + 0.5) * res).astype(np.float32),
+        (oy + (np.arange(height) + 0.5) * res).astype(np.float32),
+    )
     for cells, lres, x, y, th in placed:
         c, s = math.cos(th), math.sin(th)
         dx, dy = gx - x, gy - y

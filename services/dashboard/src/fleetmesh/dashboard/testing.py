@@ -18,8 +18,14 @@ __all__ = ["CHROMIUM", "CHROMIUM_ARGS", "chromium"]
 
 CHROMIUM = Path("/usr/bin/chromium")
 """The system's Chromium."""
-CHROMIUM_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-background-networking", "--disable-component-update",
-                 "--disable-sync", "--no-first-run"]
+CHROMIUM_ARGS = [
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+    "--no-first-run",
+]
 """Headless in a container, offline: no sandbox (root), no GPU, no background network traffic."""
 
 

@@ -49,8 +49,13 @@ Robot = tuple[str, str]
 class FleetView:
     """The dashboard's picture of the bus for one site, as one platform may read it."""
 
-    def __init__(self, site: str, map_key: str | None = None, may_read: Callable[[str, str], bool] | None = None,
-                 log_interval: float = 10.0):
+    def __init__(
+        self,
+        site: str,
+        map_key: str | None = None,
+        may_read: Callable[[str, str], bool] | None = None,
+        log_interval: float = 10.0,
+    ):
         self.site = site
         self.map_key = map_key
         self.may_read = may_read or (lambda fleet, robot_id: True)
@@ -75,8 +80,14 @@ class FleetView:
             return cls.model_validate_json(msg.payload)
         except (ValidationError, ValueError) as exc:
             self.rejected[kind] = self.rejected.get(kind, 0) + 1
-            self._ratelog.warning(f"bad {kind}", "ignoring an undecodable %s at %.200s: %s (%d so far)", kind,
-                                  msg.key, str(exc)[:200], self.rejected[kind])
+            self._ratelog.warning(
+                f"bad {kind}",
+                "ignoring an undecodable %s at %.200s: %s (%d so far)",
+                kind,
+                msg.key,
+                str(exc)[:200],
+                self.rejected[kind],
+            )
             return None
 
     def _ours(self, msg: Message, model: BaseModel, fleet: str, robot_id: str, kind: str) -> bool:
@@ -84,8 +95,9 @@ class FleetView:
         parsed = keys.parse_robot_key(msg.key)
         if parsed is None or (parsed.fleet, parsed.robot_id) != (fleet, robot_id):
             self.rejected[kind] = self.rejected.get(kind, 0) + 1
-            self._ratelog.warning(f"misplaced {kind}", "ignoring a %s for %s/%s at %.200s", kind, fleet, robot_id,
-                                  msg.key)
+            self._ratelog.warning(
+                f"misplaced {kind}", "ignoring a %s for %s/%s at %.200s", kind, fleet, robot_id, msg.key
+            )
             return False
         return self.may_read(fleet, robot_id)
 
@@ -229,20 +241,29 @@ class FleetView:
         grid = self.site_map()
         if grid is None:
             return {"version": self.map_version, "cells": None}
-        return {"version": self.map_version, "width": grid.width, "height": grid.height,
-                "resolution": grid.resolution, "origin": {"x": grid.origin_x, "y": grid.origin_y},
-                "cells": base64.b64encode(grid.cells.tobytes()).decode("ascii")}
+        return {
+            "version": self.map_version,
+            "width": grid.width,
+            "height": grid.height,
+            "resolution": grid.resolution,
+            "origin": {"x": grid.origin_x, "y": grid.origin_y},
+            "cells": base64.b64encode(grid.cells.tobytes()).decode("ascii"),
+        }
 
     def robots(self, may_command: Callable[[str, str], bool]) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
         """Placed robots (with site pose, trail, state) and the others (with the reason)."""
-        rows = {(r[0], r[1]): dict(zip(RobotTable.HEADER, (c.strip() for c in r), strict=True))
-                for r in self.table.rows()}
+        rows = {
+            (r[0], r[1]): dict(zip(RobotTable.HEADER, (c.strip() for c in r), strict=True)) for r in self.table.rows()
+        }
         placed, unplaced = [], []
         for robot, row in rows.items():
             state = self.table.states.get(robot)
             pose = self.site_pose(state) if state is not None else None
             entry: dict[str, Any] = {
-                "fleet": robot[0], "robot_id": robot[1], "row": row, "online": row["PRESENCE"] == "online",
+                "fleet": robot[0],
+                "robot_id": robot[1],
+                "row": row,
+                "online": row["PRESENCE"] == "online",
                 "state": state.operational_state.value if state else "unknown",
                 "commandable": may_command(*robot),
             }
@@ -262,7 +283,9 @@ class FleetView:
             values = ", ".join(
                 f"{r.name} {r.value:g}{(' ' + r.unit) if r.unit else ''}"
                 if isinstance(r.value, int | float) and not isinstance(r.value, bool)
-                else f"{r.name} {r.value}" for r in t.readings)
+                else f"{r.name} {r.value}"
+                for r in t.readings
+            )
             lines.append(f"{fleet}/{rid} {name}: {values}")
         return lines
 
@@ -271,11 +294,23 @@ class FleetView:
         placed, unplaced = self.robots(may_command)
         grid = self.site_map()
         return {
-            "site": self.site, "header": list(RobotTable.HEADER), "robots": placed, "unregistered": unplaced,
-            "telemetry": self.telemetry_lines(), "replies": list(self.replies),
-            "counters": self.table.render_stats(), "rejected": dict(self.rejected),
-            "map": None if grid is None else {
-                "version": self.map_version, "width": grid.width, "height": grid.height,
-                "resolution": grid.resolution, "origin": {"x": grid.origin_x, "y": grid.origin_y},
-                "source": self.map_key or "registered robot maps", "layers": len(self.layers())},
+            "site": self.site,
+            "header": list(RobotTable.HEADER),
+            "robots": placed,
+            "unregistered": unplaced,
+            "telemetry": self.telemetry_lines(),
+            "replies": list(self.replies),
+            "counters": self.table.render_stats(),
+            "rejected": dict(self.rejected),
+            "map": None
+            if grid is None
+            else {
+                "version": self.map_version,
+                "width": grid.width,
+                "height": grid.height,
+                "resolution": grid.resolution,
+                "origin": {"x": grid.origin_x, "y": grid.origin_y},
+                "source": self.map_key or "registered robot maps",
+                "layers": len(self.layers()),
+            },
         }

@@ -61,8 +61,12 @@ class HeaderMask(logging.Filter):
 
     def filter(self, record: logging.LogRecord) -> bool:
         args = record.args
-        if (record.msg in ("> %s: %s", "< %s: %s") and isinstance(args, tuple) and len(args) == 2
-                and str(args[0]).lower() in self.names):
+        if (
+            record.msg in ("> %s: %s", "< %s: %s")
+            and isinstance(args, tuple)
+            and len(args) == 2
+            and str(args[0]).lower() in self.names
+        ):
             record.args = (args[0], "***")
         return True
 
@@ -131,8 +135,7 @@ class MassRoboticsEgress(Egress):
         except ConnectionClosed as exc:
             raise EgressUnavailable(f"connection to {_shown(self.cfg.url)} lost: {exc}") from exc
         except TimeoutError as exc:
-            raise EgressUnavailable(f"{_shown(self.cfg.url)} did not answer within {self.cfg.ack_timeout} s") \
-                from exc
+            raise EgressUnavailable(f"{_shown(self.cfg.url)} did not answer within {self.cfg.ack_timeout} s") from exc
 
     async def _send(self, ws: ClientConnection, kind: str, robot: str, payload: bytes) -> None:
         await ws.send(payload.decode())  # text frames: the standard's messages are JSON text
@@ -156,8 +159,15 @@ class MassRoboticsEgress(Egress):
         headers = {k: v.get_secret_value() for k, v in self.cfg.headers.items()}
         while True:
             try:
-                async with connect(url, additional_headers=headers, ssl=self._ssl(), max_size=MAX_INCOMING,
-                                   open_timeout=self.cfg.open_timeout, compression=None, logger=self.ws_log) as ws:
+                async with connect(
+                    url,
+                    additional_headers=headers,
+                    ssl=self._ssl(),
+                    max_size=MAX_INCOMING,
+                    open_timeout=self.cfg.open_timeout,
+                    compression=None,
+                    logger=self.ws_log,
+                ) as ws:
                     self.ws, self.identified = ws, {}
                     self.connections += 1
                     backoff.reset()
@@ -171,13 +181,18 @@ class MassRoboticsEgress(Egress):
                 reason = f"cannot connect to {shown}: {type(exc).__name__}: {exc}"
             self.ws = None
             self.up(False, reason)
-            self.context.ratelog.warning("connect", "platform %s: %s (%d buffered)", self.platform.id, reason,
-                                         len(self.buffer))
+            self.context.ratelog.warning(
+                "connect", "platform %s: %s (%d buffered)", self.platform.id, reason, len(self.buffer)
+            )
             await backoff.wait()
 
     def stats(self) -> dict[str, Any]:
-        return {**super().stats(), "connections": self.connections, "sent": dict(self.sent),
-                "reports": dict(self.reports.counts)}
+        return {
+            **super().stats(),
+            "connections": self.connections,
+            "sent": dict(self.sent),
+            "reports": dict(self.reports.counts),
+        }
 
     async def close_transport(self) -> None:
         ws, self.ws = self.ws, None

@@ -39,8 +39,7 @@ from fleetmesh.schemas import (
 )
 from fleetmesh.schemas.models import FollowRoute, MoveTo
 
-__all__ = ["NAMESPACE", "Plan", "ReportEncoder", "datum_uuid", "predicted", "quaternion", "robot_uuid",
-           "status_report"]
+__all__ = ["NAMESPACE", "Plan", "ReportEncoder", "datum_uuid", "predicted", "quaternion", "robot_uuid", "status_report"]
 
 NAMESPACE = uuid.UUID("1bc99927-8986-4109-92cb-78f67a84a84d")
 """fleetmesh's UUID namespace for MassRobotics ids (uuid5): the same robot has the same UUID on every gateway."""
@@ -160,8 +159,9 @@ def _later(start: datetime, seconds: float) -> datetime | None:
         return None
 
 
-def predicted(state: RobotState, stops: list[Pose], cfg: MassRoboticsEgressConfig, speed: float,
-              reported_datum: str) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
+def predicted(
+    state: RobotState, stops: list[Pose], cfg: MassRoboticsEgressConfig, speed: float, reported_datum: str
+) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
     """``destinations`` and ``path`` of a robot with these stops ahead at ``speed`` m/s (see the module
     docstring). Stops in a frame the robot has no pose in, and one where it stands already, are left out.
     ``reported_datum``: the planarDatum of its reported location (a point in another datum names its own)."""
@@ -208,8 +208,12 @@ def status_report(state: RobotState, cfg: MassRoboticsEgressConfig) -> dict[str,
     where = location(state, cfg)
     if where is None:
         return None
-    out: dict[str, Any] = {"uuid": robot_uuid(state.fleet, state.robot_id), "timestamp": _stamp(state.timestamp),
-                           "operationalState": OPERATIONAL_STATES[state.operational_state], "location": where}
+    out: dict[str, Any] = {
+        "uuid": robot_uuid(state.fleet, state.robot_id),
+        "timestamp": _stamp(state.timestamp),
+        "operationalState": OPERATIONAL_STATES[state.operational_state],
+        "location": where,
+    }
     v = state.velocity
     if v is not None and _finite(v.linear, v.angular):
         out["velocity"] = {"linear": v.linear, "angular": quaternion(v.angular)}
@@ -221,8 +225,7 @@ def status_report(state: RobotState, cfg: MassRoboticsEgressConfig) -> dict[str,
     return out
 
 
-_CAMEL = {name: name.split("_")[0] + "".join(p.title() for p in name.split("_")[1:])
-          for name in Identity.model_fields}
+_CAMEL = {name: name.split("_")[0] + "".join(p.title() for p in name.split("_")[1:]) for name in Identity.model_fields}
 
 
 @dataclass
@@ -244,8 +247,8 @@ class ReportEncoder:
     def __init__(self, cfg: MassRoboticsEgressConfig):
         self.cfg = cfg
         self.groups: list[tuple[Selector, Identity, CompiledMapping | None]] = [
-            (Selector(g.robots), g, compile_mapping(g.mapping) if g.mapping is not None else None)
-            for g in cfg.groups]
+            (Selector(g.robots), g, compile_mapping(g.mapping) if g.mapping is not None else None) for g in cfg.groups
+        ]
         self.robots: dict[tuple[str, str], _Robot] = {}
         self.counts: Counter[str] = Counter()
 
@@ -257,18 +260,23 @@ class ReportEncoder:
 
     def identity(self, state: RobotState) -> dict[str, Any]:
         """The identityReport fields (without uuid and timestamp) of a robot, from its state and the config."""
-        fields: dict[str, Any] = {"manufacturer_name": state.vendor or state.fleet,
-                                  "robot_model": state.model or "unknown",
-                                  "robot_serial_number": state.robot_id,
-                                  "base_robot_envelope": {"x": 1.0, "y": 1.0}}
+        fields: dict[str, Any] = {
+            "manufacturer_name": state.vendor or state.fleet,
+            "robot_model": state.model or "unknown",
+            "robot_serial_number": state.robot_id,
+            "base_robot_envelope": {"x": 1.0, "y": 1.0},
+        }
         fields = merge_fields(fields, self.cfg.identity.model_dump(mode="json", exclude_none=True))
         for selector, group, mapping in self.groups:
             if selector.matches(state.fleet, state.robot_id):
-                fields = merge_fields(fields, group.model_dump(mode="json", exclude_none=True,
-                                                               include=set(Identity.model_fields)))
+                fields = merge_fields(
+                    fields, group.model_dump(mode="json", exclude_none=True, include=set(Identity.model_fields))
+                )
                 if mapping is not None:
-                    fields = merge_fields(fields, mapping(state.model_dump(mode="json"),
-                                                          {"fleet": state.fleet, "robot_id": state.robot_id}))
+                    fields = merge_fields(
+                        fields,
+                        mapping(state.model_dump(mode="json"), {"fleet": state.fleet, "robot_id": state.robot_id}),
+                    )
                 break
         checked = Identity.model_validate(fields)  # what a mapping made is checked like the config
         return {_CAMEL[k]: v for k, v in checked.model_dump(mode="json", exclude_none=True).items()}
@@ -282,8 +290,11 @@ class ReportEncoder:
             robot.made_of = (state.vendor, state.model)
             if identity != robot.identity:
                 robot.identity = identity
-                rows.append(self._row("identityReport", robot, {"uuid": robot.uuid,
-                                                                "timestamp": _stamp(state.timestamp), **identity}))
+                rows.append(
+                    self._row(
+                        "identityReport", robot, {"uuid": robot.uuid, "timestamp": _stamp(state.timestamp), **identity}
+                    )
+                )
         report = status_report(state, self.cfg)
         if report is None:
             self.counts["no_location"] += 1
@@ -307,14 +318,20 @@ class ReportEncoder:
             return 0
         known = frames(state, self.cfg)
         radius = self.cfg.arrival_radius
-        while plan.stops and (here := known.get(plan.stops[0].frame_id)) is not None and \
-                math.hypot(plan.stops[0].x - here[0].x, plan.stops[0].y - here[0].y) <= radius:
+        while (
+            plan.stops
+            and (here := known.get(plan.stops[0].frame_id)) is not None
+            and math.hypot(plan.stops[0].x - here[0].x, plan.stops[0].y - here[0].y) <= radius
+        ):
             plan.stops.pop(0)
         if not plan.stops:
             return 0
         v = state.velocity
-        speed = v.linear if v is not None and math.isfinite(v.linear) and v.linear > 0.05 else \
-            (robot.identity or {}).get("maxSpeed") or 1.0
+        speed = (
+            v.linear
+            if v is not None and math.isfinite(v.linear) and v.linear > 0.05
+            else (robot.identity or {}).get("maxSpeed") or 1.0
+        )
         destinations, path = predicted(state, plan.stops, self.cfg, speed, report["location"]["planarDatum"])
         if destinations:
             report["destinations"] = destinations
@@ -343,8 +360,18 @@ class ReportEncoder:
         if presence.status is not PresenceStatus.OFFLINE or robot is None or robot.location is None:
             return []
         robot.last_sent, robot.last_key = time.monotonic(), ("offline", ())
-        return [self._row("statusReport", robot, {"uuid": robot.uuid, "timestamp": _stamp(presence.timestamp),
-                                                  "operationalState": "offline", "location": robot.location})]
+        return [
+            self._row(
+                "statusReport",
+                robot,
+                {
+                    "uuid": robot.uuid,
+                    "timestamp": _stamp(presence.timestamp),
+                    "operationalState": "offline",
+                    "location": robot.location,
+                },
+            )
+        ]
 
     def _row(self, kind: str, robot: _Robot, doc: dict[str, Any]) -> Row:
         self.counts[kind] += 1

@@ -46,8 +46,14 @@ class Block:
         return tuple(name for name, _, _ in self.fields)
 
 
-def plan_blocks(fields: Iterable[FieldCodec], *, max_gap: int, max_bit_gap: int,
-                max_registers: int = MAX_REGISTERS, max_bits: int = MAX_BITS) -> tuple[Block, ...]:
+def plan_blocks(
+    fields: Iterable[FieldCodec],
+    *,
+    max_gap: int,
+    max_bit_gap: int,
+    max_registers: int = MAX_REGISTERS,
+    max_bits: int = MAX_BITS,
+) -> tuple[Block, ...]:
     """The fewest read requests covering ``fields`` under the gap and size limits.
 
     Every field must fit one request on its own (the profile checks that first).

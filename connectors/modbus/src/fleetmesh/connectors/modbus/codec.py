@@ -56,13 +56,28 @@ WRITABLE_TABLES = frozenset({Table.COILS, Table.HOLDING_REGISTERS})
 DataType = Literal["bool", "int16", "uint16", "int32", "uint32", "int64", "uint64", "float32", "float64", "string"]
 
 TYPE_WIDTH: dict[str, int] = {
-    "bool": 1, "int16": 1, "uint16": 1, "int32": 2, "uint32": 2, "int64": 4, "uint64": 4,
-    "float32": 2, "float64": 4,
+    "bool": 1,
+    "int16": 1,
+    "uint16": 1,
+    "int32": 2,
+    "uint32": 2,
+    "int64": 4,
+    "uint64": 4,
+    "float32": 2,
+    "float64": 4,
 }
 """Registers per value of each fixed-size type (a masked ``bool`` reads one register)."""
 
-_STRUCT = {"int16": "h", "uint16": "H", "int32": "i", "uint32": "I", "int64": "q", "uint64": "Q",
-           "float32": "f", "float64": "d"}
+_STRUCT = {
+    "int16": "h",
+    "uint16": "H",
+    "int32": "i",
+    "uint32": "I",
+    "int64": "q",
+    "uint64": "Q",
+    "float32": "f",
+    "float64": "d",
+}
 _UNSIGNED = {1: "H", 2: "I", 4: "Q"}
 
 
@@ -122,9 +137,16 @@ class FieldCodec:
             return cls(name, table, address, 1, "bool", None, _decode_bit, _encode_bit)
         if type_ == "string":
             size = (int(length or 0) + 1) // 2
-            return cls(name, table, address, size, type_, None,
-                       _string_decoder(size, byte_order, word_order, encoding),
-                       _string_encoder(name, size, int(length or 0), byte_order, word_order, encoding))
+            return cls(
+                name,
+                table,
+                address,
+                size,
+                type_,
+                None,
+                _string_decoder(size, byte_order, word_order, encoding),
+                _string_encoder(name, size, int(length or 0), byte_order, word_order, encoding),
+            )
         width = TYPE_WIDTH[type_]
         words = struct.Struct(f"{'>' if byte_order == 'big' else '<'}{width}H")
         reverse = word_order == "little" and width > 1
@@ -136,9 +158,16 @@ class FieldCodec:
                 mask = ((mask & 0xFF) << 8) | (mask >> 8)
             return cls(name, table, address, width, type_, mask, decode, encode)
         value = struct.Struct(f">{_STRUCT[type_]}")
-        return cls(name, table, address, width, type_, None,
-                   _decoder(width, words, value, reverse, type_),
-                   _encoder(name, type_, words, value, reverse))
+        return cls(
+            name,
+            table,
+            address,
+            width,
+            type_,
+            None,
+            _decoder(width, words, value, reverse, type_),
+            _encoder(name, type_, words, value, reverse),
+        )
 
 
 # --------------------------------------------------------------------------- bits
@@ -177,8 +206,8 @@ def _decoder(width: int, words: struct.Struct, value: struct.Struct, reverse: bo
     pack, unpack = words.pack, value.unpack
     end = width
     if reverse:
-        return lambda regs, off: unpack(pack(*reversed(regs[off:off + end])))[0]
-    return lambda regs, off: unpack(pack(*regs[off:off + end]))[0]
+        return lambda regs, off: unpack(pack(*reversed(regs[off : off + end])))[0]
+    return lambda regs, off: unpack(pack(*regs[off : off + end]))[0]
 
 
 def _integer(value: Any, type_: str) -> int:
@@ -196,8 +225,9 @@ def _integer(value: Any, type_: str) -> int:
     raise EncodeError(f"{value!r} is not an integer (for {type_}; a template can round with '|int')")
 
 
-def _encoder(name: str, type_: str, words: struct.Struct, value: struct.Struct, reverse: bool
-             ) -> Callable[[Any], list[int]]:
+def _encoder(
+    name: str, type_: str, words: struct.Struct, value: struct.Struct, reverse: bool
+) -> Callable[[Any], list[int]]:
     is_float = type_.startswith("float")
 
     def encode(v: Any) -> list[int]:
@@ -221,8 +251,9 @@ def _encoder(name: str, type_: str, words: struct.Struct, value: struct.Struct, 
     return encode
 
 
-def _masked_decoder(width: int, words: struct.Struct, raw: struct.Struct, reverse: bool, mask: int,
-                    as_bool: bool) -> Decoder:
+def _masked_decoder(
+    width: int, words: struct.Struct, raw: struct.Struct, reverse: bool, mask: int, as_bool: bool
+) -> Decoder:
     shift = lowest_bit(mask)
     if width == 1 and words.format.startswith(">"):
         if as_bool:
@@ -231,15 +262,16 @@ def _masked_decoder(width: int, words: struct.Struct, raw: struct.Struct, revers
     pack, unpack = words.pack, raw.unpack
 
     def decode(regs: Sequence[Any], off: int) -> Any:
-        chunk = regs[off:off + width]
+        chunk = regs[off : off + width]
         v = unpack(pack(*(reversed(chunk) if reverse else chunk)))[0] & mask
         return bool(v) if as_bool else v >> shift
 
     return decode
 
 
-def _masked_encoder(name: str, type_: str, words: struct.Struct, raw: struct.Struct, reverse: bool,
-                    mask: int) -> Callable[[Any], list[int]]:
+def _masked_encoder(
+    name: str, type_: str, words: struct.Struct, raw: struct.Struct, reverse: bool, mask: int
+) -> Callable[[Any], list[int]]:
     shift = lowest_bit(mask)
     limit = mask >> shift
 
@@ -263,15 +295,16 @@ def _string_decoder(size: int, byte_order: Order, word_order: Order, encoding: s
     reverse = word_order == "little"
 
     def decode(regs: Sequence[Any], off: int) -> str:
-        chunk = regs[off:off + size]
+        chunk = regs[off : off + size]
         data = pack(*(reversed(chunk) if reverse else chunk))
         return data.rstrip(b"\x00").decode(encoding, errors="replace")
 
     return decode
 
 
-def _string_encoder(name: str, size: int, length: int, byte_order: Order, word_order: Order, encoding: str
-                    ) -> Callable[[Any], list[int]]:
+def _string_encoder(
+    name: str, size: int, length: int, byte_order: Order, word_order: Order, encoding: str
+) -> Callable[[Any], list[int]]:
     unpack = struct.Struct(f"{'>' if byte_order == 'big' else '<'}{size}H").unpack
     reverse = word_order == "little"
 

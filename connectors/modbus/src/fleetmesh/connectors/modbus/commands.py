@@ -79,14 +79,18 @@ class WriteGroup:
         if mask is not None:
             if got[0] & mask == values[0] & mask:
                 return None
-            return (f"read-back of {self.names} ({self.table.value} {self.address}): bits 0x{mask:04X} are "
-                    f"0x{got[0] & mask:04X}, wrote 0x{values[0] & mask:04X}")
+            return (
+                f"read-back of {self.names} ({self.table.value} {self.address}): bits 0x{mask:04X} are "
+                f"0x{got[0] & mask:04X}, wrote 0x{values[0] & mask:04X}"
+            )
         got = list(got[: len(values)])
         if got == list(values):
             return None
         first = next(i for i, (a, b) in enumerate(zip(got, values, strict=False)) if a != b)
-        return (f"read-back of {self.names} ({self.table.value} {self.address}..{self.address + len(values) - 1}):"
-                f" address {self.address + first} is {got[first]!r}, wrote {values[first]!r}")
+        return (
+            f"read-back of {self.names} ({self.table.value} {self.address}..{self.address + len(values) - 1}):"
+            f" address {self.address + first} is {got[first]!r}, wrote {values[first]!r}"
+        )
 
 
 def group_writes(items: Sequence[tuple[FieldCodec, Template]]) -> tuple[WriteGroup, ...]:
@@ -98,8 +102,13 @@ def group_writes(items: Sequence[tuple[FieldCodec, Template]]) -> tuple[WriteGro
             last = current[-1][0]
             size = codec.end - current[0][0].address
             limit = MAX_WRITE_COILS if codec.table is Table.COILS else MAX_WRITE_REGISTERS
-            if (codec.table is last.table and codec.mask is None and last.mask is None
-                    and codec.address == last.end and size <= limit):
+            if (
+                codec.table is last.table
+                and codec.mask is None
+                and last.mask is None
+                and codec.address == last.end
+                and size <= limit
+            ):
                 current.append((codec, template))
                 continue
             groups.append(WriteGroup(current[0][0].table, current[0][0].address, tuple(current)))

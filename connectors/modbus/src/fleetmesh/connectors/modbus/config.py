@@ -77,7 +77,8 @@ class ModbusConfig(ConnectorConfig):
     timeout: float = Field(1.0, gt=0, description="Seconds to wait for a connection or a response.")
     retries: int = Field(0, ge=0, le=5, description="Resends of a request that timed out, before it fails.")
     profiles: dict[str, Profile] = Field(
-        default_factory=dict, description="Profile name -> profile (inline) or the path of a profile file.")
+        default_factory=dict, description="Profile name -> profile (inline) or the path of a profile file."
+    )
     devices: list[DeviceConfig] = Field(..., min_length=1, description="The devices.")
 
     _device_profiles: list[Profile] = PrivateAttr(default_factory=list)
@@ -116,8 +117,13 @@ class ModbusConfig(ConnectorConfig):
                     continue
             if profile is None:
                 known = ", ".join(self.profiles) or "none"
-                errors.append((("devices", i, "profile"),
-                               f"no profile {dev.profile!r} (known: {known}; or give a .yaml path)", dev.profile))
+                errors.append(
+                    (
+                        ("devices", i, "profile"),
+                        f"no profile {dev.profile!r} (known: {known}; or give a .yaml path)",
+                        dev.profile,
+                    )
+                )
                 continue
             self._device_profiles.append(profile.compile())
             key = (dev.fleet or self.fleet, dev.id)
@@ -126,8 +132,13 @@ class ModbusConfig(ConnectorConfig):
             seen_ids.setdefault(key, i)
             ukey = (dev.host, dev.port, dev.unit)
             if ukey in seen_units:
-                errors.append((("devices", i, "unit"), f"{dev.host}:{dev.port} unit {dev.unit} is already "
-                               f"devices[{seen_units[ukey]}]", dev.unit))
+                errors.append(
+                    (
+                        ("devices", i, "unit"),
+                        f"{dev.host}:{dev.port} unit {dev.unit} is already devices[{seen_units[ukey]}]",
+                        dev.unit,
+                    )
+                )
             seen_units.setdefault(ukey, i)
         if errors:
             raise located_error(errors, "modbus devices")

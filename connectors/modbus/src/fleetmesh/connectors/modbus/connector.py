@@ -59,7 +59,8 @@ class ModbusConnector(Connector[ModbusConfig]):
             robot = context.robot(dev.id, dev.fleet)
             period = cfg.period if dev.period is None else dev.period
             self.devices[(robot.fleet, robot.robot_id)] = Device(
-                dev, profile, self._link(dev.host, dev.port), robot, period=period, backoff=cfg.backoff)
+                dev, profile, self._link(dev.host, dev.port), robot, period=period, backoff=cfg.backoff
+            )
         poller = Poller()
         for device in self.devices.values():
             poller.add(device.target)
@@ -81,8 +82,11 @@ class ModbusConnector(Connector[ModbusConfig]):
         plan = device.profile.plans.get(name)
         if plan is None:
             known = ", ".join(device.profile.plans) or "none"
-            return reply(command, CommandStatus.REJECTED,
-                         f"{device.config.profile} does not support {name!r} (it supports: {known})")
+            return reply(
+                command,
+                CommandStatus.REJECTED,
+                f"{device.config.profile} does not support {name!r} (it supports: {known})",
+            )
         try:
             values = plan.encode(command_context(command))
         except (MappingError, EncodeError) as exc:
@@ -92,10 +96,16 @@ class ModbusConnector(Connector[ModbusConfig]):
 
     def stats(self) -> dict[str, Any]:
         """Per device: polls, and the request counters of its connection."""
-        return {f"{fleet}/{rid}": {"polls": d.polls, "blocks": len(d.profile.blocks),
-                                   "endpoint": f"{d.config.host}:{d.config.port}", "unit": d.unit,
-                                   **d.link.stats.as_dict()}
-                for (fleet, rid), d in self.devices.items()}
+        return {
+            f"{fleet}/{rid}": {
+                "polls": d.polls,
+                "blocks": len(d.profile.blocks),
+                "endpoint": f"{d.config.host}:{d.config.port}",
+                "unit": d.unit,
+                **d.link.stats.as_dict(),
+            }
+            for (fleet, rid), d in self.devices.items()
+        }
 
     async def close(self) -> None:
         for link in self.links.values():

@@ -18,8 +18,16 @@ class Device:
     """A device on a :class:`Link`, polled every ``period`` seconds through its profile (:attr:`target`,
     run by the connector's :class:`Poller`)."""
 
-    def __init__(self, config: DeviceConfig, profile: Profile, link: Link, robot: RobotHandle, *,
-                 period: float, backoff: BackoffConfig):
+    def __init__(
+        self,
+        config: DeviceConfig,
+        profile: Profile,
+        link: Link,
+        robot: RobotHandle,
+        *,
+        period: float,
+        backoff: BackoffConfig,
+    ):
         self.config = config
         self.profile = profile
         self.link = link
@@ -31,8 +39,9 @@ class Device:
         self._state = profile.state_normalizer
         self._telemetry = profile.telemetry_normalizer
         self.where = f"modbus {config.host}:{config.port} unit {config.unit}"
-        self.target = PollTarget(Reachability(robot, backoff), self.poll_once, period,
-                                 name=f"modbus {robot.prefix}", label=self.where)
+        self.target = PollTarget(
+            Reachability(robot, backoff), self.poll_once, period, name=f"modbus {robot.prefix}", label=self.where
+        )
 
     async def poll(self) -> dict[str, Any]:
         """Read every block once: the decoded fields by name.
@@ -53,8 +62,9 @@ class Device:
                 self.robot.reject(exc.name, f"{exc}; fields {', '.join(block.names)} left out", counted=True)
                 continue
             if len(data) < block.count:
-                self.robot.reject("short_response", f"{block.describe()}: {len(data)} of {block.count} values",
-                                  counted=True)
+                self.robot.reject(
+                    "short_response", f"{block.describe()}: {len(data)} of {block.count} values", counted=True
+                )
                 continue
             for name, offset, decode in block.fields:
                 doc[name] = decode(data, offset)

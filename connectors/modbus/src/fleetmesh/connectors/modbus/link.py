@@ -52,9 +52,14 @@ class LinkStats:
 
     def as_dict(self) -> dict[str, Any]:
         """JSON-ready view."""
-        return {"requests": self.requests, "responses": self.responses, "timeouts": self.timeouts,
-                "connects": self.connects, "connect_failures": self.connect_failures,
-                "exceptions": dict(self.exceptions)}
+        return {
+            "requests": self.requests,
+            "responses": self.responses,
+            "timeouts": self.timeouts,
+            "connects": self.connects,
+            "connect_failures": self.connect_failures,
+            "exceptions": dict(self.exceptions),
+        }
 
 
 class Link:
@@ -87,8 +92,9 @@ class Link:
             if time.monotonic() < self._retry_at:
                 raise ModbusConnectError(f"{self.host}:{self.port}", self._last_error)
             self._drop()
-            client = AsyncModbusTcpClient(self.host, port=self.port, timeout=self.timeout,
-                                          retries=self.retries, reconnect_delay=0)
+            client = AsyncModbusTcpClient(
+                self.host, port=self.port, timeout=self.timeout, retries=self.retries, reconnect_delay=0
+            )
             try:
                 ok = await client.connect()
             except (OSError, ModbusException) as exc:
@@ -114,8 +120,9 @@ class Link:
             self._client.close()
             self._client = None
 
-    def _failed(self, client: AsyncModbusTcpClient, exc: BaseException, where: tuple[str, Table, int, int, int]
-                ) -> ModbusUnreachable:
+    def _failed(
+        self, client: AsyncModbusTcpClient, exc: BaseException, where: tuple[str, Table, int, int, int]
+    ) -> ModbusUnreachable:
         """The error for a request that got no answer; the connection is dropped (and reopened on demand)."""
         self._drop(client)
         if isinstance(exc, ModbusIOException):
@@ -181,8 +188,14 @@ class Link:
 
     async def mask_write(self, address: int, and_mask: int, or_mask: int, unit: int) -> None:
         """Change some bits of one holding register (function 22): ``(current & and) | (or & ~and)``."""
-        await self._execute(("mask write ", Table.HOLDING_REGISTERS, address, 1, unit), "mask_write_register",
-                            address=address, and_mask=and_mask, or_mask=or_mask, device_id=unit)
+        await self._execute(
+            ("mask write ", Table.HOLDING_REGISTERS, address, 1, unit),
+            "mask_write_register",
+            address=address,
+            and_mask=and_mask,
+            or_mask=or_mask,
+            device_id=unit,
+        )
 
     async def close(self) -> None:
         """Close the connection (it reopens on the next request)."""

@@ -59,12 +59,16 @@ class RegisterSpec(BaseModel):
     table: Table = Field(..., description="coils, discrete_inputs, input_registers or holding_registers.")
     address: int = Field(..., ge=0, le=65535, description="Zero-based address of the (first) register or bit.")
     type: DataType | None = Field(
-        None, description="bool, int16, uint16, int32, uint32, int64, uint64, float32, float64 or string "
-                          "(default: bool in bit tables, bool with bit/mask, else uint16).")
+        None,
+        description="bool, int16, uint16, int32, uint32, int64, uint64, float32, float64 or string "
+        "(default: bool in bit tables, bool with bit/mask, else uint16).",
+    )
     length: int | None = Field(None, ge=1, le=2 * MAX_REGISTERS, description="A string's length in bytes.")
     encoding: str = Field("utf-8", description="A string's text encoding; trailing NULs are dropped.")
     byte_order: Order | None = Field(None, description="Byte order inside each register (default: the profile's).")
-    word_order: Order | None = Field(None, description="Register order of multi-register values (default: the profile's).")
+    word_order: Order | None = Field(
+        None, description="Register order of multi-register values (default: the profile's)."
+    )
     bit: int | None = Field(None, ge=0, le=15, description="Read one bit of a register (0 = least significant).")
     mask: int | None = Field(None, ge=1, description="Read the bits of a mask, shifted down (e.g. 0x00F0 gives 0-15).")
     description: str | None = Field(None, description="What the field is, for people.")
@@ -131,8 +135,9 @@ class WriteSpec(BaseModel):
 
     model_config = ConfigDict(extra="forbid", populate_by_name=True)
 
-    target: str = Field(..., alias="register",
-                        description="Name of a coils or holding_registers field of the register map.")
+    target: str = Field(
+        ..., alias="register", description="Name of a coils or holding_registers field of the register map."
+    )
     value: Template = Field(..., description="Constant or template, e.g. '${pose.x|mm|int}'.")
 
 
@@ -158,17 +163,23 @@ class Profile(BaseModel):
     description: str | None = Field(None, description="What the profile is for.")
     byte_order: Order = Field("big", description="Default byte order inside registers.")
     word_order: Order = Field("big", description="Default register order of multi-register values.")
-    max_gap: int = Field(8, ge=0, le=MAX_REGISTERS - 1,
-                         description="Unused registers a read may span to join two fields into one request.")
+    max_gap: int = Field(
+        8,
+        ge=0,
+        le=MAX_REGISTERS - 1,
+        description="Unused registers a read may span to join two fields into one request.",
+    )
     max_bit_gap: int = Field(64, ge=0, le=MAX_BITS - 1, description="The same for coils and discrete inputs.")
     max_registers: int = Field(MAX_REGISTERS, ge=1, le=MAX_REGISTERS, description="Most registers per read.")
     max_bits: int = Field(MAX_BITS, ge=1, le=MAX_BITS, description="Most bits per read.")
     registers: dict[str, RegisterSpec] = Field(..., min_length=1, description="Field name -> register spec.")
     state: StateMapping | None = Field(None, description="RobotState mapping over the decoded fields.")
     telemetry: dict[str, dict[str, ReadingSpec]] = Field(
-        default_factory=dict, description="Telemetry stream -> reading -> spec, over the decoded fields.")
+        default_factory=dict, description="Telemetry stream -> reading -> spec, over the decoded fields."
+    )
     commands: dict[str, CommandSpec] = Field(
-        default_factory=dict, description="Action name (move_to, pause, ..., or a custom name) -> writes.")
+        default_factory=dict, description="Action name (move_to, pause, ..., or a custom name) -> writes."
+    )
 
     @model_validator(mode="after")
     def _check(self) -> Profile:
@@ -178,9 +189,13 @@ class Profile(BaseModel):
                 errors.append((("registers", name), f"bad field name {name!r}: use letters, digits and '_'", name))
             limit = self.max_bits if spec.table.bits else self.max_registers
             if spec.size > limit:
-                errors.append((("registers", name, "length"),
-                               f"{name} takes {spec.size} registers, more than one read may carry ({limit})",
-                               spec.length))
+                errors.append(
+                    (
+                        ("registers", name, "length"),
+                        f"{name} takes {spec.size} registers, more than one read may carry ({limit})",
+                        spec.length,
+                    )
+                )
         errors += self._overlaps()
         if self.state is None and not self.telemetry:
             errors.append(((), "a profile needs 'state' or 'telemetry' (or both)", None))
@@ -203,17 +218,26 @@ class Profile(BaseModel):
                         continue
                     if self._shares_bits(spec, ospec):
                         continue
-                    errors.append((("registers", name, "address"),
-                                   f"{name} ({table.value} {_span(spec)}) overlaps {other} ({table.value} "
-                                   f"{_span(ospec)})", spec.address))
+                    errors.append(
+                        (
+                            ("registers", name, "address"),
+                            f"{name} ({table.value} {_span(spec)}) overlaps {other} ({table.value} {_span(ospec)})",
+                            spec.address,
+                        )
+                    )
                     break
         return errors
 
     def _shares_bits(self, a: RegisterSpec, b: RegisterSpec) -> bool:
         """Masked fields of one register may share it, when their masks do not overlap."""
         ma, mb = a.effective_mask, b.effective_mask
-        return (ma is not None and mb is not None and a.size == b.size == 1 and a.address == b.address
-                and not self.codec(a, "a").mask & self.codec(b, "b").mask)  # type: ignore[operator]
+        return (
+            ma is not None
+            and mb is not None
+            and a.size == b.size == 1
+            and a.address == b.address
+            and not self.codec(a, "a").mask & self.codec(b, "b").mask  # type: ignore[operator]
+        )
 
     def _mapping_paths(self) -> list[tuple[tuple[Any, ...], str, Any]]:
         errors = []
@@ -227,8 +251,13 @@ class Profile(BaseModel):
                 continue
             head = re.split(r"[.\[]", fs.path, maxsplit=1)[0].strip()
             if head not in self.registers:
-                errors.append(((*loc, "path"), f"{fs.path!r} names no field of the register map; known: "
-                               f"{', '.join(self.registers)}", fs.path))
+                errors.append(
+                    (
+                        (*loc, "path"),
+                        f"{fs.path!r} names no field of the register map; known: {', '.join(self.registers)}",
+                        fs.path,
+                    )
+                )
         return errors
 
     def _command_errors(self) -> list[tuple[tuple[Any, ...], str, Any]]:
@@ -243,8 +272,13 @@ class Profile(BaseModel):
                 elif spec.table not in WRITABLE_TABLES:
                     errors.append((loc, f"{w.target} is in {spec.table.value}, which is read-only", w.target))
                 elif spec.effective_mask is not None and spec.size != 1:
-                    errors.append((loc, f"{w.target} is a masked {spec.kind}: only one-register bit fields "
-                                        "can be written", w.target))
+                    errors.append(
+                        (
+                            loc,
+                            f"{w.target} is a masked {spec.kind}: only one-register bit fields can be written",
+                            w.target,
+                        )
+                    )
                 elif w.target in seen:
                     errors.append((loc, f"{w.target} is written twice", w.target))
                 seen.add(w.target)
@@ -255,9 +289,16 @@ class Profile(BaseModel):
     def codec(self, spec: RegisterSpec, name: str) -> FieldCodec:
         """Compile one field with the profile's default orders."""
         return FieldCodec.build(
-            name, spec.table, spec.address, spec.kind,
-            byte_order=spec.byte_order or self.byte_order, word_order=spec.word_order or self.word_order,
-            length=spec.length, mask=spec.effective_mask, encoding=spec.encoding)
+            name,
+            spec.table,
+            spec.address,
+            spec.kind,
+            byte_order=spec.byte_order or self.byte_order,
+            word_order=spec.word_order or self.word_order,
+            length=spec.length,
+            mask=spec.effective_mask,
+            encoding=spec.encoding,
+        )
 
     @cached_property
     def fields(self) -> dict[str, FieldCodec]:
@@ -267,15 +308,21 @@ class Profile(BaseModel):
     @cached_property
     def blocks(self) -> tuple[Block, ...]:
         """The read requests of one poll (see :mod:`~fleetmesh.connectors.modbus.blocks`)."""
-        return plan_blocks(self.fields.values(), max_gap=self.max_gap, max_bit_gap=self.max_bit_gap,
-                           max_registers=self.max_registers, max_bits=self.max_bits)
+        return plan_blocks(
+            self.fields.values(),
+            max_gap=self.max_gap,
+            max_bit_gap=self.max_bit_gap,
+            max_registers=self.max_registers,
+            max_bits=self.max_bits,
+        )
 
     @cached_property
     def plans(self) -> dict[str, CommandPlan]:
         """Every command, compiled into write requests."""
-        return {name: CommandPlan(name, group_writes([(self.fields[w.target], w.value) for w in cmd.write]),
-                                  cmd.readback)
-                for name, cmd in self.commands.items()}
+        return {
+            name: CommandPlan(name, group_writes([(self.fields[w.target], w.value) for w in cmd.write]), cmd.readback)
+            for name, cmd in self.commands.items()
+        }
 
     @cached_property
     def state_normalizer(self) -> StateNormalizer | None:
@@ -325,4 +372,3 @@ def load_profile_file(path: str | Path, base: Path | None = None) -> Profile:
         raise ValueError("in profile " + "; ".join(str(i) for i in issues)) from None
     _FILE_CACHE[key] = profile
     return profile
-

@@ -104,8 +104,9 @@ class Broker:
             return self
         log = open(self.log_path, "ab")  # noqa: SIM115 (kept open for the process's lifetime)
         try:
-            self.process = subprocess.Popen(self._command(), stdout=log, stderr=subprocess.STDOUT,
-                                            stdin=subprocess.DEVNULL)
+            self.process = subprocess.Popen(
+                self._command(), stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL
+            )
         finally:
             log.close()
         deadline = time.monotonic() + self.startup_timeout
@@ -116,8 +117,9 @@ class Broker:
                 return self
             time.sleep(0.05)
         self.stop()
-        raise BrokerStartError(f"{self.kind} did not listen on {self.port} within {self.startup_timeout} s: "
-                               f"{self._tail()}")
+        raise BrokerStartError(
+            f"{self.kind} did not listen on {self.port} within {self.startup_timeout} s: {self._tail()}"
+        )
 
     def _tail(self) -> str:
         try:

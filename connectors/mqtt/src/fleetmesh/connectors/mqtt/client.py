@@ -124,7 +124,7 @@ class _PacketReader:
             self._skip -= dropped
             data = data[dropped:]
         if self.pos:
-            del self.buf[:self.pos]
+            del self.buf[: self.pos]
             self.pos = 0
         self.buf += data
         return True
@@ -147,10 +147,10 @@ class _PacketReader:
         """Put ``packet`` in place of the packet at the head, which ends at ``end`` (its bytes not
         buffered yet are dropped as they arrive)."""
         if end <= len(self.buf):
-            self.buf[self.pos:end] = packet
+            self.buf[self.pos : end] = packet
             return
         self._skip = end - len(self.buf)
-        self.buf[self.pos:] = packet
+        self.buf[self.pos :] = packet
 
     def header(self) -> tuple[int, int, int] | None:
         """(first byte, start of the variable header, end) of the packet at the head, whole or not;
@@ -187,7 +187,7 @@ class _PacketReader:
                 return b""
             raise self._error
         take = min(bufsize, self._allowed)
-        data = bytes(self.buf[self.pos:self.pos + take])
+        data = bytes(self.buf[self.pos : self.pos + take])
         self.pos += take
         self._allowed -= take
         return data
@@ -361,14 +361,16 @@ class MQTTClient:
     def _on_unregister_write(self, client: paho.Client, userdata: Any, sock: Any) -> None:
         self._on_loop(self._unwatch_write, sock.fileno())
 
-    def _on_connect(self, client: paho.Client, userdata: Any, flags: Any, reason: ReasonCode,
-                    properties: Properties | None) -> None:
+    def _on_connect(
+        self, client: paho.Client, userdata: Any, flags: Any, reason: ReasonCode, properties: Properties | None
+    ) -> None:
         if not reason.is_failure and self.subscriptions:
             client.subscribe([(f, q) for f, q in self.subscriptions.items()])
         self._connack_arrived(reason)
 
-    def _on_disconnect(self, client: paho.Client, userdata: Any, flags: Any, reason: ReasonCode,
-                       properties: Properties | None) -> None:
+    def _on_disconnect(
+        self, client: paho.Client, userdata: Any, flags: Any, reason: ReasonCode, properties: Properties | None
+    ) -> None:
         self._on_loop(self._disconnected, str(reason))
 
     def _on_message(self, client: paho.Client, userdata: Any, msg: paho.MQTTMessage) -> None:
@@ -378,16 +380,26 @@ class MQTTClient:
             self._drop_bad_topic(msg._topic, msg.qos, msg.mid)
             return
         oversize = self._oversize_mids.pop(msg.mid, 0) if msg.qos == 2 else 0
-        self._batch.append(Incoming(topic, bytes(msg.payload), msg.qos, msg.retain,
-                                    msg.properties if self.v5 and not oversize else None, oversize=oversize,
-                                    mid=msg.mid))
+        self._batch.append(
+            Incoming(
+                topic,
+                bytes(msg.payload),
+                msg.qos,
+                msg.retain,
+                msg.properties if self.v5 and not oversize else None,
+                oversize=oversize,
+                mid=msg.mid,
+            )
+        )
 
-    def _on_publish(self, client: paho.Client, userdata: Any, mid: int, reason: ReasonCode,
-                    properties: Properties | None) -> None:
+    def _on_publish(
+        self, client: paho.Client, userdata: Any, mid: int, reason: ReasonCode, properties: Properties | None
+    ) -> None:
         self._acked(mid, reason)
 
-    def _on_subscribe(self, client: paho.Client, userdata: Any, mid: int, reasons: list[ReasonCode],
-                      properties: Properties | None) -> None:
+    def _on_subscribe(
+        self, client: paho.Client, userdata: Any, mid: int, reasons: list[ReasonCode], properties: Properties | None
+    ) -> None:
         for rc in reasons:
             if rc.is_failure:
                 self.log.error("the broker refused a subscription: %s", rc)
@@ -434,8 +446,13 @@ class MQTTClient:
             if head is not None:
                 first, start, end = head
                 # (start < end: not a malformed length, which paho must see to report it)
-                if limit is not None and end - reader.pos > limit and first & 0xF0 == 0x30 and first & 6 < 6 \
-                        and start < end:
+                if (
+                    limit is not None
+                    and end - reader.pos > limit
+                    and first & 0xF0 == 0x30
+                    and first & 6 < 6
+                    and start < end
+                ):
                     if self._oversized(reader, first, start, end):
                         continue
                     head = None  # its topic is not in yet
@@ -458,9 +475,9 @@ class MQTTClient:
                     mid = buf[topic_end] << 8 | buf[topic_end + 1] if qos else 0
                     reader.pos = end
                     try:
-                        topic = buf[start + 2:topic_end].decode()
+                        topic = buf[start + 2 : topic_end].decode()
                     except UnicodeDecodeError:
-                        self._drop_bad_topic(bytes(buf[start + 2:topic_end]), qos, mid)
+                        self._drop_bad_topic(bytes(buf[start + 2 : topic_end]), qos, mid)
                         continue
                     batch.append(Incoming(topic, bytes(buf[body:end]), qos, bool(first & 1), mid=mid))
                     continue
@@ -510,7 +527,7 @@ class MQTTClient:
             self._oversize_mids[mid] = end - body
             reader.replace_head(end, bytes([first]) + _remaining_length(len(head)) + head)
             return True
-        raw = bytes(buf[start + 2:topic_end])
+        raw = bytes(buf[start + 2 : topic_end])
         reader.skip(end)
         try:
             topic = raw.decode()
@@ -558,7 +575,8 @@ class MQTTClient:
             kwargs["clean_start"] = s.clean_session
         try:  # a blocking TCP connect and TLS handshake: off the loop
             await self._loop.run_in_executor(
-                None, lambda: self._client.connect(s.address.host, s.address.port, s.keepalive, **kwargs))
+                None, lambda: self._client.connect(s.address.host, s.address.port, s.keepalive, **kwargs)
+            )
         except (OSError, ssl.SSLError, ValueError) as exc:
             await self._drop()
             raise BrokerConnectError(f"cannot connect to {s.address.url}: {exc}") from exc
@@ -623,8 +641,15 @@ class MQTTClient:
 
     # ------------------------------------------------------------------ publish
 
-    async def publish(self, topic: str, payload: bytes | str, qos: int = 0, retain: bool = False,
-                      properties: Properties | None = None, timeout: float = 10.0) -> None:
+    async def publish(
+        self,
+        topic: str,
+        payload: bytes | str,
+        qos: int = 0,
+        retain: bool = False,
+        properties: Properties | None = None,
+        timeout: float = 10.0,
+    ) -> None:
         """Publish; for QoS 1 and 2 wait until the broker acknowledges it (PUBACK / PUBCOMP)."""
         if not self.connected:
             raise NotConnectedError(f"not connected to {self.settings.address.url}")

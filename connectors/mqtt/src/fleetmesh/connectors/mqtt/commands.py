@@ -102,8 +102,11 @@ class CommandSet:
 
     def __init__(self, configs: Mapping[str, CommandConfig], context: ConnectorContext, max_payload: int):
         self.configs = dict(configs)
-        self.replies = {name: ReplyRoute(name, c.reply, context, max_payload)
-                        for name, c in self.configs.items() if c.reply is not None}
+        self.replies = {
+            name: ReplyRoute(name, c.reply, context, max_payload)
+            for name, c in self.configs.items()
+            if c.reply is not None
+        }
 
     def __contains__(self, action: str) -> bool:
         return action in self.configs
@@ -123,13 +126,16 @@ class CommandSet:
             correlation = str(route.cfg.correlation_value.render(ctx)) if route else None
             props = None
             if route is not None and route.cfg.correlate == "mqtt5":
-                props = client.properties(ResponseTopic=check_topic(str(route.cfg.topic.render(ctx))),
-                                          CorrelationData=str(correlation).encode())
+                props = client.properties(
+                    ResponseTopic=check_topic(str(route.cfg.topic.render(ctx))),
+                    CorrelationData=str(correlation).encode(),
+                )
         except (MappingError, ValueError) as exc:
             return reply(command, CommandStatus.REJECTED, f"cannot build {name!r}: {exc}")
         if route is None:
             return await self._publish(client, command, topic, payload, cfg, props) or reply(
-                command, CommandStatus.ACCEPTED, f"published to {topic}")
+                command, CommandStatus.ACCEPTED, f"published to {topic}"
+            )
         assert correlation is not None
         if correlation in route.pending:
             return reply(command, CommandStatus.REJECTED, f"a command with correlation {correlation!r} is pending")
@@ -143,15 +149,17 @@ class CommandSet:
                 async with asyncio.timeout(route.cfg.timeout):
                     status, message = await fut
             except TimeoutError:
-                return reply(command, CommandStatus.TIMEOUT,
-                             f"no reply on {route.filter} within {route.cfg.timeout:g} s")
+                return reply(
+                    command, CommandStatus.TIMEOUT, f"no reply on {route.filter} within {route.cfg.timeout:g} s"
+                )
             return reply(command, status, message or f"{name}: {status.value}")
         finally:
             route.pending.pop(correlation, None)
 
     @staticmethod
-    async def _publish(client: MQTTClient, command: Command, topic: str, payload: bytes, cfg: CommandConfig,
-                       props: Any) -> CommandReply | None:
+    async def _publish(
+        client: MQTTClient, command: Command, topic: str, payload: bytes, cfg: CommandConfig, props: Any
+    ) -> CommandReply | None:
         try:
             await client.publish(topic, payload, cfg.qos, cfg.retain, props)
         except NotConnectedError as exc:

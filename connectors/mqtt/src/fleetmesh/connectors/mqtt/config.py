@@ -64,8 +64,10 @@ class PayloadFormat(StrictModel):
         "json", description="json: the parsed document; text/bytes: the named groups of 'pattern'."
     )
     pattern: str | None = Field(
-        None, description="Regex with named groups (text: on the decoded text; bytes: on the raw bytes, "
-                          "groups decoded as latin-1). Without one, text gives {value: <the text>}.")
+        None,
+        description="Regex with named groups (text: on the decoded text; bytes: on the raw bytes, "
+        "groups decoded as latin-1). Without one, text gives {value: <the text>}.",
+    )
     encoding: str = Field("utf-8", description="Text encoding of text payloads.")
 
     @field_validator("pattern")
@@ -108,7 +110,8 @@ class TopicFilter(StrictModel):
     topic: str = Field(..., description="Topic filter; '+' and '#' wildcards allowed.")
     qos: QoS = Field(1, description="Subscription QoS.")
     robot_id: FieldSpec = Field(
-        ..., description="Where the robot id is: {topic_level: N} (0-based), a payload path, or {const: id}.")
+        ..., description="Where the robot id is: {topic_level: N} (0-based), a payload path, or {const: id}."
+    )
 
     @field_validator("robot_id", mode="before")
     @classmethod
@@ -126,9 +129,11 @@ class SubscriptionConfig(TopicFilter, PayloadFormat):
 
     state: StateMapping | None = Field(None, description="Mapping into RobotState.")
     telemetry: dict[str, dict[str, ReadingSpec]] | None = Field(
-        None, description="Telemetry stream name -> reading name -> field spec.")
+        None, description="Telemetry stream name -> reading name -> field spec."
+    )
     presence: FieldSpec | None = Field(
-        None, description="A value mapped to online/offline (or true/false) sets the robot's presence.")
+        None, description="A value mapped to online/offline (or true/false) sets the robot's presence."
+    )
     replace: bool = Field(False, description="Each state message replaces the previous fields instead of merging.")
 
     @model_validator(mode="after")
@@ -142,18 +147,26 @@ class ReplyConfig(PayloadFormat):
     """Where a command's reply comes back and how it is matched to the command."""
 
     topic: Template = Field(
-        ..., description="Reply topic template, e.g. robots/${robot_id}/reply; levels with ${...} "
-                         "are subscribed as '+'.")
+        ...,
+        description="Reply topic template, e.g. robots/${robot_id}/reply; levels with ${...} are subscribed as '+'.",
+    )
     correlate: Literal["payload", "mqtt5"] = Field(
-        "payload", description="payload: compare 'correlation' in the reply with 'correlation_value'; "
-                               "mqtt5: MQTT 5 correlation data and response topic.")
+        "payload",
+        description="payload: compare 'correlation' in the reply with 'correlation_value'; "
+        "mqtt5: MQTT 5 correlation data and response topic.",
+    )
     correlation: FieldSpec = Field(
-        default_factory=lambda: FieldSpec(path="id"), description="Where the reply payload carries the correlation.")
+        default_factory=lambda: FieldSpec(path="id"), description="Where the reply payload carries the correlation."
+    )
     correlation_value: Template = Field(
-        default_factory=lambda: Template("${id}"), description="The correlation the command carries (rendered from the command).")
+        default_factory=lambda: Template("${id}"),
+        description="The correlation the command carries (rendered from the command).",
+    )
     status: FieldSpec | None = Field(
-        None, description="Reply value mapped to a CommandStatus (succeeded, failed, rejected, accepted); "
-                          "absent: every reply means succeeded. 'accepted' waits on for a final reply.")
+        None,
+        description="Reply value mapped to a CommandStatus (succeeded, failed, rejected, accepted); "
+        "absent: every reply means succeeded. 'accepted' waits on for a final reply.",
+    )
     message: FieldSpec | None = Field(None, description="Reply value used as the reply message.")
     timeout: float = Field(10.0, gt=0, description="Seconds to wait for the reply.")
     qos: QoS = Field(1, description="QoS of the reply subscription.")
@@ -176,12 +189,12 @@ class CommandConfig(StrictModel):
     """How one action becomes an MQTT publish."""
 
     topic: Template = Field(..., description="Topic template, e.g. robots/${robot_id}/cmd.")
-    payload: Template = Field(
-        ..., description="Payload template: a structure is sent as JSON, a text as it renders.")
+    payload: Template = Field(..., description="Payload template: a structure is sent as JSON, a text as it renders.")
     qos: QoS = Field(1, description="Publish QoS.")
     retain: bool = Field(False, description="Publish retained.")
     reply: ReplyConfig | None = Field(
-        None, description="Wait for a reply; without it the command is 'accepted' once the broker has it.")
+        None, description="Wait for a reply; without it the command is 'accepted' once the broker has it."
+    )
 
     @field_validator("topic")
     @classmethod
@@ -197,32 +210,46 @@ class VDA5050Config(StrictModel):
     interface_name: str = Field("uagv", description="First topic level.")
     major_version: str = Field("v2", description="Second topic level.")
     version: Literal["2.0.0", "2.1.0"] = Field(
-        "2.0.0", description="Protocol version written into every message we send (2.0.0 or 2.1.0).")
+        "2.0.0", description="Protocol version written into every message we send (2.0.0 or 2.1.0)."
+    )
     manufacturer: str | None = Field(None, description="AGV manufacturer (third level); none = any.")
     serials: list[str] = Field(
-        default_factory=list, description="Serial numbers to serve; empty = every AGV seen on the topics.")
+        default_factory=list, description="Serial numbers to serve; empty = every AGV seen on the topics."
+    )
     qos: QoS = Field(0, description="QoS of state, order and instantActions (VDA 5050 says 0; connection is 1).")
-    map_id: str | None = Field(None, description="mapId for move_to when the pose has no frame_id "
-                                                 "(default: the AGV's current mapId).")
+    map_id: str | None = Field(
+        None, description="mapId for move_to when the pose has no frame_id (default: the AGV's current mapId)."
+    )
     allowed_deviation_xy: float | None = Field(0.5, ge=0, description="Node allowedDeviationXY, metres.")
     allowed_deviation_theta: float | None = Field(None, ge=0, description="Node allowedDeviationTheta, rad.")
     wait_for_completion: bool = Field(
-        True, description="Reply when the order or action ends; false: reply 'accepted' once the AGV reports it.")
+        True, description="Reply when the order or action ends; false: reply 'accepted' once the AGV reports it."
+    )
     timeout: float | None = Field(
-        None, gt=0, description="Seconds before a command replies 'timeout' (default: the gateway's).")
+        None, gt=0, description="Seconds before a command replies 'timeout' (default: the gateway's)."
+    )
     state: StateMapping | None = Field(
-        None, description="Extra or replacement fields of the built-in state mapping (same keys win).")
+        None, description="Extra or replacement fields of the built-in state mapping (same keys win)."
+    )
     telemetry: dict[str, dict[str, ReadingSpec]] | None = Field(
-        None, description="Telemetry streams mapped from the state message.")
+        None, description="Telemetry streams mapped from the state message."
+    )
     release_ahead: int | None = Field(
-        None, ge=1, le=1000, description="Nodes of a route released ahead of the AGV's last node; the rest is "
-                                         "sent as horizon and released by order updates as the AGV advances "
-                                         "(default: the whole route released at once).")
+        None,
+        ge=1,
+        le=1000,
+        description="Nodes of a route released ahead of the AGV's last node; the rest is "
+        "sent as horizon and released by order updates as the AGV advances "
+        "(default: the whole route released at once).",
+    )
     request_factsheet: bool = Field(
-        True, description="Send a factsheetRequest when an AGV comes online and no factsheet is known.")
+        True, description="Send a factsheetRequest when an AGV comes online and no factsheet is known."
+    )
     instant_actions_key: Literal["actions", "both"] = Field(
-        "actions", description="Where instantActions carry their list: 'actions' (the schema); 'both' also "
-                               "writes 'instantActions' (what vda-5050-lib 1.x reads).")
+        "actions",
+        description="Where instantActions carry their list: 'actions' (the schema); 'both' also "
+        "writes 'instantActions' (what vda-5050-lib 1.x reads).",
+    )
     visualization: bool = Field(True, description="Map the visualization topic to the 'pose' telemetry stream.")
 
     @field_validator("interface_name", "major_version", "manufacturer")
@@ -254,11 +281,15 @@ class MQTTConfig(ConnectorConfig):
     connect_timeout: float = Field(10.0, gt=0, description="Seconds to wait for the broker's CONNACK.")
     max_payload: int = Field(1_048_576, ge=1, description="Larger payloads are rejected, bytes.")
     stale_after: float | None = Field(
-        None, gt=0, description="Seconds without a message before a robot counts a failure "
-                                "(offline after offline_after of them); none = never.")
+        None,
+        gt=0,
+        description="Seconds without a message before a robot counts a failure "
+        "(offline after offline_after of them); none = never.",
+    )
     subscriptions: list[SubscriptionConfig] = Field(default_factory=list, description="Topics to map.")
     commands: dict[str, CommandConfig] = Field(
-        default_factory=dict, description="Action name (move_to, pause, ..., or a custom name) -> publish.")
+        default_factory=dict, description="Action name (move_to, pause, ..., or a custom name) -> publish."
+    )
     profile: Literal["vda5050"] | None = Field(None, description="A built-in profile: vda5050.")
     vda5050: VDA5050Config = Field(default_factory=VDA5050Config, description="Settings of the vda5050 profile.")
     map: MqttMapConfig | None = Field(None, description="A topic carrying the robots' own maps.")

@@ -76,19 +76,29 @@ class MQTTConnector(Connector[MQTTConfig]):
         self._topics = {}
         self.last_seen = {}
         subs: list[tuple[SubscriptionConfig, Derive | None, After | None]] = [
-            (s, None, None) for s in cfg.subscriptions]
+            (s, None, None) for s in cfg.subscriptions
+        ]
         if self.profile is not None:
             p = self.profile
             hooks: dict[str, tuple[Derive | None, After]] = {
-                "state": (derive, p.on_state), "connection": (None, p.on_connection),
-                "factsheet": (derive_factsheet, p.on_factsheet), "visualization": (None, p.seen)}
+                "state": (derive, p.on_state),
+                "connection": (None, p.on_connection),
+                "factsheet": (derive_factsheet, p.on_factsheet),
+                "visualization": (None, p.seen),
+            }
             subs.extend((s, *hooks[kind]) for s, kind in p.subscriptions())
         client = MQTTClient(self._settings(), self._on_messages, self._on_connection, context.log)
         if self.profile is not None:
             self.profile.client = client
         for sub, hook, after in subs:
-            route = Route(sub, context, max_payload=cfg.max_payload,
-                          last_seen=self.last_seen if cfg.stale_after else None, derive=hook, after=after)
+            route = Route(
+                sub,
+                context,
+                max_payload=cfg.max_payload,
+                last_seen=self.last_seen if cfg.stale_after else None,
+                derive=hook,
+                after=after,
+            )
             self.routes.append((route.filter, route.handle))
             client.subscribe(route.filter, route.qos)
         if cfg.map is not None:

@@ -92,15 +92,27 @@ class MQTTEgress(Egress[MQTTEgressConfig]):
         self.prefix = config.prefix.format(platform=platform.id)
         self.command_topic = config.command_topic or f"{self.prefix}/cmd"
         self.reply_topic = config.reply_topic or f"{self.prefix}/reply"
-        self.vda = VDA5050Encoder(config.vda5050, emit=self._emit, send=context.command,
-                                  replied=self._vda_replied,
-                                  actions_of=context.actions_of) if config.format == "vda5050" else None
+        self.vda = (
+            VDA5050Encoder(
+                config.vda5050,
+                emit=self._emit,
+                send=context.command,
+                replied=self._vda_replied,
+                actions_of=context.actions_of,
+            )
+            if config.format == "vda5050"
+            else None
+        )
         gateway_id = context.gateway_id
         self.settings = ClientSettings(
-            address=config.address, client_id=config.client_id or f"fleetmesh-{gateway_id}-{platform.id}",
-            protocol=config.protocol, username=config.username,
-            password=config.password.get_secret_value() if config.password else None, tls=config.tls,
-            backoff=config.backoff)
+            address=config.address,
+            client_id=config.client_id or f"fleetmesh-{gateway_id}-{platform.id}",
+            protocol=config.protocol,
+            username=config.username,
+            password=config.password.get_secret_value() if config.password else None,
+            tls=config.tls,
+            backoff=config.backoff,
+        )
         self.client = MQTTClient(self.settings, self._on_messages, self._on_connection, self.log)
         self._retained = {"presence", "connection", "factsheet"}
         self._inflight: set[asyncio.Task[None]] = set()
@@ -119,15 +131,16 @@ class MQTTEgress(Egress[MQTTEgressConfig]):
             if isinstance(model, Presence):
                 return self.vda.on_presence(model)
             return []
-        tail = key[len(keys.ROBOT) + 1:]
+        tail = key[len(keys.ROBOT) + 1 :]
         return [(f"{self.prefix}/{tail}", model.__pydantic_serializer__.to_json(model, exclude_none=True))]
 
     def _vda_replied(self, result: CommandReply) -> None:
         """An order's or instant action's outcome to the reply topic; a refused order is counted and logged."""
         if result.status is CommandStatus.REJECTED:
             self.context.commands["rejected"] += 1
-            self.context.ratelog.warning("vda-order", "refused order %s for %s: %s", result.id, result.robot_id,
-                                         result.message)
+            self.context.ratelog.warning(
+                "vda-order", "refused order %s for %s: %s", result.id, result.robot_id, result.message
+            )
         self._reply(self.reply_topic, result)
 
     def _emit(self, rows: list[tuple[str, bytes]]) -> None:
@@ -139,8 +152,13 @@ class MQTTEgress(Egress[MQTTEgressConfig]):
         """A connection of the robot's own, whose last will tells the platform it broke off."""
         assert self.vda is not None
         topic, payload = self.vda.connection(agv, "CONNECTIONBROKEN")
-        settings = ClientSettings(**{**vars(self.settings), "client_id": f"{self.settings.client_id}-{agv.robot_id}",
-                                     "will": (topic, payload, 1, True)})
+        settings = ClientSettings(
+            **{
+                **vars(self.settings),
+                "client_id": f"{self.settings.client_id}-{agv.robot_id}",
+                "will": (topic, payload, 1, True),
+            }
+        )
         client = MQTTClient(settings, lambda batch: None, None, self.log)
         self.robot_clients[(agv.fleet, agv.robot_id)] = client
         self.spawn(client.run(), f"connection of {agv.robot_id}")
@@ -157,9 +175,12 @@ class MQTTEgress(Egress[MQTTEgressConfig]):
     async def deliver(self, items: list[tuple[str, bytes]]) -> None:
         qos = self.config.qos
         try:
-            await asyncio.gather(*(
-                self.client.publish(topic, payload, qos, retain=topic.rsplit("/", 1)[-1] in self._retained)
-                for topic, payload in items))
+            await asyncio.gather(
+                *(
+                    self.client.publish(topic, payload, qos, retain=topic.rsplit("/", 1)[-1] in self._retained)
+                    for topic, payload in items
+                )
+            )
         except MQTTError as exc:
             raise EgressUnavailable(str(exc)) from exc
 
@@ -196,14 +217,21 @@ class MQTTEgress(Egress[MQTTEgressConfig]):
             except ValueError as exc:  # also undecodable JSON or text
                 self.context.commands["rejected"] += 1
                 self.context.ratelog.warning("vda-command", "unusable message on %s: %s", msg.topic, exc)
-                self._reply(reply_to, CommandReply(id="?", status=CommandStatus.REJECTED,
-                                                   message=f"unusable VDA 5050 message: {exc}"))
+                self._reply(
+                    reply_to,
+                    CommandReply(id="?", status=CommandStatus.REJECTED, message=f"unusable VDA 5050 message: {exc}"),
+                )
             except Exception as exc:  # a message we could not handle must not take the egress down
                 self.context.commands["failed"] += 1
-                self.context.ratelog.warning("vda-command", "cannot handle the message on %s: %s: %s", msg.topic,
-                                             type(exc).__name__, exc)
-                self._reply(reply_to, CommandReply(id="?", status=CommandStatus.FAILED,
-                                                   message=f"cannot handle the message: {type(exc).__name__}"))
+                self.context.ratelog.warning(
+                    "vda-command", "cannot handle the message on %s: %s: %s", msg.topic, type(exc).__name__, exc
+                )
+                self._reply(
+                    reply_to,
+                    CommandReply(
+                        id="?", status=CommandStatus.FAILED, message=f"cannot handle the message: {type(exc).__name__}"
+                    ),
+                )
             return
         self._reply(reply_to, await self.context.command(msg.payload))
 

@@ -45,9 +45,16 @@ _OFFLINE = {"offline", "false", "0", "disconnected", "down"}
 class Route:
     """One subscription, compiled."""
 
-    def __init__(self, cfg: SubscriptionConfig, context: ConnectorContext, *, max_payload: int,
-                 last_seen: dict[RobotHandle, float] | None = None, derive: Derive | None = None,
-                 after: After | None = None):
+    def __init__(
+        self,
+        cfg: SubscriptionConfig,
+        context: ConnectorContext,
+        *,
+        max_payload: int,
+        last_seen: dict[RobotHandle, float] | None = None,
+        derive: Derive | None = None,
+        after: After | None = None,
+    ):
         self.filter = cfg.topic
         self.qos = cfg.qos
         self.context = context
@@ -159,5 +166,4 @@ class Route:
         elif text in _OFFLINE:
             robot.set_offline(reason)
         else:
-            robot.reject("presence", f"{topic}: presence value {value!r} is neither online nor offline",
-                         counted=True)
+            robot.reject("presence", f"{topic}: presence value {value!r} is neither online nor offline", counted=True)

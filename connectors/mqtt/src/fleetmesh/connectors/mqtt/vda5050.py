@@ -64,8 +64,7 @@ from fleetmesh.schemas.models import (
     Resume,
 )
 
-__all__ = ["FACTSHEET_TELEMETRY", "POSE_TELEMETRY", "STATE_MAPPING", "VDA5050Profile", "derive",
-           "derive_factsheet"]
+__all__ = ["FACTSHEET_TELEMETRY", "POSE_TELEMETRY", "STATE_MAPPING", "VDA5050Profile", "derive", "derive_factsheet"]
 
 STATE_MAPPING: dict[str, Any] = {
     "pose.x": {"path": "agvPosition.x", "unit": "m", "optional": True},
@@ -78,21 +77,27 @@ STATE_MAPPING: dict[str, Any] = {
     "battery.percent": {"path": "batteryState.batteryCharge", "unit": "percent"},
     "battery.voltage": {"path": "batteryState.batteryVoltage", "unit": "V", "optional": True},
     "battery.charging": {"path": "batteryState.charging", "type": "bool", "default": False},
-    "operational_state": {"first": [
-        {"when": {"path": "safetyState.eStop", "not_in": ["NONE"]}, "const": "emergency_stop"},
-        {"when": {"path": "errors", "any": {"path": "errorLevel", "equals": "FATAL"}}, "const": "error"},
-        {"when": {"path": "operatingMode", "in": ["MANUAL", "SERVICE", "TEACHIN"]}, "const": "manual"},
-        {"when": {"path": "paused"}, "const": "paused"},
-        {"when": {"path": "batteryState.charging"}, "const": "charging"},
-        {"when": {"path": "driving"}, "const": "moving"},
-        {"when": {"path": "nodeStates"}, "const": "waiting"},
-        {"const": "idle"},
-    ]},
-    "errors": {"path": "errors", "default": [], "each": {
-        "code": {"path": "errorType", "type": "str", "default": "unknown"},
-        "severity": {"path": "errorLevel", "map": {"WARNING": "warning", "FATAL": "fatal"}, "default": "warning"},
-        "message": {"path": "errorDescription", "type": "str", "default": ""},
-    }},
+    "operational_state": {
+        "first": [
+            {"when": {"path": "safetyState.eStop", "not_in": ["NONE"]}, "const": "emergency_stop"},
+            {"when": {"path": "errors", "any": {"path": "errorLevel", "equals": "FATAL"}}, "const": "error"},
+            {"when": {"path": "operatingMode", "in": ["MANUAL", "SERVICE", "TEACHIN"]}, "const": "manual"},
+            {"when": {"path": "paused"}, "const": "paused"},
+            {"when": {"path": "batteryState.charging"}, "const": "charging"},
+            {"when": {"path": "driving"}, "const": "moving"},
+            {"when": {"path": "nodeStates"}, "const": "waiting"},
+            {"const": "idle"},
+        ]
+    },
+    "errors": {
+        "path": "errors",
+        "default": [],
+        "each": {
+            "code": {"path": "errorType", "type": "str", "default": "unknown"},
+            "severity": {"path": "errorLevel", "map": {"WARNING": "warning", "FATAL": "fatal"}, "default": "warning"},
+            "message": {"path": "errorDescription", "type": "str", "default": ""},
+        },
+    },
     "task_id": {"first": [{"when": {"path": "orderId"}, "path": "orderId"}], "optional": True},
     "extra.operating_mode": {"path": "operatingMode"},
     "extra.driving": {"path": "driving", "type": "bool"},
@@ -101,48 +106,64 @@ STATE_MAPPING: dict[str, Any] = {
     "extra.last_node_id": {"path": "lastNodeId", "optional": True},
     "extra.last_node_sequence_id": {"path": "lastNodeSequenceId", "optional": True},
     "extra.nodes_left": {"path": "$vda.nodes_left"},
-    "extra.node_states": {"path": "nodeStates", "default": [], "each": {
-        "node_id": {"path": "nodeId", "type": "str", "default": ""},
-        "sequence_id": {"path": "sequenceId", "type": "int", "optional": True},
-        "released": {"path": "released", "type": "bool", "default": True},
-    }},
-    "extra.edge_states": {"path": "edgeStates", "default": [], "each": {
-        "edge_id": {"path": "edgeId", "type": "str", "default": ""},
-        "sequence_id": {"path": "sequenceId", "type": "int", "optional": True},
-        "released": {"path": "released", "type": "bool", "default": True},
-    }},
-    "extra.action_states": {"path": "actionStates", "default": [], "each": {
-        "action_id": {"path": "actionId", "type": "str", "default": ""},
-        "action_type": {"path": "actionType", "type": "str", "default": ""},
-        "status": {"path": "actionStatus", "type": "str", "default": ""},
-        "result": {"path": "resultDescription", "type": "str", "default": ""},
-    }},
+    "extra.node_states": {
+        "path": "nodeStates",
+        "default": [],
+        "each": {
+            "node_id": {"path": "nodeId", "type": "str", "default": ""},
+            "sequence_id": {"path": "sequenceId", "type": "int", "optional": True},
+            "released": {"path": "released", "type": "bool", "default": True},
+        },
+    },
+    "extra.edge_states": {
+        "path": "edgeStates",
+        "default": [],
+        "each": {
+            "edge_id": {"path": "edgeId", "type": "str", "default": ""},
+            "sequence_id": {"path": "sequenceId", "type": "int", "optional": True},
+            "released": {"path": "released", "type": "bool", "default": True},
+        },
+    },
+    "extra.action_states": {
+        "path": "actionStates",
+        "default": [],
+        "each": {
+            "action_id": {"path": "actionId", "type": "str", "default": ""},
+            "action_type": {"path": "actionType", "type": "str", "default": ""},
+            "status": {"path": "actionStatus", "type": "str", "default": ""},
+            "result": {"path": "resultDescription", "type": "str", "default": ""},
+        },
+    },
     "extra.new_base_request": {"path": "newBaseRequest", "type": "bool", "default": False},
     "extra.distance_since_last_node": {"path": "distanceSinceLastNode", "unit": "m", "optional": True},
     "extra.e_stop": {"path": "safetyState.eStop", "optional": True},
 }
 """VDA 5050 v2 ``state`` to RobotState, in the shared mapping language."""
 
-POSE_TELEMETRY: dict[str, dict[str, Any]] = {"pose": {
-    "x": {"path": "agvPosition.x", "unit": "m", "optional": True},
-    "y": {"path": "agvPosition.y", "unit": "m", "optional": True},
-    "theta": {"path": "agvPosition.theta", "unit": "rad", "optional": True},
-    "map_id": {"path": "agvPosition.mapId", "type": "str", "optional": True},
-    "vx": {"path": "velocity.vx", "unit": "m/s", "optional": True},
-    "vy": {"path": "velocity.vy", "unit": "m/s", "optional": True},
-    "omega": {"path": "velocity.omega", "unit": "rad/s", "optional": True},
-}}
+POSE_TELEMETRY: dict[str, dict[str, Any]] = {
+    "pose": {
+        "x": {"path": "agvPosition.x", "unit": "m", "optional": True},
+        "y": {"path": "agvPosition.y", "unit": "m", "optional": True},
+        "theta": {"path": "agvPosition.theta", "unit": "rad", "optional": True},
+        "map_id": {"path": "agvPosition.mapId", "type": "str", "optional": True},
+        "vx": {"path": "velocity.vx", "unit": "m/s", "optional": True},
+        "vy": {"path": "velocity.vy", "unit": "m/s", "optional": True},
+        "omega": {"path": "velocity.omega", "unit": "rad/s", "optional": True},
+    }
+}
 """VDA 5050 ``visualization`` to the ``pose`` telemetry stream."""
 
-FACTSHEET_TELEMETRY: dict[str, dict[str, Any]] = {"factsheet": {
-    "series_name": {"path": "typeSpecification.seriesName", "type": "str", "optional": True},
-    "agv_kinematic": {"path": "typeSpecification.agvKinematic", "type": "str", "optional": True},
-    "agv_class": {"path": "typeSpecification.agvClass", "type": "str", "optional": True},
-    "speed_max": {"path": "physicalParameters.speedMax", "unit": "m/s", "optional": True},
-    "length": {"path": "physicalParameters.length", "unit": "m", "optional": True},
-    "width": {"path": "physicalParameters.width", "unit": "m", "optional": True},
-    "actions": {"path": "$vda.actions", "type": "str"},
-}}
+FACTSHEET_TELEMETRY: dict[str, dict[str, Any]] = {
+    "factsheet": {
+        "series_name": {"path": "typeSpecification.seriesName", "type": "str", "optional": True},
+        "agv_kinematic": {"path": "typeSpecification.agvKinematic", "type": "str", "optional": True},
+        "agv_class": {"path": "typeSpecification.agvClass", "type": "str", "optional": True},
+        "speed_max": {"path": "physicalParameters.speedMax", "unit": "m/s", "optional": True},
+        "length": {"path": "physicalParameters.length", "unit": "m", "optional": True},
+        "width": {"path": "physicalParameters.width", "unit": "m", "optional": True},
+        "actions": {"path": "$vda.actions", "type": "str"},
+    }
+}
 """VDA 5050 ``factsheet`` to the ``factsheet`` telemetry stream (``actions``: the agvActions, comma-separated)."""
 
 CONNECTION_PRESENCE: dict[str, Any] = {
@@ -176,7 +197,8 @@ def agv_actions(doc: Any) -> dict[str, set[str]]:
         if isinstance(a, dict) and isinstance(a.get("actionType"), str):
             scopes = a.get("actionScopes")
             out.setdefault(a["actionType"], set()).update(
-                str(x).upper() for x in (scopes if isinstance(scopes, list) else []))
+                str(x).upper() for x in (scopes if isinstance(scopes, list) else [])
+            )
     return out
 
 
@@ -194,7 +216,8 @@ def _items(doc: Mapping[str, Any], key: str) -> list[Any]:
 def _references(error: Any, key: str, value: str) -> bool:
     refs = error.get("errorReferences") if isinstance(error, dict) else None
     return isinstance(refs, list) and any(
-        isinstance(r, dict) and r.get("referenceKey") == key and str(r.get("referenceValue")) == value for r in refs)
+        isinstance(r, dict) and r.get("referenceKey") == key and str(r.get("referenceValue")) == value for r in refs
+    )
 
 
 def _error_text(error: dict[str, Any]) -> str:
@@ -237,8 +260,9 @@ class OrderRun:
     Node ``i`` has sequenceId ``2 i``, the edge from node ``i`` to ``i + 1`` has ``2 i + 1``.
     """
 
-    def __init__(self, order_id: str, stops: list[tuple[str, dict[str, Any] | None]], release_ahead: int | None,
-                 wait: bool):
+    def __init__(
+        self, order_id: str, stops: list[tuple[str, dict[str, Any] | None]], release_ahead: int | None, wait: bool
+    ):
         self.order_id = order_id
         self.update_id = 0
         self.nodes: list[dict[str, Any]] = []
@@ -247,9 +271,17 @@ class OrderRun:
             if position is not None:
                 node["nodePosition"] = position
             self.nodes.append(node)
-        self.edges = [{"edgeId": f"{order_id}-e{i}", "sequenceId": 2 * i + 1, "startNodeId": a["nodeId"],
-                       "endNodeId": b["nodeId"], "released": True, "actions": []}
-                      for i, (a, b) in enumerate(itertools.pairwise(self.nodes))]
+        self.edges = [
+            {
+                "edgeId": f"{order_id}-e{i}",
+                "sequenceId": 2 * i + 1,
+                "startNodeId": a["nodeId"],
+                "endNodeId": b["nodeId"],
+                "released": True,
+                "actions": [],
+            }
+            for i, (a, b) in enumerate(itertools.pairwise(self.nodes))
+        ]
         last = len(self.nodes) - 1
         self.release_ahead = release_ahead
         self.base_end = last if release_ahead is None else min(last, release_ahead)
@@ -319,8 +351,9 @@ class VDA5050Profile:
         self._tasks: set[asyncio.Task[None]] = set()
         self._runs: dict[RobotHandle, OrderRun] = {}
         """The order of each AGV whose horizon is still being released."""
-        self._watches: defaultdict[RobotHandle, list[tuple[Watch, asyncio.Future[tuple[CommandStatus, str]]]]] = \
+        self._watches: defaultdict[RobotHandle, list[tuple[Watch, asyncio.Future[tuple[CommandStatus, str]]]]] = (
             defaultdict(list)
+        )
 
     # ------------------------------------------------------------------ topics
 
@@ -343,19 +376,61 @@ class VDA5050Profile:
         out = []
         level = {"topic_level": 3}
         for serial in self.cfg.serials or ["+"]:
-            out.append((SubscriptionConfig.model_validate({
-                "topic": self._filter(serial, "state"), "qos": self.cfg.qos, "robot_id": level,
-                "state": state, "telemetry": self.cfg.telemetry, "replace": True}), "state"))
-            out.append((SubscriptionConfig.model_validate({
-                "topic": self._filter(serial, "connection"), "qos": 1, "robot_id": level,
-                "presence": CONNECTION_PRESENCE}), "connection"))
-            out.append((SubscriptionConfig.model_validate({
-                "topic": self._filter(serial, "factsheet"), "qos": 1, "robot_id": level,
-                "telemetry": FACTSHEET_TELEMETRY}), "factsheet"))
+            out.append(
+                (
+                    SubscriptionConfig.model_validate(
+                        {
+                            "topic": self._filter(serial, "state"),
+                            "qos": self.cfg.qos,
+                            "robot_id": level,
+                            "state": state,
+                            "telemetry": self.cfg.telemetry,
+                            "replace": True,
+                        }
+                    ),
+                    "state",
+                )
+            )
+            out.append(
+                (
+                    SubscriptionConfig.model_validate(
+                        {
+                            "topic": self._filter(serial, "connection"),
+                            "qos": 1,
+                            "robot_id": level,
+                            "presence": CONNECTION_PRESENCE,
+                        }
+                    ),
+                    "connection",
+                )
+            )
+            out.append(
+                (
+                    SubscriptionConfig.model_validate(
+                        {
+                            "topic": self._filter(serial, "factsheet"),
+                            "qos": 1,
+                            "robot_id": level,
+                            "telemetry": FACTSHEET_TELEMETRY,
+                        }
+                    ),
+                    "factsheet",
+                )
+            )
             if self.cfg.visualization:
-                out.append((SubscriptionConfig.model_validate({
-                    "topic": self._filter(serial, "visualization"), "qos": 0, "robot_id": level,
-                    "telemetry": POSE_TELEMETRY}), "visualization"))
+                out.append(
+                    (
+                        SubscriptionConfig.model_validate(
+                            {
+                                "topic": self._filter(serial, "visualization"),
+                                "qos": 0,
+                                "robot_id": level,
+                                "telemetry": POSE_TELEMETRY,
+                            }
+                        ),
+                        "visualization",
+                    )
+                )
         return out
 
     # ------------------------------------------------------------------ hooks
@@ -431,8 +506,7 @@ class VDA5050Profile:
             if update is not None:
                 self._send(self.topic(robot.robot_id, "order"), {**self.header(robot.robot_id, "order"), **update})
         except Exception as exc:  # a malformed state must not stop the connector
-            robot.reject("mapping", f"order update of {run.order_id}: {type(exc).__name__}: {exc}",
-                         counted=True)
+            robot.reject("mapping", f"order update of {run.order_id}: {type(exc).__name__}: {exc}", counted=True)
 
     def _send(self, topic: str, message: dict[str, Any]) -> None:
         """Publish from a callback (an order update, a factsheetRequest); a failure is logged."""
@@ -454,14 +528,22 @@ class VDA5050Profile:
 
     def header(self, serial: str, topic: str) -> dict[str, Any]:
         """The VDA 5050 header, with the next headerId of this topic of this AGV."""
-        return self._ids.header((serial, topic), self.cfg.version,
-                                self.cfg.manufacturer or self._manufacturers.get(serial, ""), serial)
+        return self._ids.header(
+            (serial, topic), self.cfg.version, self.cfg.manufacturer or self._manufacturers.get(serial, ""), serial
+        )
 
-    def instant_action(self, serial: str, action_type: str, action_id: str, blocking: str,
-                       parameters: Mapping[str, Any] | None = None) -> dict[str, Any]:
+    def instant_action(
+        self, serial: str, action_type: str, action_id: str, blocking: str, parameters: Mapping[str, Any] | None = None
+    ) -> dict[str, Any]:
         """An ``instantActions`` message with one action."""
-        actions = [{"actionType": action_type, "actionId": action_id, "blockingType": blocking,
-                    "actionParameters": param_list(parameters or {})}]
+        actions = [
+            {
+                "actionType": action_type,
+                "actionId": action_id,
+                "blockingType": blocking,
+                "actionParameters": param_list(parameters or {}),
+            }
+        ]
         doc = {**self.header(serial, "instantActions"), "actions": actions}
         if self.cfg.instant_actions_key == "both":
             doc["instantActions"] = actions
@@ -496,12 +578,15 @@ class VDA5050Profile:
             stops.append((action.goal, None))
         else:
             for i, w in enumerate(action.waypoints):
-                stops.append((w.node_id or f"{order_id}-n{i + 1}",
-                              self._position(robot, w.pose) if w.pose is not None else None))
+                stops.append(
+                    (w.node_id or f"{order_id}-n{i + 1}", self._position(robot, w.pose) if w.pose is not None else None)
+                )
         limit = self._max_nodes.get(robot.robot_id)
         if limit is not None and self.cfg.release_ahead is None and len(stops) > limit:
-            raise ValueError(f"the route has {len(stops)} nodes; {robot.robot_id}'s factsheet allows {limit} "
-                             "(set vda5050.release_ahead to send it in parts)")
+            raise ValueError(
+                f"the route has {len(stops)} nodes; {robot.robot_id}'s factsheet allows {limit} "
+                "(set vda5050.release_ahead to send it in parts)"
+            )
         return OrderRun(order_id, stops, self.cfg.release_ahead, self.cfg.wait_for_completion)
 
     def _refusal(self, serial: str, action_type: str) -> str | None:
@@ -539,8 +624,13 @@ class VDA5050Profile:
                     action_type, blocking = _INSTANT[type(action)]
                     if isinstance(action, InitPosition):
                         pos = self._position(robot, action.pose)
-                        params = {"x": pos["x"], "y": pos["y"], "theta": pos["theta"], "mapId": pos["mapId"],
-                                  "lastNodeId": action.node_id or ""}
+                        params = {
+                            "x": pos["x"],
+                            "y": pos["y"],
+                            "theta": pos["theta"],
+                            "mapId": pos["mapId"],
+                            "lastNodeId": action.node_id or "",
+                        }
                 why = self._refusal(serial, action_type)
                 if why is not None:
                     return reply(command, CommandStatus.REJECTED, why)

@@ -94,34 +94,59 @@ class VDA5050EgressConfig(StrictModel):
     action_states: int = Field(20, ge=0, le=1000, description="Finished instant actions kept in state, per robot.")
     map_id: str = Field("map", description="mapId of a robot whose pose names no frame.")
     frame: Literal["own", "site"] = Field(
-        "own", description="own: agvPosition is the robot's own pose; site: its site pose (mapId = the site, see "
+        "own",
+        description="own: agvPosition is the robot's own pose; site: its site pose (mapId = the site, see "
         "docs/site.md), and no agvPosition while the robot is not registered. Order nodes whose mapId is a site "
-        "are driven in the robot's own frame by the gateway either way.")
-    deviation_xy: float = Field(0.5, gt=0, description="How far (m) the robot may be from the first node of a "
-                                                       "new order when the node gives no allowedDeviationXY.")
-    nodes: dict[str, Pose] = Field(default_factory=dict,
-                                   description="Poses of nodes that orders name without a nodePosition.")
+        "are driven in the robot's own frame by the gateway either way.",
+    )
+    deviation_xy: float = Field(
+        0.5,
+        gt=0,
+        description="How far (m) the robot may be from the first node of a "
+        "new order when the node gives no allowedDeviationXY.",
+    )
+    nodes: dict[str, Pose] = Field(
+        default_factory=dict, description="Poses of nodes that orders name without a nodePosition."
+    )
     unknown_nodes: Literal["goal", "reject"] = Field(
-        "goal", description="A node with no nodePosition and not in 'nodes': goal: a move_to_goal to its nodeId "
-                            "(the robot's own named goals); reject: the order is refused with noRouteError.")
+        "goal",
+        description="A node with no nodePosition and not in 'nodes': goal: a move_to_goal to its nodeId "
+        "(the robot's own named goals); reject: the order is refused with noRouteError.",
+    )
     arrival_timeout: float = Field(
-        300.0, gt=0, description="Seconds a robot whose connector only accepts a move (MiR missions, ARCL goals) has "
-                                 "to report standing at the node before the node fails.")
+        300.0,
+        gt=0,
+        description="Seconds a robot whose connector only accepts a move (MiR missions, ARCL goals) has "
+        "to report standing at the node before the node fails.",
+    )
     placed_timeout: float = Field(
-        5.0, gt=0, description="Seconds initPosition waits, after the robot accepted it, for a state at the new "
-                               "position before it reports FINISHED anyway.")
+        5.0,
+        gt=0,
+        description="Seconds initPosition waits, after the robot accepted it, for a state at the new "
+        "position before it reports FINISHED anyway.",
+    )
     visualization: bool = Field(True, description="Publish a visualization message with every pose.")
     connection_will: bool = Field(
-        True, description="Give every robot an MQTT connection of its own whose last will is CONNECTIONBROKEN.")
+        True, description="Give every robot an MQTT connection of its own whose last will is CONNECTIONBROKEN."
+    )
     factsheet: FactsheetConfig = Field(default_factory=FactsheetConfig, description="The generated factsheet.")
 
 
-_INSTANT = {"startPause": "pause", "stopPause": "resume", "cancelOrder": "cancel", "startCharging": "dock",
-            "initPosition": "init_position"}
+_INSTANT = {
+    "startPause": "pause",
+    "stopPause": "resume",
+    "cancelOrder": "cancel",
+    "startCharging": "dock",
+    "initPosition": "init_position",
+}
 """VDA 5050 instant actions that are fleetmesh actions."""
 
-_NOT_DRIVABLE = (OperationalState.EMERGENCY_STOP, OperationalState.MANUAL, OperationalState.ERROR,
-                 OperationalState.OFFLINE)
+_NOT_DRIVABLE = (
+    OperationalState.EMERGENCY_STOP,
+    OperationalState.MANUAL,
+    OperationalState.ERROR,
+    OperationalState.OFFLINE,
+)
 """States in which an order is refused (orderError), as the spec's AGVs do."""
 
 _LOCAL = ("stateRequest", "factsheetRequest")
@@ -164,8 +189,9 @@ def check_order(doc: Any) -> str | None:
         if i and n["sequenceId"] != nodes[i - 1]["sequenceId"] + 2:
             return f"node {n['nodeId']}: sequenceIds of nodes go up by 2"
         pos = n.get("nodePosition")
-        if pos is not None and not (isinstance(pos, dict) and all(_finite(pos.get(k)) for k in ("x", "y"))
-                                    and isinstance(pos.get("mapId"), str)):
+        if pos is not None and not (
+            isinstance(pos, dict) and all(_finite(pos.get(k)) for k in ("x", "y")) and isinstance(pos.get("mapId"), str)
+        ):
             return f"node {n['nodeId']}: nodePosition needs finite x, y and a mapId"
         if pos is not None and not all(_finite(pos[k]) for k in _OPTIONAL_NUMBERS if k in pos):
             return f"node {n['nodeId']}: {', '.join(_OPTIONAL_NUMBERS)} must be finite numbers"
@@ -176,7 +202,10 @@ def check_order(doc: Any) -> str | None:
         if not isinstance(e, dict) or not isinstance(e.get("edgeId"), str) or not isinstance(e.get("actions"), list):
             return f"edge {i} needs an edgeId and actions"
         if (e.get("startNodeId"), e.get("endNodeId"), e.get("sequenceId")) != (
-                a["nodeId"], b["nodeId"], a["sequenceId"] + 1):
+            a["nodeId"],
+            b["nodeId"],
+            a["sequenceId"] + 1,
+        ):
             return f"edge {e['edgeId']} must join {a['nodeId']} and {b['nodeId']} with sequenceId {a['sequenceId'] + 1}"
         if e.get("released") is not b["released"]:
             return f"edge {e['edgeId']} must be released exactly when its end node is"
@@ -237,9 +266,14 @@ class VDA5050Encoder:
     orders and instant actions to Commands. ``emit`` publishes rows, ``send`` carries out a Command,
     ``replied`` reports the outcome of an order or instant action to the platform."""
 
-    def __init__(self, cfg: VDA5050EgressConfig, emit: Callable[[list[Row]], None] | None = None,
-                 send: Send | None = None, replied: Callable[[CommandReply], None] | None = None,
-                 actions_of: Callable[[str, str], list[str] | None] | None = None):
+    def __init__(
+        self,
+        cfg: VDA5050EgressConfig,
+        emit: Callable[[list[Row]], None] | None = None,
+        send: Send | None = None,
+        replied: Callable[[CommandReply], None] | None = None,
+        actions_of: Callable[[str, str], list[str] | None] | None = None,
+    ):
         self.cfg = cfg
         self.emit = emit or (lambda rows: None)
         self.send = send
@@ -276,8 +310,9 @@ class VDA5050Encoder:
 
     def header(self, agv: AGV, name: str) -> dict[str, Any]:
         """The next header of one of the AGV's topics."""
-        return self._ids.header((agv.manufacturer, agv.robot_id, name), self.cfg.version, agv.manufacturer,
-                                agv.robot_id)
+        return self._ids.header(
+            (agv.manufacturer, agv.robot_id, name), self.cfg.version, agv.manufacturer, agv.robot_id
+        )
 
     def _row(self, agv: AGV, name: str, doc: dict[str, Any]) -> Row:
         return self.topic(agv, name), encode_payload(doc)
@@ -304,8 +339,13 @@ class VDA5050Encoder:
         pose = s.site_pose if self.cfg.frame == "site" else s.pose
         if pose is None:
             return None
-        return {"x": pose.x, "y": pose.y, "theta": angle(pose.theta), "mapId": pose.frame_id or self.cfg.map_id,
-                "positionInitialized": True}
+        return {
+            "x": pose.x,
+            "y": pose.y,
+            "theta": angle(pose.theta),
+            "mapId": pose.frame_id or self.cfg.map_id,
+            "positionInitialized": True,
+        }
 
     @staticmethod
     def _pose_in(s: RobotState, frame: str | None) -> Pose | None:
@@ -325,26 +365,37 @@ class VDA5050Encoder:
         battery = s.battery if s is not None else None
         doc: dict[str, Any] = {
             **self.header(agv, "state"),
-            "orderId": agv.order_id, "orderUpdateId": agv.order_update_id,
-            "lastNodeId": agv.last_node_id, "lastNodeSequenceId": agv.last_node_seq,
-            "nodeStates": [{k: n[k] for k in ("nodeId", "sequenceId", "released", "nodePosition") if k in n}
-                           for n in agv.nodes],
-            "edgeStates": [{"edgeId": e["edgeId"], "sequenceId": e["sequenceId"], "released": e["released"]}
-                           for e in agv.edges],
+            "orderId": agv.order_id,
+            "orderUpdateId": agv.order_update_id,
+            "lastNodeId": agv.last_node_id,
+            "lastNodeSequenceId": agv.last_node_seq,
+            "nodeStates": [
+                {k: n[k] for k in ("nodeId", "sequenceId", "released", "nodePosition") if k in n} for n in agv.nodes
+            ],
+            "edgeStates": [
+                {"edgeId": e["edgeId"], "sequenceId": e["sequenceId"], "released": e["released"]} for e in agv.edges
+            ],
             "driving": op == OperationalState.MOVING,
             "paused": op == OperationalState.PAUSED,
             "newBaseRequest": bool(agv.nodes) and not agv.active,
             "distanceSinceLastNode": round(agv.distance, 3),
             "operatingMode": "MANUAL" if op == OperationalState.MANUAL else "AUTOMATIC",
             "actionStates": [*agv.order_actions.values(), *agv.instant],
-            "batteryState": {"batteryCharge": battery.percent if battery and battery.percent is not None else 0.0,
-                             "charging": bool(battery and battery.charging)},
-            "errors": [error(e.code, e.message, "FATAL" if e.severity.value == "fatal" else "WARNING")
-                       for e in (s.errors if s is not None else [])] + agv.errors,
+            "batteryState": {
+                "batteryCharge": battery.percent if battery and battery.percent is not None else 0.0,
+                "charging": bool(battery and battery.charging),
+            },
+            "errors": [
+                error(e.code, e.message, "FATAL" if e.severity.value == "fatal" else "WARNING")
+                for e in (s.errors if s is not None else [])
+            ]
+            + agv.errors,
             "information": [],
             "loads": [],
-            "safetyState": {"eStop": "AUTOACK" if op == OperationalState.EMERGENCY_STOP else "NONE",
-                            "fieldViolation": False},
+            "safetyState": {
+                "eStop": "AUTOACK" if op == OperationalState.EMERGENCY_STOP else "NONE",
+                "fieldViolation": False,
+            },
         }
         if op == OperationalState.ERROR and s is not None and not s.errors:
             doc["errors"].append(error("error", "robot in error", "FATAL"))
@@ -389,8 +440,10 @@ class VDA5050Encoder:
         out: list[dict[str, Any]] = []
         for name in known if known is not None else [*_INSTANT.values()]:
             if name == "pause":
-                out += [{"actionType": "startPause", "actionScopes": ["INSTANT"]},
-                        {"actionType": "stopPause", "actionScopes": ["INSTANT"]}]
+                out += [
+                    {"actionType": "startPause", "actionScopes": ["INSTANT"]},
+                    {"actionType": "stopPause", "actionScopes": ["INSTANT"]},
+                ]
             elif name in ours and name != "resume":
                 scopes = ["INSTANT"] if name == "cancel" else ["INSTANT", "NODE"]
                 out.append({"actionType": ours[name], "actionScopes": scopes})
@@ -401,8 +454,12 @@ class VDA5050Encoder:
 
     def _series(self, agv: AGV) -> str:
         s = agv.last
-        return self.cfg.factsheet.series_name or (s.model if s is not None and s.model else None) or (
-            s.vendor if s is not None and s.vendor else None) or agv.fleet
+        return (
+            self.cfg.factsheet.series_name
+            or (s.model if s is not None and s.model else None)
+            or (s.vendor if s is not None and s.vendor else None)
+            or agv.fleet
+        )
 
     def factsheet(self, agv: AGV) -> Row:
         """The AGV's ``factsheet``, from the config and the robot's connector."""
@@ -410,15 +467,29 @@ class VDA5050Encoder:
         series = agv.series = self._series(agv)
         doc = {
             **self.header(agv, "factsheet"),
-            "typeSpecification": {"seriesName": series, "agvKinematic": f.agv_kinematic, "agvClass": f.agv_class,
-                                  "maxLoadMass": f.max_load_mass, "localizationTypes": ["NATURAL"],
-                                  "navigationTypes": ["AUTONOMOUS"]},
-            "physicalParameters": {"speedMin": 0.0, "speedMax": f.speed_max, "accelerationMax": f.acceleration_max,
-                                   "decelerationMax": f.deceleration_max, "heightMin": f.height_min,
-                                   "heightMax": f.height_max, "width": f.width, "length": f.length},
-            "protocolLimits": {"maxStringLens": {}, "maxArrayLens": {"order.nodes": f.max_order_nodes,
-                                                                     "order.edges": f.max_order_nodes - 1},
-                               "timing": {"minOrderInterval": 0.0, "minStateInterval": f.min_state_interval}},
+            "typeSpecification": {
+                "seriesName": series,
+                "agvKinematic": f.agv_kinematic,
+                "agvClass": f.agv_class,
+                "maxLoadMass": f.max_load_mass,
+                "localizationTypes": ["NATURAL"],
+                "navigationTypes": ["AUTONOMOUS"],
+            },
+            "physicalParameters": {
+                "speedMin": 0.0,
+                "speedMax": f.speed_max,
+                "accelerationMax": f.acceleration_max,
+                "decelerationMax": f.deceleration_max,
+                "heightMin": f.height_min,
+                "heightMax": f.height_max,
+                "width": f.width,
+                "length": f.length,
+            },
+            "protocolLimits": {
+                "maxStringLens": {},
+                "maxArrayLens": {"order.nodes": f.max_order_nodes, "order.edges": f.max_order_nodes - 1},
+                "timing": {"minOrderInterval": 0.0, "minStateInterval": f.min_state_interval},
+            },
             "protocolFeatures": {"optionalParameters": [], "agvActions": self.agv_actions(agv)},
             "agvGeometry": {},
             "loadSpecification": {},
@@ -455,12 +526,23 @@ class VDA5050Encoder:
 
     def _reject(self, agv: AGV, kind: str, text: str, doc: Mapping[str, Any], **refs: Any) -> None:
         ids = {"orderId": doc.get("orderId"), "orderUpdateId": doc.get("orderUpdateId")}
-        agv.errors = [e for e in agv.errors if e["errorType"] not in ("validationError", "orderUpdateError",
-                                                                     "noRouteError", "orderError")]
-        agv.errors.append(error(kind, text, "WARNING", topic="order",
-                                **{k: v for k, v in ids.items() if v is not None}, **refs))
-        self.replied(CommandReply(id=str(doc.get("orderId") or "?"), robot_id=agv.robot_id, fleet=agv.fleet,
-                                  status=CommandStatus.REJECTED, message=f"{kind}: {text}"))
+        agv.errors = [
+            e
+            for e in agv.errors
+            if e["errorType"] not in ("validationError", "orderUpdateError", "noRouteError", "orderError")
+        ]
+        agv.errors.append(
+            error(kind, text, "WARNING", topic="order", **{k: v for k, v in ids.items() if v is not None}, **refs)
+        )
+        self.replied(
+            CommandReply(
+                id=str(doc.get("orderId") or "?"),
+                robot_id=agv.robot_id,
+                fleet=agv.fleet,
+                status=CommandStatus.REJECTED,
+                message=f"{kind}: {text}",
+            )
+        )
         self._publish_state(agv)
 
     def _node_pose(self, node: Mapping[str, Any]) -> Pose | None:
@@ -485,23 +567,37 @@ class VDA5050Encoder:
         first = nodes[0]
         same = order_id == agv.order_id
         if same and update_id < agv.order_update_id:
-            self._reject(agv, "orderUpdateError",
-                         f"orderUpdateId {update_id} is lower than the current {agv.order_update_id}", doc)
+            self._reject(
+                agv,
+                "orderUpdateError",
+                f"orderUpdateId {update_id} is lower than the current {agv.order_update_id}",
+                doc,
+            )
             return
         if same and update_id == agv.order_update_id:
             self._publish_state(agv)  # sent again: nothing to do but say where we are
             return
         for n in nodes:
             if self._node_pose(n) is None and self.cfg.unknown_nodes == "reject":
-                self._reject(agv, "noRouteError", f"node {n['nodeId']} has no nodePosition and is not known", doc,
-                             nodeId=n["nodeId"])
+                self._reject(
+                    agv,
+                    "noRouteError",
+                    f"node {n['nodeId']} has no nodePosition and is not known",
+                    doc,
+                    nodeId=n["nodeId"],
+                )
                 return
         if same or agv.active:
             end = agv.base_end()
             if (first["nodeId"], first["sequenceId"]) != end:
-                self._reject(agv, "orderUpdateError", f"the order must start at {end[0]} (sequenceId {end[1]}), "
-                             f"the end of the current base, not at {first['nodeId']} ({first['sequenceId']})", doc,
-                             nodeId=first["nodeId"])
+                self._reject(
+                    agv,
+                    "orderUpdateError",
+                    f"the order must start at {end[0]} (sequenceId {end[1]}), "
+                    f"the end of the current base, not at {first['nodeId']} ({first['sequenceId']})",
+                    doc,
+                    nodeId=first["nodeId"],
+                )
                 return
             base = [n for n in agv.nodes if n["released"]]
             if base:  # the stitching node's actions run when it is reached
@@ -520,8 +616,13 @@ class VDA5050Encoder:
                 limit = first.get("nodePosition", {}).get("allowedDeviationXY") or self.cfg.deviation_xy
                 off = math.hypot(pose.x - here.x, pose.y - here.y)
                 if off > limit:
-                    self._reject(agv, "noRouteError", f"the first node {first['nodeId']} is {off:.2f} m away from "
-                                 f"the robot (at most {limit:g} m)", doc, nodeId=first["nodeId"])
+                    self._reject(
+                        agv,
+                        "noRouteError",
+                        f"the first node {first['nodeId']} is {off:.2f} m away from the robot (at most {limit:g} m)",
+                        doc,
+                        nodeId=first["nodeId"],
+                    )
                     return
             self._end_order(agv, "replaced by order " + order_id)
             agv.nodes = [dict(n) for n in nodes[1:]]
@@ -532,13 +633,20 @@ class VDA5050Encoder:
             agv.reply_id = order_id
             self._run_actions(agv, first)
         agv.order_id, agv.order_update_id = order_id, update_id
-        agv.errors = [e for e in agv.errors if e["errorType"] not in ("validationError", "orderUpdateError",
-                                                                     "noRouteError", "orderError")]
+        agv.errors = [
+            e
+            for e in agv.errors
+            if e["errorType"] not in ("validationError", "orderUpdateError", "noRouteError", "orderError")
+        ]
         for item in [*nodes, *edges]:
             for a in item.get("actions") or []:
                 if isinstance(a, dict) and a.get("actionId") and a["actionId"] not in agv.order_actions:
-                    agv.order_actions[a["actionId"]] = {"actionId": a["actionId"], "actionType": a.get("actionType", ""),
-                                                        "actionStatus": "WAITING", "resultDescription": ""}
+                    agv.order_actions[a["actionId"]] = {
+                        "actionId": a["actionId"],
+                        "actionType": a.get("actionType", ""),
+                        "actionStatus": "WAITING",
+                        "resultDescription": "",
+                    }
         self._publish_state(agv)
         if agv.driver is None or agv.driver.done():
             agv.driver = asyncio.ensure_future(self._drive(agv))
@@ -556,8 +664,9 @@ class VDA5050Encoder:
     def _settle(self, agv: AGV, status: CommandStatus, why: str) -> None:
         """Reply to the order that is being driven."""
         if agv.reply_id is not None:
-            self.replied(CommandReply(id=agv.reply_id, robot_id=agv.robot_id, fleet=agv.fleet, status=status,
-                                      message=why))
+            self.replied(
+                CommandReply(id=agv.reply_id, robot_id=agv.robot_id, fleet=agv.fleet, status=status, message=why)
+            )
             agv.reply_id = None
 
     def _run_actions(self, agv: AGV, item: Mapping[str, Any]) -> list[asyncio.Task[None]]:
@@ -596,8 +705,11 @@ class VDA5050Encoder:
                 if edge is not None:
                     self._run_actions(agv, edge)
                 pose = self._node_pose(node)
-                action: dict[str, Any] = {"type": "move_to", "pose": pose.model_dump()} if pose is not None else {
-                    "type": "move_to_goal", "goal": node["nodeId"]}
+                action: dict[str, Any] = (
+                    {"type": "move_to", "pose": pose.model_dump()}
+                    if pose is not None
+                    else {"type": "move_to_goal", "goal": node["nodeId"]}
+                )
                 result = await self._command(agv, f"{agv.order_id}:{node['nodeId']}:{node['sequenceId']}", action)
                 if result.status is CommandStatus.ACCEPTED and agv.generation == generation:
                     result = await self._arrival(agv, node, pose)
@@ -605,9 +717,16 @@ class VDA5050Encoder:
                     break  # cancelled or replaced meanwhile
                 if result.status is not CommandStatus.SUCCEEDED:
                     kind = "noRouteError" if result.status is CommandStatus.REJECTED else "orderError"
-                    agv.errors.append(error(kind, f"node {node['nodeId']}: {result.status.value}: {result.message}",
-                                            "WARNING", orderId=agv.order_id, orderUpdateId=agv.order_update_id,
-                                            nodeId=node["nodeId"]))
+                    agv.errors.append(
+                        error(
+                            kind,
+                            f"node {node['nodeId']}: {result.status.value}: {result.message}",
+                            "WARNING",
+                            orderId=agv.order_id,
+                            orderUpdateId=agv.order_update_id,
+                            nodeId=node["nodeId"],
+                        )
+                    )
                     self._end_order(agv, f"node {node['nodeId']} not reached: {result.message}")
                     self._publish_state(agv)
                     break
@@ -653,8 +772,11 @@ class VDA5050Encoder:
                         return CommandReply(id=node["nodeId"], status=CommandStatus.SUCCEEDED, message="stopped")
         except TimeoutError:
             pass
-        return CommandReply(id=node["nodeId"], status=CommandStatus.FAILED,
-                            message=f"not at the node within {self.cfg.arrival_timeout:g} s")
+        return CommandReply(
+            id=node["nodeId"],
+            status=CommandStatus.FAILED,
+            message=f"not at the node within {self.cfg.arrival_timeout:g} s",
+        )
 
     async def _command(self, agv: AGV, command_id: str, action: dict[str, Any]) -> CommandReply:
         command = Command(id=command_id, robot_id=agv.robot_id, fleet=agv.fleet, action=action)  # type: ignore[arg-type]
@@ -677,8 +799,9 @@ class VDA5050Encoder:
             return "FINISHED", "factsheet sent"
         if kind == "cancelOrder":
             if not agv.nodes and agv.reply_id is None:
-                agv.errors.append(error("noOrderToCancel", "there is no order to cancel", "WARNING",
-                                        actionId=action_id))
+                agv.errors.append(
+                    error("noOrderToCancel", "there is no order to cancel", "WARNING", actionId=action_id)
+                )
                 return "FAILED", "no order to cancel"
             self._end_order(agv, f"cancelled by {action_id}")
             self._publish_state(agv)
@@ -722,20 +845,31 @@ class VDA5050Encoder:
 
     async def _instant(self, agv: AGV, action: Any) -> None:
         if not isinstance(action, dict) or not isinstance(action.get("actionType"), str):
-            agv.errors.append(error("validationError", "an instant action without actionType", "WARNING",
-                                    topic="instantActions"))
+            agv.errors.append(
+                error("validationError", "an instant action without actionType", "WARNING", topic="instantActions")
+            )
             self._publish_state(agv)
             return
         action_id = str(action.get("actionId") or uuid.uuid4().hex[:12])
-        state = {"actionId": action_id, "actionType": action["actionType"], "actionStatus": "RUNNING",
-                 "resultDescription": ""}
+        state = {
+            "actionId": action_id,
+            "actionType": action["actionType"],
+            "actionStatus": "RUNNING",
+            "resultDescription": "",
+        }
         agv.instant.append(state)
         self._publish_state(agv)
         status, text = await self._execute(agv, {**action, "actionId": action_id})
         state.update(actionStatus=status, resultDescription=text)
-        self.replied(CommandReply(id=action_id, robot_id=agv.robot_id, fleet=agv.fleet,
-                                  status=CommandStatus.SUCCEEDED if status == "FINISHED" else CommandStatus.FAILED,
-                                  message=text))
+        self.replied(
+            CommandReply(
+                id=action_id,
+                robot_id=agv.robot_id,
+                fleet=agv.fleet,
+                status=CommandStatus.SUCCEEDED if status == "FINISHED" else CommandStatus.FAILED,
+                message=text,
+            )
+        )
         self._publish_state(agv)
 
     async def close(self) -> None:

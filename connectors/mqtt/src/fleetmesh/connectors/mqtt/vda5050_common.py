@@ -40,14 +40,23 @@ class HeaderIds:
 
     def header(self, key: Hashable, version: str, manufacturer: str, serial: str) -> dict[str, Any]:
         """The header of the next message under ``key``."""
-        return {"headerId": next(self._ids[key]), "timestamp": now(), "version": version,
-                "manufacturer": manufacturer, "serialNumber": serial}
+        return {
+            "headerId": next(self._ids[key]),
+            "timestamp": now(),
+            "version": version,
+            "manufacturer": manufacturer,
+            "serialNumber": serial,
+        }
 
 
 def error(kind: str, description: str, level: str = "WARNING", **refs: Any) -> dict[str, Any]:
     """A VDA 5050 error with ``errorReferences`` from ``refs`` (values written as text)."""
-    return {"errorType": kind, "errorLevel": level, "errorDescription": description,
-            "errorReferences": [{"referenceKey": k, "referenceValue": str(v)} for k, v in refs.items()]}
+    return {
+        "errorType": kind,
+        "errorLevel": level,
+        "errorDescription": description,
+        "errorReferences": [{"referenceKey": k, "referenceValue": str(v)} for k, v in refs.items()],
+    }
 
 
 def action_params(action: Mapping[str, Any]) -> dict[str, Any]:

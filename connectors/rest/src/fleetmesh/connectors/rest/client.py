@@ -75,8 +75,9 @@ class HttpReply:
 
     def json(self) -> Any:
         """The body as JSON (None when empty); :class:`BadResponse` when it is not JSON."""
-        return decode_json(self.body, f"{self.url} answered {self.status} with a body that "
-                                      f"({self.content_type or 'no content type'})")
+        return decode_json(
+            self.body, f"{self.url} answered {self.status} with a body that ({self.content_type or 'no content type'})"
+        )
 
 
 def decode_json(body: bytes, what: str = "the body") -> Any:

@@ -21,8 +21,9 @@ class CommandRunner:
 
     def __init__(self, commands: dict[str, CommandConfig]):
         self.commands = commands
-        self._messages = {name: compile_mapping({"message": c.message}) for name, c in commands.items()
-                          if c.message is not None}
+        self._messages = {
+            name: compile_mapping({"message": c.message}) for name, c in commands.items() if c.message is not None
+        }
 
     async def run(self, robot: RobotHandle, link: RobotLink | None, command: Command) -> CommandReply:
         """One command to ``robot`` (``link`` is None for a robot known from pushes only); every outcome
@@ -31,10 +32,13 @@ class CommandRunner:
         spec = self.commands.get(name)
         if spec is None:
             known = ", ".join(sorted(self.commands)) or "none"
-            return reply(command, CommandStatus.REJECTED, f"action {name!r} is not supported here (configured: {known})")
+            return reply(
+                command, CommandStatus.REJECTED, f"action {name!r} is not supported here (configured: {known})"
+            )
         if link is None or link.client is None:
-            return reply(command, CommandStatus.REJECTED,
-                         f"{robot.fleet}/{robot.robot_id} has no base_url to send commands to")
+            return reply(
+                command, CommandStatus.REJECTED, f"{robot.fleet}/{robot.robot_id} has no base_url to send commands to"
+            )
         ctx = {**link.vars, **command_context(command)}
         try:
             path = str(spec.path.render(ctx))

@@ -174,13 +174,17 @@ class CommandConfig(_Strict):
     method: HttpMethod = Field("POST", description="HTTP method.")
     path: Template = Field(..., description="Path below base_url (a template over the command's fields).")
     body: Template | None = Field(None, description="JSON body (a template); none for no body.")
-    success: list[int] = Field(default_factory=lambda: [200, 201, 202, 204],
-                               description="Status codes that mean the robot took the command.")
+    success: list[int] = Field(
+        default_factory=lambda: [200, 201, 202, 204], description="Status codes that mean the robot took the command."
+    )
     outcome: Literal["accepted", "succeeded"] = Field(
-        "succeeded", description="What a success means: done ('succeeded') or queued ('accepted').")
+        "succeeded", description="What a success means: done ('succeeded') or queued ('accepted')."
+    )
     message: FieldSpec | None = Field(None, description="Where the success reply's JSON has the message.")
     error_message: FieldSpec | None = Field(
-        None, description="Where a refusal's JSON has the robot's message (default: error_human, message, error, detail).")
+        None,
+        description="Where a refusal's JSON has the robot's message (default: error_human, message, error, detail).",
+    )
 
     @field_validator("success")
     @classmethod
@@ -230,18 +234,24 @@ class PushConfig(_Strict):
 
     host: str = Field("127.0.0.1", description="Bind address (0.0.0.0 to accept robots on the network).")
     port: int = Field(8090, ge=0, le=65535, description="Port (0 picks a free one).")
-    path: str = Field("/push", pattern=r"^/[^?#]*$", description="POST <path>/<robot_id>, or <path> with the id in the body.")
+    path: str = Field(
+        "/push", pattern=r"^/[^?#]*$", description="POST <path>/<robot_id>, or <path> with the id in the body."
+    )
     robot_id: FieldSpec | None = Field(None, description="Where the body carries the robot id (default: the path).")
     state: StateMapping | None = Field(None, description="Mapping of a pushed document into RobotState.")
     telemetry: TelemetrySpec = Field(default_factory=dict, description="Telemetry streams of a pushed document.")
     auth: Auth | None = Field(None, description="Credentials a pushing robot must present.")
     accept_unknown: bool = Field(False, description="Accept robots that are not in 'robots'.")
-    stale_after: float = Field(10.0, gt=0, description="Seconds without a push that count as one failure (push-only robots).")
+    stale_after: float = Field(
+        10.0, gt=0, description="Seconds without a push that count as one failure (push-only robots)."
+    )
     max_body: int = Field(1 << 20, ge=1024, description="Largest body accepted, bytes.")
-    limits: HttpLimits = Field(default_factory=HttpLimits, description="Connections, head size and times "
-                                                                       "(slow or idle clients are cut off).")
-    tls: ServerTls | None = Field(None, description="Serve HTTPS (certificate, key; client_ca: robots present "
-                                                    "certificates).")
+    limits: HttpLimits = Field(
+        default_factory=HttpLimits, description="Connections, head size and times (slow or idle clients are cut off)."
+    )
+    tls: ServerTls | None = Field(
+        None, description="Serve HTTPS (certificate, key; client_ca: robots present certificates)."
+    )
 
     @model_validator(mode="after")
     def _maps_something(self) -> PushConfig:
@@ -258,15 +268,18 @@ class RestConfig(ConnectorConfig):
 
     type: Literal["rest"] = "rest"
     base_url: str | None = Field(None, description="Base URL of every robot (a template over its variables).")
-    robots: list[str | RobotEntry] | RobotRange = Field(default_factory=list, description="The robots: a list or a range.")
+    robots: list[str | RobotEntry] | RobotRange = Field(
+        default_factory=list, description="The robots: a list or a range."
+    )
     auth: Auth | None = Field(None, description="Credentials sent to every robot.")
     headers: dict[str, str] = Field(default_factory=dict, description="Extra headers sent with every request.")
     timeouts: Timeouts = Field(default_factory=Timeouts, description="Connect, read and total timeouts.")
     tls: TlsConfig = Field(default_factory=TlsConfig, description="Certificate checks for https:// robots.")
     trust_env: bool = Field(False, description="Use proxies, netrc and CA settings from the environment.")
     workers: int | None = Field(None, ge=1, le=512, description="Threads doing HTTP (default: sized for the robots).")
-    max_response: int = Field(8 << 20, ge=1024, description="Largest answer body read from a robot, bytes "
-                                                           "(past it: rejected as too_large).")
+    max_response: int = Field(
+        8 << 20, ge=1024, description="Largest answer body read from a robot, bytes (past it: rejected as too_large)."
+    )
     endpoints: list[EndpointConfig] = Field(default_factory=list, description="What to poll, each with its period.")
     commands: dict[str, CommandConfig] = Field(default_factory=dict, description="Action name -> request.")
     push: PushConfig | None = Field(None, description="Accept pushed states on an HTTP endpoint.")

@@ -76,8 +76,12 @@ class RestConnector(Connector[RestConfig]):
                     observer = self._watch_map(tg, link)
                     for j, ep in enumerate(self.endpoints):
                         # the first endpoint added for a robot is its probe while it is down
-                        poller = EndpointPoller(link, ep, observer if j == self._map_endpoint else None,
-                                                offset=ep.config.period * i / len(links))
+                        poller = EndpointPoller(
+                            link,
+                            ep,
+                            observer if j == self._map_endpoint else None,
+                            offset=ep.config.period * i / len(links),
+                        )
                         self.poller.add(poller.target)
                 tg.create_task(self.poller.run(), name="rest poller")
                 if cfg.push is not None and (not self.endpoints or not links):
@@ -105,11 +109,26 @@ class RestConnector(Connector[RestConfig]):
         assert self.pool is not None
         client = None
         if target.base_url is not None:
-            client = RobotClient(target.base_url, auth=target.auth, headers=cfg.headers, timeouts=cfg.timeouts,
-                                 tls=cfg.tls, trust_env=cfg.trust_env, pool_size=len(self.endpoints) + 2,
-                                 max_response=cfg.max_response)
-        link = RobotLink(context.robot(target.id), target, client, self.pool, cfg.backoff, cfg.offline_after,
-                         cfg.timeouts.overall, self.stats)
+            client = RobotClient(
+                target.base_url,
+                auth=target.auth,
+                headers=cfg.headers,
+                timeouts=cfg.timeouts,
+                tls=cfg.tls,
+                trust_env=cfg.trust_env,
+                pool_size=len(self.endpoints) + 2,
+                max_response=cfg.max_response,
+            )
+        link = RobotLink(
+            context.robot(target.id),
+            target,
+            client,
+            self.pool,
+            cfg.backoff,
+            cfg.offline_after,
+            cfg.timeouts.overall,
+            self.stats,
+        )
         self.links[target.id] = link
         return link
 
@@ -127,8 +146,9 @@ class RestConnector(Connector[RestConfig]):
         receiver = PushReceiver(push, context, set(self.links), pushed)
         self.push_server = push_server(push, receiver, self.name)
         port = await self.push_server.start()
-        context.log.info("push endpoint on %s://%s:%d%s", "https" if push.tls else "http", push.host, port,
-                         receiver.prefix or "/")
+        context.log.info(
+            "push endpoint on %s://%s:%d%s", "https" if push.tls else "http", push.host, port, receiver.prefix or "/"
+        )
 
     async def _watch_pushes(self, stale_after: float) -> None:
         while True:

@@ -87,8 +87,10 @@ class AuthenticationError(HttpStatusError):
 
     def __init__(self, status: int, message: str, url: str = ""):
         super().__init__(status, message, url)
-        self.args = (f"authentication failed (HTTP {status}{f' from {url}' if url else ''}): "
-                     f"check the connector's auth settings{f'; robot says: {message}' if message else ''}",)
+        self.args = (
+            f"authentication failed (HTTP {status}{f' from {url}' if url else ''}): "
+            f"check the connector's auth settings{f'; robot says: {message}' if message else ''}",
+        )
 
     @property
     def category(self) -> str:  # type: ignore[override]

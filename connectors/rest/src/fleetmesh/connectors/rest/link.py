@@ -63,8 +63,17 @@ class RobotLink:
     """One robot's handle, client and health (:attr:`reach`: down after ``offline_after`` failures, probed
     with backoff by the poller)."""
 
-    def __init__(self, handle: RobotHandle, target: RobotTarget, client: RobotClient | None, pool: HttpPool,
-                 backoff: BackoffConfig, offline_after: int, timeout: float, stats: PollStats):
+    def __init__(
+        self,
+        handle: RobotHandle,
+        target: RobotTarget,
+        client: RobotClient | None,
+        pool: HttpPool,
+        backoff: BackoffConfig,
+        offline_after: int,
+        timeout: float,
+        stats: PollStats,
+    ):
         self.handle = handle
         self.target = target
         self.client = client

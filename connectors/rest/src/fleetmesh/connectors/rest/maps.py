@@ -50,15 +50,21 @@ __all__ = ["MapWatcher", "RestMapConfig"]
 class RestMapConfig(GridFormat):
     """Where a robot serves its map and when to fetch it."""
 
-    path: Template = Field(..., description="The map resource below base_url: a template over the robot's "
-                                                 "variables and map_id (the id its status names).")
+    path: Template = Field(
+        ...,
+        description="The map resource below base_url: a template over the robot's "
+        "variables and map_id (the id its status names).",
+    )
     id: FieldSpec | None = Field(None, description="Where the status endpoint's answer names the current map.")
-    stamp: FieldSpec | None = Field(None, description="Where it says when that map last changed (a new value "
-                                                      "fetches it again).")
-    endpoint: str | None = Field(None, description="Name or path of the endpoint whose answers carry id and "
-                                                   "stamp (default: the first endpoint).")
-    period: float | None = Field(None, gt=0, le=86400, description="Also fetch every this many seconds (for maps "
-                                                                   "that grow without a stamp).")
+    stamp: FieldSpec | None = Field(
+        None, description="Where it says when that map last changed (a new value fetches it again)."
+    )
+    endpoint: str | None = Field(
+        None, description="Name or path of the endpoint whose answers carry id and stamp (default: the first endpoint)."
+    )
+    period: float | None = Field(
+        None, gt=0, le=86400, description="Also fetch every this many seconds (for maps that grow without a stamp)."
+    )
     min_interval: float = Field(1.0, ge=0, le=3600, description="Least seconds between two fetches.")
     retry: float = Field(5.0, gt=0, le=3600, description="Seconds before a failed fetch is tried again.")
 
@@ -165,13 +171,20 @@ class MapWatcher:
             return False
         except RequestError as exc:  # the status polls decide whether the robot is down
             handle.counters.fail(f"map_{exc.category}")
-            handle.context.ratelog.warning(f"{handle.prefix}:map_fetch", "%s/%s: map not fetched: %s",
-                                           handle.fleet, handle.robot_id, exc, extra=handle.log_extra)
+            handle.context.ratelog.warning(
+                f"{handle.prefix}:map_fetch",
+                "%s/%s: map not fetched: %s",
+                handle.fleet,
+                handle.robot_id,
+                exc,
+                extra=handle.log_extra,
+            )
             return False
         change_key = wanted if cfg.stamp is not None else None
         try:
-            result = await link.pool.run(self.publisher.prepare, doc, link.vars, map_id, change_key,
-                                         timeout=max(link.timeout, 30.0))
+            result = await link.pool.run(
+                self.publisher.prepare, doc, link.vars, map_id, change_key, timeout=max(link.timeout, 30.0)
+            )
         except RequestError as exc:  # the decoder's thread did not finish in time
             handle.reject("map_timeout", f"map {map_id or ''}: decoding: {exc}")
             return False

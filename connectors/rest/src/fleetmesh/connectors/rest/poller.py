@@ -27,8 +27,13 @@ class EndpointPoller:
     period; while the robot is down only its first endpoint probes it (paced by the backoff), the others wait
     until it answers again."""
 
-    def __init__(self, link: RobotLink, endpoint: CompiledEndpoint,
-                 observer: Callable[[Any], None] | None = None, offset: float = 0.0):
+    def __init__(
+        self,
+        link: RobotLink,
+        endpoint: CompiledEndpoint,
+        observer: Callable[[Any], None] | None = None,
+        offset: float = 0.0,
+    ):
         self.link = link
         self.observer = observer
         """Also given every answer (the map watcher reads the current map id from the status)."""
@@ -37,8 +42,9 @@ class EndpointPoller:
         self.method = cfg.method
         self.path = str(cfg.path.render(link.vars))
         self.body: Any = cfg.body.render(link.vars) if cfg.body is not None else None
-        self.target = PollTarget(link.reach, self.fetch, cfg.period, offset,
-                                 name=f"rest {link.handle.robot_id} {cfg.label}")
+        self.target = PollTarget(
+            link.reach, self.fetch, cfg.period, offset, name=f"rest {link.handle.robot_id} {cfg.label}"
+        )
         self._ok = False
 
     async def poll_once(self) -> bool:

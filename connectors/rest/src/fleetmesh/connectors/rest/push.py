@@ -48,8 +48,13 @@ def expected_credentials(auth: Auth) -> tuple[str, bytes]:
 class PushReceiver:
     """Turns pushed requests into robot states: the part of push mode that knows the bus."""
 
-    def __init__(self, config: PushConfig, context: ConnectorContext, known: set[str],
-                 on_push: Callable[[RobotHandle], None] | None = None):
+    def __init__(
+        self,
+        config: PushConfig,
+        context: ConnectorContext,
+        known: set[str],
+        on_push: Callable[[RobotHandle], None] | None = None,
+    ):
         self.config = config
         self.context = context
         self.known = known
@@ -71,13 +76,15 @@ class PushReceiver:
         except PushError as exc:
             if not exc.counted:
                 self.context.counters.reject(f"push_{exc.status}")
-            self.context.ratelog.warning(f"push:{exc.status}", "push %s %s refused: %s", req.method, req.path[:100],
-                                         exc.message)
+            self.context.ratelog.warning(
+                f"push:{exc.status}", "push %s %s refused: %s", req.method, req.path[:100], exc.message
+            )
             return Response.error(exc.status, exc.message)
         except Exception as exc:  # counted here, answered 500; the endpoint and the other robots go on
             self.context.counters.reject("push_500")
-            self.context.ratelog.error("push:500", "push %s %s failed: %s: %s", req.method, req.path[:100],
-                                       type(exc).__name__, exc)
+            self.context.ratelog.error(
+                "push:500", "push %s %s failed: %s: %s", req.method, req.path[:100], type(exc).__name__, exc
+            )
             return Response.error(500, "internal error")
         return Response.json(status, doc)
 
@@ -90,7 +97,7 @@ class PushReceiver:
             raise PushError(404, f"nothing at {req.path[:100]}; push to {self.prefix}/<robot_id>")
         if req.method not in ("POST", "PUT"):
             raise PushError(405, f"{req.method} is not allowed; POST the robot's document")
-        rest = req.path[len(self.prefix):].strip("/")
+        rest = req.path[len(self.prefix) :].strip("/")
         path_id = rest or None
         if path_id is not None and "/" in path_id:
             raise PushError(404, f"nothing at {req.path[:100]}")
@@ -143,6 +150,14 @@ class PushReceiver:
 def push_server(config: PushConfig, receiver: PushReceiver, name: str) -> HttpServer:
     """The HTTP server of a push endpoint (not started)."""
     ctx = receiver.context
-    return HttpServer(receiver.serve, host=config.host, port=config.port, limits=config.limits,
-                      max_body=config.max_body, ssl=config.tls.context() if config.tls else None,
-                      name=f"{name} push", log=ctx.log, log_interval=ctx.ratelog.interval)
+    return HttpServer(
+        receiver.serve,
+        host=config.host,
+        port=config.port,
+        limits=config.limits,
+        max_body=config.max_body,
+        ssl=config.tls.context() if config.tls else None,
+        name=f"{name} push",
+        log=ctx.log,
+        log_interval=ctx.ratelog.interval,
+    )

@@ -62,16 +62,18 @@ class WebhookEgressConfig(EgressConfig):
 
     type: Literal["webhook"] = "webhook"
     url: str = Field(..., description="Where batches are POSTed (http:// or https://).")
-    headers: dict[str, SecretStr] = Field(default_factory=dict,
-                                          description="Extra request headers, e.g. Authorization (use ${ENV}).")
+    headers: dict[str, SecretStr] = Field(
+        default_factory=dict, description="Extra request headers, e.g. Authorization (use ${ENV})."
+    )
     timeout: float = Field(5.0, gt=0, description="Seconds per POST.")
     verify: bool | str = Field(True, description="TLS verification: true, false, or a CA bundle path.")
-    listen: str | None = Field(None, description="host:port of the command endpoint (POST /commands); none = "
-                                                 "out only.")
+    listen: str | None = Field(None, description="host:port of the command endpoint (POST /commands); none = out only.")
     max_body: int = Field(1_048_576, ge=1024, description="Largest accepted command body, bytes.")
     limits: HttpLimits = Field(default_factory=HttpLimits, description="Bounds of the command endpoint.")
-    listen_tls: ServerTls | None = Field(None, description="Serve the command endpoint over HTTPS (certificate, "
-                                                          "key; client_ca: the platform presents one).")
+    listen_tls: ServerTls | None = Field(
+        None,
+        description="Serve the command endpoint over HTTPS (certificate, key; client_ca: the platform presents one).",
+    )
 
     @field_validator("url")
     @classmethod
@@ -114,10 +116,17 @@ class WebhookEgress(Egress[WebhookEgressConfig]):
     async def open(self) -> None:
         if self.config.listen:
             host, _, port = self.config.listen.rpartition(":")
-            self.server = HttpServer(self._handle, host=host, port=int(port), limits=self.config.limits,
-                                     max_body=self.config.max_body, name=f"webhook {self.platform.id}", log=self.log,
-                                     ssl=self.config.listen_tls.context() if self.config.listen_tls else None,
-                                     log_interval=self.context.ratelog.interval)
+            self.server = HttpServer(
+                self._handle,
+                host=host,
+                port=int(port),
+                limits=self.config.limits,
+                max_body=self.config.max_body,
+                name=f"webhook {self.platform.id}",
+                log=self.log,
+                ssl=self.config.listen_tls.context() if self.config.listen_tls else None,
+                log_interval=self.context.ratelog.interval,
+            )
             self.port = await self.server.start()
             scheme = "https" if self.config.listen_tls else "http"
             self.log.info("platform %s commands on %s://%s:%d/commands", self.platform.id, scheme, host, self.port)
@@ -132,19 +141,34 @@ class WebhookEgress(Egress[WebhookEgressConfig]):
             raise
         if resp.status_code >= 300:
             self.refused_by_platform += len(items)
-            self.context.ratelog.warning("refused", "platform %s refused %d messages: HTTP %d %s",
-                                         self.platform.id, len(items), resp.status_code, resp.text[:200])
+            self.context.ratelog.warning(
+                "refused",
+                "platform %s refused %d messages: HTTP %d %s",
+                self.platform.id,
+                len(items),
+                resp.status_code,
+                resp.text[:200],
+            )
 
     async def _post(self, items: list[tuple[str, bytes]]) -> requests.Response:
         """One POST of ``items`` (none: a probe); EgressUnavailable when the platform gave no usable answer."""
-        body = b"".join([
-            b'{"platform":', json.dumps(self.platform.id).encode(), b',"gateway":',
-            json.dumps(self.context.gateway_id).encode(), b',"messages":[',
-            b",".join(b'{"key":' + json.dumps(k).encode() + b',"data":' + p + b"}" for k, p in items), b"]}"])
+        body = b"".join(
+            [
+                b'{"platform":',
+                json.dumps(self.platform.id).encode(),
+                b',"gateway":',
+                json.dumps(self.context.gateway_id).encode(),
+                b',"messages":[',
+                b",".join(b'{"key":' + json.dumps(k).encode() + b',"data":' + p + b"}" for k, p in items),
+                b"]}",
+            ]
+        )
         cfg = self.config
         try:
-            resp = await self.pool.run(lambda: self.session.post(cfg.url, data=body, timeout=cfg.timeout,
-                                                                 verify=cfg.verify), timeout=2 * cfg.timeout + 1)
+            resp = await self.pool.run(
+                lambda: self.session.post(cfg.url, data=body, timeout=cfg.timeout, verify=cfg.verify),
+                timeout=2 * cfg.timeout + 1,
+            )
         except requests.RequestException as exc:
             raise EgressUnavailable(f"POST {cfg.url}: {type(exc).__name__}: {exc}") from exc
         except RequestTimeout as exc:
@@ -162,8 +186,9 @@ class WebhookEgress(Egress[WebhookEgressConfig]):
                 await self._post([])
             except EgressUnavailable as exc:
                 self.up(False, str(exc))
-                self.context.ratelog.warning("probe", "platform %s unreachable (%d buffered): %s",
-                                             self.platform.id, len(self.buffer), exc)
+                self.context.ratelog.warning(
+                    "probe", "platform %s unreachable (%d buffered): %s", self.platform.id, len(self.buffer), exc
+                )
                 await backoff.wait()
                 continue
             backoff.reset()
@@ -191,8 +216,9 @@ class WebhookEgress(Egress[WebhookEgressConfig]):
             secret = self.platform.secret()
             given = req.header("authorization") or b""
             if secret is None or not hmac.compare_digest(given, f"Bearer {secret}".encode()):
-                self.context.ratelog.warning("auth", "refused a command for %s: bad or missing bearer token",
-                                             self.platform.id)
+                self.context.ratelog.warning(
+                    "auth", "refused a command for %s: bad or missing bearer token", self.platform.id
+                )
                 return Response.error(401, "bad or missing bearer token")
         result = await self.context.command(req.body)
         return Response.json(200, result.model_dump(mode="json", exclude_none=True))

@@ -68,8 +68,8 @@ class ActionClient:
         """Subscribe the feedback topic."""
         ep = self.endpoints
         self._sub = ep.link.subscribe(
-            ep.key(f"{self.name}/_action/feedback", f"{self.type}_FeedbackMessage", subscribe=True),
-            self._on_feedback)
+            ep.key(f"{self.name}/_action/feedback", f"{self.type}_FeedbackMessage", subscribe=True), self._on_feedback
+        )
 
     def _on_feedback(self, sample: Sample) -> None:
         if not self.feedback:
@@ -88,16 +88,26 @@ class ActionClient:
         goal_id = secrets.token_bytes(16)
         t = self.type
         response = await self.endpoints.call(
-            f"{self.name}/_action/send_goal", f"{t}_SendGoal", f"{t}_SendGoal_Request", f"{t}_SendGoal_Response",
-            {"goal_id": _uuid(goal_id), "goal": goal}, timeout)
+            f"{self.name}/_action/send_goal",
+            f"{t}_SendGoal",
+            f"{t}_SendGoal_Request",
+            f"{t}_SendGoal_Response",
+            {"goal_id": _uuid(goal_id), "goal": goal},
+            timeout,
+        )
         return goal_id, bool(response["accepted"])
 
     async def result(self, goal_id: bytes, timeout: float) -> GoalOutcome:
         """Wait for the goal's end (the server answers get_result then)."""
         t = self.type
         response = await self.endpoints.call(
-            f"{self.name}/_action/get_result", f"{t}_GetResult", f"{t}_GetResult_Request",
-            f"{t}_GetResult_Response", {"goal_id": _uuid(goal_id)}, timeout)
+            f"{self.name}/_action/get_result",
+            f"{t}_GetResult",
+            f"{t}_GetResult_Request",
+            f"{t}_GetResult_Response",
+            {"goal_id": _uuid(goal_id)},
+            timeout,
+        )
         try:
             status = GoalStatus(int(response["status"]))
         except ValueError:
@@ -109,6 +119,11 @@ class ActionClient:
         # a zero id with a zero stamp cancels every goal; an id with a zero stamp exactly that goal
         info = {"goal_id": _uuid(goal_id or bytes(16)), "stamp": {"sec": 0, "nanosec": 0}}
         response = await self.endpoints.call(
-            f"{self.name}/_action/cancel_goal", CANCEL_GOAL, f"{CANCEL_GOAL}_Request", f"{CANCEL_GOAL}_Response",
-            {"goal_info": info}, timeout)
+            f"{self.name}/_action/cancel_goal",
+            CANCEL_GOAL,
+            f"{CANCEL_GOAL}_Request",
+            f"{CANCEL_GOAL}_Response",
+            {"goal_info": info},
+            timeout,
+        )
         return int(response["return_code"]), len(response["goals_canceling"])

@@ -54,16 +54,30 @@ class RobotCommands:
         self.endpoints = endpoints
         self.custom = dict(cfg.commands or {})
         self.nav2: Nav2Config | None = cfg.nav2 if cfg.profile == "nav2" else None
-        self.navigate = (ActionClient(endpoints, self.nav2.navigate_to_pose, NAVIGATE_TO_POSE,
-                                      on_reject=self._reject_feedback) if self.nav2 is not None else None)
-        self.route = (ActionClient(endpoints, self.nav2.navigate_through_poses, NAVIGATE_THROUGH_POSES,
-                                   on_reject=self._reject_feedback) if self.nav2 is not None else None)
+        self.navigate = (
+            ActionClient(endpoints, self.nav2.navigate_to_pose, NAVIGATE_TO_POSE, on_reject=self._reject_feedback)
+            if self.nav2 is not None
+            else None
+        )
+        self.route = (
+            ActionClient(
+                endpoints, self.nav2.navigate_through_poses, NAVIGATE_THROUGH_POSES, on_reject=self._reject_feedback
+            )
+            if self.nav2 is not None
+            else None
+        )
         self.actions: dict[str, ActionClient] = {
             name: ActionClient(endpoints, c.target, c.type, on_reject=self._reject_feedback)
-            for name, c in self.custom.items() if c.action is not None}
-        self._checks = {name: (compile_mapping({"v": c.success}) if c.success is not None else None,
-                               compile_mapping({"v": c.message}) if c.message is not None else None)
-                        for name, c in self.custom.items()}
+            for name, c in self.custom.items()
+            if c.action is not None
+        }
+        self._checks = {
+            name: (
+                compile_mapping({"v": c.success}) if c.success is not None else None,
+                compile_mapping({"v": c.message}) if c.message is not None else None,
+            )
+            for name, c in self.custom.items()
+        }
         self.goals: dict[bytes, tuple[str, ActionClient]] = {}
         """Goal id -> (command id, its action), for the goals this connector sent that have not ended."""
         robot.vars.update(operational_state="idle", task_id=None)
@@ -93,16 +107,21 @@ class RobotCommands:
             if isinstance(command.action, Cancel):
                 return await self._cancel(command)
         known = sorted({*self.custom, *(("move_to", "velocity", "cancel", ROUTE) if self.nav2 else ())})
-        return reply(command, CommandStatus.REJECTED,
-                     f"action {name!r} is not configured (configured: {', '.join(known) or 'none'})")
+        return reply(
+            command,
+            CommandStatus.REJECTED,
+            f"action {name!r} is not configured (configured: {', '.join(known) or 'none'})",
+        )
 
     # ------------------------------------------------------------------ Nav2
 
     def _pose_stamped(self, pose: Pose) -> dict[str, Any]:
         assert self.nav2 is not None
         sec, nsec = divmod(time.time_ns(), 1_000_000_000)
-        return {"header": {"frame_id": pose.frame_id or self.nav2.frame_id, "stamp": {"sec": sec, "nanosec": nsec}},
-                "pose": {"position": {"x": pose.x, "y": pose.y}, "orientation": {"yaw": pose.theta}}}
+        return {
+            "header": {"frame_id": pose.frame_id or self.nav2.frame_id, "stamp": {"sec": sec, "nanosec": nsec}},
+            "pose": {"position": {"x": pose.x, "y": pose.y}, "orientation": {"yaw": pose.theta}},
+        }
 
     async def _move_to(self, command: Command, action: MoveTo) -> CommandReply:
         assert self.nav2 is not None and self.navigate is not None
@@ -122,8 +141,7 @@ class RobotCommands:
         goal = {"poses": [self._pose_stamped(p) for p in poses], "behavior_tree": self.nav2.behavior_tree}
         return await self._navigate(command, self.route, goal, ROUTE)
 
-    async def _navigate(self, command: Command, client: ActionClient, goal: dict[str, Any],
-                        what: str) -> CommandReply:
+    async def _navigate(self, command: Command, client: ActionClient, goal: dict[str, Any], what: str) -> CommandReply:
         assert self.nav2 is not None
         try:
             goal_id, accepted = await client.send_goal(goal, _CALL_TIMEOUT)
@@ -165,17 +183,21 @@ class RobotCommands:
 
     def _feedback(self, feedback: dict[str, Any]) -> None:
         """Nav2's feedback as the ``navigation`` telemetry stream: the goal's progress."""
-        readings = [Reading(name="distance_remaining", value=float(feedback.get("distance_remaining", 0.0)),
-                            unit="m"),
-                    Reading(name="navigation_time", value=_seconds(feedback.get("navigation_time", {})), unit="s"),
-                    Reading(name="estimated_time_remaining",
-                            value=_seconds(feedback.get("estimated_time_remaining", {})), unit="s"),
-                    Reading(name="recoveries", value=int(feedback.get("number_of_recoveries", 0)))]
-        self.robot.publish_telemetry(Telemetry(robot_id=self.robot.robot_id, fleet=self.robot.fleet,
-                                               name="navigation", readings=readings))
+        readings = [
+            Reading(name="distance_remaining", value=float(feedback.get("distance_remaining", 0.0)), unit="m"),
+            Reading(name="navigation_time", value=_seconds(feedback.get("navigation_time", {})), unit="s"),
+            Reading(
+                name="estimated_time_remaining", value=_seconds(feedback.get("estimated_time_remaining", {})), unit="s"
+            ),
+            Reading(name="recoveries", value=int(feedback.get("number_of_recoveries", 0))),
+        ]
+        self.robot.publish_telemetry(
+            Telemetry(robot_id=self.robot.robot_id, fleet=self.robot.fleet, name="navigation", readings=readings)
+        )
 
-    def _outcome(self, command: Command, outcome: GoalOutcome | ServiceError, what: str,
-                 name: str | None = None) -> CommandReply:
+    def _outcome(
+        self, command: Command, outcome: GoalOutcome | ServiceError, what: str, name: str | None = None
+    ) -> CommandReply:
         if isinstance(outcome, ServiceError):
             return self._service_failure(command, outcome)
         detail = ""
@@ -195,7 +217,8 @@ class RobotCommands:
     async def _cancel(self, command: Command) -> CommandReply:
         assert self.navigate is not None
         targets: list[tuple[bytes | None, ActionClient]] = [(g, c) for g, (_, c) in self.goals.items()] or [
-            (None, self.navigate)]
+            (None, self.navigate)
+        ]
         canceling = 0
         try:
             for goal_id, client in targets:
@@ -237,8 +260,9 @@ class RobotCommands:
                 self.endpoints.publish(cfg.topic, cfg.type, value)
                 return reply(command, CommandStatus.ACCEPTED, f"published on {self.endpoints.name(cfg.topic)}")
             if cfg.service is not None:
-                response = await self.endpoints.call(cfg.service, cfg.type, f"{cfg.type}_Request",
-                                                     f"{cfg.type}_Response", value, cfg.timeout)
+                response = await self.endpoints.call(
+                    cfg.service, cfg.type, f"{cfg.type}_Request", f"{cfg.type}_Response", value, cfg.timeout
+                )
                 return self._judge(command, name, response, f"{self.endpoints.name(cfg.service)} answered")
             client = self.actions[name]
             goal_id, accepted = await client.send_goal(dict(value), cfg.timeout)

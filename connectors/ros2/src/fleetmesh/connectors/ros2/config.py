@@ -63,9 +63,11 @@ class TopicConfig(StrictModel):
     type: str = Field(..., description="Message type, e.g. nav_msgs/msg/Odometry.")
     state: StateMapping | None = Field(None, description="Mapping of the decoded message into RobotState.")
     telemetry: dict[str, dict[str, ReadingSpec]] | None = Field(
-        None, description="Telemetry stream name -> reading name -> field spec.")
+        None, description="Telemetry stream name -> reading name -> field spec."
+    )
     transient_local: bool = Field(
-        False, description="The publisher is transient local: ask for what it cached when the connector starts.")
+        False, description="The publisher is transient local: ask for what it cached when the connector starts."
+    )
 
     @field_validator("topic")
     @classmethod
@@ -89,7 +91,8 @@ class MapConfig(StrictModel):
 
     topic: str = Field("map", description="The map topic (transient local: queried when the connector starts).")
     updates: str | None = Field(
-        "map_updates", description="map_msgs/OccupancyGridUpdate patches of that map; none to ignore them.")
+        "map_updates", description="map_msgs/OccupancyGridUpdate patches of that map; none to ignore them."
+    )
     map_id: str | None = Field(None, description="Map id on the bus (default: <fleet>-<robot id>).")
     max_cells: int = Field(16_000_000, ge=1, description="Larger grids are rejected.")
 
@@ -107,9 +110,11 @@ class CommandConfig(StrictModel):
     action: str | None = Field(None, description="Action to send a goal to (its result is the reply).")
     type: str = Field(..., description="Type: pkg/srv/X for a service, pkg/msg/X for a topic, pkg/action/X.")
     request: Template = Field(
-        default_factory=lambda: Template({}), description="Request, message or goal template (${...} from the command).")
+        default_factory=lambda: Template({}), description="Request, message or goal template (${...} from the command)."
+    )
     success: FieldSpec | None = Field(
-        None, description="Field of the service response or action result that says it worked (falsy: failed).")
+        None, description="Field of the service response or action result that says it worked (falsy: failed)."
+    )
     message: FieldSpec | None = Field(None, description="Field of the response used as the reply message.")
     timeout: float = Field(10.0, gt=0, description="Seconds to wait for the service response.")
 
@@ -133,7 +138,8 @@ class Nav2Config(StrictModel):
     """Settings of ``profile: nav2``: what a standard Nav2 robot has."""
 
     pose_topic: Literal["amcl_pose", "odom"] = Field(
-        "amcl_pose", description="Where the pose comes from: amcl_pose (map frame) or odom (odom frame).")
+        "amcl_pose", description="Where the pose comes from: amcl_pose (map frame) or odom (odom frame)."
+    )
     odom: str = Field("odom", description="nav_msgs/Odometry topic (velocity; pose with pose_topic: odom).")
     amcl_pose: str = Field("amcl_pose", description="geometry_msgs/PoseWithCovarianceStamped topic.")
     battery_state: str | None = Field("battery_state", description="sensor_msgs/BatteryState topic; none: no battery.")
@@ -141,35 +147,46 @@ class Nav2Config(StrictModel):
     map: MapConfig | None = Field(default_factory=MapConfig, description="The map; none: no map.")
     navigate_to_pose: str = Field("navigate_to_pose", description="The NavigateToPose action.")
     navigate_through_poses: str = Field(
-        "navigate_through_poses", description="The NavigateThroughPoses action (the custom action "
-                                              "navigate_through_poses, params {poses: [{x, y, theta}, ...]}).")
+        "navigate_through_poses",
+        description="The NavigateThroughPoses action (the custom action "
+        "navigate_through_poses, params {poses: [{x, y, theta}, ...]}).",
+    )
     cmd_vel: str = Field("cmd_vel", description="geometry_msgs/Twist topic for teleop.")
     frame_id: str = Field("map", description="Frame of move_to goals when the pose names none.")
     behavior_tree: str = Field("", description="Behavior tree for goals (empty: bt_navigator's default).")
     wait_for_completion: bool = Field(
-        True, description="move_to replies when the goal ends; false: 'accepted' once Nav2 accepts it.")
+        True, description="move_to replies when the goal ends; false: 'accepted' once Nav2 accepts it."
+    )
     teleop_rate: float = Field(10.0, gt=0, le=100, description="cmd_vel messages a second during teleop.")
 
 
 class RobotSettings(StrictModel):
     """What a robot and the connector block can both set (the robot's own win)."""
 
-    transport: Transport | None = Field(None, description="rmw_zenoh (ROS 2 on Zenoh) or bridge (zenoh-bridge-ros2dds).")
+    transport: Transport | None = Field(
+        None, description="rmw_zenoh (ROS 2 on Zenoh) or bridge (zenoh-bridge-ros2dds)."
+    )
     profile: Literal["nav2"] | None = Field(None, description="A built-in profile: nav2.")
     nav2: Nav2Config | None = Field(None, description="Settings of the nav2 profile.")
     bridge_prefix: str | None = Field(
-        None, description="Bridge only: the bridge's own namespace, prepended to every key (its 'namespace' option).")
+        None, description="Bridge only: the bridge's own namespace, prepended to every key (its 'namespace' option)."
+    )
     topics: list[TopicConfig] | None = Field(None, description="Topics to map (besides the profile's).")
     map: MapConfig | None = Field(None, description="The map topic (replaces the profile's).")
     commands: dict[str, CommandConfig] | None = Field(
-        None, description="Action name (move_to, velocity, ..., or a custom name) -> service, topic or action.")
+        None, description="Action name (move_to, velocity, ..., or a custom name) -> service, topic or action."
+    )
     presence: Literal["liveliness", "messages"] | None = Field(
-        None, description="liveliness: online while a node in the namespace holds its token (rmw_zenoh only); "
-                          "messages: online while messages arrive (default for the bridge).")
+        None,
+        description="liveliness: online while a node in the namespace holds its token (rmw_zenoh only); "
+        "messages: online while messages arrive (default for the bridge).",
+    )
     presence_nodes: list[str] | None = Field(
-        None, description="With liveliness presence: only these node names count (default: any node).")
+        None, description="With liveliness presence: only these node names count (default: any node)."
+    )
     stale_after: float | None = Field(
-        None, gt=0, description="With messages presence: seconds without a message before the robot is offline.")
+        None, gt=0, description="With messages presence: seconds without a message before the robot is offline."
+    )
 
     @field_validator("commands")
     @classmethod
@@ -204,13 +221,16 @@ class Ros2Config(RobotSettings, ConnectorConfig):
     type: Literal["ros2"] = "ros2"
     zenoh: BusConfig = Field(
         default_factory=lambda: BusConfig(mode="client", connect=["tcp/127.0.0.1:7447"], listen=[]),
-        description="The Zenoh session towards the robots (the ROS side's router or bridge, not the fleet bus).")
+        description="The Zenoh session towards the robots (the ROS side's router or bridge, not the fleet bus).",
+    )
     distro: Literal["humble", "jazzy"] = Field("jazzy", description="ROS 2 distribution: its type store and hashes.")
     domain_id: int = Field(0, ge=0, le=232, description="ROS_DOMAIN_ID of the robots (rmw_zenoh keys).")
     messages: dict[str, str] = Field(
-        default_factory=dict, description="Extra interfaces: type name -> .msg/.srv/.action text.")
+        default_factory=dict, description="Extra interfaces: type name -> .msg/.srv/.action text."
+    )
     message_files: dict[str, Path] = Field(
-        default_factory=dict, description="Extra interfaces: type name -> path of its .msg/.srv/.action file.")
+        default_factory=dict, description="Extra interfaces: type name -> path of its .msg/.srv/.action file."
+    )
     max_payload: int = Field(64 * 1024 * 1024, ge=1, description="Larger samples are rejected, bytes.")
     robots: list[RobotConfig] = Field(..., min_length=1, description="The robots.")
 
@@ -230,14 +250,18 @@ class Ros2Config(RobotSettings, ConnectorConfig):
 
     def settings(self, robot: RobotConfig) -> RobotConfig:
         """The robot's settings, with the connector's where the robot sets none."""
-        inherited = {name: getattr(self, name) for name in RobotSettings.model_fields
-                     if getattr(robot, name) is None and getattr(self, name) is not None}
+        inherited = {
+            name: getattr(self, name)
+            for name in RobotSettings.model_fields
+            if getattr(robot, name) is None and getattr(self, name) is not None
+        }
         merged = robot.model_copy(update=inherited)
         if merged.transport is None:
             merged = merged.model_copy(update={"transport": "rmw_zenoh"})
         if merged.presence is None:
-            merged = merged.model_copy(update={"presence": "liveliness" if merged.transport == "rmw_zenoh"
-                                               else "messages"})
+            merged = merged.model_copy(
+                update={"presence": "liveliness" if merged.transport == "rmw_zenoh" else "messages"}
+            )
         if merged.presence == "messages" and merged.stale_after is None:
             merged = merged.model_copy(update={"stale_after": 5.0})
         if merged.profile == "nav2" and merged.nav2 is None:

@@ -36,12 +36,15 @@ class Ros2Connector(Connector[Ros2Config]):
         try:
             settings = [cfg.settings(r) for r in cfg.robots]
             if any(s.transport == "rmw_zenoh" for s in settings):
-                self.graph = Graph(cfg.domain_id, lambda key: context.reject(
-                    "liveliness", f"not an rmw_zenoh liveliness token: {key[:200]!r}"))
+                self.graph = Graph(
+                    cfg.domain_id,
+                    lambda key: context.reject("liveliness", f"not an rmw_zenoh liveliness token: {key[:200]!r}"),
+                )
             self.robots = {}
             for s in settings:
-                robot = Ros2Robot(s, context, link, self.types, domain_id=cfg.domain_id,
-                                  max_payload=cfg.max_payload, graph=self.graph)
+                robot = Ros2Robot(
+                    s, context, link, self.types, domain_id=cfg.domain_id, max_payload=cfg.max_payload, graph=self.graph
+                )
                 self.robots[robot.handle] = robot
             if self.graph is not None:
                 self.graph.watch(link)

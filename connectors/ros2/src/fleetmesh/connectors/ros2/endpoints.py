@@ -27,8 +27,17 @@ class Endpoints:
     Bridge: ``[<bridge prefix>/]<name>``.
     """
 
-    def __init__(self, link: RosLink, types: TypeRegistry, *, transport: str, namespace: str, domain_id: int,
-                 bridge_prefix: str | None, graph: Graph | None):
+    def __init__(
+        self,
+        link: RosLink,
+        types: TypeRegistry,
+        *,
+        transport: str,
+        namespace: str,
+        domain_id: int,
+        bridge_prefix: str | None,
+        graph: Graph | None,
+    ):
         self.link = link
         self.types = types
         self.transport = transport
@@ -68,12 +77,20 @@ class Endpoints:
         """Publish one message on a topic (its subscribers advertise the hash: kind ``MS``)."""
         self.link.put(self.key(name, typename, kind="MS"), self.types.encode(value, typename), self.attachment())
 
-    async def call(self, name: str, service_type: str, request_type: str, response_type: str,
-                   request: Mapping[str, Any], timeout: float) -> dict[str, Any]:
+    async def call(
+        self,
+        name: str,
+        service_type: str,
+        request_type: str,
+        response_type: str,
+        request: Mapping[str, Any],
+        timeout: float,
+    ) -> dict[str, Any]:
         """Call a service; returns its decoded response. ServiceError when there is none."""
         payload = self.types.encode(request, request_type)
-        reply: Reply = await self.link.call(self.key(name, service_type, kind="SS"), payload, self.attachment(),
-                                            timeout)
+        reply: Reply = await self.link.call(
+            self.key(name, service_type, kind="SS"), payload, self.attachment(), timeout
+        )
         try:
             return self.types.decode(reply.payload, response_type)
         except DecodeError as exc:

@@ -49,8 +49,9 @@ def first_non_finite(value: Any, path: str = "") -> str | None:
 class TopicRoute:
     """One configured topic of one robot, compiled."""
 
-    def __init__(self, cfg: TopicConfig, robot: RobotHandle, types: TypeRegistry, *, max_payload: int,
-                 seen: Callable[[], None]):
+    def __init__(
+        self, cfg: TopicConfig, robot: RobotHandle, types: TypeRegistry, *, max_payload: int, seen: Callable[[], None]
+    ):
         self.topic = cfg.topic
         self.robot = robot
         self.decode = types.decoder(cfg.type)
@@ -131,16 +132,27 @@ class MapRoute:
                 raise ValueError(f"{width}x{height} cells exceed max_cells {self.cfg.max_cells}")
             res = float(info.resolution)
             o = info.origin
-            origin = {"x": float(o.position.x), "y": float(o.position.y),
-                      "theta": yaw_of({"x": o.orientation.x, "y": o.orientation.y, "z": o.orientation.z,
-                                       "w": o.orientation.w})}
+            origin = {
+                "x": float(o.position.x),
+                "y": float(o.position.y),
+                "theta": yaw_of(
+                    {"x": o.orientation.x, "y": o.orientation.y, "z": o.orientation.z, "w": o.orientation.w}
+                ),
+            }
             bad = first_non_finite({"resolution": res, **origin})
             if bad is not None:
                 raise ValueError(f"{bad} is not a finite number")
             cells = np.asarray(msg.data, dtype=np.int8).tobytes()
             grid = OccupancyGrid.from_cells(
-                cells, map_id=self.map_id, robot_id=self.robot.robot_id, fleet=self.robot.fleet, resolution=res,
-                origin=Pose(**origin, frame_id=msg.header.frame_id or None), width=width, height=height)
+                cells,
+                map_id=self.map_id,
+                robot_id=self.robot.robot_id,
+                fleet=self.robot.fleet,
+                resolution=res,
+                origin=Pose(**origin, frame_id=msg.header.frame_id or None),
+                width=width,
+                height=height,
+            )
         except (DecodeError, ValueError) as exc:
             self.robot.reject("map", f"{self.cfg.topic}: {exc}")
             return
@@ -167,9 +179,10 @@ class MapRoute:
         width = self.grid.width
         for row in range(h):
             start = (y + row) * width + x
-            self.cells[start:start + w] = data[row * w:(row + 1) * w]
-        grid = OccupancyGrid.from_cells(bytes(self.cells), **self.grid.model_dump(
-            exclude={"data", "encoding", "timestamp", "schema_version"}))
+            self.cells[start : start + w] = data[row * w : (row + 1) * w]
+        grid = OccupancyGrid.from_cells(
+            bytes(self.cells), **self.grid.model_dump(exclude={"data", "encoding", "timestamp", "schema_version"})
+        )
         self.grid = grid
         self._publish(grid)
 
@@ -179,4 +192,3 @@ class MapRoute:
         self.robot.publish_map(grid)
         self.robot.counters.normalize()
         self.maps += 1
-

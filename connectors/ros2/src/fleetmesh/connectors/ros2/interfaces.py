@@ -62,10 +62,10 @@ def _parts(text: str, count: int, typename: str) -> list[str]:
 def _service(name: str, request: str, response: str, distro: str) -> dict[str, str]:
     out = {f"{name}_Request": request, f"{name}_Response": response}
     if distro != "humble":  # the description rmw_zenoh hashes (service_msgs exists from Iron on)
-        out[f"{name}_Event"] = (f"service_msgs/ServiceEventInfo info\n{name}_Request[<=1] request\n"
-                                f"{name}_Response[<=1] response\n")
-        out[name] = (f"{name}_Request request_message\n{name}_Response response_message\n"
-                     f"{name}_Event event_message\n")
+        out[f"{name}_Event"] = (
+            f"service_msgs/ServiceEventInfo info\n{name}_Request[<=1] request\n{name}_Response[<=1] response\n"
+        )
+        out[name] = f"{name}_Request request_message\n{name}_Response response_message\n{name}_Event event_message\n"
     return out
 
 
@@ -83,14 +83,28 @@ def interface_definitions(typename: str, text: str, distro: str) -> dict[str, st
         return _service(typename, request, response, distro)
     if kind == "action":
         goal, result, feedback = _parts(text, 3, typename)
-        out = {f"{typename}_Goal": goal, f"{typename}_Result": result, f"{typename}_Feedback": feedback,
-               f"{typename}_FeedbackMessage": (f"unique_identifier_msgs/UUID goal_id\n"
-                                               f"{typename}_Feedback feedback\n")}
-        out.update(_service(f"{typename}_SendGoal",
-                            f"unique_identifier_msgs/UUID goal_id\n{typename}_Goal goal\n",
-                            "bool accepted\nbuiltin_interfaces/Time stamp\n", distro))
-        out.update(_service(f"{typename}_GetResult", "unique_identifier_msgs/UUID goal_id\n",
-                            f"int8 status\n{typename}_Result result\n", distro))
+        out = {
+            f"{typename}_Goal": goal,
+            f"{typename}_Result": result,
+            f"{typename}_Feedback": feedback,
+            f"{typename}_FeedbackMessage": (f"unique_identifier_msgs/UUID goal_id\n{typename}_Feedback feedback\n"),
+        }
+        out.update(
+            _service(
+                f"{typename}_SendGoal",
+                f"unique_identifier_msgs/UUID goal_id\n{typename}_Goal goal\n",
+                "bool accepted\nbuiltin_interfaces/Time stamp\n",
+                distro,
+            )
+        )
+        out.update(
+            _service(
+                f"{typename}_GetResult",
+                "unique_identifier_msgs/UUID goal_id\n",
+                f"int8 status\n{typename}_Result result\n",
+                distro,
+            )
+        )
         return out
     if kind == "msg":
         return {typename: text}
@@ -102,9 +116,14 @@ def standard_definitions(distro: str) -> dict[str, str]:
     OccupancyGridUpdate."""
     out: dict[str, str] = {"map_msgs/msg/OccupancyGridUpdate": _GRID_UPDATE}
     out.update(interface_definitions("action_msgs/srv/CancelGoal", _CANCEL_GOAL, distro))
-    out.update(interface_definitions(
-        NAVIGATE_TO_POSE, f"{_NAV2_GOAL}---\n{_NAV2_RESULT[distro]}---\n{_NAV2_FEEDBACK}", distro))
-    out.update(interface_definitions(
-        NAVIGATE_THROUGH_POSES,
-        f"{_NAV2_ROUTE}---\n{_NAV2_RESULT[distro]}---\n{_NAV2_FEEDBACK}int16 number_of_poses_remaining\n", distro))
+    out.update(
+        interface_definitions(NAVIGATE_TO_POSE, f"{_NAV2_GOAL}---\n{_NAV2_RESULT[distro]}---\n{_NAV2_FEEDBACK}", distro)
+    )
+    out.update(
+        interface_definitions(
+            NAVIGATE_THROUGH_POSES,
+            f"{_NAV2_ROUTE}---\n{_NAV2_RESULT[distro]}---\n{_NAV2_FEEDBACK}int16 number_of_poses_remaining\n",
+            distro,
+        )
+    )
     return out

@@ -127,7 +127,9 @@ class RosLink:
         sub: Any
         if transient_local:
             sub = zenoh.ext.declare_advanced_subscriber(
-                self._session, keyexpr, self._to_loop(handler, _sample),
+                self._session,
+                keyexpr,
+                self._to_loop(handler, _sample),
                 history=zenoh.ext.HistoryConfig(detect_late_publishers=True),
                 recovery=zenoh.ext.RecoveryConfig(periodic_queries=timedelta(seconds=1)),  # type: ignore[call-arg, arg-type]
                 subscriber_detection=True,
@@ -142,7 +144,8 @@ class RosLink:
         pub = self._publishers.get(key)
         if pub is None:
             pub = self._publishers[key] = self._session.declare_publisher(
-                key, congestion_control=zenoh.CongestionControl.BLOCK, reliability=zenoh.Reliability.RELIABLE)
+                key, congestion_control=zenoh.CongestionControl.BLOCK, reliability=zenoh.Reliability.RELIABLE
+            )
         pub.put(payload, attachment=attachment)
 
     # ------------------------------------------------------------------ services

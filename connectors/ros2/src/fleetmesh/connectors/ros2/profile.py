@@ -48,13 +48,19 @@ _BATTERY: dict[str, Any] = {
     "battery.charging": {"path": "power_supply_status", "map": {1: True}, "default": False},
 }
 _DIAGNOSTICS: dict[str, Any] = {
-    "errors": {"path": "status", "each": {
-        "code": {"path": "name", "type": "str"},
-        "message": {"path": "message", "type": "str"},
-        # diagnostic_msgs/DiagnosticStatus: OK=0 WARN=1 ERROR=2 STALE=3
-        "severity": {"path": "level", "map": {0: "info", 1: "warning", 2: "fatal", 3: "warning"},
-                     "default": "warning"},
-    }},
+    "errors": {
+        "path": "status",
+        "each": {
+            "code": {"path": "name", "type": "str"},
+            "message": {"path": "message", "type": "str"},
+            # diagnostic_msgs/DiagnosticStatus: OK=0 WARN=1 ERROR=2 STALE=3
+            "severity": {
+                "path": "level",
+                "map": {0: "info", 1: "warning", 2: "fatal", 3: "warning"},
+                "default": "warning",
+            },
+        },
+    },
 }
 
 
@@ -66,8 +72,14 @@ def nav2_topics(cfg: Nav2Config) -> list[TopicConfig]:
         odom_state.update(_POSE)
     else:
         # amcl publishes amcl_pose transient local (and only when it updates): ask for the last one
-        topics.append(TopicConfig(topic=cfg.amcl_pose, type=POSE_COV, state=_POSE,  # type: ignore[arg-type]
-                                  transient_local=True))
+        topics.append(
+            TopicConfig(
+                topic=cfg.amcl_pose,
+                type=POSE_COV,
+                state=_POSE,  # type: ignore[arg-type]
+                transient_local=True,
+            )
+        )
     topics.append(TopicConfig(topic=cfg.odom, type=ODOMETRY, state=odom_state))  # type: ignore[arg-type]
     if cfg.battery_state:
         topics.append(TopicConfig(topic=cfg.battery_state, type=BATTERY, state=_BATTERY))  # type: ignore[arg-type]

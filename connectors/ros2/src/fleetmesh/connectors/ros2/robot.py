@@ -36,18 +36,35 @@ def _map(cfg: RobotConfig) -> MapConfig | None:
 class Ros2Robot:
     """A robot's routes on the ROS side and its handle on the bus."""
 
-    def __init__(self, cfg: RobotConfig, context: ConnectorContext, link: RosLink, types: TypeRegistry, *,
-                 domain_id: int, max_payload: int, graph: Graph | None):
+    def __init__(
+        self,
+        cfg: RobotConfig,
+        context: ConnectorContext,
+        link: RosLink,
+        types: TypeRegistry,
+        *,
+        domain_id: int,
+        max_payload: int,
+        graph: Graph | None,
+    ):
         self.cfg = cfg
         self.handle: RobotHandle = context.robot(cfg.id)
         self.handle.vars.update(namespace=cfg.namespace)
         assert cfg.transport is not None
-        self.endpoints = Endpoints(link, types, transport=cfg.transport, namespace=cfg.namespace,
-                                   domain_id=domain_id, bridge_prefix=cfg.bridge_prefix, graph=graph)
+        self.endpoints = Endpoints(
+            link,
+            types,
+            transport=cfg.transport,
+            namespace=cfg.namespace,
+            domain_id=domain_id,
+            bridge_prefix=cfg.bridge_prefix,
+            graph=graph,
+        )
         self.last_seen = time.monotonic()
         self.topic_configs = _topics(cfg)
-        self.topics = [TopicRoute(t, self.handle, types, max_payload=max_payload, seen=self._seen)
-                       for t in self.topic_configs]
+        self.topics = [
+            TopicRoute(t, self.handle, types, max_payload=max_payload, seen=self._seen) for t in self.topic_configs
+        ]
         map_cfg = _map(cfg)
         self.map = MapRoute(map_cfg, self.handle, types, self._seen) if map_cfg is not None else None
         self.commands = RobotCommands(cfg, self.handle, self.endpoints)
@@ -60,11 +77,13 @@ class Ros2Robot:
         """Subscribe everything and follow the robot's presence."""
         ep = self.endpoints
         for route, cfg in zip(self.topics, self.topic_configs, strict=True):
-            ep.link.subscribe(ep.key(cfg.topic, cfg.type, subscribe=True), route.handle,
-                              transient_local=cfg.transient_local)
+            ep.link.subscribe(
+                ep.key(cfg.topic, cfg.type, subscribe=True), route.handle, transient_local=cfg.transient_local
+            )
         if self.map is not None:
-            ep.link.subscribe(ep.key(self.map.cfg.topic, GRID, subscribe=True), self.map.handle_map,
-                              transient_local=True)
+            ep.link.subscribe(
+                ep.key(self.map.cfg.topic, GRID, subscribe=True), self.map.handle_map, transient_local=True
+            )
             if self.map.cfg.updates:
                 ep.link.subscribe(ep.key(self.map.cfg.updates, GRID_UPDATE, subscribe=True), self.map.handle_update)
         self.commands.start()
@@ -85,8 +104,12 @@ class Ros2Robot:
     def check_stale(self, now: float) -> None:
         """With message presence: offline once no message came for ``stale_after`` seconds."""
         stale = self.cfg.stale_after
-        if self.cfg.presence == "messages" and stale is not None and self.handle.online \
-                and now - self.last_seen > stale:
+        if (
+            self.cfg.presence == "messages"
+            and stale is not None
+            and self.handle.online
+            and now - self.last_seen > stale
+        ):
             self.handle.set_offline(f"no message for {now - self.last_seen:.1f} s")
 
     async def handle_command(self, command: Command) -> CommandReply:
@@ -95,5 +118,9 @@ class Ros2Robot:
 
     def info(self) -> dict[str, Any]:
         """A summary for logs."""
-        return {"id": self.cfg.id, "namespace": self.cfg.namespace, "transport": self.cfg.transport,
-                "topics": [t.topic for t in self.topics]}
+        return {
+            "id": self.cfg.id,
+            "namespace": self.cfg.namespace,
+            "transport": self.cfg.transport,
+            "topics": [t.topic for t in self.topics],
+        }

@@ -78,8 +78,7 @@ def parse_definitions(text: str, typename: str) -> dict[str, Any]:
     except Exception as exc:  # rosbags raises its own parse errors; one clear message here
         detail = " ".join(str(exc).split())
         raise UnknownTypeError(f"{typename}: bad message definition: {detail}") from None
-    return {_fix_name(k): (consts, [(n, _fix_desc(d)) for n, d in fields])
-            for k, (consts, fields) in parsed.items()}
+    return {_fix_name(k): (consts, [(n, _fix_desc(d)) for n, d in fields]) for k, (consts, fields) in parsed.items()}
 
 
 def _unknown_reference(desc: Any, known: Mapping[str, Any]) -> str | None:
@@ -132,8 +131,9 @@ class TypeRegistry:
     def check(self, typename: str) -> str:
         """``typename`` if known, else UnknownTypeError naming it."""
         if typename not in self.store.fielddefs:
-            raise UnknownTypeError(f"unknown ROS type {typename!r}: not in the {self.distro} type store "
-                                   "nor in the connector's 'messages'")
+            raise UnknownTypeError(
+                f"unknown ROS type {typename!r}: not in the {self.distro} type store nor in the connector's 'messages'"
+            )
         return typename
 
     # ------------------------------------------------------------------ hashes
@@ -150,8 +150,9 @@ class TypeRegistry:
         if cached is None:
             self.check(typename)
             shadow = Typestore()
-            shadow.fielddefs = {k: (c, [(n, _hash_desc(d)) for n, d in f])
-                                for k, (c, f) in self.store.fielddefs.items()}
+            shadow.fielddefs = {
+                k: (c, [(n, _hash_desc(d)) for n, d in f]) for k, (c, f) in self.store.fielddefs.items()
+            }
             cached = self._hashes[typename] = shadow.hash_rihs01(typename)
         return cached
 
@@ -206,8 +207,9 @@ class TypeRegistry:
     def _expr(self, typename: str, var: str, depth: int) -> str:
         items = []
         for name, desc in self.store.fielddefs[typename][1]:
-            attr = f"{var}.{name}" if name.isidentifier() and not keyword.iskeyword(name) \
-                else f"getattr({var}, {name!r})"
+            attr = (
+                f"{var}.{name}" if name.isidentifier() and not keyword.iskeyword(name) else f"getattr({var}, {name!r})"
+            )
             items.append(f"{name!r}: {self._field_expr(desc, attr, depth)}")
         if typename == "geometry_msgs/msg/Quaternion":
             items.append(f"'yaw': _Y({var})")
@@ -249,12 +251,12 @@ class TypeRegistry:
                 return value
             raise EncodeError(f"{typename}: expected a mapping, got {type(value).__name__}")
         _, fields = self.store.fielddefs[typename]
-        unknown = set(value) - {n for n, _ in fields} - ({"yaw"} if typename == "geometry_msgs/msg/Quaternion"
-                                                             else set())
+        unknown = (
+            set(value) - {n for n, _ in fields} - ({"yaw"} if typename == "geometry_msgs/msg/Quaternion" else set())
+        )
         if unknown:
             raise EncodeError(f"{typename} has no field {sorted(unknown)[0]!r}")
-        args = {name: self._value(desc, value.get(name), f"{typename}.{name}")
-                for name, desc in fields}
+        args = {name: self._value(desc, value.get(name), f"{typename}.{name}") for name, desc in fields}
         if typename == "geometry_msgs/msg/Quaternion":
             if "yaw" in value and not {"z", "w"} & set(value):
                 half = float(value["yaw"]) / 2.0
@@ -284,9 +286,21 @@ class TypeRegistry:
         return [self._value(inner, v, where) for v in items]
 
 
-_DTYPES = {"bool": np.bool_, "byte": np.uint8, "char": np.uint8, "int8": np.int8, "uint8": np.uint8,
-           "int16": np.int16, "uint16": np.uint16, "int32": np.int32, "uint32": np.uint32, "int64": np.int64,
-           "uint64": np.uint64, "float32": np.float32, "float64": np.float64}
+_DTYPES = {
+    "bool": np.bool_,
+    "byte": np.uint8,
+    "char": np.uint8,
+    "int8": np.int8,
+    "uint8": np.uint8,
+    "int16": np.int16,
+    "uint16": np.uint16,
+    "int32": np.int32,
+    "uint32": np.uint32,
+    "int64": np.int64,
+    "uint64": np.uint64,
+    "float32": np.float32,
+    "float64": np.float64,
+}
 
 
 def _primitive(kind: str, value: Any, where: str) -> Any:

@@ -125,9 +125,21 @@ class Entity:
         return self.zid, self.nid
 
 
-def liveliness_token(domain_id: int, zid: str, nid: str, eid: str, kind: EntityKind, namespace: str, node: str,
-                     *, enclave: str = "", name: str | None = None, dds_type: str | None = None,
-                     type_hash: str | None = None, qos: str = "::,10:,:,:,,") -> str:
+def liveliness_token(
+    domain_id: int,
+    zid: str,
+    nid: str,
+    eid: str,
+    kind: EntityKind,
+    namespace: str,
+    node: str,
+    *,
+    enclave: str = "",
+    name: str | None = None,
+    dds_type: str | None = None,
+    type_hash: str | None = None,
+    qos: str = "::,10:,:,:,,",
+) -> str:
     """The liveliness key expression rmw_zenoh declares for a node (``NN``) or an endpoint."""
     parts = [ADMIN_SPACE, str(domain_id), zid, nid, eid, kind, mangle(enclave), mangle(namespace), node]
     if kind != "NN":
@@ -147,11 +159,24 @@ def parse_token(key: str) -> Entity | None:
     except ValueError:
         return None
     kind: EntityKind = parts[5]  # type: ignore[assignment]
-    base = dict(domain_id=domain, zid=parts[2], nid=parts[3], eid=parts[4], kind=kind,
-                enclave=demangle(parts[6]), namespace=demangle(parts[7]), node=parts[8])
+    base = dict(
+        domain_id=domain,
+        zid=parts[2],
+        nid=parts[3],
+        eid=parts[4],
+        kind=kind,
+        enclave=demangle(parts[6]),
+        namespace=demangle(parts[7]),
+        node=parts[8],
+    )
     if kind == "NN":
         return Entity(**base) if len(parts) == 9 else None  # type: ignore[arg-type]
     if len(parts) != 13:
         return None
-    return Entity(**base, name=demangle(parts[9]), dds_type=parts[10], type_hash=parts[11],  # type: ignore[arg-type]
-                  qos=parts[12])
+    return Entity(
+        **base,  # type: ignore[arg-type]
+        name=demangle(parts[9]),
+        dds_type=parts[10],
+        type_hash=parts[11],
+        qos=parts[12],
+    )

@@ -65,7 +65,8 @@ class Outstanding:
     accepted: list[re.Pattern[str]]
     command: Command | None = None
     outcome: asyncio.Future[tuple[CommandStatus, str]] = field(
-        default_factory=lambda: asyncio.get_running_loop().create_future())
+        default_factory=lambda: asyncio.get_running_loop().create_future()
+    )
     accepted_line: str | None = None
     sent_at: float = 0.0
     answered: bool = False
@@ -89,9 +90,12 @@ class Outstanding:
         """Check one received line (``errors``: the ``command_errors`` apply, the line is the command's)."""
         if self.outcome.done():
             return
-        for status, patterns in ((CommandStatus.REJECTED, self.rejected),
-                                 (CommandStatus.REJECTED, self.errors if errors else ()),
-                                 (CommandStatus.FAILED, self.failed), (CommandStatus.SUCCEEDED, self.succeeded)):
+        for status, patterns in (
+            (CommandStatus.REJECTED, self.rejected),
+            (CommandStatus.REJECTED, self.errors if errors else ()),
+            (CommandStatus.FAILED, self.failed),
+            (CommandStatus.SUCCEEDED, self.succeeded),
+        ):
             for rx in patterns:
                 if rx.search(line):
                     self.answered = True
@@ -125,8 +129,9 @@ class CommandTracker:
         if self.pending is not None:
             self.pending.finish(CommandStatus.FAILED, reason)
 
-    async def execute(self, command: Command, compiled: CompiledCommand, ctx: Mapping[str, Any],
-                      send: Sender) -> CommandReply:
+    async def execute(
+        self, command: Command, compiled: CompiledCommand, ctx: Mapping[str, Any], send: Sender
+    ) -> CommandReply:
         """Send ``command`` and wait for the line that decides its reply."""
         try:
             line, watch = compiled.render(ctx)
@@ -152,8 +157,11 @@ class CommandTracker:
                     status, message = await asyncio.shield(watch.outcome)
             except TimeoutError:
                 if watch.accepted_line is not None:
-                    return reply(command, CommandStatus.ACCEPTED,
-                                 f"{watch.accepted_line} (no outcome within {compiled.spec.timeout:g} s)")
+                    return reply(
+                        command,
+                        CommandStatus.ACCEPTED,
+                        f"{watch.accepted_line} (no outcome within {compiled.spec.timeout:g} s)",
+                    )
                 return reply(command, CommandStatus.TIMEOUT, f"no outcome within {compiled.spec.timeout:g} s")
             return reply(command, status, message)
         finally:

@@ -102,8 +102,12 @@ class LineFraming(_Strict):
 
     type: Literal["lines"] = "lines"
     terminator: str = Field("\r\n", min_length=1, max_length=8, description="Line terminator (sent after every line).")
-    max_length: int = Field(8192, ge=16, le=16 * 1024 * 1024,
-                            description="Longest accepted line, bytes; longer ones are dropped and counted.")
+    max_length: int = Field(
+        8192,
+        ge=16,
+        le=16 * 1024 * 1024,
+        description="Longest accepted line, bytes; longer ones are dropped and counted.",
+    )
     encoding: str = Field("utf-8", description="Text encoding; undecodable lines are dropped and counted.")
 
     @field_validator("encoding")
@@ -130,7 +134,9 @@ class BinaryFraming(_Strict):
     """
 
     type: Literal["binary"]
-    header: str | None = Field(None, description="Struct format of the length header (e.g. '!H'); none: fixed-size frames.")
+    header: str | None = Field(
+        None, description="Struct format of the length header (e.g. '!H'); none: fixed-size frames."
+    )
     header_names: list[str] = Field(default_factory=list, description="Names of the header values (default: 'length').")
     length: str | int = Field(0, description="The header value that holds the length: its name or index.")
     length_includes_header: bool = Field(False, description="Whether that length counts the header itself.")
@@ -259,8 +265,10 @@ class SessionConfig(_Strict):
     connect_timeout: float = Field(5.0, gt=0, description="Seconds to open the TCP connection.")
     timeout: float = Field(5.0, gt=0, description="Default seconds per 'expect' step, and per blocked write.")
     login: list[ScriptStep] = Field(default_factory=list, description="Steps run after connecting, in order.")
-    fail: list[str] = Field(default_factory=list,
-                            description="Regexes that, during the login, mean it was refused (e.g. 'Invalid password').")
+    fail: list[str] = Field(
+        default_factory=list,
+        description="Regexes that, during the login, mean it was refused (e.g. 'Invalid password').",
+    )
     keepalive: KeepaliveConfig = Field(default_factory=KeepaliveConfig)
 
     _fail: list[re.Pattern[str]] = PrivateAttr(default_factory=list)
@@ -286,8 +294,11 @@ class PollConfig(_Strict):
     send: str = Field(..., min_length=1, description="The query line (e.g. 'status').")
     period: float = Field(1.0, gt=0, description="Seconds between queries.")
     until: str | None = Field(None, description="Regex of the reply's last line.")
-    quiet: float | None = Field(None, gt=0, description="The reply ends after this many seconds without a line "
-                                                        "(default 0.25 without 'until' or 'count').")
+    quiet: float | None = Field(
+        None,
+        gt=0,
+        description="The reply ends after this many seconds without a line (default 0.25 without 'until' or 'count').",
+    )
     count: int | None = Field(None, ge=1, description="The reply ends after this many lines (or frames).")
     timeout: float = Field(5.0, gt=0, description="The reply ends after this long; no line at all is a failure.")
 
@@ -346,12 +357,15 @@ class CommandSpec(_Strict):
     succeeded: list[str] = Field(default_factory=list, description="Patterns of success.")
     failed: list[str] = Field(default_factory=list, description="Patterns of failure (reply 'failed').")
     rejected: list[str] = Field(default_factory=list, description="Patterns of refusal (reply 'rejected').")
-    accepted: list[str] = Field(default_factory=list,
-                                description="Patterns of acceptance: the reply at timeout is 'accepted', not 'timeout' "
-                                            "(or at once, without 'succeeded').")
+    accepted: list[str] = Field(
+        default_factory=list,
+        description="Patterns of acceptance: the reply at timeout is 'accepted', not 'timeout' "
+        "(or at once, without 'succeeded').",
+    )
     timeout: float = Field(30.0, gt=0, description="Seconds to wait for an outcome.")
     busy: Literal["preempt", "reject"] = Field(
-        "preempt", description="While another command is outstanding: take over (it replies 'failed') or refuse.")
+        "preempt", description="While another command is outstanding: take over (it replies 'failed') or refuse."
+    )
 
     @model_validator(mode="before")
     @classmethod
@@ -420,8 +434,9 @@ class TcpConfig(ConnectorConfig):
 
     type: Literal["tcp"] = "tcp"
     mode: Literal["client", "server"] = Field("client", description="client: dial each robot; server: robots dial in.")
-    robots: list[RobotEntry] = Field(default_factory=list, description="The robots (server mode: those allowed; "
-                                                                       "none listed = any identified one).")
+    robots: list[RobotEntry] = Field(
+        default_factory=list, description="The robots (server mode: those allowed; none listed = any identified one)."
+    )
     listen: ListenConfig | None = Field(None, description="Server mode: where to listen.")
     identify: IdentifyConfig = Field(default_factory=IdentifyConfig, description="Server mode: who dialed in.")
     framing: Annotated[Framing, Field(default_factory=LineFraming, description="Lines or binary frames.")]
@@ -429,13 +444,18 @@ class TcpConfig(ConnectorConfig):
     poll: list[PollConfig] = Field(default_factory=list, description="Queries sent on a period.")
     patterns: list[LinePattern] = Field(default_factory=list, description="Line patterns and what they feed.")
     frames: FrameMapping | None = Field(None, description="Binary framing: what each frame feeds.")
-    coalesce: bool = Field(True, description="Lines that arrive together (one read) make one state update; "
-                                             "false: one per line. Commands and telemetry see every line.")
+    coalesce: bool = Field(
+        True,
+        description="Lines that arrive together (one read) make one state update; "
+        "false: one per line. Commands and telemetry see every line.",
+    )
     commands: dict[str, CommandSpec] = Field(default_factory=dict, description="Action name -> command.")
-    command_errors: list[str] = Field(default_factory=list,
-                                      description="Patterns that reject the outstanding command when the "
-                                                  "error line is its reply, not a keepalive's or a poll's "
-                                                  "(e.g. '^CommandError:').")
+    command_errors: list[str] = Field(
+        default_factory=list,
+        description="Patterns that reject the outstanding command when the "
+        "error line is its reply, not a keepalive's or a poll's "
+        "(e.g. '^CommandError:').",
+    )
 
     @field_validator("framing", mode="before")
     @classmethod
@@ -510,5 +530,3 @@ class TcpConfig(ConnectorConfig):
         elif self.frames is not None:
             raise ValueError("'frames' is for binary framing; lines feed 'patterns'")
         return self
-
-

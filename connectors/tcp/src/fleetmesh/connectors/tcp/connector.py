@@ -73,8 +73,11 @@ class TcpConnector(Connector[TcpConfig]):
         compiled = self.profile.commands.get(name)
         if compiled is None:
             known = ", ".join(sorted(self.profile.commands)) or "none"
-            return reply(command, CommandStatus.REJECTED,
-                         f"connector {self.name} does not support {name!r} (configured: {known})")
+            return reply(
+                command,
+                CommandStatus.REJECTED,
+                f"connector {self.name} does not support {name!r} (configured: {known})",
+            )
         session = self.sessions.get(robot.robot_id)
         if session is None:
             return reply(command, CommandStatus.UNREACHABLE, f"{robot.robot_id} is not connected")
@@ -170,8 +173,9 @@ class TcpConnector(Connector[TcpConfig]):
             await asyncio.gather(*self._handlers, return_exceptions=True)
             self._server = None
 
-    async def _accept(self, context: ConnectorContext, stream: asyncio.StreamReader,
-                      writer: asyncio.StreamWriter) -> None:
+    async def _accept(
+        self, context: ConnectorContext, stream: asyncio.StreamReader, writer: asyncio.StreamWriter
+    ) -> None:
         task = asyncio.current_task()
         assert task is not None
         self._handlers.add(task)

@@ -43,8 +43,9 @@ class Reader(Protocol):
 class LineReader:
     """Lines from a StreamReader, split on ``terminator``, each at most ``max_length`` bytes."""
 
-    def __init__(self, stream: asyncio.StreamReader, framing: LineFraming, on_reject: Rejecter,
-                 chunk_size: int = CHUNK):
+    def __init__(
+        self, stream: asyncio.StreamReader, framing: LineFraming, on_reject: Rejecter, chunk_size: int = CHUNK
+    ):
         term = framing.terminator.encode(framing.encoding)
         # \r\n and \n each accept either: split on \n and drop a trailing \r
         self._strip_cr = term in (b"\r\n", b"\n")
@@ -186,8 +187,10 @@ class FrameReader:
                     if self._framing.length_includes_header:
                         size -= self._header.size
                     if not 0 <= size <= self._max:
-                        raise FramingError(f"frame length {size} is outside 0..{self._max} (max_length); "
-                                           "the stream cannot be resynchronised")
+                        raise FramingError(
+                            f"frame length {size} is outside 0..{self._max} (max_length); "
+                            "the stream cannot be resynchronised"
+                        )
                 body = await self._stream.readexactly(size)
             except asyncio.IncompleteReadError:
                 raise ConnectionClosed("the robot closed the connection") from None
@@ -202,8 +205,9 @@ class FrameReader:
             return doc
 
 
-def make_reader(stream: asyncio.StreamReader, framing: LineFraming | BinaryFraming,
-                on_reject: Rejecter) -> LineReader | FrameReader:
+def make_reader(
+    stream: asyncio.StreamReader, framing: LineFraming | BinaryFraming, on_reject: Rejecter
+) -> LineReader | FrameReader:
     """The reader for a framing config."""
     if isinstance(framing, BinaryFraming):
         return FrameReader(stream, framing, on_reject)

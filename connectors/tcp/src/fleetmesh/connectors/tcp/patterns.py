@@ -89,8 +89,10 @@ class CompiledPatterns:
         self._patterns = tuple(_Pattern(s) for s in specs)
         # by a line's first character, the patterns that can match it, in their order
         self._anywhere = tuple(p for p in self._patterns if not p.prefix)
-        self._by_first = {c: tuple(p for p in self._patterns if not p.prefix or p.prefix[0] == c)
-                          for c in {p.prefix[0] for p in self._patterns if p.prefix}}
+        self._by_first = {
+            c: tuple(p for p in self._patterns if not p.prefix or p.prefix[0] == c)
+            for c in {p.prefix[0] for p in self._patterns if p.prefix}
+        }
 
     def __bool__(self) -> bool:
         return bool(self._patterns)
@@ -122,9 +124,16 @@ class CompiledPatterns:
                 events.append((p.telemetry, doc))
         return (tuple(fields), tuple(events)) if fields or events else _NOTHING
 
-    def apply(self, line: str, ctx: Mapping[str, Any], *, robot_id: str, fleet: str,
-              on_error: Callable[[str], None],
-              into: dict[str, Any] | None = None) -> tuple[dict[str, Any], list[EncodedTelemetry]]:
+    def apply(
+        self,
+        line: str,
+        ctx: Mapping[str, Any],
+        *,
+        robot_id: str,
+        fleet: str,
+        on_error: Callable[[str], None],
+        into: dict[str, Any] | None = None,
+    ) -> tuple[dict[str, Any], list[EncodedTelemetry]]:
         """The state fields and telemetry ``line`` yields; a mapping that fails calls ``on_error`` and is skipped.
 
         With ``into``, the fields are merged into it (and it is returned)."""
@@ -135,8 +144,15 @@ class CompiledPatterns:
         return out, replay(line, events, ctx, robot_id=robot_id, fleet=fleet, on_error=on_error)
 
 
-def replay(line: str, events: tuple[_Event, ...], ctx: Mapping[str, Any], *, robot_id: str, fleet: str,
-           on_error: Callable[[str], None]) -> list[EncodedTelemetry]:
+def replay(
+    line: str,
+    events: tuple[_Event, ...],
+    ctx: Mapping[str, Any],
+    *,
+    robot_id: str,
+    fleet: str,
+    on_error: Callable[[str], None],
+) -> list[EncodedTelemetry]:
     """One arrival of ``line``: its mapping errors reported, its telemetry mapped (returned)."""
     telemetry: list[EncodedTelemetry] = []
     for event in events:
@@ -160,9 +176,18 @@ class LineMapper:
     forgotten when the context changes).
     """
 
-    def __init__(self, patterns: CompiledPatterns, ctx: Mapping[str, Any], *, robot_id: str, fleet: str,
-                 on_error: Callable[[str], None], on_telemetry: Callable[[EncodedTelemetry], None],
-                 size: int = 512, longest: int = 1024):
+    def __init__(
+        self,
+        patterns: CompiledPatterns,
+        ctx: Mapping[str, Any],
+        *,
+        robot_id: str,
+        fleet: str,
+        on_error: Callable[[str], None],
+        on_telemetry: Callable[[EncodedTelemetry], None],
+        size: int = 512,
+        longest: int = 1024,
+    ):
         self._patterns = patterns
         self._ctx = ctx
         self._robot_id = robot_id
@@ -191,8 +216,7 @@ class LineMapper:
         return hit
 
     def _arrived(self, line: str, events: tuple[_Event, ...]) -> None:
-        for t in replay(line, events, self._ctx, robot_id=self._robot_id, fleet=self._fleet,
-                        on_error=self._on_error):
+        for t in replay(line, events, self._ctx, robot_id=self._robot_id, fleet=self._fleet, on_error=self._on_error):
             self._on_telemetry(t)
 
     def line(self, line: str) -> dict[str, Any]:

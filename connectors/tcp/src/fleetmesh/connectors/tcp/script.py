@@ -89,8 +89,9 @@ async def expect(
             last = line
 
 
-async def run_login(reader: LineReader | None, send: Sender, session: SessionConfig,
-                    steps: Sequence[ScriptStep] | None = None) -> None:
+async def run_login(
+    reader: LineReader | None, send: Sender, session: SessionConfig, steps: Sequence[ScriptStep] | None = None
+) -> None:
     """Run the login steps of ``session`` (``reader`` may be None when every step sends)."""
     steps = session.login if steps is None else steps
     secrets = [s.send.get_secret_value() for s in steps if s.send is not None]
@@ -100,6 +101,7 @@ async def run_login(reader: LineReader | None, send: Sender, session: SessionCon
             log.debug("login step %d: sent a line (hidden)", i + 1)
             continue
         assert step.expect is not None and reader is not None
-        await expect(reader, re.compile(step.expect), step.timeout or session.timeout,
-                     fail=session._fail, secrets=secrets)
+        await expect(
+            reader, re.compile(step.expect), step.timeout or session.timeout, fail=session._fail, secrets=secrets
+        )
         log.debug("login step %d: matched %r", i + 1, step.expect)

@@ -39,8 +39,9 @@ class Profile:
         self.binary = isinstance(config.framing, BinaryFraming)
         self.patterns = CompiledPatterns(config.patterns)
         self.frames = FrameFeed(config.frames) if config.frames is not None else None
-        self.commands = {name: CompiledCommand(name, spec, config.command_errors)
-                         for name, spec in config.commands.items()}
+        self.commands = {
+            name: CompiledCommand(name, spec, config.command_errors) for name, spec in config.commands.items()
+        }
         if self.binary:
             self.terminator = b""
             self.encoding = "latin-1"
@@ -88,8 +89,14 @@ class _Reply:
 class Session:
     """One connection to one robot."""
 
-    def __init__(self, profile: Profile, robot: RobotHandle, reader: LineReader | FrameReader,
-                 writer: asyncio.StreamWriter, peer: str):
+    def __init__(
+        self,
+        profile: Profile,
+        robot: RobotHandle,
+        reader: LineReader | FrameReader,
+        writer: asyncio.StreamWriter,
+        peer: str,
+    ):
         self.profile = profile
         self.config = profile.config
         self.robot = robot
@@ -110,8 +117,14 @@ class Session:
         self._poll_lock = asyncio.Lock()
         self._unanswered = 0
         self._ctx = robot.vars
-        self._mapper = LineMapper(profile.patterns, self._ctx, robot_id=robot.robot_id, fleet=robot.fleet,
-                                  on_error=self._mapping_error, on_telemetry=robot.publish_telemetry)
+        self._mapper = LineMapper(
+            profile.patterns,
+            self._ctx,
+            robot_id=robot.robot_id,
+            fleet=robot.fleet,
+            on_error=self._mapping_error,
+            on_telemetry=robot.publish_telemetry,
+        )
         reader.on_reject = robot.reject
 
     # ------------------------------------------------------------------ writing
@@ -140,8 +153,10 @@ class Session:
     async def serve(self) -> None:
         """Read, poll and keep alive until the connection ends; raises why it ended."""
         tasks = [asyncio.create_task(self._pump(), name=f"tcp {self.robot.robot_id} read")]
-        tasks += [asyncio.create_task(self._poll_loop(p), name=f"tcp {self.robot.robot_id} poll {p.send}")
-                  for p in self.config.poll]
+        tasks += [
+            asyncio.create_task(self._poll_loop(p), name=f"tcp {self.robot.robot_id} poll {p.send}")
+            for p in self.config.poll
+        ]
         ka = self.config.session.keepalive
         if ka.send is not None:
             tasks.append(asyncio.create_task(self._keepalive(ka.send, ka.period)))
