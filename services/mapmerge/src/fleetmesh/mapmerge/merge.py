@@ -26,7 +26,11 @@ attempt fails, the pair is retried with the moving map detected at working scale
 undo a relative content scale taken from :data:`SCALE_LADDER` (in both directions),
 nearest first to the ratio of the maps' wall thicknesses; the first candidate whose
 transform verifies wins (verification is unchanged, so a wrong scale cannot pass it any
-more easily than a wrong rotation).
+more easily than a wrong rotation). Before that ladder, a ``"free"`` pair the first attempt
+fails is searched on its walls (:mod:`~fleetmesh.mapmerge.search`) at candidate scales around
+the wall-thickness ratio (:mod:`~fleetmesh.mapmerge.scales`): features of a map and its copy
+enlarged 3x or more rarely match at any one detection scale, while the walls fit at the right
+scale; a pose must verify strictly, and poses verifying at two scales refuse the pair.
 
 Declared resolutions (``"auto"``): the metric working scales are capped at 1 (no
 upsampling), so two maps of different declared resolutions may be detected at different
@@ -110,6 +114,7 @@ from fleetmesh.mapmerge.pair import (
     estimate_from_features,
 )
 from fleetmesh.mapmerge.refine import ChamferField, chamfer_field, occupied_points
+from fleetmesh.mapmerge.scales import scale_candidates
 from fleetmesh.mapmerge.report import (
     LeftOut,
     MapPlacement,
@@ -249,8 +254,10 @@ class _Context:
         allow_weak: bool = True,
         dense: bool = False,
         detector: str | None = None,
+        search_scales: tuple[float, ...] = (),
     ) -> PairEstimate:
-        """One attempt; ``dense`` and a ``detector`` other than the chosen one also loosen the ratio test."""
+        """One attempt; ``dense`` and a ``detector`` other than the chosen one also loosen the
+        ratio test; ``search_scales`` (``"free"`` mode) are searched when the features fail."""
         si, sj = round(si, 6), round(sj, 6)
         if min(self.known[i], self.known[j]) < DENSE_MIN_KNOWN:
             allow_weak = False  # a tiny symmetric room's twin alignment verifies with a handful of inliers
@@ -266,6 +273,7 @@ class _Context:
             points_b=self.points[j],
             allow_weak=allow_weak,
             ratio=LOOSE_RATIO if dense or det != self.detector else RATIO,
+            search_scales=search_scales,
         )
 
 
@@ -372,6 +380,11 @@ def _estimate_pair_ctx(
         dense_tried.append(key)
         return final(ctx.estimate(i, j, si, sj, mode, dense=True))
 
+    if mode == "free":
+        # the walls at a few candidate scales (scales.py) before the slower feature ladder
+        cands = scale_candidates(ctx.wall_thickness(i), ctx.wall_thickness(j))
+        if (done := final(ctx.estimate(i, j, scales[i], scales[j], mode, search_scales=cands))) is not None:
+            return done
     tried = [(scales[i], scales[j])]
     ratios = [free[i] / free[j]]
     if mode == "auto":

@@ -13,7 +13,9 @@ makes the pair ambiguous (a symmetric floor, a row of equal rooms), and it is
 rejected with that reason, unless the best dominates it; a rival that *refutes* the best
 (:func:`~fleetmesh.mapmerge.ambiguity.refutes`) is taken instead and faces the others in turn.
 When no feature hypothesis verifies and the scale is known, the correlative search of
-:mod:`~fleetmesh.mapmerge.search` proposes poses from the walls alone (verified strictly). The surviving best alignment is then refined finely and must
+:mod:`~fleetmesh.mapmerge.search` proposes poses from the walls alone (verified strictly); in
+``"free"`` mode the merger may pass candidate scales (:mod:`~fleetmesh.mapmerge.scales`) to
+search at, and poses verifying at two different scales refuse the pair as ambiguous. The surviving best alignment is then refined finely and must
 prove it is placed within the merge's tolerance (:func:`~fleetmesh.mapmerge.accuracy.settle`:
 restarts just outside the tolerance that fit as well refuse it as imprecise). A hypothesis with fewer than :data:`MIN_INLIERS` inliers (but at
 least :data:`WEAK_MIN_INLIERS`: small or sparse overlaps) must pass stricter
@@ -66,6 +68,7 @@ from fleetmesh.mapmerge.refine import (
     refine_transform,
     wall_support,
 )
+from fleetmesh.mapmerge.scales import two_scales
 from fleetmesh.mapmerge.search import searched_candidates
 from fleetmesh.mapmerge.verify import Verification, verify_pair
 
@@ -187,6 +190,7 @@ def estimate_from_features(
     points_b: np.ndarray | None = None,
     allow_weak: bool = True,
     ratio: float = RATIO,
+    search_scales: tuple[float, ...] = (),
 ) -> PairEstimate:
     """Estimate, refine and verify the b -> a transform from detected features.
 
@@ -195,6 +199,8 @@ def estimate_from_features(
     ``allow_weak`` False, hypotheses need :data:`MIN_INLIERS` (the merger's
     fallback attempts: the more attempts, the less a weak one may be trusted).
     ``ratio`` is the matcher's ratio test (:data:`~fleetmesh.mapmerge.match.RATIO`).
+    ``search_scales`` (b -> a px, :func:`~fleetmesh.mapmerge.scales.scale_candidates`) lets
+    ``"free"`` mode search the walls at those candidate scales when no feature hypothesis verifies.
     """
     t0 = time.perf_counter()
     mode = check_scale_mode(scale)
@@ -219,7 +225,7 @@ def estimate_from_features(
             scale=similarity_params(m)[3] if m is not None else None,
         )
 
-    if mode == "free" and n_matches < weakest:
+    if mode == "free" and n_matches < weakest and not search_scales:
         return fail(f"too few feature matches ({n_matches})")  # no known scale to search at
     expected = b.resolution / a.resolution
     threshold = RANSAC_THRESHOLD / max(fa.work_scale, 1e-3)
@@ -286,13 +292,24 @@ def estimate_from_features(
         if len(candidates) == 1 and len(idx) - n_inl < max(MIN_INLIERS, n_inl // 3):
             break
 
-    if not candidates and mode != "free":
+    if not candidates and (mode != "free" or search_scales):
         # the features found nothing that verifies: search the walls themselves at the known
-        # scale (search.py; without a trusted scale the search finds twins more than the truth)
-        found, rivals = searched_candidates(a, b, field_a, points_b, (expected,), rigid=True)
-        note = " (found by correlative search)"
-        candidates += [_Candidate(m, 0, True, rms, v, sup, note) for m, rms, v, sup in found]
+        # scale (search.py), or at the candidate scales (scales.py) refining the scale too
+        known = mode != "free"
+        found, rivals = searched_candidates(
+            a, b, field_a, points_b, (expected,) if known else search_scales, rigid=known
+        )
+        note = " (found by correlative search)" if known else " (found by correlative search at a candidate scale)"
+        candidates += [_Candidate(m, 0, known, rms, v, sup, note) for m, rms, v, sup in found]
         weak_rivals += rivals
+        if (pair := two_scales([similarity_params(m)[3] for m, _, _, _ in found], SCALE_TOLERANCE)) is not None:
+            return fail(
+                f"{AMBIGUOUS}: the walls fit at two scales ({pair[0]:.3f} and {pair[1]:.3f}), "
+                "neither can be trusted",
+                found[0][0],
+                0,
+                found[0][2],
+            )
     if not candidates:
         if first_failure is None:
             return fail("RANSAC found no transform")
