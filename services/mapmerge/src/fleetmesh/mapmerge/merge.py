@@ -114,7 +114,6 @@ from fleetmesh.mapmerge.pair import (
     estimate_from_features,
 )
 from fleetmesh.mapmerge.refine import ChamferField, chamfer_field, occupied_points
-from fleetmesh.mapmerge.scales import scale_candidates
 from fleetmesh.mapmerge.report import (
     LeftOut,
     MapPlacement,
@@ -123,6 +122,7 @@ from fleetmesh.mapmerge.report import (
     PairReport,
     WorldPose,
 )
+from fleetmesh.mapmerge.scales import scale_candidates
 from fleetmesh.mapmerge.verify import MIN_ACCEPTANCE, MIN_OCCUPIED_OVERLAP
 
 __all__ = [
@@ -381,9 +381,16 @@ def _estimate_pair_ctx(
         return final(ctx.estimate(i, j, si, sj, mode, dense=True))
 
     if mode == "free":
-        # the walls at a few candidate scales (scales.py) before the slower feature ladder
+        # the walls at a few candidate scales (scales.py) before the slower feature ladder; an
+        # ambiguous search does not end the attempts (it sees every twin at every candidate
+        # scale; the ladder's features may still single out one alignment, which faces its own
+        # rival check), but it is the reason given when nothing else verifies
         cands = scale_candidates(ctx.wall_thickness(i), ctx.wall_thickness(j))
-        if (done := final(ctx.estimate(i, j, scales[i], scales[j], mode, search_scales=cands))) is not None:
+        searched = ctx.estimate(i, j, scales[i], scales[j], mode, search_scales=cands)
+        if searched.reason.startswith(AMBIGUOUS):
+            spent += searched.seconds
+            est = searched
+        elif (done := final(searched)) is not None:
             return done
     tried = [(scales[i], scales[j])]
     ratios = [free[i] / free[j]]

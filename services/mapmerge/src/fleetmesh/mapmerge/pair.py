@@ -302,6 +302,8 @@ def estimate_from_features(
         note = " (found by correlative search)" if known else " (found by correlative search at a candidate scale)"
         candidates += [_Candidate(m, 0, known, rms, v, sup, note) for m, rms, v, sup in found]
         weak_rivals += rivals
+        # poses that pass the strict thresholds at two scales: the walls fit both, neither is
+        # trusted (a rival that only passes the normal ones faces the rival check below)
         if (pair := two_scales([similarity_params(m)[3] for m, _, _, _ in found], SCALE_TOLERANCE)) is not None:
             return fail(
                 f"{AMBIGUOUS}: the walls fit at two scales ({pair[0]:.3f} and {pair[1]:.3f}), "
