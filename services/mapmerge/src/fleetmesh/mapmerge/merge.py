@@ -36,7 +36,8 @@ Dense fallback: small or sparse maps give the normal detection too few keypoints
 dozen) to match. Every failed attempt's scales are therefore retried with *dense* features
 (:func:`~fleetmesh.mapmerge.features.detect_features` with ``dense=True``: lower response
 thresholds) and a looser ratio test (:data:`~fleetmesh.mapmerge.match.LOOSE_RATIO`), also
-upsampled by :data:`MAX_ZOOM` for small maps, then with :data:`SECOND_DETECTOR`; weak
+upsampled by :data:`MAX_ZOOM` for small maps, then (scale estimated only: at a known scale the
+wall search of :mod:`~fleetmesh.mapmerge.search` covers every pose) with :data:`SECOND_DETECTOR`; weak
 hypotheses are admitted under the stricter checks of :mod:`~fleetmesh.mapmerge.pair`. This
 applies in every scale mode, ``"fixed"`` included; in ``"free"`` mode the scale search runs
 dense attempts after the normal one at every rung, and a last dense-only search tries finer
@@ -137,9 +138,6 @@ DEFAULT_DETECTOR: Literal["akaze"] = "akaze"
 #: verification work at full resolution). 600 detects about 2.8x fewer pixels than 1000 did
 #: for the same success on the quick evaluation (median time per pair 0.30 s, not 0.56 s).
 WORK_MAX_SIDE = 600
-#: Known-scale pairs are first estimated with features of working images at most this many px a
-#: side (both maps shrunk alike); the full :data:`WORK_MAX_SIDE` path runs only when that fails.
-COARSE_MAX_SIDE = 400
 #: In "auto" mode, retry a failed pair at per-map working scales when they differ by more than this ratio.
 RETRY_RATIO = 1.25
 #: Relative content scales (moving map px per fixed map px, and their inverses) the scale search tries.
@@ -325,31 +323,11 @@ def _zoomed(ctx: _Context, i: int, j: int, si: float, sj: float) -> list[tuple[f
     return out
 
 
-def _coarse_scales(ctx: _Context, i: int, j: int, metric: list[float]) -> tuple[float, float] | None:
-    """The metric working scales of i and j shrunk (together) to :data:`COARSE_MAX_SIDE`, or
-    None when the pair's working images are no larger than that already."""
-    side = max(metric[k] * max(ctx.maps[k].width, ctx.maps[k].height) for k in (i, j))
-    if side <= COARSE_MAX_SIDE * LADDER_SKIP:
-        return None
-    return metric[i] * COARSE_MAX_SIDE / side, metric[j] * COARSE_MAX_SIDE / side
-
-
 def _estimate_pair_ctx(
     ctx: _Context, i: int, j: int, metric: list[float], free: list[float], mode: str
 ) -> PairEstimate:
-    spent = 0.0
-    coarse = _coarse_scales(ctx, i, j, metric) if mode != "free" else None
-    if coarse is not None:
-        # coarse to fine: most pairs align from the features of smaller working images (the
-        # refinement, the rival search and the final check work at full resolution anyway);
-        # one that does not, for any reason, takes the full path below as if never tried
-        first = ctx.estimate(i, j, *coarse, mode)
-        if first.accepted:
-            return first
-        spent = first.seconds
     scales = free if mode == "free" else metric
     est = ctx.estimate(i, j, scales[i], scales[j], mode)
-    est.seconds += spent
     if est.accepted or est.reason.startswith(AMBIGUOUS):
         return est
     spent = est.seconds
