@@ -45,6 +45,8 @@ _GX_NEG = [_OFFSETS.index((-1, o)) for o in (-1, 0, 1)]
 _GY_POS = [_OFFSETS.index((o, 1)) for o in (-1, 0, 1)]
 _GY_NEG = [_OFFSETS.index((o, -1)) for o in (-1, 0, 1)]
 _SOBEL = np.array([1.0, 2.0, 1.0]) / 8.0
+#: remap wants maps no side of which reaches 32767 px.
+_REMAP_MAX = 32767
 
 
 @dataclass
@@ -81,11 +83,18 @@ class ChamferField:
         converge less well near the field's ridges.
         """
         n = len(pts)
-        # the 8 neighbours in one remap: per-call overhead dominates at a few thousand points
-        ring_pts = (pts[None, :, :] + _RING[:, None, :]).reshape(-1, 2)
-        ring = self.sample(ring_pts).reshape(len(_RING), n)
-        gx = _SOBEL @ ring[_GX_POS] - _SOBEL @ ring[_GX_NEG]
-        gy = _SOBEL @ ring[_GY_POS] - _SOBEL @ ring[_GY_NEG]
+        if 0 < n < _REMAP_MAX:
+            # the 8 neighbours in one remap, one row each: the maps are built in place (per-call
+            # numpy overhead, not the remap, dominated at a few thousand points)
+            mx = np.add.outer(_RING[:, 0], pts[:, 0]).astype(np.float32)
+            my = np.add.outer(_RING[:, 1], pts[:, 1]).astype(np.float32)
+            ring = cv2.remap(self.dist, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE).astype(np.float64)
+            unit = 1.0 / DIST_STEPS  # a power of two: scaling after the sums is exact
+        else:
+            ring = self.sample((pts[None, :, :] + _RING[:, None, :]).reshape(-1, 2)).reshape(len(_RING), n)
+            unit = 1.0
+        gx = (_SOBEL @ ring[_GX_POS] - _SOBEL @ ring[_GX_NEG]) * unit
+        gy = (_SOBEL @ ring[_GY_POS] - _SOBEL @ ring[_GY_NEG]) * unit
         return gx, gy
 
 
