@@ -402,5 +402,6 @@ def test_second_detector_runs_only_when_the_scale_is_estimated(
     est = estimate_pair(a, b, scale=mode, threads=1)
     assert not est.accepted, est.reason
     assert not est.reason.startswith("ambiguous"), est.reason  # the fallbacks ran
-    detectors = {key[3] for key in cache.FEATURES.keys()}
+    held = cache.FEATURES.keys()  # an Lru's keys: (map hash, scale, dense, detector, max keypoints)
+    detectors = {key[3] for key in held}
     assert ("kaze" in detectors) == second, (mode, detectors, est.reason)

@@ -5,8 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from fleetmesh.mapmerge import GridMap
-from fleetmesh.mapmerge import refine
+from fleetmesh.mapmerge import GridMap, refine
 from fleetmesh.mapmerge.refine import chamfer_field
 
 
