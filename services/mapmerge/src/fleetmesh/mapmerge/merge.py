@@ -226,9 +226,15 @@ class _Context:
                 (grid.content_hash(), s, dense, det, self.max_keypoints),
                 lambda: detect_features(grid, det, work_scale=s, max_keypoints=self.max_keypoints, dense=dense),
             )
+        if k not in self.points:
+            self.points[k] = occupied_points(self.maps[k])
+
+    def field(self, k: int) -> ChamferField:
+        """Map k's chamfer field, made when k is first the fixed map of a pair (the moving map's
+        is never read: a two-map estimate makes one field, not two)."""
         if k not in self.fields:
             self.fields[k] = chamfer_field(self.maps[k])
-            self.points[k] = occupied_points(self.maps[k])
+        return self.fields[k]
 
     def prepare(self, jobs: list[tuple[int, float, bool, str]]) -> None:
         todo = [j for j in jobs if j not in self.features]
@@ -263,7 +269,7 @@ class _Context:
             self.features[(i, si, dense, det)],
             self.features[(j, sj, dense, det)],
             scale=mode,
-            field_a=self.fields[i],
+            field_a=self.field(i),
             points_b=self.points[j],
             allow_weak=allow_weak,
             ratio=LOOSE_RATIO if dense or det != self.detector else RATIO,
