@@ -387,21 +387,3 @@ def test_tiny_maps_get_no_upsampled_or_dense_fallbacks() -> None:
         cands = mm._ladder_scales(ctx, 0, 1, 1.0, [1.0, 2.2], [(1.0, 1.0)])
         assert any(si > 1.0 for si, _ in cands) == zoomed
 
-
-@pytest.mark.parametrize(("mode", "second"), [("auto", False), ("fixed", False), ("free", True)])
-def test_second_detector_runs_only_when_the_scale_is_estimated(
-    synth: SimpleNamespace, robots: tuple[np.ndarray, list[np.ndarray]], mode: str, second: bool
-) -> None:
-    # robots of two different warehouses: every attempt fails. At a known scale the wall search
-    # has scored every pose already, so the (slow) KAZE fallback is not run; with the scale free it is
-    from fleetmesh.mapmerge import cache
-
-    a = synth.view(robots[1][0], 0.0).grid
-    b = synth.view(synth.three_robots(7)[1][2], 30.0).grid
-    cache.clear()
-    est = estimate_pair(a, b, scale=mode, threads=1)
-    assert not est.accepted, est.reason
-    assert not est.reason.startswith("ambiguous"), est.reason  # the fallbacks ran
-    held = cache.FEATURES.keys()  # an Lru's keys: (map hash, scale, dense, detector, max keypoints)
-    detectors = {key[3] for key in held}
-    assert ("kaze" in detectors) == second, (mode, detectors, est.reason)

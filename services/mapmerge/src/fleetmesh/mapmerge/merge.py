@@ -36,8 +36,7 @@ Dense fallback: small or sparse maps give the normal detection too few keypoints
 dozen) to match. Every failed attempt's scales are therefore retried with *dense* features
 (:func:`~fleetmesh.mapmerge.features.detect_features` with ``dense=True``: lower response
 thresholds) and a looser ratio test (:data:`~fleetmesh.mapmerge.match.LOOSE_RATIO`), also
-upsampled by :data:`MAX_ZOOM` for small maps, then (scale estimated only: at a known scale the
-wall search of :mod:`~fleetmesh.mapmerge.search` covers every pose) with :data:`SECOND_DETECTOR`; weak
+upsampled by :data:`MAX_ZOOM` for small maps, then with :data:`SECOND_DETECTOR`; weak
 hypotheses are admitted under the stricter checks of :mod:`~fleetmesh.mapmerge.pair`. This
 applies in every scale mode, ``"fixed"`` included; in ``"free"`` mode the scale search runs
 dense attempts after the normal one at every rung, and a last dense-only search tries finer
@@ -404,10 +403,8 @@ def _estimate_pair_ctx(
     for si, sj in [z for t in tried for z in _zoomed(ctx, i, j, *t)]:
         if (done := dense(si, sj)) is not None:
             return done
-    if dense_ok and ctx.detector != SECOND_DETECTOR and mode == "free":
-        # a second detector (its keypoints and descriptors fail differently), at the scales tried;
-        # only when the scale is estimated: at a known scale the correlative wall search
-        # (search.py) has already scored every pose of b on a, with no features at all
+    if dense_ok and ctx.detector != SECOND_DETECTOR:
+        # a second detector (its keypoints and descriptors fail differently), at the scales tried
         for si, sj in tried:
             if (done := final(ctx.estimate(i, j, si, sj, mode, detector=SECOND_DETECTOR))) is not None:
                 return done
