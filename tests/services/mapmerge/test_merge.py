@@ -386,4 +386,3 @@ def test_tiny_maps_get_no_upsampled_or_dense_fallbacks() -> None:
         ctx = mm._Context(maps, "akaze", 100, 1)
         cands = mm._ladder_scales(ctx, 0, 1, 1.0, [1.0, 2.2], [(1.0, 1.0)])
         assert any(si > 1.0 for si, _ in cands) == zoomed
-
