@@ -149,7 +149,11 @@ def three_robots(seed: int = 0) -> tuple[np.ndarray, list[np.ndarray]]:
     """A warehouse and three overlapping explorations (left, middle, right)."""
     canvas = world(seed)
     h, w = canvas.shape
-    boxes = [(10, 10, int(w * 0.45), h - 10), (int(w * 0.3), 10, int(w * 0.7), h - 10), (int(w * 0.55), 10, w - 10, h - 10)]
+    boxes = [
+        (10, 10, int(w * 0.45), h - 10),
+        (int(w * 0.3), 10, int(w * 0.7), h - 10),
+        (int(w * 0.55), 10, w - 10, h - 10),
+    ]
     parts = [explore(canvas, free_viewpoints(canvas, box, 14, seed * 10 + i)) for i, box in enumerate(boxes)]
     return canvas, parts
 

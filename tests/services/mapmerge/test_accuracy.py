@@ -97,7 +97,9 @@ def test_walls_in_a_unknown_area_do_not_drag_the_refinement() -> None:
     assert not field.observed(np.array([[258.0, 100.0]]))[0] and field.observed(np.array([[200.0, 100.0]]))[0]
     pts = occupied_points(b, 100000)
     seen, _, _ = refine_transform(field, pts, IDENTITY, scale=1.0, start_tolerance=8.0, end_tolerance=1.0)
-    blind, _, _ = refine_transform(field, pts, IDENTITY, scale=1.0, start_tolerance=8.0, end_tolerance=1.0, observed_only=False)
+    blind, _, _ = refine_transform(
+        field, pts, IDENTITY, scale=1.0, start_tolerance=8.0, end_tolerance=1.0, observed_only=False
+    )
     known = known_points(b)
     assert displacement(seen, IDENTITY, known)[0] < 0.5
     assert displacement(blind, IDENTITY, known)[0] > displacement(seen, IDENTITY, known)[0]

@@ -118,7 +118,11 @@ def turned(cells: np.ndarray, deg: float) -> tuple[np.ndarray, np.ndarray]:
     m = cv2.getRotationMatrix2D(((w - 1) / 2, (h - 1) / 2), deg, 1.0)
     m[:, 2] += ((side - w) / 2, (side - h) / 2)
     out = cv2.warpAffine(
-        cells.view(np.uint8), m, (side, side), flags=cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT,
+        cells.view(np.uint8),
+        m,
+        (side, side),
+        flags=cv2.INTER_NEAREST,
+        borderMode=cv2.BORDER_CONSTANT,
         borderValue=255,
     ).view(np.int8)
     return np.ascontiguousarray(out), invert(m)
@@ -179,7 +183,9 @@ def test_a_wrong_feature_hypothesis_is_replaced_by_the_rival_that_refutes_it() -
     wrong_shift = 180.0 + 70.0
     rng = np.random.default_rng(3)
     pts_b = np.column_stack([rng.uniform(20, 200, 14), rng.uniform(20, 270, 14)])
-    est = estimate_from_features(a, b, features_at(pts_b + np.array([wrong_shift, 0.0])), features_at(pts_b), scale="fixed")
+    est = estimate_from_features(
+        a, b, features_at(pts_b + np.array([wrong_shift, 0.0])), features_at(pts_b), scale="fixed"
+    )
     assert est.accepted, est.reason
     assert "refutes" in est.reason, est.reason
     assert est.transform is not None

@@ -32,7 +32,9 @@ def write_maps(tmp: Path, synth, robots) -> list[Path]:
 def test_map_merge_via_the_plugin_parser(tmp_path: Path, synth, robots, capsys: pytest.CaptureFixture[str]) -> None:
     paths = write_maps(tmp_path, synth, robots)
     out, rep = tmp_path / "out" / "merged.yaml", tmp_path / "report.json"
-    args = parser().parse_args(["map", "merge", *map(str, paths), "-o", str(out), "--report", str(rep), "--detector", "akaze"])
+    args = parser().parse_args(
+        ["map", "merge", *map(str, paths), "-o", str(out), "--report", str(rep), "--detector", "akaze"]
+    )
     assert args.func(args) == 0
     merged = load_map(out)
     assert merged.known_cells() > max(load_map(p).known_cells() for p in paths)
@@ -41,12 +43,16 @@ def test_map_merge_via_the_plugin_parser(tmp_path: Path, synth, robots, capsys: 
     assert "merged 3 of 3 maps" in capsys.readouterr().out
 
 
-def test_map_merge_reports_left_out_maps_and_bad_files(tmp_path: Path, synth, robots, capsys: pytest.CaptureFixture[str]) -> None:
+def test_map_merge_reports_left_out_maps_and_bad_files(
+    tmp_path: Path, synth, robots, capsys: pytest.CaptureFixture[str]
+) -> None:
     paths = write_maps(tmp_path, synth, robots)
     other = synth.world(seed=99, shelves=False)
     stranger = synth.explore(other, synth.free_viewpoints(other, (10, 10, 300, 400), 8, 5))
     strange = save_map(synth.view(stranger).grid, tmp_path / "stranger.yaml")
-    args = parser().parse_args(["map", "merge", str(paths[0]), str(strange), str(paths[1]), "-o", str(tmp_path / "m.yaml")])
+    args = parser().parse_args(
+        ["map", "merge", str(paths[0]), str(strange), str(paths[1]), "-o", str(tmp_path / "m.yaml")]
+    )
     assert args.func(args) == 3
     assert "left out" in capsys.readouterr().out
     bad = tmp_path / "bad.yaml"

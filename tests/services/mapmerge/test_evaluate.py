@@ -88,12 +88,18 @@ def test_mexplore_refuses_unrelated_maps() -> None:
 
 def test_tiny_evaluation_writes_csv_markdown_and_plots(tmp_path: Path) -> None:
     sweeps = (
-        evaluate.Sweep("explored-random", "explored", "random", pairs=1, max_side=300,
-                       declare_true_resolution=True, scale_mode="auto"),
+        evaluate.Sweep(
+            "explored-random",
+            "explored",
+            "random",
+            pairs=1,
+            max_side=300,
+            declare_true_resolution=True,
+            scale_mode="auto",
+        ),
         evaluate.Sweep("crop-rotation", "crop", "rotation", (0.0, 90.0), max_side=300),
     )
-    methods = ("ours", "report", "mexplore") if evaluate.ours_available() is None \
-        else ("report", "mexplore")
+    methods = ("ours", "report", "mexplore") if evaluate.ours_available() is None else ("report", "mexplore")
     cfg = evaluate.EvalConfig(
         out_dir=tmp_path,
         sources=(evaluate.MapSource("synthetic_0", None, 0, (20.0, 24.0)),),
@@ -125,16 +131,19 @@ def test_tiny_evaluation_writes_csv_markdown_and_plots(tmp_path: Path) -> None:
     assert not (tmp_path / "results.partial.csv").exists()
     # the summary can be re-rendered from the CSV alone
     again = tmp_path / "again"
-    assert evaluate.main(["--from-csv", str(tmp_path / "results.csv"), "--out", str(again),
-                          "--real", "none", "--no-plots"]) == 0
+    assert (
+        evaluate.main(
+            ["--from-csv", str(tmp_path / "results.csv"), "--out", str(again), "--real", "none", "--no-plots"]
+        )
+        == 0
+    )
     assert "| crop-rotation |" in (again / "summary.md").read_text()
 
 
 def test_cli_options_build_a_config(tmp_path: Path) -> None:
     parser = argparse.ArgumentParser()
     evaluate.add_arguments(parser)
-    args = parser.parse_args(["--quick", "--real", "none", "--out", str(tmp_path),
-                              "--detectors", "orb", "--jobs", "8"])
+    args = parser.parse_args(["--quick", "--real", "none", "--out", str(tmp_path), "--detectors", "orb", "--jobs", "8"])
     cfg = evaluate.config_from_args(args)
     assert cfg.jobs == 2  # never more than two cores
     assert cfg.detectors == ("orb",)
@@ -145,7 +154,8 @@ def test_cli_options_build_a_config(tmp_path: Path) -> None:
     # a quick run never replaces the committed full results
     assert full.out_dir == Path("bench/results/mapmerge")
     assert evaluate.config_from_args(parser.parse_args(["--quick", "--real", "none"])).out_dir == Path(
-        "bench/results/mapmerge-quick")
+        "bench/results/mapmerge-quick"
+    )
     rot = next(s for s in full.sweeps if s.name == "crop-rotation")
     scale = next(s for s in full.sweeps if s.name == "crop-scale")
     assert rot.values == tuple(float(v) for v in range(0, 181, 15))
@@ -153,9 +163,27 @@ def test_cli_options_build_a_config(tmp_path: Path) -> None:
 
 
 def test_run_through_the_cli_entry_point(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
-    rc = evaluate.main(["--real", "none", "--synthetic", "1", "--buildings", "0", "--sweeps", "crop-rotation",
-                        "--detectors", "orb", "--methods", "report", "--out", str(tmp_path),
-                        "--no-plots", "--jobs", "1"])
+    rc = evaluate.main(
+        [
+            "--real",
+            "none",
+            "--synthetic",
+            "1",
+            "--buildings",
+            "0",
+            "--sweeps",
+            "crop-rotation",
+            "--detectors",
+            "orb",
+            "--methods",
+            "report",
+            "--out",
+            str(tmp_path),
+            "--no-plots",
+            "--jobs",
+            "1",
+        ]
+    )
     assert rc == 0
     assert "| crop-rotation | 13 |" in capsys.readouterr().out
     assert (tmp_path / "results.csv").exists()
@@ -169,6 +197,7 @@ def test_real_maps_are_found_not_copied() -> None:
     cases = evaluate.build_cases(
         next(s for s in sources if s.name == "nav2_depot"),
         evaluate.Sweep("crop-scale", "crop", "scale", (1.0, 2.0), max_side=300),
-        0, generate.LidarConfig(),
+        0,
+        generate.LidarConfig(),
     )
     assert [c.scale for c in cases] == [1.0, 2.0]

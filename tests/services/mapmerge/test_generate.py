@@ -18,8 +18,12 @@ def warp_into_a(case: g.PairCase) -> np.ndarray:
     """b's cells carried into a's canvas by the ground-truth transform."""
     h, w = case.a.cells.shape
     out = cv2.warpAffine(
-        case.b.cells.view(np.uint8), case.truth, (w, h), flags=cv2.INTER_NEAREST,
-        borderMode=cv2.BORDER_CONSTANT, borderValue=255,
+        case.b.cells.view(np.uint8),
+        case.truth,
+        (w, h),
+        flags=cv2.INTER_NEAREST,
+        borderMode=cv2.BORDER_CONSTANT,
+        borderValue=255,
     )
     return out.view(np.int8)
 
@@ -53,8 +57,9 @@ def test_quarter_turn_shortcut_matches_warp_affine() -> None:
     cells = g.warehouse(1, (10.0, 14.0)).cells
     for k in (1, 2, 3):
         warped, m = g.rotate_scale(cells, 90.0 * k)
-        ref = cv2.warpAffine(cells.view(np.uint8), m, warped.shape[::-1],
-                             flags=cv2.INTER_NEAREST, borderValue=255).view(np.int8)
+        ref = cv2.warpAffine(
+            cells.view(np.uint8), m, warped.shape[::-1], flags=cv2.INTER_NEAREST, borderValue=255
+        ).view(np.int8)
         assert np.array_equal(warped, ref)
 
 
@@ -96,8 +101,7 @@ def test_truth_reproduces_a_in_the_overlap(full: GridMap, kind: g.Kind) -> None:
 def test_declared_resolution(full: GridMap) -> None:
     base = g.base_pair(full, "crop", seed=1, max_side=300)
     assert g.make_pair(base, 0.0, 2.0).b.resolution == full.resolution
-    assert g.make_pair(base, 0.0, 2.0, declare_true_resolution=True).b.resolution == \
-        pytest.approx(full.resolution / 2)
+    assert g.make_pair(base, 0.0, 2.0, declare_true_resolution=True).b.resolution == pytest.approx(full.resolution / 2)
 
 
 def test_rays_stop_at_walls() -> None:
@@ -166,8 +170,9 @@ def test_multi_partials_truth() -> None:
     for grid, truth in parts:
         assert grid.cells.shape == (250, 250)
         h, w = world.cells.shape
-        back = cv2.warpAffine(grid.cells.view(np.uint8), truth, (w, h),
-                              flags=cv2.INTER_NEAREST, borderValue=255).view(np.int8)
+        back = cv2.warpAffine(grid.cells.view(np.uint8), truth, (w, h), flags=cv2.INTER_NEAREST, borderValue=255).view(
+            np.int8
+        )
         k = back != -1
         assert k.sum() > 10000 and np.array_equal(back[k], world.cells[k])
 

@@ -166,7 +166,9 @@ def test_real_maps_load_with_their_encodings(real_maps: Path) -> None:
         (real_maps / "nav2_tb3_sandbox" / "tb3_sandbox.yaml", 205),
     ]:
         grid = load_map(yaml_path)
-        doc_img = next(p for p in yaml_path.parent.iterdir() if p.suffix in (".pgm", ".png") and p.stem == yaml_path.stem)
+        doc_img = next(
+            p for p in yaml_path.parent.iterdir() if p.suffix in (".pgm", ".png") and p.stem == yaml_path.stem
+        )
         img = cv2.imread(str(doc_img), cv2.IMREAD_GRAYSCALE)
         assert img is not None
         assert img.shape == grid.cells.shape

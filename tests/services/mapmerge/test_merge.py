@@ -50,7 +50,12 @@ def merged_gt(synth: SimpleNamespace, views: list, result, k: int) -> np.ndarray
 # ----------------------------------------------------------------------------- pairs
 
 
-PAIR_CASES = [(seed, pair, angle, scale) for seed in (0, 1) for pair in ((0, 1), (1, 2)) for angle, scale in ((0, 1.0), (90, 1.0), (37, 1.0), (200, 1.0), (15, 2.0))]
+PAIR_CASES = [
+    (seed, pair, angle, scale)
+    for seed in (0, 1)
+    for pair in ((0, 1), (1, 2))
+    for angle, scale in ((0, 1.0), (90, 1.0), (37, 1.0), (200, 1.0), (15, 2.0))
+]
 
 
 def test_pairs_are_accurate_and_never_confidently_wrong(synth: SimpleNamespace) -> None:
@@ -199,7 +204,10 @@ def test_merge_is_independent_of_input_order(three: list) -> None:
 
 
 def test_world_frame_of_the_report(three: list) -> None:
-    grids = [GridMap(v.grid.cells, v.grid.resolution, (1.0 + k, -2.0, 0.1 * k), name=v.grid.name) for k, v in enumerate(three)]
+    grids = [
+        GridMap(v.grid.cells, v.grid.resolution, (1.0 + k, -2.0, 0.1 * k), name=v.grid.name)
+        for k, v in enumerate(three)
+    ]
     result = merge(grids)
     report = result.report
     doc = json.loads(json.dumps(report.model_dump(mode="json")))
@@ -209,7 +217,9 @@ def test_world_frame_of_the_report(three: list) -> None:
     place = report.maps[ref]
     assert place.world_transform is not None
     assert place.reference and place.world_transform.scale == pytest.approx(1.0)
-    assert (place.world_transform.x, place.world_transform.y, place.world_transform.yaw) == pytest.approx((0, 0, 0), abs=1e-9)
+    assert (place.world_transform.x, place.world_transform.y, place.world_transform.yaw) == pytest.approx(
+        (0, 0, 0), abs=1e-9
+    )
     # a reference pixel keeps its world position in the merged map
     p = np.array([[10.0, 20.0]])
     t_ref = result.transforms[ref]
@@ -252,7 +262,13 @@ def test_disconnected_groups_merge_the_largest_and_report_the_rest(synth: Simple
     h, w = other_world.shape
     p1 = synth.explore(other_world, synth.free_viewpoints(other_world, (10, 10, w // 2, h - 10), 12, 1))
     p2 = synth.explore(other_world, synth.free_viewpoints(other_world, (w // 3, 10, w - 10, h - 10), 12, 2))
-    grids = [three[0].grid, three[1].grid, three[2].grid, synth.view(p1, name="o1").grid, synth.view(p2, 90, name="o2").grid]
+    grids = [
+        three[0].grid,
+        three[1].grid,
+        three[2].grid,
+        synth.view(p1, name="o1").grid,
+        synth.view(p2, 90, name="o2").grid,
+    ]
     result = merge(grids)
     assert result.left_out == [3, 4]
     reasons = {lo.index: lo.reason for lo in result.report.left_out}
@@ -312,7 +328,9 @@ def test_fusion_rules() -> None:
     assert fuse(grids, [ident] * 3, (5, 1), "vote").tolist() == [[0, 0, 0, 0, 40]]
     assert fuse(grids[:2], [ident, ident], (5, 1), "vote").tolist() == [[100, 100, 0, 0, 40]]
     # outside a warped map is unknown, never occupied (no black borders)
-    shifted = fuse([GridMap(np.zeros((4, 4), np.int8), 1.0)], [compose(ident, np.array([[1.0, 0, 2], [0, 1.0, 0]]))], (8, 4))
+    shifted = fuse(
+        [GridMap(np.zeros((4, 4), np.int8), 1.0)], [compose(ident, np.array([[1.0, 0, 2], [0, 1.0, 0]]))], (8, 4)
+    )
     assert (shifted[:, :2] == -1).all() and (shifted[:, 2:6] == 0).all() and (shifted[:, 6:] == -1).all()
 
 
@@ -327,7 +345,10 @@ def test_fusion_keeps_thin_walls_of_a_finer_map() -> None:
 # ----------------------------------------------------------------------------- real maps
 
 
-@pytest.mark.parametrize(("folder", "name", "angle"), [("willow_garage", "willow-2010-02-18-0.10", 25.0), ("nav2_warehouse", "warehouse", 120.0)])
+@pytest.mark.parametrize(
+    ("folder", "name", "angle"),
+    [("willow_garage", "willow-2010-02-18-0.10", 25.0), ("nav2_warehouse", "warehouse", 120.0)],
+)
 def test_real_map_pieces_merge(synth: SimpleNamespace, real_maps: Path, folder: str, name: str, angle: float) -> None:
     grid = load_map(real_maps / folder / f"{name}.yaml")
     w = grid.width
@@ -346,7 +367,9 @@ def test_real_map_pieces_merge(synth: SimpleNamespace, real_maps: Path, folder: 
 # ----------------------------------------------------------------------------- fallback attempts
 
 
-def test_dense_detection_finds_more_keypoints(synth: SimpleNamespace, robots: tuple[np.ndarray, list[np.ndarray]]) -> None:
+def test_dense_detection_finds_more_keypoints(
+    synth: SimpleNamespace, robots: tuple[np.ndarray, list[np.ndarray]]
+) -> None:
     from fleetmesh.mapmerge.features import detect_features
 
     grid = synth.view(robots[1][0], 0.0).grid

@@ -17,14 +17,18 @@ def big_maps(synth: SimpleNamespace) -> tuple[list[GridMap], list[np.ndarray]]:
     truth = np.where(canvas == 1, 100, np.where(canvas == 0, 0, -1)).astype(np.int8)
     rng = np.random.default_rng(0)
     maps, gts = [], []
-    for k, ((x0, y0), angle) in enumerate(zip([(0, 0), (700, 0), (0, 700), (700, 700)], [0.0, 90.0, 30.0, 180.0], strict=True)):
+    for k, ((x0, y0), angle) in enumerate(
+        zip([(0, 0), (700, 0), (0, 700), (700, 700)], [0.0, 90.0, 30.0, 180.0], strict=True)
+    ):
         cells = truth[y0 : y0 + 2000, x0 : x0 + 2000].copy()
         # a ragged explored region: a noisy disc
         yy, xx = np.mgrid[0:2000, 0:2000]
         noise = cv2.resize(rng.normal(0, 120, (20, 20)).astype(np.float32), (2000, 2000), interpolation=cv2.INTER_CUBIC)
         cells[np.hypot(xx - 1000, yy - 1000) + noise > 950] = -1
         rot = cv2.getRotationMatrix2D((999.5, 999.5), angle, 1.0)
-        warped = cv2.warpAffine(cells.view(np.uint8), rot, (2000, 2000), flags=cv2.INTER_NEAREST, borderValue=255).view(np.int8)
+        warped = cv2.warpAffine(cells.view(np.uint8), rot, (2000, 2000), flags=cv2.INTER_NEAREST, borderValue=255).view(
+            np.int8
+        )
         maps.append(GridMap(warped, 0.05, name=f"big{k}"))
         gts.append(np.array([[1, 0, x0], [0, 1, y0], [0, 0, 1]], float) @ np.linalg.inv(np.vstack([rot, [0, 0, 1]])))
     return maps, gts
@@ -48,6 +52,8 @@ def test_four_2000x2000_maps_timing_printout(synth: SimpleNamespace) -> None:
         assert t_ref is not None
         gt = (np.vstack([t_ref, [0, 0, 1]]) @ np.linalg.inv(gts[ref]) @ gts[k])[:2]
         errors.append(tuple(round(e, 2) for e in synth.transform_error(t_k, gt, maps[k])))
-    print(f"\nfour 2000x2000 maps: {seconds:.2f} s wall ({result.report.timings}), left out {result.left_out}, errors {errors}")
+    print(
+        f"\nfour 2000x2000 maps: {seconds:.2f} s wall ({result.report.timings}), left out {result.left_out}, errors {errors}"
+    )
     assert result.left_out == []
     assert all(e is not None and e[0] <= 3 and e[1] <= 8 for e in errors)

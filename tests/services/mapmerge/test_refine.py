@@ -11,6 +11,7 @@ from fleetmesh.mapmerge.refine import chamfer_field
 
 def _reference(field: refine.ChamferField, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The definition, one neighbour at a time: d(x+1, y+o) - d(x-1, y+o) weighted 1, 2, 1 (/8)."""
+
     def d(dx: int, dy: int) -> np.ndarray:
         return field.sample(pts + np.array([dx, dy], float))
 

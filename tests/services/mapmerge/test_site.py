@@ -49,7 +49,9 @@ def test_a_real_merge_registers_every_robot_within_centimetres_of_the_truth(expl
         assert disagreement(e.transform, truth, e.extent) < 0.10
         assert e.score is not None and 0.8 <= e.score <= 1.0
         sources.append(e.source)
-    assert sorted(sources) == sorted([RegistrationSource.REFERENCE, RegistrationSource.MERGED, RegistrationSource.MERGED])
+    assert sorted(sources) == sorted(
+        [RegistrationSource.REFERENCE, RegistrationSource.MERGED, RegistrationSource.MERGED]
+    )
 
 
 def test_a_map_of_another_building_is_never_placed(explored):
@@ -98,8 +100,14 @@ def test_a_floor_plan_is_the_site_frame(explored):
 def one_group(**links: tuple[Transform2D, float]) -> GroupsResult:
     """A merge outcome: the named maps placed together (the group's frame is the first one's)."""
     names = list(links)
-    return GroupsResult(groups=[Group(reference=names[0].replace("_", "/"), links={
-        n.replace("_", "/"): Link(n.replace("_", "/"), t, s) for n, (t, s) in links.items()})])
+    return GroupsResult(
+        groups=[
+            Group(
+                reference=names[0].replace("_", "/"),
+                links={n.replace("_", "/"): Link(n.replace("_", "/"), t, s) for n, (t, s) in links.items()},
+            )
+        ]
+    )
 
 
 def shifted(t: Transform2D, dx: float = 0.0, dtheta: float = 0.0) -> Transform2D:
@@ -247,9 +255,14 @@ def test_bad_anchors_and_pins_are_config_errors():
         solve_anchors([((0.0, 0.0), (1.0, 1.0))])
     with pytest.raises(ValueError, match="must not all be the same"):
         solve_anchors([((1.0, 1.0), (0.0, 0.0)), ((1.0, 1.0), (5.0, 5.0))])
-    for bad in ({}, {"x": float("nan")}, {"theta": float("inf")}, {"x": 1.0, "anchors": [{"robot": [0, 0], "site": [1, 1]}, {"robot": [1, 0], "site": [2, 1]}]},
-                {"anchors": [{"robot": [0, 0], "site": [1, 1]}]},
-                {"anchors": [{"robot": [float("nan"), 0], "site": [1, 1]}, {"robot": [1, 0], "site": [2, 1]}]}):
+    for bad in (
+        {},
+        {"x": float("nan")},
+        {"theta": float("inf")},
+        {"x": 1.0, "anchors": [{"robot": [0, 0], "site": [1, 1]}, {"robot": [1, 0], "site": [2, 1]}]},
+        {"anchors": [{"robot": [0, 0], "site": [1, 1]}]},
+        {"anchors": [{"robot": [float("nan"), 0], "site": [1, 1]}, {"robot": [1, 0], "site": [2, 1]}]},
+    ):
         with pytest.raises(ValidationError):
             PinConfig.model_validate(bad)
     with pytest.raises(ValidationError, match="floor_plan or reference_robot"):
@@ -257,7 +270,8 @@ def test_bad_anchors_and_pins_are_config_errors():
     with pytest.raises(ValidationError, match="fleet>/<robot"):
         SiteConfig.model_validate({"type": "site", "pins": {"no-slash": {"x": 1.0}}})
     t, residual = PinConfig.model_validate(
-        {"anchors": [{"robot": [0, 0], "site": [5, 5]}, {"robot": [2, 0], "site": [5, 7.02]}]}).transform()
+        {"anchors": [{"robot": [0, 0], "site": [5, 5]}, {"robot": [2, 0], "site": [5, 7.02]}]}
+    ).transform()
     assert math.isclose(t.theta, math.pi / 2, abs_tol=0.02) and residual > 0  # least squares, not exact
 
 
@@ -278,14 +292,20 @@ async def test_the_service_answers_gets_publishes_pins_and_survives_a_corrupt_st
           a/r1: {{anchors: [{{robot: [0, 0], site: [10, 0]}}, {{robot: [1, 0], site: [10, 1]}}]}}
     """
     async with running_gateway(yaml_text) as gw, consumer_bus(gw) as bus:
+
         async def fetched() -> list[SiteRegistration]:
             return [m.model(SiteRegistration) for m in await bus.get(keys.ALL_REGISTRATIONS, timeout=2)]
 
         regs = await wait_until(fetched, message="the pinned registration")
         assert len(regs) == 1
         r = regs[0]
-        assert (r.site, r.fleet, r.robot_id, r.status, r.source) == ("plant", "a", "r1", RegistrationStatus.REGISTERED,
-                                                                      RegistrationSource.PINNED)
+        assert (r.site, r.fleet, r.robot_id, r.status, r.source) == (
+            "plant",
+            "a",
+            "r1",
+            RegistrationStatus.REGISTERED,
+            RegistrationSource.PINNED,
+        )
         assert r.transform is not None and math.isclose(r.transform.theta, math.pi / 2, abs_tol=1e-9)
         assert math.isclose(r.transform.x, 10.0, abs_tol=1e-9)
         # the gateway's own site frames picked it up: nothing to configure on the gateway side

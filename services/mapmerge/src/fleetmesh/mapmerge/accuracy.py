@@ -102,8 +102,12 @@ def _within(m1: np.ndarray, m2: np.ndarray, pts: np.ndarray) -> bool:
 def _nudge(m: np.ndarray, centre: np.ndarray, radius: float, step: np.ndarray) -> np.ndarray:
     """``m`` followed by a turn of ``step[0] / radius`` about ``centre`` and a shift ``step[1:]`` (px of a)."""
     c, s = np.cos(step[0] / radius), np.sin(step[0] / radius)
-    turn = np.array([[c, -s, centre[0] - c * centre[0] + s * centre[1] + step[1]],
-                     [s, c, centre[1] - s * centre[0] - c * centre[1] + step[2]]])
+    turn = np.array(
+        [
+            [c, -s, centre[0] - c * centre[0] + s * centre[1] + step[1]],
+            [s, c, centre[1] - s * centre[0] - c * centre[1] + step[2]],
+        ]
+    )
     return np.column_stack([turn[:, :2] @ m[:, :2], turn[:, :2] @ m[:, 2] + turn[:, 2]])
 
 
@@ -137,7 +141,9 @@ def _probes(field: ChamferField, points_b: np.ndarray, known_b: np.ndarray, m: n
 def _fine(
     field: ChamferField, points_b: np.ndarray, m: np.ndarray, scale: float | None, start: float, steps: int = 30
 ) -> np.ndarray:
-    refined, _, _ = refine_transform(field, points_b, m, scale=scale, start_tolerance=start, end_tolerance=1.0, iterations=steps)
+    refined, _, _ = refine_transform(
+        field, points_b, m, scale=scale, start_tolerance=start, end_tolerance=1.0, iterations=steps
+    )
     return refined
 
 
@@ -175,7 +181,9 @@ def settle(
         if indistinguishable(best_v, v):
             mean, worst = displacement(best, m, known_b)
             return Settled(
-                best, best_v, False,
+                best,
+                best_v,
+                False,
                 f"{IMPRECISE}: the overlap does not fix b within {MEAN_TOL_PX:g} px mean / {MAX_TOL_PX:g} px "
                 f"at worst: an alignment {mean:.1f} px away on average ({worst:.1f} px at worst) fits about "
                 f"as well (it contradicts {contradiction_gap_m(best_v, v):.1f} m of wall more; "

@@ -86,7 +86,6 @@ REFUTE_MIN_OVERLAP = 0.25
 REFUTE_SHARE = 2.0
 
 
-
 @dataclass
 class Rival:
     """A rival alignment: its b -> a transform, the quarter turn it came from and its verification."""
@@ -212,7 +211,12 @@ def find_rivals(
     few = points_b[np.linspace(0, len(points_b) - 1, min(len(points_b), RIVAL_POINTS)).astype(np.int64)]
     for k, m0 in picked:
         m, _, _ = refine_transform(
-            field_a, few, m0, scale=scale, start_tolerance=max(4.0, 2.0 * f + TOLERANCE), iterations=RIVAL_STEPS,
+            field_a,
+            few,
+            m0,
+            scale=scale,
+            start_tolerance=max(4.0, 2.0 * f + TOLERANCE),
+            iterations=RIVAL_STEPS,
             observed_only=False,
         )
         shift_px = float(np.linalg.norm(apply(m, points_b) - apply(accepted, points_b), axis=1).mean())

@@ -100,9 +100,7 @@ def report_stitcher(
     kps = (len(kp_a), len(kp_b))
 
     def result(t: np.ndarray | None, m: int, inl: int, reason: str) -> BaselineEstimate:
-        return BaselineEstimate(
-            t, t is not None, m, inl, 0.0, kps, detect, time.perf_counter() - start, reason
-        )
+        return BaselineEstimate(t, t is not None, m, inl, 0.0, kps, detect, time.perf_counter() - start, reason)
 
     if des_a is None or des_b is None or len(kp_a) < 2 or len(kp_b) < 2:
         return result(None, 0, 0, "too few keypoints")
@@ -141,8 +139,15 @@ def mexplore(
 
     def result(t: np.ndarray | None, reason: str) -> BaselineEstimate:
         return BaselineEstimate(
-            t, t is not None, n_matches, n_inliers, conf, kps, detect,
-            time.perf_counter() - start, reason,
+            t,
+            t is not None,
+            n_matches,
+            n_inliers,
+            conf,
+            kps,
+            detect,
+            time.perf_counter() - start,
+            reason,
         )
 
     good = cv2.detail.leaveBiggestComponent(feats, pairwise, float(confidence))

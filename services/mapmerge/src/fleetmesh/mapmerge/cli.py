@@ -33,8 +33,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Add the ``map merge`` options to ``parser``."""
     parser.add_argument("maps", nargs="+", metavar="MAP.yaml", help="input maps (map_server YAML files)")
     parser.add_argument("-o", "--output", required=True, metavar="OUT.yaml", help="merged map to write (YAML + image)")
-    parser.add_argument("--report", metavar="REPORT.json", default=None, help="write the merge report as JSON ('-' for stdout)")
-    parser.add_argument("--detector", choices=DETECTORS, default=DEFAULT_DETECTOR, help=f"feature detector (default {DEFAULT_DETECTOR})")
+    parser.add_argument(
+        "--report", metavar="REPORT.json", default=None, help="write the merge report as JSON ('-' for stdout)"
+    )
+    parser.add_argument(
+        "--detector", choices=DETECTORS, default=DEFAULT_DETECTOR, help=f"feature detector (default {DEFAULT_DETECTOR})"
+    )
     parser.add_argument(
         "--scale",
         choices=SCALE_MODES,
@@ -42,7 +46,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="auto: trust resolutions unless the maps disagree; fixed: rigid at the resolutions' ratio; free: estimate scale",
     )
     parser.add_argument("--rule", choices=FUSION_RULES, default="max", help="fusion rule (default max: occupied wins)")
-    parser.add_argument("--format", choices=("pgm", "png"), default="pgm", help="image format of the output (default pgm)")
+    parser.add_argument(
+        "--format", choices=("pgm", "png"), default="pgm", help="image format of the output (default pgm)"
+    )
 
 
 def _same(p: Path, q: Path) -> bool:
@@ -115,7 +121,10 @@ def run(args: argparse.Namespace) -> int:
         if place.world_transform is not None:
             w = place.world_transform
             tag = " (reference)" if place.reference else ""
-            print(f"  {args.maps[place.index]}: x={w.x:.3f} m y={w.y:.3f} m yaw={w.yaw:.4f} rad scale={w.scale:.4f}{tag}", file=stream)
+            print(
+                f"  {args.maps[place.index]}: x={w.x:.3f} m y={w.y:.3f} m yaw={w.yaw:.4f} rad scale={w.scale:.4f}{tag}",
+                file=stream,
+            )
     for left in report.left_out:
         print(f"  left out: {args.maps[left.index]}: {left.reason}", file=stream)
     return EXIT_LEFT_OUT if result.left_out else 0

@@ -111,18 +111,31 @@ def _kind_table(rows: Sequence[dict], methods: Sequence[str], default_detector: 
     if not any(r.get("building") for r in rows):
         return []
     groups = (
-        ("explored, overlap >= 30%", lambda r: r["kind"] == "explored" and "random" in r["sweep"]
-         and _f(r, "overlap") >= 0.3),
-        ("explored, overlap < 20%", lambda r: r["kind"] == "explored" and _f(r, "overlap") < 0.2
-         and r["sweep"] in ("explored-random", "explored-random-free", "explored-low")),
+        (
+            "explored, overlap >= 30%",
+            lambda r: r["kind"] == "explored" and "random" in r["sweep"] and _f(r, "overlap") >= 0.3,
+        ),
+        (
+            "explored, overlap < 20%",
+            lambda r: (
+                r["kind"] == "explored"
+                and _f(r, "overlap") < 0.2
+                and r["sweep"] in ("explored-random", "explored-random-free", "explored-low")
+            ),
+        ),
         ("rotation sweeps", lambda r: r["sweep"].endswith("-rotation")),
         ("scale sweeps", lambda r: r["sweep"].endswith("-scale")),
     )
     runs = _runs(methods, default_detector)
-    out = ["## Per building kind", "",
-           "Success (wrong merges) per kind of building; each cell: success rate, n, wrong.", ""]
-    head = ["building", "cases in"] + [f"{BASELINES.get(m, m)} ({d})" if m != "ours" else f"ours ({d})"
-                                       for m, d in runs]
+    out = [
+        "## Per building kind",
+        "",
+        "Success (wrong merges) per kind of building; each cell: success rate, n, wrong.",
+        "",
+    ]
+    head = ["building", "cases in"] + [
+        f"{BASELINES.get(m, m)} ({d})" if m != "ours" else f"ours ({d})" for m, d in runs
+    ]
     for title, pick in groups:
         sub = [r for r in rows if pick(r)]
         if not sub:
@@ -131,8 +144,9 @@ def _kind_table(rows: Sequence[dict], methods: Sequence[str], default_detector: 
         for kind in sorted({r.get("building", "") for r in sub}):
             cells = [kind or "-", title]
             for m, d in runs:
-                st = group_stats([r for r in sub if r.get("building", "") == kind
-                                  and r["method"] == m and r["detector"] == d])
+                st = group_stats(
+                    [r for r in sub if r.get("building", "") == kind and r["method"] == m and r["detector"] == d]
+                )
                 cells.append(f"{_pct(st['rate'])} of {st['n']}, {st['wrong']} wrong" if st["n"] else "-")
             out.append("| " + " | ".join(cells) + " |")
         out.append("")
@@ -143,12 +157,16 @@ def _time_table(rows: Sequence[dict], methods: Sequence[str], default_detector: 
     """Median and 90th-percentile seconds per pair, per method, on the explored sweeps and on all
     (same run, same cases, one OpenCV thread per worker)."""
     runs = _runs(methods, default_detector)
-    out = ["## Time per pair", "",
-           "Seconds per pair (median / 90th percentile), measured in the same run on the same cases "
-           "with one OpenCV thread per worker process (each method's own call: detection, matching, "
-           "estimation and verification; no process start-up).", "",
-           "| cases | " + " | ".join(f"{m} ({d})" for m, d in runs) + " |",
-           "|---|" + "---|" * len(runs)]
+    out = [
+        "## Time per pair",
+        "",
+        "Seconds per pair (median / 90th percentile), measured in the same run on the same cases "
+        "with one OpenCV thread per worker process (each method's own call: detection, matching, "
+        "estimation and verification; no process start-up).",
+        "",
+        "| cases | " + " | ".join(f"{m} ({d})" for m, d in runs) + " |",
+        "|---|" + "---|" * len(runs),
+    ]
     for title, pick in (("explored", lambda r: r["kind"] == "explored"), ("all", lambda r: True)):
         cells = [title]
         for m, d in runs:
@@ -160,9 +178,7 @@ def _time_table(rows: Sequence[dict], methods: Sequence[str], default_detector: 
     return out
 
 
-def summary_markdown(
-    rows: Sequence[dict], sweeps: Sequence[str], default_detector: str, description: str = ""
-) -> str:
+def summary_markdown(rows: Sequence[dict], sweeps: Sequence[str], default_detector: str, description: str = "") -> str:
     """The evaluation summary as markdown."""
     g = _by(rows, "sweep", "method", "detector")
     methods = sorted({r["method"] for r in rows}, key=lambda m: (m != "ours", m))
@@ -176,11 +192,12 @@ def summary_markdown(
     head = ["sweep", "cases"]
     if "ours" in methods:
         head += [f"ours ({default_detector})", "ours, best detector"]
-    head += [BASELINES[m] + ", best detector" if m == "report" else BASELINES[m]
-             for m in methods if m != "ours"]
+    head += [BASELINES[m] + ", best detector" if m == "report" else BASELINES[m] for m in methods if m != "ours"]
     if "ours" in methods:
-        head += ["ours / best baseline", f"wrong accepted: ours ({default_detector}) / "
-                 "ours (all detectors) / baselines"]
+        head += [
+            "ours / best baseline",
+            f"wrong accepted: ours ({default_detector}) / ours (all detectors) / baselines",
+        ]
     out += ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for s in present:
         n = max(len(v) for k, v in g.items() if k[0] == s)
@@ -202,14 +219,12 @@ def summary_markdown(
             base_best = b[1]["rate"] if not math.isfinite(base_best) else max(base_best, b[1]["rate"])
             cells.append(f"{_pct(b[1]['rate'])} ({b[0]})" if m == "report" else _pct(b[1]["rate"]))
         if "ours" in methods:
-            ratio = "-" if not (math.isfinite(base_best) and base_best > 0) else \
-                f"{ours_rate / base_best:.1f}x"
+            ratio = "-" if not (math.isfinite(base_best) and base_best > 0) else f"{ours_rate / base_best:.1f}x"
             if math.isfinite(base_best) and base_best == 0 and ours_rate > 0:
                 ratio = "inf"
             w_def = sum(_i(r, "wrong") for r in g.get((s, "ours", default_detector), []))
             w_all = sum(_i(r, "wrong") for k, v in g.items() if k[:2] == (s, "ours") for r in v)
-            w_base = sum(_i(r, "wrong") for k, v in g.items()
-                         if k[0] == s and k[1] != "ours" for r in v)
+            w_base = sum(_i(r, "wrong") for k, v in g.items() if k[0] == s and k[1] != "ours" for r in v)
             cells += [ratio, f"{w_def} / {w_all} / {w_base}"]
         out.append("| " + " | ".join(cells) + " |")
     out.append("")
@@ -217,10 +232,14 @@ def summary_markdown(
     # per detector, compactly
     detectors = sorted({r["detector"] for r in rows if r["method"] in ("ours", "report")})
     if detectors:
-        out += ["## Per detector", "",
-                "Success of ours (and of the report's stitcher) per sweep; detection cost per "
-                "keypoint measured on the raw map image (the report's measure), median over all "
-                "cases; our median time per pair.", ""]
+        out += [
+            "## Per detector",
+            "",
+            "Success of ours (and of the report's stitcher) per sweep; detection cost per "
+            "keypoint measured on the raw map image (the report's measure), median over all "
+            "cases; our median time per pair.",
+            "",
+        ]
         head = ["detector", *present, "detect us/kp", "ours median s/pair"]
         out += ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
         for d in detectors:
@@ -231,8 +250,7 @@ def summary_markdown(
                 cells.append(f"{_pct(o['rate'])} ({_pct(rp['rate'])})")
             rep = [r for k, v in g.items() if k[1] == "report" and k[2] == d for r in v]
             mine = [r for k, v in g.items() if k[1] == "ours" and k[2] == d for r in v]
-            cells += [_num(group_stats(rep)["us_per_kp"], ".1f"),
-                      _num(group_stats(mine)["seconds"], ".2f")]
+            cells += [_num(group_stats(rep)["us_per_kp"], ".1f"), _num(group_stats(mine)["seconds"], ".2f")]
             out.append("| " + " | ".join(cells) + " |")
         out.append("")
 
@@ -265,21 +283,48 @@ def summary_markdown(
 
     # per sweep detail
     out += ["## Detail per sweep, method and detector", ""]
-    head = ["method", "detector", "n", "success", "wrong", "not merged", "rejected but correct",
-            "median err px", "median matches", "median inliers", "keypoints (b)",
-            "detect us/kp", "median s"]
+    head = [
+        "method",
+        "detector",
+        "n",
+        "success",
+        "wrong",
+        "not merged",
+        "rejected but correct",
+        "median err px",
+        "median matches",
+        "median inliers",
+        "keypoints (b)",
+        "detect us/kp",
+        "median s",
+    ]
     for s in present:
         out += [f"### {s}", "", "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
         for (sw, m, d), v in sorted(g.items(), key=lambda kv: (kv[0][1] != "ours", kv[0])):
             if sw != s:
                 continue
             st = group_stats(v)
-            out.append("| " + " | ".join([
-                m, d, str(st["n"]), _pct(st["rate"]), str(st["wrong"]), str(st["not_merged"]),
-                str(st["rejected_correct"]), _num(st["err"], ".2f"), _num(st["matches"], ".0f"),
-                _num(st["inliers"], ".0f"), _num(st["keypoints"], ".0f"),
-                _num(st["us_per_kp"], ".1f"), _num(st["seconds"], ".2f"),
-            ]) + " |")
+            out.append(
+                "| "
+                + " | ".join(
+                    [
+                        m,
+                        d,
+                        str(st["n"]),
+                        _pct(st["rate"]),
+                        str(st["wrong"]),
+                        str(st["not_merged"]),
+                        str(st["rejected_correct"]),
+                        _num(st["err"], ".2f"),
+                        _num(st["matches"], ".0f"),
+                        _num(st["inliers"], ".0f"),
+                        _num(st["keypoints"], ".0f"),
+                        _num(st["us_per_kp"], ".1f"),
+                        _num(st["seconds"], ".2f"),
+                    ]
+                )
+                + " |"
+            )
         out.append("")
 
     # per map
@@ -296,22 +341,29 @@ def summary_markdown(
                     cells.append("-")
                     continue
                 st = group_stats(ours)
-                base = max((group_stats(v)["rate"] for k, v in gm.items()
-                            if k[0] == mp_ and k[1] == s and k[2] != "ours"), default=math.nan)
+                base = max(
+                    (group_stats(v)["rate"] for k, v in gm.items() if k[0] == mp_ and k[1] == s and k[2] != "ours"),
+                    default=math.nan,
+                )
                 cells.append(f"{st['success']}/{st['n']} ({_pct(base)})")
             out.append("| " + " | ".join(cells) + " |")
         out.append("")
 
-        fails = [r for r in rows if r["method"] == "ours" and r["detector"] == default_detector
-                 and not _i(r, "success")]
+        fails = [
+            r for r in rows if r["method"] == "ours" and r["detector"] == default_detector and not _i(r, "success")
+        ]
         out += [f"## Our failures ({default_detector}): {len(fails)}", ""]
         if fails:
-            out += ["| case | overlap | accepted | mean/max err px | matches | inliers | reason |",
-                    "|---|---|---|---|---|---|---|"]
+            out += [
+                "| case | overlap | accepted | mean/max err px | matches | inliers | reason |",
+                "|---|---|---|---|---|---|---|",
+            ]
             for r in fails[:60]:
-                out.append(f"| {r['case_id']} | {_pct(_f(r, 'overlap'))} | {r['accepted']} | "
-                           f"{_num(_f(r, 'mean_err'))}/{_num(_f(r, 'max_err'))} | "
-                           f"{r['matches']} | {r['inliers']} | {str(r['reason'])[:80]} |")
+                out.append(
+                    f"| {r['case_id']} | {_pct(_f(r, 'overlap'))} | {r['accepted']} | "
+                    f"{_num(_f(r, 'mean_err'))}/{_num(_f(r, 'max_err'))} | "
+                    f"{r['matches']} | {r['inliers']} | {str(r['reason'])[:80]} |"
+                )
             if len(fails) > 60:
                 out.append(f"| ... {len(fails) - 60} more in results.csv | | | | | | |")
             out.append("")
@@ -345,11 +397,16 @@ def plots(rows: Sequence[dict], out_dir: Path) -> list[Path]:
 
     def look(m: str, d: str) -> dict:
         colour = {"mexplore": "black", "mexplore-c0.3": "grey"}.get(m, colours.get(d, "C5"))
-        return {"color": colour, "linestyle": style.get(m, "-"), "marker": "o", "ms": 3,
-                "lw": 2.4 if m == "ours" else 1.1, "label": f"{m} {d}"}
+        return {
+            "color": colour,
+            "linestyle": style.get(m, "-"),
+            "marker": "o",
+            "ms": 3,
+            "lw": 2.4 if m == "ours" else 1.1,
+            "label": f"{m} {d}",
+        }
 
-    for xkey, tag, label in (("rotation_deg", "rotation", "rotation (deg)"),
-                             ("scale", "scale", "scale (x)")):
+    for xkey, tag, label in (("rotation_deg", "rotation", "rotation (deg)"), ("scale", "scale", "scale (x)")):
         chosen = [s for s in sweeps if s.endswith(f"-{tag}")]
         if not chosen:
             continue
@@ -376,8 +433,7 @@ def plots(rows: Sequence[dict], out_dir: Path) -> list[Path]:
             g = _by([r for r in rows if r["sweep"] == s], "method", "detector")
             centres = [(lo + min(hi, 1.0)) / 2 for lo, hi in OVERLAP_BINS]
             for (m, d), v in sorted(g.items()):
-                ys = [group_stats([r for r in v if lo <= _f(r, "overlap") < hi])["rate"]
-                      for lo, hi in OVERLAP_BINS]
+                ys = [group_stats([r for r in v if lo <= _f(r, "overlap") < hi])["rate"] for lo, hi in OVERLAP_BINS]
                 ax.plot(centres, [100 * y for y in ys], **look(m, d))
             ax.set_title(f"{s}: success by overlap")
             ax.set_xlabel("overlap (shared known / smaller map)")

@@ -89,10 +89,35 @@ REPORT_ROTATIONS = tuple(float(r) for r in range(0, 181, 15))
 REPORT_SCALES = tuple(1.0 + 0.5 * i for i in range(9))
 
 CSV_COLUMNS: tuple[str, ...] = (
-    "sweep", "kind", "building", "map", "case_id", "seed", "rotation_deg", "scale", "overlap", "iou",
-    "size_a", "size_b", "method", "detector", "accepted", "correct", "success", "wrong",
-    "mean_err", "max_err", "matches", "inliers", "confidence", "kp_a", "kp_b", "detect_s",
-    "us_per_kp", "seconds", "reason",
+    "sweep",
+    "kind",
+    "building",
+    "map",
+    "case_id",
+    "seed",
+    "rotation_deg",
+    "scale",
+    "overlap",
+    "iou",
+    "size_a",
+    "size_b",
+    "method",
+    "detector",
+    "accepted",
+    "correct",
+    "success",
+    "wrong",
+    "mean_err",
+    "max_err",
+    "matches",
+    "inliers",
+    "confidence",
+    "kp_a",
+    "kp_b",
+    "detect_s",
+    "us_per_kp",
+    "seconds",
+    "reason",
 )
 
 
@@ -113,9 +138,7 @@ def eval_points(grid: GridMap, max_points: int = 20000) -> np.ndarray:
     return np.concatenate([pts[::stride], hull]).astype(float)
 
 
-def transform_error(
-    estimate: np.ndarray | None, truth: np.ndarray, points: np.ndarray
-) -> tuple[float, float]:
+def transform_error(estimate: np.ndarray | None, truth: np.ndarray, points: np.ndarray) -> tuple[float, float]:
     """(mean, max) distance in pixels between ``points`` mapped by ``estimate`` (2x3 affine or
     3x3 homography) and by ``truth``; (inf, inf) for a missing or non-finite estimate."""
     if estimate is None:
@@ -164,12 +187,28 @@ class Sweep:
 def full_sweeps() -> tuple[Sweep, ...]:
     """The full protocol (about half an hour on 2 idle cores with every detector)."""
     return (
-        Sweep("explored-random", "explored", "random", pairs=6, max_side=500,
-              declare_true_resolution=True, scale_mode="auto", min_overlap=0.2),
-        Sweep("explored-random-free", "explored", "random", pairs=3, max_side=500,
-              scale_mode="free", min_overlap=0.2),
-        Sweep("explored-low", "explored", "random", pairs=3, max_side=500,
-              declare_true_resolution=True, scale_mode="auto", min_overlap=0.02, max_overlap=0.2),
+        Sweep(
+            "explored-random",
+            "explored",
+            "random",
+            pairs=6,
+            max_side=500,
+            declare_true_resolution=True,
+            scale_mode="auto",
+            min_overlap=0.2,
+        ),
+        Sweep("explored-random-free", "explored", "random", pairs=3, max_side=500, scale_mode="free", min_overlap=0.2),
+        Sweep(
+            "explored-low",
+            "explored",
+            "random",
+            pairs=3,
+            max_side=500,
+            declare_true_resolution=True,
+            scale_mode="auto",
+            min_overlap=0.02,
+            max_overlap=0.2,
+        ),
         Sweep("explored-rotation", "explored", "rotation", REPORT_ROTATIONS, max_side=500),
         Sweep("explored-scale", "explored", "scale", REPORT_SCALES, max_side=320),
         Sweep("crop-rotation", "crop", "rotation", REPORT_ROTATIONS, max_side=500),
@@ -180,12 +219,28 @@ def full_sweeps() -> tuple[Sweep, ...]:
 def quick_sweeps() -> tuple[Sweep, ...]:
     """A coarse protocol for a 1-2 minute run."""
     return (
-        Sweep("explored-random", "explored", "random", pairs=3, max_side=500,
-              declare_true_resolution=True, scale_mode="auto", min_overlap=0.2),
-        Sweep("explored-low", "explored", "random", pairs=2, max_side=500,
-              declare_true_resolution=True, scale_mode="auto", min_overlap=0.02, max_overlap=0.2),
-        Sweep("explored-rotation", "explored", "rotation", (0.0, 60.0, 135.0, 180.0),
-              max_side=500),
+        Sweep(
+            "explored-random",
+            "explored",
+            "random",
+            pairs=3,
+            max_side=500,
+            declare_true_resolution=True,
+            scale_mode="auto",
+            min_overlap=0.2,
+        ),
+        Sweep(
+            "explored-low",
+            "explored",
+            "random",
+            pairs=2,
+            max_side=500,
+            declare_true_resolution=True,
+            scale_mode="auto",
+            min_overlap=0.02,
+            max_overlap=0.2,
+        ),
+        Sweep("explored-rotation", "explored", "rotation", (0.0, 60.0, 135.0, 180.0), max_side=500),
         Sweep("explored-scale", "explored", "scale", (1.0, 2.5, 4.0), max_side=350),
         Sweep("crop-rotation", "crop", "rotation", (0.0, 60.0, 135.0, 180.0), max_side=500),
         Sweep("crop-scale", "crop", "scale", (1.0, 2.5, 4.0), max_side=350),
@@ -194,13 +249,24 @@ def quick_sweeps() -> tuple[Sweep, ...]:
 
 #: The kind of building each shared real map shows (for the per-kind tables).
 REAL_KINDS: dict[str, str] = {
-    "aws_small_warehouse_002": "warehouse", "aws_small_warehouse_005": "warehouse",
-    "nav2_warehouse": "warehouse", "nav2_depot": "warehouse", "nav2_tb3_sandbox": "other",
-    "willow_garage": "office", "pal_office_7th_floor": "office", "rail_ilab": "lab",
-    "mit_building_31": "institutional", "mit_stata_basement": "institutional",
-    "ucsd_atkinson_1f": "institutional", "ucsd_atkinson_6f": "institutional",
-    "uos_rilo": "institutional", "uos_cic": "institutional", "utexas_gdc_3f": "institutional",
-    "aws_bookstore": "retail", "aws_small_house": "house", "aws_hospital": "hospital",
+    "aws_small_warehouse_002": "warehouse",
+    "aws_small_warehouse_005": "warehouse",
+    "nav2_warehouse": "warehouse",
+    "nav2_depot": "warehouse",
+    "nav2_tb3_sandbox": "other",
+    "willow_garage": "office",
+    "pal_office_7th_floor": "office",
+    "rail_ilab": "lab",
+    "mit_building_31": "institutional",
+    "mit_stata_basement": "institutional",
+    "ucsd_atkinson_1f": "institutional",
+    "ucsd_atkinson_6f": "institutional",
+    "uos_rilo": "institutional",
+    "uos_cic": "institutional",
+    "utexas_gdc_3f": "institutional",
+    "aws_bookstore": "retail",
+    "aws_small_house": "house",
+    "aws_hospital": "hospital",
 }
 
 
@@ -305,7 +371,11 @@ def case_count(sweep: Sweep) -> int:
 
 @lru_cache(maxsize=8)
 def _base(
-    src: MapSource, kind: Kind, seed: int, max_side: int | None, lidar: LidarConfig,
+    src: MapSource,
+    kind: Kind,
+    seed: int,
+    max_side: int | None,
+    lidar: LidarConfig,
     min_overlap: float,
 ) -> BasePair:
     return base_pair(src.load(), kind, seed, max_side, lidar, min_overlap)
@@ -317,8 +387,9 @@ def build_case(src: MapSource, sweep: Sweep, index: int, seed: int, lidar: Lidar
     if sweep.mode == "random":
         s = _stable(seed, src.name, sweep.name, index)
         rng = np.random.default_rng(s)
-        pair = base_pair(src.load(), sweep.kind, s, sweep.max_side, lidar, sweep.min_overlap,
-                         max_overlap=sweep.max_overlap)
+        pair = base_pair(
+            src.load(), sweep.kind, s, sweep.max_side, lidar, sweep.min_overlap, max_overlap=sweep.max_overlap
+        )
         rot = round(float(rng.uniform(*sweep.rotation_range)), 2)
         scale = round(float(rng.uniform(*sweep.scale_range)), 3)
         return make_pair(pair, rot, scale, sweep.name, sweep.declare_true_resolution)
@@ -358,21 +429,33 @@ def _ours(case: PairCase, detector: str, scale_mode: str) -> Outcome:
     wall = time.perf_counter() - t0
     t = None if est.transform is None else np.asarray(est.transform, float)
     return Outcome(
-        t, bool(est.accepted), int(est.matches), int(est.inliers), float(est.confidence),
-        (int(est.keypoints[0]), int(est.keypoints[1])), float("nan"), wall, str(est.reason),
+        t,
+        bool(est.accepted),
+        int(est.matches),
+        int(est.inliers),
+        float(est.confidence),
+        (int(est.keypoints[0]), int(est.keypoints[1])),
+        float("nan"),
+        wall,
+        str(est.reason),
     )
 
 
 def _from_baseline(r: baselines.BaselineEstimate) -> Outcome:
     return Outcome(
-        r.transform, r.accepted, r.matches, r.inliers, r.confidence, r.keypoints,
-        r.detect_seconds, r.seconds, r.reason,
+        r.transform,
+        r.accepted,
+        r.matches,
+        r.inliers,
+        r.confidence,
+        r.keypoints,
+        r.detect_seconds,
+        r.seconds,
+        r.reason,
     )
 
 
-def method_runs(
-    methods: Iterable[str], detectors: Sequence[str]
-) -> list[tuple[str, str]]:
+def method_runs(methods: Iterable[str], detectors: Sequence[str]) -> list[tuple[str, str]]:
     """(method, detector) combinations to run: ours and the report's stitcher with every
     detector, m-explore with AKAZE (its default)."""
     runs: list[tuple[str, str]] = []
@@ -400,15 +483,15 @@ def run_method(case: PairCase, method: str, detector: str, scale_mode: str) -> O
             return _from_baseline(baselines.mexplore(case.a, case.b, 0.3))
     except Exception as exc:  # a crash counts against the method, never aborts the run
         return Outcome(
-            None, False, seconds=time.perf_counter() - t0,
+            None,
+            False,
+            seconds=time.perf_counter() - t0,
             reason=f"error: {type(exc).__name__}: {exc}"[:300],
         )
     raise ValueError(f"unknown method {method!r}")
 
 
-def score_case(
-    case: PairCase, runs: Sequence[tuple[str, str]], scale_mode: str, building_kind: str = ""
-) -> list[dict]:
+def score_case(case: PairCase, runs: Sequence[tuple[str, str]], scale_mode: str, building_kind: str = "") -> list[dict]:
     """Rows (see :data:`CSV_COLUMNS`) for every run on ``case``."""
     pts = eval_points(case.b)
     rows = []
@@ -417,37 +500,39 @@ def score_case(
         mean_err, max_err = transform_error(out.transform, case.truth, pts)
         correct = is_correct(mean_err, max_err)
         nkp = sum(out.keypoints)
-        rows.append({
-            "sweep": case.sweep,
-            "kind": case.kind,
-            "building": building_kind,
-            "map": case.map_name,
-            "case_id": case.case_id,
-            "seed": case.seed,
-            "rotation_deg": case.rotation_deg,
-            "scale": case.scale,
-            "overlap": round(case.overlap, 4),
-            "iou": round(case.iou, 4),
-            "size_a": "x".join(map(str, case.a.cells.shape[::-1])),
-            "size_b": "x".join(map(str, case.b.cells.shape[::-1])),
-            "method": method,
-            "detector": detector,
-            "accepted": int(out.accepted),
-            "correct": int(correct),
-            "success": int(out.accepted and correct),
-            "wrong": int(out.accepted and not correct),
-            "mean_err": _num(mean_err),
-            "max_err": _num(max_err),
-            "matches": out.matches,
-            "inliers": out.inliers,
-            "confidence": _num(out.confidence),
-            "kp_a": out.keypoints[0],
-            "kp_b": out.keypoints[1],
-            "detect_s": _num(out.detect_seconds),
-            "us_per_kp": _num(1e6 * out.detect_seconds / nkp) if nkp else "",
-            "seconds": _num(out.seconds),
-            "reason": out.reason,
-        })
+        rows.append(
+            {
+                "sweep": case.sweep,
+                "kind": case.kind,
+                "building": building_kind,
+                "map": case.map_name,
+                "case_id": case.case_id,
+                "seed": case.seed,
+                "rotation_deg": case.rotation_deg,
+                "scale": case.scale,
+                "overlap": round(case.overlap, 4),
+                "iou": round(case.iou, 4),
+                "size_a": "x".join(map(str, case.a.cells.shape[::-1])),
+                "size_b": "x".join(map(str, case.b.cells.shape[::-1])),
+                "method": method,
+                "detector": detector,
+                "accepted": int(out.accepted),
+                "correct": int(correct),
+                "success": int(out.accepted and correct),
+                "wrong": int(out.accepted and not correct),
+                "mean_err": _num(mean_err),
+                "max_err": _num(max_err),
+                "matches": out.matches,
+                "inliers": out.inliers,
+                "confidence": _num(out.confidence),
+                "kp_a": out.keypoints[0],
+                "kp_b": out.keypoints[1],
+                "detect_s": _num(out.detect_seconds),
+                "us_per_kp": _num(1e6 * out.detect_seconds / nkp) if nkp else "",
+                "seconds": _num(out.seconds),
+                "reason": out.reason,
+            }
+        )
     return rows
 
 
@@ -498,7 +583,9 @@ def evaluate(cfg: EvalConfig, log: Callable[[str], None] = print) -> list[dict]:
     runs = tuple(method_runs(methods, cfg.detectors))
     tasks: list[Task] = [
         (src, sw, i, cfg.seed, cfg.lidar, runs)
-        for sw in cfg.sweeps for src in cfg.sources for i in range(case_count(sw))
+        for sw in cfg.sweeps
+        for src in cfg.sources
+        for i in range(case_count(sw))
     ]
     rows: list[dict] = []
     t0 = time.perf_counter()
@@ -532,15 +619,17 @@ def evaluate(cfg: EvalConfig, log: Callable[[str], None] = print) -> list[dict]:
 
 
 def report(
-    rows: list[dict], out_dir: Path, sweeps: Sequence[str], description: str = "",
+    rows: list[dict],
+    out_dir: Path,
+    sweeps: Sequence[str],
+    description: str = "",
     plots: bool = True,
 ) -> None:
     """Write ``results.csv`` (sorted), ``summary.md`` and the plots for ``rows``."""
     from fleetmesh.mapmerge import evalreport
 
     order = {s: i for i, s in enumerate(sweeps)}
-    rows.sort(key=lambda r: (order.get(r["sweep"], 99), r["map"], r["case_id"], r["method"],
-                             r["detector"]))
+    rows.sort(key=lambda r: (order.get(r["sweep"], 99), r["map"], r["case_id"], r["method"], r["detector"]))
     out_dir.mkdir(parents=True, exist_ok=True)
     write_csv(rows, out_dir / "results.csv")
     _, default = our_detectors()
@@ -559,13 +648,16 @@ def read_csv(path: Path) -> list[dict]:
 def describe(cfg: EvalConfig) -> str:
     """One paragraph saying what was run."""
     sweeps = "; ".join(
-        f"{s.name} ({s.kind}, " + (
+        f"{s.name} ({s.kind}, "
+        + (
             f"{s.pairs} pairs/map, rotation {s.rotation_range[0]:g}-{s.rotation_range[1]:g} deg, "
             f"scale {s.scale_range[0]:g}-{s.scale_range[1]:g}x"
-            if s.mode == "random" else
-            f"{s.mode} {', '.join(f'{v:g}' for v in s.values)}"
-        ) + f", scale={s.scale_mode}"
-        + (", true resolution declared" if s.declare_true_resolution else "") + ")"
+            if s.mode == "random"
+            else f"{s.mode} {', '.join(f'{v:g}' for v in s.values)}"
+        )
+        + f", scale={s.scale_mode}"
+        + (", true resolution declared" if s.declare_true_resolution else "")
+        + ")"
         for s in cfg.sweeps
     )
     return (
@@ -590,8 +682,12 @@ def write_csv(rows: Sequence[dict], path: Path) -> None:
 
 
 def time_four_maps(
-    side: int = 2000, seed: int = 0, repeats: int = 3, detector: str | None = None,
-    kind: Kind = "explored", log: Callable[[str], None] = print,
+    side: int = 2000,
+    seed: int = 0,
+    repeats: int = 3,
+    detector: str | None = None,
+    kind: Kind = "explored",
+    log: Callable[[str], None] = print,
 ) -> dict[str, Any]:
     """Time :func:`fleetmesh.mapmerge.merge` on four ``side`` x ``side`` partial maps of one
     synthetic warehouse (tiled with overlap, random quarter turns) with OpenCV on 2 threads.
@@ -634,9 +730,15 @@ def time_four_maps(
         _, mx = transform_error(est[:2], true[:2], eval_points(grid, 5000))
         worst = max(worst, mx)
     return {
-        "side": side, "kind": kind, "detector": detector, "median_s": float(np.median(times)),
-        "times_s": times, "merged": merged, "worst_max_err_px": worst,
-        "threads": cv2.getNumThreads(), "cpus": os.cpu_count(),
+        "side": side,
+        "kind": kind,
+        "detector": detector,
+        "median_s": float(np.median(times)),
+        "times_s": times,
+        "merged": merged,
+        "worst_max_err_px": worst,
+        "threads": cv2.getNumThreads(),
+        "cpus": os.cpu_count(),
     }
 
 
@@ -651,35 +753,52 @@ def _to3(t: np.ndarray) -> np.ndarray:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Options of ``fleetmesh map evaluate`` and ``bench/mapmerge.py``."""
-    parser.add_argument("--quick", action="store_true",
-                        help="few maps, coarse sweeps (about 1-2 minutes)")
-    parser.add_argument("--out", type=Path, default=None,
-                        help="output folder (default: bench/results/mapmerge, or bench/results/mapmerge-quick "
-                             "with --quick, so that a quick run never replaces the full results)")
-    parser.add_argument("--maps-dir", type=Path, default=None,
-                        help="real ROS maps (default: <repo>/../shared/datasets/maps; "
-                             "skipped when absent)")
-    parser.add_argument("--real", default=None,
-                        help="comma-separated real map folders to use (default: all; "
-                             "quick: a small subset); 'none' for synthetic only")
-    parser.add_argument("--synthetic", type=int, default=None,
-                        help="number of synthetic warehouses (default 3; quick 2)")
-    parser.add_argument("--buildings", type=int, default=None,
-                        help="synthetic buildings of each kind (office, hotel, hospital; default 2; quick 1)")
-    parser.add_argument("--detectors", default=None,
-                        help="comma-separated detectors (default: all)")
-    parser.add_argument("--methods", default=",".join(METHODS),
-                        help=f"comma-separated methods (default: {','.join(METHODS)})")
-    parser.add_argument("--sweeps", default=None,
-                        help="comma-separated sweep names (default: all of the mode)")
+    parser.add_argument("--quick", action="store_true", help="few maps, coarse sweeps (about 1-2 minutes)")
+    parser.add_argument(
+        "--out",
+        type=Path,
+        default=None,
+        help="output folder (default: bench/results/mapmerge, or bench/results/mapmerge-quick "
+        "with --quick, so that a quick run never replaces the full results)",
+    )
+    parser.add_argument(
+        "--maps-dir",
+        type=Path,
+        default=None,
+        help="real ROS maps (default: <repo>/../shared/datasets/maps; skipped when absent)",
+    )
+    parser.add_argument(
+        "--real",
+        default=None,
+        help="comma-separated real map folders to use (default: all; quick: a small subset); 'none' for synthetic only",
+    )
+    parser.add_argument(
+        "--synthetic", type=int, default=None, help="number of synthetic warehouses (default 3; quick 2)"
+    )
+    parser.add_argument(
+        "--buildings",
+        type=int,
+        default=None,
+        help="synthetic buildings of each kind (office, hotel, hospital; default 2; quick 1)",
+    )
+    parser.add_argument("--detectors", default=None, help="comma-separated detectors (default: all)")
+    parser.add_argument(
+        "--methods", default=",".join(METHODS), help=f"comma-separated methods (default: {','.join(METHODS)})"
+    )
+    parser.add_argument("--sweeps", default=None, help="comma-separated sweep names (default: all of the mode)")
     parser.add_argument("--jobs", type=int, default=2, help="worker processes (max 2)")
     parser.add_argument("--seed", type=int, default=0, help="seed of every generated case")
-    parser.add_argument("--timing", action=argparse.BooleanOptionalAction, default=False,
-                        help="also time merging four 2000x2000 maps")
+    parser.add_argument(
+        "--timing", action=argparse.BooleanOptionalAction, default=False, help="also time merging four 2000x2000 maps"
+    )
     parser.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
-    parser.add_argument("--from-csv", type=Path, default=None,
-                        help="only re-render summary.md and plots from this results CSV "
-                             "(e.g. the results.partial.csv of an interrupted run)")
+    parser.add_argument(
+        "--from-csv",
+        type=Path,
+        default=None,
+        help="only re-render summary.md and plots from this results CSV "
+        "(e.g. the results.partial.csv of an interrupted run)",
+    )
 
 
 QUICK_REAL = ("mit_building_31", "nav2_depot")
@@ -703,8 +822,11 @@ def config_from_args(args: argparse.Namespace) -> EvalConfig:
     n_bld = args.buildings if args.buildings is not None else (1 if args.quick else 2)
     ours, _ = our_detectors()
     detectors = tuple(args.detectors.split(",")) if args.detectors else ours
-    out = args.out if args.out is not None else Path(
-        "bench/results/mapmerge-quick" if args.quick else "bench/results/mapmerge")
+    out = (
+        args.out
+        if args.out is not None
+        else Path("bench/results/mapmerge-quick" if args.quick else "bench/results/mapmerge")
+    )
     return EvalConfig(
         out_dir=out,
         sources=tuple(synthetic_sources(n_syn, args.seed, n_bld) + real),
@@ -734,13 +856,15 @@ def run(args: argparse.Namespace) -> int:
     if args.timing:
         if ours_available() is None:
             timing = time_four_maps(log=log)
-            line = (f"\n## Timing\n\nmerge() of 4 explored maps of {timing['side']}x"
-                    f"{timing['side']} cells, detector {timing['detector']}, "
-                    f"{timing['threads']} OpenCV threads on {timing['cpus']} CPUs: "
-                    f"median {timing['median_s']:.2f} s over {len(timing['times_s'])} runs "
-                    f"({', '.join(f'{t:.2f}' for t in timing['times_s'])}); "
-                    f"{timing['merged']}/4 maps placed, worst error "
-                    f"{timing['worst_max_err_px']:.1f} px.\n")
+            line = (
+                f"\n## Timing\n\nmerge() of 4 explored maps of {timing['side']}x"
+                f"{timing['side']} cells, detector {timing['detector']}, "
+                f"{timing['threads']} OpenCV threads on {timing['cpus']} CPUs: "
+                f"median {timing['median_s']:.2f} s over {len(timing['times_s'])} runs "
+                f"({', '.join(f'{t:.2f}' for t in timing['times_s'])}); "
+                f"{timing['merged']}/4 maps placed, worst error "
+                f"{timing['worst_max_err_px']:.1f} px.\n"
+            )
         else:
             line = "\n## Timing\n\nskipped: our merger does not import.\n"
         text += line
@@ -752,12 +876,12 @@ def run(args: argparse.Namespace) -> int:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """``python -m fleetmesh.mapmerge.evaluate`` / ``bench/mapmerge.py``."""
-    parser = argparse.ArgumentParser(prog="fleetmesh map evaluate", description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        prog="fleetmesh map evaluate", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     add_arguments(parser)
     return run(parser.parse_args(argv))
 
 
 if __name__ == "__main__":
     raise SystemExit(main())
-

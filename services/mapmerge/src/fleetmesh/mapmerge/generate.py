@@ -261,7 +261,10 @@ def building(
         width = c(rng.uniform(3.4, 4.0))
         lobby = c(rng.uniform(6.0, 8.0))
         mid = (x0 + x1) // 2
-        for up, y_wall, depth in ((True, yc - corridor // 2, yc - corridor // 2 - y0), (False, yc + corridor // 2, y1 - yc - corridor // 2)):
+        for up, y_wall, depth in (
+            (True, yc - corridor // 2, yc - corridor // 2 - y0),
+            (False, yc + corridor // 2, y1 - yc - corridor // 2),
+        ):
             _room_row(occ, x0, mid - lobby // 2, y_wall, depth, width, door, wall, up, True, c(1.6))
             _room_row(occ, mid + lobby // 2, x1, y_wall, depth, width, door, wall, up, True, c(1.6))
         # lifts: two shafts on one side of the lobby
@@ -416,9 +419,7 @@ def plan_route(
     cr = (centres_c >= region[1]) & (centres_c < region[3])
     in_region[np.ix_(rr, cr)] = True
     # keep the biggest connected piece of passable space inside the region
-    n, labels, stats, _ = cv2.connectedComponentsWithStats(
-        (coarse & in_region).astype(np.uint8), connectivity=8
-    )
+    n, labels, stats, _ = cv2.connectedComponentsWithStats((coarse & in_region).astype(np.uint8), connectivity=8)
     if n <= 1:
         return np.zeros((0, 2))
     biggest = 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
@@ -540,9 +541,7 @@ def overlap(a: Partial, b: Partial, full_shape: tuple[int, int]) -> tuple[float,
 # transforms
 
 
-def rotate_scale(
-    cells: np.ndarray, angle_deg: float, scale: float = 1.0
-) -> tuple[np.ndarray, np.ndarray]:
+def rotate_scale(cells: np.ndarray, angle_deg: float, scale: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
     """Rotate ``cells`` by ``angle_deg`` about its centre (counter-clockwise as displayed, the
     :func:`cv2.getRotationMatrix2D` sense) and scale by ``scale``; the canvas grows to hold the
     whole result, new cells are unknown, values are resampled nearest-neighbour.
@@ -566,7 +565,11 @@ def rotate_scale(
         return warped, m
     src = cells.view(np.uint8)  # -1 -> 255; nearest resampling keeps the three values
     warped = cv2.warpAffine(
-        src, m, (out_w, out_h), flags=cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT,
+        src,
+        m,
+        (out_w, out_h),
+        flags=cv2.INTER_NEAREST,
+        borderMode=cv2.BORDER_CONSTANT,
         borderValue=255,
     )
     return warped.view(np.int8), m
@@ -629,9 +632,7 @@ class BasePair:
     window: tuple[int, int, int, int]
 
 
-def _world_window(
-    full: GridMap, rng: np.random.Generator, max_side: int | None
-) -> tuple[int, int, int, int]:
+def _world_window(full: GridMap, rng: np.random.Generator, max_side: int | None) -> tuple[int, int, int, int]:
     """A window of the known part of ``full`` at most ``max_side`` cells each way, chosen to
     hold plenty of free space."""
     r0, c0, r1, c1 = known_bbox(full.cells)
@@ -705,6 +706,7 @@ def base_pair(
             pb = explore(world, s + 1, rb, lidar=lidar, name="b")
         ov, iou = overlap(pa, pb, (h, w))
         cand = BasePair(full.name, kind, pa, pb, ov, iou, seed, (h, w), window)
+
         def fit(p: BasePair) -> float:  # distance from the asked-for overlap band
             return max(min_overlap - p.overlap, p.overlap - max_overlap, 0.0)
 
@@ -790,8 +792,12 @@ def multi_partials(
             n_wp = max(10, int((side * full.resolution) ** 2 / 300))
             poses = plan_route(full, rng, region, n_wp, lidar)
             seen = cast_rays(
-                full.cells, poses, lidar.max_range_m / full.resolution, lidar.n_rays,
-                lidar.ray_step_cells, rng,
+                full.cells,
+                poses,
+                lidar.max_range_m / full.resolution,
+                lidar.n_rays,
+                lidar.ray_step_cells,
+                rng,
             )
             cells = seen[window[0] : window[2], window[1] : window[3]].copy()
         k = int(rng.integers(4))

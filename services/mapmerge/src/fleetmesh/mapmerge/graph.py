@@ -120,8 +120,16 @@ def _linear_solve(edges: list[Edge], free: list[int], unknowns: int, terms: Term
     return {k: sol[col[k] : col[k] + unknowns] for k in free}
 
 
-def _similarity_terms(node: int, pts: np.ndarray, sign: float, ax: np.ndarray, ay: np.ndarray,
-                      bx: np.ndarray, by: np.ndarray, c: int | None) -> None:
+def _similarity_terms(
+    node: int,
+    pts: np.ndarray,
+    sign: float,
+    ax: np.ndarray,
+    ay: np.ndarray,
+    bx: np.ndarray,
+    by: np.ndarray,
+    c: int | None,
+) -> None:
     # unknowns (a, b, tx, ty) of [[a, -b, tx], [b, a, ty]]
     x, y = pts[:, 0], pts[:, 1]
     if c is None:
@@ -153,8 +161,16 @@ def _least_squares(
             norm = math.hypot(a, b) or 1.0
             out[k][:, :2] = np.array([[a, -b], [b, a]]) * (s_tree / norm)
 
-        def translation_terms(node: int, pts: np.ndarray, sign: float, ax: np.ndarray, ay: np.ndarray,
-                              bx: np.ndarray, by: np.ndarray, c: int | None) -> None:
+        def translation_terms(
+            node: int,
+            pts: np.ndarray,
+            sign: float,
+            ax: np.ndarray,
+            ay: np.ndarray,
+            bx: np.ndarray,
+            by: np.ndarray,
+            c: int | None,
+        ) -> None:
             # unknowns (tx, ty); the linear part is held
             rot = (pts @ out[node][:, :2].T) if c is not None else pts
             bx -= sign * rot[:, 0]

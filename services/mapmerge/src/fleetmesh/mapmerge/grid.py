@@ -282,8 +282,9 @@ def load_map(yaml_path: str | Path) -> GridMap:
         raise MapFileError(path, f"'negate' must be 0 or 1, got {negate_raw!r}")
 
     img = _read_image(image_path_of(path, image))
-    opts = ImageOptions.model_validate({"mode": mode, "negate": negate, "occupied_thresh": occupied_thresh,
-                                        "free_thresh": free_thresh})  # (checked above, with the file named)
+    opts = ImageOptions.model_validate(
+        {"mode": mode, "negate": negate, "occupied_thresh": occupied_thresh, "free_thresh": free_thresh}
+    )  # (checked above, with the file named)
     cells = image_cells(img, opts)
     return GridMap(cells=cells, resolution=resolution, origin=(ox, oy, oyaw), name=path.stem)
 

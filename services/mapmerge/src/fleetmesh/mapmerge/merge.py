@@ -194,7 +194,9 @@ class MergeResult:
 
 
 def _metric_scales(maps: Sequence[GridMap]) -> list[float]:
-    work_res = max(max(g.resolution * max(g.width, g.height) / WORK_MAX_SIDE for g in maps), min(g.resolution for g in maps))
+    work_res = max(
+        max(g.resolution * max(g.width, g.height) / WORK_MAX_SIDE for g in maps), min(g.resolution for g in maps)
+    )
     return [min(1.0, g.resolution / work_res) for g in maps]
 
 
@@ -352,9 +354,12 @@ def _estimate_pair_ctx(
     strong: list[np.ndarray] = []
 
     def note(cand: PairEstimate) -> None:
-        if not cand.accepted and cand.transform is not None and cand.inliers >= MIN_INLIERS and (
-            cand.acceptance or 0.0
-        ) >= MIN_ACCEPTANCE:
+        if (
+            not cand.accepted
+            and cand.transform is not None
+            and cand.inliers >= MIN_INLIERS
+            and (cand.acceptance or 0.0) >= MIN_ACCEPTANCE
+        ):
             strong.append(cand.transform)
 
     note(est)
@@ -415,7 +420,11 @@ def _estimate_pair_ctx(
         r_decl = ctx.maps[i].resolution / ctx.maps[j].resolution
         si, sj = (metric[i], metric[i] / r_decl) if r_decl >= 1.0 else (metric[j] * r_decl, metric[j])
         far = all(max(si / ti, ti / si, sj / tj, tj / sj) >= LADDER_SKIP for ti, tj in tried)
-        if far and min(si * max(ctx.maps[i].width, ctx.maps[i].height), sj * max(ctx.maps[j].width, ctx.maps[j].height)) >= MIN_WORK_SIDE:
+        if (
+            far
+            and min(si * max(ctx.maps[i].width, ctx.maps[i].height), sj * max(ctx.maps[j].width, ctx.maps[j].height))
+            >= MIN_WORK_SIDE
+        ):
             if (done := final(ctx.estimate(i, j, si, sj, mode))) is not None:
                 return done
             tried.append((si, sj))
@@ -482,8 +491,7 @@ def _structure_fault(grid: GridMap) -> str | None:
     if occupied >= MIN_STRUCTURE:
         return None
     return (
-        f"it has no walls or other structure to align on ({occupied} occupied cells, "
-        f"at least {MIN_STRUCTURE} needed)"
+        f"it has no walls or other structure to align on ({occupied} occupied cells, at least {MIN_STRUCTURE} needed)"
     )
 
 

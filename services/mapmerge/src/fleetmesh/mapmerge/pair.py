@@ -272,10 +272,19 @@ def estimate_from_features(
         if mode == "auto" and deviates:
             note = f" (scale {s_est:.3f} estimated: the declared resolutions' ratio is {expected:.3f})"
         m0 = fit_rigid(src, dst, expected) if rigid else fit_similarity(src, dst)
-        m, rms, _used = refine_transform(field_a, points_b, m0, scale=expected if rigid else None, start_tolerance=max(4.0, threshold * 1.5), observed_only=False)
+        m, rms, _used = refine_transform(
+            field_a,
+            points_b,
+            m0,
+            scale=expected if rigid else None,
+            start_tolerance=max(4.0, threshold * 1.5),
+            observed_only=False,
+        )
         v = verify_pair(a, b, m)
-        if v.ok and weak and (
-            (v.acceptance or 0.0) < WEAK_MIN_ACCEPTANCE or (v.wall_agreement or 0.0) < WEAK_MIN_WALL_AGREEMENT
+        if (
+            v.ok
+            and weak
+            and ((v.acceptance or 0.0) < WEAK_MIN_ACCEPTANCE or (v.wall_agreement or 0.0) < WEAK_MIN_WALL_AGREEMENT)
         ):
             weak_rivals.append((m, copy.copy(v)))  # still counts against the best's uniqueness
             v.ok = False
@@ -306,8 +315,7 @@ def estimate_from_features(
         # trusted (a rival that only passes the normal ones faces the rival check below)
         if (pair := two_scales([similarity_params(m)[3] for m, _, _, _ in found], SCALE_TOLERANCE)) is not None:
             return fail(
-                f"{AMBIGUOUS}: the walls fit at two scales ({pair[0]:.3f} and {pair[1]:.3f}), "
-                "neither can be trusted",
+                f"{AMBIGUOUS}: the walls fit at two scales ({pair[0]:.3f} and {pair[1]:.3f}), neither can be trusted",
                 found[0][0],
                 0,
                 found[0][2],
@@ -358,7 +366,9 @@ def estimate_from_features(
     best.transform, best.verification = final.transform, final.verification
     # hypotheses that agree with the best are the same alignment, split by RANSAC: pool them
     same = [best] + [
-        c for c in candidates if c is not best and _mean_shift(best.transform, c.transform, best.support) <= DIFFERENT_PX
+        c
+        for c in candidates
+        if c is not best and _mean_shift(best.transform, c.transform, best.support) <= DIFFERENT_PX
     ]
     n_inliers = sum(c.inliers for c in same)
     support = np.vstack([c.support for c in same])

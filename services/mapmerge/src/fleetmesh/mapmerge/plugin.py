@@ -36,7 +36,9 @@ def _missing(name: str, exc: Exception) -> Any:
 @hookimpl
 def fleetmesh_cli_commands(subparsers: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     """Add ``fleetmesh map merge`` and ``fleetmesh map evaluate``."""
-    p = subparsers.add_parser("map", help="occupancy-grid maps: merge, evaluate", description="Occupancy-grid map tools.")
+    p = subparsers.add_parser(
+        "map", help="occupancy-grid maps: merge, evaluate", description="Occupancy-grid map tools."
+    )
     sub = p.add_subparsers(dest="map_command", metavar="SUBCOMMAND")
     p.set_defaults(func=lambda args: (p.print_help(), 2)[1])
 
@@ -51,7 +53,9 @@ def fleetmesh_cli_commands(subparsers: argparse._SubParsersAction) -> None:  # t
     cli.add_arguments(merge_p)
     merge_p.set_defaults(func=cli.run)
 
-    eval_p = sub.add_parser("evaluate", help="evaluate map merging against baselines", description="Evaluate map merging.")
+    eval_p = sub.add_parser(
+        "evaluate", help="evaluate map merging against baselines", description="Evaluate map merging."
+    )
     try:
         evaluate = importlib.import_module("fleetmesh.mapmerge.evaluate")
         evaluate.add_arguments(eval_p)

@@ -135,7 +135,9 @@ def _sample(img: np.ndarray, pts: np.ndarray) -> np.ndarray:
     my = np.zeros(rows * cols, np.float32)
     mx[:n] = pts[:, 0]
     my[:n] = pts[:, 1]
-    out = cv2.remap(img, mx.reshape(rows, cols), my.reshape(rows, cols), cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    out = cv2.remap(
+        img, mx.reshape(rows, cols), my.reshape(rows, cols), cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE
+    )
     return out.ravel()[:n].astype(np.float64)
 
 
@@ -197,7 +199,9 @@ def refine_transform(
         c, sn = s * math.cos(theta), s * math.sin(theta)
         cols = [gx * (-sn * xu - c * yu) + gy * (c * xu - sn * yu), gx, gy]
         if scale is None:
-            cols.append(gx * (math.cos(theta) * xu - math.sin(theta) * yu) + gy * (math.sin(theta) * xu + math.cos(theta) * yu))
+            cols.append(
+                gx * (math.cos(theta) * xu - math.sin(theta) * yu) + gy * (math.sin(theta) * xu + math.cos(theta) * yu)
+            )
         jac = np.column_stack(cols)
         wgt = 1.0 / (1.0 + (r / tol) ** 2)  # Cauchy-like weights
         jtj = jac.T @ (jac * wgt[:, None]) + 1e-6 * np.eye(jac.shape[1])
@@ -221,7 +225,9 @@ def refine_transform(
     return refined, float(np.sqrt(np.mean(close**2))), len(close)
 
 
-def wall_support(field: ChamferField, points_b: np.ndarray, transform: np.ndarray, tolerance: float = 2.0) -> np.ndarray:
+def wall_support(
+    field: ChamferField, points_b: np.ndarray, transform: np.ndarray, tolerance: float = 2.0
+) -> np.ndarray:
     """The points of ``points_b`` that ``transform`` lays within ``tolerance`` px of a wall of
     the map ``field`` was made from (the correspondences of a pose found without features)."""
     return points_b[field.sample(apply(transform, points_b)) <= tolerance]

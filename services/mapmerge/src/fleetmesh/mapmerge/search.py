@@ -69,8 +69,12 @@ def correlative_hypotheses(a: GridMap, b: GridMap, scale: float) -> list[np.ndar
     for deg in np.arange(0.0, 360.0, ROTATION_STEP_DEG):
         turn = _rotation(float(deg), s, centre, out_centre)
         warped = cv2.warpAffine(
-            cb.cells.view(np.uint8), turn, (side, side), flags=cv2.INTER_NEAREST,
-            borderMode=cv2.BORDER_CONSTANT, borderValue=255,
+            cb.cells.view(np.uint8),
+            turn,
+            (side, side),
+            flags=cv2.INTER_NEAREST,
+            borderMode=cv2.BORDER_CONSTANT,
+            borderValue=255,
         ).view(np.int8)
         b_occ, _, b_free = layers(GridMap(warped, ca.resolution))
         score = correlation([(sa_walls, spectrum(b_occ, shape), 1.0), (sa_occ, spectrum(b_free, shape), -1.0)])
@@ -88,7 +92,8 @@ def correlative_hypotheses(a: GridMap, b: GridMap, scale: float) -> list[np.ndar
             break
         if any(
             abs((p[1] - q[1] + 180.0) % 360.0 - 180.0) <= 2 * ROTATION_STEP_DEG
-            and abs(p[2] - q[2]) <= SUPPRESS_PX and abs(p[3] - q[3]) <= SUPPRESS_PX
+            and abs(p[2] - q[2]) <= SUPPRESS_PX
+            and abs(p[3] - q[3]) <= SUPPRESS_PX
             for q in kept
         ):
             continue
@@ -139,7 +144,11 @@ def searched_candidates(
     for scale in scales:
         for m0 in correlative_hypotheses(a, b, scale):
             m, rms, _ = refine_transform(
-                field_a, points_b, m0, scale=scale if rigid else None, start_tolerance=2.0 * f + 4.0,
+                field_a,
+                points_b,
+                m0,
+                scale=scale if rigid else None,
+                start_tolerance=2.0 * f + 4.0,
                 observed_only=False,
             )
             v = verify_pair(a, b, m)

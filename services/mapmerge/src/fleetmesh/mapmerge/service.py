@@ -40,7 +40,9 @@ GLOBAL_MAP_ID = "global"
 class MapMergeConfig(ServiceConfig):
     """Config block of the ``mapmerge`` service."""
 
-    detector: Literal["akaze", "brisk", "kaze", "orb", "sift"] = Field(DEFAULT_DETECTOR, description="Feature detector.")
+    detector: Literal["akaze", "brisk", "kaze", "orb", "sift"] = Field(
+        DEFAULT_DETECTOR, description="Feature detector."
+    )
     scale: Literal["auto", "fixed", "free"] = Field("auto", description="Scale mode (see fleetmesh.mapmerge.pair).")
     rule: Literal["max", "vote"] = Field("max", description="Fusion rule (see fleetmesh.mapmerge.fuse).")
     continuous: bool = Field(True, description="Merge robot maps as they change and publish the global map.")
@@ -87,7 +89,12 @@ class MapMergeService(Service[MapMergeConfig]):
     # ------------------------------------------------------------------ merging
 
     async def _merge(self, grids: list[GridMap], options: dict[str, Any] | None = None) -> MergeResult:
-        opts = {"detector": self.config.detector, "scale": self.config.scale, "rule": self.config.rule, **(options or {})}
+        opts = {
+            "detector": self.config.detector,
+            "scale": self.config.scale,
+            "rule": self.config.rule,
+            **(options or {}),
+        }
         async with self._lock:
             return await asyncio.to_thread(merge, grids, **opts)
 

@@ -69,8 +69,10 @@ class PinConfig(StrictModel):
     y: float | None = Field(None, allow_inf_nan=False, description="Translation along the site's y, metres.")
     theta: float | None = Field(None, allow_inf_nan=False, description="Rotation, radians.")
     anchors: list[AnchorPair] = Field(
-        default_factory=list, description="Two or more points in both frames; the transform is their least-squares "
-                                          "rigid fit (instead of x/y/theta).")
+        default_factory=list,
+        description="Two or more points in both frames; the transform is their least-squares "
+        "rigid fit (instead of x/y/theta).",
+    )
     map_id: str | None = Field(None, description="Only for this map id of the robot (default: whatever map it has).")
 
     @model_validator(mode="after")
@@ -94,25 +96,38 @@ class PinConfig(StrictModel):
 class SiteConfig(ServiceConfig):
     """Config block of the ``site`` service."""
 
-    site: str = Field("site", pattern=r"^[A-Za-z0-9_][A-Za-z0-9_.-]*$",
-                      description="The site frame's name: the frame_id of site poses and site commands.")
+    site: str = Field(
+        "site",
+        pattern=r"^[A-Za-z0-9_][A-Za-z0-9_.-]*$",
+        description="The site frame's name: the frame_id of site poses and site commands.",
+    )
     floor_plan: str | None = Field(
-        None, description="A map_server YAML (floor plan or site map) whose frame is the site frame.")
+        None, description="A map_server YAML (floor plan or site map) whose frame is the site frame."
+    )
     reference_robot: str | None = Field(
-        None, description="<fleet>/<robot> whose (first) map frame is the site frame, instead of a floor plan.")
+        None, description="<fleet>/<robot> whose (first) map frame is the site frame, instead of a floor plan."
+    )
     pins: dict[str, PinConfig] = Field(
-        default_factory=dict, description="Operator-given transforms by <fleet>/<robot>; a pin wins over merging.")
+        default_factory=dict, description="Operator-given transforms by <fleet>/<robot>; a pin wins over merging."
+    )
     state_file: str | None = Field(
-        None, description="Where the registrations are kept across restarts (JSON); none: not kept.")
+        None, description="Where the registrations are kept across restarts (JSON); none: not kept."
+    )
     maps_keyexpr: str = Field(keys.ALL_MAPS, description="Robot maps to follow.")
     debounce: float = Field(1.0, ge=0, description="Seconds of quiet after a map change before merging again.")
-    republish: float = Field(10.0, ge=0, description="Seconds between republishing every registration; 0: on change only.")
-    detector: Literal["akaze", "brisk", "kaze", "orb", "sift"] = Field(DEFAULT_DETECTOR, description="Feature detector.")
+    republish: float = Field(
+        10.0, ge=0, description="Seconds between republishing every registration; 0: on change only."
+    )
+    detector: Literal["akaze", "brisk", "kaze", "orb", "sift"] = Field(
+        DEFAULT_DETECTOR, description="Feature detector."
+    )
     scale: Literal["auto", "fixed", "free"] = Field("auto", description="Scale mode of merging.")
-    tolerance: float = Field(0.15, gt=0, description="Metres (over a map's extent) within which two transforms "
-                                                     "are the same one.")
-    margin: float = Field(0.02, ge=0, le=1, description="How much better a different transform must verify to "
-                                                        "replace a merged one.")
+    tolerance: float = Field(
+        0.15, gt=0, description="Metres (over a map's extent) within which two transforms are the same one."
+    )
+    margin: float = Field(
+        0.02, ge=0, le=1, description="How much better a different transform must verify to replace a merged one."
+    )
     confirmations: int = Field(2, ge=1, description="Merges in a row that must find that different transform.")
 
     @field_validator("reference_robot")
@@ -153,8 +168,12 @@ class SiteService(Service[SiteConfig]):
         cfg = self.config
         pins = {name: Pin(p.transform()[0], p.map_id) for name, p in cfg.pins.items()}
         self.registry = SiteRegistry(
-            cfg.site, floor_plan=cfg.floor_plan is not None, reference_robot=cfg.reference_robot, pins=pins,
-            policy=Policy(tolerance=cfg.tolerance, margin=cfg.margin, confirmations=cfg.confirmations))
+            cfg.site,
+            floor_plan=cfg.floor_plan is not None,
+            reference_robot=cfg.reference_robot,
+            pins=pins,
+            policy=Policy(tolerance=cfg.tolerance, margin=cfg.margin, confirmations=cfg.confirmations),
+        )
         self.maps: dict[str, GridMap] = {}
         self._digests: dict[str, str] = {}
         self._merged_digests: dict[str, str] | None = None
@@ -260,8 +279,11 @@ class SiteService(Service[SiteConfig]):
 
     def _answer_map(self, query: zenoh.Query) -> None:
         if self.site_map is not None:
-            query.reply(keys.site_map(self.config.site), self.site_map.model_dump_json(exclude_none=True),
-                        encoding=encoding_for(OccupancyGrid))
+            query.reply(
+                keys.site_map(self.config.site),
+                self.site_map.model_dump_json(exclude_none=True),
+                encoding=encoding_for(OccupancyGrid),
+            )
 
     def _answer(self, query: zenoh.Query) -> None:
         asked = zenoh.KeyExpr(str(query.key_expr))
@@ -301,8 +323,15 @@ class SiteService(Service[SiteConfig]):
         changed = self._publish_changes()
         if changed:
             self._save_state()
-        self._log.info("site %s: merged %d maps in %.1f s (%d merge calls, %d groups), %d registrations changed",
-                       self.config.site, len(maps), time.monotonic() - t0, result.merges, len(result.groups), changed)
+        self._log.info(
+            "site %s: merged %d maps in %.1f s (%d merge calls, %d groups), %d registrations changed",
+            self.config.site,
+            len(maps),
+            time.monotonic() - t0,
+            result.merges,
+            len(result.groups),
+            changed,
+        )
         async with self.merge_done:
             self.merge_done.notify_all()
         return result
@@ -338,8 +367,15 @@ class SiteService(Service[SiteConfig]):
         self._load_state()
         for name, pin in self.config.pins.items():
             t, residual = pin.transform()
-            self._log.info("site %s: %s pinned at (%.3f, %.3f, %.4f rad)%s", self.config.site, name, t.x, t.y, t.theta,
-                           f", anchor residual {residual:.3f} m" if pin.anchors else "")
+            self._log.info(
+                "site %s: %s pinned at (%.3f, %.3f, %.4f rad)%s",
+                self.config.site,
+                name,
+                t.x,
+                t.y,
+                t.theta,
+                f", anchor residual {residual:.3f} m" if pin.anchors else "",
+            )
         context.bus.queryable(f"{keys.SITE}/{self.config.site}/frame/*/*", self._answer)
         context.bus.queryable(keys.site_map(self.config.site), self._answer_map)
         self._publish_changes(everything=True)
@@ -366,5 +402,8 @@ class SiteService(Service[SiteConfig]):
     def status(self) -> dict[str, Any]:
         """Counts for logs and tests."""
         regs = [self.registry.registration(n) for n in self.registry.robots()]
-        return {"merges": self.merges, "robots": len(regs),
-                "registered": sum(r.status.value == "registered" for r in regs)}
+        return {
+            "merges": self.merges,
+            "robots": len(regs),
+            "registered": sum(r.status.value == "registered" for r in regs),
+        }

@@ -151,8 +151,9 @@ class SiteRegistry:
         """A robot exists (its presence was seen), map or not."""
         self.entry(robot)
 
-    def saw_map(self, robot: str, map_id: str, extent: list[tuple[float, float]] | None = None,
-                now: datetime | None = None) -> None:
+    def saw_map(
+        self, robot: str, map_id: str, extent: list[tuple[float, float]] | None = None, now: datetime | None = None
+    ) -> None:
         """A map of ``robot`` arrived; a new map id replaces the old map."""
         e = self.entry(robot)
         if extent:
@@ -161,8 +162,9 @@ class SiteRegistry:
         if robot in self.pins:
             self._pin(e)
         elif previous is not None and previous != map_id and e.source is not None:
-            log.info("site %s: %s's map changed from %s to %s; its transform is dropped", self.site, robot,
-                     previous, map_id)
+            log.info(
+                "site %s: %s's map changed from %s to %s; its transform is dropped", self.site, robot, previous, map_id
+            )
             e.unregister(f"its map changed from {previous} to {map_id}; waiting for a merge that links the new map")
         elif not e.registered:
             if robot == self.reference_robot and self.anchor is None:
@@ -236,11 +238,20 @@ class SiteRegistry:
         """The group's frame in the site frame through the floor plan or its best registered member."""
         if SITE_MAP in links:
             return invert(links[SITE_MAP].transform)
-        rank = {RegistrationSource.REFERENCE: 0, RegistrationSource.PINNED: 1, RegistrationSource.MERGED: 2,
-                RegistrationSource.PERSISTED: 3}
-        known = [(rank[e.source], -(e.score or 0.0), name) for name in links
-                 if name != exclude and (e := self.entries.get(name)) is not None and e.transform is not None
-                 and e.source is not None]
+        rank = {
+            RegistrationSource.REFERENCE: 0,
+            RegistrationSource.PINNED: 1,
+            RegistrationSource.MERGED: 2,
+            RegistrationSource.PERSISTED: 3,
+        }
+        known = [
+            (rank[e.source], -(e.score or 0.0), name)
+            for name in links
+            if name != exclude
+            and (e := self.entries.get(name)) is not None
+            and e.transform is not None
+            and e.source is not None
+        ]
         if not known:
             return None
         _, _, best = min(known)
@@ -251,13 +262,18 @@ class SiteRegistry:
     def _check_pin(self, e: Entry, cand: Transform2D, score: float) -> None:
         assert e.transform is not None
         off = disagreement(e.transform, cand, e.extent)
-        warning = (f"warning: the maps place it at {_fmt(cand)}, {off:.2f} m from the pinned transform "
-                   f"(score {score:.3f})") if off > self.policy.tolerance else ""
+        warning = (
+            (f"warning: the maps place it at {_fmt(cand)}, {off:.2f} m from the pinned transform (score {score:.3f})")
+            if off > self.policy.tolerance
+            else ""
+        )
         if warning and not e.reason.startswith("warning"):
             log.warning("site %s: %s: %s", self.site, e.robot, warning)
         e.reason = warning
 
-    def _set(self, e: Entry, t: Transform2D, score: float | None, source: RegistrationSource, now: datetime | None) -> None:
+    def _set(
+        self, e: Entry, t: Transform2D, score: float | None, source: RegistrationSource, now: datetime | None
+    ) -> None:
         e.transform, e.score, e.source, e.since = t, score, source, now or utcnow()
         e.reason, e.pending = "", None
 
@@ -286,8 +302,15 @@ class SiteRegistry:
         if e.pending is not None and disagreement(e.pending[0], cand, e.extent) <= pol.tolerance:
             count = e.pending[1] + 1
         if count >= pol.confirmations:
-            log.warning("site %s: %s moves from %s to %s (score %.3f, was %.3f)", self.site, e.robot,
-                        _fmt(e.transform), _fmt(cand), score, current)
+            log.warning(
+                "site %s: %s moves from %s to %s (score %.3f, was %.3f)",
+                self.site,
+                e.robot,
+                _fmt(e.transform),
+                _fmt(cand),
+                score,
+                current,
+            )
             self._set(e, cand, score, RegistrationSource.MERGED, now)
             return
         e.pending = (cand, count)
@@ -300,9 +323,15 @@ class SiteRegistry:
         fleet, _, robot_id = robot.partition("/")
         registered = e.transform is not None
         return SiteRegistration(
-            site=self.site, robot_id=robot_id, fleet=fleet, map_id=e.map_id,
+            site=self.site,
+            robot_id=robot_id,
+            fleet=fleet,
+            map_id=e.map_id,
             status=RegistrationStatus.REGISTERED if registered else RegistrationStatus.UNREGISTERED,
-            transform=e.transform, score=e.score if registered else None, source=e.source, since=e.since,
+            transform=e.transform,
+            score=e.score if registered else None,
+            source=e.source,
+            since=e.since,
             reason=e.reason,
         )
 
@@ -318,11 +347,19 @@ class SiteRegistry:
         for name, e in sorted(self.entries.items()):
             if e.transform is None or e.source in (None, RegistrationSource.PINNED):
                 continue
-            robots[name] = {"map_id": e.map_id, "transform": e.transform.model_dump(), "score": e.score,
-                            "since": e.since.isoformat() if e.since else None,
-                            "reference": e.source == RegistrationSource.REFERENCE}
-        return {"version": STATE_VERSION, "site": self.site, "anchor": list(self.anchor) if self.anchor else None,
-                "robots": robots}
+            robots[name] = {
+                "map_id": e.map_id,
+                "transform": e.transform.model_dump(),
+                "score": e.score,
+                "since": e.since.isoformat() if e.since else None,
+                "reference": e.source == RegistrationSource.REFERENCE,
+            }
+        return {
+            "version": STATE_VERSION,
+            "site": self.site,
+            "anchor": list(self.anchor) if self.anchor else None,
+            "robots": robots,
+        }
 
     def load(self, doc: Mapping[str, Any]) -> int:
         """Restore a :meth:`dump`: transforms come back ``persisted`` (the reference stays the reference);
@@ -346,6 +383,8 @@ class SiteRegistry:
             e.score = item.get("score")
             e.since = datetime.fromisoformat(item["since"]) if item.get("since") else utcnow()
             e.source = RegistrationSource.REFERENCE if item.get("reference") else RegistrationSource.PERSISTED
-            e.reason = "" if e.source == RegistrationSource.REFERENCE else "restored from the state file; not yet confirmed"
+            e.reason = (
+                "" if e.source == RegistrationSource.REFERENCE else "restored from the state file; not yet confirmed"
+            )
             n += 1
         return n

@@ -56,8 +56,11 @@ class MappingRobot:
         local = np.array([apply(inv, float(x), float(y))[:2] for x, y in corners])
         lo, hi = local.min(axis=0), local.max(axis=0)
         self._size = (math.ceil((hi[0] - lo[0]) / b.resolution), math.ceil((hi[1] - lo[1]) / b.resolution))
-        self._canvas = GridMap(cells=np.zeros((self._size[1], self._size[0]), np.int8), resolution=b.resolution,
-                               origin=(float(lo[0]), float(lo[1]), 0.0))
+        self._canvas = GridMap(
+            cells=np.zeros((self._size[1], self._size[0]), np.int8),
+            resolution=b.resolution,
+            origin=(float(lo[0]), float(lo[1]), 0.0),
+        )
         # robot canvas pixel -> robot world -> site world -> building pixel
         full = np.linalg.inv(b.world_from_pixel()) @ _matrix(self.truth) @ self._canvas.world_from_pixel()
         self._warp = full[:2]
@@ -74,16 +77,23 @@ class MappingRobot:
         if len(new) == 0:
             return
         b = self.building
-        scan = cast_rays(b.cells, new, self.lidar.max_range_m / b.resolution, self.lidar.n_rays,
-                         self.lidar.ray_step_cells)
+        scan = cast_rays(
+            b.cells, new, self.lidar.max_range_m / b.resolution, self.lidar.n_rays, self.lidar.ray_step_cells
+        )
         known = scan != UNKNOWN
         self.seen[known] = scan[known]
 
     def grid(self) -> GridMap:
         """The robot's current map, in its own frame, cropped to what it has seen."""
         shifted = (self.seen.astype(np.int16) + 1).astype(np.uint8)  # unknown -> 0: the border fill is unknown
-        warped = cv2.warpAffine(shifted, self._warp, self._size, flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP,
-                                borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+        warped = cv2.warpAffine(
+            shifted,
+            self._warp,
+            self._size,
+            flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP,
+            borderMode=cv2.BORDER_CONSTANT,
+            borderValue=0,
+        )
         canvas = (warped.astype(np.int16) - 1).astype(np.int8)
         r0, c0, r1, c1 = known_bbox(canvas)
         r0, c0 = max(0, r0 - self.margin), max(0, c0 - self.margin)
@@ -91,8 +101,12 @@ class MappingRobot:
         ox, oy, _ = self._canvas.origin
         res = self.building.resolution
         bottom = canvas.shape[0] - r1
-        return GridMap(cells=np.ascontiguousarray(canvas[r0:r1, c0:c1]), resolution=res,
-                       origin=(ox + c0 * res, oy + bottom * res, 0.0), name=self.name)
+        return GridMap(
+            cells=np.ascontiguousarray(canvas[r0:r1, c0:c1]),
+            resolution=res,
+            origin=(ox + c0 * res, oy + bottom * res, 0.0),
+            name=self.name,
+        )
 
     def site_pose(self, i: int) -> tuple[float, float, float]:
         """The true pose (site frame) at route pose ``i``: position and direction of travel."""
@@ -119,8 +133,12 @@ class Site:
         return next(r for r in self.robots if r.name == name)
 
 
-def site_with_robots(names: list[str], seed: int = 7, size_m: tuple[float, float] = (24.0, 30.0),
-                     headings_deg: tuple[float, ...] = (0.0, 90.0, -35.0, 150.0, 60.0, -120.0)) -> Site:
+def site_with_robots(
+    names: list[str],
+    seed: int = 7,
+    size_m: tuple[float, float] = (24.0, 30.0),
+    headings_deg: tuple[float, ...] = (0.0, 90.0, -35.0, 150.0, 60.0, -120.0),
+) -> Site:
     """A warehouse and one robot per name, each exploring an overlapping vertical band of it."""
     building = warehouse(seed=seed, size_m=size_m, resolution=0.05, name="site")
     lidar = LidarConfig(max_range_m=6.0, n_rays=360)

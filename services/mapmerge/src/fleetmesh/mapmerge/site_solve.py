@@ -89,11 +89,13 @@ def _group(report: MergeReport, names: Sequence[str], problems: dict[str, str]) 
         w = p.world_transform
         assert w is not None
         if abs(w.scale - 1.0) > MAX_SCALE_ERROR:
-            problems[names[p.index]] = (f"not placed: the merge scales it by {w.scale:.3f}; its resolution does "
-                                        "not match the others'")
+            problems[names[p.index]] = (
+                f"not placed: the merge scales it by {w.scale:.3f}; its resolution does not match the others'"
+            )
             continue
-        group.links[names[p.index]] = Link(names[p.index], Transform2D(x=w.x, y=w.y, theta=w.yaw),
-                                           round(best.get(p.index, 0.0), 4))
+        group.links[names[p.index]] = Link(
+            names[p.index], Transform2D(x=w.x, y=w.y, theta=w.yaw), round(best.get(p.index, 0.0), 4)
+        )
     return group if len(group.links) >= 2 and group.reference in group.links else None
 
 
