@@ -8,7 +8,7 @@ import asyncio
 import contextlib
 import itertools
 from collections.abc import AsyncIterator, Awaitable, Callable
-from typing import Literal
+from typing import Any, Literal
 
 import pytest
 
@@ -178,7 +178,25 @@ async def test_back_to_back_polling_backs_off_after_each_failure(context: Connec
     poller.poll(Reachability(context.robot("r1"), NO_JITTER), fetch, 0.0)
     await poll_until(poller, lambda: len(calls) >= 7)
     assert calls[:7] == [0.0, 0.0, 0.0, 1.0, 3.0, 3.0, 3.0]  # after a success the delays start again
-    assert clock.sleeps[:6] == [0.0, 0.0, 1.0, 2.0, 0.0, 0.0]
+    assert [s for s in clock.sleeps if s > 0][:2] == [1.0, 2.0]  # back to back, no wait but the backoff's
+
+
+async def test_back_to_back_fetches_that_never_wait_do_not_starve_each_other(context: ConnectorContext) -> None:
+    """Two targets polled back to back whose fetches never suspend: both keep polling (the poller yields
+    to the loop now and then by itself), and so does the rest of the loop."""
+    poller = Poller()
+    counts = [0, 0]
+
+    def fetcher(i: int) -> Any:
+        async def fetch() -> None:
+            counts[i] += 1
+
+        return fetch
+
+    for i in (0, 1):
+        poller.poll(Reachability(context.robot(f"r{i}")), fetcher(i), 0.0)
+    await poll_until(poller, lambda: min(counts) >= 200)
+    assert min(counts) >= 200
 
 
 async def test_while_down_only_the_probe_tries_and_the_others_wait_for_it(context: ConnectorContext) -> None:

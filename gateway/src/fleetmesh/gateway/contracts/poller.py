@@ -43,6 +43,9 @@ __all__ = ["Fetch", "PollTarget", "Poller", "Reachability"]
 Fetch = Callable[[], Awaitable[object]]
 """One poll of a target: returns when the robot answered (what it returns is ignored), raises when not."""
 
+_EAGER = 16
+"""Back-to-back polls of a target between two yields of the poller's own."""
+
 
 class Reachability:
     """One polled robot across its targets: failures through its RobotHandle, one backoff while down."""
@@ -112,13 +115,18 @@ class PollTarget:
     async def poll_once(self) -> bool:
         """One fetch now, failures counted as for a scheduled one; True when it reached the robot."""
         self.attempts += 1
+        deadline = None
         try:
-            async with asyncio.timeout(self.timeout) as deadline:
+            if self.timeout is None:
                 await self.fetch()
+            else:
+                async with asyncio.timeout(self.timeout) as deadline:
+                    await self.fetch()
         except ConnectorError as exc:
             reason, category = str(exc), exc.category
         except TimeoutError as exc:
-            reason = f"no answer within {self.timeout:g} s" if deadline.expired() else str(exc) or "timed out"
+            expired = deadline is not None and deadline.expired()
+            reason = f"no answer within {self.timeout:g} s" if expired else str(exc) or "timed out"
             category = "timeout"
         except Exception as exc:  # a surprise stays this robot's failure: the other targets go on
             reason, category = f"unexpected {type(exc).__name__}: {exc}"[:300], "internal"
@@ -185,6 +193,7 @@ class Poller:
         if target.offset > 0:
             await sleep(target.offset)
         due = clock()
+        eager = 0
         while True:
             if reach.down and not target.probe:
                 await reach.wait_up()
@@ -208,4 +217,13 @@ class Poller:
                 retry = now + reach.backoff.next_delay()
                 if reach.down or retry > due:  # while down the schedule starts again from each probe
                     due = retry
-            await sleep(due - now)
+            if due > now:
+                await sleep(due - now)
+                eager = 0
+            else:
+                # back to back: a fetch's I/O yields to the loop already; a yield of our own (a whole
+                # loop turn) every _EAGER polls keeps one that never waits from starving the others
+                eager += 1
+                if eager >= _EAGER:
+                    await sleep(0)
+                    eager = 0
