@@ -19,6 +19,7 @@ import cv2
 import numpy as np
 import pytest
 
+from fleetmesh.mapmerge.features import Features
 from fleetmesh.mapmerge.grid import GridMap
 
 RES = 0.05
@@ -158,6 +159,21 @@ def three_robots(seed: int = 0) -> tuple[np.ndarray, list[np.ndarray]]:
     return canvas, parts
 
 
+def no_features() -> Features:
+    """What a detector returns on a map without distinctive corners."""
+    return Features(np.zeros((0, 2)), np.zeros((0, 61), np.uint8), cv2.NORM_HAMMING, 1.0, 0, 0)
+
+
+def sparse_room() -> np.ndarray:
+    """A walled room holding three boxes, placed without symmetry. 0 free, 100 wall."""
+    occ = np.zeros((180, 240), np.uint8)
+    cv2.rectangle(occ, (2, 2), (237, 177), 1, 3)
+    cv2.rectangle(occ, (40, 30), (60, 45), 1, -1)
+    cv2.rectangle(occ, (150, 100), (180, 110), 1, -1)
+    cv2.rectangle(occ, (90, 125), (100, 150), 1, -1)
+    return np.where(occ > 0, 100, 0).astype(np.int8)
+
+
 @pytest.fixture(scope="session")
 def synth() -> SimpleNamespace:
     """The generator functions, as one namespace."""
@@ -171,6 +187,8 @@ def synth() -> SimpleNamespace:
         three_robots=three_robots,
         View=View,
         RES=RES,
+        no_features=no_features,
+        sparse_room=sparse_room,
     )
 
 

@@ -5,6 +5,8 @@ walls at the known scale, and a symmetric floor found that way is still refused.
 
 from __future__ import annotations
 
+from types import SimpleNamespace
+
 import cv2
 import numpy as np
 
@@ -96,21 +98,6 @@ def test_equal_rooms_are_resolved_when_the_overlap_holds_what_differs() -> None:
     assert v.ok and v.contradictions <= v.support * 0.05
 
 
-def no_features() -> Features:
-    """What a detector returns on a map without distinctive corners."""
-    return Features(np.zeros((0, 2)), np.zeros((0, 61), np.uint8), cv2.NORM_HAMMING, 1.0, 0, 0)
-
-
-def sparse_room() -> np.ndarray:
-    """A walled room holding three boxes, placed without symmetry. 0 free, 100 wall."""
-    occ = np.zeros((180, 240), np.uint8)
-    cv2.rectangle(occ, (2, 2), (237, 177), 1, 3)
-    cv2.rectangle(occ, (40, 30), (60, 45), 1, -1)
-    cv2.rectangle(occ, (150, 100), (180, 110), 1, -1)
-    cv2.rectangle(occ, (90, 125), (100, 150), 1, -1)
-    return np.where(occ > 0, 100, 0).astype(np.int8)
-
-
 def turned(cells: np.ndarray, deg: float) -> tuple[np.ndarray, np.ndarray]:
     """``cells`` turned by ``deg`` into a larger canvas (unknown around), and the truth b -> a."""
     h, w = cells.shape
@@ -133,34 +120,34 @@ def error_px(m: np.ndarray, truth: np.ndarray, b: GridMap) -> float:
     return float(np.linalg.norm(apply(m, pts) - apply(truth, pts), axis=1).mean())
 
 
-def test_the_search_proposes_the_true_pose_of_a_turned_sparse_room() -> None:
-    a = GridMap(sparse_room(), 0.05)
-    cells, truth = turned(sparse_room(), 137.0)
+def test_the_search_proposes_the_true_pose_of_a_turned_sparse_room(synth: SimpleNamespace) -> None:
+    a = GridMap(synth.sparse_room(), 0.05)
+    cells, truth = turned(synth.sparse_room(), 137.0)
     b = GridMap(cells, 0.05)
     poses = correlative_hypotheses(a, b, 1.0)
     assert poses
     assert min(error_px(m, truth, b) for m in poses) < 6.0
 
 
-def test_a_pair_without_features_is_merged_by_the_search_at_a_known_scale() -> None:
-    a = GridMap(sparse_room(), 0.05)
-    cells, truth = turned(sparse_room(), 61.0)
+def test_a_pair_without_features_is_merged_by_the_search_at_a_known_scale(synth: SimpleNamespace) -> None:
+    a = GridMap(synth.sparse_room(), 0.05)
+    cells, truth = turned(synth.sparse_room(), 61.0)
     b = GridMap(cells, 0.05)
-    est = estimate_from_features(a, b, no_features(), no_features(), scale="auto")
+    est = estimate_from_features(a, b, synth.no_features(), synth.no_features(), scale="auto")
     assert est.accepted, est.reason
     assert "correlative search" in est.reason
     assert est.transform is not None and error_px(est.transform, truth, b) < 1.5
     # without a trusted scale there is nothing to search at: refused as before
-    free = estimate_from_features(a, b, no_features(), no_features(), scale="free")
+    free = estimate_from_features(a, b, synth.no_features(), synth.no_features(), scale="free")
     assert not free.accepted and free.reason.startswith("too few feature matches")
 
 
-def test_a_symmetric_floor_found_by_the_search_is_refused() -> None:
+def test_a_symmetric_floor_found_by_the_search_is_refused(synth: SimpleNamespace) -> None:
     floor = corridor(12)
     w = floor.shape[1]
     a = GridMap(floor[:, w // 4 : 3 * w // 4].copy(), 0.05)
     b = GridMap(rotate180(floor[:, w // 4 + 35 : 3 * w // 4 + 35]), 0.05)
-    est = estimate_from_features(a, b, no_features(), no_features(), scale="fixed")
+    est = estimate_from_features(a, b, synth.no_features(), synth.no_features(), scale="fixed")
     assert not est.accepted
     assert est.reason.startswith("ambiguous"), est.reason
 

@@ -3,12 +3,14 @@ scales around the wall-thickness ratio; a pose that verifies at two scales refus
 
 from __future__ import annotations
 
+from types import SimpleNamespace
+
 import cv2
 import numpy as np
 
 from fleetmesh.mapmerge import GridMap, estimate_pair
 from fleetmesh.mapmerge.evaluate import build_case, full_sweeps, synthetic_sources, transform_error
-from fleetmesh.mapmerge.features import Features, wall_thickness
+from fleetmesh.mapmerge.features import wall_thickness
 from fleetmesh.mapmerge.generate import LidarConfig
 from fleetmesh.mapmerge.match import apply, similarity_params
 from fleetmesh.mapmerge.pair import estimate_from_features
@@ -17,42 +19,29 @@ from fleetmesh.mapmerge.scales import SPREAD, scale_candidates, two_scales
 from fleetmesh.mapmerge.verify import verify_pair
 
 
-def no_features() -> Features:
-    """What a detector returns on a map without distinctive corners."""
-    return Features(np.zeros((0, 2)), np.zeros((0, 61), np.uint8), cv2.NORM_HAMMING, 1.0, 0, 0)
-
-
-def sparse_room() -> np.ndarray:
-    """A walled room holding three boxes, placed without symmetry. 0 free, 100 wall."""
-    occ = np.zeros((180, 240), np.uint8)
-    cv2.rectangle(occ, (2, 2), (237, 177), 1, 3)
-    cv2.rectangle(occ, (40, 30), (60, 45), 1, -1)
-    cv2.rectangle(occ, (150, 100), (180, 110), 1, -1)
-    cv2.rectangle(occ, (90, 125), (100, 150), 1, -1)
-    return np.where(occ > 0, 100, 0).astype(np.int8)
-
-
 def enlarged(cells: np.ndarray, k: float) -> np.ndarray:
     h, w = cells.shape
     out = cv2.resize(cells.view(np.uint8), (round(w * k), round(h * k)), interpolation=cv2.INTER_NEAREST)
     return np.ascontiguousarray(out.view(np.int8))
 
 
-def test_the_candidates_bracket_the_scale_of_an_enlarged_map() -> None:
-    a = GridMap(sparse_room(), 0.05)
+def test_the_candidates_bracket_the_scale_of_an_enlarged_map(synth: SimpleNamespace) -> None:
+    a = GridMap(synth.sparse_room(), 0.05)
     for k in (2.0, 4.0, 5.0):
-        b = GridMap(enlarged(sparse_room(), k), 0.05)
+        b = GridMap(enlarged(synth.sparse_room(), k), 0.05)
         cands = scale_candidates(wall_thickness(a), wall_thickness(b))
         assert abs(np.log(cands[0] * k)) < np.log(SPREAD), (k, cands)  # the prior first
         assert min(abs(np.log(c * k)) for c in cands) < np.log(1.06), (k, cands)
 
 
-def test_a_room_enlarged_4x_without_features_is_merged_by_the_search_at_a_candidate_scale() -> None:
-    a = GridMap(sparse_room(), 0.05)
-    b = GridMap(enlarged(sparse_room(), 4.0), 0.05)
+def test_a_room_enlarged_4x_without_features_is_merged_by_the_search_at_a_candidate_scale(
+    synth: SimpleNamespace,
+) -> None:
+    a = GridMap(synth.sparse_room(), 0.05)
+    b = GridMap(enlarged(synth.sparse_room(), 4.0), 0.05)
     truth = np.array([[0.25, 0.0, -0.375], [0.0, 0.25, -0.375]])  # b px centres -> a px centres
     cands = scale_candidates(wall_thickness(a), wall_thickness(b))
-    est = estimate_from_features(a, b, no_features(), no_features(), scale="free", search_scales=cands)
+    est = estimate_from_features(a, b, synth.no_features(), synth.no_features(), scale="free", search_scales=cands)
     assert est.accepted, est.reason
     assert "candidate scale" in est.reason
     assert est.transform is not None
@@ -89,13 +78,15 @@ def nested_corners(side: int, first: int) -> np.ndarray:
     return cells
 
 
-def test_a_pair_whose_walls_fit_at_two_scales_is_refused() -> None:
+def test_a_pair_whose_walls_fit_at_two_scales_is_refused(synth: SimpleNamespace) -> None:
     a = GridMap(nested_corners(240, 0), 0.05)
     b = GridMap(nested_corners(110, 1), 0.05)
     for s in (1.0, NEST):  # b fits a at both scales (about the top left corner of the pixels)
         v = verify_pair(a, b, np.array([[s, 0.0, 0.5 * s - 0.5], [0.0, s, 0.5 * s - 0.5]]))
         assert v.ok and (v.acceptance or 0.0) > 0.99, v
-    est = estimate_from_features(a, b, no_features(), no_features(), scale="free", search_scales=(1.0, NEST))
+    est = estimate_from_features(
+        a, b, synth.no_features(), synth.no_features(), scale="free", search_scales=(1.0, NEST)
+    )
     assert not est.accepted
     assert est.reason.startswith("ambiguous") and "two scales" in est.reason, est.reason
 
