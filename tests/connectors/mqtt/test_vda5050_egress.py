@@ -75,6 +75,16 @@ def instant(actions: list[dict[str, Any]], version: str, n: int, key: str = "act
     return {**header(n, version), key: [{"blockingType": "HARD", **a} for a in actions]}
 
 
+def init_at_origin(last_node_id: str) -> dict[str, Any]:
+    """The instant action ``init``: initPosition to (0, 0, 0) on map ``hall`` at ``last_node_id``."""
+    params = {"x": 0.0, "y": 0.0, "theta": 0.0, "mapId": "hall", "lastNodeId": last_node_id}
+    return {
+        "actionId": "init",
+        "actionType": "initPosition",
+        "actionParameters": [{"key": k, "value": v} for k, v in params.items()],
+    }
+
+
 class AGVView:
     """What a master control sees of sim-0: the egress's messages, decoded."""
 
@@ -124,19 +134,7 @@ async def test_sim_robot_as_agv_drives_orders_node_by_node(
         publisher.publish(
             f"{BASE}/instantActions",
             instant(
-                [
-                    {
-                        "actionId": "init",
-                        "actionType": "initPosition",
-                        "actionParameters": [
-                            {"key": "x", "value": 0.0},
-                            {"key": "y", "value": 0.0},
-                            {"key": "theta", "value": 0.0},
-                            {"key": "mapId", "value": "hall"},
-                            {"key": "lastNodeId", "value": "n0"},
-                        ],
-                    }
-                ],
+                [init_at_origin("n0")],
                 version,
                 0,
                 key="instantActions",
@@ -437,19 +435,7 @@ async def test_site_frame_positions_and_orders(broker: Any, publisher: Any, vda_
         publisher.publish(
             f"{BASE}/instantActions",
             instant(
-                [
-                    {
-                        "actionId": "init",
-                        "actionType": "initPosition",
-                        "actionParameters": [
-                            {"key": "x", "value": 0.0},
-                            {"key": "y", "value": 0.0},
-                            {"key": "theta", "value": 0.0},
-                            {"key": "mapId", "value": "hall"},
-                            {"key": "lastNodeId", "value": "start"},
-                        ],
-                    }
-                ],
+                [init_at_origin("start")],
                 "2.0.0",
                 1,
             ),
