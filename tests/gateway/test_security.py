@@ -26,7 +26,7 @@ from fleetmesh.gateway.config import ConfigError, load_config
 from fleetmesh.gateway.contracts.plugins import registry
 from fleetmesh.gateway.engine.runtime import Gateway
 from fleetmesh.gateway.engine.sim import SimConnector
-from fleetmesh.gateway.testing import consumer_bus, free_port, running_gateway, wait_until
+from fleetmesh.gateway.testing import Cert, consumer_bus, free_port, make_pki, running_gateway, wait_until
 from fleetmesh.schemas import Command, CommandReply, CommandStatus, Pause, Resume
 
 SECURE = "examples/configs/secure.yaml"
@@ -382,64 +382,8 @@ async def test_a_default_gateway_listens_on_loopback_only_and_does_not_scout() -
 # ---------------------------------------------------------------------- promise: TLS with client certificates
 
 
-def _certificates(folder: Path, *names: str) -> None:
-    """A CA (ca.pem) and, signed by it, a certificate <name>.pem/.key per name (CN=name, SAN localhost), with
-    the real openssl; plus a rogue CA's certificate rogue.pem/.key."""
-
-    def run(*args: str) -> None:
-        subprocess.run(["openssl", *args], cwd=folder, check=True, capture_output=True, timeout=60)
-
-    for ca in ("ca", "rogue-ca"):
-        run(
-            "req",
-            "-x509",
-            "-newkey",
-            "rsa:2048",
-            "-nodes",
-            "-keyout",
-            f"{ca}.key",
-            "-out",
-            f"{ca}.pem",
-            "-days",
-            "2",
-            "-subj",
-            f"/CN={ca}",
-        )
-    for name, ca in [*((n, "ca") for n in names), ("rogue", "rogue-ca")]:
-        (folder / f"{name}.ext").write_text("subjectAltName=DNS:localhost\nbasicConstraints=CA:FALSE\n")
-        run(
-            "req",
-            "-newkey",
-            "rsa:2048",
-            "-nodes",
-            "-keyout",
-            f"{name}.key",
-            "-out",
-            f"{name}.csr",
-            "-subj",
-            f"/CN={name}",
-        )
-        run(
-            "x509",
-            "-req",
-            "-in",
-            f"{name}.csr",
-            "-CA",
-            f"{ca}.pem",
-            "-CAkey",
-            f"{ca}.key",
-            "-CAcreateserial",
-            "-out",
-            f"{name}.pem",
-            "-days",
-            "2",
-            "-extfile",
-            f"{name}.ext",
-        )
-
-
 async def test_tls_with_client_certificates_and_their_common_names_in_the_acl(tmp_path: Path) -> None:
-    _certificates(tmp_path, "gateway", "fm", "dash")
+    make_pki(tmp_path, "gateway", "fm", "dash", Cert("rogue", issuer="rogue-ca"))
     port = free_port()
     config = f"""
         bus:

@@ -6,7 +6,6 @@ import asyncio
 import contextlib
 import getpass
 import json
-import shutil
 import socket
 import ssl
 import subprocess
@@ -23,79 +22,33 @@ from fleetmesh.connectors.mqtt.address import parse_broker_url
 from fleetmesh.connectors.mqtt.broker import mosquitto_path
 from fleetmesh.connectors.mqtt.client import ClientSettings, Incoming, MQTTClient
 from fleetmesh.connectors.mqtt.config import TLSConfig
-from fleetmesh.gateway.testing import consumer_bus, free_port, running_gateway, wait_until
+from fleetmesh.gateway.testing import Cert, consumer_bus, free_port, make_pki, running_gateway, wait_until
+
+PKI_CERTS = (
+    "server",
+    "client",
+    Cert("rogue", issuer="rogue-ca"),
+    Cert("expired", valid="expired"),
+    Cert("future", valid="future"),
+    Cert("elsewhere", san="DNS:elsewhere.test"),
+)
+"""The broker's certificates (``server``, and the bad ones a client must refuse) and the client's."""
 
 
-def openssl(*args: str, cwd: Path) -> None:
-    subprocess.run(["openssl", *args], cwd=cwd, check=True, capture_output=True)
-
-
-def make_pki(d: Path) -> None:
-    """A CA, a server certificate for 127.0.0.1 and a client certificate, all signed by the CA."""
-    openssl(
-        "req",
-        "-x509",
-        "-newkey",
-        "rsa:2048",
-        "-nodes",
-        "-days",
-        "2",
-        "-subj",
-        "/CN=test-ca",
-        "-keyout",
-        "ca.key",
-        "-out",
-        "ca.crt",
-        cwd=d,
-    )
-    (d / "san.ext").write_text("subjectAltName=IP:127.0.0.1,DNS:localhost\n")
-    for name in ("server", "client"):
-        openssl(
-            "req",
-            "-newkey",
-            "rsa:2048",
-            "-nodes",
-            "-subj",
-            f"/CN={name}",
-            "-keyout",
-            f"{name}.key",
-            "-out",
-            f"{name}.csr",
-            cwd=d,
-        )
-        openssl(
-            "x509",
-            "-req",
-            "-in",
-            f"{name}.csr",
-            "-CA",
-            "ca.crt",
-            "-CAkey",
-            "ca.key",
-            "-CAcreateserial",
-            "-days",
-            "2",
-            "-extfile",
-            "san.ext",
-            "-out",
-            f"{name}.crt",
-            cwd=d,
-        )
-
-
-@pytest.fixture
-def tls_broker(tmp_path: Path) -> Iterator[tuple[int, Path]]:
+@contextlib.contextmanager
+def tls_mosquitto(pki: Path, server_cert: str = "server") -> Iterator[int]:
+    """Mosquitto on a free port with ``server_cert`` of :func:`make_pki`'s PKI, requiring client certificates
+    of its CA; yields the port."""
     binary = mosquitto_path()
-    if binary is None or shutil.which("openssl") is None:
-        pytest.skip("needs mosquitto and openssl")
-    make_pki(tmp_path)
+    if binary is None:
+        pytest.fail("mosquitto is not installed: ./run test installs it as root (apt-get install mosquitto)")
     port = free_port()
-    conf = tmp_path / "mosquitto.conf"
-    # run as ourselves: as root, mosquitto would switch to the mosquitto user, who cannot read tmp_path
+    conf = pki / f"mosquitto-{port}.conf"
+    # run as ourselves: as root, mosquitto would switch to the mosquitto user, who cannot read the PKI's folder
     conf.write_text(
         f"listener {port} 127.0.0.1\nallow_anonymous true\npersistence false\nuser {getpass.getuser()}\n"
-        f"cafile {tmp_path / 'ca.crt'}\ncertfile {tmp_path / 'server.crt'}\n"
-        f"keyfile {tmp_path / 'server.key'}\nrequire_certificate true\n"
+        f"cafile {pki / 'ca.pem'}\ncertfile {pki / f'{server_cert}.pem'}\n"
+        f"keyfile {pki / f'{server_cert}.key'}\nrequire_certificate true\n"
     )
     proc = subprocess.Popen([binary, "-c", str(conf)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
@@ -108,18 +61,29 @@ def tls_broker(tmp_path: Path) -> Iterator[tuple[int, Path]]:
                 if time.monotonic() > deadline:
                     raise
                 time.sleep(0.05)
-        yield port, tmp_path
+        yield port
     finally:
         proc.terminate()
         proc.wait(5)
+
+
+@pytest.fixture(scope="module")
+def pki(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return make_pki(tmp_path_factory.mktemp("pki"), *PKI_CERTS)
+
+
+@pytest.fixture
+def tls_broker(pki: Path) -> Iterator[tuple[int, Path]]:
+    with tls_mosquitto(pki) as port:
+        yield port, pki
 
 
 def tls_publisher(port: int, pki: Path) -> paho.Client:
     """A paho client on the TLS broker with the client certificate, its network loop running."""
     pub = paho.Client(CallbackAPIVersion.VERSION2)
     pub.tls_set(
-        ca_certs=str(pki / "ca.crt"),
-        certfile=str(pki / "client.crt"),
+        ca_certs=str(pki / "ca.pem"),
+        certfile=str(pki / "client.pem"),
         keyfile=str(pki / "client.key"),
         cert_reqs=ssl.CERT_REQUIRED,
     )
@@ -128,15 +92,16 @@ def tls_publisher(port: int, pki: Path) -> paho.Client:
     return pub
 
 
-def config(port: int, pki: Path, name: str, client_cert: bool) -> str:
-    cert = f"cert_file: {pki / 'client.crt'}, key_file: {pki / 'client.key'}, " if client_cert else ""
+def config(port: int, pki: Path, name: str, client_cert: str | None, verify_hostname: bool = True) -> str:
+    """A gateway with an MQTT connector ``name`` on the TLS broker, presenting ``client_cert`` (if any)."""
+    cert = f"cert_file: {pki / f'{client_cert}.pem'}, key_file: {pki / f'{client_cert}.key'}, " if client_cert else ""
     return f"""
     connectors:
       - type: mqtt
         name: {name}
         fleet: secure
         broker: mqtts://127.0.0.1:{port}
-        tls: {{ca_file: {pki / "ca.crt"}, {cert}verify_hostname: true}}
+        tls: {{ca_file: {pki / "ca.pem"}, {cert}verify_hostname: {str(verify_hostname).lower()}}}
         backoff: {{initial: 0.1, maximum: 0.3}}
         subscriptions:
           - topic: s/+/t
@@ -149,7 +114,7 @@ async def test_mqtts_with_a_client_certificate(tls_broker: tuple[int, Path], rec
     port, pki = tls_broker
     pub = tls_publisher(port, pki)
     try:
-        async with running_gateway(config(port, pki, "tls", True)) as gw, consumer_bus(gw) as bus:
+        async with running_gateway(config(port, pki, "tls", "client")) as gw, consumer_bus(gw) as bus:
             seen = record(bus, "fleetmesh/robot/secure/s1/telemetry/t")
             client = gw.contexts["tls"].connector.client  # type: ignore[attr-defined]
             await wait_until(lambda: client is not None and client.connected, timeout=10, message="TLS connect")
@@ -166,7 +131,7 @@ async def test_mqtts_with_a_client_certificate(tls_broker: tuple[int, Path], rec
 
 async def test_a_refused_handshake_is_retried_and_reported(tls_broker: tuple[int, Path]) -> None:
     port, pki = tls_broker
-    async with running_gateway(config(port, pki, "nocert", False)) as gw:
+    async with running_gateway(config(port, pki, "nocert", None)) as gw:
         counters = gw.stats.connector("nocert")
         # TLS 1.3: the broker checks the client certificate after the handshake, then hangs up
         await wait_until(
@@ -180,11 +145,56 @@ async def test_a_refused_handshake_is_retried_and_reported(tls_broker: tuple[int
         assert counters.restarts == 0
 
 
+async def test_a_client_certificate_of_another_ca_is_refused(tls_broker: tuple[int, Path]) -> None:
+    port, pki = tls_broker
+    async with running_gateway(config(port, pki, "rogue", "rogue")) as gw:
+        counters = gw.stats.connector("rogue")
+        await wait_until(
+            lambda: counters.last_error and "before CONNACK" in counters.last_error,
+            timeout=10,
+            message="the refused connection reported",
+        )
+        assert not gw.contexts["rogue"].connector.client.connected  # type: ignore[attr-defined]
+
+
+@pytest.mark.parametrize(
+    ("server_cert", "verify_hostname", "error"),
+    [
+        ("rogue", True, "unable to get local issuer certificate"),
+        ("expired", True, "certificate has expired"),
+        ("future", True, "certificate is not yet valid"),
+        ("elsewhere", True, "IP address mismatch"),
+        ("expired", False, "certificate has expired"),  # verify_hostname: false checks everything else still
+    ],
+)
+async def test_a_broker_certificate_that_must_not_be_trusted_is_refused(
+    pki: Path, server_cert: str, verify_hostname: bool, error: str
+) -> None:
+    with tls_mosquitto(pki, server_cert) as port:
+        async with running_gateway(config(port, pki, "bad", "client", verify_hostname)) as gw:
+            counters = gw.stats.connector("bad")
+            await wait_until(
+                lambda: counters.last_error and error in counters.last_error,
+                timeout=10,
+                message=f"the {server_cert} certificate refused",
+            )
+            assert "CERTIFICATE_VERIFY_FAILED" in counters.last_error
+            assert not gw.contexts["bad"].connector.client.connected  # type: ignore[attr-defined]
+
+
+async def test_verify_hostname_false_takes_a_broker_certificate_for_another_host(pki: Path) -> None:
+    with tls_mosquitto(pki, "elsewhere") as port:
+        async with running_gateway(config(port, pki, "lax", "client", verify_hostname=False)) as gw:
+            connector: Any = gw.contexts["lax"].connector
+            await wait_until(lambda: connector.client and connector.client.connected, timeout=10, message="connect")
+            assert gw.stats.connector("lax").last_error is None
+
+
 async def test_a_burst_and_large_messages_over_tls_arrive_whole_and_in_order(tls_broker: tuple[int, Path]) -> None:
     """TLS hands the reader records of up to 16 KiB and keeps decrypted bytes of its own: every
     message of a burst, small and large, QoS 0 and 1, still arrives whole and in order."""
     port, pki = tls_broker
-    tls = TLSConfig(ca_file=pki / "ca.crt", cert_file=pki / "client.crt", key_file=pki / "client.key")
+    tls = TLSConfig(ca_file=pki / "ca.pem", cert_file=pki / "client.pem", key_file=pki / "client.key")
     got: list[Incoming] = []
     client = MQTTClient(ClientSettings(parse_broker_url(f"mqtts://127.0.0.1:{port}"), "tls-burst", tls=tls), got.extend)
     client.subscribe("b/#", 1)

@@ -16,7 +16,7 @@ from typing import Any
 import pytest
 import yaml
 
-from fleetmesh.gateway.testing import free_port
+from fleetmesh.gateway.testing import Cert, free_port, make_pki
 
 REPO = Path(__file__).resolve().parents[3]
 SIMULATOR = REPO / "examples" / "robots" / "rest_robot.py"
@@ -192,84 +192,11 @@ def raw_http() -> Any:
     return raw_exchange
 
 
-def _openssl(d: Path, *args: str) -> None:
-    subprocess.run(["openssl", *args], cwd=d, check=True, capture_output=True)
-
-
 @pytest.fixture
 def pki(tmp_path: Path) -> Path:
-    """A folder with a CA (ca.crt), a server and a client certificate it signed for 127.0.0.1, and a
-    self-signed certificate nobody trusts (self.crt); each with its .key."""
-    d = tmp_path / "pki"
-    d.mkdir()
-    _openssl(
-        d,
-        "req",
-        "-x509",
-        "-newkey",
-        "rsa:2048",
-        "-nodes",
-        "-days",
-        "2",
-        "-subj",
-        "/CN=fleetmesh-test-ca",
-        "-keyout",
-        "ca.key",
-        "-out",
-        "ca.crt",
-    )
-    (d / "san.ext").write_text("subjectAltName=IP:127.0.0.1,DNS:localhost\n")
-    for name in ("server", "client"):
-        _openssl(
-            d,
-            "req",
-            "-newkey",
-            "rsa:2048",
-            "-nodes",
-            "-subj",
-            f"/CN={name}",
-            "-keyout",
-            f"{name}.key",
-            "-out",
-            f"{name}.csr",
-        )
-        _openssl(
-            d,
-            "x509",
-            "-req",
-            "-in",
-            f"{name}.csr",
-            "-CA",
-            "ca.crt",
-            "-CAkey",
-            "ca.key",
-            "-CAcreateserial",
-            "-days",
-            "2",
-            "-extfile",
-            "san.ext",
-            "-out",
-            f"{name}.crt",
-        )
-    _openssl(
-        d,
-        "req",
-        "-x509",
-        "-newkey",
-        "rsa:2048",
-        "-nodes",
-        "-days",
-        "2",
-        "-subj",
-        "/CN=127.0.0.1",
-        "-addext",
-        "subjectAltName=IP:127.0.0.1",
-        "-keyout",
-        "self.key",
-        "-out",
-        "self.crt",
-    )
-    return d
+    """A folder with a CA (ca.pem), a server and a client certificate it signed for 127.0.0.1, and a
+    self-signed certificate nobody trusts (self.pem); each with its .key (:func:`make_pki`)."""
+    return make_pki(tmp_path / "pki", "server", "client", Cert("self", issuer="self"))
 
 
 def _hypothesis_profiles() -> None:

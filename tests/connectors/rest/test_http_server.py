@@ -82,8 +82,8 @@ async def test_limits_and_errors_are_answers_and_the_server_goes_on(server, raw_
 
 
 async def test_tls_with_client_certificates(pki: Path):
-    ctx = ssl.create_default_context(ssl.Purpose.CLIENT_AUTH, cafile=str(pki / "ca.crt"))
-    ctx.load_cert_chain(pki / "server.crt", pki / "server.key")
+    ctx = ssl.create_default_context(ssl.Purpose.CLIENT_AUTH, cafile=str(pki / "ca.pem"))
+    ctx.load_cert_chain(pki / "server.pem", pki / "server.key")
     ctx.verify_mode = ssl.CERT_REQUIRED
     s = HttpServer(_echo, ssl=ctx, name="tls")
     port = await s.start()
@@ -92,20 +92,20 @@ async def test_tls_with_client_certificates(pki: Path):
         r = await asyncio.to_thread(
             requests.get,
             url,
-            verify=str(pki / "ca.crt"),
-            cert=(str(pki / "client.crt"), str(pki / "client.key")),
+            verify=str(pki / "ca.pem"),
+            cert=(str(pki / "client.pem"), str(pki / "client.key")),
             timeout=5,
         )
         assert r.status_code == 200 and r.json()["client"] == "client"
         with pytest.raises(requests.exceptions.RequestException):  # no client certificate: no session
-            await asyncio.to_thread(requests.get, url, verify=str(pki / "ca.crt"), timeout=5)
+            await asyncio.to_thread(requests.get, url, verify=str(pki / "ca.pem"), timeout=5)
         with pytest.raises(requests.exceptions.SSLError):  # the client does not trust a self-signed server
             await asyncio.to_thread(requests.get, url, timeout=5)
         r = await asyncio.to_thread(
             requests.get,
             url,
-            verify=str(pki / "ca.crt"),
-            cert=(str(pki / "client.crt"), str(pki / "client.key")),
+            verify=str(pki / "ca.pem"),
+            cert=(str(pki / "client.pem"), str(pki / "client.key")),
             timeout=5,
         )
         assert r.status_code == 200  # failed handshakes cost the server nothing

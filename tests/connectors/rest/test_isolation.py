@@ -66,7 +66,7 @@ def broken(pki: Path) -> Iterator[dict[str, str]]:
     plain = _serve(ThreadingHTTPServer(("127.0.0.1", 0), Misbehaving))
     tls = ThreadingHTTPServer(("127.0.0.1", 0), Misbehaving)
     ctx = ssl.SSLContext(ssl.PROTOCOL_TLS_SERVER)
-    ctx.load_cert_chain(pki / "self.crt", pki / "self.key")
+    ctx.load_cert_chain(pki / "self.pem", pki / "self.key")
     tls.socket = ctx.wrap_socket(tls.socket, server_side=True)
     _serve(tls)
     frozen = socket.socket()  # accepts (in the kernel) and never answers

@@ -163,7 +163,7 @@ async def test_push_over_https_with_robot_certificates(example, monkeypatch, pki
     """With push.tls and a client_ca, only robots presenting a certificate the CA signed get to push."""
     monkeypatch.setenv("PUSH_TOKEN", TOKEN)
     port = free_port()
-    tls = {"cert": str(pki / "server.crt"), "key": str(pki / "server.key"), "client_ca": str(pki / "ca.crt")}
+    tls = {"cert": str(pki / "server.pem"), "key": str(pki / "server.key"), "client_ca": str(pki / "ca.pem")}
     good = {"position": {"x": 1, "y": 2, "orientation": 0}, "battery_percentage": 50, "state_id": 3}
     url = f"https://127.0.0.1:{port}/push/mir-1"
     auth = {"Authorization": f"Bearer {TOKEN}"}
@@ -174,12 +174,12 @@ async def test_push_over_https_with_robot_certificates(example, monkeypatch, pki
             url,
             json=good,
             headers=auth,
-            verify=str(pki / "ca.crt"),
-            cert=(str(pki / "client.crt"), str(pki / "client.key")),
+            verify=str(pki / "ca.pem"),
+            cert=(str(pki / "client.pem"), str(pki / "client.key")),
         )
         assert r.status_code == 204
         try:
-            await _call(requests.post, url, json=good, headers=auth, verify=str(pki / "ca.crt"))
+            await _call(requests.post, url, json=good, headers=auth, verify=str(pki / "ca.pem"))
             refused = False
         except requests.RequestException:  # no certificate: no TLS session, no push
             refused = True

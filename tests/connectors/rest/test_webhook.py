@@ -128,7 +128,7 @@ async def test_a_frozen_platform_does_not_hold_the_default_executor(tmp_path):
 async def test_commands_over_https_with_a_platform_certificate(tmp_path, platform, pki, monkeypatch):
     monkeypatch.setenv("DASH_TOKEN", "tok")
     cmd_port = free_port()
-    tls = {"cert": str(pki / "server.crt"), "key": str(pki / "server.key"), "client_ca": str(pki / "ca.crt")}
+    tls = {"cert": str(pki / "server.pem"), "key": str(pki / "server.key"), "client_ca": str(pki / "ca.pem")}
     command = json.dumps({"id": "c1", "fleet": "a", "robot_id": "sim-0", "action": {"type": "pause"}})
     url = f"https://127.0.0.1:{cmd_port}/commands"
     async with running_gateway(webhook_yaml(tmp_path, platform.url, listen=cmd_port, listen_tls=tls)):
@@ -137,8 +137,8 @@ async def test_commands_over_https_with_a_platform_certificate(tmp_path, platfor
             url,
             data=command,
             timeout=5,
-            verify=str(pki / "ca.crt"),
-            cert=(str(pki / "client.crt"), str(pki / "client.key")),
+            verify=str(pki / "ca.pem"),
+            cert=(str(pki / "client.pem"), str(pki / "client.key")),
             headers={"Authorization": "Bearer tok"},
         )
         assert r.status_code == 200 and r.json()["status"] == "succeeded"
@@ -148,6 +148,6 @@ async def test_commands_over_https_with_a_platform_certificate(tmp_path, platfor
                 url,
                 data=command,
                 timeout=5,
-                verify=str(pki / "ca.crt"),
+                verify=str(pki / "ca.pem"),
                 headers={"Authorization": "Bearer tok"},
             )

@@ -23,9 +23,10 @@ import textwrap
 import threading
 import time
 from collections.abc import AsyncIterator, Awaitable, Callable
+from dataclasses import dataclass
 from pathlib import Path
 from types import ModuleType
-from typing import Any, TypeVar
+from typing import Any, Literal, TypeVar
 
 from fleetmesh.gateway.config import load_config
 from fleetmesh.gateway.configmodels import BusConfig
@@ -37,6 +38,7 @@ from fleetmesh.gateway.infra.bus import Bus
 
 __all__ = [
     "FAULTS",
+    "Cert",
     "GatewayThread",
     "LoopThread",
     "PeerProcess",
@@ -382,62 +384,87 @@ async def fault(
         raise ValueError(f"unknown fault {kind!r} (one of {', '.join(FAULTS)})")
 
 
-def make_pki(folder: Path) -> Path:
-    """A test PKI made by openssl in ``folder``: ``ca.pem`` (and its key), ``server.pem``/``server.key`` for
-    127.0.0.1, ``client.pem``/``client.key`` for client authentication. Returns ``folder``."""
+# ---------------------------------------------------------------------- a test PKI
 
-    def run(*args: str) -> None:
-        subprocess.run(["openssl", *args], cwd=folder, check=True, capture_output=True)
+_VALIDITY = {"now": (-1 / 24, 2), "expired": (-3, -1), "future": (1, 3)}
+"""(first, last) day of each validity of a :class:`Cert`, relative to now."""
 
-    run(
-        "req",
-        "-x509",
-        "-newkey",
-        "rsa:2048",
-        "-nodes",
-        "-keyout",
-        "ca.key",
-        "-out",
-        "ca.pem",
-        "-days",
-        "2",
-        "-subj",
-        "/CN=fleetmesh test CA",
-    )
-    for name, ext in (
-        ("server", "subjectAltName=IP:127.0.0.1\nextendedKeyUsage=serverAuth"),
-        ("client", "extendedKeyUsage=clientAuth"),
-    ):
-        (folder / f"{name}.ext").write_text(ext + "\n")
-        run(
-            "req",
-            "-newkey",
-            "rsa:2048",
-            "-nodes",
-            "-keyout",
-            f"{name}.key",
-            "-out",
-            f"{name}.csr",
-            "-subj",
-            f"/CN={name}",
+
+@dataclass(frozen=True)
+class Cert:
+    """One end-entity certificate of :func:`make_pki`: ``<name>.pem`` and its key ``<name>.key``, subject
+    ``CN=<name>``, no CA, good for servers and clients alike."""
+
+    name: str
+    issuer: str = "ca"
+    """``ca`` (the PKI's CA, ``ca.pem``), ``rogue-ca`` (a second CA nobody is told to trust, ``rogue-ca.pem``,
+    made when a certificate names it) or ``self`` (self-signed)."""
+    san: str = "IP:127.0.0.1,DNS:localhost"
+    """Its subjectAltName (openssl syntax); empty for none, so that no host name matches it."""
+    valid: Literal["now", "expired", "future"] = "now"
+    """``now`` (from an hour ago for two days), ``expired`` (until yesterday) or ``future`` (from tomorrow on):
+    TLS peers refuse the last two."""
+
+
+_CA_CONFIG = """\
+[ca]
+default_ca = test
+[test]
+database = {state}/index.txt
+serial = {state}/serial
+new_certs_dir = {state}
+default_md = sha256
+policy = anything
+unique_subject = no
+[anything]
+commonName = supplied
+"""
+
+
+def _openssl(folder: Path, *args: str) -> None:
+    subprocess.run(["openssl", *args], cwd=folder, check=True, capture_output=True, timeout=60)
+
+
+def _dates(valid: str) -> list[str]:
+    """``-startdate``, ``-enddate`` and their values for ``openssl ca``, for a certificate valid ``valid``."""
+    if valid not in _VALIDITY:
+        raise ValueError(f"unknown validity {valid!r} (one of {', '.join(_VALIDITY)})")
+    first, last = _VALIDITY[valid]
+    stamp = [time.strftime("%Y%m%d%H%M%SZ", time.gmtime(time.time() + d * 86_400)) for d in (first, last)]
+    return ["-startdate", stamp[0], "-enddate", stamp[1]]
+
+
+def make_pki(folder: Path, *certs: str | Cert) -> Path:
+    """A test PKI made by the real openssl in ``folder`` (returned): a CA (``ca.pem``, ``ca.key``) and the
+    ``certs`` (a name stands for a default :class:`Cert`: signed by the CA, for 127.0.0.1 and localhost,
+    valid now), by default ``server`` and ``client``. ECDSA P-256 keys (quick to make).
+
+    ``make_pki(d, "server", "client", Cert("rogue", issuer="rogue-ca"), Cert("old", valid="expired"))``
+    """
+    wanted = [c if isinstance(c, Cert) else Cert(c) for c in certs or ("server", "client")]
+    for cert in wanted:
+        if cert.issuer not in ("ca", "rogue-ca", "self"):
+            raise ValueError(f"unknown issuer {cert.issuer!r} of {cert.name!r} (ca, rogue-ca or self)")
+    state = folder / ".openssl-ca"  # openssl ca's database, serial and requests
+    state.mkdir(parents=True, exist_ok=True)
+    (state / "index.txt").write_text("")
+    (state / "serial").write_text("1000\n")
+    (state / "ca.cnf").write_text(_CA_CONFIG.format(state=state))
+    key = ["-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:P-256", "-nodes"]
+    for ca in ["ca", *(["rogue-ca"] if any(c.issuer == "rogue-ca" for c in wanted) else [])]:
+        subject = f"/CN=fleetmesh test {ca}"
+        _openssl(
+            folder, "req", "-x509", *key, "-keyout", f"{ca}.key", "-out", f"{ca}.pem", "-days", "2", "-subj", subject
         )
-        run(
-            "x509",
-            "-req",
-            "-in",
-            f"{name}.csr",
-            "-CA",
-            "ca.pem",
-            "-CAkey",
-            "ca.key",
-            "-CAcreateserial",
-            "-out",
-            f"{name}.pem",
-            "-days",
-            "2",
-            "-extfile",
-            f"{name}.ext",
-        )
+    for cert in wanted:
+        ext, csr = state / f"{cert.name}.ext", state / f"{cert.name}.csr"
+        ext.write_text("basicConstraints=CA:FALSE\n" + (f"subjectAltName={cert.san}\n" if cert.san else ""))
+        _openssl(folder, "req", *key, "-keyout", f"{cert.name}.key", "-out", str(csr), "-subj", f"/CN={cert.name}")
+        signer = ["-selfsign", "-keyfile", f"{cert.name}.key"]
+        if cert.issuer != "self":
+            signer = ["-cert", f"{cert.issuer}.pem", "-keyfile", f"{cert.issuer}.key"]
+        config = ["-batch", "-notext", "-config", str(state / "ca.cnf"), "-extfile", str(ext)]
+        _openssl(folder, "ca", *config, *signer, *_dates(cert.valid), "-in", str(csr), "-out", f"{cert.name}.pem")
     return folder
 
 
