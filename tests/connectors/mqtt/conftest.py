@@ -184,6 +184,9 @@ class ScriptedPeer:
         self.scripts: list[object] = []
         self.connections = 0
         self.received: list[tuple[int, bytes]] = []  # (first byte, rest) of what the client sent after SUBACK
+        self.lock = threading.Lock()
+        """Held while the peer answers (PINGRESP, PUBREL): a script sending a packet in pieces from a thread of
+        its own holds it until the packet is whole, so that no answer lands inside it."""
         self._thread = threading.Thread(target=self._serve, daemon=True)
         self._thread.start()
 
@@ -231,12 +234,12 @@ class ScriptedPeer:
                 while True:  # answer pings until the client goes
                     kind, rest = self._read_packet(conn)
                     self.received.append((kind, rest))
-                    if kind >> 4 == 12:
-                        conn.sendall(b"\xd0\x00")
-                    elif kind >> 4 == 5:  # PUBREC of a QoS 2 message: release it
-                        conn.sendall(b"\x62\x02" + rest[:2])
-                    elif kind >> 4 == 14:
+                    if kind >> 4 == 14:
                         return
+                    reply = {12: b"\xd0\x00", 5: b"\x62\x02" + rest[:2]}.get(kind >> 4)  # PUBREC: release it
+                    if reply:
+                        with self.lock:
+                            conn.sendall(reply)
             except (EOFError, OSError, IndexError):
                 return
 

@@ -269,6 +269,27 @@ async def test_an_oversized_publish_is_skipped_without_buffering_it(peer: Script
         assert skipped.mid == 7 and peer.pubacks(ack) == [7, 8]
 
 
+async def test_a_dropped_oversized_qos2_message_leaves_no_mark_on_its_packet_id(peer: ScriptedPeer) -> None:
+    """An oversized QoS 2 message whose topic is not UTF-8 is dropped after its handshake; the next QoS 2
+    message with the same packet id (free again after the PUBCOMP) arrives whole, not taken for oversized."""
+
+    def script(conn: socket.socket) -> None:
+        def send() -> None:
+            conn.sendall(publish_packet(b"t/\xff", b"z" * 500, mid=7, qos=2))
+            while peer.pubacks(7) != [7]:  # the handshake done: id 7 is free
+                threading.Event().wait(0.01)
+            conn.sendall(publish_packet(b"t/ok", b"whole", mid=7, qos=2))
+
+        threading.Thread(target=send, daemon=True).start()
+
+    peer.scripts.append(script)
+    async with running_client(peer.url, qos=2, max_packet=100) as (client, got):
+        await wait_until(lambda: got.messages and peer.pubacks(7) == [7, 7], message="the second message")
+    [m] = got.messages
+    assert (m.topic, m.payload, m.oversize, m.qos, m.mid) == ("t/ok", b"whole", 0, 2, 7)
+    assert client.connects == 1
+
+
 async def test_a_batch_whose_handler_fails_is_not_acknowledged(
     peer: ScriptedPeer, caplog: pytest.LogCaptureFixture
 ) -> None:

@@ -9,17 +9,21 @@ happens, every matched message is received and then counted (on the bus, unchang
 and what reaches the bus validates against our schema.
 
 Below the connector, the client's own parser gets packet streams on a real socket from a scripted peer:
-topics of any bytes (most not UTF-8), payloads past ``max_packet``, QoS 0 and 1.
+topics of any bytes (most not UTF-8), payloads past ``max_packet``, QoS 0, 1 and 2 (the whole handshake),
+cut at any bytes.
 ``FLEETMESH_FUZZ=slow`` (or ``--hypothesis-profile=slow``): 10,000 examples each.
 """
 
 from __future__ import annotations
 
 import asyncio
+import itertools
 import json
 import math
 import queue
+import socket
 import threading
+import time
 from collections.abc import Iterator
 from typing import Any
 
@@ -157,7 +161,7 @@ chaos = st.builds(
     ),
     topics,
     payloads,
-    st.sampled_from([0, 1]),
+    st.sampled_from([0, 1, 2]),
     st.booleans(),
     st.sampled_from([0, 0, 0, 1, 10**7]),
 )
@@ -205,11 +209,12 @@ MAX_PACKET = 2000
 
 class Wire:
     """One long connection from a scripted peer (a real socket) to the event-loop client, fed packet
-    streams by the test; the client's deliveries and the peer's PUBACKs are recorded."""
+    streams by the test, cut where the test says; the client's deliveries and the peer's view of the
+    acknowledgements (PUBACK; PUBREC, answered with PUBREL, then PUBCOMP) are recorded."""
 
     def __init__(self) -> None:
         self.peer = ScriptedPeer()
-        self.outbox: queue.Queue[bytes | None] = queue.Queue()
+        self.outbox: queue.Queue[list[list[bytes]] | None] = queue.Queue()
         self.peer.scripts.append(self._script)
         self.got: list[Incoming] = []
         self.thread = LoopThread()
@@ -224,28 +229,44 @@ class Wire:
         )
         self.client.subscribe("#", 1)
 
-    def _script(self, conn: Any) -> None:
+    def _script(self, conn: socket.socket) -> None:
+        conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+
         def send() -> None:
-            while (data := self.outbox.get()) is not None:
-                conn.sendall(data)
+            while (runs := self.outbox.get()) is not None:
+                for run in runs:
+                    with self.peer.lock:  # the peer's PUBRELs go between packets, never inside one
+                        for chunk in run:
+                            conn.sendall(chunk)
+                            time.sleep(0.0005)  # so that the client's reads end where the chunks do (mostly)
 
         threading.Thread(target=send, daemon=True).start()
 
-    def send(self, data: bytes, sync: int) -> list[Incoming]:
-        """Send ``data`` then a sync message; returns what the client delivered before the sync."""
+    def send(self, packets: list[bytes], cuts: list[int], sync: int, acks: dict[int, int]) -> list[Incoming]:
+        """Send ``packets`` then a sync message, their bytes cut at the offsets ``cuts``; wait for the sync and
+        until the peer has ``acks[kind]`` acknowledgements of each kind; returns what the client delivered."""
         start = len(self.got)
-        self.outbox.put(data + publish_packet(b"sync", str(sync).encode()))
+        packets = [*packets, publish_packet(b"sync", str(sync).encode())]
+        data = b"".join(packets)
+        bounds = list(itertools.accumulate(len(p) for p in packets))
+        ends = sorted({c % len(data) for c in cuts} | set(bounds))
+        chunks = [(b, data[a:b]) for a, b in zip([0, *ends], ends, strict=False) if b > a]
+        runs: list[list[bytes]] = [[]]  # chunks grouped into runs of whole packets
+        for end, chunk in chunks:
+            runs[-1].append(chunk)
+            if end in bounds:
+                runs.append([])
+        self.outbox.put(runs)
 
-        async def synced() -> None:
-            await wait_until(
-                lambda: self.got and self.got[-1].topic == "sync" and self.got[-1].payload == str(sync).encode(),
-                timeout=10,
-                interval=0.001,
-                message=f"sync {sync}",
-            )
+        def done() -> bool:
+            synced = any(m.topic == "sync" and m.payload == str(sync).encode() for m in self.got[start:])
+            return synced and all(len(self.peer.pubacks(kind)) >= n for kind, n in acks.items())
 
-        self.thread.run(synced())
-        return self.got[start:-1]
+        async def waited() -> None:
+            await wait_until(done, timeout=10, interval=0.001, message=f"sync {sync} and the acknowledgements")
+
+        self.thread.run(waited())
+        return [m for m in self.got[start:] if m.topic != "sync"]
 
 
 @pytest.fixture(scope="module")
@@ -270,11 +291,14 @@ def wire() -> Iterator[Wire]:
 packets = st.tuples(
     st.binary(max_size=24) | st.text(max_size=24).map(lambda t: t.encode("utf-8", "surrogatepass")),
     st.binary(max_size=200) | st.integers(MAX_PACKET - 40, MAX_PACKET + 300).map(lambda n: b"p" * n),
-    st.sampled_from([0, 1]),
+    st.sampled_from([0, 1, 2]),
     st.booleans(),
-    st.integers(1, 0xFFFF),
-)
+    st.integers(1, 8) | st.integers(1, 0xFFFF),  # few ids: the next stream reuses them
+).filter(lambda p: p[0] or p[2] < 2)
+"""(topic, payload, qos, retain, packet id). Not an empty topic at QoS 2: paho, which reads QoS 2 packets,
+takes it for the protocol error it is and closes the connection (the client's own reader delivers it)."""
 _syncs = iter(range(10**9))
+PUBACK, PUBREC, PUBCOMP = 4, 5, 7
 
 
 def _utf8(raw: bytes) -> str | None:
@@ -284,35 +308,42 @@ def _utf8(raw: bytes) -> str | None:
         return None
 
 
-@given(stream=st.lists(packets, max_size=12))
-def test_fuzzed_publish_packets_arrive_whole_or_dropped_and_all_acknowledged(
-    wire: Wire, stream: list[tuple[bytes, bytes, int, bool, int]]
-) -> None:
-    """Any topic bytes (most not UTF-8), any payload (some past ``max_packet``), QoS 0 and 1, in one
-    stream: each message arrives intact and in order, oversized ones as their size only, a topic that is
-    not UTF-8 is dropped; every QoS 1 message is acknowledged; the connection never drops."""
-    data = b"".join(publish_packet(t, p, retain=r, mid=mid if q else None) for t, p, q, r, mid in stream)
-    acks_before = len(wire.peer.pubacks())
-    got = wire.send(data, next(_syncs))
-    expected = []
-    for topic, payload, qos, retain, _mid in stream:
+def _expected(stream: list[tuple[bytes, bytes, int, bool, int]], qos: set[int]) -> list[tuple[Any, ...]]:
+    """(topic, payload, qos, retain, oversize) of what the client must deliver of ``stream`` at ``qos``, in order:
+    an oversized message as its size only, none whose topic is not UTF-8."""
+    out = []
+    for topic, payload, q, retain, _mid in stream:
         name = _utf8(topic)
-        if name is None:
+        if name is None or q not in qos:
             continue
-        size = len(publish_packet(topic, payload, mid=1 if qos else None))
-        big = size > MAX_PACKET
-        expected.append((name, b"" if big else payload, qos, retain, len(payload) if big else 0))
-    assert [(m.topic, m.payload, m.qos, m.retain, m.oversize) for m in got] == expected
-    mids = sorted(mid for _t, _p, q, _r, mid in stream if q)
+        big = len(publish_packet(topic, payload, mid=1 if q else None)) > MAX_PACKET
+        out.append((name, b"" if big else payload, q, retain, len(payload) if big else 0))
+    return out
 
-    async def acked() -> None:
-        await wait_until(
-            lambda: len(wire.peer.pubacks()) >= acks_before + len(mids),
-            timeout=10,
-            interval=0.001,
-            message="the PUBACKs",
-        )
 
-    wire.thread.run(acked())
-    assert sorted(wire.peer.pubacks()[acks_before:]) == mids
+@given(
+    stream=st.lists(packets, max_size=12, unique_by=lambda p: p[4]),  # (ids in flight at once are distinct)
+    cuts=st.lists(st.integers(0, 30_000), max_size=10),
+)
+def test_fuzzed_publish_packets_arrive_whole_or_dropped_and_all_acknowledged(
+    wire: Wire, stream: list[tuple[bytes, bytes, int, bool, int]], cuts: list[int]
+) -> None:
+    """Any topic bytes (most not UTF-8), any payload (some past ``max_packet``), QoS 0, 1 and 2, in one stream
+    cut at any bytes: each message arrives intact and in order, oversized ones as their size only (which the
+    connector rejects and counts), a topic that is not UTF-8 is dropped; every QoS 1 message is acknowledged,
+    every QoS 2 one goes through its whole handshake (PUBREC, PUBREL, PUBCOMP), oversized or dropped alike;
+    the connection never drops."""
+    sent = [publish_packet(t, p, retain=r, mid=mid if q else None, qos=q) for t, p, q, r, mid in stream]
+    mids = {q: sorted(mid for _t, _p, qq, _r, mid in stream if qq == q) for q in (1, 2)}
+    before = {kind: len(wire.peer.pubacks(kind)) for kind in (PUBACK, PUBREC, PUBCOMP)}
+    acks = {PUBACK: len(mids[1]), PUBREC: len(mids[2]), PUBCOMP: len(mids[2])}
+    got = wire.send(sent, cuts, next(_syncs), {kind: before[kind] + n for kind, n in acks.items()})
+    delivered = [(m.topic, m.payload, m.qos, m.retain, m.oversize) for m in got]
+    # QoS 2 messages are delivered on PUBREL, a round trip later: in order among themselves
+    assert [m for m in delivered if m[2] < 2] == _expected(stream, {0, 1})
+    assert [m for m in delivered if m[2] == 2] == _expected(stream, {2})
+    assert sorted(wire.peer.pubacks(PUBACK)[before[PUBACK] :]) == mids[1]
+    assert sorted(wire.peer.pubacks(PUBREC)[before[PUBREC] :]) == mids[2]
+    assert sorted(wire.peer.pubacks(PUBCOMP)[before[PUBCOMP] :]) == mids[2]
+    assert wire.client._oversize_mids == {}  # no QoS 2 message left marked (a later one with its id would be)
     assert wire.client.connects == 1

@@ -374,12 +374,13 @@ class MQTTClient:
         self._on_loop(self._disconnected, str(reason))
 
     def _on_message(self, client: paho.Client, userdata: Any, msg: paho.MQTTMessage) -> None:
+        # the mark goes with the message, delivered or dropped: its packet id is free for the next one
+        oversize = self._oversize_mids.pop(msg.mid, 0) if msg.qos == 2 else 0
         try:
             topic = msg.topic
         except UnicodeDecodeError:
             self._drop_bad_topic(msg._topic, msg.qos, msg.mid)
             return
-        oversize = self._oversize_mids.pop(msg.mid, 0) if msg.qos == 2 else 0
         self._batch.append(
             Incoming(
                 topic,
