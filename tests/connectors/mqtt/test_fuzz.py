@@ -193,12 +193,16 @@ messages = well_formed | chaos
 def test_fuzzed_batches_reach_the_bus_valid_or_are_counted(harness: Harness, batch: list[Incoming]) -> None:
     counters = harness.counters
     before = (counters.received, counters.normalized + counters.unchanged + sum(counters.rejected.values()))
+    too_large = counters.rejected["too_large"]
     harness.feed(batch)  # raises here if anything escaped the connector
-    matched = sum(any(topic_matches_sub(f, m.topic) for f in FILTERS) for m in batch)
+    matched = [m for m in batch if any(topic_matches_sub(f, m.topic) for f in FILTERS)]
     assert counters.rejected["internal"] == 0, counters.last_error
-    assert counters.received - before[0] == matched
+    assert counters.received - before[0] == len(matched)
+    # at any QoS, a payload dropped unread (oversize) or read but too long is rejected as too large, and counted
+    big = [m for m in matched if m.oversize or len(m.payload) > MAX_PAYLOAD]
+    assert counters.rejected["too_large"] - too_large == len(big), counters.last_error
     outcomes = counters.normalized + counters.unchanged + sum(counters.rejected.values()) - before[1]
-    assert outcomes >= matched, counters.as_dict()
+    assert outcomes >= len(matched), counters.as_dict()
     harness.published.assert_valid()
 
 
@@ -321,6 +325,9 @@ def _expected(stream: list[tuple[bytes, bytes, int, bool, int]], qos: set[int]) 
     return out
 
 
+@example(  # an oversized QoS 2 message cut inside its fixed header, its topic, its packet id and its payload
+    stream=[(b"t/big", b"p" * (MAX_PACKET + 10), 2, False, 3), (b"t/after", b"ok", 2, True, 4)], cuts=[1, 2, 6, 11, 500]
+)
 @given(
     stream=st.lists(packets, max_size=12, unique_by=lambda p: p[4]),  # (ids in flight at once are distinct)
     cuts=st.lists(st.integers(0, 30_000), max_size=10),
