@@ -236,7 +236,7 @@ class ClientSettings:
     will: tuple[str, bytes, int, bool] | None = None
     """(topic, payload, qos, retain) the broker publishes if we vanish."""
     max_packet: int | None = None
-    """QoS 0 and 1 publishes longer than this are skipped unbuffered and delivered with ``oversize`` set
+    """Publishes (any QoS) longer than this are skipped unbuffered and delivered with ``oversize`` set
     (the broker is not told a Maximum Packet Size: it would drop them uncounted)."""
 
 
