@@ -17,9 +17,22 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+import zenoh
 from hypothesis import HealthCheck, settings
 
 from fleetmesh.connectors.mqtt.broker import Broker, start_broker
+
+
+def zenoh_client(endpoint: str, user: str | None = None, password: str | None = None) -> zenoh.Session:
+    """A platform's own Zenoh session in client mode, with usrpwd credentials when given."""
+    conf: dict[str, Any] = {
+        "mode": "client",
+        "connect": {"endpoints": [endpoint]},
+        "scouting": {"multicast": {"enabled": False}},
+    }
+    if user:
+        conf["transport"] = {"auth": {"usrpwd": {"user": user, "password": password}}}
+    return zenoh.open(zenoh.Config.from_json5(json.dumps(conf)))
 
 
 @dataclass

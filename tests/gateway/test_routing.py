@@ -29,6 +29,8 @@ from fleetmesh.gateway.infra.bus import Bus, Message
 from fleetmesh.gateway.testing import consumer_bus, free_port, running_gateway, wait_until
 from fleetmesh.schemas import Command, CommandReply, CommandStatus, Pause, RobotState
 
+from .conftest import zenoh_client
+
 broker_mod = pytest.importorskip("fleetmesh.connectors.mqtt.broker")
 
 
@@ -476,17 +478,6 @@ async def test_advanced_subscriber_recovers_what_it_missed(tmp_path: Path) -> No
 # ---------------------------------------------------------------------- Zenoh authentication and ACL
 
 
-def _zenoh_client(endpoint: str, user: str | None = None, password: str | None = None) -> zenoh.Session:
-    conf: dict[str, Any] = {
-        "mode": "client",
-        "connect": {"endpoints": [endpoint]},
-        "scouting": {"multicast": {"enabled": False}},
-    }
-    if user:
-        conf["transport"] = {"auth": {"usrpwd": {"user": user, "password": password}}}
-    return zenoh.open(zenoh.Config.from_json5(json.dumps(conf)))
-
-
 async def test_zenoh_usrpwd_and_access_control_from_our_config(
     repo: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
@@ -504,13 +495,13 @@ async def test_zenoh_usrpwd_and_access_control_from_our_config(
         )
         loop = asyncio.get_running_loop()
         with pytest.raises(zenoh.ZError):  # no credentials: the session is refused
-            await loop.run_in_executor(None, _zenoh_client, endpoint)
+            await loop.run_in_executor(None, zenoh_client, endpoint)
         with pytest.raises(zenoh.ZError):
-            await loop.run_in_executor(None, _zenoh_client, endpoint, "dash", "wrong")
+            await loop.run_in_executor(None, zenoh_client, endpoint, "dash", "wrong")
         cmd = Command(id="z1", fleet="sim", robot_id="sim-0", action=Pause()).model_dump_json()
 
         def ask(user: str, password: str) -> list[str]:
-            s = _zenoh_client(endpoint, user, password)
+            s = zenoh_client(endpoint, user, password)
             try:
                 att = json.dumps({"platform": user, "token": "fm-token"})
                 return [

@@ -29,6 +29,8 @@ from fleetmesh.gateway.engine.sim import SimConnector
 from fleetmesh.gateway.testing import Cert, consumer_bus, free_port, make_pki, running_gateway, wait_until
 from fleetmesh.schemas import Command, CommandReply, CommandStatus, Pause, Resume
 
+from .conftest import zenoh_client
+
 SECURE = "examples/configs/secure.yaml"
 FM_TOKEN = "fm-token-7f3a9c"  # a test secret: the secrets fixture checks it never reaches a log
 
@@ -46,18 +48,6 @@ WILDCARD_COMMAND_KEYS = [
     "fleetmesh/robot/*/sim-0/cmd",
     "fleetmesh/robot/sim/sim-$*/cmd",
 ]
-
-
-def zenoh_client(endpoint: str, user: str | None = None, password: str | None = None) -> zenoh.Session:
-    """A platform's own Zenoh session in client mode, with usrpwd credentials when given."""
-    conf: dict[str, Any] = {
-        "mode": "client",
-        "connect": {"endpoints": [endpoint]},
-        "scouting": {"multicast": {"enabled": False}},
-    }
-    if user:
-        conf["transport"] = {"auth": {"usrpwd": {"user": user, "password": password}}}
-    return zenoh.open(zenoh.Config.from_json5(json.dumps(conf)))
 
 
 @contextlib.asynccontextmanager
