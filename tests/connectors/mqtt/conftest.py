@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import socket
@@ -109,27 +110,36 @@ def publisher(broker: Broker) -> Iterator[Publisher]:
     p.close()
 
 
+@contextlib.contextmanager
+def processes() -> Iterator[Callable[..., subprocess.Popen[Any]]]:
+    """``start(argv, **popen_args)`` starts a process; at the end every one still running is stopped (SIGTERM,
+    then SIGKILL after 5 s)."""
+    procs: list[subprocess.Popen[Any]] = []
+
+    def start(argv: list[str], **popen_args: Any) -> subprocess.Popen[Any]:
+        procs.append(subprocess.Popen(argv, **popen_args))
+        return procs[-1]
+
+    try:
+        yield start
+    finally:
+        for proc in procs:
+            if proc.poll() is None:
+                proc.terminate()
+                try:
+                    proc.wait(5)
+                except subprocess.TimeoutExpired:
+                    proc.kill()
+                    proc.wait()
+
+
 @pytest.fixture
 def spawn() -> Iterator[Callable[..., subprocess.Popen[bytes]]]:
     """Start an example robot (``spawn("vda5050_agv.py", "--broker", url)``); every one is stopped after the test."""
-    procs: list[subprocess.Popen[bytes]] = []
-
-    def start(script: str, *args: str) -> subprocess.Popen[bytes]:
-        proc = subprocess.Popen(
+    with processes() as start:
+        yield lambda script, *args: start(
             [sys.executable, str(ROBOTS / script), *args], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE
         )
-        procs.append(proc)
-        return proc
-
-    yield start
-    for proc in procs:
-        if proc.poll() is None:
-            proc.terminate()
-            try:
-                proc.wait(5)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
 
 
 class Recorder:

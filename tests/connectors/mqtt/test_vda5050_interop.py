@@ -43,7 +43,7 @@ from fleetmesh.schemas.models import (
     Waypoint,
 )
 
-from .conftest import Publisher, vda_egress_config
+from .conftest import Publisher, processes, vda_egress_config
 
 JS = Path(__file__).resolve().parent / "vda_js"
 
@@ -58,23 +58,13 @@ def mosquitto() -> Iterator[Broker]:
 
 @pytest.fixture
 def node() -> Iterator[Any]:
-    """Start a vda_js script; every one is stopped (SIGTERM) after the test."""
+    """Start a vda_js script (``node("agv.js", *args)``); every one is stopped after the test."""
     assert shutil.which("node"), "node is not installed"
     assert (JS / "node_modules" / "vda-5050-lib").is_dir(), "vda-5050-lib is missing: run the tests with ./run test"
-    procs: list[subprocess.Popen[str]] = []
-
-    def start(script: str, *args: str) -> subprocess.Popen[str]:
-        proc = subprocess.Popen(
+    with processes() as start:
+        yield lambda script, *args: start(
             ["node", str(JS / script), *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=JS
         )
-        procs.append(proc)
-        return proc
-
-    yield start
-    for proc in procs:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
 
 
 def lines(text: str) -> list[dict[str, Any]]:
