@@ -7,6 +7,7 @@ import asyncio
 import ssl
 from collections.abc import AsyncIterator
 from pathlib import Path
+from typing import Any
 
 import pytest
 import requests
@@ -88,26 +89,23 @@ async def test_tls_with_client_certificates(pki: Path):
     s = HttpServer(_echo, ssl=ctx, name="tls")
     port = await s.start()
     url = f"https://127.0.0.1:{port}/x"
+    client_cert = (str(pki / "client.pem"), str(pki / "client.key"))
+
+    def get(**tls: Any) -> requests.Response:
+        return requests.get(url, timeout=5, **tls)
+
     try:
-        r = await asyncio.to_thread(
-            requests.get,
-            url,
-            verify=str(pki / "ca.pem"),
-            cert=(str(pki / "client.pem"), str(pki / "client.key")),
-            timeout=5,
-        )
+        r = await asyncio.to_thread(get, verify=str(pki / "ca.pem"), cert=client_cert)
         assert r.status_code == 200 and r.json()["client"] == "client"
         with pytest.raises(requests.exceptions.RequestException):  # no client certificate: no session
-            await asyncio.to_thread(requests.get, url, verify=str(pki / "ca.pem"), timeout=5)
-        with pytest.raises(requests.exceptions.SSLError):  # the client does not trust a self-signed server
-            await asyncio.to_thread(requests.get, url, timeout=5)
-        r = await asyncio.to_thread(
-            requests.get,
-            url,
-            verify=str(pki / "ca.pem"),
-            cert=(str(pki / "client.pem"), str(pki / "client.key")),
-            timeout=5,
-        )
+            await asyncio.to_thread(get, verify=str(pki / "ca.pem"))
+        with pytest.raises(requests.exceptions.SSLError):  # the system's CAs do not know the server's
+            await asyncio.to_thread(get)
+        with pytest.raises(requests.exceptions.RequestException):  # a client certificate of another CA: none
+            await asyncio.to_thread(
+                get, verify=str(pki / "ca.pem"), cert=(str(pki / "self.pem"), str(pki / "self.key"))
+            )
+        r = await asyncio.to_thread(get, verify=str(pki / "ca.pem"), cert=client_cert)
         assert r.status_code == 200  # failed handshakes cost the server nothing
         assert s.stats()["malformed"] >= 1
     finally:
