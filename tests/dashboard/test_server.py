@@ -28,7 +28,7 @@ from fleetmesh.gateway.config import ConfigError, load_config
 from fleetmesh.gateway.contracts.plugins import registry
 from fleetmesh.gateway.engine.runtime import StartError
 from fleetmesh.gateway.infra.bus import Message
-from fleetmesh.gateway.testing import client_context, consumer_bus, make_pki, running_gateway
+from fleetmesh.gateway.testing import client_context, consumer_bus, hostile_json, make_pki, running_gateway
 from fleetmesh.schemas import Pose, RobotState, Transform2D
 
 from .conftest import registration, room, state, wait_until
@@ -73,11 +73,7 @@ def test_compose_keeps_walls_over_free_space_and_bounds_its_size() -> None:
 @given(
     payload=st.one_of(
         st.binary(max_size=300),
-        st.recursive(
-            st.none() | st.booleans() | st.floats() | st.text(max_size=20),
-            lambda inner: st.lists(inner, max_size=4) | st.dictionaries(st.text(max_size=10), inner, max_size=4),
-            max_leaves=20,
-        ).map(lambda d: json.dumps(d).encode()),
+        hostile_json().map(lambda d: json.dumps(d).encode()),
         st.builds(
             lambda x, y, t: _state_json(state("f", "r", (0.0, 0.0, 0.0)), x, y, t),
             st.floats(),

@@ -14,6 +14,7 @@ from pydantic import ValidationError
 from pydantic_core import PydanticSerializationError
 
 from fleetmesh.gateway.lang.encoded import DirectJson, to_json
+from fleetmesh.gateway.testing import hostile_json
 from fleetmesh.schemas import RobotState, Telemetry
 
 _STAMP = re.compile(rb'"timestamp":"[^"]*"')
@@ -51,11 +52,7 @@ scalars = st.one_of(
     st.text(max_size=8),
     st.sampled_from(["moving", "idle", "MOVING", 'é\u2028"\\', "\ud800", "\x00"]),
 )
-values = st.recursive(
-    scalars,
-    lambda inner: st.one_of(st.lists(inner, max_size=3), st.dictionaries(st.text(max_size=4), inner, max_size=3)),
-    max_leaves=6,
-)
+values = hostile_json(scalars, max_leaves=6)
 
 
 def pose() -> st.SearchStrategy[Any]:

@@ -13,6 +13,7 @@ from hypothesis import strategies as st
 
 from fleetmesh.gateway.config import ConfigError, LoadedConfig, load_config
 from fleetmesh.gateway.contracts.plugins import registry
+from fleetmesh.gateway.testing import hostile_json
 
 FUZZ = settings.get_profile("fuzz-slow" if os.environ.get("FLEETMESH_FUZZ") == "slow" else "fuzz")
 
@@ -101,9 +102,7 @@ TOKENS = [
 
 yaml_like = st.lists(st.sampled_from(TOKENS) | st.text(max_size=4), max_size=60).map("".join)
 scalars = st.none() | st.booleans() | st.integers() | st.floats() | st.text(max_size=10)
-json_like = st.recursive(
-    scalars, lambda c: st.lists(c, max_size=4) | st.dictionaries(st.text(max_size=8), c, max_size=4), max_leaves=20
-)
+json_like = hostile_json(scalars)
 # a config-shaped document: the right top-level keys, random values, dumped by a YAML writer
 config_like = st.fixed_dictionaries(
     {},

@@ -25,7 +25,7 @@ from fleetmesh.gateway.configmodels import BusConfig, ConnectorConfig
 from fleetmesh.gateway.contracts.connector import Connector, ConnectorContext, RobotHandle
 from fleetmesh.gateway.infra.bus import zenoh_config
 from fleetmesh.gateway.lang.normalize import StateNormalizer, TelemetryNormalizer
-from fleetmesh.gateway.testing import GatewayThread, registry_with
+from fleetmesh.gateway.testing import GatewayThread, hostile_json, registry_with
 from fleetmesh.schemas import MESSAGES
 
 FUZZ = settings.get_profile("fuzz-slow" if os.environ.get("FLEETMESH_FUZZ") == "slow" else "fuzz")
@@ -137,9 +137,7 @@ number = (
     | st.sampled_from(["12", "-3.5", "1e999", "nan", "inf", "", "abc", " 7 "])
 )
 scalar = st.none() | st.booleans() | number | st.text(max_size=12)
-anything = st.recursive(
-    scalar, lambda c: st.lists(c, max_size=3) | st.dictionaries(st.text(max_size=6), c, max_size=3), max_leaves=12
-)
+anything = hostile_json(scalar, max_leaves=12)
 field = number | anything
 finite = st.floats(allow_nan=False, allow_infinity=False, min_value=-1e6, max_value=1e6) | st.integers(-9999, 9999)
 plausible = st.fixed_dictionaries(

@@ -24,7 +24,7 @@ from fleetmesh.gateway import keys
 from fleetmesh.gateway.client import FleetClient
 from fleetmesh.gateway.configmodels import BusConfig
 from fleetmesh.gateway.infra.bus import Bus, zenoh_config
-from fleetmesh.gateway.testing import GatewayThread, consumer_bus, running_gateway, wait_until
+from fleetmesh.gateway.testing import GatewayThread, consumer_bus, hostile_json, running_gateway, wait_until
 from fleetmesh.schemas import (
     ACTION_NAMES,
     Command,
@@ -264,9 +264,7 @@ number = (
     st.floats() | st.integers() | st.sampled_from([1e308, -1e308, 1e306, 2**63, 10**400, 0, -0.0]) | st.text(max_size=4)
 )
 scalar = st.none() | st.booleans() | number | st.text(max_size=10)
-anything = st.recursive(
-    scalar, lambda c: st.lists(c, max_size=3) | st.dictionaries(st.text(max_size=6), c, max_size=3), max_leaves=10
-)
+anything = hostile_json(scalar, max_leaves=10)
 pose = st.fixed_dictionaries({}, optional={"x": number, "y": number, "theta": number, "frame_id": scalar})
 action = st.fixed_dictionaries(
     {"type": st.sampled_from([*ACTION_NAMES, "fly", ""]) | scalar},

@@ -37,7 +37,7 @@ from fleetmesh.connectors.mqtt.broker import start_broker
 from fleetmesh.connectors.mqtt.client import ClientSettings, Incoming, MQTTClient
 from fleetmesh.gateway.backoff import BackoffConfig
 from fleetmesh.gateway.infra.counters import Counters
-from fleetmesh.gateway.testing import GatewayThread, LoopThread, Published, wait_until
+from fleetmesh.gateway.testing import GatewayThread, LoopThread, Published, hostile_json, wait_until
 
 from .conftest import ScriptedPeer, publish_packet
 
@@ -106,19 +106,7 @@ def harness() -> Iterator[Harness]:
             gt.close()
 
 
-json_leaves = (
-    st.none()
-    | st.booleans()
-    | st.integers()
-    | st.integers(min_value=10**30, max_value=10**400)
-    | st.floats(allow_nan=True, allow_infinity=True)
-    | st.text(max_size=20)
-)
-json_values = st.recursive(
-    json_leaves,
-    lambda inner: st.lists(inner, max_size=4) | st.dictionaries(st.text(max_size=8), inner, max_size=4),
-    max_leaves=12,
-)
+json_values = hostile_json(max_leaves=12)
 odd_floats = st.sampled_from([math.nan, math.inf, -math.inf, 1e308, -1e308, 5e-324, -0.0])
 numbers = odd_floats | st.floats(allow_nan=True, allow_infinity=True) | st.floats(-1e3, 1e3) | json_values
 documents = st.fixed_dictionaries(

@@ -18,6 +18,7 @@ from hypothesis import strategies as st
 
 from fleetmesh.connectors.mqtt.vda5050 import OrderRun, agv_actions, derive_factsheet
 from fleetmesh.connectors.mqtt.vda5050_agv import VDA5050EgressConfig, VDA5050Encoder, check_order
+from fleetmesh.gateway.testing import hostile_json
 from fleetmesh.schemas import CommandReply, CommandStatus, OperationalState, RobotState
 from fleetmesh.schemas.models import Command, Pose
 
@@ -25,17 +26,9 @@ from .conftest import VDA5050Schemas
 
 SCHEMAS = VDA5050Schemas()
 
-json_values = st.recursive(
-    st.none()
-    | st.booleans()
-    | st.integers(-(2**63), 2**63)
-    | st.floats(allow_nan=True, allow_infinity=True)
-    | st.text(max_size=20),
-    lambda inner: st.lists(inner, max_size=5) | st.dictionaries(st.text(max_size=12), inner, max_size=6),
-    max_leaves=30,
-)
+json_values = hostile_json(max_leaves=30)
 
-node_like = st.fixed_dictionaries(
+node_like: st.SearchStrategy[dict[str, Any]] = st.fixed_dictionaries(
     {
         "nodeId": st.one_of(st.sampled_from(["a", "b", "c"]), json_values),
         "sequenceId": st.one_of(st.integers(-2, 8), json_values),

@@ -22,25 +22,15 @@ from hypothesis import strategies as st
 from pydantic import BaseModel
 
 from fleetmesh.connectors.rest.poller import EndpointPoller
-from fleetmesh.gateway.testing import running_gateway, wait_until
+from fleetmesh.gateway.testing import hostile_json, hostile_scalars, running_gateway, wait_until
 from fleetmesh.schemas import RobotState, Telemetry
 
 from .test_push import TOKEN, push_yaml
 
 MAX = 65536
 
-scalars = st.one_of(
-    st.none(),
-    st.booleans(),
-    st.integers(min_value=-(2**70), max_value=2**70),
-    st.floats(allow_nan=True, allow_infinity=True),
-    st.text(max_size=20),
-)
-json_values = st.recursive(
-    scalars,
-    lambda inner: st.lists(inner, max_size=4) | st.dictionaries(st.text(max_size=10), inner, max_size=4),
-    max_leaves=20,
-)
+scalars = hostile_scalars()
+json_values = hostile_json(scalars)
 # near-misses of the example's MiR status document: the right keys, any values
 robot_docs = st.fixed_dictionaries(
     {

@@ -12,11 +12,13 @@ import io
 from typing import Any
 
 import numpy as np
+import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from PIL import Image
 
 from fleetmesh.gateway.lang.gridcodec import GridDecoder, GridFormat, MapError
+from fleetmesh.gateway.testing import hostile_json, hostile_scalars
 
 CATEGORIES = {"map_fields", "map_base64", "map_image", "map_too_large", "map_size", "map_cells"}
 FIELDS = {
@@ -59,18 +61,8 @@ def mutated(draw: st.DrawFn) -> bytes:
     return bytes(raw) + draw(st.binary(max_size=8))
 
 
-scalars = st.one_of(
-    st.none(),
-    st.booleans(),
-    st.integers(-(2**70), 2**70),
-    st.floats(allow_nan=True, allow_infinity=True),
-    st.text(max_size=12),
-)
-json_values = st.recursive(
-    scalars,
-    lambda inner: st.lists(inner, max_size=5) | st.dictionaries(st.text(max_size=8), inner, max_size=4),
-    max_leaves=25,
-)
+scalars = hostile_scalars()
+json_values = hostile_json(scalars, max_leaves=25)
 b64 = st.one_of(valid_images, mutated(), st.binary(max_size=300)).map(lambda b: base64.b64encode(b).decode())
 map_data = st.one_of(
     b64,
@@ -126,6 +118,15 @@ def test_any_document_is_a_valid_grid_or_one_map_error(doc: Any, spec: GridForma
     assert cells.size == grid.width * grid.height <= spec.max_pixels
     assert cells.min() >= -1 and cells.max() <= 100
     assert grid.resolution > 0 and all(np.isfinite([grid.origin.x, grid.origin.y, grid.origin.theta]))
+
+
+@pytest.mark.parametrize("key", ["resolution", "origin_x", "width"])
+def test_an_integer_past_the_largest_float_is_a_field_error(key: str) -> None:
+    decoder = GridDecoder(GridFormat.model_validate({"fields": FIELDS}))
+    doc = {"map": "", "resolution": 0.05, "width": 1, "height": 1, key: 10**400}
+    with pytest.raises(MapError, match="must be finite") as err:
+        decoder.decode(decoder.fields(doc), map_id="m", robot_id="r", fleet="f")
+    assert err.value.category == "map_fields"
 
 
 @settings(deadline=None)

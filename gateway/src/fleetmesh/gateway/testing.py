@@ -26,7 +26,7 @@ from collections.abc import AsyncIterator, Awaitable, Callable
 from dataclasses import dataclass
 from pathlib import Path
 from types import ModuleType
-from typing import Any, Literal, TypeVar
+from typing import TYPE_CHECKING, Any, Literal, TypeVar
 
 from fleetmesh.gateway.config import load_config
 from fleetmesh.gateway.configmodels import BusConfig
@@ -35,6 +35,9 @@ from fleetmesh.gateway.contracts.hookspecs import hookimpl
 from fleetmesh.gateway.contracts.plugins import Registry, get_plugin_manager, registry
 from fleetmesh.gateway.engine.runtime import Gateway
 from fleetmesh.gateway.infra.bus import Bus
+
+if TYPE_CHECKING:
+    from hypothesis.strategies import SearchStrategy
 
 __all__ = [
     "FAULTS",
@@ -48,6 +51,8 @@ __all__ = [
     "consumer_bus",
     "fault",
     "free_port",
+    "hostile_json",
+    "hostile_scalars",
     "import_script",
     "make_pki",
     "registry_with",
@@ -237,6 +242,36 @@ class Published:
             if model is not None:
                 model.model_validate_json(data)
         return len(items)
+
+
+# ---------------------------------------------------------------------- hostile JSON (hypothesis)
+
+
+def hostile_scalars() -> SearchStrategy[Any]:
+    """Hypothesis: the JSON leaves a hostile peer sends: null, booleans, integers (some far past 64 bits), floats
+    with NaN and ±Infinity, short text (any code point, lone surrogates included)."""
+    from hypothesis import strategies as st
+
+    return (
+        st.none()
+        | st.booleans()
+        | st.integers()
+        | st.integers(10**30, 10**400)
+        | st.floats(allow_nan=True, allow_infinity=True)
+        | st.text(max_size=20)
+    )
+
+
+def hostile_json(scalars: SearchStrategy[Any] | None = None, max_leaves: int = 20) -> SearchStrategy[Any]:
+    """Hypothesis: ``scalars`` (default :func:`hostile_scalars`) alone or in lists and objects nested a few deep,
+    up to ``max_leaves`` leaves; dump them with ``json.dumps(value, allow_nan=True)`` for the wire."""
+    from hypothesis import strategies as st
+
+    return st.recursive(
+        hostile_scalars() if scalars is None else scalars,
+        lambda inner: st.lists(inner, max_size=4) | st.dictionaries(st.text(max_size=8), inner, max_size=4),
+        max_leaves=max_leaves,
+    )
 
 
 # ---------------------------------------------------------------------- faults

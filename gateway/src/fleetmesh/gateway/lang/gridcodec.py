@@ -259,8 +259,10 @@ def _number(fields: Mapping[str, Any], key: str, default: float | None = None) -
         number = float(value)
     except ValueError:
         raise MapError("map_fields", f"{key} must be a number, got {value!r}"[:200]) from None
+    except OverflowError:  # an integer past the largest float
+        number = math.inf
     if not math.isfinite(number):
-        raise MapError("map_fields", f"{key} must be finite, got {value!r}")
+        raise MapError("map_fields", f"{key} must be finite, got {value!r}"[:200])
     return number
 
 
