@@ -7,12 +7,10 @@ import asyncio
 import json
 import os
 import ssl
-import threading
 import urllib.error
 import urllib.request
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
-from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from pathlib import Path
 from typing import Any
 
@@ -21,6 +19,7 @@ import zenoh
 from hypothesis import HealthCheck, settings
 
 from fleetmesh.connectors.mqtt.broker import Broker, start_broker
+from fleetmesh.gateway.testing import WebhookPlatform
 
 
 def zenoh_client(endpoint: str, user: str | None = None, password: str | None = None) -> zenoh.Session:
@@ -61,38 +60,11 @@ async def http_get(url: str, *, headers: dict[str, str] | None = None, context: 
     return await asyncio.to_thread(run)
 
 
-class Platform:
-    """A platform's webhook endpoint: answers every POST with ``status``; counts the messages it took."""
-
-    def __init__(self) -> None:
-        self.status = 204
-        self.messages = 0
-        platform = self
-
-        class Hook(BaseHTTPRequestHandler):
-            def do_POST(self) -> None:
-                body = json.loads(self.rfile.read(int(self.headers["Content-Length"])))
-                if platform.status < 300:
-                    platform.messages += len(body["messages"])
-                self.send_response(platform.status)
-                self.send_header("Content-Length", "0")
-                self.end_headers()
-
-            def log_message(self, *args: Any) -> None:
-                pass
-
-        self.server = ThreadingHTTPServer(("127.0.0.1", 0), Hook)
-        self.url = f"http://127.0.0.1:{self.server.server_port}/hook"
-
-
 @pytest.fixture
-def platform() -> Iterator[Platform]:
-    """A running webhook endpoint on 127.0.0.1."""
-    p = Platform()
-    threading.Thread(target=p.server.serve_forever, daemon=True).start()
-    yield p
-    p.server.shutdown()
-    p.server.server_close()
+def platform() -> Iterator[WebhookPlatform]:
+    """A running webhook endpoint on 127.0.0.1, taking every batch (``platform.status = 503``: away)."""
+    with WebhookPlatform() as p:
+        yield p
 
 
 @pytest.fixture

@@ -3,13 +3,10 @@ recovery by itself when space returns, one log line per change of state."""
 
 from __future__ import annotations
 
-import json
 import logging
 import os
 import subprocess
-import threading
 from collections.abc import Iterator
-from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from pathlib import Path
 from typing import Any
 
@@ -17,7 +14,7 @@ import pytest
 
 from fleetmesh.gateway import keys
 from fleetmesh.gateway.infra.buffer import DiskBuffer
-from fleetmesh.gateway.testing import running_gateway, wait_until
+from fleetmesh.gateway.testing import WebhookPlatform, running_gateway, wait_until
 
 
 @pytest.fixture
@@ -108,40 +105,11 @@ def test_refuse_newest_on_a_full_disk_counts_lost_apart_from_refused(small_disk:
     buf.close()
 
 
-class Hook:
-    """A real webhook platform: 503 while ``away``, else records each posted message."""
-
-    def __init__(self) -> None:
-        self.away = True
-        self.messages: list[dict[str, Any]] = []
-        hook = self
-
-        class Handler(BaseHTTPRequestHandler):
-            def do_POST(self) -> None:
-                body = self.rfile.read(int(self.headers["Content-Length"]))
-                if hook.away:
-                    self.send_response(503)
-                else:
-                    hook.messages.extend(json.loads(body)["messages"])
-                    self.send_response(204)
-                self.end_headers()
-
-            def log_message(self, *args: Any) -> None:
-                pass
-
-        self.server = ThreadingHTTPServer(("127.0.0.1", 0), Handler)
-        threading.Thread(target=self.server.serve_forever, daemon=True).start()
-
-    def close(self) -> None:
-        self.server.shutdown()
-        self.server.server_close()
-
-
 async def test_egress_on_a_full_disk_keeps_delivering_and_recovers_by_itself(
     small_disk: Path, caplog: pytest.LogCaptureFixture
 ) -> None:
     caplog.set_level(logging.INFO)
-    hook = Hook()
+    hook = WebhookPlatform(status=503)  # away
     config = f"""
         connectors:
           - {{type: sim, fleet: a, robots: 5, rate: 50}}
@@ -149,7 +117,7 @@ async def test_egress_on_a_full_disk_keeps_delivering_and_recovers_by_itself(
           - id: dash
             egress:
               type: webhook
-              url: http://127.0.0.1:{hook.server.server_port}/hook
+              url: {hook.url}
               backoff: {{initial: 0.05, maximum: 0.1}}
               buffer: {{path: {small_disk}/dash.sqlite, flush_interval: 0.02}}
     """
@@ -169,7 +137,7 @@ async def test_egress_on_a_full_disk_keeps_delivering_and_recovers_by_itself(
             filler = fill(small_disk, leave=150_000)
             await wait_until(lambda: buf.stats.lost > 200, message="writes fail and are counted")
             held = len(buf)
-            hook.away = False  # the platform returns while the disk is still full
+            hook.status = 204  # the platform returns while the disk is still full
             await wait_until(lambda: buf.stats.delivered >= held and len(buf) == 0, message="held rows delivered")
             filler.unlink()
             await wait_until(lambda: buf.writable and buf.stats.appended > held + 100, message="writes again")

@@ -22,6 +22,7 @@ from fleetmesh.gateway import keys
 from fleetmesh.gateway.configmodels import BusConfig
 from fleetmesh.gateway.infra.bus import Bus, QueryError
 from fleetmesh.gateway.testing import (
+    WebhookPlatform,
     client_context,
     consumer_bus,
     free_port,
@@ -30,7 +31,7 @@ from fleetmesh.gateway.testing import (
     wait_until,
 )
 
-from .conftest import Platform, http_get
+from .conftest import http_get
 
 CLI = [sys.executable, "-m", "fleetmesh.gateway.cli"]
 
@@ -144,7 +145,7 @@ async def test_not_ready_while_a_connector_cannot_start_and_ready_once_it_can(ta
         await wait_until(ready_now, timeout=20, message="ready after the connector's restart")
 
 
-async def test_not_ready_while_an_egress_is_stalled(tmp_path: Path, platform: Platform) -> None:
+async def test_not_ready_while_an_egress_is_stalled(tmp_path: Path, platform: WebhookPlatform) -> None:
     port = free_port()
     platform.status = 503  # the platform answers, but takes nothing: delivery is retried, rows pile up
     egress = (

@@ -13,16 +13,16 @@ from prometheus_client.openmetrics.parser import text_string_to_metric_families 
 from prometheus_client.parser import text_string_to_metric_families
 
 from fleetmesh.gateway.client import FleetClient
-from fleetmesh.gateway.testing import consumer_bus, free_port, running_gateway, wait_until
+from fleetmesh.gateway.testing import WebhookPlatform, consumer_bus, free_port, running_gateway, wait_until
 from fleetmesh.schemas import CommandStatus, Dock, Pause
 
-from .conftest import Platform, http_get
+from .conftest import http_get
 
 TOKEN = "metrics-test-secret"
 Samples = dict[tuple[str, frozenset[tuple[str, str]]], float]
 
 
-def config(tmp_path: Path, port: int, platform: Platform, per_robot: bool = False) -> str:
+def config(tmp_path: Path, port: int, platform: WebhookPlatform, per_robot: bool = False) -> str:
     return f"""
         gateway: {{id: metrics-test}}
         metrics: {{listen: "127.0.0.1:{port}", per_robot: {str(per_robot).lower()}}}
@@ -69,10 +69,12 @@ def token(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setenv("METRICS_TEST_TOKEN", TOKEN)
 
 
-async def test_metrics_move_as_messages_flow_and_commands_are_answered(tmp_path: Path, platform: Platform) -> None:
+async def test_metrics_move_as_messages_flow_and_commands_are_answered(
+    tmp_path: Path, platform: WebhookPlatform
+) -> None:
     port = free_port()
     async with running_gateway(config(tmp_path, port, platform)) as gw, consumer_bus(gw) as bus:
-        await wait_until(lambda: platform.messages > 0, message="the platform's first batch")
+        await wait_until(lambda: platform.messages, message="the platform's first batch")
         first, types = await scrape(port)
         assert value(first, "fleetmesh_gateway_info", gateway="metrics-test", version="0.1.0") == 1
         assert value(first, "fleetmesh_gateway_ready") == 1
@@ -93,7 +95,7 @@ async def test_metrics_move_as_messages_flow_and_commands_are_answered(tmp_path:
         assert (await client.send("demo", "sim-1", Dock())).status == CommandStatus.REJECTED
         assert (await client.send("demo", "sim-2", Pause())).status == CommandStatus.SUCCEEDED
         delivered = value(first, "fleetmesh_egress_messages_delivered_total", platform="wms")
-        await wait_until(lambda: platform.messages > delivered + 10, message="more batches")
+        await wait_until(lambda: len(platform.messages) > delivered + 10, message="more batches")
         second, _ = await scrape(port)
 
     def moved(name: str, **labels: str) -> float:
@@ -114,7 +116,9 @@ async def test_metrics_move_as_messages_flow_and_commands_are_answered(tmp_path:
     assert value(second, "fleetmesh_egress_buffer_overflow_total", platform="wms", action="dropped") == 0
 
 
-async def test_a_platform_away_fills_the_buffer_and_it_drains_when_back(tmp_path: Path, platform: Platform) -> None:
+async def test_a_platform_away_fills_the_buffer_and_it_drains_when_back(
+    tmp_path: Path, platform: WebhookPlatform
+) -> None:
     port = free_port()
     platform.status = 503  # retried: messages stay buffered
     async with running_gateway(config(tmp_path, port, platform)) as gw:
@@ -131,7 +135,9 @@ async def test_a_platform_away_fills_the_buffer_and_it_drains_when_back(tmp_path
     assert value(drained, "fleetmesh_egress_connected", platform="wms") == 1
 
 
-async def test_per_robot_series_are_opt_in_and_openmetrics_is_negotiated(tmp_path: Path, platform: Platform) -> None:
+async def test_per_robot_series_are_opt_in_and_openmetrics_is_negotiated(
+    tmp_path: Path, platform: WebhookPlatform
+) -> None:
     port = free_port()
     async with running_gateway(config(tmp_path, port, platform, per_robot=True)) as gw, consumer_bus(gw) as bus:
         await FleetClient(bus, "wms", TOKEN).send("demo", "sim-0", Pause())
@@ -174,7 +180,7 @@ def _exported(families: Iterable[Metric]) -> set[str]:
 
 
 async def test_the_docs_and_the_dashboard_name_only_exported_metrics(
-    repo: Path, tmp_path: Path, platform: Platform
+    repo: Path, tmp_path: Path, platform: WebhookPlatform
 ) -> None:
     port = free_port()
     async with running_gateway(config(tmp_path, port, platform, per_robot=True)):

@@ -7,6 +7,7 @@ import socket
 import ssl
 import threading
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -44,6 +45,12 @@ def client_context(pki: Path, cert: str | None = "client") -> ssl.SSLContext:
     return ctx
 
 
+def common_name(tls: ssl.SSLSocket) -> str:
+    """The CN of the peer's certificate ("" without one)."""
+    subject: Any = (tls.getpeercert() or {}).get("subject", ())
+    return " ".join(v for rdn in subject for k, v in rdn if k == "commonName")
+
+
 def handshake(server: ssl.SSLContext, client: ssl.SSLContext, host: str = "127.0.0.1") -> tuple[str, str]:
     """One TLS connection on loopback: (what the client got: ``ok <peer CN>`` or its error, what the server
     got: ``ok <client CN>`` or its error)."""
@@ -55,9 +62,7 @@ def handshake(server: ssl.SSLContext, client: ssl.SSLContext, host: str = "127.0
             conn, _ = listener.accept()
             try:
                 with server.wrap_socket(conn, server_side=True) as tls:
-                    peer = tls.getpeercert() or {}
-                    names = [v for rdn in peer.get("subject", ()) for k, v in rdn if k == "commonName"]
-                    results["server"] = f"ok {' '.join(names)}".strip()
+                    results["server"] = f"ok {common_name(tls)}".strip()
                     tls.sendall(b"ok")
             except (ssl.SSLError, OSError) as exc:
                 results["server"] = str(exc)
@@ -72,8 +77,7 @@ def handshake(server: ssl.SSLContext, client: ssl.SSLContext, host: str = "127.0
             ):
                 # TLS 1.3: the server judges the client's certificate after the client's handshake is done
                 got = tls.recv(2)
-                cn = dict(rdn[0] for rdn in (tls.getpeercert() or {}).get("subject", ()))["commonName"]
-                results["client"] = f"ok {cn}" if got == b"ok" else "closed"
+                results["client"] = f"ok {common_name(tls)}" if got == b"ok" else "closed"
         except (ssl.SSLError, OSError) as exc:
             results["client"] = str(exc)
         thread.join(30)

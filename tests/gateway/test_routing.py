@@ -7,7 +7,6 @@ import asyncio
 import json
 import threading
 from collections import defaultdict
-from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from pathlib import Path
 from typing import Any, cast
 
@@ -26,7 +25,7 @@ from fleetmesh.gateway.contracts.plugins import registry
 from fleetmesh.gateway.engine.sim import SimConnector
 from fleetmesh.gateway.infra.buffer import DiskBuffer
 from fleetmesh.gateway.infra.bus import Bus, Message
-from fleetmesh.gateway.testing import consumer_bus, free_port, running_gateway, wait_until
+from fleetmesh.gateway.testing import WebhookPlatform, consumer_bus, free_port, running_gateway, wait_until
 from fleetmesh.schemas import Command, CommandReply, CommandStatus, Pause, RobotState
 
 from .conftest import zenoh_client
@@ -377,24 +376,7 @@ async def test_webhook_egress_posts_batches_and_serves_commands(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     monkeypatch.setenv("DASH_TOKEN", "dash-webhook-token")
-    received: list[dict[str, Any]] = []
-    fail = {"on": True}
-
-    class Hook(BaseHTTPRequestHandler):
-        def do_POST(self) -> None:
-            body = self.rfile.read(int(self.headers["Content-Length"]))
-            if fail["on"]:
-                self.send_response(503)
-            else:
-                received.append(json.loads(body))
-                self.send_response(204)
-            self.end_headers()
-
-        def log_message(self, *args: Any) -> None:
-            pass
-
-    server = ThreadingHTTPServer(("127.0.0.1", 0), Hook)
-    threading.Thread(target=server.serve_forever, daemon=True).start()
+    hook = WebhookPlatform(status=503)  # away until the test brings it back
     cmd_port = free_port()
     config = f"""
         connectors:
@@ -405,7 +387,7 @@ async def test_webhook_egress_posts_batches_and_serves_commands(
             command: ["a/*"]
             egress:
               type: webhook
-              url: http://127.0.0.1:{server.server_port}/hook
+              url: {hook.url}
               listen: 127.0.0.1:{cmd_port}
               backoff: {{initial: 0.1, maximum: 0.2}}
               buffer: {{path: {tmp_path}/dash.sqlite}}
@@ -414,11 +396,10 @@ async def test_webhook_egress_posts_batches_and_serves_commands(
         async with running_gateway(config) as gw:
             egress = gw.extensions[0]
             await wait_until(lambda: len(egress.buffer) > 10, message="buffered while the hook fails")
-            fail["on"] = False
-            await wait_until(lambda: len(received) > 1 and len(egress.buffer) == 0, message="replayed")
-            messages = [m for batch in received for m in batch["messages"]]
-            stamps = [m["data"]["timestamp"] for m in messages if m["key"].endswith("/state")]
-            assert stamps == sorted(stamps) and received[0]["platform"] == "dash"
+            hook.status = 204
+            await wait_until(lambda: len(hook.batches) > 1 and len(egress.buffer) == 0, message="replayed")
+            stamps = [m["data"]["timestamp"] for m in hook.messages if m["key"].endswith("/state")]
+            assert stamps == sorted(stamps) and json.loads(hook.batches[0])["platform"] == "dash"
             url = f"http://127.0.0.1:{cmd_port}/commands"
             body = json.dumps(_command("a", "sim-0", {"type": "pause"}, "w1"))
             loop = asyncio.get_running_loop()
@@ -433,7 +414,7 @@ async def test_webhook_egress_posts_batches_and_serves_commands(
             assert ok.status_code == 200 and ok.json()["status"] == "succeeded"
             assert cast(SimConnector, gw.contexts["sim"].connector).sims["sim-0"].paused
     finally:
-        server.shutdown()
+        hook.close()
 
 
 # ---------------------------------------------------------------------- bus recovery

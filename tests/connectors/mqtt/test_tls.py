@@ -178,7 +178,7 @@ async def test_a_broker_certificate_that_must_not_be_trusted_is_refused(
                 timeout=10,
                 message=f"the {server_cert} certificate refused",
             )
-            assert "CERTIFICATE_VERIFY_FAILED" in counters.last_error
+            assert "CERTIFICATE_VERIFY_FAILED" in (counters.last_error or "")
             assert not gw.contexts["bad"].connector.client.connected  # type: ignore[attr-defined]
 
 

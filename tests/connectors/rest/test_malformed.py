@@ -8,10 +8,10 @@ from collections.abc import Iterator
 
 import pytest
 
-from fleetmesh.gateway.testing import free_port, running_gateway, wait_until
+from fleetmesh.gateway.testing import WebhookPlatform, free_port, running_gateway, wait_until
 
 from .test_push import TOKEN, push_yaml
-from .test_webhook import Platform, webhook_yaml
+from .test_webhook import webhook_yaml
 
 GOOD = json.dumps(
     {"position": {"x": 1, "y": 2, "orientation": 0}, "battery_percentage": 50, "state_id": 3, "errors": []}
@@ -76,11 +76,8 @@ async def test_a_non_ascii_bearer_token_is_refused_at_the_push_endpoint(example,
 @pytest.fixture
 def hook() -> Iterator[int]:
     """A platform's HTTP endpoint that takes every batch."""
-    platform = Platform()
-    platform.failing = False
-    yield platform.server.server_port
-    platform.server.shutdown()
-    platform.server.server_close()
+    with WebhookPlatform() as platform:
+        yield platform.port
 
 
 COMMAND = json.dumps({"id": "c1", "fleet": "a", "robot_id": "sim-0", "action": {"type": "pause"}}).encode()

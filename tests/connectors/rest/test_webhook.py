@@ -6,17 +6,14 @@ from __future__ import annotations
 import asyncio
 import json
 import socket
-import threading
 from collections.abc import Iterator
 from concurrent.futures import ThreadPoolExecutor
-from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from pathlib import Path
-from typing import Any
 
 import pytest
 import requests
 
-from fleetmesh.gateway.testing import free_port, running_gateway, wait_until
+from fleetmesh.gateway.testing import WebhookPlatform, free_port, running_gateway, wait_until
 
 
 def webhook_yaml(
@@ -43,38 +40,11 @@ def webhook_yaml(
     """
 
 
-class Platform:
-    """A platform endpoint that answers 503 while ``failing``, else 204, recording the batches it took."""
-
-    def __init__(self) -> None:
-        self.failing = True
-        self.batches: list[bytes] = []
-        outer = self
-
-        class Hook(BaseHTTPRequestHandler):
-            def do_POST(self) -> None:
-                body = self.rfile.read(int(self.headers["Content-Length"]))
-                if outer.failing:
-                    self.send_response(503)
-                else:
-                    outer.batches.append(body)
-                    self.send_response(204)
-                self.end_headers()
-
-            def log_message(self, *args: Any) -> None:
-                pass
-
-        self.server = ThreadingHTTPServer(("127.0.0.1", 0), Hook)
-        threading.Thread(target=self.server.serve_forever, daemon=True).start()
-        self.url = f"http://127.0.0.1:{self.server.server_port}/hook"
-
-
 @pytest.fixture
-def platform() -> Iterator[Platform]:
-    p = Platform()
-    yield p
-    p.server.shutdown()
-    p.server.server_close()
+def platform() -> Iterator[WebhookPlatform]:
+    """A platform endpoint that is away (503) until the test brings it back (``status = 204``)."""
+    with WebhookPlatform(status=503) as p:
+        yield p
 
 
 async def test_connected_follows_the_platform(tmp_path, platform):
@@ -82,12 +52,12 @@ async def test_connected_follows_the_platform(tmp_path, platform):
         egress = gw.extensions[0]
         await wait_until(lambda: len(egress.buffer) > 20, message="states buffered while the platform fails")
         assert egress.stats()["connected"] is False
-        platform.failing = False
+        platform.status = 204
         await wait_until(lambda: egress.stats()["connected"] and len(egress.buffer) == 0, message="delivered")
         assert any(b'"messages":[{' in b for b in platform.batches)
-        platform.failing = True
+        platform.status = 503
         await wait_until(lambda: egress.stats()["connected"] is False, message="down again")
-        platform.failing = False
+        platform.status = 204
         await wait_until(lambda: egress.stats()["connected"], message="up again")
 
 

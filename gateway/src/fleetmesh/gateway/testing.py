@@ -14,6 +14,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import importlib.util
+import json
 import signal
 import socket
 import ssl
@@ -24,6 +25,7 @@ import threading
 import time
 from collections.abc import AsyncIterator, Awaitable, Callable
 from dataclasses import dataclass
+from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from pathlib import Path
 from types import ModuleType
 from typing import TYPE_CHECKING, Any, Literal, TypeVar
@@ -47,6 +49,7 @@ __all__ = [
     "PeerProcess",
     "Published",
     "Relay",
+    "WebhookPlatform",
     "client_context",
     "consumer_bus",
     "fault",
@@ -272,6 +275,60 @@ def hostile_json(scalars: SearchStrategy[Any] | None = None, max_leaves: int = 2
         lambda inner: st.lists(inner, max_size=4) | st.dictionaries(st.text(max_size=8), inner, max_size=4),
         max_leaves=max_leaves,
     )
+
+
+class WebhookPlatform:
+    """A platform's webhook endpoint (what a ``webhook`` egress posts to): a real HTTP server on 127.0.0.1 at
+    ``url``, answering every POST with ``status`` (503: a platform that is away) and keeping the bodies it
+    took with a 2xx (``batches``; ``messages`` are their messages, decoded). A context manager."""
+
+    def __init__(self, status: int = 204):
+        self.status = status
+        self._lock = threading.Lock()
+        self._batches: list[bytes] = []
+        platform = self
+
+        class Handler(BaseHTTPRequestHandler):
+            def do_POST(self) -> None:
+                body = self.rfile.read(int(self.headers.get("Content-Length") or 0))
+                status = platform.status
+                if status < 300:
+                    with platform._lock:
+                        platform._batches.append(body)
+                self.send_response(status)
+                self.send_header("Content-Length", "0")
+                self.end_headers()
+
+            def log_message(self, *args: Any) -> None:
+                pass
+
+        self.server = ThreadingHTTPServer(("127.0.0.1", 0), Handler)
+        self.server.daemon_threads = True
+        self.port: int = self.server.server_port
+        self.url = f"http://127.0.0.1:{self.port}/hook"
+        threading.Thread(target=self.server.serve_forever, name="webhook-platform", daemon=True).start()
+
+    @property
+    def batches(self) -> list[bytes]:
+        """The bodies taken, in arrival order."""
+        with self._lock:
+            return list(self._batches)
+
+    @property
+    def messages(self) -> list[dict[str, Any]]:
+        """Every message of the batches taken, in order."""
+        return [m for body in self.batches for m in json.loads(body)["messages"]]
+
+    def close(self) -> None:
+        """Stop the server."""
+        self.server.shutdown()
+        self.server.server_close()
+
+    def __enter__(self) -> WebhookPlatform:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
 
 
 # ---------------------------------------------------------------------- faults
