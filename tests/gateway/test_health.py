@@ -142,7 +142,7 @@ async def test_not_ready_while_a_connector_cannot_start_and_ready_once_it_can(ta
         async def ready_now() -> bool:
             return (await probe(port, "/readyz"))[0] == 200
 
-        await wait_until(ready_now, timeout=20, message="ready after the connector's restart")
+        await wait_until(ready_now, message="ready after the connector's restart")
 
 
 async def test_not_ready_while_an_egress_is_stalled(tmp_path: Path, platform: WebhookPlatform) -> None:
@@ -157,13 +157,13 @@ async def test_not_ready_while_an_egress_is_stalled(tmp_path: Path, platform: We
         async def readyz() -> tuple[int, dict[str, Any]]:
             return await probe(port, "/readyz")
 
-        _, ready = await wait_until(lambda: _first_of(readyz, 503), timeout=20, message="stalled")
+        _, ready = await wait_until(lambda: _first_of(readyz, 503), message="stalled")
         [problem] = ready["problems"]
         assert problem.startswith("egress wms: ") and "messages held, none delivered for" in problem
         assert ready["egress"]["wms"]["stalled"] is True and ready["egress"]["wms"]["buffered"] > 0
         assert (await probe(port, "/healthz"))[0] == 200
         platform.status = 204
-        _, ready = await wait_until(lambda: _first_of(readyz, 200), timeout=20, message="delivering again")
+        _, ready = await wait_until(lambda: _first_of(readyz, 200), message="delivering again")
         assert ready["egress"]["wms"]["stalled"] is False and gw.extensions[0].buffer.stats.delivered > 0
 
 
@@ -182,7 +182,7 @@ async def test_a_blocked_event_loop_fails_healthz_until_the_window_passes() -> N
         assert health["loop_lag_worst_seconds"] >= 1.2 - 0.25  # less the part of a tick that was due anyway
         assert health["problems"][0].startswith("event loop lagged ")
         assert (await probe(port, "/readyz"))[0] == 200  # readiness is about the parts, not the loop
-        await wait_until(lambda: _healthy(port), timeout=15, message="healthy again")
+        await wait_until(lambda: _healthy(port), message="healthy again")
 
 
 async def _healthy(port: int) -> bool:
@@ -254,4 +254,4 @@ async def test_not_ready_until_the_router_it_connects_to_is_up() -> None:
             async def ready_now() -> bool:
                 return (await probe(port, "/readyz"))[0] == 200
 
-            await wait_until(ready_now, timeout=30, message="connected to the router")
+            await wait_until(ready_now, message="connected to the router")

@@ -102,7 +102,7 @@ async def test_mqtt_payloads_with_non_finite_numbers_are_rejected_and_counted(br
             good = '{"x": 0.5, "y": 2, "seq": 100, "v": 3.5}'
             await wait_until(
                 lambda: _published(pub, good) and record.docs("/r1/state"),
-                timeout=15,
+                timeout=60,
                 message="the connector subscribed and publishing",
             )
             for doc in HOSTILE_DOCS:

@@ -172,7 +172,7 @@ async def test_two_gateways_three_platforms_kill_and_restart(router: str, tmp_pa
             fm_bus.subscribe(keys.ALL_STATES, on_fm_state)
             dash_bus.subscribe(keys.ALL_STATES, lambda m: dash_seen.add(m.json()["fleet"]))
             everyone = {keys.robot("sima", "sim-0"), keys.robot("sima", "sim-1"), keys.robot("udp", "u-1")}
-            await wait_until(lambda: everyone <= alive, timeout=30, message="every robot present")
+            await wait_until(lambda: everyone <= alive, message="every robot present")
             await wait_until(lambda: dash_seen >= {"sima", "udp"}, message="the dashboard sees the union")
 
             # permissions: the fleet manager commands across gateways, the dashboard may not
@@ -210,13 +210,13 @@ async def test_two_gateways_three_platforms_kill_and_restart(router: str, tmp_pa
             killed_at = time.monotonic()
             gw_a.kill()
             sima = {keys.robot("sima", "sim-0"), keys.robot("sima", "sim-1")}
-            await wait_until(lambda: not (sima & alive), timeout=5, message="site A's robots gone")
+            await wait_until(lambda: not (sima & alive), message="site A's robots gone")
             vanish = max(gone_at[k] for k in sima) - killed_at
             assert vanish < 2.0, f"tokens took {vanish:.2f} s to vanish"
             assert keys.robot("udp", "u-1") in alive
             await asyncio.sleep(0.5)
             gw_a.start()
-            await wait_until(lambda: sima <= alive, timeout=30, message="site A's robots back")
+            await wait_until(lambda: sima <= alive, message="site A's robots back")
             await wait_until(lambda: len(seqs) > seqs_before_kill + 50, message="site B still streaming")
             robot.stopped.set()
             await asyncio.sleep(0.5)

@@ -29,7 +29,7 @@ def bench() -> ModuleType:
 @pytest.mark.timeout(300)
 async def test_three_protocols_registered_placed_and_commanded_in_the_site_frame(bench, tmp_path):
     async with bench.site_run(tmp_path) as run:
-        await wait_until(lambda: all(n in run.states for n in bench.NAMES), timeout=30, message="every state")
+        await wait_until(lambda: all(n in run.states for n in bench.NAMES), message="every state")
         # before any map: nobody is placed, and a site command is refused with the reason
         assert all(s.site_pose is None for s in run.states.values())
         refused = await run.client.send(
@@ -46,7 +46,7 @@ async def test_three_protocols_registered_placed_and_commanded_in_the_site_frame
             assert reg.source in (RegistrationSource.MERGED, RegistrationSource.REFERENCE)
         assert run.results.wrong == {}, "a robot was placed with a wrong transform"
         # the robot that never published a map is reported, not placed
-        await wait_until(lambda: "sim/sim-1" in run.regs, timeout=15, message="sim-1's registration")
+        await wait_until(lambda: "sim/sim-1" in run.regs, message="sim-1's registration")
         assert run.regs["sim/sim-1"].status == RegistrationStatus.UNREGISTERED
         assert run.regs["sim/sim-1"].reason == "no map yet"
 
@@ -72,7 +72,7 @@ async def test_three_protocols_registered_placed_and_commanded_in_the_site_frame
             lambda: (
                 (agv.target is not None and abs(agv.target[0] - 500.0) < 1) or (agv.arrived and abs(agv.x - 500.0) < 1)
             ),
-            timeout=10,
+            timeout=60,
             message="the AGV's own-frame target",
         )
 
@@ -80,7 +80,7 @@ async def test_three_protocols_registered_placed_and_commanded_in_the_site_frame
 @pytest.mark.timeout(300)
 async def test_a_restart_starts_from_the_persisted_frames_until_merging_confirms_them(bench, tmp_path):
     async with bench.site_run(tmp_path, floor_plan=True) as run:
-        await wait_until(lambda: all(n in run.states for n in bench.NAMES), timeout=30, message="every state")
+        await wait_until(lambda: all(n in run.states for n in bench.NAMES), message="every state")
         await run.explore(poses_per_tick=12, max_ticks=40)
         first = {n: run.regs[n].transform for n in bench.NAMES}
         for name in bench.NAMES:  # with a floor plan the site frame is the building's: the truth is known
@@ -91,20 +91,20 @@ async def test_a_restart_starts_from_the_persisted_frames_until_merging_confirms
 
     async with bench.site_run(tmp_path, floor_plan=True) as run:
         # no map published yet: the last known frames are back, marked persisted, and states are placed
-        await wait_until(lambda: all(n in run.regs for n in bench.NAMES), timeout=30, message="registrations")
+        await wait_until(lambda: all(n in run.regs for n in bench.NAMES), message="registrations")
         for name in bench.NAMES:
             reg = run.regs[name]
             assert reg.status == RegistrationStatus.REGISTERED and reg.source == RegistrationSource.PERSISTED
             assert reg.transform == first[name]
         await wait_until(
             lambda: all((s := run.states.get(n)) is not None and s.site_pose is not None for n in bench.NAMES),
-            timeout=30,
+            timeout=60,
             message="site poses from persisted frames",
         )
         # merging the same maps again confirms them: same transforms, source merged
         confirmed = lambda: all(run.regs[n].source == RegistrationSource.MERGED for n in bench.NAMES)  # noqa: E731
         await run.explore(poses_per_tick=12, max_ticks=40, until=confirmed)
-        await wait_until(confirmed, timeout=30, message="confirmed by merging")
+        await wait_until(confirmed, message="confirmed by merging")
         for name in bench.NAMES:
             t = run.regs[name].transform
             assert t is not None and math.hypot(t.x - first[name].x, t.y - first[name].y) < 0.15

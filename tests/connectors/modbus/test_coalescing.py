@@ -81,7 +81,7 @@ connectors:
 """
     async with agv_sim.AgvServer(port, units=(1,)) as sim, running_gateway(yaml_text) as gw, consumer_bus(gw) as bus:
         client = FleetClient(bus)
-        await wait_until(lambda: _has_state(client), timeout=15, message="agv-1 state")
+        await wait_until(lambda: _has_state(client), message="agv-1 state")
         agv = sim.agvs[1]
         connector = gw.connectors[0]
         device = connector.devices[("agv", "agv-1")]

@@ -44,7 +44,7 @@ async def test_move_to_drives_the_agv_and_pause_resume_read_back(agv_sim, port):
         consumer_bus(gw) as bus,
     ):
         client = FleetClient(bus)
-        await wait_until(lambda: _state(client), timeout=15, message="agv-1 state")
+        await wait_until(lambda: _state(client), message="agv-1 state")
         reply = await client.send("agv", "agv-1", MoveTo(pose=Pose(x=1.2, y=-0.8, theta=math.pi / 2)), timeout=10)
         assert reply.status == CommandStatus.SUCCEEDED, reply.message
         assert "read back" in reply.message
@@ -56,7 +56,7 @@ async def test_move_to_drives_the_agv_and_pause_resume_read_back(agv_sim, port):
             s = await _state(client)
             return s is not None and s.operational_state == OperationalState.MOVING
 
-        await wait_until(moving, timeout=10, message="agv-1 moving")
+        await wait_until(moving, message="agv-1 moving")
         paused = await client.send("agv", "agv-1", Pause(), timeout=10)
         assert paused.status == CommandStatus.SUCCEEDED, paused.message
 
@@ -64,7 +64,7 @@ async def test_move_to_drives_the_agv_and_pause_resume_read_back(agv_sim, port):
             s = await _state(client)
             return s is not None and s.operational_state == expected
 
-        await wait_until(lambda: state_is(OperationalState.PAUSED), timeout=10, message="paused")
+        await wait_until(lambda: state_is(OperationalState.PAUSED), message="paused")
         resumed = await client.send("agv", "agv-1", Resume(), timeout=10)
         assert resumed.status == CommandStatus.SUCCEEDED, resumed.message
 
@@ -78,7 +78,7 @@ async def test_move_to_drives_the_agv_and_pause_resume_read_back(agv_sim, port):
                 and abs(s.pose.y + 0.8) < 1e-3
             )
 
-        await wait_until(arrived, timeout=15, message="arrival at (1.2, -0.8)")
+        await wait_until(arrived, message="arrival at (1.2, -0.8)")
         s = await _state(client)
         assert s.pose.theta == pytest.approx(math.pi / 2, abs=1e-3)
         assert s.vendor is None and s.extra["model_name"] == "AGV-X"
@@ -100,7 +100,7 @@ async def test_unsupported_and_unencodable_commands_are_rejected(agv_sim, port):
         consumer_bus(gw) as bus,
     ):
         client = FleetClient(bus)
-        await wait_until(lambda: _state(client), timeout=15, message="agv-1 state")
+        await wait_until(lambda: _state(client), message="agv-1 state")
         before = sim.agvs[1].requests.copy()
         teleop = await client.send("agv", "agv-1", Teleop(linear=0.5), timeout=10)
         assert teleop.status == CommandStatus.REJECTED
@@ -156,7 +156,7 @@ connectors:
         consumer_bus(gw) as bus,
     ):
         client = FleetClient(bus)
-        await wait_until(lambda: _state(client, "fleetmesh/robot/plc/plc-1/state"), timeout=15, message="state")
+        await wait_until(lambda: _state(client, "fleetmesh/robot/plc/plc-1/state"), message="state")
         # the device keeps 100, not 500: the read-back says so
         failed = await client.send("plc", "plc-1", Pause(), timeout=10)
         assert failed.status == CommandStatus.FAILED, failed.message

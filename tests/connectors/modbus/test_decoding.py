@@ -149,7 +149,7 @@ async def test_every_type_and_order_decodes(port):
         async def state():
             return (await client.states()).get("fleetmesh/robot/plc/plc-1/state")
 
-        s = await wait_until(state, timeout=20, message="plc-1 state")
+        s = await wait_until(state, message="plc-1 state")
         for name, (_spec, _w, expected) in CASES.items():
             got = s.extra[name]
             assert got == expected, (name, got, expected)

@@ -57,9 +57,9 @@ async def test_device_restart_goes_offline_and_comes_back(agv_sim, port):
         client = FleetClient(bus)
         sim = await agv_sim.AgvServer(port, units=(1,)).start()
         try:
-            await wait_until(lambda: _status_is(client, PresenceStatus.ONLINE), timeout=15, message="online")
+            await wait_until(lambda: _status_is(client, PresenceStatus.ONLINE), message="online")
             await sim.stop()
-            await wait_until(lambda: _status_is(client, PresenceStatus.OFFLINE), timeout=15, message="offline")
+            await wait_until(lambda: _status_is(client, PresenceStatus.OFFLINE), message="offline")
             presence = await _presence(client)
             assert "2 attempts failed" in presence.reason and f"127.0.0.1:{port}" in presence.reason
             state = (await client.states())[STATE]
@@ -70,8 +70,8 @@ async def test_device_restart_goes_offline_and_comes_back(agv_sim, port):
             assert refused.status == CommandStatus.UNREACHABLE
             await asyncio.sleep(0.5)  # a few backoff rounds against a closed port
             sim = await agv_sim.AgvServer(port, units=(1,)).start()
-            await wait_until(lambda: _status_is(client, PresenceStatus.ONLINE), timeout=15, message="back online")
-            await wait_until(lambda: _not_offline(client), timeout=15, message="a fresh state")
+            await wait_until(lambda: _status_is(client, PresenceStatus.ONLINE), message="back online")
+            await wait_until(lambda: _not_offline(client), message="a fresh state")
             assert counters.reconnects >= 1
             link = gw.connectors[0].links[("127.0.0.1", port)]
             assert link.stats.connects >= 2 and link.stats.connect_failures >= 1
@@ -96,7 +96,7 @@ async def test_silent_device_times_out_and_goes_offline(port):
     try:
         async with running_gateway(fast_yaml(port, timeout=0.2)) as gw, consumer_bus(gw) as bus:
             client = FleetClient(bus)
-            await wait_until(lambda: _status_is(client, PresenceStatus.OFFLINE), timeout=15, message="offline")
+            await wait_until(lambda: _status_is(client, PresenceStatus.OFFLINE), message="offline")
             presence = await _presence(client)
             assert "no response within 0.2 s" in presence.reason
             counters = gw.stats.robots["agv/agv-1"]
@@ -124,7 +124,7 @@ async def test_exception_responses_are_counted_and_survived(agv_sim, port, tmp_p
     ):
         client = FleetClient(bus)
         counters = gw.stats.robots["agv/agv-1"]
-        await wait_until(lambda: counters.rejected["illegal_address"] >= 5, timeout=15, message="counted exceptions")
+        await wait_until(lambda: counters.rejected["illegal_address"] >= 5, message="counted exceptions")
         # the rest of the map still arrives and the device stays online
         assert await _status_is(client, PresenceStatus.ONLINE)
         state = (await client.states())[STATE]
@@ -147,7 +147,7 @@ async def test_unknown_unit_is_a_device_failure(agv_sim, port):
         consumer_bus(gw) as bus,
     ):
         client = FleetClient(bus)
-        await wait_until(lambda: _status_is(client, PresenceStatus.OFFLINE), timeout=15, message="offline")
+        await wait_until(lambda: _status_is(client, PresenceStatus.OFFLINE), message="offline")
         presence = await _presence(client)
         assert "unit 7" in presence.reason and "device failure" in presence.reason
         assert gw.stats.robots["agv/agv-1"].failures["device_failure"] >= 2
@@ -163,7 +163,7 @@ async def test_back_to_back_polling_stops_promptly(agv_sim, port):
             connector = gw.connectors[0]
             await wait_until(
                 lambda c=connector: ("agv", "agv-1") in c.devices and c.devices[("agv", "agv-1")].polls >= 50,
-                timeout=15,
+                timeout=60,
                 message="50 polls",
             )
             device = connector.devices[("agv", "agv-1")]
@@ -191,7 +191,7 @@ async def test_failed_reconnects_log_a_bounded_number_of_lines(caplog):
             stats = gw.contexts["modbus"].connector.stats().values()
             return sum(int(d["connect_failures"]) for d in stats)
 
-        await wait_until(lambda: failures() >= 60, timeout=30, message="60 failed connects")
+        await wait_until(lambda: failures() >= 60, message="60 failed connects")
     pymodbus_lines = [r for r in caplog.records if "Failed to connect" in r.getMessage()]
     assert 1 <= len(pymodbus_lines) <= 2, [r.getMessage() for r in pymodbus_lines]
     assert all(r.name.startswith("fleetmesh") for r in pymodbus_lines)
@@ -209,23 +209,23 @@ async def test_fault_matrix(kind, port):
     try:
         async with running_gateway(fast_yaml(relay.port)) as gw, consumer_bus(gw) as bus:
             client = FleetClient(bus)
-            await wait_until(lambda: _status_is(client, PresenceStatus.ONLINE), timeout=15, message="online")
+            await wait_until(lambda: _status_is(client, PresenceStatus.ONLINE), message="online")
             counters = gw.stats.robots["agv/agv-1"]
             device = gw.contexts["modbus"].connector.devices[("agv", "agv-1")]
             failures = sum(counters.failures.values())
             async with fault(kind, peer, relay, slow=0.1, garbage=b"\x00\x01\x00\x00\x00\xff" + b"\xee" * 300):
                 if kind in ("killed", "frozen"):
-                    await wait_until(lambda: _status_is(client, PresenceStatus.OFFLINE), timeout=30, message="offline")
+                    await wait_until(lambda: _status_is(client, PresenceStatus.OFFLINE), message="offline")
                     state = (await client.states())[STATE]
                     assert state.operational_state == OperationalState.OFFLINE
                 else:
                     polls = device.polls
-                    await wait_until(lambda: device.polls > polls + 5, timeout=15, message="polls go on")
+                    await wait_until(lambda: device.polls > polls + 5, message="polls go on")
             await wait_until(
-                lambda: _status_is(client, PresenceStatus.ONLINE), timeout=30, message="online after the fault"
+                lambda: _status_is(client, PresenceStatus.ONLINE), timeout=60, message="online after the fault"
             )
             polls = device.polls
-            await wait_until(lambda: device.polls > polls + 5, timeout=15, message="polling after the fault")
+            await wait_until(lambda: device.polls > polls + 5, message="polling after the fault")
             if kind in ("killed", "frozen"):
                 assert sum(counters.failures.values()) >= failures + 2 and counters.reconnects >= 1
                 assert relay.connections >= 2

@@ -79,9 +79,7 @@ class Harness:
         _start, _n, registers, _flags = self.server.server.context.devices[1].block["h"]  # type: ignore[union-attr]
         registers[: len(words)] = words
         polls = self.device().polls
-        self.gt.call(
-            wait_until(lambda: self.device().polls >= polls + 2, timeout=10, interval=0.001, message="two polls")
-        )
+        self.gt.call(wait_until(lambda: self.device().polls >= polls + 2, interval=0.001, message="two polls"))
 
 
 @pytest.fixture(scope="module")

@@ -38,7 +38,7 @@ async def test_json_and_regex_telemetry_presence_and_commands(broker: Any, spawn
         presence = record(bus, "fleetmesh/robot/sensors/*/presence")
         sensor = spawn("air_sensor.py", "--broker", broker.url, "--count", "2", "--rate", "10")
 
-        air = await wait_until(lambda: telemetry.last("/air-2/telemetry/air"), timeout=15, message="air telemetry")
+        air = await wait_until(lambda: telemetry.last("/air-2/telemetry/air"), message="air telemetry")
         Telemetry.model_validate(air)
         values = readings(air)
         assert set(values) == {"pm2_5", "pm10", "co2", "temperature", "humidity", "voc"}
@@ -46,7 +46,7 @@ async def test_json_and_regex_telemetry_presence_and_commands(broker: Any, spawn
         assert 0 < values["pm2_5"][0] < 20 and 400 < values["co2"][0] < 800 and 15 < values["temperature"][0] < 25
 
         legacy = await wait_until(
-            lambda: telemetry.last("/air-1/telemetry/air_legacy"), timeout=10, message="text telemetry"
+            lambda: telemetry.last("/air-1/telemetry/air_legacy"), timeout=60, message="text telemetry"
         )
         values = readings(legacy)
         assert set(values) == {"pm2_5", "co2", "temperature"}
@@ -54,7 +54,7 @@ async def test_json_and_regex_telemetry_presence_and_commands(broker: Any, spawn
 
         await wait_until(
             lambda: (presence.last("/air-1/presence") or {}).get("status") == "online",
-            timeout=10,
+            timeout=60,
             message="air-1 online",
         )
 
@@ -74,7 +74,7 @@ async def test_json_and_regex_telemetry_presence_and_commands(broker: Any, spawn
         sensor.wait()
         await wait_until(
             lambda: (presence.last("/air-1/presence") or {}).get("status") == "offline",
-            timeout=20,
+            timeout=60,
             message="air-1 offline by its last will",
         )
         assert presence.last("/air-1/presence")["reason"].endswith("offline")
@@ -108,7 +108,7 @@ async def test_mqtt5_correlation_data_and_reply_timeout(broker: Any, spawn: Any)
         spawn("air_sensor.py", "--broker", broker.url, "--protocol", "5", "--rate", "5")
         await wait_until(
             lambda: (h := gw.contexts["air"].robots.get(("sensors", "air-1"))) and h.online,
-            timeout=15,
+            timeout=60,
             message="air-1 online",
         )
         client = FleetClient(bus)

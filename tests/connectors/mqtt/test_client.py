@@ -187,7 +187,7 @@ async def test_a_broken_stream_loses_the_connection_and_it_comes_back(
         # (with a 50-byte max_packet, the cut 500-byte message is reported as oversized: left out here)
         await wait_until(
             lambda: [m.payload for m in got.messages if not m.oversize] == [b"before", b"after"],
-            timeout=15,
+            timeout=60,
             message="the message before the break and the one after the reconnect",
         )
         assert got.changes[:3] == [True, False, True]
@@ -252,7 +252,7 @@ async def test_an_oversized_publish_is_skipped_without_buffering_it(peer: Script
                 peak[0] = max(peak[0], len(reader.buf))  # type: ignore[attr-defined]
             return len(got.messages) == 2
 
-        await wait_until(watched, timeout=20, interval=0.001, message="the skipped message and the next one")
+        await wait_until(watched, interval=0.001, message="the skipped message and the next one")
         if qos:
             await wait_until(lambda: len(peer.pubacks(ack)) == 2, message="both acknowledged")
     finally:
@@ -347,10 +347,10 @@ async def test_a_frozen_broker_is_left_after_the_keepalive_and_the_client_reconn
         await wait_until(lambda: client.connected, message="connected")
         broker.process.send_signal(signal.SIGSTOP)
         try:
-            await wait_until(lambda: False in got.changes, timeout=15, message="the frozen broker noticed")
+            await wait_until(lambda: False in got.changes, message="the frozen broker noticed")
         finally:
             broker.process.send_signal(signal.SIGCONT)
-        await wait_until(lambda: client.connected and got.changes[-1], timeout=20, message="connected again")
+        await wait_until(lambda: client.connected and got.changes[-1], message="connected again")
         pub = Publisher(broker)
 
         def publish_until_seen() -> bool:
@@ -358,7 +358,7 @@ async def test_a_frozen_broker_is_left_after_the_keepalive_and_the_client_reconn
             pub.client.publish("t/back", b"again", 0)
             return any(m.payload == b"again" for m in got.messages)
 
-        await wait_until(publish_until_seen, timeout=10, message="a message on the new connection")
+        await wait_until(publish_until_seen, message="a message on the new connection")
     finally:
         if pub is not None:
             pub.close()

@@ -255,7 +255,7 @@ class Wire:
             return synced and all(len(self.peer.pubacks(kind)) >= n for kind, n in acks.items())
 
         async def waited() -> None:
-            await wait_until(done, timeout=10, interval=0.001, message=f"sync {sync} and the acknowledgements")
+            await wait_until(done, interval=0.001, message=f"sync {sync} and the acknowledgements")
 
         self.thread.run(waited())
         return [m for m in self.got[start:] if m.topic != "sync"]

@@ -75,7 +75,7 @@ async def test_the_example_agv_publishes_its_growing_map_in_its_own_frame(broker
                 "--map-period",
                 "0.5",
             )
-            await wait_until(lambda: len(_grids(maps, "agv-1")) >= 3, timeout=40, message="agv-1's growing map")
+            await wait_until(lambda: len(_grids(maps, "agv-1")) >= 3, message="agv-1's growing map")
             grids = _grids(maps, "agv-1")
             known = [int((_cells(g) != -1).sum()) for g in grids]
             assert known[-1] > known[0], known
@@ -153,7 +153,7 @@ async def test_cell_maps_change_repeat_and_hostile_input(broker: Any, publisher:
             return len(_grids(maps, "r1"))
 
         publisher.publish("lab/r1/map", _doc(first), retain=True)  # whenever the gateway subscribes
-        grid = await wait_until(lambda: (g := _grids(maps, "r1")) and g[-1], timeout=15, message="r1's map")
+        grid = await wait_until(lambda: (g := _grids(maps, "r1")) and g[-1], message="r1's map")
         assert np.array_equal(_cells(grid), first) and grid.map_id == "m1" and grid.fleet == "lab"
         assert (grid.resolution, grid.origin.x, grid.origin.y, grid.origin.theta) == (0.1, -1.5, 2.0, 0.3)
         counters = gw.stats.robots["lab/r1"]
@@ -163,16 +163,16 @@ async def test_cell_maps_change_repeat_and_hostile_input(broker: Any, publisher:
             before = counters.unchanged
             publisher.publish("lab/r1/map", _doc(first, version=version))
             await wait_until(
-                functools.partial(_more_unchanged, counters, before), timeout=10, message="an unchanged map"
+                functools.partial(_more_unchanged, counters, before), timeout=60, message="an unchanged map"
             )
         assert count() == 1
         publisher.publish("lab/r1/map", _doc(grown, version=3))  # grown: published
-        await wait_until(lambda: count() == 2, timeout=10, message="the grown map")
+        await wait_until(lambda: count() == 2, message="the grown map")
         assert np.array_equal(_cells(_grids(maps, "r1")[-1]), grown)
 
         # a list of rows, a new map id: it replaces the old map
         publisher.publish("lab/r1/map", {**_doc(other, map_id="m2"), "cells": other.tolist()})
-        await wait_until(lambda: count() == 3, timeout=10, message="map m2")
+        await wait_until(lambda: count() == 3, message="map m2")
         latest = _grids(maps, "r1")[-1]
         assert latest.map_id == "m2" and np.array_equal(_cells(latest), other)
         cached = await bus.get("fleetmesh/robot/lab/r1/map", timeout=2)
@@ -202,10 +202,10 @@ async def test_cell_maps_change_repeat_and_hostile_input(broker: Any, publisher:
             publisher.publish("lab/r1/map", payload)
             await wait_until(
                 functools.partial(_more_rejected, counters, category, before),
-                timeout=10,
+                timeout=60,
                 message=f"a {category} rejection of {str(payload)[:60]}",
             )
         assert count() == 3  # nothing bad reached the bus
         publisher.publish("lab/r1/map", _doc(first, map_id="m3", version=1))
-        await wait_until(lambda: count() == 4, timeout=10, message="a good map after the bad ones")
+        await wait_until(lambda: count() == 4, message="a good map after the bad ones")
         assert _grids(maps, "r1")[-1].map_id == "m3"

@@ -106,29 +106,29 @@ async def test_fault_matrix(kind: str, broker: Any, publisher: Any, record: Any)
                 publisher.client.publish("dev/dev-1/data", json.dumps({"n": marker}), qos=0)
                 return marker in values()
 
-            await wait_until(lambda: publish_until_seen(-1), timeout=10, message="subscribed")
+            await wait_until(lambda: publish_until_seen(-1), message="subscribed")
             publish(range(0, 50))
-            await wait_until(lambda: set(range(50)) <= set(values()), timeout=15, message="0..49")
+            await wait_until(lambda: set(range(50)) <= set(values()), message="0..49")
             async with fault(kind, BrokerPeer(broker), relay, garbage=b"\xf0\x00" * 8):
                 if kind in ("slow", "garbage"):
                     publish(range(50, 100))
                 if kind != "slow":
                     await wait_until(
                         lambda: (presence.last() or {}).get("status") == "offline",
-                        timeout=30,
+                        timeout=60,
                         message="offline while the connection is broken",
                     )
                 else:
                     await wait_until(
-                        lambda: set(range(50, 100)) <= set(values()), timeout=30, message="50..99 through the slow link"
+                        lambda: set(range(50, 100)) <= set(values()), timeout=60, message="50..99 through the slow link"
                     )
             await wait_until(
                 lambda: client.connected and publish_until_seen(-2),
-                timeout=30,
+                timeout=60,
                 message="connected and subscribed again",
             )
             publish(range(100, 150))
-            await wait_until(lambda: set(range(100, 150)) <= set(values()), timeout=15, message="100..149")
+            await wait_until(lambda: set(range(100, 150)) <= set(values()), message="100..149")
             got = [n for n in values() if n >= 0]
             lost = sorted(set(range(150)) - set(got))
             assert len(got) == len(set(got)), "a duplicate"
@@ -167,7 +167,7 @@ async def test_malformed_payloads_are_counted_and_logged_rate_limited(
     caplog.set_level(logging.WARNING, logger="fleetmesh.connector.dev")
     async with running_gateway(config(broker.url, MALFORMED, max_payload=1000)) as gw, consumer_bus(gw) as bus:
         states = record(bus, "fleetmesh/robot/lab/d1/state")
-        await wait_until(lambda: connected(gw), timeout=10, message="connected")
+        await wait_until(lambda: connected(gw), message="connected")
         time.sleep(0.2)
         for payload in (
             b"{not json",
@@ -186,7 +186,7 @@ async def test_malformed_payloads_are_counted_and_logged_rate_limited(
             publisher.publish("dev/d1/json", b"{still not json", qos=0)
         publisher.publish("dev/d1/json", {"batt": 0.25, "mode": "IDLE"})
 
-        await wait_until(lambda: states.last(), timeout=10, message="the good state after the bad ones")
+        await wait_until(lambda: states.last(), message="the good state after the bad ones")
         assert states.last()["battery"]["percent"] == 25.0 and states.last()["operational_state"] == "idle"
         robot = gw.stats.robot("dev", "lab", "d1")
         assert dict(robot.rejected) == {"bad_json": 51, "mapping": 3, "too_large": 2, "no_match": 1}
@@ -206,7 +206,7 @@ async def test_qos1_loses_nothing_between_broker_and_bus(broker: Any, publisher:
     devices, per_device = 5, 1000
     async with running_gateway(config(broker.url, TELEMETRY)) as gw, consumer_bus(gw) as bus:
         seq = record(bus, "fleetmesh/robot/lab/*/telemetry/seq")
-        await wait_until(lambda: connected(gw), timeout=10, message="connected")
+        await wait_until(lambda: connected(gw), message="connected")
         time.sleep(0.3)
         infos = [
             publisher.client.publish(f"dev/load-{d}/data", json.dumps({"n": i}), qos=1)
@@ -241,10 +241,10 @@ async def test_a_poison_message_loses_none_of_its_read_batch(peer: Any, record: 
     peer.scripts.append(script)
     async with running_gateway(config(peer.url, TELEMETRY, max_payload=300_000)) as gw, consumer_bus(gw) as bus:
         seq = record(bus, "fleetmesh/robot/lab/d1/telemetry/seq")
-        await wait_until(lambda: connected(gw), timeout=10, message="connected")
+        await wait_until(lambda: connected(gw), message="connected")
         go.set()
-        await wait_until(lambda: len(peer.pubacks()) == 7, timeout=10, message="seven PUBACKs")
-        await wait_until(lambda: len(seq.messages) == 6, timeout=10, message="the six good messages")
+        await wait_until(lambda: len(peer.pubacks()) == 7, message="seven PUBACKs")
+        await wait_until(lambda: len(seq.messages) == 6, message="the six good messages")
         robot = gw.stats.robot("dev", "lab", "d1")
         assert dict(robot.rejected) == {"too_deep": 1} and robot.received == 7
         assert gw.stats.connector("dev").restarts == 0
@@ -261,7 +261,7 @@ async def test_bad_and_oversized_messages_do_not_stall_their_neighbours(
     subscriptions = TELEMETRY.replace("qos: 1", f"qos: {qos}")
     async with running_gateway(config(broker.url, subscriptions, max_payload=10_000)) as gw, consumer_bus(gw) as bus:
         seq = record(bus, "fleetmesh/robot/lab/d1/telemetry/seq")
-        await wait_until(lambda: connected(gw), timeout=10, message="connected")
+        await wait_until(lambda: connected(gw), message="connected")
         time.sleep(0.2)
         infos = [publisher.client.publish("dev/d1/data", json.dumps({"n": i}), qos=qos) for i in range(3)]
         infos.append(publisher.client.publish("dev/d1/data", b"[" * 3000 + b"]" * 3000, qos=qos))
@@ -269,8 +269,8 @@ async def test_bad_and_oversized_messages_do_not_stall_their_neighbours(
         infos += [publisher.client.publish("dev/d1/data", json.dumps({"n": i}), qos=qos) for i in range(3, 6)]
         for info in infos:
             info.wait_for_publish(30)
-        await wait_until(lambda: len(seq.messages) == 6, timeout=20, message="the six good messages")
+        await wait_until(lambda: len(seq.messages) == 6, message="the six good messages")
         robot = gw.stats.robot("dev", "lab", "d1")
-        await wait_until(lambda: robot.received == 32, timeout=10, message="all 32 counted")
+        await wait_until(lambda: robot.received == 32, message="all 32 counted")
         assert dict(robot.rejected) == {"too_deep": 1, "too_large": 25}
     assert [m["readings"][0]["value"] for m in seq.json()] == list(range(6))

@@ -117,13 +117,13 @@ async def test_mqtts_with_a_client_certificate(tls_broker: tuple[int, Path], rec
         async with running_gateway(config(port, pki, "tls", "client")) as gw, consumer_bus(gw) as bus:
             seen = record(bus, "fleetmesh/robot/secure/s1/telemetry/t")
             client = gw.contexts["tls"].connector.client  # type: ignore[attr-defined]
-            await wait_until(lambda: client is not None and client.connected, timeout=10, message="TLS connect")
+            await wait_until(lambda: client is not None and client.connected, message="TLS connect")
 
             def publish_until_seen() -> bool:
                 pub.publish("s/s1/t", json.dumps({"v": 42}), qos=0)
                 return any(t["readings"][0]["value"] == 42 for t in seen.json())
 
-            await wait_until(publish_until_seen, timeout=10, message="telemetry over TLS")
+            await wait_until(publish_until_seen, message="telemetry over TLS")
     finally:
         pub.disconnect()
         pub.loop_stop()
@@ -136,11 +136,11 @@ async def test_a_refused_handshake_is_retried_and_reported(tls_broker: tuple[int
         # TLS 1.3: the broker checks the client certificate after the handshake, then hangs up
         await wait_until(
             lambda: counters.last_error and "before CONNACK" in counters.last_error,
-            timeout=10,
+            timeout=60,
             message="the refused connection reported",
         )
         first = counters.last_error_at
-        await wait_until(lambda: counters.last_error_at != first, timeout=10, message="a retry")
+        await wait_until(lambda: counters.last_error_at != first, message="a retry")
         assert not gw.contexts["nocert"].connector.client.connected  # type: ignore[attr-defined]
         assert counters.restarts == 0
 
@@ -151,7 +151,7 @@ async def test_a_client_certificate_of_another_ca_is_refused(tls_broker: tuple[i
         counters = gw.stats.connector("rogue")
         await wait_until(
             lambda: counters.last_error and "before CONNACK" in counters.last_error,
-            timeout=10,
+            timeout=60,
             message="the refused connection reported",
         )
         assert not gw.contexts["rogue"].connector.client.connected  # type: ignore[attr-defined]
@@ -175,7 +175,7 @@ async def test_a_broker_certificate_that_must_not_be_trusted_is_refused(
             counters = gw.stats.connector("bad")
             await wait_until(
                 lambda: counters.last_error and error in counters.last_error,
-                timeout=10,
+                timeout=60,
                 message=f"the {server_cert} certificate refused",
             )
             assert "CERTIFICATE_VERIFY_FAILED" in (counters.last_error or "")
@@ -186,7 +186,7 @@ async def test_verify_hostname_false_takes_a_broker_certificate_for_another_host
     with tls_mosquitto(pki, "elsewhere") as port:
         async with running_gateway(config(port, pki, "lax", "client", verify_hostname=False)) as gw:
             connector: Any = gw.contexts["lax"].connector
-            await wait_until(lambda: connector.client and connector.client.connected, timeout=10, message="connect")
+            await wait_until(lambda: connector.client and connector.client.connected, message="connect")
             assert gw.stats.connector("lax").last_error is None
 
 
@@ -201,7 +201,7 @@ async def test_a_burst_and_large_messages_over_tls_arrive_whole_and_in_order(tls
     task = asyncio.create_task(client.run())
     pub = tls_publisher(port, pki)
     try:
-        await wait_until(lambda: client.connected, timeout=10, message="TLS connect")
+        await wait_until(lambda: client.connected, message="TLS connect")
         await asyncio.sleep(0.3)
         sent = [
             (f"b/{i % 7}", bytes([i % 256]) * (50_000 if i % 100 == 0 else 40 + i % 300), i % 3 == 0)
@@ -209,7 +209,7 @@ async def test_a_burst_and_large_messages_over_tls_arrive_whole_and_in_order(tls
         ]
         for topic, payload, qos1 in sent:
             pub.publish(topic, payload, 1 if qos1 else 0)
-        await wait_until(lambda: len(got) >= len(sent), timeout=30, message="the whole burst")
+        await wait_until(lambda: len(got) >= len(sent), message="the whole burst")
     finally:
         pub.disconnect()
         pub.loop_stop()

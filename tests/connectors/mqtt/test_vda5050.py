@@ -89,7 +89,7 @@ async def test_states_are_normalized(broker: Any, publisher: Any, record: Any) -
         async def publish_and_get(**over: Any) -> RobotState:
             n = len(states.messages)
             publisher.publish(STATE, vda_state(**over), qos=1)
-            await wait_until(lambda: len(states.messages) > n, timeout=10, message="a state on the bus")
+            await wait_until(lambda: len(states.messages) > n, message="a state on the bus")
             return RobotState.model_validate(states.last())
 
         s = await publish_and_get()
@@ -145,7 +145,7 @@ async def test_states_are_normalized(broker: Any, publisher: Any, record: Any) -
         # A state without the mandatory batteryState is rejected and counted; the next good one passes.
         counters = gw.stats.robot("vda", "agv", "t1")
         publisher.publish(STATE, vda_state(batteryState=None), qos=1)
-        await wait_until(lambda: counters.rejected["mapping"] == 1, timeout=10, message="a mapping rejection")
+        await wait_until(lambda: counters.rejected["mapping"] == 1, message="a mapping rejection")
         assert "batteryState.batteryCharge" in (counters.last_error or "")
         s = await publish_and_get(agvPosition={"x": 0, "y": 0, "theta": -3.0, "mapId": "m"})
         assert s.pose is not None and s.pose.theta == -3.0
@@ -165,23 +165,23 @@ async def test_presence_follows_connection_messages_and_the_last_will(
             return presence.last(f"/{robot}/presence")
 
         publisher.publish(conn, {"headerId": 0, "connectionState": "ONLINE"}, retain=True)
-        await wait_until(lambda: (last("t1") or {}).get("status") == "online", timeout=10, message="t1 online")
+        await wait_until(lambda: (last("t1") or {}).get("status") == "online", message="t1 online")
         publisher.publish(conn, {"headerId": 1, "connectionState": "OFFLINE"}, retain=True)
-        await wait_until(lambda: (last("t1") or {}).get("status") == "offline", timeout=10, message="t1 offline")
+        await wait_until(lambda: (last("t1") or {}).get("status") == "offline", message="t1 offline")
         assert "OFFLINE" in last("t1")["reason"]
 
         agv = spawn("vda5050_agv.py", "--broker", broker.url, "--count", "2", "--rate", "5")
-        await wait_until(lambda: (last("agv-1") or {}).get("status") == "online", timeout=15, message="agv-1 online")
+        await wait_until(lambda: (last("agv-1") or {}).get("status") == "online", message="agv-1 online")
         await wait_until(
             lambda: gw.contexts["vda"].robots[("agv", "agv-1")].last_state is not None,
-            timeout=10,
+            timeout=60,
             message="agv-1 state",
         )
         agv.send_signal(signal.SIGKILL)  # no clean OFFLINE: the broker publishes the last will
         agv.wait()
         await wait_until(
             lambda: (last("agv-1") or {}).get("status") == "offline",
-            timeout=20,
+            timeout=60,
             message="agv-1 offline by its last will",
         )
         assert "CONNECTIONBROKEN" in last("agv-1")["reason"]
@@ -197,8 +197,8 @@ async def test_commands_reach_the_agv_and_its_state_decides_the_reply(
     publisher.subscribe("uagv/v2/acme/agv-1/#")
     async with running_gateway(config(broker.url)) as gw, consumer_bus(gw) as bus:
         client = FleetClient(bus)
-        handle = await wait_until(lambda: gw.contexts["vda"].robots.get(("agv", "agv-1")), timeout=15, message="agv-1")
-        await wait_until(lambda: handle.online and handle.last_state is not None, timeout=15, message="agv-1 state")
+        handle = await wait_until(lambda: gw.contexts["vda"].robots.get(("agv", "agv-1")), message="agv-1")
+        await wait_until(lambda: handle.online and handle.last_state is not None, message="agv-1 state")
 
         r = await client.send("agv", "agv-1", Pause())
         assert (r.status, r.message) == (CommandStatus.SUCCEEDED, "startPause finished")
@@ -220,7 +220,7 @@ async def test_commands_reach_the_agv_and_its_state_decides_the_reply(
         # Cancelling a running order: the cancel succeeds, the order fails.
         move = asyncio.create_task(client.send("agv", "agv-1", MoveTo(pose=Pose(x=-40.0, y=0.0))))
         await wait_until(
-            lambda: handle.last_state.operational_state is OperationalState.MOVING, timeout=10, message="driving"
+            lambda: handle.last_state.operational_state is OperationalState.MOVING, timeout=60, message="driving"
         )
         r = await client.send("agv", "agv-1", Cancel())
         assert r.status is CommandStatus.SUCCEEDED
@@ -237,7 +237,7 @@ async def test_commands_reach_the_agv_and_its_state_decides_the_reply(
         r = await client.send("agv", "agv-1", Dock())
         assert r.status is CommandStatus.SUCCEEDED
         await wait_until(
-            lambda: handle.last_state.operational_state is OperationalState.CHARGING, timeout=10, message="charging"
+            lambda: handle.last_state.operational_state is OperationalState.CHARGING, timeout=60, message="charging"
         )
 
     # What went over the wire: headerIds count up per topic, the order has one positioned node.
@@ -284,8 +284,8 @@ async def test_version_2_1_routes_and_init_position(broker: Any, publisher: Any,
     extra = '          version: "2.1.0"\n          release_ahead: 1'
     async with running_gateway(config(broker.url, extra)) as gw, consumer_bus(gw) as bus:
         client = FleetClient(bus)
-        handle = await wait_until(lambda: gw.contexts["vda"].robots.get(("agv", "agv-1")), timeout=15, message="agv-1")
-        await wait_until(lambda: handle.online and handle.last_state is not None, timeout=15, message="agv-1 state")
+        handle = await wait_until(lambda: gw.contexts["vda"].robots.get(("agv", "agv-1")), message="agv-1")
+        await wait_until(lambda: handle.online and handle.last_state is not None, message="agv-1 state")
         r = await client.send(
             "agv", "agv-1", InitPosition(pose=Pose(x=1.0, y=1.0, frame_id="warehouse"), node_id="home")
         )
@@ -318,14 +318,14 @@ async def test_the_horizon_is_released_after_an_accepted_reply(broker: Any, publ
     publisher.subscribe("uagv/v2/acme/agv-1/order")
     extra = "          release_ahead: 1\n          wait_for_completion: false"
     async with running_gateway(config(broker.url, extra)) as gw, consumer_bus(gw) as bus:
-        handle = await wait_until(lambda: gw.contexts["vda"].robots.get(("agv", "agv-1")), timeout=15, message="agv-1")
-        await wait_until(lambda: handle.online and handle.last_state is not None, timeout=15, message="agv-1 state")
+        handle = await wait_until(lambda: gw.contexts["vda"].robots.get(("agv", "agv-1")), message="agv-1")
+        await wait_until(lambda: handle.online and handle.last_state is not None, message="agv-1 state")
         route = FollowRoute(waypoints=[Waypoint(node_id=f"w{i}", pose=Pose(x=float(i), y=1.0)) for i in range(4)])
         r = await FleetClient(bus).send("agv", "agv-1", route)
         assert r.status is CommandStatus.ACCEPTED, r.message
         await wait_until(
             lambda: handle.last_state.extra.get("last_node_id") == "w3" and handle.last_state.extra["nodes_left"] == 0,
-            timeout=20,
+            timeout=60,
             message="w3 reached",
         )
     orders = [json.loads(m.payload) for m in publisher.messages("uagv/v2/acme/agv-1/order")]

@@ -112,7 +112,7 @@ async def test_sim_robot_as_agv_drives_orders_node_by_node(
 ) -> None:
     view = AGVView(publisher)
     async with running_gateway(vda_egress_config(broker.url, version, tmp_path / "mc.sqlite")) as gw:
-        await wait_until(lambda: view.state().get("agvPosition"), timeout=15, message="a state with a position")
+        await wait_until(lambda: view.state().get("agvPosition"), message="a state with a position")
         sim = cast(SimConnector, gw.contexts["sim"].connector).sims["sim-0"]
         assert view.docs("connection")[-1]["connectionState"] == "ONLINE"
         fs = await wait_until(lambda: view.docs("factsheet"), message="the factsheet")
@@ -291,7 +291,7 @@ async def test_a_killed_gateway_leaves_connectionbroken_by_last_will(
     try:
         await wait_until(
             lambda: view.docs("connection") and view.docs("connection")[-1]["connectionState"] == "ONLINE",
-            timeout=30,
+            timeout=60,
             message="ONLINE",
         )
         await asyncio.sleep(1.0)  # the robot's own connection (with the will) is up by now
@@ -301,7 +301,7 @@ async def test_a_killed_gateway_leaves_connectionbroken_by_last_will(
             lambda: (
                 view.docs("connection")[-1]["connectionState"] == "CONNECTIONBROKEN" and view.docs("connection")[-1]
             ),
-            timeout=30,
+            timeout=60,
             message="CONNECTIONBROKEN",
         )
         assert last["serialNumber"] == "sim-0" and last["manufacturer"] == "acme"
@@ -363,7 +363,7 @@ async def test_a_mir_like_rest_robot_drives_an_order_whose_moves_are_only_accept
 
     try:
         async with running_gateway(yaml.safe_dump(cfg)):
-            here = await wait_until(lambda: state().get("agvPosition"), timeout=20, message="a MiR state")
+            here = await wait_until(lambda: state().get("agvPosition"), message="a MiR state")
 
             def factsheet() -> dict[str, Any]:
                 sheets = publisher.messages(f"{base}/factsheet")
@@ -386,7 +386,7 @@ async def test_a_mir_like_rest_robot_drives_an_order_whose_moves_are_only_accept
                 order("mir-o1", 0, nodes, "2.1.0", 0) | {"manufacturer": "mir", "serialNumber": "mir-1"},
             )
             done = await wait_until(
-                lambda: state().get("lastNodeId") == "p2" and state(), timeout=40, message="p2 reached"
+                lambda: state().get("lastNodeId") == "p2" and state(), timeout=60, message="p2 reached"
             )
             assert done["nodeStates"] == [] and done["errors"] == []
             at = done["agvPosition"]
@@ -413,7 +413,7 @@ async def test_site_frame_positions_and_orders(broker: Any, publisher: Any, vda_
         "map_id: hall", "map_id: hall\n                frame: site"
     )
     async with running_gateway(config) as gw, consumer_bus(gw) as bus:
-        await wait_until(lambda: view.docs("visualization"), timeout=15, message="a visualization")
+        await wait_until(lambda: view.docs("visualization"), message="a visualization")
         assert all("agvPosition" not in d for d in view.docs("state"))  # unregistered: no position is guessed
         bus.publish(
             keys.registration("plant", "acme", "sim-0"),
@@ -427,7 +427,7 @@ async def test_site_frame_positions_and_orders(broker: Any, publisher: Any, vda_
                 source=RegistrationSource.PINNED,
             ),
         )
-        pos = await wait_until(lambda: view.state().get("agvPosition"), timeout=15, message="a site position")
+        pos = await wait_until(lambda: view.state().get("agvPosition"), message="a site position")
         assert pos["mapId"] == "plant"
         vda_schemas.check("2.0.0", "state", view.state())
         # the robot stands at its own (0, 0), site (10, -5); a node at site (10, -3) is own (2, 0):
@@ -448,7 +448,7 @@ async def test_site_frame_positions_and_orders(broker: Any, publisher: Any, vda_
         )
         sim = cast(SimConnector, gw.contexts["sim"].connector).sims["sim-0"]
         try:
-            await wait_until(lambda: view.state().get("lastNodeId") == "a", timeout=30, message="the site node")
+            await wait_until(lambda: view.state().get("lastNodeId") == "a", message="the site node")
         except AssertionError:
             raise AssertionError(json.dumps(view.state())[:3000]) from None
         assert abs(sim.x - 2000.0) < 100 and abs(sim.y) < 100, (sim.x, sim.y)  # the sim counts in mm

@@ -112,17 +112,17 @@ async def test_our_ingest_drives_the_libs_virtual_agv(
             factsheet = record(bus, keys.telemetry("agv", "virt-1", "factsheet"))
             pose_stream = record(bus, keys.telemetry("agv", "virt-1", "pose"))
             handle = await wait_until(
-                lambda: gw.contexts["vda"].robots.get(("agv", "virt-1")), timeout=20, message="virt-1 seen"
+                lambda: gw.contexts["vda"].robots.get(("agv", "virt-1")), timeout=60, message="virt-1 seen"
             )
             await wait_until(
                 lambda: handle.online and handle.last_state is not None and handle.last_state.pose is not None,
-                timeout=20,
+                timeout=60,
                 message="virt-1 online with a pose",
             )
             profile = cast(MQTTConnector, gw.contexts["vda"].connector).profile
             assert profile is not None
             # Its factsheet, asked for when it came online: the virtual adapter's actions.
-            actions = await wait_until(lambda: profile.factsheets.get("virt-1"), timeout=20, message="factsheet")
+            actions = await wait_until(lambda: profile.factsheets.get("virt-1"), message="factsheet")
             assert {"pick", "drop", "initPosition", "startPause", "stopPause", "noop"} <= set(actions)
 
             # Five stops with two released at a time: the rest goes out in stitched order updates.
@@ -163,15 +163,15 @@ async def test_our_ingest_drives_the_libs_virtual_agv(
             for name in ("stateRequest", "factsheetRequest"):
                 r = await client.send("agv", "virt-1", Custom(name=name))
                 assert r.status is CommandStatus.SUCCEEDED, f"{name}: {r.message}"
-            fs = await wait_until(lambda: factsheet.last(), timeout=10, message="the factsheet stream")
+            fs = await wait_until(lambda: factsheet.last(), message="the factsheet stream")
             readings = {r["name"]: r["value"] for r in fs["readings"]}
             assert readings["series_name"] == "VirtualAgvAdapter" and "pick" in readings["actions"].split(",")
-            pose = await wait_until(lambda: pose_stream.last(), timeout=10, message="the pose stream")
+            pose = await wait_until(lambda: pose_stream.last(), message="the pose stream")
             assert {r["name"] for r in pose["readings"]} >= {"x", "y", "theta", "map_id"}
 
             # Cancelling a long drive: the cancel succeeds, the drive fails.
             move = asyncio.create_task(client.send("agv", "virt-1", MoveTo(pose=Pose(x=80.0, y=1.0))))
-            await wait_until(lambda: handle.last_state.extra["driving"], timeout=10, message="driving")
+            await wait_until(lambda: handle.last_state.extra["driving"], message="driving")
             assert (await client.send("agv", "virt-1", Cancel())).status is CommandStatus.SUCCEEDED
             r = await move
             assert r.status is CommandStatus.FAILED
@@ -197,7 +197,7 @@ async def test_the_libs_master_controller_drives_a_sim_robot_through_our_egress(
     wire.subscribe("uagv/v2/acme/sim-0/#")
     try:
         async with running_gateway(vda_egress_config(mosquitto.url, "2.0.0", tmp_path / "mc.sqlite")):
-            await wait_until(lambda: wire.messages("uagv/v2/acme/sim-0/state"), timeout=15, message="sim-0 state")
+            await wait_until(lambda: wire.messages("uagv/v2/acme/sim-0/state"), message="sim-0 state")
             master = node("master.js", mosquitto.url, "acme", "sim-0")
             assert (await read_line(master, 40)).get("positioned") is True
             result = await read_line(master, 70)

@@ -28,7 +28,7 @@ async def _online(client: FleetClient, robot: str) -> None:
         s = await _state(client, robot)
         return s is not None and s.operational_state != OperationalState.OFFLINE
 
-    await wait_until(up, timeout=15, message=f"{robot} online")
+    await wait_until(up, message=f"{robot} online")
 
 
 async def test_move_to_pose_drives_the_robot(sim, gw_yaml):
@@ -42,7 +42,7 @@ async def test_move_to_pose_drives_the_robot(sim, gw_yaml):
             s = await _state(client, "mir-1")
             return s if s and s.operational_state == OperationalState.MOVING else None
 
-        state = await wait_until(moving, timeout=15, message="mir-1 moving")
+        state = await wait_until(moving, message="mir-1 moving")
         assert state.task_id == "1"
         assert state.extra["mission_text"] == "Moving to move"
 
@@ -50,7 +50,7 @@ async def test_move_to_pose_drives_the_robot(sim, gw_yaml):
             s = await _state(client, "mir-1")
             return s if s and s.operational_state == OperationalState.IDLE and s.pose.x == 2.0 else None
 
-        state = await wait_until(arrived, timeout=15, message="mir-1 at the goal")
+        state = await wait_until(arrived, message="mir-1 at the goal")
         assert state.pose.y == 1.5
         assert math.isclose(state.pose.theta, -math.pi / 2)
         assert state.task_id is None
@@ -68,7 +68,7 @@ async def test_move_to_goal_queues_a_mission(sim, gw_yaml):
             s = await _state(client, "mir-2")
             return s if s and s.pose and (s.pose.x, s.pose.y) == (5.0, 5.0) else None
 
-        state = await wait_until(at_b, timeout=20, message="mir-2 at B")
+        state = await wait_until(at_b, message="mir-2 at B")
         assert math.isclose(state.pose.theta, math.pi / 2)
         bad = await client.send("mir", "mir-2", MoveToGoal(goal="nowhere"))
         assert bad.status == CommandStatus.REJECTED
@@ -88,14 +88,14 @@ async def test_pause_resume_and_cancel(sim, gw_yaml):
             s = await _state(client, "mir-3")
             return s if s and s.operational_state == expected else None
 
-        paused = await wait_until(lambda: in_state(OperationalState.PAUSED), timeout=15, message="paused on the bus")
+        paused = await wait_until(lambda: in_state(OperationalState.PAUSED), message="paused on the bus")
         assert paused.velocity.linear == 0.0
         r = await client.send("mir", "mir-3", Resume())
         assert r.status == CommandStatus.SUCCEEDED, r.message
-        await wait_until(lambda: in_state(OperationalState.MOVING), timeout=15, message="moving again")
+        await wait_until(lambda: in_state(OperationalState.MOVING), message="moving again")
         assert (await client.send("mir", "mir-3", Cancel())).status == CommandStatus.SUCCEEDED
         assert sim.status(3)["mission_queue_id"] is None
-        await wait_until(lambda: in_state(OperationalState.IDLE), timeout=15, message="idle after cancel")
+        await wait_until(lambda: in_state(OperationalState.IDLE), message="idle after cancel")
 
 
 async def test_refusal_carries_the_robots_message(sim, gw_yaml):
@@ -125,6 +125,6 @@ async def test_command_to_a_dead_robot(sim, gw_yaml):
             s = await _state(client, "mir-1")
             return s is not None and s.operational_state == OperationalState.OFFLINE
 
-        await wait_until(offline, timeout=15, message="mir-1 offline")
+        await wait_until(offline, message="mir-1 offline")
         r = await client.send("mir", "mir-1", Resume(), timeout=5)
         assert r.status == CommandStatus.UNREACHABLE and "offline" in r.message

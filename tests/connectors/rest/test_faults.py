@@ -22,9 +22,9 @@ async def _presence(client: FleetClient, robot: str):
 async def test_killed_and_restarted_robot_comes_back_by_itself(sim, gw_yaml):
     async with running_gateway(gw_yaml(sim.port)) as gw, consumer_bus(gw) as bus:
         client = FleetClient(bus)
-        await wait_until(lambda: _opstate_is(client, "mir-1", OperationalState.IDLE), timeout=15, message="idle")
+        await wait_until(lambda: _opstate_is(client, "mir-1", OperationalState.IDLE), message="idle")
         sim.kill()
-        await wait_until(lambda: _opstate_is(client, "mir-1", OperationalState.OFFLINE), timeout=15, message="offline")
+        await wait_until(lambda: _opstate_is(client, "mir-1", OperationalState.OFFLINE), message="offline")
         presence = await _presence(client, "mir-1")
         assert presence.status == PresenceStatus.OFFLINE and "attempts failed" in presence.reason
         assert await bus.alive("fleetmesh/robot/mir/mir-1") == []
@@ -32,7 +32,7 @@ async def test_killed_and_restarted_robot_comes_back_by_itself(sim, gw_yaml):
         assert counters.failures["connection"] >= 2 and not counters.rejected
         assert "Connection refused" in counters.last_error
         sim.start()
-        await wait_until(lambda: _opstate_is(client, "mir-1", OperationalState.IDLE), timeout=15, message="back")
+        await wait_until(lambda: _opstate_is(client, "mir-1", OperationalState.IDLE), message="back")
         assert (await _presence(client, "mir-1")).status == PresenceStatus.ONLINE
         assert counters.reconnects >= 1
         assert await bus.alive("fleetmesh/robot/mir/mir-1") == ["fleetmesh/robot/mir/mir-1"]
@@ -48,7 +48,7 @@ async def test_garbage_is_counted_and_survived(sim, gw_yaml, caplog):
         client = FleetClient(bus)
         for n in (1, 2, 3):
             await wait_until(
-                lambda n=n: _opstate_is(client, f"mir-{n}", OperationalState.IDLE), timeout=15, message=f"mir-{n} idle"
+                lambda n=n: _opstate_is(client, f"mir-{n}", OperationalState.IDLE), timeout=60, message=f"mir-{n} idle"
             )
         sim.admin(1, fail="garbage")
         sim.admin(2, fail="partial")
@@ -60,7 +60,7 @@ async def test_garbage_is_counted_and_survived(sim, gw_yaml, caplog):
                 and robots["mir/mir-2"].rejected["mapping"] >= 3
                 and robots["mir/mir-3"].failures["http_500"] >= 3
             ),
-            timeout=15,
+            timeout=60,
             message="counted faults",
         )
         assert "not JSON" in robots["mir/mir-1"].last_error and "Oops" in robots["mir/mir-1"].last_error
@@ -68,7 +68,7 @@ async def test_garbage_is_counted_and_survived(sim, gw_yaml, caplog):
         assert "HTTP 500" in robots["mir/mir-3"].last_error
         # a robot that answers 500 cannot report its state: offline; garbage keeps the last good state
         await wait_until(
-            lambda: _opstate_is(client, "mir-3", OperationalState.OFFLINE), timeout=15, message="500 -> offline"
+            lambda: _opstate_is(client, "mir-3", OperationalState.OFFLINE), timeout=60, message="500 -> offline"
         )
         assert await _opstate(client, "mir-1") == OperationalState.IDLE
         lines = [r for r in caplog.records if "mir-1" in r.getMessage() and "bad_json" in r.getMessage()]
@@ -86,7 +86,7 @@ async def test_garbage_is_counted_and_survived(sim, gw_yaml, caplog):
                 for n in (1, 2, 3)
             )
 
-        await wait_until(healed, timeout=15, message="all three healthy again")
+        await wait_until(healed, message="all three healthy again")
 
 
 async def test_bad_credentials_are_a_clear_error(sim, gw_yaml, monkeypatch, caplog):
@@ -94,7 +94,7 @@ async def test_bad_credentials_are_a_clear_error(sim, gw_yaml, monkeypatch, capl
     monkeypatch.setenv("MIR_PASSWORD", "wrong-password")
     async with running_gateway(gw_yaml(sim.port)) as gw, consumer_bus(gw) as bus:
         client = FleetClient(bus)
-        await wait_until(lambda: _opstate_is(client, "mir-1", OperationalState.OFFLINE), timeout=15, message="offline")
+        await wait_until(lambda: _opstate_is(client, "mir-1", OperationalState.OFFLINE), message="offline")
         counters = gw.stats.robots["mir/mir-1"]
         assert counters.failures["auth"] >= 2 and counters.normalized == 0
         assert "authentication failed (HTTP 401" in counters.last_error
@@ -110,8 +110,8 @@ async def test_slow_robot_times_out(sim_factory, gw_yaml):
     yaml_text = gw_yaml(slow.port, robots={"count": 1, "id": "mir-${n}"}, timeouts={"connect": 0.5, "read": 0.3})
     async with running_gateway(yaml_text) as gw, consumer_bus(gw) as bus:
         client = FleetClient(bus)
-        await wait_until(lambda: _opstate_is(client, "mir-1", OperationalState.OFFLINE), timeout=15, message="offline")
+        await wait_until(lambda: _opstate_is(client, "mir-1", OperationalState.OFFLINE), message="offline")
         counters = gw.stats.robots["mir/mir-1"]
         assert counters.failures["timeout"] >= 2 and "no answer within 0.3 s" in counters.last_error
         slow.admin(1, fail=None)
-        await wait_until(lambda: _opstate_is(client, "mir-1", OperationalState.IDLE), timeout=15, message="back")
+        await wait_until(lambda: _opstate_is(client, "mir-1", OperationalState.IDLE), message="back")

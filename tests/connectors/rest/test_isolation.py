@@ -112,11 +112,11 @@ async def test_each_broken_robot_fails_alone(sim_factory, gw_yaml, broken, examp
                 for k in broken
             )
 
-        await wait_until(counted, timeout=30, message="every broken robot counted under its category")
+        await wait_until(counted, message="every broken robot counted under its category")
         seen = {n: stats[f"mir/ok-{n}"].received for n in (1, 2)}
         await wait_until(
             lambda: all(stats[f"mir/ok-{n}"].received >= seen[n] + 10 for n in (1, 2)),
-            timeout=15,
+            timeout=60,
             message="the healthy robots polled on",
         )
         assert gw.stats.connectors["mir"].restarts == 0

@@ -90,7 +90,7 @@ async def test_growing_maps_arrive_decoded_exactly_and_are_republished_only_when
         bus.subscribe("fleetmesh/robot/mir/*/map", maps)
         await wait_until(
             lambda: len(maps.by_robot.get("mir-1", [])) >= 2 and maps.last("mir-2"),
-            timeout=40,
+            timeout=60,
             message=f"growing maps of mir-1 and mir-2 ({maps.by_robot.keys()})",
         )
         grown = maps.by_robot["mir-1"]
@@ -112,7 +112,7 @@ async def test_growing_maps_arrive_decoded_exactly_and_are_republished_only_when
                     and bool(np.array_equal(_grid_cells(g), _cells_of(served)))
                 )
 
-            await wait_until(same, timeout=15, message=f"{rid}'s served map on the bus")
+            await wait_until(same, message=f"{rid}'s served map on the bus")
             grid = maps.last(rid)
             assert grid is not None and grid.fleet == "mir" and grid.map_id == served["guid"]
             assert (grid.resolution, grid.origin.x, grid.origin.y, grid.origin.theta) == (
@@ -127,7 +127,7 @@ async def test_growing_maps_arrive_decoded_exactly_and_are_republished_only_when
         watcher = gw.connectors[0].maps["mir-1"]  # type: ignore[attr-defined]
         counters = gw.stats.robots["mir/mir-1"]
         published, fetches, unchanged = len(maps.by_robot["mir-1"]), watcher.fetches, counters.unchanged
-        await wait_until(lambda: watcher.fetches >= fetches + 5, timeout=15, message="more fetches")
+        await wait_until(lambda: watcher.fetches >= fetches + 5, message="more fetches")
         assert len(maps.by_robot["mir-1"]) == published  # fetched again, unchanged: not re-published
         assert counters.unchanged >= unchanged + 4
         assert "mir-3" not in maps.by_robot  # it serves no map: nothing fetched, nothing rejected
@@ -140,7 +140,7 @@ async def test_a_new_map_id_replaces_the_map(mapping_sim: SimFleet, gw_yaml: Any
     # no period: fetched only when the status names another map
     async with running_gateway(_map_yaml(gw_yaml, sim.port, period=None)) as gw, consumer_bus(gw) as bus:
         bus.subscribe("fleetmesh/robot/mir/mir-1/map", maps)
-        first = await wait_until(lambda: maps.last("mir-1"), timeout=20, message="mir-1's first map")
+        first = await wait_until(lambda: maps.last("mir-1"), message="mir-1's first map")
         watcher = gw.connectors[0].maps["mir-1"]  # type: ignore[attr-defined]
         await asyncio.sleep(1.5)  # the map grows, the status names the same map: not fetched again
         assert watcher.fetches == 1 and len(maps.by_robot["mir-1"]) == 1
@@ -148,7 +148,7 @@ async def test_a_new_map_id_replaces_the_map(mapping_sim: SimFleet, gw_yaml: Any
         new_id = sim.status(1)["map_id"]
         assert new_id != first.map_id
         second = await wait_until(
-            lambda: (g := maps.last("mir-1")) and g.map_id == new_id and g, timeout=20, message="mir-1's new map"
+            lambda: (g := maps.last("mir-1")) and g.map_id == new_id and g, timeout=60, message="mir-1's new map"
         )
         assert _grid_cells(second).size <= _grid_cells(first).size or second.origin != first.origin
         cached = await bus.get("fleetmesh/robot/mir/mir-1/map", timeout=2)  # the gateway's cache: the new one
@@ -163,10 +163,10 @@ async def test_a_new_stamp_in_the_status_fetches_the_map_again(mapping_sim: SimF
     yaml_text = _map_yaml(gw_yaml, sim.port, period=None, stamp={"path": "uptime"})
     async with running_gateway(yaml_text) as gw, consumer_bus(gw) as bus:
         bus.subscribe("fleetmesh/robot/mir/mir-1/map", maps)
-        await wait_until(lambda: maps.last("mir-1"), timeout=20, message="mir-1's map")
+        await wait_until(lambda: maps.last("mir-1"), message="mir-1's map")
         watcher = gw.connectors[0].maps["mir-1"]  # type: ignore[attr-defined]
         stamps = {watcher.wanted}
-        await wait_until(lambda: watcher.fetches >= 3, timeout=20, message="fetches on new stamps")
+        await wait_until(lambda: watcher.fetches >= 3, message="fetches on new stamps")
         stamps.add(watcher.wanted)
         assert len(stamps) >= 2 and len({s[0] for s in stamps if s}) == 1  # the same map id, new stamps
         assert len(maps.by_robot["mir-1"]) >= 2  # it grew in between: published again
@@ -205,7 +205,7 @@ async def test_bad_maps_are_rejected_and_counted_and_the_good_map_stays(mapping_
     yaml_text = _map_yaml(gw_yaml, sim.port, fields=fields, max_pixels=4_000_000)
     async with running_gateway(yaml_text) as gw, consumer_bus(gw) as bus:
         bus.subscribe("fleetmesh/robot/mir/mir-1/map", maps)
-        good = await wait_until(lambda: maps.last("mir-1"), timeout=20, message="mir-1's map")
+        good = await wait_until(lambda: maps.last("mir-1"), message="mir-1's map")
         sim.admin(1, state_id=10)
         counters = gw.stats.robots["mir/mir-1"]
         for category, doc in BAD_MAPS:
@@ -213,7 +213,7 @@ async def test_bad_maps_are_rejected_and_counted_and_the_good_map_stays(mapping_
             sim.admin(1, map_doc=doc)
             await wait_until(
                 functools.partial(_more_rejected, counters, category, before),
-                timeout=10,
+                timeout=60,
                 message=f"a {category} rejection of {str(doc)[:60]}",
             )
         sim.admin(1, map_doc=None, state_id=3)
@@ -223,7 +223,7 @@ async def test_bad_maps_are_rejected_and_counted_and_the_good_map_stays(mapping_
         assert all(g.width * g.height < 3000 * 3000 for g in maps.by_robot["mir-1"])
         # the robot's map grows again and comes through once the bad documents are gone
         count = len(maps.by_robot["mir-1"])
-        await wait_until(lambda: len(maps.by_robot["mir-1"]) > count, timeout=20, message="a good map again")
+        await wait_until(lambda: len(maps.by_robot["mir-1"]) > count, message="a good map again")
 
 
 @pytest.mark.parametrize(

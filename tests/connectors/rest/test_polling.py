@@ -25,7 +25,7 @@ async def test_status_is_normalized(sim, gw_yaml):
             s = await _state(client, "mir-2")
             return s if s and s.pose and abs(s.pose.x - 3.5) < 1e-9 else None
 
-        state = await wait_until(ready, timeout=15, message="mir-2 state")
+        state = await wait_until(ready, message="mir-2 state")
         assert state.vendor == "MiR" and state.model == "MiR250"
         assert state.pose.y == -1.25
         assert math.isclose(state.pose.theta, math.pi / 2)
@@ -37,7 +37,7 @@ async def test_status_is_normalized(sim, gw_yaml):
         async def all_three():
             return {k.split("/")[3] for k in await client.states()} == {"mir-1", "mir-2", "mir-3"}
 
-        await wait_until(all_three, timeout=15, message="all three robots")
+        await wait_until(all_three, message="all three robots")
 
 
 async def test_state_ids_and_errors(sim, gw_yaml):
@@ -55,7 +55,7 @@ async def test_state_ids_and_errors(sim, gw_yaml):
                 s = await _state(client, "mir-1")
                 return s if s and s.operational_state == expected else None
 
-            state = await wait_until(reached, timeout=15, message=f"mir-1 {expected}")
+            state = await wait_until(reached, message=f"mir-1 {expected}")
             assert state.battery.charging is (state_id == 8)
         sim.admin(
             3,
@@ -70,7 +70,7 @@ async def test_state_ids_and_errors(sim, gw_yaml):
             s = await _state(client, "mir-3")
             return s if s and s.operational_state == OperationalState.ERROR and s.errors else None
 
-        state = await wait_until(errored, timeout=15, message="mir-3 in error")
+        state = await wait_until(errored, message="mir-3 in error")
         assert [(e.code, e.severity, e.message) for e in state.errors] == [
             ("3001", Severity.FATAL, "Localization lost"),
             ("10", Severity.WARNING, "Battery low"),
@@ -85,7 +85,7 @@ async def test_telemetry_published(sim, gw_yaml):
             msgs = await bus.get("fleetmesh/robot/mir/mir-1/telemetry/battery", timeout=2)
             return msgs[0].json() if msgs else None
 
-        doc = await wait_until(telemetry, timeout=15, message="battery telemetry")
+        doc = await wait_until(telemetry, message="battery telemetry")
         readings = {r["name"]: r for r in doc["readings"]}
         assert readings["percent"]["unit"] == "%" and readings["time_remaining"]["unit"] == "s"
         assert 70 < readings["percent"]["value"] <= 77.0
@@ -116,7 +116,7 @@ async def test_endpoints_merge_into_one_state(sim, gw_yaml, example):
             s = await _state(client, "mir-1")
             return s if s and s.pose and s.battery and s.battery.percent > 54 else None
 
-        state = await wait_until(merged, timeout=15, message="merged state")
+        state = await wait_until(merged, message="merged state")
         assert (state.pose.x, state.pose.y) == (1.5, 2.5)
         assert math.isclose(state.pose.theta, math.pi)
         assert state.operational_state == OperationalState.IDLE

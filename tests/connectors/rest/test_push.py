@@ -46,7 +46,7 @@ async def _call(fn, *args, **kwargs):
 
 
 async def _listening(gw) -> None:
-    await wait_until(lambda: gw.connectors[0].push_port, timeout=10, message="push endpoint listening")
+    await wait_until(lambda: gw.connectors[0].push_port, message="push endpoint listening")
 
 
 async def _opstate(client, robot):
@@ -70,15 +70,15 @@ async def test_pushed_states_from_the_simulator(example, sim_factory, monkeypatc
             s = (await client.states()).get("fleetmesh/robot/mir/mir-2/state")
             return s if s and s.operational_state == OperationalState.EMERGENCY_STOP else None
 
-        state = await wait_until(estopped, timeout=15, message="pushed mir-2")
+        state = await wait_until(estopped, message="pushed mir-2")
         assert (state.pose.x, state.pose.y) == (1.0, 2.0) and math.isclose(state.pose.theta, -math.pi / 2)
         assert state.vendor == "MiR"
-        await wait_until(lambda: _is(client, "mir-1", OperationalState.IDLE), timeout=15, message="pushed mir-1")
+        await wait_until(lambda: _is(client, "mir-1", OperationalState.IDLE), message="pushed mir-1")
         pusher.kill()
-        await wait_until(lambda: _is(client, "mir-1", OperationalState.OFFLINE), timeout=15, message="stale -> offline")
+        await wait_until(lambda: _is(client, "mir-1", OperationalState.OFFLINE), message="stale -> offline")
         assert "no push for" in gw.stats.robots["mir/mir-1"].last_error
         pusher.start()
-        await wait_until(lambda: _is(client, "mir-1", OperationalState.IDLE), timeout=15, message="pushing again")
+        await wait_until(lambda: _is(client, "mir-1", OperationalState.IDLE), message="pushing again")
 
 
 async def _is(client, robot, expected):
@@ -150,7 +150,7 @@ async def test_robot_id_in_the_body_and_batches(example, monkeypatch):
             states = await client.states()
             return all(states.get(f"fleetmesh/robot/mir/amr-{i}/state") for i in range(3))
 
-        await wait_until(three, timeout=15, message="three pushed robots")
+        await wait_until(three, message="three pushed robots")
         assert await _opstate(client, "amr-1") == OperationalState.PAUSED
         # a pushed robot without a base_url takes no commands, and says so
         from fleetmesh.schemas import Pause

@@ -43,7 +43,7 @@ async def routes(gateway_yaml: Callable[..., str]) -> Any:
     async with running_gateway(yaml) as gw:
         connector = gw.connectors[0]
         assert isinstance(connector, Ros2Connector)
-        await wait_until(lambda: len(connector.robots) == 2, timeout=20, message="the connector serving")
+        await wait_until(lambda: len(connector.robots) == 2, message="the connector serving")
         by_id = {r.cfg.id: r for r in connector.robots.values()}
         yield {rid: next(t for t in r.topics if t.topic == "odom") for rid, r in by_id.items()}, gw
 

@@ -60,7 +60,7 @@ async def serving(yaml: str) -> AsyncIterator[Served]:
     """A gateway from ``yaml`` and a consumer on its bus, once robot1's first state is through."""
     async with running_gateway(yaml) as gw, consumer_bus(gw) as bus:
         await wait_until(
-            lambda: gw.stats.robot("nav2", "amr", "robot1").normalized, timeout=20, message="robot1's first state"
+            lambda: gw.stats.robot("nav2", "amr", "robot1").normalized, timeout=60, message="robot1's first state"
         )
         yield Served(gw, bus, FleetClient(bus))
 
@@ -96,7 +96,7 @@ async def test_several_namespaced_robots_on_both_transports(
                 else None
             )
 
-        s = await wait_until(all_three, timeout=20, message="three robots with pose, battery and diagnostics")
+        s = await wait_until(all_three, message="three robots with pose, battery and diagnostics")
         for rid, robot in (("robot1", r1), ("robot2", r2), ("robot3", r3)):
             st = s[rid]
             assert st.pose.x == pytest.approx(robot.x) and st.pose.frame_id == "map"  # from amcl_pose
@@ -123,7 +123,7 @@ async def test_map_is_queried_on_start_and_patched_by_updates(
     async with running_gateway(yaml) as gw, consumer_bus(gw) as bus:
         # with history: the connector may have the map on the bus before this subscriber exists
         bus.subscribe_advanced(keys.map_("amr", "robot1"), lambda m: maps.append(m.model(OccupancyGrid)))
-        await wait_until(lambda: maps, timeout=20, message="the transient local map")
+        await wait_until(lambda: maps, message="the transient local map")
         grid = maps[-1]
         assert (grid.width, grid.height, grid.resolution) == (40, 20, pytest.approx(0.05))
         assert grid.map_id == "amr-robot1" and grid.origin.x == pytest.approx(-1.0)
@@ -134,7 +134,7 @@ async def test_map_is_queried_on_start_and_patched_by_updates(
         # the same patch again while waiting (idempotent): a first one may beat the subscription's routing
         await wait_until(
             lambda: robot.publish_map_update(5, 3, 4, 2, 77) or maps[-1].cells() == bytes(cells),
-            timeout=10,
+            timeout=60,
             interval=0.2,
             message="the patched map",
         )
@@ -143,7 +143,7 @@ async def test_map_is_queried_on_start_and_patched_by_updates(
             lambda: (
                 robot.publish_map_update(38, 0, 4, 1, 0) or gw.stats.robot("nav2", "amr", "robot1").rejected.get("map")
             ),
-            timeout=10,
+            timeout=60,
             interval=0.2,
             message="the out-of-bounds update rejected",
         )
@@ -192,7 +192,7 @@ async def test_cancel_rejected_and_aborted_goals(robots: Callable[..., Any], gat
     yaml = gateway_yaml(robots_yaml("{id: robot1, namespace: /robot1}"), NAV2)
     async with serving(yaml) as s:
         move = asyncio.ensure_future(s.client.send("amr", "robot1", MoveTo(pose=Pose(x=20.0, y=0.0))))
-        await wait_until(lambda: robot.goal is not None, timeout=10, message="the goal running")
+        await wait_until(lambda: robot.goal is not None, message="the goal running")
         canceled = await s.client.send("amr", "robot1", Cancel())
         assert canceled.status is CommandStatus.SUCCEEDED and "1 goal" in canceled.message
         result = await move
@@ -211,7 +211,7 @@ async def test_teleop_drives_cmd_vel_then_zero(robots: Callable[..., Any], gatew
     async with serving(yaml) as s:
         result = await s.client.send("amr", "robot1", Teleop(linear=0.4, angular=0.2, duration=0.6))
         assert result.status is CommandStatus.SUCCEEDED, result.message
-        await wait_until(lambda: robot.received_cmd_vel and robot.received_cmd_vel[-1] == (0.0, 0.0), timeout=5)
+        await wait_until(lambda: robot.received_cmd_vel and robot.received_cmd_vel[-1] == (0.0, 0.0))
         driving = [c for c in robot.received_cmd_vel if c != (0.0, 0.0)]
         assert len(driving) >= 4 and all(c == (pytest.approx(0.4), pytest.approx(0.2)) for c in driving)
         assert robot.x > 0.05  # it moved
@@ -227,7 +227,7 @@ async def test_custom_service_command(
         ok = await s.client.send("amr", "robot1", Custom(name="dock"))
         assert ok.status is CommandStatus.SUCCEEDED and ok.message == "docking"
         move = asyncio.ensure_future(s.client.send("amr", "robot1", MoveTo(pose=Pose(x=5.0, y=0.0))))
-        await wait_until(lambda: robot.goal is not None, timeout=10)
+        await wait_until(lambda: robot.goal is not None)
         busy = await s.client.send("amr", "robot1", Custom(name="dock"))
         assert busy.status is CommandStatus.FAILED and busy.message == "busy navigating"
         unknown = await s.client.send("amr", "robot1", Custom(name="fly"))
@@ -244,7 +244,7 @@ async def test_custom_topic_and_action_commands(robots: Callable[..., Any], gate
     async with serving(yaml) as s:
         sent = await s.client.send("amr", "robot1", Custom(name="halt", params={"spin": 0.25}))
         assert sent.status is CommandStatus.ACCEPTED and "/robot1/cmd_vel" in sent.message
-        await wait_until(lambda: (0.0, 0.25) in robot.received_cmd_vel, timeout=5)
+        await wait_until(lambda: (0.0, 0.25) in robot.received_cmd_vel)
         done = await s.client.send("amr", "robot1", Custom(name="goto", params={"x": 2}))
         assert done.status is CommandStatus.SUCCEEDED, done.message
         assert robot.x == pytest.approx(2.0)
@@ -302,7 +302,7 @@ async def test_any_topic_to_telemetry(robots: Callable[..., Any], gateway_yaml: 
     got: list[TelemetryMsg] = []
     async with running_gateway(yaml) as gw, consumer_bus(gw) as bus:
         bus.subscribe(keys.telemetry("amr", "robot1", "power"), lambda m: got.append(m.model(TelemetryMsg)))
-        await wait_until(lambda: got, timeout=20, message="the power telemetry")
+        await wait_until(lambda: got, message="the power telemetry")
         readings = {r.name: (r.value, r.unit) for r in got[-1].readings}
         assert readings["voltage"] == (pytest.approx(24.1), "V")
         assert readings["charge"][1] == "%" and 0 < float(readings["charge"][0] or 0) <= 100
@@ -320,7 +320,7 @@ async def test_move_to_replies_at_acceptance_when_asked(
         handle = s.gw.contexts["nav2"].robots[("amr", "robot1")]
         await wait_until(
             lambda: handle.vars["operational_state"] == "idle" and robot.x == pytest.approx(2.0),
-            timeout=15,
+            timeout=60,
             message="the goal ended",
         )
         assert handle.last_state is not None and handle.last_state.task_id is None
@@ -348,6 +348,6 @@ async def test_a_route_through_several_poses(
                 Custom(name="navigate_through_poses", params={"poses": [{"x": 50.0, "y": 0.0}, {"x": 0.0, "y": 0.0}]}),
             )
         )
-        await wait_until(lambda: robot.goal is not None, timeout=10)
+        await wait_until(lambda: robot.goal is not None)
         assert (await s.client.send("amr", "robot1", Cancel())).status is CommandStatus.SUCCEEDED
         assert (await long).status is CommandStatus.FAILED

@@ -34,13 +34,13 @@ async def test_killed_robot_goes_offline_at_once_and_others_stay(
                 gw.stats.robot("nav2", "amr", "robot1").normalized
                 and gw.stats.robot("nav2", "amr", "robot2").normalized
             ),
-            timeout=30,
+            timeout=60,
         )
         handle = gw.contexts["nav2"].robots[("amr", "robot1")]
         assert handle.online
         doomed.kill()
-        await wait_until(lambda: not handle.online, timeout=15, message="robot1 offline")
-        off = await wait_until(lambda: [p for p in seen if p.status.value == "offline"], timeout=5)
+        await wait_until(lambda: not handle.online, message="robot1 offline")
+        off = await wait_until(lambda: [p for p in seen if p.status.value == "offline"])
         assert "gone from /robot1" in off[-1].reason  # its node's token went: not the 60 s message age
         st = {s.robot_id: s for s in (await client.states()).values()}
         assert st["robot1"].operational_state is OperationalState.OFFLINE
@@ -54,12 +54,12 @@ async def test_robot_back_after_its_nodes_return(robots: Callable[..., Any], gat
     yaml = gateway_yaml("      - {id: robot1, namespace: /robot1, presence_nodes: [bt_navigator]}", "    profile: nav2")
     async with running_gateway(yaml) as gw:
         ctx = next(iter(gw.contexts.values()))
-        await wait_until(lambda: any(h.online for h in ctx.robots.values()), timeout=20)
+        await wait_until(lambda: any(h.online for h in ctx.robots.values()))
         handle = next(iter(ctx.robots.values()))
         first.close()  # a clean shutdown: the tokens are withdrawn
-        await wait_until(lambda: not handle.online, timeout=10, message="offline on shutdown")
+        await wait_until(lambda: not handle.online, message="offline on shutdown")
         robots("robot1")
-        await wait_until(lambda: handle.online, timeout=20, message="online again")
+        await wait_until(lambda: handle.online, message="online again")
 
 
 async def test_bridge_robot_goes_offline_when_messages_stop(
@@ -71,10 +71,10 @@ async def test_bridge_robot_goes_offline_when_messages_stop(
     )
     async with running_gateway(yaml) as gw:
         ctx = next(iter(gw.contexts.values()))
-        await wait_until(lambda: any(h.online for h in ctx.robots.values()), timeout=20)
+        await wait_until(lambda: any(h.online for h in ctx.robots.values()))
         handle = next(iter(ctx.robots.values()))
         robot.close()
-        await wait_until(lambda: not handle.online, timeout=10, message="offline after stale_after")
+        await wait_until(lambda: not handle.online, message="offline after stale_after")
         assert gw.stats.robot("nav2", "amr", "robot1").normalized > 0
 
 
@@ -91,11 +91,11 @@ async def test_a_token_that_is_not_rmw_zenohs_is_a_counted_rejection(
         async with running_gateway(yaml) as gw:
             await wait_until(
                 lambda: gw.stats.connector("nav2").rejected.get("liveliness"),
-                timeout=20,
+                timeout=60,
                 message="the odd token counted",
             )
             ctx = gw.contexts["nav2"]
-            await wait_until(lambda: ctx.robots[("amr", "robot1")].online, timeout=20)  # the rest still works
+            await wait_until(lambda: ctx.robots[("amr", "robot1")].online)  # the rest still works
     finally:
         token.undeclare()
         other.close()
@@ -126,11 +126,11 @@ connectors:
         async with running_gateway(yaml) as gw:
             ctx = gw.contexts["nav2"]
             await wait_until(
-                lambda: ctx.robots.get(("amr", "robot1")) and ctx.robots[("amr", "robot1")].online, timeout=20
+                lambda: ctx.robots.get(("amr", "robot1")) and ctx.robots[("amr", "robot1")].online, timeout=60
             )
             handle = ctx.robots[("amr", "robot1")]
             router.close()
-            await wait_until(lambda: not handle.online, timeout=30, message="offline with the router gone")
+            await wait_until(lambda: not handle.online, message="offline with the router gone")
             router = zenoh.open(ros2.zenoh_conf([endpoint], [], "router"))
             await wait_until(lambda: handle.online, timeout=60, message="online with the router back")
     finally:

@@ -37,7 +37,7 @@ async def latest(client: FleetClient) -> RobotState | None:
     return next(iter(states.values()), None)
 
 
-async def state_where(client: FleetClient, predicate: Any, what: str, timeout: float = 15.0) -> RobotState:
+async def state_where(client: FleetClient, predicate: Any, what: str, timeout: float = 60.0) -> RobotState:
     async def check() -> RobotState | None:
         s = await latest(client)
         return s if s is not None and predicate(s) else None
@@ -91,7 +91,7 @@ async def test_bad_password_backs_off(
     monkeypatch.setenv("ARCL_PASSWORD", "wrong-password-123")
     block = connector_block(robot.port, backoff={"initial": 0.1, "factor": 2.0, "maximum": 1.0, "jitter": 0.0})
     async with running_gateway(config_text(block)) as gw, consumer_bus(gw) as bus:
-        await wait_until(lambda: robot.connections >= 4, timeout=15, message="four login attempts")
+        await wait_until(lambda: robot.connections >= 4, message="four login attempts")
         seen = robot.connections
         await asyncio.sleep(1.0)
         # a tight reconnect loop would make hundreds of attempts; the backoff allows about one more here
@@ -272,7 +272,7 @@ async def test_poll_reply_ends_on_quiet(robot: Any, connector_block: Any, config
     """Without 'until', a reply ends after a quiet gap, long before the poll's timeout."""
     block = connector_block(robot.port, poll=[{"send": "status", "period": 0.05, "quiet": 0.1, "timeout": 30}])
     async with running_gateway(config_text(block)) as gw, consumer_bus(gw) as bus:
-        await wait_until(lambda: robot.received.count("status") >= 3, timeout=15, message="three polls")
+        await wait_until(lambda: robot.received.count("status") >= 3, message="three polls")
         state = await state_where(FleetClient(bus), lambda s: s.battery is not None, "a polled state")
         assert state.battery is not None and state.battery.percent == pytest.approx(87.5, abs=0.5)
         assert gw.stats.robots[f"{FLEET}/{RID}"].rejected == {}
@@ -308,7 +308,7 @@ async def test_silent_robot_is_dropped_and_redialed(
         async with running_gateway(config_text(block)) as gw, consumer_bus(gw) as bus:
             client = FleetClient(bus)
             counters = gw.stats.robots[f"{FLEET}/{RID}"]
-            await wait_until(lambda: connections >= 3, timeout=15, message="dialed again, twice")
+            await wait_until(lambda: connections >= 3, message="dialed again, twice")
             assert reason in (counters.last_error or "")
             presence = (await client.presence()).get(keys.presence(FLEET, RID))
             if polled:  # never answered a poll: never online

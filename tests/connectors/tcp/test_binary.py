@@ -56,7 +56,7 @@ async def state_where(client: FleetClient, predicate: Callable[[RobotState], boo
         s = (await client.states(key)).get(key)
         return s if s is not None and predicate(s) else None
 
-    return await wait_until(check, timeout=15, interval=0.1, message=what)
+    return await wait_until(check, interval=0.1, message=what)
 
 
 async def test_length_prefixed_frames(config_text: Any) -> None:

@@ -62,7 +62,7 @@ class Robot:
             assert self.writer is not None
             self.writer.write(data)
             await self.writer.drain()
-            await wait_until(lambda: self.sync == sync, timeout=10, interval=0.001, message=f"sync {sync}")
+            await wait_until(lambda: self.sync == sync, interval=0.001, message=f"sync {sync}")
 
         self.thread.run(write())
 

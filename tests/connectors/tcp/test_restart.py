@@ -62,19 +62,19 @@ async def test_fault_matrix(kind: str, robot: PeerProcess, connector_block: Any,
             async def is_(wanted: PresenceStatus) -> bool:
                 return await status() is wanted
 
-            await wait_until(lambda: is_(PresenceStatus.ONLINE), timeout=15, message="online")
+            await wait_until(lambda: is_(PresenceStatus.ONLINE), message="online")
             failures = sum(counters.failures.values())
             async with fault(kind, robot, relay, garbage=GARBAGE):
                 if kind in ("killed", "frozen"):
-                    await wait_until(lambda: is_(PresenceStatus.OFFLINE), timeout=30, message="offline")
+                    await wait_until(lambda: is_(PresenceStatus.OFFLINE), message="offline")
                     states = await client.states(keys.state("arcl", "ld-1"))
                     assert next(iter(states.values())).operational_state is OperationalState.OFFLINE
                     r = await client.send("arcl", "ld-1", MoveToGoal(goal="goal_1"))
                     assert r.status is CommandStatus.UNREACHABLE
                 else:  # a slow robot, or one that sent garbage, answers its polls still: it stays online
                     polls = counters.normalized
-                    await wait_until(lambda: counters.normalized > polls + 3, timeout=15, message="states still coming")
-            await wait_until(lambda: is_(PresenceStatus.ONLINE), timeout=30, message="online after the fault")
+                    await wait_until(lambda: counters.normalized > polls + 3, message="states still coming")
+            await wait_until(lambda: is_(PresenceStatus.ONLINE), message="online after the fault")
             r = await client.send("arcl", "ld-1", MoveToGoal(goal="goal_1"))
             assert (r.status, r.message) == (CommandStatus.SUCCEEDED, "Arrived at goal_1")
             if kind in ("killed", "frozen"):

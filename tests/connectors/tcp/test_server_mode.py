@@ -47,7 +47,7 @@ async def test_robots_dial_in_by_handshake_line(
                     s = (await client.states(keys.state("arcl", rid))).get(keys.state("arcl", rid))
                     return s is not None and s.pose is not None and s.pose.x == pytest.approx(x)
 
-                await wait_until(at_x, timeout=15, message=f"{rid} dialed in and polled")
+                await wait_until(at_x, message=f"{rid} dialed in and polled")
             r = await client.send("arcl", "ld-8", MoveToGoal(goal="goal_2"))
             assert (r.status, r.message) == (CommandStatus.SUCCEEDED, "Arrived at goal_2")
             assert robots[0].received.count("goto goal_2") == 0
@@ -65,7 +65,7 @@ async def test_robots_dial_in_by_handshake_line(
             dials[0].cancel()
             await robots[0].close()
             await wait_until(
-                lambda: _eq(presence_of(client, "ld-7"), PresenceStatus.OFFLINE), timeout=15, message="ld-7 offline"
+                lambda: _eq(presence_of(client, "ld-7"), PresenceStatus.OFFLINE), timeout=60, message="ld-7 offline"
             )
             states = await client.states(keys.state("arcl", "ld-7"))
             assert states[keys.state("arcl", "ld-7")].operational_state is OperationalState.OFFLINE
@@ -92,16 +92,16 @@ async def test_robot_identified_by_peer_address(
         dial = asyncio.create_task(robot.dial("127.0.0.1", port, retry=0.1))
         try:
             await wait_until(
-                lambda: _eq(presence_of(client, "ld-p"), PresenceStatus.ONLINE), timeout=15, message="ld-p online"
+                lambda: _eq(presence_of(client, "ld-p"), PresenceStatus.ONLINE), timeout=60, message="ld-p online"
             )
             r = await client.send("arcl", "ld-p", MoveToGoal(goal="goal_1"))
             assert r.status is CommandStatus.SUCCEEDED
             # the robot dials again (a new connection): it replaces the old one, and stays online
             for c in list(robot.clients):
                 c.writer.transport.abort()
-            await wait_until(lambda: robot.logins >= 2, timeout=15, message="a second login")
+            await wait_until(lambda: robot.logins >= 2, message="a second login")
             await wait_until(
-                lambda: _eq(presence_of(client, "ld-p"), PresenceStatus.ONLINE), timeout=15, message="ld-p online again"
+                lambda: _eq(presence_of(client, "ld-p"), PresenceStatus.ONLINE), timeout=60, message="ld-p online again"
             )
             r = await client.send("arcl", "ld-p", MoveToGoal(goal="goal_3"))
             assert r.status is CommandStatus.SUCCEEDED

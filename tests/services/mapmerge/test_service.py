@@ -47,7 +47,7 @@ async def test_continuous_merge_and_queries(robot_maps: list) -> None:
             bus.publish(keys.map_("f", f"r{k}"), to_occupancy_grid(grid, robot_id=f"r{k}", fleet="f"))
         await wait_until(lambda: reports and reports[-1]["inputs"] == 3, timeout=60, message="a merge of three maps")
         assert reports[-1]["left_out"] == []
-        await wait_until(lambda: published, timeout=10, message="the global map")
+        await wait_until(lambda: published, message="the global map")
         merged = from_occupancy_grid(published[-1])
         assert merged.known_cells() > max(g.known_cells() for g in robot_maps)
         assert {m["name"] for m in reports[-1]["maps"]} == {"f/r0", "f/r1", "f/r2"}

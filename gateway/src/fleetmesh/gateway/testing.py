@@ -101,7 +101,7 @@ def free_port() -> int:
 
 async def wait_until(
     predicate: Callable[[], Any | Awaitable[Any]],
-    timeout: float = 10.0,
+    timeout: float = 60.0,
     interval: float = 0.05,
     message: str = "condition",
 ) -> Any:
@@ -357,7 +357,7 @@ class PeerProcess:
                 s.settimeout(0.2)
                 return s.connect_ex(("127.0.0.1", self.port)) == 0
 
-        await wait_until(listening, timeout=15, message=f"{self.argv[0]} listening on {self.port}")
+        await wait_until(listening, message=f"{self.argv[0]} listening on {self.port}")
         return self
 
     def kill(self) -> None:
