@@ -1,11 +1,12 @@
 """The shared poller on real RobotHandles of a running gateway, on a clock of the test's own: fetches per
 slot, skipped slots after a slow fetch, backoff while down, the probe and its waiting targets,
-timeouts and cancellation. Nothing here measures time: the clock only moves when the poller sleeps."""
+timeouts and cancellation, and a poller per session (SessionReach) that unanswered polls end. Nothing here measures time: the clock only moves when the poller sleeps."""
 
 from __future__ import annotations
 
 import asyncio
 import contextlib
+import heapq
 import itertools
 from collections.abc import AsyncIterator, Awaitable, Callable
 from typing import Any, Literal
@@ -25,6 +26,8 @@ from fleetmesh.gateway.sdk import (
     PollTarget,
     Reachability,
     RobotHandle,
+    SessionEnded,
+    SessionReach,
     reply,
 )
 from fleetmesh.gateway.testing import consumer_bus, registry_with, running_gateway, wait_until
@@ -332,3 +335,131 @@ def test_a_target_refuses_a_negative_interval() -> None:
 
     with pytest.raises(ValueError, match="interval"):
         PollTarget(None, fetch, -1.0)  # type: ignore[arg-type]
+
+
+class Unresponsive(ConnectorError):
+    """A connector's own error for a session whose polls went unanswered."""
+
+    category = "unresponsive"
+
+
+class Closed(ConnectorError):
+    category = "closed"
+
+
+class Timeline(Clock):
+    """A clock of the test's own for several targets at once: each sleep waits for its wake time, and
+    time jumps to the earliest wake once every task has run to its next sleep (nothing else here waits
+    on anything real), so targets interleave as they would on their slots."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self._wakes: list[tuple[float, int, asyncio.Future[None]]] = []
+        self._seq = itertools.count()
+
+    async def sleep(self, seconds: float) -> None:
+        self.sleeps.append(seconds)
+        wake = asyncio.get_running_loop().create_future()
+        heapq.heappush(self._wakes, (self.now + max(0.0, seconds), next(self._seq), wake))
+        await wake
+
+    async def drive(self) -> None:
+        while True:
+            for _ in range(20):  # every woken task runs on to its next sleep
+                await asyncio.sleep(0)
+            if self._wakes:
+                at, _, wake = heapq.heappop(self._wakes)
+                self.now = max(self.now, at)
+                if not wake.done():
+                    wake.set_result(None)
+
+
+async def run_to_end(poller: Poller, clock: Timeline) -> None:
+    """Run ``poller`` on ``clock`` until it ends by itself (a session's end)."""
+    driver = asyncio.create_task(clock.drive())
+    try:
+        async with asyncio.timeout(10):  # a guard against a hang, not a measurement
+            await poller.run()
+    finally:
+        driver.cancel()
+
+
+async def test_a_session_ends_after_end_after_unanswered_polls_in_a_row(context: ConnectorContext) -> None:
+    """No backoff between a session's polls (reconnecting is its owner's): on their slots, until
+    ``end_after`` went unanswered; then the run ends with the owner's error, nothing counted as a reconnect."""
+    robot = context.robot("r1")
+    clock = Timeline()
+    poller = Poller(clock=clock.time, sleep=clock.sleep)
+
+    def outcome(n: int) -> None:
+        raise Down(f"no reply (poll {n})")
+
+    calls, fetch = recorder(clock, outcome)
+    reach = SessionReach(robot, 3, lost=Unresponsive)
+    target = poller.poll(reach, fetch, 0.25)  # the default backoff (0.5 s and up) would space them wider
+    with pytest.raises(Unresponsive, match=r"^3 polls in a row went unanswered$"):
+        await run_to_end(poller, clock)
+    assert calls == [0.0, 0.25, 0.5]
+    assert target.failures == 3 and reach.unanswered == 3
+    assert robot.counters.failures["gone"] == 3 and robot.counters.reconnects == 0
+    assert "no reply (poll 3)" in (robot.counters.last_error or "")
+
+
+async def test_a_sessions_targets_all_poll_and_an_answer_starts_the_count_again(context: ConnectorContext) -> None:
+    """Every target of a session polls, also while the robot counts as down (a fresh connection is the
+    probe); the failures in a row are counted over the targets, and any answer forgets them."""
+    robot = context.robot("r1")
+    for _ in range(3):  # the previous connections failed: down before this session starts
+        robot.failure("the last connection broke", "closed")
+    assert robot.down
+    clock = Timeline()
+    poller = Poller(clock=clock.time, sleep=clock.sleep)
+
+    def status(n: int) -> None:
+        raise Down(f"no reply to status {n}")
+
+    def battery(n: int) -> None:
+        if n > 2:
+            raise Down(f"no reply to battery {n}")
+
+    status_calls, status_fetch = recorder(clock, status)
+    battery_calls, battery_fetch = recorder(clock, battery)
+    reach = SessionReach(robot, 3)
+    poller.poll(reach, status_fetch, 1.0)
+    poller.poll(reach, battery_fetch, 1.0, offset=0.5)
+    with pytest.raises(SessionEnded, match=r"^3 polls in a row went unanswered$"):
+        await run_to_end(poller, clock)
+    # status fails at 0, 1, 2 and 3; battery answers at 0.5 and 1.5, then fails at 2.5: 2, 2.5, 3 in a row
+    assert status_calls == [0.0, 1.0, 2.0, 3.0]
+    assert battery_calls == [0.5, 1.5, 2.5]
+    assert robot.counters.reconnects == 0
+
+
+async def test_a_fetch_raising_an_end_error_ends_the_session_at_once_uncounted(context: ConnectorContext) -> None:
+    """An error in ``ends`` (the connection broke) is not a failed poll: the run ends with that very error
+    (no ExceptionGroup), and the session's other targets stop with it."""
+    robot = context.robot("r1")
+    clock = Timeline()
+    poller = Poller(clock=clock.time, sleep=clock.sleep)
+    broke = Closed("the robot closed the connection")
+    hung = asyncio.Event()
+
+    def outcome(n: int) -> None:
+        if n == 3:
+            raise broke
+
+    calls, fetch = recorder(clock, outcome)
+    reach = SessionReach(robot, 1, ends=(Closed,))
+    target = poller.poll(reach, fetch, 1.0)
+    other = poller.poll(reach, hung.wait, 1.0)  # waits for a reply that never comes
+    with pytest.raises(Closed) as raised:
+        await run_to_end(poller, clock)
+    assert raised.value is broke
+    assert calls == [0.0, 1.0, 2.0]
+    assert target.failures == 0 and other.failures == 0
+    assert robot.counters.failures == {}
+
+
+def test_a_session_ends_after_at_least_one_poll(context: ConnectorContext) -> None:
+    with pytest.raises(ValueError, match="end_after"):
+        SessionReach(context.robot("r1"), 0)

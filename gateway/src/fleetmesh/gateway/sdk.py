@@ -83,6 +83,8 @@ Resilience and logging
     Poller                runs fetches on drift-corrected schedules, one task per target, backoff while down
     PollTarget            one robot's fetch on one interval (``offset``, ``timeout``), its counts; ``poll_once()``
     Reachability          one polled robot across its targets: failures via its RobotHandle, its backoff
+    SessionReach          a poller per connection: ``end_after`` unanswered polls in a row end its run
+    SessionEnded          what ends a SessionReach's run by default (its polls went unanswered)
     RateLimitedLog        logs each distinct key at most once per interval, then how many were suppressed
 
 Keys
@@ -143,7 +145,7 @@ from fleetmesh.gateway.contracts.connector import (
 from fleetmesh.gateway.contracts.egress import Egress, EgressContext, EgressError, EgressUnavailable
 from fleetmesh.gateway.contracts.hookspecs import hookimpl
 from fleetmesh.gateway.contracts.maps import Decoded, MapPublisher
-from fleetmesh.gateway.contracts.poller import Poller, PollTarget, Reachability
+from fleetmesh.gateway.contracts.poller import Poller, PollTarget, Reachability, SessionEnded, SessionReach
 from fleetmesh.gateway.contracts.service import Service, ServiceContext
 from fleetmesh.gateway.errors import ConnectorError
 from fleetmesh.gateway.infra.bus import Bus, Message, encoding_for, zenoh_config
@@ -236,6 +238,8 @@ __all__ = [  # grouped in the module docstring
     "Service",
     "ServiceConfig",
     "ServiceContext",
+    "SessionEnded",
+    "SessionReach",
     "SourceMap",
     "StateMapping",
     "StateNormalizer",

@@ -21,6 +21,13 @@ owns what every connector used to write around its fetches:
   the fetch's job (``robot.ingest``).
 - **Cancellation.** Cancelling :meth:`Poller.run` stops every target, even
   one whose fetch swallowed the cancellation (a library's ``wait_for``).
+- **Sessions.** A connector that polls over a connection of its own (a line
+  protocol: an unanswered poll means the connection is dead) runs one poller
+  per session with a :class:`SessionReach`, cancelled with the session. Its
+  targets poll on their slots while the session lives (no probe, no backoff:
+  the owner paces its reconnects); ``end_after`` failed polls in a row, over
+  all its targets, or a fetch raising one of its ``ends`` errors, end
+  :meth:`Poller.run` with that error for the owner to tear the session down.
 """
 
 from __future__ import annotations
@@ -28,7 +35,7 @@ from __future__ import annotations
 import asyncio
 import math
 import time
-from collections.abc import Awaitable, Callable
+from collections.abc import Awaitable, Callable, Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
@@ -38,7 +45,7 @@ from fleetmesh.gateway.errors import ConnectorError
 if TYPE_CHECKING:
     from fleetmesh.gateway.contracts.connector import RobotHandle
 
-__all__ = ["Fetch", "PollTarget", "Poller", "Reachability"]
+__all__ = ["Fetch", "PollTarget", "Poller", "Reachability", "SessionEnded", "SessionReach"]
 
 Fetch = Callable[[], Awaitable[object]]
 """One poll of a target: returns when the robot answered (what it returns is ignored), raises when not."""
@@ -47,8 +54,17 @@ _EAGER = 16
 """Back-to-back polls of a target between two yields of the poller's own."""
 
 
+class SessionEnded(ConnectorError):
+    """What ends :meth:`Poller.run` of a :class:`SessionReach` by default: its polls went unanswered."""
+
+    category = "unresponsive"
+
+
 class Reachability:
     """One polled robot across its targets: failures through its RobotHandle, one backoff while down."""
+
+    ends: tuple[type[BaseException], ...] = ()
+    """Errors of a fetch that end :meth:`Poller.run` at once instead of counting as a failure."""
 
     def __init__(self, robot: RobotHandle, backoff: BackoffConfig | None = None):
         self.robot = robot
@@ -84,6 +100,76 @@ class Reachability:
         while self.robot.down:
             self._up.clear()
             await self._up.wait()
+
+    def retry_delay(self) -> float:
+        """Seconds at least between a failed attempt and the next one (the backoff's next delay)."""
+        return self.backoff.next_delay()
+
+    def lost(self) -> BaseException | None:
+        """After a failed attempt: the error that ends :meth:`Poller.run`, or None to go on polling."""
+        return None
+
+
+class SessionReach(Reachability):
+    """One robot as one connection sees it: the reachability of a poller that runs per session.
+
+    Every target polls on its slots while the session lives, also while the
+    robot counts as down; a failed poll is the robot's failure as usual, but
+    the retry waits for no backoff (reconnecting is the owner's, and so is
+    counting it). ``end_after`` failures in a row over the targets end the run
+    with ``lost(reason)``; an answer to any target starts the count again.
+    """
+
+    def __init__(
+        self,
+        robot: RobotHandle,
+        end_after: int,
+        *,
+        ends: Sequence[type[BaseException]] = (),
+        lost: Callable[[str], BaseException] = SessionEnded,
+    ):
+        if end_after < 1:
+            raise ValueError("end_after must be >= 1")
+        super().__init__(robot)
+        self.end_after = end_after
+        self.ends = tuple(ends)
+        self.unanswered = 0
+        """Failed polls in a row, over every target of the session."""
+        self._lost = lost
+
+    @property
+    def down(self) -> bool:
+        """Never: the session's targets all poll until it ends."""
+        return False
+
+    def failed(self, reason: str, category: str) -> None:
+        """A poll got no answer: the robot's failure, one more in a row."""
+        self.unanswered += 1
+        self.robot.failure(reason, category)
+
+    def reached(self) -> bool:
+        """A poll was answered: the failures in a row are forgotten (a reconnect is the owner's to count)."""
+        self.unanswered = 0
+        self.robot.succeeded()
+        return False
+
+    def retry_delay(self) -> float:
+        """No backoff within a session: the next poll comes on its slot."""
+        return 0.0
+
+    def lost(self) -> BaseException | None:
+        """``lost(...)`` once ``end_after`` polls in a row failed."""
+        if self.unanswered < self.end_after:
+            return None
+        return self._lost(f"{self.unanswered} polls in a row went unanswered")
+
+
+class _Ended(Exception):
+    """Carries the error that ends a poller (a session's end) out of its task group."""
+
+    def __init__(self, error: BaseException):
+        super().__init__(str(error))
+        self.error = error
 
 
 @dataclass
@@ -122,6 +208,8 @@ class PollTarget:
             else:
                 async with asyncio.timeout(self.timeout) as deadline:
                     await self.fetch()
+        except self.reach.ends:
+            raise
         except ConnectorError as exc:
             reason, category = str(exc), exc.category
         except TimeoutError as exc:
@@ -181,13 +269,25 @@ class Poller:
         return sum(t.late for t in self.targets)
 
     async def run(self) -> None:
-        """Poll every target until cancelled."""
-        async with asyncio.TaskGroup() as group:
-            for target in self.targets:
-                group.create_task(self.run_target(target), name=target.name or f"poll {target.reach.robot.prefix}")
+        """Poll every target until cancelled, or until a :class:`SessionReach` ends it: then raises why."""
+        try:
+            async with asyncio.TaskGroup() as group:
+                for target in self.targets:
+                    group.create_task(self._run(target), name=target.name or f"poll {target.reach.robot.prefix}")
+        except BaseExceptionGroup as group:
+            for exc in group.exceptions:
+                if isinstance(exc, _Ended):
+                    raise exc.error from exc.error.__cause__
+            raise
+
+    async def _run(self, target: PollTarget) -> None:
+        try:
+            await self.run_target(target)
+        except Exception as exc:  # out of the task group as it is, not in an ExceptionGroup
+            raise _Ended(exc) from None
 
     async def run_target(self, target: PollTarget) -> None:
-        """Poll one target until cancelled."""
+        """Poll one target until cancelled (or until its :class:`SessionReach` ends: raises why)."""
         task = asyncio.current_task()
         reach, clock, sleep, interval = target.reach, self._clock, self._sleep, target.interval
         if target.offset > 0:
@@ -214,7 +314,9 @@ class Poller:
             elif due < now:
                 due = now
             if not ok:
-                retry = now + reach.backoff.next_delay()
+                if (lost := reach.lost()) is not None:
+                    raise lost
+                retry = now + reach.retry_delay()
                 if reach.down or retry > due:  # while down the schedule starts again from each probe
                     due = retry
             if due > now:

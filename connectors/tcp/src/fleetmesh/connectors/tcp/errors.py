@@ -13,6 +13,8 @@ short ``category`` the connector counts failures under::
     │   └── IdentifyError       a robot that dialed in could not be identified       (identify)
     ├── RobotUnresponsive       polls went unanswered, nothing arrived for
     │                           ``idle_timeout``, or the robot stopped reading       (unresponsive)
+    ├── NoReply                 one poll got no line within its timeout (a failure;
+    │                           ``offline_after`` in a row: RobotUnresponsive)       (poll)
     └── FramingError            the byte stream cannot be framed any more (a binary
                                 length header beyond ``max_length``)                 (framing)
 
@@ -30,6 +32,7 @@ __all__ = [
     "HandshakeError",
     "IdentifyError",
     "LoginRefused",
+    "NoReply",
     "RobotUnresponsive",
     "SessionError",
     "TcpError",
@@ -76,6 +79,13 @@ class RobotUnresponsive(TcpError):
     """Polls went unanswered, nothing arrived for ``idle_timeout``, or the robot stopped reading."""
 
     category = "unresponsive"
+
+
+class NoReply(TcpError):
+    """One poll got no line within its timeout: the session's poller counts it, and ends the session
+    (:class:`RobotUnresponsive`) after ``offline_after`` in a row."""
+
+    category = "poll"
 
 
 class FramingError(TcpError):

@@ -3,7 +3,9 @@
 :meth:`Session.serve` runs until the connection ends and raises why
 (:class:`ConnectionClosed`, :class:`RobotUnresponsive`, :class:`FramingError`);
 the connector decides what follows (reconnect with backoff, or wait for the
-robot to dial in again). Incoming frames are handled in one place,
+robot to dial in again). Polls run on the gateway's :class:`Poller`, one per
+session with a :class:`SessionReach`: ``offline_after`` unanswered polls in a
+row end the session. Incoming frames are handled in one place,
 :meth:`Session._on_lines` / :meth:`Session._on_frame`: patterns feed the state,
 an open poll reply collects them into one update, and the outstanding command
 sees every line (an error line only when it is the command's: :mod:`.requests`).
@@ -15,17 +17,18 @@ import asyncio
 import contextlib
 import socket
 import time
+from collections.abc import Awaitable, Callable
 from dataclasses import dataclass, field
 from typing import Any
 
 from fleetmesh.connectors.tcp.commands import CommandTracker, CompiledCommand
 from fleetmesh.connectors.tcp.config import BinaryFraming, KeepaliveConfig, PollConfig, TcpConfig
-from fleetmesh.connectors.tcp.errors import ConnectionClosed, RobotUnresponsive
+from fleetmesh.connectors.tcp.errors import ConnectionClosed, NoReply, RobotUnresponsive
 from fleetmesh.connectors.tcp.framing import FrameReader, LineReader
 from fleetmesh.connectors.tcp.patterns import CompiledPatterns, FrameFeed, LineMapper
 from fleetmesh.connectors.tcp.requests import Requests
 from fleetmesh.connectors.tcp.script import run_login
-from fleetmesh.gateway.sdk import RobotHandle, command_context
+from fleetmesh.gateway.sdk import Poller, RobotHandle, SessionReach, command_context
 from fleetmesh.schemas import Command, CommandReply
 
 __all__ = ["Profile", "Session", "enable_tcp_keepalive"]
@@ -115,7 +118,16 @@ class Session:
         self.last_rx = time.monotonic()
         self._reply: _Reply | None = None
         self._poll_lock = asyncio.Lock()
-        self._unanswered = 0
+        self.poller = Poller()
+        """The session's polls: an error the robot's send raises, or ``offline_after`` unanswered polls in a
+        row, end :meth:`Poller.run` and with it the session."""
+        reach = SessionReach(
+            robot, self.config.offline_after, ends=(ConnectionClosed, RobotUnresponsive), lost=RobotUnresponsive
+        )
+        for poll in self.config.poll:
+            self.poller.poll(
+                reach, self._poller_fetch(poll), poll.period, name=f"tcp {robot.robot_id} poll {poll.send}"
+            )
         self._ctx = robot.vars
         self._mapper = LineMapper(
             profile.patterns,
@@ -153,10 +165,8 @@ class Session:
     async def serve(self) -> None:
         """Read, poll and keep alive until the connection ends; raises why it ended."""
         tasks = [asyncio.create_task(self._pump(), name=f"tcp {self.robot.robot_id} read")]
-        tasks += [
-            asyncio.create_task(self._poll_loop(p), name=f"tcp {self.robot.robot_id} poll {p.send}")
-            for p in self.config.poll
-        ]
+        if self.poller.targets:
+            tasks.append(asyncio.create_task(self.poller.run(), name=f"tcp {self.robot.robot_id} polls"))
         ka = self.config.session.keepalive
         if ka.send is not None:
             tasks.append(asyncio.create_task(self._keepalive(ka.send, ka.period)))
@@ -262,18 +272,15 @@ class Session:
 
     # ------------------------------------------------------------------ periodic
 
-    async def _poll_loop(self, poll: PollConfig) -> None:
-        next_at = time.monotonic()
-        while True:
-            async with self._poll_lock:
-                await self._poll_once(poll)
-            next_at += poll.period
-            delay = next_at - time.monotonic()
-            if delay < 0:  # fell behind (slow replies): no burst to catch up
-                next_at, delay = time.monotonic(), 0.0
-            await asyncio.sleep(delay)
+    def _poller_fetch(self, poll: PollConfig) -> Callable[[], Awaitable[None]]:
+        async def fetch() -> None:
+            async with self._poll_lock:  # one reply collected at a time
+                await self.poll_once(poll)
 
-    async def _poll_once(self, poll: PollConfig) -> None:
+        return fetch
+
+    async def poll_once(self, poll: PollConfig) -> None:
+        """Send ``poll`` and collect its reply into one update; raises :class:`NoReply` when no line came."""
         pending = _Reply(poll, time.monotonic())
         self._reply = pending
         asked = self.requests.asked(poll.send, poll=True)
@@ -296,13 +303,8 @@ class Session:
             self.requests.answered(asked)
         if pending.fields:
             self.robot.update(pending.fields)
-        if pending.frames:
-            self._unanswered = 0
-            return
-        self._unanswered += 1
-        self.robot.failure(f"no reply to {poll.send!r} within {poll.timeout:g} s", "poll")
-        if self._unanswered >= self.config.offline_after:
-            raise RobotUnresponsive(f"{self._unanswered} polls in a row went unanswered")
+        if not pending.frames:
+            raise NoReply(f"no reply to {poll.send!r} within {poll.timeout:g} s")
 
     async def _keepalive(self, line: str, period: float) -> None:
         while True:
