@@ -8,13 +8,14 @@ mapping language. The fields of all matches merge into one partial RobotState.
 from __future__ import annotations
 
 import re
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Iterable, Mapping
 from typing import Any
 
 from fleetmesh.connectors.tcp.config import FrameMapping, LinePattern
 from fleetmesh.gateway.sdk import (
     CompiledMapping,
     EncodedTelemetry,
+    FieldSpec,
     MappingError,
     StateNormalizer,
     TelemetryNormalizer,
@@ -61,8 +62,41 @@ def merge_into(target: dict[str, Any], new: Mapping[str, Any]) -> None:
         target[key] = value
 
 
+def _reads_groups_only(specs: Mapping[str, FieldSpec], groups: set[str]) -> bool:
+    """Whether a mapping reads nothing but the regex's named groups (by name): then it can be handed the
+    match itself (``m["x"]`` is what ``m.groupdict()["x"]`` holds), with no document built."""
+    return all(
+        s.first is None and s.items is None and s.each is None and (s.path is None or s.path in groups)
+        for s in specs.values()
+    )
+
+
+def _nested(targets: Iterable[str]) -> bool:
+    """Whether one target lies inside another (``battery`` and ``battery.percent``)."""
+    known = set(targets)
+    for target in known:
+        parts = target.split(".")
+        if any(".".join(parts[:depth]) in known for depth in range(1, len(parts))):
+            return True
+    return False
+
+
+def _plain_values(specs: Mapping[str, FieldSpec]) -> bool:
+    """Whether no value of a mapping that reads only groups can be a dict (none of its constants, map
+    values or defaults is one, and no target lies inside another)."""
+    if _nested(specs):
+        return False
+    for spec in specs.values():
+        values = [spec.const] if spec.path is None else list((spec.map or {}).values())
+        if "default" in spec.model_fields_set:
+            values.append(spec.default)
+        if any(isinstance(v, Mapping) for v in values):
+            return False
+    return True
+
+
 class _Pattern:
-    __slots__ = ("prefix", "regex", "search", "state", "telemetry")
+    __slots__ = ("direct", "fixed", "plain", "prefix", "regex", "search", "state", "targets", "telemetry")
 
     def __init__(self, spec: LinePattern):
         self.regex = spec._regex
@@ -70,16 +104,28 @@ class _Pattern:
         self.prefix = literal_prefix(spec._regex)
         self.state: CompiledMapping | None = compile_mapping(spec.state) if spec.state is not None else None
         self.telemetry = TelemetryNormalizer(spec.telemetry) if spec.telemetry else None
+        fields = spec.state.root if spec.state is not None else {}
+        self.direct = _reads_groups_only(fields, set(spec._regex.groupindex) - {"line"})
+        """The state mapping is handed the match, not a document of its groups and ``line``."""
+        self.plain = self.direct and _plain_values(fields)
+        """No value this pattern yields is a dict."""
+        self.fixed = self.plain and not any(s.optional for s in fields.values())
+        """Every state this pattern yields has the same nested keys, in the same order."""
+        self.targets = tuple(fields)
 
 
 _Event = str | tuple[TelemetryNormalizer, dict[str, Any]]
 """What a line yields besides state fields, each time it comes: a mapping error's message, or a telemetry
 normalizer and the match's document (telemetry is stamped with the time, so it is mapped every time)."""
 
-_Hit = tuple[tuple[dict[str, Any], ...], tuple[_Event, ...]]
-"""A line's state fields (each matching pattern's, merged in turn; never changed once made) and events."""
+_Shape = tuple[int, ...] | None
+"""Which patterns gave a line's fields when each of them always gives the same shape (two lines of one
+shape: the later one's fields overwrite all of the earlier one's); None when some pattern's shape varies."""
 
-_NOTHING: _Hit = ((), ())
+_Hit = tuple[tuple[dict[str, Any], ...], tuple[_Event, ...], _Shape]
+"""A line's state fields (each matching pattern's, merged in turn; never changed once made), events and shape."""
+
+_NOTHING: _Hit = ((), (), ())
 
 
 class CompiledPatterns:
@@ -87,42 +133,58 @@ class CompiledPatterns:
 
     def __init__(self, specs: list[LinePattern]):
         self._patterns = tuple(_Pattern(s) for s in specs)
-        # by a line's first character, the patterns that can match it, in their order
-        self._anywhere = tuple(p for p in self._patterns if not p.prefix)
+        # by a line's first character, the patterns that can match it, in their order, as the tuples the
+        # matching loop unpacks (a pattern without a prefix has "", which every line starts with)
+        rows = tuple(
+            (p.prefix, (i, p.search, p.state, p.direct, p.fixed, p.telemetry)) for i, p in enumerate(self._patterns)
+        )
+        self._anywhere = tuple(row for row in rows if not row[0])
         self._by_first = {
-            c: tuple(p for p in self._patterns if not p.prefix or p.prefix[0] == c)
-            for c in {p.prefix[0] for p in self._patterns if p.prefix}
+            c: tuple(row for row in rows if not row[0] or row[0][0] == c) for c in {row[0][0] for row in rows if row[0]}
         }
+
+        stateful = [p for p in self._patterns if p.state is not None]
+        self.orderly = all(p.plain for p in stateful) and not _nested(t for p in stateful for t in p.targets)
+        """No line's fields can turn a dict of another's into a value or back: merging a key again then
+        changes its value, never where it stands (what :meth:`LineMapper.lines` relies on)."""
 
     def __bool__(self) -> bool:
         return bool(self._patterns)
 
     def match(self, line: str, ctx: Mapping[str, Any]) -> _Hit:
-        """What ``line`` yields: each matching pattern's state fields (one whose mapping fails: none), and
-        its events.
+        """What ``line`` yields: each matching pattern's state fields (one whose mapping fails: none), its
+        events, and its shape.
 
         The same line and context give the same result (mappings are pure): :class:`LineMapper` reuses it."""
-        fields: list[dict[str, Any]] = []
-        events: list[_Event] = []
-        for p in self._by_first.get(line[:1], self._anywhere):
-            if p.prefix and not line.startswith(p.prefix):  # cannot match: skip the regex
+        fields: tuple[dict[str, Any], ...] = ()
+        events: tuple[_Event, ...] = ()
+        shape: _Shape = ()
+        for prefix, row in self._by_first.get(line[:1], self._anywhere):
+            if not line.startswith(prefix):  # cannot match: skip the regex
                 continue
-            m = p.search(line)
+            index, search, state, direct, fixed, telemetry = row
+            m = search(line)
             if m is None:
                 continue
-            doc = m.groupdict()
-            doc["line"] = line
-            if p.state is not None:
+            doc = None
+            if state is not None:
+                if not direct:
+                    doc = m.groupdict()
+                    doc["line"] = line
                 try:
-                    mapped = p.state(doc, ctx)
+                    mapped = state(m if doc is None else doc, ctx)
                 except MappingError as exc:
-                    events.append(f"{line[:200]!r}: {exc}")
+                    events += (f"{line[:200]!r}: {exc}",)
                     continue
                 if mapped:
-                    fields.append(mapped)
-            if p.telemetry is not None:
-                events.append((p.telemetry, doc))
-        return (tuple(fields), tuple(events)) if fields or events else _NOTHING
+                    fields += (mapped,)
+                    shape = (*shape, index) if fixed and shape is not None else None
+            if telemetry is not None:
+                if doc is None:
+                    doc = m.groupdict()
+                    doc["line"] = line
+                events += ((telemetry, doc),)
+        return (fields, events, shape) if fields or events else _NOTHING
 
     def apply(
         self,
@@ -137,7 +199,7 @@ class CompiledPatterns:
         """The state fields and telemetry ``line`` yields; a mapping that fails calls ``on_error`` and is skipped.
 
         With ``into``, the fields are merged into it (and it is returned)."""
-        fields, events = self.match(line, ctx)
+        fields, events, _ = self.match(line, ctx)
         out: dict[str, Any] = {} if into is None else into
         for part in fields:
             merge_into(out, part)
@@ -206,13 +268,13 @@ class LineMapper:
             self._seen_ctx = dict(self._ctx)
 
     def _hit(self, line: str) -> _Hit:
-        hit = self._seen.get(line)
-        if hit is None:
-            hit = self._patterns.match(line, self._ctx)
-            if len(line) <= self._longest:
-                if len(self._seen) >= self._size:
-                    self._seen.clear()  # many distinct lines (a changing value): start over
-                self._seen[line] = hit
+        """``line`` matched and mapped, and kept (when not too long) for the next time it comes."""
+        hit = self._patterns.match(line, self._ctx)
+        if len(line) <= self._longest:
+            seen = self._seen
+            if len(seen) >= self._size:
+                seen.clear()  # many distinct lines (a changing value): start over
+            seen[line] = hit
         return hit
 
     def _arrived(self, line: str, events: tuple[_Event, ...]) -> None:
@@ -222,9 +284,11 @@ class LineMapper:
     def line(self, line: str) -> dict[str, Any]:
         """One line: its errors and telemetry reported, its state fields returned (a new dict)."""
         self._fresh()
-        fields, events = self._hit(line)
+        fields, events, _ = self._seen.get(line) or self._hit(line)
         if events:
             self._arrived(line, events)
+        if len(fields) == 1:
+            return _copy_dicts(fields[0])  # type: ignore[no-any-return]
         out: dict[str, Any] = {}
         for part in fields:
             merge_into(out, part)
@@ -232,36 +296,68 @@ class LineMapper:
 
     def lines(self, lines: list[str], into: dict[str, Any]) -> None:
         """Lines in order, their fields merged into ``into`` (as :meth:`line` after line would): each
-        line's errors and telemetry reported every time it came, its fields merged once.
+        line's errors and telemetry reported every time it came, its fields merged at most twice per
+        distinct line (or line shape) when the patterns are :attr:`~CompiledPatterns.orderly`, else
+        once per line. ``into`` holds fields of these patterns, or nothing.
 
         Merging a line's fields again after others only matters where they overwrote it: when lines
         repeat, merging the distinct lines in the order they first came (which keys are new when), then,
         when some came again after others, in the order they last came (whose value wins), gives what
-        merging every line in turn gives (a test holds the two equal).
+        merging every line in turn gives (a test holds the two equal), provided no merge turns a dict
+        into a value or back (the keys of a dict made anew would come in another order). Lines of one
+        shape (the same patterns, each always giving the same keys) count as one line here: the later
+        one's fields overwrite every value of the earlier one's.
         """
         self._fresh()
-        first = dict.fromkeys(lines)
-        hits = {line: self._hit(line) for line in first}
-        if any(events for _, events in hits.values()):
+        seen = self._seen
+        if not self._patterns.orderly:  # a later line may turn a dict into a value and back: each in turn
             for line in lines:
-                events = hits[line][1]
+                line_fields, events, _ = seen.get(line) or self._hit(line)
                 if events:
                     self._arrived(line, events)
-        if 2 * len(first) >= len(lines):  # few repeats: merging every line costs no more than twice each
-            for line in lines:
-                for part in hits[line][0]:
+                for part in line_fields:
                     merge_into(into, part)
             return
-        for fields, _ in hits.values():
-            for part in fields:
-                merge_into(into, part)
-        if len(first) < len(lines):
+        first = dict.fromkeys(lines)
+        if 2 * len(first) < len(lines):  # many repeats: the distinct lines' hits, merged once or twice each
+            hits = {line: seen.get(line) or self._hit(line) for line in first}
+            if any(hit[1] for hit in hits.values()):
+                for line in lines:
+                    events = hits[line][1]
+                    if events:
+                        self._arrived(line, events)
+            distinct = list(first)
+            fields = {line: hit[0] for line, hit in hits.items()}
+            _merge(into, distinct, fields)
             last = list(dict.fromkeys(reversed(lines)))
             last.reverse()
-            if last != list(first):
-                for line in last:
-                    for part in hits[line][0]:
-                        merge_into(into, part)
+            if last != distinct:
+                _merge(into, last, fields)
+            return
+        # few repeats (changing values): by shape, each line's own when its shape varies
+        keys: list[object] = []
+        parts: list[tuple[dict[str, Any], ...]] = []
+        for line in lines:
+            line_fields, events, shape = seen.get(line) or self._hit(line)
+            if events:
+                self._arrived(line, events)
+            if line_fields:
+                keys.append(len(keys) if shape is None else shape)
+                parts.append(line_fields)
+        latest = dict(zip(keys, parts, strict=True))  # the keys in the order they first came, each its last fields
+        if len(latest) == len(parts):  # no shape came twice
+            _merge(into, latest, latest)
+            return
+        earliest = dict(zip(reversed(keys), reversed(parts), strict=True))  # each its first fields
+        _merge(into, latest, earliest)
+        _merge(into, reversed(earliest), latest)  # in the order they last came
+
+
+def _merge(into: dict[str, Any], order: Iterable[Any], fields: Mapping[Any, tuple[dict[str, Any], ...]]) -> None:
+    """Merge the fields of each key of ``order``, in that order."""
+    for key in order:
+        for part in fields[key]:
+            merge_into(into, part)
 
 
 class FrameFeed:
