@@ -31,6 +31,7 @@ import json
 import subprocess
 import sys
 import time
+from collections.abc import Awaitable, Callable
 from pathlib import Path
 from typing import Any
 
@@ -168,27 +169,43 @@ async def _run(port: int, distinct: int, count: int, rounds: int) -> int:
     import logging
 
     logging.basicConfig(level=logging.WARNING)
-    raw = max([await raw_reader(port, count) for _ in range(rounds)])
-    framer = max([await framer_reader(port, count) for _ in range(rounds)])
-    print(f"tcp lines, {count} ARCL status lines per run, best of {rounds} (loopback)")
+    # the readers take turns, round after round: on a shared machine each sees the same spells of load
+    readers: dict[str, Callable[[], Awaitable[tuple[float, ...]]]] = {
+        "raw": lambda: _rate(raw_reader(port, count)),
+        "framer": lambda: _rate(framer_reader(port, count)),
+        "per line": lambda: connector_reader(port, count, False),
+        "per read": lambda: connector_reader(port, count, True),
+        "raw, new lines": lambda: _rate(raw_reader(distinct, count)),
+        "per read, new lines": lambda: connector_reader(distinct, count, True),
+    }
+    results: dict[str, list[tuple[float, ...]]] = {name: [] for name in readers}
+    for _ in range(rounds):
+        for name, reader in readers.items():
+            results[name].append(await reader())
+    best = {name: max(runs) for name, runs in results.items()}
+    rejected = {name: sum(int(r[2]) for r in runs if len(r) > 2) for name, runs in results.items()}
+    raw = best["raw"][0]
+    print(f"tcp lines, {count} ARCL status lines per run, best of {rounds} (loopback, the readers taking turns)")
     print(f"  {'raw asyncio readline':<46}{raw:10,.0f} lines/s")
-    print(f"  {'fleetmesh LineReader alone':<46}{framer:10,.0f} lines/s   {framer / raw:5.2f}x raw")
-    for coalesce, label in ((False, "one state per line"), (True, "one state per read (default)")):
-        results = [await connector_reader(port, count, coalesce) for _ in range(rounds)]
-        best = max(results)
-        rejected = sum(r[2] for r in results)
+    print(
+        f"  {'fleetmesh LineReader alone':<46}{best['framer'][0]:10,.0f} lines/s   {best['framer'][0] / raw:5.2f}x raw"
+    )
+    for name, label in (("per line", "one state per line"), ("per read", "one state per read (default)")):
+        lines, states, _ = best[name]
         print(
-            f"  {'tcp connector, ' + label:<46}{best[0]:10,.0f} lines/s   {best[0] / raw:5.2f}x raw   "
-            f"({best[1]:,.0f} states/s on Zenoh, {rejected} rejected)"
+            f"  {'tcp connector, ' + label:<46}{lines:10,.0f} lines/s   {lines / raw:5.2f}x raw   "
+            f"({states:,.0f} states/s on Zenoh, {rejected[name]} rejected)"
         )
-    raw = max([await raw_reader(distinct, count) for _ in range(rounds)])
-    results = [await connector_reader(distinct, count, True) for _ in range(rounds)]
-    best = max(results)
+    raw, lines = best["raw, new lines"][0], best["per read, new lines"][0]
     print(
         f"  every Location and StateOfCharge line new: raw {raw:,.0f} lines/s, default connector "
-        f"{best[0]:,.0f} lines/s   {best[0] / raw:5.2f}x raw   ({sum(r[2] for r in results)} rejected)"
+        f"{lines:,.0f} lines/s   {lines / raw:5.2f}x raw   ({rejected['per read, new lines']} rejected)"
     )
     return 0
+
+
+async def _rate(reader: Awaitable[float]) -> tuple[float]:
+    return (await reader,)
 
 
 if __name__ == "__main__":
