@@ -3,7 +3,9 @@
 A separate process serves the same stream to every connection: ``--lines``
 ARCL status lines (``Status:``, ``StateOfCharge:``, ``Location:``,
 ``LocalizationScore:``) written as fast as the socket takes them. In the same
-run, three readers consume it, each timed from the connection to its last line:
+run, three readers consume it, each timed from the connection to its last line
+(they take turns, round after round, so that on a shared machine each sees the
+same spells of load; the best round of each is kept):
 
 * raw: ``asyncio.open_connection`` + ``reader.readline()``, counting lines;
 * framer: the connector's bounded LineReader alone (``max_length`` 4096);
