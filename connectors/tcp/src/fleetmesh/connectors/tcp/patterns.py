@@ -118,9 +118,10 @@ _Event = str | tuple[TelemetryNormalizer, dict[str, Any]]
 """What a line yields besides state fields, each time it comes: a mapping error's message, or a telemetry
 normalizer and the match's document (telemetry is stamped with the time, so it is mapped every time)."""
 
-_Shape = tuple[int, ...] | None
+_Shape = tuple[int, ...] | object
 """Which patterns gave a line's fields when each of them always gives the same shape (two lines of one
-shape: the later one's fields overwrite all of the earlier one's); None when some pattern's shape varies."""
+shape: the later one's fields overwrite all of the earlier one's); when some pattern's shape varies, an
+object of the line's own (only the same line has the same shape then)."""
 
 _Hit = tuple[tuple[dict[str, Any], ...], tuple[_Event, ...], _Shape]
 """A line's state fields (each matching pattern's, merged in turn; never changed once made), events and shape."""
@@ -158,7 +159,7 @@ class CompiledPatterns:
         The same line and context give the same result (mappings are pure): :class:`LineMapper` reuses it."""
         fields: tuple[dict[str, Any], ...] = ()
         events: tuple[_Event, ...] = ()
-        shape: _Shape = ()
+        shape: tuple[int, ...] | None = ()
         for prefix, row in self._by_first.get(line[:1], self._anywhere):
             if not line.startswith(prefix):  # cannot match: skip the regex
                 continue
@@ -184,7 +185,9 @@ class CompiledPatterns:
                     doc = m.groupdict()
                     doc["line"] = line
                 events += ((telemetry, doc),)
-        return (fields, events, shape) if fields or events else _NOTHING
+        if not fields and not events:
+            return _NOTHING
+        return fields, events, object() if shape is None else shape
 
     def apply(
         self,
@@ -334,16 +337,16 @@ class LineMapper:
             if last != distinct:
                 _merge(into, last, fields)
             return
-        # few repeats (changing values): by shape, each line's own when its shape varies
-        keys: list[object] = []
+        # few repeats (changing values): by shape (the lines without fields have one: nothing to merge)
+        keys: list[_Shape] = []
         parts: list[tuple[dict[str, Any], ...]] = []
+        hit_of, add_key, add_part = self._hit, keys.append, parts.append
         for line in lines:
-            line_fields, events, shape = seen.get(line) or self._hit(line)
+            line_fields, events, shape = seen.get(line) or hit_of(line)
             if events:
                 self._arrived(line, events)
-            if line_fields:
-                keys.append(len(keys) if shape is None else shape)
-                parts.append(line_fields)
+            add_key(shape)
+            add_part(line_fields)
         latest = dict(zip(keys, parts, strict=True))  # the keys in the order they first came, each its last fields
         if len(latest) == len(parts):  # no shape came twice
             _merge(into, latest, latest)
