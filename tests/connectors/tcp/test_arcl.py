@@ -278,6 +278,40 @@ async def test_poll_reply_ends_on_quiet(robot: Any, connector_block: Any, config
         assert gw.stats.robots[f"{FLEET}/{RID}"].rejected == {}
 
 
+async def test_a_robot_that_answers_every_other_poll_keeps_its_session(
+    connector_block: Any, config_text: Any, password: str
+) -> None:
+    """Each unanswered poll is a failure, but an answer starts the count again: with ``offline_after: 2``
+    a robot that skips every other poll is never two in a row, so its one connection stays up."""
+    connections = polls = 0
+
+    async def flaky(reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        nonlocal connections, polls
+        connections += 1
+        writer.write(b"Enter password:")
+        await reader.readline()
+        writer.write(b"End of commands\r\n")
+        while line := await reader.readline():
+            if line.strip() == b"status":
+                polls += 1
+                if polls % 2:
+                    writer.write(b"StateOfCharge: 55.0\r\nTemperature: 30\r\n")
+        writer.close()
+
+    server = await asyncio.start_server(flaky, "127.0.0.1", 0)
+    block = connector_block(server.sockets[0].getsockname()[1], offline_after=2)
+    block["poll"] = [{"send": "status", "period": 0.05, "until": "^Temperature:", "timeout": 0.2}]
+    try:
+        async with running_gateway(config_text(block)) as gw:
+            await wait_until(lambda: polls >= 8, timeout=15, message="eight polls")
+            counters = gw.stats.robots[f"{FLEET}/{RID}"]
+            assert connections == 1
+            assert counters.failures.get("poll", 0) >= 3 and "unresponsive" not in counters.failures
+            assert "no reply to 'status' within 0.2 s" in (counters.last_error or "")
+    finally:
+        server.close()
+
+
 @pytest.mark.parametrize(
     ("polled", "reason"), [(True, "polls in a row went unanswered"), (False, "nothing received for")]
 )
