@@ -34,6 +34,16 @@ PATTERNS = [
     ),
 ]
 LINES = ["A1", "A2", "B1", "B2", "C", "Ea", "E1", "T1", "T2", "Tx", "Dx", "D1", "D2", "", "A1 again"]
+# no value is a dict and no target lies inside another (orderly): lines merged once per line or shape
+ORDERLY = [
+    LinePattern(match=r"^A(?P<v>\d)", state={"extra.a": {"path": "v"}, "extra.n": {"path": "v", "type": "int"}}),
+    LinePattern(match=r"^(?P<w>[AB])", state={"extra.last": {"path": "w"}, "extra.n": {"const": 0}}),
+    # a shape that varies (an optional field), from a mapping that reads the whole line
+    LinePattern(match=r"^B(?P<v>\d)?", state={"extra.b": {"path": "v", "optional": True}, "extra.l": {"path": "line"}}),
+    LinePattern(match=r"^E(?P<v>\w)", state={"extra.e": {"path": "v", "type": "float"}}),  # Ea: not a number
+    LinePattern(match=r"^T(?P<v>\w)", telemetry={"health": {"t": {"path": "v", "type": "float"}}}),
+]
+ORDERLY_LINES = ["A1", "A2", "B", "B1", "B2", "Ea", "E1", "E2", "T1", "Tx", "", "A1 again"]
 CTX = {"robot_id": "r1", "fleet": "f"}
 
 
@@ -51,22 +61,27 @@ def _one_by_one(patterns: CompiledPatterns, reads: list[list[str]], into: dict[s
     return json.dumps(into), errors, _readings(telemetry)
 
 
-@settings(max_examples=400, deadline=None)
-@given(
-    st.lists(st.lists(st.sampled_from(LINES), max_size=25), min_size=1, max_size=3),
-    st.integers(min_value=1, max_value=20),
+@pytest.mark.parametrize(
+    ("specs", "lines", "before"),
+    [(PATTERNS, LINES, {"k": "before"}), (ORDERLY, ORDERLY_LINES, {"a": "before"})],
+    ids=["mixed", "orderly"],
 )
-def test_a_read_merged_once_per_line_equals_every_line_in_turn(reads: list[list[str]], size: int) -> None:
-    patterns = CompiledPatterns(PATTERNS)
+@settings(max_examples=400, deadline=None)
+@given(data=st.data(), size=st.integers(min_value=1, max_value=20))
+def test_a_read_merged_once_per_line_equals_every_line_in_turn(
+    specs: list[LinePattern], lines: list[str], before: dict[str, Any], data: st.DataObject, size: int
+) -> None:
+    reads = data.draw(st.lists(st.lists(st.sampled_from(lines), max_size=25), min_size=1, max_size=3))
+    patterns = CompiledPatterns(specs)
     errors: list[str] = []
     telemetry: list[EncodedTelemetry] = []
     mapper = LineMapper(
         patterns, CTX, robot_id="r1", fleet="f", on_error=errors.append, on_telemetry=telemetry.append, size=size
     )  # a small cache: it is cleared on the way
-    into: dict[str, Any] = {"extra": {"k": "before"}}  # a poll reply's fields collect over several reads
+    into: dict[str, Any] = {"extra": dict(before)}  # a poll reply's fields collect over several reads
     for read in reads:
         mapper.lines(read, into)
-    expected = _one_by_one(patterns, reads, {"extra": {"k": "before"}})
+    expected = _one_by_one(patterns, reads, {"extra": dict(before)})
     assert (json.dumps(into), errors, _readings(telemetry)) == expected
 
 
@@ -132,6 +147,7 @@ def test_the_example_patterns_are_mapped_from_the_match_and_merged_by_shape() ->
     near, far = compiled.match("Location: 1200 -3400 90", CTX), compiled.match("Location: 1 2 3", CTX)
     assert near[0] != far[0] and near[2] == far[2] is not None  # other values, one shape
     assert not CompiledPatterns(PATTERNS).orderly  # extra.k is a text in one pattern, a dict in another
+    assert CompiledPatterns(ORDERLY).orderly
 
 
 def test_a_value_that_replaced_a_dict_leaves_the_keys_in_the_order_of_every_line_in_turn() -> None:

@@ -82,11 +82,14 @@ def _nested(targets: Iterable[str]) -> bool:
 
 
 def _plain_values(specs: Mapping[str, FieldSpec]) -> bool:
-    """Whether no value of a mapping that reads only groups can be a dict (none of its constants, map
-    values or defaults is one, and no target lies inside another)."""
+    """Whether no value of a mapping over a line's document (its groups' texts and the line) can be a dict:
+    it reads no context (``$name``) and has no ``first`` or ``items``, none of its constants, map values or
+    defaults is a dict, and no target lies inside another."""
     if _nested(specs):
         return False
     for spec in specs.values():
+        if spec.first is not None or spec.items is not None or (spec.path or "").startswith("$"):
+            return False
         values = [spec.const] if spec.path is None else list((spec.map or {}).values())
         if "default" in spec.model_fields_set:
             values.append(spec.default)
@@ -107,7 +110,7 @@ class _Pattern:
         fields = spec.state.root if spec.state is not None else {}
         self.direct = _reads_groups_only(fields, set(spec._regex.groupindex) - {"line"})
         """The state mapping is handed the match, not a document of its groups and ``line``."""
-        self.plain = self.direct and _plain_values(fields)
+        self.plain = _plain_values(fields)
         """No value this pattern yields is a dict."""
         self.fixed = self.plain and not any(s.optional for s in fields.values())
         """Every state this pattern yields has the same nested keys, in the same order."""
