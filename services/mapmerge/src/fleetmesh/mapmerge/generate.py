@@ -632,21 +632,38 @@ class BasePair:
     window: tuple[int, int, int, int]
 
 
+def structure(cells: np.ndarray) -> float:
+    """Share of the known cells of ``cells`` that are occupied (walls, shelves, furniture)."""
+    known = np.count_nonzero(cells != UNKNOWN)
+    return float(np.count_nonzero(cells == OCCUPIED)) / known if known else 0.0
+
+
+#: A window or crop holds structure when its occupied share is at least this part of the full
+#: map's (relative, so it holds at any resolution and wall density).
+STRUCTURE_SHARE = 0.5
+
+
 def _world_window(full: GridMap, rng: np.random.Generator, max_side: int | None) -> tuple[int, int, int, int]:
     """A window of the known part of ``full`` at most ``max_side`` cells each way, chosen to
-    hold plenty of free space."""
+    hold plenty of free space and walls: the report cut its pairs to mimic partial maps a robot
+    would make, and a robot's map shows the walls round the space it drove through, so a window
+    of open floor (an open-plan office at 0.025 m/px: 8 m of carpet) is not such a map."""
     r0, c0, r1, c1 = known_bbox(full.cells)
     if max_side is None or (r1 - r0 <= max_side and c1 - c0 <= max_side):
         return r0, c0, r1, c1
-    best, best_free = (r0, c0, min(r1, r0 + max_side), min(c1, c0 + max_side)), -1.0
+    walls = STRUCTURE_SHARE * structure(full.cells)
+    best, best_score = (r0, c0, min(r1, r0 + max_side), min(c1, c0 + max_side)), -1.0
     for _ in range(12):
         hh, ww = min(max_side, r1 - r0), min(max_side, c1 - c0)
         rr = int(rng.integers(r0, r1 - hh + 1))
         cc = int(rng.integers(c0, c1 - ww + 1))
-        free = float(np.mean(full.cells[rr : rr + hh, cc : cc + ww] == FREE))
-        if free > best_free:
-            best, best_free = (rr, cc, rr + hh, cc + ww), free
-        if free > 0.35:
+        cells = full.cells[rr : rr + hh, cc : cc + ww]
+        free = float(np.mean(cells == FREE))
+        structured = structure(cells) >= walls
+        score = free + (1.0 if structured else 0.0)  # a structured window beats any other
+        if score > best_score:
+            best, best_score = (rr, cc, rr + hh, cc + ww), score
+        if free > 0.35 and structured:
             break
     return best
 
@@ -688,9 +705,11 @@ def base_pair(
     both inside one window of at most ``max_side`` x ``max_side`` cells of ``full``.
 
     Retries with derived seeds (up to ``tries``) until the overlap lies in ``min_overlap`` ..
-    ``max_overlap``; returns the best attempt otherwise (``max_overlap`` < 1 asks for
+    ``max_overlap`` and both partials hold walls (see :func:`_world_window`); returns the best
+    attempt otherwise (``max_overlap`` < 1 asks for
     low-overlap pairs: regions sharing a narrow strip)."""
     best: BasePair | None = None
+    walls = STRUCTURE_SHARE * structure(full.cells)
     for attempt in range(tries):
         rng = np.random.default_rng([seed, attempt])
         window = _world_window(full, rng, max_side)
@@ -707,12 +726,13 @@ def base_pair(
         ov, iou = overlap(pa, pb, (h, w))
         cand = BasePair(full.name, kind, pa, pb, ov, iou, seed, (h, w), window)
 
-        def fit(p: BasePair) -> float:  # distance from the asked-for overlap band
-            return max(min_overlap - p.overlap, p.overlap - max_overlap, 0.0)
+        def rank(p: BasePair) -> tuple[bool, float, float]:  # unusable last, then off the band
+            usable = _usable(p.a, walls) and _usable(p.b, walls)
+            return not usable, max(min_overlap - p.overlap, p.overlap - max_overlap, 0.0), -p.overlap
 
-        if best is None or fit(cand) < fit(best) or (fit(cand) == fit(best) and cand.overlap > best.overlap):
+        if best is None or rank(cand) < rank(best):
             best = cand
-        if min_overlap <= ov <= max_overlap and _known(pa) > 500 and _known(pb) > 500:
+        if rank(cand)[:2] == (False, 0.0):
             return cand
     assert best is not None
     return best
@@ -720,6 +740,11 @@ def base_pair(
 
 def _known(p: Partial) -> int:
     return int(np.count_nonzero(p.grid.cells != UNKNOWN))
+
+
+def _usable(p: Partial, walls: float) -> bool:
+    """Enough known cells, and walls among them (a crop of open floor is no robot's map)."""
+    return _known(p) > 500 and structure(p.grid.cells) >= walls
 
 
 def make_pair(
