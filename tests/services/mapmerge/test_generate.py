@@ -198,3 +198,37 @@ def test_buildings_have_rows_of_equal_rooms(kind: str) -> None:
     gaps = np.diff(walls[np.diff(walls, prepend=-10) > 1])
     same = max(int(np.count_nonzero(np.abs(gaps - w) <= 2)) for w in gaps)
     assert same >= 5  # at least five rooms of one width in a row
+
+
+def open_plan_floor() -> GridMap:
+    """A 30 x 30 m open-plan floor at 0.025 m/px: walls round it and a block of small rooms in
+    one corner, the rest open floor (as pal_office_7th_floor is)."""
+    n = 1200
+    occ = np.zeros((n, n), np.uint8)
+    cv2.rectangle(occ, (0, 0), (n - 1, n - 1), 1, 4)
+    for x in range(40, 400, 80):
+        cv2.line(occ, (x, 0), (x, 300), 1, 4)
+    cv2.line(occ, (0, 300), (400, 300), 1, 4)
+    return GridMap(cells=np.where(occ > 0, 100, 0).astype(np.int8), resolution=0.025)
+
+
+def test_crops_of_an_open_plan_floor_hold_walls() -> None:
+    # most 320 px windows of this floor are open floor; a crop of them is no robot's map (it
+    # would be refused as "no walls"): the crop generator keeps to windows and crops with walls
+    full = open_plan_floor()
+    for seed in range(6):
+        base = g.base_pair(full, "crop", seed=seed, max_side=320, min_overlap=0.3)
+        for part in (base.a, base.b):
+            assert int(np.count_nonzero(part.grid.cells == 100)) >= 200, seed
+
+
+@pytest.mark.skipif(not REAL_MAPS.is_dir(), reason="real maps not available")
+def test_real_open_plan_office_crops_hold_walls() -> None:
+    # pal_office_7th_floor's crop-scale pair was an 5 x 7 m window of carpet (4 occupied cells)
+    from fleetmesh.mapmerge import evaluate as ev
+
+    src = ev.real_sources(REAL_MAPS, ["pal_office_7th_floor"])[0]
+    sweep = next(s for s in ev.full_sweeps() if s.name == "crop-scale")
+    case = ev.build_case(src, sweep, 0, 0, g.LidarConfig())
+    for grid in (case.a, case.b):
+        assert int(np.count_nonzero(grid.cells == 100)) >= 500

@@ -639,8 +639,9 @@ def structure(cells: np.ndarray) -> float:
 
 
 #: A window or crop holds structure when its occupied share is at least this part of the full
-#: map's (relative, so it holds at any resolution and wall density).
-STRUCTURE_SHARE = 0.5
+#: map's (relative, so it holds at any resolution and wall density): lenient on purpose, it
+#: only rules out windows far emptier than the map, nearly wall-free ones.
+STRUCTURE_SHARE = 0.25
 
 
 def _world_window(full: GridMap, rng: np.random.Generator, max_side: int | None) -> tuple[int, int, int, int]:
