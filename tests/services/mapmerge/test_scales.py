@@ -34,6 +34,21 @@ def test_the_candidates_bracket_the_scale_of_an_enlarged_map(synth: SimpleNamesp
         assert min(abs(np.log(c * k)) for c in cands) < np.log(1.06), (k, cands)
 
 
+def test_the_thickness_of_speckle_grows_with_the_scale() -> None:
+    # a coarse grey-level lidar map (willow_garage at 0.1 m/px) shows its structure as lone
+    # occupied cells and short runs; enlarged k times they become k x k blocks, and the
+    # thickness prior must grow k times too (it did not: lone cells had no perimeter)
+    rng = np.random.default_rng(4)
+    cells = np.zeros((200, 200), np.int8)
+    ys, xs = rng.integers(5, 195, 300), rng.integers(5, 195, 300)
+    cells[ys, xs] = 100
+    cells[100, 20:180] = 100  # and one thin wall
+    a = GridMap(cells, 0.1)
+    for k in (2.0, 3.0, 5.0):
+        ratio = wall_thickness(GridMap(enlarged(cells, k), 0.1)) / wall_thickness(a)
+        assert abs(np.log(ratio / k)) < np.log(1.25), (k, ratio)
+
+
 def test_a_room_enlarged_4x_without_features_is_merged_by_the_search_at_a_candidate_scale(
     synth: SimpleNamespace,
 ) -> None:

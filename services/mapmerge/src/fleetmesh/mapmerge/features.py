@@ -15,6 +15,7 @@ keypoint positions are returned in full-resolution pixel coordinates of the map.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -158,8 +159,11 @@ def wall_thickness(grid: GridMap) -> float:
     area = int(np.count_nonzero(occ))
     if area == 0:
         return 1.0
-    contours, _ = cv2.findContours(occ, cv2.RETR_LIST, cv2.CHAIN_APPROX_NONE)
-    perimeter = sum(cv2.arcLength(c, True) for c in contours)
+    contours, hierarchy = cv2.findContours(occ, cv2.RETR_CCOMP, cv2.CHAIN_APPROX_NONE)
+    # a contour runs through the centres of the boundary cells; the outline of an outer one lies
+    # half a cell further out, longer by pi (without it a lone cell has no perimeter at all and
+    # a map of speckle, willow_garage at 0.1 m/px, looks as thick at 1x as at 5x)
+    perimeter = sum(cv2.arcLength(c, True) + (math.pi if h[3] < 0 else 0.0) for c, h in zip(contours, hierarchy[0]))
     return max(2.0 * area / max(perimeter, 1.0), 0.5)
 
 

@@ -19,6 +19,7 @@ y = row, integer values at cell centres, the OpenCV convention) to pixel coordin
 from __future__ import annotations
 
 from collections import deque
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Literal
 
@@ -169,26 +170,26 @@ BUILDING_KINDS: tuple[str, ...] = ("office", "hotel", "hospital")
 def _room_row(
     occ: np.ndarray,
     x0: int,
-    x1: int,
+    widths: Sequence[int],
     y_corridor: int,
     depth: int,
-    width: int,
     door: int,
     wall: int,
     up: bool,
     mirror: bool,
     bath: int = 0,
 ) -> None:
-    """A row of equal rooms along a corridor wall at ``y_corridor``, ``depth`` deep (upwards
-    when ``up``), ``width`` wide, each with a door of ``door`` cells near its left end (right
-    end in every other room when ``mirror``) and optionally a ``bath`` x ``bath`` bathroom box
-    beside the door."""
+    """A row of rooms from ``x0`` along a corridor wall at ``y_corridor``, ``depth`` deep
+    (upwards when ``up``), the k-th room ``widths[k]`` wide, each with a door of ``door`` cells
+    near its left end (right end in every other room when ``mirror``) and optionally a ``bath``
+    x ``bath`` bathroom box beside the door."""
     y_far = y_corridor - depth if up else y_corridor + depth
     ya, yb = min(y_corridor, y_far), max(y_corridor, y_far)
+    x1 = x0 + sum(widths)
     cv2.rectangle(occ, (x0, y_far - wall // 2), (x1, y_far + wall // 2), 1, -1)
     cv2.rectangle(occ, (x0, y_corridor - wall // 2), (x1, y_corridor + wall // 2), 1, -1)
-    k = 0
-    for rx in range(x0, x1 - width + 1, width):
+    rx = x0
+    for k, width in enumerate(widths):
         cv2.rectangle(occ, (rx - wall // 2, ya), (rx + wall // 2, yb), 1, -1)
         flip = mirror and k % 2 == 1
         dx = rx + width - 2 * wall - door if flip else rx + 2 * wall
@@ -197,9 +198,37 @@ def _room_row(
             bx = rx + width - wall - bath if not flip else rx + wall
             by = y_corridor - wall - bath if up else y_corridor + wall
             cv2.rectangle(occ, (bx, by), (bx + bath, by + bath), 1, 1)
-        k += 1
-    last = x0 + k * width
-    cv2.rectangle(occ, (last - wall // 2, ya), (last + wall // 2, yb), 1, -1)
+        rx += width
+    cv2.rectangle(occ, (rx - wall // 2, ya), (rx + wall // 2, yb), 1, -1)
+
+
+def _widths(rng: np.random.Generator | None, span: int, width: int) -> list[int]:
+    """Room widths filling ``span`` cells: rooms of ``width``, but (with ``rng``) one wider room
+    (a suite, a meeting room, a day room) at a place drawn from ``rng`` and the rest of the
+    span left to an end room of its own size, as drawn floors have; without ``rng`` every room
+    is ``width`` wide."""
+    n = span // width
+    if rng is None or n < 3:
+        return [width] * max(n, 0)
+    out = [width] * n
+    wide = round(width * rng.uniform(1.4, 2.0))
+    k = int(rng.integers(n))
+    out[k] = wide
+    while sum(out) > span and len(out) > 1:
+        out.pop(k + 1 if k + 1 < len(out) else 0)
+        k = min(k, len(out) - 1)
+    rest = span - sum(out)
+    if rest >= width // 2:
+        out.append(rest)  # an end room (store, stair, plant) of whatever is left
+    return out
+
+
+def _stair(occ: np.ndarray, x: int, y: int, w: int, h: int, tread: int, wall: int) -> None:
+    """A closed stair core at (x, y), ``w`` x ``h`` cells, with treads every ``tread`` cells
+    on one flight."""
+    cv2.rectangle(occ, (x, y), (x + w, y + h), 1, wall)
+    for t in range(y + 2 * tread, y + h - 2 * tread, tread):
+        cv2.line(occ, (x + tread, t), (x + w // 2 - tread // 2, t), 1, 1)
 
 
 def building(
@@ -208,6 +237,7 @@ def building(
     size_m: tuple[float, float] = (24.0, 48.0),
     resolution: float = 0.05,
     name: str | None = None,
+    regular: bool = False,
 ) -> GridMap:
     """Draw a synthetic building with rows of equal rooms, deterministic in ``seed``.
 
@@ -216,20 +246,29 @@ def building(
     * ``"office"``: a corridor along the floor with equal offices on both sides, a stair core
       and a meeting room; few rooms are furnished (drawn floor plans have no furniture).
     * ``"hotel"``: a double-loaded corridor of identical narrow rooms, mirrored in pairs, each
-      with a bathroom box, and a lift lobby in the middle (the floor is nearly point-symmetric).
+      with a bathroom box; a lift and stair core off a lobby that need not be in the middle, a
+      service room across from it, a fire stair at one end.
     * ``"hospital"``: a racetrack of two corridors round a core of service rooms, equal wards on
       both outer sides, a nurses' station.
 
-    These are the hard case for map merging: a shift by one room, or a half turn, lines most
-    walls up again.
+    Rows of equal rooms are the hard case for map merging (a shift by one room lines most walls
+    up again), but real floors are not point-symmetric: each row has one wider room and an end
+    room of its own size, the cores sit off-centre, all drawn from ``seed``.  ``regular`` draws
+    the floor of a textbook instead: every room equal, cores centred, and the floor made exactly
+    point-symmetric (its 180 deg turn is itself), a floor no merger can orient (for tests that
+    the merger refuses it).
     """
     if kind not in BUILDING_KINDS:
         raise ValueError(f"unknown building kind {kind!r}; choose one of {', '.join(BUILDING_KINDS)}")
     rng = np.random.default_rng(seed)
+    vary = None if regular else rng
     h, w = round(size_m[0] / resolution), round(size_m[1] / resolution)
 
     def c(metres: float) -> int:
         return max(1, round(metres / resolution))
+
+    def off_centre(lo: float, hi: float) -> float:  # a core's place along the floor (0..1)
+        return 0.5 if regular else float(rng.uniform(lo, hi))
 
     occ = np.zeros((h, w), np.uint8)
     inside = np.zeros((h, w), np.uint8)
@@ -240,18 +279,16 @@ def building(
     door = c(0.9)
     if kind == "office":
         corridor = c(rng.uniform(1.8, 2.4))
-        yc = (y0 + y1) // 2 + int(rng.integers(-c(1.0), c(1.0) + 1))
+        yc = (y0 + y1) // 2 + (0 if regular else int(rng.integers(-c(1.0), c(1.0) + 1)))
         width = c(rng.uniform(3.0, 4.2))
         core = c(rng.uniform(5.0, 7.0))
-        cx = x0 + int(rng.uniform(0.2, 0.7) * (x1 - x0))
-        _room_row(occ, x0, cx, yc - corridor // 2, yc - corridor // 2 - y0, width, door, wall, True, False)
-        _room_row(occ, cx + core, x1, yc - corridor // 2, yc - corridor // 2 - y0, width, door, wall, True, False)
-        _room_row(occ, x0, x1, yc + corridor // 2, y1 - yc - corridor // 2, width, door, wall, False, False)
-        # the stair core: a closed block with a stair's treads
-        cv2.rectangle(occ, (cx, y0), (cx + core, yc - corridor // 2), 1, wall)
-        for t in range(y0 + c(1.0), yc - corridor // 2 - c(1.0), c(0.3)):
-            cv2.line(occ, (cx + c(0.5), t), (cx + core // 2 - c(0.2), t), 1, 1)
-        for _ in range(int(rng.integers(1, 4))):  # a little furniture
+        cx = x0 + int(off_centre(0.2, 0.7) * (x1 - x0)) - (core // 2 if regular else 0)
+        top, bottom = yc - corridor // 2, yc + corridor // 2
+        _room_row(occ, x0, _widths(vary, cx - x0, width), top, top - y0, door, wall, True, False)
+        _room_row(occ, cx + core, _widths(vary, x1 - cx - core, width), top, top - y0, door, wall, True, False)
+        _room_row(occ, x0, _widths(vary, x1 - x0, width), bottom, y1 - bottom, door, wall, False, False)
+        _stair(occ, cx, y0, core, top - y0, c(0.3), wall)
+        for _ in range(0 if regular else int(rng.integers(1, 4))):  # a little furniture
             fx, fy = int(rng.integers(x0 + c(1), x1 - c(2))), int(rng.integers(y0 + c(1), y1 - c(2)))
             if abs(fy - yc) > corridor:
                 cv2.rectangle(occ, (fx, fy), (fx + c(1.2), fy + c(0.6)), 1, -1)
@@ -260,17 +297,34 @@ def building(
         yc = (y0 + y1) // 2
         width = c(rng.uniform(3.4, 4.0))
         lobby = c(rng.uniform(6.0, 8.0))
-        mid = (x0 + x1) // 2
+        mid = x0 + int(off_centre(0.3, 0.7) * (x1 - x0))
+        fire = c(3.0)  # a fire stair at one end of the corridor, on one side
+        fire_left = bool(rng.random() < 0.5)
+        fire_up = bool(rng.random() < 0.5)
         for up, y_wall, depth in (
             (True, yc - corridor // 2, yc - corridor // 2 - y0),
             (False, yc + corridor // 2, y1 - yc - corridor // 2),
         ):
-            _room_row(occ, x0, mid - lobby // 2, y_wall, depth, width, door, wall, up, True, c(1.6))
-            _room_row(occ, mid + lobby // 2, x1, y_wall, depth, width, door, wall, up, True, c(1.6))
-        # lifts: two shafts on one side of the lobby
+            lo, hi = x0, x1
+            if not regular and up == fire_up:
+                lo, hi = (x0 + fire, x1) if fire_left else (x0, x1 - fire)
+            left = mid - lobby // 2 - lo
+            _room_row(occ, lo, _widths(vary, left, width), y_wall, depth, door, wall, up, True, c(1.6))
+            right = hi - mid - lobby // 2
+            _room_row(occ, mid + lobby // 2, _widths(vary, right, width), y_wall, depth, door, wall, up, True, c(1.6))
+        # lifts: two shafts on one side of the lobby, a stair beside them; across, a service room
         for k in range(2):
             lx = mid - lobby // 2 + c(0.5) + k * c(2.2)
             cv2.rectangle(occ, (lx, y0), (lx + c(2.0), y0 + c(2.0)), 1, wall)
+        if not regular:
+            _stair(occ, mid - lobby // 2 + c(5.0), y0, lobby - c(5.0), c(4.0), c(0.3), wall)
+            sw = c(rng.uniform(2.0, 3.0))
+            sx = mid - lobby // 2 + int(rng.integers(0, max(1, lobby - sw)))
+            cv2.rectangle(occ, (sx, y1 - c(2.5)), (sx + sw, y1), 1, wall)
+            cv2.rectangle(occ, (sx + c(0.4), y1 - c(2.5) - wall), (sx + c(0.4) + door, y1 - c(2.5) + wall), 0, -1)
+            fx = x0 if fire_left else x1 - fire
+            fy, fh = (y0, yc - corridor // 2 - y0) if fire_up else (yc + corridor // 2, y1 - yc - corridor // 2)
+            _stair(occ, fx, fy, fire, fh, c(0.3), wall)
     else:  # hospital
         corridor = c(rng.uniform(2.2, 2.6))
         core_h = c(rng.uniform(5.0, 6.5))
@@ -278,8 +332,9 @@ def building(
         ya, yb = yc - core_h // 2, yc + core_h // 2
         width = c(rng.uniform(3.8, 4.6))
         end = c(rng.uniform(3.0, 5.0))
-        _room_row(occ, x0, x1, ya - corridor, ya - corridor - y0, width, door, wall, True, False, c(1.4))
-        _room_row(occ, x0, x1, yb + corridor, y1 - yb - corridor, width, door, wall, False, False, c(1.4))
+        top, bottom = ya - corridor, yb + corridor
+        _room_row(occ, x0, _widths(vary, x1 - x0, width), top, top - y0, door, wall, True, False, c(1.4))
+        _room_row(occ, x0, _widths(vary, x1 - x0, width), bottom, y1 - bottom, door, wall, False, False, c(1.4))
         # the core between the corridors: service rooms of random widths
         cv2.rectangle(occ, (x0 + end, ya), (x1 - end, yb), 1, wall)
         x = x0 + end
@@ -292,6 +347,9 @@ def building(
         # the nurses' station: a counter in one corridor
         sx = x0 + int(rng.uniform(0.2, 0.7) * (x1 - x0))
         cv2.rectangle(occ, (sx, ya - corridor // 2 - c(0.3)), (sx + c(3.0), ya - corridor // 2 + c(0.3)), 1, -1)
+    if regular:  # the top half and its half turn: exactly point-symmetric
+        occ[(h + 1) // 2 :] = 0
+        occ = np.maximum(occ, occ[::-1, ::-1])
     cells = np.full((h, w), UNKNOWN, np.int8)
     cells[inside > 0] = FREE
     cells[(occ > 0) & (inside > 0)] = OCCUPIED
