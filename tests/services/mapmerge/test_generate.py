@@ -232,3 +232,40 @@ def test_real_open_plan_office_crops_hold_walls() -> None:
     case = ev.build_case(src, sweep, 0, 0, g.LidarConfig())
     for grid in (case.a, case.b):
         assert int(np.count_nonzero(grid.cells == 100)) >= 500
+
+
+@pytest.mark.parametrize("kind", g.BUILDING_KINDS)
+def test_generated_floors_are_not_point_symmetric_but_the_regular_one_is(kind: str) -> None:
+    for seed in range(3):
+        real = g.building(kind, seed)
+        assert not np.array_equal(real.cells, real.cells[::-1, ::-1]), seed
+        textbook = g.building(kind, seed, regular=True)
+        assert np.array_equal(textbook.cells, textbook.cells[::-1, ::-1]), seed
+
+
+def test_an_exactly_point_symmetric_hotel_is_refused() -> None:
+    # the middle of the textbook floor, and the middle again (shifted) turned half a turn: the
+    # true alignment and the unturned one fit every wall alike; no merger can tell them apart
+    from fleetmesh.mapmerge import estimate_pair
+
+    cells = g.building("hotel", 0, regular=True).cells
+    q = cells.shape[1] // 4
+    a = GridMap(cells[:, q : 3 * q].copy(), 0.05)
+    b = GridMap(np.ascontiguousarray(cells[::-1, ::-1][:, q - 40 : 3 * q - 40]), 0.05)
+    est = estimate_pair(a, b, detector="akaze", threads=1)
+    assert not est.accepted and est.reason.startswith("ambiguous"), est.reason
+
+
+def test_a_generated_hotel_crop_pair_is_merged() -> None:
+    # the evaluation's crop-rotation pair of a generated hotel: its rooms are a row of equals
+    # but the floor is not point-symmetric (a wider room, off-centre cores), so the half-turned
+    # twin contradicts walls and the merge is found (the old, symmetric hotel was refused)
+    from fleetmesh.mapmerge import estimate_pair
+    from fleetmesh.mapmerge import evaluate as ev
+
+    src = next(s for s in ev.synthetic_sources(0, 0, 1) if s.building == "hotel")
+    sweep = next(s for s in ev.full_sweeps() if s.name == "crop-rotation")
+    case = ev.build_case(src, sweep, sweep.values.index(90.0), 0, g.LidarConfig())
+    est = estimate_pair(case.a, case.b, detector="akaze", threads=1)
+    assert est.accepted, est.reason
+    assert ev.is_correct(*ev.transform_error(est.transform, case.truth, ev.eval_points(case.b)))
