@@ -163,7 +163,9 @@ def wall_thickness(grid: GridMap) -> float:
     # a contour runs through the centres of the boundary cells; the outline of an outer one lies
     # half a cell further out, longer by pi (without it a lone cell has no perimeter at all and
     # a map of speckle, willow_garage at 0.1 m/px, looks as thick at 1x as at 5x)
-    perimeter = sum(cv2.arcLength(c, True) + (math.pi if h[3] < 0 else 0.0) for c, h in zip(contours, hierarchy[0]))
+    perimeter = sum(
+        cv2.arcLength(c, True) + (math.pi if h[3] < 0 else 0.0) for c, h in zip(contours, hierarchy[0], strict=True)
+    )
     return max(2.0 * area / max(perimeter, 1.0), 0.5)
 
 
