@@ -198,3 +198,74 @@ def test_buildings_have_rows_of_equal_rooms(kind: str) -> None:
     gaps = np.diff(walls[np.diff(walls, prepend=-10) > 1])
     same = max(int(np.count_nonzero(np.abs(gaps - w) <= 2)) for w in gaps)
     assert same >= 5  # at least five rooms of one width in a row
+
+
+def open_plan_floor() -> GridMap:
+    """A 30 x 30 m open-plan floor at 0.025 m/px: walls round it and a block of small rooms in
+    one corner, the rest open floor (as pal_office_7th_floor is)."""
+    n = 1200
+    occ = np.zeros((n, n), np.uint8)
+    cv2.rectangle(occ, (0, 0), (n - 1, n - 1), 1, 4)
+    for x in range(40, 400, 80):
+        cv2.line(occ, (x, 0), (x, 300), 1, 4)
+    cv2.line(occ, (0, 300), (400, 300), 1, 4)
+    return GridMap(cells=np.where(occ > 0, 100, 0).astype(np.int8), resolution=0.025)
+
+
+def test_crops_of_an_open_plan_floor_hold_walls() -> None:
+    # most 320 px windows of this floor are open floor; a crop of them is no robot's map (it
+    # would be refused as "no walls"): the crop generator keeps to windows and crops with walls
+    full = open_plan_floor()
+    for seed in range(6):
+        base = g.base_pair(full, "crop", seed=seed, max_side=320, min_overlap=0.3)
+        for part in (base.a, base.b):
+            assert int(np.count_nonzero(part.grid.cells == 100)) >= 200, seed
+
+
+@pytest.mark.skipif(not REAL_MAPS.is_dir(), reason="real maps not available")
+def test_real_open_plan_office_crops_hold_walls() -> None:
+    # pal_office_7th_floor's crop-scale pair was an 5 x 7 m window of carpet (4 occupied cells)
+    from fleetmesh.mapmerge import evaluate as ev
+
+    src = ev.real_sources(REAL_MAPS, ["pal_office_7th_floor"])[0]
+    sweep = next(s for s in ev.full_sweeps() if s.name == "crop-scale")
+    case = ev.build_case(src, sweep, 0, 0, g.LidarConfig())
+    for grid in (case.a, case.b):
+        assert int(np.count_nonzero(grid.cells == 100)) >= 500
+
+
+@pytest.mark.parametrize("kind", g.BUILDING_KINDS)
+def test_generated_floors_are_not_point_symmetric_but_the_regular_one_is(kind: str) -> None:
+    for seed in range(3):
+        real = g.building(kind, seed)
+        assert not np.array_equal(real.cells, real.cells[::-1, ::-1]), seed
+        textbook = g.building(kind, seed, regular=True)
+        assert np.array_equal(textbook.cells, textbook.cells[::-1, ::-1]), seed
+
+
+def test_an_exactly_point_symmetric_hotel_is_refused() -> None:
+    # the middle of the textbook floor, and the middle again (shifted) turned half a turn: the
+    # true alignment and the unturned one fit every wall alike; no merger can tell them apart
+    from fleetmesh.mapmerge import estimate_pair
+
+    cells = g.building("hotel", 0, regular=True).cells
+    q = cells.shape[1] // 4
+    a = GridMap(cells[:, q : 3 * q].copy(), 0.05)
+    b = GridMap(np.ascontiguousarray(cells[::-1, ::-1][:, q - 40 : 3 * q - 40]), 0.05)
+    est = estimate_pair(a, b, detector="akaze", threads=1)
+    assert not est.accepted and est.reason.startswith("ambiguous"), est.reason
+
+
+def test_a_generated_hotel_crop_pair_is_merged() -> None:
+    # the evaluation's crop-rotation pair of a generated hotel: its rooms are a row of equals
+    # but the floor is not point-symmetric (a wider room, off-centre cores), so the half-turned
+    # twin contradicts walls and the merge is found (the old, symmetric hotel was refused)
+    from fleetmesh.mapmerge import estimate_pair
+    from fleetmesh.mapmerge import evaluate as ev
+
+    src = next(s for s in ev.synthetic_sources(0, 0, 1) if s.building == "hotel")
+    sweep = next(s for s in ev.full_sweeps() if s.name == "crop-rotation")
+    case = ev.build_case(src, sweep, sweep.values.index(90.0), 0, g.LidarConfig())
+    est = estimate_pair(case.a, case.b, detector="akaze", threads=1)
+    assert est.accepted, est.reason
+    assert ev.is_correct(*ev.transform_error(est.transform, case.truth, ev.eval_points(case.b)))
