@@ -34,6 +34,21 @@ in number and in share) is. The bar is in metres, not a share, so it is stricter
 small overlap holds few walls for a rival to contradict, and that is where every wrong merge of
 symmetric floors was found (overlap 5-12 %). Repeated rooms are resolved when the overlap holds
 walls that differ (a row's end, a door placed otherwise, a stair core).
+
+Contradictions are not all alike (:mod:`~fleetmesh.mapmerge.verify`): one a pixel beyond the
+tolerance or at the edge of what a robot observed is what the true alignment shows too, so the
+bar above is high. A wall landing *deep* in the other map's observed free space (a
+:attr:`~fleetmesh.mapmerge.verify.Verification.deep_contradictions` cell) is one the other
+lidar saw straight through, and the true alignment of two maps of one building shows next to
+none. So a rival is also told apart (:func:`twins`) when it contradicts at least
+:data:`MIN_DEEP_M` metres of wall more *deeply* than the accepted alignment, provided the
+accepted one is itself not deeply contradicted (less than that); and a rival that is not deeply
+contradicted, fits with the strict thresholds of :func:`refutes` and finds the accepted one
+deeply contradicted that much refutes it (:func:`refutes_deeply`). Evidence this strong only
+settles the rivals that were found, though: a twin that covers more of a than the true,
+partial overlap can leave the true alignment scoring below :data:`RIVAL_SHARE`, unseen. When a
+rival was told apart only by depth, the caller therefore searches again, wider
+(:data:`WIDE_SHARE`, :data:`WIDE_RIVALS`), and every rival found must be told apart too.
 """
 
 from __future__ import annotations
@@ -51,14 +66,22 @@ from fleetmesh.mapmerge.verify import TOLERANCE, Verification, verify_pair
 
 __all__ = [
     "MIN_CONTRADICTION_M",
+    "MIN_DEEP_M",
     "RIVAL_SHARE",
     "SEARCH_SIDE",
+    "WIDE_RIVALS",
+    "WIDE_SHARE",
     "Rival",
     "contradiction_gap_m",
+    "deep_gap_m",
+    "deep_m",
     "dominated",
     "find_rivals",
     "indistinguishable",
     "refutes",
+    "refutes_deeply",
+    "told_apart_by_depth",
+    "twins",
 ]
 
 #: a's longer side, in px of the coarse search grid.
@@ -73,6 +96,13 @@ RIVAL_POINTS = 1500
 RIVAL_STEPS = 10
 #: A rival is told apart only when it contradicts at least this many metres of wall more than the accepted one.
 MIN_CONTRADICTION_M = 1.0
+#: ... or this many metres more wall deep in the other map's free space (a deep contradiction
+#: is the lidar seeing through a wall: half the bar of contradictions of any kind).
+MIN_DEEP_M = 0.5
+#: The wider search when a rival was told apart only by depth: every translation scoring this
+#: share of the accepted alignment's, up to this many rivals.
+WIDE_SHARE = 0.05
+WIDE_RIVALS = 16
 #: ... or when the accepted alignment lays at least this share of the smaller map on the other's
 #: known cells (nearly all of it: a twin covering more than a partial true overlap is the case
 #: support misjudges) and supports this many times the rival's walls, contradicting no more.
@@ -139,6 +169,9 @@ def find_rivals(
     *,
     scale: float | None,
     different_px: float,
+    share: float = RIVAL_SHARE,
+    max_rivals: int = MAX_RIVALS,
+    skip: tuple[np.ndarray, ...] = (),
 ) -> list[Rival]:
     """Rival alignments of b on a (see the module docstring), each refined and verified.
 
@@ -184,9 +217,7 @@ def find_rivals(
             # the accepted alignment and its immediate neighbourhood are not rivals
             y, x = base
             score[max(0, y - radius) : y + radius + 1, max(0, x - radius) : x + radius + 1] = -np.inf
-        peaks = (score == cv2.dilate(score, np.ones((2 * radius + 1,) * 2, np.uint8))) & (
-            score >= RIVAL_SHARE * best_score
-        )
+        peaks = (score == cv2.dilate(score, np.ones((2 * radius + 1,) * 2, np.uint8))) & (score >= share * best_score)
         ys, xs = np.nonzero(peaks)
         cands.append((score[ys, xs], np.full(len(ys), k), ys, xs))
         turned.append((bo.shape[0], bo.shape[1], _rot90(k, pb.width, pb.height)))
@@ -195,7 +226,7 @@ def find_rivals(
     picked: list[tuple[int, np.ndarray]] = []
     kept: list[tuple[int, int, int]] = []
     for i in np.argsort(-scores, kind="stable"):
-        if len(picked) == MAX_RIVALS:
+        if len(picked) == max_rivals:
             break
         k, y, x = int(turns[i]), int(ys[i]), int(xs[i])
         if any(kk == k and abs(yy - y) <= radius and abs(xx - x) <= radius for kk, yy, xx in kept):
@@ -221,8 +252,8 @@ def find_rivals(
         )
         shift_px = float(np.linalg.norm(apply(m, points_b) - apply(accepted, points_b), axis=1).mean())
         if shift_px <= different_px or any(
-            float(np.linalg.norm(apply(m, points_b) - apply(r.transform, points_b), axis=1).mean()) <= different_px
-            for r in rivals
+            float(np.linalg.norm(apply(m, points_b) - apply(r, points_b), axis=1).mean()) <= different_px
+            for r in [*(r.transform for r in rivals), *skip]
         ):
             continue
         rivals.append(Rival(m, k, verify_pair(a, b, m)))
@@ -281,3 +312,38 @@ def indistinguishable(best: Verification, rival: Verification) -> bool:
     than :data:`MIN_CONTRADICTION_M` metres of wall more than ``best`` and is not
     :func:`dominated` by it."""
     return rival.ok and contradiction_gap_m(best, rival) < MIN_CONTRADICTION_M and not dominated(best, rival)
+
+
+def deep_m(v: Verification) -> float:
+    """Metres of wall deep in the other map's observed free space (cells halved, as
+    :func:`contradiction_gap_m`)."""
+    return v.deep_contradictions * v.cell_m / 2.0
+
+
+def deep_gap_m(best: Verification, rival: Verification) -> float:
+    """How many metres more wall ``rival`` contradicts deeply than ``best``."""
+    return (rival.deep_contradictions - best.deep_contradictions) * best.cell_m / 2.0
+
+
+def told_apart_by_depth(best: Verification, rival: Verification) -> bool:
+    """Whether ``rival`` contradicts at least :data:`MIN_DEEP_M` metres of wall more deeply than
+    ``best`` while ``best`` contradicts less than that deeply (module docstring)."""
+    return deep_m(best) < MIN_DEEP_M and deep_gap_m(best, rival) >= MIN_DEEP_M
+
+
+def twins(best: Verification, rival: Verification) -> bool:
+    """Whether ``rival`` is :func:`indistinguishable` from ``best`` and not
+    :func:`told_apart_by_depth` either: the maps cannot tell the two alignments apart."""
+    return indistinguishable(best, rival) and not told_apart_by_depth(best, rival)
+
+
+def refutes_deeply(rival: Verification, best: Verification) -> bool:
+    """Whether ``rival`` proves ``best`` wrong by depth: ``rival`` passes verification with the
+    strict thresholds of :func:`refutes` and ``best`` is :func:`told_apart_by_depth` from it
+    (the rival is not deeply contradicted; ``best`` is, by :data:`MIN_DEEP_M` more)."""
+    return (
+        rival.ok
+        and (rival.wall_agreement or 0.0) >= REFUTE_MIN_WALL_AGREEMENT
+        and rival.overlap_fraction >= REFUTE_MIN_OVERLAP
+        and told_apart_by_depth(rival, best)
+    )

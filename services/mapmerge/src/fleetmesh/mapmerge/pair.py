@@ -43,11 +43,19 @@ import numpy as np
 
 from fleetmesh.mapmerge.accuracy import settle
 from fleetmesh.mapmerge.ambiguity import (
+    MAX_RIVALS,
     MIN_CONTRADICTION_M,
+    MIN_DEEP_M,
+    RIVAL_SHARE,
+    WIDE_RIVALS,
+    WIDE_SHARE,
     contradiction_gap_m,
+    deep_gap_m,
     find_rivals,
     indistinguishable,
     refutes,
+    refutes_deeply,
+    twins,
 )
 from fleetmesh.mapmerge.errors import MergeConfigError
 from fleetmesh.mapmerge.features import Features
@@ -177,6 +185,16 @@ class _Candidate:
 
 def _mean_shift(m1: np.ndarray, m2: np.ndarray, pts: np.ndarray) -> float:
     return float(np.linalg.norm(apply(m1, pts) - apply(m2, pts), axis=1).mean())
+
+
+def _twin(best: Verification, others: list[tuple[np.ndarray, Verification]]) -> tuple[np.ndarray, Verification] | None:
+    """The first of ``others`` the maps cannot tell apart from ``best`` (ambiguity.twins), or
+    that refutes it (it outlived the swaps), or None."""
+    for other in others:
+        rv = other[1]
+        if twins(best, rv) or refutes(rv, best) or refutes_deeply(rv, best):
+            return other
+    return None
 
 
 def estimate_from_features(
@@ -335,30 +353,58 @@ def estimate_from_features(
     scale_b = expected if best.rigid else None
     others = [(c.transform, c.verification) for c in candidates if c is not best]
     others += weak_rivals
+
+    def rivals_of(share: float = RIVAL_SHARE, most: int = MAX_RIVALS) -> list[tuple[np.ndarray, Verification]]:
+        found = find_rivals(
+            a,
+            b,
+            best.transform,
+            field_a,
+            points_b,
+            scale=scale_b,
+            different_px=DIFFERENT_PX,
+            share=share,
+            max_rivals=most,
+            skip=tuple(m for m, _ in others),
+        )
+        return [(r.transform, r.verification) for r in found]
+
+    def refuting(v: Verification) -> bool:
+        return refutes(v, best.verification) or refutes_deeply(v, best.verification)
+
     for _ in range(MAX_SWAPS + 1):
-        others += [
-            (r.transform, r.verification)
-            for r in find_rivals(a, b, best.transform, field_a, points_b, scale=scale_b, different_px=DIFFERENT_PX)
-        ]
+        others += rivals_of()
         others = [(m, v) for m, v in others if _mean_shift(best.transform, m, points_b) > DIFFERENT_PX]
-        better = [(m, v) for m, v in others if refutes(v, best.verification)]
+        better = [(m, v) for m, v in others if refuting(v)]
         if not better or _ == MAX_SWAPS:
             break
-        m, v = min(better, key=lambda o: o[1].contradictions)
+        m, v = min(better, key=lambda o: (o[1].deep_contradictions, o[1].contradictions))
         others.append((best.transform, best.verification))
         best = _Candidate(m, 0, best.rigid, math.nan, v, wall_support(field_a, points_b, m), REFUTED)
-    for other_m, rv in others:
-        if indistinguishable(best.verification, rv) or refutes(rv, best.verification):
-            turn = round(math.degrees(similarity_params(other_m)[2] - similarity_params(best.transform)[2])) % 360
-            return fail(
-                f"{AMBIGUOUS}: a rival alignment ({turn} deg turn, "
-                f"{_mean_shift(best.transform, other_m, points_b):.0f} px away) fits about as well: "
-                f"it contradicts {contradiction_gap_m(best.verification, rv):.1f} m of wall more "
-                f"({MIN_CONTRADICTION_M:g} m needed to tell them apart)",
-                best.transform,
-                best.inliers,
-                best.verification,
-            )
+    if (twin := _twin(best.verification, others)) is None and any(
+        indistinguishable(best.verification, v) for _, v in others
+    ):
+        # a rival told apart only by depth: the true alignment may be a partial overlap that scored
+        # too little to be searched (ambiguity.py); search wider, and every rival must be told apart
+        others += [
+            (m, v)
+            for m, v in rivals_of(WIDE_SHARE, WIDE_RIVALS)
+            if _mean_shift(best.transform, m, points_b) > DIFFERENT_PX
+        ]
+        twin = _twin(best.verification, others)
+    if twin is not None:
+        other_m, rv = twin
+        turn = round(math.degrees(similarity_params(other_m)[2] - similarity_params(best.transform)[2])) % 360
+        return fail(
+            f"{AMBIGUOUS}: a rival alignment ({turn} deg turn, "
+            f"{_mean_shift(best.transform, other_m, points_b):.0f} px away) fits about as well: "
+            f"it contradicts {contradiction_gap_m(best.verification, rv):.1f} m of wall more "
+            f"({MIN_CONTRADICTION_M:g} m needed to tell them apart), "
+            f"{deep_gap_m(best.verification, rv):.1f} m more deep in observed free space ({MIN_DEEP_M:g} m needed)",
+            best.transform,
+            best.inliers,
+            best.verification,
+        )
     # the final refinement, and the check that the overlap fixes b within tolerance (accuracy.py)
     final = settle(a, b, field_a, points_b, best.transform, best.verification, scale=expected if best.rigid else None)
     if not final.ok:

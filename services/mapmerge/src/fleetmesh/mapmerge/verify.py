@@ -14,6 +14,17 @@ the *wall agreement* (the same ratio over occupied cells only) is checked too:
 it is what a plausible but wrong alignment of a repetitive warehouse fails.
 A pair is accepted only with enough overlap, enough occupied cells in it, and
 both ratios above their thresholds.
+
+Not every disagreement weighs the same. A wall cell a pixel or two beyond the tolerance, or
+at the edge of what the other map observed (where a grazing ray marked a cell free), is what
+two maps of one building at the true alignment show too. A wall that lands *deep* in the other
+map's observed free space (more than :data:`DEEP_PX` from any of its walls and more than
+``TOLERANCE`` inside its free area) is one the other robot's lidar saw straight through: it
+cannot be there. The contradicting wall pieces that reach that deep (all their cells: a wall
+is one piece of evidence, its shallow ends included) are counted on their own as *deep
+contradictions*
+(:attr:`Verification.deep_contradictions`); they are the strong evidence against a pose that
+the rival check (:mod:`~fleetmesh.mapmerge.ambiguity`) weighs.
 """
 
 from __future__ import annotations
@@ -28,6 +39,7 @@ from fleetmesh.mapmerge.grid import FREE_MAX, OCCUPIED_MIN, GridMap
 from fleetmesh.mapmerge.match import compose, invert
 
 __all__ = [
+    "DEEP_PX",
     "MIN_ACCEPTANCE",
     "MIN_OVERLAP_CELLS",
     "MIN_OVERLAP_FRACTION",
@@ -48,6 +60,10 @@ MIN_ACCEPTANCE = 0.95
 MIN_WALL_AGREEMENT = 0.8
 #: Walls this many px apart (finer frame) still agree.
 TOLERANCE = 2
+#: A contradicting wall this many px (finer frame) from the other map's walls, and more than
+#: ``TOLERANCE`` inside its free area, is a deep contradiction (twice the tolerance: beyond
+#: any misregistration the tolerance allows for).
+DEEP_PX = 2 * TOLERANCE
 #: The overlap is compared in strips of this many rows (bounded memory on large maps).
 STRIP_ROWS = 512
 
@@ -69,6 +85,8 @@ class Verification:
     cell_m: float = 0.0
     #: wall cells of either map with a wall of the other within the tolerance
     support: int = 0
+    #: contradictions deep in the other map's observed free space (module docstring)
+    deep_contradictions: int = 0
 
     @property
     def evidence_m(self) -> float:
@@ -115,27 +133,49 @@ def _classes(u8: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return occ, free
 
 
-def _strip_counts(fixed: np.ndarray, moving: np.ndarray, top: int) -> np.ndarray:
-    """(overlap, free agree, occupied agree, disagree, occupied overlap) over rows top..top+STRIP_ROWS.
+def _reaching(bad: np.ndarray, seeds: np.ndarray, rows: slice) -> int:
+    """Cells (within ``rows``) of the connected pieces of ``bad`` that contain a ``seeds`` cell:
+    a contradicting wall is one piece of evidence, its shallow ends included."""
+    if not seeds.any():
+        return 0
+    _, labels = cv2.connectedComponents(bad.view(np.uint8), connectivity=8)
+    hit = np.unique(labels[seeds])
+    return int(np.count_nonzero(np.isin(labels[rows], hit[hit > 0])))
 
-    The strip is read with TOLERANCE rows of margin so the dilation sees across its edges.
+
+def _strip_counts(fixed: np.ndarray, moving: np.ndarray, top: int) -> np.ndarray:
+    """(overlap, free agree, occupied agree, disagree, occupied overlap, deep disagree) over rows
+    top..top+STRIP_ROWS.
+
+    The strip is read with DEEP_PX rows of margin so the dilations see across its edges.
     """
-    lo, hi = max(0, top - TOLERANCE), min(fixed.shape[0], top + STRIP_ROWS + TOLERANCE)
+    lo, hi = max(0, top - DEEP_PX), min(fixed.shape[0], top + STRIP_ROWS + DEEP_PX)
     occ1, free1 = _classes(fixed[lo:hi])
     occ2, free2 = _classes(moving[lo:hi])
     k = np.ones((2 * TOLERANCE + 1, 2 * TOLERANCE + 1), np.uint8)
     near1 = cv2.dilate(occ1.view(np.uint8), k).view(bool)
     near2 = cv2.dilate(occ2.view(np.uint8), k).view(bool)
     rows = slice(top - lo, top - lo + min(STRIP_ROWS, fixed.shape[0] - top))
-    occ1, free1, occ2, free2, near1, near2 = (x[rows] for x in (occ1, free1, occ2, free2, near1, near2))
+    bad1, bad2 = occ1 & free2 & ~near2, occ2 & free1 & ~near1
+    deep = 0
+    if bad1[rows].any() or bad2[rows].any():  # only then are the deeper neighbourhoods needed
+        kd = np.ones((2 * DEEP_PX + 1, 2 * DEEP_PX + 1), np.uint8)
+        for bad, occ, free in ((bad1, occ2, free2), (bad2, occ1, free1)):
+            far = cv2.dilate(occ.view(np.uint8), kd).view(bool)
+            inside = cv2.erode(free.view(np.uint8), k, borderValue=0).view(bool)
+            deep += _reaching(bad, bad & ~far & inside, rows)
+    occ1, free1, occ2, free2, near1, near2, bad1, bad2 = (
+        x[rows] for x in (occ1, free1, occ2, free2, near1, near2, bad1, bad2)
+    )
     both = (occ1 | free1) & (occ2 | free2)
     return np.array(
         [
             np.count_nonzero(both),
             np.count_nonzero(free1 & free2),
             np.count_nonzero(occ1 & near2 & both) + np.count_nonzero(occ2 & near1 & both),
-            np.count_nonzero(occ1 & free2 & ~near2) + np.count_nonzero(occ2 & free1 & ~near1),
+            np.count_nonzero(bad1) + np.count_nonzero(bad2),
             np.count_nonzero((occ1 | occ2) & both),
+            deep,
         ],
         np.int64,
     )
@@ -155,10 +195,10 @@ def verify_pair(a: GridMap, b: GridMap, transform: np.ndarray) -> Verification:
         cell_m = b.resolution
     if fixed_crop.size == 0:
         return Verification(None, None, 0, 0.0, 0, False, "the transform leaves no overlap")
-    counts = np.zeros(5, np.int64)
+    counts = np.zeros(6, np.int64)
     for top in range(0, fixed_crop.shape[0], STRIP_ROWS):
         counts += _strip_counts(fixed_crop, warped, top)
-    overlap, free_agree, occ_agree, disagree, occupied_overlap = (int(c) for c in counts)
+    overlap, free_agree, occ_agree, disagree, occupied_overlap, deep = (int(c) for c in counts)
     smaller = max(1.0, min(known_fixed, known_moving))
     fraction = overlap / smaller
     total = free_agree + occ_agree + disagree
@@ -168,7 +208,17 @@ def verify_pair(a: GridMap, b: GridMap, transform: np.ndarray) -> Verification:
 
     def result(ok: bool, reason: str) -> Verification:
         return Verification(
-            acceptance, wall_agreement, overlap, fraction, occupied_overlap, ok, reason, disagree, cell_m, occ_agree
+            acceptance,
+            wall_agreement,
+            overlap,
+            fraction,
+            occupied_overlap,
+            ok,
+            reason,
+            disagree,
+            cell_m,
+            occ_agree,
+            deep,
         )
 
     if overlap < MIN_OVERLAP_CELLS or fraction < MIN_OVERLAP_FRACTION:
