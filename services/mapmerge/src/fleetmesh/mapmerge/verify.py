@@ -30,7 +30,8 @@ the rival check (:mod:`~fleetmesh.mapmerge.ambiguity`) weighs.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from collections.abc import Callable
+from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
@@ -85,8 +86,19 @@ class Verification:
     cell_m: float = 0.0
     #: wall cells of either map with a wall of the other within the tolerance
     support: int = 0
-    #: contradictions deep in the other map's observed free space (module docstring)
-    deep_contradictions: int = 0
+    #: contradictions deep in the other map's observed free space (module docstring), once
+    #: counted; None until :attr:`deep_contradictions` is first read (it costs a pass of its own)
+    deep: int | None = None
+    #: counts them (None: there are none)
+    count_deep: Callable[[], int] | None = field(default=None, repr=False, compare=False)
+
+    @property
+    def deep_contradictions(self) -> int:
+        """Contradictions deep in the other map's observed free space (module docstring)."""
+        if self.deep is None:
+            self.deep = self.count_deep() if self.count_deep is not None else 0
+            self.count_deep = None  # the maps it read are no longer held
+        return self.deep
 
     @property
     def evidence_m(self) -> float:
@@ -138,47 +150,58 @@ def _reaching(bad: np.ndarray, seeds: np.ndarray, rows: slice) -> int:
     a contradicting wall is one piece of evidence, its shallow ends included."""
     if not seeds.any():
         return 0
-    _, labels = cv2.connectedComponents(bad.view(np.uint8), connectivity=8)
-    hit = np.unique(labels[seeds])
-    return int(np.count_nonzero(np.isin(labels[rows], hit[hit > 0])))
+    n, labels = cv2.connectedComponents(bad.view(np.uint8), connectivity=8)
+    reached = np.zeros(n, bool)
+    reached[labels[seeds]] = True
+    reached[0] = False
+    return int(np.count_nonzero(reached[labels[rows]]))
 
 
-def _strip_counts(fixed: np.ndarray, moving: np.ndarray, top: int) -> np.ndarray:
-    """(overlap, free agree, occupied agree, disagree, occupied overlap, deep disagree) over rows
-    top..top+STRIP_ROWS.
-
-    The strip is read with DEEP_PX rows of margin so the dilations see across its edges.
-    """
-    lo, hi = max(0, top - DEEP_PX), min(fixed.shape[0], top + STRIP_ROWS + DEEP_PX)
+def _strip(fixed: np.ndarray, moving: np.ndarray, top: int, margin: int) -> tuple[slice, list[np.ndarray]]:
+    """Rows top..top+STRIP_ROWS read with ``margin`` rows either side (so that dilations see
+    across the strip's edges): the strip's rows within them, and occupied, free and near-wall
+    (within the tolerance) masks of the fixed (1) and moving (2) maps."""
+    lo, hi = max(0, top - margin), min(fixed.shape[0], top + STRIP_ROWS + margin)
     occ1, free1 = _classes(fixed[lo:hi])
     occ2, free2 = _classes(moving[lo:hi])
     k = np.ones((2 * TOLERANCE + 1, 2 * TOLERANCE + 1), np.uint8)
     near1 = cv2.dilate(occ1.view(np.uint8), k).view(bool)
     near2 = cv2.dilate(occ2.view(np.uint8), k).view(bool)
     rows = slice(top - lo, top - lo + min(STRIP_ROWS, fixed.shape[0] - top))
-    bad1, bad2 = occ1 & free2 & ~near2, occ2 & free1 & ~near1
-    deep = 0
-    if bad1[rows].any() or bad2[rows].any():  # only then are the deeper neighbourhoods needed
-        kd = np.ones((2 * DEEP_PX + 1, 2 * DEEP_PX + 1), np.uint8)
-        for bad, occ, free in ((bad1, occ2, free2), (bad2, occ1, free1)):
-            far = cv2.dilate(occ.view(np.uint8), kd).view(bool)
-            inside = cv2.erode(free.view(np.uint8), k, borderValue=0).view(bool)
-            deep += _reaching(bad, bad & ~far & inside, rows)
-    occ1, free1, occ2, free2, near1, near2, bad1, bad2 = (
-        x[rows] for x in (occ1, free1, occ2, free2, near1, near2, bad1, bad2)
-    )
+    return rows, [occ1, free1, near1, occ2, free2, near2]
+
+
+def _strip_counts(fixed: np.ndarray, moving: np.ndarray, top: int) -> np.ndarray:
+    """(overlap, free agree, occupied agree, disagree, occupied overlap) over rows top..top+STRIP_ROWS."""
+    rows, masks = _strip(fixed, moving, top, TOLERANCE)
+    occ1, free1, near1, occ2, free2, near2 = (x[rows] for x in masks)
     both = (occ1 | free1) & (occ2 | free2)
     return np.array(
         [
             np.count_nonzero(both),
             np.count_nonzero(free1 & free2),
             np.count_nonzero(occ1 & near2 & both) + np.count_nonzero(occ2 & near1 & both),
-            np.count_nonzero(bad1) + np.count_nonzero(bad2),
+            np.count_nonzero(occ1 & free2 & ~near2) + np.count_nonzero(occ2 & free1 & ~near1),
             np.count_nonzero((occ1 | occ2) & both),
-            deep,
         ],
         np.int64,
     )
+
+
+def _strip_deep(fixed: np.ndarray, moving: np.ndarray, top: int) -> int:
+    """Deep contradictions (module docstring) over rows top..top+STRIP_ROWS."""
+    rows, (occ1, free1, near1, occ2, free2, near2) = _strip(fixed, moving, top, DEEP_PX)
+    k = np.ones((2 * TOLERANCE + 1, 2 * TOLERANCE + 1), np.uint8)
+    kd = np.ones((2 * DEEP_PX + 1, 2 * DEEP_PX + 1), np.uint8)
+    deep = 0
+    for occ, other_occ, other_free, other_near in ((occ1, occ2, free2, near2), (occ2, occ1, free1, near1)):
+        bad = occ & other_free & ~other_near
+        if not bad[rows].any():
+            continue
+        far = cv2.dilate(other_occ.view(np.uint8), kd).view(bool)
+        inside = cv2.erode(other_free.view(np.uint8), k, borderValue=0).view(bool)
+        deep += _reaching(bad, bad & ~far & inside, rows)
+    return deep
 
 
 def verify_pair(a: GridMap, b: GridMap, transform: np.ndarray) -> Verification:
@@ -195,10 +218,14 @@ def verify_pair(a: GridMap, b: GridMap, transform: np.ndarray) -> Verification:
         cell_m = b.resolution
     if fixed_crop.size == 0:
         return Verification(None, None, 0, 0.0, 0, False, "the transform leaves no overlap")
-    counts = np.zeros(6, np.int64)
+    counts = np.zeros(5, np.int64)
     for top in range(0, fixed_crop.shape[0], STRIP_ROWS):
         counts += _strip_counts(fixed_crop, warped, top)
-    overlap, free_agree, occ_agree, disagree, occupied_overlap, deep = (int(c) for c in counts)
+    overlap, free_agree, occ_agree, disagree, occupied_overlap = (int(c) for c in counts)
+
+    def deep() -> int:  # counted only when asked for: only the rival check weighs it
+        return sum(_strip_deep(fixed_crop, warped, top) for top in range(0, fixed_crop.shape[0], STRIP_ROWS))
+
     smaller = max(1.0, min(known_fixed, known_moving))
     fraction = overlap / smaller
     total = free_agree + occ_agree + disagree
@@ -218,7 +245,8 @@ def verify_pair(a: GridMap, b: GridMap, transform: np.ndarray) -> Verification:
             disagree,
             cell_m,
             occ_agree,
-            deep,
+            None,
+            deep if disagree else None,
         )
 
     if overlap < MIN_OVERLAP_CELLS or fraction < MIN_OVERLAP_FRACTION:
