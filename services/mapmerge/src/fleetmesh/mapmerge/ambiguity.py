@@ -46,9 +46,11 @@ accepted one is itself not deeply contradicted (less than that); and a rival tha
 contradicted, fits with the strict thresholds of :func:`refutes` and finds the accepted one
 deeply contradicted that much refutes it (:func:`refutes_deeply`). Evidence this strong only
 settles the rivals that were found, though: a twin that covers more of a than the true,
-partial overlap can leave the true alignment scoring below :data:`RIVAL_SHARE`, unseen. When a
-rival was told apart only by depth, the caller therefore searches again, wider
-(:data:`WIDE_SHARE`, :data:`WIDE_RIVALS`), and every rival found must be told apart too.
+partial overlap can leave the true alignment scoring below :data:`RIVAL_SHARE`, unseen, and on
+a periodic floor many shifts outscore it. When depth decided anything (a rival told apart only
+by depth, a best refuted by depth), the caller therefore searches again, wider
+(:data:`WIDE_SHARE`, :data:`WIDE_RIVALS`) and taking the candidates that contradict least first,
+and every rival found must be told apart too.
 """
 
 from __future__ import annotations
@@ -172,6 +174,7 @@ def find_rivals(
     share: float = RIVAL_SHARE,
     max_rivals: int = MAX_RIVALS,
     skip: tuple[np.ndarray, ...] = (),
+    fewest_contradictions: bool = False,
 ) -> list[Rival]:
     """Rival alignments of b on a (see the module docstring), each refined and verified.
 
@@ -202,7 +205,7 @@ def find_rivals(
     # the accepted alignment puts pb's pixel (0, 0) at lo in coarse a px
     base = (round(float(lo[1])) % shape[0], round(float(lo[0])) % shape[1])
 
-    cands: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = []  # score, turn, y, x
+    cands: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = []  # rank key, turn, y, x
     best_score = 0.0
     radius = max(1, math.ceil(different_px / f))
     turned: list[tuple[int, int, np.ndarray]] = []
@@ -219,7 +222,11 @@ def find_rivals(
             score[max(0, y - radius) : y + radius + 1, max(0, x - radius) : x + radius + 1] = -np.inf
         peaks = (score == cv2.dilate(score, np.ones((2 * radius + 1,) * 2, np.uint8))) & (score >= share * best_score)
         ys, xs = np.nonzero(peaks)
-        cands.append((score[ys, xs], np.full(len(ys), k), ys, xs))
+        key = score[ys, xs]
+        if fewest_contradictions:  # the twins that contradict least first, not the largest overlaps
+            contra = correlation([(sa_occ, sbf, 1.0), (sa_free, sbo, 1.0)])
+            key = -contra[ys, xs] / np.maximum(score[ys, xs], 1e-6)
+        cands.append((key, np.full(len(ys), k), ys, xs))
         turned.append((bo.shape[0], bo.shape[1], _rot90(k, pb.width, pb.height)))
     scores, turns, ys, xs = (np.concatenate(c) for c in zip(*cands, strict=True))
     # greedy suppression, best first: a plateau of equal scores is one peak

@@ -187,12 +187,16 @@ def _mean_shift(m1: np.ndarray, m2: np.ndarray, pts: np.ndarray) -> float:
     return float(np.linalg.norm(apply(m1, pts) - apply(m2, pts), axis=1).mean())
 
 
-def _twin(best: Verification, others: list[tuple[np.ndarray, Verification]]) -> tuple[np.ndarray, Verification] | None:
-    """The first of ``others`` the maps cannot tell apart from ``best`` (ambiguity.twins), or
-    that refutes it (it outlived the swaps), or None."""
+def _twin(
+    best: Verification, others: list[tuple[np.ndarray, Verification]], depth: bool
+) -> tuple[np.ndarray, Verification] | None:
+    """The first of ``others`` the maps cannot tell apart from ``best`` (ambiguity.twins; with
+    ``depth`` False, ambiguity.indistinguishable), or that refutes it (it outlived the swaps), or None."""
     for other in others:
         rv = other[1]
-        if twins(best, rv) or refutes(rv, best) or refutes_deeply(rv, best):
+        if depth and (twins(best, rv) or refutes_deeply(rv, best)):
+            return other
+        if (not depth and indistinguishable(best, rv)) or refutes(rv, best):
             return other
     return None
 
@@ -354,7 +358,9 @@ def estimate_from_features(
     others = [(c.transform, c.verification) for c in candidates if c is not best]
     others += weak_rivals
 
-    def rivals_of(share: float = RIVAL_SHARE, most: int = MAX_RIVALS) -> list[tuple[np.ndarray, Verification]]:
+    def rivals_of(
+        share: float = RIVAL_SHARE, most: int = MAX_RIVALS, wide: bool = False
+    ) -> list[tuple[np.ndarray, Verification]]:
         found = find_rivals(
             a,
             b,
@@ -366,12 +372,20 @@ def estimate_from_features(
             share=share,
             max_rivals=most,
             skip=tuple(m for m, _ in others),
+            fewest_contradictions=wide,
         )
         return [(r.transform, r.verification) for r in found]
 
-    def refuting(v: Verification) -> bool:
-        return refutes(v, best.verification) or refutes_deeply(v, best.verification)
+    # depth is weighed only for a feature hypothesis: a pose the correlative search found by the
+    # walls alone was picked among every twin of the floor by the same walls, and on a periodic or
+    # point-symmetric floor the twin that lines the walls up best is not deeply contradicted
+    # either, while the truth may lie where the other map has not looked
+    depth = best.inliers > 0
 
+    def refuting(v: Verification) -> bool:
+        return refutes(v, best.verification) or (depth and refutes_deeply(v, best.verification))
+
+    by_depth = False  # whether depth decided anything: then the truth may be a twin not yet found
     for _ in range(MAX_SWAPS + 1):
         others += rivals_of()
         others = [(m, v) for m, v in others if _mean_shift(best.transform, m, points_b) > DIFFERENT_PX]
@@ -379,19 +393,19 @@ def estimate_from_features(
         if not better or _ == MAX_SWAPS:
             break
         m, v = min(better, key=lambda o: (o[1].deep_contradictions, o[1].contradictions))
+        by_depth = by_depth or not refutes(v, best.verification)
         others.append((best.transform, best.verification))
         best = _Candidate(m, 0, best.rigid, math.nan, v, wall_support(field_a, points_b, m), REFUTED)
-    if (twin := _twin(best.verification, others)) is None and any(
-        indistinguishable(best.verification, v) for _, v in others
-    ):
-        # a rival told apart only by depth: the true alignment may be a partial overlap that scored
-        # too little to be searched (ambiguity.py); search wider, and every rival must be told apart
+    twin = _twin(best.verification, others, depth)
+    if twin is None and depth and (by_depth or any(indistinguishable(best.verification, v) for _, v in others)):
+        # search wider, the least contradicted candidates first (ambiguity.py): every rival found
+        # must be told apart too
         others += [
             (m, v)
-            for m, v in rivals_of(WIDE_SHARE, WIDE_RIVALS)
+            for m, v in rivals_of(WIDE_SHARE, WIDE_RIVALS, wide=True)
             if _mean_shift(best.transform, m, points_b) > DIFFERENT_PX
         ]
-        twin = _twin(best.verification, others)
+        twin = _twin(best.verification, others, depth)
     if twin is not None:
         other_m, rv = twin
         turn = round(math.degrees(similarity_params(other_m)[2] - similarity_params(best.transform)[2])) % 360
