@@ -50,7 +50,10 @@ partial overlap can leave the true alignment scoring below :data:`RIVAL_SHARE`, 
 a periodic floor many shifts outscore it. When depth decided anything (a rival told apart only
 by depth, a best refuted by depth), the caller therefore searches again, wider
 (:data:`WIDE_SHARE`, :data:`WIDE_RIVALS`) and taking the candidates that contradict least first,
-and every rival found must be told apart too.
+and every rival found must be told apart too. Depth is weighed only for a feature hypothesis
+(the caller's rule): a pose the correlative search found by the walls alone was chosen among
+every twin by the same walls, and on a periodic or point-symmetric floor the best-fitting twin
+is not deeply contradicted either, while the truth may lie where the other map has not looked.
 """
 
 from __future__ import annotations

@@ -12,6 +12,9 @@ walls (:func:`~fleetmesh.mapmerge.ambiguity.indistinguishable`); one that is not
 makes the pair ambiguous (a symmetric floor, a row of equal rooms), and it is
 rejected with that reason, unless the best dominates it; a rival that *refutes* the best
 (:func:`~fleetmesh.mapmerge.ambiguity.refutes`) is taken instead and faces the others in turn.
+For a feature hypothesis, walls deep in the other map's observed free space weigh too
+(:func:`~fleetmesh.mapmerge.ambiguity.twins`, :func:`~fleetmesh.mapmerge.ambiguity.refutes_deeply`),
+and a pair decided by them is searched again, wider, before it is accepted.
 When no feature hypothesis verifies and the scale is known, the correlative search of
 :mod:`~fleetmesh.mapmerge.search` proposes poses from the walls alone (verified strictly); in
 ``"free"`` mode the merger may pass candidate scales (:mod:`~fleetmesh.mapmerge.scales`) to
