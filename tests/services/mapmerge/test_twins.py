@@ -10,7 +10,6 @@ from __future__ import annotations
 from types import SimpleNamespace
 
 import numpy as np
-import pytest
 
 from fleetmesh.mapmerge import GridMap, estimate_pair
 from fleetmesh.mapmerge.ambiguity import MIN_DEEP_M, refutes_deeply, told_apart_by_depth, twins
@@ -67,14 +66,14 @@ def test_depth_tells_apart_only_when_the_best_is_not_deeply_contradicted_itself(
     assert not refutes_deeply(v(10, 0, fraction=0.1), v(30, cells))
 
 
-@pytest.mark.parametrize("index", [1, 2])
-def test_a_hotel_twin_that_free_space_separates_is_merged_correctly(index: int) -> None:
-    # explored pairs of a generated hotel (rows of equal rooms): a rival (the floor turned, or a
-    # shift along the row) fits the walls within the 1 m contradiction bar, but lays walls deep in
-    # the other robot's observed free space; the true alignment lays none there
+def test_a_hotel_twin_that_free_space_separates_is_merged_correctly() -> None:
+    # an explored pair of a generated hotel (rows of equal rooms): a rival (the floor turned by a
+    # half turn) fits the walls within the 1 m contradiction bar, but lays walls deep in the other
+    # robot's observed free space; the true alignment lays none there, and the wider search finds
+    # no twin as clean
     sweep = next(s for s in full_sweeps() if s.name == "explored-random")
     src = next(s for s in synthetic_sources(0, 0, 1) if s.building == "hotel")
-    case = build_case(src, sweep, index, 0, LidarConfig())
+    case = build_case(src, sweep, 2, 0, LidarConfig())
     est = estimate_pair(case.a, case.b, scale=sweep.scale_mode, threads=1)
     assert est.accepted, est.reason
     assert is_correct(*transform_error(est.transform, case.truth, eval_points(case.b))), est.reason

@@ -49,8 +49,8 @@ settles the rivals that were found, though: a twin that covers more of a than th
 partial overlap can leave the true alignment scoring below :data:`RIVAL_SHARE`, unseen, and on
 a periodic floor many shifts outscore it. When depth decided anything (a rival told apart only
 by depth, a best refuted by depth), the caller therefore searches again, wider
-(:data:`WIDE_SHARE`, :data:`WIDE_RIVALS`) and taking the candidates that contradict least first,
-and every rival found must be told apart too. Depth is weighed only for a feature hypothesis
+(:data:`WIDE_SHARE`, :data:`WIDE_RIVALS`) among the candidates that contradict about as little as
+the accepted alignment, and every rival found must be told apart too. Depth is weighed only for a feature hypothesis
 (the caller's rule): a pose the correlative search found by the walls alone was chosen among
 every twin by the same walls, and on a periodic or point-symmetric floor the best-fitting twin
 is not deeply contradicted either, while the truth may lie where the other map has not looked.
@@ -208,7 +208,8 @@ def find_rivals(
     # the accepted alignment puts pb's pixel (0, 0) at lo in coarse a px
     base = (round(float(lo[1])) % shape[0], round(float(lo[0])) % shape[1])
 
-    cands: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = []  # rank key, turn, y, x
+    cands: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = []  # score, turn, y, x
+    best_share = 0.0
     best_score = 0.0
     radius = max(1, math.ceil(different_px / f))
     turned: list[tuple[int, int, np.ndarray]] = []
@@ -216,20 +217,23 @@ def find_rivals(
         bo, bf = np.rot90(b_occ, k), np.rot90(b_free, k)
         sbo, sbf = spectrum(bo, shape), spectrum(bf, shape)
         score = correlation([(sa_near, sbo, 1.0), (sa_occ, sbf, -1.0), (sa_free, sbo, -1.0)])
+        contra = correlation([(sa_occ, sbf, 1.0), (sa_free, sbo, 1.0)]) if fewest_contradictions else None
         if k == 0:
             best_score = float(score[base])
             if best_score <= 0:
                 return []
+            if contra is not None:
+                best_share = max(float(contra[base]), 1.0) / best_score
             # the accepted alignment and its immediate neighbourhood are not rivals
             y, x = base
             score[max(0, y - radius) : y + radius + 1, max(0, x - radius) : x + radius + 1] = -np.inf
         peaks = (score == cv2.dilate(score, np.ones((2 * radius + 1,) * 2, np.uint8))) & (score >= share * best_score)
+        if contra is not None:
+            # only the twins that could be the truth: contradicting, per unit of score, not
+            # REFUTE_SHARE times more than the accepted alignment (the largest of them first)
+            peaks &= contra <= REFUTE_SHARE * best_share * np.maximum(score, 0.0)
         ys, xs = np.nonzero(peaks)
-        key = score[ys, xs]
-        if fewest_contradictions:  # the twins that contradict least first, not the largest overlaps
-            contra = correlation([(sa_occ, sbf, 1.0), (sa_free, sbo, 1.0)])
-            key = -contra[ys, xs] / np.maximum(score[ys, xs], 1e-6)
-        cands.append((key, np.full(len(ys), k), ys, xs))
+        cands.append((score[ys, xs], np.full(len(ys), k), ys, xs))
         turned.append((bo.shape[0], bo.shape[1], _rot90(k, pb.width, pb.height)))
     scores, turns, ys, xs = (np.concatenate(c) for c in zip(*cands, strict=True))
     # greedy suppression, best first: a plateau of equal scores is one peak
