@@ -12,6 +12,9 @@ walls (:func:`~fleetmesh.mapmerge.ambiguity.indistinguishable`); one that is not
 makes the pair ambiguous (a symmetric floor, a row of equal rooms), and it is
 rejected with that reason, unless the best dominates it; a rival that *refutes* the best
 (:func:`~fleetmesh.mapmerge.ambiguity.refutes`) is taken instead and faces the others in turn.
+For a feature hypothesis, walls deep in the other map's observed free space weigh too
+(:func:`~fleetmesh.mapmerge.ambiguity.twins`, :func:`~fleetmesh.mapmerge.ambiguity.refutes_deeply`),
+and a pair decided by them is searched again, wider, before it is accepted.
 When no feature hypothesis verifies and the scale is known, the correlative search of
 :mod:`~fleetmesh.mapmerge.search` proposes poses from the walls alone (verified strictly); in
 ``"free"`` mode the merger may pass candidate scales (:mod:`~fleetmesh.mapmerge.scales`) to
@@ -43,11 +46,19 @@ import numpy as np
 
 from fleetmesh.mapmerge.accuracy import settle
 from fleetmesh.mapmerge.ambiguity import (
+    MAX_RIVALS,
     MIN_CONTRADICTION_M,
+    MIN_DEEP_M,
+    RIVAL_SHARE,
+    WIDE_RIVALS,
+    WIDE_SHARE,
     contradiction_gap_m,
+    deep_gap_m,
     find_rivals,
     indistinguishable,
     refutes,
+    refutes_deeply,
+    twins,
 )
 from fleetmesh.mapmerge.errors import MergeConfigError
 from fleetmesh.mapmerge.features import Features
@@ -177,6 +188,20 @@ class _Candidate:
 
 def _mean_shift(m1: np.ndarray, m2: np.ndarray, pts: np.ndarray) -> float:
     return float(np.linalg.norm(apply(m1, pts) - apply(m2, pts), axis=1).mean())
+
+
+def _twin(
+    best: Verification, others: list[tuple[np.ndarray, Verification]], depth: bool
+) -> tuple[np.ndarray, Verification] | None:
+    """The first of ``others`` the maps cannot tell apart from ``best`` (ambiguity.twins; with
+    ``depth`` False, ambiguity.indistinguishable), or that refutes it (it outlived the swaps), or None."""
+    for other in others:
+        rv = other[1]
+        if depth and (twins(best, rv) or refutes_deeply(rv, best)):
+            return other
+        if (not depth and indistinguishable(best, rv)) or refutes(rv, best):
+            return other
+    return None
 
 
 def estimate_from_features(
@@ -335,30 +360,68 @@ def estimate_from_features(
     scale_b = expected if best.rigid else None
     others = [(c.transform, c.verification) for c in candidates if c is not best]
     others += weak_rivals
+
+    def rivals_of(
+        share: float = RIVAL_SHARE, most: int = MAX_RIVALS, wide: bool = False
+    ) -> list[tuple[np.ndarray, Verification]]:
+        found = find_rivals(
+            a,
+            b,
+            best.transform,
+            field_a,
+            points_b,
+            scale=scale_b,
+            different_px=DIFFERENT_PX,
+            share=share,
+            max_rivals=most,
+            skip=tuple(m for m, _ in others),
+            fewest_contradictions=wide,
+        )
+        return [(r.transform, r.verification) for r in found]
+
+    # depth is weighed only for a feature hypothesis: a pose the correlative search found by the
+    # walls alone was picked among every twin of the floor by the same walls, and on a periodic or
+    # point-symmetric floor the twin that lines the walls up best is not deeply contradicted
+    # either, while the truth may lie where the other map has not looked
+    depth = best.inliers > 0
+
+    def refuting(v: Verification) -> bool:
+        return refutes(v, best.verification) or (depth and refutes_deeply(v, best.verification))
+
+    by_depth = False  # whether depth decided anything: then the truth may be a twin not yet found
     for _ in range(MAX_SWAPS + 1):
-        others += [
-            (r.transform, r.verification)
-            for r in find_rivals(a, b, best.transform, field_a, points_b, scale=scale_b, different_px=DIFFERENT_PX)
-        ]
+        others += rivals_of()
         others = [(m, v) for m, v in others if _mean_shift(best.transform, m, points_b) > DIFFERENT_PX]
-        better = [(m, v) for m, v in others if refutes(v, best.verification)]
+        better = [(m, v) for m, v in others if refuting(v)]
         if not better or _ == MAX_SWAPS:
             break
-        m, v = min(better, key=lambda o: o[1].contradictions)
+        m, v = min(better, key=lambda o: (o[1].deep_contradictions, o[1].contradictions))
+        by_depth = by_depth or not refutes(v, best.verification)
         others.append((best.transform, best.verification))
         best = _Candidate(m, 0, best.rigid, math.nan, v, wall_support(field_a, points_b, m), REFUTED)
-    for other_m, rv in others:
-        if indistinguishable(best.verification, rv) or refutes(rv, best.verification):
-            turn = round(math.degrees(similarity_params(other_m)[2] - similarity_params(best.transform)[2])) % 360
-            return fail(
-                f"{AMBIGUOUS}: a rival alignment ({turn} deg turn, "
-                f"{_mean_shift(best.transform, other_m, points_b):.0f} px away) fits about as well: "
-                f"it contradicts {contradiction_gap_m(best.verification, rv):.1f} m of wall more "
-                f"({MIN_CONTRADICTION_M:g} m needed to tell them apart)",
-                best.transform,
-                best.inliers,
-                best.verification,
-            )
+    twin = _twin(best.verification, others, depth)
+    if twin is None and depth and (by_depth or any(indistinguishable(best.verification, v) for _, v in others)):
+        # search wider, the least contradicted candidates first (ambiguity.py): every rival found
+        # must be told apart too
+        others += [
+            (m, v)
+            for m, v in rivals_of(WIDE_SHARE, WIDE_RIVALS, wide=True)
+            if _mean_shift(best.transform, m, points_b) > DIFFERENT_PX
+        ]
+        twin = _twin(best.verification, others, depth)
+    if twin is not None:
+        other_m, rv = twin
+        turn = round(math.degrees(similarity_params(other_m)[2] - similarity_params(best.transform)[2])) % 360
+        return fail(
+            f"{AMBIGUOUS}: a rival alignment ({turn} deg turn, "
+            f"{_mean_shift(best.transform, other_m, points_b):.0f} px away) fits about as well: "
+            f"it contradicts {contradiction_gap_m(best.verification, rv):.1f} m of wall more "
+            f"({MIN_CONTRADICTION_M:g} m needed to tell them apart), "
+            f"{deep_gap_m(best.verification, rv):.1f} m more deep in observed free space ({MIN_DEEP_M:g} m needed)",
+            best.transform,
+            best.inliers,
+            best.verification,
+        )
     # the final refinement, and the check that the overlap fixes b within tolerance (accuracy.py)
     final = settle(a, b, field_a, points_b, best.transform, best.verification, scale=expected if best.rigid else None)
     if not final.ok:
