@@ -122,10 +122,16 @@ def spectrum(img: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
 def correlation(terms: list[tuple[np.ndarray, np.ndarray, float]]) -> np.ndarray:
     """sum of ``weight * C`` over (fixed spectrum, moving spectrum, weight), where
     ``C[t] = sum_x fixed[x + t] * moving[x]`` for every shift t (wrapped): one inverse DFT."""
-    total = None
+    total: np.ndarray | None = None
     for fa, fb, weight in terms:
-        part = cv2.mulSpectrums(fa, fb, 0, conjB=True) * np.float32(weight)
-        total = part if total is None else total + part
+        part = cv2.mulSpectrums(fa, fb, 0, conjB=True)
+        if total is not None and weight in (1.0, -1.0):
+            # adding or subtracting in place: the values of scaling by +-1 and adding, one pass fewer
+            np.add(total, part, out=total) if weight == 1.0 else np.subtract(total, part, out=total)
+            continue
+        if weight != 1.0:
+            part *= np.float32(weight)
+        total = part if total is None else np.add(total, part, out=total)
     assert total is not None
     return cv2.idft(total, flags=cv2.DFT_SCALE | cv2.DFT_REAL_OUTPUT)
 

@@ -38,6 +38,9 @@ MAX_POSES = 6
 SUPPRESS_PX = 3
 
 
+_PEAK_KERNEL = np.ones((2 * SUPPRESS_PX + 1,) * 2, np.uint8)
+
+
 def _rotation(deg: float, scale: float, centre: tuple[float, float], out_centre: tuple[float, float]) -> np.ndarray:
     """2x3: rotate by ``deg`` and scale about ``centre``, landing it on ``out_centre``."""
     t = math.radians(deg)
@@ -79,10 +82,11 @@ def correlative_hypotheses(a: GridMap, b: GridMap, scale: float) -> list[np.ndar
         b_occ, _, b_free = layers(GridMap(warped, ca.resolution))
         score = correlation([(sa_walls, spectrum(b_occ, shape), 1.0), (sa_occ, spectrum(b_free, shape), -1.0)])
         # a few local maxima per rotation; the global suppression below picks among them
-        local = score == cv2.dilate(score, np.ones((2 * SUPPRESS_PX + 1,) * 2, np.uint8))
-        ys, xs = np.nonzero(local & (score > 0))
-        if len(ys) == 0:
+        local = cv2.compare(score, cv2.dilate(score, _PEAK_KERNEL), cv2.CMP_EQ)
+        found = cv2.findNonZero(cv2.bitwise_and(local, cv2.compare(score, 0.0, cv2.CMP_GT)))
+        if found is None:
             continue
+        xs, ys = found[:, 0, 0], found[:, 0, 1]  # in np.nonzero's (row-major) order
         top = np.argsort(-score[ys, xs], kind="stable")[:MAX_POSES]
         peaks += [(float(score[ys[i], xs[i]]), float(deg), int(ys[i]), int(xs[i])) for i in top]
     peaks.sort(key=lambda p: -p[0])
