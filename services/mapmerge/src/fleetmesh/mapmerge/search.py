@@ -20,7 +20,7 @@ import cv2
 import numpy as np
 
 from fleetmesh.mapmerge.ambiguity import correlation, layers, spectrum
-from fleetmesh.mapmerge.grid import GridMap, coarsened
+from fleetmesh.mapmerge.grid import FREE_MAX, OCCUPIED_MIN, GridMap, coarsened
 from fleetmesh.mapmerge.match import compose, invert
 from fleetmesh.mapmerge.refine import ChamferField, refine_transform, wall_support
 from fleetmesh.mapmerge.verify import Verification, verify_pair
@@ -39,6 +39,26 @@ SUPPRESS_PX = 3
 
 
 _PEAK_KERNEL = np.ones((2 * SUPPRESS_PX + 1,) * 2, np.uint8)
+#: uint8 cell value -> 1 where occupied / free (GridMap.occupied_mask / free_mask of the int8 cells).
+_OCC_LUT = np.zeros(256, np.uint8)
+_OCC_LUT[OCCUPIED_MIN:128] = 1
+_FREE_LUT = np.zeros(256, np.uint8)
+_FREE_LUT[: FREE_MAX + 1] = 1
+
+
+def _moving_layers(cells_u8: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(walls, free away from walls) of b's cells as uint8 0/1: the values of
+    :func:`~fleetmesh.mapmerge.ambiguity.layers`, without its float copies (the DFT input takes them)."""
+    occ = cv2.LUT(cells_u8, _OCC_LUT)
+    near = cv2.dilate(occ, np.ones((3, 3), np.uint8))
+    return occ, cv2.bitwise_and(cv2.LUT(cells_u8, _FREE_LUT), cv2.bitwise_not(near))
+
+
+def _dft_into(pad: np.ndarray, img: np.ndarray) -> np.ndarray:
+    """:func:`~fleetmesh.mapmerge.ambiguity.spectrum` of ``img`` through a zeroed buffer whose
+    corner every image of one search overwrites whole (no new zero-padded array per image)."""
+    pad[: img.shape[0], : img.shape[1]] = img
+    return cv2.dft(pad)
 
 
 def _rotation(deg: float, scale: float, centre: tuple[float, float], out_centre: tuple[float, float]) -> np.ndarray:
@@ -69,6 +89,7 @@ def correlative_hypotheses(a: GridMap, b: GridMap, scale: float) -> list[np.ndar
     centre = ((cb.width - 1) / 2.0, (cb.height - 1) / 2.0)
     out_centre = ((side - 1) / 2.0, (side - 1) / 2.0)
     peaks: list[tuple[float, float, int, int]] = []  # score, deg, y, x
+    pad = np.zeros(shape, np.float32)  # every turned b fills the same side x side corner of it
     for deg in np.arange(0.0, 360.0, ROTATION_STEP_DEG):
         turn = _rotation(float(deg), s, centre, out_centre)
         warped = cv2.warpAffine(
@@ -78,9 +99,9 @@ def correlative_hypotheses(a: GridMap, b: GridMap, scale: float) -> list[np.ndar
             flags=cv2.INTER_NEAREST,
             borderMode=cv2.BORDER_CONSTANT,
             borderValue=255,
-        ).view(np.int8)
-        b_occ, _, b_free = layers(GridMap(warped, ca.resolution))
-        score = correlation([(sa_walls, spectrum(b_occ, shape), 1.0), (sa_occ, spectrum(b_free, shape), -1.0)])
+        )
+        b_occ, b_free = _moving_layers(warped)
+        score = correlation([(sa_walls, _dft_into(pad, b_occ), 1.0), (sa_occ, _dft_into(pad, b_free), -1.0)])
         # a few local maxima per rotation; the global suppression below picks among them
         local = cv2.compare(score, cv2.dilate(score, _PEAK_KERNEL), cv2.CMP_EQ)
         found = cv2.findNonZero(cv2.bitwise_and(local, cv2.compare(score, 0.0, cv2.CMP_GT)))
