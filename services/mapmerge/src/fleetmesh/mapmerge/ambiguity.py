@@ -130,7 +130,7 @@ def correlation(terms: list[tuple[np.ndarray, np.ndarray, float]]) -> np.ndarray
             np.add(total, part, out=total) if weight == 1.0 else np.subtract(total, part, out=total)
             continue
         if weight != 1.0:
-            part *= np.float32(weight)
+            np.multiply(part, np.float32(weight), out=part)
         total = part if total is None else np.add(total, part, out=total)
     assert total is not None
     return cv2.idft(total, flags=cv2.DFT_SCALE | cv2.DFT_REAL_OUTPUT)

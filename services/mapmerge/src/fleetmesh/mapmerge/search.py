@@ -104,7 +104,7 @@ def correlative_hypotheses(a: GridMap, b: GridMap, scale: float) -> list[np.ndar
         score = correlation([(sa_walls, _dft_into(pad, b_occ), 1.0), (sa_occ, _dft_into(pad, b_free), -1.0)])
         # a few local maxima per rotation; the global suppression below picks among them
         local = cv2.compare(score, cv2.dilate(score, _PEAK_KERNEL), cv2.CMP_EQ)
-        found = cv2.findNonZero(cv2.bitwise_and(local, cv2.compare(score, 0.0, cv2.CMP_GT)))
+        found = cv2.findNonZero(cv2.bitwise_and(local, (score > 0).view(np.uint8)))
         if found is None:
             continue
         xs, ys = found[:, 0, 0], found[:, 0, 1]  # in np.nonzero's (row-major) order
