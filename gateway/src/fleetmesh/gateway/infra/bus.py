@@ -58,10 +58,13 @@ if TYPE_CHECKING:
 M = TypeVar("M", bound=BaseModel)
 T = TypeVar("T")
 
-_SCHEMA_OF: dict[type[BaseModel], str] = {cls: name for name, cls in MESSAGES.items()}
-_ENCODINGS: dict[str, zenoh.Encoding] = {
-    name: zenoh.Encoding.APPLICATION_JSON.with_schema(f"fleetmesh.{name}") for name in MESSAGES
+_ENCODING_OF: dict[type[BaseModel], zenoh.Encoding] = {
+    cls: zenoh.Encoding.APPLICATION_JSON.with_schema(f"fleetmesh.{name}") for name, cls in MESSAGES.items()
 }
+
+
+_JSON = zenoh.Encoding.APPLICATION_JSON
+_BLOCK = zenoh.CongestionControl.BLOCK
 
 
 class BusError(Exception):
@@ -79,8 +82,7 @@ def is_concrete(keyexpr: str | zenoh.KeyExpr) -> bool:
 
 def encoding_for(model: type[BaseModel]) -> zenoh.Encoding:
     """``application/json;fleetmesh.<schema>`` for a schema model, plain JSON otherwise."""
-    name = _SCHEMA_OF.get(model)
-    return _ENCODINGS[name] if name else zenoh.Encoding.APPLICATION_JSON
+    return _ENCODING_OF.get(model, _JSON)
 
 
 def zenoh_config(config: BusConfig) -> zenoh.Config:
@@ -249,12 +251,7 @@ class Bus:
 
     def put(self, key: str, payload: bytes | str, *, encoding: zenoh.Encoding | None = None) -> None:
         """Publish raw bytes at ``key``."""
-        self._session.put(
-            key,
-            payload,
-            encoding=encoding or zenoh.Encoding.APPLICATION_JSON,
-            congestion_control=zenoh.CongestionControl.BLOCK,
-        )
+        self._session.put(key, payload, encoding=encoding or _JSON, congestion_control=_BLOCK)
 
     def publish(self, key: str, message: BaseModel | Encoded[Any]) -> bytes:
         """Publish a schema message (a model, or its JSON already) with its schema-named encoding;
@@ -263,13 +260,11 @@ class Bus:
         Through the key's publisher, declared on first use; with ``history`` on, an advanced publisher
         (recoverable by advanced subscribers).
         """
-        if isinstance(message, Encoded):
-            data, kind = message.data, message.kind
-        else:
-            data, kind = to_json(message), type(message)
-        pub = self._publishers.get(key)
-        if pub is None:
-            pub = self._publisher(key, encoding_for(kind))
+        data = message.data if isinstance(message, Encoded) else to_json(message)
+        try:  # hot path: a subscript (a try costs nothing until it fails) rather than a .get() call
+            pub = self._publishers[key]
+        except KeyError:
+            pub = self._publisher(key, encoding_for(message.kind if isinstance(message, Encoded) else type(message)))
         pub.put(data)
         return data
 
@@ -277,7 +272,7 @@ class Bus:
         """The key's publisher, declared once and reused (no key expression resolved per put)."""
         if self._history:
             return self._advanced_publisher(key, encoding)
-        pub = self._session.declare_publisher(key, encoding=encoding, congestion_control=zenoh.CongestionControl.BLOCK)
+        pub = self._session.declare_publisher(key, encoding=encoding, congestion_control=_BLOCK)
         self._publishers[key] = pub
         return pub
 
@@ -286,7 +281,7 @@ class Bus:
             self._session,
             key,
             encoding=encoding,
-            congestion_control=zenoh.CongestionControl.BLOCK,
+            congestion_control=_BLOCK,
             cache=zenoh.ext.CacheConfig(self._history),
             sample_miss_detection=zenoh.ext.MissDetectionConfig(),  # type: ignore[call-arg]
             publisher_detection=True,

@@ -22,7 +22,7 @@ import orjson
 from pydantic import AwareDatetime, BaseModel
 
 from fleetmesh.schemas import Telemetry
-from fleetmesh.schemas.models import _double_sized, _finite_tree
+from fleetmesh.schemas.models import _double_sized, _finite_tree, utcnow
 
 __all__ = ["REFUSED", "DirectJson", "Encoded", "EncodedTelemetry", "to_json"]
 
@@ -291,6 +291,17 @@ class _Gen:
             self.env[key] = value
         return key
 
+    def fill(self, factory: Callable[[], Any]) -> str:
+        """The expression of a default factory's value, inlined for the usual ones (a Python call per
+        message costs more than the check of a field)."""
+        if factory is list:
+            return "[]"
+        if factory is dict:
+            return "{}"
+        if factory is utcnow:
+            return f"{self.name('now', datetime.now)}({self.name('utc', UTC)})"
+        return f"{self.name('f', factory)}()"
+
     def model(self, model: type[BaseModel], doc: str, out: str, pad: str) -> bool:
         fields = _model_fields(model)
         if fields is None:
@@ -315,7 +326,7 @@ class _Gen:
                 # `in` and a subscript, not .get(): a method call per field costs more than the checks
                 emit(f"{pad}if {field!r} not in {doc}:")
                 if factory is not None:
-                    emit(f"{pad}    {slot} = {self.name('f', factory)}()")
+                    emit(f"{pad}    {slot} = {self.fill(factory)}")
                 elif default is None:  # None is left out, given or not
                     emit(f"{pad}    pass")
                 else:
