@@ -14,12 +14,24 @@ the *wall agreement* (the same ratio over occupied cells only) is checked too:
 it is what a plausible but wrong alignment of a repetitive warehouse fails.
 A pair is accepted only with enough overlap, enough occupied cells in it, and
 both ratios above their thresholds.
+
+Not every disagreement weighs the same. A wall cell a pixel or two beyond the tolerance, or
+at the edge of what the other map observed (where a grazing ray marked a cell free), is what
+two maps of one building at the true alignment show too. A wall that lands *deep* in the other
+map's observed free space (more than :data:`DEEP_PX` from any of its walls and more than
+``TOLERANCE`` inside its free area) is one the other robot's lidar saw straight through: it
+cannot be there. The contradicting wall pieces that reach that deep (all their cells: a wall
+is one piece of evidence, its shallow ends included) are counted on their own as *deep
+contradictions*
+(:attr:`Verification.deep_contradictions`); they are the strong evidence against a pose that
+the rival check (:mod:`~fleetmesh.mapmerge.ambiguity`) weighs.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from collections.abc import Callable
+from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
@@ -28,6 +40,7 @@ from fleetmesh.mapmerge.grid import FREE_MAX, OCCUPIED_MIN, GridMap
 from fleetmesh.mapmerge.match import compose, invert
 
 __all__ = [
+    "DEEP_PX",
     "MIN_ACCEPTANCE",
     "MIN_OVERLAP_CELLS",
     "MIN_OVERLAP_FRACTION",
@@ -48,6 +61,10 @@ MIN_ACCEPTANCE = 0.95
 MIN_WALL_AGREEMENT = 0.8
 #: Walls this many px apart (finer frame) still agree.
 TOLERANCE = 2
+#: A contradicting wall this many px (finer frame) from the other map's walls, and more than
+#: ``TOLERANCE`` inside its free area, is a deep contradiction (twice the tolerance: beyond
+#: any misregistration the tolerance allows for).
+DEEP_PX = 2 * TOLERANCE
 #: The overlap is compared in strips of this many rows (bounded memory on large maps).
 STRIP_ROWS = 512
 
@@ -69,6 +86,19 @@ class Verification:
     cell_m: float = 0.0
     #: wall cells of either map with a wall of the other within the tolerance
     support: int = 0
+    #: contradictions deep in the other map's observed free space (module docstring), once
+    #: counted; None until :attr:`deep_contradictions` is first read (it costs a pass of its own)
+    deep: int | None = None
+    #: counts them (None: there are none)
+    count_deep: Callable[[], int] | None = field(default=None, repr=False, compare=False)
+
+    @property
+    def deep_contradictions(self) -> int:
+        """Contradictions deep in the other map's observed free space (module docstring)."""
+        if self.deep is None:
+            self.deep = self.count_deep() if self.count_deep is not None else 0
+            self.count_deep = None  # the maps it read are no longer held
+        return self.deep
 
     @property
     def evidence_m(self) -> float:
@@ -115,19 +145,36 @@ def _classes(u8: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return occ, free
 
 
-def _strip_counts(fixed: np.ndarray, moving: np.ndarray, top: int) -> np.ndarray:
-    """(overlap, free agree, occupied agree, disagree, occupied overlap) over rows top..top+STRIP_ROWS.
+def _reaching(bad: np.ndarray, seeds: np.ndarray, rows: slice) -> int:
+    """Cells (within ``rows``) of the connected pieces of ``bad`` that contain a ``seeds`` cell:
+    a contradicting wall is one piece of evidence, its shallow ends included."""
+    if not seeds.any():
+        return 0
+    n, labels = cv2.connectedComponents(bad.view(np.uint8), connectivity=8)
+    reached = np.zeros(n, bool)
+    reached[labels[seeds]] = True
+    reached[0] = False
+    return int(np.count_nonzero(reached[labels[rows]]))
 
-    The strip is read with TOLERANCE rows of margin so the dilation sees across its edges.
-    """
-    lo, hi = max(0, top - TOLERANCE), min(fixed.shape[0], top + STRIP_ROWS + TOLERANCE)
+
+def _strip(fixed: np.ndarray, moving: np.ndarray, top: int, margin: int) -> tuple[slice, list[np.ndarray]]:
+    """Rows top..top+STRIP_ROWS read with ``margin`` rows either side (so that dilations see
+    across the strip's edges): the strip's rows within them, and occupied, free and near-wall
+    (within the tolerance) masks of the fixed (1) and moving (2) maps."""
+    lo, hi = max(0, top - margin), min(fixed.shape[0], top + STRIP_ROWS + margin)
     occ1, free1 = _classes(fixed[lo:hi])
     occ2, free2 = _classes(moving[lo:hi])
     k = np.ones((2 * TOLERANCE + 1, 2 * TOLERANCE + 1), np.uint8)
     near1 = cv2.dilate(occ1.view(np.uint8), k).view(bool)
     near2 = cv2.dilate(occ2.view(np.uint8), k).view(bool)
     rows = slice(top - lo, top - lo + min(STRIP_ROWS, fixed.shape[0] - top))
-    occ1, free1, occ2, free2, near1, near2 = (x[rows] for x in (occ1, free1, occ2, free2, near1, near2))
+    return rows, [occ1, free1, near1, occ2, free2, near2]
+
+
+def _strip_counts(fixed: np.ndarray, moving: np.ndarray, top: int) -> np.ndarray:
+    """(overlap, free agree, occupied agree, disagree, occupied overlap) over rows top..top+STRIP_ROWS."""
+    rows, masks = _strip(fixed, moving, top, TOLERANCE)
+    occ1, free1, near1, occ2, free2, near2 = (x[rows] for x in masks)
     both = (occ1 | free1) & (occ2 | free2)
     return np.array(
         [
@@ -139,6 +186,22 @@ def _strip_counts(fixed: np.ndarray, moving: np.ndarray, top: int) -> np.ndarray
         ],
         np.int64,
     )
+
+
+def _strip_deep(fixed: np.ndarray, moving: np.ndarray, top: int) -> int:
+    """Deep contradictions (module docstring) over rows top..top+STRIP_ROWS."""
+    rows, (occ1, free1, near1, occ2, free2, near2) = _strip(fixed, moving, top, DEEP_PX)
+    k = np.ones((2 * TOLERANCE + 1, 2 * TOLERANCE + 1), np.uint8)
+    kd = np.ones((2 * DEEP_PX + 1, 2 * DEEP_PX + 1), np.uint8)
+    deep = 0
+    for occ, other_occ, other_free, other_near in ((occ1, occ2, free2, near2), (occ2, occ1, free1, near1)):
+        bad = occ & other_free & ~other_near
+        if not bad[rows].any():
+            continue
+        far = cv2.dilate(other_occ.view(np.uint8), kd).view(bool)
+        inside = cv2.erode(other_free.view(np.uint8), k, borderValue=0).view(bool)
+        deep += _reaching(bad, bad & ~far & inside, rows)
+    return deep
 
 
 def verify_pair(a: GridMap, b: GridMap, transform: np.ndarray) -> Verification:
@@ -159,6 +222,10 @@ def verify_pair(a: GridMap, b: GridMap, transform: np.ndarray) -> Verification:
     for top in range(0, fixed_crop.shape[0], STRIP_ROWS):
         counts += _strip_counts(fixed_crop, warped, top)
     overlap, free_agree, occ_agree, disagree, occupied_overlap = (int(c) for c in counts)
+
+    def deep() -> int:  # counted only when asked for: only the rival check weighs it
+        return sum(_strip_deep(fixed_crop, warped, top) for top in range(0, fixed_crop.shape[0], STRIP_ROWS))
+
     smaller = max(1.0, min(known_fixed, known_moving))
     fraction = overlap / smaller
     total = free_agree + occ_agree + disagree
@@ -168,7 +235,18 @@ def verify_pair(a: GridMap, b: GridMap, transform: np.ndarray) -> Verification:
 
     def result(ok: bool, reason: str) -> Verification:
         return Verification(
-            acceptance, wall_agreement, overlap, fraction, occupied_overlap, ok, reason, disagree, cell_m, occ_agree
+            acceptance,
+            wall_agreement,
+            overlap,
+            fraction,
+            occupied_overlap,
+            ok,
+            reason,
+            disagree,
+            cell_m,
+            occ_agree,
+            None,
+            deep if disagree else None,
         )
 
     if overlap < MIN_OVERLAP_CELLS or fraction < MIN_OVERLAP_FRACTION:
