@@ -4,9 +4,15 @@ After warping one map onto the other (into the finer of the two frames, with
 nearest-neighbour sampling), only cells *both* maps know are compared:
 
 * agreement: both free; or occupied in one map with an occupied cell of the
-  other within ``TOLERANCE`` px (walls a pixel or two apart still agree);
+  other within the tolerance (walls a pixel or two apart still agree);
 * disagreement: occupied in one map where the other is free with no occupied
-  cell within ``TOLERANCE`` px.
+  cell within the tolerance.
+
+The tolerance is :data:`TOLERANCE` px of the finer frame for maps of one resolution and
+grows by half of each coarse cell beyond a fine one (:func:`tolerance_px`): a wall of the
+coarser map is only known to within half its cell, which at 4.5x is over 2 fine px, so a
+fixed tolerance counts the true pose's walls, off by a fraction of a coarse cell, as
+contradictions.
 
 The acceptance index (Carpin, *Fast and accurate map merging for multi-robot
 systems*, 2008) is ``agree / (agree + disagree)``. Free space dominates it, so
@@ -46,6 +52,7 @@ __all__ = [
     "MIN_OVERLAP_FRACTION",
     "MIN_WALL_AGREEMENT",
     "Verification",
+    "tolerance_px",
     "verify_pair",
 ]
 
@@ -59,11 +66,12 @@ MIN_OCCUPIED_OVERLAP = 40
 MIN_ACCEPTANCE = 0.95
 #: Minimum agreement over occupied cells only.
 MIN_WALL_AGREEMENT = 0.8
-#: Walls this many px apart (finer frame) still agree.
+#: Walls this many px apart (finer frame) still agree, for maps of one resolution; see
+#: :func:`tolerance_px` for maps of two.
 TOLERANCE = 2
 #: A contradicting wall this many px (finer frame) from the other map's walls, and more than
-#: ``TOLERANCE`` inside its free area, is a deep contradiction (twice the tolerance: beyond
-#: any misregistration the tolerance allows for).
+#: the tolerance inside its free area, is a deep contradiction (twice the tolerance: beyond
+#: any misregistration the tolerance allows for); it grows with the tolerance.
 DEEP_PX = 2 * TOLERANCE
 #: The overlap is compared in strips of this many rows (bounded memory on large maps).
 STRIP_ROWS = 512
@@ -112,6 +120,18 @@ class Verification:
         return self.acceptance is not None and self.acceptance >= MIN_ACCEPTANCE
 
 
+def tolerance_px(scale: float) -> int:
+    """Walls this many px apart still agree when the coarser map's cells are ``scale`` (>= 1)
+    of the finer frame's: :data:`TOLERANCE` plus half of each coarse cell beyond a fine one.
+
+    A wall of the coarser map is only known to within half its cell, ``scale / 2`` fine px
+    (at one resolution the tolerance already allows for both maps' half cells), and a pose
+    off by a fraction of a coarse cell is off by ``scale`` times that in the finer frame.
+    """
+    return TOLERANCE + max(0, math.floor((scale - 1.0) / 2.0 + 0.5))  # rounded: a scale fitted
+    # a hair above 1 keeps the tolerance of one resolution
+
+
 def _warp_into(moving: GridMap, m: np.ndarray, fixed: GridMap) -> tuple[np.ndarray, np.ndarray, int, int]:
     """Warp ``moving`` into ``fixed``'s frame, cropped to the overlap window.
 
@@ -157,23 +177,25 @@ def _reaching(bad: np.ndarray, seeds: np.ndarray, rows: slice) -> int:
     return int(np.count_nonzero(reached[labels[rows]]))
 
 
-def _strip(fixed: np.ndarray, moving: np.ndarray, top: int, margin: int) -> tuple[slice, list[np.ndarray]]:
+def _strip(
+    fixed: np.ndarray, moving: np.ndarray, top: int, margin: int, tol: int
+) -> tuple[slice, list[np.ndarray]]:
     """Rows top..top+STRIP_ROWS read with ``margin`` rows either side (so that dilations see
     across the strip's edges): the strip's rows within them, and occupied, free and near-wall
-    (within the tolerance) masks of the fixed (1) and moving (2) maps."""
+    (within ``tol`` px) masks of the fixed (1) and moving (2) maps."""
     lo, hi = max(0, top - margin), min(fixed.shape[0], top + STRIP_ROWS + margin)
     occ1, free1 = _classes(fixed[lo:hi])
     occ2, free2 = _classes(moving[lo:hi])
-    k = np.ones((2 * TOLERANCE + 1, 2 * TOLERANCE + 1), np.uint8)
+    k = np.ones((2 * tol + 1, 2 * tol + 1), np.uint8)
     near1 = cv2.dilate(occ1.view(np.uint8), k).view(bool)
     near2 = cv2.dilate(occ2.view(np.uint8), k).view(bool)
     rows = slice(top - lo, top - lo + min(STRIP_ROWS, fixed.shape[0] - top))
     return rows, [occ1, free1, near1, occ2, free2, near2]
 
 
-def _strip_counts(fixed: np.ndarray, moving: np.ndarray, top: int) -> np.ndarray:
+def _strip_counts(fixed: np.ndarray, moving: np.ndarray, top: int, tol: int) -> np.ndarray:
     """(overlap, free agree, occupied agree, disagree, occupied overlap) over rows top..top+STRIP_ROWS."""
-    rows, masks = _strip(fixed, moving, top, TOLERANCE)
+    rows, masks = _strip(fixed, moving, top, tol, tol)
     occ1, free1, near1, occ2, free2, near2 = (x[rows] for x in masks)
     both = (occ1 | free1) & (occ2 | free2)
     return np.array(
@@ -188,11 +210,12 @@ def _strip_counts(fixed: np.ndarray, moving: np.ndarray, top: int) -> np.ndarray
     )
 
 
-def _strip_deep(fixed: np.ndarray, moving: np.ndarray, top: int) -> int:
+def _strip_deep(fixed: np.ndarray, moving: np.ndarray, top: int, tol: int) -> int:
     """Deep contradictions (module docstring) over rows top..top+STRIP_ROWS."""
-    rows, (occ1, free1, near1, occ2, free2, near2) = _strip(fixed, moving, top, DEEP_PX)
-    k = np.ones((2 * TOLERANCE + 1, 2 * TOLERANCE + 1), np.uint8)
-    kd = np.ones((2 * DEEP_PX + 1, 2 * DEEP_PX + 1), np.uint8)
+    deep_px = DEEP_PX * tol // TOLERANCE
+    rows, (occ1, free1, near1, occ2, free2, near2) = _strip(fixed, moving, top, deep_px, tol)
+    k = np.ones((2 * tol + 1, 2 * tol + 1), np.uint8)
+    kd = np.ones((2 * deep_px + 1, 2 * deep_px + 1), np.uint8)
     deep = 0
     for occ, other_occ, other_free, other_near in ((occ1, occ2, free2, near2), (occ2, occ1, free1, near1)):
         bad = occ & other_free & ~other_near
@@ -216,15 +239,16 @@ def verify_pair(a: GridMap, b: GridMap, transform: np.ndarray) -> Verification:
         fixed_crop, warped, _, _ = _warp_into(a, invert(m), b)
         known_fixed, known_moving = b.known_cells(), a.known_cells() / (scale * scale)
         cell_m = b.resolution
+    tol = tolerance_px(max(scale, 1.0 / scale))
     if fixed_crop.size == 0:
         return Verification(None, None, 0, 0.0, 0, False, "the transform leaves no overlap")
     counts = np.zeros(5, np.int64)
     for top in range(0, fixed_crop.shape[0], STRIP_ROWS):
-        counts += _strip_counts(fixed_crop, warped, top)
+        counts += _strip_counts(fixed_crop, warped, top, tol)
     overlap, free_agree, occ_agree, disagree, occupied_overlap = (int(c) for c in counts)
 
     def deep() -> int:  # counted only when asked for: only the rival check weighs it
-        return sum(_strip_deep(fixed_crop, warped, top) for top in range(0, fixed_crop.shape[0], STRIP_ROWS))
+        return sum(_strip_deep(fixed_crop, warped, top, tol) for top in range(0, fixed_crop.shape[0], STRIP_ROWS))
 
     smaller = max(1.0, min(known_fixed, known_moving))
     fraction = overlap / smaller
