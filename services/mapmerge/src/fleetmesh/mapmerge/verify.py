@@ -177,9 +177,7 @@ def _reaching(bad: np.ndarray, seeds: np.ndarray, rows: slice) -> int:
     return int(np.count_nonzero(reached[labels[rows]]))
 
 
-def _strip(
-    fixed: np.ndarray, moving: np.ndarray, top: int, margin: int, tol: int
-) -> tuple[slice, list[np.ndarray]]:
+def _strip(fixed: np.ndarray, moving: np.ndarray, top: int, margin: int, tol: int) -> tuple[slice, list[np.ndarray]]:
     """Rows top..top+STRIP_ROWS read with ``margin`` rows either side (so that dilations see
     across the strip's edges): the strip's rows within them, and occupied, free and near-wall
     (within ``tol`` px) masks of the fixed (1) and moving (2) maps."""

@@ -1,0 +1,67 @@
+"""Verification of maps of two resolutions: a wall of the coarser map is only known to within
+half its cell, so the wall tolerance grows with the scale ratio (verify.tolerance_px)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from fleetmesh.mapmerge import GridMap, estimate_pair
+from fleetmesh.mapmerge.evaluate import build_case, full_sweeps, synthetic_sources, transform_error
+from fleetmesh.mapmerge.generate import LidarConfig
+from fleetmesh.mapmerge.refine import occupied_points
+from fleetmesh.mapmerge.verify import TOLERANCE, tolerance_px, verify_pair
+
+#: Fine px per coarse cell below.
+K = 5
+
+
+def fine_rooms() -> np.ndarray:
+    """A 1 px walled floor with inner walls on the first and last px of K-px blocks: the coarse
+    cells that hold them reach K - 1 px beyond them, their centres K // 2 px off."""
+    cells = np.zeros((200, 200), np.int8)
+    cells[[0, -1], :] = 100
+    cells[:, [0, -1]] = 100
+    for i in (50, 104, 150):  # 50 and 150 open blocks, 104 closes one
+        cells[i, 20:180] = 100
+        cells[20:180, i] = 100
+    return cells
+
+
+def coarsened(cells: np.ndarray, k: int) -> np.ndarray:
+    """``cells`` on a k times coarser grid: a coarse cell is occupied if any of its fine ones is."""
+    h, w = cells.shape
+    blocks = cells.reshape(h // k, k, w // k, k)
+    return np.where((blocks == 100).any(axis=(1, 3)), 100, 0).astype(np.int8)
+
+
+def test_the_tolerance_grows_by_half_of_each_coarse_cell_and_stays_at_one_resolution() -> None:
+    assert tolerance_px(1.0) == tolerance_px(1.02) == TOLERANCE  # a fitted scale a hair off 1
+    assert tolerance_px(2.0) == TOLERANCE + 1
+    assert tolerance_px(4.5) == tolerance_px(5.0) == TOLERANCE + 2
+
+
+def test_a_coarse_maps_wall_within_half_a_coarse_cell_is_no_contradiction() -> None:
+    a = GridMap(fine_rooms(), 0.05)
+    b = GridMap(coarsened(fine_rooms(), K), 0.05 * K)
+    truth = np.array([[K, 0.0, (K - 1) / 2], [0.0, K, (K - 1) / 2]])  # b px centres -> a px centres
+    inverse = np.linalg.inv(np.vstack([truth, [0.0, 0.0, 1.0]]))[:2]
+    for v in (verify_pair(a, b, truth), verify_pair(b, a, inverse)):  # either map the coarse one
+        assert v.contradictions == 0 and v.ok, v
+    # a wall well beyond the tolerance still contradicts: the fine map's walls moved 2 coarse cells
+    off = truth + np.array([[0.0, 0.0, 2 * K], [0.0, 0.0, 0.0]])
+    assert verify_pair(a, b, off).contradictions > 0
+
+
+def test_the_hotel_crop_enlarged_4_5x_is_refused_not_merged_wrong() -> None:
+    # crop b of the generated hotel is one row of identical rooms: a pose a room over fits its
+    # walls as well as the truth. The true pose, fitted a fraction of a coarse cell off, was
+    # counted hundreds of contradicting cells at the fine frame's fixed tolerance, so the
+    # rival a room over won and was accepted 142 px off
+    sweep = next(s for s in full_sweeps() if s.name == "crop-scale")
+    src = next(s for s in synthetic_sources(0, buildings=1) if s.name == "hotel_0")
+    case = build_case(src, sweep, sweep.values.index(4.5), 0, LidarConfig())
+    est = estimate_pair(case.a, case.b, detector="akaze", scale="free", threads=1)
+    if est.accepted:
+        mean_err, max_err = transform_error(est.transform, case.truth, occupied_points(case.b))
+        assert mean_err < 3.0 and max_err < 8.0, (mean_err, max_err, est.reason)
+    assert not est.accepted, est.reason
