@@ -12,18 +12,17 @@ from fleetmesh.mapmerge.refine import occupied_points
 from fleetmesh.mapmerge.verify import TOLERANCE, tolerance_px, verify_pair
 
 #: Fine px per coarse cell below.
-K = 5
+K = 7
 
 
 def fine_rooms() -> np.ndarray:
-    """A 1 px walled floor with inner walls on the first and last px of K-px blocks: the coarse
-    cells that hold them reach K - 1 px beyond them, their centres K // 2 px off."""
-    cells = np.zeros((200, 200), np.int8)
-    cells[[0, -1], :] = 100
-    cells[:, [0, -1]] = 100
-    for i in (50, 104, 150):  # 50 and 150 open blocks, 104 closes one
-        cells[i, 20:180] = 100
-        cells[20:180, i] = 100
+    """A floor of 1 px walls, each in the middle of a K-px block: the coarse cells that hold
+    them reach K // 2 px (half a coarse cell) beyond them on either side."""
+    side = 28 * K
+    cells = np.zeros((side, side), np.int8)
+    for i in (K // 2, 52, 108, 150, side - 1 - K // 2):  # each i % K == K // 2
+        cells[i, K // 2 : side - K // 2] = 100
+        cells[K // 2 : side - K // 2, i] = 100
     return cells
 
 
@@ -34,10 +33,10 @@ def coarsened(cells: np.ndarray, k: int) -> np.ndarray:
     return np.where((blocks == 100).any(axis=(1, 3)), 100, 0).astype(np.int8)
 
 
-def test_the_tolerance_grows_by_half_of_each_coarse_cell_and_stays_at_one_resolution() -> None:
-    assert tolerance_px(1.0) == tolerance_px(1.02) == TOLERANCE  # a fitted scale a hair off 1
-    assert tolerance_px(2.0) == TOLERANCE + 1
-    assert tolerance_px(4.5) == tolerance_px(5.0) == TOLERANCE + 2
+def test_the_tolerance_is_at_least_half_a_coarse_cell() -> None:
+    assert tolerance_px(1.0) == tolerance_px(2.0) == tolerance_px(4.02) == TOLERANCE
+    assert tolerance_px(4.5) == tolerance_px(5.0) == 3
+    assert tolerance_px(K) == 4
 
 
 def test_a_coarse_maps_wall_within_half_a_coarse_cell_is_no_contradiction() -> None:

@@ -21,9 +21,8 @@ import numpy as np
 
 from fleetmesh.mapmerge.ambiguity import correlation, layers, spectrum
 from fleetmesh.mapmerge.grid import GridMap, coarsened
-from fleetmesh.mapmerge.match import compose, invert, similarity_params
+from fleetmesh.mapmerge.match import compose, invert
 from fleetmesh.mapmerge.refine import ChamferField, refine_transform, wall_support
-from fleetmesh.mapmerge.scales import SPREAD
 from fleetmesh.mapmerge.verify import Verification, verify_pair
 
 __all__ = ["MAX_POSES", "ROTATION_STEP_DEG", "SEARCH_SIDE", "correlative_hypotheses", "searched_candidates"]
@@ -152,10 +151,6 @@ def searched_candidates(
                 start_tolerance=2.0 * f + 4.0,
                 observed_only=False,
             )
-            if abs(math.log(similarity_params(m)[3] / scale)) > math.log(SPREAD):
-                # a free scale refined out of the candidates' bracket has diverged (b shrunk
-                # onto a few of a's cells, where the coarse cells' tolerance covers anything)
-                continue
             v = verify_pair(a, b, m)
             strong = (
                 v.ok

@@ -56,7 +56,8 @@ __all__ = [
     "verify_pair",
 ]
 
-#: Cells (in the finer frame) both maps must know.
+#: Cells (in the finer frame) both maps must know; as many of the coarser map's own cells too
+#: (a map shrunk onto a handful of the other's cells shows nothing, whatever the tolerance).
 MIN_OVERLAP_CELLS = 400
 #: ... and that as a fraction of the smaller map's known area.
 MIN_OVERLAP_FRACTION = 0.03
@@ -122,14 +123,13 @@ class Verification:
 
 def tolerance_px(scale: float) -> int:
     """Walls this many px apart still agree when the coarser map's cells are ``scale`` (>= 1)
-    of the finer frame's: :data:`TOLERANCE` plus half of each coarse cell beyond a fine one.
+    of the finer frame's: :data:`TOLERANCE`, and at least half a coarse cell.
 
-    A wall of the coarser map is only known to within half its cell, ``scale / 2`` fine px
-    (at one resolution the tolerance already allows for both maps' half cells), and a pose
-    off by a fraction of a coarse cell is off by ``scale`` times that in the finer frame.
+    A wall of the coarser map is only known to within half its cell, ``scale / 2`` fine px,
+    and a pose fitted to it is off by a fraction of a coarse cell, ``scale`` times that in the
+    finer frame; the fixed tolerance covers that up to 4x.
     """
-    return TOLERANCE + max(0, math.floor((scale - 1.0) / 2.0 + 0.5))  # rounded: a scale fitted
-    # a hair above 1 keeps the tolerance of one resolution
+    return max(TOLERANCE, math.ceil(scale / 2.0 - 0.05))  # a scale fitted a hair above 4: still 2
 
 
 def _warp_into(moving: GridMap, m: np.ndarray, fixed: GridMap) -> tuple[np.ndarray, np.ndarray, int, int]:
@@ -237,7 +237,8 @@ def verify_pair(a: GridMap, b: GridMap, transform: np.ndarray) -> Verification:
         fixed_crop, warped, _, _ = _warp_into(a, invert(m), b)
         known_fixed, known_moving = b.known_cells(), a.known_cells() / (scale * scale)
         cell_m = b.resolution
-    tol = tolerance_px(max(scale, 1.0 / scale))
+    ratio = max(scale, 1.0 / scale)
+    tol = tolerance_px(ratio)
     if fixed_crop.size == 0:
         return Verification(None, None, 0, 0.0, 0, False, "the transform leaves no overlap")
     counts = np.zeros(5, np.int64)
@@ -271,7 +272,7 @@ def verify_pair(a: GridMap, b: GridMap, transform: np.ndarray) -> Verification:
             deep if disagree else None,
         )
 
-    if overlap < MIN_OVERLAP_CELLS or fraction < MIN_OVERLAP_FRACTION:
+    if min(overlap, overlap / ratio**2) < MIN_OVERLAP_CELLS or fraction < MIN_OVERLAP_FRACTION:
         return result(False, f"overlap too small ({overlap} cells, {fraction:.1%} of the smaller map)")
     if occupied_overlap < MIN_OCCUPIED_OVERLAP:
         return result(False, f"too little structure in the overlap ({occupied_overlap} occupied cells)")
