@@ -1,5 +1,5 @@
 """Verification of maps of two resolutions: a wall of the coarser map is only known to within
-half its cell, so the wall tolerance grows with the scale ratio (verify.tolerance_px)."""
+half its cell, so the wall tolerance is at least that (verify.tolerance_px)."""
 
 from __future__ import annotations
 
@@ -64,3 +64,12 @@ def test_the_hotel_crop_enlarged_4_5x_is_refused_not_merged_wrong() -> None:
         mean_err, max_err = transform_error(est.transform, case.truth, occupied_points(case.b))
         assert mean_err < 3.0 and max_err < 8.0, (mean_err, max_err, est.reason)
     assert not est.accepted, est.reason
+
+
+def test_a_map_shrunk_onto_a_few_cells_of_the_other_is_not_verified() -> None:
+    # a refinement that shrinks b 100 times lays it on 2 x 2 cells of a: seen from b's frame, a's
+    # cells are 100 px blocks whose half-cell tolerance would cover anything
+    a = GridMap(fine_rooms(), 0.05)
+    shrunk = np.array([[0.01, 0.0, 52.0], [0.0, 0.01, 52.0]])
+    v = verify_pair(a, a, shrunk)
+    assert not v.ok and v.reason.startswith("overlap too small"), v

@@ -8,11 +8,11 @@ nearest-neighbour sampling), only cells *both* maps know are compared:
 * disagreement: occupied in one map where the other is free with no occupied
   cell within the tolerance.
 
-The tolerance is :data:`TOLERANCE` px of the finer frame for maps of one resolution and
-grows by half of each coarse cell beyond a fine one (:func:`tolerance_px`): a wall of the
-coarser map is only known to within half its cell, which at 4.5x is over 2 fine px, so a
-fixed tolerance counts the true pose's walls, off by a fraction of a coarse cell, as
-contradictions.
+The tolerance is :data:`TOLERANCE` px of the finer frame, and at least half a cell of the
+coarser map (:func:`tolerance_px`): a wall of the coarser map is only known to within half
+its cell, which past 4x is over 2 fine px, so a fixed tolerance counts the true pose's walls,
+off by a fraction of a coarse cell, as contradictions. For the same reason the overlap must
+hold :data:`MIN_OVERLAP_CELLS` of the coarser map's own cells.
 
 The acceptance index (Carpin, *Fast and accurate map merging for multi-robot
 systems*, 2008) is ``agree / (agree + disagree)``. Free space dominates it, so
