@@ -385,11 +385,15 @@ async def test_the_watch_reloads_on_a_changed_include_and_reports_a_bad_edit_onc
         install_reload(gw)
         b_task = next(t for t in gw._tasks if t.get_name() == "connector b")
 
+        def robots(name: str) -> int:  # a connector being restarted by the reload has no context for a moment
+            context = gw.contexts.get(name)
+            return -1 if context is None else len(context.robots)
+
         def messages(start: str) -> list[str]:
             return [r.getMessage() for r in caplog.records if r.getMessage().startswith(start)]
 
         _replace(part, "{type: sim, name: a, fleet: fa, robots: 2, rate: 20}\n")
-        await wait_until(lambda: len(gw.contexts["a"].robots) == 2, message="the included change applied")
+        await wait_until(lambda: robots("a") == 2, message="the included change applied")
         assert len(messages("reloaded ")) == 1
         _replace(part, "{type: sim, name: a, fleet: fa, robots: -1}\n")
         await wait_until(lambda: messages("reload of "), message="the refusal")
@@ -397,9 +401,7 @@ async def test_the_watch_reloads_on_a_changed_include_and_reports_a_bad_edit_onc
         _replace(path, path.read_text().replace("robots: 1}", "robots: 3}"))  # fix b... with a still bad
         await wait_until(lambda: len(messages("reload of ")) == 2, message="the next change looked at")
         _replace(part, "{type: sim, name: a, fleet: fa, robots: 3, rate: 20}\n")
-        await wait_until(
-            lambda: len(gw.contexts["a"].robots) == 3 and len(gw.contexts["b"].robots) == 3, message="both applied"
-        )
+        await wait_until(lambda: robots("a") == 3 and robots("b") == 3, message="both applied")
         refusals = messages("reload of ")
         # one refusal per change looked at: the bad edit, then the main file's change (a still bad); never repeated
         assert len(refusals) == 2 and all("robots" in r for r in refusals)

@@ -7,11 +7,13 @@ that the walls contradict deeply is told apart, a best that is deeply contradict
 
 from __future__ import annotations
 
+import math
 from types import SimpleNamespace
 
 import numpy as np
+import pytest
 
-from fleetmesh.mapmerge import GridMap, estimate_pair
+from fleetmesh.mapmerge import GridMap, ambiguity, estimate_pair
 from fleetmesh.mapmerge.ambiguity import MIN_DEEP_M, refutes_deeply, told_apart_by_depth, twins
 from fleetmesh.mapmerge.evaluate import (
     build_case,
@@ -66,17 +68,20 @@ def test_depth_tells_apart_only_when_the_best_is_not_deeply_contradicted_itself(
     assert not refutes_deeply(v(10, 0, fraction=0.1), v(30, cells))
 
 
-def test_a_hotel_twin_that_free_space_separates_is_merged_correctly() -> None:
-    # an explored pair of a generated hotel (rows of equal rooms): a rival (the floor turned by a
-    # half turn) fits the walls within the 1 m contradiction bar, but lays walls deep in the other
-    # robot's observed free space; the true alignment lays none there, and the wider search finds
-    # no twin as clean
+def test_an_office_twin_that_free_space_separates_is_merged_correctly(monkeypatch: pytest.MonkeyPatch) -> None:
+    # an explored pair of a generated office (rows of equal rooms): a rival (a shift by a room) fits
+    # the walls within the 1 m contradiction bar, but lays walls deep in the other robot's observed
+    # free space; the true alignment lays none there, and the wider search finds no twin as clean
     sweep = next(s for s in full_sweeps() if s.name == "explored-random")
-    src = next(s for s in synthetic_sources(0, 0, 1) if s.building == "hotel")
-    case = build_case(src, sweep, 2, 0, LidarConfig())
+    src = next(s for s in synthetic_sources(0, 0, 1) if s.building == "office")
+    case = build_case(src, sweep, 3, 0, LidarConfig())
     est = estimate_pair(case.a, case.b, scale=sweep.scale_mode, threads=1)
     assert est.accepted, est.reason
     assert is_correct(*transform_error(est.transform, case.truth, eval_points(case.b))), est.reason
+    # it is the depth that tells them apart: weighed by contradictions alone they are twins
+    monkeypatch.setattr(ambiguity, "MIN_DEEP_M", math.inf)
+    without = estimate_pair(case.a, case.b, scale=sweep.scale_mode, threads=1)
+    assert not without.accepted and without.reason.startswith("ambiguous"), without.reason
 
 
 def test_an_exactly_point_symmetric_floor_stays_refused(synth: SimpleNamespace) -> None:
