@@ -261,9 +261,8 @@ class Bus:
         (recoverable by advanced subscribers).
         """
         data = message.data if isinstance(message, Encoded) else to_json(message)
-        try:  # hot path: a subscript (a try costs nothing until it fails) rather than a .get() call
-            pub = self._publishers[key]
-        except KeyError:
+        pub = self._publishers.get(key)
+        if pub is None:
             pub = self._publisher(key, encoding_for(message.kind if isinstance(message, Encoded) else type(message)))
         pub.put(data)
         return data

@@ -22,7 +22,7 @@ import orjson
 from pydantic import AwareDatetime, BaseModel
 
 from fleetmesh.schemas import Telemetry
-from fleetmesh.schemas.models import _double_sized, _finite_tree, utcnow
+from fleetmesh.schemas.models import _double_sized, _finite_tree
 
 __all__ = ["REFUSED", "DirectJson", "Encoded", "EncodedTelemetry", "to_json"]
 
@@ -292,14 +292,12 @@ class _Gen:
         return key
 
     def fill(self, factory: Callable[[], Any]) -> str:
-        """The expression of a default factory's value, inlined for the usual ones (a Python call per
-        message costs more than the check of a field)."""
+        """The expression of a default factory's value: a literal for an empty list or dict, a call
+        of the factory otherwise."""
         if factory is list:
             return "[]"
         if factory is dict:
             return "{}"
-        if factory is utcnow:
-            return f"{self.name('now', datetime.now)}({self.name('utc', UTC)})"
         return f"{self.name('f', factory)}()"
 
     def model(self, model: type[BaseModel], doc: str, out: str, pad: str) -> bool:

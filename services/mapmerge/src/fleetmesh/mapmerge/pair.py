@@ -197,9 +197,8 @@ def _twin(
     ``depth`` False, ambiguity.indistinguishable), or that refutes it (it outlived the swaps), or None."""
     for other in others:
         rv = other[1]
-        if depth and (twins(best, rv) or refutes_deeply(rv, best)):
-            return other
-        if (not depth and indistinguishable(best, rv)) or refutes(rv, best):
+        alike = (twins(best, rv) or refutes_deeply(rv, best)) if depth else indistinguishable(best, rv)
+        if alike or refutes(rv, best):
             return other
     return None
 
