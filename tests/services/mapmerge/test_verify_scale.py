@@ -4,6 +4,7 @@ half its cell, so the wall tolerance is at least that (verify.tolerance_px)."""
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from fleetmesh.mapmerge import GridMap, estimate_pair
 from fleetmesh.mapmerge.evaluate import build_case, full_sweeps, synthetic_sources, transform_error
@@ -73,3 +74,29 @@ def test_a_map_shrunk_onto_a_few_cells_of_the_other_is_not_verified() -> None:
     shrunk = np.array([[0.01, 0.0, 52.0], [0.0, 0.01, 52.0]])
     v = verify_pair(a, a, shrunk)
     assert not v.ok and v.reason.startswith("overlap too small"), v
+
+
+def walled_room(extra_wall: bool) -> np.ndarray:
+    """A 60x80 room with 2 px walls, free inside; ``extra_wall``: a 2 m wall (40 x 2 px at
+    0.05 m) across the middle of the room."""
+    cells = np.zeros((60, 80), np.int8)
+    cells[:2, :] = cells[-2:, :] = cells[:, :2] = cells[:, -2:] = 100
+    if extra_wall:
+        cells[29:31, 20:60] = 100
+    return cells
+
+
+@pytest.mark.parametrize("k", [1, 3, 5])
+def test_a_contradicted_wall_weighs_its_length_at_any_scale_ratio(k: int) -> None:
+    # b is the room with a 2 m wall a does not have, enlarged k times with its declared
+    # resolution unchanged (the crop-scale sweep, "free" mode): the wall is 2 m at every k. Counted
+    # in the finer frame's cells at b's declared resolution it read 2 k^2 m, so a rival one
+    # coarse cell off contradicted "metres" of wall and was told apart from the true pose
+    a = GridMap(walled_room(False), 0.05)
+    b = GridMap(np.kron(walled_room(True), np.ones((k, k), np.int8)), 0.05)
+    to_a = np.array([[1.0 / k, 0.0, (1.0 - k) / (2 * k)], [0.0, 1.0 / k, (1.0 - k) / (2 * k)]])
+    v = verify_pair(a, b, to_a)
+    assert v.contradictions > 0 and v.deep_contradictions > 0
+    assert v.wall_m(v.contradictions) == pytest.approx(2.0, rel=0.15)
+    assert v.wall_m(v.deep_contradictions) == pytest.approx(2.0, rel=0.15)
+    assert v.cell_m == pytest.approx(0.05 / k)

@@ -281,9 +281,9 @@ def find_rivals(
 
 
 def contradiction_gap_m(best: Verification, rival: Verification) -> float:
-    """How many metres more wall ``rival`` contradicts than ``best`` (cells of the finer frame,
-    halved: walls are about two cells thick)."""
-    return (rival.contradictions - best.contradictions) * best.cell_m / 2.0
+    """How many metres more wall ``rival`` contradicts than ``best``
+    (:meth:`~fleetmesh.mapmerge.verify.Verification.wall_m`)."""
+    return best.wall_m(rival.contradictions - best.contradictions)
 
 
 def dominated(best: Verification, rival: Verification) -> bool:
@@ -335,14 +335,13 @@ def indistinguishable(best: Verification, rival: Verification) -> bool:
 
 
 def deep_m(v: Verification) -> float:
-    """Metres of wall deep in the other map's observed free space (cells halved, as
-    :func:`contradiction_gap_m`)."""
-    return v.deep_contradictions * v.cell_m / 2.0
+    """Metres of wall deep in the other map's observed free space (as :func:`contradiction_gap_m`)."""
+    return v.wall_m(v.deep_contradictions)
 
 
 def deep_gap_m(best: Verification, rival: Verification) -> float:
     """How many metres more wall ``rival`` contradicts deeply than ``best``."""
-    return (rival.deep_contradictions - best.deep_contradictions) * best.cell_m / 2.0
+    return best.wall_m(rival.deep_contradictions - best.deep_contradictions)
 
 
 def told_apart_by_depth(best: Verification, rival: Verification) -> bool:

@@ -91,7 +91,8 @@ class Verification:
     reason: str
     #: cells where one map's wall meets the other's free space (no wall within the tolerance)
     contradictions: int = 0
-    #: metres per cell of the frame compared in (the finer map's)
+    #: metres per cell of the frame compared in (the finer map's, measured by map a's resolution:
+    #: in ``"free"`` mode b's declared resolution is not trusted)
     cell_m: float = 0.0
     #: wall cells of either map with a wall of the other within the tolerance
     support: int = 0
@@ -100,6 +101,8 @@ class Verification:
     deep: int | None = None
     #: counts them (None: there are none)
     count_deep: Callable[[], int] | None = field(default=None, repr=False, compare=False)
+    #: cells of the frame compared in per cell of the coarser map, along a side (>= 1)
+    ratio: float = 1.0
 
     @property
     def deep_contradictions(self) -> int:
@@ -109,11 +112,21 @@ class Verification:
             self.count_deep = None  # the maps it read are no longer held
         return self.deep
 
+    def wall_m(self, cells: float) -> float:
+        """Metres of wall that ``cells`` compared cells stand for: a wall is about two cells of
+        the coarser map thick (``2 * ratio`` cells of the frame compared in), and each of the
+        coarser map's cells is one observation, however many finer cells it covers.
+
+        Counted in the finer frame alone (``cells * cell_m / 2``), a coarse map's wall enlarged
+        ``ratio`` times would weigh ``ratio ** 2`` times more than the same wall at one resolution:
+        a rival a coarse cell off would read as metres of contradicted wall.
+        """
+        return cells * self.cell_m / (2.0 * self.ratio)
+
     @property
     def evidence_m(self) -> float:
-        """Net wall evidence, in metres: supported minus contradicted wall cells, halved (both
-        maps' cells are counted) and scaled by :attr:`cell_m`."""
-        return (self.support - self.contradictions) * self.cell_m / 2.0
+        """Net wall evidence, in metres: supported minus contradicted wall cells (:meth:`wall_m`)."""
+        return self.wall_m(self.support - self.contradictions)
 
     @property
     def acceptance_ok(self) -> bool:
@@ -236,7 +249,7 @@ def verify_pair(a: GridMap, b: GridMap, transform: np.ndarray) -> Verification:
     else:
         fixed_crop, warped, _, _ = _warp_into(a, invert(m), b)
         known_fixed, known_moving = b.known_cells(), a.known_cells() / (scale * scale)
-        cell_m = b.resolution
+        cell_m = a.resolution * scale  # b's cells by a's metric (b's own may be wrong: "free" mode)
     ratio = max(scale, 1.0 / scale)
     tol = tolerance_px(ratio)
     if fixed_crop.size == 0:
@@ -270,6 +283,7 @@ def verify_pair(a: GridMap, b: GridMap, transform: np.ndarray) -> Verification:
             occ_agree,
             None,
             deep if disagree else None,
+            ratio,
         )
 
     if min(overlap, overlap / ratio**2) < MIN_OVERLAP_CELLS or fraction < MIN_OVERLAP_FRACTION:
