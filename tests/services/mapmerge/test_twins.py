@@ -99,3 +99,19 @@ def test_an_exactly_point_symmetric_floor_stays_refused(synth: SimpleNamespace) 
     est = estimate_pair(GridMap(a, 0.05), GridMap(b, 0.05), threads=1)
     assert not est.accepted, est.reason
     assert est.reason.startswith("ambiguous"), est.reason
+
+
+@pytest.mark.parametrize("k", [3, 4])
+def test_the_point_symmetric_floor_enlarged_stays_refused(synth: SimpleNamespace, k: int) -> None:
+    # the floor above with b enlarged k times, its declared resolution unchanged ("free" mode):
+    # the enlarged copy holds no more evidence than b itself, so it stays refused. A rival a
+    # coarse cell off used to read as k^2 times the metres of contradicted wall it is
+    half = synth.world(3, size=(210, 420), shelves=True)
+    canvas = np.vstack([half, half[::-1, ::-1]])
+    h, w = canvas.shape
+    views = synth.free_viewpoints(canvas, (10, 10, int(w * 0.65), h - 10), 12, 5)
+    a = synth.explore(canvas, views)
+    b = np.kron(np.ascontiguousarray(a[::-1, ::-1]), np.ones((k, k), np.int8))
+    est = estimate_pair(GridMap(a, 0.05), GridMap(b, 0.05), scale="free", threads=1)
+    assert not est.accepted, est.reason
+    assert est.reason.startswith("ambiguous"), est.reason

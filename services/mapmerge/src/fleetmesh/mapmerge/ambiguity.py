@@ -83,6 +83,7 @@ __all__ = [
     "dominated",
     "find_rivals",
     "indistinguishable",
+    "polished",
     "refutes",
     "refutes_deeply",
     "told_apart_by_depth",
@@ -99,6 +100,11 @@ MAX_RIVALS = 8
 #: has to reach its local optimum well enough to be verified (walls agree within 2 px).
 RIVAL_POINTS = 1500
 RIVAL_STEPS = 10
+#: A rival that would be told apart is refined as finely as :mod:`~fleetmesh.mapmerge.accuracy`
+#: settles the accepted alignment (:func:`polished`), from close by.
+POLISH_START_TOLERANCE = 4.0
+POLISH_END_TOLERANCE = 1.0
+POLISH_STEPS = 30
 #: A rival is told apart only when it contradicts at least this many metres of wall more than the accepted one.
 MIN_CONTRADICTION_M = 1.0
 #: ... or this many metres more wall deep in the other map's free space (a deep contradiction
@@ -366,3 +372,39 @@ def refutes_deeply(rival: Verification, best: Verification) -> bool:
         and rival.overlap_fraction >= REFUTE_MIN_OVERLAP
         and told_apart_by_depth(rival, best)
     )
+
+
+def polished(
+    a: GridMap,
+    b: GridMap,
+    field_a: ChamferField,
+    points_b: np.ndarray,
+    rival: tuple[np.ndarray, Verification],
+    best: Verification,
+    *,
+    scale: float | None,
+) -> tuple[np.ndarray, Verification]:
+    """``rival`` judged at its own best fit: a rival that verifies but is told apart from
+    ``best`` (not :func:`twins`) as :func:`find_rivals` left it (a few steps on a sample of b's
+    walls) is refined on all of b's walls, finely (:data:`POLISH_STEPS` steps down to
+    :data:`POLISH_END_TOLERANCE` px), and verified again; the fit contradicting fewer walls is kept.
+
+    The accepted alignment was refined fully; a rival refined less stops a fraction of a pixel
+    off, and once the coarser map's walls are enlarged that is several px of the frame compared
+    in: contradictions of the rival's imprecision, not of the maps, that would tell it apart.
+    """
+    m, v = rival
+    if not v.ok or twins(best, v):
+        return rival
+    m2, _, _ = refine_transform(
+        field_a,
+        points_b,
+        m,
+        scale=scale,
+        start_tolerance=POLISH_START_TOLERANCE,
+        end_tolerance=POLISH_END_TOLERANCE,
+        iterations=POLISH_STEPS,
+        observed_only=False,
+    )
+    v2 = verify_pair(a, b, m2)
+    return (m2, v2) if v2.ok and v2.contradictions < v.contradictions else rival

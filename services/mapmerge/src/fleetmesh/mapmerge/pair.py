@@ -56,6 +56,7 @@ from fleetmesh.mapmerge.ambiguity import (
     deep_gap_m,
     find_rivals,
     indistinguishable,
+    polished,
     refutes,
     refutes_deeply,
     twins,
@@ -376,7 +377,11 @@ def estimate_from_features(
             skip=tuple(m for m, _ in others),
             fewest_contradictions=wide,
         )
-        return [(r.transform, r.verification) for r in found]
+        # each judged at its own best fit, as the best was refined (ambiguity.polished)
+        return [
+            polished(a, b, field_a, points_b, (r.transform, r.verification), best.verification, scale=scale_b)
+            for r in found
+        ]
 
     # depth is weighed only for a feature hypothesis: a pose the correlative search found by the
     # walls alone was picked among every twin of the floor by the same walls, and on a periodic or
