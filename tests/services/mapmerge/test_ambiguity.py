@@ -9,9 +9,11 @@ from types import SimpleNamespace
 
 import cv2
 import numpy as np
+import pytest
 
 from fleetmesh.mapmerge import GridMap, estimate_pair
 from fleetmesh.mapmerge.ambiguity import dominated, find_rivals, indistinguishable, refutes
+from fleetmesh.mapmerge.evaluate import transform_error
 from fleetmesh.mapmerge.features import Features
 from fleetmesh.mapmerge.match import apply, invert
 from fleetmesh.mapmerge.pair import estimate_from_features
@@ -96,6 +98,22 @@ def test_equal_rooms_are_resolved_when_the_overlap_holds_what_differs() -> None:
     assert abs(est.transform[0, 2] - 180.0) < 3.0 and abs(est.transform[1, 2]) < 3.0
     v = verify_pair(a, b, est.transform)
     assert v.ok and v.contradictions <= v.support * 0.05
+
+
+@pytest.mark.parametrize("k", [2, 3])
+def test_equal_rooms_with_a_stair_core_enlarged_are_still_resolved(k: int) -> None:
+    # the row of equal rooms above whose overlap holds a stair core, b enlarged k times
+    # with its declared resolution unchanged ("free" mode): weighed in the coarser map's cells,
+    # the walls that differ still tell the shifts by a room apart
+    floor = corridor(10, core_at=4)
+    a = GridMap(floor[:, :480].copy(), 0.05)
+    b = GridMap(np.kron(floor[:, 180:700], np.ones((k, k), np.int8)), 0.05)
+    est = estimate_pair(a, b, scale="free", threads=1)
+    assert est.accepted, est.reason
+    assert est.transform is not None
+    truth = np.array([[1.0 / k, 0.0, 180.0 + (1.0 - k) / (2 * k)], [0.0, 1.0 / k, (1.0 - k) / (2 * k)]])
+    mean_err, max_err = transform_error(est.transform, truth, occupied_points(b))
+    assert mean_err < 3.0 and max_err < 8.0, (mean_err, max_err, est.reason)
 
 
 def turned(cells: np.ndarray, deg: float) -> tuple[np.ndarray, np.ndarray]:
