@@ -35,6 +35,12 @@ small overlap holds few walls for a rival to contradict, and that is where every
 symmetric floors was found (overlap 5-12 %). Repeated rooms are resolved when the overlap holds
 walls that differ (a row's end, a door placed otherwise, a stair core).
 
+Both are weighed fairly: wall metres are counted in the coarser map's cells by map a's metric
+(:meth:`~fleetmesh.mapmerge.verify.Verification.wall_m`: enlarged k times, a coarse map's wall
+is the same evidence, not k^2 times more), and a rival that would be told apart is first
+:func:`polished`: refined on all of b's walls as finely as the accepted alignment, so that it is
+not told apart by the contradictions of its own imprecision.
+
 Contradictions are not all alike (:mod:`~fleetmesh.mapmerge.verify`): one a pixel beyond the
 tolerance or at the edge of what a robot observed is what the true alignment shows too, so the
 bar above is high. A wall landing *deep* in the other map's observed free space (a
