@@ -21,8 +21,9 @@ import numpy as np
 
 from fleetmesh.mapmerge.ambiguity import correlation, layers, spectrum
 from fleetmesh.mapmerge.grid import FREE_MAX, OCCUPIED_MIN, GridMap, coarsened
-from fleetmesh.mapmerge.match import compose, invert
+from fleetmesh.mapmerge.match import apply, compose, invert, similarity_params
 from fleetmesh.mapmerge.refine import ChamferField, refine_transform, wall_support
+from fleetmesh.mapmerge.scales import SPREAD
 from fleetmesh.mapmerge.verify import Verification, verify_pair
 
 __all__ = ["MAX_POSES", "ROTATION_STEP_DEG", "SEARCH_SIDE", "correlative_hypotheses", "searched_candidates"]
@@ -37,6 +38,13 @@ MAX_POSES = 6
 #: Two poses closer than this (coarse px, and twice the rotation step) are one peak.
 SUPPRESS_PX = 3
 
+
+#: Coarse-first rotation search: angles are first scored on a grid this many times coarser,
+#: and only the best :data:`COARSE_KEEP` of them (with their neighbours) at full resolution;
+#: maps whose longer side is under :data:`COARSE_MIN_SIDE` px are searched at every angle.
+COARSE_SHRINK = 2.0
+COARSE_KEEP = 12
+COARSE_MIN_SIDE = 2 * SEARCH_SIDE
 
 _PEAK_KERNEL = np.ones((2 * SUPPRESS_PX + 1,) * 2, np.uint8)
 #: uint8 cell value -> 1 where occupied / free (GridMap.occupied_mask / free_mask of the int8 cells).
@@ -73,35 +81,80 @@ def _rotation(deg: float, scale: float, centre: tuple[float, float], out_centre:
     )
 
 
-def correlative_hypotheses(a: GridMap, b: GridMap, scale: float) -> list[np.ndarray]:
-    """Up to :data:`MAX_POSES` b -> a pixel transforms at the b -> a pixel ``scale``, best
-    first (module docstring); empty when no pose scores above zero."""
-    f = max(1.0, max(a.width, a.height) / SEARCH_SIDE)  # a px per coarse px
-    ca, to_ca = coarsened(a, a.resolution * f)
-    kb = max(1.0, f / max(scale, 1e-6))
-    cb, to_cb = coarsened(b, b.resolution * kb)
-    s = scale * kb / f  # coarse b px -> coarse a px
-    side = math.ceil(math.hypot(cb.width, cb.height) * s) + 2
-    a_occ, a_near, a_free = layers(ca)
-    shape = (cv2.getOptimalDFTSize(ca.height + side + 2), cv2.getOptimalDFTSize(ca.width + side + 2))
-    # walls of b meet a's near-walls (+) or a's free space (-): one spectrum for both
-    sa_walls, sa_occ = spectrum(a_near - a_free, shape), spectrum(a_occ, shape)
-    centre = ((cb.width - 1) / 2.0, (cb.height - 1) / 2.0)
-    out_centre = ((side - 1) / 2.0, (side - 1) / 2.0)
-    peaks: list[tuple[float, float, int, int]] = []  # score, deg, y, x
-    pad = np.zeros(shape, np.float32)  # every turned b fills the same side x side corner of it
-    for deg in np.arange(0.0, 360.0, ROTATION_STEP_DEG):
-        turn = _rotation(float(deg), s, centre, out_centre)
+class _Scorer:
+    """The correlation score of b turned by any angle on a, at one coarse grid (a's longer side
+    :data:`SEARCH_SIDE` / ``shrink`` px) and one b -> a ``scale``; a's spectra are made once."""
+
+    def __init__(self, a: GridMap, b: GridMap, scale: float, shrink: float = 1.0) -> None:
+        f = max(1.0, max(a.width, a.height) * shrink / SEARCH_SIDE)  # a px per coarse px
+        ca, self.to_ca = coarsened(a, a.resolution * f)
+        kb = max(1.0, f / max(scale, 1e-6))
+        self.cb, self.to_cb = coarsened(b, b.resolution * kb)
+        self.s = scale * kb / f  # coarse b px -> coarse a px
+        self.side = math.ceil(math.hypot(self.cb.width, self.cb.height) * self.s) + 2
+        a_occ, a_near, a_free = layers(ca)
+        self.shape = (
+            cv2.getOptimalDFTSize(ca.height + self.side + 2),
+            cv2.getOptimalDFTSize(ca.width + self.side + 2),
+        )
+        # walls of b meet a's near-walls (+) or a's free space (-): one spectrum for both
+        self.sa_walls, self.sa_occ = spectrum(a_near - a_free, self.shape), spectrum(a_occ, self.shape)
+        self.centre = ((self.cb.width - 1) / 2.0, (self.cb.height - 1) / 2.0)
+        self.out_centre = ((self.side - 1) / 2.0, (self.side - 1) / 2.0)
+        self.pad = np.zeros(self.shape, np.float32)  # every turned b fills the same side x side corner
+
+    def turn(self, deg: float) -> np.ndarray:
+        """2x3: coarse b px -> b turned by ``deg`` in its side x side image."""
+        return _rotation(deg, self.s, self.centre, self.out_centre)
+
+    def score(self, deg: float) -> np.ndarray:
+        """Score of every (wrapped) shift of b turned by ``deg``."""
         warped = cv2.warpAffine(
-            cb.cells.view(np.uint8),
-            turn,
-            (side, side),
+            self.cb.cells.view(np.uint8),
+            self.turn(deg),
+            (self.side, self.side),
             flags=cv2.INTER_NEAREST,
             borderMode=cv2.BORDER_CONSTANT,
             borderValue=255,
         )
         b_occ, b_free = _moving_layers(warped)
-        score = correlation([(sa_walls, _dft_into(pad, b_occ), 1.0), (sa_occ, _dft_into(pad, b_free), -1.0)])
+        return correlation(
+            [(self.sa_walls, _dft_into(self.pad, b_occ), 1.0), (self.sa_occ, _dft_into(self.pad, b_free), -1.0)]
+        )
+
+    def pose(self, deg: float, y: int, x: int) -> np.ndarray:
+        """The b -> a px transform of the score's peak at (y, x) of angle ``deg``."""
+        ty = y if y < self.shape[0] - self.side else y - self.shape[0]
+        tx = x if x < self.shape[1] - self.side else x - self.shape[1]
+        shift = np.array([[1.0, 0.0, float(tx)], [0.0, 1.0, float(ty)]])
+        # b px -> coarse b px -> turned, shifted coarse a px -> a px
+        return compose(invert(self.to_ca), compose(shift, compose(self.turn(deg), self.to_cb)))
+
+
+def _angles_to_score(a: GridMap, b: GridMap, scale: float) -> list[float]:
+    """The angles the full-resolution search scores: every step when the maps are small, else
+    the :data:`COARSE_KEEP` angles scoring best on a grid :data:`COARSE_SHRINK` times coarser
+    and their neighbours (the true pose and its twins score high on both grids)."""
+    every = [float(d) for d in np.arange(0.0, 360.0, ROTATION_STEP_DEG)]
+    if max(a.width, a.height) < COARSE_MIN_SIDE:
+        return every
+    coarse = _Scorer(a, b, scale, COARSE_SHRINK)
+    best = np.array([float(coarse.score(d).max()) for d in every])
+    n = len(every)
+    keep: set[int] = set()
+    for i in np.argsort(-best, kind="stable")[:COARSE_KEEP]:
+        if best[i] > 0:
+            keep.update(((i - 1) % n, int(i), (i + 1) % n))
+    return [every[i] for i in sorted(keep)]
+
+
+def correlative_hypotheses(a: GridMap, b: GridMap, scale: float) -> list[np.ndarray]:
+    """Up to :data:`MAX_POSES` b -> a pixel transforms at the b -> a pixel ``scale``, best
+    first (module docstring); empty when no pose scores above zero."""
+    scorer = _Scorer(a, b, scale)
+    peaks: list[tuple[float, float, int, int]] = []  # score, deg, y, x
+    for deg in _angles_to_score(a, b, scale):
+        score = scorer.score(deg)
         # a few local maxima per rotation; the global suppression below picks among them
         local = cv2.compare(score, cv2.dilate(score, _PEAK_KERNEL), cv2.CMP_EQ)
         found = cv2.findNonZero(cv2.bitwise_and(local, (score > 0).view(np.uint8)))
@@ -109,7 +162,7 @@ def correlative_hypotheses(a: GridMap, b: GridMap, scale: float) -> list[np.ndar
             continue
         xs, ys = found[:, 0, 0], found[:, 0, 1]  # in np.nonzero's (row-major) order
         top = np.argsort(-score[ys, xs], kind="stable")[:MAX_POSES]
-        peaks += [(float(score[ys[i], xs[i]]), float(deg), int(ys[i]), int(xs[i])) for i in top]
+        peaks += [(float(score[ys[i], xs[i]]), deg, int(ys[i]), int(xs[i])) for i in top]
     peaks.sort(key=lambda p: -p[0])
     kept: list[tuple[float, float, int, int]] = []
     for p in peaks:
@@ -123,15 +176,7 @@ def correlative_hypotheses(a: GridMap, b: GridMap, scale: float) -> list[np.ndar
         ):
             continue
         kept.append(p)
-    out = []
-    for _, deg, y, x in kept:
-        ty = y if y < shape[0] - side else y - shape[0]
-        tx = x if x < shape[1] - side else x - shape[1]
-        shift = np.array([[1.0, 0.0, float(tx)], [0.0, 1.0, float(ty)]])
-        turn = _rotation(deg, s, centre, out_centre)
-        # b px -> coarse b px -> turned, shifted coarse a px -> a px
-        out.append(compose(invert(to_ca), compose(shift, compose(turn, to_cb))))
-    return out
+    return [scorer.pose(deg, y, x) for _, deg, y, x in kept]
 
 
 #: A pose found without feature support must pass these stricter thresholds (those of a weak
@@ -139,6 +184,15 @@ def correlative_hypotheses(a: GridMap, b: GridMap, scale: float) -> list[np.ndar
 SEARCH_MIN_ACCEPTANCE = 0.97
 SEARCH_MIN_WALL_AGREEMENT = 0.9
 SEARCH_MIN_OVERLAP_FRACTION = 0.25
+
+#: Points of b the test "this start is a pose already refined" compares by (a spread subsample).
+PROBE_POINTS = 256
+
+
+def _mean_shift(m1: np.ndarray, m2: np.ndarray, pts: np.ndarray) -> float:
+    """Mean distance (px of a) between where ``m1`` and ``m2`` put the points ``pts`` of b."""
+    return float(np.linalg.norm(apply(m1, pts) - apply(m2, pts), axis=1).mean())
+
 
 Found = tuple[np.ndarray, float, Verification, np.ndarray]
 _last: dict[tuple, tuple[list[Found], list[tuple[np.ndarray, Verification]]]] = {}
@@ -166,8 +220,15 @@ def searched_candidates(
     found: list[Found] = []
     rivals: list[tuple[np.ndarray, Verification]] = []
     f = max(1.0, max(a.width, a.height) / SEARCH_SIDE)
+    probe = points_b[:: max(1, len(points_b) // PROBE_POINTS)]
+    refined: list[np.ndarray] = []
     for scale in scales:
         for m0 in correlative_hypotheses(a, b, scale):
+            if any(_mean_shift(m0, m, probe) <= SUPPRESS_PX * f for m in refined):
+                # the start lies on an optimum a start at a neighbouring scale already reached
+                # (the peak again, as the suppression within one scale would have it): its
+                # refinement would end there too
+                continue
             m, rms, _ = refine_transform(
                 field_a,
                 points_b,
@@ -176,6 +237,11 @@ def searched_candidates(
                 start_tolerance=2.0 * f + 4.0,
                 observed_only=False,
             )
+            if not rigid and not 1.0 / SPREAD <= similarity_params(m)[3] / scale <= SPREAD:
+                # the refinement left the ladder (shrinking b onto a few walls fits them all):
+                # a failed start, not a pose that could verify or rival one
+                continue
+            refined.append(m)
             v = verify_pair(a, b, m)
             strong = (
                 v.ok
