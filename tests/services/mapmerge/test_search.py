@@ -1,16 +1,21 @@
-"""The correlative search's fast paths give exactly the values of the plain ones they replace."""
+"""The correlative search's fast paths give exactly the values of the plain ones they replace,
+and its coarse-first rotation search finds the poses (and the twins) the exhaustive one finds."""
 
 from __future__ import annotations
 
 import cv2
 import numpy as np
+import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
 from fleetmesh.mapmerge.ambiguity import correlation, layers, spectrum
+from fleetmesh.mapmerge import search
+from fleetmesh.mapmerge.generate import building, rotate_scale
 from fleetmesh.mapmerge.grid import GridMap
-from fleetmesh.mapmerge.search import _dft_into, _moving_layers, correlative_hypotheses
+from fleetmesh.mapmerge.match import apply, similarity_params
+from fleetmesh.mapmerge.search import _angles_to_score, _dft_into, _moving_layers, correlative_hypotheses
 
 #: every cell value a map holds: unknown, free, the grey band between, occupied
 CELL = st.sampled_from([-1, 0, 10, 25, 26, 50, 64, 65, 80, 100])
@@ -64,3 +69,63 @@ def test_the_search_still_finds_a_quarter_turned_room() -> None:
     pts = np.array([[0.0, 0.0], [119.0, 0.0], [0.0, 159.0], [119.0, 159.0]])
     errs = [np.abs(pts @ (m[:, :2] - truth[:, :2]).T + (m[:, 2] - truth[:, 2])).max() for m in poses]
     assert min(errs) < 8.0
+
+
+def _shift(m1: np.ndarray, m2: np.ndarray, pts: np.ndarray) -> float:
+    return float(np.linalg.norm(apply(m1, pts) - apply(m2, pts), axis=1).mean())
+
+
+def _office_pair(angle: float, scale: float = 1.0) -> tuple[GridMap, GridMap, np.ndarray, np.ndarray]:
+    """a: a generated office floor's left part; b: its right part turned and scaled; the true
+    b -> a px transform and b's wall points."""
+    floor = building("office", 4, (20.0, 30.0))
+    cells = floor.cells
+    w = cells.shape[1]
+    a = GridMap(cells[:, : 2 * w // 3].copy(), 0.05)
+    part = cells[:, w // 3 :].copy()
+    turned, fwd = rotate_scale(part, angle, scale)
+    b = GridMap(turned, 0.05)
+    # b px -> part px -> a px (part's x is a's x - w // 3)
+    inv = cv2.invertAffineTransform(fwd)
+    truth = inv + np.array([[0.0, 0.0, w // 3], [0.0, 0.0, 0.0]])
+    ys, xs = np.nonzero(b.cells >= 65)
+    return a, b, truth, np.column_stack([xs, ys]).astype(np.float64)[::7]
+
+
+@pytest.mark.parametrize(("angle", "scale"), [(37.0, 1.0), (150.0, 1.0), (250.0, 1.6)])
+def test_the_coarse_first_search_finds_the_pose_of_the_exhaustive_one(
+    monkeypatch: pytest.MonkeyPatch, angle: float, scale: float
+) -> None:
+    a, b, truth, pts = _office_pair(angle, scale)
+    s = 1.0 / scale  # b -> a px
+    assert max(a.width, a.height) >= search.COARSE_MIN_SIDE  # the coarse-first path is taken
+    assert len(_angles_to_score(a, b, s)) < 360.0 / search.ROTATION_STEP_DEG / 2
+    fast = correlative_hypotheses(a, b, s)
+    monkeypatch.setattr(search, "COARSE_MIN_SIDE", 10**9)  # every angle at full resolution
+    slow = correlative_hypotheses(a, b, s)
+    tol = 2.0 * max(a.width, a.height) / search.SEARCH_SIDE + 4.0  # the refinement's start tolerance
+    assert _shift(slow[0], truth, pts) < tol  # the exhaustive search finds the truth first
+    assert _shift(fast[0], slow[0], pts) < 1e-6  # and so does the coarse-first one, the very same pose
+    # every pose the exhaustive search ranks in its first half is proposed by the coarse-first one
+    for m in slow[: len(slow) // 2]:
+        assert min(_shift(m, f, pts) for f in fast) < 1e-6
+
+
+def test_the_coarse_first_search_still_proposes_the_twin_of_a_symmetric_floor() -> None:
+    # a point-symmetric corridor of equal rooms: the true half turn and the identity shift both
+    # fit every wall; the rival check can only refuse the pair if both are proposed
+    occ = np.zeros((260, 620), np.uint8)
+    cv2.rectangle(occ, (5, 5), (614, 254), 1, 3)
+    for y in (110, 150):
+        cv2.line(occ, (5, y), (614, y), 1, 3)
+    for k in range(9):
+        x = 10 + k * 75
+        cv2.line(occ, (x, 5), (x, 110), 1, 3)
+        cv2.line(occ, (x, 150), (x, 254), 1, 3)
+    floor = np.where(occ > 0, 100, 0).astype(np.int8)
+    a = GridMap(floor[:, 60:560].copy(), 0.05)
+    b = GridMap(np.ascontiguousarray(floor[:, 100:600][::-1, ::-1]), 0.05)
+    assert max(a.width, a.height) >= search.COARSE_MIN_SIDE
+    turns = {round(np.degrees(similarity_params(m)[2])) % 360 for m in correlative_hypotheses(a, b, 1.0)}
+    assert any(abs((t - 180 + 180) % 360 - 180) <= 8 for t in turns), turns  # the truth
+    assert any(abs((t + 180) % 360 - 180) <= 8 for t in turns), turns  # its twin
