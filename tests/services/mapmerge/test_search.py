@@ -10,12 +10,20 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
-from fleetmesh.mapmerge.ambiguity import correlation, layers, spectrum
 from fleetmesh.mapmerge import search
+from fleetmesh.mapmerge.ambiguity import correlation, layers, spectrum
 from fleetmesh.mapmerge.generate import building, rotate_scale
 from fleetmesh.mapmerge.grid import GridMap
 from fleetmesh.mapmerge.match import apply, similarity_params
-from fleetmesh.mapmerge.search import _angles_to_score, _dft_into, _moving_layers, correlative_hypotheses
+from fleetmesh.mapmerge.refine import chamfer_field, occupied_points
+from fleetmesh.mapmerge.scales import SPREAD, scale_candidates
+from fleetmesh.mapmerge.search import (
+    _angles_to_score,
+    _dft_into,
+    _moving_layers,
+    correlative_hypotheses,
+    searched_candidates,
+)
 
 #: every cell value a map holds: unknown, free, the grey band between, occupied
 CELL = st.sampled_from([-1, 0, 10, 25, 26, 50, 64, 65, 80, 100])
@@ -129,3 +137,19 @@ def test_the_coarse_first_search_still_proposes_the_twin_of_a_symmetric_floor() 
     turns = {round(np.degrees(similarity_params(m)[2])) % 360 for m in correlative_hypotheses(a, b, 1.0)}
     assert any(abs((t - 180 + 180) % 360 - 180) <= 8 for t in turns), turns  # the truth
     assert any(abs((t + 180) % 360 - 180) <= 8 for t in turns), turns  # its twin
+
+
+def test_the_searched_poses_at_candidate_scales_stay_on_the_ladder() -> None:
+    # a free-scale pair the features cannot align: the search's refinements that shrink b onto a
+    # few walls (they fit them all) are failed starts, neither a pose found nor a rival
+    a, b, truth, pts = _office_pair(120.0, 1.6)
+    scales = scale_candidates(1.0, 1.6)
+    found, rivals = searched_candidates(a, b, chamfer_field(a), occupied_points(b), scales, rigid=False)
+    assert found and min(_shift(m, truth, pts) for m, _, _, _ in found) < 3.0
+    lo, hi = min(scales) / SPREAD, max(scales) * SPREAD
+    for m, _ in rivals:
+        assert lo <= similarity_params(m)[3] <= hi
+    # one refinement per optimum: no two poses returned are the same
+    poses = [m for m, *_ in found] + [m for m, _ in rivals]
+    for i, m in enumerate(poses):
+        assert all(_shift(m, other, pts) > 0.5 for other in poses[:i])

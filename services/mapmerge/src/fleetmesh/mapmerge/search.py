@@ -9,6 +9,15 @@ minus walls seen through free space (Olson's correlative scan matching, one DFT 
 rotation). The best-scoring poses of different rotations and places are returned, best first;
 the caller refines and verifies them like feature hypotheses, and every other one that verifies
 takes part in the ambiguity check, so a symmetric floor is still refused.
+
+Coarse first: on maps of :data:`COARSE_MIN_SIDE` px or more, every rotation is first scored on a
+grid :data:`COARSE_SHRINK` times coarser (a quarter of the DFT work), and only the
+:data:`COARSE_KEEP` best rotations and their neighbours are scored at the search's resolution.
+The true pose and its twins (a half turn of a point-symmetric floor, a quarter turn of a square
+room) score high on both grids, so they stay among the poses the rival check sees. Of the poses,
+one refinement per optimum: a start that lies on a pose a neighbouring scale's start already
+reached is that peak again, and a refinement that leaves the scale ladder (b shrunk onto a few
+walls) is a failed start, neither verified nor a rival (a rival must verify to count).
 """
 
 from __future__ import annotations
@@ -185,6 +194,8 @@ SEARCH_MIN_ACCEPTANCE = 0.97
 SEARCH_MIN_WALL_AGREEMENT = 0.9
 SEARCH_MIN_OVERLAP_FRACTION = 0.25
 
+#: Two refinements ending this close (mean px of a over b's walls) reached one optimum.
+SAME_PX = 1.0
 #: Points of b the test "this start is a pose already refined" compares by (a spread subsample).
 PROBE_POINTS = 256
 
@@ -241,6 +252,8 @@ def searched_candidates(
                 # the refinement left the ladder (shrinking b onto a few walls fits them all):
                 # a failed start, not a pose that could verify or rival one
                 continue
+            if any(_mean_shift(m, r, probe) <= SAME_PX for r in refined):
+                continue  # another start's refinement ended here already: one optimum
             refined.append(m)
             v = verify_pair(a, b, m)
             strong = (
