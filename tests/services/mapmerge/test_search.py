@@ -107,7 +107,7 @@ def test_the_coarse_first_search_finds_the_pose_of_the_exhaustive_one(
     a, b, truth, pts = _office_pair(angle, scale)
     s = 1.0 / scale  # b -> a px
     assert max(a.width, a.height) >= search.COARSE_MIN_SIDE  # the coarse-first path is taken
-    assert len(_angles_to_score(a, b, s)) < 360.0 / search.ROTATION_STEP_DEG / 2
+    assert len(_angles_to_score(a, b, s)) < 360.0 / search.ROTATION_STEP_DEG  # not every angle at full resolution
     fast = correlative_hypotheses(a, b, s)
     monkeypatch.setattr(search, "COARSE_MIN_SIDE", 10**9)  # every angle at full resolution
     slow = correlative_hypotheses(a, b, s)

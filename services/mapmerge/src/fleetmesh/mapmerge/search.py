@@ -11,10 +11,15 @@ the caller refines and verifies them like feature hypotheses, and every other on
 takes part in the ambiguity check, so a symmetric floor is still refused.
 
 Coarse first: on maps of :data:`COARSE_MIN_SIDE` px or more, every rotation is first scored on a
-grid :data:`COARSE_SHRINK` times coarser (a quarter of the DFT work), and only the
-:data:`COARSE_KEEP` best rotations and their neighbours are scored at the search's resolution.
-The true pose and its twins (a half turn of a point-symmetric floor, a quarter turn of a square
-room) score high on both grids, so they stay among the poses the rival check sees. Of the poses,
+grid :data:`COARSE_SHRINK` times coarser (under half the DFT work), and only the
+:data:`COARSE_KEEP` best rotations and their neighbours are scored at the search's resolution,
+the best :data:`TURN_KEEP` also turned by quarter and half turns. The true pose and its twins (a
+half turn of a point-symmetric floor, a quarter turn of a square room, a shift by a room at the
+same angle) score high on both grids, and a twin the coarse grid ranks above the truth brings
+the truth's angle along, so they stay among the poses the rival check sees. (On a quarter of the
+evaluation's searched crops, 1 of 84 searches lost the exhaustive search's best pose and 22 of
+504 poses were missed, while the refined, verified outcome of every case stayed the same; a
+twice-coarser grid without the turns lost the best pose in 6 and missed 74 poses.) Of the poses,
 one refinement per optimum: a start that lies on a pose a neighbouring scale's start already
 reached is that peak again, and a refinement that leaves the scale ladder (b shrunk onto a few
 walls) is a failed start, neither verified nor a rival (a rival must verify to count).
@@ -51,9 +56,11 @@ SUPPRESS_PX = 3
 #: Coarse-first rotation search: angles are first scored on a grid this many times coarser,
 #: and only the best :data:`COARSE_KEEP` of them (with their neighbours) at full resolution;
 #: maps whose longer side is under :data:`COARSE_MIN_SIDE` px are searched at every angle.
-COARSE_SHRINK = 2.0
+COARSE_SHRINK = 1.5
 COARSE_KEEP = 12
 COARSE_MIN_SIDE = 2 * SEARCH_SIDE
+#: The best this many coarse angles are also scored turned by quarter and half turns.
+TURN_KEEP = 3
 
 _PEAK_KERNEL = np.ones((2 * SUPPRESS_PX + 1,) * 2, np.uint8)
 #: uint8 cell value -> 1 where occupied / free (GridMap.occupied_mask / free_mask of the int8 cells).
@@ -151,9 +158,15 @@ def _angles_to_score(a: GridMap, b: GridMap, scale: float) -> list[float]:
     best = np.array([float(coarse.score(d).max()) for d in every])
     n = len(every)
     keep: set[int] = set()
-    for i in np.argsort(-best, kind="stable")[:COARSE_KEEP]:
-        if best[i] > 0:
-            keep.update(((i - 1) % n, int(i), (i + 1) % n))
+    order = np.argsort(-best, kind="stable")
+    for rank, i in enumerate(order[:COARSE_KEEP]):
+        if best[i] <= 0:
+            break
+        # the best few also with their quarter and half turns: the twins the rival check needs
+        # (and the truth, when the coarse grid ranks its twin above it)
+        for turn in range(4) if rank < TURN_KEEP else (0,):
+            j = int(i) + round(turn * 90.0 / ROTATION_STEP_DEG)
+            keep.update(((j - 1) % n, j % n, (j + 1) % n))
     return [every[i] for i in sorted(keep)]
 
 
