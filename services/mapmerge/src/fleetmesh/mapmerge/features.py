@@ -51,6 +51,12 @@ UNKNOWN_MAX = 0.9
 FIELD_RANGE = 25.0
 #: AKAZE / KAZE response threshold of the dense fallback detection (the normal one is 0.0005).
 DENSE_THRESHOLD = 0.0001
+#: Octaves of KAZE's scale space (OpenCV's default is 4). Unlike AKAZE, KAZE does not downsample
+#: between octaves: every octave costs a full-resolution nonlinear diffusion, and the coarse ones
+#: find few keypoints on a structure image whose field spans only :data:`FIELD_RANGE` px. Two
+#: octaves keep 89 % of the keypoints at 40 % of the time (measured on 40 structure images of the
+#: explored evaluation); the merger's KAZE fallback won the same pairs (none lost, none wrong).
+KAZE_OCTAVES = 2
 #: Largest working scale (small maps may be detected upsampled).
 MAX_WORK_SCALE = 2.0
 
@@ -103,7 +109,7 @@ def _make_detector(name: str, max_keypoints: int, dense: bool = False) -> cv2.Fe
     if name == "akaze":
         return cv2.AKAZE_create(threshold=DENSE_THRESHOLD if dense else 0.0005)
     if name == "kaze":
-        return cv2.KAZE_create(threshold=DENSE_THRESHOLD if dense else 0.0005)
+        return cv2.KAZE_create(threshold=DENSE_THRESHOLD if dense else 0.0005, nOctaves=KAZE_OCTAVES)
     raise MergeConfigError(f"unknown detector {name!r}")  # pragma: no cover - checked before
 
 
