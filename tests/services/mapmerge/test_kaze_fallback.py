@@ -9,9 +9,8 @@ from pathlib import Path
 import cv2
 import pytest
 
-from fleetmesh.mapmerge import estimate_pair
+from fleetmesh.mapmerge import estimate_pair, features
 from fleetmesh.mapmerge import evaluate as ev
-from fleetmesh.mapmerge import features
 from fleetmesh.mapmerge import generate as g
 
 mm = importlib.import_module("fleetmesh.mapmerge.merge")  # the module, not the merge() the package exports
@@ -53,3 +52,14 @@ def test_a_pair_only_the_kaze_fallback_wins_is_still_merged(monkeypatch: pytest.
     monkeypatch.setattr(mm, "SECOND_DETECTOR", "akaze")
     without = estimate_pair(case.a, case.b, detector="akaze", threads=1)
     assert not without.accepted, without.reason
+
+
+def test_a_crop_scale_pair_the_kaze_attempt_reaches_is_still_merged() -> None:
+    # the evaluation's crop-scale pair of nav2_warehouse at 1.5x: its KAZE attempt on two octaves
+    # (not three) ends it as ambiguous, a merge lost; on three it is merged correctly
+    src = ev.real_sources(REAL_MAPS, ["nav2_warehouse"])[0]
+    sweep = next(s for s in ev.full_sweeps() if s.name == "crop-scale")
+    case = ev.build_case(src, sweep, sweep.values.index(1.5), 0, g.LidarConfig())
+    est = estimate_pair(case.a, case.b, detector="akaze", scale=sweep.scale_mode, threads=1)
+    assert est.accepted, est.reason
+    assert ev.is_correct(*ev.transform_error(est.transform, case.truth, ev.eval_points(case.b)))

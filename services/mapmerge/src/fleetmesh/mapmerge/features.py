@@ -52,11 +52,11 @@ FIELD_RANGE = 25.0
 #: AKAZE / KAZE response threshold of the dense fallback detection (the normal one is 0.0005).
 DENSE_THRESHOLD = 0.0001
 #: Octaves of KAZE's scale space (OpenCV's default is 4). Unlike AKAZE, KAZE does not downsample
-#: between octaves: every octave costs a full-resolution nonlinear diffusion, and the coarse ones
-#: find few keypoints on a structure image whose field spans only :data:`FIELD_RANGE` px. Two
-#: octaves keep 89 % of the keypoints at 40 % of the time (measured on 40 structure images of the
-#: explored evaluation); the merger's KAZE fallback won the same pairs (none lost, none wrong).
-KAZE_OCTAVES = 2
+#: between octaves: every octave costs a full-resolution nonlinear diffusion, and the coarsest finds
+#: few keypoints on a structure image whose field spans only :data:`FIELD_RANGE` px. Three octaves
+#: keep 96 % of the keypoints at 71 % of the time (40 structure images of the explored evaluation)
+#: and the merger's KAZE fallback wins the same pairs; two (89 % at 40 %) lost a crop-scale merge.
+KAZE_OCTAVES = 3
 #: Largest working scale (small maps may be detected upsampled).
 MAX_WORK_SCALE = 2.0
 
