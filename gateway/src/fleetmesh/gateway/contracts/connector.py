@@ -46,6 +46,7 @@ from fleetmesh.gateway.lang.normalize import StateNormalizer, TelemetryNormalize
 from fleetmesh.gateway.lang.onchange import ChangeFilter
 from fleetmesh.gateway.ratelimit import RateLimitedLog
 from fleetmesh.schemas import (
+    SCHEMA_VERSION,
     Command,
     CommandReply,
     CommandStatus,
@@ -124,6 +125,8 @@ class RobotHandle:
         cfg = context.config
         self._state_ids = {"robot_id": self.robot_id, "fleet": self.fleet}
         self._state_defaults = {k: v for k, v in (("vendor", cfg.vendor), ("model", cfg.model)) if v}
+        # the first fields of the state's JSON (STATE_HEAD, in order), which every mapped state starts with
+        self._state_head = {"schema_version": SCHEMA_VERSION, **self._state_ids, **self._state_defaults}
         self._changes = ChangeFilter(cfg.publish.heartbeat) if cfg.publish.on_change else None
 
     @property
@@ -246,7 +249,7 @@ class RobotHandle:
         self.counters.receive()
         variables = {**self.vars, **ctx} if ctx else self.vars
         try:
-            combined = self._combine(state, state.partial(doc, variables), replace) if state is not None else None
+            combined = self._map_state(state, doc, variables, replace) if state is not None else None
             messages = telemetry(doc, variables, robot_id=self.robot_id, fleet=self.fleet) if telemetry else []
         except MappingError as exc:
             self.reject(exc.reason, str(exc), counted=True)
@@ -272,6 +275,19 @@ class RobotHandle:
             return False
         self.publish_state(self._keep(combined))
         return True
+
+    def _map_state(
+        self, state: StateNormalizer, doc: Any, variables: Mapping[str, Any], replace: bool
+    ) -> tuple[Encoded[RobotState], dict[object, dict[str, Any]], dict[str, Any]]:
+        """:meth:`_combine` of ``state``'s fields of ``doc``; when they alone make the state (no other
+        source fed it), written by the normalizer from what its mapping tested (see StateNormalizer.encode)."""
+        parts = self._parts
+        if replace or not parts or (len(parts) == 1 and state in parts):
+            fields, data = state.encode(doc, variables, self._state_head)
+            if data is not None:
+                return Encoded(RobotState, data), {state: fields}, fields
+            return self._combine(state, fields, replace)
+        return self._combine(state, state.partial(doc, variables), replace)
 
     def _combine(
         self, source: object, fields: dict[str, Any], replace: bool

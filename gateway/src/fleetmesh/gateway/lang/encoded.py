@@ -13,7 +13,8 @@ import enum
 import math
 import types
 import typing
-from collections.abc import Callable
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
 from datetime import UTC, datetime
 from typing import Any, Generic, Literal, TypeVar
 
@@ -24,7 +25,7 @@ from pydantic import AwareDatetime, BaseModel
 from fleetmesh.schemas import Telemetry
 from fleetmesh.schemas.models import _double_sized, _finite_tree
 
-__all__ = ["REFUSED", "DirectJson", "Encoded", "EncodedTelemetry", "to_json"]
+__all__ = ["REFUSED", "DirectJson", "Encoded", "EncodedTelemetry", "Known", "KnownJson", "leaf_test", "to_json"]
 
 M = TypeVar("M", bound=BaseModel)
 
@@ -275,6 +276,91 @@ def _scalar_union(annotation: Any) -> set[str] | None:
     return None if "float" in kinds and "int" not in kinds else kinds
 
 
+def _float_checks(v: str, metadata: list[Any]) -> list[str] | None:
+    """The tests that a float ``v`` is finite and within the field's bounds; None for other constraints."""
+    checks = [f"{v} - {v} == 0.0"]  # false for a NaN or an infinity
+    for m in metadata:
+        if isinstance(m, annotated_types.Ge):
+            checks.append(f"{v} >= {float(m.ge)!r}")  # type: ignore[arg-type]
+        elif isinstance(m, annotated_types.Le):
+            checks.append(f"{v} <= {float(m.le)!r}")  # type: ignore[arg-type]
+        else:
+            return None
+    return checks
+
+
+def _free_test(v: str, t: str) -> str:
+    """The test of one value of a flat free-form object (``t``: an expression of its type)."""
+    return (
+        f"{t} is str or {t} is bool or ({t} is float and {v} - {v} == 0.0)"
+        f" or ({t} is int and {_INT_LOW} <= {v} <= {_INT_HIGH})"
+    )
+
+
+def _field_info(model: type[BaseModel], parts: Sequence[str]) -> tuple[Any, list[Any]] | None:
+    """The annotation and metadata of the field at dotted ``parts`` of ``model`` (through nested models);
+    ``(dict, [_finite_tree])`` stands for a key of a free-form object; None for no such field."""
+    for i, part in enumerate(parts):
+        info = model.model_fields.get(part)
+        if info is None:
+            return None
+        inner, _ = _strip_optional(info.annotation)
+        metadata = list(info.metadata)
+        if i == len(parts) - 1:
+            return inner, metadata
+        if isinstance(inner, type) and issubclass(inner, BaseModel) and not metadata:
+            model = inner
+        elif any(getattr(m, "func", None) is _finite_tree for m in metadata) and i == len(parts) - 2:
+            return dict, [_finite_tree]
+        else:
+            return None
+    return None
+
+
+def leaf_test(model: type[BaseModel], target: str, tag: str) -> tuple[str, dict[str, Any]] | None:
+    """The test that a value of ``model``'s field at dotted ``target`` is exactly what its JSON holds (no
+    conversion, not None), as a Python expression over ``{v}`` and the names it uses (suffixed ``tag``);
+    None for a field whose values this cannot test (a list, a nested object, a union, a constraint).
+
+    The one rule of :class:`DirectJson` for a single value, for a generated mapping to test its values as
+    it maps them (its :class:`Known` then tells the writer what needs no second look)."""
+    found = _field_info(model, target.split("."))
+    if found is None:
+        return None
+    annotation, metadata = found
+    if annotation is dict and metadata == [_finite_tree]:  # a key of `extra`
+        return _free_test("{v}", "type({v})"), {}
+    if annotation is float:
+        checks = _float_checks("{v}", metadata)
+        return None if checks is None else (" and ".join(["type({v}) is float", *checks]), {})
+    if annotation is int and [getattr(m, "func", None) for m in metadata] == [_double_sized]:
+        return f"type({{v}}) is int and {_INT_LOW} <= {{v}} <= {_INT_HIGH}", {}
+    if metadata:
+        return None
+    if annotation in (str, bool):
+        return f"type({{v}}) is {annotation.__name__}", {}
+    if annotation is AwareDatetime:
+        return f"type({{v}}) is dt{tag} and {{v}}.tzinfo is utc{tag}", {f"dt{tag}": datetime, f"utc{tag}": UTC}
+    if typing.get_origin(annotation) is Literal or (isinstance(annotation, type) and issubclass(annotation, enum.Enum)):
+        members = typing.get_args(annotation) if typing.get_origin(annotation) is Literal else [m.value for m in annotation]
+        allowed = frozenset(a for a in members if type(a) is str)
+        return f"type({{v}}) is str and {{v}} in lit{tag}", {f"lit{tag}": allowed}
+    return None
+
+
+@dataclass(frozen=True)
+class Known:
+    """What a generated mapping knows of one field of its output, for :class:`DirectJson` to write it.
+
+    ``proven``: the value (when present) is exactly what the JSON holds, tested as it was mapped;
+    ``always``: present in every output; ``fields``: a nested object's fields (the mapping's container).
+    """
+
+    proven: bool
+    always: bool
+    fields: Mapping[str, Known] | None = None
+
+
 class _Gen:
     """Writes one function that checks and fills a dict of a model's fields, the checks of plain fields
     inlined (a call per field costs more than the check): ``obj(doc)`` returns the dict to write, or _NO."""
@@ -310,48 +396,118 @@ class _Gen:
         emit(f"{pad}if not {doc}.keys() <= {names}:")
         emit(f"{pad}    return _NO")
         emit(f"{pad}{out} = {{}}")
-        for field, conv, default, factory in fields:
-            info = model.model_fields[field]
-            v = self.name("v")
-            slot = f"{out}[{field!r}]"
-            if default is _NO and factory is None:  # required: one lookup (a try costs nothing until it fails)
-                emit(f"{pad}try:")
-                emit(f"{pad}    {v} = {doc}[{field!r}]")
-                emit(f"{pad}except KeyError:")
-                emit(f"{pad}    return _NO")
-                inner = pad
-            else:
-                # `in` and a subscript, not .get(): a method call per field costs more than the checks
-                emit(f"{pad}if {field!r} not in {doc}:")
-                if factory is not None:
-                    emit(f"{pad}    {slot} = {self.fill(factory)}")
-                elif default is None:  # None is left out, given or not
-                    emit(f"{pad}    pass")
-                else:
-                    emit(f"{pad}    {slot} = {self.name('d', default)}")
-                emit(f"{pad}else:")
-                emit(f"{pad}    {v} = {doc}[{field!r}]")
-                inner = pad + "    "
-            first = len(self.lines)
-            if default is None:
-                emit(f"{inner}if {v} is None:")
-                emit(f"{inner}    pass")
-            if not self.value(
-                info.annotation,
-                list(info.metadata),
-                conv,
-                v,
-                slot,
-                inner,
-                default is None,
-                default is _NO and factory is None,
-            ):
-                return False
-            head = self.lines[first]  # the first branch opens the chain (no branch at all: refused when given)
-            self.lines[first] = (
-                f"{inner}if True:" if head == f"{inner}else:" else head.replace(f"{inner}elif ", f"{inner}if ", 1)
-            )
+        return all(self.field(model, f, doc, out, pad) for f in fields)
+
+    def field(self, model: type[BaseModel], field: _Field, doc: str, out: str, pad: str) -> bool:
+        """The check and copy of one field of ``doc`` to ``out`` (its default when it is absent)."""
+        name, conv, default, factory = field
+        info = model.model_fields[name]
+        emit = self.lines.append
+        v = self.name("v")
+        slot = f"{out}[{name!r}]"
+        if default is _NO and factory is None:  # required: one lookup (a try costs nothing until it fails)
+            emit(f"{pad}try:")
+            emit(f"{pad}    {v} = {doc}[{name!r}]")
+            emit(f"{pad}except KeyError:")
+            emit(f"{pad}    return _NO")
+            inner = pad
+        else:
+            # `in` and a subscript, not .get(): a method call per field costs more than the checks
+            emit(f"{pad}if {name!r} not in {doc}:")
+            emit(f"{pad}    {self.default(slot, default, factory)}")
+            emit(f"{pad}else:")
+            emit(f"{pad}    {v} = {doc}[{name!r}]")
+            inner = pad + "    "
+        first = len(self.lines)
+        if default is None:
+            emit(f"{inner}if {v} is None:")
+            emit(f"{inner}    pass")
+        if not self.value(
+            info.annotation,
+            list(info.metadata),
+            conv,
+            v,
+            slot,
+            inner,
+            default is None,
+            default is _NO and factory is None,
+        ):
+            return False
+        head = self.lines[first]  # the first branch opens the chain (no branch at all: refused when given)
+        self.lines[first] = (
+            f"{inner}if True:" if head == f"{inner}else:" else head.replace(f"{inner}elif ", f"{inner}if ", 1)
+        )
         return True
+
+    def default(self, slot: str, default: Any, factory: Callable[[], Any] | None) -> str:
+        """The statement for an absent field: its default written, nothing (None is left out), or refused."""
+        if factory is not None:
+            return f"{slot} = {self.fill(factory)}"
+        if default is None:
+            return "pass"
+        if default is _NO:  # required
+            return "return _NO"
+        return f"{slot} = {self.name('d', default)}"
+
+    def known(
+        self, model: type[BaseModel], doc: str, out: str, pad: str, shape: Mapping[str, Known], head: Sequence[str]
+    ) -> bool:
+        """Write ``doc``, a mapping's output of the shape ``shape``, as ``model``'s JSON: what the mapping
+        proved is copied, what it did not is checked as :meth:`model` checks it, what it does not map gets
+        its default. ``head``: the model's first fields, given by the caller (a dict ``head``, checked)."""
+        fields = _model_fields(model)
+        if fields is None or not shape.keys() <= {f for f, *_ in fields} or shape.keys() & set(head):
+            return False
+        emit = self.lines.append
+        emit(f"{pad}{out} = head.copy()" if head else f"{pad}{out} = {{}}")
+        for field in fields:
+            name, conv, default, factory = field
+            slot = f"{out}[{name!r}]"
+            k = shape.get(name)
+            if name in head:
+                continue
+            if k is None:
+                if (line := self.default(slot, default, factory)) != "pass":
+                    emit(f"{pad}{line}")
+                continue
+            sub, _ = _strip_optional(model.model_fields[name].annotation)
+            nested = isinstance(sub, type) and issubclass(sub, BaseModel) and not model.model_fields[name].metadata
+            rebuilt = k.fields is not None and nested and not self.shared(sub, k.fields)
+            copied = (
+                (k.fields is None and k.proven)  # the mapping's value, or its dict, is the JSON's
+                or (k.fields is not None and nested and not rebuilt)
+                or (k.fields is not None and conv is _free_form and all(c.proven and not c.fields for c in k.fields.values()))
+            )
+            if not copied and not rebuilt:
+                if not self.field(model, field, doc, out, pad):
+                    return False
+                continue
+            inner = pad
+            if not k.always:
+                emit(f"{pad}if {name!r} in {doc}:")
+                inner = pad + "    "
+            value = f"{doc}[{name!r}]"
+            if rebuilt:
+                assert k.fields is not None
+                v, value = self.name("v"), self.name("o")
+                emit(f"{inner}{v} = {doc}[{name!r}]")
+                if not self.known(sub, v, value, inner, k.fields, ()):
+                    return False
+            emit(f"{inner}{slot} = {value}")
+            if not k.always and (line := self.default(slot, default, factory)) != "pass":
+                emit(f"{pad}else:")
+                emit(f"{pad}    {line}")
+        return True
+
+    def shared(self, model: type[BaseModel], shape: Mapping[str, Known]) -> bool:
+        """Whether a mapping's dict of ``shape`` is already ``model``'s JSON object: proven values, in the
+        model's order, and no default to fill in (every field it may lack defaults to None)."""
+        fields = _model_fields(model)
+        if fields is None or not all(k.proven and k.fields is None for k in shape.values()):
+            return False
+        order = [name for name, *_ in fields if name in shape]
+        lacking = [(d, f) for name, _, d, f in fields if name not in shape or not shape[name].always]
+        return order == list(shape) and all(d is None and f is None for d, f in lacking)
 
     def value(
         self,
@@ -370,13 +526,7 @@ class _Gen:
         if nullable and none_handled is False:
             emit(f"{pad}elif {v} is None:")
             emit(f"{pad}    pass")
-        if inner is float and conv is not None:
-            checks = [f"{v} - {v} == 0.0"]  # false for a NaN or an infinity
-            for m in metadata:
-                if isinstance(m, annotated_types.Ge):
-                    checks.append(f"{v} >= {float(m.ge)!r}")  # type: ignore[arg-type]
-                elif isinstance(m, annotated_types.Le):
-                    checks.append(f"{v} <= {float(m.le)!r}")  # type: ignore[arg-type]
+        if inner is float and conv is not None and (checks := _float_checks(v, metadata)) is not None:
             bounds = " and ".join(checks[1:])
             emit(f"{pad}elif type({v}) is float and {' and '.join(checks)}:")
             emit(f"{pad}    {slot} = {v}")
@@ -432,10 +582,7 @@ class _Gen:
             emit(f"{pad}        {t} = type({x})")
             emit(f"{pad}        if type({key}) is not str:")
             emit(f"{pad}            return _NO")
-            emit(
-                f"{pad}        if {t} is str or {t} is bool or ({t} is float and {x} - {x} == 0.0)"
-                f" or ({t} is int and {_INT_LOW} <= {x} <= {_INT_HIGH}):"
-            )
+            emit(f"{pad}        if {_free_test(x, t)}:")
             emit(f"{pad}            continue")
             emit(f"{pad}        return _NO")
             emit(f"{pad}    {slot} = {v}")
@@ -460,10 +607,20 @@ def _generate_object(model: type[BaseModel]) -> Convert | None:
     gen.lines.append("def obj(doc):")
     if not gen.model(model, "doc", "out", "    "):
         return None
+    return _compiled(gen, model)
+
+
+def _compiled(gen: _Gen, model: type[BaseModel]) -> Any:
     gen.lines.append("    return out")
     exec(compile("\n".join(gen.lines) + "\n", f"<fleetmesh json {model.__name__}>", "exec"), gen.env)
-    fn: Convert = gen.env["obj"]
-    return fn
+    return gen.env["obj"]
+
+
+def _dumps(doc: Any) -> bytes | None:
+    try:
+        return orjson.dumps(doc, option=orjson.OPT_UTC_Z)
+    except orjson.JSONEncodeError:  # a lone surrogate: the model's way
+        return None
 
 
 def _compile_object(model: type[BaseModel]) -> Convert | None:
@@ -505,9 +662,32 @@ class DirectJson:
     def __call__(self, fields: dict[str, Any]) -> bytes | None:
         """The message's JSON (``fields``: a dict), or None when the model must decide."""
         doc = self._object(fields)
-        if doc is _NO:
-            return None
-        try:
-            return orjson.dumps(doc, option=orjson.OPT_UTC_Z)
-        except orjson.JSONEncodeError:  # a lone surrogate: the model's way
-            return None
+        return None if doc is _NO else _dumps(doc)
+
+
+class KnownJson:
+    """The JSON of a schema message from a generated mapping's output, whose shape it knows (:class:`Known`).
+
+    :class:`DirectJson`'s rule, generated for one mapping: the fields the mapping tested as it mapped
+    them are copied (a nested object of the mapping's, already in the model's order and complete, is
+    written as it is), the others checked as DirectJson checks them, the fields it does not map get
+    their defaults; no key is looked for that the mapping cannot yield. The same bytes as DirectJson's
+    (a test holds them equal), for an output whose tests all held.
+    """
+
+    def __init__(self, model: type[BaseModel], shape: Mapping[str, Known], head: Sequence[str] = ()):
+        """``head``: the names of the model's first fields, which the caller gives (checked) as a dict."""
+        gen = _Gen()
+        gen.lines.append("def obj(doc, head):")
+        if list(model.model_fields)[: len(head)] != list(head) or not gen.known(
+            model, "doc", "out", "    ", shape, head
+        ):
+            raise TypeError(f"{model.__name__}: this mapping's output cannot be written directly")
+        self._object = _compiled(gen, model)
+        self.source = "\n".join(gen.lines)
+
+    def __call__(self, fields: dict[str, Any], head: dict[str, Any]) -> bytes | None:
+        """The message's JSON (``fields``: the mapping's output, every test of it held; ``head``: the
+        first fields, in order), or None when the model must decide."""
+        doc = self._object(fields, head)
+        return None if doc is _NO else _dumps(doc)

@@ -95,6 +95,7 @@ from pydantic import (
 )
 from pydantic_core import CoreSchema, core_schema
 
+from fleetmesh.gateway.lang.encoded import Known, leaf_test
 from fleetmesh.gateway.units import UNITS, check_unit, from_si
 
 __all__ = [
@@ -107,6 +108,7 @@ __all__ = [
     "MappingSpec",
     "RegexTemplate",
     "Template",
+    "compile_checked",
     "compile_mapping",
     "compile_path",
     "merge_fields",
@@ -482,18 +484,80 @@ def _when_missing(env: dict[str, Any], i: int, spec: FieldSpec, slot: str, messa
     return f"        raise _E(msg{i})"
 
 
-def _generate(specs: dict[str, FieldSpec]) -> Callable[[Any, Mapping[str, Any]], dict[str, Any]]:
+class _Checks:
+    """The tests of one target field's values against the schema, for a mapping compiled with a target
+    model: each value a branch computes is tested (``ok`` turns false when one fails), the constants
+    (``const``, ``default``, ``map`` values) once, here. ``known``: what the output's writer may rely on."""
+
+    def __init__(self, env: dict[str, Any], i: int, target: str, spec: FieldSpec, model: type[BaseModel] | None):
+        found = leaf_test(model, target, str(i)) if model is not None and spec.each is None else None
+        self.test = None if found is None else found[0]
+        if found is not None:
+            env.update(found[1])
+            holds = eval(f"lambda x: {self.test.format(v='x')}", dict(env))  # noqa: S307 (our own expression)
+            constants = [spec.const] if "const" in spec.model_fields_set else []
+            constants += [spec.default] if "default" in spec.model_fields_set else []
+            constants += list(spec.map.values()) if spec.map is not None else []
+            if not all(holds(c) for c in constants):  # a constant the schema refuses: the writer checks it
+                self.test = None
+        always = spec.items is not None or "const" in spec.model_fields_set or not spec.optional
+        self.known = Known(proven=self.test is not None and spec.items is None, always=always)
+
+    def after(self, value: str, pad: str) -> list[str]:
+        """The lines testing ``value``, a computed value of this field (none without a target model, or
+        for a field whose values are all constants)."""
+        if self.test is None:
+            return []
+        return [f"{pad}if not ({self.test.format(v=value)}):", f"{pad}    ok = False"]
+
+
+def _shape(targets: list[tuple[tuple[str, ...], Known]]) -> dict[str, Known] | None:
+    """The nested shape of a mapping's output, from its targets (None when a target is also a container)."""
+    root: dict[str, Any] = {}
+    for parts, known in targets:
+        node = root
+        for part in parts[:-1]:
+            node = node.setdefault(part, {})
+            if not isinstance(node, dict):
+                return None
+        if parts[-1] in node:
+            return None
+        node[parts[-1]] = known
+
+    def build(node: dict[str, Any]) -> dict[str, Known]:
+        out = {}
+        for key, value in node.items():
+            if isinstance(value, dict):
+                fields = build(value)
+                out[key] = Known(proven=True, always=any(k.always for k in fields.values()), fields=fields)
+            else:
+                out[key] = value
+        return out
+
+    return build(root)
+
+
+def _generate(
+    specs: dict[str, FieldSpec], model: type[BaseModel] | None = None
+) -> tuple[Callable[[Any, Mapping[str, Any]], Any], dict[str, Known] | None]:
     """Generate one Python function for the whole mapping: paths are inlined as subscripts, and only the
-    fields that need more than a lookup (maps, coercion, lists) call a helper. Built once per config."""
+    fields that need more than a lookup (maps, coercion, lists) call a helper. Built once per config.
+
+    With a target ``model`` the function returns ``(output, ok)``, ``ok`` false when a value the mapping
+    computed is not one the model's JSON holds as it is (see :func:`leaf_test`), and the output's shape
+    comes with it; without, the output alone (and no shape)."""
     env: dict[str, Any] = {"_M": _MISSING, "_E": MappingError}
     lines = ["def mapped(doc, ctx):"]
     containers: dict[tuple[str, ...], str] = {(): "out"}
+    known: list[tuple[tuple[str, ...], Known]] = []
     for i, (target, spec) in enumerate(specs.items()):
         parts = tuple(target.split("."))
         for depth in range(1, len(parts)):
             containers.setdefault(parts[:depth], f"d{len(containers)}")
         holder = containers[parts[:-1]]
         slot = f"{holder}[{parts[-1]!r}]"
+        checks = _Checks(env, i, target, spec, model)
+        known.append((parts, checks.known))
         if spec.first is not None:
             env[f"f{i}"] = _compile_first(target, spec.first)
             lines += [
@@ -502,6 +566,7 @@ def _generate(specs: dict[str, FieldSpec]) -> Callable[[Any, Mapping[str, Any]],
                 _when_missing(env, i, spec, slot, f"{target}: no case of 'first' holds"),
                 "    else:",
                 f"        {slot} = raw",
+                *checks.after("raw", "        "),
             ]
             continue
         if spec.items is not None:
@@ -526,7 +591,7 @@ def _generate(specs: dict[str, FieldSpec]) -> Callable[[Any, Mapping[str, Any]],
         plain = spec.map is None and spec.each is None and spec.type is None
         expr, consts = _scaling(spec, i)
         if plain and not consts:
-            lines += ["    else:", f"        {slot} = raw"]
+            lines += ["    else:", f"        {slot} = raw", *checks.after("raw", "        ")]
             continue
         env[f"p{i}"] = _compile_post(target, spec)
         if plain:
@@ -535,15 +600,20 @@ def _generate(specs: dict[str, FieldSpec]) -> Callable[[Any, Mapping[str, Any]],
             lines += [
                 "    elif type(raw) is float or type(raw) is int:",
                 "        try:",
-                f"            {slot} = {expr}",
+                f"            {slot} = raw = {expr}",
                 "        except OverflowError:",  # an int past any float: free unless raised
                 f"            raise _E(big{i}, 'non_finite') from None",
+                *checks.after("raw", "        "),
             ]
         # the other common cases inlined, the rest (and every error) left to the helper: a text found in
-        # the map (a text is its own key text), a text that reads as a number (what a regex group holds)
+        # the map (a text is its own key text; one not in it, the default), a text that reads as a number
+        # (what a regex group holds)
         if spec.map is not None:
             env[f"vm{i}"] = spec.map
-            lines += [f"    elif type(raw) is str and raw in vm{i}:", f"        {slot} = vm{i}[raw]"]
+            if "default" in spec.model_fields_set:
+                lines += ["    elif type(raw) is str:", f"        {slot} = vm{i}[raw] if raw in vm{i} else dflt{i}"]
+            else:
+                lines += [f"    elif type(raw) is str and raw in vm{i}:", f"        {slot} = vm{i}[raw]"]
         elif spec.each is None and spec.type in (None, "float"):
             env.update(consts)
             lines += [
@@ -551,22 +621,28 @@ def _generate(specs: dict[str, FieldSpec]) -> Callable[[Any, Mapping[str, Any]],
                 "        try:",
                 "            raw = float(raw)",
                 "        except ValueError:",
-                f"            {slot} = p{i}(raw, ctx)",
+                f"            {slot} = raw = p{i}(raw, ctx)",
                 "        else:",
-                f"            {slot} = {expr}",
+                f"            {slot} = raw = {expr}",
+                *checks.after("raw", "        "),
             ]
-        lines += ["    else:", f"        {slot} = p{i}(raw, ctx)"]
+        # a map's helper yields a map value or the default, constants tested once
+        after = [] if spec.map is not None else checks.after("raw", "        ")
+        lines += ["    else:", f"        {slot} = raw = p{i}(raw, ctx)", *after]
     prologue = [f"    {name} = {{}}" for name in containers.values()]
+    if model is not None:
+        prologue.append("    ok = True")
     epilogue = []
     for prefix, name in sorted(containers.items(), key=lambda kv: -len(kv[0])):
         if prefix:
             parent = containers[prefix[:-1]]
             epilogue += [f"    if {name}:", f"        {parent}[{prefix[-1]!r}] = {name}"]
-    source = "\n".join([lines[0], *prologue, *lines[1:], *epilogue, "    return out", ""])
+    result = "out, ok" if model is not None else "out"
+    source = "\n".join([lines[0], *prologue, *lines[1:], *epilogue, f"    return {result}", ""])
     exec(compile(source, "<fleetmesh mapping>", "exec"), env)
-    fn: Callable[[Any, Mapping[str, Any]], dict[str, Any]] = env["mapped"]
+    fn: Callable[[Any, Mapping[str, Any]], Any] = env["mapped"]
     fn.source = source  # type: ignore[attr-defined]
-    return fn
+    return fn, (_shape(known) if model is not None else None)
 
 
 class CompiledMapping:
@@ -575,14 +651,9 @@ class CompiledMapping:
     __slots__ = ("_fn", "targets")
 
     def __init__(self, spec: MappingSpec | Mapping[str, Any]):
-        if isinstance(spec, MappingSpec):
-            specs = spec.root
-        elif all(isinstance(v, FieldSpec) for v in spec.values()):
-            specs = dict(spec)
-        else:
-            specs = MappingSpec.model_validate(spec).root
+        specs = _specs(spec)
         self.targets = tuple(specs)
-        self._fn = _generate(specs)
+        self._fn, _ = _generate(specs)
 
     def __call__(self, doc: Any, ctx: Mapping[str, Any] | None = None) -> dict[str, Any]:
         return self._fn(doc, ctx if ctx is not None else _EMPTY)
@@ -607,9 +678,27 @@ def merge_fields(old: Mapping[str, Any], new: Mapping[str, Any]) -> dict[str, An
     return out
 
 
+def _specs(spec: MappingSpec | Mapping[str, Any]) -> dict[str, FieldSpec]:
+    if isinstance(spec, MappingSpec):
+        return spec.root
+    if all(isinstance(v, FieldSpec) for v in spec.values()):
+        return dict(spec)
+    return MappingSpec.model_validate(spec).root
+
+
 def compile_mapping(spec: MappingSpec | Mapping[str, Any]) -> CompiledMapping:
     """Compile a mapping spec (validated model or plain dict) once, at config load."""
     return CompiledMapping(spec)
+
+
+def compile_checked(
+    spec: MappingSpec | Mapping[str, Any], model: type[BaseModel]
+) -> tuple[Callable[[Any, Mapping[str, Any]], tuple[dict[str, Any], bool]], dict[str, Known] | None]:
+    """Compile a mapping into schema ``model``: ``mapped(document, context)`` returns the output (the same
+    as :func:`compile_mapping`'s) and whether every value it computed is one the model's JSON holds as it
+    is; and the output's shape (what a :class:`~fleetmesh.gateway.lang.encoded.KnownJson` writes), None
+    when a target is also another's container."""
+    return _generate(_specs(spec), model)
 
 
 # --------------------------------------------------------------------------- templates

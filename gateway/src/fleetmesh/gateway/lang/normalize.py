@@ -13,13 +13,13 @@ from typing import Any
 import orjson
 from pydantic import Field, TypeAdapter, ValidationError
 
-from fleetmesh.gateway.lang.encoded import REFUSED, DirectJson, EncodedTelemetry
-from fleetmesh.gateway.lang.mapping import FieldSpec, MappingError, MappingSpec, compile_mapping
+from fleetmesh.gateway.lang.encoded import REFUSED, DirectJson, EncodedTelemetry, KnownJson
+from fleetmesh.gateway.lang.mapping import FieldSpec, MappingError, MappingSpec, compile_checked, compile_mapping
 from fleetmesh.gateway.units import UNITS
-from fleetmesh.schemas import Reading, Telemetry
+from fleetmesh.schemas import Reading, RobotState, Telemetry
 from fleetmesh.schemas.models import SCHEMA_VERSION, utcnow
 
-__all__ = ["ReadingSpec", "StateNormalizer", "TelemetryNormalizer", "TelemetrySpec"]
+__all__ = ["STATE_HEAD", "ReadingSpec", "StateNormalizer", "TelemetryNormalizer", "TelemetrySpec"]
 
 
 class ReadingSpec(FieldSpec):
@@ -38,16 +38,42 @@ _validate_telemetry = Telemetry.__pydantic_validator__.validate_python
 _reading_value = DirectJson.field(Reading, "value")
 
 
+STATE_HEAD = ("schema_version", "robot_id", "fleet", "vendor", "model")
+"""RobotState's first fields, which a robot handle gives :meth:`StateNormalizer.encode` (its ids, config)."""
+
+
 class StateNormalizer:
     """Maps a document to RobotState fields (a robot handle validates them, with the other sources' fields);
-    raises MappingError with the reason."""
+    raises MappingError with the reason.
+
+    The mapping is compiled twice: alone (:meth:`partial`), and into RobotState (:meth:`encode`), its
+    values tested against the schema as they are mapped, so that the state's JSON is written from them
+    with nothing checked twice (see :func:`~fleetmesh.gateway.lang.mapping.compile_checked`).
+    """
 
     def __init__(self, spec: MappingSpec | Mapping[str, Any]):
         self._mapping = compile_mapping(spec)
+        self._checked, shape = compile_checked(spec, RobotState)
+        self._writer: KnownJson | None = None
+        if shape is not None:
+            try:
+                self._writer = KnownJson(RobotState, shape, STATE_HEAD)
+            except TypeError:  # a mapping of the head's fields, or of what the schema does not have
+                pass
 
     def partial(self, doc: Any, ctx: Mapping[str, Any]) -> dict[str, Any]:
         """The mapped fields alone, unvalidated: for connectors that assemble a state from several sources."""
         return self._mapping(doc, ctx)
+
+    def encode(self, doc: Any, ctx: Mapping[str, Any], head: dict[str, Any]) -> tuple[dict[str, Any], bytes | None]:
+        """The mapped fields (as :meth:`partial`'s) and, when they alone make the state, its JSON: ``head``
+        (:data:`STATE_HEAD`'s values, checked, in order, vendor and model only when set) and the fields,
+        defaults filled in. None instead of the JSON when a value is not one the schema's JSON holds as it
+        is (the model, or DirectJson, decides then)."""
+        fields, ok = self._checked(doc, ctx)
+        if ok and self._writer is not None:
+            return fields, self._writer(fields, head)
+        return fields, None
 
 
 class TelemetryNormalizer:
