@@ -327,7 +327,8 @@ class RobotHandle:
         if site is not None and site.registered(self.fleet, self.robot_id):
             state = site.place(state if isinstance(state, RobotState) else state.model())
         self._last_state = state
-        self.set_online()
+        if self.failures or self.down or not self.online:  # else set_online() would change nothing
+            self.set_online()
         self._publish_data(self.state_key, state)
 
     def publish_telemetry(self, telemetry: Telemetry | EncodedTelemetry) -> None:

@@ -369,6 +369,8 @@ class _Gen:
         self.env: dict[str, Any] = {"_NO": _NO, "_B": _INT_EXACT}
         self.lines: list[str] = []
         self.n = 0
+        self.refuse = "return _NO"
+        """The statement for a value the model must decide."""
 
     def name(self, prefix: str, value: Any = None) -> str:
         self.n += 1
@@ -394,7 +396,7 @@ class _Gen:
         emit = self.lines.append
         # a keys view compared with a set: no temporary set built from the dict, as issuperset() would
         emit(f"{pad}if not {doc}.keys() <= {names}:")
-        emit(f"{pad}    return _NO")
+        emit(f"{pad}    {self.refuse}")
         emit(f"{pad}{out} = {{}}")
         return all(self.field(model, f, doc, out, pad) for f in fields)
 
@@ -409,7 +411,7 @@ class _Gen:
             emit(f"{pad}try:")
             emit(f"{pad}    {v} = {doc}[{name!r}]")
             emit(f"{pad}except KeyError:")
-            emit(f"{pad}    return _NO")
+            emit(f"{pad}    {self.refuse}")
             inner = pad
         else:
             # `in` and a subscript, not .get(): a method call per field costs more than the checks
@@ -446,7 +448,7 @@ class _Gen:
         if default is None:
             return "pass"
         if default is _NO:  # required
-            return "return _NO"
+            return self.refuse
         return f"{slot} = {self.name('d', default)}"
 
     def known(
@@ -555,7 +557,7 @@ class _Gen:
             emit(f"{pad}    {items} = []")
             emit(f"{pad}    for {it} in {v}:")
             emit(f"{pad}        if type({it}) is not dict:")
-            emit(f"{pad}            return _NO")
+            emit(f"{pad}            {self.refuse}")
             if not self.model(item, it, sub, pad + "        "):
                 return False
             emit(f"{pad}        {items}.append({sub})")
@@ -581,10 +583,10 @@ class _Gen:
             emit(f"{pad}    for {key}, {x} in {v}.items():")
             emit(f"{pad}        {t} = type({x})")
             emit(f"{pad}        if type({key}) is not str:")
-            emit(f"{pad}            return _NO")
+            emit(f"{pad}            {self.refuse}")
             emit(f"{pad}        if {_free_test(x, t)}:")
             emit(f"{pad}            continue")
-            emit(f"{pad}        return _NO")
+            emit(f"{pad}        {self.refuse}")
             emit(f"{pad}    {slot} = {v}")
         elif conv is not None:
             w = self.name("w")
@@ -596,7 +598,7 @@ class _Gen:
                 emit(f"{pad}    if {w} is not None:")  # exclude_none
                 emit(f"{pad}        {slot} = {w}")
         emit(f"{pad}else:")
-        emit(f"{pad}    return _NO")
+        emit(f"{pad}    {self.refuse}")
         return True
 
 
@@ -607,20 +609,10 @@ def _generate_object(model: type[BaseModel]) -> Convert | None:
     gen.lines.append("def obj(doc):")
     if not gen.model(model, "doc", "out", "    "):
         return None
-    return _compiled(gen, model)
-
-
-def _compiled(gen: _Gen, model: type[BaseModel]) -> Any:
     gen.lines.append("    return out")
     exec(compile("\n".join(gen.lines) + "\n", f"<fleetmesh json {model.__name__}>", "exec"), gen.env)
-    return gen.env["obj"]
-
-
-def _dumps(doc: Any) -> bytes | None:
-    try:
-        return orjson.dumps(doc, option=orjson.OPT_UTC_Z)
-    except orjson.JSONEncodeError:  # a lone surrogate: the model's way
-        return None
+    fn: Convert = gen.env["obj"]
+    return fn
 
 
 def _compile_object(model: type[BaseModel]) -> Convert | None:
@@ -662,7 +654,12 @@ class DirectJson:
     def __call__(self, fields: dict[str, Any]) -> bytes | None:
         """The message's JSON (``fields``: a dict), or None when the model must decide."""
         doc = self._object(fields)
-        return None if doc is _NO else _dumps(doc)
+        if doc is _NO:
+            return None
+        try:
+            return orjson.dumps(doc, option=orjson.OPT_UTC_Z)
+        except orjson.JSONEncodeError:  # a lone surrogate: the model's way
+            return None
 
 
 class KnownJson:
@@ -673,21 +670,28 @@ class KnownJson:
     written as it is), the others checked as DirectJson checks them, the fields it does not map get
     their defaults; no key is looked for that the mapping cannot yield. The same bytes as DirectJson's
     (a test holds them equal), for an output whose tests all held.
+
+    :attr:`write` ``(fields, head)`` is the generated function: the JSON of the mapping's output
+    ``fields`` (every test of it held) after ``head``, a dict of the model's first fields (checked, in
+    order), or None when the model must decide.
     """
 
     def __init__(self, model: type[BaseModel], shape: Mapping[str, Known], head: Sequence[str] = ()):
-        """``head``: the names of the model's first fields, which the caller gives (checked) as a dict."""
+        """``head``: the names of the model's first fields, which the caller gives as a dict."""
         gen = _Gen()
-        gen.lines.append("def obj(doc, head):")
+        gen.refuse = "return None"
+        gen.env.update(_dumps=orjson.dumps, _UTC=orjson.OPT_UTC_Z, _JE=orjson.JSONEncodeError)
+        gen.lines.append("def write(doc, head):")
         if list(model.model_fields)[: len(head)] != list(head) or not gen.known(
             model, "doc", "out", "    ", shape, head
         ):
             raise TypeError(f"{model.__name__}: this mapping's output cannot be written directly")
-        self._object = _compiled(gen, model)
-        self.source = "\n".join(gen.lines)
-
-    def __call__(self, fields: dict[str, Any], head: dict[str, Any]) -> bytes | None:
-        """The message's JSON (``fields``: the mapping's output, every test of it held; ``head``: the
-        first fields, in order), or None when the model must decide."""
-        doc = self._object(fields, head)
-        return None if doc is _NO else _dumps(doc)
+        gen.lines += [
+            "    try:",
+            "        return _dumps(out, option=_UTC)",
+            "    except _JE:",  # a lone surrogate: the model's way
+            "        return None",
+        ]
+        self.source = "\n".join(gen.lines) + "\n"
+        exec(compile(self.source, f"<fleetmesh json {model.__name__}>", "exec"), gen.env)
+        self.write: Callable[[dict[str, Any], dict[str, Any]], bytes | None] = gen.env["write"]

@@ -79,7 +79,7 @@ from __future__ import annotations
 import json
 import math
 import re
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any, Literal
 
 from pydantic import (
@@ -95,7 +95,7 @@ from pydantic import (
 )
 from pydantic_core import CoreSchema, core_schema
 
-from fleetmesh.gateway.lang.encoded import Known, leaf_test
+from fleetmesh.gateway.lang.encoded import Known, KnownJson, leaf_test
 from fleetmesh.gateway.units import UNITS, check_unit, from_si
 
 __all__ = [
@@ -538,16 +538,15 @@ def _shape(targets: list[tuple[tuple[str, ...], Known]]) -> dict[str, Known] | N
 
 
 def _generate(
-    specs: dict[str, FieldSpec], model: type[BaseModel] | None = None
-) -> tuple[Callable[[Any, Mapping[str, Any]], Any], dict[str, Known] | None]:
+    specs: dict[str, FieldSpec], model: type[BaseModel] | None = None, head: Sequence[str] = ()
+) -> Callable[..., Any]:
     """Generate one Python function for the whole mapping: paths are inlined as subscripts, and only the
     fields that need more than a lookup (maps, coercion, lists) call a helper. Built once per config.
 
-    With a target ``model`` the function returns ``(output, ok)``, ``ok`` false when a value the mapping
-    computed is not one the model's JSON holds as it is (see :func:`leaf_test`), and the output's shape
-    comes with it; without, the output alone (and no shape)."""
+    With a target ``model``: ``mapped(doc, ctx, head)`` returns the output and its JSON as ``model``'s
+    (see :func:`compile_checked`); without, ``mapped(doc, ctx)`` returns the output."""
     env: dict[str, Any] = {"_M": _MISSING, "_E": MappingError}
-    lines = ["def mapped(doc, ctx):"]
+    lines = ["def mapped(doc, ctx, head):" if model is not None else "def mapped(doc, ctx):"]
     containers: dict[tuple[str, ...], str] = {(): "out"}
     known: list[tuple[tuple[str, ...], Known]] = []
     for i, (target, spec) in enumerate(specs.items()):
@@ -637,12 +636,19 @@ def _generate(
         if prefix:
             parent = containers[prefix[:-1]]
             epilogue += [f"    if {name}:", f"        {parent}[{prefix[-1]!r}] = {name}"]
-    result = "out, ok" if model is not None else "out"
+    result = "out"
+    if model is not None:
+        shape = _shape(known)
+        try:
+            env["_W"] = KnownJson(model, shape, head).write if shape is not None else None
+        except TypeError:  # a mapping of the head's fields, or of what the schema does not have
+            env["_W"] = None
+        result = "out, (_W(out, head) if ok else None)" if env["_W"] is not None else "out, None"
     source = "\n".join([lines[0], *prologue, *lines[1:], *epilogue, f"    return {result}", ""])
     exec(compile(source, "<fleetmesh mapping>", "exec"), env)
-    fn: Callable[[Any, Mapping[str, Any]], Any] = env["mapped"]
+    fn: Callable[..., Any] = env["mapped"]
     fn.source = source  # type: ignore[attr-defined]
-    return fn, (_shape(known) if model is not None else None)
+    return fn
 
 
 class CompiledMapping:
@@ -653,7 +659,7 @@ class CompiledMapping:
     def __init__(self, spec: MappingSpec | Mapping[str, Any]):
         specs = _specs(spec)
         self.targets = tuple(specs)
-        self._fn, _ = _generate(specs)
+        self._fn = _generate(specs)
 
     def __call__(self, doc: Any, ctx: Mapping[str, Any] | None = None) -> dict[str, Any]:
         return self._fn(doc, ctx if ctx is not None else _EMPTY)
@@ -692,13 +698,19 @@ def compile_mapping(spec: MappingSpec | Mapping[str, Any]) -> CompiledMapping:
 
 
 def compile_checked(
-    spec: MappingSpec | Mapping[str, Any], model: type[BaseModel]
-) -> tuple[Callable[[Any, Mapping[str, Any]], tuple[dict[str, Any], bool]], dict[str, Known] | None]:
-    """Compile a mapping into schema ``model``: ``mapped(document, context)`` returns the output (the same
-    as :func:`compile_mapping`'s) and whether every value it computed is one the model's JSON holds as it
-    is; and the output's shape (what a :class:`~fleetmesh.gateway.lang.encoded.KnownJson` writes), None
-    when a target is also another's container."""
-    return _generate(_specs(spec), model)
+    spec: MappingSpec | Mapping[str, Any], model: type[BaseModel], head: Sequence[str] = ()
+) -> Callable[[Any, Mapping[str, Any], dict[str, Any]], tuple[dict[str, Any], bytes | None]]:
+    """Compile a mapping into schema ``model``: ``mapped(document, context, head)`` returns the output
+    (the same as :func:`compile_mapping`'s) and the JSON of ``model`` made of ``head`` (a dict of the
+    model's first fields, named ``head`` here, checked), the output and the defaults; None instead of
+    the JSON when a value the mapping computed is not one the JSON holds as it is (see
+    :func:`~fleetmesh.gateway.lang.encoded.leaf_test`: the values are tested as they are mapped, the
+    constants once, here), or when the mapping's output cannot be written so (a target of ``head``, or
+    one ``model`` does not have): the model (or :class:`~fleetmesh.gateway.lang.encoded.DirectJson`)
+    decides then. The JSON is written by a :class:`~fleetmesh.gateway.lang.encoded.KnownJson`."""
+    fn: Callable[[Any, Mapping[str, Any], dict[str, Any]], tuple[dict[str, Any], bytes | None]]
+    fn = _generate(_specs(spec), model, head)
+    return fn
 
 
 # --------------------------------------------------------------------------- templates

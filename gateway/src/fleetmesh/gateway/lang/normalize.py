@@ -7,13 +7,13 @@ built from their config at load time and call them per message.
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from typing import Any
 
 import orjson
 from pydantic import Field, TypeAdapter, ValidationError
 
-from fleetmesh.gateway.lang.encoded import REFUSED, DirectJson, EncodedTelemetry, KnownJson
+from fleetmesh.gateway.lang.encoded import REFUSED, DirectJson, EncodedTelemetry
 from fleetmesh.gateway.lang.mapping import FieldSpec, MappingError, MappingSpec, compile_checked, compile_mapping
 from fleetmesh.gateway.units import UNITS
 from fleetmesh.schemas import Reading, RobotState, Telemetry
@@ -46,34 +46,23 @@ class StateNormalizer:
     """Maps a document to RobotState fields (a robot handle validates them, with the other sources' fields);
     raises MappingError with the reason.
 
-    The mapping is compiled twice: alone (:meth:`partial`), and into RobotState (:meth:`encode`), its
+    The mapping is compiled twice: alone (:meth:`partial`), and into RobotState (:attr:`encode`), its
     values tested against the schema as they are mapped, so that the state's JSON is written from them
     with nothing checked twice (see :func:`~fleetmesh.gateway.lang.mapping.compile_checked`).
     """
 
     def __init__(self, spec: MappingSpec | Mapping[str, Any]):
         self._mapping = compile_mapping(spec)
-        self._checked, shape = compile_checked(spec, RobotState)
-        self._writer: KnownJson | None = None
-        if shape is not None:
-            try:
-                self._writer = KnownJson(RobotState, shape, STATE_HEAD)
-            except TypeError:  # a mapping of the head's fields, or of what the schema does not have
-                pass
+        self.encode: Callable[[Any, Mapping[str, Any], dict[str, Any]], tuple[dict[str, Any], bytes | None]]
+        self.encode = compile_checked(spec, RobotState, STATE_HEAD)
+        """``encode(doc, ctx, head)``: the mapped fields (as :meth:`partial`'s) and, when they alone make
+        the state, its JSON: ``head`` (:data:`STATE_HEAD`'s values, checked, in order, vendor and model
+        only when set), the fields and the defaults. None instead of the JSON when a value is not one
+        the schema's JSON holds as it is (the model, or DirectJson, decides then)."""
 
     def partial(self, doc: Any, ctx: Mapping[str, Any]) -> dict[str, Any]:
         """The mapped fields alone, unvalidated: for connectors that assemble a state from several sources."""
         return self._mapping(doc, ctx)
-
-    def encode(self, doc: Any, ctx: Mapping[str, Any], head: dict[str, Any]) -> tuple[dict[str, Any], bytes | None]:
-        """The mapped fields (as :meth:`partial`'s) and, when they alone make the state, its JSON: ``head``
-        (:data:`STATE_HEAD`'s values, checked, in order, vendor and model only when set) and the fields,
-        defaults filled in. None instead of the JSON when a value is not one the schema's JSON holds as it
-        is (the model, or DirectJson, decides then)."""
-        fields, ok = self._checked(doc, ctx)
-        if ok and self._writer is not None:
-            return fields, self._writer(fields, head)
-        return fields, None
 
 
 class TelemetryNormalizer:
