@@ -104,7 +104,9 @@ normalizers = {name: StateNormalizer(spec) for name, spec in MAPPINGS.items()}
 
 @settings(max_examples=400, deadline=None)
 @given(st.sampled_from(sorted(MAPPINGS)), documents, heads)
-def test_the_checked_mapping_writes_what_directjson_writes(name: str, doc: dict[str, Any], head: dict[str, Any]) -> None:
+def test_the_checked_mapping_writes_what_directjson_writes(
+    name: str, doc: dict[str, Any], head: dict[str, Any]
+) -> None:
     normalizer = normalizers[name]
     try:
         expected_fields = normalizer.partial(doc, {})
@@ -133,16 +135,17 @@ def test_the_sim_mapping_is_written_from_its_own_tests() -> None:
     """The bench's document: every field proven as it was mapped (the statuses through the maps)."""
     normalizer = normalizers["sim"]
     head = {"schema_version": "1.0", "robot_id": "r1", "fleet": "f", "vendor": "ACME"}
-    for status in ("RUNNING", "CHARGING", "SOMETHING_NEW", 3):
+    states = {"RUNNING": "moving", "CHARGING": "charging", "SOMETHING_NEW": "unknown", 3: "unknown"}
+    for status, expected in states.items():
         doc = {"pos": {"x_mm": 1500, "y_mm": -2.5, "heading_deg": 90}, "speed_mm_s": 10, "batt": 0.5}
         doc |= {"status": status, "job": "j1", "sent": 12}
-        fields, data = normalizer.encode(doc, {}, head)
+        _, data = normalizer.encode(doc, {}, head)
         assert data is not None
         out = orjson.loads(data)
         assert out["pose"] == {"x": 1.5, "y": -0.0025, "theta": pytest.approx(1.5707963267948966)}
         assert out["velocity"] == {"linear": 0.01, "lateral": 0.0, "angular": 0.0}
         assert out["battery"] == {"percent": 50.0, "charging": status == "CHARGING"}
-        assert out["operational_state"] == {"RUNNING": "moving", "CHARGING": "charging"}.get(status, "unknown")
+        assert out["operational_state"] == expected
         assert (out["vendor"], out["errors"], out["extra"]) == ("ACME", [], {"sent": 12})
 
 
@@ -161,7 +164,9 @@ def test_the_sim_mapping_is_written_from_its_own_tests() -> None:
 def test_what_the_mapping_cannot_prove_is_not_written(doc: dict[str, Any], why: str) -> None:
     base = {"pos": {"x_mm": 1.0, "y_mm": 0, "heading_deg": 0}, "speed_mm_s": 0, "batt": 0.5, "status": "IDLE"}
     base |= {"job": "j", "sent": 1}
-    fields, data = normalizers["sim"].encode({**base, **doc}, {}, {"schema_version": "1.0", "robot_id": "r", "fleet": "f"})
+    fields, data = normalizers["sim"].encode(
+        {**base, **doc}, {}, {"schema_version": "1.0", "robot_id": "r", "fleet": "f"}
+    )
     direct = _direct({**fields, "robot_id": "r", "fleet": "f"})
     assert (data is None) == (direct is None), why
     if data is not None:
@@ -178,7 +183,7 @@ def test_a_mapping_of_the_head_or_of_no_field_is_never_written_directly() -> Non
 def test_leaf_tests() -> None:
     test = leaf_test(RobotState, "battery.percent", "0")
     assert test is not None
-    holds = eval(f"lambda x: {test[0].format(v='x')}", dict(test[1]))  # noqa: S307
+    holds = eval(f"lambda x: {test[0].format(v='x')}", dict(test[1]))
     assert [holds(v) for v in (0.0, 100.0, 50.5, 100.5, -1.0, float("nan"), 50, True, "5")] == [
         True,
         True,

@@ -342,7 +342,9 @@ def leaf_test(model: type[BaseModel], target: str, tag: str) -> tuple[str, dict[
     if annotation is AwareDatetime:
         return f"type({{v}}) is dt{tag} and {{v}}.tzinfo is utc{tag}", {f"dt{tag}": datetime, f"utc{tag}": UTC}
     if typing.get_origin(annotation) is Literal or (isinstance(annotation, type) and issubclass(annotation, enum.Enum)):
-        members = typing.get_args(annotation) if typing.get_origin(annotation) is Literal else [m.value for m in annotation]
+        members = (
+            typing.get_args(annotation) if typing.get_origin(annotation) is Literal else [m.value for m in annotation]
+        )
         allowed = frozenset(a for a in members if type(a) is str)
         return f"type({{v}}) is str and {{v}} in lit{tag}", {f"lit{tag}": allowed}
     return None
@@ -478,7 +480,11 @@ class _Gen:
             copied = (
                 (k.fields is None and k.proven)  # the mapping's value, or its dict, is the JSON's
                 or (k.fields is not None and nested and not rebuilt)
-                or (k.fields is not None and conv is _free_form and all(c.proven and not c.fields for c in k.fields.values()))
+                or (
+                    k.fields is not None
+                    and conv is _free_form
+                    and all(c.proven and not c.fields for c in k.fields.values())
+                )
             )
             if not copied and not rebuilt:
                 if not self.field(model, field, doc, out, pad):

@@ -491,10 +491,11 @@ class _Checks:
 
     def __init__(self, env: dict[str, Any], i: int, target: str, spec: FieldSpec, model: type[BaseModel] | None):
         found = leaf_test(model, target, str(i)) if model is not None and spec.each is None else None
-        self.test = None if found is None else found[0]
+        self.test: str | None = None
         if found is not None:
+            self.test = found[0]
             env.update(found[1])
-            holds = eval(f"lambda x: {self.test.format(v='x')}", dict(env))  # noqa: S307 (our own expression)
+            holds = eval(f"lambda x: {found[0].format(v='x')}", dict(env))  # our own expression
             constants = [spec.const] if "const" in spec.model_fields_set else []
             constants += [spec.default] if "default" in spec.model_fields_set else []
             constants += list(spec.map.values()) if spec.map is not None else []
