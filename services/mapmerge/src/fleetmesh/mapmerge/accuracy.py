@@ -38,7 +38,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from fleetmesh.mapmerge.ambiguity import MIN_CONTRADICTION_M, contradiction_gap_m, indistinguishable
+from fleetmesh.mapmerge.ambiguity import MIN_CONTRADICTION_M, contradiction_gap_m, indistinguishable, polished
 from fleetmesh.mapmerge.grid import GridMap
 from fleetmesh.mapmerge.match import apply
 from fleetmesh.mapmerge.refine import ChamferField, refine_transform
@@ -171,6 +171,12 @@ def settle(
         if _within(m, best, known_b) or any(_within(m, r, known_b) for r, _ in rivals):
             continue
         rivals.append((m, verify_pair(a, b, m)))
+    # each judged at its own best fit, as the best was refined (ambiguity.polished): not told
+    # apart by the contradictions of its shorter refinement
+    rivals = [
+        polished(a, b, field_a, points_b, r, best_v, scale=scale, same=indistinguishable, observed_only=True)
+        for r in rivals
+    ]
     # a local rival that contradicts clearly less wall is the better alignment: take it
     for m, v in rivals:
         if v.ok and contradiction_gap_m(v, best_v) >= MIN_CONTRADICTION_M:

@@ -65,6 +65,7 @@ is not deeply contradicted either, while the truth may lie where the other map h
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import cv2
@@ -389,18 +390,22 @@ def polished(
     best: Verification,
     *,
     scale: float | None,
+    same: Callable[[Verification, Verification], bool] = twins,
+    observed_only: bool = False,
 ) -> tuple[np.ndarray, Verification]:
     """``rival`` judged at its own best fit: a rival that verifies but is told apart from
-    ``best`` (not :func:`twins`) as :func:`find_rivals` left it (a few steps on a sample of b's
-    walls) is refined on all of b's walls, finely (:data:`POLISH_STEPS` steps down to
-    :data:`POLISH_END_TOLERANCE` px), and verified again; the fit contradicting fewer walls is kept.
+    ``best`` (not ``same``: :func:`twins` for :func:`find_rivals`'s rivals) as it was left (a few
+    steps on a sample of b's walls) is refined on all of b's walls, finely (:data:`POLISH_STEPS`
+    steps down to :data:`POLISH_END_TOLERANCE` px), and verified again; the fit contradicting
+    fewer walls is kept. ``observed_only`` is the refinement's (:func:`find_rivals` pulls b's walls
+    in a's unknown area too, :func:`~fleetmesh.mapmerge.accuracy.settle` only those a observed).
 
     The accepted alignment was refined fully; a rival refined less stops a fraction of a pixel
     off, and once the coarser map's walls are enlarged that is several px of the frame compared
     in: contradictions of the rival's imprecision, not of the maps, that would tell it apart.
     """
     m, v = rival
-    if not v.ok or twins(best, v):
+    if not v.ok or same(best, v):
         return rival
     m2, _, _ = refine_transform(
         field_a,
@@ -410,7 +415,7 @@ def polished(
         start_tolerance=POLISH_START_TOLERANCE,
         end_tolerance=POLISH_END_TOLERANCE,
         iterations=POLISH_STEPS,
-        observed_only=False,
+        observed_only=observed_only,
     )
     v2 = verify_pair(a, b, m2)
     return (m2, v2) if v2.ok and v2.contradictions < v.contradictions else rival
