@@ -19,7 +19,10 @@ the far side of b lands several pixels off. :func:`settle` therefore
    average or :data:`MAX_TOL_PX` px at worst: outside the tolerance the merge promises) is a
    *local rival*, verified like any hypothesis. The alignments are compared as the rival
    search compares them (:func:`~fleetmesh.mapmerge.ambiguity.indistinguishable`): by wall
-   contradicted, in metres. A rival that contradicts at least
+   contradicted, in metres, and each rival at its own best fit
+   (:func:`~fleetmesh.mapmerge.ambiguity.polished`): a restart is refined briefly, on a sample
+   of b's walls, and one that stopped short of its optimum would otherwise be told apart by
+   the walls its imprecision contradicts, not by the maps. A rival that contradicts at least
    :data:`~fleetmesh.mapmerge.ambiguity.MIN_CONTRADICTION_M` less wall is the better
    alignment and is taken (the refinement had stopped in the wrong basin); one that the walls
    cannot tell apart from the best means the overlap does not fix b within tolerance, and the
@@ -68,7 +71,8 @@ class Settled:
     verification: Verification
     ok: bool
     reason: str
-    #: restarts that settled outside the tolerance (verified or not)
+    #: restarts that settled outside the tolerance of the final alignment (verified or not),
+    #: each judged at its own best fit
     local_rivals: int = 0
 
 
@@ -171,12 +175,9 @@ def settle(
         if _within(m, best, known_b) or any(_within(m, r, known_b) for r, _ in rivals):
             continue
         rivals.append((m, verify_pair(a, b, m)))
-    # each judged at its own best fit, as the best was refined (ambiguity.polished): not told
-    # apart by the contradictions of its shorter refinement
-    rivals = [
-        polished(a, b, field_a, points_b, r, best_v, scale=scale, same=indistinguishable, observed_only=True)
-        for r in rivals
-    ]
+    # each judged at its own best fit, as the best was refined (ambiguity.polished): neither told
+    # apart by the contradictions of its shorter refinement nor kept outside the tolerance by it
+    rivals = [polished(a, b, field_a, points_b, r, best_v, scale=scale, same=None, observed_only=True) for r in rivals]
     # a local rival that contradicts clearly less wall is the better alignment: take it
     for m, v in rivals:
         if v.ok and contradiction_gap_m(v, best_v) >= MIN_CONTRADICTION_M:
@@ -194,6 +195,10 @@ def settle(
                 f"at worst: an alignment {mean:.1f} px away on average ({worst:.1f} px at worst) fits about "
                 f"as well (it contradicts {contradiction_gap_m(best_v, v):.1f} m of wall more; "
                 f"{MIN_CONTRADICTION_M:g} m needed to tell them apart)",
-                len(rivals),
+                _outside(rivals, best, known_b),
             )
-    return Settled(best, best_v, True, "verified", len(rivals))
+    return Settled(best, best_v, True, "verified", _outside(rivals, best, known_b))
+
+
+def _outside(rivals: list[tuple[np.ndarray, Verification]], best: np.ndarray, known_b: np.ndarray) -> int:
+    return sum(not _within(m, best, known_b) for m, _ in rivals)

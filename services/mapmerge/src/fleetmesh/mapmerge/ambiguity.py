@@ -390,22 +390,23 @@ def polished(
     best: Verification,
     *,
     scale: float | None,
-    same: Callable[[Verification, Verification], bool] = twins,
+    same: Callable[[Verification, Verification], bool] | None = twins,
     observed_only: bool = False,
 ) -> tuple[np.ndarray, Verification]:
     """``rival`` judged at its own best fit: a rival that verifies but is told apart from
-    ``best`` (not ``same``: :func:`twins` for :func:`find_rivals`'s rivals) as it was left (a few
-    steps on a sample of b's walls) is refined on all of b's walls, finely (:data:`POLISH_STEPS`
-    steps down to :data:`POLISH_END_TOLERANCE` px), and verified again; the fit contradicting
-    fewer walls is kept. ``observed_only`` is the refinement's (:func:`find_rivals` pulls b's walls
-    in a's unknown area too, :func:`~fleetmesh.mapmerge.accuracy.settle` only those a observed).
+    ``best`` (not ``same``, :func:`twins` for :func:`find_rivals`'s rivals; None: every rival
+    that verifies) as it was left (a few steps on a sample of b's walls) is refined on all of b's
+    walls, finely (:data:`POLISH_STEPS` steps down to :data:`POLISH_END_TOLERANCE` px), and
+    verified again; the fit contradicting fewer walls is kept. ``observed_only`` is the
+    refinement's (:func:`find_rivals` pulls b's walls in a's unknown area too,
+    :func:`~fleetmesh.mapmerge.accuracy.settle` only those a observed).
 
     The accepted alignment was refined fully; a rival refined less stops a fraction of a pixel
     off, and once the coarser map's walls are enlarged that is several px of the frame compared
     in: contradictions of the rival's imprecision, not of the maps, that would tell it apart.
     """
     m, v = rival
-    if not v.ok or same(best, v):
+    if not v.ok or (same is not None and same(best, v)):
         return rival
     m2, _, _ = refine_transform(
         field_a,
