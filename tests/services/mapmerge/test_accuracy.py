@@ -7,8 +7,9 @@ import math
 
 import cv2
 import numpy as np
+import pytest
 
-from fleetmesh.mapmerge import GridMap
+from fleetmesh.mapmerge import GridMap, accuracy
 from fleetmesh.mapmerge.accuracy import IMPRECISE, MAX_TOL_PX, displacement, known_points, settle
 from fleetmesh.mapmerge.refine import chamfer_field, occupied_points, refine_transform
 from fleetmesh.mapmerge.verify import verify_pair
@@ -103,3 +104,18 @@ def test_walls_in_a_unknown_area_do_not_drag_the_refinement() -> None:
     known = known_points(b)
     assert displacement(seen, IDENTITY, known)[0] < 0.5
     assert displacement(blind, IDENTITY, known)[0] > displacement(seen, IDENTITY, known)[0]
+
+
+def test_a_restart_is_judged_at_its_own_best_fit(monkeypatch: pytest.MonkeyPatch) -> None:
+    # restarts refined on only 50 of b's walls stop short of the accepted alignment's basin, a few
+    # px off, where the walls cannot tell them from it: judged as they were left, they refused a
+    # well-pinned overlap as imprecise. Refined as finely as the accepted alignment, they rejoin it
+    monkeypatch.setattr(accuracy, "PROBE_POINTS", 50)
+    world = rooms_world()
+    a, b = GridMap(window(world, 0, 200), RES), GridMap(window(world, 120, 400), RES)
+    v = verify_pair(a, b, IDENTITY)
+    assert v.ok
+    out = settle(a, b, chamfer_field(a), occupied_points(b), IDENTITY, v, scale=1.0)
+    assert out.ok, out.reason
+    mean, worst = displacement(out.transform, IDENTITY, known_points(b))
+    assert mean < 0.5 and worst < 1.0, (mean, worst)
