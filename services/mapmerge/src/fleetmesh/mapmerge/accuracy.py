@@ -20,9 +20,10 @@ the far side of b lands several pixels off. :func:`settle` therefore
    *local rival*, verified like any hypothesis. The alignments are compared as the rival
    search compares them (:func:`~fleetmesh.mapmerge.ambiguity.indistinguishable`): by wall
    contradicted, in metres, and each rival at its own best fit
-   (:func:`~fleetmesh.mapmerge.ambiguity.polished`): a restart is refined briefly, on a sample
-   of b's walls, and one that stopped short of its optimum would otherwise be told apart by
-   the walls its imprecision contradicts, not by the maps. A rival that contradicts at least
+   (:func:`~fleetmesh.mapmerge.ambiguity.polished`, every restart that verifies): a restart is
+   refined briefly, on a sample of b's walls, and one that stopped short of its optimum would
+   otherwise be told apart by the walls its imprecision contradicts, or be left outside the
+   tolerance of a basin it would rejoin, not by the maps. A rival that contradicts at least
    :data:`~fleetmesh.mapmerge.ambiguity.MIN_CONTRADICTION_M` less wall is the better
    alignment and is taken (the refinement had stopped in the wrong basin); one that the walls
    cannot tell apart from the best means the overlap does not fix b within tolerance, and the
