@@ -57,16 +57,21 @@ def nudged(m: np.ndarray, deg: float, dx: float, dy: float) -> np.ndarray:
 IDENTITY = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
 
 
-def test_settle_places_a_well_pinned_overlap_to_sub_pixel_accuracy() -> None:
+def assert_settled_sub_pixel(a_until: int, start: np.ndarray) -> None:
+    """The rooms seen left of ``a_until`` and right of 120, settled from ``start``: accepted, placed
+    to sub-pixel accuracy."""
     world = rooms_world()
-    a, b = GridMap(window(world, 0, 260), RES), GridMap(window(world, 120, 400), RES)
-    start = nudged(IDENTITY, 0.6, 1.8, -1.4)
+    a, b = GridMap(window(world, 0, a_until), RES), GridMap(window(world, 120, 400), RES)
     v = verify_pair(a, b, start)
     assert v.ok
     out = settle(a, b, chamfer_field(a), occupied_points(b), start, v, scale=1.0)
     assert out.ok, out.reason
     mean, worst = displacement(out.transform, IDENTITY, known_points(b))
     assert mean < 0.5 and worst < 1.0, (mean, worst)
+
+
+def test_settle_places_a_well_pinned_overlap_to_sub_pixel_accuracy() -> None:
+    assert_settled_sub_pixel(260, nudged(IDENTITY, 0.6, 1.8, -1.4))
 
 
 def test_settle_refuses_an_overlap_that_does_not_fix_b_within_tolerance() -> None:
@@ -111,11 +116,4 @@ def test_a_restart_is_judged_at_its_own_best_fit(monkeypatch: pytest.MonkeyPatch
     # px off, where the walls cannot tell them from it: judged as they were left, they refused a
     # well-pinned overlap as imprecise. Refined as finely as the accepted alignment, they rejoin it
     monkeypatch.setattr(accuracy, "PROBE_POINTS", 50)
-    world = rooms_world()
-    a, b = GridMap(window(world, 0, 200), RES), GridMap(window(world, 120, 400), RES)
-    v = verify_pair(a, b, IDENTITY)
-    assert v.ok
-    out = settle(a, b, chamfer_field(a), occupied_points(b), IDENTITY, v, scale=1.0)
-    assert out.ok, out.reason
-    mean, worst = displacement(out.transform, IDENTITY, known_points(b))
-    assert mean < 0.5 and worst < 1.0, (mean, worst)
+    assert_settled_sub_pixel(200, IDENTITY)
