@@ -11,7 +11,7 @@ from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
 from fleetmesh.mapmerge import search
-from fleetmesh.mapmerge.ambiguity import correlation, layers, spectrum
+from fleetmesh.mapmerge.ambiguity import correlation, layers, spectrum, wall_layers
 from fleetmesh.mapmerge.generate import building, rotate_scale
 from fleetmesh.mapmerge.grid import GridMap
 from fleetmesh.mapmerge.match import apply, similarity_params
@@ -20,7 +20,6 @@ from fleetmesh.mapmerge.scales import SPREAD, scale_candidates
 from fleetmesh.mapmerge.search import (
     _angles_to_score,
     _dft_into,
-    _moving_layers,
     correlative_hypotheses,
     searched_candidates,
 )
@@ -31,12 +30,15 @@ CELL = st.sampled_from([-1, 0, 10, 25, 26, 50, 64, 65, 80, 100])
 
 @settings(max_examples=60, deadline=None)
 @given(arrays(np.int8, st.tuples(st.integers(1, 40), st.integers(1, 40)), elements=CELL))
-def test_the_moving_layers_are_those_of_layers(cells: np.ndarray) -> None:
-    occ, _, free = layers(GridMap(cells, 0.05))
-    fast_occ, fast_free = _moving_layers(cells.view(np.uint8))
-    assert fast_occ.dtype == np.uint8 and fast_free.dtype == np.uint8
-    assert np.array_equal(fast_occ.astype(np.float32), occ)
-    assert np.array_equal(fast_free.astype(np.float32), free)
+def test_the_wall_layers_are_the_grids_masks(cells: np.ndarray) -> None:
+    grid = GridMap(cells, 0.05)
+    occ, near, free = wall_layers(cells.view(np.uint8))
+    assert occ.dtype == near.dtype == free.dtype == np.uint8
+    assert np.array_equal(occ.astype(bool), grid.occupied_mask())
+    walls = grid.occupied_mask().view(np.uint8)
+    assert np.array_equal(near, cv2.dilate(walls, np.ones((3, 3), np.uint8)))
+    assert np.array_equal(free.astype(bool), grid.free_mask() & (near == 0))
+    assert all(np.array_equal(x.astype(np.float32), y) for x, y in zip((occ, near, free), layers(grid), strict=True))
 
 
 def test_a_reused_buffer_gives_the_spectrum_of_a_fresh_one() -> None:

@@ -71,8 +71,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from fleetmesh.mapmerge.grid import GridMap, coarsened
-from fleetmesh.mapmerge.match import apply, compose, invert, similarity_params
+from fleetmesh.mapmerge.grid import FREE_MAX, OCCUPIED_MIN, GridMap, coarsened
+from fleetmesh.mapmerge.match import apply, compose, invert, mean_shift, similarity_params
 from fleetmesh.mapmerge.refine import ChamferField, refine_transform
 from fleetmesh.mapmerge.verify import TOLERANCE, Verification, verify_pair
 
@@ -143,11 +143,24 @@ class Rival:
     verification: Verification
 
 
-def layers(grid: GridMap) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(walls, walls dilated by one px, free away from walls) as float32 0/1 images."""
-    occ = grid.occupied_mask().view(np.uint8)
+#: uint8 view of a grid's int8 cell -> 1 where occupied / free (GridMap.occupied_mask / free_mask).
+_OCC_LUT = np.zeros(256, np.uint8)
+_OCC_LUT[OCCUPIED_MIN:128] = 1
+_FREE_LUT = np.zeros(256, np.uint8)
+_FREE_LUT[: FREE_MAX + 1] = 1
+
+
+def wall_layers(cells_u8: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(walls, walls dilated by one px, free away from walls) of a grid's cells (their uint8 view)
+    as uint8 0/1 images (the DFT takes them as they are)."""
+    occ = cv2.LUT(cells_u8, _OCC_LUT)
     near = cv2.dilate(occ, np.ones((3, 3), np.uint8))
-    free = (grid.free_mask() & (near == 0)).view(np.uint8)
+    return occ, near, cv2.bitwise_and(cv2.LUT(cells_u8, _FREE_LUT), cv2.bitwise_not(near))
+
+
+def layers(grid: GridMap) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`wall_layers` of ``grid`` as float32 0/1 images."""
+    occ, near, free = wall_layers(grid.cells.view(np.uint8))
     return occ.astype(np.float32), near.astype(np.float32), free.astype(np.float32)
 
 
@@ -283,10 +296,8 @@ def find_rivals(
             iterations=RIVAL_STEPS,
             observed_only=False,
         )
-        shift_px = float(np.linalg.norm(apply(m, points_b) - apply(accepted, points_b), axis=1).mean())
-        if shift_px <= different_px or any(
-            float(np.linalg.norm(apply(m, points_b) - apply(r, points_b), axis=1).mean()) <= different_px
-            for r in [*(r.transform for r in rivals), *skip]
+        if mean_shift(m, accepted, points_b) <= different_px or any(
+            mean_shift(m, r, points_b) <= different_px for r in [*(r.transform for r in rivals), *skip]
         ):
             continue
         rivals.append(Rival(m, k, verify_pair(a, b, m)))

@@ -26,6 +26,7 @@ __all__ = [
     "fit_similarity",
     "invert",
     "match_features",
+    "mean_shift",
     "ransac_similarity",
     "similarity_params",
 ]
@@ -144,3 +145,8 @@ def apply(m: np.ndarray, pts: np.ndarray) -> np.ndarray:
     """Apply a 2x3 transform to (N, 2) points."""
     pts = np.asarray(pts, np.float64).reshape(-1, 2)
     return pts @ m[:2, :2].T + m[:2, 2]
+
+
+def mean_shift(m1: np.ndarray, m2: np.ndarray, pts: np.ndarray) -> float:
+    """Mean distance between where ``m1`` and ``m2`` put the points ``pts``."""
+    return float(np.linalg.norm(apply(m1, pts) - apply(m2, pts), axis=1).mean())

@@ -102,6 +102,7 @@ from fleetmesh.mapmerge.match import (
     apply,
     compose,
     invert,
+    mean_shift,
     similarity_params,
     to3,
 )
@@ -371,8 +372,7 @@ def _estimate_pair_ctx(
         note(cand)
         if cand.accepted and cand.inliers < MIN_INLIERS and cand.transform is not None:
             for m in strong:
-                shift = np.linalg.norm(apply(m, points_b) - apply(cand.transform, points_b), axis=1).mean()
-                if shift > DIFFERENT_PX:
+                if mean_shift(m, cand.transform, points_b) > DIFFERENT_PX:
                     cand.accepted = False
                     cand.reason = (
                         f"only {cand.inliers} RANSAC inliers, against a better-supported alignment "

@@ -66,10 +66,10 @@ from fleetmesh.mapmerge.features import Features
 from fleetmesh.mapmerge.grid import GridMap
 from fleetmesh.mapmerge.match import (
     RATIO,
-    apply,
     fit_rigid,
     fit_similarity,
     match_features,
+    mean_shift,
     ransac_similarity,
     similarity_params,
 )
@@ -185,10 +185,6 @@ class _Candidate:
     verification: Verification
     support: np.ndarray
     note: str
-
-
-def _mean_shift(m1: np.ndarray, m2: np.ndarray, pts: np.ndarray) -> float:
-    return float(np.linalg.norm(apply(m1, pts) - apply(m2, pts), axis=1).mean())
 
 
 def _twin(
@@ -395,7 +391,7 @@ def estimate_from_features(
     by_depth = False  # whether depth decided anything: then the truth may be a twin not yet found
     for _ in range(MAX_SWAPS + 1):
         others += rivals_of()
-        others = [(m, v) for m, v in others if _mean_shift(best.transform, m, points_b) > DIFFERENT_PX]
+        others = [(m, v) for m, v in others if mean_shift(best.transform, m, points_b) > DIFFERENT_PX]
         better = [(m, v) for m, v in others if refuting(v)]
         if not better or _ == MAX_SWAPS:
             break
@@ -410,7 +406,7 @@ def estimate_from_features(
         others += [
             (m, v)
             for m, v in rivals_of(WIDE_SHARE, WIDE_RIVALS, wide=True)
-            if _mean_shift(best.transform, m, points_b) > DIFFERENT_PX
+            if mean_shift(best.transform, m, points_b) > DIFFERENT_PX
         ]
         twin = _twin(best.verification, others, depth)
     if twin is not None:
@@ -418,7 +414,7 @@ def estimate_from_features(
         turn = round(math.degrees(similarity_params(other_m)[2] - similarity_params(best.transform)[2])) % 360
         return fail(
             f"{AMBIGUOUS}: a rival alignment ({turn} deg turn, "
-            f"{_mean_shift(best.transform, other_m, points_b):.0f} px away) fits about as well: "
+            f"{mean_shift(best.transform, other_m, points_b):.0f} px away) fits about as well: "
             f"it contradicts {contradiction_gap_m(best.verification, rv):.1f} m of wall more "
             f"({MIN_CONTRADICTION_M:g} m needed to tell them apart), "
             f"{deep_gap_m(best.verification, rv):.1f} m more deep in observed free space ({MIN_DEEP_M:g} m needed)",
@@ -433,9 +429,7 @@ def estimate_from_features(
     best.transform, best.verification = final.transform, final.verification
     # hypotheses that agree with the best are the same alignment, split by RANSAC: pool them
     same = [best] + [
-        c
-        for c in candidates
-        if c is not best and _mean_shift(best.transform, c.transform, best.support) <= DIFFERENT_PX
+        c for c in candidates if c is not best and mean_shift(best.transform, c.transform, best.support) <= DIFFERENT_PX
     ]
     n_inliers = sum(c.inliers for c in same)
     support = np.vstack([c.support for c in same])

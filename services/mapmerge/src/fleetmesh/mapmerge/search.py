@@ -33,9 +33,9 @@ import zlib
 import cv2
 import numpy as np
 
-from fleetmesh.mapmerge.ambiguity import correlation, layers, spectrum
-from fleetmesh.mapmerge.grid import FREE_MAX, OCCUPIED_MIN, GridMap, coarsened
-from fleetmesh.mapmerge.match import apply, compose, invert, similarity_params
+from fleetmesh.mapmerge.ambiguity import correlation, layers, spectrum, wall_layers
+from fleetmesh.mapmerge.grid import GridMap, coarsened
+from fleetmesh.mapmerge.match import compose, invert, mean_shift, similarity_params
 from fleetmesh.mapmerge.refine import ChamferField, refine_transform, wall_support
 from fleetmesh.mapmerge.scales import SPREAD
 from fleetmesh.mapmerge.verify import Verification, verify_pair
@@ -63,19 +63,6 @@ COARSE_MIN_SIDE = 2 * SEARCH_SIDE
 TURN_KEEP = 3
 
 _PEAK_KERNEL = np.ones((2 * SUPPRESS_PX + 1,) * 2, np.uint8)
-#: uint8 cell value -> 1 where occupied / free (GridMap.occupied_mask / free_mask of the int8 cells).
-_OCC_LUT = np.zeros(256, np.uint8)
-_OCC_LUT[OCCUPIED_MIN:128] = 1
-_FREE_LUT = np.zeros(256, np.uint8)
-_FREE_LUT[: FREE_MAX + 1] = 1
-
-
-def _moving_layers(cells_u8: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(walls, free away from walls) of b's cells as uint8 0/1: the values of
-    :func:`~fleetmesh.mapmerge.ambiguity.layers`, without its float copies (the DFT input takes them)."""
-    occ = cv2.LUT(cells_u8, _OCC_LUT)
-    near = cv2.dilate(occ, np.ones((3, 3), np.uint8))
-    return occ, cv2.bitwise_and(cv2.LUT(cells_u8, _FREE_LUT), cv2.bitwise_not(near))
 
 
 def _dft_into(pad: np.ndarray, img: np.ndarray) -> np.ndarray:
@@ -133,7 +120,7 @@ class _Scorer:
             borderMode=cv2.BORDER_CONSTANT,
             borderValue=255,
         )
-        b_occ, b_free = _moving_layers(warped)
+        b_occ, _, b_free = wall_layers(warped)
         return correlation(
             [(self.sa_walls, _dft_into(self.pad, b_occ), 1.0), (self.sa_occ, _dft_into(self.pad, b_free), -1.0)]
         )
@@ -213,11 +200,6 @@ SAME_PX = 1.0
 PROBE_POINTS = 256
 
 
-def _mean_shift(m1: np.ndarray, m2: np.ndarray, pts: np.ndarray) -> float:
-    """Mean distance (px of a) between where ``m1`` and ``m2`` put the points ``pts`` of b."""
-    return float(np.linalg.norm(apply(m1, pts) - apply(m2, pts), axis=1).mean())
-
-
 Found = tuple[np.ndarray, float, Verification, np.ndarray]
 _last: dict[tuple, tuple[list[Found], list[tuple[np.ndarray, Verification]]]] = {}
 
@@ -248,7 +230,7 @@ def searched_candidates(
     refined: list[np.ndarray] = []
     for scale in scales:
         for m0 in correlative_hypotheses(a, b, scale):
-            if any(_mean_shift(m0, m, probe) <= SUPPRESS_PX * f for m in refined):
+            if any(mean_shift(m0, m, probe) <= SUPPRESS_PX * f for m in refined):
                 # the start lies on an optimum a start at a neighbouring scale already reached
                 # (the peak again, as the suppression within one scale would have it): its
                 # refinement would end there too
@@ -265,7 +247,7 @@ def searched_candidates(
                 # the refinement left the ladder (shrinking b onto a few walls fits them all):
                 # a failed start, not a pose that could verify or rival one
                 continue
-            if any(_mean_shift(m, r, probe) <= SAME_PX for r in refined):
+            if any(mean_shift(m, r, probe) <= SAME_PX for r in refined):
                 continue  # another start's refinement ended here already: one optimum
             refined.append(m)
             v = verify_pair(a, b, m)
