@@ -44,7 +44,9 @@ _GX_POS = [_OFFSETS.index((1, o)) for o in (-1, 0, 1)]
 _GX_NEG = [_OFFSETS.index((-1, o)) for o in (-1, 0, 1)]
 _GY_POS = [_OFFSETS.index((o, 1)) for o in (-1, 0, 1)]
 _GY_NEG = [_OFFSETS.index((o, -1)) for o in (-1, 0, 1)]
-_SOBEL = np.array([1.0, 2.0, 1.0]) / 8.0
+#: The Sobel derivative (weights 1, 2, 1 over 8) of the stored values, in px per px: the field's
+#: values are integers, so the weighted sums are exact in any order, and so is this scaling.
+_SOBEL_UNIT = 1.0 / (8.0 * DIST_STEPS)
 #: remap wants maps no side of which reaches 32767 px.
 _REMAP_MAX = 32767
 
@@ -83,19 +85,7 @@ class ChamferField:
         converge less well near the field's ridges.
         """
         n = len(pts)
-        if 0 < n < _REMAP_MAX:
-            # the 8 neighbours in one remap, one row each: the maps are built in place (per-call
-            # numpy overhead, not the remap, dominated at a few thousand points)
-            mx = np.add.outer(_RING[:, 0], pts[:, 0]).astype(np.float32)
-            my = np.add.outer(_RING[:, 1], pts[:, 1]).astype(np.float32)
-            ring = cv2.remap(self.dist, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE).astype(np.float64)
-            unit = 1.0 / DIST_STEPS  # a power of two: scaling after the sums is exact
-        else:
-            ring = self.sample((pts[None, :, :] + _RING[:, None, :]).reshape(-1, 2)).reshape(len(_RING), n)
-            unit = 1.0
-        gx = (_SOBEL @ ring[_GX_POS] - _SOBEL @ ring[_GX_NEG]) * unit
-        gy = (_SOBEL @ ring[_GY_POS] - _SOBEL @ ring[_GY_NEG]) * unit
-        return gx, gy
+        return _ring_gradient(self.dist, pts[:, 0], pts[:, 1], np.empty((8, n), np.float32), np.empty((8, n), np.float32))
 
 
 def chamfer_field(grid: GridMap) -> ChamferField:
@@ -129,7 +119,11 @@ def _sample(img: np.ndarray, pts: np.ndarray) -> np.ndarray:
     n = len(pts)
     if n == 0:
         return np.zeros(0)
-    cols = min(n, 4096)
+    if n <= 4096:  # one row: no padded copies
+        mx1 = pts[:, 0].astype(np.float32).reshape(1, n)
+        my1 = pts[:, 1].astype(np.float32).reshape(1, n)
+        return cv2.remap(img, mx1, my1, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)[0].astype(np.float64)
+    cols = 4096
     rows = -(-n // cols)
     mx = np.zeros(rows * cols, np.float32)
     my = np.zeros(rows * cols, np.float32)
@@ -139,6 +133,41 @@ def _sample(img: np.ndarray, pts: np.ndarray) -> np.ndarray:
         img, mx.reshape(rows, cols), my.reshape(rows, cols), cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE
     )
     return out.ravel()[:n].astype(np.float64)
+
+
+def _ring_gradient(
+    dist: np.ndarray, px: np.ndarray, py: np.ndarray, bx: np.ndarray, by: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """(d/dx, d/dy) in px of the field ``dist`` at the points (px, py): its 8 neighbours in one
+    remap, one row each, the maps built in (8, >= n) float32 buffers ``bx`` / ``by`` (per-call
+    numpy overhead, not the remap, dominates at a few thousand points)."""
+    n = len(px)
+    mx, my = bx[:, :n], by[:, :n]
+    # float64 sums, then rounded to float32 (as the points' own coordinates are for the remap)
+    np.add(_RING[:, 0, None], px[None, :], out=mx, casting="unsafe")
+    np.add(_RING[:, 1, None], py[None, :], out=my, casting="unsafe")
+    if n < _REMAP_MAX:
+        ring = cv2.remap(dist, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    else:
+        step = _REMAP_MAX - 1
+        ring = np.concatenate(
+            [
+                cv2.remap(
+                    dist, mx[:, i : i + step], my[:, i : i + step], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE
+                )
+                for i in range(0, n, step)
+            ],
+            axis=1,
+        )
+    r = ring.astype(np.int32)
+    gx = (r[_GX_POS[0]] + 2 * r[_GX_POS[1]] + r[_GX_POS[2]] - r[_GX_NEG[0]] - 2 * r[_GX_NEG[1]] - r[_GX_NEG[2]]) * _SOBEL_UNIT
+    gy = (r[_GY_POS[0]] + 2 * r[_GY_POS[1]] + r[_GY_POS[2]] - r[_GY_NEG[0]] - 2 * r[_GY_NEG[1]] - r[_GY_NEG[2]]) * _SOBEL_UNIT
+    return gx, gy
+
+
+def _observed_at(dist: np.ndarray, px: np.ndarray, py: np.ndarray) -> np.ndarray:
+    """:meth:`ChamferField.observed` for points known to lie inside the field."""
+    return (dist[np.rint(py).astype(np.int64), np.rint(px).astype(np.int64)] & 1) == 0
 
 
 def refine_transform(
@@ -170,13 +199,24 @@ def refine_transform(
         points within ``end_tolerance`` and how many there are. The initial
         transform is returned unchanged when too few points support it.
     """
-    h, w = field.dist.shape[:2]
+    dist = field.dist
+    h, w = dist.shape[:2]
     m = np.asarray(transform, np.float64).copy()
     a_, b_ = m[0, 0], m[1, 0]
     theta = math.atan2(b_, a_)
     s = math.hypot(a_, b_) if scale is None else float(scale)
     tx, ty = m[0, 2], m[1, 2]
-    x, y = points_b[:, 0], points_b[:, 1]
+    pts = np.asarray(points_b, np.float64).reshape(-1, 2)
+    x, y = pts[:, 0], pts[:, 1]
+    n = len(pts)
+    # the same operations, in the same order, as refine_transform always did (its results are
+    # bit for bit what they were: a pair's verdict may hang on the last bit); only the work whose
+    # result was not read (the observed test of points already rejected) and the per-call
+    # overhead (two remaps and their maps per step) are gone
+    mx = np.empty((8, n), np.float32)
+    my = np.empty((8, n), np.float32)
+    rot = np.empty((2, 2))
+    ridge = 1e-6 * np.eye(3 if scale is not None else 4)
 
     def build() -> np.ndarray:
         c, sn = s * math.cos(theta), s * math.sin(theta)
@@ -184,19 +224,23 @@ def refine_transform(
 
     for it in range(iterations):
         tol = start_tolerance + (end_tolerance - start_tolerance) * min(1.0, it / max(1, iterations // 2))
-        cur = build()
-        p = apply(cur, points_b)
-        inside = (p[:, 0] >= 0) & (p[:, 0] <= w - 1) & (p[:, 1] >= 0) & (p[:, 1] <= h - 1)
-        if inside.sum() < 30:
+        c, sn = s * math.cos(theta), s * math.sin(theta)
+        rot[0, 0], rot[0, 1], rot[1, 0], rot[1, 1] = c, -sn, sn, c
+        p = pts @ rot.T + np.array([tx, ty])
+        px, py = p[:, 0], p[:, 1]
+        inside = (px >= 0) & (px <= w - 1) & (py >= 0) & (py <= h - 1)
+        if np.count_nonzero(inside) < 30:
             break
-        d = field.sample(p)
-        use = inside & (d < tol) & (field.observed(p) if observed_only else True)
-        if use.sum() < 30:
+        d = _sample(dist, p) / DIST_STEPS
+        use = inside & (d < tol)
+        if observed_only:
+            idx = np.flatnonzero(use)
+            use[idx] = _observed_at(dist, px[idx], py[idx])
+        if np.count_nonzero(use) < 30:
             break
-        gx, gy = field.gradient(p[use])
+        gx, gy = _ring_gradient(dist, px[use], py[use], mx, my)
         r = d[use]
         xu, yu = x[use], y[use]
-        c, sn = s * math.cos(theta), s * math.sin(theta)
         cols = [gx * (-sn * xu - c * yu) + gy * (c * xu - sn * yu), gx, gy]
         if scale is None:
             cols.append(
@@ -204,7 +248,7 @@ def refine_transform(
             )
         jac = np.column_stack(cols)
         wgt = 1.0 / (1.0 + (r / tol) ** 2)  # Cauchy-like weights
-        jtj = jac.T @ (jac * wgt[:, None]) + 1e-6 * np.eye(jac.shape[1])
+        jtj = jac.T @ (jac * wgt[:, None]) + ridge
         delta = -np.linalg.solve(jtj, jac.T @ (wgt * r))
         theta += delta[0]
         tx += delta[1]
