@@ -142,6 +142,8 @@ def _ring_gradient(
     remap, one row each, the maps built in (8, >= n) float32 buffers ``bx`` / ``by`` (per-call
     numpy overhead, not the remap, dominates at a few thousand points)."""
     n = len(px)
+    if n == 0:
+        return np.zeros(0), np.zeros(0)
     mx, my = bx[:, :n], by[:, :n]
     # float64 sums, then rounded to float32 (as the points' own coordinates are for the remap)
     np.add(_RING[:, 0, None], px[None, :], out=mx, casting="unsafe")
