@@ -44,9 +44,17 @@ _GX_POS = [_OFFSETS.index((1, o)) for o in (-1, 0, 1)]
 _GX_NEG = [_OFFSETS.index((-1, o)) for o in (-1, 0, 1)]
 _GY_POS = [_OFFSETS.index((o, 1)) for o in (-1, 0, 1)]
 _GY_NEG = [_OFFSETS.index((o, -1)) for o in (-1, 0, 1)]
-#: The Sobel derivative (weights 1, 2, 1 over 8) of the stored values, in px per px: the field's
-#: values are integers, so the weighted sums are exact in any order, and so is this scaling.
+#: The Sobel derivative (weights 1, 2, 1 over 8) of the stored values, in px per px, as one
+#: (2, 8) product with the ring: the field's values are integers, so the weighted sums are exact
+#: in any order, and so is the scaling by a power of two.
+_SOBEL_WEIGHTS = np.zeros((2, 8))
+for _row, (_pos, _neg) in enumerate(((_GX_POS, _GX_NEG), (_GY_POS, _GY_NEG))):
+    _SOBEL_WEIGHTS[_row, _pos] = (1.0, 2.0, 1.0)
+    _SOBEL_WEIGHTS[_row, _neg] = (-1.0, -2.0, -1.0)
 _SOBEL_UNIT = 1.0 / (8.0 * DIST_STEPS)
+#: the ring's rows by their offset along x (resp. y): -1, 0, +1
+_ROWS_BY_DX = [[i for i, (dx, _) in enumerate(_OFFSETS) if dx == o] for o in (-1, 0, 1)]
+_ROWS_BY_DY = [[i for i, (_, dy) in enumerate(_OFFSETS) if dy == o] for o in (-1, 0, 1)]
 #: remap wants maps no side of which reaches 32767 px.
 _REMAP_MAX = 32767
 
@@ -145,9 +153,13 @@ def _ring_gradient(
     if n == 0:
         return np.zeros(0), np.zeros(0)
     mx, my = bx[:, :n], by[:, :n]
-    # float64 sums, then rounded to float32 (as the points' own coordinates are for the remap)
-    np.add(_RING[:, 0, None], px[None, :], out=mx, casting="unsafe")
-    np.add(_RING[:, 1, None], py[None, :], out=my, casting="unsafe")
+    # each row is the float64 coordinate plus its offset, rounded to float32 (as the points'
+    # own are for the remap); three distinct rows per axis, copied
+    for buf, coord, by_offset in ((mx, px, _ROWS_BY_DX), (my, py, _ROWS_BY_DY)):
+        for offset, rows in zip((-1.0, 0.0, 1.0), by_offset, strict=True):
+            buf[rows[0]] = coord + offset if offset else coord
+            for row in rows[1:]:
+                buf[row] = buf[rows[0]]
     if n < _REMAP_MAX:
         ring = cv2.remap(dist, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
     else:
@@ -161,10 +173,8 @@ def _ring_gradient(
             ],
             axis=1,
         )
-    r = ring.astype(np.int32)
-    gx = (r[_GX_POS[0]] + 2 * r[_GX_POS[1]] + r[_GX_POS[2]] - r[_GX_NEG[0]] - 2 * r[_GX_NEG[1]] - r[_GX_NEG[2]]) * _SOBEL_UNIT
-    gy = (r[_GY_POS[0]] + 2 * r[_GY_POS[1]] + r[_GY_POS[2]] - r[_GY_NEG[0]] - 2 * r[_GY_NEG[1]] - r[_GY_NEG[2]]) * _SOBEL_UNIT
-    return gx, gy
+    g = (_SOBEL_WEIGHTS @ ring.astype(np.float64)) * _SOBEL_UNIT
+    return g[0], g[1]
 
 
 def _observed_at(dist: np.ndarray, px: np.ndarray, py: np.ndarray) -> np.ndarray:
@@ -219,6 +229,7 @@ def refine_transform(
     my = np.empty((8, n), np.float32)
     rot = np.empty((2, 2))
     ridge = 1e-6 * np.eye(3 if scale is not None else 4)
+    jac_buf = np.empty((n, len(ridge)))
 
     def build() -> np.ndarray:
         c, sn = s * math.cos(theta), s * math.sin(theta)
@@ -238,17 +249,20 @@ def refine_transform(
         if observed_only:
             idx = np.flatnonzero(use)
             use[idx] = _observed_at(dist, px[idx], py[idx])
-        if np.count_nonzero(use) < 30:
+        ui = np.flatnonzero(use)
+        if len(ui) < 30:
             break
-        gx, gy = _ring_gradient(dist, px[use], py[use], mx, my)
-        r = d[use]
-        xu, yu = x[use], y[use]
-        cols = [gx * (-sn * xu - c * yu) + gy * (c * xu - sn * yu), gx, gy]
+        gx, gy = _ring_gradient(dist, px.take(ui), py.take(ui), mx, my)
+        r = d.take(ui)
+        xu, yu = x.take(ui), y.take(ui)
+        jac = jac_buf[: len(ui)]  # C order, (used, unknowns): the layout the products always had
+        jac[:, 0] = gx * (-sn * xu - c * yu) + gy * (c * xu - sn * yu)
+        jac[:, 1] = gx
+        jac[:, 2] = gy
         if scale is None:
-            cols.append(
-                gx * (math.cos(theta) * xu - math.sin(theta) * yu) + gy * (math.sin(theta) * xu + math.cos(theta) * yu)
+            jac[:, 3] = gx * (math.cos(theta) * xu - math.sin(theta) * yu) + gy * (
+                math.sin(theta) * xu + math.cos(theta) * yu
             )
-        jac = np.column_stack(cols)
         wgt = 1.0 / (1.0 + (r / tol) ** 2)  # Cauchy-like weights
         jtj = jac.T @ (jac * wgt[:, None]) + ridge
         delta = -np.linalg.solve(jtj, jac.T @ (wgt * r))
