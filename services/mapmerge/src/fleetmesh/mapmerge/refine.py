@@ -123,20 +123,24 @@ def occupied_points(grid: GridMap, max_points: int = MAX_POINTS) -> np.ndarray:
 
 
 def _sample(img: np.ndarray, pts: np.ndarray) -> np.ndarray:
+    return _sample_xy(img, pts[:, 0], pts[:, 1])
+
+
+def _sample_xy(img: np.ndarray, px: np.ndarray, py: np.ndarray) -> np.ndarray:
     # remap wants maps no side of which reaches 32767: lay the points out in rows of 4096
-    n = len(pts)
+    n = len(px)
     if n == 0:
         return np.zeros(0)
     if n <= 4096:  # one row: no padded copies
-        mx1 = pts[:, 0].astype(np.float32).reshape(1, n)
-        my1 = pts[:, 1].astype(np.float32).reshape(1, n)
+        mx1 = px.astype(np.float32).reshape(1, n)
+        my1 = py.astype(np.float32).reshape(1, n)
         return cv2.remap(img, mx1, my1, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)[0].astype(np.float64)
     cols = 4096
     rows = -(-n // cols)
     mx = np.zeros(rows * cols, np.float32)
     my = np.zeros(rows * cols, np.float32)
-    mx[:n] = pts[:, 0]
-    my[:n] = pts[:, 1]
+    mx[:n] = px
+    my[:n] = py
     out = cv2.remap(
         img, mx.reshape(rows, cols), my.reshape(rows, cols), cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE
     )
@@ -218,13 +222,15 @@ def refine_transform(
     theta = math.atan2(b_, a_)
     s = math.hypot(a_, b_) if scale is None else float(scale)
     tx, ty = m[0, 2], m[1, 2]
-    pts = np.asarray(points_b, np.float64).reshape(-1, 2)
-    x, y = pts[:, 0], pts[:, 1]
-    n = len(pts)
-    # the same operations, in the same order, as refine_transform always did (its results are
+    # the points as two rows: (2, 2) @ (2, n) gives the bits of (n, 2) @ (2, 2).T, faster, and
+    # contiguous coordinates for everything after
+    pts_t = np.ascontiguousarray(np.asarray(points_b, np.float64).reshape(-1, 2).T)
+    x, y = pts_t[0], pts_t[1]
+    n = len(x)
+    # the same arithmetic, in the same order, as refine_transform always did (its results are
     # bit for bit what they were: a pair's verdict may hang on the last bit); only the work whose
-    # result was not read (the observed test of points already rejected) and the per-call
-    # overhead (two remaps and their maps per step) are gone
+    # result was not read (the observed test of points already rejected) and the per-step
+    # overhead (maps, copies, small products) are gone
     mx = np.empty((8, n), np.float32)
     my = np.empty((8, n), np.float32)
     rot = np.empty((2, 2))
@@ -239,12 +245,11 @@ def refine_transform(
         tol = start_tolerance + (end_tolerance - start_tolerance) * min(1.0, it / max(1, iterations // 2))
         c, sn = s * math.cos(theta), s * math.sin(theta)
         rot[0, 0], rot[0, 1], rot[1, 0], rot[1, 1] = c, -sn, sn, c
-        p = pts @ rot.T + np.array([tx, ty])
-        px, py = p[:, 0], p[:, 1]
+        px, py = rot @ pts_t + np.array([[tx], [ty]])
         inside = (px >= 0) & (px <= w - 1) & (py >= 0) & (py <= h - 1)
         if np.count_nonzero(inside) < 30:
             break
-        d = _sample(dist, p) / DIST_STEPS
+        d = _sample_xy(dist, px, py) / DIST_STEPS
         use = inside & (d < tol)
         if observed_only:
             idx = np.flatnonzero(use)
