@@ -37,6 +37,7 @@ whether the data can tell the placed alignment from every alignment just outside
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import cv2
@@ -60,6 +61,12 @@ IMPRECISE = "imprecise"
 #: show which basin it falls into (the final pass uses them all).
 PROBE_POINTS = 1500
 PROBE_STEPS = 15
+#: A restart that is back within this mean (and at worst this) displacement of the settled
+#: alignment after this many steps is not refined further: it is far inside the tolerance
+#: (:data:`MEAN_TOL_PX`, :data:`MAX_TOL_PX`) it would have to leave to be a rival.
+RETURN_MEAN_PX = 0.5
+RETURN_MAX_PX = 1.5
+RETURN_MIN_STEPS = 2
 #: Known cells of b sampled to measure displacements (plus the convex hull, where they peak).
 KNOWN_SAMPLES = 2000
 
@@ -144,12 +151,38 @@ def _probes(field: ChamferField, points_b: np.ndarray, known_b: np.ndarray, m: n
 
 
 def _fine(
-    field: ChamferField, points_b: np.ndarray, m: np.ndarray, scale: float | None, start: float, steps: int = 30
+    field: ChamferField,
+    points_b: np.ndarray,
+    m: np.ndarray,
+    scale: float | None,
+    start: float,
+    steps: int = 30,
+    settled: Callable[[int, np.ndarray], bool] | None = None,
 ) -> np.ndarray:
     refined, _, _ = refine_transform(
-        field, points_b, m, scale=scale, start_tolerance=start, end_tolerance=1.0, iterations=steps
+        field, points_b, m, scale=scale, start_tolerance=start, end_tolerance=1.0, iterations=steps, settled=settled
     )
     return refined
+
+
+def _came_back(best: np.ndarray, known_b: np.ndarray) -> tuple[Callable[[int, np.ndarray], bool], list[bool]]:
+    """A ``settled`` test for a restart from a probe around ``best``, and the flag it sets: the
+    restart has come back well inside the tolerance of ``best`` (:data:`RETURN_MEAN_PX`,
+    :data:`RETURN_MAX_PX`), so it ends within it (its remaining steps, at a tolerance shrinking to
+    1 px, move it by a fraction of a pixel, not the px it would need to leave) and is not a
+    rival: the rest of its refinement would not be read."""
+    flag: list[bool] = []
+
+    def test(step: int, m: np.ndarray) -> bool:
+        if step < RETURN_MIN_STEPS:
+            return False
+        mean, worst = displacement(m, best, known_b)
+        if mean <= RETURN_MEAN_PX and worst <= RETURN_MAX_PX:
+            flag.append(True)
+            return True
+        return False
+
+    return test, flag
 
 
 def settle(
@@ -172,8 +205,9 @@ def settle(
     rivals: list[tuple[np.ndarray, Verification]] = []
     few = points_b[np.linspace(0, len(points_b) - 1, min(len(points_b), PROBE_POINTS)).astype(np.int64)]
     for start in _probes(field_a, points_b, known_b, best):
-        m = _fine(field_a, few, start, scale, 4.0, PROBE_STEPS)
-        if _within(m, best, known_b) or any(_within(m, r, known_b) for r, _ in rivals):
+        back, came_back = _came_back(best, known_b)
+        m = _fine(field_a, few, start, scale, 4.0, PROBE_STEPS, back)
+        if came_back or _within(m, best, known_b) or any(_within(m, r, known_b) for r, _ in rivals):
             continue
         rivals.append((m, verify_pair(a, b, m)))
     # each judged at its own best fit, as the best was refined (ambiguity.polished): neither told

@@ -19,6 +19,7 @@ alignments refined alike.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import cv2
@@ -196,6 +197,7 @@ def refine_transform(
     end_tolerance: float = 2.0,
     iterations: int = 20,
     observed_only: bool = True,
+    settled: Callable[[int, np.ndarray], bool] | None = None,
 ) -> tuple[np.ndarray, float, int]:
     """Refine a b -> a transform by chamfer alignment of b's occupied points onto a.
 
@@ -209,6 +211,9 @@ def refine_transform(
         observed_only: use only points on cells a observed (module docstring); False also
             pulls b's walls in a's unknown area onto a's nearest wall (a coarse hypothesis
             whose overlap is mostly unknown to a still reaches the nearest optimum).
+        settled: called after each step with the step's index and the transform reached; True
+            ends the refinement there (a caller that only asks where a refinement goes can stop
+            it once the answer is known).
 
     Returns:
         (transform, rms, used): the refined transform, the RMS distance of the
@@ -277,6 +282,8 @@ def refine_transform(
         if scale is None:
             s = max(1e-3, s + delta[3])
         if abs(delta[0]) < 1e-6 and abs(delta[1]) < 1e-3 and abs(delta[2]) < 1e-3 and it > iterations // 2:
+            break
+        if settled is not None and settled(it, build()):
             break
 
     refined = build()
