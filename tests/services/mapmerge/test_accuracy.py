@@ -117,3 +117,54 @@ def test_a_restart_is_judged_at_its_own_best_fit(monkeypatch: pytest.MonkeyPatch
     # well-pinned overlap as imprecise. Refined as finely as the accepted alignment, they rejoin it
     monkeypatch.setattr(accuracy, "PROBE_POINTS", 50)
     assert_settled_sub_pixel(200, IDENTITY)
+
+
+def _settle_both_ways(
+    monkeypatch: pytest.MonkeyPatch, a: GridMap, b: GridMap, start: np.ndarray
+) -> tuple[accuracy.Settled, accuracy.Settled, list[bool]]:
+    """settle with restarts stopped once back near the settled alignment, then run to the end;
+    and whether any restart stopped early."""
+    field, pts = chamfer_field(a), occupied_points(b)
+    v = verify_pair(a, b, start)
+    stopped: list[bool] = []
+    came_back = accuracy._came_back
+
+    def watched(best: np.ndarray, known_b: np.ndarray) -> tuple[object, list[bool]]:
+        test, flag = came_back(best, known_b)
+
+        def watch(step: int, m: np.ndarray) -> bool:
+            done = test(step, m)
+            stopped.append(done)
+            return done
+
+        return watch, flag
+
+    with monkeypatch.context() as patch:
+        patch.setattr(accuracy, "_came_back", watched)
+        early = settle(a, b, field, pts, start, v, scale=1.0)
+    with monkeypatch.context() as patch:
+        patch.setattr(accuracy, "RETURN_MIN_STEPS", 10**6)  # never back early: every restart to its end
+        full = settle(a, b, field, pts, start, v, scale=1.0)
+    return early, full, stopped
+
+
+@pytest.mark.parametrize("a_until", [200, 260])
+def test_restarts_stopped_once_back_give_the_verdict_of_full_restarts(
+    monkeypatch: pytest.MonkeyPatch, a_until: int
+) -> None:
+    world = rooms_world()
+    a, b = GridMap(window(world, 0, a_until), RES), GridMap(window(world, 120, 400), RES)
+    early, full, stopped = _settle_both_ways(monkeypatch, a, b, nudged(IDENTITY, 0.6, 1.8, -1.4))
+    assert any(stopped)  # the restarts came back: the early exit was taken
+    assert early.ok and full.ok
+    assert np.array_equal(early.transform, full.transform)
+    assert early.local_rivals == full.local_rivals == 0
+
+
+def test_restarts_that_leave_are_refined_to_the_end_and_still_refuse(monkeypatch: pytest.MonkeyPatch) -> None:
+    world = corridor_world()
+    a, b = GridMap(window(world, 0, 500), RES), GridMap(window(world, 300, 900), RES)
+    early, full, _ = _settle_both_ways(monkeypatch, a, b, IDENTITY)
+    assert not early.ok and not full.ok
+    assert early.reason == full.reason and early.reason.startswith(IMPRECISE)
+    assert early.local_rivals == full.local_rivals >= 1

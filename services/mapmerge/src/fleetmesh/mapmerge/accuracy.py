@@ -62,10 +62,12 @@ IMPRECISE = "imprecise"
 PROBE_POINTS = 1500
 PROBE_STEPS = 15
 #: A restart that is back within this mean (and at worst this) displacement of the settled
-#: alignment after this many steps is not refined further: it is far inside the tolerance
-#: (:data:`MEAN_TOL_PX`, :data:`MAX_TOL_PX`) it would have to leave to be a rival.
-RETURN_MEAN_PX = 0.5
-RETURN_MAX_PX = 1.5
+#: alignment after this many steps is not refined further: a third of the tolerance
+#: (:data:`MEAN_TOL_PX`, :data:`MAX_TOL_PX`) it would have to leave to be a rival, where a
+#: restart on :data:`PROBE_POINTS` of b's walls levels off (a fraction of a px off the
+#: alignment refined on all of them).
+RETURN_MEAN_PX = MEAN_TOL_PX / 3.0
+RETURN_MAX_PX = MAX_TOL_PX / 3.0
 RETURN_MIN_STEPS = 2
 #: Known cells of b sampled to measure displacements (plus the convex hull, where they peak).
 KNOWN_SAMPLES = 2000
