@@ -156,9 +156,27 @@ def test_refine_transform_gives_the_bits_of_the_reference(
     c, s = math.cos(math.radians(deg)) * stretch, math.sin(math.radians(deg)) * stretch
     start = np.array([[c, -s, dx + 10.0], [s, c, dy - 5.0]])
     pts = _POINTS[::subsample]
-    kw = {"start_tolerance": schedule[0], "end_tolerance": schedule[1], "iterations": schedule[2]}
-    fast = refine.refine_transform(_FIELD, pts, start, scale=scale, observed_only=observed_only, **kw)
-    ref = _reference_refine(_FIELD, pts, start, scale=scale, observed_only=observed_only, **kw)
+    begin, end, steps = schedule
+    fast = refine.refine_transform(
+        _FIELD,
+        pts,
+        start,
+        scale=scale,
+        observed_only=observed_only,
+        start_tolerance=begin,
+        end_tolerance=end,
+        iterations=steps,
+    )
+    ref = _reference_refine(
+        _FIELD,
+        pts,
+        start,
+        scale=scale,
+        observed_only=observed_only,
+        start_tolerance=begin,
+        end_tolerance=end,
+        iterations=steps,
+    )
     assert np.array_equal(fast[0], ref[0])
     assert fast[2] == ref[2]
     assert (math.isnan(fast[1]) and math.isnan(ref[1])) or fast[1] == ref[1]

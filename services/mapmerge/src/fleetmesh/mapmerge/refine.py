@@ -94,7 +94,9 @@ class ChamferField:
         converge less well near the field's ridges.
         """
         n = len(pts)
-        return _ring_gradient(self.dist, pts[:, 0], pts[:, 1], np.empty((8, n), np.float32), np.empty((8, n), np.float32))
+        return _ring_gradient(
+            self.dist, pts[:, 0], pts[:, 1], np.empty((8, n), np.float32), np.empty((8, n), np.float32)
+        )
 
 
 def chamfer_field(grid: GridMap) -> ChamferField:
