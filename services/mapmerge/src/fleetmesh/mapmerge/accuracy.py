@@ -14,7 +14,8 @@ the far side of b lands several pixels off. :func:`settle` therefore
    takes the three principal directions of the pose (rotation about the overlap's centre,
    scaled by b's extent, and the two translations) and displaces the pose along each, both
    ways, until b's known cells move by :data:`MAX_TOL_PX` at worst; the refinement is
-   restarted from each of these six poses;
+   restarted from each of these six poses (one back within a third of the tolerance stops
+   there: :data:`RETURN_MEAN_PX`, it cannot end outside it);
 3. a restart that settles elsewhere (b's known cells more than :data:`MEAN_TOL_PX` px away on
    average or :data:`MAX_TOL_PX` px at worst: outside the tolerance the merge promises) is a
    *local rival*, verified like any hypothesis. The alignments are compared as the rival
