@@ -155,3 +155,20 @@ def test_the_searched_poses_at_candidate_scales_stay_on_the_ladder() -> None:
     poses = [m for m, *_ in found] + [m for m, _ in rivals]
     for i, m in enumerate(poses):
         assert all(_shift(m, other, pts) > 0.5 for other in poses[:i])
+
+
+@pytest.mark.parametrize(("angle", "scale"), [(37.0, 1.0), (200.0, 1.3)])
+def test_looking_for_peaks_best_angle_first_keeps_the_poses_of_looking_at_every_angle(
+    angle: float, scale: float
+) -> None:
+    # the search stops looking for peaks once the kept poses cannot change: the poses are those
+    # of the plain way, every angle's peaks gathered and the best kept
+    a, b, _, _ = _office_pair(angle, scale)
+    s = 1.0 / scale
+    angles = _angles_to_score(a, b, s)
+    scorer = search._Scorer(a, b, s)
+    every = [(p, i, r) for i, d in enumerate(angles) for r, p in enumerate(search._local_peaks(scorer.score(d), d))]
+    plain = [scorer.pose(d, y, x) for _, d, y, x in search._suppressed(every)]
+    lazy = correlative_hypotheses(a, b, s)
+    assert len(lazy) == len(plain) == search.MAX_POSES
+    assert all(np.array_equal(m1, m2) for m1, m2 in zip(lazy, plain, strict=True))

@@ -27,6 +27,7 @@ walls) is a failed start, neither verified nor a rival (a rival must verify to c
 
 from __future__ import annotations
 
+import heapq
 import math
 import zlib
 
@@ -61,6 +62,9 @@ COARSE_KEEP = 12
 COARSE_MIN_SIDE = 2 * SEARCH_SIDE
 #: The best this many coarse angles are also scored turned by quarter and half turns.
 TURN_KEEP = 3
+
+#: Score images kept for the peak search (of the best-scoring angles); others are scored again.
+HELD_SCORES = 2 * MAX_POSES
 
 _PEAK_KERNEL = np.ones((2 * SUPPRESS_PX + 1,) * 2, np.uint8)
 
@@ -157,24 +161,26 @@ def _angles_to_score(a: GridMap, b: GridMap, scale: float) -> list[float]:
     return [every[i] for i in sorted(keep)]
 
 
-def correlative_hypotheses(a: GridMap, b: GridMap, scale: float) -> list[np.ndarray]:
-    """Up to :data:`MAX_POSES` b -> a pixel transforms at the b -> a pixel ``scale``, best
-    first (module docstring); empty when no pose scores above zero."""
-    scorer = _Scorer(a, b, scale)
-    peaks: list[tuple[float, float, int, int]] = []  # score, deg, y, x
-    for deg in _angles_to_score(a, b, scale):
-        score = scorer.score(deg)
-        # a few local maxima per rotation; the global suppression below picks among them
-        local = cv2.compare(score, cv2.dilate(score, _PEAK_KERNEL), cv2.CMP_EQ)
-        found = cv2.findNonZero(cv2.bitwise_and(local, (score > 0).view(np.uint8)))
-        if found is None:
-            continue
-        xs, ys = found[:, 0, 0], found[:, 0, 1]  # in np.nonzero's (row-major) order
-        top = np.argsort(-score[ys, xs], kind="stable")[:MAX_POSES]
-        peaks += [(float(score[ys[i], xs[i]]), deg, int(ys[i]), int(xs[i])) for i in top]
-    peaks.sort(key=lambda p: -p[0])
-    kept: list[tuple[float, float, int, int]] = []
-    for p in peaks:
+def _local_peaks(score: np.ndarray, deg: float) -> list[tuple[float, float, int, int]]:
+    """The :data:`MAX_POSES` best local maxima above zero of one angle's score, best first."""
+    local = cv2.compare(score, cv2.dilate(score, _PEAK_KERNEL), cv2.CMP_EQ)
+    found = cv2.findNonZero(cv2.bitwise_and(local, (score > 0).view(np.uint8)))
+    if found is None:
+        return []
+    xs, ys = found[:, 0, 0], found[:, 0, 1]  # in np.nonzero's (row-major) order
+    top = np.argsort(-score[ys, xs], kind="stable")[:MAX_POSES]
+    return [(float(score[ys[i], xs[i]]), deg, int(ys[i]), int(xs[i])) for i in top]
+
+
+Peak = tuple[float, float, int, int]  # score, deg, y, x
+
+
+def _suppressed(peaks: list[tuple[Peak, int, int]]) -> list[Peak]:
+    """The :data:`MAX_POSES` best of ``peaks`` (each with its angle's index and its rank there,
+    the order ties are taken in), none within :data:`SUPPRESS_PX` and twice the rotation step
+    of a better one."""
+    kept: list[Peak] = []
+    for p, _, _ in sorted(peaks, key=lambda e: (-e[0][0], e[1], e[2])):
         if len(kept) == MAX_POSES:
             break
         if any(
@@ -185,7 +191,36 @@ def correlative_hypotheses(a: GridMap, b: GridMap, scale: float) -> list[np.ndar
         ):
             continue
         kept.append(p)
-    return [scorer.pose(deg, y, x) for _, deg, y, x in kept]
+    return kept
+
+
+def correlative_hypotheses(a: GridMap, b: GridMap, scale: float) -> list[np.ndarray]:
+    """Up to :data:`MAX_POSES` b -> a pixel transforms at the b -> a pixel ``scale``, best
+    first (module docstring); empty when no pose scores above zero."""
+    scorer = _Scorer(a, b, scale)
+    angles = _angles_to_score(a, b, scale)
+    # every angle's best score first, the scores themselves kept of the best few angles only
+    # (a large b makes large score images); peaks are then looked for angle by angle, the best
+    # first, until the poses kept cannot change: MAX_POSES kept, each scoring above every angle
+    # not yet looked at (the same poses as looking at every angle, in the same order)
+    best: list[float] = []
+    held: list[tuple[float, int, np.ndarray]] = []  # a min-heap of (best, -index, score)
+    for i, deg in enumerate(angles):
+        score = scorer.score(deg)
+        best.append(float(score.max()))
+        heapq.heappush(held, (best[-1], -i, score))
+        if len(held) > HELD_SCORES:
+            heapq.heappop(held)
+    kept_scores = {-i: score for _, i, score in held}
+    peaks: list[tuple[Peak, int, int]] = []
+    for i in sorted(range(len(angles)), key=lambda k: -best[k]):
+        if best[i] <= 0:
+            break
+        if len(peaks) >= MAX_POSES and len(kept := _suppressed(peaks)) == MAX_POSES and kept[-1][0] > best[i]:
+            break
+        score = kept_scores[i] if i in kept_scores else scorer.score(angles[i])
+        peaks += [(p, i, r) for r, p in enumerate(_local_peaks(score, angles[i]))]
+    return [scorer.pose(deg, y, x) for _, deg, y, x in _suppressed(peaks)]
 
 
 #: A pose found without feature support must pass these stricter thresholds (those of a weak
