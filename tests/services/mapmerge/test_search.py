@@ -157,9 +157,9 @@ def test_the_searched_poses_at_candidate_scales_stay_on_the_ladder() -> None:
         assert all(_shift(m, other, pts) > 0.5 for other in poses[:i])
 
 
-@pytest.mark.parametrize(("angle", "scale"), [(37.0, 1.0), (200.0, 1.3)])
+@pytest.mark.parametrize(("angle", "scale", "held"), [(37.0, 1.0, search.HELD_SCORES), (200.0, 1.3, 1)])
 def test_looking_for_peaks_best_angle_first_keeps_the_poses_of_looking_at_every_angle(
-    angle: float, scale: float
+    monkeypatch: pytest.MonkeyPatch, angle: float, scale: float, held: int
 ) -> None:
     # the search stops looking for peaks once the kept poses cannot change: the poses are those
     # of the plain way, every angle's peaks gathered and the best kept
@@ -169,6 +169,18 @@ def test_looking_for_peaks_best_angle_first_keeps_the_poses_of_looking_at_every_
     scorer = search._Scorer(a, b, s)
     every = [(p, i, r) for i, d in enumerate(angles) for r, p in enumerate(search._local_peaks(scorer.score(d), d))]
     plain = [scorer.pose(d, y, x) for _, d, y, x in search._suppressed(every)]
+    monkeypatch.setattr(search, "HELD_SCORES", held)  # 1: the score images of most angles made again
     lazy = correlative_hypotheses(a, b, s)
     assert len(lazy) == len(plain) == search.MAX_POSES
     assert all(np.array_equal(m1, m2) for m1, m2 in zip(lazy, plain, strict=True))
+
+
+def test_an_angle_scored_again_after_others_has_the_very_same_scores() -> None:
+    # the scorer's buffer is shared by every angle: scoring one again after others gives the
+    # same image (the peak search scores again the angles whose images it did not hold)
+    a, b, _, _ = _office_pair(150.0, 1.0)
+    scorer = search._Scorer(a, b, 1.0)
+    first = scorer.score(40.0).copy()
+    for deg in (0.0, 132.0, 300.0):
+        scorer.score(deg)
+    assert np.array_equal(scorer.score(40.0), first)

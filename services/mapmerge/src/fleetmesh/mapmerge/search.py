@@ -19,7 +19,14 @@ same angle) score high on both grids, and a twin the coarse grid ranks above the
 the truth's angle along, so they stay among the poses the rival check sees. (On a quarter of the
 evaluation's searched crops, 1 of 84 searches lost the exhaustive search's best pose and 22 of
 504 poses were missed, while the refined, verified outcome of every case stayed the same; a
-twice-coarser grid without the turns lost the best pose in 6 and missed 74 poses.) Of the poses,
+twice-coarser grid without the turns lost the best pose in 6 and missed 74 poses.) Peaks are
+looked for in the best-scoring rotations first, and no further once the poses kept cannot change
+(each scores above every rotation not looked at): the very poses of looking at every rotation.
+(Cheaper plans were tried and left out: each changes which poses a scale proposes, and with
+them the rivals a pair is checked against. The best rotations of all candidate scales together
+at full resolution, instead of each scale's own, brought a rival at another scale to light that
+verifies as well, refusing one correctly merged crop; a first pass on a grid 3x coarser, or on
+every other rotation, changed the full-resolution rotations of 1 to 8 of 200 searches.) Of the poses,
 one refinement per optimum: a start that lies on a pose a neighbouring scale's start already
 reached is that peak again, and a refinement that leaves the scale ladder (b shrunk onto a few
 walls) is a failed start, neither verified nor a rival (a rival must verify to count).
