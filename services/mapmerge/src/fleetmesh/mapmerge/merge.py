@@ -143,6 +143,13 @@ DEFAULT_DETECTOR: Literal["akaze"] = "akaze"
 #: verification work at full resolution). 600 detects about 2.8x fewer pixels than 1000 did
 #: for the same success on the quick evaluation (median time per pair 0.30 s, not 0.56 s).
 WORK_MAX_SIDE = 600
+#: The first attempt of a pair detects at COARSE times the first working scales (a quarter of the
+#: pixels: AKAZE's cost is about linear in them); its hypotheses are refined and verified at full
+#: resolution like any other. Only a verified alignment with at least MIN_INLIERS inliers ends
+#: the attempts there; otherwise the attempt at the first working scales runs as before.
+COARSE = 0.7
+#: ... unless a map's coarse working image would be shorter than this (longer side, px).
+COARSE_MIN_SIDE = 200
 #: In "auto" mode, retry a failed pair at per-map working scales when they differ by more than this ratio.
 RETRY_RATIO = 1.25
 #: Relative content scales (moving map px per fixed map px, and their inverses) the scale search tries.
@@ -264,9 +271,11 @@ class _Context:
         dense: bool = False,
         detector: str | None = None,
         search_scales: tuple[float, ...] = (),
+        search: bool = True,
     ) -> PairEstimate:
         """One attempt; ``dense`` and a ``detector`` other than the chosen one also loosen the
-        ratio test; ``search_scales`` (``"free"`` mode) are searched when the features fail."""
+        ratio test; ``search_scales`` (``"free"`` mode) are searched when the features fail;
+        with ``search`` False the walls are never searched (features only)."""
         si, sj = round(si, 6), round(sj, 6)
         if min(self.known[i], self.known[j]) < DENSE_MIN_KNOWN:
             allow_weak = False  # a tiny symmetric room's twin alignment verifies with a handful of inliers
@@ -283,6 +292,7 @@ class _Context:
             allow_weak=allow_weak,
             ratio=LOOSE_RATIO if dense or det != self.detector else RATIO,
             search_scales=search_scales,
+            search=search,
         )
 
 
@@ -330,6 +340,17 @@ def _ladder_scales(
     return out
 
 
+def _coarse_scales(ctx: _Context, i: int, j: int, si: float, sj: float) -> tuple[float, float] | None:
+    """The working scales of the coarse first attempt (:data:`COARSE` times the first ones), or
+    None when a map would be detected below :data:`COARSE_MIN_SIDE` px (already small: the
+    coarse attempt could not save much, and a failed one adds its time)."""
+    ci, cj = si * COARSE, sj * COARSE
+    gi, gj = ctx.maps[i], ctx.maps[j]
+    if min(ci * max(gi.width, gi.height), cj * max(gj.width, gj.height)) < COARSE_MIN_SIDE:
+        return None
+    return ci, cj
+
+
 def _zoomed(ctx: _Context, i: int, j: int, si: float, sj: float) -> list[tuple[float, float]]:
     """(si, sj), and both upsampled by :data:`MAX_ZOOM` when the maps are small."""
     gi, gj = ctx.maps[i], ctx.maps[j]
@@ -343,10 +364,20 @@ def _estimate_pair_ctx(
     ctx: _Context, i: int, j: int, metric: list[float], free: list[float], mode: str
 ) -> PairEstimate:
     scales = free if mode == "free" else metric
+    spent = 0.0
+    coarse = _coarse_scales(ctx, i, j, scales[i], scales[j])
+    if coarse is not None:
+        # features only (no wall search): an accept stands, anything else (ambiguous included)
+        # leaves the verdict to the full-scale attempt, exactly as if this one had not run
+        cheap = ctx.estimate(i, j, *coarse, mode, search=False)
+        if cheap.accepted and cheap.inliers >= MIN_INLIERS:
+            return cheap
+        spent = cheap.seconds
     est = ctx.estimate(i, j, scales[i], scales[j], mode)
+    spent += est.seconds
     if est.accepted or est.reason.startswith(AMBIGUOUS):
+        est.seconds = spent
         return est
-    spent = est.seconds
     dense_tried: list[tuple[float, float]] = []
     dense_ok = min(ctx.maps[i].known_cells(), ctx.maps[j].known_cells()) >= DENSE_MIN_KNOWN
 

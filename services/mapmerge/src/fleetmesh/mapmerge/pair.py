@@ -212,6 +212,7 @@ def estimate_from_features(
     allow_weak: bool = True,
     ratio: float = RATIO,
     search_scales: tuple[float, ...] = (),
+    search: bool = True,
 ) -> PairEstimate:
     """Estimate, refine and verify the b -> a transform from detected features.
 
@@ -221,7 +222,8 @@ def estimate_from_features(
     fallback attempts: the more attempts, the less a weak one may be trusted).
     ``ratio`` is the matcher's ratio test (:data:`~fleetmesh.mapmerge.match.RATIO`).
     ``search_scales`` (b -> a px, :func:`~fleetmesh.mapmerge.scales.scale_candidates`) lets
-    ``"free"`` mode search the walls at those candidate scales when no feature hypothesis verifies.
+    ``"free"`` mode search the walls at those candidate scales when no feature hypothesis verifies;
+    with ``search`` False the walls are never searched (the merger's coarse first attempt).
     """
     t0 = time.perf_counter()
     mode = check_scale_mode(scale)
@@ -322,7 +324,7 @@ def estimate_from_features(
         if len(candidates) == 1 and len(idx) - n_inl < max(MIN_INLIERS, n_inl // 3):
             break
 
-    if not candidates and (mode != "free" or search_scales):
+    if not candidates and search and (mode != "free" or search_scales):
         # the features found nothing that verifies: search the walls themselves at the known
         # scale (search.py), or at the candidate scales (scales.py) refining the scale too
         known = mode != "free"
