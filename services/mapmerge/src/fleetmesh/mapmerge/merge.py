@@ -145,8 +145,8 @@ DEFAULT_DETECTOR: Literal["akaze"] = "akaze"
 WORK_MAX_SIDE = 600
 #: The first attempt of a pair detects at COARSE times the first working scales (a quarter of the
 #: pixels: AKAZE's cost is about linear in them); its hypotheses are refined and verified at full
-#: resolution like any other. Only a verified alignment with at least MIN_INLIERS inliers ends
-#: the attempts there; otherwise the attempt at the first working scales runs as before.
+#: resolution like any other. Only a decisive accept (:func:`_decisive`) ends the attempts
+#: there; otherwise the attempt at the first working scales runs as before.
 COARSE = 0.7
 #: ... unless a map's coarse working image would be shorter than this (longer side, px).
 COARSE_MIN_SIDE = 200
@@ -351,6 +351,15 @@ def _coarse_scales(ctx: _Context, i: int, j: int, si: float, sj: float) -> tuple
     return ci, cj
 
 
+def _decisive(est: PairEstimate) -> bool:
+    """Whether a coarse attempt's accept ends the attempts: a feature alignment with at least
+    :data:`~fleetmesh.mapmerge.pair.MIN_INLIERS` inliers that explains nearly every match (the
+    matches it leaves could not form another hypothesis, which the full-scale attempt's more
+    matches might, and which could be a rival making the pair ambiguous)."""
+    left = est.matches - est.inliers
+    return est.accepted and est.inliers >= MIN_INLIERS and left < max(MIN_INLIERS, est.inliers // 3)
+
+
 def _zoomed(ctx: _Context, i: int, j: int, si: float, sj: float) -> list[tuple[float, float]]:
     """(si, sj), and both upsampled by :data:`MAX_ZOOM` when the maps are small."""
     gi, gj = ctx.maps[i], ctx.maps[j]
@@ -370,7 +379,7 @@ def _estimate_pair_ctx(
         # features only (no wall search): an accept stands, anything else (ambiguous included)
         # leaves the verdict to the full-scale attempt, exactly as if this one had not run
         cheap = ctx.estimate(i, j, *coarse, mode, search=False)
-        if cheap.accepted and cheap.inliers >= MIN_INLIERS:
+        if _decisive(cheap):
             return cheap
         spent = cheap.seconds
     est = ctx.estimate(i, j, scales[i], scales[j], mode)
