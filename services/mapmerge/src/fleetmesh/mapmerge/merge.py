@@ -271,11 +271,11 @@ class _Context:
         dense: bool = False,
         detector: str | None = None,
         search_scales: tuple[float, ...] = (),
-        search: bool = True,
+        dominant_only: bool = False,
     ) -> PairEstimate:
         """One attempt; ``dense`` and a ``detector`` other than the chosen one also loosen the
         ratio test; ``search_scales`` (``"free"`` mode) are searched when the features fail;
-        with ``search`` False the walls are never searched (features only)."""
+        ``dominant_only``: see :func:`~fleetmesh.mapmerge.pair.estimate_from_features`."""
         si, sj = round(si, 6), round(sj, 6)
         if min(self.known[i], self.known[j]) < DENSE_MIN_KNOWN:
             allow_weak = False  # a tiny symmetric room's twin alignment verifies with a handful of inliers
@@ -292,7 +292,7 @@ class _Context:
             allow_weak=allow_weak,
             ratio=LOOSE_RATIO if dense or det != self.detector else RATIO,
             search_scales=search_scales,
-            search=search,
+            dominant_only=dominant_only,
         )
 
 
@@ -378,7 +378,7 @@ def _estimate_pair_ctx(
     if coarse is not None:
         # features only (no wall search): an accept stands, anything else (ambiguous included)
         # leaves the verdict to the full-scale attempt, exactly as if this one had not run
-        cheap = ctx.estimate(i, j, *coarse, mode, search=False)
+        cheap = ctx.estimate(i, j, *coarse, mode, dominant_only=True)
         if _decisive(cheap):
             return cheap
         spent = cheap.seconds
