@@ -44,7 +44,6 @@ def test_the_coarse_and_the_full_attempt_find_the_same_pose(synth: SimpleNamespa
     full = ctx.estimate(0, 1, s[0], s[1], "auto")
     assert cheap.accepted and full.accepted, (cheap.reason, full.reason)
     assert cheap.transform is not None and full.transform is not None
-    assert mm._decisive(cheap)
     # the same alignment, refined at full resolution to the same accuracy (each within a pixel)
     assert mean_shift(cheap.transform, full.transform, occupied_points(b.grid)) <= 1.5
     for est in (cheap, full):
@@ -73,7 +72,7 @@ def test_a_pair_the_coarse_attempt_cannot_decide_merges_through_the_full_one(
     a, b = synth.view(parts[0], 0.0), synth.view(parts[1], 37.0)
     calls = _spy(monkeypatch)
     est = estimate_pair(a.grid, b.grid, threads=1)
-    assert calls[0][0] and not mm._decisive(calls[0][3]), calls[0][3].reason
+    assert calls[0][0] and not calls[0][3].accepted, calls[0][3].reason
     assert len(calls) >= 2 and not calls[1][0]
     assert est.accepted, est.reason
     assert est.transform is not None
@@ -110,3 +109,18 @@ def test_an_ambiguous_coarse_verdict_does_not_end_the_attempts(
     assert calls[0][0] and calls[0][3].reason.startswith(AMBIGUOUS), calls[0][3].reason
     assert len(calls) >= 2 and not calls[1][0]
     assert not est.accepted and est.reason.startswith(AMBIGUOUS), est.reason
+
+
+def test_merge_detects_each_map_once_when_the_coarse_attempt_decides(synth: SimpleNamespace, robots) -> None:
+    # merge() detects every map up front at the scales the first attempt uses: the coarse ones,
+    # keyed as the attempt keys them, so the pair detects nothing again
+    from fleetmesh.mapmerge import cache, merge
+
+    _, parts = robots
+    a, b = synth.view(parts[0], 0.0), synth.view(parts[1], 37.0)
+    cache.clear()
+    before = cache.DETECTIONS.misses
+    result = merge([a.grid, b.grid])
+    assert [est.accepted for est in result.pairs.values()] == [True]
+    assert cache.DETECTIONS.misses - before == 2
+    assert all(key[1] < 1.0 for key in cache.DETECTIONS.keys())  # type: ignore[index]  # keys are tuples

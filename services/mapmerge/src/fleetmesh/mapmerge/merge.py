@@ -18,6 +18,19 @@ with ``"free"`` each map is scaled to fit :data:`WORK_MAX_SIDE`. In ``"auto"``
 a pair that fails at the metric scales is retried at the per-map ones when
 they differ (images scaled while their declared resolutions are the same).
 
+Coarse first attempt: every pair is first tried with both maps detected at :data:`COARSE` times
+their working scales (half the pixels; AKAZE's cost is about linear in them), unless a map's
+coarse working image would be shorter than :data:`COARSE_MIN_SIDE` px. The hypotheses are refined
+and verified at full resolution as in every attempt (the working image only places keypoints),
+but this attempt follows only a *dominant* first RANSAC hypothesis (at least
+:data:`~fleetmesh.mapmerge.pair.MIN_INLIERS` inliers, and the matches it leaves too few for
+another hypothesis: ``dominant_only`` in :func:`~fleetmesh.mapmerge.pair.estimate_from_features`)
+and never searches the walls, so it fails at once, for the cost of a coarse detection and
+matching, where it could not decide. Only its accept ends the attempts; any other verdict,
+ambiguous included, leaves the pair to the attempt at the full working scales and the ladder
+below, exactly as if it had not run. (A non-dominant accept is not taken: the full-scale
+attempt's matches could form a second hypothesis, a rival that may make the pair ambiguous.)
+
 Scale search: the structure image features are detected on is not scale-invariant
 (wall thickness and the distance field's range are in working pixels), so two maps whose
 contents differ in scale by more than about 2x do not match even with a scale-invariant
@@ -145,8 +158,8 @@ DEFAULT_DETECTOR: Literal["akaze"] = "akaze"
 WORK_MAX_SIDE = 600
 #: The first attempt of a pair detects at COARSE times the first working scales (a quarter of the
 #: pixels: AKAZE's cost is about linear in them); its hypotheses are refined and verified at full
-#: resolution like any other. Only a decisive accept (:func:`_decisive`) ends the attempts
-#: there; otherwise the attempt at the first working scales runs as before.
+#: resolution like any other, but only a dominant first hypothesis is followed (see the module
+#: docstring). Only its accept ends the attempts; otherwise the first working scales' attempt runs.
 COARSE = 0.7
 #: ... unless a map's coarse working image would be shorter than this (longer side, px).
 COARSE_MIN_SIDE = 200
@@ -340,24 +353,18 @@ def _ladder_scales(
     return out
 
 
+def _coarse_scale(grid: GridMap, s: float) -> float | None:
+    """A map's working scale in the coarse first attempt (:data:`COARSE` times ``s``, the first
+    one), or None when its working image would be shorter than :data:`COARSE_MIN_SIDE` px."""
+    c = round(s * COARSE, 6)
+    return c if c * max(grid.width, grid.height) >= COARSE_MIN_SIDE else None
+
+
 def _coarse_scales(ctx: _Context, i: int, j: int, si: float, sj: float) -> tuple[float, float] | None:
-    """The working scales of the coarse first attempt (:data:`COARSE` times the first ones), or
-    None when a map would be detected below :data:`COARSE_MIN_SIDE` px (already small: the
+    """The working scales of the coarse first attempt, or None when a map is already small (the
     coarse attempt could not save much, and a failed one adds its time)."""
-    ci, cj = si * COARSE, sj * COARSE
-    gi, gj = ctx.maps[i], ctx.maps[j]
-    if min(ci * max(gi.width, gi.height), cj * max(gj.width, gj.height)) < COARSE_MIN_SIDE:
-        return None
-    return ci, cj
-
-
-def _decisive(est: PairEstimate) -> bool:
-    """Whether a coarse attempt's accept ends the attempts: a feature alignment with at least
-    :data:`~fleetmesh.mapmerge.pair.MIN_INLIERS` inliers that explains nearly every match (the
-    matches it leaves could not form another hypothesis, which the full-scale attempt's more
-    matches might, and which could be a rival making the pair ambiguous)."""
-    left = est.matches - est.inliers
-    return est.accepted and est.inliers >= MIN_INLIERS and left < max(MIN_INLIERS, est.inliers // 3)
+    ci, cj = _coarse_scale(ctx.maps[i], si), _coarse_scale(ctx.maps[j], sj)
+    return None if ci is None or cj is None else (ci, cj)
 
 
 def _zoomed(ctx: _Context, i: int, j: int, si: float, sj: float) -> list[tuple[float, float]]:
@@ -376,10 +383,10 @@ def _estimate_pair_ctx(
     spent = 0.0
     coarse = _coarse_scales(ctx, i, j, scales[i], scales[j])
     if coarse is not None:
-        # features only (no wall search): an accept stands, anything else (ambiguous included)
-        # leaves the verdict to the full-scale attempt, exactly as if this one had not run
+        # a dominant hypothesis only, no wall search: an accept stands, anything else (ambiguous
+        # included) leaves the verdict to the full-scale attempt, exactly as if this one had not run
         cheap = ctx.estimate(i, j, *coarse, mode, dominant_only=True)
-        if _decisive(cheap):
+        if cheap.accepted:
             return cheap
         spent = cheap.seconds
     est = ctx.estimate(i, j, scales[i], scales[j], mode)
@@ -634,7 +641,15 @@ def merge(
     t = time.perf_counter()
     if n > 1:
         first = free if mode == "free" else metric
-        ctx.prepare([(k, first[k], False, det) for k in order if faults[k] is None])
+        # the scales the first attempt detects at: the coarse ones where they apply, rounded as
+        # _Context.estimate rounds them (else these detections would be made again)
+        ctx.prepare(
+            [
+                (k, _coarse_scale(work[k], first[k]) or round(first[k], 6), False, det)
+                for k in order
+                if faults[k] is None
+            ]
+        )
     timings["detect"] = time.perf_counter() - t
 
     def one_pair(ij: tuple[int, int]) -> PairEstimate:
