@@ -38,7 +38,7 @@ def test_the_coarse_and_the_full_attempt_find_the_same_pose(synth: SimpleNamespa
     a, b = synth.view(parts[0], 0.0), synth.view(parts[1], 37.0)
     ctx = mm._Context([a.grid, b.grid], "akaze", MAX_KEYPOINTS, 1)
     s = mm._metric_scales(ctx.maps)
-    coarse = mm._coarse_scales(ctx, 0, 1, s[0], s[1])
+    coarse = mm._coarse_scales(ctx, 0, 1, s[0], s[1], "auto")
     assert coarse is not None and coarse[0] < s[0]
     cheap = ctx.estimate(0, 1, *coarse, "auto", dominant_only=True)
     full = ctx.estimate(0, 1, s[0], s[1], "auto")
@@ -60,6 +60,19 @@ def test_a_decided_coarse_attempt_is_the_only_attempt(
     est = estimate_pair(a.grid, b.grid, threads=1)
     assert est.accepted, est.reason
     assert [c[0] for c in calls] == [True]
+
+
+def test_there_is_no_coarse_attempt_when_the_scale_is_estimated(
+    synth: SimpleNamespace, robots, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # "free" mode: a coarse accept can miss the rival the full attempt finds (test_twins.py's
+    # point-symmetric floor enlarged 4x), so its first attempt is the full-scale one
+    _, parts = robots
+    a, b = synth.view(parts[0], 0.0), synth.view(parts[1], 37.0)
+    calls = _spy(monkeypatch)
+    est = estimate_pair(a.grid, b.grid, scale="free", threads=1)
+    assert est.accepted, est.reason
+    assert not any(c[0] for c in calls)
 
 
 def test_a_pair_the_coarse_attempt_cannot_decide_merges_through_the_full_one(
@@ -123,4 +136,5 @@ def test_merge_detects_each_map_once_when_the_coarse_attempt_decides(synth: Simp
     result = merge([a.grid, b.grid])
     assert [est.accepted for est in result.pairs.values()] == [True]
     assert cache.DETECTIONS.misses - before == 2
-    assert all(key[1] < 1.0 for key in cache.DETECTIONS.keys())  # type: ignore[index]  # keys are tuples
+    detected = cache.DETECTIONS.keys()  # (map hash, working scale, ...)
+    assert all(key[1] < 1.0 for key in detected)  # type: ignore[index]  # Hashable keys, tuples here

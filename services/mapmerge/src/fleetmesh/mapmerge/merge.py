@@ -30,6 +30,9 @@ matching, where it could not decide. Only its accept ends the attempts; any othe
 ambiguous included, leaves the pair to the attempt at the full working scales and the ladder
 below, exactly as if it had not run. (A non-dominant accept is not taken: the full-scale
 attempt's matches could form a second hypothesis, a rival that may make the pair ambiguous.)
+It runs only where the scale is known (``"auto"``, ``"fixed"``): in ``"free"`` mode a point-symmetric
+floor whose copy is enlarged 4x was merged by the coarse attempt's dominant hypothesis while the
+full attempt refuses it as ambiguous.
 
 Scale search: the structure image features are detected on is not scale-invariant
 (wall thickness and the distance field's range are in working pixels), so two maps whose
@@ -353,17 +356,19 @@ def _ladder_scales(
     return out
 
 
-def _coarse_scale(grid: GridMap, s: float) -> float | None:
+def _coarse_scale(grid: GridMap, s: float, mode: str) -> float | None:
     """A map's working scale in the coarse first attempt (:data:`COARSE` times ``s``, the first
-    one), or None when its working image would be shorter than :data:`COARSE_MIN_SIDE` px."""
+    one), or None when its working image would be shorter than :data:`COARSE_MIN_SIDE` px or
+    the scale is estimated (``"free"``: a coarse accept there can miss a rival the full attempt
+    finds, see the module docstring)."""
     c = round(s * COARSE, 6)
-    return c if c * max(grid.width, grid.height) >= COARSE_MIN_SIDE else None
+    return c if mode != "free" and c * max(grid.width, grid.height) >= COARSE_MIN_SIDE else None
 
 
-def _coarse_scales(ctx: _Context, i: int, j: int, si: float, sj: float) -> tuple[float, float] | None:
-    """The working scales of the coarse first attempt, or None when a map is already small (the
-    coarse attempt could not save much, and a failed one adds its time)."""
-    ci, cj = _coarse_scale(ctx.maps[i], si), _coarse_scale(ctx.maps[j], sj)
+def _coarse_scales(ctx: _Context, i: int, j: int, si: float, sj: float, mode: str) -> tuple[float, float] | None:
+    """The working scales of the coarse first attempt, or None when there is none (a map is
+    already small: the coarse attempt could not save much, and a failed one adds its time)."""
+    ci, cj = _coarse_scale(ctx.maps[i], si, mode), _coarse_scale(ctx.maps[j], sj, mode)
     return None if ci is None or cj is None else (ci, cj)
 
 
@@ -381,7 +386,7 @@ def _estimate_pair_ctx(
 ) -> PairEstimate:
     scales = free if mode == "free" else metric
     spent = 0.0
-    coarse = _coarse_scales(ctx, i, j, scales[i], scales[j])
+    coarse = _coarse_scales(ctx, i, j, scales[i], scales[j], mode)
     if coarse is not None:
         # a dominant hypothesis only, no wall search: an accept stands, anything else (ambiguous
         # included) leaves the verdict to the full-scale attempt, exactly as if this one had not run
@@ -645,7 +650,7 @@ def merge(
         # _Context.estimate rounds them (else these detections would be made again)
         ctx.prepare(
             [
-                (k, _coarse_scale(work[k], first[k]) or round(first[k], 6), False, det)
+                (k, _coarse_scale(work[k], first[k], mode) or round(first[k], 6), False, det)
                 for k in order
                 if faults[k] is None
             ]
