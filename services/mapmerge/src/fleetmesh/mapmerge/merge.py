@@ -18,6 +18,22 @@ with ``"free"`` each map is scaled to fit :data:`WORK_MAX_SIDE`. In ``"auto"``
 a pair that fails at the metric scales is retried at the per-map ones when
 they differ (images scaled while their declared resolutions are the same).
 
+Coarse first attempt: every pair is first tried with both maps detected at :data:`COARSE` times
+their working scales (half the pixels; AKAZE's cost is about linear in them), unless a map's
+coarse working image would be shorter than :data:`COARSE_MIN_SIDE` px. The hypotheses are refined
+and verified at full resolution as in every attempt (the working image only places keypoints),
+but this attempt follows only a *dominant* first RANSAC hypothesis (at least
+:data:`~fleetmesh.mapmerge.pair.MIN_INLIERS` inliers, and the matches it leaves too few for
+another hypothesis: ``dominant_only`` in :func:`~fleetmesh.mapmerge.pair.estimate_from_features`)
+and never searches the walls, so it fails at once, for the cost of a coarse detection and
+matching, where it could not decide. Only its accept ends the attempts; any other verdict,
+ambiguous included, leaves the pair to the attempt at the full working scales and the ladder
+below, exactly as if it had not run. (A non-dominant accept is not taken: the full-scale
+attempt's matches could form a second hypothesis, a rival that may make the pair ambiguous.)
+It runs only where the scale is known (``"auto"``, ``"fixed"``): in ``"free"`` mode a point-symmetric
+floor whose copy is enlarged 4x was merged by the coarse attempt's dominant hypothesis while the
+full attempt refuses it as ambiguous.
+
 Scale search: the structure image features are detected on is not scale-invariant
 (wall thickness and the distance field's range are in working pixels), so two maps whose
 contents differ in scale by more than about 2x do not match even with a scale-invariant
@@ -143,6 +159,13 @@ DEFAULT_DETECTOR: Literal["akaze"] = "akaze"
 #: verification work at full resolution). 600 detects about 2.8x fewer pixels than 1000 did
 #: for the same success on the quick evaluation (median time per pair 0.30 s, not 0.56 s).
 WORK_MAX_SIDE = 600
+#: The first attempt of a pair detects at COARSE times the first working scales (a quarter of the
+#: pixels: AKAZE's cost is about linear in them); its hypotheses are refined and verified at full
+#: resolution like any other, but only a dominant first hypothesis is followed (see the module
+#: docstring). Only its accept ends the attempts; otherwise the first working scales' attempt runs.
+COARSE = 0.7
+#: ... unless a map's coarse working image would be shorter than this (longer side, px).
+COARSE_MIN_SIDE = 200
 #: In "auto" mode, retry a failed pair at per-map working scales when they differ by more than this ratio.
 RETRY_RATIO = 1.25
 #: Relative content scales (moving map px per fixed map px, and their inverses) the scale search tries.
@@ -264,9 +287,11 @@ class _Context:
         dense: bool = False,
         detector: str | None = None,
         search_scales: tuple[float, ...] = (),
+        dominant_only: bool = False,
     ) -> PairEstimate:
         """One attempt; ``dense`` and a ``detector`` other than the chosen one also loosen the
-        ratio test; ``search_scales`` (``"free"`` mode) are searched when the features fail."""
+        ratio test; ``search_scales`` (``"free"`` mode) are searched when the features fail;
+        ``dominant_only``: see :func:`~fleetmesh.mapmerge.pair.estimate_from_features`."""
         si, sj = round(si, 6), round(sj, 6)
         if min(self.known[i], self.known[j]) < DENSE_MIN_KNOWN:
             allow_weak = False  # a tiny symmetric room's twin alignment verifies with a handful of inliers
@@ -283,6 +308,7 @@ class _Context:
             allow_weak=allow_weak,
             ratio=LOOSE_RATIO if dense or det != self.detector else RATIO,
             search_scales=search_scales,
+            dominant_only=dominant_only,
         )
 
 
@@ -330,6 +356,22 @@ def _ladder_scales(
     return out
 
 
+def _coarse_scale(grid: GridMap, s: float, mode: str) -> float | None:
+    """A map's working scale in the coarse first attempt (:data:`COARSE` times ``s``, the first
+    one), or None when its working image would be shorter than :data:`COARSE_MIN_SIDE` px or
+    the scale is estimated (``"free"``: a coarse accept there can miss a rival the full attempt
+    finds, see the module docstring)."""
+    c = round(s * COARSE, 6)
+    return c if mode != "free" and c * max(grid.width, grid.height) >= COARSE_MIN_SIDE else None
+
+
+def _coarse_scales(ctx: _Context, i: int, j: int, si: float, sj: float, mode: str) -> tuple[float, float] | None:
+    """The working scales of the coarse first attempt, or None when there is none (a map is
+    already small: the coarse attempt could not save much, and a failed one adds its time)."""
+    ci, cj = _coarse_scale(ctx.maps[i], si, mode), _coarse_scale(ctx.maps[j], sj, mode)
+    return None if ci is None or cj is None else (ci, cj)
+
+
 def _zoomed(ctx: _Context, i: int, j: int, si: float, sj: float) -> list[tuple[float, float]]:
     """(si, sj), and both upsampled by :data:`MAX_ZOOM` when the maps are small."""
     gi, gj = ctx.maps[i], ctx.maps[j]
@@ -343,10 +385,20 @@ def _estimate_pair_ctx(
     ctx: _Context, i: int, j: int, metric: list[float], free: list[float], mode: str
 ) -> PairEstimate:
     scales = free if mode == "free" else metric
+    spent = 0.0
+    coarse = _coarse_scales(ctx, i, j, scales[i], scales[j], mode)
+    if coarse is not None:
+        # a dominant hypothesis only, no wall search: an accept stands, anything else (ambiguous
+        # included) leaves the verdict to the full-scale attempt, exactly as if this one had not run
+        cheap = ctx.estimate(i, j, *coarse, mode, dominant_only=True)
+        if cheap.accepted:
+            return cheap
+        spent = cheap.seconds
     est = ctx.estimate(i, j, scales[i], scales[j], mode)
+    spent += est.seconds
     if est.accepted or est.reason.startswith(AMBIGUOUS):
+        est.seconds = spent
         return est
-    spent = est.seconds
     dense_tried: list[tuple[float, float]] = []
     dense_ok = min(ctx.maps[i].known_cells(), ctx.maps[j].known_cells()) >= DENSE_MIN_KNOWN
 
@@ -594,7 +646,15 @@ def merge(
     t = time.perf_counter()
     if n > 1:
         first = free if mode == "free" else metric
-        ctx.prepare([(k, first[k], False, det) for k in order if faults[k] is None])
+        # the scales the first attempt detects at: the coarse ones where they apply, rounded as
+        # _Context.estimate rounds them (else these detections would be made again)
+        ctx.prepare(
+            [
+                (k, _coarse_scale(work[k], first[k], mode) or round(first[k], 6), False, det)
+                for k in order
+                if faults[k] is None
+            ]
+        )
     timings["detect"] = time.perf_counter() - t
 
     def one_pair(ij: tuple[int, int]) -> PairEstimate:
