@@ -13,9 +13,14 @@ bench/results/mapmerge-quick/, not committed) unless --out says otherwise.
 
 from __future__ import annotations
 
+import os
 import sys
 
-from fleetmesh.mapmerge.evaluate import main
+# "one thread" per method: numpy's BLAS would otherwise start a thread per core (set before numpy loads)
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
+
+from fleetmesh.mapmerge.evaluate import main  # noqa: E402
 
 if __name__ == "__main__":
     argv = sys.argv[1:]
