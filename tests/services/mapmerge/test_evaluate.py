@@ -79,6 +79,21 @@ def test_baselines_run_and_merge_an_easy_crop(case: generate.PairCase) -> None:
     assert m.confidence == pytest.approx(m.inliers / (8 + 0.3 * m.matches), rel=1e-3)
 
 
+def test_a_baseline_outcome_does_not_hang_on_what_ran_before() -> None:
+    # m-explore's matcher draws its RANSAC samples from OpenCV's generator (on this turned and
+    # scaled crop, calls in a row give different transforms): run_method seeds it from the case,
+    # so neither an earlier call nor numbers another method drew can change the outcome
+    import cv2
+
+    turned = generate.make_pair(generate.base_pair(generate.warehouse(1), "crop", seed=2), 37.0, 1.4, sweep="test")
+    runs = []
+    for draws in (0, 1, 7, 1000):
+        cv2.randu(np.empty((draws + 1, 1), np.float32), 0.0, 1.0)
+        out = evaluate.run_method(turned, "mexplore-c0.3", "akaze", "free")
+        runs.append((out.accepted, out.inliers, None if out.transform is None else out.transform.tobytes()))
+    assert len(set(runs)) == 1
+
+
 def test_mexplore_refuses_unrelated_maps() -> None:
     a = generate.crop(generate.warehouse(1), (0, 0, 300, 300)).grid
     b = generate.crop(generate.warehouse(7), (300, 500, 600, 800)).grid

@@ -470,7 +470,12 @@ def method_runs(methods: Iterable[str], detectors: Sequence[str]) -> list[tuple[
 
 
 def run_method(case: PairCase, method: str, detector: str, scale_mode: str) -> Outcome:
-    """Run one method on one case; an exception becomes a "not merged" outcome."""
+    """Run one method on one case; an exception becomes a "not merged" outcome.
+
+    OpenCV's random generator is seeded from the case first: m-explore's matcher draws its
+    RANSAC samples from it, so without the seed its outcome on a case would hang on how many
+    numbers the methods run before it had drawn."""
+    cv2.setRNGSeed(zlib.crc32(case.case_id.encode()) & 0x7FFFFFFF)
     t0 = time.perf_counter()
     try:
         if method == "ours":

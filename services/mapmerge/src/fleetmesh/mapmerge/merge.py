@@ -159,7 +159,7 @@ DEFAULT_DETECTOR: Literal["akaze"] = "akaze"
 #: verification work at full resolution). 600 detects about 2.8x fewer pixels than 1000 did
 #: for the same success on the quick evaluation (median time per pair 0.30 s, not 0.56 s).
 WORK_MAX_SIDE = 600
-#: The first attempt of a pair detects at COARSE times the first working scales (a quarter of the
+#: The first attempt of a pair detects at COARSE times the first working scales (half the
 #: pixels: AKAZE's cost is about linear in them); its hypotheses are refined and verified at full
 #: resolution like any other, but only a dominant first hypothesis is followed (see the module
 #: docstring). Only its accept ends the attempts; otherwise the first working scales' attempt runs.

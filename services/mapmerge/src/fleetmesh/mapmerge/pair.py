@@ -200,6 +200,11 @@ def _twin(
     return None
 
 
+def _dominant(matches: int, inliers: int) -> bool:
+    """Whether a hypothesis leaves too few of the ``matches`` it was drawn from for another one."""
+    return matches - inliers < max(MIN_INLIERS, inliers // 3)
+
+
 def estimate_from_features(
     a: GridMap,
     b: GridMap,
@@ -276,7 +281,8 @@ def estimate_from_features(
         n_inl = len(inl_idx)
         remaining[inl_idx] = False
         weak = n_inl < MIN_INLIERS
-        if dominant_only and (weak or len(idx) - n_inl >= max(MIN_INLIERS, n_inl // 3)):
+        dominant = not weak and _dominant(len(idx), n_inl)
+        if dominant_only and not dominant:
             return fail(f"no dominant hypothesis ({n_inl} RANSAC inliers of {n_matches} matches)", hyp.transform, n_inl)
         if n_inl < weakest:
             if first_failure is None:
@@ -325,7 +331,7 @@ def estimate_from_features(
             continue
         candidates.append(_Candidate(m, n_inl, rigid, rms, v, src, note))
         # an obviously dominant verified hypothesis needs no further search
-        if len(candidates) == 1 and len(idx) - n_inl < max(MIN_INLIERS, n_inl // 3):
+        if len(candidates) == 1 and _dominant(len(idx), n_inl):
             break
 
     if not candidates and not dominant_only and (mode != "free" or search_scales):
