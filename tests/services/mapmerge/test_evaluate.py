@@ -6,6 +6,7 @@ import argparse
 import csv
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 
@@ -82,13 +83,11 @@ def test_baselines_run_and_merge_an_easy_crop(case: generate.PairCase) -> None:
 def test_a_baseline_outcome_does_not_hang_on_what_ran_before() -> None:
     # m-explore's matcher draws its RANSAC samples from OpenCV's generator (on this turned and
     # scaled crop, calls in a row give different transforms): run_method seeds it from the case,
-    # so neither an earlier call nor numbers another method drew can change the outcome
-    import cv2
-
+    # so neither an earlier call nor the numbers another method drew can change the outcome
     turned = generate.make_pair(generate.base_pair(generate.warehouse(1), "crop", seed=2), 37.0, 1.4, sweep="test")
     runs = []
-    for draws in (0, 1, 7, 1000):
-        cv2.randu(np.empty((draws + 1, 1), np.float32), 0.0, 1.0)
+    for state in (1, 2, 7, 1000):
+        cv2.setRNGSeed(state)  # whatever the generator's state before the call
         out = evaluate.run_method(turned, "mexplore-c0.3", "akaze", "free")
         runs.append((out.accepted, out.inliers, None if out.transform is None else out.transform.tobytes()))
     assert len(set(runs)) == 1
