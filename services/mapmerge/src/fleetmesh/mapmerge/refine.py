@@ -80,12 +80,12 @@ class ChamferField:
         yi = np.rint(pts[:, 1]).astype(np.int64)
         inside = (xi >= 0) & (xi < w) & (yi >= 0) & (yi < h)
         out = np.zeros(len(pts), dtype=bool)
-        out[inside] = (self.dist[yi[inside], xi[inside]] & 1) == 0
+        out[inside] = _observed_at(self.dist, xi[inside], yi[inside])
         return out
 
     def sample(self, pts: np.ndarray) -> np.ndarray:
         """Distances (px) at (N, 2) points (x, y)."""
-        return _sample(self.dist, pts) / DIST_STEPS
+        return _sample_xy(self.dist, pts[:, 0], pts[:, 1]) / DIST_STEPS
 
     def gradient(self, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(d/dx, d/dy) of the distance at (N, 2) points: the 3x3 Sobel derivative, sampled.
@@ -123,10 +123,6 @@ def occupied_points(grid: GridMap, max_points: int = MAX_POINTS) -> np.ndarray:
         idx = np.linspace(0, len(pts) - 1, max_points).astype(np.int64)
         pts = pts[idx]
     return pts
-
-
-def _sample(img: np.ndarray, pts: np.ndarray) -> np.ndarray:
-    return _sample_xy(img, pts[:, 0], pts[:, 1])
 
 
 def _sample_xy(img: np.ndarray, px: np.ndarray, py: np.ndarray) -> np.ndarray:
@@ -185,7 +181,7 @@ def _ring_gradient(
 
 
 def _observed_at(dist: np.ndarray, px: np.ndarray, py: np.ndarray) -> np.ndarray:
-    """:meth:`ChamferField.observed` for points known to lie inside the field."""
+    """:meth:`ChamferField.observed` for points known to lie inside the field (the lowest bit unset)."""
     return (dist[np.rint(py).astype(np.int64), np.rint(px).astype(np.int64)] & 1) == 0
 
 

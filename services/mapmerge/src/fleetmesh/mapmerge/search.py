@@ -168,7 +168,10 @@ def _angles_to_score(a: GridMap, b: GridMap, scale: float) -> list[float]:
     return [every[i] for i in sorted(keep)]
 
 
-def _local_peaks(score: np.ndarray, deg: float) -> list[tuple[float, float, int, int]]:
+Peak = tuple[float, float, int, int]  # score, deg, y, x
+
+
+def _local_peaks(score: np.ndarray, deg: float) -> list[Peak]:
     """The :data:`MAX_POSES` best local maxima above zero of one angle's score, best first."""
     local = cv2.compare(score, cv2.dilate(score, _PEAK_KERNEL), cv2.CMP_EQ)
     found = cv2.findNonZero(cv2.bitwise_and(local, (score > 0).view(np.uint8)))
@@ -177,9 +180,6 @@ def _local_peaks(score: np.ndarray, deg: float) -> list[tuple[float, float, int,
     xs, ys = found[:, 0, 0], found[:, 0, 1]  # in np.nonzero's (row-major) order
     top = np.argsort(-score[ys, xs], kind="stable")[:MAX_POSES]
     return [(float(score[ys[i], xs[i]]), deg, int(ys[i]), int(xs[i])) for i in top]
-
-
-Peak = tuple[float, float, int, int]  # score, deg, y, x
 
 
 def _suppressed(peaks: list[tuple[Peak, int, int]]) -> list[Peak]:
