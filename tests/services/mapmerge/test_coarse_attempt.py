@@ -1,5 +1,6 @@
 """The merger's coarse first attempt: features detected at a reduced working scale, hypotheses
-refined and verified at full resolution; only a decisive accept ends the attempts there."""
+refined and verified at full resolution, no wall search; its accept or ambiguous verdict ends the
+attempts, any other failure leaves the pair to the full-scale attempt."""
 
 from __future__ import annotations
 
@@ -17,6 +18,7 @@ from fleetmesh.mapmerge.pair import AMBIGUOUS, PairEstimate
 from fleetmesh.mapmerge.refine import occupied_points
 
 mm = importlib.import_module("fleetmesh.mapmerge.merge")  # the module, not the merge() the package exports
+pair_mod = importlib.import_module("fleetmesh.mapmerge.pair")
 
 
 def _spy(monkeypatch: pytest.MonkeyPatch) -> list[tuple[bool, float, float, PairEstimate]]:
@@ -26,7 +28,7 @@ def _spy(monkeypatch: pytest.MonkeyPatch) -> list[tuple[bool, float, float, Pair
 
     def recording(self: Any, i: int, j: int, si: float, sj: float, mode: str, **kw: Any) -> PairEstimate:
         est = real(self, i, j, si, sj, mode, **kw)
-        calls.append((bool(kw.get("dominant_only", False)), si, sj, PairEstimate(**vars(est))))
+        calls.append((not kw.get("search_walls", True), si, sj, PairEstimate(**vars(est))))
         return est
 
     monkeypatch.setattr(mm._Context, "estimate", recording)
@@ -40,7 +42,7 @@ def test_the_coarse_and_the_full_attempt_find_the_same_pose(synth: SimpleNamespa
     s = mm._metric_scales(ctx.maps)
     coarse = mm._coarse_scales(ctx, 0, 1, s[0], s[1], "auto")
     assert coarse is not None and coarse[0] < s[0]
-    cheap = ctx.estimate(0, 1, *coarse, "auto", dominant_only=True)
+    cheap = ctx.estimate(0, 1, *coarse, "auto", search_walls=False)
     full = ctx.estimate(0, 1, s[0], s[1], "auto")
     assert cheap.accepted and full.accepted, (cheap.reason, full.reason)
     assert cheap.transform is not None and full.transform is not None
@@ -78,7 +80,7 @@ def test_there_is_no_coarse_attempt_when_the_scale_is_estimated(
 def test_a_pair_the_coarse_attempt_cannot_decide_merges_through_the_full_one(
     synth: SimpleNamespace, robots, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    # a coarse scale far too small for the walls: it finds no dominant hypothesis
+    # a coarse scale far too small for the walls: its features find nothing that verifies
     monkeypatch.setattr(mm, "COARSE", 0.15)
     monkeypatch.setattr(mm, "COARSE_MIN_SIDE", 1)
     _, parts = robots
@@ -93,25 +95,37 @@ def test_a_pair_the_coarse_attempt_cannot_decide_merges_through_the_full_one(
     assert mean <= 3.0 and worst <= 8.0, (mean, worst)
 
 
-def test_the_coarse_attempt_follows_only_a_dominant_hypothesis(synth: SimpleNamespace, robots) -> None:
-    # without a dominant first hypothesis it fails at once, before any refinement or rival search
+def test_the_coarse_attempt_never_searches_the_walls(
+    synth: SimpleNamespace, robots, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # features that find nothing (a coarse scale far too small): the coarse attempt fails without
+    # the correlative wall search, which the full-scale attempt runs when its features fail too
+    monkeypatch.setattr(mm, "COARSE", 0.15)
+    monkeypatch.setattr(mm, "COARSE_MIN_SIDE", 1)
+    searched: list[int] = []
+    real = pair_mod.searched_candidates
+
+    def counting(*args: Any, **kw: Any) -> Any:
+        searched.append(1)
+        return real(*args, **kw)
+
+    monkeypatch.setattr(pair_mod, "searched_candidates", counting)
     _, parts = robots
-    a, b = synth.view(parts[0], 0.0), synth.view(parts[2], 200.0)
+    a, b = synth.view(parts[0], 0.0), synth.view(parts[1], 37.0)
     ctx = mm._Context([a.grid, b.grid], "akaze", MAX_KEYPOINTS, 1)
     s = mm._metric_scales(ctx.maps)
-    full = ctx.estimate(0, 1, s[0], s[1], "auto")
-    cheap = ctx.estimate(0, 1, s[0], s[1], "auto", dominant_only=True)
-    if full.accepted and full.matches - full.inliers < max(8, full.inliers // 3):
-        assert cheap.accepted
-    else:
-        assert not cheap.accepted and cheap.reason.startswith("no dominant hypothesis")
+    coarse = mm._coarse_scales(ctx, 0, 1, s[0], s[1], "auto")
+    assert coarse is not None
+    cheap = ctx.estimate(0, 1, *coarse, "auto", search_walls=False)
+    assert not cheap.accepted and not searched, cheap.reason
+    # the same features with the search allowed: the walls are searched
+    ctx.estimate(0, 1, *coarse, "auto")
+    assert searched
 
 
-def test_an_ambiguous_coarse_verdict_does_not_end_the_attempts(
-    synth: SimpleNamespace, monkeypatch: pytest.MonkeyPatch
-) -> None:
-    # a point-symmetric warehouse and its exact half turn (test_twins.py): the coarse attempt's
-    # dominant hypothesis has an indistinguishable twin; the full-scale attempt must still run
+def test_an_ambiguous_coarse_verdict_ends_the_attempts(synth: SimpleNamespace, monkeypatch: pytest.MonkeyPatch) -> None:
+    # a point-symmetric warehouse and its exact half turn (test_twins.py): the coarse attempt finds
+    # the indistinguishable twin; the pair is refused there, no later attempt may merge it
     half = synth.world(3, size=(210, 420), shelves=True)
     canvas = np.vstack([half, half[::-1, ::-1]])
     h, w = canvas.shape
@@ -119,8 +133,7 @@ def test_an_ambiguous_coarse_verdict_does_not_end_the_attempts(
     b = np.ascontiguousarray(a[::-1, ::-1])
     calls = _spy(monkeypatch)
     est = estimate_pair(GridMap(a, 0.05), GridMap(b, 0.05), threads=1)
-    assert calls[0][0] and calls[0][3].reason.startswith(AMBIGUOUS), calls[0][3].reason
-    assert len(calls) >= 2 and not calls[1][0]
+    assert len(calls) == 1 and calls[0][0] and calls[0][3].reason.startswith(AMBIGUOUS), calls[0][3].reason
     assert not est.accepted and est.reason.startswith(AMBIGUOUS), est.reason
 
 

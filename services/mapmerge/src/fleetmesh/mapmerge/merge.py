@@ -21,18 +21,19 @@ they differ (images scaled while their declared resolutions are the same).
 Coarse first attempt: every pair is first tried with both maps detected at :data:`COARSE` times
 their working scales (half the pixels; AKAZE's cost is about linear in them), unless a map's
 coarse working image would be shorter than :data:`COARSE_MIN_SIDE` px. The hypotheses are refined
-and verified at full resolution as in every attempt (the working image only places keypoints),
-but this attempt follows only a *dominant* first RANSAC hypothesis (at least
-:data:`~fleetmesh.mapmerge.pair.MIN_INLIERS` inliers, and the matches it leaves too few for
-another hypothesis: ``dominant_only`` in :func:`~fleetmesh.mapmerge.pair.estimate_from_features`)
-and never searches the walls, so it fails at once, for the cost of a coarse detection and
-matching, where it could not decide. Only its accept ends the attempts; any other verdict,
-ambiguous included, leaves the pair to the attempt at the full working scales and the ladder
-below, exactly as if it had not run. (A non-dominant accept is not taken: the full-scale
-attempt's matches could form a second hypothesis, a rival that may make the pair ambiguous.)
-It runs only where the scale is known (``"auto"``, ``"fixed"``): in ``"free"`` mode a point-symmetric
-floor whose copy is enlarged 4x was merged by the coarse attempt's dominant hypothesis while the
-full attempt refuses it as ambiguous.
+and verified at full resolution, and face the same rival check, as in every attempt (the working
+image only places keypoints); this attempt only never searches the walls (``search_walls=False``
+in :func:`~fleetmesh.mapmerge.pair.estimate_from_features`). Its accept ends the attempts, and
+so does its ambiguous verdict: a rival that fits about as well is a property of the two maps,
+whichever features proposed it, and a later attempt that does not find it is no reason to
+merge (this is the rule of every attempt below). Any other failure leaves the pair to the
+attempt at the full working scales and the ladder below. It runs only where the scale is known
+(``"auto"``, ``"fixed"``): in ``"free"`` mode a point-symmetric floor whose copy is enlarged 4x
+is merged by the coarse attempt while the full attempt refuses it as ambiguous.
+
+Free mode's first fallback: dense features (below) at the first scales come before the slower
+wall search; only their accept ends the attempts there (an ambiguous dense verdict is given
+after the search, when the search does not verify either).
 
 Scale search: the structure image features are detected on is not scale-invariant
 (wall thickness and the distance field's range are in working pixels), so two maps whose
@@ -56,7 +57,8 @@ Dense fallback: small or sparse maps give the normal detection too few keypoints
 dozen) to match. Every failed attempt's scales are therefore retried with *dense* features
 (:func:`~fleetmesh.mapmerge.features.detect_features` with ``dense=True``: lower response
 thresholds) and a looser ratio test (:data:`~fleetmesh.mapmerge.match.LOOSE_RATIO`), also
-upsampled by :data:`MAX_ZOOM` for small maps, then with :data:`SECOND_DETECTOR`; weak
+upsampled by :data:`MAX_ZOOM` for small maps (a second detector after them, KAZE, was dropped:
+it decided 2 of 682 evaluated pairs and cost about 0.2 s on most pairs that failed); weak
 hypotheses are admitted under the stricter checks of :mod:`~fleetmesh.mapmerge.pair`. This
 applies in every scale mode, ``"fixed"`` included; in ``"free"`` mode the scale search runs
 dense attempts after the normal one at every rung, and a last dense-only search tries finer
@@ -161,8 +163,8 @@ DEFAULT_DETECTOR: Literal["akaze"] = "akaze"
 WORK_MAX_SIDE = 600
 #: The first attempt of a pair detects at COARSE times the first working scales (half the
 #: pixels: AKAZE's cost is about linear in them); its hypotheses are refined and verified at full
-#: resolution like any other, but only a dominant first hypothesis is followed (see the module
-#: docstring). Only its accept ends the attempts; otherwise the first working scales' attempt runs.
+#: resolution like any other, but the walls are not searched (see the module docstring). Its accept
+#: or ambiguous verdict ends the attempts; otherwise the first working scales' attempt runs.
 COARSE = 0.7
 #: ... unless a map's coarse working image would be shorter than this (longer side, px).
 COARSE_MIN_SIDE = 200
@@ -177,8 +179,6 @@ FINE_STEP = 1.15
 FINE_STEPS = (-2, -1, 0, 1, 2, 3)
 #: ... skipping rungs within this ratio of a dense attempt already made.
 FINE_SKIP = 1.07
-#: The detector of the fallback attempt after the dense ones (at the first attempt's scales).
-SECOND_DETECTOR = "kaze"
 #: The dense and upsampled fallback attempts need both maps to know at least this many cells:
 #: on a map of a few descriptor windows (a 100x100 room), the few matches they add cannot be
 #: told from the twin alignment a symmetric layout offers (both verify).
@@ -285,17 +285,16 @@ class _Context:
         *,
         allow_weak: bool = True,
         dense: bool = False,
-        detector: str | None = None,
         search_scales: tuple[float, ...] = (),
-        dominant_only: bool = False,
+        search_walls: bool = True,
     ) -> PairEstimate:
-        """One attempt; ``dense`` and a ``detector`` other than the chosen one also loosen the
-        ratio test; ``search_scales`` (``"free"`` mode) are searched when the features fail;
-        ``dominant_only``: see :func:`~fleetmesh.mapmerge.pair.estimate_from_features`."""
+        """One attempt; ``dense`` also loosens the ratio test; ``search_scales`` (``"free"`` mode)
+        are searched when the features fail; ``search_walls`` False: the features alone (see
+        :func:`~fleetmesh.mapmerge.pair.estimate_from_features`)."""
         si, sj = round(si, 6), round(sj, 6)
         if min(self.known[i], self.known[j]) < DENSE_MIN_KNOWN:
             allow_weak = False  # a tiny symmetric room's twin alignment verifies with a handful of inliers
-        det = detector or self.detector
+        det = self.detector
         self.prepare([(i, si, dense, det), (j, sj, dense, det)])
         return estimate_from_features(
             self.maps[i],
@@ -306,9 +305,9 @@ class _Context:
             field_a=self.field(i),
             points_b=self.points[j],
             allow_weak=allow_weak,
-            ratio=LOOSE_RATIO if dense or det != self.detector else RATIO,
+            ratio=LOOSE_RATIO if dense else RATIO,
             search_scales=search_scales,
-            dominant_only=dominant_only,
+            search_walls=search_walls,
         )
 
 
@@ -388,10 +387,11 @@ def _estimate_pair_ctx(
     spent = 0.0
     coarse = _coarse_scales(ctx, i, j, scales[i], scales[j], mode)
     if coarse is not None:
-        # a dominant hypothesis only, no wall search: an accept stands, anything else (ambiguous
-        # included) leaves the verdict to the full-scale attempt, exactly as if this one had not run
-        cheap = ctx.estimate(i, j, *coarse, mode, dominant_only=True)
-        if cheap.accepted:
+        # features only, no wall search: an accept or an ambiguous verdict (a twin the maps cannot
+        # tell apart, whichever features proposed it) ends the attempts, any other failure leaves
+        # the pair to the full-scale attempt
+        cheap = ctx.estimate(i, j, *coarse, mode, search_walls=False)
+        if cheap.accepted or cheap.reason.startswith(AMBIGUOUS):
             return cheap
         spent = cheap.seconds
     est = ctx.estimate(i, j, scales[i], scales[j], mode)
@@ -444,6 +444,16 @@ def _estimate_pair_ctx(
         return final(ctx.estimate(i, j, si, sj, mode, dense=True))
 
     if mode == "free":
+        # dense features at the first scales come before the slower wall search, but only their
+        # accept ends the attempts here: an ambiguous one is held until the search has run (the
+        # verdict it had when it came after the search)
+        held: PairEstimate | None = None
+        for si, sj in _zoomed(ctx, i, j, scales[i], scales[j]):
+            if (done := dense(si, sj)) is not None:
+                if done.accepted:
+                    return done
+                held = done
+                break
         # the walls at a few candidate scales (scales.py) before the slower feature ladder; an
         # ambiguous search does not end the attempts (it sees every twin at every candidate
         # scale; the ladder's features may still single out one alignment, which faces its own
@@ -455,6 +465,9 @@ def _estimate_pair_ctx(
             est = searched
         elif (done := final(searched)) is not None:
             return done
+        if held is not None:
+            held.seconds = spent
+            return held
     tried = [(scales[i], scales[j])]
     ratios = [free[i] / free[j]]
     if mode == "auto":
@@ -484,11 +497,6 @@ def _estimate_pair_ctx(
     for si, sj in [z for t in tried for z in _zoomed(ctx, i, j, *t)]:
         if (done := dense(si, sj)) is not None:
             return done
-    if dense_ok and ctx.detector != SECOND_DETECTOR:
-        # a second detector (its keypoints and descriptors fail differently), at the scales tried
-        for si, sj in tried:
-            if (done := final(ctx.estimate(i, j, si, sj, mode, detector=SECOND_DETECTOR))) is not None:
-                return done
     if mode == "fixed":
         return est
     if mode == "auto":

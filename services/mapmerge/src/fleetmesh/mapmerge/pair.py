@@ -217,7 +217,7 @@ def estimate_from_features(
     allow_weak: bool = True,
     ratio: float = RATIO,
     search_scales: tuple[float, ...] = (),
-    dominant_only: bool = False,
+    search_walls: bool = True,
 ) -> PairEstimate:
     """Estimate, refine and verify the b -> a transform from detected features.
 
@@ -228,9 +228,8 @@ def estimate_from_features(
     ``ratio`` is the matcher's ratio test (:data:`~fleetmesh.mapmerge.match.RATIO`).
     ``search_scales`` (b -> a px, :func:`~fleetmesh.mapmerge.scales.scale_candidates`) lets
     ``"free"`` mode search the walls at those candidate scales when no feature hypothesis verifies.
-    With ``dominant_only`` (the merger's coarse first attempt) only a first hypothesis that has
-    :data:`MIN_INLIERS` and explains nearly every match is followed (no other could be formed
-    from the matches left); anything else fails at once, and the walls are never searched.
+    With ``search_walls`` False (the merger's coarse first attempt) the walls are never searched:
+    only the feature hypotheses are followed.
     """
     t0 = time.perf_counter()
     mode = check_scale_mode(scale)
@@ -281,9 +280,6 @@ def estimate_from_features(
         n_inl = len(inl_idx)
         remaining[inl_idx] = False
         weak = n_inl < MIN_INLIERS
-        dominant = not weak and _dominant(len(idx), n_inl)
-        if dominant_only and not dominant:
-            return fail(f"no dominant hypothesis ({n_inl} RANSAC inliers of {n_matches} matches)", hyp.transform, n_inl)
         if n_inl < weakest:
             if first_failure is None:
                 first_failure = (f"too few RANSAC inliers ({n_inl} of {n_matches} matches)", hyp.transform, n_inl, None)
@@ -334,7 +330,7 @@ def estimate_from_features(
         if len(candidates) == 1 and _dominant(len(idx), n_inl):
             break
 
-    if not candidates and not dominant_only and (mode != "free" or search_scales):
+    if not candidates and search_walls and (mode != "free" or search_scales):
         # the features found nothing that verifies: search the walls themselves at the known
         # scale (search.py), or at the candidate scales (scales.py) refining the scale too
         known = mode != "free"
