@@ -55,7 +55,7 @@ DENSE_THRESHOLD = 0.0001
 #: between octaves: every octave costs a full-resolution nonlinear diffusion, and the coarsest finds
 #: few keypoints on a structure image whose field spans only :data:`FIELD_RANGE` px. Three octaves
 #: keep 96 % of the keypoints at 71 % of the time (40 structure images of the explored evaluation)
-#: and the merger's KAZE fallback (since dropped) won the same pairs; two (89 % at 40 %) lost a crop-scale merge.
+#: and the merger's KAZE fallback wins the same pairs; two (89 % at 40 %) lost a crop-scale merge.
 KAZE_OCTAVES = 3
 #: Largest working scale (small maps may be detected upsampled).
 MAX_WORK_SCALE = 2.0

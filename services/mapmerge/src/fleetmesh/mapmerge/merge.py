@@ -57,8 +57,10 @@ Dense fallback: small or sparse maps give the normal detection too few keypoints
 dozen) to match. Every failed attempt's scales are therefore retried with *dense* features
 (:func:`~fleetmesh.mapmerge.features.detect_features` with ``dense=True``: lower response
 thresholds) and a looser ratio test (:data:`~fleetmesh.mapmerge.match.LOOSE_RATIO`), also
-upsampled by :data:`MAX_ZOOM` for small maps (a second detector after them, KAZE, was dropped:
-it decided 2 of 682 evaluated pairs and cost about 0.2 s on most pairs that failed); weak
+upsampled by :data:`MAX_ZOOM` for small maps, then, in ``"free"`` mode only, with
+:data:`SECOND_DETECTOR` (where the scale is known it decided 1 of 432 evaluated explored pairs and
+cost about 0.2 s on most pairs that failed, the p90; on crops, whose scale is estimated, it decided
+3 of 1056, which the report's sweeps need); weak
 hypotheses are admitted under the stricter checks of :mod:`~fleetmesh.mapmerge.pair`. This
 applies in every scale mode, ``"fixed"`` included; in ``"free"`` mode the scale search runs
 dense attempts after the normal one at every rung, and a last dense-only search tries finer
@@ -168,6 +170,9 @@ WORK_MAX_SIDE = 600
 COARSE = 0.7
 #: ... unless a map's coarse working image would be shorter than this (longer side, px).
 COARSE_MIN_SIDE = 200
+#: The detector of the fallback attempt after the dense ones (at the first attempt's scales), in
+#: ``"free"`` mode only (see the module docstring).
+SECOND_DETECTOR = "kaze"
 #: In "auto" mode, retry a failed pair at per-map working scales when they differ by more than this ratio.
 RETRY_RATIO = 1.25
 #: Relative content scales (moving map px per fixed map px, and their inverses) the scale search tries.
@@ -285,16 +290,18 @@ class _Context:
         *,
         allow_weak: bool = True,
         dense: bool = False,
+        detector: str | None = None,
         search_scales: tuple[float, ...] = (),
         search_walls: bool = True,
     ) -> PairEstimate:
-        """One attempt; ``dense`` also loosens the ratio test; ``search_scales`` (``"free"`` mode)
-        are searched when the features fail; ``search_walls`` False: the features alone (see
+        """One attempt; ``dense`` and a ``detector`` other than the chosen one also loosen the
+        ratio test; ``search_scales`` (``"free"`` mode) are searched when the features fail;
+        ``search_walls`` False: the features alone (see
         :func:`~fleetmesh.mapmerge.pair.estimate_from_features`)."""
         si, sj = round(si, 6), round(sj, 6)
         if min(self.known[i], self.known[j]) < DENSE_MIN_KNOWN:
             allow_weak = False  # a tiny symmetric room's twin alignment verifies with a handful of inliers
-        det = self.detector
+        det = detector or self.detector
         self.prepare([(i, si, dense, det), (j, sj, dense, det)])
         return estimate_from_features(
             self.maps[i],
@@ -305,7 +312,7 @@ class _Context:
             field_a=self.field(i),
             points_b=self.points[j],
             allow_weak=allow_weak,
-            ratio=LOOSE_RATIO if dense else RATIO,
+            ratio=LOOSE_RATIO if dense or det != self.detector else RATIO,
             search_scales=search_scales,
             search_walls=search_walls,
         )
@@ -497,6 +504,11 @@ def _estimate_pair_ctx(
     for si, sj in [z for t in tried for z in _zoomed(ctx, i, j, *t)]:
         if (done := dense(si, sj)) is not None:
             return done
+    if mode == "free" and dense_ok and ctx.detector != SECOND_DETECTOR:
+        # a second detector (its keypoints and descriptors fail differently), at the scales tried
+        for si, sj in tried:
+            if (done := final(ctx.estimate(i, j, si, sj, mode, detector=SECOND_DETECTOR))) is not None:
+                return done
     if mode == "fixed":
         return est
     if mode == "auto":
