@@ -1,10 +1,11 @@
-"""The merger's KAZE fallback: detected on fewer octaves for speed, it still wins the pairs
-that only it wins."""
+"""The merger's KAZE fallback (``"free"`` mode only): detected on fewer octaves for speed, it
+still wins the pairs that only it wins; where the scale is known it does not run."""
 
 from __future__ import annotations
 
 import importlib
 from pathlib import Path
+from typing import Any
 
 import cv2
 import pytest
@@ -18,12 +19,12 @@ mm = importlib.import_module("fleetmesh.mapmerge.merge")  # the module, not the 
 REAL_MAPS = Path(__file__).resolve().parents[3] / ".." / "shared" / "datasets" / "maps"
 
 
-def _explored_low_case() -> ev.PairCase:
-    # the evaluation's first explored-low pair of UCSD Atkinson 1F (a narrow shared strip): the
-    # normal and the dense AKAZE attempts find too few inliers, the KAZE fallback merges it
-    src = ev.real_sources(REAL_MAPS, ["ucsd_atkinson_1f"])[0]
-    sweep = next(s for s in ev.full_sweeps() if s.name == "explored-low")
-    return ev.build_case(src, sweep, 0, 0, g.LidarConfig())
+def _crop_scale_case() -> ev.PairCase:
+    # a crop pair of a generated hotel (seed 1) at 1x, its scale estimated ("free"): the wall
+    # search finds poses at two scales, the dense AKAZE attempts too few inliers, KAZE merges it
+    src = next(s for s in ev.synthetic_sources(0, 1, 1) if s.building == "hotel")
+    sweep = next(s for s in ev.full_sweeps() if s.name == "crop-scale")
+    return ev.build_case(src, sweep, sweep.values.index(1.0), 1, g.LidarConfig())
 
 
 def test_the_kaze_fallback_detects_fewer_octaves() -> None:
@@ -44,14 +45,33 @@ def test_the_cheaper_kaze_keeps_most_keypoints_of_a_structure_image() -> None:
 
 
 def test_a_pair_only_the_kaze_fallback_wins_is_still_merged(monkeypatch: pytest.MonkeyPatch) -> None:
-    case = _explored_low_case()
-    est = estimate_pair(case.a, case.b, detector="akaze", threads=1)
+    case = _crop_scale_case()
+    est = estimate_pair(case.a, case.b, detector="akaze", scale="free", threads=1)
     assert est.accepted, est.reason
     assert ev.is_correct(*ev.transform_error(est.transform, case.truth, ev.eval_points(case.b)))
     # without the second detector the AKAZE attempts alone do not merge it: KAZE is what won it
     monkeypatch.setattr(mm, "SECOND_DETECTOR", "akaze")
-    without = estimate_pair(case.a, case.b, detector="akaze", threads=1)
+    without = estimate_pair(case.a, case.b, detector="akaze", scale="free", threads=1)
     assert not without.accepted, without.reason
+
+
+def test_no_kaze_attempt_where_the_scale_is_known(monkeypatch: pytest.MonkeyPatch) -> None:
+    # an explored pair of UCSD Atkinson 1F on a narrow shared strip ("auto"): every AKAZE attempt
+    # fails; KAZE, which once merged it, is not tried (it cost ~0.2 s on most failing pairs)
+    src = ev.real_sources(REAL_MAPS, ["ucsd_atkinson_1f"])[0]
+    sweep = next(s for s in ev.full_sweeps() if s.name == "explored-low")
+    case = ev.build_case(src, sweep, 0, 0, g.LidarConfig())
+    detectors: list[str | None] = []
+    real = mm._Context.estimate
+
+    def recording(self: Any, *args: Any, **kw: Any) -> Any:
+        detectors.append(kw.get("detector"))
+        return real(self, *args, **kw)
+
+    monkeypatch.setattr(mm._Context, "estimate", recording)
+    est = estimate_pair(case.a, case.b, detector="akaze", threads=1)
+    assert not est.accepted, est.reason
+    assert len(detectors) >= 2 and not any(detectors), detectors
 
 
 def test_a_crop_scale_pair_the_kaze_attempt_reaches_is_still_merged() -> None:
