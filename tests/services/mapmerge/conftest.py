@@ -10,6 +10,7 @@ its ground-truth 3x3 transform from the map's pixels into world-canvas pixels.
 
 from __future__ import annotations
 
+import importlib
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -21,6 +22,7 @@ import pytest
 
 from fleetmesh.mapmerge.features import Features
 from fleetmesh.mapmerge.grid import GridMap
+from fleetmesh.mapmerge.pair import PairEstimate
 
 RES = 0.05
 
@@ -207,3 +209,34 @@ def real_maps() -> Path:
     if not REAL_MAPS.is_dir():
         pytest.skip(f"real maps not available at {REAL_MAPS}")
     return REAL_MAPS
+
+
+@dataclass
+class Attempt:
+    """One attempt of the merger's ladder: its keyword options, working scales and outcome."""
+
+    options: dict[str, object]
+    si: float
+    sj: float
+    estimate: PairEstimate
+
+    @property
+    def coarse(self) -> bool:
+        """Whether it is the coarse first attempt (features only, no wall search)."""
+        return self.options.get("search_walls", True) is False
+
+
+@pytest.fixture
+def attempts(monkeypatch: pytest.MonkeyPatch) -> list[Attempt]:
+    """Every attempt the merger makes from here on, in order, each run for real."""
+    mm = importlib.import_module("fleetmesh.mapmerge.merge")  # the module, not the merge() the package exports
+    made: list[Attempt] = []
+    real = mm._Context.estimate
+
+    def recording(self: object, i: int, j: int, si: float, sj: float, mode: str, **kw: object) -> PairEstimate:
+        est = real(self, i, j, si, sj, mode, **kw)  # type: ignore[arg-type]
+        made.append(Attempt(dict(kw), si, sj, PairEstimate(**vars(est))))
+        return est
+
+    monkeypatch.setattr(mm._Context, "estimate", recording)
+    return made

@@ -14,30 +14,24 @@ import pytest
 from fleetmesh.mapmerge import GridMap, estimate_pair
 from fleetmesh.mapmerge.features import MAX_KEYPOINTS
 from fleetmesh.mapmerge.match import mean_shift
-from fleetmesh.mapmerge.pair import AMBIGUOUS, PairEstimate
+from fleetmesh.mapmerge.pair import AMBIGUOUS
 from fleetmesh.mapmerge.refine import occupied_points
+
+from .conftest import Attempt, View
 
 mm = importlib.import_module("fleetmesh.mapmerge.merge")  # the module, not the merge() the package exports
 pair_mod = importlib.import_module("fleetmesh.mapmerge.pair")
 
 
-def _spy(monkeypatch: pytest.MonkeyPatch) -> list[tuple[bool, float, float, PairEstimate]]:
-    """Record every attempt the ladder makes (coarse or not, its scales, its outcome), running it for real."""
-    calls: list[tuple[bool, float, float, PairEstimate]] = []
-    real = mm._Context.estimate
-
-    def recording(self: Any, i: int, j: int, si: float, sj: float, mode: str, **kw: Any) -> PairEstimate:
-        est = real(self, i, j, si, sj, mode, **kw)
-        calls.append((not kw.get("search_walls", True), si, sj, PairEstimate(**vars(est))))
-        return est
-
-    monkeypatch.setattr(mm._Context, "estimate", recording)
-    return calls
-
-
-def test_the_coarse_and_the_full_attempt_find_the_same_pose(synth: SimpleNamespace, robots) -> None:
+@pytest.fixture
+def easy(synth: SimpleNamespace, robots) -> tuple[View, View]:
+    """Two views of the seed-0 warehouse that merge at the first attempt."""
     _, parts = robots
-    a, b = synth.view(parts[0], 0.0), synth.view(parts[1], 37.0)
+    return synth.view(parts[0], 0.0), synth.view(parts[1], 37.0)
+
+
+def test_the_coarse_and_the_full_attempt_find_the_same_pose(synth: SimpleNamespace, easy) -> None:
+    a, b = easy
     ctx = mm._Context([a.grid, b.grid], "akaze", MAX_KEYPOINTS, 1)
     s = mm._metric_scales(ctx.maps)
     coarse = mm._coarse_scales(ctx, 0, 1, s[0], s[1], "auto")
@@ -53,51 +47,39 @@ def test_the_coarse_and_the_full_attempt_find_the_same_pose(synth: SimpleNamespa
         assert mean <= 1.0 and worst <= 2.0, (mean, worst)
 
 
-def test_a_decided_coarse_attempt_is_the_only_attempt(
-    synth: SimpleNamespace, robots, monkeypatch: pytest.MonkeyPatch
-) -> None:
-    _, parts = robots
-    a, b = synth.view(parts[0], 0.0), synth.view(parts[1], 37.0)
-    calls = _spy(monkeypatch)
+def test_a_decided_coarse_attempt_is_the_only_attempt(easy, attempts: list[Attempt]) -> None:
+    a, b = easy
     est = estimate_pair(a.grid, b.grid, threads=1)
     assert est.accepted, est.reason
-    assert [c[0] for c in calls] == [True]
+    assert [c.coarse for c in attempts] == [True]
 
 
-def test_there_is_no_coarse_attempt_when_the_scale_is_estimated(
-    synth: SimpleNamespace, robots, monkeypatch: pytest.MonkeyPatch
-) -> None:
+def test_there_is_no_coarse_attempt_when_the_scale_is_estimated(easy, attempts: list[Attempt]) -> None:
     # "free" mode: a coarse accept can miss the rival the full attempt finds (test_twins.py's
     # point-symmetric floor enlarged 4x), so its first attempt is the full-scale one
-    _, parts = robots
-    a, b = synth.view(parts[0], 0.0), synth.view(parts[1], 37.0)
-    calls = _spy(monkeypatch)
+    a, b = easy
     est = estimate_pair(a.grid, b.grid, scale="free", threads=1)
     assert est.accepted, est.reason
-    assert not any(c[0] for c in calls)
+    assert not any(c.coarse for c in attempts)
 
 
 def test_a_pair_the_coarse_attempt_cannot_decide_merges_through_the_full_one(
-    synth: SimpleNamespace, robots, monkeypatch: pytest.MonkeyPatch
+    synth: SimpleNamespace, easy, attempts: list[Attempt], monkeypatch: pytest.MonkeyPatch
 ) -> None:
     # a coarse scale far too small for the walls: its features find nothing that verifies
     monkeypatch.setattr(mm, "COARSE", 0.15)
     monkeypatch.setattr(mm, "COARSE_MIN_SIDE", 1)
-    _, parts = robots
-    a, b = synth.view(parts[0], 0.0), synth.view(parts[1], 37.0)
-    calls = _spy(monkeypatch)
+    a, b = easy
     est = estimate_pair(a.grid, b.grid, threads=1)
-    assert calls[0][0] and not calls[0][3].accepted, calls[0][3].reason
-    assert len(calls) >= 2 and not calls[1][0]
+    assert attempts[0].coarse and not attempts[0].estimate.accepted, attempts[0].estimate.reason
+    assert len(attempts) >= 2 and not attempts[1].coarse
     assert est.accepted, est.reason
     assert est.transform is not None
     mean, worst = synth.transform_error(est.transform, synth.pair_gt(a, b), b.grid)
     assert mean <= 3.0 and worst <= 8.0, (mean, worst)
 
 
-def test_the_coarse_attempt_never_searches_the_walls(
-    synth: SimpleNamespace, robots, monkeypatch: pytest.MonkeyPatch
-) -> None:
+def test_the_coarse_attempt_never_searches_the_walls(easy, monkeypatch: pytest.MonkeyPatch) -> None:
     # features that find nothing (a coarse scale far too small): the coarse attempt fails without
     # the correlative wall search, which the full-scale attempt runs when its features fail too
     monkeypatch.setattr(mm, "COARSE", 0.15)
@@ -110,8 +92,7 @@ def test_the_coarse_attempt_never_searches_the_walls(
         return real(*args, **kw)
 
     monkeypatch.setattr(pair_mod, "searched_candidates", counting)
-    _, parts = robots
-    a, b = synth.view(parts[0], 0.0), synth.view(parts[1], 37.0)
+    a, b = easy
     ctx = mm._Context([a.grid, b.grid], "akaze", MAX_KEYPOINTS, 1)
     s = mm._metric_scales(ctx.maps)
     coarse = mm._coarse_scales(ctx, 0, 1, s[0], s[1], "auto")
@@ -123,7 +104,7 @@ def test_the_coarse_attempt_never_searches_the_walls(
     assert searched
 
 
-def test_an_ambiguous_coarse_verdict_ends_the_attempts(synth: SimpleNamespace, monkeypatch: pytest.MonkeyPatch) -> None:
+def test_an_ambiguous_coarse_verdict_ends_the_attempts(synth: SimpleNamespace, attempts: list[Attempt]) -> None:
     # a point-symmetric warehouse and its exact half turn (test_twins.py): the coarse attempt finds
     # the indistinguishable twin; the pair is refused there, no later attempt may merge it
     half = synth.world(3, size=(210, 420), shelves=True)
@@ -131,19 +112,18 @@ def test_an_ambiguous_coarse_verdict_ends_the_attempts(synth: SimpleNamespace, m
     h, w = canvas.shape
     a = synth.explore(canvas, synth.free_viewpoints(canvas, (10, 10, int(w * 0.65), h - 10), 12, 5))
     b = np.ascontiguousarray(a[::-1, ::-1])
-    calls = _spy(monkeypatch)
     est = estimate_pair(GridMap(a, 0.05), GridMap(b, 0.05), threads=1)
-    assert len(calls) == 1 and calls[0][0] and calls[0][3].reason.startswith(AMBIGUOUS), calls[0][3].reason
+    first = attempts[0].estimate
+    assert len(attempts) == 1 and attempts[0].coarse and first.reason.startswith(AMBIGUOUS), first.reason
     assert not est.accepted and est.reason.startswith(AMBIGUOUS), est.reason
 
 
-def test_merge_detects_each_map_once_when_the_coarse_attempt_decides(synth: SimpleNamespace, robots) -> None:
+def test_merge_detects_each_map_once_when_the_coarse_attempt_decides(easy) -> None:
     # merge() detects every map up front at the scales the first attempt uses: the coarse ones,
     # keyed as the attempt keys them, so the pair detects nothing again
     from fleetmesh.mapmerge import cache, merge
 
-    _, parts = robots
-    a, b = synth.view(parts[0], 0.0), synth.view(parts[1], 37.0)
+    a, b = easy
     cache.clear()
     before = cache.DETECTIONS.misses
     result = merge([a.grid, b.grid])

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import importlib
 from pathlib import Path
-from typing import Any
 
 import cv2
 import pytest
@@ -13,6 +12,8 @@ import pytest
 from fleetmesh.mapmerge import estimate_pair, features
 from fleetmesh.mapmerge import evaluate as ev
 from fleetmesh.mapmerge import generate as g
+
+from .conftest import Attempt
 
 mm = importlib.import_module("fleetmesh.mapmerge.merge")  # the module, not the merge() the package exports
 
@@ -55,22 +56,15 @@ def test_a_pair_only_the_kaze_fallback_wins_is_still_merged(monkeypatch: pytest.
     assert not without.accepted, without.reason
 
 
-def test_no_kaze_attempt_where_the_scale_is_known(monkeypatch: pytest.MonkeyPatch) -> None:
+def test_no_kaze_attempt_where_the_scale_is_known(attempts: list[Attempt]) -> None:
     # an explored pair of UCSD Atkinson 1F on a narrow shared strip ("auto"): every AKAZE attempt
     # fails; KAZE, which once merged it, is not tried (it cost ~0.2 s on most failing pairs)
     src = ev.real_sources(REAL_MAPS, ["ucsd_atkinson_1f"])[0]
     sweep = next(s for s in ev.full_sweeps() if s.name == "explored-low")
     case = ev.build_case(src, sweep, 0, 0, g.LidarConfig())
-    detectors: list[str | None] = []
-    real = mm._Context.estimate
-
-    def recording(self: Any, *args: Any, **kw: Any) -> Any:
-        detectors.append(kw.get("detector"))
-        return real(self, *args, **kw)
-
-    monkeypatch.setattr(mm._Context, "estimate", recording)
     est = estimate_pair(case.a, case.b, detector="akaze", threads=1)
     assert not est.accepted, est.reason
+    detectors = [a.options.get("detector") for a in attempts]
     assert len(detectors) >= 2 and not any(detectors), detectors
 
 

@@ -157,25 +157,18 @@ def test_refine_transform_gives_the_bits_of_the_reference(
     start = np.array([[c, -s, dx + 10.0], [s, c, dy - 5.0]])
     pts = _POINTS[::subsample]
     begin, end, steps = schedule
-    fast = refine.refine_transform(
-        _FIELD,
-        pts,
-        start,
-        scale=scale,
-        observed_only=observed_only,
-        start_tolerance=begin,
-        end_tolerance=end,
-        iterations=steps,
-    )
-    ref = _reference_refine(
-        _FIELD,
-        pts,
-        start,
-        scale=scale,
-        observed_only=observed_only,
-        start_tolerance=begin,
-        end_tolerance=end,
-        iterations=steps,
+    fast, ref = (
+        run(
+            _FIELD,
+            pts,
+            start,
+            scale=scale,
+            observed_only=observed_only,
+            start_tolerance=begin,
+            end_tolerance=end,
+            iterations=steps,
+        )
+        for run in (refine.refine_transform, _reference_refine)
     )
     assert np.array_equal(fast[0], ref[0])
     assert fast[2] == ref[2]
