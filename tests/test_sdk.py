@@ -357,6 +357,7 @@ TOP_LEVEL_LAYER = {
     "configmodels": "leaves",
     "yamlsource": "leaves",
     "config": "leaves",
+    "lazyload": "leaves",
     "cli": "tools",
     "client": "tools",
     "docgen": "tools",

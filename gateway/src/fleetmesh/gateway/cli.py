@@ -335,9 +335,9 @@ def build_parser() -> argparse.ArgumentParser:
     _bus_options(p, mode="client")
     p.set_defaults(func=cmd_status)
 
-    from fleetmesh.gateway.contracts.plugins import registry
+    from fleetmesh.gateway.contracts.plugins import plugin_manager
 
-    registry().pm.hook.fleetmesh_cli_commands(subparsers=sub)
+    plugin_manager().hook.fleetmesh_cli_commands(subparsers=sub)
     return parser
 
 

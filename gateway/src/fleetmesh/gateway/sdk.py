@@ -7,6 +7,7 @@ shows how the pieces fit together.
 
 Plugin hooks
     hookimpl              marks a plugin's hook functions (``fleetmesh_connectors``, ``fleetmesh_services``, ...)
+    lazy_exports          a plugin package's ``__init__`` exports, imported on first use (keeps loading plugins cheap)
 
 Connectors
     Connector             base class of connector plugins (``type_name``, ``Config``, ``start``, ``stop``, ``command``)
@@ -118,73 +119,81 @@ Plugin commands (``fleetmesh <command>``)
 
 from __future__ import annotations
 
-from fleetmesh.gateway import keys
-from fleetmesh.gateway.backoff import Backoff, BackoffConfig
-from fleetmesh.gateway.cli import add_bus_options, bus_config_from_args
-from fleetmesh.gateway.client import FleetClient
-from fleetmesh.gateway.config import validation_issues
-from fleetmesh.gateway.configmodels import (
-    BufferConfig,
-    BusConfig,
-    ConnectorConfig,
-    EgressConfig,
-    PlatformConfig,
-    ServiceConfig,
-    Stream,
-    StrictModel,
-    check_selectors,
-)
-from fleetmesh.gateway.contracts.connector import (
-    Connector,
-    ConnectorContext,
-    RobotHandle,
-    RobotRefused,
-    command_context,
-    reply,
-)
-from fleetmesh.gateway.contracts.egress import Egress, EgressContext, EgressError, EgressUnavailable
-from fleetmesh.gateway.contracts.hookspecs import hookimpl
-from fleetmesh.gateway.contracts.maps import Decoded, MapPublisher
-from fleetmesh.gateway.contracts.poller import Poller, PollTarget, Reachability, SessionEnded, SessionReach
-from fleetmesh.gateway.contracts.service import Service, ServiceContext
-from fleetmesh.gateway.errors import ConnectorError
-from fleetmesh.gateway.infra.bus import Bus, Message, encoding_for, zenoh_config
-from fleetmesh.gateway.infra.http import HttpError, HttpLimits, HttpServer, Request, Response
-from fleetmesh.gateway.infra.routing import Selector
-from fleetmesh.gateway.infra.site import apply as apply_transform
-from fleetmesh.gateway.infra.site import compose as compose_transforms
-from fleetmesh.gateway.infra.site import invert as invert_transform
-from fleetmesh.gateway.lang.encoded import EncodedTelemetry
-from fleetmesh.gateway.lang.gridcodec import (
-    GridDecoder,
-    GridFormat,
-    ImageOptions,
-    MapError,
-    image_cells,
-)
-from fleetmesh.gateway.lang.mapping import (
-    CompiledMapping,
-    FieldSpec,
-    MappingError,
-    MappingSpec,
-    RegexTemplate,
-    Template,
-    compile_mapping,
-    compile_path,
-    merge_fields,
-)
-from fleetmesh.gateway.lang.normalize import (
-    ReadingSpec,
-    StateNormalizer,
-    TelemetryNormalizer,
-    TelemetrySpec,
-)
-from fleetmesh.gateway.lang.targets import StateMapping, located_error
-from fleetmesh.gateway.limits import Area, MotionLimits
-from fleetmesh.gateway.ratelimit import RateLimitedLog
-from fleetmesh.gateway.tls import ServerTls
-from fleetmesh.gateway.watch import RobotTable
-from fleetmesh.gateway.yamlsource import ConfigError, ConfigIssue, SourceMap, load_yaml
+from typing import TYPE_CHECKING
+
+from fleetmesh.gateway.lazyload import lazy_exports
+
+# Imported on first use (fleetmesh.gateway.lazyload): a plugin's entry point imports only
+# ``hookimpl``, and a command only what it uses, not the whole gateway.
+if TYPE_CHECKING:
+    from fleetmesh.gateway import keys
+    from fleetmesh.gateway.backoff import Backoff, BackoffConfig
+    from fleetmesh.gateway.cli import add_bus_options, bus_config_from_args
+    from fleetmesh.gateway.client import FleetClient
+    from fleetmesh.gateway.config import validation_issues
+    from fleetmesh.gateway.configmodels import (
+        BufferConfig,
+        BusConfig,
+        ConnectorConfig,
+        EgressConfig,
+        PlatformConfig,
+        ServiceConfig,
+        Stream,
+        StrictModel,
+        check_selectors,
+    )
+    from fleetmesh.gateway.contracts.connector import (
+        Connector,
+        ConnectorContext,
+        RobotHandle,
+        RobotRefused,
+        command_context,
+        reply,
+    )
+    from fleetmesh.gateway.contracts.egress import Egress, EgressContext, EgressError, EgressUnavailable
+    from fleetmesh.gateway.contracts.hookspecs import hookimpl
+    from fleetmesh.gateway.contracts.maps import Decoded, MapPublisher
+    from fleetmesh.gateway.contracts.poller import Poller, PollTarget, Reachability, SessionEnded, SessionReach
+    from fleetmesh.gateway.contracts.service import Service, ServiceContext
+    from fleetmesh.gateway.errors import ConnectorError
+    from fleetmesh.gateway.infra.bus import Bus, Message, encoding_for, zenoh_config
+    from fleetmesh.gateway.infra.http import HttpError, HttpLimits, HttpServer, Request, Response
+    from fleetmesh.gateway.infra.routing import Selector
+    from fleetmesh.gateway.infra.site import apply as apply_transform
+    from fleetmesh.gateway.infra.site import compose as compose_transforms
+    from fleetmesh.gateway.infra.site import invert as invert_transform
+    from fleetmesh.gateway.lang.encoded import EncodedTelemetry
+    from fleetmesh.gateway.lang.gridcodec import (
+        GridDecoder,
+        GridFormat,
+        ImageOptions,
+        MapError,
+        image_cells,
+    )
+    from fleetmesh.gateway.lang.mapping import (
+        CompiledMapping,
+        FieldSpec,
+        MappingError,
+        MappingSpec,
+        RegexTemplate,
+        Template,
+        compile_mapping,
+        compile_path,
+        merge_fields,
+    )
+    from fleetmesh.gateway.lang.normalize import (
+        ReadingSpec,
+        StateNormalizer,
+        TelemetryNormalizer,
+        TelemetrySpec,
+    )
+    from fleetmesh.gateway.lang.targets import StateMapping, located_error
+    from fleetmesh.gateway.limits import Area, MotionLimits
+    from fleetmesh.gateway.ratelimit import RateLimitedLog
+    from fleetmesh.gateway.tls import ServerTls
+    from fleetmesh.gateway.watch import RobotTable
+    from fleetmesh.gateway.yamlsource import ConfigError, ConfigIssue, SourceMap, load_yaml
+
 
 __all__ = [  # grouped in the module docstring
     "Area",
@@ -261,6 +270,7 @@ __all__ = [  # grouped in the module docstring
     "image_cells",
     "invert_transform",
     "keys",
+    "lazy_exports",
     "load_yaml",
     "located_error",
     "merge_fields",
@@ -268,3 +278,5 @@ __all__ = [  # grouped in the module docstring
     "validation_issues",
     "zenoh_config",
 ]
+
+__getattr__, __dir__ = lazy_exports(__name__, __file__)

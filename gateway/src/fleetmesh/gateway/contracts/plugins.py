@@ -22,7 +22,7 @@ if TYPE_CHECKING:
     from fleetmesh.gateway.contracts.egress import Egress
     from fleetmesh.gateway.contracts.service import Service
 
-__all__ = ["PluginInfo", "Registry", "get_plugin_manager", "hookimpl", "registry"]
+__all__ = ["PluginInfo", "Registry", "get_plugin_manager", "hookimpl", "plugin_manager", "registry"]
 
 log = logging.getLogger(__name__)
 
@@ -112,6 +112,13 @@ class Registry:
 
 
 @lru_cache(maxsize=1)
+def plugin_manager() -> PluginManager:
+    """The process-wide plugin manager, every entry point loaded (once). Its hooks are not called:
+    a command that only adds its arguments (``fleetmesh_cli_commands``) imports no plugin's classes."""
+    return get_plugin_manager()
+
+
+@lru_cache(maxsize=1)
 def registry() -> Registry:
-    """The process-wide registry of installed plugins (loaded once)."""
-    return Registry(get_plugin_manager())
+    """The process-wide registry of installed plugins (loaded once, on :func:`plugin_manager`)."""
+    return Registry(plugin_manager())

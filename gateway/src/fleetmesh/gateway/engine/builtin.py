@@ -3,10 +3,11 @@
 from __future__ import annotations
 
 from fleetmesh.gateway.contracts.hookspecs import hookimpl
-from fleetmesh.gateway.engine.sim import SimConnector
 
 
 @hookimpl
 def fleetmesh_connectors() -> list[type]:
     """The ``sim`` connector."""
+    from fleetmesh.gateway.engine.sim import SimConnector
+
     return [SimConnector]

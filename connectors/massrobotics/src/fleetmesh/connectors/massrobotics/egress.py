@@ -42,11 +42,10 @@ from fleetmesh.gateway.sdk import (
     EgressContext,
     EgressUnavailable,
     PlatformConfig,
-    hookimpl,
 )
 from fleetmesh.schemas import Command, CommandReply, Presence, RobotState
 
-__all__ = ["HeaderMask", "MassRoboticsEgress", "MassRoboticsEgressConfig", "fleetmesh_egresses"]
+__all__ = ["HeaderMask", "MassRoboticsEgress", "MassRoboticsEgressConfig"]
 
 MAX_INCOMING = 65_536
 """Largest message accepted from the platform (it should send none); a larger one closes the connection."""
@@ -198,9 +197,3 @@ class MassRoboticsEgress(Egress):
         ws, self.ws = self.ws, None
         if ws is not None:
             await ws.close()
-
-
-@hookimpl
-def fleetmesh_egresses() -> list[type[Egress]]:
-    """The ``massrobotics`` egress."""
-    return [MassRoboticsEgress]

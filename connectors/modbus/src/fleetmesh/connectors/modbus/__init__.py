@@ -17,19 +17,26 @@ Exceptions (all under :class:`ModbusConnectorError`)::
     └── EncodeError                 a command value does not fit its register
 """
 
-from fleetmesh.connectors.modbus.codec import FieldCodec, Table
-from fleetmesh.connectors.modbus.config import DeviceConfig, ModbusConfig
-from fleetmesh.connectors.modbus.connector import ModbusConnector
-from fleetmesh.connectors.modbus.errors import (
-    EncodeError,
-    ModbusConnectError,
-    ModbusConnectorError,
-    ModbusExceptionResponse,
-    ModbusRequestError,
-    ModbusTimeout,
-    ModbusUnreachable,
-)
-from fleetmesh.connectors.modbus.profile import Profile, RegisterSpec
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+from fleetmesh.gateway.sdk import lazy_exports
+
+if TYPE_CHECKING:
+    from fleetmesh.connectors.modbus.codec import FieldCodec, Table
+    from fleetmesh.connectors.modbus.config import DeviceConfig, ModbusConfig
+    from fleetmesh.connectors.modbus.connector import ModbusConnector
+    from fleetmesh.connectors.modbus.errors import (
+        EncodeError,
+        ModbusConnectError,
+        ModbusConnectorError,
+        ModbusExceptionResponse,
+        ModbusRequestError,
+        ModbusTimeout,
+        ModbusUnreachable,
+    )
+    from fleetmesh.connectors.modbus.profile import Profile, RegisterSpec
 
 __all__ = [
     "DeviceConfig",
@@ -47,3 +54,5 @@ __all__ = [
     "RegisterSpec",
     "Table",
 ]
+
+__getattr__, __dir__ = lazy_exports(__name__, __file__)

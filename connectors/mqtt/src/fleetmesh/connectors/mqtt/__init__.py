@@ -5,25 +5,32 @@ starts a local broker for tests and demos. Exceptions derive from
 :class:`MQTTError` (hierarchy in :mod:`fleetmesh.connectors.mqtt.errors`).
 """
 
-from fleetmesh.connectors.mqtt.config import (
-    CommandConfig,
-    MQTTConfig,
-    ReplyConfig,
-    SubscriptionConfig,
-    TLSConfig,
-    VDA5050Config,
-)
-from fleetmesh.connectors.mqtt.connector import MQTTConnector
-from fleetmesh.connectors.mqtt.errors import (
-    BrokerConnectError,
-    BrokerStartError,
-    MQTTError,
-    NotConnectedError,
-    PayloadDecodeError,
-    PayloadError,
-    PublishError,
-    RobotIdError,
-)
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+from fleetmesh.gateway.sdk import lazy_exports
+
+if TYPE_CHECKING:
+    from fleetmesh.connectors.mqtt.config import (
+        CommandConfig,
+        MQTTConfig,
+        ReplyConfig,
+        SubscriptionConfig,
+        TLSConfig,
+        VDA5050Config,
+    )
+    from fleetmesh.connectors.mqtt.connector import MQTTConnector
+    from fleetmesh.connectors.mqtt.errors import (
+        BrokerConnectError,
+        BrokerStartError,
+        MQTTError,
+        NotConnectedError,
+        PayloadDecodeError,
+        PayloadError,
+        PublishError,
+        RobotIdError,
+    )
 
 __all__ = [
     "BrokerConnectError",
@@ -42,3 +49,5 @@ __all__ = [
     "TLSConfig",
     "VDA5050Config",
 ]
+
+__getattr__, __dir__ = lazy_exports(__name__, __file__)

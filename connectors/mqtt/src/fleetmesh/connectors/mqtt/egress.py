@@ -39,12 +39,11 @@ from fleetmesh.gateway.sdk import (
     EgressContext,
     EgressUnavailable,
     PlatformConfig,
-    hookimpl,
     keys,
 )
 from fleetmesh.schemas import CommandReply, CommandStatus, Presence, RobotState
 
-__all__ = ["MQTTEgress", "MQTTEgressConfig", "VDA5050EgressConfig", "VDA5050Encoder", "fleetmesh_egresses"]
+__all__ = ["MQTTEgress", "MQTTEgressConfig", "VDA5050EgressConfig", "VDA5050Encoder"]
 
 
 class MQTTEgressConfig(EgressConfig):
@@ -238,9 +237,3 @@ class MQTTEgress(Egress[MQTTEgressConfig]):
     def _reply(self, topic: str, result: CommandReply) -> None:
         self._pending.append((topic, result.model_dump_json(exclude_none=True).encode()))
         self.flush()
-
-
-@hookimpl
-def fleetmesh_egresses() -> list[type[Egress]]:
-    """The ``mqtt`` egress."""
-    return [MQTTEgress]

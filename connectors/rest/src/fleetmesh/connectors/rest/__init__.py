@@ -7,18 +7,25 @@ requests, and can accept states that robots push. See the README for the
 config.
 """
 
-from fleetmesh.connectors.rest.config import RestConfig
-from fleetmesh.connectors.rest.connector import RestConnector
-from fleetmesh.connectors.rest.errors import (
-    AuthenticationError,
-    BadResponse,
-    HttpStatusError,
-    PushError,
-    RequestError,
-    RequestTimeout,
-    RestError,
-    RobotUnreachable,
-)
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+from fleetmesh.gateway.sdk import lazy_exports
+
+if TYPE_CHECKING:
+    from fleetmesh.connectors.rest.config import RestConfig
+    from fleetmesh.connectors.rest.connector import RestConnector
+    from fleetmesh.connectors.rest.errors import (
+        AuthenticationError,
+        BadResponse,
+        HttpStatusError,
+        PushError,
+        RequestError,
+        RequestTimeout,
+        RestError,
+        RobotUnreachable,
+    )
 
 __all__ = [
     "AuthenticationError",
@@ -32,3 +39,5 @@ __all__ = [
     "RestError",
     "RobotUnreachable",
 ]
+
+__getattr__, __dir__ = lazy_exports(__name__, __file__)

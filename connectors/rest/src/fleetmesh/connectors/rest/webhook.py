@@ -49,10 +49,9 @@ from fleetmesh.gateway.sdk import (
     Request,
     Response,
     ServerTls,
-    hookimpl,
 )
 
-__all__ = ["WebhookEgress", "WebhookEgressConfig", "fleetmesh_egresses"]
+__all__ = ["WebhookEgress", "WebhookEgressConfig"]
 
 _RETRY = {408, 429}
 
@@ -222,9 +221,3 @@ class WebhookEgress(Egress[WebhookEgressConfig]):
                 return Response.error(401, "bad or missing bearer token")
         result = await self.context.command(req.body)
         return Response.json(200, result.model_dump(mode="json", exclude_none=True))
-
-
-@hookimpl
-def fleetmesh_egresses() -> list[type[Egress]]:
-    """The ``webhook`` egress."""
-    return [WebhookEgress]

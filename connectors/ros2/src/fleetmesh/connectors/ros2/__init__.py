@@ -7,23 +7,30 @@ hashes; topics map into the common schema with the shared mapping language;
 errors, map and commands. See the README.
 """
 
-from fleetmesh.connectors.ros2.config import (
-    CommandConfig,
-    MapConfig,
-    Nav2Config,
-    RobotConfig,
-    Ros2Config,
-    TopicConfig,
-)
-from fleetmesh.connectors.ros2.connector import Ros2Connector
-from fleetmesh.connectors.ros2.errors import (
-    DecodeError,
-    EncodeError,
-    Ros2Error,
-    ServiceError,
-    UnknownTypeError,
-)
-from fleetmesh.connectors.ros2.types import TypeRegistry
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+from fleetmesh.gateway.sdk import lazy_exports
+
+if TYPE_CHECKING:
+    from fleetmesh.connectors.ros2.config import (
+        CommandConfig,
+        MapConfig,
+        Nav2Config,
+        RobotConfig,
+        Ros2Config,
+        TopicConfig,
+    )
+    from fleetmesh.connectors.ros2.connector import Ros2Connector
+    from fleetmesh.connectors.ros2.errors import (
+        DecodeError,
+        EncodeError,
+        Ros2Error,
+        ServiceError,
+        UnknownTypeError,
+    )
+    from fleetmesh.connectors.ros2.types import TypeRegistry
 
 __all__ = [
     "CommandConfig",
@@ -40,3 +47,5 @@ __all__ = [
     "TypeRegistry",
     "UnknownTypeError",
 ]
+
+__getattr__, __dir__ = lazy_exports(__name__, __file__)

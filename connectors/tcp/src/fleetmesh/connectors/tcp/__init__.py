@@ -7,19 +7,26 @@ frames) feed the shared mapping; commands are line templates whose replies are
 decided by success, failure and acceptance patterns. See the README.
 """
 
-from fleetmesh.connectors.tcp.config import TcpConfig
-from fleetmesh.connectors.tcp.connector import TcpConnector
-from fleetmesh.connectors.tcp.errors import (
-    ConnectionClosed,
-    FramingError,
-    HandshakeError,
-    IdentifyError,
-    LoginRefused,
-    NoReply,
-    RobotUnresponsive,
-    SessionError,
-    TcpError,
-)
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+from fleetmesh.gateway.sdk import lazy_exports
+
+if TYPE_CHECKING:
+    from fleetmesh.connectors.tcp.config import TcpConfig
+    from fleetmesh.connectors.tcp.connector import TcpConnector
+    from fleetmesh.connectors.tcp.errors import (
+        ConnectionClosed,
+        FramingError,
+        HandshakeError,
+        IdentifyError,
+        LoginRefused,
+        NoReply,
+        RobotUnresponsive,
+        SessionError,
+        TcpError,
+    )
 
 __all__ = [
     "ConnectionClosed",
@@ -34,3 +41,5 @@ __all__ = [
     "TcpConnector",
     "TcpError",
 ]
+
+__getattr__, __dir__ = lazy_exports(__name__, __file__)

@@ -2,11 +2,12 @@
 
 from __future__ import annotations
 
-from fleetmesh.connectors.tcp.connector import TcpConnector
 from fleetmesh.gateway.sdk import hookimpl
 
 
 @hookimpl
 def fleetmesh_connectors() -> list[type]:
     """The ``tcp`` connector."""
+    from fleetmesh.connectors.tcp.connector import TcpConnector
+
     return [TcpConnector]
