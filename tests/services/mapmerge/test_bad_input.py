@@ -3,14 +3,19 @@
 from __future__ import annotations
 
 import argparse
+import os
+import struct
+import subprocess
+import sys
 import tracemalloc
+import zlib
 from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
 
-from fleetmesh.mapmerge import GridMap, MapFileError, load_map, merge, plugin, save_map
+from fleetmesh.mapmerge import GridMap, MapFileError, grid, load_map, merge, plugin, save_map
 from fleetmesh.mapmerge.grid import coarsened
 from fleetmesh.mapmerge.match import apply, to3
 from fleetmesh.mapmerge.refine import chamfer_field
@@ -167,3 +172,93 @@ def test_large_maps_stay_within_a_few_bytes_per_cell(tmp_path: Path) -> None:
     assert field_held <= 2.1 * n  # was 12 bytes/cell (float32 distance and two gradients)
     assert field.sample(np.array([[500.0, 151.0]]))[0] == pytest.approx(0.0, abs=0.01)
     assert field.sample(np.array([[500.0, 160.0]]))[0] == pytest.approx(8.0, abs=0.05)
+
+
+def png_header(width: int, height: int) -> bytes:
+    """A PNG whose header claims ``width`` x ``height`` grey pixels, with almost no pixel data."""
+
+    def chunk(kind: bytes, data: bytes) -> bytes:
+        return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data) & 0xFFFFFFFF)
+
+    ihdr = struct.pack(">IIBBBBB", width, height, 8, 0, 0, 0, 0)
+    return (
+        b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr) + chunk(b"IDAT", zlib.compress(b"\x00" * 64)) + chunk(b"IEND", b"")
+    )
+
+
+def map_yaml(tmp_path: Path, image: str) -> Path:
+    y = tmp_path / f"{Path(image).stem}.yaml"
+    y.write_text(f"image: {image}\nresolution: 0.05\norigin: [0, 0, 0]\n")
+    return y
+
+
+@pytest.mark.parametrize(("width", "height", "shown"), [(12_000, 9_000, "12000x9000 "), (100_000, 100_000, "")])
+def test_an_image_over_the_cell_limit_is_refused_from_its_header(
+    tmp_path: Path, two_maps: list[Path], capsys, width: int, height: int, shown: str
+) -> None:
+    # a few hundred bytes claiming 108 M or 10 G pixels: refused before anything is decoded
+    (tmp_path / "big.png").write_bytes(png_header(width, height))
+    tracemalloc.start()
+    try:
+        code = run_cli([str(map_yaml(tmp_path, "big.png")), str(two_maps[0]), "-o", str(tmp_path / "m.yaml")])
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    err = capsys.readouterr().err
+    assert code == 1 and f"big.png: the {shown}image is over the 100,000,000-cell limit" in err
+    assert "Traceback" not in err and peak < 50_000_000
+    assert not (tmp_path / "m.yaml").exists()
+
+
+def test_the_cell_limit_applies_to_a_real_image(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    cv2.imwrite(str(tmp_path / "m.pgm"), np.full((20, 30), 205, np.uint8))
+    monkeypatch.setattr(grid, "MAX_IMAGE_CELLS", 599)
+    with pytest.raises(MapFileError, match="the 30x20 image is over the 599-cell limit"):
+        load_map(map_yaml(tmp_path, "m.pgm"))
+    monkeypatch.setattr(grid, "MAX_IMAGE_CELLS", 600)
+    assert load_map(map_yaml(tmp_path, "m.pgm")).cells.shape == (20, 30)
+
+
+@pytest.mark.parametrize("cut", [40, 300, 3000])
+def test_a_truncated_image_is_one_clear_line(tmp_path: Path, two_maps: list[Path], capsys, cut: int) -> None:
+    grey = np.random.default_rng(cut).integers(0, 256, (200, 200), dtype=np.uint8)
+    ok, png = cv2.imencode(".png", grey)
+    assert ok and len(png) > cut
+    (tmp_path / "cut.png").write_bytes(png.tobytes()[:cut])
+    code = run_cli([str(map_yaml(tmp_path, "cut.png")), str(two_maps[0]), "-o", str(tmp_path / "m.yaml")])
+    err = capsys.readouterr().err
+    assert code == 1 and "cut.png: not a readable image" in err and "Traceback" not in err, err
+
+
+def cli_process(argv: list[str]) -> subprocess.CompletedProcess[str]:
+    """``fleetmesh map merge`` in its own process: a hang is a TimeoutExpired (the test fails), not a stuck run."""
+    return subprocess.run(
+        [sys.executable, "-m", "fleetmesh.gateway.cli", "map", "merge", *argv],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+
+
+@pytest.mark.parametrize("kind", ["device", "fifo", "directory", "device image", "oversized"])
+def test_an_input_that_is_no_regular_file_is_refused_without_reading_it(
+    tmp_path: Path, two_maps: list[Path], kind: str
+) -> None:
+    # /dev/zero reads forever and a FIFO blocks until a writer comes: both used to hang the command
+    if kind == "device":
+        bad = Path("/dev/zero")
+    elif kind == "fifo":
+        bad = tmp_path / "fifo.yaml"
+        os.mkfifo(bad)
+    elif kind == "directory":
+        bad = tmp_path
+    elif kind == "device image":
+        bad = map_yaml(tmp_path, "/dev/zero")
+    else:
+        bad = tmp_path / "big.yaml"
+        bad.write_text("image: m.pgm\nresolution: 0.05\norigin: [0, 0, 0]\n" + "# padding\n" * 120_000)
+    done = cli_process([str(bad), str(two_maps[0]), "-o", str(tmp_path / "out" / "m.yaml")])
+    expected = "over the 1,048,576-byte limit" if kind == "oversized" else "is not a regular file"
+    assert done.returncode == 1 and expected in done.stderr, done.stderr
+    assert len(done.stderr.strip().splitlines()) == 1  # one clear line, no traceback
+    assert not (tmp_path / "out" / "m.yaml").exists()

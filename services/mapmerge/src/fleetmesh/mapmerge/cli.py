@@ -17,6 +17,8 @@ import json
 import sys
 from pathlib import Path
 
+import cv2
+
 from fleetmesh.mapmerge.errors import MapMergeError
 from fleetmesh.mapmerge.features import DETECTORS
 from fleetmesh.mapmerge.fuse import FUSION_RULES
@@ -93,6 +95,8 @@ def run(args: argparse.Namespace) -> int:
 
     if (problem := _check_outputs(args)) is not None:
         return error(problem)
+    # a refused input is one line of ours, not OpenCV's warnings about it besides
+    cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_ERROR)
     try:
         maps = [load_map(p) for p in args.maps]
         result = merge(maps, detector=args.detector, scale=args.scale, rule=args.rule)

@@ -21,6 +21,8 @@ from __future__ import annotations
 
 import hashlib
 import math
+import stat
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -28,6 +30,7 @@ from typing import Any, Literal
 import cv2
 import numpy as np
 import yaml
+from PIL import Image
 
 from fleetmesh.gateway.sdk import ImageOptions, image_cells
 from fleetmesh.mapmerge.errors import InvalidMapError, MapFileError
@@ -179,11 +182,64 @@ def _yaml_float(doc: dict[str, Any], key: str, default: float | None, path: Path
     return value
 
 
+#: The largest map image :func:`load_map` decodes, in cells (10000 x 10000: a pair of 6000 x 6000
+#: maps merges at about 0.65 GB); checked on the image's header, before anything is decoded.
+MAX_IMAGE_CELLS = 100_000_000
+#: ... and the largest image file it reads (four bytes per cell of the largest image: RGBA,
+#: uncompressed), and the largest map YAML (a map's YAML is a few hundred bytes).
+MAX_IMAGE_BYTES = 4 * MAX_IMAGE_CELLS
+MAX_YAML_BYTES = 1 << 20
+
+
+def _check_image_size(path: Path) -> None:
+    """Refuse an image over :data:`MAX_IMAGE_CELLS` from its header (Pillow reads only that);
+    a format Pillow does not know is left to OpenCV (whose own pixel cap then applies)."""
+    limit = f"the {MAX_IMAGE_CELLS:,}-cell limit"
+    try:
+        with warnings.catch_warnings():  # Pillow's bomb warning: ours is the bound that applies
+            warnings.simplefilter("ignore", Image.DecompressionBombWarning)
+            with Image.open(path) as img:
+                width, height = img.size
+    except Image.DecompressionBombError as exc:  # Pillow's own bound, far above ours
+        raise MapFileError(path, f"the image is over {limit} ({exc})") from None
+    except Exception:  # not a format Pillow knows, or not an image at all: cv2.imdecode decides
+        return
+    if width * height > MAX_IMAGE_CELLS:
+        raise MapFileError(path, f"the {width}x{height} image is over {limit}")
+
+
+def _regular_file(path: Path, what: str, max_bytes: int) -> None:
+    """Refuse ``path`` unless it is a regular file of at most ``max_bytes``: a directory, a device
+    (``/dev/zero`` reads forever) or a FIFO (blocks until a writer comes) is never a map's file."""
+    try:
+        st = path.stat()
+    except FileNotFoundError:
+        raise MapFileError(path, f"{what} not found") from None
+    except OSError as exc:
+        raise MapFileError(path, f"cannot read the {what}: {exc.strerror or exc}") from None
+    if not stat.S_ISREG(st.st_mode):
+        raise MapFileError(path, f"the {what} is not a regular file")
+    if st.st_size > max_bytes:
+        raise MapFileError(path, f"the {what} is {st.st_size:,} bytes, over the {max_bytes:,}-byte limit")
+
+
+def _yaml_text(path: Path) -> str:
+    """A map YAML's text, or :class:`MapFileError` saying why it cannot be read."""
+    _regular_file(path, "map YAML", MAX_YAML_BYTES)
+    try:
+        return path.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as exc:
+        raise MapFileError(path, f"cannot read map YAML: {exc}") from None
+
+
 def _read_image(path: Path) -> np.ndarray:
-    if not path.is_file():
-        raise MapFileError(path, "image file not found")
+    _regular_file(path, "image file", MAX_IMAGE_BYTES)
+    _check_image_size(path)
     data = np.fromfile(str(path), dtype=np.uint8)
-    img = cv2.imdecode(data, cv2.IMREAD_UNCHANGED) if data.size else None
+    try:
+        img = cv2.imdecode(data, cv2.IMREAD_UNCHANGED) if data.size else None
+    except cv2.error as exc:  # e.g. a header OpenCV refuses (its pixel cap), a truncated stream
+        raise MapFileError(path, f"not a readable image: {str(exc).strip().splitlines()[-1][:200]}") from None
     if img is None:
         raise MapFileError(path, "not a readable image (PGM, PNG or another format OpenCV reads)")
     if img.dtype == np.uint16:
@@ -202,12 +258,12 @@ def image_path_of(yaml_path: str | Path, image: str | None = None) -> Path:
     path = Path(yaml_path)
     if image is None:
         try:
-            doc = yaml.safe_load(path.read_text(encoding="utf-8"))
+            doc = yaml.safe_load(_yaml_text(path))
             image = doc.get("image") if isinstance(doc, dict) else None
-        except (OSError, UnicodeDecodeError, yaml.YAMLError):
+        except (MapFileError, yaml.YAMLError):
             image = None
         if not isinstance(image, str) or not image:
-            return path.with_suffix(".pgm")
+            return path.with_suffix(".pgm") if path.name else path
     image_path = Path(image)
     return image_path if image_path.is_absolute() else path.parent / image_path
 
@@ -230,12 +286,7 @@ def load_map(yaml_path: str | Path) -> GridMap:
             names the file).
     """
     path = Path(yaml_path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise MapFileError(path, "map YAML not found") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise MapFileError(path, f"cannot read map YAML: {exc}") from None
+    text = _yaml_text(path)
     try:
         doc = yaml.safe_load(text)
     except yaml.YAMLError as exc:
