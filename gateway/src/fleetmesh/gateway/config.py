@@ -233,7 +233,7 @@ def _validate_platforms(
             else:
                 cls = table[typ].Config
                 try:
-                    egress = cls.model_validate(egress)
+                    egress = cls.model_validate(egress, context={"config_dir": Path(smap.file).parent})
                 except ValidationError as exc:
                     issues.extend(validation_issues(exc, smap, egress_path, cls))
                     ok = False

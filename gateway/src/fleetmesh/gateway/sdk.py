@@ -40,6 +40,7 @@ Config bases and validation
     BusConfig             how to join the Zenoh bus (mode, listen, connect)
     ConnectorError        root of every connector's errors; its ``category`` is the failure counter's key
     ConfigError           a config file is invalid; ``issues`` lists every problem with its position
+    ConfigFile            a field naming a file (certificate, CA bundle): relative to the config, a regular file
     ConfigIssue           one positioned problem (file:line:col, path, message)
     SourceMap             config paths to file positions, from :func:`load_yaml`
     load_yaml             a plugin's own YAML file (a profile) into data and its SourceMap, ``${ENV}`` and ``!include``
@@ -190,7 +191,7 @@ if TYPE_CHECKING:
     from fleetmesh.gateway.lang.targets import StateMapping, located_error
     from fleetmesh.gateway.limits import Area, MotionLimits
     from fleetmesh.gateway.ratelimit import RateLimitedLog
-    from fleetmesh.gateway.tls import ServerTls
+    from fleetmesh.gateway.tls import ConfigFile, ServerTls
     from fleetmesh.gateway.watch import RobotTable
     from fleetmesh.gateway.yamlsource import ConfigError, ConfigIssue, SourceMap, load_yaml
 
@@ -204,6 +205,7 @@ __all__ = [  # grouped in the module docstring
     "BusConfig",
     "CompiledMapping",
     "ConfigError",
+    "ConfigFile",
     "ConfigIssue",
     "Connector",
     "ConnectorConfig",

@@ -19,7 +19,7 @@ from typing import Any, Literal
 
 from pydantic import AnyUrl, Field, SecretStr, field_validator
 
-from fleetmesh.gateway.sdk import EgressConfig, MappingSpec, StrictModel, check_selectors
+from fleetmesh.gateway.sdk import ConfigFile, EgressConfig, MappingSpec, StrictModel, check_selectors
 
 __all__ = ["Envelope", "Identity", "IdentityGroup", "MassRoboticsEgressConfig"]
 
@@ -94,7 +94,9 @@ class MassRoboticsEgressConfig(EgressConfig):
     headers: dict[str, SecretStr] = Field(
         default_factory=dict, description="Extra headers of the WebSocket handshake, e.g. Authorization (${ENV})."
     )
-    ca_file: str | None = Field(None, description="CA bundle that verifies a wss:// server (default: the system's).")
+    ca_file: ConfigFile | None = Field(
+        None, description="CA bundle that verifies a wss:// server (default: the system's)."
+    )
     status_interval: float = Field(
         1.0,
         ge=0,

@@ -8,7 +8,6 @@ language (:mod:`fleetmesh.gateway.lang.mapping`); payload templates are its
 from __future__ import annotations
 
 import re
-from pathlib import Path
 from typing import Any, Literal
 
 from pydantic import Field, SecretStr, field_validator, model_validator
@@ -16,6 +15,7 @@ from pydantic import Field, SecretStr, field_validator, model_validator
 from fleetmesh.connectors.mqtt.address import BrokerAddress, parse_broker_url
 from fleetmesh.connectors.mqtt.topics import check_filter, template_filter
 from fleetmesh.gateway.sdk import (
+    ConfigFile,
     ConnectorConfig,
     FieldSpec,
     GridFormat,
@@ -43,9 +43,9 @@ QoS = Literal[0, 1, 2]
 class TLSConfig(StrictModel):
     """TLS towards the broker (``mqtts://`` turns it on with the system CAs when this block is absent)."""
 
-    ca_file: Path | None = Field(None, description="CA bundle (PEM) that signed the broker's certificate.")
-    cert_file: Path | None = Field(None, description="Client certificate (PEM), for brokers that want one.")
-    key_file: Path | None = Field(None, description="Private key of the client certificate (PEM).")
+    ca_file: ConfigFile | None = Field(None, description="CA bundle (PEM) that signed the broker's certificate.")
+    cert_file: ConfigFile | None = Field(None, description="Client certificate (PEM), for brokers that want one.")
+    key_file: ConfigFile | None = Field(None, description="Private key of the client certificate (PEM).")
     key_password: SecretStr | None = Field(None, description="Password of the private key (use ${ENV}).")
     verify_hostname: bool = Field(True, description="Check that the broker's certificate names its host.")
     ciphers: str | None = Field(None, description="OpenSSL cipher string, when the default will not do.")

@@ -24,7 +24,6 @@ file loads. Each robot's variables are ``robot_id``, ``fleet``, ``n`` (its
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Annotated, Any, Literal
 
 from pydantic import (
@@ -39,6 +38,7 @@ from pydantic import (
 
 from fleetmesh.connectors.rest.maps import RestMapConfig
 from fleetmesh.gateway.sdk import (
+    ConfigFile,
     ConnectorConfig,
     FieldSpec,
     HttpLimits,
@@ -121,16 +121,9 @@ class TlsConfig(_Strict):
     """TLS for https:// robots."""
 
     verify: bool = Field(True, description="Check the robot's certificate (turning it off is for labs only).")
-    ca_file: Path | None = Field(None, description="CA bundle (PEM) that signs the robots' certificates.")
-    client_cert: Path | None = Field(None, description="Client certificate (PEM), for mutual TLS.")
-    client_key: Path | None = Field(None, description="Client key (PEM), when not inside client_cert.")
-
-    @field_validator("ca_file", "client_cert", "client_key")
-    @classmethod
-    def _exists(cls, value: Path | None) -> Path | None:
-        if value is not None and not value.is_file():
-            raise ValueError(f"no such file: {value}")
-        return value
+    ca_file: ConfigFile | None = Field(None, description="CA bundle (PEM) that signs the robots' certificates.")
+    client_cert: ConfigFile | None = Field(None, description="Client certificate (PEM), for mutual TLS.")
+    client_key: ConfigFile | None = Field(None, description="Client key (PEM), when not inside client_cert.")
 
     @model_validator(mode="after")
     def _key_needs_cert(self) -> TlsConfig:
