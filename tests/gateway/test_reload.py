@@ -29,7 +29,7 @@ from fleetmesh.gateway.client import FleetClient
 from fleetmesh.gateway.configmodels import ServiceConfig
 from fleetmesh.gateway.contracts.plugins import registry
 from fleetmesh.gateway.contracts.service import Service, ServiceContext
-from fleetmesh.gateway.engine.reload import install_reload, reload, watched_files
+from fleetmesh.gateway.engine.reload import FileWatch, install_reload, reload, watched_files
 from fleetmesh.gateway.engine.sim import SIM_MAPPING
 from fleetmesh.gateway.infra.bus import Message
 from fleetmesh.gateway.testing import consumer_bus, free_port, running_gateway, wait_until
@@ -442,3 +442,22 @@ async def test_a_changed_egress_delivers_what_the_old_one_held(tmp_path: Path) -
         client.loop_stop()
         client.disconnect()
         broker.close()
+
+
+@pytest.mark.timeout(60)
+async def test_a_config_swapped_for_a_fifo_is_a_refused_reload_not_a_blocked_loop(tmp_path: Path) -> None:
+    # reading a FIFO blocks until a writer comes: neither the watch nor the reload (both on the
+    # event loop) may read one; the watch sees the change, the reload refuses it, the gateway runs on
+    port = free_port()
+    path = tmp_path / "gw.yaml"
+    path.write_text(config(port))
+    async with running_gateway(path.read_text(), path=path, port=port) as gw:
+        tasks = list(gw._tasks)
+        watch = FileWatch([path])
+        assert not watch.changed()
+        path.unlink()
+        os.mkfifo(path)
+        assert watch.changed() and not watch.changed()  # one change, seen without reading the FIFO
+        result = await reload(gw)
+        assert not result.ok and "not a regular file" in result.error
+        assert gw._tasks == tasks and all(not t.done() for t in tasks)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 from datetime import UTC, datetime, timedelta
 
 import pytest
@@ -279,9 +280,14 @@ def test_bad_anchors_and_pins_are_config_errors():
 
 
 @pytest.mark.timeout(60)
-async def test_the_service_answers_gets_publishes_pins_and_survives_a_corrupt_state_file(tmp_path):
+@pytest.mark.parametrize("bad_state", ["corrupt", "fifo"])
+async def test_the_service_answers_gets_publishes_pins_and_survives_a_bad_state_file(tmp_path, bad_state):
+    # a FIFO as the state file used to block the event loop at the service's start (reading it)
     state = tmp_path / "state.json"
-    state.write_text("{ not json")
+    if bad_state == "corrupt":
+        state.write_text("{ not json")
+    else:
+        os.mkfifo(state)
     yaml_text = f"""
     gateway: {{id: gw-site-svc}}
     services:

@@ -270,6 +270,7 @@ def load_config(
     *,
     env: Mapping[str, str] | None = None,
     include_dirs: Iterable[str | Path] | None = None,
+    regular_only: bool = False,
 ) -> LoadedConfig:
     """Load and validate a gateway config file; raises ConfigError listing every problem.
 
@@ -277,9 +278,9 @@ def load_config(
     :func:`fleetmesh.gateway.contracts.plugins.registry`, or a test's own); ``text`` is the file's content when
     it is not to be read from ``path``. ``env`` is what ``${NAME}`` reads (default: the process
     environment); ``include_dirs`` are folders besides the file's own that ``!include`` may read (see
-    :func:`load_yaml`).
+    :func:`load_yaml`); ``regular_only`` refuses a ``path`` that is no regular file (a reload's).
     """
-    data, smap = load_yaml(path, env=env, text=text, include_dirs=include_dirs)
+    data, smap = load_yaml(path, env=env, text=text, include_dirs=include_dirs, regular_only=regular_only)
     if not isinstance(data, dict):
         raise ConfigError([smap.issue((), "the config must be a mapping (key: value) at the top level")])
     issues: list[ConfigIssue] = []

@@ -438,17 +438,20 @@ def load_yaml(
     env: Mapping[str, str] | None = None,
     text: str | None = None,
     include_dirs: Iterable[str | Path] | None = None,
+    regular_only: bool = False,
 ) -> tuple[Any, SourceMap]:
     """Parse one YAML file into plain data and its SourceMap; raises ConfigError, positioned, on any problem.
 
     ``include_dirs``: folders besides the file's own that ``!include`` may read (default: those
-    listed in ``FLEETMESH_INCLUDE_DIRS``).
+    listed in ``FLEETMESH_INCLUDE_DIRS``). ``regular_only``: refuse a ``path`` that is no regular
+    file (a FIFO would block the reader until a writer comes; at start one may be meant, as in
+    ``fleetmesh run <(envsubst < cfg)``, an included file never is).
     """
     name = str(path)
     env = os.environ if env is None else env
     smap = SourceMap(name)
     if text is None:
-        text = _read_text(Path(path))
+        text = _read_text(Path(path), regular_only=regular_only)
     loader, node = _compose(text, name)
     try:
         if node is None:

@@ -98,7 +98,8 @@ async def reload(gateway: Gateway, path: str | Path | None = None) -> ReloadResu
     """Re-read ``path`` (default: the file the gateway was started from) and apply what changed."""
     path = Path(path or gateway.config.path)
     try:
-        new = load_config(path, registry=gateway.registry)
+        # a config swapped for a FIFO would block the event loop here until a writer came
+        new = load_config(path, registry=gateway.registry, regular_only=True)
     except ConfigError as exc:
         log.error("reload of %s refused, the running config stays: %s", path, exc)
         return ReloadResult(False, str(exc))
@@ -224,6 +225,8 @@ class FileWatch:
     def _look(path: Path) -> tuple[tuple[int, int] | None, str | None]:
         try:
             st = path.stat()
+            if not path.is_file():  # swapped for a FIFO or a device: reading would block the loop
+                return None, None
             return (st.st_mtime_ns, st.st_size), hashlib.sha256(path.read_bytes()).hexdigest()
         except OSError:
             return None, None

@@ -195,6 +195,9 @@ class SiteService(Service[SiteConfig]):
         path = Path(self.config.state_file)
         if not path.exists():
             return
+        if not path.is_file():  # a FIFO would block the event loop here, a device feed it forever
+            self._log.error("site %s: ignoring the state file %s: not a regular file", self.config.site, path)
+            return
         try:
             n = self.registry.load(json.loads(path.read_text(encoding="utf-8")))
         except (OSError, ValueError, KeyError, TypeError) as exc:
