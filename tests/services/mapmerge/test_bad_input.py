@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import re
 import struct
 import subprocess
 import sys
@@ -262,3 +263,46 @@ def test_an_input_that_is_no_regular_file_is_refused_without_reading_it(
     assert done.returncode == 1 and expected in done.stderr, done.stderr
     assert len(done.stderr.strip().splitlines()) == 1  # one clear line, no traceback
     assert not (tmp_path / "out" / "m.yaml").exists()
+
+
+@pytest.mark.parametrize(
+    ("line", "message"),
+    [
+        ("resolution: 1.0e-9\\norigin: [0, 0, 0]", "resolution, 1e-09 m per cell, is outside 0.001..10"),
+        ("resolution: 1000\\norigin: [0, 0, 0]", "resolution, 1000 m per cell, is outside 0.001..10"),
+        ("resolution: 0.05\\norigin: [1.0e+308, -1.0e+308, 0]", "origin 1e+308, -1e+308, 0 is beyond 1e+07 m"),
+        ("resolution: 0.05\\norigin: [0, 0, 1.0e+300]", "origin 0, 0, 1e+300 is beyond"),
+    ],
+)
+def test_a_resolution_or_origin_out_of_bounds_is_refused(tmp_path: Path, line: str, message: str) -> None:
+    # each used to fail deep inside: OpenCV asked for petabytes (1e-9 m), a merge that never ended
+    # (1000 m: every other map resampled to it), a report of inf and nan poses (the origins)
+    cv2.imwrite(str(tmp_path / "m.pgm"), np.full((20, 20), 205, np.uint8))
+    (tmp_path / "m.yaml").write_text("image: m.pgm\n" + line.replace("\\n", "\n") + "\n")
+    with pytest.raises(MapFileError, match=re.escape(message)):
+        load_map(tmp_path / "m.yaml")
+
+
+def test_a_map_out_of_bounds_is_left_out_and_sets_no_resolution(robots) -> None:
+    _, parts = robots
+    good = [GridMap(p, 0.05) for p in parts[:2]]
+    far = GridMap(parts[2], 1000.0, name="far")
+    result = merge([good[0], far, good[1]])
+    assert result.left_out == [1]
+    assert "resolution, 1000 m per cell, is outside" in result.report.left_out[0].reason
+    assert result.merged is not None and result.merged.resolution == 0.05  # not resampled to 1000 m
+    assert result.transforms[0] is not None and result.transforms[2] is not None
+
+
+def test_the_reference_is_chosen_by_known_cells_at_the_common_resolution(robots) -> None:
+    # the same image declared at 1 mm per cell is 50 times smaller than at 5 cm once brought to
+    # 5 cm: it must not be the map the other one is searched over (that search took 10 s)
+    _, parts = robots
+    small, large = sorted(parts[:2], key=lambda p: int(np.count_nonzero(p >= 0)))
+    coarse = GridMap(small, 0.05, name="coarse")
+    fine = GridMap(large, 0.001, name="fine")  # more known cells, as declared
+    assert fine.known_cells() > coarse.known_cells()
+    for maps in ([coarse, fine], [fine, coarse]):
+        report = merge(maps).report
+        [ref] = [m for m in report.maps if m.reference]
+        assert maps[ref.index].name == "coarse"

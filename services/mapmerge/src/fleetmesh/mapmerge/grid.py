@@ -61,6 +61,16 @@ FREE_MAX = 25
 
 _MODES = ("trinary", "scale", "raw")
 
+#: Cell sizes an input map may declare (m per cell; :func:`declared_fault`). Merging maps of
+#: different sizes resamples the finer one to the coarser: at 1e-9 m that asked OpenCV for
+#: petabytes, at 1000 m it never finished.
+MIN_RESOLUTION = 1e-3
+MAX_RESOLUTION = 10.0
+#: How far from 0 an input map's origin may lie (m), and its yaw (rad): beyond, the report's
+#: world poses overflowed to inf and nan.
+MAX_ORIGIN_M = 1e7
+MAX_ORIGIN_YAW = 1e3
+
 _SAVE_THRESHOLDS = (0.65, 0.196)
 """(occupied, free) thresholds written with saved maps (map_saver's)."""
 
@@ -163,6 +173,18 @@ class GridMap:
         pts = np.asarray(points, dtype=np.float64).reshape(-1, 2)
         m = np.linalg.inv(self.world_from_pixel())
         return pts @ m[:2, :2].T + m[:2, 2]
+
+
+def declared_fault(grid: GridMap) -> str | None:
+    """Why ``grid``'s declared resolution or origin is outside what merging takes
+    (:data:`MIN_RESOLUTION` .. :data:`MAX_RESOLUTION`, :data:`MAX_ORIGIN_M`, :data:`MAX_ORIGIN_YAW`),
+    or None. (A GridMap itself only needs them finite: the merger's coarse grids go far coarser.)"""
+    if not MIN_RESOLUTION <= grid.resolution <= MAX_RESOLUTION:
+        return f"its resolution, {grid.resolution:g} m per cell, is outside {MIN_RESOLUTION:g}..{MAX_RESOLUTION:g}"
+    x, y, yaw = grid.origin
+    if max(abs(x), abs(y)) > MAX_ORIGIN_M or abs(yaw) > MAX_ORIGIN_YAW:
+        return f"its origin {x:g}, {y:g}, {yaw:g} is beyond {MAX_ORIGIN_M:g} m of 0 or {MAX_ORIGIN_YAW:g} rad"
+    return None
 
 
 # --------------------------------------------------------------------------- files
@@ -337,7 +359,10 @@ def load_map(yaml_path: str | Path) -> GridMap:
         {"mode": mode, "negate": negate, "occupied_thresh": occupied_thresh, "free_thresh": free_thresh}
     )  # (checked above, with the file named)
     cells = image_cells(img, opts)
-    return GridMap(cells=cells, resolution=resolution, origin=(ox, oy, oyaw), name=path.stem)
+    grid = GridMap(cells=cells, resolution=resolution, origin=(ox, oy, oyaw), name=path.stem)
+    if (fault := declared_fault(grid)) is not None:
+        raise MapFileError(path, fault)
+    return grid
 
 
 def coarsened(grid: GridMap, resolution: float) -> tuple[GridMap, np.ndarray]:

@@ -115,7 +115,7 @@ from fleetmesh.mapmerge.features import (
 )
 from fleetmesh.mapmerge.fuse import FUSION_RULES, canvas_bounds, fuse
 from fleetmesh.mapmerge.graph import Edge, GraphSolution, components, solve_poses
-from fleetmesh.mapmerge.grid import GridMap, coarsened
+from fleetmesh.mapmerge.grid import GridMap, coarsened, declared_fault
 from fleetmesh.mapmerge.match import (
     LOOSE_RATIO,
     RATIO,
@@ -533,17 +533,26 @@ def _estimate_pair_ctx(
     return est
 
 
-def _common_resolution(maps: Sequence[GridMap], mode: str) -> tuple[list[GridMap], list[np.ndarray]]:
+def _common_resolution(
+    maps: Sequence[GridMap], mode: str, faults: Sequence[str | None] | None = None
+) -> tuple[list[GridMap], list[np.ndarray]]:
     """The maps pairs are estimated on, and each input's pixel transform into its working map.
 
     In ``"auto"`` and ``"fixed"`` mode maps of different declared resolutions are brought
-    to the coarsest one (see the module docstring); otherwise the maps are used as given.
+    to the coarsest one (see the module docstring); otherwise the maps are used as given. Maps
+    with a fault (``faults``, :func:`_input_fault`) are left as they are and set no resolution.
     """
     identity = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
-    coarsest = max(g.resolution for g in maps)
-    if mode == "free" or coarsest / min(g.resolution for g in maps) <= SAME_RESOLUTION:
+    sound = [g.resolution for k, g in enumerate(maps) if faults is None or faults[k] is None]
+    if mode == "free" or not sound or max(sound) / min(sound) <= SAME_RESOLUTION:
         return list(maps), [identity] * len(maps)
-    out = [coarsened(g, coarsest) if coarsest / g.resolution > SAME_RESOLUTION else (g, identity) for g in maps]
+    coarsest = max(sound)
+    out = [
+        coarsened(g, coarsest)
+        if (faults is None or faults[k] is None) and coarsest / g.resolution > SAME_RESOLUTION
+        else (g, identity)
+        for k, g in enumerate(maps)
+    ]
     return [g for g, _ in out], [t for _, t in out]
 
 
@@ -557,8 +566,11 @@ def _to_inputs(est: PairEstimate, to_i: np.ndarray, to_j: np.ndarray) -> PairEst
     return est
 
 
-def _structure_fault(grid: GridMap) -> str | None:
-    """Why ``grid`` cannot be aligned at all (too few occupied cells), or None."""
+def _input_fault(grid: GridMap) -> str | None:
+    """Why ``grid`` cannot be aligned at all (a resolution or origin out of bounds,
+    :func:`~fleetmesh.mapmerge.grid.declared_fault`; too few occupied cells), or None."""
+    if (declared := declared_fault(grid)) is not None:
+        return declared
     occupied = int(np.count_nonzero(grid.occupied_mask()))
     if occupied >= MIN_STRUCTURE:
         return None
@@ -595,9 +607,9 @@ def estimate_pair(
     t0 = time.perf_counter()
     det = check_detector(detector)
     mode = check_scale_mode(scale)
-    fault = _structure_fault(a) or _structure_fault(b)
+    fault = _input_fault(a) or _input_fault(b)
     if fault is not None:
-        return _unaligned(f"not aligned: {'a' if _structure_fault(a) else 'b'}: {fault}")
+        return _unaligned(f"not aligned: {'a' if _input_fault(a) else 'b'}: {fault}")
     maps, to_work = _common_resolution([a, b], mode)
     ctx = _Context(maps, det, MAX_KEYPOINTS, _workers(2) if threads is None else max(1, threads))
     est = _to_inputs(_estimate_pair_ctx(ctx, 0, 1, _metric_scales(maps), _free_scales(maps), mode), *to_work)
@@ -653,14 +665,16 @@ def merge(
     n = len(maps)
     if n == 0:
         raise MergeConfigError("no maps to merge")
-    known = [g.known_cells() for g in maps]
-    faults = [_structure_fault(g) for g in maps]
+    faults = [_input_fault(g) for g in maps]
+    work, to_work = _common_resolution(maps, mode, faults)
+    # known cells counted at the common resolution (a map of 1 mm cells is not 50 times the map
+    # of 5 cm cells it is brought to: the smaller one would be searched over the larger's walls)
+    known = [g.known_cells() for g in work]
     # maps with structure first: a blank map is never the reference
     order = sorted(range(n), key=lambda k: (faults[k] is not None, -known[k], maps[k].content_hash(), k))
     rank = {k: p for p, k in enumerate(order)}
     timings: dict[str, float] = {}
 
-    work, to_work = _common_resolution(maps, mode)
     metric, free = _metric_scales(work), _free_scales(work)
     ctx = _Context(work, det, max_keypoints, _workers(n))
     t = time.perf_counter()
