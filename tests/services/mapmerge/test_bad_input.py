@@ -306,3 +306,32 @@ def test_the_reference_is_chosen_by_known_cells_at_the_common_resolution(robots)
         report = merge(maps).report
         [ref] = [m for m in report.maps if m.reference]
         assert maps[ref.index].name == "coarse"
+
+
+def test_an_output_that_is_a_device_is_refused_not_written_beside(tmp_path: Path, two_maps: list[Path], capsys) -> None:
+    # -o /dev/full used to write /dev/full.pgm, then fail on the YAML: half a map, in /dev
+    assert not Path("/dev/full.pgm").exists()
+    assert run_cli([*map(str, two_maps), "-o", "/dev/full"]) == 1
+    assert "/dev/full: exists and is not a regular file" in capsys.readouterr().err
+    assert not Path("/dev/full.pgm").exists()
+
+
+def test_a_failed_write_leaves_the_earlier_map_whole(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    old = GridMap(np.full((10, 12), 0, np.int8), 0.05)
+    out = save_map(old, tmp_path / "m.yaml")
+    before = {p.name: p.read_bytes() for p in tmp_path.iterdir()}
+    real = Path.write_bytes
+
+    def full_disk(self: Path, data: bytes) -> int:
+        if self.name.startswith(".m.yaml."):  # the YAML, after the image went through
+            raise OSError(28, "No space left on device")
+        return real(self, data)
+
+    monkeypatch.setattr(Path, "write_bytes", full_disk)
+    new = GridMap(np.full((30, 40), 100, np.int8), 0.1)
+    with pytest.raises(OSError, match="No space left"):
+        save_map(new, out)
+    assert {p.name: p.read_bytes() for p in tmp_path.iterdir()} == before  # nothing half written, no temp left
+    monkeypatch.undo()
+    save_map(new, out)
+    assert load_map(out).cells.shape == (30, 40)

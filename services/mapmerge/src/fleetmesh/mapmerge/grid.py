@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import hashlib
 import math
+import os
 import stat
 import warnings
 from dataclasses import dataclass, field
@@ -446,7 +447,10 @@ def save_map(
     """Write ``grid`` as a map_server map: ``yaml_path`` plus an image beside it.
 
     The image is named after the YAML (``<stem>.pgm`` or ``<stem>.png``); see
-    :func:`map_image` for the grey levels. Returns the YAML's path.
+    :func:`map_image` for the grey levels. Returns the YAML's path. Both files are written
+    beside their targets first and then renamed over them, so a full disk or any other failure
+    leaves no half-written map and an earlier map whole; a target that exists as something other
+    than a regular file (``/dev/full``, a folder) is refused, never replaced.
     """
     path = Path(yaml_path)
     if image_format not in ("pgm", "png"):
@@ -456,11 +460,13 @@ def save_map(
     occupied_thresh, free_thresh = _SAVE_THRESHOLDS
     img = map_image(grid, mode)
     image_path = path.with_suffix(f".{image_format}")
+    for target in (path, image_path):
+        if target.exists() and not target.is_file():
+            raise MapFileError(target, "exists and is not a regular file: not replaced")
     path.parent.mkdir(parents=True, exist_ok=True)
     ok, buf = cv2.imencode(f".{image_format}", img)
     if not ok:
         raise MapFileError(image_path, "OpenCV could not encode the image")
-    image_path.write_bytes(buf.tobytes())
     x, y, yaw = grid.origin
     doc = {
         "image": image_path.name,
@@ -471,7 +477,16 @@ def save_map(
         "occupied_thresh": occupied_thresh,
         "free_thresh": free_thresh,
     }
-    path.write_text(yaml.safe_dump(doc, sort_keys=False), encoding="utf-8")
+    staged = [(image_path, buf.tobytes()), (path, yaml.safe_dump(doc, sort_keys=False).encode("utf-8"))]
+    temps = [target.with_name(f".{target.name}.{os.getpid()}.tmp") for target, _ in staged]
+    try:
+        for tmp, (_, data) in zip(temps, staged, strict=True):
+            tmp.write_bytes(data)
+        for tmp, (target, _) in zip(temps, staged, strict=True):
+            os.replace(tmp, target)
+    finally:
+        for tmp in temps:
+            tmp.unlink(missing_ok=True)
     return path
 
 
