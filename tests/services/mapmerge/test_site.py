@@ -251,7 +251,7 @@ def test_anchor_points_recover_the_transform(x, y, theta):
     assert disagreement(got, t, pts) < 1e-6
 
 
-def test_bad_anchors_and_pins_are_config_errors():
+def test_bad_anchors_and_pins_are_config_errors(tmp_path):
     with pytest.raises(ValueError, match="at least two"):
         solve_anchors([((0.0, 0.0), (1.0, 1.0))])
     with pytest.raises(ValueError, match="must not all be the same"):
@@ -266,8 +266,17 @@ def test_bad_anchors_and_pins_are_config_errors():
     ):
         with pytest.raises(ValidationError):
             PinConfig.model_validate(bad)
+    (tmp_path / "x.yaml").write_text("image: x.pgm\n")
     with pytest.raises(ValidationError, match="floor_plan or reference_robot"):
-        SiteConfig.model_validate({"type": "site", "floor_plan": "x.yaml", "reference_robot": "a/r1"})
+        SiteConfig.model_validate(
+            {"type": "site", "floor_plan": "x.yaml", "reference_robot": "a/r1"}, context={"config_dir": tmp_path}
+        )
+    # the floor plan is a file of the config's folder, checked when the config is loaded
+    assert SiteConfig.model_validate(
+        {"type": "site", "floor_plan": "x.yaml"}, context={"config_dir": tmp_path}
+    ).floor_plan == (tmp_path / "x.yaml")
+    with pytest.raises(ValidationError, match="no such file"):
+        SiteConfig.model_validate({"type": "site", "floor_plan": "missing.yaml"}, context={"config_dir": tmp_path})
     with pytest.raises(ValidationError, match="fleet>/<robot"):
         SiteConfig.model_validate({"type": "site", "pins": {"no-slash": {"x": 1.0}}})
     t, residual = PinConfig.model_validate(

@@ -28,6 +28,7 @@ import zenoh
 from pydantic import Field, field_validator, model_validator
 
 from fleetmesh.gateway.sdk import (
+    ConfigFile,
     Message,
     Service,
     ServiceConfig,
@@ -101,8 +102,10 @@ class SiteConfig(ServiceConfig):
         pattern=r"^[A-Za-z0-9_][A-Za-z0-9_.-]*$",
         description="The site frame's name: the frame_id of site poses and site commands.",
     )
-    floor_plan: str | None = Field(
-        None, description="A map_server YAML (floor plan or site map) whose frame is the site frame."
+    floor_plan: ConfigFile | None = Field(
+        None,
+        description="A map_server YAML (floor plan or site map) whose frame is the site frame "
+        "(relative to the config's folder).",
     )
     reference_robot: str | None = Field(
         None, description="<fleet>/<robot> whose (first) map frame is the site frame, instead of a floor plan."
