@@ -335,3 +335,11 @@ def test_a_failed_write_leaves_the_earlier_map_whole(tmp_path: Path, monkeypatch
     monkeypatch.undo()
     save_map(new, out)
     assert load_map(out).cells.shape == (30, 40)
+
+
+def test_an_image_name_with_a_nul_byte_is_one_clear_line(tmp_path: Path, two_maps: list[Path], capsys) -> None:
+    # it raised "ValueError: embedded null byte" from deep in pathlib
+    bad = tmp_path / "nul.yaml"
+    bad.write_text('image: "a\\0b.png"\nresolution: 0.05\norigin: [0, 0, 0]\n')
+    assert run_cli([str(bad), str(two_maps[0]), "-o", str(tmp_path / "m.yaml")]) == 1
+    assert "nul.yaml: 'image' holds a NUL byte" in capsys.readouterr().err

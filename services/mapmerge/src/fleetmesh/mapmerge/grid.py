@@ -285,7 +285,7 @@ def image_path_of(yaml_path: str | Path, image: str | None = None) -> Path:
             image = doc.get("image") if isinstance(doc, dict) else None
         except (MapFileError, yaml.YAMLError):
             image = None
-        if not isinstance(image, str) or not image:
+        if not isinstance(image, str) or not image or "\0" in image:
             return path.with_suffix(".pgm") if path.name else path
     image_path = Path(image)
     return image_path if image_path.is_absolute() else path.parent / image_path
@@ -319,6 +319,8 @@ def load_map(yaml_path: str | Path) -> GridMap:
     image = doc.get("image")
     if not isinstance(image, str) or not image:
         raise MapFileError(path, "missing required key 'image'")
+    if "\0" in image:
+        raise MapFileError(path, "'image' holds a NUL byte: no file has such a name")
     resolution = _yaml_float(doc, "resolution", None, path)
     if resolution <= 0:
         raise MapFileError(path, f"'resolution' must be positive, got {resolution}")
