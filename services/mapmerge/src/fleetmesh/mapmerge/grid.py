@@ -198,8 +198,8 @@ def _yaml_float(doc: dict[str, Any], key: str, default: float | None, path: Path
         return default
     try:
         value = float(doc[key])
-    except (TypeError, ValueError):
-        raise MapFileError(path, f"{key!r} must be a number, got {doc[key]!r}") from None
+    except (TypeError, ValueError, OverflowError):
+        raise MapFileError(path, f"{key!r} must be a number, got {repr(doc[key])[:60]}") from None
     if not math.isfinite(value):
         raise MapFileError(path, f"{key!r} must be finite, got {doc[key]!r}")
     return value
@@ -313,7 +313,7 @@ def load_map(yaml_path: str | Path) -> GridMap:
     try:
         doc = yaml.safe_load(text)
     except yaml.YAMLError as exc:
-        raise MapFileError(path, f"invalid YAML: {exc}") from None
+        raise MapFileError(path, f"invalid YAML: {' '.join(str(exc).split())}") from None  # on one line
     if not isinstance(doc, dict):
         raise MapFileError(path, "a map YAML must be a mapping with at least image, resolution and origin")
     image = doc.get("image")
@@ -330,8 +330,10 @@ def load_map(yaml_path: str | Path) -> GridMap:
     try:
         ox, oy = float(origin[0]), float(origin[1])
         oyaw = float(origin[2]) if len(origin) == 3 else 0.0
-    except (TypeError, ValueError):
-        raise MapFileError(path, f"'origin' must hold numbers, got {origin!r}") from None
+    except (TypeError, ValueError, OverflowError):
+        raise MapFileError(path, f"'origin' must hold numbers, got {repr(origin)[:80]}") from None
+    if not all(math.isfinite(v) for v in (ox, oy, oyaw)):
+        raise MapFileError(path, f"'origin' must hold finite numbers, got {repr(origin)[:80]}")
     occupied_thresh = _yaml_float(doc, "occupied_thresh", 0.65, path)
     free_thresh = _yaml_float(doc, "free_thresh", 0.196, path)
     if not (0.0 <= free_thresh <= 1.0 and 0.0 <= occupied_thresh <= 1.0):
