@@ -107,7 +107,9 @@ async def test_several_namespaced_robots_on_both_transports(
         assert [(e.code, e.severity.value, e.message) for e in s["robot3"].errors] == [("battery", "warning", "low")]
         assert s["robot1"].errors[0].severity.value == "info"
         pres = {p.robot_id: p for p in (await client.presence()).values()}
-        assert pres["robot1"].status.value == "online" and "node" in pres["robot1"].reason  # liveliness
+        # online by its node's liveliness token or by its first message, whichever came first (a race
+        # under load: the reason is then "connected"); liveliness itself is test_presence.py's
+        assert pres["robot1"].status.value == "online" and pres["robot1"].protocol == "ros2"
         assert pres["robot3"].status.value == "online" and pres["robot3"].protocol == "ros2"
         counters = gw.stats.robot("nav2", "amr", "robot1")
         assert counters.normalized > 0 and not counters.rejected
