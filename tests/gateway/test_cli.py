@@ -216,3 +216,28 @@ platforms:
     assert "fleetmesh/gateway/failing" in appeared  # (the session had joined the observer's bus)
     with socket.socket() as probe:  # the bus port is free again
         probe.bind(("127.0.0.1", gw_port))
+
+
+@pytest.mark.parametrize("fault", ["busy port", "garbage certificate"])
+def test_a_metrics_endpoint_that_cannot_start_is_named_in_the_one_line(tmp_path: Path, fault: str) -> None:
+    # both used to read "cannot start: bus: ..." (the step before), a certificate error without its file
+    busy = socket.socket()
+    busy.bind(("127.0.0.1", 0))
+    busy.listen()
+    port = busy.getsockname()[1] if fault == "busy port" else free_port()
+    (tmp_path / "garbage.pem").write_text("no certificate\n")
+    tls = "" if fault == "busy port" else ", tls: {cert: garbage.pem, key: garbage.pem}"
+    config = tmp_path / "gw.yaml"
+    config.write_text(
+        f"gateway: {{id: g}}\nbus: {{listen: [tcp/127.0.0.1:{free_port()}]}}\n"
+        f'metrics: {{listen: "127.0.0.1:{port}"{tls}}}\nconnectors:\n  - {{type: sim, fleet: f, robots: 1}}\n'
+    )
+    try:
+        run = subprocess.run([*CLI, "run", str(config)], capture_output=True, text=True, timeout=60)
+    finally:
+        busy.close()
+    assert run.returncode == 1
+    [line] = run.stderr.strip().splitlines()
+    assert line.startswith("fleetmesh: cannot start: metrics endpoint: "), line
+    culprit = f"cannot listen on 127.0.0.1:{port}" if fault == "busy port" else f"{tmp_path / 'garbage.pem'}"
+    assert culprit in line and line.count("cannot listen") <= 1, line

@@ -62,11 +62,18 @@ class ServerTls(BaseModel):
     minimum_version: str = Field("TLSv1_2", pattern=r"^TLSv1_[23]$", description="TLSv1_2 or TLSv1_3.")
 
     def context(self) -> ssl.SSLContext:
-        """The server-side SSLContext; raises ssl.SSLError / OSError when the files do not load."""
+        """The server-side SSLContext; raises OSError naming the file when one does not load
+        (OpenSSL's own message, "[SSL] PEM lib", names none)."""
         ctx = ssl.SSLContext(ssl.PROTOCOL_TLS_SERVER)
         ctx.minimum_version = ssl.TLSVersion[self.minimum_version]
-        ctx.load_cert_chain(self.cert, self.key)
+        try:
+            ctx.load_cert_chain(self.cert, self.key)
+        except (ssl.SSLError, OSError) as exc:
+            raise OSError(f"cannot load the certificate {self.cert} with its key {self.key}: {exc}") from exc
         if self.client_ca is not None:
-            ctx.load_verify_locations(cafile=self.client_ca)
+            try:
+                ctx.load_verify_locations(cafile=self.client_ca)
+            except (ssl.SSLError, OSError) as exc:
+                raise OSError(f"cannot load the client CA bundle {self.client_ca}: {exc}") from exc
             ctx.verify_mode = ssl.CERT_REQUIRED if self.client_cert else ssl.CERT_OPTIONAL
         return ctx

@@ -60,13 +60,9 @@ class OpsEndpoint:
         return f"{scheme}://{f'[{host}]' if ':' in host else host}:{self.server.port}"
 
     async def start(self) -> int:
-        """Listen; returns the port. Raises OSError when the address is taken."""
-        try:
-            port = await self.server.start()
-        except OSError as exc:
-            raise OSError(
-                exc.errno, f"metrics endpoint: cannot listen on {self.config.listen}: {exc.strerror}"
-            ) from exc
+        """Listen; returns the port. Raises OSError when the address is taken (the gateway's start
+        names the metrics endpoint as the step that failed)."""
+        port = await self.server.start()
         log.info("metrics and health on %s (/metrics, /healthz, /readyz)", self.url)
         return port
 

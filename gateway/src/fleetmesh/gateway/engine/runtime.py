@@ -118,9 +118,12 @@ class Gateway:
         if self.config.metrics is not None:
             from fleetmesh.gateway.engine.ops import OpsEndpoint
 
+            self._step = "metrics endpoint"
             self.ops = OpsEndpoint(self, self.config.metrics)
             await self.ops.start()
+        self._step = "bus"
         self.bus.token(keys.gateway(self.id))
+        self._step = "site frames"
         await self.sites.start()
         for cfg in self.config.connectors:
             self._step = f"connector {cfg.name}"
