@@ -32,6 +32,7 @@ import signal
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
+from stat import S_ISREG
 from typing import TYPE_CHECKING, Any
 
 from fleetmesh.gateway.config import ConfigError, LoadedConfig, load_config
@@ -225,7 +226,7 @@ class FileWatch:
     def _look(path: Path) -> tuple[tuple[int, int] | None, str | None]:
         try:
             st = path.stat()
-            if not path.is_file():  # swapped for a FIFO or a device: reading would block the loop
+            if not S_ISREG(st.st_mode):  # swapped for a FIFO or a device: reading would block the loop
                 return None, None
             return (st.st_mtime_ns, st.st_size), hashlib.sha256(path.read_bytes()).hexdigest()
         except OSError:

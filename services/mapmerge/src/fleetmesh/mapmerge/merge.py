@@ -543,15 +543,14 @@ def _common_resolution(
     with a fault (``faults``, :func:`_input_fault`) are left as they are and set no resolution.
     """
     identity = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
-    sound = [g.resolution for k, g in enumerate(maps) if faults is None or faults[k] is None]
-    if mode == "free" or not sound or max(sound) / min(sound) <= SAME_RESOLUTION:
+    sound = [True] * len(maps) if faults is None else [f is None for f in faults]
+    resolutions = [g.resolution for g, ok in zip(maps, sound, strict=True) if ok]
+    if mode == "free" or not resolutions or max(resolutions) / min(resolutions) <= SAME_RESOLUTION:
         return list(maps), [identity] * len(maps)
-    coarsest = max(sound)
+    coarsest = max(resolutions)
     out = [
-        coarsened(g, coarsest)
-        if (faults is None or faults[k] is None) and coarsest / g.resolution > SAME_RESOLUTION
-        else (g, identity)
-        for k, g in enumerate(maps)
+        coarsened(g, coarsest) if ok and coarsest / g.resolution > SAME_RESOLUTION else (g, identity)
+        for g, ok in zip(maps, sound, strict=True)
     ]
     return [g for g, _ in out], [t for _, t in out]
 
@@ -607,9 +606,9 @@ def estimate_pair(
     t0 = time.perf_counter()
     det = check_detector(detector)
     mode = check_scale_mode(scale)
-    fault = _input_fault(a) or _input_fault(b)
-    if fault is not None:
-        return _unaligned(f"not aligned: {'a' if _input_fault(a) else 'b'}: {fault}")
+    fault_a, fault_b = _input_fault(a), _input_fault(b)
+    if fault_a is not None or fault_b is not None:
+        return _unaligned(f"not aligned: {'a' if fault_a is not None else 'b'}: {fault_a or fault_b}")
     maps, to_work = _common_resolution([a, b], mode)
     ctx = _Context(maps, det, MAX_KEYPOINTS, _workers(2) if threads is None else max(1, threads))
     est = _to_inputs(_estimate_pair_ctx(ctx, 0, 1, _metric_scales(maps), _free_scales(maps), mode), *to_work)
