@@ -2,12 +2,17 @@
 
 from __future__ import annotations
 
+import base64
 import json
 import math
+import tracemalloc
+import zlib
 from datetime import UTC, datetime, timedelta
 from pathlib import Path
 
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from pydantic import TypeAdapter, ValidationError
 
 from fleetmesh.schemas import (
@@ -22,6 +27,7 @@ from fleetmesh.schemas import (
     action_name,
 )
 from fleetmesh.schemas.jsonschema import dumps, schema_of
+from fleetmesh.schemas.models import MAX_GRID_CELLS
 
 SCHEMA_DIR = Path(__file__).resolve().parents[2] / "schemas" / "json"
 
@@ -115,6 +121,58 @@ def test_occupancy_grid_cells_round_trip() -> None:
     assert len(json.loads(grid.model_dump_json())["data"]) < 100
     with pytest.raises(ValueError):
         OccupancyGrid.from_cells(cells, map_id="m", resolution=0.05, width=4, height=2)
+
+
+def _grid(data: bytes, width: int = 10, height: int = 10) -> OccupancyGrid:
+    return OccupancyGrid(
+        map_id="m", resolution=0.05, width=width, height=height, data=base64.b64encode(data).decode()
+    )
+
+
+def test_occupancy_grid_zlib_bomb_is_refused_without_inflating_it() -> None:
+    # 200 kB of zlib hold 200 MB of cells: a robot's map must not make the gateway allocate them
+    bomb = _grid(zlib.compress(bytes(200_000_000), 9))
+    tracemalloc.start()
+    try:
+        with pytest.raises(ValueError, match="more than 100 cells for 10x10"):
+            bomb.cells()
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert peak < 5_000_000
+
+
+@pytest.mark.parametrize(
+    ("data", "reason"),
+    [
+        (zlib.compress(bytes(100))[:-4], "truncated"),
+        (zlib.compress(bytes(99)), "99 cells for 10x10"),
+        (b"not zlib at all", "not base64 zlib"),
+        (b"", "truncated"),
+    ],
+)
+def test_occupancy_grid_bad_data_is_a_value_error(data: bytes, reason: str) -> None:
+    with pytest.raises(ValueError, match=reason):
+        _grid(data).cells()
+
+
+def test_occupancy_grid_over_the_cell_limit_is_invalid() -> None:
+    side = math.isqrt(MAX_GRID_CELLS) + 1
+    with pytest.raises(ValidationError, match="over 100,000,000 cells"):
+        _grid(b"", side, side)
+    assert _grid(zlib.compress(bytes(4)), 2, 2).cells() == bytes(4)
+
+
+@settings(max_examples=300, deadline=None)
+@given(data=st.binary(max_size=300), width=st.integers(0, 40), height=st.integers(0, 40))
+def test_occupancy_grid_cells_fuzz(data: bytes, width: int, height: int) -> None:
+    for payload in (data, zlib.compress(data)):
+        grid = _grid(payload, width, height)
+        try:
+            cells = grid.cells()
+        except ValueError:
+            continue
+        assert len(cells) == width * height
 
 
 @pytest.mark.parametrize(

@@ -34,6 +34,9 @@ SCHEMA_VERSION: Literal["1.0"] = "1.0"
 MAX_FREE_DEPTH = 32
 """Deepest nesting of the free-form ``extra`` and ``params`` values."""
 
+MAX_GRID_CELLS = 100_000_000
+"""Most cells (``width * height``) an :class:`OccupancyGrid` may have: 100 MB of cells."""
+
 
 def utcnow() -> datetime:
     """The current time as an aware UTC datetime."""
@@ -350,7 +353,8 @@ class OccupancyGrid(_Model):
 
     Cells are int8 row-major starting at the origin cell (row 0 is the lowest y):
     -1 unknown, 0 free, 100 occupied, values between are probabilities in percent.
-    ``data`` holds those bytes zlib-compressed and base64-encoded.
+    ``data`` holds those bytes zlib-compressed and base64-encoded; a grid has at most
+    100,000,000 cells (``width * height``).
     """
 
     schema_version: Literal["1.0"] = SCHEMA_VERSION
@@ -365,6 +369,12 @@ class OccupancyGrid(_Model):
     encoding: GridEncoding = Field(GridEncoding.INT8_ZLIB_BASE64, description="Encoding of ``data``.")
     data: str = Field(..., description="The cells, encoded as ``encoding`` says.")
 
+    @model_validator(mode="after")
+    def _bounded(self) -> OccupancyGrid:
+        if self.width * self.height > MAX_GRID_CELLS:
+            raise ValueError(f"a {self.width}x{self.height} grid is over {MAX_GRID_CELLS:,} cells")
+        return self
+
     @classmethod
     def from_cells(cls, cells: bytes, **fields: Any) -> OccupancyGrid:
         """Build a grid from raw int8 cell bytes (row-major, row 0 lowest y)."""
@@ -375,9 +385,22 @@ class OccupancyGrid(_Model):
         return cls(data=data, **fields)
 
     def cells(self) -> bytes:
-        """The raw int8 cell bytes (row-major, row 0 lowest y)."""
-        raw = zlib.decompress(base64.b64decode(self.data))
-        if len(raw) != self.width * self.height:
+        """The raw int8 cell bytes (row-major, row 0 lowest y).
+
+        Raises ValueError when ``data`` does not decode to exactly ``width * height`` cells; it
+        never inflates more than one cell past that (a few kB of zlib can hold gigabytes).
+        """
+        expected = self.width * self.height
+        inflater = zlib.decompressobj()
+        try:
+            raw = inflater.decompress(base64.b64decode(self.data), expected + 1)
+        except (ValueError, zlib.error) as exc:
+            raise ValueError(f"grid {self.map_id!r}: data is not base64 zlib: {exc}") from None
+        if len(raw) > expected:
+            raise ValueError(f"grid {self.map_id!r}: more than {expected} cells for {self.width}x{self.height}")
+        if not inflater.eof:
+            raise ValueError(f"grid {self.map_id!r}: data is truncated ({len(raw)} cells decoded)")
+        if len(raw) != expected:
             raise ValueError(f"grid {self.map_id!r}: {len(raw)} cells for {self.width}x{self.height}")
         return raw
 
