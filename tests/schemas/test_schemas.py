@@ -124,9 +124,7 @@ def test_occupancy_grid_cells_round_trip() -> None:
 
 
 def _grid(data: bytes, width: int = 10, height: int = 10) -> OccupancyGrid:
-    return OccupancyGrid(
-        map_id="m", resolution=0.05, width=width, height=height, data=base64.b64encode(data).decode()
-    )
+    return OccupancyGrid(map_id="m", resolution=0.05, width=width, height=height, data=base64.b64encode(data).decode())
 
 
 def test_occupancy_grid_zlib_bomb_is_refused_without_inflating_it() -> None:

@@ -3,7 +3,10 @@
 from __future__ import annotations
 
 import asyncio
+import base64
 import json
+import logging
+import zlib
 
 import numpy as np
 import pytest
@@ -68,3 +71,54 @@ async def test_continuous_merge_and_queries(robot_maps: list) -> None:
         with pytest.raises(QueryError, match="no maps"):
             await bus.get(f"{base}/merge", json.dumps({"maps": []}), timeout=30)
         assert np.isfinite(doc["report"]["seconds"])
+
+
+def _bomb(robot: str, k: int) -> OccupancyGrid:
+    # 40 MB of cells in about 40 kB of zlib, declared as a 10x10 map
+    data = base64.b64encode(zlib.compress(bytes(40_000_000), 9)).decode()
+    return OccupancyGrid(map_id=f"bomb{k}", robot_id=robot, fleet="f", resolution=0.05, width=10, height=10, data=data)
+
+
+@pytest.mark.timeout(120)
+async def test_hostile_maps_and_queries_are_refused_counted_and_logged_once(
+    robot_maps: list, caplog: pytest.LogCaptureFixture
+) -> None:
+    caplog.set_level(logging.WARNING, "fleetmesh.service.mapmerge")
+    base = keys.service("mapmerge")
+    config = """
+        services:
+          - {type: mapmerge, debounce: 0.3, max_maps: 2}
+    """
+    async with running_gateway(config) as gw, consumer_bus(gw) as bus:
+        reports: list[dict] = []
+        bus.subscribe(f"{base}/report", lambda m: reports.append(m.json()))
+        await asyncio.sleep(0.3)
+        for k in range(20):  # a robot floods zlib bombs: each a new payload
+            bus.publish(keys.map_("f", "bad"), _bomb("bad", k))
+        for k, grid in enumerate(robot_maps[:2]):
+            bus.publish(keys.map_("f", f"r{k}"), to_occupancy_grid(grid, robot_id=f"r{k}", fleet="f"))
+        await wait_until(lambda: reports and reports[-1]["inputs"] == 2, timeout=60, message="a merge of the good maps")
+        assert {m["name"] for m in reports[-1]["maps"]} == {"f/r0", "f/r1"}
+        assert gw.stats.connectors["service:mapmerge"].rejected["bad_map"] == 20
+        ignored = [r for r in caplog.records if "ignoring the map at fleetmesh/robot/f/bad/map" in r.getMessage()]
+        assert len(ignored) == 1
+
+        async def refused(request: object) -> str:
+            with pytest.raises(QueryError) as err:
+                await bus.get(f"{base}/merge", json.dumps(request), timeout=30)
+            return str(err.value)
+
+        # a query may only name robot maps: not every key on the bus, not another robot's state
+        for expr in ("**", "fleetmesh/**", "fleetmesh/robot/f/r0/state", "fleetmesh/robot/**/map", "a//b", 7):
+            assert "is not a robot map key expression" in await refused({"keys": [expr]})
+        assert "keys must be a list" in await refused({"keys": "fleetmesh/robot/f/r0/map"})
+        assert "at most 2 maps" in await refused({"maps": [{}] * 3})
+        assert "at most 2 maps" in await refused({"keys": ["fleetmesh/robot/f/*/map"] * 3})
+        # a bomb inline is refused as a bad map, with the grid named
+        assert "more than 100 cells" in await refused({"maps": [_bomb("x", 0).model_dump(mode="json")] * 2})
+        refusals = [r for r in caplog.records if "refused a merge query" in r.getMessage()]
+        assert len(refusals) == 1  # ten refusals, one line
+        assert gw.stats.connectors["service:mapmerge"].rejected["bad_query"] == 10
+        # and the service still answers a good query
+        (reply,) = await bus.get(f"{base}/merge", json.dumps({"keys": ["fleetmesh/robot/f/*/map"]}), timeout=60)
+        assert reply.json()["report"]["inputs"] == 2

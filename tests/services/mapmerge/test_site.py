@@ -2,9 +2,13 @@
 
 from __future__ import annotations
 
+import asyncio
+import base64
 import json
+import logging
 import math
 import os
+import zlib
 from datetime import UTC, datetime, timedelta
 
 import pytest
@@ -16,11 +20,12 @@ from fleetmesh.gateway import keys
 from fleetmesh.gateway.infra.site import apply, compose, invert
 from fleetmesh.gateway.testing import consumer_bus, running_gateway, wait_until
 from fleetmesh.mapmerge.generate import explore, warehouse
+from fleetmesh.mapmerge.grid import to_occupancy_grid
 from fleetmesh.mapmerge.site import PinConfig, SiteConfig
 from fleetmesh.mapmerge.site_registry import SITE_MAP, Pin, SiteRegistry, disagreement
 from fleetmesh.mapmerge.site_scenario import site_with_robots
 from fleetmesh.mapmerge.site_solve import Group, GroupsResult, Link, merge_groups, solve_anchors
-from fleetmesh.schemas import RegistrationSource, RegistrationStatus, SiteRegistration, Transform2D
+from fleetmesh.schemas import OccupancyGrid, RegistrationSource, RegistrationStatus, SiteRegistration, Transform2D
 
 NAMES = ["a/r1", "b/r2", "c/r3"]
 T0 = datetime(2026, 1, 1, tzinfo=UTC)
@@ -325,3 +330,27 @@ async def test_the_service_answers_gets_publishes_pins_and_survives_a_bad_state_
         assert math.isclose(r.transform.x, 10.0, abs_tol=1e-9)
         # the gateway's own site frames picked it up: nothing to configure on the gateway side
         await wait_until(lambda: gw.sites.registration("plant", "a", "r1") is not None, message="gateway frames")
+
+
+@pytest.mark.timeout(60)
+async def test_the_service_ignores_bad_maps_counts_them_and_logs_once(explored, caplog):
+    caplog.set_level(logging.WARNING, "fleetmesh.service.site")
+    bomb = base64.b64encode(zlib.compress(bytes(40_000_000), 9)).decode()  # 40 MB of cells in 40 kB
+    yaml_text = """
+    services:
+      - {type: site, site: plant, debounce: 0.2}
+    """
+    async with running_gateway(yaml_text) as gw, consumer_bus(gw) as bus:
+        site = next(s for s in gw.services if s.type_name == "site")
+        await asyncio.sleep(0.3)
+        for k in range(20):
+            bus.publish(
+                keys.map_("a", "bad"),
+                OccupancyGrid(map_id=f"m{k}", resolution=0.05, width=10, height=10, data=bomb),
+            )
+        bus.publish(keys.map_("a", "r1"), to_occupancy_grid(explored.robots[0].grid(), robot_id="r1", fleet="a"))
+        await wait_until(lambda: "a/r1" in site.maps, message="the good map")
+        assert "a/bad" not in site.maps
+        assert gw.stats.connectors["service:site"].rejected["bad_map"] == 20
+        ignored = [r for r in caplog.records if "ignoring the map at fleetmesh/robot/a/bad/map" in r.getMessage()]
+        assert len(ignored) == 1 and "more than 100 cells" in ignored[0].getMessage()

@@ -528,8 +528,8 @@ def from_occupancy_grid(msg: Any) -> GridMap:
     """
     try:
         raw = msg.cells()
-    except Exception as exc:
-        raise InvalidMapError(f"occupancy grid {getattr(msg, 'map_id', '?')!r}: {exc}") from exc
+    except ValueError as exc:  # it names the grid
+        raise InvalidMapError(str(exc)) from exc
     if msg.width == 0 or msg.height == 0:
         raise InvalidMapError(f"occupancy grid {msg.map_id!r} is empty")
     cells = np.frombuffer(raw, dtype=np.int8).reshape(msg.height, msg.width)

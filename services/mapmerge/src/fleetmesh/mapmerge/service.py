@@ -5,8 +5,9 @@ Keys (``<base>`` is ``fleetmesh/service/<name>``, name defaulting to ``mapmerge`
 * ``<base>/merge`` - queryable, on its exact key (a wildcard get is refused). The get's payload is JSON, one of
   ``{"maps": [OccupancyGrid, ...]}`` (maps given inline),
   ``{"keys": ["fleetmesh/robot/<fleet>/<robot>/map", ...]}`` (key expressions of
-  robot maps, fetched with a get, falling back to the maps this service has
-  seen) or empty (every robot map this service has seen). Optional fields
+  robot maps, ``*`` allowed for the fleet or the robot and nothing else, fetched
+  with a get, falling back to the maps this service has seen) or empty (every
+  robot map this service has seen); at most ``max_maps`` maps. Optional fields
   ``detector``, ``scale`` and ``rule`` override the service's config. The one
   reply is JSON ``{"map": OccupancyGrid | null, "report": MergeReport}``, or
   an error reply ``{"error": ...}``.
@@ -16,6 +17,10 @@ Keys (``<base>`` is ``fleetmesh/service/<name>``, name defaulting to ``mapmerge`
 In continuous mode the service subscribes to ``maps_keyexpr`` (every robot
 map by default), and when a map changes, merges again after ``debounce``
 seconds of quiet and publishes the result. Merging runs in a worker thread.
+
+A map that does not decode (bad data, over the schema's cell limit) is ignored, counted
+(``bad_map`` in the service's counters) and logged at most once per 10 s per key; a merge that
+fails is logged and the service goes on with the next change.
 """
 
 from __future__ import annotations
@@ -27,7 +32,7 @@ from typing import Any, ClassVar, Literal
 
 from pydantic import Field
 
-from fleetmesh.gateway.sdk import Message, Service, ServiceConfig, ServiceContext, keys
+from fleetmesh.gateway.sdk import Message, RateLimitedLog, Service, ServiceConfig, ServiceContext, keys
 from fleetmesh.mapmerge.errors import MapMergeError
 from fleetmesh.mapmerge.grid import GridMap, from_occupancy_grid, to_occupancy_grid
 from fleetmesh.mapmerge.merge import DEFAULT_DETECTOR, MergeResult, merge
@@ -49,6 +54,29 @@ class MapMergeConfig(ServiceConfig):
     maps_keyexpr: str = Field(keys.ALL_MAPS, description="Robot maps to follow in continuous mode.")
     debounce: float = Field(2.0, ge=0, description="Seconds of quiet after a map change before merging again.")
     query_timeout: float = Field(5.0, gt=0, description="Seconds to wait when fetching maps named in a query.")
+    max_maps: int = Field(
+        64,
+        ge=2,
+        description="Most maps one merge query may merge (inline, by key or all seen): a merge's time grows "
+        "with the square of their number, and queries are merged one at a time.",
+    )
+
+
+def map_keyexpr(expr: object) -> str:
+    """``expr`` if it is a robot map key expression (``fleetmesh/robot/<fleet>/<robot>/map``, ``*``
+    for the fleet or the robot allowed); ValueError otherwise: a query may not make the service
+    fetch other keys."""
+    text = str(expr)
+    parts = text.split("/")
+    if (
+        len(parts) != 5
+        or parts[:2] != [keys.ROOT, "robot"]
+        or parts[4] != "map"
+        or not all(p == "*" or keys.is_segment(p) for p in parts[2:4])
+    ):
+        shown = repr(text) if len(text) <= 80 else repr(text[:77]) + "..."
+        raise ValueError(f"{shown} is not a robot map key expression (fleetmesh/robot/<fleet or *>/<robot or *>/map)")
+    return text
 
 
 def _robot_name(key: str) -> str:
@@ -107,15 +135,23 @@ class MapMergeService(Service[MapMergeConfig]):
         digest = hashlib.sha1(msg.payload).hexdigest()
         if self._digests.get(msg.key) == digest:
             return
-        try:
-            grid = from_occupancy_grid(msg.model(_occupancy_grid_cls()))
-        except Exception as exc:
-            self._log.warning("ignoring the map at %s: %s", msg.key, exc)
+        grid = self._decoded(msg)
+        if grid is None:
             return
-        grid.name = _robot_name(msg.key)
         self._digests[msg.key] = digest
         self.maps[msg.key] = grid
         self._changed.set()
+
+    def _decoded(self, msg: Message) -> GridMap | None:
+        """The map a message holds, or None (counted and logged) when it does not decode."""
+        try:
+            grid = from_occupancy_grid(msg.model(_occupancy_grid_cls()))
+        except Exception as exc:
+            self._counters.reject("bad_map")
+            self._ratelog.warning(f"map:{msg.key}", "ignoring the map at %.200s: %.300s", msg.key, exc)
+            return None
+        grid.name = _robot_name(msg.key)
+        return grid
 
     async def _fetch(self, keyexprs: list[str]) -> list[GridMap]:
         found: dict[str, GridMap] = {}
@@ -125,9 +161,8 @@ class MapMergeService(Service[MapMergeConfig]):
             except Exception:
                 replies = []
             for msg in replies:
-                grid = from_occupancy_grid(msg.model(_occupancy_grid_cls()))
-                grid.name = _robot_name(msg.key)
-                found[msg.key] = grid
+                if (grid := self._decoded(msg)) is not None:
+                    found[msg.key] = grid
             if not replies:
                 import zenoh
 
@@ -146,18 +181,28 @@ class MapMergeService(Service[MapMergeConfig]):
             options = {k: request[k] for k in ("detector", "scale", "rule") if k in request}
             if "maps" in request:
                 cls = _occupancy_grid_cls()
-                grids = [from_occupancy_grid(cls.model_validate(m)) for m in request["maps"]]
+                grids = [from_occupancy_grid(cls.model_validate(m)) for m in self._bounded(request["maps"], "maps")]
             elif "keys" in request:
-                grids = await self._fetch([str(k) for k in request["keys"]])
+                grids = await self._fetch([map_keyexpr(k) for k in self._bounded(request["keys"], "keys")])
             else:
                 grids = [self.maps[k] for k in sorted(self.maps)]
             if not grids:
                 raise ValueError("no maps to merge")
+            self._bounded(grids, "maps")
             result = await self._merge(grids, options)
         except (MapMergeError, ValueError, TypeError) as exc:
+            self._counters.reject("bad_query")
+            self._ratelog.warning("query", "refused a merge query: %.300s", exc)
             query.reply_err(json.dumps({"error": str(exc)}))
             return
         query.reply(str(query.key_expr), json.dumps(merge_reply(result)).encode())
+
+    def _bounded(self, items: Any, what: str) -> list[Any]:
+        if not isinstance(items, list):
+            raise ValueError(f"{what} must be a list")
+        if len(items) > self.config.max_maps:
+            raise ValueError(f"{len(items)} {what}: at most {self.config.max_maps} maps are merged at once (max_maps)")
+        return items
 
     async def _continuous(self) -> None:
         while True:
@@ -176,8 +221,8 @@ class MapMergeService(Service[MapMergeConfig]):
                 continue
             try:
                 result = await self._merge(grids)
-            except MapMergeError as exc:
-                self._log.error("merge failed: %s", exc)
+            except Exception as exc:  # a map no check foresaw must not end continuous merging
+                self._ratelog.error("merge", "merge failed: %s", exc)
                 continue
             self.merges += 1
             self.last = result
@@ -193,6 +238,8 @@ class MapMergeService(Service[MapMergeConfig]):
         """Declare the queryable, follow robot maps (continuous mode) and serve until cancelled."""
         self._bus = context.bus
         self._log = context.log
+        self._counters = context.counters
+        self._ratelog = RateLimitedLog(context.log)
         context.bus.queryable(f"{self.base}/merge", self._answer, exact=True)
         if not self.config.continuous:
             await asyncio.Event().wait()

@@ -30,6 +30,7 @@ from pydantic import Field, field_validator, model_validator
 from fleetmesh.gateway.sdk import (
     ConfigFile,
     Message,
+    RateLimitedLog,
     Service,
     ServiceConfig,
     ServiceContext,
@@ -38,7 +39,6 @@ from fleetmesh.gateway.sdk import (
     keys,
 )
 from fleetmesh.gateway.sdk import apply_transform as apply
-from fleetmesh.mapmerge.errors import MapMergeError
 from fleetmesh.mapmerge.grid import GridMap, from_occupancy_grid, load_map, to_occupancy_grid
 from fleetmesh.mapmerge.merge import DEFAULT_DETECTOR
 from fleetmesh.mapmerge.site_registry import SITE_MAP, Pin, Policy, SiteRegistry
@@ -233,7 +233,10 @@ class SiteService(Service[SiteConfig]):
             grid_msg = OccupancyGrid.model_validate_json(msg.payload)
             grid = from_occupancy_grid(grid_msg)
         except Exception as exc:
-            self._log.warning("site %s: ignoring the map at %.200s: %s", self.config.site, msg.key, exc)
+            self._counters.reject("bad_map")
+            self._ratelog.warning(
+                f"map:{msg.key}", "site %s: ignoring the map at %.200s: %.300s", self.config.site, msg.key, exc
+            )
             return
         grid.name = name
         self._digests[name] = digest
@@ -318,8 +321,8 @@ class SiteService(Service[SiteConfig]):
         t0 = time.monotonic()
         try:
             result = await asyncio.to_thread(merge_groups, maps, detector=self.config.detector, scale=self.config.scale)
-        except MapMergeError as exc:
-            self._log.error("site %s: merge failed: %s", self.config.site, exc)
+        except Exception as exc:  # a map no check foresaw must not end the site's merging
+            self._ratelog.error("merge", "site %s: merge failed: %s", self.config.site, exc)
             return None
         self._merged_digests = digests
         framed = self.registry.apply(result)
@@ -366,6 +369,8 @@ class SiteService(Service[SiteConfig]):
         """Restore the state, follow maps and presence, merge and publish until cancelled."""
         self._bus = context.bus
         self._log = context.log
+        self._counters = context.counters
+        self._ratelog = RateLimitedLog(context.log)
         self._maps_expr = zenoh.KeyExpr(self.config.maps_keyexpr)
         if self.config.floor_plan:
             self._floor = load_map(self.config.floor_plan)
