@@ -99,7 +99,9 @@ async def test_hostile_maps_and_queries_are_refused_counted_and_logged_once(
             bus.publish(keys.map_("f", f"r{k}"), to_occupancy_grid(grid, robot_id=f"r{k}", fleet="f"))
         await wait_until(lambda: reports and reports[-1]["inputs"] == 2, timeout=60, message="a merge of the good maps")
         assert {m["name"] for m in reports[-1]["maps"]} == {"f/r0", "f/r1"}
-        assert gw.stats.connectors["service:mapmerge"].rejected["bad_map"] == 20
+        # each bomb was refused, or replaced by a newer one before it was decoded: none was inflated
+        rejected = gw.stats.connectors["service:mapmerge"].rejected
+        assert rejected["bad_map"] >= 1 and rejected["bad_map"] + rejected["map_superseded"] == 20
         ignored = [r for r in caplog.records if "ignoring the map at fleetmesh/robot/f/bad/map" in r.getMessage()]
         assert len(ignored) == 1
 
@@ -122,3 +124,27 @@ async def test_hostile_maps_and_queries_are_refused_counted_and_logged_once(
         # and the service still answers a good query
         (reply,) = await bus.get(f"{base}/merge", json.dumps({"keys": ["fleetmesh/robot/f/*/map"]}), timeout=60)
         assert reply.json()["report"]["inputs"] == 2
+
+
+@pytest.mark.timeout(120)
+async def test_a_huge_map_is_decoded_off_the_loop_and_holds_up_no_other_map(robot_maps: list) -> None:
+    # 36 M cells decode in about half a second: on the event loop, every other map (and every
+    # command and reading of the gateway) waited for it
+    cells = np.full((6000, 6000), -1, np.int8)
+    cells[::9] = 100
+    cells[1::9] = 0
+    huge = OccupancyGrid.from_cells(cells.tobytes(), map_id="huge", resolution=0.05, width=6000, height=6000)
+    small = to_occupancy_grid(robot_maps[0], robot_id="small", fleet="f")
+    config = """
+        services:
+          - {type: mapmerge, debounce: 600}
+    """
+    async with running_gateway(config) as gw, consumer_bus(gw) as bus:
+        service = next(s for s in gw.services if s.type_name == "mapmerge")
+        await asyncio.sleep(0.3)
+        bus.publish(keys.map_("f", "huge"), huge)
+        bus.publish(keys.map_("f", "small"), small)
+        await wait_until(lambda: keys.map_("f", "small") in service.maps, timeout=60, message="the small map")
+        assert keys.map_("f", "huge") not in service.maps  # still decoding, in a worker thread
+        await wait_until(lambda: keys.map_("f", "huge") in service.maps, timeout=60, message="the huge map")
+        assert service.maps[keys.map_("f", "huge")].cells.shape == (6000, 6000)

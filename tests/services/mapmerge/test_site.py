@@ -351,6 +351,7 @@ async def test_the_service_ignores_bad_maps_counts_them_and_logs_once(explored, 
         bus.publish(keys.map_("a", "r1"), to_occupancy_grid(explored.robots[0].grid(), robot_id="r1", fleet="a"))
         await wait_until(lambda: "a/r1" in site.maps, message="the good map")
         assert "a/bad" not in site.maps
-        assert gw.stats.connectors["service:site"].rejected["bad_map"] == 20
+        rejected = gw.stats.connectors["service:site"].rejected
+        assert rejected["bad_map"] >= 1 and rejected["bad_map"] + rejected["map_superseded"] == 20
         ignored = [r for r in caplog.records if "ignoring the map at fleetmesh/robot/a/bad/map" in r.getMessage()]
         assert len(ignored) == 1 and "more than 100 cells" in ignored[0].getMessage()

@@ -18,7 +18,8 @@ In continuous mode the service subscribes to ``maps_keyexpr`` (every robot
 map by default), and when a map changes, merges again after ``debounce``
 seconds of quiet and publishes the result. Merging runs in a worker thread.
 
-A map that does not decode (bad data, over the schema's cell limit) is ignored, counted
+Maps are decoded in a worker thread, the newest of each robot first (:mod:`~fleetmesh.mapmerge.inbox`),
+and so are the maps of a query. A map that does not decode (bad data, over the schema's cell limit) is ignored, counted
 (``bad_map`` in the service's counters) and logged at most once per 10 s per key; a merge that
 fails is logged and the service goes on with the next change.
 """
@@ -26,7 +27,6 @@ fails is logged and the service goes on with the next change.
 from __future__ import annotations
 
 import asyncio
-import hashlib
 import json
 from typing import Any, ClassVar, Literal
 
@@ -35,6 +35,7 @@ from pydantic import Field
 from fleetmesh.gateway.sdk import Message, RateLimitedLog, Service, ServiceConfig, ServiceContext, keys
 from fleetmesh.mapmerge.errors import MapMergeError
 from fleetmesh.mapmerge.grid import GridMap, from_occupancy_grid, to_occupancy_grid
+from fleetmesh.mapmerge.inbox import MapInbox
 from fleetmesh.mapmerge.merge import DEFAULT_DETECTOR, MergeResult, merge
 
 __all__ = ["MapMergeConfig", "MapMergeService", "merge_reply"]
@@ -101,7 +102,7 @@ class MapMergeService(Service[MapMergeConfig]):
     def __init__(self, config: ServiceConfig) -> None:
         super().__init__(config)
         self.maps: dict[str, GridMap] = {}
-        self._digests: dict[str, str] = {}
+        self._inbox = MapInbox(_decoded, self._accept, self._refuse, self._gone, self._superseded)
         self._changed = asyncio.Event()
         self._lock = asyncio.Lock()
         self.merges = 0
@@ -126,32 +127,20 @@ class MapMergeService(Service[MapMergeConfig]):
         async with self._lock:
             return await asyncio.to_thread(merge, grids, **opts)
 
-    def _on_map(self, msg: Message) -> None:
-        if msg.deleted:
-            if self.maps.pop(msg.key, None) is not None:
-                self._digests.pop(msg.key, None)
-                self._changed.set()
-            return
-        digest = hashlib.sha1(msg.payload).hexdigest()
-        if self._digests.get(msg.key) == digest:
-            return
-        grid = self._decoded(msg)
-        if grid is None:
-            return
-        self._digests[msg.key] = digest
-        self.maps[msg.key] = grid
+    def _accept(self, key: str, grid: GridMap, _msg: Message) -> None:
+        self.maps[key] = grid
         self._changed.set()
 
-    def _decoded(self, msg: Message) -> GridMap | None:
-        """The map a message holds, or None (counted and logged) when it does not decode."""
-        try:
-            grid = from_occupancy_grid(msg.model(_occupancy_grid_cls()))
-        except Exception as exc:
-            self._counters.reject("bad_map")
-            self._ratelog.warning(f"map:{msg.key}", "ignoring the map at %.200s: %.300s", msg.key, exc)
-            return None
-        grid.name = _robot_name(msg.key)
-        return grid
+    def _refuse(self, key: str, exc: Exception) -> None:
+        self._counters.reject("bad_map")
+        self._ratelog.warning(f"map:{key}", "ignoring the map at %.200s: %.300s", key, exc)
+
+    def _superseded(self, _key: str) -> None:
+        self._counters.reject("map_superseded")
+
+    def _gone(self, key: str) -> None:
+        if self.maps.pop(key, None) is not None:
+            self._changed.set()
 
     async def _fetch(self, keyexprs: list[str]) -> list[GridMap]:
         found: dict[str, GridMap] = {}
@@ -161,8 +150,10 @@ class MapMergeService(Service[MapMergeConfig]):
             except Exception:
                 replies = []
             for msg in replies:
-                if (grid := self._decoded(msg)) is not None:
-                    found[msg.key] = grid
+                try:
+                    found[msg.key] = await asyncio.to_thread(_decoded, msg)
+                except Exception as exc:
+                    self._refuse(msg.key, exc)
             if not replies:
                 import zenoh
 
@@ -175,13 +166,14 @@ class MapMergeService(Service[MapMergeConfig]):
     async def _answer(self, query: Any) -> None:
         payload = query.payload.to_bytes() if query.payload is not None else b""
         try:
-            request = json.loads(payload) if payload.strip() else {}
+            # parsed and decoded in a worker thread, as maps from the bus are (inbox.py)
+            request = await asyncio.to_thread(json.loads, payload) if payload.strip() else {}
             if not isinstance(request, dict):
                 raise ValueError("the request must be a JSON object")
             options = {k: request[k] for k in ("detector", "scale", "rule") if k in request}
             if "maps" in request:
-                cls = _occupancy_grid_cls()
-                grids = [from_occupancy_grid(cls.model_validate(m)) for m in self._bounded(request["maps"], "maps")]
+                inline = self._bounded(request["maps"], "maps")
+                grids = await asyncio.to_thread(_inline_grids, inline)
             elif "keys" in request:
                 grids = await self._fetch([map_keyexpr(k) for k in self._bounded(request["keys"], "keys")])
             else:
@@ -244,13 +236,28 @@ class MapMergeService(Service[MapMergeConfig]):
         if not self.config.continuous:
             await asyncio.Event().wait()
             return
-        context.bus.subscribe(self.config.maps_keyexpr, self._on_map)
+        context.bus.subscribe(self.config.maps_keyexpr, self._inbox.offer)
         try:
             for msg in await context.bus.get(self.config.maps_keyexpr, timeout=1.0):
-                self._on_map(msg)
+                self._inbox.offer(msg)
         except Exception:  # nothing cached yet
             pass
-        await self._continuous()
+        try:
+            await self._continuous()
+        finally:
+            self._inbox.close()
+
+
+def _decoded(msg: Message) -> GridMap:
+    """The map a robot map message holds, named after its robot (raises when it does not decode)."""
+    grid = from_occupancy_grid(msg.model(_occupancy_grid_cls()))
+    grid.name = _robot_name(msg.key)
+    return grid
+
+
+def _inline_grids(docs: list[Any]) -> list[GridMap]:
+    cls = _occupancy_grid_cls()
+    return [from_occupancy_grid(cls.model_validate(m)) for m in docs]
 
 
 def _occupancy_grid_cls() -> Any:

@@ -40,6 +40,7 @@ from fleetmesh.gateway.sdk import (
 )
 from fleetmesh.gateway.sdk import apply_transform as apply
 from fleetmesh.mapmerge.grid import GridMap, from_occupancy_grid, load_map, to_occupancy_grid
+from fleetmesh.mapmerge.inbox import MapInbox
 from fleetmesh.mapmerge.merge import DEFAULT_DETECTOR
 from fleetmesh.mapmerge.site_registry import SITE_MAP, Pin, Policy, SiteRegistry
 from fleetmesh.mapmerge.site_solve import (
@@ -160,6 +161,14 @@ def _robot_name(key: str) -> str | None:
     return f"{parsed.fleet}/{parsed.robot_id}" if parsed else None
 
 
+def _decoded(msg: Message) -> tuple[str, GridMap]:
+    """(map id, map) of a robot map message, named after its robot (raises when it does not decode)."""
+    grid_msg = OccupancyGrid.model_validate_json(msg.payload)
+    grid = from_occupancy_grid(grid_msg)
+    grid.name = _robot_name(msg.key) or msg.key
+    return grid_msg.map_id, grid
+
+
 class SiteService(Service[SiteConfig]):
     """Registers every robot's map in one site frame; see the module doc."""
 
@@ -178,6 +187,7 @@ class SiteService(Service[SiteConfig]):
             policy=Policy(tolerance=cfg.tolerance, margin=cfg.margin, confirmations=cfg.confirmations),
         )
         self.maps: dict[str, GridMap] = {}
+        self._inbox = MapInbox(_decoded, self._accept, self._refuse, superseded=self._superseded)
         self._digests: dict[str, str] = {}
         self._merged_digests: dict[str, str] | None = None
         self._floor: GridMap | None = None
@@ -223,27 +233,24 @@ class SiteService(Service[SiteConfig]):
     # ------------------------------------------------------------------ inputs
 
     def _on_map(self, msg: Message) -> None:
-        name = _robot_name(msg.key)
-        if name is None or msg.deleted:
-            return
-        digest = hashlib.sha1(msg.payload).hexdigest()
-        if self._digests.get(name) == digest:
-            return
-        try:
-            grid_msg = OccupancyGrid.model_validate_json(msg.payload)
-            grid = from_occupancy_grid(grid_msg)
-        except Exception as exc:
-            self._counters.reject("bad_map")
-            self._ratelog.warning(
-                f"map:{msg.key}", "site %s: ignoring the map at %.200s: %.300s", self.config.site, msg.key, exc
-            )
-            return
-        grid.name = name
-        self._digests[name] = digest
+        if _robot_name(msg.key) is not None:
+            self._inbox.offer(msg)
+
+    def _accept(self, key: str, decoded: tuple[str, GridMap], msg: Message) -> None:
+        map_id, grid = decoded
+        name = grid.name
+        self._digests[name] = hashlib.sha1(msg.payload).hexdigest()
         self.maps[name] = grid
-        self.registry.saw_map(name, grid_msg.map_id, map_extent(grid))
+        self.registry.saw_map(name, map_id, map_extent(grid))
         self._publish_changes()
         self._changed.set()
+
+    def _superseded(self, _key: str) -> None:
+        self._counters.reject("map_superseded")
+
+    def _refuse(self, key: str, exc: Exception) -> None:
+        self._counters.reject("bad_map")
+        self._ratelog.warning(f"map:{key}", "site %s: ignoring the map at %.200s: %.300s", self.config.site, key, exc)
 
     def _on_presence(self, msg: Message) -> None:
         try:
@@ -404,6 +411,7 @@ class SiteService(Service[SiteConfig]):
         finally:
             for task in tasks:
                 task.cancel()
+            self._inbox.close()
             self._save_state()
 
     def registration(self, robot: str) -> SiteRegistration:
