@@ -140,7 +140,7 @@ async def test_a_huge_map_is_decoded_off_the_loop_and_holds_up_no_other_map(robo
           - {type: mapmerge, debounce: 600}
     """
     async with running_gateway(config) as gw, consumer_bus(gw) as bus:
-        service = next(s for s in gw.services if s.type_name == "mapmerge")
+        service = next(s for s in gw.services if isinstance(s, MapMergeService))
         await asyncio.sleep(0.3)
         bus.publish(keys.map_("f", "huge"), huge)
         bus.publish(keys.map_("f", "small"), small)
