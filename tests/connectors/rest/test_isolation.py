@@ -136,3 +136,81 @@ async def test_each_broken_robot_fails_alone(sim_factory, gw_yaml, broken, examp
             state = (await client.states())[f"fleetmesh/robot/mir/ok-{n}/state"]
             assert state.operational_state == OperationalState.IDLE
             assert (await client.presence())[f"fleetmesh/robot/mir/ok-{n}/presence"].status.value == "online"
+
+
+class Trickler:
+    """A robot that answers one byte every 0.1 s, forever: within any read timeout, never done. ``head``
+    trickles a header line, else the headers come whole and the body trickles."""
+
+    def __init__(self, head: bool):
+        self.head = head
+        self.open = 0
+        """Connections it is trickling into now."""
+        self._stop = threading.Event()
+        self._socket = socket.create_server(("127.0.0.1", 0))
+        self.url = f"http://127.0.0.1:{self._socket.getsockname()[1]}"
+        threading.Thread(target=self._accept, daemon=True).start()
+
+    def _accept(self) -> None:
+        with contextlib.suppress(OSError):
+            while not self._stop.is_set():
+                conn, _ = self._socket.accept()
+                threading.Thread(target=self._trickle, args=(conn,), daemon=True).start()
+
+    def _trickle(self, conn: socket.socket) -> None:
+        self.open += 1
+        try:
+            conn.recv(65536)
+            start = b"HTTP/1.1 200 OK\r\nX-Slow: " if self.head else b"HTTP/1.1 200 OK\r\n\r\n"
+            conn.sendall(start)
+            while not self._stop.wait(0.1):
+                conn.sendall(b"a" if self.head else b" ")
+        except OSError:
+            pass
+        finally:
+            self.open -= 1
+            conn.close()
+
+    def close(self) -> None:
+        self._stop.set()
+        self._socket.close()
+
+
+@pytest.fixture
+def tricklers() -> Iterator[list[Trickler]]:
+    made = [Trickler(head=True), Trickler(head=False)]
+    yield made
+    for t in made:
+        t.close()
+
+
+async def test_robots_that_trickle_their_answers_hold_no_thread(sim_factory, gw_yaml, tricklers):
+    """The read timeout holds per read, so a robot sending a byte within each never times out by it; the
+    overall deadline cuts the exchange, and frees its thread: without that each poll given up kept one of the
+    connector's threads until every thread trickled and the healthy robots went offline."""
+    sim = sim_factory(robots=2)
+    robots: list[dict[str, Any]] = [{"id": f"ok-{n}", "base_url": f"{sim.url}/robots/{n}"} for n in (1, 2)]
+    robots += [{"id": f"slow-{i}", "base_url": t.url} for i, t in enumerate(tricklers)]
+    workers = 3
+    text = gw_yaml(sim.port, robots=robots, workers=workers, timeouts={"connect": 0.5, "read": 0.5, "total": 1.0})
+    async with running_gateway(text) as gw:
+        stats = gw.stats.robots
+
+        def given_up(robot: str) -> int:
+            return stats[robot].failures["timeout"] if robot in stats else 0
+
+        await wait_until(
+            lambda: all(given_up(f"mir/slow-{i}") >= 2 * workers for i in range(2)),
+            timeout=60,
+            message="each trickling robot given up on more often than there are threads",
+        )
+        seen = {n: stats[f"mir/ok-{n}"].received for n in (1, 2)}
+        await wait_until(
+            lambda: all(stats[f"mir/ok-{n}"].received >= seen[n] + 10 for n in (1, 2)),
+            timeout=30,
+            message="the healthy robots polled on",
+        )
+        for n in (1, 2):
+            c = stats[f"mir/ok-{n}"]
+            assert not c.failures and c.last_error is None, c.as_dict()
+        await wait_until(lambda: all(t.open <= 1 for t in tricklers), message="no exchange given up stays open")

@@ -7,17 +7,23 @@ messages never carry credentials.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import re
+import socket
 import ssl
+import threading
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, TypeVar
 from urllib.parse import urlsplit, urlunsplit
 
 import orjson
 import requests
 from requests.adapters import HTTPAdapter
 from requests.auth import AuthBase, HTTPBasicAuth
+from urllib3 import HTTPConnectionPool, HTTPSConnectionPool, PoolManager, ProxyManager
+from urllib3.connection import HTTPConnection, HTTPSConnection
 
 from fleetmesh.connectors.rest.config import (
     Auth,
@@ -40,7 +46,9 @@ from fleetmesh.connectors.rest.errors import (
 )
 from fleetmesh.gateway.sdk import FieldSpec, MappingError, compile_mapping
 
-__all__ = ["HttpReply", "RobotClient", "decode_json", "describe_body", "redact"]
+__all__ = ["Exchange", "HttpReply", "RobotClient", "decode_json", "describe_body", "redact"]
+
+T = TypeVar("T")
 
 USER_AGENT = "fleetmesh-connector-rest/0.1"
 MAX_RESPONSE = 8 << 20
@@ -123,6 +131,102 @@ def describe_body(reply: HttpReply, spec: FieldSpec | None = None) -> str:
     return _snippet(reply.body) if reply.body.strip() else ""
 
 
+class Exchange:
+    """One blocking call on a worker thread that another thread can cut short: :meth:`cut` shuts the socket
+    the call is using, or is about to use, so a robot that trickles its answer (each byte within the read
+    timeout, which holds per read, not per answer) frees the thread at once."""
+
+    __slots__ = ("_cut", "_sock")
+
+    def __init__(self) -> None:
+        self._sock: socket.socket | None = None
+        self._cut = False
+
+    def run(self, fn: Callable[..., T], *args: Any) -> T:
+        """``fn(*args)`` on this thread, its connections' sockets watched by this exchange."""
+        _current.exchange = self
+        try:
+            return fn(*args)
+        finally:
+            _current.exchange = None
+
+    def cut(self) -> None:
+        """End the call's exchange with its robot now (a call that uses no connection is not stopped)."""
+        self._cut = True
+        _shut(self._sock)
+
+    def watch(self, sock: socket.socket | None) -> None:
+        """``sock`` is the call's socket now (shut at once when the call was cut already)."""
+        self._sock = sock
+        if self._cut:  # cut() ran before the socket was known, or while it was connecting
+            _shut(sock)
+
+
+_current = threading.local()
+
+
+def _shut(sock: socket.socket | None) -> None:
+    if sock is not None:
+        with contextlib.suppress(OSError):
+            # the plain socket's shutdown, also under TLS: SSLSocket.shutdown drops its SSL object, which
+            # the thread reading it still uses
+            socket.socket.shutdown(sock, socket.SHUT_RDWR)
+
+
+def _watched(conn: HTTPConnection) -> None:
+    # the socket, not the connection: http.client lets go of a connection's socket (conn.sock = None)
+    # while its response is still read from it
+    exchange: Exchange | None = getattr(_current, "exchange", None)
+    if exchange is not None:
+        exchange.watch(conn.sock)
+
+
+class _Connection(HTTPConnection):
+    def connect(self) -> None:
+        super().connect()
+        _watched(self)
+
+    def request(self, *args: Any, **kwargs: Any) -> None:
+        _watched(self)
+        super().request(*args, **kwargs)
+
+
+class _TlsConnection(HTTPSConnection):
+    def connect(self) -> None:
+        super().connect()
+        _watched(self)
+
+    def request(self, *args: Any, **kwargs: Any) -> None:
+        _watched(self)
+        super().request(*args, **kwargs)
+
+
+class _Pool(HTTPConnectionPool):
+    ConnectionCls = _Connection
+
+
+class _TlsPool(HTTPSConnectionPool):
+    ConnectionCls = _TlsConnection
+
+
+class _Adapter(HTTPAdapter):
+    """An adapter whose connections an :class:`Exchange` can cut."""
+
+    def init_poolmanager(self, *args: Any, **kwargs: Any) -> None:
+        super().init_poolmanager(*args, **kwargs)
+        _cuttable(self.poolmanager)
+
+    def proxy_manager_for(self, proxy: str, **proxy_kwargs: Any) -> Any:
+        manager = super().proxy_manager_for(proxy, **proxy_kwargs)
+        if type(manager) is ProxyManager:  # a SOCKS proxy's pools are its own
+            _cuttable(manager)
+        return manager
+
+
+def _cuttable(manager: PoolManager) -> None:
+    manager.pool_classes_by_scheme = {"http": _Pool, "https": _TlsPool}
+
+
 class _HeaderAuth(AuthBase):
     def __init__(self, header: str, value: str):
         self.header = header
@@ -163,7 +267,7 @@ class RobotClient:
         tls = tls or TlsConfig()
         session = requests.Session()
         session.trust_env = trust_env
-        adapter = HTTPAdapter(pool_connections=1, pool_maxsize=pool_size, max_retries=0)
+        adapter = _Adapter(pool_connections=1, pool_maxsize=pool_size, max_retries=0)
         session.mount("http://", adapter)
         session.mount("https://", adapter)
         session.headers.update({"Accept": "application/json", "User-Agent": USER_AGENT})

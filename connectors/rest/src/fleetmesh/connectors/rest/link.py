@@ -13,7 +13,7 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Any, TypeVar
 
-from fleetmesh.connectors.rest.client import RobotClient
+from fleetmesh.connectors.rest.client import Exchange, RobotClient
 from fleetmesh.connectors.rest.config import RobotTarget
 from fleetmesh.connectors.rest.errors import RequestError, RequestTimeout
 from fleetmesh.gateway.sdk import BackoffConfig, Reachability, RobotHandle
@@ -31,15 +31,21 @@ class HttpPool:
         self._executor = ThreadPoolExecutor(max_workers=workers, thread_name_prefix=f"fleetmesh-{name}")
 
     async def run(self, fn: Callable[..., T], *args: Any, timeout: float) -> T:
-        """``fn(*args)`` on the pool; :class:`RequestTimeout` past ``timeout`` (the thread finishes on its own)."""
-        future = asyncio.get_running_loop().run_in_executor(self._executor, fn, *args)
+        """``fn(*args)`` on the pool; :class:`RequestTimeout` past ``timeout``. A call given up (timed out or
+        cancelled) has its HTTP exchange cut, so its thread is free again at once."""
+        exchange = Exchange()
+        future = asyncio.get_running_loop().run_in_executor(self._executor, exchange.run, fn, *args)
         # asyncio.timeout, not wait_for: on 3.11 wait_for can swallow a cancellation that lands as the
         # call completes (CPython gh-86296), and a poller that survives cancellation hangs the gateway's stop
         try:
             async with asyncio.timeout(timeout):
                 return await future
         except TimeoutError:
+            exchange.cut()
             raise RequestTimeout(f"no complete answer within {timeout:.1f} s") from None
+        except BaseException:
+            exchange.cut()
+            raise
 
     def close(self) -> None:
         """Stop the threads (without waiting for calls in flight)."""
