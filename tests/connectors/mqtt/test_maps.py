@@ -209,3 +209,52 @@ async def test_cell_maps_change_repeat_and_hostile_input(broker: Any, publisher:
         publisher.publish("lab/r1/map", _doc(first, map_id="m3", version=1))
         await wait_until(lambda: count() == 4, message="a good map after the bad ones")
         assert _grids(maps, "r1")[-1].map_id == "m3"
+
+
+def _striped_png(shape: tuple[int, int], row: int) -> str:
+    """A free map with one wall across row ``row``: every row a map of its own."""
+    img = np.full(shape, 254, np.uint8)
+    img[row] = 0
+    ok, buf = cv2.imencode(".png", img)
+    assert ok
+    return base64.b64encode(buf.tobytes()).decode()
+
+
+async def test_a_robot_flooding_its_map_topic_delays_no_other_robots_map(
+    broker: Any, publisher: Any, record: Any
+) -> None:
+    """r1 sends many large maps at once, then r2 one: r2's map is decoded after at most the one of r1's in
+    hand, r1's overtaken maps are dropped and counted, and r1's newest map is the one on the bus. Before,
+    every map queued for the one decoding thread, in the order it came: r2 waited for all of r1's (and a
+    flood held every queued document in memory)."""
+    shape, flood = (2000, 2000), 60
+    config = CONFIG.format(url=broker.url).replace("max_pixels: 1000000", f"max_pixels: {shape[0] * shape[1]}")
+    docs = [{"id": "m1", "version": i, "resolution": 0.05, "cells": _striped_png(shape, i)} for i in range(flood)]
+    async with running_gateway(config) as gw, consumer_bus(gw) as bus:
+        maps = record(bus, "fleetmesh/robot/lab/*/map")
+        small = {"id": "m0", "version": 1, "resolution": 0.05, "cells": _striped_png((20, 30), 3)}
+        publisher.publish("lab/r0/map", small, retain=True)  # whenever the gateway subscribes
+        await wait_until(lambda: _grids(maps, "r0"), message="the gateway subscribed")
+        for doc in docs:
+            publisher.publish("lab/r1/map", doc)
+        publisher.publish("lab/r2/map", small)
+        stats = gw.stats.robots
+
+        def r2_published() -> list[int] | None:
+            """[r1's maps published so far], once r2's is."""
+            r2 = stats.get("lab/r2")
+            return [stats["lab/r1"].normalized] if r2 is not None and r2.normalized else None
+
+        [r1_before] = await wait_until(r2_published, timeout=60, message="r2's map published")
+        assert r1_before < flood // 2, f"r2's map waited for {r1_before} of r1's"
+        r1 = stats["lab/r1"]
+        await wait_until(
+            lambda: r1.received == flood and r1.normalized + r1.rejected["map_superseded"] == flood,
+            timeout=60,
+            message="every map of r1 published or counted as overtaken",
+        )
+        assert r1.rejected["map_superseded"] > 0 and set(r1.rejected) == {"map_superseded"}
+        await wait_until(lambda: len(_grids(maps, "r1")) == r1.normalized, message="r1's maps on the bus")
+        latest = _grids(maps, "r1")[-1]
+        walls = np.flatnonzero((_cells(latest) == 100).any(axis=1))
+        assert list(walls) == [shape[0] - 1 - (flood - 1)]  # the last map r1 sent (ROS rows run bottom up)

@@ -14,8 +14,11 @@
         origin.y: origin.y
         origin.theta: origin.theta
 
-Maps are decoded off the event loop, one at a time, in the order they came; a
-grid is published only when it differs from the robot's last one (a new
+Maps are decoded off the event loop, one at a time; each robot has at most one
+map decoding and one waiting, the newest it sent (a map is a whole snapshot: one
+that a newer one overtook before its turn is dropped, counted ``map_superseded``),
+so a robot that floods its map topic holds neither memory nor the other robots'
+maps. A grid is published only when it differs from the robot's last one (a new
 ``map_id`` replaces the old map on the bus). Bad maps are counted and logged
 (rate-limited) like any rejected payload.
 """
@@ -58,6 +61,10 @@ class MapRoute:
         self.publishers: dict[str, MapPublisher] = {}
         """Each robot's map stream, by robot id."""
         self._pool = ThreadPoolExecutor(1, thread_name_prefix=f"fleetmesh-{context.name}-maps")
+        self._decoding: set[MapPublisher] = set()
+        """Robots with a map on the decoding thread (or queued for it)."""
+        self._waiting: dict[MapPublisher, tuple[Any, Mapping[str, Any], str]] = {}
+        """Each such robot's newest map since: document, context, topic."""
 
     def _publisher(self, doc: Any, ctx: Mapping[str, Any]) -> MapPublisher:
         try:
@@ -93,14 +100,29 @@ class MapRoute:
         except PayloadError as exc:
             self.context.reject(exc.category, f"{msg.topic}: {exc}")
             return
+        if publisher not in self._decoding:
+            self._decode(publisher, doc, ctx)
+            return
+        older = self._waiting.get(publisher)
+        if older is not None:
+            publisher.handle.reject("map_superseded", f"{older[2]}: a newer map came before it was decoded")
+        self._waiting[publisher] = (doc, ctx, msg.topic)
+
+    def _decode(self, publisher: MapPublisher, doc: Any, ctx: Mapping[str, Any]) -> None:
+        self._decoding.add(publisher)
         future = asyncio.get_running_loop().run_in_executor(self._pool, publisher.prepare, doc, ctx)
         future.add_done_callback(functools.partial(self._done, publisher))
 
-    @staticmethod
-    def _done(publisher: MapPublisher, future: asyncio.Future[Decoded]) -> None:
-        if not future.cancelled():
-            publisher.accept(future.result())
+    def _done(self, publisher: MapPublisher, future: asyncio.Future[Decoded]) -> None:
+        self._decoding.discard(publisher)
+        if future.cancelled():
+            return
+        publisher.accept(future.result())
+        waiting = self._waiting.pop(publisher, None)
+        if waiting is not None:
+            self._decode(publisher, waiting[0], waiting[1])
 
     def close(self) -> None:
         """Stop the decoding thread (maps in flight are dropped)."""
+        self._waiting.clear()
         self._pool.shutdown(wait=False, cancel_futures=True)
