@@ -258,3 +258,24 @@ async def test_a_robot_flooding_its_map_topic_delays_no_other_robots_map(
         latest = _grids(maps, "r1")[-1]
         walls = np.flatnonzero((_cells(latest) == 100).any(axis=1))
         assert list(walls) == [shape[0] - 1 - (flood - 1)]  # the last map r1 sent (ROS rows run bottom up)
+
+
+async def test_maps_of_robots_past_max_robots_are_counted_once_as_such(
+    broker: Any, publisher: Any, record: Any
+) -> None:
+    """A map from one robot too many is the context's max_robots rejection, and only that (it was also
+    counted as an internal error of the connector: the refusal escaped the map route)."""
+    config = CONFIG.format(url=broker.url).replace("fleet: lab", "fleet: lab\n    max_robots: 1")
+    small = {"id": "m0", "version": 1, "resolution": 0.05, "cells": _striped_png((20, 30), 3)}
+    async with running_gateway(config) as gw, consumer_bus(gw) as bus:
+        maps = record(bus, "fleetmesh/robot/lab/*/map")
+        publisher.publish("lab/r0/map", small, retain=True)  # whenever the gateway subscribes
+        await wait_until(lambda: _grids(maps, "r0"), message="r0's map")
+        for i in range(1, 4):
+            publisher.publish(f"lab/r{i}/map", small)
+            publisher.publish(f"lab/r{i}/map", b"{not json")
+        connector = gw.stats.connectors["maps"]
+        await wait_until(lambda: connector.rejected["max_robots"] >= 6, message="six maps refused")
+        publisher.publish("lab/r0/map", {**small, "version": 2, "cells": _striped_png((20, 30), 4)})
+        await wait_until(lambda: len(_grids(maps, "r0")) == 2, message="r0 still served")
+        assert dict(connector.rejected) == {"max_robots": 6}

@@ -41,6 +41,7 @@ from fleetmesh.gateway.sdk import (
     GridDecoder,
     MappingError,
     MapPublisher,
+    RobotRefused,
     compile_mapping,
     keys,
 )
@@ -93,12 +94,16 @@ class MapRoute:
             except PayloadError:
                 self.context.reject(f"map_{exc.category}", f"{msg.topic}: {exc}")
                 return
+            except RobotRefused:  # one past max_robots: counted and logged there
+                return
             publisher.handle.reject(f"map_{exc.category}", f"{msg.topic}: {exc}")
             return
         try:
             publisher = self._publisher(doc, ctx)
         except PayloadError as exc:
             self.context.reject(exc.category, f"{msg.topic}: {exc}")
+            return
+        except RobotRefused:
             return
         if publisher not in self._decoding:
             self._decode(publisher, doc, ctx)
