@@ -5,6 +5,7 @@ from __future__ import annotations
 import asyncio
 import copy
 import math
+import time
 
 import requests
 import yaml
@@ -186,3 +187,34 @@ async def test_push_over_https_with_robot_certificates(example, monkeypatch, pki
         assert refused
         assert gw.stats.robots["mir/mir-1"].normalized >= 1
         assert gw.connectors[0].push_server.stats()["malformed"] >= 1
+
+
+async def test_a_large_batch_does_not_stop_the_other_pushes_meanwhile(example, monkeypatch):
+    """A batch of 8,000 states (under 1 MiB) of mir-1, and once it is being taken in, one push of mir-2 on another
+    connection: mir-2's is answered before the batch is through. Before, the batch held the event loop
+    from its first document to its last (every robot, poll and command waited)."""
+    monkeypatch.setenv("PUSH_TOKEN", TOKEN)
+    port = free_port()
+    text = push_yaml(example, port, robot_id={"path": "robot_name"}, accept_unknown=True)
+    doc = {"position": {"x": 1, "y": 2, "orientation": 0}, "battery_percentage": 50, "state_id": 4}
+    batch = [{**doc, "position": {**doc["position"], "x": i}, "robot_name": "mir-1"} for i in range(8_000)]
+    headers = {"Authorization": f"Bearer {TOKEN}"}
+    async with running_gateway(text) as gw:
+        await _listening(gw)
+        url = f"http://127.0.0.1:{port}/push"
+
+        def other_push_when_the_batch_began() -> tuple[int, int]:
+            """(status of mir-2's push, mir-1's states taken in by then), from a thread of its own."""
+            deadline = time.monotonic() + 30
+            while "mir/mir-1" not in gw.stats.robots or not gw.stats.robots["mir/mir-1"].received:
+                assert time.monotonic() < deadline, "the batch never began"
+                time.sleep(0.001)
+            r = requests.post(f"{url}/mir-2", json=doc, headers=headers, timeout=30)
+            return r.status_code, gw.stats.robots["mir/mir-1"].received
+
+        other = asyncio.create_task(asyncio.to_thread(other_push_when_the_batch_began))
+        big = await _call(requests.post, url, json=batch, headers=headers)
+        status, taken = await other
+        assert big.status_code == 204 and status == 204
+        assert taken < len(batch), "mir-2's push waited for the whole batch"
+        assert gw.stats.robots["mir/mir-1"].normalized == len(batch)

@@ -4,11 +4,13 @@
 inside the document (``push.robot_id``; the document may then also be a list
 of robots). Answers: 204 taken, 400 bad JSON or id, 401 bad credentials, 404
 unknown robot or path, 405 not POST/PUT, 413 too large, 422 does not fit the
-mapping (the reason in the body).
+mapping (the reason in the body). A list is taken in slices, the event loop free
+between them: one large batch does not stop the other robots meanwhile.
 """
 
 from __future__ import annotations
 
+import asyncio
 import base64
 import hmac
 from collections.abc import Callable
@@ -32,6 +34,9 @@ from fleetmesh.gateway.sdk import (
 )
 
 __all__ = ["PushReceiver", "expected_credentials", "push_server"]
+
+_SLICE = 64
+"""Documents of a batch ingested between two yields to the event loop."""
 
 
 def expected_credentials(auth: Auth) -> tuple[str, bytes]:
@@ -67,12 +72,8 @@ class PushReceiver:
 
     async def serve(self, req: Request) -> Response:
         """The answer to one pushed request (the :class:`HttpServer` handler)."""
-        return self.handle(req)
-
-    def handle(self, req: Request) -> Response:
-        """The answer to one pushed request."""
         try:
-            status, doc = self._handle(req)
+            status, doc = await self._handle(req)
         except PushError as exc:
             if not exc.counted:
                 self.context.counters.reject(f"push_{exc.status}")
@@ -88,7 +89,7 @@ class PushReceiver:
             return Response.error(500, "internal error")
         return Response.json(status, doc)
 
-    def _handle(self, req: Request) -> tuple[int, Any]:
+    async def _handle(self, req: Request) -> tuple[int, Any]:
         if self.credentials is not None:
             header, value = self.credentials
             if not hmac.compare_digest(req.header(header) or b"", value):
@@ -113,7 +114,9 @@ class PushReceiver:
             raise PushError(400, str(exc), counted=known) from None
         docs = doc if isinstance(doc, list) and self.robot_id is not None and path_id is None else [doc]
         problems = []
-        for item in docs:
+        for i, item in enumerate(docs):
+            if i and not i % _SLICE:
+                await asyncio.sleep(0)
             rid = self._robot_id(item, path_id)
             try:
                 handle = self.context.robot(rid)
