@@ -353,3 +353,28 @@ async def test_a_route_through_several_poses(
         await wait_until(lambda: robot.goal is not None)
         assert (await s.client.send("amr", "robot1", Cancel())).status is CommandStatus.SUCCEEDED
         assert (await long).status is CommandStatus.FAILED
+
+
+async def test_a_map_or_map_update_past_max_payload_is_rejected_before_decoding(
+    robots: Callable[..., Any], gateway_yaml: Callable[..., str]
+) -> None:
+    """max_payload bounds every sample, the map topics included (they were decoded whatever their size):
+    a 100x50 map (5,000 cells) and a patch as large, past a 4 KiB max_payload, are rejected too_large and
+    never reach the bus, while the robot's other topics go on."""
+    robot = robots("robot1", map_size=100)
+    yaml = gateway_yaml(robots_yaml("{id: robot1, namespace: /robot1}"), NAV2 + "    max_payload: 4096\n")
+    async with serving(yaml) as s:
+        counters = s.gw.stats.robot("nav2", "amr", "robot1")
+        await wait_until(lambda: counters.rejected.get("too_large"), message="the map rejected")
+        before = counters.rejected["too_large"]
+        await wait_until(
+            lambda: robot.publish_map_update(0, 0, 100, 50, 77) or counters.rejected["too_large"] > before,
+            timeout=60,
+            interval=0.2,
+            message="the large patch rejected",
+        )
+        normalized = counters.normalized
+        await wait_until(lambda: counters.normalized > normalized + 5, message="odometry still mapped")
+        assert not await s.bus.get(keys.map_("amr", "robot1"), timeout=1)
+        assert set(counters.rejected) == {"too_large"}
+        assert "max_payload 4096" in (counters.last_error or "")

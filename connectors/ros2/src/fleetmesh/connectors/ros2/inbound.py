@@ -21,7 +21,7 @@ from fleetmesh.connectors.ros2.types import TypeRegistry, yaw_of
 from fleetmesh.gateway.sdk import MappingError, RobotHandle, StateNormalizer, TelemetryNormalizer
 from fleetmesh.schemas import OccupancyGrid, Pose
 
-__all__ = ["MapRoute", "TopicRoute", "first_non_finite"]
+__all__ = ["MapRoute", "TopicRoute", "first_non_finite", "too_large"]
 
 GRID = "nav_msgs/msg/OccupancyGrid"
 GRID_UPDATE = "map_msgs/msg/OccupancyGridUpdate"
@@ -46,6 +46,14 @@ def first_non_finite(value: Any, path: str = "") -> str | None:
     return None
 
 
+def too_large(robot: RobotHandle, topic: str, sample: Sample, max_payload: int) -> bool:
+    """Whether ``sample`` is over ``max_payload`` bytes (then rejected as ``too_large``, before any decoding)."""
+    if len(sample.payload) <= max_payload:
+        return False
+    robot.reject("too_large", f"{topic}: {len(sample.payload)} bytes (max_payload {max_payload})")
+    return True
+
+
 class TopicRoute:
     """One configured topic of one robot, compiled."""
 
@@ -63,8 +71,7 @@ class TopicRoute:
     def handle(self, sample: Sample) -> None:
         """Map one sample and publish what it yields; problems are counted, never raised."""
         robot = self.robot
-        if len(sample.payload) > self.max_payload:
-            robot.reject("too_large", f"{self.topic}: {len(sample.payload)} bytes")
+        if too_large(robot, self.topic, sample, self.max_payload):
             return
         try:
             doc = self.decode(sample.payload)
@@ -112,10 +119,13 @@ class TopicRoute:
 class MapRoute:
     """The robot's occupancy grid and its patches, published as the robot's map."""
 
-    def __init__(self, cfg: MapConfig, robot: RobotHandle, types: TypeRegistry, seen: Callable[[], None]):
+    def __init__(
+        self, cfg: MapConfig, robot: RobotHandle, types: TypeRegistry, seen: Callable[[], None], *, max_payload: int
+    ):
         self.cfg = cfg
         self.robot = robot
         self.types = types
+        self.max_payload = max_payload
         self.map_id = cfg.map_id or f"{robot.fleet}-{robot.robot_id}"
         self.seen = seen
         self.grid: OccupancyGrid | None = None
@@ -124,6 +134,8 @@ class MapRoute:
 
     def handle_map(self, sample: Sample) -> None:
         """A whole nav_msgs/OccupancyGrid."""
+        if too_large(self.robot, self.cfg.topic, sample, self.max_payload):
+            return
         try:
             msg = self.types.decode_object(sample.payload, GRID)
             info = msg.info
@@ -162,6 +174,8 @@ class MapRoute:
 
     def handle_update(self, sample: Sample) -> None:
         """A map_msgs/OccupancyGridUpdate: a rectangle of cells written into the last grid."""
+        if too_large(self.robot, str(self.cfg.updates), sample, self.max_payload):
+            return
         try:
             if self.grid is None or self.cells is None:
                 raise ValueError("an update before any map")

@@ -66,7 +66,9 @@ class Ros2Robot:
             TopicRoute(t, self.handle, types, max_payload=max_payload, seen=self._seen) for t in self.topic_configs
         ]
         map_cfg = _map(cfg)
-        self.map = MapRoute(map_cfg, self.handle, types, self._seen) if map_cfg is not None else None
+        self.map = (
+            MapRoute(map_cfg, self.handle, types, self._seen, max_payload=max_payload) if map_cfg is not None else None
+        )
         self.commands = RobotCommands(cfg, self.handle, self.endpoints)
         self.graph = graph
 
