@@ -378,3 +378,43 @@ async def test_a_map_or_map_update_past_max_payload_is_rejected_before_decoding(
         assert not await s.bus.get(keys.map_("amr", "robot1"), timeout=1)
         assert set(counters.rejected) == {"too_large"}
         assert "max_payload 4096" in (counters.last_error or "")
+
+
+async def test_updates_of_a_large_map_are_folded_into_grids_encoded_off_the_loop(
+    robots: Callable[..., Any], gateway_yaml: Callable[..., str]
+) -> None:
+    """A 4000x2000 map, then 40 one-cell patches sent at once: every patch is in the map on the bus, which
+    the gateway published fewer times than it got patches (the ones that came while a grid was encoded
+    are folded into the next). Before, each patch re-encoded the whole map (zlib over 8 M cells) on the
+    event loop and published it: 40 grids, the loop held for each."""
+    robot = robots("robot1", map_size=4000)
+    yaml = gateway_yaml(robots_yaml("{id: robot1, namespace: /robot1}"), NAV2)
+    maps: list[OccupancyGrid] = []
+    async with serving(yaml) as s:
+        s.bus.subscribe_advanced(keys.map_("amr", "robot1"), lambda m: maps.append(m.model(OccupancyGrid)))
+        await wait_until(lambda: maps, message="the map")
+        counters = s.gw.stats.robot("nav2", "amr", "robot1")
+        # a first patch until it is through: the updates subscription may not route yet
+        await wait_until(
+            lambda: robot.publish_map_update(0, 1, 1, 1, 77) or maps[-1].cells()[4000] == 77,
+            timeout=60,
+            interval=0.5,
+            message="a first patch",
+        )
+        before, published = counters.normalized, len(maps)
+        patches = [(1 + 97 * i, 2 + 47 * i) for i in range(40)]
+        for x, y in patches:
+            robot.publish_map_update(x, y, 1, 1, 55)
+        await wait_until(
+            lambda: (
+                counters.normalized >= before + len(patches) and not s.gw.stats.robot("nav2", "amr", "robot1").rejected
+            ),
+            timeout=60,
+            message="every patch taken",
+        )
+        want = bytearray(robot.map_cells().tobytes())
+        want[4000] = 77
+        for x, y in patches:
+            want[y * 4000 + x] = 55
+        await wait_until(lambda: maps[-1].cells() == want, timeout=60, message="every patch in the map on the bus")
+        assert len(maps) - published < len(patches)

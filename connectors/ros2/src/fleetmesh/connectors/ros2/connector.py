@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import time
+from concurrent.futures import ThreadPoolExecutor
 
 from fleetmesh.connectors.ros2.config import Ros2Config
 from fleetmesh.connectors.ros2.graph import Graph
@@ -33,6 +34,7 @@ class Ros2Connector(Connector[Ros2Config]):
     async def run(self, context: ConnectorContext) -> None:
         cfg = self.config
         self.link = link = await RosLink(cfg.zenoh).open()
+        encoder = ThreadPoolExecutor(1, thread_name_prefix=f"fleetmesh-{self.name}-maps")
         try:
             settings = [cfg.settings(r) for r in cfg.robots]
             if any(s.transport == "rmw_zenoh" for s in settings):
@@ -43,7 +45,14 @@ class Ros2Connector(Connector[Ros2Config]):
             self.robots = {}
             for s in settings:
                 robot = Ros2Robot(
-                    s, context, link, self.types, domain_id=cfg.domain_id, max_payload=cfg.max_payload, graph=self.graph
+                    s,
+                    context,
+                    link,
+                    self.types,
+                    domain_id=cfg.domain_id,
+                    max_payload=cfg.max_payload,
+                    graph=self.graph,
+                    encoder=encoder,
                 )
                 self.robots[robot.handle] = robot
             if self.graph is not None:
@@ -55,6 +64,7 @@ class Ros2Connector(Connector[Ros2Config]):
         finally:
             self.link = None
             await link.close()
+            encoder.shutdown(wait=False, cancel_futures=True)
 
     async def _watch_stale(self) -> None:
         stale = [r.cfg.stale_after for r in self.robots.values() if r.cfg.presence == "messages" and r.cfg.stale_after]

@@ -8,8 +8,11 @@ mapping, or maps to NaN or infinity is rejected: counted under
 
 from __future__ import annotations
 
+import asyncio
+import functools
 import math
 from collections.abc import Callable
+from concurrent.futures import Executor
 from typing import Any
 
 import numpy as np
@@ -117,20 +120,39 @@ class TopicRoute:
 
 
 class MapRoute:
-    """The robot's occupancy grid and its patches, published as the robot's map."""
+    """The robot's occupancy grid and its patches, published as the robot's map.
+
+    Samples are checked and patched into the robot's cells on the loop (cheap); the grid is encoded
+    (zlib over every cell: 0.1 s for 16 M cells) on ``encoder``, one at a time per robot: what came
+    meanwhile is folded into the next grid, so frequent updates of a large map neither hold the event
+    loop nor queue up."""
 
     def __init__(
-        self, cfg: MapConfig, robot: RobotHandle, types: TypeRegistry, seen: Callable[[], None], *, max_payload: int
+        self,
+        cfg: MapConfig,
+        robot: RobotHandle,
+        types: TypeRegistry,
+        seen: Callable[[], None],
+        *,
+        max_payload: int,
+        encoder: Executor,
     ):
         self.cfg = cfg
         self.robot = robot
         self.types = types
         self.max_payload = max_payload
+        self.encoder = encoder
         self.map_id = cfg.map_id or f"{robot.fleet}-{robot.robot_id}"
         self.seen = seen
         self.grid: OccupancyGrid | None = None
+        """The grid published last."""
+        self.fields: dict[str, Any] | None = None
+        """The current map's fields but its cells (checked)."""
         self.cells: bytearray | None = None
+        """The current map's cells, with every update in."""
         self.maps = 0
+        self._encoding = False
+        self._changed = False
 
     def handle_map(self, sample: Sample) -> None:
         """A whole nav_msgs/OccupancyGrid."""
@@ -155,54 +177,77 @@ class MapRoute:
             if bad is not None:
                 raise ValueError(f"{bad} is not a finite number")
             cells = np.asarray(msg.data, dtype=np.int8).tobytes()
-            grid = OccupancyGrid.from_cells(
-                cells,
-                map_id=self.map_id,
-                robot_id=self.robot.robot_id,
-                fleet=self.robot.fleet,
-                resolution=res,
-                origin=Pose(**origin, frame_id=msg.header.frame_id or None),
-                width=width,
-                height=height,
-            )
+            if len(cells) != width * height:
+                raise ValueError(f"{len(cells)} cells for a {width}x{height} grid")
+            fields = {
+                "map_id": self.map_id,
+                "robot_id": self.robot.robot_id,
+                "fleet": self.robot.fleet,
+                "resolution": res,
+                "origin": Pose(**origin, frame_id=msg.header.frame_id or None),
+                "width": width,
+                "height": height,
+            }
+            OccupancyGrid(data="", **fields)  # every field checked now, the cells encoded later
         except (DecodeError, ValueError) as exc:
             self.robot.reject("map", f"{self.cfg.topic}: {exc}")
             return
         self.seen()
-        self.grid, self.cells = grid, bytearray(cells)
-        self._publish(grid)
+        self.fields, self.cells = fields, bytearray(cells)
+        self._accepted()
 
     def handle_update(self, sample: Sample) -> None:
-        """A map_msgs/OccupancyGridUpdate: a rectangle of cells written into the last grid."""
+        """A map_msgs/OccupancyGridUpdate: a rectangle of cells written into the current map."""
         if too_large(self.robot, str(self.cfg.updates), sample, self.max_payload):
             return
         try:
-            if self.grid is None or self.cells is None:
+            if self.fields is None or self.cells is None:
                 raise ValueError("an update before any map")
             msg = self.types.decode_object(sample.payload, GRID_UPDATE)
             x, y, w, h = int(msg.x), int(msg.y), int(msg.width), int(msg.height)
             data = np.asarray(msg.data, dtype=np.int8).tobytes()
             if len(data) != w * h:
                 raise ValueError(f"{len(data)} cells for a {w}x{h} update")
-            if x < 0 or y < 0 or x + w > self.grid.width or y + h > self.grid.height:
-                raise ValueError(f"update {w}x{h} at ({x}, {y}) outside the {self.grid.width}x{self.grid.height} map")
+            width, height = self.fields["width"], self.fields["height"]
+            if x < 0 or y < 0 or x + w > width or y + h > height:
+                raise ValueError(f"update {w}x{h} at ({x}, {y}) outside the {width}x{height} map")
         except (DecodeError, ValueError) as exc:
             self.robot.reject("map", f"{self.cfg.updates}: {exc}")
             return
         self.seen()
-        width = self.grid.width
         for row in range(h):
             start = (y + row) * width + x
             self.cells[start : start + w] = data[row * w : (row + 1) * w]
-        grid = OccupancyGrid.from_cells(
-            bytes(self.cells), **self.grid.model_dump(exclude={"data", "encoding", "timestamp", "schema_version"})
-        )
-        self.grid = grid
-        self._publish(grid)
+        self._accepted()
 
-    def _publish(self, grid: OccupancyGrid) -> None:
-        self.robot.counters.receive()
-        self.robot.set_online()
-        self.robot.publish_map(grid)
-        self.robot.counters.normalize()
-        self.maps += 1
+    def _accepted(self) -> None:
+        """A map or an update is in the cells: counted now, on the bus with the next grid encoded."""
+        robot = self.robot
+        robot.counters.receive()
+        robot.set_online()
+        robot.counters.normalize()
+        if self._encoding:
+            self._changed = True
+        else:
+            self._encode()
+
+    def _encode(self) -> None:
+        assert self.fields is not None and self.cells is not None
+        self._encoding, self._changed = True, False
+        encode = functools.partial(OccupancyGrid.from_cells, bytes(self.cells), **self.fields)
+        future = asyncio.get_running_loop().run_in_executor(self.encoder, encode)
+        future.add_done_callback(self._encoded)
+
+    def _encoded(self, future: asyncio.Future[OccupancyGrid]) -> None:
+        self._encoding = False
+        if future.cancelled():
+            return
+        exc = future.exception()
+        if exc is not None:  # the fields were checked: a surprise, this map's rejection
+            self.robot.reject("map", f"{self.cfg.topic}: {type(exc).__name__}: {exc}"[:300], counted=True)
+        else:
+            self.grid = future.result()
+            self.robot.publish_map(self.grid)
+            self.maps += 1
+        if self._changed:
+            self._encode()

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import time
+from concurrent.futures import Executor
 from typing import Any
 
 from fleetmesh.connectors.ros2.commands import RobotCommands
@@ -46,6 +47,7 @@ class Ros2Robot:
         domain_id: int,
         max_payload: int,
         graph: Graph | None,
+        encoder: Executor,
     ):
         self.cfg = cfg
         self.handle: RobotHandle = context.robot(cfg.id)
@@ -67,7 +69,9 @@ class Ros2Robot:
         ]
         map_cfg = _map(cfg)
         self.map = (
-            MapRoute(map_cfg, self.handle, types, self._seen, max_payload=max_payload) if map_cfg is not None else None
+            MapRoute(map_cfg, self.handle, types, self._seen, max_payload=max_payload, encoder=encoder)
+            if map_cfg is not None
+            else None
         )
         self.commands = RobotCommands(cfg, self.handle, self.endpoints)
         self.graph = graph
