@@ -8,6 +8,7 @@ from typing import Any
 
 import pytest
 
+from fleetmesh.connectors.tcp.connector import TcpConnector
 from fleetmesh.gateway import keys
 from fleetmesh.gateway.client import FleetClient
 from fleetmesh.gateway.testing import consumer_bus, free_port, running_gateway, wait_until
@@ -111,6 +112,51 @@ async def test_robot_identified_by_peer_address(
             await robot.close()
             with contextlib.suppress(asyncio.CancelledError):
                 await dial
+
+
+async def test_connections_that_never_say_who_they_are_cannot_crowd_out_a_robot(
+    arcl: Any, password: str, connector_block: Any, config_text: Any
+) -> None:
+    """80 connections that send nothing, past identify.max_pending (64 by default): the gateway closes the 16
+    that waited longest (counted under identify), keeps the 64 newest, and a robot that dials in next gets
+    its session. Before, every such connection stayed open for the whole identify.timeout (a file
+    descriptor each: a storm of them used the gateway's up, and no robot could dial in)."""
+    port = free_port()
+    block = server_block(connector_block, port, identify={"line": r"^Name: (?P<robot_id>[\w.-]+)$", "timeout": 120})
+    robot = arcl.ArclRobot(password=password, name="ld-9", speed=8000.0)
+    async with running_gateway(config_text(block)) as gw, consumer_bus(gw) as bus:
+        client = FleetClient(bus)
+        connector = gw.connectors[0]
+        assert isinstance(connector, TcpConnector)
+        await wait_until(lambda: connector.port, message="listening")
+        idle = []
+        for _ in range(80):
+            idle.append(await asyncio.open_connection("127.0.0.1", port))
+            await asyncio.sleep(0)  # taken in, in this order
+        closed = [asyncio.ensure_future(reader.read()) for reader, _ in idle]
+        try:
+            await wait_until(lambda: sum(c.done() for c in closed) >= 16, timeout=30, message="16 closed")
+            assert all(c.result() == b"" for c in closed if c.done())
+            await wait_until(
+                lambda: gw.stats.connectors["arcl"].rejected["identify"] == 16, message="16 counted under identify"
+            )
+            dial = asyncio.create_task(robot.dial("127.0.0.1", port, retry=0.1))
+            try:
+                await wait_until(
+                    lambda: _eq(presence_of(client, "ld-9"), PresenceStatus.ONLINE), timeout=30, message="ld-9 online"
+                )
+            finally:
+                dial.cancel()
+                await robot.close()
+                with contextlib.suppress(asyncio.CancelledError):
+                    await dial
+            assert sum(c.done() for c in closed) == 17  # the robot's connection took the place of one more
+            assert not any(c.done() for c in closed[17:])  # the newest still wait
+        finally:
+            for c in closed:
+                c.cancel()
+            for _, writer in idle:
+                writer.close()
 
 
 async def _eq(value: Any, wanted: Any) -> bool:

@@ -414,6 +414,13 @@ class IdentifyConfig(_Strict):
     peers: dict[str, str] = Field(default_factory=dict, description="Peer 'host' or 'host:port' -> robot id.")
     line: str | None = Field(None, description="Regex of a line the robot sends first, with a (?P<robot_id>...) group.")
     timeout: float = Field(10.0, gt=0, description="Seconds to wait for the handshake line.")
+    max_pending: int = Field(
+        64,
+        ge=1,
+        le=65536,
+        description="Connections waiting for their handshake line at once; past it the one waiting longest is "
+        "closed (connections that never say who they are cannot use up the gateway's file descriptors).",
+    )
 
     _line: re.Pattern[str] | None = PrivateAttr(None)
 

@@ -55,6 +55,8 @@ class TcpConnector(Connector[TcpConfig]):
         self._latest: dict[str, Session] = {}
         self._server: asyncio.Server | None = None
         self._handlers: set[asyncio.Task[None]] = set()
+        self._unidentified: dict[asyncio.Task[None], str] = {}
+        """Handlers waiting for a handshake line, oldest first, with their peer."""
 
     # ------------------------------------------------------------------ run
 
@@ -188,11 +190,15 @@ class TcpConnector(Connector[TcpConfig]):
         try:
             enable_tcp_keepalive(writer, self.config.session.keepalive)
             reader = make_reader(stream, self.config.framing, unidentified)
+            self._make_room(context)
+            self._unidentified[task] = where
             try:
                 robot_id = await self._identify(reader, str(peer[0]), int(peer[1]))
             except IdentifyError as exc:
                 context.reject("identify", f"{where}: dropped: {exc}")
                 return
+            finally:
+                self._unidentified.pop(task, None)
             try:
                 robot = context.robot(robot_id)
             except RobotRefused:  # one past max_robots: counted and logged there
@@ -211,6 +217,16 @@ class TcpConnector(Connector[TcpConfig]):
             writer.close()
             with contextlib.suppress(Exception):
                 await writer.wait_closed()
+
+    def _make_room(self, context: ConnectorContext) -> None:
+        """At ``identify.max_pending`` connections waiting for their handshake: close the one waiting longest."""
+        limit = self.config.identify.max_pending
+        if len(self._unidentified) < limit:
+            return
+        oldest, where = next(iter(self._unidentified.items()))
+        del self._unidentified[oldest]
+        oldest.cancel()
+        context.reject("identify", f"{where}: dropped: {limit} connections were waiting to say who they are")
 
     async def _identify(self, reader: object, host: str, port: int) -> str:
         ident = self.config.identify
