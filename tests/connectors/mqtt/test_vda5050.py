@@ -330,3 +330,38 @@ async def test_the_horizon_is_released_after_an_accepted_reply(broker: Any, publ
         )
     orders = [json.loads(m.payload) for m in publisher.messages("uagv/v2/acme/agv-1/order")]
     assert [o["orderUpdateId"] for o in orders] == [0, 1, 2, 3]  # one more node released per update
+
+
+async def test_another_manufacturers_agv_with_the_same_serial_number_cannot_take_its_place(
+    broker: Any, publisher: Any
+) -> None:
+    """Without vda5050.manufacturer the manufacturer is learned from the topic. The first one seen for a
+    serial number keeps it: messages of that serial number under another manufacturer are refused
+    (counted under manufacturer), so they neither change the AGV's state nor redirect its commands. Before,
+    the last message's manufacturer won: a state or connection message published as evil/t1 moved t1 on
+    the bus and sent its next commands to uagv/v2/evil/t1."""
+    text = config(broker.url).replace("          manufacturer: acme\n", "").replace("timeout: 15", "timeout: 1")
+    publisher.subscribe("uagv/v2/+/t1/instantActions")
+    async with running_gateway(text) as gw, consumer_bus(gw) as bus:
+        client = FleetClient(bus)
+        await wait_until(
+            lambda: publisher.publish(STATE, vda_state()) or gw.contexts["vda"].robots.get(("agv", "t1")),
+            timeout=60,
+            interval=0.2,
+            message="t1 seen",
+        )
+        handle = gw.contexts["vda"].robots[("agv", "t1")]
+        await wait_until(lambda: handle.last_state is not None, message="t1's state")
+        spoofed = vda_state(manufacturer="evil", agvPosition={"x": 99.0, "y": 0.0, "theta": 0.0, "mapId": "hall-3"})
+        publisher.publish("uagv/v2/evil/t1/state", spoofed)
+        publisher.publish("uagv/v2/evil/t1/connection", {"connectionState": "ONLINE", "manufacturer": "evil"})
+        connector = gw.stats.connectors["vda"]
+        await wait_until(lambda: connector.rejected["manufacturer"] >= 2, message="both refused")
+        state = handle.last_state
+        assert state is not None and state.pose is not None and state.pose.x == 1.5
+        r = await client.send("agv", "t1", Pause())
+        assert r.status is CommandStatus.TIMEOUT  # nobody answers here; where it went is the point
+        await wait_until(lambda: publisher.messages("uagv/v2/acme/t1/instantActions"), message="the pause sent")
+        assert not publisher.messages("uagv/v2/evil/t1/instantActions")
+        sent = json.loads(publisher.messages("uagv/v2/acme/t1/instantActions")[-1].payload)
+        assert sent["manufacturer"] == "acme" and sent["actions"][0]["actionType"] == "startPause"

@@ -14,7 +14,7 @@ from fleetmesh.connectors.mqtt.client import ClientSettings, Incoming, MQTTClien
 from fleetmesh.connectors.mqtt.commands import CommandSet
 from fleetmesh.connectors.mqtt.config import MQTTConfig, SubscriptionConfig
 from fleetmesh.connectors.mqtt.maps import MapRoute
-from fleetmesh.connectors.mqtt.routes import After, Derive, Route
+from fleetmesh.connectors.mqtt.routes import Admit, After, Derive, Route
 from fleetmesh.connectors.mqtt.vda5050 import VDA5050Profile, derive, derive_factsheet
 from fleetmesh.gateway.sdk import Connector, ConnectorContext, RobotHandle, reply
 from fleetmesh.schemas import Command, CommandReply, CommandStatus
@@ -75,22 +75,22 @@ class MQTTConnector(Connector[MQTTConfig]):
         self.routes = []
         self._topics = {}
         self.last_seen = {}
-        subs: list[tuple[SubscriptionConfig, Derive | None, After | None]] = [
-            (s, None, None) for s in cfg.subscriptions
+        subs: list[tuple[SubscriptionConfig, Derive | None, After | None, Admit | None]] = [
+            (s, None, None, None) for s in cfg.subscriptions
         ]
         if self.profile is not None:
             p = self.profile
-            hooks: dict[str, tuple[Derive | None, After]] = {
+            hooks: dict[str, tuple[Derive | None, After | None]] = {
                 "state": (derive, p.on_state),
                 "connection": (None, p.on_connection),
                 "factsheet": (derive_factsheet, p.on_factsheet),
-                "visualization": (None, p.seen),
+                "visualization": (None, None),
             }
-            subs.extend((s, *hooks[kind]) for s, kind in p.subscriptions())
+            subs.extend((s, *hooks[kind], p.admit) for s, kind in p.subscriptions())
         client = MQTTClient(self._settings(), self._on_messages, self._on_connection, context.log)
         if self.profile is not None:
             self.profile.client = client
-        for sub, hook, after in subs:
+        for sub, hook, after, admit in subs:
             route = Route(
                 sub,
                 context,
@@ -98,6 +98,7 @@ class MQTTConnector(Connector[MQTTConfig]):
                 last_seen=self.last_seen if cfg.stale_after else None,
                 derive=hook,
                 after=after,
+                admit=admit,
             )
             self.routes.append((route.filter, route.handle))
             client.subscribe(route.filter, route.qos)

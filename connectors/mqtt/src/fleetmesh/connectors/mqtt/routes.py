@@ -29,12 +29,14 @@ from fleetmesh.gateway.sdk import (
     keys,
 )
 
-__all__ = ["Route"]
+__all__ = ["Admit", "After", "Derive", "Route"]
 
 Derive = Callable[[Any], Mapping[str, Any]]
 """Extra context variables computed from a decoded document (a profile's hook)."""
 After = Callable[[RobotHandle, Any, Mapping[str, Any]], None]
 """Called with (robot, document, context) after a message was mapped (a profile's hook)."""
+Admit = Callable[[RobotHandle, Mapping[str, Any]], tuple[str, str] | None]
+"""Called with (robot, context) before a message is mapped: (category, why) refuses it (a profile's hook)."""
 
 _TOPIC_LEVEL = re.compile(r"\$topic\[(-?\d+)\]")
 
@@ -54,6 +56,7 @@ class Route:
         last_seen: dict[RobotHandle, float] | None = None,
         derive: Derive | None = None,
         after: After | None = None,
+        admit: Admit | None = None,
     ):
         self.filter = cfg.topic
         self.qos = cfg.qos
@@ -70,6 +73,7 @@ class Route:
         self.replace = cfg.replace
         self.derive = derive
         self.after = after
+        self.admit = admit
         self.last_seen = last_seen
         self._robots: dict[str, RobotHandle] = {}
 
@@ -118,6 +122,9 @@ class Route:
             self.context.reject(exc.category, f"{msg.topic}: {exc}")
             return
         except RobotRefused:  # one past max_robots: counted and logged there
+            return
+        if self.admit is not None and (refusal := self.admit(robot, ctx)) is not None:
+            self.context.reject(refusal[0], f"{msg.topic}: {refusal[1]}")  # not the robot's own message
             return
         if self.last_seen is not None:
             self.last_seen[robot] = time.monotonic()

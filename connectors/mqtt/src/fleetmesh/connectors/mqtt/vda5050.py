@@ -435,15 +435,20 @@ class VDA5050Profile:
 
     # ------------------------------------------------------------------ hooks
 
-    def seen(self, robot: RobotHandle, doc: Any, ctx: Mapping[str, Any]) -> None:
-        """After any message: remember the AGV's manufacturer."""
+    def admit(self, robot: RobotHandle, ctx: Mapping[str, Any]) -> tuple[str, str] | None:
+        """Before any message: without ``vda5050.manufacturer``, the first manufacturer (topic level 2) seen
+        for a serial number is the AGV's; a message of that serial number under another is refused, so it
+        can neither change the AGV's state nor redirect its commands."""
         levels = ctx.get("topic")
-        if isinstance(levels, list) and len(levels) > 2:
-            self._manufacturers[robot.robot_id] = levels[2]
+        if self.cfg.manufacturer is not None or not isinstance(levels, list) or len(levels) < 3:
+            return None
+        known = self._manufacturers.setdefault(robot.robot_id, levels[2])
+        if levels[2] == known:
+            return None
+        return "manufacturer", f"{robot.robot_id} is {known}'s AGV, not {levels[2][:100]}'s"
 
     def on_connection(self, robot: RobotHandle, doc: Any, ctx: Mapping[str, Any]) -> None:
         """After a connection message: ask an AGV that came online for its factsheet, once."""
-        self.seen(robot, doc, ctx)
         serial = robot.robot_id
         online = isinstance(doc, dict) and doc.get("connectionState") == "ONLINE"
         if not online:
@@ -459,7 +464,6 @@ class VDA5050Profile:
 
     def on_factsheet(self, robot: RobotHandle, doc: Any, ctx: Mapping[str, Any]) -> None:
         """After a factsheet: what the AGV can do decides which of our actions it is sent."""
-        self.seen(robot, doc, ctx)
         if not isinstance(doc, dict):
             return
         self.factsheets[robot.robot_id] = agv_actions(doc)
@@ -473,7 +477,6 @@ class VDA5050Profile:
 
     def on_state(self, robot: RobotHandle, doc: Any, ctx: Mapping[str, Any]) -> None:
         """After a state message: release more of an order, settle the commands it decides."""
-        self.seen(robot, doc, ctx)
         if not isinstance(doc, dict):
             return
         self._release(robot, doc)
