@@ -3,6 +3,8 @@
 
 from __future__ import annotations
 
+import subprocess
+import sys
 from collections.abc import Callable
 from typing import Any
 
@@ -10,8 +12,10 @@ import pytest
 
 from fleetmesh.gateway import keys
 from fleetmesh.gateway.client import FleetClient
-from fleetmesh.gateway.testing import consumer_bus, running_gateway, wait_until
+from fleetmesh.gateway.testing import consumer_bus, free_port, running_gateway, wait_until
 from fleetmesh.schemas import CommandStatus, MoveTo, OperationalState, Pose, Presence
+
+from .conftest import ROBOT_SCRIPT
 
 pytestmark = pytest.mark.timeout(120)
 
@@ -136,3 +140,64 @@ connectors:
     finally:
         robot.close()
         router.close()
+
+
+FLOOD = """
+import sys, time
+sys.path.insert(0, sys.argv[1])
+import ros2_robot as R
+robot = R.Robot("robot2", connect=[sys.argv[2]], rate=1.0)
+pub, gid = robot.publishers["odom"]
+payload = robot.types.encode(robot.odometry(), "nav_msgs/msg/Odometry")
+print("ready", flush=True)
+end, n = time.monotonic() + float(sys.argv[3]), 0
+while time.monotonic() < end:
+    for _ in range(1000):
+        n += 1
+        pub.put(payload, attachment=R.attachment(n, gid))
+print("sent", n, flush=True)
+robot.close()
+"""
+
+
+async def test_a_flooding_robot_neither_stops_the_others_nor_queues_without_end(
+    robots: Callable[..., Any], router: str
+) -> None:
+    """robot2 puts odometry as fast as a process can, straight to the connector's session, for 15 s: robot1's
+    states go on meanwhile, and what the gateway cannot take is dropped and counted (overflow). Before,
+    one drain handed over every sample queued for a subscription, new ones included, without a break:
+    the event loop stayed in it until the flood and its backlog (hundreds of thousands) were through."""
+    robots("robot1")
+    port = free_port()
+    yaml = f"""
+gateway: {{id: gw-ros2}}
+connectors:
+  - type: ros2
+    name: nav2
+    fleet: amr
+    zenoh: {{mode: peer, connect: [{router}], listen: [tcp/127.0.0.1:{port}]}}
+    robots:
+      - {{id: robot1, namespace: /robot1, profile: nav2}}
+      - {{id: robot2, namespace: /robot2, profile: nav2}}
+"""
+    async with running_gateway(yaml) as gw:
+        r1, r2 = (gw.stats.robot("nav2", "amr", r) for r in ("robot1", "robot2"))
+        await wait_until(lambda: r1.normalized, timeout=60, message="robot1's first state")
+        flood = subprocess.Popen(
+            [sys.executable, "-c", FLOOD, str(ROBOT_SCRIPT.parent), f"tcp/127.0.0.1:{port}", "15"],
+            stdout=subprocess.PIPE,
+            text=True,
+        )
+        try:
+            assert flood.stdout is not None and flood.stdout.readline().startswith("ready")
+            await wait_until(lambda: r2.received > 1000, timeout=60, message="the flood arriving")
+            before = r1.received
+            await wait_until(
+                lambda: r1.received >= before + 10 and flood.poll() is None,
+                timeout=60,
+                message="robot1's states handled while robot2 floods",
+            )
+            await wait_until(lambda: r2.rejected["overflow"] > 0, timeout=60, message="robot2's surplus counted")
+        finally:
+            flood.kill()
+            flood.wait(10)

@@ -213,12 +213,13 @@ class RobotHandle:
 
     # ------------------------------------------------------------------ data
 
-    def reject(self, category: str, detail: str, *, counted: bool = False) -> None:
-        """Count (as received and rejected) and log (rate-limited) a payload that could not be used;
-        ``counted``: the payload was already counted as received (a part of it failed)."""
+    def reject(self, category: str, detail: str, *, counted: bool = False, n: int = 1) -> None:
+        """Count (as received and rejected) and log (rate-limited) a payload that could not be used (``n``
+        of them, said in one line); ``counted``: the payload was already counted as received (a part of
+        it failed)."""
         if not counted:
-            self.counters.receive()
-        self.counters.reject(category)
+            self.counters.receive(n)
+        self.counters.reject(category, n)
         self.counters.error(f"{category}: {detail}")
         self.context.ratelog.warning(
             f"{self.prefix}:{category}",

@@ -69,11 +69,11 @@ class Counters:
         if self.parent:
             self.parent.unchange(n)
 
-    def reject(self, reason: str) -> None:
-        """A message was refused; ``reason`` is a short category (``bad_json``, ``mapping``, ...)."""
-        self.rejected[reason] += 1
+    def reject(self, reason: str, n: int = 1) -> None:
+        """``n`` messages were refused; ``reason`` is a short category (``bad_json``, ``mapping``, ...)."""
+        self.rejected[reason] += n
         if self.parent:
-            self.parent.reject(reason)
+            self.parent.reject(reason, n)
 
     def fail(self, category: str) -> None:
         """An attempt to reach a robot failed (``connection``, ``timeout``, ``broker``, ``stale``, ...)."""

@@ -47,6 +47,12 @@ class Reply:
 
 SampleHandler = Callable[[Sample], None]
 
+_BATCH = 256
+"""Samples of one subscription handed over per turn of the event loop: between two batches everything
+else on the loop runs (a flooding publisher once held the loop until its whole backlog was handled)."""
+_QUEUE = 10_000
+"""Samples of one subscription waiting for the loop, at most; past it new ones are dropped and counted."""
+
 
 def _sample(s: zenoh.Sample) -> Sample:
     att = s.attachment
@@ -88,25 +94,48 @@ class RosLink:
             raise ServiceError("the Zenoh session towards the robots is not open")
         return self.session
 
-    def _to_loop(self, handler: Callable[[Any], None], convert: Callable[[Any], Any]) -> Callable[[Any], None]:
+    def _to_loop(
+        self,
+        handler: Callable[[Any], None],
+        convert: Callable[[Any], Any],
+        on_overflow: Callable[[int], None] | None = None,
+    ) -> Callable[[Any], None]:
         """A Zenoh callback handing ``convert(obj)`` to ``handler`` on the loop.
 
-        Samples queue up and one scheduled drain hands over all that arrived meanwhile: at 1,000
-        samples a second the loop wakes for batches, not for each sample."""
+        Samples queue up and a scheduled drain hands over what arrived meanwhile, at most ``_BATCH`` per
+        turn of the loop: at 1,000 samples a second the loop wakes for batches, not for each sample, and
+        a flood leaves the loop to the rest between batches. At most ``_QUEUE`` wait: a sample past that
+        is dropped, and ``on_overflow(n)`` told on the loop how many were."""
         loop = self._loop
         assert loop is not None
         pending: deque[Any] = deque()
         scheduled = [False]
+        dropped = [0]
 
         def drain() -> None:
-            scheduled[0] = False  # before draining: what arrives from now on schedules another drain
-            while pending:
+            for _ in range(_BATCH):
+                if not pending:
+                    break
                 try:
                     handler(pending.popleft())
                 except Exception:  # one bad handler call must not drop the rest of the batch
                     log.exception("handler of a Zenoh sample failed")
+            if dropped[0] and on_overflow is not None:
+                n = dropped[0]
+                dropped[0] -= n
+                on_overflow(n)
+            if pending:
+                loop.call_soon(drain)
+                return
+            scheduled[0] = False
+            if pending and not scheduled[0]:  # one came in between: the callback saw a drain scheduled
+                scheduled[0] = True
+                loop.call_soon(drain)
 
         def callback(obj: Any) -> None:
+            if len(pending) >= _QUEUE:
+                dropped[0] += 1
+                return
             pending.append(convert(obj))
             if not scheduled[0]:
                 scheduled[0] = True
@@ -119,23 +148,32 @@ class RosLink:
 
     # ------------------------------------------------------------------ topics
 
-    def subscribe(self, keyexpr: str, handler: SampleHandler, *, transient_local: bool = False) -> Any:
-        """Call ``handler(Sample)`` on the loop for every sample on ``keyexpr``.
+    def subscribe(
+        self,
+        keyexpr: str,
+        handler: SampleHandler,
+        *,
+        transient_local: bool = False,
+        on_overflow: Callable[[int], None] | None = None,
+    ) -> Any:
+        """Call ``handler(Sample)`` on the loop for every sample on ``keyexpr`` (``on_overflow(n)``: ``n``
+        samples were dropped, more than the loop could take).
 
         ``transient_local``: an advanced subscriber that also queries the publishers' caches, now and
         when a publisher appears (how rmw_zenoh and the bridge serve late joiners)."""
         sub: Any
+        callback = self._to_loop(handler, _sample, on_overflow)
         if transient_local:
             sub = zenoh.ext.declare_advanced_subscriber(
                 self._session,
                 keyexpr,
-                self._to_loop(handler, _sample),
+                callback,
                 history=zenoh.ext.HistoryConfig(detect_late_publishers=True),
                 recovery=zenoh.ext.RecoveryConfig(periodic_queries=timedelta(seconds=1)),  # type: ignore[call-arg, arg-type]
                 subscriber_detection=True,
             )
         else:
-            sub = self._session.declare_subscriber(keyexpr, self._to_loop(handler, _sample))
+            sub = self._session.declare_subscriber(keyexpr, callback)
         self._declared.append(sub)
         return sub
 

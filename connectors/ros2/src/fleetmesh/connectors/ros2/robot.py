@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from concurrent.futures import Executor
 from typing import Any
 
@@ -84,18 +85,35 @@ class Ros2Robot:
         ep = self.endpoints
         for route, cfg in zip(self.topics, self.topic_configs, strict=True):
             ep.link.subscribe(
-                ep.key(cfg.topic, cfg.type, subscribe=True), route.handle, transient_local=cfg.transient_local
+                ep.key(cfg.topic, cfg.type, subscribe=True),
+                route.handle,
+                transient_local=cfg.transient_local,
+                on_overflow=self._overflow(cfg.topic),
             )
         if self.map is not None:
+            topic = self.map.cfg.topic
             ep.link.subscribe(
-                ep.key(self.map.cfg.topic, GRID, subscribe=True), self.map.handle_map, transient_local=True
+                ep.key(topic, GRID, subscribe=True),
+                self.map.handle_map,
+                transient_local=True,
+                on_overflow=self._overflow(topic),
             )
-            if self.map.cfg.updates:
-                ep.link.subscribe(ep.key(self.map.cfg.updates, GRID_UPDATE, subscribe=True), self.map.handle_update)
+            if updates := self.map.cfg.updates:
+                ep.link.subscribe(
+                    ep.key(updates, GRID_UPDATE, subscribe=True),
+                    self.map.handle_update,
+                    on_overflow=self._overflow(updates),
+                )
         self.commands.start()
         if self.cfg.presence == "liveliness" and self.graph is not None:
             self.graph.listen(self.cfg.namespace, self._on_nodes)
             self._on_nodes("", False, self.graph.node_names(self.cfg.namespace), initial=True)
+
+    def _overflow(self, topic: str) -> Callable[[int], None]:
+        def dropped(n: int) -> None:
+            self.handle.reject("overflow", f"{topic}: {n} samples dropped, more than the gateway could take", n=n)
+
+        return dropped
 
     def _on_nodes(self, node: str, appeared: bool, nodes: frozenset[str], *, initial: bool = False) -> None:
         wanted = set(self.cfg.presence_nodes) if self.cfg.presence_nodes else None
