@@ -4,6 +4,8 @@ counted under its own category; the healthy robots publish every state and the c
 from __future__ import annotations
 
 import contextlib
+import json
+import logging
 import socket
 import ssl
 import threading
@@ -30,6 +32,8 @@ class Misbehaving(BaseHTTPRequestHandler):
             self._answer(200, b"Oops <html>not json</html>", "text/html")
         elif kind == "500":
             self._answer(500, b'{"error_human": "Oops, internal"}')
+        elif kind == "loud":  # its own words, a megabyte of them
+            self._answer(500, json.dumps({"error_human": "Motor fault " + "x" * 1_000_000}).encode())
         elif kind == "auth":
             self._answer(401, b'{"error_human": "Unauthorized"}')
         elif kind == "latin1":
@@ -214,3 +218,25 @@ async def test_robots_that_trickle_their_answers_hold_no_thread(sim_factory, gw_
             c = stats[f"mir/ok-{n}"]
             assert not c.failures and c.last_error is None, c.as_dict()
         await wait_until(lambda: all(t.open <= 1 for t in tricklers), message="no exchange given up stays open")
+
+
+async def test_a_robots_own_words_are_cut_short_in_errors_and_the_log(gw_yaml, caplog):
+    """A robot answering 500 with a megabyte of error text: the failure names its words, cut short, in the
+    log, its last error and its presence. Before, the whole megabyte went into every failure line (one per
+    status code and log interval) and every command reply."""
+    caplog.set_level(logging.WARNING, "fleetmesh.connector")
+    server = _serve(ThreadingHTTPServer(("127.0.0.1", 0), Misbehaving))
+    try:
+        port = server.server_port
+        text = gw_yaml(port, robots=[{"id": "loud", "base_url": f"http://127.0.0.1:{port}/loud"}])
+        async with running_gateway(text) as gw, consumer_bus(gw) as bus:
+            counters = await wait_until(lambda: gw.stats.robots.get("mir/loud"), message="the robot polled")
+            await wait_until(lambda: counters.failures["http_500"] >= 2, message="two failed polls")
+            presence = (await FleetClient(bus).presence())["fleetmesh/robot/mir/loud/presence"]
+        lines = [r.getMessage() for r in caplog.records if "loud" in r.getMessage()]
+        assert lines and all("HTTP 500" in line and "Motor fault xxx" in line for line in lines)
+        assert max(len(line) for line in lines) < 1000
+        assert "Motor fault xxx" in (counters.last_error or "") and "Motor fault xxx" in presence.reason
+    finally:
+        server.shutdown()
+        server.server_close()

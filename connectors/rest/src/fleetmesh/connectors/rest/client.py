@@ -46,13 +46,15 @@ from fleetmesh.connectors.rest.errors import (
 )
 from fleetmesh.gateway.sdk import FieldSpec, MappingError, compile_mapping
 
-__all__ = ["Exchange", "HttpReply", "RobotClient", "decode_json", "describe_body", "redact"]
+__all__ = ["MAX_WORDS", "Exchange", "HttpReply", "RobotClient", "clip", "decode_json", "describe_body", "redact"]
 
 T = TypeVar("T")
 
 USER_AGENT = "fleetmesh-connector-rest/0.1"
 MAX_RESPONSE = 8 << 20
 """Default largest answer body read from a robot, bytes."""
+MAX_WORDS = 300
+"""Most characters of a robot's own words taken into an error, a log line or a command reply."""
 _ERROR_KEYS = ("error_human", "message", "error_message", "error", "detail", "description", "reason")
 
 
@@ -110,7 +112,8 @@ def _snippet(body: bytes, limit: int = 120) -> str:
 
 
 def describe_body(reply: HttpReply, spec: FieldSpec | None = None) -> str:
-    """The robot's own words in an answer: ``spec``'s field, a usual error key, or the text itself."""
+    """The robot's own words in an answer: ``spec``'s field, a usual error key, or the text itself; at
+    most :data:`MAX_WORDS` characters (they go into logs, errors and command replies)."""
     try:
         doc = decode_json(reply.body)
     except BadResponse:
@@ -121,14 +124,19 @@ def describe_body(reply: HttpReply, spec: FieldSpec | None = None) -> str:
         except MappingError:
             value = None
         if value not in (None, ""):
-            return str(value)
+            return clip(str(value))
     if isinstance(doc, dict):
         for key in _ERROR_KEYS:
             if doc.get(key) not in (None, ""):
-                return str(doc[key])
+                return clip(str(doc[key]))
     if isinstance(doc, str):
-        return doc
+        return clip(doc)
     return _snippet(reply.body) if reply.body.strip() else ""
+
+
+def clip(text: str) -> str:
+    """``text`` cut to :data:`MAX_WORDS` characters, with "..." when it was longer."""
+    return text if len(text) <= MAX_WORDS else text[:MAX_WORDS] + "..."
 
 
 class Exchange:

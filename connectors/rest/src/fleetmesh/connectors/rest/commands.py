@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 from typing import Any
 
-from fleetmesh.connectors.rest.client import HttpReply, describe_body
+from fleetmesh.connectors.rest.client import HttpReply, clip, describe_body
 from fleetmesh.connectors.rest.config import CommandConfig
 from fleetmesh.connectors.rest.errors import RequestError, RequestTimeout, RobotUnreachable
 from fleetmesh.connectors.rest.link import RobotLink
@@ -77,5 +77,5 @@ class CommandRunner:
                 except MappingError:
                     value = None
                 if value not in (None, ""):
-                    return str(value)
+                    return clip(str(value))
         return f"{spec.method} {answer.url}: HTTP {answer.status}"
