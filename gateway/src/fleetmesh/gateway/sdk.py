@@ -74,6 +74,7 @@ Maps (the grid codec)
     MapError              a map document that cannot become a grid (``category``: its counter key)
     ImageOptions          how image pixels become cells (a ROS map YAML's mode, negate, thresholds)
     image_cells           an image's pixels -> int8 cells, as nav2's map_server reads them
+    NewestPerKey          slow work (a map's decoding) off the loop, per key one running and only the newest waiting
 
 Motion limits
     MotionLimits          what a command may ask of a robot model (speeds, duration, area)
@@ -159,6 +160,7 @@ if TYPE_CHECKING:
     from fleetmesh.gateway.errors import ConnectorError
     from fleetmesh.gateway.infra.bus import Bus, Message, encoding_for, zenoh_config
     from fleetmesh.gateway.infra.http import HttpError, HttpLimits, HttpServer, Request, Response
+    from fleetmesh.gateway.infra.newest import NewestPerKey
     from fleetmesh.gateway.infra.routing import Selector
     from fleetmesh.gateway.infra.site import apply as apply_transform
     from fleetmesh.gateway.infra.site import compose as compose_transforms
@@ -232,6 +234,7 @@ __all__ = [  # grouped in the module docstring
     "MappingSpec",
     "Message",
     "MotionLimits",
+    "NewestPerKey",
     "PlatformConfig",
     "PollTarget",
     "Poller",

@@ -3,19 +3,18 @@
 A map of 100 M cells (the schema's limit) takes over a second to decode, and a bus
 service's subscriber callbacks run on the gateway's event loop: decoded there, one
 robot's maps stalled every command and every reading the gateway carries.
-:class:`MapInbox` decodes in a worker thread instead, and keeps per key only the
-newest message not yet decoded, so a robot that publishes faster than its maps
-decode has the maps in between skipped, never queued.
+:class:`MapInbox` decodes in a worker thread instead, the newest map of each key
+first (:class:`~fleetmesh.gateway.sdk.NewestPerKey`): a robot that publishes faster
+than its maps decode has the maps in between skipped, never queued.
 """
 
 from __future__ import annotations
 
-import asyncio
 import hashlib
 from collections.abc import Callable
-from typing import Generic, TypeVar
+from typing import Generic, TypeVar, cast
 
-from fleetmesh.gateway.sdk import Message
+from fleetmesh.gateway.sdk import Message, NewestPerKey
 
 __all__ = ["MapInbox"]
 
@@ -45,12 +44,15 @@ class MapInbox(Generic[T]):
     ) -> None:
         self._decode = decode
         self._accept = accept
-        self._refuse = refuse
         self._gone = gone
-        self._superseded = superseded
         self._offered: dict[str, str] = {}
-        self._latest: dict[str, Message] = {}
-        self._tasks: dict[str, asyncio.Task[None]] = {}
+        # deletes go through the same queue as maps, so each key's samples keep their order
+        self._work: NewestPerKey[str, Message, T | None] = NewestPerKey(
+            self._decoded,
+            self._decoded_done,
+            failed=lambda key, _msg, exc: refuse(key, exc),
+            superseded=(lambda key, _msg: superseded(key)) if superseded is not None else None,
+        )
 
     def offer(self, msg: Message) -> None:
         """Take one sample (on the loop): it replaces any of its key still waiting to be decoded."""
@@ -63,35 +65,23 @@ class MapInbox(Generic[T]):
             if self._offered.get(msg.key) == digest:
                 return
             self._offered[msg.key] = digest
-        if self._latest.get(msg.key) is not None and self._superseded is not None:
-            self._superseded(msg.key)
-        self._latest[msg.key] = msg
-        if msg.key not in self._tasks:
-            self._tasks[msg.key] = asyncio.get_running_loop().create_task(self._drain(msg.key))
+        self._work.submit(msg.key, msg)
 
     @property
     def pending(self) -> int:
         """Keys with a sample being decoded or waiting to be."""
-        return len(self._tasks)
+        return self._work.pending
 
-    async def _drain(self, key: str) -> None:
-        try:
-            while (msg := self._latest.pop(key, None)) is not None:
-                if msg.deleted:
-                    assert self._gone is not None  # offer() drops deletes otherwise
-                    self._gone(key)
-                    continue
-                try:
-                    value = await asyncio.to_thread(self._decode, msg)
-                except Exception as exc:
-                    self._refuse(key, exc)
-                    continue
-                self._accept(key, value, msg)
-        finally:
-            del self._tasks[key]
+    def _decoded(self, _key: str, msg: Message) -> T | None:
+        return None if msg.deleted else self._decode(msg)
+
+    def _decoded_done(self, key: str, msg: Message, value: T | None) -> None:
+        if msg.deleted:
+            assert self._gone is not None  # offer() drops deletes otherwise
+            self._gone(key)
+        else:
+            self._accept(key, cast(T, value), msg)  # decode() gave it
 
     def close(self) -> None:
-        """Cancel the decoding still in progress (its worker threads finish on their own)."""
-        for task in list(self._tasks.values()):
-            task.cancel()
-        self._latest.clear()
+        """Drop the samples waiting; those being decoded finish unread."""
+        self._work.close()

@@ -25,8 +25,6 @@ maps. A grid is published only when it differs from the robot's last one (a new
 
 from __future__ import annotations
 
-import asyncio
-import functools
 from collections.abc import Mapping
 from concurrent.futures import ThreadPoolExecutor
 from typing import Any
@@ -41,6 +39,7 @@ from fleetmesh.gateway.sdk import (
     GridDecoder,
     MappingError,
     MapPublisher,
+    NewestPerKey,
     RobotRefused,
     compile_mapping,
     keys,
@@ -62,10 +61,15 @@ class MapRoute:
         self.publishers: dict[str, MapPublisher] = {}
         """Each robot's map stream, by robot id."""
         self._pool = ThreadPoolExecutor(1, thread_name_prefix=f"fleetmesh-{context.name}-maps")
-        self._decoding: set[MapPublisher] = set()
-        """Robots with a map on the decoding thread (or queued for it)."""
-        self._waiting: dict[MapPublisher, tuple[Any, Mapping[str, Any], str]] = {}
-        """Each such robot's newest map since: document, context, topic."""
+        # per robot one map decoding and its newest since waiting: (document, context, topic)
+        self._decoding: NewestPerKey[MapPublisher, tuple[Any, Mapping[str, Any], str], Decoded] = NewestPerKey(
+            lambda publisher, m: publisher.prepare(m[0], m[1]),
+            lambda publisher, _m, decoded: publisher.accept(decoded),
+            superseded=lambda publisher, m: publisher.handle.reject(
+                "map_superseded", f"{m[2]}: a newer map came before it was decoded"
+            ),
+            executor=self._pool,
+        )
 
     def _publisher(self, doc: Any, ctx: Mapping[str, Any]) -> MapPublisher:
         try:
@@ -105,29 +109,9 @@ class MapRoute:
             return
         except RobotRefused:
             return
-        if publisher not in self._decoding:
-            self._decode(publisher, doc, ctx)
-            return
-        older = self._waiting.get(publisher)
-        if older is not None:
-            publisher.handle.reject("map_superseded", f"{older[2]}: a newer map came before it was decoded")
-        self._waiting[publisher] = (doc, ctx, msg.topic)
-
-    def _decode(self, publisher: MapPublisher, doc: Any, ctx: Mapping[str, Any]) -> None:
-        self._decoding.add(publisher)
-        future = asyncio.get_running_loop().run_in_executor(self._pool, publisher.prepare, doc, ctx)
-        future.add_done_callback(functools.partial(self._done, publisher))
-
-    def _done(self, publisher: MapPublisher, future: asyncio.Future[Decoded]) -> None:
-        self._decoding.discard(publisher)
-        if future.cancelled():
-            return
-        publisher.accept(future.result())
-        waiting = self._waiting.pop(publisher, None)
-        if waiting is not None:
-            self._decode(publisher, waiting[0], waiting[1])
+        self._decoding.submit(publisher, (doc, ctx, msg.topic))
 
     def close(self) -> None:
         """Stop the decoding thread (maps in flight are dropped)."""
-        self._waiting.clear()
+        self._decoding.close()
         self._pool.shutdown(wait=False, cancel_futures=True)
