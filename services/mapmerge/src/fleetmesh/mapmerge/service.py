@@ -28,7 +28,7 @@ from __future__ import annotations
 
 import asyncio
 import json
-from typing import Any, ClassVar, Literal
+from typing import TYPE_CHECKING, Any, ClassVar, Literal
 
 from pydantic import Field
 
@@ -38,7 +38,10 @@ from fleetmesh.mapmerge.grid import GridMap, from_occupancy_grid, to_occupancy_g
 from fleetmesh.mapmerge.inbox import MapInbox
 from fleetmesh.mapmerge.merge import DEFAULT_DETECTOR, MergeResult, merge
 
-__all__ = ["MapMergeConfig", "MapMergeService", "merge_reply"]
+if TYPE_CHECKING:
+    from fleetmesh.schemas import OccupancyGrid
+
+__all__ = ["MapMergeConfig", "MapMergeService", "merge_reply", "merged_grid"]
 
 GLOBAL_MAP_ID = "global"
 
@@ -85,12 +88,23 @@ def _robot_name(key: str) -> str:
     return f"{parsed.fleet}/{parsed.robot_id}" if parsed else key
 
 
-def merge_reply(result: MergeResult) -> dict[str, Any]:
-    """The JSON document a merge query is answered with."""
-    grid = None
-    if result.merged is not None:
-        grid = to_occupancy_grid(result.merged, map_id=GLOBAL_MAP_ID).model_dump(mode="json")
-    return {"map": grid, "report": result.report.model_dump(mode="json")}
+def merged_grid(result: MergeResult) -> OccupancyGrid | None:
+    """The merged map of ``result`` as the bus carries it (None when nothing was merged)."""
+    return None if result.merged is None else to_occupancy_grid(result.merged, map_id=GLOBAL_MAP_ID)
+
+
+def merge_reply(result: MergeResult, grid: OccupancyGrid | None) -> dict[str, Any]:
+    """The JSON document a merge query is answered with; ``grid`` is :func:`merged_grid` of ``result``."""
+    return {
+        "map": None if grid is None else grid.model_dump(mode="json"),
+        "report": result.report.model_dump(mode="json"),
+    }
+
+
+def _merged(grids: list[GridMap], opts: dict[str, Any]) -> tuple[MergeResult, OccupancyGrid | None]:
+    # in the worker thread: encoding the merged map costs as much as a merge (8000 x 8000 cells: 1.3 s)
+    result = merge(grids, **opts)
+    return result, merged_grid(result)
 
 
 class MapMergeService(Service[MapMergeConfig]):
@@ -117,7 +131,10 @@ class MapMergeService(Service[MapMergeConfig]):
 
     # ------------------------------------------------------------------ merging
 
-    async def _merge(self, grids: list[GridMap], options: dict[str, Any] | None = None) -> MergeResult:
+    async def _merge(
+        self, grids: list[GridMap], options: dict[str, Any] | None = None
+    ) -> tuple[MergeResult, OccupancyGrid | None]:
+        """Merge ``grids`` and encode the result, in a worker thread, one merge at a time."""
         opts = {
             "detector": self.config.detector,
             "scale": self.config.scale,
@@ -125,7 +142,7 @@ class MapMergeService(Service[MapMergeConfig]):
             **(options or {}),
         }
         async with self._lock:
-            return await asyncio.to_thread(merge, grids, **opts)
+            return await asyncio.to_thread(_merged, grids, opts)
 
     def _accept(self, key: str, grid: GridMap, _msg: Message) -> None:
         self.maps[key] = grid
@@ -181,13 +198,13 @@ class MapMergeService(Service[MapMergeConfig]):
             if not grids:
                 raise ValueError("no maps to merge")
             self._bounded(grids, "maps")
-            result = await self._merge(grids, options)
+            result, grid = await self._merge(grids, options)
         except (MapMergeError, ValueError, TypeError) as exc:
             self._counters.reject("bad_query")
             self._ratelog.warning("query", "refused a merge query: %.300s", exc)
             query.reply_err(json.dumps({"error": str(exc)}))
             return
-        query.reply(str(query.key_expr), json.dumps(merge_reply(result)).encode())
+        query.reply(str(query.key_expr), json.dumps(merge_reply(result, grid)).encode())
 
     def _bounded(self, items: Any, what: str) -> list[Any]:
         if not isinstance(items, list):
@@ -212,14 +229,14 @@ class MapMergeService(Service[MapMergeConfig]):
             if not grids:
                 continue
             try:
-                result = await self._merge(grids)
+                result, grid = await self._merge(grids)
             except Exception as exc:  # a map no check foresaw must not end continuous merging
                 self._ratelog.error("merge", "merge failed: %s", exc)
                 continue
             self.merges += 1
             self.last = result
-            if result.merged is not None:
-                self._bus.publish(f"{self.base}/map", to_occupancy_grid(result.merged, map_id=GLOBAL_MAP_ID))
+            if grid is not None:
+                self._bus.publish(f"{self.base}/map", grid)
             self._bus.put(f"{self.base}/report", json.dumps(result.report.model_dump(mode="json")))
             if result.report.left_out:
                 self._log.info("merged %d maps, left out %d", len(grids) - len(result.left_out), len(result.left_out))

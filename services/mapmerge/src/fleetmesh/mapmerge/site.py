@@ -280,8 +280,9 @@ class SiteService(Service[SiteConfig]):
             n += 1
         return n
 
-    def _publish_site_map(self, framed: list[tuple[Group, Transform2D]]) -> None:
-        """The largest group placed in the site frame, fused, with its origin in site coordinates."""
+    async def _publish_site_map(self, framed: list[tuple[Group, Transform2D]]) -> None:
+        """The largest group placed in the site frame, fused, with its origin in site coordinates
+        (encoded in a worker thread: 8000 x 8000 cells take over a second)."""
         best = max(framed, key=lambda gf: (len(gf[0].links), SITE_MAP in gf[0].links), default=None)
         if best is None or best[0].merged is None:
             return
@@ -290,8 +291,9 @@ class SiteService(Service[SiteConfig]):
         assert merged is not None
         origin = apply(frame, *merged.origin)
         grid = GridMap(cells=merged.cells, resolution=merged.resolution, origin=origin, name=f"site-{self.config.site}")
-        self.site_map = to_occupancy_grid(grid)
-        self._bus.publish(keys.site_map(self.config.site), self.site_map)
+        site_map = await asyncio.to_thread(to_occupancy_grid, grid)
+        self.site_map = site_map
+        self._bus.publish(keys.site_map(self.config.site), site_map)
 
     def _answer_map(self, query: zenoh.Query) -> None:
         if self.site_map is not None:
@@ -333,7 +335,7 @@ class SiteService(Service[SiteConfig]):
             return None
         self._merged_digests = digests
         framed = self.registry.apply(result)
-        self._publish_site_map(framed)
+        await self._publish_site_map(framed)
         self.merges += 1
         self.last = result
         changed = self._publish_changes()
