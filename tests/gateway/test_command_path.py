@@ -12,6 +12,7 @@ from typing import Any, ClassVar, Literal
 import pytest
 from pydantic import BaseModel
 
+from fleetmesh.gateway import keys
 from fleetmesh.gateway.client import FleetClient
 from fleetmesh.gateway.configmodels import ConnectorConfig
 from fleetmesh.gateway.contracts.connector import Connector, ConnectorContext, RobotHandle, reply
@@ -179,6 +180,37 @@ async def test_wildcard_and_unknown_targets_behave_as_before(tmp_path: Path, mon
         forged = await FleetClient(bus, "fm", "wrong").send("f", "k1", Pause(), command_id="forged")
         assert forged.status is CommandStatus.REJECTED and "bad credentials" in forged.message
         assert [c.id for c in KeeperConnector.got] == ["ok"]
+
+
+async def test_hostile_credentials_are_answered_bad_credentials_and_counted(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A token with a non-ASCII character made ``hmac.compare_digest`` raise, and an attachment nested too deep
+    for the parser raised RecursionError: the get got an error instead of a CommandReply, uncounted, and each
+    logged a traceback. Now each is one counted ``rejected`` reply."""
+    monkeypatch.setenv("FM_TOKEN", "fm-secret")
+    hostile = {
+        "non-ASCII token": json.dumps({"platform": "fm", "token": "fm-sécret"}),
+        "lone surrogate": '{"platform": "fm", "token": "\\ud800"}',
+        "token not text": json.dumps({"platform": "fm", "token": ["fm-secret"]}),
+        "deep attachment": "[" * 100_000,
+        "deep token": '{"platform": "fm", "token": ' + "[" * 100_000,
+    }
+    async with running_gateway(_config(tmp_path), plugins=_registry()) as gw, consumer_bus(gw) as bus:
+        await _online(gw)
+        command = Command(id="h", fleet="f", robot_id="k1", action=Pause()).model_dump_json()
+        for name, attachment in hostile.items():
+            [answer] = await bus.get(keys.cmd("f", "k1"), command, attachment=attachment, timeout=5.0)
+            result = answer.model(CommandReply)
+            assert result.status is CommandStatus.REJECTED, (name, result)
+            assert result.message in (
+                "not permitted: bad credentials for platform 'fm'",
+                "not permitted: no platform credentials",
+            ), (name, result.message)
+        assert KeeperConnector.got == []
+        assert gw.stats_dict()["robots"]["f/k1"]["commands"] == {"rejected": len(hostile)}
+        sent = await FleetClient(bus, "fm", "fm-secret").send("f", "k1", Pause(), command_id="ok")
+        assert sent.status is CommandStatus.SUCCEEDED and [c.id for c in KeeperConnector.got] == ["ok"]
 
 
 async def test_egresses_are_told_of_commands_to_robots_they_may_read(

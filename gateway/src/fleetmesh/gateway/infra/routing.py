@@ -67,7 +67,7 @@ def credentials(platform: PlatformConfig) -> str:
 def _claims(attachment: str | None) -> dict[str, Any]:
     try:
         creds = json.loads(attachment) if attachment else {}
-    except ValueError:
+    except (ValueError, RecursionError):  # RecursionError: an attachment nested too deep for the parser
         return {}
     return creds if isinstance(creds, dict) else {}
 
@@ -77,6 +77,14 @@ def claimed_platform(attachment: str | None) -> str:
     platform id only, never the token (the attachment itself must never be logged)."""
     pid = _claims(attachment).get("platform")
     return repr(pid[:64]) if isinstance(pid, str) else "no platform"
+
+
+def _same_secret(given: object, secret: str | None) -> bool:
+    """Whether a token as sent (any JSON value) is the platform's secret, in constant time. Compared as
+    UTF-8 bytes: ``compare_digest`` raises on a str with a non-ASCII character (lone surrogates included)."""
+    if secret is None or not isinstance(given, str):
+        return False
+    return hmac.compare_digest(given.encode("utf-8", "surrogatepass"), secret.encode("utf-8", "surrogatepass"))
 
 
 class Authorizer:
@@ -109,8 +117,7 @@ class Authorizer:
         platform = rules.platforms.get(pid) if isinstance(pid, str) else None
         if platform is None:
             return f"unknown platform {claimed_platform(attachment)}" if pid else "no platform credentials"
-        secret = platform.secret()
-        if platform.token_env and (secret is None or not hmac.compare_digest(str(creds.get("token", "")), secret)):
+        if platform.token_env and not _same_secret(creds.get("token"), platform.secret()):
             return f"bad credentials for platform {pid!r}"
         command.issuer = platform.id
         return rules.permitted(command, platform.id)
