@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import asyncio
 import json
+import logging
 from pathlib import Path
 from typing import Any, ClassVar, Literal
 
@@ -211,6 +212,35 @@ async def test_hostile_credentials_are_answered_bad_credentials_and_counted(
         assert gw.stats_dict()["robots"]["f/k1"]["commands"] == {"rejected": len(hostile)}
         sent = await FleetClient(bus, "fm", "fm-secret").send("f", "k1", Pause(), command_id="ok")
         assert sent.status is CommandStatus.SUCCEEDED and [c.id for c in KeeperConnector.got] == ["ok"]
+
+
+async def test_a_flood_of_refused_commands_costs_one_log_line_per_platform_and_interval(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture
+) -> None:
+    """The bus's refusals were rate-limited by the platform id the sender claims (a new id each command: a line
+    each), an egress's refusals not at all. Now one line per configured platform, and one for every other claim,
+    per ``log_interval``; every refusal is still counted and answered, and good commands go through."""
+    monkeypatch.setenv("FM_TOKEN", "fm-secret")
+    caplog.set_level(logging.WARNING)
+    flood = 50
+    config = _config(tmp_path).replace("connectors:", "gateway: {log_interval: 3600}\n        connectors:", 1)
+    async with running_gateway(config, plugins=_registry()) as gw, consumer_bus(gw) as bus:
+        await _online(gw)
+        wms = _egress(gw, "wms")
+        for i in range(flood):
+            forged = await FleetClient(bus, f"forged-{i}", "x").send("f", "k1", Pause(), command_id=f"u{i}")
+            assert forged.status is CommandStatus.REJECTED and "unknown platform" in forged.message
+            wrong = await FleetClient(bus, "fm", f"guess-{i}").send("f", "k1", Pause(), command_id=f"w{i}")
+            assert wrong.status is CommandStatus.REJECTED and "bad credentials" in wrong.message
+            denied = await wms.context.command(Command(id=f"d{i}", fleet="f", robot_id="k1", action=Pause()))
+            assert denied.status is CommandStatus.REJECTED and "may not command f/k1" in denied.message
+        sent = await FleetClient(bus, "fm", "fm-secret").send("f", "k1", Pause(), command_id="ok")
+        assert sent.status is CommandStatus.SUCCEEDED
+        assert gw.stats_dict()["robots"]["f/k1"]["commands"] == {"rejected": 2 * flood, "succeeded": 1}
+        assert wms.stats()["commands"] == {"rejected": flood}
+    refusals = [r.getMessage() for r in caplog.records if r.getMessage().startswith("refused command")]
+    assert len(refusals) == 3, refusals[:5]
+    assert {m.split(" from ", 1)[1].split(" ", 1)[0] for m in refusals} == {"'forged-0'", "'fm'", "wms"}
 
 
 async def test_egresses_are_told_of_commands_to_robots_they_may_read(

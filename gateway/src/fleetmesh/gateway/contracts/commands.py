@@ -36,6 +36,7 @@ from fleetmesh.gateway.infra.bus import Bus, QueryError, encoding_for
 from fleetmesh.gateway.infra.routing import (
     Authorizer,
     PlatformConfig,
+    claimed_id,
     claimed_platform,
     credentials,
 )
@@ -151,9 +152,12 @@ class CommandPath:
                 f"command for {command.fleet}/{command.robot_id} sent to {robot.fleet}/{robot.robot_id}",
             )
         elif self.authorizer is not None and (why := self.authorizer(command, attachment)) is not None:
-            who = claimed_platform(attachment)
+            who, pid = claimed_platform(attachment), claimed_id(attachment)
+            # one rate limit per configured platform and one for every other claim: a key per claimed id
+            # would let a sender flood the log by claiming a new id with each command
+            limit = pid if pid in self.authorizer.platforms else "unknown"
             context.ratelog.warning(
-                f"{context.name}:refused:{who}",
+                f"{context.name}:refused:{limit}",
                 "refused command %s from %s to %s/%s: %s",
                 command.id,
                 who,
@@ -169,10 +173,10 @@ class CommandPath:
         return result
 
     async def from_platform(
-        self, platform: PlatformConfig, payload: bytes | Command, refused: logging.Logger | None = None
+        self, platform: PlatformConfig, payload: bytes | Command, refused: RateLimitedLog | None = None
     ) -> CommandReply:
         """A command from an egress of ``platform`` (the issuer): to the local robot, else over the bus.
-        A refusal is logged on ``refused`` (the egress's log)."""
+        A refusal is logged on ``refused`` (the egress's log), rate-limited per platform."""
         command = self._parse(payload, echo_id=False)  # as before: a platform's unreadable command is "?"
         if isinstance(command, CommandReply):
             return command
@@ -185,8 +189,15 @@ class CommandPath:
         pid = command.issuer = platform.id
         why = self.authorizer.speaks_for(command, platform) if self.authorizer is not None else None
         if why is not None:
-            (refused or log).warning(
-                "refused command %s from %s to %s/%s: %s", command.id, pid, command.fleet, command.robot_id, why
+            (refused or self._ratelog).warning(
+                f"refused:{pid}",
+                "refused command %s from %s to %s/%s: %s",
+                command.id,
+                pid,
+                command.fleet,
+                command.robot_id,
+                why,
+                extra={"category": "not_permitted"},
             )
             return reply(command, CommandStatus.REJECTED, f"not permitted: {why}")
         robot = self.robot(command.fleet, command.robot_id)

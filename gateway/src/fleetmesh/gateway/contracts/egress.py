@@ -140,7 +140,7 @@ class EgressContext:
     async def command(self, payload: bytes | Command) -> CommandReply:
         """Carry out a command from the platform (issuer: the platform) and return its reply. A Command
         goes through as it is; bytes are parsed once. Counted in :attr:`commands` by outcome."""
-        result = await self._path.from_platform(self.platform, payload, self.log)
+        result = await self._path.from_platform(self.platform, payload, self.ratelog)
         self.commands[result.status.value] += 1
         return result
 

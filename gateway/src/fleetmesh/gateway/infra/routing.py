@@ -30,7 +30,7 @@ from fleetmesh.gateway import keys
 from fleetmesh.gateway.configmodels import PlatformConfig, selector_expr
 from fleetmesh.schemas import Command
 
-__all__ = ["Authorizer", "Selector", "claimed_platform", "credentials"]
+__all__ = ["Authorizer", "Selector", "claimed_id", "claimed_platform", "credentials"]
 
 log = logging.getLogger(__name__)
 
@@ -72,11 +72,17 @@ def _claims(attachment: str | None) -> dict[str, Any]:
     return creds if isinstance(creds, dict) else {}
 
 
+def claimed_id(attachment: str | None) -> str | None:
+    """The platform id a command's attachment claims, unverified; None when it claims none."""
+    pid = _claims(attachment).get("platform")
+    return pid if isinstance(pid, str) else None
+
+
 def claimed_platform(attachment: str | None) -> str:
     """Who a command's attachment says it is from, unverified and shortened, for logs and replies: the
     platform id only, never the token (the attachment itself must never be logged)."""
-    pid = _claims(attachment).get("platform")
-    return repr(pid[:64]) if isinstance(pid, str) else "no platform"
+    pid = claimed_id(attachment)
+    return repr(pid[:64]) if pid is not None else "no platform"
 
 
 def _same_secret(given: object, secret: str | None) -> bool:
