@@ -31,6 +31,7 @@ from fleetmesh.schemas import (
     SiteRegistration,
     Transform2D,
 )
+from fleetmesh.schemas.models import FollowRoute, InitPosition, Waypoint
 
 finite = st.floats(min_value=-1e4, max_value=1e4, allow_nan=False)
 angles = st.floats(min_value=-20.0, max_value=20.0, allow_nan=False)
@@ -160,6 +161,53 @@ def test_commands_not_in_a_site_frame_pass_untouched():
         assert frames.localize(cmd) == (cmd, None)
 
 
+def test_every_site_pose_of_a_route_or_an_init_position_is_turned_into_the_robots_frame():
+    """Only a move_to was localized: a follow_route or an init_position in site coordinates reached the robot
+    as they were, site coordinates taken for its own (a VDA 5050 order with the site as its mapId)."""
+    frames = SiteFrames(sites=["plant"])
+    frames.update(registered())  # site = R(pi/2) p + (10, -2)
+    route = Command(
+        id="c3",
+        robot_id="r1",
+        fleet="f",
+        action=FollowRoute(
+            waypoints=[
+                Waypoint(node_id="n1"),
+                Waypoint(pose=Pose(x=10.0, y=-1.0, frame_id="plant")),
+                Waypoint(pose=Pose(x=5.0, y=6.0, frame_id="m1")),  # in the robot's frame already: as it is
+            ]
+        ),
+    )
+    local, why = frames.localize(route)
+    assert why is None and isinstance(local.action, FollowRoute)
+    first, second, third = local.action.waypoints
+    assert first == route.action.waypoints[0] and third == route.action.waypoints[2]  # type: ignore[union-attr]
+    assert second.pose is not None and second.pose.frame_id == "m1"
+    assert math.isclose(second.pose.x, 1.0, abs_tol=1e-9) and math.isclose(second.pose.y, 0.0, abs_tol=1e-9)
+    init = Command(id="c4", robot_id="r1", fleet="f", action=InitPosition(pose=Pose(x=10.0, y=-1.0, frame_id="plant")))
+    local, why = frames.localize(init)
+    assert why is None and isinstance(local.action, InitPosition)
+    assert local.action.pose.frame_id == "m1" and math.isclose(local.action.pose.x, 1.0, abs_tol=1e-9)
+    # the robot not registered: refused, saying which stop
+    other = route.model_copy(update={"robot_id": "r2"})
+    _, why = frames.localize(other)
+    assert why is not None and why.startswith("waypoint 1: f/r2 is not registered in site 'plant'")
+    _, why = frames.localize(init.model_copy(update={"robot_id": "r2"}))
+    assert why is not None and "a site init_position needs a verified transform" in why
+
+
+def test_a_site_pose_beyond_any_finite_robot_pose_is_refused_not_raised():
+    """Finite site coordinates near the largest double overflowed through the transform: the gateway raised a
+    ValidationError (the get got an error, uncounted). Now the command is refused; a state is left unplaced."""
+    frames = SiteFrames(sites=["plant"])
+    frames.update(registered(t=Transform2D(x=1e308, y=0.0, theta=math.pi / 4)))
+    for x, y in ((1.7e308, -1.7e308), (-1.7e308, -1.7e308), (1.7e308, 1.7e308)):
+        _, why = frames.localize(move(x, y))
+        assert why is not None and "beyond any finite pose of the robot's map" in why, (x, y)
+    state = RobotState(robot_id="r1", fleet="f", pose=Pose(x=1.7e308, y=1.7e308))
+    assert frames.place(state).site_pose is None
+
+
 # ---------------------------------------------------------------------------------------------- hostile input
 
 
@@ -252,3 +300,36 @@ async def test_registrations_on_the_bus_place_states_and_localize_commands():
         await wait_until(lambda: (s := states.get(key)) is not None and s.site_pose is None, message="unplaced")
         again = await client.send("f", "r1", MoveTo(pose=Pose(x=10.0, y=-1.0, frame_id="plant")))
         assert again.status == CommandStatus.REJECTED and "its map changed from m1 to m2" in again.message
+
+
+@pytest.mark.timeout(60)
+async def test_site_routes_and_overflowing_site_poses_on_the_bus():
+    plugins = registry_with(RecordingConnector, name="site-recording-routes")
+    yaml_text = """
+    gateway: {id: gw-site-routes, command_timeout: 5, sites: [plant]}
+    connectors:
+      - {type: recording, fleet: f}
+    """
+    async with running_gateway(yaml_text, plugins=plugins) as gw, consumer_bus(gw) as bus:
+        connector: Any = gw.connectors[0]
+        client = FleetClient(bus)
+        await wait_until(lambda: gw.contexts["recording"].robots.get(("f", "r1")), message="r1")
+        route = FollowRoute(waypoints=[Waypoint(pose=Pose(x=10.0, y=-1.0, frame_id="plant"))])
+        refused = await client.send("f", "r1", route)
+        assert refused.status == CommandStatus.REJECTED and "not registered in site 'plant'" in refused.message
+        bus.publish(keys.registration("plant", "f", "r1"), registered(t=Transform2D(x=1e308, theta=math.pi / 4)))
+        await wait_until(lambda: gw.sites.registered("f", "r1"), message="registered")
+        huge = await client.send("f", "r1", MoveTo(pose=Pose(x=1.7e308, y=-1.7e308, frame_id="plant")))
+        assert huge.status == CommandStatus.REJECTED and "beyond any finite pose" in huge.message, huge.message
+        assert connector.commands == []
+        bus.publish(keys.registration("plant", "f", "r1"), registered())
+        await wait_until(
+            lambda: (r := gw.sites.registration("plant", "f", "r1")) is not None and r.transform.x == 10.0,
+            message="the sound registration",
+        )
+        ok = await client.send("f", "r1", route)
+        assert ok.status == CommandStatus.SUCCEEDED, ok.message
+        [stop] = connector.commands[-1].action.waypoints
+        assert stop.pose.frame_id == "m1" and math.isclose(stop.pose.x, 1.0, abs_tol=1e-9)
+        stats = gw.stats_dict()["robots"]["f/r1"]["commands"]
+        assert stats == {"rejected": 2, "succeeded": 1}

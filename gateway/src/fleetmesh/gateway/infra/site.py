@@ -35,6 +35,7 @@ from fleetmesh.schemas import (
     SiteRegistration,
     Transform2D,
 )
+from fleetmesh.schemas.models import FollowRoute, InitPosition, Waypoint
 
 if TYPE_CHECKING:
     from fleetmesh.gateway.infra.bus import Bus
@@ -74,8 +75,12 @@ def compose(a: Transform2D, b: Transform2D) -> Transform2D:
 _validate_pose = Pose.__pydantic_validator__.validate_python  # the hot path: cheaper than Pose(**kwargs)
 
 
-def _pose_in(t: Transform2D, pose: Pose, frame_id: str | None) -> Pose:
+def _pose_in(t: Transform2D, pose: Pose, frame_id: str | None) -> Pose | None:
+    """``pose`` through ``t``, in ``frame_id``; None when that overflows (finite poses and transforms near
+    the largest double: the pose would be an infinity, which no Pose holds)."""
     x, y, theta = apply(t, pose.x, pose.y, pose.theta)
+    if not (math.isfinite(x) and math.isfinite(y)):
+        return None
     return _validate_pose({"x": x, "y": y, "theta": theta, "frame_id": frame_id})
 
 
@@ -203,7 +208,10 @@ class SiteFrames:
             return state  # the robot says it is on another map than the registered one
         else:
             assert reg.transform is not None
-            site_pose = _pose_in(reg.transform, pose, site)
+            placed = _pose_in(reg.transform, pose, site)
+            if placed is None:
+                return state  # no finite site pose: none is guessed
+            site_pose = placed
         return state.model_copy(update={"site_pose": site_pose})
 
     # ------------------------------------------------------------------ commands
@@ -211,19 +219,50 @@ class SiteFrames:
     def localize(self, command: Command) -> tuple[Command, str | None]:
         """``command`` in the robot's own frame, or a reason to refuse it.
 
-        Only a ``move_to`` whose ``pose.frame_id`` names a site is changed: its pose is
-        transformed into the robot's map frame (``frame_id`` becomes the registered map id).
+        Every pose of the action whose ``frame_id`` names a site (a ``move_to``'s or an ``init_position``'s
+        pose, each pose of a ``follow_route``) is transformed into the robot's map frame (``frame_id``
+        becomes the registered map id); one the robot has no verified transform for refuses the command.
+        Any other command is returned as it is.
         """
         action = command.action
-        if not isinstance(action, MoveTo) or action.pose.frame_id is None or action.pose.frame_id not in self.sites:
+        if isinstance(action, MoveTo | InitPosition):
+            pose, why = self._local(command, action.pose)
+            if why is not None or pose is action.pose:
+                return command, why
+            local: MoveTo | InitPosition | FollowRoute = action.model_copy(update={"pose": pose})
+        elif isinstance(action, FollowRoute):
+            waypoints: list[Waypoint] = []
+            for i, stop in enumerate(action.waypoints):
+                if stop.pose is None:  # a node the robot knows by id
+                    waypoints.append(stop)
+                    continue
+                at, why = self._local(command, stop.pose)
+                if why is not None:
+                    return command, f"waypoint {i}: {why}"
+                waypoints.append(stop if at is stop.pose else stop.model_copy(update={"pose": at}))
+            if all(a is b for a, b in zip(waypoints, action.waypoints, strict=True)):
+                return command, None
+            local = action.model_copy(update={"waypoints": waypoints})
+        else:
             return command, None
-        site = action.pose.frame_id
+        return command.model_copy(update={"action": local}), None
+
+    def _local(self, command: Command, pose: Pose) -> tuple[Pose, str | None]:
+        """``pose`` in the robot's map frame when it is in a site frame (else as it is), or why it cannot be."""
+        site = pose.frame_id
+        if site is None or site not in self.sites:
+            return pose, None
         reg = self._latest.get((site, command.fleet, command.robot_id))
         if reg is None or reg.status != RegistrationStatus.REGISTERED or reg.transform is None:
             why = reg.reason if reg is not None and reg.reason else "no registration yet"
-            return command, (
+            return pose, (
                 f"{command.fleet}/{command.robot_id} is not registered in site {site!r} ({why}); "
-                "a site move_to needs a verified transform"
+                f"a site {command.action.type} needs a verified transform"
             )
-        local = _pose_in(invert(reg.transform), action.pose, reg.map_id)
-        return command.model_copy(update={"action": MoveTo(pose=local)}), None
+        local = _pose_in(invert(reg.transform), pose, reg.map_id)
+        if local is None:
+            return (
+                pose,
+                f"the site pose ({pose.x:g}, {pose.y:g}) in {site!r} is beyond any finite pose of the robot's map",
+            )
+        return local, None
