@@ -130,6 +130,39 @@ async def test_non_finite_commands_are_rejected_and_never_reach_the_robot(robot:
         assert robot.received == [("/move", {"x": 3.0, "y": 4.0, "theta": 0.0})]
 
 
+WRONG_TYPES = {
+    "bool_speed": ('{"type": "velocity", "linear": true, "angular": 0}', "action.velocity.linear"),
+    "bool_duration": ('{"type": "velocity", "linear": 0.1, "duration": true}', "action.velocity.duration"),
+    "text_speed": ('{"type": "velocity", "linear": "0.5"}', "action.velocity.linear"),
+    "text_x": ('{"type": "move_to", "pose": {"x": "1e3", "y": 0}}', "action.move_to.pose.x"),
+    "bool_theta": ('{"type": "move_to", "pose": {"x": 1, "y": 1, "theta": false}}', "action.move_to.pose.theta"),
+    "text_waypoint": (
+        '{"type": "follow_route", "waypoints": [{"pose": {"x": 1, "y": "2"}}]}',
+        "action.follow_route.waypoints.0.pose.y",
+    ),
+}
+
+
+async def test_booleans_and_texts_where_numbers_belong_are_rejected(robot: Robot) -> None:
+    """Lax parsing took ``true`` for 1 and ``"0.5"`` for 0.5: a velocity command of ``"linear": true`` drove the
+    robot at 1 m/s. A command's numbers must be JSON numbers."""
+    async with running_gateway(config(robot.port)) as gw, consumer_bus(gw) as bus:
+        client = FleetClient(bus)
+        await wait_until(lambda: client.states(), message="r1's state")
+        for name, (action, where) in WRONG_TYPES.items():
+            answer = await send_raw(bus, raw_command(action, name))
+            assert answer.status is CommandStatus.REJECTED, (name, answer)
+            assert answer.message.startswith(f"malformed command: {where}: Input should be a valid number"), (
+                name,
+                answer.message,
+            )
+            assert answer.id == name
+        assert robot.received == []
+        ints = await send_raw(bus, raw_command('{"type": "velocity", "linear": 1, "angular": 0, "duration": 2}', "i"))
+        assert ints.status is CommandStatus.SUCCEEDED, ints.message  # an integer is a number
+        assert robot.received == [("/vel", {"v": 1.0, "w": 0.0, "t": 2.0})]
+
+
 LIMITS = "limits: {max_speed: 1.5, max_angular_speed: 1.0, max_duration: 2, area: {x: [-10, 10], y: [0, 20]}}"
 
 

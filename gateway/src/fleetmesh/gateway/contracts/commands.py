@@ -76,11 +76,14 @@ def command_id(payload: bytes) -> str:
 
 def parse_command(payload: bytes | Command, *, echo_id: bool = True) -> Command | CommandReply:
     """The Command of a payload (a Command as it is), or the ``rejected`` reply saying why it is none (with
-    the payload's readable id when ``echo_id``, else ``?``)."""
+    the payload's readable id when ``echo_id``, else ``?``).
+
+    Strict: a number must be a JSON number and a text a JSON string (lax parsing made ``"linear": true`` a
+    speed of 1 m/s and ``"x": "1e3"`` a kilometre); a time is an ISO 8601 string."""
     if isinstance(payload, Command):
         return payload
     try:
-        return Command.model_validate_json(payload)
+        return Command.model_validate_json(payload, strict=True)
     except ValidationError as exc:
         err = exc.errors()[0]
         return CommandReply(
