@@ -28,6 +28,7 @@ from fleetmesh.gateway.config import ConfigError, load_config
 from fleetmesh.gateway.contracts.plugins import registry
 from fleetmesh.gateway.engine.runtime import StartError
 from fleetmesh.gateway.infra.bus import Message
+from fleetmesh.gateway.sdk import ServerTls
 from fleetmesh.gateway.testing import client_context, consumer_bus, hostile_json, make_pki, running_gateway
 from fleetmesh.schemas import Pose, RobotState, Transform2D
 
@@ -167,6 +168,10 @@ def _refusals(url: str, port: int) -> None:
         json.dumps({**ok, "robot_id": "*"}).encode(),
         b"\xff\xfe",
         json.dumps({**ok, "y": "north"}).encode(),
+        # a boolean or a numeric text was taken for a number (float(true) is 1.0), a number for a robot id
+        json.dumps({**ok, "x": True}).encode(),
+        json.dumps({**ok, "theta": "1.5"}).encode(),
+        json.dumps({**ok, "fleet": 7}).encode(),
     ):
         r = post(bad)
         assert r.status_code == 400 and "error" in r.json(), (bad, r.status_code, r.text)
@@ -241,3 +246,37 @@ platforms:
         assert view["site"] == "site"
         with pytest.raises((urllib.error.URLError, ssl.SSLError, ConnectionError)):
             await asyncio.to_thread(fetch, False)
+
+
+async def test_a_dashboard_over_tls_takes_commands_from_its_own_https_page(tmp_path: Path) -> None:
+    """The page's own Origin was compared with ``http://<host>``: over TLS its ``https://`` origin made every
+    command from the dashboard's own page a 403. The plain-http origin is another site's, and is refused."""
+    pki = make_pki(tmp_path)
+    tls = ServerTls(cert=pki / "server.pem", key=pki / "server.key", client_ca=pki / "ca.pem").context()
+    async with running_gateway(EMPTY_GATEWAY) as gw, consumer_bus(gw) as bus, consumer_bus(gw) as pub:
+        dash = Dashboard(bus, BusAccess(bus, "ops", "t"), listen="127.0.0.1:0", tls=tls)
+        url = await dash.start()
+        try:
+            pub.publish(keys.state("f", "placed"), state("f", "placed", (1.0, 2.0, 0.0)))
+            await wait_until(lambda: dash.view.table.states)
+            own = url.rstrip("/")
+
+            def post(origin: str) -> int:
+                body = json.dumps({"fleet": "f", "robot_id": "placed", "x": 1.0, "y": 1.0}).encode()
+                req = urllib.request.Request(
+                    url + "api/command",
+                    data=body,
+                    method="POST",
+                    headers={"Content-Type": "application/json", "Origin": origin},
+                )
+                try:
+                    with urllib.request.urlopen(req, context=client_context(pki), timeout=10) as r:
+                        return int(r.status)
+                except urllib.error.HTTPError as err:
+                    return int(err.code)
+
+            assert await asyncio.to_thread(post, own) == 202
+            assert await asyncio.to_thread(post, own.replace("https://", "http://")) == 403
+            assert dash.counts["sent"] == 1 and dash.counts["refused"] == 1
+        finally:
+            await dash.close()

@@ -84,6 +84,22 @@ def _is_loopback(host: str) -> bool:
         return False
 
 
+def _text(body: Any, name: str) -> str:
+    """``body[name]``, a JSON string (KeyError when absent, TypeError when another type)."""
+    value = body[name]
+    if not isinstance(value, str):
+        raise TypeError(f"{name} must be a text, not {type(value).__name__}")
+    return value
+
+
+def _number(body: Any, name: str) -> float:
+    """``body[name]`` (0 when absent), a JSON number: never a boolean or a numeric text, which ``float()`` takes."""
+    value = body.get(name, 0.0)
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise TypeError(f"{name} must be a number, not {type(value).__name__}")
+    return float(value)
+
+
 def _static() -> dict[str, tuple[bytes, str]]:
     folder = files("fleetmesh.dashboard") / "static"
     return {
@@ -287,14 +303,15 @@ class Dashboard:
         """A site ``move_to`` from the page: checked here, sent in the background, its reply recorded."""
         ctype = (req.header("content-type") or b"").split(b";")[0].strip().lower()
         origin, host = req.header("origin"), req.header("host") or b""
-        if ctype != b"application/json" or (origin is not None and origin.lower() != b"http://" + host.lower()):
+        own = (b"https://" if self.tls is not None else b"http://") + host.lower()
+        if ctype != b"application/json" or (origin is not None and origin.lower() != own):
             return self._refuse(403, "a command must be JSON from this dashboard's own page")
         if not self.access.commands:
             return self._refuse(403, f"this dashboard is read-only (platform {self.access.platform or '-'})")
         try:
             body = orjson.loads(req.body)
-            fleet, robot_id = str(body["fleet"]), str(body["robot_id"])
-            x, y, theta = (float(body.get(k, 0.0)) for k in ("x", "y", "theta"))
+            fleet, robot_id = _text(body, "fleet"), _text(body, "robot_id")
+            x, y, theta = (_number(body, k) for k in ("x", "y", "theta"))
             keys.robot(fleet, robot_id)
         except (ValueError, KeyError, TypeError) as exc:
             return self._refuse(400, f"bad command: {exc}")
