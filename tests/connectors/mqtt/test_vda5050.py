@@ -277,6 +277,46 @@ async def test_commands_reach_the_agv_and_its_state_decides_the_reply(
     )
 
 
+async def test_custom_actions_outside_the_schema_are_refused_before_they_reach_the_agv(
+    broker: Any, publisher: Any, vda_schemas: Any
+) -> None:
+    """A custom action's ``blockingType`` was sent as any text (``str(params["blockingType"])``) and a null
+    parameter as is: instantActions the official schema forbids (an AGV refuses the whole message), and the
+    command waited out its timeout. Now such a command is rejected at once, saying why, and nothing is sent."""
+    extra = "          request_factsheet: false"
+    publisher.subscribe("uagv/v2/acme/t1/instantActions")
+    async with running_gateway(config(broker.url, extra)) as gw, consumer_bus(gw) as bus:
+        client = FleetClient(bus)
+        await asyncio.sleep(0.3)  # the connector subscribes once connected
+        publisher.publish(STATE, vda_state(), qos=1)
+        handle = await wait_until(lambda: gw.contexts["vda"].robots.get(("agv", "t1")), message="t1")
+        await wait_until(lambda: handle.online, message="t1 online")
+        refused = {
+            "FOO": ("beep", {"blockingType": "FOO"}, "blockingType must be NONE, SOFT or HARD, not 'FOO'"),
+            "lower": ("beep", {"blockingType": "soft"}, "blockingType must be NONE, SOFT or HARD, not 'soft'"),
+            "number": ("beep", {"blockingType": 1}, "blockingType must be NONE, SOFT or HARD, not 1"),
+            "null": ("beep", {"volume": None}, "VDA 5050 action parameters cannot be null: 'volume'"),
+            "unnamed": ("", {}, "a VDA 5050 action needs a name (actionType)"),
+        }
+        for case, (name, params, why) in refused.items():
+            r = await client.send("agv", "t1", Custom(name=name, params=params))
+            assert (r.status, r.message) == (CommandStatus.REJECTED, why), case
+        assert publisher.messages("uagv/v2/acme/t1/instantActions") == []
+        beep = asyncio.create_task(
+            client.send("agv", "t1", Custom(name="beep", params={"blockingType": "SOFT", "volume": 3}))
+        )
+        await wait_until(lambda: publisher.messages("uagv/v2/acme/t1/instantActions"), message="the beep")
+        [sent] = publisher.messages("uagv/v2/acme/t1/instantActions")
+        [action] = json.loads(sent.payload)["actions"]
+        done = {"actionId": action["actionId"], "actionType": "beep", "actionStatus": "FINISHED"}
+        publisher.publish(STATE, vda_state(actionStates=[done]), qos=1)
+        r = await beep
+        assert r.status is CommandStatus.SUCCEEDED, r.message
+    assert (action["actionType"], action["blockingType"]) == ("beep", "SOFT")
+    assert action["actionParameters"] == [{"key": "volume", "value": 3}]
+    assert vda_schemas.check_messages("2.0.0", [sent]) == 1
+
+
 async def test_version_2_1_routes_and_init_position(broker: Any, publisher: Any, spawn: Any, vda_schemas: Any) -> None:
     """With version 2.1.0 configured, a route, an initPosition and a pause go out as 2.1.0 messages."""
     spawn("vda5050_agv.py", "--broker", broker.url, "--rate", "5", "--speed", "5")

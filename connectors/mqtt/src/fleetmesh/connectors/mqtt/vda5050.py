@@ -182,6 +182,26 @@ _INSTANT: dict[type, tuple[str, str]] = {
 }
 
 
+_BLOCKING = ("NONE", "SOFT", "HARD")
+
+
+def _custom_action(action: Custom) -> tuple[str, str, dict[str, Any]]:
+    """A custom action as VDA 5050 ``(actionType, blockingType, parameters)``: its ``params`` less
+    ``blockingType`` (default NONE). ValueError for what the schema forbids (the AGV would refuse the whole
+    message): an unnamed action, a blockingType other than NONE, SOFT or HARD, a parameter that is null."""
+    if not action.name:
+        raise ValueError("a VDA 5050 action needs a name (actionType)")
+    blocking = action.params.get("blockingType", "NONE")
+    if blocking not in _BLOCKING:
+        shown = repr(blocking)[:40]
+        raise ValueError(f"blockingType must be NONE, SOFT or HARD, not {shown}")
+    params = {k: v for k, v in action.params.items() if k != "blockingType"}
+    nulls = [k for k, v in params.items() if v is None]
+    if nulls:
+        raise ValueError(f"VDA 5050 action parameters cannot be null: {', '.join(repr(k)[:40] for k in nulls[:5])}")
+    return action.name, blocking, params
+
+
 def derive(doc: Any) -> dict[str, Any]:
     """Context variables for :data:`STATE_MAPPING`: ``vda.nodes_left``, the length of ``nodeStates``."""
     nodes = doc.get("nodeStates") if isinstance(doc, dict) else None
@@ -618,8 +638,7 @@ class VDA5050Profile:
             elif type(action) in _INSTANT or isinstance(action, Custom):
                 params: dict[str, Any] = {}
                 if isinstance(action, Custom):
-                    action_type, blocking = action.name, str(action.params.get("blockingType", "NONE"))
-                    params = {k: v for k, v in action.params.items() if k != "blockingType"}
+                    action_type, blocking, params = _custom_action(action)
                 else:
                     action_type, blocking = _INSTANT[type(action)]
                     if isinstance(action, InitPosition):
