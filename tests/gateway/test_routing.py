@@ -15,6 +15,8 @@ import pytest
 import requests
 import zenoh
 from paho.mqtt.enums import CallbackAPIVersion
+from paho.mqtt.packettypes import PacketTypes
+from paho.mqtt.properties import Properties
 from pydantic import ValidationError
 
 from fleetmesh.gateway import keys
@@ -39,10 +41,11 @@ broker_mod = pytest.importorskip("fleetmesh.connectors.mqtt.broker")
 class MQTTConsumer:
     """A platform on the MQTT side: a real paho client collecting messages by topic."""
 
-    def __init__(self, port: int, *topics: str):
+    def __init__(self, port: int, *topics: str, protocol: paho.MQTTProtocolVersion = paho.MQTTv311):
         self.messages: defaultdict[str, list[bytes | bytearray]] = defaultdict(list)
+        self.retained: set[str] = set()
         self.lock = threading.Lock()
-        self.client = paho.Client(CallbackAPIVersion.VERSION2, client_id=f"consumer-{free_port()}")
+        self.client = paho.Client(CallbackAPIVersion.VERSION2, client_id=f"consumer-{free_port()}", protocol=protocol)
         self.client.on_message = self._on_message
         self.client.on_connect = lambda c, u, f, rc, p: c.subscribe([(t, 1) for t in topics])
         self.client.connect("127.0.0.1", port)
@@ -51,13 +54,19 @@ class MQTTConsumer:
     def _on_message(self, client: Any, userdata: Any, msg: paho.MQTTMessage) -> None:
         with self.lock:
             self.messages[msg.topic].append(msg.payload)
+            if msg.retain:
+                self.retained.add(msg.topic)
 
     def json(self, topic: str) -> list[Any]:
         with self.lock:
             return [json.loads(p) for p in self.messages.get(topic, [])]
 
-    def publish(self, topic: str, doc: Any) -> None:
-        self.client.publish(topic, json.dumps(doc), qos=1).wait_for_publish(5)
+    def publish(self, topic: str, doc: Any, response_topic: str | None = None) -> None:
+        props = None
+        if response_topic is not None:  # MQTT 5 only
+            props = Properties(PacketTypes.PUBLISH)
+            props.ResponseTopic = response_topic
+        self.client.publish(topic, json.dumps(doc), qos=1, properties=props).wait_for_publish(5)
 
     def close(self) -> None:
         self.client.disconnect()
@@ -253,6 +262,57 @@ async def test_mqtt_egress_publishes_readable_robots_and_takes_commands(
             )
             stats = gw.stats_dict()["egress"]["wms"]
             assert stats["connected"] and stats["commands"] == {"succeeded": 1, "rejected": 2}
+    finally:
+        wms.close()
+
+
+async def test_an_mqtt5_response_topic_cannot_wedge_the_feed_or_overwrite_robot_data(
+    broker: Any, tmp_path: Path
+) -> None:
+    """A command's MQTT 5 ResponseTopic was taken as it came: one with a wildcard made the reply unpublishable
+    (paho raises), and the reply, first in the disk buffer, was retried forever ahead of every later state: the
+    platform got nothing more, even after a restart. One under the egress's prefix published the reply there
+    (retained, over a robot's presence). Such a reply now goes to the reply topic, counted; a sound
+    ResponseTopic is still used."""
+    config = f"""
+        connectors:
+          - {{type: sim, name: sim, fleet: a, robots: 2, rate: 10}}
+        platforms:
+          - id: wms
+            insecure: true
+            read: ["a/*"]
+            command: ["a/sim-0"]
+            egress:
+              type: mqtt
+              url: {broker.url}
+              protocol: "5"
+              backoff: {{initial: 0.1, maximum: 0.2}}
+              buffer: {{path: {tmp_path}/wms.sqlite, flush_interval: 0.05}}
+    """
+    wms = MQTTConsumer(broker.port, "fleetmesh/wms/#", "replies/#", protocol=paho.MQTTv5)
+    try:
+        async with running_gateway(config) as gw:
+            await wait_until(lambda: wms.json("fleetmesh/wms/a/sim-1/state"), message="states over MQTT")
+            presence = "fleetmesh/wms/a/sim-1/presence"
+            wms.publish("fleetmesh/wms/cmd", _command("a", "sim-0", {"type": "pause"}, "c1"), "replies/#")
+            wms.publish("fleetmesh/wms/cmd", _command("a", "sim-0", {"type": "resume"}, "c2"), presence)
+            wms.publish("fleetmesh/wms/cmd", _command("a", "sim-0", {"type": "pause"}, "c3"), "replies/me")
+            replies = await wait_until(
+                lambda: (
+                    len(wms.json("fleetmesh/wms/reply")) >= 2 and {r["id"]: r for r in wms.json("fleetmesh/wms/reply")}
+                ),
+                timeout=20,
+                message="the replies on the reply topic",
+            )
+            assert replies["c1"]["status"] == replies["c2"]["status"] == "succeeded"
+            [own] = await wait_until(lambda: wms.json("replies/me"), timeout=20, message="the reply on replies/me")
+            assert own["id"] == "c3" and own["status"] == "succeeded"
+            assert all("status" in p and p["status"] in ("online", "offline") for p in wms.json(presence))
+            # the feed goes on: later states arrive and the buffer drains
+            seen = len(wms.json("fleetmesh/wms/a/sim-1/state"))
+            await wait_until(lambda: len(wms.json("fleetmesh/wms/a/sim-1/state")) > seen + 5, message="more states")
+            egress = gw.extensions[0]
+            assert egress.stats()["bad_response_topics"] == 2
     finally:
         wms.close()
 

@@ -6,7 +6,9 @@ Two formats (``format:``):
   ``<prefix>/<fleet>/<robot>/state`` (``/presence``, ``/telemetry/<name>``,
   ``/map``), presence retained. The platform publishes a Command (the bus's
   JSON) on ``<prefix>/cmd``; the CommandReply comes back on
-  ``<prefix>/reply`` (or the MQTT 5 ``ResponseTopic`` of the command).
+  ``<prefix>/reply`` (or the MQTT 5 ``ResponseTopic`` of the command, when
+  that is a topic without wildcards outside ``<prefix>/``: a reply is never
+  published over the robots' data, nor where it cannot be published).
 * ``vda5050``: each robot as a VDA 5050 v2 AGV (see
   :mod:`fleetmesh.connectors.mqtt.vda5050_agv`): state, visualization,
   connection and factsheet out; orders driven node by node through the
@@ -32,6 +34,7 @@ from fleetmesh.connectors.mqtt.address import BrokerAddress, parse_broker_url
 from fleetmesh.connectors.mqtt.client import ClientSettings, Incoming, MQTTClient
 from fleetmesh.connectors.mqtt.config import TLSConfig
 from fleetmesh.connectors.mqtt.errors import MQTTError
+from fleetmesh.connectors.mqtt.topics import check_topic
 from fleetmesh.connectors.mqtt.vda5050_agv import AGV, VDA5050EgressConfig, VDA5050Encoder
 from fleetmesh.gateway.sdk import (
     Egress,
@@ -115,6 +118,8 @@ class MQTTEgress(Egress[MQTTEgressConfig]):
         self.client = MQTTClient(self.settings, self._on_messages, self._on_connection, self.log)
         self._retained = {"presence", "connection", "factsheet"}
         self._inflight: set[asyncio.Task[None]] = set()
+        self.bad_response_topics = 0
+        """Commands whose MQTT 5 ResponseTopic was not used (see :meth:`_reply_to`)."""
         self.robot_clients: dict[tuple[str, str], MQTTClient] = {}
         if self.vda is not None and config.vda5050.connection_will:
             self.vda.on_new = self._robot_connection
@@ -183,6 +188,9 @@ class MQTTEgress(Egress[MQTTEgressConfig]):
         except MQTTError as exc:
             raise EgressUnavailable(str(exc)) from exc
 
+    def stats(self) -> dict[str, Any]:
+        return {**super().stats(), "bad_response_topics": self.bad_response_topics}
+
     async def close_transport(self) -> None:
         for task in list(self._inflight):
             task.cancel()
@@ -205,11 +213,33 @@ class MQTTEgress(Egress[MQTTEgressConfig]):
             self._inflight.add(task)
             task.add_done_callback(self._inflight.discard)
 
+    def _reply_to(self, msg: Incoming) -> str:
+        """Where the reply to ``msg`` goes: its MQTT 5 ``ResponseTopic`` when that is a topic to publish to
+        outside this egress's robot data, else (counted, logged) the reply topic."""
+        asked = getattr(msg.properties, "ResponseTopic", None) if msg.properties is not None else None
+        if not asked or asked == self.reply_topic:
+            return self.reply_topic
+        try:
+            check_topic(asked)
+        except ValueError as exc:
+            why = str(exc)
+        else:
+            if not asked.startswith(f"{self.prefix}/"):
+                return asked
+            why = f"it lies under {self.prefix}/, the robots' data"
+        self.bad_response_topics += 1
+        self.context.ratelog.warning(
+            "response-topic",
+            "a command on %s asked for its reply on %.100r: %s; replying on %s",
+            msg.topic,
+            asked,
+            why,
+            self.reply_topic,
+        )
+        return self.reply_topic
+
     async def _command(self, msg: Incoming) -> None:
-        reply_to = self.reply_topic
-        response_topic = getattr(msg.properties, "ResponseTopic", None) if msg.properties is not None else None
-        if response_topic:
-            reply_to = response_topic
+        reply_to = self._reply_to(msg)
         if self.vda is not None:
             try:
                 await self.vda.handle(msg.topic, json.loads(msg.payload))
