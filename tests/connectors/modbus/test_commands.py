@@ -176,3 +176,43 @@ connectors:
         # function 22 changed only the bits of 'mode' and 'lamp': 0xAB02 -> 0xAB93
         assert server.holding(5) == [0xAB93]
         assert server.requests[22] == 2
+
+
+async def test_a_text_that_reads_as_nan_or_infinity_is_never_written(port, tmp_path):
+    """A custom action's params are free-form: the text "nan", "inf" or "1e999" is no number to the schema, but
+    the float encoder took it with float(), and NaN or an infinity went into the device's float registers.
+    Now it is rejected, and nothing is written; a finite value, as text or number, still is."""
+    profile = tmp_path / "drive.yaml"
+    profile.write_text("""
+registers:
+  speed: {table: holding_registers, address: 0, type: float32}
+state:
+  extra.speed: {path: speed}
+commands:
+  set_speed: [{register: speed, value: "${speed}"}]
+""")
+    yaml_text = f"""
+gateway: {{id: gw-drive}}
+connectors:
+  - type: modbus
+    fleet: plc
+    period: 0.05
+    profiles: {{drive: {profile}}}
+    devices: [{{id: plc-1, port: {port}, profile: drive}}]
+"""
+    async with (
+        RegisterServer(port, [0, 0, 0, 0]) as server,
+        running_gateway(yaml_text) as gw,
+        consumer_bus(gw) as bus,
+    ):
+        client = FleetClient(bus)
+        await wait_until(lambda: _state(client, "fleetmesh/robot/plc/plc-1/state"), message="state")
+        for text in ("nan", "NaN", "inf", "-Infinity", "1e999"):
+            r = await client.send("plc", "plc-1", Custom(name="set_speed", params={"speed": text}), timeout=10)
+            assert r.status == CommandStatus.REJECTED, (text, r)
+            assert "speed" in r.message and "not a finite number" in r.message, (text, r.message)
+        assert server.requests[16] == 0 and server.holding(0, 2) == [0, 0]
+        for value in ("0.5", 0.5):
+            ok = await client.send("plc", "plc-1", Custom(name="set_speed", params={"speed": value}), timeout=10)
+            assert ok.status == CommandStatus.SUCCEEDED, ok.message
+        assert server.requests[16] == 2 and server.holding(0, 2) == [0x3F00, 0]

@@ -236,7 +236,9 @@ def _encoder(
                 num: float | int = float(v)
             except (TypeError, ValueError):
                 raise EncodeError(f"{name}: {v!r} is not a number") from None
-            if type_ == "float32" and math.isfinite(num) and abs(num) > 3.4028234663852886e38:
+            if not math.isfinite(num):  # a text ("nan", "inf", "1e999"): the schema's numbers are all finite
+                raise EncodeError(f"{name}: {v!r} is not a finite number")
+            if type_ == "float32" and abs(num) > 3.4028234663852886e38:
                 raise EncodeError(f"{name}: {v!r} does not fit float32")
         else:
             num = _integer(v, type_)
