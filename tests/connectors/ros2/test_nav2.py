@@ -37,6 +37,7 @@ NAV2 = f"""
     commands:
       dock: {{service: dock, type: std_srvs/srv/Trigger, success: success, message: message}}
       halt: {{topic: cmd_vel, type: geometry_msgs/msg/Twist, request: {{angular: {{z: "${{spin|float}}"}}}}}}
+      turn: {{topic: cmd_vel, type: geometry_msgs/msg/Twist, request: {{angular: {{z: "${{spin}}"}}}}}}
       goto:
         action: navigate_to_pose
         type: nav2_msgs/action/NavigateToPose
@@ -250,6 +251,25 @@ async def test_custom_topic_and_action_commands(robots: Callable[..., Any], gate
         done = await s.client.send("amr", "robot1", Custom(name="goto", params={"x": 2}))
         assert done.status is CommandStatus.SUCCEEDED, done.message
         assert robot.x == pytest.approx(2.0)
+
+
+async def test_a_text_param_that_reads_as_nan_or_infinity_is_never_published(
+    robots: Callable[..., Any], gateway_yaml: Callable[..., str]
+) -> None:
+    """A template field passed a free-form param as it is (``${spin}``, no filter): the text "nan" or "inf" was
+    turned into a float64 by the encoder and published, a Twist spinning at NaN or infinity rad/s. Now it is
+    rejected and nothing is published; a finite text still is."""
+    robot = robots("robot1", speed=3.0)
+    yaml = gateway_yaml(robots_yaml("{id: robot1, namespace: /robot1}"), NAV2)
+    async with serving(yaml) as s:
+        for text in ("nan", "inf", "-Infinity", "1e999"):
+            r = await s.client.send("amr", "robot1", Custom(name="turn", params={"spin": text}))
+            assert r.status is CommandStatus.REJECTED, (text, r)
+            assert "Vector3.z" in r.message and "not a finite number" in r.message, (text, r.message)
+        sent = await s.client.send("amr", "robot1", Custom(name="turn", params={"spin": "0.5"}))
+        assert sent.status is CommandStatus.ACCEPTED, sent.message
+        await wait_until(lambda: (0.0, 0.5) in robot.received_cmd_vel)
+        assert all(math.isfinite(v) for twist in robot.received_cmd_vel for v in twist)
 
 
 async def test_humble_robots_use_keys_without_type_hash(

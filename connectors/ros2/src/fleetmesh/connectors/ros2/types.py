@@ -259,7 +259,7 @@ class TypeRegistry:
         args = {name: self._value(desc, value.get(name), f"{typename}.{name}") for name, desc in fields}
         if typename == "geometry_msgs/msg/Quaternion":
             if "yaw" in value and not {"z", "w"} & set(value):
-                half = float(value["yaw"]) / 2.0
+                half = _primitive("float64", value["yaw"], f"{typename}.yaw") / 2.0
                 args.update(x=0.0, y=0.0, z=math.sin(half), w=math.cos(half))
             elif value.get("w") is None:
                 args["w"] = 1.0  # rosidl's default: the identity rotation
@@ -311,11 +311,16 @@ def _primitive(kind: str, value: Any, where: str) -> Any:
     try:
         if kind == "bool":
             return bool(value)
-        if kind.startswith("float"):
-            return float(value)
-        return int(value)
+        if not kind.startswith("float"):
+            return int(value)
+        number = float(value)
     except (TypeError, ValueError):
         raise EncodeError(f"{where}: {value!r} is not a {kind}") from None
+    # a float NaN or infinity is the caller's (a LaserScan's "no return"); a text that reads as one is a
+    # command's free-form param ("nan", "1e999") smuggling past the schema, whose numbers are all finite
+    if isinstance(value, str) and not math.isfinite(number):
+        raise EncodeError(f"{where}: {value!r} is not a finite number")
+    return number
 
 
 def _yaw_of_msg(q: Any) -> float:
