@@ -114,10 +114,12 @@ Sender = Callable[[str], Awaitable[None]]
 
 
 class CommandTracker:
-    """The one outstanding command of a robot's session."""
+    """The one outstanding command of a robot's session; ``terminator`` ends its lines (none: binary frames)."""
 
-    def __init__(self) -> None:
+    def __init__(self, terminator: str = "") -> None:
         self.pending: Outstanding | None = None
+        # what must not appear inside a line: it would end it, and the robot read the rest as a command of its own
+        self._breaks = tuple(dict.fromkeys(("\n", "\r", *((terminator,) if terminator else ()))))
 
     def feed(self, line: str, errors: bool = True) -> None:
         """Check one received line against the outstanding command, if any (see :meth:`Outstanding.feed`)."""
@@ -137,8 +139,10 @@ class CommandTracker:
             line, watch = compiled.render(ctx)
         except MappingError as exc:
             return reply(command, CommandStatus.REJECTED, f"cannot build the {compiled.action!r} line: {exc}")
-        if "\n" in line or "\r" in line:
-            return reply(command, CommandStatus.REJECTED, "the command line would contain a line break")
+        if any(b in line for b in self._breaks):
+            return reply(
+                command, CommandStatus.REJECTED, "the command line would contain a line break or the terminator"
+            )
         current = self.pending
         if current is not None and not current.outcome.done():
             if compiled.spec.busy == "reject":

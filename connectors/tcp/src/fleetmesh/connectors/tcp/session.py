@@ -106,7 +106,7 @@ class Session:
         self.reader = reader
         self.writer = writer
         self.peer = peer
-        self.tracker = CommandTracker()
+        self.tracker = CommandTracker(profile.terminator.decode(profile.encoding))
         own = [p.send for p in self.config.poll] + [self.config.session.keepalive.send or ""]
         self.requests = Requests(own, self.config.session.timeout)
         self.frames = 0
