@@ -31,6 +31,7 @@ from fleetmesh.schemas import (
     CommandReply,
     CommandStatus,
     MoveTo,
+    MoveToGoal,
     Pose,
     Teleop,
 )
@@ -161,6 +162,28 @@ async def test_booleans_and_texts_where_numbers_belong_are_rejected(robot: Robot
         ints = await send_raw(bus, raw_command('{"type": "velocity", "linear": 1, "angular": 0, "duration": 2}', "i"))
         assert ints.status is CommandStatus.SUCCEEDED, ints.message  # an integer is a number
         assert robot.received == [("/vel", {"v": 1.0, "w": 0.0, "t": 2.0})]
+
+
+async def test_a_command_value_stays_in_its_path_segment(robot: Robot) -> None:
+    """A REST command's path template filled values in as they came: the goal ``../admin/shutdown`` sent the
+    command (with the robot's credentials) to /admin/shutdown, ``x?delete=all`` added a query, ``a b#c`` lost
+    its ``#c``. Now each value is percent-encoded as one segment, and ``..`` is refused."""
+    goal = '{path: "/goal/${goal}"}'
+    text = config(robot.port).replace("commands:", f"commands:\n              move_to_goal: {goal}", 1)
+    async with running_gateway(text) as gw, consumer_bus(gw) as bus:
+        client = FleetClient(bus)
+        await wait_until(lambda: client.states(), message="r1's state")
+        for name in ("../admin/shutdown", "x?delete=all", "a b#c", "%2e%2e"):
+            sent = await client.send("f", "r1", MoveToGoal(goal=name))
+            assert sent.status is CommandStatus.SUCCEEDED, (name, sent.message)
+        refused = await client.send("f", "r1", MoveToGoal(goal=".."))
+        assert refused.status is CommandStatus.REJECTED and "'..' cannot be filled into a path" in refused.message
+        assert [path for path, _ in robot.received] == [
+            "/goal/..%2Fadmin%2Fshutdown",
+            "/goal/x%3Fdelete%3Dall",
+            "/goal/a%20b%23c",
+            "/goal/%252e%252e",
+        ]
 
 
 LIMITS = "limits: {max_speed: 1.5, max_angular_speed: 1.0, max_duration: 2, area: {x: [-10, 10], y: [0, 20]}}"

@@ -58,6 +58,7 @@ Mapping language
     StateMapping          a connector's ``state:`` mapping, its targets checked against RobotState at load
     located_error         problems found in config values, as a ValidationError placed at their file:line:col
     RegexTemplate         a regex holding ``${path|filter}`` fields (a line protocol's patterns)
+    PathTemplate          a URL path template: each value filled in percent-encoded as one segment
 
 Normalizers
     StateNormalizer       a document -> a validated RobotState through a state mapping
@@ -176,6 +177,7 @@ if TYPE_CHECKING:
         FieldSpec,
         MappingError,
         MappingSpec,
+        PathTemplate,
         RegexTemplate,
         Template,
         compile_mapping,
@@ -232,6 +234,7 @@ __all__ = [  # grouped in the module docstring
     "MappingSpec",
     "Message",
     "MotionLimits",
+    "PathTemplate",
     "PlatformConfig",
     "PollTarget",
     "Poller",

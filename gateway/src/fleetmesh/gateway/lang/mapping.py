@@ -81,6 +81,7 @@ import math
 import re
 from collections.abc import Callable, Mapping, Sequence
 from typing import Any, Literal
+from urllib.parse import quote
 
 from pydantic import (
     BaseModel,
@@ -106,6 +107,7 @@ __all__ = [
     "FieldSpec",
     "MappingError",
     "MappingSpec",
+    "PathTemplate",
     "RegexTemplate",
     "Template",
     "compile_checked",
@@ -821,7 +823,7 @@ class Template:
     @classmethod
     def validate(cls, value: Any) -> Template:
         """Pydantic-friendly constructor: compile or raise ValueError with the reason."""
-        return value if isinstance(value, Template) else cls(value)
+        return value if isinstance(value, cls) else cls(value)
 
     @classmethod
     def __get_pydantic_core_schema__(cls, source: Any, handler: GetCoreSchemaHandler) -> CoreSchema:
@@ -835,6 +837,28 @@ class Template:
 
     def __repr__(self) -> str:
         return f"Template({self.source!r})"
+
+
+class PathTemplate(Template):
+    """A URL path template (a REST command's ``path``): the text around the fields is the path, and every value
+    filled in is percent-encoded as one path segment, so a value (a goal ``../../admin``, ``x?delete=1``,
+    ``%2e%2e``) cannot leave its place in the path. A value that is ``.`` or ``..`` (a segment the server
+    would resolve as a step up) raises MappingError."""
+
+    @staticmethod
+    def _compile_str(text: str) -> Callable[[Mapping[str, Any]], Any]:
+        pieces = _split_template(text)
+        if len(pieces) == 1:
+            const = pieces[0]
+            return lambda ctx: const
+        return lambda ctx: "".join(p if isinstance(p, str) else _path_segment(p(ctx)) for p in pieces)
+
+
+def _path_segment(value: Any) -> str:
+    text = str(value)
+    if text in (".", ".."):
+        raise MappingError(f"{text!r} cannot be filled into a path: it is a step in the path, not a name")
+    return quote(text, safe="")
 
 
 class RegexTemplate:

@@ -43,6 +43,7 @@ from fleetmesh.gateway.sdk import (
     FieldSpec,
     HttpLimits,
     MappingError,
+    PathTemplate,
     ServerTls,
     StateMapping,
     TelemetrySpec,
@@ -165,7 +166,11 @@ class CommandConfig(_Strict):
     """How one action becomes an HTTP request, and how the answer becomes a reply."""
 
     method: HttpMethod = Field("POST", description="HTTP method.")
-    path: Template = Field(..., description="Path below base_url (a template over the command's fields).")
+    path: PathTemplate = Field(
+        ...,
+        description="Path below base_url (a template over the command's fields; each value filled in is "
+        "percent-encoded as one path segment).",
+    )
     body: Template | None = Field(None, description="JSON body (a template); none for no body.")
     success: list[int] = Field(
         default_factory=lambda: [200, 201, 202, 204], description="Status codes that mean the robot took the command."
