@@ -243,6 +243,34 @@ async def test_a_flood_of_refused_commands_costs_one_log_line_per_platform_and_i
     assert {m.split(" from ", 1)[1].split(" ", 1)[0] for m in refusals} == {"'forged-0'", "'fm'", "wms"}
 
 
+async def test_an_unreadable_answer_from_another_gateway_is_a_failed_reply(tmp_path: Path) -> None:
+    """A command an egress sends over the bus (its robot served elsewhere) took the first answer as a
+    CommandReply: a peer answering with something else (garbage, another schema) made the command path raise
+    (the egress's command never got a reply). Now it is a ``failed`` reply saying so; a sound answer is used."""
+    config = _config(tmp_path).replace('command: ["f/k0"]', 'command: ["f/k0", "g/*"]', 1)
+    async with running_gateway(config, plugins=_registry()) as gw, consumer_bus(gw) as rogue:
+        await _online(gw)
+        wms = _egress(gw, "wms")
+        answers = {"g/junk": b"\xff not json", "g/other": b'{"robot_id": "x", "fleet": "g"}'}
+
+        def answer(query: Any) -> None:
+            key = str(query.key_expr)
+            robot = "/".join(key.split("/")[2:4])
+            if robot == "g/sound":
+                command = Command.model_validate_json(query.payload.to_bytes())
+                query.reply(key, reply(command, CommandStatus.SUCCEEDED, "elsewhere").model_dump_json())
+            else:
+                query.reply(key, answers[robot])
+
+        rogue.queryable("fleetmesh/robot/g/*/cmd", answer)
+        for robot in ("junk", "other"):
+            result = await wms.context.command(Command(id=robot, fleet="g", robot_id=robot, action=Pause()))
+            assert result.status is CommandStatus.FAILED, (robot, result)
+            assert result.message.startswith(f"unreadable answer for g/{robot}: "), result.message
+        sound = await wms.context.command(Command(id="s", fleet="g", robot_id="sound", action=Pause()))
+        assert (sound.status, sound.message) == (CommandStatus.SUCCEEDED, "elsewhere")
+
+
 async def test_egresses_are_told_of_commands_to_robots_they_may_read(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:

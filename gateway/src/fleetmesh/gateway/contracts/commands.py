@@ -85,12 +85,18 @@ def parse_command(payload: bytes | Command, *, echo_id: bool = True) -> Command 
     try:
         return Command.model_validate_json(payload, strict=True)
     except ValidationError as exc:
-        err = exc.errors()[0]
         return CommandReply(
             id=command_id(payload) if echo_id else "?",
             status=CommandStatus.REJECTED,
-            message=f"malformed command: {'.'.join(map(str, err['loc']))}: {err['msg']}",
+            message=f"malformed command: {_first_error(exc)}",
         )
+
+
+def _first_error(exc: ValidationError) -> str:
+    """The first problem of ``exc``: ``where: what`` (``what`` alone for the whole document)."""
+    err = exc.errors()[0]
+    where = ".".join(map(str, err["loc"]))
+    return f"{where}: {err['msg']}" if where else str(err["msg"])
 
 
 class CommandPath:
@@ -244,4 +250,10 @@ class CommandPath:
             return reply(command, CommandStatus.FAILED, str(exc))
         if not replies:
             return reply(command, CommandStatus.UNREACHABLE, f"no gateway serves {command.fleet}/{command.robot_id}")
-        return replies[0].model(CommandReply)
+        try:
+            return replies[0].model(CommandReply)
+        except ValidationError as exc:  # whoever answered that key is no gateway of ours
+            why = _first_error(exc)
+            return reply(
+                command, CommandStatus.FAILED, f"unreadable answer for {command.fleet}/{command.robot_id}: {why}"
+            )
