@@ -30,6 +30,7 @@ from fleetmesh.schemas import (
     Command,
     CommandReply,
     CommandStatus,
+    Custom,
     MoveTo,
     MoveToGoal,
     Pose,
@@ -206,6 +207,15 @@ async def test_commands_beyond_the_model_limits_are_rejected_saying_why(robot: R
             assert answer.status is CommandStatus.REJECTED, (name, answer)
             assert answer.id == name and answer.message == f"beyond the limits of rest: {why}", answer.message
         assert robot.received == []
+        # a limited quantity as a text in a custom action's params: a template's |float would make it a number
+        # the limits never saw ("speed": "5" went through before)
+        for params, name in (({"speed": "5"}, "speed"), ({"nested": {"angular_speed": "9"}}, "nested.angular_speed")):
+            answer = await client.send("f", "r1", Custom(name="custom", params=params))
+            assert answer.status is CommandStatus.REJECTED, (params, answer)
+            assert answer.message.startswith(f"beyond the limits of rest: custom.params.{name} is a text"), (
+                answer.message
+            )
+        assert robot.received == []
         within = await client.send("f", "r1", Teleop(linear=1.5, angular=-1.0, duration=2))
         assert within.status is CommandStatus.SUCCEEDED, within.message
         edge = await client.send("f", "r1", MoveTo(pose=Pose(x=-10, y=20)))
@@ -215,7 +225,7 @@ async def test_commands_beyond_the_model_limits_are_rejected_saying_why(robot: R
             ("/move", {"x": -10.0, "y": 20.0, "theta": 0.0}),
         ]
         stats = (await bus.get(keys.stats(gw.id)))[0].json()
-        assert stats["robots"]["f/r1"]["commands"] == {"rejected": len(refused), "succeeded": 2}
+        assert stats["robots"]["f/r1"]["commands"] == {"rejected": len(refused) + 2, "succeeded": 2}
 
 
 def test_the_schema_refuses_non_finite_numbers_everywhere() -> None:

@@ -12,7 +12,8 @@ The runtime checks every command against them before the connector sees it
 (:meth:`MotionLimits.violation`) and replies ``rejected`` with the reason. The
 check walks the action's fields, so an action with several poses (a route)
 has each of them checked, and every number is checked finite whatever the
-action.
+action. A limited quantity given as a text (``{"speed": "5"}``) is refused
+while its limit is set.
 """
 
 from __future__ import annotations
@@ -75,6 +76,20 @@ class MotionLimits(_Strict):
                 why = self._number(where, float(value))
                 if why:
                     return why
+            elif isinstance(value, str) and (why := self._text(where, value)):
+                return why
+        return None
+
+    def _text(self, where: str, value: str) -> str | None:
+        """A limited quantity given as a text (a custom action's ``{"speed": "5"}``): a template's ``|float``
+        would make it a number this check never saw."""
+        name = where.rsplit(".", 1)[-1]
+        if (
+            (name in _SPEEDS and self.max_speed is not None)
+            or (name in _ANGULAR_SPEEDS and self.max_angular_speed is not None)
+            or (name == "duration" and self.max_duration is not None)
+        ):
+            return f"{where} is a text ({value[:20]!r}), not a number: a limited quantity must be a number"
         return None
 
     def _number(self, where: str, value: float) -> str | None:
