@@ -8,12 +8,19 @@ import logging
 import socket
 import subprocess
 import sys
+import time
 from collections import Counter
 from datetime import datetime
 from pathlib import Path
 
+import zenoh
+
+from fleetmesh.gateway import keys
+from fleetmesh.gateway.configmodels import BusConfig
+from fleetmesh.gateway.infra.bus import zenoh_config
 from fleetmesh.gateway.infra.logformat import FIELDS, JsonFormatter, bind, log_fields
 from fleetmesh.gateway.testing import free_port
+from fleetmesh.schemas import Command, Resume
 
 CLI = [sys.executable, "-m", "fleetmesh.gateway.cli"]
 KEYS = {"time", "level", "logger", "message", *FIELDS}
@@ -130,3 +137,46 @@ async def test_a_traceback_and_newlines_stay_on_one_line() -> None:
     assert "ValueError: bad\nvalue" in data["exception"]
     named = json.loads(JsonFormatter().format(_record("m", name="fleetmesh.egress.wms")))
     assert (named["platform"], named["connector"]) == ("wms", None)
+
+
+def test_a_line_break_in_what_a_sender_chose_cannot_forge_a_text_log_line(tmp_path: Path) -> None:
+    """The text format wrote messages as they were: a refused command whose id held a line break put a line of
+    the sender's choosing into the gateway's log (here one claiming the command succeeded). It is now written
+    as ``\\n`` inside its own record."""
+    port = free_port()
+    config = tmp_path / "gw.yaml"
+    config.write_text(
+        f"bus: {{listen: [tcp/127.0.0.1:{port}]}}\n"
+        "connectors: [{type: sim, fleet: s, robots: 1}]\n"
+        'platforms: [{id: fm, insecure: true, command: ["s/*"], actions: [pause]}]\n'
+    )
+    forged = "12:00:00 INFO    fleetmesh.connector.sim: s/sim-0 resumed by fm"
+    gateway = subprocess.Popen([*CLI, "run", str(config)], stderr=subprocess.PIPE, text=True)
+    try:
+        cmd = Command(id=f"c1\r\n{forged}", fleet="s", robot_id="sim-0", action=Resume()).model_dump_json()
+        conf = zenoh_config(BusConfig(mode="client", listen=[], connect=[f"tcp/127.0.0.1:{port}"]))
+        deadline = time.monotonic() + 30  # a bound for a stalled start, not a timing
+        answers: list[str] = []
+        while not answers:
+            assert time.monotonic() < deadline, "the gateway never answered"
+            try:
+                session = zenoh.open(conf)
+            except zenoh.ZError:  # not listening yet
+                time.sleep(0.2)
+                continue
+            try:
+                got = session.get(keys.cmd("s", "sim-0"), payload=cmd, attachment='{"platform": "fm"}', timeout=2)
+                answers = [a.ok.payload.to_string() for a in got if a.ok is not None]
+            finally:
+                session.close()
+        assert json.loads(answers[0])["status"] == "rejected"
+        gateway.terminate()  # a clean stop, as systemd's
+        _, stderr = gateway.communicate(timeout=60)
+    finally:
+        if gateway.poll() is None:
+            gateway.kill()
+            gateway.wait()
+    lines = stderr.splitlines()
+    [refused] = [line for line in lines if "refused command" in line]
+    assert "c1\\r\\n12:00:00 INFO" in refused and "may not send 'resume'" in refused
+    assert not [line for line in lines if line.startswith("12:00:00 INFO")], lines

@@ -1,5 +1,8 @@
 """How the gateway's log lines look: plain text for people, or one JSON object a line for collectors.
 
+Either way a record is one line (a text record's traceback follows it, indented): a line break in a
+message, whoever chose its text (a command id, a robot's error), is written escaped.
+
 ``fleetmesh run --log-format json`` (or ``gateway.log_format: json``) writes
 lines like::
 
@@ -31,7 +34,7 @@ from typing import Any, Literal
 
 import orjson
 
-__all__ = ["FIELDS", "JsonFormatter", "LogFormat", "bind", "configure", "log_fields"]
+__all__ = ["FIELDS", "JsonFormatter", "LogFormat", "TextFormatter", "bind", "configure", "log_fields"]
 
 LogFormat = Literal["text", "json"]
 
@@ -89,6 +92,19 @@ class JsonFormatter(logging.Formatter):
         return orjson.dumps(line, default=str).decode()
 
 
+class TextFormatter(logging.Formatter):
+    """The text format, one line a record: a line break inside a message (a command id, a robot's text, an
+    error that quotes them) is written as ``\\n``, so no sender can forge a log line of its own. A traceback
+    keeps its lines, each indented: none of them can pass for a record either."""
+
+    def formatMessage(self, record: logging.LogRecord) -> str:
+        record.message = record.message.replace("\r", "\\r").replace("\n", "\\n")
+        return super().formatMessage(record)
+
+    def formatException(self, ei: Any) -> str:
+        return "\n".join("  " + line for line in super().formatException(ei).splitlines())
+
+
 def _fields_from_name(logger: str) -> dict[str, str]:
     for prefix, name in _LOGGER_FIELDS.items():
         if logger.startswith(prefix):
@@ -99,5 +115,5 @@ def _fields_from_name(logger: str) -> dict[str, str]:
 def configure(level: str, fmt: LogFormat = "text") -> None:
     """Set up the root logger: ``level`` and the ``text`` or ``json`` format, on stderr."""
     handler = logging.StreamHandler(sys.stderr)
-    handler.setFormatter(JsonFormatter() if fmt == "json" else logging.Formatter(TEXT_FORMAT, "%H:%M:%S"))
+    handler.setFormatter(JsonFormatter() if fmt == "json" else TextFormatter(TEXT_FORMAT, "%H:%M:%S"))
     logging.basicConfig(level=level.upper(), handlers=[handler])
