@@ -227,6 +227,10 @@ async def test_a_flood_of_refused_commands_costs_one_log_line_per_platform_and_i
     async with running_gateway(config, plugins=_registry()) as gw, consumer_bus(gw) as bus:
         await _online(gw)
         wms = _egress(gw, "wms")
+        # a refused command's id is the sender's, of any length: its reply echoes it whole, its log line does not
+        long_id = "L" * 100_000
+        huge = await FleetClient(bus, "fm", "x").send("f", "k1", Pause(), command_id=long_id)
+        assert huge.status is CommandStatus.REJECTED and huge.id == long_id
         for i in range(flood):
             forged = await FleetClient(bus, f"forged-{i}", "x").send("f", "k1", Pause(), command_id=f"u{i}")
             assert forged.status is CommandStatus.REJECTED and "unknown platform" in forged.message
@@ -236,10 +240,11 @@ async def test_a_flood_of_refused_commands_costs_one_log_line_per_platform_and_i
             assert denied.status is CommandStatus.REJECTED and "may not command f/k1" in denied.message
         sent = await FleetClient(bus, "fm", "fm-secret").send("f", "k1", Pause(), command_id="ok")
         assert sent.status is CommandStatus.SUCCEEDED
-        assert gw.stats_dict()["robots"]["f/k1"]["commands"] == {"rejected": 2 * flood, "succeeded": 1}
+        assert gw.stats_dict()["robots"]["f/k1"]["commands"] == {"rejected": 2 * flood + 1, "succeeded": 1}
         assert wms.stats()["commands"] == {"rejected": flood}
     refusals = [r.getMessage() for r in caplog.records if r.getMessage().startswith("refused command")]
     assert len(refusals) == 3, refusals[:5]
+    assert refusals[0].startswith("refused command LLL") and len(refusals[0]) < 300  # not the 100,000 Ls
     assert {m.split(" from ", 1)[1].split(" ", 1)[0] for m in refusals} == {"'forged-0'", "'fm'", "wms"}
 
 

@@ -167,7 +167,7 @@ class CommandPath:
             limit = pid if pid in self.authorizer.platforms else "unknown"
             context.ratelog.warning(
                 f"{context.name}:refused:{limit}",
-                "refused command %s from %s to %s/%s: %s",
+                "refused command %.100s from %s to %s/%s: %s",
                 command.id,
                 who,
                 robot.fleet,
@@ -200,7 +200,7 @@ class CommandPath:
         if why is not None:
             (refused or self._ratelog).warning(
                 f"refused:{pid}",
-                "refused command %s from %s to %s/%s: %s",
+                "refused command %.100s from %s to %s/%s: %s",
                 command.id,
                 pid,
                 command.fleet,

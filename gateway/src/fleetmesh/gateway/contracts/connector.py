@@ -504,7 +504,7 @@ class ConnectorContext:
         if (beyond := self.config.limits.violation(local.action)) is not None:
             self.ratelog.warning(
                 f"{robot.prefix}:limits",
-                "refused command %s to %s/%s: %s",
+                "refused command %.100s to %s/%s: %s",
                 command.id,
                 robot.fleet,
                 robot.robot_id,
@@ -530,7 +530,7 @@ class ConnectorContext:
             return reply(command, CommandStatus.TIMEOUT, f"no outcome within {timeout:.1f} s")
         except Exception as exc:
             self.log.exception(
-                "command %s to %s/%s failed",
+                "command %.100s to %s/%s failed",
                 command.id,
                 robot.fleet,
                 robot.robot_id,
