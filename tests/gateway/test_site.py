@@ -4,6 +4,7 @@ and hostile registrations on a real bus."""
 from __future__ import annotations
 
 import asyncio
+import logging
 import math
 from typing import Any
 
@@ -229,6 +230,20 @@ def test_nan_transforms_and_wrong_keys_are_rejected():
     frames.on_message(Message(keys.registration("plant", "f", "r1"), deep, "application/json"))
     assert frames.rejected == 3
     assert frames.registration("plant", "f", "r1") is None and frames.registration("plant", "f", "r2") is None
+
+
+def test_a_flood_of_ignored_registrations_costs_one_log_line_per_kind(caplog: pytest.LogCaptureFixture) -> None:
+    """The rate limit was keyed by the first 20 characters of the reason, which name the fleet and robot the
+    sample claims: a sender varying them got a log line for each. Now one line per kind of refusal per interval."""
+    caplog.set_level(logging.WARNING)
+    frames = SiteFrames(log_interval=3600)
+    at = keys.registration("plant", "f", "r1")
+    for i in range(50):
+        frames.on_message(Message(at, registered(fleet=f"f{i}").model_dump_json().encode(), "application/json"))
+        frames.on_message(Message(at, b"{" + str(i).encode(), "application/json"))
+    assert frames.rejected == 100
+    lines = [r.getMessage() for r in caplog.records if "ignoring the site registration" in r.getMessage()]
+    assert len(lines) == 2, lines[:4]
 
 
 # ---------------------------------------------------------------------------------------------- on a real bus

@@ -140,25 +140,26 @@ class SiteFrames:
         try:
             reg = SiteRegistration.model_validate_json(msg.payload)
         except ValidationError as exc:
-            self._reject(msg.key, f"malformed: {exc.errors()[0]['msg']}")
+            self._reject(msg.key, "malformed", f"malformed: {exc.errors()[0]['msg']}")
             return
         try:
             expected = keys.registration(reg.site, reg.fleet, reg.robot_id)
         except ValueError:
             expected = None
         if expected != msg.key:
-            self._reject(msg.key, f"it names {reg.fleet}/{reg.robot_id} in site {reg.site}")
+            self._reject(msg.key, "key", f"it names {reg.fleet[:60]}/{reg.robot_id[:60]} in site {reg.site[:60]}")
             return
         t = reg.transform
         if t is not None and not all(math.isfinite(v) for v in (t.x, t.y, t.theta)):
-            self._reject(msg.key, "its transform is not finite")
+            self._reject(msg.key, "non_finite", "its transform is not finite")
             return
         self.update(reg)
 
-    def _reject(self, key: str, why: str) -> None:
+    def _reject(self, key: str, kind: str, why: str) -> None:
+        """Count and log (rate-limited by ``kind``, never by the sender's text) a registration ignored."""
         self.rejected += 1
         self._ratelog.warning(
-            f"site:{why[:20]}",
+            f"site:{kind}",
             "ignoring the site registration at %.200s: %s (%d ignored so far)",
             key,
             why,
