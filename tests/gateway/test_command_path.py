@@ -276,6 +276,27 @@ async def test_an_unreadable_answer_from_another_gateway_is_a_failed_reply(tmp_p
         assert (sound.status, sound.message) == (CommandStatus.SUCCEEDED, "elsewhere")
 
 
+@pytest.mark.parametrize("platforms", ["", "platforms: [{id: fm, token_env: FM_TOKEN, command: ['**']}]"])
+async def test_the_issuer_is_never_the_payloads(platforms: str, monkeypatch: pytest.MonkeyPatch) -> None:
+    """With no platforms configured (a single-tenant bus) a command's ``issuer`` reached the connector and the
+    egresses as the payload said: any sender could name itself ``fm``. It is now the credentials' platform, or
+    none; with platforms, as before, the authenticated one."""
+    monkeypatch.setenv("FM_TOKEN", "fm-secret")
+    config = f"connectors: [{{type: keeper, fleet: f}}]\n{platforms}\n"
+    async with running_gateway(config, plugins=_registry()) as gw, consumer_bus(gw) as bus:
+        await _online(gw)
+        command = Command(id="i1", fleet="f", robot_id="k0", action=Pause(), issuer="fm").model_dump_json()
+        attachment = json.dumps({"platform": "fm", "token": "fm-secret"}) if platforms else None
+        [answer] = await bus.get(keys.cmd("f", "k0"), command, attachment=attachment, timeout=5.0)
+        assert answer.model(CommandReply).status is CommandStatus.SUCCEEDED
+        [got] = KeeperConnector.got
+        assert got.issuer == ("fm" if platforms else None)
+        if platforms:  # an issuer claimed in the payload is not what decides
+            forged = Command(id="i2", fleet="f", robot_id="k0", action=Pause(), issuer="erp").model_dump_json()
+            await bus.get(keys.cmd("f", "k0"), forged, attachment=attachment, timeout=5.0)
+            assert KeeperConnector.got[-1].issuer == "fm"
+
+
 async def test_egresses_are_told_of_commands_to_robots_they_may_read(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:

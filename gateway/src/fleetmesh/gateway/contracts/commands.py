@@ -154,6 +154,7 @@ class CommandPath:
         if isinstance(command, CommandReply):
             context.counters.command("rejected", time.monotonic() - started)
             return command.model_copy(update={"robot_id": robot.robot_id, "fleet": robot.fleet})
+        command.issuer = None  # the credentials say who sent it (the authorizer sets it), never the payload
         if (command.fleet, command.robot_id) != (robot.fleet, robot.robot_id):
             result = reply(
                 command,
