@@ -187,6 +187,23 @@ async def test_a_command_value_stays_in_its_path_segment(robot: Robot) -> None:
         ]
 
 
+async def test_a_custom_param_never_overrides_the_robots_own_variables(robot: Robot) -> None:
+    """A custom action's params were laid over the robot's variables: ``{"guid": "other"}`` (or ``robot_id``)
+    rendered another robot's path on a fleet manager's API that names its robots by a configured var."""
+    text = (
+        config(robot.port)
+        .replace("robots: [r1]", "robots: [{id: r1, vars: {guid: abc}}]", 1)
+        .replace('custom: {path: /custom, body: "${params|json}"}', 'custom: {path: "/robots/${guid}/${robot_id}/run"}')
+    )
+    async with running_gateway(text) as gw, consumer_bus(gw) as bus:
+        client = FleetClient(bus)
+        await wait_until(lambda: client.states(), message="r1's state")
+        params = {"guid": "other", "robot_id": "r2", "fleet": "g"}
+        sent = await client.send("f", "r1", Custom(name="custom", params=params))
+        assert sent.status is CommandStatus.SUCCEEDED, sent.message
+        assert robot.received == [("/robots/abc/r1/run", None)]
+
+
 LIMITS = "limits: {max_speed: 1.5, max_angular_speed: 1.0, max_duration: 2, area: {x: [-10, 10], y: [0, 20]}}"
 
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import signal
 from pathlib import Path
 from typing import Any
@@ -80,6 +81,34 @@ async def test_json_and_regex_telemetry_presence_and_commands(broker: Any, spawn
         assert presence.last("/air-1/presence")["reason"].endswith("offline")
         r = await client.send("sensors", "air-1", Custom(name="calibrate"))
         assert r.status is CommandStatus.UNREACHABLE
+
+
+async def test_a_custom_param_cannot_retarget_a_command_at_another_robot(
+    broker: Any, spawn: Any, record: Any, publisher: Any
+) -> None:
+    """A custom action's params were laid over the command's own fields in what templates read: ``{"robot_id":
+    "air-2"}`` in a command to air-1 rendered air-2's topic, so a platform that may command air-1 only
+    calibrated air-2. The command's id, robot and fleet now win over any param of the same name."""
+    doc = yaml.safe_load(example_config(broker.url))
+    doc["platforms"] = [{"id": "wms", "insecure": True, "command": ["sensors/air-1"]}]
+    publisher.subscribe("site/wh1/air/+/cmd")
+    async with running_gateway(yaml.safe_dump(doc)) as gw, consumer_bus(gw) as bus:
+        presence = record(bus, "fleetmesh/robot/sensors/*/presence")
+        spawn("air_sensor.py", "--broker", broker.url, "--count", "2", "--rate", "10")
+        for rid in ("air-1", "air-2"):
+            await wait_until(
+                lambda rid=rid: (presence.last(f"/{rid}/presence") or {}).get("status") == "online",
+                timeout=60,
+                message=f"{rid} online",
+            )
+        wms = FleetClient(bus, "wms")
+        refused = await wms.send("sensors", "air-2", Custom(name="calibrate"))
+        assert refused.status is CommandStatus.REJECTED and "may not command sensors/air-2" in refused.message
+        params = {"robot_id": "air-2", "fleet": "other", "id": "forged"}
+        r = await wms.send("sensors", "air-1", Custom(name="calibrate", params=params), command_id="c-1")
+        assert (r.status, r.message) == (CommandStatus.SUCCEEDED, "calibrated")
+    sent = [(m.topic, json.loads(m.payload)) for m in publisher.messages("site/wh1/air/")]
+    assert sent == [("site/wh1/air/air-1/cmd", {"id": "c-1", "op": "calibrate"})]
 
 
 @pytest.mark.brokers(*MQTT5_BROKERS)

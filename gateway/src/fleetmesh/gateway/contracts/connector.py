@@ -86,16 +86,24 @@ def _preview(value: object) -> str:
     return text if len(text) <= 60 else text[:57] + "..."
 
 
-def command_context(command: Command) -> dict[str, Any]:
-    """What command templates see: the action's fields at the top, plus ``id``, ``robot_id``, ``fleet``,
-    ``action`` (its name) and ``command`` (the whole command)."""
+def command_context(command: Command, variables: Mapping[str, Any] | None = None) -> dict[str, Any]:
+    """What command templates see: the action's fields at the top (a custom action's ``params`` too), over
+    them the robot's ``variables`` (its ``robot_id``, ``fleet``, config vars), and over everything ``id``,
+    ``robot_id``, ``fleet``, ``action`` (its name) and ``command`` (the whole command). What the command's
+    sender chose never overrides what names the robot: ``{"robot_id": "r2"}`` (or a param named like one of
+    the robot's vars) in a command to r1 must not render r2's topic or path."""
     action = command.action.model_dump(mode="json")
     ctx: dict[str, Any] = dict(action)
-    ctx.update(id=command.id, robot_id=command.robot_id, fleet=command.fleet, action=action.get("type"))
-    ctx["command"] = command.model_dump(mode="json")
     if action.get("type") == "custom":
         ctx.update(action.get("params") or {})
-        ctx["action"] = action.get("name")
+    ctx.update(variables or {})
+    ctx.update(
+        id=command.id,
+        robot_id=command.robot_id,
+        fleet=command.fleet,
+        action=action.get("name") if action.get("type") == "custom" else action.get("type"),
+        command=command.model_dump(mode="json"),
+    )
     return ctx
 
 

@@ -88,7 +88,7 @@ class ModbusConnector(Connector[ModbusConfig]):
                 f"{device.config.profile} does not support {name!r} (it supports: {known})",
             )
         try:
-            values = plan.encode(command_context(command))
+            values = plan.encode(command_context(command, robot.vars))
         except (MappingError, EncodeError) as exc:
             return reply(command, CommandStatus.REJECTED, f"{name}: {exc}")
         outcome = await plan.execute(device.link, device.unit, values)

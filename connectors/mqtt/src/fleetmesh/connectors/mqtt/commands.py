@@ -118,7 +118,7 @@ class CommandSet:
         if cfg is None:
             known = ", ".join(sorted(self.configs)) or "none"
             return reply(command, CommandStatus.REJECTED, f"action {name!r} is not configured (configured: {known})")
-        ctx = {**robot.vars, **command_context(command)}
+        ctx = command_context(command, robot.vars)
         try:
             topic = check_topic(str(cfg.topic.render(ctx)))
             payload = encode_payload(cfg.payload.render(ctx))

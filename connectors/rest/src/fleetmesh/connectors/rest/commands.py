@@ -39,7 +39,7 @@ class CommandRunner:
             return reply(
                 command, CommandStatus.REJECTED, f"{robot.fleet}/{robot.robot_id} has no base_url to send commands to"
             )
-        ctx = {**link.vars, **command_context(command)}
+        ctx = command_context(command, link.vars)
         try:
             path = str(spec.path.render(ctx))
             body = spec.body.render(ctx) if spec.body is not None else None

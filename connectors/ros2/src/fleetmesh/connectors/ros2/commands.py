@@ -248,7 +248,7 @@ class RobotCommands:
     # ------------------------------------------------------------------ configured commands
 
     async def _custom(self, name: str, cfg: CommandConfig, command: Command) -> CommandReply:
-        ctx = {**self.robot.vars, **command_context(command)}
+        ctx = command_context(command, self.robot.vars)
         try:
             value = cfg.request.render(ctx)
         except MappingError as exc:

@@ -202,7 +202,7 @@ class Session:
 
     async def command(self, command: Command, compiled: CompiledCommand) -> CommandReply:
         """Carry out one command on this connection."""
-        ctx = {**self._ctx, **command_context(command)}
+        ctx = command_context(command, self._ctx)
         return await self.tracker.execute(command, compiled, ctx, self.send)
 
     # ------------------------------------------------------------------ reading
