@@ -95,12 +95,11 @@ async def test_a_custom_param_cannot_retarget_a_command_at_another_robot(
     async with running_gateway(yaml.safe_dump(doc)) as gw, consumer_bus(gw) as bus:
         presence = record(bus, "fleetmesh/robot/sensors/*/presence")
         spawn("air_sensor.py", "--broker", broker.url, "--count", "2", "--rate", "10")
-        for rid in ("air-1", "air-2"):
-            await wait_until(
-                lambda rid=rid: (presence.last(f"/{rid}/presence") or {}).get("status") == "online",
-                timeout=60,
-                message=f"{rid} online",
-            )
+
+        def online(rid: str) -> bool:
+            return bool((presence.last(f"/{rid}/presence") or {}).get("status") == "online")
+
+        await wait_until(lambda: online("air-1") and online("air-2"), timeout=60, message="both sensors online")
         wms = FleetClient(bus, "wms")
         refused = await wms.send("sensors", "air-2", Custom(name="calibrate"))
         assert refused.status is CommandStatus.REJECTED and "may not command sensors/air-2" in refused.message
