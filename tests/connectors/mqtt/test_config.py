@@ -98,6 +98,14 @@ def test_vda5050_profile_defaults() -> None:
     assert cfg.vda5050.interface_name == "uagv" and cfg.vda5050.manufacturer is None and cfg.vda5050.serials == []
 
 
+def test_an_allowed_deviation_theta_beyond_the_schemas_is_a_config_error() -> None:
+    """allowedDeviationTheta above pi was accepted and put into every order node, which both official schemas
+    refuse (2.0.0: 0 to 3.141592654): every order to every AGV of the block was invalid."""
+    assert load("    profile: vda5050\n    vda5050: {allowed_deviation_theta: 3.14}\n").vda5050.allowed_deviation_theta
+    text = errors("    profile: vda5050\n    vda5050: {allowed_deviation_theta: 4.0}\n")
+    assert "<t>.yaml:6" in text and "allowed_deviation_theta" in text and "less than or equal to 3.14159" in text
+
+
 def test_decoders() -> None:
     from fleetmesh.connectors.mqtt.config import PayloadFormat
 

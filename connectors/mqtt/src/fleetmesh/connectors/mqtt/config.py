@@ -7,6 +7,7 @@ language (:mod:`fleetmesh.gateway.lang.mapping`); payload templates are its
 
 from __future__ import annotations
 
+import math
 import re
 from typing import Any, Literal
 
@@ -221,7 +222,9 @@ class VDA5050Config(StrictModel):
         None, description="mapId for move_to when the pose has no frame_id (default: the AGV's current mapId)."
     )
     allowed_deviation_xy: float | None = Field(0.5, ge=0, description="Node allowedDeviationXY, metres.")
-    allowed_deviation_theta: float | None = Field(None, ge=0, description="Node allowedDeviationTheta, rad.")
+    allowed_deviation_theta: float | None = Field(
+        None, ge=0, le=math.pi, description="Node allowedDeviationTheta, rad (the schemas' range: 0 to pi)."
+    )
     wait_for_completion: bool = Field(
         True, description="Reply when the order or action ends; false: reply 'accepted' once the AGV reports it."
     )
