@@ -76,12 +76,34 @@ class WatcherEgress(Egress[WatcherConfig]):
         self.seen.append((command, reply))
 
 
+class StallConfig(ConnectorConfig):
+    type: Literal["stall"] = "stall"
+
+
+class StallConnector(Connector[StallConfig]):
+    """One robot (s0) whose commands never end: a teleop loop, a goal never reached."""
+
+    type_name = "stall"
+    protocol = "test"
+    Config = StallConfig
+
+    async def run(self, context: ConnectorContext) -> None:
+        robot = context.robot("s0")
+        while True:
+            robot.update({"task_id": "idle"})
+            await asyncio.sleep(0.05)
+
+    async def handle_command(self, robot: RobotHandle, command: Command) -> CommandReply:
+        await asyncio.Event().wait()
+        raise AssertionError("never")
+
+
 def _registry() -> Registry:
     class _Plugin:
         @staticmethod
         @hookimpl
         def fleetmesh_connectors() -> list[type[Connector[Any]]]:
-            return [KeeperConnector]
+            return [KeeperConnector, StallConnector]
 
         @staticmethod
         @hookimpl
@@ -295,6 +317,21 @@ async def test_the_issuer_is_never_the_payloads(platforms: str, monkeypatch: pyt
             forged = Command(id="i2", fleet="f", robot_id="k0", action=Pause(), issuer="erp").model_dump_json()
             await bus.get(keys.cmd("f", "k0"), forged, attachment=attachment, timeout=5.0)
             assert KeeperConnector.got[-1].issuer == "fm"
+
+
+async def test_a_far_deadline_cannot_outlast_the_gateways_command_timeout() -> None:
+    """A command's deadline replaced the gateway's command_timeout instead of bounding it: a deadline in 2999
+    kept a command that never ends (a ROS 2 teleop publishing cmd_vel, a goal never reached) running for as
+    long, past every bound the operator set. Now the sooner of the two ends it: ``timeout``."""
+    config = "gateway: {command_timeout: 1}\nconnectors: [{type: stall, fleet: f}]\n"
+    async with running_gateway(config, plugins=_registry()) as gw, consumer_bus(gw) as bus:
+        robot = await wait_until(lambda: gw.contexts["stall"].robots.get(("f", "s0")), message="s0")
+        await wait_until(lambda: robot.online, message="s0 online")
+        for deadline in ("2999-01-01T00:00:00Z", None):
+            command = Command(id="far", fleet="f", robot_id="s0", action=Pause(), deadline=deadline)
+            [answer] = await bus.get(keys.cmd("f", "s0"), command.model_dump_json(), timeout=20.0)
+            result = answer.model(CommandReply)
+            assert (result.status, result.message) == (CommandStatus.TIMEOUT, "no outcome within 1.0 s"), deadline
 
 
 async def test_egresses_are_told_of_commands_to_robots_they_may_read(

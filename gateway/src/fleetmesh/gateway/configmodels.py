@@ -109,7 +109,9 @@ class GatewaySection(StrictModel):
         "message); see docs/deployment.md.",
     )
     log_interval: float = Field(10.0, gt=0, description="Seconds between repeats of the same warning (rate limit).")
-    command_timeout: float = Field(30.0, gt=0, description="Default seconds before a command replies 'timeout'.")
+    command_timeout: float = Field(
+        30.0, gt=0, description="Seconds before a command replies 'timeout' (a command's deadline may only shorten it)."
+    )
     restart: BackoffConfig = Field(
         default_factory=lambda: BackoffConfig(initial=1.0, maximum=60.0),
         description="Backoff for restarting a connector that crashed.",

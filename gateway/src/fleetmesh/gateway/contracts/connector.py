@@ -525,10 +525,11 @@ class ConnectorContext:
 
     async def _execute(self, robot: RobotHandle, command: Command) -> CommandReply:
         timeout = self.gateway.command_timeout
-        if command.deadline is not None:
-            timeout = (command.deadline - datetime.now(UTC)).total_seconds()
-            if timeout <= 0:
+        if command.deadline is not None:  # it can only shorten the gateway's bound, never lengthen it
+            left = (command.deadline - datetime.now(UTC)).total_seconds()
+            if left <= 0:
                 return reply(command, CommandStatus.TIMEOUT, "deadline already passed")
+            timeout = min(timeout, left)
         try:
             # asyncio.timeout, not wait_for: on 3.11 wait_for can swallow a cancellation (CPython gh-86296)
             async with asyncio.timeout(timeout):
