@@ -6,6 +6,7 @@ from __future__ import annotations
 import asyncio
 import logging
 import math
+from datetime import UTC, datetime, timedelta
 from typing import Any
 
 import pytest
@@ -230,6 +231,24 @@ def test_nan_transforms_and_wrong_keys_are_rejected():
     frames.on_message(Message(keys.registration("plant", "f", "r1"), deep, "application/json"))
     assert frames.rejected == 3
     assert frames.registration("plant", "f", "r1") is None and frames.registration("plant", "f", "r2") is None
+
+
+def test_a_registration_from_the_future_cannot_pin_its_transform() -> None:
+    """Newer wins, by timestamp: one sample timestamped 2999 (a rogue peer, a broken clock) held its transform
+    against every later registration the service published, for good. One further ahead than MAX_CLOCK_SKEW
+    is now ignored, counted; the service's next registration applies."""
+    frames = SiteFrames()
+    at = keys.registration("plant", "f", "r1")
+    rogue = registered(t=Transform2D(x=99.0)).model_copy(update={"timestamp": datetime(2999, 1, 1, tzinfo=UTC)})
+    frames.on_message(Message(at, rogue.model_dump_json().encode(), "application/json"))
+    assert frames.rejected == 1 and frames.registration("plant", "f", "r1") is None
+    frames.on_message(Message(at, registered().model_dump_json().encode(), "application/json"))
+    reg = frames.registration("plant", "f", "r1")
+    assert reg is not None and reg.transform is not None and reg.transform.x == 10.0
+    soon = registered(t=Transform2D(x=11.0)).model_copy(update={"timestamp": datetime.now(UTC) + timedelta(seconds=5)})
+    frames.on_message(Message(at, soon.model_dump_json().encode(), "application/json"))  # skew: taken
+    reg = frames.registration("plant", "f", "r1")
+    assert reg is not None and reg.transform is not None and reg.transform.x == 11.0
 
 
 def test_a_flood_of_ignored_registrations_costs_one_log_line_per_kind(caplog: pytest.LogCaptureFixture) -> None:

@@ -19,6 +19,7 @@ from __future__ import annotations
 import asyncio
 import logging
 import math
+from datetime import UTC, datetime
 from typing import TYPE_CHECKING, Any
 
 from pydantic import ValidationError
@@ -46,6 +47,9 @@ log = logging.getLogger(__name__)
 
 START_TIMEOUT = 2.0
 """Seconds :meth:`SiteFrames.start` waits for the registrations already published."""
+MAX_CLOCK_SKEW = 300.0
+"""Seconds a registration's timestamp may be ahead of this gateway's clock; one further ahead is ignored
+(newer wins: a sample from 2999 would otherwise hold its transform against every later registration)."""
 
 
 def wrap(theta: float) -> float:
@@ -152,6 +156,10 @@ class SiteFrames:
         t = reg.transform
         if t is not None and not all(math.isfinite(v) for v in (t.x, t.y, t.theta)):
             self._reject(msg.key, "non_finite", "its transform is not finite")
+            return
+        ahead = (reg.timestamp - datetime.now(UTC)).total_seconds()
+        if ahead > MAX_CLOCK_SKEW:
+            self._reject(msg.key, "future", f"its timestamp {reg.timestamp.isoformat()} is {ahead:.0f} s ahead")
             return
         self.update(reg)
 
