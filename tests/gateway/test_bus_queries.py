@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import logging
 import threading
 from typing import Any
 
@@ -79,3 +80,32 @@ async def test_replies_errors_and_liveliness(buses: tuple[Bus, Bus]) -> None:
         await client.get("t/err")
     assert await client.alive("t/live/**") == ["t/live/b"]
     assert await client.get("t/nobody", timeout=0.5) == []
+
+
+async def test_a_handler_that_fails_on_every_query_logs_once_per_interval(
+    buses: tuple[Bus, Bus], caplog: pytest.LogCaptureFixture
+) -> None:
+    """A queryable whose handler raises (hostile input it did not expect) logged a full traceback for every
+    query: a flood of such queries flooded the log. Each still gets its error reply; the failure is logged
+    rate-limited, per queryable."""
+    server, client = buses
+    caplog.set_level(logging.DEBUG)
+
+    def fail(query: zenoh.Query) -> None:
+        raise RuntimeError(f"cannot handle {query.payload.to_string() if query.payload else ''}")
+
+    server.queryable("t/fails", fail)
+    await wait_until(lambda: _answered(client, "t/fails"), message="the queryable")
+    for i in range(20):
+        with pytest.raises(QueryError, match=f"cannot handle {i}"):
+            await client.get("t/fails", str(i), timeout=5)
+    failed = [r for r in caplog.records if "queryable t/fails failed" in r.getMessage()]
+    assert len(failed) == 1 and failed[0].levelno == logging.ERROR, [r.getMessage() for r in failed][:3]
+    assert sum(r.exc_info is not None for r in caplog.records) <= 1  # one traceback, at debug
+
+
+async def _answered(client: Bus, key: str) -> bool:
+    try:
+        return bool(await client.get(key, "probe", timeout=1))
+    except QueryError:
+        return True

@@ -370,8 +370,9 @@ class Bus:
                 result = handler(query)
                 if asyncio.iscoroutine(result):
                     await result
-            except Exception as exc:
-                log.exception("queryable %s failed", keyexpr)
+            except Exception as exc:  # whatever the query held: answered, and logged rate-limited (a flood of it)
+                if self._ratelog.error(f"failed:{keyexpr}", "queryable %s failed: %r", keyexpr, exc):
+                    log.debug("queryable %s traceback", keyexpr, exc_info=True)
                 with contextlib.suppress(Exception):
                     query.reply_err(json.dumps({"error": str(exc)}))
             finally:
