@@ -271,9 +271,10 @@ async def test_a_flood_of_refused_commands_costs_one_log_line_per_platform_and_i
 
 
 async def test_an_unreadable_answer_from_another_gateway_is_a_failed_reply(tmp_path: Path) -> None:
-    """A command an egress sends over the bus (its robot served elsewhere) took the first answer as a
-    CommandReply: a peer answering with something else (garbage, another schema) made the command path raise
-    (the egress's command never got a reply). Now it is a ``failed`` reply saying so; a sound answer is used."""
+    """A command an egress sends over the bus (its robot served elsewhere), and the SDK's FleetClient.send, took
+    the first answer as a CommandReply: a peer answering with something else (garbage, another schema) made them
+    raise (the egress's command never got a reply). Now it is a ``failed`` reply saying so; a sound answer is
+    used."""
     config = _config(tmp_path).replace('command: ["f/k0"]', 'command: ["f/k0", "g/*"]', 1)
     async with running_gateway(config, plugins=_registry()) as gw, consumer_bus(gw) as rogue:
         await _online(gw)
@@ -290,10 +291,13 @@ async def test_an_unreadable_answer_from_another_gateway_is_a_failed_reply(tmp_p
                 query.reply(key, answers[robot])
 
         rogue.queryable("fleetmesh/robot/g/*/cmd", answer)
+        client = FleetClient(gw.bus)
         for robot in ("junk", "other"):
             result = await wms.context.command(Command(id=robot, fleet="g", robot_id=robot, action=Pause()))
             assert result.status is CommandStatus.FAILED, (robot, result)
             assert result.message.startswith(f"unreadable answer for g/{robot}: "), result.message
+            sent = await client.send("g", robot, Pause())  # the SDK's client raised ValidationError
+            assert sent.status is CommandStatus.FAILED and sent.message.startswith(f"unreadable answer for g/{robot}")
         sound = await wms.context.command(Command(id="s", fleet="g", robot_id="sound", action=Pause()))
         assert (sound.status, sound.message) == (CommandStatus.SUCCEEDED, "elsewhere")
 

@@ -18,6 +18,7 @@ from typing import Any
 from pydantic import BaseModel, TypeAdapter
 
 from fleetmesh.gateway import keys
+from fleetmesh.gateway.contracts.commands import reply, reply_of
 from fleetmesh.gateway.infra.bus import Bus, QueryError, encoding_for
 from fleetmesh.schemas import Action, Command, CommandReply, CommandStatus, Presence, RobotState
 
@@ -77,15 +78,5 @@ class FleetClient:
                 attachment=attachment,
             )
         except QueryError as exc:
-            return CommandReply(
-                id=command.id, robot_id=robot_id, fleet=fleet, status=CommandStatus.FAILED, message=str(exc)
-            )
-        if not replies:
-            return CommandReply(
-                id=command.id,
-                robot_id=robot_id,
-                fleet=fleet,
-                status=CommandStatus.UNREACHABLE,
-                message=f"no gateway serves {fleet}/{robot_id}",
-            )
-        return replies[0].model(CommandReply)
+            return reply(command, CommandStatus.FAILED, str(exc))
+        return reply_of(command, replies)

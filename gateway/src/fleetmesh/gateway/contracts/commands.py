@@ -32,7 +32,7 @@ from typing import TYPE_CHECKING, Protocol
 from pydantic import ValidationError
 
 from fleetmesh.gateway import keys
-from fleetmesh.gateway.infra.bus import Bus, QueryError, encoding_for
+from fleetmesh.gateway.infra.bus import Bus, Message, QueryError, encoding_for
 from fleetmesh.gateway.infra.routing import (
     Authorizer,
     PlatformConfig,
@@ -46,7 +46,7 @@ from fleetmesh.schemas import Command, CommandReply, CommandStatus
 if TYPE_CHECKING:
     from fleetmesh.gateway.contracts.connector import ConnectorContext, RobotHandle
 
-__all__ = ["CommandObserver", "CommandPath", "command_id", "parse_command", "reply"]
+__all__ = ["CommandObserver", "CommandPath", "command_id", "parse_command", "reply", "reply_of"]
 
 log = logging.getLogger(__name__)
 
@@ -90,6 +90,19 @@ def parse_command(payload: bytes | Command, *, echo_id: bool = True) -> Command 
             status=CommandStatus.REJECTED,
             message=f"malformed command: {_first_error(exc)}",
         )
+
+
+def reply_of(command: Command, answers: list[Message]) -> CommandReply:
+    """The reply to ``command`` among the answers to its get on its ``cmd`` key (Zenoh keeps one per key):
+    ``unreachable`` when nobody answered, ``failed`` (saying why) when the answer is no CommandReply
+    (whoever answered that key is no gateway)."""
+    if not answers:
+        return reply(command, CommandStatus.UNREACHABLE, f"no gateway serves {command.fleet}/{command.robot_id}")
+    try:
+        return answers[0].model(CommandReply)
+    except ValidationError as exc:
+        why = _first_error(exc)
+        return reply(command, CommandStatus.FAILED, f"unreadable answer for {command.fleet}/{command.robot_id}: {why}")
 
 
 def _first_error(exc: ValidationError) -> str:
@@ -249,12 +262,4 @@ class CommandPath:
             )
         except QueryError as exc:
             return reply(command, CommandStatus.FAILED, str(exc))
-        if not replies:
-            return reply(command, CommandStatus.UNREACHABLE, f"no gateway serves {command.fleet}/{command.robot_id}")
-        try:
-            return replies[0].model(CommandReply)
-        except ValidationError as exc:  # whoever answered that key is no gateway of ours
-            why = _first_error(exc)
-            return reply(
-                command, CommandStatus.FAILED, f"unreadable answer for {command.fleet}/{command.robot_id}: {why}"
-            )
+        return reply_of(command, replies)
