@@ -6,12 +6,14 @@ from __future__ import annotations
 
 import asyncio
 import json
+import logging
 from pathlib import Path
 from typing import Any, ClassVar, Literal
 
 import pytest
 from pydantic import BaseModel
 
+from fleetmesh.gateway import keys
 from fleetmesh.gateway.client import FleetClient
 from fleetmesh.gateway.configmodels import ConnectorConfig
 from fleetmesh.gateway.contracts.connector import Connector, ConnectorContext, RobotHandle, reply
@@ -74,12 +76,34 @@ class WatcherEgress(Egress[WatcherConfig]):
         self.seen.append((command, reply))
 
 
+class StallConfig(ConnectorConfig):
+    type: Literal["stall"] = "stall"
+
+
+class StallConnector(Connector[StallConfig]):
+    """One robot (s0) whose commands never end: a teleop loop, a goal never reached."""
+
+    type_name = "stall"
+    protocol = "test"
+    Config = StallConfig
+
+    async def run(self, context: ConnectorContext) -> None:
+        robot = context.robot("s0")
+        while True:
+            robot.update({"task_id": "idle"})
+            await asyncio.sleep(0.05)
+
+    async def handle_command(self, robot: RobotHandle, command: Command) -> CommandReply:
+        await asyncio.Event().wait()
+        raise AssertionError("never")
+
+
 def _registry() -> Registry:
     class _Plugin:
         @staticmethod
         @hookimpl
         def fleetmesh_connectors() -> list[type[Connector[Any]]]:
-            return [KeeperConnector]
+            return [KeeperConnector, StallConnector]
 
         @staticmethod
         @hookimpl
@@ -179,6 +203,139 @@ async def test_wildcard_and_unknown_targets_behave_as_before(tmp_path: Path, mon
         forged = await FleetClient(bus, "fm", "wrong").send("f", "k1", Pause(), command_id="forged")
         assert forged.status is CommandStatus.REJECTED and "bad credentials" in forged.message
         assert [c.id for c in KeeperConnector.got] == ["ok"]
+
+
+async def test_hostile_credentials_are_answered_bad_credentials_and_counted(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A token with a non-ASCII character made ``hmac.compare_digest`` raise, and an attachment nested too deep
+    for the parser raised RecursionError: the get got an error instead of a CommandReply, uncounted, and each
+    logged a traceback. Now each is one counted ``rejected`` reply."""
+    monkeypatch.setenv("FM_TOKEN", "fm-secret")
+    hostile = {
+        "non-ASCII token": json.dumps({"platform": "fm", "token": "fm-sécret"}),
+        "lone surrogate": '{"platform": "fm", "token": "\\ud800"}',
+        "token not text": json.dumps({"platform": "fm", "token": ["fm-secret"]}),
+        "deep attachment": "[" * 100_000,
+        "deep token": '{"platform": "fm", "token": ' + "[" * 100_000,
+    }
+    async with running_gateway(_config(tmp_path), plugins=_registry()) as gw, consumer_bus(gw) as bus:
+        await _online(gw)
+        command = Command(id="h", fleet="f", robot_id="k1", action=Pause()).model_dump_json()
+        for name, attachment in hostile.items():
+            [answer] = await bus.get(keys.cmd("f", "k1"), command, attachment=attachment, timeout=5.0)
+            result = answer.model(CommandReply)
+            assert result.status is CommandStatus.REJECTED, (name, result)
+            assert result.message in (
+                "not permitted: bad credentials for platform 'fm'",
+                "not permitted: no platform credentials",
+            ), (name, result.message)
+        assert KeeperConnector.got == []
+        assert gw.stats_dict()["robots"]["f/k1"]["commands"] == {"rejected": len(hostile)}
+        sent = await FleetClient(bus, "fm", "fm-secret").send("f", "k1", Pause(), command_id="ok")
+        assert sent.status is CommandStatus.SUCCEEDED and [c.id for c in KeeperConnector.got] == ["ok"]
+
+
+async def test_a_flood_of_refused_commands_costs_one_log_line_per_platform_and_interval(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture
+) -> None:
+    """The bus's refusals were rate-limited by the platform id the sender claims (a new id each command: a line
+    each), an egress's refusals not at all. Now one line per configured platform, and one for every other claim,
+    per ``log_interval``; every refusal is still counted and answered, and good commands go through."""
+    monkeypatch.setenv("FM_TOKEN", "fm-secret")
+    caplog.set_level(logging.WARNING)
+    flood = 50
+    config = _config(tmp_path).replace("connectors:", "gateway: {log_interval: 3600}\n        connectors:", 1)
+    async with running_gateway(config, plugins=_registry()) as gw, consumer_bus(gw) as bus:
+        await _online(gw)
+        wms = _egress(gw, "wms")
+        # a refused command's id is the sender's, of any length: its reply echoes it whole, its log line does not
+        long_id = "L" * 100_000
+        huge = await FleetClient(bus, "fm", "x").send("f", "k1", Pause(), command_id=long_id)
+        assert huge.status is CommandStatus.REJECTED and huge.id == long_id
+        for i in range(flood):
+            forged = await FleetClient(bus, f"forged-{i}", "x").send("f", "k1", Pause(), command_id=f"u{i}")
+            assert forged.status is CommandStatus.REJECTED and "unknown platform" in forged.message
+            wrong = await FleetClient(bus, "fm", f"guess-{i}").send("f", "k1", Pause(), command_id=f"w{i}")
+            assert wrong.status is CommandStatus.REJECTED and "bad credentials" in wrong.message
+            denied = await wms.context.command(Command(id=f"d{i}", fleet="f", robot_id="k1", action=Pause()))
+            assert denied.status is CommandStatus.REJECTED and "may not command f/k1" in denied.message
+        sent = await FleetClient(bus, "fm", "fm-secret").send("f", "k1", Pause(), command_id="ok")
+        assert sent.status is CommandStatus.SUCCEEDED
+        assert gw.stats_dict()["robots"]["f/k1"]["commands"] == {"rejected": 2 * flood + 1, "succeeded": 1}
+        assert wms.stats()["commands"] == {"rejected": flood}
+    refusals = [r.getMessage() for r in caplog.records if r.getMessage().startswith("refused command")]
+    assert len(refusals) == 3, refusals[:5]
+    assert refusals[0].startswith("refused command LLL") and len(refusals[0]) < 300  # not the 100,000 Ls
+    assert {m.split(" from ", 1)[1].split(" ", 1)[0] for m in refusals} == {"'forged-0'", "'fm'", "wms"}
+
+
+async def test_an_unreadable_answer_from_another_gateway_is_a_failed_reply(tmp_path: Path) -> None:
+    """A command an egress sends over the bus (its robot served elsewhere), and the SDK's FleetClient.send, took
+    the first answer as a CommandReply: a peer answering with something else (garbage, another schema) made them
+    raise (the egress's command never got a reply). Now it is a ``failed`` reply saying so; a sound answer is
+    used."""
+    config = _config(tmp_path).replace('command: ["f/k0"]', 'command: ["f/k0", "g/*"]', 1)
+    async with running_gateway(config, plugins=_registry()) as gw, consumer_bus(gw) as rogue:
+        await _online(gw)
+        wms = _egress(gw, "wms")
+        answers = {"g/junk": b"\xff not json", "g/other": b'{"robot_id": "x", "fleet": "g"}'}
+
+        def answer(query: Any) -> None:
+            key = str(query.key_expr)
+            robot = "/".join(key.split("/")[2:4])
+            if robot == "g/sound":
+                command = Command.model_validate_json(query.payload.to_bytes())
+                query.reply(key, reply(command, CommandStatus.SUCCEEDED, "elsewhere").model_dump_json())
+            else:
+                query.reply(key, answers[robot])
+
+        rogue.queryable("fleetmesh/robot/g/*/cmd", answer)
+        client = FleetClient(gw.bus)
+        for robot in ("junk", "other"):
+            result = await wms.context.command(Command(id=robot, fleet="g", robot_id=robot, action=Pause()))
+            assert result.status is CommandStatus.FAILED, (robot, result)
+            assert result.message.startswith(f"unreadable answer for g/{robot}: "), result.message
+            sent = await client.send("g", robot, Pause())  # the SDK's client raised ValidationError
+            assert sent.status is CommandStatus.FAILED and sent.message.startswith(f"unreadable answer for g/{robot}")
+        sound = await wms.context.command(Command(id="s", fleet="g", robot_id="sound", action=Pause()))
+        assert (sound.status, sound.message) == (CommandStatus.SUCCEEDED, "elsewhere")
+
+
+@pytest.mark.parametrize("platforms", ["", "platforms: [{id: fm, token_env: FM_TOKEN, command: ['**']}]"])
+async def test_the_issuer_is_never_the_payloads(platforms: str, monkeypatch: pytest.MonkeyPatch) -> None:
+    """With no platforms configured (a single-tenant bus) a command's ``issuer`` reached the connector and the
+    egresses as the payload said: any sender could name itself ``fm``. It is now the credentials' platform, or
+    none; with platforms, as before, the authenticated one."""
+    monkeypatch.setenv("FM_TOKEN", "fm-secret")
+    config = f"connectors: [{{type: keeper, fleet: f}}]\n{platforms}\n"
+    async with running_gateway(config, plugins=_registry()) as gw, consumer_bus(gw) as bus:
+        await _online(gw)
+        command = Command(id="i1", fleet="f", robot_id="k0", action=Pause(), issuer="fm").model_dump_json()
+        attachment = json.dumps({"platform": "fm", "token": "fm-secret"}) if platforms else None
+        [answer] = await bus.get(keys.cmd("f", "k0"), command, attachment=attachment, timeout=5.0)
+        assert answer.model(CommandReply).status is CommandStatus.SUCCEEDED
+        [got] = KeeperConnector.got
+        assert got.issuer == ("fm" if platforms else None)
+        if platforms:  # an issuer claimed in the payload is not what decides
+            forged = Command(id="i2", fleet="f", robot_id="k0", action=Pause(), issuer="erp").model_dump_json()
+            await bus.get(keys.cmd("f", "k0"), forged, attachment=attachment, timeout=5.0)
+            assert KeeperConnector.got[-1].issuer == "fm"
+
+
+async def test_a_far_deadline_cannot_outlast_the_gateways_command_timeout() -> None:
+    """A command's deadline replaced the gateway's command_timeout instead of bounding it: a deadline in 2999
+    kept a command that never ends (a ROS 2 teleop publishing cmd_vel, a goal never reached) running for as
+    long, past every bound the operator set. Now the sooner of the two ends it: ``timeout``."""
+    config = "gateway: {command_timeout: 1}\nconnectors: [{type: stall, fleet: f}]\n"
+    async with running_gateway(config, plugins=_registry()) as gw, consumer_bus(gw) as bus:
+        robot = await wait_until(lambda: gw.contexts["stall"].robots.get(("f", "s0")), message="s0")
+        await wait_until(lambda: robot.online, message="s0 online")
+        for deadline in ("2999-01-01T00:00:00Z", None):
+            command = Command(id="far", fleet="f", robot_id="s0", action=Pause(), deadline=deadline)
+            [answer] = await bus.get(keys.cmd("f", "s0"), command.model_dump_json(), timeout=20.0)
+            result = answer.model(CommandReply)
+            assert (result.status, result.message) == (CommandStatus.TIMEOUT, "no outcome within 1.0 s"), deadline
 
 
 async def test_egresses_are_told_of_commands_to_robots_they_may_read(

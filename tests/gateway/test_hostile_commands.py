@@ -30,7 +30,9 @@ from fleetmesh.schemas import (
     Command,
     CommandReply,
     CommandStatus,
+    Custom,
     MoveTo,
+    MoveToGoal,
     Pose,
     Teleop,
 )
@@ -130,6 +132,78 @@ async def test_non_finite_commands_are_rejected_and_never_reach_the_robot(robot:
         assert robot.received == [("/move", {"x": 3.0, "y": 4.0, "theta": 0.0})]
 
 
+WRONG_TYPES = {
+    "bool_speed": ('{"type": "velocity", "linear": true, "angular": 0}', "action.velocity.linear"),
+    "bool_duration": ('{"type": "velocity", "linear": 0.1, "duration": true}', "action.velocity.duration"),
+    "text_speed": ('{"type": "velocity", "linear": "0.5"}', "action.velocity.linear"),
+    "text_x": ('{"type": "move_to", "pose": {"x": "1e3", "y": 0}}', "action.move_to.pose.x"),
+    "bool_theta": ('{"type": "move_to", "pose": {"x": 1, "y": 1, "theta": false}}', "action.move_to.pose.theta"),
+    "text_waypoint": (
+        '{"type": "follow_route", "waypoints": [{"pose": {"x": 1, "y": "2"}}]}',
+        "action.follow_route.waypoints.0.pose.y",
+    ),
+}
+
+
+async def test_booleans_and_texts_where_numbers_belong_are_rejected(robot: Robot) -> None:
+    """Lax parsing took ``true`` for 1 and ``"0.5"`` for 0.5: a velocity command of ``"linear": true`` drove the
+    robot at 1 m/s. A command's numbers must be JSON numbers."""
+    async with running_gateway(config(robot.port)) as gw, consumer_bus(gw) as bus:
+        client = FleetClient(bus)
+        await wait_until(lambda: client.states(), message="r1's state")
+        for name, (action, where) in WRONG_TYPES.items():
+            answer = await send_raw(bus, raw_command(action, name))
+            assert answer.status is CommandStatus.REJECTED, (name, answer)
+            assert answer.message.startswith(f"malformed command: {where}: Input should be a valid number"), (
+                name,
+                answer.message,
+            )
+            assert answer.id == name
+        assert robot.received == []
+        ints = await send_raw(bus, raw_command('{"type": "velocity", "linear": 1, "angular": 0, "duration": 2}', "i"))
+        assert ints.status is CommandStatus.SUCCEEDED, ints.message  # an integer is a number
+        assert robot.received == [("/vel", {"v": 1.0, "w": 0.0, "t": 2.0})]
+
+
+async def test_a_command_value_stays_in_its_path_segment(robot: Robot) -> None:
+    """A REST command's path template filled values in as they came: the goal ``../admin/shutdown`` sent the
+    command (with the robot's credentials) to /admin/shutdown, ``x?delete=all`` added a query, ``a b#c`` lost
+    its ``#c``. Now each value is percent-encoded as one segment, and ``..`` is refused."""
+    goal = '{path: "/goal/${goal}"}'
+    text = config(robot.port).replace("commands:", f"commands:\n              move_to_goal: {goal}", 1)
+    async with running_gateway(text) as gw, consumer_bus(gw) as bus:
+        client = FleetClient(bus)
+        await wait_until(lambda: client.states(), message="r1's state")
+        for name in ("../admin/shutdown", "x?delete=all", "a b#c", "%2e%2e"):
+            sent = await client.send("f", "r1", MoveToGoal(goal=name))
+            assert sent.status is CommandStatus.SUCCEEDED, (name, sent.message)
+        refused = await client.send("f", "r1", MoveToGoal(goal=".."))
+        assert refused.status is CommandStatus.REJECTED and "'..' cannot be filled into a path" in refused.message
+        assert [path for path, _ in robot.received] == [
+            "/goal/..%2Fadmin%2Fshutdown",
+            "/goal/x%3Fdelete%3Dall",
+            "/goal/a%20b%23c",
+            "/goal/%252e%252e",
+        ]
+
+
+async def test_a_custom_param_never_overrides_the_robots_own_variables(robot: Robot) -> None:
+    """A custom action's params were laid over the robot's variables: ``{"guid": "other"}`` (or ``robot_id``)
+    rendered another robot's path on a fleet manager's API that names its robots by a configured var."""
+    text = (
+        config(robot.port)
+        .replace("robots: [r1]", "robots: [{id: r1, vars: {guid: abc}}]", 1)
+        .replace('custom: {path: /custom, body: "${params|json}"}', 'custom: {path: "/robots/${guid}/${robot_id}/run"}')
+    )
+    async with running_gateway(text) as gw, consumer_bus(gw) as bus:
+        client = FleetClient(bus)
+        await wait_until(lambda: client.states(), message="r1's state")
+        params = {"guid": "other", "robot_id": "r2", "fleet": "g"}
+        sent = await client.send("f", "r1", Custom(name="custom", params=params))
+        assert sent.status is CommandStatus.SUCCEEDED, sent.message
+        assert robot.received == [("/robots/abc/r1/run", None)]
+
+
 LIMITS = "limits: {max_speed: 1.5, max_angular_speed: 1.0, max_duration: 2, area: {x: [-10, 10], y: [0, 20]}}"
 
 
@@ -150,6 +224,15 @@ async def test_commands_beyond_the_model_limits_are_rejected_saying_why(robot: R
             assert answer.status is CommandStatus.REJECTED, (name, answer)
             assert answer.id == name and answer.message == f"beyond the limits of rest: {why}", answer.message
         assert robot.received == []
+        # a limited quantity as a text in a custom action's params: a template's |float would make it a number
+        # the limits never saw ("speed": "5" went through before)
+        for params, name in (({"speed": "5"}, "speed"), ({"nested": {"angular_speed": "9"}}, "nested.angular_speed")):
+            answer = await client.send("f", "r1", Custom(name="custom", params=params))
+            assert answer.status is CommandStatus.REJECTED, (params, answer)
+            assert answer.message.startswith(f"beyond the limits of rest: custom.params.{name} is a text"), (
+                answer.message
+            )
+        assert robot.received == []
         within = await client.send("f", "r1", Teleop(linear=1.5, angular=-1.0, duration=2))
         assert within.status is CommandStatus.SUCCEEDED, within.message
         edge = await client.send("f", "r1", MoveTo(pose=Pose(x=-10, y=20)))
@@ -159,7 +242,7 @@ async def test_commands_beyond_the_model_limits_are_rejected_saying_why(robot: R
             ("/move", {"x": -10.0, "y": 20.0, "theta": 0.0}),
         ]
         stats = (await bus.get(keys.stats(gw.id)))[0].json()
-        assert stats["robots"]["f/r1"]["commands"] == {"rejected": len(refused), "succeeded": 2}
+        assert stats["robots"]["f/r1"]["commands"] == {"rejected": len(refused) + 2, "succeeded": 2}
 
 
 def test_the_schema_refuses_non_finite_numbers_everywhere() -> None:

@@ -32,10 +32,11 @@ from typing import TYPE_CHECKING, Protocol
 from pydantic import ValidationError
 
 from fleetmesh.gateway import keys
-from fleetmesh.gateway.infra.bus import Bus, QueryError, encoding_for
+from fleetmesh.gateway.infra.bus import Bus, Message, QueryError, encoding_for
 from fleetmesh.gateway.infra.routing import (
     Authorizer,
     PlatformConfig,
+    claimed_id,
     claimed_platform,
     credentials,
 )
@@ -45,7 +46,7 @@ from fleetmesh.schemas import Command, CommandReply, CommandStatus
 if TYPE_CHECKING:
     from fleetmesh.gateway.contracts.connector import ConnectorContext, RobotHandle
 
-__all__ = ["CommandObserver", "CommandPath", "command_id", "parse_command", "reply"]
+__all__ = ["CommandObserver", "CommandPath", "command_id", "parse_command", "reply", "reply_of"]
 
 log = logging.getLogger(__name__)
 
@@ -75,18 +76,40 @@ def command_id(payload: bytes) -> str:
 
 def parse_command(payload: bytes | Command, *, echo_id: bool = True) -> Command | CommandReply:
     """The Command of a payload (a Command as it is), or the ``rejected`` reply saying why it is none (with
-    the payload's readable id when ``echo_id``, else ``?``)."""
+    the payload's readable id when ``echo_id``, else ``?``).
+
+    Strict: a number must be a JSON number and a text a JSON string (lax parsing made ``"linear": true`` a
+    speed of 1 m/s and ``"x": "1e3"`` a kilometre); a time is an ISO 8601 string."""
     if isinstance(payload, Command):
         return payload
     try:
-        return Command.model_validate_json(payload)
+        return Command.model_validate_json(payload, strict=True)
     except ValidationError as exc:
-        err = exc.errors()[0]
         return CommandReply(
             id=command_id(payload) if echo_id else "?",
             status=CommandStatus.REJECTED,
-            message=f"malformed command: {'.'.join(map(str, err['loc']))}: {err['msg']}",
+            message=f"malformed command: {_first_error(exc)}",
         )
+
+
+def reply_of(command: Command, answers: list[Message]) -> CommandReply:
+    """The reply to ``command`` among the answers to its get on its ``cmd`` key (Zenoh keeps one per key):
+    ``unreachable`` when nobody answered, ``failed`` (saying why) when the answer is no CommandReply
+    (whoever answered that key is no gateway)."""
+    if not answers:
+        return reply(command, CommandStatus.UNREACHABLE, f"no gateway serves {command.fleet}/{command.robot_id}")
+    try:
+        return answers[0].model(CommandReply)
+    except ValidationError as exc:
+        why = _first_error(exc)
+        return reply(command, CommandStatus.FAILED, f"unreadable answer for {command.fleet}/{command.robot_id}: {why}")
+
+
+def _first_error(exc: ValidationError) -> str:
+    """The first problem of ``exc``: ``where: what`` (``what`` alone for the whole document)."""
+    err = exc.errors()[0]
+    where = ".".join(map(str, err["loc"]))
+    return f"{where}: {err['msg']}" if where else str(err["msg"])
 
 
 class CommandPath:
@@ -144,6 +167,7 @@ class CommandPath:
         if isinstance(command, CommandReply):
             context.counters.command("rejected", time.monotonic() - started)
             return command.model_copy(update={"robot_id": robot.robot_id, "fleet": robot.fleet})
+        command.issuer = None  # the credentials say who sent it (the authorizer sets it), never the payload
         if (command.fleet, command.robot_id) != (robot.fleet, robot.robot_id):
             result = reply(
                 command,
@@ -151,10 +175,13 @@ class CommandPath:
                 f"command for {command.fleet}/{command.robot_id} sent to {robot.fleet}/{robot.robot_id}",
             )
         elif self.authorizer is not None and (why := self.authorizer(command, attachment)) is not None:
-            who = claimed_platform(attachment)
+            who, pid = claimed_platform(attachment), claimed_id(attachment)
+            # one rate limit per configured platform and one for every other claim: a key per claimed id
+            # would let a sender flood the log by claiming a new id with each command
+            limit = pid if pid in self.authorizer.platforms else "unknown"
             context.ratelog.warning(
-                f"{context.name}:refused:{who}",
-                "refused command %s from %s to %s/%s: %s",
+                f"{context.name}:refused:{limit}",
+                "refused command %.100s from %s to %s/%s: %s",
                 command.id,
                 who,
                 robot.fleet,
@@ -169,10 +196,10 @@ class CommandPath:
         return result
 
     async def from_platform(
-        self, platform: PlatformConfig, payload: bytes | Command, refused: logging.Logger | None = None
+        self, platform: PlatformConfig, payload: bytes | Command, refused: RateLimitedLog | None = None
     ) -> CommandReply:
         """A command from an egress of ``platform`` (the issuer): to the local robot, else over the bus.
-        A refusal is logged on ``refused`` (the egress's log)."""
+        A refusal is logged on ``refused`` (the egress's log), rate-limited per platform."""
         command = self._parse(payload, echo_id=False)  # as before: a platform's unreadable command is "?"
         if isinstance(command, CommandReply):
             return command
@@ -185,8 +212,15 @@ class CommandPath:
         pid = command.issuer = platform.id
         why = self.authorizer.speaks_for(command, platform) if self.authorizer is not None else None
         if why is not None:
-            (refused or log).warning(
-                "refused command %s from %s to %s/%s: %s", command.id, pid, command.fleet, command.robot_id, why
+            (refused or self._ratelog).warning(
+                f"refused:{pid}",
+                "refused command %.100s from %s to %s/%s: %s",
+                command.id,
+                pid,
+                command.fleet,
+                command.robot_id,
+                why,
+                extra={"category": "not_permitted"},
             )
             return reply(command, CommandStatus.REJECTED, f"not permitted: {why}")
         robot = self.robot(command.fleet, command.robot_id)
@@ -228,6 +262,4 @@ class CommandPath:
             )
         except QueryError as exc:
             return reply(command, CommandStatus.FAILED, str(exc))
-        if not replies:
-            return reply(command, CommandStatus.UNREACHABLE, f"no gateway serves {command.fleet}/{command.robot_id}")
-        return replies[0].model(CommandReply)
+        return reply_of(command, replies)

@@ -86,16 +86,24 @@ def _preview(value: object) -> str:
     return text if len(text) <= 60 else text[:57] + "..."
 
 
-def command_context(command: Command) -> dict[str, Any]:
-    """What command templates see: the action's fields at the top, plus ``id``, ``robot_id``, ``fleet``,
-    ``action`` (its name) and ``command`` (the whole command)."""
+def command_context(command: Command, variables: Mapping[str, Any] | None = None) -> dict[str, Any]:
+    """What command templates see: the action's fields at the top (a custom action's ``params`` too), over
+    them the robot's ``variables`` (its ``robot_id``, ``fleet``, config vars), and over everything ``id``,
+    ``robot_id``, ``fleet``, ``action`` (its name) and ``command`` (the whole command). What the command's
+    sender chose never overrides what names the robot: ``{"robot_id": "r2"}`` (or a param named like one of
+    the robot's vars) in a command to r1 must not render r2's topic or path."""
     action = command.action.model_dump(mode="json")
     ctx: dict[str, Any] = dict(action)
-    ctx.update(id=command.id, robot_id=command.robot_id, fleet=command.fleet, action=action.get("type"))
-    ctx["command"] = command.model_dump(mode="json")
     if action.get("type") == "custom":
         ctx.update(action.get("params") or {})
-        ctx["action"] = action.get("name")
+    ctx.update(variables or {})
+    ctx.update(
+        id=command.id,
+        robot_id=command.robot_id,
+        fleet=command.fleet,
+        action=action.get("name") if action.get("type") == "custom" else action.get("type"),
+        command=command.model_dump(mode="json"),
+    )
     return ctx
 
 
@@ -505,7 +513,7 @@ class ConnectorContext:
         if (beyond := self.config.limits.violation(local.action)) is not None:
             self.ratelog.warning(
                 f"{robot.prefix}:limits",
-                "refused command %s to %s/%s: %s",
+                "refused command %.100s to %s/%s: %s",
                 command.id,
                 robot.fleet,
                 robot.robot_id,
@@ -518,10 +526,11 @@ class ConnectorContext:
 
     async def _execute(self, robot: RobotHandle, command: Command) -> CommandReply:
         timeout = self.gateway.command_timeout
-        if command.deadline is not None:
-            timeout = (command.deadline - datetime.now(UTC)).total_seconds()
-            if timeout <= 0:
+        if command.deadline is not None:  # it can only shorten the gateway's bound, never lengthen it
+            left = (command.deadline - datetime.now(UTC)).total_seconds()
+            if left <= 0:
                 return reply(command, CommandStatus.TIMEOUT, "deadline already passed")
+            timeout = min(timeout, left)
         try:
             # asyncio.timeout, not wait_for: on 3.11 wait_for can swallow a cancellation (CPython gh-86296)
             async with asyncio.timeout(timeout):
@@ -531,7 +540,7 @@ class ConnectorContext:
             return reply(command, CommandStatus.TIMEOUT, f"no outcome within {timeout:.1f} s")
         except Exception as exc:
             self.log.exception(
-                "command %s to %s/%s failed",
+                "command %.100s to %s/%s failed",
                 command.id,
                 robot.fleet,
                 robot.robot_id,

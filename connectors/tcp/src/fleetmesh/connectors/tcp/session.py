@@ -106,7 +106,7 @@ class Session:
         self.reader = reader
         self.writer = writer
         self.peer = peer
-        self.tracker = CommandTracker()
+        self.tracker = CommandTracker(profile.terminator.decode(profile.encoding))
         own = [p.send for p in self.config.poll] + [self.config.session.keepalive.send or ""]
         self.requests = Requests(own, self.config.session.timeout)
         self.frames = 0
@@ -202,7 +202,7 @@ class Session:
 
     async def command(self, command: Command, compiled: CompiledCommand) -> CommandReply:
         """Carry out one command on this connection."""
-        ctx = {**self._ctx, **command_context(command)}
+        ctx = command_context(command, self._ctx)
         return await self.tracker.execute(command, compiled, ctx, self.send)
 
     # ------------------------------------------------------------------ reading
