@@ -199,14 +199,8 @@ class _Connection(HTTPConnection):
         super().request(*args, **kwargs)
 
 
-class _TlsConnection(HTTPSConnection):
-    def connect(self) -> None:
-        super().connect()
-        _watched(self)
-
-    def request(self, *args: Any, **kwargs: Any) -> None:
-        _watched(self)
-        super().request(*args, **kwargs)
+class _TlsConnection(_Connection, HTTPSConnection):
+    """The same watch over HTTPS (``super()`` in :class:`_Connection` reaches HTTPSConnection's)."""
 
 
 class _Pool(HTTPConnectionPool):
