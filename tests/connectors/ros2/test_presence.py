@@ -10,6 +10,7 @@ from typing import Any
 
 import pytest
 
+from fleetmesh.connectors.ros2 import link
 from fleetmesh.gateway import keys
 from fleetmesh.gateway.client import FleetClient
 from fleetmesh.gateway.testing import consumer_bus, free_port, running_gateway, wait_until
@@ -161,12 +162,14 @@ robot.close()
 
 
 async def test_a_flooding_robot_neither_stops_the_others_nor_queues_without_end(
-    robots: Callable[..., Any], router: str
+    robots: Callable[..., Any], router: str, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     """robot2 puts odometry as fast as a process can, straight to the connector's session, for 15 s: robot1's
     states go on meanwhile, and what the gateway cannot take is dropped and counted (overflow). Before,
     one drain handed over every sample queued for a subscription, new ones included, without a break:
     the event loop stayed in it until the flood and its backlog (hundreds of thousands) were through."""
+    # a short queue: whether a flood outruns 10,000 waiting samples depends on how busy the machine is
+    monkeypatch.setattr(link, "_QUEUE", 200)
     robots("robot1")
     port = free_port()
     yaml = f"""
