@@ -116,11 +116,13 @@ class ArclRobot:
         self._servers.append(server)
         return server
 
-    async def dial(self, host: str, port: int, retry: float = 1.0) -> None:
-        """Connect out to ``host:port`` and serve that connection; redial ``retry`` s after it ends."""
+    async def dial(self, host: str, port: int, retry: float = 1.0, *, source: str | None = None) -> None:
+        """Connect out to ``host:port`` (from the local address ``source``, if given) and serve that
+        connection; redial ``retry`` s after it ends."""
+        local = (source, 0) if source is not None else None
         while True:
             try:
-                reader, writer = await asyncio.open_connection(host, port)
+                reader, writer = await asyncio.open_connection(host, port, local_addr=local)
             except OSError as exc:
                 log.info("dial %s:%d failed: %s", host, port, exc)
             else:

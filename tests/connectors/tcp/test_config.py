@@ -74,3 +74,59 @@ def test_binary_frames_must_name_struct_fields(password: str) -> None:
     }
     with pytest.raises(ConfigError, match="path 'y' is not a field of the frame; known: length, x"):
         load(block)
+
+
+def _server(connector_block: Any, **overrides: Any) -> dict[str, Any]:
+    """The example's connector as a server that identifies robots by a handshake line (its login sends a password)."""
+    block = connector_block(None, mode="server", listen={"port": 0})
+    del block["robots"]
+    block["identify"] = {"line": "^Name: (?P<robot_id>[\\w.-]+)$"}
+    block.update(overrides)
+    return block
+
+
+def _position(text: str, needle: str) -> str:
+    """``t.yaml:<line>:`` of the first line of ``text`` holding ``needle``."""
+    lines = text.splitlines()
+    return f"t.yaml:{next(i for i, line in enumerate(lines, 1) if needle in line)}:"
+
+
+def test_a_login_secret_for_robots_identified_by_line_alone_is_refused_at_load(
+    connector_block: Any, password: str
+) -> None:
+    """The login sends a password; robots identified by their handshake line alone would hand it to anyone
+    who sends that line. Unless each robot's address is known (its robots[].host, or an identify.peers entry)
+    that is a load error at the line of the claim, and identify.insecure: true is the explicit opt-out.
+    Before, such a config loaded, and any peer that sent 'Name: ld-1' got ld-1's password."""
+    block = _server(connector_block)
+    text = yaml.safe_dump({"connectors": [block]})
+    with pytest.raises(ConfigError) as err:
+        load(block)
+    message = str(err.value)
+    assert f"{_position(text, 'line: ')}" in message and "connectors[0].identify.line" in message
+    assert "robots[].host" in message and "identify.insecure: true" in message
+    assert password not in message
+
+    robots = [{"id": "ld-1", "host": "10.0.0.21"}, {"id": "ld-2"}, {"id": "ld-3"}]
+    block = _server(connector_block, robots=robots, identify={**block["identify"], "peers": {"10.0.0.23": "ld-3"}})
+    text = yaml.safe_dump({"connectors": [block]})
+    with pytest.raises(ConfigError) as err:
+        load(block)
+    message = str(err.value)
+    assert f"{_position(text, 'id: ld-2')}" in message and "connectors[0].robots[1]" in message
+    assert "ld-2" in message and "robots[0]" not in message and "robots[2]" not in message
+
+    # each robot's address or network, by host or by peers: it loads, and a claim is checked against it
+    robots[1]["host"] = "10.0.1.0/24"
+    cfg = load(_server(connector_block, robots=robots, identify=block["identify"])).connectors[0]
+    assert [cfg.may_claim(rid, host) for rid, host in [("ld-1", "10.0.0.21"), ("ld-1", "10.0.0.22")]] == [True, False]
+    assert [cfg.may_claim("ld-2", host) for host in ("10.0.1.9", "::ffff:10.0.1.9", "10.0.2.9")] == [True, True, False]
+    assert [cfg.may_claim("ld-3", host) for host in ("10.0.0.23", "10.0.0.21")] == [True, False]
+    # the explicit opt-out, and a login that sends nothing
+    insecure = {"line": block["identify"]["line"], "insecure": True}
+    assert load(_server(connector_block, identify=insecure)).connectors[0].may_claim("ld-1", "10.9.9.9")
+    login = [{"expect": "^Welcome"}]
+    assert load(_server(connector_block, session={**block["session"], "login": login})).connectors
+    # in server mode a robot's host is where it dials in from: an address or a network, not a name
+    with pytest.raises(ConfigError, match="an IP address or network"):
+        load(_server(connector_block, robots=[{"id": "ld-1", "host": "ld-1.local"}]))

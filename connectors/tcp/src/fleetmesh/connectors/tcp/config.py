@@ -8,6 +8,7 @@ parse, mapping paths name a regex group or a struct field), so a typo is a
 from __future__ import annotations
 
 import codecs
+import ipaddress
 import re
 import struct
 from typing import Annotated, Any, Literal
@@ -28,6 +29,7 @@ from fleetmesh.gateway.sdk import (
     StateMapping,
     TelemetrySpec,
     Template,
+    located_error,
 )
 
 __all__ = [
@@ -45,10 +47,44 @@ __all__ = [
     "SessionConfig",
     "StructField",
     "TcpConfig",
+    "peer_address",
 ]
 
 _ID_RE = r"^[A-Za-z0-9_][A-Za-z0-9_.-]*$"
 _PLACEHOLDER_RE = re.compile(r"\$\{[^}]*\}")
+
+_Network = ipaddress.IPv4Network | ipaddress.IPv6Network
+
+
+def peer_address(host: str) -> ipaddress.IPv4Address | ipaddress.IPv6Address | None:
+    """The address of a peer's host text (an IPv4 address mapped into IPv6, as a dual-stack socket reports
+    it, as the IPv4 one); None for a text that is no address."""
+    try:
+        addr = ipaddress.ip_address(host)
+    except ValueError:
+        return None
+    if isinstance(addr, ipaddress.IPv6Address) and addr.ipv4_mapped is not None:
+        return addr.ipv4_mapped
+    return addr
+
+
+def _network(text: str) -> _Network | None:
+    """``10.0.0.21`` or ``10.0.0.0/24`` (or IPv6) as a network; None for anything else (a host name)."""
+    try:
+        net = ipaddress.ip_network(text, strict=False)
+    except ValueError:
+        return None
+    if isinstance(net, ipaddress.IPv6Network) and net.prefixlen == 128 and net.network_address.ipv4_mapped:
+        return ipaddress.ip_network(net.network_address.ipv4_mapped)
+    return net
+
+
+def _peer_host(key: str) -> _Network | None:
+    """The host of an ``identify.peers`` key (``host`` or ``host:port``, ``[v6]:port``) as a network."""
+    net = _network(key)
+    if net is None and ":" in key:
+        net = _network(key.rsplit(":", 1)[0].removeprefix("[").removesuffix("]"))
+    return net
 
 
 class _Strict(BaseModel):
@@ -397,7 +433,11 @@ class RobotEntry(_Strict):
     """One robot: its id, and (client mode) where to dial it."""
 
     id: str = Field(..., pattern=_ID_RE, description="Robot id on the bus.")
-    host: str | None = Field(None, description="Host to dial (client mode).")
+    host: str | None = Field(
+        None,
+        description="Client mode: the host to dial. Server mode: the address or network (10.0.0.0/24) the robot "
+        "dials in from; a handshake line claiming its id from anywhere else is refused.",
+    )
     port: int | None = Field(None, ge=1, le=65535, description="Port to dial (client mode).")
 
 
@@ -420,6 +460,12 @@ class IdentifyConfig(_Strict):
         le=65536,
         description="Connections waiting for their handshake line at once; past it the one waiting longest is "
         "closed (connections that never say who they are cannot use up the gateway's file descriptors).",
+    )
+    insecure: bool = Field(
+        False,
+        description="Let the login send its secrets to robots identified by the handshake line alone (no "
+        "robots[].host or identify.peers entry saying where they dial in from): anyone who sends a robot's "
+        "line is sent them. Only on a closed test network.",
     )
 
     _line: re.Pattern[str] | None = PrivateAttr(None)
@@ -464,6 +510,8 @@ class TcpConfig(ConnectorConfig):
         "(e.g. '^CommandError:').",
     )
 
+    _claim_from: dict[str, list[_Network]] = PrivateAttr(default_factory=dict)
+
     @field_validator("framing", mode="before")
     @classmethod
     def _default_type(cls, value: Any) -> Any:
@@ -504,6 +552,75 @@ class TcpConfig(ConnectorConfig):
                 if unknown:
                     raise ValueError(f"identify.peers names robots that are not listed: {', '.join(unknown)}")
         return self
+
+    @model_validator(mode="after")
+    def _claims(self) -> TcpConfig:
+        """Server mode: where each robot may dial in from, and no login secret for a claim from anywhere."""
+        if self.mode != "server":
+            return self
+        problems: list[tuple[tuple[Any, ...], str, Any]] = []
+        claim_from: dict[str, list[_Network]] = {}
+        for i, entry in enumerate(self.robots):
+            if entry.host is None:
+                continue
+            net = _network(entry.host)
+            if net is None:
+                claim_from.setdefault(entry.id, [])  # refused below already: no second problem for it
+                problems.append(
+                    (
+                        ("robots", i, "host"),
+                        f"server mode: {entry.host!r} is not an IP address or network (the address robot "
+                        f"{entry.id!r} dials in from, compared with the peer's; e.g. 10.0.0.21 or 10.0.0.0/24)",
+                        entry.host,
+                    )
+                )
+            else:
+                claim_from.setdefault(entry.id, []).append(net)
+        for key, rid in self.identify.peers.items():
+            if (net := _peer_host(key)) is not None:
+                claim_from.setdefault(rid, []).append(net)
+        self._claim_from = claim_from
+        sends_secret = any(step.send is not None for step in self.session.login)
+        if self.identify.line is not None and sends_secret and not self.identify.insecure:
+            fix = "or identify.insecure: true on a closed test network"
+            if not self.robots:
+                problems.append(
+                    (
+                        ("identify", "line"),
+                        "the login sends a secret to whoever sends this line, from anywhere: list the robots with "
+                        f"the address each dials in from (robots[].host, or identify.peers), {fix}",
+                        self.identify.line,
+                    )
+                )
+            for i, entry in enumerate(self.robots):
+                if entry.id not in claim_from:
+                    problems.append(
+                        (
+                            ("robots", i),
+                            f"the login sends a secret to whoever claims robot {entry.id!r} by the handshake line, "
+                            f"from anywhere: give its 'host' (the address or network it dials in from), {fix}",
+                            entry.id,
+                        )
+                    )
+        if problems:
+            raise located_error(problems, "tcp server")
+        return self
+
+    def may_claim(self, robot_id: str, host: str) -> bool:
+        """Server mode: whether a handshake line claiming ``robot_id`` is accepted from the peer ``host``
+        (a robot with no ``robots[].host`` nor ``identify.peers`` entry may dial in from anywhere)."""
+        nets = self._claim_from.get(robot_id)
+        if nets is None:
+            return True
+        addr = peer_address(host)
+        return addr is not None and any(addr in net for net in nets)
+
+    @property
+    def claims_from_anywhere(self) -> bool:
+        """Server mode: whether some robot may be claimed by the handshake line from any address."""
+        if self.mode != "server" or self.identify.line is None:
+            return False
+        return not self.robots or any(entry.id not in self._claim_from for entry in self.robots)
 
     @model_validator(mode="after")
     def _encodable(self) -> TcpConfig:

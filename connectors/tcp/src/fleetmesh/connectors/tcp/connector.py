@@ -7,8 +7,12 @@ with the shared :class:`~fleetmesh.gateway.backoff.Backoff`, reset once a
 session is established (something arrived after the login; with polls, the
 robot is online only from then on). Server mode listens, identifies each robot that dials
 in (its peer address, or a handshake line), runs the same session, and
-publishes the robot offline when its connection ends; a robot that dials in
-again replaces its old connection.
+publishes the robot offline when its connection ends. A robot that dials in
+again from the address of its live connection replaces it (the old socket may
+be half-open); a claim of a connected robot from another address is refused
+(``takeover``), and a handshake line claiming a robot from outside the
+addresses its config gives (``robots[].host``, ``identify.peers``) is refused
+before the login (``identify``), so the login's secret is never sent to it.
 """
 
 from __future__ import annotations
@@ -17,7 +21,7 @@ import asyncio
 import contextlib
 import re
 
-from fleetmesh.connectors.tcp.config import RobotEntry, TcpConfig
+from fleetmesh.connectors.tcp.config import RobotEntry, TcpConfig, peer_address
 from fleetmesh.connectors.tcp.errors import IdentifyError, TcpError
 from fleetmesh.connectors.tcp.framing import LineReader, make_reader
 from fleetmesh.connectors.tcp.script import expect
@@ -158,6 +162,11 @@ class TcpConnector(Connector[TcpConfig]):
         assert listen is not None
         for entry in self.config.robots:
             context.robot(entry.id).set_offline("waiting for the robot to dial in")
+        if self.config.identify.insecure and self.config.claims_from_anywhere:
+            context.log.warning(
+                "%s: identify.insecure: the login's secrets go to anyone who sends a robot's handshake line",
+                self.name,
+            )
 
         async def accept(stream: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
             await self._accept(context, stream, writer)
@@ -182,6 +191,7 @@ class TcpConnector(Connector[TcpConfig]):
         assert task is not None
         self._handlers.add(task)
         peer = writer.get_extra_info("peername") or ("?", 0)
+        host = _host(str(peer[0]))
         where = f"{peer[0]}:{peer[1]}"
 
         def unidentified(category: str, detail: str) -> None:
@@ -193,18 +203,25 @@ class TcpConnector(Connector[TcpConfig]):
             self._make_room(context)
             self._unidentified[task] = where
             try:
-                robot_id = await self._identify(reader, str(peer[0]), int(peer[1]))
+                robot_id = await self._identify(reader, host, int(peer[1]))
             except IdentifyError as exc:
                 context.reject("identify", f"{where}: dropped: {exc}")
                 return
             finally:
                 self._unidentified.pop(task, None)
+            old = self._latest.get(robot_id)
+            if old is not None and old.host != host and not old.writer.is_closing():
+                context.reject(
+                    "takeover",
+                    f"{where}: dropped: claims {robot_id}, connected from {old.peer}; "
+                    "only a connection from that address replaces it while it is live",
+                )
+                return
             try:
                 robot = context.robot(robot_id)
             except RobotRefused:  # one past max_robots: counted and logged there
                 return
-            old = self._latest.get(robot_id)
-            session = Session(self.profile, robot, reader, writer, where)
+            session = Session(self.profile, robot, reader, writer, where, host=host)
             self._latest[robot_id] = session
             if old is not None:
                 context.log.info("%s dialed in again from %s; closing its old connection", robot_id, where)
@@ -231,6 +248,7 @@ class TcpConnector(Connector[TcpConfig]):
     async def _identify(self, reader: object, host: str, port: int) -> str:
         ident = self.config.identify
         robot_id = ident.peers.get(f"{host}:{port}") or ident.peers.get(host)
+        by_line = robot_id is None
         if robot_id is None:
             if ident._line is None or not isinstance(reader, LineReader):
                 raise IdentifyError(f"unknown peer {host}:{port} (not in identify.peers)")
@@ -240,4 +258,15 @@ class TcpConnector(Connector[TcpConfig]):
             raise IdentifyError(f"bad robot id {robot_id!r}")
         if self.config.robots and robot_id not in {r.id for r in self.config.robots}:
             raise IdentifyError(f"robot {robot_id!r} is not in the connector's robots list")
+        if by_line and not self.config.may_claim(robot_id, host):
+            raise IdentifyError(
+                f"claims robot {robot_id!r}, which dials in from elsewhere (its robots[].host or identify.peers)"
+            )
         return robot_id
+
+
+def _host(text: str) -> str:
+    """A peer's host as compared with the config: an IPv4 address mapped into IPv6 (a dual-stack listener's
+    view of an IPv4 peer) as the IPv4 address."""
+    addr = peer_address(text)
+    return str(addr) if addr is not None else text

@@ -99,6 +99,8 @@ class Session:
         reader: LineReader | FrameReader,
         writer: asyncio.StreamWriter,
         peer: str,
+        *,
+        host: str = "",
     ):
         self.profile = profile
         self.config = profile.config
@@ -106,6 +108,9 @@ class Session:
         self.reader = reader
         self.writer = writer
         self.peer = peer
+        """``host:port`` of the other end."""
+        self.host = host
+        """Server mode: the address the robot dialed in from."""
         self.tracker = CommandTracker(profile.terminator.decode(profile.encoding))
         own = [p.send for p in self.config.poll] + [self.config.session.keepalive.send or ""]
         self.requests = Requests(own, self.config.session.timeout)
