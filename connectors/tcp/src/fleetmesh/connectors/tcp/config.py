@@ -430,7 +430,7 @@ class CommandSpec(_Strict):
 
 
 class RobotEntry(_Strict):
-    """One robot: its id, and (client mode) where to dial it."""
+    """One robot: its id, and where to dial it (client mode) or where it dials in from (server mode)."""
 
     id: str = Field(..., pattern=_ID_RE, description="Robot id on the bus.")
     host: str | None = Field(
