@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Any
 
 import pytest
 import yaml
 
+from fleetmesh.gateway.cli import main
 from fleetmesh.gateway.config import ConfigError, load_config
 from fleetmesh.gateway.contracts.plugins import registry
 
@@ -92,7 +94,7 @@ def _position(text: str, needle: str) -> str:
 
 
 def test_a_login_secret_for_robots_identified_by_line_alone_is_refused_at_load(
-    connector_block: Any, password: str
+    connector_block: Any, password: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     """The login sends a password; robots identified by their handshake line alone would hand it to anyone
     who sends that line. Unless each robot's address is known (its robots[].host, or an identify.peers entry)
@@ -125,6 +127,10 @@ def test_a_login_secret_for_robots_identified_by_line_alone_is_refused_at_load(
     # the explicit opt-out, and a login that sends nothing
     insecure = {"line": block["identify"]["line"], "insecure": True}
     assert load(_server(connector_block, identify=insecure)).connectors[0].may_claim("ld-1", "10.9.9.9")
+    path = tmp_path / "t.yaml"
+    path.write_text(yaml.safe_dump({"connectors": [_server(connector_block, identify=insecure)]}))
+    assert main(["validate", str(path)]) == 0
+    assert "warning: connector 'arcl': identify.insecure: the login's secrets go to anyone" in capsys.readouterr().out
     login = [{"expect": "^Welcome"}]
     assert load(_server(connector_block, session={**block["session"], "login": login})).connectors
     # in server mode a robot's host is where it dials in from: an address or a network, not a name

@@ -147,6 +147,9 @@ def cmd_validate(args: argparse.Namespace) -> int:
         for platform in cfg.platforms:
             if platform.uncredentialed:
                 print(f"{path}: warning: platform {platform.id!r} may command without credentials (insecure: true)")
+        for connector in cfg.connectors:
+            for warning in connector.config_warnings():
+                print(f"{path}: warning: connector {connector.name!r}: {warning}")
     return status
 
 

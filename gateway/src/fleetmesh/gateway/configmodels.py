@@ -167,6 +167,11 @@ class ConnectorConfig(StrictModel):
         "connector sees it, a command beyond them is rejected saying why.",
     )
 
+    def config_warnings(self) -> list[str]:
+        """What this block allows that is unsafe wherever others share the network, each a sentence
+        (``fleetmesh validate`` prints them, the connector logs them when it starts); none by default."""
+        return []
+
 
 class ServiceConfig(StrictModel):
     """Fields every service block has; each service's ``Config`` extends this."""

@@ -580,8 +580,7 @@ class TcpConfig(ConnectorConfig):
             if (net := _peer_host(key)) is not None:
                 claim_from.setdefault(rid, []).append(net)
         self._claim_from = claim_from
-        sends_secret = any(step.send is not None for step in self.session.login)
-        if self.identify.line is not None and sends_secret and not self.identify.insecure:
+        if self.identify.line is not None and self._login_sends() and not self.identify.insecure:
             fix = "or identify.insecure: true on a closed test network"
             if not self.robots:
                 problems.append(
@@ -606,6 +605,10 @@ class TcpConfig(ConnectorConfig):
             raise located_error(problems, "tcp server")
         return self
 
+    def _login_sends(self) -> bool:
+        # every sent line is held as a secret (a password, a user name): which came from ${ENV} is not known here
+        return any(step.send is not None for step in self.session.login)
+
     def may_claim(self, robot_id: str, host: str) -> bool:
         """Server mode: whether a handshake line claiming ``robot_id`` is accepted from the peer ``host``
         (a robot with no ``robots[].host`` nor ``identify.peers`` entry may dial in from anywhere)."""
@@ -614,6 +617,12 @@ class TcpConfig(ConnectorConfig):
             return True
         addr = peer_address(host)
         return addr is not None and any(addr in net for net in nets)
+
+    def config_warnings(self) -> list[str]:
+        """``identify.insecure`` letting the login's secrets go to a claim from anywhere."""
+        if self.identify.insecure and self._login_sends() and self.claims_from_anywhere:
+            return ["identify.insecure: the login's secrets go to anyone who sends a robot's handshake line"]
+        return []
 
     @property
     def claims_from_anywhere(self) -> bool:

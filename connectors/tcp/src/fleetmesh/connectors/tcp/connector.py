@@ -162,11 +162,8 @@ class TcpConnector(Connector[TcpConfig]):
         assert listen is not None
         for entry in self.config.robots:
             context.robot(entry.id).set_offline("waiting for the robot to dial in")
-        if self.config.identify.insecure and self.config.claims_from_anywhere:
-            context.log.warning(
-                "%s: identify.insecure: the login's secrets go to anyone who sends a robot's handshake line",
-                self.name,
-            )
+        for warning in self.config.config_warnings():
+            context.log.warning("%s: %s", self.name, warning)
 
         async def accept(stream: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
             await self._accept(context, stream, writer)
