@@ -24,7 +24,7 @@ from fleetmesh.gateway.engine.runtime import Gateway
 from fleetmesh.gateway.infra.bus import QueryError
 from fleetmesh.gateway.lang.encoded import Encoded
 from fleetmesh.gateway.testing import consumer_bus, running_gateway, wait_until
-from fleetmesh.schemas import Command, CommandReply, CommandStatus, Pause
+from fleetmesh.schemas import Command, CommandReply, CommandStatus, Custom, Pause
 
 
 class KeeperConfig(ConnectorConfig):
@@ -98,12 +98,41 @@ class StallConnector(Connector[StallConfig]):
         raise AssertionError("never")
 
 
+class GateConfig(ConnectorConfig):
+    type: Literal["gate"] = "gate"
+
+
+class GateConnector(Connector[GateConfig]):
+    """Two robots (g0, g1) slow to answer: every command waits until the test opens the gate (a custom
+    ``boom`` then raises)."""
+
+    type_name = "gate"
+    protocol = "test"
+    Config = GateConfig
+    held: ClassVar[list[Command]] = []
+    gate: ClassVar[asyncio.Event] = asyncio.Event()
+
+    async def run(self, context: ConnectorContext) -> None:
+        robots = [context.robot("g0"), context.robot("g1")]
+        while True:
+            for robot in robots:
+                robot.update({"task_id": "idle"})
+            await asyncio.sleep(0.05)
+
+    async def handle_command(self, robot: RobotHandle, command: Command) -> CommandReply:
+        type(self).held.append(command)
+        await type(self).gate.wait()
+        if isinstance(command.action, Custom) and command.action.name == "boom":
+            raise RuntimeError("boom")
+        return reply(command, CommandStatus.SUCCEEDED, "done")
+
+
 def _registry() -> Registry:
     class _Plugin:
         @staticmethod
         @hookimpl
         def fleetmesh_connectors() -> list[type[Connector[Any]]]:
-            return [KeeperConnector, StallConnector]
+            return [KeeperConnector, StallConnector, GateConnector]
 
         @staticmethod
         @hookimpl
@@ -147,6 +176,8 @@ async def _online(gw: Gateway) -> None:
 @pytest.fixture(autouse=True)
 def _fresh() -> None:
     KeeperConnector.got = []
+    GateConnector.held = []
+    GateConnector.gate = asyncio.Event()
 
 
 async def test_a_command_object_from_an_egress_reaches_the_connector_as_it_is(tmp_path: Path) -> None:
@@ -381,3 +412,97 @@ async def test_the_tap_builds_no_model_for_what_no_egress_takes(
     assert all(k.endswith("/presence") and "/k1/" in k for k in erp.encoded), "erp: presence of k1 only"
     # every state published meanwhile: k0's (taken by wms) and k1's (taken by nobody: erp takes presence only)
     assert 0 < len(built) <= len(wms.encoded) - before + 2, "a model only for what an egress takes"
+
+
+def _gate_config(tmp_path: Path, gateway: str = "") -> str:
+    """fm commands everything over the bus; wms commands fleets f and g through its egress."""
+    return f"""
+        gateway: {{log_interval: 3600{gateway}}}
+        connectors: [{{type: gate, fleet: f}}]
+        platforms:
+          - {{id: fm, token_env: FM_TOKEN, command: ["**"]}}
+          - id: wms
+            insecure: true
+            command: ["f/*", "g/*"]
+            egress: {{type: watcher, buffer: {{path: {tmp_path}/wms.sqlite}}}}
+    """
+
+
+async def _gate_online(gw: Gateway) -> None:
+    robots = gw.contexts["gate"].robots
+    await wait_until(lambda: len(robots) == 2 and all(r.online for r in robots.values()), message="g0, g1 online")
+
+
+async def test_a_flood_of_slow_commands_is_answered_busy_and_nothing_else_is_lost(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture
+) -> None:
+    """Commands in flight had no bound: a flood of permitted commands to a robot slow to answer held a task and
+    a query each, without end. Past ``max_commands_per_robot`` (16 by default) a platform's command to that robot
+    is now answered ``busy`` at once, counted and logged once per interval; the commands in flight, the other
+    platforms and the other robots go on as before."""
+    monkeypatch.setenv("FM_TOKEN", "fm-secret")
+    caplog.set_level(logging.WARNING)
+    async with running_gateway(_gate_config(tmp_path), plugins=_registry()) as gw, consumer_bus(gw) as bus:
+        await _gate_online(gw)
+        fm, wms = FleetClient(bus, "fm", "fm-secret"), _egress(gw, "wms")
+        slow = [asyncio.ensure_future(fm.send("f", "g0", Pause(), command_id=f"h{i}", timeout=120)) for i in range(16)]
+        await wait_until(lambda: len(GateConnector.held) == 16, message="16 commands held by g0")
+        flood = 40
+        for i in range(flood):  # answered while the 16 are held: nothing waits for them
+            busy = await fm.send("f", "g0", Pause(), command_id=f"b{i}", timeout=30)
+            assert (busy.id, busy.status) == (f"b{i}", CommandStatus.REJECTED), busy
+            assert busy.message == (
+                "busy: 16 commands in flight from platform 'fm' to f/g0 (gateway.max_commands_per_robot); retry later"
+            )
+        others = [
+            asyncio.ensure_future(wms.context.command(Command(id="wms-g0", fleet="f", robot_id="g0", action=Pause()))),
+            asyncio.ensure_future(fm.send("f", "g1", Pause(), command_id="fm-g1", timeout=120)),
+        ]
+        await wait_until(lambda: len(GateConnector.held) == 18, message="another platform and another robot served")
+        assert gw.stats_dict()["commands"] == {"in_flight": {"fm": 17, "wms": 1}, "busy": {"fm": flood}}
+        GateConnector.gate.set()
+        done = await asyncio.gather(*slow, *others)
+        assert [(r.id, r.status) for r in done] == [
+            *((f"h{i}", CommandStatus.SUCCEEDED) for i in range(16)),
+            ("wms-g0", CommandStatus.SUCCEEDED),
+            ("fm-g1", CommandStatus.SUCCEEDED),
+        ]
+        assert gw.stats_dict()["commands"]["in_flight"] == {}, "every slot given back"
+        again = await fm.send("f", "g0", Pause(), command_id="again", timeout=30)
+        assert again.status is CommandStatus.SUCCEEDED
+        assert gw.stats_dict()["robots"]["f/g0"]["commands"] == {"succeeded": 18, "rejected": flood}
+        assert wms.stats()["commands"] == {"succeeded": 1}
+    busy_lines = [r.getMessage() for r in caplog.records if ": busy: " in r.getMessage()]
+    assert busy_lines == [
+        "refused command b0 to f/g0: busy: 16 commands in flight from platform 'fm' to f/g0 "
+        "(gateway.max_commands_per_robot)"
+    ]
+
+
+async def test_the_platform_bound_spans_its_robots_remote_ones_too(tmp_path: Path) -> None:
+    """``max_commands_per_platform`` bounds what one platform holds in flight over every robot, a robot of another
+    gateway (sent over the bus) included; a command that ends in an error gives its slot back too."""
+    config = _gate_config(tmp_path, ", max_commands_per_platform: 2")
+    async with running_gateway(config, plugins=_registry()) as gw:
+        await _gate_online(gw)
+        wms = _egress(gw, "wms")
+        held = [
+            asyncio.ensure_future(wms.context.command(Command(id=r, fleet="f", robot_id=r, action=Pause())))
+            for r in ("g0", "g1")
+        ]
+        await wait_until(lambda: len(GateConnector.held) == 2, message="g0 and g1 hold one command each")
+        for fleet, robot in (("f", "g0"), ("g", "far")):
+            busy = await wms.context.command(Command(id="x", fleet=fleet, robot_id=robot, action=Pause()))
+            assert (busy.status, busy.message) == (
+                CommandStatus.REJECTED,
+                "busy: 2 commands in flight from platform 'wms' (gateway.max_commands_per_platform); retry later",
+            ), (fleet, robot)
+        assert gw.stats_dict()["commands"] == {"in_flight": {"wms": 2}, "busy": {"wms": 2}}
+        GateConnector.gate.set()
+        assert [r.status for r in await asyncio.gather(*held)] == [CommandStatus.SUCCEEDED] * 2
+        boom = await wms.context.command(Command(id="boom", fleet="f", robot_id="g0", action=Custom(name="boom")))
+        assert boom.status is CommandStatus.FAILED and boom.message == "RuntimeError: boom"
+        far = await wms.context.command(Command(id="far", fleet="g", robot_id="far", action=Pause()))
+        assert far.status is CommandStatus.UNREACHABLE, "sent over the bus: no gateway serves g/far"
+        assert gw.commands.in_flight.platforms == {}
+        assert wms.stats()["commands"] == {"rejected": 2, "succeeded": 2, "failed": 1, "unreachable": 1}

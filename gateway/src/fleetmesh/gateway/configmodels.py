@@ -112,6 +112,21 @@ class GatewaySection(StrictModel):
     command_timeout: float = Field(
         30.0, gt=0, description="Seconds before a command replies 'timeout' (a command's deadline may only shorten it)."
     )
+    max_commands_per_robot: int = Field(
+        16,
+        ge=1,
+        le=10_000,
+        description="Commands one platform may have in flight to one robot at once, whichever way they came (bus, "
+        "MQTT, webhook, dashboard); one more is answered 'rejected' (busy) at once, counted (commands.busy in the "
+        "stats) and logged once per log_interval. Other platforms and robots are not affected.",
+    )
+    max_commands_per_platform: int = Field(
+        4096,
+        ge=1,
+        le=1_000_000,
+        description="Commands one platform may have in flight at once over all robots (to other gateways' "
+        "robots through an egress too); one more is answered 'rejected' (busy) like the above.",
+    )
     restart: BackoffConfig = Field(
         default_factory=lambda: BackoffConfig(initial=1.0, maximum=60.0),
         description="Backoff for restarting a connector that crashed.",

@@ -15,6 +15,12 @@ same object, to the connector that serves the robot
 robot of another gateway, sent over the bus once (whose gateway judges it
 again: it trusts no one).
 
+Commands in flight are bounded (:class:`InFlight`), per issuing platform and robot and per platform: past
+``gateway.max_commands_per_robot`` or ``gateway.max_commands_per_platform`` an authorised command is answered
+``rejected`` (``busy: ...``) at once, counted in :attr:`CommandPath.busy` and logged rate-limited, so a flood of
+slow commands (a robot that takes long to answer) holds a bounded number of tasks and queries, and other
+platforms and robots are not affected. Every entry (bus queries, MQTT, webhook, dashboard) passes here.
+
 Egresses may watch the commands to robots their platform may read (whoever
 sent them): an observer is called with ``(command, None)`` once the command is
 authorised and on its way, and with ``(command, reply)`` when its outcome is
@@ -26,8 +32,9 @@ from __future__ import annotations
 import json
 import logging
 import time
-from collections.abc import Callable, Mapping
-from typing import TYPE_CHECKING, Protocol
+from collections import Counter
+from collections.abc import Awaitable, Callable, Mapping
+from typing import TYPE_CHECKING, Protocol, TypeVar
 
 from pydantic import ValidationError
 
@@ -46,9 +53,11 @@ from fleetmesh.schemas import Command, CommandReply, CommandStatus
 if TYPE_CHECKING:
     from fleetmesh.gateway.contracts.connector import ConnectorContext, RobotHandle
 
-__all__ = ["CommandObserver", "CommandPath", "command_id", "parse_command", "reply", "reply_of"]
+__all__ = ["CommandObserver", "CommandPath", "InFlight", "command_id", "parse_command", "reply", "reply_of"]
 
 log = logging.getLogger(__name__)
+
+K = TypeVar("K")
 
 CommandObserver = Callable[[Command, CommandReply | None], None]
 """``(command, None)`` when an authorised command sets off, ``(command, reply)`` when its outcome is known."""
@@ -112,11 +121,52 @@ def _first_error(exc: ValidationError) -> str:
     return f"{where}: {err['msg']}" if where else str(err["msg"])
 
 
+_Slot = tuple[str, str, str]
+"""What a command in flight is counted under: its issuing platform ("" for none), fleet and robot."""
+
+
+class InFlight:
+    """Commands being carried out, counted by issuing platform and robot and by platform, each kept within
+    its bound (what a flood of slow commands can hold). Counts at zero are forgotten, so robot names that
+    come and go do not accumulate."""
+
+    def __init__(self, per_robot: int, per_platform: int):
+        self.per_robot = per_robot
+        self.per_platform = per_platform
+        self._robots: Counter[_Slot] = Counter()
+        self.platforms: Counter[str] = Counter()
+        """Commands in flight by issuing platform ("" for commands without one)."""
+
+    def take(self, slot: _Slot) -> str | None:
+        """Count a command in flight under ``slot``: None when taken, else why not (nothing counted)."""
+        platform, fleet, robot_id = slot
+        who = f"platform {platform!r}" if platform else "no platform"
+        if (n := self._robots[slot]) >= self.per_robot:
+            return f"{n} commands in flight from {who} to {fleet}/{robot_id} (gateway.max_commands_per_robot)"
+        if (n := self.platforms[platform]) >= self.per_platform:
+            return f"{n} commands in flight from {who} (gateway.max_commands_per_platform)"
+        self._robots[slot] += 1
+        self.platforms[platform] += 1
+        return None
+
+    def release(self, slot: _Slot) -> None:
+        """A command taken under ``slot`` is done."""
+        _decrement(self._robots, slot)
+        _decrement(self.platforms, slot[0])
+
+
+def _decrement(counts: Counter[K], key: K) -> None:
+    counts[key] -= 1
+    if counts[key] <= 0:
+        del counts[key]
+
+
 class CommandPath:
     """Parses, authorises and routes every command of one gateway; see the module docstring.
 
     ``contexts`` is the runtime's live mapping of connector contexts (robots are looked up in it at each
-    command); ``command_timeout`` gives the gateway's current command timeout (it may change on a reload).
+    command); ``command_timeout`` gives the gateway's current command timeout (it may change on a reload);
+    ``max_per_robot`` and ``max_per_platform`` bound the commands in flight (:class:`InFlight`).
     """
 
     def __init__(
@@ -126,6 +176,9 @@ class CommandPath:
         contexts: Mapping[str, ConnectorContext],
         command_timeout: Callable[[], float],
         log_interval: float = 10.0,
+        *,
+        max_per_robot: int = 16,
+        max_per_platform: int = 4096,
     ):
         self.bus = bus
         self.authorizer = authorizer
@@ -133,6 +186,9 @@ class CommandPath:
         self.command_timeout = command_timeout
         self.parsed = 0
         """Commands parsed from bytes so far (each command is parsed once)."""
+        self.in_flight = InFlight(max_per_robot, max_per_platform)
+        self.busy: Counter[str] = Counter()
+        """Commands answered ``busy`` (past a bound of :attr:`in_flight`), by issuing platform ("" for none)."""
         self._observers: list[tuple[_MayRead, CommandObserver]] = []
         self._ratelog = RateLimitedLog(log, log_interval)
 
@@ -191,7 +247,9 @@ class CommandPath:
             )
             result = reply(command, CommandStatus.REJECTED, f"not permitted: {why}")
         else:
-            result = await self._local(robot, command)
+            result = await self._bounded(
+                command, lambda: self._local(robot, command), context.ratelog, f"{context.name}:", robot.log_extra
+            )
         robot.counters.command(result.status.value, time.monotonic() - started)
         return result
 
@@ -224,15 +282,45 @@ class CommandPath:
             )
             return reply(command, CommandStatus.REJECTED, f"not permitted: {why}")
         robot = self.robot(command.fleet, command.robot_id)
-        if robot is not None:
-            started = time.monotonic()
-            result = await self._local(robot, command)
-            robot.counters.command(result.status.value, time.monotonic() - started)
-            return result
-        self._notify(command, None)
-        result = await self._remote(command, platform)
-        self._notify(command, result)
+        log = refused or self._ratelog
+        if robot is None:
+            return await self._bounded(command, lambda: self._remote(command, platform), log, "", {})
+        started = time.monotonic()
+        result = await self._bounded(command, lambda: self._local(robot, command), log, "", robot.log_extra)
+        robot.counters.command(result.status.value, time.monotonic() - started)
         return result
+
+    # ------------------------------------------------------------------ the bound
+
+    async def _bounded(
+        self,
+        command: Command,
+        run: Callable[[], Awaitable[CommandReply]],
+        log: RateLimitedLog,
+        log_key: str,
+        extra: Mapping[str, object],
+    ) -> CommandReply:
+        """``run()``'s reply, counted in flight meanwhile; ``busy`` at once (counted, logged on ``log`` once per
+        platform and interval) when that would pass a bound. An authorised command's issuer is a configured
+        platform (or none), so the log keys are bounded."""
+        slot = (command.issuer or "", command.fleet, command.robot_id)
+        why = self.in_flight.take(slot)
+        if why is None:
+            try:
+                return await run()
+            finally:
+                self.in_flight.release(slot)
+        self.busy[slot[0]] += 1
+        log.warning(
+            f"{log_key}busy:{slot[0]}",
+            "refused command %.100s to %s/%s: busy: %s",
+            command.id,
+            command.fleet,
+            command.robot_id,
+            why,
+            extra={**extra, "category": "busy"},
+        )
+        return reply(command, CommandStatus.REJECTED, f"busy: {why}; retry later")
 
     # ------------------------------------------------------------------ routes
 
@@ -251,6 +339,12 @@ class CommandPath:
         return result
 
     async def _remote(self, command: Command, platform: PlatformConfig) -> CommandReply:
+        self._notify(command, None)
+        result = await self._get(command, platform)
+        self._notify(command, result)
+        return result
+
+    async def _get(self, command: Command, platform: PlatformConfig) -> CommandReply:
         data = command.model_dump_json(exclude_none=True).encode()
         try:
             replies = await self.bus.get(

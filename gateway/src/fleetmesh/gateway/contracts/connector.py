@@ -413,7 +413,13 @@ class ConnectorContext:
         self.on_publish: list[Callable[[str, BaseModel, bytes], None]] = []
         """Hooks handed every published message as a model (tests and tools; egresses use the tap)."""
         self.commands = commands or CommandPath(
-            bus, None, {self.name: self}, lambda: gateway.command_timeout, gateway.log_interval
+            bus,
+            None,
+            {self.name: self},
+            lambda: gateway.command_timeout,
+            gateway.log_interval,
+            max_per_robot=gateway.max_commands_per_robot,
+            max_per_platform=gateway.max_commands_per_platform,
         )
         """The gateway's one command path (alone, without a runtime: this context's robots, no platforms)."""
         # one command queryable per fleet, not per robot: each callback queryable costs Zenoh a thread

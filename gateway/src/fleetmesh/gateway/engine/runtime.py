@@ -77,6 +77,8 @@ class Gateway:
             self.contexts,
             lambda: self.config.gateway.command_timeout,
             config.gateway.log_interval,
+            max_per_robot=config.gateway.max_commands_per_robot,
+            max_per_platform=config.gateway.max_commands_per_platform,
         )
         """The one command path: the bus's command queryables and every egress send through it."""
         self.tap = PublishTap(self.bus, config.gateway.log_interval)
@@ -225,6 +227,7 @@ class Gateway:
         data = self.stats.as_dict()
         data["egress"] = {e.platform.id: e.stats() for e in self.extensions if hasattr(e, "stats")}
         data["bus"] = {"rejected_wildcard_queries": dict(self.bus.rejected_wildcards)}
+        data["commands"] = {"in_flight": dict(self.commands.in_flight.platforms), "busy": dict(self.commands.busy)}
         return data
 
     def _answer_stats(self, query: zenoh.Query) -> None:
