@@ -104,3 +104,45 @@ async def test_the_webhook_endpoint_refuses_odd_tokens_and_goes_on(tmp_path, hoo
             ),
         )
         assert good.status == 200 and good.json()["status"] == "succeeded"
+
+
+SCHEMES_OF_ANY_CASE = ["bearer", "BEARER", "bEaReR", "Bearer "]
+"""``Authorization: <scheme> <token>`` a client may send for Bearer (RFC 7235: the scheme is case-insensitive,
+and one or more spaces follow it); the last one has two spaces."""
+NOT_THE_TOKEN = ["Bearertok", "Basic tok", "bearer TOK", "bearer", "tok"]
+"""What is no bearer token ``tok``: no space after the scheme, another scheme, the token in another case, none."""
+
+
+async def test_the_webhook_endpoint_takes_the_bearer_scheme_in_any_case(tmp_path, hook, raw_http, monkeypatch):
+    """``Authorization: bearer <token>`` was refused 401: the scheme was compared case-sensitively, though RFC
+    7235 makes it case-insensitive. Now any case is taken, and still only the exact token."""
+    monkeypatch.setenv("DASH_TOKEN", "tok")
+    cmd_port = free_port()
+    async with running_gateway(webhook_yaml(tmp_path, f"http://127.0.0.1:{hook}/hook", listen=cmd_port)) as gw:
+        await wait_until(lambda: gw.extensions and gw.extensions[0].port, message="command endpoint")
+        for scheme in SCHEMES_OF_ANY_CASE:
+            head = f"Authorization: {scheme} tok\r\nConnection: close\r\nContent-Length: {len(COMMAND)}\r\n"
+            reply = await raw_http(cmd_port, _post("/commands", head.encode(), COMMAND))
+            assert reply.status == 200 and reply.json()["status"] == "succeeded", (scheme, reply.data[:200])
+        for value in NOT_THE_TOKEN:
+            head = f"Authorization: {value}\r\nConnection: close\r\nContent-Length: {len(COMMAND)}\r\n"
+            reply = await raw_http(cmd_port, _post("/commands", head.encode(), COMMAND))
+            assert reply.status == 401, (value, reply.data[:200])
+        assert gw.extensions[0].stats()["commands"] == {"succeeded": len(SCHEMES_OF_ANY_CASE)}
+
+
+async def test_the_push_endpoint_takes_the_bearer_scheme_in_any_case(example, push_port, raw_http):
+    """The push endpoint compared ``Authorization`` whole, so ``bearer <token>`` was refused 401. Now the scheme
+    is taken in any case, the token still exactly."""
+    async with running_gateway(push_yaml(example, push_port)) as gw:
+        await wait_until(lambda: gw.connectors[0].push_port, message="push endpoint")
+        for scheme in SCHEMES_OF_ANY_CASE:
+            head = f"Authorization: {scheme} {TOKEN}\r\nConnection: close\r\nContent-Length: {len(GOOD)}\r\n"
+            reply = await raw_http(push_port, _post("/push/mir-1", head.encode(), GOOD))
+            assert reply.status == 204, (scheme, reply.data[:200])
+        for value in (f"Bearer{TOKEN}", f"Basic {TOKEN}", f"bearer {TOKEN.swapcase()}", "bearer"):
+            head = f"Authorization: {value}\r\nConnection: close\r\nContent-Length: {len(GOOD)}\r\n"
+            reply = await raw_http(push_port, _post("/push/mir-1", head.encode(), GOOD))
+            assert reply.status == 401, (value, reply.data[:200])
+        assert gw.stats.robots["mir/mir-1"].normalized == len(SCHEMES_OF_ANY_CASE)
+        assert gw.stats.connectors["mir-push"].rejected["push_401"] == 4

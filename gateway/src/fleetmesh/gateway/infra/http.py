@@ -116,6 +116,19 @@ class Request:
         values = [v for k, v in self.headers if k == key]
         return b", ".join(values) if values else None
 
+    def credentials(self, scheme: str) -> bytes | None:
+        """The credentials of the ``Authorization`` header when it is of ``scheme`` (``Bearer``, ``Basic``), as sent;
+        None when there is none or it is of another scheme. The scheme is compared case-insensitively (RFC 7235
+        section 2.1: ``bearer`` is ``Bearer``), and one or more spaces may follow it; the credentials themselves
+        are compared by the caller, exactly."""
+        value = self.header("authorization")
+        if value is None:
+            return None
+        name, sep, rest = value.partition(b" ")
+        if not sep or name.lower() != scheme.lower().encode("ascii"):
+            return None
+        return rest.lstrip(b" ")
+
 
 @dataclass(frozen=True, slots=True)
 class Response:

@@ -14,7 +14,7 @@ import asyncio
 import base64
 import hmac
 from collections.abc import Callable
-from typing import Any
+from typing import Any, NamedTuple
 
 from fleetmesh.connectors.rest.client import decode_json
 from fleetmesh.connectors.rest.config import Auth, BasicAuth, BearerAuth, HeaderAuth, PushConfig
@@ -33,21 +33,35 @@ from fleetmesh.gateway.sdk import (
     keys,
 )
 
-__all__ = ["PushReceiver", "expected_credentials", "push_server"]
+__all__ = ["Expected", "PushReceiver", "expected_credentials", "push_server"]
 
 _SLICE = 64
 """Documents of a batch ingested between two yields to the event loop."""
 
 
-def expected_credentials(auth: Auth) -> tuple[str, bytes]:
-    """The header a pusher must send and its exact value."""
+class Expected(NamedTuple):
+    """The credentials a pusher must send: in ``Authorization`` under ``scheme`` (any case, RFC 7235), or, with
+    no scheme, as the whole value of ``header``; ``value`` exactly."""
+
+    header: str
+    scheme: str | None
+    value: bytes
+
+    def met_by(self, req: Request) -> bool:
+        """Whether ``req`` carries them (compared in constant time)."""
+        given = req.credentials(self.scheme) if self.scheme else req.header(self.header)
+        return given is not None and hmac.compare_digest(given, self.value)
+
+
+def expected_credentials(auth: Auth) -> Expected:
+    """The credentials a pusher must send."""
     if isinstance(auth, BasicAuth):
-        token = base64.b64encode(f"{auth.username}:{auth.password.get_secret_value()}".encode()).decode()
-        return "authorization", f"Basic {token}".encode()
+        token = base64.b64encode(f"{auth.username}:{auth.password.get_secret_value()}".encode())
+        return Expected("authorization", "Basic", token)
     if isinstance(auth, BearerAuth):
-        return "authorization", f"Bearer {auth.token.get_secret_value()}".encode()
+        return Expected("authorization", "Bearer", auth.token.get_secret_value().encode())
     assert isinstance(auth, HeaderAuth)
-    return auth.name.lower(), auth.value.get_secret_value().encode()
+    return Expected(auth.name.lower(), None, auth.value.get_secret_value().encode())
 
 
 class PushReceiver:
@@ -90,10 +104,8 @@ class PushReceiver:
         return Response.json(status, doc)
 
     async def _handle(self, req: Request) -> tuple[int, Any]:
-        if self.credentials is not None:
-            header, value = self.credentials
-            if not hmac.compare_digest(req.header(header) or b"", value):
-                raise PushError(401, "bad or missing credentials")
+        if self.credentials is not None and not self.credentials.met_by(req):
+            raise PushError(401, "bad or missing credentials")
         if req.path != self.prefix and not req.path.startswith(self.prefix + "/"):
             raise PushError(404, f"nothing at {req.path[:100]}; push to {self.prefix}/<robot_id>")
         if req.method not in ("POST", "PUT"):

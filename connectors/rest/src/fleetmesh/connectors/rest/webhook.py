@@ -21,7 +21,7 @@ egress's own, never on the event loop's default executor.
 In (``listen:``, optional): ``POST /commands`` with a Command (the bus's JSON)
 answers with its CommandReply (200), after the gateway's command path with the
 platform as issuer. When the platform has a ``token_env``, the request must
-carry ``Authorization: Bearer <secret>`` (401 otherwise). The endpoint is the
+carry ``Authorization: Bearer <secret>`` (the scheme in any case, RFC 7235; 401 otherwise). The endpoint is the
 gateway's HTTP server (:mod:`fleetmesh.gateway.infra.http`), bounded by ``limits``.
 """
 
@@ -213,8 +213,8 @@ class WebhookEgress(Egress[WebhookEgressConfig]):
             return Response.error(405, "use POST")
         if self.platform.token_env:
             secret = self.platform.secret()
-            given = req.header("authorization") or b""
-            if secret is None or not hmac.compare_digest(given, f"Bearer {secret}".encode()):
+            given = req.credentials("Bearer")
+            if secret is None or given is None or not hmac.compare_digest(given, secret.encode()):
                 self.context.ratelog.warning(
                     "auth", "refused a command for %s: bad or missing bearer token", self.platform.id
                 )
