@@ -15,6 +15,7 @@ from pydantic import BaseModel
 
 from fleetmesh.gateway import keys
 from fleetmesh.gateway.client import FleetClient
+from fleetmesh.gateway.config import ConfigError, load_config
 from fleetmesh.gateway.configmodels import ConnectorConfig
 from fleetmesh.gateway.contracts.connector import Connector, ConnectorContext, RobotHandle, reply
 from fleetmesh.gateway.contracts.egress import Egress, EgressConfig
@@ -24,7 +25,7 @@ from fleetmesh.gateway.engine.runtime import Gateway
 from fleetmesh.gateway.infra.bus import QueryError
 from fleetmesh.gateway.lang.encoded import Encoded
 from fleetmesh.gateway.testing import consumer_bus, running_gateway, wait_until
-from fleetmesh.schemas import Command, CommandReply, CommandStatus, Custom, Pause
+from fleetmesh.schemas import Command, CommandReply, CommandStatus, Custom, Pause, Resume
 
 
 class KeeperConfig(ConnectorConfig):
@@ -506,3 +507,67 @@ async def test_the_platform_bound_spans_its_robots_remote_ones_too(tmp_path: Pat
         assert far.status is CommandStatus.UNREACHABLE, "sent over the bus: no gateway serves g/far"
         assert gw.commands.in_flight.platforms == {}
         assert wms.stats()["commands"] == {"rejected": 2, "succeeded": 2, "failed": 1, "unreachable": 1}
+
+
+async def test_one_custom_action_can_be_allowed_by_its_name(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """``actions: [custom]`` allowed every custom action and no entry allowed one alone (a platform allowed to
+    calibrate could also send any other vendor action). ``custom:<name>`` now allows the custom action of that
+    exact name only; ``custom`` still allows them all."""
+    monkeypatch.setenv("FM_TOKEN", "fm-secret")
+    monkeypatch.setenv("OPS_TOKEN", "ops-secret")
+    config = f"""
+        connectors: [{{type: keeper, fleet: f}}]
+        platforms:
+          - {{id: fm, token_env: FM_TOKEN, command: ["**"], actions: [pause, "custom:calibrate"]}}
+          - {{id: ops, token_env: OPS_TOKEN, command: ["**"], actions: [custom]}}
+          - id: wms
+            insecure: true
+            command: ["f/*"]
+            actions: ["custom:calibrate"]
+            egress: {{type: watcher, buffer: {{path: {tmp_path}/wms.sqlite}}}}
+    """
+    async with running_gateway(config, plugins=_registry()) as gw, consumer_bus(gw) as bus:
+        await _online(gw)
+        fm, ops, wms = FleetClient(bus, "fm", "fm-secret"), FleetClient(bus, "ops", "ops-secret"), _egress(gw, "wms")
+        cases = [
+            (fm, Custom(name="calibrate", params={"axis": "x"}), None),
+            (fm, Pause(), None),
+            (fm, Custom(name="self_destruct"), "platform 'fm' may not send 'custom:self_destruct'"),
+            (fm, Custom(name="Calibrate"), "platform 'fm' may not send 'custom:Calibrate'"),
+            (fm, Resume(), "platform 'fm' may not send 'resume'"),
+            (ops, Custom(name="self_destruct"), None),
+            (ops, Pause(), "platform 'ops' may not send 'pause'"),
+        ]
+        for i, (client, action, refused) in enumerate(cases):
+            result = await client.send("f", "k0", action, command_id=f"c{i}")
+            expected = (
+                (CommandStatus.REJECTED, f"not permitted: {refused}") if refused else (CommandStatus.SUCCEEDED, "kept")
+            )
+            assert (result.status, result.message) == expected, (client.platform, action)
+        for name, status in (("calibrate", CommandStatus.SUCCEEDED), ("reboot", CommandStatus.REJECTED)):
+            result = await wms.context.command(Command(id=name, fleet="f", robot_id="k0", action=Custom(name=name)))
+            assert result.status is status, result
+        assert [(c.id, c.issuer) for c in KeeperConnector.got] == [
+            ("c0", "fm"),
+            ("c1", "fm"),
+            ("c5", "ops"),
+            ("calibrate", "wms"),
+        ]
+
+
+@pytest.mark.parametrize("entry", ["calibrate", "'custom:'", "'custom: x'", "Pause"])
+def test_an_unknown_action_in_a_platforms_actions_is_a_config_error_at_its_place(entry: str) -> None:
+    """An ``actions`` entry that named no action (a custom action's bare name, a typo) loaded and never matched
+    anything: the platform was refused what its config seemed to allow. It is now a config error at the entry,
+    saying what is expected."""
+    text = f"platforms:\n  - {{id: fm, insecure: true, command: ['**'], actions: [pause, {entry}]}}\n"
+    with pytest.raises(ConfigError) as err:
+        load_config("p.yaml", _registry(), text=text)
+    message = str(err.value)
+    column = text.splitlines()[1].index(entry) + 1
+    assert f"p.yaml:2:{column}: platforms[0].actions[1]: unknown action " in message, message
+    assert "custom:<name> for one custom action" in message
+    assert load_config("p.yaml", _registry(), text=text.replace(entry, "'custom:calibrate'")).platforms[0].actions == [
+        "pause",
+        "custom:calibrate",
+    ]

@@ -12,17 +12,19 @@ from __future__ import annotations
 
 import os
 import re
-from typing import Any, ClassVar, Literal
+from typing import Annotated, Any, ClassVar, Literal
 
 import zenoh
-from pydantic import BaseModel, ConfigDict, Field, SerializeAsAny, field_validator
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field, SerializeAsAny, field_validator
 
 from fleetmesh.gateway import keys
 from fleetmesh.gateway.backoff import BackoffConfig
 from fleetmesh.gateway.limits import MotionLimits
 from fleetmesh.gateway.tls import ServerTls
+from fleetmesh.schemas import ACTION_NAMES
 
 __all__ = [
+    "CUSTOM_ACTION",
     "BufferConfig",
     "BusConfig",
     "ConnectorConfig",
@@ -289,6 +291,25 @@ def check_selectors(value: list[str]) -> list[str]:
     return value
 
 
+CUSTOM_ACTION = "custom:"
+"""The prefix of a platform's ``actions`` entry that allows one custom action by name (``custom:calibrate``)."""
+
+
+def _action_entry(entry: str) -> str:
+    """``entry`` when it names an action type or one custom action (``custom:<name>``)."""
+    name = entry.removeprefix(CUSTOM_ACTION)
+    if entry in ACTION_NAMES or (name != entry and name and name == name.strip()):
+        return entry
+    raise ValueError(
+        f"unknown action {entry[:100]!r}: expected one of {', '.join(ACTION_NAMES)} "
+        f"(custom: every custom action), or {CUSTOM_ACTION}<name> for one custom action by its name"
+    )
+
+
+ActionEntry = Annotated[str, AfterValidator(_action_entry)]
+"""One entry of a platform's ``actions``: an action type, or ``custom:<name>``."""
+
+
 class PlatformConfig(BaseModel):
     """A platform that uses the bus: what it may read and command, its credentials, its egress."""
 
@@ -307,7 +328,11 @@ class PlatformConfig(BaseModel):
     )
     read: list[str] = Field(default_factory=lambda: ["**"], description="Robots it may read: <fleet>/<robot> patterns.")
     command: list[str] = Field(default_factory=list, description="Robots it may command: <fleet>/<robot> patterns.")
-    actions: list[str] | None = Field(None, description="Actions it may send (default: all).")
+    actions: list[ActionEntry] | None = Field(
+        None,
+        description="Actions it may send (default: all): action types (move_to, pause, ...; custom allows every "
+        "custom action), or custom:<name> for one custom action by its exact name (custom:calibrate).",
+    )
     egress: SerializeAsAny[EgressConfig] | None = Field(
         None,
         description="Re-publish its robots in its own protocol: a block whose `type` names an egress plugin "

@@ -25,10 +25,11 @@ import logging
 from typing import Any
 
 import zenoh
+from pydantic import BaseModel
 
 from fleetmesh.gateway import keys
-from fleetmesh.gateway.configmodels import PlatformConfig, selector_expr
-from fleetmesh.schemas import Command
+from fleetmesh.gateway.configmodels import CUSTOM_ACTION, PlatformConfig, selector_expr
+from fleetmesh.schemas import Command, Custom
 
 __all__ = ["Authorizer", "Selector", "claimed_id", "claimed_platform", "credentials"]
 
@@ -147,6 +148,13 @@ class Authorizer:
         return sel is not None and sel.matches(fleet, robot_id)
 
 
+def _action_entries(action: BaseModel) -> tuple[str, ...]:
+    """The ``actions`` entries that allow ``action``, the most specific last: its type, and for a custom action
+    ``custom:<name>`` too."""
+    kind = str(getattr(action, "type", ""))
+    return (kind, f"{CUSTOM_ACTION}{action.name}") if isinstance(action, Custom) else (kind,)
+
+
 class _Rules:
     """One generation of platform rules, never changed once built."""
 
@@ -154,6 +162,7 @@ class _Rules:
         self.platforms = {p.id: p for p in platforms}
         self.command = {p.id: Selector(p.command) for p in platforms}
         self.read = {p.id: Selector(p.read) for p in platforms}
+        self.actions = {p.id: frozenset(p.actions) for p in platforms if p.actions is not None}
 
     def permitted(self, command: Command, platform_id: str) -> str | None:
         platform = self.platforms.get(platform_id)
@@ -161,7 +170,7 @@ class _Rules:
             return f"unknown platform {platform_id!r}"
         if not self.command[platform_id].matches(command.fleet, command.robot_id):
             return f"platform {platform_id!r} may not command {command.fleet}/{command.robot_id}"
-        action = getattr(command.action, "type", "")
-        if platform.actions is not None and action not in platform.actions:
-            return f"platform {platform_id!r} may not send {action!r}"
+        allowed = self.actions.get(platform_id)
+        if allowed is not None and allowed.isdisjoint(entries := _action_entries(command.action)):
+            return f"platform {platform_id!r} may not send {entries[-1][:100]!r}"
         return None
