@@ -13,7 +13,9 @@ The runtime checks every command against them before the connector sees it
 check walks the action's fields, so an action with several poses (a route)
 has each of them checked, and every number is checked finite whatever the
 action. A limited quantity given as a text (``{"speed": "5"}``) is refused
-while its limit is set.
+while its limit is set. ``area`` checks :class:`~fleetmesh.schemas.Pose` values only, never a custom action's
+params named like coordinates (what such a param means is the connector template's; docs/config.md,
+"Motion limits", says why that cannot be checked soundly).
 """
 
 from __future__ import annotations
@@ -55,7 +57,11 @@ class MotionLimits(_Strict):
     max_speed: float | None = Field(None, gt=0, description="Largest forward or sideways speed asked, m/s.")
     max_angular_speed: float | None = Field(None, gt=0, description="Largest yaw rate asked, rad/s.")
     max_duration: float | None = Field(None, gt=0, description="Longest velocity command, seconds.")
-    area: Area | None = Field(None, description="Where a goal pose may lie (every pose of the action), metres.")
+    area: Area | None = Field(
+        None,
+        description="Where a goal pose may lie (every pose of the action), metres; a custom action's params are "
+        "not checked against it (docs/config.md says why).",
+    )
 
     def violation(self, action: BaseModel) -> str | None:
         """Why ``action`` is outside these limits (or carries a non-finite number); None when it is within."""
