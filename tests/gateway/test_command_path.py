@@ -21,6 +21,7 @@ from fleetmesh.gateway.contracts.connector import Connector, ConnectorContext, R
 from fleetmesh.gateway.contracts.egress import Egress, EgressConfig
 from fleetmesh.gateway.contracts.hookspecs import hookimpl
 from fleetmesh.gateway.contracts.plugins import Registry, get_plugin_manager
+from fleetmesh.gateway.engine.metrics import GatewayCollector
 from fleetmesh.gateway.engine.runtime import Gateway
 from fleetmesh.gateway.infra.bus import QueryError
 from fleetmesh.gateway.lang.encoded import Encoded
@@ -461,6 +462,9 @@ async def test_a_flood_of_slow_commands_is_answered_busy_and_nothing_else_is_los
         ]
         await wait_until(lambda: len(GateConnector.held) == 18, message="another platform and another robot served")
         assert gw.stats_dict()["commands"] == {"in_flight": {"fm": 17, "wms": 1}, "busy": {"fm": flood}}
+        metrics = {f.name: [(s.labels, s.value) for s in f.samples] for f in GatewayCollector(gw).collect()}
+        assert metrics["fleetmesh_commands_in_flight"] == [({"platform": "fm"}, 17), ({"platform": "wms"}, 1)]
+        assert metrics["fleetmesh_commands_busy"] == [({"platform": "fm"}, flood)]
         GateConnector.gate.set()
         done = await asyncio.gather(*slow, *others)
         assert [(r.id, r.status) for r in done] == [

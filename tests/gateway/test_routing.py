@@ -27,10 +27,18 @@ from fleetmesh.gateway.contracts.plugins import registry
 from fleetmesh.gateway.engine.sim import SimConnector
 from fleetmesh.gateway.infra.buffer import DiskBuffer
 from fleetmesh.gateway.infra.bus import Bus, Message
-from fleetmesh.gateway.testing import WebhookPlatform, consumer_bus, free_port, running_gateway, wait_until
+from fleetmesh.gateway.testing import (
+    WebhookPlatform,
+    consumer_bus,
+    free_port,
+    registry_with,
+    running_gateway,
+    wait_until,
+)
 from fleetmesh.schemas import Command, CommandReply, CommandStatus, Pause, RobotState
 
 from .conftest import zenoh_client
+from .test_command_path import GateConnector
 
 broker_mod = pytest.importorskip("fleetmesh.connectors.mqtt.broker")
 
@@ -262,6 +270,47 @@ async def test_mqtt_egress_publishes_readable_robots_and_takes_commands(
             )
             stats = gw.stats_dict()["egress"]["wms"]
             assert stats["connected"] and stats["commands"] == {"succeeded": 1, "rejected": 2}
+    finally:
+        wms.close()
+
+
+async def test_a_flood_of_mqtt_commands_to_a_slow_robot_is_answered_busy_on_the_reply_topic(
+    broker: Any, tmp_path: Path
+) -> None:
+    """The MQTT egress started a task for every command message, without bound: a platform publishing commands
+    faster than its robot answers them grew the gateway's memory without end. The command path now answers the
+    command past ``max_commands_per_robot`` ``busy`` at once, on the platform's reply topic; the commands in
+    flight are carried out as before."""
+    GateConnector.held, GateConnector.gate = [], asyncio.Event()
+    config = f"""
+        gateway: {{max_commands_per_robot: 2}}
+        connectors: [{{type: gate, fleet: f}}]
+        platforms:
+          - id: wms
+            insecure: true
+            command: ["f/*"]
+            egress: {{type: mqtt, url: {broker.url}, buffer: {{path: {tmp_path}/wms.sqlite}}}}
+    """
+    wms = MQTTConsumer(broker.port, "fleetmesh/wms/#")
+    try:
+        async with running_gateway(config, plugins=registry_with(GateConnector)) as gw:
+            await wait_until(lambda: wms.json("fleetmesh/wms/f/g0/state"), message="states over MQTT")
+            for i in range(12):
+                wms.publish("fleetmesh/wms/cmd", _command("f", "g0", {"type": "pause"}, f"m{i}"))
+            busy = await wait_until(
+                lambda: len(replies := wms.json("fleetmesh/wms/reply")) >= 10 and replies, message="busy replies"
+            )
+            assert [(r["id"], r["status"]) for r in busy] == [(f"m{i}", "rejected") for i in range(2, 12)]
+            assert {r["message"] for r in busy} == {
+                "busy: 2 commands in flight from platform 'wms' to f/g0 (gateway.max_commands_per_robot); retry later"
+            }
+            assert [c.id for c in GateConnector.held] == ["m0", "m1"]
+            GateConnector.gate.set()
+            done = await wait_until(
+                lambda: len(replies := wms.json("fleetmesh/wms/reply")) >= 12 and replies[10:], message="the held two"
+            )
+            assert sorted((r["id"], r["status"]) for r in done) == [("m0", "succeeded"), ("m1", "succeeded")]
+            assert gw.stats_dict()["egress"]["wms"]["commands"] == {"rejected": 10, "succeeded": 2}
     finally:
         wms.close()
 

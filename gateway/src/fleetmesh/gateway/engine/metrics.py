@@ -150,7 +150,24 @@ class GatewayCollector(Collector):
             if name.startswith("service:")
         ]
         yield from counter_families("fleetmesh_service", ["service"], services)
+        yield from self._commands()
         yield from self._egress()
+
+    def _commands(self) -> Iterator[Metric]:
+        path = self.gateway.commands
+        in_flight = GaugeMetricFamily(
+            "fleetmesh_commands_in_flight", "Commands being carried out, by issuing platform.", labels=["platform"]
+        )
+        for platform, n in sorted(path.in_flight.platforms.items()):
+            in_flight.add_metric([platform], n)
+        busy = CounterMetricFamily(
+            "fleetmesh_commands_busy",
+            "Commands answered busy: past max_commands_per_robot or max_commands_per_platform.",
+            labels=["platform"],
+        )
+        for platform, n in sorted(path.busy.items()):
+            busy.add_metric([platform], n)
+        yield from (in_flight, busy)
 
     def _health(self) -> Iterator[Metric]:
         health = self.gateway.health
