@@ -57,8 +57,6 @@ __all__ = ["CommandObserver", "CommandPath", "InFlight", "command_id", "parse_co
 
 log = logging.getLogger(__name__)
 
-K = TypeVar("K")
-
 CommandObserver = Callable[[Command, CommandReply | None], None]
 """``(command, None)`` when an authorised command sets off, ``(command, reply)`` when its outcome is known."""
 
@@ -155,6 +153,9 @@ class InFlight:
         _decrement(self.platforms, slot[0])
 
 
+K = TypeVar("K")
+
+
 def _decrement(counts: Counter[K], key: K) -> None:
     counts[key] -= 1
     if counts[key] <= 0:
@@ -177,8 +178,8 @@ class CommandPath:
         command_timeout: Callable[[], float],
         log_interval: float = 10.0,
         *,
-        max_per_robot: int = 16,
-        max_per_platform: int = 4096,
+        max_per_robot: int,
+        max_per_platform: int,
     ):
         self.bus = bus
         self.authorizer = authorizer
