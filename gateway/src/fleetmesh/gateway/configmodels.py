@@ -12,17 +12,19 @@ from __future__ import annotations
 
 import os
 import re
-from typing import Any, ClassVar, Literal
+from typing import Annotated, Any, ClassVar, Literal
 
 import zenoh
-from pydantic import BaseModel, ConfigDict, Field, SerializeAsAny, field_validator
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field, SerializeAsAny, field_validator
 
 from fleetmesh.gateway import keys
 from fleetmesh.gateway.backoff import BackoffConfig
 from fleetmesh.gateway.limits import MotionLimits
 from fleetmesh.gateway.tls import ServerTls
+from fleetmesh.schemas import ACTION_NAMES
 
 __all__ = [
+    "CUSTOM_ACTION",
     "BufferConfig",
     "BusConfig",
     "ConnectorConfig",
@@ -111,6 +113,21 @@ class GatewaySection(StrictModel):
     log_interval: float = Field(10.0, gt=0, description="Seconds between repeats of the same warning (rate limit).")
     command_timeout: float = Field(
         30.0, gt=0, description="Seconds before a command replies 'timeout' (a command's deadline may only shorten it)."
+    )
+    max_commands_per_robot: int = Field(
+        16,
+        ge=1,
+        le=10_000,
+        description="Commands one platform may have in flight to one robot at once, whichever way they came (bus, "
+        "MQTT, webhook, dashboard); one more is answered 'rejected' (busy) at once, counted (commands.busy in the "
+        "stats) and logged once per log_interval. Other platforms and robots are not affected.",
+    )
+    max_commands_per_platform: int = Field(
+        4096,
+        ge=1,
+        le=1_000_000,
+        description="Commands one platform may have in flight at once over all robots (to other gateways' "
+        "robots through an egress too); one more is answered 'rejected' (busy) like the above.",
     )
     restart: BackoffConfig = Field(
         default_factory=lambda: BackoffConfig(initial=1.0, maximum=60.0),
@@ -279,6 +296,25 @@ def check_selectors(value: list[str]) -> list[str]:
     return value
 
 
+CUSTOM_ACTION = "custom:"
+"""The prefix of a platform's ``actions`` entry that allows one custom action by name (``custom:calibrate``)."""
+
+
+def _action_entry(entry: str) -> str:
+    """``entry`` when it names an action type or one custom action (``custom:<name>``)."""
+    name = entry.removeprefix(CUSTOM_ACTION)
+    if entry in ACTION_NAMES or (name != entry and name and name == name.strip()):
+        return entry
+    raise ValueError(
+        f"unknown action {entry[:100]!r}: expected one of {', '.join(ACTION_NAMES)} "
+        f"(custom: every custom action), or {CUSTOM_ACTION}<name> for one custom action by its name"
+    )
+
+
+ActionEntry = Annotated[str, AfterValidator(_action_entry)]
+"""One entry of a platform's ``actions``: an action type, or ``custom:<name>``."""
+
+
 class PlatformConfig(BaseModel):
     """A platform that uses the bus: what it may read and command, its credentials, its egress."""
 
@@ -297,7 +333,11 @@ class PlatformConfig(BaseModel):
     )
     read: list[str] = Field(default_factory=lambda: ["**"], description="Robots it may read: <fleet>/<robot> patterns.")
     command: list[str] = Field(default_factory=list, description="Robots it may command: <fleet>/<robot> patterns.")
-    actions: list[str] | None = Field(None, description="Actions it may send (default: all).")
+    actions: list[ActionEntry] | None = Field(
+        None,
+        description="Actions it may send (default: all): action types (move_to, pause, ...; custom allows every "
+        "custom action), or custom:<name> for one custom action by its exact name (custom:calibrate).",
+    )
     egress: SerializeAsAny[EgressConfig] | None = Field(
         None,
         description="Re-publish its robots in its own protocol: a block whose `type` names an egress plugin "
