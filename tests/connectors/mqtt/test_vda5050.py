@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import itertools
 import json
 import math
 import signal
@@ -49,9 +50,13 @@ def config(broker_url: str, extra: str = "") -> str:
     """
 
 
+_HEADER_IDS = itertools.count(1)
+
+
 def vda_state(**over: Any) -> dict[str, Any]:
+    """A state of t1 with the next headerId (an AGV counts them up per topic; a repeated one is stale)."""
     doc: dict[str, Any] = {
-        "headerId": 1,
+        "headerId": next(_HEADER_IDS),
         "timestamp": "2024-01-01T00:00:00.000Z",
         "version": "2.0.0",
         "manufacturer": "acme",
@@ -405,3 +410,53 @@ async def test_another_manufacturers_agv_with_the_same_serial_number_cannot_take
         assert not publisher.messages("uagv/v2/evil/t1/instantActions")
         sent = json.loads(publisher.messages("uagv/v2/acme/t1/instantActions")[-1].payload)
         assert sent["manufacturer"] == "acme" and sent["actions"][0]["actionType"] == "startPause"
+
+
+async def t1_online(gw: Any, publisher: Any) -> Any:
+    """t1's handle once its connection said ONLINE (published until the connector, subscribing, has it)."""
+
+    def online() -> bool:
+        publisher.publish("uagv/v2/acme/t1/connection", {"connectionState": "ONLINE"})
+        handle = gw.contexts["vda"].robots.get(("agv", "t1"))
+        return handle is not None and handle.online
+
+    await wait_until(online, timeout=60, interval=0.2, message="t1 online")
+    return gw.contexts["vda"].robots[("agv", "t1")]
+
+
+def poses(states: Any) -> list[float]:
+    """The x of each state on the bus with a pose, repeats (a presence change re-sends the state) once."""
+    xs = [s["pose"]["x"] for s in states.json() if s.get("pose")]
+    return [x for i, x in enumerate(xs) if i == 0 or xs[i - 1] != x]
+
+
+def at(x: float) -> dict[str, Any]:
+    """An agvPosition at (x, 0)."""
+    return {"x": x, "y": 0.0, "theta": 0.0, "mapId": "hall-3"}
+
+
+async def test_a_header_naming_another_agv_than_its_topic_is_refused(broker: Any, publisher: Any, record: Any) -> None:
+    """The header's serialNumber and manufacturer were not read: a state on t1's topic whose header said t2
+    (or the other way round) moved t1. Now a header naming another AGV than its topic is refused on any
+    topic, counted under header_mismatch (on the connector: it is no AGV's own message); an absent or
+    empty field names no other AGV and is tolerated; nothing else of t1 is lost."""
+    async with running_gateway(config(broker.url)) as gw, consumer_bus(gw) as bus:
+        states = record(bus, keys.state("agv", "t1"))
+        handle = await t1_online(gw, publisher)
+        publisher.publish(STATE, vda_state(agvPosition=at(1.0)))
+        await wait_until(lambda: handle.last_state is not None, message="t1's state")
+        publisher.publish(STATE, vda_state(serialNumber="t2", agvPosition=at(99.0)))  # t1's topic, t2's header
+        publisher.publish("uagv/v2/acme/t2/state", vda_state(agvPosition=at(99.0)))  # t2's topic, t1's header
+        publisher.publish(STATE, vda_state(manufacturer="evil", agvPosition=at(99.0)))
+        publisher.publish(STATE, vda_state(serialNumber=7, agvPosition=at(99.0)))
+        conn = {"headerId": 5, "serialNumber": "t2", "connectionState": "OFFLINE"}
+        publisher.publish("uagv/v2/acme/t1/connection", conn)
+        connector = gw.stats.connectors["vda"]
+        await wait_until(lambda: connector.rejected["header_mismatch"] == 5, timeout=20, message="all five refused")
+        assert "the header's serialNumber 't2' is not the topic's 't1'" in (connector.last_error or "")
+        publisher.publish(STATE, vda_state(serialNumber="", manufacturer="", agvPosition=at(2.0)))
+        await wait_until(lambda: handle.last_state.pose.x == 2.0, message="t1's next state, empty header fields")
+        assert handle.online and not any(handle.counters.rejected.values())
+        assert poses(states) == [1.0, 2.0]
+        t2 = gw.contexts["vda"].robots.get(("agv", "t2"))
+        assert t2 is None or t2.last_state is None

@@ -18,6 +18,7 @@ from hypothesis import strategies as st
 
 from fleetmesh.connectors.mqtt.vda5050 import OrderRun, agv_actions, derive_factsheet
 from fleetmesh.connectors.mqtt.vda5050_agv import VDA5050EgressConfig, VDA5050Encoder, check_order
+from fleetmesh.connectors.mqtt.vda5050_common import header_mismatch
 from fleetmesh.gateway.testing import hostile_json
 from fleetmesh.schemas import CommandReply, CommandStatus, OperationalState, RobotState
 from fleetmesh.schemas.models import Command, Pose
@@ -235,3 +236,29 @@ def test_an_order_run_reads_any_state_sequence(docs: list[dict[str, Any]]) -> No
             assert update["orderUpdateId"] == sent[-1]["orderUpdateId"] + 1
             sent.append(update)
     assert [n["sequenceId"] for n in sent[0]["nodes"]] == [0, 2, 4, 6, 8]
+
+
+header_fields = st.one_of(st.sampled_from(["t1", "t2", "acme", "evil", ""]), st.none(), json_values)
+headers = st.fixed_dictionaries(
+    {},
+    optional={
+        "headerId": st.one_of(st.integers(-2, 6), st.booleans(), json_values),
+        "timestamp": st.one_of(
+            st.sampled_from(["2024-01-01T00:00:01Z", "2024-01-01T00:00:02.500Z", "2024-01-01T00:00:03+00:00"]),
+            st.sampled_from(["2024-01-01T00:00:02", "yesterday", "2024-13-01T00:00:00Z"]),
+            json_values,
+        ),
+        "serialNumber": header_fields,
+        "manufacturer": header_fields,
+    },
+)
+
+
+@given(st.one_of(headers, json_values))
+@settings(max_examples=300)
+def test_a_header_names_the_topics_agv_or_no_other(doc: Any) -> None:
+    """Refused exactly when serialNumber or manufacturer is there, not empty, and not the topic's."""
+    why = header_mismatch(doc, "acme", "t1")
+    fields = doc if isinstance(doc, dict) else {}
+    other = any(fields.get(k) not in (None, "", want) for k, want in (("serialNumber", "t1"), ("manufacturer", "acme")))
+    assert (why is not None) == other

@@ -86,7 +86,7 @@ class MQTTConnector(Connector[MQTTConfig]):
                 "factsheet": (derive_factsheet, p.on_factsheet),
                 "visualization": (None, None),
             }
-            subs.extend((s, *hooks[kind], p.admit) for s, kind in p.subscriptions())
+            subs.extend((s, *hooks[kind], p.admitter(kind)) for s, kind in p.subscriptions())
         client = MQTTClient(self._settings(), self._on_messages, self._on_connection, context.log)
         if self.profile is not None:
             self.profile.client = client

@@ -11,7 +11,7 @@ from __future__ import annotations
 import re
 import time
 from collections.abc import Callable, Mapping
-from typing import Any
+from typing import Any, NamedTuple
 
 from fleetmesh.connectors.mqtt.client import Incoming
 from fleetmesh.connectors.mqtt.config import SubscriptionConfig
@@ -29,14 +29,28 @@ from fleetmesh.gateway.sdk import (
     keys,
 )
 
-__all__ = ["Admit", "After", "Derive", "Route"]
+__all__ = ["Admit", "After", "Derive", "Refusal", "Route"]
 
 Derive = Callable[[Any], Mapping[str, Any]]
 """Extra context variables computed from a decoded document (a profile's hook)."""
 After = Callable[[RobotHandle, Any, Mapping[str, Any]], None]
 """Called with (robot, document, context) after a message was mapped (a profile's hook)."""
-Admit = Callable[[RobotHandle, Mapping[str, Any]], tuple[str, str] | None]
-"""Called with (robot, context) before a message is mapped: (category, why) refuses it (a profile's hook)."""
+
+
+class Refusal(NamedTuple):
+    """Why a profile's :data:`Admit` hook refuses a message."""
+
+    category: str
+    """The rejection counter it goes under."""
+    why: str
+    """The logged detail."""
+    own: bool = False
+    """The robot's own message (counted on the robot), else one that only claims to be (on the connector)."""
+
+
+Admit = Callable[[RobotHandle, Any, Mapping[str, Any]], Refusal | None]
+"""Called with (robot, document, context) before a message is mapped: a :class:`Refusal` refuses it (a
+profile's hook)."""
 
 _TOPIC_LEVEL = re.compile(r"\$topic\[(-?\d+)\]")
 
@@ -123,8 +137,9 @@ class Route:
             return
         except RobotRefused:  # one past max_robots: counted and logged there
             return
-        if self.admit is not None and (refusal := self.admit(robot, ctx)) is not None:
-            self.context.reject(refusal[0], f"{msg.topic}: {refusal[1]}")  # not the robot's own message
+        if self.admit is not None and (refusal := self.admit(robot, doc, ctx)) is not None:
+            reject = robot.reject if refusal.own else self.context.reject
+            reject(refusal.category, f"{msg.topic}: {refusal.why}")
             return
         if self.last_seen is not None:
             self.last_seen[robot] = time.monotonic()

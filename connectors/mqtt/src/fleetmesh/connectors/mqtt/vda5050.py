@@ -38,6 +38,7 @@ header. The profile is built from the connector's own parts:
 from __future__ import annotations
 
 import asyncio
+import functools
 import itertools
 import json
 import uuid
@@ -48,7 +49,8 @@ from typing import Any
 from fleetmesh.connectors.mqtt.client import MQTTClient
 from fleetmesh.connectors.mqtt.config import MQTTConfig, SubscriptionConfig, VDA5050Config
 from fleetmesh.connectors.mqtt.errors import MQTTError, NotConnectedError, PublishError
-from fleetmesh.connectors.mqtt.vda5050_common import HeaderIds, angle, param_list
+from fleetmesh.connectors.mqtt.routes import Admit, Refusal
+from fleetmesh.connectors.mqtt.vda5050_common import HeaderIds, angle, header_mismatch, param_list
 from fleetmesh.gateway.sdk import RobotHandle, reply
 from fleetmesh.schemas import Command, CommandReply, CommandStatus
 from fleetmesh.schemas.models import (
@@ -455,17 +457,29 @@ class VDA5050Profile:
 
     # ------------------------------------------------------------------ hooks
 
-    def admit(self, robot: RobotHandle, ctx: Mapping[str, Any]) -> tuple[str, str] | None:
-        """Before any message: without ``vda5050.manufacturer``, the first manufacturer (topic level 2) seen
-        for a serial number is the AGV's; a message of that serial number under another is refused, so it
-        can neither change the AGV's state nor redirect its commands."""
+    def admitter(self, kind: str) -> Admit:
+        """The :meth:`admit` hook of one kind of subscription (state, connection, factsheet, visualization)."""
+        return functools.partial(self.admit, kind)
+
+    def admit(self, kind: str, robot: RobotHandle, doc: Any, ctx: Mapping[str, Any]) -> Refusal | None:
+        """Before any message, in this order:
+
+        * a header naming another serial number or manufacturer than the topic is refused
+          (``header_mismatch``, on the connector: it is nobody's message);
+        * without ``vda5050.manufacturer``, the first manufacturer (topic level 2) seen for a serial number
+          is the AGV's; a message of that serial number under another is refused (``manufacturer``), so it
+          can neither change the AGV's state nor redirect its commands.
+        """
         levels = ctx.get("topic")
-        if self.cfg.manufacturer is not None or not isinstance(levels, list) or len(levels) < 3:
+        if not isinstance(levels, list) or len(levels) < 4:
             return None
-        known = self._manufacturers.setdefault(robot.robot_id, levels[2])
-        if levels[2] == known:
-            return None
-        return "manufacturer", f"{robot.robot_id} is {known}'s AGV, not {levels[2][:100]}'s"
+        if (why := header_mismatch(doc, levels[2], levels[3])) is not None:
+            return Refusal("header_mismatch", why)
+        if self.cfg.manufacturer is None:
+            known = self._manufacturers.setdefault(robot.robot_id, levels[2])
+            if levels[2] != known:
+                return Refusal("manufacturer", f"{robot.robot_id} is {known}'s AGV, not {levels[2][:100]}'s")
+        return None
 
     def on_connection(self, robot: RobotHandle, doc: Any, ctx: Mapping[str, Any]) -> None:
         """After a connection message: ask an AGV that came online for its factsheet, once."""

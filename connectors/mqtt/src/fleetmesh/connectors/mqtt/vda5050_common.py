@@ -15,7 +15,17 @@ from collections.abc import Hashable, Mapping
 from datetime import UTC, datetime
 from typing import Any
 
-__all__ = ["VERSIONS", "HeaderIds", "action_params", "angle", "error", "instant_actions", "now", "param_list"]
+__all__ = [
+    "VERSIONS",
+    "HeaderIds",
+    "action_params",
+    "angle",
+    "error",
+    "header_mismatch",
+    "instant_actions",
+    "now",
+    "param_list",
+]
 
 VERSIONS = ("2.0.0", "2.1.0")
 """The protocol versions fleetmesh writes (the ``version`` of every header)."""
@@ -47,6 +57,20 @@ class HeaderIds:
             "manufacturer": manufacturer,
             "serialNumber": serial,
         }
+
+
+def header_mismatch(doc: Any, manufacturer: str, serial: str) -> str | None:
+    """Why a message's header names another AGV than its topic (``manufacturer``, ``serial``), or None.
+
+    A field that is absent, null or empty is tolerated (it names no other AGV); any other value must
+    equal the topic's."""
+    if not isinstance(doc, dict):
+        return None
+    for key, want in (("serialNumber", serial), ("manufacturer", manufacturer)):
+        value = doc.get(key)
+        if value is not None and value != "" and value != want:
+            return f"the header's {key} {repr(value)[:60]} is not the topic's {want[:60]!r}"
+    return None
 
 
 def error(kind: str, description: str, level: str = "WARNING", **refs: Any) -> dict[str, Any]:
