@@ -460,3 +460,49 @@ async def test_a_header_naming_another_agv_than_its_topic_is_refused(broker: Any
         assert poses(states) == [1.0, 2.0]
         t2 = gw.contexts["vda"].robots.get(("agv", "t2"))
         assert t2 is None or t2.last_state is None
+
+
+async def test_stale_and_replayed_states_are_dropped_and_a_restarted_agv_is_followed(
+    broker: Any, publisher: Any, record: Any
+) -> None:
+    """headerId and timestamp were ignored: a delayed or replayed state (an older headerId) was applied over
+    a newer one. Now a state whose headerId is not above the last admitted one of that AGV and topic, and
+    whose timestamp is not later either, is dropped and counted on the AGV (stale_header). An AGV that restarted
+    counts from 0 again: its later timestamp admits it; one whose clock also went back is admitted after
+    its connection says ONLINE."""
+
+    def state(header_id: int, second: int, x: float) -> dict[str, Any]:
+        return vda_state(headerId=header_id, timestamp=f"2024-01-01T00:00:{second:02d}.000Z", agvPosition=at(x))
+
+    async with running_gateway(config(broker.url, "          request_factsheet: false")) as gw, consumer_bus(gw) as bus:
+        states = record(bus, keys.state("agv", "t1"))
+        handle = await t1_online(gw, publisher)
+        counters = gw.stats.robot("vda", "agv", "t1")
+
+        async def applied(x: float) -> None:
+            await wait_until(lambda: handle.last_state is not None and handle.last_state.pose.x == x, message=f"{x}")
+
+        publisher.publish(STATE, state(10, 10, 10.0))
+        publisher.publish(STATE, state(8, 8, 8.0))  # delayed: an older headerId and timestamp
+        publisher.publish(STATE, state(10, 10, 10.5))  # replayed: the same header again
+        publisher.publish(STATE, state(11, 11, 11.0))
+        await applied(11.0)
+        assert counters.rejected["stale_header"] == 2
+        assert "headerId 10 is not above 10" in (counters.last_error or "")
+        # A restart: headerId 0 again, the clock later.
+        publisher.publish(STATE, state(0, 20, 20.0))
+        await applied(20.0)
+        publisher.publish(STATE, state(1, 21, 21.0))
+        await applied(21.0)
+        # A restart with the clock gone back: stale until the AGV's connection says ONLINE.
+        publisher.publish(STATE, state(0, 5, 5.0))
+        await wait_until(lambda: counters.rejected["stale_header"] == 3, timeout=20, message="held back")
+        conn = "uagv/v2/acme/t1/connection"
+        publisher.publish(conn, {"headerId": 0, "timestamp": "2024-01-01T00:00:05Z", "connectionState": "OFFLINE"})
+        await wait_until(lambda: not handle.online, message="t1 offline")
+        publisher.publish(conn, {"headerId": 1, "timestamp": "2024-01-01T00:00:05Z", "connectionState": "ONLINE"})
+        await wait_until(lambda: handle.online, message="t1 online again")
+        publisher.publish(STATE, state(1, 6, 6.0))
+        await applied(6.0)
+        assert poses(states) == [10.0, 11.0, 20.0, 21.0, 6.0]
+        assert counters.rejected["stale_header"] == 3

@@ -18,7 +18,7 @@ from hypothesis import strategies as st
 
 from fleetmesh.connectors.mqtt.vda5050 import OrderRun, agv_actions, derive_factsheet
 from fleetmesh.connectors.mqtt.vda5050_agv import VDA5050EgressConfig, VDA5050Encoder, check_order
-from fleetmesh.connectors.mqtt.vda5050_common import header_mismatch
+from fleetmesh.connectors.mqtt.vda5050_common import HeaderOrder, header_mismatch, timestamp
 from fleetmesh.gateway.testing import hostile_json
 from fleetmesh.schemas import CommandReply, CommandStatus, OperationalState, RobotState
 from fleetmesh.schemas.models import Command, Pose
@@ -262,3 +262,27 @@ def test_a_header_names_the_topics_agv_or_no_other(doc: Any) -> None:
     fields = doc if isinstance(doc, dict) else {}
     other = any(fields.get(k) not in (None, "", want) for k, want in (("serialNumber", "t1"), ("manufacturer", "acme")))
     assert (why is not None) == other
+
+
+@given(st.lists(st.tuples(st.sampled_from(["state", "visualization"]), headers), max_size=12), st.data())
+@settings(max_examples=300)
+def test_only_newer_headers_are_admitted(messages: list[tuple[str, dict[str, Any]]], data: st.DataObject) -> None:
+    """Per topic, an admitted header has a higher headerId or a later timestamp than the last admitted one;
+    a repeat of the last is stale; after forget() anything is admitted."""
+    order = HeaderOrder()
+    last: dict[str, tuple[int, Any]] = {}
+    for topic, doc in messages:
+        if data.draw(st.booleans(), label="forget first"):
+            order.forget("t1")
+            last.clear()
+        admitted = order.stale("t1", topic, doc) is None
+        header_id, stamp = doc.get("headerId"), timestamp(doc.get("timestamp"))
+        if not isinstance(header_id, int) or isinstance(header_id, bool):
+            assert admitted
+            continue
+        before = last.get(topic)
+        newer = before is None or header_id > before[0] or (None not in (stamp, before[1]) and stamp > before[1])
+        assert admitted == newer
+        if admitted:
+            last[topic] = (header_id, stamp)
+            assert order.stale("t1", topic, doc) is not None  # the same message again

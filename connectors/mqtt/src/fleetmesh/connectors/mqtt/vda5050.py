@@ -19,6 +19,10 @@ header. The profile is built from the connector's own parts:
   ``agvActions`` decide which instant actions the AGV is sent: one it does
   not list is refused here, with the factsheet as the reason.
 * ``visualization`` becomes the ``pose`` telemetry stream.
+* Before any of that, :meth:`VDA5050Profile.admit` checks the header: one naming another AGV than the
+  topic is refused (``header_mismatch``), and a state, factsheet or visualization not newer than the
+  last admitted one of its AGV and topic (:class:`~.vda5050_common.HeaderOrder`) is dropped
+  (``stale_header``); a connection ONLINE starts the AGV's order afresh (it may have restarted).
 * Commands become ``instantActions`` (pause: startPause, resume: stopPause,
   cancel: cancelOrder, dock: startCharging, init_position: initPosition, a
   custom action: its name with ``params`` as actionParameters) or an
@@ -50,7 +54,7 @@ from fleetmesh.connectors.mqtt.client import MQTTClient
 from fleetmesh.connectors.mqtt.config import MQTTConfig, SubscriptionConfig, VDA5050Config
 from fleetmesh.connectors.mqtt.errors import MQTTError, NotConnectedError, PublishError
 from fleetmesh.connectors.mqtt.routes import Admit, Refusal
-from fleetmesh.connectors.mqtt.vda5050_common import HeaderIds, angle, header_mismatch, param_list
+from fleetmesh.connectors.mqtt.vda5050_common import HeaderIds, HeaderOrder, angle, header_mismatch, param_list
 from fleetmesh.gateway.sdk import RobotHandle, reply
 from fleetmesh.schemas import Command, CommandReply, CommandStatus
 from fleetmesh.schemas.models import (
@@ -366,6 +370,7 @@ class VDA5050Profile:
         self.connector_config = config
         self.client: MQTTClient | None = None
         self._ids = HeaderIds()
+        self._order = HeaderOrder()
         self._manufacturers: dict[str, str] = {}
         self.factsheets: dict[str, dict[str, set[str]]] = {}
         self._max_nodes: dict[str, int] = {}
@@ -468,7 +473,11 @@ class VDA5050Profile:
           (``header_mismatch``, on the connector: it is nobody's message);
         * without ``vda5050.manufacturer``, the first manufacturer (topic level 2) seen for a serial number
           is the AGV's; a message of that serial number under another is refused (``manufacturer``), so it
-          can neither change the AGV's state nor redirect its commands.
+          can neither change the AGV's state nor redirect its commands;
+        * a state, factsheet or visualization whose header is not newer than the last admitted one of that
+          AGV and topic is refused (``stale_header``, on the AGV; :class:`HeaderOrder`). A connection message is
+          never stale (the last will carries the header of when the AGV connected); one that says ONLINE
+          makes the AGV's next messages admitted whatever their header (it may have restarted).
         """
         levels = ctx.get("topic")
         if not isinstance(levels, list) or len(levels) < 4:
@@ -479,6 +488,12 @@ class VDA5050Profile:
             known = self._manufacturers.setdefault(robot.robot_id, levels[2])
             if levels[2] != known:
                 return Refusal("manufacturer", f"{robot.robot_id} is {known}'s AGV, not {levels[2][:100]}'s")
+        if kind == "connection":
+            if isinstance(doc, dict) and doc.get("connectionState") == "ONLINE":
+                self._order.forget(robot.robot_id)
+            return None
+        if (why := self._order.stale(robot.robot_id, kind, doc)) is not None:
+            return Refusal("stale_header", why, own=True)
         return None
 
     def on_connection(self, robot: RobotHandle, doc: Any, ctx: Mapping[str, Any]) -> None:

@@ -18,6 +18,7 @@ from typing import Any
 __all__ = [
     "VERSIONS",
     "HeaderIds",
+    "HeaderOrder",
     "action_params",
     "angle",
     "error",
@@ -25,6 +26,7 @@ __all__ = [
     "instant_actions",
     "now",
     "param_list",
+    "timestamp",
 ]
 
 VERSIONS = ("2.0.0", "2.1.0")
@@ -71,6 +73,56 @@ def header_mismatch(doc: Any, manufacturer: str, serial: str) -> str | None:
         if value is not None and value != "" and value != want:
             return f"the header's {key} {repr(value)[:60]} is not the topic's {want[:60]!r}"
     return None
+
+
+def timestamp(value: Any) -> datetime | None:
+    """A header's ``timestamp`` (ISO 8601; without a zone: UTC), or None when it is not one."""
+    if not isinstance(value, str) or len(value) > 64:
+        return None
+    try:
+        stamp = datetime.fromisoformat(value)
+    except ValueError:
+        return None
+    return stamp if stamp.tzinfo is not None else stamp.replace(tzinfo=UTC)
+
+
+class HeaderOrder:
+    """The last admitted ``(headerId, timestamp)`` per key (an AGV and a topic): drops stale messages.
+
+    A message is admitted when its headerId is above the last admitted one, or when its timestamp is
+    later than the last admitted one's (an AGV that restarted counts from 0 again, with its clock
+    still going forward). Anything else (the same or a lower headerId, not newer) is a stale,
+    delayed or replayed message. A message without an integer headerId cannot be ordered: it is
+    admitted and remembered as nothing. :meth:`forget` clears an AGV (its connection said ONLINE),
+    so one whose clock went back over a restart is not held behind its old messages either.
+    """
+
+    def __init__(self) -> None:
+        self._last: defaultdict[str, dict[str, tuple[int, datetime | None]]] = defaultdict(dict)
+
+    def stale(self, serial: str, topic: str, doc: Any) -> str | None:
+        """Why this message is stale (and it is not remembered), or None (it is admitted and remembered)."""
+        header_id = doc.get("headerId") if isinstance(doc, dict) else None
+        if not isinstance(header_id, int) or isinstance(header_id, bool):
+            return None
+        stamp = timestamp(doc.get("timestamp"))
+        seen = self._last[serial]
+        last = seen.get(topic)
+        if (
+            last is not None
+            and header_id <= last[0]
+            and not (stamp is not None and last[1] is not None and stamp > last[1])
+        ):
+            return (
+                f"headerId {header_id} is not above {last[0]} and its timestamp is not later: "
+                "a stale, delayed or replayed message"
+            )
+        seen[topic] = (header_id, stamp)
+        return None
+
+    def forget(self, serial: str) -> None:
+        """Admit whatever comes next from this AGV (it is back online, perhaps restarted)."""
+        self._last.pop(serial, None)
 
 
 def error(kind: str, description: str, level: str = "WARNING", **refs: Any) -> dict[str, Any]:
