@@ -180,6 +180,10 @@ async def test_our_ingest_drives_the_libs_virtual_agv(
             r = await client.send("agv", "virt-1", Custom(name="liftUp"))
             assert r.status is CommandStatus.REJECTED and "factsheet does not list 'liftUp'" in r.message
             assert (await client.send("agv", "virt-1", Teleop(linear=0.3))).status is CommandStatus.REJECTED
+
+            # The lib's headers pass our checks: its topic's AGV, each topic counting up.
+            robot, connector = gw.stats.robot("vda", "agv", "virt-1"), gw.stats.connectors["vda"]
+            assert (robot.rejected["stale_header"], connector.rejected["header_mismatch"]) == (0, 0)
     finally:
         wire.close()
     agv.terminate()
