@@ -93,7 +93,7 @@ class HeaderOrder:
     later than the last admitted one's (an AGV that restarted counts from 0 again, with its clock
     still going forward). Anything else (the same or a lower headerId, not newer) is a stale,
     delayed or replayed message. A message without an integer headerId cannot be ordered: it is
-    admitted and remembered as nothing. :meth:`forget` clears an AGV (its connection said ONLINE),
+    admitted, and not remembered. :meth:`forget` clears an AGV (its connection said ONLINE),
     so one whose clock went back over a restart is not held behind its old messages either.
     """
 
