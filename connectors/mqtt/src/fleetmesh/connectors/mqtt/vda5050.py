@@ -19,6 +19,10 @@ header. The profile is built from the connector's own parts:
   ``agvActions`` decide which instant actions the AGV is sent: one it does
   not list is refused here, with the factsheet as the reason.
 * ``visualization`` becomes the ``pose`` telemetry stream.
+* Before any of that, :meth:`VDA5050Profile.admit` checks the header: one naming another AGV than the
+  topic is refused (``header_mismatch``), and a state, factsheet or visualization not newer than the
+  last admitted one of its AGV and topic (:class:`~.vda5050_common.HeaderOrder`) is dropped
+  (``stale_header``); a connection ONLINE starts the AGV's order afresh (it may have restarted).
 * Commands become ``instantActions`` (pause: startPause, resume: stopPause,
   cancel: cancelOrder, dock: startCharging, init_position: initPosition, a
   custom action: its name with ``params`` as actionParameters) or an
@@ -38,6 +42,7 @@ header. The profile is built from the connector's own parts:
 from __future__ import annotations
 
 import asyncio
+import functools
 import itertools
 import json
 import uuid
@@ -48,7 +53,8 @@ from typing import Any
 from fleetmesh.connectors.mqtt.client import MQTTClient
 from fleetmesh.connectors.mqtt.config import MQTTConfig, SubscriptionConfig, VDA5050Config
 from fleetmesh.connectors.mqtt.errors import MQTTError, NotConnectedError, PublishError
-from fleetmesh.connectors.mqtt.vda5050_common import HeaderIds, angle, param_list
+from fleetmesh.connectors.mqtt.routes import Admit, Refusal
+from fleetmesh.connectors.mqtt.vda5050_common import HeaderIds, HeaderOrder, angle, header_mismatch, param_list
 from fleetmesh.gateway.sdk import RobotHandle, reply
 from fleetmesh.schemas import Command, CommandReply, CommandStatus
 from fleetmesh.schemas.models import (
@@ -364,6 +370,7 @@ class VDA5050Profile:
         self.connector_config = config
         self.client: MQTTClient | None = None
         self._ids = HeaderIds()
+        self._order = HeaderOrder()
         self._manufacturers: dict[str, str] = {}
         self.factsheets: dict[str, dict[str, set[str]]] = {}
         self._max_nodes: dict[str, int] = {}
@@ -455,17 +462,39 @@ class VDA5050Profile:
 
     # ------------------------------------------------------------------ hooks
 
-    def admit(self, robot: RobotHandle, ctx: Mapping[str, Any]) -> tuple[str, str] | None:
-        """Before any message: without ``vda5050.manufacturer``, the first manufacturer (topic level 2) seen
-        for a serial number is the AGV's; a message of that serial number under another is refused, so it
-        can neither change the AGV's state nor redirect its commands."""
+    def admitter(self, kind: str) -> Admit:
+        """The :meth:`admit` hook of one kind of subscription (state, connection, factsheet, visualization)."""
+        return functools.partial(self.admit, kind)
+
+    def admit(self, kind: str, robot: RobotHandle, doc: Any, ctx: Mapping[str, Any]) -> Refusal | None:
+        """Before any message, in this order:
+
+        * a header naming another serial number or manufacturer than the topic is refused
+          (``header_mismatch``, on the connector: it is nobody's message);
+        * without ``vda5050.manufacturer``, the first manufacturer (topic level 2) seen for a serial number
+          is the AGV's; a message of that serial number under another is refused (``manufacturer``), so it
+          can neither change the AGV's state nor redirect its commands;
+        * a state, factsheet or visualization whose header is not newer than the last admitted one of that
+          AGV and topic is refused (``stale_header``, on the AGV; :class:`HeaderOrder`). A connection message is
+          never stale (the last will carries the header of when the AGV connected); one that says ONLINE
+          makes the AGV's next messages admitted whatever their header (it may have restarted).
+        """
         levels = ctx.get("topic")
-        if self.cfg.manufacturer is not None or not isinstance(levels, list) or len(levels) < 3:
+        if not isinstance(levels, list) or len(levels) < 4:
             return None
-        known = self._manufacturers.setdefault(robot.robot_id, levels[2])
-        if levels[2] == known:
+        if (why := header_mismatch(doc, levels[2], levels[3])) is not None:
+            return Refusal("header_mismatch", why)
+        if self.cfg.manufacturer is None:
+            known = self._manufacturers.setdefault(robot.robot_id, levels[2])
+            if levels[2] != known:
+                return Refusal("manufacturer", f"{robot.robot_id} is {known}'s AGV, not {levels[2][:100]}'s")
+        if kind == "connection":
+            if isinstance(doc, dict) and doc.get("connectionState") == "ONLINE":
+                self._order.forget(robot.robot_id)
             return None
-        return "manufacturer", f"{robot.robot_id} is {known}'s AGV, not {levels[2][:100]}'s"
+        if (why := self._order.stale(robot.robot_id, kind, doc)) is not None:
+            return Refusal("stale_header", why, own=True)
+        return None
 
     def on_connection(self, robot: RobotHandle, doc: Any, ctx: Mapping[str, Any]) -> None:
         """After a connection message: ask an AGV that came online for its factsheet, once."""
