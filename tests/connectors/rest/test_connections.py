@@ -108,7 +108,14 @@ def test_slow_clients_are_cut_off_and_pushes_go_on(example, tmp_path, monkeypatc
     """Clients that dribble a head or a body never finish: cut off with 408 after the configured time."""
     monkeypatch.setenv("PUSH_TOKEN", TOKEN)
     port = free_port()
-    limits = {"max_connections": 8, "header_timeout": 0.5, "body_timeout": 0.5, "idle_timeout": 1.0}
+    # every client here is on 127.0.0.1: the per-client cap is the whole cap
+    limits = {
+        "max_connections": 8,
+        "max_connections_per_client": 8,
+        "header_timeout": 0.5,
+        "body_timeout": 0.5,
+        "idle_timeout": 1.0,
+    }
     with gateway_process(tmp_path, push_yaml(example, port, limits=limits), port):
         start = b"POST /push/mir-1 HTTP/1.1\r\nHost: gw\r\n"
         if slow == "body":

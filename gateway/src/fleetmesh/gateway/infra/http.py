@@ -19,11 +19,18 @@ What it guarantees, whatever the clients send:
   a head over ``max_header_bytes`` gets ``431``, a body over ``max_body`` ``413``;
 * at most ``max_connections`` connections are open; a new one past the cap
   closes the connection that has waited longest for a request head (an idle
-  keep-alive or a slow client), or is itself closed when every connection is
-  busy with a request;
+  keep-alive or a slow client), else, when the client address holding the most
+  connections holds at least two more than the newcomer's, that address's
+  connection that has been sending its body longest; else the new one is closed;
+* one client address holds at most ``max_connections_per_client`` of them
+  (a quarter of ``max_connections`` unless set): a new one past it closes that
+  address's own connection longest idle, or is itself closed;
 * a request head must be complete ``header_timeout`` seconds after its first
   byte (or after the connection opened), a body ``body_timeout`` seconds after
   its head; a kept-alive connection may be silent ``idle_timeout`` seconds;
+* once ``rate_grace`` seconds have passed, a head or a body must have come at
+  ``min_rate`` bytes per second on average (408 below it): a client trickling
+  bytes holds its connection for seconds, not for the whole timeout;
 * accept errors (``EMFILE`` when the process is out of file descriptors) are
   logged at most once per ``log_interval`` and accepting pauses briefly;
 * a handler that raises answers ``500`` (logged, rate-limited); the server
@@ -78,6 +85,27 @@ class HttpLimits(BaseModel):
     header_timeout: float = Field(10.0, gt=0, description="Seconds to send a whole request head.")
     body_timeout: float = Field(30.0, gt=0, description="Seconds to send a request body after its head.")
     idle_timeout: float = Field(60.0, gt=0, description="Seconds a kept-alive connection may stay silent.")
+    max_connections_per_client: int | None = Field(
+        None,
+        ge=1,
+        le=65536,
+        description="Connections one client address may hold at once (null: a quarter of max_connections, at "
+        "least 1); past it a new one closes that address's longest idle connection, or is closed.",
+    )
+    min_rate: float = Field(
+        100.0,
+        ge=0,
+        description="Bytes per second a request head or body must average once rate_grace has passed (408 and "
+        "closed below it: a trickling client cannot hold a connection for the whole timeout); 0 turns it off.",
+    )
+    rate_grace: float = Field(5.0, gt=0, description="Seconds a request head or body may take before min_rate applies.")
+
+    @property
+    def per_client(self) -> int:
+        """The connections one client address may hold: ``max_connections_per_client`` or its default."""
+        if self.max_connections_per_client is not None:
+            return self.max_connections_per_client
+        return max(1, self.max_connections // 4)
 
 
 class HttpError(Exception):
@@ -156,18 +184,22 @@ Handler = Callable[[Request], Awaitable[Response]]
 
 
 class _Timeout(Exception):
-    def __init__(self, status: int | None, message: str):
+    def __init__(self, status: int | None, message: str, *, slow: bool = False):
         self.status = status
         self.message = message
+        self.slow = slow
 
 
 class _Conn:
-    """One connection, for the cap: whether it waits for a request head, since when."""
+    """One connection, for the caps: its client address, whether it waits for a request head or is reading a
+    body, since when."""
 
-    __slots__ = ("since", "task", "waiting")
+    __slots__ = ("host", "reading", "since", "task", "waiting")
 
-    def __init__(self) -> None:
+    def __init__(self, host: str) -> None:
+        self.host = host
         self.waiting = True
+        self.reading = False
         self.since = time.monotonic()
         self.task: asyncio.Task[None] | None = None
 
@@ -198,11 +230,24 @@ class HttpServer:
         self.log = log or logging.getLogger(f"fleetmesh.http.{name}")
         self.ratelog = RateLimitedLog(self.log, log_interval)
         self.counts: dict[str, int] = dict.fromkeys(
-            ("accepted", "requests", "malformed", "timeouts", "evicted", "refused", "accept_errors", "errors"), 0
+            (
+                "accepted",
+                "requests",
+                "malformed",
+                "timeouts",
+                "slow",
+                "evicted",
+                "refused",
+                "refused_client",
+                "accept_errors",
+                "errors",
+            ),
+            0,
         )
         self._sock: socket.socket | None = None
         self._acceptor: asyncio.Task[None] | None = None
         self._conns: set[_Conn] = set()
+        self._by_host: dict[str, set[_Conn]] = {}
 
     @property
     def listening(self) -> bool:
@@ -215,7 +260,8 @@ class HttpServer:
         return len(self._conns)
 
     def stats(self) -> dict[str, int]:
-        """JSON-ready counters: accepted, requests, malformed, timeouts, evicted, refused, accept_errors, errors."""
+        """JSON-ready counters: accepted, requests, malformed, timeouts, slow (closed under ``min_rate``), evicted,
+        refused (at the cap), refused_client (at the per-client cap), accept_errors, errors; and open."""
         return {**self.counts, "open": len(self._conns)}
 
     async def start(self) -> int:
@@ -264,7 +310,7 @@ class HttpServer:
         loop = asyncio.get_running_loop()
         while True:
             try:
-                client, _ = await loop.sock_accept(sock)
+                client, addr = await loop.sock_accept(sock)
             except OSError as exc:
                 self.counts["accept_errors"] += 1
                 self.ratelog.warning(
@@ -274,23 +320,74 @@ class HttpServer:
                 shed = exc.errno in _RESOURCE_ERRNOS and self._evict("out of file descriptors")
                 await asyncio.sleep(0.01 if shed else _ACCEPT_PAUSE)
                 continue
-            if len(self._conns) >= self.limits.max_connections and not self._evict(
-                f"at its {self.limits.max_connections}-connection cap"
-            ):
-                self.counts["refused"] += 1
-                self.ratelog.warning(
-                    "full",
-                    "%s endpoint at its %d-connection cap with every connection busy: closed a new one",
-                    self.name,
-                    self.limits.max_connections,
-                )
+            host = _host(addr)
+            if not self._admit(host):
                 client.close()
                 continue
             self.counts["accepted"] += 1
-            conn = _Conn()
+            conn = _Conn(host)
             self._conns.add(conn)
+            self._by_host.setdefault(host, set()).add(conn)
             conn.task = asyncio.create_task(self._connection(conn, client), name=f"http {self.name} connection")
             conn.task.add_done_callback(self._ended)
+
+    def _admit(self, host: str) -> bool:
+        """Whether a new connection from ``host`` may open, after making room for it; counts and logs a refusal."""
+        mine = self._by_host.get(host, set())
+        per_client = self.limits.per_client
+        if len(mine) >= per_client:
+            if self._evict(f"at its {per_client}-connection cap for {host}", mine):
+                return True
+            self.counts["refused_client"] += 1
+            self.ratelog.warning(
+                "client_cap",
+                "%s endpoint: %s holds %d connections, every one busy (its per-client cap): closed a new one",
+                self.name,
+                host,
+                per_client,
+            )
+            return False
+        cap = self.limits.max_connections
+        if len(self._conns) < cap:
+            return True
+        if self._evict(f"at its {cap}-connection cap") or self._evict_fair(host, len(mine)):
+            return True
+        self.counts["refused"] += 1
+        self.ratelog.warning(
+            "full", "%s endpoint at its %d-connection cap with every connection busy: closed a new one", self.name, cap
+        )
+        return False
+
+    def _evict_fair(self, host: str, held: int) -> bool:
+        """Close the connection that has been reading its body longest at the address holding the most
+        connections, when that address holds at least two more than ``host`` (which holds ``held``); False
+        otherwise. Slow bodies from one address cannot shut out another; a request in its handler is never cut."""
+        top = max(self._by_host.values(), key=len, default=set())
+        reading = [c for c in top if c.reading]
+        if len(top) < held + 2 or not reading:
+            return False
+        oldest = min(reading, key=lambda c: c.since)
+        self.counts["evicted"] += 1
+        self.ratelog.warning(
+            "evict_fair",
+            "%s endpoint full: closed a body-reading connection of %s (%d connections) for one from %s",
+            self.name,
+            oldest.host,
+            len(top),
+            host,
+        )
+        self._drop(oldest)
+        return True
+
+    def _drop(self, conn: _Conn) -> None:
+        self._conns.discard(conn)
+        same = self._by_host.get(conn.host)
+        if same is not None:
+            same.discard(conn)
+            if not same:
+                del self._by_host[conn.host]
+        if conn.task is not None:
+            conn.task.cancel()
 
     def _ended(self, task: asyncio.Task[None]) -> None:
         exc = None if task.cancelled() else task.exception()
@@ -300,24 +397,23 @@ class HttpServer:
                 "connection", "%s endpoint: a connection failed: %s: %s", self.name, type(exc).__name__, exc
             )
 
-    def _evict(self, why: str) -> bool:
-        """Close the connection that has waited longest for a request head; False when none waits."""
-        waiting = [c for c in self._conns if c.waiting]
+    def _evict(self, why: str, among: set[_Conn] | None = None) -> bool:
+        """Close the connection (of ``among``, else of all) that has waited longest for a request head; False
+        when none waits."""
+        waiting = [c for c in (self._conns if among is None else among) if c.waiting]
         if not waiting:
             return False
         oldest = min(waiting, key=lambda c: c.since)
         self.counts["evicted"] += 1
         self.ratelog.warning("evict", "%s endpoint %s: closed the longest idle connection", self.name, why)
-        self._conns.discard(oldest)
-        if oldest.task is not None:
-            oldest.task.cancel()
+        self._drop(oldest)
         return True
 
     async def _connection(self, conn: _Conn, client: socket.socket) -> None:
         try:
             await self._open(conn, client)
         finally:
-            self._conns.discard(conn)
+            self._drop(conn)
 
     async def _open(self, conn: _Conn, client: socket.socket) -> None:
         try:
@@ -374,7 +470,11 @@ class HttpServer:
                 await self._send(h, writer, Response.error(status, f"malformed request: {exc}"), close=True)
                 return
             except _Timeout as exc:
-                self.counts["timeouts"] += 1
+                self.counts["slow" if exc.slow else "timeouts"] += 1
+                if exc.slow:
+                    self.ratelog.warning(
+                        "slow", "%s endpoint: closed a connection from %s: %s", self.name, _host(peer), exc.message
+                    )
                 if exc.status is not None:
                     await self._send(h, writer, Response.error(exc.status, exc.message), close=True)
                 return
@@ -407,9 +507,14 @@ class HttpServer:
         started = False
         head: h11.Request | None = None
         body = bytearray()
-        timeout = limits.header_timeout if first else limits.idle_timeout
+        # a phase (the head, then the body) ends by its hard end, or earlier when it falls under min_rate;
+        # the wait for a kept-alive connection's next head is no phase (idle_timeout alone)
+        begun = loop.time()
+        got = 0
+        hard = begun + (limits.header_timeout if first else limits.idle_timeout)
+        when = self._rate_deadline(begun, got, hard) if first else hard
         try:
-            async with asyncio.timeout(timeout) as deadline:
+            async with asyncio.timeout_at(when) as deadline:
                 while True:
                     event = h.next_event()
                     if event is h11.NEED_DATA:
@@ -419,20 +524,34 @@ class HttpServer:
                         if data and not started:
                             started = True
                             if not first:
-                                deadline.reschedule(loop.time() + limits.header_timeout)
+                                begun = loop.time()
+                                hard = begun + limits.header_timeout
+                        if head is None:
+                            got += len(data)
+                            when = self._rate_deadline(begun, got, hard)
+                            deadline.reschedule(when)
                         h.receive_data(data)
                         continue
                     if isinstance(event, h11.Request):
                         head = event
                         self._check_head(event)
-                        deadline.reschedule(loop.time() + limits.body_timeout)
-                        conn.waiting = False  # busy with a request: not one to evict
+                        begun, got = loop.time(), 0
+                        hard = begun + limits.body_timeout
+                        when = self._rate_deadline(begun, got, hard)
+                        deadline.reschedule(when)
+                        # busy with a request: not one to evict for a new connection, but while its body comes,
+                        # one to evict for a fair share
+                        conn.waiting, conn.reading, conn.since = False, True, time.monotonic()
                     elif isinstance(event, h11.Data):
                         body += event.data
                         if len(body) > self.max_body:
                             raise HttpError(413, f"body over the {self.max_body}-byte limit")
+                        got += len(event.data)
+                        when = self._rate_deadline(begun, got, hard)
+                        deadline.reschedule(when)
                     elif isinstance(event, h11.EndOfMessage):
                         assert head is not None
+                        conn.reading = False  # in the handler now: never cut for a fair share
                         return Request(
                             head.method.decode("ascii").upper(),
                             head.target.decode("ascii", "replace"),
@@ -448,11 +567,22 @@ class HttpServer:
                     else:  # PAUSED cannot happen before we answer
                         return None
         except TimeoutError:
+            part = "body" if head is not None else "request head"
+            if when < hard:
+                status = 408 if head is not None or started else None
+                raise _Timeout(status, f"{part} slower than {limits.min_rate:g} B/s", slow=True) from None
             if head is not None:
                 raise _Timeout(408, f"body not complete within {limits.body_timeout:g} s") from None
             if started:
                 raise _Timeout(408, f"request head not complete within {limits.header_timeout:g} s") from None
             raise _Timeout(None, "idle") from None
+
+    def _rate_deadline(self, begun: float, got: int, hard: float) -> float:
+        """When a phase begun at ``begun`` with ``got`` bytes so far falls under ``min_rate`` (``hard`` at most)."""
+        rate = self.limits.min_rate
+        if rate <= 0:
+            return hard
+        return min(hard, begun + max(self.limits.rate_grace, got / rate))
 
     def _check_head(self, head: h11.Request) -> None:
         # h11 bounds only a head still incomplete in its buffer; one that came whole is measured here
