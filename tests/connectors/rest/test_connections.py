@@ -19,6 +19,7 @@ from fleetmesh.gateway.testing import free_port
 
 from .test_malformed import GOOD
 from .test_push import TOKEN, push_yaml
+from .test_slow_clients import Trickle
 
 FD_LIMIT = 512
 IDLE = 700
@@ -153,3 +154,38 @@ def test_slow_clients_are_cut_off_and_pushes_go_on(example, tmp_path, monkeypatc
             s.close()
     assert all(g.startswith(b"HTTP/1.1 408 ") for g in replies), replies
     assert b"not complete within 0.5 s" in replies[0]
+
+
+def test_trickled_bodies_from_many_addresses_are_cut_off_under_the_configured_rate(example, tmp_path, monkeypatch):
+    """The push endpoint's ``limits:`` from the YAML: four addresses hold its four slots with heads and trickled
+    bodies; under ``min_rate`` past ``rate_grace`` each is answered 408 and closed, and a robot's push, retried
+    as robots do, is taken while the attackers keep going."""
+    monkeypatch.setenv("PUSH_TOKEN", TOKEN)
+    port = free_port()
+    limits = {"max_connections": 4, "body_timeout": 60, "min_rate": 100, "rate_grace": 0.5}
+    head = f"POST /push/mir-1 HTTP/1.1\r\nHost: gw\r\nAuthorization: Bearer {TOKEN}\r\nContent-Length: 5000\r\n\r\n"
+    with gateway_process(tmp_path, push_yaml(example, port, limits=limits), port):
+        attacks = [Trickle(port, f"127.0.0.{2 + i}", head.encode(), b"x", 1) for i in range(4)]
+        try:
+            deadline = time.monotonic() + 30  # against a hang only
+            while True:
+                assert time.monotonic() < deadline, "the push never got in"
+                try:
+                    r = requests.post(
+                        f"http://127.0.0.1:{port}/push/mir-1",
+                        data=GOOD,
+                        timeout=5,
+                        headers={"Authorization": f"Bearer {TOKEN}", "Connection": "close"},
+                    )
+                    break
+                except requests.ConnectionError:
+                    time.sleep(0.1)
+            assert r.status_code == 204
+            while not all(a.closed[0] for a in attacks):
+                assert time.monotonic() < deadline, "an attacker was never cut off"
+                time.sleep(0.1)
+        finally:
+            for a in attacks:
+                a.stop()
+    answered = [a.replies[0] for a in attacks if a.replies[0]]
+    assert answered and all(b"408 " in g and b"body slower than 100 B/s" in g for g in answered), answered
