@@ -46,6 +46,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import errno
+import functools
 import logging
 import socket
 import ssl as ssl_module
@@ -194,10 +195,11 @@ class _Conn:
     """One connection, for the caps: its client address, whether it waits for a request head or is reading a
     body, since when."""
 
-    __slots__ = ("host", "reading", "since", "task", "waiting")
+    __slots__ = ("host", "reading", "since", "started", "task", "waiting")
 
     def __init__(self, host: str) -> None:
         self.host = host
+        self.started = False
         self.waiting = True
         self.reading = False
         self.since = time.monotonic()
@@ -329,7 +331,7 @@ class HttpServer:
             self._conns.add(conn)
             self._by_host.setdefault(host, set()).add(conn)
             conn.task = asyncio.create_task(self._connection(conn, client), name=f"http {self.name} connection")
-            conn.task.add_done_callback(self._ended)
+            conn.task.add_done_callback(functools.partial(self._ended, conn, client))
 
     def _admit(self, host: str) -> bool:
         """Whether a new connection from ``host`` may open, after making room for it; counts and logs a refusal."""
@@ -389,7 +391,11 @@ class HttpServer:
         if conn.task is not None:
             conn.task.cancel()
 
-    def _ended(self, task: asyncio.Task[None]) -> None:
+    def _ended(self, conn: _Conn, client: socket.socket, task: asyncio.Task[None]) -> None:
+        if not conn.started:
+            # cancelled (evicted) before its first step: no code of the task ran to close the socket
+            client.close()
+            self._drop(conn)
         exc = None if task.cancelled() else task.exception()
         if exc is not None:
             self.counts["errors"] += 1
@@ -410,6 +416,7 @@ class HttpServer:
         return True
 
     async def _connection(self, conn: _Conn, client: socket.socket) -> None:
+        conn.started = True
         try:
             await self._open(conn, client)
         finally:
