@@ -62,15 +62,25 @@ class Trickle:
                     self._step(i, s)
 
     def _step(self, i: int, s: socket.socket) -> None:
+        # read before sending: a byte sent after the server's answer and close makes it reset the connection
+        if self._read(i, s):
+            try:
+                s.send(self.byte)
+            except OSError:
+                self._read(i, s)
+                self.closed[i] = True  # reset or broken pipe: closed by the server
+
+    def _read(self, i: int, s: socket.socket) -> bool:
+        """Take what connection ``i`` has to read; whether it is still open."""
         try:
-            s.send(self.byte)
             while chunk := s.recv(4096):
                 self.replies[i] += chunk
-            self.closed[i] = True  # recv gave b"": the server closed it
         except BlockingIOError:
-            pass  # nothing to read: still open
+            return True  # nothing more to read: still open
         except OSError:
-            self.closed[i] = True  # reset or broken pipe: closed by the server
+            pass  # reset
+        self.closed[i] = True
+        return False
 
     def stop(self) -> None:
         """End the attack and close what is left."""
