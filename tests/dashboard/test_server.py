@@ -11,6 +11,7 @@ import socket
 import ssl
 import urllib.error
 import urllib.request
+from datetime import UTC, datetime
 from importlib.resources import files
 from pathlib import Path
 
@@ -119,6 +120,22 @@ def test_a_message_at_another_robots_key_is_refused() -> None:
         )
     )
     assert view.table.states == {} and view.registrations == {} and view.rejected == {"state": 1}
+
+
+def test_a_registration_from_the_future_cannot_pin_the_dashboards_transform() -> None:
+    # the gateway's own checks (registration_fault): the newest wins, so one sample dated 2999 held its
+    # transform on the dashboard's site map against every later, real registration
+    view = FleetView("site")
+    key = keys.registration("site", "f", "r")
+    rogue = registration("f", "r", Transform2D(x=50.0)).model_copy(
+        update={"timestamp": datetime(2999, 1, 1, tzinfo=UTC)}
+    )
+    view.on_registration(Message(key, rogue.model_dump_json().encode(), ""))
+    assert view.registrations == {} and view.rejected == {"registration": 1}
+    real = registration("f", "r", Transform2D(x=1.0))
+    view.on_registration(Message(key, real.model_dump_json().encode(), ""))
+    held = view.registrations[("f", "r")].transform
+    assert held is not None and held.x == 1.0
 
 
 async def test_the_server_refuses_what_it_must() -> None:

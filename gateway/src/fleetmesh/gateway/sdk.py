@@ -114,6 +114,7 @@ Site frames
     apply_transform       a pose in a transform's source frame, in its target frame (site.apply)
     invert_transform      the transform from a target frame back to its source frame (site.invert)
     compose_transforms    ``a`` after ``b`` (site.compose)
+    registration_fault    why a SiteRegistration sample is to be ignored (another key, not finite, future), or None
 
 Plugin commands (``fleetmesh <command>``)
     add_bus_options       the ``-e/-l/--mode`` options of ``fleetmesh watch``, for a plugin's command
@@ -166,6 +167,7 @@ if TYPE_CHECKING:
     from fleetmesh.gateway.infra.site import apply as apply_transform
     from fleetmesh.gateway.infra.site import compose as compose_transforms
     from fleetmesh.gateway.infra.site import invert as invert_transform
+    from fleetmesh.gateway.infra.site import registration_fault
     from fleetmesh.gateway.lang.encoded import EncodedTelemetry
     from fleetmesh.gateway.lang.gridcodec import (
         GridDecoder,
@@ -282,6 +284,7 @@ __all__ = [  # grouped in the module docstring
     "load_yaml",
     "located_error",
     "merge_fields",
+    "registration_fault",
     "reply",
     "validation_issues",
     "zenoh_config",

@@ -41,7 +41,7 @@ from fleetmesh.schemas.models import FollowRoute, InitPosition, Waypoint
 if TYPE_CHECKING:
     from fleetmesh.gateway.infra.bus import Bus
 
-__all__ = ["SiteFrames", "apply", "compose", "invert", "wrap"]
+__all__ = ["SiteFrames", "apply", "compose", "invert", "registration_fault", "wrap"]
 
 log = logging.getLogger(__name__)
 
@@ -77,6 +77,26 @@ def compose(a: Transform2D, b: Transform2D) -> Transform2D:
 
 
 _validate_pose = Pose.__pydantic_validator__.validate_python  # the hot path: cheaper than Pose(**kwargs)
+
+
+def registration_fault(reg: SiteRegistration, key: str) -> tuple[str, str] | None:
+    """Why a registration sample at ``key`` is to be ignored, as (kind, reason), or None when it may be
+    applied: it names another robot or site than its key (``key``), its transform is not finite
+    (``non_finite``), or its timestamp is more than :data:`MAX_CLOCK_SKEW` ahead (``future``: the newest
+    wins, so one sample dated 2999 would hold its transform against every later one)."""
+    try:
+        expected = keys.registration(reg.site, reg.fleet, reg.robot_id)
+    except ValueError:
+        expected = None
+    if expected != key:
+        return "key", f"it names {reg.fleet[:60]}/{reg.robot_id[:60]} in site {reg.site[:60]}"
+    t = reg.transform
+    if t is not None and not all(math.isfinite(v) for v in (t.x, t.y, t.theta)):
+        return "non_finite", "its transform is not finite"
+    ahead = (reg.timestamp - datetime.now(UTC)).total_seconds()
+    if ahead > MAX_CLOCK_SKEW:
+        return "future", f"its timestamp {reg.timestamp.isoformat()} is {ahead:.0f} s ahead"
+    return None
 
 
 def _pose_in(t: Transform2D, pose: Pose, frame_id: str | None) -> Pose | None:
@@ -146,20 +166,9 @@ class SiteFrames:
         except ValidationError as exc:
             self._reject(msg.key, "malformed", f"malformed: {exc.errors()[0]['msg']}")
             return
-        try:
-            expected = keys.registration(reg.site, reg.fleet, reg.robot_id)
-        except ValueError:
-            expected = None
-        if expected != msg.key:
-            self._reject(msg.key, "key", f"it names {reg.fleet[:60]}/{reg.robot_id[:60]} in site {reg.site[:60]}")
-            return
-        t = reg.transform
-        if t is not None and not all(math.isfinite(v) for v in (t.x, t.y, t.theta)):
-            self._reject(msg.key, "non_finite", "its transform is not finite")
-            return
-        ahead = (reg.timestamp - datetime.now(UTC)).total_seconds()
-        if ahead > MAX_CLOCK_SKEW:
-            self._reject(msg.key, "future", f"its timestamp {reg.timestamp.isoformat()} is {ahead:.0f} s ahead")
+        fault = registration_fault(reg, msg.key)
+        if fault is not None:
+            self._reject(msg.key, *fault)
             return
         self.update(reg)
 

@@ -20,7 +20,7 @@ from typing import Any
 from pydantic import BaseModel, ValidationError
 
 from fleetmesh.dashboard.sitemap import SiteGrid, compose
-from fleetmesh.gateway.sdk import Message, RateLimitedLog, RobotTable, keys
+from fleetmesh.gateway.sdk import Message, RateLimitedLog, RobotTable, keys, registration_fault
 from fleetmesh.schemas import (
     CommandReply,
     OccupancyGrid,
@@ -142,15 +142,10 @@ class FleetView:
         reg: SiteRegistration | None = self._decode(msg, SiteRegistration, "registration")
         if reg is None or reg.site != self.site:
             return
-        try:
-            expected = keys.registration(reg.site, reg.fleet, reg.robot_id)
-        except ValueError:
-            expected = None
-        if expected != msg.key or not self.may_read(reg.fleet, reg.robot_id):
-            return
-        t = reg.transform
-        if t is not None and not all(math.isfinite(v) for v in (t.x, t.y, t.theta)):
+        fault = registration_fault(reg, msg.key)  # the gateway's own checks (gateway.infra.site)
+        if fault is not None and fault[0] != "key":  # a sample at another robot's key is not counted
             self.rejected["registration"] = self.rejected.get("registration", 0) + 1
+        if fault is not None or not self.may_read(reg.fleet, reg.robot_id):
             return
         held = self.registrations.get((reg.fleet, reg.robot_id))
         if held is not None and held.timestamp > reg.timestamp:
