@@ -67,11 +67,6 @@ class MapInbox(Generic[T]):
             self._offered[msg.key] = digest
         self._work.submit(msg.key, msg)
 
-    @property
-    def pending(self) -> int:
-        """Keys with a sample being decoded or waiting to be."""
-        return self._work.pending
-
     def _decoded(self, _key: str, msg: Message) -> T | None:
         return None if msg.deleted else self._decode(msg)
 

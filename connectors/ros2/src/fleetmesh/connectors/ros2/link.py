@@ -128,7 +128,7 @@ class RosLink:
                 loop.call_soon(drain)
                 return
             scheduled[0] = False
-            if pending and not scheduled[0]:  # one came in between: the callback saw a drain scheduled
+            if pending:  # one came in between: the callback saw a drain scheduled
                 scheduled[0] = True
                 loop.call_soon(drain)
 
