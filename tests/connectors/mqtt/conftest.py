@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import asyncio
 import contextlib
 import json
 import os
@@ -173,6 +174,17 @@ def _remaining(n: int) -> bytes:
         out.append(byte | (128 if n else 0))
         if not n:
             return bytes(out)
+
+
+async def acknowledged(infos: list[paho.MQTTMessageInfo], timeout: float = 30) -> None:
+    """Wait until the broker has acknowledged every one of these publishes, in a thread: a wait on the
+    event loop would freeze a gateway running on it, which then meets the whole burst at once."""
+
+    def wait() -> None:
+        for info in infos:
+            info.wait_for_publish(timeout)
+
+    await asyncio.to_thread(wait)
 
 
 def publish_packet(

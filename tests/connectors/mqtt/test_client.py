@@ -16,6 +16,7 @@ import logging
 import signal
 import socket
 import threading
+import time
 from collections.abc import AsyncIterator
 
 import pytest
@@ -367,6 +368,40 @@ async def test_a_frozen_broker_is_left_after_the_keepalive_and_the_client_reconn
             await task
         await client.close()
     assert got.changes[:2] == [True, False] and client.connects >= 2
+
+
+async def test_a_broker_that_keeps_sending_is_not_left_for_a_late_pingresp(peer: ScriptedPeer) -> None:
+    """A broker whose PINGRESP waits behind more than a keepalive's worth of messages (a backlog: amqtt
+    queues every in-flight message ahead of it) is alive, and its messages keep coming: the client
+    stays connected. The messages the client decodes itself count as bytes received for paho's keepalive,
+    which otherwise saw nothing since the SUBACK and closed the connection a keepalive after its ping,
+    losing the broker's in-flight QoS 1 messages with the clean session."""
+    sent = 60
+
+    def stream(conn: socket.socket) -> None:  # the peer answers no ping until this returns
+        for i in range(sent):
+            conn.sendall(publish_packet(f"t/{i}".encode(), b"x"))
+            time.sleep(0.05)  # 3 s: three keepalives
+
+    peer.scripts.append(stream)
+    got = Received()
+    client = MQTTClient(
+        ClientSettings(parse_broker_url(peer.url), "busy", keepalive=1, backoff=FAST, connect_timeout=2.0),
+        got.on_messages,
+        got.on_connection,
+    )
+    client.subscribe("t/#", 0)
+    task = asyncio.create_task(client.run())
+    try:
+        await wait_until(lambda: len(got.messages) == sent, timeout=30, message="every message")
+        await wait_until(lambda: any(k >> 4 == 12 for k, _ in peer.received), message="a ping after the stream")
+        await asyncio.sleep(0.5)  # its PINGRESP is answered now
+    finally:
+        task.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await task
+        await client.close()
+    assert got.changes == [True] and client.connects == 1 and peer.connections == 1
 
 
 async def test_qos1_messages_are_acknowledged_once_handled(peer: ScriptedPeer) -> None:

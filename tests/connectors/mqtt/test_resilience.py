@@ -22,7 +22,7 @@ from fleetmesh.gateway.testing import (
     wait_until,
 )
 
-from .conftest import publish_packet
+from .conftest import acknowledged, publish_packet
 
 
 def config(broker_url: str, subscriptions: str, **extra: Any) -> str:
@@ -97,21 +97,21 @@ async def test_fault_matrix(kind: str, broker: Any, publisher: Any, record: Any)
             def values() -> list[int]:
                 return [r["readings"][0]["value"] for r in seq.json()]
 
-            def publish(numbers: range) -> None:
-                infos = [publisher.client.publish("dev/dev-1/data", json.dumps({"n": n}), qos=1) for n in numbers]
-                for info in infos:
-                    info.wait_for_publish(30)
+            async def publish(numbers: range) -> None:
+                await acknowledged(
+                    [publisher.client.publish("dev/dev-1/data", json.dumps({"n": n}), qos=1) for n in numbers]
+                )
 
             def publish_until_seen(marker: int) -> bool:
                 publisher.client.publish("dev/dev-1/data", json.dumps({"n": marker}), qos=0)
                 return marker in values()
 
             await wait_until(lambda: publish_until_seen(-1), message="subscribed")
-            publish(range(0, 50))
+            await publish(range(0, 50))
             await wait_until(lambda: set(range(50)) <= set(values()), message="0..49")
             async with fault(kind, BrokerPeer(broker), relay, garbage=b"\xf0\x00" * 8):
                 if kind in ("slow", "garbage"):
-                    publish(range(50, 100))
+                    await publish(range(50, 100))
                 if kind != "slow":
                     await wait_until(
                         lambda: (presence.last() or {}).get("status") == "offline",
@@ -127,7 +127,7 @@ async def test_fault_matrix(kind: str, broker: Any, publisher: Any, record: Any)
                 timeout=60,
                 message="connected and subscribed again",
             )
-            publish(range(100, 150))
+            await publish(range(100, 150))
             await wait_until(lambda: set(range(100, 150)) <= set(values()), message="100..149")
             got = [n for n in values() if n >= 0]
             lost = sorted(set(range(150)) - set(got))
@@ -213,8 +213,7 @@ async def test_qos1_loses_nothing_between_broker_and_bus(broker: Any, publisher:
             for i in range(per_device)
             for d in range(devices)
         ]
-        for info in infos:
-            info.wait_for_publish(30)
+        await acknowledged(infos)
         total = devices * per_device
         await wait_until(lambda: len(seq.messages) >= total, timeout=60, message=f"{total} messages on the bus")
         got = {(m.key.split("/")[3], m.json()["readings"][0]["value"]) for m in seq.messages}
@@ -267,8 +266,7 @@ async def test_bad_and_oversized_messages_do_not_stall_their_neighbours(
         infos.append(publisher.client.publish("dev/d1/data", b"[" * 3000 + b"]" * 3000, qos=qos))
         infos += [publisher.client.publish("dev/d1/data", b"x" * 200_000, qos=qos) for _ in range(25)]
         infos += [publisher.client.publish("dev/d1/data", json.dumps({"n": i}), qos=qos) for i in range(3, 6)]
-        for info in infos:
-            info.wait_for_publish(30)
+        await acknowledged(infos)
         await wait_until(lambda: len(seq.messages) == 6, message="the six good messages")
         robot = gw.stats.robot("dev", "lab", "d1")
         await wait_until(lambda: robot.received == 32, message="all 32 counted")

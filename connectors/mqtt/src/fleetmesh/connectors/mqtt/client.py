@@ -442,6 +442,7 @@ class MQTTClient:
         batch = self._batch
         v5 = self.v5
         limit = self.settings.max_packet
+        got_bytes = False
         for _ in range(_PACKETS_PER_TURN):
             head = reader.header()
             if head is not None:
@@ -461,6 +462,7 @@ class MQTTClient:
                     head = None
             if head is None:
                 if reader.fill():
+                    got_bytes = True
                     continue
                 if reader.failed:  # paho finds out on its read and closes the connection
                     client.loop_read()
@@ -489,6 +491,8 @@ class MQTTClient:
         else:  # the budget is spent but bytes are left in the buffer, where the selector cannot see them
             assert self._loop is not None
             self._loop.call_soon(self._read)
+        if got_bytes:
+            self._heard()
         if batch:
             self._batch = []
             try:
@@ -503,6 +507,13 @@ class MQTTClient:
                     acked = True
             if acked and client.want_write():
                 client.loop_write()  # now, not a loop turn later: the broker's in-flight window waits on them
+
+    def _heard(self) -> None:
+        """Tell paho's keepalive that bytes came: it counts only those its own parser read, and would
+        otherwise take a broker streaming messages (its PINGRESP behind them) for a dead one."""
+        client = self._client
+        with client._msgtime_mutex:
+            client._last_bytes_received = paho.time_func()
 
     def _drop_bad_topic(self, raw: bytes, qos: int, mid: int) -> None:
         """A message whose topic is not UTF-8: logged and dropped, and acknowledged (QoS 1, 2) so
