@@ -115,6 +115,10 @@ NON_FINITE = {
     "nan_velocity": '{"type": "velocity", "linear": NaN, "angular": 0}',
     "inf_duration": '{"type": "velocity", "linear": 0.1, "duration": Infinity}',
     "nan_in_params": '{"type": "custom", "name": "custom", "params": {"a": [1, {"b": NaN}]}}',
+    # a text a robot reads as a number: a TCP line or a text payload cannot tell "nan" from NaN
+    "nan_text_in_params": '{"type": "custom", "name": "custom", "params": {"speed": "nan"}}',
+    "inf_text_in_params": '{"type": "custom", "name": "custom", "params": {"a": {"b": ["-Infinity"]}}}',
+    "overflow_text_in_params": '{"type": "custom", "name": "custom", "params": {"speed": " 1e999"}}',
 }
 
 

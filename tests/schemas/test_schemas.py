@@ -21,6 +21,7 @@ from fleetmesh.schemas import (
     Command,
     CommandReply,
     CommandStatus,
+    Custom,
     OccupancyGrid,
     OperationalState,
     RobotState,
@@ -186,6 +187,53 @@ def test_occupancy_grid_cells_fuzz(data: bytes, width: int, height: int) -> None
 def test_robot_state_refuses_non_finite_numbers_anywhere(doc: dict) -> None:
     with pytest.raises(ValidationError, match="finite"):
         RobotState.model_validate(doc)
+
+
+NON_FINITE_TEXTS = [
+    "nan",
+    "NaN",
+    " inf ",
+    "-Infinity",
+    "+inf",
+    "1e999",
+    "-1E400",
+    "0x1p2000",
+    "nan(0x7)",
+    "1" + "0" * 400,
+]
+FINITE_TEXTS = ["info", "nancy", "inf-lift", "infinite", "0.5", "-1e308", ".5", "0x10", "1_000", "", "-", "fast"]
+
+
+def test_custom_params_refuse_texts_that_read_as_non_finite_numbers() -> None:
+    """A connector fills a custom action's params into text (a TCP line ``speed ${speed}``, a text payload), where
+    the robot's parser reads "nan" or "1e999" as NaN or an infinity: such a text is refused, at any depth, saying
+    where; a text that is no number or a finite one is not. A robot's own state may carry such texts."""
+    for text in NON_FINITE_TEXTS:
+        with pytest.raises(ValidationError, match=r"speed: the text .* not a finite number"):
+            Custom(name="set", params={"speed": text})
+        with pytest.raises(ValidationError, match=r"a\.1\.b: the text"):
+            Custom(name="set", params={"a": [0, {"b": text}]})
+        assert RobotState(robot_id="r", fleet="f", extra={"mode": text}).extra["mode"] == text
+    params = {"speed": "0.5", "mode": FINITE_TEXTS, "n": {"deep": [1.5, "info"]}}
+    assert Custom(name="set", params=params).params == params
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.text(alphabet=st.sampled_from("0123456789.eE+-xXpPinfatyINFATY _()"), max_size=12) | st.text(max_size=12))
+def test_a_text_custom_params_accept_is_never_a_non_finite_number(text: str) -> None:
+    """Whatever text a custom action's params accept, Python's own number parsers read as a finite number or not
+    at all."""
+    try:
+        Custom(name="set", params={"v": text})
+    except ValidationError:
+        return
+    for parse in (float, float.fromhex):
+        try:
+            value = parse(text)
+        except (ValueError, OverflowError) as exc:
+            assert not isinstance(exc, OverflowError), text
+            continue
+        assert math.isfinite(value), text
 
 
 def test_free_form_values_are_bounded_in_depth() -> None:

@@ -179,9 +179,10 @@ connectors:
 
 
 async def test_a_text_that_reads_as_nan_or_infinity_is_never_written(port, tmp_path):
-    """A custom action's params are free-form: the text "nan", "inf" or "1e999" is no number to the schema, but
+    """A custom action's params are free-form: the text "nan", "inf" or "1e999" was no number to the schema, but
     the float encoder took it with float(), and NaN or an infinity went into the device's float registers.
-    Now it is rejected, and nothing is written; a finite value, as text or number, still is."""
+    Now the command is rejected (the schema refuses such a text in params), and nothing is written; a finite
+    value, as text or number, still is."""
     profile = tmp_path / "drive.yaml"
     profile.write_text("""
 registers:
@@ -208,9 +209,10 @@ connectors:
         client = FleetClient(bus)
         await wait_until(lambda: _state(client, "fleetmesh/robot/plc/plc-1/state"), message="state")
         for text in ("nan", "NaN", "inf", "-Infinity", "1e999"):
-            r = await client.send("plc", "plc-1", Custom(name="set_speed", params={"speed": text}), timeout=10)
+            unchecked = Custom.model_construct(name="set_speed", params={"speed": text})  # the schema refuses it
+            r = await client.send("plc", "plc-1", unchecked, timeout=10)
             assert r.status == CommandStatus.REJECTED, (text, r)
-            assert "speed" in r.message and "not a finite number" in r.message, (text, r.message)
+            assert "speed: the text" in r.message and "not a finite number" in r.message, (text, r.message)
         assert server.requests[16] == 0 and server.holding(0, 2) == [0, 0]
         for value in ("0.5", 0.5):
             ok = await client.send("plc", "plc-1", Custom(name="set_speed", params={"speed": value}), timeout=10)

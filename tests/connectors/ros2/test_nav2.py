@@ -257,15 +257,17 @@ async def test_a_text_param_that_reads_as_nan_or_infinity_is_never_published(
     robots: Callable[..., Any], gateway_yaml: Callable[..., str]
 ) -> None:
     """A template field passed a free-form param as it is (``${spin}``, no filter): the text "nan" or "inf" was
-    turned into a float64 by the encoder and published, a Twist spinning at NaN or infinity rad/s. Now it is
-    rejected and nothing is published; a finite text still is."""
+    turned into a float64 by the encoder and published, a Twist spinning at NaN or infinity rad/s. Now the
+    command is rejected (the schema refuses such a text in params) and nothing is published; a finite text still
+    is."""
     robot = robots("robot1", speed=3.0)
     yaml = gateway_yaml(robots_yaml("{id: robot1, namespace: /robot1}"), NAV2)
     async with serving(yaml) as s:
         for text in ("nan", "inf", "-Infinity", "1e999"):
-            r = await s.client.send("amr", "robot1", Custom(name="turn", params={"spin": text}))
+            unchecked = Custom.model_construct(name="turn", params={"spin": text})  # the schema refuses it
+            r = await s.client.send("amr", "robot1", unchecked)
             assert r.status is CommandStatus.REJECTED, (text, r)
-            assert "Vector3.z" in r.message and "not a finite number" in r.message, (text, r.message)
+            assert "spin: the text" in r.message and "not a finite number" in r.message, (text, r.message)
         sent = await s.client.send("amr", "robot1", Custom(name="turn", params={"spin": "0.5"}))
         assert sent.status is CommandStatus.ACCEPTED, sent.message
         await wait_until(lambda: (0.0, 0.5) in robot.received_cmd_vel)

@@ -6,7 +6,8 @@ Every model carries ``schema_version`` so consumers can refuse what they do not
 understand. Every number is finite: NaN and infinities are refused wherever
 they appear (in free-form ``extra`` and ``params`` too), and so are integers
 too large for a double, so nothing that JSON cannot write (or that its
-readers would turn into an infinity) reaches the bus or a robot.
+readers would turn into an infinity) reaches the bus or a robot. A custom
+action's ``params`` hold no text that reads as such a number either.
 """
 
 from __future__ import annotations
@@ -61,16 +62,40 @@ DoubleInt = Annotated[int, AfterValidator(_double_sized)]
 """An integer within the range of a double (about ±1.8e308)."""
 
 
-def _finite_tree(value: dict[str, Any]) -> dict[str, Any]:
-    """Refuse a non-finite float (or an integer past any double) anywhere inside a free-form value,
-    and nesting past MAX_FREE_DEPTH (walked without recursion: the value may come straight from a robot)."""
+_NON_FINITE_WORDS = frozenset({"nan", "inf", "infinity"})
+
+
+def _reads_as_non_finite(text: str) -> bool:
+    """Whether a robot's number parser could read ``text`` as NaN or an infinity: ``nan``, ``inf``,
+    ``Infinity`` (any case, signed, padded; C's ``nan(...)`` too), or a number past any double (``1e999``,
+    ``0x1p2000``). A text protocol (a TCP line, a text payload) cannot tell such a text from the number."""
+    word = text.strip().lower().lstrip("+-")
+    if word in _NON_FINITE_WORDS or word.startswith("nan("):
+        return True
+    if not word or not (word[0].isdigit() or word[0] == "."):
+        return False
+    try:
+        return math.isinf(float.fromhex(text) if word.startswith("0x") else float(text))
+    except OverflowError:
+        return True
+    except ValueError:
+        return False
+
+
+def _finite_tree(value: dict[str, Any], texts: bool = False) -> dict[str, Any]:
+    """Refuse a non-finite float (or an integer past any double) anywhere inside a free-form value, with
+    ``texts`` a text that reads as one too, and nesting past MAX_FREE_DEPTH (walked without recursion: the
+    value may come straight from a robot)."""
     # the common case in one pass: a flat object of texts, booleans and finite numbers (anything else,
     # a nested value or one refused, takes the walk, which says what is wrong)
     for v in value.values():
         t = type(v)
-        if t is str or t is bool or v is None:
+        if t is str:
+            if not texts or not _reads_as_non_finite(v):
+                continue
+        elif t is bool or v is None:
             continue
-        if t is float:
+        elif t is float:
             if v - v == 0.0:  # false for a NaN or an infinity
                 continue
         elif t is int and -_FLOAT_MAX <= v <= _FLOAT_MAX:
@@ -78,23 +103,32 @@ def _finite_tree(value: dict[str, Any]) -> dict[str, Any]:
         break
     else:
         return value
-    stack: list[tuple[Any, int]] = [(value, 1)]
+    stack: list[tuple[Any, int, str]] = [(value, 1, "")]
     while stack:
-        node, depth = stack.pop()
+        node, depth, where = stack.pop()
         if isinstance(node, float):
             if not math.isfinite(node):
-                raise ValueError(f"{node} is not a finite number")
+                raise ValueError(f"{where}{node} is not a finite number")
         elif isinstance(node, int) and not isinstance(node, bool):
             _double_sized(node)
+        elif isinstance(node, str):
+            if texts and _reads_as_non_finite(node):
+                raise ValueError(f"{where}the text {node[:40]!r} reads as a number that is not a finite number")
         elif isinstance(node, dict | list | tuple):
             if depth > MAX_FREE_DEPTH:
                 raise ValueError(f"nested deeper than {MAX_FREE_DEPTH} levels")
-            stack.extend((v, depth + 1) for v in (node.values() if isinstance(node, dict) else node))
+            items = node.items() if isinstance(node, dict) else enumerate(node)
+            stack.extend((v, depth + 1, f"{where[:-2]}{'.' if where else ''}{str(k)[:40]}: ") for k, v in items)
     return value
 
 
 FreeForm = Annotated[dict[str, Any], AfterValidator(_finite_tree)]
 """A free-form JSON object: any keys and values, but finite numbers and bounded nesting."""
+
+CommandParams = Annotated[dict[str, Any], AfterValidator(lambda v: _finite_tree(v, texts=True))]
+"""A custom action's free-form parameters: as :data:`FreeForm`, and no text that reads as a number that is
+not finite (``"nan"``, ``"-Infinity"``, ``"1e999"``): a connector fills params into text (a TCP line, a text
+payload) where the robot reads a number."""
 
 
 class Pose(_Model):
@@ -277,7 +311,10 @@ class Custom(_Model):
 
     type: Literal["custom"] = Field("custom", description="Action discriminator.")
     name: str = Field(..., description="Action name, as the connector's config knows it.")
-    params: FreeForm = Field(default_factory=dict, description="Action parameters.")
+    params: CommandParams = Field(
+        default_factory=dict,
+        description="Action parameters: finite numbers, and no text that reads as NaN or an infinity ('nan', '1e999').",
+    )
 
 
 Action = Annotated[
