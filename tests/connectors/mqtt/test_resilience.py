@@ -215,10 +215,18 @@ async def test_qos1_loses_nothing_between_broker_and_bus(broker: Any, publisher:
         ]
         await acknowledged(infos)
         total = devices * per_device
-        await wait_until(lambda: len(seq.messages) >= total, timeout=60, message=f"{total} messages on the bus")
+        counters, client = gw.stats.connector("dev"), gw.contexts["dev"].connector.client  # type: ignore[attr-defined]
+        await wait_until(
+            lambda: len(seq.messages) >= total,
+            timeout=60,
+            message=lambda: (
+                f"{total} messages on the bus (got {len(seq.messages)}; the connector received "
+                f"{counters.received}, published {counters.normalized}, connected {client.connects} times)"
+            ),
+        )
         got = {(m.key.split("/")[3], m.json()["readings"][0]["value"]) for m in seq.messages}
         assert len(seq.messages) == total and len(got) == total
-        assert gw.stats.connector("dev").received == total and gw.stats.connector("dev").normalized == total
+        assert counters.received == total and counters.normalized == total and client.connects == 1
 
 
 DEEP = b'{"n": ' + b"[" * 100_000 + b"]" * 100_000 + b"}"

@@ -103,9 +103,10 @@ async def wait_until(
     predicate: Callable[[], Any | Awaitable[Any]],
     timeout: float = 60.0,
     interval: float = 0.05,
-    message: str = "condition",
+    message: str | Callable[[], str] = "condition",
 ) -> Any:
-    """Poll ``predicate`` until it returns something truthy; raise AssertionError after ``timeout``."""
+    """Poll ``predicate`` until it returns something truthy; raise AssertionError after ``timeout``, saying
+    ``message`` (a callable is asked then: what the state was when the wait gave up)."""
     deadline = time.monotonic() + timeout
     while True:
         value = predicate()
@@ -114,7 +115,9 @@ async def wait_until(
         if value:
             return value
         if time.monotonic() > deadline:
-            raise AssertionError(f"timed out after {timeout} s waiting for {message}")
+            raise AssertionError(
+                f"timed out after {timeout} s waiting for {message() if callable(message) else message}"
+            )
         await asyncio.sleep(interval)
 
 
