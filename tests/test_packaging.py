@@ -49,6 +49,18 @@ def wheels(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return out
 
 
+def test_a_command_through_run_sees_the_callers_directory(tmp_path: Path) -> None:
+    """``./run <cmd...>`` runs in the workspace's environment but where it was called, so that relative paths
+    (``path/to/run fleetmesh map merge a.yaml b.yaml``) are the caller's, not the checkout's."""
+    (tmp_path / "here.txt").write_text("x")
+    code = "import os, sys; print(os.getcwd()); import fleetmesh.gateway; print(open('here.txt').read())"
+    res = subprocess.run(
+        [str(REPO / "run"), "python", "-c", code], cwd=tmp_path, capture_output=True, text=True, timeout=300
+    )
+    assert res.returncode == 0, res.stderr
+    assert res.stdout.split() == [str(tmp_path), "x"]
+
+
 def test_run_build_makes_a_wheel_of_every_distribution(wheels: Path) -> None:
     built = {p.name.split("-0.1.0-")[0] for p in wheels.glob("*.whl")}
     assert built == {name.replace("-", "_") for name in _members()}
