@@ -39,12 +39,25 @@ bus:
           flows: [egress]
           messages: [put, delete, reply, liveliness_token]
           key_exprs: ["fleetmesh/robot/mir/**"]
+        # Only gateways publish: robot data, maps and site registrations (which turn every site command into
+        # the robot's frame) come from them. A platform or a dashboard publishing a forged registration or
+        # map would steer robots past the platform permissions; a put on a wider key ("fleetmesh/**") is
+        # included in "**", so it is refused too.
+        - id: no-publishing
+          permission: deny
+          flows: [ingress]
+          messages: [put, delete]
+          key_exprs: ["**"]
       subjects:
         - id: dashboards
           usernames: [dash]
+        - id: platforms
+          usernames: [fm]
       policies:
         - rules: [no-commands, not-fleet-mir, no-samples-of-fleet-mir]
           subjects: [dashboards]
+        - rules: [no-publishing]
+          subjects: [dashboards, platforms]
 
 connectors:
   - {type: sim, name: sim, fleet: sim, robots: 2, rate: 5}

@@ -55,7 +55,8 @@ async def secure_gateway(
     repo: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, extra_connector: str | None = None
 ) -> AsyncIterator[Gateway]:
     """examples/configs/secure.yaml on a free port, users fm and dash, robots online; ``gw.endpoint``."""
-    (tmp_path / "users.txt").write_text("fm:fm-pass\ndash:dash-pass\n")
+    # svc: a user no policy names (another gateway, the site service's), allowed what the default allows
+    (tmp_path / "users.txt").write_text("fm:fm-pass\ndash:dash-pass\nsvc:svc-pass\n")
     monkeypatch.setenv("FLEETMESH_USERS_FILE", str(tmp_path / "users.txt"))
     monkeypatch.setenv("FLEETMESH_ROUTER_PASSWORD", "gw-pass")
     monkeypatch.setenv("FM_TOKEN", FM_TOKEN)
@@ -331,6 +332,51 @@ async def test_the_dashboard_never_reads_fleet_mir_even_through_a_wider_key(
         finally:
             for s in sessions.values():
                 s.close()
+
+
+# What a peer could forge to steer robots past the platform permissions: a site registration (every site command
+# to sim-0 is turned through it), the robot's map (the site service registers it from that) and its state.
+FORGED_KEYS = [
+    keys.registration("plant", "sim", "sim-0"),
+    keys.map_("sim", "sim-0"),
+    keys.state("sim", "sim-0"),
+    "fleetmesh/**",  # a put on a wider key reaches every subscriber it intersects
+]
+
+
+async def test_platforms_and_dashboards_publish_nothing_not_even_through_a_wider_key(
+    repo: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    async with secure_gateway(repo, tmp_path, monkeypatch) as gw:
+        endpoint = gw.endpoint  # type: ignore[attr-defined]
+        seen: list[tuple[str, str]] = []
+        deleted: list[str] = []
+        gw.bus.subscribe(
+            "**",
+            lambda m: deleted.append(m.key) if m.deleted else seen.append((m.key, m.payload.decode(errors="replace"))),
+        )
+        loop = asyncio.get_running_loop()
+
+        def forge(user: str) -> None:
+            s = zenoh_client(endpoint, user, f"{user}-pass")
+            try:
+                for key in FORGED_KEYS:
+                    s.put(key, f"forged by {user}")
+                    s.delete(key)
+            finally:
+                s.close()
+
+        for user in ("dash", "fm", "svc"):
+            await loop.run_in_executor(None, forge, user)
+        # svc's puts and deletes arrive: the gateway would have seen the others' too
+        await wait_until(
+            lambda: {k for k, p in seen if p == "forged by svc"} == set(deleted) == set(FORGED_KEYS),
+            message="svc's puts and deletes",
+        )
+        await asyncio.sleep(0.5)
+        assert not [(k, p) for k, p in seen if p in ("forged by dash", "forged by fm")]
+        assert sorted(deleted) == sorted(FORGED_KEYS)  # svc's deletes, none of the others'
+        assert gw.cache.get(keys.state("sim", "sim-0")) is not None  # the gateway's own data still flows
 
 
 # ---------------------------------------------------------------------- promise: loopback only by default
