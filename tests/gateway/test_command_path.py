@@ -325,6 +325,11 @@ async def test_an_unreadable_answer_from_another_gateway_is_a_failed_reply(tmp_p
 
         rogue.queryable("fleetmesh/robot/g/*/cmd", answer)
         client = FleetClient(gw.bus)
+
+        async def answered() -> bool:  # the queryable is declared on another session: until it is known there
+            return (await client.send("g", "sound", Pause(), timeout=2)).status is CommandStatus.SUCCEEDED
+
+        await wait_until(answered, message="the other gateway's queryable reached")
         for robot in ("junk", "other"):
             result = await wms.context.command(Command(id=robot, fleet="g", robot_id=robot, action=Pause()))
             assert result.status is CommandStatus.FAILED, (robot, result)
