@@ -50,7 +50,12 @@ class Received:
 
 @contextlib.asynccontextmanager
 async def running_client(
-    url: str, protocol: str = "3.1.1", filters: tuple[str, ...] = ("t/#",), qos: int = 1, max_packet: int | None = None
+    url: str,
+    protocol: str = "3.1.1",
+    filters: tuple[str, ...] = ("t/#",),
+    qos: int = 1,
+    max_packet: int | None = None,
+    keepalive: int = 30,
 ) -> AsyncIterator[tuple[MQTTClient, Received]]:
     got = Received()
     client = MQTTClient(
@@ -61,6 +66,7 @@ async def running_client(
             backoff=FAST,
             connect_timeout=3.0,
             max_packet=max_packet,
+            keepalive=keepalive,
         ),
         got.on_messages,
         got.on_connection,
@@ -384,23 +390,10 @@ async def test_a_broker_that_keeps_sending_is_not_left_for_a_late_pingresp(peer:
             time.sleep(0.05)  # 3 s: three keepalives
 
     peer.scripts.append(stream)
-    got = Received()
-    client = MQTTClient(
-        ClientSettings(parse_broker_url(peer.url), "busy", keepalive=1, backoff=FAST, connect_timeout=2.0),
-        got.on_messages,
-        got.on_connection,
-    )
-    client.subscribe("t/#", 0)
-    task = asyncio.create_task(client.run())
-    try:
+    async with running_client(peer.url, qos=0, keepalive=1) as (client, got):
         await wait_until(lambda: len(got.messages) == sent, timeout=30, message="every message")
         await wait_until(lambda: any(k >> 4 == 12 for k, _ in peer.received), message="a ping after the stream")
         await asyncio.sleep(0.5)  # its PINGRESP is answered now
-    finally:
-        task.cancel()
-        with contextlib.suppress(asyncio.CancelledError):
-            await task
-        await client.close()
     assert got.changes == [True] and client.connects == 1 and peer.connections == 1
 
 
