@@ -282,11 +282,14 @@ class RecordingConnector(Connector):
     def __init__(self, config: ConnectorConfig):
         super().__init__(config)
         self.commands: list[Command] = []
+        self.map_id: str | None = None
+        """The map the robot says it is on (its pose's frame_id)."""
 
     async def run(self, context: ConnectorContext) -> None:
         robot = context.robot("r1")
         while True:
-            robot.publish_state(RobotState(robot_id="r1", fleet=self.config.fleet, pose=Pose(x=1.0, y=0.0)))
+            pose = Pose(x=1.0, y=0.0, frame_id=self.map_id)
+            robot.publish_state(RobotState(robot_id="r1", fleet=self.config.fleet, pose=pose))
             await asyncio.sleep(0.05)
 
     async def handle_command(self, robot: RobotHandle, command: Command) -> CommandReply:
@@ -367,3 +370,39 @@ async def test_site_routes_and_overflowing_site_poses_on_the_bus():
         assert stop.pose.frame_id == "m1" and math.isclose(stop.pose.x, 1.0, abs_tol=1e-9)
         stats = gw.stats_dict()["robots"]["f/r1"]["commands"]
         assert stats == {"rejected": 2, "succeeded": 1}
+
+
+@pytest.mark.timeout(60)
+async def test_a_site_command_to_a_robot_on_another_map_than_the_registered_one_is_refused():
+    # the robot moved on to map m2 (its state says so; it gets no site pose) while the registration still
+    # holds for m1: a site move_to was turned through m1's transform and sent, a target in the wrong map
+    plugins = registry_with(RecordingConnector, name="site-recording-maps")
+    yaml_text = """
+    gateway: {id: gw-site-maps, command_timeout: 5, sites: [plant]}
+    connectors:
+      - {type: recording, fleet: f}
+    """
+    async with running_gateway(yaml_text, plugins=plugins) as gw, consumer_bus(gw) as bus:
+        connector: Any = gw.connectors[0]
+        client = FleetClient(bus)
+        states: dict[str, RobotState] = {}
+        bus.subscribe(keys.ALL_STATES, lambda m: states.__setitem__(m.key, m.model(RobotState)))
+        key = keys.state("f", "r1")
+        connector.map_id = "m1"
+        bus.publish(keys.registration("plant", "f", "r1"), registered())
+        await wait_until(lambda: (s := states.get(key)) is not None and s.site_pose is not None, message="placed")
+        target = MoveTo(pose=Pose(x=10.0, y=-1.0, frame_id="plant"))
+        ok = await client.send("f", "r1", target)
+        assert ok.status == CommandStatus.SUCCEEDED and connector.commands[-1].action.pose.frame_id == "m1"
+
+        connector.map_id = "m2"
+        await wait_until(lambda: (s := states.get(key)) is not None and s.site_pose is None, message="unplaced")
+        refused = await client.send("f", "r1", target)
+        assert refused.status == CommandStatus.REJECTED, refused.message
+        assert "on map 'm2'" in refused.message and "holds for map 'm1'" in refused.message
+        route = FollowRoute(waypoints=[Waypoint(pose=Pose(x=10.0, y=-1.0, frame_id="plant"))])
+        assert (await client.send("f", "r1", route)).status == CommandStatus.REJECTED
+        assert len(connector.commands) == 1
+        # a robot-frame command still passes: it names the robot's own map
+        own = await client.send("f", "r1", MoveTo(pose=Pose(x=1.0, y=0.0, frame_id="m2")))
+        assert own.status == CommandStatus.SUCCEEDED and len(connector.commands) == 2

@@ -513,7 +513,11 @@ class ConnectorContext:
     async def execute(self, robot: RobotHandle, command: Command) -> CommandReply:
         """An authorised command, as it is: into the robot's own frame (a site pose), within its limits, to the
         connector. The command path calls it; it neither parses nor authorises again."""
-        local, why = self.site.localize(command) if self.site is not None else (command, None)
+        local, why = command, None
+        if self.site is not None:
+            last = robot.last_state
+            on_map = last.pose.frame_id if last is not None and last.pose is not None else None
+            local, why = self.site.localize(command, on_map)
         if why:
             return reply(command, CommandStatus.REJECTED, why)
         if (beyond := self.config.limits.violation(local.action)) is not None:

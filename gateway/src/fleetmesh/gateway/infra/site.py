@@ -234,17 +234,18 @@ class SiteFrames:
 
     # ------------------------------------------------------------------ commands
 
-    def localize(self, command: Command) -> tuple[Command, str | None]:
+    def localize(self, command: Command, on_map: str | None = None) -> tuple[Command, str | None]:
         """``command`` in the robot's own frame, or a reason to refuse it.
 
         Every pose of the action whose ``frame_id`` names a site (a ``move_to``'s or an ``init_position``'s
         pose, each pose of a ``follow_route``) is transformed into the robot's map frame (``frame_id``
-        becomes the registered map id); one the robot has no verified transform for refuses the command.
-        Any other command is returned as it is.
+        becomes the registered map id); one the robot has no verified transform for refuses the command,
+        and so does a registration for another map than ``on_map``, the one the robot's latest state names
+        (as :meth:`place` gives such a robot no site pose). Any other command is returned as it is.
         """
         action = command.action
         if isinstance(action, MoveTo | InitPosition):
-            pose, why = self._local(command, action.pose)
+            pose, why = self._local(command, action.pose, on_map)
             if why is not None or pose is action.pose:
                 return command, why
             local: MoveTo | InitPosition | FollowRoute = action.model_copy(update={"pose": pose})
@@ -254,7 +255,7 @@ class SiteFrames:
                 if stop.pose is None:  # a node the robot knows by id
                     waypoints.append(stop)
                     continue
-                at, why = self._local(command, stop.pose)
+                at, why = self._local(command, stop.pose, on_map)
                 if why is not None:
                     return command, f"waypoint {i}: {why}"
                 waypoints.append(stop if at is stop.pose else stop.model_copy(update={"pose": at}))
@@ -265,7 +266,7 @@ class SiteFrames:
             return command, None
         return command.model_copy(update={"action": local}), None
 
-    def _local(self, command: Command, pose: Pose) -> tuple[Pose, str | None]:
+    def _local(self, command: Command, pose: Pose, on_map: str | None) -> tuple[Pose, str | None]:
         """``pose`` in the robot's map frame when it is in a site frame (else as it is), or why it cannot be."""
         site = pose.frame_id
         if site is None or site not in self.sites:
@@ -276,6 +277,12 @@ class SiteFrames:
             return pose, (
                 f"{command.fleet}/{command.robot_id} is not registered in site {site!r} ({why}); "
                 f"a site {command.action.type} needs a verified transform"
+            )
+        if on_map is not None and on_map != site and reg.map_id is not None and on_map != reg.map_id:
+            return pose, (
+                f"{command.fleet}/{command.robot_id} is on map {on_map[:60]!r}, but its registration in site "
+                f"{site!r} holds for map {reg.map_id[:60]!r}; a site {command.action.type} needs a verified "
+                "transform of the robot's map"
             )
         local = _pose_in(invert(reg.transform), pose, reg.map_id)
         if local is None:
