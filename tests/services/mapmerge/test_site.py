@@ -293,13 +293,42 @@ def test_bad_anchors_and_pins_are_config_errors(tmp_path):
 # ------------------------------------------------------------------------------------ the service on a bus
 
 
+def _state(robots: object) -> str:
+    """A state file of site plant whose ``robots`` is what a corrupt (or hand-edited) file holds."""
+    return json.dumps({"version": 1, "site": "plant", "anchor": None, "robots": robots})
+
+
+_KEPT = {"transform": {"x": 1.0, "y": 0.0, "theta": 0.0}}
+BAD_STATES = {
+    "corrupt": "{ not json",
+    "a list": "[1, 2]",
+    "not a robot entry": _state({"a/r2": 5}),
+    "score beyond 1": _state({"a/r2": {**_KEPT, "score": 7}}),
+    "no fleet/robot name": _state({"noslash": _KEPT}),
+    "map id a number": _state({"a/r2": {**_KEPT, "map_id": 5}}),
+    "nan transform": _state({"a/r2": {"transform": {"x": float("nan"), "y": 0, "theta": 0}}}),
+    "half good": _state({"a/r0": _KEPT, "a/r2": {**_KEPT, "since": "yesterday"}}),
+}
+
+
+def test_a_bad_state_file_is_refused_whole_in_one_line():
+    # each used to crash the service at its start (or on its first publish) and again on every restart,
+    # pins included, or to restore the robots before the bad one
+    for name, text in BAD_STATES.items():
+        reg = SiteRegistry("plant")
+        with pytest.raises(ValueError) as err:
+            reg.load(json.loads(text)) if name != "corrupt" else json.loads(text)
+        assert "\n" not in str(err.value), (name, str(err.value))
+        assert reg.entries == {} and reg.anchor is None, name
+
+
 @pytest.mark.timeout(60)
-@pytest.mark.parametrize("bad_state", ["corrupt", "fifo"])
-async def test_the_service_answers_gets_publishes_pins_and_survives_a_bad_state_file(tmp_path, bad_state):
+@pytest.mark.parametrize("bad_state", [*BAD_STATES, "fifo"])
+async def test_the_service_answers_gets_publishes_pins_and_survives_a_bad_state_file(tmp_path, bad_state, caplog):
     # a FIFO as the state file used to block the event loop at the service's start (reading it)
     state = tmp_path / "state.json"
-    if bad_state == "corrupt":
-        state.write_text("{ not json")
+    if bad_state in BAD_STATES:
+        state.write_text(BAD_STATES[bad_state])
     else:
         os.mkfifo(state)
     yaml_text = f"""
@@ -330,6 +359,9 @@ async def test_the_service_answers_gets_publishes_pins_and_survives_a_bad_state_
         assert math.isclose(r.transform.x, 10.0, abs_tol=1e-9)
         # the gateway's own site frames picked it up: nothing to configure on the gateway side
         await wait_until(lambda: gw.sites.registration("plant", "a", "r1") is not None, message="gateway frames")
+    assert not [r for r in caplog.records if "crashed" in r.getMessage()]
+    [ignored] = [r.getMessage() for r in caplog.records if "ignoring the state file" in r.getMessage()]
+    assert "\n" not in ignored
 
 
 @pytest.mark.timeout(60)

@@ -29,9 +29,12 @@ from dataclasses import dataclass, field
 from datetime import datetime
 from typing import Any
 
+from pydantic import AwareDatetime, BaseModel, ConfigDict, Field, ValidationError
+
 from fleetmesh.gateway.sdk import apply_transform as apply
 from fleetmesh.gateway.sdk import compose_transforms as compose
 from fleetmesh.gateway.sdk import invert_transform as invert
+from fleetmesh.gateway.sdk import keys
 from fleetmesh.mapmerge.site_solve import Group, GroupsResult, Link
 from fleetmesh.schemas import (
     RegistrationSource,
@@ -368,23 +371,53 @@ class SiteRegistry:
         Raises:
             ValueError: the document is not a state of this site.
         """
-        if doc.get("version") != STATE_VERSION or doc.get("site") != self.site:
+        if not isinstance(doc, Mapping) or doc.get("version") != STATE_VERSION or doc.get("site") != self.site:
             raise ValueError(f"not a version {STATE_VERSION} state of site {self.site!r}")
-        anchor = doc.get("anchor")
-        if isinstance(anchor, list) and len(anchor) == 2:
-            self.anchor = (str(anchor[0]), None if anchor[1] is None else str(anchor[1]))
+        try:  # all of it or nothing: a file that is wrong anywhere restores no robot
+            state = _State.model_validate(doc)
+        except ValidationError as exc:
+            first = exc.errors()[0]
+            where = ".".join(str(p) for p in first["loc"])
+            raise ValueError(f"{where}: {first['msg']} ({exc.error_count()} errors)") from None
+        for name in [*state.robots, *([state.anchor[0]] if state.anchor else [])]:
+            fleet, _, robot_id = name.partition("/")
+            try:
+                keys.registration(self.site, fleet, robot_id)
+            except ValueError as exc:
+                raise ValueError(f"robots: {name[:60]!r} is not a <fleet>/<robot>: {exc}") from None
+        self.anchor = state.anchor
         n = 0
-        for name, item in dict(doc.get("robots") or {}).items():
+        for name, item in state.robots.items():
             if name in self.pins:
                 continue
-            e = self.entry(str(name))
-            e.map_id = item.get("map_id")
-            e.transform = Transform2D.model_validate(item["transform"])
-            e.score = item.get("score")
-            e.since = datetime.fromisoformat(item["since"]) if item.get("since") else utcnow()
-            e.source = RegistrationSource.REFERENCE if item.get("reference") else RegistrationSource.PERSISTED
+            e = self.entry(name)
+            e.map_id, e.transform, e.score, e.since = item.map_id, item.transform, item.score, item.since or utcnow()
+            e.source = RegistrationSource.REFERENCE if item.reference else RegistrationSource.PERSISTED
             e.reason = (
                 "" if e.source == RegistrationSource.REFERENCE else "restored from the state file; not yet confirmed"
             )
             n += 1
         return n
+
+
+class _Kept(BaseModel):
+    """One robot's registration as :meth:`SiteRegistry.dump` keeps it."""
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+
+    map_id: str | None = None
+    transform: Transform2D
+    score: float | None = Field(None, ge=0, le=1)
+    since: AwareDatetime | None = None
+    reference: bool = False
+
+
+class _State(BaseModel):
+    """A state file (:meth:`SiteRegistry.dump`), checked whole before any of it is restored."""
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+
+    version: int
+    site: str
+    anchor: tuple[str, str | None] | None = None
+    robots: dict[str, _Kept] = Field(default_factory=dict)
