@@ -61,6 +61,16 @@ def test_compose_places_a_rotated_map_exactly() -> None:
     assert compose([]) is None
 
 
+@pytest.mark.parametrize("far", [1e5, 1e6, 5e6])
+def test_compose_places_a_map_far_from_the_site_origin_exactly(far: float) -> None:
+    # the cell centres were float32 site coordinates: at 1e6 m (0.06 m steps) a 0.05 m map's wall moved
+    # one cell on every twentieth row, at 5e6 m (0.5 m steps) a quarter of it was gone
+    site = compose([(room(2.0, 1.0, res=0.05), Transform2D(x=far, y=-far, theta=math.pi / 2))])
+    assert site is not None and (site.width, site.height) == (20, 40)
+    assert site.origin_x == pytest.approx(far - 1.0) and site.origin_y == pytest.approx(-far)
+    assert (site.cells[:2] == 100).all() and (site.cells[2:] == 0).all()
+
+
 def test_compose_keeps_walls_over_free_space_and_bounds_its_size() -> None:
     free = room(2.0, 2.0)
     walls = room(2.0, 2.0)

@@ -71,14 +71,15 @@ def compose(layers: list[tuple[OccupancyGrid, Transform2D]], max_cells: int = MA
     width, height = max(1, math.ceil(span_x / res)), max(1, math.ceil(span_y / res))
     ox, oy = min(xs), min(ys)
     out = np.full((height, width), -1, np.int16)
-    # the site-frame centre of every output cell, taken back into each layer's cells
+    # the centre of every output cell, taken back into each layer's cells; float32 (half the memory) holds
+    # offsets from the grid's corner, never site coordinates (at 1e6 m its steps are 0.06 m, over a cell)
     gx, gy = np.meshgrid(
-        (ox + (np.arange(width) + 0.5) * res).astype(np.float32),
-        (oy + (np.arange(height) + 0.5) * res).astype(np.float32),
+        ((np.arange(width) + 0.5) * res).astype(np.float32),
+        ((np.arange(height) + 0.5) * res).astype(np.float32),
     )
     for cells, lres, x, y, th in placed:
         c, s = math.cos(th), math.sin(th)
-        dx, dy = gx - x, gy - y
+        dx, dy = gx - np.float32(x - ox), gy - np.float32(y - oy)
         col = np.floor((c * dx + s * dy) / lres).astype(np.int64)
         row = np.floor((-s * dx + c * dy) / lres).astype(np.int64)
         inside = (col >= 0) & (col < cells.shape[1]) & (row >= 0) & (row < cells.shape[0])
