@@ -14,6 +14,7 @@ import urllib.request
 from datetime import UTC, datetime
 from importlib.resources import files
 from pathlib import Path
+from typing import Any
 
 import pytest
 import requests
@@ -146,6 +147,37 @@ def test_a_registration_from_the_future_cannot_pin_the_dashboards_transform() ->
     view.on_registration(Message(key, real.model_dump_json().encode(), ""))
     held = view.registrations[("f", "r")].transform
     assert held is not None and held.x == 1.0
+
+
+async def test_one_bad_robot_map_or_registration_leaves_the_others_site_map_whole() -> None:
+    # one registered map whose cells did not decode blanked the site map of every robot; one placed near the
+    # largest double (or with a resolution near the smallest) stopped composing for good, an OverflowError
+    # every 0.25 s; one placed 1e300 m away coarsened every other map into a handful of cells
+    good = room(2.0, 1.0)
+    bad = {
+        "cells": (room(1.0, 1.0).model_copy(update={"width": 10, "height": 10}), Transform2D()),
+        "overflow": (good, Transform2D(x=1.7e308)),
+        "far": (good, Transform2D(x=1e300)),
+        "tiny": (room(1.0, 1.0).model_copy(update={"resolution": 1e-308}), Transform2D()),
+    }
+    async with running_gateway(EMPTY_GATEWAY) as gw, consumer_bus(gw) as bus, consumer_bus(gw) as pub:
+        dash = Dashboard(bus, BusAccess(bus, None, None), listen="127.0.0.1:0")
+        url = await dash.start()
+        try:
+            for robot_id, (grid, t) in {"good": (good, Transform2D()), **bad}.items():
+                pub.publish(keys.map_("f", robot_id), grid)
+                pub.publish(keys.registration("site", "f", robot_id), registration("f", robot_id, t))
+            await wait_until(lambda: len(dash.view.layers()) == 5, message="every layer")
+
+            async def site_map() -> dict[str, Any] | None:
+                m = (await asyncio.to_thread(requests.get, url + "api/map", timeout=10)).json()
+                return m if m["cells"] is not None and m["version"] == dash.view.map_version else None
+
+            m = await wait_until(site_map, message="the site map")
+            assert (m["width"], m["height"], m["resolution"]) == (40, 20, 0.05)
+            assert dash.stats()["rejected_messages"]["map_layer"] >= len(bad)
+        finally:
+            await dash.close()
 
 
 async def test_the_server_refuses_what_it_must() -> None:

@@ -32,6 +32,7 @@ from typing import Any
 import orjson
 
 from fleetmesh.dashboard.access import Access
+from fleetmesh.dashboard.sitemap import MAX_COORDINATE
 from fleetmesh.dashboard.view import FleetView
 from fleetmesh.gateway.sdk import (
     Bus,
@@ -315,7 +316,7 @@ class Dashboard:
             keys.robot(fleet, robot_id)
         except (ValueError, KeyError, TypeError) as exc:
             return self._refuse(400, f"bad command: {exc}")
-        if not all(math.isfinite(v) and abs(v) < 1e7 for v in (x, y, theta)):
+        if not all(math.isfinite(v) and abs(v) < MAX_COORDINATE for v in (x, y, theta)):
             return self._refuse(400, "x, y and theta must be finite numbers")
         if not self.access.may_read(fleet, robot_id) or not self.access.may_command(fleet, robot_id):
             return self._refuse(403, f"platform {self.access.platform or '-'} may not command {fleet}/{robot_id}")

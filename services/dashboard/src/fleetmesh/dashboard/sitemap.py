@@ -10,16 +10,21 @@ by one robot is not erased by another's free space), unknown where no layer know
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 
 from fleetmesh.schemas import OccupancyGrid, Transform2D
 
-__all__ = ["MAX_CELLS", "SiteGrid", "compose"]
+__all__ = ["MAX_CELLS", "MAX_COORDINATE", "SiteGrid", "compose"]
 
 MAX_CELLS = 1_000_000
 """The composed grid is coarsened until it has at most this many cells (the browser draws it whole)."""
+MAX_COORDINATE = 1e7
+"""Metres from the site origin within which a map is drawn and a site command may point (UTM-sized)."""
+MIN_RESOLUTION = 1e-6
+"""Metres: a map with finer cells is not drawn."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -47,22 +52,46 @@ def _chain(t: Transform2D, grid: OccupancyGrid) -> tuple[float, float, float]:
     return c * o.x - s * o.y + t.x, s * o.x + c * o.y + t.y, t.theta + o.theta
 
 
-def compose(layers: list[tuple[OccupancyGrid, Transform2D]], max_cells: int = MAX_CELLS) -> SiteGrid | None:
-    """The layers in one site grid at the finest layer resolution (coarser past ``max_cells``); None for none."""
-    placed = []
+def _corners(grid: OccupancyGrid, x: float, y: float, th: float) -> list[tuple[float, float]]:
+    w, h = grid.width * grid.resolution, grid.height * grid.resolution
+    c, s = math.cos(th), math.sin(th)
+    return [(x + c * u - s * v, y + s * u + c * v) for u, v in ((0, 0), (w, 0), (0, h), (w, h))]
+
+
+def compose(
+    layers: list[tuple[OccupancyGrid, Transform2D]],
+    max_cells: int = MAX_CELLS,
+    left_out: Callable[[OccupancyGrid, str], None] | None = None,
+) -> SiteGrid | None:
+    """The layers in one site grid at the finest layer resolution (coarser past ``max_cells``); None for none.
+
+    A layer whose cells do not decode, whose cells are under :data:`MIN_RESOLUTION`, or that lies beyond
+    :data:`MAX_COORDINATE` of the site origin, is left out (``left_out(grid, why)`` is told): one bad map must not blank, stop or coarsen the others."""
+    placed, corners = [], []
     for grid, t in layers:
         if grid.width == 0 or grid.height == 0:
             continue
-        cells = np.frombuffer(grid.cells(), np.int8).reshape(grid.height, grid.width)
         x, y, th = _chain(t, grid)
+        at = _corners(grid, x, y, th)
+        why = None
+        if not all(abs(v) <= MAX_COORDINATE for p in at for v in p):  # a NaN is never within either
+            why = f"map {grid.map_id[:60]!r} lies beyond {MAX_COORDINATE:g} m of the site origin"
+        elif grid.resolution < MIN_RESOLUTION:  # its cell counts would overflow, its float32 offsets vanish
+            why = f"map {grid.map_id[:60]!r} has {grid.resolution:g} m cells, under {MIN_RESOLUTION:g} m"
+        if why is not None:
+            if left_out is not None:
+                left_out(grid, why)
+            continue
+        try:
+            cells = np.frombuffer(grid.cells(), np.int8).reshape(grid.height, grid.width)
+        except ValueError as exc:
+            if left_out is not None:
+                left_out(grid, str(exc))
+            continue
         placed.append((cells, grid.resolution, x, y, th))
+        corners += at
     if not placed:
         return None
-    corners = []
-    for cells, res, x, y, th in placed:
-        w, h = cells.shape[1] * res, cells.shape[0] * res
-        c, s = math.cos(th), math.sin(th)
-        corners += [(x + c * u - s * v, y + s * u + c * v) for u, v in ((0, 0), (w, 0), (0, h), (w, h))]
     xs, ys = [p[0] for p in corners], [p[1] for p in corners]
     res = min(p[1] for p in placed)
     span_x, span_y = max(xs) - min(xs), max(ys) - min(ys)

@@ -221,12 +221,16 @@ class FleetView:
         it may take a while for big maps) and keeps the result."""
         version, layers = self.map_version, self.layers()
 
+        def left_out(grid: OccupancyGrid, why: str) -> None:
+            self.rejected["map_layer"] = self.rejected.get("map_layer", 0) + 1
+            self._ratelog.warning("map layer", "leaving a map out of the site map: %.300s", why)
+
         def run() -> None:
             try:
-                grid = compose(layers)
-            except ValueError as exc:  # cells that do not match their width and height
-                self._ratelog.warning("compose", "cannot compose the site map: %s", exc)
-                grid = None
+                grid = compose(layers, left_out=left_out)
+            except Exception:  # a bug: the map as it was stays, and this version is not tried again
+                self._grid = (version, self.site_map())
+                raise
             self._grid = (version, grid)
 
         return run
