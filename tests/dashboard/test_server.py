@@ -180,6 +180,35 @@ async def test_one_bad_robot_map_or_registration_leaves_the_others_site_map_whol
             await dash.close()
 
 
+async def test_a_republished_registration_or_map_does_not_recompose_the_site_map() -> None:
+    # the site service republishes every registration (every 10 s by default) with a new timestamp, a connector
+    # its map: each sample made a new map version, so the dashboard composed the site map again and every
+    # open page fetched all of it again (a megabyte of cells), however little changed
+    yaml_text = """
+    gateway: {id: gw-dash-republish}
+    bus: {mode: peer, listen: ["tcp/127.0.0.1:0"]}
+    services:
+      - {type: site, site: site, republish: 0.1, pins: {f/r1: {x: 1.0, y: 2.0}}}
+    """
+    async with running_gateway(yaml_text) as gw, consumer_bus(gw) as bus, consumer_bus(gw) as pub:
+        dash = Dashboard(bus, BusAccess(bus, None, None), listen="127.0.0.1:0")
+        await dash.start()
+        try:
+            grid = room(2.0, 1.0)
+            pub.publish(keys.map_("f", "r1"), grid)
+            await wait_until(lambda: len(dash.view.layers()) == 1 and not dash.view.stale(), message="composed")
+            version, seen = dash.view.map_version, dash.view.registrations[("f", "r1")].timestamp
+            pub.publish(keys.map_("f", "r1"), grid.model_copy(update={"timestamp": datetime.now(UTC)}))
+            await wait_until(lambda: dash.view.registrations[("f", "r1")].timestamp > seen, message="a republish")
+            await wait_until(lambda: dash.view.robot_maps[("f", "r1")].timestamp > grid.timestamp, message="the map")
+            assert dash.view.map_version == version
+            moved = registration("f", "r1", Transform2D(x=3.0))
+            pub.publish(keys.registration("site", "f", "r1"), moved)  # a real change still counts
+            await wait_until(lambda: dash.view.map_version > version, message="a new version")
+        finally:
+            await dash.close()
+
+
 async def test_the_server_refuses_what_it_must() -> None:
     async with running_gateway(EMPTY_GATEWAY) as gw, consumer_bus(gw) as bus, consumer_bus(gw) as pub:
         dash = Dashboard(bus, BusAccess(bus, "ops", "t"), listen="127.0.0.1:0")

@@ -46,6 +46,16 @@ REPLIES = 50
 Robot = tuple[str, str]
 
 
+def _drawn(grid: OccupancyGrid) -> tuple[Any, ...]:
+    """What of a map its picture depends on (not its timestamp)."""
+    return grid.map_id, grid.resolution, grid.origin, grid.width, grid.height, grid.data
+
+
+def _placing(reg: SiteRegistration) -> tuple[Any, ...]:
+    """What of a registration the site map depends on (see :meth:`FleetView.layers`)."""
+    return reg.status, reg.transform, reg.map_id
+
+
 class FleetView:
     """The dashboard's picture of the bus for one site, as one platform may read it."""
 
@@ -135,8 +145,11 @@ class FleetView:
         parsed = keys.parse_robot_key(msg.key)
         if grid is None or parsed is None or not self.may_read(parsed.fleet, parsed.robot_id):
             return
-        self.robot_maps[(parsed.fleet, parsed.robot_id)] = grid
-        self.map_version += 1
+        robot = (parsed.fleet, parsed.robot_id)
+        held = self.robot_maps.get(robot)
+        self.robot_maps[robot] = grid
+        if held is None or _drawn(held) != _drawn(grid):  # a map republished as it was changes no picture
+            self.map_version += 1
 
     def on_registration(self, msg: Message) -> None:
         reg: SiteRegistration | None = self._decode(msg, SiteRegistration, "registration")
@@ -151,7 +164,8 @@ class FleetView:
         if held is not None and held.timestamp > reg.timestamp:
             return
         self.registrations[(reg.fleet, reg.robot_id)] = reg
-        self.map_version += 1
+        if held is None or _placing(held) != _placing(reg):  # the service republishes every registration
+            self.map_version += 1
 
     def on_background(self, msg: Message) -> None:
         grid: OccupancyGrid | None = self._decode(msg, OccupancyGrid, "map")
