@@ -261,6 +261,19 @@ def test_bad_anchors_and_pins_are_config_errors(tmp_path):
         solve_anchors([((0.0, 0.0), (1.0, 1.0))])
     with pytest.raises(ValueError, match="must not all be the same"):
         solve_anchors([((1.0, 1.0), (0.0, 0.0)), ((1.0, 1.0), (5.0, 5.0))])
+    # the site points all at one place: any rotation fits as badly (it was taken as 0, residual 0.5 m)
+    with pytest.raises(ValueError, match="site points must not all be the same"):
+        solve_anchors([((0.0, 0.0), (5.0, 5.0)), ((1.0, 0.0), (5.0, 5.0))])
+    # anchors no rigid transform fits (a pair 100 m off, coordinates whose squares overflow) pinned the robot
+    # with a residual of 49.5 m, or of infinity at a transform 1e283 m away
+    for anchors in (
+        [{"robot": [0, 0], "site": [0, 0]}, {"robot": [1, 0], "site": [100, 0]}],
+        [{"robot": [0, 0], "site": [0, 0]}, {"robot": [1e300, 0], "site": [-1e300, 0]}],
+    ):
+        with pytest.raises(ValidationError, match="fit no rigid transform within"):
+            SiteConfig.model_validate({"type": "site", "pins": {"a/r1": {"anchors": anchors}}})
+    with pytest.raises(ValidationError, match="at most 1000"):  # 10^6 of them took 7 s, three times
+        PinConfig.model_validate({"anchors": [{"robot": [i, 0], "site": [0, i]} for i in range(1001)]})
     for bad in (
         {},
         {"x": float("nan")},

@@ -25,7 +25,7 @@ from pathlib import Path
 from typing import Any, ClassVar, Literal
 
 import zenoh
-from pydantic import Field, field_validator, model_validator
+from pydantic import Field, PrivateAttr, field_validator, model_validator
 
 from fleetmesh.gateway.sdk import (
     ConfigFile,
@@ -54,6 +54,8 @@ from fleetmesh.schemas import OccupancyGrid, Presence, SiteRegistration, Transfo
 
 __all__ = ["AnchorPair", "PinConfig", "SiteConfig", "SiteService"]
 
+MAX_ANCHORS = 1000
+"""Anchor pairs one pin may have (an operator measures a handful)."""
 _ROBOT_RE = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.\-]*/[A-Za-z0-9_][A-Za-z0-9_.\-]*$")
 
 
@@ -72,10 +74,12 @@ class PinConfig(StrictModel):
     theta: float | None = Field(None, allow_inf_nan=False, description="Rotation, radians.")
     anchors: list[AnchorPair] = Field(
         default_factory=list,
-        description="Two or more points in both frames; the transform is their least-squares "
-        "rigid fit (instead of x/y/theta).",
+        max_length=MAX_ANCHORS,
+        description="Two or more points in both frames (at most 1000); the transform is their least-squares "
+        "rigid fit (instead of x/y/theta), whose residual must be within the site's tolerance.",
     )
     map_id: str | None = Field(None, description="Only for this map id of the robot (default: whatever map it has).")
+    _solved: tuple[Transform2D, float] | None = PrivateAttr(None)
 
     @model_validator(mode="after")
     def _one_way(self) -> PinConfig:
@@ -84,14 +88,14 @@ class PinConfig(StrictModel):
             raise ValueError("give either x/y/theta or anchors, not both")
         if not self.anchors and not any(given):
             raise ValueError("give x/y/theta or at least two anchors")
-        if self.anchors:
-            solve_anchors([(a.robot, a.site) for a in self.anchors])  # raises on too few or degenerate points
+        if self.anchors:  # raises on too few or degenerate points
+            self._solved = solve_anchors([(a.robot, a.site) for a in self.anchors])
         return self
 
     def transform(self) -> tuple[Transform2D, float]:
         """The pinned transform and its anchor residual (0 for x/y/theta)."""
-        if self.anchors:
-            return solve_anchors([(a.robot, a.site) for a in self.anchors])
+        if self._solved is not None:
+            return self._solved
         return Transform2D(x=self.x or 0.0, y=self.y or 0.0, theta=self.theta or 0.0), 0.0
 
 
@@ -153,6 +157,13 @@ class SiteConfig(ServiceConfig):
     def _one_site_map(self) -> SiteConfig:
         if self.floor_plan and self.reference_robot:
             raise ValueError("give floor_plan or reference_robot, not both")
+        for name, pin in self.pins.items():
+            residual = pin.transform()[1]
+            if not residual <= self.tolerance:  # inf and NaN too: squares that overflowed
+                raise ValueError(
+                    f"pins: {name}: its anchors fit no rigid transform within tolerance {self.tolerance:g} m "
+                    f"(residual {residual:.3g} m): a pair swapped or mistyped, or in other units?"
+                )
         return self
 
 

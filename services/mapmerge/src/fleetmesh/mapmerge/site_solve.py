@@ -147,7 +147,7 @@ def solve_anchors(pairs: Sequence[tuple[tuple[float, float], tuple[float, float]
     and the RMS residual in metres.
 
     Raises:
-        ValueError: fewer than two pairs, or the robot-frame points all coincide.
+        ValueError: fewer than two pairs, or the robot-frame (or the site) points all coincide.
     """
     if len(pairs) < 2:
         raise ValueError("anchor points: at least two pairs are needed")
@@ -159,10 +159,13 @@ def solve_anchors(pairs: Sequence[tuple[tuple[float, float], tuple[float, float]
     a, b = src - sc, dst - dc
     if float(np.abs(a).max()) < 1e-6:
         raise ValueError("anchor points: the robot-frame points must not all be the same")
-    h = a.T @ b
-    theta = math.atan2(h[0, 1] - h[1, 0], h[0, 0] + h[1, 1])
-    c, s = math.cos(theta), math.sin(theta)
-    rot = np.array([[c, -s], [s, c]])
-    t = dc - rot @ sc
-    residual = float(np.sqrt(np.mean(np.sum((src @ rot.T + t - dst) ** 2, axis=1))))
+    if float(np.abs(b).max()) < 1e-6:  # every rotation would fit as badly: none is to be guessed
+        raise ValueError("anchor points: the site points must not all be the same")
+    with np.errstate(over="ignore", invalid="ignore"):  # huge points: the residual says inf (or NaN)
+        h = a.T @ b
+        theta = math.atan2(h[0, 1] - h[1, 0], h[0, 0] + h[1, 1])
+        c, s = math.cos(theta), math.sin(theta)
+        rot = np.array([[c, -s], [s, c]])
+        t = dc - rot @ sc
+        residual = float(np.sqrt(np.mean(np.sum((src @ rot.T + t - dst) ** 2, axis=1))))
     return Transform2D(x=float(t[0]), y=float(t[1]), theta=theta), residual
