@@ -9,6 +9,7 @@ import math
 import re
 import socket
 import ssl
+import tracemalloc
 import urllib.error
 import urllib.request
 from datetime import UTC, datetime
@@ -70,6 +71,22 @@ def test_compose_places_a_map_far_from_the_site_origin_exactly(far: float) -> No
     assert site is not None and (site.width, site.height) == (20, 40)
     assert site.origin_x == pytest.approx(far - 1.0) and site.origin_y == pytest.approx(-far)
     assert (site.cells[:2] == 100).all() and (site.cells[2:] == 0).all()
+
+
+def test_compose_holds_one_maps_cells_at_a_time() -> None:
+    # every layer's cells were decoded before any was drawn: ten robots with maps at the schema's bound
+    # (100,000,000 cells each) took a gigabyte at once in the gateway serving the page (zlib may hold two
+    # copies of one while it inflates)
+    grid = room(200.0, 200.0, res=0.05)  # 4000 x 4000 cells, 16 MB decoded
+    size = grid.width * grid.height
+    tracemalloc.start()
+    try:
+        site = compose([(grid, Transform2D(x=10.0 * i)) for i in range(6)], max_cells=10_000)
+        _, peak = tracemalloc.get_traced_memory()
+    finally:
+        tracemalloc.stop()
+    assert site is not None and (site.cells == 100).any()
+    assert peak < 3 * size, f"{peak / 1e6:.0f} MB at the peak for maps of {size / 1e6:.0f} MB"
 
 
 def test_compose_keeps_walls_over_free_space_and_bounds_its_size() -> None:

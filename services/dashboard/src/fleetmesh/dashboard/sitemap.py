@@ -66,7 +66,8 @@ def compose(
     """The layers in one site grid at the finest layer resolution (coarser past ``max_cells``); None for none.
 
     A layer whose cells do not decode, whose cells are under :data:`MIN_RESOLUTION`, or that lies beyond
-    :data:`MAX_COORDINATE` of the site origin, is left out (``left_out(grid, why)`` is told): one bad map must not blank, stop or coarsen the others."""
+    :data:`MAX_COORDINATE` of the site origin, is left out (``left_out(grid, why)`` is told): one bad map must
+    not blank, stop or coarsen the others. One layer's cells are decoded at a time."""
     placed, corners = [], []
     for grid, t in layers:
         if grid.width == 0 or grid.height == 0:
@@ -82,18 +83,12 @@ def compose(
             if left_out is not None:
                 left_out(grid, why)
             continue
-        try:
-            cells = np.frombuffer(grid.cells(), np.int8).reshape(grid.height, grid.width)
-        except ValueError as exc:
-            if left_out is not None:
-                left_out(grid, str(exc))
-            continue
-        placed.append((cells, grid.resolution, x, y, th))
+        placed.append((grid, x, y, th))
         corners += at
     if not placed:
         return None
     xs, ys = [p[0] for p in corners], [p[1] for p in corners]
-    res = min(p[1] for p in placed)
+    res = min(p[0].resolution for p in placed)
     span_x, span_y = max(xs) - min(xs), max(ys) - min(ys)
     while math.ceil(span_x / res) * math.ceil(span_y / res) > max_cells:
         res *= 1.5
@@ -106,7 +101,16 @@ def compose(
         ((np.arange(width) + 0.5) * res).astype(np.float32),
         ((np.arange(height) + 0.5) * res).astype(np.float32),
     )
-    for cells, lres, x, y, th in placed:
+    drawn = 0
+    for grid, x, y, th in placed:
+        try:  # here, not above: every layer's cells at once could take gigabytes
+            cells = np.frombuffer(grid.cells(), np.int8).reshape(grid.height, grid.width)
+        except ValueError as exc:
+            if left_out is not None:
+                left_out(grid, str(exc))
+            continue
+        drawn += 1
+        lres = grid.resolution
         c, s = math.cos(th), math.sin(th)
         dx, dy = gx - np.float32(x - ox), gy - np.float32(y - oy)
         col = np.floor((c * dx + s * dy) / lres).astype(np.int64)
@@ -115,4 +119,5 @@ def compose(
         values = np.full(out.shape, -1, np.int16)
         values[inside] = cells[row[inside], col[inside]]
         np.maximum(out, values, out=out)
-    return SiteGrid(out.astype(np.int8), res, ox, oy)
+        del cells, values, col, row, inside, dx, dy
+    return SiteGrid(out.astype(np.int8), res, ox, oy) if drawn else None
