@@ -9,6 +9,7 @@ import math
 import re
 import socket
 import ssl
+import sys
 import tracemalloc
 import urllib.error
 import urllib.request
@@ -25,7 +26,7 @@ from hypothesis import strategies as st
 from fleetmesh.dashboard.access import BusAccess
 from fleetmesh.dashboard.server import Dashboard
 from fleetmesh.dashboard.sitemap import compose
-from fleetmesh.dashboard.view import FleetView
+from fleetmesh.dashboard.view import TRAIL_POINTS, FleetView
 from fleetmesh.gateway import keys
 from fleetmesh.gateway.config import ConfigError, load_config
 from fleetmesh.gateway.contracts.plugins import registry
@@ -135,6 +136,31 @@ def _state_json(template: RobotState, x: float, y: float, theta: float) -> bytes
     doc = template.model_dump(mode="json", exclude_none=True)
     doc["site_pose"].update(x=x, y=y, theta=theta)
     return json.dumps(doc).encode()
+
+
+def test_a_snapshot_costs_per_robot_not_per_trail_point() -> None:
+    # every poll (twice a second per open page, on the gateway's event loop) rounded every trail point again:
+    # 500 robots with full trails took 200 ms a poll, 300,000 calls of round()
+    view = FleetView("site")
+    robots = 20
+    for k in range(TRAIL_POINTS + 10):
+        for i in range(robots):
+            moved = state("f", f"r{i}", (k * 0.1, float(i), 0.0))
+            view.on_state(Message(keys.state("f", f"r{i}"), moved.model_dump_json().encode(), ""))
+    calls = 0
+
+    def count(frame: object, event: str, arg: object) -> None:
+        nonlocal calls
+        calls += event in ("call", "c_call")
+
+    sys.setprofile(count)
+    try:
+        placed, _ = view.robots(lambda f, r: True)
+    finally:
+        sys.setprofile(None)
+    assert len(placed) == robots and all(len(r["trail"]) == TRAIL_POINTS for r in placed)
+    assert placed[0]["trail"][-1] == [pytest.approx((TRAIL_POINTS + 9) * 0.1), 0.0]
+    assert calls < 60 * robots, f"{calls} calls for {robots} robots"
 
 
 def test_a_message_at_another_robots_key_is_refused() -> None:

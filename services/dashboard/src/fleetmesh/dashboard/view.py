@@ -74,7 +74,7 @@ class FleetView:
         self.registrations: dict[Robot, SiteRegistration] = {}
         self.robot_maps: dict[Robot, OccupancyGrid] = {}
         self.background: OccupancyGrid | None = None
-        self.trails: dict[Robot, deque[tuple[float, float]]] = {}
+        self.trails: dict[Robot, deque[list[float]]] = {}
         self.replies: deque[dict[str, Any]] = deque(maxlen=REPLIES)
         self.rejected: dict[str, int] = {}
         self.map_version = 0
@@ -123,7 +123,7 @@ class FleetView:
             return
         trail = self.trails.setdefault(robot, deque(maxlen=TRAIL_POINTS))
         if not trail or math.hypot(pose[0] - trail[-1][0], pose[1] - trail[-1][1]) >= TRAIL_STEP:
-            trail.append((pose[0], pose[1]))
+            trail.append([round(pose[0], 3), round(pose[1], 3)])  # as the page gets it: once, not every poll
 
     def on_presence(self, msg: Message) -> None:
         p: Presence | None = self._decode(msg, Presence, "presence")
@@ -285,7 +285,7 @@ class FleetView:
                 unplaced.append(entry)
                 continue
             entry["site_pose"] = {"x": pose[0], "y": pose[1], "theta": pose[2]}
-            entry["trail"] = [[round(x, 3), round(y, 3)] for x, y in self.trails.get(robot, ())]
+            entry["trail"] = list(self.trails.get(robot, ()))
             placed.append(entry)
         return placed, unplaced
 
