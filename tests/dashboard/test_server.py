@@ -252,6 +252,37 @@ async def test_a_republished_registration_or_map_does_not_recompose_the_site_map
             await dash.close()
 
 
+async def test_a_gateway_answering_bad_stats_does_not_break_the_page() -> None:
+    # one gateway (a buggy or hostile peer) whose stats had a list for its connectors, or texts for counts,
+    # made every /api/view a 500 (render_stats raised), so the page showed nothing while it answered
+    hostile: list[Any] = [
+        {"gateway": "evil", "connectors": []},
+        {"gateway": "evil", "connectors": {"c": {"rejected": {"x": "y"}, "commands": [1]}}},
+        {"gateway": "evil", "connectors": {"c": 5, "d": {"received": {"a": 1}, "last_error": 7}}},
+    ]
+    async with running_gateway(EMPTY_GATEWAY) as gw, consumer_bus(gw) as bus, consumer_bus(gw) as pub:
+        answer = [hostile[0]]
+
+        def stats(query: Any) -> None:
+            query.reply(keys.stats("evil"), json.dumps(answer[0]))
+
+        pub.queryable(keys.stats("evil"), stats)
+        dash = Dashboard(bus, BusAccess(bus, None, None), listen="127.0.0.1:0")
+        url = await dash.start()
+        try:
+            for doc in hostile:
+                answer[0] = doc
+                seen = dash.view.rejected.get("stats", 0)
+                await wait_until(lambda n=seen: dash.view.rejected.get("stats", 0) > n + 1, message="two polls")
+                r = await asyncio.to_thread(requests.get, url + "api/view", timeout=10)
+                assert r.status_code == 200, (doc, r.text)
+                counters = r.json()["counters"]
+                assert not any("evil" in line for line in counters), counters
+            assert dash.stats()["rejected_messages"]["stats"] >= len(hostile)
+        finally:
+            await dash.close()
+
+
 async def test_the_server_refuses_what_it_must() -> None:
     async with running_gateway(EMPTY_GATEWAY) as gw, consumer_bus(gw) as bus, consumer_bus(gw) as pub:
         dash = Dashboard(bus, BusAccess(bus, "ops", "t"), listen="127.0.0.1:0")

@@ -40,24 +40,35 @@ class RobotTable:
         if parsed:
             (self.alive.add if alive else self.alive.discard)((parsed.fleet, parsed.robot_id))
 
-    def on_stats(self, stats: dict[str, Any]) -> None:
-        self.stats[str(stats.get("gateway"))] = stats
+    def on_stats(self, stats: dict[str, Any]) -> bool:
+        """Keep one gateway's stats; False (not kept) when they do not render: a buggy or hostile peer's
+        document must not break the table of every other gateway."""
+        gw = str(stats.get("gateway"))
+        try:
+            self._stats_lines(gw, stats)
+        except (AttributeError, TypeError, ValueError, KeyError):
+            return False
+        self.stats[gw] = stats
+        return True
 
     def render_stats(self) -> list[str]:
         """One line per connector of every gateway seen: messages and commands."""
+        return [line for gw, stats in sorted(self.stats.items()) for line in self._stats_lines(gw, stats)]
+
+    @staticmethod
+    def _stats_lines(gw: str, stats: dict[str, Any]) -> list[str]:
         lines = []
-        for gw, stats in sorted(self.stats.items()):
-            for name, c in sorted(stats.get("connectors", {}).items()):
-                rejected = sum(c.get("rejected", {}).values())
-                failures = sum(c.get("failures", {}).values())
-                commands = ", ".join(f"{k} {v}" for k, v in sorted(c.get("commands", {}).items())) or "none"
-                err = f"; last error: {c['last_error'][:60]}" if c.get("last_error") else ""
-                unchanged = f" (+{c['unchanged']} unchanged)" if c.get("unchanged") else ""
-                lines.append(
-                    f"{gw}/{name}: received {c.get('received', 0)}, normalized {c.get('normalized', 0)}"
-                    f"{unchanged}, rejected {rejected}, failures {failures}, reconnects {c.get('reconnects', 0)}, restarts "
-                    f"{c.get('restarts', 0)}, commands: {commands}{err}"
-                )
+        for name, c in sorted(stats.get("connectors", {}).items()):
+            rejected = sum(c.get("rejected", {}).values())
+            failures = sum(c.get("failures", {}).values())
+            commands = ", ".join(f"{k} {v}" for k, v in sorted(c.get("commands", {}).items())) or "none"
+            err = f"; last error: {c['last_error'][:60]}" if c.get("last_error") else ""
+            unchanged = f" (+{c['unchanged']} unchanged)" if c.get("unchanged") else ""
+            lines.append(
+                f"{gw}/{name}: received {c.get('received', 0)}, normalized {c.get('normalized', 0)}"
+                f"{unchanged}, rejected {rejected}, failures {failures}, reconnects {c.get('reconnects', 0)}, restarts "
+                f"{c.get('restarts', 0)}, commands: {commands}{err}"
+            )
         return lines
 
     HEADER = (
@@ -154,7 +165,9 @@ async def watch(
         async def poll_stats() -> None:
             try:
                 for msg in await bus.get(keys.ALL_STATS, timeout=1.0):
-                    table.on_stats(msg.json())
+                    doc = msg.json()
+                    if not isinstance(doc, dict) or not table.on_stats(doc):
+                        bad.warning("stats", "ignoring stats at %.200s that do not render", msg.key)
             except Exception as exc:  # a gateway that answers badly must not stop the view
                 bad.warning("stats", "stats query failed: %s", exc)
 

@@ -174,8 +174,11 @@ class FleetView:
             self.map_version += 1
 
     def on_stats(self, stats: Any) -> None:
-        if isinstance(stats, dict):
-            self.table.on_stats(stats)
+        if not isinstance(stats, dict) or not self.table.on_stats(stats):
+            self.rejected["stats"] = self.rejected.get("stats", 0) + 1
+            self._ratelog.warning(
+                "bad stats", "ignoring a gateway's stats that do not render (%d so far)", self.rejected["stats"]
+            )
 
     def on_reply(self, record: dict[str, Any], reply: CommandReply | None) -> None:
         """Record a command sent (``reply`` None) or its reply."""
