@@ -3,8 +3,10 @@ the pixel its site pose gives, coloured by state, heading shown; unregistered ro
 
 from __future__ import annotations
 
+import json
 import math
 from pathlib import Path
+from typing import Any
 
 from playwright.async_api import Browser
 
@@ -12,18 +14,20 @@ from fleetmesh.dashboard.access import BusAccess
 from fleetmesh.dashboard.server import Dashboard
 from fleetmesh.gateway import keys
 from fleetmesh.gateway.testing import consumer_bus, running_gateway
-from fleetmesh.schemas import Presence, PresenceStatus, Transform2D
+from fleetmesh.schemas import Presence, PresenceStatus, Reading, Telemetry, Transform2D
 
 from .conftest import (
     COLORS,
     close_to,
     drawn,
     expected_px,
+    online,
     open_page,
     pixel,
     publish_site,
     room,
     screenshot,
+    state,
 )
 
 EMPTY_GATEWAY = """
@@ -107,6 +111,50 @@ async def test_robots_appear_at_their_site_poses(browser: Browser, tmp_path: Pat
             assert await pixel(page, robots["b/b1"]["x"], robots["b/b1"]["y"]) == COLORS["offline"]
             assert await page.inner_text('tr[data-key="b/b1"] td.offline') == "offline"
             await screenshot(page, tmp_path, "site-map-moved")
+            assert page.errors == []  # type: ignore[attr-defined]
+        finally:
+            await dash.close()
+
+
+XSS = '<img src=x onerror="window.pwned=1"><script>window.pwned=2</script>'
+
+
+async def test_text_from_the_bus_is_shown_as_text_and_never_runs(browser: Browser) -> None:
+    # what robots, connectors and gateways put on the bus reaches the page in the robot table (task, protocol),
+    # telemetry (reading names, values, units), the counters (a connector's last error) and the unplaced list
+    async with running_gateway(EMPTY_GATEWAY) as gw, consumer_bus(gw) as pub, consumer_bus(gw) as bus:
+
+        def stats(query: Any) -> None:
+            doc = {"gateway": "gw-x", "connectors": {"c": {"received": 1, "last_error": XSS}}}
+            query.reply(keys.stats("gw-x"), json.dumps(doc))
+
+        pub.queryable(keys.stats("gw-x"), stats)
+        dash = Dashboard(bus, BusAccess(bus), listen="127.0.0.1:0")
+        url = await dash.start()
+        try:
+            publish_site(pub, "a", "a1", room(5, 4), Transform2D(), (2.0, 1.0, 0.0), reason=XSS)
+            placed = state("a", "a1", (2.0, 1.0, 0.0)).model_copy(update={"task_id": XSS})
+            pub.publish(keys.state("a", "a1"), placed)
+            pub.publish(keys.presence("a", "a1"), online("a", "a1").model_copy(update={"protocol": XSS}))
+            publish_site(pub, "c", "c1", None, None, None, reason=XSS)
+            readings = [Reading(name=XSS, value=XSS, unit=XSS), Reading(name="t", value=1.5, unit=XSS)]
+            pub.publish(
+                keys.telemetry("a", "a1", "env"), Telemetry(fleet="a", robot_id="a1", name="env", readings=readings)
+            )
+            page = await open_page(browser, url)
+            await page.wait_for_function(
+                "document.querySelector('#telemetry').textContent.includes('onerror')"
+                " && document.querySelector('#counters').textContent.includes('onerror')"
+                " && document.querySelector('#robots').textContent.includes('<script>')",
+                timeout=15_000,
+            )
+            assert XSS in await page.inner_text("#unregistered")
+            assert XSS[:60] in await page.inner_text("#counters")  # the last error, cut at 60
+            assert XSS in await page.inner_text("#robots")
+            assert await page.evaluate(
+                "window.pwned === undefined && document.querySelectorAll('img').length === 0"
+                " && document.querySelectorAll('script').length === 1"
+            )
             assert page.errors == []  # type: ignore[attr-defined]
         finally:
             await dash.close()
