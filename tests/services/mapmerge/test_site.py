@@ -336,12 +336,15 @@ def test_a_bad_state_file_is_refused_whole_in_one_line():
 
 
 @pytest.mark.timeout(60)
-@pytest.mark.parametrize("bad_state", [*BAD_STATES, "fifo"])
+@pytest.mark.parametrize("bad_state", [*BAD_STATES, "fifo", "huge"])
 async def test_the_service_answers_gets_publishes_pins_and_survives_a_bad_state_file(tmp_path, bad_state, caplog):
     # a FIFO as the state file used to block the event loop at the service's start (reading it)
     state = tmp_path / "state.json"
     if bad_state in BAD_STATES:
         state.write_text(BAD_STATES[bad_state])
+    elif bad_state == "huge":  # a state_file naming some big file: it was read whole (4 GB here) and parsed
+        with state.open("wb") as f:
+            f.truncate(4 << 30)
     else:
         os.mkfifo(state)
     yaml_text = f"""
@@ -375,6 +378,7 @@ async def test_the_service_answers_gets_publishes_pins_and_survives_a_bad_state_
     assert not [r for r in caplog.records if "crashed" in r.getMessage()]
     [ignored] = [r.getMessage() for r in caplog.records if "ignoring the state file" in r.getMessage()]
     assert "\n" not in ignored
+    assert bad_state != "huge" or "over the 33554432-byte limit" in ignored
 
 
 @pytest.mark.timeout(60)

@@ -54,6 +54,8 @@ from fleetmesh.schemas import OccupancyGrid, Presence, SiteRegistration, Transfo
 
 __all__ = ["AnchorPair", "PinConfig", "SiteConfig", "SiteService"]
 
+MAX_STATE_BYTES = 32 * 1024 * 1024
+"""A state file larger than this is not read (10,000 robots take about 3 MB)."""
 MAX_ANCHORS = 1000
 """Anchor pairs one pin may have (an operator measures a handful)."""
 _ROBOT_RE = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.\-]*/[A-Za-z0-9_][A-Za-z0-9_.\-]*$")
@@ -221,6 +223,15 @@ class SiteService(Service[SiteConfig]):
             return
         if not path.is_file():  # a FIFO would block the event loop here, a device feed it forever
             self._log.error("site %s: ignoring the state file %s: not a regular file", self.config.site, path)
+            return
+        if (size := path.stat().st_size) > MAX_STATE_BYTES:  # read whole on the event loop, parsed in memory
+            self._log.error(
+                "site %s: ignoring the state file %s: %d bytes, over the %d-byte limit of a state file",
+                self.config.site,
+                path,
+                size,
+                MAX_STATE_BYTES,
+            )
             return
         try:
             n = self.registry.load(json.loads(path.read_text(encoding="utf-8")))
