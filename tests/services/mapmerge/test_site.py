@@ -21,7 +21,7 @@ from fleetmesh.gateway.infra.site import apply, compose, invert
 from fleetmesh.gateway.testing import consumer_bus, running_gateway, wait_until
 from fleetmesh.mapmerge.generate import explore, warehouse
 from fleetmesh.mapmerge.grid import to_occupancy_grid
-from fleetmesh.mapmerge.site import PinConfig, SiteConfig
+from fleetmesh.mapmerge.site import PinConfig, SiteConfig, SiteService
 from fleetmesh.mapmerge.site_registry import SITE_MAP, Pin, SiteRegistry, disagreement
 from fleetmesh.mapmerge.site_scenario import site_with_robots
 from fleetmesh.mapmerge.site_solve import Group, GroupsResult, Link, merge_groups, solve_anchors
@@ -333,6 +333,27 @@ def test_a_bad_state_file_is_refused_whole_in_one_line():
             reg.load(json.loads(text)) if name != "corrupt" else json.loads(text)
         assert "\n" not in str(err.value), (name, str(err.value))
         assert reg.entries == {} and reg.anchor is None, name
+
+
+def test_a_full_disk_keeps_the_last_good_state_and_leaves_no_partial_file(tmp_path, caplog):
+    # the temporary file of a save that failed half-written stayed, holding the full disk's last bytes
+    state = tmp_path / "state.json"
+    svc = SiteService(SiteConfig.model_validate({"type": "site", "site": "plant", "state_file": str(state)}))
+    svc._log = logging.getLogger("fleetmesh.service.site")
+    kept = {"version": 1, "site": "plant", "anchor": None, "robots": {"a/r1": _KEPT}}
+    svc.registry.load(kept)
+    svc._save_state()
+    good = state.read_text()
+    tmp = tmp_path / "state.json.tmp"
+    tmp.symlink_to("/dev/full")  # every write there fails: no space left on device
+    svc.registry.load({**kept, "robots": {f"a/r{i}": _KEPT for i in range(100)}})
+    svc._save_state()
+    assert state.read_text() == good
+    assert not tmp.exists() and not tmp.is_symlink()
+    [error] = [r.getMessage() for r in caplog.records if "cannot write the state file" in r.getMessage()]
+    assert "No space left on device" in error and "\n" not in error
+    svc._save_state()  # and the next save, with room again, writes it
+    assert len(json.loads(state.read_text())["robots"]) == 100
 
 
 @pytest.mark.timeout(60)

@@ -249,7 +249,9 @@ class SiteService(Service[SiteConfig]):
             path.parent.mkdir(parents=True, exist_ok=True)
             tmp.write_text(json.dumps(self.registry.dump(), indent=1), encoding="utf-8")
             os.replace(tmp, path)
-        except OSError as exc:
+        except OSError as exc:  # the last good state stays; a half-written copy must not hold the disk
+            with contextlib.suppress(OSError):
+                tmp.unlink()
             self._log.error("site %s: cannot write the state file %s: %s", self.config.site, path, exc)
 
     # ------------------------------------------------------------------ inputs
