@@ -11,6 +11,7 @@ import os
 import zlib
 from datetime import UTC, datetime, timedelta
 
+import numpy as np
 import pytest
 from hypothesis import given
 from hypothesis import strategies as st
@@ -20,7 +21,7 @@ from fleetmesh.gateway import keys
 from fleetmesh.gateway.infra.site import apply, compose, invert
 from fleetmesh.gateway.testing import consumer_bus, running_gateway, wait_until
 from fleetmesh.mapmerge.generate import explore, warehouse
-from fleetmesh.mapmerge.grid import to_occupancy_grid
+from fleetmesh.mapmerge.grid import GridMap, to_occupancy_grid
 from fleetmesh.mapmerge.site import PinConfig, SiteConfig, SiteService
 from fleetmesh.mapmerge.site_registry import SITE_MAP, Pin, SiteRegistry, disagreement
 from fleetmesh.mapmerge.site_scenario import site_with_robots
@@ -84,6 +85,21 @@ def test_a_lone_map_waits_for_another_and_is_not_placed(explored):
     assert reg.entries["a/r1"].transform is None and reg.anchor is None
     assert reg.entries["a/r1"].reason == "not linked: no other map to match yet"
     assert reg.registration("z/no-map").reason == "no map yet"
+
+
+@pytest.mark.parametrize("fill", [-1, 0])
+def test_a_floor_plan_with_nothing_to_align_on_leaves_every_map_a_reason(fill):
+    # a floor plan all unknown (or all free) and two maps that do not link: the merge's reference map was in
+    # no group and had no problem, so its robot said "waiting for a merge" for ever
+    site = site_with_robots(["a/r1", "b/r2"], seed=7)
+    for robot in site.robots:
+        robot.advance(10**6)
+    b = site.building
+    plan = GridMap(cells=np.full(b.cells.shape, fill, np.int8), resolution=b.resolution, origin=b.origin)
+    result = merge_groups({**{r.name: r.grid() for r in site.robots}, SITE_MAP: plan})
+    assert result.groups == []
+    assert sorted(result.problems) == [SITE_MAP, "a/r1", "b/r2"], result.problems
+    assert all(why.startswith(("not linked", "ambiguous")) for why in result.problems.values())
 
 
 def test_a_floor_plan_is_the_site_frame(explored):

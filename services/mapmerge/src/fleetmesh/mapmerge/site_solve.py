@@ -116,7 +116,10 @@ def merge_groups(maps: Mapping[str, GridMap], *, detector: str = DEFAULT_DETECTO
         left = [remaining[lo.index] for lo in report.left_out]
         for lo in report.left_out:
             out.problems[remaining[lo.index]] = _problem(report, remaining, lo.index, lo.reason)
-        if group is None:
+        if group is None:  # the maps the merge did not leave out (its reference) linked to none either
+            for k, name in enumerate(remaining):
+                if name not in left and name not in out.problems:
+                    out.problems[name] = _problem(report, remaining, k, "no other map matched it")
             break
         out.groups.append(group)
         left_idx = {lo.index for lo in report.left_out}
