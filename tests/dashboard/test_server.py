@@ -273,7 +273,11 @@ async def test_a_gateway_answering_bad_stats_does_not_break_the_page() -> None:
             for doc in hostile:
                 answer[0] = doc
                 seen = dash.view.rejected.get("stats", 0)
-                await wait_until(lambda n=seen: dash.view.rejected.get("stats", 0) > n + 1, message="two polls")
+
+                def polled_twice(n: int = seen) -> bool:
+                    return dash.view.rejected.get("stats", 0) > n + 1
+
+                await wait_until(polled_twice, message="two polls")
                 r = await asyncio.to_thread(requests.get, url + "api/view", timeout=10)
                 assert r.status_code == 200, (doc, r.text)
                 counters = r.json()["counters"]

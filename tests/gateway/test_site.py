@@ -373,7 +373,7 @@ async def test_site_routes_and_overflowing_site_poses_on_the_bus():
 
 
 @pytest.mark.timeout(60)
-async def test_a_site_command_to_a_robot_on_another_map_than_the_registered_one_is_refused():
+async def test_a_site_command_to_a_robot_on_another_map_than_the_registered_one_is_refused() -> None:
     # the robot moved on to map m2 (its state says so; it gets no site pose) while the registration still
     # holds for m1: a site move_to was turned through m1's transform and sent, a target in the wrong map
     plugins = registry_with(RecordingConnector, name="site-recording-maps")
