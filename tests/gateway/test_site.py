@@ -406,3 +406,23 @@ async def test_a_site_command_to_a_robot_on_another_map_than_the_registered_one_
         # a robot-frame command still passes: it names the robot's own map
         own = await client.send("f", "r1", MoveTo(pose=Pose(x=1.0, y=0.0, frame_id="m2")))
         assert own.status == CommandStatus.SUCCEEDED and len(connector.commands) == 2
+
+
+@pytest.mark.timeout(60)
+async def test_a_huge_registration_reason_is_not_carried_into_replies() -> None:
+    # a registration's reason had no bound: one of a megabyte came back in every refused site command's reply
+    # (and in every poll of a dashboard listing the robot), as a presence's reason never does (500 characters)
+    plugins = registry_with(RecordingConnector, name="site-recording-reason")
+    yaml_text = """
+    gateway: {id: gw-site-reason, command_timeout: 5, sites: [plant]}
+    connectors:
+      - {type: recording, fleet: f}
+    """
+    async with running_gateway(yaml_text, plugins=plugins) as gw, consumer_bus(gw) as bus:
+        client = FleetClient(bus)
+        await wait_until(lambda: gw.contexts["recording"].robots.get(("f", "r1")), message="r1")
+        bus.publish(keys.registration("plant", "f", "r1"), unregistered(reason="not linked: " + "x" * 1_000_000))
+        await wait_until(lambda: gw.sites.registration("plant", "f", "r1") is not None, message="the registration")
+        refused = await client.send("f", "r1", MoveTo(pose=Pose(x=1.0, y=1.0, frame_id="plant")))
+        assert refused.status == CommandStatus.REJECTED and "(not linked: xxx" in refused.message
+        assert len(refused.message) < 1000, len(refused.message)

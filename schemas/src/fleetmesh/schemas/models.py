@@ -26,7 +26,6 @@ from pydantic import (
     BaseModel,
     ConfigDict,
     Field,
-    field_validator,
     model_validator,
 )
 
@@ -60,6 +59,8 @@ def _double_sized(value: int) -> int:
 
 DoubleInt = Annotated[int, AfterValidator(_double_sized)]
 """An integer within the range of a double (about ±1.8e308)."""
+Reason = Annotated[str, AfterValidator(lambda value: value[:500])]
+"""A reason in words, cut at 500 characters: it is carried on into replies, logs and pages."""
 
 
 _NON_FINITE_WORDS = frozenset({"nan", "inf", "infinity"})
@@ -456,15 +457,10 @@ class Presence(_Model):
     robot_id: str = Field(..., description="Device identifier.")
     fleet: str = Field(..., description="Device's fleet.")
     status: PresenceStatus = Field(..., description="online or offline.")
-    reason: str = Field("", description="Why, e.g. 'connected', '3 polls failed: timeout'.")
+    reason: Reason = Field("", description="Why, e.g. 'connected', '3 polls failed: timeout'.")
     connector: str | None = Field(None, description="Name of the connector that serves the device.")
     protocol: str | None = Field(None, description="Protocol the device speaks (rest, mqtt, tcp, modbus...).")
     timestamp: AwareDatetime = Field(default_factory=utcnow, description="When the change was noticed, UTC.")
-
-    @field_validator("reason")
-    @classmethod
-    def _short(cls, value: str) -> str:
-        return value[:500]
 
 
 class Transform2D(_Model):
@@ -510,7 +506,7 @@ class SiteRegistration(_Model):
     score: float | None = Field(None, ge=0, le=1, description="Verification score of the transform, 0-1.")
     source: RegistrationSource | None = Field(None, description="reference, merged, pinned or persisted.")
     since: AwareDatetime | None = Field(None, description="Since when this transform holds, UTC.")
-    reason: str = Field(
+    reason: Reason = Field(
         "",
         description="Why unregistered, or a warning on a registered one (e.g. a pinned "
         "transform the maps disagree with).",
