@@ -4,8 +4,10 @@ and hostile registrations on a real bus."""
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import logging
 import math
+from collections.abc import AsyncIterator
 from datetime import UTC, datetime, timedelta
 from typing import Any
 
@@ -17,7 +19,7 @@ from fleetmesh.gateway import keys
 from fleetmesh.gateway.client import FleetClient
 from fleetmesh.gateway.configmodels import ConnectorConfig
 from fleetmesh.gateway.contracts.connector import Connector, ConnectorContext, RobotHandle, reply
-from fleetmesh.gateway.infra.bus import Message
+from fleetmesh.gateway.infra.bus import Bus, Message
 from fleetmesh.gateway.infra.site import SiteFrames, apply, compose, invert, wrap
 from fleetmesh.gateway.testing import consumer_bus, registry_with, running_gateway, wait_until
 from fleetmesh.schemas import (
@@ -372,17 +374,24 @@ async def test_site_routes_and_overflowing_site_poses_on_the_bus():
         assert stats == {"rejected": 2, "succeeded": 1}
 
 
+@contextlib.asynccontextmanager
+async def recording_gateway(name: str) -> AsyncIterator[tuple[Any, Bus]]:
+    """A gateway (site plant) serving one recording robot f/r1, and a bus connected to it."""
+    plugins = registry_with(RecordingConnector, name=f"site-recording-{name}")
+    yaml_text = f"""
+    gateway: {{id: gw-site-{name}, command_timeout: 5, sites: [plant]}}
+    connectors:
+      - {{type: recording, fleet: f}}
+    """
+    async with running_gateway(yaml_text, plugins=plugins) as gw, consumer_bus(gw) as bus:
+        yield gw, bus
+
+
 @pytest.mark.timeout(60)
 async def test_a_site_command_to_a_robot_on_another_map_than_the_registered_one_is_refused() -> None:
     # the robot moved on to map m2 (its state says so; it gets no site pose) while the registration still
     # holds for m1: a site move_to was turned through m1's transform and sent, a target in the wrong map
-    plugins = registry_with(RecordingConnector, name="site-recording-maps")
-    yaml_text = """
-    gateway: {id: gw-site-maps, command_timeout: 5, sites: [plant]}
-    connectors:
-      - {type: recording, fleet: f}
-    """
-    async with running_gateway(yaml_text, plugins=plugins) as gw, consumer_bus(gw) as bus:
+    async with recording_gateway("maps") as (gw, bus):
         connector: Any = gw.connectors[0]
         client = FleetClient(bus)
         states: dict[str, RobotState] = {}
@@ -412,13 +421,7 @@ async def test_a_site_command_to_a_robot_on_another_map_than_the_registered_one_
 async def test_a_huge_registration_reason_is_not_carried_into_replies() -> None:
     # a registration's reason had no bound: one of a megabyte came back in every refused site command's reply
     # (and in every poll of a dashboard listing the robot), as a presence's reason never does (500 characters)
-    plugins = registry_with(RecordingConnector, name="site-recording-reason")
-    yaml_text = """
-    gateway: {id: gw-site-reason, command_timeout: 5, sites: [plant]}
-    connectors:
-      - {type: recording, fleet: f}
-    """
-    async with running_gateway(yaml_text, plugins=plugins) as gw, consumer_bus(gw) as bus:
+    async with recording_gateway("reason") as (gw, bus):
         client = FleetClient(bus)
         await wait_until(lambda: gw.contexts["recording"].robots.get(("f", "r1")), message="r1")
         bus.publish(keys.registration("plant", "f", "r1"), unregistered(reason="not linked: " + "x" * 1_000_000))
