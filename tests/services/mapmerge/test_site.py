@@ -441,3 +441,16 @@ async def test_the_service_ignores_bad_maps_counts_them_and_logs_once(explored, 
         assert rejected["bad_map"] >= 1 and rejected["bad_map"] + rejected["map_superseded"] == 20
         ignored = [r for r in caplog.records if "ignoring the map at fleetmesh/robot/a/bad/map" in r.getMessage()]
         assert len(ignored) == 1 and "more than 100 cells" in ignored[0].getMessage()
+        # the same under 30 robot ids a sender makes up: it was a log line per id (the log was keyed by it)
+        before = rejected["bad_map"]
+        for k in range(30):
+            bus.put(keys.map_("x", f"fake{k}"), b"\xff not a map")
+        await wait_until(lambda: rejected["bad_map"] == before + 30, message="the made-up robots' maps")
+        lines = [r for r in caplog.records if "ignoring the map at" in r.getMessage()]
+        assert len(lines) == 1, [r.getMessage()[:80] for r in lines[:3]]
+        site._ratelog.interval = 0.0  # and once the interval has passed, a line each time, as one line
+        for k in range(3):
+            bus.put(keys.map_("x", f"late{k}"), b"\xff not a map")
+        await wait_until(lambda: rejected["bad_map"] == before + 33, message="more made-up maps")
+        late = [r.getMessage() for r in caplog.records if "ignoring the map at" in r.getMessage()][1:]
+        assert late and all("\n" not in line for line in late), late

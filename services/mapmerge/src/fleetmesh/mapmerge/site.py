@@ -274,7 +274,9 @@ class SiteService(Service[SiteConfig]):
 
     def _refuse(self, key: str, exc: Exception) -> None:
         self._counters.reject("bad_map")
-        self._ratelog.warning(f"map:{key}", "site %s: ignoring the map at %.200s: %.300s", self.config.site, key, exc)
+        self._ratelog.warning(  # keyed by kind, never by the sender's key: made-up robot ids cost no lines
+            "bad map", "site %s: ignoring the map at %.200s: %.300s", self.config.site, key, " ".join(str(exc).split())
+        )
 
     def _on_presence(self, msg: Message) -> None:
         try:
