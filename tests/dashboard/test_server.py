@@ -163,6 +163,15 @@ def test_a_snapshot_costs_per_robot_not_per_trail_point() -> None:
     assert calls < 60 * robots, f"{calls} calls for {robots} robots"
 
 
+def test_an_undecodable_bus_message_is_logged_on_one_line(caplog: pytest.LogCaptureFixture) -> None:
+    view = FleetView("site", log_interval=0.0)
+    for handler, key in ((view.on_state, keys.state("f", "r")), (view.on_robot_map, keys.map_("f", "r"))):
+        handler(Message(key, b'{"fleet": 5, "robot_id": []}', "application/json"))
+    lines = [r.getMessage() for r in caplog.records if "ignoring an undecodable" in r.getMessage()]
+    assert len(lines) == 2 and all("\n" not in line for line in lines), lines
+    assert view.rejected == {"state": 1, "map": 1}
+
+
 def test_a_message_at_another_robots_key_is_refused() -> None:
     view = FleetView("site")
     view.on_state(Message(keys.state("f", "other"), state("f", "r", (1.0, 1.0, 0.0)).model_dump_json().encode(), ""))

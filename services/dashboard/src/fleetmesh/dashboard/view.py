@@ -95,7 +95,7 @@ class FleetView:
                 "ignoring an undecodable %s at %.200s: %s (%d so far)",
                 kind,
                 msg.key,
-                str(exc)[:200],
+                " ".join(str(exc).split())[:200],  # one line, as pydantic's errors are not
                 self.rejected[kind],
             )
             return None
