@@ -17,7 +17,7 @@ import numpy as np
 
 from fleetmesh.schemas import OccupancyGrid, Transform2D
 
-__all__ = ["MAX_CELLS", "MAX_COORDINATE", "SiteGrid", "compose"]
+__all__ = ["MAX_CELLS", "MAX_COORDINATE", "MIN_RESOLUTION", "SiteGrid", "compose"]
 
 MAX_CELLS = 1_000_000
 """The composed grid is coarsened until it has at most this many cells (the browser draws it whole)."""
