@@ -9,11 +9,14 @@ import math
 import re
 import socket
 import ssl
+import sys
+import tracemalloc
 import urllib.error
 import urllib.request
 from datetime import UTC, datetime
 from importlib.resources import files
 from pathlib import Path
+from typing import Any
 
 import pytest
 import requests
@@ -23,7 +26,7 @@ from hypothesis import strategies as st
 from fleetmesh.dashboard.access import BusAccess
 from fleetmesh.dashboard.server import Dashboard
 from fleetmesh.dashboard.sitemap import compose
-from fleetmesh.dashboard.view import FleetView
+from fleetmesh.dashboard.view import TRAIL_POINTS, FleetView
 from fleetmesh.gateway import keys
 from fleetmesh.gateway.config import ConfigError, load_config
 from fleetmesh.gateway.contracts.plugins import registry
@@ -59,6 +62,32 @@ def test_compose_places_a_rotated_map_exactly() -> None:
     assert site.origin_x == pytest.approx(1.5) and site.origin_y == pytest.approx(0.0)
     assert (site.cells[:2] == 100).all() and (site.cells[2:] == 0).all()
     assert compose([]) is None
+
+
+@pytest.mark.parametrize("far", [1e5, 1e6, 5e6])
+def test_compose_places_a_map_far_from_the_site_origin_exactly(far: float) -> None:
+    # the cell centres were float32 site coordinates: at 1e6 m (0.06 m steps) a 0.05 m map's wall moved
+    # one cell on every twentieth row, at 5e6 m (0.5 m steps) a quarter of it was gone
+    site = compose([(room(2.0, 1.0, res=0.05), Transform2D(x=far, y=-far, theta=math.pi / 2))])
+    assert site is not None and (site.width, site.height) == (20, 40)
+    assert site.origin_x == pytest.approx(far - 1.0) and site.origin_y == pytest.approx(-far)
+    assert (site.cells[:2] == 100).all() and (site.cells[2:] == 0).all()
+
+
+def test_compose_holds_one_maps_cells_at_a_time() -> None:
+    # every layer's cells were decoded before any was drawn: ten robots with maps at the schema's bound
+    # (100,000,000 cells each) took a gigabyte at once in the gateway serving the page (zlib may hold two
+    # copies of one while it inflates)
+    grid = room(200.0, 200.0, res=0.05)  # 4000 x 4000 cells, 16 MB decoded
+    size = grid.width * grid.height
+    tracemalloc.start()
+    try:
+        site = compose([(grid, Transform2D(x=10.0 * i)) for i in range(6)], max_cells=10_000)
+        _, peak = tracemalloc.get_traced_memory()
+    finally:
+        tracemalloc.stop()
+    assert site is not None and (site.cells == 100).any()
+    assert peak < 3 * size, f"{peak / 1e6:.0f} MB at the peak for maps of {size / 1e6:.0f} MB"
 
 
 def test_compose_keeps_walls_over_free_space_and_bounds_its_size() -> None:
@@ -109,6 +138,40 @@ def _state_json(template: RobotState, x: float, y: float, theta: float) -> bytes
     return json.dumps(doc).encode()
 
 
+def test_a_snapshot_costs_per_robot_not_per_trail_point() -> None:
+    # every poll (twice a second per open page, on the gateway's event loop) rounded every trail point again:
+    # 500 robots with full trails took 200 ms a poll, 300,000 calls of round()
+    view = FleetView("site")
+    robots = 20
+    for k in range(TRAIL_POINTS + 10):
+        for i in range(robots):
+            moved = state("f", f"r{i}", (k * 0.1, float(i), 0.0))
+            view.on_state(Message(keys.state("f", f"r{i}"), moved.model_dump_json().encode(), ""))
+    calls = 0
+
+    def count(frame: object, event: str, arg: object) -> None:
+        nonlocal calls
+        calls += event in ("call", "c_call")
+
+    sys.setprofile(count)
+    try:
+        placed, _ = view.robots(lambda f, r: True)
+    finally:
+        sys.setprofile(None)
+    assert len(placed) == robots and all(len(r["trail"]) == TRAIL_POINTS for r in placed)
+    assert placed[0]["trail"][-1] == [pytest.approx((TRAIL_POINTS + 9) * 0.1), 0.0]
+    assert calls < 60 * robots, f"{calls} calls for {robots} robots"
+
+
+def test_an_undecodable_bus_message_is_logged_on_one_line(caplog: pytest.LogCaptureFixture) -> None:
+    view = FleetView("site", log_interval=0.0)
+    for handler, key in ((view.on_state, keys.state("f", "r")), (view.on_robot_map, keys.map_("f", "r"))):
+        handler(Message(key, b'{"fleet": 5, "robot_id": []}', "application/json"))
+    lines = [r.getMessage() for r in caplog.records if "ignoring an undecodable" in r.getMessage()]
+    assert len(lines) == 2 and all("\n" not in line for line in lines), lines
+    assert view.rejected == {"state": 1, "map": 1}
+
+
 def test_a_message_at_another_robots_key_is_refused() -> None:
     view = FleetView("site")
     view.on_state(Message(keys.state("f", "other"), state("f", "r", (1.0, 1.0, 0.0)).model_dump_json().encode(), ""))
@@ -136,6 +199,101 @@ def test_a_registration_from_the_future_cannot_pin_the_dashboards_transform() ->
     view.on_registration(Message(key, real.model_dump_json().encode(), ""))
     held = view.registrations[("f", "r")].transform
     assert held is not None and held.x == 1.0
+
+
+async def test_one_bad_robot_map_or_registration_leaves_the_others_site_map_whole() -> None:
+    # one registered map whose cells did not decode blanked the site map of every robot; one placed near the
+    # largest double (or with a resolution near the smallest) stopped composing for good, an OverflowError
+    # every 0.25 s; one placed 1e300 m away coarsened every other map into a handful of cells
+    good = room(2.0, 1.0)
+    bad = {
+        "cells": (room(1.0, 1.0).model_copy(update={"width": 10, "height": 10}), Transform2D()),
+        "overflow": (good, Transform2D(x=1.7e308)),
+        "far": (good, Transform2D(x=1e300)),
+        "tiny": (room(1.0, 1.0).model_copy(update={"resolution": 1e-308}), Transform2D()),
+    }
+    async with running_gateway(EMPTY_GATEWAY) as gw, consumer_bus(gw) as bus, consumer_bus(gw) as pub:
+        dash = Dashboard(bus, BusAccess(bus, None, None), listen="127.0.0.1:0")
+        url = await dash.start()
+        try:
+            for robot_id, (grid, t) in {"good": (good, Transform2D()), **bad}.items():
+                pub.publish(keys.map_("f", robot_id), grid)
+                pub.publish(keys.registration("site", "f", robot_id), registration("f", robot_id, t))
+            await wait_until(lambda: len(dash.view.layers()) == 5, message="every layer")
+
+            async def site_map() -> dict[str, Any] | None:
+                m = (await asyncio.to_thread(requests.get, url + "api/map", timeout=10)).json()
+                return m if m["cells"] is not None and m["version"] == dash.view.map_version else None
+
+            m = await wait_until(site_map, message="the site map")
+            assert (m["width"], m["height"], m["resolution"]) == (40, 20, 0.05)
+            assert dash.stats()["rejected_messages"]["map_layer"] >= len(bad)
+        finally:
+            await dash.close()
+
+
+async def test_a_republished_registration_or_map_does_not_recompose_the_site_map() -> None:
+    # the site service republishes every registration (every 10 s by default) with a new timestamp, a connector
+    # its map: each sample made a new map version, so the dashboard composed the site map again and every
+    # open page fetched all of it again (a megabyte of cells), however little changed
+    yaml_text = """
+    gateway: {id: gw-dash-republish}
+    bus: {mode: peer, listen: ["tcp/127.0.0.1:0"]}
+    services:
+      - {type: site, site: site, republish: 0.1, pins: {f/r1: {x: 1.0, y: 2.0}}}
+    """
+    async with running_gateway(yaml_text) as gw, consumer_bus(gw) as bus, consumer_bus(gw) as pub:
+        dash = Dashboard(bus, BusAccess(bus, None, None), listen="127.0.0.1:0")
+        await dash.start()
+        try:
+            grid = room(2.0, 1.0)
+            pub.publish(keys.map_("f", "r1"), grid)
+            await wait_until(lambda: len(dash.view.layers()) == 1 and not dash.view.stale(), message="composed")
+            version, seen = dash.view.map_version, dash.view.registrations[("f", "r1")].timestamp
+            pub.publish(keys.map_("f", "r1"), grid.model_copy(update={"timestamp": datetime.now(UTC)}))
+            await wait_until(lambda: dash.view.registrations[("f", "r1")].timestamp > seen, message="a republish")
+            await wait_until(lambda: dash.view.robot_maps[("f", "r1")].timestamp > grid.timestamp, message="the map")
+            assert dash.view.map_version == version
+            moved = registration("f", "r1", Transform2D(x=3.0))
+            pub.publish(keys.registration("site", "f", "r1"), moved)  # a real change still counts
+            await wait_until(lambda: dash.view.map_version > version, message="a new version")
+        finally:
+            await dash.close()
+
+
+async def test_a_gateway_answering_bad_stats_does_not_break_the_page() -> None:
+    # one gateway (a buggy or hostile peer) whose stats had a list for its connectors, or texts for counts,
+    # made every /api/view a 500 (render_stats raised), so the page showed nothing while it answered
+    hostile: list[Any] = [
+        {"gateway": "evil", "connectors": []},
+        {"gateway": "evil", "connectors": {"c": {"rejected": {"x": "y"}, "commands": [1]}}},
+        {"gateway": "evil", "connectors": {"c": 5, "d": {"received": {"a": 1}, "last_error": 7}}},
+    ]
+    async with running_gateway(EMPTY_GATEWAY) as gw, consumer_bus(gw) as bus, consumer_bus(gw) as pub:
+        answer = [hostile[0]]
+
+        def stats(query: Any) -> None:
+            query.reply(keys.stats("evil"), json.dumps(answer[0]))
+
+        pub.queryable(keys.stats("evil"), stats)
+        dash = Dashboard(bus, BusAccess(bus, None, None), listen="127.0.0.1:0")
+        url = await dash.start()
+        try:
+            for doc in hostile:
+                answer[0] = doc
+                seen = dash.view.rejected.get("stats", 0)
+
+                def polled_twice(n: int = seen) -> bool:
+                    return dash.view.rejected.get("stats", 0) > n + 1
+
+                await wait_until(polled_twice, message="two polls")
+                r = await asyncio.to_thread(requests.get, url + "api/view", timeout=10)
+                assert r.status_code == 200, (doc, r.text)
+                counters = r.json()["counters"]
+                assert not any("evil" in line for line in counters), counters
+            assert dash.stats()["rejected_messages"]["stats"] >= len(hostile)
+        finally:
+            await dash.close()
 
 
 async def test_the_server_refuses_what_it_must() -> None:

@@ -4,8 +4,10 @@ and hostile registrations on a real bus."""
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import logging
 import math
+from collections.abc import AsyncIterator
 from datetime import UTC, datetime, timedelta
 from typing import Any
 
@@ -17,7 +19,7 @@ from fleetmesh.gateway import keys
 from fleetmesh.gateway.client import FleetClient
 from fleetmesh.gateway.configmodels import ConnectorConfig
 from fleetmesh.gateway.contracts.connector import Connector, ConnectorContext, RobotHandle, reply
-from fleetmesh.gateway.infra.bus import Message
+from fleetmesh.gateway.infra.bus import Bus, Message
 from fleetmesh.gateway.infra.site import SiteFrames, apply, compose, invert, wrap
 from fleetmesh.gateway.testing import consumer_bus, registry_with, running_gateway, wait_until
 from fleetmesh.schemas import (
@@ -282,11 +284,14 @@ class RecordingConnector(Connector):
     def __init__(self, config: ConnectorConfig):
         super().__init__(config)
         self.commands: list[Command] = []
+        self.map_id: str | None = None
+        """The map the robot says it is on (its pose's frame_id)."""
 
     async def run(self, context: ConnectorContext) -> None:
         robot = context.robot("r1")
         while True:
-            robot.publish_state(RobotState(robot_id="r1", fleet=self.config.fleet, pose=Pose(x=1.0, y=0.0)))
+            pose = Pose(x=1.0, y=0.0, frame_id=self.map_id)
+            robot.publish_state(RobotState(robot_id="r1", fleet=self.config.fleet, pose=pose))
             await asyncio.sleep(0.05)
 
     async def handle_command(self, robot: RobotHandle, command: Command) -> CommandReply:
@@ -367,3 +372,60 @@ async def test_site_routes_and_overflowing_site_poses_on_the_bus():
         assert stop.pose.frame_id == "m1" and math.isclose(stop.pose.x, 1.0, abs_tol=1e-9)
         stats = gw.stats_dict()["robots"]["f/r1"]["commands"]
         assert stats == {"rejected": 2, "succeeded": 1}
+
+
+@contextlib.asynccontextmanager
+async def recording_gateway(name: str) -> AsyncIterator[tuple[Any, Bus]]:
+    """A gateway (site plant) serving one recording robot f/r1, and a bus connected to it."""
+    plugins = registry_with(RecordingConnector, name=f"site-recording-{name}")
+    yaml_text = f"""
+    gateway: {{id: gw-site-{name}, command_timeout: 5, sites: [plant]}}
+    connectors:
+      - {{type: recording, fleet: f}}
+    """
+    async with running_gateway(yaml_text, plugins=plugins) as gw, consumer_bus(gw) as bus:
+        yield gw, bus
+
+
+@pytest.mark.timeout(60)
+async def test_a_site_command_to_a_robot_on_another_map_than_the_registered_one_is_refused() -> None:
+    # the robot moved on to map m2 (its state says so; it gets no site pose) while the registration still
+    # holds for m1: a site move_to was turned through m1's transform and sent, a target in the wrong map
+    async with recording_gateway("maps") as (gw, bus):
+        connector: Any = gw.connectors[0]
+        client = FleetClient(bus)
+        states: dict[str, RobotState] = {}
+        bus.subscribe(keys.ALL_STATES, lambda m: states.__setitem__(m.key, m.model(RobotState)))
+        key = keys.state("f", "r1")
+        connector.map_id = "m1"
+        bus.publish(keys.registration("plant", "f", "r1"), registered())
+        await wait_until(lambda: (s := states.get(key)) is not None and s.site_pose is not None, message="placed")
+        target = MoveTo(pose=Pose(x=10.0, y=-1.0, frame_id="plant"))
+        ok = await client.send("f", "r1", target)
+        assert ok.status == CommandStatus.SUCCEEDED and connector.commands[-1].action.pose.frame_id == "m1"
+
+        connector.map_id = "m2"
+        await wait_until(lambda: (s := states.get(key)) is not None and s.site_pose is None, message="unplaced")
+        refused = await client.send("f", "r1", target)
+        assert refused.status == CommandStatus.REJECTED, refused.message
+        assert "on map 'm2'" in refused.message and "holds for map 'm1'" in refused.message
+        route = FollowRoute(waypoints=[Waypoint(pose=Pose(x=10.0, y=-1.0, frame_id="plant"))])
+        assert (await client.send("f", "r1", route)).status == CommandStatus.REJECTED
+        assert len(connector.commands) == 1
+        # a robot-frame command still passes: it names the robot's own map
+        own = await client.send("f", "r1", MoveTo(pose=Pose(x=1.0, y=0.0, frame_id="m2")))
+        assert own.status == CommandStatus.SUCCEEDED and len(connector.commands) == 2
+
+
+@pytest.mark.timeout(60)
+async def test_a_huge_registration_reason_is_not_carried_into_replies() -> None:
+    # a registration's reason had no bound: one of a megabyte came back in every refused site command's reply
+    # (and in every poll of a dashboard listing the robot), as a presence's reason never does (500 characters)
+    async with recording_gateway("reason") as (gw, bus):
+        client = FleetClient(bus)
+        await wait_until(lambda: gw.contexts["recording"].robots.get(("f", "r1")), message="r1")
+        bus.publish(keys.registration("plant", "f", "r1"), unregistered(reason="not linked: " + "x" * 1_000_000))
+        await wait_until(lambda: gw.sites.registration("plant", "f", "r1") is not None, message="the registration")
+        refused = await client.send("f", "r1", MoveTo(pose=Pose(x=1.0, y=1.0, frame_id="plant")))
+        assert refused.status == CommandStatus.REJECTED and "(not linked: xxx" in refused.message
+        assert len(refused.message) < 1000, len(refused.message)

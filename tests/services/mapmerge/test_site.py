@@ -11,6 +11,7 @@ import os
 import zlib
 from datetime import UTC, datetime, timedelta
 
+import numpy as np
 import pytest
 from hypothesis import given
 from hypothesis import strategies as st
@@ -20,8 +21,8 @@ from fleetmesh.gateway import keys
 from fleetmesh.gateway.infra.site import apply, compose, invert
 from fleetmesh.gateway.testing import consumer_bus, running_gateway, wait_until
 from fleetmesh.mapmerge.generate import explore, warehouse
-from fleetmesh.mapmerge.grid import to_occupancy_grid
-from fleetmesh.mapmerge.site import PinConfig, SiteConfig
+from fleetmesh.mapmerge.grid import GridMap, to_occupancy_grid
+from fleetmesh.mapmerge.site import PinConfig, SiteConfig, SiteService
 from fleetmesh.mapmerge.site_registry import SITE_MAP, Pin, SiteRegistry, disagreement
 from fleetmesh.mapmerge.site_scenario import site_with_robots
 from fleetmesh.mapmerge.site_solve import Group, GroupsResult, Link, merge_groups, solve_anchors
@@ -84,6 +85,21 @@ def test_a_lone_map_waits_for_another_and_is_not_placed(explored):
     assert reg.entries["a/r1"].transform is None and reg.anchor is None
     assert reg.entries["a/r1"].reason == "not linked: no other map to match yet"
     assert reg.registration("z/no-map").reason == "no map yet"
+
+
+@pytest.mark.parametrize("fill", [-1, 0])
+def test_a_floor_plan_with_nothing_to_align_on_leaves_every_map_a_reason(fill):
+    # a floor plan all unknown (or all free) and two maps that do not link: the merge's reference map was in
+    # no group and had no problem, so its robot said "waiting for a merge" for ever
+    site = site_with_robots(["a/r1", "b/r2"], seed=7)
+    for robot in site.robots:
+        robot.advance(10**6)
+    b = site.building
+    plan = GridMap(cells=np.full(b.cells.shape, fill, np.int8), resolution=b.resolution, origin=b.origin)
+    result = merge_groups({**{r.name: r.grid() for r in site.robots}, SITE_MAP: plan})
+    assert result.groups == []
+    assert sorted(result.problems) == [SITE_MAP, "a/r1", "b/r2"], result.problems
+    assert all(why.startswith(("not linked", "ambiguous")) for why in result.problems.values())
 
 
 def test_a_floor_plan_is_the_site_frame(explored):
@@ -261,6 +277,19 @@ def test_bad_anchors_and_pins_are_config_errors(tmp_path):
         solve_anchors([((0.0, 0.0), (1.0, 1.0))])
     with pytest.raises(ValueError, match="must not all be the same"):
         solve_anchors([((1.0, 1.0), (0.0, 0.0)), ((1.0, 1.0), (5.0, 5.0))])
+    # the site points all at one place: any rotation fits as badly (it was taken as 0, residual 0.5 m)
+    with pytest.raises(ValueError, match="site points must not all be the same"):
+        solve_anchors([((0.0, 0.0), (5.0, 5.0)), ((1.0, 0.0), (5.0, 5.0))])
+    # anchors no rigid transform fits (a pair 100 m off, coordinates whose squares overflow) pinned the robot
+    # with a residual of 49.5 m, or of infinity at a transform 1e283 m away
+    for anchors in (
+        [{"robot": [0, 0], "site": [0, 0]}, {"robot": [1, 0], "site": [100, 0]}],
+        [{"robot": [0, 0], "site": [0, 0]}, {"robot": [1e300, 0], "site": [-1e300, 0]}],
+    ):
+        with pytest.raises(ValidationError, match="fit no rigid transform within"):
+            SiteConfig.model_validate({"type": "site", "pins": {"a/r1": {"anchors": anchors}}})
+    with pytest.raises(ValidationError, match="at most 1000"):  # 10^6 of them took 7 s, three times
+        PinConfig.model_validate({"anchors": [{"robot": [i, 0], "site": [0, i]} for i in range(1001)]})
     for bad in (
         {},
         {"x": float("nan")},
@@ -293,13 +322,66 @@ def test_bad_anchors_and_pins_are_config_errors(tmp_path):
 # ------------------------------------------------------------------------------------ the service on a bus
 
 
+def _state(robots: object) -> str:
+    """A state file of site plant whose ``robots`` is what a corrupt (or hand-edited) file holds."""
+    return json.dumps({"version": 1, "site": "plant", "anchor": None, "robots": robots})
+
+
+_KEPT = {"transform": {"x": 1.0, "y": 0.0, "theta": 0.0}}
+BAD_STATES = {
+    "corrupt": "{ not json",
+    "a list": "[1, 2]",
+    "not a robot entry": _state({"a/r2": 5}),
+    "score beyond 1": _state({"a/r2": {**_KEPT, "score": 7}}),
+    "no fleet/robot name": _state({"noslash": _KEPT}),
+    "map id a number": _state({"a/r2": {**_KEPT, "map_id": 5}}),
+    "nan transform": _state({"a/r2": {"transform": {"x": float("nan"), "y": 0, "theta": 0}}}),
+    "half good": _state({"a/r0": _KEPT, "a/r2": {**_KEPT, "since": "yesterday"}}),
+}
+
+
+def test_a_bad_state_file_is_refused_whole_in_one_line():
+    # each used to crash the service at its start (or on its first publish) and again on every restart,
+    # pins included, or to restore the robots before the bad one
+    for name, text in BAD_STATES.items():
+        reg = SiteRegistry("plant")
+        with pytest.raises(ValueError) as err:
+            reg.load(json.loads(text)) if name != "corrupt" else json.loads(text)
+        assert "\n" not in str(err.value), (name, str(err.value))
+        assert reg.entries == {} and reg.anchor is None, name
+
+
+def test_a_full_disk_keeps_the_last_good_state_and_leaves_no_partial_file(tmp_path, caplog):
+    # the temporary file of a save that failed half-written stayed, holding the full disk's last bytes
+    state = tmp_path / "state.json"
+    svc = SiteService(SiteConfig.model_validate({"type": "site", "site": "plant", "state_file": str(state)}))
+    svc._log = logging.getLogger("fleetmesh.service.site")
+    kept = {"version": 1, "site": "plant", "anchor": None, "robots": {"a/r1": _KEPT}}
+    svc.registry.load(kept)
+    svc._save_state()
+    good = state.read_text()
+    tmp = tmp_path / "state.json.tmp"
+    tmp.symlink_to("/dev/full")  # every write there fails: no space left on device
+    svc.registry.load({**kept, "robots": {f"a/r{i}": _KEPT for i in range(100)}})
+    svc._save_state()
+    assert state.read_text() == good
+    assert not tmp.exists() and not tmp.is_symlink()
+    [error] = [r.getMessage() for r in caplog.records if "cannot write the state file" in r.getMessage()]
+    assert "No space left on device" in error and "\n" not in error
+    svc._save_state()  # and the next save, with room again, writes it
+    assert len(json.loads(state.read_text())["robots"]) == 100
+
+
 @pytest.mark.timeout(60)
-@pytest.mark.parametrize("bad_state", ["corrupt", "fifo"])
-async def test_the_service_answers_gets_publishes_pins_and_survives_a_bad_state_file(tmp_path, bad_state):
+@pytest.mark.parametrize("bad_state", [*BAD_STATES, "fifo", "huge"])
+async def test_the_service_answers_gets_publishes_pins_and_survives_a_bad_state_file(tmp_path, bad_state, caplog):
     # a FIFO as the state file used to block the event loop at the service's start (reading it)
     state = tmp_path / "state.json"
-    if bad_state == "corrupt":
-        state.write_text("{ not json")
+    if bad_state in BAD_STATES:
+        state.write_text(BAD_STATES[bad_state])
+    elif bad_state == "huge":  # a state_file naming some big file: it was read whole (4 GB here) and parsed
+        with state.open("wb") as f:
+            f.truncate(4 << 30)
     else:
         os.mkfifo(state)
     yaml_text = f"""
@@ -330,6 +412,10 @@ async def test_the_service_answers_gets_publishes_pins_and_survives_a_bad_state_
         assert math.isclose(r.transform.x, 10.0, abs_tol=1e-9)
         # the gateway's own site frames picked it up: nothing to configure on the gateway side
         await wait_until(lambda: gw.sites.registration("plant", "a", "r1") is not None, message="gateway frames")
+    assert not [r for r in caplog.records if "crashed" in r.getMessage()]
+    [ignored] = [r.getMessage() for r in caplog.records if "ignoring the state file" in r.getMessage()]
+    assert "\n" not in ignored
+    assert bad_state != "huge" or "over the 33554432-byte limit" in ignored
 
 
 @pytest.mark.timeout(60)
@@ -355,3 +441,16 @@ async def test_the_service_ignores_bad_maps_counts_them_and_logs_once(explored, 
         assert rejected["bad_map"] >= 1 and rejected["bad_map"] + rejected["map_superseded"] == 20
         ignored = [r for r in caplog.records if "ignoring the map at fleetmesh/robot/a/bad/map" in r.getMessage()]
         assert len(ignored) == 1 and "more than 100 cells" in ignored[0].getMessage()
+        # the same under 30 robot ids a sender makes up: it was a log line per id (the log was keyed by it)
+        before = rejected["bad_map"]
+        for k in range(30):
+            bus.put(keys.map_("x", f"fake{k}"), b"\xff not a map")
+        await wait_until(lambda: rejected["bad_map"] == before + 30, message="the made-up robots' maps")
+        lines = [r for r in caplog.records if "ignoring the map at" in r.getMessage()]
+        assert len(lines) == 1, [r.getMessage()[:80] for r in lines[:3]]
+        site._ratelog.interval = 0.0  # and once the interval has passed, a line each time, as one line
+        for k in range(3):
+            bus.put(keys.map_("x", f"late{k}"), b"\xff not a map")
+        await wait_until(lambda: rejected["bad_map"] == before + 33, message="more made-up maps")
+        late = [r.getMessage() for r in caplog.records if "ignoring the map at" in r.getMessage()][1:]
+        assert late and all("\n" not in line for line in late), late

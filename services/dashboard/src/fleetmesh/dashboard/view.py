@@ -46,6 +46,16 @@ REPLIES = 50
 Robot = tuple[str, str]
 
 
+def _drawn(grid: OccupancyGrid) -> tuple[Any, ...]:
+    """What of a map its picture depends on (not its timestamp)."""
+    return grid.map_id, grid.resolution, grid.origin, grid.width, grid.height, grid.data
+
+
+def _placing(reg: SiteRegistration) -> tuple[Any, ...]:
+    """What of a registration the site map depends on (see :meth:`FleetView.layers`)."""
+    return reg.status, reg.transform, reg.map_id
+
+
 class FleetView:
     """The dashboard's picture of the bus for one site, as one platform may read it."""
 
@@ -64,7 +74,7 @@ class FleetView:
         self.registrations: dict[Robot, SiteRegistration] = {}
         self.robot_maps: dict[Robot, OccupancyGrid] = {}
         self.background: OccupancyGrid | None = None
-        self.trails: dict[Robot, deque[tuple[float, float]]] = {}
+        self.trails: dict[Robot, deque[list[float]]] = {}
         self.replies: deque[dict[str, Any]] = deque(maxlen=REPLIES)
         self.rejected: dict[str, int] = {}
         self.map_version = 0
@@ -85,7 +95,7 @@ class FleetView:
                 "ignoring an undecodable %s at %.200s: %s (%d so far)",
                 kind,
                 msg.key,
-                str(exc)[:200],
+                " ".join(str(exc).split())[:200],  # one line, as pydantic's errors are not
                 self.rejected[kind],
             )
             return None
@@ -113,7 +123,7 @@ class FleetView:
             return
         trail = self.trails.setdefault(robot, deque(maxlen=TRAIL_POINTS))
         if not trail or math.hypot(pose[0] - trail[-1][0], pose[1] - trail[-1][1]) >= TRAIL_STEP:
-            trail.append((pose[0], pose[1]))
+            trail.append([round(pose[0], 3), round(pose[1], 3)])  # as the page gets it: once, not every poll
 
     def on_presence(self, msg: Message) -> None:
         p: Presence | None = self._decode(msg, Presence, "presence")
@@ -135,8 +145,11 @@ class FleetView:
         parsed = keys.parse_robot_key(msg.key)
         if grid is None or parsed is None or not self.may_read(parsed.fleet, parsed.robot_id):
             return
-        self.robot_maps[(parsed.fleet, parsed.robot_id)] = grid
-        self.map_version += 1
+        robot = (parsed.fleet, parsed.robot_id)
+        held = self.robot_maps.get(robot)
+        self.robot_maps[robot] = grid
+        if held is None or _drawn(held) != _drawn(grid):  # a map republished as it was changes no picture
+            self.map_version += 1
 
     def on_registration(self, msg: Message) -> None:
         reg: SiteRegistration | None = self._decode(msg, SiteRegistration, "registration")
@@ -151,7 +164,8 @@ class FleetView:
         if held is not None and held.timestamp > reg.timestamp:
             return
         self.registrations[(reg.fleet, reg.robot_id)] = reg
-        self.map_version += 1
+        if held is None or _placing(held) != _placing(reg):  # the service republishes every registration
+            self.map_version += 1
 
     def on_background(self, msg: Message) -> None:
         grid: OccupancyGrid | None = self._decode(msg, OccupancyGrid, "map")
@@ -160,8 +174,11 @@ class FleetView:
             self.map_version += 1
 
     def on_stats(self, stats: Any) -> None:
-        if isinstance(stats, dict):
-            self.table.on_stats(stats)
+        if not isinstance(stats, dict) or not self.table.on_stats(stats):
+            self.rejected["stats"] = self.rejected.get("stats", 0) + 1
+            self._ratelog.warning(
+                "bad stats", "ignoring a gateway's stats that do not render (%d so far)", self.rejected["stats"]
+            )
 
     def on_reply(self, record: dict[str, Any], reply: CommandReply | None) -> None:
         """Record a command sent (``reply`` None) or its reply."""
@@ -221,12 +238,16 @@ class FleetView:
         it may take a while for big maps) and keeps the result."""
         version, layers = self.map_version, self.layers()
 
+        def left_out(grid: OccupancyGrid, why: str) -> None:
+            self.rejected["map_layer"] = self.rejected.get("map_layer", 0) + 1
+            self._ratelog.warning("map layer", "leaving a map out of the site map: %.300s", why)
+
         def run() -> None:
             try:
-                grid = compose(layers)
-            except ValueError as exc:  # cells that do not match their width and height
-                self._ratelog.warning("compose", "cannot compose the site map: %s", exc)
-                grid = None
+                grid = compose(layers, left_out=left_out)
+            except Exception:  # a bug: the map as it was stays, and this version is not tried again
+                self._grid = (version, self.site_map())
+                raise
             self._grid = (version, grid)
 
         return run
@@ -267,7 +288,7 @@ class FleetView:
                 unplaced.append(entry)
                 continue
             entry["site_pose"] = {"x": pose[0], "y": pose[1], "theta": pose[2]}
-            entry["trail"] = [[round(x, 3), round(y, 3)] for x, y in self.trails.get(robot, ())]
+            entry["trail"] = list(self.trails.get(robot, ()))
             placed.append(entry)
         return placed, unplaced
 

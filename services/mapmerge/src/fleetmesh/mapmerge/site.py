@@ -25,7 +25,7 @@ from pathlib import Path
 from typing import Any, ClassVar, Literal
 
 import zenoh
-from pydantic import Field, field_validator, model_validator
+from pydantic import Field, PrivateAttr, field_validator, model_validator
 
 from fleetmesh.gateway.sdk import (
     ConfigFile,
@@ -54,6 +54,10 @@ from fleetmesh.schemas import OccupancyGrid, Presence, SiteRegistration, Transfo
 
 __all__ = ["AnchorPair", "PinConfig", "SiteConfig", "SiteService"]
 
+MAX_STATE_BYTES = 32 * 1024 * 1024
+"""A state file larger than this is not read (10,000 robots take about 3 MB)."""
+MAX_ANCHORS = 1000
+"""Anchor pairs one pin may have (an operator measures a handful)."""
 _ROBOT_RE = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.\-]*/[A-Za-z0-9_][A-Za-z0-9_.\-]*$")
 
 
@@ -72,10 +76,12 @@ class PinConfig(StrictModel):
     theta: float | None = Field(None, allow_inf_nan=False, description="Rotation, radians.")
     anchors: list[AnchorPair] = Field(
         default_factory=list,
-        description="Two or more points in both frames; the transform is their least-squares "
-        "rigid fit (instead of x/y/theta).",
+        max_length=MAX_ANCHORS,
+        description="Two or more points in both frames (at most 1000); the transform is their least-squares "
+        "rigid fit (instead of x/y/theta), whose residual must be within the site's tolerance.",
     )
     map_id: str | None = Field(None, description="Only for this map id of the robot (default: whatever map it has).")
+    _solved: tuple[Transform2D, float] | None = PrivateAttr(None)
 
     @model_validator(mode="after")
     def _one_way(self) -> PinConfig:
@@ -84,14 +90,14 @@ class PinConfig(StrictModel):
             raise ValueError("give either x/y/theta or anchors, not both")
         if not self.anchors and not any(given):
             raise ValueError("give x/y/theta or at least two anchors")
-        if self.anchors:
-            solve_anchors([(a.robot, a.site) for a in self.anchors])  # raises on too few or degenerate points
+        if self.anchors:  # raises on too few or degenerate points
+            self._solved = solve_anchors([(a.robot, a.site) for a in self.anchors])
         return self
 
     def transform(self) -> tuple[Transform2D, float]:
         """The pinned transform and its anchor residual (0 for x/y/theta)."""
-        if self.anchors:
-            return solve_anchors([(a.robot, a.site) for a in self.anchors])
+        if self._solved is not None:
+            return self._solved
         return Transform2D(x=self.x or 0.0, y=self.y or 0.0, theta=self.theta or 0.0), 0.0
 
 
@@ -153,6 +159,13 @@ class SiteConfig(ServiceConfig):
     def _one_site_map(self) -> SiteConfig:
         if self.floor_plan and self.reference_robot:
             raise ValueError("give floor_plan or reference_robot, not both")
+        for name, pin in self.pins.items():
+            residual = pin.transform()[1]
+            if not residual <= self.tolerance:  # inf and NaN too: squares that overflowed
+                raise ValueError(
+                    f"pins: {name}: its anchors fit no rigid transform within tolerance {self.tolerance:g} m "
+                    f"(residual {residual:.3g} m): a pair swapped or mistyped, or in other units?"
+                )
         return self
 
 
@@ -211,6 +224,15 @@ class SiteService(Service[SiteConfig]):
         if not path.is_file():  # a FIFO would block the event loop here, a device feed it forever
             self._log.error("site %s: ignoring the state file %s: not a regular file", self.config.site, path)
             return
+        if (size := path.stat().st_size) > MAX_STATE_BYTES:  # read whole on the event loop, parsed in memory
+            self._log.error(
+                "site %s: ignoring the state file %s: %d bytes, over the %d-byte limit of a state file",
+                self.config.site,
+                path,
+                size,
+                MAX_STATE_BYTES,
+            )
+            return
         try:
             n = self.registry.load(json.loads(path.read_text(encoding="utf-8")))
         except (OSError, ValueError, KeyError, TypeError) as exc:
@@ -227,7 +249,9 @@ class SiteService(Service[SiteConfig]):
             path.parent.mkdir(parents=True, exist_ok=True)
             tmp.write_text(json.dumps(self.registry.dump(), indent=1), encoding="utf-8")
             os.replace(tmp, path)
-        except OSError as exc:
+        except OSError as exc:  # the last good state stays; a half-written copy must not hold the disk
+            with contextlib.suppress(OSError):
+                tmp.unlink()
             self._log.error("site %s: cannot write the state file %s: %s", self.config.site, path, exc)
 
     # ------------------------------------------------------------------ inputs
@@ -250,7 +274,9 @@ class SiteService(Service[SiteConfig]):
 
     def _refuse(self, key: str, exc: Exception) -> None:
         self._counters.reject("bad_map")
-        self._ratelog.warning(f"map:{key}", "site %s: ignoring the map at %.200s: %.300s", self.config.site, key, exc)
+        self._ratelog.warning(  # keyed by kind, never by the sender's key: made-up robot ids cost no lines
+            "bad map", "site %s: ignoring the map at %.200s: %.300s", self.config.site, key, " ".join(str(exc).split())
+        )
 
     def _on_presence(self, msg: Message) -> None:
         try:
