@@ -461,3 +461,38 @@ async def test_a_config_swapped_for_a_fifo_is_a_refused_reload_not_a_blocked_loo
         result = await reload(gw)
         assert not result.ok and "not a regular file" in result.error
         assert gw._tasks == tasks and all(not t.done() for t in tasks)
+
+
+async def test_a_block_its_plugin_cannot_build_refuses_the_whole_reload(tmp_path: Path, caplog) -> None:  # type: ignore[no-untyped-def]
+    """A ROS 2 block whose message file is gone validates, but its connector cannot be built: the reload used to
+    stop ``a`` first, then raise out of the middle (a traceback; ``a`` and ``c`` never started, reported unchanged
+    at the next reload). It is refused before anything stops, in one line, and applies once the file is back."""
+    port = free_port()
+    path = tmp_path / "gw.yaml"
+    path.write_text(config(port))
+    msg = tmp_path / "Beacon.msg"
+    ros2 = (
+        "  - type: ros2\n    name: r\n    fleet: fr\n    zenoh: {mode: client, connect: [tcp/127.0.0.1:1], listen: []}\n"
+        f"    message_files: {{my_msgs/msg/Beacon: {msg}}}\n"
+        "    robots: [{id: r1, topics: [{topic: beacon, type: my_msgs/msg/Beacon,\n"
+        "      telemetry: {beacon: {strength: {path: strength}}}}]}]\n"
+    )
+    new = config(port, a="robots: 2, rate: 20", c=f"  - {{type: sim, name: c, fleet: fc, robots: 1}}\n{ros2}")
+    async with running_gateway(path.read_text(), path=path, port=port) as gw:
+        await wait_until(lambda: len(gw.contexts["a"].robots) == 3, message="a's robots")
+        tasks = list(gw._tasks)
+        path.write_text(new)
+        caplog.clear()
+        result = await reload(gw)
+        assert not result.ok and "connector r" in result.error and str(msg) in result.error, result
+        assert gw._tasks == tasks and all(not t.done() for t in tasks)  # a not stopped, nothing started
+        assert sorted(gw.contexts) == ["a", "b"] and all(h.online for h in gw.contexts["a"].robots.values())
+        assert [c.name for c in gw.config.connectors] == ["a", "b"]
+        assert gw.config.connectors[0].robots == 3  # type: ignore[attr-defined]
+        errors = [r for r in caplog.records if r.levelno >= logging.ERROR]
+        assert len(errors) == 1 and errors[0].exc_info is None and "refused" in errors[0].getMessage(), errors
+
+        msg.write_text("int32 strength\n")
+        result = await reload(gw)
+        assert result.ok and (result.restarted, result.started) == (["a"], ["c", "r"]), result
+        assert sorted(gw.contexts) == ["a", "b", "c", "r"]

@@ -1,9 +1,10 @@
 """Config reload without a restart: on SIGHUP or a changed file, apply only the sections that changed.
 
 The new file is validated fully first (the same :func:`~fleetmesh.gateway.config.load_config`
-as at start); when it does not validate, the gateway keeps running the old
-config and logs every error. Otherwise, block by block (connectors and
-services by name, platforms by id):
+as at start), and the connectors and services it is to start are built; when it
+does not validate, or a plugin cannot build its block (a file it reads is gone),
+the gateway keeps running the old config and logs why. Otherwise, block by
+block (connectors and services by name, platforms by id):
 
 * unchanged blocks keep running untouched: their robots stay online, their
   streams and their egresses' connections go on without a gap;
@@ -37,6 +38,7 @@ from typing import TYPE_CHECKING, Any
 
 from fleetmesh.gateway.config import ConfigError, LoadedConfig, load_config
 from fleetmesh.gateway.engine.egresses import open_egress
+from fleetmesh.gateway.engine.runtime import one_line
 
 if TYPE_CHECKING:
     from fleetmesh.gateway.engine.runtime import Gateway
@@ -105,11 +107,18 @@ async def reload(gateway: Gateway, path: str | Path | None = None) -> ReloadResu
         log.error("reload of %s refused, the running config stays: %s", path, exc)
         return ReloadResult(False, str(exc))
     old = gateway.config
+    connectors = _Diff(_by_name(old.connectors), _by_name(new.connectors))
+    services = _Diff(_by_name(old.services), _by_name(new.services))
+    try:
+        built = _build(gateway, connectors, services)
+    except _BuildError as exc:
+        log.error("reload of %s refused, the running config stays: %s", path, exc)
+        return ReloadResult(False, str(exc))
     result = ReloadResult(True)
     result.needs_restart = [s for s in _NOT_RELOADED if _dump(getattr(old, s)) != _dump(getattr(new, s))]
     await _platforms(gateway, old, new, result)
-    await _connectors(gateway, old, new, result)
-    await _services(gateway, old, new, result)
+    await _connectors(gateway, old, new, connectors, built, result)
+    await _services(gateway, old, new, services, built, result)
     old.source = new.source  # the files a watch looks at
     if result.needs_restart:
         log.warning("reload of %s: %s changed; restart the gateway to apply", path, ", ".join(result.needs_restart))
@@ -144,23 +153,46 @@ async def _platforms(gateway: Gateway, old: LoadedConfig, new: LoadedConfig, res
     diff.record(result, lambda n: f"platform {n}")
 
 
-async def _connectors(gateway: Gateway, old: LoadedConfig, new: LoadedConfig, result: ReloadResult) -> None:
-    diff = _Diff(_by_name(old.connectors), _by_name(new.connectors))
+class _BuildError(Exception):
+    """A block that validated but whose plugin could not build it (a file it reads is gone): one line."""
+
+
+def _build(gateway: Gateway, connectors: _Diff, services: _Diff) -> dict[str, Any]:
+    """The connectors and services the reload is to start, built before anything is stopped (``service <name>``
+    for a service), so that a block its plugin refuses refuses the whole reload instead of half of it."""
+    built: dict[str, Any] = {}
+    for kind, diff, table in (
+        ("connector", connectors, gateway.registry.connectors),
+        ("service", services, gateway.registry.services),
+    ):
+        for name in diff.to_start():
+            cfg = diff.after[name]
+            try:
+                built[name if kind == "connector" else f"service {name}"] = table[cfg.type](cfg)
+            except Exception as exc:
+                raise _BuildError(f"{kind} {name}: {one_line(exc)}") from exc
+    return built
+
+
+async def _connectors(
+    gateway: Gateway, old: LoadedConfig, new: LoadedConfig, diff: _Diff, built: dict[str, Any], result: ReloadResult
+) -> None:
     for name in diff.to_stop():
         await gateway.stop_connector(name, "removed from the config" if name not in diff.after else "reconfigured")
     old.connectors = new.connectors
     for name in diff.to_start():
-        gateway.start_connector(diff.after[name])
+        gateway.start_connector(diff.after[name], built[name])
     diff.record(result, str)
 
 
-async def _services(gateway: Gateway, old: LoadedConfig, new: LoadedConfig, result: ReloadResult) -> None:
-    diff = _Diff(_by_name(old.services), _by_name(new.services))
+async def _services(
+    gateway: Gateway, old: LoadedConfig, new: LoadedConfig, diff: _Diff, built: dict[str, Any], result: ReloadResult
+) -> None:
     for name in diff.to_stop():
         await gateway.stop_service(name)
     old.services = new.services
     for name in diff.to_start():
-        gateway.start_service(diff.after[name])
+        gateway.start_service(diff.after[name], built[f"service {name}"])
     diff.record(result, lambda n: f"service {n}")
 
 

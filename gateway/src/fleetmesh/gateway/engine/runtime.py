@@ -53,7 +53,8 @@ class StartError(Exception):
     """The gateway could not start; what it had started is stopped. The message is one line: what failed, why."""
 
 
-def _one_line(exc: BaseException) -> str:
+def one_line(exc: BaseException) -> str:
+    """An error as one line: its message with the whitespace folded, else its type's name."""
     return " ".join(str(exc).split()) or type(exc).__name__
 
 
@@ -100,9 +101,9 @@ class Gateway:
         except BaseException as exc:
             await self.stop()
             if isinstance(exc, StartError):
-                raise StartError(_one_line(exc)) from exc.__cause__
+                raise StartError(one_line(exc)) from exc.__cause__
             if isinstance(exc, Exception):
-                raise StartError(f"{self._step}: {_one_line(exc)}") from exc
+                raise StartError(f"{self._step}: {one_line(exc)}") from exc
             raise
 
     async def _start(self) -> None:
@@ -147,10 +148,10 @@ class Gateway:
             self.bus.zid,
         )
 
-    def start_connector(self, cfg: ConnectorConfig) -> ConnectorContext:
-        """Build and run the connector of one block (at start and on a reload); the egresses hear it
+    def start_connector(self, cfg: ConnectorConfig, connector: Connector[Any] | None = None) -> ConnectorContext:
+        """Build (unless a reload built it already) and run the connector of one block; the egresses hear it
         through the tap, its robots' commands come through the command path."""
-        connector = self.registry.connectors[cfg.type](cfg)
+        connector = connector or self.registry.connectors[cfg.type](cfg)
         context = ConnectorContext(
             connector,
             self.bus,
@@ -183,9 +184,9 @@ class Gateway:
         context.close()
         self.health.runs.pop(name, None)
 
-    def start_service(self, cfg: ServiceConfig) -> Service:
-        """Build and run the service of one block (at start and on a reload)."""
-        service = self.registry.services[cfg.type](cfg)
+    def start_service(self, cfg: ServiceConfig, service: Service[Any] | None = None) -> Service[Any]:
+        """Build (unless a reload built it already) and run the service of one block."""
+        service = service or self.registry.services[cfg.type](cfg)
         context = ServiceContext(
             service, self.bus, self.config.gateway, self.stats.connector(f"service:{service.name}")
         )
