@@ -91,3 +91,36 @@ def test_a_broken_plugin_is_reported_and_does_not_stop_the_others(tmp_path: Path
         [sys.executable, "-m", "fleetmesh.gateway.cli", "plugins", "--strict"], capture_output=True, text=True, env=env
     )
     assert strict.returncode == 1
+
+
+def test_a_plugin_that_exits_on_import_or_whose_cli_hook_raises_stops_no_command(tmp_path: Path) -> None:
+    """Both took every command down: a module calling sys.exit() on import (SystemExit is no Exception) ended
+    the process with its message, a cli hook that raised ended it with a traceback. Each is reported and the
+    gateway starts and stops as if they were not installed."""
+    for name, module in {
+        "exits": "import sys\nsys.exit('exits needs libfoo')\n",
+        "badcli": "from fleetmesh.gateway.contracts.hookspecs import hookimpl\n\n"
+        "@hookimpl\ndef fleetmesh_cli_commands(subparsers):\n    raise RuntimeError('badcli hook broke')\n",
+    }.items():
+        dist = tmp_path / f"fleetmesh_{name}-1.0.dist-info"
+        dist.mkdir()
+        (dist / "METADATA").write_text(f"Metadata-Version: 2.1\nName: fleetmesh-{name}\nVersion: 1.0\n")
+        (dist / "entry_points.txt").write_text(f"[fleetmesh]\n{name} = fleetmesh_{name}_mod\n")
+        (tmp_path / f"fleetmesh_{name}_mod.py").write_text(module)
+    env = {"PYTHONPATH": str(tmp_path), "PATH": "/usr/bin:/bin"}
+    config = tmp_path / "gw.yaml"
+    config.write_text("gateway: {id: p}\nbus: {listen: [tcp/127.0.0.1:0]}\nconnectors: [{type: sim, fleet: f}]\n")
+    cli = [sys.executable, "-m", "fleetmesh.gateway.cli"]
+    run = subprocess.run(
+        [*cli, "run", str(config), "--duration", "0.5", "--log-level", "error"],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=60,
+    )
+    assert run.returncode == 0 and "Traceback" not in run.stderr, run.stderr
+    assert "exits needs libfoo" in run.stderr and "badcli hook broke" in run.stderr, run.stderr
+    listed = subprocess.run([*cli, "plugins", "--json"], capture_output=True, text=True, env=env, timeout=60)
+    rows = {r["name"]: r for r in json.loads(listed.stdout)}
+    assert rows["exits"]["status"] == "SystemExit: exits needs libfoo", rows["exits"]
+    assert "badcli hook broke" in rows["badcli"]["status"] and rows["core"]["status"] == "ok"

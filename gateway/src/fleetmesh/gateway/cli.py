@@ -338,9 +338,9 @@ def build_parser() -> argparse.ArgumentParser:
     _bus_options(p, mode="client")
     p.set_defaults(func=cmd_status)
 
-    from fleetmesh.gateway.contracts.plugins import plugin_manager
+    from fleetmesh.gateway.contracts.plugins import add_cli_commands, plugin_manager
 
-    plugin_manager().hook.fleetmesh_cli_commands(subparsers=sub)
+    add_cli_commands(plugin_manager(), sub)
     return parser
 
 

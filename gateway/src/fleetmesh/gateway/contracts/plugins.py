@@ -22,7 +22,15 @@ if TYPE_CHECKING:
     from fleetmesh.gateway.contracts.egress import Egress
     from fleetmesh.gateway.contracts.service import Service
 
-__all__ = ["PluginInfo", "Registry", "get_plugin_manager", "hookimpl", "plugin_manager", "registry"]
+__all__ = [
+    "PluginInfo",
+    "Registry",
+    "add_cli_commands",
+    "get_plugin_manager",
+    "hookimpl",
+    "plugin_manager",
+    "registry",
+]
 
 log = logging.getLogger(__name__)
 
@@ -60,7 +68,7 @@ def _load_entry_points(pm: PluginManager) -> None:
         try:
             plugin = ep.load()
             pm.register(plugin, name=ep.name)
-        except Exception as exc:  # a broken plugin must not stop the others
+        except (Exception, SystemExit) as exc:  # a broken plugin must not stop the others (sys.exit() on import)
             info.error = f"{type(exc).__name__}: {exc}"
             log.error("plugin %r from %s %s failed to load: %s", ep.name, info.distribution, info.version, info.error)
 
@@ -109,6 +117,20 @@ class Registry:
                         info.provides.append(f"{kind}:{cls.type_name}")
             if info and getattr(plugin, "fleetmesh_cli_commands", None):
                 info.provides.append("cli")
+
+
+def add_cli_commands(pm: PluginManager, subparsers: Any) -> None:
+    """Let every plugin add its commands to ``subparsers``; a plugin whose hook raises is recorded and logged,
+    and the others' commands (and the gateway's own) are there regardless."""
+    infos = {info.name: info for info in pm.infos}
+    for impl in pm.hook.fleetmesh_cli_commands.get_hookimpls():
+        try:
+            impl.function(subparsers=subparsers)
+        except Exception as exc:
+            info = infos.get(impl.plugin_name)
+            if info is not None:
+                info.error = f"fleetmesh_cli_commands: {type(exc).__name__}: {exc}"
+            log.error("plugin %r: fleetmesh_cli_commands failed: %s", impl.plugin_name, exc)
 
 
 @lru_cache(maxsize=1)
