@@ -10,6 +10,7 @@ import json
 import logging
 import os
 import signal
+import socket
 import subprocess
 import sys
 import threading
@@ -496,3 +497,34 @@ async def test_a_block_its_plugin_cannot_build_refuses_the_whole_reload(tmp_path
         result = await reload(gw)
         assert result.ok and (result.restarted, result.started) == (["a"], ["c", "r"]), result
         assert sorted(gw.contexts) == ["a", "b", "c", "r"]
+
+
+async def test_an_egress_that_could_not_start_is_started_by_the_next_reload(tmp_path: Path) -> None:
+    """Its port was busy: the platform went without its egress, and every later reload (the port freed, the
+    operator's SIGHUP) called the platform unchanged and left it so until a restart."""
+    port = free_port()
+    busy = socket.socket()
+    busy.bind(("127.0.0.1", 0))
+    busy.listen()
+    listen = busy.getsockname()[1]
+    path = tmp_path / "gw.yaml"
+    path.write_text(config(port))
+    erp = (
+        "platforms:\n  - id: erp\n    read: ['**']\n    egress:\n      type: webhook\n"
+        f"      url: http://127.0.0.1:{free_port()}/hook\n      listen: 127.0.0.1:{listen}\n"
+        f"      buffer: {{path: {tmp_path}/erp.sqlite}}\n"
+    )
+    async with running_gateway(path.read_text(), path=path, port=port) as gw:
+        path.write_text(config(port) + erp)
+        try:
+            result = await reload(gw)
+            assert result.ok and result.failed == ["platform erp"] and gw.extensions == [], result
+        finally:
+            busy.close()
+        result = await reload(gw)  # the same file, the port free now
+        assert result.ok and result.failed == [] and result.started == ["platform erp"], result
+        assert [e.platform.id for e in gw.extensions] == ["erp"]
+        with socket.create_connection(("127.0.0.1", listen), timeout=5):
+            pass  # the egress listens
+        result = await reload(gw)
+        assert result.started == [] and "platform erp" in result.unchanged, result

@@ -12,7 +12,8 @@ block (connectors and services by name, platforms by id):
   (every command from then on is judged by the new rules); a changed
   platform's egress is closed (what it held is written to its disk buffer)
   and started again from the new block on the same buffer file, a removed
-  platform's egress is closed, a new one's started;
+  platform's egress is closed, a new one's started, and one that did not start
+  before (a busy port) is tried again;
 * a changed connector is stopped (its robots published offline with the
   reason ``reconfigured``) and started again, a removed one stopped, a new
   one started; the same for services.
@@ -141,7 +142,14 @@ async def _platforms(gateway: Gateway, old: LoadedConfig, new: LoadedConfig, res
             except Exception:
                 log.exception("closing the egress of platform %s failed", pid)
     old.platforms = new.platforms
-    for pid in diff.to_start():
+    running = {e.platform.id for e in gateway.extensions}
+    # an unchanged platform whose egress did not start before (a busy port then) is tried again
+    retried = [
+        p
+        for p, cfg in diff.after.items()
+        if p in diff.before and not diff.changed(p) and cfg.egress and p not in running
+    ]
+    for pid in [*diff.to_start(), *retried]:
         try:
             started = await open_egress(gateway, diff.after[pid])
         except Exception as exc:  # the platform goes without its egress; the rest of the reload goes on
@@ -151,6 +159,10 @@ async def _platforms(gateway: Gateway, old: LoadedConfig, new: LoadedConfig, res
         if started is not None:
             gateway.extensions.append(started)
     diff.record(result, lambda n: f"platform {n}")
+    for pid in retried:
+        result.unchanged.remove(f"platform {pid}")
+        if f"platform {pid}" not in result.failed:
+            result.started.append(f"platform {pid}")
 
 
 class _BuildError(Exception):
