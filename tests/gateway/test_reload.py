@@ -528,3 +528,27 @@ async def test_an_egress_that_could_not_start_is_started_by_the_next_reload(tmp_
             pass  # the egress listens
         result = await reload(gw)
         assert result.started == [] and "platform erp" in result.unchanged, result
+
+
+async def test_a_reload_that_names_an_unset_token_variable_says_so(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture
+) -> None:
+    """At start an unset token_env is named; a reload to one (a typo in the variable's name) cut the platform off
+    silently: each of its commands refused, and nothing in the log said why."""
+    monkeypatch.setenv("FM_TOKEN", "s3cret-4d1e")
+    monkeypatch.delenv("FM_TOKNE", raising=False)
+    port = free_port()
+    path = tmp_path / "gw.yaml"
+    fm = "platforms:\n  - {id: fm, token_env: FM_TOKEN, command: ['**']}\n"
+    path.write_text(config(port) + fm)
+    async with running_gateway(path.read_text(), path=path, port=port) as gw, consumer_bus(gw) as bus:
+        await wait_until(lambda: gw.contexts["a"].robots, message="a robot")
+        assert (await FleetClient(bus, "fm", "s3cret-4d1e").send("fa", "sim-0", Pause())).status == "succeeded"
+        path.write_text(config(port) + fm.replace("FM_TOKEN", "FM_TOKNE"))
+        caplog.clear()
+        assert (await reload(gw)).ok
+        warned = [r.getMessage() for r in caplog.records if r.levelno == logging.WARNING]
+        assert "platform fm: FM_TOKNE is not set; every command of this platform is refused" in warned, warned
+        refused = await FleetClient(bus, "fm", "s3cret-4d1e").send("fa", "sim-0", Pause())
+        assert refused.status == CommandStatus.REJECTED and "bad credentials" in refused.message
+        assert "s3cret-4d1e" not in caplog.text

@@ -39,7 +39,7 @@ from typing import TYPE_CHECKING, Any
 
 from fleetmesh.gateway.config import ConfigError, LoadedConfig, load_config
 from fleetmesh.gateway.engine.egresses import open_egress
-from fleetmesh.gateway.engine.runtime import one_line
+from fleetmesh.gateway.engine.runtime import one_line, warn_unset_secrets
 
 if TYPE_CHECKING:
     from fleetmesh.gateway.engine.runtime import Gateway
@@ -134,6 +134,7 @@ async def reload(gateway: Gateway, path: str | Path | None = None) -> ReloadResu
 async def _platforms(gateway: Gateway, old: LoadedConfig, new: LoadedConfig, result: ReloadResult) -> None:
     diff = _Diff(_by_name(old.platforms, "id"), _by_name(new.platforms, "id"))
     gateway.authorizer.replace(new.platforms)  # first: commands are judged by the new rules from here on
+    warn_unset_secrets(new.platforms)
     for pid in diff.to_stop():
         for egress in [e for e in gateway.extensions if e.platform.id == pid]:
             gateway.extensions.remove(egress)

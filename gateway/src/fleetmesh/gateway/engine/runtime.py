@@ -23,7 +23,7 @@ import zenoh
 
 from fleetmesh.gateway import keys
 from fleetmesh.gateway.config import LoadedConfig
-from fleetmesh.gateway.configmodels import ConnectorConfig, ServiceConfig
+from fleetmesh.gateway.configmodels import ConnectorConfig, PlatformConfig, ServiceConfig
 from fleetmesh.gateway.contracts.commands import CommandPath
 from fleetmesh.gateway.contracts.connector import Connector, ConnectorContext
 from fleetmesh.gateway.contracts.plugins import Registry, registry
@@ -56,6 +56,15 @@ class StartError(Exception):
 def one_line(exc: BaseException) -> str:
     """An error as one line: its message with the whitespace folded, else its type's name."""
     return " ".join(str(exc).split()) or type(exc).__name__
+
+
+def warn_unset_secrets(platforms: list[PlatformConfig]) -> None:
+    """Name each platform whose ``token_env`` is not set (at start and on a reload): all its commands are refused."""
+    for platform in platforms:
+        if platform.token_env and platform.secret() is None:
+            log.warning(
+                "platform %s: %s is not set; every command of this platform is refused", platform.id, platform.token_env
+            )
 
 
 class Gateway:
@@ -107,13 +116,7 @@ class Gateway:
             raise
 
     async def _start(self) -> None:
-        for platform in self.config.platforms:
-            if platform.token_env and platform.secret() is None:
-                log.warning(
-                    "platform %s: %s is not set; every command of this platform is refused",
-                    platform.id,
-                    platform.token_env,
-                )
+        warn_unset_secrets(self.config.platforms)
         await self.bus.open()
         self.cache.start()
         self.bus.queryable(keys.stats(self.id), self._answer_stats)
