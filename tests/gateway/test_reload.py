@@ -552,3 +552,34 @@ async def test_a_reload_that_names_an_unset_token_variable_says_so(
         refused = await FleetClient(bus, "fm", "s3cret-4d1e").send("fa", "sim-0", Pause())
         assert refused.status == CommandStatus.REJECTED and "bad credentials" in refused.message
         assert "s3cret-4d1e" not in caplog.text
+
+
+def test_a_sighup_during_start_up_is_a_reload_once_started_not_the_end(tmp_path: Path) -> None:
+    """A SIGHUP (``systemctl reload``) before the reload took the signal over killed the gateway (SIGHUP's
+    default), here while its session waited for a peer that accepts and never speaks; it is held and, once
+    started, reloads what changed meanwhile."""
+    mute = socket.socket()
+    mute.bind(("127.0.0.1", 0))
+    mute.listen()
+    path = tmp_path / "gw.yaml"
+    port = free_port()
+    path.write_text(config(port).replace("]}\n", f"], connect: [tcp/127.0.0.1:{mute.getsockname()[1]}]}}\n", 1))
+    proc = subprocess.Popen([*CLI, "run", str(path)], stderr=subprocess.PIPE, text=True)
+    try:
+        mute.settimeout(30)
+        _peer, _ = mute.accept()  # the session is opening: the gateway is starting
+        assert proc.poll() is None
+        path.write_text(path.read_text() + "  - {type: sim, name: c, fleet: fc, robots: 1}\n")
+        proc.send_signal(signal.SIGHUP)
+        err = ""
+        deadline = time.monotonic() + 60
+        while "reloaded " not in err and time.monotonic() < deadline and proc.poll() is None:
+            err += proc.stderr.readline()  # type: ignore[union-attr]
+        assert "reloaded " in err, (proc.poll(), err)
+        assert "gateway reload-test up: 2 connectors" in err and "started c" in err, err
+    finally:
+        proc.terminate()
+        _, rest = proc.communicate(timeout=30)
+        mute.close()
+    assert proc.returncode == 0, rest
+    assert "fc/sim-0 offline: gateway stopping" in rest and "Traceback" not in err + rest

@@ -14,7 +14,7 @@ import json
 import os
 import signal
 import sys
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any
 
 __all__ = ["main"]
@@ -92,10 +92,20 @@ async def _until_signal(gateway_wait: Any, duration: float | None) -> None:
         w.cancel()
 
 
+def _hold_sighup() -> Callable[[], bool]:
+    """Until the reload takes SIGHUP over, a SIGHUP (``systemctl reload`` while the gateway starts) is held,
+    not the end of the process (SIGHUP's default); the result tells whether one came."""
+    held: list[int] = []
+    with contextlib.suppress(ValueError, AttributeError):  # not the main thread; a system without SIGHUP
+        signal.signal(signal.SIGHUP, lambda signum, frame: held.append(signum))
+    return lambda: bool(held)
+
+
 # ---------------------------------------------------------------------- commands
 
 
 def cmd_run(args: argparse.Namespace) -> int:
+    held = _hold_sighup()  # first: a reload asked for during start-up is done once started
     from fleetmesh.gateway.config import ConfigError, load_config
     from fleetmesh.gateway.contracts.plugins import registry
     from fleetmesh.gateway.engine.runtime import Gateway, StartError
@@ -114,7 +124,9 @@ def cmd_run(args: argparse.Namespace) -> int:
 
         gateway = Gateway(config, plugins)
         await gateway.start()
-        install_reload(gateway, args.watch_config or None)  # on SIGHUP, and on a changed file when asked
+        reloader = install_reload(gateway, args.watch_config or None)  # on SIGHUP, and on a changed file when asked
+        if held():
+            reloader.request()
         try:
             await _until_signal(gateway.wait(), args.duration)
         finally:
@@ -125,6 +137,9 @@ def cmd_run(args: argparse.Namespace) -> int:
     except StartError as exc:  # everything started is stopped again; a supervisor restarts us
         print(f"fleetmesh: cannot start: {exc}", file=sys.stderr)
         return 1
+    finally:  # the closed loop gave SIGHUP its default back: one now would end the process with 129, not 0
+        with contextlib.suppress(ValueError, AttributeError):
+            signal.signal(signal.SIGHUP, signal.SIG_IGN)
     return 0
 
 
