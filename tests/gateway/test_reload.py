@@ -583,3 +583,44 @@ def test_a_sighup_during_start_up_is_a_reload_once_started_not_the_end(tmp_path:
         mute.close()
     assert proc.returncode == 0, rest
     assert "fc/sim-0 offline: gateway stopping" in rest and "Traceback" not in err + rest
+
+
+class GatedCloseService(TickService):
+    """A tick service whose close waits for ``gate`` (a service slow to stop): a reload that stops it waits."""
+
+    type_name = "tick"
+    gate: ClassVar[asyncio.Event]
+
+    async def close(self) -> None:
+        self.events.append(f"closing {self.name}")
+        await self.gate.wait()
+        await super().close()
+
+
+async def test_a_stop_during_a_reload_waits_for_it_and_a_reload_after_a_stop_does_nothing(tmp_path: Path) -> None:
+    """SIGTERM while a reload waited for a service to close: the stop closed the bus and everything, then the
+    reload went on and started the new service on the stopped gateway, a task nobody stopped (or, past the
+    bus's close, a traceback). The stop now waits for the reload, then stops all it started; a reload asked
+    for after the stop (a SIGHUP during shutdown) is refused."""
+    plugins = copy.copy(registry())
+    plugins.services = {**plugins.services, "tick": GatedCloseService}
+    GatedCloseService.events.clear()
+    GatedCloseService.gate = asyncio.Event()
+    port = free_port()
+    path = tmp_path / "gw.yaml"
+    path.write_text(services(port, "name: s1"))
+    async with running_gateway(path.read_text(), path=path, port=port, plugins=plugins) as gw:
+        await wait_until(lambda: "run s1" in GatedCloseService.events, message="s1 running")
+        path.write_text(services(port, "name: s1, period: 0.02", "name: s2"))
+        reloading = asyncio.create_task(reload(gw))
+        await wait_until(lambda: "closing s1" in GatedCloseService.events, message="the reload stopping s1")
+        stopping = asyncio.create_task(gw.stop())
+        await asyncio.wait([stopping], timeout=2)  # without the fix, the stop is over by now
+        GatedCloseService.gate.set()
+        result, _ = await asyncio.gather(reloading, stopping)
+        assert result.ok and result.started == ["service s2"], result
+        assert all(t.done() for t in gw._tasks), [t.get_name() for t in gw._tasks if not t.done()]
+        assert GatedCloseService.events.count("close s1") == 2 and "close s2" in GatedCloseService.events
+        path.write_text(services(port, "name: s1", "name: s3"))
+        late = await reload(gw)
+        assert not late.ok and "stopping" in late.error and not [s for s in gw.services if s.name == "s3"]

@@ -99,8 +99,17 @@ def _by_name(blocks: Iterable[Any], key: str = "name") -> dict[str, Any]:
 
 
 async def reload(gateway: Gateway, path: str | Path | None = None) -> ReloadResult:
-    """Re-read ``path`` (default: the file the gateway was started from) and apply what changed."""
+    """Re-read ``path`` (default: the file the gateway was started from) and apply what changed; one reload
+    at a time, and none once the gateway is stopping."""
     path = Path(path or gateway.config.path)
+    async with gateway.reloading:
+        if gateway.stopping:
+            log.info("reload of %s skipped: the gateway is stopping", path)
+            return ReloadResult(False, "the gateway is stopping")
+        return await _reload(gateway, path)
+
+
+async def _reload(gateway: Gateway, path: Path) -> ReloadResult:
     try:
         # a config swapped for a FIFO would block the event loop here until a writer came
         new = load_config(path, registry=gateway.registry, regular_only=True)
@@ -214,18 +223,16 @@ class Reloader:
 
     def __init__(self, gateway: Gateway):
         self.gateway = gateway
-        self._lock = asyncio.Lock()
         self._task: asyncio.Task[None] | None = None
         self._again = False
 
     async def reload(self) -> ReloadResult | None:
         """Reload now (after a running one); None when it raised (logged)."""
-        async with self._lock:
-            try:
-                return await reload(self.gateway)
-            except Exception:
-                log.exception("reload failed")
-                return None
+        try:
+            return await reload(self.gateway)
+        except Exception:
+            log.exception("reload failed")
+            return None
 
     def request(self) -> None:
         """Reload soon, from a signal handler: requests during a reload fold into one more."""

@@ -97,6 +97,8 @@ class Gateway:
         self.extensions: list[Egress[Any]] = []
         self._tasks: list[asyncio.Task[None]] = []
         self._stopped = asyncio.Event()
+        self.reloading = asyncio.Lock()
+        """Held by a config reload: one at a time, and :meth:`stop` waits for the one running."""
         self.health = Health(self)
         self.ops: OpsEndpoint | None = None
         """The /metrics, /healthz, /readyz endpoint when the config has a ``metrics:`` section."""
@@ -237,6 +239,11 @@ class Gateway:
     def _answer_stats(self, query: zenoh.Query) -> None:
         query.reply(keys.stats(self.id), json.dumps(self.stats_dict()), encoding=zenoh.Encoding.APPLICATION_JSON)
 
+    @property
+    def stopping(self) -> bool:
+        """Whether :meth:`stop` was called (a reload from then on does nothing)."""
+        return self._stopped.is_set()
+
     async def wait(self) -> None:
         """Until :meth:`stop` is called."""
         await self._stopped.wait()
@@ -246,6 +253,8 @@ class Gateway:
         if self._stopped.is_set():
             return
         self._stopped.set()
+        async with self.reloading:  # a reload half done would go on starting blocks on the stopped gateway
+            pass
         await self.health.stop()
         for task in self._tasks:
             task.cancel()
