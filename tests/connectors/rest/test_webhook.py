@@ -121,3 +121,16 @@ async def test_commands_over_https_with_a_platform_certificate(tmp_path, platfor
                 verify=str(pki / "ca.pem"),
                 headers={"Authorization": "Bearer tok"},
             )
+
+
+async def test_a_token_in_the_webhook_url_never_reaches_the_log(tmp_path, monkeypatch, caplog):
+    """``url: https://host/hook?token=${HOOK_TOKEN}`` (or a user:password part): every failed POST logged the
+    URL, and requests' own message repeated its query, so the secret was in the log at each retry."""
+    monkeypatch.setenv("HOOK_TOKEN", "hk-6a1c9e")
+    url = f"http://fm:pw-77d2@127.0.0.1:{free_port()}/hook?token=${{HOOK_TOKEN}}&site=a"
+    async with running_gateway(webhook_yaml(tmp_path, url)) as gw:
+        egress = gw.extensions[0]
+        await wait_until(lambda: "unreachable" in caplog.text, message="a failed POST logged")
+        assert egress.stats()["connected"] is False
+    assert "127.0.0.1" in caplog.text and "/hook" in caplog.text  # still says where
+    assert "hk-6a1c9e" not in caplog.text and "pw-77d2" not in caplog.text, caplog.text

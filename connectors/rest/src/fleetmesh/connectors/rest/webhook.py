@@ -31,6 +31,7 @@ import asyncio
 import hmac
 import json
 from typing import Any, Literal
+from urllib.parse import unquote, urlsplit
 
 import requests
 from pydantic import BaseModel, Field, SecretStr, field_validator
@@ -89,6 +90,16 @@ class WebhookEgressConfig(EgressConfig):
             if not sep or not host or not port.isdigit() or not 0 <= int(port) <= 65535:
                 raise ValueError(f"bad listen address {value!r}: expected host:port, e.g. 127.0.0.1:8088")
         return value
+
+
+def _hidden(url: str, text: str) -> str:
+    """``text`` with the parts of ``url`` that may carry a secret (its password, its query: ``?token=${ENV}``)
+    replaced by ``***``; requests repeats the query in its own messages."""
+    parts = urlsplit(url)
+    for secret in (parts.password, parts.query, unquote(parts.query)):
+        if secret:
+            text = text.replace(secret, "***")
+    return text
 
 
 class WebhookEgress(Egress[WebhookEgressConfig]):
@@ -169,11 +180,11 @@ class WebhookEgress(Egress[WebhookEgressConfig]):
                 timeout=2 * cfg.timeout + 1,
             )
         except requests.RequestException as exc:
-            raise EgressUnavailable(f"POST {cfg.url}: {type(exc).__name__}: {exc}") from exc
+            raise EgressUnavailable(_hidden(cfg.url, f"POST {cfg.url}: {type(exc).__name__}: {exc}")) from exc
         except RequestTimeout as exc:
-            raise EgressUnavailable(f"POST {cfg.url}: {exc}") from exc
+            raise EgressUnavailable(_hidden(cfg.url, f"POST {cfg.url}: {exc}")) from exc
         if resp.status_code >= 500 or resp.status_code in _RETRY:
-            raise EgressUnavailable(f"POST {cfg.url}: HTTP {resp.status_code}")
+            raise EgressUnavailable(_hidden(cfg.url, f"POST {cfg.url}: HTTP {resp.status_code}"))
         return resp
 
     async def _probe(self) -> None:
@@ -192,7 +203,7 @@ class WebhookEgress(Egress[WebhookEgressConfig]):
                 continue
             backoff.reset()
             self._down.clear()
-            self.up(True, f"posting to {self.config.url}")
+            self.up(True, _hidden(self.config.url, f"posting to {self.config.url}"))
 
     def stats(self) -> dict[str, Any]:
         return {**super().stats(), "refused_by_platform": self.refused_by_platform}
