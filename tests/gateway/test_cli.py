@@ -5,6 +5,7 @@ from __future__ import annotations
 import asyncio
 import json
 import os
+import signal
 import socket
 import subprocess
 import sys
@@ -241,3 +242,32 @@ def test_a_metrics_endpoint_that_cannot_start_is_named_in_the_one_line(tmp_path:
     assert line.startswith("fleetmesh: cannot start: metrics endpoint: "), line
     culprit = f"cannot listen on 127.0.0.1:{port}" if fault == "busy port" else f"{tmp_path / 'garbage.pem'}"
     assert culprit in line and line.count("cannot listen") <= 1, line
+
+
+def test_a_second_sigterm_during_a_slow_stop_exits_at_once_in_one_line(tmp_path: Path) -> None:
+    """A peer that accepts and never speaks holds the bus's close for seconds; a second SIGTERM (or Ctrl-C)
+    then was ignored, the operator left to wait or to SIGKILL. It exits at once, 128 + the signal, in one line."""
+    mute = socket.socket()
+    mute.bind(("127.0.0.1", 0))
+    mute.listen()
+    config = tmp_path / "gw.yaml"
+    config.write_text(
+        f"gateway: {{id: slow-stop}}\nbus: {{listen: [tcp/127.0.0.1:{free_port()}], "
+        f"connect: [tcp/127.0.0.1:{mute.getsockname()[1]}]}}\nconnectors:\n  - {{type: sim, fleet: f, robots: 1}}\n"
+    )
+    proc = subprocess.Popen([*CLI, "run", str(config)], stderr=subprocess.PIPE, text=True)
+    try:
+        err = ""
+        while "online: connected" not in err and proc.poll() is None:
+            err += proc.stderr.readline()  # type: ignore[union-attr]
+        proc.terminate()
+        while "offline: gateway stopping" not in err and proc.poll() is None:
+            err += proc.stderr.readline()  # type: ignore[union-attr]
+        proc.terminate()  # the second, while the bus closes
+        rest = proc.communicate(timeout=30)[1]
+    finally:
+        proc.kill()
+        mute.close()
+    assert proc.returncode == 128 + signal.SIGTERM, err + rest
+    assert rest.strip().splitlines()[-1] == "fleetmesh: SIGTERM during the stop: exiting at once", rest
+    assert "Traceback" not in err + rest

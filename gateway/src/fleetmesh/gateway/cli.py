@@ -90,6 +90,16 @@ async def _until_signal(gateway_wait: Any, duration: float | None) -> None:
     await asyncio.wait(waiters, return_when=asyncio.FIRST_COMPLETED)
     for w in waiters:
         w.cancel()
+    for sig in (signal.SIGINT, signal.SIGTERM):  # from now on the gateway stops: another signal will not wait
+        with contextlib.suppress(NotImplementedError, RuntimeError):
+            loop.add_signal_handler(sig, _exit_now, sig)
+
+
+def _exit_now(signum: int) -> None:
+    """A SIGINT or SIGTERM during the stop (a peer that never answers holds the bus's close for seconds):
+    exit at once, in one line; what the stop had not reached yet is left undone."""
+    print(f"fleetmesh: {signal.Signals(signum).name} during the stop: exiting at once", file=sys.stderr, flush=True)
+    os._exit(128 + signum)
 
 
 def _hold_sighup() -> Callable[[], bool]:
