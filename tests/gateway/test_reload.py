@@ -15,6 +15,7 @@ import subprocess
 import sys
 import threading
 import time
+import tracemalloc
 from collections import Counter
 from collections.abc import Callable
 from pathlib import Path
@@ -34,6 +35,7 @@ from fleetmesh.gateway.engine.reload import FileWatch, install_reload, reload, w
 from fleetmesh.gateway.engine.sim import SIM_MAPPING
 from fleetmesh.gateway.infra.bus import Message
 from fleetmesh.gateway.testing import consumer_bus, free_port, running_gateway, wait_until
+from fleetmesh.gateway.yamlsource import MAX_FILE_BYTES
 from fleetmesh.schemas import CommandStatus, Pause, Presence, Resume, RobotState
 
 CLI = [sys.executable, "-m", "fleetmesh.gateway.cli"]
@@ -624,3 +626,23 @@ async def test_a_stop_during_a_reload_waits_for_it_and_a_reload_after_a_stop_doe
         path.write_text(services(port, "name: s1", "name: s3"))
         late = await reload(gw)
         assert not late.ok and "stopping" in late.error and not [s for s in gw.services if s.name == "s3"]
+
+
+def test_the_watch_reads_no_more_of_a_huge_config_than_a_reload_would(tmp_path: Path) -> None:
+    """The watch hashed the whole file: a config grown to a gigabyte (here a sparse one) was read into memory
+    at each look, where the reload itself reads MAX_FILE_BYTES and refuses the rest. The change is still seen."""
+    path = tmp_path / "gw.yaml"
+    path.write_text("gateway: {id: g}\n")
+    files = FileWatch([path])
+    with path.open("r+b") as f:
+        f.truncate(1 << 30)  # sparse: a gigabyte that takes no disk
+    tracemalloc.start()
+    try:
+        assert files.changed()
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert peak < 2 * MAX_FILE_BYTES, peak
+    assert not files.changed()
+    path.write_text("gateway: {id: g2}\n")
+    assert files.changed()

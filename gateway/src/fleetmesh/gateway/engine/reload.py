@@ -30,6 +30,7 @@ import asyncio
 import contextlib
 import hashlib
 import logging
+import os
 import signal
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
@@ -40,6 +41,7 @@ from typing import TYPE_CHECKING, Any
 from fleetmesh.gateway.config import ConfigError, LoadedConfig, load_config
 from fleetmesh.gateway.engine.egresses import open_egress
 from fleetmesh.gateway.engine.runtime import one_line, warn_unset_secrets
+from fleetmesh.gateway.yamlsource import MAX_FILE_BYTES
 
 if TYPE_CHECKING:
     from fleetmesh.gateway.engine.runtime import Gateway
@@ -277,12 +279,15 @@ class FileWatch:
     @staticmethod
     def _look(path: Path) -> tuple[tuple[int, int] | None, str | None]:
         try:
-            st = path.stat()
-            if not S_ISREG(st.st_mode):  # swapped for a FIFO or a device: reading would block the loop
-                return None, None
-            return (st.st_mtime_ns, st.st_size), hashlib.sha256(path.read_bytes()).hexdigest()
+            # O_NONBLOCK: a file swapped for a FIFO must not block the loop in open() waiting for a writer
+            with os.fdopen(os.open(path, os.O_RDONLY | os.O_NONBLOCK), "rb") as f:
+                st = os.fstat(f.fileno())
+                if not S_ISREG(st.st_mode):  # a FIFO or a device: reading would block the loop
+                    return None, None
+                head = f.read(MAX_FILE_BYTES + 1)  # what a reload reads at most (it refuses a larger file)
         except OSError:
             return None, None
+        return (st.st_mtime_ns, st.st_size), f"{hashlib.sha256(head).hexdigest()} {st.st_size}"
 
     def changed(self) -> bool:
         """Whether some file's content differs from the baseline (which then moves on)."""
