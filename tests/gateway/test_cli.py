@@ -271,3 +271,21 @@ def test_a_second_sigterm_during_a_slow_stop_exits_at_once_in_one_line(tmp_path:
     assert proc.returncode == 128 + signal.SIGTERM, err + rest
     assert rest.strip().splitlines()[-1] == "fleetmesh: SIGTERM during the stop: exiting at once", rest
     assert "Traceback" not in err + rest
+
+
+def test_an_egress_that_cannot_be_built_is_named_in_the_one_line(tmp_path: Path) -> None:
+    """The dashboard loads its certificate when it is built: the line read 'cannot start: egress: ...',
+    naming neither the platform nor the egress."""
+    (tmp_path / "garbage.pem").write_text("no certificate\n")
+    config = tmp_path / "gw.yaml"
+    config.write_text(
+        f"gateway: {{id: g}}\nbus: {{listen: [tcp/127.0.0.1:{free_port()}]}}\n"
+        "connectors:\n  - {type: sim, fleet: f, robots: 1}\n"
+        f"platforms:\n  - id: dash\n    read: ['**']\n    egress:\n      type: dashboard\n"
+        f"      listen: 127.0.0.1:{free_port()}\n      tls: {{cert: garbage.pem, key: garbage.pem}}\n"
+    )
+    run = subprocess.run([*CLI, "run", str(config), "--log-level", "error"], capture_output=True, text=True, timeout=60)
+    assert run.returncode == 1
+    [line] = run.stderr.strip().splitlines()
+    assert line.startswith("fleetmesh: cannot start: platform dash: egress dashboard: "), line
+    assert str(tmp_path / "garbage.pem") in line, line

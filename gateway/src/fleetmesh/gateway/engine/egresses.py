@@ -55,12 +55,14 @@ async def open_egress(gateway: Gateway, platform: PlatformConfig) -> Egress[Any]
     if cfg is None:
         return None
     cls = gateway.registry.egresses[cfg.type]
-    egress = cls(platform, cfg, egress_context(gateway, platform, cfg))
+    egress: Egress[Any] | None = None
     started = time.monotonic()
     try:
+        egress = cls(platform, cfg, egress_context(gateway, platform, cfg))  # may load a certificate
         await egress.start()
     except BaseException as exc:
-        await egress.close()
+        if egress is not None:
+            await egress.close()
         if isinstance(exc, Exception):
             from fleetmesh.gateway.engine.runtime import StartError  # runtime imports this module
 
