@@ -646,3 +646,35 @@ def test_the_watch_reads_no_more_of_a_huge_config_than_a_reload_would(tmp_path: 
     assert not files.changed()
     path.write_text("gateway: {id: g2}\n")
     assert files.changed()
+
+
+def bad_blocks(port: int, n: int) -> str:
+    """The config of :func:`config` and ``n`` more connector blocks, each invalid (a big file, refused)."""
+    return config(port) + "".join(f"  - {{type: sim, name: bad{i}, fleet: f, robots: -1}}\n" for i in range(n))
+
+
+async def test_reading_a_big_config_does_not_stop_the_gateway_meanwhile(tmp_path: Path) -> None:
+    """The reload parsed the file on the event loop: for a 2 MB config (the limit is 8 MiB) every robot,
+    command and health answer of the gateway stood still for 14 s. It is read in a worker thread."""
+    port = free_port()
+    path = tmp_path / "gw.yaml"
+    path.write_text(config(port))
+    async with running_gateway(path.read_text(), path=path, port=port) as gw:
+        path.write_text(bad_blocks(port, 2000))
+        ticks = 0
+
+        async def tick() -> None:
+            nonlocal ticks
+            while True:
+                await asyncio.sleep(0)
+                ticks += 1
+
+        ticker = asyncio.create_task(tick())
+        await asyncio.sleep(0)
+        ticks = 0
+        try:
+            result = await reload(gw)  # refused: only the reading, no await of its own
+        finally:
+            ticker.cancel()
+        assert not result.ok and "robots" in result.error
+        assert ticks > 0  # the loop ran other tasks while the file was read

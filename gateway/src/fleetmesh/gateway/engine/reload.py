@@ -113,8 +113,9 @@ async def reload(gateway: Gateway, path: str | Path | None = None) -> ReloadResu
 
 async def _reload(gateway: Gateway, path: Path) -> ReloadResult:
     try:
-        # a config swapped for a FIFO would block the event loop here until a writer came
-        new = load_config(path, registry=gateway.registry, regular_only=True)
+        # in a thread: parsing a big file (up to 8 MiB) takes seconds the robots' loop must not stand still;
+        # regular_only: a config swapped for a FIFO would hold it until a writer came
+        new = await asyncio.to_thread(load_config, path, registry=gateway.registry, regular_only=True)
     except ConfigError as exc:
         log.error("reload of %s refused, the running config stays: %s", path, exc)
         return ReloadResult(False, str(exc))
