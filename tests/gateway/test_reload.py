@@ -678,3 +678,23 @@ async def test_reading_a_big_config_does_not_stop_the_gateway_meanwhile(tmp_path
             ticker.cancel()
         assert not result.ok and "robots" in result.error
         assert ticks > 0  # the loop ran other tasks while the file was read
+
+
+async def test_a_refused_reload_logs_the_first_problems_not_thousands(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    """Each refusal logged every issue of the file in one record: 40,000 bad blocks made a 4 MB log record at
+    each SIGHUP. The first few are logged, with how many more and the command that lists them all."""
+    port = free_port()
+    path = tmp_path / "gw.yaml"
+    path.write_text(config(port))
+    async with running_gateway(path.read_text(), path=path, port=port) as gw:
+        path.write_text(bad_blocks(port, 300))
+        caplog.clear()
+        result = await reload(gw)
+        assert not result.ok
+        [record] = [r for r in caplog.records if r.levelno >= logging.ERROR]
+        lines = record.getMessage().splitlines()
+        assert len(lines) == 11 and "connectors[2].robots" in lines[0], lines[:3]
+        assert lines[-1] == f"... and 290 more; 'fleetmesh validate {path}' lists them all", lines[-1]
+        assert result.error == record.getMessage().split("stays: ", 1)[1]

@@ -52,6 +52,9 @@ log = logging.getLogger(__name__)
 
 _NOT_RELOADED = ("gateway", "bus", "metrics")
 
+LOGGED_ISSUES = 10
+"""Most problems of a refused file a reload logs (``fleetmesh validate`` lists them all)."""
+
 
 @dataclass
 class ReloadResult:
@@ -117,8 +120,9 @@ async def _reload(gateway: Gateway, path: Path) -> ReloadResult:
         # regular_only: a config swapped for a FIFO would hold it until a writer came
         new = await asyncio.to_thread(load_config, path, registry=gateway.registry, regular_only=True)
     except ConfigError as exc:
-        log.error("reload of %s refused, the running config stays: %s", path, exc)
-        return ReloadResult(False, str(exc))
+        why = _first_issues(exc, path)
+        log.error("reload of %s refused, the running config stays: %s", path, why)
+        return ReloadResult(False, why)
     old = gateway.config
     connectors = _Diff(_by_name(old.connectors), _by_name(new.connectors))
     services = _Diff(_by_name(old.services), _by_name(new.services))
@@ -141,6 +145,14 @@ async def _reload(gateway: Gateway, path: Path) -> ReloadResult:
         *(", ".join(x) or "none" for x in (result.started, result.restarted, result.stopped, result.unchanged)),
     )
     return result
+
+
+def _first_issues(exc: ConfigError, path: Path) -> str:
+    """The first :data:`LOGGED_ISSUES` problems of a refused file, one a line, and how many more there are:
+    a file with thousands would make a log record of megabytes at each reload."""
+    shown = "\n".join(str(issue) for issue in exc.issues[:LOGGED_ISSUES])
+    more = len(exc.issues) - LOGGED_ISSUES
+    return shown + (f"\n... and {more} more; 'fleetmesh validate {path}' lists them all" if more > 0 else "")
 
 
 async def _platforms(gateway: Gateway, old: LoadedConfig, new: LoadedConfig, result: ReloadResult) -> None:
