@@ -289,3 +289,19 @@ def test_an_egress_that_cannot_be_built_is_named_in_the_one_line(tmp_path: Path)
     [line] = run.stderr.strip().splitlines()
     assert line.startswith("fleetmesh: cannot start: platform dash: egress dashboard: "), line
     assert str(tmp_path / "garbage.pem") in line, line
+
+
+def test_run_of_a_file_with_thousands_of_problems_prints_the_first_ones(tmp_path: Path) -> None:
+    """``fleetmesh run`` printed every problem: a file of 2,000 bad blocks gave 2,000 lines to the journal at each
+    restart. It prints the first 10, how many more, and the command that lists them all (validate still does)."""
+    config = tmp_path / "gw.yaml"
+    config.write_text(
+        "connectors:\n" + "".join(f"  - {{type: sim, name: s{i}, fleet: f, robots: -1}}\n" for i in range(2000))
+    )
+    run = subprocess.run([*CLI, "run", str(config)], capture_output=True, text=True, timeout=120)
+    assert run.returncode == 1
+    lines = run.stderr.strip().splitlines()
+    assert len(lines) == 11 and lines[0].startswith(f"{config}:2:"), lines[:2]
+    assert lines[-1] == f"... and 1990 more; 'fleetmesh validate {config}' lists them all", lines[-1]
+    validate = subprocess.run([*CLI, "validate", str(config)], capture_output=True, text=True, timeout=120)
+    assert validate.returncode == 1 and len(validate.stderr.strip().splitlines()) == 2000

@@ -124,7 +124,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     try:
         config = load_config(args.config, plugins)
     except ConfigError as exc:
-        print(exc, file=sys.stderr)
+        print(exc.first(args.config), file=sys.stderr)
         return 1
     config.bus = _bus_config(args, config.bus)
     _setup_logging(args.log_level or config.gateway.log_level, args.log_format or config.gateway.log_format)

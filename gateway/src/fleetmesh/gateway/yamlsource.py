@@ -90,6 +90,13 @@ class ConfigError(Exception):
         self.issues = issues
         super().__init__("\n".join(str(i) for i in issues))
 
+    def first(self, path: str | Path, limit: int = 10) -> str:
+        """The first ``limit`` problems, one a line, and how many more there are (where a file with
+        thousands would flood a log or a journal; ``fleetmesh validate`` lists them all)."""
+        shown = "\n".join(str(issue) for issue in self.issues[:limit])
+        more = len(self.issues) - limit
+        return shown + (f"\n... and {more} more; 'fleetmesh validate {path}' lists them all" if more > 0 else "")
+
 
 def format_path(path: tuple[Any, ...]) -> str:
     """``("connectors", 2, "mapping", "pose.x")`` -> ``connectors[2].mapping.pose.x``."""

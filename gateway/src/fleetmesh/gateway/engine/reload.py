@@ -120,7 +120,7 @@ async def _reload(gateway: Gateway, path: Path) -> ReloadResult:
         # regular_only: a config swapped for a FIFO would hold it until a writer came
         new = await asyncio.to_thread(load_config, path, registry=gateway.registry, regular_only=True)
     except ConfigError as exc:
-        why = _first_issues(exc, path)
+        why = exc.first(path, LOGGED_ISSUES)
         log.error("reload of %s refused, the running config stays: %s", path, why)
         return ReloadResult(False, why)
     old = gateway.config
@@ -145,14 +145,6 @@ async def _reload(gateway: Gateway, path: Path) -> ReloadResult:
         *(", ".join(x) or "none" for x in (result.started, result.restarted, result.stopped, result.unchanged)),
     )
     return result
-
-
-def _first_issues(exc: ConfigError, path: Path) -> str:
-    """The first :data:`LOGGED_ISSUES` problems of a refused file, one a line, and how many more there are:
-    a file with thousands would make a log record of megabytes at each reload."""
-    shown = "\n".join(str(issue) for issue in exc.issues[:LOGGED_ISSUES])
-    more = len(exc.issues) - LOGGED_ISSUES
-    return shown + (f"\n... and {more} more; 'fleetmesh validate {path}' lists them all" if more > 0 else "")
 
 
 async def _platforms(gateway: Gateway, old: LoadedConfig, new: LoadedConfig, result: ReloadResult) -> None:
