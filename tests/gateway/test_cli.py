@@ -5,6 +5,7 @@ from __future__ import annotations
 import asyncio
 import json
 import os
+import signal
 import socket
 import subprocess
 import sys
@@ -241,3 +242,66 @@ def test_a_metrics_endpoint_that_cannot_start_is_named_in_the_one_line(tmp_path:
     assert line.startswith("fleetmesh: cannot start: metrics endpoint: "), line
     culprit = f"cannot listen on 127.0.0.1:{port}" if fault == "busy port" else f"{tmp_path / 'garbage.pem'}"
     assert culprit in line and line.count("cannot listen") <= 1, line
+
+
+def test_a_second_sigterm_during_a_slow_stop_exits_at_once_in_one_line(tmp_path: Path) -> None:
+    """A peer that accepts and never speaks holds the bus's close for seconds; a second SIGTERM (or Ctrl-C)
+    then was ignored, the operator left to wait or to SIGKILL. It exits at once, 128 + the signal, in one line."""
+    mute = socket.socket()
+    mute.bind(("127.0.0.1", 0))
+    mute.listen()
+    config = tmp_path / "gw.yaml"
+    config.write_text(
+        f"gateway: {{id: slow-stop}}\nbus: {{listen: [tcp/127.0.0.1:{free_port()}], "
+        f"connect: [tcp/127.0.0.1:{mute.getsockname()[1]}]}}\nconnectors:\n  - {{type: sim, fleet: f, robots: 1}}\n"
+    )
+    proc = subprocess.Popen([*CLI, "run", str(config)], stderr=subprocess.PIPE, text=True)
+    try:
+        err = ""
+        while "online: connected" not in err and proc.poll() is None:
+            err += proc.stderr.readline()  # type: ignore[union-attr]
+        proc.terminate()
+        while "offline: gateway stopping" not in err and proc.poll() is None:
+            err += proc.stderr.readline()  # type: ignore[union-attr]
+        proc.terminate()  # the second, while the bus closes
+        rest = proc.communicate(timeout=30)[1]
+    finally:
+        proc.kill()
+        mute.close()
+    assert proc.returncode == 128 + signal.SIGTERM, err + rest
+    assert rest.strip().splitlines()[-1] == "fleetmesh: SIGTERM during the stop: exiting at once", rest
+    assert "Traceback" not in err + rest
+
+
+def test_an_egress_that_cannot_be_built_is_named_in_the_one_line(tmp_path: Path) -> None:
+    """The dashboard loads its certificate when it is built: the line read 'cannot start: egress: ...',
+    naming neither the platform nor the egress."""
+    (tmp_path / "garbage.pem").write_text("no certificate\n")
+    config = tmp_path / "gw.yaml"
+    config.write_text(
+        f"gateway: {{id: g}}\nbus: {{listen: [tcp/127.0.0.1:{free_port()}]}}\n"
+        "connectors:\n  - {type: sim, fleet: f, robots: 1}\n"
+        f"platforms:\n  - id: dash\n    read: ['**']\n    egress:\n      type: dashboard\n"
+        f"      listen: 127.0.0.1:{free_port()}\n      tls: {{cert: garbage.pem, key: garbage.pem}}\n"
+    )
+    run = subprocess.run([*CLI, "run", str(config), "--log-level", "error"], capture_output=True, text=True, timeout=60)
+    assert run.returncode == 1
+    [line] = run.stderr.strip().splitlines()
+    assert line.startswith("fleetmesh: cannot start: platform dash: egress dashboard: "), line
+    assert str(tmp_path / "garbage.pem") in line, line
+
+
+def test_run_of_a_file_with_thousands_of_problems_prints_the_first_ones(tmp_path: Path) -> None:
+    """``fleetmesh run`` printed every problem: a file of 2,000 bad blocks gave 2,000 lines to the journal at each
+    restart. It prints the first 10, how many more, and the command that lists them all (validate still does)."""
+    config = tmp_path / "gw.yaml"
+    config.write_text(
+        "connectors:\n" + "".join(f"  - {{type: sim, name: s{i}, fleet: f, robots: -1}}\n" for i in range(2000))
+    )
+    run = subprocess.run([*CLI, "run", str(config)], capture_output=True, text=True, timeout=120)
+    assert run.returncode == 1
+    lines = run.stderr.strip().splitlines()
+    assert len(lines) == 11 and lines[0].startswith(f"{config}:2:"), lines[:2]
+    assert lines[-1] == f"... and 1990 more; 'fleetmesh validate {config}' lists them all", lines[-1]
+    validate = subprocess.run([*CLI, "validate", str(config)], capture_output=True, text=True, timeout=120)
+    assert validate.returncode == 1 and len(validate.stderr.strip().splitlines()) == 2000

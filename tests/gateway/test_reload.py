@@ -10,10 +10,12 @@ import json
 import logging
 import os
 import signal
+import socket
 import subprocess
 import sys
 import threading
 import time
+import tracemalloc
 from collections import Counter
 from collections.abc import Callable
 from pathlib import Path
@@ -33,6 +35,7 @@ from fleetmesh.gateway.engine.reload import FileWatch, install_reload, reload, w
 from fleetmesh.gateway.engine.sim import SIM_MAPPING
 from fleetmesh.gateway.infra.bus import Message
 from fleetmesh.gateway.testing import consumer_bus, free_port, running_gateway, wait_until
+from fleetmesh.gateway.yamlsource import MAX_FILE_BYTES
 from fleetmesh.schemas import CommandStatus, Pause, Presence, Resume, RobotState
 
 CLI = [sys.executable, "-m", "fleetmesh.gateway.cli"]
@@ -461,3 +464,237 @@ async def test_a_config_swapped_for_a_fifo_is_a_refused_reload_not_a_blocked_loo
         result = await reload(gw)
         assert not result.ok and "not a regular file" in result.error
         assert gw._tasks == tasks and all(not t.done() for t in tasks)
+
+
+async def test_a_block_its_plugin_cannot_build_refuses_the_whole_reload(tmp_path: Path, caplog) -> None:  # type: ignore[no-untyped-def]
+    """A ROS 2 block whose message file is gone validates, but its connector cannot be built: the reload used to
+    stop ``a`` first, then raise out of the middle (a traceback; ``a`` and ``c`` never started, reported unchanged
+    at the next reload). It is refused before anything stops, in one line, and applies once the file is back."""
+    port = free_port()
+    path = tmp_path / "gw.yaml"
+    path.write_text(config(port))
+    msg = tmp_path / "Beacon.msg"
+    ros2 = (
+        "  - type: ros2\n    name: r\n    fleet: fr\n    zenoh: {mode: client, connect: [tcp/127.0.0.1:1], listen: []}\n"
+        f"    message_files: {{my_msgs/msg/Beacon: {msg}}}\n"
+        "    robots: [{id: r1, topics: [{topic: beacon, type: my_msgs/msg/Beacon,\n"
+        "      telemetry: {beacon: {strength: {path: strength}}}}]}]\n"
+    )
+    new = config(port, a="robots: 2, rate: 20", c=f"  - {{type: sim, name: c, fleet: fc, robots: 1}}\n{ros2}")
+    async with running_gateway(path.read_text(), path=path, port=port) as gw:
+        await wait_until(lambda: len(gw.contexts["a"].robots) == 3, message="a's robots")
+        tasks = list(gw._tasks)
+        path.write_text(new)
+        caplog.clear()
+        result = await reload(gw)
+        assert not result.ok and "connector r" in result.error and str(msg) in result.error, result
+        assert gw._tasks == tasks and all(not t.done() for t in tasks)  # a not stopped, nothing started
+        assert sorted(gw.contexts) == ["a", "b"] and all(h.online for h in gw.contexts["a"].robots.values())
+        assert [c.name for c in gw.config.connectors] == ["a", "b"]
+        assert gw.config.connectors[0].robots == 3  # type: ignore[attr-defined]
+        errors = [r for r in caplog.records if r.levelno >= logging.ERROR]
+        assert len(errors) == 1 and errors[0].exc_info is None and "refused" in errors[0].getMessage(), errors
+
+        msg.write_text("int32 strength\n")
+        result = await reload(gw)
+        assert result.ok and (result.restarted, result.started) == (["a"], ["c", "r"]), result
+        assert sorted(gw.contexts) == ["a", "b", "c", "r"]
+
+
+async def test_an_egress_that_could_not_start_is_started_by_the_next_reload(tmp_path: Path) -> None:
+    """Its port was busy: the platform went without its egress, and every later reload (the port freed, the
+    operator's SIGHUP) called the platform unchanged and left it so until a restart."""
+    port = free_port()
+    busy = socket.socket()
+    busy.bind(("127.0.0.1", 0))
+    busy.listen()
+    listen = busy.getsockname()[1]
+    path = tmp_path / "gw.yaml"
+    path.write_text(config(port))
+    erp = (
+        "platforms:\n  - id: erp\n    read: ['**']\n    egress:\n      type: webhook\n"
+        f"      url: http://127.0.0.1:{free_port()}/hook\n      listen: 127.0.0.1:{listen}\n"
+        f"      buffer: {{path: {tmp_path}/erp.sqlite}}\n"
+    )
+    async with running_gateway(path.read_text(), path=path, port=port) as gw:
+        path.write_text(config(port) + erp)
+        try:
+            result = await reload(gw)
+            assert result.ok and result.failed == ["platform erp"] and gw.extensions == [], result
+        finally:
+            busy.close()
+        result = await reload(gw)  # the same file, the port free now
+        assert result.ok and result.failed == [] and result.started == ["platform erp"], result
+        assert [e.platform.id for e in gw.extensions] == ["erp"]
+        with socket.create_connection(("127.0.0.1", listen), timeout=5):
+            pass  # the egress listens
+        result = await reload(gw)
+        assert result.started == [] and "platform erp" in result.unchanged, result
+
+
+async def test_a_reload_that_names_an_unset_token_variable_says_so(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture
+) -> None:
+    """At start an unset token_env is named; a reload to one (a typo in the variable's name) cut the platform off
+    silently: each of its commands refused, and nothing in the log said why."""
+    monkeypatch.setenv("FM_TOKEN", "s3cret-4d1e")
+    monkeypatch.delenv("FM_TOKNE", raising=False)
+    port = free_port()
+    path = tmp_path / "gw.yaml"
+    fm = "platforms:\n  - {id: fm, token_env: FM_TOKEN, command: ['**']}\n"
+    path.write_text(config(port) + fm)
+    async with running_gateway(path.read_text(), path=path, port=port) as gw, consumer_bus(gw) as bus:
+        await wait_until(lambda: gw.contexts["a"].robots, message="a robot")
+        assert (await FleetClient(bus, "fm", "s3cret-4d1e").send("fa", "sim-0", Pause())).status == "succeeded"
+        path.write_text(config(port) + fm.replace("FM_TOKEN", "FM_TOKNE"))
+        caplog.clear()
+        assert (await reload(gw)).ok
+        warned = [r.getMessage() for r in caplog.records if r.levelno == logging.WARNING]
+        assert "platform fm: FM_TOKNE is not set; every command of this platform is refused" in warned, warned
+        refused = await FleetClient(bus, "fm", "s3cret-4d1e").send("fa", "sim-0", Pause())
+        assert refused.status == CommandStatus.REJECTED and "bad credentials" in refused.message
+        assert "s3cret-4d1e" not in caplog.text
+
+
+def test_a_sighup_during_start_up_is_a_reload_once_started_not_the_end(tmp_path: Path) -> None:
+    """A SIGHUP (``systemctl reload``) before the reload took the signal over killed the gateway (SIGHUP's
+    default), here while its session waited for a peer that accepts and never speaks; it is held and, once
+    started, reloads what changed meanwhile."""
+    mute = socket.socket()
+    mute.bind(("127.0.0.1", 0))
+    mute.listen()
+    path = tmp_path / "gw.yaml"
+    port = free_port()
+    path.write_text(config(port).replace("]}\n", f"], connect: [tcp/127.0.0.1:{mute.getsockname()[1]}]}}\n", 1))
+    proc = subprocess.Popen([*CLI, "run", str(path)], stderr=subprocess.PIPE, text=True)
+    try:
+        mute.settimeout(30)
+        _peer, _ = mute.accept()  # the session is opening: the gateway is starting
+        assert proc.poll() is None
+        path.write_text(path.read_text() + "  - {type: sim, name: c, fleet: fc, robots: 1}\n")
+        proc.send_signal(signal.SIGHUP)
+        err = ""
+        deadline = time.monotonic() + 60
+        while "reloaded " not in err and time.monotonic() < deadline and proc.poll() is None:
+            err += proc.stderr.readline()  # type: ignore[union-attr]
+        assert "reloaded " in err, (proc.poll(), err)
+        assert "gateway reload-test up: 2 connectors" in err and "started c" in err, err
+    finally:
+        proc.terminate()
+        _, rest = proc.communicate(timeout=30)
+        mute.close()
+    assert proc.returncode == 0, rest
+    assert "fc/sim-0 offline: gateway stopping" in rest and "Traceback" not in err + rest
+
+
+class GatedCloseService(TickService):
+    """A tick service whose close waits for ``gate`` (a service slow to stop): a reload that stops it waits."""
+
+    type_name = "tick"
+    gate: ClassVar[asyncio.Event]
+
+    async def close(self) -> None:
+        self.events.append(f"closing {self.name}")
+        await self.gate.wait()
+        await super().close()
+
+
+async def test_a_stop_during_a_reload_waits_for_it_and_a_reload_after_a_stop_does_nothing(tmp_path: Path) -> None:
+    """SIGTERM while a reload waited for a service to close: the stop closed the bus and everything, then the
+    reload went on and started the new service on the stopped gateway, a task nobody stopped (or, past the
+    bus's close, a traceback). The stop now waits for the reload, then stops all it started; a reload asked
+    for after the stop (a SIGHUP during shutdown) is refused."""
+    plugins = copy.copy(registry())
+    plugins.services = {**plugins.services, "tick": GatedCloseService}
+    GatedCloseService.events.clear()
+    GatedCloseService.gate = asyncio.Event()
+    port = free_port()
+    path = tmp_path / "gw.yaml"
+    path.write_text(services(port, "name: s1"))
+    async with running_gateway(path.read_text(), path=path, port=port, plugins=plugins) as gw:
+        await wait_until(lambda: "run s1" in GatedCloseService.events, message="s1 running")
+        path.write_text(services(port, "name: s1, period: 0.02", "name: s2"))
+        reloading = asyncio.create_task(reload(gw))
+        await wait_until(lambda: "closing s1" in GatedCloseService.events, message="the reload stopping s1")
+        stopping = asyncio.create_task(gw.stop())
+        await asyncio.wait([stopping], timeout=2)  # without the fix, the stop is over by now
+        GatedCloseService.gate.set()
+        result, _ = await asyncio.gather(reloading, stopping)
+        assert result.ok and result.started == ["service s2"], result
+        assert all(t.done() for t in gw._tasks), [t.get_name() for t in gw._tasks if not t.done()]
+        assert GatedCloseService.events.count("close s1") == 2 and "close s2" in GatedCloseService.events
+        path.write_text(services(port, "name: s1", "name: s3"))
+        late = await reload(gw)
+        assert not late.ok and "stopping" in late.error and not [s for s in gw.services if s.name == "s3"]
+
+
+def test_the_watch_reads_no_more_of_a_huge_config_than_a_reload_would(tmp_path: Path) -> None:
+    """The watch hashed the whole file: a config grown to a gigabyte (here a sparse one) was read into memory
+    at each look, where the reload itself reads MAX_FILE_BYTES and refuses the rest. The change is still seen."""
+    path = tmp_path / "gw.yaml"
+    path.write_text("gateway: {id: g}\n")
+    files = FileWatch([path])
+    with path.open("r+b") as f:
+        f.truncate(1 << 30)  # sparse: a gigabyte that takes no disk
+    tracemalloc.start()
+    try:
+        assert files.changed()
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert peak < 2 * MAX_FILE_BYTES, peak
+    assert not files.changed()
+    path.write_text("gateway: {id: g2}\n")
+    assert files.changed()
+
+
+def bad_blocks(port: int, n: int) -> str:
+    """The config of :func:`config` and ``n`` more connector blocks, each invalid (a big file, refused)."""
+    return config(port) + "".join(f"  - {{type: sim, name: bad{i}, fleet: f, robots: -1}}\n" for i in range(n))
+
+
+async def test_reading_a_big_config_does_not_stop_the_gateway_meanwhile(tmp_path: Path) -> None:
+    """The reload parsed the file on the event loop: for a 2 MB config (the limit is 8 MiB) every robot,
+    command and health answer of the gateway stood still for 14 s. It is read in a worker thread."""
+    port = free_port()
+    path = tmp_path / "gw.yaml"
+    path.write_text(config(port))
+    async with running_gateway(path.read_text(), path=path, port=port) as gw:
+        path.write_text(bad_blocks(port, 2000))
+        ticks = 0
+
+        async def tick() -> None:
+            nonlocal ticks
+            while True:
+                await asyncio.sleep(0)
+                ticks += 1
+
+        ticker = asyncio.create_task(tick())
+        await asyncio.sleep(0)
+        ticks = 0
+        try:
+            result = await reload(gw)  # refused: only the reading, no await of its own
+        finally:
+            ticker.cancel()
+        assert not result.ok and "robots" in result.error
+        assert ticks > 0  # the loop ran other tasks while the file was read
+
+
+async def test_a_refused_reload_logs_the_first_problems_not_thousands(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    """Each refusal logged every issue of the file in one record: 40,000 bad blocks made a 4 MB log record at
+    each SIGHUP. The first few are logged, with how many more and the command that lists them all."""
+    port = free_port()
+    path = tmp_path / "gw.yaml"
+    path.write_text(config(port))
+    async with running_gateway(path.read_text(), path=path, port=port) as gw:
+        path.write_text(bad_blocks(port, 300))
+        caplog.clear()
+        result = await reload(gw)
+        assert not result.ok
+        [record] = [r for r in caplog.records if r.levelno >= logging.ERROR]
+        lines = record.getMessage().splitlines()
+        assert len(lines) == 11 and "connectors[2].robots" in lines[0], lines[:3]
+        assert lines[-1] == f"... and 290 more; 'fleetmesh validate {path}' lists them all", lines[-1]
+        assert result.error == record.getMessage().split("stays: ", 1)[1]

@@ -14,7 +14,7 @@ import json
 import os
 import signal
 import sys
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any
 
 __all__ = ["main"]
@@ -90,12 +90,32 @@ async def _until_signal(gateway_wait: Any, duration: float | None) -> None:
     await asyncio.wait(waiters, return_when=asyncio.FIRST_COMPLETED)
     for w in waiters:
         w.cancel()
+    for sig in (signal.SIGINT, signal.SIGTERM):  # from now on the gateway stops: another signal will not wait
+        with contextlib.suppress(NotImplementedError, RuntimeError):
+            loop.add_signal_handler(sig, _exit_now, sig)
+
+
+def _exit_now(signum: int) -> None:
+    """A SIGINT or SIGTERM during the stop (a peer that never answers holds the bus's close for seconds):
+    exit at once, in one line; what the stop had not reached yet is left undone."""
+    print(f"fleetmesh: {signal.Signals(signum).name} during the stop: exiting at once", file=sys.stderr, flush=True)
+    os._exit(128 + signum)
+
+
+def _hold_sighup() -> Callable[[], bool]:
+    """Until the reload takes SIGHUP over, a SIGHUP (``systemctl reload`` while the gateway starts) is held,
+    not the end of the process (SIGHUP's default); the result tells whether one came."""
+    held: list[int] = []
+    with contextlib.suppress(ValueError, AttributeError):  # not the main thread; a system without SIGHUP
+        signal.signal(signal.SIGHUP, lambda signum, frame: held.append(signum))
+    return lambda: bool(held)
 
 
 # ---------------------------------------------------------------------- commands
 
 
 def cmd_run(args: argparse.Namespace) -> int:
+    held = _hold_sighup()  # first: a reload asked for during start-up is done once started
     from fleetmesh.gateway.config import ConfigError, load_config
     from fleetmesh.gateway.contracts.plugins import registry
     from fleetmesh.gateway.engine.runtime import Gateway, StartError
@@ -104,7 +124,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     try:
         config = load_config(args.config, plugins)
     except ConfigError as exc:
-        print(exc, file=sys.stderr)
+        print(exc.first(args.config), file=sys.stderr)
         return 1
     config.bus = _bus_config(args, config.bus)
     _setup_logging(args.log_level or config.gateway.log_level, args.log_format or config.gateway.log_format)
@@ -114,7 +134,9 @@ def cmd_run(args: argparse.Namespace) -> int:
 
         gateway = Gateway(config, plugins)
         await gateway.start()
-        install_reload(gateway, args.watch_config or None)  # on SIGHUP, and on a changed file when asked
+        reloader = install_reload(gateway, args.watch_config or None)  # on SIGHUP, and on a changed file when asked
+        if held():
+            reloader.request()
         try:
             await _until_signal(gateway.wait(), args.duration)
         finally:
@@ -125,6 +147,9 @@ def cmd_run(args: argparse.Namespace) -> int:
     except StartError as exc:  # everything started is stopped again; a supervisor restarts us
         print(f"fleetmesh: cannot start: {exc}", file=sys.stderr)
         return 1
+    finally:  # the closed loop gave SIGHUP its default back: one now would end the process with 129, not 0
+        with contextlib.suppress(ValueError, AttributeError):
+            signal.signal(signal.SIGHUP, signal.SIG_IGN)
     return 0
 
 
@@ -338,9 +363,9 @@ def build_parser() -> argparse.ArgumentParser:
     _bus_options(p, mode="client")
     p.set_defaults(func=cmd_status)
 
-    from fleetmesh.gateway.contracts.plugins import plugin_manager
+    from fleetmesh.gateway.contracts.plugins import add_cli_commands, plugin_manager
 
-    plugin_manager().hook.fleetmesh_cli_commands(subparsers=sub)
+    add_cli_commands(plugin_manager(), sub)
     return parser
 
 

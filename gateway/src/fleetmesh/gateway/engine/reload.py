@@ -1,9 +1,10 @@
 """Config reload without a restart: on SIGHUP or a changed file, apply only the sections that changed.
 
 The new file is validated fully first (the same :func:`~fleetmesh.gateway.config.load_config`
-as at start); when it does not validate, the gateway keeps running the old
-config and logs every error. Otherwise, block by block (connectors and
-services by name, platforms by id):
+as at start), and the connectors and services it is to start are built; when it
+does not validate, or a plugin cannot build its block (a file it reads is gone),
+the gateway keeps running the old config and logs why. Otherwise, block by
+block (connectors and services by name, platforms by id):
 
 * unchanged blocks keep running untouched: their robots stay online, their
   streams and their egresses' connections go on without a gap;
@@ -11,7 +12,8 @@ services by name, platforms by id):
   (every command from then on is judged by the new rules); a changed
   platform's egress is closed (what it held is written to its disk buffer)
   and started again from the new block on the same buffer file, a removed
-  platform's egress is closed, a new one's started;
+  platform's egress is closed, a new one's started, and one that did not start
+  before (a busy port) is tried again;
 * a changed connector is stopped (its robots published offline with the
   reason ``reconfigured``) and started again, a removed one stopped, a new
   one started; the same for services.
@@ -28,6 +30,7 @@ import asyncio
 import contextlib
 import hashlib
 import logging
+import os
 import signal
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
@@ -37,6 +40,8 @@ from typing import TYPE_CHECKING, Any
 
 from fleetmesh.gateway.config import ConfigError, LoadedConfig, load_config
 from fleetmesh.gateway.engine.egresses import open_egress
+from fleetmesh.gateway.engine.runtime import one_line, warn_unset_secrets
+from fleetmesh.gateway.yamlsource import MAX_FILE_BYTES
 
 if TYPE_CHECKING:
     from fleetmesh.gateway.engine.runtime import Gateway
@@ -46,6 +51,9 @@ __all__ = ["FileWatch", "ReloadResult", "Reloader", "install_reload", "reload", 
 log = logging.getLogger(__name__)
 
 _NOT_RELOADED = ("gateway", "bus", "metrics")
+
+LOGGED_ISSUES = 10
+"""Most problems of a refused file a reload logs (``fleetmesh validate`` lists them all)."""
 
 
 @dataclass
@@ -96,20 +104,38 @@ def _by_name(blocks: Iterable[Any], key: str = "name") -> dict[str, Any]:
 
 
 async def reload(gateway: Gateway, path: str | Path | None = None) -> ReloadResult:
-    """Re-read ``path`` (default: the file the gateway was started from) and apply what changed."""
+    """Re-read ``path`` (default: the file the gateway was started from) and apply what changed; one reload
+    at a time, and none once the gateway is stopping."""
     path = Path(path or gateway.config.path)
+    async with gateway.reloading:
+        if gateway.stopping:
+            log.info("reload of %s skipped: the gateway is stopping", path)
+            return ReloadResult(False, "the gateway is stopping")
+        return await _reload(gateway, path)
+
+
+async def _reload(gateway: Gateway, path: Path) -> ReloadResult:
     try:
-        # a config swapped for a FIFO would block the event loop here until a writer came
-        new = load_config(path, registry=gateway.registry, regular_only=True)
+        # in a thread: parsing a big file (up to 8 MiB) takes seconds the robots' loop must not stand still;
+        # regular_only: a config swapped for a FIFO would hold it until a writer came
+        new = await asyncio.to_thread(load_config, path, registry=gateway.registry, regular_only=True)
     except ConfigError as exc:
+        why = exc.first(path, LOGGED_ISSUES)
+        log.error("reload of %s refused, the running config stays: %s", path, why)
+        return ReloadResult(False, why)
+    old = gateway.config
+    connectors = _Diff(_by_name(old.connectors), _by_name(new.connectors))
+    services = _Diff(_by_name(old.services), _by_name(new.services))
+    try:
+        built = _build(gateway, connectors, services)
+    except _BuildError as exc:
         log.error("reload of %s refused, the running config stays: %s", path, exc)
         return ReloadResult(False, str(exc))
-    old = gateway.config
     result = ReloadResult(True)
     result.needs_restart = [s for s in _NOT_RELOADED if _dump(getattr(old, s)) != _dump(getattr(new, s))]
     await _platforms(gateway, old, new, result)
-    await _connectors(gateway, old, new, result)
-    await _services(gateway, old, new, result)
+    await _connectors(gateway, old, new, connectors, built, result)
+    await _services(gateway, old, new, services, built, result)
     old.source = new.source  # the files a watch looks at
     if result.needs_restart:
         log.warning("reload of %s: %s changed; restart the gateway to apply", path, ", ".join(result.needs_restart))
@@ -124,6 +150,7 @@ async def reload(gateway: Gateway, path: str | Path | None = None) -> ReloadResu
 async def _platforms(gateway: Gateway, old: LoadedConfig, new: LoadedConfig, result: ReloadResult) -> None:
     diff = _Diff(_by_name(old.platforms, "id"), _by_name(new.platforms, "id"))
     gateway.authorizer.replace(new.platforms)  # first: commands are judged by the new rules from here on
+    warn_unset_secrets(new.platforms)
     for pid in diff.to_stop():
         for egress in [e for e in gateway.extensions if e.platform.id == pid]:
             gateway.extensions.remove(egress)
@@ -132,7 +159,14 @@ async def _platforms(gateway: Gateway, old: LoadedConfig, new: LoadedConfig, res
             except Exception:
                 log.exception("closing the egress of platform %s failed", pid)
     old.platforms = new.platforms
-    for pid in diff.to_start():
+    running = {e.platform.id for e in gateway.extensions}
+    # an unchanged platform whose egress did not start before (a busy port then) is tried again
+    retried = [
+        p
+        for p, cfg in diff.after.items()
+        if p in diff.before and not diff.changed(p) and cfg.egress and p not in running
+    ]
+    for pid in [*diff.to_start(), *retried]:
         try:
             started = await open_egress(gateway, diff.after[pid])
         except Exception as exc:  # the platform goes without its egress; the rest of the reload goes on
@@ -142,25 +176,52 @@ async def _platforms(gateway: Gateway, old: LoadedConfig, new: LoadedConfig, res
         if started is not None:
             gateway.extensions.append(started)
     diff.record(result, lambda n: f"platform {n}")
+    for pid in retried:
+        result.unchanged.remove(f"platform {pid}")
+        if f"platform {pid}" not in result.failed:
+            result.started.append(f"platform {pid}")
 
 
-async def _connectors(gateway: Gateway, old: LoadedConfig, new: LoadedConfig, result: ReloadResult) -> None:
-    diff = _Diff(_by_name(old.connectors), _by_name(new.connectors))
+class _BuildError(Exception):
+    """A block that validated but whose plugin could not build it (a file it reads is gone): one line."""
+
+
+def _build(gateway: Gateway, connectors: _Diff, services: _Diff) -> dict[str, Any]:
+    """The connectors and services the reload is to start, built before anything is stopped (``service <name>``
+    for a service), so that a block its plugin refuses refuses the whole reload instead of half of it."""
+    built: dict[str, Any] = {}
+    for kind, diff, table in (
+        ("connector", connectors, gateway.registry.connectors),
+        ("service", services, gateway.registry.services),
+    ):
+        for name in diff.to_start():
+            cfg = diff.after[name]
+            try:
+                built[name if kind == "connector" else f"service {name}"] = table[cfg.type](cfg)
+            except Exception as exc:
+                raise _BuildError(f"{kind} {name}: {one_line(exc)}") from exc
+    return built
+
+
+async def _connectors(
+    gateway: Gateway, old: LoadedConfig, new: LoadedConfig, diff: _Diff, built: dict[str, Any], result: ReloadResult
+) -> None:
     for name in diff.to_stop():
         await gateway.stop_connector(name, "removed from the config" if name not in diff.after else "reconfigured")
     old.connectors = new.connectors
     for name in diff.to_start():
-        gateway.start_connector(diff.after[name])
+        gateway.start_connector(diff.after[name], built[name])
     diff.record(result, str)
 
 
-async def _services(gateway: Gateway, old: LoadedConfig, new: LoadedConfig, result: ReloadResult) -> None:
-    diff = _Diff(_by_name(old.services), _by_name(new.services))
+async def _services(
+    gateway: Gateway, old: LoadedConfig, new: LoadedConfig, diff: _Diff, built: dict[str, Any], result: ReloadResult
+) -> None:
     for name in diff.to_stop():
         await gateway.stop_service(name)
     old.services = new.services
     for name in diff.to_start():
-        gateway.start_service(diff.after[name])
+        gateway.start_service(diff.after[name], built[f"service {name}"])
     diff.record(result, lambda n: f"service {n}")
 
 
@@ -169,18 +230,16 @@ class Reloader:
 
     def __init__(self, gateway: Gateway):
         self.gateway = gateway
-        self._lock = asyncio.Lock()
         self._task: asyncio.Task[None] | None = None
         self._again = False
 
     async def reload(self) -> ReloadResult | None:
         """Reload now (after a running one); None when it raised (logged)."""
-        async with self._lock:
-            try:
-                return await reload(self.gateway)
-            except Exception:
-                log.exception("reload failed")
-                return None
+        try:
+            return await reload(self.gateway)
+        except Exception:
+            log.exception("reload failed")
+            return None
 
     def request(self) -> None:
         """Reload soon, from a signal handler: requests during a reload fold into one more."""
@@ -225,12 +284,15 @@ class FileWatch:
     @staticmethod
     def _look(path: Path) -> tuple[tuple[int, int] | None, str | None]:
         try:
-            st = path.stat()
-            if not S_ISREG(st.st_mode):  # swapped for a FIFO or a device: reading would block the loop
-                return None, None
-            return (st.st_mtime_ns, st.st_size), hashlib.sha256(path.read_bytes()).hexdigest()
+            # O_NONBLOCK: a file swapped for a FIFO must not block the loop in open() waiting for a writer
+            with os.fdopen(os.open(path, os.O_RDONLY | os.O_NONBLOCK), "rb") as f:
+                st = os.fstat(f.fileno())
+                if not S_ISREG(st.st_mode):  # a FIFO or a device: reading would block the loop
+                    return None, None
+                head = f.read(MAX_FILE_BYTES + 1)  # what a reload reads at most (it refuses a larger file)
         except OSError:
             return None, None
+        return (st.st_mtime_ns, st.st_size), f"{hashlib.sha256(head).hexdigest()} {st.st_size}"
 
     def changed(self) -> bool:
         """Whether some file's content differs from the baseline (which then moves on)."""

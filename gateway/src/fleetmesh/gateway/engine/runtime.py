@@ -23,7 +23,7 @@ import zenoh
 
 from fleetmesh.gateway import keys
 from fleetmesh.gateway.config import LoadedConfig
-from fleetmesh.gateway.configmodels import ConnectorConfig, ServiceConfig
+from fleetmesh.gateway.configmodels import ConnectorConfig, PlatformConfig, ServiceConfig
 from fleetmesh.gateway.contracts.commands import CommandPath
 from fleetmesh.gateway.contracts.connector import Connector, ConnectorContext
 from fleetmesh.gateway.contracts.plugins import Registry, registry
@@ -53,8 +53,18 @@ class StartError(Exception):
     """The gateway could not start; what it had started is stopped. The message is one line: what failed, why."""
 
 
-def _one_line(exc: BaseException) -> str:
+def one_line(exc: BaseException) -> str:
+    """An error as one line: its message with the whitespace folded, else its type's name."""
     return " ".join(str(exc).split()) or type(exc).__name__
+
+
+def warn_unset_secrets(platforms: list[PlatformConfig]) -> None:
+    """Name each platform whose ``token_env`` is not set (at start and on a reload): all its commands are refused."""
+    for platform in platforms:
+        if platform.token_env and platform.secret() is None:
+            log.warning(
+                "platform %s: %s is not set; every command of this platform is refused", platform.id, platform.token_env
+            )
 
 
 class Gateway:
@@ -87,6 +97,8 @@ class Gateway:
         self.extensions: list[Egress[Any]] = []
         self._tasks: list[asyncio.Task[None]] = []
         self._stopped = asyncio.Event()
+        self.reloading = asyncio.Lock()
+        """Held by a config reload: one at a time, and :meth:`stop` waits for the one running."""
         self.health = Health(self)
         self.ops: OpsEndpoint | None = None
         """The /metrics, /healthz, /readyz endpoint when the config has a ``metrics:`` section."""
@@ -100,19 +112,13 @@ class Gateway:
         except BaseException as exc:
             await self.stop()
             if isinstance(exc, StartError):
-                raise StartError(_one_line(exc)) from exc.__cause__
+                raise StartError(one_line(exc)) from exc.__cause__
             if isinstance(exc, Exception):
-                raise StartError(f"{self._step}: {_one_line(exc)}") from exc
+                raise StartError(f"{self._step}: {one_line(exc)}") from exc
             raise
 
     async def _start(self) -> None:
-        for platform in self.config.platforms:
-            if platform.token_env and platform.secret() is None:
-                log.warning(
-                    "platform %s: %s is not set; every command of this platform is refused",
-                    platform.id,
-                    platform.token_env,
-                )
+        warn_unset_secrets(self.config.platforms)
         await self.bus.open()
         self.cache.start()
         self.bus.queryable(keys.stats(self.id), self._answer_stats)
@@ -147,10 +153,10 @@ class Gateway:
             self.bus.zid,
         )
 
-    def start_connector(self, cfg: ConnectorConfig) -> ConnectorContext:
-        """Build and run the connector of one block (at start and on a reload); the egresses hear it
+    def start_connector(self, cfg: ConnectorConfig, connector: Connector[Any] | None = None) -> ConnectorContext:
+        """Build (unless a reload built it already) and run the connector of one block; the egresses hear it
         through the tap, its robots' commands come through the command path."""
-        connector = self.registry.connectors[cfg.type](cfg)
+        connector = connector or self.registry.connectors[cfg.type](cfg)
         context = ConnectorContext(
             connector,
             self.bus,
@@ -183,9 +189,9 @@ class Gateway:
         context.close()
         self.health.runs.pop(name, None)
 
-    def start_service(self, cfg: ServiceConfig) -> Service:
-        """Build and run the service of one block (at start and on a reload)."""
-        service = self.registry.services[cfg.type](cfg)
+    def start_service(self, cfg: ServiceConfig, service: Service[Any] | None = None) -> Service[Any]:
+        """Build (unless a reload built it already) and run the service of one block."""
+        service = service or self.registry.services[cfg.type](cfg)
         context = ServiceContext(
             service, self.bus, self.config.gateway, self.stats.connector(f"service:{service.name}")
         )
@@ -233,6 +239,11 @@ class Gateway:
     def _answer_stats(self, query: zenoh.Query) -> None:
         query.reply(keys.stats(self.id), json.dumps(self.stats_dict()), encoding=zenoh.Encoding.APPLICATION_JSON)
 
+    @property
+    def stopping(self) -> bool:
+        """Whether :meth:`stop` was called (a reload from then on does nothing)."""
+        return self._stopped.is_set()
+
     async def wait(self) -> None:
         """Until :meth:`stop` is called."""
         await self._stopped.wait()
@@ -242,6 +253,8 @@ class Gateway:
         if self._stopped.is_set():
             return
         self._stopped.set()
+        async with self.reloading:  # a reload half done would go on starting blocks on the stopped gateway
+            pass
         await self.health.stop()
         for task in self._tasks:
             task.cancel()
