@@ -440,3 +440,36 @@ async def test_updates_of_a_large_map_are_folded_into_grids_encoded_off_the_loop
             want[y * 4000 + x] = 55
         await wait_until(lambda: maps[-1].cells() == want, timeout=60, message="every patch in the map on the bus")
         assert len(maps) - published < len(patches)
+
+
+async def test_nan_feedback_is_a_counted_rejection_and_the_goal_goes_on(
+    robots: Callable[..., Any], gateway_yaml: Callable[..., str]
+) -> None:
+    """A feedback message whose distance_remaining is NaN failed the Reading's validation inside the sample
+    handler: a traceback per message in the log, nothing counted. Now it is a ``non_finite`` rejection and
+    the goal's other feedback and its end still come through."""
+    robot = robots("robot1", speed=2.0)
+    yaml = gateway_yaml(robots_yaml("{id: robot1, namespace: /robot1}"), NAV2)
+    feedback: list[TelemetryMsg] = []
+    async with serving(yaml) as s:
+        s.bus.subscribe(keys.telemetry("amr", "robot1", "navigation"), lambda m: feedback.append(m.model(TelemetryMsg)))
+        move = asyncio.ensure_future(s.client.send("amr", "robot1", MoveTo(pose=Pose(x=6.0, y=0.0))))
+        await wait_until(lambda: robot.goal is not None, message="the goal running")
+        assert robot.goal is not None
+        goal_id = list(robot.goal.goal_id)
+        typename = "nav2_msgs/action/NavigateToPose_FeedbackMessage"
+        for bad in (math.nan, math.inf):
+            robot.publish(
+                "navigate_to_pose/_action/feedback",
+                typename,
+                {"goal_id": {"uuid": goal_id}, "feedback": {"distance_remaining": bad}},
+            )
+        counters = s.gw.stats.robot("nav2", "amr", "robot1")
+        await wait_until(
+            lambda: counters.rejected.get("non_finite", 0) >= 2, timeout=20, message="the NaN feedback rejected"
+        )
+        result = await move
+        assert result.status is CommandStatus.SUCCEEDED, result.message
+        assert feedback and all(
+            math.isfinite(float(r.value)) for t in feedback for r in t.readings if isinstance(r.value, float)
+        )

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import math
 import time
 from collections.abc import Mapping
 from typing import Any
@@ -182,9 +183,14 @@ class RobotCommands:
         self.robot.update({"operational_state": state, "task_id": task_id})
 
     def _feedback(self, feedback: dict[str, Any]) -> None:
-        """Nav2's feedback as the ``navigation`` telemetry stream: the goal's progress."""
+        """Nav2's feedback as the ``navigation`` telemetry stream: the goal's progress (a NaN or infinite
+        distance is a ``non_finite`` rejection)."""
+        distance = float(feedback.get("distance_remaining", 0.0))
+        if not math.isfinite(distance):
+            self.robot.reject("non_finite", f"navigation feedback: distance_remaining is {distance}")
+            return
         readings = [
-            Reading(name="distance_remaining", value=float(feedback.get("distance_remaining", 0.0)), unit="m"),
+            Reading(name="distance_remaining", value=distance, unit="m"),
             Reading(name="navigation_time", value=_seconds(feedback.get("navigation_time", {})), unit="s"),
             Reading(
                 name="estimated_time_remaining", value=_seconds(feedback.get("estimated_time_remaining", {})), unit="s"
