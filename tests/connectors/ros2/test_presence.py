@@ -204,3 +204,42 @@ connectors:
         finally:
             flood.kill()
             flood.wait(10)
+
+
+async def test_tokens_coming_and_going_leave_nothing_behind(
+    robots: Callable[..., Any], router: str, ros2: Any, gateway_yaml: Callable[..., str]
+) -> None:
+    """A session declaring and withdrawing tokens of ever new namespaces and topics: the graph kept an
+    empty entry for each namespace and endpoint it ever saw (memory growing with every token that
+    ever came). Now only what is alive is kept."""
+    import zenoh
+
+    robots("robot1")
+    other = zenoh.open(ros2.zenoh_conf([], [router], "client"))
+    hash_ = "RIHS01_" + "ab" * 32
+    try:
+        yaml = gateway_yaml("      - {id: robot1, namespace: /robot1}", "    profile: nav2")
+        async with running_gateway(yaml) as gw:
+            ctx = gw.contexts["nav2"]
+            await wait_until(
+                lambda: ("amr", "robot1") in ctx.robots and ctx.robots[("amr", "robot1")].online,
+                message="robot1 online",
+            )
+            graph = gw.connectors[0].graph
+            nodes, endpoints = len(graph.nodes), len(graph.hashes)
+            zid = str(other.info.zid())
+            for i in range(300):
+                ns = f"%ghost{i}"
+                for key in (
+                    f"@ros2_lv/0/{zid}/{i}/{i}/NN/%/{ns}/node",
+                    f"@ros2_lv/0/{zid}/{i}/9{i}/MP/%/{ns}/node/{ns}%t/std_msgs::msg::dds_::String_/{hash_}/::,10:,:,:,,",
+                ):
+                    other.liveliness().declare_token(key).undeclare()
+            marker = other.liveliness().declare_token(f"@ros2_lv/0/{zid}/m/m/NN/%/%marker/node")
+            await wait_until(lambda: "/marker" in graph.nodes, message="the marker token seen")
+            marker.undeclare()
+            await wait_until(lambda: not graph.nodes.get("/marker"), message="the marker token gone")
+            assert (len(graph.nodes), len(graph.hashes)) == (nodes, endpoints)
+            assert ctx.robots[("amr", "robot1")].online
+    finally:
+        other.close()

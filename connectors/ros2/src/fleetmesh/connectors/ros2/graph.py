@@ -11,11 +11,15 @@ from __future__ import annotations
 
 from collections import defaultdict
 from collections.abc import Callable
+from typing import TypeVar
 
 from fleetmesh.connectors.ros2.link import RosLink
 from fleetmesh.connectors.ros2.wire import ADMIN_SPACE, Entity, parse_token
 
 __all__ = ["Graph", "NodesListener"]
+
+_K = TypeVar("_K")
+_V = TypeVar("_V")
 
 NodesListener = Callable[[str, bool, frozenset[str]], None]
 """``(node name, appeared, nodes now in the namespace)``, called when a node of a watched namespace comes
@@ -60,20 +64,31 @@ class Graph:
         if entity.kind == "NN":
             self._node(key, entity, alive)
         elif entity.name is not None and entity.dds_type is not None and entity.type_hash is not None:
-            slot = self.hashes[(entity.name, entity.dds_type, entity.kind)]
+            endpoint = (entity.name, entity.dds_type, entity.kind)
             if alive:
-                slot[key] = entity.type_hash
+                self.hashes[endpoint][key] = entity.type_hash
             else:
-                slot.pop(key, None)
+                _discard(self.hashes, endpoint, key)
 
     def _node(self, key: str, entity: Entity, alive: bool) -> None:
-        nodes = self.nodes[entity.namespace]
         if alive:
+            nodes = self.nodes[entity.namespace]
             if key in nodes:
                 return
             nodes[key] = entity
-        elif nodes.pop(key, None) is None:
+        elif not _discard(self.nodes, entity.namespace, key):
             return
         names = self.node_names(entity.namespace)
         for listener in self.listeners.get(entity.namespace, ()):
             listener(entity.node, alive, names)
+
+
+def _discard(table: dict[_K, dict[str, _V]], outer: _K, key: str) -> bool:
+    """Remove ``table[outer][key]`` (and ``table[outer]`` once empty: tokens of ever new names leave
+    nothing behind); whether it was there."""
+    inner = table.get(outer)
+    if inner is None or inner.pop(key, None) is None:
+        return False
+    if not inner:
+        del table[outer]
+    return True
