@@ -243,3 +243,46 @@ async def test_tokens_coming_and_going_leave_nothing_behind(
             assert ctx.robots[("amr", "robot1")].online
     finally:
         other.close()
+
+
+async def test_a_flood_of_tokens_loses_no_robots_departure(
+    robots: Callable[..., Any],
+    router: str,
+    ros2: Any,
+    gateway_yaml: Callable[..., str],
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """Token events past the queue (a session declaring tokens faster than the loop takes them) were dropped
+    without a word, a robot's departure among them: it stayed online for good. Now the overflow is
+    counted and the graph read again from the router's tokens, so the robot goes offline."""
+    import time
+
+    import zenoh
+
+    monkeypatch.setattr(link, "_QUEUE", 200)
+    robot = robots("robot1")
+    other = zenoh.open(ros2.zenoh_conf([], [router], "client"))
+    try:
+        yaml = gateway_yaml("      - {id: robot1, namespace: /robot1}", "    profile: nav2")
+        async with running_gateway(yaml) as gw:
+            ctx = gw.contexts["nav2"]
+            await wait_until(
+                lambda: ("amr", "robot1") in ctx.robots and ctx.robots[("amr", "robot1")].online,
+                message="robot1 online",
+            )
+            handle = ctx.robots[("amr", "robot1")]
+            zid = str(other.info.zid())
+            # the loop is held (as by a burst of other work) while the tokens come, then robot1 leaves
+            tokens = [
+                other.liveliness().declare_token(f"@ros2_lv/0/{zid}/{i}/{i}/NN/%/%ghost{i}/node") for i in range(600)
+            ]
+            robot.close()
+            time.sleep(1.0)
+            await wait_until(lambda: not handle.online, timeout=30, message="robot1 offline after the flood")
+            assert gw.stats.connector("nav2").rejected.get("overflow", 0) > 0
+            graph = gw.connectors[0].graph
+            await wait_until(lambda: len(graph.nodes) == 600, message="the ghosts' nodes, read again")
+            for t in tokens:
+                t.undeclare()
+    finally:
+        other.close()

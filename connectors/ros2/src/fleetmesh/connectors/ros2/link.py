@@ -236,12 +236,39 @@ class RosLink:
 
     # ------------------------------------------------------------------ liveliness
 
-    def watch_liveliness(self, keyexpr: str, handler: Callable[[tuple[str, bool]], None]) -> Any:
-        """Call ``handler((key, alive))`` on the loop as tokens appear (with those already there) and vanish."""
+    def watch_liveliness(
+        self,
+        keyexpr: str,
+        handler: Callable[[tuple[str, bool]], None],
+        on_overflow: Callable[[int], None] | None = None,
+    ) -> Any:
+        """Call ``handler((key, alive))`` on the loop as tokens appear (with those already there) and vanish
+        (``on_overflow(n)``: ``n`` events were dropped, more than the loop could take)."""
 
         def convert(sample: zenoh.Sample) -> tuple[str, bool]:
             return str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT
 
-        sub = self._session.liveliness().declare_subscriber(keyexpr, self._to_loop(handler, convert), history=True)
+        sub = self._session.liveliness().declare_subscriber(
+            keyexpr, self._to_loop(handler, convert, on_overflow), history=True
+        )
         self._declared.append(sub)
         return sub
+
+    async def liveliness_keys(self, keyexpr: str, timeout: float) -> set[str]:
+        """The keys of the tokens alive now on ``keyexpr`` (a liveliness query, callback-based)."""
+        loop = self._loop
+        assert loop is not None
+        done: asyncio.Future[None] = loop.create_future()
+        found: set[str] = set()
+
+        def on_reply(reply: zenoh.Reply) -> None:
+            if reply.ok is not None:
+                found.add(str(reply.ok.key_expr))  # on Zenoh's thread; read once the query is done
+
+        def on_done() -> None:
+            with contextlib.suppress(RuntimeError):  # the loop closed meanwhile
+                loop.call_soon_threadsafe(lambda: done.done() or done.set_result(None))
+
+        self._session.liveliness().get(keyexpr, zenoh.handlers.Callback(on_reply, on_done), timeout=timeout)
+        await done
+        return found
