@@ -114,6 +114,11 @@ def test_liveliness_token_fields() -> None:
         "@ros2_lv/0/a/0/0/NN/%/%/n/extra",
         "@ros2_lv/0/a/0/10/MP/%/%/n/%t/type",
         "@ros2_lv/0//0/0/NN/%/%/n",
+        # a type hash is put into the keys commands go to: a wildcard there reached every hash's subscribers
+        *(
+            f"@ros2_lv/0/a/0/10/MS/%/%/n/%cmd_vel/geometry_msgs::msg::dds_::Twist_/{h}/::,10:,:,:,,"
+            for h in ("*", "**", "$*", "RIHS01_$*", "x")
+        ),
     ],
 )
 def test_bad_tokens_are_none(garbage: str) -> None:

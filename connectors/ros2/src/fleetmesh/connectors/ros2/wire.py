@@ -20,6 +20,7 @@ zenoh-bridge-ros2dds: a topic, service or action part is the plain key
 
 from __future__ import annotations
 
+import re
 import time
 from dataclasses import dataclass
 from typing import Any, Literal
@@ -45,6 +46,8 @@ ADMIN_SPACE = "@ros2_lv"
 
 EntityKind = Literal["NN", "MP", "MS", "SS", "SC"]
 _KINDS = frozenset(("NN", "MP", "MS", "SS", "SC"))
+_TYPE_HASH = re.compile(r"RIHS\d{2}_[0-9a-f]+|TypeHashNotSupported")
+"""An advertised type hash goes into the keys commands are sent to: a wildcard there would reach every hash."""
 _GID_SIZE = 16
 _ATTACHMENT_TYPE: Any = tuple[zext.Int64, zext.Int64, bytes]
 
@@ -150,7 +153,8 @@ def liveliness_token(
 
 
 def parse_token(key: str) -> Entity | None:
-    """Parse an rmw_zenoh liveliness token; None when it is not one (other admin spaces, garbage)."""
+    """Parse an rmw_zenoh liveliness token; None when it is not one (other admin spaces, garbage, a type
+    hash that is not ``RIHS<nn>_<hex>`` nor ``TypeHashNotSupported``)."""
     parts = key.split("/")
     if len(parts) < 9 or parts[0] != ADMIN_SPACE or parts[5] not in _KINDS or not all(parts):
         return None
@@ -171,7 +175,7 @@ def parse_token(key: str) -> Entity | None:
     )
     if kind == "NN":
         return Entity(**base) if len(parts) == 9 else None  # type: ignore[arg-type]
-    if len(parts) != 13:
+    if len(parts) != 13 or _TYPE_HASH.fullmatch(parts[11]) is None:
         return None
     return Entity(
         **base,  # type: ignore[arg-type]
