@@ -157,10 +157,11 @@ connectors:
     ):
         client = FleetClient(bus)
         await wait_until(lambda: _state(client, "fleetmesh/robot/plc/plc-1/state"), message="state")
-        # the device keeps 100, not 500: the read-back says so
+        # the device keeps 100, not 500: its echo says so already (a read-back mismatch behind a right echo
+        # is test_protocol.py's)
         failed = await client.send("plc", "plc-1", Pause(), timeout=10)
         assert failed.status == CommandStatus.FAILED, failed.message
-        assert "read-back of level" in failed.message and "is 100, wrote 500" in failed.message
+        assert "registers is [100], sent [500]" in failed.message
         assert server.holding(4) == [100]
         # a custom action's params feed its template
         ok = await client.send("plc", "plc-1", Custom(name="set_level", params={"level": 42}), timeout=10)

@@ -6,7 +6,7 @@ from __future__ import annotations
 from typing import Any
 
 from fleetmesh.connectors.modbus.config import DeviceConfig
-from fleetmesh.connectors.modbus.errors import ModbusExceptionResponse
+from fleetmesh.connectors.modbus.errors import ModbusBadResponse, ModbusExceptionResponse
 from fleetmesh.connectors.modbus.link import Link
 from fleetmesh.connectors.modbus.profile import Profile
 from fleetmesh.gateway.sdk import BackoffConfig, PollTarget, Reachability, RobotHandle
@@ -46,8 +46,9 @@ class Device:
     async def poll(self) -> dict[str, Any]:
         """Read every block once: the decoded fields by name.
 
-        A block answered with a request-level exception (illegal address...) is
-        counted as a reject and its fields are left out; the other blocks still
+        A block answered with a request-level exception (illegal address...) or
+        not to its request (:class:`ModbusBadResponse`: another function code or
+        number of values) is counted as a reject and its fields are left out; the other blocks still
         count. Raises :class:`ModbusUnreachable` (or a device-level
         :class:`ModbusExceptionResponse`) when the device cannot serve.
         """
@@ -61,10 +62,8 @@ class Device:
                     raise
                 self.robot.reject(exc.name, f"{exc}; fields {', '.join(block.names)} left out", counted=True)
                 continue
-            if len(data) < block.count:
-                self.robot.reject(
-                    "short_response", f"{block.describe()}: {len(data)} of {block.count} values", counted=True
-                )
+            except ModbusBadResponse as exc:
+                self.robot.reject(exc.category, f"{exc}; fields {', '.join(block.names)} left out", counted=True)
                 continue
             for name, offset, decode in block.fields:
                 doc[name] = decode(data, offset)

@@ -7,7 +7,8 @@
     │   ├── ModbusUnreachable       no answer at all: the device counts one failure (offline_after)
     │   │   ├── ModbusConnectError  the TCP connection could not be opened or was lost
     │   │   └── ModbusTimeout       no response within ``timeout``
-    │   └── ModbusExceptionResponse the device answered with a Modbus exception (illegal address, ...)
+    │   ├── ModbusExceptionResponse the device answered with a Modbus exception (illegal address, ...)
+    │   └── ModbusBadResponse       the device answered another request (function, count, write echo)
     └── EncodeError                 a command value does not fit its register (type, range, length)
 """
 
@@ -18,6 +19,7 @@ from fleetmesh.gateway.sdk import ConnectorError
 __all__ = [
     "EXCEPTION_NAMES",
     "EncodeError",
+    "ModbusBadResponse",
     "ModbusConnectError",
     "ModbusConnectorError",
     "ModbusExceptionResponse",
@@ -96,6 +98,13 @@ class ModbusExceptionResponse(ModbusRequestError):
     def device_down(self) -> bool:
         """Whether the exception says the device (not the request) is the problem."""
         return self.code in _DEVICE_DOWN_CODES
+
+
+class ModbusBadResponse(ModbusRequestError):
+    """The device answered, but not the request: another function code, another number of values, or a
+    write echo that differs from what was written (so the write cannot be trusted to have happened)."""
+
+    category = "bad_response"
 
 
 class EncodeError(ModbusConnectorError, ValueError):

@@ -5,6 +5,8 @@ over one connection and often accepts only a few connections, so devices on the
 same endpoint share one :class:`Link`. It connects lazily, reconnects with the
 shared :class:`~fleetmesh.gateway.backoff.Backoff` (one attempt per delay, not
 one per device), and turns pymodbus outcomes into this package's exceptions.
+An answer that is not to the request (another function code, another number of
+values, a write echo that differs) is a :class:`ModbusBadResponse`.
 After a timeout the connection is dropped and reopened, so a late answer can
 never be taken for the next request's.
 """
@@ -13,7 +15,7 @@ from __future__ import annotations
 
 import asyncio
 import time
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -22,6 +24,7 @@ from pymodbus.exceptions import ConnectionException, ModbusException, ModbusIOEx
 
 from fleetmesh.connectors.modbus.codec import Table
 from fleetmesh.connectors.modbus.errors import (
+    ModbusBadResponse,
     ModbusConnectError,
     ModbusExceptionResponse,
     ModbusTimeout,
@@ -37,6 +40,7 @@ _READERS = {
     Table.INPUT_REGISTERS: "read_input_registers",
     Table.HOLDING_REGISTERS: "read_holding_registers",
 }
+_READ_FUNCTIONS = {Table.COILS: 1, Table.DISCRETE_INPUTS: 2, Table.HOLDING_REGISTERS: 3, Table.INPUT_REGISTERS: 4}
 
 
 @dataclass
@@ -137,8 +141,16 @@ class Link:
         self.stats.exceptions[error.name] = self.stats.exceptions.get(error.name, 0) + 1
         return error
 
-    async def _execute(self, where: tuple[str, Table, int, int, int], method: str, *args: Any, **kwargs: Any) -> Any:
-        """Call ``client.<method>(*args, **kwargs)``; ``where`` describes the request in errors (built lazily)."""
+    async def _execute(
+        self,
+        where: tuple[str, Table, int, int, int],
+        echo: Mapping[str, Any],
+        method: str,
+        *args: Any,
+        **kwargs: Any,
+    ) -> Any:
+        """Call ``client.<method>(*args, **kwargs)``; ``where`` describes the request in errors (built lazily),
+        ``echo`` what the response's attributes must be (a write's echo of the request)."""
         client = self._client
         if client is None or not client.connected:
             client = await self._connect()
@@ -150,6 +162,10 @@ class Link:
         self.stats.responses += 1
         if response.isError():
             raise self._refused(response, where)
+        for name, expected in echo.items():
+            got = getattr(response, name, None)
+            if got != expected:
+                raise ModbusBadResponse(_what(*where), f"the echo's {name} is {got!r}, sent {expected!r}")
         return response
 
     async def read(self, table: Table, address: int, count: int, unit: int) -> list[Any]:
@@ -166,30 +182,43 @@ class Link:
         self.stats.responses += 1
         if response.isError():
             raise self._refused(response, ("", table, address, count, unit))
-        if table.bits:
-            return list(response.bits[:count])
-        return response.registers  # type: ignore[no-any-return]
+        expected = _READ_FUNCTIONS[table]
+        if response.function_code != expected:
+            raise ModbusBadResponse(
+                _what("", table, address, count, unit), f"answered function {response.function_code}, not {expected}"
+            )
+        values = response.bits if table.bits else response.registers
+        size = -(-count // 8) * 8 if table.bits else count  # bits come in whole bytes
+        if len(values) != size:
+            what = "bits" if table.bits else "registers"
+            raise ModbusBadResponse(_what("", table, address, count, unit), f"{len(values)} {what}, asked {count}")
+        return list(values[:count]) if table.bits else values  # type: ignore[no-any-return]
 
     async def write_registers(self, address: int, words: Sequence[int], unit: int) -> None:
         """Write holding registers: function 6 for one, 16 for several."""
         where = ("write ", Table.HOLDING_REGISTERS, address, len(words), unit)
         if len(words) == 1:
-            await self._execute(where, "write_register", address, words[0], device_id=unit)
+            echo = {"function_code": 6, "address": address, "registers": [words[0]]}
+            await self._execute(where, echo, "write_register", address, words[0], device_id=unit)
         else:
-            await self._execute(where, "write_registers", address, list(words), device_id=unit)
+            echo = {"function_code": 16, "address": address, "count": len(words)}
+            await self._execute(where, echo, "write_registers", address, list(words), device_id=unit)
 
     async def write_coils(self, address: int, bits: Sequence[bool], unit: int) -> None:
         """Write coils: function 5 for one, 15 for several."""
         where = ("write ", Table.COILS, address, len(bits), unit)
         if len(bits) == 1:
-            await self._execute(where, "write_coil", address, bits[0], device_id=unit)
+            echo = {"function_code": 5, "address": address, "bits": [bool(bits[0])]}
+            await self._execute(where, echo, "write_coil", address, bits[0], device_id=unit)
         else:
-            await self._execute(where, "write_coils", address, list(bits), device_id=unit)
+            echo = {"function_code": 15, "address": address, "count": len(bits)}
+            await self._execute(where, echo, "write_coils", address, list(bits), device_id=unit)
 
     async def mask_write(self, address: int, and_mask: int, or_mask: int, unit: int) -> None:
         """Change some bits of one holding register (function 22): ``(current & and) | (or & ~and)``."""
         await self._execute(
             ("mask write ", Table.HOLDING_REGISTERS, address, 1, unit),
+            {"function_code": 22, "address": address, "and_mask": and_mask, "or_mask": or_mask},
             "mask_write_register",
             address=address,
             and_mask=and_mask,
