@@ -4,8 +4,10 @@ it receives, and the JSON Schemas every received message must satisfy."""
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import json
 import logging
+import time
 import uuid
 from collections.abc import AsyncIterator
 from datetime import datetime
@@ -156,3 +158,30 @@ class DeafPlatform:
             writer.transport.abort()
         await self.server.wait_closed()
         self.server = None
+
+
+class PingFloodPlatform(DeafPlatform):
+    """Accepts the handshake, then sends pings as fast as the connection takes them and reads nothing (so no
+    pong is ever read); ``sent`` counts the bytes written, ``stuck_for`` how long the current write has
+    waited for the egress to read (0 while it reads)."""
+
+    PING = b"\x89\x7d" + b"p" * 125  # an unmasked ping frame (server to client) with 125 bytes of payload
+
+    def __init__(self, port: int) -> None:
+        super().__init__(port)
+        self.sent = 0
+        self._waiting_since: float | None = None
+
+    @property
+    def stuck_for(self) -> float:
+        return 0.0 if self._waiting_since is None else time.monotonic() - self._waiting_since
+
+    async def _handle(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        await super()._handle(reader, writer)
+        with contextlib.suppress(ConnectionError):
+            while True:
+                writer.write(self.PING * 64)
+                self.sent += 64 * len(self.PING)
+                self._waiting_since = time.monotonic()
+                await writer.drain()
+                self._waiting_since = None

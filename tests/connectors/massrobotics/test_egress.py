@@ -27,7 +27,7 @@ from fleetmesh.schemas import (
 )
 from fleetmesh.schemas.models import FollowRoute, Waypoint
 
-from .conftest import DeafPlatform, Platform, check
+from .conftest import DeafPlatform, PingFloodPlatform, Platform, check
 
 PLANT_DATUM = "6f1c2f7e-0d4e-4a51-9a43-2f3f5b0b7c11"
 
@@ -295,3 +295,26 @@ async def test_a_robot_sent_on_a_move_reports_its_destinations_and_path_until_it
     after = platform.of("statusReport", amr("a", "sim-0"))[-1]
     assert "destinations" not in after and "path" not in after, "arrived: nothing ahead"
     assert not _with_destinations(platform, "sim-1"), "only the robot that was sent"
+
+
+async def test_a_ping_flood_of_a_platform_that_reads_nothing_does_not_grow_memory(tmp_path, platform: Platform):
+    """A platform sending pings as fast as it can and reading nothing: websockets wrote a pong for each ping
+    it read into the socket's write buffer, whatever that held (tens of MB a second, without end). Now
+    the egress stops reading while its writes wait: the flood stalls at the socket, the buffer stays small."""
+    await platform.kill()
+    flood = PingFloodPlatform(platform.port)
+    await flood.start()
+    try:
+        async with running_gateway(config(tmp_path, platform.url, interval=3600, ack_timeout=60)) as gw:
+            egress = cast(MassRoboticsEgress, gw.extensions[0])
+            await wait_until(lambda: flood.sent > 0 and egress.ws is not None, message="the flood started")
+            ws = egress.ws
+            assert ws is not None
+            await wait_until(
+                lambda: flood.stuck_for > 3 or ws.transport.get_write_buffer_size() > 1_000_000,
+                timeout=60,
+                message=lambda: f"the flood stalled ({flood.sent} B sent)",
+            )
+            assert ws.transport.get_write_buffer_size() < 1_000_000, f"{flood.sent} B of pings sent"
+    finally:
+        await flood.kill()

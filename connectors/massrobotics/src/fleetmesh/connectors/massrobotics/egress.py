@@ -17,7 +17,9 @@ they accumulate and are sent when it is back (reconnecting under
 ``backoff``). A batch counts as delivered once the platform answered a ping
 sent after it (WebSocket pongs come in order, after the frames before them);
 a batch cut by a lost connection is sent again (at-least-once). What the
-platform sends us is read and ignored (counted ``ignored``).
+platform sends us is read and ignored (counted ``ignored``); while what we
+write waits unread (past websockets' write limit), nothing more is read, so a
+platform sending pings without reading our pongs cannot grow our memory.
 """
 
 from __future__ import annotations
@@ -68,6 +70,30 @@ class HeaderMask(logging.Filter):
         ):
             record.args = (args[0], "***")
         return True
+
+
+class _Connection(ClientConnection):
+    """websockets' connection, reading nothing while its writes are paused (the platform not reading).
+
+    websockets answers every ping as it reads it, writing the pong whatever the write buffer holds: a
+    platform sending pings as fast as it can and never reading grew that buffer by tens of MB a second."""
+
+    def connection_made(self, transport: asyncio.BaseTransport) -> None:
+        super().connection_made(transport)
+        self.recv_messages.resume = self._resume_reading  # the message queue's own flow control
+
+    def _resume_reading(self) -> None:
+        if not self.paused:
+            self.transport.resume_reading()
+
+    def pause_writing(self) -> None:
+        super().pause_writing()
+        self.transport.pause_reading()
+
+    def resume_writing(self) -> None:
+        super().resume_writing()
+        if not self.recv_messages.paused:
+            self.transport.resume_reading()
 
 
 def _shown(url: str) -> str:
@@ -166,6 +192,7 @@ class MassRoboticsEgress(Egress):
                     open_timeout=self.cfg.open_timeout,
                     compression=None,
                     logger=self.ws_log,
+                    create_connection=_Connection,
                 ) as ws:
                     self.ws, self.identified = ws, {}
                     self.connections += 1
