@@ -473,3 +473,38 @@ async def test_nan_feedback_is_a_counted_rejection_and_the_goal_goes_on(
         assert feedback and all(
             math.isfinite(float(r.value)) for t in feedback for r in t.readings if isinstance(r.value, float)
         )
+
+
+async def test_a_service_response_past_max_payload_fails_the_command(
+    robots: Callable[..., Any], router: str, ros2: Any, jazzy: Any, gateway_yaml: Callable[..., str]
+) -> None:
+    """max_payload bounded samples but not service responses: a robot answering with a 200 kB message had it
+    decoded and put whole into the command's reply. Now such a response fails the command, saying its size;
+    one within the limit still succeeds."""
+    import zenoh
+
+    robots("robot1")
+    server = zenoh.open(ros2.zenoh_conf([], [router], "client"))
+    size = [200_000]
+
+    def on_query(query: zenoh.Query) -> None:
+        payload = jazzy.encode({"success": True, "message": "x" * size[0]}, "std_srvs/srv/Trigger_Response")
+        query.reply(str(query.key_expr), payload)
+        query.drop()
+
+    queryable = server.declare_queryable("0/robot1/big/std_srvs::srv::dds_::Trigger_/*", on_query, complete=True)
+    try:
+        commands = "\n      big: {service: big, type: std_srvs/srv/Trigger, success: success, message: message}\n"
+        yaml = gateway_yaml(
+            robots_yaml("{id: robot1, namespace: /robot1}"), NAV2 + commands + "    max_payload: 65536\n"
+        )
+        async with serving(yaml) as s:
+            huge = await s.client.send("amr", "robot1", Custom(name="big"))
+            assert huge.status is CommandStatus.FAILED and "max_payload 65536" in huge.message, huge.message[:200]
+            assert len(huge.message) < 1000
+            size[0] = 10
+            small = await s.client.send("amr", "robot1", Custom(name="big"))
+            assert small.status is CommandStatus.SUCCEEDED and small.message == "x" * 10, small.message[:200]
+    finally:
+        queryable.undeclare()
+        server.close()

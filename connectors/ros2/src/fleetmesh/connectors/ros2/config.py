@@ -231,7 +231,9 @@ class Ros2Config(RobotSettings, ConnectorConfig):
     message_files: dict[str, Path] = Field(
         default_factory=dict, description="Extra interfaces: type name -> path of its .msg/.srv/.action file."
     )
-    max_payload: int = Field(64 * 1024 * 1024, ge=1, description="Larger samples are rejected, bytes.")
+    max_payload: int = Field(
+        64 * 1024 * 1024, ge=1, description="Larger samples and service or action responses are rejected, bytes."
+    )
     robots: list[RobotConfig] = Field(..., min_length=1, description="The robots.")
 
     @model_validator(mode="after")

@@ -37,6 +37,7 @@ class Endpoints:
         domain_id: int,
         bridge_prefix: str | None,
         graph: Graph | None,
+        max_payload: int,
     ):
         self.link = link
         self.types = types
@@ -45,6 +46,7 @@ class Endpoints:
         self.domain_id = domain_id
         self.prefix = bridge_prefix.strip("/") if bridge_prefix else ""
         self.graph = graph
+        self.max_payload = max_payload
         self.gid = secrets.token_bytes(16)
         self._seq = itertools.count(1)
 
@@ -86,11 +88,16 @@ class Endpoints:
         request: Mapping[str, Any],
         timeout: float,
     ) -> dict[str, Any]:
-        """Call a service; returns its decoded response. ServiceError when there is none."""
+        """Call a service; returns its decoded response. ServiceError when there is none, or it is over
+        ``max_payload`` bytes (checked before decoding, as samples are)."""
         payload = self.types.encode(request, request_type)
         reply: Reply = await self.link.call(
             self.key(name, service_type, kind="SS"), payload, self.attachment(), timeout
         )
+        if len(reply.payload) > self.max_payload:
+            raise ServiceError(
+                f"{self.name(name)}: response of {len(reply.payload)} bytes (max_payload {self.max_payload})"
+            )
         try:
             return self.types.decode(reply.payload, response_type)
         except DecodeError as exc:

@@ -62,6 +62,7 @@ class Ros2Robot:
             domain_id=domain_id,
             bridge_prefix=cfg.bridge_prefix,
             graph=graph,
+            max_payload=max_payload,
         )
         self.last_seen = time.monotonic()
         self.topic_configs = _topics(cfg)
