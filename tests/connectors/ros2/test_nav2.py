@@ -508,3 +508,35 @@ async def test_a_service_response_past_max_payload_fails_the_command(
     finally:
         queryable.undeclare()
         server.close()
+
+
+async def test_a_service_error_that_is_huge_or_not_utf8_is_told_short(
+    robots: Callable[..., Any], router: str, ros2: Any, gateway_yaml: Callable[..., str]
+) -> None:
+    """A server's error reply was read as UTF-8 text on Zenoh's thread: bytes that are not UTF-8 raised there,
+    the error was lost and the command said nothing serves the service; a huge one went whole into the
+    reply. Now the error is told, undecodable bytes replaced, cut to a few hundred characters."""
+    import zenoh
+
+    robots("robot1")
+    server = zenoh.open(ros2.zenoh_conf([], [router], "client"))
+    error = [b"\xff\xfe not utf-8"]
+
+    def on_query(query: zenoh.Query) -> None:
+        query.reply_err(error[0])
+        query.drop()
+
+    queryable = server.declare_queryable("0/robot1/bad/std_srvs::srv::dds_::Trigger_/*", on_query, complete=True)
+    try:
+        commands = "\n      bad: {service: bad, type: std_srvs/srv/Trigger}\n"
+        yaml = gateway_yaml(robots_yaml("{id: robot1, namespace: /robot1}"), NAV2 + commands)
+        async with serving(yaml) as s:
+            odd = await s.client.send("amr", "robot1", Custom(name="bad"))
+            assert odd.status is CommandStatus.FAILED and "not utf-8" in odd.message, odd.message
+            error[0] = b"E" * 1_000_000
+            huge = await s.client.send("amr", "robot1", Custom(name="bad"))
+            assert huge.status is CommandStatus.FAILED and huge.message.startswith("EEE"), huge.message[:100]
+            assert len(huge.message) < 1000
+    finally:
+        queryable.undeclare()
+        server.close()

@@ -52,6 +52,8 @@ _BATCH = 256
 else on the loop runs (a flooding publisher once held the loop until its whole backlog was handled)."""
 _QUEUE = 10_000
 """Samples of one subscription waiting for the loop, at most; past it new ones are dropped and counted."""
+_ERROR_TEXT = 300
+"""Bytes of a server's error reply kept (it becomes the command's reply: any size, any bytes)."""
 
 
 def _sample(s: zenoh.Sample) -> Sample:
@@ -214,7 +216,8 @@ class RosLink:
                 result = Reply(reply.ok.payload.to_bytes(), att.to_bytes() if att is not None else None)
                 loop.call_soon_threadsafe(settle, result)
             elif reply.err is not None:
-                loop.call_soon_threadsafe(settle, None, reply.err.payload.to_string())
+                text = reply.err.payload.to_bytes()[:_ERROR_TEXT].decode(errors="replace")
+                loop.call_soon_threadsafe(settle, None, text)
 
         def on_done() -> None:
             with contextlib.suppress(RuntimeError):  # the loop closed meanwhile
