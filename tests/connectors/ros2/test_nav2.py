@@ -540,3 +540,26 @@ async def test_a_service_error_that_is_huge_or_not_utf8_is_told_short(
     finally:
         queryable.undeclare()
         server.close()
+
+
+async def test_feedback_past_max_payload_is_rejected_before_decoding(
+    robots: Callable[..., Any], gateway_yaml: Callable[..., str]
+) -> None:
+    """An action's feedback was decoded whatever its size (max_payload bounded the topics only): now a
+    feedback past it is a too_large rejection, and the goal's own feedback and end still come through."""
+    robot = robots("robot1", speed=2.0)
+    yaml = gateway_yaml(robots_yaml("{id: robot1, namespace: /robot1}"), NAV2 + "    max_payload: 65536\n")
+    async with serving(yaml) as s:
+        move = asyncio.ensure_future(s.client.send("amr", "robot1", MoveTo(pose=Pose(x=4.0, y=0.0))))
+        await wait_until(lambda: robot.goal is not None, message="the goal running")
+        assert robot.goal is not None
+        big = {"current_pose": {"header": {"frame_id": "f" * 100_000}}, "distance_remaining": 1.0}
+        robot.publish(
+            "navigate_to_pose/_action/feedback",
+            "nav2_msgs/action/NavigateToPose_FeedbackMessage",
+            {"goal_id": {"uuid": list(robot.goal.goal_id)}, "feedback": big},
+        )
+        counters = s.gw.stats.robot("nav2", "amr", "robot1")
+        await wait_until(lambda: counters.rejected.get("too_large"), timeout=20, message="the large feedback rejected")
+        result = await move
+        assert result.status is CommandStatus.SUCCEEDED, result.message

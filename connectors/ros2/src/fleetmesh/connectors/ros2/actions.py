@@ -55,7 +55,7 @@ def _uuid(goal_id: bytes) -> dict[str, Any]:
 class ActionClient:
     """Goals to one action of one robot."""
 
-    def __init__(self, endpoints: Endpoints, name: str, action_type: str, *, on_reject: Callable[[str], None]):
+    def __init__(self, endpoints: Endpoints, name: str, action_type: str, *, on_reject: Callable[[str, str], None]):
         self.endpoints = endpoints
         self.name = name
         self.type = action_type
@@ -72,12 +72,18 @@ class ActionClient:
         )
 
     def _on_feedback(self, sample: Sample) -> None:
+        """A feedback message: to its goal's handler; over ``max_payload`` (``too_large``, before decoding) or
+        not CDR of the type (``bad_cdr``), told to ``on_reject(category, detail)``."""
         if not self.feedback:
+            return
+        limit = self.endpoints.max_payload
+        if len(sample.payload) > limit:
+            self.on_reject("too_large", f"{self.name} feedback: {len(sample.payload)} bytes (max_payload {limit})")
             return
         try:
             msg = self._decode_feedback(sample.payload)
         except DecodeError as exc:
-            self.on_reject(f"{self.name} feedback: {exc}")
+            self.on_reject("bad_cdr", f"{self.name} feedback: {exc}")
             return
         handler = self.feedback.get(bytes(msg["goal_id"]["uuid"]))
         if handler is not None:

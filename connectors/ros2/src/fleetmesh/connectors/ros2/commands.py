@@ -56,19 +56,17 @@ class RobotCommands:
         self.custom = dict(cfg.commands or {})
         self.nav2: Nav2Config | None = cfg.nav2 if cfg.profile == "nav2" else None
         self.navigate = (
-            ActionClient(endpoints, self.nav2.navigate_to_pose, NAVIGATE_TO_POSE, on_reject=self._reject_feedback)
+            ActionClient(endpoints, self.nav2.navigate_to_pose, NAVIGATE_TO_POSE, on_reject=robot.reject)
             if self.nav2 is not None
             else None
         )
         self.route = (
-            ActionClient(
-                endpoints, self.nav2.navigate_through_poses, NAVIGATE_THROUGH_POSES, on_reject=self._reject_feedback
-            )
+            ActionClient(endpoints, self.nav2.navigate_through_poses, NAVIGATE_THROUGH_POSES, on_reject=robot.reject)
             if self.nav2 is not None
             else None
         )
         self.actions: dict[str, ActionClient] = {
-            name: ActionClient(endpoints, c.target, c.type, on_reject=self._reject_feedback)
+            name: ActionClient(endpoints, c.target, c.type, on_reject=robot.reject)
             for name, c in self.custom.items()
             if c.action is not None
         }
@@ -89,9 +87,6 @@ class RobotCommands:
         for client in [self.navigate, self.route, *self.actions.values()]:
             if client is not None:
                 client.start()
-
-    def _reject_feedback(self, detail: str) -> None:
-        self.robot.reject("bad_cdr", detail)
 
     async def handle(self, command: Command) -> CommandReply:
         """Carry out one command."""
