@@ -8,7 +8,7 @@ from types import ModuleType
 
 import pytest
 
-from fleetmesh.connectors.ros2.errors import DecodeError
+from fleetmesh.connectors.ros2.errors import DecodeError, EncodeError
 from fleetmesh.connectors.ros2.types import TypeRegistry, dds_type_name
 from fleetmesh.connectors.ros2.wire import (
     Attachment,
@@ -157,3 +157,32 @@ def test_the_stand_in_robot_speaks_the_documented_shapes(ros2: ModuleType, jazzy
     assert ros2.attachment(7, gid, ts=99) == Attachment(7, 99, gid).encode()
     robot.transport, robot.prefix = "bridge", "site"
     assert robot.key("odom", "nav_msgs/msg/Odometry") == "site/robot1/odom"
+
+
+@pytest.mark.parametrize(
+    ("value", "expected"),
+    [
+        (True, True),
+        (False, False),
+        (0, False),
+        (1, True),
+        ("false", False),
+        ("False", False),
+        ("0", False),
+        ("off", False),
+        ("true", True),
+        (" ON ", True),
+        ("1", True),
+        (None, False),
+    ],
+)
+def test_a_bool_field_takes_a_bool_or_its_text(jazzy: TypeRegistry, value: object, expected: bool) -> None:
+    """A command's text param "false" (or "0", "off") went into a bool field as Python's bool() of the text:
+    True, a SetBool service told to engage what it was asked to release."""
+    assert jazzy.decode(jazzy.encode({"data": value}, "std_msgs/msg/Bool"), "std_msgs/msg/Bool") == {"data": expected}
+
+
+@pytest.mark.parametrize("value", ["no such", "yes please", "", 2, -1, 0.5, [True], {"x": 1}])
+def test_anything_else_in_a_bool_field_is_an_encode_error(jazzy: TypeRegistry, value: object) -> None:
+    with pytest.raises(EncodeError, match="std_msgs/msg/Bool.data"):
+        jazzy.encode({"data": value}, "std_msgs/msg/Bool")

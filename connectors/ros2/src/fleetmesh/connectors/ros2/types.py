@@ -303,14 +303,29 @@ _DTYPES = {
 }
 
 
+_BOOL_TEXTS = {"true": True, "1": True, "on": True, "false": False, "0": False, "off": False}
+_BOOL_NUMBERS = (bool, int, float, np.bool_, np.integer, np.floating)
+
+
+def _boolean(value: Any, where: str) -> bool:
+    """A bool, 0 or 1, or their text ("false", "0", "off"...): Python's bool() of a text is True but for ""."""
+    if isinstance(value, str):
+        found = _BOOL_TEXTS.get(value.strip().lower())
+        if found is not None:
+            return found
+    elif isinstance(value, _BOOL_NUMBERS) and value in (0, 1):
+        return bool(value)
+    raise EncodeError(f"{where}: {value!r} is not a bool (true/false, 1/0, on/off)")
+
+
 def _primitive(kind: str, value: Any, where: str) -> Any:
     if kind == "string":
         return "" if value is None else str(value)
     if value is None:
         return False if kind == "bool" else 0.0 if kind.startswith("float") else 0
+    if kind == "bool":
+        return _boolean(value, where)
     try:
-        if kind == "bool":
-            return bool(value)
         if not kind.startswith("float"):
             return int(value)
         number = float(value)
