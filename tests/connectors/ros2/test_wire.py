@@ -184,5 +184,5 @@ def test_a_bool_field_takes_a_bool_or_its_text(jazzy: TypeRegistry, value: objec
 
 @pytest.mark.parametrize("value", ["no such", "yes please", "", 2, -1, 0.5, [True], {"x": 1}])
 def test_anything_else_in_a_bool_field_is_an_encode_error(jazzy: TypeRegistry, value: object) -> None:
-    with pytest.raises(EncodeError, match="std_msgs/msg/Bool.data"):
+    with pytest.raises(EncodeError, match=r"std_msgs/msg/Bool\.data"):
         jazzy.encode({"data": value}, "std_msgs/msg/Bool")
