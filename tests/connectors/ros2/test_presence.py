@@ -252,14 +252,15 @@ async def test_a_flood_of_tokens_loses_no_robots_departure(
     gateway_yaml: Callable[..., str],
     monkeypatch: pytest.MonkeyPatch,
 ) -> None:
-    """Token events past the queue (a session declaring tokens faster than the loop takes them) were dropped
-    without a word, a robot's departure among them: it stayed online for good. Now the overflow is
-    counted and the graph read again from the router's tokens, so the robot goes offline."""
+    """Token events went through the samples' bounded queue: those past it (a session declaring tokens faster
+    than the loop took them) were dropped without a word, a robot's departure among them: it stayed online
+    for good. Now no token event is dropped (those waiting are folded per token), so the robot goes
+    offline and every other token is in the graph."""
     import time
 
     import zenoh
 
-    monkeypatch.setattr(link, "_QUEUE", 200)
+    monkeypatch.setattr(link, "_QUEUE", 200)  # the samples' queue: the token events no longer depend on it
     robot = robots("robot1")
     other = zenoh.open(ros2.zenoh_conf([], [router], "client"))
     try:
@@ -279,10 +280,12 @@ async def test_a_flood_of_tokens_loses_no_robots_departure(
             robot.close()
             time.sleep(1.0)
             await wait_until(lambda: not handle.online, timeout=30, message="robot1 offline after the flood")
-            assert gw.stats.connector("nav2").rejected.get("overflow", 0) > 0
             graph = gw.connectors[0].graph
-            await wait_until(lambda: len(graph.nodes) == 600, message="the ghosts' nodes, read again")
+            await wait_until(
+                lambda: len(graph.nodes) == 600, message=lambda: f"the ghosts' nodes ({len(graph.nodes)} namespaces)"
+            )
             for t in tokens:
                 t.undeclare()
+            await wait_until(lambda: not graph.nodes, message="the ghosts gone")
     finally:
         other.close()

@@ -41,9 +41,6 @@ class Ros2Connector(Connector[Ros2Config]):
                 self.graph = Graph(
                     cfg.domain_id,
                     lambda key: context.reject("liveliness", f"not an rmw_zenoh liveliness token: {key[:200]!r}"),
-                    lambda n: context.reject(
-                        "overflow", f"{n} liveliness events dropped, more than the gateway could take: graph read again"
-                    ),
                 )
             self.robots = {}
             for s in settings:
@@ -66,8 +63,6 @@ class Ros2Connector(Connector[Ros2Config]):
             await self._watch_stale()
         finally:
             self.link = None
-            if self.graph is not None:
-                self.graph.close()
             await link.close()
             encoder.shutdown(wait=False, cancel_futures=True)
 

@@ -11,8 +11,9 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
+import threading
 import time
-from collections import deque
+from collections import OrderedDict, deque
 from collections.abc import Callable
 from dataclasses import dataclass
 from datetime import timedelta
@@ -239,39 +240,41 @@ class RosLink:
 
     # ------------------------------------------------------------------ liveliness
 
-    def watch_liveliness(
-        self,
-        keyexpr: str,
-        handler: Callable[[tuple[str, bool]], None],
-        on_overflow: Callable[[int], None] | None = None,
-    ) -> Any:
-        """Call ``handler((key, alive))`` on the loop as tokens appear (with those already there) and vanish
-        (``on_overflow(n)``: ``n`` events were dropped, more than the loop could take)."""
+    def watch_liveliness(self, keyexpr: str, handler: Callable[[tuple[str, bool]], None]) -> Any:
+        """Call ``handler((key, alive))`` on the loop as tokens appear (with those already there) and vanish.
 
-        def convert(sample: zenoh.Sample) -> tuple[str, bool]:
-            return str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT
-
-        sub = self._session.liveliness().declare_subscriber(
-            keyexpr, self._to_loop(handler, convert, on_overflow), history=True
-        )
-        self._declared.append(sub)
-        return sub
-
-    async def liveliness_keys(self, keyexpr: str, timeout: float) -> set[str]:
-        """The keys of the tokens alive now on ``keyexpr`` (a liveliness query, callback-based)."""
+        No event is dropped, whatever the flood (a dropped one was a robot's departure missed for good):
+        those waiting for the loop are folded per token into its latest state, so they are at most as many
+        as the tokens Zenoh itself holds, and handed over ``_BATCH`` per turn of the loop."""
         loop = self._loop
         assert loop is not None
-        done: asyncio.Future[None] = loop.create_future()
-        found: set[str] = set()
+        pending: OrderedDict[str, bool] = OrderedDict()
+        lock = threading.Lock()
+        scheduled = [False]
 
-        def on_reply(reply: zenoh.Reply) -> None:
-            if reply.ok is not None:
-                found.add(str(reply.ok.key_expr))  # on Zenoh's thread; read once the query is done
+        def drain() -> None:
+            with lock:
+                batch = [pending.popitem(last=False) for _ in range(min(_BATCH, len(pending)))]
+                scheduled[0] = bool(pending)
+            for event in batch:
+                try:
+                    handler(event)
+                except Exception:  # one bad handler call must not drop the rest of the batch
+                    log.exception("handler of a liveliness token failed")
+            if scheduled[0]:
+                loop.call_soon(drain)
 
-        def on_done() -> None:
-            with contextlib.suppress(RuntimeError):  # the loop closed meanwhile
-                loop.call_soon_threadsafe(lambda: done.done() or done.set_result(None))
+        def callback(sample: zenoh.Sample) -> None:
+            key = str(sample.key_expr)
+            with lock:
+                pending.pop(key, None)  # its latest state, in the order of the latest changes
+                pending[key] = sample.kind == zenoh.SampleKind.PUT
+                if scheduled[0]:
+                    return
+                scheduled[0] = True
+            with contextlib.suppress(RuntimeError):  # the loop closed while Zenoh still delivered
+                loop.call_soon_threadsafe(drain)
 
-        self._session.liveliness().get(keyexpr, zenoh.handlers.Callback(on_reply, on_done), timeout=timeout)
-        await done
-        return found
+        sub = self._session.liveliness().declare_subscriber(keyexpr, callback, history=True)
+        self._declared.append(sub)
+        return sub
