@@ -563,3 +563,31 @@ async def test_feedback_past_max_payload_is_rejected_before_decoding(
         await wait_until(lambda: counters.rejected.get("too_large"), timeout=20, message="the large feedback rejected")
         result = await move
         assert result.status is CommandStatus.SUCCEEDED, result.message
+
+
+async def test_a_robots_long_message_is_cut_in_the_reply(
+    robots: Callable[..., Any], router: str, ros2: Any, jazzy: Any, gateway_yaml: Callable[..., str]
+) -> None:
+    """A service's message field (within max_payload: 64 MiB by default) went whole into the command's reply
+    on the bus; now the robot's text is cut to 500 characters, saying so."""
+    import zenoh
+
+    robots("robot1")
+    server = zenoh.open(ros2.zenoh_conf([], [router], "client"))
+
+    def on_query(query: zenoh.Query) -> None:
+        payload = jazzy.encode({"success": False, "message": "m" * 100_000}, "std_srvs/srv/Trigger_Response")
+        query.reply(str(query.key_expr), payload)
+        query.drop()
+
+    queryable = server.declare_queryable("0/robot1/talk/std_srvs::srv::dds_::Trigger_/*", on_query, complete=True)
+    try:
+        commands = "\n      talk: {service: talk, type: std_srvs/srv/Trigger, success: success, message: message}\n"
+        yaml = gateway_yaml(robots_yaml("{id: robot1, namespace: /robot1}"), NAV2 + commands)
+        async with serving(yaml) as s:
+            talk = await s.client.send("amr", "robot1", Custom(name="talk"))
+            assert talk.status is CommandStatus.FAILED and talk.message.startswith("m" * 500), talk.message[:100]
+            assert len(talk.message) < 600 and talk.message.endswith("(cut)"), talk.message[-100:]
+    finally:
+        queryable.undeclare()
+        server.close()

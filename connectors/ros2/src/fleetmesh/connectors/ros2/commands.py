@@ -41,6 +41,13 @@ ROUTE = "navigate_through_poses"
 _CALL_TIMEOUT = 10.0
 _RESULT_TIMEOUT = 24 * 3600.0
 """get_result is answered when the goal ends; the command's own deadline bounds the wait."""
+_ROBOT_TEXT = 500
+"""Characters of a robot's own text (a service's message, a result's error_msg) kept in a reply."""
+
+
+def _cut(text: str) -> str:
+    """A robot's text for a reply: at most ``_ROBOT_TEXT`` characters (a response may be megabytes)."""
+    return text if len(text) <= _ROBOT_TEXT else f"{text[:_ROBOT_TEXT]}... (cut)"
 
 
 def _seconds(duration: Mapping[str, Any]) -> float:
@@ -204,7 +211,7 @@ class RobotCommands:
         detail = ""
         result = outcome.result
         if isinstance(result, dict) and result.get("error_code"):
-            detail = f": error {result['error_code']} {result.get('error_msg', '')}".rstrip()
+            detail = f": error {result['error_code']} {_cut(str(result.get('error_msg', '')))}".rstrip()
         if outcome.status is GoalStatus.SUCCEEDED:
             if name is not None:
                 return self._judge(command, name, result, f"{what} succeeded")
@@ -279,7 +286,7 @@ class RobotCommands:
     def _judge(self, command: Command, name: str, response: dict[str, Any], done: str) -> CommandReply:
         success, message = self._checks[name]
         try:
-            text = str(message(response).get("v", "")) if message is not None else ""
+            text = _cut(str(message(response).get("v", ""))) if message is not None else ""
             ok = bool(success(response).get("v")) if success is not None else True
         except MappingError as exc:
             return reply(command, CommandStatus.FAILED, f"unreadable response: {exc}")
