@@ -10,6 +10,7 @@ from pathlib import Path
 
 import pytest
 
+from fleetmesh.connectors.modbus.connector import ModbusConnector
 from fleetmesh.gateway.client import FleetClient
 from fleetmesh.gateway.testing import consumer_bus, running_gateway, wait_until
 from fleetmesh.schemas import CommandStatus
@@ -150,4 +151,6 @@ async def test_a_read_answered_with_another_function_or_length_is_rejected(tmp_p
         assert await _level(client) == 7  # never the other function's 999
         handle = gw.contexts["modbus"].robots[("plc", "plc-1")]
         assert handle.online
-        assert gw.contexts["modbus"].connector.devices[("plc", "plc-1")].link.stats.connects == 1
+        connector = gw.contexts["modbus"].connector
+        assert isinstance(connector, ModbusConnector)
+        assert connector.devices[("plc", "plc-1")].link.stats.connects == 1

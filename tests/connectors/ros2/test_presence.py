@@ -11,6 +11,7 @@ from typing import Any
 import pytest
 
 from fleetmesh.connectors.ros2 import link
+from fleetmesh.connectors.ros2.connector import Ros2Connector
 from fleetmesh.gateway import keys
 from fleetmesh.gateway.client import FleetClient
 from fleetmesh.gateway.testing import consumer_bus, free_port, running_gateway, wait_until
@@ -225,7 +226,9 @@ async def test_tokens_coming_and_going_leave_nothing_behind(
                 lambda: ("amr", "robot1") in ctx.robots and ctx.robots[("amr", "robot1")].online,
                 message="robot1 online",
             )
-            graph = gw.connectors[0].graph
+            connector = gw.connectors[0]
+            assert isinstance(connector, Ros2Connector) and connector.graph is not None
+            graph = connector.graph
             nodes, endpoints = len(graph.nodes), len(graph.hashes)
             zid = str(other.info.zid())
             for i in range(300):
@@ -280,7 +283,9 @@ async def test_a_flood_of_tokens_loses_no_robots_departure(
             robot.close()
             time.sleep(1.0)
             await wait_until(lambda: not handle.online, timeout=30, message="robot1 offline after the flood")
-            graph = gw.connectors[0].graph
+            connector = gw.connectors[0]
+            assert isinstance(connector, Ros2Connector) and connector.graph is not None
+            graph = connector.graph
             await wait_until(
                 lambda: len(graph.nodes) == 600, message=lambda: f"the ghosts' nodes ({len(graph.nodes)} namespaces)"
             )
