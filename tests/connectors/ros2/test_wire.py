@@ -119,6 +119,8 @@ def test_liveliness_token_fields() -> None:
             f"@ros2_lv/0/a/0/10/MS/%/%/n/%cmd_vel/geometry_msgs::msg::dds_::Twist_/{h}/::,10:,:,:,,"
             for h in ("*", "**", "$*", "RIHS01_$*", "x")
         ),
+        # a node name goes into the robot's presence reason: only a ROS node name (letters, digits, _; 255 at most)
+        *(f"@ros2_lv/0/a/0/0/NN/%/%robot1/{n}" for n in ("*", "$*", "no de", "n" * 256, "x\u00e9")),
     ],
 )
 def test_bad_tokens_are_none(garbage: str) -> None:

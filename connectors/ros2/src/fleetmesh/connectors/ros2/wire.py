@@ -48,6 +48,8 @@ EntityKind = Literal["NN", "MP", "MS", "SS", "SC"]
 _KINDS = frozenset(("NN", "MP", "MS", "SS", "SC"))
 _TYPE_HASH = re.compile(r"RIHS\d{2}_[0-9a-f]+|TypeHashNotSupported")
 """An advertised type hash goes into the keys commands are sent to: a wildcard there would reach every hash."""
+_NODE_NAME = re.compile(r"[A-Za-z0-9_]{1,255}")
+"""A ROS node name (rcl's characters, length at most 255): it goes into the robot's presence reason."""
 _GID_SIZE = 16
 _ATTACHMENT_TYPE: Any = tuple[zext.Int64, zext.Int64, bytes]
 
@@ -153,10 +155,12 @@ def liveliness_token(
 
 
 def parse_token(key: str) -> Entity | None:
-    """Parse an rmw_zenoh liveliness token; None when it is not one (other admin spaces, garbage, a type
-    hash that is not ``RIHS<nn>_<hex>`` nor ``TypeHashNotSupported``)."""
+    """Parse an rmw_zenoh liveliness token; None when it is not one (other admin spaces, garbage, a node
+    name that is no ROS node name, a type hash that is not ``RIHS<nn>_<hex>`` nor ``TypeHashNotSupported``)."""
     parts = key.split("/")
     if len(parts) < 9 or parts[0] != ADMIN_SPACE or parts[5] not in _KINDS or not all(parts):
+        return None
+    if _NODE_NAME.fullmatch(parts[8]) is None:
         return None
     try:
         domain = int(parts[1])
