@@ -118,3 +118,20 @@ def test_every_report_of_arbitrary_moves_validates(batch: list[tuple[RobotState,
             encoder.on_command(command, CommandReply(id="m", status=outcome))
             if outcome is not CommandStatus.ACCEPTED:
                 assert encoder.robots[(state.fleet, state.robot_id)].plan is None, "the move ended"
+
+
+def test_moves_to_robots_never_seen_keep_nothing() -> None:
+    """A platform allowed to command a fleet sent moves to ever new robot ids (relayed, unreachable): the
+    encoder kept a robot for each, without end. A robot is now kept from its first state only; a move to
+    one already seen is tracked as before."""
+    encoder = ReportEncoder(CFG)
+    move = MoveTo(pose=Pose(x=1.0, y=2.0))
+    for i in range(1000):
+        ghost = Command(id=f"g{i}", fleet="a", robot_id=f"ghost-{i}", action=move)
+        encoder.on_command(ghost, None)
+        encoder.on_command(ghost, CommandReply(id=f"g{i}", status=CommandStatus.UNREACHABLE))
+    assert encoder.robots == {}
+    state = RobotState(robot_id="r1", fleet="a", pose=Pose(x=0.0, y=0.0), operational_state=OperationalState.IDLE)
+    encoder.on_state(state)
+    encoder.on_command(Command(id="m", fleet="a", robot_id="r1", action=move), None)
+    assert encoder.robots[("a", "r1")].plan is not None

@@ -340,8 +340,11 @@ class ReportEncoder:
 
     def on_command(self, command: Command, result: CommandReply | None) -> None:
         """A command to a robot: a move sets its stops (``result`` None: on its way), its outcome or a
-        successful cancel or init_position ends them (an ``accepted`` move is still under way)."""
-        robot = self._robot(command.fleet, command.robot_id)
+        successful cancel or init_position ends them (an ``accepted`` move is still under way). A robot
+        with no state yet is not tracked: moves to ever new robot ids (relayed, unreachable) kept one each."""
+        robot = self.robots.get((command.fleet, command.robot_id))
+        if robot is None:
+            return
         if result is None:
             plan = plan_of(command)
             if plan is not None:  # a new move replaces the last (one with no pose we can place: unknown stops)
