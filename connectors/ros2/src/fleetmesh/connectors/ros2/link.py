@@ -255,13 +255,13 @@ class RosLink:
         def drain() -> None:
             with lock:
                 batch = [pending.popitem(last=False) for _ in range(min(_BATCH, len(pending)))]
-                scheduled[0] = bool(pending)
+                more = scheduled[0] = bool(pending)  # else the next token's callback schedules a drain
             for event in batch:
                 try:
                     handler(event)
                 except Exception:  # one bad handler call must not drop the rest of the batch
                     log.exception("handler of a liveliness token failed")
-            if scheduled[0]:
+            if more:
                 loop.call_soon(drain)
 
         def callback(sample: zenoh.Sample) -> None:
