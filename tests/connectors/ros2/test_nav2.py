@@ -440,3 +440,154 @@ async def test_updates_of_a_large_map_are_folded_into_grids_encoded_off_the_loop
             want[y * 4000 + x] = 55
         await wait_until(lambda: maps[-1].cells() == want, timeout=60, message="every patch in the map on the bus")
         assert len(maps) - published < len(patches)
+
+
+async def test_nan_feedback_is_a_counted_rejection_and_the_goal_goes_on(
+    robots: Callable[..., Any], gateway_yaml: Callable[..., str]
+) -> None:
+    """A feedback message whose distance_remaining is NaN failed the Reading's validation inside the sample
+    handler: a traceback per message in the log, nothing counted. Now it is a ``non_finite`` rejection and
+    the goal's other feedback and its end still come through."""
+    robot = robots("robot1", speed=2.0)
+    yaml = gateway_yaml(robots_yaml("{id: robot1, namespace: /robot1}"), NAV2)
+    feedback: list[TelemetryMsg] = []
+    async with serving(yaml) as s:
+        s.bus.subscribe(keys.telemetry("amr", "robot1", "navigation"), lambda m: feedback.append(m.model(TelemetryMsg)))
+        move = asyncio.ensure_future(s.client.send("amr", "robot1", MoveTo(pose=Pose(x=6.0, y=0.0))))
+        await wait_until(lambda: robot.goal is not None, message="the goal running")
+        assert robot.goal is not None
+        goal_id = list(robot.goal.goal_id)
+        typename = "nav2_msgs/action/NavigateToPose_FeedbackMessage"
+        for bad in (math.nan, math.inf):
+            robot.publish(
+                "navigate_to_pose/_action/feedback",
+                typename,
+                {"goal_id": {"uuid": goal_id}, "feedback": {"distance_remaining": bad}},
+            )
+        counters = s.gw.stats.robot("nav2", "amr", "robot1")
+        await wait_until(
+            lambda: counters.rejected.get("non_finite", 0) >= 2, timeout=20, message="the NaN feedback rejected"
+        )
+        result = await move
+        assert result.status is CommandStatus.SUCCEEDED, result.message
+        assert feedback and all(
+            math.isfinite(float(r.value)) for t in feedback for r in t.readings if isinstance(r.value, float)
+        )
+
+
+async def test_a_service_response_past_max_payload_fails_the_command(
+    robots: Callable[..., Any], router: str, ros2: Any, jazzy: Any, gateway_yaml: Callable[..., str]
+) -> None:
+    """max_payload bounded samples but not service responses: a robot answering with a 200 kB message had it
+    decoded and put whole into the command's reply. Now such a response fails the command, saying its size;
+    one within the limit still succeeds."""
+    import zenoh
+
+    robots("robot1")
+    server = zenoh.open(ros2.zenoh_conf([], [router], "client"))
+    size = [200_000]
+
+    def on_query(query: zenoh.Query) -> None:
+        payload = jazzy.encode({"success": True, "message": "x" * size[0]}, "std_srvs/srv/Trigger_Response")
+        query.reply(str(query.key_expr), payload)
+        query.drop()
+
+    queryable = server.declare_queryable("0/robot1/big/std_srvs::srv::dds_::Trigger_/*", on_query, complete=True)
+    try:
+        commands = "\n      big: {service: big, type: std_srvs/srv/Trigger, success: success, message: message}\n"
+        yaml = gateway_yaml(
+            robots_yaml("{id: robot1, namespace: /robot1}"), NAV2 + commands + "    max_payload: 65536\n"
+        )
+        async with serving(yaml) as s:
+            huge = await s.client.send("amr", "robot1", Custom(name="big"))
+            assert huge.status is CommandStatus.FAILED and "max_payload 65536" in huge.message, huge.message[:200]
+            assert len(huge.message) < 1000
+            size[0] = 10
+            small = await s.client.send("amr", "robot1", Custom(name="big"))
+            assert small.status is CommandStatus.SUCCEEDED and small.message == "x" * 10, small.message[:200]
+    finally:
+        queryable.undeclare()
+        server.close()
+
+
+async def test_a_service_error_that_is_huge_or_not_utf8_is_told_short(
+    robots: Callable[..., Any], router: str, ros2: Any, gateway_yaml: Callable[..., str]
+) -> None:
+    """A server's error reply was read as UTF-8 text on Zenoh's thread: bytes that are not UTF-8 raised there,
+    the error was lost and the command said nothing serves the service; a huge one went whole into the
+    reply. Now the error is told, undecodable bytes replaced, cut to a few hundred characters."""
+    import zenoh
+
+    robots("robot1")
+    server = zenoh.open(ros2.zenoh_conf([], [router], "client"))
+    error = [b"\xff\xfe not utf-8"]
+
+    def on_query(query: zenoh.Query) -> None:
+        query.reply_err(error[0])
+        query.drop()
+
+    queryable = server.declare_queryable("0/robot1/bad/std_srvs::srv::dds_::Trigger_/*", on_query, complete=True)
+    try:
+        commands = "\n      bad: {service: bad, type: std_srvs/srv/Trigger}\n"
+        yaml = gateway_yaml(robots_yaml("{id: robot1, namespace: /robot1}"), NAV2 + commands)
+        async with serving(yaml) as s:
+            odd = await s.client.send("amr", "robot1", Custom(name="bad"))
+            assert odd.status is CommandStatus.FAILED and "not utf-8" in odd.message, odd.message
+            error[0] = b"E" * 1_000_000
+            huge = await s.client.send("amr", "robot1", Custom(name="bad"))
+            assert huge.status is CommandStatus.FAILED and huge.message.startswith("EEE"), huge.message[:100]
+            assert len(huge.message) < 1000
+    finally:
+        queryable.undeclare()
+        server.close()
+
+
+async def test_feedback_past_max_payload_is_rejected_before_decoding(
+    robots: Callable[..., Any], gateway_yaml: Callable[..., str]
+) -> None:
+    """An action's feedback was decoded whatever its size (max_payload bounded the topics only): now a
+    feedback past it is a too_large rejection, and the goal's own feedback and end still come through."""
+    robot = robots("robot1", speed=2.0)
+    yaml = gateway_yaml(robots_yaml("{id: robot1, namespace: /robot1}"), NAV2 + "    max_payload: 65536\n")
+    async with serving(yaml) as s:
+        move = asyncio.ensure_future(s.client.send("amr", "robot1", MoveTo(pose=Pose(x=4.0, y=0.0))))
+        await wait_until(lambda: robot.goal is not None, message="the goal running")
+        assert robot.goal is not None
+        big = {"current_pose": {"header": {"frame_id": "f" * 100_000}}, "distance_remaining": 1.0}
+        robot.publish(
+            "navigate_to_pose/_action/feedback",
+            "nav2_msgs/action/NavigateToPose_FeedbackMessage",
+            {"goal_id": {"uuid": list(robot.goal.goal_id)}, "feedback": big},
+        )
+        counters = s.gw.stats.robot("nav2", "amr", "robot1")
+        await wait_until(lambda: counters.rejected.get("too_large"), timeout=20, message="the large feedback rejected")
+        result = await move
+        assert result.status is CommandStatus.SUCCEEDED, result.message
+
+
+async def test_a_robots_long_message_is_cut_in_the_reply(
+    robots: Callable[..., Any], router: str, ros2: Any, jazzy: Any, gateway_yaml: Callable[..., str]
+) -> None:
+    """A service's message field (within max_payload: 64 MiB by default) went whole into the command's reply
+    on the bus; now the robot's text is cut to 500 characters, saying so."""
+    import zenoh
+
+    robots("robot1")
+    server = zenoh.open(ros2.zenoh_conf([], [router], "client"))
+
+    def on_query(query: zenoh.Query) -> None:
+        payload = jazzy.encode({"success": False, "message": "m" * 100_000}, "std_srvs/srv/Trigger_Response")
+        query.reply(str(query.key_expr), payload)
+        query.drop()
+
+    queryable = server.declare_queryable("0/robot1/talk/std_srvs::srv::dds_::Trigger_/*", on_query, complete=True)
+    try:
+        commands = "\n      talk: {service: talk, type: std_srvs/srv/Trigger, success: success, message: message}\n"
+        yaml = gateway_yaml(robots_yaml("{id: robot1, namespace: /robot1}"), NAV2 + commands)
+        async with serving(yaml) as s:
+            talk = await s.client.send("amr", "robot1", Custom(name="talk"))
+            assert talk.status is CommandStatus.FAILED and talk.message.startswith("m" * 500), talk.message[:100]
+            assert len(talk.message) < 600 and talk.message.endswith("(cut)"), talk.message[-100:]
+    finally:
+        queryable.undeclare()
+        server.close()

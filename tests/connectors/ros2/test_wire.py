@@ -8,7 +8,7 @@ from types import ModuleType
 
 import pytest
 
-from fleetmesh.connectors.ros2.errors import DecodeError
+from fleetmesh.connectors.ros2.errors import DecodeError, EncodeError
 from fleetmesh.connectors.ros2.types import TypeRegistry, dds_type_name
 from fleetmesh.connectors.ros2.wire import (
     Attachment,
@@ -114,6 +114,13 @@ def test_liveliness_token_fields() -> None:
         "@ros2_lv/0/a/0/0/NN/%/%/n/extra",
         "@ros2_lv/0/a/0/10/MP/%/%/n/%t/type",
         "@ros2_lv/0//0/0/NN/%/%/n",
+        # a type hash is put into the keys commands go to: a wildcard there reached every hash's subscribers
+        *(
+            f"@ros2_lv/0/a/0/10/MS/%/%/n/%cmd_vel/geometry_msgs::msg::dds_::Twist_/{h}/::,10:,:,:,,"
+            for h in ("*", "**", "$*", "RIHS01_$*", "x")
+        ),
+        # a node name goes into the robot's presence reason: only a ROS node name (letters, digits, _; 255 at most)
+        *(f"@ros2_lv/0/a/0/0/NN/%/%robot1/{n}" for n in ("*", "$*", "no de", "n" * 256, "x\u00e9")),
     ],
 )
 def test_bad_tokens_are_none(garbage: str) -> None:
@@ -152,3 +159,32 @@ def test_the_stand_in_robot_speaks_the_documented_shapes(ros2: ModuleType, jazzy
     assert ros2.attachment(7, gid, ts=99) == Attachment(7, 99, gid).encode()
     robot.transport, robot.prefix = "bridge", "site"
     assert robot.key("odom", "nav_msgs/msg/Odometry") == "site/robot1/odom"
+
+
+@pytest.mark.parametrize(
+    ("value", "expected"),
+    [
+        (True, True),
+        (False, False),
+        (0, False),
+        (1, True),
+        ("false", False),
+        ("False", False),
+        ("0", False),
+        ("off", False),
+        ("true", True),
+        (" ON ", True),
+        ("1", True),
+        (None, False),
+    ],
+)
+def test_a_bool_field_takes_a_bool_or_its_text(jazzy: TypeRegistry, value: object, expected: bool) -> None:
+    """A command's text param "false" (or "0", "off") went into a bool field as Python's bool() of the text:
+    True, a SetBool service told to engage what it was asked to release."""
+    assert jazzy.decode(jazzy.encode({"data": value}, "std_msgs/msg/Bool"), "std_msgs/msg/Bool") == {"data": expected}
+
+
+@pytest.mark.parametrize("value", ["no such", "yes please", "", 2, -1, 0.5, [True], {"x": 1}])
+def test_anything_else_in_a_bool_field_is_an_encode_error(jazzy: TypeRegistry, value: object) -> None:
+    with pytest.raises(EncodeError, match=r"std_msgs/msg/Bool\.data"):
+        jazzy.encode({"data": value}, "std_msgs/msg/Bool")

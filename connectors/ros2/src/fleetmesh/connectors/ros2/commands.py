@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import math
 import time
 from collections.abc import Mapping
 from typing import Any
@@ -40,6 +41,13 @@ ROUTE = "navigate_through_poses"
 _CALL_TIMEOUT = 10.0
 _RESULT_TIMEOUT = 24 * 3600.0
 """get_result is answered when the goal ends; the command's own deadline bounds the wait."""
+_ROBOT_TEXT = 500
+"""Characters of a robot's own text (a service's message, a result's error_msg) kept in a reply."""
+
+
+def _cut(text: str) -> str:
+    """A robot's text for a reply: at most ``_ROBOT_TEXT`` characters (a response may be megabytes)."""
+    return text if len(text) <= _ROBOT_TEXT else f"{text[:_ROBOT_TEXT]}... (cut)"
 
 
 def _seconds(duration: Mapping[str, Any]) -> float:
@@ -55,19 +63,17 @@ class RobotCommands:
         self.custom = dict(cfg.commands or {})
         self.nav2: Nav2Config | None = cfg.nav2 if cfg.profile == "nav2" else None
         self.navigate = (
-            ActionClient(endpoints, self.nav2.navigate_to_pose, NAVIGATE_TO_POSE, on_reject=self._reject_feedback)
+            ActionClient(endpoints, self.nav2.navigate_to_pose, NAVIGATE_TO_POSE, on_reject=robot.reject)
             if self.nav2 is not None
             else None
         )
         self.route = (
-            ActionClient(
-                endpoints, self.nav2.navigate_through_poses, NAVIGATE_THROUGH_POSES, on_reject=self._reject_feedback
-            )
+            ActionClient(endpoints, self.nav2.navigate_through_poses, NAVIGATE_THROUGH_POSES, on_reject=robot.reject)
             if self.nav2 is not None
             else None
         )
         self.actions: dict[str, ActionClient] = {
-            name: ActionClient(endpoints, c.target, c.type, on_reject=self._reject_feedback)
+            name: ActionClient(endpoints, c.target, c.type, on_reject=robot.reject)
             for name, c in self.custom.items()
             if c.action is not None
         }
@@ -88,9 +94,6 @@ class RobotCommands:
         for client in [self.navigate, self.route, *self.actions.values()]:
             if client is not None:
                 client.start()
-
-    def _reject_feedback(self, detail: str) -> None:
-        self.robot.reject("bad_cdr", detail)
 
     async def handle(self, command: Command) -> CommandReply:
         """Carry out one command."""
@@ -182,9 +185,14 @@ class RobotCommands:
         self.robot.update({"operational_state": state, "task_id": task_id})
 
     def _feedback(self, feedback: dict[str, Any]) -> None:
-        """Nav2's feedback as the ``navigation`` telemetry stream: the goal's progress."""
+        """Nav2's feedback as the ``navigation`` telemetry stream: the goal's progress (a NaN or infinite
+        distance is a ``non_finite`` rejection)."""
+        distance = float(feedback.get("distance_remaining", 0.0))
+        if not math.isfinite(distance):
+            self.robot.reject("non_finite", f"navigation feedback: distance_remaining is {distance}")
+            return
         readings = [
-            Reading(name="distance_remaining", value=float(feedback.get("distance_remaining", 0.0)), unit="m"),
+            Reading(name="distance_remaining", value=distance, unit="m"),
             Reading(name="navigation_time", value=_seconds(feedback.get("navigation_time", {})), unit="s"),
             Reading(
                 name="estimated_time_remaining", value=_seconds(feedback.get("estimated_time_remaining", {})), unit="s"
@@ -203,7 +211,7 @@ class RobotCommands:
         detail = ""
         result = outcome.result
         if isinstance(result, dict) and result.get("error_code"):
-            detail = f": error {result['error_code']} {result.get('error_msg', '')}".rstrip()
+            detail = f": error {result['error_code']} {_cut(str(result.get('error_msg', '')))}".rstrip()
         if outcome.status is GoalStatus.SUCCEEDED:
             if name is not None:
                 return self._judge(command, name, result, f"{what} succeeded")
@@ -278,7 +286,7 @@ class RobotCommands:
     def _judge(self, command: Command, name: str, response: dict[str, Any], done: str) -> CommandReply:
         success, message = self._checks[name]
         try:
-            text = str(message(response).get("v", "")) if message is not None else ""
+            text = _cut(str(message(response).get("v", ""))) if message is not None else ""
             ok = bool(success(response).get("v")) if success is not None else True
         except MappingError as exc:
             return reply(command, CommandStatus.FAILED, f"unreadable response: {exc}")

@@ -11,8 +11,9 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
+import threading
 import time
-from collections import deque
+from collections import OrderedDict, deque
 from collections.abc import Callable
 from dataclasses import dataclass
 from datetime import timedelta
@@ -52,6 +53,8 @@ _BATCH = 256
 else on the loop runs (a flooding publisher once held the loop until its whole backlog was handled)."""
 _QUEUE = 10_000
 """Samples of one subscription waiting for the loop, at most; past it new ones are dropped and counted."""
+_ERROR_TEXT = 300
+"""Bytes of a server's error reply kept (it becomes the command's reply: any size, any bytes)."""
 
 
 def _sample(s: zenoh.Sample) -> Sample:
@@ -214,7 +217,8 @@ class RosLink:
                 result = Reply(reply.ok.payload.to_bytes(), att.to_bytes() if att is not None else None)
                 loop.call_soon_threadsafe(settle, result)
             elif reply.err is not None:
-                loop.call_soon_threadsafe(settle, None, reply.err.payload.to_string())
+                text = reply.err.payload.to_bytes()[:_ERROR_TEXT].decode(errors="replace")
+                loop.call_soon_threadsafe(settle, None, text)
 
         def on_done() -> None:
             with contextlib.suppress(RuntimeError):  # the loop closed meanwhile
@@ -237,11 +241,40 @@ class RosLink:
     # ------------------------------------------------------------------ liveliness
 
     def watch_liveliness(self, keyexpr: str, handler: Callable[[tuple[str, bool]], None]) -> Any:
-        """Call ``handler((key, alive))`` on the loop as tokens appear (with those already there) and vanish."""
+        """Call ``handler((key, alive))`` on the loop as tokens appear (with those already there) and vanish.
 
-        def convert(sample: zenoh.Sample) -> tuple[str, bool]:
-            return str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT
+        No event is dropped, whatever the flood (a dropped one was a robot's departure missed for good):
+        those waiting for the loop are folded per token into its latest state, so they are at most as many
+        as the tokens Zenoh itself holds, and handed over ``_BATCH`` per turn of the loop."""
+        loop = self._loop
+        assert loop is not None
+        pending: OrderedDict[str, bool] = OrderedDict()
+        lock = threading.Lock()
+        scheduled = [False]
 
-        sub = self._session.liveliness().declare_subscriber(keyexpr, self._to_loop(handler, convert), history=True)
+        def drain() -> None:
+            with lock:
+                batch = [pending.popitem(last=False) for _ in range(min(_BATCH, len(pending)))]
+                more = scheduled[0] = bool(pending)  # else the next token's callback schedules a drain
+            for event in batch:
+                try:
+                    handler(event)
+                except Exception:  # one bad handler call must not drop the rest of the batch
+                    log.exception("handler of a liveliness token failed")
+            if more:
+                loop.call_soon(drain)
+
+        def callback(sample: zenoh.Sample) -> None:
+            key = str(sample.key_expr)
+            with lock:
+                pending.pop(key, None)  # its latest state, in the order of the latest changes
+                pending[key] = sample.kind == zenoh.SampleKind.PUT
+                if scheduled[0]:
+                    return
+                scheduled[0] = True
+            with contextlib.suppress(RuntimeError):  # the loop closed while Zenoh still delivered
+                loop.call_soon_threadsafe(drain)
+
+        sub = self._session.liveliness().declare_subscriber(keyexpr, callback, history=True)
         self._declared.append(sub)
         return sub
