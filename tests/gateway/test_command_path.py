@@ -52,6 +52,8 @@ class KeeperConnector(Connector[KeeperConfig]):
 
     async def handle_command(self, robot: RobotHandle, command: Command) -> CommandReply:
         type(self).got.append(command)
+        if isinstance(command.action, Custom) and command.action.name == "chatter":  # a robot that says a lot
+            return reply(command, CommandStatus.FAILED, "robot said: " + "blah " * 200_000)
         return reply(command, CommandStatus.SUCCEEDED, "kept")
 
 
@@ -338,6 +340,22 @@ async def test_an_unreadable_answer_from_another_gateway_is_a_failed_reply(tmp_p
             assert sent.status is CommandStatus.FAILED and sent.message.startswith(f"unreadable answer for g/{robot}")
         sound = await wms.context.command(Command(id="s", fleet="g", robot_id="sound", action=Pause()))
         assert (sound.status, sound.message) == (CommandStatus.SUCCEEDED, "elsewhere")
+
+
+async def test_a_reply_carries_no_megabytes_of_what_the_robot_said() -> None:
+    """A connector put what its robot said into the reply (an HTTP error body, a service's text): a robot saying
+    1 MB sent 1 MB to the platform and every log of the reply. Every reply's message is cut at
+    MAX_REPLY_MESSAGE characters, saying so."""
+    from fleetmesh.gateway.contracts.commands import MAX_REPLY_MESSAGE
+
+    async with (
+        running_gateway("connectors: [{type: keeper, fleet: f}]", plugins=_registry()) as gw,
+        consumer_bus(gw) as bus,
+    ):
+        await _online(gw)
+        said = await FleetClient(bus).send("f", "k0", Custom(name="chatter"))
+        assert said.status is CommandStatus.FAILED and said.message.startswith("robot said: blah blah"), said
+        assert len(said.message) < MAX_REPLY_MESSAGE + 50 and said.message.endswith("(cut, 1000012 characters)")
 
 
 @pytest.mark.parametrize("platforms", ["", "platforms: [{id: fm, token_env: FM_TOKEN, command: ['**']}]"])

@@ -65,8 +65,16 @@ class _MayRead(Protocol):
     def __call__(self, fleet: str, robot_id: str) -> bool: ...
 
 
+MAX_REPLY_MESSAGE = 2000
+"""Longest reply message, in characters: past it the message is cut, saying so. What a robot says (an
+error body, a service's text, a line) goes into messages, and a reply must not carry megabytes of it to
+every platform and log."""
+
+
 def reply(command: Command, status: CommandStatus, message: str = "") -> CommandReply:
-    """A CommandReply to ``command``."""
+    """A CommandReply to ``command``; a ``message`` longer than :data:`MAX_REPLY_MESSAGE` is cut."""
+    if len(message) > MAX_REPLY_MESSAGE:
+        message = f"{message[:MAX_REPLY_MESSAGE]}... (cut, {len(message)} characters)"
     return CommandReply(id=command.id, robot_id=command.robot_id, fleet=command.fleet, status=status, message=message)
 
 
