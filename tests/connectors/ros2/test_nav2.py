@@ -6,7 +6,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import math
-from collections.abc import AsyncIterator, Callable
+from collections.abc import AsyncIterator, Callable, Iterator
 from typing import Any, NamedTuple
 
 import pytest
@@ -44,6 +44,26 @@ NAV2 = f"""
         request: {{pose: {{header: {{frame_id: map}}, pose: {{position: {{x: "${{x|float}}"}}}}}}}}
       nowhere: {{service: no_such_service, type: std_srvs/srv/Trigger}}
 """
+
+
+@contextlib.contextmanager
+def trigger_server(ros2: Any, router: str, service: str, answer: Callable[[Any], None]) -> Iterator[None]:
+    """A std_srvs/srv/Trigger server of robot1's (a raw Zenoh session on the router): ``answer(query)``
+    replies to each call."""
+    import zenoh
+
+    server = zenoh.open(ros2.zenoh_conf([], [router], "client"))
+
+    def on_query(query: zenoh.Query) -> None:
+        answer(query)
+        query.drop()
+
+    queryable = server.declare_queryable(f"0/robot1/{service}/std_srvs::srv::dds_::Trigger_/*", on_query, complete=True)
+    try:
+        yield
+    finally:
+        queryable.undeclare()
+        server.close()
 
 
 def robots_yaml(*entries: str) -> str:
@@ -481,19 +501,14 @@ async def test_a_service_response_past_max_payload_fails_the_command(
     """max_payload bounded samples but not service responses: a robot answering with a 200 kB message had it
     decoded and put whole into the command's reply. Now such a response fails the command, saying its size;
     one within the limit still succeeds."""
-    import zenoh
-
     robots("robot1")
-    server = zenoh.open(ros2.zenoh_conf([], [router], "client"))
     size = [200_000]
 
-    def on_query(query: zenoh.Query) -> None:
+    def answer(query: Any) -> None:
         payload = jazzy.encode({"success": True, "message": "x" * size[0]}, "std_srvs/srv/Trigger_Response")
         query.reply(str(query.key_expr), payload)
-        query.drop()
 
-    queryable = server.declare_queryable("0/robot1/big/std_srvs::srv::dds_::Trigger_/*", on_query, complete=True)
-    try:
+    with trigger_server(ros2, router, "big", answer):
         commands = "\n      big: {service: big, type: std_srvs/srv/Trigger, success: success, message: message}\n"
         yaml = gateway_yaml(
             robots_yaml("{id: robot1, namespace: /robot1}"), NAV2 + commands + "    max_payload: 65536\n"
@@ -505,9 +520,6 @@ async def test_a_service_response_past_max_payload_fails_the_command(
             size[0] = 10
             small = await s.client.send("amr", "robot1", Custom(name="big"))
             assert small.status is CommandStatus.SUCCEEDED and small.message == "x" * 10, small.message[:200]
-    finally:
-        queryable.undeclare()
-        server.close()
 
 
 async def test_a_service_error_that_is_huge_or_not_utf8_is_told_short(
@@ -516,18 +528,9 @@ async def test_a_service_error_that_is_huge_or_not_utf8_is_told_short(
     """A server's error reply was read as UTF-8 text on Zenoh's thread: bytes that are not UTF-8 raised there,
     the error was lost and the command said nothing serves the service; a huge one went whole into the
     reply. Now the error is told, undecodable bytes replaced, cut to a few hundred characters."""
-    import zenoh
-
     robots("robot1")
-    server = zenoh.open(ros2.zenoh_conf([], [router], "client"))
     error = [b"\xff\xfe not utf-8"]
-
-    def on_query(query: zenoh.Query) -> None:
-        query.reply_err(error[0])
-        query.drop()
-
-    queryable = server.declare_queryable("0/robot1/bad/std_srvs::srv::dds_::Trigger_/*", on_query, complete=True)
-    try:
+    with trigger_server(ros2, router, "bad", lambda query: query.reply_err(error[0])):
         commands = "\n      bad: {service: bad, type: std_srvs/srv/Trigger}\n"
         yaml = gateway_yaml(robots_yaml("{id: robot1, namespace: /robot1}"), NAV2 + commands)
         async with serving(yaml) as s:
@@ -537,9 +540,6 @@ async def test_a_service_error_that_is_huge_or_not_utf8_is_told_short(
             huge = await s.client.send("amr", "robot1", Custom(name="bad"))
             assert huge.status is CommandStatus.FAILED and huge.message.startswith("EEE"), huge.message[:100]
             assert len(huge.message) < 1000
-    finally:
-        queryable.undeclare()
-        server.close()
 
 
 async def test_feedback_past_max_payload_is_rejected_before_decoding(
@@ -570,24 +570,16 @@ async def test_a_robots_long_message_is_cut_in_the_reply(
 ) -> None:
     """A service's message field (within max_payload: 64 MiB by default) went whole into the command's reply
     on the bus; now the robot's text is cut to 500 characters, saying so."""
-    import zenoh
-
     robots("robot1")
-    server = zenoh.open(ros2.zenoh_conf([], [router], "client"))
 
-    def on_query(query: zenoh.Query) -> None:
+    def answer(query: Any) -> None:
         payload = jazzy.encode({"success": False, "message": "m" * 100_000}, "std_srvs/srv/Trigger_Response")
         query.reply(str(query.key_expr), payload)
-        query.drop()
 
-    queryable = server.declare_queryable("0/robot1/talk/std_srvs::srv::dds_::Trigger_/*", on_query, complete=True)
-    try:
+    with trigger_server(ros2, router, "talk", answer):
         commands = "\n      talk: {service: talk, type: std_srvs/srv/Trigger, success: success, message: message}\n"
         yaml = gateway_yaml(robots_yaml("{id: robot1, namespace: /robot1}"), NAV2 + commands)
         async with serving(yaml) as s:
             talk = await s.client.send("amr", "robot1", Custom(name="talk"))
             assert talk.status is CommandStatus.FAILED and talk.message.startswith("m" * 500), talk.message[:100]
             assert len(talk.message) < 600 and talk.message.endswith("(cut)"), talk.message[-100:]
-    finally:
-        queryable.undeclare()
-        server.close()

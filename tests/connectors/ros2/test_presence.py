@@ -3,9 +3,10 @@
 
 from __future__ import annotations
 
+import contextlib
 import subprocess
 import sys
-from collections.abc import Callable
+from collections.abc import AsyncIterator, Callable
 from typing import Any
 
 import pytest
@@ -14,6 +15,8 @@ from fleetmesh.connectors.ros2 import link
 from fleetmesh.connectors.ros2.connector import Ros2Connector
 from fleetmesh.gateway import keys
 from fleetmesh.gateway.client import FleetClient
+from fleetmesh.gateway.contracts.connector import RobotHandle
+from fleetmesh.gateway.engine.runtime import Gateway
 from fleetmesh.gateway.testing import consumer_bus, free_port, running_gateway, wait_until
 from fleetmesh.schemas import CommandStatus, MoveTo, OperationalState, Pose, Presence
 
@@ -207,17 +210,14 @@ connectors:
             flood.wait(10)
 
 
-async def test_tokens_coming_and_going_leave_nothing_behind(
-    robots: Callable[..., Any], router: str, ros2: Any, gateway_yaml: Callable[..., str]
-) -> None:
-    """A session declaring and withdrawing tokens of ever new namespaces and topics: the graph kept an
-    empty entry for each namespace and endpoint it ever saw (memory growing with every token that
-    ever came). Now only what is alive is kept."""
+@contextlib.asynccontextmanager
+async def robot1_followed(
+    ros2: Any, router: str, gateway_yaml: Callable[..., str]
+) -> AsyncIterator[tuple[Gateway, RobotHandle, Any]]:
+    """A gateway following robot1 (Nav2), once robot1 is online, and another raw Zenoh session on the router."""
     import zenoh
 
-    robots("robot1")
     other = zenoh.open(ros2.zenoh_conf([], [router], "client"))
-    hash_ = "RIHS01_" + "ab" * 32
     try:
         yaml = gateway_yaml("      - {id: robot1, namespace: /robot1}", "    profile: nav2")
         async with running_gateway(yaml) as gw:
@@ -226,26 +226,38 @@ async def test_tokens_coming_and_going_leave_nothing_behind(
                 lambda: ("amr", "robot1") in ctx.robots and ctx.robots[("amr", "robot1")].online,
                 message="robot1 online",
             )
-            connector = gw.connectors[0]
-            assert isinstance(connector, Ros2Connector) and connector.graph is not None
-            graph = connector.graph
-            nodes, endpoints = len(graph.nodes), len(graph.hashes)
-            zid = str(other.info.zid())
-            for i in range(300):
-                ns = f"%ghost{i}"
-                for key in (
-                    f"@ros2_lv/0/{zid}/{i}/{i}/NN/%/{ns}/node",
-                    f"@ros2_lv/0/{zid}/{i}/9{i}/MP/%/{ns}/node/{ns}%t/std_msgs::msg::dds_::String_/{hash_}/::,10:,:,:,,",
-                ):
-                    other.liveliness().declare_token(key).undeclare()
-            marker = other.liveliness().declare_token(f"@ros2_lv/0/{zid}/m/m/NN/%/%marker/node")
-            await wait_until(lambda: "/marker" in graph.nodes, message="the marker token seen")
-            marker.undeclare()
-            await wait_until(lambda: not graph.nodes.get("/marker"), message="the marker token gone")
-            assert (len(graph.nodes), len(graph.hashes)) == (nodes, endpoints)
-            assert ctx.robots[("amr", "robot1")].online
+            yield gw, ctx.robots[("amr", "robot1")], other
     finally:
         other.close()
+
+
+async def test_tokens_coming_and_going_leave_nothing_behind(
+    robots: Callable[..., Any], router: str, ros2: Any, gateway_yaml: Callable[..., str]
+) -> None:
+    """A session declaring and withdrawing tokens of ever new namespaces and topics: the graph kept an
+    empty entry for each namespace and endpoint it ever saw (memory growing with every token that
+    ever came). Now only what is alive is kept."""
+    robots("robot1")
+    hash_ = "RIHS01_" + "ab" * 32
+    async with robot1_followed(ros2, router, gateway_yaml) as (gw, handle, other):
+        connector = gw.connectors[0]
+        assert isinstance(connector, Ros2Connector) and connector.graph is not None
+        graph = connector.graph
+        nodes, endpoints = len(graph.nodes), len(graph.hashes)
+        zid = str(other.info.zid())
+        for i in range(300):
+            ns = f"%ghost{i}"
+            for key in (
+                f"@ros2_lv/0/{zid}/{i}/{i}/NN/%/{ns}/node",
+                f"@ros2_lv/0/{zid}/{i}/9{i}/MP/%/{ns}/node/{ns}%t/std_msgs::msg::dds_::String_/{hash_}/::,10:,:,:,,",
+            ):
+                other.liveliness().declare_token(key).undeclare()
+        marker = other.liveliness().declare_token(f"@ros2_lv/0/{zid}/m/m/NN/%/%marker/node")
+        await wait_until(lambda: "/marker" in graph.nodes, message="the marker token seen")
+        marker.undeclare()
+        await wait_until(lambda: not graph.nodes.get("/marker"), message="the marker token gone")
+        assert (len(graph.nodes), len(graph.hashes)) == (nodes, endpoints)
+        assert handle.online
 
 
 async def test_a_flood_of_tokens_loses_no_robots_departure(
@@ -261,36 +273,21 @@ async def test_a_flood_of_tokens_loses_no_robots_departure(
     offline and every other token is in the graph."""
     import time
 
-    import zenoh
-
     monkeypatch.setattr(link, "_QUEUE", 200)  # the samples' queue: the token events no longer depend on it
     robot = robots("robot1")
-    other = zenoh.open(ros2.zenoh_conf([], [router], "client"))
-    try:
-        yaml = gateway_yaml("      - {id: robot1, namespace: /robot1}", "    profile: nav2")
-        async with running_gateway(yaml) as gw:
-            ctx = gw.contexts["nav2"]
-            await wait_until(
-                lambda: ("amr", "robot1") in ctx.robots and ctx.robots[("amr", "robot1")].online,
-                message="robot1 online",
-            )
-            handle = ctx.robots[("amr", "robot1")]
-            zid = str(other.info.zid())
-            # the loop is held (as by a burst of other work) while the tokens come, then robot1 leaves
-            tokens = [
-                other.liveliness().declare_token(f"@ros2_lv/0/{zid}/{i}/{i}/NN/%/%ghost{i}/node") for i in range(600)
-            ]
-            robot.close()
-            time.sleep(1.0)
-            await wait_until(lambda: not handle.online, timeout=30, message="robot1 offline after the flood")
-            connector = gw.connectors[0]
-            assert isinstance(connector, Ros2Connector) and connector.graph is not None
-            graph = connector.graph
-            await wait_until(
-                lambda: len(graph.nodes) == 600, message=lambda: f"the ghosts' nodes ({len(graph.nodes)} namespaces)"
-            )
-            for t in tokens:
-                t.undeclare()
-            await wait_until(lambda: not graph.nodes, message="the ghosts gone")
-    finally:
-        other.close()
+    async with robot1_followed(ros2, router, gateway_yaml) as (gw, handle, other):
+        zid = str(other.info.zid())
+        # the loop is held (as by a burst of other work) while the tokens come, then robot1 leaves
+        tokens = [other.liveliness().declare_token(f"@ros2_lv/0/{zid}/{i}/{i}/NN/%/%ghost{i}/node") for i in range(600)]
+        robot.close()
+        time.sleep(1.0)
+        await wait_until(lambda: not handle.online, timeout=30, message="robot1 offline after the flood")
+        connector = gw.connectors[0]
+        assert isinstance(connector, Ros2Connector) and connector.graph is not None
+        graph = connector.graph
+        await wait_until(
+            lambda: len(graph.nodes) == 600, message=lambda: f"the ghosts' nodes ({len(graph.nodes)} namespaces)"
+        )
+        for t in tokens:
+            t.undeclare()
+        await wait_until(lambda: not graph.nodes, message="the ghosts gone")
