@@ -467,13 +467,15 @@ async def test_a_config_swapped_for_a_fifo_is_a_refused_reload_not_a_blocked_loo
 
 
 async def test_a_block_its_plugin_cannot_build_refuses_the_whole_reload(tmp_path: Path, caplog) -> None:  # type: ignore[no-untyped-def]
-    """A ROS 2 block whose message file is gone validates, but its connector cannot be built: the reload used to
-    stop ``a`` first, then raise out of the middle (a traceback; ``a`` and ``c`` never started, reported unchanged
-    at the next reload). It is refused before anything stops, in one line, and applies once the file is back."""
+    """A ROS 2 block whose message file holds no definition validates, but its connector cannot be built: the
+    reload used to stop ``a`` first, then raise out of the middle (a traceback; ``a`` and ``c`` never started,
+    reported unchanged at the next reload). It is refused before anything stops, in one line, and applies once
+    the file is mended."""
     port = free_port()
     path = tmp_path / "gw.yaml"
     path.write_text(config(port))
     msg = tmp_path / "Beacon.msg"
+    msg.write_text("this is { no definition\n")
     ros2 = (
         "  - type: ros2\n    name: r\n    fleet: fr\n    zenoh: {mode: client, connect: [tcp/127.0.0.1:1], listen: []}\n"
         f"    message_files: {{my_msgs/msg/Beacon: {msg}}}\n"
@@ -487,7 +489,7 @@ async def test_a_block_its_plugin_cannot_build_refuses_the_whole_reload(tmp_path
         path.write_text(new)
         caplog.clear()
         result = await reload(gw)
-        assert not result.ok and "connector r" in result.error and str(msg) in result.error, result
+        assert not result.ok and "connector r" in result.error and "my_msgs/msg/Beacon" in result.error, result
         assert gw._tasks == tasks and all(not t.done() for t in tasks)  # a not stopped, nothing started
         assert sorted(gw.contexts) == ["a", "b"] and all(h.online for h in gw.contexts["a"].robots.values())
         assert [c.name for c in gw.config.connectors] == ["a", "b"]

@@ -79,6 +79,35 @@ def test_bad_configs_say_why(bad: dict[str, Any], words: str) -> None:
         cfg(**bad)
 
 
+def test_message_files_are_the_configs_own_regular_files(tmp_path: Path) -> None:
+    """A message file's path was read as given, relative to wherever the gateway was started (under systemd,
+    /), and a FIFO there blocked the gateway's start in read_text. It is now relative to the config's folder,
+    like every file a config names, and must be a regular file, checked at load with its position."""
+    import os
+
+    from fleetmesh.gateway.config import ConfigError, load_config
+    from fleetmesh.gateway.contracts.plugins import registry
+
+    (tmp_path / "msgs").mkdir()
+    (tmp_path / "msgs" / "Beacon.msg").write_text("int32 strength\n")
+    os.mkfifo(tmp_path / "msgs" / "Fifo.msg")
+    block = (
+        "connectors:\n  - type: ros2\n    fleet: fr\n    message_files: {{my_msgs/msg/Beacon: {path}}}\n"
+        "    robots: [{{id: r1, topics: [{{topic: beacon, type: my_msgs/msg/Beacon,\n"
+        "      telemetry: {{beacon: {{strength: {{path: strength}}}}}}}}]}}]\n"
+    )
+    good = tmp_path / "gw.yaml"
+    good.write_text(block.format(path="msgs/Beacon.msg"))
+    [ros2] = load_config(good, registry()).connectors
+    assert isinstance(ros2, Ros2Config)
+    assert ros2.definitions() == {"my_msgs/msg/Beacon": "int32 strength\n"}
+    for path, words in (("msgs/Fifo.msg", "not a regular file"), ("msgs/Gone.msg", "no such file")):
+        good.write_text(block.format(path=path))
+        with pytest.raises(ConfigError, match=words) as err:
+            load_config(good, registry())
+        assert "gw.yaml:4:" in str(err.value), str(err.value)
+
+
 def test_custom_interfaces_from_config_and_files(tmp_path: Path) -> None:
     path = tmp_path / "Status.msg"
     path.write_text("uint8 IDLE=0\nuint8 mode\nfloat32 charge\nstring[] faults\n")

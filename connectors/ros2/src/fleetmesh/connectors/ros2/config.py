@@ -10,13 +10,13 @@ Settings given at the connector level (``transport``, ``profile``,
 from __future__ import annotations
 
 import re
-from pathlib import Path
 from typing import Literal
 
 from pydantic import Field, field_validator, model_validator
 
 from fleetmesh.gateway.sdk import (
     BusConfig,
+    ConfigFile,
     ConnectorConfig,
     FieldSpec,
     ReadingSpec,
@@ -228,8 +228,9 @@ class Ros2Config(RobotSettings, ConnectorConfig):
     messages: dict[str, str] = Field(
         default_factory=dict, description="Extra interfaces: type name -> .msg/.srv/.action text."
     )
-    message_files: dict[str, Path] = Field(
-        default_factory=dict, description="Extra interfaces: type name -> path of its .msg/.srv/.action file."
+    message_files: dict[str, ConfigFile] = Field(
+        default_factory=dict,
+        description="Extra interfaces: type name -> its .msg/.srv/.action file (relative to the config's folder).",
     )
     max_payload: int = Field(
         64 * 1024 * 1024, ge=1, description="Larger samples and service or action responses are rejected, bytes."
