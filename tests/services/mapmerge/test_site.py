@@ -21,7 +21,7 @@ from fleetmesh.gateway import keys
 from fleetmesh.gateway.infra.site import apply, compose, invert
 from fleetmesh.gateway.testing import consumer_bus, running_gateway, wait_until
 from fleetmesh.mapmerge.generate import explore, warehouse
-from fleetmesh.mapmerge.grid import GridMap, to_occupancy_grid
+from fleetmesh.mapmerge.grid import GridMap, save_map, to_occupancy_grid
 from fleetmesh.mapmerge.site import PinConfig, SiteConfig, SiteService
 from fleetmesh.mapmerge.site_registry import SITE_MAP, Pin, SiteRegistry, disagreement
 from fleetmesh.mapmerge.site_scenario import site_with_robots
@@ -300,7 +300,7 @@ def test_bad_anchors_and_pins_are_config_errors(tmp_path):
     ):
         with pytest.raises(ValidationError):
             PinConfig.model_validate(bad)
-    (tmp_path / "x.yaml").write_text("image: x.pgm\n")
+    save_map(GridMap(cells=np.zeros((20, 30), np.int8), resolution=0.05), tmp_path / "x.yaml")
     with pytest.raises(ValidationError, match="floor_plan or reference_robot"):
         SiteConfig.model_validate(
             {"type": "site", "floor_plan": "x.yaml", "reference_robot": "a/r1"}, context={"config_dir": tmp_path}
@@ -311,6 +311,12 @@ def test_bad_anchors_and_pins_are_config_errors(tmp_path):
     ).floor_plan == (tmp_path / "x.yaml")
     with pytest.raises(ValidationError, match="no such file"):
         SiteConfig.model_validate({"type": "site", "floor_plan": "missing.yaml"}, context={"config_dir": tmp_path})
+    # and it loads: a plan whose image is gone (or that is no map) made the service fail at every start
+    (tmp_path / "x.pgm").unlink()
+    (tmp_path / "bad.yaml").write_text("image: x.pgm\n")
+    for name, words in (("x.yaml", "x.pgm"), ("bad.yaml", "resolution")):
+        with pytest.raises(ValidationError, match=words):
+            SiteConfig.model_validate({"type": "site", "floor_plan": name}, context={"config_dir": tmp_path})
     with pytest.raises(ValidationError, match="fleet>/<robot"):
         SiteConfig.model_validate({"type": "site", "pins": {"no-slash": {"x": 1.0}}})
     t, residual = PinConfig.model_validate(

@@ -39,6 +39,7 @@ from fleetmesh.gateway.sdk import (
     keys,
 )
 from fleetmesh.gateway.sdk import apply_transform as apply
+from fleetmesh.mapmerge.errors import MapFileError
 from fleetmesh.mapmerge.grid import GridMap, from_occupancy_grid, load_map, to_occupancy_grid
 from fleetmesh.mapmerge.inbox import MapInbox
 from fleetmesh.mapmerge.merge import DEFAULT_DETECTOR
@@ -145,6 +146,18 @@ class SiteConfig(ServiceConfig):
     def _robot(cls, value: str | None) -> str | None:
         if value is not None and not _ROBOT_RE.match(value):
             raise ValueError(f"expected <fleet>/<robot>, got {value!r}")
+        return value
+
+    @field_validator("floor_plan")
+    @classmethod
+    def _floor_plan_loads(cls, value: Path | None) -> Path | None:
+        """A floor plan that does not load (its image missing, too large, malformed) is a config error at its
+        place, not a service that fails at every start."""
+        if value is not None:
+            try:
+                load_map(value)
+            except MapFileError as exc:
+                raise ValueError(str(exc)) from None
         return value
 
     @field_validator("pins")
@@ -407,8 +420,8 @@ class SiteService(Service[SiteConfig]):
         self._counters = context.counters
         self._ratelog = RateLimitedLog(context.log)
         self._maps_expr = zenoh.KeyExpr(self.config.maps_keyexpr)
-        if self.config.floor_plan:
-            self._floor = load_map(self.config.floor_plan)
+        if self.config.floor_plan:  # (a big plan takes a while: not on the loop)
+            self._floor = await asyncio.to_thread(load_map, self.config.floor_plan)
             self._floor.name = SITE_MAP
         self._load_state()
         for name, pin in self.config.pins.items():
