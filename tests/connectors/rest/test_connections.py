@@ -58,6 +58,16 @@ def gateway_process(tmp_path: Path, text: str, port: int, limit_fds: bool = Fals
             proc.wait(5)
 
 
+def push(port: int, timeout: float) -> requests.Response:
+    """mir-1's push of a good state, on a connection of its own."""
+    return requests.post(
+        f"http://127.0.0.1:{port}/push/mir-1",
+        data=GOOD,
+        timeout=timeout,
+        headers={"Authorization": f"Bearer {TOKEN}", "Connection": "close"},
+    )
+
+
 def _wait_listening(port: int, proc: subprocess.Popen[bytes], log: Path) -> None:
     deadline = time.monotonic() + 30
     while time.monotonic() < deadline:
@@ -86,13 +96,7 @@ def test_idle_connections_past_the_fd_limit_do_not_starve_pushes(example, tmp_pa
             codes: list[int | str] = []
             for _ in range(18):
                 try:
-                    r = requests.post(
-                        f"http://127.0.0.1:{port}/push/mir-1",
-                        data=GOOD,
-                        timeout=3,
-                        headers={"Authorization": f"Bearer {TOKEN}", "Connection": "close"},
-                    )
-                    codes.append(r.status_code)
+                    codes.append(push(port, timeout=3).status_code)
                 except requests.RequestException as exc:
                     codes.append(type(exc).__name__)
         finally:
@@ -171,12 +175,7 @@ def test_trickled_bodies_from_many_addresses_are_cut_off_under_the_configured_ra
             while True:
                 assert time.monotonic() < deadline, "the push never got in"
                 try:
-                    r = requests.post(
-                        f"http://127.0.0.1:{port}/push/mir-1",
-                        data=GOOD,
-                        timeout=5,
-                        headers={"Authorization": f"Bearer {TOKEN}", "Connection": "close"},
-                    )
+                    r = push(port, timeout=5)
                     break
                 except requests.ConnectionError:
                     time.sleep(0.1)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+from collections.abc import AsyncIterator
 from typing import Any
 
 import pytest
@@ -22,6 +23,19 @@ def server_block(connector_block: Any, port: int, **overrides: Any) -> dict[str,
     del block["robots"]
     block.update(overrides)
     return block
+
+
+@contextlib.asynccontextmanager
+async def dialing(robot: Any, host: str, port: int, **options: Any) -> AsyncIterator[None]:
+    """``robot`` dialing the gateway (again whenever it is dropped) until the block ends; then it is closed."""
+    dial = asyncio.create_task(robot.dial(host, port, **options))
+    try:
+        yield
+    finally:
+        dial.cancel()
+        await robot.close()
+        with contextlib.suppress(asyncio.CancelledError):
+            await dial
 
 
 async def presence_of(client: FleetClient, rid: str) -> PresenceStatus | None:
@@ -95,8 +109,7 @@ async def test_robot_identified_by_peer_address(
         client = FleetClient(bus)
         # listed robots are offline until they dial in
         await wait_until(lambda: _eq(presence_of(client, "ld-p"), PresenceStatus.OFFLINE), message="offline first")
-        dial = asyncio.create_task(robot.dial("127.0.0.1", port, retry=0.1))
-        try:
+        async with dialing(robot, "127.0.0.1", port, retry=0.1):
             await wait_until(
                 lambda: _eq(presence_of(client, "ld-p"), PresenceStatus.ONLINE), timeout=60, message="ld-p online"
             )
@@ -112,11 +125,6 @@ async def test_robot_identified_by_peer_address(
             r = await client.send("arcl", "ld-p", MoveToGoal(goal="goal_3"))
             assert r.status is CommandStatus.SUCCEEDED
             assert gw.stats.robots["arcl/ld-p"].rejected == {}
-        finally:
-            dial.cancel()
-            await robot.close()
-            with contextlib.suppress(asyncio.CancelledError):
-                await dial
 
 
 async def test_connections_that_never_say_who_they_are_cannot_crowd_out_a_robot(
@@ -150,16 +158,10 @@ async def test_connections_that_never_say_who_they_are_cannot_crowd_out_a_robot(
             await wait_until(
                 lambda: gw.stats.connectors["arcl"].rejected["identify"] == 16, message="16 counted under identify"
             )
-            dial = asyncio.create_task(robot.dial("127.0.0.1", port, retry=0.1))
-            try:
+            async with dialing(robot, "127.0.0.1", port, retry=0.1):
                 await wait_until(
                     lambda: _eq(presence_of(client, "ld-9"), PresenceStatus.ONLINE), timeout=30, message="ld-9 online"
                 )
-            finally:
-                dial.cancel()
-                await robot.close()
-                with contextlib.suppress(asyncio.CancelledError):
-                    await dial
             assert sum(c.done() for c in closed) == 17  # the robot's connection took the place of one more
             assert not any(c.done() for c in closed[17:])  # the newest still wait
         finally:
@@ -209,8 +211,7 @@ async def test_a_claim_of_a_connected_robot_from_another_address_is_refused_and_
     robot = arcl.ArclRobot(password=password, name="ld-7", speed=8000.0)
     async with running_gateway(config_text(block)) as gw, consumer_bus(gw) as bus:
         client = FleetClient(bus)
-        dial = asyncio.create_task(robot.dial("127.0.0.1", port, retry=0.1, source="127.0.0.1"))
-        try:
+        async with dialing(robot, "127.0.0.1", port, retry=0.1, source="127.0.0.1"):
             await wait_until(lambda: _eq(presence_of(client, "ld-7"), PresenceStatus.ONLINE), message="ld-7 online")
             assert await claim(port, "ld-7", "127.0.0.2") == b""
             rejected = gw.stats.connectors["arcl"].rejected
@@ -222,11 +223,6 @@ async def test_a_claim_of_a_connected_robot_from_another_address_is_refused_and_
             why = gw.stats.connectors["arcl"].last_error or ""
             assert "takeover" in why and "127.0.0.2" in why and "ld-7" in why and "127.0.0.1" in why, why
             assert [r for r in caplog.records if getattr(r, "category", None) == "takeover"]
-        finally:
-            dial.cancel()
-            await robot.close()
-            with contextlib.suppress(asyncio.CancelledError):
-                await dial
 
 
 @pytest.mark.parametrize(
@@ -255,17 +251,11 @@ async def test_a_line_claim_from_outside_the_robots_address_is_refused_before_an
         assert await claim(port, "ld-7", "127.0.0.2") == b""
         assert gw.stats.connectors["arcl"].rejected["identify"] == 1
         assert await presence_of(client, "ld-7") is PresenceStatus.OFFLINE
-        dial = asyncio.create_task(robot.dial("127.0.0.1", port, retry=0.1, source="127.0.0.1"))
-        try:
+        async with dialing(robot, "127.0.0.1", port, retry=0.1, source="127.0.0.1"):
             await wait_until(lambda: _eq(presence_of(client, "ld-7"), PresenceStatus.ONLINE), message="ld-7 online")
             r = await client.send("arcl", "ld-7", MoveToGoal(goal="goal_2"))
             assert r.status is CommandStatus.SUCCEEDED
             assert gw.stats.connectors["arcl"].rejected == {"identify": 1}
-        finally:
-            dial.cancel()
-            await robot.close()
-            with contextlib.suppress(asyncio.CancelledError):
-                await dial
 
 
 async def test_a_robot_back_from_a_network_failure_gets_in_from_its_address_or_once_its_old_session_ended(
