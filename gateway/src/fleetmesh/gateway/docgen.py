@@ -7,6 +7,7 @@ models say.
 
 from __future__ import annotations
 
+import inspect
 import json
 import sys
 import types
@@ -76,7 +77,7 @@ def _nested_models(ann: Any) -> list[type[BaseModel]]:
 
 def _table(model: type[BaseModel], seen: set[type[BaseModel]], level: int, title: str) -> list[str]:
     lines = [f"{'#' * level} {title}", ""]
-    doc = (model.__doc__ or "").strip().split("\n\n")[0].replace("\n", " ")
+    doc = " ".join(inspect.cleandoc(model.__doc__ or "").split("\n\n")[0].split())
     if doc:
         lines += [doc, ""]
     lines += ["| key | type | default | description |", "|---|---|---|---|"]

@@ -30,6 +30,8 @@ from fleetmesh.connectors.rest.config import (
     BasicAuth,
     BearerAuth,
     HeaderAuth,
+    LoginAuth,
+    OAuth2Auth,
     Timeouts,
     TlsConfig,
 )
@@ -43,7 +45,9 @@ from fleetmesh.connectors.rest.errors import (
     RequestTimeout,
     RobotUnreachable,
     TlsFailure,
+    TokenRefused,
 )
+from fleetmesh.connectors.rest.tokens import TokenAuth, read_token, token_request
 from fleetmesh.gateway.sdk import FieldSpec, MappingError, compile_mapping
 
 __all__ = ["MAX_WORDS", "Exchange", "HttpReply", "RobotClient", "clip", "decode_json", "describe_body", "redact"]
@@ -249,6 +253,11 @@ def _requests_auth(auth: Auth | None) -> AuthBase | None:
     return None
 
 
+def _no_auth(r: requests.PreparedRequest) -> requests.PreparedRequest:
+    """The auth of a token request: none (``None`` would mean the session's, the token being fetched)."""
+    return r
+
+
 class RobotClient:
     """Blocking HTTP to one robot, over one keep-alive Session."""
 
@@ -257,6 +266,7 @@ class RobotClient:
         base_url: str,
         *,
         auth: Auth | None = None,
+        token_auth: TokenAuth | None = None,
         headers: dict[str, str] | None = None,
         timeouts: Timeouts | None = None,
         tls: TlsConfig | None = None,
@@ -274,13 +284,46 @@ class RobotClient:
         session.mount("https://", adapter)
         session.headers.update({"Accept": "application/json", "User-Agent": USER_AGENT})
         session.headers.update(headers or {})
-        session.auth = _requests_auth(auth)
+        session.auth = token_auth or self._token_auth(auth) or _requests_auth(auth)
+        self._extra_headers = list(headers or {})
         session.verify = str(tls.ca_file) if tls.ca_file and tls.verify else tls.verify
         if tls.client_cert is not None:
             session.cert = (str(tls.client_cert), str(tls.client_key)) if tls.client_key else str(tls.client_cert)
         self.session = session
         self.max_response = max_response
         self._timeout = (self.timeouts.connect, self.timeouts.read)
+
+    def _token_auth(self, auth: Auth | None) -> TokenAuth | None:
+        if not isinstance(auth, OAuth2Auth | LoginAuth):
+            return None
+        scheme = "Bearer" if isinstance(auth, OAuth2Auth) else auth.scheme
+        header = "Authorization" if isinstance(auth, OAuth2Auth) else auth.header
+        return TokenAuth(lambda: self.fetch_token(auth), header=header, scheme=scheme, renew_before=auth.renew_before)
+
+    def fetch_token(self, auth: OAuth2Auth | LoginAuth) -> tuple[str, float | None]:
+        """A new token under ``auth`` and its lifetime (seconds, or None when the answer does not say).
+
+        Raises :class:`TokenRefused` on a non-2xx answer, :class:`BadResponse` on one without a usable
+        token and :class:`RequestError` when there is no answer. The connector's own ``headers`` are not
+        sent: they are for the robots, and a token endpoint may be another party's."""
+        req = token_request(auth)
+        url = self.url(req.url)
+        shown = redact(url)
+        headers: dict[str, str | None] = {name: None for name in self._extra_headers}
+        headers.update(req.headers)
+        kwargs: dict[str, Any] = {
+            "timeout": self._timeout,
+            "allow_redirects": False,
+            "stream": True,
+            "headers": headers,
+            "auth": _no_auth,
+        }
+        if req.body:
+            kwargs["data"] = req.body
+        reply, _ = self._send(req.method, url, shown, kwargs)
+        if not reply.ok:
+            raise TokenRefused(reply.status, _token_words(reply), shown)
+        return read_token(auth, reply.json(), shown)
 
     def url(self, path: str) -> str:
         """``path`` below the base URL (a full URL is used as is)."""
@@ -298,6 +341,14 @@ class RobotClient:
         elif body is not None:
             kwargs["data"] = json.dumps(body, separators=(",", ":")).encode()
             kwargs["headers"] = {"Content-Type": "application/json"}
+        reply, sent = self._send(method, url, shown, kwargs)
+        auth = self.session.auth
+        if reply.status == 401 and isinstance(auth, TokenAuth) and auth.refused(sent):
+            reply, _ = self._send(method, url, shown, kwargs)  # once, with a fresh token
+        return reply
+
+    def _send(self, method: str, url: str, shown: str, kwargs: dict[str, Any]) -> tuple[HttpReply, str | None]:
+        """One exchange, and the value of the token header it carried (None without a fetched token)."""
         try:
             r = self.session.request(method, url, **kwargs)
             try:
@@ -318,7 +369,9 @@ class RobotClient:
             raise
         except Exception as exc:  # a library's surprise is this robot's failed request, never the connector's
             raise RequestError(f"{method} {shown}: unexpected {type(exc).__name__}") from None
-        return HttpReply(r.status_code, content, r.headers.get("Content-Type", ""), shown)
+        auth = self.session.auth
+        sent = r.request.headers.get(auth.header) if isinstance(auth, TokenAuth) else None
+        return HttpReply(r.status_code, content, r.headers.get("Content-Type", ""), shown), sent
 
     def _read(self, r: requests.Response, what: str) -> bytes:
         """The answer's body, at most ``max_response`` bytes (:class:`BodyTooLarge` past it)."""
@@ -353,6 +406,17 @@ def check_status(reply: HttpReply) -> None:
     if reply.status in (401, 403):
         raise AuthenticationError(reply.status, describe_body(reply), reply.url)
     raise HttpStatusError(reply.status, describe_body(reply), reply.url)
+
+
+def _token_words(reply: HttpReply) -> str:
+    """A token endpoint's refusal in its words: OAuth's ``error: error_description`` (RFC 6749, 5.2)."""
+    try:
+        doc = decode_json(reply.body)
+    except BadResponse:
+        doc = None
+    if isinstance(doc, dict) and isinstance(doc.get("error"), str) and isinstance(doc.get("error_description"), str):
+        return clip(f"{doc['error']}: {doc['error_description']}")
+    return describe_body(reply)
 
 
 def _reason(exc: BaseException) -> str:

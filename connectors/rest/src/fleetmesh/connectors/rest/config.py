@@ -58,11 +58,14 @@ __all__ = [
     "CommandConfig",
     "EndpointConfig",
     "HeaderAuth",
+    "LoginAuth",
+    "OAuth2Auth",
     "PushConfig",
     "RestConfig",
     "RobotEntry",
     "RobotRange",
     "RobotTarget",
+    "StaticAuth",
     "Timeouts",
     "TlsConfig",
 ]
@@ -98,7 +101,92 @@ class HeaderAuth(_Strict):
     value: SecretStr = Field(..., description="Header value; give it as ${ENV_VAR}.")
 
 
-Auth = Annotated[BasicAuth | BearerAuth | HeaderAuth, Field(discriminator="type")]
+class OAuth2Auth(_Strict):
+    """OAuth 2.0 client credentials (RFC 6749, section 4.4): an access token from ``token_url``, sent as
+    ``Authorization: Bearer``. It is fetched before the first request, again shortly before it expires
+    (its ``expires_in``), and once more when a robot answers 401 (a token revoked early)."""
+
+    type: Literal["oauth2"] = "oauth2"
+    token_url: str = Field(
+        ..., min_length=1, description="The token endpoint: a full URL, or a path below each robot's base URL."
+    )
+    client_id: str = Field(..., min_length=1, description="Client id.")
+    client_secret: SecretStr = Field(..., description="Client secret; give it as ${ENV_VAR}.")
+    scope: str | None = Field(None, description="Scopes asked for, space-separated.")
+    params: dict[str, str] = Field(
+        default_factory=dict, description="More form fields of the token request (e.g. audience)."
+    )
+    client_auth: Literal["basic", "body"] = Field(
+        "basic", description="How the client authenticates: HTTP basic (the standard's default), or in the form."
+    )
+    renew_before: float = Field(
+        30.0, ge=0, le=3600, description="Seconds before a token's end at which a new one is fetched."
+    )
+
+    @field_validator("token_url")
+    @classmethod
+    def _token_url(cls, value: str) -> str:
+        return _url_or_path(value)
+
+    @field_validator("params")
+    @classmethod
+    def _own_fields(cls, value: dict[str, str]) -> dict[str, str]:
+        taken = {"grant_type", "scope", "client_id", "client_secret"} & set(value)
+        if taken:
+            raise ValueError(f"params may not set {sorted(taken)[0]!r}: it has its own setting")
+        return value
+
+
+class LoginAuth(_Strict):
+    """A token from a login call (a robot's own ``/login``, or a fleet server's): ``method url`` with
+    ``body``, the token read from the JSON answer at ``token``, sent in ``header`` after ``scheme``.
+    A new login happens when the token's lifetime ends (``expires_in`` in the answer, or ``lifetime``)
+    and once when a robot answers 401."""
+
+    type: Literal["login"] = "login"
+    url: str = Field(..., min_length=1, description="The login call: a path below each robot's base URL, or a URL.")
+    method: Literal["POST", "PUT", "GET"] = Field("POST", description="Its HTTP method.")
+    body: dict[str, SecretStr] = Field(
+        default_factory=dict, description="Its body fields (JSON, or a form), e.g. username and password as ${ENV}."
+    )
+    form: bool = Field(False, description="Send the body as a form (application/x-www-form-urlencoded).")
+    token: FieldSpec = Field(
+        default_factory=lambda: FieldSpec(path="token"), description="Where the answer has the token."
+    )
+    expires_in: FieldSpec | None = Field(
+        None, description="Where the answer has the token's lifetime, seconds (or with a unit)."
+    )
+    lifetime: float | None = Field(
+        None, gt=0, description="Seconds a token lives when the answer does not say (default: until refused)."
+    )
+    header: str = Field(
+        "Authorization", pattern=r"^[A-Za-z0-9!#$%&'*+.^_`|~-]+$", description="The header that carries the token."
+    )
+    scheme: str = Field(
+        "Bearer", pattern=r"^[A-Za-z0-9!#$%&'*+.^_`|~-]*$", description="Written before the token ('' for none)."
+    )
+    renew_before: float = Field(
+        30.0, ge=0, le=3600, description="Seconds before a token's end at which a new login happens."
+    )
+
+    @field_validator("url")
+    @classmethod
+    def _login_url(cls, value: str) -> str:
+        return _url_or_path(value)
+
+
+def _url_or_path(value: str) -> str:
+    if "://" in value and not value.startswith(("http://", "https://")):
+        raise ValueError(f"{value!r} is neither an http(s):// URL nor a path")
+    if any(c.isspace() or not c.isprintable() for c in value):
+        raise ValueError("a URL has no spaces or control characters")
+    return value
+
+
+StaticAuth = Annotated[BasicAuth | BearerAuth | HeaderAuth, Field(discriminator="type")]
+"""Credentials given in full in the config (what a pushing robot must present is one of these)."""
+
+Auth = Annotated[BasicAuth | BearerAuth | HeaderAuth | OAuth2Auth | LoginAuth, Field(discriminator="type")]
 """One of the authentication schemes, chosen by ``type``."""
 
 
@@ -221,7 +309,7 @@ class RobotTarget:
     n: int
     base_url: str | None
     vars: dict[str, Any] = field(default_factory=dict)
-    auth: BasicAuth | BearerAuth | HeaderAuth | None = None
+    auth: BasicAuth | BearerAuth | HeaderAuth | OAuth2Auth | LoginAuth | None = None
 
 
 # --------------------------------------------------------------------------- push
@@ -238,7 +326,7 @@ class PushConfig(_Strict):
     robot_id: FieldSpec | None = Field(None, description="Where the body carries the robot id (default: the path).")
     state: StateMapping | None = Field(None, description="Mapping of a pushed document into RobotState.")
     telemetry: TelemetrySpec = Field(default_factory=dict, description="Telemetry streams of a pushed document.")
-    auth: Auth | None = Field(None, description="Credentials a pushing robot must present.")
+    auth: StaticAuth | None = Field(None, description="Credentials a pushing robot must present.")
     accept_unknown: bool = Field(False, description="Accept robots that are not in 'robots'.")
     stale_after: float = Field(
         10.0, gt=0, description="Seconds without a push that count as one failure (push-only robots)."

@@ -9,11 +9,12 @@ from typing import Any
 
 from fleetmesh.connectors.rest.client import RobotClient
 from fleetmesh.connectors.rest.commands import CommandRunner
-from fleetmesh.connectors.rest.config import RestConfig, RobotTarget
+from fleetmesh.connectors.rest.config import OAuth2Auth, RestConfig, RobotTarget
 from fleetmesh.connectors.rest.link import HttpPool, PollStats, RobotLink
 from fleetmesh.connectors.rest.maps import MapWatcher
 from fleetmesh.connectors.rest.poller import CompiledEndpoint, EndpointPoller
 from fleetmesh.connectors.rest.push import PushReceiver, push_server
+from fleetmesh.connectors.rest.tokens import TokenAuth
 from fleetmesh.gateway.sdk import (
     Connector,
     ConnectorContext,
@@ -45,6 +46,8 @@ class RestConnector(Connector[RestConfig]):
         self.endpoints = [CompiledEndpoint(e) for e in config.endpoints]
         self.runner = CommandRunner(config.commands)
         self.links: dict[str, RobotLink] = {}
+        self._shared_tokens: dict[int, TokenAuth] = {}
+        """Fetched tokens by the id of their auth settings, where robots share a token endpoint."""
         self.stats = PollStats()
         self.pool: HttpPool | None = None
         self.push_server: HttpServer | None = None
@@ -64,6 +67,7 @@ class RestConnector(Connector[RestConfig]):
         polls = len(cfg.targets) * len(self.endpoints)
         self.pool = HttpPool(cfg.workers or default_workers(polls), self.name)
         self.links = {}
+        self._shared_tokens = {}
         try:
             for target in cfg.targets:
                 self._link(context, target)
@@ -112,6 +116,7 @@ class RestConnector(Connector[RestConfig]):
             client = RobotClient(
                 target.base_url,
                 auth=target.auth,
+                token_auth=self._shared_tokens.get(id(target.auth)),
                 headers=cfg.headers,
                 timeouts=cfg.timeouts,
                 tls=cfg.tls,
@@ -119,6 +124,10 @@ class RestConnector(Connector[RestConfig]):
                 pool_size=len(self.endpoints) + 2,
                 max_response=cfg.max_response,
             )
+            if isinstance(target.auth, OAuth2Auth) and target.auth.token_url.startswith(("http://", "https://")):
+                # one token endpoint for every robot of these credentials: one token, not one per robot
+                assert isinstance(client.session.auth, TokenAuth)
+                self._shared_tokens.setdefault(id(target.auth), client.session.auth)
         link = RobotLink(
             context.robot(target.id),
             target,

@@ -9,6 +9,7 @@ Hierarchy::
     │   ├── RequestTimeout       no answer within the configured timeouts
     │   ├── HttpStatusError      an answer whose status code is not a success
     │   │   └── AuthenticationError   401 or 403: the credentials are wrong or missing
+    │   │       └── TokenRefused      the token endpoint or login call gave no token
     │   └── BadResponse          a success whose body is not JSON
     │       ├── BadEncoding      ... because it is not UTF-8
     │       └── BodyTooLarge     ... because it is over the connector's max_response
@@ -35,6 +36,7 @@ __all__ = [
     "RestError",
     "RobotUnreachable",
     "TlsFailure",
+    "TokenRefused",
 ]
 
 
@@ -95,6 +97,17 @@ class AuthenticationError(HttpStatusError):
     @property
     def category(self) -> str:  # type: ignore[override]
         return "auth"
+
+
+class TokenRefused(AuthenticationError):
+    """The token endpoint (``oauth2``) or the login call (``login``) answered without a success."""
+
+    def __init__(self, status: int, message: str, url: str = ""):
+        super().__init__(status, message, url)
+        self.args = (
+            f"no token: {url or 'the token endpoint'} answered HTTP {status}: "
+            f"check the connector's auth settings{f'; it says: {message}' if message else ''}",
+        )
 
 
 class BadResponse(RequestError):

@@ -17,7 +17,7 @@ from collections.abc import Callable
 from typing import Any, NamedTuple
 
 from fleetmesh.connectors.rest.client import decode_json
-from fleetmesh.connectors.rest.config import Auth, BasicAuth, BearerAuth, HeaderAuth, PushConfig
+from fleetmesh.connectors.rest.config import BasicAuth, BearerAuth, HeaderAuth, PushConfig, StaticAuth
 from fleetmesh.connectors.rest.errors import BadResponse, PushError
 from fleetmesh.gateway.sdk import (
     ConnectorContext,
@@ -53,7 +53,7 @@ class Expected(NamedTuple):
         return given is not None and hmac.compare_digest(given, self.value)
 
 
-def expected_credentials(auth: Auth) -> Expected:
+def expected_credentials(auth: StaticAuth) -> Expected:
     """The credentials a pusher must send."""
     if isinstance(auth, BasicAuth):
         token = base64.b64encode(f"{auth.username}:{auth.password.get_secret_value()}".encode())
