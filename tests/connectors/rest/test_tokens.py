@@ -4,6 +4,7 @@ a robot refuses it, and every hostile token answer is refused before anything re
 
 from __future__ import annotations
 
+import asyncio
 import base64
 import json
 import logging
@@ -26,7 +27,7 @@ from fleetmesh.connectors.rest.config import LoginAuth, OAuth2Auth
 from fleetmesh.connectors.rest.errors import AuthenticationError, BadResponse, TokenRefused
 from fleetmesh.connectors.rest.tokens import MAX_TOKEN, read_token
 from fleetmesh.gateway.client import FleetClient
-from fleetmesh.gateway.testing import consumer_bus, running_gateway, wait_until
+from fleetmesh.gateway.testing import WebhookPlatform, consumer_bus, running_gateway, wait_until
 
 SECRET = "cl1ent-s3cret/with:odd+chars"
 PASSWORD = "l0gin-pa55word"
@@ -48,6 +49,7 @@ class World:
         self.refusals = 0
         self.robot_calls = 0
         self.refuse_all = False
+        self.batches: list[dict[str, Any]] = []
         self.lock = threading.Lock()
         world = self
 
@@ -69,6 +71,12 @@ class World:
                     self._send(*world.token(dict(self.headers), raw))
                 elif self.path == "/login":
                     self._send(*world.login(raw))
+                elif self.path == "/hook":
+                    status, body = world.robot(self.headers.get("Authorization"))
+                    if status == 200:
+                        with world.lock:
+                            world.batches.append(json.loads(raw))
+                    self._send(204 if status == 200 else status, b"" if status == 200 else body)
                 else:
                     self._send(404, b"{}")
 
@@ -402,3 +410,71 @@ async def test_a_gateway_polls_three_robots_with_one_shared_token(world, monkeyp
         await wait_until(polled_again, message="polls after the revocation")
     assert len(world.fetches) == 2  # one before, one after the revocation: shared by the three robots
     assert SECRET not in caplog.text
+
+
+def _webhook_yaml(
+    tmp_path: Any, url: str, auth: dict[str, Any] | None = None, headers: dict[str, str] | None = None
+) -> str:
+    egress: dict[str, Any] = {
+        "type": "webhook",
+        "url": url,
+        "timeout": 1.0,
+        "backoff": {"initial": 0.1, "maximum": 0.2},
+        "buffer": {"path": f"{tmp_path}/wms.sqlite"},
+    }
+    if auth is not None:
+        egress["auth"] = auth
+    if headers is not None:
+        egress["headers"] = headers
+    doc = {
+        "connectors": [{"type": "sim", "fleet": "a", "robots": 1, "rate": 20}],
+        "platforms": [{"id": "wms", "read": ["a/*"], "egress": egress}],
+    }
+    return yaml.safe_dump(doc)
+
+
+async def test_a_webhook_egress_posts_with_an_oauth2_token_through_a_revocation(world, tmp_path, monkeypatch):
+    monkeypatch.setenv("WMS_SECRET", SECRET)
+    auth = {
+        "type": "oauth2",
+        "token_url": f"{world.url}/oauth/token",
+        "client_id": "fleet",
+        "client_secret": "${WMS_SECRET}",
+    }
+    async with running_gateway(_webhook_yaml(tmp_path, f"{world.url}/hook", auth)) as gw:
+        egress = gw.extensions[0]
+        await wait_until(lambda: len(world.batches) >= 3, message="batches posted with the token")
+        world.revoke()
+        taken = len(world.batches)
+        await wait_until(lambda: len(world.batches) >= taken + 3, message="batches after the revocation")
+        assert egress.stats()["refused_by_platform"] == 0 and egress.stats()["connected"]
+    assert len(world.fetches) == 2 and world.refusals >= 1
+
+
+async def test_a_platform_refusing_our_credentials_keeps_the_batches_until_it_takes_them(tmp_path, monkeypatch):
+    monkeypatch.setenv("WMS_TOKEN", "rotated-token-77")
+    with WebhookPlatform(status=401) as platform:
+        text = _webhook_yaml(tmp_path, platform.url, headers={"Authorization": "Bearer ${WMS_TOKEN}"})
+        async with running_gateway(text) as gw:
+            egress = gw.extensions[0]
+            await wait_until(lambda: len(egress.buffer) > 20, message="states buffered while the platform says 401")
+            assert egress.stats()["connected"] is False and egress.stats()["refused_by_platform"] == 0
+            platform.status = 403
+            await asyncio.sleep(0.5)
+            assert egress.stats()["refused_by_platform"] == 0
+            held = len(egress.buffer)
+            platform.status = 204  # the credentials fixed at the platform
+            await wait_until(lambda: egress.stats()["connected"] and len(egress.buffer) == 0, message="delivered")
+            assert len(platform.messages) >= held and egress.stats()["refused_by_platform"] == 0
+
+
+def test_a_webhooks_token_url_is_a_full_url():
+    from fleetmesh.connectors.rest.webhook import WebhookEgressConfig
+
+    with pytest.raises(ValidationError, match="full"):
+        WebhookEgressConfig.model_validate(
+            {
+                "url": "http://127.0.0.1:1/hook",
+                "auth": {"type": "oauth2", "token_url": "/t", "client_id": "c", "client_secret": "s"},
+            }
+        )

@@ -7,10 +7,16 @@ Out: every ``buffer.batch`` buffered messages (or fewer, as they come) are one
      "messages": [{"key": "fleetmesh/robot/mir/mir-1/state", "data": {...RobotState...}}, ...]}
 
 A 2xx answer delivers the batch. A connection error, a timeout, a 408, 429
-or 5xx leaves it buffered and retried with backoff, in order. Any other 4xx
-is the platform refusing the content: the batch is counted
-(``refused_by_platform``), logged and skipped, so one bad message cannot block
-the feed forever.
+or 5xx leaves it buffered and retried with backoff, in order; so does a 401
+or 403 (the platform refusing our credentials, not the content: a rotated
+token must not cost the data sent until it is fixed). Any other 4xx is the
+platform refusing the content: the batch is counted (``refused_by_platform``),
+logged and skipped, so one bad message cannot block the feed forever.
+
+With ``auth`` (OAuth 2.0 client credentials), the token is fetched before the
+first POST, renewed before it ends, and replaced once when the platform
+answers 401 (the POST is sent again once); see the REST connector's
+:mod:`~fleetmesh.connectors.rest.tokens`.
 
 ``connected`` (in the gateway's stats) is true only while POSTs get answers:
 it starts false, and after a failed POST the egress probes the platform with
@@ -36,8 +42,11 @@ from urllib.parse import unquote, urlsplit
 import requests
 from pydantic import BaseModel, Field, SecretStr, field_validator
 
-from fleetmesh.connectors.rest.errors import RequestTimeout
+from fleetmesh.connectors.rest.client import RobotClient
+from fleetmesh.connectors.rest.config import OAuth2Auth, Timeouts, TlsConfig
+from fleetmesh.connectors.rest.errors import RestError
 from fleetmesh.connectors.rest.link import HttpPool
+from fleetmesh.connectors.rest.tokens import TokenAuth
 from fleetmesh.gateway.sdk import (
     Backoff,
     Egress,
@@ -54,7 +63,7 @@ from fleetmesh.gateway.sdk import (
 
 __all__ = ["WebhookEgress", "WebhookEgressConfig"]
 
-_RETRY = {408, 429}
+_RETRY = {401, 403, 408, 429}
 
 
 class WebhookEgressConfig(EgressConfig):
@@ -64,6 +73,9 @@ class WebhookEgressConfig(EgressConfig):
     url: str = Field(..., description="Where batches are POSTed (http:// or https://).")
     headers: dict[str, SecretStr] = Field(
         default_factory=dict, description="Extra request headers, e.g. Authorization (use ${ENV})."
+    )
+    auth: OAuth2Auth | None = Field(
+        None, description="OAuth 2.0 client credentials: a token from token_url (a full URL), sent as Bearer."
     )
     timeout: float = Field(5.0, gt=0, description="Seconds per POST.")
     verify: bool | str = Field(True, description="TLS verification: true, false, or a CA bundle path.")
@@ -80,6 +92,13 @@ class WebhookEgressConfig(EgressConfig):
     def _url(cls, value: str) -> str:
         if not value.startswith(("http://", "https://")):
             raise ValueError(f"bad webhook URL {value!r}: expected http:// or https://")
+        return value
+
+    @field_validator("auth")
+    @classmethod
+    def _token_url(cls, value: OAuth2Auth | None) -> OAuth2Auth | None:
+        if value is not None and not value.token_url.startswith(("http://", "https://")):
+            raise ValueError(f"token_url {value.token_url!r} must be a full http(s):// URL here")
         return value
 
     @field_validator("listen")
@@ -113,6 +132,18 @@ class WebhookEgress(Egress[WebhookEgressConfig]):
         self.session = requests.Session()
         self.session.headers.update({k: v.get_secret_value() for k, v in config.headers.items()})
         self.session.headers["Content-Type"] = "application/json"
+        self.tokens: TokenAuth | None = None
+        if config.auth is not None:
+            auth = config.auth
+            fetcher = RobotClient(
+                config.url,
+                timeouts=Timeouts(connect=config.timeout, read=config.timeout),
+                tls=TlsConfig(verify=config.verify is not False),
+            )
+            fetcher.session.verify = config.verify
+            self.tokens = TokenAuth(lambda: fetcher.fetch_token(auth), renew_before=auth.renew_before)
+            self.session.auth = self.tokens
+            self._fetcher = fetcher
         self.pool = HttpPool(1, f"webhook-{platform.id}")
         self.refused_by_platform = 0
         self.server: HttpServer | None = None
@@ -175,16 +206,25 @@ class WebhookEgress(Egress[WebhookEgressConfig]):
         )
         cfg = self.config
         try:
-            resp = await self.pool.run(
-                lambda: self.session.post(cfg.url, data=body, timeout=cfg.timeout, verify=cfg.verify),
-                timeout=2 * cfg.timeout + 1,
-            )
+            # a token fetch runs inside the POST, so the bound covers it too
+            resp = await self.pool.run(lambda: self._send(body), timeout=4 * cfg.timeout + 1)
         except requests.RequestException as exc:
             raise EgressUnavailable(_hidden(cfg.url, f"POST {cfg.url}: {type(exc).__name__}: {exc}")) from exc
-        except RequestTimeout as exc:
+        except RestError as exc:  # the pool's timeout, or no token
             raise EgressUnavailable(_hidden(cfg.url, f"POST {cfg.url}: {exc}")) from exc
         if resp.status_code >= 500 or resp.status_code in _RETRY:
-            raise EgressUnavailable(_hidden(cfg.url, f"POST {cfg.url}: HTTP {resp.status_code}"))
+            why = " (our credentials refused)" if resp.status_code in (401, 403) else ""
+            raise EgressUnavailable(_hidden(cfg.url, f"POST {cfg.url}: HTTP {resp.status_code}{why}"))
+        return resp
+
+    def _send(self, body: bytes) -> requests.Response:
+        """The POST, sent once more with a fresh token when the platform refused the one it carried."""
+        cfg = self.config
+        resp = self.session.post(cfg.url, data=body, timeout=cfg.timeout, verify=cfg.verify)
+        tokens = self.tokens
+        if resp.status_code == 401 and tokens is not None and tokens.refused(resp.request.headers.get(tokens.header)):
+            resp.close()
+            resp = self.session.post(cfg.url, data=body, timeout=cfg.timeout, verify=cfg.verify)
         return resp
 
     async def _probe(self) -> None:
@@ -214,6 +254,8 @@ class WebhookEgress(Egress[WebhookEgressConfig]):
             self.server = None
         self.pool.close()
         self.session.close()
+        if self.tokens is not None:
+            self._fetcher.close()
 
     # ------------------------------------------------------------------ commands in
 
