@@ -13,7 +13,7 @@ import time
 from collections.abc import Iterator
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from typing import Any
-from urllib.parse import parse_qs
+from urllib.parse import parse_qs, unquote
 
 import pytest
 import yaml
@@ -49,6 +49,7 @@ class World:
         self.refusals = 0
         self.robot_calls = 0
         self.refuse_all = False
+        self.stall = 0.0
         self.batches: list[dict[str, Any]] = []
         self.lock = threading.Lock()
         world = self
@@ -103,12 +104,13 @@ class World:
             basic = headers.get("Authorization", "")
             if basic.startswith("Basic "):
                 user, _, secret = base64.b64decode(basic[6:]).decode().partition(":")
-                from urllib.parse import unquote
-
                 client, secret = unquote(user), unquote(secret)
             else:
                 client, secret = form.get("client_id", ""), form.get("client_secret", "")
             self.fetches.append({"form": form, "headers": headers, "client": client})
+        if self.stall:
+            time.sleep(self.stall)
+        with self.lock:
             if self.answer is not None:
                 return 200, self.answer
             if form.get("grant_type") != "client_credentials" or client != "fleet" or secret != SECRET:
@@ -246,10 +248,9 @@ def test_hostile_token_answers_are_refused_and_nothing_reaches_the_robot(world, 
     with pytest.raises(BadResponse) as info:
         status(client)
     assert "token answer" in str(info.value) or "not JSON" in str(info.value) or "UTF-8" in str(info.value)
-    assert world.robot_calls == 0
-    with pytest.raises(BadResponse):  # and the next request asks again: nothing bad was kept
+    with pytest.raises(BadResponse):  # the next request, within FAILED_FOR, takes the same refusal
         status(client)
-    assert len(world.fetches) == 2
+    assert world.robot_calls == 0 and len(world.fetches) == 1
 
 
 def test_a_provider_sending_its_lifetime_as_text_is_understood(world):
@@ -300,6 +301,32 @@ def test_threads_without_a_token_wait_for_one_fetch(world):
     for t in threads:
         t.join(10)
     assert results == ["t0"] * 8 and len(world.fetches) == 1
+
+
+def test_a_token_endpoint_that_hangs_holds_one_thread_not_every_one_in_turn(world):
+    from fleetmesh.connectors.rest.config import Timeouts
+    from fleetmesh.connectors.rest.errors import RequestTimeout
+
+    world.stall = 3.0
+    client = RobotClient(f"{world.url}/robots/1", auth=oauth2(world), pool_size=6, timeouts=Timeouts(read=0.5))
+    errors: list[BaseException] = []
+
+    def poll() -> None:
+        try:
+            status(client)
+        except Exception as exc:
+            errors.append(exc)
+
+    threads = [threading.Thread(target=poll) for _ in range(6)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(30)
+    assert len(errors) == 6 and all(isinstance(e, RequestTimeout) for e in errors)
+    assert len(world.fetches) == 1  # the five that waited took the first one's failure
+    world.stall = 0.0
+    time.sleep(1.1)  # past FAILED_FOR: the next request fetches again
+    assert status(client)["battery"] == 81.5
 
 
 def test_a_robots_own_login_call_with_its_header_and_lifetime_unit(world):

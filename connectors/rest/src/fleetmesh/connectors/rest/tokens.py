@@ -36,6 +36,9 @@ __all__ = ["MAX_TOKEN", "Token", "TokenAuth", "TokenRequest", "read_token", "tok
 
 MAX_TOKEN = 8192
 """Longest token taken, characters (a JWT with many claims is a few kB)."""
+FAILED_FOR = 1.0
+"""Seconds a failed fetch answers for the next ones: threads that waited for it fail with its error
+instead of each trying again (a token endpoint that hangs would hold every robot's thread in turn)."""
 MAX_LIFETIME = 366 * 86400.0
 """Longest lifetime believed, seconds; a longer one is kept this long (a 401 still ends it sooner)."""
 
@@ -160,14 +163,23 @@ class TokenAuth(AuthBase):
         self.clock = clock
         self.fetches = 0
         self._token: Token | None = None
+        self._failed: tuple[float, Exception] | None = None
         self._lock = threading.Lock()
 
     def current(self) -> str:
-        """A token that has not expired, fetched when there is none (raises what ``fetch`` raises)."""
+        """A token that has not expired, fetched when there is none (raises what ``fetch`` raises, and
+        for :data:`FAILED_FOR` seconds after a failed fetch, that fetch's error)."""
         with self._lock:
             token = self._token
             if token is None or (token.renew_at is not None and self.clock() >= token.renew_at):
-                self._token = token = self._fetch()
+                if self._failed is not None and self.clock() - self._failed[0] < FAILED_FOR:
+                    raise self._failed[1]
+                try:
+                    self._token = token = self._fetch()
+                except Exception as exc:
+                    self._failed = (self.clock(), exc)
+                    raise
+                self._failed = None
             return token.value
 
     def _fetch(self) -> Token:
