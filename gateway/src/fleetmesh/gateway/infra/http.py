@@ -34,7 +34,13 @@ What it guarantees, whatever the clients send:
 * accept errors (``EMFILE`` when the process is out of file descriptors) are
   logged at most once per ``log_interval`` and accepting pauses briefly;
 * a handler that raises answers ``500`` (logged, rate-limited); the server
-  goes on.
+  goes on;
+* with ``browsers=False``, a request carrying an ``Origin`` header is answered
+  ``403`` before the handler sees it (counted ``browser``, logged
+  rate-limited): every browser sends one on a POST, same-site or not, and no
+  robot or platform client does, so a web page an operator opens cannot forge
+  a push or a command through the browser (cross-site requests, DNS
+  rebinding).
 
 TLS: pass an :class:`ssl.SSLContext` (its ``verify_mode`` decides whether
 clients must present a certificate); :attr:`Request.peercert` is the client's
@@ -221,8 +227,10 @@ class HttpServer:
         name: str = "http",
         log: logging.Logger | None = None,
         log_interval: float = 10.0,
+        browsers: bool = True,
     ):
         self.handler = handler
+        self.browsers = browsers
         self.host = host
         self.port = port
         self.limits = limits or HttpLimits()
@@ -243,6 +251,7 @@ class HttpServer:
                 "refused_client",
                 "accept_errors",
                 "errors",
+                "browser",
             ),
             0,
         )
@@ -263,7 +272,8 @@ class HttpServer:
 
     def stats(self) -> dict[str, int]:
         """JSON-ready counters: accepted, requests, malformed, timeouts, slow (closed under ``min_rate``), evicted,
-        refused (at the cap), refused_client (at the per-client cap), accept_errors, errors; and open."""
+        refused (at the cap), refused_client (at the per-client cap), accept_errors, errors, browser (refused for
+        an ``Origin``: ``browsers=False``); and open."""
         return {**self.counts, "open": len(self._conns)}
 
     async def start(self) -> int:
@@ -605,6 +615,18 @@ class HttpServer:
                 raise HttpError(413, f"body of {int(value)} bytes is over the {self.max_body}-byte limit")
 
     async def _answer(self, req: Request) -> Response:
+        if not self.browsers and (origin := req.header("origin")) is not None:
+            self.counts["browser"] += 1
+            shown = origin[:100].decode("latin-1")
+            self.ratelog.warning(
+                "browser",
+                "%s endpoint: refused %s %s from a web page (Origin %r)",
+                self.name,
+                req.method,
+                req.path[:100],
+                shown,
+            )
+            return Response.error(403, "requests from web pages are refused here (the request has an Origin header)")
         try:
             return await self.handler(req)
         except HttpError as exc:

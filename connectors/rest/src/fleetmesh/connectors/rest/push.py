@@ -175,4 +175,5 @@ def push_server(config: PushConfig, receiver: PushReceiver, name: str) -> HttpSe
         name=f"{name} push",
         log=ctx.log,
         log_interval=ctx.ratelog.interval,
+        browsers=False,  # robots push; a web page must not (docs/security.md, promise 22)
     )

@@ -167,6 +167,7 @@ class WebhookEgress(Egress[WebhookEgressConfig]):
                 log=self.log,
                 ssl=self.config.listen_tls.context() if self.config.listen_tls else None,
                 log_interval=self.context.ratelog.interval,
+                browsers=False,  # the platform's client sends commands; a web page must not (security.md, 22)
             )
             self.port = await self.server.start()
             scheme = "https" if self.config.listen_tls else "http"
