@@ -27,7 +27,7 @@ from fleetmesh.connectors.rest.config import LoginAuth, OAuth2Auth
 from fleetmesh.connectors.rest.errors import AuthenticationError, BadResponse, TokenRefused
 from fleetmesh.connectors.rest.tokens import MAX_TOKEN, read_token
 from fleetmesh.gateway.client import FleetClient
-from fleetmesh.gateway.testing import WebhookPlatform, consumer_bus, running_gateway, wait_until
+from fleetmesh.gateway.testing import WebhookPlatform, consumer_bus, free_port, running_gateway, wait_until
 
 SECRET = "cl1ent-s3cret/with:odd+chars"
 PASSWORD = "l0gin-pa55word"
@@ -83,7 +83,10 @@ class World:
 
             def do_GET(self) -> None:
                 if self.path.startswith("/robots/"):
-                    self._send(*world.robot(self.headers.get("Authorization") or self.headers.get("X-Auth-Token")))
+                    key = parse_qs(self.path.partition("?")[2]).get("api_key", [None])[0]
+                    self._send(
+                        *world.robot(self.headers.get("Authorization") or self.headers.get("X-Auth-Token") or key)
+                    )
                 else:
                     self._send(404, b"{}")
 
@@ -505,3 +508,40 @@ def test_a_webhooks_token_url_is_a_full_url():
                 "auth": {"type": "oauth2", "token_url": "/t", "client_id": "c", "client_secret": "s"},
             }
         )
+
+
+async def test_a_key_in_the_query_reaches_the_robot_and_no_log_line(world, monkeypatch, caplog):
+    """``path: /status?api_key=${ROBOT_API_KEY}``: the robot gets the key; every failure line shows ``api_key=***``
+    (the conftest's secret check fails the test on any record that holds the key)."""
+    caplog.set_level(logging.DEBUG)
+    key = "qk-7f3e9a1c55"
+    monkeypatch.setenv("ROBOT_API_KEY", key)
+    world.valid[key] = float("inf")  # the World's robot takes the key as a token
+    dead = free_port()
+    block = {
+        "type": "rest",
+        "name": "keyed",
+        "fleet": "k",
+        "robots": [
+            {"id": "up", "base_url": f"{world.url}/robots/1"},
+            {"id": "down", "base_url": f"http://127.0.0.1:{dead}"},
+        ],
+        "backoff": {"initial": 0.1, "maximum": 0.2},
+        "offline_after": 1,
+        "endpoints": [
+            {"path": "/status?v=2&api_key=${ROBOT_API_KEY}", "period": 0.1, "state": {"battery.percent": "battery"}}
+        ],
+    }
+    text = yaml.safe_dump({"gateway": {"id": "key-gw", "log_interval": 0.2}, "connectors": [block]})
+    async with running_gateway(text) as gw, consumer_bus(gw) as bus:
+        client = FleetClient(bus)
+
+        async def up_polled() -> bool:
+            s = (await client.states()).get("fleetmesh/robot/k/up/state")
+            return s is not None and s.battery is not None and s.battery.percent == 81.5
+
+        await wait_until(up_polled, message="the robot that takes the key")
+        await wait_until(lambda: "api_key=***" in caplog.text, message="the dead robot's failures logged")
+        world.valid.clear()  # now the key is refused: 401 lines name the URL too
+        await wait_until(lambda: "HTTP 401" in caplog.text, message="the refusal logged")
+    assert key not in caplog.text

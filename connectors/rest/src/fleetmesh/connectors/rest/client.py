@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import logging
 import re
 import socket
 import ssl
@@ -16,7 +17,7 @@ import threading
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, TypeVar
-from urllib.parse import urlsplit, urlunsplit
+from urllib.parse import unquote, urlsplit, urlunsplit
 
 import orjson
 import requests
@@ -63,14 +64,46 @@ _ERROR_KEYS = ("error_human", "message", "error_message", "error", "detail", "de
 
 
 def redact(url: str) -> str:
-    """``url`` without any user:password part."""
+    """``url`` as logs and errors show it: without any user:password part, and with the value of every
+    query parameter as ``***`` (a key given in the query, ``?api_key=${KEY}``, would be in every line)."""
     parts = urlsplit(url)
-    if parts.username is None and parts.password is None:
+    query = _masked_query(parts.query)
+    if parts.username is None and parts.password is None and query == parts.query:
         return url
-    host = parts.hostname or ""
-    if parts.port:
-        host += f":{parts.port}"
-    return urlunsplit((parts.scheme, host, parts.path, parts.query, parts.fragment))
+    host = parts.netloc.rpartition("@")[2]
+    return urlunsplit((parts.scheme, host, parts.path, query, parts.fragment))
+
+
+def _masked_query(query: str) -> str:
+    return (
+        "&".join(f"{k}=***" if sep else k for k, sep, _ in (p.partition("=") for p in query.split("&")))
+        if query
+        else ""
+    )
+
+
+def _scrubbed(text: str, url: str) -> str:
+    """``text`` (a library's message about ``url``) without the parts :func:`redact` hides."""
+    parts = urlsplit(url)
+    for secret, shown in ((parts.query, _masked_query(parts.query)), (parts.password, "***")):
+        if secret:
+            text = text.replace(secret, shown).replace(unquote(secret), shown)
+    return text
+
+
+class _QueryMask(logging.Filter):
+    """Masks the query values in urllib3's debug line of every request (``"GET /status?api_key=..." 200``)."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        if isinstance(record.args, tuple) and any(isinstance(a, str) and "?" in a for a in record.args):
+            record.args = tuple(
+                _scrubbed(a, "http://x" + a[a.index("?") :]) if isinstance(a, str) and "?" in a else a
+                for a in record.args
+            )
+        return True
+
+
+logging.getLogger("urllib3.connectionpool").addFilter(_QueryMask())
 
 
 @dataclass(frozen=True, slots=True)
@@ -360,11 +393,11 @@ class RobotClient:
         except requests.exceptions.ReadTimeout:
             raise RequestTimeout(f"{method} {shown}: no answer within {self.timeouts.read} s") from None
         except requests.exceptions.SSLError as exc:
-            raise TlsFailure(f"{method} {shown}: TLS failed: {_reason(exc)}") from None
+            raise TlsFailure(f"{method} {shown}: TLS failed: {_scrubbed(_reason(exc), url)}") from None
         except requests.exceptions.ConnectionError as exc:
-            raise RobotUnreachable(f"{method} {shown}: {_reason(exc)}") from None
+            raise RobotUnreachable(f"{method} {shown}: {_scrubbed(_reason(exc), url)}") from None
         except requests.RequestException as exc:
-            raise RequestError(f"{method} {shown}: {type(exc).__name__}: {_reason(exc)}") from None
+            raise RequestError(f"{method} {shown}: {type(exc).__name__}: {_scrubbed(_reason(exc), url)}") from None
         except RequestError:
             raise
         except Exception as exc:  # a library's surprise is this robot's failed request, never the connector's
