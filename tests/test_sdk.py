@@ -350,6 +350,7 @@ TOP_LEVEL_LAYER = {
     "keys": "leaves",
     "units": "leaves",
     "ratelimit": "leaves",
+    "redact": "leaves",
     "backoff": "leaves",
     "tls": "leaves",
     "limits": "leaves",

@@ -5,10 +5,13 @@ from __future__ import annotations
 import asyncio
 import logging
 import random
+import string
 from collections.abc import Iterator
 
 import pytest
 import zenoh
+from hypothesis import assume, given
+from hypothesis import strategies as st
 from pydantic import ValidationError
 
 from fleetmesh.gateway import keys
@@ -195,3 +198,31 @@ def test_selector_ignores_keys_that_name_no_robot() -> None:
 def test_a_bad_robot_pattern_is_a_config_error() -> None:
     with pytest.raises(ValidationError, match="bad robot selector"):
         PlatformConfig(id="p", read=["a/**/**"])
+
+
+def test_a_url_shows_neither_its_password_nor_its_query_values() -> None:
+    from fleetmesh.gateway.sdk import scrubbed, shown_url
+
+    url = "https://fm:pw-5e1@robot.example:8443/api/status?api_key=k-9f2&v=2&flag#top"
+    assert shown_url(url) == "https://robot.example:8443/api/status?api_key=***&v=***&flag#top"
+    assert shown_url("http://robot/api/status") == "http://robot/api/status"
+    said = "HTTPSConnectionPool: Max retries exceeded with url: /api/status?api_key=k-9f2&v=2&flag (pw-5e1)"
+    assert "k-9f2" not in scrubbed(said, url) and "pw-5e1" not in scrubbed(said, url)
+    assert "k%2F9" not in scrubbed("?key=k%2F9 and key=k/9", "http://h/?key=k%2F9") and "k/9" not in scrubbed(
+        "?key=k%2F9 and key=k/9", "http://h/?key=k%2F9"
+    )
+
+
+@given(
+    key=st.text(alphabet=string.ascii_letters + "_", min_size=1, max_size=8),
+    value=st.text(alphabet=string.ascii_letters + string.digits + "-._~%", min_size=6, max_size=20),
+    password=st.text(alphabet=string.ascii_letters + string.digits, min_size=6, max_size=12),
+)
+def test_no_query_value_or_password_survives_in_what_a_url_shows(key: str, value: str, password: str) -> None:
+    from fleetmesh.gateway.sdk import scrubbed, shown_url
+
+    assume(password not in f"GET http://u:h:1/p?{key}=*** failed: ***" and value not in f"GET http://u:h:1/p?{key}")
+    url = f"http://u:{password}@h:1/p?{key}={value}"
+    shown = shown_url(url)
+    assert password not in shown and f"={value}" not in shown and shown.startswith("http://h:1/p?")
+    assert value not in scrubbed(f"GET {url} failed: {value}", url)

@@ -90,6 +90,8 @@ Resilience and logging
     SessionReach          a poller per connection: ``end_after`` unanswered polls in a row end its run
     SessionEnded          what ends a SessionReach's run by default (its polls went unanswered)
     RateLimitedLog        logs each distinct key at most once per interval, then how many were suppressed
+    shown_url             a URL as logs and errors show it: no user:password, its query's values as ``***``
+    scrubbed              a library's message about a URL without what ``shown_url`` hides
 
 Keys
     keys                  the bus's key expressions (``keys.robot``, ``keys.state``, ``keys.parse_robot_key``, ...)
@@ -197,6 +199,7 @@ if TYPE_CHECKING:
     from fleetmesh.gateway.lang.targets import StateMapping, located_error
     from fleetmesh.gateway.limits import Area, MotionLimits
     from fleetmesh.gateway.ratelimit import RateLimitedLog
+    from fleetmesh.gateway.redact import scrubbed, shown_url
     from fleetmesh.gateway.tls import ConfigFile, ServerTls
     from fleetmesh.gateway.watch import RobotTable
     from fleetmesh.gateway.yamlsource import ConfigError, ConfigIssue, SourceMap, load_yaml
@@ -286,6 +289,8 @@ __all__ = [  # grouped in the module docstring
     "merge_fields",
     "registration_fault",
     "reply",
+    "scrubbed",
+    "shown_url",
     "validation_issues",
     "zenoh_config",
 ]

@@ -29,7 +29,6 @@ import logging
 import ssl
 from collections import Counter
 from typing import Any
-from urllib.parse import urlsplit
 
 from pydantic import BaseModel
 from websockets.asyncio.client import ClientConnection, connect
@@ -44,6 +43,8 @@ from fleetmesh.gateway.sdk import (
     EgressContext,
     EgressUnavailable,
     PlatformConfig,
+    scrubbed,
+    shown_url,
 )
 from fleetmesh.schemas import Command, CommandReply, Presence, RobotState
 
@@ -96,12 +97,6 @@ class _Connection(ClientConnection):
             self.transport.resume_reading()
 
 
-def _shown(url: str) -> str:
-    """The URL without user information (it may hold a password)."""
-    parts = urlsplit(url)
-    return parts._replace(netloc=parts.netloc.rpartition("@")[2]).geturl()
-
-
 class MassRoboticsEgress(Egress):
     """Sends identity and status reports over one WebSocket, reconnecting while the platform is away."""
 
@@ -142,7 +137,7 @@ class MassRoboticsEgress(Egress):
     async def deliver(self, items: list[tuple[str, bytes]]) -> None:
         ws = self.ws
         if ws is None:
-            raise EgressUnavailable(f"not connected to {_shown(self.cfg.url)}")
+            raise EgressUnavailable(f"not connected to {shown_url(self.cfg.url)}")
         try:
             for topic, payload in items:
                 kind, _, robot = topic.partition("/")
@@ -158,9 +153,13 @@ class MassRoboticsEgress(Egress):
             async with asyncio.timeout(self.cfg.ack_timeout):
                 await (await ws.ping())
         except ConnectionClosed as exc:
-            raise EgressUnavailable(f"connection to {_shown(self.cfg.url)} lost: {exc}") from exc
+            raise EgressUnavailable(
+                f"connection to {shown_url(self.cfg.url)} lost: {scrubbed(str(exc), self.cfg.url)}"
+            ) from exc
         except TimeoutError as exc:
-            raise EgressUnavailable(f"{_shown(self.cfg.url)} did not answer within {self.cfg.ack_timeout} s") from exc
+            raise EgressUnavailable(
+                f"{shown_url(self.cfg.url)} did not answer within {self.cfg.ack_timeout} s"
+            ) from exc
 
     async def _send(self, ws: ClientConnection, kind: str, robot: str, payload: bytes) -> None:
         await ws.send(payload.decode())  # text frames: the standard's messages are JSON text
@@ -180,7 +179,7 @@ class MassRoboticsEgress(Egress):
 
     async def _connection(self) -> None:
         backoff = Backoff(self.config.backoff)
-        url, shown = self.cfg.url, _shown(self.cfg.url)
+        url, shown = self.cfg.url, shown_url(self.cfg.url)
         headers = {k: v.get_secret_value() for k, v in self.cfg.headers.items()}
         while True:
             try:
@@ -202,9 +201,9 @@ class MassRoboticsEgress(Egress):
                         self.reports.counts["ignored"] += 1
                 reason = f"{shown} closed the connection"
             except ConnectionClosed as exc:
-                reason = f"{shown}: {exc}"
+                reason = f"{shown}: {scrubbed(str(exc), url)}"
             except (OSError, TimeoutError, InvalidHandshake, InvalidURI) as exc:
-                reason = f"cannot connect to {shown}: {type(exc).__name__}: {exc}"
+                reason = f"cannot connect to {shown}: {type(exc).__name__}: {scrubbed(str(exc), url)}"
             self.ws = None
             self.up(False, reason)
             self.context.ratelog.warning(

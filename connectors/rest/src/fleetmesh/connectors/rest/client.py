@@ -17,7 +17,6 @@ import threading
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, TypeVar
-from urllib.parse import unquote, urlsplit, urlunsplit
 
 import orjson
 import requests
@@ -49,9 +48,9 @@ from fleetmesh.connectors.rest.errors import (
     TokenRefused,
 )
 from fleetmesh.connectors.rest.tokens import TokenAuth, read_token, token_request
-from fleetmesh.gateway.sdk import FieldSpec, MappingError, compile_mapping
+from fleetmesh.gateway.sdk import FieldSpec, MappingError, compile_mapping, scrubbed, shown_url
 
-__all__ = ["MAX_WORDS", "Exchange", "HttpReply", "RobotClient", "clip", "decode_json", "describe_body", "redact"]
+__all__ = ["MAX_WORDS", "Exchange", "HttpReply", "RobotClient", "clip", "decode_json", "describe_body"]
 
 T = TypeVar("T")
 
@@ -63,41 +62,13 @@ MAX_WORDS = 300
 _ERROR_KEYS = ("error_human", "message", "error_message", "error", "detail", "description", "reason")
 
 
-def redact(url: str) -> str:
-    """``url`` as logs and errors show it: without any user:password part, and with the value of every
-    query parameter as ``***`` (a key given in the query, ``?api_key=${KEY}``, would be in every line)."""
-    parts = urlsplit(url)
-    query = _masked_query(parts.query)
-    if parts.username is None and parts.password is None and query == parts.query:
-        return url
-    host = parts.netloc.rpartition("@")[2]
-    return urlunsplit((parts.scheme, host, parts.path, query, parts.fragment))
-
-
-def _masked_query(query: str) -> str:
-    return (
-        "&".join(f"{k}=***" if sep else k for k, sep, _ in (p.partition("=") for p in query.split("&")))
-        if query
-        else ""
-    )
-
-
-def _scrubbed(text: str, url: str) -> str:
-    """``text`` (a library's message about ``url``) without the parts :func:`redact` hides."""
-    parts = urlsplit(url)
-    for secret, shown in ((parts.query, _masked_query(parts.query)), (parts.password, "***")):
-        if secret:
-            text = text.replace(secret, shown).replace(unquote(secret), shown)
-    return text
-
-
 class _QueryMask(logging.Filter):
     """Masks the query values in urllib3's debug line of every request (``"GET /status?api_key=..." 200``)."""
 
     def filter(self, record: logging.LogRecord) -> bool:
         if isinstance(record.args, tuple) and any(isinstance(a, str) and "?" in a for a in record.args):
             record.args = tuple(
-                _scrubbed(a, "http://x" + a[a.index("?") :]) if isinstance(a, str) and "?" in a else a
+                scrubbed(a, "http://x" + a[a.index("?") :]) if isinstance(a, str) and "?" in a else a
                 for a in record.args
             )
         return True
@@ -341,7 +312,7 @@ class RobotClient:
         sent: they are for the robots, and a token endpoint may be another party's."""
         req = token_request(auth)
         url = self.url(req.url)
-        shown = redact(url)
+        shown = shown_url(url)
         headers: dict[str, str | None] = {name: None for name in self._extra_headers}
         headers.update(req.headers)
         kwargs: dict[str, Any] = {
@@ -367,7 +338,7 @@ class RobotClient:
     def request(self, method: str, path: str, body: Any = None) -> HttpReply:
         """One exchange; raises :class:`RequestError` subclasses when there is no answer at all."""
         url = self.url(path)
-        shown = redact(url)
+        shown = shown_url(url)
         kwargs: dict[str, Any] = {"timeout": self._timeout, "allow_redirects": False, "stream": True}
         if isinstance(body, str | bytes):
             kwargs["data"] = body
@@ -393,11 +364,11 @@ class RobotClient:
         except requests.exceptions.ReadTimeout:
             raise RequestTimeout(f"{method} {shown}: no answer within {self.timeouts.read} s") from None
         except requests.exceptions.SSLError as exc:
-            raise TlsFailure(f"{method} {shown}: TLS failed: {_scrubbed(_reason(exc), url)}") from None
+            raise TlsFailure(f"{method} {shown}: TLS failed: {scrubbed(_reason(exc), url)}") from None
         except requests.exceptions.ConnectionError as exc:
-            raise RobotUnreachable(f"{method} {shown}: {_scrubbed(_reason(exc), url)}") from None
+            raise RobotUnreachable(f"{method} {shown}: {scrubbed(_reason(exc), url)}") from None
         except requests.RequestException as exc:
-            raise RequestError(f"{method} {shown}: {type(exc).__name__}: {_scrubbed(_reason(exc), url)}") from None
+            raise RequestError(f"{method} {shown}: {type(exc).__name__}: {scrubbed(_reason(exc), url)}") from None
         except RequestError:
             raise
         except Exception as exc:  # a library's surprise is this robot's failed request, never the connector's

@@ -37,7 +37,6 @@ import asyncio
 import hmac
 import json
 from typing import Any, Literal
-from urllib.parse import unquote, urlsplit
 
 import requests
 from pydantic import BaseModel, Field, SecretStr, field_validator
@@ -59,6 +58,8 @@ from fleetmesh.gateway.sdk import (
     Request,
     Response,
     ServerTls,
+    scrubbed,
+    shown_url,
 )
 
 __all__ = ["WebhookEgress", "WebhookEgressConfig"]
@@ -109,16 +110,6 @@ class WebhookEgressConfig(EgressConfig):
             if not sep or not host or not port.isdigit() or not 0 <= int(port) <= 65535:
                 raise ValueError(f"bad listen address {value!r}: expected host:port, e.g. 127.0.0.1:8088")
         return value
-
-
-def _hidden(url: str, text: str) -> str:
-    """``text`` with the parts of ``url`` that may carry a secret (its password, its query: ``?token=${ENV}``)
-    replaced by ``***``; requests repeats the query in its own messages."""
-    parts = urlsplit(url)
-    for secret in (parts.password, parts.query, unquote(parts.query)):
-        if secret:
-            text = text.replace(secret, "***")
-    return text
 
 
 class WebhookEgress(Egress[WebhookEgressConfig]):
@@ -210,12 +201,14 @@ class WebhookEgress(Egress[WebhookEgressConfig]):
             # a token fetch runs inside the POST, so the bound covers it too
             resp = await self.pool.run(lambda: self._send(body), timeout=4 * cfg.timeout + 1)
         except requests.RequestException as exc:
-            raise EgressUnavailable(_hidden(cfg.url, f"POST {cfg.url}: {type(exc).__name__}: {exc}")) from exc
+            raise EgressUnavailable(
+                f"POST {shown_url(cfg.url)}: {type(exc).__name__}: {scrubbed(str(exc), cfg.url)}"
+            ) from exc
         except RestError as exc:  # the pool's timeout, or no token
-            raise EgressUnavailable(_hidden(cfg.url, f"POST {cfg.url}: {exc}")) from exc
+            raise EgressUnavailable(f"POST {shown_url(cfg.url)}: {scrubbed(str(exc), cfg.url)}") from exc
         if resp.status_code >= 500 or resp.status_code in _RETRY:
             why = " (our credentials refused)" if resp.status_code in (401, 403) else ""
-            raise EgressUnavailable(_hidden(cfg.url, f"POST {cfg.url}: HTTP {resp.status_code}{why}"))
+            raise EgressUnavailable(f"POST {shown_url(cfg.url)}: HTTP {resp.status_code}{why}")
         return resp
 
     def _send(self, body: bytes) -> requests.Response:
@@ -244,7 +237,7 @@ class WebhookEgress(Egress[WebhookEgressConfig]):
                 continue
             backoff.reset()
             self._down.clear()
-            self.up(True, _hidden(self.config.url, f"posting to {self.config.url}"))
+            self.up(True, f"posting to {shown_url(self.config.url)}")
 
     def stats(self) -> dict[str, Any]:
         return {**super().stats(), "refused_by_platform": self.refused_by_platform}
