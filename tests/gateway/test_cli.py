@@ -305,3 +305,37 @@ def test_run_of_a_file_with_thousands_of_problems_prints_the_first_ones(tmp_path
     assert lines[-1] == f"... and 1990 more; 'fleetmesh validate {config}' lists them all", lines[-1]
     validate = subprocess.run([*CLI, "validate", str(config)], capture_output=True, text=True, timeout=120)
     assert validate.returncode == 1 and len(validate.stderr.strip().splitlines()) == 2000
+
+
+# ---------------------------------------------------------------------- hostile arguments
+
+HOSTILE_ARGS: dict[str, tuple[list[str], int, str]] = {
+    # name: (arguments, exit code, what the last line of stderr says)
+    "wildcard robot": (["send", "f/*", "pause"], 2, "robot id '*' is not a valid key segment"),
+    "wildcard fleet": (["send", "**/r1", "pause"], 2, "fleet '**' is not a valid key segment"),
+    "three segments": (["send", "f/r1/x", "pause"], 2, "robot id 'r1/x' is not a valid key segment"),
+    "no robot": (["send", "f", "pause"], 2, "ROBOT must be <fleet>/<robot>"),
+    "NaN timeout": (["send", "f/r1", "pause", "--timeout", "nan"], 2, "'nan': seconds must be above 0"),
+    "negative timeout": (["send", "f/r1", "pause", "--timeout", "-1"], 2, "'-1': seconds must be above 0"),
+    "huge timeout": (["status", "--timeout", "1e308"], 2, "'1e308': seconds must be above 0"),
+    "infinite duration": (["run", "gw.yaml", "--duration", "inf"], 2, "'inf': seconds must be above 0"),
+    "zero interval": (["watch", "--interval", "0"], 2, "'0': seconds must be above 0"),
+    "word interval": (["watch", "--interval", "soon"], 2, "'soon' is not a number of seconds"),
+    "NaN pose": (["send", "f/r1", "move_to", "x=NaN", "y=1"], 2, "bad action 'move_to': pose.x: Input should be"),
+    "bad endpoint (send)": (["send", "f/r1", "pause", "-e", "garbage"], 1, "fleetmesh: cannot open the Zenoh session"),
+    "bad endpoint (watch)": (["watch", "--once", "-e", "garbage"], 1, "fleetmesh: cannot open the Zenoh session"),
+}
+
+
+def test_hostile_arguments_exit_non_zero_in_one_line() -> None:
+    """Each of these ended in a traceback (a NaN, negative or huge timeout reached Zenoh, a wildcard robot the
+    key builder, a bad endpoint the session) or was taken (a zero interval redraws in a busy loop, an infinite
+    duration never ends): each is now refused, non-zero, with one line saying what is wrong."""
+    for name, (args, code, says) in HOSTILE_ARGS.items():
+        res = subprocess.run([*CLI, *args], capture_output=True, text=True, timeout=60)
+        assert "Traceback" not in res.stderr, (name, res.stderr[-2000:])
+        assert res.returncode == code, (name, res.returncode, res.stderr)
+        last = res.stderr.strip().splitlines()[-1]
+        assert says in last, (name, last)
+        said = [line for line in res.stderr.splitlines() if not line.startswith(("usage:", " "))]  # not argparse's usage
+        assert said == [last], (name, res.stderr)

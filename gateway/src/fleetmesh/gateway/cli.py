@@ -11,6 +11,7 @@ import asyncio
 import contextlib
 import importlib.metadata as md
 import json
+import math
 import os
 import signal
 import sys
@@ -64,6 +65,21 @@ def _bus_config(args: argparse.Namespace, base: Any = None) -> Any:
     if base is None and not args.connect and not args.listen:
         cfg.connect = ["tcp/127.0.0.1:7447"]
     return cfg
+
+
+MAX_SECONDS = 365 * 24 * 3600.0
+"""The longest time an option in seconds takes (Zenoh refuses a query timeout near the float range)."""
+
+
+def seconds(text: str) -> float:
+    """An argparse ``type`` for a time in seconds: a finite number above 0, at most :data:`MAX_SECONDS`."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number of seconds") from None
+    if not (math.isfinite(value) and 0 < value <= MAX_SECONDS):
+        raise argparse.ArgumentTypeError(f"{text!r}: seconds must be above 0 and at most {MAX_SECONDS:.0f}")
+    return value
 
 
 add_bus_options = _bus_options
@@ -216,13 +232,20 @@ def cmd_schema(args: argparse.Namespace) -> int:
 
 
 def cmd_send(args: argparse.Namespace) -> int:
+    from pydantic import ValidationError
+
     from fleetmesh.gateway.client import FleetClient, parse_action
     from fleetmesh.gateway.infra.bus import Bus
 
-    if "/" not in args.robot:
-        print("ROBOT must be <fleet>/<robot>", file=sys.stderr)
+    from fleetmesh.gateway.keys import check_segment
+
+    fleet, _, robot_id = args.robot.partition("/")
+    try:  # one robot: a wildcard would ask every robot it matches, a '/' make no robot's key
+        check_segment(fleet, "fleet")
+        check_segment(robot_id, "robot id")
+    except ValueError as exc:
+        print(f"ROBOT must be <fleet>/<robot>: {exc}", file=sys.stderr)
         return 2
-    fleet, robot_id = args.robot.split("/", 1)
     params: dict[str, Any] = {}
     for p in args.params:
         key, sep, value = p.partition("=")
@@ -235,8 +258,8 @@ def cmd_send(args: argparse.Namespace) -> int:
             params[key] = value
     try:
         action = parse_action(args.action, params)
-    except ValueError as exc:
-        print(f"bad action: {exc}", file=sys.stderr)
+    except ValidationError as exc:
+        print(f"bad action {args.action!r}: {_first_error(exc)}", file=sys.stderr)
         return 2
     token = os.environ.get(args.token_env) if args.token_env else None
 
@@ -247,6 +270,15 @@ def cmd_send(args: argparse.Namespace) -> int:
         return 0 if result.status.value in ("succeeded", "accepted") else 1
 
     return asyncio.run(go())
+
+
+def _first_error(exc: ValidationError) -> str:
+    """The first problem of a ValidationError in one line: where, and what (pydantic's own text spans lines)."""
+    errors = exc.errors()
+    first = errors[0]
+    where = ".".join(str(p) for p in first["loc"][1:]) or "action"
+    more = f" (and {len(errors) - 1} more)" if len(errors) > 1 else ""
+    return f"{where}: {first['msg']}{more}"
 
 
 def cmd_watch(args: argparse.Namespace) -> int:
@@ -282,7 +314,7 @@ def build_parser() -> argparse.ArgumentParser:
         description="Run a gateway: join the bus and serve every configured connector and service.",
     )
     p.add_argument("config", help="gateway config (YAML)")
-    p.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
+    p.add_argument("--duration", type=seconds, default=None, help="stop after this many seconds")
     p.add_argument("--log-level", choices=["debug", "info", "warning", "error"], default=None)
     p.add_argument(
         "--log-format",
@@ -330,8 +362,8 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("keyexpr", nargs="?", default="fleetmesh/robot/*/*/state", help="state key expression")
     p.add_argument("--once", action="store_true", help="print one snapshot and exit")
-    p.add_argument("--interval", type=float, default=1.0, help="refresh period, seconds")
-    p.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
+    p.add_argument("--interval", type=seconds, default=1.0, help="refresh period, seconds")
+    p.add_argument("--duration", type=seconds, default=None, help="stop after this many seconds")
     _bus_options(p, mode="client")
     p.set_defaults(func=cmd_watch)
 
@@ -345,7 +377,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("robot", help="<fleet>/<robot>")
     p.add_argument("action", help="move_to, move_to_goal, velocity, pause, resume, cancel, dock, or a custom name")
     p.add_argument("params", nargs="*", help="key=value parameters (values parsed as JSON when they can be)")
-    p.add_argument("--timeout", type=float, default=30.0, help="seconds to wait for the reply")
+    p.add_argument("--timeout", type=seconds, default=30.0, help="seconds to wait for the reply")
     p.add_argument("--platform", default=None, help="platform id to send as")
     p.add_argument("--token-env", default=None, help="environment variable holding the platform's secret")
     _bus_options(p, mode="client")
@@ -359,7 +391,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--gateway", "-g", default=None, metavar="ID", help="only this gateway")
     p.add_argument("--json", action="store_true", help="print the full reports as JSON")
-    p.add_argument("--timeout", type=float, default=3.0, help="seconds to wait for answers")
+    p.add_argument("--timeout", type=seconds, default=3.0, help="seconds to wait for answers")
     _bus_options(p, mode="client")
     p.set_defaults(func=cmd_status)
 
@@ -376,8 +408,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     if not getattr(args, "func", None):
         parser.print_help()
         return 2
+    from fleetmesh.gateway.infra.bus import BusError
+
     try:
         return int(args.func(args) or 0)
+    except BusError as exc:  # `-e garbage`, a port in use: what the operator got wrong, not a traceback
+        print(f"fleetmesh: {' '.join(str(exc).split())}", file=sys.stderr)
+        return 1
     except KeyboardInterrupt:
         return 130
     except BrokenPipeError:  # `fleetmesh watch | head`: the reader is gone, which is no error

@@ -172,8 +172,8 @@ class Bus:
         """Open the session (idempotent)."""
         if self.session is None:
             self._loop = asyncio.get_running_loop()
-            conf = zenoh_config(self.config)
-            try:
+            try:  # a bad endpoint fails in zenoh_config already
+                conf = zenoh_config(self.config)
                 self.session = await self._loop.run_in_executor(None, zenoh.open, conf)
             except Exception as exc:
                 raise BusError(f"cannot open the Zenoh session: {exc}") from exc
