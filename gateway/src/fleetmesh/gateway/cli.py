@@ -132,6 +132,21 @@ def _hold_sighup() -> Callable[[], bool]:
 
 def cmd_run(args: argparse.Namespace) -> int:
     held = _hold_sighup()  # first: a reload asked for during start-up is done once started
+    asked: list[int] = []  # the SIGTERM or SIGINT that stopped the start-up
+    try:
+        return _run(args, held, asked)
+    except _StopAsked as exc:  # before the loop ran: nothing was started yet
+        asked.append(exc.signum)
+    except asyncio.CancelledError:  # the loop's handler cancelled the start; what it had started is stopped
+        if not asked:
+            raise
+    finally:  # the closed loop gave SIGHUP its default back: one now would end the process with 129, not 0
+        with contextlib.suppress(ValueError, AttributeError):
+            signal.signal(signal.SIGHUP, signal.SIG_IGN)
+    return _stopped_starting(asked[0])
+
+
+def _run(args: argparse.Namespace, held: Callable[[], bool], asked: list[int]) -> int:
     from fleetmesh.gateway.config import ConfigError, load_config
     from fleetmesh.gateway.contracts.plugins import registry
     from fleetmesh.gateway.engine.runtime import Gateway, StartError
@@ -148,6 +163,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     async def go() -> None:
         from fleetmesh.gateway.engine.reload import install_reload
 
+        _cancel_on_signals(asked)
         gateway = Gateway(config, plugins)
         await gateway.start()
         reloader = install_reload(gateway, args.watch_config or None)  # on SIGHUP, and on a changed file when asked
@@ -163,10 +179,53 @@ def cmd_run(args: argparse.Namespace) -> int:
     except StartError as exc:  # everything started is stopped again; a supervisor restarts us
         print(f"fleetmesh: cannot start: {exc}", file=sys.stderr)
         return 1
-    finally:  # the closed loop gave SIGHUP its default back: one now would end the process with 129, not 0
-        with contextlib.suppress(ValueError, AttributeError):
-            signal.signal(signal.SIGHUP, signal.SIG_IGN)
     return 0
+
+
+class _StopAsked(BaseException):
+    """A SIGTERM or SIGINT before the event loop handles them (reading the config, loading plugins): a
+    BaseException, so that no ``except Exception`` on the way takes it for a failure of its own."""
+
+    def __init__(self, signum: int):
+        super().__init__(signum)
+        self.signum = signum
+
+
+def _stopped_starting(signum: int) -> int:
+    """A stop asked while ``fleetmesh run`` started: one line, and 0, as a stop asked once it serves (systemd
+    counts a 143 as a failed unit)."""
+    print(f"fleetmesh: {signal.Signals(signum).name} during start-up: stopped", file=sys.stderr, flush=True)
+    return 0
+
+
+def _stop_on_signals() -> None:
+    """Until the loop takes them over, SIGTERM and SIGINT raise :class:`_StopAsked` (SIGTERM's default ended
+    the process with 143 and no word, in a FIFO's open or a slow plugin's import)."""
+
+    def raise_stop(signum: int, frame: Any) -> None:
+        raise _StopAsked(signum)
+
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        with contextlib.suppress(ValueError):  # not the main thread
+            signal.signal(sig, raise_stop)
+
+
+def _cancel_on_signals(asked: list[int]) -> None:
+    """While the gateway starts, SIGTERM or SIGINT cancel the start (the gateway stops what it had started;
+    :func:`_until_signal` takes them over once it serves); a second one exits at once."""
+    loop = asyncio.get_running_loop()
+    task = asyncio.current_task()
+
+    def stop(signum: int) -> None:
+        if asked:
+            _exit_now(signum)
+        asked.append(signum)
+        if task is not None:
+            task.cancel()
+
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        with contextlib.suppress(NotImplementedError, RuntimeError):
+            loop.add_signal_handler(sig, stop, sig)
 
 
 def cmd_validate(args: argparse.Namespace) -> int:
@@ -403,8 +462,13 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``fleetmesh`` console script."""
-    parser = build_parser()
-    args = parser.parse_args(argv)
+    if (sys.argv[1:] if argv is None else list(argv))[:1] == ["run"]:
+        _stop_on_signals()  # before the plugins load for the parser: a SIGTERM there is a stop too
+    try:
+        parser = build_parser()
+        args = parser.parse_args(argv)
+    except _StopAsked as exc:
+        return _stopped_starting(exc.signum)
     if not getattr(args, "func", None):
         parser.print_help()
         return 2
