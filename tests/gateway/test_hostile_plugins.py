@@ -10,6 +10,7 @@ import signal
 import subprocess
 import sys
 import textwrap
+import time
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -117,16 +118,27 @@ def write_config(folder: Path, name: str, body: str, port: int | None = None) ->
     return path
 
 
-def read_until(proc: subprocess.Popen[str], *needles: str) -> str:
-    """stderr of ``proc`` up to the line holding each of ``needles`` (or its end)."""
-    assert proc.stderr is not None
-    seen = ""
-    while not all(n in seen for n in needles):
-        line = proc.stderr.readline()
-        if not line:
-            break
-        seen += line
-    return seen
+def wait_for(log: Path, proc: subprocess.Popen[str], *needles: str, timeout: float = 60) -> str:
+    """The text of ``log`` once it holds each of ``needles``, or once ``proc`` ended or ``timeout`` passed."""
+    deadline = time.monotonic() + timeout
+    while True:
+        text = log.read_text()
+        if all(n in text for n in needles) or proc.poll() is not None or time.monotonic() > deadline:
+            return text
+        time.sleep(0.05)
+
+
+@contextmanager
+def gateway(config: Path, env: dict[str, str]) -> Iterator[tuple[subprocess.Popen[str], Path]]:
+    """``fleetmesh run config`` in its own process, its stderr in a file; killed at the end if still running."""
+    log = config.with_suffix(".log")
+    with log.open("w") as err:
+        proc = subprocess.Popen([*CLI, "run", str(config)], stderr=err, text=True, env=env)
+    try:
+        yield proc, log
+    finally:
+        proc.kill()
+        proc.wait(30)
 
 
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT], ids=lambda s: s.name)
@@ -145,17 +157,75 @@ def test_a_stop_during_start_up_is_one_line_and_exit_0(
         connectors: [{type: sim, fleet: f, robots: 1}]
         """,
     )
-    proc = subprocess.Popen([*CLI, "run", str(config)], stderr=subprocess.PIPE, text=True, env=hostile_env)
-    try:
-        waited = "hostile: importing slowly" if phase == "slow-import" else "stuck egress: opening forever"
-        before = read_until(proc, waited, *(["online: connected"] if phase == "stuck-egress" else []))
+    waited = "hostile: importing slowly" if phase == "slow-import" else "stuck egress: opening forever"
+    with gateway(config, hostile_env) as (proc, log):
+        before = wait_for(log, proc, waited, *(["online: connected"] if phase == "stuck-egress" else []))
         assert waited in before, before
         proc.send_signal(sig)
-        rest = proc.communicate(timeout=60)[1]
-    finally:
-        proc.kill()
-    assert proc.returncode == 0, before + rest
-    assert rest.strip().splitlines()[-1] == f"fleetmesh: {sig.name} during start-up: stopped", rest
-    assert "Traceback" not in before + rest
+        proc.wait(60)
+    err = log.read_text()
+    assert proc.returncode == 0, err
+    assert err.strip().splitlines()[-1] == f"fleetmesh: {sig.name} during start-up: stopped", err
+    assert "Traceback" not in err
     if phase == "stuck-egress":
-        assert "f/sim-0 offline: gateway stopping" in rest, rest
+        assert "f/sim-0 offline: gateway stopping" in err, err
+
+
+FAULTS = ("SystemExit", "KeyboardInterrupt", "GeneratorExit")
+
+
+def test_base_exceptions_and_bad_replies_of_a_connector_stay_its_own(
+    tmp_path: Path, hostile_env: dict[str, str]
+) -> None:
+    """A connector's run() raising SystemExit ended the gateway (exit 3, no word), KeyboardInterrupt ended it with
+    a traceback, GeneratorExit ended the connector unseen (never restarted, /readyz still "running"); a command
+    handler raising SystemExit or KeyboardInterrupt ended the gateway too, one returning no CommandReply left the
+    platform a bare query error. Each is now that connector's crash (restarted with backoff) or a ``failed``
+    reply, and the other connectors' robots and commands go on."""
+    port = free_port()
+    blocks = "".join(f"  - {{type: hostile, name: {f}, fleet: {f}, fault: {f}}}\n" for f in FAULTS)
+    config = write_config(
+        tmp_path,
+        "faults.yaml",
+        f"""\
+platforms: [{{id: p, insecure: true, command: ["**"]}}]
+connectors:
+  - {{type: hostile, name: calm, fleet: h}}
+  - {{type: sim, fleet: f, robots: 1}}
+{blocks}""",
+        port,
+    )
+    with gateway(config, hostile_env) as (proc, log):
+        crashed = [f"connector {f} crashed ({f}" for f in FAULTS]
+        err = wait_for(log, proc, "h/h1 online", *crashed)
+        assert all(c in err for c in crashed), err
+        assert proc.poll() is None, err
+
+        async def commands() -> dict[str, tuple[CommandStatus, str]]:
+            async with Bus(BusConfig(mode="client", listen=[], connect=[f"tcp/127.0.0.1:{port}"])) as bus:
+                client = FleetClient(bus, "p")
+                out = {}
+                for name in [*FAULTS[:2], "text", "none", "fine"]:
+                    result = await client.send("h", "h1", Custom(name=name), timeout=20)
+                    out[name] = (result.status, result.message or "")
+                sim = await client.send("f", "sim-0", Custom(name="anything"), timeout=20)
+                out["sim"] = (sim.status, sim.message or "")
+                return out
+
+        replies = asyncio.run(commands())
+        assert proc.poll() is None, log.read_text()
+        for name in FAULTS[:2]:
+            assert replies[name] == (CommandStatus.FAILED, f"{name}: from the handler"), replies
+        assert replies["text"] == (CommandStatus.FAILED, "calm answered str, not a reply"), replies
+        assert replies["none"] == (CommandStatus.FAILED, "calm answered NoneType, not a reply"), replies
+        assert replies["fine"] == (CommandStatus.SUCCEEDED, "fine"), replies
+        assert replies["sim"][0] is not CommandStatus.UNREACHABLE, replies
+        restarted = wait_for(log, proc, *(f"connector {f} crashed ({f}" for f in FAULTS))
+        for f in FAULTS:  # crashed again and again: restarted each time
+            assert restarted.count(f"connector {f} crashed ({f}") >= 2, restarted
+        proc.terminate()
+        proc.wait(60)
+    err = log.read_text()
+    assert proc.returncode == 0, err
+    assert "f/sim-0 offline: gateway stopping" in err and "h/h1 offline: gateway stopping" in err, err
+    assert "connector calm answered command" in err and "with str, not a CommandReply" in err, err

@@ -545,18 +545,32 @@ class ConnectorContext:
             # asyncio.timeout, not wait_for: on 3.11 wait_for can swallow a cancellation (CPython gh-86296)
             async with asyncio.timeout(timeout):
                 with log_fields(**robot.log_extra):  # what the handler logs names the robot
-                    return await self.connector.handle_command(robot, command)
+                    result = await self.connector.handle_command(robot, command)
         except TimeoutError:
             return reply(command, CommandStatus.TIMEOUT, f"no outcome within {timeout:.1f} s")
-        except Exception as exc:
-            self.log.exception(
+        except asyncio.CancelledError:
+            raise
+        except BaseException as exc:  # a handler's SystemExit or KeyboardInterrupt ended the gateway
+            self.log.error(
                 "command %.100s to %s/%s failed",
                 command.id,
                 robot.fleet,
                 robot.robot_id,
+                exc_info=exc,
                 extra={**robot.log_extra, "category": "command_failed"},
             )
             return reply(command, CommandStatus.FAILED, f"{type(exc).__name__}: {exc}")
+        if not isinstance(result, CommandReply):  # the platform got a bare query error, and nobody a word
+            self.ratelog.error(
+                f"{robot.prefix}:bad_reply",
+                "connector %s answered command %.100s with %s, not a CommandReply",
+                self.name,
+                command.id,
+                type(result).__name__,
+                extra={**robot.log_extra, "category": "command_failed"},
+            )
+            return reply(command, CommandStatus.FAILED, f"{self.name} answered {type(result).__name__}, not a reply")
+        return result
 
 
 ConfigT = TypeVar("ConfigT", bound=ConnectorConfig)

@@ -152,7 +152,7 @@ class Health:
         except asyncio.CancelledError:
             run.state, run.since = "stopped", time.monotonic()
             raise
-        except Exception as exc:
+        except BaseException as exc:  # a plugin's SystemExit or GeneratorExit is its crash (see supervise)
             run.state, run.detail, run.since = "crashed", f"{type(exc).__name__}: {exc}"[:300], time.monotonic()
             raise
         run.state, run.since = "finished", time.monotonic()

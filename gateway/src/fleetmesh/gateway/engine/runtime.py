@@ -226,7 +226,7 @@ class Gateway:
     def _connector_crashed(self, context: ConnectorContext, exc: BaseException, delay: float) -> None:
         context.counters.restarts += 1
         context.counters.error(f"crashed: {type(exc).__name__}: {exc}")
-        context.all_offline(f"connector {context.name} crashed: {exc}; restarting in {delay:.1f} s")
+        context.all_offline(f"connector {context.name} crashed: {one_line(exc)}; restarting in {delay:.1f} s")
 
     def stats_dict(self) -> dict[str, Any]:
         """Every counter of this gateway, the egresses' (per platform) included."""

@@ -67,6 +67,15 @@ _JSON = zenoh.Encoding.APPLICATION_JSON
 _BLOCK = zenoh.CongestionControl.BLOCK
 
 
+async def _contained(handler: Awaitable[Any]) -> None:
+    """Await a handler's coroutine, its ``SystemExit`` or ``KeyboardInterrupt`` logged as a failure like any
+    other (asyncio re-raises those two out of the loop: one plugin's would end the gateway)."""
+    try:
+        await handler
+    except (KeyboardInterrupt, SystemExit, GeneratorExit) as exc:
+        log.error("bus handler failed", exc_info=exc)
+
+
 class BusError(Exception):
     """Root of the bus's errors."""
 
@@ -220,11 +229,11 @@ class Bus:
         """Runs on the loop: call the handler, scheduling it when it is a coroutine."""
         try:
             result = handler(msg)
-        except Exception:
-            log.exception("bus handler failed")
+        except BaseException as exc:  # a plugin's SystemExit raised here ends the loop: its fault stays its own
+            log.error("bus handler failed", exc_info=exc)
             return
         if asyncio.iscoroutine(result):
-            task = asyncio.ensure_future(result)
+            task = asyncio.ensure_future(_contained(result))
             self._tasks.add(task)
             task.add_done_callback(self._task_done)
 

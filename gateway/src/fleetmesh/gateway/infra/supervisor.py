@@ -25,7 +25,9 @@ async def supervise(
 ) -> None:
     """Call ``run()`` until it returns; when it raises, log, call ``on_crash(exc, delay)`` and retry after a delay.
 
-    Cancellation propagates (that is how the gateway stops its tasks).
+    Cancellation propagates (that is how the gateway stops its tasks). Whatever else ``run()`` raises is its
+    crash, ``SystemExit``, ``KeyboardInterrupt`` and ``GeneratorExit`` too: raised by a plugin, those ended
+    the whole gateway (asyncio re-raises the first two out of the loop) or, the last, its task unseen.
     """
     pacing = Backoff(backoff)
     while True:
@@ -36,7 +38,10 @@ async def supervise(
             return
         except asyncio.CancelledError:
             raise
-        except Exception as exc:
+        except BaseException as exc:
+            task = asyncio.current_task()
+            if task is not None and task.cancelling():  # the stop came while it failed: no restart then
+                raise asyncio.CancelledError from exc
             if time.monotonic() - started > STABLE_AFTER:
                 pacing.reset()
             delay = pacing.next_delay()
