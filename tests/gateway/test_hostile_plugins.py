@@ -51,10 +51,15 @@ class Hostile(Connector):
     type_name = "hostile"
     protocol = "test"
     Config = HostileConfig
+    blocked = False
 
     async def run(self, context):
         robot = context.robot("h1")
         robot.publish_state(RobotState(robot_id="h1", fleet=robot.fleet))
+        if self.config.fault == "block" and not Hostile.blocked:
+            Hostile.blocked = True
+            print("hostile block: sleeping on the loop", file=sys.stderr, flush=True)
+            time.sleep(3)
         if self.config.fault in RAISES:
             print(f"hostile {self.config.fault}: raising", file=sys.stderr, flush=True)
             raise RAISES[self.config.fault]("from the plugin")
@@ -229,3 +234,40 @@ connectors:
     assert proc.returncode == 0, err
     assert "f/sim-0 offline: gateway stopping" in err and "h/h1 offline: gateway stopping" in err, err
     assert "connector calm answered command" in err and "with str, not a CommandReply" in err, err
+
+
+def test_a_connector_blocking_the_loop_is_named_in_the_log_and_the_others_go_on(
+    tmp_path: Path, hostile_env: dict[str, str]
+) -> None:
+    """A plugin's time.sleep on the event loop held every connector, command and reply, and the log said
+    nothing (only /healthz, if anyone asked): a watchdog thread now logs the stall past ``max_loop_lag`` once,
+    with the file and line the loop is stuck in. The loop can only go on once the call returns: then the other
+    connectors' robots and commands do."""
+    port = free_port()
+    config = write_config(
+        tmp_path,
+        "block.yaml",
+        """\
+metrics: {listen: "127.0.0.1:0", max_loop_lag: 1}
+platforms: [{id: p, insecure: true, command: ["**"]}]
+connectors:
+  - {type: sim, fleet: f, robots: 1}
+  - {type: hostile, name: sleeper, fleet: h, fault: block}
+""",
+        port,
+    )
+    with gateway(config, hostile_env) as (proc, log):
+        err = wait_for(log, proc, "event loop blocked for")
+        [line] = [x for x in err.splitlines() if "event loop blocked for" in x]
+        assert "fleetmesh_hostile_mod.py:" in line and "(run)" in line, line
+
+        async def command() -> CommandStatus:
+            async with Bus(BusConfig(mode="client", listen=[], connect=[f"tcp/127.0.0.1:{port}"])) as bus:
+                return (await FleetClient(bus, "p").send("f", "sim-0", Custom(name="anything"), timeout=20)).status
+
+        assert asyncio.run(command()) is not CommandStatus.UNREACHABLE
+        proc.terminate()
+        proc.wait(60)
+    err = log.read_text()
+    assert proc.returncode == 0, err
+    assert err.count("event loop blocked for") == 1, err

@@ -20,6 +20,8 @@ import asyncio
 import contextlib
 import json
 import logging
+import sys
+import threading
 import time
 from collections import deque
 from collections.abc import Awaitable
@@ -47,25 +49,61 @@ T = TypeVar("T")
 
 
 class LoopMonitor:
-    """Measures how late the event loop runs a sleeping task: its lag, now and at worst within a window."""
+    """Measures how late the event loop runs a sleeping task: its lag, now and at worst within a window.
 
-    def __init__(self, window: float, interval: float = TICK):
+    With ``report_after``, a watchdog thread also logs, once per stall, a loop that has not ticked for that many
+    seconds, with the line it is stuck in (a plugin's ``time.sleep`` or blocking read holds every connector, and
+    only its stack can say whose it is).
+    """
+
+    def __init__(self, window: float, interval: float = TICK, report_after: float | None = None):
         self.window = window
         self.interval = interval
+        self.report_after = report_after
         self.lag = 0.0
         self.last_tick = time.monotonic()
         self._samples: deque[tuple[float, float]] = deque()
         self._task: asyncio.Task[None] | None = None
         self.on_tick: list[Any] = []
+        self._watchdog: threading.Thread | None = None
+        self._halt = threading.Event()
 
     def start(self) -> None:
-        """Start ticking (on the running loop)."""
+        """Start ticking (on the running loop), and the watchdog when asked for."""
         if self._task is None:
             self.last_tick = time.monotonic()
             self._task = asyncio.create_task(self._run(), name="loop monitor")
+        if self.report_after is not None and self._watchdog is None:
+            self._halt.clear()
+            self._watchdog = threading.Thread(
+                target=self._watch, args=(threading.get_ident(),), name="loop watchdog", daemon=True
+            )
+            self._watchdog.start()
+
+    def _watch(self, loop_thread: int) -> None:
+        assert self.report_after is not None
+        reported = None  # the last tick of the stall already reported
+        while not self._halt.wait(self.interval):
+            tick = self.last_tick
+            stalled = time.monotonic() - tick
+            if stalled < self.report_after or reported == tick or not self.running:
+                continue
+            reported = tick
+            frame = sys._current_frames().get(loop_thread)
+            where = f"{frame.f_code.co_filename}:{frame.f_lineno} ({frame.f_code.co_name})" if frame else "?"
+            log.warning(
+                "event loop blocked for %.1f s, in %s: a blocking call holds every connector, command and reply",
+                stalled,
+                where,
+                extra={"category": "loop_blocked"},
+            )
 
     async def stop(self) -> None:
         """Stop ticking."""
+        self._halt.set()
+        if self._watchdog is not None:
+            self._watchdog.join(self.interval * 4)
+            self._watchdog = None
         if self._task is not None:
             self._task.cancel()
             with contextlib.suppress(asyncio.CancelledError):
@@ -120,7 +158,7 @@ class Health:
     def __init__(self, gateway: Gateway):
         self.gateway = gateway
         self.config = gateway.config.metrics or MetricsConfig()
-        self.monitor = LoopMonitor(self.config.lag_window)
+        self.monitor = LoopMonitor(self.config.lag_window, report_after=self.config.max_loop_lag)
         self.monitor.on_tick.append(self._watch_egress)
         self.runs: dict[str, _Run] = {}
         self.started = False
