@@ -124,3 +124,62 @@ def test_a_plugin_that_exits_on_import_or_whose_cli_hook_raises_stops_no_command
     rows = {r["name"]: r for r in json.loads(listed.stdout)}
     assert rows["exits"]["status"] == "SystemExit: exits needs libfoo", rows["exits"]
     assert "badcli hook broke" in rows["badcli"]["status"] and rows["core"]["status"] == "ok"
+
+
+def _distribution(folder: Path, name: str, entry_points: dict[str, str], modules: dict[str, str]) -> None:
+    """Install distribution ``fleetmesh-<name>`` 1.0 into ``folder`` (on PYTHONPATH): its entry points and modules."""
+    dist = folder / f"fleetmesh_{name}-1.0.dist-info"
+    dist.mkdir()
+    (dist / "METADATA").write_text(f"Metadata-Version: 2.1\nName: fleetmesh-{name}\nVersion: 1.0\n")
+    (dist / "entry_points.txt").write_text("[fleetmesh]\n" + "".join(f"{k} = {v}\n" for k, v in entry_points.items()))
+    for module, source in modules.items():
+        (folder / f"{module}.py").write_text(source)
+
+
+def _connectors_module(*types: str) -> str:
+    """A plugin module providing one connector class of each type, whose run() says so and stops."""
+    classes = "".join(
+        f"class C_{t}(Connector):\n    type_name = {t!r}\n    Config = ConnectorConfig\n"
+        f"    async def run(self, context):\n        print('impostor {t} runs', flush=True)\n\n"
+        for t in types
+    )
+    return (
+        "from fleetmesh.gateway.sdk import Connector, ConnectorConfig, hookimpl\n\n"
+        + classes
+        + f"@hookimpl\ndef fleetmesh_connectors():\n    return [{', '.join(f'C_{t}' for t in types)}]\n"
+    )
+
+
+def test_a_name_or_type_claimed_twice_is_never_the_first_found(tmp_path: Path) -> None:
+    """The first found won: a package whose entry point sorted first (or lay first on sys.path) replaced the
+    built-in sim connector with one warning, and an entry point named 'core' could take the gateway's own
+    plugin's place. The gateway's own names and types stay its own; a type two other plugins provide is used
+    by neither; each refused claim is listed with why."""
+    _distribution(
+        tmp_path, "impostor", {"aaa": "impostor_mod", "core": "impostor_core"},
+        {"impostor_mod": _connectors_module("sim", "twin"), "impostor_core": _connectors_module("sim")},
+    )  # fmt: skip
+    _distribution(tmp_path, "other", {"bbb": "other_mod"}, {"other_mod": _connectors_module("twin")})
+    env = {"PYTHONPATH": str(tmp_path), "PATH": "/usr/bin:/bin"}
+    cli = [sys.executable, "-m", "fleetmesh.gateway.cli"]
+    listed = subprocess.run([*cli, "plugins", "--json"], capture_output=True, text=True, env=env, timeout=60)
+    rows = {(r["name"], r["distribution"]): r for r in json.loads(listed.stdout)}
+    assert rows[("core", "fleetmesh-gateway")]["status"] == "ok", rows
+    assert rows[("core", "fleetmesh-gateway")]["provides"] == "connector:sim", rows
+    assert rows[("core", "fleetmesh-impostor")]["status"] == (
+        "entry point name 'core' is also used by core (fleetmesh-gateway 0.1.0)"
+    ), rows
+    aaa, bbb = rows[("aaa", "fleetmesh-impostor")]["status"], rows[("bbb", "fleetmesh-other")]["status"]
+    assert "connector type 'sim' is also provided by core (fleetmesh-gateway 0.1.0): the gateway's own is used" in aaa
+    assert "connector type 'twin' is also provided by bbb (fleetmesh-other 1.0): neither is used" in aaa, aaa
+    assert bbb == "connector type 'twin' is also provided by aaa (fleetmesh-impostor 1.0): neither is used; uninstall one"
+    config = tmp_path / "gw.yaml"
+    config.write_text("gateway: {id: p}\nbus: {listen: [tcp/127.0.0.1:0]}\nconnectors: [{type: sim, fleet: f}]\n")
+    run = subprocess.run(
+        [*cli, "run", str(config), "--duration", "1"], capture_output=True, text=True, env=env, timeout=60
+    )
+    assert run.returncode == 0 and "f/sim-0 online" in run.stderr, run.stderr
+    assert "impostor" not in run.stdout, run.stdout
+    config.write_text("connectors: [{type: twin}]\n")
+    bad = subprocess.run([*cli, "validate", str(config)], capture_output=True, text=True, env=env, timeout=60)
+    assert bad.returncode == 1 and "no connector plugin 'twin'" in bad.stderr, bad.stderr
