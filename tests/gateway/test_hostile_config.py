@@ -10,10 +10,17 @@ import sys
 from pathlib import Path
 
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from fleetmesh.gateway.config import ConfigError, load_config
 from fleetmesh.gateway.contracts.plugins import registry
 from fleetmesh.gateway.yamlsource import INCLUDE_DIRS_ENV, MAX_DEPTH, MAX_NODES, load_yaml
+
+TAGS = st.one_of(
+    st.sampled_from(["!include", "!!set", "!!omap", "!!pairs", "!!python/object:os.system", "!!str", "!!int"]),
+    st.from_regex(r"\A!{1,2}[a-z][a-z0-9/:._-]{0,30}\Z"),
+)
 
 
 def validate(*paths: Path, env: dict[str, str] | None = None) -> subprocess.CompletedProcess[str]:
@@ -59,6 +66,14 @@ HOSTILE: dict[str, tuple[bytes, str]] = {
     "set_key": (b"gateway:\n  ? !!set {a: null}\n  : 1\n", "gateway: a mapping key must be a scalar"),
     "bad_int": (b"gateway: !!int 'abc'\n", "gateway: bad tag:yaml.org,2002:int value"),
     "unknown_tag": (b"a: !python/object:os.system x\n", "YAML syntax error"),
+    # a tag on a mapping or list was dropped: `!!python/object {..}` read as the mapping, `!include [..]` as the list
+    "python_tag_on_mapping": (
+        b"gateway: !!python/object/apply:os.system {id: x}\n",
+        "gateway: tag tag:yaml.org,2002:python/object/apply:os.system is not allowed on a mapping or list",
+    ),
+    "include_on_list": (b"connectors: !include [other.yaml]\n", "connectors: tag !include is not allowed"),
+    # validate said ok, and `run` then refused the key segment it makes
+    "id_past_a_key_segment": (b"gateway: {id: " + b"g" * 300 + b"}\n", "gateway.id: String should have at most 256"),
 }
 
 
@@ -195,3 +210,19 @@ def test_a_value_as_written_is_still_shown(tmp_path: Path) -> None:
     with pytest.raises(ConfigError) as info:
         load_config(path, registry(), env={})
     assert "(got 'many')" in str(info.value)  # a fallback is part of the file, not a secret
+
+
+@settings(max_examples=200, deadline=None)
+@given(
+    tag=TAGS,
+    where=st.sampled_from(["gateway", "bus", "connectors", "platforms"]),
+    flow=st.sampled_from(["{id: x}", "[1, 2]", "{}", "[]"]),
+    line=st.integers(0, 3),
+)
+def test_any_tag_on_a_mapping_or_list_is_refused_at_its_place(tag: str, where: str, flow: str, line: int) -> None:
+    text = "\n" * line + f"{where}: {tag} {flow}\n"
+    with pytest.raises(ConfigError) as info:
+        load_config("fuzz.yaml", registry(), text=text, env={})
+    first = info.value.issues[0]
+    assert (first.line, first.column) == (line + 1, len(where) + 3), (text, str(info.value))
+    assert "not allowed on a mapping or list" in first.message or "YAML syntax error" in first.message, first

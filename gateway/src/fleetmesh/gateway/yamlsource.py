@@ -252,6 +252,7 @@ def _yaml_error(exc: yaml.YAMLError, name: str, text: str | None = None) -> Conf
 
 
 _MERGE = "tag:yaml.org,2002:merge"
+_PLAIN_TAGS = frozenset({"tag:yaml.org,2002:map", "tag:yaml.org,2002:seq"})
 
 
 def _mark(node: yaml.Node) -> tuple[str, int, int]:
@@ -277,6 +278,15 @@ class _Builder:
         self.smap.marks[path] = _mark(node)
         if node.tag == "!include" and isinstance(node, yaml.ScalarNode):
             return self.include(node, path, stack)
+        if isinstance(node, yaml.CollectionNode) and node.tag not in _PLAIN_TAGS:
+            # PyYAML's constructors would build `!!python/object {..}` or `!include [..]` as a plain mapping or
+            # list: a tag that does nothing here must not look as if it did
+            file, line, col = _mark(node)
+            shown = node.tag if len(node.tag) <= 80 else node.tag[:77] + "..."
+            self.issues.append(
+                ConfigIssue(file, line, col, format_path(path), f"tag {shown} is not allowed on a mapping or list")
+            )
+            return None
         if isinstance(node, yaml.MappingNode):
             return self.mapping(node, path, loader, stack)
         if isinstance(node, yaml.SequenceNode):
