@@ -324,6 +324,9 @@ HOSTILE_ARGS: dict[str, tuple[list[str], int, str]] = {
     "NaN pose": (["send", "f/r1", "move_to", "x=NaN", "y=1"], 2, "bad action 'move_to': pose.x: Input should be"),
     "bad endpoint (send)": (["send", "f/r1", "pause", "-e", "garbage"], 1, "fleetmesh: cannot open the Zenoh session"),
     "bad endpoint (watch)": (["watch", "--once", "-e", "garbage"], 1, "fleetmesh: cannot open the Zenoh session"),
+    "NaN demo": (["demo", "--duration", "nan"], 2, "'nan': seconds must be above 0"),
+    "demo port": (["demo", "--port", "99999"], 2, "'99999': a port is 1 to 65535"),
+    "negative dashboard": (["dashboard", "--duration", "-1"], 2, "'-1': seconds must be above 0"),
 }
 
 
@@ -339,3 +342,11 @@ def test_hostile_arguments_exit_non_zero_in_one_line() -> None:
         assert says in last, (name, last)
         said = [line for line in res.stderr.splitlines() if not line.startswith(("usage:", " "))]  # not argparse's usage
         assert said == [last], (name, res.stderr)
+
+
+@pytest.mark.parametrize("command", [["schema", "config"], ["plugins"], ["schema", "robot_state"]])
+def test_output_that_cannot_be_written_is_one_line(command: list[str]) -> None:
+    """Into a full disk (/dev/full) the command ended in a traceback of print(); it is one line, exit 1."""
+    with open("/dev/full", "w") as full:
+        res = subprocess.run([*CLI, *command], stdout=full, stderr=subprocess.PIPE, text=True, timeout=60)
+    assert res.returncode == 1 and res.stderr == "fleetmesh: [Errno 28] No space left on device\n", res.stderr

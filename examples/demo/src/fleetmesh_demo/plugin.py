@@ -5,7 +5,23 @@ from __future__ import annotations
 import argparse
 from typing import Any
 
-from fleetmesh.gateway.sdk import hookimpl
+from fleetmesh.gateway.sdk import hookimpl, seconds
+
+
+def _port(text: str) -> int:
+    """An argparse ``type``: a TCP port, 1 to 65535."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a port number") from None
+    if not 1 <= value <= 65535:
+        raise argparse.ArgumentTypeError(f"{text!r}: a port is 1 to 65535")
+    return value
+
+
+def _web_port(text: str) -> int:
+    """A port, or -1 for no web view."""
+    return -1 if text.strip() == "-1" else _port(text)
 
 
 @hookimpl
@@ -18,13 +34,13 @@ def fleetmesh_cli_commands(subparsers: Any) -> None:
         "Modbus), a gateway and map merging on loopback, show them live, send a few commands, "
         "and write the merged map. Ctrl-C stops everything.",
     )
-    p.add_argument("--duration", type=float, default=None, metavar="SECONDS", help="stop by itself after this long")
+    p.add_argument("--duration", type=seconds, default=None, metavar="SECONDS", help="stop by itself after this long")
     p.add_argument("--out", default="demo-out", help="folder for the merged map and the logs (default: demo-out)")
-    p.add_argument("--port", type=int, default=7447, help="Zenoh port the gateway listens on (127.0.0.1)")
+    p.add_argument("--port", type=_port, default=7447, help="Zenoh port the gateway listens on (127.0.0.1)")
     p.add_argument("--plain", action="store_true", help="print snapshots instead of redrawing the screen")
     p.add_argument(
         "--web",
-        type=int,
+        type=_web_port,
         default=8765,
         metavar="PORT",
         help="port of the web view on 127.0.0.1 (default 8765, another free one when taken; -1: none)",

@@ -484,6 +484,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     except BrokenPipeError:  # `fleetmesh watch | head`: the reader is gone, which is no error
         _silence_stdout()
         return 0
+    except OSError as exc:  # `> /dev/full`, an output folder that is not writable: the cause, in one line
+        _silence_stdout()  # its last flush would fail again, in a traceback
+        print(f"fleetmesh: {exc}", file=sys.stderr)
+        return 1
 
 
 def _silence_stdout() -> None:

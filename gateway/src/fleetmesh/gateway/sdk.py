@@ -119,6 +119,7 @@ Site frames
 Plugin commands (``fleetmesh <command>``)
     add_bus_options       the ``-e/-l/--mode`` options of ``fleetmesh watch``, for a plugin's command
     bus_config_from_args  the BusConfig those options give
+    seconds               an argparse ``type`` for a time in seconds: finite, above 0, at most a year
 """
 
 from __future__ import annotations
@@ -132,7 +133,7 @@ from fleetmesh.gateway.lazyload import lazy_exports
 if TYPE_CHECKING:
     from fleetmesh.gateway import keys
     from fleetmesh.gateway.backoff import Backoff, BackoffConfig
-    from fleetmesh.gateway.cli import add_bus_options, bus_config_from_args
+    from fleetmesh.gateway.cli import add_bus_options, bus_config_from_args, seconds
     from fleetmesh.gateway.client import FleetClient
     from fleetmesh.gateway.config import validation_issues
     from fleetmesh.gateway.configmodels import (
@@ -286,6 +287,7 @@ __all__ = [  # grouped in the module docstring
     "merge_fields",
     "registration_fault",
     "reply",
+    "seconds",
     "validation_issues",
     "zenoh_config",
 ]

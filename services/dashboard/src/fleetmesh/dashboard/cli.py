@@ -9,7 +9,7 @@ import os
 import signal
 import sys
 
-from fleetmesh.gateway.sdk import add_bus_options, bus_config_from_args
+from fleetmesh.gateway.sdk import add_bus_options, bus_config_from_args, seconds
 
 __all__ = ["add_arguments", "run"]
 
@@ -33,7 +33,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--platform", default=None, help="platform id the page's commands are sent as")
     p.add_argument("--token-env", default=None, metavar="VAR", help="environment variable holding its secret")
     p.add_argument("--read-only", action="store_true", help="no command controls (also without --platform)")
-    p.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
+    p.add_argument("--duration", type=seconds, default=None, help="stop after this many seconds")
     add_bus_options(p, mode="client")
 
 
