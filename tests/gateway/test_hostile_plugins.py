@@ -14,14 +14,16 @@ import time
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
+from typing import Literal
 
 import pytest
 
 from fleetmesh.gateway.client import FleetClient
-from fleetmesh.gateway.configmodels import BusConfig
+from fleetmesh.gateway.configmodels import BusConfig, ConnectorConfig
+from fleetmesh.gateway.contracts.connector import MAX_MESSAGE_BYTES, Connector, ConnectorContext
 from fleetmesh.gateway.infra.bus import Bus
-from fleetmesh.gateway.testing import free_port
-from fleetmesh.schemas import CommandStatus, Custom
+from fleetmesh.gateway.testing import consumer_bus, free_port, registry_with, running_gateway, wait_until
+from fleetmesh.schemas import CommandStatus, Custom, Reading, RobotState, Telemetry
 
 CLI = [sys.executable, "-m", "fleetmesh.gateway.cli"]
 
@@ -271,3 +273,42 @@ connectors:
     err = log.read_text()
     assert proc.returncode == 0, err
     assert err.count("event loop blocked for") == 1, err
+
+
+class HugeConfig(ConnectorConfig):
+    type: Literal["huge"] = "huge"
+
+
+class Huge(Connector):
+    """Publishes a state and a telemetry message past the bound, then a state within it."""
+
+    type_name = "huge"
+    protocol = "test"
+    Config = HugeConfig
+
+    async def run(self, context: ConnectorContext) -> None:
+        robot = context.robot("b1")
+        big = "x" * 5_000_000  # 10 MB went out too
+        robot.publish_state(RobotState(robot_id="b1", fleet=robot.fleet, task_id=big))
+        robot.publish_telemetry(
+            Telemetry(robot_id="b1", fleet=robot.fleet, name="air", readings=[Reading(name="log", value=big)])
+        )
+        robot.publish_state(RobotState(robot_id="b1", fleet=robot.fleet, task_id="small"))
+        await asyncio.Event().wait()
+
+
+async def test_a_state_or_telemetry_past_the_bound_is_rejected_and_counted() -> None:
+    """A connector's 10 MB state went to every subscriber, the last-value cache and each platform's buffer;
+    past MAX_MESSAGE_BYTES of JSON it is rejected (``too_large``, counted, logged rate-limited), and the
+    robot's next state goes out as usual."""
+    async with running_gateway("connectors: [{type: huge, fleet: h}]", plugins=registry_with(Huge)) as gw:
+        async with consumer_bus(gw) as bus:
+            stats = await wait_until(
+                lambda: gw.stats.as_dict()["connectors"]["huge"]["rejected"].get("too_large") == 2
+                and gw.stats.as_dict(),
+                message="two rejections",
+            )
+            assert f"at most {MAX_MESSAGE_BYTES}" in stats["connectors"]["huge"]["last_error"]
+            states = await FleetClient(bus).states()
+        assert [s.task_id for s in states.values()] == ["small"], states
+        assert gw.contexts["huge"].robots[("h", "b1")].last_state.task_id == "small"  # type: ignore[union-attr]

@@ -67,7 +67,18 @@ if TYPE_CHECKING:
 _validate_robot_state = RobotState.__pydantic_validator__.validate_python
 _state_json = DirectJson(RobotState)
 
-__all__ = ["Connector", "ConnectorContext", "RobotHandle", "RobotRefused", "command_context", "reply"]
+__all__ = [
+    "MAX_MESSAGE_BYTES",
+    "Connector",
+    "ConnectorContext",
+    "RobotHandle",
+    "RobotRefused",
+    "command_context",
+    "reply",
+]
+
+MAX_MESSAGE_BYTES = 4 * 1024 * 1024
+"""Largest state or telemetry message a robot publishes, as JSON; a larger one is rejected (``too_large``)."""
 
 log = logging.getLogger(__name__)
 
@@ -331,30 +342,45 @@ class RobotHandle:
     def publish_state(self, state: RobotState | Encoded[RobotState]) -> None:
         """Publish a RobotState, or its JSON (and count it normalized); the robot is online from then on.
 
-        A robot registered in a site frame gets its ``site_pose`` added here (its JSON decoded for that)."""
+        A robot registered in a site frame gets its ``site_pose`` added here (its JSON decoded for that).
+        One past :data:`MAX_MESSAGE_BYTES` is rejected (counted, logged rate-limited) and changes nothing."""
         site = self.context.site
         if site is not None and site.registered(self.fleet, self.robot_id):
             state = site.place(state if isinstance(state, RobotState) else state.model())
+        encoded = self._within_bounds(self.state_key, state)
+        if encoded is None:
+            return
         self._last_state = state
         if self.failures or self.down or not self.online:  # else set_online() would change nothing
             self.set_online()
-        self._publish_data(self.state_key, state)
+        self._publish_data(self.state_key, encoded)
 
     def publish_telemetry(self, telemetry: Telemetry | EncodedTelemetry) -> None:
-        """Publish a Telemetry message (a model or its JSON) under this robot."""
-        self.set_online()
+        """Publish a Telemetry message (a model or its JSON) under this robot (past :data:`MAX_MESSAGE_BYTES`:
+        rejected)."""
         key = self._telemetry_keys.get(telemetry.name)
         if key is None:
             key = self._telemetry_keys[telemetry.name] = keys.telemetry(self.fleet, self.robot_id, telemetry.name)
-        self._publish_data(key, telemetry)
+        encoded = self._within_bounds(key, telemetry)
+        if encoded is None:
+            return
+        self.set_online()
+        self._publish_data(key, encoded)
 
-    def _publish_data(self, key: str, message: BaseModel | Encoded[Any]) -> None:
-        if self._changes is not None:
-            if not isinstance(message, Encoded):
-                message = Encoded.of(message)
-            if not self._changes.admit(key, message.data):
-                self.counters.unchange()
-                return
+    def _within_bounds(self, key: str, message: BaseModel | Encoded[Any]) -> Encoded[Any] | None:
+        """``message`` as its JSON (what the bus sends anyway), or None when that is too large for the bus: a
+        plugin's 10 MB state went to every subscriber, the last-value cache and each platform's buffer."""
+        encoded = message if isinstance(message, Encoded) else Encoded.of(message)
+        if len(encoded.data) > MAX_MESSAGE_BYTES:
+            what = key.rsplit("/", 1)[-1] if key != self.state_key else "state"
+            self.reject("too_large", f"{what} of {len(encoded.data)} bytes (at most {MAX_MESSAGE_BYTES})", counted=True)
+            return None
+        return encoded
+
+    def _publish_data(self, key: str, message: Encoded[Any]) -> None:
+        if self._changes is not None and not self._changes.admit(key, message.data):
+            self.counters.unchange()
+            return
         self.context.publish(key, message)
         self.counters.normalize()
 
