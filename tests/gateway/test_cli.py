@@ -340,7 +340,9 @@ def test_hostile_arguments_exit_non_zero_in_one_line() -> None:
         assert res.returncode == code, (name, res.returncode, res.stderr)
         last = res.stderr.strip().splitlines()[-1]
         assert says in last, (name, last)
-        said = [line for line in res.stderr.splitlines() if not line.startswith(("usage:", " "))]  # not argparse's usage
+        said = [
+            line for line in res.stderr.splitlines() if not line.startswith(("usage:", " "))
+        ]  # not argparse's usage
         assert said == [last], (name, res.stderr)
 
 

@@ -304,8 +304,9 @@ async def test_a_state_or_telemetry_past_the_bound_is_rejected_and_counted() -> 
     async with running_gateway("connectors: [{type: huge, fleet: h}]", plugins=registry_with(Huge)) as gw:
         async with consumer_bus(gw) as bus:
             stats = await wait_until(
-                lambda: gw.stats.as_dict()["connectors"]["huge"]["rejected"].get("too_large") == 2
-                and gw.stats.as_dict(),
+                lambda: (
+                    gw.stats.as_dict()["connectors"]["huge"]["rejected"].get("too_large") == 2 and gw.stats.as_dict()
+                ),
                 message="two rejections",
             )
             assert f"at most {MAX_MESSAGE_BYTES}" in stats["connectors"]["huge"]["last_error"]

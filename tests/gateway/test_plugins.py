@@ -172,7 +172,9 @@ def test_a_name_or_type_claimed_twice_is_never_the_first_found(tmp_path: Path) -
     aaa, bbb = rows[("aaa", "fleetmesh-impostor")]["status"], rows[("bbb", "fleetmesh-other")]["status"]
     assert "connector type 'sim' is also provided by core (fleetmesh-gateway 0.1.0): the gateway's own is used" in aaa
     assert "connector type 'twin' is also provided by bbb (fleetmesh-other 1.0): neither is used" in aaa, aaa
-    assert bbb == "connector type 'twin' is also provided by aaa (fleetmesh-impostor 1.0): neither is used; uninstall one"
+    assert (
+        bbb == "connector type 'twin' is also provided by aaa (fleetmesh-impostor 1.0): neither is used; uninstall one"
+    )
     config = tmp_path / "gw.yaml"
     config.write_text("gateway: {id: p}\nbus: {listen: [tcp/127.0.0.1:0]}\nconnectors: [{type: sim, fleet: f}]\n")
     run = subprocess.run(

@@ -16,7 +16,10 @@ import os
 import signal
 import sys
 from collections.abc import Callable, Sequence
-from typing import Any
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from pydantic import ValidationError
 
 __all__ = ["main"]
 
@@ -295,7 +298,6 @@ def cmd_send(args: argparse.Namespace) -> int:
 
     from fleetmesh.gateway.client import FleetClient, parse_action
     from fleetmesh.gateway.infra.bus import Bus
-
     from fleetmesh.gateway.keys import check_segment
 
     fleet, _, robot_id = args.robot.partition("/")

@@ -103,7 +103,12 @@ class ReloadSection(StrictModel):
 class GatewaySection(StrictModel):
     """The gateway itself."""
 
-    id: str = Field("gateway", pattern=_NAME_RE, max_length=keys.MAX_SEGMENT, description="Gateway id, used in fleetmesh/gateway/<id>/... keys.")
+    id: str = Field(
+        "gateway",
+        pattern=_NAME_RE,
+        max_length=keys.MAX_SEGMENT,
+        description="Gateway id, used in fleetmesh/gateway/<id>/... keys.",
+    )
     log_level: Literal["debug", "info", "warning", "error"] = Field("info", description="Log level.")
     log_format: Literal["text", "json"] = Field(
         "text",
@@ -164,8 +169,15 @@ class ConnectorConfig(StrictModel):
     loader reads it as if written ``!include FILE``, so errors inside name the file's own lines."""
 
     type: str = Field(..., description="Connector plugin type, as listed by `fleetmesh plugins`.")
-    name: str | None = Field(None, pattern=_NAME_RE, max_length=keys.MAX_SEGMENT, description="Connector name (default: its type and index).")
-    fleet: str = Field("default", pattern=_NAME_RE, max_length=keys.MAX_SEGMENT, description="Fleet of the robots this connector serves.")
+    name: str | None = Field(
+        None, pattern=_NAME_RE, max_length=keys.MAX_SEGMENT, description="Connector name (default: its type and index)."
+    )
+    fleet: str = Field(
+        "default",
+        pattern=_NAME_RE,
+        max_length=keys.MAX_SEGMENT,
+        description="Fleet of the robots this connector serves.",
+    )
     vendor: str | None = Field(None, description="Vendor reported in every RobotState.")
     model: str | None = Field(None, description="Robot model reported in every RobotState.")
     offline_after: int = Field(3, ge=1, description="Consecutive failures before a robot is published offline.")
@@ -194,7 +206,9 @@ class ServiceConfig(StrictModel):
     """Fields every service block has; each service's ``Config`` extends this."""
 
     type: str = Field(..., description="Service type, as listed by `fleetmesh plugins`.")
-    name: str | None = Field(None, pattern=_NAME_RE, max_length=keys.MAX_SEGMENT, description="Service name (default: its type).")
+    name: str | None = Field(
+        None, pattern=_NAME_RE, max_length=keys.MAX_SEGMENT, description="Service name (default: its type)."
+    )
 
 
 class MetricsConfig(StrictModel):
@@ -320,7 +334,9 @@ class PlatformConfig(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
 
-    id: str = Field(..., pattern=_NAME_RE, max_length=keys.MAX_SEGMENT, description="Platform id, sent with its commands.")
+    id: str = Field(
+        ..., pattern=_NAME_RE, max_length=keys.MAX_SEGMENT, description="Platform id, sent with its commands."
+    )
     token_env: str | None = Field(
         None,
         pattern=r"^[A-Z_][A-Z0-9_]*$",

@@ -153,7 +153,12 @@ class Registry:
 
     def _settle(self, kind: str, typ: str, classes: dict[type[Any], str], infos: dict[str, PluginInfo]) -> None:
         """A type several plugins provide: the gateway's own class when one is, else none; each other says why."""
-        table: dict[str, Any] = {"connector": self.connectors, "service": self.services, "egress": self.egresses}[kind]
+        tables: dict[str, dict[str, Any]] = {
+            "connector": self.connectors,
+            "service": self.services,
+            "egress": self.egresses,
+        }
+        table = tables[kind]
         own = [cls for cls, plugin in classes.items() if plugin in infos and _own(infos[plugin])]
         if own:
             table[typ] = own[0]
