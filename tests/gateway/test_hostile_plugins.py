@@ -78,17 +78,27 @@ class Hostile(Connector):
         return reply(command, CommandStatus.SUCCEEDED, "fine")
 
 
-class StuckConfig(EgressConfig):
-    type: Literal["stuck"] = "stuck"
+class FaultyConfig(EgressConfig):
+    type: Literal["faulty"] = "faulty"
+    fault: Literal["stuck", "exits"] = "stuck"
 
 
-class Stuck(Egress):
-    type_name = "stuck"
-    Config = StuckConfig
+class Faulty(Egress):
+    """stuck: its open() never returns; exits: its background task calls sys.exit()."""
+
+    type_name = "faulty"
+    Config = FaultyConfig
 
     async def open(self):
+        if self.config.fault == "exits":
+            self.spawn(self._quit(), "quit")
+            return
         print("stuck egress: opening forever", file=sys.stderr, flush=True)
         await asyncio.Event().wait()
+
+    async def _quit(self):
+        await asyncio.sleep(0.2)
+        sys.exit("the egress quits")
 
     def encode(self, key, model):
         return []
@@ -101,7 +111,7 @@ def fleetmesh_connectors():
 
 @hookimpl
 def fleetmesh_egresses():
-    return [Stuck]
+    return [Faulty]
 '''
 
 
@@ -160,7 +170,7 @@ def test_a_stop_during_start_up_is_one_line_and_exit_0(
         tmp_path,
         f"{phase}.yaml",
         """
-        platforms: [{id: erp, insecure: true, egress: {type: stuck}}]
+        platforms: [{id: erp, insecure: true, egress: {type: faulty}}]
         connectors: [{type: sim, fleet: f, robots: 1}]
         """,
     )
@@ -179,6 +189,26 @@ def test_a_stop_during_start_up_is_one_line_and_exit_0(
 
 
 FAULTS = ("SystemExit", "KeyboardInterrupt", "GeneratorExit")
+
+
+def test_an_egress_task_that_calls_sys_exit_ends_that_task_not_the_gateway(
+    tmp_path: Path, hostile_env: dict[str, str]
+) -> None:
+    """An egress's background task (Egress.spawn) calling sys.exit() ended the gateway; it is that task's
+    failure, logged, and the gateway serves on until it is stopped."""
+    config = write_config(
+        tmp_path,
+        "exits.yaml",
+        "platforms: [{id: erp, insecure: true, egress: {type: faulty, fault: exits}}]\nconnectors: [{type: sim, fleet: f}]\n",
+    )
+    with gateway(config, hostile_env) as (proc, log):
+        err = wait_for(log, proc, "egress erp: quit stopped")
+        assert "PluginExit('SystemExit: the egress quits')" in err, err
+        assert proc.poll() is None, err
+        proc.terminate()
+        proc.wait(60)
+    assert proc.returncode == 0, log.read_text()
+    assert "f/sim-0 offline: gateway stopping" in log.read_text()
 
 
 def test_base_exceptions_and_bad_replies_of_a_connector_stay_its_own(

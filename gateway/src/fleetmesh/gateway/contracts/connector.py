@@ -40,6 +40,7 @@ from fleetmesh.gateway.errors import ConnectorError
 from fleetmesh.gateway.infra.bus import Bus, encoding_for
 from fleetmesh.gateway.infra.counters import Counters, GatewayStats
 from fleetmesh.gateway.infra.logformat import log_fields
+from fleetmesh.gateway.infra.supervisor import contained, failure
 from fleetmesh.gateway.lang.encoded import DirectJson, Encoded, EncodedTelemetry
 from fleetmesh.gateway.lang.mapping import MappingError, merge_fields
 from fleetmesh.gateway.lang.normalize import StateNormalizer, TelemetryNormalizer
@@ -571,12 +572,11 @@ class ConnectorContext:
             # asyncio.timeout, not wait_for: on 3.11 wait_for can swallow a cancellation (CPython gh-86296)
             async with asyncio.timeout(timeout):
                 with log_fields(**robot.log_extra):  # what the handler logs names the robot
-                    result = await self.connector.handle_command(robot, command)
+                    # contained: a handler's SystemExit or KeyboardInterrupt ended the gateway
+                    result = await contained(self.connector.handle_command(robot, command))
         except TimeoutError:
             return reply(command, CommandStatus.TIMEOUT, f"no outcome within {timeout:.1f} s")
-        except asyncio.CancelledError:
-            raise
-        except BaseException as exc:  # a handler's SystemExit or KeyboardInterrupt ended the gateway
+        except Exception as exc:
             self.log.error(
                 "command %.100s to %s/%s failed",
                 command.id,
@@ -585,7 +585,7 @@ class ConnectorContext:
                 exc_info=exc,
                 extra={**robot.log_extra, "category": "command_failed"},
             )
-            return reply(command, CommandStatus.FAILED, f"{type(exc).__name__}: {exc}")
+            return reply(command, CommandStatus.FAILED, failure(exc))
         if not isinstance(result, CommandReply):  # the platform got a bare query error, and nobody a word
             self.ratelog.error(
                 f"{robot.prefix}:bad_reply",

@@ -63,6 +63,7 @@ from fleetmesh.gateway.contracts.tap import PublishTap
 from fleetmesh.gateway.infra.buffer import DiskBuffer, Row
 from fleetmesh.gateway.infra.bus import Bus
 from fleetmesh.gateway.infra.routing import Authorizer
+from fleetmesh.gateway.infra.supervisor import contained
 from fleetmesh.gateway.ratelimit import RateLimitedLog
 from fleetmesh.schemas import Command, CommandReply
 
@@ -218,7 +219,7 @@ class Egress(Generic[EgressConfigT]):
 
     def spawn(self, coro: Any, name: str) -> asyncio.Task[None]:
         """Run a background task, cancelled by :meth:`close`."""
-        task = asyncio.create_task(coro, name=f"egress {self.platform.id}: {name}")
+        task = asyncio.create_task(contained(coro), name=f"egress {self.platform.id}: {name}")
         task.add_done_callback(self._task_ended)
         self._tasks.append(task)
         return task

@@ -34,6 +34,7 @@ from fleetmesh.gateway import keys
 from fleetmesh.gateway.configmodels import MetricsConfig
 from fleetmesh.gateway.contracts.egress import Egress
 from fleetmesh.gateway.infra.logformat import bind
+from fleetmesh.gateway.infra.supervisor import contained, failure
 
 if TYPE_CHECKING:
     from fleetmesh.gateway.engine.runtime import Gateway
@@ -186,12 +187,12 @@ class Health:
         bind(connector=name)
         run = self.runs[name] = _Run("running", "", time.monotonic())
         try:
-            result = await awaitable
+            result = await contained(awaitable)  # a plugin's SystemExit is its crash too
         except asyncio.CancelledError:
             run.state, run.since = "stopped", time.monotonic()
             raise
-        except BaseException as exc:  # a plugin's SystemExit or GeneratorExit is its crash (see supervise)
-            run.state, run.detail, run.since = "crashed", f"{type(exc).__name__}: {exc}"[:300], time.monotonic()
+        except Exception as exc:
+            run.state, run.detail, run.since = "crashed", failure(exc)[:300], time.monotonic()
             raise
         run.state, run.since = "finished", time.monotonic()
         return result

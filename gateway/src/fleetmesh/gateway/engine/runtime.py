@@ -35,7 +35,7 @@ from fleetmesh.gateway.infra.counters import GatewayStats
 from fleetmesh.gateway.infra.lvc import LastValueCache
 from fleetmesh.gateway.infra.routing import Authorizer
 from fleetmesh.gateway.infra.site import SiteFrames
-from fleetmesh.gateway.infra.supervisor import supervise
+from fleetmesh.gateway.infra.supervisor import failure, supervise
 
 if TYPE_CHECKING:
     from fleetmesh.gateway.contracts.egress import Egress
@@ -225,7 +225,7 @@ class Gateway:
 
     def _connector_crashed(self, context: ConnectorContext, exc: BaseException, delay: float) -> None:
         context.counters.restarts += 1
-        context.counters.error(f"crashed: {type(exc).__name__}: {exc}")
+        context.counters.error(f"crashed: {failure(exc)}")
         context.all_offline(f"connector {context.name} crashed: {one_line(exc)}; restarting in {delay:.1f} s")
 
     def stats_dict(self) -> dict[str, Any]:

@@ -41,6 +41,7 @@ import zenoh.ext
 from pydantic import BaseModel
 
 from fleetmesh.gateway.configmodels import BusConfig
+from fleetmesh.gateway.infra.supervisor import contained
 from fleetmesh.gateway.lang.encoded import Encoded, to_json
 from fleetmesh.gateway.ratelimit import RateLimitedLog
 from fleetmesh.schemas import MESSAGES
@@ -65,15 +66,6 @@ _ENCODING_OF: dict[type[BaseModel], zenoh.Encoding] = {
 
 _JSON = zenoh.Encoding.APPLICATION_JSON
 _BLOCK = zenoh.CongestionControl.BLOCK
-
-
-async def _contained(handler: Awaitable[Any]) -> None:
-    """Await a handler's coroutine, its ``SystemExit`` or ``KeyboardInterrupt`` logged as a failure like any
-    other (asyncio re-raises those two out of the loop: one plugin's would end the gateway)."""
-    try:
-        await handler
-    except (KeyboardInterrupt, SystemExit, GeneratorExit) as exc:
-        log.error("bus handler failed", exc_info=exc)
 
 
 class BusError(Exception):
@@ -233,7 +225,7 @@ class Bus:
             log.error("bus handler failed", exc_info=exc)
             return
         if asyncio.iscoroutine(result):
-            task = asyncio.ensure_future(_contained(result))
+            task = asyncio.ensure_future(contained(result))
             self._tasks.add(task)
             task.add_done_callback(self._task_done)
 

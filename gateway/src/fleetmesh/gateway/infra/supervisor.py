@@ -1,4 +1,4 @@
-"""Supervision: run a task forever, restarting it with backoff when it crashes."""
+"""Supervision: run a task forever, restarting it with backoff when it crashes; plugin coroutines contained."""
 
 from __future__ import annotations
 
@@ -6,12 +6,38 @@ import asyncio
 import logging
 import time
 from collections.abc import Awaitable, Callable
+from typing import TypeVar
 
 from fleetmesh.gateway.backoff import Backoff, BackoffConfig
 
-__all__ = ["supervise"]
+__all__ = ["PluginExit", "contained", "failure", "supervise"]
 
 log = logging.getLogger(__name__)
+
+T = TypeVar("T")
+
+EXITS = (KeyboardInterrupt, SystemExit, GeneratorExit)
+"""What a plugin may raise that is no Exception (asyncio re-raises the first two out of the loop: the
+gateway's end; the last ends a task unseen)."""
+
+
+class PluginExit(Exception):
+    """A plugin's coroutine raised one of :data:`EXITS`: a failure of that coroutine like any other."""
+
+
+async def contained(awaitable: Awaitable[T]) -> T:
+    """Await a plugin's coroutine (a background task, a bus handler), its SystemExit, KeyboardInterrupt or
+    GeneratorExit turned into :class:`PluginExit`, so that what handles its failures handles that too."""
+    try:
+        return await awaitable
+    except EXITS as exc:
+        raise PluginExit(f"{type(exc).__name__}: {exc}" if str(exc) else type(exc).__name__) from exc
+
+
+def failure(exc: BaseException) -> str:
+    """``Type: message`` of a failure, as logs, counters and replies say it (a PluginExit: what it contains)."""
+    return str(exc) if isinstance(exc, PluginExit) else f"{type(exc).__name__}: {exc}"
+
 
 STABLE_AFTER = 30.0
 """Seconds a run must last before the backoff resets."""
@@ -26,19 +52,16 @@ async def supervise(
     """Call ``run()`` until it returns; when it raises, log, call ``on_crash(exc, delay)`` and retry after a delay.
 
     Cancellation propagates (that is how the gateway stops its tasks). Whatever else ``run()`` raises is its
-    crash, ``SystemExit``, ``KeyboardInterrupt`` and ``GeneratorExit`` too: raised by a plugin, those ended
-    the whole gateway (asyncio re-raises the first two out of the loop) or, the last, its task unseen.
+    crash, :data:`EXITS` too (see :func:`contained`).
     """
     pacing = Backoff(backoff)
     while True:
         started = time.monotonic()
         try:
-            await run()
+            await contained(run())
             log.info("%s finished", name)
             return
-        except asyncio.CancelledError:
-            raise
-        except BaseException as exc:
+        except Exception as exc:
             task = asyncio.current_task()
             if task is not None and task.cancelling():  # the stop came while it failed: no restart then
                 raise asyncio.CancelledError from exc
@@ -46,10 +69,9 @@ async def supervise(
                 pacing.reset()
             delay = pacing.next_delay()
             log.error(
-                "%s crashed (%s: %s); restarting in %.1f s",
+                "%s crashed (%s); restarting in %.1f s",
                 name,
-                type(exc).__name__,
-                exc,
+                failure(exc),
                 delay,
                 exc_info=log.isEnabledFor(logging.DEBUG),
             )
