@@ -21,6 +21,7 @@ import pytest
 from fleetmesh.gateway.client import FleetClient
 from fleetmesh.gateway.configmodels import BusConfig, ConnectorConfig
 from fleetmesh.gateway.contracts.connector import MAX_MESSAGE_BYTES, Connector, ConnectorContext
+from fleetmesh.gateway.engine.runtime import STOP_TIMEOUT
 from fleetmesh.gateway.infra.bus import Bus
 from fleetmesh.gateway.testing import consumer_bus, free_port, registry_with, running_gateway, wait_until
 from fleetmesh.schemas import CommandStatus, Custom, Reading, RobotState, Telemetry
@@ -66,6 +67,13 @@ class Hostile(Connector):
             print(f"hostile {self.config.fault}: raising", file=sys.stderr, flush=True)
             raise RAISES[self.config.fault]("from the plugin")
         await asyncio.Event().wait()
+
+    async def close(self):
+        if self.config.fault == "close-hangs":
+            print("hostile close-hangs: closing forever", file=sys.stderr, flush=True)
+            await asyncio.Event().wait()
+        if self.config.fault == "close-exits":
+            sys.exit("the connector's close quits")
 
     async def handle_command(self, robot, command):
         name = command.action.name
@@ -343,3 +351,28 @@ async def test_a_state_or_telemetry_past_the_bound_is_rejected_and_counted() -> 
             states = await FleetClient(bus).states()
         assert [s.task_id for s in states.values()] == ["small"], states
         assert gw.contexts["huge"].robots[("h", "b1")].last_state.task_id == "small"  # type: ignore[union-attr]
+
+
+def test_a_close_that_hangs_or_exits_does_not_hold_or_end_the_stop(tmp_path: Path, hostile_env: dict[str, str]) -> None:
+    """Gateway.stop awaited every connector's close() without a bound: one that never returned held the stop
+    forever (SIGTERM did nothing more); one calling sys.exit() skipped every close after it. Each close now
+    has STOP_TIMEOUT, and its failure is logged: the other connectors are closed and the bus too."""
+    config = write_config(
+        tmp_path,
+        "close.yaml",
+        """\
+connectors:
+  - {type: hostile, name: hangs, fleet: a, fault: close-hangs}
+  - {type: hostile, name: exits, fleet: b, fault: close-exits}
+  - {type: sim, fleet: f}
+""",
+    )
+    with gateway(config, hostile_env) as (proc, log):
+        wait_for(log, proc, "f/sim-0 online")
+        proc.terminate()
+        proc.wait(60)
+    err = log.read_text()
+    assert proc.returncode == 0, err
+    assert f"closing connector hangs did not finish within {STOP_TIMEOUT:.0f} s; leaving it" in err, err
+    assert "closing connector exits failed" in err and "the connector's close quits" in err, err
+    assert "f/sim-0 offline: gateway stopping" in err, err

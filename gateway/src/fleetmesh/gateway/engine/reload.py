@@ -40,7 +40,7 @@ from typing import TYPE_CHECKING, Any
 
 from fleetmesh.gateway.config import ConfigError, LoadedConfig, load_config
 from fleetmesh.gateway.engine.egresses import open_egress
-from fleetmesh.gateway.engine.runtime import one_line, warn_unset_secrets
+from fleetmesh.gateway.engine.runtime import close_within, one_line, warn_unset_secrets
 from fleetmesh.gateway.yamlsource import MAX_FILE_BYTES
 
 if TYPE_CHECKING:
@@ -154,10 +154,7 @@ async def _platforms(gateway: Gateway, old: LoadedConfig, new: LoadedConfig, res
     for pid in diff.to_stop():
         for egress in [e for e in gateway.extensions if e.platform.id == pid]:
             gateway.extensions.remove(egress)
-            try:
-                await egress.close()
-            except Exception:
-                log.exception("closing the egress of platform %s failed", pid)
+            await close_within(f"the egress of platform {pid}", egress.close)
     old.platforms = new.platforms
     running = {e.platform.id for e in gateway.extensions}
     # an unchanged platform whose egress did not start before (a busy port then) is tried again

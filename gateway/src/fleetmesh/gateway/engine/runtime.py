@@ -17,6 +17,7 @@ from __future__ import annotations
 import asyncio
 import json
 import logging
+from collections.abc import Awaitable, Callable
 from typing import TYPE_CHECKING, Any
 
 import zenoh
@@ -35,13 +36,13 @@ from fleetmesh.gateway.infra.counters import GatewayStats
 from fleetmesh.gateway.infra.lvc import LastValueCache
 from fleetmesh.gateway.infra.routing import Authorizer
 from fleetmesh.gateway.infra.site import SiteFrames
-from fleetmesh.gateway.infra.supervisor import failure, supervise
+from fleetmesh.gateway.infra.supervisor import contained, failure, supervise
 
 if TYPE_CHECKING:
     from fleetmesh.gateway.contracts.egress import Egress
     from fleetmesh.gateway.engine.ops import OpsEndpoint
 
-__all__ = ["Gateway", "StartError"]
+__all__ = ["Gateway", "StartError", "close_within"]
 
 log = logging.getLogger(__name__)
 
@@ -56,6 +57,18 @@ class StartError(Exception):
 def one_line(exc: BaseException) -> str:
     """An error as one line: its message with the whitespace folded, else its type's name."""
     return " ".join(str(exc).split()) or type(exc).__name__
+
+
+async def close_within(what: str, close: Callable[[], Awaitable[None]]) -> None:
+    """Await a plugin's ``close()`` for at most STOP_TIMEOUT; a failure or an overrun is logged, never raised:
+    one close that never returned held the whole stop, one that raised skipped every close after it."""
+    try:
+        async with asyncio.timeout(STOP_TIMEOUT):
+            await contained(close())
+    except TimeoutError:
+        log.error("closing %s did not finish within %.0f s; leaving it", what, STOP_TIMEOUT)
+    except Exception as exc:
+        log.error("closing %s failed: %s", what, failure(exc), exc_info=exc)
 
 
 def warn_unset_secrets(platforms: list[PlatformConfig]) -> None:
@@ -181,10 +194,7 @@ class Gateway:
         context = self.contexts.pop(name)
         await self._cancel(f"connector {name}")
         self.connectors.remove(context.connector)
-        try:
-            await context.connector.close()
-        except Exception:
-            log.exception("closing connector %s failed", name)
+        await close_within(f"connector {name}", context.connector.close)
         context.all_offline(f"connector {name} {reason}")
         context.close()
         self.health.runs.pop(name, None)
@@ -204,10 +214,7 @@ class Gateway:
         service = next(s for s in self.services if s.name == name)
         await self._cancel(f"service {name}")
         self.services.remove(service)
-        try:
-            await service.close()
-        except Exception:
-            log.exception("closing service %s failed", name)
+        await close_within(f"service {name}", service.close)
 
     async def _cancel(self, name: str) -> None:
         tasks = [t for t in self._tasks if t.get_name() == name]
@@ -263,23 +270,14 @@ class Gateway:
             for task in stuck:  # a task that swallowed its cancellation must not hang the shutdown
                 log.error("%s did not stop within %.0f s; leaving it", task.get_name(), STOP_TIMEOUT)
         for connector, context in zip(self.connectors, self.contexts.values(), strict=True):
-            try:
-                await connector.close()
-            except Exception:
-                log.exception("closing connector %s failed", connector.name)
+            await close_within(f"connector {connector.name}", connector.close)
             context.all_offline("gateway stopping")
             context.close()
         # After the connectors: their last offline states reach the egress buffers too.
         for ext in self.extensions:
-            try:
-                await ext.close()
-            except Exception:
-                log.exception("closing %r failed", ext)
+            await close_within(f"the egress of platform {ext.platform.id}", ext.close)
         for service in self.services:
-            try:
-                await service.close()
-            except Exception:
-                log.exception("closing service %s failed", service.name)
+            await close_within(f"service {service.name}", service.close)
         self.tap.close()
         if self.ops is not None:
             await self.ops.close()
