@@ -15,7 +15,10 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
+from fleetmesh.gateway.cli import send_action
 from fleetmesh.gateway.configmodels import BusConfig
 from fleetmesh.gateway.infra.bus import Bus
 from fleetmesh.gateway.testing import free_port
@@ -324,6 +327,7 @@ HOSTILE_ARGS: dict[str, tuple[list[str], int, str]] = {
     "NaN pose": (["send", "f/r1", "move_to", "x=NaN", "y=1"], 2, "bad action 'move_to': pose.x: Input should be"),
     "bad endpoint (send)": (["send", "f/r1", "pause", "-e", "garbage"], 1, "fleetmesh: cannot open the Zenoh session"),
     "bad endpoint (watch)": (["watch", "--once", "-e", "garbage"], 1, "fleetmesh: cannot open the Zenoh session"),
+    "deep parameter": (["send", "f/r1", "move_to", "x=" + "[" * 3000, "y=1"], 2, "bad action 'move_to': pose.x:"),
     "NaN demo": (["demo", "--duration", "nan"], 2, "'nan': seconds must be above 0"),
     "demo port": (["demo", "--port", "99999"], 2, "'99999': a port is 1 to 65535"),
     "negative dashboard": (["dashboard", "--duration", "-1"], 2, "'-1': seconds must be above 0"),
@@ -352,3 +356,28 @@ def test_output_that_cannot_be_written_is_one_line(command: list[str]) -> None:
     with open("/dev/full", "w") as full:
         res = subprocess.run([*CLI, *command], stdout=full, stderr=subprocess.PIPE, text=True, timeout=60)
     assert res.returncode == 1 and res.stderr == "fleetmesh: [Errno 28] No space left on device\n", res.stderr
+
+
+PARAM_KEYS = st.sampled_from(["x", "y", "theta", "frame_id", "pose", "goal", "linear", "angular", "name", "params"])
+PARAM_VALUES = st.one_of(
+    st.text(max_size=30),
+    st.sampled_from(["NaN", "1e999", "[1,2]", "{}", "null", "true", '{"a":{"b":[1]}}', "9" * 5000]),
+    st.integers(1, 5000).map(lambda n: "[" * n + "]" * n),
+)
+
+
+@settings(max_examples=300, deadline=None)
+@given(
+    action=st.one_of(st.sampled_from(["move_to", "move_to_goal", "velocity", "pause", "custom"]), st.text(max_size=20)),
+    params=st.lists(
+        st.one_of(st.tuples(st.one_of(PARAM_KEYS, st.text(max_size=8)), PARAM_VALUES).map("=".join), st.text()),
+        max_size=5,
+    ),
+)
+def test_send_parameters_make_an_action_or_one_line_why_not(action: str, params: list[str]) -> None:
+    """A parameter nested 2000 deep ended `fleetmesh send` in a RecursionError traceback (json.loads);
+    whatever the words, they make an action or a ValueError of one line."""
+    try:
+        send_action(action, params)
+    except ValueError as exc:
+        assert "\n" not in str(exc) and len(str(exc)) < 400, str(exc)

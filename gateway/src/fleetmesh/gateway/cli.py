@@ -293,10 +293,37 @@ def cmd_schema(args: argparse.Namespace) -> int:
     return 0
 
 
-def cmd_send(args: argparse.Namespace) -> int:
+def send_action(action: str, params: Sequence[str]) -> Any:
+    """The action ``fleetmesh send ROBOT ACTION PARAMS...`` sends (values JSON where they parse); ValueError
+    saying in one line what is wrong."""
     from pydantic import ValidationError
 
-    from fleetmesh.gateway.client import FleetClient, parse_action
+    from fleetmesh.gateway.client import parse_action
+
+    values: dict[str, Any] = {}
+    for p in params:
+        key, sep, value = p.partition("=")
+        if not sep:
+            raise ValueError(f"parameter {_shown(p)} must be key=value")
+        try:
+            values[key] = json.loads(value)
+        except (ValueError, RecursionError):  # not JSON, or nested past the parser's stack: the text itself
+            values[key] = value
+    try:
+        return parse_action(action, values)
+    except ValidationError as exc:
+        raise ValueError(f"bad action {_shown(action)}: {_first_error(exc)}") from None
+    except RecursionError:
+        raise ValueError(f"bad action {_shown(action)}: its parameters are nested too deeply") from None
+
+
+def _shown(text: str) -> str:
+    shown = repr(text)
+    return shown if len(shown) <= 80 else shown[:77] + "..."
+
+
+def cmd_send(args: argparse.Namespace) -> int:
+    from fleetmesh.gateway.client import FleetClient
     from fleetmesh.gateway.infra.bus import Bus
     from fleetmesh.gateway.keys import check_segment
 
@@ -307,20 +334,10 @@ def cmd_send(args: argparse.Namespace) -> int:
     except ValueError as exc:
         print(f"ROBOT must be <fleet>/<robot>: {exc}", file=sys.stderr)
         return 2
-    params: dict[str, Any] = {}
-    for p in args.params:
-        key, sep, value = p.partition("=")
-        if not sep:
-            print(f"parameter {p!r} must be key=value", file=sys.stderr)
-            return 2
-        try:
-            params[key] = json.loads(value)
-        except ValueError:
-            params[key] = value
     try:
-        action = parse_action(args.action, params)
-    except ValidationError as exc:
-        print(f"bad action {args.action!r}: {_first_error(exc)}", file=sys.stderr)
+        action = send_action(args.action, args.params)
+    except ValueError as exc:
+        print(exc, file=sys.stderr)
         return 2
     token = os.environ.get(args.token_env) if args.token_env else None
 
