@@ -27,6 +27,7 @@ are not UTF-8.
 
 from __future__ import annotations
 
+import codecs
 import contextlib
 import os
 import re
@@ -208,6 +209,10 @@ def _read_text(path: Path, regular_only: bool = False) -> str:
         raise ConfigError([ConfigIssue(name, None, None, "", f"cannot read: {exc.strerror or exc}")]) from None
     if len(data) > MAX_FILE_BYTES:
         raise ConfigError([ConfigIssue(name, None, None, "", f"larger than {MAX_FILE_BYTES} bytes")])
+    if data.startswith((codecs.BOM_UTF32_LE, codecs.BOM_UTF32_BE, codecs.BOM_UTF16_LE, codecs.BOM_UTF16_BE)):
+        # an editor's "Unicode" (Windows): "not UTF-8 (byte 0xff)" told the operator nothing they could do
+        kind = "UTF-32" if data.startswith((codecs.BOM_UTF32_LE, codecs.BOM_UTF32_BE)) else "UTF-16"
+        raise ConfigError([ConfigIssue(name, 1, 1, "", f"{kind} text (its byte-order mark): save it as UTF-8")])
     try:
         return data.decode("utf-8-sig")
     except UnicodeDecodeError as exc:
