@@ -35,6 +35,8 @@ import sys
 import time
 from typing import Literal
 
+from pydantic import field_validator
+
 from fleetmesh.gateway.sdk import Connector, ConnectorConfig, Egress, EgressConfig, hookimpl, reply
 from fleetmesh.schemas import CommandStatus, RobotState
 
@@ -49,12 +51,26 @@ class HostileConfig(ConnectorConfig):
     type: Literal["hostile"] = "hostile"
     fault: str = "none"
 
+    @field_validator("fault")
+    @classmethod
+    def _check(cls, fault):
+        if fault == "check-raises":
+            raise RuntimeError("the check has a bug")
+        if fault == "check-exits":
+            sys.exit("the check quits")
+        return fault
+
 
 class Hostile(Connector):
     type_name = "hostile"
     protocol = "test"
     Config = HostileConfig
     blocked = False
+
+    def __init__(self, config):
+        super().__init__(config)
+        if config.fault == "init-exits":
+            sys.exit("the constructor quits")
 
     async def run(self, context):
         robot = context.robot("h1")
@@ -143,12 +159,13 @@ def write_config(folder: Path, name: str, body: str, port: int | None = None) ->
     return path
 
 
-def wait_for(log: Path, proc: subprocess.Popen[str], *needles: str, timeout: float = 60) -> str:
-    """The text of ``log`` once it holds each of ``needles``, or once ``proc`` ended or ``timeout`` passed."""
+def wait_for(log: Path, proc: subprocess.Popen[str], *needles: str, times: int = 1, timeout: float = 60) -> str:
+    """The text of ``log`` once it holds each of ``needles`` (``times`` times), or once ``proc`` ended or
+    ``timeout`` passed."""
     deadline = time.monotonic() + timeout
     while True:
         text = log.read_text()
-        if all(n in text for n in needles) or proc.poll() is not None or time.monotonic() > deadline:
+        if all(text.count(n) >= times for n in needles) or proc.poll() is not None or time.monotonic() > deadline:
             return text
         time.sleep(0.05)
 
@@ -265,7 +282,7 @@ connectors:
         assert replies["none"] == (CommandStatus.FAILED, "calm answered NoneType, not a reply"), replies
         assert replies["fine"] == (CommandStatus.SUCCEEDED, "fine"), replies
         assert replies["sim"][0] is not CommandStatus.UNREACHABLE, replies
-        restarted = wait_for(log, proc, *(f"connector {f} crashed ({f}" for f in FAULTS))
+        restarted = wait_for(log, proc, *(f"connector {f} crashed ({f}" for f in FAULTS), times=2)
         for f in FAULTS:  # crashed again and again: restarted each time
             assert restarted.count(f"connector {f} crashed ({f}") >= 2, restarted
         proc.terminate()
@@ -376,3 +393,34 @@ connectors:
     assert f"closing connector hangs did not finish within {STOP_TIMEOUT:.0f} s; leaving it" in err, err
     assert "closing connector exits failed" in err and "the connector's close quits" in err, err
     assert "f/sim-0 offline: gateway stopping" in err, err
+
+
+def test_a_plugin_config_check_or_constructor_that_raises_or_exits_is_one_line(
+    tmp_path: Path, hostile_env: dict[str, str]
+) -> None:
+    """A plugin's Config validator raising a RuntimeError ended `fleetmesh validate` and `run` in a traceback,
+    one calling sys.exit() ended them with its message and no position; a constructor's sys.exit() ended the
+    start without "cannot start". Each is now a positioned config error, or the one start line."""
+    config = write_config(
+        tmp_path,
+        "checks.yaml",
+        """\
+connectors:
+  - {type: hostile, fleet: a, fault: check-raises}
+  - {type: hostile, fleet: b, fault: check-exits}
+""",
+    )
+    res = subprocess.run([*CLI, "validate", str(config)], capture_output=True, text=True, env=hostile_env, timeout=60)
+    assert res.returncode == 1 and "Traceback" not in res.stderr, res.stderr
+    assert res.stderr.splitlines() == [
+        f"{config}:4:5: connectors[0]: the hostile plugin failed to check this block: RuntimeError: the check has a bug",
+        f"{config}:5:5: connectors[1]: the hostile plugin failed to check this block: SystemExit: the check quits",
+    ], res.stderr
+    config = write_config(
+        tmp_path, "init.yaml", "connectors: [{type: hostile, name: quits, fleet: a, fault: init-exits}]\n"
+    )
+    run = subprocess.run([*CLI, "run", str(config)], capture_output=True, text=True, env=hostile_env, timeout=60)
+    assert run.returncode == 1, run.stderr
+    assert run.stderr.strip().splitlines()[-1] == (
+        "fleetmesh: cannot start: connector quits: SystemExit: the constructor quits"
+    ), run.stderr

@@ -27,6 +27,7 @@ from fleetmesh.gateway.configmodels import (
     PlatformConfig,
     ServiceConfig,
 )
+from fleetmesh.gateway.infra.supervisor import failure, plugin_code
 from fleetmesh.gateway.yamlsource import (
     ConfigError,
     ConfigIssue,
@@ -163,6 +164,18 @@ def _replaced(node: dict[str, Any], at: tuple[Any, ...], value: Any) -> dict[str
     return out
 
 
+def _plugin_validate(model: type[BaseModel], block: Any, smap: SourceMap, path: tuple[Any, ...], typ: str) -> Any:
+    """``block`` validated by a plugin's Config; a ValidationError as pydantic raises it, anything else its
+    validators raise (a bug: a RuntimeError, even a sys.exit()) a ConfigError at the block, not a traceback."""
+    try:
+        with plugin_code():
+            return model.model_validate(block, context={"config_dir": Path(smap.file).parent})
+    except ValidationError:
+        raise
+    except Exception as exc:
+        raise ConfigError([smap.issue(path, f"the {typ} plugin failed to check this block: {failure(exc)}")]) from exc
+
+
 def _validate_blocks(
     blocks: list[dict[str, Any]],
     kind: str,
@@ -194,9 +207,12 @@ def _validate_blocks(
             if len(issues) > before:
                 continue
         try:
-            cfg = cls.Config.model_validate(block, context={"config_dir": Path(smap.file).parent})
+            cfg = _plugin_validate(cls.Config, block, smap, path, typ)
         except ValidationError as exc:
             issues.extend(validation_issues(exc, smap, path, cls.Config))
+            continue
+        except ConfigError as exc:
+            issues.extend(exc.issues)
             continue
         if cfg.name is None:
             cfg.name = typ if not any(b.get("type") == typ for b in blocks[:i] + blocks[i + 1 :]) else f"{typ}-{i}"
@@ -233,9 +249,12 @@ def _validate_platforms(
             else:
                 cls = table[typ].Config
                 try:
-                    egress = cls.model_validate(egress, context={"config_dir": Path(smap.file).parent})
+                    egress = _plugin_validate(cls, egress, smap, egress_path, typ)
                 except ValidationError as exc:
                     issues.extend(validation_issues(exc, smap, egress_path, cls))
+                    ok = False
+                except ConfigError as exc:
+                    issues.extend(exc.issues)
                     ok = False
         try:
             platform = PlatformConfig.model_validate(block)

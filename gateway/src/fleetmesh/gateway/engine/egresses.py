@@ -14,6 +14,7 @@ from typing import TYPE_CHECKING, Any
 
 from fleetmesh.gateway.configmodels import EgressConfig, PlatformConfig
 from fleetmesh.gateway.contracts.egress import Egress, EgressContext
+from fleetmesh.gateway.infra.supervisor import plugin_code
 
 if TYPE_CHECKING:
     from fleetmesh.gateway.engine.runtime import Gateway
@@ -58,8 +59,9 @@ async def open_egress(gateway: Gateway, platform: PlatformConfig) -> Egress[Any]
     egress: Egress[Any] | None = None
     started = time.monotonic()
     try:
-        egress = cls(platform, cfg, egress_context(gateway, platform, cfg))  # may load a certificate
-        await egress.start()
+        with plugin_code():  # its SystemExit is its failure to start, too
+            egress = cls(platform, cfg, egress_context(gateway, platform, cfg))  # may load a certificate
+            await egress.start()
     except BaseException as exc:
         if egress is not None:
             await egress.close()

@@ -41,6 +41,7 @@ from typing import TYPE_CHECKING, Any
 from fleetmesh.gateway.config import ConfigError, LoadedConfig, load_config
 from fleetmesh.gateway.engine.egresses import open_egress
 from fleetmesh.gateway.engine.runtime import close_within, one_line, warn_unset_secrets
+from fleetmesh.gateway.infra.supervisor import plugin_code
 from fleetmesh.gateway.yamlsource import MAX_FILE_BYTES
 
 if TYPE_CHECKING:
@@ -194,7 +195,8 @@ def _build(gateway: Gateway, connectors: _Diff, services: _Diff) -> dict[str, An
         for name in diff.to_start():
             cfg = diff.after[name]
             try:
-                built[name if kind == "connector" else f"service {name}"] = table[cfg.type](cfg)
+                with plugin_code():
+                    built[name if kind == "connector" else f"service {name}"] = table[cfg.type](cfg)
             except Exception as exc:
                 raise _BuildError(f"{kind} {name}: {one_line(exc)}") from exc
     return built

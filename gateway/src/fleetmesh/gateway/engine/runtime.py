@@ -36,7 +36,7 @@ from fleetmesh.gateway.infra.counters import GatewayStats
 from fleetmesh.gateway.infra.lvc import LastValueCache
 from fleetmesh.gateway.infra.routing import Authorizer
 from fleetmesh.gateway.infra.site import SiteFrames
-from fleetmesh.gateway.infra.supervisor import contained, failure, supervise
+from fleetmesh.gateway.infra.supervisor import contained, failure, plugin_code, supervise
 
 if TYPE_CHECKING:
     from fleetmesh.gateway.contracts.egress import Egress
@@ -169,7 +169,8 @@ class Gateway:
     def start_connector(self, cfg: ConnectorConfig, connector: Connector[Any] | None = None) -> ConnectorContext:
         """Build (unless a reload built it already) and run the connector of one block; the egresses hear it
         through the tap, its robots' commands come through the command path."""
-        connector = connector or self.registry.connectors[cfg.type](cfg)
+        with plugin_code():
+            connector = connector or self.registry.connectors[cfg.type](cfg)
         context = ConnectorContext(
             connector,
             self.bus,
@@ -201,7 +202,8 @@ class Gateway:
 
     def start_service(self, cfg: ServiceConfig, service: Service[Any] | None = None) -> Service[Any]:
         """Build (unless a reload built it already) and run the service of one block."""
-        service = service or self.registry.services[cfg.type](cfg)
+        with plugin_code():
+            service = service or self.registry.services[cfg.type](cfg)
         context = ServiceContext(
             service, self.bus, self.config.gateway, self.stats.connector(f"service:{service.name}")
         )

@@ -3,14 +3,15 @@
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import logging
 import time
-from collections.abc import Awaitable, Callable
+from collections.abc import Awaitable, Callable, Iterator
 from typing import TypeVar
 
 from fleetmesh.gateway.backoff import Backoff, BackoffConfig
 
-__all__ = ["PluginExit", "contained", "failure", "supervise"]
+__all__ = ["PluginExit", "contained", "failure", "plugin_code", "supervise"]
 
 log = logging.getLogger(__name__)
 
@@ -25,13 +26,21 @@ class PluginExit(Exception):
     """A plugin's coroutine raised one of :data:`EXITS`: a failure of that coroutine like any other."""
 
 
-async def contained(awaitable: Awaitable[T]) -> T:
-    """Await a plugin's coroutine (a background task, a bus handler), its SystemExit, KeyboardInterrupt or
-    GeneratorExit turned into :class:`PluginExit`, so that what handles its failures handles that too."""
+@contextlib.contextmanager
+def plugin_code() -> Iterator[None]:
+    """Around a call into a plugin (its constructor, its config's validators): its SystemExit,
+    KeyboardInterrupt or GeneratorExit turned into :class:`PluginExit`, so that what handles its failures
+    handles that too."""
     try:
-        return await awaitable
+        yield
     except EXITS as exc:
         raise PluginExit(f"{type(exc).__name__}: {exc}" if str(exc) else type(exc).__name__) from exc
+
+
+async def contained(awaitable: Awaitable[T]) -> T:
+    """Await a plugin's coroutine (a run, a background task, a bus handler) under :func:`plugin_code`."""
+    with plugin_code():
+        return await awaitable
 
 
 def failure(exc: BaseException) -> str:
