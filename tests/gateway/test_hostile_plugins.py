@@ -105,6 +105,7 @@ class Hostile(Connector):
 class FaultyConfig(EgressConfig):
     type: Literal["faulty"] = "faulty"
     fault: Literal["stuck", "exits"] = "stuck"
+    encode_exits: bool = False
 
 
 class Faulty(Egress):
@@ -125,7 +126,13 @@ class Faulty(Egress):
         sys.exit("the egress quits")
 
     def encode(self, key, model):
+        if self.config.encode_exits:
+            sys.exit("encode quits")
         return []
+
+    def on_command(self, command, reply):
+        if self.config.encode_exits:
+            sys.exit("observer quits")
 
 
 @hookimpl
@@ -219,17 +226,28 @@ FAULTS = ("SystemExit", "KeyboardInterrupt", "GeneratorExit")
 def test_an_egress_task_that_calls_sys_exit_ends_that_task_not_the_gateway(
     tmp_path: Path, hostile_env: dict[str, str]
 ) -> None:
-    """An egress's background task (Egress.spawn) calling sys.exit() ended the gateway; it is that task's
-    failure, logged, and the gateway serves on until it is stopped."""
+    """An egress's background task (Egress.spawn) calling sys.exit() ended the gateway; its encode() doing so
+    was a crash of the connector that published, its on_command() lost the command's reply. Each is now that
+    egress's failure, logged, and the gateway serves on until it is stopped."""
     config = write_config(
         tmp_path,
         "exits.yaml",
-        "platforms: [{id: erp, insecure: true, egress: {type: faulty, fault: exits}}]\nconnectors: [{type: sim, fleet: f}]\n",
+        "platforms: [{id: erp, insecure: true, command: ['**'], egress: {type: faulty, fault: exits, encode_exits: true}}]\n"
+        "connectors: [{type: sim, fleet: f}]\n",
     )
+    port = int(config.read_text().split("tcp/127.0.0.1:")[1].split("]")[0])
     with gateway(config, hostile_env) as (proc, log):
-        err = wait_for(log, proc, "egress erp: quit stopped")
+        err = wait_for(log, proc, "egress erp: quit stopped", "cannot encode")
         assert "PluginExit('SystemExit: the egress quits')" in err, err
+        assert "SystemExit: encode quits" in err and "crashed" not in err, err
         assert proc.poll() is None, err
+
+        async def command() -> CommandStatus:
+            async with Bus(BusConfig(mode="client", listen=[], connect=[f"tcp/127.0.0.1:{port}"])) as bus:
+                return (await FleetClient(bus, "erp").send("f", "sim-0", Custom(name="anything"), timeout=20)).status
+
+        assert asyncio.run(command()) is not CommandStatus.UNREACHABLE
+        assert "a command observer failed" in wait_for(log, proc, "a command observer failed"), log.read_text()
         proc.terminate()
         proc.wait(60)
     assert proc.returncode == 0, log.read_text()

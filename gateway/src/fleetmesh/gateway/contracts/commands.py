@@ -47,6 +47,7 @@ from fleetmesh.gateway.infra.routing import (
     claimed_platform,
     credentials,
 )
+from fleetmesh.gateway.infra.supervisor import plugin_code
 from fleetmesh.gateway.ratelimit import RateLimitedLog
 from fleetmesh.schemas import Command, CommandReply, CommandStatus
 
@@ -213,7 +214,8 @@ class CommandPath:
         for may_read, observer in list(self._observers):
             try:
                 if may_read(command.fleet, command.robot_id):
-                    observer(command, result)
+                    with plugin_code():  # an egress's: its sys.exit() lost the command's reply
+                        observer(command, result)
             except Exception as exc:  # an observer's bug stays its own
                 self._ratelog.error("observer", "a command observer failed on %s: %r", command.id, exc)
 

@@ -63,7 +63,7 @@ from fleetmesh.gateway.contracts.tap import PublishTap
 from fleetmesh.gateway.infra.buffer import DiskBuffer, Row
 from fleetmesh.gateway.infra.bus import Bus
 from fleetmesh.gateway.infra.routing import Authorizer
-from fleetmesh.gateway.infra.supervisor import contained
+from fleetmesh.gateway.infra.supervisor import contained, plugin_code
 from fleetmesh.gateway.ratelimit import RateLimitedLog
 from fleetmesh.schemas import Command, CommandReply
 
@@ -255,7 +255,8 @@ class Egress(Generic[EgressConfigT]):
     def _on_publish(self, key: str, model: BaseModel) -> None:
         """One message the platform takes (the tap checked its kind and the platform's read permission)."""
         try:
-            rows = self.encode(key, model)
+            with plugin_code():  # its sys.exit() went to the connector that published, a crash of that one
+                rows = self.encode(key, model)
         except Exception as exc:
             self.encode_errors += 1
             self.context.ratelog.warning("encode", "cannot encode %s for %s: %s", key, self.platform.id, exc)
