@@ -381,3 +381,24 @@ def test_send_parameters_make_an_action_or_one_line_why_not(action: str, params:
         send_action(action, params)
     except ValueError as exc:
         assert "\n" not in str(exc) and len(str(exc)) < 400, str(exc)
+
+
+def test_a_failed_start_never_prints_a_value_from_the_environment(tmp_path: Path) -> None:
+    """A secret set at the wrong key of the raw `zenoh:` block came back in the start's one line (Zenoh says
+    `invalid type: string "<value>"`): it is shown as written, `${NAME}`, as validation errors show it."""
+    secret = "zenoh-pw-8d1c2b"
+    config = tmp_path / "gw.yaml"
+    config.write_text(
+        "gateway: {id: z}\nbus:\n  listen: [tcp/127.0.0.1:0]\n"
+        '  zenoh: {adminspace: {enabled: "${FM_T_ZENOH_PW}"}}\nconnectors: [{type: sim, fleet: f}]\n'
+    )
+    res = subprocess.run(
+        [*CLI, "run", str(config)],
+        capture_output=True,
+        text=True,
+        env={**os.environ, "FM_T_ZENOH_PW": secret},
+        timeout=60,
+    )
+    assert res.returncode == 1 and secret not in res.stdout + res.stderr, res.stderr
+    [line] = res.stderr.strip().splitlines()
+    assert line.startswith("fleetmesh: cannot start: bus: ") and 'string "${FM_T_ZENOH_PW}"' in line, line

@@ -125,10 +125,16 @@ class Gateway:
         except BaseException as exc:
             await self.stop()
             if isinstance(exc, StartError):
-                raise StartError(one_line(exc)) from exc.__cause__
+                raise StartError(self._redacted(one_line(exc))) from exc.__cause__
             if isinstance(exc, Exception):
-                raise StartError(f"{self._step}: {one_line(exc)}") from exc
+                raise StartError(self._redacted(f"{self._step}: {one_line(exc)}")) from exc
             raise
+
+    def _redacted(self, text: str) -> str:
+        """``text`` with every value the config took from the environment shown as written (``${NAME}``): Zenoh
+        says ``invalid type: string "<the value>"`` of a secret put at the wrong key."""
+        source = self.config.source
+        return source.redact((), text) if source is not None else text
 
     async def _start(self) -> None:
         warn_unset_secrets(self.config.platforms)
