@@ -328,6 +328,11 @@ HOSTILE_ARGS: dict[str, tuple[list[str], int, str]] = {
     "bad endpoint (send)": (["send", "f/r1", "pause", "-e", "garbage"], 1, "fleetmesh: cannot open the Zenoh session"),
     "bad endpoint (watch)": (["watch", "--once", "-e", "garbage"], 1, "fleetmesh: cannot open the Zenoh session"),
     "deep parameter": (["send", "f/r1", "move_to", "x=" + "[" * 3000, "y=1"], 2, "bad action 'move_to': pose.x:"),
+    "unset token variable": (
+        ["send", "f/r1", "pause", "--platform", "p", "--token-env", "FM_T_NOT_SET_ANYWHERE"],
+        2,
+        "--token-env: 'FM_T_NOT_SET_ANYWHERE' is not set",
+    ),
     "NaN demo": (["demo", "--duration", "nan"], 2, "'nan': seconds must be above 0"),
     "demo port": (["demo", "--port", "99999"], 2, "'99999': a port is 1 to 65535"),
     "negative dashboard": (["dashboard", "--duration", "-1"], 2, "'-1': seconds must be above 0"),

@@ -340,6 +340,9 @@ def cmd_send(args: argparse.Namespace) -> int:
         print(exc, file=sys.stderr)
         return 2
     token = os.environ.get(args.token_env) if args.token_env else None
+    if args.token_env and not token:  # else the command goes without credentials, to be refused as forged
+        print(f"--token-env: {_shown(args.token_env)} is not set", file=sys.stderr)
+        return 2
 
     async def go() -> int:
         async with Bus(_bus_config(args)) as bus:
