@@ -99,6 +99,8 @@ class Hostile(Connector):
             return "done"
         if name == "none":
             return None
+        if name == "other":
+            return reply(command.model_copy(update={"id": "c-other", "robot_id": "h2"}), CommandStatus.SUCCEEDED)
         return reply(command, CommandStatus.SUCCEEDED, "fine")
 
 
@@ -260,7 +262,7 @@ def test_base_exceptions_and_bad_replies_of_a_connector_stay_its_own(
     """A connector's run() raising SystemExit ended the gateway (exit 3, no word), KeyboardInterrupt ended it with
     a traceback, GeneratorExit ended the connector unseen (never restarted, /readyz still "running"); a command
     handler raising SystemExit or KeyboardInterrupt ended the gateway too, one returning no CommandReply left the
-    platform a bare query error. Each is now that connector's crash (restarted with backoff) or a ``failed``
+    platform a bare query error, one returning another command's reply handed the platform that one. Each is now that connector's crash (restarted with backoff) or a ``failed``
     reply, and the other connectors' robots and commands go on."""
     port = free_port()
     blocks = "".join(f"  - {{type: hostile, name: {f}, fleet: {f}, fault: {f}}}\n" for f in FAULTS)
@@ -285,7 +287,7 @@ connectors:
             async with Bus(BusConfig(mode="client", listen=[], connect=[f"tcp/127.0.0.1:{port}"])) as bus:
                 client = FleetClient(bus, "p")
                 out = {}
-                for name in [*FAULTS[:2], "text", "none", "fine"]:
+                for name in [*FAULTS[:2], "text", "none", "other", "fine"]:
                     result = await client.send("h", "h1", Custom(name=name), timeout=20)
                     out[name] = (result.status, result.message or "")
                 sim = await client.send("f", "sim-0", Custom(name="anything"), timeout=20)
@@ -298,6 +300,10 @@ connectors:
             assert replies[name] == (CommandStatus.FAILED, f"{name}: from the handler"), replies
         assert replies["text"] == (CommandStatus.FAILED, "calm answered str, not a reply"), replies
         assert replies["none"] == (CommandStatus.FAILED, "calm answered NoneType, not a reply"), replies
+        assert replies["other"] == (
+            CommandStatus.FAILED,
+            "calm answered with the reply of command 'c-other' to h/h2",
+        ), replies
         assert replies["fine"] == (CommandStatus.SUCCEEDED, "fine"), replies
         assert replies["sim"][0] is not CommandStatus.UNREACHABLE, replies
         restarted = wait_for(log, proc, *(f"connector {f} crashed ({f}" for f in FAULTS), times=2)

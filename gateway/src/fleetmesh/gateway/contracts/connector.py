@@ -596,6 +596,18 @@ class ConnectorContext:
                 extra={**robot.log_extra, "category": "command_failed"},
             )
             return reply(command, CommandStatus.FAILED, f"{self.name} answered {type(result).__name__}, not a reply")
+        if (result.id, result.fleet, result.robot_id) != (command.id, command.fleet, command.robot_id):
+            # a platform matches replies by id: another command's outcome would be taken for this one's
+            other = f"{result.id:.100}' to {result.fleet:.100}/{result.robot_id:.100}"
+            self.ratelog.error(
+                f"{robot.prefix}:bad_reply",
+                "connector %s answered command %.100s with the reply of command '%s",
+                self.name,
+                command.id,
+                other,
+                extra={**robot.log_extra, "category": "command_failed"},
+            )
+            return reply(command, CommandStatus.FAILED, f"{self.name} answered with the reply of command '{other}")
         return result
 
 
