@@ -15,7 +15,10 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
+from fleetmesh.gateway.cli import send_action
 from fleetmesh.gateway.configmodels import BusConfig
 from fleetmesh.gateway.infra.bus import Bus
 from fleetmesh.gateway.testing import free_port
@@ -305,3 +308,102 @@ def test_run_of_a_file_with_thousands_of_problems_prints_the_first_ones(tmp_path
     assert lines[-1] == f"... and 1990 more; 'fleetmesh validate {config}' lists them all", lines[-1]
     validate = subprocess.run([*CLI, "validate", str(config)], capture_output=True, text=True, timeout=120)
     assert validate.returncode == 1 and len(validate.stderr.strip().splitlines()) == 2000
+
+
+# ---------------------------------------------------------------------- hostile arguments
+
+HOSTILE_ARGS: dict[str, tuple[list[str], int, str]] = {
+    # name: (arguments, exit code, what the last line of stderr says)
+    "wildcard robot": (["send", "f/*", "pause"], 2, "robot id '*' is not a valid key segment"),
+    "wildcard fleet": (["send", "**/r1", "pause"], 2, "fleet '**' is not a valid key segment"),
+    "three segments": (["send", "f/r1/x", "pause"], 2, "robot id 'r1/x' is not a valid key segment"),
+    "no robot": (["send", "f", "pause"], 2, "ROBOT must be <fleet>/<robot>"),
+    "NaN timeout": (["send", "f/r1", "pause", "--timeout", "nan"], 2, "'nan': seconds must be above 0"),
+    "negative timeout": (["send", "f/r1", "pause", "--timeout", "-1"], 2, "'-1': seconds must be above 0"),
+    "huge timeout": (["status", "--timeout", "1e308"], 2, "'1e308': seconds must be above 0"),
+    "infinite duration": (["run", "gw.yaml", "--duration", "inf"], 2, "'inf': seconds must be above 0"),
+    "zero interval": (["watch", "--interval", "0"], 2, "'0': seconds must be above 0"),
+    "word interval": (["watch", "--interval", "soon"], 2, "'soon' is not a number of seconds"),
+    "NaN pose": (["send", "f/r1", "move_to", "x=NaN", "y=1"], 2, "bad action 'move_to': pose.x: Input should be"),
+    "bad endpoint (send)": (["send", "f/r1", "pause", "-e", "garbage"], 1, "fleetmesh: cannot open the Zenoh session"),
+    "bad endpoint (watch)": (["watch", "--once", "-e", "garbage"], 1, "fleetmesh: cannot open the Zenoh session"),
+    "deep parameter": (["send", "f/r1", "move_to", "x=" + "[" * 3000, "y=1"], 2, "bad action 'move_to': pose.x:"),
+    "unset token variable": (
+        ["send", "f/r1", "pause", "--platform", "p", "--token-env", "FM_T_NOT_SET_ANYWHERE"],
+        2,
+        "--token-env: 'FM_T_NOT_SET_ANYWHERE' is not set",
+    ),
+    "NaN demo": (["demo", "--duration", "nan"], 2, "'nan': seconds must be above 0"),
+    "demo port": (["demo", "--port", "99999"], 2, "'99999': a port is 1 to 65535"),
+    "negative dashboard": (["dashboard", "--duration", "-1"], 2, "'-1': seconds must be above 0"),
+}
+
+
+def test_hostile_arguments_exit_non_zero_in_one_line() -> None:
+    """Each of these ended in a traceback (a NaN, negative or huge timeout reached Zenoh, a wildcard robot the
+    key builder, a bad endpoint the session) or was taken (a zero interval redraws in a busy loop, an infinite
+    duration never ends): each is now refused, non-zero, with one line saying what is wrong."""
+    for name, (args, code, says) in HOSTILE_ARGS.items():
+        res = subprocess.run([*CLI, *args], capture_output=True, text=True, timeout=60)
+        assert "Traceback" not in res.stderr, (name, res.stderr[-2000:])
+        assert res.returncode == code, (name, res.returncode, res.stderr)
+        last = res.stderr.strip().splitlines()[-1]
+        assert says in last, (name, last)
+        said = [
+            line for line in res.stderr.splitlines() if not line.startswith(("usage:", " "))
+        ]  # not argparse's usage
+        assert said == [last], (name, res.stderr)
+
+
+@pytest.mark.parametrize("command", [["schema", "config"], ["plugins"], ["schema", "robot_state"]])
+def test_output_that_cannot_be_written_is_one_line(command: list[str]) -> None:
+    """Into a full disk (/dev/full) the command ended in a traceback of print(); it is one line, exit 1."""
+    with open("/dev/full", "w") as full:
+        res = subprocess.run([*CLI, *command], stdout=full, stderr=subprocess.PIPE, text=True, timeout=60)
+    assert res.returncode == 1 and res.stderr == "fleetmesh: [Errno 28] No space left on device\n", res.stderr
+
+
+PARAM_KEYS = st.sampled_from(["x", "y", "theta", "frame_id", "pose", "goal", "linear", "angular", "name", "params"])
+PARAM_VALUES = st.one_of(
+    st.text(max_size=30),
+    st.sampled_from(["NaN", "1e999", "[1,2]", "{}", "null", "true", '{"a":{"b":[1]}}', "9" * 5000]),
+    st.integers(1, 5000).map(lambda n: "[" * n + "]" * n),
+)
+
+
+@settings(max_examples=300, deadline=None)
+@given(
+    action=st.one_of(st.sampled_from(["move_to", "move_to_goal", "velocity", "pause", "custom"]), st.text(max_size=20)),
+    params=st.lists(
+        st.one_of(st.tuples(st.one_of(PARAM_KEYS, st.text(max_size=8)), PARAM_VALUES).map("=".join), st.text()),
+        max_size=5,
+    ),
+)
+def test_send_parameters_make_an_action_or_one_line_why_not(action: str, params: list[str]) -> None:
+    """A parameter nested 2000 deep ended `fleetmesh send` in a RecursionError traceback (json.loads);
+    whatever the words, they make an action or a ValueError of one line."""
+    try:
+        send_action(action, params)
+    except ValueError as exc:
+        assert "\n" not in str(exc) and len(str(exc)) < 400, str(exc)
+
+
+def test_a_failed_start_never_prints_a_value_from_the_environment(tmp_path: Path) -> None:
+    """A secret set at the wrong key of the raw `zenoh:` block came back in the start's one line (Zenoh says
+    `invalid type: string "<value>"`): it is shown as written, `${NAME}`, as validation errors show it."""
+    secret = "zenoh-pw-8d1c2b"
+    config = tmp_path / "gw.yaml"
+    config.write_text(
+        "gateway: {id: z}\nbus:\n  listen: [tcp/127.0.0.1:0]\n"
+        '  zenoh: {adminspace: {enabled: "${FM_T_ZENOH_PW}"}}\nconnectors: [{type: sim, fleet: f}]\n'
+    )
+    res = subprocess.run(
+        [*CLI, "run", str(config)],
+        capture_output=True,
+        text=True,
+        env={**os.environ, "FM_T_ZENOH_PW": secret},
+        timeout=60,
+    )
+    assert res.returncode == 1 and secret not in res.stdout + res.stderr, res.stderr
+    [line] = res.stderr.strip().splitlines()
+    assert line.startswith("fleetmesh: cannot start: bus: ") and 'string "${FM_T_ZENOH_PW}"' in line, line

@@ -11,11 +11,15 @@ import asyncio
 import contextlib
 import importlib.metadata as md
 import json
+import math
 import os
 import signal
 import sys
 from collections.abc import Callable, Sequence
-from typing import Any
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from pydantic import ValidationError
 
 __all__ = ["main"]
 
@@ -64,6 +68,21 @@ def _bus_config(args: argparse.Namespace, base: Any = None) -> Any:
     if base is None and not args.connect and not args.listen:
         cfg.connect = ["tcp/127.0.0.1:7447"]
     return cfg
+
+
+MAX_SECONDS = 365 * 24 * 3600.0
+"""The longest time an option in seconds takes (Zenoh refuses a query timeout near the float range)."""
+
+
+def seconds(text: str) -> float:
+    """An argparse ``type`` for a time in seconds: a finite number above 0, at most :data:`MAX_SECONDS`."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number of seconds") from None
+    if not (math.isfinite(value) and 0 < value <= MAX_SECONDS):
+        raise argparse.ArgumentTypeError(f"{text!r}: seconds must be above 0 and at most {MAX_SECONDS:.0f}")
+    return value
 
 
 add_bus_options = _bus_options
@@ -116,6 +135,21 @@ def _hold_sighup() -> Callable[[], bool]:
 
 def cmd_run(args: argparse.Namespace) -> int:
     held = _hold_sighup()  # first: a reload asked for during start-up is done once started
+    asked: list[int] = []  # the SIGTERM or SIGINT that stopped the start-up
+    try:
+        return _run(args, held, asked)
+    except _StopAsked as exc:  # before the loop ran: nothing was started yet
+        asked.append(exc.signum)
+    except asyncio.CancelledError:  # the loop's handler cancelled the start; what it had started is stopped
+        if not asked:
+            raise
+    finally:  # the closed loop gave SIGHUP its default back: one now would end the process with 129, not 0
+        with contextlib.suppress(ValueError, AttributeError):
+            signal.signal(signal.SIGHUP, signal.SIG_IGN)
+    return _stopped_starting(asked[0])
+
+
+def _run(args: argparse.Namespace, held: Callable[[], bool], asked: list[int]) -> int:
     from fleetmesh.gateway.config import ConfigError, load_config
     from fleetmesh.gateway.contracts.plugins import registry
     from fleetmesh.gateway.engine.runtime import Gateway, StartError
@@ -132,6 +166,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     async def go() -> None:
         from fleetmesh.gateway.engine.reload import install_reload
 
+        _cancel_on_signals(asked)
         gateway = Gateway(config, plugins)
         await gateway.start()
         reloader = install_reload(gateway, args.watch_config or None)  # on SIGHUP, and on a changed file when asked
@@ -147,10 +182,53 @@ def cmd_run(args: argparse.Namespace) -> int:
     except StartError as exc:  # everything started is stopped again; a supervisor restarts us
         print(f"fleetmesh: cannot start: {exc}", file=sys.stderr)
         return 1
-    finally:  # the closed loop gave SIGHUP its default back: one now would end the process with 129, not 0
-        with contextlib.suppress(ValueError, AttributeError):
-            signal.signal(signal.SIGHUP, signal.SIG_IGN)
     return 0
+
+
+class _StopAsked(BaseException):
+    """A SIGTERM or SIGINT before the event loop handles them (reading the config, loading plugins): a
+    BaseException, so that no ``except Exception`` on the way takes it for a failure of its own."""
+
+    def __init__(self, signum: int):
+        super().__init__(signum)
+        self.signum = signum
+
+
+def _stopped_starting(signum: int) -> int:
+    """A stop asked while ``fleetmesh run`` started: one line, and 0, as a stop asked once it serves (systemd
+    counts a 143 as a failed unit)."""
+    print(f"fleetmesh: {signal.Signals(signum).name} during start-up: stopped", file=sys.stderr, flush=True)
+    return 0
+
+
+def _stop_on_signals() -> None:
+    """Until the loop takes them over, SIGTERM and SIGINT raise :class:`_StopAsked` (SIGTERM's default ended
+    the process with 143 and no word, in a FIFO's open or a slow plugin's import)."""
+
+    def raise_stop(signum: int, frame: Any) -> None:
+        raise _StopAsked(signum)
+
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        with contextlib.suppress(ValueError):  # not the main thread
+            signal.signal(sig, raise_stop)
+
+
+def _cancel_on_signals(asked: list[int]) -> None:
+    """While the gateway starts, SIGTERM or SIGINT cancel the start (the gateway stops what it had started;
+    :func:`_until_signal` takes them over once it serves); a second one exits at once."""
+    loop = asyncio.get_running_loop()
+    task = asyncio.current_task()
+
+    def stop(signum: int) -> None:
+        if asked:
+            _exit_now(signum)
+        asked.append(signum)
+        if task is not None:
+            task.cancel()
+
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        with contextlib.suppress(NotImplementedError, RuntimeError):
+            loop.add_signal_handler(sig, stop, sig)
 
 
 def cmd_validate(args: argparse.Namespace) -> int:
@@ -215,30 +293,56 @@ def cmd_schema(args: argparse.Namespace) -> int:
     return 0
 
 
-def cmd_send(args: argparse.Namespace) -> int:
-    from fleetmesh.gateway.client import FleetClient, parse_action
-    from fleetmesh.gateway.infra.bus import Bus
+def send_action(action: str, params: Sequence[str]) -> Any:
+    """The action ``fleetmesh send ROBOT ACTION PARAMS...`` sends (values JSON where they parse); ValueError
+    saying in one line what is wrong."""
+    from pydantic import ValidationError
 
-    if "/" not in args.robot:
-        print("ROBOT must be <fleet>/<robot>", file=sys.stderr)
-        return 2
-    fleet, robot_id = args.robot.split("/", 1)
-    params: dict[str, Any] = {}
-    for p in args.params:
+    from fleetmesh.gateway.client import parse_action
+
+    values: dict[str, Any] = {}
+    for p in params:
         key, sep, value = p.partition("=")
         if not sep:
-            print(f"parameter {p!r} must be key=value", file=sys.stderr)
-            return 2
+            raise ValueError(f"parameter {_shown(p)} must be key=value")
         try:
-            params[key] = json.loads(value)
-        except ValueError:
-            params[key] = value
+            values[key] = json.loads(value)
+        except (ValueError, RecursionError):  # not JSON, or nested past the parser's stack: the text itself
+            values[key] = value
     try:
-        action = parse_action(args.action, params)
+        return parse_action(action, values)
+    except ValidationError as exc:
+        raise ValueError(f"bad action {_shown(action)}: {_first_error(exc)}") from None
+    except RecursionError:
+        raise ValueError(f"bad action {_shown(action)}: its parameters are nested too deeply") from None
+
+
+def _shown(text: str) -> str:
+    shown = repr(text)
+    return shown if len(shown) <= 80 else shown[:77] + "..."
+
+
+def cmd_send(args: argparse.Namespace) -> int:
+    from fleetmesh.gateway.client import FleetClient
+    from fleetmesh.gateway.infra.bus import Bus
+    from fleetmesh.gateway.keys import check_segment
+
+    fleet, _, robot_id = args.robot.partition("/")
+    try:  # one robot: a wildcard would ask every robot it matches, a '/' make no robot's key
+        check_segment(fleet, "fleet")
+        check_segment(robot_id, "robot id")
     except ValueError as exc:
-        print(f"bad action: {exc}", file=sys.stderr)
+        print(f"ROBOT must be <fleet>/<robot>: {exc}", file=sys.stderr)
+        return 2
+    try:
+        action = send_action(args.action, args.params)
+    except ValueError as exc:
+        print(exc, file=sys.stderr)
         return 2
     token = os.environ.get(args.token_env) if args.token_env else None
+    if args.token_env and not token:  # else the command goes without credentials, to be refused as forged
+        print(f"--token-env: {_shown(args.token_env)} is not set", file=sys.stderr)
+        return 2
 
     async def go() -> int:
         async with Bus(_bus_config(args)) as bus:
@@ -247,6 +351,15 @@ def cmd_send(args: argparse.Namespace) -> int:
         return 0 if result.status.value in ("succeeded", "accepted") else 1
 
     return asyncio.run(go())
+
+
+def _first_error(exc: ValidationError) -> str:
+    """The first problem of a ValidationError in one line: where, and what (pydantic's own text spans lines)."""
+    errors = exc.errors()
+    first = errors[0]
+    where = ".".join(str(p) for p in first["loc"][1:]) or "action"
+    more = f" (and {len(errors) - 1} more)" if len(errors) > 1 else ""
+    return f"{where}: {first['msg']}{more}"
 
 
 def cmd_watch(args: argparse.Namespace) -> int:
@@ -282,7 +395,7 @@ def build_parser() -> argparse.ArgumentParser:
         description="Run a gateway: join the bus and serve every configured connector and service.",
     )
     p.add_argument("config", help="gateway config (YAML)")
-    p.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
+    p.add_argument("--duration", type=seconds, default=None, help="stop after this many seconds")
     p.add_argument("--log-level", choices=["debug", "info", "warning", "error"], default=None)
     p.add_argument(
         "--log-format",
@@ -330,8 +443,8 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("keyexpr", nargs="?", default="fleetmesh/robot/*/*/state", help="state key expression")
     p.add_argument("--once", action="store_true", help="print one snapshot and exit")
-    p.add_argument("--interval", type=float, default=1.0, help="refresh period, seconds")
-    p.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
+    p.add_argument("--interval", type=seconds, default=1.0, help="refresh period, seconds")
+    p.add_argument("--duration", type=seconds, default=None, help="stop after this many seconds")
     _bus_options(p, mode="client")
     p.set_defaults(func=cmd_watch)
 
@@ -345,7 +458,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("robot", help="<fleet>/<robot>")
     p.add_argument("action", help="move_to, move_to_goal, velocity, pause, resume, cancel, dock, or a custom name")
     p.add_argument("params", nargs="*", help="key=value parameters (values parsed as JSON when they can be)")
-    p.add_argument("--timeout", type=float, default=30.0, help="seconds to wait for the reply")
+    p.add_argument("--timeout", type=seconds, default=30.0, help="seconds to wait for the reply")
     p.add_argument("--platform", default=None, help="platform id to send as")
     p.add_argument("--token-env", default=None, help="environment variable holding the platform's secret")
     _bus_options(p, mode="client")
@@ -359,7 +472,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--gateway", "-g", default=None, metavar="ID", help="only this gateway")
     p.add_argument("--json", action="store_true", help="print the full reports as JSON")
-    p.add_argument("--timeout", type=float, default=3.0, help="seconds to wait for answers")
+    p.add_argument("--timeout", type=seconds, default=3.0, help="seconds to wait for answers")
     _bus_options(p, mode="client")
     p.set_defaults(func=cmd_status)
 
@@ -371,18 +484,32 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``fleetmesh`` console script."""
-    parser = build_parser()
-    args = parser.parse_args(argv)
+    if (sys.argv[1:] if argv is None else list(argv))[:1] == ["run"]:
+        _stop_on_signals()  # before the plugins load for the parser: a SIGTERM there is a stop too
+    try:
+        parser = build_parser()
+        args = parser.parse_args(argv)
+    except _StopAsked as exc:
+        return _stopped_starting(exc.signum)
     if not getattr(args, "func", None):
         parser.print_help()
         return 2
+    from fleetmesh.gateway.infra.bus import BusError
+
     try:
         return int(args.func(args) or 0)
+    except BusError as exc:  # `-e garbage`, a port in use: what the operator got wrong, not a traceback
+        print(f"fleetmesh: {' '.join(str(exc).split())}", file=sys.stderr)
+        return 1
     except KeyboardInterrupt:
         return 130
     except BrokenPipeError:  # `fleetmesh watch | head`: the reader is gone, which is no error
         _silence_stdout()
         return 0
+    except OSError as exc:  # `> /dev/full`, an output folder that is not writable: the cause, in one line
+        _silence_stdout()  # its last flush would fail again, in a traceback
+        print(f"fleetmesh: {exc}", file=sys.stderr)
+        return 1
 
 
 def _silence_stdout() -> None:

@@ -27,6 +27,7 @@ are not UTF-8.
 
 from __future__ import annotations
 
+import codecs
 import contextlib
 import os
 import re
@@ -208,6 +209,10 @@ def _read_text(path: Path, regular_only: bool = False) -> str:
         raise ConfigError([ConfigIssue(name, None, None, "", f"cannot read: {exc.strerror or exc}")]) from None
     if len(data) > MAX_FILE_BYTES:
         raise ConfigError([ConfigIssue(name, None, None, "", f"larger than {MAX_FILE_BYTES} bytes")])
+    if data.startswith((codecs.BOM_UTF32_LE, codecs.BOM_UTF32_BE, codecs.BOM_UTF16_LE, codecs.BOM_UTF16_BE)):
+        # an editor's "Unicode" (Windows): "not UTF-8 (byte 0xff)" told the operator nothing they could do
+        kind = "UTF-32" if data.startswith((codecs.BOM_UTF32_LE, codecs.BOM_UTF32_BE)) else "UTF-16"
+        raise ConfigError([ConfigIssue(name, 1, 1, "", f"{kind} text (its byte-order mark): save it as UTF-8")])
     try:
         return data.decode("utf-8-sig")
     except UnicodeDecodeError as exc:
@@ -252,6 +257,7 @@ def _yaml_error(exc: yaml.YAMLError, name: str, text: str | None = None) -> Conf
 
 
 _MERGE = "tag:yaml.org,2002:merge"
+_PLAIN_TAGS = frozenset({"tag:yaml.org,2002:map", "tag:yaml.org,2002:seq"})
 
 
 def _mark(node: yaml.Node) -> tuple[str, int, int]:
@@ -277,6 +283,15 @@ class _Builder:
         self.smap.marks[path] = _mark(node)
         if node.tag == "!include" and isinstance(node, yaml.ScalarNode):
             return self.include(node, path, stack)
+        if isinstance(node, yaml.CollectionNode) and node.tag not in _PLAIN_TAGS:
+            # PyYAML's constructors would build `!!python/object {..}` or `!include [..]` as a plain mapping or
+            # list: a tag that does nothing here must not look as if it did
+            file, line, col = _mark(node)
+            shown = node.tag if len(node.tag) <= 80 else node.tag[:77] + "..."
+            self.issues.append(
+                ConfigIssue(file, line, col, format_path(path), f"tag {shown} is not allowed on a mapping or list")
+            )
+            return None
         if isinstance(node, yaml.MappingNode):
             return self.mapping(node, path, loader, stack)
         if isinstance(node, yaml.SequenceNode):

@@ -41,6 +41,7 @@ import zenoh.ext
 from pydantic import BaseModel
 
 from fleetmesh.gateway.configmodels import BusConfig
+from fleetmesh.gateway.infra.supervisor import contained
 from fleetmesh.gateway.lang.encoded import Encoded, to_json
 from fleetmesh.gateway.ratelimit import RateLimitedLog
 from fleetmesh.schemas import MESSAGES
@@ -172,8 +173,8 @@ class Bus:
         """Open the session (idempotent)."""
         if self.session is None:
             self._loop = asyncio.get_running_loop()
-            conf = zenoh_config(self.config)
-            try:
+            try:  # a bad endpoint fails in zenoh_config already
+                conf = zenoh_config(self.config)
                 self.session = await self._loop.run_in_executor(None, zenoh.open, conf)
             except Exception as exc:
                 raise BusError(f"cannot open the Zenoh session: {exc}") from exc
@@ -220,11 +221,11 @@ class Bus:
         """Runs on the loop: call the handler, scheduling it when it is a coroutine."""
         try:
             result = handler(msg)
-        except Exception:
-            log.exception("bus handler failed")
+        except BaseException as exc:  # a plugin's SystemExit raised here ends the loop: its fault stays its own
+            log.error("bus handler failed", exc_info=exc)
             return
         if asyncio.iscoroutine(result):
-            task = asyncio.ensure_future(result)
+            task = asyncio.ensure_future(contained(result))
             self._tasks.add(task)
             task.add_done_callback(self._task_done)
 
