@@ -340,7 +340,10 @@ def test_the_config_models_import_nothing_of_loading_or_the_runtime() -> None:
 def test_config_loading_imports_neither_the_plugin_host_nor_the_runtime() -> None:
     # load_config is handed the plugin registry by its callers: nothing in loading reaches for it
     closure = import_closure("fleetmesh.gateway.config", SOURCE_ROOTS, "fleetmesh.gateway")
-    assert set(closure) <= MODEL_LEAVES | {MODELS, "fleetmesh.gateway.yamlsource"}, sorted(closure)
+    # errors: a plugin's config check that exits is a config error (errors.plugin_code), a leaf itself
+    assert set(closure) <= MODEL_LEAVES | {MODELS, "fleetmesh.gateway.yamlsource", "fleetmesh.gateway.errors"}, sorted(
+        closure
+    )
 
 
 GATEWAY_SRC = REPO / "gateway" / "src"

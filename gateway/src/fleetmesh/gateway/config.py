@@ -27,7 +27,7 @@ from fleetmesh.gateway.configmodels import (
     PlatformConfig,
     ServiceConfig,
 )
-from fleetmesh.gateway.infra.supervisor import failure, plugin_code
+from fleetmesh.gateway.errors import failure, plugin_code
 from fleetmesh.gateway.yamlsource import (
     ConfigError,
     ConfigIssue,

@@ -39,6 +39,7 @@ from typing import TYPE_CHECKING, Protocol, TypeVar
 from pydantic import ValidationError
 
 from fleetmesh.gateway import keys
+from fleetmesh.gateway.errors import plugin_code
 from fleetmesh.gateway.infra.bus import Bus, Message, QueryError, encoding_for
 from fleetmesh.gateway.infra.routing import (
     Authorizer,
@@ -47,7 +48,6 @@ from fleetmesh.gateway.infra.routing import (
     claimed_platform,
     credentials,
 )
-from fleetmesh.gateway.infra.supervisor import plugin_code
 from fleetmesh.gateway.ratelimit import RateLimitedLog
 from fleetmesh.schemas import Command, CommandReply, CommandStatus
 

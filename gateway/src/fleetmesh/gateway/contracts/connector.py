@@ -36,11 +36,10 @@ from pydantic import BaseModel, ValidationError
 from fleetmesh.gateway import keys
 from fleetmesh.gateway.configmodels import ConnectorConfig, GatewaySection
 from fleetmesh.gateway.contracts.commands import CommandPath, reply
-from fleetmesh.gateway.errors import ConnectorError
+from fleetmesh.gateway.errors import ConnectorError, contained, failure
 from fleetmesh.gateway.infra.bus import Bus, encoding_for
 from fleetmesh.gateway.infra.counters import Counters, GatewayStats
 from fleetmesh.gateway.infra.logformat import log_fields
-from fleetmesh.gateway.infra.supervisor import contained, failure
 from fleetmesh.gateway.lang.encoded import DirectJson, Encoded, EncodedTelemetry
 from fleetmesh.gateway.lang.mapping import MappingError, merge_fields
 from fleetmesh.gateway.lang.normalize import StateNormalizer, TelemetryNormalizer

@@ -60,10 +60,10 @@ from fleetmesh.gateway.backoff import Backoff
 from fleetmesh.gateway.configmodels import BufferConfig, EgressConfig, PlatformConfig, Stream
 from fleetmesh.gateway.contracts.commands import CommandObserver, CommandPath
 from fleetmesh.gateway.contracts.tap import PublishTap
+from fleetmesh.gateway.errors import contained, plugin_code
 from fleetmesh.gateway.infra.buffer import DiskBuffer, Row
 from fleetmesh.gateway.infra.bus import Bus
 from fleetmesh.gateway.infra.routing import Authorizer
-from fleetmesh.gateway.infra.supervisor import contained, plugin_code
 from fleetmesh.gateway.ratelimit import RateLimitedLog
 from fleetmesh.schemas import Command, CommandReply
 

@@ -14,7 +14,7 @@ from typing import TYPE_CHECKING, Any
 
 from fleetmesh.gateway.configmodels import EgressConfig, PlatformConfig
 from fleetmesh.gateway.contracts.egress import Egress, EgressContext
-from fleetmesh.gateway.infra.supervisor import plugin_code
+from fleetmesh.gateway.errors import plugin_code
 
 if TYPE_CHECKING:
     from fleetmesh.gateway.engine.runtime import Gateway

@@ -33,8 +33,8 @@ import zenoh
 from fleetmesh.gateway import keys
 from fleetmesh.gateway.configmodels import MetricsConfig
 from fleetmesh.gateway.contracts.egress import Egress
+from fleetmesh.gateway.errors import contained, failure
 from fleetmesh.gateway.infra.logformat import bind
-from fleetmesh.gateway.infra.supervisor import contained, failure
 
 if TYPE_CHECKING:
     from fleetmesh.gateway.engine.runtime import Gateway

@@ -41,7 +41,7 @@ from typing import TYPE_CHECKING, Any
 from fleetmesh.gateway.config import ConfigError, LoadedConfig, load_config
 from fleetmesh.gateway.engine.egresses import open_egress
 from fleetmesh.gateway.engine.runtime import close_within, one_line, warn_unset_secrets
-from fleetmesh.gateway.infra.supervisor import plugin_code
+from fleetmesh.gateway.errors import plugin_code
 from fleetmesh.gateway.yamlsource import MAX_FILE_BYTES
 
 if TYPE_CHECKING:

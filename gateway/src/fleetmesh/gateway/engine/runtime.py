@@ -31,12 +31,13 @@ from fleetmesh.gateway.contracts.plugins import Registry, registry
 from fleetmesh.gateway.contracts.service import Service, ServiceContext
 from fleetmesh.gateway.contracts.tap import PublishTap
 from fleetmesh.gateway.engine.health import Health
+from fleetmesh.gateway.errors import contained, failure, plugin_code
 from fleetmesh.gateway.infra.bus import Bus
 from fleetmesh.gateway.infra.counters import GatewayStats
 from fleetmesh.gateway.infra.lvc import LastValueCache
 from fleetmesh.gateway.infra.routing import Authorizer
 from fleetmesh.gateway.infra.site import SiteFrames
-from fleetmesh.gateway.infra.supervisor import contained, failure, plugin_code, supervise
+from fleetmesh.gateway.infra.supervisor import supervise
 
 if TYPE_CHECKING:
     from fleetmesh.gateway.contracts.egress import Egress

@@ -41,7 +41,7 @@ import zenoh.ext
 from pydantic import BaseModel
 
 from fleetmesh.gateway.configmodels import BusConfig
-from fleetmesh.gateway.infra.supervisor import contained
+from fleetmesh.gateway.errors import contained
 from fleetmesh.gateway.lang.encoded import Encoded, to_json
 from fleetmesh.gateway.ratelimit import RateLimitedLog
 from fleetmesh.schemas import MESSAGES
