@@ -5,6 +5,8 @@ QoS 1). With ``reply`` the connector subscribes the reply topic (levels with
 ``${...}`` as ``+``) and matches each reply to the waiting command by a value
 in the reply payload (``correlate: payload``) or by MQTT 5 correlation data
 (``correlate: mqtt5``, which also sets the response topic on the command).
+A reply counts only on the reply topic rendered for its command: another robot
+that saw the command cannot answer it from its own reply topic.
 """
 
 from __future__ import annotations
@@ -55,7 +57,8 @@ class ReplyRoute:
         self._correlation = compile_mapping({"c": cfg.correlation})
         self._status = compile_mapping({"s": cfg.status}) if cfg.status is not None else None
         self._message = compile_mapping({"m": cfg.message}) if cfg.message is not None else None
-        self.pending: dict[str, asyncio.Future[tuple[CommandStatus, str]]] = {}
+        self.pending: dict[tuple[str, str], asyncio.Future[tuple[CommandStatus, str]]] = {}
+        """Commands waiting, by (the reply topic rendered for the command, its correlation)."""
 
     def handle(self, msg: Incoming, ctx: Mapping[str, Any]) -> None:
         """Resolve the command a reply belongs to; replies to nobody we wait for are ignored."""
@@ -75,7 +78,7 @@ class ReplyRoute:
             except MappingError:
                 value = None
             key = None if value is None else str(value)
-        fut = self.pending.get(key) if key is not None else None
+        fut = self.pending.get((msg.topic, key)) if key is not None else None
         if fut is None or fut.done():
             return
         status, message = self._outcome(doc, ctx)
@@ -124,23 +127,24 @@ class CommandSet:
             payload = encode_payload(cfg.payload.render(ctx))
             route = self.replies.get(name)
             correlation = str(route.cfg.correlation_value.render(ctx)) if route else None
+            reply_topic = check_topic(str(route.cfg.topic.render(ctx))) if route else None
             props = None
             if route is not None and route.cfg.correlate == "mqtt5":
-                props = client.properties(
-                    ResponseTopic=check_topic(str(route.cfg.topic.render(ctx))),
-                    CorrelationData=str(correlation).encode(),
-                )
+                props = client.properties(ResponseTopic=reply_topic, CorrelationData=str(correlation).encode())
         except (MappingError, ValueError) as exc:
             return reply(command, CommandStatus.REJECTED, f"cannot build {name!r}: {exc}")
         if route is None:
             return await self._publish(client, command, topic, payload, cfg, props) or reply(
                 command, CommandStatus.ACCEPTED, f"published to {topic}"
             )
-        assert correlation is not None
-        if correlation in route.pending:
-            return reply(command, CommandStatus.REJECTED, f"a command with correlation {correlation!r} is pending")
+        assert correlation is not None and reply_topic is not None
+        key = (reply_topic, correlation)
+        if key in route.pending:
+            return reply(
+                command, CommandStatus.REJECTED, f"a command with correlation {correlation!r} on {reply_topic} is pending"
+            )
         fut: asyncio.Future[tuple[CommandStatus, str]] = asyncio.get_running_loop().create_future()
-        route.pending[correlation] = fut
+        route.pending[key] = fut
         try:
             failed = await self._publish(client, command, topic, payload, cfg, props)
             if failed is not None:
@@ -154,7 +158,7 @@ class CommandSet:
                 )
             return reply(command, status, message or f"{name}: {status.value}")
         finally:
-            route.pending.pop(correlation, None)
+            route.pending.pop(key, None)
 
     @staticmethod
     async def _publish(

@@ -1,0 +1,97 @@
+"""Configured commands against hostile robots and platforms: forged replies, reused correlations, topics
+no broker takes."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import logging
+from typing import Any
+
+import pytest
+from paho.mqtt.packettypes import PacketTypes
+from paho.mqtt.properties import Properties
+
+from fleetmesh.gateway.client import FleetClient
+from fleetmesh.gateway.testing import consumer_bus, running_gateway, wait_until
+from fleetmesh.schemas import CommandStatus
+from fleetmesh.schemas.models import Custom
+
+from .conftest import MQTT5_BROKERS, Publisher
+
+
+def config(broker_url: str, correlate: str = "payload") -> str:
+    protocol = '"5"' if correlate == "mqtt5" else '"3.1.1"'
+    return f"""
+    gateway: {{log_interval: 30}}
+    connectors:
+      - type: mqtt
+        name: dev
+        fleet: lab
+        broker: {broker_url}
+        protocol: {protocol}
+        backoff: {{initial: 0.1, maximum: 0.5}}
+        subscriptions:
+          - topic: dev/+/status
+            format: text
+            robot_id: {{topic_level: 1}}
+            presence: {{path: value}}
+        commands:
+          calibrate:
+            topic: dev/${{robot_id}}/cmd
+            payload: {{id: "${{id}}", op: calibrate}}
+            reply:
+              topic: dev/${{robot_id}}/reply
+              correlate: {correlate}
+              status: {{path: result, map: {{ok: succeeded, error: failed}}}}
+              timeout: 20
+          set:
+            topic: dev/${{robot_id}}/set/${{key}}
+            payload: "${{value}}"
+    """
+
+
+async def both_online(gw: Any, publisher: Publisher) -> None:
+    for rid in ("r1", "r2"):
+        publisher.publish(f"dev/{rid}/status", "online", retain=True)
+    await wait_until(
+        lambda: all((h := gw.contexts["dev"].robots.get(("lab", r))) and h.online for r in ("r1", "r2")),
+        message="r1 and r2 online",
+    )
+
+
+def answer(publisher: Publisher, rid: str, correlation: str, result: str, mqtt5: bool) -> None:
+    """``rid``'s reply on its own reply topic, carrying ``correlation`` (in the payload or as MQTT 5
+    correlation data)."""
+    props = None
+    if mqtt5:
+        props = Properties(PacketTypes.PUBLISH)
+        props.CorrelationData = correlation.encode()
+    payload = json.dumps({"id": correlation, "result": result})
+    publisher.client.publish(f"dev/{rid}/reply", payload, 1, properties=props).wait_for_publish(5)
+
+
+@pytest.mark.brokers(*MQTT5_BROKERS)
+@pytest.mark.parametrize("correlate", ["payload", "mqtt5"])
+async def test_a_robot_cannot_answer_another_robots_command(broker: Any, correlate: str) -> None:
+    """Replies were matched by their correlation alone, on any topic of the reply filter: r2, seeing r1's
+    command (its id), answered it on its own reply topic and r1's command came back ``succeeded``; and two
+    commands with the same id to two robots (two platforms' ids) could not both wait. A reply now counts
+    only on the reply topic rendered for its command."""
+    mqtt5 = correlate == "mqtt5"
+    publisher = Publisher(broker, "5" if mqtt5 else "3.1.1")
+    try:
+        publisher.subscribe("dev/+/cmd")
+        async with running_gateway(config(broker.url, correlate)) as gw, consumer_bus(gw) as bus:
+            await both_online(gw, publisher)
+            client = FleetClient(bus)
+            first = asyncio.create_task(client.send("lab", "r1", Custom(name="calibrate"), command_id="c-1"))
+            await wait_until(lambda: publisher.messages("dev/r1/cmd"), message="r1's command")
+            second = asyncio.create_task(client.send("lab", "r2", Custom(name="calibrate"), command_id="c-1"))
+            await wait_until(lambda: second.done() or publisher.messages("dev/r2/cmd"), message="r2's command")
+            answer(publisher, "r2", "c-1", "ok", mqtt5)  # r2's own command succeeds, r1's does not
+            answer(publisher, "r1", "c-1", "error", mqtt5)
+            r1, r2 = await first, await second
+            assert (r1.status, r2.status) == (CommandStatus.FAILED, CommandStatus.SUCCEEDED), (r1, r2)
+    finally:
+        publisher.close()
