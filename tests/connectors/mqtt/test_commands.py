@@ -8,10 +8,14 @@ import json
 import logging
 from typing import Any
 
+import paho.mqtt.client as paho
 import pytest
+from hypothesis import example, given
+from hypothesis import strategies as st
 from paho.mqtt.packettypes import PacketTypes
 from paho.mqtt.properties import Properties
 
+from fleetmesh.connectors.mqtt.topics import check_topic
 from fleetmesh.gateway.client import FleetClient
 from fleetmesh.gateway.testing import consumer_bus, running_gateway, wait_until
 from fleetmesh.schemas import CommandStatus
@@ -95,3 +99,36 @@ async def test_a_robot_cannot_answer_another_robots_command(broker: Any, correla
             assert (r1.status, r2.status) == (CommandStatus.FAILED, CommandStatus.SUCCEEDED), (r1, r2)
     finally:
         publisher.close()
+
+
+async def test_a_topic_no_broker_takes_is_a_rejected_command_not_a_failure(
+    broker: Any, publisher: Publisher, caplog: pytest.LogCaptureFixture
+) -> None:
+    """A param rendering a topic longer than MQTT's 65535 bytes went to paho, whose ValueError came out of
+    the connector: the command ``failed`` with a traceback in the log, one per command a platform sent.
+    Such a topic (or one with a character UTF-8 cannot carry) is now refused like any template that
+    cannot be built, and nothing is logged as an error."""
+    async with running_gateway(config(broker.url)) as gw, consumer_bus(gw) as bus:
+        await both_online(gw, publisher)
+        client = FleetClient(bus)
+        caplog.clear()
+        for key in ("k" * 65_536, "\u00e9" * 32_768):
+            r = await client.send("lab", "r1", Custom(name="set", params={"key": key, "value": 1}))
+            assert r.status is CommandStatus.REJECTED and "65535" in r.message, r
+        r = await client.send("lab", "r1", Custom(name="set", params={"key": "k" * 65_000, "value": 1}))
+        assert r.status is CommandStatus.ACCEPTED, r
+        assert not [rec for rec in caplog.records if rec.levelno >= logging.ERROR]
+
+
+@given(st.builds(lambda t, n: t * n, st.text(max_size=40), st.sampled_from([1, 2, 1700, 20_000])))
+@example("\ud800")
+@example("a" * 65_535)
+@example("\u00e9" * 32_768)
+def test_a_checked_topic_is_one_paho_publishes(topic: str) -> None:
+    """check_topic passes only topics paho's publish takes (what it refuses is a rejected command)."""
+    try:
+        check_topic(topic)
+    except ValueError as exc:
+        assert len(str(exc)) < 800  # the topic is cut, not said whole
+        return
+    paho.Client._raise_for_invalid_topic(topic.encode())

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import re
 
-__all__ = ["check_filter", "check_topic", "template_filter"]
+__all__ = ["MAX_TOPIC", "check_filter", "check_topic", "template_filter"]
 
 _PLACEHOLDER = re.compile(r"\$\{[^}]*\}")
 
@@ -24,12 +24,26 @@ def check_filter(value: str) -> str:
     return value
 
 
+MAX_TOPIC = 65535
+"""Bytes of a topic in UTF-8, at most (MQTT's two-byte length)."""
+
+
+def _shown(value: str, limit: int = 60) -> str:
+    return repr(value) if len(value) <= limit else repr(value[: limit - 3]) + "..."
+
+
 def check_topic(value: str) -> str:
-    """Return ``value`` if it is a valid topic name to publish to (no wildcards)."""
+    """Return ``value`` if it is a valid topic name to publish to (no wildcards, at most 65535 bytes of UTF-8)."""
     if not value:
         raise ValueError("empty topic")
     if "+" in value or "#" in value or "\x00" in value:
-        raise ValueError(f"bad topic {value!r}: a topic to publish to has no wildcards")
+        raise ValueError(f"bad topic {_shown(value)}: a topic to publish to has no wildcards")
+    try:
+        size = len(value.encode())
+    except UnicodeEncodeError:
+        raise ValueError(f"bad topic {_shown(value)}: not UTF-8 text") from None
+    if size > MAX_TOPIC:
+        raise ValueError(f"bad topic {_shown(value)}: {size} bytes, MQTT takes at most {MAX_TOPIC}")
     return value
 
 
