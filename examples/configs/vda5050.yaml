@@ -1,5 +1,5 @@
 # VDA 5050 v2 AGVs on an MQTT broker, through the built-in profile.
-#   python -c "from fleetmesh.connectors.mqtt.broker import start_broker; import time; b = start_broker(1883); time.sleep(1e9)"
+#   uv run python -m fleetmesh.connectors.mqtt.broker --port 1883
 #   uv run python examples/robots/vda5050_agv.py --broker mqtt://127.0.0.1:1883 --count 3
 #   uv run fleetmesh run examples/configs/vda5050.yaml
 #   uv run fleetmesh send agv/agv-1 move_to x=3 y=2

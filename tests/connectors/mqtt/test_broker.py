@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import socket
+import subprocess
+import sys
 import threading
 from typing import Any
 
@@ -71,3 +73,22 @@ def test_context_manager_and_bad_preference(broker_kind: str) -> None:
         pass
     with pytest.raises(BrokerStartError, match="unknown broker"):
         start_broker(prefer="hivemq")  # type: ignore[arg-type]
+
+
+def test_a_busy_port_is_refused_in_one_line(broker_kind: str) -> None:
+    """start_broker(port) on a port another program listens on returned a Broker at once (the port took
+    connections: the squatter's), its process already gone on "address in use"; the demo's broker command
+    then printed a URL that was not ours. It now raises saying the port is in use, and the command exits 1
+    with that one line (amqtt run on its own, too)."""
+    with socket.create_server(("127.0.0.1", 0)) as squatter:
+        port = squatter.getsockname()[1]
+        with pytest.raises(BrokerStartError, match=f"port {port} on 127.0.0.1 is in use"):
+            start_broker(port, prefer=broker_kind)  # type: ignore[arg-type]
+        for module in ("fleetmesh.connectors.mqtt.broker", "fleetmesh.connectors.mqtt._amqtt_broker"):
+            args = ["--port", str(port)] + (["--broker", broker_kind] if module.endswith(".broker") else [])
+            done = subprocess.run([sys.executable, "-m", module, *args], capture_output=True, text=True, timeout=60)
+            lines = done.stderr.strip().splitlines()
+            assert done.returncode == 1 and done.stdout == "", (module, done)
+            assert len(lines) == 1 and str(port) in lines[0] and "in use" in lines[0], (module, lines)
+    with start_broker(port, prefer=broker_kind) as b:  # type: ignore[arg-type]
+        assert roundtrip(b) == b"ping"  # free again: ours

@@ -15,10 +15,17 @@ import signal
 async def _serve(host: str, port: int) -> None:
     from amqtt.broker import Broker
 
+    from fleetmesh.connectors.mqtt.broker import check_port_free
+    from fleetmesh.connectors.mqtt.errors import BrokerStartError
+
     config = {
         "listeners": {"default": {"type": "tcp", "bind": f"{host}:{port}", "max_connections": 0}},
         "plugins": {"amqtt.plugins.authentication.AnonymousAuthPlugin": {"allow_anonymous": True}},
     }
+    try:  # a busy port in one line, not amqtt's traceback
+        check_port_free(host, port)
+    except BrokerStartError as exc:
+        raise SystemExit(f"amqtt: {exc}") from None
     broker = Broker(config)
     await broker.start()
     stop = asyncio.Event()

@@ -17,10 +17,12 @@ default preference.
 
 from __future__ import annotations
 
+import argparse
 import contextlib
 import getpass
 import os
 import shutil
+import signal
 import socket
 import subprocess
 import sys
@@ -31,7 +33,7 @@ from typing import Literal
 
 from fleetmesh.connectors.mqtt.errors import BrokerStartError
 
-__all__ = ["Broker", "BrokerKind", "mosquitto_path", "start_broker"]
+__all__ = ["Broker", "BrokerKind", "check_port_free", "main", "mosquitto_path", "start_broker"]
 
 BrokerKind = Literal["mosquitto", "amqtt"]
 
@@ -47,6 +49,17 @@ def _free_port() -> int:
     with socket.socket() as s:
         s.bind((HOST, 0))
         return int(s.getsockname()[1])
+
+
+def check_port_free(host: str, port: int) -> None:
+    """Raise BrokerStartError when something listens on the port already (one merely in TIME_WAIT, as
+    after a restart, is free)."""
+    with socket.socket() as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            s.bind((host, port))
+        except OSError:
+            raise BrokerStartError(f"port {port} on {host} is in use: another program listens there") from None
 
 
 def _amqtt_available() -> bool:
@@ -102,6 +115,8 @@ class Broker:
         """Start the process and wait until the port accepts connections."""
         if self.process is not None and self.process.poll() is None:
             return self
+        # else the wait below would take whoever listens there for our broker, which exits at once
+        check_port_free(self.host, self.port)
         log = open(self.log_path, "ab")  # noqa: SIM115 (kept open for the process's lifetime)
         try:
             self.process = subprocess.Popen(
@@ -185,3 +200,28 @@ def start_broker(port: int | None = None, *, prefer: BrokerKind | None = None) -
     except BaseException:
         broker.close()
         raise
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m fleetmesh.connectors.mqtt.broker [--port N] [--broker mosquitto|amqtt]``: a broker on
+    127.0.0.1 until interrupted; one line on stderr and exit status 1 when it cannot start."""
+    parser = argparse.ArgumentParser(description="A local MQTT broker on 127.0.0.1 for demos and tests.")
+    parser.add_argument("--port", type=int, default=None, help="port (default: a free one)")
+    parser.add_argument("--broker", choices=["mosquitto", "amqtt"], default=None, help="which broker")
+    args = parser.parse_args(argv)
+    try:
+        broker = start_broker(args.port, prefer=args.broker)
+    except BrokerStartError as exc:
+        print(f"broker: {exc}", file=sys.stderr)
+        return 1
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(0))
+    with broker:
+        print(broker.url, flush=True)
+        with contextlib.suppress(KeyboardInterrupt):
+            while broker.process is not None and broker.process.poll() is None:
+                time.sleep(0.5)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

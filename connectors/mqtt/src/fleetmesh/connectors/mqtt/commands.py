@@ -141,7 +141,9 @@ class CommandSet:
         key = (reply_topic, correlation)
         if key in route.pending:
             return reply(
-                command, CommandStatus.REJECTED, f"a command with correlation {correlation!r} on {reply_topic} is pending"
+                command,
+                CommandStatus.REJECTED,
+                f"a command with correlation {correlation!r} on {reply_topic} is pending",
             )
         fut: asyncio.Future[tuple[CommandStatus, str]] = asyncio.get_running_loop().create_future()
         route.pending[key] = fut
