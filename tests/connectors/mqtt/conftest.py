@@ -204,6 +204,8 @@ class ScriptedPeer:
         self.server = socket.create_server(("127.0.0.1", 0))
         self.port = self.server.getsockname()[1]
         self.scripts: list[object] = []
+        self.suback: bytes | None = None
+        """The SUBACK's return codes (default: QoS 0, one code whatever was asked)."""
         self.connections = 0
         self.received: list[tuple[int, bytes]] = []  # (first byte, rest) of what the client sent after SUBACK
         self.lock = threading.Lock()
@@ -250,7 +252,8 @@ class ScriptedPeer:
                 conn.sendall(b"\x20\x02\x00\x00")  # CONNACK, accepted
                 kind, body = self._read_packet(conn)
                 assert kind >> 4 == 8  # SUBSCRIBE
-                conn.sendall(b"\x90\x03" + body[:2] + b"\x00")  # SUBACK, QoS 0
+                codes = self.suback or b"\x00"
+                conn.sendall(b"\x90" + _remaining(2 + len(codes)) + body[:2] + codes)  # SUBACK
                 if callable(script):
                     script(conn)
                 while True:  # answer pings until the client goes

@@ -414,3 +414,18 @@ async def test_qos1_messages_are_acknowledged_once_handled(peer: ScriptedPeer) -
         (b"q0", 0, 0),
     ]
     assert sorted(peer.pubacks()) == [100, 101, 102, 103, 200]
+
+
+async def test_a_refused_subscription_is_logged_with_its_filter(
+    peer: ScriptedPeer, caplog: pytest.LogCaptureFixture
+) -> None:
+    """A SUBACK refusing one of the filters (0x80) was logged as "the broker refused a subscription:
+    Unspecified error", naming no filter: with several subscribed, the operator could not tell whose
+    messages would never come. The line now names the refused filter, at each connect."""
+    peer.suback = b"\x01\x80\x00"
+    with caplog.at_level(logging.ERROR):
+        async with running_client(peer.url, filters=("a/+", "b/#", "c/x")):
+            await wait_until(lambda: "refused" in caplog.text, message="the refusal logged")
+    refused = [r.getMessage() for r in caplog.records if "refused" in r.getMessage()]
+    assert len(refused) == 1 and "'b/#'" in refused[0], refused
+    assert "a/+" not in refused[0] and "c/x" not in refused[0]

@@ -295,6 +295,8 @@ class MQTTClient:
         self._connack: asyncio.Future[ReasonCode] | None = None
         self._lost: asyncio.Event = asyncio.Event()
         self._acks: dict[int, asyncio.Future[ReasonCode | None]] = {}
+        self._subscribing: dict[int, list[str]] = {}
+        """The filters of each SUBSCRIBE not acknowledged yet, by packet id: the SUBACK's codes are theirs."""
         self._client = self._make_client()
 
     # ------------------------------------------------------------------ setup
@@ -334,7 +336,12 @@ class MQTTClient:
         qos = max(qos, self.subscriptions.get(topic_filter, 0))
         self.subscriptions[topic_filter] = qos
         if self.connected:
-            self._client.subscribe(topic_filter, qos)
+            self._subscribe([(topic_filter, qos)])
+
+    def _subscribe(self, filters: list[tuple[str, int]]) -> None:
+        rc, mid = self._client.subscribe(filters)
+        if rc == MQTTErrorCode.MQTT_ERR_SUCCESS and mid is not None:
+            self._subscribing[mid] = [f for f, _ in filters]
 
     # ------------------------------------------------------------------ paho callbacks
 
@@ -365,7 +372,8 @@ class MQTTClient:
         self, client: paho.Client, userdata: Any, flags: Any, reason: ReasonCode, properties: Properties | None
     ) -> None:
         if not reason.is_failure and self.subscriptions:
-            client.subscribe([(f, q) for f, q in self.subscriptions.items()])
+            self._subscribing.clear()  # packet ids are the connection's
+            self._subscribe(list(self.subscriptions.items()))
         self._connack_arrived(reason)
 
     def _on_disconnect(
@@ -401,9 +409,11 @@ class MQTTClient:
     def _on_subscribe(
         self, client: paho.Client, userdata: Any, mid: int, reasons: list[ReasonCode], properties: Properties | None
     ) -> None:
-        for rc in reasons:
+        filters = self._subscribing.pop(mid, [])
+        for i, rc in enumerate(reasons):
             if rc.is_failure:
-                self.log.error("the broker refused a subscription: %s", rc)
+                name = repr(filters[i]) if i < len(filters) else "(unknown)"
+                self.log.error("the broker refused the subscription to %s: %s; its messages will not come", name, rc)
 
     # ------------------------------------------------------------------ the loop's side of the socket
 
