@@ -17,17 +17,17 @@ from paho.mqtt.properties import Properties
 
 from fleetmesh.connectors.mqtt.topics import check_topic
 from fleetmesh.gateway.client import FleetClient
-from fleetmesh.gateway.testing import consumer_bus, running_gateway, wait_until
+from fleetmesh.gateway.testing import Relay, consumer_bus, running_gateway, wait_until
 from fleetmesh.schemas import CommandStatus
 from fleetmesh.schemas.models import Custom
 
 from .conftest import MQTT5_BROKERS, Publisher
 
 
-def config(broker_url: str, correlate: str = "payload") -> str:
+def config(broker_url: str, correlate: str = "payload", command_timeout: float = 30) -> str:
     protocol = '"5"' if correlate == "mqtt5" else '"3.1.1"'
     return f"""
-    gateway: {{log_interval: 30}}
+    gateway: {{log_interval: 30, command_timeout: {command_timeout}}}
     connectors:
       - type: mqtt
         name: dev
@@ -52,6 +52,9 @@ def config(broker_url: str, correlate: str = "payload") -> str:
           set:
             topic: dev/${{robot_id}}/set/${{key}}
             payload: "${{value}}"
+          beep:
+            topic: dev/${{robot_id}}/cmd
+            payload: {{id: "${{id}}", op: beep}}
     """
 
 
@@ -132,3 +135,41 @@ def test_a_checked_topic_is_one_paho_publishes(topic: str) -> None:
         assert len(str(exc)) < 800  # the topic is cut, not said whole
         return
     paho.Client._raise_for_invalid_topic(topic.encode())
+
+
+@pytest.mark.parametrize("given_up", ["connection lost", "timeout"])
+async def test_a_command_given_up_never_reaches_its_robot_after_a_reconnect(
+    broker: Any, publisher: Publisher, given_up: str
+) -> None:
+    """paho keeps every QoS 1 publish the broker has not acknowledged and sends it again after a
+    reconnect. A command whose connection broke before the PUBACK was answered ``unreachable`` (or, no
+    PUBACK in time, ``timeout``), and then reached the robot once the gateway was back: a move the
+    platform was told had not happened, carried out later (and twice, when the platform tried again). A
+    publish given up is now dropped from paho's queue when its connection ends."""
+    relay = await Relay(broker.port).start()
+    publisher.subscribe("dev/+/cmd")
+    timeout = 1 if given_up == "timeout" else 30
+    try:
+        async with (
+            running_gateway(config(f"mqtt://127.0.0.1:{relay.port}", command_timeout=timeout)) as gw,
+            consumer_bus(gw) as bus,
+        ):
+            await both_online(gw, publisher)
+            client = gw.contexts["dev"].connector.client  # type: ignore[attr-defined]
+            fleet = FleetClient(bus)
+            relay.delay = 3600  # the command reaches the relay, never the broker
+            sent = asyncio.create_task(fleet.send("lab", "r1", Custom(name="beep"), command_id="lost"))
+            await wait_until(lambda: client._acks and not client._client._out_packet, message="the command written")
+            if given_up == "timeout":
+                assert (await sent).status is CommandStatus.TIMEOUT
+            relay.inject(b"\xf0\x00")  # a malformed packet: the connection ends
+            if given_up == "connection lost":
+                assert (await sent).status is CommandStatus.UNREACHABLE
+            relay.delay = 0
+            await wait_until(lambda: client.connected and client.connects == 2, message="reconnected")
+            r = await fleet.send("lab", "r1", Custom(name="beep"), command_id="after")
+            assert r.status is CommandStatus.ACCEPTED, r
+            await wait_until(lambda: publisher.messages("dev/r1/cmd"), message="the command after")
+            assert [json.loads(m.payload)["id"] for m in publisher.messages("dev/r1/cmd")] == ["after"]
+    finally:
+        await relay.close()

@@ -295,6 +295,9 @@ class MQTTClient:
         self._connack: asyncio.Future[ReasonCode] | None = None
         self._lost: asyncio.Event = asyncio.Event()
         self._acks: dict[int, asyncio.Future[ReasonCode | None]] = {}
+        self._given_up: set[int] = set()
+        """Packet ids of QoS 1 and 2 publishes whose caller stopped waiting (timed out, cancelled) while the
+        connection stayed up: paho's until that connection ends (a late PUBACK still completes them)."""
         self._subscribing: dict[int, list[str]] = {}
         """The filters of each SUBSCRIBE not acknowledged yet, by packet id: the SUBACK's codes are theirs."""
         self._client = self._make_client()
@@ -573,12 +576,24 @@ class MQTTClient:
         self.connected = False
         if self._connack is not None and not self._connack.done():
             self._connack.set_exception(BrokerConnectError(f"connection closed before CONNACK: {reason}"))
+        self._forget_publishes({*self._acks, *self._given_up})
         for fut in self._acks.values():
             if not fut.done():
                 fut.set_exception(NotConnectedError(f"connection lost before the broker acknowledged ({reason})"))
         self._acks.clear()
+        self._given_up.clear()
+
+    def _forget_publishes(self, mids: set[int]) -> None:
+        """Take publishes we no longer wait for out of paho's queue: paho sends every unacknowledged QoS 1
+        and 2 publish again after a reconnect, and a command answered ``unreachable`` or ``timeout`` must
+        not reach its robot later (an egress's buffer sends its own again)."""
+        client = self._client
+        with client._out_message_mutex:
+            for mid in mids:
+                client._out_messages.pop(mid, None)
 
     def _acked(self, mid: int, reason: ReasonCode) -> None:
+        self._given_up.discard(mid)
         fut = self._acks.pop(mid, None)
         if fut is not None and not fut.done():
             fut.set_result(reason)
@@ -687,8 +702,10 @@ class MQTTClient:
             async with asyncio.timeout(timeout):
                 reason = await fut
         except TimeoutError:
-            self._acks.pop(info.mid, None)
             raise PublishError(f"the broker did not acknowledge the publish to {topic} within {timeout} s") from None
+        finally:
+            if self._acks.pop(info.mid, None) is not None:  # given up (timed out, cancelled), still connected
+                self._given_up.add(info.mid)
         if reason is not None and reason.is_failure:
             raise PublishError(f"the broker refused the publish to {topic}: {reason}")
 
