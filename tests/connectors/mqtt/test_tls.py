@@ -22,7 +22,7 @@ from fleetmesh.connectors.mqtt.address import parse_broker_url
 from fleetmesh.connectors.mqtt.broker import mosquitto_path
 from fleetmesh.connectors.mqtt.client import ClientSettings, Incoming, MQTTClient
 from fleetmesh.connectors.mqtt.config import TLSConfig
-from fleetmesh.gateway.testing import Cert, consumer_bus, free_port, make_pki, running_gateway, wait_until
+from fleetmesh.gateway.testing import Cert, Relay, consumer_bus, free_port, make_pki, running_gateway, wait_until
 
 PKI_CERTS = (
     "server",
@@ -92,7 +92,9 @@ def tls_publisher(port: int, pki: Path) -> paho.Client:
     return pub
 
 
-def config(port: int, pki: Path, name: str, client_cert: str | None, verify_hostname: bool = True) -> str:
+def config(
+    port: int, pki: Path, name: str, client_cert: str | None, verify_hostname: bool = True, connect_timeout: float = 10
+) -> str:
     """A gateway with an MQTT connector ``name`` on the TLS broker, presenting ``client_cert`` (if any)."""
     cert = f"cert_file: {pki / f'{client_cert}.pem'}, key_file: {pki / f'{client_cert}.key'}, " if client_cert else ""
     return f"""
@@ -103,6 +105,7 @@ def config(port: int, pki: Path, name: str, client_cert: str | None, verify_host
         broker: mqtts://127.0.0.1:{port}
         tls: {{ca_file: {pki / "ca.pem"}, {cert}verify_hostname: {str(verify_hostname).lower()}}}
         backoff: {{initial: 0.1, maximum: 0.3}}
+        connect_timeout: {connect_timeout}
         subscriptions:
           - topic: s/+/t
             robot_id: {{topic_level: 1}}
@@ -224,3 +227,22 @@ async def test_a_burst_and_large_messages_over_tls_arrive_whole_and_in_order(tls
             assert [m.payload for m in got if m.topic == topic and m.qos == qos] == [
                 p for t, p, q1 in sent if t == topic and int(q1) == qos
             ]
+
+
+async def test_connect_timeout_bounds_the_handshake_on_a_slow_link(tls_broker: tuple[int, Path]) -> None:
+    """The TCP connect and the TLS handshake ran under paho's own 5 s, whatever connect_timeout said: a
+    broker 3 s away each way (a satellite link, a loaded broker) never finished a handshake, and raising
+    connect_timeout changed nothing. connect_timeout now bounds them too."""
+    port, pki = tls_broker
+    relay = await Relay(port).start()
+    relay.delay = 3.0
+    try:
+        async with running_gateway(config(relay.port, pki, "far", "client", connect_timeout=40)) as gw:
+            connector: Any = gw.contexts["far"].connector
+            await wait_until(
+                lambda: connector.client is not None and connector.client.connected,
+                timeout=60,
+                message=lambda: f"connected over the slow link ({gw.stats.connector('far').last_error})",
+            )
+    finally:
+        await relay.close()

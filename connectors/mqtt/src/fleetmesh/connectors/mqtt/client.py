@@ -311,6 +311,7 @@ class MQTTClient:
         if not self.v5:
             kwargs["clean_session"] = s.clean_session
         client = _Client(CallbackAPIVersion.VERSION2, **kwargs)
+        client.connect_timeout = s.connect_timeout  # the TCP connect and TLS handshake (paho's own is 5 s)
         client.enable_logger(_PAHO_LOG)
         if s.username is not None:
             client.username_pw_set(s.username, s.password)

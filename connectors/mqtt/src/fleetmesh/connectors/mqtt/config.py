@@ -281,7 +281,9 @@ class MQTTConfig(ConnectorConfig):
     protocol: Literal["3.1.1", "5"] = Field("3.1.1", description="MQTT protocol version.")
     keepalive: int = Field(30, ge=5, le=65535, description="Keepalive, seconds.")
     clean_session: bool = Field(True, description="Start a clean session on every connect.")
-    connect_timeout: float = Field(10.0, gt=0, description="Seconds to wait for the broker's CONNACK.")
+    connect_timeout: float = Field(
+        10.0, gt=0, description="Seconds for each step of connecting: TCP connect, TLS handshake, CONNACK."
+    )
     max_payload: int = Field(1_048_576, ge=1, description="Larger payloads are rejected, bytes.")
     stale_after: float | None = Field(
         None,
