@@ -131,6 +131,14 @@ payloads = st.one_of(
     st.integers(900, 3000).map(lambda n: b'{"v":' * n + b"1" + b"}" * n),
     st.integers(1, 4000).map(lambda n: b"9" * n),
     st.sampled_from([b"NaN", b"Infinity", b"-Infinity", b'{"batt": NaN, "v": 1e999}', b"x" * (MAX_PAYLOAD + 1)]),
+    # lone surrogates: valid JSON escapes ("\ud800"), or their raw bytes, but no text (hostile_json has none)
+    st.builds(
+        lambda t, raw: json.dumps({"batt": 0.5, "v": t, "id": t, t: 1}, ensure_ascii=not raw).encode(
+            "utf-8", "surrogatepass"
+        ),
+        st.text(st.characters(categories=["Cs"]), min_size=1, max_size=3),
+        st.booleans(),
+    ),
 )
 segments = st.sampled_from(["r1", "r2", "r 3", "", "+", "#", "a" * 300, "ü", "*", "$x"]) | st.text(max_size=12)
 topics = st.one_of(
@@ -170,6 +178,7 @@ messages = well_formed | chaos
 
 
 @example(batch=[Incoming("fz/r1/json", b'{"x": NaN, "y": Infinity, "batt": 0.5, "v": NaN}', 1, False, mid=1)])
+@example(batch=[Incoming("fz/r1/json", b'{"batt": 0.5, "v": "\\ud800"}', 0, False)])  # was counted internal
 @example(
     batch=[
         Incoming("fz/r1/json", b'{"x": 1e999, "batt": 0.5}', 0, False),

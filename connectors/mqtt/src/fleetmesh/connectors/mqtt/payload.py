@@ -24,6 +24,26 @@ def _preview(payload: bytes, limit: int = 60) -> str:
     return repr(text + ("..." if len(payload) > limit else ""))
 
 
+def _is_text(doc: Any) -> bool:
+    """Whether every string of a document is Unicode text. The stdlib takes lone surrogates (the escape
+    ``"\\ud800"``, valid JSON, or their raw bytes), which no JSON can be made of again: the bus message
+    would fail as it is written (orjson refuses them)."""
+    stack = [doc]
+    while stack:
+        value = stack.pop()
+        if isinstance(value, str):
+            try:
+                value.encode()
+            except UnicodeEncodeError:
+                return False
+        elif isinstance(value, dict):
+            stack.extend(value)
+            stack.extend(value.values())
+        elif isinstance(value, list):
+            stack.extend(value)
+    return True
+
+
 def make_decoder(fmt: PayloadFormat, max_payload: int) -> Decoder:
     """Compile a decoder for ``fmt``: JSON, or the named groups of a regex over text or bytes;
     a payload longer than ``max_payload`` is ``too_large``."""
@@ -48,11 +68,14 @@ def _parser(fmt: PayloadFormat) -> Callable[[bytes], Any]:
             except orjson.JSONDecodeError:
                 pass
             try:  # the stdlib also takes NaN and Infinity, and words its errors better
-                return json.loads(payload)
+                doc = json.loads(payload)
             except (ValueError, UnicodeDecodeError) as exc:
                 raise PayloadDecodeError(f"not JSON ({exc}): {_preview(payload)}", "bad_json") from None
             except RecursionError:  # orjson stops at 1024 levels; the stdlib runs out of stack
                 raise PayloadDecodeError(f"JSON nested too deeply: {_preview(payload)}", "too_deep") from None
+            if not _is_text(doc):
+                raise PayloadDecodeError(f"not JSON text (a lone surrogate): {_preview(payload)}", "bad_json")
+            return doc
 
         return decode_json
 
