@@ -63,6 +63,15 @@ def test_errors_name_the_line_and_the_problem() -> None:
     assert "give 'subscriptions'" in errors("")
 
 
+@pytest.mark.parametrize("serial", ["+", "a/+", "#", "", "a b", "x" * 300])
+def test_a_serial_number_that_is_no_robot_id_is_an_error_at_its_line(serial: str) -> None:
+    """``vda5050.serials`` went unchecked: ``validate`` said ok, and the connector then crashed at every start
+    (a restart loop) on the first serial that is no key segment; one that was a valid filter (``+``,
+    ``a/+``) would have subscribed every AGV's topics, not the one listed. Each is now refused at load."""
+    text = errors(f"    profile: vda5050\n    vda5050: {{serials: [ok-1, {serial!r}]}}\n")
+    assert "<t>.yaml:6:" in text and "not a valid key segment" in text, text
+
+
 def test_broker_urls() -> None:
     assert load(SUB, "mqtts://broker.example").address == ("broker.example", 8883, True)
     assert "scheme must be mqtt:// or mqtts://" in errors(SUB, "tcp://h:1")

@@ -24,6 +24,7 @@ from fleetmesh.gateway.sdk import (
     StateMapping,
     StrictModel,
     Template,
+    keys,
 )
 from fleetmesh.schemas import ACTION_NAMES
 
@@ -254,6 +255,13 @@ class VDA5050Config(StrictModel):
         "writes 'instantActions' (what vda-5050-lib 1.x reads).",
     )
     visualization: bool = Field(True, description="Map the visualization topic to the 'pose' telemetry stream.")
+
+    @field_validator("serials")
+    @classmethod
+    def _serials(cls, value: list[str]) -> list[str]:
+        for serial in value:  # robot ids, and topic levels: '+' there would subscribe every AGV
+            keys.check_segment(serial, "serial number")
+        return value
 
     @field_validator("interface_name", "major_version", "manufacturer")
     @classmethod
