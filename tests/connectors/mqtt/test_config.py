@@ -72,6 +72,35 @@ def test_a_serial_number_that_is_no_robot_id_is_an_error_at_its_line(serial: str
     assert "<t>.yaml:6:" in text and "not a valid key segment" in text, text
 
 
+@pytest.mark.parametrize(
+    ("key", "value", "why"),
+    [
+        ("reply_topic", "wms/+/reply", "has no wildcards"),
+        ("prefix", "fleet+mesh/{platform}", "has no wildcards"),
+        ("prefix", "fleetmesh/#", "has no wildcards"),
+        ("command_topic", "wms/#/cmd", "'#' must be a whole level and the last one"),
+    ],
+)
+def test_an_egress_topic_no_broker_takes_is_an_error_at_its_line(key: str, value: str, why: str) -> None:
+    """The egress's prefix, reply and command topics went unchecked: with a wildcard in reply_topic, the
+    first reply stalled the egress for good (paho refused the row, the buffer offered it again, every row
+    behind it waited: the platform saw no robot data from then on); in the prefix, nothing was ever
+    published. Each is now refused at load, at its line."""
+    text = f"""
+platforms:
+  - id: wms
+    insecure: true
+    command: ["**"]
+    egress:
+      type: mqtt
+      url: mqtt://127.0.0.1:1883
+      {key}: {value!r}
+"""
+    with pytest.raises(ConfigError) as info:
+        load_config("<t>.yaml", registry(), text=text)
+    assert "<t>.yaml:9:" in str(info.value) and why in str(info.value), str(info.value)
+
+
 def test_broker_urls() -> None:
     assert load(SUB, "mqtts://broker.example").address == ("broker.example", 8883, True)
     assert "scheme must be mqtt:// or mqtts://" in errors(SUB, "tcp://h:1")

@@ -34,7 +34,7 @@ from fleetmesh.connectors.mqtt.address import BrokerAddress, parse_broker_url
 from fleetmesh.connectors.mqtt.client import ClientSettings, Incoming, MQTTClient
 from fleetmesh.connectors.mqtt.config import TLSConfig
 from fleetmesh.connectors.mqtt.errors import MQTTError
-from fleetmesh.connectors.mqtt.topics import check_topic
+from fleetmesh.connectors.mqtt.topics import check_filter, check_topic
 from fleetmesh.connectors.mqtt.vda5050_agv import AGV, VDA5050EgressConfig, VDA5050Encoder
 from fleetmesh.gateway.sdk import (
     Egress,
@@ -76,6 +76,17 @@ class MQTTEgressConfig(EgressConfig):
     @classmethod
     def _protocol(cls, value: Any) -> Any:
         return {5: "5", 311: "3.1.1"}.get(value, value)
+
+    # checked here, not where published: a row the broker cannot take would stall the buffer behind it
+    @field_validator("prefix", "reply_topic")
+    @classmethod
+    def _topic(cls, value: str | None) -> str | None:
+        return None if value is None else check_topic(value)
+
+    @field_validator("command_topic")
+    @classmethod
+    def _filter(cls, value: str | None) -> str | None:
+        return None if value is None else check_filter(value)
 
     @property
     def address(self) -> BrokerAddress:
