@@ -15,6 +15,7 @@ from hypothesis import strategies as st
 from paho.mqtt.packettypes import PacketTypes
 from paho.mqtt.properties import Properties
 
+from fleetmesh.connectors.mqtt.config import ReplyConfig
 from fleetmesh.connectors.mqtt.topics import check_topic
 from fleetmesh.gateway.client import FleetClient
 from fleetmesh.gateway.testing import Relay, consumer_bus, running_gateway, wait_until
@@ -55,6 +56,10 @@ def config(broker_url: str, correlate: str = "payload", command_timeout: float =
           beep:
             topic: dev/${{robot_id}}/cmd
             payload: {{id: "${{id}}", op: beep}}
+          ack:
+            topic: dev/${{robot_id}}/cmd
+            payload: {{id: "${{id}}", op: ack}}
+            reply: {{topic: "acks/+/${{robot_id}}", timeout: 20}}
     """
 
 
@@ -173,3 +178,25 @@ async def test_a_command_given_up_never_reaches_its_robot_after_a_reconnect(
             assert [json.loads(m.payload)["id"] for m in publisher.messages("dev/r1/cmd")] == ["after"]
     finally:
         await relay.close()
+
+
+async def test_a_reply_topic_with_a_wildcard_of_its_own_takes_any_topic_it_matches(
+    broker: Any, publisher: Publisher
+) -> None:
+    """A reply topic may hold a ``+`` of its own (a level the command cannot know, such as the robot's
+    session): the command's reply is then matched on any topic of that filter, its ``${...}`` levels
+    still the command's own."""
+    async with running_gateway(config(broker.url)) as gw, consumer_bus(gw) as bus:
+        await both_online(gw, publisher)
+        publisher.subscribe("dev/+/cmd")
+        sent = asyncio.create_task(FleetClient(bus).send("lab", "r1", Custom(name="ack"), command_id="a-1"))
+        await wait_until(lambda: sent.done() or publisher.messages("dev/r1/cmd"), message="r1's command")
+        publisher.publish("acks/s7/r2", {"id": "a-1"})  # another robot's level: not r1's reply
+        publisher.publish("acks/s7/r1", {"id": "a-1"})
+        r = await sent
+        assert r.status is CommandStatus.SUCCEEDED, r
+
+
+def test_an_mqtt5_reply_topic_must_be_a_topic() -> None:
+    with pytest.raises(ValueError, match="response topic"):
+        ReplyConfig.model_validate({"topic": "acks/+/${robot_id}", "correlate": "mqtt5"})

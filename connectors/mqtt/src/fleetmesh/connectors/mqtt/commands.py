@@ -16,11 +16,13 @@ import json
 from collections.abc import Mapping
 from typing import Any
 
+from paho.mqtt.client import topic_matches_sub
+
 from fleetmesh.connectors.mqtt.client import Incoming, MQTTClient
 from fleetmesh.connectors.mqtt.config import CommandConfig, ReplyConfig
 from fleetmesh.connectors.mqtt.errors import NotConnectedError, PayloadError, PublishError
 from fleetmesh.connectors.mqtt.payload import make_decoder
-from fleetmesh.connectors.mqtt.topics import check_topic
+from fleetmesh.connectors.mqtt.topics import check_filter, check_topic, literal_wildcards
 from fleetmesh.gateway.sdk import (
     ConnectorContext,
     MappingError,
@@ -59,6 +61,20 @@ class ReplyRoute:
         self._message = compile_mapping({"m": cfg.message}) if cfg.message is not None else None
         self.pending: dict[tuple[str, str], asyncio.Future[tuple[CommandStatus, str]]] = {}
         """Commands waiting, by (the reply topic rendered for the command, its correlation)."""
+        self.wildcards = literal_wildcards(str(cfg.topic.source))
+        """The template has '+' or '#' of its own: a command's reply topic is a filter."""
+
+    def reply_topic(self, ctx: Mapping[str, Any]) -> str:
+        """The topic (or, with wildcards of its own, the filter) a command's reply must come on; raises
+        MappingError or ValueError."""
+        rendered = str(self.cfg.topic.render(ctx))
+        return check_filter(rendered) if self.wildcards else check_topic(rendered)
+
+    def _waiting(self, topic: str, key: str) -> asyncio.Future[tuple[CommandStatus, str]] | None:
+        fut = self.pending.get((topic, key))
+        if fut is None and self.wildcards:
+            fut = next((f for (t, c), f in self.pending.items() if c == key and topic_matches_sub(t, topic)), None)
+        return fut
 
     def handle(self, msg: Incoming, ctx: Mapping[str, Any]) -> None:
         """Resolve the command a reply belongs to; replies to nobody we wait for are ignored."""
@@ -78,7 +94,7 @@ class ReplyRoute:
             except MappingError:
                 value = None
             key = None if value is None else str(value)
-        fut = self.pending.get((msg.topic, key)) if key is not None else None
+        fut = self._waiting(msg.topic, key) if key is not None else None
         if fut is None or fut.done():
             return
         status, message = self._outcome(doc, ctx)
@@ -127,7 +143,7 @@ class CommandSet:
             payload = encode_payload(cfg.payload.render(ctx))
             route = self.replies.get(name)
             correlation = str(route.cfg.correlation_value.render(ctx)) if route else None
-            reply_topic = check_topic(str(route.cfg.topic.render(ctx))) if route else None
+            reply_topic = route.reply_topic(ctx) if route else None
             props = None
             if route is not None and route.cfg.correlate == "mqtt5":
                 props = client.properties(ResponseTopic=reply_topic, CorrelationData=str(correlation).encode())

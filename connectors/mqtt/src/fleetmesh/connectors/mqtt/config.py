@@ -14,7 +14,7 @@ from typing import Any, Literal
 from pydantic import Field, SecretStr, field_validator, model_validator
 
 from fleetmesh.connectors.mqtt.address import BrokerAddress, parse_broker_url
-from fleetmesh.connectors.mqtt.topics import check_filter, template_filter
+from fleetmesh.connectors.mqtt.topics import check_filter, literal_wildcards, template_filter
 from fleetmesh.gateway.sdk import (
     ConfigFile,
     ConnectorConfig,
@@ -185,6 +185,12 @@ class ReplyConfig(PayloadFormat):
             raise ValueError("the reply topic is a text template")
         template_filter(value.source)
         return value
+
+    @model_validator(mode="after")
+    def _response_topic(self) -> ReplyConfig:
+        if self.correlate == "mqtt5" and literal_wildcards(str(self.topic.source)):
+            raise ValueError("with correlate mqtt5 the reply topic is the command's response topic: no '+' or '#'")
+        return self
 
 
 class CommandConfig(StrictModel):

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import re
 
-__all__ = ["MAX_TOPIC", "check_filter", "check_topic", "template_filter"]
+__all__ = ["MAX_TOPIC", "check_filter", "check_topic", "literal_wildcards", "template_filter"]
 
 _PLACEHOLDER = re.compile(r"\$\{[^}]*\}")
 
@@ -54,3 +54,8 @@ def template_filter(template: str) -> str:
     """
     levels = [("+" if _PLACEHOLDER.search(level) else level) for level in template.split("/")]
     return check_filter("/".join(levels))
+
+
+def literal_wildcards(template: str) -> bool:
+    """Whether a template has ``+`` or ``#`` of its own, outside ``${...}``: what it renders is a filter."""
+    return any(c in _PLACEHOLDER.sub("", template) for c in "+#")
