@@ -280,3 +280,28 @@ async def test_bad_and_oversized_messages_do_not_stall_their_neighbours(
         await wait_until(lambda: robot.received == 32, message="all 32 counted")
         assert dict(robot.rejected) == {"too_deep": 1, "too_large": 25}
     assert [m["readings"][0]["value"] for m in seq.json()] == list(range(6))
+
+
+async def test_long_ever_new_topics_do_not_grow_memory(broker: Any, publisher: Any) -> None:
+    """The connector remembers each topic's routes and levels, up to 50,000 topics: a robot publishing
+    under ``dev/#`` on ever new 60 kB topics made it hold each one twice (the topic and its levels),
+    350 MB for 2,000 of them, gigabytes before the cache was cleared. What it holds is now bounded in
+    characters too; every message is still handled."""
+    subs = """          - topic: dev/#
+            robot_id: {path: id}
+            qos: 1
+            telemetry: {t: {v: v}}
+"""
+    async with running_gateway(config(broker.url, subs)) as gw:
+        connector: Any = gw.contexts["dev"].connector
+        await wait_until(lambda: connected(gw), message="connected")
+        await wait_until(lambda: "dev/#" in connector.client.subscriptions, message="subscribed")
+        publisher.publish("dev/first", {"id": "r1", "v": 0})
+        robot = await wait_until(lambda: gw.contexts["dev"].robots.get(("lab", "r1")), message="r1")
+        n = 300
+        await acknowledged(
+            [publisher.client.publish(f"dev/{i:04d}/" + "x" * 60_000, b'{"id": "r1", "v": 1}', 1) for i in range(n)]
+        )
+        await wait_until(lambda: robot.counters.received >= n + 1, message="every message handled")
+        held = sum(len(topic) for topic in connector._topics)
+        assert held <= 4_000_000, f"{held} characters of topics held"

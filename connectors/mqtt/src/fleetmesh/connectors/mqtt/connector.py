@@ -30,6 +30,10 @@ _TOPIC_ROOM = 65_545
 _TOPIC_CACHE = 50_000
 """Topics whose matching handlers are remembered (cleared when full)."""
 
+_TOPIC_CACHE_CHARS = 2_000_000
+"""Characters of those topics, at most (each is held twice, as itself and as its levels): topics of 64 kB,
+ever new, would otherwise hold gigabytes before the count filled."""
+
 
 class MQTTConnector(Connector[MQTTConfig]):
     """Subscribes the configured topic filters (and the VDA 5050 profile's), maps every message into
@@ -48,6 +52,7 @@ class MQTTConnector(Connector[MQTTConfig]):
         self.commands: CommandSet | None = None
         self.last_seen: dict[RobotHandle, float] = {}
         self._topics: dict[str, tuple[tuple[Handler, ...], Mapping[str, Any]]] = {}
+        self._topic_chars = 0
         self.maps: MapRoute | None = None
         """The ``map:`` subscription, when configured."""
 
@@ -74,6 +79,7 @@ class MQTTConnector(Connector[MQTTConfig]):
         self.context = context
         self.routes = []
         self._topics = {}
+        self._topic_chars = 0
         self.last_seen = {}
         subs: list[tuple[SubscriptionConfig, Derive | None, After | None, Admit | None]] = [
             (s, None, None, None) for s in cfg.subscriptions
@@ -131,10 +137,12 @@ class MQTTConnector(Connector[MQTTConfig]):
 
     def _match(self, topic: str) -> tuple[tuple[Handler, ...], Mapping[str, Any]]:
         """The handlers of a topic and its context (levels and name), computed once per topic."""
-        if len(self._topics) >= _TOPIC_CACHE:
+        if len(self._topics) >= _TOPIC_CACHE or self._topic_chars + len(topic) > _TOPIC_CACHE_CHARS:
             self._topics.clear()
+            self._topic_chars = 0
         handlers = tuple(h for f, h in self.routes if topic_matches_sub(f, topic))
         entry = self._topics[topic] = (handlers, {"topic": topic.split("/"), "topic_name": topic})
+        self._topic_chars += len(topic)
         return entry
 
     def _on_messages(self, batch: list[Incoming]) -> None:
