@@ -429,3 +429,16 @@ async def test_a_refused_subscription_is_logged_with_its_filter(
     refused = [r.getMessage() for r in caplog.records if "refused" in r.getMessage()]
     assert len(refused) == 1 and "'b/#'" in refused[0], refused
     assert "a/+" not in refused[0] and "c/x" not in refused[0]
+
+
+async def test_a_subscription_granted_a_lower_qos_is_logged(
+    peer: ScriptedPeer, caplog: pytest.LogCaptureFixture
+) -> None:
+    """A broker may grant less than asked (``max_qos 0``): the QoS 1 subscription then loses what a broken
+    connection holds, which was said nowhere."""
+    peer.suback = b"\x00\x01"
+    with caplog.at_level(logging.WARNING):
+        async with running_client(peer.url, filters=("a/+", "b/#"), qos=1):
+            await wait_until(lambda: "granted" in caplog.text, message="the lower QoS logged")
+    granted = [r.getMessage() for r in caplog.records if "granted" in r.getMessage()]
+    assert len(granted) == 1 and "QoS 0 for 'a/+', not 1" in granted[0], granted

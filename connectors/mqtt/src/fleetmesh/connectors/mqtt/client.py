@@ -415,9 +415,13 @@ class MQTTClient:
     ) -> None:
         filters = self._subscribing.pop(mid, [])
         for i, rc in enumerate(reasons):
+            name = filters[i] if i < len(filters) else None
             if rc.is_failure:
-                name = repr(filters[i]) if i < len(filters) else "(unknown)"
-                self.log.error("the broker refused the subscription to %s: %s; its messages will not come", name, rc)
+                self.log.error("the broker refused the subscription to %r: %s; its messages will not come", name, rc)
+            elif name is not None and rc.value < (asked := self.subscriptions.get(name, 0)):
+                self.log.warning(
+                    "the broker granted QoS %d for %r, not %d: messages may be lost on the way", rc.value, name, asked
+                )
 
     # ------------------------------------------------------------------ the loop's side of the socket
 
