@@ -295,6 +295,11 @@ class MQTTClient:
         self._connack: asyncio.Future[ReasonCode] | None = None
         self._lost: asyncio.Event = asyncio.Event()
         self._acks: dict[int, asyncio.Future[ReasonCode | None]] = {}
+        self._given_up: set[int] = set()
+        """Packet ids of QoS 1 and 2 publishes whose caller stopped waiting (timed out, cancelled) while the
+        connection stayed up: paho's until that connection ends (a late PUBACK still completes them)."""
+        self._subscribing: dict[int, list[str]] = {}
+        """The filters of each SUBSCRIBE not acknowledged yet, by packet id: the SUBACK's codes are theirs."""
         self._client = self._make_client()
 
     # ------------------------------------------------------------------ setup
@@ -306,6 +311,7 @@ class MQTTClient:
         if not self.v5:
             kwargs["clean_session"] = s.clean_session
         client = _Client(CallbackAPIVersion.VERSION2, **kwargs)
+        client.connect_timeout = s.connect_timeout  # the TCP connect and TLS handshake (paho's own is 5 s)
         client.enable_logger(_PAHO_LOG)
         if s.username is not None:
             client.username_pw_set(s.username, s.password)
@@ -334,7 +340,12 @@ class MQTTClient:
         qos = max(qos, self.subscriptions.get(topic_filter, 0))
         self.subscriptions[topic_filter] = qos
         if self.connected:
-            self._client.subscribe(topic_filter, qos)
+            self._subscribe([(topic_filter, qos)])
+
+    def _subscribe(self, filters: list[tuple[str, int]]) -> None:
+        rc, mid = self._client.subscribe(filters)
+        if rc == MQTTErrorCode.MQTT_ERR_SUCCESS and mid is not None:
+            self._subscribing[mid] = [f for f, _ in filters]
 
     # ------------------------------------------------------------------ paho callbacks
 
@@ -365,7 +376,8 @@ class MQTTClient:
         self, client: paho.Client, userdata: Any, flags: Any, reason: ReasonCode, properties: Properties | None
     ) -> None:
         if not reason.is_failure and self.subscriptions:
-            client.subscribe([(f, q) for f, q in self.subscriptions.items()])
+            self._subscribing.clear()  # packet ids are the connection's
+            self._subscribe(list(self.subscriptions.items()))
         self._connack_arrived(reason)
 
     def _on_disconnect(
@@ -401,9 +413,15 @@ class MQTTClient:
     def _on_subscribe(
         self, client: paho.Client, userdata: Any, mid: int, reasons: list[ReasonCode], properties: Properties | None
     ) -> None:
-        for rc in reasons:
+        filters = self._subscribing.pop(mid, [])
+        for i, rc in enumerate(reasons):
+            name = filters[i] if i < len(filters) else None
             if rc.is_failure:
-                self.log.error("the broker refused a subscription: %s", rc)
+                self.log.error("the broker refused the subscription to %r: %s; its messages will not come", name, rc)
+            elif name is not None and rc.value < (asked := self.subscriptions.get(name, 0)):
+                self.log.warning(
+                    "the broker granted QoS %d for %r, not %d: messages may be lost on the way", rc.value, name, asked
+                )
 
     # ------------------------------------------------------------------ the loop's side of the socket
 
@@ -563,12 +581,24 @@ class MQTTClient:
         self.connected = False
         if self._connack is not None and not self._connack.done():
             self._connack.set_exception(BrokerConnectError(f"connection closed before CONNACK: {reason}"))
+        self._forget_publishes({*self._acks, *self._given_up})
         for fut in self._acks.values():
             if not fut.done():
                 fut.set_exception(NotConnectedError(f"connection lost before the broker acknowledged ({reason})"))
         self._acks.clear()
+        self._given_up.clear()
+
+    def _forget_publishes(self, mids: set[int]) -> None:
+        """Take publishes we no longer wait for out of paho's queue: paho sends every unacknowledged QoS 1
+        and 2 publish again after a reconnect, and a command answered ``unreachable`` or ``timeout`` must
+        not reach its robot later (an egress's buffer sends its own again)."""
+        client = self._client
+        with client._out_message_mutex:
+            for mid in mids:
+                client._out_messages.pop(mid, None)
 
     def _acked(self, mid: int, reason: ReasonCode) -> None:
+        self._given_up.discard(mid)
         fut = self._acks.pop(mid, None)
         if fut is not None and not fut.done():
             fut.set_result(reason)
@@ -677,8 +707,10 @@ class MQTTClient:
             async with asyncio.timeout(timeout):
                 reason = await fut
         except TimeoutError:
-            self._acks.pop(info.mid, None)
             raise PublishError(f"the broker did not acknowledge the publish to {topic} within {timeout} s") from None
+        finally:
+            if self._acks.pop(info.mid, None) is not None:  # given up (timed out, cancelled), still connected
+                self._given_up.add(info.mid)
         if reason is not None and reason.is_failure:
             raise PublishError(f"the broker refused the publish to {topic}: {reason}")
 

@@ -14,7 +14,7 @@ from typing import Any, Literal
 from pydantic import Field, SecretStr, field_validator, model_validator
 
 from fleetmesh.connectors.mqtt.address import BrokerAddress, parse_broker_url
-from fleetmesh.connectors.mqtt.topics import check_filter, template_filter
+from fleetmesh.connectors.mqtt.topics import check_filter, literal_wildcards, template_filter
 from fleetmesh.gateway.sdk import (
     ConfigFile,
     ConnectorConfig,
@@ -24,6 +24,7 @@ from fleetmesh.gateway.sdk import (
     StateMapping,
     StrictModel,
     Template,
+    keys,
 )
 from fleetmesh.schemas import ACTION_NAMES
 
@@ -185,6 +186,12 @@ class ReplyConfig(PayloadFormat):
         template_filter(value.source)
         return value
 
+    @model_validator(mode="after")
+    def _response_topic(self) -> ReplyConfig:
+        if self.correlate == "mqtt5" and literal_wildcards(str(self.topic.source)):
+            raise ValueError("with correlate mqtt5 the reply topic is the command's response topic: no '+' or '#'")
+        return self
+
 
 class CommandConfig(StrictModel):
     """How one action becomes an MQTT publish."""
@@ -255,6 +262,13 @@ class VDA5050Config(StrictModel):
     )
     visualization: bool = Field(True, description="Map the visualization topic to the 'pose' telemetry stream.")
 
+    @field_validator("serials")
+    @classmethod
+    def _serials(cls, value: list[str]) -> list[str]:
+        for serial in value:  # robot ids, and topic levels: '+' there would subscribe every AGV
+            keys.check_segment(serial, "serial number")
+        return value
+
     @field_validator("interface_name", "major_version", "manufacturer")
     @classmethod
     def _level(cls, value: str | None) -> str | None:
@@ -281,7 +295,9 @@ class MQTTConfig(ConnectorConfig):
     protocol: Literal["3.1.1", "5"] = Field("3.1.1", description="MQTT protocol version.")
     keepalive: int = Field(30, ge=5, le=65535, description="Keepalive, seconds.")
     clean_session: bool = Field(True, description="Start a clean session on every connect.")
-    connect_timeout: float = Field(10.0, gt=0, description="Seconds to wait for the broker's CONNACK.")
+    connect_timeout: float = Field(
+        10.0, gt=0, description="Seconds for each step of connecting: TCP connect, TLS handshake, CONNACK."
+    )
     max_payload: int = Field(1_048_576, ge=1, description="Larger payloads are rejected, bytes.")
     stale_after: float | None = Field(
         None,
