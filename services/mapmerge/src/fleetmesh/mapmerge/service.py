@@ -16,11 +16,15 @@ Keys (``<base>`` is ``fleetmesh/service/<name>``, name defaulting to ``mapmerge`
 
 In continuous mode the service subscribes to ``maps_keyexpr`` (every robot
 map by default), and when a map changes, merges again after ``debounce``
-seconds of quiet and publishes the result. Merging runs in a worker thread.
+seconds of quiet (at most ``max_wait`` seconds after the change, however often
+maps keep changing) and publishes the result. Merging runs in a worker thread.
+It holds at most ``max_maps`` robot maps: a map of one more robot is refused
+undecoded (``too_many_maps``) until a held one is deleted; a map whose key has a
+wildcard (a put on ``fleetmesh/robot/*/*/map``) names no robot and is refused (``bad_map``).
 
 Maps are decoded in a worker thread, the newest of each robot first (:mod:`~fleetmesh.mapmerge.inbox`),
 and so are the maps of a query. A map that does not decode (bad data, over the schema's cell limit) is ignored, counted
-(``bad_map`` in the service's counters) and logged at most once per 10 s per key; a merge that
+(``bad_map`` in the service's counters) and logged at most once per 10 s (whatever the robot id); a merge that
 fails is logged and the service goes on with the next change.
 """
 
@@ -35,7 +39,7 @@ from pydantic import Field
 from fleetmesh.gateway.sdk import Message, RateLimitedLog, Service, ServiceConfig, ServiceContext, keys
 from fleetmesh.mapmerge.errors import MapMergeError
 from fleetmesh.mapmerge.grid import GridMap, from_occupancy_grid, to_occupancy_grid
-from fleetmesh.mapmerge.inbox import MapInbox
+from fleetmesh.mapmerge.inbox import InboxFullError, MapInbox
 from fleetmesh.mapmerge.merge import DEFAULT_DETECTOR, MergeResult, merge
 
 if TYPE_CHECKING:
@@ -57,12 +61,19 @@ class MapMergeConfig(ServiceConfig):
     continuous: bool = Field(True, description="Merge robot maps as they change and publish the global map.")
     maps_keyexpr: str = Field(keys.ALL_MAPS, description="Robot maps to follow in continuous mode.")
     debounce: float = Field(2.0, ge=0, description="Seconds of quiet after a map change before merging again.")
+    max_wait: float = Field(
+        30.0,
+        gt=0,
+        description="Most seconds a change waits for quiet: maps that never stop changing (a robot publishing "
+        "several a second) are merged at least this often, the other robots' maps with them.",
+    )
     query_timeout: float = Field(5.0, gt=0, description="Seconds to wait when fetching maps named in a query.")
     max_maps: int = Field(
         64,
         ge=2,
-        description="Most maps one merge query may merge (inline, by key or all seen): a merge's time grows "
-        "with the square of their number, and queries are merged one at a time.",
+        description="Most maps one merge query may merge (inline, by key or all seen), and most robot maps held "
+        "and merged in continuous mode (a map of one more robot is refused, counted as too_many_maps): a merge's "
+        "time grows with the square of their number, and merges run one at a time.",
     )
 
 
@@ -116,7 +127,9 @@ class MapMergeService(Service[MapMergeConfig]):
     def __init__(self, config: ServiceConfig) -> None:
         super().__init__(config)
         self.maps: dict[str, GridMap] = {}
-        self._inbox = MapInbox(_decoded, self._accept, self._refuse, self._gone, self._superseded)
+        self._inbox = MapInbox(
+            _decoded, self._accept, self._refuse, self._gone, self._superseded, max_keys=self.config.max_maps
+        )
         self._changed = asyncio.Event()
         self._lock = asyncio.Lock()
         self.merges = 0
@@ -149,8 +162,11 @@ class MapMergeService(Service[MapMergeConfig]):
         self._changed.set()
 
     def _refuse(self, key: str, exc: Exception) -> None:
-        self._counters.reject("bad_map")
-        self._ratelog.warning(f"map:{key}", "ignoring the map at %.200s: %.300s", key, exc)
+        category = "too_many_maps" if isinstance(exc, InboxFullError) else "bad_map"
+        self._counters.reject(category)
+        self._ratelog.warning(  # keyed by kind, never by the sender's key: made-up robot ids cost no lines
+            category, "ignoring the map at %.200s: %.300s", key, " ".join(str(exc).split())
+        )
 
     def _superseded(self, _key: str) -> None:
         self._counters.reject("map_superseded")
@@ -166,11 +182,14 @@ class MapMergeService(Service[MapMergeConfig]):
                 replies = await self._bus.get(expr, timeout=self.config.query_timeout)
             except Exception:
                 replies = []
-            for msg in replies:
+            answered = {msg.key: msg for msg in replies}
+            # counted before any is decoded: a key expression matching every robot of a site decoded all their maps
+            self._bounded([*found.keys() | answered.keys()], "maps match the keys")
+            for key, msg in answered.items():
                 try:
-                    found[msg.key] = await asyncio.to_thread(_decoded, msg)
+                    found[key] = await asyncio.to_thread(_decoded, msg)
                 except Exception as exc:
-                    self._refuse(msg.key, exc)
+                    self._refuse(key, exc)
             if not replies:
                 import zenoh
 
@@ -216,11 +235,13 @@ class MapMergeService(Service[MapMergeConfig]):
     async def _continuous(self) -> None:
         while True:
             await self._changed.wait()
-            # debounce: wait for a quiet period
-            while True:
+            # debounce: wait for a quiet period, but no longer than max_wait after the first change
+            loop = asyncio.get_running_loop()
+            latest = loop.time() + self.config.max_wait
+            while (quiet := min(self.config.debounce, latest - loop.time())) > 0:
                 self._changed.clear()
                 try:
-                    async with asyncio.timeout(self.config.debounce):
+                    async with asyncio.timeout(quiet):
                         await self._changed.wait()
                 except TimeoutError:
                     break
