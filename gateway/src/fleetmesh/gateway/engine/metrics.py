@@ -13,9 +13,11 @@ adds ``fleetmesh_robot_*`` series labelled ``connector`` and ``robot``
 
 from __future__ import annotations
 
+import asyncio
 import importlib.metadata as md
 import math
 from collections.abc import Callable, Iterable, Iterator, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from typing import TYPE_CHECKING
 
 from prometheus_client import CollectorRegistry, GCCollector, PlatformCollector, ProcessCollector
@@ -35,7 +37,7 @@ from fleetmesh.gateway.infra.counters import Counters
 if TYPE_CHECKING:
     from fleetmesh.gateway.engine.runtime import Gateway
 
-__all__ = ["GatewayCollector", "exposition", "gateway_registry"]
+__all__ = ["Exposition", "GatewayCollector", "gateway_registry"]
 
 Series = Sequence[tuple[tuple[str, ...], Counters]]
 """Label values, and the counters they name."""
@@ -278,7 +280,48 @@ def gateway_registry(gateway: Gateway, per_robot: bool = False) -> CollectorRegi
     return registry
 
 
-def exposition(registry: CollectorRegistry, accept: str | None) -> tuple[bytes, str]:
-    """The scrape body and its content type: the text format, or OpenMetrics when ``accept`` asks for it."""
-    encoder, content_type = choose_encoder(accept or "")
-    return encoder(registry), content_type
+class _Collected:
+    """The families of one collection, standing in for a registry: the encoder renders them off the loop."""
+
+    def __init__(self, families: list[Metric]) -> None:
+        self._families = families
+
+    def collect(self) -> Iterator[Metric]:
+        return iter(self._families)
+
+
+class Exposition:
+    """Scrape bodies of one registry, the text format or OpenMetrics (when ``accept`` asks for it).
+
+    The registry is collected on the event loop (the collectors read the gateway's live state) and
+    the families rendered in a worker thread: with ``per_robot`` on 10,000 robots a scrape is
+    200,000 samples, 20 MB, about 1 s to collect and 1-2 s more to render, and it was all on the
+    loop. Scrapes that arrive while one is collected and rendered share its body: eight
+    scrapers at once stalled the loop eight times as long, past their scrape timeouts.
+    """
+
+    def __init__(self, registry: CollectorRegistry) -> None:
+        self.registry = registry
+        # a thread of its own: in the loop's default executor a render waited behind map decodes and bus calls
+        self._thread = ThreadPoolExecutor(1, thread_name_prefix="metrics")
+        self._running: dict[str, asyncio.Future[bytes]] = {}
+        self.renders = 0
+        """Bodies rendered (fewer than scrapes when scrapes came together)."""
+
+    async def body(self, accept: str | None) -> tuple[bytes, str]:
+        """The scrape body and its content type."""
+        encoder, content_type = choose_encoder(accept or "")
+        running = self._running.get(content_type)
+        if running is None:
+            families = list(self.registry.collect())
+            self.renders += 1
+            loop = asyncio.get_running_loop()
+            running = loop.run_in_executor(self._thread, encoder, _Collected(families))
+            self._running[content_type] = running
+            running.add_done_callback(lambda _: self._running.pop(content_type, None))
+        # shielded: a scraper that hangs up does not cancel the body the others wait for
+        return await asyncio.shield(running), content_type
+
+    def close(self) -> None:
+        """Stop the render thread (a render under way finishes unread)."""
+        self._thread.shutdown(wait=False, cancel_futures=True)

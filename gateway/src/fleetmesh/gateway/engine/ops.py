@@ -13,7 +13,7 @@ import logging
 from typing import TYPE_CHECKING
 
 from fleetmesh.gateway.configmodels import MetricsConfig
-from fleetmesh.gateway.engine.metrics import exposition, gateway_registry
+from fleetmesh.gateway.engine.metrics import Exposition, gateway_registry
 from fleetmesh.gateway.infra.http import HttpLimits, HttpServer, Request, Response
 
 if TYPE_CHECKING:
@@ -40,6 +40,7 @@ class OpsEndpoint:
         self.gateway = gateway
         self.config = config
         self.registry = gateway_registry(gateway, per_robot=config.per_robot)
+        self.exposition = Exposition(self.registry)
         host, port = split_hostport(config.listen)
         self.server = HttpServer(
             self._handle,
@@ -69,6 +70,7 @@ class OpsEndpoint:
     async def close(self) -> None:
         """Stop listening."""
         await self.server.close()
+        self.exposition.close()
 
     async def _handle(self, req: Request) -> Response:
         if req.method not in ("GET", "HEAD"):
@@ -77,7 +79,7 @@ class OpsEndpoint:
         health = self.gateway.health
         if path == "/metrics":
             accept = req.header("accept")
-            body, ctype = exposition(self.registry, accept.decode("latin-1") if accept else None)
+            body, ctype = await self.exposition.body(accept.decode("latin-1") if accept else None)
             return Response(200, body, ctype)
         if path == "/healthz":
             report = health.healthz()
