@@ -9,16 +9,17 @@ import base64
 import json
 import logging
 import zlib
+from collections.abc import Iterator
 from typing import Any
 
 import numpy as np
 import pytest
-from hypothesis import example, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 from fleetmesh.gateway import keys
-from fleetmesh.gateway.infra.bus import Message, QueryError
-from fleetmesh.gateway.testing import consumer_bus, hostile_json, running_gateway, wait_until
+from fleetmesh.gateway.infra.bus import Bus, Message, QueryError
+from fleetmesh.gateway.testing import GatewayThread, consumer_bus, hostile_json, running_gateway, wait_until
 from fleetmesh.mapmerge import to_occupancy_grid
 from fleetmesh.mapmerge.grid import GridMap
 from fleetmesh.mapmerge.service import MapMergeService, _decoded
@@ -221,3 +222,42 @@ def test_any_cell_bytes_decode_to_cells_in_range(cells: bytes) -> None:
     ros = np.frombuffer(cells, np.int8).reshape(3, 4)
     expected = np.flipud(np.clip(np.where(ros < -1, -1, ros), -1, 100))
     assert np.array_equal(decoded.cells, expected)
+
+
+@pytest.fixture(scope="module")
+def merge_service() -> Iterator[tuple[GatewayThread, Bus]]:
+    """A gateway with a (non-continuous) mapmerge service on a loop of its own, and a bus to query it."""
+    thread = GatewayThread("services:\n  - {type: mapmerge, continuous: false, max_maps: 2}\n")
+    bus = consumer_bus(thread.gateway)
+    thread.call(bus.open())
+    try:
+        yield thread, bus
+    finally:
+        thread.call(bus.close())
+        thread.close()
+
+
+requests = (
+    hostile_json()
+    | st.fixed_dictionaries({}, optional={k: hostile_json() for k in ("maps", "keys", "detector", "scale", "rule")})
+).map(lambda doc: json.dumps(doc, allow_nan=True).encode())
+
+
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(payload=requests | st.binary(max_size=64))
+@example(payload=b"[" * 100_000)  # past the JSON parser's recursion limit: it was no refusal, a "queryable failed"
+@example(payload=b'{"maps": ' + b"[" * 5000 + b"]" * 5000 + b"}")
+@example(payload=b'{"keys": ["fleetmesh/robot/*/*/map"], "detector": {"a": 1}}')
+def test_any_merge_query_is_answered_and_a_refusal_is_counted(
+    merge_service: tuple[GatewayThread, Bus], payload: bytes
+) -> None:
+    thread, bus = merge_service
+    rejected = thread.gateway.stats.connectors["service:mapmerge"].rejected
+    before = rejected["bad_query"]
+    try:
+        (reply,) = thread.call(bus.get(f"{keys.service('mapmerge')}/merge", payload, timeout=20))
+    except QueryError as err:
+        assert json.loads(str(err))["error"]
+        assert rejected["bad_query"] == before + 1
+    else:  # nothing hostile_json makes merges; but if it did, the reply is a merge's
+        assert "report" in reply.json()

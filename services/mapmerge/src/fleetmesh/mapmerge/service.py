@@ -218,7 +218,7 @@ class MapMergeService(Service[MapMergeConfig]):
                 raise ValueError("no maps to merge")
             self._bounded(grids, "maps")
             result, grid = await self._merge(grids, options)
-        except (MapMergeError, ValueError, TypeError) as exc:
+        except (MapMergeError, ValueError, TypeError, RecursionError) as exc:  # RecursionError: JSON nested too deep
             self._counters.reject("bad_query")
             self._ratelog.warning("query", "refused a merge query: %.300s", exc)
             query.reply_err(json.dumps({"error": str(exc)}))
