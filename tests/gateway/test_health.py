@@ -15,11 +15,15 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
 from prometheus_client.parser import text_string_to_metric_families
 
 from fleetmesh.gateway import keys
+from fleetmesh.gateway.config import load_config
 from fleetmesh.gateway.configmodels import BusConfig
+from fleetmesh.gateway.contracts.plugins import registry
+from fleetmesh.gateway.engine.runtime import Gateway
 from fleetmesh.gateway.infra.bus import Bus, QueryError
 from fleetmesh.gateway.testing import (
     WebhookPlatform,
@@ -30,6 +34,7 @@ from fleetmesh.gateway.testing import (
     running_gateway,
     wait_until,
 )
+from fleetmesh.mapmerge import GridMap, save_map
 
 from .conftest import http_get
 
@@ -165,6 +170,43 @@ async def test_not_ready_while_an_egress_is_stalled(tmp_path: Path, platform: We
         platform.status = 204
         _, ready = await wait_until(lambda: _first_of(readyz, 200), message="delivering again")
         assert ready["egress"]["wms"]["stalled"] is False and gw.extensions[0].buffer.stats.delivered > 0
+
+
+async def test_not_ready_while_a_service_crashes_and_ready_once_it_runs(tmp_path: Path) -> None:
+    # a crashing service was no problem of readiness (only connectors were looked at) and its restarts were
+    # never counted: /readyz said ready and fleetmesh_service_restarts_total 0 while it crashed every second
+    plan = save_map(GridMap(np.full((40, 40), 100, np.int8), 0.05), tmp_path / "plan.yaml")
+    port = free_port()
+    site = f"services:\n  - {{type: site, site: plant, floor_plan: {plan}}}\n"
+    config = load_config("<test>.yaml", registry(), text=gateway_yaml(port, sim(), site))
+    config.bus.listen = [f"tcp/127.0.0.1:{free_port()}"]
+    away = plan.rename(tmp_path / "away.yaml")  # gone after the config was checked: an unmounted share
+    gw = Gateway(config, registry())
+    await gw.start()
+    try:
+        await wait_until(lambda: gw.stats.connectors["service:site"].restarts >= 1, message="a crash")
+        status, ready = await probe(port, "/readyz")
+        assert status == 503
+        [problem] = ready["problems"]
+        assert problem.startswith("service site: crashed (MapFileError") and "restarting" in problem
+        assert ready["services"]["site"]["state"] == "crashed" and ready["services"]["site"]["restarts"] >= 1
+        scraped = await http_get(f"http://127.0.0.1:{port}/metrics")
+        samples = {
+            (m.name, tuple(sorted(m.labels.items()))): m.value
+            for f in text_string_to_metric_families(scraped.body.decode())
+            for m in f.samples
+        }
+        assert samples[("fleetmesh_service_restarts_total", (("service", "site"),))] >= 1
+        assert samples[("fleetmesh_service_last_error_timestamp_seconds", (("service", "site"),))] > 0
+        away.rename(plan)
+
+        async def ready_now() -> bool:
+            return (await probe(port, "/readyz"))[0] == 200
+
+        await wait_until(ready_now, message="ready once the service runs")
+        assert (await probe(port, "/readyz"))[1]["services"]["site"]["state"] == "running"
+    finally:
+        await gw.stop()
 
 
 async def _first_of(call, status: int):  # type: ignore[no-untyped-def]

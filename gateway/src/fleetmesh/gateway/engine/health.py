@@ -5,8 +5,8 @@
   seconds is under ``max_loop_lag``.
 * **ready**: it started and is not stopping, the bus session is up (in client
   mode, or with ``connect`` endpoints, connected to a router or peer), every
-  configured connector is running (not crashed and waiting to restart, not
-  ended), and no egress is stalled (holding messages without delivering any
+  configured connector and service is running (not crashed and waiting to
+  restart, not ended), and no egress is stalled (holding messages without delivering any
   for ``egress_stall_after`` seconds).
 
 Each report is a JSON-ready dict whose ``problems`` list says, in words, what is
@@ -36,7 +36,7 @@ from fleetmesh.gateway.infra.logformat import bind
 if TYPE_CHECKING:
     from fleetmesh.gateway.engine.runtime import Gateway
 
-__all__ = ["TICK", "Health", "LoopMonitor"]
+__all__ = ["TICK", "Health", "LoopMonitor", "service_key"]
 
 log = logging.getLogger(__name__)
 
@@ -44,6 +44,11 @@ TICK = 0.25
 """Seconds between the loop monitor's wake-ups."""
 
 T = TypeVar("T")
+
+
+def service_key(name: str) -> str:
+    """A service's name among the runs and the stats' counters (``service:<name>``, apart from connectors')."""
+    return f"service:{name}"
 
 
 class LoopMonitor:
@@ -146,7 +151,14 @@ class Health:
         Its log lines carry the connector (:func:`~fleetmesh.gateway.infra.logformat.bind`).
         """
         bind(connector=name)
-        run = self.runs[name] = _Run("running", "", time.monotonic())
+        return await self._tracked(name, awaitable)
+
+    async def run_service(self, name: str, awaitable: Awaitable[T]) -> T:
+        """Await one run of service ``name``, tracking it as :meth:`run` does a connector's."""
+        return await self._tracked(service_key(name), awaitable)
+
+    async def _tracked(self, key: str, awaitable: Awaitable[T]) -> T:
+        run = self.runs[key] = _Run("running", "", time.monotonic())
         try:
             result = await awaitable
         except asyncio.CancelledError:
@@ -189,6 +201,7 @@ class Health:
             problems.append("gateway starting")
         bus = self._bus(problems)
         connectors = self._connectors(problems)
+        services = self._services(problems)
         egress = self._egress(problems)
         return {
             "gateway": self.gateway.id,
@@ -196,6 +209,7 @@ class Health:
             "problems": problems,
             "bus": bus,
             "connectors": connectors,
+            "services": services,
             "egress": egress,
         }
 
@@ -243,12 +257,30 @@ class Health:
                 "robots": len(robots),
                 "online": sum(1 for r in robots if r.online),
             }
-            if run.detail:
-                out[name]["error"] = run.detail
-            if run.state != "running" and not self.stopping:
-                what = {"crashed": f"crashed ({run.detail}), restarting", "starting": "not started yet"}
-                problems.append(f"connector {name}: {what.get(run.state, run.state)}")
+            self._judge(f"connector {name}", run, out[name], problems)
         return out
+
+    def _services(self, problems: list[str]) -> dict[str, Any]:
+        out: dict[str, Any] = {}
+        now = time.monotonic()
+        for service in self.gateway.services:
+            run = self.runs.get(service_key(service.name), _Run(since=now))
+            counters = self.gateway.stats.connector(service_key(service.name))
+            out[service.name] = {
+                "state": run.state,
+                "for_seconds": round(now - run.since, 3),
+                "restarts": counters.restarts,
+            }
+            self._judge(f"service {service.name}", run, out[service.name], problems)
+        return out
+
+    def _judge(self, what: str, run: _Run, report: dict[str, Any], problems: list[str]) -> None:
+        """Add a run's error to its report, and a problem unless it is running."""
+        if run.detail:
+            report["error"] = run.detail
+        if run.state != "running" and not self.stopping:
+            said = {"crashed": f"crashed ({run.detail}), restarting", "starting": "not started yet"}
+            problems.append(f"{what}: {said.get(run.state, run.state)}")
 
     def _egress(self, problems: list[str]) -> dict[str, Any]:
         now = time.monotonic()

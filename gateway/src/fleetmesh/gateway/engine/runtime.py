@@ -29,9 +29,9 @@ from fleetmesh.gateway.contracts.connector import Connector, ConnectorContext
 from fleetmesh.gateway.contracts.plugins import Registry, registry
 from fleetmesh.gateway.contracts.service import Service, ServiceContext
 from fleetmesh.gateway.contracts.tap import PublishTap
-from fleetmesh.gateway.engine.health import Health
+from fleetmesh.gateway.engine.health import Health, service_key
 from fleetmesh.gateway.infra.bus import Bus
-from fleetmesh.gateway.infra.counters import GatewayStats
+from fleetmesh.gateway.infra.counters import Counters, GatewayStats
 from fleetmesh.gateway.infra.lvc import LastValueCache
 from fleetmesh.gateway.infra.routing import Authorizer
 from fleetmesh.gateway.infra.site import SiteFrames
@@ -192,11 +192,14 @@ class Gateway:
     def start_service(self, cfg: ServiceConfig, service: Service[Any] | None = None) -> Service[Any]:
         """Build (unless a reload built it already) and run the service of one block."""
         service = service or self.registry.services[cfg.type](cfg)
-        context = ServiceContext(
-            service, self.bus, self.config.gateway, self.stats.connector(f"service:{service.name}")
-        )
+        counters = self.stats.connector(service_key(service.name))
+        context = ServiceContext(service, self.bus, self.config.gateway, counters)
         self.services.append(service)
-        self._spawn(f"service {service.name}", lambda: service.run(context))
+        self._spawn(
+            f"service {service.name}",
+            lambda: self.health.run_service(service.name, service.run(context)),
+            on_crash=lambda exc, _delay: self._crashed(counters, exc),
+        )
         return service
 
     async def stop_service(self, name: str) -> None:
@@ -208,6 +211,7 @@ class Gateway:
             await service.close()
         except Exception:
             log.exception("closing service %s failed", name)
+        self.health.runs.pop(service_key(name), None)
 
     async def _cancel(self, name: str) -> None:
         tasks = [t for t in self._tasks if t.get_name() == name]
@@ -223,9 +227,13 @@ class Gateway:
         task = asyncio.create_task(supervise(name, run, self.config.gateway.restart, on_crash), name=name)
         self._tasks.append(task)
 
+    @staticmethod
+    def _crashed(counters: Counters, exc: BaseException) -> None:
+        counters.restarts += 1
+        counters.error(f"crashed: {type(exc).__name__}: {exc}")
+
     def _connector_crashed(self, context: ConnectorContext, exc: BaseException, delay: float) -> None:
-        context.counters.restarts += 1
-        context.counters.error(f"crashed: {type(exc).__name__}: {exc}")
+        self._crashed(context.counters, exc)
         context.all_offline(f"connector {context.name} crashed: {exc}; restarting in {delay:.1f} s")
 
     def stats_dict(self) -> dict[str, Any]:
