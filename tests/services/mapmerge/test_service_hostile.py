@@ -18,8 +18,11 @@ from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 from fleetmesh.gateway import keys
+from fleetmesh.gateway.config import load_config
+from fleetmesh.gateway.contracts.plugins import registry
 from fleetmesh.gateway.infra.bus import Bus, Message, QueryError
 from fleetmesh.gateway.testing import GatewayThread, consumer_bus, hostile_json, running_gateway, wait_until
+from fleetmesh.gateway.yamlsource import ConfigError
 from fleetmesh.mapmerge import to_occupancy_grid
 from fleetmesh.mapmerge.grid import GridMap
 from fleetmesh.mapmerge.service import MapMergeService, _decoded
@@ -261,3 +264,10 @@ def test_any_merge_query_is_answered_and_a_refusal_is_counted(
         assert rejected["bad_query"] == before + 1
     else:  # nothing hostile_json makes merges; but if it did, the reply is a merge's
         assert "report" in reply.json()
+
+
+@pytest.mark.parametrize("expr", ["fleetmesh/robot/#/map", "fleetmesh/robot//map", "a/b?c", "/fleetmesh/robot/*/*/map"])
+def test_a_maps_keyexpr_zenoh_refuses_is_a_config_error_at_its_place(expr: str) -> None:
+    # it crashed the service at every start, in a back-off loop, the gateway up all the same
+    with pytest.raises(ConfigError, match=r"<test>\.yaml:2:\d+: services\[0\]\.maps_keyexpr: .*is not a Zenoh key"):
+        load_config("<test>.yaml", registry(), text=f"services:\n  - {{type: mapmerge, maps_keyexpr: '{expr}'}}\n")

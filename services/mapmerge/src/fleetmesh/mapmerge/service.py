@@ -34,7 +34,7 @@ import asyncio
 import json
 from typing import TYPE_CHECKING, Any, ClassVar, Literal
 
-from pydantic import Field
+from pydantic import Field, field_validator
 
 from fleetmesh.gateway.sdk import Message, RateLimitedLog, Service, ServiceConfig, ServiceContext, keys
 from fleetmesh.mapmerge.errors import MapMergeError
@@ -68,6 +68,19 @@ class MapMergeConfig(ServiceConfig):
         "several a second) are merged at least this often, the other robots' maps with them.",
     )
     query_timeout: float = Field(5.0, gt=0, description="Seconds to wait when fetching maps named in a query.")
+
+    @field_validator("maps_keyexpr")
+    @classmethod
+    def _a_key_expression(cls, value: str) -> str:
+        """A key expression Zenoh takes: one it refuses crashed the service at every start, in a back-off loop."""
+        import zenoh
+
+        try:
+            zenoh.KeyExpr(value)
+        except Exception as exc:  # zenoh.ZError, which names where it failed in zenoh's sources
+            raise ValueError(f"{value!r} is not a Zenoh key expression: {str(exc).split(' at /')[0]}") from None
+        return value
+
     max_maps: int = Field(
         64,
         ge=2,
