@@ -14,6 +14,7 @@ adds ``fleetmesh_robot_*`` series labelled ``connector`` and ``robot``
 from __future__ import annotations
 
 import asyncio
+import gzip
 import importlib.metadata as md
 import math
 from collections.abc import Callable, Iterable, Iterator, Sequence
@@ -21,7 +22,7 @@ from concurrent.futures import ThreadPoolExecutor
 from typing import TYPE_CHECKING
 
 from prometheus_client import CollectorRegistry, GCCollector, PlatformCollector, ProcessCollector
-from prometheus_client.exposition import choose_encoder
+from prometheus_client.exposition import choose_encoder, gzip_accepted
 from prometheus_client.metrics_core import (
     CounterMetricFamily,
     GaugeMetricFamily,
@@ -290,6 +291,11 @@ class _Collected:
         return iter(self._families)
 
 
+def _rendered(encoder: Callable[[_Collected], bytes], families: _Collected, gzipped: bool) -> bytes:
+    body = encoder(families)
+    return gzip.compress(body, compresslevel=1) if gzipped else body  # level 1: 10x smaller, 3x faster than 6
+
+
 class Exposition:
     """Scrape bodies of one registry, the text format or OpenMetrics (when ``accept`` asks for it).
 
@@ -298,29 +304,34 @@ class Exposition:
     200,000 samples, 20 MB, about 1 s to collect and 1-2 s more to render, and it was all on the
     loop. Scrapes that arrive while one is collected and rendered share its body: eight
     scrapers at once stalled the loop eight times as long, past their scrape timeouts.
+    A scraper that accepts gzip (Prometheus does) gets the body gzipped, in the same thread:
+    about a tenth of the bytes (a plain 6 MB body took a scraper on a 100 kB/s link a minute,
+    past Prometheus's 10 s scrape timeout, and was held in memory meanwhile).
     """
 
     def __init__(self, registry: CollectorRegistry) -> None:
         self.registry = registry
         # a thread of its own: in the loop's default executor a render waited behind map decodes and bus calls
         self._thread = ThreadPoolExecutor(1, thread_name_prefix="metrics")
-        self._running: dict[str, asyncio.Future[bytes]] = {}
+        self._running: dict[tuple[str, bool], asyncio.Future[bytes]] = {}
         self.renders = 0
         """Bodies rendered (fewer than scrapes when scrapes came together)."""
 
-    async def body(self, accept: str | None) -> tuple[bytes, str]:
-        """The scrape body and its content type."""
+    async def body(self, accept: str | None, accept_encoding: str | None = None) -> tuple[bytes, str, bool]:
+        """The scrape body, its content type, and whether it is gzipped (when ``accept_encoding`` takes gzip)."""
         encoder, content_type = choose_encoder(accept or "")
-        running = self._running.get(content_type)
+        gzipped = gzip_accepted(accept_encoding or "")
+        key = (content_type, gzipped)
+        running = self._running.get(key)
         if running is None:
-            families = list(self.registry.collect())
+            families = _Collected(list(self.registry.collect()))
             self.renders += 1
             loop = asyncio.get_running_loop()
-            running = loop.run_in_executor(self._thread, encoder, _Collected(families))
-            self._running[content_type] = running
-            running.add_done_callback(lambda _: self._running.pop(content_type, None))
+            running = loop.run_in_executor(self._thread, _rendered, encoder, families, gzipped)
+            self._running[key] = running
+            running.add_done_callback(lambda _: self._running.pop(key, None))
         # shielded: a scraper that hangs up does not cancel the body the others wait for
-        return await asyncio.shield(running), content_type
+        return await asyncio.shield(running), content_type, gzipped
 
     def close(self) -> None:
         """Stop the render thread (a render under way finishes unread)."""

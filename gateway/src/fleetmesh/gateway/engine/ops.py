@@ -3,7 +3,7 @@
 Served by the gateway's shared :class:`~fleetmesh.gateway.infra.http.HttpServer`,
 HTTPS when ``metrics.tls`` is set. ``/healthz`` and ``/readyz`` answer 200 or
 503 with the JSON report of :class:`~fleetmesh.gateway.engine.health.Health`;
-``/metrics`` the Prometheus text format (OpenMetrics when the scraper asks).
+``/metrics`` the Prometheus text format (OpenMetrics when the scraper asks), gzipped when it accepts gzip.
 ``GET`` and ``HEAD`` only.
 """
 
@@ -78,9 +78,11 @@ class OpsEndpoint:
         path = req.path.rstrip("/") or "/"
         health = self.gateway.health
         if path == "/metrics":
-            accept = req.header("accept")
-            body, ctype = await self.exposition.body(accept.decode("latin-1") if accept else None)
-            return Response(200, body, ctype)
+            accept, encodings = req.header("accept"), req.header("accept-encoding")
+            body, ctype, gzipped = await self.exposition.body(
+                accept.decode("latin-1") if accept else None, encodings.decode("latin-1") if encodings else None
+            )
+            return Response(200, body, ctype, (("content-encoding", "gzip"),) if gzipped else ())
         if path == "/healthz":
             report = health.healthz()
             return Response.json(200 if report["healthy"] else 503, report)
