@@ -60,25 +60,35 @@ def lines(caplog: pytest.LogCaptureFixture, text: str) -> list[str]:
 
 
 @pytest.mark.timeout(120)
-async def test_a_map_put_on_a_wildcard_key_names_no_robot_and_is_refused(
+async def test_a_map_put_on_a_wildcard_or_unprintable_key_names_no_robot_and_is_refused(
     robot_maps: list, caplog: pytest.LogCaptureFixture
 ) -> None:
     # a Zenoh put may name a wildcard key expression: it reaches every subscriber it intersects, and
-    # the service held the map as a robot "fleetmesh/robot/*/*/map" (and merged it, and named it in reports)
+    # the service held the map as a robot "fleetmesh/robot/*/*/map" (and merged it, and named it in reports);
+    # Zenoh takes a newline or an escape sequence in a key, and the service's log line carried it
     caplog.set_level(logging.WARNING, LOGGER)
     async with running_gateway("services:\n  - {type: mapmerge, debounce: 600}\n") as gw, consumer_bus(gw) as bus:
         service = service_of(gw)
         await asyncio.sleep(0.3)
         grid = to_occupancy_grid(robot_maps[0])
-        for key in ("fleetmesh/robot/*/*/map", "fleetmesh/robot/f/$*x/map", "fleetmesh/robot/**/map"):
+        hostile = (
+            "fleetmesh/robot/f/x\nWARNING forged line/map",
+            "fleetmesh/robot/*/*/map",
+            "fleetmesh/robot/f/$*x/map",
+            "fleetmesh/robot/**/map",
+            "fleetmesh/robot/f/a b/map",
+            "fleetmesh/robot/f/\x1b[2J/map",
+        )
+        for key in hostile:
             bus.publish(key, grid)
         bus.publish(keys.map_("f", "good"), grid)
         await wait_until(lambda: keys.map_("f", "good") in service.maps, message="the good map")
         rejected = gw.stats.connectors["service:mapmerge"].rejected
-        await wait_until(lambda: rejected["bad_map"] == 3, message=lambda: f"three refusals, {rejected}")
+        await wait_until(lambda: rejected["bad_map"] == len(hostile), message=lambda: f"every refusal, {rejected}")
         assert list(service.maps) == [keys.map_("f", "good")]
-        assert len(lines(caplog, "ignoring the map at")) == 1
-        assert "wildcard" in lines(caplog, "ignoring the map at")[0]
+        [line] = lines(caplog, "ignoring the map at")
+        assert "wildcard" in line and "\n" not in line and "\x1b" not in line
+        assert "fleetmesh/robot/f/x\\nWARNING forged line/map" in line  # shown escaped
 
 
 @pytest.mark.timeout(120)

@@ -8,7 +8,9 @@ first (:class:`~fleetmesh.gateway.sdk.NewestPerKey`): a robot that publishes fas
 than its maps decode has the maps in between skipped, never queued.
 
 A sample whose key has a wildcard (a Zenoh put may name ``fleetmesh/robot/*/*/map``, and
-reaches every subscriber it intersects) names no robot: it is refused undecoded. With
+reaches every subscriber it intersects) names no robot, nor does one with a segment the gateway
+would never name a robot with (a newline, a space, an escape sequence: Zenoh takes them all):
+it is refused undecoded. With
 ``max_keys``, at most that many keys are held (accepted and not deleted since): once they
 are, a sample of one more key is refused undecoded, and one decoded meanwhile is refused
 instead of accepted. A key that fails to decode holds nothing (not even its digest), so bad
@@ -22,16 +24,15 @@ from collections import Counter
 from collections.abc import Callable
 from typing import Generic, TypeVar, cast
 
-from fleetmesh.gateway.infra.bus import is_concrete
-from fleetmesh.gateway.sdk import Message, NewestPerKey
+from fleetmesh.gateway.sdk import Message, NewestPerKey, keys
 
-__all__ = ["InboxFullError", "MapInbox", "WildcardKeyError"]
+__all__ = ["BadKeyError", "InboxFullError", "MapInbox"]
 
 T = TypeVar("T")
 
 
-class WildcardKeyError(ValueError):
-    """A sample's key has a wildcard: it names no one robot."""
+class BadKeyError(ValueError):
+    """A sample's key has a wildcard, or a segment that is no key segment (:func:`fleetmesh.gateway.keys.is_segment`)."""
 
 
 class InboxFullError(ValueError):
@@ -45,7 +46,7 @@ class MapInbox(Generic[T]):
         decode: message -> value, run in a worker thread; raising refuses the message.
         accept: called on the loop with the key, the value and the message, in arrival order per key.
         refuse: called on the loop with the key and the exception ``decode`` raised, or a
-            :class:`WildcardKeyError` or :class:`InboxFullError` for a sample refused undecoded.
+            :class:`BadKeyError` or :class:`InboxFullError` for a sample refused undecoded.
         gone: called on the loop with the key of a deleted sample (None: deletes are ignored).
         superseded: called on the loop with the key of a sample a newer one replaced before it was decoded.
         max_keys: most keys held at once (None: no bound).
@@ -88,8 +89,9 @@ class MapInbox(Generic[T]):
 
     def offer(self, msg: Message) -> None:
         """Take one sample (on the loop): it replaces any of its key still waiting to be decoded."""
-        if not is_concrete(msg.key):
-            self._refuse(msg.key, WildcardKeyError("its key has a wildcard: it names no one robot"))
+        if not all(keys.is_segment(part) for part in msg.key.split("/")):
+            why = "its key has a wildcard, or a character outside letters, digits, '_', '.', '-': it names no robot"
+            self._refuse(msg.key, BadKeyError(why))
             return
         if msg.deleted:
             if self._gone is None:

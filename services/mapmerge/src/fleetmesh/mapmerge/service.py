@@ -178,7 +178,7 @@ class MapMergeService(Service[MapMergeConfig]):
         category = "too_many_maps" if isinstance(exc, InboxFullError) else "bad_map"
         self._counters.reject(category)
         self._ratelog.warning(  # keyed by kind, never by the sender's key: made-up robot ids cost no lines
-            category, "ignoring the map at %.200s: %.300s", key, " ".join(str(exc).split())
+            category, "ignoring the map at %.200s: %.300s", ascii(key)[1:-1], " ".join(str(exc).split())
         )
 
     def _superseded(self, _key: str) -> None:
