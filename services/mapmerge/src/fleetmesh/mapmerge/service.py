@@ -20,7 +20,8 @@ seconds of quiet (at most ``max_wait`` seconds after the change, however often
 maps keep changing) and publishes the result. Merging runs in a worker thread.
 It holds at most ``max_maps`` robot maps: a map of one more robot is refused
 undecoded (``too_many_maps``) until a held one is deleted; a map whose key has a
-wildcard (a put on ``fleetmesh/robot/*/*/map``) names no robot and is refused (``bad_map``).
+wildcard (a put on ``fleetmesh/robot/*/*/map``) or a character no robot id has (a newline, a
+space) names no robot and is refused (``bad_map``).
 
 Maps are decoded in a worker thread, the newest of each robot first (:mod:`~fleetmesh.mapmerge.inbox`),
 and so are the maps of a query. A map that does not decode (bad data, over the schema's cell limit) is ignored, counted
