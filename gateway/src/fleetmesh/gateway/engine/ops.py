@@ -3,7 +3,7 @@
 Served by the gateway's shared :class:`~fleetmesh.gateway.infra.http.HttpServer`,
 HTTPS when ``metrics.tls`` is set. ``/healthz`` and ``/readyz`` answer 200 or
 503 with the JSON report of :class:`~fleetmesh.gateway.engine.health.Health`;
-``/metrics`` the Prometheus text format (OpenMetrics when the scraper asks).
+``/metrics`` the Prometheus text format (OpenMetrics when the scraper asks), gzipped when it accepts gzip.
 ``GET`` and ``HEAD`` only.
 """
 
@@ -13,7 +13,7 @@ import logging
 from typing import TYPE_CHECKING
 
 from fleetmesh.gateway.configmodels import MetricsConfig
-from fleetmesh.gateway.engine.metrics import exposition, gateway_registry
+from fleetmesh.gateway.engine.metrics import Exposition, gateway_registry
 from fleetmesh.gateway.infra.http import HttpLimits, HttpServer, Request, Response
 
 if TYPE_CHECKING:
@@ -40,6 +40,7 @@ class OpsEndpoint:
         self.gateway = gateway
         self.config = config
         self.registry = gateway_registry(gateway, per_robot=config.per_robot)
+        self.exposition = Exposition(self.registry)
         host, port = split_hostport(config.listen)
         self.server = HttpServer(
             self._handle,
@@ -69,6 +70,7 @@ class OpsEndpoint:
     async def close(self) -> None:
         """Stop listening."""
         await self.server.close()
+        self.exposition.close()
 
     async def _handle(self, req: Request) -> Response:
         if req.method not in ("GET", "HEAD"):
@@ -76,9 +78,11 @@ class OpsEndpoint:
         path = req.path.rstrip("/") or "/"
         health = self.gateway.health
         if path == "/metrics":
-            accept = req.header("accept")
-            body, ctype = exposition(self.registry, accept.decode("latin-1") if accept else None)
-            return Response(200, body, ctype)
+            accept, encodings = req.header("accept"), req.header("accept-encoding")
+            body, ctype, gzipped = await self.exposition.body(
+                accept.decode("latin-1") if accept else None, encodings.decode("latin-1") if encodings else None
+            )
+            return Response(200, body, ctype, (("content-encoding", "gzip"),) if gzipped else ())
         if path == "/healthz":
             report = health.healthz()
             return Response.json(200 if report["healthy"] else 503, report)
