@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import json
+import logging
 from pathlib import Path
 from typing import Any, Literal
 
@@ -13,7 +14,7 @@ from pydantic import BaseModel
 from fleetmesh.gateway import keys
 from fleetmesh.gateway.client import FleetClient
 from fleetmesh.gateway.configmodels import BusConfig, ConnectorConfig
-from fleetmesh.gateway.contracts.connector import Connector, ConnectorContext, RobotHandle, reply
+from fleetmesh.gateway.contracts.connector import OFFLINE_LINES, Connector, ConnectorContext, RobotHandle, reply
 from fleetmesh.gateway.contracts.egress import Egress, EgressConfig
 from fleetmesh.gateway.contracts.hookspecs import hookimpl
 from fleetmesh.gateway.contracts.plugins import Registry, get_plugin_manager
@@ -253,3 +254,37 @@ async def test_a_platform_whose_token_variable_is_unset_is_named_at_start_and_re
         for token in (None, "", "None"):
             r = await FleetClient(bus, "fm", token).send("a", "sim-0", Pause())
             assert r.status is CommandStatus.REJECTED and "bad credentials" in r.message, token
+
+
+async def test_a_stop_withdraws_every_robot_at_once_and_says_so_in_a_few_lines(
+    caplog: pytest.LogCaptureFixture,
+) -> None:
+    """At a stop the robots' tokens and publishers go with the session's close (undeclared one by one, 10,000
+    robots took minutes to stop); every robot is still published offline and its token seen withdrawn, and the
+    log names the first OFFLINE_LINES robots and counts the rest in one line."""
+    caplog.set_level(logging.INFO)
+    n = 60
+    observer = f"tcp/127.0.0.1:{free_port()}"
+    config = f"""
+        gateway: {{id: many}}
+        bus: {{connect: [{observer}]}}
+        connectors:
+          - {{type: sim, fleet: a, robots: {n}, rate: 2}}
+    """
+    async with Bus(BusConfig(mode="router", listen=[observer])) as bus:
+        events: list[tuple[str, bool]] = []
+        bus.watch_liveliness("fleetmesh/**", lambda key, alive: events.append((key, alive)))
+        presence: dict[str, str] = {}
+        bus.subscribe("fleetmesh/robot/a/*/presence", lambda m: presence.__setitem__(m.key, m.json()["status"]))
+        robots = {keys.robot("a", f"sim-{i}") for i in range(n)}
+        async with running_gateway(config):
+            await wait_until(lambda: robots <= {k for k, alive in events if alive}, message="every robot online")
+        await wait_until(lambda: robots <= {k for k, alive in events if not alive}, message="every token withdrawn")
+        await wait_until(
+            lambda: len(presence) == n and set(presence.values()) == {"offline"}, message="every robot offline"
+        )
+    lines = [r.getMessage() for r in caplog.records if "offline: gateway stopping" in r.getMessage()]
+    assert (
+        len(lines) == OFFLINE_LINES + 1
+        and lines[-1] == f"{n - OFFLINE_LINES} more robots of sim offline: gateway stopping"
+    )

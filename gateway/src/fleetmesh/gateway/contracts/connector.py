@@ -77,6 +77,8 @@ __all__ = [
     "reply",
 ]
 
+OFFLINE_LINES = 10
+"""Robots a connector's :meth:`ConnectorContext.all_offline` logs one by one; the rest in one line."""
 MAX_MESSAGE_BYTES = 4 * 1024 * 1024
 """Largest state or telemetry message a robot publishes, as JSON; a larger one is rejected (``too_large``)."""
 
@@ -173,10 +175,11 @@ class RobotHandle:
         self._presence(PresenceStatus.ONLINE, reason)
         self.context.log.info("%s/%s online: %s", self.fleet, self.robot_id, reason, extra=self.log_extra)
 
-    def set_offline(self, reason: str) -> None:
-        """Mark the robot unreachable: token withdrawn, offline Presence and an offline RobotState."""
+    def set_offline(self, reason: str, *, log: bool = True) -> bool:
+        """Mark the robot unreachable: token withdrawn, offline Presence and an offline RobotState; logged
+        when it was online (unless ``log`` is False: its connector says it for many at once)."""
         if self._offline_published:
-            return
+            return False
         self._offline_published = True
         was_online = self.online
         self.online = False
@@ -190,8 +193,9 @@ class RobotHandle:
         self.context.publish(self.state_key, state)
         if self._changes is not None:  # back online, its first state and readings go out whatever they say
             self._changes.clear()
-        if was_online:
+        if was_online and log:
             self.context.log.warning("%s/%s offline: %s", self.fleet, self.robot_id, reason, extra=self.log_extra)
+        return was_online
 
     def failure(self, reason: str, category: str = "unreachable") -> None:
         """One failed attempt to reach the robot; offline after ``offline_after`` in a row."""
@@ -519,9 +523,13 @@ class ConnectorContext:
         )
 
     def all_offline(self, reason: str) -> None:
-        """Publish every robot of this connector as offline (its connection is gone)."""
+        """Publish every robot of this connector as offline (its connection is gone); the first
+        :data:`OFFLINE_LINES` that were online are logged one by one, the rest in one line."""
+        went = 0
         for handle in self.robots.values():
-            handle.set_offline(reason)
+            went += handle.set_offline(reason, log=went < OFFLINE_LINES)
+        if went > OFFLINE_LINES:
+            self.log.warning("%d more robots of %s offline: %s", went - OFFLINE_LINES, self.name, reason)
 
     def close(self) -> None:
         """Withdraw every robot's token and the command queryables."""

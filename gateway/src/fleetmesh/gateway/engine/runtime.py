@@ -286,6 +286,7 @@ class Gateway:
             _, stuck = await asyncio.wait(self._tasks, timeout=STOP_TIMEOUT)
             for task in stuck:  # a task that swallowed its cancellation must not hang the shutdown
                 log.error("%s did not stop within %.0f s; leaving it", task.get_name(), STOP_TIMEOUT)
+        self.bus.leaving()  # the tokens and publishers go with the session's close, at once
         for connector, context in zip(self.connectors, self.contexts.values(), strict=True):
             await close_within(f"connector {connector.name}", connector.close)
             context.all_offline("gateway stopping")

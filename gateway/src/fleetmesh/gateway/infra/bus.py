@@ -159,7 +159,8 @@ class Bus:
         self.config = config or BusConfig()
         self.session: zenoh.Session | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
-        self._declared: list[Declared] = []
+        self._declared: dict[int, Declared] = {}  # by id(): undeclaring one of thousands is O(1)
+        self._leaving = False
         self._tasks: set[asyncio.Task[Any]] = set()
         self._publishers: dict[str, Any] = {}
         self._history = self.config.history
@@ -180,23 +181,28 @@ class Bus:
                 raise BusError(f"cannot open the Zenoh session: {exc}") from exc
         return self
 
+    def leaving(self) -> None:
+        """The session is about to close: :meth:`undeclare` from now on leaves each entity to the close.
+
+        Zenoh's undeclare of one entity takes longer the more the session holds (measured: 16,000
+        publishers and tokens undeclared one by one, 15.8 s; the session's close, 0.2 s): a gateway of
+        10,000 robots took minutes to stop, past systemd's stop timeout. Dropping the last reference
+        to a Zenoh object undeclares it too, so what is undeclared now is kept until the close."""
+        self._leaving = True
+
     async def close(self) -> None:
-        """Undeclare everything and close the session."""
+        """Close the session, and with it everything declared on it (see :meth:`leaving`)."""
         if self.session is None:
             return
-        for pub in self._publishers.values():
-            with contextlib.suppress(Exception):
-                pub.undeclare()
-        self._publishers.clear()
-        for entity in reversed(self._declared):
-            with contextlib.suppress(Exception):  # already gone with its session
-                entity.undeclare()
-        self._declared.clear()
+        self._leaving = True
         for task in list(self._tasks):
             task.cancel()
         session, self.session = self.session, None
         assert self._loop is not None
         await self._loop.run_in_executor(None, session.close)
+        # only now: dropping these objects earlier would undeclare each on its own (see leaving())
+        self._publishers.clear()
+        self._declared.clear()
 
     async def __aenter__(self) -> Bus:
         return await self.open()
@@ -291,6 +297,8 @@ class Bus:
 
     def forget_publisher(self, key: str) -> None:
         """Undeclare the publisher of ``key`` (a robot removed for good); an advanced one's cache goes too."""
+        if self._leaving:
+            return  # it goes with the close (see leaving())
         pub = self._publishers.pop(key, None)
         if pub is not None:
             with contextlib.suppress(Exception):
@@ -313,13 +321,13 @@ class Bus:
             else zenoh.ext.RecoveryConfig(),  # type: ignore[call-arg]
             subscriber_detection=True,
         )
-        self._declared.append(sub)
+        self._declared[id(sub)] = sub
         return sub
 
     def subscribe(self, keyexpr: str, handler: Handler) -> Declared:
         """Call ``handler(Message)`` on the loop for every sample on ``keyexpr``; returns the subscriber."""
         sub = self._session.declare_subscriber(keyexpr, self._to_loop(handler, _message))
-        self._declared.append(sub)
+        self._declared[id(sub)] = sub
         return sub
 
     async def stream(self, keyexpr: str, maxsize: int = 10_000) -> AsyncIterator[Message]:
@@ -340,8 +348,11 @@ class Bus:
 
     def undeclare(self, entity: Declared) -> None:
         """Undeclare a subscriber, queryable or token made by this bus."""
-        if entity in self._declared:
-            self._declared.remove(entity)
+        if self._leaving:
+            # kept referenced until the close: dropping Zenoh's object undeclares it, one by one
+            self._declared.setdefault(id(entity), entity)
+            return
+        self._declared.pop(id(entity), None)
         with contextlib.suppress(Exception):
             entity.undeclare()
 
@@ -380,7 +391,7 @@ class Bus:
                 query.drop()
 
         q = self._session.declare_queryable(keyexpr, self._to_loop(run, lambda q: q), complete=complete)
-        self._declared.append(q)
+        self._declared[id(q)] = q
         return q
 
     def _reject_wildcard(self, keyexpr: str, query: zenoh.Query) -> None:
@@ -452,7 +463,7 @@ class Bus:
     def token(self, key: str) -> Declared:
         """Declare a liveliness token at ``key``; undeclare it with :meth:`undeclare`."""
         token = self._session.liveliness().declare_token(key)
-        self._declared.append(token)
+        self._declared[id(token)] = token
         return token
 
     def watch_liveliness(
@@ -466,7 +477,7 @@ class Bus:
         sub = self._session.liveliness().declare_subscriber(
             keyexpr, self._to_loop(lambda kv: handler(*kv), convert), history=history
         )
-        self._declared.append(sub)
+        self._declared[id(sub)] = sub
         return sub
 
     async def alive(self, keyexpr: str, *, timeout: float = 2.0) -> list[str]:
