@@ -4,6 +4,7 @@ refused with a typed, counted rejection and a rate-limited log line, never a cra
 from __future__ import annotations
 
 import asyncio
+import json
 import logging
 from collections.abc import Callable
 from typing import Any, Literal
@@ -171,3 +172,14 @@ def test_a_sim_with_more_robots_than_max_robots_is_a_config_error() -> None:
 
     with pytest.raises(ConfigError, match="robots 20 is more than max_robots 10"):
         load_config("gw.yaml", registry(), text="connectors: [{type: sim, robots: 20, max_robots: 10}]")
+
+
+@pytest.mark.parametrize("prefix", ["a/", "r+", "#", "x y", "$*", "p" * 300])
+def test_a_sim_prefix_no_robot_id_can_start_with_is_a_config_error_at_its_line(prefix: str) -> None:
+    """It crash-looped the connector at every start instead (the ids were checked only when made)."""
+    from fleetmesh.gateway.config import load_config
+
+    text = f"connectors:\n  - type: sim\n    prefix: {json.dumps(prefix)}\n"
+    with pytest.raises(ConfigError, match="not a valid key segment") as info:
+        load_config("gw.yaml", registry(), text=text)
+    assert "gw.yaml:2:" in str(info.value)

@@ -25,6 +25,7 @@ from typing import Any, Literal
 
 from pydantic import Field, model_validator
 
+from fleetmesh.gateway import keys
 from fleetmesh.gateway.configmodels import ConnectorConfig
 from fleetmesh.gateway.contracts.connector import Connector, ConnectorContext, RobotHandle, reply
 from fleetmesh.gateway.lang.normalize import StateNormalizer
@@ -68,6 +69,8 @@ class SimConfig(ConnectorConfig):
     def _within_max_robots(self) -> SimConfig:
         if self.robots > self.max_robots:
             raise ValueError(f"robots {self.robots} is more than max_robots {self.max_robots}")
+        # the last id is the longest: a prefix no robot id can start with is refused here, not at run
+        keys.check_segment(f"{self.prefix}{self.robots - 1}", "robot id (prefix + number)")
         return self
 
 
