@@ -13,7 +13,7 @@ import json
 import math
 from typing import Any
 
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 from fleetmesh.connectors.mqtt.vda5050 import OrderRun, agv_actions, derive_factsheet
@@ -28,6 +28,8 @@ from .conftest import VDA5050Schemas
 SCHEMAS = VDA5050Schemas()
 
 json_values = hostile_json(max_leaves=30)
+
+huge_position = {"x": 0.0, "y": 0.0, "mapId": "m", "theta": 10**400}
 
 node_like: st.SearchStrategy[dict[str, Any]] = st.fixed_dictionaries(
     {
@@ -69,7 +71,7 @@ orders = st.fixed_dictionaries(
 actions_like = st.lists(
     st.fixed_dictionaries(
         {
-            "actionId": st.text(min_size=1, max_size=4),
+            "actionId": st.one_of(st.text(min_size=1, max_size=4), json_values),
             "actionType": st.sampled_from(
                 ["startPause", "stopPause", "cancelOrder", "initPosition", "factsheetRequest", "stateRequest", "lift"]
             ),
@@ -132,6 +134,14 @@ def well_formed_orders(draw: st.DrawFn) -> dict[str, Any]:
 
 
 @given(st.one_of(orders, json_values))
+@example(  # JSON takes an integer no float holds
+    {
+        "orderId": "o",
+        "orderUpdateId": 0,
+        "nodes": [{"nodeId": "a", "sequenceId": 0, "released": True, "actions": [], "nodePosition": huge_position}],
+        "edges": [],
+    }
+)
 @settings(max_examples=400, suppress_health_check=[HealthCheck.too_slow])
 def test_check_order_says_why_or_none_and_never_raises(doc: Any) -> None:
     why = check_order(doc)
@@ -143,6 +153,9 @@ def test_check_order_says_why_or_none_and_never_raises(doc: Any) -> None:
             if "nodePosition" in n:
                 pos = n["nodePosition"]
                 assert all(math.isfinite(pos[k]) for k in ("x", "y", "theta", "allowedDeviationXY") if k in pos)
+        for item in [*doc["nodes"], *doc["edges"]]:  # each action has the fields the state's actionStates need
+            for a in item["actions"]:
+                assert isinstance(a["actionId"], str) and a["actionId"] and isinstance(a["actionType"], str)
 
 
 @given(
@@ -189,6 +202,8 @@ def test_the_egress_survives_any_message_and_keeps_valid_state(messages: list[tu
             for _ in range(5):  # let the driver and the actions run
                 await asyncio.sleep(0)
         agv = enc.agvs[("f", "r")]
+        # every instant action taken has ended (the robot answers at once): none is left RUNNING
+        assert all(a["actionStatus"] in ("FINISHED", "FAILED") for a in agv.instant)
         for task in (agv.driver, *agv.tasks):  # nothing the messages did may have crashed a task
             if task is not None and task.done():
                 assert task.exception() is None

@@ -39,7 +39,7 @@ from collections import deque
 from collections.abc import Awaitable, Callable, Mapping
 from typing import Any, Literal
 
-from pydantic import Field
+from pydantic import Field, ValidationError
 
 from fleetmesh.connectors.mqtt.commands import encode_payload
 from fleetmesh.connectors.mqtt.vda5050_common import (
@@ -81,6 +81,20 @@ class FactsheetConfig(StrictModel):
     width: float = Field(0.6, gt=0, description="width, m.")
     length: float = Field(0.9, gt=0, description="length, m.")
     max_order_nodes: int = Field(1000, ge=2, le=1000, description="maxArrayLens order.nodes (and edges + 1).")
+    max_actions: int = Field(
+        20,
+        ge=1,
+        le=1000,
+        description="maxArrayLens node.actions, edge.actions and instantActions: the most actions of one node, "
+        "one edge or one instantActions message; more are refused (validationError).",
+    )
+    max_order_actions: int = Field(
+        100,
+        ge=1,
+        le=10000,
+        description="The most actions of one order, its updates included (each is in every state's "
+        "actionStates); an order or update beyond it is refused (validationError).",
+    )
     min_state_interval: float = Field(0.1, gt=0, description="timing.minStateInterval, s.")
 
 
@@ -152,6 +166,12 @@ _NOT_DRIVABLE = (
 _LOCAL = ("stateRequest", "factsheetRequest")
 """Instant actions the egress answers itself."""
 
+MAX_ERRORS = 20
+"""The most errors of the egress's own (refused orders and actions) a state carries: the newest are kept, so
+a master control repeating a refused message cannot grow every state without bound."""
+
+_ORDER_ERRORS = ("validationError", "orderUpdateError", "noRouteError", "orderError")
+
 
 def _is_int(value: Any) -> bool:
     return isinstance(value, int) and not isinstance(value, bool)
@@ -161,7 +181,23 @@ _OPTIONAL_NUMBERS = ("theta", "allowedDeviationXY", "allowedDeviationTheta")
 
 
 def _finite(value: Any) -> bool:
-    return isinstance(value, int | float) and not isinstance(value, bool) and math.isfinite(value)
+    """A number that is finite as a float (an integer of 400 digits is not: no float holds it)."""
+    if not isinstance(value, int | float) or isinstance(value, bool):
+        return False
+    try:
+        return math.isfinite(value)
+    except OverflowError:
+        return False
+
+
+def _action_problem(actions: list[Any]) -> str | None:
+    """Why a node's or an edge's actions are malformed (the schema's required fields), or None."""
+    for a in actions:
+        if not isinstance(a, dict) or not isinstance(a.get("actionId"), str) or not a["actionId"]:
+            return "an action needs an actionId (text)"
+        if not isinstance(a.get("actionType"), str) or a.get("blockingType", "NONE") not in ("NONE", "SOFT", "HARD"):
+            return f"action {a['actionId'][:100]!r} needs an actionType and a blockingType NONE, SOFT or HARD"
+    return None
 
 
 def check_order(doc: Any) -> str | None:
@@ -183,6 +219,8 @@ def check_order(doc: Any) -> str | None:
             return f"node {i} needs a nodeId and a sequenceId"
         if not isinstance(n.get("released"), bool) or not isinstance(n.get("actions"), list):
             return f"node {n['nodeId']} needs released and actions"
+        if (why := _action_problem(n["actions"])) is not None:
+            return f"node {n['nodeId']}: {why}"
         if n["released"] and not released:
             return f"node {n['nodeId']} is released after the horizon began"
         released = n["released"]
@@ -209,6 +247,8 @@ def check_order(doc: Any) -> str | None:
             return f"edge {e['edgeId']} must join {a['nodeId']} and {b['nodeId']} with sequenceId {a['sequenceId'] + 1}"
         if e.get("released") is not b["released"]:
             return f"edge {e['edgeId']} must be released exactly when its end node is"
+        if (why := _action_problem(e["actions"])) is not None:
+            return f"edge {e['edgeId']}: {why}"
     return None
 
 
@@ -249,6 +289,11 @@ class AGV:
     def active(self) -> bool:
         """Whether released nodes are left to drive."""
         return any(n["released"] for n in self.nodes)
+
+    def add_error(self, err: dict[str, Any]) -> None:
+        """One more error of the egress's own in the state (at most :data:`MAX_ERRORS`, the newest)."""
+        self.errors.append(err)
+        del self.errors[:-MAX_ERRORS]
 
     def base_end(self) -> tuple[str, int]:
         """(nodeId, sequenceId) of the last released node: the last one not reached, else the last node."""
@@ -487,7 +532,15 @@ class VDA5050Encoder:
             },
             "protocolLimits": {
                 "maxStringLens": {},
-                "maxArrayLens": {"order.nodes": f.max_order_nodes, "order.edges": f.max_order_nodes - 1},
+                "maxArrayLens": {
+                    "order.nodes": f.max_order_nodes,
+                    "order.edges": f.max_order_nodes - 1,
+                    "node.actions": f.max_actions,
+                    "edge.actions": f.max_actions,
+                    "instantActions": f.max_actions,
+                    "state.actionStates": f.max_order_actions + self.cfg.action_states,
+                    "state.errors": MAX_ERRORS,
+                },
                 "timing": {"minOrderInterval": 0.0, "minStateInterval": f.min_state_interval},
             },
             "protocolFeatures": {"optionalParameters": [], "agvActions": self.agv_actions(agv)},
@@ -515,6 +568,12 @@ class VDA5050Encoder:
             raise ValueError("not a JSON object")
         if kind == "instantActions":
             actions = instant_actions(doc)
+            limit = self.cfg.factsheet.max_actions
+            if len(actions) > limit:
+                why = f"{len(actions)} instant actions in one message; the factsheet allows {limit}"
+                agv.add_error(error("validationError", why, "WARNING", topic="instantActions"))
+                self._publish_state(agv)
+                raise ValueError(why)
             await asyncio.gather(*(self._instant(agv, a) for a in actions))
         elif kind == "order":
             self._order(agv, doc)
@@ -526,12 +585,8 @@ class VDA5050Encoder:
 
     def _reject(self, agv: AGV, kind: str, text: str, doc: Mapping[str, Any], **refs: Any) -> None:
         ids = {"orderId": doc.get("orderId"), "orderUpdateId": doc.get("orderUpdateId")}
-        agv.errors = [
-            e
-            for e in agv.errors
-            if e["errorType"] not in ("validationError", "orderUpdateError", "noRouteError", "orderError")
-        ]
-        agv.errors.append(
+        agv.errors = [e for e in agv.errors if e["errorType"] not in _ORDER_ERRORS]
+        agv.add_error(
             error(kind, text, "WARNING", topic="order", **{k: v for k, v in ids.items() if v is not None}, **refs)
         )
         self.replied(
@@ -556,6 +611,8 @@ class VDA5050Encoder:
         max_nodes = self.cfg.factsheet.max_order_nodes
         if why is None and len(doc["nodes"]) > max_nodes:
             why = f"{len(doc['nodes'])} nodes; the factsheet allows {max_nodes}"
+        if why is None:
+            why = self._too_many_actions(agv, doc)
         if why is not None:
             self._reject(agv, "validationError", why, doc)
             return
@@ -633,11 +690,7 @@ class VDA5050Encoder:
             agv.reply_id = order_id
             self._run_actions(agv, first)
         agv.order_id, agv.order_update_id = order_id, update_id
-        agv.errors = [
-            e
-            for e in agv.errors
-            if e["errorType"] not in ("validationError", "orderUpdateError", "noRouteError", "orderError")
-        ]
+        agv.errors = [e for e in agv.errors if e["errorType"] not in _ORDER_ERRORS]
         for item in [*nodes, *edges]:
             for a in item.get("actions") or []:
                 if isinstance(a, dict) and a.get("actionId") and a["actionId"] not in agv.order_actions:
@@ -651,6 +704,23 @@ class VDA5050Encoder:
         if agv.driver is None or agv.driver.done():
             agv.driver = asyncio.ensure_future(self._drive(agv))
         agv.wake.set()
+
+    def _too_many_actions(self, agv: AGV, doc: Mapping[str, Any]) -> str | None:
+        """Why an order (checked by :func:`check_order`) has more actions than the factsheet allows: on one
+        node or edge, or in all, counting those of the order it updates (every one is in each state)."""
+        f = self.cfg.factsheet
+        ids: set[Any] = set()
+        for item in [*doc["nodes"], *doc["edges"]]:
+            actions = item["actions"]
+            if len(actions) > f.max_actions:
+                name = item.get("nodeId", item.get("edgeId"))
+                return f"{name}: {len(actions)} actions; the factsheet allows {f.max_actions}"
+            ids.update(a["actionId"] for a in actions)
+        if doc["orderId"] == agv.order_id or agv.active:
+            ids.update(agv.order_actions)
+        if len(ids) > f.max_order_actions:
+            return f"the order would have {len(ids)} actions; the factsheet allows {f.max_order_actions}"
+        return None
 
     def _end_order(self, agv: AGV, why: str, status: CommandStatus = CommandStatus.FAILED) -> None:
         """Drop what is left of the order: its waiting actions fail, its command gets its reply."""
@@ -717,7 +787,7 @@ class VDA5050Encoder:
                     break  # cancelled or replaced meanwhile
                 if result.status is not CommandStatus.SUCCEEDED:
                     kind = "noRouteError" if result.status is CommandStatus.REJECTED else "orderError"
-                    agv.errors.append(
+                    agv.add_error(
                         error(
                             kind,
                             f"node {node['nodeId']}: {result.status.value}: {result.message}",
@@ -779,7 +849,11 @@ class VDA5050Encoder:
         )
 
     async def _command(self, agv: AGV, command_id: str, action: dict[str, Any]) -> CommandReply:
-        command = Command(id=command_id, robot_id=agv.robot_id, fleet=agv.fleet, action=action)  # type: ignore[arg-type]
+        try:
+            command = Command(id=command_id, robot_id=agv.robot_id, fleet=agv.fleet, action=action)  # type: ignore[arg-type]
+        except ValidationError as exc:  # what the master sent is no command (a parameter 'nan', say)
+            why = "; ".join(f"{'.'.join(map(str, e['loc'][2:])) or 'action'}: {e['msg']}" for e in exc.errors()[:3])
+            return CommandReply(id=command_id, status=CommandStatus.REJECTED, message=f"not a valid command: {why}")
         if self.send is None:
             return CommandReply(id=command_id, status=CommandStatus.UNREACHABLE, message="no command path")
         try:
@@ -799,9 +873,7 @@ class VDA5050Encoder:
             return "FINISHED", "factsheet sent"
         if kind == "cancelOrder":
             if not agv.nodes and agv.reply_id is None:
-                agv.errors.append(
-                    error("noOrderToCancel", "there is no order to cancel", "WARNING", actionId=action_id)
-                )
+                agv.add_error(error("noOrderToCancel", "there is no order to cancel", "WARNING", actionId=action_id))
                 return "FAILED", "no order to cancel"
             self._end_order(agv, f"cancelled by {action_id}")
             self._publish_state(agv)
@@ -845,7 +917,7 @@ class VDA5050Encoder:
 
     async def _instant(self, agv: AGV, action: Any) -> None:
         if not isinstance(action, dict) or not isinstance(action.get("actionType"), str):
-            agv.errors.append(
+            agv.add_error(
                 error("validationError", "an instant action without actionType", "WARNING", topic="instantActions")
             )
             self._publish_state(agv)

@@ -1,0 +1,90 @@
+"""A hostile or careless master control against the VDA 5050 egress (a sim robot as an AGV), on a real broker.
+
+What it sends is answered the spec's way, in the AGV's state (``validationError``, an action FAILED), and
+nothing it repeats grows the state without bound; the AGV still drives the next good order.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from fleetmesh.connectors.mqtt.vda5050_agv import MAX_ERRORS
+from fleetmesh.gateway.testing import running_gateway, wait_until
+
+from .conftest import vda_egress_config
+from .test_vda5050_egress import BASE, AGVView, init_at_origin, instant, node, order
+
+pytestmark = [pytest.mark.brokers("mosquitto"), pytest.mark.timeout(90)]
+
+
+def beep(action_id: str) -> dict[str, Any]:
+    return {"actionId": action_id, "actionType": "beep", "blockingType": "NONE", "actionParameters": []}
+
+
+def refused(view: AGVView, text: str) -> bool:
+    """Whether the AGV's state holds a validationError saying ``text``."""
+    errors = view.state().get("errors", [])
+    return any(e["errorType"] == "validationError" and text in e["errorDescription"] for e in errors)
+
+
+@pytest.mark.parametrize("version", ["2.0.0", "2.1.0"])
+async def test_a_hostile_master_gets_the_specs_errors_and_states_stay_bounded(
+    broker: Any, publisher: Any, vda_schemas: Any, tmp_path: Path, version: str
+) -> None:
+    view = AGVView(publisher)
+    n = iter(range(10_000))
+    async with running_gateway(vda_egress_config(broker.url, version, tmp_path / "mc.sqlite")):
+        await wait_until(lambda: view.state().get("agvPosition"), message="a state with a position")
+        fs = await wait_until(lambda: view.docs("factsheet"), message="the factsheet")
+        lens = fs[-1]["protocolLimits"]["maxArrayLens"]
+        assert (lens["node.actions"], lens["edge.actions"], lens["instantActions"]) == (20, 20, 20)
+
+        # A parameter the gateway's Command refuses ('nan' reads as a number that is not finite): the action
+        # ends FAILED with the reason, it does not stay RUNNING.
+        nan = {**beep("nan"), "actionParameters": [{"key": "height", "value": "nan"}]}
+        publisher.publish(f"{BASE}/instantActions", instant([nan], version, next(n)))
+        failed = await wait_until(lambda: view.action("nan").get("actionStatus") == "FAILED" and view.action("nan"))
+        assert "not a valid command" in failed["resultDescription"] and "height" in failed["resultDescription"]
+
+        # A master repeating refused messages: the state keeps the newest errors only.
+        for i in range(40):
+            publisher.publish(
+                f"{BASE}/instantActions",
+                instant([{"actionId": f"c{i}", "actionType": "cancelOrder"}, {"actionId": f"x{i}"}], version, next(n)),
+            )
+        await wait_until(lambda: view.action("c39").get("actionStatus") == "FAILED", message="the last cancel")
+        errors = view.state()["errors"]
+        assert 0 < len(errors) <= MAX_ERRORS
+        assert any({"referenceKey": "actionId", "referenceValue": "c39"} in e["errorReferences"] for e in errors)
+
+        # An action whose actionId is no text: the order is refused, not left half taken.
+        start = instant([init_at_origin("n0")], version, next(n))
+        publisher.publish(f"{BASE}/instantActions", start)
+        await wait_until(lambda: view.action("init").get("actionStatus") == "FINISHED", message="initPosition")
+        bad = order("o-bad", 0, [node("n0", 0, 0.0, 0.0), node("n1", 2, 1.0, 0.0, actions=[beep("b")])], version, 0)
+        bad["nodes"][1]["actions"][0]["actionId"] = ["b"]
+        publisher.publish(f"{BASE}/order", bad)
+        await wait_until(lambda: refused(view, "an action needs an actionId"), message="validationError")
+        assert view.state()["orderId"] == "" and view.state()["nodeStates"] == []
+
+        # Too many actions on one node, or in one instantActions message: refused, none of them run.
+        crowded = [node("n0", 0, 0.0, 0.0, actions=[beep(f"crowd-{i}") for i in range(21)]), node("n1", 2, 1.0, 0.0)]
+        publisher.publish(f"{BASE}/order", order("o-crowded", 0, crowded, version, 1))
+        await wait_until(lambda: refused(view, "n0: 21 actions"), message="too many node actions")
+        publisher.publish(f"{BASE}/instantActions", instant([beep(f"many-{i}") for i in range(21)], version, next(n)))
+        await wait_until(lambda: refused(view, "21 instant actions"), message="too many instant actions")
+        assert not any(a["actionId"].startswith(("crowd-", "many-")) for a in view.state()["actionStates"])
+
+        # ...and a good order is still driven.
+        good = [node("n0", 0, 0.0, 0.0), node("n1", 2, 1.0, 0.0, actions=[beep("ok")])]
+        publisher.publish(f"{BASE}/order", order("o-good", 0, good, version, 2))
+        await wait_until(lambda: view.state().get("lastNodeId") == "n1", message="the good order driven")
+        assert view.state()["orderId"] == "o-good"
+
+    states = view.docs("state")
+    assert max(len(s["errors"]) for s in states) <= MAX_ERRORS
+    vda_schemas.check_messages(version, publisher.messages(f"{BASE}/state"))
+    vda_schemas.check_messages(version, publisher.messages(f"{BASE}/factsheet"))
