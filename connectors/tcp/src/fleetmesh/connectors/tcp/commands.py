@@ -114,12 +114,14 @@ Sender = Callable[[str], Awaitable[None]]
 
 
 class CommandTracker:
-    """The one outstanding command of a robot's session; ``terminator`` ends its lines (none: binary frames)."""
+    """The one outstanding command of a robot's session; ``terminator`` ends its lines (none: binary frames),
+    written in ``encoding``."""
 
-    def __init__(self, terminator: str = "") -> None:
+    def __init__(self, terminator: str = "", encoding: str = "utf-8") -> None:
         self.pending: Outstanding | None = None
         # what must not appear inside a line: it would end it, and the robot read the rest as a command of its own
         self._breaks = tuple(dict.fromkeys(("\n", "\r", *((terminator,) if terminator else ()))))
+        self._encoding = encoding
 
     def feed(self, line: str, errors: bool = True) -> None:
         """Check one received line against the outstanding command, if any (see :meth:`Outstanding.feed`)."""
@@ -142,6 +144,14 @@ class CommandTracker:
         if any(b in line for b in self._breaks):
             return reply(
                 command, CommandStatus.REJECTED, "the command line would contain a line break or the terminator"
+            )
+        try:  # refused before it takes over from the outstanding command, not failed while being written
+            line.encode(self._encoding)
+        except UnicodeEncodeError as exc:
+            return reply(
+                command,
+                CommandStatus.REJECTED,
+                f"the command line is not {self._encoding} text ({exc.reason}: {line[exc.start : exc.end][:20]!r})",
             )
         current = self.pending
         if current is not None and not current.outcome.done():

@@ -111,7 +111,7 @@ class Session:
         """``host:port`` of the other end."""
         self.host = host
         """Server mode: the address the robot dialed in from."""
-        self.tracker = CommandTracker(profile.terminator.decode(profile.encoding))
+        self.tracker = CommandTracker(profile.terminator.decode(profile.encoding), profile.encoding)
         own = [p.send for p in self.config.poll] + [self.config.session.keepalive.send or ""]
         self.requests = Requests(own, self.config.session.timeout)
         self.frames = 0
