@@ -23,6 +23,7 @@ from pydantic import (
     model_validator,
 )
 
+from fleetmesh.connectors.tcp.backtracking import catastrophic
 from fleetmesh.gateway.sdk import (
     ConnectorConfig,
     MappingSpec,
@@ -93,9 +94,15 @@ class _Strict(BaseModel):
 
 def _regex(value: str, what: str = "regex") -> re.Pattern[str]:
     try:
-        return re.compile(value)
+        compiled = re.compile(value)
     except re.error as exc:
         raise ValueError(f"bad {what} {value!r}: {exc}") from None
+    if (why := catastrophic(value)) is not None:
+        raise ValueError(
+            f"{what} {value!r} can take for ever on a robot's line that almost matches it ({why}): make the "
+            "repeated part possessive (\\w++ instead of \\w+) or atomic ((?>...)), or match less"
+        )
+    return compiled
 
 
 def _regex_template(value: str) -> str:
