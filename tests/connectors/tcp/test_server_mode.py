@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import logging
 from collections.abc import AsyncIterator
 from typing import Any
 
@@ -320,3 +321,35 @@ async def test_a_robot_back_from_a_network_failure_gets_in_from_its_address_or_o
 
 async def _eq(value: Any, wanted: Any) -> bool:
     return await value is wanted
+
+
+async def test_a_robot_dialing_in_hundreds_of_times_a_second_is_counted_and_logged_once_per_interval(
+    arcl: Any, password: str, connector_block: Any, config_text: Any, caplog: pytest.LogCaptureFixture
+) -> None:
+    """300 connections from ld-p's address, each left open: each replaces the one before (counted as a
+    reconnect of ld-p), the replacement is logged once per log interval, not 299 times, and the robot
+    that dials in after the flood gets its session."""
+    caplog.set_level(logging.INFO, logger="fleetmesh.connector.arcl")
+    port = free_port()
+    block = server_block(connector_block, port, identify={"peers": {"127.0.0.1": "ld-p"}}, robots=[{"id": "ld-p"}])
+    robot = arcl.ArclRobot(password=password, name="whatever", speed=8000.0)
+    text = config_text(block).replace("log_interval: 0.5", "log_interval: 600")
+    assert "log_interval: 600" in text
+    async with running_gateway(text) as gw, consumer_bus(gw) as bus:
+        client = FleetClient(bus)
+        connector = gw.contexts["arcl"].connector
+        assert isinstance(connector, TcpConnector)
+        await wait_until(lambda: connector.port, message="listening")
+        flood = [await asyncio.open_connection("127.0.0.1", port) for _ in range(300)]
+        counters = gw.stats.robots["arcl/ld-p"]
+        await wait_until(lambda: counters.reconnects >= 299, message=lambda: f"{counters.reconnects} reconnects")
+        logged = [r for r in caplog.records if "dialed in again" in r.getMessage()]
+        assert len(logged) == 1, len(logged)  # the first; the others within the interval are suppressed
+        for _, writer in flood:
+            writer.close()
+        async with dialing(robot, "127.0.0.1", port, retry=0.1):
+            await wait_until(
+                lambda: _eq(presence_of(client, "ld-p"), PresenceStatus.ONLINE), timeout=60, message="ld-p online"
+            )
+            r = await client.send("arcl", "ld-p", MoveToGoal(goal="goal_1"))
+            assert r.status is CommandStatus.SUCCEEDED

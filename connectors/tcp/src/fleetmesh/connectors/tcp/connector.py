@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import logging
 import re
 
 from fleetmesh.connectors.tcp.config import RobotEntry, TcpConfig, peer_address
@@ -220,8 +221,15 @@ class TcpConnector(Connector[TcpConfig]):
                 return
             session = Session(self.profile, robot, reader, writer, where, host=host)
             self._latest[robot_id] = session
-            if old is not None:
-                context.log.info("%s dialed in again from %s; closing its old connection", robot_id, where)
+            if old is not None:  # counted, and logged once per interval: a robot may dial in a thousand times a second
+                robot.counters.reconnect()
+                context.ratelog.log(
+                    logging.INFO,
+                    f"redial:{robot_id}",
+                    "%s dialed in again from %s; closing its old connection",
+                    robot_id,
+                    where,
+                )
                 old.close()
             await self._run_session(session, f"dialed in from {where}", dialed_in=True)
             if self._latest.get(robot_id) is session:
