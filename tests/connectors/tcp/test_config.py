@@ -56,6 +56,8 @@ def test_example_config_loads_with_the_password_hidden(connector_block: Any, pas
         ),
         ({"unknown_key": 1}, "unknown key"),
         ({"framing": {"encoding": "ascii"}, "poll": [{"send": "statüs"}]}, "poll: a line that is not ascii text"),
+        ({"poll": [{"send": "status\r\nshutdown"}]}, "poll: a line holding a line break or the terminator"),
+        ({"session": {"keepalive": {"send": "echo\n"}}}, "session.keepalive.send: a line holding a line break"),
     ],
 )
 def test_mistakes_are_load_errors(connector_block: Any, password: str, change: dict[str, Any], message: str) -> None:
@@ -136,3 +138,14 @@ def test_a_login_secret_for_robots_identified_by_line_alone_is_refused_at_load(
     # in server mode a robot's host is where it dials in from: an address or a network, not a name
     with pytest.raises(ConfigError, match="an IP address or network"):
         load(_server(connector_block, robots=[{"id": "ld-1", "host": "ld-1.local"}]))
+
+
+def test_a_login_secret_with_a_line_break_is_a_load_error_that_does_not_show_it(
+    connector_block: Any, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A password read from a file with its newline would be sent as the password and an empty line."""
+    monkeypatch.setenv("ARCL_PASSWORD", "s3cr3t-from-a-file\n")
+    with pytest.raises(ConfigError) as err:
+        load(connector_block(7171))
+    assert "session.login: a line holding a line break or the terminator" in str(err.value)
+    assert "s3cr3t" not in str(err.value)

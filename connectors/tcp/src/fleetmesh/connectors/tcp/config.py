@@ -644,11 +644,15 @@ class TcpConfig(ConnectorConfig):
         sends = [("poll", p.send) for p in self.poll]
         sends += [("session.keepalive.send", self.session.keepalive.send or "")]
         sends += [("session.login", s.send.get_secret_value()) for s in self.session.login if s.send is not None]
+        # binary framing writes the bytes as they are (no terminator): a 0x0a byte is just a byte there
+        breaks = () if isinstance(self.framing, BinaryFraming) else ("\n", "\r", self.framing.terminator)
         for where, text in sends:
             try:
                 text.encode(encoding)
             except UnicodeEncodeError:
                 raise ValueError(f"{where}: a line that is not {encoding} text") from None
+            if any(b in text for b in breaks):  # a password read from a file with its newline, say
+                raise ValueError(f"{where}: a line holding a line break or the terminator (the robot reads two)")
         return self
 
     @model_validator(mode="after")
