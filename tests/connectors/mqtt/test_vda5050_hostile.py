@@ -78,6 +78,16 @@ async def test_a_hostile_master_gets_the_specs_errors_and_states_stay_bounded(
         await wait_until(lambda: refused(view, "21 instant actions"), message="too many instant actions")
         assert not any(a["actionId"].startswith(("crowd-", "many-")) for a in view.state()["actionStates"])
 
+        # A header naming another AGV than the topic: which one was meant is not known, so neither acts.
+        other = order("o-other", 0, [node("n0", 0, 0.0, 0.0), node("n1", 2, 1.0, 0.0)], version, 3)
+        other["serialNumber"] = "sim-1"
+        publisher.publish(f"{BASE}/order", other)
+        await wait_until(lambda: refused(view, "serialNumber 'sim-1' is not the topic's"), message="another serial")
+        elsewhere = {**instant([beep("theirs")], version, next(n)), "manufacturer": "other"}
+        publisher.publish(f"{BASE}/instantActions", elsewhere)
+        await wait_until(lambda: refused(view, "manufacturer 'other' is not the topic's"), message="another maker")
+        assert view.state()["orderId"] == "" and not view.action("theirs")
+
         # ...and a good order is still driven.
         good = [node("n0", 0, 0.0, 0.0), node("n1", 2, 1.0, 0.0, actions=[beep("ok")])]
         publisher.publish(f"{BASE}/order", order("o-good", 0, good, version, 2))

@@ -47,6 +47,7 @@ from fleetmesh.connectors.mqtt.vda5050_common import (
     action_params,
     angle,
     error,
+    header_mismatch,
     instant_actions,
 )
 from fleetmesh.gateway.sdk import StrictModel
@@ -566,19 +567,24 @@ class VDA5050Encoder:
         agv, kind = self.agv_for(topic)
         if not isinstance(doc, dict):
             raise ValueError("not a JSON object")
-        if kind == "instantActions":
-            actions = instant_actions(doc)
-            limit = self.cfg.factsheet.max_actions
-            if len(actions) > limit:
-                why = f"{len(actions)} instant actions in one message; the factsheet allows {limit}"
-                agv.add_error(error("validationError", why, "WARNING", topic="instantActions"))
-                self._publish_state(agv)
-                raise ValueError(why)
-            await asyncio.gather(*(self._instant(agv, a) for a in actions))
-        elif kind == "order":
-            self._order(agv, doc)
-        else:
+        if kind not in ("instantActions", "order"):
             raise ValueError(f"not a topic the AGV takes: {kind}")
+        # a header naming another AGV than the topic (a bridge's mix-up): which one was meant is not known
+        why = header_mismatch(doc, agv.manufacturer, agv.robot_id)
+        if why is None and kind == "instantActions":
+            actions = instant_actions(doc)
+            if len(actions) > self.cfg.factsheet.max_actions:
+                why = f"{len(actions)} instant actions in one message; the factsheet allows {self.cfg.factsheet.max_actions}"
+        if why is not None and kind == "order":
+            self._reject(agv, "validationError", why, doc)
+        elif why is not None:
+            agv.add_error(error("validationError", why, "WARNING", topic=kind))
+            self._publish_state(agv)
+            raise ValueError(why)
+        elif kind == "instantActions":
+            await asyncio.gather(*(self._instant(agv, a) for a in actions))
+        else:
+            self._order(agv, doc)
 
     def _publish_state(self, agv: AGV) -> None:
         self.emit([self.state(agv)])
