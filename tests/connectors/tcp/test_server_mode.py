@@ -129,7 +129,7 @@ async def test_robot_identified_by_peer_address(
 
 
 async def test_connections_that_never_say_who_they_are_cannot_crowd_out_a_robot(
-    arcl: Any, password: str, connector_block: Any, config_text: Any
+    arcl: Any, password: str, connector_block: Any, config_text: Any, caplog: pytest.LogCaptureFixture
 ) -> None:
     """80 connections that send nothing, past identify.max_pending (64 by default): the gateway closes the 16
     that waited longest (counted under identify), keeps the 64 newest, and a robot that dials in next gets
@@ -165,6 +165,9 @@ async def test_connections_that_never_say_who_they_are_cannot_crowd_out_a_robot(
                 )
             assert sum(c.done() for c in closed) == 17  # the robot's connection took the place of one more
             assert not any(c.done() for c in closed[17:])  # the newest still wait
+            # each closed one is a counted, rate-limited line; not a traceback per connection from asyncio
+            # (a cancelled connection handler: "Exception in callback StreamReaderProtocol...")
+            assert not [r for r in caplog.records if r.levelno >= logging.ERROR], caplog.text[-2000:]
         finally:
             for c in closed:
                 c.cancel()

@@ -167,7 +167,10 @@ class TcpConnector(Connector[TcpConfig]):
             context.log.warning("%s: %s", self.name, warning)
 
         async def accept(stream: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
-            await self._accept(context, stream, writer)
+            # a handler cancelled (by _make_room, or at shutdown) ends here: asyncio's stream callback (3.11)
+            # would log a traceback for every cancelled one, a flood when connections crowd in
+            with contextlib.suppress(asyncio.CancelledError):
+                await self._accept(context, stream, writer)
 
         server = await asyncio.start_server(accept, listen.host, listen.port)
         self._server = server
