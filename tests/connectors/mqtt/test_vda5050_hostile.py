@@ -78,6 +78,20 @@ async def test_a_hostile_master_gets_the_specs_errors_and_states_stay_bounded(
         await wait_until(lambda: refused(view, "21 instant actions"), message="too many instant actions")
         assert not any(a["actionId"].startswith(("crowd-", "many-")) for a in view.state()["actionStates"])
 
+        # Ids every state would send back, megabytes long: refused at the factsheet's idLen, the error's own
+        # reference cut to it.
+        assert fs[-1]["protocolLimits"]["maxStringLens"]["idLen"] == 256
+        long_id = "o" * 300
+        publisher.publish(f"{BASE}/order", order(long_id, 0, [node("n0", 0, 0.0, 0.0)], version, 4))
+        await wait_until(lambda: refused(view, "orderId of 300 characters"), message="a long orderId")
+        refs = [r for e in view.state()["errors"] for r in e["errorReferences"] if r["referenceKey"] == "orderId"]
+        assert {"referenceKey": "orderId", "referenceValue": "o" * 256} in refs
+        publisher.publish(f"{BASE}/order", order("o-node", 0, [node("n" * 100_000, 0, 0.0, 0.0)], version, 5))
+        await wait_until(lambda: refused(view, "nodeId of 100000 characters"), message="a long nodeId")
+        publisher.publish(f"{BASE}/instantActions", instant([beep("b" * 1000)], version, next(n)))
+        await wait_until(lambda: refused(view, "actionId of 1000 characters"), message="a long actionId")
+        assert max(len(m.payload) for m in publisher.messages(f"{BASE}/state")[-3:]) < 20_000
+
         # A header naming another AGV than the topic: which one was meant is not known, so neither acts.
         other = order("o-other", 0, [node("n0", 0, 0.0, 0.0), node("n1", 2, 1.0, 0.0)], version, 3)
         other["serialNumber"] = "sim-1"

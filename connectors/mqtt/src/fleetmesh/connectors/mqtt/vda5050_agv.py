@@ -89,6 +89,13 @@ class FactsheetConfig(StrictModel):
         description="maxArrayLens node.actions, edge.actions and instantActions: the most actions of one node, "
         "one edge or one instantActions message; more are refused (validationError).",
     )
+    max_id_length: int = Field(
+        256,
+        ge=8,
+        le=65536,
+        description="maxStringLens idLen: the longest orderId, nodeId, edgeId, actionId, actionType or mapId "
+        "taken (each is sent back in every state); a longer one is refused (validationError).",
+    )
     max_order_actions: int = Field(
         100,
         ge=1,
@@ -199,6 +206,18 @@ def _action_problem(actions: list[Any]) -> str | None:
         if not isinstance(a.get("actionType"), str) or a.get("blockingType", "NONE") not in ("NONE", "SOFT", "HARD"):
             return f"action {a['actionId'][:100]!r} needs an actionType and a blockingType NONE, SOFT or HARD"
     return None
+
+
+def _order_ids(doc: Mapping[str, Any]) -> list[tuple[str, str]]:
+    """The texts of an order (checked by :func:`check_order`) that every state sends back, by field."""
+    out = [("orderId", doc["orderId"])]
+    for item in [*doc["nodes"], *doc["edges"]]:
+        out += [("nodeId", item["nodeId"])] if "nodeId" in item else [("edgeId", item["edgeId"])]
+        pos = item.get("nodePosition")
+        if isinstance(pos, dict):
+            out.append(("mapId", pos["mapId"]))
+        out += [(k, a[k]) for a in item["actions"] for k in ("actionId", "actionType")]
+    return out
 
 
 def check_order(doc: Any) -> str | None:
@@ -532,7 +551,7 @@ class VDA5050Encoder:
                 "length": f.length,
             },
             "protocolLimits": {
-                "maxStringLens": {},
+                "maxStringLens": {"idLen": f.max_id_length},
                 "maxArrayLens": {
                     "order.nodes": f.max_order_nodes,
                     "order.edges": f.max_order_nodes - 1,
@@ -590,7 +609,11 @@ class VDA5050Encoder:
         self.emit([self.state(agv)])
 
     def _reject(self, agv: AGV, kind: str, text: str, doc: Mapping[str, Any], **refs: Any) -> None:
-        ids = {"orderId": doc.get("orderId"), "orderUpdateId": doc.get("orderUpdateId")}
+        order_id = doc.get("orderId")  # a refused order's id may be what was too long: cut to the idLen
+        ids = {
+            "orderId": None if order_id is None else str(order_id)[: self.cfg.factsheet.max_id_length],
+            "orderUpdateId": doc.get("orderUpdateId"),
+        }
         agv.errors = [e for e in agv.errors if e["errorType"] not in _ORDER_ERRORS]
         agv.add_error(
             error(kind, text, "WARNING", topic="order", **{k: v for k, v in ids.items() if v is not None}, **refs)
@@ -618,7 +641,7 @@ class VDA5050Encoder:
         if why is None and len(doc["nodes"]) > max_nodes:
             why = f"{len(doc['nodes'])} nodes; the factsheet allows {max_nodes}"
         if why is None:
-            why = self._too_many_actions(agv, doc)
+            why = self._too_many_actions(agv, doc) or self._too_long(_order_ids(doc))
         if why is not None:
             self._reject(agv, "validationError", why, doc)
             return
@@ -710,6 +733,14 @@ class VDA5050Encoder:
         if agv.driver is None or agv.driver.done():
             agv.driver = asyncio.ensure_future(self._drive(agv))
         agv.wake.set()
+
+    def _too_long(self, texts: list[tuple[str, str]]) -> str | None:
+        """Why one of the ``(field, text)`` pairs is longer than the factsheet's idLen, or None."""
+        limit = self.cfg.factsheet.max_id_length
+        for name, text in texts:
+            if len(text) > limit:
+                return f"{name} of {len(text)} characters; the factsheet allows {limit} (idLen)"
+        return None
 
     def _too_many_actions(self, agv: AGV, doc: Mapping[str, Any]) -> str | None:
         """Why an order (checked by :func:`check_order`) has more actions than the factsheet allows: on one
@@ -929,6 +960,10 @@ class VDA5050Encoder:
             self._publish_state(agv)
             return
         action_id = str(action.get("actionId") or uuid.uuid4().hex[:12])
+        if (why := self._too_long([("actionId", action_id), ("actionType", action["actionType"])])) is not None:
+            agv.add_error(error("validationError", why, "WARNING", topic="instantActions"))
+            self._publish_state(agv)
+            return
         state = {
             "actionId": action_id,
             "actionType": action["actionType"],
