@@ -6,12 +6,16 @@ nothing it repeats grows the state without bound; the AGV still drives the next 
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 from typing import Any
 
 import pytest
+import yaml
 
 from fleetmesh.connectors.mqtt.vda5050_agv import MAX_ERRORS
+from fleetmesh.gateway.config import ConfigError, load_config
+from fleetmesh.gateway.contracts.plugins import registry
 from fleetmesh.gateway.testing import running_gateway, wait_until
 
 from .conftest import vda_egress_config
@@ -112,3 +116,28 @@ async def test_a_hostile_master_gets_the_specs_errors_and_states_stay_bounded(
     assert max(len(s["errors"]) for s in states) <= MAX_ERRORS
     vda_schemas.check_messages(version, publisher.messages(f"{BASE}/state"))
     vda_schemas.check_messages(version, publisher.messages(f"{BASE}/factsheet"))
+
+
+@pytest.mark.parametrize(
+    ("where", "value"),
+    [
+        ("egress manufacturer", "acme/hall-2"),
+        ("egress interface_name", "#"),
+        ("ingest serials", ["agv-1", "+"]),
+        ("ingest serials", ["agv/1"]),
+        ("ingest manufacturer", ""),
+    ],
+)
+def test_a_topic_level_holding_a_wildcard_or_a_slash_is_a_load_error(where: str, value: Any, tmp_path: Path) -> None:
+    """Without the check, ``manufacturer: acme/hall-2`` published every AGV one level deeper than the filters
+    the orders come in on (none ever arrived), and a serial ``+`` subscribed to every AGV."""
+    side, key = where.split()
+    if side == "egress":
+        text = vda_egress_config("mqtt://127.0.0.1:1883", "2.0.0", tmp_path / "b.sqlite")
+        text = text.replace("map_id: hall", f"map_id: hall\n                {key}: {json.dumps(value)}")
+    else:
+        block = {"type": "mqtt", "broker": "mqtt://127.0.0.1:1883", "profile": "vda5050", "vda5050": {key: value}}
+        text = yaml.safe_dump({"connectors": [block]})
+    with pytest.raises(ConfigError) as err:
+        load_config("t.yaml", registry(), text=text)
+    assert "must be one topic level" in str(err.value) and "t.yaml:" in str(err.value)

@@ -15,6 +15,7 @@ from pydantic import Field, SecretStr, field_validator, model_validator
 
 from fleetmesh.connectors.mqtt.address import BrokerAddress, parse_broker_url
 from fleetmesh.connectors.mqtt.topics import check_filter, template_filter
+from fleetmesh.connectors.mqtt.vda5050_common import one_level
 from fleetmesh.gateway.sdk import (
     ConfigFile,
     ConnectorConfig,
@@ -258,8 +259,13 @@ class VDA5050Config(StrictModel):
     @field_validator("interface_name", "major_version", "manufacturer")
     @classmethod
     def _level(cls, value: str | None) -> str | None:
-        if value is not None and (not value or any(c in value for c in "/+#")):
-            raise ValueError(f"{value!r} must be one topic level (no '/', '+' or '#')")
+        return one_level(value)
+
+    @field_validator("serials")
+    @classmethod
+    def _serial_levels(cls, value: list[str]) -> list[str]:
+        for serial in value:
+            one_level(serial)
         return value
 
 

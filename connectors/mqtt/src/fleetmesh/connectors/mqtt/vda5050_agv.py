@@ -39,7 +39,7 @@ from collections import deque
 from collections.abc import Awaitable, Callable, Mapping
 from typing import Any, Literal
 
-from pydantic import Field, ValidationError
+from pydantic import Field, ValidationError, field_validator
 
 from fleetmesh.connectors.mqtt.commands import encode_payload
 from fleetmesh.connectors.mqtt.vda5050_common import (
@@ -49,6 +49,7 @@ from fleetmesh.connectors.mqtt.vda5050_common import (
     error,
     header_mismatch,
     instant_actions,
+    one_level,
 )
 from fleetmesh.gateway.sdk import StrictModel
 from fleetmesh.schemas import (
@@ -152,6 +153,11 @@ class VDA5050EgressConfig(StrictModel):
         True, description="Give every robot an MQTT connection of its own whose last will is CONNECTIONBROKEN."
     )
     factsheet: FactsheetConfig = Field(default_factory=FactsheetConfig, description="The generated factsheet.")
+
+    @field_validator("interface_name", "major_version", "manufacturer")
+    @classmethod
+    def _level(cls, value: str | None) -> str | None:
+        return one_level(value)
 
 
 _INSTANT = {

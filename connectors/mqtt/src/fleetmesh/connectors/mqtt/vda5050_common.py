@@ -25,12 +25,20 @@ __all__ = [
     "header_mismatch",
     "instant_actions",
     "now",
+    "one_level",
     "param_list",
     "timestamp",
 ]
 
 VERSIONS = ("2.0.0", "2.1.0")
 """The protocol versions fleetmesh writes (the ``version`` of every header)."""
+
+
+def one_level(value: str | None) -> str | None:
+    """``value`` when it can stand as one topic level (no ``/``, ``+``, ``#``, not empty); else ValueError."""
+    if value is not None and (not value or any(c in value for c in "/+#\x00")):
+        raise ValueError(f"{value[:100]!r} must be one topic level (no '/', '+', '#' or NUL, not empty)")
+    return value
 
 
 def now() -> str:
