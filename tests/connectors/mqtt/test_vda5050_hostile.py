@@ -94,6 +94,10 @@ async def test_a_hostile_master_gets_the_specs_errors_and_states_stay_bounded(
         await wait_until(lambda: refused(view, "nodeId of 100000 characters"), message="a long nodeId")
         publisher.publish(f"{BASE}/instantActions", instant([beep("b" * 1000)], version, next(n)))
         await wait_until(lambda: refused(view, "actionId of 1000 characters"), message="a long actionId")
+        far_node = {**init_at_origin("m" * 5000), "actionId": "far-init"}
+        publisher.publish(f"{BASE}/instantActions", instant([far_node], version, next(n)))
+        await wait_until(lambda: refused(view, "lastNodeId of 5000 characters"), message="a long lastNodeId")
+        assert not view.action("far-init") and view.state()["lastNodeId"] == "n0"
         assert max(len(m.payload) for m in publisher.messages(f"{BASE}/state")[-3:]) < 20_000
 
         # A header naming another AGV than the topic: which one was meant is not known, so neither acts.

@@ -966,7 +966,12 @@ class VDA5050Encoder:
             self._publish_state(agv)
             return
         action_id = str(action.get("actionId") or uuid.uuid4().hex[:12])
-        if (why := self._too_long([("actionId", action_id), ("actionType", action["actionType"])])) is not None:
+        texts = [("actionId", action_id), ("actionType", action["actionType"])]
+        if action["actionType"] == "initPosition":  # its lastNodeId and mapId are sent back in every state
+            texts += [
+                (k, v) for k, v in action_params(action).items() if k in ("lastNodeId", "mapId") and isinstance(v, str)
+            ]
+        if (why := self._too_long(texts)) is not None:
             agv.add_error(error("validationError", why, "WARNING", topic="instantActions"))
             self._publish_state(agv)
             return
