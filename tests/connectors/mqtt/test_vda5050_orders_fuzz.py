@@ -103,11 +103,14 @@ def test_every_command_is_refused_or_published_as_a_message_the_schema_accepts(
         def check(action: Any) -> None:
             command = Command(id="c", robot_id="t1", fleet="agv", action=action)
             result = gw.call(connector.handle_command(handle, command))
-            time.sleep(0.02)  # the broker hands our own message back
             messages = sent()
             if result.status is CommandStatus.REJECTED:
-                assert not messages, result.message
+                assert not messages, result.message  # one sent anyway would also show with the next example
                 return
+            until = time.monotonic() + 10
+            while not messages and time.monotonic() < until:  # the broker hands our own message back
+                time.sleep(0.01)
+                messages = sent()
             assert result.status is CommandStatus.TIMEOUT, result.message  # sent; the AGV answers nothing
             assert len(messages) == 1
             topic, doc = messages[0].topic.rsplit("/", 1)[-1], json.loads(messages[0].payload)
