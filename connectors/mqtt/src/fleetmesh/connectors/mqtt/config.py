@@ -15,6 +15,7 @@ from pydantic import Field, SecretStr, field_validator, model_validator
 
 from fleetmesh.connectors.mqtt.address import BrokerAddress, parse_broker_url
 from fleetmesh.connectors.mqtt.topics import check_filter, literal_wildcards, template_filter
+from fleetmesh.connectors.mqtt.vda5050_common import one_level
 from fleetmesh.gateway.sdk import (
     ConfigFile,
     ConnectorConfig,
@@ -272,9 +273,7 @@ class VDA5050Config(StrictModel):
     @field_validator("interface_name", "major_version", "manufacturer")
     @classmethod
     def _level(cls, value: str | None) -> str | None:
-        if value is not None and (not value or any(c in value for c in "/+#")):
-            raise ValueError(f"{value!r} must be one topic level (no '/', '+' or '#')")
-        return value
+        return one_level(value)
 
 
 class MqttMapConfig(TopicFilter, GridFormat):

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import logging
 import re
 
 from fleetmesh.connectors.tcp.config import RobotEntry, TcpConfig, peer_address
@@ -166,7 +167,10 @@ class TcpConnector(Connector[TcpConfig]):
             context.log.warning("%s: %s", self.name, warning)
 
         async def accept(stream: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
-            await self._accept(context, stream, writer)
+            # a handler cancelled (by _make_room, or at shutdown) ends here: asyncio's stream callback (3.11)
+            # would log a traceback for every cancelled one, a flood when connections crowd in
+            with contextlib.suppress(asyncio.CancelledError):
+                await self._accept(context, stream, writer)
 
         server = await asyncio.start_server(accept, listen.host, listen.port)
         self._server = server
@@ -220,8 +224,15 @@ class TcpConnector(Connector[TcpConfig]):
                 return
             session = Session(self.profile, robot, reader, writer, where, host=host)
             self._latest[robot_id] = session
-            if old is not None:
-                context.log.info("%s dialed in again from %s; closing its old connection", robot_id, where)
+            if old is not None:  # counted, and logged once per interval: a robot may dial in a thousand times a second
+                robot.counters.reconnect()
+                context.ratelog.log(
+                    logging.INFO,
+                    f"redial:{robot_id}",
+                    "%s dialed in again from %s; closing its old connection",
+                    robot_id,
+                    where,
+                )
                 old.close()
             await self._run_session(session, f"dialed in from {where}", dialed_in=True)
             if self._latest.get(robot_id) is session:
