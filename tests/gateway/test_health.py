@@ -45,9 +45,11 @@ def sim(name: str = "good") -> str:
     return f"  - {{type: sim, name: {name}, fleet: demo, robots: 2, rate: 10}}\n"
 
 
-def gateway_yaml(port: int, connectors: str, extra: str = "", metrics: str = "") -> str:
+def gateway_yaml(
+    port: int, connectors: str, extra: str = "", metrics: str = "", restart: str = "{initial: 0.1, maximum: 0.3}"
+) -> str:
     return (
-        f"gateway: {{id: health-test, restart: {{initial: 0.1, maximum: 0.3}}}}\n"
+        f"gateway: {{id: health-test, restart: {restart}}}\n"
         f'metrics: {{listen: "127.0.0.1:{port}"{metrics}}}\n'
         f"connectors:\n{connectors}{extra}"
     )
@@ -118,7 +120,10 @@ async def test_not_ready_while_a_connector_cannot_start_and_ready_once_it_can(ta
         f"  - type: rest\n    name: pushy\n    fleet: pushed\n    robots: [p1]\n"
         f"    push: {{port: {busy}, state: {{pose.x: {{path: x}}, pose.y: {{path: y}}}}}}\n"
     )
-    async with running_gateway(gateway_yaml(port, sim() + pushy)) as gw:
+    # restarts 5 s apart: what follows the first crash (probes, a scrape, `fleetmesh status` in a process of its
+    # own) sees the connector crashed, not starting again in between (0.1 s apart, it sometimes did)
+    restart = "{initial: 5, maximum: 5, jitter: 0}"
+    async with running_gateway(gateway_yaml(port, sim() + pushy, restart=restart)) as gw:
         await wait_until(lambda: gw.contexts["pushy"].counters.restarts >= 1, message="a crash")
         status, ready = await probe(port, "/readyz")
         assert status == 503 and not ready["ready"]
