@@ -184,10 +184,10 @@ def test_client_credentials_in_the_form_and_extra_params(world):
 
 
 def test_a_token_near_its_end_is_renewed_before_a_robot_refuses_it(world):
-    world.ttl = 2.0
+    world.ttl = 4.0  # seconds of margin either side: a slow moment must not make a token expire first
     client = RobotClient(f"{world.url}/robots/1", auth=oauth2(world, renew_before=30))  # renews at half its life
     assert status(client)["token"] == "t0"
-    time.sleep(1.2)
+    time.sleep(2.4)
     assert status(client)["token"] == "t1"
     assert world.refusals == 0 and len(world.fetches) == 2
 
@@ -341,10 +341,10 @@ def test_a_robots_own_login_call_with_its_header_and_lifetime_unit(world):
         header="X-Auth-Token",
         scheme="",
     )
-    world.ttl = 2.0
+    world.ttl = 4.0
     client = RobotClient(world.url, auth=auth)
     assert client.fetch_json("GET", "/robots/1/status")["token"] == "L0"
-    time.sleep(1.2)  # past half of 2 s, read from the answer in milliseconds
+    time.sleep(2.4)  # past half of 4 s, read from the answer in milliseconds
     assert client.fetch_json("GET", "/robots/1/status")["token"] == "L1"
     assert world.refusals == 0
 

@@ -300,9 +300,9 @@ class RobotClient:
     def _token_auth(self, auth: Auth | None) -> TokenAuth | None:
         if not isinstance(auth, OAuth2Auth | LoginAuth):
             return None
-        scheme = "Bearer" if isinstance(auth, OAuth2Auth) else auth.scheme
-        header = "Authorization" if isinstance(auth, OAuth2Auth) else auth.header
-        return TokenAuth(lambda: self.fetch_token(auth), header=header, scheme=scheme, renew_before=auth.renew_before)
+        return TokenAuth(
+            lambda: self.fetch_token(auth), header=auth.header, scheme=auth.scheme, renew_before=auth.renew_before
+        )
 
     def fetch_token(self, auth: OAuth2Auth | LoginAuth) -> tuple[str, float | None]:
         """A new token under ``auth`` and its lifetime (seconds, or None when the answer does not say).

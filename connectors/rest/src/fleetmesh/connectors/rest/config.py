@@ -24,7 +24,7 @@ file loads. Each robot's variables are ``robot_id``, ``fleet``, ``n`` (its
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any, ClassVar, Literal
 
 from pydantic import (
     BaseModel,
@@ -105,6 +105,10 @@ class OAuth2Auth(_Strict):
     """OAuth 2.0 client credentials (RFC 6749, section 4.4): an access token from ``token_url``, sent as
     ``Authorization: Bearer``. It is fetched before the first request, again shortly before it expires
     (its ``expires_in``), and once more when a robot answers 401 (a token revoked early)."""
+
+    header: ClassVar[str] = "Authorization"
+    """How the token is sent (fixed here; a ``login`` sets its own)."""
+    scheme: ClassVar[str] = "Bearer"
 
     type: Literal["oauth2"] = "oauth2"
     token_url: str = Field(

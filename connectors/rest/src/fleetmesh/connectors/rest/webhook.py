@@ -125,15 +125,17 @@ class WebhookEgress(Egress[WebhookEgressConfig]):
         self.session.headers["Content-Type"] = "application/json"
         self.tokens: TokenAuth | None = None
         if config.auth is not None:
-            auth = config.auth
+            # the token is a RobotClient's (one fetch, renewal and refusal for robots and platforms alike);
+            # its session makes only the token requests, the POSTs stay on this one
             fetcher = RobotClient(
                 config.url,
+                auth=config.auth,
                 timeouts=Timeouts(connect=config.timeout, read=config.timeout),
                 tls=TlsConfig(verify=config.verify is not False),
             )
             fetcher.session.verify = config.verify
-            self.tokens = TokenAuth(lambda: fetcher.fetch_token(auth), renew_before=auth.renew_before)
-            self.session.auth = self.tokens
+            assert isinstance(fetcher.session.auth, TokenAuth)
+            self.tokens = self.session.auth = fetcher.session.auth
             self._fetcher = fetcher
         self.pool = HttpPool(1, f"webhook-{platform.id}")
         self.refused_by_platform = 0
