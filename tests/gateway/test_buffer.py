@@ -7,6 +7,7 @@ import logging
 import os
 import subprocess
 from collections.abc import Iterator
+from datetime import datetime
 from pathlib import Path
 from typing import Any
 
@@ -148,7 +149,12 @@ async def test_egress_on_a_full_disk_keeps_delivering_and_recovers_by_itself(
         assert stats.dropped == 0 and stats.refused == 0
         assert len(hook.messages) >= stats.delivered  # what was delivered reached the platform
         for robot in range(5):
-            stamps = [m["data"]["timestamp"] for m in hook.messages if m["key"] == keys.state("a", f"sim-{robot}")]
+            # as times: a stamp on a whole second is written without its fraction ("...:54Z") and sorts wrong as text
+            stamps = [
+                datetime.fromisoformat(m["data"]["timestamp"])
+                for m in hook.messages
+                if m["key"] == keys.state("a", f"sim-{robot}")
+            ]
             assert stamps == sorted(stamps) and len(stamps) > 20  # in order
         changes = state_changes(caplog.records)
         assert len(changes) == 2, changes  # one line per change of state, not one per flush

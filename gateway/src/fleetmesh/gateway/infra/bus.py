@@ -28,10 +28,11 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import functools
 import json
 import logging
 from collections import Counter
-from collections.abc import AsyncIterator, Awaitable, Callable
+from collections.abc import AsyncIterator, Awaitable, Callable, Coroutine
 from dataclasses import dataclass
 from datetime import timedelta
 from typing import TYPE_CHECKING, Any, TypeAlias, TypeVar
@@ -233,11 +234,14 @@ class Bus:
         if asyncio.iscoroutine(result):
             task = asyncio.ensure_future(contained(result))
             self._tasks.add(task)
-            task.add_done_callback(self._task_done)
+            task.add_done_callback(functools.partial(self._task_done, result))
 
-    def _task_done(self, task: asyncio.Task[Any]) -> None:
+    def _task_done(self, coro: Coroutine[Any, Any, Any], task: asyncio.Task[Any]) -> None:
         self._tasks.discard(task)
-        if not task.cancelled() and task.exception() is not None:
+        if task.cancelled():
+            # cancelled by close() before it ran: the handler's coroutine never started ("never awaited")
+            coro.close()
+        elif task.exception() is not None:
             log.error("bus handler failed", exc_info=task.exception())
 
     def _to_loop(
